@@ -1,0 +1,450 @@
+"""Synthetic intersection traffic: vehicle tracks as an object detector would report them.
+
+Pure and deterministic: arrays out, no I/O, the same ``seed`` gives the same result.
+
+Scene (metres, seconds, right-hand traffic, scene centre at (0, 0))
+------------------------------------------------------------------
+A four-way junction of two-lane roads (one lane each way, lanes ``LANE`` = 3.5 m wide) with
+a square junction box of half-size ``BOX`` = 7 m; the stop lines are the box edges. Arms are
+named by compass side: a vehicle *from* ``S`` drives north on the lane ``x = +1.75``.
+Every path is a straight approach, a circular arc (radius drawn per vehicle around the
+nominal corner radius: 5.25 m for right turns, 8.75 m for left turns) and a straight exit,
+described in the approach's local frame (heading north, entry lane ``x = +1.75``) and rotated
+into place. Each vehicle keeps a lateral offset within its lane.
+
+Kinematics: a per-vehicle cruise speed, a turn speed from a per-vehicle lateral
+acceleration limit (``v = sqrt(a_lat * R)``, so tight right turns are slower than left
+turns), and a speed profile along the path limited by per-vehicle acceleration and
+deceleration (forward/backward pass on an arc-length grid), integrated to time.
+
+Measurement: frames on a global camera clock at ``rate`` Hz with timestamp jitter; per
+vehicle random drops (10–20 %) and occasional occlusion bursts, plus rare frame freezes that
+drop every vehicle; the detected point is offset from the vehicle centre toward a camera (the
+centre of the visible part of the vehicle: it rotates with the heading, up to ~1 m along the
+vehicle and ~0.4 m across it); Gaussian noise (0.25 m per axis by default).
+
+Modes
+-----
+* paper (``realistic=False``): the set-up of the paper. Tracks start 0–2.5 m before the stop
+  line with the vehicle moving and last 3.0–3.5 s (15 % a little shorter, 2.5–3.0 s), which
+  covers the whole movement within the 3 s horizon. Movement names ``"<arm>_<turn>"``, e.g.
+  ``"S_left"``; ``approaches=1`` uses arm ``S`` only (3 movements), ``approaches=4`` all arms
+  (12 movements). 20 Hz.
+* realistic (``realistic=True``): first detections 20–40 m before the stop line, 30–45 % of
+  vehicles stop at the stop line and wait 1–10 s, wider speed range, ~7 % of tracks first
+  seen inside the junction, tracks run 20–40 m past the junction, and a side street ``X``
+  joining the east arm 28 m from the centre (movements ``X_to_E`` and ``E_to_X``, far from
+  the centre). Movement names ``"<entry>_to_<exit>"``, e.g. ``"S_to_W"``. 10 Hz by default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tracelab.detections import Detections
+from tracelab.errors import UsageError
+
+__all__ = ["simulate", "SimResult", "SimTruth", "movement_names", "LANE", "BOX", "DEFAULTS", "REALISTIC_DEFAULTS"]
+
+LANE = 3.5  #: lane width [m]
+BOX = 7.0  #: half-size of the junction box [m]; the stop lines are at its edges
+ARMS = ("S", "E", "N", "W")  #: arms in counter-clockwise order, S = 0 rad rotation
+TURNS = ("left", "straight", "right")
+SIDE_STREET_X = 28.0  #: x [m] of the side street's centreline (realistic mode)
+SIDE_BOX = 5.5  #: half-size of the side-street junction box [m]
+
+#: tunable parameters (``simulate(**params)``) and their defaults, paper mode
+DEFAULTS: dict = {
+    "noise": 0.25,  # measurement noise sd per axis [m]
+    "drop_rate": (0.10, 0.20),  # per-vehicle probability range of a random dropped frame
+    "burst_prob": 0.25,  # probability that a track has one occlusion burst
+    "burst_len": (3, 8),  # burst length range [frames]
+    "freeze_prob": 0.004,  # probability per frame that the video freezes (all vehicles)
+    "freeze_len": (2, 6),  # freeze length range [frames]
+    "jitter": 0.15,  # timestamp jitter sd as a fraction of the frame period
+    "offset_scale": 0.4,  # detected point = centre + scale * camera-facing half extents
+    "camera": (-25.0, -35.0),  # camera position on the ground plane [m]
+    "half_length": (2.1, 2.5),  # vehicle half-length range [m]
+    "half_width": (0.85, 0.95),  # vehicle half-width range [m]
+    "lateral_sd": 0.4,  # per-vehicle lateral offset sd within the lane [m]
+    "cruise": (6.0, 12.0),  # cruise speed range [m/s]
+    "lat_acc": (3.5, 5.0),  # lateral acceleration limit in turns [m/s^2]
+    "accel": (1.5, 2.5),  # longitudinal acceleration range [m/s^2]
+    "decel": (2.0, 3.5),  # longitudinal deceleration range [m/s^2]
+    "radius_sd": 0.4,  # sd of the turn radius around the nominal corner radius [m]
+    "headway": (0.8, 2.2),  # range of the gap between successive vehicles' start [s]
+    "start_before": (0.0, 2.5),  # first position: distance before the stop line [m]
+    "duration": (3.0, 3.5),  # track duration range [s] (paper mode)
+    "short_fraction": 0.15,  # share of tracks with a shorter duration (paper mode)
+    "short_duration": (2.5, 3.0),  # shorter duration range [s] (paper mode)
+    "balance": 0.15,  # movement shares are 1/n * (1 + U(-balance, balance)), renormalised
+}
+
+#: overrides of :data:`DEFAULTS` in realistic mode, plus realistic-only parameters
+REALISTIC_DEFAULTS: dict = {
+    "cruise": (5.0, 14.0),
+    "start_before": (20.0, 40.0),
+    "after": (20.0, 40.0),  # track continues this far past the junction box [m]
+    "stop_fraction": 0.38,  # share of vehicles that stop at the stop line
+    "wait": (1.0, 10.0),  # waiting time range at the stop line [s]
+    "stop_before": (0.3, 2.0),  # where a stopping vehicle halts, before the stop line [m]
+    "mid_scene_fraction": 0.07,  # share of tracks first seen inside the junction box
+    "side_fraction": 0.10,  # share of vehicles using the side street
+}
+
+
+def movement_names(approaches: int = 1, realistic: bool = False) -> list[str]:
+    """All movement names of a scene, in the fixed order used for :attr:`SimResult.movements`."""
+    arms = ARMS[:1] if approaches == 1 else ARMS
+    out = []
+    for i, arm in enumerate(arms):
+        for turn in TURNS:
+            if realistic:
+                out.append(f"{arm}_to_{ARMS[(i + {'left': 3, 'straight': 2, 'right': 1}[turn]) % 4]}")
+            else:
+                out.append(f"{arm}_{turn}")
+    if realistic:
+        out += ["X_to_E", "E_to_X"]
+    return out
+
+
+@dataclass(frozen=True)
+class SimTruth:
+    """Noise-free truth, row-aligned with :attr:`SimResult.detections`.
+
+    ``x_true``, ``y_true``: vehicle centre [m]; ``heading`` [rad, counter-clockwise from +x];
+    ``speed`` [m/s]; ``offset_x``, ``offset_y``: the detector's orientation-dependent offset
+    [m], so that ``detection = true + offset + noise``; ``arc`` [m]: distance travelled along
+    the path from the vehicle's first simulated position.
+    """
+
+    x_true: np.ndarray
+    y_true: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    offset_x: np.ndarray
+    offset_y: np.ndarray
+    arc: np.ndarray
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """A simulated recording.
+
+    * ``detections``: the canonical table (``source`` is ``""``), sorted by time then track;
+    * ``labels``: track id -> movement name (ground truth);
+    * ``movements``: every movement name of the scene in a fixed order;
+    * ``truth``: :class:`SimTruth`, aligned row by row with ``detections``;
+    * ``tracks``: per-track arrays in track-id order: ``track_id``, ``movement``,
+      ``t_start`` [s] (vehicle enters the simulated path), ``cruise`` [m/s], ``stopped``
+      (bool), ``wait`` [s], ``first_distance`` [m] (distance of the first detection before
+      the stop line; negative once past it), ``mid_scene`` (bool, first seen inside the
+      junction box), ``n_rows``;
+    * ``meta``: the parameters used (JSON-serialisable).
+    """
+
+    detections: Detections
+    labels: dict[str, str]
+    movements: list[str]
+    truth: SimTruth
+    tracks: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.detections)
+
+
+def _rng_range(rng, rg, n):
+    lo, hi = rg
+    return rng.uniform(lo, hi, n)
+
+
+def _speed_profile(vlim, ds, acc, dec):
+    """Forward/backward pass: speeds [m/s] on an arc-length grid (vehicles x grid) within
+    ``vlim`` with acceleration ``acc`` and deceleration ``dec`` [m/s^2] per vehicle."""
+    m = vlim.shape[1]
+    two_dec = 2.0 * dec * ds
+    two_acc = 2.0 * acc * ds
+    vt = np.ascontiguousarray(vlim.T)  # rows = grid points
+    for i in range(m - 2, -1, -1):
+        np.minimum(vt[i], np.sqrt(vt[i + 1] ** 2 + two_dec), out=vt[i])
+    for i in range(1, m):
+        np.minimum(vt[i], np.sqrt(vt[i - 1] ** 2 + two_acc), out=vt[i])
+    return vt.T
+
+
+def _path_points(s, a, y0, turn, R, lat, rot, ox, oy):
+    """Positions and headings of points at arc length ``s`` [m] on per-row path parameters.
+
+    Local frame: approach heading north on ``x = a`` from ``y = y0``; ``turn`` +1 left,
+    -1 right, 0 straight; a quarter arc of radius ``R`` tangent to the entry lane and to the
+    exit lane (``y = +a`` heading west for left turns, ``y = -a`` heading east for right
+    turns), then straight on. ``lat`` is the lateral offset [m] (left of the heading). The
+    local frame is rotated by ``rot`` [rad] and translated by ``(ox, oy)`` [m].
+    """
+    is_turn = turn != 0
+    b = np.where(turn > 0, a, -a)  # exit lane coordinate (left: y=+a, right: y=-a)
+    ya = b - R  # arc start (tangent point) y
+    s1 = np.where(is_turn, ya - y0, np.inf)
+    la = R * (np.pi / 2)
+    phi = np.clip((s - s1) / R, 0.0, np.pi / 2)
+    h = np.pi / 2 + turn * phi
+    # straight approach (and straight movements)
+    xl = np.where(s < s1, a, 0.0)
+    yl = np.where(s < s1, y0 + s, 0.0)
+    # arc and exit
+    cx = a - turn * R
+    nxh, nyh = -np.sin(h), np.cos(h)
+    xa = cx - turn * R * nxh
+    ya_ = ya - turn * R * nyh
+    past = np.maximum(s - s1 - la, 0.0)
+    xe = xa + past * np.cos(h)
+    ye = ya_ + past * np.sin(h)
+    on = s >= s1
+    xl = np.where(on, xe, xl)
+    yl = np.where(on, ye, yl)
+    xl = xl + lat * nxh
+    yl = yl + lat * nyh
+    c, sn = np.cos(rot), np.sin(rot)
+    return ox + c * xl - sn * yl, oy + sn * xl + c * yl, h + rot
+
+
+def simulate(
+    n_tracks: int = 1000,
+    seed: int = 0,
+    approaches: int = 1,
+    realistic: bool = False,
+    rate: float | None = None,
+    **params,
+) -> SimResult:
+    """Simulate ``n_tracks`` vehicles crossing a four-way intersection.
+
+    Parameters
+    ----------
+    n_tracks : number of vehicles (tracks), > 0.
+    seed : random seed; the result is a deterministic function of all arguments.
+    approaches : 1 (the paper: one source lane from the south) or 4 (every arm).
+    realistic : the harder scene (see the module docstring).
+    rate : nominal camera rate [Hz]; ``None`` means 20 Hz (paper) or 10 Hz (realistic).
+    **params : overrides of :data:`DEFAULTS` / :data:`REALISTIC_DEFAULTS` (e.g.
+        ``noise=0.3`` [m], ``drop_rate=(0.1, 0.2)``, ``stop_fraction=0.4``).
+
+    Returns a :class:`SimResult`. Raises :class:`UsageError` on bad values.
+    """
+    n = int(n_tracks)
+    if n <= 0:
+        raise UsageError(f"the number of tracks must be positive (got {n_tracks})")
+    if approaches not in (1, 4):
+        raise UsageError(f"approaches must be 1 or 4 (got {approaches})")
+    if rate is None:
+        rate = 10.0 if realistic else 20.0
+    rate = float(rate)
+    if not np.isfinite(rate) or rate <= 0 or rate > 1000:
+        raise UsageError(f"the rate must be a positive number of Hz up to 1000 (got {rate:g})")
+    P = dict(DEFAULTS)
+    if realistic:
+        P.update(REALISTIC_DEFAULTS)
+    unknown = sorted(set(params) - set(P))
+    if unknown:
+        raise UsageError(f"unknown simulation parameter(s): {', '.join(unknown)}; known: {', '.join(sorted(P))}")
+    P.update(params)
+    if P["noise"] < 0:
+        raise UsageError(f"noise must be >= 0 m (got {P['noise']})")
+
+    rng = np.random.default_rng(seed)
+    movements = movement_names(approaches, realistic)
+    n_main = 3 * approaches
+    a = LANE / 2
+
+    # ---- movements -------------------------------------------------------------------
+    shares = (1.0 + rng.uniform(-P["balance"], P["balance"], n_main)) / n_main
+    if realistic:
+        sf = float(P["side_fraction"])
+        shares = np.concatenate([shares / shares.sum() * (1 - sf), [sf / 2, sf / 2]])
+    shares = shares / shares.sum()
+    mov = rng.choice(len(movements), size=n, p=shares)
+    side = mov >= n_main
+    arm = np.where(side, 0, mov // 3)
+    turn_idx = np.where(side, 0, mov % 3)
+    turn = np.array([1, 0, -1])[turn_idx]  # left +1, straight 0, right -1
+    rot = arm * (np.pi / 2)
+    ox = np.zeros(n)
+    oy = np.zeros(n)
+    box = np.full(n, BOX)
+    if realistic:
+        xe_ = mov == n_main  # X_to_E: from the side street (south), right turn
+        ex_ = mov == n_main + 1  # E_to_X: from the east, left turn into the side street
+        turn = np.where(xe_, -1, np.where(ex_, 1, turn))
+        rot = np.where(xe_, 0.0, np.where(ex_, np.pi / 2, rot))
+        ox = np.where(side, SIDE_STREET_X, 0.0)
+        box = np.where(side, SIDE_BOX, BOX)
+
+    # ---- per-vehicle parameters ------------------------------------------------------------
+    cruise = _rng_range(rng, P["cruise"], n)
+    lat_acc = _rng_range(rng, P["lat_acc"], n)
+    acc = _rng_range(rng, P["accel"], n)
+    dec = _rng_range(rng, P["decel"], n)
+    lat = rng.normal(0.0, P["lateral_sd"], n)
+    lat = np.clip(lat, -1.2, 1.2)
+    r_nom = np.where(turn > 0, box + a, box - a)
+    R = np.maximum(r_nom + rng.normal(0.0, P["radius_sd"], n), 2.5)
+    R = np.where(turn == 0, 1.0, R)
+    y0 = -box - _rng_range(rng, P["start_before"], n)
+    v_turn = np.minimum(np.sqrt(lat_acc * np.maximum(R - turn * lat, 1.0)), cruise)
+    half_len = _rng_range(rng, P["half_length"], n)
+    half_wid = _rng_range(rng, P["half_width"], n)
+
+    s_box = -box - y0  # arc length at the stop line
+    s1 = np.where(turn != 0, np.where(turn > 0, a, -a) - R - y0, np.inf)
+    la = R * np.pi / 2
+    if realistic:
+        after = _rng_range(rng, P["after"], n)
+        # distance from the end of the arc (or the stop line for straight) to the far box edge
+        exit_rest = np.where(turn > 0, box + a - R, np.where(turn < 0, box - a - R, 0.0))
+        s_end = np.where(turn == 0, s_box + 2 * box + after, s1 + la + np.maximum(exit_rest, 0.0) + after)
+        stopped = rng.random(n) < P["stop_fraction"]
+        wait = np.where(stopped, _rng_range(rng, P["wait"], n), 0.0)
+        s_stop = np.maximum(s_box - _rng_range(rng, P["stop_before"], n), 1.0)
+        mid = (~side) & (rng.random(n) < P["mid_scene_fraction"])
+        junction_len = np.where(turn == 0, 2 * box, np.maximum(s1 + la - s_box, 1.0))
+        s_first = np.where(mid, s_box + rng.uniform(0.1, 0.6, n) * junction_len, 0.0)
+        dur_cap = np.full(n, np.inf)
+    else:
+        is_short = rng.random(n) < P["short_fraction"]
+        dur_cap = np.where(is_short, _rng_range(rng, P["short_duration"], n), _rng_range(rng, P["duration"], n))
+        s_end = cruise * dur_cap + 2.0
+        stopped = np.zeros(n, dtype=bool)
+        wait = np.zeros(n)
+        s_stop = np.full(n, -1.0)
+        mid = np.zeros(n, dtype=bool)
+        s_first = np.zeros(n)
+
+    # ---- speed profile on an arc-length grid ----------------------------------------------
+    ds = 0.25
+    m = int(np.ceil(s_end.max() / ds)) + 2
+    sg = np.arange(m) * ds
+    vlim = np.broadcast_to(cruise[:, None], (n, m)).copy()
+    in_arc = (sg[None, :] >= s1[:, None] - ds) & (sg[None, :] <= (s1 + la)[:, None])
+    vlim = np.where(in_arc, v_turn[:, None], vlim)
+    stop_idx = np.clip(np.round(s_stop / ds).astype(np.int64), 0, m - 1)
+    if stopped.any():
+        vlim[np.flatnonzero(stopped), stop_idx[stopped]] = 0.0
+    v = _speed_profile(vlim, ds, acc, dec)
+    vmid = np.maximum(0.5 * (v[:, 1:] + v[:, :-1]), 1e-3)
+    tg0 = np.concatenate([np.zeros((n, 1)), np.cumsum(ds / vmid, axis=1)], axis=1)
+    # one extra node per vehicle: a stopping vehicle stands at its stop node for ``wait``
+    # seconds; for the others the extra node just repeats the last one a moment later
+    ins = np.where(stopped, stop_idx, m - 1)
+    cols = np.arange(m + 1)
+    src = np.where(cols[None, :] <= ins[:, None], cols[None, :], cols[None, :] - 1)
+    rows_i = np.arange(n)[:, None]
+    after_ins = cols[None, :] > ins[:, None]
+    sg2 = sg[src]
+    v2 = v[rows_i, src]
+    tg = tg0[rows_i, src] + np.where(after_ins, np.where(stopped, wait, 1e-6)[:, None], 0.0)
+    # times at the end of the path and at the first observed position
+    idx_end = np.minimum(np.searchsorted(sg, s_end), m - 1)
+    t_path_end = tg0[np.arange(n), idx_end] + np.where(stopped & (idx_end > stop_idx), wait, 0.0)
+    i_first = np.minimum(np.round(s_first / ds).astype(np.int64), m - 1)
+    t_first = tg0[np.arange(n), i_first] + np.where(stopped & (i_first > stop_idx), wait, 0.0)
+    t_last = np.minimum(t_path_end, dur_cap)
+
+    # ---- global frame clock --------------------------------------------------------------
+    gaps = _rng_range(rng, P["headway"], n)
+    t_start = np.cumsum(gaps) - gaps[0] + 0.5
+    period = 1.0 / rate
+    t_end_all = float((t_start + t_last).max()) + 2 * period
+    n_frames = int(np.ceil(t_end_all * rate)) + 2
+    jit = np.clip(rng.normal(0.0, P["jitter"], n_frames), -0.4, 0.4) * period
+    frame_t = np.round(np.arange(n_frames) * period + jit, 6)
+    frozen = np.zeros(n_frames, dtype=bool)
+    if P["freeze_prob"] > 0:
+        fstarts = np.flatnonzero(rng.random(n_frames) < P["freeze_prob"])
+        flen = rng.integers(P["freeze_len"][0], P["freeze_len"][1] + 1, fstarts.shape[0])
+        for f0, fl in zip(fstarts, flen):
+            frozen[f0 : f0 + fl] = True
+
+    first_f = np.searchsorted(frame_t, t_start + t_first, side="left")
+    last_f = np.searchsorted(frame_t, t_start + t_last, side="right")  # exclusive
+    counts = np.maximum(last_f - first_f, 0)
+    veh = np.repeat(np.arange(n), counts)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    pos_in = np.arange(veh.shape[0]) - starts[veh]
+    frame = first_f[veh] + pos_in
+
+    # drops: random, bursts (occlusion), freezes; keep at least 3 points per track
+    p_drop = _rng_range(rng, P["drop_rate"], n)
+    keep = rng.random(veh.shape[0]) >= p_drop[veh]
+    has_burst = rng.random(n) < P["burst_prob"]
+    blen = rng.integers(P["burst_len"][0], P["burst_len"][1] + 1, n)
+    bstart = (rng.random(n) * np.maximum(counts - blen, 1)).astype(np.int64)
+    in_burst = has_burst[veh] & (pos_in >= bstart[veh]) & (pos_in < bstart[veh] + blen[veh])
+    keep &= ~in_burst & ~frozen[frame]
+    kept_n = np.bincount(veh[keep], minlength=n)
+    few = kept_n < 3
+    if few.any():
+        keep |= few[veh]
+    veh, frame, pos_in = veh[keep], frame[keep], pos_in[keep]
+
+    # ---- positions ------------------------------------------------------------------------
+    t_abs = frame_t[frame]
+    tau = t_abs - t_start[veh]
+    big = float(tg[:, -1].max()) + 10.0
+    key_grid = (tg + np.arange(n)[:, None] * big).ravel()
+    s_row = np.interp(tau + veh * big, key_grid, sg2.ravel())
+    v_row = np.interp(tau + veh * big, key_grid, v2.ravel())
+    xt, yt, hd = _path_points(s_row, a, y0[veh], turn[veh], R[veh], lat[veh], rot[veh], ox[veh], oy[veh])
+
+    # detector offset: centre of the camera-facing part of the vehicle, rotating with heading
+    cam = np.asarray(P["camera"], dtype=np.float64)
+    cx, cy = cam[0] - xt, cam[1] - yt
+    cn = np.hypot(cx, cy)
+    cn[cn == 0] = 1.0
+    cx, cy = cx / cn, cy / cn
+    ux, uy = np.cos(hd), np.sin(hd)
+    nx, ny = -uy, ux
+    along = P["offset_scale"] * half_len[veh] * (ux * cx + uy * cy)
+    across = P["offset_scale"] * half_wid[veh] * (nx * cx + ny * cy)
+    offx = along * ux + across * nx
+    offy = along * uy + across * ny
+    noise = P["noise"]
+    xd = xt + offx + rng.normal(0.0, noise, xt.shape[0])
+    yd = yt + offy + rng.normal(0.0, noise, yt.shape[0])
+
+    # ---- assemble, time-ordered like a log -----------------------------------------------
+    width = max(4, len(str(n - 1)))
+    ids = np.array([f"veh{i:0{width}d}" for i in range(n)], dtype=object)
+    order = np.lexsort((veh, t_abs))
+    det = Detections.from_arrays(t_abs[order], ids[veh[order]], xd[order], yd[order], source="")
+    truth = SimTruth(xt[order], yt[order], hd[order], v_row[order], offx[order], offy[order], s_row[order])
+    names = np.array(movements, dtype=object)
+    labels = {ids[i]: names[mov[i]] for i in range(n)}
+    n_rows = np.bincount(veh, minlength=n)
+    # first kept row per vehicle (rows are grouped by vehicle before reordering)
+    s_first_obs = s_row[np.concatenate([[0], np.cumsum(n_rows)[:-1]])]
+    tracks = {
+        "track_id": ids,
+        "movement": names[mov],
+        "t_start": t_start,
+        "cruise": cruise,
+        "stopped": stopped,
+        "wait": wait,
+        "first_distance": s_box - s_first_obs,
+        "mid_scene": mid,
+        "n_rows": n_rows,
+    }
+    meta = {
+        "simulator": "tracelab.simulate/1",
+        "n_tracks": n,
+        "seed": int(seed),
+        "approaches": int(approaches),
+        "realistic": bool(realistic),
+        "rate": rate,
+        "lane_width": LANE,
+        "box_half_size": BOX,
+        "movement_shares": {mv: float(p) for mv, p in zip(movements, shares)},
+        **{k: (list(v) if isinstance(v, tuple) else v) for k, v in P.items()},
+    }
+    return SimResult(det, labels, movements, truth, tracks, meta)
