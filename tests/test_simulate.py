@@ -242,6 +242,14 @@ def test_cli_writes_table_and_labels(tmp_path, capsys):
     assert sum(doc["movements"].values()) == 30 and len(doc["movements"]) == 14
     assert len(read_detections(out_csv)) == doc["detections"]
 
+    # parameter overrides reach the simulator
+    out_q = tmp_path / "quiet.csv"
+    assert main(["simulate", str(out_q), "--tracks", "10", "--param", "noise=0", "--param", "drop_rate=0,0", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["params"] == {"noise": 0, "drop_rate": [0, 0]}
+    ref = simulate(10, noise=0, drop_rate=(0, 0))
+    assert np.array_equal(read_detections(out_q).x, ref.detections.x)
+
     # no suffix: parquet by default
     out_plain = tmp_path / "plain"
     assert main(["simulate", str(out_plain), "--tracks", "5", "--format", "parquet", "--rate", "15"]) == 0
@@ -257,6 +265,9 @@ def test_cli_writes_table_and_labels(tmp_path, capsys):
         ["--approaches", "3"],
         ["--format", "nosuchformat"],
         ["--rate", "0"],
+        ["--param", "nosie=0.3"],
+        ["--param", "noise"],
+        ["--param", "noise=abc"],
     ],
 )
 def test_cli_bad_args(tmp_path, capsys, argv):

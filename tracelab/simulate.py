@@ -211,6 +211,50 @@ def _path_points(s, a, y0, turn, R, lat, rot, ox, oy):
     return ox + c * xl - sn * yl, oy + sn * xl + c * yl, h + rot
 
 
+_DS = 0.25  # arc-length grid step of the speed profile [m]
+_CHUNK = 4096  # vehicles per chunk of the grid computations (bounds the memory)
+
+
+def _kinematics(m, k, s_first, s_end):
+    """Speed profile and timing of a chunk of vehicles on an arc-length grid of ``m`` nodes.
+
+    ``k`` holds per-vehicle arrays: arc start ``s1`` and length ``la`` [m], turn speed
+    ``v_turn`` and ``cruise`` [m/s], ``acc``/``dec`` [m/s^2], ``stopped`` (bool), stop position
+    ``s_stop`` [m] and ``wait`` [s]. Returns ``(s, v, t, t_first, t_end)``: per vehicle the
+    nodes' arc length [m], speed [m/s] and time [s] (``m + 1`` nodes: a stopping vehicle has
+    its stop node twice, ``wait`` seconds apart), and the times [s] at which it reaches
+    ``s_first`` and ``s_end``.
+    """
+    n = k["s1"].shape[0]
+    ds = _DS
+    sg = np.arange(m) * ds
+    in_arc = (sg[None, :] >= k["s1"][:, None] - ds) & (sg[None, :] <= (k["s1"] + k["la"])[:, None])
+    vlim = np.where(in_arc, k["v_turn"][:, None], k["cruise"][:, None])
+    stopped = k["stopped"]
+    wait = k["wait"]
+    stop_idx = np.clip(np.round(k["s_stop"] / ds).astype(np.int64), 0, m - 1)
+    if stopped.any():
+        vlim[np.flatnonzero(stopped), stop_idx[stopped]] = 0.0
+    v = _speed_profile(vlim, ds, k["acc"], k["dec"])
+    vmid = np.maximum(0.5 * (v[:, 1:] + v[:, :-1]), 1e-3)
+    tg0 = np.concatenate([np.zeros((n, 1)), np.cumsum(ds / vmid, axis=1)], axis=1)
+    # one extra node per vehicle: a stopping vehicle stands at its stop node for ``wait``
+    # seconds; for the others the extra node just repeats the last one a moment later
+    ins = np.where(stopped, stop_idx, m - 1)
+    cols = np.arange(m + 1)
+    src = np.where(cols[None, :] <= ins[:, None], cols[None, :], cols[None, :] - 1)
+    rows_i = np.arange(n)[:, None]
+    after_ins = cols[None, :] > ins[:, None]
+    sg2 = sg[src]
+    v2 = v[rows_i, src]
+    tg = tg0[rows_i, src] + np.where(after_ins, np.where(stopped, wait, 1e-6)[:, None], 0.0)
+    idx_end = np.minimum(np.searchsorted(sg, s_end), m - 1)
+    t_end = tg0[np.arange(n), idx_end] + np.where(stopped & (idx_end > stop_idx), wait, 0.0)
+    i_first = np.minimum(np.round(s_first / ds).astype(np.int64), m - 1)
+    t_first = tg0[np.arange(n), i_first] + np.where(stopped & (i_first > stop_idx), wait, 0.0)
+    return sg2, v2, tg, t_first, t_end
+
+
 def simulate(
     n_tracks: int = 1000,
     seed: int = 0,
@@ -321,35 +365,20 @@ def simulate(
         mid = np.zeros(n, dtype=bool)
         s_first = np.zeros(n)
 
-    # ---- speed profile on an arc-length grid ----------------------------------------------
-    ds = 0.25
-    m = int(np.ceil(s_end.max() / ds)) + 2
-    sg = np.arange(m) * ds
-    vlim = np.broadcast_to(cruise[:, None], (n, m)).copy()
-    in_arc = (sg[None, :] >= s1[:, None] - ds) & (sg[None, :] <= (s1 + la)[:, None])
-    vlim = np.where(in_arc, v_turn[:, None], vlim)
-    stop_idx = np.clip(np.round(s_stop / ds).astype(np.int64), 0, m - 1)
-    if stopped.any():
-        vlim[np.flatnonzero(stopped), stop_idx[stopped]] = 0.0
-    v = _speed_profile(vlim, ds, acc, dec)
-    vmid = np.maximum(0.5 * (v[:, 1:] + v[:, :-1]), 1e-3)
-    tg0 = np.concatenate([np.zeros((n, 1)), np.cumsum(ds / vmid, axis=1)], axis=1)
-    # one extra node per vehicle: a stopping vehicle stands at its stop node for ``wait``
-    # seconds; for the others the extra node just repeats the last one a moment later
-    ins = np.where(stopped, stop_idx, m - 1)
-    cols = np.arange(m + 1)
-    src = np.where(cols[None, :] <= ins[:, None], cols[None, :], cols[None, :] - 1)
-    rows_i = np.arange(n)[:, None]
-    after_ins = cols[None, :] > ins[:, None]
-    sg2 = sg[src]
-    v2 = v[rows_i, src]
-    tg = tg0[rows_i, src] + np.where(after_ins, np.where(stopped, wait, 1e-6)[:, None], 0.0)
-    # times at the end of the path and at the first observed position
-    idx_end = np.minimum(np.searchsorted(sg, s_end), m - 1)
-    t_path_end = tg0[np.arange(n), idx_end] + np.where(stopped & (idx_end > stop_idx), wait, 0.0)
-    i_first = np.minimum(np.round(s_first / ds).astype(np.int64), m - 1)
-    t_first = tg0[np.arange(n), i_first] + np.where(stopped & (i_first > stop_idx), wait, 0.0)
-    t_last = np.minimum(t_path_end, dur_cap)
+    # ---- speed profile on an arc-length grid, in chunks of vehicles ---------------------------
+    m = int(np.ceil(s_end.max() / _DS)) + 2
+    kin = dict(s1=s1, la=la, v_turn=v_turn, cruise=cruise, acc=acc, dec=dec, stopped=stopped, s_stop=s_stop, wait=wait)
+    t_first = np.empty(n)
+    t_last = np.empty(n)
+    keep_grids = n * m <= 8_000_000  # small enough to keep for the second pass
+    grids = {}
+    for c0 in range(0, n, _CHUNK):
+        c = slice(c0, min(n, c0 + _CHUNK))
+        g = _kinematics(m, {k: val[c] for k, val in kin.items()}, s_first[c], s_end[c])
+        t_first[c] = g[3]
+        t_last[c] = np.minimum(g[4], dur_cap[c])
+        if keep_grids:
+            grids[c0] = g
 
     # ---- global frame clock --------------------------------------------------------------
     gaps = _rng_range(rng, P["headway"], n)
@@ -391,10 +420,20 @@ def simulate(
     # ---- positions ------------------------------------------------------------------------
     t_abs = frame_t[frame]
     tau = t_abs - t_start[veh]
-    big = float(tg[:, -1].max()) + 10.0
-    key_grid = (tg + np.arange(n)[:, None] * big).ravel()
-    s_row = np.interp(tau + veh * big, key_grid, sg2.ravel())
-    v_row = np.interp(tau + veh * big, key_grid, v2.ravel())
+    s_row = np.empty(veh.shape[0])
+    v_row = np.empty(veh.shape[0])
+    bounds = np.searchsorted(veh, np.arange(0, n + _CHUNK, _CHUNK))  # rows are grouped by vehicle
+    for k, c0 in enumerate(range(0, n, _CHUNK)):
+        c = slice(c0, min(n, c0 + _CHUNK))
+        r = slice(bounds[k], bounds[k + 1])
+        g = grids.pop(c0, None) or _kinematics(m, {key: val[c] for key, val in kin.items()}, s_first[c], s_end[c])
+        sg2, v2, tg = g[:3]
+        nc = tg.shape[0]
+        big = float(tg[:, -1].max()) + 10.0
+        key_grid = (tg + np.arange(nc)[:, None] * big).ravel()
+        q = tau[r] + (veh[r] - c0) * big
+        s_row[r] = np.interp(q, key_grid, sg2.ravel())
+        v_row[r] = np.interp(q, key_grid, v2.ravel())
     xt, yt, hd = _path_points(s_row, a, y0[veh], turn[veh], R[veh], lat[veh], rot[veh], ox[veh], oy[veh])
 
     # detector offset: centre of the camera-facing part of the vehicle, rotating with heading

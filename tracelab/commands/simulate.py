@@ -29,6 +29,13 @@ def register(sub, common) -> None:
     p.add_argument("--realistic", action="store_true", help="harder scene: long tracks, stops, side street, mid-scene starts, 10 Hz")
     p.add_argument("--format", dest="fmt", default=None, help="output format (default: from OUT's suffix, else parquet)")
     p.add_argument("--rate", type=float, default=None, help="camera rate in Hz (default 20, or 10 with --realistic)")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a simulation parameter, e.g. noise=0.3 or drop_rate=0.1,0.2 (repeatable; see tracelab.simulate.DEFAULTS)",
+    )
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.set_defaults(func=run)
 
@@ -43,6 +50,30 @@ def _check_writable(out: Path) -> None:
         raise UsageError(f"cannot write to {parent}: permission denied")
 
 
+def _number(text: str, key: str):
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        raise UsageError(f"--param {key}: '{text}' is not a number") from None
+
+
+def parse_params(items: list[str]) -> dict:
+    """``["noise=0.3", "drop_rate=0.1,0.2"]`` -> ``{"noise": 0.3, "drop_rate": (0.1, 0.2)}``."""
+    out = {}
+    for item in items:
+        key, sep, val = item.partition("=")
+        key = key.strip()
+        if not sep or not key or not val.strip():
+            raise UsageError(f"--param needs KEY=VALUE (got '{item}')")
+        parts = [v.strip() for v in val.split(",")]
+        out[key] = tuple(_number(v, key) for v in parts) if len(parts) > 1 else _number(parts[0], key)
+    return out
+
+
 def run(args, console) -> int:
     from tracelab import writers
     from tracelab.simulate import simulate
@@ -54,12 +85,14 @@ def run(args, console) -> int:
         raise UsageError(f"--approaches must be 1 or 4 (got {args.approaches})")
     if args.rate is not None and not (0 < args.rate <= 1000):
         raise UsageError(f"--rate must be in (0, 1000] Hz (got {args.rate:g})")
+    params = parse_params(args.param)
     out = Path(args.out)
     fmt = args.fmt or writers.format_for_path(out)
     write = writers.get_writer(fmt)
+    sim = simulate(
+        n_tracks=args.tracks, seed=args.seed, approaches=args.approaches, realistic=args.realistic, rate=args.rate, **params
+    )
     _check_writable(out)
-
-    sim = simulate(n_tracks=args.tracks, seed=args.seed, approaches=args.approaches, realistic=args.realistic, rate=args.rate)
     labels_path = labels_path_for(out)
     try:
         write(out, sim)
@@ -79,6 +112,7 @@ def run(args, console) -> int:
         "approaches": args.approaches,
         "realistic": bool(args.realistic),
         "rate": sim.meta["rate"],
+        "params": params,
         "files": [str(out), str(labels_path)],
     }
     if args.json:
