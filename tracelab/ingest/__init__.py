@@ -1,0 +1,297 @@
+"""Importers: robot logs, track tables and video into the core's detections table.
+
+Facade::
+
+    res = tracelab.ingest.open("run1.mcap")          # IngestResult
+    res.detections                                    # Detections (t, track_id, x, y, source)
+    res.summary                                       # dict, see below
+
+    stream = tracelab.ingest.iter_chunks("big.bag")  # bounded-memory streaming
+    for chunk in stream: ...                          # Detections chunks
+    stream.summary                                    # filled in as the stream is read
+
+    tracelab.ingest.list_topics("run1.mcap")         # [{topic, type, messages, adapter, note}]
+
+Formats are detected from the path (suffix, directory layout) and the file's first bytes
+(:func:`detect`): MCAP (``mcap.py``), ROS 1 bags and ROS 2 bags — a directory with
+``metadata.yaml`` or a bare ``.db3`` storage file (``rosbag.py``), CSV / Parquet /
+whitespace-separated track tables (``table.py``) and video (``tracelab.ingest.video``,
+imported lazily). A bare ``.mcap`` file is read by the MCAP importer whether or not it was
+written by rosbag2 (same content, faster decoding).
+
+Options (keywords of :func:`open` / :func:`iter_chunks`):
+
+* ``topics``: names or globs (``"/tracks"``, ``"/vehicles/*/pose"``); default all.
+* ``time``: ``"auto"`` (header stamp when present, else log time; default), ``"header"``,
+  ``"log"``.
+* ``id_field``: field path giving the track id of per-object messages (PoseStamped,
+  Odometry, ...), e.g. ``"header.frame_id"``; default: from the topic name.
+* ``json_fields``: ``{"list", "id", "x", "y", "t"}`` field paths for JSON messages of
+  types without an adapter.
+* ``distro``: rosbags typestore for logs without stored definitions (``humble``, ``noetic``,
+  ...).
+* ``salvage``: accept what can be recovered from a truncated MCAP instead of failing.
+* ``gate``, ``birth_hits``, ``death_misses``: association of id-less detections.
+* table options: ``preset`` (``canonical``, ``interaction``, ``frames``, ``columns``),
+  ``columns`` (``{"t": .., "id": .., "x": .., "y": ..}``), ``time_unit`` (``s``, ``ms``,
+  ``us``, ``ns``, ``frame``), ``frame_rate``, ``delimiter``, ``units``.
+* ``chunk_size``: rows per chunk (default 200 000).
+
+The summary: ``inputs`` (path, format), ``messages_read``, ``detections``, ``tracks``,
+``skipped`` (messages, by reason), ``rows_dropped`` (detections, by reason),
+``non_monotonic_times``, ``duplicate_ids_across_sources``, ``topics`` (per source
+``"file:topic"``: type, messages, detections, adapter, skipped), ``warnings``, ``units``
+and, where it applies, ``salvage`` and ``associated``. ``source`` of every detection is
+``"<file name>:<topic>"`` (tables: the file name, or its own ``source`` column).
+"""
+
+from __future__ import annotations
+
+import builtins
+import fnmatch
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+from tracelab.detections import Detections
+from tracelab.errors import FormatError, InputError, UsageError
+from tracelab.ingest.summary import DEFAULT_CHUNK, Collector, Summary
+
+__all__ = ["open", "iter_chunks", "list_topics", "detect", "IngestResult", "Options", "ChunkStream", "FORMATS"]
+
+VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm"}
+TABLE_SUFFIXES = {".csv", ".tsv", ".txt", ".parquet", ".pq", ".dat", ".ndjson"}
+FORMATS = ("mcap", "bag", "rosbag2", "rosbag2-storage", "table", "parquet", "video")
+
+
+@dataclass
+class IngestResult:
+    detections: Detections
+    summary: dict
+
+
+@dataclass
+class Options:
+    topics: list[str] | None = None
+    time: str = "auto"
+    id_field: str | None = None
+    json_fields: dict | None = None
+    distro: str | None = None
+    salvage: bool = False
+    chunk_size: int = DEFAULT_CHUNK
+    association: dict = field(default_factory=dict)
+    table: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)  # passed to the video importer
+    format: str | None = None
+
+    _ASSOC = ("gate", "birth_hits", "death_misses")
+    _TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units")
+
+    @classmethod
+    def from_kwargs(cls, kw: dict) -> "Options":
+        kw = dict(kw)
+        o = cls()
+        topics = kw.pop("topics", None)
+        if isinstance(topics, str):
+            topics = [topics]
+        o.topics = list(topics) if topics else None
+        o.time = kw.pop("time", "auto") or "auto"
+        if o.time not in ("auto", "header", "log"):
+            raise UsageError(f"time must be 'auto', 'header' or 'log', not {o.time!r}")
+        o.id_field = kw.pop("id_field", None)
+        o.json_fields = kw.pop("json_fields", None)
+        o.distro = kw.pop("distro", None)
+        o.salvage = bool(kw.pop("salvage", False))
+        o.chunk_size = int(kw.pop("chunk_size", DEFAULT_CHUNK) or DEFAULT_CHUNK)
+        o.format = kw.pop("format", None)
+        for k in cls._ASSOC:
+            if k in kw:
+                o.association[k] = kw.pop(k)
+        for k in cls._TABLE:
+            if k in kw:
+                o.table[k] = kw.pop(k)
+        o.extra = kw
+        return o
+
+    def topic_selected(self, topic: str) -> bool:
+        if not self.topics:
+            return True
+        return any(topic == p or fnmatch.fnmatchcase(topic, p) for p in self.topics)
+
+
+# format detection -------------------------------------------------------------------
+
+
+def _head(path: Path, n: int = 64) -> bytes:
+    with builtins.open(path, "rb") as f:
+        return f.read(n)
+
+
+def _is_video_magic(b: bytes) -> bool:
+    return (
+        b[4:8] in (b"ftyp", b"moov", b"mdat", b"wide", b"free")
+        or (b[:4] == b"RIFF" and b[8:12] == b"AVI ")
+        or b[:4] == b"\x1a\x45\xdf\xa3"
+    )
+
+
+def detect(path) -> str:
+    """The format of ``path``: one of :data:`FORMATS`. Raises :class:`FormatError` for an
+    empty or unrecognised file, :class:`InputError` for a missing or unreadable path."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or directory")
+    if path.is_dir():
+        if (path / "metadata.yaml").exists():
+            return "rosbag2"
+        storage = sorted(list(path.glob("*.db3")) + list(path.glob("*.mcap")))
+        if storage:
+            return "rosbag2"
+        raise FormatError(f"{path}: a directory without metadata.yaml or .db3/.mcap storage files is not a ROS 2 bag")
+    if not os.access(path, os.R_OK):
+        raise InputError(f"{path}: permission denied (cannot read the file)")
+    try:
+        head = _head(path)
+    except OSError as e:
+        raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
+    if not head:
+        raise FormatError(f"{path}: the file is empty")
+    suffix = path.suffix.lower()
+    from tracelab.ingest.mcap import MAGIC as MCAP_MAGIC
+
+    if head.startswith(MCAP_MAGIC):
+        return "mcap"
+    if head.startswith(b"#ROSBAG V"):
+        if not head.startswith(b"#ROSBAG V2.0"):
+            raise FormatError(f"{path}: ROS bag version {head[9:12].decode(errors='replace')} is not supported (only 2.0)")
+        return "bag"
+    if head.startswith(b"SQLite format 3\x00"):
+        return "rosbag2-storage"
+    if head.startswith(b"PAR1"):
+        return "parquet"
+    if suffix in VIDEO_SUFFIXES or _is_video_magic(head):
+        return "video"
+    if suffix in (".mcap", ".bag", ".db3"):
+        raise FormatError(f"{path}: not a valid {suffix[1:]} file (its first bytes are not the {suffix[1:]} magic)")
+    if b"\x00" in head:
+        raise FormatError(
+            f"{path}: unknown format (binary, not MCAP, ROS bag, SQLite, Parquet or video); "
+            "tracelab reads .mcap, .bag, ROS 2 bag directories / .db3, .csv, .parquet, whitespace tables and video"
+        )
+    return "table"
+
+
+# the stream ---------------------------------------------------------------------------
+
+
+class ChunkStream:
+    """Iterator of Detections chunks over one or more inputs; ``.summary`` (a dict, filled
+    as the stream is read, complete once it is exhausted)."""
+
+    def __init__(self, paths, options: dict):
+        if isinstance(paths, (str, os.PathLike)):
+            paths = [paths]
+        self.paths = [Path(p) for p in paths]
+        if not self.paths:
+            raise UsageError("no input paths given")
+        self.opts = Options.from_kwargs(options)
+        self._summary = Summary()
+        self._collector = Collector(self._summary, self.opts.chunk_size, self.opts.association)
+        self._gen = self._run()
+
+    @property
+    def summary(self) -> dict:
+        return self._summary.to_dict()
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> Detections:
+        return next(self._gen)
+
+    def _run(self) -> Iterator[Detections]:
+        fmts = [(p, self.opts.format or detect(p)) for p in self.paths]  # fail early on any bad path
+        for p, fmt in fmts:
+            self._summary.inputs.append({"path": str(p), "format": fmt})
+            yield from self._read_one(p, fmt)
+            self._collector.finish()
+            if len(self._collector):
+                yield self._collector.flush()
+
+    def _read_one(self, path: Path, fmt: str) -> Iterator[Detections]:
+        s, c, o = self._summary, self._collector, self.opts
+        if fmt == "mcap":
+            from tracelab.ingest import mcap
+
+            yield from mcap.read(path, o, s, c)
+        elif fmt in ("bag", "rosbag2", "rosbag2-storage"):
+            from tracelab.ingest import rosbag
+
+            yield from rosbag.read(path, fmt, o, s, c)
+        elif fmt in ("table", "parquet"):
+            from tracelab.ingest import table
+
+            yield from table.read(path, fmt, o, s, c)
+        elif fmt == "video":
+            yield from self._video(path)
+        else:
+            raise UsageError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
+
+    def _video(self, path: Path) -> Iterator[Detections]:
+        try:
+            from tracelab.ingest import video
+        except ImportError as e:
+            raise FormatError(f"{path}: video input needs tracelab.ingest.video, which is not available ({e})") from None
+        res = video.read(path, **self.opts.extra)
+        det = res.detections
+        vs = dict(res.summary or {})
+        self._summary.messages_read += int(vs.get("frames", vs.get("messages_read", 0)) or 0)
+        self._summary.detections += len(det)
+        self._summary.topics[path.name] = {
+            "topic": "",
+            "type": "video",
+            "messages": int(vs.get("frames", 0) or 0),
+            "detections": len(det),
+            "adapter": "video",
+        }
+        for w in vs.get("warnings", []) or []:
+            self._summary.warn(str(w))
+        if "units" in vs:
+            self._summary.units = dict(vs["units"])
+        self._summary.extra.setdefault("video", {})[str(path)] = vs
+        if len(det):
+            self._summary.tracks += det.n_tracks()
+            yield det
+
+
+def iter_chunks(path, **options) -> ChunkStream:
+    """Stream Detections chunks from ``path`` (or a list of paths); see module docstring."""
+    return ChunkStream(path, options)
+
+
+def open(path, **options) -> IngestResult:  # noqa: A001 - the facade's name
+    """Read ``path`` (or a list of paths) whole into an :class:`IngestResult`."""
+    stream = iter_chunks(path, **options)
+    parts = list(stream)
+    return IngestResult(Detections.concat(parts), stream.summary)
+
+
+def list_topics(path, **options) -> list[dict]:
+    """``[{topic, type, messages, adapter, note}]`` for a log (tables and video: one row)."""
+    path = Path(path)
+    opts = Options.from_kwargs(options)
+    fmt = opts.format or detect(path)
+    if fmt == "mcap":
+        from tracelab.ingest import mcap
+
+        return mcap.list_topics(path, opts)
+    if fmt in ("bag", "rosbag2", "rosbag2-storage"):
+        from tracelab.ingest import rosbag
+
+        return rosbag.list_topics(path, fmt, opts)
+    if fmt in ("table", "parquet"):
+        from tracelab.ingest import table
+
+        return table.list_topics(path, fmt, opts)
+    return [{"topic": "", "type": fmt, "messages": None, "adapter": fmt, "note": ""}]

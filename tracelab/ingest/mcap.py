@@ -1,0 +1,285 @@
+"""MCAP importer: ROS 2 CDR (``ros2msg`` / ``ros2idl``), ROS 1, JSON and protobuf channels.
+
+Reading is a single forward pass with ``mcap.stream_reader.StreamReader`` (non-seeking,
+one chunk in memory at a time), so memory does not grow with the file and a truncated
+file still yields every complete chunk before the damage: the reader stops at the first
+record it cannot read (``struct.error`` and ``EndOfFile`` can escape the library; both are
+caught), the loss is reported in ``summary["salvage"]`` and :class:`FormatError` is raised
+at the end unless ``salvage=True``.
+
+Decoding: CDR goes through rosbags' generated deserialisers (about 3x faster than
+``mcap_ros2``'s dynamic decoder), built from the schema stored in the file; JSON through
+``json.loads``; protobuf through ``mcap_protobuf``'s decoder factory. Each decoded message
+goes to the adapter registered for its schema name (``tracelab.ingest.messages``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from pathlib import Path
+from typing import Iterator
+
+from tracelab.detections import Detections
+from tracelab.errors import FormatError
+from tracelab.ingest.messages import TopicContext, find_adapter, normalise_type
+from tracelab.ingest.summary import Collector, Summary
+
+__all__ = ["read", "list_topics", "MAGIC"]
+
+MAGIC = b"\x89MCAP0\r\n"
+
+_IDL_SEP = "=" * 80 + "\n"
+
+
+def _ros_types(schema) -> dict:
+    """rosbags Typesdict from an MCAP ``ros2msg`` / ``ros2idl`` / ``ros1msg`` schema."""
+    from rosbags.typesys import get_types_from_idl, get_types_from_msg
+
+    text = schema.data.decode("utf-8", errors="replace")
+    if schema.encoding == "ros2idl":
+        types: dict = {}
+        if text.startswith(_IDL_SEP + "IDL: "):
+            for part in text.split(_IDL_SEP)[1:]:
+                _hdr, idl = part.split("\n", 1)
+                types.update(get_types_from_idl(idl))
+        else:
+            types.update(get_types_from_idl(text))
+        return types
+    name = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
+    return get_types_from_msg(text, name)
+
+
+class _Channel:
+    __slots__ = ("topic", "msgtype", "source", "tstat", "ctx", "decode", "adapt", "selected", "problem")
+
+    def __init__(self):
+        self.problem = None
+
+
+def _decoder_for(channel, schema, opts, cache: dict):
+    """(decode function, field names) for a channel, or raise ValueError(reason)."""
+    enc = channel.message_encoding
+    if enc == "json":
+        fields = None
+        if schema is not None and schema.data:
+            try:
+                fields = list((json.loads(schema.data) or {}).get("properties", {}) or {})
+            except (ValueError, AttributeError):
+                fields = None
+        return json.loads, fields
+    if schema is None:
+        raise ValueError("channel has no schema")
+    if enc in ("cdr", "ros1"):
+        if schema.encoding not in ("ros2msg", "ros2idl", "ros1msg"):
+            raise ValueError(f"schema encoding '{schema.encoding}' cannot describe {enc} messages")
+        key = ("ros", schema.id)
+        ts = cache.get(key)
+        if ts is None:
+            from rosbags.typesys import Stores, get_typestore
+
+            ts = get_typestore(Stores.EMPTY)
+            try:
+                ts.register(_ros_types(schema))
+            except Exception as e:  # TypesysError and parser errors: report per topic
+                raise ValueError(f"cannot parse its {schema.encoding} schema: {e}") from None
+            cache[key] = ts
+        name = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
+        if name not in ts.fielddefs:
+            raise ValueError(f"schema does not define '{schema.name}'")
+        fields = [f[0] for f in ts.fielddefs[name][1]]
+        if enc == "cdr":
+            deser = ts.deserialize_cdr
+        else:
+            deser = ts.deserialize_ros1
+        return (lambda data, _d=deser, _n=name: _d(data, _n)), fields
+    if enc == "protobuf":
+        from mcap_protobuf.decoder import DecoderFactory
+
+        fac = cache.setdefault("pb", DecoderFactory())
+        try:
+            dec = fac.decoder_for(enc, schema)
+        except Exception as e:
+            raise ValueError(f"cannot load its protobuf schema: {e}") from None
+        if dec is None:
+            raise ValueError("no protobuf decoder for its schema")
+        return dec, None
+    raise ValueError(f"unsupported message encoding '{enc}'")
+
+
+def _setup_channel(channel, schemas, path_name, opts, summary, cache) -> _Channel:
+    ch = _Channel()
+    ch.topic = channel.topic
+    schema = schemas.get(channel.schema_id)
+    ch.msgtype = schema.name if schema is not None else ""
+    ch.source = f"{path_name}:{channel.topic}"
+    ch.selected = opts.topic_selected(channel.topic)
+    ch.ctx = TopicContext(channel.topic, normalise_type(ch.msgtype), id_field=opts.id_field, fields=opts.json_fields or {})
+    ch.decode = ch.adapt = None
+    try:
+        ch.decode, fields = _decoder_for(channel, schema, opts, cache)
+    except ValueError as e:
+        ch.problem = str(e)
+        fields = None
+    name, fn = find_adapter(ch.msgtype, fields, opts.json_fields if channel.message_encoding == "json" else None)
+    ch.adapt = fn
+    ch.tstat = summary.topic(ch.source, ch.topic, ch.msgtype, name)
+    ch.tstat["encoding"] = channel.message_encoding
+    return ch
+
+
+_READ_ERRORS = (struct.error, EOFError, ValueError, KeyError, IndexError, MemoryError, OSError)
+
+
+def read(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
+    """Yield Detections chunks from an MCAP file (see module docstring)."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    try:
+        import zstandard
+
+        zerr: tuple = (zstandard.ZstdError,)
+    except ImportError:  # pragma: no cover
+        zerr = ()
+    errors = _READ_ERRORS + (McapError,) + zerr
+
+    path = Path(path)
+    size = path.stat().st_size
+    schemas: dict = {}
+    channels: dict[int, _Channel] = {}
+    cache: dict = {}
+    time_mode = opts.time
+    good_pos = 0
+    truncated = None
+    with path.open("rb") as f:
+        records = StreamReader(f, record_size_limit=max(size, 1 << 20)).records
+        while True:
+            try:
+                rec = next(records)
+            except StopIteration:
+                break
+            except errors as e:
+                truncated = e
+                break
+            good_pos = f.tell()
+            if isinstance(rec, Message):
+                ch = channels.get(rec.channel_id)
+                summary.messages_read += 1
+                if ch is None:
+                    summary.skip("unknown_channel")
+                    continue
+                ch.tstat["messages"] += 1
+                if not ch.selected:
+                    summary.skip("topic_not_selected", topic=ch.source)
+                    continue
+                if ch.decode is None or ch.adapt is None:
+                    _skip_unhandled(ch, summary)
+                    continue
+                try:
+                    msg = ch.decode(rec.data)
+                    stamp, rows = ch.adapt(msg, ch.ctx)
+                except Exception as e:  # a bad message must not end the ingest
+                    summary.skip("decode_error", topic=ch.source)
+                    summary.warn(f"{ch.source}: cannot decode a '{ch.msgtype}' message ({type(e).__name__}: {e}); skipped", once_key="dec:" + ch.source)
+                    continue
+                if time_mode == "log" or stamp is None:
+                    if time_mode == "header" and stamp is None:
+                        summary.warn(f"{ch.source}: messages carry no header stamp; using log time", once_key="nostamp:" + ch.source)
+                    t = rec.log_time * 1e-9
+                else:
+                    t = stamp * 1e-9
+                collector.add(ch.source, ch.tstat, t, rows)
+                if collector.ready():
+                    yield collector.flush()
+            elif isinstance(rec, Schema):
+                schemas.setdefault(rec.id, rec)
+            elif isinstance(rec, Channel):
+                if rec.id not in channels:
+                    channels[rec.id] = _setup_channel(rec, schemas, path.name, opts, summary, cache)
+    if truncated is not None:
+        lost = size - good_pos
+        summary.salvage = {
+            "path": str(path),
+            "error": f"{type(truncated).__name__}: {truncated}".strip(": "),
+            "bytes_read": good_pos,
+            "bytes_lost": lost,
+            "fraction_lost": round(lost / size, 4) if size else 0.0,
+            "messages_recovered": summary.messages_read,
+        }
+        note = (
+            f"{path.name}: truncated or damaged MCAP: recovered {summary.messages_read} messages from the "
+            f"complete chunks; lost the last {lost} bytes ({100.0 * lost / max(size, 1):.1f}% of the file)"
+        )
+        summary.warn(note)
+        if not opts.salvage:
+            if len(collector):
+                yield collector.flush()
+            raise FormatError(note + "; pass --salvage (salvage=True) to accept what was recovered")
+
+
+def _skip_unhandled(ch: _Channel, summary: Summary) -> None:
+    if ch.decode is None:
+        summary.skip("undecodable", topic=ch.source)
+        summary.warn(f"{ch.source}: cannot decode type '{ch.msgtype}': {ch.problem}; skipped", once_key="undec:" + ch.source)
+    else:
+        summary.skip("no_adapter", topic=ch.source)
+        summary.warn(f"{ch.source}: no adapter for message type '{ch.msgtype}'; skipped", once_key="noad:" + ch.source)
+
+
+def list_topics(path: Path, opts) -> list[dict]:
+    """Topics, types, message counts and adapter of an MCAP file (from its summary
+    section when present, otherwise by a streaming scan)."""
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    summary = None
+    try:
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:
+        summary = None
+    rows = []
+    if summary is not None and summary.statistics is not None:
+        cache: dict = {}
+        for cid, ch in sorted(summary.channels.items()):
+            c = _setup_channel(ch, summary.schemas, path.name, opts, Summary(), cache)
+            rows.append(_row(c, summary.statistics.channel_message_counts.get(cid, 0)))
+        return rows
+    # no summary (truncated / streamed file): count by scanning
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas, channels, counts, cache = {}, {}, {}, {}
+    s = Summary()
+    with path.open("rb") as f:
+        it = StreamReader(f, record_size_limit=max(os.path.getsize(path), 1 << 20)).records
+        while True:
+            try:
+                rec = next(it)
+            except StopIteration:
+                break
+            except _READ_ERRORS + (McapError,):
+                break
+            except Exception:
+                break
+            if isinstance(rec, Message):
+                counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
+            elif isinstance(rec, Schema):
+                schemas.setdefault(rec.id, rec)
+            elif isinstance(rec, Channel) and rec.id not in channels:
+                channels[rec.id] = _setup_channel(rec, schemas, path.name, opts, s, cache)
+    return [_row(c, counts.get(cid, 0)) for cid, c in sorted(channels.items())]
+
+
+def _row(c: _Channel, count: int) -> dict:
+    return {
+        "topic": c.topic,
+        "type": c.msgtype,
+        "messages": int(count),
+        "adapter": c.tstat["adapter"] if c.decode is not None else None,
+        "note": c.problem or ("" if c.tstat["adapter"] else "no adapter"),
+    }

@@ -1,0 +1,398 @@
+"""Message adapters: one small function per message type, registered by type name.
+
+An adapter turns one decoded message into detections::
+
+    adapter(msg, ctx) -> (stamp_ns | None, [(track_id | None, x, y), ...])
+
+``msg`` is whatever the decoder produced: a rosbags dataclass, an ``mcap_ros2`` dynamic
+object, a protobuf message or a plain ``dict`` (JSON channels); :func:`get` reads a field
+from any of them. ``stamp_ns`` is the header stamp (``None`` when the message has none; the
+reader then uses the log time). A ``track_id`` of ``None`` means "no id in the message":
+those detections are associated into tracks frame to frame (``tracelab.associate``).
+``ctx`` is the :class:`TopicContext` of the topic (its name, the id derived from it, the
+user's field options).
+
+Adding a type is one decorated function::
+
+    @adapter("my_msgs/Track")
+    def _my_track(msg, ctx):
+        return stamp_of(msg), [(str(msg.id), msg.x, msg.y)]
+
+Type names are normalised (:func:`normalise_type`): ``pkg/msg/Type`` and ``pkg/Type``
+are the same, protobuf / JSON names like ``foxglove.SceneUpdate`` are kept as they are.
+
+This module also carries the ``vision_msgs`` 4.x message definitions (no rosbags
+typestore ships them), used by the log writers and as a fallback when a bag does not
+store its definitions.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+__all__ = [
+    "ADAPTERS",
+    "TopicContext",
+    "adapter",
+    "find_adapter",
+    "get",
+    "get_path",
+    "normalise_type",
+    "stamp_of",
+    "id_from_topic",
+    "VISION_MSGS_DEFS",
+    "extra_types",
+]
+
+Row = tuple  # (track_id | None, x, y)
+AdapterFn = Callable[[Any, "TopicContext"], tuple]
+
+ADAPTERS: dict[str, AdapterFn] = {}
+
+
+def normalise_type(name: str | None) -> str:
+    """``pkg/msg/Type`` -> ``pkg/Type``; other names unchanged."""
+    if not name:
+        return ""
+    return name.replace("/msg/", "/")
+
+
+def adapter(*type_names: str):
+    """Register the decorated function as the adapter of ``type_names``."""
+
+    def deco(fn: AdapterFn) -> AdapterFn:
+        for n in type_names:
+            ADAPTERS[normalise_type(n)] = fn
+        return fn
+
+    return deco
+
+
+@dataclass
+class TopicContext:
+    """What an adapter may need to know about the topic a message came from."""
+
+    topic: str
+    msgtype: str = ""
+    topic_id: str = ""  # track id derived from the topic name
+    id_field: str | None = None  # field path holding the track id (overrides topic_id)
+    fields: dict = field(default_factory=dict)  # JSON field paths, see _json_fields
+
+    def __post_init__(self):
+        if not self.topic_id:
+            self.topic_id = id_from_topic(self.topic)
+
+
+_POSE_SUFFIXES = {"pose", "odom", "odometry", "position", "point", "pos", "state", "location"}
+
+
+def id_from_topic(topic: str) -> str:
+    """The track id a per-object topic stands for: ``/turtle1/pose`` -> ``turtle1``,
+    ``/vehicles/17/pose`` -> ``17`` (the last segment that is not a generic pose name)."""
+    parts = [p for p in topic.strip("/").split("/") if p]
+    while len(parts) > 1 and parts[-1].lower() in _POSE_SUFFIXES:
+        parts.pop()
+    return parts[-1] if parts else topic
+
+
+# field access ------------------------------------------------------------------------
+
+
+def get(obj, name: str, default=None):
+    """Field ``name`` of a dict, dataclass, dynamic or protobuf message."""
+    if obj is None:
+        return default
+    if isinstance(obj, dict):
+        return obj.get(name, default)
+    return getattr(obj, name, default)
+
+
+def get_path(obj, path: str, default=None):
+    """Dotted path, with integer segments indexing lists: ``"pose.position.x"``,
+    ``"results.0.id"``."""
+    cur = obj
+    for part in path.split("."):
+        if cur is None:
+            return default
+        if part.isdigit() and not isinstance(cur, dict):
+            try:
+                cur = cur[int(part)]
+            except (ValueError, IndexError, TypeError):
+                return default
+        else:
+            cur = get(cur, part)
+    return default if cur is None else cur
+
+
+def _ns(sec, nsec) -> int | None:
+    if sec is None:
+        return None
+    return int(sec) * 1_000_000_000 + int(nsec or 0)
+
+
+def stamp_of(msg) -> int | None:
+    """Header stamp in ns (ROS 1/2 ``header.stamp``), ``None`` if absent or zero."""
+    h = get(msg, "header")
+    if h is None:
+        return None
+    s = get(h, "stamp")
+    if s is None:
+        return None
+    ns = _ns(get(s, "sec", get(s, "secs")), get(s, "nanosec", get(s, "nsec", get(s, "nsecs"))))
+    return ns or None
+
+
+def _pb_stamp(ts) -> int | None:
+    """google.protobuf.Timestamp / foxglove JSON ``{sec, nsec}``."""
+    if ts is None:
+        return None
+    sec = get(ts, "seconds", get(ts, "sec"))
+    nsec = get(ts, "nanos", get(ts, "nsec", get(ts, "nanosec")))
+    ns = _ns(sec, nsec)
+    return ns or None
+
+
+def _id_str(v) -> str | None:
+    """Canonical track-id string; empty ids -> None (to be associated)."""
+    if v is None:
+        return None
+    if isinstance(v, str):
+        return v or None
+    if isinstance(v, float):
+        return str(int(v)) if v == int(v) else str(v)
+    return str(v)
+
+
+def _topic_track_id(msg, ctx: TopicContext) -> str:
+    if ctx.id_field:
+        v = _id_str(get_path(msg, ctx.id_field))
+        if v is not None:
+            return v
+    return ctx.topic_id
+
+
+def _xy(p) -> tuple[float, float]:
+    return float(get(p, "x", math.nan)), float(get(p, "y", math.nan))
+
+
+# vision_msgs ------------------------------------------------------------------------
+
+
+def _vision_center(bbox) -> tuple[float, float]:
+    c = get(bbox, "center")
+    pos = get(c, "position")  # 4.x: Pose2D{position: Point2D, theta}; 3D: Pose{position}
+    if pos is not None:
+        return _xy(pos)
+    return _xy(c)  # older geometry_msgs/Pose2D {x, y, theta}
+
+
+def _vision_id(d) -> str | None:
+    v = _id_str(get(d, "id"))  # 4.x
+    if v is None:
+        v = _id_str(get(d, "tracking_id"))  # 2.x/3.x
+    return v
+
+
+@adapter("vision_msgs/Detection2DArray", "vision_msgs/Detection3DArray")
+def _vision_array(msg, ctx):
+    rows = []
+    for d in get(msg, "detections") or ():
+        x, y = _vision_center(get(d, "bbox"))
+        rows.append((_vision_id(d), x, y))
+    return stamp_of(msg), rows
+
+
+@adapter("vision_msgs/Detection2D", "vision_msgs/Detection3D")
+def _vision_single(msg, ctx):
+    x, y = _vision_center(get(msg, "bbox"))
+    return stamp_of(msg), [(_vision_id(msg), x, y)]
+
+
+# geometry_msgs / nav_msgs ------------------------------------------------------------
+
+
+@adapter("geometry_msgs/PointStamped")
+def _point_stamped(msg, ctx):
+    x, y = _xy(get(msg, "point"))
+    return stamp_of(msg), [(_topic_track_id(msg, ctx), x, y)]
+
+
+@adapter("geometry_msgs/PoseStamped")
+def _pose_stamped(msg, ctx):
+    x, y = _xy(get(get(msg, "pose"), "position"))
+    return stamp_of(msg), [(_topic_track_id(msg, ctx), x, y)]
+
+
+@adapter("geometry_msgs/PoseWithCovarianceStamped", "nav_msgs/Odometry")
+def _pose_cov_stamped(msg, ctx):
+    x, y = _xy(get(get(get(msg, "pose"), "pose"), "position"))
+    return stamp_of(msg), [(_topic_track_id(msg, ctx), x, y)]
+
+
+@adapter("turtlesim/Pose", "geometry_msgs/Point", "geometry_msgs/Pose2D", "plain_xy")
+def _plain_xy(msg, ctx):
+    """Messages with plain ``x``, ``y`` fields (turtlesim/Pose and the like)."""
+    x, y = _xy(msg)
+    return stamp_of(msg), [(_topic_track_id(msg, ctx), x, y)]
+
+
+# autoware -----------------------------------------------------------------------------
+
+
+def _uuid_str(u) -> str | None:
+    raw = get(u, "uuid", u)
+    if raw is None:
+        return None
+    try:
+        b = bytes(bytearray(int(v) & 0xFF for v in raw))
+    except TypeError:
+        return _id_str(raw)
+    return b.hex() if b else None
+
+
+@adapter(
+    "autoware_auto_perception_msgs/TrackedObjects",
+    "autoware_perception_msgs/TrackedObjects",
+)
+def _autoware_tracked(msg, ctx):
+    rows = []
+    for o in get(msg, "objects") or ():
+        pose = get(get(get(o, "kinematics"), "pose_with_covariance"), "pose")
+        x, y = _xy(get(pose, "position"))
+        rows.append((_uuid_str(get(o, "object_id")), x, y))
+    return stamp_of(msg), rows
+
+
+# foxglove -----------------------------------------------------------------------------
+
+_PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
+
+
+@adapter("foxglove.SceneUpdate", "foxglove_msgs/SceneUpdate")
+def _scene_update(msg, ctx):
+    rows = []
+    stamp = None
+    for e in get(msg, "entities") or ():
+        prim = None
+        for kind in _PRIMITIVES:
+            lst = get(e, kind)
+            if lst:
+                prim = lst[0]
+                break
+        if prim is None:
+            continue
+        x, y = _xy(get(get(prim, "pose"), "position"))
+        rows.append((_id_str(get(e, "id")), x, y))
+        if stamp is None:
+            stamp = _pb_stamp(get(e, "timestamp"))
+    return stamp, rows
+
+
+# JSON with configurable field paths -----------------------------------------------------
+
+
+@adapter("json_fields")
+def _json_fields(msg, ctx):
+    """Generic JSON: ``ctx.fields`` = ``{"list": path to a list of objects (optional),
+    "id": path, "x": path, "y": path, "t": path to a stamp in seconds (optional)}``;
+    paths inside a list item are relative to the item."""
+    f = ctx.fields
+    stamp = None
+    if f.get("t"):
+        tv = get_path(msg, f["t"])
+        if tv is not None:
+            if isinstance(tv, (int, float)):
+                stamp = int(round(float(tv) * 1e9))
+            else:
+                stamp = _pb_stamp(tv)
+    items = get_path(msg, f["list"]) if f.get("list") else [msg]
+    rows = []
+    for it in items or ():
+        x = get_path(it, f.get("x", "x"))
+        y = get_path(it, f.get("y", "y"))
+        tid = _id_str(get_path(it, f["id"])) if f.get("id") else ctx.topic_id
+        rows.append((tid, float(math.nan if x is None else x), float(math.nan if y is None else y)))
+    return stamp, rows
+
+
+def find_adapter(msgtype: str, field_names=None, json_fields: dict | None = None) -> tuple[str | None, AdapterFn | None]:
+    """``(adapter name, function)`` for a type, or ``(None, None)``.
+
+    Unknown types whose top-level fields include numeric ``x`` and ``y`` use the plain
+    x/y adapter; with ``json_fields`` given, unknown JSON types use the field paths.
+    """
+    n = normalise_type(msgtype)
+    if n in ADAPTERS:
+        return n, ADAPTERS[n]
+    if field_names is not None and {"x", "y"} <= set(field_names):
+        return "plain_xy", ADAPTERS["plain_xy"]
+    if json_fields:
+        return "json_fields", ADAPTERS["json_fields"]
+    return None, None
+
+
+# message definitions ----------------------------------------------------------------------
+
+# vision_msgs 4.x (ROS 2 Humble and later), in the ``.msg`` syntax.
+VISION_MSGS_DEFS: dict[str, str] = {
+    "vision_msgs/msg/Point2D": "float64 x\nfloat64 y\n",
+    "vision_msgs/msg/Pose2D": "vision_msgs/Point2D position\nfloat64 theta\n",
+    "vision_msgs/msg/BoundingBox2D": "vision_msgs/Pose2D center\nfloat64 size_x\nfloat64 size_y\n",
+    "vision_msgs/msg/BoundingBox3D": "geometry_msgs/Pose center\ngeometry_msgs/Vector3 size\n",
+    "vision_msgs/msg/ObjectHypothesis": "string class_id\nfloat64 score\n",
+    "vision_msgs/msg/ObjectHypothesisWithPose": (
+        "vision_msgs/ObjectHypothesis hypothesis\ngeometry_msgs/PoseWithCovariance pose\n"
+    ),
+    "vision_msgs/msg/Detection2D": (
+        "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
+        "vision_msgs/BoundingBox2D bbox\nstring id\n"
+    ),
+    "vision_msgs/msg/Detection2DArray": "std_msgs/Header header\nvision_msgs/Detection2D[] detections\n",
+    "vision_msgs/msg/Detection3D": (
+        "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
+        "vision_msgs/BoundingBox3D bbox\nstring id\n"
+    ),
+    "vision_msgs/msg/Detection3DArray": "std_msgs/Header header\nvision_msgs/Detection3D[] detections\n",
+}
+
+
+def extra_types() -> dict:
+    """rosbags ``Typesdict`` of the message types tracelab knows beyond the rosbags stores."""
+    from rosbags.typesys import get_types_from_msg
+
+    out: dict = {}
+    for name, text in VISION_MSGS_DEFS.items():
+        out.update(get_types_from_msg(text, name))
+    return out
+
+
+_DISTROS = {
+    "humble": "ROS2_HUMBLE",
+    "jazzy": "ROS2_JAZZY",
+    "iron": "ROS2_IRON",
+    "foxy": "ROS2_FOXY",
+    "galactic": "ROS2_GALACTIC",
+    "kilted": "ROS2_KILTED",
+    "noetic": "ROS1_NOETIC",
+}
+
+
+def default_typestore(distro: str = "humble"):
+    """A rosbags typestore for ``distro`` (``humble``, ``jazzy``, ``noetic``, ...) plus
+    :data:`VISION_MSGS_DEFS`; used when a log does not store its type definitions."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from tracelab.errors import UsageError
+
+    key = _DISTROS.get(distro.lower().replace("ros2_", "").replace("ros1_", ""), distro.upper())
+    try:
+        store = getattr(Stores, key)
+    except AttributeError:
+        raise UsageError(f"unknown ROS distro '{distro}'; use one of {', '.join(_DISTROS)}") from None
+    ts = get_typestore(store)
+    extras = {k: v for k, v in extra_types().items() if k not in ts.fielddefs}
+    ts.register(extras)
+    return ts

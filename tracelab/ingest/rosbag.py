@@ -1,0 +1,425 @@
+"""ROS 1 bags and ROS 2 bags (a directory with ``metadata.yaml``, or a bare ``.db3``
+storage file), read with rosbags.
+
+rosbags' readers (``rosbags.rosbag1.Reader`` / ``rosbags.rosbag2.Reader``, the two that
+``rosbags.highlevel.AnyReader`` wraps) supply connections and raw messages; the types are
+resolved here **per connection** rather than by AnyReader for the whole bag, so that one
+bad topic does not stop the rest:
+
+* a connection with a stored definition (``.msg`` or ``.idl``) decodes from it;
+* one without (old rosbag2, definitions recorded as ``unknown``, or a bag mixing stored
+  and missing definitions, where AnyReader ends in a bare ``KeyError``) decodes from the
+  default typestore of ``distro`` (``humble`` for ROS 2, ``noetic`` for ROS 1) when that
+  knows the type, else it is reported and skipped;
+* definitions that do not parse (e.g. service-event topics, which make AnyReader fail at
+  open) are reported per topic and skipped.
+
+A rosbag2 directory whose ``metadata.yaml`` QoS does not match its storage file makes
+rosbags' directory reader yield nothing for those topics, silently. The messages read are
+compared with the counts the metadata records; on a shortfall the storage files are read
+directly (and a warning says so). A sqlite storage that rosbags cannot open at all (e.g.
+``unknown`` definition encodings) is read with the standard ``sqlite3`` module.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+from tracelab.detections import Detections
+from tracelab.errors import FormatError
+from tracelab.ingest.messages import TopicContext, default_typestore, find_adapter, normalise_type
+from tracelab.ingest.summary import Collector, Summary
+
+__all__ = ["read", "list_topics"]
+
+_IDL_SEP = "=" * 80 + "\n"
+
+
+# raw sqlite fallback --------------------------------------------------------------------------
+
+
+@dataclass
+class _Msgdef:
+    format: str  # "MSG", "IDL", "NONE"
+    data: str
+
+
+@dataclass
+class _RawConn:
+    id: int
+    topic: str
+    msgtype: str
+    msgdef: _Msgdef
+    msgcount: int
+
+
+class _SqliteRaw:
+    """Minimal read-only rosbag2 sqlite3 storage reader (stdlib ``sqlite3``)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        try:
+            self.db = sqlite3.connect(f"file:{self.path}?mode=ro&immutable=1", uri=True)
+            tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        except sqlite3.Error as e:
+            raise FormatError(f"{self.path}: not a readable rosbag2 sqlite3 storage ({e})") from None
+        if not {"topics", "messages"} <= tables:
+            raise FormatError(f"{self.path}: SQLite file without rosbag2 'topics' and 'messages' tables")
+        defs = {}
+        if "message_definitions" in tables:
+            for name, enc, text in self.db.execute("SELECT topic_type, encoding, encoded_message_definition FROM message_definitions"):
+                fmt = {"ros2msg": "MSG", "ros2idl": "IDL"}.get(enc, "NONE")
+                defs[name] = _Msgdef(fmt, text if fmt != "NONE" else "")
+        counts = dict(self.db.execute("SELECT topic_id, COUNT(*) FROM messages GROUP BY topic_id"))
+        self.connections = [
+            _RawConn(int(i), name, typ, defs.get(typ, _Msgdef("NONE", "")), int(counts.get(i, 0)))
+            for i, name, typ in self.db.execute("SELECT id, name, type FROM topics ORDER BY id")
+        ]
+
+    def messages(self, connections):
+        byid = {c.id: c for c in connections}
+        if not byid:
+            return
+        q = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({','.join('?' * len(byid))}) ORDER BY timestamp"
+        cur = self.db.execute(q, list(byid))
+        while True:
+            rows = cur.fetchmany(4096)
+            if not rows:
+                break
+            for tid, ts, data in rows:
+                yield byid[tid], ts, data
+
+    def close(self):
+        self.db.close()
+
+
+# opening ---------------------------------------------------------------------------------------
+
+
+def _storage_files(path: Path) -> list[Path]:
+    """Storage files of a rosbag2 directory (from metadata.yaml, else by suffix)."""
+    files: list[Path] = []
+    meta = path / "metadata.yaml"
+    if meta.exists():
+        try:
+            import yaml
+
+            info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information", {})
+            files = [path / p for p in info.get("relative_file_paths", []) or []]
+        except Exception:
+            files = []
+    files = [p for p in files if p.exists()]
+    if not files:
+        files = sorted(list(path.glob("*.db3")) + list(path.glob("*.mcap")))
+    return files
+
+
+class _Opened:
+    """An open reader with ``connections`` and ``messages(conns)``, plus how it was opened."""
+
+    def __init__(self, reader, how: str, closer):
+        self.reader = reader
+        self.how = how
+        self.close = closer
+
+    @property
+    def connections(self):
+        return self.reader.connections
+
+    def messages(self, conns):
+        if isinstance(self.reader, _SqliteRaw):
+            return self.reader.messages(conns)
+        return self.reader.messages(connections=conns)
+
+
+def _open(path: Path, fmt: str, summary: Summary) -> _Opened:
+    from rosbags.rosbag1 import Reader as Reader1
+    from rosbags.rosbag1 import ReaderError as ReaderError1
+    from rosbags.rosbag2 import Reader as Reader2
+    from rosbags.rosbag2 import ReaderError as ReaderError2
+
+    if fmt == "bag":
+        try:
+            r = Reader1(path)
+            r.open()
+        except (ReaderError1, KeyError, ValueError, OSError, EOFError, IndexError) as e:
+            raise FormatError(f"{path}: cannot read the ROS 1 bag, it is truncated or damaged ({_msg(e)}); reindex it with 'rosbag reindex' first") from None
+        return _Opened(r, "rosbag1", r.close)
+    target = path
+    if fmt == "rosbag2" and not (path / "metadata.yaml").exists():
+        files = _storage_files(path)
+        if len(files) != 1:
+            raise FormatError(f"{path}: no metadata.yaml and {len(files)} storage files; pass one storage file")
+        summary.warn(f"{path}: no metadata.yaml; reading the storage file {files[0].name} directly")
+        target = files[0]
+    try:
+        r = Reader2(target)
+        r.open()
+        return _Opened(r, "rosbag2", r.close)
+    except (ReaderError2, KeyError, ValueError, OSError, sqlite3.Error, TypeError, AttributeError) as e:
+        err = e
+    # rosbags could not open it: try the storage file(s) directly
+    files = [target] if target.is_file() else _storage_files(target)
+    db3 = [f for f in files if f.suffix == ".db3"]
+    if len(db3) == 1:
+        raw = _SqliteRaw(db3[0])
+        summary.warn(f"{path}: rosbags cannot open it ({_msg(err)}); read the sqlite3 storage file {db3[0].name} directly")
+        return _Opened(raw, "sqlite3-raw", raw.close)
+    raise FormatError(f"{path}: cannot read the ROS 2 bag ({_msg(err)})")
+
+
+def _msg(e: BaseException) -> str:
+    s = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return f"{type(e).__name__}: {s}" if s else type(e).__name__
+
+
+# types -----------------------------------------------------------------------------------------
+
+
+class _Conn:
+    __slots__ = ("conn", "topic", "msgtype", "source", "tstat", "ctx", "decode", "adapt", "problem", "selected", "read")
+
+
+def _fmt(msgdef) -> str:
+    f = getattr(msgdef, "format", "NONE")
+    return getattr(f, "name", str(f))
+
+
+def _decoder(conn, ros1: bool, opts, cache: dict):
+    """(decode fn, field names) for a connection, or raise ValueError(reason)."""
+    from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+    msgtype = conn.msgtype
+    fmt = _fmt(conn.msgdef)
+    data = getattr(conn.msgdef, "data", "") or ""
+    key = (msgtype, fmt, data)
+    ts = cache.get(key)
+    if ts is None:
+        if fmt in ("MSG", "IDL") and data.strip():
+            ts = get_typestore(Stores.EMPTY)
+            try:
+                if fmt == "MSG":
+                    types = get_types_from_msg(data, msgtype)
+                else:
+                    types = {}
+                    if data.startswith(_IDL_SEP + "IDL: "):
+                        for part in data.split(_IDL_SEP)[1:]:
+                            types.update(get_types_from_idl(part.split("\n", 1)[1]))
+                    else:
+                        types.update(get_types_from_idl(data))
+                ts.register(types)
+            except Exception as e:
+                raise ValueError(f"its stored {fmt.lower()} definition does not parse ({_msg(e)})") from None
+        else:
+            distro = opts.distro or ("noetic" if ros1 else "humble")
+            dkey = ("distro", distro)
+            ts = cache.get(dkey)
+            if ts is None:
+                ts = cache[dkey] = default_typestore(distro)
+            if msgtype not in ts.fielddefs:
+                raise ValueError(f"no type definition is stored for it and the '{distro}' typestore does not know it (pass distro=/--distro)")
+        cache[key] = ts
+    if msgtype not in ts.fielddefs:
+        raise ValueError(f"its definition does not define '{msgtype}'")
+    fields = [f[0] for f in ts.fielddefs[msgtype][1]]
+    deser = ts.deserialize_ros1 if ros1 else ts.deserialize_cdr
+    return (lambda raw, _d=deser, _n=msgtype: _d(raw, _n)), fields
+
+
+def _setup(conns, base: str, ros1: bool, opts, summary: Summary, cache: dict) -> dict[int, _Conn]:
+    out = {}
+    for c in conns:
+        s = _Conn()
+        s.conn = c
+        s.topic = c.topic
+        s.msgtype = c.msgtype
+        s.source = f"{base}:{c.topic}"
+        s.selected = opts.topic_selected(c.topic)
+        s.ctx = TopicContext(c.topic, normalise_type(c.msgtype), id_field=opts.id_field, fields=opts.json_fields or {})
+        s.problem = None
+        s.read = 0
+        fields = None
+        s.decode = None
+        if "/srv/" in c.msgtype or c.msgtype.endswith("_Event"):
+            s.problem = "service-event topic"
+        else:
+            try:
+                s.decode, fields = _decoder(c, ros1, opts, cache)
+            except ValueError as e:
+                s.problem = str(e)
+            except Exception as e:  # TypesysError etc.
+                s.problem = _msg(e)
+        name, fn = find_adapter(c.msgtype, fields)
+        s.adapt = fn
+        s.tstat = summary.topic(s.source, c.topic, c.msgtype, name)
+        out[c.id] = s
+    return out
+
+
+# reading ---------------------------------------------------------------------------------------
+
+
+def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
+    path = Path(path)
+    ros1 = fmt == "bag"
+    opened = _open(path, fmt, summary)
+    summary.inputs[-1]["reader"] = opened.how
+    cache: dict = {}
+    try:
+        states = _setup(opened.connections, path.name, ros1, opts, summary, cache)
+        wanted = _account_unread(states, summary)
+        yield from _read_messages(opened, wanted, states, opts, summary, collector)
+        # rosbag2 directory: compare with what metadata.yaml promises
+        if fmt == "rosbag2" and opened.how == "rosbag2" and path.is_dir():
+            short = [s for s in states.values() if s in wanted and s.read < int(s.conn.msgcount or 0)]
+            if short:
+                yield from _reread_storage(path, short, opts, summary, collector, cache)
+    finally:
+        opened.close()
+
+
+def _account_unread(states: dict, summary: Summary) -> list:
+    """Count (and warn about) the connections that will not be read; return the rest."""
+    wanted = []
+    unread: dict[str, list] = {}  # source -> [state, reason, count]
+    for s in states.values():
+        n = int(s.conn.msgcount or 0)
+        if not s.selected:
+            reason = "topic_not_selected"
+        elif s.decode is None:
+            reason = "service_event_topic" if s.problem == "service-event topic" else "undecodable"
+        elif s.adapt is None:
+            reason = "no_adapter"
+        else:
+            wanted.append(s)
+            continue
+        summary.messages_read += n
+        s.tstat["messages"] += n
+        if n:
+            summary.skip(reason, n, topic=s.source)
+        e = unread.setdefault(s.source, [s, reason, 0])
+        e[2] += n
+    for source, (s, reason, n) in unread.items():
+        if reason == "no_adapter":
+            summary.warn(f"{source}: no adapter for message type '{s.msgtype}'; skipped ({n} messages)")
+        elif reason != "topic_not_selected":
+            summary.warn(f"{source}: type '{s.msgtype}' skipped: {s.problem} ({n} messages)")
+    return wanted
+
+
+def _read_messages(opened: _Opened, wanted: list, states: dict, opts, summary, collector) -> Iterator[Detections]:
+    if not wanted:
+        return
+    conns = [s.conn for s in wanted]
+    time_mode = opts.time
+    try:
+        it = opened.messages(conns)
+        for conn, ts_ns, raw in it:
+            s = states.get(conn.id)
+            summary.messages_read += 1
+            if s is None:
+                summary.skip("unknown_connection")
+                continue
+            s.read += 1
+            s.tstat["messages"] += 1
+            try:
+                stamp, rows = s.adapt(s.decode(raw), s.ctx)
+            except Exception as e:
+                summary.skip("decode_error", topic=s.source)
+                summary.warn(f"{s.source}: cannot decode a '{s.msgtype}' message ({_msg(e)}); skipped", once_key="dec:" + s.source)
+                continue
+            if time_mode == "log" or stamp is None:
+                t = ts_ns * 1e-9
+            else:
+                t = stamp * 1e-9
+            collector.add(s.source, s.tstat, t, rows)
+            if collector.ready():
+                yield collector.flush()
+    except (sqlite3.Error, OSError, EOFError, ValueError, KeyError, IndexError) as e:
+        raise FormatError(f"cannot read past message {summary.messages_read}: the bag is truncated or damaged ({_msg(e)})") from None
+    except Exception as e:
+        from rosbags.rosbag1 import ReaderError as R1
+        from rosbags.rosbag2 import ReaderError as R2
+
+        if isinstance(e, (R1, R2)):
+            raise FormatError(f"cannot read past message {summary.messages_read}: the bag is truncated or damaged ({_msg(e)})") from None
+        raise
+
+
+def _reread_storage(path: Path, short: list, opts, summary, collector, cache) -> Iterator[Detections]:
+    from rosbags.rosbag2 import Reader as Reader2
+
+    for s in short:
+        summary.warn(
+            f"{s.source}: metadata.yaml records {s.conn.msgcount} messages but rosbags' directory reader returned {s.read} "
+            "(its offered QoS probably does not match the storage file); reading the storage file directly"
+        )
+    summary.extra.setdefault("fallbacks", []).append({"path": str(path), "reason": "metadata_count_mismatch", "topics": [s.topic for s in short]})
+    # undo the partial counts of those topics; they are re-read from the storage
+    for s in short:
+        summary.messages_read -= s.read
+        s.tstat["messages"] -= s.read
+    topics = {(s.topic, s.msgtype): s for s in short}
+    for f in _storage_files(path):
+        try:
+            r = Reader2(f)
+            r.open()
+            opened = _Opened(r, "rosbag2-storage", r.close)
+        except Exception:
+            if f.suffix != ".db3":
+                raise FormatError(f"{f}: cannot read the storage file directly") from None
+            raw = _SqliteRaw(f)
+            opened = _Opened(raw, "sqlite3-raw", raw.close)
+        try:
+            sub = {}
+            for c in opened.connections:
+                s = topics.get((c.topic, c.msgtype))
+                if s is not None:
+                    sub[c.id] = s
+            states = {}
+            for cid, s in sub.items():
+                states[cid] = s
+            conns = [c for c in opened.connections if c.id in sub]
+            wanted = []
+            for c in conns:
+                s = sub[c.id]
+                s2 = _Conn()
+                for k in _Conn.__slots__:
+                    setattr(s2, k, getattr(s, k))
+                s2.conn = c
+                states[c.id] = s2
+                wanted.append(s2)
+            yield from _read_messages(opened, wanted, states, opts, summary, collector)
+        finally:
+            opened.close()
+
+
+def list_topics(path: Path, fmt: str, opts) -> list[dict]:
+    path = Path(path)
+    s = Summary()
+    opened = _open(path, fmt, s)
+    try:
+        states = _setup(opened.connections, path.name, fmt == "bag", opts, s, {})
+        rows: dict[str, dict] = {}
+        for st in states.values():
+            r = rows.get(st.topic)
+            n = int(st.conn.msgcount or 0)
+            if r is None:
+                rows[st.topic] = {
+                    "topic": st.topic,
+                    "type": st.msgtype,
+                    "messages": n,
+                    "adapter": st.tstat["adapter"] if st.decode is not None else None,
+                    "note": st.problem or ("" if st.tstat["adapter"] else "no adapter"),
+                }
+            else:
+                r["messages"] += n
+        for w in s.warnings:
+            rows.setdefault("", {"topic": "", "type": "", "messages": None, "adapter": None, "note": w})
+        return list(rows.values())
+    finally:
+        opened.close()
+

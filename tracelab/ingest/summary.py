@@ -1,0 +1,316 @@
+"""The ingest summary and the chunk collector every reader feeds.
+
+:class:`Summary` counts everything: messages read, detections produced, messages skipped
+and rows dropped by reason, per-topic figures, warnings. :class:`Collector` turns adapter
+rows into bounded :class:`~tracelab.detections.Detections` chunks, interning track-id and
+source strings (one ``str`` object per distinct id, not per row), dropping non-finite
+positions (counted), counting times that go backwards within a track and ids that occur
+in more than one source, and routing id-less detections through frame-to-frame
+association (``tracelab.associate``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterator
+
+import numpy as np
+
+from tracelab.detections import Detections
+from tracelab.errors import UsageError
+
+__all__ = ["Summary", "Collector", "DEFAULT_CHUNK"]
+
+DEFAULT_CHUNK = 200_000
+
+
+class Summary:
+    """Mutable counts of one ingest; :meth:`to_dict` is the documented form."""
+
+    def __init__(self):
+        self.inputs: list[dict] = []
+        self.messages_read = 0
+        self.detections = 0
+        self.skipped: dict[str, int] = {}  # messages skipped, by reason
+        self.rows_dropped: dict[str, int] = {}  # detections dropped, by reason
+        self.topics: dict[str, dict] = {}  # key: source ("file:topic")
+        self.warnings: list[str] = []
+        self.units: dict[str, str] = {"t": "s", "x": "m", "y": "m"}
+        self.non_monotonic_times = 0
+        self.duplicate_ids_across_sources = 0
+        self.tracks = 0
+        self.associated: dict[str, dict] = {}
+        self.salvage: dict | None = None
+        self.extra: dict = {}
+        self._warned: set[str] = set()
+
+    def skip(self, reason: str, n: int = 1, topic: str | None = None) -> None:
+        self.skipped[reason] = self.skipped.get(reason, 0) + n
+        if topic is not None and topic in self.topics:
+            sk = self.topics[topic].setdefault("skipped", {})
+            sk[reason] = sk.get(reason, 0) + n
+
+    def drop(self, reason: str, n: int = 1) -> None:
+        self.rows_dropped[reason] = self.rows_dropped.get(reason, 0) + n
+
+    def warn(self, msg: str, once_key: str | None = None) -> None:
+        key = once_key or msg
+        if key in self._warned:
+            return
+        self._warned.add(key)
+        self.warnings.append(msg)
+
+    def topic(self, source: str, topic: str, msgtype: str, adapter: str | None) -> dict:
+        t = self.topics.get(source)
+        if t is None:
+            t = self.topics[source] = {
+                "topic": topic,
+                "type": msgtype,
+                "messages": 0,
+                "detections": 0,
+                "adapter": adapter,
+            }
+        return t
+
+    def to_dict(self) -> dict:
+        d = {
+            "inputs": self.inputs,
+            "messages_read": self.messages_read,
+            "detections": self.detections,
+            "tracks": self.tracks,
+            "skipped": dict(sorted(self.skipped.items())),
+            "rows_dropped": dict(sorted(self.rows_dropped.items())),
+            "non_monotonic_times": self.non_monotonic_times,
+            "duplicate_ids_across_sources": self.duplicate_ids_across_sources,
+            "topics": self.topics,
+            "warnings": self.warnings,
+            "units": self.units,
+        }
+        if self.associated:
+            d["associated"] = self.associated
+        if self.salvage is not None:
+            d["salvage"] = self.salvage
+        d.update(self.extra)
+        return d
+
+
+class _AssocState:
+    """Frame-to-frame association for one source whose detections carry no ids
+    (``tracelab.associate.Associator``; rows come out as tracks end, via ``drain``)."""
+
+    DRAIN_EVERY = 256
+
+    def __init__(self, opts: dict, tstat: dict):
+        try:
+            from tracelab.associate import Associator
+        except ImportError as e:  # the association module is another engineer's
+            raise UsageError(
+                "these detections carry no track ids and tracelab.associate is not available "
+                f"to associate them ({e})"
+            ) from None
+        kw = {k: v for k, v in opts.items() if v is not None}
+        gate = kw.pop("gate", None)
+        self.assoc = Associator(gate, **kw) if gate is not None else Associator(**kw)
+        self.tstat = tstat
+        self.frames = 0
+        self.t_prev = -math.inf
+        self.out_of_order = 0
+
+    def step(self, t: float, xy) -> bool:
+        if t < self.t_prev:
+            self.out_of_order += 1
+            return False
+        self.t_prev = t
+        self.assoc.step(t, np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+        self.frames += 1
+        return True
+
+
+class Collector:
+    """Accumulates rows into Detections chunks of about ``chunk_size`` rows."""
+
+    def __init__(self, summary: Summary, chunk_size: int = DEFAULT_CHUNK, association: dict | None = None):
+        self.summary = summary
+        self.chunk_size = int(chunk_size)
+        self.association = dict(association or {})
+        self._t: list[float] = []
+        self._id: list[str] = []
+        self._x: list[float] = []
+        self._y: list[float] = []
+        self._src: list[str] = []
+        self._intern: dict[str, str] = {}
+        self._last_t: dict[tuple[str, str], float] = {}
+        self._id_first_source: dict[str, str] = {}
+        self._assoc: dict[str, _AssocState] = {}
+
+    def _new_track(self, key: tuple[str, str]) -> None:
+        src, tid = key
+        first = self._id_first_source.setdefault(tid, src)
+        if first != src:
+            self.summary.duplicate_ids_across_sources += 1
+            self.summary.warn(
+                f"track id '{tid}' occurs in more than one source (e.g. '{first}' and '{src}'); "
+                "kept as distinct tracks (a track's key includes its source)",
+                once_key="dup-ids",
+            )
+        self.summary.tracks += 1
+
+    def add(self, source: str, tstat: dict, t: float, rows) -> int:
+        """Add the rows of one message (``[(track_id | None, x, y), ...]``) at time ``t`` [s].
+        Returns the number of detections kept."""
+        if not rows:
+            if source in self._assoc and math.isfinite(t):  # an empty frame: misses for live tracks
+                self._associate(source, tstat, t, [])
+            return 0
+        intern = self._intern
+        source = intern.setdefault(source, source)
+        isfinite = math.isfinite
+        kept = 0
+        unassoc = None
+        last = self._last_t
+        if not isfinite(t):
+            self.summary.drop("nonfinite_time", len(rows))
+            return 0
+        for tid, x, y in rows:
+            if not (isfinite(x) and isfinite(y)):
+                self.summary.drop("nonfinite_position")
+                continue
+            if tid is None:
+                if unassoc is None:
+                    unassoc = []
+                unassoc.append((x, y))
+                continue
+            tid = intern.setdefault(tid, tid)
+            key = (source, tid)
+            prev = last.get(key)
+            if prev is None:
+                self._new_track(key)
+            elif t < prev:
+                self.summary.non_monotonic_times += 1
+            last[key] = t
+            self._t.append(t)
+            self._id.append(tid)
+            self._x.append(x)
+            self._y.append(y)
+            self._src.append(source)
+            kept += 1
+        if unassoc is not None:
+            self._associate(source, tstat, t, unassoc)
+        tstat["detections"] += kept
+        self.summary.detections += kept
+        return kept
+
+    def _associate(self, source: str, tstat: dict, t: float, xy) -> int:
+        st = self._assoc.get(source)
+        if st is None:
+            st = self._assoc[source] = _AssocState(self.association, tstat)
+            self.summary.warn(f"{source}: detections carry no track ids; associating them frame to frame")
+        if not st.step(t, xy):
+            self.summary.drop("unassociated_time_went_back", len(xy))
+            return 0
+        if st.frames % st.DRAIN_EVERY == 0:
+            self._take_associated(source, st, st.assoc.drain())
+        return 0  # counted when the associator emits them
+
+    def _take_associated(self, source: str, st: _AssocState, det: Detections) -> None:
+        n = len(det)
+        if not n:
+            return
+        intern = self._intern
+        for tid, t, x, y in zip(det.track_id.tolist(), det.t.tolist(), det.x.tolist(), det.y.tolist()):
+            tid = intern.setdefault(tid, tid)
+            key = (source, tid)
+            if key not in self._last_t:
+                self._new_track(key)
+            self._last_t[key] = t
+            self._t.append(t)
+            self._id.append(tid)
+            self._x.append(x)
+            self._y.append(y)
+            self._src.append(source)
+        st.tstat["detections"] += n
+        self.summary.detections += n
+
+    def finish(self) -> None:
+        """End the association of every source (call at the end of each input)."""
+        for source, st in list(self._assoc.items()):
+            self._take_associated(source, st, st.assoc.finish())
+            rep = st.assoc.report.to_dict()
+            if st.out_of_order:
+                rep["frames_out_of_order"] = st.out_of_order
+            self.summary.associated[source] = rep
+            if rep.get("points_dropped_unconfirmed"):
+                self.summary.drop("unassociated", int(rep["points_dropped_unconfirmed"]))
+        self._assoc.clear()
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def ready(self) -> bool:
+        return len(self._t) >= self.chunk_size
+
+    def flush(self) -> Detections:
+        n = len(self._t)
+        if n == 0:
+            return Detections.empty()
+        ids = np.empty(n, dtype=object)
+        ids[:] = self._id
+        src = np.empty(n, dtype=object)
+        src[:] = self._src
+        det = Detections(
+            np.fromiter(self._t, dtype=np.float64, count=n),
+            ids,
+            np.fromiter(self._x, dtype=np.float64, count=n),
+            np.fromiter(self._y, dtype=np.float64, count=n),
+            src,
+        )
+        self._t, self._id, self._x, self._y, self._src = [], [], [], [], []
+        return det
+
+    def maybe_flush(self) -> Iterator[Detections]:
+        if self.ready():
+            yield self.flush()
+
+    def add_arrays(self, source: str, tstat: dict, t: np.ndarray, tid: np.ndarray, x: np.ndarray, y: np.ndarray) -> Detections:
+        """Vectorised path for tables: returns the clean chunk directly (not buffered)."""
+        n = t.shape[0]
+        ok = np.isfinite(x) & np.isfinite(y)
+        okt = np.isfinite(t)
+        if (~okt).any():
+            self.summary.drop("nonfinite_time", int((~okt).sum()))
+        bad = ~ok & okt
+        if bad.any():
+            self.summary.drop("nonfinite_position", int(bad.sum()))
+        keep = ok & okt
+        if not keep.all():
+            t, tid, x, y = t[keep], tid[keep], x[keep], y[keep]
+            n = t.shape[0]
+        source = self._intern.setdefault(source, source)
+        intern = self._intern
+        ids = np.empty(n, dtype=object)
+        ids[:] = [intern.setdefault(v, v) for v in tid.tolist()]
+        # track bookkeeping on the distinct ids of this chunk
+        if n:
+            uniq, first_idx, inv = np.unique(ids.astype(str), return_index=True, return_inverse=True)
+            # non-monotonic rows within the chunk (stable order per track)
+            order = np.argsort(inv, kind="stable")
+            ts = t[order]
+            same = inv[order][1:] == inv[order][:-1]
+            self.summary.non_monotonic_times += int(np.count_nonzero(same & (ts[1:] < ts[:-1])))
+            # per-track first / last times for the cross-chunk check
+            starts = np.flatnonzero(np.concatenate([[True], ~same]))
+            ends = np.append(starts[1:], n) - 1
+            for k, u in enumerate(uniq.tolist()):
+                tid_obj = ids[first_idx[k]]
+                key = (source, tid_obj)
+                prev = self._last_t.get(key)
+                if prev is None:
+                    self._new_track(key)
+                elif ts[starts[k]] < prev:
+                    self.summary.non_monotonic_times += 1
+                self._last_t[key] = float(ts[ends[k]])
+        src = np.empty(n, dtype=object)
+        src[:] = source
+        tstat["detections"] += n
+        self.summary.detections += n
+        return Detections(np.ascontiguousarray(t, dtype=np.float64), ids, np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64), src)

@@ -1,0 +1,315 @@
+"""Track tables: CSV, Parquet and whitespace-separated text, streamed in batches.
+
+Presets (auto-detected from the header / first line; force one with ``preset=``):
+
+=============== ============================================================ =========
+preset          columns                                                      time
+=============== ============================================================ =========
+``canonical``   ``t, track_id, x, y[, source]`` (tracelab's own, see         seconds
+                ``tracelab.tableio``)
+``interaction`` ``track_id, frame_id, timestamp_ms, x, y, ...`` (INTERACTION) ms
+``frames``      no header, whitespace / tab separated ``frame id x y ...``   frames
+                (ETH/UCY-style, ``vtp-crossroad-DJI_0592.txt``); units px
+``columns``     any header, with ``columns={"t": .., "id": .., "x": ..,     ``time_unit``
+                "y": ..}`` (``t`` may be a frame column with ``frame_rate``)
+=============== ============================================================ =========
+
+Frame numbers become seconds with ``frame_rate`` [Hz]; without it ``t`` stays in frames
+and ``summary["units"]["t"]`` says ``"frame"`` (with a warning). ``units`` names the
+position unit (default ``m``, ``px`` for the ``frames`` preset). When no preset fits, the
+error names the columns found and the option to pass.
+"""
+
+from __future__ import annotations
+
+import builtins
+
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from tracelab.detections import Detections
+from tracelab.errors import FormatError, InputError, UsageError
+from tracelab.ingest.summary import Collector, Summary
+
+__all__ = ["read", "list_topics", "layout"]
+
+_UNIT = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+_BATCH = 200_000
+
+
+def _first_line(path: Path) -> str:
+    with builtins.open(path, "rb") as f:
+        raw = f.read(65536)
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise FormatError(f"{path}: unknown format (not UTF-8 text, nor a known binary log)") from None
+    for line in text.splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            return line
+    raise FormatError(f"{path}: the file has no data rows")
+
+
+def _delimiter(line: str, given: str | None) -> str | None:
+    if given:
+        return {"tab": "\t", "\\t": "\t", "space": None, "whitespace": None}.get(given, given)
+    if "," in line:
+        return ","
+    if ";" in line:
+        return ";"
+    if "\t" in line:
+        return "\t"
+    return None  # runs of whitespace
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def _parse_columns(spec) -> dict:
+    if spec is None:
+        return {}
+    if isinstance(spec, dict):
+        return dict(spec)
+    out = {}
+    for part in str(spec).split(","):
+        if "=" not in part:
+            raise UsageError(f"columns must look like 't=time,id=obj,x=px,y=py' (got {spec!r})")
+        k, v = part.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def layout(path: Path, fmt: str, opts) -> dict:
+    """Decide how to read a table: ``{preset, kind, delimiter, header, names, t, id, x, y,
+    source, scale, units_t, units_xy}``."""
+    topt = opts.table
+    preset = topt.get("preset")
+    cols_map = _parse_columns(topt.get("columns"))
+    if cols_map and not preset:
+        preset = "columns"
+    if fmt == "parquet":
+        import pyarrow.parquet as pq
+
+        try:
+            names = list(pq.ParquetFile(path).schema_arrow.names)
+        except Exception as e:
+            raise FormatError(f"{path}: cannot read the Parquet file ({type(e).__name__}: {e})") from None
+        delim, header = None, True
+    else:
+        line = _first_line(path)
+        delim = _delimiter(line, topt.get("delimiter"))
+        fields = [f.strip().strip('"') for f in (line.split(delim) if delim else line.split())]
+        header = not all(_is_number(f) for f in fields if f)
+        names = fields if header else [f"c{i}" for i in range(len(fields))]
+    lower = {n.lower(): n for n in names}
+    lay = {"delimiter": delim, "header": header, "names": names, "kind": fmt, "source": None}
+
+    def need(*cols):
+        return all(c in lower for c in cols)
+
+    if preset is None:
+        if not header:
+            preset = "frames"
+        elif need("t", "track_id", "x", "y"):
+            preset = "canonical"
+        elif need("track_id", "frame_id", "timestamp_ms", "x", "y"):
+            preset = "interaction"
+        else:
+            raise InputError(
+                f"{path}: cannot tell the table layout; columns found: {', '.join(names)}. "
+                "Pass the mapping: --columns t=COL,id=COL,x=COL,y=COL (API: columns={...}) with "
+                "--time-unit s|ms|us|ns|frame or --frame-rate HZ, or --preset canonical|interaction|frames"
+            )
+    units_xy = topt.get("units")
+    frame_rate = topt.get("frame_rate")
+    time_unit = topt.get("time_unit")
+    if preset == "canonical":
+        if not need("t", "track_id", "x", "y"):
+            raise InputError(f"{path}: preset 'canonical' needs columns t, track_id, x, y; found: {', '.join(names)}")
+        lay.update(t=lower["t"], id=lower["track_id"], x=lower["x"], y=lower["y"], source=lower.get("source"))
+        time_unit = time_unit or "s"
+    elif preset == "interaction":
+        if not need("track_id", "timestamp_ms", "x", "y"):
+            raise InputError(f"{path}: preset 'interaction' needs track_id, frame_id, timestamp_ms, x, y; found: {', '.join(names)}")
+        lay.update(t=lower["timestamp_ms"], id=lower["track_id"], x=lower["x"], y=lower["y"])
+        time_unit = time_unit or "ms"
+    elif preset == "frames":
+        if len(names) < 4:
+            raise InputError(f"{path}: preset 'frames' needs at least 4 columns (frame id x y); found {len(names)}")
+        lay.update(t=names[0], id=names[1], x=names[2], y=names[3])
+        time_unit = "frame"
+        units_xy = units_xy or "px"
+    elif preset == "columns":
+        missing = [k for k in ("t", "id", "x", "y") if k not in cols_map]
+        if missing:
+            raise UsageError(f"columns mapping is missing {', '.join(missing)} (need t, id, x, y)")
+        resolved = {}
+        for k in ("t", "id", "x", "y", "source"):
+            if k not in cols_map:
+                continue
+            v = cols_map[k]
+            if v in names:
+                resolved[k] = v
+            elif v.lower() in lower:
+                resolved[k] = lower[v.lower()]
+            elif v.isdigit() and int(v) < len(names):
+                resolved[k] = names[int(v)]
+            else:
+                raise InputError(f"{path}: column '{v}' (for {k}) not found; columns found: {', '.join(names)}")
+        lay.update(resolved)
+        if time_unit is None:
+            time_unit = "frame" if frame_rate else "s"
+    else:
+        raise UsageError(f"unknown table preset {preset!r}; use canonical, interaction, frames or columns")
+    if time_unit == "frame":
+        if frame_rate:
+            fr = float(frame_rate)
+            if not fr > 0:
+                raise UsageError(f"frame rate must be > 0 (got {frame_rate})")
+            scale, units_t = 1.0 / fr, "s"
+        else:
+            scale, units_t = 1.0, "frame"
+    elif time_unit in _UNIT:
+        scale, units_t = _UNIT[time_unit], "s"
+    else:
+        raise UsageError(f"unknown time unit {time_unit!r}; use s, ms, us, ns or frame")
+    lay.update(preset=preset, scale=scale, units_t=units_t, units_xy=units_xy or "m")
+    return lay
+
+
+def _id_strings(col) -> np.ndarray:
+    """Track ids as str (integral floats lose their '.0')."""
+    arr = np.asarray(col)
+    if arr.dtype.kind == "f":
+        if np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
+            return arr.astype(np.int64).astype(str).astype(object)
+        return np.array([repr(float(v)) for v in arr], dtype=object)
+    if arr.dtype.kind in "iu":
+        return arr.astype(str).astype(object)
+    return np.array(["" if v is None else str(v) for v in arr.tolist()], dtype=object)
+
+
+def _batches(path: Path, lay: dict, chunk: int) -> Iterator[dict]:
+    """Yield dicts of numpy columns t, id, x, y[, source]."""
+    wanted = {k: lay[k] for k in ("t", "id", "x", "y", "source") if lay.get(k)}
+    if lay["kind"] == "parquet":
+        import pyarrow.parquet as pq
+
+        pf = pq.ParquetFile(path)
+        for b in pf.iter_batches(batch_size=chunk, columns=list(dict.fromkeys(wanted.values()))):
+            yield {k: b.column(v).to_numpy(zero_copy_only=False) for k, v in wanted.items()}
+        return
+    if lay["header"] and lay["delimiter"]:
+        import pyarrow as pa
+        import pyarrow.csv as pacsv
+
+        types = {wanted["id"]: pa.string()}
+        if "source" in wanted:
+            types[wanted["source"]] = pa.string()
+        for k in ("t", "x", "y"):
+            types.setdefault(wanted[k], pa.float64())
+        reader = pacsv.open_csv(
+            path,
+            read_options=pacsv.ReadOptions(block_size=8 << 20),
+            parse_options=pacsv.ParseOptions(delimiter=lay["delimiter"]),
+            convert_options=pacsv.ConvertOptions(column_types=types, include_columns=list(dict.fromkeys(wanted.values())), strings_can_be_null=False),
+        )
+        for b in reader:
+            yield {k: b.column(v).to_numpy(zero_copy_only=False) for k, v in wanted.items()}
+        return
+    # whitespace-separated text (with or without a header line)
+    idx = {k: lay["names"].index(v) for k, v in wanted.items()}
+    delim = lay["delimiter"]
+    with builtins.open(path, "r", encoding="utf-8-sig") as f:
+        if lay["header"]:
+            for line in f:
+                if line.strip() and not line.lstrip().startswith("#"):
+                    break
+        while True:
+            lines = []
+            for line in f:
+                s = line.strip()
+                if s and not s.startswith("#"):
+                    lines.append(s)
+                    if len(lines) >= chunk:
+                        break
+            if not lines:
+                return
+            yield _parse_text(lines, idx, delim, path)
+
+
+def _parse_text(lines: list[str], idx: dict, delim, path) -> dict:
+    ncol = max(idx.values()) + 1
+    rows = [ln.split(delim) if delim else ln.split() for ln in lines]
+    if any(len(r) < ncol for r in rows):
+        bad = next(i for i, r in enumerate(rows) if len(r) < ncol)
+        raise InputError(f"{path}: a row has {len(rows[bad])} fields, expected at least {ncol}: {lines[bad][:80]!r}")
+    out = {}
+    for k, j in idx.items():
+        col = [r[j] for r in rows]
+        if k in ("id", "source"):
+            out[k] = np.array(col, dtype=object)
+        else:
+            try:
+                out[k] = np.array(col, dtype=np.float64)
+            except ValueError:
+                raise InputError(f"{path}: column {j} ({k}) has non-numeric values") from None
+    if "id" in out:
+        try:
+            out["id"] = np.array(out["id"], dtype=np.float64)
+        except ValueError:
+            pass
+    return out
+
+
+def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
+    path = Path(path)
+    lay = layout(path, fmt, opts)
+    summary.inputs[-1]["preset"] = lay["preset"]
+    summary.units = {"t": lay["units_t"], "x": lay["units_xy"], "y": lay["units_xy"]}
+    if lay["units_t"] == "frame":
+        summary.warn(f"{path.name}: times are frame numbers (no frame rate given); pass --frame-rate HZ (frame_rate=) to get seconds")
+    base = path.name
+    tstat = summary.topic(base, "", f"table:{lay['preset']}", lay["preset"])
+    try:
+        for b in _batches(path, lay, max(1024, opts.chunk_size)):
+            n = len(b["t"])
+            summary.messages_read += n
+            tstat["messages"] += n
+            t = np.asarray(b["t"], dtype=np.float64) * lay["scale"]
+            x = np.asarray(b["x"], dtype=np.float64)
+            y = np.asarray(b["y"], dtype=np.float64)
+            ids = _id_strings(b["id"])
+            if "source" in b:
+                src = _id_strings(b["source"])
+                for s in np.unique(src.astype(str)).tolist():
+                    m = src == s
+                    name = s or base
+                    ts = summary.topic(name, "", f"table:{lay['preset']}", lay["preset"]) if name != base else tstat
+                    yield collector.add_arrays(name, ts, t[m], ids[m], x[m], y[m])
+            else:
+                yield collector.add_arrays(base, tstat, t, ids, x, y)
+    except (InputError, FormatError, UsageError):
+        raise
+    except Exception as e:  # pyarrow parse errors etc.: one line
+        raise FormatError(f"{path}: cannot parse the table ({type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''})") from None
+
+
+def list_topics(path: Path, fmt: str, opts) -> list[dict]:
+    lay = layout(Path(path), fmt, opts)
+    n = None
+    if fmt == "parquet":
+        import pyarrow.parquet as pq
+
+        n = pq.ParquetFile(path).metadata.num_rows
+    return [{"topic": "", "type": f"table:{lay['preset']}", "messages": n, "adapter": lay["preset"], "note": f"columns {lay['t']}, {lay['id']}, {lay['x']}, {lay['y']}"}]
+
+
+
