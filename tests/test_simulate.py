@@ -283,3 +283,17 @@ def test_cli_unwritable_path(tmp_path, capsys):
     assert main(["simulate", str(blocker / "x.csv"), "--tracks", "5"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("error:")
+
+
+def test_camera_frames_are_shared_by_vehicles(paper):
+    ft, fr = paper.frame_times, paper.truth.frame
+    assert np.all(np.diff(ft) > 0)
+    assert np.array_equal(ft[fr], paper.detections.t)
+    # every vehicle appears at most once per frame, and some frames have no detection at all
+    key = fr.astype(np.int64) * 10_000 + np.array([int(i[3:]) for i in paper.detections.track_id])
+    assert np.unique(key).shape[0] == key.shape[0]
+    assert np.setdiff1d(np.arange(ft.shape[0]), fr).shape[0] > 0
+    # per-frame jitter around the nominal period
+    assert 0.1 / 20 < np.std(np.diff(ft)) < 0.4 / 20
+    json_meta = __import__("json").dumps(paper.meta)
+    assert "noise" in json_meta

@@ -117,7 +117,8 @@ class SimTruth:
     ``x_true``, ``y_true``: vehicle centre [m]; ``heading`` [rad, counter-clockwise from +x];
     ``speed`` [m/s]; ``offset_x``, ``offset_y``: the detector's orientation-dependent offset
     [m], so that ``detection = true + offset + noise``; ``arc`` [m]: distance travelled along
-    the path from the vehicle's first simulated position.
+    the path from the vehicle's first simulated position; ``frame``: index of the camera
+    frame (into :attr:`SimResult.frame_times`) the detection belongs to.
     """
 
     x_true: np.ndarray
@@ -127,6 +128,7 @@ class SimTruth:
     offset_x: np.ndarray
     offset_y: np.ndarray
     arc: np.ndarray
+    frame: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -141,8 +143,11 @@ class SimResult:
       ``t_start`` [s] (vehicle enters the simulated path), ``cruise`` [m/s], ``stopped``
       (bool), ``wait`` [s], ``first_distance`` [m] (distance of the first detection before
       the stop line; negative once past it), ``mid_scene`` (bool, first seen inside the
-      junction box), ``n_rows``;
-    * ``meta``: the parameters used (JSON-serialisable).
+      junction box), ``n_rows``, ``lateral_offset`` [m], ``turn_radius`` [m] (NaN for
+      straight movements), ``half_length``, ``half_width`` [m] (vehicle size);
+    * ``meta``: the parameters used (JSON-serialisable);
+    * ``frame_times``: the time [s] of every camera frame of the recording, including frames
+      in which no vehicle was detected (frozen video, empty scene).
     """
 
     detections: Detections
@@ -151,6 +156,7 @@ class SimResult:
     truth: SimTruth
     tracks: dict[str, np.ndarray] = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
+    frame_times: np.ndarray = field(default_factory=lambda: np.empty(0))
 
     def __len__(self) -> int:
         return len(self.detections)
@@ -457,7 +463,7 @@ def simulate(
     ids = np.array([f"veh{i:0{width}d}" for i in range(n)], dtype=object)
     order = np.lexsort((veh, t_abs))
     det = Detections.from_arrays(t_abs[order], ids[veh[order]], xd[order], yd[order], source="")
-    truth = SimTruth(xt[order], yt[order], hd[order], v_row[order], offx[order], offy[order], s_row[order])
+    truth = SimTruth(xt[order], yt[order], hd[order], v_row[order], offx[order], offy[order], s_row[order], frame[order])
     names = np.array(movements, dtype=object)
     labels = {ids[i]: names[mov[i]] for i in range(n)}
     n_rows = np.bincount(veh, minlength=n)
@@ -473,6 +479,10 @@ def simulate(
         "first_distance": s_box - s_first_obs,
         "mid_scene": mid,
         "n_rows": n_rows,
+        "lateral_offset": lat,
+        "turn_radius": np.where(turn == 0, np.nan, R),
+        "half_length": half_len,
+        "half_width": half_wid,
     }
     meta = {
         "simulator": "tracelab.simulate/1",
@@ -486,4 +496,5 @@ def simulate(
         "movement_shares": {mv: float(p) for mv, p in zip(movements, shares)},
         **{k: (list(v) if isinstance(v, tuple) else v) for k, v in P.items()},
     }
-    return SimResult(det, labels, movements, truth, tracks, meta)
+    meta["n_frames"] = int(n_frames)
+    return SimResult(det, labels, movements, truth, tracks, meta, frame_t)
