@@ -211,6 +211,10 @@ def test_bad_values():
         simulate(10, rate=-1)
     with pytest.raises(UsageError, match="unknown simulation parameter"):
         simulate(10, nosie=0.3)
+    for bad in (dict(noise=-1), dict(drop_rate=0.1), dict(drop_rate=(0.3, 0.1)), dict(cruise=(0, 5)),
+                dict(stop_fraction=1.5), dict(noise="x"), dict(wait=(1, float("nan")))):
+        with pytest.raises(UsageError):
+            simulate(10, realistic=True, **bad)
 
 
 def test_fast():

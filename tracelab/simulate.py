@@ -261,6 +261,38 @@ def _kinematics(m, k, s_first, s_end):
     return sg2, v2, tg, t_first, t_end
 
 
+_FRACTIONS = ("burst_prob", "freeze_prob", "short_fraction", "stop_fraction", "mid_scene_fraction", "side_fraction", "drop_rate")
+_POSITIVE = ("cruise", "lat_acc", "accel", "decel", "headway", "duration", "short_duration", "half_length", "half_width", "burst_len", "freeze_len")
+
+
+def _check_params(P: dict) -> None:
+    """Raise :class:`UsageError` for a parameter of the wrong shape or out of range."""
+    for key, default in {**DEFAULTS, **REALISTIC_DEFAULTS}.items():
+        if key not in P:
+            continue
+        val = P[key]
+        want = len(default) if isinstance(default, tuple) else 0
+        try:
+            arr = np.asarray(val, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise UsageError(f"simulation parameter {key} must be numeric (got {val!r})") from None
+        if want and arr.shape != (want,) or not want and arr.shape != ():
+            shape = f"{want} numbers (e.g. {','.join(str(v) for v in default)})" if want else "one number"
+            raise UsageError(f"simulation parameter {key} needs {shape} (got {val!r})")
+        if not np.all(np.isfinite(arr)):
+            raise UsageError(f"simulation parameter {key} must be finite (got {val!r})")
+        if want == 2 and key != "camera" and arr[0] > arr[1]:
+            raise UsageError(f"simulation parameter {key} is a range lo,hi with lo <= hi (got {val!r})")
+        if key in _FRACTIONS and (np.any(arr < 0) or np.any(arr > 1)):
+            raise UsageError(f"simulation parameter {key} is a fraction in [0, 1] (got {val!r})")
+        if key in _POSITIVE and np.any(arr <= 0):
+            raise UsageError(f"simulation parameter {key} must be positive (got {val!r})")
+        if key not in _POSITIVE and key != "camera" and np.any(arr < 0):
+            raise UsageError(f"simulation parameter {key} must be >= 0 (got {val!r})")
+    if P["drop_rate"][1] >= 0.95:
+        raise UsageError(f"drop_rate must stay below 0.95 (got {P['drop_rate']!r})")
+
+
 def simulate(
     n_tracks: int = 1000,
     seed: int = 0,
@@ -300,8 +332,7 @@ def simulate(
     if unknown:
         raise UsageError(f"unknown simulation parameter(s): {', '.join(unknown)}; known: {', '.join(sorted(P))}")
     P.update(params)
-    if P["noise"] < 0:
-        raise UsageError(f"noise must be >= 0 m (got {P['noise']})")
+    _check_params(P)
 
     rng = np.random.default_rng(seed)
     movements = movement_names(approaches, realistic)
@@ -397,7 +428,7 @@ def simulate(
     frozen = np.zeros(n_frames, dtype=bool)
     if P["freeze_prob"] > 0:
         fstarts = np.flatnonzero(rng.random(n_frames) < P["freeze_prob"])
-        flen = rng.integers(P["freeze_len"][0], P["freeze_len"][1] + 1, fstarts.shape[0])
+        flen = rng.integers(int(P["freeze_len"][0]), int(P["freeze_len"][1]) + 1, fstarts.shape[0])
         for f0, fl in zip(fstarts, flen):
             frozen[f0 : f0 + fl] = True
 
@@ -413,7 +444,7 @@ def simulate(
     p_drop = _rng_range(rng, P["drop_rate"], n)
     keep = rng.random(veh.shape[0]) >= p_drop[veh]
     has_burst = rng.random(n) < P["burst_prob"]
-    blen = rng.integers(P["burst_len"][0], P["burst_len"][1] + 1, n)
+    blen = rng.integers(int(P["burst_len"][0]), int(P["burst_len"][1]) + 1, n)
     bstart = (rng.random(n) * np.maximum(counts - blen, 1)).astype(np.int64)
     in_burst = has_burst[veh] & (pos_in >= bstart[veh]) & (pos_in < bstart[veh] + blen[veh])
     keep &= ~in_burst & ~frozen[frame]
