@@ -277,3 +277,6 @@ LOG_WRITERS = {
     "rosbag2-sqlite": _rosbag2_sqlite,
     "rosbag2-mcap": _rosbag2_mcap,
 }
+
+#: output suffixes that imply a format (read by ``tracelab.writers.format_for_path``)
+SUFFIXES = {".mcap": "mcap", ".bag": "bag"}

@@ -23,7 +23,7 @@ from typing import Iterator
 
 from tracelab.detections import Detections
 from tracelab.errors import FormatError
-from tracelab.ingest.messages import TopicContext, find_adapter, normalise_type
+from tracelab.ingest.messages import TopicContext, fast_cdr, find_adapter, normalise_type, vision4_layout
 from tracelab.ingest.summary import Collector, Summary
 
 __all__ = ["read", "list_topics", "MAGIC"]
@@ -93,7 +93,10 @@ def _decoder_for(channel, schema, opts, cache: dict):
             deser = ts.deserialize_cdr
         else:
             deser = ts.deserialize_ros1
-        return (lambda data, _d=deser, _n=name: _d(data, _n)), fields
+        dec = lambda data, _d=deser, _n=name: _d(data, _n)  # noqa: E731
+        if enc == "cdr" and vision4_layout(ts, name):
+            dec.fast = True
+        return dec, fields
     if enc == "protobuf":
         from mcap_protobuf.decoder import DecoderFactory
 
@@ -124,6 +127,8 @@ def _setup_channel(channel, schemas, path_name, opts, summary, cache) -> _Channe
         fields = None
     name, fn = find_adapter(ch.msgtype, fields, opts.json_fields if channel.message_encoding == "json" else None)
     ch.adapt = fn
+    if ch.decode is not None and getattr(ch.decode, "fast", False) and name == "vision_msgs/Detection2DArray":
+        ch.decode, ch.adapt = fast_cdr(ch.decode, fn)
     ch.tstat = summary.topic(ch.source, ch.topic, ch.msgtype, name)
     ch.tstat["encoding"] = channel.message_encoding
     return ch
@@ -132,10 +137,102 @@ def _setup_channel(channel, schemas, path_name, opts, summary, cache) -> _Channe
 _READ_ERRORS = (struct.error, EOFError, ValueError, KeyError, IndexError, MemoryError, OSError)
 
 
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
+_U64 = struct.Struct("<Q")
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
+
+
+def _decompress(chunk) -> bytes:
+    comp = chunk.compression
+    if comp == "zstd":
+        import zstandard
+
+        return zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    if comp == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(chunk.data)
+    if comp == "":
+        return chunk.data
+    raise ValueError(f"unsupported chunk compression '{comp}'")
+
+
+class _State:
+    """Per-file reading state shared by the chunked and unchunked paths."""
+
+    def __init__(self, path: Path, opts, summary: Summary, collector: Collector):
+        self.path, self.opts, self.summary, self.collector = path, opts, summary, collector
+        self.schemas: dict = {}
+        self.channels: dict[int, _Channel] = {}
+        self.cache: dict = {}
+        self.time_mode = opts.time
+
+    def schema(self, rec) -> None:
+        self.schemas.setdefault(rec.id, rec)
+
+    def channel(self, rec) -> None:
+        if rec.id not in self.channels:
+            self.channels[rec.id] = _setup_channel(rec, self.schemas, self.path.name, self.opts, self.summary, self.cache)
+
+    def message(self, channel_id: int, log_time: int, data) -> None:
+        summary = self.summary
+        summary.messages_read += 1
+        ch = self.channels.get(channel_id)
+        if ch is None:
+            summary.skip("unknown_channel")
+            return
+        ch.tstat["messages"] += 1
+        if not ch.selected:
+            summary.skip("topic_not_selected", topic=ch.source)
+            return
+        if ch.decode is None or ch.adapt is None:
+            _skip_unhandled(ch, summary)
+            return
+        try:
+            stamp, rows = ch.adapt(ch.decode(data), ch.ctx)
+        except Exception as e:  # a bad message must not end the ingest
+            summary.skip("decode_error", topic=ch.source)
+            summary.warn(f"{ch.source}: cannot decode a '{ch.msgtype}' message ({type(e).__name__}: {e}); skipped", once_key="dec:" + ch.source)
+            return
+        mode = self.time_mode
+        if mode == "log" or stamp is None:
+            if mode == "header" and stamp is None:
+                summary.warn(f"{ch.source}: messages carry no header stamp; using log time", once_key="nostamp:" + ch.source)
+            t = log_time * 1e-9
+        else:
+            t = stamp * 1e-9
+        self.collector.add(ch.source, ch.tstat, t, rows)
+
+    def chunk(self, data: bytes) -> None:
+        """Walk the records of a decompressed chunk (messages parsed in place)."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Channel, Schema
+        import io
+
+        o, end = 0, len(data)
+        head = _MSG_HEAD.unpack_from
+        u64 = _U64.unpack_from
+        while o < end:
+            op = data[o]
+            (length,) = u64(data, o + 1)
+            body = o + 9
+            nxt = body + length
+            if nxt > end:
+                raise ValueError("record runs past the end of its chunk")
+            if op == _OP_MESSAGE:
+                cid, _seq, log_time, _pub = head(data, body)
+                self.message(cid, log_time, data[body + 22 : nxt])
+            elif op == _OP_SCHEMA:
+                self.schema(Schema.read(ReadDataStream(io.BytesIO(data[body:nxt]))))
+            elif op == _OP_CHANNEL:
+                self.channel(Channel.read(ReadDataStream(io.BytesIO(data[body:nxt]))))
+            o = nxt
+
+
 def read(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
     """Yield Detections chunks from an MCAP file (see module docstring)."""
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Schema
+    from mcap.records import Channel, Chunk, Message, Schema
     from mcap.stream_reader import StreamReader
 
     try:
@@ -148,57 +245,30 @@ def read(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[D
 
     path = Path(path)
     size = path.stat().st_size
-    schemas: dict = {}
-    channels: dict[int, _Channel] = {}
-    cache: dict = {}
-    time_mode = opts.time
+    st = _State(path, opts, summary, collector)
     good_pos = 0
     truncated = None
     with path.open("rb") as f:
-        records = StreamReader(f, record_size_limit=max(size, 1 << 20)).records
+        records = StreamReader(f, emit_chunks=True, record_size_limit=max(size, 1 << 20)).records
         while True:
             try:
                 rec = next(records)
+                if isinstance(rec, Chunk):
+                    st.chunk(_decompress(rec))
+                elif isinstance(rec, Message):
+                    st.message(rec.channel_id, rec.log_time, rec.data)
+                elif isinstance(rec, Schema):
+                    st.schema(rec)
+                elif isinstance(rec, Channel):
+                    st.channel(rec)
             except StopIteration:
                 break
             except errors as e:
                 truncated = e
                 break
             good_pos = f.tell()
-            if isinstance(rec, Message):
-                ch = channels.get(rec.channel_id)
-                summary.messages_read += 1
-                if ch is None:
-                    summary.skip("unknown_channel")
-                    continue
-                ch.tstat["messages"] += 1
-                if not ch.selected:
-                    summary.skip("topic_not_selected", topic=ch.source)
-                    continue
-                if ch.decode is None or ch.adapt is None:
-                    _skip_unhandled(ch, summary)
-                    continue
-                try:
-                    msg = ch.decode(rec.data)
-                    stamp, rows = ch.adapt(msg, ch.ctx)
-                except Exception as e:  # a bad message must not end the ingest
-                    summary.skip("decode_error", topic=ch.source)
-                    summary.warn(f"{ch.source}: cannot decode a '{ch.msgtype}' message ({type(e).__name__}: {e}); skipped", once_key="dec:" + ch.source)
-                    continue
-                if time_mode == "log" or stamp is None:
-                    if time_mode == "header" and stamp is None:
-                        summary.warn(f"{ch.source}: messages carry no header stamp; using log time", once_key="nostamp:" + ch.source)
-                    t = rec.log_time * 1e-9
-                else:
-                    t = stamp * 1e-9
-                collector.add(ch.source, ch.tstat, t, rows)
-                if collector.ready():
-                    yield collector.flush()
-            elif isinstance(rec, Schema):
-                schemas.setdefault(rec.id, rec)
-            elif isinstance(rec, Channel):
-                if rec.id not in channels:
-                    channels[rec.id] = _setup_channel(rec, schemas, path.name, opts, summary, cache)
+            if collector.ready():
+                yield collector.flush()
     if truncated is not None:
         lost = size - good_pos
         summary.salvage = {

@@ -30,7 +30,7 @@ from typing import Iterator
 
 from tracelab.detections import Detections
 from tracelab.errors import FormatError
-from tracelab.ingest.messages import TopicContext, default_typestore, find_adapter, normalise_type
+from tracelab.ingest.messages import TopicContext, default_typestore, fast_cdr, find_adapter, normalise_type, vision4_layout
 from tracelab.ingest.summary import Collector, Summary
 
 __all__ = ["read", "list_topics"]
@@ -226,7 +226,10 @@ def _decoder(conn, ros1: bool, opts, cache: dict):
         raise ValueError(f"its definition does not define '{msgtype}'")
     fields = [f[0] for f in ts.fielddefs[msgtype][1]]
     deser = ts.deserialize_ros1 if ros1 else ts.deserialize_cdr
-    return (lambda raw, _d=deser, _n=msgtype: _d(raw, _n)), fields
+    dec = lambda raw, _d=deser, _n=msgtype: _d(raw, _n)  # noqa: E731
+    if not ros1 and vision4_layout(ts, msgtype):
+        dec.fast = True
+    return dec, fields
 
 
 def _setup(conns, base: str, ros1: bool, opts, summary: Summary, cache: dict) -> dict[int, _Conn]:
@@ -254,6 +257,8 @@ def _setup(conns, base: str, ros1: bool, opts, summary: Summary, cache: dict) ->
                 s.problem = _msg(e)
         name, fn = find_adapter(c.msgtype, fields)
         s.adapt = fn
+        if s.decode is not None and getattr(s.decode, "fast", False) and name == "vision_msgs/Detection2DArray":
+            s.decode, s.adapt = fast_cdr(s.decode, fn)
         s.tstat = summary.topic(s.source, c.topic, c.msgtype, name)
         out[c.id] = s
     return out
