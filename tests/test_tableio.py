@@ -149,3 +149,26 @@ def test_writer_registry_missing_provider(monkeypatch):
     # a provider module that does not exist contributes nothing; the built-ins remain
     monkeypatch.setattr(writers, "PROVIDERS", (("tracelab.no_such_provider_module", "X"),))
     assert writers.available_formats() == ["csv", "parquet"]
+
+
+def test_writer_registry_picks_up_provider_modules(tmp_path, monkeypatch):
+    # a provider module on the path contributes its formats and suffixes without edits here
+    (tmp_path / "tl_provider_ok.py").write_text(
+        "from pathlib import Path\n"
+        "def _w(path, sim, **opts):\n"
+        "    Path(path).write_text(str(len(sim.detections)))\n"
+        "EXTRA = {'count': _w}\n"
+        "SUFFIXES = {'.cnt': 'count'}\n"
+    )
+    # a provider whose own dependency is missing is a bug, not an absent format
+    (tmp_path / "tl_provider_broken.py").write_text("import tl_no_such_dependency_xyz\nEXTRA = {}\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(writers, "PROVIDERS", (("tl_provider_ok", "EXTRA"), ("tl_absent_provider_xyz", "EXTRA")))
+    assert writers.available_formats() == ["count", "csv", "parquet"]
+    assert writers.format_for_path("a.cnt") == "count"
+    sim = simulate(5, seed=0)
+    writers.get_writer("count")(tmp_path / "a.cnt", sim)
+    assert (tmp_path / "a.cnt").read_text() == str(len(sim.detections))
+    monkeypatch.setattr(writers, "PROVIDERS", (("tl_provider_broken", "EXTRA"),))
+    with pytest.raises(ModuleNotFoundError):
+        writers.available_formats()
