@@ -52,6 +52,14 @@ class Params:
     default_cluster: int | None = None
     # classification
     rule: str = "exclusion"
+    # arc-length parameterisation (along="arc", see tracelab.arc): gate "auto" (circle from
+    # the data) | "first" (first detection) | path to a JSON file of entry lines; the grid
+    # is arc_n points over arc_length (None: arc_factor x the gate radius)
+    gate: str = "auto"
+    gate_radius: float | None = None
+    arc_length: float | None = None
+    arc_factor: float = 2.0
+    arc_n: int = 60
 
     def __post_init__(self):
         if self.along not in ALONG:
@@ -62,6 +70,12 @@ class Params:
             raise UsageError(f"need 2 <= k_min <= k_max (got {self.k_min}, {self.k_max})")
         if self.min_duration < 0 or (self.max_duration is not None and self.max_duration < self.min_duration):
             raise UsageError("need 0 <= min_duration <= max_duration")
+        if self.arc_n < 2 or not self.arc_factor > 0:
+            raise UsageError(f"need arc_n >= 2 and arc_factor > 0 (got {self.arc_n}, {self.arc_factor})")
+        for name in ("gate_radius", "arc_length"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise UsageError(f"{name} must be positive (got {v})")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
