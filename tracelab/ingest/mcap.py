@@ -203,8 +203,9 @@ class _State:
             t = stamp * 1e-9
         self.collector.add(ch.source, ch.tstat, t, rows)
 
-    def chunk(self, data: bytes) -> None:
-        """Walk the records of a decompressed chunk (messages parsed in place)."""
+    def chunk(self, data: bytes):
+        """Walk the records of a decompressed chunk (messages parsed in place); yields
+        whenever the collector has a full chunk of detections."""
         from mcap.data_stream import ReadDataStream
         from mcap.records import Channel, Schema
         import io
@@ -222,6 +223,8 @@ class _State:
             if op == _OP_MESSAGE:
                 cid, _seq, log_time, _pub = head(data, body)
                 self.message(cid, log_time, data[body + 22 : nxt])
+                if self.collector.ready():
+                    yield True
             elif op == _OP_SCHEMA:
                 self.schema(Schema.read(ReadDataStream(io.BytesIO(data[body:nxt]))))
             elif op == _OP_CHANNEL:
@@ -254,7 +257,8 @@ def read(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[D
             try:
                 rec = next(records)
                 if isinstance(rec, Chunk):
-                    st.chunk(_decompress(rec))
+                    for _ in st.chunk(_decompress(rec)):
+                        yield collector.flush()
                 elif isinstance(rec, Message):
                     st.message(rec.channel_id, rec.log_time, rec.data)
                 elif isinstance(rec, Schema):
