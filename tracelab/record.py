@@ -1,0 +1,597 @@
+"""Rerun recordings (``.rrd``) of every stage: detections, reconstructions, the traffic model,
+the threshold distributions and the online classification replay, with a default blueprint.
+
+Written with the pinned ``rerun-sdk==0.41.0`` (checked against its installed source, not
+memory). Entry point: :func:`write_recording`; the pipeline and ``tracelab view`` call it
+with plain in-memory objects.
+
+Entity layout (K clusters, T threshold distributions; ``<c>`` a cluster name, ``<thr>`` a
+threshold name such as ``thr_c1_c0``, ``<track>`` ``"<source>:<track_id>"`` escaped)
+-------------------------------------------------------------------------------------------
+Static (logged once, ``static=True``):
+
+* ``/map``                             a ``Transform3D`` flipping y when units are metres (the
+  2-D view draws y down, so without it a map would be mirrored and left turns would look like
+  right turns); logged values are the model's own coordinates. Pixels: no flip.
+* ``/map/detections/<source>``         raw detections, ``Points2D`` (one entity per source;
+  more than ``MAX_SOURCE_ENTITIES`` sources share ``/map/detections/all``)
+* ``/map/train/<c>/points``            training track points of cluster c, ``Points2D``
+* ``/map/train/<c>/trajectories``      reconstructed training trajectories, ``LineStrips2D``
+  (one strip per track)
+* ``/map/test/<c>/points``             test track points by final decision, ``Points2D``
+* ``/map/model/<c>/mean``              cluster mean path, one strip
+* ``/map/model/<c>/ellipses``          2-sigma ellipses at the N model grid points, N closed strips
+* ``/map/thresholds/<thr>/mean`` and ``.../ellipses``  the same for each Wasserstein threshold
+  distribution
+
+Temporal (timelines ``time``: source log time = track t + ``Tracks.t0``, a duration in seconds
+or a timestamp when it looks like Unix time; ``frame``: the frame sequence, see below):
+
+* ``/map/replay/<track>``  ONE entity per replayed track holding: ``Points2D`` (the current
+  observation, coloured by the current decision), ``LineStrips2D`` (the online reconstruction
+  on the model grid so far), ``Scalars`` (K + T columns: the prefix Mahalanobis distance to
+  each cluster, then the distance to each threshold distribution; names and colours from the
+  map, ``SeriesLines`` static) and ``TextLog`` (a row whenever the decision changes, the first
+  decision included).
+* ``/video/frame`` (``AssetVideo`` + ``VideoFrameReference``) and ``/video/tracks``
+  (``Points2D`` centroids + ``Boxes2D``) on the ``frame`` timeline when video input is given.
+
+Entity count: 5 + 4K + 2T + sources + replayed tracks (+ 2 with video). The replay is capped
+at ``max_replay`` tracks (default 200, evenly spaced over the test set so all movements appear;
+``None`` replays every test track); the remaining test tracks still appear as points.
+
+What the ellipses show: at grid point n, the 2-sigma contour (Mahalanobis radius 2) of the
+model's marginal 2-D Gaussian of the position (x(g_n), y(g_n)): centre the cluster mean, and
+covariance [[Kx[n,n], Cxy[n]], [Cxy[n], Ky[n,n]]] where Kx, Ky are the (regularised) per-
+dimension covariances. The model keeps x and y independent (no cross term), so Cxy = 0 and the
+ellipses are axis-aligned; they are still drawn as rotated ellipses from the eigen-decomposition
+(a model attribute ``cov_xy`` (K, N), if present, is used) so a cross term drops in later.
+Threshold ellipses use the barycenter covariances the same way.
+
+Frame sequence: the video frame index when video input is given (log times are mapped to
+frames through the video's (time, frame) pairs); otherwise the rank of the log time among all
+distinct replay times (rounded to 1 us), which for camera-clock data is the frame number.
+
+Determinism: ``send_properties=False`` (no recording start time), ``log_time`` and
+``log_tick`` disabled, a fixed recording id (``recording_id``, e.g. the session name),
+blueprint view/container ids derived from it (uuid5), the never-flush batcher (chunking does
+not depend on timing) and a fixed logging order. Rerun's row and chunk ids are time-based
+TUIDs, so two runs are not byte-identical, but ``rerun rrd compare`` agrees.
+"""
+
+from __future__ import annotations
+
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tracelab.detections import Detections, Tracks
+from tracelab.errors import UsageError
+from tracelab.model import TrafficModel
+
+__all__ = [
+    "TrainInput", "TestInput", "VideoInput", "write_recording", "default_blueprint", "ellipse_strips",
+    "online_values", "entity_name", "PALETTE", "MAX_SOURCE_ENTITIES", "DEFAULT_MAX_REPLAY",
+]
+
+DEFAULT_MAX_REPLAY = 200
+MAX_SOURCE_ENTITIES = 32
+ELLIPSE_POINTS = 33  # points per closed ellipse strip (first == last)
+N_SIGMA = 2.0
+
+#: cluster colours (RGB), cycled; tab10 without grey
+PALETTE = np.array(
+    [
+        [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+        [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207],
+    ],
+    dtype=np.uint8,
+)
+GREY = np.array([150, 150, 150], dtype=np.uint8)
+
+
+# ---------------------------------------------------------------------------------- inputs
+@dataclass
+class TrainInput:
+    """Training set: tracks, their cluster labels and (optionally) their reconstruction,
+    anything with ``.mean`` (B, 2+, G) or the (B, 2+, G) array itself (x, y first)."""
+
+    tracks: Tracks
+    labels: np.ndarray
+    reconstruction: Any = None
+
+
+@dataclass
+class TestInput:
+    """Test set and its classification replay. ``values`` (B, 2, N): the online
+    reconstruction on the model grid (what the classifier compared); None: recomputed with
+    :func:`online_values` (costs one more classification pass)."""
+
+    tracks: Tracks
+    replay: Any  # tracelab.classify.Replay
+    values: np.ndarray | None = None
+    rule: str = "exclusion"
+    __test__ = False  # not a pytest class
+
+
+@dataclass
+class VideoInput:
+    """Video detections (pixels): one row per detection with its frame index, centroid and
+    optionally its box (x0, y0, x1, y1). ``t`` (optional): the detection's time on the same
+    clock as the tracks, used to map replay times to frames. ``path``: the video file, embedded
+    as an ``AssetVideo`` when ``embed`` is True."""
+
+    frame: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    track_id: np.ndarray | None = None
+    boxes: np.ndarray | None = None
+    t: np.ndarray | None = None
+    path: str | Path | None = None
+    embed: bool = True
+
+
+def _coerce(obj, cls, what):
+    if obj is None or isinstance(obj, cls):
+        return obj
+    # stages.TrainResult / stages.TestResult
+    if cls is TrainInput and hasattr(obj, "clusters") and hasattr(obj, "trajectories"):
+        return TrainInput(obj.tracks, obj.clusters.labels, obj.trajectories)
+    if cls is TestInput and hasattr(obj, "replay") and hasattr(obj, "tracks"):
+        return TestInput(obj.tracks, obj.replay)
+    if isinstance(obj, dict):
+        return cls(**obj)
+    if isinstance(obj, (tuple, list)):
+        return cls(*obj)
+    raise UsageError(f"{what} must be a {cls.__name__}, a dict or a tuple, not {type(obj).__name__}")
+
+
+# --------------------------------------------------------------------------------- helpers
+def entity_name(s: str) -> str:
+    """One escaped entity path part."""
+    import rerun as rr
+
+    return rr.escape_entity_path_part(str(s) if str(s) else "_")
+
+
+def cluster_colors(k: int) -> np.ndarray:
+    return PALETTE[np.arange(k) % len(PALETTE)]
+
+
+def threshold_colors(model: TrafficModel) -> np.ndarray:
+    """Each threshold distribution: the mean of its pair's colours, lightened."""
+    cc = cluster_colors(model.k).astype(np.float64)
+    if model.thr_pairs.shape[0] == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    mix = 0.5 * (cc[model.thr_pairs[:, 0]] + cc[model.thr_pairs[:, 1]])
+    return np.clip(0.6 * mix + 0.4 * 255, 0, 255).astype(np.uint8)
+
+
+def threshold_names(model: TrafficModel) -> list[str]:
+    names = model.names or [f"c{c}" for c in range(model.k)]
+    return [f"thr_{names[a]}_{names[b]}" for a, b in model.thr_pairs]
+
+
+def ellipse_strips(centers: np.ndarray, covs: np.ndarray, n_sigma: float = N_SIGMA, n_points: int = ELLIPSE_POINTS) -> np.ndarray:
+    """Closed ellipse polylines (M, n_points, 2) for M 2-D Gaussians: centres (M, 2), covariances
+    (M, 2, 2); the contour at Mahalanobis radius ``n_sigma``, rotated by the eigenvectors."""
+    centers = np.asarray(centers, dtype=np.float64)
+    covs = np.asarray(covs, dtype=np.float64)
+    w, V = np.linalg.eigh(covs)  # (M, 2), (M, 2, 2) columns eigenvectors
+    a = np.linspace(0.0, 2.0 * np.pi, n_points)
+    a[-1] = 0.0  # exactly closed
+    unit = np.stack([np.cos(a), np.sin(a)], axis=-1)  # (P, 2)
+    scaled = unit[None] * (n_sigma * np.sqrt(np.clip(w, 0.0, None)))[:, None, :]  # (M, P, 2)
+    return centers[:, None, :] + np.einsum("mij,mpj->mpi", V, scaled)
+
+
+def _xy_cov(mean: np.ndarray, cov: np.ndarray, ix: int, iy: int, cross: np.ndarray | None):
+    """Per group g and grid point n: centres (G, N, 2) and 2x2 covariances (G, N, 2, 2)."""
+    G, _, N = mean.shape
+    centers = np.stack([mean[:, ix], mean[:, iy]], axis=-1)
+    vx = np.einsum("gnn->gn", cov[:, ix])
+    vy = np.einsum("gnn->gn", cov[:, iy])
+    c = np.zeros((G, N)) if cross is None else np.asarray(cross, dtype=np.float64)
+    S = np.empty((G, N, 2, 2))
+    S[..., 0, 0], S[..., 1, 1], S[..., 0, 1], S[..., 1, 0] = vx, vy, c, c
+    return centers, S
+
+
+def _recon_mean(rec) -> np.ndarray:
+    if isinstance(rec, np.ndarray):
+        m = rec
+    elif hasattr(rec, "values") and hasattr(rec, "dims"):  # stages.Trajectories
+        m = rec.values[:, [rec.dims.index("x"), rec.dims.index("y")]]
+    else:  # gp.fit.Reconstruction
+        m = rec.mean
+    m = np.asarray(m, dtype=np.float64)
+    if m.ndim != 3 or m.shape[1] < 2:
+        raise UsageError(f"a reconstruction must be (tracks, 2, grid points), got {m.shape}")
+    return m
+
+
+def online_values(model: TrafficModel, tracks: Tracks, rule: str = "exclusion", horizon: float | None = None) -> np.ndarray:
+    """The online reconstruction (B, 2, N) on the model grid that :func:`classify_tracks`
+    compares with the clusters, recomputed with the classifier's own online reconstructor
+    (:func:`tracelab.classify.online_values`). Filled grid points never change, so the first k
+    points are the reconstruction after k points were filled."""
+    from tracelab import classify
+
+    n = len(tracks)
+    if n == 0:
+        return np.zeros((0, 2, model.grid.n))
+    clf = classify.OnlineClassifier(model, rule=rule, capacity=n)
+    horizon = float(model.grid.values[-1]) if horizon is None else horizon
+    return classify.online_values(clf.recon, tracks, horizon=horizon)
+
+
+# ------------------------------------------------------------------------------- blueprint
+def _fix_ids(node, seed: str, path: str = "root") -> None:
+    """Deterministic blueprint ids (uuid5 of the recording id and the node's place)."""
+    if hasattr(node, "id"):
+        node.id = uuid.uuid5(uuid.NAMESPACE_URL, f"tracelab:{seed}:{path}")
+    contents = getattr(node, "contents", None)
+    if isinstance(contents, (list, tuple)):
+        for i, child in enumerate(contents):
+            if hasattr(child, "id"):
+                _fix_ids(child, seed, f"{path}/{i}")
+
+
+def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tracelab"):
+    """Map view, distances time series, decision text log (and the video view)."""
+    import rerun.blueprint as rrb
+
+    map_view = rrb.Spatial2DView(name=f"map [{units}]", origin="/", contents=["+ /map/**"])
+    series = rrb.TimeSeriesView(name="distances (Mahalanobis, threshold)", origin="/map/replay")
+    log = rrb.TextLogView(name="decisions", origin="/map/replay")
+    right = [series, log]
+    if video:
+        right.insert(0, rrb.Spatial2DView(name="video [px]", origin="/video"))
+    root = rrb.Horizontal(map_view, rrb.Vertical(*right, row_shares=[2, 2, 1] if video else [3, 1]), column_shares=[3, 2])
+    _fix_ids(root, seed)
+    return rrb.Blueprint(root, rrb.TimePanel(timeline="time", expanded=True), collapse_panels=False)
+
+
+def _send_blueprint(rec, application_id: str, blueprint) -> None:
+    """``rec.send_blueprint(blueprint)`` without the wall-clock ``log_time`` column that the
+    SDK's internal blueprint stream adds (rerun 0.41 ``blueprint.api.create_in_memory_blueprint``
+    creates it with log_time enabled): the same steps with log_time disabled. The blueprint
+    store's own id stays random (the SDK draws it); its contents are deterministic."""
+    import rerun_bindings as bindings
+    from rerun.recording_stream import RecordingStream
+
+    bp = blueprint.to_blueprint()
+    stream = RecordingStream._from_native(
+        bindings.new_blueprint(application_id=application_id, make_default=False, make_thread_default=False, default_enabled=True)
+    )
+    stream.set_log_time_enabled(False)
+    stream.set_time("blueprint", sequence=0)
+    bp._log_to_stream(stream)
+    bindings.send_blueprint(stream.memory_recording().storage, True, True, recording=rec.to_native())
+
+
+# ---------------------------------------------------------------------------------- writer
+class _Writer:
+    def __init__(self, rec, model: TrafficModel, units: str, time_kind: str):
+        self.rec = rec
+        self.model = model
+        self.units = units
+        self.time_kind = time_kind  # "duration" | "timestamp"
+        self.names = model.names or [f"c{c}" for c in range(model.k)]
+        self.colors = cluster_colors(model.k)
+        ix, iy = model.dims.index("x"), model.dims.index("y")
+        self.ix, self.iy = ix, iy
+        scale = 1.0 if units == "m" else 10.0
+        self.r_point = 0.06 * scale
+        self.r_line = 0.04 * scale
+
+    def time_col(self, t: np.ndarray):
+        import rerun as rr
+
+        if self.time_kind == "timestamp":
+            return rr.TimeColumn("time", timestamp=np.asarray(t, dtype=np.float64))
+        return rr.TimeColumn("time", duration=np.asarray(t, dtype=np.float64))
+
+    # -- static ------------------------------------------------------------------------
+    def log_model(self) -> None:
+        import rerun as rr
+
+        m = self.model
+        cross = getattr(m, "cov_xy", None)
+        centers, S = _xy_cov(m.mean, m.cov, self.ix, self.iy, cross)
+        for c in range(m.k):
+            base = f"map/model/{entity_name(self.names[c])}"
+            col = self.colors[c]
+            rr_strips = ellipse_strips(centers[c], S[c]).astype(np.float32)
+            self.rec.log(f"{base}/mean", rr.LineStrips2D([centers[c].astype(np.float32)], colors=[col], radii=[2 * self.r_line],
+                                                         labels=[self.names[c]], show_labels=True), static=True)
+            self.rec.log(f"{base}/ellipses", rr.LineStrips2D(rr_strips, colors=[col], radii=[0.5 * self.r_line]), static=True)
+        if m.thr_pairs.shape[0]:
+            tcross = getattr(m, "thr_cov_xy", None)
+            tc, tS = _xy_cov(m.thr_mean, m.thr_cov, self.ix, self.iy, tcross)
+            tcol = threshold_colors(m)
+            for i, name in enumerate(threshold_names(m)):
+                base = f"map/thresholds/{entity_name(name)}"
+                self.rec.log(f"{base}/mean", rr.LineStrips2D([tc[i].astype(np.float32)], colors=[tcol[i]], radii=[1.5 * self.r_line],
+                                                             labels=[name]), static=True)
+                self.rec.log(f"{base}/ellipses", rr.LineStrips2D(ellipse_strips(tc[i], tS[i]).astype(np.float32), colors=[tcol[i]],
+                                                                 radii=[0.5 * self.r_line]), static=True)
+
+    def log_detections(self, det: Detections) -> None:
+        import rerun as rr
+
+        if len(det) == 0:
+            return
+        src = np.asarray(det.source).astype(str)
+        uniq, inv = np.unique(src, return_inverse=True)
+        xy = np.stack([det.x, det.y], axis=1).astype(np.float32)
+        if len(uniq) > MAX_SOURCE_ENTITIES:
+            self.rec.log("map/detections/all", rr.Points2D(xy, colors=[GREY], radii=[0.5 * self.r_point]), static=True)
+            return
+        order = np.argsort(inv, kind="stable")
+        bounds = np.searchsorted(inv[order], np.arange(len(uniq) + 1))
+        for j, s in enumerate(uniq):
+            rows = order[bounds[j]:bounds[j + 1]]
+            self.rec.log(f"map/detections/{entity_name(s or 'detections')}", rr.Points2D(xy[rows], colors=[GREY], radii=[0.5 * self.r_point]),
+                         static=True)
+
+    def log_train(self, train: TrainInput) -> None:
+        import rerun as rr
+
+        tr = train.tracks
+        labels = np.asarray(train.labels, dtype=np.int64)
+        if labels.shape != (len(tr),):
+            raise UsageError(f"one label per training track is needed ({len(tr)} tracks, {labels.shape} labels)")
+        rt = tr.row_track()
+        lab_row = labels[rt]
+        xy = np.stack([tr.x, tr.y], axis=1).astype(np.float32)
+        rec_mean = _recon_mean(train.reconstruction) if train.reconstruction is not None else None
+        if rec_mean is not None and rec_mean.shape[0] != len(tr):
+            raise UsageError(f"the reconstruction has {rec_mean.shape[0]} tracks, the training set {len(tr)}")
+        for c in range(self.model.k):
+            base = f"map/train/{entity_name(self.names[c])}"
+            col = self.colors[c]
+            sel = lab_row == c
+            if sel.any():
+                self.rec.log(f"{base}/points", rr.Points2D(xy[sel], colors=[col], radii=[0.5 * self.r_point]), static=True)
+            if rec_mean is not None:
+                members = labels == c
+                if members.any():
+                    strips = np.stack([rec_mean[members, 0], rec_mean[members, 1]], axis=-1).astype(np.float32)
+                    self.rec.log(f"{base}/trajectories", rr.LineStrips2D(strips, colors=[col], radii=[0.3 * self.r_line]), static=True)
+
+    def log_test_points(self, tracks: Tracks, final: np.ndarray) -> None:
+        import rerun as rr
+
+        rt = tracks.row_track()
+        xy = np.stack([tracks.x, tracks.y], axis=1).astype(np.float32)
+        fr = final[rt]
+        for c in range(self.model.k):
+            sel = fr == c
+            if sel.any():
+                self.rec.log(f"map/test/{entity_name(self.names[c])}/points",
+                             rr.Points2D(xy[sel], colors=[self.colors[c]], radii=[0.4 * self.r_point]), static=True)
+
+    # -- replay ------------------------------------------------------------------------
+    def log_replay(self, test: TestInput, chosen: np.ndarray, frame_of) -> dict:
+        import rerun as rr
+
+        m = self.model
+        tracks, rp = test.tracks, test.replay
+        K, T = m.k, m.thr_pairs.shape[0]
+        values = test.values
+        if values is None:
+            values = online_values(m, tracks.subset(chosen), rule=test.rule)
+            vals_of = {int(i): j for j, i in enumerate(chosen)}
+        else:
+            values = np.asarray(values, dtype=np.float64)
+            if values.shape[0] != len(tracks) or values.shape[-1] != m.grid.n:
+                raise UsageError(f"test values must be ({len(tracks)}, 2, {m.grid.n}), got {values.shape}")
+            vals_of = {int(i): int(i) for i in chosen}
+        values32 = values[:, :2].transpose(0, 2, 1).astype(np.float32)  # (B, N, 2)
+        thr_names = threshold_names(m)
+        series_names = list(self.names) + thr_names
+        series_colors = np.concatenate([self.colors, threshold_colors(m)]) if T else self.colors
+        series = rr.SeriesLines(names=series_names, colors=series_colors, widths=[1.5] * K + [1.0] * T)
+        # rows of each chosen track: Replay rows are sorted by (track, t, final)
+        order = np.argsort(rp.track, kind="stable")
+        tr_sorted = rp.track[order]
+        lo = np.searchsorted(tr_sorted, chosen, side="left")
+        hi = np.searchsorted(tr_sorted, chosen, side="right")
+        ents = {}
+        for j, i in enumerate(chosen):
+            rows = order[lo[j]:hi[j]]
+            rows = rows[np.lexsort((rp.final[rows], rp.t[rows]))]
+            if rows.size == 0:
+                continue
+            path = f"map/replay/{entity_name(f'{tracks.source[i]}:{tracks.track_id[i]}' if tracks.source[i] else tracks.track_id[i])}"
+            ents[int(i)] = path
+            t_log = rp.t[rows] + tracks.t0[i]
+            idx = [self.time_col(t_log), rr.TimeColumn("frame", sequence=frame_of(t_log))]
+            dec = np.asarray(rp.decision[rows], dtype=np.int64)
+            # positions: observation rows are the track's first observations in order; the
+            # final (horizon) row repeats the last observation
+            ts, xs, ys = tracks.track(i)
+            obs = np.minimum(np.searchsorted(ts, rp.t[rows] - 1e-9, side="left"), len(ts) - 1)
+            obs = np.where(rp.final[rows], np.searchsorted(ts, rp.t[rows] + 1e-9, side="right") - 1, obs)
+            obs = np.clip(obs, 0, len(ts) - 1)
+            pos = np.stack([xs[obs], ys[obs]], axis=1).astype(np.float32)
+            k = np.asarray(rp.k[rows], dtype=np.int64)
+            v = values32[vals_of[int(i)]]
+            tot = int(k.sum())
+            strips_pts = v[np.arange(tot) - np.repeat(np.cumsum(k) - k, k)] if tot else np.zeros((0, 2), np.float32)
+            col = self.colors[dec % len(self.colors)]
+            self.rec.log(path, series, static=True)
+            self.rec.send_columns(
+                path,
+                indexes=idx,
+                columns=[
+                    *rr.Points2D.columns(positions=pos, colors=col, radii=np.full(len(rows), 2.0 * self.r_point, np.float32)),
+                    *rr.LineStrips2D.columns(
+                        strips=_strips(strips_pts, k), colors=col
+                    ),
+                    *rr.Scalars.columns(scalars=np.concatenate([rp.distances[rows], rp.thresholds[rows]], axis=1)),
+                ],
+            )
+            change = np.concatenate([[True], dec[1:] != dec[:-1]])
+            ci = np.flatnonzero(change)
+            texts = [
+                (f"{tracks.track_id[i]}: {self.names[dec[c]]}" + (f" (was {self.names[dec[c - 1]]})" if c else "")
+                 + (f" at t={rp.t[rows][c]:.2f} s" + (", final" if rp.final[rows][c] else "")))
+                for c in ci
+            ]
+            self.rec.send_columns(
+                path,
+                indexes=[self.time_col(t_log[ci]), rr.TimeColumn("frame", sequence=frame_of(t_log)[ci])],
+                columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(ci), color=self.colors[dec[ci] % len(self.colors)]),
+            )
+        return ents
+
+    # -- video -------------------------------------------------------------------------
+    def log_video(self, video: VideoInput) -> None:
+        import rerun as rr
+
+        frame = np.asarray(video.frame, dtype=np.int64)
+        if video.path is not None and video.embed:
+            asset = rr.AssetVideo(path=str(video.path))
+            self.rec.log("video/frame", asset, static=True)
+            ts = asset.read_frame_timestamps_nanos()
+            self.rec.send_columns(
+                "video/frame",
+                indexes=[rr.TimeColumn("frame", sequence=np.arange(len(ts)))],
+                columns=rr.VideoFrameReference.columns_nanos(ts),
+            )
+        if frame.size == 0:
+            return
+        order = np.argsort(frame, kind="stable")
+        f_sorted = frame[order]
+        frames, starts, counts = np.unique(f_sorted, return_index=True, return_counts=True)
+        xy = np.stack([np.asarray(video.x)[order], np.asarray(video.y)[order]], axis=1).astype(np.float32)
+        labels = None if video.track_id is None else np.asarray(video.track_id).astype(str)[order].tolist()
+        cols = [*rr.Points2D.columns(positions=xy, labels=labels, radii=np.full(len(xy), 3.0, np.float32)).partition(counts)]
+        if video.boxes is not None:
+            b = np.asarray(video.boxes, dtype=np.float64)[order]
+            centers = 0.5 * (b[:, :2] + b[:, 2:])
+            half = 0.5 * np.abs(b[:, 2:] - b[:, :2])
+            cols += [*rr.Boxes2D.columns(centers=centers.astype(np.float32), half_sizes=half.astype(np.float32)).partition(counts)]
+        self.rec.send_columns("video/tracks", indexes=[rr.TimeColumn("frame", sequence=frames)], columns=cols)
+
+
+def _strips(points: np.ndarray, lengths: np.ndarray):
+    """``LineStrip2D`` Arrow array of len(lengths) strips, strip j the next lengths[j] rows of
+    ``points`` (P, 2): built directly, the SDK's per-strip conversion is the bottleneck."""
+    import pyarrow as pa
+    import rerun as rr
+
+    pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    inner = pa.FixedSizeListArray.from_arrays(pa.array(pts, type=pa.float32()), 2)
+    dt = rr.components.LineStrip2DBatch._ARROW_DATATYPE
+    return pa.ListArray.from_arrays(pa.array(offsets, type=pa.int32()), inner.cast(dt.value_type), type=dt)
+
+
+def _choose_replay(n: int, max_replay: int | None) -> np.ndarray:
+    if max_replay is None or n <= max_replay:
+        return np.arange(n)
+    if max_replay <= 0:
+        return np.arange(0)
+    return np.unique(np.round(np.linspace(0, n - 1, max_replay)).astype(np.int64))
+
+
+def _frame_mapper(times: np.ndarray, video: VideoInput | None):
+    if video is not None and video.t is not None and len(video.t):
+        vt = np.asarray(video.t, dtype=np.float64)
+        vf = np.asarray(video.frame, dtype=np.int64)
+        o = np.argsort(vt, kind="stable")
+        vt, vf = vt[o], vf[o]
+
+        def frame_of(t):
+            j = np.clip(np.searchsorted(vt, np.asarray(t) - 1e-6, side="left"), 0, len(vt) - 1)
+            return vf[j]
+
+        return frame_of
+    uniq = np.unique(np.round(np.asarray(times, dtype=np.float64), 6))
+
+    def frame_of(t):
+        return np.searchsorted(uniq, np.round(np.asarray(t, dtype=np.float64), 6))
+
+    return frame_of
+
+
+def write_recording(
+    path,
+    *,
+    model: TrafficModel,
+    train=None,
+    test=None,
+    detections: Detections | None = None,
+    video=None,
+    recording_id: str = "tracelab",
+    application_id: str = "tracelab",
+    units: str | None = None,
+    max_replay: int | None = DEFAULT_MAX_REPLAY,
+) -> Path:
+    """Write the ``.rrd`` recording of a run (see the module docstring for the layout).
+
+    ``train``: :class:`TrainInput` (or a ``(tracks, labels, reconstruction)`` tuple / dict);
+    ``test``: :class:`TestInput` (or ``(tracks, replay[, values])``); ``detections``: the raw
+    table; ``video``: :class:`VideoInput`. ``units``: ``"m"`` or ``"px"`` (default: the model's
+    ``params["units"]``, else metres). ``max_replay``: replay at most this many test tracks
+    (None: all). ``recording_id``: a fixed string (the session name) so that identical runs give
+    identical recordings. Returns the path written.
+    """
+    import rerun as rr
+
+    train = _coerce(train, TrainInput, "train")
+    test = _coerce(test, TestInput, "test")
+    video = _coerce(video, VideoInput, "video")
+    if units is None:
+        units = str(model.params.get("units", "m")) if isinstance(model.params, dict) else "m"
+    if units not in ("m", "px"):
+        raise UsageError(f"units must be 'm' or 'px', not {units!r}")
+    if "x" not in model.dims or "y" not in model.dims:
+        raise UsageError(f"the model has no x and y dimensions (dims {model.dims})")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    # the replay set and its times (decides the time kind and the frame mapping)
+    chosen = np.arange(0)
+    t_all = np.zeros(0)
+    if test is not None:
+        chosen = _choose_replay(len(test.tracks), max_replay)
+        rp = test.replay
+        in_chosen = np.isin(rp.track, chosen)
+        t_all = rp.t[in_chosen] + test.tracks.t0[rp.track[in_chosen]]
+    time_kind = "timestamp" if t_all.size and float(np.nanmax(np.abs(t_all))) > 1e8 else "duration"
+    frame_of = _frame_mapper(t_all, video)
+
+    rec = rr.RecordingStream(application_id, recording_id=str(recording_id), send_properties=False,
+                             batcher_config=rr.ChunkBatcherConfig.NEVER())
+    rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
+    tmp = path.with_name(path.name + ".tmp")
+    rec.save(tmp)
+    try:
+        _send_blueprint(rec, application_id, default_blueprint(video=video is not None, units=units, seed=str(recording_id)))
+        w = _Writer(rec, model, units, time_kind)
+        if units == "m":
+            rec.log("map", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        w.log_model()
+        if detections is not None:
+            w.log_detections(detections)
+        if train is not None:
+            w.log_train(train)
+        if test is not None:
+            final = test.replay.final_decisions(len(test.tracks))
+            w.log_test_points(test.tracks, final)
+            w.log_replay(test, chosen, frame_of)
+        if video is not None:
+            w.log_video(video)
+        rec.flush()
+    finally:
+        rec.disconnect()
+    tmp.replace(path)
+    return path
