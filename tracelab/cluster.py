@@ -4,7 +4,8 @@ As in the paper, the features are the reconstructed positions at the first and l
 point, ``[x(g_0), y(g_0), x(g_N), y(g_N)]`` (for the arc-length grid: where the track enters
 the gate and where it is a fixed path length later). K is given, or chosen automatically over
 a range by the mean silhouette coefficient (the K with the highest silhouette wins; ties go
-to the smaller K). scikit-learn's KMeans does the k-means++ seeding and Lloyd iterations.
+to the smaller K). scikit-learn's KMeans does the k-means++ seeding and Lloyd iterations,
+single-threaded (the data are tiny; threads only cost start-up time).
 """
 
 from __future__ import annotations
@@ -58,7 +59,14 @@ def cluster(
     silhouette."""
 
 
-    X = np.asarray(features, dtype=np.float64)
+    from threadpoolctl import threadpool_limits
+
+    # a few thousand 4-D points: threads only add start-up cost and contend on a busy machine
+    with threadpool_limits(1):
+        return _cluster(np.asarray(features, dtype=np.float64), k, k_range, seed, n_init, silhouette_sample)
+
+
+def _cluster(X, k, k_range, seed, n_init, silhouette_sample) -> ClusterResult:
     n = X.shape[0]
     if k is not None and (k < 1 or k > n):
         raise UsageError(f"cannot make {k} clusters from {n} tracks")

@@ -68,11 +68,13 @@ class Console:
     def table(self, title: str | None, columns: list[str], rows: list[list]) -> None:
         if self.quiet > 0:
             return
-        t = Table(title=title, title_justify="left")
+        from rich.markup import escape
+
+        t = Table(title=escape(title) if title else None, title_justify="left")
         for c in columns:
-            t.add_column(str(c), overflow="fold")
+            t.add_column(escape(str(c)), overflow="fold")
         for r in rows:
-            t.add_row(*[_fmt(v) for v in r])
+            t.add_row(*[escape(_fmt(v)) for v in r])
         self.out.print(t)
 
     @contextlib.contextmanager

@@ -76,6 +76,8 @@ def run(args, console) -> int:
 def _s(v) -> str:
     if v is None:
         return "never"
+    if v == 0:
+        return "0"
     if v >= 1:
         return f"{v:.2f}"
     if v >= 1e-3:
