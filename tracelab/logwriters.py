@@ -162,15 +162,15 @@ def _field_obj(ts, kind, spec, v):
     raise TypeError(f"unsupported field kind {kind}")
 
 
-def write_mcap(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, **_):
-    """MCAP with ROS 2 CDR messages, written by ``mcap_ros2.writer``."""
+def write_mcap(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, chunk_size=1 << 20, **_):
+    """MCAP with ROS 2 CDR messages, written by ``mcap_ros2.writer`` (``chunk_size`` bytes a chunk)."""
     from mcap_ros2.writer import Writer
 
     message = _check_message(message)
     ts = _typestore()
     path = Path(path)
     with path.open("wb") as f:
-        w = Writer(f)
+        w = Writer(f, chunk_size=int(chunk_size))
         schemas = {}
         for top, mt, t_ns, msg in _messages(_det(sim), message, frame_id, topic, empty_ids, hypotheses):
             sch = schemas.get(mt)
