@@ -1,0 +1,819 @@
+"""``tracelab run``: the stages end to end inside a :class:`~tracelab.session.Session`,
+cached by content.
+
+Stages, each a pure function of its input artifacts and its parameters (the numeric work
+is :mod:`tracelab.stages`; this module only loads, saves and caches)::
+
+    ingest       input logs                      -> detections.parquet [test_detections.parquet]
+                                                    [labels.parquet] ingest.json
+    preprocess   detections                      -> tracks.parquet (split train/test) preprocess.json
+    reconstruct  tracks                          -> trajectories.parquet
+    cluster      trajectories (train)            -> clusters.parquet
+    model        trajectories, clusters          -> model.npz
+    classify     model, tracks (test), labels    -> classifications.parquet final.parquet
+    evaluate     everything above                -> report.json
+
+The cache key of a stage is a hash of the content hashes of its inputs, the parameters that
+stage uses (:data:`STAGE_PARAMS`; a parameter not listed there counts for every stage from
+preprocessing on), the artifact schema versions and the tracelab version. A stage whose key
+and artifact hashes match the manifest is reused; changing a parameter therefore reruns
+the stages downstream of it only, and ``force=True`` reruns all.
+
+Without test logs, a deterministic fraction ``holdout`` of the kept tracks is held out for
+testing, chosen by a hash of (source, track_id) (independent of order and of the other
+tracks; 0 disables it).
+
+Test hook (for the crash-safety tests): ``TRACELAB_DEBUG_HOOK`` holds comma-separated
+directives ``sleep=SECONDS`` (pause after every committed stage) and
+``kill=POINT:NAME`` (SIGKILL this process at a point: ``tmp_written`` / ``renamed`` with an
+artifact file name, ``before_manifest`` / ``committed`` with a stage name; ``*`` matches
+any name).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tracelab.errors import InputError, UsageError
+
+__all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "run", "RunResult", "sample_logs", "holdout_mask", "resolve_params"]
+
+#: defaults of ``tracelab run`` / :func:`run` that differ from (or are not) method
+#: parameters; the ONE place to change them.
+RUN_DEFAULTS = {
+    "along": "time",  # the model grid (stages.Params.along today); "arc" once tracelab.arc lands
+    "holdout": 0.2,  # fraction of tracks held out for testing when no --test logs are given
+    "session": "tracelab-session",  # session directory, relative to the working directory
+    "chunk": 2000,  # tracks per reconstruction / classification batch (bounds memory)
+}
+
+STAGES = ("ingest", "preprocess", "reconstruct", "cluster", "model", "classify", "evaluate")
+#: the method parameters each stage uses (stages.Params fields)
+STAGE_PARAMS = {
+    "ingest": (),
+    "preprocess": ("along", "horizon", "min_duration", "max_duration", "nonfinite"),
+    "reconstruct": ("along", "horizon", "rate"),
+    "cluster": ("k", "k_min", "k_max", "seed"),
+    "model": ("jitter", "default_cluster"),
+    "classify": ("rule",),
+    "evaluate": (),
+}
+SAMPLE_STEM = "intersection"
+_SAMPLE_SUFFIXES = (".parquet", ".csv", ".mcap", ".bag", ".db3", ".csv.gz")
+
+
+# ------------------------------------------------------------------------------ test hook
+def _parse_hook() -> tuple[float, list[tuple[str, str]]]:
+    sleep, kills = 0.0, []
+    for d in filter(None, (s.strip() for s in os.environ.get("TRACELAB_DEBUG_HOOK", "").split(","))):
+        k, _, v = d.partition("=")
+        if k == "sleep":
+            sleep = float(v)
+        elif k == "kill":
+            point, _, name = v.partition(":")
+            kills.append((point, name or "*"))
+    return sleep, kills
+
+
+def debug_hook(point: str, name: str) -> None:
+    """Crash-test hook points (no-op unless ``TRACELAB_DEBUG_HOOK`` is set)."""
+    if "TRACELAB_DEBUG_HOOK" not in os.environ:
+        return
+    sleep, kills = _parse_hook()
+    for p, n in kills:
+        if p == point and n in ("*", name):
+            os.kill(os.getpid(), signal.SIGKILL)
+    if sleep and point == "committed":
+        time.sleep(sleep)
+
+
+# ------------------------------------------------------------------------------ helpers
+class _Quiet:
+    """The console protocol the pipeline needs, silent (for the Python API)."""
+
+    def info(self, msg): ...
+
+    def debug(self, msg): ...
+
+    def warn(self, msg): ...
+
+    @contextlib.contextmanager
+    def progress(self, description, total=None):
+        yield lambda n=1: None
+
+
+def _key(stage: str, inputs: dict, params: dict) -> str:
+    from tracelab import __version__
+    from tracelab.artifacts import VERSIONS
+
+    doc = {"stage": stage, "tracelab": __version__, "schemas": VERSIONS, "inputs": inputs, "params": params}
+    return hashlib.blake2b(json.dumps(doc, sort_keys=True, default=str).encode(), digest_size=16).hexdigest()
+
+
+def holdout_mask(source, track_id, fraction: float) -> np.ndarray:
+    """True for the tracks held out for testing: a hash of (source, track_id) mapped to
+    [0, 1) below ``fraction``. Deterministic and independent of the other tracks."""
+    if fraction <= 0:
+        return np.zeros(len(source), dtype=bool)
+    u = np.array([
+        int.from_bytes(hashlib.blake2b(f"{s}\x1f{i}".encode(), digest_size=8).digest(), "little") / 2.0**64
+        for s, i in zip(source, track_id)
+    ])
+    return u < fraction
+
+
+def sample_logs() -> Path | None:
+    """The bundled sample log (``sample_logs/intersection.*`` next to the package), if any."""
+    import tracelab
+
+    d = Path(tracelab.__file__).resolve().parents[1] / "sample_logs"
+    for suf in _SAMPLE_SUFFIXES:
+        p = d / f"{SAMPLE_STEM}{suf}"
+        if p.exists():
+            return p
+    if d.is_dir():
+        for p in sorted(d.glob(f"{SAMPLE_STEM}.*")):
+            if not p.name.endswith(".labels.csv"):
+                return p
+    return None
+
+
+def resolve_params(params=None, **overrides):
+    """A :class:`tracelab.stages.Params` from RUN_DEFAULTS, ``params`` and overrides
+    (None values ignored)."""
+    from tracelab.stages import Params
+
+    base = {"along": RUN_DEFAULTS["along"]}
+    if params is not None:
+        base.update(params.to_dict() if hasattr(params, "to_dict") else dict(params))
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    return Params.from_dict(base)
+
+
+def _stage_params(stage: str, p) -> dict:
+    d = p.to_dict()
+    known = {n for names in STAGE_PARAMS.values() for n in names}
+    out = {n: d[n] for n in STAGE_PARAMS[stage]}
+    if stage not in ("ingest", "evaluate"):
+        out.update({n: v for n, v in d.items() if n not in known})  # new parameters: conservative
+    return out
+
+
+@dataclass
+class Input:
+    role: str  # "train" or "test"
+    path: Path | None  # None for the in-memory simulated sample
+    label: str  # the source name given to rows without one
+    blake2b: str
+    size: int
+    simulated: dict | None = None
+
+    def to_dict(self) -> dict:
+        d = {"role": self.role, "path": str(self.path) if self.path else None, "source": self.label,
+             "size": self.size, "blake2b": self.blake2b}
+        if self.simulated:
+            d["simulated"] = self.simulated
+        return d
+
+
+@dataclass
+class RunResult:
+    """What :func:`run` returns: the session, the summary (the same as ``--json``) and
+    each stage's record for this run."""
+
+    session: object
+    summary: dict
+    stages: dict = field(default_factory=dict)
+
+    @property
+    def report(self) -> dict:
+        return self.summary.get("report", {})
+
+    def model(self):
+        return self.session.model()
+
+
+# ------------------------------------------------------------------------------ the run
+def run(
+    logs=(),
+    test=(),
+    *,
+    session=None,
+    params=None,
+    holdout: float | None = None,
+    force: bool = False,
+    rrd=None,
+    ingest_options: dict | None = None,
+    console=None,
+    **overrides,
+) -> RunResult:
+    """Run the pipeline on ``logs`` (training; none: the bundled sample) and optionally
+    ``test`` logs, in the session directory ``session`` (default
+    ``RUN_DEFAULTS["session"]``). ``params``: a :class:`~tracelab.stages.Params` or dict;
+    keyword overrides (``k=3``, ``along="arc"``, ...) win. Returns a :class:`RunResult`."""
+    from tracelab.session import Session, dependency_versions
+
+    con = console or _Quiet()
+    t_start = time.perf_counter()
+    logs = [logs] if isinstance(logs, (str, os.PathLike)) else list(logs or [])
+    test = [test] if isinstance(test, (str, os.PathLike)) else list(test or [])
+    p = resolve_params(params, **overrides)
+    holdout = RUN_DEFAULTS["holdout"] if holdout is None else float(holdout)
+    if not 0 <= holdout < 1:
+        raise UsageError(f"holdout must be in [0, 1), not {holdout:g}")
+    if test:
+        holdout = 0.0
+    ingest_options = dict(ingest_options or {})
+    sess = session if isinstance(session, Session) else Session(session or RUN_DEFAULTS["session"])
+
+    inputs, notes = _resolve_inputs(sess, logs, test)
+    for n in notes:
+        con.info(n)
+    config = {"params": p.to_dict(), "holdout": holdout, "inputs": [i.to_dict() for i in inputs], "ingest_options": ingest_options}
+    from tracelab.artifacts import atomic_write_json
+
+    atomic_write_json(sess.file("config.json"), config)
+    sess.manifest.update({
+        "inputs": [i.to_dict() for i in inputs], "params": p.to_dict(), "holdout": holdout,
+        "ingest_options": ingest_options, "dependencies": dependency_versions(), "complete": False,
+    })
+    sess.save_manifest()
+
+    ctx = _Ctx(sess, p, con, force, holdout, inputs, ingest_options)
+    for stage in STAGES:
+        ctx.do(stage)
+    if rrd is not None:
+        ctx.record(rrd)
+    sess.manifest["complete"] = True
+    sess.manifest["last_run"] = {"seconds": time.perf_counter() - t_start,
+                                 "stages": {k: {"seconds": v["seconds"], "cached": v["cached"]} for k, v in ctx.ran.items()}}
+    sess.save_manifest()
+    summary = _summary(sess, ctx, time.perf_counter() - t_start)
+    return RunResult(sess, summary, ctx.ran)
+
+
+def _resolve_inputs(sess, logs, test) -> tuple[list[Input], list[str]]:
+    notes = []
+    out: list[Input] = []
+    if not logs:
+        sample = sample_logs()
+        if sample is not None:
+            notes.append(f"no log given: running on the bundled sample {sample}")
+            logs = [sample]
+        else:
+            sim = {"n_tracks": 1000, "seed": 0, "approaches": 1, "realistic": False}
+            notes.append("no log given and no bundled sample found: simulating 1000 tracks (paper set-up, seed 0) in memory")
+            h = hashlib.blake2b(json.dumps(sim, sort_keys=True).encode(), digest_size=32).hexdigest()
+            out.append(Input("train", None, "simulated", h, 0, sim))
+    labels_seen: dict[str, Path] = {}
+    for role, paths in (("train", logs), ("test", test)):
+        for raw in paths:
+            path = Path(raw)
+            if not path.exists():
+                raise InputError(f"{path}: no such file or directory")
+            label = path.name
+            if label in labels_seen and labels_seen[label] != path.resolve():
+                label = str(path)  # two inputs with the same name: keep them apart
+            labels_seen[label] = path.resolve()
+            size = path.stat().st_size if path.is_file() else sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+            out.append(Input(role, path, label, sess.input_hash(path), size))
+    return out, notes
+
+
+class _Ctx:
+    """State of one run: which stages ran, what they cost."""
+
+    def __init__(self, sess, p, con, force, holdout, inputs, ingest_options):
+        self.sess, self.p, self.con, self.force, self.holdout = sess, p, con, force, holdout
+        self.inputs, self.ingest_options = inputs, ingest_options
+        self.ran: dict[str, dict] = {}
+
+    # --- generic caching ----------------------------------------------------------
+    def _inputs_of(self, stage: str) -> dict:
+        h = self.sess.artifact_hashes
+        if stage == "ingest":
+            return {"inputs": [(i.role, i.label, i.blake2b, i.simulated) for i in self.inputs], "options": self.ingest_options}
+        if stage == "preprocess":
+            return {"ingest": h("ingest"), "holdout": self.holdout}
+        if stage == "reconstruct":
+            return {"preprocess": h("preprocess")}
+        if stage == "cluster":
+            return {"reconstruct": h("reconstruct"), "labels": h("ingest").get("labels.parquet")}
+        if stage == "model":
+            return {"reconstruct": h("reconstruct"), "cluster": h("cluster")}
+        if stage == "classify":
+            return {"model": h("model"), "preprocess": h("preprocess"), "cluster": h("cluster"),
+                    "labels": h("ingest").get("labels.parquet")}
+        return {s: h(s) for s in STAGES[:-1]}
+
+    def do(self, stage: str) -> None:
+        key = _key(stage, self._inputs_of(stage), _stage_params(stage, self.p))
+        if not self.force and self.sess.check(stage, key):
+            rec = self.sess.stage(stage)
+            self.ran[stage] = {"seconds": 0.0, "cached": True, "computed_s": rec["seconds"], "counts": rec.get("counts", {})}
+            self.con.debug(f"{stage}: cached")
+            return
+        t0 = time.perf_counter()
+        artifacts, counts = getattr(self, f"_{stage}")()
+        dt = time.perf_counter() - t0
+        self.sess.commit(stage, key, artifacts, dt, counts)
+        self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "counts": counts}
+        self.con.debug(f"{stage}: {dt:.2f} s {counts}")
+
+    # --- stages ---------------------------------------------------------------------
+    def _ingest(self):
+        from tracelab.artifacts import atomic_write_json, labels_to_table, write_table
+        from tracelab.detections import Detections
+        from tracelab.tableio import detections_to_arrow
+
+        parts = {"train": [], "test": []}
+        lab_s, lab_i, lab_m = [], [], []
+        summaries = []
+        with self.con.progress("ingest", total=len(self.inputs)) as adv:
+            for inp in self.inputs:
+                det, summary, labels = _read_input(inp, self.ingest_options)
+                parts[inp.role].append(det)
+                summaries.append({"input": inp.to_dict(), "summary": summary, "tracks": det.n_tracks(), "detections": len(det),
+                                  "sources": sorted(set(det.source.tolist()))})
+                if labels:
+                    s, i, m = _labels_for(det, labels)
+                    lab_s += s
+                    lab_i += i
+                    lab_m += m
+                adv(1)
+        arts = []
+        train = Detections.concat(parts["train"])
+        parts["train"] = None
+        arts.append(write_table(self.sess.file("detections.parquet"), detections_to_arrow(train), "detections"))
+        counts = {"inputs": len(self.inputs), "detections": len(train), "tracks_in": train.n_tracks()}
+        del train
+        if parts["test"]:
+            test = Detections.concat(parts["test"])
+            arts.append(write_table(self.sess.file("test_detections.parquet"), detections_to_arrow(test), "detections"))
+            counts.update(test_detections=len(test), test_tracks_in=test.n_tracks())
+            del test
+        if lab_s:
+            arts.append(write_table(self.sess.file("labels.parquet"), labels_to_table(lab_s, lab_i, lab_m), "labels"))
+            counts["labelled_tracks"] = len(lab_s)
+        arts.append(atomic_write_json(self.sess.file("ingest.json"), {"schema": "ingest/1", "inputs": summaries}))
+        if counts["detections"] == 0:
+            raise InputError("the training logs hold no detections")
+        return arts, counts
+
+    def _preprocess(self):
+        from tracelab import stages
+        from tracelab.artifacts import atomic_write_json, tracks_to_table, write_table
+        from tracelab.detections import Tracks
+
+        det = self.sess.detections()
+        tracks, rep = stages.preprocess(det, self.p)
+        del det
+        reports = {"train": rep.to_dict()}
+        if self.sess.has("test_detections.parquet") and "test_detections.parquet" in self.sess.artifact_hashes("ingest"):
+            tdet = self.sess.detections("test_detections.parquet")
+            ttracks, trep = stages.preprocess(tdet, self.p)
+            del tdet
+            reports["test"] = trep.to_dict()
+            split = np.concatenate([np.full(len(tracks), "train", dtype=object), np.full(len(ttracks), "test", dtype=object)])
+            tracks = _concat_tracks([tracks, ttracks])
+        else:
+            split = np.where(holdout_mask(tracks.source, tracks.track_id, self.holdout), "test", "train").astype(object)
+        n_train = int(np.sum(split == "train"))
+        if n_train < 2:
+            raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2 ({rep.counts})")
+        assert isinstance(tracks, Tracks)
+        arts = [write_table(self.sess.file("tracks.parquet"), tracks_to_table(tracks, split), "tracks")]
+        arts.append(atomic_write_json(self.sess.file("preprocess.json"), {"schema": "preprocess/1", "holdout": self.holdout, "reports": reports}))
+        counts = {"kept": len(tracks), "train": n_train, "test": int(np.sum(split == "test"))}
+        for role, r in reports.items():
+            for k, v in r["counts"].items():
+                counts[f"{role}_{k}" if role == "test" else k] = v
+        return arts, counts
+
+    def _reconstruct(self):
+        from tracelab import stages
+        from tracelab.artifacts import trajectories_to_table, write_table
+
+        tracks, split = self.sess.tracks()
+        n = len(tracks)
+        chunk = int(RUN_DEFAULTS["chunk"])
+        parts = []
+        with self.con.progress("reconstruct", total=n) as adv:
+            for a in range(0, n, chunk):
+                idx = np.arange(a, min(n, a + chunk))
+                parts.append(stages.reconstruct(tracks.subset(idx), self.p))
+                adv(idx.size)
+        del tracks
+        traj = stages.Trajectories.concat(parts) if len(parts) > 1 else parts[0]
+        del parts
+        tbl, meta = trajectories_to_table(traj, split)
+        art = write_table(self.sess.file("trajectories.parquet"), tbl, "trajectories", meta)
+        return [art], {"tracks": len(traj), "grid_points": int(traj.grid.n), "along": traj.grid.along}
+
+    def _cluster(self):
+        from tracelab import stages
+        from tracelab.artifacts import clusters_to_table, write_table
+
+        traj, _ = self.sess.trajectories("train")
+        res = stages.cluster_tracks(traj, self.p)
+        labels = self.sess.labels()
+        movement = None
+        if labels:
+            movement = np.array([labels.get((s, i), "") for s, i in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=object)
+        tbl, meta = clusters_to_table(traj.source, traj.track_id, res, movement)
+        art = write_table(self.sess.file("clusters.parquet"), tbl, "clusters", meta)
+        sizes = np.bincount(res.labels, minlength=res.k).tolist()
+        return [art], {"k": int(res.k), "sizes": sizes}
+
+    def _model(self):
+        from tracelab import stages
+        from tracelab.artifacts import _finish
+
+        traj, _ = self.sess.trajectories("train")
+        res, _ = self.sess.clusters()
+        model = stages.build_model(traj, res.labels, self.p)
+        final = self.sess.file("model.npz")
+        tmp = final.with_name(f".model.npz.tmp-{os.getpid()}")
+        model.save(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        art = _finish(tmp, final, f"model/{_model_version()}")
+        return [art], {"k": int(model.k), "thresholds": int(model.thr_pairs.shape[0])}
+
+    def _classify(self):
+        from tracelab import stages
+        from tracelab.artifacts import (TableWriter, classifications_meta, classifications_schema, classifications_to_table,
+                                        final_to_table, write_table)
+
+        model = self.sess.model()
+        tracks, _ = self.sess.tracks("test")
+        n = len(tracks)
+        chunk = int(RUN_DEFAULTS["chunk"])
+        schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
+        final = -np.ones(n, dtype=np.int64)
+        frames = 0
+        replays = []
+        truth = self._truth(tracks)
+        with TableWriter(self.sess.file("classifications.parquet"), "classifications", schema, classifications_meta(model)) as w:
+            with self.con.progress("classify", total=n) as adv:
+                for a in range(0, n, chunk):
+                    idx = np.arange(a, min(n, a + chunk))
+                    sub = tracks.subset(idx)
+                    rp = stages.classify(model, sub, self.p)
+                    w.write(classifications_to_table(rp, sub))
+                    final[idx] = rp.final_decisions(len(sub))
+                    frames += int(rp.track.size)
+                    if truth is not None:
+                        replays.append((idx, rp))
+                    adv(idx.size)
+        arts = [w.artifact]
+        movement = predicted = ctime = None
+        if truth is not None:
+            from tracelab import metrics
+
+            cmap = self._cluster_map()
+            movement = truth
+            predicted = metrics.map_decisions(final, cmap)
+            ctime = np.full(n, np.inf)
+            for idx, rp in replays:
+                ctime[idx] = metrics.classification_times(rp, truth[idx], cmap)
+        arts.append(write_table(self.sess.file("final.parquet"), final_to_table(tracks, final, model.names, movement, predicted, ctime), "final"))
+        return arts, {"tracks": n, "frames": frames}
+
+    def _truth(self, tracks):
+        labels = self.sess.labels()
+        if not labels:
+            return None
+        return np.array([labels.get((s, i), "") for s, i in zip(tracks.source.tolist(), tracks.track_id.tolist())], dtype=object)
+
+    def _cluster_map(self) -> dict[int, str]:
+        from tracelab.cluster import majority_map
+
+        _, tbl = self.sess.clusters()
+        if "movement" not in tbl.column_names:
+            return {}
+        mv = np.asarray(tbl.column("movement").to_pylist(), dtype=object)
+        cl = np.asarray(tbl.column("cluster").to_numpy())
+        has = mv != ""
+        return majority_map(cl[has], mv[has]) if has.any() else {}
+
+    def _evaluate(self):
+        from tracelab.artifacts import atomic_write_json
+
+        rep = evaluate_session(self.sess)
+        art = atomic_write_json(self.sess.file("report.json"), rep)
+        counts = {k: rep[k] for k in ("accuracy", "purity") if rep.get(k) is not None}
+        return [art], counts
+
+    def record(self, rrd) -> None:
+        try:
+            from tracelab import record as rec_mod
+        except ImportError:
+            raise UsageError("--rrd needs tracelab.record (Rerun recording), which is not available in this build") from None
+        t0 = time.perf_counter()
+        write_recording = getattr(rec_mod, "write_recording")
+        train, test, det = _results_for_record(self.sess, self.p)
+        write_recording(Path(rrd), model=self.sess.model(), train=train, test=test, detections=det,
+                        recording_id=f"tracelab-{self.sess.manifest['stages']['model']['key'][:12]}")
+        self.ran["record"] = {"seconds": time.perf_counter() - t0, "cached": False, "computed_s": time.perf_counter() - t0,
+                              "counts": {"rrd": str(rrd)}}
+
+
+def _model_version() -> int:
+    from tracelab.model import MODEL_VERSION
+
+    return MODEL_VERSION
+
+
+def _concat_tracks(parts):
+    from tracelab.detections import Tracks
+
+    offs, base = [np.zeros(1, dtype=np.int64)], 0
+    for p in parts:
+        offs.append(p.offsets[1:] + base)
+        base += int(p.offsets[-1])
+    cat = lambda n: np.concatenate([getattr(p, n) for p in parts])  # noqa: E731
+    return Tracks(cat("t"), cat("x"), cat("y"), np.concatenate(offs), cat("source"), cat("track_id"), cat("t0"))
+
+
+def _read_input(inp: Input, options: dict):
+    """(Detections with every row's source set, ingest summary, labels {track_id: movement})."""
+    from tracelab.detections import Detections
+
+    if inp.simulated is not None:
+        from tracelab.simulate import simulate
+
+        sim = simulate(**inp.simulated)
+        det = sim.detections
+        summary = {"inputs": [{"path": None, "format": "simulated"}], "messages_read": 0, "detections": len(det),
+                   "topics": {inp.label: {"topic": "", "type": "simulated", "messages": 0, "detections": len(det)}}}
+        labels = sim.labels
+    else:
+        try:
+            from tracelab import ingest
+
+            res = ingest.open(inp.path, **options)
+            det, summary = res.detections, res.summary
+        except ImportError:  # the importers are not part of this build: canonical tables only
+            from tracelab.tableio import read_detections
+
+            det = read_detections(inp.path)
+            summary = {"inputs": [{"path": str(inp.path), "format": "table"}], "detections": len(det)}
+        from tracelab.tableio import find_labels
+
+        labels = find_labels(inp.path)
+    src = det.source
+    empty = np.asarray(src == "", dtype=bool) if len(det) else np.zeros(0, dtype=bool)
+    if empty.any():
+        src = src.copy()
+        src[empty] = inp.label
+        det = Detections(det.t, det.track_id, det.x, det.y, src)
+    return det, summary, labels
+
+
+def _labels_for(det, labels: dict) -> tuple[list, list, list]:
+    """Ground truth {track_id: movement} of one input -> (source, track_id, movement) rows
+    for every track of that input."""
+    if not len(det):
+        return [], [], []
+    key = np.char.add(np.char.add(det.source.astype(str), "\x1f"), det.track_id.astype(str))
+    uniq = np.unique(key)
+    s_out, i_out, m_out = [], [], []
+    for k in uniq.tolist():
+        s, _, i = k.partition("\x1f")
+        m = labels.get(i)
+        if m is not None:
+            s_out.append(s)
+            i_out.append(i)
+            m_out.append(str(m))
+    return s_out, i_out, m_out
+
+
+def _results_for_record(sess, p):
+    """The stages' TrainResult / TestResult rebuilt from the session's artifacts."""
+    from tracelab import stages
+    from tracelab.artifacts import replay_from_table
+    from tracelab.detections import Report
+
+    tracks, split = sess.tracks()
+    tr_idx, te_idx = np.flatnonzero(split == "train"), np.flatnonzero(split == "test")
+    pre = sess.json("preprocess.json")["reports"]
+
+    def rep(d):
+        return Report(dict(d["counts"]), [(x["source"], x["track_id"], x["reason"]) for x in d["dropped"]])
+
+    traj, _ = sess.trajectories("train")
+    clusters, _ = sess.clusters()
+    model = sess.model()
+    train = stages.TrainResult(tracks.subset(tr_idx), rep(pre["train"]), traj, clusters, model, {})
+    test_tracks = tracks.subset(te_idx)
+    tbl, _ = sess.table("classifications.parquet", "classifications")
+    replay = replay_from_table(tbl, test_tracks)
+    test = stages.TestResult(test_tracks, rep(pre.get("test", {"counts": {}, "dropped": []})), replay,
+                             replay.final_decisions(len(test_tracks)), {})
+    return train, test, sess.detections()
+
+
+# ------------------------------------------------------------------------------ evaluation
+def evaluate_session(sess) -> dict:
+    """The figures of ``report.json`` from a session's artifacts (labels optional)."""
+    ing = sess.json("ingest.json")
+    pre = sess.json("preprocess.json")
+    clusters, ctbl = sess.clusters()
+    ftbl, _ = sess.table("final.parquet", "final")
+    model = sess.model()
+    sizes = np.bincount(clusters.labels, minlength=clusters.k).tolist()
+    rep = {
+        "schema": "report/1",
+        "inputs": [{"path": s["input"]["path"], "role": s["input"]["role"], "source": s["input"]["source"],
+                    "detections": s["detections"], "tracks": s["tracks"]} for s in ing["inputs"]],
+        "tracks_in": int(sum(s["tracks"] for s in ing["inputs"] if s["input"]["role"] == "train")),
+        "test_tracks_in": int(sum(s["tracks"] for s in ing["inputs"] if s["input"]["role"] == "test")),
+        "preprocess": {r: v["counts"] for r, v in pre["reports"].items()},
+        "holdout": pre["holdout"],
+        "train_tracks": int(ctbl.num_rows),
+        "test_tracks": int(ftbl.num_rows),
+        "k": int(clusters.k),
+        "cluster_sizes": sizes,
+        "cluster_names": list(model.names),
+        "silhouette": {str(k): v for k, v in clusters.silhouette.items()},
+        "labels": "movement" in ctbl.column_names,
+        "purity": None, "ari": None, "accuracy": None, "cluster_to_movement": None, "classification_time_s": None,
+    }
+    rep["kept"] = rep["train_tracks"] + rep["test_tracks"]
+    if "movement" in ctbl.column_names:
+        from tracelab import metrics
+
+        mv = np.asarray(ctbl.column("movement").to_pylist(), dtype=object)
+        cl = np.asarray(ctbl.column("cluster").to_numpy())
+        has = mv != ""
+        if has.any():
+            cs = metrics.cluster_scores(cl[has], mv[has])
+            rep.update(purity=cs["purity"], ari=cs["ari"], cluster_to_movement={str(k): v for k, v in cs["cluster_to_movement"].items()})
+        if "movement" in ftbl.column_names and ftbl.num_rows:
+            fm = np.asarray(ftbl.column("movement").to_pylist(), dtype=object)
+            ok = np.asarray(ftbl.column("correct").to_pylist(), dtype=bool)
+            ct = np.asarray(ftbl.column("classification_time").to_numpy(zero_copy_only=False), dtype=np.float64)
+            lab = fm != ""
+            if lab.any():
+                rep["accuracy"] = float(np.mean(ok[lab]))
+                times = np.where(np.isnan(ct), np.inf, ct)[lab]
+                st = metrics.summarise_times(times, fm[lab])
+                fin = times[np.isfinite(times)]
+                rep["classification_time_s"] = {
+                    "median": float(np.median(fin)) if fin.size else None,
+                    "mean": float(np.mean(fin)) if fin.size else None,
+                    "never": int(times.size - fin.size),
+                    "by_movement": {k: {kk: (vv if vv == vv else None) for kk, vv in v.items()} for k, v in st.items()},
+                }
+    return rep
+
+
+def _summary(sess, ctx: _Ctx, total_s: float) -> dict:
+    rep = sess.report()
+    return {
+        "session": str(sess.path),
+        "tracks_in": rep["tracks_in"] + rep["test_tracks_in"],
+        "kept": rep["kept"],
+        "train_tracks": rep["train_tracks"],
+        "test_tracks": rep["test_tracks"],
+        "clusters": rep["k"],
+        "cluster_sizes": rep["cluster_sizes"],
+        "accuracy": rep["accuracy"],
+        "purity": rep["purity"],
+        "classification_time_median_s": (rep["classification_time_s"] or {}).get("median"),
+        "stages": {k: {"seconds": round(v["seconds"], 4), "cached": v["cached"], "computed_s": round(v["computed_s"], 4),
+                       "counts": v["counts"]} for k, v in ctx.ran.items()},
+        "total_s": round(total_s, 4),
+        "artifacts": sorted({a["path"] for r in sess.manifest["stages"].values() for a in r.get("artifacts", [])}),
+        "params": ctx.p.to_dict(),
+        "holdout": ctx.holdout,
+        "report": rep,
+    }
+
+
+# ------------------------------------------------------------------------------ classify a log
+@dataclass
+class ClassifyResult:
+    """What :func:`classify_log` returns: the summary (the same as ``--json``), the paths
+    written and the final decision table (pyarrow)."""
+
+    summary: dict
+    classifications: Path
+    final: Path
+    final_table: object = None
+
+
+def load_model_or_session(path):
+    """``(TrafficModel, Session or None)`` from a ``model.npz`` or a session directory."""
+    from tracelab.errors import ModelError
+    from tracelab.model import load_model
+    from tracelab.session import Session, is_session
+
+    path = Path(path)
+    if path.is_dir():
+        if not is_session(path):
+            raise ModelError(f"{path} is a directory but not a tracelab session (no manifest.json)")
+        sess = Session(path, create=False)
+        if not sess.has("model.npz"):
+            raise ModelError(f"session {path} has no model yet; run tracelab run --session {path}")
+        return sess.model(), sess
+    return load_model(path), None
+
+
+def _params_of_model(model, **overrides):
+    import dataclasses
+
+    from tracelab.stages import Params
+
+    names = {f.name for f in dataclasses.fields(Params)}
+    method = dict((model.params or {}).get("method") or {})
+    method = {k: v for k, v in method.items() if k in names}
+    method["along"] = model.along
+    method.update({k: v for k, v in overrides.items() if v is not None})
+    return Params.from_dict(method)
+
+
+def classify_log(log, model, *, out=None, rule: str | None = None, ingest_options: dict | None = None, console=None) -> ClassifyResult:
+    """Replay the tracks of ``log`` frame by frame through the online classifier of
+    ``model`` (a ``model.npz``, a session directory or a TrafficModel). Writes
+    ``OUT/classifications.parquet`` (per frame) and ``OUT/final.parquet`` (per track)."""
+    from tracelab import stages
+    from tracelab.artifacts import (TableWriter, classifications_meta, classifications_schema, classifications_to_table,
+                                    final_to_table, write_table)
+
+    con = console or _Quiet()
+    sess = None
+    model_name = str(model) if isinstance(model, (str, os.PathLike)) else "(in memory)"
+    if isinstance(model, (str, os.PathLike)):
+        model, sess = load_model_or_session(model)
+    p = _params_of_model(model, rule=rule)
+    path = Path(log)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or directory")
+    out = Path(out) if out is not None else Path("tracelab-classify")
+    out.mkdir(parents=True, exist_ok=True)
+    inp = Input("test", path, path.name, "", 0)
+    det, summary, labels = _read_input(inp, ingest_options or {})
+    tracks, rep = stages.preprocess(det, p)
+    n_in = det.n_tracks()
+    del det
+    n = len(tracks)
+    chunk = int(RUN_DEFAULTS["chunk"])
+    final = -np.ones(n, dtype=np.int64)
+    replays = []
+    frames = 0
+    with TableWriter(out / "classifications.parquet", "classifications",
+                     classifications_schema(model.k, int(model.thr_pairs.shape[0])), classifications_meta(model)) as w:
+        with con.progress("classify", total=n) as adv:
+            for a in range(0, n, chunk):
+                idx = np.arange(a, min(n, a + chunk))
+                sub = tracks.subset(idx)
+                rp = stages.classify(model, sub, p)
+                w.write(classifications_to_table(rp, sub))
+                final[idx] = rp.final_decisions(len(sub))
+                frames += int(rp.track.size)
+                replays.append((idx, rp))
+                adv(idx.size)
+    cmap = {}
+    if sess is not None and sess.has("clusters.parquet"):
+        from tracelab.cluster import majority_map
+
+        _, ctbl = sess.clusters()
+        if "movement" in ctbl.column_names:
+            mv = np.asarray(ctbl.column("movement").to_pylist(), dtype=object)
+            cl = np.asarray(ctbl.column("cluster").to_numpy())
+            cmap = majority_map(cl[mv != ""], mv[mv != ""]) if np.any(mv != "") else {}
+    movement = predicted = ctime = None
+    accuracy = None
+    if labels and cmap:
+        from tracelab import metrics
+
+        movement = np.array([labels.get(i, "") for i in tracks.track_id.tolist()], dtype=object)
+        predicted = metrics.map_decisions(final, cmap)
+        ctime = np.full(n, np.inf)
+        for idx, rp in replays:
+            ctime[idx] = metrics.classification_times(rp, movement[idx], cmap)
+        lab = movement != ""
+        accuracy = float(np.mean(predicted[lab] == movement[lab])) if lab.any() else None
+    ftbl = final_to_table(tracks, final, model.names, movement, predicted, ctime)
+    fart = write_table(out / "final.parquet", ftbl, "final")
+    counts = np.bincount(final[final >= 0], minlength=model.k).tolist() if n else [0] * model.k
+    summary_out = {
+        "log": str(path), "model": model_name, "tracks_in": int(n_in), "tracks": n, "frames": frames,
+        "preprocess": rep.counts, "decisions": {model.names[c]: counts[c] for c in range(model.k)},
+        "accuracy": accuracy, "rule": p.rule, "along": p.along,
+        "outputs": {"classifications": str(w.path), "final": str(out / fart.name)},
+        "final": [{"source": s, "track_id": i, "decision": int(d), "name": model.names[d] if d >= 0 else None}
+                  for s, i, d in zip(tracks.source.tolist(), tracks.track_id.tolist(), final.tolist())],
+    }
+    return ClassifyResult(summary_out, w.path, out / fart.name, ftbl)
