@@ -217,7 +217,7 @@ def _batches(path: Path, lay: dict, chunk: int) -> Iterator[dict]:
             types.setdefault(wanted[k], pa.float64())
         reader = pacsv.open_csv(
             path,
-            read_options=pacsv.ReadOptions(block_size=8 << 20),
+            read_options=pacsv.ReadOptions(block_size=int(min(16 << 20, max(1 << 16, chunk * 48)))),
             parse_options=pacsv.ParseOptions(delimiter=lay["delimiter"]),
             convert_options=pacsv.ConvertOptions(column_types=types, include_columns=list(dict.fromkeys(wanted.values())), strings_can_be_null=False),
         )
