@@ -231,3 +231,74 @@ def test_view_command_from_model(tmp_path, run):
     assert reader.recordings()[0].recording_id == "model:model.npz:det.csv"
     assert len([e for e in ents if e.startswith("/map/replay/")]) == 12
     assert main(["view", str(tmp_path / "missing"), "-q"]) == 2
+
+
+def test_view_session_matches_run_rrd(tmp_path):
+    """``tracelab run --rrd`` and ``tracelab view SESSION`` give the same recording."""
+    pytest.importorskip("tracelab.pipeline")
+    from tracelab.cli import main
+    from tracelab.tableio import write_detections
+
+    det_path = write_detections(tmp_path / "sim.csv", simulate(n_tracks=120, seed=2).detections)
+    sess = tmp_path / "session"
+    run_rrd = tmp_path / "run.rrd"
+    assert main(["run", str(det_path), "--session", str(sess), "--rrd", str(run_rrd), "--k", "3", "-q"]) == 0
+    assert main(["view", str(sess), "-q"]) == 0
+    view_rrd = sess / "recording.rrd"
+    reader, ents = _read(view_rrd)
+    assert reader.recordings()[0].recording_id.startswith("tracelab-")
+    assert any(e.startswith("/map/replay/") for e in ents)
+    assert any(e.startswith("/map/train/") and e.endswith("/trajectories") for e in ents)
+    if shutil.which("rerun"):
+        r = subprocess.run(["rerun", "rrd", "compare", str(run_rrd), str(view_rrd)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr[-2000:]
+    # not a session
+    (tmp_path / "empty").mkdir()
+    assert main(["view", str(tmp_path / "empty"), "-q"]) == 2
+
+
+def test_video_file_frames(tmp_path, run):
+    """A real video through the importer: frames stored (mp4v is not decodable by Rerun, so
+    JPEG frames), centroids and boxes per frame on the frame timeline."""
+    pytest.importorskip("cv2")
+    from tracelab.ingest import video as iv
+    from tracelab.videosim import render_video
+
+    _, tr, _ = run
+    vpath = tmp_path / "v.mp4"
+    render_video(vpath, simulate(n_tracks=4, seed=0), size=(320, 240), fps=20.0)
+    res = iv.read(vpath)
+    vi = VideoInput.from_result(res, path=vpath)
+    path = write_recording(tmp_path / "v.rrd", model=tr.model, video=vi, units="px", recording_id="v")
+    _, ents = _read(path)
+    frames = sum(rb.num_rows for _, _, rb in ents["/video/frame"])
+    assert frames == res.frames
+    rb = ents["/video/frame"][0][2]
+    assert rb.column("EncodedImage:media_type").to_pylist()[0] == ["image/jpeg"]
+    n_pts = sum(len(p) for _, _, rb in ents["/video/tracks"] for p in rb.column("Points2D:positions").to_pylist())
+    assert n_pts == len(res.detections)
+
+
+def test_arc_model_undecided_rows(tmp_path):
+    """Arc-length models: rows before the gate have decision -1 (drawn grey, logged as
+    'undecided'); the reconstruction so far is the observed path."""
+    p = stages.Params(k=3, along="arc")
+    tr = stages.train(simulate(n_tracks=100, seed=0).detections, p)
+    te = stages.test(tr.model, simulate(n_tracks=10, seed=1).detections, p)
+    rp = te.replay
+    i = int(rp.track[np.flatnonzero(rp.decision < 0)[0]])
+    path = write_recording(tmp_path / "arc.rrd", model=tr.model, train=tr, test=te, recording_id="arc")
+    _, ents = _read(path)
+    e = _replay_path(te, i)
+    rows = np.flatnonzero(rp.track == i)
+    rows = rows[np.lexsort((rp.final[rows], rp.t[rows]))]
+    _, texts = _col(ents[e], "TextLog:text")
+    assert "undecided" in texts[0][0]
+    _, cols = _col(ents[e], "Points2D:colors")
+    grey = int.from_bytes(bytes([*record.GREY, 255]), "big")
+    assert cols[0][0] == grey
+    _, scal = _col(ents[e], "Scalars:scalars")
+    np.testing.assert_allclose(np.asarray(scal), np.concatenate([rp.distances[rows], rp.thresholds[rows]], axis=1))
+    _, strips = _col(ents[e], "LineStrips2D:strips")
+    ts, _, _ = te.tracks.track(i)
+    assert len(strips[0][0]) == 1 and len(strips[-1][0]) <= len(ts)

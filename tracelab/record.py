@@ -119,10 +119,14 @@ class TestInput:
 
 @dataclass
 class VideoInput:
-    """Video detections (pixels): one row per detection with its frame index, centroid and
-    optionally its box (x0, y0, x1, y1). ``t`` (optional): the detection's time on the same
-    clock as the tracks, used to map replay times to frames. ``path``: the video file, embedded
-    as an ``AssetVideo`` when ``embed`` is True."""
+    """Video detections (pixels): one row per detection with its frame index, centroid (the
+    tracked image point) and optionally its box (x0, y0, x1, y1). ``t`` (optional): the
+    detection's time on the same clock as the tracks, used to map replay times to frames.
+    ``path``: the video file. Frames: with ``embed`` the file is embedded as an ``AssetVideo``
+    (+ ``VideoFrameReference`` per frame) when Rerun can decode its codec (AV1, H.264, H.265,
+    VP9); otherwise (e.g. OpenCV's ``mp4v``) every ``frame_step``-th frame is decoded with
+    OpenCV, downscaled to at most ``max_width`` and stored as JPEG (``EncodedImage``), at most
+    ``max_frames`` frames (the step grows to fit), which bounds the file size."""
 
     frame: np.ndarray
     x: np.ndarray
@@ -132,6 +136,23 @@ class VideoInput:
     t: np.ndarray | None = None
     path: str | Path | None = None
     embed: bool = True
+    frame_step: int = 1
+    max_frames: int = 1200
+    max_width: int = 480
+    jpeg_quality: int = 70
+
+    @classmethod
+    def from_result(cls, result, path=None, **kw) -> "VideoInput":
+        """From a :class:`tracelab.ingest.video.VideoResult`: pixels and boxes per detection,
+        frame index ``round(t * fps)`` (the importer's clock starts at the first frame)."""
+        det = result.detections
+        fps = float(result.summary.get("fps") or 0.0)
+        if not fps > 0:
+            raise UsageError("the video result has no frame rate; pass frame indices yourself")
+        frame = np.rint(np.asarray(det.t, dtype=np.float64) * fps).astype(np.int64)
+        px = np.asarray(result.pixels, dtype=np.float64)
+        return cls(frame=frame, x=px[:, 0], y=px[:, 1], track_id=np.asarray(det.track_id), boxes=result.boxes,
+                   t=np.asarray(det.t), path=path, **kw)
 
 
 def _coerce(obj, cls, what):
@@ -139,7 +160,11 @@ def _coerce(obj, cls, what):
         return obj
     # stages.TrainResult / stages.TestResult
     if cls is TrainInput and hasattr(obj, "clusters") and hasattr(obj, "trajectories"):
-        return TrainInput(obj.tracks, obj.clusters.labels, obj.trajectories)
+        tracks, traj = obj.tracks, obj.trajectories
+        if len(traj) != len(tracks):  # arc-length: tracks that never reached the gate were dropped
+            index = {(str(a), str(b)): i for i, (a, b) in enumerate(zip(tracks.source, tracks.track_id))}
+            tracks = tracks.subset(np.array([index[(str(a), str(b))] for a, b in zip(traj.source, traj.track_id)], dtype=np.int64))
+        return TrainInput(tracks, obj.clusters.labels, traj)
     if cls is TestInput and hasattr(obj, "replay") and hasattr(obj, "tracks"):
         return TestInput(obj.tracks, obj.replay)
     if isinstance(obj, dict):
@@ -288,6 +313,14 @@ class _Writer:
         self.r_point = 0.06 * scale
         self.r_line = 0.04 * scale
 
+    def decision_colors(self, dec: np.ndarray) -> np.ndarray:
+        """Colour of each decision; -1 (no decision yet, arc models before the gate): grey."""
+        dec = np.asarray(dec, dtype=np.int64)
+        return np.where((dec >= 0)[:, None], self.colors[np.clip(dec, 0, None) % len(self.colors)], GREY).astype(np.uint8)
+
+    def name_of(self, d) -> str:
+        return self.names[int(d)] if 0 <= int(d) < len(self.names) else "undecided"
+
     def time_col(self, t: np.ndarray):
         import rerun as rr
 
@@ -374,6 +407,9 @@ class _Writer:
             if sel.any():
                 self.rec.log(f"map/test/{entity_name(self.names[c])}/points",
                              rr.Points2D(xy[sel], colors=[self.colors[c]], radii=[0.4 * self.r_point]), static=True)
+        sel = fr < 0
+        if sel.any():
+            self.rec.log("map/test/undecided/points", rr.Points2D(xy[sel], colors=[GREY], radii=[0.4 * self.r_point]), static=True)
 
     # -- replay ------------------------------------------------------------------------
     def log_replay(self, test: TestInput, chosen: np.ndarray, frame_of) -> dict:
@@ -383,15 +419,17 @@ class _Writer:
         tracks, rp = test.tracks, test.replay
         K, T = m.k, m.thr_pairs.shape[0]
         values = test.values
-        if values is None:
+        if values is None and m.along == "time":
             values = online_values(m, tracks.subset(chosen), rule=test.rule)
             vals_of = {int(i): j for j, i in enumerate(chosen)}
-        else:
+        elif values is not None:
             values = np.asarray(values, dtype=np.float64)
             if values.shape[0] != len(tracks) or values.shape[-1] != m.grid.n:
                 raise UsageError(f"test values must be ({len(tracks)}, 2, {m.grid.n}), got {values.shape}")
             vals_of = {int(i): int(i) for i in chosen}
-        values32 = values[:, :2].transpose(0, 2, 1).astype(np.float32)  # (B, N, 2)
+        else:  # arc-length models: the online path is not exposed; draw the observations so far
+            vals_of = None
+        values32 = values[:, :2].transpose(0, 2, 1).astype(np.float32) if values is not None else None  # (B, N, 2)
         thr_names = threshold_names(m)
         series_names = list(self.names) + thr_names
         series_colors = np.concatenate([self.colors, threshold_colors(m)]) if T else self.colors
@@ -419,11 +457,15 @@ class _Writer:
             obs = np.where(rp.final[rows], np.searchsorted(ts, rp.t[rows] + 1e-9, side="right") - 1, obs)
             obs = np.clip(obs, 0, len(ts) - 1)
             pos = np.stack([xs[obs], ys[obs]], axis=1).astype(np.float32)
-            k = np.asarray(rp.k[rows], dtype=np.int64)
-            v = values32[vals_of[int(i)]]
+            if values32 is not None:
+                k = np.asarray(rp.k[rows], dtype=np.int64)
+                v = values32[vals_of[int(i)]]
+            else:
+                k = obs + 1
+                v = np.stack([xs, ys], axis=1).astype(np.float32)
             tot = int(k.sum())
             strips_pts = v[np.arange(tot) - np.repeat(np.cumsum(k) - k, k)] if tot else np.zeros((0, 2), np.float32)
-            col = self.colors[dec % len(self.colors)]
+            col = self.decision_colors(dec)
             self.rec.log(path, series, static=True)
             self.rec.send_columns(
                 path,
@@ -439,36 +481,30 @@ class _Writer:
             change = np.concatenate([[True], dec[1:] != dec[:-1]])
             ci = np.flatnonzero(change)
             texts = [
-                (f"{tracks.track_id[i]}: {self.names[dec[c]]}" + (f" (was {self.names[dec[c - 1]]})" if c else "")
+                (f"{tracks.track_id[i]}: {self.name_of(dec[c])}" + (f" (was {self.name_of(dec[c - 1])})" if c else "")
                  + (f" at t={rp.t[rows][c]:.2f} s" + (", final" if rp.final[rows][c] else "")))
                 for c in ci
             ]
             self.rec.send_columns(
                 path,
                 indexes=[self.time_col(t_log[ci]), rr.TimeColumn("frame", sequence=frame_of(t_log)[ci])],
-                columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(ci), color=self.colors[dec[ci] % len(self.colors)]),
+                columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(ci), color=self.decision_colors(dec[ci])),
             )
         return ents
 
     # -- video -------------------------------------------------------------------------
-    def log_video(self, video: VideoInput) -> None:
+    def log_video(self, video: VideoInput) -> dict:
         import rerun as rr
 
+        info: dict = {"frames": "none"}
         frame = np.asarray(video.frame, dtype=np.int64)
         if video.path is not None and video.embed:
-            asset = rr.AssetVideo(path=str(video.path))
-            self.rec.log("video/frame", asset, static=True)
-            ts = asset.read_frame_timestamps_nanos()
-            self.rec.send_columns(
-                "video/frame",
-                indexes=[rr.TimeColumn("frame", sequence=np.arange(len(ts)))],
-                columns=rr.VideoFrameReference.columns_nanos(ts),
-            )
+            info = self._video_frames(video)
         if frame.size == 0:
-            return
+            return info
         order = np.argsort(frame, kind="stable")
         f_sorted = frame[order]
-        frames, starts, counts = np.unique(f_sorted, return_index=True, return_counts=True)
+        frames, counts = np.unique(f_sorted, return_counts=True)
         xy = np.stack([np.asarray(video.x)[order], np.asarray(video.y)[order]], axis=1).astype(np.float32)
         labels = None if video.track_id is None else np.asarray(video.track_id).astype(str)[order].tolist()
         cols = [*rr.Points2D.columns(positions=xy, labels=labels, radii=np.full(len(xy), 3.0, np.float32)).partition(counts)]
@@ -478,6 +514,65 @@ class _Writer:
             half = 0.5 * np.abs(b[:, 2:] - b[:, :2])
             cols += [*rr.Boxes2D.columns(centers=centers.astype(np.float32), half_sizes=half.astype(np.float32)).partition(counts)]
         self.rec.send_columns("video/tracks", indexes=[rr.TimeColumn("frame", sequence=frames)], columns=cols)
+        return info
+
+    def _video_frames(self, video: VideoInput) -> dict:
+        import rerun as rr
+
+        path = Path(video.path)
+        if not path.is_file():
+            raise UsageError(f"video file not found: {path}")
+        asset = rr.AssetVideo(path=str(path))
+        try:
+            ts = asset.read_frame_timestamps_nanos()
+        except RuntimeError:  # a codec Rerun cannot decode (e.g. mp4v): store JPEG frames
+            return self._jpeg_frames(video, path)
+        self.rec.log("video/frame", asset, static=True)
+        self.rec.send_columns("video/frame", indexes=[rr.TimeColumn("frame", sequence=np.arange(len(ts)))],
+                              columns=rr.VideoFrameReference.columns_nanos(ts))
+        return {"frames": "asset", "count": int(len(ts))}
+
+    def _jpeg_frames(self, video: VideoInput, path: Path) -> dict:
+        import cv2
+        import rerun as rr
+
+        cap = cv2.VideoCapture(str(path))
+        if not cap.isOpened():
+            raise UsageError(f"cannot open video {path}")
+        try:
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+            step = max(1, int(video.frame_step), -(-n // max(1, int(video.max_frames))) if n > 0 else 1)
+            blobs, index = [], []
+            scale = 1.0
+            i = 0
+            while len(blobs) < video.max_frames:
+                ok = cap.grab()
+                if not ok:
+                    break
+                if i % step == 0:
+                    ok, img = cap.retrieve()
+                    if not ok:
+                        break
+                    h, w = img.shape[:2]
+                    scale = min(1.0, video.max_width / float(w))
+                    if scale < 1.0:
+                        img = cv2.resize(img, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_AREA)
+                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(video.jpeg_quality)])
+                    if ok:
+                        blobs.append(buf.tobytes())
+                        index.append(i)
+                i += 1
+        finally:
+            cap.release()
+        if not blobs:
+            return {"frames": "none"}
+        if scale < 1.0:  # show the downscaled frames over the original pixel coordinates
+            self.rec.log("video/frame", rr.Transform3D(scale=[1.0 / scale, 1.0 / scale, 1.0]), static=True)
+        self.rec.send_columns(
+            "video/frame", indexes=[rr.TimeColumn("frame", sequence=np.asarray(index, dtype=np.int64))],
+            columns=rr.EncodedImage.columns(blob=blobs, media_type=["image/jpeg"] * len(blobs)),
+        )
+        return {"frames": "jpeg", "count": len(blobs), "step": step, "scale": scale}
 
 
 def _strips(points: np.ndarray, lengths: np.ndarray):

@@ -48,46 +48,24 @@ def _max_replay(v):
     return None if v < 0 else v
 
 
-def _key_index(source, track_id) -> dict:
-    return {(str(s), str(t)): i for i, (s, t) in enumerate(zip(np.asarray(source).tolist(), np.asarray(track_id).tolist()))}
-
-
 def inputs_from_session(path: Path) -> dict:
-    """``write_recording`` keyword arguments rebuilt from a session's artifacts (whatever of
-    them exists)."""
-    from tracelab.artifacts import replay_from_table
-    from tracelab.record import TestInput, TrainInput
+    """``write_recording`` keyword arguments rebuilt from a session's artifacts, the same way
+    ``tracelab run --rrd`` does (:func:`tracelab.pipeline._results_for_record`) and with the
+    same recording id, so both give the same recording."""
     from tracelab.session import Session
 
     s = Session(path, create=False)
-    out: dict = {"model": s.model(), "recording_id": f"session:{path.resolve().name}"}
-    if s.has("detections.parquet"):
+    try:
+        key = s.manifest["stages"]["model"]["key"]
+    except (KeyError, TypeError):
+        raise UsageError(f"session {path} has no model yet; run tracelab run first") from None
+    out: dict = {"model": s.model(), "recording_id": f"tracelab-{key[:12]}"}
+    if s.has("classifications.parquet") and s.has("clusters.parquet"):
+        from tracelab.pipeline import _results_for_record
+
+        out["train"], out["test"], out["detections"] = _results_for_record(s, None)
+    elif s.has("detections.parquet"):
         out["detections"] = s.detections()
-    if not s.has("tracks.parquet"):
-        return out
-    tracks, split = s.tracks()
-    train_idx = np.flatnonzero(split == "train")
-    test_idx = np.flatnonzero(split == "test")
-    train = tracks.subset(train_idx)
-    if s.has("clusters.parquet"):
-        cl, tbl = s.clusters()
-        key = _key_index(tbl.column("source").to_pylist(), tbl.column("track_id").to_pylist())
-        tk = list(zip(np.asarray(train.source).astype(str).tolist(), np.asarray(train.track_id).astype(str).tolist()))
-        have = np.array([k in key for k in tk], dtype=bool)
-        train = train.subset(np.flatnonzero(have))
-        labels = np.array([cl.labels[key[k]] for k, h in zip(tk, have) if h], dtype=np.int64)
-        recon = None
-        if s.has("trajectories.parquet"):
-            traj = s.trajectories("train")
-            tkey = _key_index(traj.source, traj.track_id)
-            order = [tkey.get((str(a), str(b))) for a, b in zip(train.source, train.track_id)]
-            if all(o is not None for o in order):
-                recon = traj.subset(np.asarray(order, dtype=np.int64))
-        out["train"] = TrainInput(train, labels, recon)
-    if s.has("classifications.parquet"):
-        test = tracks.subset(test_idx) if test_idx.size else tracks
-        tbl, _ = s.table("classifications.parquet", "classifications")
-        out["test"] = TestInput(test, replay_from_table(tbl, test))
     return out
 
 
