@@ -696,7 +696,9 @@ class ArcClassifier:
         mp = model.mean[:, [model.dims.index("x"), model.dims.index("y")]]  # (K, 2, N)
         self.mean_paths = mp
         self.windows: dict[int, _Window] = {}
-        self.buffers: dict[int, list] = {}
+        self.buffers: dict[int, list] = {}  # inside starts: path vertices (own arc, position)
+        self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
+        self.checked: dict[int, float] = {}  # own arc at the last match
         self._alloc(capacity)
 
     def _alloc(self, cap: int) -> None:
@@ -750,7 +752,13 @@ class ArcClassifier:
             dist[i] = w.clusters.distance(sl)[0]
             if T:
                 thr[i] = w.thresholds.distance(sl)[0]
-        dec = decide(self.model, dist, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
+        dd = dist
+        el = [i for i, q in enumerate(idx.tolist()) if q in self.eligible]
+        if el:
+            dd = dist.copy()
+            for i in el:
+                dd[i, ~self.eligible[int(idx[i])]] = np.inf
+        dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
         none = (self.k[idx] - self.j0[idx]) <= 0
         dec = np.where(none, -1, dec)
         dist = np.where(none[:, None], 0.0, dist)
@@ -778,15 +786,25 @@ class ArcClassifier:
             self._push(tr[sel], v)
             k[sel] += 1
 
-    def _align_pending(self, tr: int) -> None:
-        buf = self.buffers.pop(tr)
+    def _match(self, tr: int):
+        """Alignment of an inside start's path so far to every cluster mean path:
+        (u0 (K,), cost (K,)); also refreshes the set of clusters whose mean path the path
+        matches (RMS within one grid spacing of the best match)."""
+        buf = self.buffers[tr]
         s = np.array([q[0] for q in buf])
         pts = np.array([q[1] for q in buf])
         path = _Path(s, pts, s, s)
-        L = self.grid[-1]
-        r = np.arange(0.0, min(s[-1], L) + 1e-9, self.spacing)
+        r = np.arange(0.0, min(s[-1], self.grid[-1]) + 1e-9, self.spacing)
         pr, _ = path.at(r)
         u0, cost = _align(pr, r, self.mean_paths, self.grid)
+        rms = np.sqrt(cost)
+        best = float(np.min(rms))
+        self.eligible[tr] = rms <= best + self.spacing if np.isfinite(best) else np.ones(rms.shape[0], dtype=bool)
+        self.checked[tr] = float(s[-1])
+        return u0, cost, s, pts
+
+    def _align_pending(self, tr: int) -> None:
+        u0, cost, s, pts = self._match(tr)
         c = int(np.argmin(cost))
         u = float(u0[c]) if np.isfinite(cost[c]) else 0.0
         j0 = int(np.searchsorted(self.grid, u - 1e-9, side="left"))
@@ -875,6 +893,13 @@ class ArcClassifier:
                     self.buffers[q].append((float(sb[j]), b[j].copy()))
                     if sb[j] >= ALIGN_SPACINGS * self.spacing:
                         self._align_pending(q)
+                if self.eligible:  # aligned inside starts: extend their path, re-match
+                    keys = np.fromiter(self.eligible.keys(), dtype=np.int64)
+                    for j in np.flatnonzero((ph == self.GATED) & np.isin(tr, keys)):
+                        q = int(tr[j])
+                        self.buffers[q].append((float(sb[j]), b[j].copy()))
+                        if sb[j] >= self.checked[q] + self.spacing:
+                            self._match(q)
                 self.anchor[tr] = b
                 self.s[tr] = sb
         return self.current(idx)
@@ -883,11 +908,9 @@ class ArcClassifier:
         """End of tracks: a pending inside start is aligned with what it has; no extension."""
         idx = np.asarray(idx, dtype=np.int64)
         for q in idx:
-            if int(q) in self.buffers:
-                if len(self.buffers[int(q)]) > 1:
-                    self._align_pending(int(q))
-                else:
-                    self.buffers.pop(int(q))
+            q = int(q)
+            if q in self.buffers and self.phase[q] == self.PENDING and len(self.buffers[q]) > 1:
+                self._align_pending(q)
         return self.current(idx)
 
 
