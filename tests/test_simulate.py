@@ -168,9 +168,15 @@ def test_realistic_mode(real):
     assert len(real.movements) == 14 and {"X_to_E", "E_to_X"} <= set(real.movements)
     assert all("_to_" in m for m in real.movements)
     assert real.meta["rate"] == 10.0
-    # share of vehicles stopping at the stop line, waits 1-10 s
+    # share of vehicles stopping at the stop line (on their own: waits 1-10 s; queued behind
+    # a waiting vehicle: from 0.5 s, moving off after the one ahead)
     assert 0.30 <= tr["stopped"].mean() <= 0.45
-    assert np.all((tr["wait"][tr["stopped"]] >= 1) & (tr["wait"][tr["stopped"]] <= 10))
+    own = tr["stopped"] & ~tr["queued"]
+    assert np.all((tr["wait"][own] >= 1) & (tr["wait"][own] <= 10))
+    assert tr["queued"].sum() > 0.05 * n and not np.any(tr["queued"] & ~tr["stopped"])
+    assert np.all((tr["wait"][tr["queued"]] >= 0.5) & (tr["wait"][tr["queued"]] <= 25))
+    assert 2 < np.median(tr["wait"][tr["stopped"]]) < 7
+    assert np.all(tr["wait"][~tr["stopped"]] == 0)
     # stopped vehicles stand still: consecutive true positions barely move for seconds
     sp = real.truth.speed
     assert np.mean(sp < 0.05) > 0.05

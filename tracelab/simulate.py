@@ -30,11 +30,21 @@ Modes
   covers the whole movement within the 3 s horizon. Movement names ``"<arm>_<turn>"``, e.g.
   ``"S_left"``; ``approaches=1`` uses arm ``S`` only (3 movements), ``approaches=4`` all arms
   (12 movements). 20 Hz.
-* realistic (``realistic=True``): first detections 20–40 m before the stop line, 30–45 % of
-  vehicles stop at the stop line and wait 1–10 s, wider speed range, ~7 % of tracks first
-  seen inside the junction, tracks run 20–40 m past the junction, and a side street ``X``
-  joining the east arm 28 m from the centre (movements ``X_to_E`` and ``E_to_X``, far from
-  the centre). Movement names ``"<entry>_to_<exit>"``, e.g. ``"S_to_W"``. 10 Hz by default.
+* realistic (``realistic=True``): every path starts 45 m before the stop line and is first
+  detected 20–40 m before it; vehicles stop at the stop line (probability 0.2 at a free
+  line, waiting 1–10 s) and the ones arriving behind a waiting vehicle queue 6.5–8 m behind
+  it and move off 1.2–2 s after it, so that 35–45 % of the vehicles stop; a lane's vehicles
+  reach the stop line at least 1.2–2 s apart (a faster follower slows down: no overtaking);
+  wider speed range; ~7 % of the tracks first seen inside the junction; tracks run 20–40 m
+  past the junction; a side street ``X`` joins the east arm 28 m from the centre (movements
+  ``X_to_E`` and ``E_to_X``, far from the centre). Movement names ``"<entry>_to_<exit>"``,
+  e.g. ``"S_to_W"``. 10 Hz by default. With ``approaches=1`` the start gaps are 2.5–5.5 s
+  (one lane takes all the traffic).
+
+Limits: there is no car-following model beyond the queue and arrival-headway rules (two
+vehicles of a lane can come within 2 m of each other while braking or after the junction,
+~8 % of the vehicles in realistic mode), conflicting movements ignore each other in the
+junction, and in paper mode vehicles are independent (as in the paper's data set).
 """
 
 from __future__ import annotations
@@ -87,12 +97,20 @@ REALISTIC_DEFAULTS: dict = {
     "cruise": (5.0, 14.0),
     "start_before": (20.0, 40.0),
     "after": (20.0, 40.0),  # track continues this far past the junction box [m]
-    "stop_fraction": 0.38,  # share of vehicles that stop at the stop line
+    "stop_fraction": 0.20,  # probability that a vehicle reaching a free stop line stops
+    "queue": 1,  # 1: vehicles queue behind waiting ones (more stop); 0: independent stops
+    "queue_gap": (6.5, 8.0),  # stop-position spacing in a queue [m]
+    "startup": (1.2, 2.0),  # a queued vehicle moves off this long after the one ahead [s]
+    "min_headway": (1.2, 2.0),  # shortest time gap between vehicles of a lane at the stop line [s]
     "wait": (1.0, 10.0),  # waiting time range at the stop line [s]
     "stop_before": (0.3, 2.0),  # where a stopping vehicle halts, before the stop line [m]
     "mid_scene_fraction": 0.07,  # share of tracks first seen inside the junction box
     "side_fraction": 0.10,  # share of vehicles using the side street
 }
+
+
+#: realistic mode, ``approaches=1``: default start gap range [s] (one lane takes all vehicles)
+REALISTIC_SINGLE_LANE_HEADWAY = (2.5, 5.5)
 
 
 def movement_names(approaches: int = 1, realistic: bool = False) -> list[str]:
@@ -142,7 +160,8 @@ class SimResult:
     * ``tracks``: per-track arrays in track-id order: ``track_id``, ``movement``,
       ``t_start`` [s] (vehicle enters the simulated path), ``cruise`` [m/s], ``stopped``
       (bool), ``wait`` [s], ``first_distance`` [m] (distance of the first detection before
-      the stop line; negative once past it), ``mid_scene`` (bool, first seen inside the
+      the stop line; negative once past it), ``queued`` (bool: stopped behind a waiting
+      vehicle), ``mid_scene`` (bool, first seen inside the
       junction box), ``n_rows``, ``lateral_offset`` [m], ``turn_radius`` [m] (NaN for
       straight movements), ``half_length``, ``half_width`` [m] (vehicle size);
     * ``meta``: the parameters used (JSON-serialisable);
@@ -219,17 +238,22 @@ def _path_points(s, a, y0, turn, R, lat, rot, ox, oy):
 
 _DS = 0.25  # arc-length grid step of the speed profile [m]
 _CHUNK = 4096  # vehicles per chunk of the grid computations (bounds the memory)
+_MIN_WAIT = 0.5  # shortest standstill of a queued vehicle [s]
 
 
-def _kinematics(m, k, s_first, s_end):
+def _kinematics(m, k, s_first, s_end, s_query=None, full=True):
     """Speed profile and timing of a chunk of vehicles on an arc-length grid of ``m`` nodes.
 
     ``k`` holds per-vehicle arrays: arc start ``s1`` and length ``la`` [m], turn speed
     ``v_turn`` and ``cruise`` [m/s], ``acc``/``dec`` [m/s^2], ``stopped`` (bool), stop position
-    ``s_stop`` [m] and ``wait`` [s]. Returns ``(s, v, t, t_first, t_end)``: per vehicle the
-    nodes' arc length [m], speed [m/s] and time [s] (``m + 1`` nodes: a stopping vehicle has
-    its stop node twice, ``wait`` seconds apart), and the times [s] at which it reaches
-    ``s_first`` and ``s_end``.
+    ``s_stop`` [m], ``wait`` [s] and ``depart`` [s, vehicle clock; NaN: use ``wait``], the time
+    at which a queued vehicle moves off its stop position.
+
+    Returns a dict: ``s``, ``v``, ``t`` per vehicle and node: arc length [m], speed [m/s] and
+    time [s] (``m + 1`` nodes: a stopping vehicle has its stop node twice, ``wait`` seconds
+    apart); ``t_first``, ``t_end``, ``t_query``: the times [s] at which it reaches
+    ``s_first``, ``s_end`` and ``s_query`` (before any wait there); ``wait``: the effective
+    waiting time [s]. ``full=False`` leaves out the per-node arrays (times only).
     """
     n = k["s1"].shape[0]
     ds = _DS
@@ -237,32 +261,103 @@ def _kinematics(m, k, s_first, s_end):
     in_arc = (sg[None, :] >= k["s1"][:, None] - ds) & (sg[None, :] <= (k["s1"] + k["la"])[:, None])
     vlim = np.where(in_arc, k["v_turn"][:, None], k["cruise"][:, None])
     stopped = k["stopped"]
-    wait = k["wait"]
     stop_idx = np.clip(np.round(k["s_stop"] / ds).astype(np.int64), 0, m - 1)
     if stopped.any():
         vlim[np.flatnonzero(stopped), stop_idx[stopped]] = 0.0
     v = _speed_profile(vlim, ds, k["acc"], k["dec"])
     vmid = np.maximum(0.5 * (v[:, 1:] + v[:, :-1]), 1e-3)
     tg0 = np.concatenate([np.zeros((n, 1)), np.cumsum(ds / vmid, axis=1)], axis=1)
-    # one extra node per vehicle: a stopping vehicle stands at its stop node for ``wait``
-    # seconds; for the others the extra node just repeats the last one a moment later
-    ins = np.where(stopped, stop_idx, m - 1)
-    cols = np.arange(m + 1)
-    src = np.where(cols[None, :] <= ins[:, None], cols[None, :], cols[None, :] - 1)
-    rows_i = np.arange(n)[:, None]
-    after_ins = cols[None, :] > ins[:, None]
-    sg2 = sg[src]
-    v2 = v[rows_i, src]
-    tg = tg0[rows_i, src] + np.where(after_ins, np.where(stopped, wait, 1e-6)[:, None], 0.0)
-    idx_end = np.minimum(np.searchsorted(sg, s_end), m - 1)
-    t_end = tg0[np.arange(n), idx_end] + np.where(stopped & (idx_end > stop_idx), wait, 0.0)
-    i_first = np.minimum(np.round(s_first / ds).astype(np.int64), m - 1)
-    t_first = tg0[np.arange(n), i_first] + np.where(stopped & (i_first > stop_idx), wait, 0.0)
-    return sg2, v2, tg, t_first, t_end
+    rn = np.arange(n)
+    depart = k["depart"]
+    queued = stopped & np.isfinite(depart)
+    wait = np.where(stopped, k["wait"], 0.0)
+    wait = np.where(queued, np.maximum(np.nan_to_num(depart) - tg0[rn, stop_idx], _MIN_WAIT), wait)
+    out = {"wait": wait}
+    if full:
+        # one extra node per vehicle: a stopping vehicle stands at its stop node for ``wait``
+        # seconds; for the others the extra node just repeats the last one a moment later
+        ins = np.where(stopped, stop_idx, m - 1)
+        cols = np.arange(m + 1)
+        src = np.where(cols[None, :] <= ins[:, None], cols[None, :], cols[None, :] - 1)
+        after_ins = cols[None, :] > ins[:, None]
+        out["s"] = sg[src]
+        out["v"] = np.take_along_axis(v, src, axis=1)
+        out["t"] = np.take_along_axis(tg0, src, axis=1)
+        out["t"] += np.where(after_ins, np.where(stopped, wait, 1e-6)[:, None], 0.0)
+
+    def t_at(sq, side):
+        i = np.clip(np.round(sq / ds).astype(np.int64), 0, m - 1) if side == "round" else np.minimum(np.searchsorted(sg, sq), m - 1)
+        return tg0[rn, i] + np.where(stopped & (i > stop_idx), wait, 0.0)
+
+    out["t_end"] = t_at(s_end, "ceil")
+    out["t_first"] = t_at(s_first, "round")
+    if s_query is not None:
+        out["t_query"] = t_at(s_query, "round")
+    return out
 
 
-_FRACTIONS = ("burst_prob", "freeze_prob", "short_fraction", "stop_fraction", "mid_scene_fraction", "side_fraction", "drop_rate")
-_POSITIVE = ("cruise", "lat_acc", "accel", "decel", "headway", "duration", "short_duration", "half_length", "half_width", "burst_len", "freeze_len")
+def _chunks(n):
+    for c0 in range(0, n, _CHUNK):
+        yield c0, slice(c0, min(n, c0 + _CHUNK))
+
+
+def _platoon(lane, t_start, t_arrive, headway, cruise, v_min=3.0):
+    """Slow vehicles down so that, per ``lane``, free-flow arrivals ``t_start + t_arrive`` [s]
+    at the stop line are at least ``headway`` [s] apart in arrival order (no overtaking).
+    Returns the new cruise speeds [m/s] (the time to the line scales as 1 / cruise)."""
+    cruise = cruise.copy()
+    arrive = t_start + t_arrive
+    for ln in np.unique(lane):
+        idx = np.flatnonzero(lane == ln)
+        idx = idx[np.argsort(arrive[idx], kind="stable")]
+        prev = -np.inf
+        for j in idx:
+            target = max(arrive[j], prev + headway[j])
+            if target > arrive[j]:
+                travel = max(arrive[j] - t_start[j], 1e-3)
+                cruise[j] = max(cruise[j] * travel / (target - t_start[j]), v_min)
+            prev = target
+    return cruise
+
+
+def _queue(lane, t_start, t_arrive, t_at_stop, want_stop, wait, s_stop, gap, startup, clear=3.0):
+    """Queues at the stop lines (realistic mode): no vehicle drives through a waiting one.
+
+    Vehicles of each ``lane`` (-1: never stops) are taken in order of their free-flow arrival
+    ``t_start + t_arrive`` [s] at the stop line. A vehicle arriving before the departure of
+    earlier vehicles of its lane that stop, or within ``clear`` [s] after it (the one ahead
+    is still pulling away), queues ``gap`` [m] behind the last of them and moves
+    off ``startup`` [s] after the last of them; otherwise it stops with ``want_stop``
+    (waiting ``wait`` [s] from ``t_at_stop``, its own stop time) or drives on. Returns ``(stopped,
+    s_stop, depart)`` with ``depart`` on the vehicle clock, NaN for vehicles that leave after
+    their own ``wait``.
+    """
+    n = lane.shape[0]
+    stopped = np.zeros(n, dtype=bool)
+    s_out = s_stop.copy()
+    depart = np.full(n, np.nan)
+    arrive = t_start + t_arrive
+    for ln in np.unique(lane[lane >= 0]):
+        idx = np.flatnonzero(lane == ln)
+        idx = idx[np.argsort(arrive[idx], kind="stable")]
+        standing = []  # (absolute departure time, distance before the stop position [m])
+        for j in idx:
+            standing = [(d, q) for d, q in standing if d + clear > arrive[j]]
+            if standing:
+                stopped[j] = True
+                q = max(q for _, q in standing) + gap[j]
+                s_out[j] = max(s_stop[j] - q, 1.0)
+                dep = max(d for d, _ in standing) + startup[j]
+                depart[j] = dep - t_start[j]
+                standing.append((dep, q))
+            elif want_stop[j]:
+                stopped[j] = True
+                standing.append((t_start[j] + t_at_stop[j] + wait[j], 0.0))
+    return stopped, s_out, depart
+
+
+_FRACTIONS = ("queue", "burst_prob", "freeze_prob", "short_fraction", "stop_fraction", "mid_scene_fraction", "side_fraction", "drop_rate")
+_POSITIVE = ("min_headway", "queue_gap", "startup", "cruise", "lat_acc", "accel", "decel", "headway", "duration", "short_duration", "half_length", "half_width", "burst_len", "freeze_len")
 
 
 def _check_params(P: dict) -> None:
@@ -331,6 +426,9 @@ def simulate(
     unknown = sorted(set(params) - set(P))
     if unknown:
         raise UsageError(f"unknown simulation parameter(s): {', '.join(unknown)}; known: {', '.join(sorted(P))}")
+    if realistic and approaches == 1:
+        # one entry lane carries all the traffic: keep it below saturation (~1000 veh/h)
+        P["headway"] = REALISTIC_SINGLE_LANE_HEADWAY
     P.update(params)
     _check_params(P)
 
@@ -372,7 +470,13 @@ def simulate(
     r_nom = np.where(turn > 0, box + a, box - a)
     R = np.maximum(r_nom + rng.normal(0.0, P["radius_sd"], n), 2.5)
     R = np.where(turn == 0, 1.0, R)
-    y0 = -box - _rng_range(rng, P["start_before"], n)
+    first_before = _rng_range(rng, P["start_before"], n)  # first detection, before the stop line [m]
+    if realistic:
+        # every path starts at the same point upstream, detection begins ``first_before`` m
+        # before the stop line (vehicles do not pop up in front of one another)
+        y0 = np.full(n, -BOX - float(P["start_before"][1]) - 5.0) + (BOX - box)
+    else:
+        y0 = -box - first_before
     v_turn = np.minimum(np.sqrt(lat_acc * np.maximum(R - turn * lat, 1.0)), cruise)
     half_len = _rng_range(rng, P["half_length"], n)
     half_wid = _rng_range(rng, P["half_width"], n)
@@ -390,7 +494,7 @@ def simulate(
         s_stop = np.maximum(s_box - _rng_range(rng, P["stop_before"], n), 1.0)
         mid = (~side) & (rng.random(n) < P["mid_scene_fraction"])
         junction_len = np.where(turn == 0, 2 * box, np.maximum(s1 + la - s_box, 1.0))
-        s_first = np.where(mid, s_box + rng.uniform(0.1, 0.6, n) * junction_len, 0.0)
+        s_first = np.where(mid, s_box + rng.uniform(0.1, 0.6, n) * junction_len, s_box - first_before)
         dur_cap = np.full(n, np.inf)
     else:
         is_short = rng.random(n) < P["short_fraction"]
@@ -402,24 +506,56 @@ def simulate(
         mid = np.zeros(n, dtype=bool)
         s_first = np.zeros(n)
 
+    gaps = _rng_range(rng, P["headway"], n)
+    t_start = np.cumsum(gaps) - gaps[0] + 0.5
+
     # ---- speed profile on an arc-length grid, in chunks of vehicles ---------------------------
     m = int(np.ceil(s_end.max() / _DS)) + 2
     kin = dict(s1=s1, la=la, v_turn=v_turn, cruise=cruise, acc=acc, dec=dec, stopped=stopped, s_stop=s_stop, wait=wait)
+    kin["depart"] = np.full(n, np.nan)
+    if realistic and P["queue"]:
+        lane = np.where(side, 4, arm)
+        qgap = _rng_range(rng, P["queue_gap"], n)
+        startup = _rng_range(rng, P["startup"], n)
+        headway = _rng_range(rng, P["min_headway"], n)
+
+        m_stop = int(np.ceil(s_stop.max() / _DS)) + 8  # only the way to the stop line matters
+
+        def arrivals():
+            t_free = np.empty(n)
+            t_stop = np.empty(n)
+            for _, c in _chunks(n):
+                kc = {k: val[c] for k, val in kin.items()}
+                nc = kc["s1"].shape[0]
+                sq = s_stop[c]
+                t_free[c] = _kinematics(m_stop, {**kc, "stopped": np.zeros(nc, bool)}, sq, sq, sq, full=False)["t_query"]
+                t_stop[c] = _kinematics(m_stop, {**kc, "stopped": np.ones(nc, bool)}, sq, sq, sq, full=False)["t_query"]
+            return t_free, t_stop
+
+        # no overtaking before the stop line: a vehicle closing in on the one ahead in its lane
+        # slows to arrive at least ``headway`` after it (a platoon)
+        t_free, _ = arrivals()
+        cruise = _platoon(lane, t_start, t_free, headway, cruise)
+        v_turn = np.minimum(v_turn, cruise)
+        kin.update(cruise=cruise, v_turn=v_turn)
+        t_free, t_stop = arrivals()
+        lane_q = np.where(mov == n_main + 1, -1, lane)  # E_to_X turns off before the queue: never stops
+        stopped, s_stop, depart = _queue(lane_q, t_start, t_free, t_stop, stopped & (lane_q >= 0), wait, s_stop, qgap, startup)
+        kin.update(stopped=stopped, s_stop=s_stop, depart=depart)
     t_first = np.empty(n)
     t_last = np.empty(n)
+    wait = np.zeros(n)
     keep_grids = n * m <= 8_000_000  # small enough to keep for the second pass
     grids = {}
-    for c0 in range(0, n, _CHUNK):
-        c = slice(c0, min(n, c0 + _CHUNK))
+    for c0, c in _chunks(n):
         g = _kinematics(m, {k: val[c] for k, val in kin.items()}, s_first[c], s_end[c])
-        t_first[c] = g[3]
-        t_last[c] = np.minimum(g[4], dur_cap[c])
+        t_first[c] = g["t_first"]
+        t_last[c] = np.minimum(g["t_end"], dur_cap[c])
+        wait[c] = g["wait"]
         if keep_grids:
             grids[c0] = g
 
     # ---- global frame clock --------------------------------------------------------------
-    gaps = _rng_range(rng, P["headway"], n)
-    t_start = np.cumsum(gaps) - gaps[0] + 0.5
     period = 1.0 / rate
     t_end_all = float((t_start + t_last).max()) + 2 * period
     n_frames = int(np.ceil(t_end_all * rate)) + 2
@@ -460,11 +596,10 @@ def simulate(
     s_row = np.empty(veh.shape[0])
     v_row = np.empty(veh.shape[0])
     bounds = np.searchsorted(veh, np.arange(0, n + _CHUNK, _CHUNK))  # rows are grouped by vehicle
-    for k, c0 in enumerate(range(0, n, _CHUNK)):
-        c = slice(c0, min(n, c0 + _CHUNK))
+    for k, (c0, c) in enumerate(_chunks(n)):
         r = slice(bounds[k], bounds[k + 1])
         g = grids.pop(c0, None) or _kinematics(m, {key: val[c] for key, val in kin.items()}, s_first[c], s_end[c])
-        sg2, v2, tg = g[:3]
+        sg2, v2, tg = g["s"], g["v"], g["t"]
         nc = tg.shape[0]
         big = float(tg[:, -1].max()) + 10.0
         key_grid = (tg + np.arange(nc)[:, None] * big).ravel()
@@ -506,6 +641,7 @@ def simulate(
         "t_start": t_start,
         "cruise": cruise,
         "stopped": stopped,
+        "queued": stopped & np.isfinite(kin["depart"]),
         "wait": wait,
         "first_distance": s_box - s_first_obs,
         "mid_scene": mid,
