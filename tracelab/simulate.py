@@ -514,7 +514,7 @@ def simulate(
     kin = dict(s1=s1, la=la, v_turn=v_turn, cruise=cruise, acc=acc, dec=dec, stopped=stopped, s_stop=s_stop, wait=wait)
     kin["depart"] = np.full(n, np.nan)
     if realistic and P["queue"]:
-        lane = np.where(side, 4, arm)
+        lane = np.where(mov == n_main, 4, np.where(mov == n_main + 1, 5, arm))  # X_to_E: 4, E_to_X: 5
         qgap = _rng_range(rng, P["queue_gap"], n)
         startup = _rng_range(rng, P["startup"], n)
         headway = _rng_range(rng, P["min_headway"], n)
@@ -539,7 +539,7 @@ def simulate(
         v_turn = np.minimum(v_turn, cruise)
         kin.update(cruise=cruise, v_turn=v_turn)
         t_free, t_stop = arrivals()
-        lane_q = np.where(mov == n_main + 1, -1, lane)  # E_to_X turns off before the queue: never stops
+        lane_q = np.where(lane == 5, -1, lane)  # E_to_X (a left turn off the main road) never stops
         stopped, s_stop, depart = _queue(lane_q, t_start, t_free, t_stop, stopped & (lane_q >= 0), wait, s_stop, qgap, startup)
         kin.update(stopped=stopped, s_stop=s_stop, depart=depart)
     t_first = np.empty(n)
