@@ -55,22 +55,32 @@ def main(argv=None) -> int:
     train_sim, tr, te, values = build(a.tracks)
     train = TrainInput(tr.tracks, tr.clusters.labels, tr.trajectories)
     ok = True
+    # warm-up: the first write in a process also pays for importing rerun's modules
+    t0 = time.perf_counter()
+    write_recording(out / "warmup.rrd", model=tr.model, train=train, test=TestInput(te.tracks, te.replay, values),
+                    detections=train_sim.detections, recording_id="bench")
+    print(f"{'first write in the process (imports rerun)':45s} write {time.perf_counter() - t0:6.2f} s")
     for label, cap, vals in (
         (f"replay {DEFAULT_MAX_REPLAY} (default), values given", DEFAULT_MAX_REPLAY, values),
         ("replay all, values given", None, values),
         (f"replay {DEFAULT_MAX_REPLAY} (default), values recomputed", DEFAULT_MAX_REPLAY, None),
     ):
         path = out / f"bench-{'all' if cap is None else cap}{'' if vals is not None else '-recomputed'}.rrd"
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         write_recording(path, model=tr.model, train=train, test=TestInput(te.tracks, te.replay, vals),
                         detections=train_sim.detections, recording_id="bench", max_replay=cap)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         mb = path.stat().st_size / 1e6
         good = dt < TARGET_S and mb < TARGET_MB
         ok &= good
-        print(f"{label:45s} write {dt:6.2f} s ({dt / TARGET_S:4.2f} x target {TARGET_S:.0f} s)   "
+        print(f"{label:45s} write {dt:6.2f} s ({dt / TARGET_S:4.2f} x target {TARGET_S:.0f} s; cpu {cpu:5.2f} s)   "
               f"file {mb:6.1f} MB ({mb / TARGET_MB:4.2f} x target {TARGET_MB:.0f} MB)   {'ok' if good else 'MISSED'}")
-    print(f"files in {out}")
+    try:
+        import os
+
+        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus; files in {out}")
+    except OSError:
+        print(f"files in {out}")
     return 0 if ok else 1
 
 

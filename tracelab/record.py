@@ -50,7 +50,7 @@ Threshold ellipses use the barycenter covariances the same way.
 
 Frame sequence: the video frame index when video input is given (log times are mapped to
 frames through the video's (time, frame) pairs); otherwise the rank of the log time among all
-distinct replay times (rounded to 1 us), which for camera-clock data is the frame number.
+distinct test replay times (rounded to 1 us), which for camera-clock data is the frame number.
 
 Determinism: ``send_properties=False`` (no recording start time), ``log_time`` and
 ``log_tick`` disabled, a fixed recording id (``recording_id``, e.g. the session name),
@@ -314,9 +314,11 @@ class _Writer:
         self.r_line = 0.04 * scale
 
     def decision_colors(self, dec: np.ndarray) -> np.ndarray:
-        """Colour of each decision; -1 (no decision yet, arc models before the gate): grey."""
+        """Colour of each decision as packed 0xRRGGBBAA; -1 (no decision yet, arc models
+        before the gate): grey."""
         dec = np.asarray(dec, dtype=np.int64)
-        return np.where((dec >= 0)[:, None], self.colors[np.clip(dec, 0, None) % len(self.colors)], GREY).astype(np.uint8)
+        rgb = np.where((dec >= 0)[:, None], self.colors[np.clip(dec, 0, None) % len(self.colors)], GREY).astype(np.uint32)
+        return (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | np.uint32(255)
 
     def name_of(self, d) -> str:
         return self.names[int(d)] if 0 <= int(d) < len(self.names) else "undecided"
@@ -434,61 +436,68 @@ class _Writer:
         series_names = list(self.names) + thr_names
         series_colors = np.concatenate([self.colors, threshold_colors(m)]) if T else self.colors
         series = rr.SeriesLines(names=series_names, colors=series_colors, widths=[1.5] * K + [1.0] * T)
-        # rows of each chosen track: Replay rows are sorted by (track, t, final)
-        order = np.argsort(rp.track, kind="stable")
-        tr_sorted = rp.track[order]
-        lo = np.searchsorted(tr_sorted, chosen, side="left")
-        hi = np.searchsorted(tr_sorted, chosen, side="right")
+        # rows of every chosen track, sorted by (track, t, final); per-row values computed for
+        # all rows at once, the loop only slices
+        sel_rows = np.flatnonzero(np.isin(rp.track, chosen))
+        order = sel_rows[np.lexsort((rp.final[sel_rows], rp.t[sel_rows], rp.track[sel_rows]))]
+        tr_o = rp.track[order]
+        lo = np.searchsorted(tr_o, chosen, side="left")
+        hi = np.searchsorted(tr_o, chosen, side="right")
+        t_o = rp.t[order]
+        t_log_all = t_o + tracks.t0[tr_o]
+        frame_all = np.asarray(frame_of(t_log_all), dtype=np.int64)
+        dec_all = np.asarray(rp.decision[order], dtype=np.int64)
+        col_all = self.decision_colors(dec_all)
+        scal_all = np.concatenate([rp.distances[order], rp.thresholds[order]], axis=1)
+        k_all = np.asarray(rp.k[order], dtype=np.int64)
+        static = [series, rr.Points2D.from_fields(radii=[2.0 * self.r_point]), rr.LineStrips2D.from_fields(radii=[self.r_line])]
         ents = {}
         for j, i in enumerate(chosen):
-            rows = order[lo[j]:hi[j]]
-            rows = rows[np.lexsort((rp.final[rows], rp.t[rows]))]
-            if rows.size == 0:
+            a, b = lo[j], hi[j]
+            if a == b:
                 continue
             path = f"map/replay/{entity_name(f'{tracks.source[i]}:{tracks.track_id[i]}' if tracks.source[i] else tracks.track_id[i])}"
             ents[int(i)] = path
-            t_log = rp.t[rows] + tracks.t0[i]
-            idx = [self.time_col(t_log), rr.TimeColumn("frame", sequence=frame_of(t_log))]
-            dec = np.asarray(rp.decision[rows], dtype=np.int64)
-            # positions: observation rows are the track's first observations in order; the
-            # final (horizon) row repeats the last observation
+            t_rows = t_o[a:b]
+            final = rp.final[order[a:b]]
             ts, xs, ys = tracks.track(i)
-            obs = np.minimum(np.searchsorted(ts, rp.t[rows] - 1e-9, side="left"), len(ts) - 1)
-            obs = np.where(rp.final[rows], np.searchsorted(ts, rp.t[rows] + 1e-9, side="right") - 1, obs)
-            obs = np.clip(obs, 0, len(ts) - 1)
+            # observation rows are the track's first observations in order; the final
+            # (horizon) row repeats the last observation at or before the horizon
+            obs = np.searchsorted(ts, t_rows + 1e-9, side="right") - 1
+            obs = np.clip(np.where(final, obs, np.minimum(obs, np.searchsorted(ts, t_rows - 1e-9, side="left"))), 0, len(ts) - 1)
             pos = np.stack([xs[obs], ys[obs]], axis=1).astype(np.float32)
             if values32 is not None:
-                k = np.asarray(rp.k[rows], dtype=np.int64)
+                k = k_all[a:b]
                 v = values32[vals_of[int(i)]]
             else:
                 k = obs + 1
                 v = np.stack([xs, ys], axis=1).astype(np.float32)
             tot = int(k.sum())
             strips_pts = v[np.arange(tot) - np.repeat(np.cumsum(k) - k, k)] if tot else np.zeros((0, 2), np.float32)
-            col = self.decision_colors(dec)
-            self.rec.log(path, series, static=True)
+            col = col_all[a:b]
+            t_log = t_log_all[a:b]
+            frames = frame_all[a:b]
+            self.rec.log(path, *static, static=True)
             self.rec.send_columns(
                 path,
-                indexes=idx,
+                indexes=[self.time_col(t_log), rr.TimeColumn("frame", sequence=frames)],
                 columns=[
-                    *rr.Points2D.columns(positions=pos, colors=col, radii=np.full(len(rows), 2.0 * self.r_point, np.float32)),
-                    *rr.LineStrips2D.columns(
-                        strips=_strips(strips_pts, k), colors=col
-                    ),
-                    *rr.Scalars.columns(scalars=np.concatenate([rp.distances[rows], rp.thresholds[rows]], axis=1)),
+                    *rr.Points2D.columns(positions=pos, colors=col),
+                    *rr.LineStrips2D.columns(strips=_strips(strips_pts, k), colors=col),
+                    *rr.Scalars.columns(scalars=scal_all[a:b]),
                 ],
             )
-            change = np.concatenate([[True], dec[1:] != dec[:-1]])
-            ci = np.flatnonzero(change)
+            dec = dec_all[a:b]
+            ci = np.flatnonzero(np.concatenate([[True], dec[1:] != dec[:-1]]))
             texts = [
-                (f"{tracks.track_id[i]}: {self.name_of(dec[c])}" + (f" (was {self.name_of(dec[c - 1])})" if c else "")
-                 + (f" at t={rp.t[rows][c]:.2f} s" + (", final" if rp.final[rows][c] else "")))
+                f"{tracks.track_id[i]}: {self.name_of(dec[c])}" + (f" (was {self.name_of(dec[c - 1])})" if c else "")
+                + f" at t={t_rows[c]:.2f} s" + (", final" if final[c] else "")
                 for c in ci
             ]
             self.rec.send_columns(
                 path,
-                indexes=[self.time_col(t_log[ci]), rr.TimeColumn("frame", sequence=frame_of(t_log)[ci])],
-                columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(ci), color=self.decision_colors(dec[ci])),
+                indexes=[self.time_col(t_log[ci]), rr.TimeColumn("frame", sequence=frames[ci])],
+                columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(ci), color=col[ci]),
             )
         return ents
 
@@ -658,8 +667,7 @@ def write_recording(
     if test is not None:
         chosen = _choose_replay(len(test.tracks), max_replay)
         rp = test.replay
-        in_chosen = np.isin(rp.track, chosen)
-        t_all = rp.t[in_chosen] + test.tracks.t0[rp.track[in_chosen]]
+        t_all = rp.t + test.tracks.t0[rp.track]  # every test row: frame numbers do not depend on the cap
     time_kind = "timestamp" if t_all.size and float(np.nanmax(np.abs(t_all))) > 1e8 else "duration"
     frame_of = _frame_mapper(t_all, video)
 

@@ -60,6 +60,9 @@ def inputs_from_session(path: Path) -> dict:
     except (KeyError, TypeError):
         raise UsageError(f"session {path} has no model yet; run tracelab run first") from None
     out: dict = {"model": s.model(), "recording_id": f"tracelab-{key[:12]}"}
+    units = _session_units(s)
+    if units:
+        out["units"] = units
     if s.has("classifications.parquet") and s.has("clusters.parquet"):
         from tracelab.pipeline import _results_for_record
 
@@ -67,6 +70,32 @@ def inputs_from_session(path: Path) -> dict:
     elif s.has("detections.parquet"):
         out["detections"] = s.detections()
     return out
+
+
+def _session_units(s) -> str | None:
+    """"px" when every ingested input reports pixel coordinates (uncalibrated video), else None
+    (metres, the default). Looks for ``units`` in the ingest summaries: a string ("px"/"m") or
+    a mapping with an ``x`` entry."""
+    try:
+        ing = s.json("ingest.json") if s.has("ingest.json") else None
+    except Exception:  # an unreadable summary must not stop the recording
+        return None
+    found = []
+
+    def walk(o):
+        if isinstance(o, dict):
+            for k, v in o.items():
+                if k == "units":
+                    found.append(v.get("x") if isinstance(v, dict) else v)
+                else:
+                    walk(v)
+        elif isinstance(o, list):
+            for v in o:
+                walk(v)
+
+    walk(ing)
+    found = [f for f in found if isinstance(f, str)]
+    return "px" if found and all(f == "px" for f in found) else None
 
 
 def inputs_from_model(model_path: Path, det_path: Path | None) -> dict:
