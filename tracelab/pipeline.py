@@ -25,9 +25,10 @@ tracks; 0 disables it).
 
 Test hook (for the crash-safety tests): ``TRACELAB_DEBUG_HOOK`` holds comma-separated
 directives ``sleep=SECONDS`` (pause after every committed stage) and
-``kill=POINT:NAME`` (SIGKILL this process at a point: ``tmp_written`` / ``renamed`` with an
-artifact file name, ``before_manifest`` / ``committed`` with a stage name; ``*`` matches
-any name).
+``kill=POINT:NAME[:N]`` (SIGKILL this process the N-th time, default 1st, it reaches a
+point: ``tmp_written`` / ``renamed`` with an artifact file name, including
+``manifest.json``; ``before_manifest`` / ``committed`` with a stage name; ``*`` matches any
+name).
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ import numpy as np
 
 from tracelab.errors import InputError, UsageError
 
-__all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "run", "RunResult", "sample_logs", "holdout_mask", "resolve_params"]
+__all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "run", "RunResult", "classify_log", "ClassifyResult", "sample_logs",
+           "holdout_mask", "param_fields", "param_dict", "resolve_params", "evaluate_session", "load_model_or_session"]
 
 #: defaults of ``tracelab run`` / :func:`run` that differ from (or are not) method
 #: parameters; the ONE place to change them.
@@ -72,16 +74,20 @@ _SAMPLE_SUFFIXES = (".parquet", ".csv", ".mcap", ".bag", ".db3", ".csv.gz")
 
 
 # ------------------------------------------------------------------------------ test hook
-def _parse_hook() -> tuple[float, list[tuple[str, str]]]:
+def _parse_hook() -> tuple[float, list[tuple[str, str, int]]]:
     sleep, kills = 0.0, []
     for d in filter(None, (s.strip() for s in os.environ.get("TRACELAB_DEBUG_HOOK", "").split(","))):
         k, _, v = d.partition("=")
         if k == "sleep":
             sleep = float(v)
         elif k == "kill":
-            point, _, name = v.partition(":")
-            kills.append((point, name or "*"))
+            point, _, rest = v.partition(":")
+            name, _, nth = rest.partition(":")
+            kills.append((point, name or "*", int(nth or 1)))
     return sleep, kills
+
+
+_HOOK_SEEN: dict[tuple[str, str], int] = {}
 
 
 def debug_hook(point: str, name: str) -> None:
@@ -89,9 +95,11 @@ def debug_hook(point: str, name: str) -> None:
     if "TRACELAB_DEBUG_HOOK" not in os.environ:
         return
     sleep, kills = _parse_hook()
-    for p, n in kills:
+    for p, n, nth in kills:
         if p == point and n in ("*", name):
-            os.kill(os.getpid(), signal.SIGKILL)
+            _HOOK_SEEN[(p, n)] = _HOOK_SEEN.get((p, n), 0) + 1
+            if _HOOK_SEEN[(p, n)] == nth:
+                os.kill(os.getpid(), signal.SIGKILL)
     if sleep and point == "committed":
         time.sleep(sleep)
 
@@ -147,20 +155,55 @@ def sample_logs() -> Path | None:
     return None
 
 
-def resolve_params(params=None, **overrides):
-    """A :class:`tracelab.stages.Params` from RUN_DEFAULTS, ``params`` and overrides
-    (None values ignored)."""
-    from tracelab.stages import Params
+def param_fields() -> list[tuple[str, str, object]]:
+    """``(name, annotation, default)`` of every :class:`tracelab.stages.Params` field.
 
-    base = {"along": RUN_DEFAULTS["along"]}
+    Read from the source of ``tracelab/stages.py`` (its ``ast``) rather than by importing
+    it: importing the stages pulls in scikit-learn (about 1 s), which a fully cached run
+    and the CLI's option parsing must not pay. Falls back to importing when a default is
+    not a literal."""
+    import ast
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec("tracelab.stages")
+        tree = ast.parse(Path(spec.origin).read_text())
+        cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Params")
+        out = []
+        for n in cls.body:
+            if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name):
+                if n.value is None:
+                    raise ValueError("field without a default")
+                out.append((n.target.id, ast.unparse(n.annotation), ast.literal_eval(n.value)))
+        return out
+    except Exception:  # noqa: BLE001 - any surprise: ask the dataclass itself
+        import dataclasses
+
+        from tracelab.stages import Params
+
+        return [(f.name, str(f.type), f.default) for f in dataclasses.fields(Params)]
+
+
+def param_dict(params=None, **overrides) -> dict:
+    """The method parameters as a plain dict: Params defaults, RUN_DEFAULTS, ``params``
+    (a Params or a dict), then overrides (None values ignored). Not validated: see
+    :func:`resolve_params`."""
+    base = {name: default for name, _, default in param_fields()}
+    base["along"] = RUN_DEFAULTS["along"]
     if params is not None:
         base.update(params.to_dict() if hasattr(params, "to_dict") else dict(params))
     base.update({k: v for k, v in overrides.items() if v is not None})
-    return Params.from_dict(base)
+    return base
 
 
-def _stage_params(stage: str, p) -> dict:
-    d = p.to_dict()
+def resolve_params(params=None, **overrides):
+    """A validated :class:`tracelab.stages.Params` (see :func:`param_dict`)."""
+    from tracelab.stages import Params
+
+    return Params.from_dict(param_dict(params, **overrides))
+
+
+def _stage_params(stage: str, d: dict) -> dict:
     known = {n for names in STAGE_PARAMS.values() for n in names}
     out = {n: d[n] for n in STAGE_PARAMS[stage]}
     if stage not in ("ingest", "evaluate"):
@@ -226,7 +269,10 @@ def run(
     t_start = time.perf_counter()
     logs = [logs] if isinstance(logs, (str, os.PathLike)) else list(logs or [])
     test = [test] if isinstance(test, (str, os.PathLike)) else list(test or [])
-    p = resolve_params(params, **overrides)
+    pdict = param_dict(params, **overrides)
+    unknown = set(pdict) - {n for n, _, _ in param_fields()}
+    if unknown:
+        raise UsageError(f"unknown parameters: {', '.join(sorted(unknown))}")
     holdout = RUN_DEFAULTS["holdout"] if holdout is None else float(holdout)
     if not 0 <= holdout < 1:
         raise UsageError(f"holdout must be in [0, 1), not {holdout:g}")
@@ -238,17 +284,21 @@ def run(
     inputs, notes = _resolve_inputs(sess, logs, test)
     for n in notes:
         con.info(n)
-    config = {"params": p.to_dict(), "holdout": holdout, "inputs": [i.to_dict() for i in inputs], "ingest_options": ingest_options}
+    config = {"params": pdict, "holdout": holdout, "inputs": [i.to_dict() for i in inputs], "ingest_options": ingest_options}
     from tracelab.artifacts import atomic_write_json
 
-    atomic_write_json(sess.file("config.json"), config)
+    from tracelab.console import dumps
+
+    cfg = sess.file("config.json")
+    if not cfg.is_file() or cfg.read_text() != dumps(config, indent=1) + "\n":
+        atomic_write_json(cfg, config)
     sess.manifest.update({
-        "inputs": [i.to_dict() for i in inputs], "params": p.to_dict(), "holdout": holdout,
+        "inputs": [i.to_dict() for i in inputs], "params": pdict, "holdout": holdout,
         "ingest_options": ingest_options, "dependencies": dependency_versions(), "complete": False,
     })
     sess.save_manifest()
 
-    ctx = _Ctx(sess, p, con, force, holdout, inputs, ingest_options)
+    ctx = _Ctx(sess, pdict, con, force, holdout, inputs, ingest_options)
     for stage in STAGES:
         ctx.do(stage)
     if rrd is not None:
@@ -292,10 +342,22 @@ def _resolve_inputs(sess, logs, test) -> tuple[list[Input], list[str]]:
 class _Ctx:
     """State of one run: which stages ran, what they cost."""
 
-    def __init__(self, sess, p, con, force, holdout, inputs, ingest_options):
-        self.sess, self.p, self.con, self.force, self.holdout = sess, p, con, force, holdout
+    def __init__(self, sess, pdict, con, force, holdout, inputs, ingest_options):
+        self.sess, self.pdict, self.con, self.force, self.holdout = sess, pdict, con, force, holdout
         self.inputs, self.ingest_options = inputs, ingest_options
         self.ran: dict[str, dict] = {}
+        self._p = None
+
+    @property
+    def p(self):
+        """The validated Params, built when a stage first has to run (a fully cached run
+        never imports the numeric stages). Values were validated when cached."""
+        if self._p is None:
+            from tracelab.stages import Params
+
+            self._p = Params.from_dict(self.pdict)
+            self.pdict = self._p.to_dict()
+        return self._p
 
     # --- generic caching ----------------------------------------------------------
     def _inputs_of(self, stage: str) -> dict:
@@ -316,12 +378,15 @@ class _Ctx:
         return {s: h(s) for s in STAGES[:-1]}
 
     def do(self, stage: str) -> None:
-        key = _key(stage, self._inputs_of(stage), _stage_params(stage, self.p))
+        key = _key(stage, self._inputs_of(stage), _stage_params(stage, self.pdict))
         if not self.force and self.sess.check(stage, key):
             rec = self.sess.stage(stage)
             self.ran[stage] = {"seconds": 0.0, "cached": True, "computed_s": rec["seconds"], "counts": rec.get("counts", {})}
             self.con.debug(f"{stage}: cached")
             return
+        if self._p is None:
+            self.p  # noqa: B018 - validate the parameters before running anything
+            key = _key(stage, self._inputs_of(stage), _stage_params(stage, self.pdict))
         t0 = time.perf_counter()
         artifacts, counts = getattr(self, f"_{stage}")()
         dt = time.perf_counter() - t0
@@ -673,9 +738,23 @@ def evaluate_session(sess) -> dict:
                     "median": float(np.median(fin)) if fin.size else None,
                     "mean": float(np.mean(fin)) if fin.size else None,
                     "never": int(times.size - fin.size),
-                    "by_movement": {k: {kk: (vv if vv == vv else None) for kk, vv in v.items()} for k, v in st.items()},
+                    "by_movement": st,
                 }
-    return rep
+    return _finite(rep)
+
+
+def _finite(o):
+    """JSON-safe copy: non-finite floats become None (e.g. a classification time that
+    never settled)."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, (float, np.floating)):
+        return float(o) if np.isfinite(o) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    return o
 
 
 def _summary(sess, ctx: _Ctx, total_s: float) -> dict:
@@ -695,7 +774,7 @@ def _summary(sess, ctx: _Ctx, total_s: float) -> dict:
                        "counts": v["counts"]} for k, v in ctx.ran.items()},
         "total_s": round(total_s, 4),
         "artifacts": sorted({a["path"] for r in sess.manifest["stages"].values() for a in r.get("artifacts", [])}),
-        "params": ctx.p.to_dict(),
+        "params": ctx.pdict,
         "holdout": ctx.holdout,
         "report": rep,
     }

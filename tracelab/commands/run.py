@@ -28,17 +28,15 @@ PARAM_HELP = {
 
 
 def _param_fields():
-    """(name, type, default) of every stages.Params field, from the dataclass itself."""
-    import dataclasses
-
-    from tracelab.stages import Params
+    """(name, type, default, annotation) of every stages.Params field (read without
+    importing the numeric stages; see tracelab.pipeline.param_fields)."""
+    from tracelab.pipeline import param_fields
 
     out = []
-    for f in dataclasses.fields(Params):
-        ann = str(f.type)
+    for name, ann, default in param_fields():
         base = ann.replace(" ", "").split("|")[0]
-        typ = {"int": int, "float": float, "str": str, "bool": str}.get(base, str)
-        out.append((f.name, typ, f.default, ann))
+        typ = {"int": int, "float": float, "str": str}.get(base, str)
+        out.append((name, typ, default, ann))
     return out
 
 

@@ -1,0 +1,180 @@
+"""The run pipeline: stages, caching by content, partial reruns, holdout, test logs."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tracelab import pipeline, stages
+from tracelab.errors import InputError, UsageError
+from tracelab.session import Session
+from tracelab.simulate import simulate
+from tracelab.tableio import write_detections, write_labels
+
+
+def _write_log(path, n, seed):
+    sim = simulate(n_tracks=n, seed=seed)
+    write_detections(path, sim.detections)
+    write_labels(path.with_name(path.name.split(".")[0] + ".labels.csv"), sim.labels)
+    return sim
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("logs")
+    _write_log(d / "train.parquet", 200, 11)
+    _write_log(d / "test.parquet", 60, 12)
+    return d
+
+
+def _ran(res):
+    return {k for k, v in res.stages.items() if not v["cached"]}
+
+
+def _stat(sess):
+    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in sess.path.iterdir() if p.name != "manifest.json"}
+
+
+def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
+    S = tmp_path / "S"
+    log = logs / "train.parquet"
+    t0 = time.perf_counter()
+    r1 = pipeline.run([log], session=S, k=3)
+    cold = time.perf_counter() - t0
+    assert _ran(r1) == set(pipeline.STAGES)
+    assert set(r1.summary["artifacts"]) >= {
+        "detections.parquet", "tracks.parquet", "trajectories.parquet", "clusters.parquet", "model.npz",
+        "classifications.parquet", "final.parquet", "report.json", "labels.parquet",
+    }
+    s = r1.summary
+    assert s["tracks_in"] == 200 and s["kept"] == s["train_tracks"] + s["test_tracks"]
+    assert s["clusters"] == 3 and s["accuracy"] >= 0.9 and s["purity"] >= 0.95
+    before = _stat(r1.session)
+
+    t0 = time.perf_counter()
+    r2 = pipeline.run([log], session=S, k=3)
+    warm = time.perf_counter() - t0
+    assert _ran(r2) == set()
+    assert _stat(r2.session) == before  # nothing rewritten
+    assert cold / warm >= 5, (cold, warm)
+    for key in ("accuracy", "purity", "clusters", "cluster_sizes", "kept"):
+        assert r2.summary[key] == s[key]
+
+    # a classification parameter: classify and evaluate only
+    r3 = pipeline.run([log], session=S, k=3, rule="nearest")
+    assert _ran(r3) == {"classify", "evaluate"}
+    # a clustering parameter: cluster onwards
+    r4 = pipeline.run([log], session=S, k=2)
+    assert _ran(r4) == {"cluster", "model", "classify", "evaluate"}
+    assert r4.summary["clusters"] == 2
+    # a preprocessing parameter that changes nothing (no track is that short): preprocess
+    # reruns, writes identical tracks, and everything downstream is reused (keys are content)
+    r5 = pipeline.run([log], session=S, k=2, min_duration=1.5)
+    assert _ran(r5) == {"preprocess"}
+    # one that drops tracks: everything after ingest
+    r5 = pipeline.run([log], session=S, k=2, min_duration=3.0)
+    assert _ran(r5) == set(pipeline.STAGES) - {"ingest"}
+    assert r5.summary["kept"] < s["kept"]
+    # back to earlier parameters: recomputed (one artifact per stage), equal results
+    r6 = pipeline.run([log], session=S, k=3)
+    assert r6.summary["accuracy"] == s["accuracy"] and r6.summary["cluster_sizes"] == s["cluster_sizes"]
+    # --force reruns everything
+    r7 = pipeline.run([log], session=S, k=3, force=True)
+    assert _ran(r7) == set(pipeline.STAGES)
+    # the manifest records provenance
+    m = Session(S).manifest
+    assert m["complete"] is True
+    assert m["inputs"][0]["blake2b"] and m["inputs"][0]["size"] == log.stat().st_size
+    assert m["params"]["k"] == 3 and m["dependencies"]["numpy"]
+    for st in pipeline.STAGES:
+        assert m["stages"][st]["artifacts"] and "seconds" in m["stages"][st]
+
+
+def test_changed_input_content_reruns_ingest(logs, tmp_path):
+    log = tmp_path / "train.parquet"
+    log.write_bytes((logs / "train.parquet").read_bytes())
+    r1 = pipeline.run([log], session=tmp_path / "S", k=3)
+    sim = _write_log(log, 120, 99)  # new content, same path
+    r2 = pipeline.run([log], session=tmp_path / "S", k=3)
+    assert "ingest" in _ran(r2) and r2.summary["tracks_in"] == 120 != r1.summary["tracks_in"]
+    assert len(sim.labels) == 120
+
+
+def test_pipeline_equals_stages_and_chunking_does_not_change_results(logs, tmp_path, monkeypatch):
+    log = logs / "train.parquet"
+    r = pipeline.run([log], session=tmp_path / "A", k=3)
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 37)
+    rc = pipeline.run([log], session=tmp_path / "B", k=3)
+    a, b = Session(tmp_path / "A"), Session(tmp_path / "B")
+    ta, _ = a.trajectories()
+    tb, _ = b.trajectories()
+    np.testing.assert_allclose(tb.values, ta.values, rtol=0, atol=1e-9)
+    assert pd.read_parquet(a.file("final.parquet")).equals(pd.read_parquet(b.file("final.parquet")))
+    assert r.summary["accuracy"] == rc.summary["accuracy"]
+
+    # the pipeline's model is the stages' model on the session's training tracks
+    p = stages.Params(k=3)
+    tracks, _ = a.tracks("train")
+    traj = stages.reconstruct(tracks, p)
+    cl = stages.cluster_tracks(traj, p)
+    model = stages.build_model(traj, cl.labels, p)
+    m = a.model()
+    np.testing.assert_allclose(m.mean, model.mean, atol=1e-9)
+    np.testing.assert_allclose(m.cov, model.cov, atol=1e-9)
+    np.testing.assert_array_equal(a.clusters()[0].labels, cl.labels)
+
+
+def test_holdout_is_deterministic_by_track(logs, tmp_path):
+    src = np.array(["a"] * 500, dtype=object)
+    tid = np.array([f"t{i}" for i in range(500)], dtype=object)
+    m = pipeline.holdout_mask(src, tid, 0.2)
+    perm = np.random.default_rng(0).permutation(500)
+    np.testing.assert_array_equal(pipeline.holdout_mask(src[perm], tid[perm], 0.2), m[perm])
+    assert 0.13 < m.mean() < 0.27
+    assert not pipeline.holdout_mask(src, tid, 0.0).any()
+    # other tracks do not move a track between train and test
+    np.testing.assert_array_equal(pipeline.holdout_mask(src[:100], tid[:100], 0.2), m[:100])
+
+    r = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, holdout=0)
+    assert r.summary["test_tracks"] == 0 and r.summary["accuracy"] is None
+    with pytest.raises(UsageError, match="holdout"):
+        pipeline.run([logs / "train.parquet"], session=tmp_path / "S", holdout=1.5)
+
+
+def test_test_logs_are_classified_and_scored(logs, tmp_path):
+    r = pipeline.run([logs / "train.parquet"], [logs / "test.parquet"], session=tmp_path / "S", k=3)
+    s = r.summary
+    assert s["train_tracks"] == 200 and s["test_tracks"] == 60 and s["tracks_in"] == 260
+    fin = pd.read_parquet(r.session.file("final.parquet"))
+    assert set(fin["source"]) == {"test.parquet"} and len(fin) == 60
+    assert fin["correct"].mean() == pytest.approx(s["accuracy"])
+    assert s["accuracy"] >= 0.9
+    cls = pd.read_parquet(r.session.file("classifications.parquet"))
+    assert set(cls["track_id"]) == set(fin["track_id"])
+    # the final row of each track carries the final decision
+    last = cls[cls["final"]].set_index("track_id")["decision"]
+    assert (fin.set_index("track_id")["decision"] == last.loc[fin["track_id"]].values).all()
+    clusters = pd.read_parquet(r.session.file("clusters.parquet"))
+    assert len(clusters) == 200 and clusters["movement"].str.startswith("S_").all()
+
+
+def test_bad_inputs_are_user_errors(tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        pipeline.run([tmp_path / "missing.parquet"], session=tmp_path / "S")
+    with pytest.raises(UsageError, match="unknown parameters"):
+        pipeline.run([tmp_path], session=tmp_path / "S", bogus=1)
+    log = tmp_path / "tiny.parquet"
+    write_detections(log, simulate(n_tracks=1, seed=0).detections)
+    with pytest.raises(UsageError, match="need at least 2"):
+        pipeline.run([log], session=tmp_path / "S2")
+
+
+def test_param_fields_match_the_dataclass():
+    import dataclasses
+
+    fields = pipeline.param_fields()
+    assert [(n, d) for n, _, d in fields] == [(f.name, f.default) for f in dataclasses.fields(stages.Params)]
+    assert pipeline.resolve_params().to_dict() == pipeline.param_dict()
