@@ -302,3 +302,27 @@ def test_arc_model_undecided_rows(tmp_path):
     _, strips = _col(ents[e], "LineStrips2D:strips")
     ts, _, _ = te.tracks.track(i)
     assert len(strips[0][0]) == 1 and len(strips[-1][0]) <= len(ts)
+
+
+def test_clear_after_and_example_tabs(tmp_path, run):
+    _, tr, te = run
+    path = _write(tmp_path / "f.rrd", run, clear_after=2.0)
+    reader, ents = _read(path)
+    i = 0
+    e = _replay_path(te, i)
+    t_ns, clears = _col(ents[e], "Clear:is_recursive")
+    _, scal = _col(ents[e], "Scalars:scalars")
+    rows = np.flatnonzero(te.replay.track == i)
+    t_end = te.replay.t[rows].max() + te.tracks.t0[i]
+    assert len(clears) == 1 and abs(t_ns[0] / NS - (t_end + 2.0)) < 1e-6
+    # the blueprint's first distances tab holds one example track per final decision
+    queries = []
+    for ch in reader.stream(store=reader.blueprints()[0]):
+        rb = ch.to_record_batch()
+        if "ViewContents:query" in rb.schema.names:
+            queries.extend(q for row in rb.column("ViewContents:query").to_pylist() for q in row)
+    n_moves = np.unique(te.final).size
+    assert sum(q.startswith("+ /map/replay/") for q in queries) == n_moves
+    path = _write(tmp_path / "g.rrd", run, clear_after=None)
+    _, ents = _read(path)
+    assert not _col(ents[e], "Clear:is_recursive")[1]

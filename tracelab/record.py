@@ -32,9 +32,17 @@ or a timestamp when it looks like Unix time; ``frame``: the frame sequence, see 
   on the model grid so far), ``Scalars`` (K + T columns: the prefix Mahalanobis distance to
   each cluster, then the distance to each threshold distribution; names and colours from the
   map, ``SeriesLines`` static) and ``TextLog`` (a row whenever the decision changes, the first
-  decision included).
-* ``/video/frame`` (``AssetVideo`` + ``VideoFrameReference``) and ``/video/tracks``
-  (``Points2D`` centroids + ``Boxes2D``) on the ``frame`` timeline when video input is given.
+  decision included; decision -1, "undecided", is grey). Arc-length models do not expose their
+  online path, so there the "reconstruction so far" is the observed path so far. A ``Clear``
+  ``clear_after`` seconds (default 1 s) after a track's last row takes its marker and path off
+  the map (the plot keeps its series; the text log keeps its entries).
+* ``/video/frame`` (``AssetVideo`` + ``VideoFrameReference`` when Rerun decodes the codec, else
+  JPEG ``EncodedImage`` frames) and ``/video/tracks`` (``Points2D`` centroids with track-id
+  labels + ``Boxes2D``, one row per frame) on the ``frame`` timeline when video input is given.
+
+Blueprint: the map (2-D view of ``/map/**``), a distances time-series view in two tabs (one
+example track per movement, and all replayed tracks), the decision text log, and the video
+view with video input; sent with the recording (make_active, make_default).
 
 Entity count: 5 + 4K + 2T + sources + replayed tracks (+ 2 with video). The replay is capped
 at ``max_replay`` tracks (default 200, evenly spaced over the test set so all movements appear;
@@ -74,10 +82,11 @@ from tracelab.model import TrafficModel
 
 __all__ = [
     "TrainInput", "TestInput", "VideoInput", "write_recording", "default_blueprint", "ellipse_strips",
-    "online_values", "entity_name", "PALETTE", "MAX_SOURCE_ENTITIES", "DEFAULT_MAX_REPLAY",
+    "online_values", "entity_name", "replay_path", "PALETTE", "MAX_SOURCE_ENTITIES", "DEFAULT_MAX_REPLAY",
 ]
 
 DEFAULT_MAX_REPLAY = 200
+CLEAR_AFTER = 1.0  # s after a replayed track's last row before its marker and path are cleared
 MAX_SOURCE_ENTITIES = 32
 ELLIPSE_POINTS = 33  # points per closed ellipse strip (first == last)
 N_SIGMA = 2.0
@@ -265,12 +274,21 @@ def _fix_ids(node, seed: str, path: str = "root") -> None:
                 _fix_ids(child, seed, f"{path}/{i}")
 
 
-def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tracelab"):
-    """Map view, distances time series, decision text log (and the video view)."""
+def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tracelab", examples: list[str] | None = None):
+    """Map view | (video), distances time series, decision text log.
+
+    ``examples``: replay entity paths shown in the first distances tab (one example track per
+    movement reads at a glance; every replayed track in the second tab)."""
     import rerun.blueprint as rrb
 
     map_view = rrb.Spatial2DView(name=f"map [{units}]", origin="/", contents=["+ /map/**"])
-    series = rrb.TimeSeriesView(name="distances (Mahalanobis, threshold)", origin="/map/replay")
+    all_series = rrb.TimeSeriesView(name="distances: all replayed tracks", origin="/map/replay")
+    if examples:
+        ex = rrb.TimeSeriesView(name="distances: one track per movement", origin="/map/replay",
+                                contents=[f"+ /{e.lstrip('/')}" for e in examples])
+        series = rrb.Tabs(ex, all_series, active_tab=0)
+    else:
+        series = all_series
     log = rrb.TextLogView(name="decisions", origin="/map/replay")
     right = [series, log]
     if video:
@@ -300,8 +318,9 @@ def _send_blueprint(rec, application_id: str, blueprint) -> None:
 
 # ---------------------------------------------------------------------------------- writer
 class _Writer:
-    def __init__(self, rec, model: TrafficModel, units: str, time_kind: str):
+    def __init__(self, rec, model: TrafficModel, units: str, time_kind: str, clear_after: float | None = None):
         self.rec = rec
+        self.clear_after = clear_after
         self.model = model
         self.units = units
         self.time_kind = time_kind  # "duration" | "timestamp"
@@ -456,7 +475,7 @@ class _Writer:
             a, b = lo[j], hi[j]
             if a == b:
                 continue
-            path = f"map/replay/{entity_name(f'{tracks.source[i]}:{tracks.track_id[i]}' if tracks.source[i] else tracks.track_id[i])}"
+            path = replay_path(tracks, i)
             ents[int(i)] = path
             t_rows = t_o[a:b]
             final = rp.final[order[a:b]]
@@ -487,6 +506,13 @@ class _Writer:
                     *rr.Scalars.columns(scalars=scal_all[a:b]),
                 ],
             )
+            if self.clear_after is not None:  # hide the track's marker and path once it has ended
+                self.rec.send_columns(
+                    path,
+                    indexes=[self.time_col(t_log[-1:] + self.clear_after),
+                             rr.TimeColumn("frame", sequence=[max(int(frame_of(t_log[-1:] + self.clear_after)[0]), int(frames[-1]) + 1)])],
+                    columns=rr.Clear.columns(is_recursive=[False]),
+                )
             dec = dec_all[a:b]
             ci = np.flatnonzero(np.concatenate([[True], dec[1:] != dec[:-1]]))
             texts = [
@@ -597,6 +623,24 @@ def _strips(points: np.ndarray, lengths: np.ndarray):
     return pa.ListArray.from_arrays(pa.array(offsets, type=pa.int32()), inner.cast(dt.value_type), type=dt)
 
 
+def replay_path(tracks: Tracks, i: int) -> str:
+    """Entity path of replayed track i: ``map/replay/<source>:<track_id>`` (escaped; the
+    source is left out when empty)."""
+    src, tid = str(tracks.source[i]), str(tracks.track_id[i])
+    return f"map/replay/{entity_name(f'{src}:{tid}' if src else tid)}"
+
+
+def _examples(test: "TestInput", chosen: np.ndarray, k: int) -> list[str]:
+    """One replayed track per final decision (the first of each), for the blueprint."""
+    final = test.replay.final_decisions(len(test.tracks))
+    out = []
+    for c in range(k):
+        hit = chosen[final[chosen] == c]
+        if hit.size:
+            out.append(replay_path(test.tracks, int(hit[0])))
+    return out
+
+
 def _choose_replay(n: int, max_replay: int | None) -> np.ndarray:
     if max_replay is None or n <= max_replay:
         return np.arange(n)
@@ -637,6 +681,7 @@ def write_recording(
     application_id: str = "tracelab",
     units: str | None = None,
     max_replay: int | None = DEFAULT_MAX_REPLAY,
+    clear_after: float | None = CLEAR_AFTER,
 ) -> Path:
     """Write the ``.rrd`` recording of a run (see the module docstring for the layout).
 
@@ -644,7 +689,8 @@ def write_recording(
     ``test``: :class:`TestInput` (or ``(tracks, replay[, values])``); ``detections``: the raw
     table; ``video``: :class:`VideoInput`. ``units``: ``"m"`` or ``"px"`` (default: the model's
     ``params["units"]``, else metres). ``max_replay``: replay at most this many test tracks
-    (None: all). ``recording_id``: a fixed string (the session name) so that identical runs give
+    (None: all). ``clear_after``: seconds after its last row at which a replayed track's marker
+    and path are cleared (``rr.Clear``; None: they stay on the map). ``recording_id``: a fixed string (the session name) so that identical runs give
     identical recordings. Returns the path written.
     """
     import rerun as rr
@@ -678,8 +724,10 @@ def write_recording(
     tmp = path.with_name(path.name + ".tmp")
     rec.save(tmp)
     try:
-        _send_blueprint(rec, application_id, default_blueprint(video=video is not None, units=units, seed=str(recording_id)))
-        w = _Writer(rec, model, units, time_kind)
+        examples = _examples(test, chosen, model.k) if test is not None else []
+        _send_blueprint(rec, application_id, default_blueprint(video=video is not None, units=units, seed=str(recording_id),
+                                                               examples=examples))
+        w = _Writer(rec, model, units, time_kind, clear_after=clear_after)
         if units == "m":
             rec.log("map", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
         w.log_model()
