@@ -326,3 +326,26 @@ def test_clear_after_and_example_tabs(tmp_path, run):
     path = _write(tmp_path / "g.rrd", run, clear_after=None)
     _, ents = _read(path)
     assert not _col(ents[e], "Clear:is_recursive")[1]
+
+
+@pytest.mark.slow
+def test_view_video_session(tmp_path):
+    """An uncalibrated video through ``tracelab run``: ``view`` shows the map in pixels and the
+    video frames with the tracked centroids on the frame timeline."""
+    pytest.importorskip("cv2")
+    from tracelab.cli import main
+    from tracelab.videosim import render_video
+
+    vpath = tmp_path / "cam.mp4"
+    render_video(vpath, simulate(n_tracks=40, seed=0), size=(320, 240), fps=20.0)
+    sess = tmp_path / "session"
+    assert main(["run", str(vpath), "--session", str(sess), "--k", "3", "-q"]) == 0
+    assert main(["view", str(sess), "-q"]) == 0
+    _, ents = _read(sess / "recording.rrd")
+    assert "/map" not in ents  # pixels: no y flip
+    assert sum(rb.num_rows for _, _, rb in ents["/video/frame"]) > 0
+    from tracelab.session import Session
+
+    det = Session(sess, create=False).detections()
+    n_pts = sum(len(p) for _, _, rb in ents["/video/tracks"] for p in rb.column("Points2D:positions").to_pylist())
+    assert n_pts == len(det)

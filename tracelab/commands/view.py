@@ -63,6 +63,9 @@ def inputs_from_session(path: Path) -> dict:
     units = _session_units(s)
     if units:
         out["units"] = units
+    video = _session_video(s, units)
+    if video is not None:
+        out["video"] = video
     if s.has("classifications.parquet") and s.has("clusters.parquet"):
         from tracelab.pipeline import _results_for_record
 
@@ -96,6 +99,35 @@ def _session_units(s) -> str | None:
     walk(ing)
     found = [f for f in found if isinstance(f, str)]
     return "px" if found and all(f == "px" for f in found) else None
+
+
+def _session_video(s, units: str | None):
+    """The video overlay of a session made from one uncalibrated video: its detections (pixels)
+    on the frame timeline (frame = round(t * fps)) and the video file when it is still there.
+    Boxes are not kept in sessions, so only centroids are shown. None otherwise."""
+    from tracelab.record import VideoInput
+
+    if units != "px" or not s.has("ingest.json"):
+        return None
+    videos = {}
+    for inp in s.json("ingest.json").get("inputs", []):
+        for vpath, vs in ((inp.get("summary") or {}).get("video") or {}).items():
+            videos[vpath] = vs
+    if len(videos) != 1:
+        return None
+    (vpath, vs), = videos.items()
+    fps = float(vs.get("fps") or 0.0)
+    if not fps > 0:
+        return None
+    dets = [s.detections(name) for name in ("detections.parquet", "test_detections.parquet") if s.has(name)]
+    dets = [d for d in dets if len(d)]
+    if not dets:
+        return None
+    t = np.concatenate([d.t for d in dets])
+    return VideoInput(
+        frame=np.rint(t * fps).astype(np.int64), x=np.concatenate([d.x for d in dets]), y=np.concatenate([d.y for d in dets]),
+        track_id=np.concatenate([d.track_id for d in dets]), t=t, path=vpath if Path(vpath).is_file() else None,
+    )
 
 
 def inputs_from_model(model_path: Path, det_path: Path | None) -> dict:
