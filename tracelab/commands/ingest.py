@@ -126,12 +126,31 @@ class _Sink:
         self.out = out
         self.tmp = out.with_name(out.name + ".partial")
         self.writer = None
+        self.schema = None
         self.csv = out.suffix.lower() == ".csv"
 
-    def write(self, chunk) -> None:
+    def _arrow(self, chunk):
+        """The canonical Arrow table (tableio's schema and metadata), built straight from the
+        object columns (no per-row string copies: memory stays flat for big chunks)."""
+        import pyarrow as pa
+
         from tracelab.tableio import detections_to_arrow
 
-        tbl = detections_to_arrow(chunk)
+        if self.schema is None:
+            from tracelab.detections import Detections
+
+            self.schema = detections_to_arrow(Detections.empty()).schema
+        cols = [
+            pa.array(chunk.t, pa.float64()),
+            pa.array(chunk.track_id, pa.string()),
+            pa.array(chunk.x, pa.float64()),
+            pa.array(chunk.y, pa.float64()),
+            pa.array(chunk.source, pa.string()),
+        ]
+        return pa.Table.from_arrays(cols, schema=self.schema)
+
+    def write(self, chunk) -> None:
+        tbl = self._arrow(chunk)
         if self.writer is None:
             if self.csv:
                 import pyarrow.csv as pacsv

@@ -35,7 +35,7 @@ Options (keywords of :func:`open` / :func:`iter_chunks`):
 * table options: ``preset`` (``canonical``, ``interaction``, ``frames``, ``columns``),
   ``columns`` (``{"t": .., "id": .., "x": .., "y": ..}``), ``time_unit`` (``s``, ``ms``,
   ``us``, ``ns``, ``frame``), ``frame_rate``, ``delimiter``, ``units``.
-* ``chunk_size``: rows per chunk (default 200 000).
+* ``chunk_size``: rows per chunk (default 100 000).
 
 The summary: ``inputs`` (path, format), ``messages_read``, ``detections``, ``tracks``,
 ``skipped`` (messages, by reason), ``rows_dropped`` (detections, by reason),
@@ -172,6 +172,8 @@ def detect(path) -> str:
         return "parquet"
     if suffix in VIDEO_SUFFIXES or _is_video_magic(head):
         return "video"
+    if len(path.suffixes) >= 2 and path.suffixes[-2].lower() == ".csv" and suffix in (".gz", ".bz2", ".zst", ".lz4"):
+        return "table"  # compressed canonical CSV (read through tracelab.tableio)
     if suffix in (".mcap", ".bag", ".db3"):
         raise FormatError(f"{path}: not a valid {suffix[1:]} file (its first bytes are not the {suffix[1:]} magic)")
     if b"\x00" in head:
@@ -243,7 +245,12 @@ class ChunkStream:
             from tracelab.ingest import video
         except ImportError as e:
             raise FormatError(f"{path}: video input needs tracelab.ingest.video, which is not available ({e})") from None
-        res = video.read(path, **self.opts.extra)
+        vopts = dict(self.opts.extra)
+        known = set(getattr(video, "DEFAULTS", {}))
+        for k, v in self.opts.association.items():
+            if k in known:
+                vopts.setdefault(k, v)
+        res = video.read(path, **vopts)
         det = res.detections
         vs = dict(res.summary or {})
         self._summary.messages_read += int(vs.get("frames", vs.get("messages_read", 0)) or 0)
@@ -257,8 +264,11 @@ class ChunkStream:
         }
         for w in vs.get("warnings", []) or []:
             self._summary.warn(str(w))
-        if "units" in vs:
-            self._summary.units = dict(vs["units"])
+        units = vs.get("units")
+        if isinstance(units, str):
+            self._summary.units = {"t": "s", "x": units, "y": units}
+        elif isinstance(units, dict):
+            self._summary.units = dict(units)
         self._summary.extra.setdefault("video", {})[str(path)] = vs
         if len(det):
             self._summary.tracks += det.n_tracks()

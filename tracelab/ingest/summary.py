@@ -21,7 +21,7 @@ from tracelab.errors import UsageError
 
 __all__ = ["Summary", "Collector", "DEFAULT_CHUNK"]
 
-DEFAULT_CHUNK = 200_000
+DEFAULT_CHUNK = 100_000
 
 
 class Summary:
