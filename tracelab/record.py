@@ -82,7 +82,7 @@ from tracelab.model import TrafficModel
 
 __all__ = [
     "TrainInput", "TestInput", "VideoInput", "write_recording", "default_blueprint", "ellipse_strips",
-    "online_values", "entity_name", "replay_path", "PALETTE", "MAX_SOURCE_ENTITIES", "DEFAULT_MAX_REPLAY",
+    "online_values", "entity_name", "replay_path", "session_inputs", "PALETTE", "MAX_SOURCE_ENTITIES", "DEFAULT_MAX_REPLAY",
 ]
 
 DEFAULT_MAX_REPLAY = 200
@@ -746,3 +746,84 @@ def write_recording(
         rec.disconnect()
     tmp.replace(path)
     return path
+
+
+# ------------------------------------------------------------------------- from a session
+def session_inputs(s) -> dict:
+    """``write_recording`` keyword arguments rebuilt from a :class:`tracelab.session.Session`'s
+    artifacts (train/test via :func:`tracelab.pipeline._results_for_record`), with the
+    recording id ``tracelab-<model stage key[:12]>``, the units (pixels when every input is an
+    uncalibrated video) and the video overlay of a one-video session. ``tracelab view
+    SESSION`` uses it; ``tracelab run --rrd`` can (``write_recording(path, **session_inputs(s))``)
+    so that both write the same recording."""
+    try:
+        key = s.manifest["stages"]["model"]["key"]
+    except (KeyError, TypeError):
+        raise UsageError(f"session {s.path} has no model yet; run tracelab run first") from None
+    out: dict = {"model": s.model(), "recording_id": f"tracelab-{key[:12]}"}
+    units = _session_units(s)
+    if units:
+        out["units"] = units
+    video = _session_video(s, units)
+    if video is not None:
+        out["video"] = video
+    if s.has("classifications.parquet") and s.has("clusters.parquet"):
+        from tracelab.pipeline import _results_for_record
+
+        out["train"], out["test"], out["detections"] = _results_for_record(s, None)
+    elif s.has("detections.parquet"):
+        out["detections"] = s.detections()
+    return out
+
+
+def _session_units(s) -> str | None:
+    """"px" when every ingested input reports pixel coordinates (uncalibrated video), else None
+    (metres, the default). Looks for ``units`` in the ingest summaries: a string ("px"/"m") or
+    a mapping with an ``x`` entry."""
+    try:
+        ing = s.json("ingest.json") if s.has("ingest.json") else None
+    except Exception:  # an unreadable summary must not stop the recording
+        return None
+    found = []
+
+    def walk(o):
+        if isinstance(o, dict):
+            for k, v in o.items():
+                if k == "units":
+                    found.append(v.get("x") if isinstance(v, dict) else v)
+                else:
+                    walk(v)
+        elif isinstance(o, list):
+            for v in o:
+                walk(v)
+
+    walk(ing)
+    found = [f for f in found if isinstance(f, str)]
+    return "px" if found and all(f == "px" for f in found) else None
+
+
+def _session_video(s, units: str | None):
+    """The video overlay of a session made from one uncalibrated video: its detections (pixels)
+    on the frame timeline (frame = round(t * fps)) and the video file when it is still there.
+    Boxes are not kept in sessions, so only centroids are shown. None otherwise."""
+    if units != "px" or not s.has("ingest.json"):
+        return None
+    videos = {}
+    for inp in s.json("ingest.json").get("inputs", []):
+        for vpath, vs in ((inp.get("summary") or {}).get("video") or {}).items():
+            videos[vpath] = vs
+    if len(videos) != 1:
+        return None
+    (vpath, vs), = videos.items()
+    fps = float(vs.get("fps") or 0.0)
+    if not fps > 0:
+        return None
+    dets = [s.detections(name) for name in ("detections.parquet", "test_detections.parquet") if s.has(name)]
+    dets = [d for d in dets if len(d)]
+    if not dets:
+        return None
+    t = np.concatenate([d.t for d in dets])
+    return VideoInput(
+        frame=np.rint(t * fps).astype(np.int64), x=np.concatenate([d.x for d in dets]), y=np.concatenate([d.y for d in dets]),
+        track_id=np.concatenate([d.track_id for d in dets]), t=t, path=vpath if Path(vpath).is_file() else None,
+    )
