@@ -17,7 +17,6 @@ import shutil
 import subprocess
 from pathlib import Path
 
-
 from tracelab.errors import InputError, UsageError
 
 
