@@ -13,7 +13,10 @@ Pipeline (offline, :func:`reconstruct`)
    grid (half the median observation interval).
 2. **Path polyline.** The smoothed positions are followed with a dead band ``eps``: a new
    vertex is taken when the position is at least ``eps`` from the last vertex (``eps`` =
-   ``EPS_FRACTION`` of the grid spacing). The arc length s(t) is the length of that polyline
+   ``EPS_FRACTION`` of the grid spacing) *and* the posterior velocity differs from zero
+   (``vx^2/var_x + vy^2/var_y >= MOVING_CHI2``, 99 % for 2 dof; the displacement of a slow
+   creep is not lost, it is counted when the motion becomes clear). The arc length s(t) is
+   the length of that polyline
    (the length of the smoothed path), so a vehicle standing still adds no arc length even
    though its smoothed position jitters. Each vertex keeps the last time the vehicle was
    near it, so waiting time is attributed to the point where the vehicle waited. The online
@@ -96,6 +99,7 @@ ALIGN_NEIGHBOURS = 5  #: inside-gate starts: matches whose start arcs are combin
 ALIGN_SPACINGS = 3.0  #: path needed (in grid spacings) before an inside start is aligned
 TAIL_SPACINGS = 2.0  #: the final heading and speed are taken over this much path
 FINE_MAX = 4000  #: maximum number of fine time points per track
+MOVING_CHI2 = 9.21  #: a vertex needs the velocity to differ from 0 (chi-square, 2 dof, 99 %)
 
 
 # ---------------------------------------------------------------------------------- gate
@@ -318,10 +322,19 @@ def resolve_gate(spec: str, pos, vel, valid, radius: float | None = None) -> tup
 
 
 # ---------------------------------------------------------------------------- polylines
-def _follow(pos: np.ndarray, t: np.ndarray, ok: np.ndarray, eps: float):
+def moving(vel: np.ndarray, vel_var: np.ndarray) -> np.ndarray:
+    """Whether the posterior velocity is distinguishable from 0: ``vel``, ``vel_var``
+    (..., 2) -> (...) bool, ``vx^2/var_x + vy^2/var_y >= MOVING_CHI2``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.sum(vel * vel / np.maximum(vel_var, 1e-300), axis=-1)
+    return q >= MOVING_CHI2
+
+
+def _follow(pos: np.ndarray, t: np.ndarray, ok: np.ndarray, eps: float, mv_ok: np.ndarray | None = None):
     """Dead-band path follower over (B, G, 2) positions at times (B, G) (``ok`` False after
-    a track's end). Returns per step: vertex flag (B, G) and cumulative arc (B, G), and the
-    time each vertex was last occupied (B, G)."""
+    a track's end; ``mv_ok`` (B, G): the vehicle is moving, see :func:`moving`; a vertex is
+    only taken where it is). Returns per step: vertex flag (B, G) and cumulative arc (B, G),
+    and the time each vertex was last occupied (B, G)."""
     B, G, _ = pos.shape
     anchor = pos[:, 0].copy()
     s = np.zeros(B)
@@ -333,6 +346,8 @@ def _follow(pos: np.ndarray, t: np.ndarray, ok: np.ndarray, eps: float):
     for g in range(1, G):
         d = np.hypot(pos[:, g, 0] - anchor[:, 0], pos[:, g, 1] - anchor[:, 1])
         mv = ok[:, g] & (d >= eps)
+        if mv_ok is not None:
+            mv &= mv_ok[:, g]
         still = ok[:, g] & ~mv
         depart[:, g] = last_t
         s = s + np.where(mv, d, 0.0)
@@ -432,14 +447,16 @@ def _sample(path: _Path, s0: float, grid: np.ndarray, spacing: float):
     return np.stack([p[:, 0], p[:, 1], tt - tg]), valid
 
 
-def _align(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np.ndarray):
+def _align(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np.ndarray, tau: float):
     """Align a path that starts inside the gate to template paths on the grid.
 
     ``first`` (M, 2): the path's points at own arc ``r`` (M,) from its first point (r[0] =
     0); ``templates`` (J, 2, N) on ``grid``. For each template: u0 = arc of the projection
     of the first point (heading consistent within 60 deg where the path moved), cost =
-    mean squared distance between the path and the template at u0 + r (points beyond the
-    grid end ignored). Returns (u0 (J,), cost (J,))."""
+    mean squared distance between the path and the template at u0 + r, where points that
+    fall beyond the grid end count as an error of ``tau`` (one grid spacing): an alignment
+    near the end of the grid explains little of the path and must not win by comparing
+    few points. Returns (u0 (J,), cost (J,))."""
     J, _, N = templates.shape
     T = templates.transpose(0, 2, 1)  # (J, N, 2)
     seg = T[:, 1:] - T[:, :-1]  # (J, N-1, 2)
@@ -449,7 +466,7 @@ def _align(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np.nda
     proj = T[:, :-1] + f[..., None] * seg
     d2 = np.sum((proj - first[0]) ** 2, axis=-1)  # (J, N-1)
     if first.shape[0] > 1 and r[-1] > 0:
-        h = first[-1] - first[0]
+        h = first[min(first.shape[0] - 1, int(np.ceil(ALIGN_SPACINGS)))] - first[0]  # initial heading
         h = h / max(np.hypot(*h), 1e-300)
         tang = seg / np.sqrt(L2)[..., None]
         bad = np.sum(tang * h, axis=-1) < 0.5
@@ -461,10 +478,15 @@ def _align(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np.nda
     uq = u0[:, None] + r[None, :]  # (J, M)
     inside = uq <= grid[-1]
     inside[:, 0] = True
-    tx = np.stack([np.interp(uq[j], grid, templates[j, 0]) for j in range(J)])
-    ty = np.stack([np.interp(uq[j], grid, templates[j, 1]) for j in range(J)])
+    # linear interpolation on the uniform grid, all templates at once
+    h = (grid[-1] - grid[0]) / (N - 1)
+    q = np.clip((uq - grid[0]) / h, 0.0, N - 1.0)
+    i0 = np.minimum(q.astype(np.int64), N - 2)
+    fr = q - i0
+    tx = (1 - fr) * np.take_along_axis(templates[:, 0], i0, 1) + fr * np.take_along_axis(templates[:, 0], i0 + 1, 1)
+    ty = (1 - fr) * np.take_along_axis(templates[:, 1], i0, 1) + fr * np.take_along_axis(templates[:, 1], i0 + 1, 1)
     e2 = (tx - first[None, :, 0]) ** 2 + (ty - first[None, :, 1]) ** 2
-    cost = np.sum(np.where(inside, e2, 0.0), axis=1) / inside.sum(axis=1)
+    cost = np.sum(np.where(inside, e2, tau * tau), axis=1) / inside.shape[1]
     cost = np.where(ok, cost, np.inf)
     return u0, cost
 
@@ -526,7 +548,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     grid = Grid.arc(L, N)
     spacing = L / (N - 1)
     eps = EPS_FRACTION * spacing
-    is_v, S, depart = _follow(pos, te, ok, eps)
+    is_v, S, depart = _follow(pos, te, ok, eps, moving(vel, rec.vel_var.transpose(0, 2, 1)))
     paths = _paths(pos, te, is_v, S, depart, np.full(n, G - 1))
 
     counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "dropped_never_gated": 0}
@@ -572,7 +594,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         own_len = float(path.s[-1])
         r = np.arange(0.0, min(own_len, L) + 1e-9, spacing)
         pts, _ = path.at(r)
-        u0j, cost = _align(pts, r, templates, grid.values)
+        u0j, cost = _align(pts, r, templates, grid.values, spacing)
         order = np.argsort(cost)[:ALIGN_NEIGHBOURS]
         order = order[np.isfinite(cost[order])]
         if order.size == 0:
@@ -585,7 +607,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         start[i] = u0
         v, vd = _sample(path, -u0, grid.values, spacing)  # own arc = u - u0
         head = grid.values < u0
-        t_u0 = float(np.median([np.interp(u0, grid.values, tmpl_t[j]) for j in order]))
+        t_u0 = float(np.mean([np.interp(u0, grid.values, tmpl_t[j]) for j in order]))  # mean, like the head
         v[2] = v[2] + t_u0  # v[2] is relative to own arc 0 (first point) since -u0 < 0 clips
         v[2] = np.where(head, np.mean(tmpl_t[order], axis=0), v[2])
         v[:2, head] = np.mean(templates[order][:, :, head], axis=0)
@@ -733,12 +755,15 @@ class ArcClassifier:
             self.clusters.push(tr[main], v[main])
             if self.thresholds is not None:
                 self.thresholds.push(tr[main], v[main])
-        for i in np.flatnonzero(~main):
-            w = self.windows[int(self.j0[tr[i]])]
-            sl = np.array([w.slot_of(int(tr[i]))])
-            w.clusters.push(sl, v[i: i + 1])
-            if w.thresholds is not None:
-                w.thresholds.push(sl, v[i: i + 1])
+        if not main.all():
+            j0s = self.j0[tr]
+            for j0 in np.unique(j0s[~main]):
+                sel = np.flatnonzero(j0s == j0)
+                w = self.windows[int(j0)]
+                sl = np.array([w.slot_of(int(q)) for q in tr[sel]])
+                w.clusters.push(sl, v[sel])
+                if w.thresholds is not None:
+                    w.thresholds.push(sl, v[sel])
         self.k[tr] += 1
 
     def current(self, idx):
@@ -796,7 +821,7 @@ class ArcClassifier:
         path = _Path(s, pts, s, s)
         r = np.arange(0.0, min(s[-1], self.grid[-1]) + 1e-9, self.spacing)
         pr, _ = path.at(r)
-        u0, cost = _align(pr, r, self.mean_paths, self.grid)
+        u0, cost = _align(pr, r, self.mean_paths, self.grid, self.spacing)
         rms = np.sqrt(cost)
         best = float(np.min(rms))
         self.eligible[tr] = rms <= best + self.spacing if np.isfinite(best) else np.ones(rms.shape[0], dtype=bool)
@@ -870,7 +895,9 @@ class ArcClassifier:
             p = pos[rest]
             a = self.anchor[r].copy()
             d = np.hypot(p[:, 0] - a[:, 0], p[:, 1] - a[:, 1])
-            mv = d >= self.eps
+            mr = m.reshape(-1, 2, 2)[rest]
+            Pr = P.reshape(-1, 2, 2, 2)[rest]
+            mv = (d >= self.eps) & moving(mr[:, :, 1], Pr[:, :, 1, 1])
             if mv.any():
                 tr = r[mv]
                 a, b, dd = a[mv], p[mv], d[mv]
@@ -898,7 +925,7 @@ class ArcClassifier:
                     for j in np.flatnonzero((ph == self.GATED) & np.isin(tr, keys)):
                         q = int(tr[j])
                         self.buffers[q].append((float(sb[j]), b[j].copy()))
-                        if sb[j] >= self.checked[q] + self.spacing:
+                        if sb[j] >= self.checked[q] + self.spacing and self.checked[q] < self.grid[-1]:
                             self._match(q)
                 self.anchor[tr] = b
                 self.s[tr] = sb
