@@ -416,3 +416,18 @@ def test_header_time_without_stamp_falls_back_to_log_time(tmp_path):
     stamp, rows = _plain_xy({"x": 1.0, "y": 2.0}, TopicContext("/turtle1/pose"))
     assert stamp is None and rows == [("turtle1", 1.0, 2.0)]
     assert not math.isnan(rows[0][1])
+
+
+@pytest.mark.parametrize("fmt", ["rosbag2-sqlite", "rosbag2-mcap"])
+def test_truncated_rosbag2_storage(tmp_path, capsys, fmt):
+    bag = tmp_path / "b2"
+    LOG_WRITERS[fmt](bag, _det())
+    storage = next(f for f in bag.iterdir() if f.suffix in (".db3", ".mcap"))
+    storage.write_bytes(storage.read_bytes()[: storage.stat().st_size // 2])
+    with pytest.raises(FormatError, match="truncated or damaged"):
+        ingest.open(bag)
+    rc, _, err = _run(capsys, "ingest", str(bag))
+    line = _one_line_error(err)
+    assert rc == 2
+    if fmt == "rosbag2-mcap":
+        assert "--salvage" in line

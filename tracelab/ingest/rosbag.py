@@ -65,7 +65,7 @@ class _SqliteRaw:
             self.db = sqlite3.connect(f"file:{self.path}?mode=ro&immutable=1", uri=True)
             tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
         except sqlite3.Error as e:
-            raise FormatError(f"{self.path}: not a readable rosbag2 sqlite3 storage ({e})") from None
+            raise FormatError(f"{self.path}: not a readable rosbag2 sqlite3 storage, truncated or damaged ({e})") from None
         if not {"topics", "messages"} <= tables:
             raise FormatError(f"{self.path}: SQLite file without rosbag2 'topics' and 'messages' tables")
         defs = {}
@@ -168,7 +168,9 @@ def _open(path: Path, fmt: str, summary: Summary) -> _Opened:
         raw = _SqliteRaw(db3[0])
         summary.warn(f"{path}: rosbags cannot open it ({_msg(err)}); read the sqlite3 storage file {db3[0].name} directly")
         return _Opened(raw, "sqlite3-raw", raw.close)
-    raise FormatError(f"{path}: cannot read the ROS 2 bag ({_msg(err)})")
+    mc = [f for f in files if f.suffix == ".mcap"]
+    hint = f"; if it is truncated, salvage its complete chunks with: tracelab ingest {mc[0]} --salvage" if len(mc) == 1 else ""
+    raise FormatError(f"{path}: cannot read the ROS 2 bag, it is truncated or damaged ({_msg(err)}){hint}")
 
 
 def _msg(e: BaseException) -> str:
