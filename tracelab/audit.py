@@ -16,7 +16,8 @@ and for the model:
 * outliers: tracks far from every cluster. For each reconstructed track (training and
   held out) and cluster, the squared Mahalanobis distance of its trajectory over the model
   grid, summed over the classified dimensions (x, y: d2 = sum_d |L_kd^-1 (v_d - m_kd)|^2,
-  with L the model's Cholesky factor). Two rules, a track is listed when either holds:
+  with L the model's Cholesky factor); a training track's distance to its own cluster is
+  taken with the track left out of that cluster (:func:`loo_own_distance`). Two rules, a track is listed when either holds:
   *chi2*: under a Gaussian model d2 ~ chi2(D N), so the smallest d2 above the chi2 quantile
   ``1 - outlier_p`` (default 1e-3); *robust*: the regularised covariances make d2 much
   smaller than D N in practice (see ``d2_per_dof`` in the report), so also
@@ -53,7 +54,10 @@ def distribution(v, bins: int = 10) -> dict:
     if v.size == 0:
         return {"n": 0}
     q = np.quantile(v, _Q)
-    cnt, edges = np.histogram(v, bins=bins)
+    try:
+        cnt, edges = np.histogram(v, bins=bins)
+    except ValueError:  # all values (almost) equal: one bin
+        cnt, edges = np.array([v.size]), np.array([q[0], q[-1]])
     return {
         "n": int(v.size), "mean": float(v.mean()), "min": float(q[0]), "p5": float(q[1]), "p25": float(q[2]),
         "median": float(q[3]), "p75": float(q[4]), "p95": float(q[5]), "max": float(q[6]),
@@ -78,6 +82,44 @@ def mahalanobis(values: np.ndarray, valid: np.ndarray, model) -> tuple[np.ndarra
             cs = np.cumsum(w * w, axis=1)
             d2[:, k] += np.where(n_valid > 0, cs[np.arange(B), np.maximum(n_valid - 1, 0)], 0.0)
     return d2, n_valid * di.size
+
+
+def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, model, chunk: int = 1000) -> np.ndarray:
+    """Squared Mahalanobis distance (B,) of each *training* trajectory to its own cluster
+    with that trajectory left out of the cluster's mean and covariance.
+
+    A member pulls its cluster's empirical covariance towards itself: in-sample its
+    distance cannot exceed about the cluster size, so a gross outlier hides inside its own
+    cluster (masking). Leaving it out: mean m_j = (J m - v_j) / (J - 1), empirical
+    covariance S_j = (sum_i r_i r_i^T - J/(J-1) r_j r_j^T) / (J - 2) with r = v - m, plus the
+    model's regulariser (its covariance minus the empirical one, unchanged).
+    Clusters with fewer than 3 members keep the in-sample distance."""
+    di = model.dim_index()
+    B, N = values.shape[0], values.shape[2]
+    n_valid = np.argmin(np.concatenate([valid, np.zeros((B, 1), dtype=bool)], axis=1), axis=1)
+    out = np.zeros(B)
+    for k in range(model.k):
+        members = np.flatnonzero(labels == k)
+        J = members.size
+        for d in di:
+            V = values[members, d, :]
+            m = V.mean(axis=0)
+            R = V - m
+            G = R.T @ R
+            if J < 3:
+                w = np.linalg.solve(model.chol[k, d][None], (V - model.mean[k, d])[..., None])[..., 0]
+            else:
+                reg = model.cov[k, d] - G / (J - 1)
+                w = np.empty((J, N))
+                for a in range(0, J, chunk):
+                    r = R[a:a + chunk]
+                    C = (G[None] - (J / (J - 1)) * r[:, :, None] * r[:, None, :]) / (J - 2) + reg[None]
+                    L = np.linalg.cholesky(C)
+                    w[a:a + chunk] = np.linalg.solve(L, (J / (J - 1) * r)[..., None])[..., 0]
+            cs = np.cumsum(w * w, axis=1)
+            nv = n_valid[members]
+            out[members] += np.where(nv > 0, cs[np.arange(J), np.maximum(nv - 1, 0)], 0.0)
+    return out
 
 
 def _by_source(det, horizon: float | None) -> dict[str, dict]:
@@ -194,6 +236,10 @@ def audit_session(sess, *, outlier_p: float = 1e-3, max_outliers: int = 50) -> d
     idx = [traj.dims.index(d) for d in model.dims]
     values = traj.values[:, idx, :]
     d2, dof = mahalanobis(values, traj.valid, model)
+    tr = np.flatnonzero(tsplit == "train")
+    if tr.size == clusters.labels.size and tr.size:  # training tracks: leave-one-out to their own cluster
+        own = loo_own_distance(values[tr], traj.valid[tr], clusters.labels, model)
+        d2[tr, clusters.labels] = own
     dmin = d2.min(axis=1) if d2.size else np.zeros(0)
     nearest = d2.argmin(axis=1) if d2.size else np.zeros(0, dtype=np.int64)
     ok = dof > 0
