@@ -1,0 +1,205 @@
+"""Benchmark: GP reconstruction of vehicle tracks, tracelab vs scikit-learn.
+
+    python bench/reconstruct.py --tracks 1000
+
+1. Generates vehicle tracks with ``tracelab.simulate.simulate`` (the project's simulator;
+   if it is not importable a small generator in this file is used, and the output says
+   which) and preprocesses them with ``tracelab.detections.prepare`` (start at 0, 3 s
+   horizon).
+2. scikit-learn: ``GaussianProcessRegressor`` with a custom kernel implementing exactly
+   tracelab's model (Wiener velocity + the diffuse start terms sigma_p^2 + sigma_v^2 s s'
+   of the default prior + white noise, all driven by the two hyperparameters theta and
+   sigma2; the prior mean line is subtracted from the targets), hyperparameters fitted by
+   sklearn's L-BFGS-B with restarts, then prediction on the grid.  Timed on a random
+   subset of tracks (both dimensions) and scaled linearly to all tracks.
+3. tracelab: ``tracelab.gp.fit.reconstruct`` (fit + smooth) of all tracks, both
+   dimensions, on ``np.linspace(0, 3, 60)``.
+
+Prints the log-likelihood agreement on the subset and the times; the last line is
+``speedup_vs_sklearn: X``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sklearn.gaussian_process import GaussianProcessRegressor  # noqa: E402
+from sklearn.gaussian_process.kernels import Hyperparameter, Kernel  # noqa: E402
+
+from tracelab.detections import Detections, prepare  # noqa: E402
+from tracelab.gp import statespace as ss  # noqa: E402
+from tracelab.gp.fit import SIGMA_FLOOR, reconstruct  # noqa: E402
+
+
+class WienerVelocityDiffuse(Kernel):
+    """tracelab's model as an sklearn kernel on relative times s = t - t1 (column 0).
+
+    k(s, s') = theta K_wv(s, s') + sp2 + sv2 s s'  (+ sigma2 on the diagonal of k(X, X)),
+    sp2 = KAPPA (theta D^3/3 + sigma2), sv2 = KAPPA (theta D + sigma2 / D^2).
+    """
+
+    def __init__(self, magnitude=1.0, sigma2=0.05, D=1.0, magnitude_bounds=(1e-10, 1e6), sigma2_bounds=(1e-12, 1e4)):
+        # ``magnitude`` is tracelab's theta (sklearn reserves ``Kernel.theta``)
+        self.magnitude = magnitude
+        self.sigma2 = sigma2
+        self.D = D
+        self.magnitude_bounds = magnitude_bounds
+        self.sigma2_bounds = sigma2_bounds
+
+    @property
+    def hyperparameter_magnitude(self):
+        return Hyperparameter("magnitude", "numeric", self.magnitude_bounds)
+
+    @property
+    def hyperparameter_sigma2(self):
+        return Hyperparameter("sigma2", "numeric", self.sigma2_bounds)
+
+    def _parts(self, X, Y):
+        u, v = X[:, :1], Y[:, :1].T
+        up, vp = np.maximum(u, 0.0), np.maximum(v, 0.0)
+        mn = np.minimum(up, vp)
+        kwv = mn**3 / 3.0 + np.abs(up - vp) * mn**2 / 2.0
+        return kwv, u * v
+
+    def __call__(self, X, Y=None, eval_gradient=False):
+        X = np.atleast_2d(X)
+        same = Y is None
+        Y = X if same else np.atleast_2d(Y)
+        th, s2, D, k = self.magnitude, self.sigma2, self.D, ss.KAPPA
+        kwv, uv = self._parts(X, Y)
+        K = th * kwv + k * (th * D**3 / 3 + s2) + k * (th * D + s2 / D**2) * uv
+        if same:
+            K[np.diag_indices_from(K)] += s2
+        if not eval_gradient:
+            return K
+        if not same:
+            raise ValueError("gradient only for k(X, X)")
+        g_th = th * (kwv + k * D**3 / 3 + k * D * uv)
+        g_s2 = s2 * (k + k * uv / D**2 + np.eye(X.shape[0]))
+        return K, np.dstack([g_th, g_s2])
+
+    def diag(self, X):
+        s = np.asarray(X)[:, 0]
+        sp = np.maximum(s, 0.0)
+        th, s2, D, k = self.magnitude, self.sigma2, self.D, ss.KAPPA
+        return th * sp**3 / 3 + k * (th * D**3 / 3 + s2) + k * (th * D + s2 / D**2) * s * s
+
+    def is_stationary(self):
+        return False
+
+
+def own_generator(n, seed):
+    """Fallback vehicle-like tracks: quarter turns / straight passes at 5-12 m/s."""
+    rng = np.random.default_rng(seed)
+    T, I, X, Y = [], [], [], []
+    for i in range(n):
+        m = int(rng.integers(46, 88))
+        tt = np.sort(rng.uniform(0, 3.2, m))
+        v0, acc = rng.uniform(5, 12), rng.uniform(-1.5, 1.5)
+        sarc = v0 * tt + 0.5 * acc * tt**2
+        R, kind = rng.uniform(8, 25), rng.integers(3)
+        if kind == 0:
+            x, y = sarc, np.zeros(m)
+        else:
+            ang = np.minimum(sarc / R, np.pi / 2)
+            sg = 1 if kind == 1 else -1
+            x, y = R * np.sin(ang), sg * (R * (1 - np.cos(ang)) + np.maximum(sarc - R * np.pi / 2, 0))
+        sd = rng.uniform(0.1, 0.5)
+        T.append(tt + rng.uniform(0, 100))
+        I.append(np.full(m, str(i)))
+        X.append(x + rng.normal(0, sd, m))
+        Y.append(y + rng.normal(0, sd, m))
+    return Detections.from_arrays(np.concatenate(T), np.concatenate(I), np.concatenate(X), np.concatenate(Y))
+
+
+def sklearn_fit(t, z, restarts, rng):
+    """Fit one series with sklearn; returns (log likelihood, posterior mean on grid)."""
+    s = t - t[0]
+    D = s[-1] if s[-1] > 0 else 1.0
+    slope, icpt = np.polyfit(s, z, 1)
+    y = z - (icpt + slope * s)
+    spread = np.std(z)
+    floor = (SIGMA_FLOOR * (spread if spread > 0 else 1e-9 * max(1.0, abs(z[0])))) ** 2
+    kern = WienerVelocityDiffuse(1.0, max(0.05, 10 * floor), D, sigma2_bounds=(floor, 1e4))
+    gp = GaussianProcessRegressor(kern, alpha=0.0, optimizer="fmin_l_bfgs_b", n_restarts_optimizer=restarts,
+                                  normalize_y=False, random_state=int(rng.integers(2**31)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gp.fit(s[:, None], y)
+    return gp.log_marginal_likelihood_value_, gp, (icpt, slope)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tracks", type=int, default=1000)
+    ap.add_argument("--subset", type=int, default=100, help="tracks timed with sklearn (>= 100)")
+    ap.add_argument("--restarts", type=int, default=2, help="sklearn n_restarts_optimizer")
+    ap.add_argument("--repeat", type=int, default=5, help="tracelab timing repeats")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+
+    try:
+        from tracelab.simulate import simulate
+
+        det = simulate(n_tracks=a.tracks, seed=a.seed).detections
+        gen = "tracelab.simulate.simulate"
+    except ImportError:
+        det = own_generator(a.tracks, a.seed)
+        gen = "bench/reconstruct.py own_generator (tracelab.simulate not importable)"
+    tracks, rep = prepare(det)
+    B = len(tracks)
+    grid = np.linspace(0.0, 3.0, 60)
+    print(f"generator: {gen}")
+    print(f"tracks after preprocessing: {B} (points per track {tracks.lengths.min()}-{tracks.lengths.max()}, "
+          f"median {int(np.median(tracks.lengths))}); report {rep.counts}")
+
+    # tracelab: all tracks, both dimensions
+    t0 = time.perf_counter()
+    rec = reconstruct(tracks, grid)
+    cold = time.perf_counter() - t0
+    times = []
+    for _ in range(a.repeat):
+        t0 = time.perf_counter()
+        rec = reconstruct(tracks, grid)
+        times.append(time.perf_counter() - t0)
+    tl = float(np.median(times))
+    print(f"tracelab fit+smooth, {B} tracks x 2 dims ({2 * B} series): first call {cold * 1e3:.1f} ms, "
+          f"median of {a.repeat} {tl * 1e3:.1f} ms")
+
+    # sklearn on a random subset, scaled linearly
+    rng = np.random.default_rng(a.seed + 1)
+    sub = np.sort(rng.choice(B, size=min(max(a.subset, 1), B), replace=False))
+    ll_sk, ll_tl, dmean = [], [], []
+    t0 = time.perf_counter()
+    for i in sub:
+        t, x, y = tracks.track(i)
+        for d, z in enumerate((x, y)):
+            ll, gp, (icpt, slope) = sklearn_fit(t, z, a.restarts, rng)
+            mu = gp.predict((grid - t[0])[:, None]) + icpt + slope * (grid - t[0])
+            ll_sk.append(ll)
+            ll_tl.append(rec.loglik[i, d])
+            dmean.append(np.max(np.abs(mu - rec.mean[i, d])))
+    sk_sub = time.perf_counter() - t0
+    sk_all = sk_sub * B / len(sub)
+    ll_sk, ll_tl = np.array(ll_sk), np.array(ll_tl)
+    diff = ll_tl - ll_sk
+    print(f"sklearn GaussianProcessRegressor (n_restarts_optimizer={a.restarts}) on a random subset of "
+          f"{len(sub)} tracks x 2 dims: {sk_sub:.2f} s; scaled linearly to {B} tracks: {sk_all:.2f} s")
+    print(f"log-likelihood agreement on the subset ({diff.size} series): tracelab >= sklearn - 1e-3 on "
+          f"{np.mean(diff >= -1e-3) * 100:.1f}%, median(tracelab - sklearn) = {np.median(diff):.2e}, "
+          f"min = {diff.min():.2e}, max = {diff.max():.2e}")
+    print(f"posterior mean on the grid, max |tracelab - sklearn| (each at its own fit): median "
+          f"{np.median(dmean):.2e}, 99th percentile {np.percentile(dmean, 99):.2e}")
+    print(f"speedup_vs_sklearn: {sk_all / tl:.1f}")
+
+
+if __name__ == "__main__":
+    main()
