@@ -192,7 +192,12 @@ def entity_name(s: str) -> str:
 
 
 def cluster_colors(k: int) -> np.ndarray:
-    return PALETTE[np.arange(k) % len(PALETTE)]
+    """(k, 3) uint8: the palette, or for more clusters than it holds, k evenly spaced hues."""
+    if k <= len(PALETTE):
+        return PALETTE[:k].copy()
+    import colorsys
+
+    return np.array([[round(255 * c) for c in colorsys.hsv_to_rgb(i / k, 0.75, 0.9)] for i in range(k)], dtype=np.uint8)
 
 
 def threshold_colors(model: TrafficModel) -> np.ndarray:
