@@ -178,3 +178,18 @@ def test_param_fields_match_the_dataclass():
     fields = pipeline.param_fields()
     assert [(n, d) for n, _, d in fields] == [(f.name, f.default) for f in dataclasses.fields(stages.Params)]
     assert pipeline.resolve_params().to_dict() == pipeline.param_dict()
+
+
+def test_api_docstring_example_runs(tmp_path, monkeypatch, capsys):
+    import textwrap
+
+    import tracelab.api as api
+
+    code = api.__doc__.split("Example (runnable; it simulates its own data)::\n")[1].split("\nEvery function")[0]
+    monkeypatch.chdir(tmp_path)
+    ns: dict = {}
+    exec(compile(textwrap.dedent(code), "tracelab/api.py example", "exec"), ns)
+    printed = capsys.readouterr().out.split()
+    assert printed[0] == "3" and float(printed[1]) >= 0.9  # clusters, accuracy
+    assert 0.8 <= float(printed[2]) <= 1.0  # calibration
+    assert len(ns["frames"]) > 0 and ns["out"].summary["tracks"] > 0
