@@ -31,7 +31,8 @@ Pipeline (offline, :func:`reconstruct`)
      approach to the centre that is *supported* by at least ``max(3, 0.5 %)`` of the tracks
      within 10 % below it, i.e. slightly above the largest closest approach, ignoring
      isolated outliers (a track parked at the edge of the picture), never a group of tracks
-     (a side street off the centre).
+     (a side street off the centre). Only tracks whose path is at least half the median
+     path length size the circle (fragments, tracks found or lost half-way, do not).
    * ``"first"``: the first detection (s = 0 at the start of every track).
    * a path to a JSON file of entry lines, ``{"lines": [[[x1, y1], [x2, y2]], ...]}``
      (or a plain list of such segments, or ``{"lines": [{"name": "S", "a": [x, y],
@@ -95,6 +96,7 @@ __all__ = [
 EPS_FRACTION = 0.5  #: dead band of the path follower, as a fraction of the grid spacing
 GATE_MARGIN = 1.1  #: auto gate radius = margin x largest supported closest approach
 SUPPORT_FRACTION = 0.005  #: a closest approach needs max(3, this share) of tracks near it
+FRAGMENT_FRACTION = 0.5  #: tracks shorter than this x the median path do not size the gate
 ALIGN_NEIGHBOURS = 5  #: inside-gate starts: matches whose start arcs are combined
 ALIGN_SPACINGS = 3.0  #: path needed (in grid spacings) before an inside start is aligned
 TAIL_SPACINGS = 2.0  #: the final heading and speed are taken over this much path
@@ -307,13 +309,19 @@ def auto_radius(d: np.ndarray, margin: float = GATE_MARGIN, support: float = SUP
 
 def resolve_gate(spec: str, pos, vel, valid, radius: float | None = None) -> tuple[Gate, np.ndarray | None]:
     """Gate from a spec (``"auto"``, ``"first"`` or a JSON path) and the smoothed paths.
-    Returns the gate and, for the auto circle, the per-track closest approach."""
+    Returns the gate and, for the auto circle, the per-track closest approach. The auto
+    radius is sized on the tracks whose path is at least ``FRAGMENT_FRACTION`` of the
+    median path length: a fragment (a track lost or found half-way) says nothing about
+    where the movements run."""
     if spec == "first":
         return Gate("first"), None
     if spec == "auto":
         c = scene_centre(pos, vel, valid)
         d = closest_approach(pos, valid, c)
-        R = float(radius) if radius is not None else auto_radius(d)
+        step = np.where(valid[:, 1:] & valid[:, :-1], np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1)), 0.0)
+        plen = step.sum(axis=1)
+        full = plen >= FRAGMENT_FRACTION * np.median(plen)
+        R = float(radius) if radius is not None else auto_radius(d[full] if full.sum() >= 3 else d)
         return Gate("circle", (float(c[0]), float(c[1])), R), d
     g = load_lines(spec)
     if radius is not None:
@@ -551,7 +559,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     is_v, S, depart = _follow(pos, te, ok, eps, moving(vel, rec.vel_var.transpose(0, 2, 1)))
     paths = _paths(pos, te, is_v, S, depart, np.full(n, G - 1))
 
-    counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "dropped_never_gated": 0}
+    counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0, "dropped_never_gated": 0}
     dropped = []
     state = []
     s_gate = np.zeros(n)
@@ -563,34 +571,16 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     gated = np.flatnonzero(state == "gated")
     inside = np.flatnonzero(state == "inside")
     never = np.flatnonzero(state == "never")
-    for b in never:
-        dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "never_crosses_gate"))
-    counts["dropped_never_gated"] = int(never.size)
     if gated.size == 0:
         raise UsageError(f"no track crosses the gate ({gate.kind}); use gate='first' or give entry lines")
     counts["gated"] = int(gated.size)
 
-    keep = np.concatenate([gated, inside])
-    keep.sort()
-    pos_in = {int(b): i for i, b in enumerate(keep)}
-    K = keep.size
-    values = np.zeros((K, 3, N))
-    valid = np.zeros((K, N), dtype=bool)
-    start = np.zeros(K)
-    low = np.zeros(K, dtype=bool)
-    is_inside = np.zeros(K, dtype=bool)
-    toff = np.zeros(K)  # track clock = t(u) + toff
-    for b in gated:
-        i = pos_in[int(b)]
-        values[i], valid[i] = _sample(paths[b], s_gate[b], grid.values, spacing)
-        toff[i] = paths[b].at(np.array([s_gate[b]]))[1][0]
-    tmpl_idx = np.array([pos_in[int(b)] for b in gated])
-    templates = values[tmpl_idx, :2]
-    tmpl_t = values[tmpl_idx, 2]
-    for b in inside:
-        i = pos_in[int(b)]
-        path = paths[b]
-        is_inside[i] = True
+    tv = np.zeros((gated.size, 3, N))
+    for j, b in enumerate(gated):
+        tv[j] = _sample(paths[b], s_gate[b], grid.values, spacing)[0]
+    templates, tmpl_t = tv[:, :2], tv[:, 2]
+
+    def match(path):
         own_len = float(path.s[-1])
         r = np.arange(0.0, min(own_len, L) + 1e-9, spacing)
         pts, _ = path.at(r)
@@ -598,12 +588,44 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         order = np.argsort(cost)[:ALIGN_NEIGHBOURS]
         order = order[np.isfinite(cost[order])]
         if order.size == 0:
-            order = np.argsort(np.hypot(*(templates[:, :, 0] - pts[0]).T))[:ALIGN_NEIGHBOURS]
-            u0 = 0.0
-            low[i] = True
+            return 0.0, np.argsort(np.hypot(*(templates[:, :, 0] - pts[0]).T))[:ALIGN_NEIGHBOURS], True
+        low = bool(np.sqrt(cost[order[0]]) > 2 * spacing or own_len < ALIGN_SPACINGS * spacing)
+        return float(np.median(u0j[order])), order, low
+
+    # tracks that pass by the gate without entering it are aligned like inside starts
+    # when their path matches the crossing tracks' paths; dropped otherwise
+    matched = {int(b): match(paths[b]) for b in inside}
+    passed = []
+    for b in never:
+        m = match(paths[b]) if gate.kind == "circle" else (0.0, None, True)
+        if m[2]:
+            dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "never_crosses_gate"))
         else:
-            u0 = float(np.median(u0j[order]))
-            low[i] = bool(np.sqrt(cost[order[0]]) > 2 * spacing or own_len < ALIGN_SPACINGS * spacing)
+            matched[int(b)] = m
+            passed.append(int(b))
+    counts["dropped_never_gated"] = len(dropped)
+    counts["outside_aligned"] = len(passed)
+
+    keep = np.sort(np.concatenate([gated, inside, np.asarray(passed, dtype=np.int64)]))
+    pos_in = {int(b): i for i, b in enumerate(keep)}
+    K = keep.size
+    values = np.zeros((K, 3, N))
+    valid = np.zeros((K, N), dtype=bool)
+    start = np.zeros(K)
+    low = np.zeros(K, dtype=bool)
+    is_inside = np.zeros(K, dtype=bool)
+    is_passed = np.zeros(K, dtype=bool)
+    toff = np.zeros(K)  # track clock = t(u) + toff
+    for b in gated:
+        i = pos_in[int(b)]
+        values[i], valid[i] = _sample(paths[b], s_gate[b], grid.values, spacing)
+        toff[i] = paths[b].at(np.array([s_gate[b]]))[1][0]
+    for b, (u0, order, lowc) in matched.items():
+        i = pos_in[int(b)]
+        path = paths[b]
+        is_inside[i] = True
+        is_passed[i] = b in passed
+        low[i] = lowc
         start[i] = u0
         v, vd = _sample(path, -u0, grid.values, spacing)  # own arc = u - u0
         head = grid.values < u0
@@ -614,7 +636,8 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         values[i] = v
         valid[i] = vd & ~head
         toff[i] = paths[b].td[0] - t_u0
-        counts["inside_low_confidence" if low[i] else "inside_aligned"] += 1
+        if not is_passed[i]:
+            counts["inside_low_confidence" if low[i] else "inside_aligned"] += 1
 
     # posterior variances at the grid points: x, y from the GP at the grid point times;
     # t: the mean position variance over the squared local speed (at least a tenth of the
@@ -647,6 +670,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         "arc_start": start,
         "arc_inside": is_inside,
         "arc_low_confidence": low,
+        "arc_passed_outside": is_passed,
     }
     if dmin is not None:
         extra["arc_closest_approach"] = dmin[keep]
@@ -721,6 +745,8 @@ class ArcClassifier:
         self.buffers: dict[int, list] = {}  # inside starts: path vertices (own arc, position)
         self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
         self.checked: dict[int, float] = {}  # own arc at the last match
+        self.s_buf0: dict[int, float] = {}  # arc where a buffer starts (passing tracks)
+        self.passing: set[int] = set()  # tracks aligned because they passed by the gate
         self._alloc(capacity)
 
     def _alloc(self, cap: int) -> None:
@@ -734,11 +760,12 @@ class ArcClassifier:
         self.s_gate = np.zeros(cap)  # grid coordinate u = s - s_gate
         self.k = np.zeros(cap, dtype=np.int64)  # next grid index
         self.j0 = np.zeros(cap, dtype=np.int64)
+        self.dmin = np.full(cap, np.inf)  # closest approach to the gate centre so far
 
     def ensure(self, cap: int) -> None:
         if cap <= self.cap:
             return
-        old = {k: getattr(self, k) for k in ("m", "P", "t_last", "anchor", "s", "phase", "s_gate", "k", "j0")}
+        old = {k: getattr(self, k) for k in ("m", "P", "t_last", "anchor", "s", "phase", "s_gate", "k", "j0", "dmin")}
         o = self.cap
         self._alloc(max(cap, 2 * o))
         for k, v in old.items():
@@ -831,10 +858,16 @@ class ArcClassifier:
     def _align_pending(self, tr: int) -> None:
         u0, cost, s, pts = self._match(tr)
         c = int(np.argmin(cost))
+        if tr in self.passing and not np.sqrt(cost[c]) <= 2 * self.spacing:
+            # passed by the gate and matches no movement: stays undecided
+            self.phase[tr] = self.OUTSIDE
+            for d in (self.buffers, self.eligible, self.checked):
+                d.pop(tr, None)
+            return
         u = float(u0[c]) if np.isfinite(cost[c]) else 0.0
         j0 = int(np.searchsorted(self.grid, u - 1e-9, side="left"))
         self.phase[tr] = self.GATED
-        self.s_gate[tr] = -u  # u = s + u0
+        self.s_gate[tr] = self.s_buf0.get(tr, 0.0) - u  # u = (s - s_buf0) + u0
         if j0 >= self.N:
             self.j0[tr] = self.k[tr] = self.N
             return
@@ -911,21 +944,40 @@ class ArcClassifier:
                     o = tr[out][hit]
                     self.s_gate[o] = sa[out][hit] + fr[hit] * dd[out][hit]
                     self.phase[o] = self.GATED
+                    if self.gate.kind == "circle":
+                        # passing by without entering: once the track moves away from the
+                        # centre, align it like an inside start (once)
+                        o = tr[out][~hit]
+                        bo = b[out][~hit]
+                        dc = np.hypot(bo[:, 0] - self.gate.centre[0], bo[:, 1] - self.gate.centre[1])
+                        self.dmin[o] = np.minimum(self.dmin[o], dc)
+                        away = (dc > self.dmin[o] + self.spacing) & (self.dmin[o] < 2 * self.gate.radius)
+                        for j in np.flatnonzero(away):
+                            q = int(o[j])
+                            if q in self.passing:
+                                continue
+                            self.passing.add(q)
+                            self.phase[q] = self.PENDING
+                            self.s_buf0[q] = float(sb[out][~hit][j])
+                            self.buffers[q] = [(0.0, bo[j].copy())]
+                            ph[np.flatnonzero(tr == q)] = -1  # nothing more for it this step
                 gt = self.phase[tr] == self.GATED
                 if gt.any():
                     g = tr[gt]
                     self._fill(g, a[gt], b[gt], sa[gt] - self.s_gate[g], sb[gt] - self.s_gate[g])
                 for j in np.flatnonzero(ph == self.PENDING):
                     q = int(tr[j])
-                    self.buffers[q].append((float(sb[j]), b[j].copy()))
-                    if sb[j] >= ALIGN_SPACINGS * self.spacing:
+                    rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
+                    self.buffers[q].append((rel, b[j].copy()))
+                    if rel >= ALIGN_SPACINGS * self.spacing:
                         self._align_pending(q)
                 if self.eligible:  # aligned inside starts: extend their path, re-match
                     keys = np.fromiter(self.eligible.keys(), dtype=np.int64)
                     for j in np.flatnonzero((ph == self.GATED) & np.isin(tr, keys)):
                         q = int(tr[j])
-                        self.buffers[q].append((float(sb[j]), b[j].copy()))
-                        if sb[j] >= self.checked[q] + self.spacing and self.checked[q] < self.grid[-1]:
+                        rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
+                        self.buffers[q].append((rel, b[j].copy()))
+                        if rel >= self.checked[q] + self.spacing and self.checked[q] < self.grid[-1]:
                             self._match(q)
                 self.anchor[tr] = b
                 self.s[tr] = sb
