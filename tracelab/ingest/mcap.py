@@ -1,11 +1,14 @@
 """MCAP importer: ROS 2 CDR (``ros2msg`` / ``ros2idl``), ROS 1, JSON and protobuf channels.
 
-Reading is a single forward pass with ``mcap.stream_reader.StreamReader`` (non-seeking,
-one chunk in memory at a time), so memory does not grow with the file and a truncated
-file still yields every complete chunk before the damage: the reader stops at the first
-record it cannot read (``struct.error`` and ``EndOfFile`` can escape the library; both are
-caught), the loss is reported in ``summary["salvage"]`` and :class:`FormatError` is raised
-at the end unless ``salvage=True``.
+Reading is a single forward pass over the top-level records (a stream reader: it never
+seeks back and holds one chunk in memory at a time), so memory does not grow with the
+file, the summary section is never needed, and a truncated file still yields every
+complete chunk before the damage: the reader stops at the first record it cannot read
+(short reads, ``struct.error``, bad compression data are all caught), the loss is reported
+in ``summary["salvage"]`` and :class:`FormatError` is raised at the end unless
+``salvage=True``. Schema and Channel records are parsed with ``mcap.records``; chunks are
+walked in place (``mcap``'s own ``StreamReader`` also parses every MessageIndex of the
+summary section, a third of the time on small messages).
 
 Decoding: CDR goes through rosbags' generated deserialisers (about 3x faster than
 ``mcap_ros2``'s dynamic decoder), built from the schema stored in the file; JSON through
@@ -142,21 +145,6 @@ _U64 = struct.Struct("<Q")
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
 
 
-def _decompress(chunk) -> bytes:
-    comp = chunk.compression
-    if comp == "zstd":
-        import zstandard
-
-        return zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    if comp == "lz4":
-        import lz4.frame
-
-        return lz4.frame.decompress(chunk.data)
-    if comp == "":
-        return chunk.data
-    raise ValueError(f"unsupported chunk compression '{comp}'")
-
-
 class _State:
     """Per-file reading state shared by the chunked and unchunked paths."""
 
@@ -232,11 +220,71 @@ class _State:
             o = nxt
 
 
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
+_OP_FOOTER, _OP_CHUNK, _OP_DATA_END = 0x02, 0x06, 0x0F
+
+
+class _Damaged(Exception):
+    """The file ends (or breaks) before its data section does."""
+
+
+def _read_exact(f, n: int) -> bytes:
+    data = f.read(n)
+    if len(data) != n:
+        raise _Damaged(f"file ends inside a record ({len(data)} of {n} bytes)")
+    return data
+
+
+def _skip(f, n: int) -> None:
+    if f.seekable():
+        pos = f.tell()
+        end = f.seek(0, 2)
+        if pos + n > end:
+            raise _Damaged("file ends inside a record")
+        f.seek(pos + n)
+    else:
+        while n > 0:
+            got = len(f.read(min(n, 1 << 20)))
+            if not got:
+                raise _Damaged("file ends inside a record")
+            n -= got
+
+
+def _parse_chunk(body: bytes) -> bytes:
+    """The decompressed records of a Chunk record body."""
+    start, end, usize, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
+    o = _CHUNK_HEAD.size
+    comp = body[o : o + clen].decode()
+    o += clen
+    (dlen,) = _U64.unpack_from(body, o)
+    o += 8
+    if o + dlen > len(body):
+        raise _Damaged("chunk shorter than its header says")
+    raw = body[o : o + dlen]
+    if comp == "zstd":
+        import zstandard
+
+        return zstandard.decompress(raw, usize)
+    if comp == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(raw)
+    if comp == "":
+        return raw
+    raise _Damaged(f"unsupported chunk compression '{comp}'")
+
+
 def read(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
-    """Yield Detections chunks from an MCAP file (see module docstring)."""
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Chunk, Message, Schema
-    from mcap.stream_reader import StreamReader
+    """Yield Detections chunks from an MCAP file (see module docstring).
+
+    One forward pass over the top-level records: Chunk records are read whole,
+    decompressed and walked; Schema / Channel / Message records outside chunks are parsed;
+    everything else is skipped, and reading stops at DataEnd (the summary section only
+    repeats what was read). A file that ends or breaks before DataEnd is damaged: every
+    complete chunk before the break has been delivered.
+    """
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Schema
 
     try:
         import zstandard
@@ -244,48 +292,64 @@ def read(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[D
         zerr: tuple = (zstandard.ZstdError,)
     except ImportError:  # pragma: no cover
         zerr = ()
-    errors = _READ_ERRORS + (McapError,) + zerr
+    errors = (_Damaged, struct.error, EOFError, ValueError, UnicodeDecodeError, IndexError, MemoryError) + zerr
+
+    import io
 
     path = Path(path)
     size = path.stat().st_size
     st = _State(path, opts, summary, collector)
     good_pos = 0
-    truncated = None
+    damaged = None
     with path.open("rb") as f:
-        records = StreamReader(f, emit_chunks=True, record_size_limit=max(size, 1 << 20)).records
-        while True:
-            try:
-                rec = next(records)
-                if isinstance(rec, Chunk):
-                    for _ in st.chunk(_decompress(rec)):
+        try:
+            if _read_exact(f, 8) != MAGIC:
+                raise _Damaged("bad magic")
+            good_pos = 8
+            while True:
+                head = f.read(9)
+                if not head:
+                    raise _Damaged("file ends before its DataEnd record")
+                if len(head) < 9:
+                    raise _Damaged("file ends inside a record header")
+                op = head[0]
+                (length,) = _U64.unpack_from(head, 1)
+                if length > size:
+                    raise _Damaged(f"record length {length} exceeds the file size")
+                if op == _OP_CHUNK:
+                    for _ in st.chunk(_parse_chunk(_read_exact(f, length))):
                         yield collector.flush()
-                elif isinstance(rec, Message):
-                    st.message(rec.channel_id, rec.log_time, rec.data)
-                elif isinstance(rec, Schema):
-                    st.schema(rec)
-                elif isinstance(rec, Channel):
-                    st.channel(rec)
-            except StopIteration:
-                break
-            except errors as e:
-                truncated = e
-                break
-            good_pos = f.tell()
-            if collector.ready():
-                yield collector.flush()
-    if truncated is not None:
+                elif op == _OP_MESSAGE:
+                    body = _read_exact(f, length)
+                    cid, _seq, log_time, _pub = _MSG_HEAD.unpack_from(body, 0)
+                    st.message(cid, log_time, body[22:])
+                elif op == _OP_SCHEMA:
+                    st.schema(Schema.read(ReadDataStream(io.BytesIO(_read_exact(f, length)))))
+                elif op == _OP_CHANNEL:
+                    st.channel(Channel.read(ReadDataStream(io.BytesIO(_read_exact(f, length)))))
+                elif op in (_OP_DATA_END, _OP_FOOTER):
+                    good_pos = size
+                    break
+                else:
+                    _skip(f, length)
+                good_pos = f.tell()
+                if collector.ready():
+                    yield collector.flush()
+        except errors as e:
+            damaged = e
+    if damaged is not None:
         lost = size - good_pos
         summary.salvage = {
             "path": str(path),
-            "error": f"{type(truncated).__name__}: {truncated}".strip(": "),
+            "error": f"{type(damaged).__name__}: {damaged}".strip(": ") if not isinstance(damaged, _Damaged) else str(damaged),
             "bytes_read": good_pos,
             "bytes_lost": lost,
             "fraction_lost": round(lost / size, 4) if size else 0.0,
             "messages_recovered": summary.messages_read,
         }
         note = (
-            f"{path.name}: truncated or damaged MCAP: recovered {summary.messages_read} messages from the "
-            f"complete chunks; lost the last {lost} bytes ({100.0 * lost / max(size, 1):.1f}% of the file)"
+            f"{path.name}: truncated or damaged MCAP ({summary.salvage['error']}): recovered {summary.messages_read} "
+            f"messages from the complete chunks; lost the last {lost} bytes ({100.0 * lost / max(size, 1):.1f}% of the file)"
         )
         summary.warn(note)
         if not opts.salvage:
