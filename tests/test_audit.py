@@ -148,3 +148,20 @@ def test_leave_one_out_distance_matches_refitting_without_the_track():
     # in-sample distances are smaller: the member pulls its cluster towards itself
     d2, _ = au.mahalanobis(v, valid, m)
     assert np.all(own >= d2[np.arange(len(v)), lab] - 1e-9)
+
+
+REAL = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "vtp-crossroad-DJI_0592.txt"
+
+
+@pytest.mark.skipif(not REAL.is_file(), reason=f"real recording not found at {REAL}")
+def test_audit_of_a_real_drone_recording(tmp_path):
+    # tab-separated frame, id, x, y [px], 1-frame steps; 30 frames per second assumed
+    rep = au.audit([REAL], session=tmp_path / "S", ingest_options={"time_unit": "frame", "frame_rate": 30.0})
+    s = rep["sessions"][0]
+    src = s["files"][0]["sources"][0]
+    assert src["tracks"] == s["files"][0]["tracks"] > 50
+    assert src["frame_interval_s"] == pytest.approx(1 / 30)
+    assert src["dropped_frame_rate"] < 0.01  # consecutive frames in this recording
+    assert src["durations_s"]["min"] > 0 and src["preprocess"]["kept"] + sum(src["preprocess"]["dropped"].values()) == src["tracks"]
+    assert s["clusters"]["k"] >= 2 and s["calibration"]["points"] > 0
+    assert 0 <= s["outliers"]["fraction"] < 0.25

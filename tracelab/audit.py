@@ -17,7 +17,8 @@ and for the model:
   held out) and cluster, the squared Mahalanobis distance of its trajectory over the model
   grid, summed over the classified dimensions (x, y: d2 = sum_d |L_kd^-1 (v_d - m_kd)|^2,
   with L the model's Cholesky factor); a training track's distance to its own cluster is
-  taken with the track left out of that cluster (:func:`loo_own_distance`). Two rules, a track is listed when either holds:
+  taken with the track left out of that cluster (:func:`loo_own_distance`; in clusters of
+  at least ``LOO_MIN`` = 10 members: left-one-out covariances of fewer are degenerate). Two rules, a track is listed when either holds:
   *chi2*: under a Gaussian model d2 ~ chi2(D N), so the smallest d2 above the chi2 quantile
   ``1 - outlier_p`` (default 1e-3); *robust*: the regularised covariances make d2 much
   smaller than D N in practice (see ``d2_per_dof`` in the report), so also
@@ -42,6 +43,7 @@ from tracelab.errors import UsageError
 
 __all__ = ["audit", "audit_session", "distribution", "mahalanobis", "R95"]
 
+LOO_MIN = 10  # leave-one-out only in clusters this large: a covariance from fewer is degenerate
 ROBUST_Z = 5.0  # MADs above the median log(d2/dof) of the training tracks
 R95 = math.sqrt(-2.0 * math.log(0.05))  # 2.4477: radius of the 95% ellipse of a 2-D Gaussian
 _Q = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
@@ -84,7 +86,8 @@ def mahalanobis(values: np.ndarray, valid: np.ndarray, model) -> tuple[np.ndarra
     return d2, n_valid * di.size
 
 
-def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, model, chunk: int = 1000) -> np.ndarray:
+def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, model, chunk: int = 1000,
+                     min_members: int = 3) -> np.ndarray:
     """Squared Mahalanobis distance (B,) of each *training* trajectory to its own cluster
     with that trajectory left out of the cluster's mean and covariance.
 
@@ -93,7 +96,8 @@ def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
     cluster (masking). Leaving it out: mean m_j = (J m - v_j) / (J - 1), empirical
     covariance S_j = (sum_i r_i r_i^T - J/(J-1) r_j r_j^T) / (J - 2) with r = v - m, plus the
     model's regulariser (its covariance minus the empirical one, unchanged).
-    Clusters with fewer than 3 members keep the in-sample distance."""
+    Clusters with fewer than ``min_members`` (at least 3) members keep the in-sample
+    distance."""
     di = model.dim_index()
     B, N = values.shape[0], values.shape[2]
     n_valid = np.argmin(np.concatenate([valid, np.zeros((B, 1), dtype=bool)], axis=1), axis=1)
@@ -106,7 +110,7 @@ def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
             m = V.mean(axis=0)
             R = V - m
             G = R.T @ R
-            if J < 3:
+            if J < max(3, min_members):
                 w = np.linalg.solve(model.chol[k, d][None], (V - model.mean[k, d])[..., None])[..., 0]
             else:
                 reg = model.cov[k, d] - G / (J - 1)
@@ -238,7 +242,7 @@ def audit_session(sess, *, outlier_p: float = 1e-3, max_outliers: int = 50) -> d
     d2, dof = mahalanobis(values, traj.valid, model)
     tr = np.flatnonzero(tsplit == "train")
     if tr.size == clusters.labels.size and tr.size:  # training tracks: leave-one-out to their own cluster
-        own = loo_own_distance(values[tr], traj.valid[tr], clusters.labels, model)
+        own = loo_own_distance(values[tr], traj.valid[tr], clusters.labels, model, min_members=LOO_MIN)
         d2[tr, clusters.labels] = own
     dmin = d2.min(axis=1) if d2.size else np.zeros(0)
     nearest = d2.argmin(axis=1) if d2.size else np.zeros(0, dtype=np.int64)

@@ -388,7 +388,11 @@ class _Ctx:
             self.p  # noqa: B018 - validate the parameters before running anything
             key = _key(stage, self._inputs_of(stage), _stage_params(stage, self.pdict))
         t0 = time.perf_counter()
-        artifacts, counts = getattr(self, f"_{stage}")()
+        if stage in ("ingest", "reconstruct", "classify"):  # these draw their own progress bars
+            artifacts, counts = getattr(self, f"_{stage}")()
+        else:
+            with self.con.progress(stage, total=None):
+                artifacts, counts = getattr(self, f"_{stage}")()
         dt = time.perf_counter() - t0
         self.sess.commit(stage, key, artifacts, dt, counts)
         self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "counts": counts}
@@ -477,12 +481,20 @@ class _Ctx:
                 idx = np.arange(a, min(n, a + chunk))
                 parts.append(stages.reconstruct(tracks.subset(idx), self.p))
                 adv(idx.size)
-        del tracks
         traj = stages.Trajectories.concat(parts) if len(parts) > 1 else parts[0]
         del parts
-        tbl, meta = trajectories_to_table(traj, split)
+        # a reconstruction may leave tracks out (e.g. arc length: never reaching the gate)
+        of = dict(zip(zip(tracks.source.tolist(), tracks.track_id.tolist()), split.tolist()))
+        tsplit = np.array([of[k] for k in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=object)
+        counts = {"tracks": len(traj), "grid_points": int(traj.grid.n), "along": traj.grid.along}
+        if len(traj) != n:
+            counts["not_reconstructed"] = n - len(traj)
+        del tracks
+        if not np.any(tsplit == "train"):
+            raise UsageError("no training track could be reconstructed")
+        tbl, meta = trajectories_to_table(traj, tsplit)
         art = write_table(self.sess.file("trajectories.parquet"), tbl, "trajectories", meta)
-        return [art], {"tracks": len(traj), "grid_points": int(traj.grid.n), "along": traj.grid.along}
+        return [art], counts
 
     def _cluster(self):
         from tracelab import stages
@@ -732,7 +744,8 @@ def evaluate_session(sess) -> dict:
             if lab.any():
                 rep["accuracy"] = float(np.mean(ok[lab]))
                 times = np.where(np.isnan(ct), np.inf, ct)[lab]
-                st = metrics.summarise_times(times, fm[lab])
+                with np.errstate(invalid="ignore"):  # percentiles of inf (never settled) are inf, not a warning
+                    st = metrics.summarise_times(times, fm[lab])
                 fin = times[np.isfinite(times)]
                 rep["classification_time_s"] = {
                     "median": float(np.median(fin)) if fin.size else None,

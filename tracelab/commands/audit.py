@@ -22,8 +22,9 @@ def register(sub, common) -> None:
     p.add_argument("--outlier-p", type=float, default=1e-3, metavar="P", help="chi2 tail probability for outliers (default 1e-3)")
     p.add_argument("--max-outliers", type=int, default=50, metavar="N", help="list at most N outliers (default 50)")
     p.add_argument("--json", action="store_true", help="print the audit as JSON on stdout")
-    from tracelab.commands.run import add_param_options
+    from tracelab.commands.run import add_ingest_options, add_param_options
 
+    add_ingest_options(p)
     add_param_options(p)
     p.set_defaults(func=handler)
 
@@ -42,8 +43,11 @@ def handler(args, console) -> int:
 
     if not 0 < args.outlier_p < 1:
         raise UsageError(f"--outlier-p must be in (0, 1), not {args.outlier_p:g}")
+    from tracelab.commands.run import ingest_options_from_args
+
     rep = audit(args.targets, session=args.session, console=console, outlier_p=args.outlier_p,
-                max_outliers=args.max_outliers, holdout=args.holdout, **params_from_args(args))
+                max_outliers=args.max_outliers, holdout=args.holdout, ingest_options=ingest_options_from_args(args),
+                **params_from_args(args))
     if args.json:
         console.json(rep)
         return 0

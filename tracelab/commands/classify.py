@@ -18,7 +18,9 @@ def register(sub, common) -> None:
     p.add_argument("--model", required=True, metavar="MODEL_OR_SESSION", help="model.npz or session directory")
     p.add_argument("--out", default="tracelab-classify", metavar="DIR", help="output directory (default ./tracelab-classify)")
     p.add_argument("--rule", choices=("exclusion", "nearest"), default=None, help="decision rule (default: the model's)")
-    p.add_argument("--topic", action="append", default=None, metavar="TOPIC", help="only these log topics (repeatable)")
+    from tracelab.commands.run import add_ingest_options
+
+    add_ingest_options(p)
     p.add_argument("--all", action="store_true", help="list every track's decision on the terminal (default: the first 20)")
     p.add_argument("--json", action="store_true", help="print the summary (with every track's decision) as JSON on stdout")
     p.set_defaults(func=handler)
@@ -27,7 +29,9 @@ def register(sub, common) -> None:
 def handler(args, console) -> int:
     from tracelab.pipeline import classify_log
 
-    opts = {"topics": list(args.topic)} if args.topic else {}
+    from tracelab.commands.run import ingest_options_from_args
+
+    opts = ingest_options_from_args(args)
     res = classify_log(args.log, args.model, out=args.out, rule=args.rule, ingest_options=opts, console=console)
     s = res.summary
     if args.json:

@@ -60,6 +60,32 @@ def add_param_options(p: argparse.ArgumentParser) -> None:
                        help=f"{help_} (default {default})", **extra)
 
 
+def add_ingest_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--topic", action="append", default=None, metavar="TOPIC", help="only these log topics (globs allowed; repeatable)")
+    p.add_argument("--ingest-option", action="append", default=None, metavar="KEY=VALUE",
+                   help="an importer option (see tracelab.ingest), e.g. time_unit=frame, frame_rate=25; VALUE is "
+                   "JSON if it parses as JSON, else a string (repeatable)")
+
+
+def ingest_options_from_args(args) -> dict:
+    import json
+
+    from tracelab.errors import UsageError
+
+    opts = {}
+    if getattr(args, "topic", None):
+        opts["topics"] = list(args.topic)
+    for kv in getattr(args, "ingest_option", None) or []:
+        k, sep, v = kv.partition("=")
+        if not sep or not k:
+            raise UsageError(f"--ingest-option needs KEY=VALUE, not {kv!r}")
+        try:
+            opts[k.strip()] = json.loads(v)
+        except ValueError:
+            opts[k.strip()] = v
+    return opts
+
+
 def params_from_args(args) -> dict:
     return {k[len("param_"):]: v for k, v in vars(args).items() if k.startswith("param_") and v is not None}
 
@@ -82,7 +108,7 @@ def register(sub, common) -> None:
                    help=f"fraction of tracks held out for testing without --test (default {RUN_DEFAULTS['holdout']}; 0 disables)")
     p.add_argument("--force", action="store_true", help="rerun every stage, ignoring the cache")
     p.add_argument("--rrd", default=None, metavar="PATH", help="also write a Rerun recording")
-    p.add_argument("--topic", action="append", default=None, metavar="TOPIC", help="only these log topics (globs allowed; repeatable)")
+    add_ingest_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     add_param_options(p)
     p.set_defaults(func=handler)
@@ -91,9 +117,7 @@ def register(sub, common) -> None:
 def handler(args, console) -> int:
     from tracelab.pipeline import run
 
-    opts = {}
-    if args.topic:
-        opts["topics"] = list(args.topic)
+    opts = ingest_options_from_args(args)
     res = run(args.logs, args.test, session=args.session, holdout=args.holdout, force=args.force, rrd=args.rrd,
               ingest_options=opts, console=console, **params_from_args(args))
     s = res.summary
