@@ -32,6 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sklearn.gaussian_process import GaussianProcessRegressor  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 from sklearn.gaussian_process.kernels import Hyperparameter, Kernel  # noqa: E402
 
 from tracelab.detections import Detections, prepare  # noqa: E402
@@ -141,7 +142,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tracks", type=int, default=1000)
     ap.add_argument("--subset", type=int, default=100, help="tracks timed with sklearn (>= 100)")
-    ap.add_argument("--restarts", type=int, default=2, help="sklearn n_restarts_optimizer")
+    ap.add_argument("--restarts", type=int, default=0, help="sklearn n_restarts_optimizer")
     ap.add_argument("--repeat", type=int, default=5, help="tracelab timing repeats")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
@@ -178,21 +179,23 @@ def main(argv=None):
     rng = np.random.default_rng(a.seed + 1)
     sub = np.sort(rng.choice(B, size=min(max(a.subset, 1), B), replace=False))
     ll_sk, ll_tl, dmean = [], [], []
-    t0 = time.perf_counter()
-    for i in sub:
-        t, x, y = tracks.track(i)
-        for d, z in enumerate((x, y)):
-            ll, gp, (icpt, slope) = sklearn_fit(t, z, a.restarts, rng)
-            mu = gp.predict((grid - t[0])[:, None]) + icpt + slope * (grid - t[0])
-            ll_sk.append(ll)
-            ll_tl.append(rec.loglik[i, d])
-            dmean.append(np.max(np.abs(mu - rec.mean[i, d])))
-    sk_sub = time.perf_counter() - t0
+    # one BLAS thread: fastest for these small matrices (threads only add contention)
+    with threadpool_limits(1):
+        t0 = time.perf_counter()
+        for i in sub:
+            t, x, y = tracks.track(i)
+            for d, z in enumerate((x, y)):
+                ll, gp, (icpt, slope) = sklearn_fit(t, z, a.restarts, rng)
+                mu = gp.predict((grid - t[0])[:, None]) + icpt + slope * (grid - t[0])
+                ll_sk.append(ll)
+                ll_tl.append(rec.loglik[i, d])
+                dmean.append(np.max(np.abs(mu - rec.mean[i, d])))
+        sk_sub = time.perf_counter() - t0
     sk_all = sk_sub * B / len(sub)
     ll_sk, ll_tl = np.array(ll_sk), np.array(ll_tl)
     diff = ll_tl - ll_sk
     print(f"sklearn GaussianProcessRegressor (n_restarts_optimizer={a.restarts}) on a random subset of "
-          f"{len(sub)} tracks x 2 dims: {sk_sub:.2f} s; scaled linearly to {B} tracks: {sk_all:.2f} s")
+          f"{len(sub)} tracks x 2 dims (1 BLAS thread): {sk_sub:.2f} s; scaled linearly to {B} tracks: {sk_all:.2f} s")
     print(f"log-likelihood agreement on the subset ({diff.size} series): tracelab >= sklearn - 1e-3 on "
           f"{np.mean(diff >= -1e-3) * 100:.1f}%, median(tracelab - sklearn) = {np.median(diff):.2e}, "
           f"min = {diff.min():.2e}, max = {diff.max():.2e}")

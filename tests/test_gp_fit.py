@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.linalg import cho_factor, cho_solve
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from tracelab.detections import Detections, prepare
 from tracelab.gp import statespace as ss
@@ -49,7 +50,14 @@ def sigma2_floor(z):
 
 
 def scipy_best(t, z, extra_start=None, starts=((-3.0, -4.0), (1.0, -2.0), (4.0, -1.0))):
-    """Multi-start L-BFGS-B on the dense model (analytic gradient)."""
+    """Multi-start L-BFGS-B on the dense model (analytic gradient).  BLAS is limited to
+    one thread: on these small matrices threads only add contention (30x slower on a
+    busy 2-core machine)."""
+    with threadpool_limits(1):
+        return _scipy_best(t, z, extra_start, starts)
+
+
+def _scipy_best(t, z, extra_start, starts):
     lo = np.log(sigma2_floor(z))
     starts = list(starts)
     if extra_start is not None:
@@ -82,7 +90,7 @@ def test_fit_reaches_the_multistart_dense_optimum():
         # the reported likelihood is the dense likelihood at the reported point
         assert abs(dense_gp(t, z, h.theta[i], h.sigma2[i]) - h.loglik[i]) < 1e-6 * abs(h.loglik[i])
         # scipy starts include tracelab's point: if it is not a local optimum, scipy climbs
-        best = scipy_best(t, z, extra_start=(np.log(h.theta[i]), np.log(h.sigma2[i])), starts=((-3.0, -4.0), (3.0, -1.0)))
+        best = scipy_best(t, z, extra_start=(np.log(h.theta[i]), np.log(h.sigma2[i])))
         diffs.append(h.loglik[i] - best)
     diffs = np.array(diffs)
     assert np.mean(diffs >= -1e-3) >= 0.99, np.sort(diffs)[:5]

@@ -158,6 +158,28 @@ def test_smooth_matches_dense_gp_on_padded_batch():
         assert abs(post.loglik[i] - ll) < 1e-6 * abs(ll) + 1e-8
 
 
+def test_smooth_large_batch_evaluated_in_blocks():
+    # B * G above the evaluation block size: rows of every block, times before t1 too
+    rng = np.random.default_rng(8)
+    series = []
+    for _ in range(300):
+        n = int(rng.integers(3, 12))
+        t = np.cumsum(rng.uniform(0.01, 0.4, n))
+        series.append((t, np.cumsum(rng.normal(0, 1, n))))
+    T, Z, M = pad(series)
+    th, s2 = rng.uniform(0.5, 5.0, 300), rng.uniform(0.01, 0.3, 300)
+    te = np.linspace(-0.5, 4.0, 80)
+    assert 300 * 80 > ss._CHUNK
+    post = ss.smooth(T, Z, M, th, s2, te)
+    for i in (0, 150, 204, 205, 299):
+        t, z = series[i]
+        mean, var, vel, vel_var, ll = dense_gp(t, z, th[i], s2[i], te)
+        _check(mean, post.mean[i], scale=np.abs(z).max() + 1)
+        _check(var, post.var[i])
+        _check(vel, post.vel[i], scale=np.abs(vel).max() + 1)
+        _check(vel_var, post.vel_var[i])
+
+
 def test_loglik_and_profile_match_dense():
     rng = np.random.default_rng(2)
     series, th, s2 = random_batch(rng, B=10)
