@@ -7,6 +7,7 @@ metadata QoS that does not match the storage.
 
 from __future__ import annotations
 
+import json
 import math
 import sqlite3
 from pathlib import Path
@@ -431,3 +432,39 @@ def test_truncated_rosbag2_storage(tmp_path, capsys, fmt):
     assert rc == 2
     if fmt == "rosbag2-mcap":
         assert "--salvage" in line
+
+
+def test_mcap_channel_problems_reported_per_topic(tmp_path):
+    """A channel without schema, one whose schema does not parse and a corrupt message:
+    each reported for its topic; the good topic is still read."""
+    from mcap.writer import Writer
+
+    from tracelab.ingest.messages import default_typestore
+    from tracelab.logwriters import _det2d_dict
+
+    ts = default_typestore()
+    p = tmp_path / "bad_channels.mcap"
+    with p.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        good = w.register_schema(name="vision_msgs/msg/Detection2DArray", encoding="jsonschema", data=b"{}")
+        broken = w.register_schema(name="my_msgs/msg/Broken", encoding="ros2msg", data=b"this is } not a msg [[[")
+        c_good = w.register_channel(topic="/tracks", message_encoding="json", schema_id=good)
+        c_none = w.register_channel(topic="/raw", message_encoding="cdr", schema_id=0)
+        c_broken = w.register_channel(topic="/broken", message_encoding="cdr", schema_id=broken)
+        for i in range(5):
+            t = 10**9 + i * 10**8
+            w.add_message(channel_id=c_good, log_time=t, publish_time=t, data=json.dumps(_det2d_dict(t, ["a"], [float(i)], [0.0], "map")).encode())
+            w.add_message(channel_id=c_none, log_time=t, publish_time=t, data=b"\x00\x01\x00\x00abcd")
+            w.add_message(channel_id=c_broken, log_time=t, publish_time=t, data=b"\x00\x01\x00\x00abcd")
+        w.add_message(channel_id=c_good, log_time=2 * 10**9, publish_time=2 * 10**9, data=b"{not json")
+        w.finish()
+    del ts
+    res = ingest.open(p)
+    s = res.summary
+    assert len(res.detections) == 5
+    assert s["skipped"] == {"undecodable": 10, "decode_error": 1}
+    warn = " ".join(s["warnings"])
+    assert "/raw" in warn and "no schema" in warn and "/broken" in warn and "/tracks" in warn
+    rows = {r["topic"]: r for r in ingest.list_topics(p)}
+    assert rows["/raw"]["adapter"] is None and rows["/tracks"]["adapter"] == "vision_msgs/Detection2DArray"

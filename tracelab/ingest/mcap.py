@@ -54,6 +54,11 @@ def _ros_types(schema) -> dict:
     return get_types_from_msg(text, name)
 
 
+def _first(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0]}" if text else type(e).__name__
+
+
 class _Channel:
     __slots__ = ("topic", "msgtype", "source", "tstat", "ctx", "decode", "adapt", "selected", "problem")
 
@@ -86,11 +91,15 @@ def _decoder_for(channel, schema, opts, cache: dict):
             try:
                 ts.register(_ros_types(schema))
             except Exception as e:  # TypesysError and parser errors: report per topic
-                raise ValueError(f"cannot parse its {schema.encoding} schema: {e}") from None
+                raise ValueError(f"cannot parse its {schema.encoding} schema ({_first(e)})") from None
             cache[key] = ts
         name = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
         if name not in ts.fielddefs:
             raise ValueError(f"schema does not define '{schema.name}'")
+        try:
+            ts.generate_msgdef(name, ros_version=1 if enc == "ros1" else 2)
+        except Exception as e:
+            raise ValueError(f"its schema refers to undefined types ({_first(e)})") from None
         fields = [f[0] for f in ts.fielddefs[name][1]]
         if enc == "cdr":
             deser = ts.deserialize_cdr
@@ -107,7 +116,7 @@ def _decoder_for(channel, schema, opts, cache: dict):
         try:
             dec = fac.decoder_for(enc, schema)
         except Exception as e:
-            raise ValueError(f"cannot load its protobuf schema: {e}") from None
+            raise ValueError(f"cannot load its protobuf schema ({_first(e)})") from None
         if dec is None:
             raise ValueError("no protobuf decoder for its schema")
         return dec, None

@@ -226,6 +226,10 @@ def _decoder(conn, ros1: bool, opts, cache: dict):
         cache[key] = ts
     if msgtype not in ts.fielddefs:
         raise ValueError(f"its definition does not define '{msgtype}'")
+    try:
+        ts.generate_msgdef(msgtype, ros_version=1 if ros1 else 2)
+    except Exception as e:
+        raise ValueError(f"its definition refers to undefined types ({_msg(e)})") from None
     fields = [f[0] for f in ts.fielddefs[msgtype][1]]
     deser = ts.deserialize_ros1 if ros1 else ts.deserialize_cdr
     dec = lambda raw, _d=deser, _n=msgtype: _d(raw, _n)  # noqa: E731
