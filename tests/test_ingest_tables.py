@@ -99,3 +99,12 @@ def test_cli_table_json(tmp_path, capsys):
     assert rc == 0
     s = json.loads(out)
     assert s["detections"] == 2 and s["units"]["x"] == "px"
+
+
+def test_frames_preset_from_header_names(tmp_path):
+    p = tmp_path / "peds.csv"
+    p.write_text("frame,agent_id,x,y,extra\n0,3,1.0,2.0,a\n1,3,1.5,2.5,b\n")
+    res = ingest.open(p, frame_rate=10)
+    assert res.summary["inputs"][0]["preset"] == "frames"
+    np.testing.assert_allclose(res.detections.t, [0.0, 0.1])
+    assert res.detections.track_id.tolist() == ["3", "3"]

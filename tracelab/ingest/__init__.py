@@ -215,7 +215,10 @@ class ChunkStream:
     def _run(self) -> Iterator[Detections]:
         fmts = [(p, self.opts.format or detect(p)) for p in self.paths]  # fail early on any bad path
         for p, fmt in fmts:
-            self._summary.inputs.append({"path": str(p), "format": fmt})
+            entry = {"path": str(p), "format": fmt}
+            if fmt in ("mcap", "bag", "rosbag2", "rosbag2-storage"):
+                entry["time"] = self.opts.time
+            self._summary.inputs.append(entry)
             yield from self._read_one(p, fmt)
             self._collector.finish()
             if len(self._collector):

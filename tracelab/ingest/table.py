@@ -9,7 +9,10 @@ preset          columns                                                      tim
                 ``tracelab.tableio``)
 ``interaction`` ``track_id, frame_id, timestamp_ms, x, y, ...`` (INTERACTION) ms
 ``frames``      no header, whitespace / tab separated ``frame id x y ...``   frames
-                (ETH/UCY-style, ``vtp-crossroad-DJI_0592.txt``); units px
+                (ETH/UCY-style, ``vtp-crossroad-DJI_0592.txt``), or a header
+                with a frame column (``frame``, ``frame_id``, ...), an id
+                column (``id``, ``track_id``, ``agent_id``, ...), ``x``, ``y``;
+                units px
 ``columns``     any header, with ``columns={"t": .., "id": .., "x": ..,     ``time_unit``
                 "y": ..}`` (``t`` may be a frame column with ``frame_rate``)
 =============== ============================================================ =========
@@ -86,6 +89,18 @@ def _parse_columns(spec) -> dict:
     return out
 
 
+_FRAME_COLS = ("frame", "frame_id", "frame_number", "frame_idx", "frameid")
+_ID_COLS = ("track_id", "id", "agent_id", "ped_id", "object_id", "obj_id", "vehicle_id", "trackid")
+
+
+def _frame_col(lower: dict) -> str | None:
+    return next((lower[c] for c in _FRAME_COLS if c in lower), None)
+
+
+def _id_col(lower: dict) -> str | None:
+    return next((lower[c] for c in _ID_COLS if c in lower), None)
+
+
 def layout(path: Path, fmt: str, opts) -> dict:
     """Decide how to read a table: ``{preset, kind, delimiter, header, names, t, id, x, y,
     source, scale, units_t, units_xy}``."""
@@ -121,6 +136,8 @@ def layout(path: Path, fmt: str, opts) -> dict:
             preset = "canonical"
         elif need("track_id", "frame_id", "timestamp_ms", "x", "y"):
             preset = "interaction"
+        elif _frame_col(lower) and _id_col(lower) and need("x", "y"):
+            preset = "frames"
         else:
             raise InputError(
                 f"{path}: cannot tell the table layout; columns found: {', '.join(names)}. "
@@ -141,9 +158,12 @@ def layout(path: Path, fmt: str, opts) -> dict:
         lay.update(t=lower["timestamp_ms"], id=lower["track_id"], x=lower["x"], y=lower["y"])
         time_unit = time_unit or "ms"
     elif preset == "frames":
-        if len(names) < 4:
+        if header and _frame_col(lower) and _id_col(lower) and need("x", "y"):
+            lay.update(t=_frame_col(lower), id=_id_col(lower), x=lower["x"], y=lower["y"])
+        elif len(names) < 4:
             raise InputError(f"{path}: preset 'frames' needs at least 4 columns (frame id x y); found {len(names)}")
-        lay.update(t=names[0], id=names[1], x=names[2], y=names[3])
+        else:
+            lay.update(t=names[0], id=names[1], x=names[2], y=names[3])
         time_unit = "frame"
         units_xy = units_xy or "px"
     elif preset == "columns":
