@@ -231,3 +231,26 @@ def test_fast_cdr_path_matches_generic(tmp_path):
             assert fast == slow
     with pytest.raises(ValueError):
         decode_detection2darray_cdr(b"\x00\x00\x00\x00" + b"\x00" * 8)  # big endian: not handled
+
+
+def test_ros2idl_schema(tmp_path):
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_types_from_idl, get_typestore
+
+    idl = "module my_msgs {\n  module msg {\n    struct Pt {\n      double x;\n      double y;\n    };\n  };\n};\n"
+    ts = get_typestore(Stores.EMPTY)
+    ts.register(get_types_from_idl(idl))
+    Pt = ts.types["my_msgs/msg/Pt"]
+    p = tmp_path / "idl.mcap"
+    with p.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        sid = w.register_schema(name="my_msgs/msg/Pt", encoding="ros2idl", data=idl.encode())
+        cid = w.register_channel(topic="/walker3/position", message_encoding="cdr", schema_id=sid)
+        for i in range(3):
+            t = 10**9 * (i + 1)
+            w.add_message(channel_id=cid, log_time=t, publish_time=t, data=bytes(ts.serialize_cdr(Pt(x=float(i), y=7.0), "my_msgs/msg/Pt")))
+        w.finish()
+    det = ingest.open(p).detections
+    assert set(det.track_id) == {"walker3"} and det.x.tolist() == [0.0, 1.0, 2.0]
+    np.testing.assert_allclose(det.t, [1.0, 2.0, 3.0])

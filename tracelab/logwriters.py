@@ -231,13 +231,18 @@ def write_bag(path: Path, sim, message="detection2darray", frame_id="map", topic
     if path.exists():
         path.unlink()
     with Writer(path) as w:
-        conns = {}
-        for top, mt, t_ns, msg in _messages(_det(sim), message, frame_id, topic, empty_ids, hypotheses):
-            c = conns.get(top)
-            if c is None:
-                c = conns[top] = w.add_connection(top, mt, typestore=ts)
-            w.write(c, t_ns, ts.serialize_ros1(_to_obj(ts, mt, msg), mt))
+        _feed(w, ts, ts.serialize_ros1, _messages(_det(sim), message, frame_id, topic, empty_ids, hypotheses))
     return path
+
+
+def _feed(w, ts, serialize, messages) -> None:
+    """Write ``(topic, type, t_ns, dict)`` messages through a rosbags writer ``w``."""
+    conns = {}
+    for top, mt, t_ns, msg in messages:
+        c = conns.get(top)
+        if c is None:
+            c = conns[top] = w.add_connection(top, mt, typestore=ts)
+        w.write(c, t_ns, serialize(_to_obj(ts, mt, msg), mt))
 
 
 def write_rosbag2(path: Path, sim, storage="sqlite3", message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, **_):
@@ -253,12 +258,7 @@ def write_rosbag2(path: Path, sim, storage="sqlite3", message="detection2darray"
         shutil.rmtree(path) if path.is_dir() else path.unlink()
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Writer(path, version=9, storage_plugin=plugin) as w:
-        conns = {}
-        for top, mt, t_ns, msg in _messages(_det(sim), message, frame_id, topic, empty_ids, hypotheses):
-            c = conns.get(top)
-            if c is None:
-                c = conns[top] = w.add_connection(top, mt, typestore=ts)
-            w.write(c, t_ns, ts.serialize_cdr(_to_obj(ts, mt, msg), mt))
+        _feed(w, ts, ts.serialize_cdr, _messages(_det(sim), message, frame_id, topic, empty_ids, hypotheses))
     return path
 
 

@@ -49,24 +49,14 @@ def register(sub, common) -> None:
     p.set_defaults(func=run)
 
 
-def _kv(spec: str | None, what: str) -> dict | None:
-    if not spec:
-        return None
-    out = {}
-    for part in spec.split(","):
-        if "=" not in part:
-            raise UsageError(f"{what} must look like key=value,key=value (got {spec!r})")
-        k, v = part.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out
-
-
 def _options(args) -> dict:
+    from tracelab.ingest.table import parse_mapping
+
     o = {
         "topics": args.topics,
         "time": args.time,
         "id_field": args.id_field,
-        "json_fields": _kv(args.json_fields, "--json-fields"),
+        "json_fields": parse_mapping(args.json_fields, "--json-fields") or None,
         "distro": args.distro,
         "salvage": args.salvage,
         "format": args.input_format,

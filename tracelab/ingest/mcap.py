@@ -26,33 +26,12 @@ from typing import Iterator
 
 from tracelab.detections import Detections
 from tracelab.errors import FormatError
-from tracelab.ingest.messages import TopicContext, fast_cdr, find_adapter, normalise_type, vision4_layout
+from tracelab.ingest.messages import TopicContext, fast_cdr, find_adapter, normalise_type, ros_msgtype, types_from_definition, vision4_layout
 from tracelab.ingest.summary import Collector, Summary
 
 __all__ = ["read", "list_topics", "MAGIC"]
 
 MAGIC = b"\x89MCAP0\r\n"
-
-_IDL_SEP = "=" * 80 + "\n"
-
-
-def _ros_types(schema) -> dict:
-    """rosbags Typesdict from an MCAP ``ros2msg`` / ``ros2idl`` / ``ros1msg`` schema."""
-    from rosbags.typesys import get_types_from_idl, get_types_from_msg
-
-    text = schema.data.decode("utf-8", errors="replace")
-    if schema.encoding == "ros2idl":
-        types: dict = {}
-        if text.startswith(_IDL_SEP + "IDL: "):
-            for part in text.split(_IDL_SEP)[1:]:
-                _hdr, idl = part.split("\n", 1)
-                types.update(get_types_from_idl(idl))
-        else:
-            types.update(get_types_from_idl(text))
-        return types
-    name = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
-    return get_types_from_msg(text, name)
-
 
 def _first(e: BaseException) -> str:
     text = str(e).strip()
@@ -89,11 +68,12 @@ def _decoder_for(channel, schema, opts, cache: dict):
 
             ts = get_typestore(Stores.EMPTY)
             try:
-                ts.register(_ros_types(schema))
+                text = schema.data.decode("utf-8", errors="replace")
+                ts.register(types_from_definition("idl" if schema.encoding == "ros2idl" else "msg", text, schema.name))
             except Exception as e:  # TypesysError and parser errors: report per topic
                 raise ValueError(f"cannot parse its {schema.encoding} schema ({_first(e)})") from None
             cache[key] = ts
-        name = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
+        name = ros_msgtype(schema.name)
         if name not in ts.fielddefs:
             raise ValueError(f"schema does not define '{schema.name}'")
         try:

@@ -29,7 +29,7 @@ store its definitions.
 from __future__ import annotations
 
 import math
-import re
+import struct as _struct
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -359,6 +359,31 @@ VISION_MSGS_DEFS: dict[str, str] = {
 }
 
 
+_IDL_SEP = "=" * 80 + "\n"
+
+
+def ros_msgtype(name: str) -> str:
+    """``pkg/Type`` -> ``pkg/msg/Type`` (rosbags' spelling); names with a middle part stay."""
+    return name if name.count("/") != 1 else name.replace("/", "/msg/", 1)
+
+
+def types_from_definition(fmt: str, text: str, msgtype: str) -> dict:
+    """rosbags ``Typesdict`` from a stored definition: ``fmt`` ``"msg"`` (``.msg`` text,
+    possibly several concatenated with ``MSG:`` separators, ROS 1 or 2) or ``"idl"``
+    (one IDL, or several with ``IDL:`` separators). Raises on text that does not parse."""
+    from rosbags.typesys import get_types_from_idl, get_types_from_msg
+
+    if fmt == "idl":
+        types: dict = {}
+        if text.startswith(_IDL_SEP + "IDL: "):
+            for part in text.split(_IDL_SEP)[1:]:
+                types.update(get_types_from_idl(part.split("\n", 1)[1]))
+        else:
+            types.update(get_types_from_idl(text))
+        return types
+    return get_types_from_msg(text, ros_msgtype(msgtype))
+
+
 def extra_types() -> dict:
     """rosbags ``Typesdict`` of the message types tracelab knows beyond the rosbags stores."""
     from rosbags.typesys import get_types_from_msg
@@ -399,8 +424,6 @@ def default_typestore(distro: str = "humble"):
 
 
 # fast path: vision_msgs 4.x Detection2DArray straight from CDR bytes ----------------------
-
-import struct as _struct
 
 _U32 = _struct.Struct("<I")
 _I32U32 = _struct.Struct("<iI")

@@ -30,13 +30,10 @@ from typing import Iterator
 
 from tracelab.detections import Detections
 from tracelab.errors import FormatError
-from tracelab.ingest.messages import TopicContext, default_typestore, fast_cdr, find_adapter, normalise_type, vision4_layout
+from tracelab.ingest.messages import TopicContext, default_typestore, fast_cdr, find_adapter, normalise_type, types_from_definition, vision4_layout
 from tracelab.ingest.summary import Collector, Summary
 
 __all__ = ["read", "list_topics"]
-
-_IDL_SEP = "=" * 80 + "\n"
-
 
 # raw sqlite fallback --------------------------------------------------------------------------
 
@@ -192,7 +189,7 @@ def _fmt(msgdef) -> str:
 
 def _decoder(conn, ros1: bool, opts, cache: dict):
     """(decode fn, field names) for a connection, or raise ValueError(reason)."""
-    from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+    from rosbags.typesys import Stores, get_typestore
 
     msgtype = conn.msgtype
     fmt = _fmt(conn.msgdef)
@@ -203,16 +200,7 @@ def _decoder(conn, ros1: bool, opts, cache: dict):
         if fmt in ("MSG", "IDL") and data.strip():
             ts = get_typestore(Stores.EMPTY)
             try:
-                if fmt == "MSG":
-                    types = get_types_from_msg(data, msgtype)
-                else:
-                    types = {}
-                    if data.startswith(_IDL_SEP + "IDL: "):
-                        for part in data.split(_IDL_SEP)[1:]:
-                            types.update(get_types_from_idl(part.split("\n", 1)[1]))
-                    else:
-                        types.update(get_types_from_idl(data))
-                ts.register(types)
+                ts.register(types_from_definition(fmt.lower(), data, msgtype))
             except Exception as e:
                 raise ValueError(f"its stored {fmt.lower()} definition does not parse ({_msg(e)})") from None
         else:

@@ -36,7 +36,7 @@ from tracelab.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
 from tracelab.ingest.summary import Collector, Summary
 
-__all__ = ["read", "list_topics", "layout"]
+__all__ = ["read", "list_topics", "layout", "parse_mapping"]
 
 _UNIT = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 _BATCH = 200_000
@@ -75,15 +75,16 @@ def _is_number(s: str) -> bool:
         return False
 
 
-def _parse_columns(spec) -> dict:
-    if spec is None:
+def parse_mapping(spec, what: str = "columns") -> dict:
+    """``{"t": "time", ...}`` from a dict or a ``"t=time,id=obj"`` string."""
+    if not spec:
         return {}
     if isinstance(spec, dict):
         return dict(spec)
     out = {}
     for part in str(spec).split(","):
         if "=" not in part:
-            raise UsageError(f"columns must look like 't=time,id=obj,x=px,y=py' (got {spec!r})")
+            raise UsageError(f"{what} must look like key=value,key=value (e.g. t=time,id=obj,x=px,y=py; got {spec!r})")
         k, v = part.split("=", 1)
         out[k.strip()] = v.strip()
     return out
@@ -106,7 +107,7 @@ def layout(path: Path, fmt: str, opts) -> dict:
     source, scale, units_t, units_xy}``."""
     topt = opts.table
     preset = topt.get("preset")
-    cols_map = _parse_columns(topt.get("columns"))
+    cols_map = parse_mapping(topt.get("columns"))
     if cols_map and not preset:
         preset = "columns"
     if fmt == "parquet":
