@@ -28,7 +28,7 @@ likelihood is unimodal in ``theta``, so the constrained maximiser is
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -40,6 +40,7 @@ __all__ = ["GRID", "SIGMA_FLOOR", "Hyper", "Reconstruction", "fit", "reconstruct
 GRID = np.linspace(-10.0, 4.0, 21)
 SIGMA_FLOOR = 1e-4
 N_REFINE = 6
+SECOND_MARGIN = 3.0
 _GOLD = 0.3819660112501051
 
 
@@ -110,16 +111,57 @@ def fit(t, z, mask) -> Hyper:
     R = GRID.shape[0]
     r = 10.0 ** GRID[:, None] * D3[None, :]
     th, ll = ss._profile(bt, r, zr=zr[:, :, None, :], line=(icpt[:, None, :], slope[:, None, :]), sigma2_min=smin[:, None, :])
-    j = np.argmax(ll, axis=1)  # (K, B)
-    kk, bb = np.meshgrid(np.arange(K), np.arange(B), indexing="ij")
-    x1 = GRID[j]
-    f1 = ll[kk, j, bb]
-    t1 = th[kk, j, bb]
-    jl, jh = np.maximum(j - 1, 0), np.minimum(j + 1, R - 1)
-    lo, hi = GRID[jl], GRID[jh]
-    flo, fhi = ll[kk, jl, bb], ll[kk, jh, bb]
+    # candidates: the best grid point of every series, plus the best other local maximum
+    # of the grid profile if it comes within SECOND_MARGIN of the best (bimodal profiles:
+    # a narrow peak between grid points can beat a broad plateau elsewhere)
+    KB = K * B
+    llf = ll.transpose(1, 0, 2).reshape(R, KB)  # (R, K*B), column k*B + b
+    thf = th.transpose(1, 0, 2).reshape(R, KB)
+    j1 = np.argmax(llf, axis=0)
+    best = llf[j1, np.arange(KB)]
+    pad = np.full((1, KB), -np.inf)
+    ext = np.concatenate([pad, llf, pad])
+    locmax = (llf >= ext[:-2]) & (llf >= ext[2:])
+    locmax &= np.abs(np.arange(R)[:, None] - j1[None, :]) > 1
+    cand = np.where(locmax, llf, -np.inf)
+    j2 = np.argmax(cand, axis=0)
+    has2 = cand[j2, np.arange(KB)] > best - SECOND_MARGIN
+    col = np.concatenate([np.arange(KB), np.flatnonzero(has2)])
+    jc = np.concatenate([j1, j2[has2]])
+    kidx, bidx = col // B, col % B
+    # refinement data, one column per candidate
+    sub = replace(
+        bt, s=bt.s[bidx], dt=bt.dt[:, bidx], w=bt.w[:, bidx], nw=bt.nw[:, bidx], dt2h=bt.dt2h[:, bidx],
+        dt3t=bt.dt3t[:, bidx], zr=zr[:, kidx, bidx], n=bt.n[bidx], D=bt.D[bidx], t1=bt.t1[bidx],
+        zref=bt.zref[bidx], spread=bt.spread[bidx], line=(icpt[kidx, bidx], slope[kidx, bidx]),
+    )
+    smin_c = smin[kidx, bidx]
+    jl, jh = np.maximum(jc - 1, 0), np.minimum(jc + 1, R - 1)
+    cols = np.arange(col.shape[0])
+    x1, f1, t1 = _refine(
+        sub, smin_c, GRID[jl], GRID[jc], GRID[jh], llf[jl, col], llf[jc, col], llf[jh, col], thf[jc, col]
+    )
+    # best candidate per series
+    xb, fb, tb = x1[:KB].copy(), f1[:KB].copy(), t1[:KB].copy()
+    sec = cols[KB:]
+    win = f1[sec] > fb[col[sec]]
+    tgt = col[sec][win]
+    xb[tgt], fb[tgt], tb[tgt] = x1[sec][win], f1[sec][win], t1[sec][win]
+    D3k = np.broadcast_to(D3, (K, B)).reshape(KB)
+    theta = tb.reshape(K, B)
+    sigma2 = np.maximum(tb * 10.0**xb * D3k, smin.reshape(KB)).reshape(K, B)
+    f1 = fb.reshape(K, B)
+    out = (theta.T, sigma2.T, f1.T)  # (B, K)
+    if squeeze:
+        out = tuple(a[:, 0] for a in out)
+    return Hyper(*(np.ascontiguousarray(a) for a in out))
 
-    # refinement: safeguarded parabolic interpolation, golden section as fallback
+
+def _refine(sub, smin, lo, x1, hi, flo, f1, fhi, t1):
+    """Safeguarded parabolic interpolation (golden section as fallback) of the profiled
+    likelihood over u = log10(r / D^3) in the brackets ``[lo, hi]`` around ``x1``; one
+    column of ``sub`` per bracket.  Returns the best point evaluated ``(u, ll, theta)``."""
+    D3 = sub.D**3
     tol = 1e-3
     for _ in range(N_REFINE):
         d0, d2 = x1 - lo, x1 - hi
@@ -135,8 +177,7 @@ def fit(t, z, mask) -> Hyper:
         close = np.abs(v - x1) < tol
         v = np.where(close, np.where(right, x1 + tol, x1 - tol), v)
         v = np.clip(v, GRID[0], GRID[-1])
-        rv = 10.0**v * D3[None, :]
-        tv, fv = ss._profile(bt, rv, zr=zr, line=(icpt, slope), sigma2_min=smin)
+        tv, fv = ss._profile(sub, 10.0**v * D3, sigma2_min=smin)
         better = fv > f1
         above = v > x1
         # bracket update
@@ -148,12 +189,7 @@ def fit(t, z, mask) -> Hyper:
         x1 = np.where(better, v, x1)
         f1 = np.where(better, fv, f1)
         t1 = np.where(better, tv, t1)
-    theta = t1
-    sigma2 = np.maximum(t1 * 10.0**x1 * D3[None, :], smin)
-    out = (theta.T, sigma2.T, f1.T)  # (B, K)
-    if squeeze:
-        out = tuple(a[:, 0] for a in out)
-    return Hyper(*(np.ascontiguousarray(a) for a in out))
+    return x1, f1, t1
 
 
 def reconstruct(tracks, t_eval, hyper=None) -> Reconstruction:
