@@ -117,6 +117,7 @@ class Associator:
         self._hits = np.empty(0, np.int64)
         self._misses = np.empty(0, np.int64)
         self._conf = np.empty(0, bool)
+        self._lastpay = np.empty((0, 0))  # last payload row of each live track
         self._next_uid = 0
         self._next_id = 1
         self._label: dict[int, str] = {}  # uid -> id string, for confirmed tracks
@@ -126,6 +127,8 @@ class Associator:
         self._rows_xy: list[np.ndarray] = []
         self._rows_uid: list[np.ndarray] = []
         self._rows_index: list[np.ndarray] = []
+        self._rows_payload: list[np.ndarray] = []
+        self._payload_width: int | None = None
         self._n_seen = 0
         self._t_prev = -np.inf
         self._finished = False
@@ -150,12 +153,26 @@ class Associator:
         keep = ok[r, c]
         return rows[r[keep]], cols[c[keep]]
 
-    def step(self, t: float, points) -> np.ndarray:
+    def predict(self, t: float, confirmed_only: bool = True, with_payload: bool = False):
+        """Constant-velocity predicted positions (k, 2) of the live tracks at time ``t``.
+
+        Lets a detector use the tracks, e.g. to split a blob that two tracked vehicles have
+        merged into.  Tracks that missed their last frame are included (they still live).
+        With ``with_payload=True`` also returns each track's last payload row (k, w).
+        """
+        rows = np.flatnonzero(self._conf) if confirmed_only else np.arange(self._uid.size)
+        dt = float(t) - self._tlast[rows]
+        pred = self._pos[rows] + self._vel[rows] * dt[:, None]
+        return (pred, self._lastpay[rows]) if with_payload else pred
+
+    def step(self, t: float, points, payload=None) -> np.ndarray:
         """Associate one frame's detections ``points`` (n, 2) taken at time ``t``.
 
         Returns an (n,) object array of track ids: the id of the confirmed track each
         detection joined, or ``""`` if it belongs to no confirmed track (yet).  Times must
-        not decrease between calls.
+        not decrease between calls.  ``payload``: optional (n, k) float array carried
+        along with each detection (e.g. its box) and returned by ``finish``/``drain``
+        with ``with_payload=True``; k must be the same in every call.
         """
         if self._finished:
             raise UsageError("Associator.step called after finish(); create a new Associator")
@@ -168,6 +185,18 @@ class Associator:
         if not np.all(np.isfinite(pts)):
             raise InputError("detection positions must be finite (drop NaN/inf rows before association)")
         n = pts.shape[0]
+        if payload is not None:
+            payload = np.asarray(payload, dtype=np.float64)
+            payload = payload.reshape(n, payload.shape[-1] if payload.ndim == 2 else -1)
+            if payload.shape[0] != n:
+                raise UsageError(f"payload has {payload.shape[0]} rows for {n} points")
+            if self._payload_width is None:
+                self._payload_width = payload.shape[1]
+                self._lastpay = np.zeros((self._uid.size, payload.shape[1]))
+            elif payload.shape[1] != self._payload_width:
+                raise UsageError(f"payload width changed from {self._payload_width} to {payload.shape[1]}")
+        elif self._payload_width:
+            raise UsageError("payload given in earlier frames but not in this one")
         self.report.frames += 1
         self.report.detections += n
         same_time = t == self._t_prev
@@ -201,6 +230,8 @@ class Associator:
             self._tlast[matched_rows] = t
             self._hits[matched_rows] += 1
             self._misses[matched_rows] = 0
+            if payload is not None:
+                self._lastpay[matched_rows] = payload[matched_cols]
         # missed tracks
         missed = np.ones(self._uid.size, bool)
         missed[matched_rows] = False
@@ -230,6 +261,7 @@ class Associator:
             self._hits = np.concatenate([self._hits, np.ones(k, np.int64)])
             self._misses = np.concatenate([self._misses, np.zeros(k, np.int64)])
             self._conf = np.concatenate([self._conf, np.zeros(k, bool)])
+            self._lastpay = np.concatenate([self._lastpay, payload[new_cols] if payload is not None else np.empty((k, self._lastpay.shape[1]))])
             if self.birth_hits == 1:
                 for j, uid in enumerate(new_uid):
                     self._label[int(uid)] = f"{self.id_prefix}{self._next_id}"
@@ -244,6 +276,7 @@ class Associator:
             self._uid, self._pos, self._vel = self._uid[alive], self._pos[alive], self._vel[alive]
             self._tlast, self._hits, self._misses, self._conf = (
                 self._tlast[alive], self._hits[alive], self._misses[alive], self._conf[alive])
+            self._lastpay = self._lastpay[alive]
 
         # pending rows
         if n:
@@ -251,18 +284,21 @@ class Associator:
             self._rows_xy.append(pts.copy())
             self._rows_uid.append(uids)
             self._rows_index.append(np.arange(self._n_seen, self._n_seen + n))
+            self._rows_payload.append(payload if payload is not None else np.empty((n, 0)))
         self._n_seen += n
         label = self._label
         return np.array([label.get(int(u), "") for u in uids], dtype=object)
 
     # ------------------------------------------------------------------ output
-    def _emit(self, final: bool) -> tuple[Detections, np.ndarray]:
+    def _emit(self, final: bool) -> tuple[Detections, np.ndarray, np.ndarray]:
+        width = self._payload_width or 0
         if not self._rows_t:
-            return Detections.empty(), np.empty(0, np.int64)
+            return Detections.empty(), np.empty(0, np.int64), np.empty((0, width))
         t = np.concatenate(self._rows_t)
         xy = np.concatenate(self._rows_xy)
         uid = np.concatenate(self._rows_uid)
         index = np.concatenate(self._rows_index)
+        pay = np.concatenate(self._rows_payload)
         if final:
             done = np.ones(uid.size, bool)
         else:
@@ -273,7 +309,8 @@ class Associator:
         self._rows_xy = [xy[~done]]
         self._rows_uid = [uid[~done]]
         self._rows_index = [index[~done]]
-        t, xy, uid, index = t[done], xy[done], uid[done], index[done]
+        self._rows_payload = [pay[~done]]
+        t, xy, uid, index, pay = t[done], xy[done], uid[done], index[done], pay[done]
         if final:
             self._dead.update(int(u) for u in self._uid)
         # unconfirmed ones are dropped and counted
@@ -286,33 +323,39 @@ class Associator:
         self.report.points_dropped_unconfirmed += int((~confirmed).sum())
         self.report.points_in_tracks += int(confirmed.sum())
         self._dead -= finished_uids
-        t, xy, uid, index = t[confirmed], xy[confirmed], uid[confirmed], index[confirmed]
+        t, xy, uid, index, pay = t[confirmed], xy[confirmed], uid[confirmed], index[confirmed], pay[confirmed]
         order = np.lexsort((t, uid))
-        t, xy, uid, index = t[order], xy[order], uid[order], index[order]
+        t, xy, uid, index, pay = t[order], xy[order], uid[order], index[order], pay[order]
         ids = np.array([self._label[int(u)] for u in uid], dtype=object)
-        return Detections.from_arrays(t, ids, xy[:, 0], xy[:, 1]), index
+        return Detections.from_arrays(t, ids, xy[:, 0], xy[:, 1]), index, pay
 
-    def drain(self, with_index: bool = False):
+    @staticmethod
+    def _out(det, index, pay, with_index, with_payload):
+        if not (with_index or with_payload):
+            return det
+        return (det,) + ((index,) if with_index else ()) + ((pay,) if with_payload else ())
+
+    def drain(self, with_index: bool = False, with_payload: bool = False):
         """Return the rows of confirmed tracks that have ended since the last call.
 
         For streaming importers: memory then stays bounded by the live tracks.  Rows are
         sorted by track, then time.  With ``with_index=True`` also returns, per row, its
         position in the stream of detections passed to :meth:`step` (0-based), so callers
-        can join per-detection payloads (e.g. boxes).
+        can join per-detection data; ``with_payload=True`` also returns the payload rows
+        given to :meth:`step`.  Returns ``det`` or a tuple ``(det[, index][, payload])``.
         """
-        det, index = self._emit(final=False)
-        return (det, index) if with_index else det
+        return self._out(*self._emit(final=False), with_index, with_payload)
 
-    def finish(self, with_index: bool = False):
+    def finish(self, with_index: bool = False, with_payload: bool = False):
         """End all tracks and return every confirmed track's rows not yet drained.
 
         Includes the points each track collected while still tentative.  Afterwards
         ``report`` holds the final counts and ``step`` may no longer be called.
         """
-        det, index = self._emit(final=True)
+        out = self._emit(final=True)
         self._finished = True
         self._uid = self._uid[:0]
-        return (det, index) if with_index else det
+        return self._out(*out, with_index, with_payload)
 
 
 def associate_frames(t, x, y, gate: float = 2.0, *, frame_period: float | None = None,
