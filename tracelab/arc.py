@@ -101,6 +101,8 @@ ALIGN_NEIGHBOURS = 5  #: inside-gate starts: matches whose start arcs are combin
 ALIGN_SPACINGS = 3.0  #: path needed (in grid spacings) before an inside start is aligned
 TAIL_SPACINGS = 2.0  #: the final heading and speed are taken over this much path
 FINE_MAX = 4000  #: maximum number of fine time points per track
+CHUNK = 256  #: tracks smoothed at once (sorted by duration)
+DECIMATE = 1024  #: points per track used to choose the gate
 MOVING_CHI2 = 9.21  #: a vertex needs the velocity to differ from 0 (chi-square, 2 dof, 99 %)
 
 
@@ -500,14 +502,75 @@ def _align(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np.nda
 
 
 # ---------------------------------------------------------------------------- offline
-def _fine_times(tracks: Tracks) -> np.ndarray:
+def _fine_times(tracks: Tracks, dt: float) -> tuple[np.ndarray, int]:
+    """Per track, a uniform time grid over its own duration, at most ``dt`` apart."""
     dur = tracks.durations
+    G = int(min(FINE_MAX, max(2, np.ceil(dur.max() / dt) + 1)))
+    return np.linspace(0.0, 1.0, G)[None, :] * dur[:, None], G
+
+
+def _fine_step(tracks: Tracks) -> float:
+    """Half the median observation interval."""
     dts = np.diff(tracks.t)
     same = np.diff(tracks.row_track()) == 0
     dts = dts[same & (dts > 0)]
-    dt = 0.5 * float(np.median(dts)) if dts.size else 1.0
-    G = int(min(FINE_MAX, max(2, np.ceil(dur.max() / dt) + 1)))
-    return np.linspace(0.0, 1.0, G)[None, :] * dur[:, None], G
+    return 0.5 * float(np.median(dts)) if dts.size else 1.0
+
+
+@dataclass
+class _Chunk:
+    """Smoothed tracks ``idx`` on their fine time grids: ``te`` (b, G), ``pos``, ``vel``,
+    ``var``, ``vel_var`` (b, G, 2); hyperparameters (b, 2)."""
+
+    idx: np.ndarray
+    te: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    var: np.ndarray
+    vel_var: np.ndarray
+    theta: np.ndarray
+    sigma2: np.ndarray
+    loglik: np.ndarray
+
+
+def _smooth(tracks: Tracks, hyper=None, chunk: int = CHUNK) -> list[_Chunk]:
+    """GP reconstruction of every track on a fine time grid, in chunks of tracks of similar
+    duration (memory: the padding to the longest track of a chunk only)."""
+    from tracelab.gp.fit import Hyper
+    from tracelab.gp.fit import reconstruct as gp_reconstruct
+
+    n = len(tracks)
+    dt = _fine_step(tracks)
+    if hyper is not None:
+        th, s2 = (hyper.theta, hyper.sigma2) if isinstance(hyper, Hyper) else hyper
+        th = np.broadcast_to(np.asarray(th, dtype=np.float64), (n, 2))
+        s2 = np.broadcast_to(np.asarray(s2, dtype=np.float64), (n, 2))
+    order = np.argsort(tracks.durations, kind="stable")
+    out = []
+    for a in range(0, n, chunk):
+        idx = np.sort(order[a: a + chunk])
+        sub = tracks.subset(idx)
+        te, _ = _fine_times(sub, dt)
+        rec = gp_reconstruct(sub, te, hyper=None if hyper is None else (th[idx], s2[idx]))
+        tr = lambda v: np.ascontiguousarray(v.transpose(0, 2, 1))  # noqa: E731
+        out.append(_Chunk(idx, te, tr(rec.mean), tr(rec.vel), tr(rec.var), tr(rec.vel_var),
+                          np.asarray(rec.theta), np.asarray(rec.sigma2), np.asarray(rec.loglik)))
+    return out
+
+
+def _decimated(chunks: list[_Chunk], n: int, m: int = DECIMATE):
+    """All tracks' smoothed positions and velocities, at most ``m`` points each, padded:
+    (n, m, 2), (n, m, 2), valid (n, m)."""
+    pos = np.zeros((n, m, 2))
+    vel = np.zeros((n, m, 2))
+    ok = np.zeros((n, m), dtype=bool)
+    for c in chunks:
+        G = c.te.shape[1]
+        j = np.unique(np.linspace(0, G - 1, min(G, m)).round().astype(np.int64))
+        pos[c.idx, : j.size] = c.pos[:, j]
+        vel[c.idx, : j.size] = c.vel[:, j]
+        ok[c.idx, : j.size] = True
+    return pos, vel, ok
 
 
 def arc_settings(p) -> dict:
@@ -527,18 +590,21 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     model), ``arc_counts`` (gated / inside_aligned / inside_low_confidence / dropped_never_gated),
     ``arc_dropped`` [(source, track_id, reason)], per track ``arc_start`` (u0, 0 unless
     first seen inside the gate), ``arc_inside`` and ``arc_low_confidence`` (bool)."""
-    from tracelab.gp.fit import reconstruct as gp_reconstruct
     from tracelab.stages import Trajectories
 
     cfg = arc_settings(p)
     n = len(tracks)
     if n == 0:
         raise UsageError("no tracks to reconstruct")
-    te, G = _fine_times(tracks)
-    rec = gp_reconstruct(tracks, te, hyper=hyper)
-    pos = rec.mean.transpose(0, 2, 1)  # (B, G, 2)
-    vel = rec.vel.transpose(0, 2, 1)
-    ok = np.ones((n, G), dtype=bool)
+    chunks = _smooth(tracks, hyper)
+    where = np.zeros((n, 2), dtype=np.int64)  # (chunk, row) of every track
+    for ci, c in enumerate(chunks):
+        where[c.idx, 0] = ci
+        where[c.idx, 1] = np.arange(c.idx.size)
+    theta = np.concatenate([c.theta for c in chunks])[np.argsort(np.concatenate([c.idx for c in chunks]))]
+    sigma2 = np.concatenate([c.sigma2 for c in chunks])[np.argsort(np.concatenate([c.idx for c in chunks]))]
+    loglik = np.concatenate([c.loglik for c in chunks])[np.argsort(np.concatenate([c.idx for c in chunks]))]
+    pos, vel, ok = _decimated(chunks, n)
     gate, dmin = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
 
     # grid
@@ -551,13 +617,17 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     N = int(cfg["arc_n"])
     if L is None:
         # path lengths need a follower; use a provisional spacing from the raw chord lengths
-        chord = np.sum(np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1)), axis=1)
-        L = float(np.median(chord))
+        step = np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1))
+        L = float(np.median(np.sum(np.where(ok[:, 1:], step, 0.0), axis=1)))
     grid = Grid.arc(L, N)
     spacing = L / (N - 1)
     eps = EPS_FRACTION * spacing
-    is_v, S, depart = _follow(pos, te, ok, eps, moving(vel, rec.vel_var.transpose(0, 2, 1)))
-    paths = _paths(pos, te, is_v, S, depart, np.full(n, G - 1))
+    paths: list = [None] * n
+    for c in chunks:
+        G = c.te.shape[1]
+        is_v, S, depart = _follow(c.pos, c.te, np.ones(c.te.shape, dtype=bool), eps, moving(c.vel, c.vel_var))
+        for j, path in enumerate(_paths(c.pos, c.te, is_v, S, depart, np.full(c.idx.size, G - 1))):
+            paths[c.idx[j]] = path
 
     counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0, "dropped_never_gated": 0}
     dropped = []
@@ -644,11 +714,14 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     # track's median speed)
     var = np.zeros((K, 3, N))
     for i, b in enumerate(keep):
-        tt = np.clip(values[i, 2] + toff[i], te[b, 0], te[b, -1])
-        vx = np.interp(tt, te[b], rec.var[b, 0])
-        vy = np.interp(tt, te[b], rec.var[b, 1])
+        c = chunks[where[b, 0]]
+        j = where[b, 1]
+        te = c.te[j]
+        tt = np.clip(values[i, 2] + toff[i], te[0], te[-1])
+        vx = np.interp(tt, te, c.var[j, :, 0])
+        vy = np.interp(tt, te, c.var[j, :, 1])
         var[i, 0], var[i, 1] = vx, vy
-        sp = np.hypot(np.interp(tt, te[b], rec.vel[b, 0]), np.interp(tt, te[b], rec.vel[b, 1]))
+        sp = np.hypot(np.interp(tt, te, c.vel[j, :, 0]), np.interp(tt, te, c.vel[j, :, 1]))
         sp_ref = max(float(np.median(sp)), 1e-12)
         var[i, 2] = 0.5 * (vx + vy) / np.maximum(sp, 0.1 * sp_ref) ** 2
     med_speed = []
@@ -675,7 +748,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     if dmin is not None:
         extra["arc_closest_approach"] = dmin[keep]
     return Trajectories(
-        grid, ("x", "y", "t"), values, var, valid, rec.theta[keep], rec.sigma2[keep], rec.loglik[keep],
+        grid, ("x", "y", "t"), values, var, valid, theta[keep], sigma2[keep], loglik[keep],
         tracks.source[keep].copy(), tracks.track_id[keep].copy(), extra,
     )
 
