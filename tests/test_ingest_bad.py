@@ -468,3 +468,50 @@ def test_mcap_channel_problems_reported_per_topic(tmp_path):
     assert "/raw" in warn and "no schema" in warn and "/broken" in warn and "/tracks" in warn
     rows = {r["topic"]: r for r in ingest.list_topics(p)}
     assert rows["/raw"]["adapter"] is None and rows["/tracks"]["adapter"] == "vision_msgs/Detection2DArray"
+
+
+SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["small.mcap", "small-json.mcap", "small.bag", "small_rosbag2_sqlite", "small_rosbag2_mcap", "small.csv", "small.parquet"],
+)
+def test_damaged_files_never_raise_anything_but_user_errors(tmp_path, name):
+    """Random truncations, byte flips and zeroed runs: a TracelabError or a result, never
+    any other exception."""
+    import random
+    import shutil
+
+    from tracelab.errors import TracelabError
+
+    rng = random.Random(hash(name) & 0xFFFF)
+    src = SAMPLES / name
+    for trial in range(25):
+        if src.is_dir():
+            target_dir = tmp_path / f"d{trial}"
+            shutil.copytree(src, target_dir)
+            victim = next(f for f in target_dir.iterdir() if f.suffix in (".db3", ".mcap"))
+            path = target_dir
+        else:
+            victim = path = tmp_path / f"f{trial}{src.suffix}"
+            shutil.copy(src, victim)
+        d = bytearray(victim.read_bytes())
+        kind = trial % 3
+        if kind == 0:
+            d = d[: rng.randrange(1, len(d))]
+        elif kind == 1:
+            for _ in range(rng.randint(1, 20)):
+                d[rng.randrange(len(d))] = rng.randrange(256)
+        else:
+            i = rng.randrange(len(d))
+            n = min(len(d) - i, rng.randint(10, 500))
+            d[i : i + n] = bytes(n)
+        victim.write_bytes(bytes(d))
+        for salvage in (False, True):
+            try:
+                res = ingest.open(path, salvage=salvage)
+            except TracelabError as e:
+                assert str(e).strip() and "\n" not in str(e).strip()
+            else:
+                assert res.summary["detections"] == len(res.detections)

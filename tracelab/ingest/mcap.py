@@ -169,7 +169,7 @@ class _State:
             stamp, rows = ch.adapt(ch.decode(data), ch.ctx)
         except Exception as e:  # a bad message must not end the ingest
             summary.skip("decode_error", topic=ch.source)
-            summary.warn(f"{ch.source}: cannot decode a '{ch.msgtype}' message ({type(e).__name__}: {e}); skipped", once_key="dec:" + ch.source)
+            summary.warn(f"{ch.source}: cannot decode a '{ch.msgtype}' message ({_first(e)}); skipped", once_key="dec:" + ch.source)
             return
         mode = self.time_mode
         if mode == "log" or stamp is None:

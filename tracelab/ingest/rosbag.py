@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Iterator
 
 from tracelab.detections import Detections
-from tracelab.errors import FormatError
+from tracelab.errors import FormatError, TracelabError
 from tracelab.ingest.messages import TopicContext, default_typestore, fast_cdr, find_adapter, normalise_type, types_from_definition, vision4_layout
 from tracelab.ingest.summary import Collector, Summary
 
@@ -60,11 +60,18 @@ class _SqliteRaw:
         self.path = Path(path)
         try:
             self.db = sqlite3.connect(f"file:{self.path}?mode=ro&immutable=1", uri=True)
+            self.db.text_factory = lambda b: b.decode("utf-8", errors="replace")
             tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
         except sqlite3.Error as e:
-            raise FormatError(f"{self.path}: not a readable rosbag2 sqlite3 storage, truncated or damaged ({e})") from None
+            raise FormatError(f"{self.path}: not a readable rosbag2 sqlite3 storage, truncated or damaged ({_msg(e)})") from None
         if not {"topics", "messages"} <= tables:
             raise FormatError(f"{self.path}: SQLite file without rosbag2 'topics' and 'messages' tables")
+        try:
+            self._index(tables)
+        except sqlite3.Error as e:
+            raise FormatError(f"{self.path}: not a readable rosbag2 sqlite3 storage, truncated or damaged ({_msg(e)})") from None
+
+    def _index(self, tables) -> None:
         defs = {}
         if "message_definitions" in tables:
             for name, enc, text in self.db.execute("SELECT topic_type, encoding, encoded_message_definition FROM message_definitions"):
@@ -134,15 +141,13 @@ class _Opened:
 
 def _open(path: Path, fmt: str, summary: Summary) -> _Opened:
     from rosbags.rosbag1 import Reader as Reader1
-    from rosbags.rosbag1 import ReaderError as ReaderError1
     from rosbags.rosbag2 import Reader as Reader2
-    from rosbags.rosbag2 import ReaderError as ReaderError2
 
     if fmt == "bag":
         try:
             r = Reader1(path)
             r.open()
-        except (ReaderError1, KeyError, ValueError, OSError, EOFError, IndexError) as e:
+        except Exception as e:  # ReaderError, struct.error, AssertionError, ... on a damaged bag
             raise FormatError(f"{path}: cannot read the ROS 1 bag, it is truncated or damaged ({_msg(e)}); reindex it with 'rosbag reindex' first") from None
         return _Opened(r, "rosbag1", r.close)
     target = path
@@ -156,7 +161,7 @@ def _open(path: Path, fmt: str, summary: Summary) -> _Opened:
         r = Reader2(target)
         r.open()
         return _Opened(r, "rosbag2", r.close)
-    except (ReaderError2, KeyError, ValueError, OSError, sqlite3.Error, TypeError, AttributeError) as e:
+    except Exception as e:  # rosbags' errors, apsw / sqlite errors, parse errors of a damaged file
         err = e
     # rosbags could not open it: try the storage file(s) directly
     files = [target] if target.is_file() else _storage_files(target)
@@ -337,15 +342,10 @@ def _read_messages(opened: _Opened, wanted: list, states: dict, opts, summary, c
             collector.add(s.source, s.tstat, t, rows)
             if collector.ready():
                 yield collector.flush()
-    except (sqlite3.Error, OSError, EOFError, ValueError, KeyError, IndexError) as e:
-        raise FormatError(f"cannot read past message {summary.messages_read}: the bag is truncated or damaged ({_msg(e)})") from None
-    except Exception as e:
-        from rosbags.rosbag1 import ReaderError as R1
-        from rosbags.rosbag2 import ReaderError as R2
-
-        if isinstance(e, (R1, R2)):
-            raise FormatError(f"cannot read past message {summary.messages_read}: the bag is truncated or damaged ({_msg(e)})") from None
+    except TracelabError:
         raise
+    except Exception as e:  # anything the readers raise on a damaged file (ReaderError, apsw, AssertionError, ...)
+        raise FormatError(f"cannot read past message {summary.messages_read}: the bag is truncated or damaged ({_msg(e)})") from None
 
 
 def _reread_storage(path: Path, short: list, opts, summary, collector, cache) -> Iterator[Detections]:

@@ -42,6 +42,11 @@ _UNIT = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 _BATCH = 200_000
 
 
+def _first_line_of(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0].strip() if text else ""
+
+
 def _first_line(path: Path) -> str:
     with builtins.open(path, "rb") as f:
         raw = f.read(65536)
@@ -116,7 +121,7 @@ def layout(path: Path, fmt: str, opts) -> dict:
         try:
             names = list(pq.ParquetFile(path).schema_arrow.names)
         except Exception as e:
-            raise FormatError(f"{path}: cannot read the Parquet file ({type(e).__name__}: {e})") from None
+            raise FormatError(f"{path}: cannot read the Parquet file ({type(e).__name__}: {_first_line_of(e)})") from None
         delim, header = None, True
     else:
         line = _first_line(path)
@@ -343,7 +348,7 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
     except (InputError, FormatError, UsageError):
         raise
     except Exception as e:  # pyarrow parse errors etc.: one line
-        raise FormatError(f"{path}: cannot parse the table ({type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''})") from None
+        raise FormatError(f"{path}: cannot parse the table ({type(e).__name__}: {_first_line_of(e)})") from None
 
 
 def list_topics(path: Path, fmt: str, opts) -> list[dict]:
