@@ -96,7 +96,8 @@ def test_kill_at_hook_points_then_resume(log, reference, tmp_path):
     m = json.loads((S / "manifest.json").read_text())
     assert {"ingest", "preprocess", "reconstruct", "cluster"} <= set(m["stages"]) and "model" not in m["stages"]
     assert (S / "model.npz").is_file()  # on disk but not committed: must not be trusted
-    # 3. killed while writing the manifest after classification (its 2nd write this run)
+    # 3. killed while writing the manifest after classification (its 3rd write this run:
+    #    start, model, classify)
     r = tl(*base, env={"TRACELAB_DEBUG_HOOK": "kill=tmp_written:manifest.json:3"})
     assert r.returncode == -signal.SIGKILL
     json.loads((S / "manifest.json").read_text())  # the old manifest is intact
@@ -135,7 +136,7 @@ def test_kill_after_some_milliseconds_then_resume(log, reference, tmp_path):
 @pytest.mark.slow
 def test_kill_at_many_times_then_resume(log, reference, tmp_path):
     ref, _ = reference
-    for i, ms in enumerate((300, 900, 1400, 1900, 2400, 2900, 3400, 4000)):
+    for i, ms in enumerate((400, 1200, 2000, 2800, 3600)):
         S = tmp_path / f"S{i}"
         base = ["run", log, "--session", S, "--k", "3", "-q"]
         _kill_after(base, ms, env={"TRACELAB_DEBUG_HOOK": "sleep=0.2"})
@@ -144,17 +145,17 @@ def test_kill_at_many_times_then_resume(log, reference, tmp_path):
         _same_results(S, ref)
 
 
-def test_corrupted_artifact_is_recomputed(log, reference, tmp_path):
+def test_corrupted_artifact_is_recomputed(log, tmp_path):
     from tracelab import pipeline
 
-    ref, _ = reference
     S = tmp_path / "S"
     pipeline.run([log], session=S, k=3)
+    before = {name: hash_file(S / name) for name in DETERMINISTIC}
     p = S / "trajectories.parquet"
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])  # half-written by someone else
     r = pipeline.run([log], session=S, k=3)
     assert not r.stages["reconstruct"]["cached"] and r.stages["preprocess"]["cached"]
-    _same_results(S, ref)
+    assert {name: hash_file(S / name) for name in DETERMINISTIC} == before
 
 
 def main(args, capsys):

@@ -35,7 +35,7 @@ def _ran(res):
 
 
 def _stat(sess):
-    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in sess.path.iterdir() if p.name != "manifest.json"}
+    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in sess.path.iterdir() if p.name not in ("manifest.json", ".lock")}
 
 
 def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):

@@ -91,3 +91,20 @@ def test_refuses_foreign_manifest_and_missing_session(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(UsageError, match="not a directory"):
         Session(tmp_path / "file")
+
+
+def test_a_session_is_used_by_one_run_at_a_time(tmp_path):
+    import subprocess
+    import sys
+
+    a = Session(tmp_path / "S")
+    a.lock()
+    # another process cannot take it while this one holds it
+    code = ("import sys; from tracelab.session import Session\n"
+            "from tracelab.errors import UsageError\n"
+            "try:\n    Session(sys.argv[1]).lock()\nexcept UsageError as e:\n    print(e); sys.exit(3)\n")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "S")], capture_output=True, text=True)
+    assert r.returncode == 3 and f"pid {os.getpid()}" in r.stdout
+    a.unlock()
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "S")], capture_output=True, text=True)
+    assert r.returncode == 0

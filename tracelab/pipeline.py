@@ -263,7 +263,7 @@ def run(
     ``test`` logs, in the session directory ``session`` (default
     ``RUN_DEFAULTS["session"]``). ``params``: a :class:`~tracelab.stages.Params` or dict;
     keyword overrides (``k=3``, ``along="arc"``, ...) win. Returns a :class:`RunResult`."""
-    from tracelab.session import Session, dependency_versions
+    from tracelab.session import Session
 
     con = console or _Quiet()
     t_start = time.perf_counter()
@@ -280,6 +280,15 @@ def run(
         holdout = 0.0
     ingest_options = dict(ingest_options or {})
     sess = session if isinstance(session, Session) else Session(session or RUN_DEFAULTS["session"])
+    sess.lock()
+    try:
+        return _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options)
+    finally:
+        sess.unlock()
+
+
+def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options) -> RunResult:
+    from tracelab.session import dependency_versions
 
     inputs, notes = _resolve_inputs(sess, logs, test)
     for n in notes:

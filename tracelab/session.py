@@ -121,6 +121,35 @@ class Session:
             if pid != os.getpid() and not _alive(pid):
                 p.unlink(missing_ok=True)
 
+    # ------------------------------------------------------------------ locking
+    def lock(self) -> None:
+        """Take the session for this process (an advisory ``flock`` on ``.lock``, released
+        when the process ends, even by SIGKILL). A second run on the same session fails with
+        :class:`UsageError` instead of interleaving its writes."""
+        import fcntl
+
+        if getattr(self, "_lock_fd", None) is not None:
+            return
+        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise UsageError(f"session {self.path} is in use by another tracelab run (pid {other}); wait or use another --session") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self._lock_fd = fd
+
+    def unlock(self) -> None:
+        fd = getattr(self, "_lock_fd", None)
+        if fd is not None:
+            import fcntl
+
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+            self._lock_fd = None
+
     # ------------------------------------------------------------------ inputs
     def input_hash(self, path) -> str:
         """Content hash of an input file or directory, re-read only when its size, mtime or
