@@ -254,3 +254,20 @@ def test_ros2idl_schema(tmp_path):
     det = ingest.open(p).detections
     assert set(det.track_id) == {"walker3"} and det.x.tolist() == [0.0, 1.0, 2.0]
     np.testing.assert_allclose(det.t, [1.0, 2.0, 3.0])
+
+
+def test_fast_ros1_path_matches_generic(tmp_path):
+    from rosbags.rosbag1 import Reader
+
+    from tracelab.detections import Detections
+    from tracelab.ingest.messages import TopicContext, decode_detection2darray_ros1, vision4_layout
+    from tracelab.logwriters import write_bag
+
+    d = Detections.from_arrays(np.tile(np.arange(5) * 0.1 + 3, 2), ["a"] * 5 + ["bb"] * 5, np.random.rand(10), np.random.rand(10))
+    p = write_bag(tmp_path / "h.bag", d, hypotheses=2)
+    ts = default_typestore("noetic")
+    assert vision4_layout(ts, ros1=True) and not vision4_layout(ts, ros1=False)
+    with Reader(p) as r:
+        for c, _, raw in r.messages():
+            slow = ADAPTERS["vision_msgs/Detection2DArray"](ts.deserialize_ros1(raw, c.msgtype), TopicContext("/tracks"))
+            assert decode_detection2darray_ros1(raw) == slow

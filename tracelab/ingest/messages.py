@@ -431,9 +431,10 @@ _D2 = _struct.Struct("<dd")
 _RESULT_DOUBLES = 1 + 3 + 4 + 36  # score, position, orientation, covariance
 
 
-def vision4_layout(typestore, msgtype: str = "vision_msgs/msg/Detection2DArray") -> bool:
+def vision4_layout(typestore, msgtype: str = "vision_msgs/msg/Detection2DArray", ros1: bool = False) -> bool:
     """True if ``typestore`` defines ``msgtype`` with exactly the vision_msgs 4.x layout
-    that :func:`decode_detection2darray_cdr` assumes."""
+    that :func:`decode_detection2darray_cdr` (``ros1``: :func:`decode_detection2darray_ros1`,
+    with the ROS 1 ``Header``) assumes."""
     try:
         ref = extra_types()
         names = [
@@ -448,7 +449,7 @@ def vision4_layout(typestore, msgtype: str = "vision_msgs/msg/Detection2DArray")
                 return False
         fd = typestore.fielddefs
         return (
-            [f[0] for f in fd["std_msgs/msg/Header"][1]] == ["stamp", "frame_id"]
+            [f[0] for f in fd["std_msgs/msg/Header"][1]] == (["seq", "stamp", "frame_id"] if ros1 else ["stamp", "frame_id"])
             and fd["geometry_msgs/msg/PoseWithCovariance"][1][0][0] == "pose"
             and [f[0] for f in fd["geometry_msgs/msg/Pose"][1]] == ["position", "orientation"]
             and [f[0] for f in fd["geometry_msgs/msg/Point"][1]] == ["x", "y", "z"]
@@ -504,17 +505,54 @@ def decode_detection2darray_cdr(data) -> tuple:
     return (ns or None), rows
 
 
+_U32x4 = _struct.Struct("<IIII")  # seq, sec, nsec, frame_id length
+
+
+def decode_detection2darray_ros1(data) -> tuple:
+    """As :func:`decode_detection2darray_cdr`, for the ROS 1 serialisation (no alignment,
+    ``Header`` with ``seq``, unsigned ``sec``, strings without a terminating NUL)."""
+    b = memoryview(data)
+    u32 = _U32.unpack_from
+    _seq, sec, nsec, n = _U32x4.unpack_from(b, 0)
+    o = 16 + n
+    (count,) = u32(b, o)
+    o += 4
+    rows = []
+    append = rows.append
+    d2 = _D2.unpack_from
+    for _ in range(count):
+        (n,) = u32(b, o + 12)
+        o += 16 + n
+        (nres,) = u32(b, o)
+        o += 4
+        for _r in range(nres):
+            (n,) = u32(b, o)
+            o += 4 + n + 8 * _RESULT_DOUBLES
+        x, y = d2(b, o)
+        o += 40
+        (n,) = u32(b, o)
+        tid = bytes(b[o + 4 : o + 4 + n]).decode() if n else None
+        o += 4 + n
+        append((tid, x, y))
+    if o > len(b):
+        raise ValueError("message shorter than its layout")
+    ns = sec * 1_000_000_000 + nsec
+    return (ns or None), rows
+
+
 def _identity(data):
     return data
 
 
-def fast_cdr(generic_decode, generic_adapt):
-    """``(decode, adapt)`` pair that reads vision_msgs 4.x Detection2DArray CDR directly and
-    falls back to ``generic_adapt(generic_decode(data))`` for a message it cannot parse."""
+def fast_cdr(generic_decode, generic_adapt, ros1: bool = False):
+    """``(decode, adapt)`` pair that reads vision_msgs 4.x Detection2DArray bytes (CDR, or
+    ROS 1 with ``ros1``) directly and falls back to ``generic_adapt(generic_decode(data))``
+    for a message it cannot parse."""
+    fast = decode_detection2darray_ros1 if ros1 else decode_detection2darray_cdr
 
     def adapt(data, ctx):
         try:
-            return decode_detection2darray_cdr(data)
+            return fast(data)
         except (ValueError, IndexError, UnicodeDecodeError, _struct.error):
             return generic_adapt(generic_decode(bytes(data)), ctx)
 

@@ -226,7 +226,7 @@ def _decoder(conn, ros1: bool, opts, cache: dict):
     fields = [f[0] for f in ts.fielddefs[msgtype][1]]
     deser = ts.deserialize_ros1 if ros1 else ts.deserialize_cdr
     dec = lambda raw, _d=deser, _n=msgtype: _d(raw, _n)  # noqa: E731
-    if not ros1 and vision4_layout(ts, msgtype):
+    if vision4_layout(ts, msgtype, ros1=ros1):
         dec.fast = True
     return dec, fields
 
@@ -257,7 +257,7 @@ def _setup(conns, base: str, ros1: bool, opts, summary: Summary, cache: dict) ->
         name, fn = find_adapter(c.msgtype, fields)
         s.adapt = fn
         if s.decode is not None and getattr(s.decode, "fast", False) and name == "vision_msgs/Detection2DArray":
-            s.decode, s.adapt = fast_cdr(s.decode, fn)
+            s.decode, s.adapt = fast_cdr(s.decode, fn, ros1=ros1)
         s.tstat = summary.topic(s.source, c.topic, c.msgtype, name)
         out[c.id] = s
     return out
