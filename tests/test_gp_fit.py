@@ -221,3 +221,24 @@ def test_fit_many_series_against_dense_slow():
     starts = ((-6.0, -6.0), (-3.0, -4.0), (0.0, -2.0), (2.0, -3.0), (4.0, -1.0), (7.0, 0.0))
     diffs = np.array([h.loglik[i] - scipy_best(t, z, starts=starts) for i, (t, z) in enumerate(series)])
     assert np.mean(diffs >= -1e-3) >= 0.99, np.sort(diffs)[:5]
+
+
+def test_numba_and_numpy_backends_agree():
+    if ss._numba_kernel is None:
+        pytest.skip("numba not installed (or TRACELAB_GP_BACKEND=numpy): only the numpy path exists")
+    series = vehicle_series(18, 30) + [(np.array([0.0, 0.3, 0.9]), np.full(3, 5e5))]
+    T, Z, M = pad(series)
+    saved = ss.BACKEND
+    try:
+        ss.BACKEND = "numpy"
+        h_np = fit(T, Z, M)
+        p_np = ss.profile_loglik(T, Z, M, h_np.sigma2 / h_np.theta)
+        ss.BACKEND = "numba"
+        h_nb = fit(T, Z, M)
+        p_nb = ss.profile_loglik(T, Z, M, h_np.sigma2 / h_np.theta)
+    finally:
+        ss.BACKEND = saved
+    np.testing.assert_allclose(p_nb[0], p_np[0], rtol=1e-10)
+    np.testing.assert_allclose(p_nb[1], p_np[1], rtol=1e-10)
+    np.testing.assert_allclose(h_nb.loglik, h_np.loglik, rtol=1e-10)
+    np.testing.assert_allclose(h_nb.theta, h_np.theta, rtol=1e-6)

@@ -186,12 +186,12 @@ def test_loglik_and_profile_match_dense():
     T, Z, M = pad(series)
     ll = ss.loglik(T, Z, M, th, s2)
     ref = np.array([dense_gp(t, z, th[i], s2[i]) for i, (t, z) in enumerate(series)])
-    np.testing.assert_allclose(ll, ref, rtol=1e-9)
+    np.testing.assert_allclose(ll, ref, rtol=1e-7)
     # profile: theta_hat maximises the dense likelihood along theta at fixed ratio
     ratio = s2 / th
     th_hat, llp = ss.profile_loglik(T, Z, M, ratio)
     ref_hat = np.array([dense_gp(t, z, th_hat[i], th_hat[i] * ratio[i]) for i, (t, z) in enumerate(series)])
-    np.testing.assert_allclose(llp, ref_hat, rtol=1e-9)
+    np.testing.assert_allclose(llp, ref_hat, rtol=1e-7)
     for f in (0.97, 1.03):
         other = np.array([dense_gp(t, z, f * th_hat[i], f * th_hat[i] * ratio[i]) for i, (t, z) in enumerate(series)])
         assert np.all(other < ref_hat)

@@ -110,7 +110,7 @@ def fit(t, z, mask) -> Hyper:
     # grid: covariance (R, B) shared by the K mean series (K, R, B)
     R = GRID.shape[0]
     r = 10.0 ** GRID[:, None] * D3[None, :]
-    th, ll = ss._profile(bt, r, zr=zr[:, :, None, :], line=(icpt[:, None, :], slope[:, None, :]), sigma2_min=smin[:, None, :])
+    th, ll = ss._profile(bt, r, zr=zr, line=(icpt, slope), sigma2_min=smin)
     # candidates: the best grid point of every series, plus the best other local maximum
     # of the grid profile if it comes within SECOND_MARGIN of the best (bimodal profiles:
     # a narrow peak between grid points can beat a broad plateau elsewhere)

@@ -350,22 +350,137 @@ def loglik(t, z, mask, theta, sigma2, prior=None) -> np.ndarray:
 def _profile(bt: _Batch, r, zr=None, line=None, sigma2_min=None):
     """Profiled likelihood at noise/signal ratios ``r`` (default prior).
 
-    ``r`` has the covariance shape (broadcastable to ``(..., B)``); ``zr`` (L, ..., B) and
-    ``line`` may carry extra leading mean dimensions.  Returns ``(theta, loglik)`` with
+    Canonical shapes: ``r (R, B)``, ``zr (L, K, B)``, ``line = (icpt, slope)`` and
+    ``sigma2_min`` of shape ``(K, B)``: K mean series share the covariance recursion of
+    each of the R ratios.  Shorthand: ``r (B,)`` with ``zr (L, B)`` and ``(B,)`` lines.
+    Returns ``(theta, loglik)`` of shape ``(K, R, B)`` (``(B,)`` for the shorthand) with
     ``theta = max(theta_hat, sigma2_min / r)`` (the constrained maximiser, the profile
     being unimodal in theta) and the exact log likelihood there.
     """
     zr = bt.zr if zr is None else zr
     icpt, slope = bt.line if line is None else line
-    pa, pc = _default_P0(1.0, r, bt.D)
-    q, logdet = _kf(bt.dt, (bt.dt, bt.dt2h, bt.dt3t), bt.w, bt.nw, zr, r, (pa, 0.0 * pa, pc), (icpt, slope))
+    flat = np.ndim(r) == 1
+    if flat:
+        r, zr = np.asarray(r)[None, :], zr[:, None, :]
+        icpt, slope = np.asarray(icpt)[None, :], np.asarray(slope)[None, :]
+        if sigma2_min is not None:
+            sigma2_min = np.asarray(sigma2_min)[None, :]
+    if _numba_kernel is not None and BACKEND == "numba":
+        q, logdet = _qld_numba(bt, r, zr, icpt, slope)
+    else:
+        pa, pc = _default_P0(1.0, r, bt.D)
+        q, logdet = _kf(bt.dt, (bt.dt, bt.dt2h, bt.dt3t), bt.w, bt.nw, zr[:, :, None, :], r, (pa, 0.0 * pa, pc),
+                        (icpt[:, None, :], slope[:, None, :]))
     n = bt.n
     th = q / np.maximum(n, 1.0)
     if sigma2_min is not None:
-        th = np.maximum(th, sigma2_min / r)
+        th = np.maximum(th, sigma2_min[:, None, :] / r)
     th = np.maximum(th, np.finfo(float).tiny)
     ll = -0.5 * (n * (_LOG2PI + np.log(th)) + logdet + q / th)
+    if flat:
+        return th[0, 0], ll[0, 0]
     return th, ll
+
+
+# ----------------------------------------------------------------------------------------
+# optional numba kernel for the profile (the optimiser's hot path)
+#
+# The same recursion as _kf, fused over the time loop so that the arrays stay in
+# registers / L1; log det is accumulated as a product of S / D^3 (in [1e-10, 1e6] on the
+# fit's ratio range) renormalised by a log every 8 steps.  BACKEND = "numpy" (or the
+# environment variable TRACELAB_GP_BACKEND=numpy, or numba missing) uses _kf instead.
+
+
+def _qld_numba(bt, r, zr, icpt, slope):
+    R, B = r.shape
+    K = zr.shape[1]
+    q = np.empty((K, R, B))
+    logdet = np.empty((R, B))
+    _numba_kernel(bt.dt, bt.dt2h, bt.dt3t, bt.w, np.ascontiguousarray(zr), np.ascontiguousarray(icpt),
+                  np.ascontiguousarray(slope), np.ascontiguousarray(r), bt.D, KAPPA, q, logdet)
+    logdet += bt.n * np.log(bt.D**3)
+    return q, logdet
+
+
+def _qld_python(dt, d2h, d3t, w, zr, icpt, slope, r, D, kappa, q, logdet):  # pragma: no cover - compiled
+    L, B = dt.shape
+    K = zr.shape[1]
+    R = r.shape[0]
+    a = np.empty(B)
+    b = np.empty(B)
+    c = np.empty(B)
+    g = np.empty(B)
+    prod = np.empty(B)
+    ld = np.empty(B)
+    D3 = np.empty(B)
+    m1 = np.empty((K, B))
+    m2 = np.empty((K, B))
+    qq = np.empty((K, B))
+    for ri in range(R):
+        for j in range(B):
+            rr = r[ri, j]
+            D3[j] = D[j] * D[j] * D[j]
+            a[j] = kappa * (D3[j] / 3.0 + rr)
+            b[j] = 0.0
+            c[j] = kappa * (D[j] + rr / (D[j] * D[j]))
+            prod[j] = 1.0
+            ld[j] = 0.0
+        for kk in range(K):
+            for j in range(B):
+                m1[kk, j] = icpt[kk, j]
+                m2[kk, j] = slope[kk, j]
+                qq[kk, j] = 0.0
+        for k in range(L):
+            if k > 0:
+                for j in range(B):
+                    dk = dt[k, j]
+                    bt = b[j] + dk * c[j]
+                    a[j] = a[j] + dk * (b[j] + bt) + d3t[k, j]
+                    b[j] = bt + d2h[k, j]
+                    c[j] = c[j] + dk
+                for kk in range(K):
+                    for j in range(B):
+                        m1[kk, j] = m1[kk, j] + dt[k, j] * m2[kk, j]
+            for j in range(B):
+                S = a[j] + r[ri, j]
+                g[j] = w[k, j] / S
+                prod[j] *= w[k, j] * (S / D3[j]) + (1.0 - w[k, j])
+            for kk in range(K):
+                for j in range(B):
+                    e = zr[k, kk, j] - m1[kk, j]
+                    ge = g[j] * e
+                    m1[kk, j] = m1[kk, j] + a[j] * ge
+                    m2[kk, j] = m2[kk, j] + b[j] * ge
+                    qq[kk, j] = qq[kk, j] + e * ge
+            for j in range(B):
+                f = (1.0 - w[k, j]) + r[ri, j] * g[j]
+                c[j] = c[j] - b[j] * b[j] * g[j]
+                a[j] = a[j] * f
+                b[j] = b[j] * f
+            if k % 8 == 7 or k == L - 1:
+                for j in range(B):
+                    ld[j] += np.log(prod[j])
+                    prod[j] = 1.0
+        for j in range(B):
+            logdet[ri, j] = ld[j]
+        for kk in range(K):
+            for j in range(B):
+                q[kk, ri, j] = qq[kk, j]
+
+
+def _compile():
+    import os
+
+    if os.environ.get("TRACELAB_GP_BACKEND", "").lower() == "numpy":
+        return None, "numpy"
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is optional
+        return None, "numpy"
+    return numba.njit(cache=True, nogil=True)(_qld_python), "numba"
+
+
+_numba_kernel, BACKEND = _compile()
 
 
 def _with_steps(bt: _Batch) -> _Batch:
