@@ -515,3 +515,20 @@ def test_damaged_files_never_raise_anything_but_user_errors(tmp_path, name):
                 assert str(e).strip() and "\n" not in str(e).strip()
             else:
                 assert res.summary["detections"] == len(res.detections)
+
+
+def test_rosbag2_metadata_promises_more_than_storage_holds(tmp_path):
+    import yaml
+
+    bag = _rosbag2(tmp_path)
+    meta = bag / "metadata.yaml"
+    info = yaml.safe_load(meta.read_text())
+    for tm in info["rosbag2_bagfile_information"]["topics_with_message_count"]:
+        if tm["topic_metadata"]["name"] == "/tracks":
+            tm["message_count"] += 10
+    meta.write_text(yaml.safe_dump(info))
+    res = ingest.open(bag)
+    s = res.summary
+    assert len(res.detections) == N_DET + N_POSE  # nothing read twice
+    assert s["skipped"] == {"missing_from_storage": 10}
+    assert any("storage holds 30" in w for w in s["warnings"])

@@ -278,9 +278,17 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
         yield from _read_messages(opened, wanted, states, opts, summary, collector)
         # rosbag2 directory: compare with what metadata.yaml promises
         if fmt == "rosbag2" and opened.how == "rosbag2" and path.is_dir():
-            short = [s for s in states.values() if s in wanted and s.read < int(s.conn.msgcount or 0)]
-            if short:
-                yield from _reread_storage(path, short, opts, summary, collector, cache)
+            short = [s for s in wanted if s.read < int(s.conn.msgcount or 0)]
+            # nothing read at all: the directory reader did not match the storage's
+            # connection (QoS); read the storage directly. Some read: the storage holds
+            # fewer messages than metadata.yaml says (re-reading would duplicate them).
+            for s in short:
+                if s.read:
+                    summary.skip("missing_from_storage", int(s.conn.msgcount) - s.read, topic=s.source)
+                    summary.warn(f"{s.source}: metadata.yaml records {s.conn.msgcount} messages but the storage holds {s.read} (truncated recording?)")
+            empty = [s for s in short if s.read == 0]
+            if empty:
+                yield from _reread_storage(path, empty, opts, summary, collector, cache)
     finally:
         opened.close()
 
