@@ -108,3 +108,13 @@ def test_frames_preset_from_header_names(tmp_path):
     assert res.summary["inputs"][0]["preset"] == "frames"
     np.testing.assert_allclose(res.detections.t, [0.0, 0.1])
     assert res.detections.track_id.tolist() == ["3", "3"]
+
+
+def test_parquet_schema_version_checked(tmp_path):
+    from tracelab.errors import FormatError
+
+    p = tmp_path / "future.parquet"
+    tbl = pa.table({"t": [0.0], "track_id": ["a"], "x": [1.0], "y": [2.0]}).replace_schema_metadata({"tracelab.schema": "detections/9"})
+    pq.write_table(tbl, p)
+    with pytest.raises(FormatError, match="detections/9"):
+        ingest.open(p)

@@ -6,7 +6,8 @@ Presets (auto-detected from the header / first line; force one with ``preset=``)
 preset          columns                                                      time
 =============== ============================================================ =========
 ``canonical``   ``t, track_id, x, y[, source]`` (tracelab's own, see         seconds
-                ``tracelab.tableio``)
+                ``tracelab.tableio``: same schema and version check, but
+                streamed in batches; compressed CSV goes through tableio)
 ``interaction`` ``track_id, frame_id, timestamp_ms, x, y, ...`` (INTERACTION) ms
 ``frames``      no header, whitespace / tab separated ``frame id x y ...``   frames
                 (ETH/UCY-style, ``vtp-crossroad-DJI_0592.txt``), or a header
@@ -119,10 +120,12 @@ def layout(path: Path, fmt: str, opts) -> dict:
         import pyarrow.parquet as pq
 
         try:
-            names = list(pq.ParquetFile(path).schema_arrow.names)
+            schema = pq.ParquetFile(path).schema_arrow
+            names = list(schema.names)
         except Exception as e:
             raise FormatError(f"{path}: cannot read the Parquet file ({type(e).__name__}: {_first_line_of(e)})") from None
         delim, header = None, True
+        _check_schema_version(path, schema)
     else:
         line = _first_line(path)
         delim = _delimiter(line, topt.get("delimiter"))
@@ -208,6 +211,18 @@ def layout(path: Path, fmt: str, opts) -> dict:
         raise UsageError(f"unknown time unit {time_unit!r}; use s, ms, us, ns or frame")
     lay.update(preset=preset, scale=scale, units_t=units_t, units_xy=units_xy or "m")
     return lay
+
+
+def _check_schema_version(path: Path, schema) -> None:
+    """A Parquet file written by tracelab carries ``tracelab.schema``; refuse other versions
+    (the same rule as ``tracelab.tableio.read_detections``)."""
+    try:
+        from tracelab.tableio import SCHEMA, SCHEMA_KEY
+    except ImportError:  # pragma: no cover - tableio is part of the package
+        return
+    ver = (schema.metadata or {}).get(SCHEMA_KEY.encode())
+    if ver is not None and ver.decode(errors="replace") != SCHEMA:
+        raise FormatError(f"{path}: schema '{ver.decode(errors='replace')}' is not supported (expected '{SCHEMA}')")
 
 
 def _id_strings(col) -> np.ndarray:
