@@ -19,6 +19,14 @@ whitespace-separated track tables (``table.py``) and video (``tracelab.ingest.vi
 imported lazily). A bare ``.mcap`` file is read by the MCAP importer whether or not it was
 written by rosbag2 (same content, faster decoding).
 
+Messages become detections through one small adapter per message type
+(``tracelab.ingest.messages.ADAPTERS``: vision_msgs Detection2D/3D(Array) in the 4.x and
+older layouts, geometry_msgs Point/Pose(WithCovariance)Stamped, nav_msgs/Odometry,
+autoware TrackedObjects, plain ``x``/``y`` messages such as turtlesim/Pose, foxglove
+SceneUpdate, JSON with field paths); vision_msgs 4.x Detection2DArray is read straight
+from its CDR / ROS 1 bytes when the stored schema has exactly that layout. Detections
+without ids are associated into tracks (``tracelab.associate``).
+
 Options (keywords of :func:`open` / :func:`iter_chunks`):
 
 * ``topics``: names or globs (``"/tracks"``, ``"/vehicles/*/pose"``); default all.
