@@ -732,12 +732,15 @@ def reconstruct(tracks: Tracks, p, hyper=None):
             med_speed.append((pth.s[-1] - pth.s[0]) / dt)
     speed = float(np.median(med_speed)) if med_speed else 1.0
 
+    model_arc = {
+        "gate": gate.to_dict(), "eps": eps, "spacing": spacing, "length": L, "n": N,
+        "speed": speed, "gate_spec": str(cfg["gate"]), "counts": dict(counts),
+    }
+    g_rows = np.array([pos_in[int(b)] for b in gated])
+    E = _online_error(grid, values[g_rows], var[g_rows], theta[gated], sigma2[gated], tracks.subset(gated), model_arc)
+    model_arc["online_error"] = np.round(E, 8).tolist()
     extra = {
-        "model_arc": {
-            "gate": gate.to_dict(), "eps": eps, "spacing": spacing, "length": L, "n": N,
-            "speed": speed, "gate_spec": str(cfg["gate"]),
-            "counts": dict(counts),
-        },
+        "model_arc": model_arc,
         "arc_counts": counts,
         "arc_dropped": dropped,
         "arc_start": start,
@@ -753,17 +756,43 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     )
 
 
+def _online_error(grid: Grid, values, var, theta, sigma2, tracks: Tracks, cfg: dict, max_tracks: int = 300, seed: int = 0):
+    """Covariance (2, N, N) of the difference between the online path (what
+    :class:`ArcClassifier` sees: filtered positions, followed online, the median
+    hyperparameters) and the offline one the model is built from, over (a sample of) the
+    tracks that cross the gate; grid points the online path never reached count as no
+    difference. The replay uses a one-cluster model of the same tracks (only the path
+    following matters here)."""
+    from tracelab.model import fit_model
+
+    n = len(tracks)
+    idx = np.arange(n)
+    if n > max_tracks:
+        idx = np.sort(np.random.default_rng(seed).choice(n, size=max_tracks, replace=False))
+    if idx.size < 2:
+        return np.zeros((2, grid.n, grid.n))
+    m = fit_model(values[idx], np.zeros(idx.size, dtype=np.int64), grid, ("x", "y", "t"), noise_var=var[idx],
+                  hyper_theta=np.median(theta, axis=0), hyper_sigma2=np.median(sigma2, axis=0))
+    m.params["arc"] = {k: v for k, v in cfg.items() if k != "online_error"}
+    sub = tracks.subset(idx)
+    clf = ArcClassifier(m, rule="nearest", capacity=idx.size, record=True)
+    _replay(clf, sub)
+    err = np.nan_to_num(clf.values - values[idx][:, :2], nan=0.0)
+    return np.einsum("bdn,bdm->dnm", err, err) / idx.size
+
+
 # ---------------------------------------------------------------------------- online
 class _Window:
     """Prefix distances over the grid points j0..N-1 (tracks first seen inside the gate)."""
 
-    def __init__(self, model, j0: int, di):
-        cov = model.cov[:, di][:, :, j0:, j0:]
-        self.clusters = PrefixMahalanobis(model.mean[:, di, j0:], np.linalg.cholesky(cov), 4)
+    def __init__(self, clf: "ArcClassifier", j0: int):
+        m, di = clf.model, clf.di
+        cov = clf.cov[:, :, j0:, j0:]
+        self.clusters = PrefixMahalanobis(m.mean[:, di, j0:], np.linalg.cholesky(cov), 4)
         self.thresholds = None
-        if model.thr_pairs.shape[0]:
-            tc = model.thr_cov[:, di][:, :, j0:, j0:]
-            self.thresholds = PrefixMahalanobis(model.thr_mean[:, di, j0:], np.linalg.cholesky(tc), 4)
+        if m.thr_pairs.shape[0]:
+            tc = clf.thr_cov[:, :, j0:, j0:]
+            self.thresholds = PrefixMahalanobis(m.thr_mean[:, di, j0:], np.linalg.cholesky(tc), 4)
         self.slot: dict[int, int] = {}
 
     def slot_of(self, track: int) -> int:
@@ -788,7 +817,7 @@ class ArcClassifier:
 
     OUTSIDE, GATED, PENDING = 1, 2, 3
 
-    def __init__(self, model, rule: str = "exclusion", capacity: int = 1):
+    def __init__(self, model, rule: str = "exclusion", capacity: int = 1, record: bool = False):
         if model.along != "arc":
             raise UsageError(f"ArcClassifier needs an arc-length model, this one is along {model.along!r}")
         if rule not in RULES:
@@ -809,9 +838,25 @@ class ArcClassifier:
         self.theta = np.asarray(model.hyper_theta, dtype=np.float64)
         self.sigma2 = np.asarray(model.hyper_sigma2, dtype=np.float64)
         self.v0 = 5.0 * float(cfg.get("speed", 1.0))
-        self.clusters = PrefixMahalanobis(model.mean[:, self.di], model.chol[:, self.di], capacity)
-        self.thresholds = (PrefixMahalanobis(model.thr_mean[:, self.di], model.thr_chol[:, self.di], capacity)
-                           if model.thr_pairs.shape[0] else None)
+        # the model describes offline (smoothed) paths; what the classifier sees is the
+        # online (filtered, followed) path: add the covariance of the difference, measured
+        # on training tracks (see _online_error), to every cluster and threshold
+        self.cov = model.cov[:, self.di]
+        self.thr_cov = model.thr_cov[:, self.di] if model.thr_pairs.shape[0] else None
+        E = cfg.get("online_error")
+        if E is not None:
+            E = np.asarray(E, dtype=np.float64)
+            self.cov = self.cov + E[None]
+            self.thr_cov = self.thr_cov + E[None] if self.thr_cov is not None else None
+            chol = np.linalg.cholesky(self.cov)
+            thr_chol = np.linalg.cholesky(self.thr_cov) if self.thr_cov is not None else None
+        else:
+            chol = model.chol[:, self.di]
+            thr_chol = model.thr_chol[:, self.di] if self.thr_cov is not None else None
+        self.clusters = PrefixMahalanobis(model.mean[:, self.di], chol, capacity)
+        self.thresholds = PrefixMahalanobis(model.thr_mean[:, self.di], thr_chol, capacity) if thr_chol is not None else None
+        self.record = record
+        self.values = np.full((capacity, 2, self.N), np.nan) if record else None
         mp = model.mean[:, [model.dims.index("x"), model.dims.index("y")]]  # (K, 2, N)
         self.mean_paths = mp
         self.windows: dict[int, _Window] = {}
@@ -846,10 +891,16 @@ class ArcClassifier:
         self.clusters.grow(self.cap)
         if self.thresholds is not None:
             self.thresholds.grow(self.cap)
+        if self.record:
+            v = self.values
+            self.values = np.full((self.cap, 2, self.N), np.nan)
+            self.values[: v.shape[0]] = v
 
     # -- distances -----------------------------------------------------------------
     def _push(self, tr: np.ndarray, v: np.ndarray) -> None:
         """Append positions v (m, 2) at the next grid point of tracks tr."""
+        if self.record:
+            self.values[tr, :, self.k[tr]] = v
         main = self.j0[tr] == 0
         if main.any():
             self.clusters.push(tr[main], v[main])
@@ -945,7 +996,7 @@ class ArcClassifier:
             self.j0[tr] = self.k[tr] = self.N
             return
         if j0 > 0 and j0 not in self.windows:
-            self.windows[j0] = _Window(self.model, j0, self.di)
+            self.windows[j0] = _Window(self, j0)
         self.j0[tr] = self.k[tr] = j0
         # grid points already travelled over
         trs = np.array([tr])
@@ -1066,12 +1117,9 @@ class ArcClassifier:
         return self.current(idx)
 
 
-def classify_tracks(model, tracks: Tracks, rule: str = "exclusion") -> Replay:
-    """Replay every track (times since its start) through an :class:`ArcClassifier`, frame
-    by frame, all tracks at once; one row per observation plus a final row per track
-    (``final`` True, at the track's last time, the observed prefix only)."""
+def _replay(clf: ArcClassifier, tracks: Tracks) -> list:
+    """Feed every track, frame by frame (all tracks at once), to ``clf``; per-frame rows."""
     n = len(tracks)
-    clf = ArcClassifier(model, rule=rule, capacity=max(1, n))
     t, x, y, mask = tracks.padded()
     rows = []
     for i in range(t.shape[1] if n else 0):
@@ -1080,6 +1128,16 @@ def classify_tracks(model, tracks: Tracks, rule: str = "exclusion") -> Replay:
             continue
         d, th, dec = clf.step(idx, t[idx, i], x[idx, i], y[idx, i])
         rows.append((idx, t[idx, i], clf.filled(idx), d, th, dec, np.zeros(idx.size, dtype=bool)))
+    return rows
+
+
+def classify_tracks(model, tracks: Tracks, rule: str = "exclusion") -> Replay:
+    """Replay every track (times since its start) through an :class:`ArcClassifier`, frame
+    by frame, all tracks at once; one row per observation plus a final row per track
+    (``final`` True, at the track's last time, the observed prefix only)."""
+    n = len(tracks)
+    clf = ArcClassifier(model, rule=rule, capacity=max(1, n))
+    rows = _replay(clf, tracks)
     idx = np.arange(n)
     d, th, dec = clf.finish(idx)
     t_end = tracks.durations if n else np.zeros(0)
