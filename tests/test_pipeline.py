@@ -193,3 +193,33 @@ def test_api_docstring_example_runs(tmp_path, monkeypatch, capsys):
     assert printed[0] == "3" and float(printed[1]) >= 0.9  # clusters, accuracy
     assert 0.8 <= float(printed[2]) <= 1.0  # calibration
     assert len(ns["frames"]) > 0 and ns["out"].summary["tracks"] > 0
+
+
+def test_rrd_recording_is_written_from_the_session(logs, tmp_path):
+    pytest.importorskip("rerun")
+    r = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, rrd=tmp_path / "run.rrd")
+    assert (tmp_path / "run.rrd").stat().st_size > 1000
+    assert r.stages["record"]["counts"]["rrd"] == str(tmp_path / "run.rrd")
+    # a cached run still writes the recording (rebuilt from the artifacts)
+    (tmp_path / "run.rrd").unlink()
+    r2 = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, rrd=tmp_path / "run.rrd")
+    assert all(v["cached"] for k, v in r2.stages.items() if k != "record")
+    assert (tmp_path / "run.rrd").stat().st_size > 1000
+
+
+def test_several_logs_same_names_and_chunked_ingest(logs, tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for d, seed in (("a", 31), ("b", 32)):
+        _write_log(tmp_path / d / "log.parquet", 80, seed)
+    ins = [tmp_path / "a" / "log.parquet", tmp_path / "b" / "log.parquet"]
+    r = pipeline.run(ins, session=tmp_path / "S", k=3)
+    det = pd.read_parquet(r.session.file("detections.parquet"))
+    assert det["source"].nunique() == 2  # same file name, two inputs, two sources
+    assert r.summary["tracks_in"] == 160 and len(pd.read_parquet(r.session.file("labels.parquet"))) == 160
+    # ingest in chunks of 1000 rows: the same table
+    r2 = pipeline.run(ins, session=tmp_path / "S2", k=3, ingest_options={"chunk_size": 1000})
+    det2 = pd.read_parquet(r2.session.file("detections.parquet"))
+    pd.testing.assert_frame_equal(det.sort_values(["source", "track_id", "t"]).reset_index(drop=True),
+                                  det2.sort_values(["source", "track_id", "t"]).reset_index(drop=True))
+    assert r2.summary["accuracy"] == r.summary["accuracy"]

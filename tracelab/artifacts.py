@@ -20,7 +20,6 @@ Per-track tables carry ``source`` and ``track_id`` (both strings; a track is the
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 from dataclasses import dataclass
@@ -554,9 +553,3 @@ def final_to_table(tracks, final: np.ndarray, names: list[str], movement=None, p
         ct = np.asarray(classification_time, dtype=np.float64)
         cols["classification_time"] = pa.array(np.where(np.isfinite(ct), ct, np.nan), pa.float64())
     return pa.table(cols)
-
-
-def parquet_bytes(table: pa.Table) -> bytes:
-    buf = io.BytesIO()
-    pq.write_table(table, buf)
-    return buf.getvalue()

@@ -409,39 +409,50 @@ class _Ctx:
 
     # --- stages ---------------------------------------------------------------------
     def _ingest(self):
-        from tracelab.artifacts import atomic_write_json, labels_to_table, write_table
+        """Stream every input chunk by chunk into detections.parquet (test inputs into
+        test_detections.parquet): one chunk in memory at a time, whatever the log size."""
+        import contextlib as _cl
+
+        from tracelab.artifacts import TableWriter, atomic_write_json, labels_to_table, write_table
         from tracelab.detections import Detections
         from tracelab.tableio import detections_to_arrow
 
-        parts = {"train": [], "test": []}
-        lab_s, lab_i, lab_m = [], [], []
+        schema = detections_to_arrow(Detections.empty()).schema
+        names = {"train": "detections.parquet", "test": "test_detections.parquet"}
+        roles = [r for r in ("train", "test") if any(i.role == r for i in self.inputs)]
+        totals = {r: [0, 0] for r in roles}  # detections, tracks
+        labelled: dict[tuple[str, str], str] = {}
         summaries = []
-        with self.con.progress("ingest", total=len(self.inputs)) as adv:
-            for inp in self.inputs:
-                det, summary, labels = _read_input(inp, self.ingest_options)
-                parts[inp.role].append(det)
-                summaries.append({"input": inp.to_dict(), "summary": summary, "tracks": det.n_tracks(), "detections": len(det),
-                                  "sources": sorted(set(det.source.tolist()))})
-                if labels:
-                    s, i, m = _labels_for(det, labels)
-                    lab_s += s
-                    lab_i += i
-                    lab_m += m
-                adv(1)
-        arts = []
-        train = Detections.concat(parts["train"])
-        parts["train"] = None
-        arts.append(write_table(self.sess.file("detections.parquet"), detections_to_arrow(train), "detections"))
-        counts = {"inputs": len(self.inputs), "detections": len(train), "tracks_in": train.n_tracks()}
-        del train
-        if parts["test"]:
-            test = Detections.concat(parts["test"])
-            arts.append(write_table(self.sess.file("test_detections.parquet"), detections_to_arrow(test), "detections"))
-            counts.update(test_detections=len(test), test_tracks_in=test.n_tracks())
-            del test
-        if lab_s:
-            arts.append(write_table(self.sess.file("labels.parquet"), labels_to_table(lab_s, lab_i, lab_m), "labels"))
-            counts["labelled_tracks"] = len(lab_s)
+        with _cl.ExitStack() as stack:
+            writers = {r: stack.enter_context(TableWriter(self.sess.file(names[r]), "detections", schema)) for r in roles}
+            with self.con.progress("ingest", total=len(self.inputs)) as adv:
+                for inp in self.inputs:
+                    stream = _InputStream(inp, self.ingest_options)
+                    keys: set[tuple[str, str]] = set()
+                    n = 0
+                    for det in stream:
+                        writers[inp.role].write(detections_to_arrow(det))
+                        n += len(det)
+                        keys.update(_track_keys(det))
+                    if stream.labels:
+                        for s_, i_ in keys:
+                            m = stream.labels.get(i_)
+                            if m is not None:
+                                labelled[(s_, i_)] = str(m)
+                    totals[inp.role][0] += n
+                    totals[inp.role][1] += len(keys)
+                    summaries.append({"input": inp.to_dict(), "summary": stream.summary, "tracks": len(keys), "detections": n,
+                                      "sources": sorted({s_ for s_, _ in keys})})
+                    adv(1)
+        arts = [writers[r].artifact for r in roles]
+        counts = {"inputs": len(self.inputs), "detections": totals["train"][0], "tracks_in": totals["train"][1]}
+        if "test" in totals:
+            counts.update(test_detections=totals["test"][0], test_tracks_in=totals["test"][1])
+        if labelled:
+            ks = sorted(labelled)
+            arts.append(write_table(self.sess.file("labels.parquet"),
+                                    labels_to_table([k[0] for k in ks], [k[1] for k in ks], [labelled[k] for k in ks]), "labels"))
+            counts["labelled_tracks"] = len(ks)
         arts.append(atomic_write_json(self.sess.file("ingest.json"), {"schema": "ingest/1", "inputs": summaries}))
         if counts["detections"] == 0:
             raise InputError("the training logs hold no detections")
@@ -631,57 +642,82 @@ def _concat_tracks(parts):
     return Tracks(cat("t"), cat("x"), cat("y"), np.concatenate(offs), cat("source"), cat("track_id"), cat("t0"))
 
 
-def _read_input(inp: Input, options: dict):
-    """(Detections with every row's source set, ingest summary, labels {track_id: movement})."""
-    from tracelab.detections import Detections
+class _InputStream:
+    """Detections chunks of one input, every row's source set (rows without one get the
+    input's name); after iteration, ``summary`` (the importer's) and ``labels``
+    (``{track_id: movement}`` from the ground-truth sidecar, or None)."""
 
-    if inp.simulated is not None:
-        from tracelab.simulate import simulate
+    def __init__(self, inp: Input, options: dict):
+        self.inp, self.options = inp, options
+        self.summary: dict = {}
+        self.labels: dict | None = None
 
-        sim = simulate(**inp.simulated)
-        det = sim.detections
-        summary = {"inputs": [{"path": None, "format": "simulated"}], "messages_read": 0, "detections": len(det),
-                   "topics": {inp.label: {"topic": "", "type": "simulated", "messages": 0, "detections": len(det)}}}
-        labels = sim.labels
-    else:
+    def __iter__(self):
+        inp = self.inp
+        if inp.simulated is not None:
+            from tracelab.simulate import simulate
+
+            sim = simulate(**inp.simulated)
+            det = sim.detections
+            self.summary = {"inputs": [{"path": None, "format": "simulated"}], "messages_read": 0, "detections": len(det),
+                            "topics": {inp.label: {"topic": "", "type": "simulated", "messages": 0, "detections": len(det)}}}
+            self.labels = sim.labels
+            yield self._fill(det)
+            return
         try:
             from tracelab import ingest
-
-            res = ingest.open(inp.path, **options)
-            det, summary = res.detections, res.summary
         except ImportError:  # the importers are not part of this build: canonical tables only
             from tracelab.tableio import read_detections
 
             det = read_detections(inp.path)
-            summary = {"inputs": [{"path": str(inp.path), "format": "table"}], "detections": len(det)}
+            self.summary = {"inputs": [{"path": str(inp.path), "format": "table"}], "detections": len(det)}
+            yield self._fill(det)
+        else:
+            stream = ingest.iter_chunks(inp.path, **self.options)
+            for det in stream:
+                yield self._fill(det)
+            self.summary = stream.summary
         from tracelab.tableio import find_labels
 
-        labels = find_labels(inp.path)
-    src = det.source
-    empty = np.asarray(src == "", dtype=bool) if len(det) else np.zeros(0, dtype=bool)
-    if empty.any():
-        src = src.copy()
-        src[empty] = inp.label
-        det = Detections(det.t, det.track_id, det.x, det.y, src)
-    return det, summary, labels
+        self.labels = find_labels(inp.path)
+
+    def _fill(self, det):
+        from tracelab.detections import Detections
+
+        if not len(det):
+            return det
+        src = det.source
+        empty = np.asarray(src == "", dtype=bool)
+        if empty.any():
+            src = src.copy()
+            src[empty] = self.inp.label
+        name = self.inp.path.name if self.inp.path is not None else None
+        if name is not None and self.inp.label != name:
+            # another input has the same file name: the importer's "<name>[:topic]" sources
+            # would merge their tracks; use the disambiguated label instead
+            u = np.unique(src)
+            ren = {v: self.inp.label + v[len(name):] for v in u.tolist() if v == name or v.startswith(name + ":")}
+            if ren:
+                src = np.array([ren.get(v, v) for v in src.tolist()], dtype=object)
+        if src is not det.source:
+            det = Detections(det.t, det.track_id, det.x, det.y, src)
+        return det
 
 
-def _labels_for(det, labels: dict) -> tuple[list, list, list]:
-    """Ground truth {track_id: movement} of one input -> (source, track_id, movement) rows
-    for every track of that input."""
+def _read_input(inp: Input, options: dict):
+    """(Detections of the whole input, ingest summary, labels {track_id: movement})."""
+    from tracelab.detections import Detections
+
+    stream = _InputStream(inp, options)
+    det = Detections.concat(list(stream))
+    return det, stream.summary, stream.labels
+
+
+def _track_keys(det) -> set[tuple[str, str]]:
     if not len(det):
-        return [], [], []
-    key = np.char.add(np.char.add(det.source.astype(str), "\x1f"), det.track_id.astype(str))
-    uniq = np.unique(key)
-    s_out, i_out, m_out = [], [], []
-    for k in uniq.tolist():
-        s, _, i = k.partition("\x1f")
-        m = labels.get(i)
-        if m is not None:
-            s_out.append(s)
-            i_out.append(i)
-            m_out.append(str(m))
-    return s_out, i_out, m_out
+        return set()
+    key = np.unique(np.char.add(np.char.add(det.source.astype(str), "\x1f"), det.track_id.astype(str)))
+    return {tuple(k.split("\x1f", 1)) for k in key.tolist()}
 
 
 def _results_for_record(sess, p):
