@@ -132,6 +132,17 @@ def random_batch(rng, B=12):
 # tests
 
 
+@pytest.fixture(params=["numpy", "numba"])
+def backend(request):
+    """Run a test with the numpy implementation and with the numba kernels."""
+    if request.param == "numba" and ss._numba_smooth is None:
+        pytest.skip("numba not installed (or TRACELAB_GP_BACKEND=numpy)")
+    saved = ss.BACKEND
+    ss.BACKEND = request.param
+    yield request.param
+    ss.BACKEND = saved
+
+
 def _check(ref, got, rtol=1e-6, scale=None):
     ref, got = np.asarray(ref), np.asarray(got)
     scale = np.max(np.abs(ref)) if scale is None else scale
@@ -139,7 +150,7 @@ def _check(ref, got, rtol=1e-6, scale=None):
     assert err < rtol, err
 
 
-def test_smooth_matches_dense_gp_on_padded_batch():
+def test_smooth_matches_dense_gp_on_padded_batch(backend):
     rng = np.random.default_rng(1)
     series, th, s2 = random_batch(rng, B=14)
     T, Z, M = pad(series)
@@ -158,7 +169,7 @@ def test_smooth_matches_dense_gp_on_padded_batch():
         assert abs(post.loglik[i] - ll) < 1e-6 * abs(ll) + 1e-8
 
 
-def test_smooth_large_batch_evaluated_in_blocks():
+def test_smooth_large_batch_evaluated_in_blocks(backend):
     # B * G above the evaluation block size: rows of every block, times before t1 too
     rng = np.random.default_rng(8)
     series = []
@@ -180,7 +191,7 @@ def test_smooth_large_batch_evaluated_in_blocks():
         _check(vel_var, post.vel_var[i])
 
 
-def test_loglik_and_profile_match_dense():
+def test_loglik_and_profile_match_dense(backend):
     rng = np.random.default_rng(2)
     series, th, s2 = random_batch(rng, B=10)
     T, Z, M = pad(series)
@@ -197,7 +208,7 @@ def test_loglik_and_profile_match_dense():
         assert np.all(other < ref_hat)
 
 
-def test_shared_t_eval_and_prior_argument():
+def test_shared_t_eval_and_prior_argument(backend):
     rng = np.random.default_rng(3)
     series, th, s2 = random_batch(rng, B=6)
     T, Z, M = pad(series)
@@ -223,7 +234,7 @@ def test_shared_t_eval_and_prior_argument():
         _check(mean, d.mean[i], scale=np.abs(z).max())
 
 
-def test_predict_update_reproduce_filter():
+def test_predict_update_reproduce_filter(backend):
     rng = np.random.default_rng(4)
     series, th, s2 = random_batch(rng, B=8)
     T, Z, M = pad(series)
@@ -252,7 +263,7 @@ def test_predict_update_reproduce_filter():
     np.testing.assert_allclose(P2, A @ P @ A.T + th[:, None, None] * Q)
 
 
-def test_masked_middle_observation_is_ignored():
+def test_masked_middle_observation_is_ignored(backend):
     rng = np.random.default_rng(5)
     t, x, _ = vehicle_track(rng)
     T, Z, M = pad([(t, x)])
@@ -271,7 +282,7 @@ def test_masked_middle_observation_is_ignored():
 
 
 @pytest.mark.parametrize("offset", [0.0, 3000.0, 5e5])
-def test_large_offsets_and_tiny_dt(offset):
+def test_large_offsets_and_tiny_dt(offset, backend):
     rng = np.random.default_rng(6)
     t, x, _ = vehicle_track(rng, noise=(0.2, 0.2))
     te = np.linspace(0, 3, 40)
@@ -292,7 +303,7 @@ def test_large_offsets_and_tiny_dt(offset):
     assert abs(p.loglik[0] - ll) < 1e-6 * abs(ll)
 
 
-def test_three_points_and_constant_series():
+def test_three_points_and_constant_series(backend):
     t = np.array([0.0, 0.4, 1.1])
     z = np.array([1.0, 2.5, 3.0])
     te = np.array([-0.5, 0.0, 0.7, 2.0])

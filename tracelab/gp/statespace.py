@@ -468,19 +468,112 @@ def _qld_python(dt, d2h, d3t, w, zr, icpt, slope, r, D, kappa, q, logdet):  # pr
                 q[kk, ri, j] = qq[kk, j]
 
 
+def _smooth_python(s, w, zr, theta, sigma2, m0a, m0b, p0a, p0b, p0c, tau, out, ll):  # pragma: no cover
+    """Filter, RTS smoother and evaluation of :func:`smooth`, one series at a time
+    (series-major ``(B, L)`` inputs; the formulas of _kf, smooth and _evaluate_block)."""
+    B, L = s.shape
+    G = tau.shape[1]
+    Fa, Fb, Fc, Fm1, Fm2 = np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L)
+    Pa, Pb, Pc, Pm1, Pm2 = np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L)
+    Sa, Sb, Sc, Sm1, Sm2 = np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L)
+    l2pi = np.log(2.0 * np.pi)
+    for j in range(B):
+        th, s2 = theta[j], sigma2[j]
+        a, b, c, m1, m2 = p0a[j], p0b[j], p0c[j], m0a[j], m0b[j]
+        acc = 0.0
+        for k in range(L):
+            if k > 0:
+                d = s[j, k] - s[j, k - 1]
+                bt = b + d * c
+                a = a + d * (b + bt) + th * (d * d * d / 3.0)
+                b = bt + th * (d * d / 2.0)
+                c = c + th * d
+                m1 = m1 + d * m2
+            Pa[k], Pb[k], Pc[k], Pm1[k], Pm2[k] = a, b, c, m1, m2
+            if w[j, k] > 0:
+                S = a + s2
+                g = 1.0 / S
+                e = zr[j, k] - m1
+                acc += l2pi + np.log(S) + e * e * g
+                m1 = m1 + a * g * e
+                m2 = m2 + b * g * e
+                f = s2 * g
+                c = c - b * b * g
+                a = a * f
+                b = b * f
+            Fa[k], Fb[k], Fc[k], Fm1[k], Fm2[k] = a, b, c, m1, m2
+        ll[j] = -0.5 * acc
+        Sa[L - 1], Sb[L - 1], Sc[L - 1], Sm1[L - 1], Sm2[L - 1] = a, b, c, m1, m2
+        for k in range(L - 2, -1, -1):
+            d = s[j, k + 1] - s[j, k]
+            fa, fb, fc = Fa[k], Fb[k], Fc[k]
+            c11, c21 = fa + d * fb, fb + d * fc
+            pa, pb, pc = Pa[k + 1], Pb[k + 1], Pc[k + 1]
+            det = pa * pc - pb * pb
+            i11, i12, i22 = pc / det, -pb / det, pa / det
+            g11 = c11 * i11 + fb * i12
+            g12 = c11 * i12 + fb * i22
+            g21 = c21 * i11 + fc * i12
+            g22 = c21 * i12 + fc * i22
+            dm1, dm2 = Sm1[k + 1] - Pm1[k + 1], Sm2[k + 1] - Pm2[k + 1]
+            da, db, dc = Sa[k + 1] - pa, Sb[k + 1] - pb, Sc[k + 1] - pc
+            Sm1[k] = Fm1[k] + g11 * dm1 + g12 * dm2
+            Sm2[k] = Fm2[k] + g21 * dm1 + g22 * dm2
+            h11, h12 = g11 * da + g12 * db, g11 * db + g12 * dc
+            h21, h22 = g21 * da + g22 * db, g21 * db + g22 * dc
+            Sa[k] = fa + h11 * g11 + h12 * g12
+            Sb[k] = fb + h11 * g21 + h12 * g22
+            Sc[k] = fc + h21 * g21 + h22 * g22
+        for i in range(G):
+            t = tau[j, i]
+            k = np.searchsorted(s[j], t, side="right") - 1
+            if k < 0:  # before the first observation: A(t) x(0), no process noise
+                dl, qs = t, 0.0
+                fa, fb, fc, fm1, fm2 = Sa[0], Sb[0], Sc[0], Sm1[0], Sm2[0]
+            else:
+                dl, qs = t - s[j, k], th
+                fa, fb, fc, fm1, fm2 = Fa[k], Fb[k], Fc[k], Fm1[k], Fm2[k]
+            bt = fb + dl * fc
+            a = fa + dl * (fb + bt) + qs * (dl * dl * dl) / 3.0
+            b = bt + qs * dl * dl / 2.0
+            c = fc + qs * dl
+            m1 = fm1 + dl * fm2
+            m2 = fm2
+            if 0 <= k < L - 1:
+                kn = k + 1
+                d = s[j, kn] - t
+                c11, c21 = a + d * b, b + d * c
+                pa, pb, pc = Pa[kn], Pb[kn], Pc[kn]
+                det = pa * pc - pb * pb
+                i11, i12, i22 = pc / det, -pb / det, pa / det
+                g11 = c11 * i11 + b * i12
+                g12 = c11 * i12 + b * i22
+                g21 = c21 * i11 + c * i12
+                g22 = c21 * i12 + c * i22
+                dm1, dm2 = Sm1[kn] - Pm1[kn], Sm2[kn] - Pm2[kn]
+                da, db, dc = Sa[kn] - pa, Sb[kn] - pb, Sc[kn] - pc
+                out[0, j, i] = m1 + g11 * dm1 + g12 * dm2
+                out[2, j, i] = m2 + g21 * dm1 + g22 * dm2
+                out[1, j, i] = a + g11 * (g11 * da + 2.0 * g12 * db) + g12 * g12 * dc
+                out[3, j, i] = c + g21 * (g21 * da + 2.0 * g22 * db) + g22 * g22 * dc
+            else:
+                out[0, j, i], out[1, j, i], out[2, j, i], out[3, j, i] = m1, a, m2, c
+
+
 def _compile():
     import os
 
     if os.environ.get("TRACELAB_GP_BACKEND", "").lower() == "numpy":
-        return None, "numpy"
+        return None, None, "numpy"
     try:
         import numba
     except ImportError:  # pragma: no cover - numba is optional
-        return None, "numpy"
-    return numba.njit(cache=True, nogil=True)(_qld_python), "numba"
+        return None, None, "numpy"
+    jit = numba.njit(cache=True, nogil=True)
+    return jit(_qld_python), jit(_smooth_python), "numba"
 
 
-_numba_kernel, BACKEND = _compile()
+_numba_kernel, _numba_smooth, BACKEND = _compile()
 
 
 def _with_steps(bt: _Batch) -> _Batch:
@@ -525,6 +618,13 @@ def smooth(t, z, mask, theta, sigma2, t_eval, prior=None) -> Posterior:
     if t_eval.ndim != 2 or t_eval.shape[0] != B:
         raise InputError(f"t_eval must be (G,) or ({B}, G), got {t_eval.shape}")
     m1, m2, pa, pb, pc = _prior_arrays(bt, theta, sigma2, prior)
+    if _numba_smooth is not None and BACKEND == "numba":
+        out = np.empty((4, B, t_eval.shape[1]))
+        ll = np.empty(B)
+        tau = np.ascontiguousarray(t_eval - bt.t1[:, None])
+        _numba_smooth(np.ascontiguousarray(bt.s), np.ascontiguousarray(bt.w.T), np.ascontiguousarray(bt.zr.T),
+                      theta, sigma2, m1, m2, pa, pb, pc, tau, out, ll)
+        return Posterior(out[0] + bt.zref[:, None], out[1], out[2], out[3], ll)
     q, logdet, F, Pp = _kf(bt.dt, _steps(bt.dt, theta), bt.w, 1.0 - bt.w, bt.zr, sigma2, (pa, pb, pc), (m1, m2), store=True)
     ll = -0.5 * (bt.n * _LOG2PI + logdet + q)
 
