@@ -314,3 +314,52 @@ def test_realistic_end_to_end_arc_beats_time(realistic):
     ot = stages.test(rt.model, te.detections, pt)
     acc_t = np.mean(np.array([c2m_t.get(int(c), "") for c in ot.final]) == np.array([te.labels[i] for i in ot.tracks.track_id]))
     assert acc_t < acc - 0.2
+
+
+def test_entry_lines_gate_end_to_end(realistic, tmp_path):
+    sim, _, p, _ = realistic
+    # entry lines across the four arms of the main junction, 25 m out; the side street
+    # (x = 28 m on the east arm) has none, so its movements never cross one inwards
+    lines = {"lines": [[[-25, -6], [-25, 6]], [[25, -6], [25, 6]], [[-6, -25], [6, -25]], [[-6, 25], [6, 25]]]}
+    path = tmp_path / "lines.json"
+    path.write_text(json.dumps(lines))
+    pl = p.replace(gate=str(path))
+    tracks, _ = stages.preprocess(sim.detections, pl)
+    out = arc.reconstruct(tracks, pl)
+    g = out.extra["model_arc"]["gate"]
+    assert g["kind"] == "lines" and g["radius"] == pytest.approx(25.0)
+    assert out.grid.values[-1] == pytest.approx(50.0)
+    gated = ~out.extra["arc_inside"]
+    x0, y0 = out.values[gated, 0, 0], out.values[gated, 1, 0]
+    on_line = np.minimum(np.abs(np.abs(x0) - 25), np.abs(np.abs(y0) - 25))
+    assert np.all(on_line < 0.05)
+    dropped = {tid for _, tid, _ in out.extra["arc_dropped"]}
+    side = {tid for tid, m in sim.labels.items() if m in ("X_to_E", "E_to_X")}
+    assert side and side <= dropped
+    assert out.extra["arc_counts"]["dropped_never_gated"] == len(dropped)
+
+
+def test_first_detection_gate(realistic):
+    sim, _, p, _ = realistic
+    pf = p.replace(gate="first")
+    tracks, _ = stages.preprocess(sim.detections, pf)
+    out = arc.reconstruct(tracks, pf)
+    assert out.extra["model_arc"]["gate"]["kind"] == "first"
+    assert len(out) == len(tracks) and not out.extra["arc_inside"].any()
+    first = np.array([[tracks.track(i)[1][0], tracks.track(i)[2][0]] for i in range(len(tracks))])
+    assert np.median(np.hypot(*(out.values[:, :2, 0] - first).T)) < 0.5
+    assert np.allclose(out.values[:, 2, 0], 0.0, atol=1e-6)
+
+
+def test_online_error_covariance_is_stored_and_used(realistic):
+    _, _, p, res = realistic
+    E = np.asarray(res.model.params["arc"]["online_error"])
+    N = res.model.grid.n
+    assert E.shape == (2, N, N)
+    assert np.allclose(E, E.transpose(0, 2, 1))
+    assert np.all(np.linalg.eigvalsh(E) > -1e-9)
+    # the online path drifts from the smoothed one along the path: the error grows with s
+    d = np.einsum("dnn->dn", E)
+    assert np.all(d[:, -1] > d[:, 0])
+    clf = arc.ArcClassifier(res.model)
+    assert np.allclose(clf.cov, res.model.cov[:, :2] + E[None])
