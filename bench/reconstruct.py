@@ -143,7 +143,7 @@ def main(argv=None):
     ap.add_argument("--tracks", type=int, default=1000)
     ap.add_argument("--subset", type=int, default=100, help="tracks timed with sklearn (>= 100)")
     ap.add_argument("--restarts", type=int, default=0, help="sklearn n_restarts_optimizer")
-    ap.add_argument("--repeat", type=int, default=5, help="tracelab timing repeats")
+    ap.add_argument("--repeat", type=int, default=5, help="tracelab timing repeats (per backend, per round)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
 
@@ -162,18 +162,29 @@ def main(argv=None):
     print(f"tracks after preprocessing: {B} (points per track {tracks.lengths.min()}-{tracks.lengths.max()}, "
           f"median {int(np.median(tracks.lengths))}); report {rep.counts}")
 
-    # tracelab: all tracks, both dimensions
+    # tracelab: all tracks, both dimensions; both backends (numba kernels, numpy fallback)
+    backends = ["numpy"] + (["numba"] if ss._numba_kernel is not None else [])
+    default = ss.BACKEND
+    runs = {}
+
+    def run_tracelab(backend):
+        ss.BACKEND = backend
+        try:
+            out, ts = None, []
+            for _ in range(a.repeat):
+                t0 = time.perf_counter()
+                out = reconstruct(tracks, grid)
+                ts.append(time.perf_counter() - t0)
+        finally:
+            ss.BACKEND = default
+        runs.setdefault(backend, []).extend(ts)
+        return out
+
     t0 = time.perf_counter()
-    rec = reconstruct(tracks, grid)
+    reconstruct(tracks, grid)
     cold = time.perf_counter() - t0
-    times = []
-    for _ in range(a.repeat):
-        t0 = time.perf_counter()
-        rec = reconstruct(tracks, grid)
-        times.append(time.perf_counter() - t0)
-    tl = float(np.median(times))
-    print(f"tracelab fit+smooth, {B} tracks x 2 dims ({2 * B} series): first call {cold * 1e3:.1f} ms, "
-          f"median of {a.repeat} {tl * 1e3:.1f} ms")
+    for be in backends:
+        rec = run_tracelab(be)
 
     # sklearn on a random subset, scaled linearly
     rng = np.random.default_rng(a.seed + 1)
@@ -192,6 +203,13 @@ def main(argv=None):
                 dmean.append(np.max(np.abs(mu - rec.mean[i, d])))
         sk_sub = time.perf_counter() - t0
     sk_all = sk_sub * B / len(sub)
+    rec = run_tracelab(default)  # again after sklearn: the machine may be shared
+    print(f"tracelab first call in this process ({default} backend, includes loading numba's cache): {cold * 1e3:.1f} ms")
+    for be in backends:
+        ts = np.array(runs[be])
+        print(f"tracelab fit+smooth, {B} tracks x 2 dims ({2 * B} series), {be} backend: median {np.median(ts) * 1e3:.1f} ms, "
+              f"min {ts.min() * 1e3:.1f} ms over {ts.size} runs")
+    tl = float(np.median(runs[default]))
     ll_sk, ll_tl = np.array(ll_sk), np.array(ll_tl)
     diff = ll_tl - ll_sk
     print(f"sklearn GaussianProcessRegressor (n_restarts_optimizer={a.restarts}) on a random subset of "
@@ -201,6 +219,8 @@ def main(argv=None):
           f"min = {diff.min():.2e}, max = {diff.max():.2e}")
     print(f"posterior mean on the grid, max |tracelab - sklearn| (each at its own fit): median "
           f"{np.median(dmean):.2e}, 99th percentile {np.percentile(dmean, 99):.2e}")
+    print(f"speedup = sklearn scaled time / tracelab median ({default} backend)"
+          + (f"; numpy backend alone: {sk_all / np.median(runs['numpy']):.1f}x" if default != "numpy" else ""))
     print(f"speedup_vs_sklearn: {sk_all / tl:.1f}")
 
 

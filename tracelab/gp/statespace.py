@@ -54,6 +54,16 @@ Numerics: every series is handled relative to its first observation (time and
 position offsets are subtracted internally and added back), so UTM-like coordinates
 (~5e5) lose no precision.
 
+Backends
+--------
+The hot paths (the profiled likelihood of the optimiser and :func:`smooth`) have numba
+kernels (``cache=True``: compiled once per machine, loaded from the cache afterwards)
+and a pure-numpy implementation with the same formulas.  ``BACKEND`` is ``"numba"`` when
+numba imports, else ``"numpy"``; ``TRACELAB_GP_BACKEND=numpy`` forces the fallback.
+Measured on 1000 simulated tracks x 2 dims (2-core machine, shared): numpy ~90 ms,
+numba ~40 ms for fit + smooth; the tests run both against the dense reference.
+:func:`loglik`, :func:`predict` and :func:`update` are numpy only.
+
 Low-level primitives
 --------------------
 :func:`predict` and :func:`update` act on a batch of states ``m (B, 2)``, ``P (B, 2, 2)``
