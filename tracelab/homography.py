@@ -71,6 +71,8 @@ def _project(H: np.ndarray, u, v) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _check_invertible(H: np.ndarray, what: str) -> None:
+    if not np.abs(H).max() > 0:
+        raise InputError(f"{what} is singular (all zeros): check the calibration points")
     Hn = H / np.abs(H).max()
     s = np.linalg.svd(Hn, compute_uv=False)
     if s[-1] <= 1e-12 * s[0]:

@@ -166,7 +166,10 @@ def _load_roi(roi, size: tuple[int, int]) -> np.ndarray | None:
             raise InputError(f"ROI '{roi}' is neither an image file nor a polygon 'u1,v1;u2,v2;u3,v3;...'") from None
     else:
         pts = roi
-    poly = np.asarray(pts, dtype=np.float64)
+    try:
+        poly = np.asarray(pts, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("ROI polygon must be a list of (u, v) points, e.g. '0,100;640,100;640,480;0,480'") from None
     if poly.ndim != 2 or poly.shape[1] != 2 or poly.shape[0] < 3 or not np.all(np.isfinite(poly)):
         raise InputError("ROI polygon needs at least 3 finite (u, v) points")
     m = np.zeros((h, w), np.uint8)
@@ -224,8 +227,9 @@ class _Detector:
         self.max_aspect = float(o["max_aspect"])
         self.min_fill = float(o["min_fill"])
         self.split_growth = float(o["split_growth"])
-        k_open = max(1, int(round(o["open_size"] * diag)))
-        k_close = max(1, int(round(o["close_size"] * diag)))
+        # odd sizes: even kernels shift the mask (and every centroid) by half a pixel per pass
+        k_open = max(1, int(round(o["open_size"] * diag))) | 1
+        k_close = max(1, int(round(o["close_size"] * diag))) | 1
         self.k_open = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_open, k_open)) if k_open > 1 else None
         # a square closing is separable (an order of magnitude faster than an ellipse)
         self.k_close = cv2.getStructuringElement(cv2.MORPH_RECT, (k_close, k_close)) if k_close > 1 else None
