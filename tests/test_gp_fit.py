@@ -236,6 +236,12 @@ def test_numba_and_numpy_backends_agree():
         ss.BACKEND = "numba"
         h_nb = fit(T, Z, M)
         p_nb = ss.profile_loglik(T, Z, M, h_np.sigma2 / h_np.theta)
+        # ratios far outside the fit's range still give the exact profile
+        D3 = (T.max(1) - T.min(1)) ** 3
+        for ratio in (1e-16 * D3, 1e12 * D3):
+            th_x, ll_x = ss.profile_loglik(T, Z, M, ratio)
+            ref = [dense_gp(t, z, th_x[i], th_x[i] * ratio[i]) for i, (t, z) in enumerate(series[:3])]
+            np.testing.assert_allclose(ll_x[:3], ref, rtol=1e-6)
     finally:
         ss.BACKEND = saved
     np.testing.assert_allclose(p_nb[0], p_np[0], rtol=1e-10)

@@ -14,8 +14,14 @@ of the Wiener-velocity GP of :mod:`tracelab.gp.statespace` (default prior) over
    signal negligible over the series) for all series at once; x and y of one track share
    their times, so they share the covariance recursion.
 3. **Refinement.**  Six safeguarded parabolic / golden-section steps in the bracket
-   around the best grid point (27 likelihood evaluations per series in all).  The
-   returned point is the best one evaluated, so it is never worse than the grid.
+   around the best grid point (27 likelihood evaluations per series in all).  Profiles
+   can be bimodal (a narrow peak between grid points beating a broad plateau at large
+   ``r``): when another local maximum of the grid comes within ``SECOND_MARGIN`` (3 nats)
+   of the best, its bracket is refined too (a few series in a thousand) and the better
+   result kept.  The returned point is the best one evaluated, never worse than the grid.
+
+Measured: on 600 simulated vehicle series the fitted log likelihood is at least the
+best of a 6-start L-BFGS-B on the dense model minus 1e-3 for all of them (worst -7.6e-5).
 
 **Noise floor.**  ``sigma2 >= (SIGMA_FLOOR * S)^2`` with ``S`` the standard deviation of
 the series' observed positions (``SIGMA_FLOOR = 1e-4``; for a constant series

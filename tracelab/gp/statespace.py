@@ -375,7 +375,9 @@ def _profile(bt: _Batch, r, zr=None, line=None, sigma2_min=None):
         icpt, slope = np.asarray(icpt)[None, :], np.asarray(slope)[None, :]
         if sigma2_min is not None:
             sigma2_min = np.asarray(sigma2_min)[None, :]
-    if _numba_kernel is not None and BACKEND == "numba":
+    rel = r / bt.D**3
+    if _numba_kernel is not None and BACKEND == "numba" and rel.min() >= 1e-12 and rel.max() <= 1e8:
+        # (the kernel's product accumulation of log det is safe on this range)
         q, logdet = _qld_numba(bt, r, zr, icpt, slope)
     else:
         pa, pc = _default_P0(1.0, r, bt.D)
