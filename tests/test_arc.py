@@ -363,3 +363,20 @@ def test_online_error_covariance_is_stored_and_used(realistic):
     assert np.all(d[:, -1] > d[:, 0])
     clf = arc.ArcClassifier(res.model)
     assert np.allclose(clf.cov, res.model.cov[:, :2] + E[None])
+
+
+def test_freeze_lets_batches_share_one_gate(realistic):
+    sim, _, p, res = realistic
+    tracks, _ = stages.preprocess(sim.detections, p)
+    pf = arc.freeze(tracks, p)
+    g = json.loads(pf.gate)
+    assert g == res.trajectories.extra["model_arc"]["gate"]
+    assert pf.arc_length == pytest.approx(2 * g["radius"])
+    a = arc.reconstruct(tracks.subset(np.arange(0, 150)), pf)
+    b = arc.reconstruct(tracks.subset(np.arange(150, len(tracks))), pf)
+    both = stages.Trajectories.concat([a, b])
+    assert a.extra["model_arc"]["gate"] == b.extra["model_arc"]["gate"] == g
+    assert np.array_equal(a.grid.values, b.grid.values)
+    assert len(both) == len(res.trajectories)
+    with pytest.raises(UsageError, match="not a gate description"):
+        arc.reconstruct(tracks, p.replace(gate="{broken"))

@@ -317,6 +317,11 @@ def resolve_gate(spec: str, pos, vel, valid, radius: float | None = None) -> tup
     where the movements run."""
     if spec == "first":
         return Gate("first"), None
+    if spec.lstrip().startswith("{"):  # a gate already chosen (see freeze)
+        try:
+            return Gate.from_dict(json.loads(spec)), None
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise UsageError(f"gate {spec[:60]!r} is not a gate description (JSON with kind, centre, radius, lines)") from None
     if spec == "auto":
         c = scene_centre(pos, vel, valid)
         d = closest_approach(pos, valid, c)
@@ -573,6 +578,35 @@ def _decimated(chunks: list[_Chunk], n: int, m: int = DECIMATE):
     return pos, vel, ok
 
 
+def freeze(tracks: Tracks, p, max_tracks: int = 4000, seed: int = 0):
+    """Choose the gate and the grid length once, from (a sample of at most ``max_tracks``
+    of) ``tracks``, and return ``p`` with them fixed (``gate`` a JSON gate description,
+    ``arc_length`` set), so that batches of tracks reconstructed separately share one gate
+    and one grid and their :class:`Trajectories` can be concatenated."""
+    cfg = arc_settings(p)
+    n = len(tracks)
+    if n == 0:
+        raise UsageError("no tracks to choose a gate from")
+    idx = np.arange(n) if n <= max_tracks else np.sort(np.random.default_rng(seed).choice(n, max_tracks, replace=False))
+    sub = tracks.subset(idx)
+    chunks = _smooth(sub)
+    pos, vel, ok = _decimated(chunks, len(sub))
+    gate, _ = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
+    L = _length(cfg, gate, pos, ok)
+    return p.replace(gate=json.dumps(gate.to_dict()), gate_radius=None, arc_length=L)
+
+
+def _length(cfg: dict, gate: Gate, pos, ok) -> float:
+    """Grid length: given, or arc_factor x the gate radius, or (first detection) the
+    median path length."""
+    if cfg["arc_length"] is not None:
+        return float(cfg["arc_length"])
+    if gate.kind != "first":
+        return float(cfg["arc_factor"]) * float(gate.radius)
+    step = np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1))
+    return float(np.median(np.sum(np.where(ok[:, 1:], step, 0.0), axis=1)))
+
+
 def arc_settings(p) -> dict:
     """The arc parameters of a :class:`tracelab.stages.Params` (defaults if absent)."""
     return {
@@ -607,18 +641,8 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     pos, vel, ok = _decimated(chunks, n)
     gate, dmin = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
 
-    # grid
-    if cfg["arc_length"] is not None:
-        L = float(cfg["arc_length"])
-    elif gate.kind == "first":
-        L = None  # from the path lengths, below
-    else:
-        L = float(cfg["arc_factor"]) * float(gate.radius)
+    L = _length(cfg, gate, pos, ok)
     N = int(cfg["arc_n"])
-    if L is None:
-        # path lengths need a follower; use a provisional spacing from the raw chord lengths
-        step = np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1))
-        L = float(np.median(np.sum(np.where(ok[:, 1:], step, 0.0), axis=1)))
     grid = Grid.arc(L, N)
     spacing = L / (N - 1)
     eps = EPS_FRACTION * spacing
