@@ -13,9 +13,9 @@ from tracelab.gp import statespace as ss
 from tracelab.gp.fit import SIGMA_FLOOR, Hyper, fit, reconstruct
 
 try:  # helpers and the dense reference live in the sibling test module
-    from test_gp_statespace import KAPPA, dense_gp, kern, pad, vehicle_track
+    from test_gp_statespace import KAPPA, dense_gp, pad, vehicle_track
 except ImportError:  # tests/ imported as a package
-    from tests.test_gp_statespace import KAPPA, dense_gp, kern, pad, vehicle_track
+    from tests.test_gp_statespace import KAPPA, dense_gp, pad, vehicle_track
 
 
 def dense_nll_grad(p, t, z):
@@ -160,7 +160,7 @@ def test_fit_edge_cases():
 
 def _tracks(seed, n):
     rng = np.random.default_rng(seed)
-    tt, ids, xs, ys, truth = [], [], [], [], []
+    tt, ids, xs, ys = [], [], [], []
     for i in range(n):
         t, x, y = vehicle_track(rng, offset=(3000.0, -1500.0))
         t = t + rng.uniform(10, 100)  # absolute clock; prepare moves the start to 0

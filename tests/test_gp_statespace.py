@@ -300,6 +300,7 @@ def test_large_offsets_and_tiny_dt(offset, backend):
     np.testing.assert_allclose(p.mean[0] - offset, m, rtol=0, atol=1e-6)
     _check(v, p.var[0], rtol=1e-5)
     _check(vel, p.vel[0], rtol=1e-5)
+    _check(vv, p.vel_var[0], rtol=1e-5)
     assert abs(p.loglik[0] - ll) < 1e-6 * abs(ll)
 
 
