@@ -155,3 +155,15 @@ def test_real_vtp_without_frame_rate_says_frames():
     res = ingest.open(_real("vtp-crossroad-DJI_0592.txt"))
     assert res.summary["units"]["t"] == "frame"
     assert any("frame rate" in w for w in res.summary["warnings"])
+
+
+def test_same_file_name_in_two_folders_gets_distinct_sources(tmp_path):
+    import shutil
+
+    for d in ("day1", "day2"):
+        (tmp_path / d).mkdir()
+        shutil.copy(SAMPLES / "small.mcap", tmp_path / d / "run.mcap")
+    res = ingest.open([tmp_path / "day1" / "run.mcap", tmp_path / "day2" / "run.mcap"])
+    assert set(res.detections.source) == {"day1/run.mcap:/tracks", "day2/run.mcap:/tracks"}
+    single = ingest.open(tmp_path / "day1" / "run.mcap")
+    assert set(single.detections.source) == {"run.mcap:/tracks"}

@@ -92,6 +92,7 @@ class Options:
     table: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)  # passed to the video importer
     format: str | None = None
+    labels: dict = field(default_factory=dict)  # path -> source label (see label_for)
 
     _ASSOC = ("gate", "birth_hits", "death_misses")
     _TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units")
@@ -121,6 +122,11 @@ class Options:
                 o.table[k] = kw.pop(k)
         o.extra = kw
         return o
+
+    def label_for(self, path) -> str:
+        """The file part of a source: the file name, or as much of the path as tells
+        inputs with the same name apart."""
+        return self.labels.get(str(Path(path)), Path(path).name)
 
     def topic_selected(self, topic: str) -> bool:
         if not self.topics:
@@ -222,6 +228,7 @@ class ChunkStream:
 
     def _run(self) -> Iterator[Detections]:
         fmts = [(p, self.opts.format or detect(p)) for p in self.paths]  # fail early on any bad path
+        self.opts.labels = _labels(self.paths)
         for p, fmt in fmts:
             entry = {"path": str(p), "format": fmt}
             if fmt in ("mcap", "bag", "rosbag2", "rosbag2-storage"):
@@ -284,6 +291,18 @@ class ChunkStream:
         if len(det):
             self._summary.tracks += det.n_tracks()
             yield det
+
+
+def _labels(paths: list[Path]) -> dict[str, str]:
+    """Source labels: file names, lengthened by parent folders where two inputs share one."""
+    full = [Path(os.path.abspath(p)).parts for p in paths]
+    out = {}
+    for p, parts in zip(paths, full):
+        k = 1
+        while k < len(parts) and sum(1 for q in full if q[-k:] == parts[-k:]) > 1:
+            k += 1
+        out[str(p)] = "/".join(parts[-k:])
+    return out
 
 
 def iter_chunks(path, **options) -> ChunkStream:

@@ -149,7 +149,7 @@ class _State:
 
     def channel(self, rec) -> None:
         if rec.id not in self.channels:
-            self.channels[rec.id] = _setup_channel(rec, self.schemas, self.path.name, self.opts, self.summary, self.cache)
+            self.channels[rec.id] = _setup_channel(rec, self.schemas, self.opts.label_for(self.path), self.opts, self.summary, self.cache)
 
     def message(self, channel_id: int, log_time: int, data) -> None:
         summary = self.summary

@@ -273,7 +273,7 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
     summary.inputs[-1]["reader"] = opened.how
     cache: dict = {}
     try:
-        states = _setup(opened.connections, path.name, ros1, opts, summary, cache)
+        states = _setup(opened.connections, opts.label_for(path), ros1, opts, summary, cache)
         wanted = _account_unread(states, summary)
         yield from _read_messages(opened, wanted, states, opts, summary, collector)
         # rosbag2 directory: compare with what metadata.yaml promises

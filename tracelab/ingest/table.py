@@ -313,34 +313,35 @@ def _parse_text(lines: list[str], idx: dict, delim, path) -> dict:
 _COMPRESSED = (".gz", ".bz2", ".zst", ".lz4")
 
 
-def _read_compressed(path: Path, summary: Summary, collector: Collector) -> Iterator[Detections]:
+def _read_compressed(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
     """A compressed canonical CSV, read whole through ``tracelab.tableio``."""
     from tracelab.tableio import read_detections
 
     det = read_detections(path)
     summary.inputs[-1]["preset"] = "canonical"
-    tstat = summary.topic(path.name, "", "table:canonical", "canonical")
+    base = opts.label_for(path)
+    tstat = summary.topic(base, "", "table:canonical", "canonical")
     summary.messages_read += len(det)
     tstat["messages"] += len(det)
     src = det.source.astype(str)
     for s in np.unique(src).tolist() if len(det) else []:
         m = src == s
-        name = s or path.name
-        ts = tstat if name == path.name else summary.topic(name, "", "table:canonical", "canonical")
+        name = s or base
+        ts = tstat if name == base else summary.topic(name, "", "table:canonical", "canonical")
         yield collector.add_arrays(name, ts, det.t[m], det.track_id[m], det.x[m], det.y[m])
 
 
 def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
     path = Path(path)
     if path.suffix.lower() in _COMPRESSED:
-        yield from _read_compressed(path, summary, collector)
+        yield from _read_compressed(path, opts, summary, collector)
         return
     lay = layout(path, fmt, opts)
     summary.inputs[-1]["preset"] = lay["preset"]
     summary.units = {"t": lay["units_t"], "x": lay["units_xy"], "y": lay["units_xy"]}
     if lay["units_t"] == "frame":
         summary.warn(f"{path.name}: times are frame numbers (no frame rate given); pass --frame-rate HZ (frame_rate=) to get seconds")
-    base = path.name
+    base = opts.label_for(path)
     tstat = summary.topic(base, "", f"table:{lay['preset']}", lay["preset"])
     try:
         for b in _batches(path, lay, max(1024, opts.chunk_size)):
