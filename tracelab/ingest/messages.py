@@ -47,7 +47,6 @@ __all__ = [
     "extra_types",
 ]
 
-Row = tuple  # (track_id | None, x, y)
 AdapterFn = Callable[[Any, "TopicContext"], tuple]
 
 ADAPTERS: dict[str, AdapterFn] = {}

@@ -12,8 +12,6 @@ association (``tracelab.associate``).
 from __future__ import annotations
 
 import math
-from typing import Iterator
-
 import numpy as np
 
 from tracelab.detections import Detections
@@ -266,10 +264,6 @@ class Collector:
         )
         self._t, self._id, self._x, self._y, self._src = [], [], [], [], []
         return det
-
-    def maybe_flush(self) -> Iterator[Detections]:
-        if self.ready():
-            yield self.flush()
 
     def add_arrays(self, source: str, tstat: dict, t: np.ndarray, tid: np.ndarray, x: np.ndarray, y: np.ndarray) -> Detections:
         """Vectorised path for tables: returns the clean chunk directly (not buffered)."""
