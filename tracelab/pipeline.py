@@ -19,6 +19,11 @@ preprocessing on), the artifact schema versions and the tracelab version. A stag
 and artifact hashes match the manifest is reused; changing a parameter therefore reruns
 the stages downstream of it only, and ``force=True`` reruns all.
 
+Units of work that could run as tasks on a distributed engine, unchanged: ingestion is per
+input (:class:`_InputStream`, chunk by chunk), reconstruction and classification per batch
+of tracks (``RUN_DEFAULTS["chunk"]``; results are concatenated in order and do not depend
+on the batching), and every stage reads only its input artifacts from the session.
+
 Without test logs, a deterministic fraction ``holdout`` of the kept tracks is held out for
 testing, chosen by a hash of (source, track_id) (independent of order and of the other
 tracks; 0 disables it).
@@ -461,7 +466,6 @@ class _Ctx:
     def _preprocess(self):
         from tracelab import stages
         from tracelab.artifacts import atomic_write_json, tracks_to_table, write_table
-        from tracelab.detections import Tracks
 
         det = self.sess.detections()
         tracks, rep = stages.preprocess(det, self.p)
@@ -479,7 +483,6 @@ class _Ctx:
         n_train = int(np.sum(split == "train"))
         if n_train < 2:
             raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2 ({rep.counts})")
-        assert isinstance(tracks, Tracks)
         arts = [write_table(self.sess.file("tracks.parquet"), tracks_to_table(tracks, split), "tracks")]
         arts.append(atomic_write_json(self.sess.file("preprocess.json"), {"schema": "preprocess/1", "holdout": self.holdout, "reports": reports}))
         counts = {"kept": len(tracks), "train": n_train, "test": int(np.sum(split == "test"))}

@@ -45,5 +45,8 @@ def handler(args, console) -> int:
     dec = ", ".join(f"{k} {v}" for k, v in s["decisions"].items())
     acc = f", accuracy {100 * s['accuracy']:.1f}%" if s["accuracy"] is not None else ""
     console.info(f"{s['tracks']} of {s['tracks_in']} tracks classified ({dec}){acc}; {s['frames']} frames")
+    dropped = {k: v for k, v in s["preprocess"].items() if k.startswith("dropped")}
+    if dropped:
+        console.warn("not classified: " + ", ".join(f"{k[len('dropped_'):]} {v}" for k, v in sorted(dropped.items())))
     console.info(f"wrote {s['outputs']['classifications']} and {s['outputs']['final']}")
     return 0
