@@ -72,7 +72,7 @@ def session_with_outlier(tmp_path_factory):
     det = Detections.concat([sim.detections, one])
     write_detections(d / "log.parquet", det)
     write_labels(d / "log.labels.csv", sim.labels)
-    res = pipeline.run([d / "log.parquet"], session=d / "S", k=3)
+    res = pipeline.run([d / "log.parquet"], session=d / "S", k=3, along="time")
     return d, res, "odd"
 
 
@@ -102,7 +102,7 @@ def test_audit_session_lists_the_outlier_and_is_calibrated(session_with_outlier)
 
 def test_audit_without_holdout_says_in_sample(session_with_outlier, tmp_path):
     d, _, _ = session_with_outlier
-    rep = au.audit([d / "log.parquet"], session=tmp_path / "S0", holdout=0, k=3)
+    rep = au.audit([d / "log.parquet"], session=tmp_path / "S0", holdout=0, k=3, along="time")
     c = rep["sessions"][0]["calibration"]
     assert c["sample"].startswith("training") and c["tracks"] == rep["sessions"][0]["clusters"]["sizes"][0] + sum(
         rep["sessions"][0]["clusters"]["sizes"][1:])
@@ -113,7 +113,7 @@ def test_audit_of_an_mcap_log_reports_messages_per_topic(tmp_path):
 
     sim = simulate(n_tracks=80, seed=9)
     LOG_WRITERS["mcap"](tmp_path / "log.mcap", sim)
-    rep = au.audit([tmp_path / "log.mcap"], session=tmp_path / "S", k=3)
+    rep = au.audit([tmp_path / "log.mcap"], session=tmp_path / "S", k=3, along="time")
     f = rep["sessions"][0]["files"][0]
     assert f["format"] == "mcap" and f["messages"] > 0 and f["tracks"] == 80
     src = f["sources"][0]

@@ -52,7 +52,7 @@ def log(tmp_path_factory):
 def reference(log, tmp_path_factory):
     """A clean, uninterrupted run: the results every resumed run must reproduce."""
     S = tmp_path_factory.mktemp("ref") / "S"
-    r = tl("run", log, "--session", S, "--k", "3", "--json", check=0)
+    r = tl("run", log, "--session", S, "--k", "3", "--along", "time", "--json", check=0)
     return S, json.loads(r.stdout)
 
 
@@ -84,7 +84,7 @@ def test_kill_at_hook_points_then_resume(log, reference, tmp_path):
     manifest; each next run resumes from what was committed."""
     ref, _ = reference
     S = tmp_path / "S"
-    base = ["run", log, "--session", S, "--k", "3", "--json"]
+    base = ["run", log, "--session", S, "--k", "3", "--along", "time", "--json"]
     # 1. killed with the trajectories written to a temporary name
     r = tl(*base, env={"TRACELAB_DEBUG_HOOK": "kill=tmp_written:trajectories.parquet"})
     assert r.returncode == -signal.SIGKILL
@@ -125,7 +125,7 @@ def _kill_after(args, ms, env=None):
 def test_kill_after_some_milliseconds_then_resume(log, reference, tmp_path):
     ref, _ = reference
     S = tmp_path / "S"
-    base = ["run", log, "--session", S, "--k", "3", "-q"]
+    base = ["run", log, "--session", S, "--k", "3", "--along", "time", "-q"]
     # pause 0.4 s after every committed stage so that the kills land at different stages
     for ms in (1500, 2600):
         _kill_after(base, ms, env={"TRACELAB_DEBUG_HOOK": "sleep=0.4"})
@@ -138,7 +138,7 @@ def test_kill_at_many_times_then_resume(log, reference, tmp_path):
     ref, _ = reference
     for i, ms in enumerate((400, 1200, 2000, 2800, 3600)):
         S = tmp_path / f"S{i}"
-        base = ["run", log, "--session", S, "--k", "3", "-q"]
+        base = ["run", log, "--session", S, "--k", "3", "--along", "time", "-q"]
         _kill_after(base, ms, env={"TRACELAB_DEBUG_HOOK": "sleep=0.2"})
         _kill_after(base, ms / 2, env={"TRACELAB_DEBUG_HOOK": "sleep=0.2"})
         tl(*base, check=0)

@@ -42,7 +42,7 @@ def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
     S = tmp_path / "S"
     log = logs / "train.parquet"
     t0 = time.perf_counter()
-    r1 = pipeline.run([log], session=S, k=3)
+    r1 = pipeline.run([log], session=S, k=3, along="time")
     cold = time.perf_counter() - t0
     assert _ran(r1) == set(pipeline.STAGES)
     assert set(r1.summary["artifacts"]) >= {
@@ -55,7 +55,7 @@ def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
     before = _stat(r1.session)
 
     t0 = time.perf_counter()
-    r2 = pipeline.run([log], session=S, k=3)
+    r2 = pipeline.run([log], session=S, k=3, along="time")
     warm = time.perf_counter() - t0
     assert _ran(r2) == set()
     assert _stat(r2.session) == before  # nothing rewritten
@@ -64,25 +64,25 @@ def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
         assert r2.summary[key] == s[key]
 
     # a classification parameter: classify and evaluate only
-    r3 = pipeline.run([log], session=S, k=3, rule="nearest")
+    r3 = pipeline.run([log], session=S, k=3, along="time", rule="nearest")
     assert _ran(r3) == {"classify", "evaluate"}
     # a clustering parameter: cluster onwards
-    r4 = pipeline.run([log], session=S, k=2)
+    r4 = pipeline.run([log], session=S, k=2, along="time")
     assert _ran(r4) == {"cluster", "model", "classify", "evaluate"}
     assert r4.summary["clusters"] == 2
     # a preprocessing parameter that changes nothing (no track is that short): preprocess
     # reruns, writes identical tracks, and everything downstream is reused (keys are content)
-    r5 = pipeline.run([log], session=S, k=2, min_duration=1.5)
+    r5 = pipeline.run([log], session=S, k=2, along="time", min_duration=1.5)
     assert _ran(r5) == {"preprocess"}
     # one that drops tracks: everything after ingest
-    r5 = pipeline.run([log], session=S, k=2, min_duration=3.0)
+    r5 = pipeline.run([log], session=S, k=2, along="time", min_duration=3.0)
     assert _ran(r5) == set(pipeline.STAGES) - {"ingest"}
     assert r5.summary["kept"] < s["kept"]
     # back to earlier parameters: recomputed (one artifact per stage), equal results
-    r6 = pipeline.run([log], session=S, k=3)
+    r6 = pipeline.run([log], session=S, k=3, along="time")
     assert r6.summary["accuracy"] == s["accuracy"] and r6.summary["cluster_sizes"] == s["cluster_sizes"]
     # --force reruns everything
-    r7 = pipeline.run([log], session=S, k=3, force=True)
+    r7 = pipeline.run([log], session=S, k=3, along="time", force=True)
     assert _ran(r7) == set(pipeline.STAGES)
     # the manifest records provenance
     m = Session(S).manifest
@@ -96,18 +96,18 @@ def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
 def test_changed_input_content_reruns_ingest(logs, tmp_path):
     log = tmp_path / "train.parquet"
     log.write_bytes((logs / "train.parquet").read_bytes())
-    r1 = pipeline.run([log], session=tmp_path / "S", k=3)
+    r1 = pipeline.run([log], session=tmp_path / "S", k=3, along="time")
     sim = _write_log(log, 120, 99)  # new content, same path
-    r2 = pipeline.run([log], session=tmp_path / "S", k=3)
+    r2 = pipeline.run([log], session=tmp_path / "S", k=3, along="time")
     assert "ingest" in _ran(r2) and r2.summary["tracks_in"] == 120 != r1.summary["tracks_in"]
     assert len(sim.labels) == 120
 
 
 def test_pipeline_equals_stages_and_chunking_does_not_change_results(logs, tmp_path, monkeypatch):
     log = logs / "train.parquet"
-    r = pipeline.run([log], session=tmp_path / "A", k=3)
+    r = pipeline.run([log], session=tmp_path / "A", k=3, along="time")
     monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 37)
-    rc = pipeline.run([log], session=tmp_path / "B", k=3)
+    rc = pipeline.run([log], session=tmp_path / "B", k=3, along="time")
     a, b = Session(tmp_path / "A"), Session(tmp_path / "B")
     ta, _ = a.trajectories()
     tb, _ = b.trajectories()
@@ -116,7 +116,7 @@ def test_pipeline_equals_stages_and_chunking_does_not_change_results(logs, tmp_p
     assert r.summary["accuracy"] == rc.summary["accuracy"]
 
     # the pipeline's model is the stages' model on the session's training tracks
-    p = stages.Params(k=3)
+    p = stages.Params(k=3, along="time")
     tracks, _ = a.tracks("train")
     traj = stages.reconstruct(tracks, p)
     cl = stages.cluster_tracks(traj, p)
@@ -138,14 +138,14 @@ def test_holdout_is_deterministic_by_track(logs, tmp_path):
     # other tracks do not move a track between train and test
     np.testing.assert_array_equal(pipeline.holdout_mask(src[:100], tid[:100], 0.2), m[:100])
 
-    r = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, holdout=0)
+    r = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, along="time", holdout=0)
     assert r.summary["test_tracks"] == 0 and r.summary["accuracy"] is None
     with pytest.raises(UsageError, match="holdout"):
         pipeline.run([logs / "train.parquet"], session=tmp_path / "S", holdout=1.5)
 
 
 def test_test_logs_are_classified_and_scored(logs, tmp_path):
-    r = pipeline.run([logs / "train.parquet"], [logs / "test.parquet"], session=tmp_path / "S", k=3)
+    r = pipeline.run([logs / "train.parquet"], [logs / "test.parquet"], session=tmp_path / "S", k=3, along="time")
     s = r.summary
     assert s["train_tracks"] == 200 and s["test_tracks"] == 60 and s["tracks_in"] == 260
     fin = pd.read_parquet(r.session.file("final.parquet"))
@@ -197,12 +197,12 @@ def test_api_docstring_example_runs(tmp_path, monkeypatch, capsys):
 
 def test_rrd_recording_is_written_from_the_session(logs, tmp_path):
     pytest.importorskip("rerun")
-    r = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, rrd=tmp_path / "run.rrd")
+    r = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, along="time", rrd=tmp_path / "run.rrd")
     assert (tmp_path / "run.rrd").stat().st_size > 1000
     assert r.stages["record"]["counts"]["rrd"] == str(tmp_path / "run.rrd")
     # a cached run still writes the recording (rebuilt from the artifacts)
     (tmp_path / "run.rrd").unlink()
-    r2 = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, rrd=tmp_path / "run.rrd")
+    r2 = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, along="time", rrd=tmp_path / "run.rrd")
     assert all(v["cached"] for k, v in r2.stages.items() if k != "record")
     assert (tmp_path / "run.rrd").stat().st_size > 1000
 
@@ -213,12 +213,12 @@ def test_several_logs_same_names_and_chunked_ingest(logs, tmp_path):
     for d, seed in (("a", 31), ("b", 32)):
         _write_log(tmp_path / d / "log.parquet", 80, seed)
     ins = [tmp_path / "a" / "log.parquet", tmp_path / "b" / "log.parquet"]
-    r = pipeline.run(ins, session=tmp_path / "S", k=3)
+    r = pipeline.run(ins, session=tmp_path / "S", k=3, along="time")
     det = pd.read_parquet(r.session.file("detections.parquet"))
     assert det["source"].nunique() == 2  # same file name, two inputs, two sources
     assert r.summary["tracks_in"] == 160 and len(pd.read_parquet(r.session.file("labels.parquet"))) == 160
     # ingest in chunks of 1000 rows: the same table
-    r2 = pipeline.run(ins, session=tmp_path / "S2", k=3, ingest_options={"chunk_size": 1000})
+    r2 = pipeline.run(ins, session=tmp_path / "S2", k=3, along="time", ingest_options={"chunk_size": 1000})
     det2 = pd.read_parquet(r2.session.file("detections.parquet"))
     pd.testing.assert_frame_equal(det.sort_values(["source", "track_id", "t"]).reset_index(drop=True),
                                   det2.sort_values(["source", "track_id", "t"]).reset_index(drop=True))
