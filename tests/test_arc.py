@@ -380,3 +380,16 @@ def test_freeze_lets_batches_share_one_gate(realistic):
     assert len(both) == len(res.trajectories)
     with pytest.raises(UsageError, match="not a gate description"):
         arc.reconstruct(tracks, p.replace(gate="{broken"))
+
+
+def test_parked_vehicle_inside_the_gate_is_dropped(realistic):
+    sim, _, p, res = realistic
+    rng = np.random.default_rng(5)
+    n = 200
+    parked = Detections.from_arrays(np.arange(n) * 0.1, ["parked_in_gate"] * n, 10.0 + rng.normal(0, 0.25, n),
+                                    -12.0 + rng.normal(0, 0.25, n))
+    tracks, _ = stages.preprocess(Detections.concat([sim.detections, parked]), p)
+    out = arc.reconstruct(tracks, p)
+    assert ("", "parked_in_gate", "too_little_motion_inside_gate") in out.extra["arc_dropped"]
+    assert out.extra["arc_counts"]["dropped_too_little_motion"] == 1
+    assert "parked_in_gate" not in set(out.track_id)

@@ -57,9 +57,11 @@ Pipeline (offline, :func:`reconstruct`)
    start arc ``u0`` is the median over the ``ALIGN_NEIGHBOURS`` best matches. The head
    ``u < u0`` is filled with the mean of those matches (``valid = False``); the time since
    the gate is the matches' time at ``u0`` plus the track's own time. A track whose best
-   match is worse than two grid spacings RMS, or that moved less than ``ALIGN_SPACINGS``
-   spacings, is kept but marked low-confidence. Both are counted
-   (``traj.extra["arc_counts"]``).
+   match is worse than two grid spacings RMS is kept but marked low-confidence; one that
+   moves less than ``ALIGN_SPACINGS`` grid spacings in all (a parked vehicle) is dropped.
+   A track that passes by a circular gate without entering it is aligned the same way when
+   its path matches (RMS within two spacings), and dropped otherwise. All are counted
+   (``traj.extra["arc_counts"]``) and the dropped ones listed (``arc_dropped``).
 
 Online (:class:`ArcClassifier`, :func:`classify_tracks`)
 --------------------------------------------------------
@@ -621,9 +623,15 @@ def arc_settings(p) -> dict:
 def reconstruct(tracks: Tracks, p, hyper=None):
     """Tracks -> :class:`tracelab.stages.Trajectories` on the arc-length grid (module
     docstring). ``traj.extra``: ``model_arc`` (gate and follower settings, stored in the
-    model), ``arc_counts`` (gated / inside_aligned / inside_low_confidence / dropped_never_gated),
-    ``arc_dropped`` [(source, track_id, reason)], per track ``arc_start`` (u0, 0 unless
-    first seen inside the gate), ``arc_inside`` and ``arc_low_confidence`` (bool)."""
+    model; with ``online_error``, the covariance the online classifier adds), ``arc_counts``
+    (gated, inside_aligned, inside_low_confidence, outside_aligned, dropped_never_gated,
+    dropped_too_little_motion), ``arc_dropped`` [(source, track_id, reason)], per track
+    ``arc_start`` (u0: 0 for tracks entering the gate), ``arc_inside`` (aligned by arc
+    position: first seen inside the gate, or passing by it), ``arc_passed_outside`` and
+    ``arc_low_confidence`` (bool), ``arc_closest_approach`` (auto circle only).
+
+    The returned trajectories contain only the tracks kept: ``track_id`` / ``source`` say
+    which."""
     from tracelab.stages import Trajectories
 
     cfg = arc_settings(p)
@@ -653,7 +661,8 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         for j, path in enumerate(_paths(c.pos, c.te, is_v, S, depart, np.full(c.idx.size, G - 1))):
             paths[c.idx[j]] = path
 
-    counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0, "dropped_never_gated": 0}
+    counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0,
+              "dropped_never_gated": 0, "dropped_too_little_motion": 0}
     dropped = []
     state = []
     s_gate = np.zeros(n)
@@ -688,6 +697,13 @@ def reconstruct(tracks: Tracks, p, hyper=None):
 
     # tracks that pass by the gate without entering it are aligned like inside starts
     # when their path matches the crossing tracks' paths; dropped otherwise
+    # an inside start that hardly moves (a parked vehicle, a vehicle waiting when the
+    # recording ends) says nothing about a movement: dropped
+    still = np.array([paths[b].s[-1] < ALIGN_SPACINGS * spacing for b in inside], dtype=bool)
+    for b in inside[still]:
+        dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "too_little_motion_inside_gate"))
+    counts["dropped_too_little_motion"] = int(still.sum())
+    inside = inside[~still]
     matched = {int(b): match(paths[b]) for b in inside}
     passed = []
     for b in never:
@@ -697,7 +713,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         else:
             matched[int(b)] = m
             passed.append(int(b))
-    counts["dropped_never_gated"] = len(dropped)
+    counts["dropped_never_gated"] = len(dropped) - counts["dropped_too_little_motion"]
     counts["outside_aligned"] = len(passed)
 
     keep = np.sort(np.concatenate([gated, inside, np.asarray(passed, dtype=np.int64)]))
