@@ -337,6 +337,18 @@ def test_entry_lines_gate_end_to_end(realistic, tmp_path):
     side = {tid for tid, m in sim.labels.items() if m in ("X_to_E", "E_to_X")}
     assert side and side <= dropped
     assert out.extra["arc_counts"]["dropped_never_gated"] == len(dropped)
+    # the online classifier uses the same lines
+    from tracelab.cluster import majority_map
+
+    cl = stages.cluster_tracks(out, pl)
+    model = stages.build_model(out, cl.labels, pl)
+    assert model.params["arc"]["gate"]["kind"] == "lines"
+    truth = np.array([sim.labels[i] for i in out.track_id])
+    c2m = majority_map(cl.labels, truth)
+    sub = tracks.subset(np.flatnonzero(~np.isin(tracks.track_id, list(dropped)))[:80])
+    fin = arc.classify_tracks(model, sub).final_decisions(len(sub))
+    pred = np.array([c2m.get(int(c), "") for c in fin])
+    assert np.mean(pred == np.array([sim.labels[i] for i in sub.track_id])) > 0.9
 
 
 def test_first_detection_gate(realistic):

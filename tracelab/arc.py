@@ -16,9 +16,8 @@ Pipeline (offline, :func:`reconstruct`)
    ``EPS_FRACTION`` of the grid spacing) *and* the posterior velocity differs from zero
    (``vx^2/var_x + vy^2/var_y >= MOVING_CHI2``, 99 % for 2 dof; the displacement of a slow
    creep is not lost, it is counted when the motion becomes clear). The arc length s(t) is
-   the length of that polyline
-   (the length of the smoothed path), so a vehicle standing still adds no arc length even
-   though its smoothed position jitters. Each vertex keeps the last time the vehicle was
+   the length of that polyline (the length of the smoothed path), so a vehicle standing
+   still adds no arc length even though its smoothed position jitters. Each vertex keeps the last time the vehicle was
    near it, so waiting time is attributed to the point where the vehicle waited. The online
    classifier follows its filtered positions with the same rule.
 3. **Gate** (:class:`Gate`), where s = 0:
@@ -39,7 +38,10 @@ Pipeline (offline, :func:`reconstruct`)
      "b": [x, y]}, ...]}``): s = 0 where a track first crosses a line moving towards the
      centroid of the lines; "inside" is the convex hull of the line end points.
 
-   Tracks that never reach the gate are dropped and listed (``traj.extra["arc_dropped"]``).
+   Tracks that never reach the gate are dropped and listed (``traj.extra["arc_dropped"]``),
+   unless they pass by it along a known movement (item 6). The gate and grid length can be
+   chosen once for many batches with :func:`freeze`; the gate is stored in the model file
+   (``model.params["arc"]``).
 4. **Resampling** on the uniform grid ``u = 0 .. L`` (``N = arc_n`` points, default 60;
    ``L = arc_factor * radius``, default twice the gate radius, so about 1 m spacing for a
    30 m gate; for line gates the radius is the mean distance of the line midpoints from
@@ -73,8 +75,14 @@ appended to the incremental Cholesky prefix distances
 no grid point and no change of decision. A track first seen inside the gate is aligned to
 the cluster mean paths once it has moved ``ALIGN_SPACINGS`` grid spacings; its distances run
 over the window of grid points from its start arc on (the leading block of the trailing
-covariance block, factorised once per start index). Before the first grid point the
-decision is -1 (undecided).
+covariance block, factorised once per start index); as long as its path matches some
+cluster mean paths much better than others (RMS within one grid spacing of the best), only
+those are candidates, re-matched every grid spacing. A track passing by a circular gate is
+aligned the same way once it moves away from the centre (undecided if it matches no
+movement). The model describes smoothed paths, the classifier sees online ones: the
+covariance of their difference, measured on training tracks (``_online_error``, stored in
+the model), is added to every cluster and threshold covariance. Before the first grid point
+the decision is -1 (undecided); at the end of a track nothing is extrapolated.
 """
 
 from __future__ import annotations
@@ -92,7 +100,7 @@ from tracelab.grid import Grid
 
 __all__ = [
     "Gate", "resolve_gate", "scene_centre", "closest_approach", "auto_radius", "load_lines",
-    "reconstruct", "ArcClassifier", "classify_tracks", "EPS_FRACTION", "GATE_MARGIN",
+    "reconstruct", "freeze", "ArcClassifier", "classify_tracks", "EPS_FRACTION", "GATE_MARGIN",
 ]
 
 EPS_FRACTION = 0.5  #: dead band of the path follower, as a fraction of the grid spacing
