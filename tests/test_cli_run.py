@@ -127,20 +127,25 @@ def test_kill_after_some_milliseconds_then_resume(log, reference, tmp_path):
     S = tmp_path / "S"
     base = ["run", log, "--session", S, "--k", "3", "--along", "time", "-q"]
     # pause 0.4 s after every committed stage so that the kills land at different stages
+    # (7 stages x 0.4 s of pauses: a kill before 2.8 s always lands inside the run)
     for ms in (1500, 2600):
-        _kill_after(base, ms, env={"TRACELAB_DEBUG_HOOK": "sleep=0.4"})
+        assert _kill_after(base, ms, env={"TRACELAB_DEBUG_HOOK": "sleep=0.4"}) == -signal.SIGKILL
     tl(*base, check=0)
+    m = json.loads((S / "manifest.json").read_text())
+    assert m["complete"] and m["last_run"]["stages"].keys() == {"ingest", "preprocess", "reconstruct", "cluster", "model",
+                                                                "classify", "evaluate"}
     _same_results(S, ref)
 
 
 @pytest.mark.slow
 def test_kill_at_many_times_then_resume(log, reference, tmp_path):
     ref, _ = reference
-    for i, ms in enumerate((400, 1200, 2000, 2800, 3600)):
+    for i, ms in enumerate((400, 1100, 1800, 2500, 3200)):
         S = tmp_path / f"S{i}"
         base = ["run", log, "--session", S, "--k", "3", "--along", "time", "-q"]
-        _kill_after(base, ms, env={"TRACELAB_DEBUG_HOOK": "sleep=0.2"})
-        _kill_after(base, ms / 2, env={"TRACELAB_DEBUG_HOOK": "sleep=0.2"})
+        # 7 x 0.5 s of pauses: every kill before 3.5 s lands inside the run
+        assert _kill_after(base, ms, env={"TRACELAB_DEBUG_HOOK": "sleep=0.5"}) == -signal.SIGKILL
+        assert _kill_after(base, ms / 2, env={"TRACELAB_DEBUG_HOOK": "sleep=0.5"}) == -signal.SIGKILL
         tl(*base, check=0)
         _same_results(S, ref)
 
