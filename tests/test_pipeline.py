@@ -223,3 +223,19 @@ def test_several_logs_same_names_and_chunked_ingest(logs, tmp_path):
     pd.testing.assert_frame_equal(det.sort_values(["source", "track_id", "t"]).reset_index(drop=True),
                                   det2.sort_values(["source", "track_id", "t"]).reset_index(drop=True))
     assert r2.summary["accuracy"] == r.summary["accuracy"]
+
+
+def test_arc_grid_batches_share_one_gate(logs, tmp_path, monkeypatch):
+    pytest.importorskip("tracelab.arc")
+    log = logs / "train.parquet"
+    pipeline.run([log], session=tmp_path / "A", k=3, along="arc")
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 45)
+    pipeline.run([log], session=tmp_path / "B", k=3, along="arc")
+    ta, sa = Session(tmp_path / "A").trajectories()
+    tb, sb = Session(tmp_path / "B").trajectories()
+    assert ta.grid.along == "arc" and len(ta) == len(tb) > 150
+    np.testing.assert_array_equal(ta.grid.values, tb.grid.values)  # one gate, one grid (arc.freeze)
+    assert sa.tolist() == sb.tolist() and ta.track_id.tolist() == tb.track_id.tolist()
+    # the arc reconstruction is not bit-for-bit independent of the batch (tracks that start
+    # inside the gate are aligned using the batch's crossing tracks); it agrees to < 5 mm
+    assert np.max(np.abs(tb.values - ta.values)) < 5e-3

@@ -74,6 +74,8 @@ STAGE_PARAMS = {
     "classify": ("rule",),
     "evaluate": (),
 }
+#: parameters of the arc-length grid only: they count (for reconstruct) when along="arc"
+ARC_PARAMS = ("gate", "gate_radius", "arc_length", "arc_factor", "arc_n")
 SAMPLE_STEM = "intersection"
 _SAMPLE_SUFFIXES = (".parquet", ".csv", ".mcap", ".bag", ".db3", ".csv.gz")
 
@@ -209,8 +211,10 @@ def resolve_params(params=None, **overrides):
 
 
 def _stage_params(stage: str, d: dict) -> dict:
-    known = {n for names in STAGE_PARAMS.values() for n in names}
+    known = {n for names in STAGE_PARAMS.values() for n in names} | set(ARC_PARAMS)
     out = {n: d[n] for n in STAGE_PARAMS[stage]}
+    if stage == "reconstruct" and d.get("along") == "arc":
+        out.update({n: d[n] for n in ARC_PARAMS if n in d})
     if stage not in ("ingest", "evaluate"):
         out.update({n: v for n, v in d.items() if n not in known})  # new parameters: conservative
     return out
@@ -338,19 +342,31 @@ def _resolve_inputs(sess, logs, test) -> tuple[list[Input], list[str]]:
             notes.append("no log given and no bundled sample found: simulating 1000 tracks (paper set-up, seed 0) in memory")
             h = hashlib.blake2b(json.dumps(sim, sort_keys=True).encode(), digest_size=32).hexdigest()
             out.append(Input("train", None, "simulated", h, 0, sim))
-    labels_seen: dict[str, Path] = {}
+    every = [Path(p) for p in list(logs) + list(test)]
+    for path in every:
+        if not path.exists():
+            raise InputError(f"{path}: no such file or directory")
+    labels = _source_labels(every)
     for role, paths in (("train", logs), ("test", test)):
         for raw in paths:
             path = Path(raw)
-            if not path.exists():
-                raise InputError(f"{path}: no such file or directory")
-            label = path.name
-            if label in labels_seen and labels_seen[label] != path.resolve():
-                label = str(path)  # two inputs with the same name: keep them apart
-            labels_seen[label] = path.resolve()
+            label = labels[str(path)]
             size = path.stat().st_size if path.is_file() else sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
             out.append(Input(role, path, label, sess.input_hash(path), size))
     return out, notes
+
+
+def _source_labels(paths: list[Path]) -> dict[str, str]:
+    """Source names of the inputs: file names, lengthened by parent folders where two
+    inputs share one (``day1/run.mcap``), as :mod:`tracelab.ingest` names them."""
+    full = [Path(os.path.abspath(p)).parts for p in paths]
+    out = {}
+    for p, parts in zip(paths, full):
+        k = 1
+        while k < len(parts) and sum(1 for q in full if q[-k:] == parts[-k:]) > 1:
+            k += 1
+        out[str(p)] = "/".join(parts[-k:])
+    return out
 
 
 class _Ctx:
@@ -498,11 +514,17 @@ class _Ctx:
         tracks, split = self.sess.tracks()
         n = len(tracks)
         chunk = int(RUN_DEFAULTS["chunk"])
+        p = self.p
+        if p.along == "arc":
+            # one gate and grid length for every batch, chosen from the training tracks only
+            from tracelab import arc
+
+            p = arc.freeze(tracks.subset(np.flatnonzero(split == "train")), p)
         parts = []
         with self.con.progress("reconstruct", total=n) as adv:
             for a in range(0, n, chunk):
                 idx = np.arange(a, min(n, a + chunk))
-                parts.append(stages.reconstruct(tracks.subset(idx), self.p))
+                parts.append(stages.reconstruct(tracks.subset(idx), p))
                 adv(idx.size)
         traj = stages.Trajectories.concat(parts) if len(parts) > 1 else parts[0]
         del parts
