@@ -498,7 +498,10 @@ class _Ctx:
             split = np.where(holdout_mask(tracks.source, tracks.track_id, self.holdout), "test", "train").astype(object)
         n_train = int(np.sum(split == "train"))
         if n_train < 2:
-            raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2 ({rep.counts})")
+            held = int(np.sum(split == "test"))
+            hint = f"; {held} held out for testing (--holdout 0 keeps every track for training)" if held and self.holdout > 0 else ""
+            raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2 "
+                             f"({', '.join(f'{k} {v}' for k, v in sorted(rep.counts.items())) or 'nothing dropped'}){hint}")
         arts = [write_table(self.sess.file("tracks.parquet"), tracks_to_table(tracks, split), "tracks")]
         arts.append(atomic_write_json(self.sess.file("preprocess.json"), {"schema": "preprocess/1", "holdout": self.holdout, "reports": reports}))
         counts = {"kept": len(tracks), "train": n_train, "test": int(np.sum(split == "test"))}

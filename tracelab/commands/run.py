@@ -145,7 +145,8 @@ def print_summary(console, s: dict) -> None:
     if s.get("classification_time_median_s") is not None:
         rows.append(["classification time (median)", f"{s['classification_time_median_s']:.2f} s"])
     if s["accuracy"] is None:
-        rows.append(["accuracy", "- (no ground-truth labels)"])
+        why = "no test tracks" if s.get("report", {}).get("labels") and not s["test_tracks"] else "no ground-truth labels"
+        rows.append(["accuracy", f"- ({why})"])
     console.table("tracelab run", ["", "value"], rows)
     st = []
     for name, v in s["stages"].items():
