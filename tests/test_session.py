@@ -75,10 +75,12 @@ def test_stale_temporaries_of_dead_processes_are_removed(tmp_path):
     sess = Session(tmp_path / "S")
     dead = tmp_path / "S" / ".tracks.parquet.tmp-999999999"
     dead.write_bytes(b"half")
+    dead2 = tmp_path / "S" / ".model.npz.tmp-999999999.tmp"
+    dead2.write_bytes(b"half")
     mine = tmp_path / "S" / f".x.tmp-{os.getpid()}"
     mine.write_bytes(b"mine")
     Session(sess.path)
-    assert not dead.exists() and mine.exists()
+    assert not dead.exists() and not dead2.exists() and mine.exists()
 
 
 def test_refuses_foreign_manifest_and_missing_session(tmp_path):

@@ -113,11 +113,13 @@ class Session:
         atomic_write_json(self.path / MANIFEST, self.manifest)
 
     def _clean_tmp(self) -> None:
+        import re
+
         for p in self.path.glob(".*.tmp-*"):
-            try:
-                pid = int(p.name.rsplit("-", 1)[1])
-            except ValueError:
+            m = re.search(r"\.tmp-(\d+)", p.name)  # also ".model.npz.tmp-PID.tmp" (model.save's own temporary)
+            if not m:
                 continue
+            pid = int(m.group(1))
             if pid != os.getpid() and not _alive(pid):
                 p.unlink(missing_ok=True)
 
