@@ -157,3 +157,11 @@ def test_foreign_or_truncated_parquet_is_refused(tmp_path):
     (tmp_path / "half.parquet").write_bytes(data[: len(data) // 2])
     with pytest.raises(FormatError, match="not a readable Parquet"):
         A.read_table(tmp_path / "half.parquet", "tracks")
+
+
+def test_json_artifacts_are_strict_json(tmp_path):
+    import json
+
+    A.atomic_write_json(tmp_path / "r.json", {"a": float("nan"), "b": [np.inf, np.float32(1.5)], "c": np.arange(2),
+                                              "d": np.bool_(True), 3: np.int64(4)})
+    assert json.loads((tmp_path / "r.json").read_text()) == {"a": None, "b": [None, 1.5], "c": [0, 1], "d": True, "3": 4}

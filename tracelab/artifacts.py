@@ -41,6 +41,7 @@ __all__ = [
     "fsync_dir",
     "atomic_write_bytes",
     "atomic_write_json",
+    "json_safe",
     "write_table",
     "TableWriter",
     "read_verified",
@@ -171,10 +172,28 @@ def atomic_write_bytes(path, data: bytes, schema: str | None = None) -> Artifact
     return _finish(tmp, path, schema)
 
 
+def json_safe(o):
+    """A JSON-safe copy: non-finite floats become None (strict JSON has no NaN/inf),
+    numpy scalars and arrays plain Python."""
+    if isinstance(o, dict):
+        return {str(k): json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [json_safe(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return json_safe(o.tolist())
+    if isinstance(o, (float, np.floating)):
+        return float(o) if np.isfinite(o) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return o
+
+
 def atomic_write_json(path, obj, schema: str | None = None) -> Artifact:
     from tracelab.console import dumps
 
-    return atomic_write_bytes(path, (dumps(obj, indent=1) + "\n").encode(), schema)
+    return atomic_write_bytes(path, (dumps(json_safe(obj), indent=1) + "\n").encode(), schema)
 
 
 def _schema_md(kind: str, meta: dict | None) -> dict:

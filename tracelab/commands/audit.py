@@ -49,7 +49,9 @@ def handler(args, console) -> int:
                 max_outliers=args.max_outliers, holdout=args.holdout, ingest_options=ingest_options_from_args(args),
                 **params_from_args(args))
     if args.json:
-        console.json(rep)
+        from tracelab.artifacts import json_safe
+
+        console.json(json_safe(rep))
         return 0
     for s in rep["sessions"]:
         print_session(console, s)

@@ -35,7 +35,9 @@ def handler(args, console) -> int:
     res = classify_log(args.log, args.model, out=args.out, rule=args.rule, ingest_options=opts, console=console)
     s = res.summary
     if args.json:
-        console.json(s)
+        from tracelab.artifacts import json_safe
+
+        console.json(json_safe(s))
         return 0
     rows = s["final"] if args.all else s["final"][:20]
     console.table(f"final decisions ({s['tracks']} tracks)", ["source", "track_id", "decision", "cluster"],

@@ -122,7 +122,9 @@ def handler(args, console) -> int:
               ingest_options=opts, console=console, **params_from_args(args))
     s = res.summary
     if args.json:
-        console.json({k: v for k, v in s.items()})
+        from tracelab.artifacts import json_safe
+
+        console.json(json_safe(s))
         return 0
     print_summary(console, s)
     return 0
