@@ -826,21 +826,9 @@ def evaluate_session(sess) -> dict:
                     "never": int(times.size - fin.size),
                     "by_movement": st,
                 }
-    return _finite(rep)
+    from tracelab.artifacts import json_safe
 
-
-def _finite(o):
-    """JSON-safe copy: non-finite floats become None (e.g. a classification time that
-    never settled)."""
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    if isinstance(o, (float, np.floating)):
-        return float(o) if np.isfinite(o) else None
-    if isinstance(o, np.integer):
-        return int(o)
-    return o
+    return json_safe(rep)
 
 
 def _summary(sess, ctx: _Ctx, total_s: float) -> dict:
