@@ -646,9 +646,12 @@ class _Ctx:
             raise UsageError("--rrd needs tracelab.record (Rerun recording), which is not available in this build") from None
         t0 = time.perf_counter()
         write_recording = getattr(rec_mod, "write_recording")
-        train, test, det = _results_for_record(self.sess, self.p)
-        write_recording(Path(rrd), model=self.sess.model(), train=train, test=test, detections=det,
-                        recording_id=f"tracelab-{self.sess.manifest['stages']['model']['key'][:12]}")
+        if hasattr(rec_mod, "session_inputs"):  # the same recording as `tracelab view SESSION`
+            write_recording(Path(rrd), **rec_mod.session_inputs(self.sess))
+        else:
+            train, test, det = _results_for_record(self.sess)
+            write_recording(Path(rrd), model=self.sess.model(), train=train, test=test, detections=det,
+                            recording_id=f"tracelab-{self.sess.manifest['stages']['model']['key'][:12]}")
         self.ran["record"] = {"seconds": time.perf_counter() - t0, "cached": False, "computed_s": time.perf_counter() - t0,
                               "counts": {"rrd": str(rrd)}}
 
@@ -748,8 +751,10 @@ def _track_keys(det) -> set[tuple[str, str]]:
     return {tuple(k.split("\x1f", 1)) for k in key.tolist()}
 
 
-def _results_for_record(sess, p):
-    """The stages' TrainResult / TestResult rebuilt from the session's artifacts."""
+def _results_for_record(sess, p=None):
+    """The stages' TrainResult / TestResult and the detections, rebuilt from the session's
+    artifacts (used by ``--rrd`` and by ``tracelab.record.session_inputs``; ``p`` unused,
+    kept for callers)."""
     from tracelab import stages
     from tracelab.artifacts import replay_from_table
     from tracelab.detections import Report
