@@ -63,3 +63,19 @@ def test_params_validation():
         stages.Params.from_dict({"horizon": 3.0, "bogus": 1})
     p = stages.Params(k=4)
     assert stages.Params.from_dict(p.to_dict()) == p
+
+
+def test_auto_k_skips_clusterings_with_a_singleton():
+    from tracelab.cluster import cluster
+
+    rng = np.random.default_rng(0)
+    groups = [rng.normal(c, 0.1, (30, 4)) for c in (0.0, 5.0, 10.0)]
+    X = np.concatenate(groups + [[[2.5, 2.5, 2.5, 2.5]]])
+    r = cluster(X, k=None, k_range=(2, 6))
+    assert r.k == 3 and np.bincount(r.labels).min() >= 2
+    assert 4 not in r.silhouette and 2 in r.silhouette  # K=4 isolates the odd point: skipped
+    # when every K would leave a singleton, a clear user error rather than a failed model
+    from tracelab.errors import UsageError
+
+    with pytest.raises(UsageError, match="at least 2 tracks"):
+        cluster(np.concatenate([groups[0], [[50.0] * 4]]), k=None, k_range=(2, 2))

@@ -54,19 +54,21 @@ def cluster(
     seed: int = 0,
     n_init: int = 4,
     silhouette_sample: int = 2000,
+    min_size: int = 2,
 ) -> ClusterResult:
     """k-means++ on ``features`` (B, F); ``k=None`` picks K in ``k_range`` (inclusive) by
-    silhouette."""
+    silhouette, among the K whose every cluster has at least ``min_size`` members (a
+    covariance needs two)."""
 
 
     from threadpoolctl import threadpool_limits
 
     # a few thousand 4-D points: threads only add start-up cost and contend on a busy machine
     with threadpool_limits(1):
-        return _cluster(np.asarray(features, dtype=np.float64), k, k_range, seed, n_init, silhouette_sample)
+        return _cluster(np.asarray(features, dtype=np.float64), k, k_range, seed, n_init, silhouette_sample, min_size)
 
 
-def _cluster(X, k, k_range, seed, n_init, silhouette_sample) -> ClusterResult:
+def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size) -> ClusterResult:
     n = X.shape[0]
     if k is not None and (k < 1 or k > n):
         raise UsageError(f"cannot make {k} clusters from {n} tracks")
@@ -79,10 +81,14 @@ def _cluster(X, k, k_range, seed, n_init, silhouette_sample) -> ClusterResult:
         best = None
         for kk in range(lo, hi + 1):
             km = KMeans(n_clusters=kk, init="k-means++", n_init=n_init, random_state=seed).fit(X)
+            if np.bincount(km.labels_, minlength=kk).min() < min_size:
+                continue  # a cluster too small to model (its covariance needs >= 2 tracks)
             s = _silhouette(X, km.labels_, silhouette_sample, rng)
             scores[kk] = s
             if best is None or s > best[0] + 1e-9:
                 best = (s, km)
+        if best is None:
+            raise UsageError(f"no K in {lo}..{hi} gives clusters of at least {min_size} tracks each; pass K or more data")
         km = best[1]
     else:
         km = KMeans(n_clusters=k, init="k-means++", n_init=n_init, random_state=seed).fit(X)
