@@ -75,6 +75,10 @@ def print_session(console, s: dict) -> None:
     console.table(None, ["source", "duration median [p5-p95]", "interval median [p5-p95]", "dropped frames"], dist)
     console.table(None, ["source", "kept", "dropped (by reason)", "truncated", "extrapolated"], prep)
     for f in s["files"]:
+        if f.get("skipped"):
+            console.info(f"{f['path']}: messages skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(f["skipped"].items())))
+        if f.get("rows_dropped"):
+            console.info(f"{f['path']}: detections dropped: " + ", ".join(f"{k} {v}" for k, v in sorted(f["rows_dropped"].items())))
         for w in f.get("warnings", [])[:5]:
             console.warn(f"{f['path']}: {w}")
     cl = s["clusters"]

@@ -157,6 +157,8 @@ def print_summary(console, s: dict) -> None:
                    _counts(v["counts"])])
     console.table(None, ["stage", "", "time", "counts"], st)
     console.info(f"session {s['session']}  ({s['total_s']:.2f} s in all)")
+    q = s["session"] if " " not in s["session"] else f'"{s["session"]}"'
+    console.info(f"next: tracelab audit {q}  |  tracelab view {q}  |  tracelab classify LOG --model {q}")
 
 
 def _counts(c: dict) -> str:
