@@ -394,16 +394,18 @@ class _Ctx:
         h = self.sess.artifact_hashes
         if stage == "ingest":
             return {"inputs": [(i.role, i.label, i.blake2b, i.simulated) for i in self.inputs], "options": self.ingest_options}
-        if stage == "preprocess":
-            return {"ingest": h("ingest"), "holdout": self.holdout}
+        if stage == "preprocess":  # the detections only (not the importer's summary)
+            ing = h("ingest")
+            return {"detections": ing.get("detections.parquet"), "test_detections": ing.get("test_detections.parquet"),
+                    "holdout": self.holdout}
         if stage == "reconstruct":
-            return {"preprocess": h("preprocess")}
+            return {"tracks": h("preprocess").get("tracks.parquet")}
         if stage == "cluster":
             return {"reconstruct": h("reconstruct"), "labels": h("ingest").get("labels.parquet")}
         if stage == "model":
             return {"reconstruct": h("reconstruct"), "cluster": h("cluster")}
         if stage == "classify":
-            return {"model": h("model"), "preprocess": h("preprocess"), "cluster": h("cluster"),
+            return {"model": h("model"), "tracks": h("preprocess").get("tracks.parquet"), "cluster": h("cluster"),
                     "labels": h("ingest").get("labels.parquet")}
         return {s: h(s) for s in STAGES[:-1]}
 
