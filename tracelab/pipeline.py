@@ -304,7 +304,6 @@ def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, inge
         con.info(n)
     config = {"params": pdict, "holdout": holdout, "inputs": [i.to_dict() for i in inputs], "ingest_options": ingest_options}
     from tracelab.artifacts import atomic_write_json
-
     from tracelab.console import dumps
 
     cfg = sess.file("config.json")
