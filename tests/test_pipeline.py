@@ -239,3 +239,17 @@ def test_arc_grid_batches_share_one_gate(logs, tmp_path, monkeypatch):
     # the arc reconstruction is not bit-for-bit independent of the batch (tracks that start
     # inside the gate are aligned using the batch's crossing tracks); it agrees to < 5 mm
     assert np.max(np.abs(tb.values - ta.values)) < 5e-3
+
+
+def test_other_test_logs_do_not_retrain(logs, tmp_path):
+    other = tmp_path / "other.parquet"
+    _write_log(other, 50, 77)
+    S = tmp_path / "S"
+    r1 = pipeline.run([logs / "train.parquet"], [logs / "test.parquet"], session=S, k=3, along="time")
+    model_hash = r1.session.artifact_hashes("model")
+    r2 = pipeline.run([logs / "train.parquet"], [other], session=S, k=3, along="time")
+    assert _ran(r2) == {"ingest", "preprocess", "reconstruct", "classify", "evaluate"}  # not cluster, model
+    assert r2.session.artifact_hashes("model") == model_hash
+    assert r2.summary["test_tracks"] == 50 and r2.summary["accuracy"] >= 0.9
+    fin = pd.read_parquet(S / "final.parquet")
+    assert set(fin["source"]) == {"other.parquet"}

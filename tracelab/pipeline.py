@@ -376,6 +376,7 @@ class _Ctx:
         self.inputs, self.ingest_options = inputs, ingest_options
         self.ran: dict[str, dict] = {}
         self._p = None
+        self._extra = None  # extra fields of the stage record being written
 
     @property
     def p(self):
@@ -399,10 +400,12 @@ class _Ctx:
                     "holdout": self.holdout}
         if stage == "reconstruct":
             return {"tracks": h("preprocess").get("tracks.parquet")}
+        train_traj = (self.sess.stage("reconstruct") or {}).get("train_digest") or h("reconstruct")
         if stage == "cluster":
-            return {"reconstruct": h("reconstruct"), "labels": h("ingest").get("labels.parquet")}
+            train_labels = (self.sess.stage("ingest") or {}).get("train_labels_digest") or h("ingest").get("labels.parquet")
+            return {"train_trajectories": train_traj, "labels": train_labels}
         if stage == "model":
-            return {"reconstruct": h("reconstruct"), "cluster": h("cluster")}
+            return {"train_trajectories": train_traj, "cluster": h("cluster")}
         if stage == "classify":
             return {"model": h("model"), "tracks": h("preprocess").get("tracks.parquet"), "cluster": h("cluster"),
                     "labels": h("ingest").get("labels.parquet")}
@@ -425,7 +428,8 @@ class _Ctx:
             with self.con.progress(stage, total=None):
                 artifacts, counts = getattr(self, f"_{stage}")()
         dt = time.perf_counter() - t0
-        self.sess.commit(stage, key, artifacts, dt, counts)
+        extra, self._extra = self._extra, None
+        self.sess.commit(stage, key, artifacts, dt, counts, extra)
         self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "counts": counts}
         self.con.debug(f"{stage}: {dt:.2f} s {counts}")
 
@@ -444,6 +448,7 @@ class _Ctx:
         roles = [r for r in ("train", "test") if any(i.role == r for i in self.inputs)]
         totals = {r: [0, 0] for r in roles}  # detections, tracks
         labelled: dict[tuple[str, str], str] = {}
+        train_labelled: set[tuple[str, str]] = set()
         summaries = []
         with _cl.ExitStack() as stack:
             writers = {r: stack.enter_context(TableWriter(self.sess.file(names[r]), "detections", schema)) for r in roles}
@@ -461,6 +466,8 @@ class _Ctx:
                             m = stream.labels.get(i_)
                             if m is not None:
                                 labelled[(s_, i_)] = str(m)
+                                if inp.role == "train":
+                                    train_labelled.add((s_, i_))
                     totals[inp.role][0] += n
                     totals[inp.role][1] += len(keys)
                     summaries.append({"input": inp.to_dict(), "summary": stream.summary, "tracks": len(keys), "detections": n,
@@ -476,6 +483,9 @@ class _Ctx:
                                     labels_to_table([k[0] for k in ks], [k[1] for k in ks], [labelled[k] for k in ks]), "labels"))
             counts["labelled_tracks"] = len(ks)
         arts.append(atomic_write_json(self.sess.file("ingest.json"), {"schema": "ingest/1", "inputs": summaries}))
+        # what clustering reads of the labels: the training tracks' (test logs do not retrain)
+        tl = sorted(train_labelled)
+        self._extra = {"train_labels_digest": _digest("\x1e".join(f"{a}\x1f{b}\x1f{labelled[(a, b)]}" for a, b in tl))}
         if counts["detections"] == 0:
             raise InputError("the training logs hold no detections")
         return arts, counts
@@ -543,6 +553,12 @@ class _Ctx:
             raise UsageError("no training track could be reconstructed")
         tbl, meta = trajectories_to_table(traj, tsplit)
         art = write_table(self.sess.file("trajectories.parquet"), tbl, "trajectories", meta)
+        # what clustering and modelling read: the training trajectories only, so that other
+        # test logs (or another holdout draw of the same training tracks) do not retrain
+        tr = np.flatnonzero(tsplit == "train")
+        self._extra = {"train_digest": _digest(traj.grid.values, traj.values[tr], traj.var[tr], traj.valid[tr],
+                                               traj.theta[tr], traj.sigma2[tr], traj.loglik[tr], traj.source[tr],
+                                               traj.track_id[tr], json.dumps(meta, sort_keys=True, default=str))}
         return [art], counts
 
     def _cluster(self):
@@ -655,6 +671,22 @@ class _Ctx:
                             recording_id=f"tracelab-{self.sess.manifest['stages']['model']['key'][:12]}")
         self.ran["record"] = {"seconds": time.perf_counter() - t0, "cached": False, "computed_s": time.perf_counter() - t0,
                               "counts": {"rrd": str(rrd)}}
+
+
+def _digest(*parts) -> str:
+    """BLAKE2b of arrays and strings (dtype, shape and bytes; object arrays as text)."""
+    h = hashlib.blake2b(digest_size=32)
+    for a in parts:
+        if isinstance(a, str):
+            h.update(b"s" + a.encode())
+            continue
+        a = np.asarray(a)
+        h.update(f"{a.dtype.str if a.dtype != object else 'O'}{a.shape}".encode())
+        if a.dtype == object:
+            h.update("\x1f".join(map(str, a.reshape(-1).tolist())).encode())
+        else:
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
 
 
 def _model_version() -> int:
