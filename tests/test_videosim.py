@@ -144,10 +144,16 @@ def test_tracker_clear_mot_more_seeds(tmp_path, seed):
 
 @pytest.mark.slow
 def test_tracker_clear_mot_perspective_view(tmp_path):
-    """Oblique view: far vehicles are a third of the size of near ones, so the blob area
-    threshold is lowered (a scene parameter, as for any camera with a deep field of view)."""
-    s, truth, _ = _score(tmp_path, 2, render={"homography": "perspective"}, min_area=0.0005)
-    assert s["mota"] >= 0.9, s
+    """Oblique view: far vehicles are about a third of the size of near ones (~15 x 8 px),
+    below the default blob area threshold (0.2 % of the frame, chosen so the wet-road clip
+    gives no clutter tracks); the threshold is a scene parameter and is lowered here."""
+    total = dict(gt=0, fn=0, fp=0, idsw=0, tracks=0)
+    for seed in (0, 2):
+        s, truth, _ = _score(tmp_path, seed, render={"homography": "perspective"}, min_area=0.0005)
+        assert s["mota"] >= 0.9, s
+        for k in total:
+            total[k] += s[k]
+    assert total["idsw"] <= 0.01 * total["tracks"], total
 
 
 # ----------------------------------------------------------------------------- renderer

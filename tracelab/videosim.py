@@ -55,7 +55,7 @@ class VideoTruth:
     v: np.ndarray
     x: np.ndarray  # vehicle centre, world metres
     y: np.ndarray
-    visible: np.ndarray  # centre inside the image
+    visible: np.ndarray  # centre inside the image by a quarter half-length (< ~40 % truncated)
     frames: int = 0
     fps: float = 20.0
     size: tuple[int, int] = (640, 480)
@@ -319,7 +319,12 @@ def render_video(path, sim_or_tracks, *, size=(640, 480), homography=None, bound
             kept[tid] = (k0, rect)
         for j, k in enumerate(ks):
             per_frame[k].append((tid, fx[j], fy[j], c[j], s_[j], hl, hw))
-        vis = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        pu, pv = _project(W, fx + hl * c, fy + hl * s_)
+        hl_px[tid] = float(np.median(np.hypot(pu - u, pv - v)))
+        # visible: the centre lies inside the image by a quarter of the half length, i.e.
+        # the vehicle is truncated by the border by less than about 40 %
+        inset = 0.25 * np.hypot(pu - u, pv - v)
+        vis = (u >= inset) & (u < w - inset) & (v >= inset) & (v < h - inset)
         rows["frame"].append(ks)
         rows["t"].append(ft)
         rows["id"].append(np.full(ks.size, tid, dtype=object))
@@ -328,8 +333,6 @@ def render_video(path, sim_or_tracks, *, size=(640, 480), homography=None, bound
         rows["x"].append(fx)
         rows["y"].append(fy)
         rows["vis"].append(vis)
-        pu, pv = _project(W, fx + hl * c, fy + hl * s_)
-        hl_px[tid] = float(np.median(np.hypot(pu - u, pv - v)))
 
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), (w, h))
     if not writer.isOpened():
@@ -337,6 +340,7 @@ def render_video(path, sim_or_tracks, *, size=(640, 480), homography=None, bound
     if fourcc == "MJPG":
         writer.set(cv2.VIDEOWRITER_PROP_QUALITY, 90)
     noise_buf = np.empty((h, w, 3), np.int16)
+    cv2.setRNGSeed(int(seed))  # cv2.randn draws from OpenCV's generator: seed it for reproducible videos
     phase = rng.uniform(0, 2 * np.pi)
     drift = 0.0
     try:

@@ -52,16 +52,20 @@ DEFAULTS = dict(
     var_threshold=None,  # MOG2 varThreshold (default 25) / KNN dist2Threshold (default 400)
     background_ratio=0.5,  # MOG2: a standing object joins the background after about
     #                        -ln(ratio) * history frames (OpenCV's 0.9: 0.1 * history)
+    mixtures=3,  # MOG2 Gaussians per pixel (OpenCV: 5; 3 is ~1.5x faster and enough for a road)
     shadows=True,  # detect shadows and exclude them from the foreground
+    shadow_join=True,  # ... except shadow pixels within the closing distance of foreground
     normalize_exposure=True,
     max_width=640,  # frames wider than this are downscaled for detection
-    min_area=0.002,  # blob area, fraction of the frame area
+    min_area=0.002,  # blob area, fraction of the frame area (lower it, e.g. to 0.0005, for wide
+    #                  or oblique views whose far vehicles are only ~15 px long)
     max_area=0.25,
     max_aspect=5.0,  # long/short side of the blob's minimum-area rectangle
     min_fill=0.3,  # blob area / its minimum-area rectangle's area
     split_growth=1.3,  # a blob holding >= 2 tracks is split if it outgrew their last blobs by this
     open_size=0.006,  # opening kernel, fraction of the frame diagonal (removes speckle)
-    close_size=0.03,  # closing kernel, fraction of the diagonal (joins a vehicle's parts)
+    close_size=0.015,  # closing kernel, fraction of the diagonal (joins a vehicle's parts; larger
+    #                    kernels also join vehicles that drive close together)
     anchor="centroid",  # track point: blob "centroid" or box "bottom" centre (perspective views)
     min_travel=0.05,  # tracks whose path spans less (fraction of the diagonal) are dropped:
     #                   stationary blobs are lighting artefacts, not vehicles crossing
@@ -227,6 +231,7 @@ class _Detector:
         self.max_aspect = float(o["max_aspect"])
         self.min_fill = float(o["min_fill"])
         self.split_growth = float(o["split_growth"])
+        self.shadow_join = bool(o["shadow_join"]) and bool(o["shadows"])
         # odd sizes: even kernels shift the mask (and every centroid) by half a pixel per pass
         k_open = max(1, int(round(o["open_size"] * diag))) | 1
         k_close = max(1, int(round(o["close_size"] * diag))) | 1
@@ -237,6 +242,7 @@ class _Detector:
             vt = 25.0 if o["var_threshold"] is None else float(o["var_threshold"])
             self.bg = cv2.createBackgroundSubtractorMOG2(int(o["history"]), vt, bool(o["shadows"]))
             self.bg.setBackgroundRatio(float(o["background_ratio"]))
+            self.bg.setNMixtures(int(o["mixtures"]))
         else:
             vt = 400.0 if o["var_threshold"] is None else float(o["var_threshold"])
             self.bg = cv2.createBackgroundSubtractorKNN(int(o["history"]), vt, bool(o["shadows"]))
@@ -283,6 +289,12 @@ class _Detector:
             fg = cv2.bitwise_and(fg, self.roi)
         if self.k_open is not None:
             fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, self.k_open)
+        if self.shadow_join and self.k_close is not None:
+            # dark parts of a vehicle (windscreen, roof glass) come out as "shadow": take
+            # shadow pixels next to foreground into the blob, so they do not split it
+            _, sh = cv2.threshold(m, 100, 255, cv2.THRESH_BINARY)  # foreground or shadow
+            near = cv2.dilate(fg, self.k_close)
+            fg = cv2.bitwise_or(fg, cv2.bitwise_and(sh, near))
         if self.k_close is not None:
             fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, self.k_close)
         self.last_mask = fg  # for inspection (the array of this frame, not a copy)
