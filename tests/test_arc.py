@@ -382,6 +382,7 @@ def test_freeze_lets_batches_share_one_gate(realistic):
     tracks, _ = stages.preprocess(sim.detections, p)
     pf = arc.freeze(tracks, p)
     g = json.loads(pf.gate)
+    assert g.pop("fine_dt") > 0  # the path follower's fine time step is frozen with the gate
     assert g == res.trajectories.extra["model_arc"]["gate"]
     assert pf.arc_length == pytest.approx(2 * g["radius"])
     a = arc.reconstruct(tracks.subset(np.arange(0, 150)), pf)
@@ -405,3 +406,22 @@ def test_parked_vehicle_inside_the_gate_is_dropped(realistic):
     assert ("", "parked_in_gate", "too_little_motion_inside_gate") in out.extra["arc_dropped"]
     assert out.extra["arc_counts"]["dropped_too_little_motion"] == 1
     assert "parked_in_gate" not in set(out.track_id)
+
+
+def test_one_approach_scene_keeps_a_grid_long_enough_to_separate_movements():
+    # the paper's set-up: every track comes from one lane, so paths never cross and the auto
+    # circle shrinks to the common entry lane; the grid must still reach where the movements
+    # part (at least half the median path after the gate)
+    from tracelab.evaluate import score
+    from tracelab.simulate import simulate
+
+    train, test = simulate(n_tracks=300, seed=20, approaches=1), simulate(n_tracks=200, seed=21, approaches=1)
+    p = stages.Params(along="arc")
+    tr = stages.train(train.detections, p)
+    te = stages.test(tr.model, test.detections, p)
+    g = tr.trajectories.extra["model_arc"]["gate"]
+    post = tr.trajectories.grid.values[-1]
+    assert post > 2 * g["radius"]  # the post-gate rule, not 2 x radius, set the length
+    sc = score(tr.model, tr, te, train.labels, test.labels)
+    assert sc["clustering"]["k"] == 3 and sc["clustering"]["purity"] == 1.0
+    assert sc["final_accuracy"] >= 0.97

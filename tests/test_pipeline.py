@@ -120,7 +120,7 @@ def test_pipeline_equals_stages_and_chunking_does_not_change_results(logs, tmp_p
     tracks, _ = a.tracks("train")
     traj = stages.reconstruct(tracks, p)
     cl = stages.cluster_tracks(traj, p)
-    model = stages.build_model(traj, cl.labels, p)
+    model = stages.build_model(traj, cl.labels, p, tracks=tracks)
     m = a.model()
     np.testing.assert_allclose(m.mean, model.mean, atol=1e-9)
     np.testing.assert_allclose(m.cov, model.cov, atol=1e-9)

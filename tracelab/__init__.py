@@ -1,3 +1,29 @@
-"""tracelab: probabilistic intersection traffic models from logs and video."""
+"""tracelab: probabilistic intersection traffic models from logs and video.
+
+The Python API mirrors the CLI (see :mod:`tracelab.api`)::
+
+    import tracelab
+    res = tracelab.run(["sample_logs/intersection.mcap"], session="tracelab-session")
+    model = tracelab.Session("tracelab-session").model()
+
+``tracelab.api.classify`` and ``tracelab.api.audit`` mirror ``tracelab classify`` and
+``tracelab audit`` (they are not re-exported here: ``tracelab.classify`` and
+``tracelab.audit`` are the modules of the same names). Imports are lazy, so
+``import tracelab`` costs nothing.
+"""
 
 __version__ = "0.1.0"
+
+__all__ = ["Session", "run", "open_log", "__version__"]
+
+
+def __getattr__(name):
+    if name in ("Session", "run"):
+        from tracelab import api
+
+        return getattr(api, name)
+    if name == "open_log":
+        from tracelab.ingest import open as open_log
+
+        return open_log
+    raise AttributeError(f"module 'tracelab' has no attribute {name!r}")

@@ -44,7 +44,9 @@ Pipeline (offline, :func:`reconstruct`)
    (``model.params["arc"]``).
 4. **Resampling** on the uniform grid ``u = 0 .. L`` (``N = arc_n`` points, default 60;
    ``L = arc_factor * radius``, default twice the gate radius, so about 1 m spacing for a
-   30 m gate; for line gates the radius is the mean distance of the line midpoints from
+   30 m gate, but at least ``POST_FRACTION`` (half) of the median path length after the
+   gate (a one-approach scene, whose paths never cross, gets a small circle at the common
+   entry lane: the grid must still reach where the movements part); for line gates the radius is the mean distance of the line midpoints from
    their centroid, for ``"first"`` L is the median path length). Dimensions: ``x(u)``,
    ``y(u)`` and ``t(u)``, the time since the gate (the speed profile).
 5. **Tails: extended along the final heading, never extrapolated in time.** A track whose
@@ -109,6 +111,7 @@ SUPPORT_FRACTION = 0.005  #: a closest approach needs max(3, this share) of trac
 FRAGMENT_FRACTION = 0.5  #: tracks shorter than this x the median path do not size the gate
 ALIGN_NEIGHBOURS = 5  #: inside-gate starts: matches whose start arcs are combined
 ALIGN_SPACINGS = 3.0  #: path needed (in grid spacings) before an inside start is aligned
+POST_FRACTION = 0.5  #: the grid is at least this share of the median path length after the gate
 TAIL_SPACINGS = 2.0  #: the final heading and speed are taken over this much path
 FINE_MAX = 4000  #: maximum number of fine time points per track
 CHUNK = 256  #: tracks smoothed at once (sorted by duration)
@@ -517,11 +520,16 @@ def _align(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np.nda
 
 
 # ---------------------------------------------------------------------------- offline
-def _fine_times(tracks: Tracks, dt: float) -> tuple[np.ndarray, int]:
-    """Per track, a uniform time grid over its own duration, at most ``dt`` apart."""
+def _fine_times(tracks: Tracks, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per track, a uniform time grid over its own duration, at most ``dt`` apart (its own
+    number of points, so that a track's grid does not depend on the other tracks of the
+    batch), padded to (B, G) by repeating the last time. Returns ``(te, n)``."""
     dur = tracks.durations
-    G = int(min(FINE_MAX, max(2, np.ceil(dur.max() / dt) + 1)))
-    return np.linspace(0.0, 1.0, G)[None, :] * dur[:, None], G
+    n = np.clip(np.ceil(dur / dt).astype(np.int64) + 1, 2, FINE_MAX)
+    G = int(n.max())
+    k = np.arange(G)[None, :]
+    te = np.minimum(k, n[:, None] - 1) / (n[:, None] - 1) * dur[:, None]
+    return te, n
 
 
 def _fine_step(tracks: Tracks) -> float:
@@ -546,16 +554,17 @@ class _Chunk:
     theta: np.ndarray
     sigma2: np.ndarray
     loglik: np.ndarray
+    last: np.ndarray  # (b,) index of each track's last fine time point (after it: padding)
 
 
-def _smooth(tracks: Tracks, hyper=None, chunk: int = CHUNK) -> list[_Chunk]:
+def _smooth(tracks: Tracks, hyper=None, chunk: int = CHUNK, dt: float | None = None) -> list[_Chunk]:
     """GP reconstruction of every track on a fine time grid, in chunks of tracks of similar
     duration (memory: the padding to the longest track of a chunk only)."""
     from tracelab.gp.fit import Hyper
     from tracelab.gp.fit import reconstruct as gp_reconstruct
 
     n = len(tracks)
-    dt = _fine_step(tracks)
+    dt = _fine_step(tracks) if dt is None else float(dt)
     if hyper is not None:
         th, s2 = (hyper.theta, hyper.sigma2) if isinstance(hyper, Hyper) else hyper
         th = np.broadcast_to(np.asarray(th, dtype=np.float64), (n, 2))
@@ -565,11 +574,11 @@ def _smooth(tracks: Tracks, hyper=None, chunk: int = CHUNK) -> list[_Chunk]:
     for a in range(0, n, chunk):
         idx = np.sort(order[a: a + chunk])
         sub = tracks.subset(idx)
-        te, _ = _fine_times(sub, dt)
+        te, nf = _fine_times(sub, dt)
         rec = gp_reconstruct(sub, te, hyper=None if hyper is None else (th[idx], s2[idx]))
         tr = lambda v: np.ascontiguousarray(v.transpose(0, 2, 1))  # noqa: E731
         out.append(_Chunk(idx, te, tr(rec.mean), tr(rec.vel), tr(rec.var), tr(rec.vel_var),
-                          np.asarray(rec.theta), np.asarray(rec.sigma2), np.asarray(rec.loglik)))
+                          np.asarray(rec.theta), np.asarray(rec.sigma2), np.asarray(rec.loglik), nf - 1))
     return out
 
 
@@ -599,22 +608,46 @@ def freeze(tracks: Tracks, p, max_tracks: int = 4000, seed: int = 0):
         raise UsageError("no tracks to choose a gate from")
     idx = np.arange(n) if n <= max_tracks else np.sort(np.random.default_rng(seed).choice(n, max_tracks, replace=False))
     sub = tracks.subset(idx)
-    chunks = _smooth(sub)
+    dt = _fine_step(sub)
+    chunks = _smooth(sub, dt=dt)
     pos, vel, ok = _decimated(chunks, len(sub))
     gate, _ = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
     L = _length(cfg, gate, pos, ok)
-    return p.replace(gate=json.dumps(gate.to_dict()), gate_radius=None, arc_length=L)
+    # the fine time step of the path follower is frozen too (it is a batch statistic)
+    return p.replace(gate=json.dumps({**gate.to_dict(), "fine_dt": dt}), gate_radius=None, arc_length=L)
+
+
+def _frozen_dt(spec) -> float | None:
+    """The fine time step stored by :func:`freeze` in a JSON gate description."""
+    if isinstance(spec, str) and spec.lstrip().startswith("{"):
+        try:
+            v = json.loads(spec).get("fine_dt")
+        except (ValueError, AttributeError):
+            return None
+        return float(v) if v is not None else None
+    return None
 
 
 def _length(cfg: dict, gate: Gate, pos, ok) -> float:
-    """Grid length: given, or arc_factor x the gate radius, or (first detection) the
-    median path length."""
+    """Grid length: given; or arc_factor x the gate radius, but at least ``POST_FRACTION``
+    of the median path length after the gate (a small gate, e.g. when every track comes
+    from one approach so that the paths never cross and the circle shrinks to the common
+    entry lane, must not shrink the grid below what separates the movements); or (first
+    detection) the median path length."""
     if cfg["arc_length"] is not None:
         return float(cfg["arc_length"])
-    if gate.kind != "first":
-        return float(cfg["arc_factor"]) * float(gate.radius)
-    step = np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1))
-    return float(np.median(np.sum(np.where(ok[:, 1:], step, 0.0), axis=1)))
+    step = np.where(ok[:, 1:], np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1)), 0.0)
+    if gate.kind == "first":
+        return float(np.median(np.sum(step, axis=1)))
+    L = float(cfg["arc_factor"]) * float(gate.radius)
+    inside = gate.inside(pos.reshape(-1, 2)).reshape(pos.shape[:2]) & ok
+    enters = inside.any(axis=1)
+    if enters.any():
+        first = np.argmax(inside, axis=1)
+        after = np.arange(step.shape[1])[None, :] >= first[:, None]
+        post = np.sum(np.where(after, step, 0.0), axis=1)[enters]
+        L = max(L, POST_FRACTION * float(np.median(post)))
+    return L
 
 
 def arc_settings(p) -> dict:
@@ -646,7 +679,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     n = len(tracks)
     if n == 0:
         raise UsageError("no tracks to reconstruct")
-    chunks = _smooth(tracks, hyper)
+    chunks = _smooth(tracks, hyper, dt=_frozen_dt(cfg["gate"]))
     where = np.zeros((n, 2), dtype=np.int64)  # (chunk, row) of every track
     for ci, c in enumerate(chunks):
         where[c.idx, 0] = ci
@@ -665,8 +698,9 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     paths: list = [None] * n
     for c in chunks:
         G = c.te.shape[1]
-        is_v, S, depart = _follow(c.pos, c.te, np.ones(c.te.shape, dtype=bool), eps, moving(c.vel, c.vel_var))
-        for j, path in enumerate(_paths(c.pos, c.te, is_v, S, depart, np.full(c.idx.size, G - 1))):
+        fine_ok = np.arange(G)[None, :] <= c.last[:, None]
+        is_v, S, depart = _follow(c.pos, c.te, fine_ok, eps, moving(c.vel, c.vel_var))
+        for j, path in enumerate(_paths(c.pos, c.te, is_v, S, depart, c.last)):
             paths[c.idx[j]] = path
 
     counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0,

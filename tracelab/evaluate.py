@@ -77,7 +77,9 @@ def _finite(x):
 
 def score(model, train_res, test_res, train_labels: dict, test_labels: dict, replay=None) -> dict:
     """Clustering and classification scores against ground-truth movement labels."""
-    truth_train = np.array([train_labels.get(str(i), "") for i in train_res.tracks.track_id])
+    # arc-length reconstruction may drop tracks (never reaching the gate): the clustered
+    # tracks are those of the trajectories
+    truth_train = np.array([train_labels.get(str(i), "") for i in train_res.trajectories.track_id])
     truth_test = np.array([test_labels.get(str(i), "") for i in test_res.tracks.track_id])
     cs = metrics.cluster_scores(train_res.clusters.labels, truth_train)
     cmap = cs["cluster_to_movement"]

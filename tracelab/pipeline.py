@@ -57,7 +57,7 @@ __all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "run", "RunResult", "classi
 #: defaults of ``tracelab run`` / :func:`run` that differ from (or are not) method
 #: parameters; the ONE place to change them.
 RUN_DEFAULTS = {
-    "along": "time",  # the model grid (stages.Params.along today); "arc" once tracelab.arc lands
+    "along": "arc",  # the model grid: arc length from a gate (README "Results": time fails on real junctions)
     "holdout": 0.2,  # fraction of tracks held out for testing when no --test logs are given
     "session": "tracelab-session",  # session directory, relative to the working directory
     "chunk": 2000,  # tracks per reconstruction / classification batch (bounds memory)
@@ -548,6 +548,20 @@ class _Ctx:
         counts = {"tracks": len(traj), "grid_points": int(traj.grid.n), "along": traj.grid.along}
         if len(traj) != n:
             counts["not_reconstructed"] = n - len(traj)
+        if "model_arc" in traj.extra:
+            g = traj.extra["model_arc"].get("gate", {})
+            if g.get("kind") == "circle":
+                counts["gate"] = f"circle r={g['radius']:.4g} at ({g['centre'][0]:.4g}, {g['centre'][1]:.4g})"
+            else:
+                counts["gate"] = str(g.get("kind"))
+            counts.update({k: int(v) for k, v in traj.extra.get("arc_counts", {}).items() if v})
+            dropped = traj.extra.get("arc_dropped", [])
+            for src, tid, why in dropped[:20]:
+                self.con.warn(f"track '{tid}' of '{src}' not reconstructed: {why}")
+            if len(dropped) > 20:
+                self.con.warn(f"... and {len(dropped) - 20} more tracks not reconstructed (listed in the manifest)")
+            if dropped:
+                counts["dropped_tracks"] = [{"source": a, "track_id": b, "reason": c} for a, b, c in dropped]
         del tracks
         if not np.any(tsplit == "train"):
             raise UsageError("no training track could be reconstructed")
@@ -582,7 +596,14 @@ class _Ctx:
 
         traj, _ = self.sess.trajectories("train")
         res, _ = self.sess.clusters()
-        model = stages.build_model(traj, res.labels, self.p)
+        tracks = None
+        if traj.grid.along == "time":
+            # the training tracks, in the trajectories' order: the model's covariance includes
+            # the online reconstruction error measured on them (stages.build_model)
+            tracks, _ = self.sess.tracks("train")
+            pos = {k: i for i, k in enumerate(zip(tracks.source.tolist(), tracks.track_id.tolist()))}
+            tracks = tracks.subset(np.array([pos[k] for k in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=np.int64))
+        model = stages.build_model(traj, res.labels, self.p, tracks=tracks)
         final = self.sess.file("model.npz")
         tmp = final.with_name(f".model.npz.tmp-{os.getpid()}")
         model.save(tmp)
