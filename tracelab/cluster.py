@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from sklearn.cluster import KMeans
+
 
 from tracelab.errors import UsageError
 
@@ -69,6 +69,8 @@ def cluster(
 
 
 def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size) -> ClusterResult:
+    from sklearn.cluster import KMeans  # lazy: a cached pipeline run never needs sklearn
+
     n = X.shape[0]
     if k is not None and (k < 1 or k > n):
         raise UsageError(f"cannot make {k} clusters from {n} tracks")
