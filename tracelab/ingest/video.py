@@ -71,10 +71,14 @@ DEFAULTS = dict(
     #                   stationary blobs are lighting artefacts, not vehicles crossing
     min_hit_ratio=0.6,  # tracks seen in fewer of the frames of their life are dropped:
     #                     flickering clutter (exposure transients at the borders), not vehicles
-    # association, in fractions of the frame diagonal (per second where a rate)
-    gate=0.05,
-    gate_rate=0.5,
-    max_speed=1.0,
+    # association, in fractions of the frame diagonal (per second where a rate) ...
+    gate_frac=0.05,
+    gate_rate_frac=0.5,
+    max_speed_frac=1.0,
+    # ... or in pixels (px, px/s), as for the other importers' association; these win
+    gate=None,
+    gate_rate=None,
+    max_speed=None,
     birth_hits=3,
     death_misses=None,  # default: about 0.4 s of frames, at least 3
     tentative_misses=2,
@@ -109,14 +113,16 @@ def _options(opts: dict) -> dict:
     if unknown:
         raise UsageError(f"unknown video option(s): {', '.join(sorted(unknown))}")
     o = dict(DEFAULTS)
-    o.update({k: v for k, v in opts.items() if v is not None or k in ("var_threshold", "death_misses")})
+    o.update({k: v for k, v in opts.items() if v is not None})
     if o["subtractor"] not in ("mog2", "knn"):
         raise UsageError(f"subtractor must be 'mog2' or 'knn' (got '{o['subtractor']}')")
     if o["anchor"] not in ("centroid", "bottom"):
         raise UsageError(f"anchor must be 'centroid' or 'bottom' (got '{o['anchor']}')")
-    for k in ("min_area", "max_area", "open_size", "close_size", "gate", "gate_rate", "max_speed", "min_fill",
-              "min_travel", "min_hit_ratio", "split_growth"):
+    for k in ("min_area", "max_area", "open_size", "close_size", "gate_frac", "gate_rate_frac", "max_speed_frac",
+              "min_fill", "min_travel", "min_hit_ratio", "split_growth", "gate", "gate_rate", "max_speed"):
         v = o[k]
+        if v is None:
+            continue
         if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
             raise UsageError(f"video option {k} must be a number >= 0 (got {v!r})")
     if not o["min_area"] < o["max_area"] <= 1:
@@ -140,6 +146,9 @@ def _open_capture(path):
         raise InputError(f"video file '{p}' is not readable (permission denied)")
     if p.stat().st_size == 0:
         raise FormatError(f"video file '{p}' is empty")
+    # FFmpeg would print its own complaints ("moov atom not found") on stderr; the one-line
+    # error below says it all (a user's own OPENCV_FFMPEG_LOGLEVEL is respected)
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     cap = cv2.VideoCapture(str(p))
     if not cap.isOpened():
         cap.release()
@@ -422,10 +431,13 @@ class _Stream:
         dm = o["death_misses"]
         if dm is None:
             dm = max(3, int(round(0.4 * self.fps)))
+        def px(name):
+            return float(o[name]) if o[name] is not None else o[name + "_frac"] * diag
+
         return Associator(
-            gate=o["gate"] * diag,
-            gate_rate=o["gate_rate"] * diag,
-            max_speed=o["max_speed"] * diag,
+            gate=px("gate"),
+            gate_rate=px("gate_rate"),
+            max_speed=px("max_speed"),
             birth_hits=int(o["birth_hits"]),
             death_misses=int(dm),
             tentative_misses=int(o["tentative_misses"]),
