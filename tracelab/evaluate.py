@@ -146,6 +146,12 @@ def evaluate(
             bl = classify_tracks(baseline_model(tr.model), te.tracks, rule="nearest")
             bsc = score(tr.model, tr, te, train_sim.labels, test_sim.labels, replay=bl)
             run["baseline"] = {"final_accuracy": bsc["final_accuracy"], "classification_time_s": bsc["classification_time_s"]}
+        # the other decision rule on the same model, for comparison
+        other = "nearest" if p.rule == "exclusion" else "exclusion"
+        orp = stages.classify(tr.model, te.tracks, p.replace(rule=other))
+        osc = score(tr.model, tr, te, train_sim.labels, test_sim.labels, replay=orp)
+        run["other_rule"] = {"rule": other, "final_accuracy": osc["final_accuracy"],
+                             "classification_time_s": osc["classification_time_s"]}
         if plots_dir is not None:
             run["plots"] = _plots(plots_dir, a, sc)
         report["runs"][a] = run

@@ -59,11 +59,18 @@ def run(args, console) -> int:
                      f"final accuracy {r['final_accuracy']:.2%} ({r['tracks']['test_kept']} test tracks)")
         rows = []
         bl = r.get("baseline", {}).get("classification_time_s", {})
+        orr = r.get("other_rule", {})
+        ot = orr.get("classification_time_s", {})
         for cls, v in r["classification_time_s"].items():
-            b = bl.get(cls, {})
-            rows.append([cls, v["n"], _s(v["median"]), _s(v["p90"]), v["never"], _s(b.get("median")), _s(b.get("p90"))])
-        console.table(f"Classification time per class [s] ({a})",
-                      ["class", "tracks", "median", "p90", "never", "baseline median", "baseline p90"], rows)
+            rows.append([cls, v["n"], _s(v["median"]), _s(v["p90"]), v["never"]])
+        console.table(f"Classification time per class [s] ({a}, rule {args.rule})",
+                      ["class", "tracks", "median", "p90", "never settled"], rows)
+        rows = [[cls, _t(ot, cls, "median"), _t(ot, cls, "p90"), _t(bl, cls, "median"), _t(bl, cls, "p90")]
+                for cls in r["classification_time_s"]]
+        console.table(f"For comparison ({a}): rule {orr.get('rule')} on the same model, and the Euclidean baseline",
+                      ["class", f"{orr.get('rule')} median", "p90", "baseline median", "p90"], rows)
+        if orr:
+            console.info(f"[{a}] rule {orr['rule']}: final accuracy {orr['final_accuracy']:.2%}")
         if "baseline" in r:
             console.info(f"[{a}] baseline (nearest mean, Euclidean): final accuracy {r['baseline']['final_accuracy']:.2%}")
         for p in r.get("plots", []):
@@ -71,6 +78,13 @@ def run(args, console) -> int:
     if args.json and args.json != "-":
         console.info(f"wrote {args.json}")
     return 0
+
+
+def _t(d: dict, cls: str, key: str) -> str:
+    """A time from a per-class summary; '-' where there is none (e.g. no baseline)."""
+    if cls not in d:
+        return "-"
+    return _s(d[cls][key])
 
 
 def _s(v) -> str:
