@@ -217,3 +217,23 @@ def test_speed_many_targets():
     assert len(det) == n_targets * n_frames
     assert det.n_tracks() == n_targets
     assert n_targets * n_frames / dt > 20_000  # detections per second (generous bound for CI)
+
+
+def test_payload_rows_and_predictions():
+    """Per-detection payload (e.g. boxes) comes back aligned with the rows; predict() is CV."""
+    assoc = Associator(gate=0.5, birth_hits=2)
+    for k in range(5):
+        x = 0.1 * k
+        assoc.step(0.1 * k, [[x, 0.0], [5.0, 5.0 + x]], payload=[[k, 1], [k, 2]])
+    pred, last = assoc.predict(0.6, with_payload=True)
+    order = np.argsort(pred[:, 0])
+    np.testing.assert_allclose(pred[order], [[0.6, 0.0], [5.0, 5.6]], atol=1e-9)
+    np.testing.assert_allclose(last[order], [[4, 1], [4, 2]])
+    det, index, pay = assoc.finish(with_index=True, with_payload=True)
+    assert len(det) == 10 and pay.shape == (10, 2)
+    # payload column 1 tells which target a row came from: one target per track
+    for tid in set(det.track_id):
+        assert len(set(pay[det.track_id == tid, 1])) == 1
+    np.testing.assert_array_equal(np.sort(index), np.arange(10))
+    with pytest.raises(UsageError):
+        Associator().step(0.0, [[0, 0]], payload=[[1, 2], [3, 4]])

@@ -187,7 +187,8 @@ class Associator:
         n = pts.shape[0]
         if payload is not None:
             payload = np.asarray(payload, dtype=np.float64)
-            payload = payload.reshape(n, payload.shape[-1] if payload.ndim == 2 else -1)
+            if payload.ndim != 2:
+                payload = payload.reshape(n, -1) if n and payload.size % n == 0 else payload.reshape(-1, 1)
             if payload.shape[0] != n:
                 raise UsageError(f"payload has {payload.shape[0]} rows for {n} points")
             if self._payload_width is None:

@@ -3,10 +3,15 @@
 Pipeline, one frame at a time (frames are streamed, never held: memory is constant in
 the video's length)::
 
-    frame --exposure normalisation--> background subtraction (MOG2 | KNN, shadows off)
-          --> opening + closing --> connected components
+    frame --exposure normalisation--> background subtraction (MOG2 | KNN)
+          --> foreground (shadows out, except shadow pixels next to foreground: a
+              vehicle's dark glass) --> opening + closing --> connected components
+          --> blobs holding >= 2 tracked vehicles' predictions and grown beyond their
+              last blobs are split by nearest prediction (queues, vehicles passing close)
           --> filters: area, aspect (min-area rectangle), fill --> centroid + box per blob
     blobs --Associator (Hungarian, CV-predicted gates, birth/death)--> tracks
+    tracks --plausibility: path spans >= min_travel, seen in >= min_hit_ratio of its
+             frames (the others are counted, not returned)--> output
     pixels --homography (optional)--> metres
 
 * **Exposure**: cameras adjust their gain; every frame's per-channel 20/50/80 % quantiles
