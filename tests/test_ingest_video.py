@@ -366,7 +366,8 @@ def test_truncated_video_reads_what_is_there(tmp_path, synth):
     cut.write_bytes(data[: len(data) // 2])
     res = video.read(cut)  # MJPG frames before the cut decode; the rest is reported missing
     assert 0 < res.frames < 80
-    assert res.summary["frames_expected"] in (0, 80) or res.summary["frames_expected"] >= res.frames
+    assert res.summary["frames_expected"] == 80  # from the AVI header
+    assert res.summary["frames_missing"] == 80 - res.frames
 
 
 def test_bad_options(synth):

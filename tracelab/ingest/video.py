@@ -46,6 +46,11 @@ from tracelab.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
 from tracelab.homography import Homography, resolve as resolve_homography
 
+# FFmpeg prints its own complaints ("moov atom not found", "overread") on stderr; the
+# importer's one-line errors and summary say it all.  Read by OpenCV when FFmpeg is first
+# used, so set at import; a user's own OPENCV_FFMPEG_LOGLEVEL is respected.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
 __all__ = ["VideoResult", "FrameBlobs", "read", "iter_frames_detections", "iter_chunks", "SUFFIXES", "DEFAULTS"]
 
 SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm")
@@ -507,6 +512,7 @@ class _Stream:
             "source": self.path.name,
             "frames": self.frames,
             "frames_expected": self.expected,
+            "frames_missing": max(0, self.expected - self.frames),  # truncated or damaged file
             "fps": self.fps,
             "fps_source": self.fps_source,
             "duration": (self.t_last - self.t_first) if self.frames else 0.0,
