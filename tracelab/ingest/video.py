@@ -27,8 +27,13 @@ the video's length)::
 * **Units**: without a homography tracks stay in pixels (``summary["units"] == "px"``),
   with one they are in metres (``"m"``).
 
-Background subtraction learns whatever stands still: vehicles waiting longer than about
-``history / 10`` frames fade into the background (raise ``history`` for long stops).
+Limitation: background subtraction learns whatever stands still.  With the defaults
+(``history=500``, ``background_ratio=0.5``) a standing vehicle fades into the background
+after about ``-ln(0.5) * history`` = 350 frames once the model is older than ``history``
+frames, and sooner while it is young (its learning rate is 1 / frame count): a car that
+stops for 8 s from frame 50 of a 20 fps video is lost after ~8 s and becomes a new track
+when it drives off.  Raise ``history`` for long stops; a selective background update
+(not learning under tracked vehicles) is the proper fix and is not done yet.
 """
 
 from __future__ import annotations
