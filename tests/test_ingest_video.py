@@ -380,3 +380,16 @@ def test_bad_options(synth):
         video.read(path, min_area=0.5, max_area=0.1)
     with pytest.raises(InputError, match="ROI"):
         video.read(path, roi="1,2;3")
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation: a vehicle standing for 10 s early in a video fades into "
+                   "the MOG2 background and becomes a new track when it drives off (needs a selective background update)")
+def test_vehicle_waiting_ten_seconds_stays_one_track(tmp_path):
+    fps = 20.0
+    t = np.arange(0, 16, 1 / fps)
+    x = np.where(t < 2.5, -20 + 8 * t, np.where(t < 12.5, 0.0, 8 * (t - 12.5)))  # drive in, wait 10 s, drive off
+    path = tmp_path / "wait.avi"
+    render_video(path, Detections.from_arrays(t, ["w"] * t.size, x, np.zeros(t.size)), size=(320, 240),
+                 bounds=(-20, 20, -15, 15), fps=fps, seed=4)
+    res = video.read(path)
+    assert res.summary["tracks"] == 1

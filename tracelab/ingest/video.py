@@ -31,8 +31,8 @@ Limitation: background subtraction learns whatever stands still.  With the defau
 (``history=500``, ``background_ratio=0.5``) a standing vehicle fades into the background
 after about ``-ln(0.5) * history`` = 350 frames once the model is older than ``history``
 frames, and sooner while it is young (its learning rate is 1 / frame count): a car that
-stops for 8 s from frame 50 of a 20 fps video is lost after ~8 s and becomes a new track
-when it drives off.  Raise ``history`` for long stops; a selective background update
+stops at frame 50 of a 20 fps video is lost after about 8 s of standing, so a 10 s wait
+splits its track in two (tests/test_ingest_video.py keeps this as an expected failure).  Raise ``history`` for long stops; a selective background update
 (not learning under tracked vehicles) is the proper fix and is not done yet.
 """
 
