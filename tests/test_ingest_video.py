@@ -382,14 +382,30 @@ def test_bad_options(synth):
         video.read(path, roi="1,2;3")
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation: a vehicle standing for 10 s early in a video fades into "
-                   "the MOG2 background and becomes a new track when it drives off (needs a selective background update)")
-def test_vehicle_waiting_ten_seconds_stays_one_track(tmp_path):
+def _waiting_car(path, wait: float):
     fps = 20.0
-    t = np.arange(0, 16, 1 / fps)
-    x = np.where(t < 2.5, -20 + 8 * t, np.where(t < 12.5, 0.0, 8 * (t - 12.5)))  # drive in, wait 10 s, drive off
-    path = tmp_path / "wait.avi"
+    t = np.arange(0, 6 + wait, 1 / fps)
+    x = np.where(t < 2.5, -20 + 8 * t, np.where(t < 2.5 + wait, 0.0, 8 * (t - 2.5 - wait)))  # in, wait, off
     render_video(path, Detections.from_arrays(t, ["w"] * t.size, x, np.zeros(t.size)), size=(320, 240),
                  bounds=(-20, 20, -15, 15), fps=fps, seed=4)
+
+
+@pytest.mark.parametrize("wait", [10.0, 30.0])
+def test_vehicle_waiting_stays_one_track(tmp_path, wait):
+    """A standing vehicle is kept out of the background model (hold_standing)."""
+    path = tmp_path / "wait.avi"
+    _waiting_car(path, wait)
     res = video.read(path)
-    assert res.summary["tracks"] == 1
+    assert res.summary["tracks"] == 1, res.summary
+    det = res.detections
+    assert det.t.min() < 1.0 and det.t.max() > 3.5 + wait  # from driving in to driving off
+    standing = (det.t > 3.0) & (det.t < 2.5 + wait)
+    n_frames = int(round((wait - 0.5) * 20))  # frames in that window
+    assert standing.sum() >= 0.95 * n_frames  # detected in (almost) every frame of the wait
+
+
+def test_without_hold_a_long_wait_splits_the_track(tmp_path):
+    """The same 10 s wait with hold_standing=False: the car fades into the background."""
+    path = tmp_path / "wait.avi"
+    _waiting_car(path, 10.0)
+    assert video.read(path, hold_standing=False).summary["tracks"] == 2

@@ -134,6 +134,22 @@ def test_tracker_clear_mot_on_rendered_traffic(tmp_path):
     assert total["idsw"] <= 0.01 * total["tracks"], total
 
 
+def test_tracker_clear_mot_with_many_long_stops(tmp_path):
+    """30 s of traffic where 80 % of the vehicles stop for 5-15 s (queues at every arm)."""
+    sim = simulate(16, seed=0, approaches=4, realistic=True, stop_fraction=0.8, wait=(5.0, 15.0))
+    path = tmp_path / "stops.mp4"
+    truth = render_video(path, sim, size=(640, 480), bounds=(-30, 30, -22.5, 22.5), fps=20, duration=30, seed=0)
+    res = video.read(path)
+    det = res.detections
+    thr = np.array([truth.half_length_px[i] for i in truth.track_id])
+    s = clear_mot(truth.frame, truth.track_id, np.column_stack([truth.u, truth.v]), truth.visible, thr,
+                  np.round(det.t * truth.fps).astype(int), det.track_id, res.pixels)
+    tracks = len(set(truth.track_id[truth.visible]))
+    assert tracks >= 8
+    assert s["mota"] >= 0.9, s
+    assert s["idsw"] <= 0.01 * tracks, s
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [2, 3, 4])
 def test_tracker_clear_mot_more_seeds(tmp_path, seed):

@@ -165,6 +165,11 @@ class Associator:
         pred = self._pos[rows] + self._vel[rows] * dt[:, None]
         return (pred, self._lastpay[rows]) if with_payload else pred
 
+    def velocities(self, confirmed_only: bool = True) -> np.ndarray:
+        """Velocity estimates (k, 2) of the live tracks, in the order of :meth:`predict`."""
+        rows = np.flatnonzero(self._conf) if confirmed_only else np.arange(self._uid.size)
+        return self._vel[rows].copy()
+
     def step(self, t: float, points, payload=None) -> np.ndarray:
         """Associate one frame's detections ``points`` (n, 2) taken at time ``t``.
 

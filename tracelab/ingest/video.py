@@ -27,13 +27,12 @@ the video's length)::
 * **Units**: without a homography tracks stay in pixels (``summary["units"] == "px"``),
   with one they are in metres (``"m"``).
 
-Limitation: background subtraction learns whatever stands still.  With the defaults
-(``history=500``, ``background_ratio=0.5``) a standing vehicle fades into the background
-after about ``-ln(0.5) * history`` = 350 frames once the model is older than ``history``
-frames, and sooner while it is young (its learning rate is 1 / frame count): a car that
-stops at frame 50 of a 20 fps video is lost after about 8 s of standing, so a 10 s wait
-splits its track in two (tests/test_ingest_video.py keeps this as an expected failure).  Raise ``history`` for long stops; a selective background update
-(not learning under tracked vehicles) is the proper fix and is not done yet.
+Standing vehicles: background subtraction learns whatever stands still (with
+``history=500``, ``background_ratio=0.5`` a standing car would fade after ~350 frames,
+sooner early in a video).  With ``hold_standing`` (default) a confirmed track slower than
+``stand_speed`` is kept out of the model: its box is fed to the subtractor from a road
+image (pixels last seen free), and its detection comes from the difference between the
+frame and that road image; once it moves off, the motion ends the standing state.
 """
 
 from __future__ import annotations
@@ -78,6 +77,8 @@ DEFAULTS = dict(
     max_aspect=5.0,  # long/short side of the blob's minimum-area rectangle
     min_fill=0.3,  # blob area / its minimum-area rectangle's area
     split_growth=1.3,  # a blob holding >= 2 tracks is split if it outgrew their last blobs by this
+    hold_standing=True,  # keep standing vehicles out of the background model
+    stand_speed=0.01,  # a tracked vehicle slower than this (diagonals per second) is standing
     open_size=0.006,  # opening kernel, fraction of the frame diagonal (removes speckle)
     close_size=0.015,  # closing kernel, fraction of the diagonal (joins a vehicle's parts; larger
     #                    kernels also join vehicles that drive close together)
@@ -255,6 +256,9 @@ class _Detector:
         self.max_aspect = float(o["max_aspect"])
         self.min_fill = float(o["min_fill"])
         self.split_growth = float(o["split_growth"])
+        self.stand_speed = float(o["stand_speed"]) * diag  # processing px / s
+        self.hold = bool(o["hold_standing"])
+        self.bg_img: np.ndarray | None = None
         self.shadow_join = bool(o["shadow_join"]) and bool(o["shadows"])
         # odd sizes: even kernels shift the mask (and every centroid) by half a pixel per pass
         k_open = max(1, int(round(o["open_size"] * diag))) | 1
@@ -293,6 +297,35 @@ class _Detector:
         lut = np.clip(self.ramp * gain[None, :] + off[None, :], 0, 255).astype(np.uint8)
         return self.cv2.LUT(img, lut.reshape(256, 1, -1))
 
+    def _standing(self, tracks) -> list:
+        """Boxes (processing px, int) and last blob areas of standing tracked vehicles."""
+        if not self.hold or tracks is None or len(tracks) < 4 or len(tracks[0]) == 0:
+            return []
+        _, areas, boxes, speed = tracks[:4]
+        out = []
+        s = self.scale
+        for j in np.flatnonzero(speed * s < self.stand_speed):
+            x0, y0, x1, y1 = boxes[j] * s
+            x0, y0 = max(int(np.floor(x0)) - 1, 0), max(int(np.floor(y0)) - 1, 0)
+            x1, y1 = min(int(np.ceil(x1)) + 1, self.pw), min(int(np.ceil(y1)) + 1, self.ph)
+            if x1 > x0 and y1 > y0:
+                out.append(((x0, y0, x1, y1), areas[j] * s * s))
+        return out
+
+    def _held_detections(self, img, held) -> list:
+        """A standing vehicle is still there if its box differs from the road image over at
+        least half its last blob area; its detection is the centroid and box of those
+        pixels (so that moving off shows as motion and ends the standing state)."""
+        out = []
+        for (x0, y0, x1, y1), a in held:
+            d = self.cv2.absdiff(img[y0:y1, x0:x1], self.bg_img[y0:y1, x0:x1]).max(axis=2) > 30
+            n = int(np.count_nonzero(d))
+            if n >= 0.5 * a:
+                vv, uu = np.nonzero(d)
+                out.append((np.array([uu.mean() + x0, vv.mean() + y0]),
+                            (uu.min() + x0, vv.min() + y0, uu.max() + x0 + 1, vv.max() + y0 + 1), n))
+        return out
+
     def __call__(self, frame: np.ndarray, predictions: np.ndarray | None = None):
         """Blobs of one frame: centroids (n, 2), boxes (n, 4), areas (n,) in original pixels.
 
@@ -307,7 +340,18 @@ class _Detector:
         img = frame if self.scale == 1.0 else cv2.resize(frame, (self.pw, self.ph), interpolation=cv2.INTER_AREA)
         if self.normalize:
             img = self._normalise(img)
-        m = self.bg.apply(img)
+        # standing vehicles: the model must not learn them (they would fade into the
+        # background); their boxes are fed from the last road image instead, and their
+        # presence is checked against it below
+        held = self._standing(predictions)
+        if self.bg_img is None:
+            self.bg_img = img.copy()
+        img_in = img
+        if held:
+            img_in = img.copy()
+            for (x0, y0, x1, y1), _ in held:
+                img_in[y0:y1, x0:x1] = self.bg_img[y0:y1, x0:x1]
+        m = self.bg.apply(img_in)
         _, fg = cv2.threshold(m, 254, 255, cv2.THRESH_BINARY)  # shadows (127) are not foreground
         if self.roi is not None:
             fg = cv2.bitwise_and(fg, self.roi)
@@ -322,6 +366,12 @@ class _Detector:
         if self.k_close is not None:
             fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, self.k_close)
         self.last_mask = fg  # for inspection (the array of this frame, not a copy)
+        held_out = self._held_detections(img, held)
+        # the road image: every pixel that is neither foreground nor under a held vehicle
+        free = cv2.bitwise_not(cv2.dilate(fg, self.k_close) if self.k_close is not None else fg)
+        for (x0, y0, x1, y1), _ in held:
+            free[y0:y1, x0:x1] = 0
+        cv2.copyTo(img, free, self.bg_img)
         n, labels, stats, cents = cv2.connectedComponentsWithStats(fg, connectivity=8)
         inside: dict[int, list] = {}
         prev_area: dict[int, float] = {}
@@ -365,6 +415,10 @@ class _Detector:
                 continue
             out_c.append(cents[k])
             out_b.append((x, y, x + w, y + h))
+            out_a.append(a)
+        for c, b, a in held_out:
+            out_c.append(c)
+            out_b.append(b)
             out_a.append(a)
         if not out_c:
             return np.empty((0, 2)), np.empty((0, 4)), np.empty(0)
@@ -555,7 +609,9 @@ def _run(path, options, chunk_frames: int | None):
         if assoc is None:
             return None
         pos, pay = assoc.predict(t, with_payload=True)
-        return pos, pay[:, 6] if pay.size else np.empty(0)
+        if not pay.size:
+            return pos, np.empty(0)
+        return pos, pay[:, 6], pay[:, :4], np.hypot(*assoc.velocities().T)
 
     for fb in st.frames_blobs(predict):
         if assoc is None:
