@@ -165,6 +165,11 @@ class Associator:
         pred = self._pos[rows] + self._vel[rows] * dt[:, None]
         return (pred, self._lastpay[rows]) if with_payload else pred
 
+    def live_ids(self, confirmed_only: bool = True) -> np.ndarray:
+        """Ids of the live tracks ("" while tentative), in the order of :meth:`predict`."""
+        rows = np.flatnonzero(self._conf) if confirmed_only else np.arange(self._uid.size)
+        return np.array([self._label.get(int(u), "") for u in self._uid[rows]], dtype=object)
+
     def velocities(self, confirmed_only: bool = True) -> np.ndarray:
         """Velocity estimates (k, 2) of the live tracks, in the order of :meth:`predict`."""
         rows = np.flatnonzero(self._conf) if confirmed_only else np.arange(self._uid.size)

@@ -79,6 +79,7 @@ DEFAULTS = dict(
     split_growth=1.3,  # a blob holding >= 2 tracks is split if it outgrew their last blobs by this
     hold_standing=True,  # keep standing vehicles out of the background model
     stand_speed=0.01,  # a tracked vehicle slower than this (diagonals per second) is standing
+    max_hold=300.0,  # seconds a standing vehicle is held at most
     open_size=0.006,  # opening kernel, fraction of the frame diagonal (removes speckle)
     close_size=0.015,  # closing kernel, fraction of the diagonal (joins a vehicle's parts; larger
     #                    kernels also join vehicles that drive close together)
@@ -135,7 +136,8 @@ def _options(opts: dict) -> dict:
     if o["anchor"] not in ("centroid", "bottom"):
         raise UsageError(f"anchor must be 'centroid' or 'bottom' (got '{o['anchor']}')")
     for k in ("min_area", "max_area", "open_size", "close_size", "gate_frac", "gate_rate_frac", "max_speed_frac",
-              "min_fill", "min_travel", "min_hit_ratio", "split_growth", "gate", "gate_rate", "max_speed"):
+              "min_fill", "min_travel", "min_hit_ratio", "split_growth", "gate", "gate_rate", "max_speed",
+              "stand_speed", "max_hold"):
         v = o[k]
         if v is None:
             continue
@@ -605,19 +607,44 @@ def _run(path, options, chunk_frames: int | None):
     st = _Stream(path, options)
     assoc: Associator | None = None
 
+    extent: dict[str, np.ndarray] = {}  # confirmed track -> (umin, vmin, umax, vmax) so far
+    standing_since: dict[str, float] = {}
+    min_path = st.o["min_travel"] * math.hypot(*st.size)
+    max_hold = float(st.o["max_hold"])
+
     def predict(t):
         if assoc is None:
             return None
         pos, pay = assoc.predict(t, with_payload=True)
         if not pay.size:
             return pos, np.empty(0)
-        return pos, pay[:, 6], pay[:, :4], np.hypot(*assoc.velocities().T)
+        speed = np.hypot(*assoc.velocities().T)
+        # only vehicles that came from somewhere may be held, and not for ever: a blob that
+        # never moved (a lighting artefact) must not be shielded from the background model
+        for j, tid in enumerate(assoc.live_ids()):
+            e = extent.get(tid)
+            if e is None or math.hypot(e[2] - e[0], e[3] - e[1]) < min_path:
+                speed[j] = np.inf
+                continue
+            if speed[j] * st.detector.scale < st.detector.stand_speed:
+                if t - standing_since.setdefault(tid, t) > max_hold:
+                    speed[j] = np.inf
+            else:
+                standing_since.pop(tid, None)
+        return pos, pay[:, 6], pay[:, :4], speed
 
     for fb in st.frames_blobs(predict):
         if assoc is None:
             assoc = st.associator()
         px = st.anchor(fb.centroids, fb.boxes)
-        assoc.step(fb.t, px, payload=np.column_stack([fb.boxes, px, fb.areas]))
+        ids = assoc.step(fb.t, px, payload=np.column_stack([fb.boxes, px, fb.areas]))
+        for tid, (u, v) in zip(ids, px):
+            if tid:
+                e = extent.get(tid)
+                if e is None:
+                    extent[tid] = np.array([u, v, u, v])
+                else:
+                    e[0], e[1], e[2], e[3] = min(e[0], u), min(e[1], v), max(e[2], u), max(e[3], v)
         if chunk_frames and st.frames % chunk_frames == 0:
             det, pay = assoc.drain(with_payload=True)
             if len(det):
