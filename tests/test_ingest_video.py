@@ -409,3 +409,21 @@ def test_without_hold_a_long_wait_splits_the_track(tmp_path):
     path = tmp_path / "wait.avi"
     _waiting_car(path, 10.0)
     assert video.read(path, hold_standing=False).summary["tracks"] == 2
+
+
+def test_cli_homography_maps_real_video_to_metres_and_rejects_degenerate_points(tmp_path, capsys):
+    from tracelab.cli import main
+    from tracelab.tableio import read_detections
+
+    _need_real()
+    out = tmp_path / "cars.parquet"
+    # the picture's corners onto a 20 m x 12 m rectangle
+    H = "0,0:0,0;768,0:20,0;768,432:20,12;0,432:0,12"
+    assert main(["ingest", str(REAL), "--homography", H, "-o", str(out), "-q"]) == 0
+    det = read_detections(out)
+    assert det.n_tracks() == N_REAL_CARS
+    assert det.x.min() >= -0.5 and det.x.max() <= 20.5 and det.y.min() >= -0.5 and det.y.max() <= 12.5
+    capsys.readouterr()
+    assert main(["ingest", str(REAL), "--homography", "0,0:0,0;1,1:1,1;2,2:2,2;3,3:3,3"]) == 2
+    err = capsys.readouterr().err
+    assert "collinear" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

@@ -42,6 +42,13 @@ def register(sub, common) -> None:
     g.add_argument("--frame-rate", type=float, default=None, help="frames per second (frame-numbered tables)")
     g.add_argument("--units", default=None, help="position unit to record in the summary (m, px, ...)")
     g.add_argument("--delimiter", default=None, help="column delimiter (default: detected; 'tab', 'space')")
+    v = p.add_argument_group("video")
+    v.add_argument("--homography", default=None, metavar="POINTS_OR_FILE",
+                   help="pixel -> ground homography: 'u,v:x,y;...' (>= 4 correspondences) or a JSON/YAML "
+                        "calibration file; without it, video tracks stay in pixels")
+    v.add_argument("--roi", default=None, metavar="MASK_OR_POLYGON",
+                   help="region of interest: a mask image, or a polygon 'u,v;u,v;...' in pixels")
+    v.add_argument("--subtractor", choices=["mog2", "knn"], default=None, help="background subtraction (default mog2)")
     a = p.add_argument_group("association (detections without track ids)")
     a.add_argument("--gate", type=float, default=None, help="association gate radius (position units)")
     a.add_argument("--birth-hits", type=int, default=None, help="hits that confirm a track")
@@ -61,7 +68,8 @@ def _options(args) -> dict:
         "salvage": args.salvage,
         "format": args.input_format,
     }
-    for k in ("preset", "columns", "time_unit", "frame_rate", "units", "delimiter", "gate", "birth_hits", "death_misses"):
+    for k in ("preset", "columns", "time_unit", "frame_rate", "units", "delimiter", "gate", "birth_hits", "death_misses",
+              "homography", "roi", "subtractor"):
         v = getattr(args, k)
         if v is not None:
             o[k] = v
