@@ -1201,16 +1201,9 @@ class ArcClassifier:
 
 def _replay(clf: ArcClassifier, tracks: Tracks) -> list:
     """Feed every track, frame by frame (all tracks at once), to ``clf``; per-frame rows."""
-    n = len(tracks)
-    t, x, y, mask = tracks.padded()
-    rows = []
-    for i in range(t.shape[1] if n else 0):
-        idx = np.flatnonzero(mask[:, i])
-        if idx.size == 0:
-            continue
-        d, th, dec = clf.step(idx, t[idx, i], x[idx, i], y[idx, i])
-        rows.append((idx, t[idx, i], clf.filled(idx), d, th, dec, np.zeros(idx.size, dtype=bool)))
-    return rows
+    from tracelab.classify import replay_rows
+
+    return replay_rows(clf, tracks)
 
 
 def classify_tracks(model, tracks: Tracks, rule: str = "exclusion") -> Replay:

@@ -408,15 +408,15 @@ class Replay:
         return out
 
 
-def classify_tracks(model: TrafficModel, tracks: Tracks, rule: str = "exclusion", horizon: float | None = None) -> Replay:
-    """Replay every track of ``tracks`` (times since start) through an :class:`OnlineClassifier`,
-    frame by frame, all tracks at once, and return the per-frame table."""
+def replay_rows(clf, tracks: Tracks, horizon: float | None = None) -> list:
+    """Feed every track to an online classifier ``clf`` (``step(idx, t, x, y)`` returning
+    distances, thresholds and decisions; ``filled(idx)``), frame by frame, all tracks at once
+    (observations after ``horizon`` left out); one tuple of per-frame arrays per step:
+    ``(track, t, k, distances, thresholds, decision, final=False)``."""
     n = len(tracks)
-    clf = OnlineClassifier(model, rule=rule, capacity=max(1, n))
     t, x, y, mask = tracks.padded()
-    if horizon is None:
-        horizon = float(model.grid.values[-1])
-    mask = mask & (t <= horizon + 1e-9)
+    if horizon is not None:
+        mask = mask & (t <= horizon + 1e-9)
     rows = []
     for i in range(t.shape[1] if n else 0):
         idx = np.flatnonzero(mask[:, i])
@@ -424,6 +424,17 @@ def classify_tracks(model: TrafficModel, tracks: Tracks, rule: str = "exclusion"
             continue
         d, th, dec = clf.step(idx, t[idx, i], x[idx, i], y[idx, i])
         rows.append((idx, t[idx, i], clf.filled(idx), d, th, dec, np.zeros(idx.size, dtype=bool)))
+    return rows
+
+
+def classify_tracks(model: TrafficModel, tracks: Tracks, rule: str = "exclusion", horizon: float | None = None) -> Replay:
+    """Replay every track of ``tracks`` (times since start) through an :class:`OnlineClassifier`,
+    frame by frame, all tracks at once, and return the per-frame table."""
+    n = len(tracks)
+    clf = OnlineClassifier(model, rule=rule, capacity=max(1, n))
+    if horizon is None:
+        horizon = float(model.grid.values[-1])
+    rows = replay_rows(clf, tracks, horizon)
     idx = np.arange(n)
     d, th, dec = clf.finish(idx)
     rows.append((idx, np.full(n, model.grid.values[-1]), clf.filled(idx), d, th, dec, np.ones(n, dtype=bool)))

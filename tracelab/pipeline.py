@@ -345,7 +345,9 @@ def _resolve_inputs(sess, logs, test) -> tuple[list[Input], list[str]]:
     for path in every:
         if not path.exists():
             raise InputError(f"{path}: no such file or directory")
-    labels = _source_labels(every)
+    from tracelab.ingest import source_labels
+
+    labels = source_labels(every)
     for role, paths in (("train", logs), ("test", test)):
         for raw in paths:
             path = Path(raw)
@@ -353,19 +355,6 @@ def _resolve_inputs(sess, logs, test) -> tuple[list[Input], list[str]]:
             size = path.stat().st_size if path.is_file() else sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
             out.append(Input(role, path, label, sess.input_hash(path), size))
     return out, notes
-
-
-def _source_labels(paths: list[Path]) -> dict[str, str]:
-    """Source names of the inputs: file names, lengthened by parent folders where two
-    inputs share one (``day1/run.mcap``), as :mod:`tracelab.ingest` names them."""
-    full = [Path(os.path.abspath(p)).parts for p in paths]
-    out = {}
-    for p, parts in zip(paths, full):
-        k = 1
-        while k < len(parts) and sum(1 for q in full if q[-k:] == parts[-k:]) > 1:
-            k += 1
-        out[str(p)] = "/".join(parts[-k:])
-    return out
 
 
 class _Ctx:

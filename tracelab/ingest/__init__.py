@@ -228,7 +228,7 @@ class ChunkStream:
 
     def _run(self) -> Iterator[Detections]:
         fmts = [(p, self.opts.format or detect(p)) for p in self.paths]  # fail early on any bad path
-        self.opts.labels = _labels(self.paths)
+        self.opts.labels = source_labels(self.paths)
         for p, fmt in fmts:
             entry = {"path": str(p), "format": fmt}
             if fmt in ("mcap", "bag", "rosbag2", "rosbag2-storage"):
@@ -293,8 +293,9 @@ class ChunkStream:
             yield det
 
 
-def _labels(paths: list[Path]) -> dict[str, str]:
-    """Source labels: file names, lengthened by parent folders where two inputs share one."""
+def source_labels(paths: list[Path]) -> dict[str, str]:
+    """Source labels: file names, lengthened by parent folders where two inputs share one
+    (``day1/run.mcap``)."""
     full = [Path(os.path.abspath(p)).parts for p in paths]
     out = {}
     for p, parts in zip(paths, full):
