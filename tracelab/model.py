@@ -13,18 +13,22 @@ factor, precomputed once for the online classifier (NOTES.md item 5).
 
 Regularisation (documented choice). An empirical 60x60 covariance from a few hundred smooth
 curves is near-singular, and nearly zero at the grid start where every track is aligned.
-We add, per grid point, the reconstruction uncertainty of a single observed track (the
-median posterior variance of the training reconstructions at that point, ``noise``):
-a classified track is itself a noisy reconstruction, so its distance to a cluster should
-count that noise. On top, a jitter of ``jitter`` (default 1e-6) times the mean diagonal keeps
-the factorisation well conditioned. Both are recorded in the model file.
+We add an *observation term*: a classified track is itself a noisy reconstruction, so its
+distance to a cluster must count that noise. It is ``extra_cov`` when given (the covariance
+of the online reconstruction error, see :func:`tracelab.stages.build_model`), else the median
+posterior variance of the training reconstructions at each grid point (``noise_var``). A
+jitter of ``jitter`` (default 1e-6) times the mean diagonal keeps every factorisation well
+conditioned. The choice is recorded in the model file.
 
 Threshold distributions (NOTES.md item 6, generalised). Clusters are grouped by where they
 start (clusters whose mean start points are within ``group_radius`` of each other, default a
 quarter of the median mean-path length, share an approach). In every group with more than one
 cluster, the *default* cluster is the one whose mean path turns least (the straight movement),
 and for each other cluster j of the group a threshold distribution is the equal-weight W2
-barycenter of the default and j, per dimension.
+barycenter of the default and j, per dimension. The barycenter is taken between the
+movements' own covariances, and the observation term above is added to it afterwards, as to
+every cluster: it describes the classified track, not the movements (taking the barycenter
+of the regularised covariances instead made straight vehicles settle 0.2 s later).
 
 Saved as a versioned ``.npz`` of plain arrays plus a JSON metadata string (no pickle).
 """
@@ -226,14 +230,18 @@ def fit_model(
     for c in range(k):
         r = values[labels == c] - mean[c]  # (J, D, N)
         cov[c] = np.einsum("jdn,jdm->dnm", r, r) / (counts[c] - 1)
-    reg = np.zeros((D, N))
+    # the spread of the movement itself (made positive definite by the jitter), and the
+    # observation term: what a classified track's reconstruction adds to it
+    eye = np.eye(N)
+    cov = cov + (jitter * np.einsum("kdnn->kd", cov) / N)[..., None, None] * eye
+    obs = np.zeros((D, N, N))
     if noise_var is not None:
-        reg = np.median(np.asarray(noise_var, dtype=np.float64), axis=0)
-    cov = cov + np.einsum("dn,nm->dnm", reg, np.eye(N))[None]
+        obs = obs + np.einsum("dn,nm->dnm", np.median(np.asarray(noise_var, dtype=np.float64), axis=0), eye)
     if extra_cov is not None:
-        cov = cov + np.asarray(extra_cov, dtype=np.float64)[None]
-    diag_mean = np.einsum("kdnn->kd", cov) / N
-    cov = cov + (jitter * diag_mean)[..., None, None] * np.eye(N)
+        obs = obs + np.asarray(extra_cov, dtype=np.float64)
+    movement_cov = cov
+    cov = movement_cov + obs[None]
+    cov = cov + (jitter * np.einsum("kdnn->kd", cov) / N)[..., None, None] * eye
     chol = _chol(cov, "a cluster")
 
     # approach groups and default clusters
@@ -262,9 +270,10 @@ def fit_model(
     thr_mean = np.empty((T, D, N))
     thr_cov = np.empty((T, D, N, N))
     for i, (a, b) in enumerate(pairs):
-        m, S = barycenter2(mean[a], cov[a], mean[b], cov[b])
-        thr_mean[i], thr_cov[i] = m, S
-    thr_cov = thr_cov + (jitter * np.einsum("tdnn->td", thr_cov) / N)[..., None, None] * np.eye(N) if T else thr_cov
+        # the barycenter of the two movements, then the same observation term as the clusters
+        m, S = barycenter2(mean[a], movement_cov[a], mean[b], movement_cov[b])
+        thr_mean[i], thr_cov[i] = m, S + obs
+    thr_cov = thr_cov + (jitter * np.einsum("tdnn->td", thr_cov) / N)[..., None, None] * eye if T else thr_cov
     thr_chol = _chol(thr_cov, "a threshold distribution") if T else thr_cov.copy()
     return TrafficModel(
         grid=grid, dims=tuple(dims), mean=mean, cov=cov, chol=chol, counts=counts, groups=groups,
