@@ -65,6 +65,19 @@ def online_step_times(model: TrafficModel, tracks, n_tracks: int = 50, rule: str
     }
 
 
+def _warm_up() -> None:
+    """Import scikit-learn and load the GP kernels (numba's cache) before anything is timed:
+    Table I compares the computations, not a process's start-up (MATLAB's start-up is not in
+    the paper's figures either). The cold-start cost of a whole run is measured by
+    ``bench/run.py``."""
+    import sklearn.cluster  # noqa: F401
+
+    from tracelab.gp.fit import fit
+
+    t = np.linspace(0.0, 1.0, 8)[None, :]
+    fit(t, np.sin(t), np.ones_like(t, dtype=bool))
+
+
 def _finite(x):
     if isinstance(x, dict):
         return {k: _finite(v) for k, v in x.items()}
@@ -118,6 +131,7 @@ def evaluate(
         "paper_table_i_s": PAPER_TABLE_I,
         "runs": {},
     }
+    _warm_up()
     for a in along:
         p = base.replace(along=a)
         tr = stages.train(train_sim.detections, p)
