@@ -199,24 +199,20 @@ def test_associate_frames_unsorted_and_nonfinite_rows():
     assert ids[bad] == "" and set(np.delete(ids, bad)) == {"1"}
 
 
-def test_speed_many_targets():
-    """Many simultaneous targets (bag importer path): association must stay fast."""
-    import time
-
+def test_many_simultaneous_targets():
+    """Many simultaneous targets (bag importer path): every detection kept, one track each
+    (speed is measured by bench/ingest.py, not here)."""
     rng = np.random.default_rng(3)
     n_targets, n_frames = 40, 500
     start = rng.uniform(-200, 200, (n_targets, 2))
     vel = rng.uniform(-10, 10, (n_targets, 2))
     assoc = Associator(gate=2.0)
-    t0 = time.perf_counter()
     for k in range(n_frames):
         tk = 0.1 * k
         assoc.step(tk, start + vel * tk + rng.normal(0, 0.05, (n_targets, 2)))
     det = assoc.finish()
-    dt = time.perf_counter() - t0
     assert len(det) == n_targets * n_frames
     assert det.n_tracks() == n_targets
-    assert n_targets * n_frames / dt > 20_000  # detections per second (generous bound for CI)
 
 
 def test_payload_rows_and_predictions():

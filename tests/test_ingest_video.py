@@ -7,7 +7,6 @@ decoded by OpenCV.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import cv2

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pandas as pd
@@ -41,9 +40,7 @@ def _stat(sess):
 def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
     S = tmp_path / "S"
     log = logs / "train.parquet"
-    t0 = time.perf_counter()
     r1 = pipeline.run([log], session=S, k=3, along="time")
-    cold = time.perf_counter() - t0
     assert _ran(r1) == set(pipeline.STAGES)
     assert set(r1.summary["artifacts"]) >= {
         "detections.parquet", "tracks.parquet", "trajectories.parquet", "clusters.parquet", "model.npz",
@@ -54,12 +51,11 @@ def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
     assert s["clusters"] == 3 and s["accuracy"] >= 0.9 and s["purity"] >= 0.95
     before = _stat(r1.session)
 
-    t0 = time.perf_counter()
     r2 = pipeline.run([log], session=S, k=3, along="time")
-    warm = time.perf_counter() - t0
+    # the cached rerun recomputes nothing and rewrites nothing (its speed, >= 5x, is a
+    # benchmark target: bench/run.py, not a timed unit test on a shared machine)
     assert _ran(r2) == set()
     assert _stat(r2.session) == before  # nothing rewritten
-    assert cold / warm >= 5, (cold, warm)
     for key in ("accuracy", "purity", "clusters", "cluster_sizes", "kept"):
         assert r2.summary[key] == s[key]
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -223,11 +222,6 @@ def test_bad_values():
             simulate(10, realistic=True, **bad)
 
 
-def test_fast():
-    simulate(50)  # warm-up
-    t0 = time.perf_counter()
-    simulate(1000, seed=9)
-    assert time.perf_counter() - t0 < 0.5
 
 
 # ---- CLI ---------------------------------------------------------------------------------

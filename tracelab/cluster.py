@@ -3,8 +3,8 @@
 As in the paper, the features are the reconstructed positions at the first and last grid
 point, ``[x(g_0), y(g_0), x(g_N), y(g_N)]`` (for the arc-length grid: where the track enters
 the gate and where it is a fixed path length later). K is given, or chosen automatically over
-a range by the mean silhouette coefficient (the K with the highest silhouette wins; ties go
-to the smaller K). scikit-learn's KMeans does the k-means++ seeding and Lloyd iterations,
+a range by the mean silhouette coefficient (the smallest K whose silhouette is within 0.01 of
+the highest: past the true number of movements the curve is flat). scikit-learn's KMeans does the k-means++ seeding and Lloyd iterations,
 single-threaded (the data are tiny; threads only cost start-up time).
 """
 
@@ -55,20 +55,23 @@ def cluster(
     n_init: int = 4,
     silhouette_sample: int = 2000,
     min_size: int = 2,
+    silhouette_tol: float = 0.01,
 ) -> ClusterResult:
     """k-means++ on ``features`` (B, F); ``k=None`` picks K in ``k_range`` (inclusive) by
     silhouette, among the K whose every cluster has at least ``min_size`` members (a
-    covariance needs two)."""
+    covariance needs two): the smallest K whose mean silhouette is within
+    ``silhouette_tol`` of the highest."""
 
 
     from threadpoolctl import threadpool_limits
 
     # a few thousand 4-D points: threads only add start-up cost and contend on a busy machine
     with threadpool_limits(1):
-        return _cluster(np.asarray(features, dtype=np.float64), k, k_range, seed, n_init, silhouette_sample, min_size)
+        return _cluster(np.asarray(features, dtype=np.float64), k, k_range, seed, n_init, silhouette_sample, min_size,
+                        silhouette_tol)
 
 
-def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size) -> ClusterResult:
+def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouette_tol) -> ClusterResult:
     from sklearn.cluster import KMeans  # lazy: a cached pipeline run never needs sklearn
 
     n = X.shape[0]
@@ -80,18 +83,20 @@ def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size) -> Cluste
         lo, hi = max(2, k_range[0]), min(k_range[1], n - 1)
         if hi < lo:
             raise UsageError(f"too few tracks ({n}) to choose the number of clusters automatically")
-        best = None
+        fits = {}
         for kk in range(lo, hi + 1):
             km = KMeans(n_clusters=kk, init="k-means++", n_init=n_init, random_state=seed).fit(X)
             if np.bincount(km.labels_, minlength=kk).min() < min_size:
                 continue  # a cluster too small to model (its covariance needs >= 2 tracks)
-            s = _silhouette(X, km.labels_, silhouette_sample, rng)
-            scores[kk] = s
-            if best is None or s > best[0] + 1e-9:
-                best = (s, km)
-        if best is None:
+            scores[kk] = _silhouette(X, km.labels_, silhouette_sample, rng)
+            fits[kk] = km
+        if not fits:
             raise UsageError(f"no K in {lo}..{hi} gives clusters of at least {min_size} tracks each; pass K or more data")
-        km = best[1]
+        # parsimony: the smallest K whose silhouette is within `silhouette_tol` of the best
+        # (past the true number of movements the curve is flat, and splitting an elongated
+        # cluster, e.g. fast and slow vehicles of one movement, can gain a few thousandths)
+        top = max(scores.values())
+        km = fits[min(kk for kk, v in scores.items() if v >= top - silhouette_tol)]
     else:
         km = KMeans(n_clusters=k, init="k-means++", n_init=n_init, random_state=seed).fit(X)
     # relabel by decreasing size, then by centre coordinates, so labels are stable
