@@ -230,24 +230,28 @@ class OnlineReconstructor:
         dt = np.repeat(t - t_prev, 2)
         m_pred, P_pred = ss.predict(m_prev, P_prev, dt, th)
         m_f, P_f, _ = ss.update(m_pred, P_pred, z, s2)
-        k = self.k[idx].copy()
-        k_new = np.searchsorted(self.grid, t + 1e-12, side="right")
+        k = self.k[idx]
+        k_new = np.maximum(np.searchsorted(self.grid, t + 1e-12, side="right"), k)
+        cnt = k_new - k  # grid points each track fills now (usually 0 or 1)
         filled = []
-        while True:
-            sel = np.flatnonzero(k < k_new)
-            if sel.size == 0:
-                break
-            rows = (np.repeat(sel, 2) * 2 + np.tile([0, 1], sel.size))
-            gg = np.repeat(self.grid[k[sel]], 2)
+        total = int(cnt.sum())
+        if total:
+            # every (track, grid point) pair at once; r = 0, 1, ... is the pair's rank within its track
+            sel = np.repeat(np.arange(n), cnt)
+            r = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            rows = np.repeat(sel, 2) * 2 + np.tile([0, 1], total)
+            gg = np.repeat(self.grid[k[sel] + r], 2)
             a = np.clip(gg - np.repeat(t_prev[sel], 2), 0.0, None)
             b = np.clip(np.repeat(t[sel], 2) - gg, 0.0, None)
             mg, Pg = ss.predict(m_prev[rows], P_prev[rows], a, th[rows])
             ms = _rts_interpolate(mg, Pg, b, m_pred[rows], P_pred[rows], m_f[rows])
             fi = np.repeat(first[sel], 2)
             # first observation after a grid point: extrapolate back along the velocity
-            pos = np.where(fi, m_f[rows, 0] - m_f[rows, 1] * b, np.where(b <= 0, m_f[rows, 0], ms[:, 0]))
-            filled.append((idx[sel], pos.reshape(-1, 2)))
-            k[sel] += 1
+            pos = np.where(fi, m_f[rows, 0] - m_f[rows, 1] * b, np.where(b <= 0, m_f[rows, 0], ms[:, 0])).reshape(-1, 2)
+            for rank in range(int(cnt.max())):
+                m_r = r == rank
+                filled.append((idx[sel[m_r]], pos[m_r]))
+        k = k_new
         self.m[idx] = m_f.reshape(-1, 2, 2)
         self.P[idx] = P_f.reshape(-1, 2, 2, 2)
         self.t_last[idx] = t
