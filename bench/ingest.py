@@ -55,8 +55,8 @@ def _best(fn, runs=5):
 
 def throughput(tmp: Path) -> list[dict]:
     import tracelab.ingest as ingest
-    from tracelab import writers
-    from tracelab.simulate import simulate
+    from tracelab.synth import writers
+    from tracelab.synth.simulate import simulate
 
     sample = ROOT / "sample_logs" / "intersection.mcap"
     sim = simulate(n_tracks=1000, seed=0)
@@ -179,8 +179,8 @@ def make_big_mcap(path: Path, gb: float) -> dict:
     from mcap.writer import CompressionType, Writer
 
     from tracelab.ingest.messages import default_typestore
-    from tracelab.logwriters import frames
-    from tracelab.simulate import simulate
+    from tracelab.synth.logwriters import frames
+    from tracelab.synth.simulate import simulate
 
     ts = default_typestore()
     mt = "vision_msgs/msg/Detection2DArray"
@@ -221,8 +221,8 @@ def make_big_mcap(path: Path, gb: float) -> dict:
 _CHILD = r"""
 import json, resource, sys, time
 sys.path.insert(0, sys.argv[1])
-from tracelab.cli import main
-import tracelab.ingest, tracelab.ingest.mcap, tracelab.tableio, pyarrow.parquet, rosbags.typesys
+from tracelab.cli.app import main
+import tracelab.ingest, tracelab.ingest.mcap, tracelab.ingest.tableio, pyarrow.parquet, rosbags.typesys
 base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 t0 = time.perf_counter()
 rc = main(["ingest", sys.argv[2], "-o", sys.argv[3], "-q"])

@@ -15,10 +15,10 @@ import time
 
 import numpy as np
 
-from tracelab import stages
-from tracelab.classify import OnlineClassifier
-from tracelab.detections import Tracks
-from tracelab.simulate import simulate
+from tracelab.method import stages
+from tracelab.method.classify import OnlineClassifier
+from tracelab.data.detections import Tracks
+from tracelab.synth.simulate import simulate
 
 PAPER_STEP_S = 0.04 + 0.0003
 

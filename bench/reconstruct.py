@@ -2,9 +2,9 @@
 
     python bench/reconstruct.py --tracks 1000
 
-1. Generates vehicle tracks with ``tracelab.simulate.simulate`` (the project's simulator;
+1. Generates vehicle tracks with ``tracelab.synth.simulate.simulate`` (the project's simulator;
    if it is not importable a small generator in this file is used, and the output says
-   which) and preprocesses them with ``tracelab.detections.prepare`` (start at 0, 3 s
+   which) and preprocesses them with ``tracelab.data.detections.prepare`` (start at 0, 3 s
    horizon).
 2. scikit-learn: ``GaussianProcessRegressor`` with a custom kernel implementing exactly
    tracelab's model (Wiener velocity + the diffuse start terms sigma_p^2 + sigma_v^2 s s'
@@ -12,7 +12,7 @@
    sigma2; the prior mean line is subtracted from the targets), hyperparameters fitted by
    sklearn's L-BFGS-B with restarts, then prediction on the grid.  Timed on a random
    subset of tracks (both dimensions) and scaled linearly to all tracks.
-3. tracelab: ``tracelab.gp.fit.reconstruct`` (fit + smooth) of all tracks, both
+3. tracelab: ``tracelab.method.gp.fit.reconstruct`` (fit + smooth) of all tracks, both
    dimensions, on ``np.linspace(0, 3, 60)``.
 
 Prints the log-likelihood agreement on the subset and the times; the last line is
@@ -35,9 +35,9 @@ from sklearn.gaussian_process import GaussianProcessRegressor  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 from sklearn.gaussian_process.kernels import Hyperparameter, Kernel  # noqa: E402
 
-from tracelab.detections import Detections, prepare  # noqa: E402
-from tracelab.gp import statespace as ss  # noqa: E402
-from tracelab.gp.fit import SIGMA_FLOOR, reconstruct  # noqa: E402
+from tracelab.data.detections import Detections, prepare  # noqa: E402
+from tracelab.method.gp import statespace as ss  # noqa: E402
+from tracelab.method.gp.fit import SIGMA_FLOOR, reconstruct  # noqa: E402
 
 
 class WienerVelocityDiffuse(Kernel):
@@ -148,13 +148,13 @@ def main(argv=None):
     a = ap.parse_args(argv)
 
     try:
-        from tracelab.simulate import simulate
+        from tracelab.synth.simulate import simulate
 
         det = simulate(n_tracks=a.tracks, seed=a.seed).detections
-        gen = "tracelab.simulate.simulate"
+        gen = "tracelab.synth.simulate.simulate"
     except ImportError:
         det = own_generator(a.tracks, a.seed)
-        gen = "bench/reconstruct.py own_generator (tracelab.simulate not importable)"
+        gen = "bench/reconstruct.py own_generator (tracelab.synth.simulate not importable)"
     tracks, rep = prepare(det)
     B = len(tracks)
     grid = np.linspace(0.0, 3.0, 60)

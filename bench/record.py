@@ -2,7 +2,7 @@
 
 Simulates a training and a test set (paper mode, one approach), reconstructs, clusters
 (K = 3), fits the model and classifies the test set with the ordinary stages, then times only
-:func:`tracelab.record.write_recording`. Targets (issue 5): written in under 3 s, file under
+:func:`tracelab.sinks.rerun.record.write_recording`. Targets (issue 5): written in under 3 s, file under
 50 MB. Prints the figures and their ratio to the targets, for the default replay cap
 (``DEFAULT_MAX_REPLAY`` test tracks) and for every test track replayed.
 
@@ -23,9 +23,9 @@ TARGET_MB = 50.0
 
 
 def build(n: int, seed: int = 0):
-    from tracelab import stages
-    from tracelab.classify import online_values
-    from tracelab.simulate import simulate
+    from tracelab.method import stages
+    from tracelab.method.classify import online_values
+    from tracelab.synth.simulate import simulate
 
     p = stages.Params(k=3)
     t0 = time.perf_counter()
@@ -33,7 +33,7 @@ def build(n: int, seed: int = 0):
     test_sim = simulate(n_tracks=n, seed=seed + 1)
     tr = stages.train(train_sim.detections, p)
     te = stages.test(tr.model, test_sim.detections, p)
-    from tracelab.classify import OnlineClassifier
+    from tracelab.method.classify import OnlineClassifier
 
     values = online_values(OnlineClassifier(tr.model, capacity=len(te.tracks)).recon, te.tracks,
                            horizon=float(tr.model.grid.values[-1]))
@@ -43,8 +43,8 @@ def build(n: int, seed: int = 0):
 
 
 def main(argv=None) -> int:
-    from tracelab.record import DEFAULT_MAX_REPLAY, TestInput, TrainInput, write_recording
-    import tracelab.record as record
+    from tracelab.sinks.rerun.record import DEFAULT_MAX_REPLAY, TestInput, TrainInput, write_recording
+    import tracelab.sinks.rerun.record as record
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tracks", type=int, default=1000)

@@ -77,7 +77,7 @@ def main(argv=None) -> int:
     work = Path(a.keep or tempfile.mkdtemp(prefix="tracelab-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(ROOT))
-    from tracelab.pipeline import sample_logs
+    from tracelab.pipeline.core import sample_logs
 
     sample = sample_logs()
     print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; python {sys.version.split()[0]}")
@@ -106,8 +106,8 @@ def main(argv=None) -> int:
     print(f"  heavy modules imported by the cached run: {', '.join(heavy) or 'none'}")
 
     # 10k tracks: peak memory
-    from tracelab.simulate import simulate
-    from tracelab.tableio import write_detections, write_labels
+    from tracelab.synth.simulate import simulate
+    from tracelab.ingest.tableio import write_detections, write_labels
 
     big = work / f"sim{a.tracks_large}.parquet"
     if not big.exists():

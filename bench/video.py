@@ -1,6 +1,6 @@
 """Video importer benchmark: frames per second on one core, memory against video length.
 
-Renders 640x480 synthetic traffic videos (tracelab.videosim, simulator traffic) of
+Renders 640x480 synthetic traffic videos (tracelab.synth.videosim, simulator traffic) of
 ``--seconds`` and of three times as long, then ingests each in a fresh process pinned to
 one CPU (``os.sched_setaffinity``) with ``cv2.setNumThreads(1)``, and reports ingest
 frames per second (decode + detection + tracking) and the peak RSS of each run.
@@ -39,8 +39,8 @@ print(json.dumps({"frames": res.frames, "seconds": dt, "fps": res.frames / dt, "
 
 
 def render(path: Path, seconds: float, fps: float, seed: int) -> dict:
-    from tracelab.simulate import simulate
-    from tracelab.videosim import render_video
+    from tracelab.synth.simulate import simulate
+    from tracelab.synth.videosim import render_video
 
     n = max(8, int(seconds * 0.8))  # about 0.8 vehicles entering per second over 4 approaches
     sim = simulate(n, seed=seed, approaches=4, realistic=True)

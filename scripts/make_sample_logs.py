@@ -6,7 +6,7 @@ Run from the project root::
     python scripts/make_sample_logs.py --out DIR  # elsewhere
 
 Contents (all through the real writers of ``tracelab simulate --format``, i.e.
-``tracelab.writers`` -> ``tracelab.logwriters`` / ``tracelab.tableio``):
+``tracelab.synth.writers`` -> ``tracelab.synth.logwriters`` / ``tracelab.ingest.tableio``):
 
 * ``small.*`` — 20 vehicles (paper setup, seed 0) in every format: ``small.mcap`` (ROS 2
   CDR ``vision_msgs/Detection2DArray``), ``small-json.mcap`` (JSON messages),
@@ -52,8 +52,8 @@ SMALL = {
 
 
 def _write(out: Path, fmt: str, sim, opts: dict) -> None:
-    from tracelab import writers
-    from tracelab.tableio import labels_path_for, write_labels
+    from tracelab.synth import writers
+    from tracelab.ingest.tableio import labels_path_for, write_labels
 
     if out.exists():
         shutil.rmtree(out) if out.is_dir() else out.unlink()
@@ -62,7 +62,7 @@ def _write(out: Path, fmt: str, sim, opts: dict) -> None:
 
 
 def make(out_dir: Path) -> list[Path]:
-    from tracelab.simulate import simulate
+    from tracelab.synth.simulate import simulate
 
     out_dir.mkdir(parents=True, exist_ok=True)
     small = simulate(n_tracks=SMALL_TRACKS, seed=SEED)

@@ -7,8 +7,8 @@ The Python API mirrors the CLI (see :mod:`tracelab.api`)::
     model = tracelab.Session("tracelab-session").model()
 
 ``tracelab.api.classify`` and ``tracelab.api.audit`` mirror ``tracelab classify`` and
-``tracelab audit`` (they are not re-exported here: ``tracelab.classify`` and
-``tracelab.audit`` are the modules of the same names). Imports are lazy, so
+``tracelab audit`` (they are not re-exported here: ``tracelab.method.classify`` and
+``tracelab.pipeline.audit`` are the modules of the same names). Imports are lazy, so
 ``import tracelab`` costs nothing.
 """
 

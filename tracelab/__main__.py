@@ -1,3 +1,3 @@
-from tracelab.cli import main
+from tracelab.cli.app import main
 
 raise SystemExit(main())

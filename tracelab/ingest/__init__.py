@@ -25,7 +25,7 @@ older layouts, geometry_msgs Point/Pose(WithCovariance)Stamped, nav_msgs/Odometr
 autoware TrackedObjects, plain ``x``/``y`` messages such as turtlesim/Pose, foxglove
 SceneUpdate, JSON with field paths); vision_msgs 4.x Detection2DArray is read straight
 from its CDR / ROS 1 bytes when the stored schema has exactly that layout. Detections
-without ids are associated into tracks (``tracelab.associate``).
+without ids are associated into tracks (``tracelab.ingest.associate``).
 
 Options (keywords of :func:`open` / :func:`iter_chunks`):
 
@@ -62,7 +62,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
-from tracelab.detections import Detections
+from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
 from tracelab.ingest.summary import DEFAULT_CHUNK, Collector, Summary
 
@@ -187,7 +187,7 @@ def detect(path) -> str:
     if suffix in VIDEO_SUFFIXES or _is_video_magic(head):
         return "video"
     if len(path.suffixes) >= 2 and path.suffixes[-2].lower() == ".csv" and suffix in (".gz", ".bz2", ".zst", ".lz4"):
-        return "table"  # compressed canonical CSV (read through tracelab.tableio)
+        return "table"  # compressed canonical CSV (read through tracelab.ingest.tableio)
     if suffix in (".mcap", ".bag", ".db3"):
         raise FormatError(f"{path}: not a valid {suffix[1:]} file (its first bytes are not the {suffix[1:]} magic)")
     if b"\x00" in head:

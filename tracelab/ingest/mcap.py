@@ -24,7 +24,7 @@ import struct
 from pathlib import Path
 from typing import Iterator
 
-from tracelab.detections import Detections
+from tracelab.data.detections import Detections
 from tracelab.errors import FormatError
 from tracelab.ingest.messages import TopicContext, fast_cdr, find_adapter, normalise_type, ros_msgtype, types_from_definition, vision4_layout
 from tracelab.ingest.summary import Collector, Summary

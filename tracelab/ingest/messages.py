@@ -8,7 +8,7 @@ An adapter turns one decoded message into detections::
 object, a protobuf message or a plain ``dict`` (JSON channels); :func:`get` reads a field
 from any of them. ``stamp_ns`` is the header stamp (``None`` when the message has none; the
 reader then uses the log time). A ``track_id`` of ``None`` means "no id in the message":
-those detections are associated into tracks frame to frame (``tracelab.associate``).
+those detections are associated into tracks frame to frame (``tracelab.ingest.associate``).
 ``ctx`` is the :class:`TopicContext` of the topic (its name, the id derived from it, the
 user's field options).
 

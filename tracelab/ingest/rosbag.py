@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from tracelab.detections import Detections
+from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, TracelabError
 from tracelab.ingest.messages import TopicContext, default_typestore, fast_cdr, find_adapter, normalise_type, types_from_definition, vision4_layout
 from tracelab.ingest.summary import Collector, Summary

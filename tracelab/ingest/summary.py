@@ -2,11 +2,11 @@
 
 :class:`Summary` counts everything: messages read, detections produced, messages skipped
 and rows dropped by reason, per-topic figures, warnings. :class:`Collector` turns adapter
-rows into bounded :class:`~tracelab.detections.Detections` chunks, interning track-id and
+rows into bounded :class:`~tracelab.data.detections.Detections` chunks, interning track-id and
 source strings (one ``str`` object per distinct id, not per row), dropping non-finite
 positions (counted), counting times that go backwards within a track and ids that occur
 in more than one source, and routing id-less detections through frame-to-frame
-association (``tracelab.associate``).
+association (``tracelab.ingest.associate``).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import numpy as np
 
-from tracelab.detections import Detections
+from tracelab.data.detections import Detections
 from tracelab.errors import UsageError
 
 __all__ = ["Summary", "Collector", "DEFAULT_CHUNK"]
@@ -94,16 +94,16 @@ class Summary:
 
 class _AssocState:
     """Frame-to-frame association for one source whose detections carry no ids
-    (``tracelab.associate.Associator``; rows come out as tracks end, via ``drain``)."""
+    (``tracelab.ingest.associate.Associator``; rows come out as tracks end, via ``drain``)."""
 
     DRAIN_EVERY = 256
 
     def __init__(self, opts: dict, tstat: dict):
         try:
-            from tracelab.associate import Associator
+            from tracelab.ingest.associate import Associator
         except ImportError as e:  # the association module is another engineer's
             raise UsageError(
-                "these detections carry no track ids and tracelab.associate is not available "
+                "these detections carry no track ids and tracelab.ingest.associate is not available "
                 f"to associate them ({e})"
             ) from None
         kw = {k: v for k, v in opts.items() if v is not None}

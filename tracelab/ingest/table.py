@@ -6,7 +6,7 @@ Presets (auto-detected from the header / first line; force one with ``preset=``)
 preset          columns                                                      time
 =============== ============================================================ =========
 ``canonical``   ``t, track_id, x, y[, source]`` (tracelab's own, see         seconds
-                ``tracelab.tableio``: same schema and version check, but
+                ``tracelab.ingest.tableio``: same schema and version check, but
                 streamed in batches; compressed CSV goes through tableio)
 ``interaction`` ``track_id, frame_id, timestamp_ms, x, y, ...`` (INTERACTION) ms
 ``frames``      no header, whitespace / tab separated ``frame id x y ...``   frames
@@ -33,7 +33,7 @@ from typing import Iterator
 
 import numpy as np
 
-from tracelab.detections import Detections
+from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
 from tracelab.ingest.summary import Collector, Summary
 
@@ -215,9 +215,9 @@ def layout(path: Path, fmt: str, opts) -> dict:
 
 def _check_schema_version(path: Path, schema) -> None:
     """A Parquet file written by tracelab carries ``tracelab.schema``; refuse other versions
-    (the same rule as ``tracelab.tableio.read_detections``)."""
+    (the same rule as ``tracelab.ingest.tableio.read_detections``)."""
     try:
-        from tracelab.tableio import SCHEMA, SCHEMA_KEY
+        from tracelab.ingest.tableio import SCHEMA, SCHEMA_KEY
     except ImportError:  # pragma: no cover - tableio is part of the package
         return
     ver = (schema.metadata or {}).get(SCHEMA_KEY.encode())
@@ -314,8 +314,8 @@ _COMPRESSED = (".gz", ".bz2", ".zst", ".lz4")
 
 
 def _read_compressed(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
-    """A compressed canonical CSV, read whole through ``tracelab.tableio``."""
-    from tracelab.tableio import read_detections
+    """A compressed canonical CSV, read whole through ``tracelab.ingest.tableio``."""
+    from tracelab.ingest.tableio import read_detections
 
     det = read_detections(path)
     summary.inputs[-1]["preset"] = "canonical"

@@ -45,10 +45,10 @@ from typing import Iterator
 
 import numpy as np
 
-from tracelab.associate import Associator
-from tracelab.detections import Detections
+from tracelab.ingest.associate import Associator
+from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
-from tracelab.homography import Homography, resolve as resolve_homography
+from tracelab.ingest.homography import Homography, resolve as resolve_homography
 
 # FFmpeg prints its own complaints ("moov atom not found", "overread") on stderr; the
 # importer's one-line errors and summary say it all.  Read by OpenCV when FFmpeg is first
@@ -675,7 +675,7 @@ def iter_chunks(path, *, chunk_frames: int = 500, **options) -> Iterator[Detecti
 def read(path, *, homography=None, roi=None, subtractor: str = "mog2", **options) -> VideoResult:
     """Read a video into tracks; see the module docstring and :data:`DEFAULTS`.
 
-    ``homography``: anything :func:`tracelab.homography.resolve` accepts (point string,
+    ``homography``: anything :func:`tracelab.ingest.homography.resolve` accepts (point string,
     calibration file, 3x3 matrix); ``roi``: a mask image path, a polygon ``"u,v;u,v;..."``
     or an (h, w) array.  Returns a :class:`VideoResult` (detections sorted by track, then
     time; ``source`` is the file name).

@@ -1,0 +1,273 @@
+"""Message adapters, each on a log written by the real library (mcap_ros2, mcap_protobuf,
+mcap JSON, rosbags)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import tracelab.ingest as ingest
+from tracelab.ingest.messages import ADAPTERS, default_typestore, get_path, id_from_topic, normalise_type
+
+
+def _stamp(i):
+    ns = 10**9 + i * 10**8
+    return ns, {"sec": ns // 10**9, "nanosec": ns % 10**9}
+
+
+def _ros2_mcap(path: Path, topic: str, msgtype: str, msgs, ts=None):
+    from mcap_ros2.writer import Writer
+
+    ts = ts or default_typestore()
+    with path.open("wb") as f:
+        w = Writer(f)
+        s = w.register_msgdef(msgtype, ts.generate_msgdef(msgtype, ros_version=2)[0])
+        for ns, m in msgs:
+            w.write_message(topic, s, m, log_time=ns)
+        w.finish()
+    return path
+
+
+def test_registry_names_and_helpers():
+    for name in [
+        "vision_msgs/Detection2DArray", "vision_msgs/Detection3DArray", "geometry_msgs/PointStamped",
+        "geometry_msgs/PoseStamped", "geometry_msgs/PoseWithCovarianceStamped", "nav_msgs/Odometry",
+        "autoware_perception_msgs/TrackedObjects", "autoware_auto_perception_msgs/TrackedObjects",
+        "turtlesim/Pose", "foxglove.SceneUpdate",
+    ]:
+        assert name in ADAPTERS
+    assert normalise_type("vision_msgs/msg/Detection2DArray") == "vision_msgs/Detection2DArray"
+    assert id_from_topic("/turtle1/pose") == "turtle1" and id_from_topic("/fleet/17/odom") == "17"
+    assert get_path({"a": [{"b": 3}]}, "a.0.b") == 3
+
+
+def test_detection3darray(tmp_path):
+    msgs = []
+    for i in range(5):
+        ns, st = _stamp(i)
+        msgs.append((ns, {"header": {"stamp": st}, "detections": [
+            {"id": "truck", "bbox": {"center": {"position": {"x": float(i), "y": 1.0, "z": 0.0}, "orientation": {"w": 1.0}}, "size": {"x": 1.0, "y": 1.0, "z": 1.0}}},
+        ]}))
+    p = _ros2_mcap(tmp_path / "d3.mcap", "/objects", "vision_msgs/msg/Detection3DArray", msgs)
+    det = ingest.open(p).detections
+    assert set(det.track_id) == {"truck"} and det.x.tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
+    np.testing.assert_allclose(det.t, [1.0, 1.1, 1.2, 1.3, 1.4])
+
+
+def test_pose_with_covariance_and_odometry_ids(tmp_path):
+    msgs = []
+    for i in range(4):
+        ns, st = _stamp(i)
+        msgs.append((ns, {"header": {"stamp": st, "frame_id": "odom"}, "child_frame_id": f"robot{i % 2}", "pose": {"pose": {"position": {"x": float(i), "y": 2.0}, "orientation": {"w": 1.0}}}}))
+    p = _ros2_mcap(tmp_path / "odom.mcap", "/fleet/odom", "nav_msgs/msg/Odometry", msgs)
+    assert set(ingest.open(p).detections.track_id) == {"fleet"}  # from the topic name
+    res = ingest.open(p, id_field="child_frame_id")
+    assert sorted(set(res.detections.track_id)) == ["robot0", "robot1"]
+    msgs = [(ns, {"header": m["header"], "pose": m["pose"]}) for ns, m in msgs]
+    p = _ros2_mcap(tmp_path / "pwc.mcap", "/car3/pose", "geometry_msgs/msg/PoseWithCovarianceStamped", msgs)
+    det = ingest.open(p).detections
+    assert set(det.track_id) == {"car3"} and det.y.tolist() == [2.0] * 4
+
+
+def test_point_stamped(tmp_path):
+    msgs = [(_stamp(i)[0], {"header": {"stamp": _stamp(i)[1]}, "point": {"x": float(i), "y": -1.0, "z": 0.0}}) for i in range(3)]
+    p = _ros2_mcap(tmp_path / "pt.mcap", "/ped5/position", "geometry_msgs/msg/PointStamped", msgs)
+    det = ingest.open(p).detections
+    assert set(det.track_id) == {"ped5"} and det.x.tolist() == [0.0, 1.0, 2.0]
+
+
+AUTOWARE = {
+    "unique_identifier_msgs/msg/UUID": "uint8[16] uuid\n",
+    "autoware_perception_msgs/msg/TrackedObjectKinematics": "geometry_msgs/PoseWithCovariance pose_with_covariance\nuint8 orientation_availability\n",
+    "autoware_perception_msgs/msg/TrackedObject": (
+        "unique_identifier_msgs/UUID object_id\nfloat32 existence_probability\n"
+        "autoware_perception_msgs/TrackedObjectKinematics kinematics\n"
+    ),
+    "autoware_perception_msgs/msg/TrackedObjects": "std_msgs/Header header\nautoware_perception_msgs/TrackedObject[] objects\n",
+}
+
+
+def test_autoware_tracked_objects_uuid(tmp_path):
+    from rosbags.typesys import get_types_from_msg
+
+    ts = default_typestore()
+    for name, text in AUTOWARE.items():
+        ts.register(get_types_from_msg(text, name))
+    uid_a, uid_b = list(range(16)), [255] * 16
+    msgs = []
+    for i in range(3):
+        ns, st = _stamp(i)
+        objs = [
+            {"object_id": {"uuid": u}, "existence_probability": 1.0, "kinematics": {"pose_with_covariance": {"pose": {"position": {"x": float(i) + k, "y": 0.0}, "orientation": {"w": 1.0}}, "covariance": [0.0] * 36}}}
+            for k, u in enumerate((uid_a, uid_b))
+        ]
+        msgs.append((ns, {"header": {"stamp": st}, "objects": objs}))
+    p = _ros2_mcap(tmp_path / "aw.mcap", "/perception/object_recognition/tracking/objects", "autoware_perception_msgs/msg/TrackedObjects", msgs, ts)
+    det = ingest.open(p).detections
+    assert sorted(set(det.track_id)) == [bytes(uid_a).hex(), bytes(uid_b).hex()]
+    assert len(det) == 6
+
+
+def test_foxglove_scene_update_protobuf(tmp_path):
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from mcap_protobuf.writer import Writer
+
+    p = tmp_path / "scene.mcap"
+    with p.open("wb") as f:
+        w = Writer(f)
+        for i in range(4):
+            ns = 10**9 + i * 10**8
+            m = SceneUpdate()
+            for k in range(2):
+                e = m.entities.add()
+                e.id = f"car{k}"
+                e.frame_id = "map"
+                e.timestamp.seconds = ns // 10**9
+                e.timestamp.nanos = ns % 10**9
+                c = e.cubes.add()
+                c.pose.position.x = float(i)
+                c.pose.position.y = float(k)
+            w.write_message(topic="/scene", message=m, log_time=ns, publish_time=ns)
+        w.finish()
+    res = ingest.open(p)
+    det = res.detections
+    assert sorted(set(det.track_id)) == ["car0", "car1"] and len(det) == 8
+    np.testing.assert_allclose(np.unique(det.t), [1.0, 1.1, 1.2, 1.3])
+    assert res.summary["topics"]["scene.mcap:/scene"]["adapter"] == "foxglove.SceneUpdate"
+
+
+def _json_mcap(path: Path, topic: str, schema_name: str, msgs):
+    from mcap.writer import Writer
+
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(name=schema_name, encoding="jsonschema", data=json.dumps({"type": "object"}).encode())
+        cid = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        for ns, m in msgs:
+            w.add_message(channel_id=cid, log_time=ns, publish_time=ns, data=json.dumps(m).encode())
+        w.finish()
+    return path
+
+
+def test_foxglove_scene_update_json(tmp_path):
+    msgs = []
+    for i in range(3):
+        ns, _ = _stamp(i)
+        msgs.append((ns, {"entities": [{"id": "bus", "timestamp": {"sec": ns // 10**9, "nsec": ns % 10**9}, "spheres": [{"pose": {"position": {"x": i, "y": 3}}}]}]}))
+    det = ingest.open(_json_mcap(tmp_path / "sj.mcap", "/scene", "foxglove.SceneUpdate", msgs)).detections
+    assert set(det.track_id) == {"bus"} and det.x.tolist() == [0.0, 1.0, 2.0]
+
+
+def test_json_with_configurable_field_paths(tmp_path):
+    msgs = [(_stamp(i)[0], {"time": 5.0 + i, "objs": [{"uid": 7, "p": {"e": i, "n": 1}}, {"uid": 8, "p": {"e": -i, "n": 2}}]}) for i in range(3)]
+    p = _json_mcap(tmp_path / "custom.mcap", "/my/tracks", "acme.Tracks", msgs)
+    res = ingest.open(p)
+    assert len(res.detections) == 0 and res.summary["skipped"] == {"no_adapter": 3}
+    res = ingest.open(p, json_fields={"list": "objs", "id": "uid", "x": "p.e", "y": "p.n", "t": "time"})
+    det = res.detections
+    assert sorted(set(det.track_id)) == ["7", "8"] and len(det) == 6
+    np.testing.assert_allclose(sorted(set(det.t.tolist())), [5.0, 6.0, 7.0])
+
+
+ROS1_VISION = {
+    # the older layout: bbox.center is a geometry_msgs/Pose2D (x, y, theta), id in tracking_id
+    "vision_msgs/msg/BoundingBox2D": "geometry_msgs/Pose2D center\nfloat64 size_x\nfloat64 size_y\n",
+    "vision_msgs/msg/Detection2D": "std_msgs/Header header\nvision_msgs/BoundingBox2D bbox\nbool is_tracking\nstring tracking_id\n",
+    "vision_msgs/msg/Detection2DArray": "std_msgs/Header header\nvision_msgs/Detection2D[] detections\n",
+}
+
+
+def test_ros1_bag_older_vision_layout_with_tracking_id(tmp_path):
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    from tracelab.synth.logwriters import _to_obj
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    for name, text in ROS1_VISION.items():
+        ts.register(get_types_from_msg(text, name))
+    p = tmp_path / "old.bag"
+    mt = "vision_msgs/msg/Detection2DArray"
+    with Writer(p) as w:
+        c = w.add_connection("/detections", mt, typestore=ts)
+        for i in range(5):
+            ns, st = _stamp(i)
+            m = {"header": {"stamp": st}, "detections": [{"bbox": {"center": {"x": float(i), "y": 4.0}}, "is_tracking": True, "tracking_id": "t9"}]}
+            w.write(c, ns, ts.serialize_ros1(_to_obj(ts, mt, m), mt))
+    det = ingest.open(p).detections
+    assert set(det.track_id) == {"t9"} and det.x.tolist() == [0.0, 1.0, 2.0, 3.0, 4.0] and set(det.y) == {4.0}
+
+
+def test_plain_xy_fallback_for_unknown_types(tmp_path):
+    from rosbags.typesys import get_types_from_msg
+
+    ts = default_typestore()
+    ts.register(get_types_from_msg("float32 x\nfloat32 y\nfloat32 heading\n", "robot_msgs/msg/Pose2DLite"))
+    msgs = [(_stamp(i)[0], {"x": float(i), "y": 1.5, "heading": 0.0}) for i in range(3)]
+    res = ingest.open(_ros2_mcap(tmp_path / "xy.mcap", "/bot2/pose", "robot_msgs/msg/Pose2DLite", msgs, ts))
+    assert res.summary["topics"]["xy.mcap:/bot2/pose"]["adapter"] == "plain_xy"
+    assert set(res.detections.track_id) == {"bot2"} and res.detections.x.tolist() == [0.0, 1.0, 2.0]
+
+
+def test_fast_cdr_path_matches_generic(tmp_path):
+    from mcap.reader import make_reader
+
+    from tracelab.data.detections import Detections
+    from tracelab.ingest.messages import TopicContext, decode_detection2darray_cdr, vision4_layout
+    from tracelab.synth.logwriters import write_mcap
+
+    d = Detections.from_arrays(np.tile(np.arange(5) * 0.1, 2), ["a"] * 5 + ["bb"] * 5, np.random.rand(10), np.random.rand(10))
+    p = write_mcap(tmp_path / "h.mcap", d, hypotheses=2)
+    ts = default_typestore()
+    assert vision4_layout(ts)
+    with p.open("rb") as f:
+        for sch, _, m in make_reader(f).iter_messages():
+            fast = decode_detection2darray_cdr(m.data)
+            slow = ADAPTERS["vision_msgs/Detection2DArray"](ts.deserialize_cdr(m.data, sch.name), TopicContext("/tracks"))
+            assert fast == slow
+    with pytest.raises(ValueError):
+        decode_detection2darray_cdr(b"\x00\x00\x00\x00" + b"\x00" * 8)  # big endian: not handled
+
+
+def test_ros2idl_schema(tmp_path):
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_types_from_idl, get_typestore
+
+    idl = "module my_msgs {\n  module msg {\n    struct Pt {\n      double x;\n      double y;\n    };\n  };\n};\n"
+    ts = get_typestore(Stores.EMPTY)
+    ts.register(get_types_from_idl(idl))
+    Pt = ts.types["my_msgs/msg/Pt"]
+    p = tmp_path / "idl.mcap"
+    with p.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        sid = w.register_schema(name="my_msgs/msg/Pt", encoding="ros2idl", data=idl.encode())
+        cid = w.register_channel(topic="/walker3/position", message_encoding="cdr", schema_id=sid)
+        for i in range(3):
+            t = 10**9 * (i + 1)
+            w.add_message(channel_id=cid, log_time=t, publish_time=t, data=bytes(ts.serialize_cdr(Pt(x=float(i), y=7.0), "my_msgs/msg/Pt")))
+        w.finish()
+    det = ingest.open(p).detections
+    assert set(det.track_id) == {"walker3"} and det.x.tolist() == [0.0, 1.0, 2.0]
+    np.testing.assert_allclose(det.t, [1.0, 2.0, 3.0])
+
+
+def test_fast_ros1_path_matches_generic(tmp_path):
+    from rosbags.rosbag1 import Reader
+
+    from tracelab.data.detections import Detections
+    from tracelab.ingest.messages import TopicContext, decode_detection2darray_ros1, vision4_layout
+    from tracelab.synth.logwriters import write_bag
+
+    d = Detections.from_arrays(np.tile(np.arange(5) * 0.1 + 3, 2), ["a"] * 5 + ["bb"] * 5, np.random.rand(10), np.random.rand(10))
+    p = write_bag(tmp_path / "h.bag", d, hypotheses=2)
+    ts = default_typestore("noetic")
+    assert vision4_layout(ts, ros1=True) and not vision4_layout(ts, ros1=False)
+    with Reader(p) as r:
+        for c, _, raw in r.messages():
+            slow = ADAPTERS["vision_msgs/Detection2DArray"](ts.deserialize_ros1(raw, c.msgtype), TopicContext("/tracks"))
+            assert decode_detection2darray_ros1(raw) == slow

@@ -1,0 +1,120 @@
+"""Track tables: presets, column mapping, units, streaming."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+import tracelab.ingest as ingest
+from tracelab.errors import InputError, UsageError
+
+
+def test_interaction_preset(tmp_path):
+    p = tmp_path / "vehicle_tracks_000.csv"
+    p.write_text(
+        "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width\n"
+        "1,1,100,car,1000.5,980.1,1,0,0,4,2\n"
+        "1,2,200,car,1000.6,980.2,1,0,0,4,2\n"
+        "2,1,100,car,990.0,970.0,0,1,0,4,2\n"
+    )
+    res = ingest.open(p)
+    det = res.detections
+    assert res.summary["inputs"][0]["preset"] == "interaction"
+    assert det.track_id.tolist() == ["1", "1", "2"]
+    np.testing.assert_allclose(det.t, [0.1, 0.2, 0.1])
+    assert set(det.source) == {"vehicle_tracks_000.csv"}
+
+
+def test_canonical_with_source_column_keeps_sources(tmp_path):
+    p = tmp_path / "c.csv"
+    p.write_text("t,track_id,x,y,source\n0,1,0,0,camA\n0.1,1,1,0,camA\n0,1,5,5,camB\n")
+    res = ingest.open(p)
+    assert res.detections.n_tracks() == 2
+    assert res.summary["duplicate_ids_across_sources"] == 1
+
+
+def test_whitespace_frames_with_frame_rate(tmp_path):
+    p = tmp_path / "eth.txt"
+    p.write_text("0   1   1.5   2.5\n10  1   1.6   2.6\n10  2   -1.0  0.0\n20  1   1.7   2.7\n")
+    res = ingest.open(p, frame_rate=25, units="m")
+    det = res.detections
+    np.testing.assert_allclose(det.t, [0.0, 0.4, 0.4, 0.8])
+    assert det.track_id.tolist() == ["1", "1", "2", "1"]
+    assert res.summary["units"] == {"t": "s", "x": "m", "y": "m"}
+
+
+def test_general_mapping_with_time_unit_on_parquet(tmp_path):
+    p = tmp_path / "m.parquet"
+    pq.write_table(pa.table({"stamp_us": [0, 500_000, 1_000_000], "obj": ["a", "a", "a"], "e": [0.0, 1.0, 2.0], "n": [1.0, 1.0, 1.0]}), p)
+    with pytest.raises(InputError, match="columns found: stamp_us, obj, e, n"):
+        ingest.open(p)
+    res = ingest.open(p, columns="t=stamp_us,id=obj,x=e,y=n", time_unit="us")
+    np.testing.assert_allclose(res.detections.t, [0.0, 0.5, 1.0])
+    assert res.summary["inputs"][0]["format"] == "parquet"
+
+
+def test_mapping_errors_are_usage_errors(tmp_path):
+    p = tmp_path / "m.csv"
+    p.write_text("a,b,c,d\n0,1,2,3\n")
+    with pytest.raises(UsageError, match="missing y"):
+        ingest.open(p, columns={"t": "a", "id": "b", "x": "c"})
+    with pytest.raises(InputError, match="column 'zz'"):
+        ingest.open(p, columns={"t": "a", "id": "b", "x": "c", "y": "zz"})
+    with pytest.raises(UsageError, match="time unit"):
+        ingest.open(p, columns={"t": "a", "id": "b", "x": "c", "y": "d"}, time_unit="fortnight")
+
+
+def test_table_streams_in_chunks(tmp_path):
+    n = 25_000
+    p = tmp_path / "big.csv"
+    rng = np.random.default_rng(0)
+    with p.open("w") as f:
+        f.write("t,track_id,x,y\n")
+        for i in range(n):
+            f.write(f"{i * 0.01},{i % 50},{rng.normal()},{rng.normal()}\n")
+    stream = ingest.iter_chunks(p, chunk_size=4096)
+    chunks = list(stream)
+    assert sum(len(c) for c in chunks) == n and len(chunks) >= 2
+    assert stream.summary["tracks"] == 50
+
+
+def test_ragged_text_row_is_one_line_error(tmp_path):
+    p = tmp_path / "bad.txt"
+    p.write_text("0 1 2 3\n1 1 2\n")
+    with pytest.raises(InputError, match="a row has 3 fields"):
+        ingest.open(p)
+
+
+def test_cli_table_json(tmp_path, capsys):
+    from tracelab.cli.app import main
+
+    p = tmp_path / "eth.txt"
+    p.write_text("0 1 1.5 2.5\n10 1 1.6 2.6\n")
+    rc = main(["ingest", str(p), "--frame-rate", "25", "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    s = json.loads(out)
+    assert s["detections"] == 2 and s["units"]["x"] == "px"
+
+
+def test_frames_preset_from_header_names(tmp_path):
+    p = tmp_path / "peds.csv"
+    p.write_text("frame,agent_id,x,y,extra\n0,3,1.0,2.0,a\n1,3,1.5,2.5,b\n")
+    res = ingest.open(p, frame_rate=10)
+    assert res.summary["inputs"][0]["preset"] == "frames"
+    np.testing.assert_allclose(res.detections.t, [0.0, 0.1])
+    assert res.detections.track_id.tolist() == ["3", "3"]
+
+
+def test_parquet_schema_version_checked(tmp_path):
+    from tracelab.errors import FormatError
+
+    p = tmp_path / "future.parquet"
+    tbl = pa.table({"t": [0.0], "track_id": ["a"], "x": [1.0], "y": [2.0]}).replace_schema_metadata({"tracelab.schema": "detections/9"})
+    pq.write_table(tbl, p)
+    with pytest.raises(FormatError, match="detections/9"):
+        ingest.open(p)

@@ -1,0 +1,253 @@
+"""The run pipeline: stages, caching by content, partial reruns, holdout, test logs."""
+
+from __future__ import annotations
+
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tracelab.pipeline import core as pipeline
+
+from tracelab.method import stages
+from tracelab.errors import InputError, UsageError
+from tracelab.session.directory import Session
+from tracelab.synth.simulate import simulate
+from tracelab.ingest.tableio import write_detections, write_labels
+
+
+def _write_log(path, n, seed):
+    sim = simulate(n_tracks=n, seed=seed)
+    write_detections(path, sim.detections)
+    write_labels(path.with_name(path.name.split(".")[0] + ".labels.csv"), sim.labels)
+    return sim
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("logs")
+    _write_log(d / "train.parquet", 200, 11)
+    _write_log(d / "test.parquet", 60, 12)
+    return d
+
+
+def _ran(res):
+    return {k for k, v in res.stages.items() if not v["cached"]}
+
+
+def _stat(sess):
+    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in sess.path.iterdir() if p.name not in ("manifest.json", ".lock")}
+
+
+def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
+    S = tmp_path / "S"
+    log = logs / "train.parquet"
+    r1 = pipeline.run([log], session=S, k=3, along="time")
+    assert _ran(r1) == set(pipeline.STAGES)
+    assert set(r1.summary["artifacts"]) >= {
+        "detections.parquet", "tracks.parquet", "trajectories.parquet", "clusters.parquet", "model.npz",
+        "classifications.parquet", "final.parquet", "report.json", "labels.parquet",
+    }
+    s = r1.summary
+    assert s["tracks_in"] == 200 and s["kept"] == s["train_tracks"] + s["test_tracks"]
+    assert s["clusters"] == 3 and s["accuracy"] >= 0.9 and s["purity"] >= 0.95
+    before = _stat(r1.session)
+
+    r2 = pipeline.run([log], session=S, k=3, along="time")
+    # the cached rerun recomputes nothing and rewrites nothing (its speed, >= 5x, is a
+    # benchmark target: bench/run.py, not a timed unit test on a shared machine)
+    assert _ran(r2) == set()
+    assert _stat(r2.session) == before  # nothing rewritten
+    for key in ("accuracy", "purity", "clusters", "cluster_sizes", "kept"):
+        assert r2.summary[key] == s[key]
+
+    # a classification parameter: classify and evaluate only
+    r3 = pipeline.run([log], session=S, k=3, along="time", rule="nearest")
+    assert _ran(r3) == {"classify", "evaluate"}
+    # a clustering parameter: cluster onwards
+    r4 = pipeline.run([log], session=S, k=2, along="time")
+    assert _ran(r4) == {"cluster", "model", "classify", "evaluate"}
+    assert r4.summary["clusters"] == 2
+    # a preprocessing parameter that changes nothing (no track is that short): preprocess
+    # reruns, writes identical tracks, and everything downstream is reused (keys are content)
+    r5 = pipeline.run([log], session=S, k=2, along="time", min_duration=1.5)
+    assert _ran(r5) == {"preprocess"}
+    # one that drops tracks: everything after ingest
+    r5 = pipeline.run([log], session=S, k=2, along="time", min_duration=3.0)
+    assert _ran(r5) == set(pipeline.STAGES) - {"ingest"}
+    assert r5.summary["kept"] < s["kept"]
+    # back to earlier parameters: recomputed (one artifact per stage), equal results
+    r6 = pipeline.run([log], session=S, k=3, along="time")
+    assert r6.summary["accuracy"] == s["accuracy"] and r6.summary["cluster_sizes"] == s["cluster_sizes"]
+    # --force reruns everything
+    r7 = pipeline.run([log], session=S, k=3, along="time", force=True)
+    assert _ran(r7) == set(pipeline.STAGES)
+    # the manifest records provenance
+    m = Session(S).manifest
+    assert m["complete"] is True
+    assert m["inputs"][0]["blake2b"] and m["inputs"][0]["size"] == log.stat().st_size
+    assert m["params"]["k"] == 3 and m["dependencies"]["numpy"]
+    for st in pipeline.STAGES:
+        assert m["stages"][st]["artifacts"] and "seconds" in m["stages"][st]
+
+
+def test_changed_input_content_reruns_ingest(logs, tmp_path):
+    log = tmp_path / "train.parquet"
+    log.write_bytes((logs / "train.parquet").read_bytes())
+    r1 = pipeline.run([log], session=tmp_path / "S", k=3, along="time")
+    sim = _write_log(log, 120, 99)  # new content, same path
+    r2 = pipeline.run([log], session=tmp_path / "S", k=3, along="time")
+    assert "ingest" in _ran(r2) and r2.summary["tracks_in"] == 120 != r1.summary["tracks_in"]
+    assert len(sim.labels) == 120
+
+
+def test_pipeline_equals_stages_and_chunking_does_not_change_results(logs, tmp_path, monkeypatch):
+    log = logs / "train.parquet"
+    r = pipeline.run([log], session=tmp_path / "A", k=3, along="time")
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 37)
+    rc = pipeline.run([log], session=tmp_path / "B", k=3, along="time")
+    a, b = Session(tmp_path / "A"), Session(tmp_path / "B")
+    ta, _ = a.trajectories()
+    tb, _ = b.trajectories()
+    np.testing.assert_allclose(tb.values, ta.values, rtol=0, atol=1e-9)
+    assert pd.read_parquet(a.file("final.parquet")).equals(pd.read_parquet(b.file("final.parquet")))
+    assert r.summary["accuracy"] == rc.summary["accuracy"]
+
+    # the pipeline's model is the stages' model on the session's training tracks
+    p = stages.Params(k=3, along="time")
+    tracks, _ = a.tracks("train")
+    traj = stages.reconstruct(tracks, p)
+    cl = stages.cluster_tracks(traj, p)
+    model = stages.build_model(traj, cl.labels, p, tracks=tracks)
+    m = a.model()
+    np.testing.assert_allclose(m.mean, model.mean, atol=1e-9)
+    np.testing.assert_allclose(m.cov, model.cov, atol=1e-9)
+    np.testing.assert_array_equal(a.clusters()[0].labels, cl.labels)
+
+
+def test_holdout_is_deterministic_by_track(logs, tmp_path):
+    src = np.array(["a"] * 500, dtype=object)
+    tid = np.array([f"t{i}" for i in range(500)], dtype=object)
+    m = pipeline.holdout_mask(src, tid, 0.2)
+    perm = np.random.default_rng(0).permutation(500)
+    np.testing.assert_array_equal(pipeline.holdout_mask(src[perm], tid[perm], 0.2), m[perm])
+    assert 0.13 < m.mean() < 0.27
+    assert not pipeline.holdout_mask(src, tid, 0.0).any()
+    # other tracks do not move a track between train and test
+    np.testing.assert_array_equal(pipeline.holdout_mask(src[:100], tid[:100], 0.2), m[:100])
+
+    r = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, along="time", holdout=0)
+    assert r.summary["test_tracks"] == 0 and r.summary["accuracy"] is None
+    with pytest.raises(UsageError, match="holdout"):
+        pipeline.run([logs / "train.parquet"], session=tmp_path / "S", holdout=1.5)
+
+
+def test_test_logs_are_classified_and_scored(logs, tmp_path):
+    r = pipeline.run([logs / "train.parquet"], [logs / "test.parquet"], session=tmp_path / "S", k=3, along="time")
+    s = r.summary
+    assert s["train_tracks"] == 200 and s["test_tracks"] == 60 and s["tracks_in"] == 260
+    fin = pd.read_parquet(r.session.file("final.parquet"))
+    assert set(fin["source"]) == {"test.parquet"} and len(fin) == 60
+    assert fin["correct"].mean() == pytest.approx(s["accuracy"])
+    assert s["accuracy"] >= 0.9
+    cls = pd.read_parquet(r.session.file("classifications.parquet"))
+    assert set(cls["track_id"]) == set(fin["track_id"])
+    # the final row of each track carries the final decision
+    last = cls[cls["final"]].set_index("track_id")["decision"]
+    assert (fin.set_index("track_id")["decision"] == last.loc[fin["track_id"]].values).all()
+    clusters = pd.read_parquet(r.session.file("clusters.parquet"))
+    assert len(clusters) == 200 and clusters["movement"].str.startswith("S_").all()
+
+
+def test_bad_inputs_are_user_errors(tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        pipeline.run([tmp_path / "missing.parquet"], session=tmp_path / "S")
+    with pytest.raises(UsageError, match="unknown parameters"):
+        pipeline.run([tmp_path], session=tmp_path / "S", bogus=1)
+    log = tmp_path / "tiny.parquet"
+    write_detections(log, simulate(n_tracks=1, seed=0).detections)
+    with pytest.raises(UsageError, match="need at least 2"):
+        pipeline.run([log], session=tmp_path / "S2")
+
+
+def test_param_fields_match_the_dataclass():
+    import dataclasses
+
+    fields = pipeline.param_fields()
+    assert [(n, d) for n, _, d in fields] == [(f.name, f.default) for f in dataclasses.fields(stages.Params)]
+    assert pipeline.resolve_params().to_dict() == pipeline.param_dict()
+
+
+def test_api_docstring_example_runs(tmp_path, monkeypatch, capsys):
+    import textwrap
+
+    import tracelab.api as api
+
+    code = api.__doc__.split("Example (runnable; it simulates its own data)::\n")[1].split("\nEvery function")[0]
+    monkeypatch.chdir(tmp_path)
+    ns: dict = {}
+    exec(compile(textwrap.dedent(code), "tracelab/api.py example", "exec"), ns)
+    printed = capsys.readouterr().out.split()
+    assert printed[0] == "3" and float(printed[1]) >= 0.9  # clusters, accuracy
+    assert 0.8 <= float(printed[2]) <= 1.0  # calibration
+    assert len(ns["frames"]) > 0 and ns["out"].summary["tracks"] > 0
+
+
+def test_rrd_recording_is_written_from_the_session(logs, tmp_path):
+    pytest.importorskip("rerun")
+    r = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, along="time", rrd=tmp_path / "run.rrd")
+    assert (tmp_path / "run.rrd").stat().st_size > 1000
+    assert r.stages["record"]["counts"]["rrd"] == str(tmp_path / "run.rrd")
+    # a cached run still writes the recording (rebuilt from the artifacts)
+    (tmp_path / "run.rrd").unlink()
+    r2 = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, along="time", rrd=tmp_path / "run.rrd")
+    assert all(v["cached"] for k, v in r2.stages.items() if k != "record")
+    assert (tmp_path / "run.rrd").stat().st_size > 1000
+
+
+def test_several_logs_same_names_and_chunked_ingest(logs, tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for d, seed in (("a", 31), ("b", 32)):
+        _write_log(tmp_path / d / "log.parquet", 80, seed)
+    ins = [tmp_path / "a" / "log.parquet", tmp_path / "b" / "log.parquet"]
+    r = pipeline.run(ins, session=tmp_path / "S", k=3, along="time")
+    det = pd.read_parquet(r.session.file("detections.parquet"))
+    assert det["source"].nunique() == 2  # same file name, two inputs, two sources
+    assert r.summary["tracks_in"] == 160 and len(pd.read_parquet(r.session.file("labels.parquet"))) == 160
+    # ingest in chunks of 1000 rows: the same table
+    r2 = pipeline.run(ins, session=tmp_path / "S2", k=3, along="time", ingest_options={"chunk_size": 1000})
+    det2 = pd.read_parquet(r2.session.file("detections.parquet"))
+    pd.testing.assert_frame_equal(det.sort_values(["source", "track_id", "t"]).reset_index(drop=True),
+                                  det2.sort_values(["source", "track_id", "t"]).reset_index(drop=True))
+    assert r2.summary["accuracy"] == r.summary["accuracy"]
+
+
+def test_arc_grid_batches_share_one_gate(logs, tmp_path, monkeypatch):
+    pytest.importorskip("tracelab.method.align.arc")
+    log = logs / "train.parquet"
+    pipeline.run([log], session=tmp_path / "A", k=3, along="arc")
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 45)
+    pipeline.run([log], session=tmp_path / "B", k=3, along="arc")
+    ta, sa = Session(tmp_path / "A").trajectories()
+    tb, sb = Session(tmp_path / "B").trajectories()
+    assert ta.grid.along == "arc" and len(ta) == len(tb) > 150
+    np.testing.assert_array_equal(ta.grid.values, tb.grid.values)  # one gate, one grid (arc.freeze)
+    assert sa.tolist() == sb.tolist() and ta.track_id.tolist() == tb.track_id.tolist()
+    # the arc reconstruction is not bit-for-bit independent of the batch (tracks that start
+    # inside the gate are aligned using the batch's crossing tracks); it agrees to < 5 mm
+    assert np.max(np.abs(tb.values - ta.values)) < 5e-3
+
+
+def test_other_test_logs_do_not_retrain(logs, tmp_path):
+    other = tmp_path / "other.parquet"
+    _write_log(other, 50, 77)
+    S = tmp_path / "S"
+    r1 = pipeline.run([logs / "train.parquet"], [logs / "test.parquet"], session=S, k=3, along="time")
+    model_hash = r1.session.artifact_hashes("model")
+    r2 = pipeline.run([logs / "train.parquet"], [other], session=S, k=3, along="time")
+    assert _ran(r2) == {"ingest", "preprocess", "reconstruct", "classify", "evaluate"}  # not cluster, model
+    assert r2.session.artifact_hashes("model") == model_hash
+    assert r2.summary["test_tracks"] == 50 and r2.summary["accuracy"] >= 0.9
+    fin = pd.read_parquet(S / "final.parquet")
+    assert set(fin["source"]) == {"other.parquet"}

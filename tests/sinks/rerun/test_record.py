@@ -1,0 +1,353 @@
+"""Rerun recordings: written by tracelab.sinks.rerun.record, read back headless with rerun.chunk.RrdReader."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+rr = pytest.importorskip("rerun")
+from rerun.chunk import RrdReader  # noqa: E402
+
+from tracelab.sinks.rerun import record
+
+from tracelab.method import stages  # noqa: E402
+from tracelab.sinks.rerun.record import ELLIPSE_POINTS, TestInput, TrainInput, VideoInput, write_recording  # noqa: E402
+from tracelab.synth.simulate import simulate  # noqa: E402
+
+NS = 1e9
+
+
+@pytest.fixture(scope="module")
+def run():
+    """A small real evaluation: simulate, train (reconstruct, cluster K=3, model), classify."""
+    p = stages.Params(k=3)
+    train_sim = simulate(n_tracks=150, seed=0)
+    tr = stages.train(train_sim.detections, p)
+    test_sim = simulate(n_tracks=30, seed=1)
+    te = stages.test(tr.model, test_sim.detections, p)
+    return train_sim, tr, te
+
+
+def _write(path, run, **kw):
+    train_sim, tr, te = run
+    kw.setdefault("recording_id", "test-session")
+    return write_recording(
+        path, model=tr.model, train=TrainInput(tr.tracks, tr.clusters.labels, tr.trajectories),
+        test=TestInput(te.tracks, te.replay), detections=train_sim.detections, **kw,
+    )
+
+
+def _read(path):
+    """entity path -> list of (is_static, timelines, record batch)."""
+    reader = RrdReader(path)
+    out = defaultdict(list)
+    for ch in reader.stream():
+        out[ch.entity_path].append((ch.is_static, set(ch.timeline_names), ch.to_record_batch()))
+    return reader, out
+
+
+def _col(batches, name):
+    """All values of one component column over an entity's chunks, in row order by time."""
+    rows = []
+    for static, _, rb in batches:
+        if name in rb.schema.names:
+            t = rb.column("time").cast("int64").to_numpy() if "time" in rb.schema.names else np.zeros(rb.num_rows, np.int64)
+            for ti, v in zip(t, rb.column(name).to_pylist()):
+                rows.append((ti, v))
+    rows.sort(key=lambda r: r[0])
+    return [r[0] for r in rows], [r[1] for r in rows]
+
+
+def _replay_path(te, i):
+    return "/map/replay/" + record.entity_name(te.tracks.track_id[i] if not te.tracks.source[i] else f"{te.tracks.source[i]}:{te.tracks.track_id[i]}")
+
+
+def test_layout_static_geometry_and_ellipses(tmp_path, run):
+    _, tr, te = run
+    m = tr.model
+    path = _write(tmp_path / "a.rrd", run)
+    reader, ents = _read(path)
+    (store,) = reader.recordings()
+    assert store.recording_id == "test-session" and store.application_id == "tracelab"
+    names = m.names
+    for c in names:
+        for leaf in ("model/{}/mean", "model/{}/ellipses", "train/{}/points", "train/{}/trajectories"):
+            e = "/map/" + leaf.format(c)
+            assert e in ents, e
+            assert all(static for static, _, _ in ents[e]), f"{e} must be static"
+    # one entity per cluster holds all its trajectories: as many strips as member tracks
+    for c in range(m.k):
+        _, (strips,) = _col(ents[f"/map/train/{names[c]}/trajectories"], "LineStrips2D:strips")
+        assert len(strips) == int(np.sum(tr.clusters.labels == c))
+        assert len(strips[0]) == m.grid.n
+    # ellipses: clusters x model times, closed, 2 sd wide along each (uncorrelated) axis
+    ix, iy = m.dims.index("x"), m.dims.index("y")
+    total = 0
+    for c in range(m.k):
+        _, (strips,) = _col(ents[f"/map/model/{names[c]}/ellipses"], "LineStrips2D:strips")
+        total += len(strips)
+        for n in (0, m.grid.n // 2, m.grid.n - 1):
+            e = np.asarray(strips[n])
+            assert e.shape == (ELLIPSE_POINTS, 2)
+            np.testing.assert_allclose(e[0], e[-1], atol=1e-5)
+            sx = np.sqrt(m.cov[c, ix, n, n])
+            sy = np.sqrt(m.cov[c, iy, n, n])
+            np.testing.assert_allclose(e[:, 0].max() - m.mean[c, ix, n], 2 * sx, rtol=1e-3, atol=1e-4)
+            np.testing.assert_allclose(m.mean[c, iy, n] - e[:, 1].min(), 2 * sy, rtol=1e-3, atol=1e-4)
+        _, (mean,) = _col(ents[f"/map/model/{names[c]}/mean"], "LineStrips2D:strips")
+        np.testing.assert_allclose(np.asarray(mean[0])[:, 0], m.mean[c, ix], rtol=1e-5, atol=1e-4)
+    assert total == m.k * m.grid.n
+    # threshold distributions, same layout
+    thr = record.threshold_names(m)
+    assert len(thr) == m.thr_pairs.shape[0] > 0
+    for i, name in enumerate(thr):
+        _, (strips,) = _col(ents[f"/map/thresholds/{record.entity_name(name)}/ellipses"], "LineStrips2D:strips")
+        assert len(strips) == m.grid.n
+    # map flip for metres; no other timelines than time/frame anywhere (no log_time/log_tick)
+    assert "/map" in ents
+    for e, batches in ents.items():
+        for static, tl, _ in batches:
+            assert tl <= {"time", "frame"}, (e, tl)
+    # entity count bounded: static + one per replayed track
+    n_static = 1 + 4 * m.k + 2 * len(thr) + 1 + m.k  # map, model+train, thresholds, detections, test points
+    assert len(ents) <= n_static + len(te.tracks)
+
+
+def test_replay_series_equal_classifier_output(tmp_path, run):
+    _, tr, te = run
+    m, rp, tracks = tr.model, te.replay, te.tracks
+    path = _write(tmp_path / "b.rrd", run)
+    _, ents = _read(path)
+    replay_ents = [e for e in ents if e.startswith("/map/replay/")]
+    assert len(replay_ents) == len(tracks)
+    for i in (0, len(tracks) // 2, len(tracks) - 1):
+        e = _replay_path(te, i)
+        rows = np.flatnonzero(rp.track == i)
+        rows = rows[np.lexsort((rp.final[rows], rp.t[rows]))]
+        t_ns, scal = _col(ents[e], "Scalars:scalars")
+        assert len(scal) == rows.size
+        np.testing.assert_allclose(np.asarray(scal), np.concatenate([rp.distances[rows], rp.thresholds[rows]], axis=1))
+        np.testing.assert_allclose(np.asarray(t_ns) / NS, rp.t[rows] + tracks.t0[i], atol=1e-6)
+        # series names and colours match the map
+        _, names = _col(ents[e], "SeriesLines:names")
+        assert names[0] == list(m.names) + record.threshold_names(m)
+        # position rows and the reconstruction so far (k grid points at each row)
+        _, pos = _col(ents[e], "Points2D:positions")
+        assert len(pos) == rows.size
+        ts, xs, ys = tracks.track(i)
+        np.testing.assert_allclose(pos[0][0], [xs[0], ys[0]], atol=1e-4)
+        _, strips = _col(ents[e], "LineStrips2D:strips")
+        assert [len(s[0]) for s in strips] == rp.k[rows].tolist()
+        # one text log entry per decision change (the first decision included)
+        _, texts = _col(ents[e], "TextLog:text")
+        dec = rp.decision[rows]
+        assert len(texts) == 1 + int(np.sum(dec[1:] != dec[:-1]))
+        assert texts[-1][0].split(": ")[1].startswith(m.names[dec[-1]])
+
+
+def test_blueprint_embedded(tmp_path, run):
+    path = _write(tmp_path / "c.rrd", run)
+    reader = RrdReader(path)
+    (bp,) = reader.blueprints()
+    kinds = set()
+    for ch in reader.stream(store=bp):
+        rb = ch.to_record_batch()
+        assert set(ch.timeline_names) == {"blueprint"}  # no wall-clock log_time
+        if "ViewBlueprint:class_identifier" in rb.schema.names:
+            kinds.update(v for row in rb.column("ViewBlueprint:class_identifier").to_pylist() for v in row)
+    assert {"2D", "TimeSeries", "TextLog"} <= kinds
+
+
+def test_replay_cap(tmp_path, run):
+    _, _, te = run
+    path = _write(tmp_path / "d.rrd", run, max_replay=7)
+    _, ents = _read(path)
+    replay = [e for e in ents if e.startswith("/map/replay/")]
+    assert len(replay) == 7
+    path = _write(tmp_path / "e.rrd", run, max_replay=0)
+    _, ents = _read(path)
+    assert not [e for e in ents if e.startswith("/map/replay/")]
+    # test tracks beyond the cap still appear, as points by final decision
+    assert any(e.startswith("/map/test/") for e in ents)
+
+
+@pytest.mark.skipif(shutil.which("rerun") is None, reason="rerun CLI not on PATH")
+def test_deterministic_rrd_compare(tmp_path, run):
+    a = _write(tmp_path / "a.rrd", run)
+    b = _write(tmp_path / "b.rrd", run)
+    r = subprocess.run(["rerun", "rrd", "compare", str(a), str(b)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+    # and the comparison can fail: another replay cap changes the data
+    c = _write(tmp_path / "c.rrd", run, max_replay=5)
+    r = subprocess.run(["rerun", "rrd", "compare", str(a), str(c)], capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0
+
+
+def test_pixels_and_video_overlays(tmp_path, run):
+    _, tr, te = run
+    rng = np.random.default_rng(0)
+    frame = np.repeat(np.arange(10), 3)
+    x, y = rng.uniform(0, 640, frame.size), rng.uniform(0, 480, frame.size)
+    boxes = np.stack([x - 10, y - 5, x + 10, y + 5], axis=1)
+    video = VideoInput(frame=frame, x=x, y=y, track_id=np.tile(["a", "b", "c"], 10), boxes=boxes)
+    path = write_recording(tmp_path / "v.rrd", model=tr.model, video=video, units="px", recording_id="v")
+    _, ents = _read(path)
+    assert "/map" not in ents  # no y flip for pixels
+    batches = ents["/video/tracks"]
+    assert all(tl == {"frame"} for _, tl, _ in batches)
+    rb = batches[0][2]
+    assert rb.num_rows == 10
+    assert rb.column("frame").to_pylist() == list(range(10))
+    pts = rb.column("Points2D:positions").to_pylist()
+    assert [len(p) for p in pts] == [3] * 10
+    np.testing.assert_allclose(np.asarray(rb.column("Boxes2D:half_sizes").to_pylist()[0]), [[10, 5]] * 3, atol=1e-4)
+    with pytest.raises(Exception):
+        write_recording(tmp_path / "bad.rrd", model=tr.model, units="furlongs")
+
+
+def test_ellipse_strips_rotated():
+    # a correlated covariance gives a rotated ellipse whose points sit at Mahalanobis radius 2
+    S = np.array([[4.0, 1.5], [1.5, 1.0]])
+    e = record.ellipse_strips(np.array([[1.0, 2.0]]), S[None])[0]
+    d = e - [1.0, 2.0]
+    maha = np.sqrt(np.einsum("pi,ij,pj->p", d, np.linalg.inv(S), d))
+    np.testing.assert_allclose(maha, 2.0, rtol=1e-9)
+    np.testing.assert_allclose(e[0], e[-1])
+
+
+def test_view_command_from_model(tmp_path, run):
+    from tracelab.cli.app import main
+    from tracelab.ingest.tableio import write_detections
+
+    _, tr, _ = run
+    model_path = tr.model.save(tmp_path / "model.npz")
+    det = simulate(n_tracks=12, seed=3).detections
+    det_path = write_detections(tmp_path / "det.csv", det)
+    out = tmp_path / "view.rrd"
+    assert main(["view", str(model_path), "--detections", str(det_path), "--rrd", str(out), "-q"]) == 0
+    reader, ents = _read(out)
+    assert reader.recordings()[0].recording_id == "model:model.npz:det.csv"
+    assert len([e for e in ents if e.startswith("/map/replay/")]) == 12
+    assert main(["view", str(tmp_path / "missing"), "-q"]) == 2
+
+
+def test_view_session_matches_run_rrd(tmp_path):
+    """``tracelab run --rrd`` and ``tracelab view SESSION`` give the same recording."""
+    pytest.importorskip("tracelab.pipeline.core")
+    from tracelab.cli.app import main
+    from tracelab.ingest.tableio import write_detections
+
+    det_path = write_detections(tmp_path / "sim.csv", simulate(n_tracks=120, seed=2).detections)
+    sess = tmp_path / "session"
+    run_rrd = tmp_path / "run.rrd"
+    assert main(["run", str(det_path), "--session", str(sess), "--rrd", str(run_rrd), "--k", "3", "-q"]) == 0
+    assert main(["view", str(sess), "-q"]) == 0
+    view_rrd = sess / "recording.rrd"
+    reader, ents = _read(view_rrd)
+    assert reader.recordings()[0].recording_id.startswith("tracelab-")
+    assert any(e.startswith("/map/replay/") for e in ents)
+    assert any(e.startswith("/map/train/") and e.endswith("/trajectories") for e in ents)
+    if shutil.which("rerun"):
+        r = subprocess.run(["rerun", "rrd", "compare", str(run_rrd), str(view_rrd)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr[-2000:]
+    # not a session
+    (tmp_path / "empty").mkdir()
+    assert main(["view", str(tmp_path / "empty"), "-q"]) == 2
+
+
+def test_video_file_frames(tmp_path, run):
+    """A real video through the importer: frames stored (mp4v is not decodable by Rerun, so
+    JPEG frames), centroids and boxes per frame on the frame timeline."""
+    pytest.importorskip("cv2")
+    from tracelab.ingest import video as iv
+    from tracelab.synth.videosim import render_video
+
+    _, tr, _ = run
+    vpath = tmp_path / "v.mp4"
+    render_video(vpath, simulate(n_tracks=4, seed=0), size=(320, 240), fps=20.0)
+    res = iv.read(vpath)
+    vi = VideoInput.from_result(res, path=vpath)
+    path = write_recording(tmp_path / "v.rrd", model=tr.model, video=vi, units="px", recording_id="v")
+    _, ents = _read(path)
+    frames = sum(rb.num_rows for _, _, rb in ents["/video/frame"])
+    assert frames == res.frames
+    rb = ents["/video/frame"][0][2]
+    assert rb.column("EncodedImage:media_type").to_pylist()[0] == ["image/jpeg"]
+    n_pts = sum(len(p) for _, _, rb in ents["/video/tracks"] for p in rb.column("Points2D:positions").to_pylist())
+    assert n_pts == len(res.detections)
+
+
+def test_arc_model_undecided_rows(tmp_path):
+    """Arc-length models: rows before the gate have decision -1 (drawn grey, logged as
+    'undecided'); the reconstruction so far is the observed path."""
+    p = stages.Params(k=3, along="arc")
+    tr = stages.train(simulate(n_tracks=100, seed=0).detections, p)
+    te = stages.test(tr.model, simulate(n_tracks=10, seed=1).detections, p)
+    rp = te.replay
+    i = int(rp.track[np.flatnonzero(rp.decision < 0)[0]])
+    path = write_recording(tmp_path / "arc.rrd", model=tr.model, train=tr, test=te, recording_id="arc")
+    _, ents = _read(path)
+    e = _replay_path(te, i)
+    rows = np.flatnonzero(rp.track == i)
+    rows = rows[np.lexsort((rp.final[rows], rp.t[rows]))]
+    _, texts = _col(ents[e], "TextLog:text")
+    assert "undecided" in texts[0][0]
+    _, cols = _col(ents[e], "Points2D:colors")
+    grey = int.from_bytes(bytes([*record.GREY, 255]), "big")
+    assert cols[0][0] == grey
+    _, scal = _col(ents[e], "Scalars:scalars")
+    np.testing.assert_allclose(np.asarray(scal), np.concatenate([rp.distances[rows], rp.thresholds[rows]], axis=1))
+    _, strips = _col(ents[e], "LineStrips2D:strips")
+    ts, _, _ = te.tracks.track(i)
+    assert len(strips[0][0]) == 1 and len(strips[-1][0]) <= len(ts)
+
+
+def test_clear_after_and_example_tabs(tmp_path, run):
+    _, tr, te = run
+    path = _write(tmp_path / "f.rrd", run, clear_after=2.0)
+    reader, ents = _read(path)
+    i = 0
+    e = _replay_path(te, i)
+    t_ns, clears = _col(ents[e], "Clear:is_recursive")
+    _, scal = _col(ents[e], "Scalars:scalars")
+    rows = np.flatnonzero(te.replay.track == i)
+    t_end = te.replay.t[rows].max() + te.tracks.t0[i]
+    assert len(clears) == 1 and abs(t_ns[0] / NS - (t_end + 2.0)) < 1e-6
+    # the blueprint's first distances tab holds one example track per final decision
+    queries = []
+    for ch in reader.stream(store=reader.blueprints()[0]):
+        rb = ch.to_record_batch()
+        if "ViewContents:query" in rb.schema.names:
+            queries.extend(q for row in rb.column("ViewContents:query").to_pylist() for q in row)
+    n_moves = np.unique(te.final).size
+    assert sum(q.startswith("+ /map/replay/") for q in queries) == n_moves
+    path = _write(tmp_path / "g.rrd", run, clear_after=None)
+    _, ents = _read(path)
+    assert not _col(ents[e], "Clear:is_recursive")[1]
+
+
+@pytest.mark.slow
+def test_view_video_session(tmp_path):
+    """An uncalibrated video through ``tracelab run``: ``view`` shows the map in pixels and the
+    video frames with the tracked centroids on the frame timeline."""
+    pytest.importorskip("cv2")
+    from tracelab.cli.app import main
+    from tracelab.synth.videosim import render_video
+
+    vpath = tmp_path / "cam.mp4"
+    render_video(vpath, simulate(n_tracks=40, seed=0), size=(320, 240), fps=20.0)
+    sess = tmp_path / "session"
+    assert main(["run", str(vpath), "--session", str(sess), "--k", "3", "-q"]) == 0
+    assert main(["view", str(sess), "-q"]) == 0
+    _, ents = _read(sess / "recording.rrd")
+    assert "/map" not in ents  # pixels: no y flip
+    assert sum(rb.num_rows for _, _, rb in ents["/video/frame"]) > 0
+    from tracelab.session.directory import Session
+
+    det = Session(sess, create=False).detections()
+    n_pts = sum(len(p) for _, _, rb in ents["/video/tracks"] for p in rb.column("Points2D:positions").to_pylist())
+    assert n_pts == len(det)

@@ -1,0 +1,102 @@
+"""``tracelab audit LOG_OR_SESSION... [--json]``: the offline audit of a pile of logs."""
+
+from __future__ import annotations
+
+
+def register(sub, common) -> None:
+    from tracelab.pipeline.core import RUN_DEFAULTS
+
+    p = sub.add_parser(
+        "audit",
+        parents=[common],
+        help="audit logs or sessions: per-topic counts, durations, intervals, drops, clusters, outliers, calibration",
+        description="Audit session directories as they are, or logs (run through the cached pipeline first, in "
+        "--session). Per file and topic: messages, detections, tracks, durations and sampling intervals, dropped-frame "
+        "rate, tracks dropped/truncated/extrapolated by reason; then clusters and their sizes, tracks far from every "
+        "cluster (Mahalanobis distance) and the model's calibration on held-out tracks (fraction of grid points inside "
+        "the 95% ellipses, expected 0.95). A table on the terminal, the same figures with --json.",
+    )
+    p.add_argument("targets", nargs="+", metavar="LOG_OR_SESSION", help="logs and/or session directories")
+    p.add_argument("--session", default=None, metavar="DIR", help=f"session for the logs (default ./{RUN_DEFAULTS['session']})")
+    p.add_argument("--holdout", type=float, default=None, metavar="FRACTION", help="held-out fraction when running logs")
+    p.add_argument("--outlier-p", type=float, default=1e-3, metavar="P", help="chi2 tail probability for outliers (default 1e-3)")
+    p.add_argument("--max-outliers", type=int, default=50, metavar="N", help="list at most N outliers (default 50)")
+    p.add_argument("--json", action="store_true", help="print the audit as JSON on stdout")
+    from tracelab.cli.commands.run import add_ingest_options, add_param_options
+
+    add_ingest_options(p)
+    add_param_options(p)
+    p.set_defaults(func=handler)
+
+
+def _q(d: dict, unit: str = "s", scale: float = 1.0) -> str:
+    if not d or not d.get("n"):
+        return "-"
+    f = lambda v: f"{v * scale:.3g}"  # noqa: E731
+    return f"{f(d['median'])} {unit} [{f(d['p5'])}-{f(d['p95'])}]"
+
+
+def handler(args, console) -> int:
+    from tracelab.pipeline.audit import audit
+    from tracelab.cli.commands.run import params_from_args
+    from tracelab.errors import UsageError
+
+    if not 0 < args.outlier_p < 1:
+        raise UsageError(f"--outlier-p must be in (0, 1), not {args.outlier_p:g}")
+    from tracelab.cli.commands.run import ingest_options_from_args
+
+    rep = audit(args.targets, session=args.session, console=console, outlier_p=args.outlier_p,
+                max_outliers=args.max_outliers, holdout=args.holdout, ingest_options=ingest_options_from_args(args),
+                **params_from_args(args))
+    if args.json:
+        from tracelab.session.artifacts import json_safe
+
+        console.json(json_safe(rep))
+        return 0
+    for s in rep["sessions"]:
+        print_session(console, s)
+    return 0
+
+
+def print_session(console, s: dict) -> None:
+    counts, dist, prep = [], [], []
+    for f in s["files"]:
+        for src in f["sources"]:
+            pp = src.get("preprocess", {})
+            drop = ", ".join(f"{k} {v}" for k, v in sorted(pp.get("dropped", {}).items())) or "0"
+            rate = src.get("dropped_frame_rate")
+            name = src["source"]
+            counts.append([name, f.get("format") or "-", src.get("messages") if src.get("messages") is not None else "-",
+                           src.get("detections", 0), src.get("tracks", 0)])
+            dist.append([name, _q(src.get("durations_s")), _q(src.get("intervals_s"), "ms", 1000.0),
+                         "-" if rate is None else f"{100 * rate:.1f}%"])
+            prep.append([name, pp.get("kept", 0), drop, pp.get("truncated", 0), pp.get("extrapolated", 0)])
+    console.table(f"audit of {s['session']}", ["source", "format", "messages", "detections", "tracks"], counts)
+    console.table(None, ["source", "duration median [p5-p95]", "interval median [p5-p95]", "dropped frames"], dist)
+    console.table(None, ["source", "kept", "dropped (by reason)", "truncated", "extrapolated"], prep)
+    for f in s["files"]:
+        if f.get("skipped"):
+            console.info(f"{f['path']}: messages skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(f["skipped"].items())))
+        if f.get("rows_dropped"):
+            console.info(f"{f['path']}: detections dropped: " + ", ".join(f"{k} {v}" for k, v in sorted(f["rows_dropped"].items())))
+        for w in f.get("warnings", [])[:5]:
+            console.warn(f"{f['path']}: {w}")
+    cl = s["clusters"]
+    has_mv = any("movement" in c for c in cl["clusters"])
+    console.table(f"{cl['k']} clusters", ["cluster", "name", "tracks"] + (["movement"] if has_mv else []),
+                  [[c["cluster"], c["name"], c["size"]] + ([c.get("movement") or "-"] if has_mv else []) for c in cl["clusters"]])
+    o = s["outliers"]
+    if o["tracks"]:
+        console.table(f"outliers: {o['count']} of {o['checked']} tracks far from every cluster",
+                      ["source", "track_id", "split", "nearest", "mahalanobis", "d2/dof", "rule"],
+                      [[t["source"], t["track_id"], t["split"], t["nearest"], t["mahalanobis"], t["d2"] / max(1, t["dof"]),
+                        "+".join(r for r in ("chi2", "robust") if t[r])] for t in o["tracks"][:20]])
+    else:
+        console.info(f"outliers: none of {o['checked']} tracks is far from every cluster")
+    c = s["calibration"]
+    if c.get("points"):
+        console.info(
+            f"calibration ({c['sample']}, {c['tracks']} tracks, {c['points']} grid points): "
+            f"{100 * c['inside']:.1f}% inside the 95% ellipses (expected 95%); "
+            f"{100 * c['inside_2sigma']:.1f}% inside the 2-sigma ellipses (expected {100 * c['expected_2sigma']:.1f}%)"
+        )

@@ -1,0 +1,99 @@
+"""``tracelab evaluate``: reproduce the paper's results on simulated intersections."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tracelab.errors import UsageError
+
+
+def register(sub, common):
+    p = sub.add_parser(
+        "evaluate", parents=[common], help="train and test on simulated intersections; Table I and accuracy",
+        description="Train on simulated tracks, test on a separate simulated set, and print the paper's "
+        "Table I beside tracelab's timings, clustering purity, final accuracy and classification times.",
+    )
+    p.add_argument("--approaches", type=int, default=1, choices=[1, 4], help="1: the paper's set-up; 4: 12 movements")
+    p.add_argument("--tracks", type=int, default=1000, help="tracks in the training set and in the test set")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training set (test: seed + 1)")
+    p.add_argument("--realistic", action="store_true", help="the harder simulator (waits, far first detections)")
+    p.add_argument("--along", default="time", help="parameterisation(s): time, arc or time,arc (side by side)")
+    p.add_argument("--k", type=int, default=None, help="number of clusters (default: chosen by silhouette)")
+    p.add_argument("--rule", default="exclusion", choices=["exclusion", "nearest"], help="decision rule")
+    p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH", help="write the report as JSON (to PATH, or stdout)")
+    p.add_argument("--plots", type=Path, default=None, metavar="DIR", help="write Fig. 7-style histograms as PNG")
+    p.set_defaults(func=run)
+
+
+def run(args, console) -> int:
+    from tracelab.method import stages
+    from tracelab.cli.console import dumps
+    from tracelab.experiments.evaluate import PAPER_TABLE_I, TABLE_I_ROWS, evaluate
+
+    if args.tracks < 10:
+        raise UsageError("--tracks must be at least 10")
+    along = tuple(a.strip() for a in args.along.split(",") if a.strip())
+    for a in along:
+        if a not in ("time", "arc"):
+            raise UsageError(f"--along takes time, arc or time,arc; not {a!r}")
+    params = stages.Params(k=args.k, rule=args.rule, seed=args.seed)
+    rep = evaluate(args.approaches, args.tracks, args.seed, args.realistic, along, params, args.plots)
+    if args.json == "-":
+        console.json(rep)
+    elif args.json:
+        Path(args.json).write_text(dumps(rep) + "\n")
+    if console.json_mode and args.json == "-":
+        return 0
+    s = rep["setup"]
+    console.info(f"simulated {s['tracks']} training + {s['tracks']} test tracks, approaches={s['approaches']}"
+                 f"{', realistic' if s['realistic'] else ''}, seeds {s['seed']}/{s['test_seed']}")
+    for a, r in rep["runs"].items():
+        t = r["timings_s"]
+        rows = []
+        for key, label in TABLE_I_ROWS:
+            if key in t:
+                v = t[key]
+                rows.append([label, f"{PAPER_TABLE_I[key]:g}", _s(v), f"{PAPER_TABLE_I[key] / v:,.0f}x" if v else "-"])
+        console.table(f"Table I ({a}): computation times [s]", ["step", "paper (MATLAB)", "tracelab", "speed-up"], rows)
+        console.info(f"[{a}] K = {r['k']}, clustering purity {r['clustering_purity']:.2%}, ARI {r['clustering_ari']:.3f}, "
+                     f"final accuracy {r['final_accuracy']:.2%} ({r['tracks']['test_kept']} test tracks)")
+        rows = []
+        bl = r.get("baseline", {}).get("classification_time_s", {})
+        orr = r.get("other_rule", {})
+        ot = orr.get("classification_time_s", {})
+        for cls, v in r["classification_time_s"].items():
+            rows.append([cls, v["n"], _s(v["median"]), _s(v["p90"]), v["never"]])
+        console.table(f"Classification time per class [s] ({a}, rule {args.rule})",
+                      ["class", "tracks", "median", "p90", "never settled"], rows)
+        rows = [[cls, _t(ot, cls, "median"), _t(ot, cls, "p90"), _t(bl, cls, "median"), _t(bl, cls, "p90")]
+                for cls in r["classification_time_s"]]
+        console.table(f"For comparison ({a}): rule {orr.get('rule')} on the same model, and the Euclidean baseline",
+                      ["class", f"{orr.get('rule')} median", "p90", "baseline median", "p90"], rows)
+        if orr:
+            console.info(f"[{a}] rule {orr['rule']}: final accuracy {orr['final_accuracy']:.2%}")
+        if "baseline" in r:
+            console.info(f"[{a}] baseline (nearest mean, Euclidean): final accuracy {r['baseline']['final_accuracy']:.2%}")
+        for p in r.get("plots", []):
+            console.info(f"wrote {p}")
+    if args.json and args.json != "-":
+        console.info(f"wrote {args.json}")
+    return 0
+
+
+def _t(d: dict, cls: str, key: str) -> str:
+    """A time from a per-class summary; '-' where there is none (e.g. no baseline)."""
+    if cls not in d:
+        return "-"
+    return _s(d[cls][key])
+
+
+def _s(v) -> str:
+    if v is None:
+        return "never"
+    if v == 0:
+        return "0"
+    if v >= 1:
+        return f"{v:.2f}"
+    if v >= 1e-3:
+        return f"{v * 1e3:.2f} ms" if v < 0.1 else f"{v:.3f}"
+    return f"{v * 1e6:.1f} us"

@@ -1,0 +1,1 @@
+"""Alignment of tracks to the model grid: along time (the paper) or along arc length."""

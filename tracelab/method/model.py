@@ -1,0 +1,292 @@
+"""The intersection traffic model (Problem 2): per cluster and dimension, the mean and
+the regularised covariance of the reconstructed trajectories over the model grid.
+
+Given reconstructed posterior means ``values`` of shape (B, D, N) on a :class:`Grid`
+(D feature dimensions such as ``("x", "y")``, or ``("x", "y", "t")`` along arc length)
+and cluster labels, :func:`fit_model` computes for each cluster k and dimension d
+
+    M_k,d  = mean over the J_k member trajectories                      (N,)
+    K_k,d  = 1/(J_k - 1) sum_j (v_j - M)(v_j - M)^T   + regularisation   (N, N)
+
+(NOTES.md item 4: the average, not the sum; J_k - 1, not N - 1) and its lower Cholesky
+factor, precomputed once for the online classifier (NOTES.md item 5).
+
+Regularisation (documented choice). An empirical 60x60 covariance from a few hundred smooth
+curves is near-singular, and nearly zero at the grid start where every track is aligned.
+We add an *observation term*: a classified track is itself a noisy reconstruction, so its
+distance to a cluster must count that noise. It is ``extra_cov`` when given (the covariance
+of the online reconstruction error, see :func:`tracelab.method.stages.build_model`), else the median
+posterior variance of the training reconstructions at each grid point (``noise_var``). A
+jitter of ``jitter`` (default 1e-6) times the mean diagonal keeps every factorisation well
+conditioned. The choice is recorded in the model file.
+
+Threshold distributions (NOTES.md item 6, generalised). Clusters are grouped by where they
+start (clusters whose mean start points are within ``group_radius`` of each other, default a
+quarter of the median mean-path length, share an approach). In every group with more than one
+cluster, the *default* cluster is the one whose mean path turns least (the straight movement),
+and for each other cluster j of the group a threshold distribution is the equal-weight W2
+barycenter of the default and j, per dimension. The barycenter is taken between the
+movements' own covariances, and the observation term above is added to it afterwards, as to
+every cluster: it describes the classified track, not the movements (taking the barycenter
+of the regularised covariances instead made straight vehicles settle 0.2 s later).
+
+Saved as a versioned ``.npz`` of plain arrays plus a JSON metadata string (no pickle).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tracelab.errors import ModelError, UsageError
+from tracelab.data.grid import Grid
+from tracelab.method.wasserstein import barycenter2
+
+MODEL_VERSION = 1
+MODEL_SCHEMA = "tracelab.method.model"
+
+__all__ = ["TrafficModel", "fit_model", "load_model", "MODEL_VERSION"]
+
+
+@dataclass
+class TrafficModel:
+    """Per-cluster Gaussian models over the grid. Shapes: K clusters, D dims, N grid points,
+    T threshold distributions."""
+
+    grid: Grid
+    dims: tuple[str, ...]
+    mean: np.ndarray  # (K, D, N)
+    cov: np.ndarray  # (K, D, N, N), regularised
+    chol: np.ndarray  # (K, D, N, N), lower Cholesky factors of cov
+    counts: np.ndarray  # (K,) training tracks per cluster
+    groups: np.ndarray  # (K,) approach group of each cluster
+    defaults: np.ndarray  # (K,) bool, the default (straightest) cluster of its group
+    thr_pairs: np.ndarray  # (T, 2) (default cluster, other cluster)
+    thr_mean: np.ndarray  # (T, D, N)
+    thr_cov: np.ndarray  # (T, D, N, N)
+    thr_chol: np.ndarray  # (T, D, N, N)
+    hyper_theta: np.ndarray  # (2,) online reconstruction hyperparameters for x, y
+    hyper_sigma2: np.ndarray  # (2,)
+    names: list[str] = field(default_factory=list)
+    classify_dims: tuple[str, ...] = ("x", "y")
+    params: dict = field(default_factory=dict)
+    online_p0: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))  # (2 axes, [pos, vel]) prior variances
+
+    @property
+    def k(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def along(self) -> str:
+        return self.grid.along
+
+    def dim_index(self, names=None) -> np.ndarray:
+        names = self.classify_dims if names is None else names
+        return np.array([self.dims.index(n) for n in names])
+
+    def sd(self) -> np.ndarray:
+        """Standard deviation per cluster, dim and grid point (K, D, N)."""
+        return np.sqrt(np.einsum("kdnn->kdn", self.cov))
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path) -> Path:
+        path = Path(path)
+        meta = {
+            "schema": MODEL_SCHEMA,
+            "version": MODEL_VERSION,
+            "along": self.grid.along,
+            "dims": list(self.dims),
+            "classify_dims": list(self.classify_dims),
+            "names": list(self.names),
+            "params": self.params,
+        }
+        arrays = dict(
+            grid=self.grid.values, mean=self.mean, cov=self.cov, chol=self.chol, counts=self.counts,
+            groups=self.groups, defaults=self.defaults, thr_pairs=self.thr_pairs, thr_mean=self.thr_mean,
+            thr_cov=self.thr_cov, thr_chol=self.thr_chol, hyper_theta=self.hyper_theta,
+            hyper_sigma2=self.hyper_sigma2, online_p0=self.online_p0, meta=np.array(json.dumps(meta, sort_keys=True)),
+        )
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "TrafficModel":
+        return load_model(path)
+
+
+def load_model(path) -> TrafficModel:
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"model file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+    except Exception as e:  # zip/format errors
+        raise ModelError(f"{path} is not a tracelab model file ({type(e).__name__}); re-create it with tracelab run") from None
+    if "meta" not in a:
+        raise ModelError(f"{path} is not a tracelab model file (no metadata)")
+    meta = json.loads(str(a["meta"]))
+    if meta.get("schema") != MODEL_SCHEMA:
+        raise ModelError(f"{path} is not a tracelab model file (schema {meta.get('schema')!r})")
+    if meta.get("version") != MODEL_VERSION:
+        raise ModelError(f"{path} has model version {meta.get('version')}, this tracelab reads {MODEL_VERSION}; re-create it")
+    return TrafficModel(
+        grid=Grid(meta["along"], a["grid"]), dims=tuple(meta["dims"]), mean=a["mean"], cov=a["cov"], chol=a["chol"],
+        counts=a["counts"], groups=a["groups"], defaults=a["defaults"].astype(bool), thr_pairs=a["thr_pairs"],
+        thr_mean=a["thr_mean"], thr_cov=a["thr_cov"], thr_chol=a["thr_chol"], hyper_theta=a["hyper_theta"],
+        hyper_sigma2=a["hyper_sigma2"], names=list(meta["names"]), classify_dims=tuple(meta["classify_dims"]),
+        params=meta["params"], online_p0=a["online_p0"],
+    )
+
+
+def _turning(mean_xy: np.ndarray) -> np.ndarray:
+    """Absolute heading change between the first and last tenth of each mean path (K,)."""
+    n = mean_xy.shape[-1]
+    q = max(1, n // 10)
+    h0 = mean_xy[:, :, q] - mean_xy[:, :, 0]
+    h1 = mean_xy[:, :, -1] - mean_xy[:, :, -1 - q]
+    a0 = np.arctan2(h0[:, 1], h0[:, 0])
+    a1 = np.arctan2(h1[:, 1], h1[:, 0])
+    return np.abs(np.angle(np.exp(1j * (a1 - a0))))
+
+
+def _groups_by_start(start: np.ndarray, radius: float) -> np.ndarray:
+    """Connected components of clusters whose start points lie within ``radius``."""
+    k = start.shape[0]
+    d = np.linalg.norm(start[:, None] - start[None], axis=-1)
+    adj = d <= radius
+    group = -np.ones(k, dtype=np.int64)
+    g = 0
+    for i in range(k):
+        if group[i] >= 0:
+            continue
+        stack = [i]
+        group[i] = g
+        while stack:
+            j = stack.pop()
+            for n in np.flatnonzero(adj[j] & (group < 0)):
+                group[n] = g
+                stack.append(n)
+        g += 1
+    return group
+
+
+def _chol(S: np.ndarray, what: str) -> np.ndarray:
+    try:
+        return np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        raise ModelError(f"covariance of {what} is not positive definite even after regularisation") from None
+
+
+def fit_model(
+    values: np.ndarray,
+    labels: np.ndarray,
+    grid: Grid,
+    dims: tuple[str, ...] = ("x", "y"),
+    *,
+    noise_var: np.ndarray | None = None,
+    jitter: float = 1e-6,
+    hyper_theta=None,
+    hyper_sigma2=None,
+    group_radius: float | None = None,
+    default_cluster: int | None = None,
+    classify_dims: tuple[str, ...] = ("x", "y"),
+    names: list[str] | None = None,
+    min_members: int = 2,
+    extra_cov: np.ndarray | None = None,
+    online_p0: np.ndarray | None = None,
+) -> TrafficModel:
+    """Build the traffic model from reconstructed trajectories.
+
+    ``values`` (B, D, N): reconstructed posterior means on ``grid``; ``labels`` (B,) cluster
+    ids 0..K-1; ``noise_var`` (B, D, N) posterior variances (their median per dim and grid
+    point is the regulariser, see module docstring; None: jitter only). ``hyper_*``: the
+    online reconstruction hyperparameters for x and y (median of the training fits).
+    ``default_cluster`` forces a single group with that default (the paper's set-up).
+    ``extra_cov`` (D, N, N): a covariance added to every cluster's (the online
+    reconstruction error, see :func:`tracelab.method.stages.build_model`); ``online_p0``: the
+    online reconstruction prior stored with the model.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    labels = np.asarray(labels)
+    if values.ndim != 3 or values.shape[2] != grid.n or values.shape[1] != len(dims):
+        raise UsageError(f"values must be (tracks, {len(dims)}, {grid.n}), got {values.shape}")
+    if labels.shape != (values.shape[0],):
+        raise UsageError("one label per trajectory is needed")
+    k = int(labels.max()) + 1 if labels.size else 0
+    counts = np.bincount(labels, minlength=k)
+    if k == 0 or np.any(counts < min_members):
+        bad = np.flatnonzero(counts < min_members).tolist()
+        raise ModelError(f"clusters {bad} have fewer than {min_members} tracks: use fewer clusters or more data")
+    B, D, N = values.shape
+    mean = np.stack([values[labels == c].mean(axis=0) for c in range(k)])  # (K, D, N)
+    cov = np.empty((k, D, N, N))
+    for c in range(k):
+        r = values[labels == c] - mean[c]  # (J, D, N)
+        cov[c] = np.einsum("jdn,jdm->dnm", r, r) / (counts[c] - 1)
+    # the spread of the movement itself (made positive definite by the jitter), and the
+    # observation term: what a classified track's reconstruction adds to it
+    eye = np.eye(N)
+    cov = cov + (jitter * np.einsum("kdnn->kd", cov) / N)[..., None, None] * eye
+    obs = np.zeros((D, N, N))
+    if noise_var is not None:
+        obs = obs + np.einsum("dn,nm->dnm", np.median(np.asarray(noise_var, dtype=np.float64), axis=0), eye)
+    if extra_cov is not None:
+        obs = obs + np.asarray(extra_cov, dtype=np.float64)
+    movement_cov = cov
+    cov = movement_cov + obs[None]
+    cov = cov + (jitter * np.einsum("kdnn->kd", cov) / N)[..., None, None] * eye
+    chol = _chol(cov, "a cluster")
+
+    # approach groups and default clusters
+    ix, iy = dims.index("x"), dims.index("y")
+    mean_xy = mean[:, [ix, iy], :]
+    start = mean_xy[:, :, 0]
+    path_len = np.sum(np.linalg.norm(np.diff(mean_xy, axis=-1), axis=1), axis=-1)
+    if default_cluster is not None:
+        if not 0 <= default_cluster < k:
+            raise UsageError(f"default cluster {default_cluster} is not one of 0..{k - 1}")
+        groups = np.zeros(k, dtype=np.int64)
+    else:
+        radius = 0.25 * float(np.median(path_len)) if group_radius is None else float(group_radius)
+        groups = _groups_by_start(start, radius)
+    turn = _turning(mean_xy)
+    defaults = np.zeros(k, dtype=bool)
+    pairs = []
+    for g in np.unique(groups):
+        members = np.flatnonzero(groups == g)
+        if members.size < 2:
+            continue
+        d = default_cluster if default_cluster is not None else int(members[np.argmin(turn[members])])
+        defaults[d] = True
+        pairs.extend((d, int(j)) for j in members if j != d)
+    T = len(pairs)
+    thr_mean = np.empty((T, D, N))
+    thr_cov = np.empty((T, D, N, N))
+    for i, (a, b) in enumerate(pairs):
+        # the barycenter of the two movements, then the same observation term as the clusters
+        m, S = barycenter2(mean[a], movement_cov[a], mean[b], movement_cov[b])
+        thr_mean[i], thr_cov[i] = m, S + obs
+    thr_cov = thr_cov + (jitter * np.einsum("tdnn->td", thr_cov) / N)[..., None, None] * eye if T else thr_cov
+    thr_chol = _chol(thr_cov, "a threshold distribution") if T else thr_cov.copy()
+    return TrafficModel(
+        grid=grid, dims=tuple(dims), mean=mean, cov=cov, chol=chol, counts=counts, groups=groups,
+        defaults=defaults, thr_pairs=np.asarray(pairs, dtype=np.int64).reshape(T, 2), thr_mean=thr_mean,
+        thr_cov=thr_cov, thr_chol=thr_chol,
+        hyper_theta=np.asarray(hyper_theta if hyper_theta is not None else [np.nan, np.nan], dtype=np.float64),
+        hyper_sigma2=np.asarray(hyper_sigma2 if hyper_sigma2 is not None else [np.nan, np.nan], dtype=np.float64),
+        names=list(names) if names is not None else [f"c{c}" for c in range(k)],
+        classify_dims=tuple(classify_dims),
+        online_p0=np.asarray(online_p0 if online_p0 is not None else np.full((2, 2), np.nan), dtype=np.float64),
+        params={"jitter": jitter,
+                "regulariser": ("online reconstruction error covariance" if extra_cov is not None else
+                                "median posterior variance" if noise_var is not None else "jitter only"),
+                "group_radius": None if group_radius is None else float(group_radius),
+                "default_cluster": default_cluster},
+    )

@@ -1,0 +1,553 @@
+"""Session artifacts on disk: Parquet tables (versioned schemas), JSON, content hashes.
+
+Every table is plain Parquet that pandas, polars and duckdb read as it is. Its key-value
+metadata carries ``tracelab.schema`` = ``"<kind>/<version>"`` (e.g. ``"tracks/1"``) and,
+where a reader needs more than the columns (the model grid, cluster names),
+``tracelab.meta`` = a JSON object. The schemas are documented in ``docs/ARTIFACTS.md``;
+a reader here refuses a table of another kind or version with :class:`FormatError`.
+
+Writes are crash safe: a file is written to a temporary name in the same directory,
+flushed and fsync'ed, hashed, then renamed over the final name (``os.replace`` is atomic
+on POSIX), so a final name only ever holds a complete file. The content hash (BLAKE2b,
+256 bits, streamed in 1 MiB blocks) of every artifact is returned to the caller, which
+records it in the session manifest; :func:`read_verified` re-hashes the bytes on load and
+refuses a file whose hash differs (a half-written or altered artifact is never taken as
+valid).
+
+Per-track tables carry ``source`` and ``track_id`` (both strings; a track is the pair).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tracelab.data.jsonsafe import dumps, json_safe
+from tracelab.errors import FormatError
+
+__all__ = [
+    "SCHEMA_KEY",
+    "META_KEY",
+    "VERSIONS",
+    "Artifact",
+    "hash_file",
+    "hash_bytes",
+    "fsync_dir",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "json_safe",
+    "write_table",
+    "TableWriter",
+    "read_verified",
+    "read_table",
+    "table_meta",
+    "tracks_to_table",
+    "tracks_from_table",
+    "trajectories_to_table",
+    "trajectories_from_table",
+    "clusters_to_table",
+    "clusters_from_table",
+    "labels_to_table",
+    "labels_from_table",
+    "classifications_to_table",
+    "replay_from_table",
+    "final_to_table",
+]
+
+SCHEMA_KEY = "tracelab.schema"
+META_KEY = "tracelab.meta"
+#: schema version of every table kind (bump on any incompatible change)
+VERSIONS = {
+    "detections": 1,  # written by tracelab.ingest.tableio (t, track_id, x, y, source)
+    "labels": 1,
+    "tracks": 1,
+    "trajectories": 1,
+    "clusters": 1,
+    "classifications": 1,
+    "final": 1,
+}
+_BLOCK = 1 << 20
+_HASH = "blake2b"
+
+
+def _hasher():
+    return hashlib.blake2b(digest_size=32)
+
+
+def hash_bytes(data) -> str:
+    h = _hasher()
+    h.update(data)
+    return h.hexdigest()
+
+
+def hash_file(path) -> str:
+    """BLAKE2b-256 of a file's content (hex), streamed: constant memory for any size. A
+    directory (e.g. a ROS 2 bag) hashes every file under it in sorted order, with its
+    relative path."""
+    path = Path(path)
+    h = _hasher()
+    if path.is_dir():
+        for f in sorted(p for p in path.rglob("*") if p.is_file()):
+            h.update(str(f.relative_to(path)).encode() + b"\0")
+            h.update(hash_file(f).encode())
+        return h.hexdigest()
+    with open(path, "rb", buffering=0) as f:
+        buf = bytearray(_BLOCK)
+        view = memoryview(buf)
+        while True:
+            n = f.readinto(buf)
+            if not n:
+                break
+            h.update(view[:n])
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Artifact:
+    """What the manifest records of one artifact file."""
+
+    name: str  # file name inside the session directory
+    size: int
+    blake2b: str
+    schema: str | None = None
+
+    def to_dict(self) -> dict:
+        d = {"path": self.name, "size": self.size, _HASH: self.blake2b}
+        if self.schema:
+            d["schema"] = self.schema
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Artifact":
+        return cls(d["path"], int(d["size"]), d[_HASH], d.get("schema"))
+
+
+def fsync_dir(path) -> None:
+    try:
+        fd = os.open(str(path), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def _hook(point: str, name: str) -> None:
+    """Test hook (see tracelab.pipeline.core.debug_hook); imported lazily to avoid a cycle."""
+    from tracelab.pipeline.core import debug_hook
+
+    debug_hook(point, name)
+
+
+def _finish(tmp: Path, path: Path, schema: str | None) -> Artifact:
+    digest = hash_file(tmp)
+    size = tmp.stat().st_size
+    _hook("tmp_written", path.name)
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+    _hook("renamed", path.name)
+    return Artifact(path.name, size, digest, schema)
+
+
+def atomic_write_bytes(path, data: bytes, schema: str | None = None) -> Artifact:
+    path = Path(path)
+    tmp = _tmp_name(path)
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    return _finish(tmp, path, schema)
+
+
+def atomic_write_json(path, obj, schema: str | None = None) -> Artifact:
+    return atomic_write_bytes(path, (dumps(json_safe(obj), indent=1) + "\n").encode(), schema)
+
+
+def _schema_md(kind: str, meta: dict | None) -> dict:
+    md = {SCHEMA_KEY: f"{kind}/{VERSIONS[kind]}"}
+    if meta is not None:
+            md[META_KEY] = dumps(meta, indent=None)
+    return md
+
+
+def _with_md(table: pa.Table, kind: str, meta: dict | None) -> pa.Table:
+    md = dict(table.schema.metadata or {})
+    md.update({k.encode(): v.encode() for k, v in _schema_md(kind, meta).items()})
+    return table.replace_schema_metadata(md)
+
+
+def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> Artifact:
+    """Write ``table`` as Parquet of schema ``kind`` atomically; returns its record."""
+    path = Path(path)
+    if kind != "detections" or SCHEMA_KEY.encode() not in (table.schema.metadata or {}):
+        table = _with_md(table, kind, meta)
+    tmp = _tmp_name(path)
+    with open(tmp, "wb") as f:
+        pq.write_table(table, f, compression="zstd")
+        f.flush()
+        os.fsync(f.fileno())
+    return _finish(tmp, path, f"{kind}/{VERSIONS[kind]}")
+
+
+class TableWriter:
+    """Streaming Parquet writer (bounded memory) with the same atomic finish:
+    ``with TableWriter(path, kind, schema, meta) as w: w.write(batch_table)``;
+    ``w.artifact`` afterwards."""
+
+    def __init__(self, path, kind: str, schema: pa.Schema, meta: dict | None = None):
+        self.path = Path(path)
+        self.kind = kind
+        md = {k.encode(): v.encode() for k, v in _schema_md(kind, meta).items()}
+        self.schema = schema.with_metadata(md)
+        self.tmp = _tmp_name(self.path)
+        self._f = open(self.tmp, "wb")
+        self._w = pq.ParquetWriter(self._f, self.schema, compression="zstd")
+        self.artifact: Artifact | None = None
+
+    def write(self, table: pa.Table) -> None:
+        self._w.write_table(table.cast(self.schema))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        self._w.close()
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        if exc_type is not None:
+            self.tmp.unlink(missing_ok=True)
+            return False
+        self.artifact = _finish(self.tmp, self.path, f"{self.kind}/{VERSIONS[self.kind]}")
+        return False
+
+
+def read_verified(path, expect: str | None) -> bytes | None:
+    """The bytes of ``path`` if its BLAKE2b equals ``expect`` (None: no check), else None."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return None
+    if expect is not None and hash_bytes(data) != expect:
+        return None
+    return data
+
+
+def _check_kind(tbl: pa.Table, kind: str, where: str) -> dict:
+    md = tbl.schema.metadata or {}
+    got = md.get(SCHEMA_KEY.encode(), b"").decode(errors="replace")
+    want = f"{kind}/{VERSIONS[kind]}"
+    if got != want:
+        raise FormatError(f"{where}: schema {got or 'none'!r} is not {want!r}; re-create it with tracelab run")
+    raw = md.get(META_KEY.encode())
+    return json.loads(raw) if raw else {}
+
+
+def read_table(source, kind: str, where: str | None = None) -> tuple[pa.Table, dict]:
+    """Read a Parquet artifact (a path or bytes) of schema ``kind``: ``(table, meta)``."""
+    where = where or (str(source) if not isinstance(source, (bytes, bytearray)) else kind)
+    try:
+        if isinstance(source, (bytes, bytearray)):
+            tbl = pq.read_table(pa.BufferReader(source))
+        else:
+            tbl = pq.read_table(source)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise FormatError(f"{where}: not a readable Parquet file ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    return tbl, _check_kind(tbl, kind, where)
+
+
+def table_meta(path) -> tuple[str | None, dict]:
+    """``(schema, meta)`` of a Parquet file without reading its data."""
+    md = pq.read_schema(path).metadata or {}
+    raw = md.get(META_KEY.encode())
+    s = md.get(SCHEMA_KEY.encode())
+    return (s.decode() if s else None), (json.loads(raw) if raw else {})
+
+
+# --------------------------------------------------------------------------- helpers
+def _str(a) -> pa.Array:
+    a = np.asarray(a, dtype=object)
+    return pa.array(a, pa.string()) if a.size else pa.array([], pa.string())
+
+
+def _np_str(col) -> np.ndarray:
+    return np.asarray(col.to_numpy(zero_copy_only=False), dtype=object)
+
+
+def _np(col, dtype=np.float64) -> np.ndarray:
+    return np.asarray(col.to_numpy(zero_copy_only=False), dtype=dtype)
+
+
+def _runs(source: np.ndarray, track_id: np.ndarray) -> np.ndarray:
+    """Start rows of the runs of equal (source, track_id) in a row-ordered table."""
+    n = source.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    change = np.ones(n, dtype=bool)
+    change[1:] = (source[1:] != source[:-1]) | (track_id[1:] != track_id[:-1])
+    return np.flatnonzero(change)
+
+
+# --------------------------------------------------------------------------- tracks
+def tracks_to_table(tracks, split: np.ndarray | None = None) -> pa.Table:
+    """``tracks/1``: one row per point of the preprocessed tracks, track after track:
+    source, track_id, split ("train"/"test"), t [s since the track's start], x, y, t0
+    [s, add to t for the log's clock]."""
+    rt = tracks.row_track()
+    split = np.full(len(tracks), "train", dtype=object) if split is None else np.asarray(split, dtype=object)
+    return pa.table({
+        "source": _str(tracks.source[rt]),
+        "track_id": _str(tracks.track_id[rt]),
+        "split": _str(split[rt]),
+        "t": pa.array(tracks.t, pa.float64()),
+        "x": pa.array(tracks.x, pa.float64()),
+        "y": pa.array(tracks.y, pa.float64()),
+        "t0": pa.array(tracks.t0[rt], pa.float64()),
+    })
+
+
+def tracks_from_table(tbl: pa.Table):
+    """``(Tracks, split)`` from a ``tracks/1`` table (track order preserved)."""
+    from tracelab.data.detections import Tracks
+
+    source = _np_str(tbl.column("source"))
+    tid = _np_str(tbl.column("track_id"))
+    starts = _runs(source, tid)
+    offsets = np.append(starts, source.shape[0]).astype(np.int64)
+    t0 = _np(tbl.column("t0"))
+    split = _np_str(tbl.column("split"))
+    tracks = Tracks(
+        _np(tbl.column("t")), _np(tbl.column("x")), _np(tbl.column("y")), offsets,
+        source[starts], tid[starts], t0[starts] if starts.size else np.zeros(0),
+    )
+    return tracks, split[starts]
+
+
+# --------------------------------------------------------------------------- trajectories
+def _grid_col(along: str) -> str:
+    return "t" if along == "time" else "s"
+
+
+def trajectories_to_table(traj, split: np.ndarray | None = None) -> pa.Table:
+    """``trajectories/1``: one row per track and grid point: source, track_id, split, i
+    (grid index), t or s (the grid coordinate: seconds, or metres of arc length), one column
+    per dimension (x, y[, t]) with the posterior mean, var_<dim> its variance, valid, and the
+    track's fitted hyperparameters theta_x, theta_y, sigma2_x, sigma2_y, loglik_x, loglik_y
+    (repeated on each of its rows). The grid and dims are in the metadata."""
+    B, D, N = traj.values.shape
+    gc = _grid_col(traj.grid.along)
+    if gc in traj.dims:
+        raise ValueError(f"dimension name {gc!r} collides with the grid column")
+    rep = lambda a: np.repeat(np.asarray(a), N)  # noqa: E731
+    split = np.full(B, "train", dtype=object) if split is None else np.asarray(split, dtype=object)
+    cols = {
+        "source": _str(rep(traj.source)) if B else _str([]),
+        "track_id": _str(rep(traj.track_id)) if B else _str([]),
+        "split": _str(rep(split)) if B else _str([]),
+        "i": pa.array(np.tile(np.arange(N, dtype=np.int32), B), pa.int32()),
+        gc: pa.array(np.tile(traj.grid.values, B), pa.float64()),
+    }
+    for j, d in enumerate(traj.dims):
+        cols[d] = pa.array(traj.values[:, j, :].reshape(-1), pa.float64())
+    for j, d in enumerate(traj.dims):
+        cols[f"var_{d}"] = pa.array(traj.var[:, j, :].reshape(-1), pa.float64())
+    cols["valid"] = pa.array(np.asarray(traj.valid, dtype=bool).reshape(-1), pa.bool_())
+    for name in ("theta", "sigma2", "loglik"):
+        a = np.asarray(getattr(traj, name), dtype=np.float64)
+        for j, d in enumerate(("x", "y")):
+            cols[f"{name}_{d}"] = pa.array(rep(a[:, j]), pa.float64())
+    extra_json = {}
+    for k, v in traj.extra.items():
+        if isinstance(v, np.ndarray) and v.shape == (B,) and v.dtype.kind in "fiub":
+            cols[f"extra_{k}"] = pa.array(rep(v))
+        elif isinstance(v, np.ndarray) and v.shape == (B, N) and v.dtype.kind in "fiub":
+            cols[f"extra_{k}"] = pa.array(v.reshape(-1))
+        else:
+            extra_json[k] = _jsonable(v)
+    tbl = pa.table(cols)
+    meta = {"grid": traj.grid.to_dict(), "dims": list(traj.dims), "n": N, "extra": extra_json}
+    return tbl, meta
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return {"__ndarray__": v.tolist(), "dtype": str(v.dtype)}
+    if isinstance(v, (np.integer, np.floating)):
+        return v.item()
+    return v
+
+
+def _unjson(v):
+    if isinstance(v, dict) and "__ndarray__" in v:
+        return np.asarray(v["__ndarray__"], dtype=v["dtype"])
+    return v
+
+
+def trajectories_from_table(tbl: pa.Table, meta: dict, split: str | None = None):
+    """``(Trajectories, split)``; ``split`` "train"/"test" keeps only those tracks."""
+    from tracelab.data.grid import Grid
+    from tracelab.method.stages import Trajectories
+
+    if split is not None:
+        import pyarrow.compute as pc
+
+        tbl = tbl.filter(pc.equal(tbl.column("split"), split))
+    grid = Grid.from_dict(meta["grid"])
+    dims = tuple(meta["dims"])
+    N = int(meta["n"])
+    R = tbl.num_rows
+    B = R // N
+    first = np.arange(B) * N
+
+    def per_row(name, dtype=np.float64):
+        return _np(tbl.column(name), dtype).reshape(B, N)
+
+    values = np.stack([per_row(d) for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
+    var = np.stack([per_row(f"var_{d}") for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
+    valid = per_row("valid", bool) if B else np.zeros((0, N), dtype=bool)
+
+    def hyp(name):
+        return np.stack([_np(tbl.column(f"{name}_{d}"))[first] for d in ("x", "y")], axis=1) if B else np.zeros((0, 2))
+
+    extra = {k: _unjson(v) for k, v in meta.get("extra", {}).items()}
+    for c in tbl.column_names:
+        if c.startswith("extra_"):
+            a = tbl.column(c).to_numpy(zero_copy_only=False).reshape(B, N)
+            extra[c[6:]] = a[:, 0] if np.all(a == a[:, :1]) else a
+    source = _np_str(tbl.column("source"))[first] if B else np.zeros(0, dtype=object)
+    tid = _np_str(tbl.column("track_id"))[first] if B else np.zeros(0, dtype=object)
+    spl = _np_str(tbl.column("split"))[first] if B else np.zeros(0, dtype=object)
+    traj = Trajectories(grid, dims, values, var, valid, hyp("theta"), hyp("sigma2"), hyp("loglik"), source, tid, extra)
+    return traj, spl
+
+
+# --------------------------------------------------------------------------- clusters / labels
+def clusters_to_table(source, track_id, result, movement=None) -> tuple[pa.Table, dict]:
+    """``clusters/1``: one row per training track: source, track_id, cluster (int32)
+    [, movement (ground truth, when labels exist)]. Metadata: k, centers, silhouette."""
+    cols = {"source": _str(source), "track_id": _str(track_id), "cluster": pa.array(np.asarray(result.labels, dtype=np.int32))}
+    if movement is not None:
+        cols["movement"] = _str(movement)
+    meta = {
+        "k": int(result.k),
+        "centers": np.asarray(result.centers).tolist(),
+        "silhouette": {str(k): float(v) for k, v in result.silhouette.items()},
+        "features": ["x_start", "y_start", "x_end", "y_end"],
+    }
+    return pa.table(cols), meta
+
+
+def clusters_from_table(tbl: pa.Table, meta: dict):
+    from tracelab.method.cluster import ClusterResult
+
+    return ClusterResult(
+        _np(tbl.column("cluster"), np.int64), int(meta["k"]), np.asarray(meta["centers"], dtype=np.float64),
+        {int(k): float(v) for k, v in meta.get("silhouette", {}).items()},
+    )
+
+
+def labels_to_table(source, track_id, movement) -> pa.Table:
+    """``labels/1``: ground truth, one row per labelled track: source, track_id, movement."""
+    return pa.table({"source": _str(source), "track_id": _str(track_id), "movement": _str(movement)})
+
+
+def labels_from_table(tbl: pa.Table) -> dict[tuple[str, str], str]:
+    return dict(zip(zip(tbl.column("source").to_pylist(), tbl.column("track_id").to_pylist()), tbl.column("movement").to_pylist()))
+
+
+# --------------------------------------------------------------------------- classifications
+def classifications_schema(k: int, t: int) -> pa.Schema:
+    fields = [
+        ("source", pa.string()), ("track_id", pa.string()), ("t", pa.float64()), ("t_log", pa.float64()),
+        ("k", pa.int32()), ("decision", pa.int32()), ("final", pa.bool_()),
+    ]
+    fields += [(f"d_{c}", pa.float64()) for c in range(k)]
+    fields += [(f"thr_{i}", pa.float64()) for i in range(t)]
+    return pa.schema(fields)
+
+
+def classifications_meta(model) -> dict:
+    return {
+        "clusters": {str(c): model.names[c] if c < len(model.names) else f"c{c}" for c in range(model.k)},
+        "thresholds": [{"column": f"thr_{i}", "default": int(a), "other": int(b)} for i, (a, b) in enumerate(model.thr_pairs.tolist())],
+        "along": model.grid.along,
+    }
+
+
+def classifications_to_table(replay, tracks, offset: int = 0) -> pa.Table:
+    """``classifications/1``: one row per frame of every replayed track (and one final row
+    per track at the end of the grid, ``final`` True): source, track_id, t (since the track's
+    start), t_log (log clock), k (grid points filled), decision (cluster id), final,
+    d_<c> (distance to cluster c), thr_<i> (distance to threshold distribution i)."""
+    tr = np.asarray(replay.track) - offset
+    K = replay.distances.shape[1]
+    T = replay.thresholds.shape[1]
+    cols = {
+        "source": _str(tracks.source[tr]), "track_id": _str(tracks.track_id[tr]),
+        "t": pa.array(replay.t, pa.float64()), "t_log": pa.array(replay.t + tracks.t0[tr], pa.float64()),
+        "k": pa.array(np.asarray(replay.k, dtype=np.int32)), "decision": pa.array(np.asarray(replay.decision, dtype=np.int32)),
+        "final": pa.array(np.asarray(replay.final, dtype=bool)),
+    }
+    for c in range(K):
+        cols[f"d_{c}"] = pa.array(replay.distances[:, c], pa.float64())
+    for i in range(T):
+        cols[f"thr_{i}"] = pa.array(replay.thresholds[:, i], pa.float64())
+    return pa.table(cols, schema=classifications_schema(K, T))
+
+
+def replay_from_table(tbl: pa.Table, tracks):
+    """A :class:`tracelab.method.classify.Replay` (track indices into ``tracks``) from a
+    ``classifications/1`` table."""
+    from tracelab.method.classify import Replay
+
+    index = {(s, i): j for j, (s, i) in enumerate(zip(tracks.source.tolist(), tracks.track_id.tolist()))}
+    src = _np_str(tbl.column("source"))
+    tid = _np_str(tbl.column("track_id"))
+    starts = _runs(src, tid)
+    lengths = np.diff(np.append(starts, src.shape[0]))
+    try:
+        tix = np.array([index[(src[s], tid[s])] for s in starts], dtype=np.int64)
+    except KeyError as e:
+        raise FormatError(f"classifications table names a track not among the test tracks: {e}") from None
+    track = np.repeat(tix, lengths)
+    dcols = sorted((c for c in tbl.column_names if c.startswith("d_")), key=lambda c: int(c[2:]))
+    tcols = sorted((c for c in tbl.column_names if c.startswith("thr_")), key=lambda c: int(c[4:]))
+    R = tbl.num_rows
+    dist = np.stack([_np(tbl.column(c)) for c in dcols], axis=1) if dcols else np.zeros((R, 0))
+    thr = np.stack([_np(tbl.column(c)) for c in tcols], axis=1) if tcols else np.zeros((R, 0))
+    return Replay(track, _np(tbl.column("t")), _np(tbl.column("k"), np.int64), dist, thr,
+                  _np(tbl.column("decision"), np.int64), _np(tbl.column("final"), bool))
+
+
+def final_to_table(tracks, final: np.ndarray, names: list[str], movement=None, predicted=None,
+                   classification_time=None) -> pa.Table:
+    """``final/1``: one row per test track: source, track_id, decision (cluster id), name
+    (the cluster's name) [, movement (truth), predicted (the decision's movement),
+    correct, classification_time (s; NaN when it never settled on the truth)]."""
+    final = np.asarray(final, dtype=np.int64)
+    nm = np.array([names[c] if 0 <= c < len(names) else "" for c in final.tolist()], dtype=object)
+    cols = {"source": _str(tracks.source), "track_id": _str(tracks.track_id), "decision": pa.array(final.astype(np.int32)),
+            "name": _str(nm)}
+    if movement is not None:
+        movement = np.asarray(movement, dtype=object)
+        predicted = np.asarray(predicted, dtype=object)
+        cols["movement"] = _str(movement)
+        cols["predicted"] = _str(predicted)
+        cols["correct"] = pa.array((movement == predicted) & (movement != ""), pa.bool_())
+        ct = np.asarray(classification_time, dtype=np.float64)
+        cols["classification_time"] = pa.array(np.where(np.isfinite(ct), ct, np.nan), pa.float64())
+    return pa.table(cols)

@@ -1,0 +1,319 @@
+"""A session: a directory holding a run's configuration, every stage's artifact and a
+manifest with provenance.
+
+Layout (see ``docs/ARTIFACTS.md``)::
+
+    SESSION/
+      manifest.json            schema tracelab.session.directory/1, written last and atomically
+      config.json              the parameters and inputs of the last run
+      detections.parquet       ingest      (test_detections.parquet with --test,
+      labels.parquet                        labels when a ground-truth sidecar exists,
+      ingest.json                           per-input ingest summaries)
+      tracks.parquet           preprocess  (+ preprocess.json: counts and dropped tracks)
+      trajectories.parquet     reconstruct
+      clusters.parquet         cluster
+      model.npz                model
+      classifications.parquet  classify    (+ final.parquet)
+      report.json              evaluate
+
+The manifest records, per stage, its cache key, the artifacts it wrote (name, size,
+BLAKE2b), its time and counts. A stage is reused when its key is unchanged *and* every
+artifact it lists is present with the recorded content hash; anything else (a missing,
+truncated or foreign file, a run killed half-way) makes the stage run again. The manifest
+is rewritten atomically after every stage, so a killed run leaves a consistent session
+that the next run resumes from.
+
+Input files are identified by content (BLAKE2b, streamed). Hashing a 1 GB log takes about
+a second, so the manifest keeps a cache ``path -> (size, mtime_ns, inode, hash)``: a file
+whose size, mtime and inode are unchanged is not re-read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+from tracelab.session.artifacts import Artifact, atomic_write_json, hash_file, read_verified
+from tracelab.errors import UsageError
+
+__all__ = ["Session", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
+
+MANIFEST = "manifest.json"
+SESSION_SCHEMA = "tracelab.session.directory"
+SESSION_VERSION = 1
+_DEPS = ("numpy", "scipy", "scikit-learn", "pyarrow", "rich", "rerun-sdk", "mcap", "rosbags", "opencv-python-headless")
+
+
+def is_session(path) -> bool:
+    return (Path(path) / MANIFEST).is_file()
+
+
+def dependency_versions() -> dict[str, str | None]:
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for d in _DEPS:
+        try:
+            out[d] = metadata.version(d)
+        except metadata.PackageNotFoundError:
+            out[d] = None
+    return out
+
+
+def _tracelab_version() -> str:
+    from tracelab import __version__
+
+    return __version__
+
+
+class Session:
+    """A session directory. ``Session(path)`` creates it if needed (``create=False``: it
+    must already hold a manifest). Artifacts are addressed by file name."""
+
+    def __init__(self, path, create: bool = True):
+        self.path = Path(path)
+        if self.path.exists() and not self.path.is_dir():
+            raise UsageError(f"session path {self.path} exists and is not a directory")
+        if not create and not is_session(self.path):
+            raise UsageError(f"{self.path} is not a tracelab session (no {MANIFEST}); create one with tracelab run")
+        if create:
+            try:
+                self.path.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise UsageError(f"cannot create the session directory {self.path}: {e.strerror or e}") from None
+        self.manifest = self._load_manifest()
+        self._clean_tmp()
+
+    # ------------------------------------------------------------------ manifest
+    def _load_manifest(self) -> dict:
+        p = self.path / MANIFEST
+        m = None
+        if p.is_file():
+            try:
+                m = json.loads(p.read_text())
+            except (OSError, ValueError):
+                m = None  # unreadable (cannot happen with atomic writes; be safe): start afresh
+            if m is not None and (m.get("schema") != SESSION_SCHEMA or m.get("version") != SESSION_VERSION):
+                raise UsageError(
+                    f"{p} is a session of another kind or version ({m.get('schema')!r} v{m.get('version')}); "
+                    "use another --session directory"
+                )
+        if m is None:
+            m = {"schema": SESSION_SCHEMA, "version": SESSION_VERSION, "created": _now(), "stages": {}, "hash_cache": {}}
+        m.setdefault("stages", {})
+        m.setdefault("hash_cache", {})
+        return m
+
+    def save_manifest(self) -> None:
+        self.manifest["updated"] = _now()
+        self.manifest["tracelab_version"] = _tracelab_version()
+        atomic_write_json(self.path / MANIFEST, self.manifest)
+
+    def _clean_tmp(self) -> None:
+        import re
+
+        for p in self.path.glob(".*.tmp-*"):
+            m = re.search(r"\.tmp-(\d+)", p.name)  # also ".model.npz.tmp-PID.tmp" (model.save's own temporary)
+            if not m:
+                continue
+            pid = int(m.group(1))
+            if pid != os.getpid() and not _alive(pid):
+                p.unlink(missing_ok=True)
+
+    # ------------------------------------------------------------------ locking
+    def lock(self) -> None:
+        """Take the session for this process (an advisory ``flock`` on ``.lock``, released
+        when the process ends, even by SIGKILL). A second run on the same session fails with
+        :class:`UsageError` instead of interleaving its writes."""
+        import fcntl
+
+        if getattr(self, "_lock_fd", None) is not None:
+            return
+        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise UsageError(f"session {self.path} is in use by another tracelab run (pid {other}); wait or use another --session") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self._lock_fd = fd
+
+    def unlock(self) -> None:
+        fd = getattr(self, "_lock_fd", None)
+        if fd is not None:
+            import fcntl
+
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+            self._lock_fd = None
+
+    # ------------------------------------------------------------------ inputs
+    def input_hash(self, path) -> str:
+        """Content hash of an input file or directory, re-read only when its size, mtime or
+        inode changed since the last time this session saw it."""
+        path = Path(path)
+        st = _stat(path)
+        key = str(path.resolve())
+        c = self.manifest["hash_cache"].get(key)
+        if c and c.get("stat") == st:
+            return c["blake2b"]
+        h = hash_file(path)
+        self.manifest["hash_cache"][key] = {"stat": st, "blake2b": h}
+        return h
+
+    # ------------------------------------------------------------------ stages
+    def file(self, name: str) -> Path:
+        return self.path / name
+
+    def stage(self, name: str) -> dict | None:
+        return self.manifest["stages"].get(name)
+
+    def valid(self, name: str, key: str) -> dict[str, bytes] | None:
+        """The verified bytes of every artifact of stage ``name`` if its recorded key is
+        ``key`` and every artifact matches its recorded hash; else None."""
+        rec = self.stage(name)
+        if not rec or rec.get("key") != key:
+            return None
+        out = {}
+        for a in rec.get("artifacts", []):
+            art = Artifact.from_dict(a)
+            p = self.path / art.name
+            try:
+                if p.stat().st_size != art.size:
+                    return None
+            except OSError:
+                return None
+            data = read_verified(p, art.blake2b)
+            if data is None:
+                return None
+            out[art.name] = data
+        return out
+
+    def check(self, name: str, key: str) -> bool:
+        """Like :meth:`valid` without keeping the bytes."""
+        return self.valid(name, key) is not None
+
+    def commit(self, name: str, key: str, artifacts: list[Artifact], seconds: float, counts: dict | None = None,
+               extra: dict | None = None) -> dict:
+        """Record a finished stage and rewrite the manifest (the artifacts are already in
+        place). Returns the stage record."""
+        rec = {
+            "key": key,
+            "artifacts": [a.to_dict() for a in artifacts],
+            "seconds": round(float(seconds), 6),
+            "counts": counts or {},
+            "finished": _now(),
+        }
+        if extra:
+            rec.update(extra)
+        self.manifest["stages"][name] = rec
+        from tracelab.pipeline.core import debug_hook
+
+        debug_hook("before_manifest", name)
+        self.save_manifest()
+        debug_hook("committed", name)
+        return rec
+
+    def artifact_hashes(self, name: str) -> dict[str, str]:
+        rec = self.stage(name) or {}
+        return {a["path"]: a["blake2b"] for a in rec.get("artifacts", [])}
+
+    # ------------------------------------------------------------------ readers
+    def _bytes(self, name: str) -> bytes:
+        """Verified content of an artifact listed in the manifest."""
+        for rec in self.manifest["stages"].values():
+            for a in rec.get("artifacts", []):
+                if a["path"] == name:
+                    data = read_verified(self.path / name, a["blake2b"])
+                    if data is None:
+                        raise UsageError(f"{self.path / name} is missing or does not match the manifest; rerun tracelab run")
+                    return data
+        raise UsageError(f"session {self.path} has no artifact {name}; run tracelab run first")
+
+    def has(self, name: str) -> bool:
+        return any(a["path"] == name for rec in self.manifest["stages"].values() for a in rec.get("artifacts", []))
+
+    def table(self, name: str, kind: str):
+        from tracelab.session.artifacts import read_table
+
+        return read_table(self._bytes(name), kind, where=str(self.path / name))
+
+    def json(self, name: str):
+        return json.loads(self._bytes(name))
+
+    def model(self):
+        from tracelab.method.model import load_model
+
+        self._bytes("model.npz")  # verified
+        return load_model(self.path / "model.npz")
+
+    def detections(self, name: str = "detections.parquet"):
+        from tracelab.ingest.tableio import arrow_to_detections
+
+        tbl, _ = self.table(name, "detections")
+        return arrow_to_detections(tbl, where=str(self.path / name))
+
+    def tracks(self, split: str | None = None):
+        from tracelab.session.artifacts import tracks_from_table
+
+        tbl, _ = self.table("tracks.parquet", "tracks")
+        tracks, sp = tracks_from_table(tbl)
+        if split is None:
+            return tracks, sp
+        import numpy as np
+
+        return tracks.subset(np.flatnonzero(sp == split)), sp[sp == split]
+
+    def trajectories(self, split: str | None = None):
+        from tracelab.session.artifacts import trajectories_from_table
+
+        tbl, meta = self.table("trajectories.parquet", "trajectories")
+        return trajectories_from_table(tbl, meta, split)
+
+    def clusters(self):
+        from tracelab.session.artifacts import clusters_from_table
+
+        tbl, meta = self.table("clusters.parquet", "clusters")
+        return clusters_from_table(tbl, meta), tbl
+
+    def labels(self) -> dict:
+        from tracelab.session.artifacts import labels_from_table
+
+        if not self.has("labels.parquet"):
+            return {}
+        tbl, _ = self.table("labels.parquet", "labels")
+        return labels_from_table(tbl)
+
+    def report(self) -> dict:
+        return self.json("report.json")
+
+    def __repr__(self) -> str:
+        return f"Session({str(self.path)!r})"
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def _stat(path: Path) -> list:
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*") if p.is_file())
+        sts = [f.stat() for f in files]
+        return ["dir", len(files), sum(s.st_size for s in sts), max((s.st_mtime_ns for s in sts), default=0)]
+    st = path.stat()
+    return [st.st_size, st.st_mtime_ns, st.st_ino]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

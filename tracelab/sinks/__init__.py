@@ -1,0 +1,1 @@
+"""Sinks: where the stages' results are written for people to look at."""

@@ -1,0 +1,1 @@
+"""Synthetic data for tests and demos: simulators and log writers."""
