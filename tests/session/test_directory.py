@@ -22,7 +22,7 @@ def test_commit_writes_manifest_and_validates_by_key_and_hash(tmp_path):
     sess = Session(tmp_path / "S")
     art = _stage(sess)
     m = json.loads((tmp_path / "S" / MANIFEST).read_text())
-    assert m["schema"] == "tracelab.session.directory" and m["version"] == 1
+    assert m["schema"] == "tracelab.session" and m["version"] == 1
     rec = m["stages"]["s"]
     assert rec["key"] == "k1" and rec["artifacts"] == [art.to_dict()] and rec["counts"] == {"n": 1}
     assert rec["artifacts"][0]["blake2b"] == A.hash_file(tmp_path / "S" / "s.bin")

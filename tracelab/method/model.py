@@ -46,7 +46,7 @@ from tracelab.data.grid import Grid
 from tracelab.method.wasserstein import barycenter2
 
 MODEL_VERSION = 1
-MODEL_SCHEMA = "tracelab.method.model"
+MODEL_SCHEMA = "tracelab.model"
 
 __all__ = ["TrafficModel", "fit_model", "load_model", "MODEL_VERSION"]
 

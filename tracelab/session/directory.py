@@ -42,7 +42,7 @@ from tracelab.errors import UsageError
 __all__ = ["Session", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
 
 MANIFEST = "manifest.json"
-SESSION_SCHEMA = "tracelab.session.directory"
+SESSION_SCHEMA = "tracelab.session"
 SESSION_VERSION = 1
 _DEPS = ("numpy", "scipy", "scikit-learn", "pyarrow", "rich", "rerun-sdk", "mcap", "rosbags", "opencv-python-headless")
 
