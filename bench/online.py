@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     ap.add_argument("--approaches", type=int, default=1, choices=[1, 4])
     ap.add_argument("--rule", default="exclusion")
     args = ap.parse_args(argv)
-    p = stages.Params(k=3 if args.approaches == 1 else None, rule=args.rule)
+    p = stages.Params(along="time", k=3 if args.approaches == 1 else None, rule=args.rule)
     train = simulate(n_tracks=args.tracks, seed=0, approaches=args.approaches)
     test = simulate(n_tracks=1000, seed=1, approaches=args.approaches)
     model = stages.train(train.detections, p).model

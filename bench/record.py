@@ -27,7 +27,7 @@ def build(n: int, seed: int = 0):
     from tracelab.method.classify import online_values
     from tracelab.synth.simulate import simulate
 
-    p = stages.Params(k=3)
+    p = stages.Params(along="time", k=3)
     t0 = time.perf_counter()
     train_sim = simulate(n_tracks=n, seed=seed)
     test_sim = simulate(n_tracks=n, seed=seed + 1)

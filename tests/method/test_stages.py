@@ -10,7 +10,7 @@ from tracelab.synth.simulate import simulate
 def paper_setup():
     train = simulate(n_tracks=300, seed=10, approaches=1)
     test = simulate(n_tracks=200, seed=11, approaches=1)
-    p = stages.Params(k=3)
+    p = stages.Params(along="time", k=3)
     tr = stages.train(train.detections, p)
     te = stages.test(tr.model, test.detections, p)
     return train, test, tr, te, p
@@ -61,7 +61,7 @@ def test_params_validation():
         stages.Params(k=0)
     with pytest.raises(UsageError):
         stages.Params.from_dict({"horizon": 3.0, "bogus": 1})
-    p = stages.Params(k=4)
+    p = stages.Params(along="time", k=4)
     assert stages.Params.from_dict(p.to_dict()) == p
 
 

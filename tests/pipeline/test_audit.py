@@ -43,7 +43,7 @@ def test_mahalanobis_matches_dense_computation():
     sim = simulate(n_tracks=60, seed=5)
     from tracelab.method import stages
 
-    tr = stages.train(sim.detections, stages.Params(k=3))
+    tr = stages.train(sim.detections, stages.Params(along="time", k=3))
     m = tr.model
     v = tr.trajectories.values
     valid = np.ones(v.shape[::2], dtype=bool)
@@ -127,7 +127,7 @@ def test_leave_one_out_distance_matches_refitting_without_the_track():
     from tracelab.method import stages
 
     sim = simulate(n_tracks=60, seed=5)
-    tr = stages.train(sim.detections, stages.Params(k=3))
+    tr = stages.train(sim.detections, stages.Params(along="time", k=3))
     m, v, lab = tr.model, tr.trajectories.values, tr.clusters.labels
     valid = np.ones((v.shape[0], v.shape[2]), dtype=bool)
     own = au.loo_own_distance(v, valid, lab, m)

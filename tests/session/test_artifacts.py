@@ -20,7 +20,7 @@ from tracelab.synth.simulate import simulate
 @pytest.fixture(scope="module")
 def small():
     sim = simulate(n_tracks=60, seed=3)
-    p = stages.Params(k=3)
+    p = stages.Params(along="time", k=3)
     tr = stages.train(sim.detections, p)
     te = stages.test(tr.model, simulate(n_tracks=20, seed=4).detections, p)
     return sim, p, tr, te

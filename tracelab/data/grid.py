@@ -23,6 +23,10 @@ import numpy as np
 from tracelab.errors import UsageError
 
 ALONG = ("time", "arc")
+#: unit of the grid coordinate per alignment
+UNITS = {"time": "s", "arc": "m"}
+#: name of the grid coordinate's column in the session tables per alignment
+GRID_COLUMNS = {"time": "t", "arc": "s"}
 
 
 @dataclass(frozen=True)
@@ -59,7 +63,7 @@ class Grid:
 
     @property
     def unit(self) -> str:
-        return "s" if self.along == "time" else "m"
+        return UNITS[self.along]
 
     def to_dict(self) -> dict:
         return {"along": self.along, "values": self.values.tolist()}

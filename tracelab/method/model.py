@@ -8,8 +8,8 @@ and cluster labels, :func:`fit_model` computes for each cluster k and dimension 
     M_k,d  = mean over the J_k member trajectories                      (N,)
     K_k,d  = 1/(J_k - 1) sum_j (v_j - M)(v_j - M)^T   + regularisation   (N, N)
 
-(NOTES.md item 4: the average, not the sum; J_k - 1, not N - 1) and its lower Cholesky
-factor, precomputed once for the online classifier (NOTES.md item 5).
+(docs/method.md §4: the average, not the sum; J_k - 1, not N - 1) and its lower Cholesky
+factor, precomputed once for the online classifier (docs/method.md §5).
 
 Regularisation (documented choice). An empirical 60x60 covariance from a few hundred smooth
 curves is near-singular, and nearly zero at the grid start where every track is aligned.
@@ -20,35 +20,88 @@ posterior variance of the training reconstructions at each grid point (``noise_v
 jitter of ``jitter`` (default 1e-6) times the mean diagonal keeps every factorisation well
 conditioned. The choice is recorded in the model file.
 
-Threshold distributions (NOTES.md item 6, generalised). Clusters are grouped by where they
+Threshold distributions (docs/method.md §6, generalised). Clusters are grouped by where they
 start (clusters whose mean start points are within ``group_radius`` of each other, default a
 quarter of the median mean-path length, share an approach). In every group with more than one
 cluster, the *default* cluster is the one whose mean path turns least (the straight movement),
 and for each other cluster j of the group a threshold distribution is the equal-weight W2
-barycenter of the default and j, per dimension. The barycenter is taken between the
+barycenter of the default and j, per dimension (docs/method.md §3). The barycenter is taken between the
 movements' own covariances, and the observation term above is added to it afterwards, as to
 every cluster: it describes the classified track, not the movements (taking the barycenter
 of the regularised covariances instead made straight vehicles settle 0.2 s later).
 
-Saved as a versioned ``.npz`` of plain arrays plus a JSON metadata string (no pickle).
+The fitted state of the arc-length alignment (gate, grid spacing, dead band, online error
+covariance, counts; docs/method.md §9) is a typed :class:`ArcState` of the model
+(``TrafficModel.arc``), None for time-grid models.
+
+Saved as a versioned ``.npz`` of plain arrays plus a JSON metadata string (no pickle;
+:meth:`TrafficModel.to_npz_bytes`); the arc state is stored in the metadata as
+``params["arc"]``, as it always was.
 """
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from tracelab.errors import ModelError, UsageError
+from tracelab.data.gate import Gate
 from tracelab.data.grid import Grid
+from tracelab.errors import ModelError, UsageError
 from tracelab.method.wasserstein import barycenter2
 
 MODEL_VERSION = 1
 MODEL_SCHEMA = "tracelab.model"
 
-__all__ = ["TrafficModel", "fit_model", "load_model", "MODEL_VERSION"]
+__all__ = ["TrafficModel", "ArcState", "fit_model", "load_model", "MODEL_VERSION"]
+
+_ARC_FIELDS = ("gate", "eps", "spacing", "length", "n", "speed", "gate_spec", "counts", "online_error")
+
+
+@dataclass
+class ArcState:
+    """The fitted arc-length alignment of a model: the ``gate`` (s = 0), the dead band ``eps``
+    of the path follower, the grid ``spacing``, ``length`` and ``n`` points, the median
+    training ``speed`` (the online velocity prior; None: 1), the gate as given (``gate_spec``), the
+    alignment ``counts`` of the training tracks, and ``online_error`` (2, N, N): the
+    covariance of the online minus the offline path, added to every cluster online (None
+    while it is being measured). ``other``: keys of a model file this version does not know,
+    kept so that a file reads and writes back unchanged."""
+
+    gate: Gate
+    eps: float
+    spacing: float
+    length: float
+    n: int
+    speed: float | None = None
+    gate_spec: str | None = None
+    counts: dict | None = None
+    online_error: np.ndarray | None = None
+    other: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """The JSON form stored in the model file (``meta["params"]["arc"]``)."""
+        d = {"gate": self.gate.to_dict(), "eps": self.eps, "spacing": self.spacing, "length": self.length, "n": self.n}
+        opt = {"speed": self.speed, "gate_spec": self.gate_spec, "counts": self.counts,
+               "online_error": None if self.online_error is None else np.asarray(self.online_error).tolist()}
+        d.update({k: v for k, v in opt.items() if v is not None})
+        d.update(self.other)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ArcState":
+        try:
+            E = d.get("online_error")
+            counts = d.get("counts")
+            return cls(Gate.from_dict(d["gate"]), d["eps"], d["spacing"], d["length"], d["n"], d.get("speed"),
+                       d.get("gate_spec"), None if counts is None else dict(counts),
+                       None if E is None else np.asarray(E, dtype=np.float64),
+                       {k: v for k, v in d.items() if k not in _ARC_FIELDS})
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise ModelError("the model's arc-length state is incomplete; re-create it with tracelab run --along arc") from None
 
 
 @dataclass
@@ -74,6 +127,7 @@ class TrafficModel:
     classify_dims: tuple[str, ...] = ("x", "y")
     params: dict = field(default_factory=dict)
     online_p0: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))  # (2 axes, [pos, vel]) prior variances
+    arc: ArcState | None = None  # the fitted arc-length alignment (along="arc")
 
     @property
     def k(self) -> int:
@@ -92,8 +146,12 @@ class TrafficModel:
         return np.sqrt(np.einsum("kdnn->kdn", self.cov))
 
     # ------------------------------------------------------------------ persistence
-    def save(self, path) -> Path:
-        path = Path(path)
+    def meta_params(self) -> dict:
+        """``params`` as stored in the file: the method parameters plus the arc state."""
+        return {**self.params, "arc": self.arc.to_dict()} if self.arc is not None else dict(self.params)
+
+    def to_npz_bytes(self) -> bytes:
+        """The model file's content (a ``.npz`` of plain arrays and the JSON ``meta``)."""
         meta = {
             "schema": MODEL_SCHEMA,
             "version": MODEL_VERSION,
@@ -101,7 +159,7 @@ class TrafficModel:
             "dims": list(self.dims),
             "classify_dims": list(self.classify_dims),
             "names": list(self.names),
-            "params": self.params,
+            "params": self.meta_params(),
         }
         arrays = dict(
             grid=self.grid.values, mean=self.mean, cov=self.cov, chol=self.chol, counts=self.counts,
@@ -109,9 +167,15 @@ class TrafficModel:
             thr_cov=self.thr_cov, thr_chol=self.thr_chol, hyper_theta=self.hyper_theta,
             hyper_sigma2=self.hyper_sigma2, online_p0=self.online_p0, meta=np.array(json.dumps(meta, sort_keys=True)),
         )
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        return buf.getvalue()
+
+    def save(self, path) -> Path:
+        """Convenience: write :meth:`to_npz_bytes` to ``path`` (via a temporary file)."""
+        path = Path(path)
         tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+        tmp.write_bytes(self.to_npz_bytes())
         tmp.replace(path)
         return path
 
@@ -136,12 +200,14 @@ def load_model(path) -> TrafficModel:
         raise ModelError(f"{path} is not a tracelab model file (schema {meta.get('schema')!r})")
     if meta.get("version") != MODEL_VERSION:
         raise ModelError(f"{path} has model version {meta.get('version')}, this tracelab reads {MODEL_VERSION}; re-create it")
+    params = dict(meta["params"])
+    arc = params.pop("arc", None)
     return TrafficModel(
         grid=Grid(meta["along"], a["grid"]), dims=tuple(meta["dims"]), mean=a["mean"], cov=a["cov"], chol=a["chol"],
         counts=a["counts"], groups=a["groups"], defaults=a["defaults"].astype(bool), thr_pairs=a["thr_pairs"],
         thr_mean=a["thr_mean"], thr_cov=a["thr_cov"], thr_chol=a["thr_chol"], hyper_theta=a["hyper_theta"],
         hyper_sigma2=a["hyper_sigma2"], names=list(meta["names"]), classify_dims=tuple(meta["classify_dims"]),
-        params=meta["params"], online_p0=a["online_p0"],
+        params=params, online_p0=a["online_p0"], arc=None if arc is None else ArcState.from_dict(arc),
     )
 
 

@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tracelab.data.params import DEFAULT_ALONG
 from tracelab.errors import InputError, UsageError
 
 __all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "run", "RunResult", "classify_log", "ClassifyResult", "sample_logs",
@@ -57,7 +58,7 @@ __all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "run", "RunResult", "classi
 #: defaults of ``tracelab run`` / :func:`run` that differ from (or are not) method
 #: parameters; the ONE place to change them.
 RUN_DEFAULTS = {
-    "along": "arc",  # the model grid: arc length from a gate (README "Results": time fails on real junctions)
+    "along": DEFAULT_ALONG,  # the model grid: arc length from a gate (README "Results": time fails on real junctions)
     "holdout": 0.2,  # fraction of tracks held out for testing when no --test logs are given
     "session": "tracelab-session",  # session directory, relative to the working directory
     "chunk": 2000,  # tracks per reconstruction / classification batch (bounds memory)
@@ -173,7 +174,7 @@ def param_fields() -> list[tuple[str, str, object]]:
     import importlib.util
 
     try:
-        spec = importlib.util.find_spec("tracelab.method.stages")
+        spec = importlib.util.find_spec("tracelab.data.params")
         tree = ast.parse(Path(spec.origin).read_text())
         cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Params")
         out = []
@@ -186,7 +187,7 @@ def param_fields() -> list[tuple[str, str, object]]:
     except Exception:  # noqa: BLE001 - any surprise: ask the dataclass itself
         import dataclasses
 
-        from tracelab.method.stages import Params
+        from tracelab.data.params import Params
 
         return [(f.name, str(f.type), f.default) for f in dataclasses.fields(Params)]
 

@@ -8,11 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from tracelab.method.align import arc
-
-from tracelab.method import stages
 from tracelab.data.detections import Detections
 from tracelab.errors import InputError, UsageError
+from tracelab.method import stages
+from tracelab.method.align import arc
+from tracelab.method.align.arc import path as arcpath
+from tracelab.method.model import ArcState, load_model
 from tracelab.synth.simulate import simulate
 
 
@@ -112,11 +113,11 @@ def test_follower_standing_still_adds_no_arc_length():
     # drive 30 m at 3 m/s, wait 20 s (position jitter 0.05), drive 30 m more
     s_true = np.clip(3.0 * t[0], 0, 30) + np.clip(3.0 * (t[0] - 30.0), 0, 30)
     pos = np.stack([s_true, np.zeros(G)], axis=-1)[None] + rng.normal(0, 0.05, (1, G, 2))
-    is_v, S, depart = arc._follow(pos, t, np.ones((1, G), dtype=bool), eps=0.5)
+    is_v, S, depart = arcpath.follow(pos, t, np.ones((1, G), dtype=bool), eps=0.5)
     assert S[0, -1] == pytest.approx(s_true[-1], abs=1.0)
     waiting = (t[0] > 11.0) & (t[0] < 29.0)
     assert np.ptp(S[0, waiting]) == 0.0
-    path = arc._paths(pos, t, is_v, S, depart, np.array([G - 1]))[0]
+    path = arcpath.build_paths(pos, t, is_v, S, depart, np.array([G - 1]))[0]
     # the waiting time is attributed to where the vehicle waited: t(u) jumps there
     _, tt = path.at(np.array([25.0, 35.0]))
     assert tt[0] == pytest.approx(25.0 / 3.0, abs=0.5)
@@ -127,9 +128,9 @@ def test_tail_is_extended_along_the_final_heading_not_in_time():
     # an L-shaped path that ends heading +y; sample beyond its end
     s = np.arange(0.0, 21.0, 1.0)
     p = np.where(s[:, None] <= 10, np.stack([s, 0 * s], 1), np.stack([10 + 0 * s, s - 10], 1))
-    path = arc._Path(s, p.astype(float), s / 2.0, s / 2.0)  # 2 m/s
+    path = arcpath.Path(s, p.astype(float), s / 2.0, s / 2.0)  # 2 m/s
     grid = np.linspace(0.0, 30.0, 31)
-    v, valid = arc._sample(path, 0.0, grid, 1.0)
+    v, valid = arcpath.sample(path, 0.0, grid, 1.0)
     assert valid.sum() == 21
     assert np.allclose(v[0, 21:], 10.0)  # straight along +y
     assert np.allclose(v[1, 21:], grid[21:] - 10.0)
@@ -253,11 +254,12 @@ def test_tracks_that_never_reach_the_gate_are_dropped_and_listed(realistic):
 def test_model_file_records_along_and_gate(realistic, tmp_path):
     _, _, p, res = realistic
     path = res.model.save(tmp_path / "m.npz")
-    from tracelab.method.model import load_model
-
     m = load_model(path)
     assert m.along == "arc"
-    assert m.params["arc"]["gate"] == res.trajectories.extra["model_arc"]["gate"]
+    assert isinstance(m.arc, ArcState) and "arc" not in m.params
+    assert m.arc.gate.to_dict() == res.trajectories.extra["model_arc"]["gate"]
+    # the typed state writes back exactly what the reconstruction measured
+    assert json.dumps(m.arc.to_dict(), sort_keys=True) == json.dumps(res.trajectories.extra["model_arc"], sort_keys=True)
     assert m.dims == ("x", "y", "t") and m.classify_dims == ("x", "y")
 
 
@@ -344,7 +346,7 @@ def test_entry_lines_gate_end_to_end(realistic, tmp_path):
 
     cl = stages.cluster_tracks(out, pl)
     model = stages.build_model(out, cl.labels, pl)
-    assert model.params["arc"]["gate"]["kind"] == "lines"
+    assert model.arc.gate.kind == "lines"
     truth = np.array([sim.labels[i] for i in out.track_id])
     c2m = majority_map(cl.labels, truth)
     sub = tracks.subset(np.flatnonzero(~np.isin(tracks.track_id, list(dropped)))[:80])
@@ -367,7 +369,7 @@ def test_first_detection_gate(realistic):
 
 def test_online_error_covariance_is_stored_and_used(realistic):
     _, _, p, res = realistic
-    E = np.asarray(res.model.params["arc"]["online_error"])
+    E = np.asarray(res.model.arc.online_error)
     N = res.model.grid.n
     assert E.shape == (2, N, N)
     assert np.allclose(E, E.transpose(0, 2, 1))

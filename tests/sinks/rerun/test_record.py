@@ -24,7 +24,7 @@ NS = 1e9
 @pytest.fixture(scope="module")
 def run():
     """A small real evaluation: simulate, train (reconstruct, cluster K=3, model), classify."""
-    p = stages.Params(k=3)
+    p = stages.Params(along="time", k=3)
     train_sim = simulate(n_tracks=150, seed=0)
     tr = stages.train(train_sim.detections, p)
     test_sim = simulate(n_tracks=30, seed=1)

@@ -69,9 +69,9 @@ def inputs_from_model(model_path: Path, det_path: Path | None) -> dict:
     det = read_detections(det_path)
     method = model.params.get("method", {}) if isinstance(model.params, dict) else {}
     try:
-        p = stages.Params.from_dict(method) if method else stages.Params()
+        p = stages.Params.from_dict(method) if method else stages.Params(along="time")
     except (UsageError, TypeError):
-        p = stages.Params()
+        p = stages.Params(along="time")
     tracks, _ = stages.preprocess(det, p)
     if len(tracks) == 0:
         raise InputError(f"{det_path}: no usable tracks after preprocessing")

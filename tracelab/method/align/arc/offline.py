@@ -1,0 +1,302 @@
+"""Offline arc-length reconstruction (docs/method.md §9): tracks -> trajectories on the grid
+u = 0 .. L of path length from the gate, dimensions x(u), y(u) and t(u) (the time since the
+gate: the speed profile).
+
+1. smoothing in time (:mod:`.sampling`), 2. the path polyline (:func:`.path.follow`),
+3. the gate (:func:`.gate.resolve_gate`), 4. resampling on ``arc_n`` points over
+L = ``arc_factor`` x the gate radius, at least ``POST_FRACTION`` of the median path length
+after the gate (:func:`grid_length`), 5. tails extended along the final heading
+(:func:`.path.sample`), 6. tracks first seen inside the gate (or passing by a circular gate)
+aligned by arc position to the tracks that cross it (:func:`.path.align_path`; the median
+start arc of the ``ALIGN_NEIGHBOURS`` best matches, the head filled with their mean).
+
+:func:`freeze` chooses the gate and L once so that batches share one grid;
+:func:`online_error` measures the covariance of the difference between the online and the
+offline path (added to every cluster by the online classifier).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from tracelab.data.detections import Tracks
+from tracelab.data.gate import Gate
+from tracelab.data.grid import Grid
+from tracelab.data.trajectories import Trajectories
+from tracelab.errors import UsageError
+from tracelab.method.align.arc.gate import resolve_gate
+from tracelab.method.align.arc.online import ArcClassifier
+from tracelab.method.align.arc.path import (
+    ALIGN_NEIGHBOURS, ALIGN_SPACINGS, EPS_FRACTION, align_path, build_paths, entry, follow, moving, sample,
+)
+from tracelab.method.align.arc.sampling import decimated, fine_step, smooth
+from tracelab.method.align.online import replay_rows
+from tracelab.method.model import ArcState, fit_model
+
+__all__ = ["freeze", "frozen_dt", "grid_length", "arc_settings", "reconstruct", "online_error", "POST_FRACTION"]
+
+POST_FRACTION = 0.5  #: the grid is at least this share of the median path length after the gate
+
+
+def freeze(tracks: Tracks, p, max_tracks: int = 4000, seed: int = 0):
+    """Choose the gate and the grid length once, from (a sample of at most ``max_tracks``
+    of) ``tracks``, and return ``p`` with them fixed (``gate`` a JSON gate description,
+    ``arc_length`` set), so that batches of tracks reconstructed separately share one gate
+    and one grid and their :class:`Trajectories` can be concatenated."""
+    cfg = arc_settings(p)
+    n = len(tracks)
+    if n == 0:
+        raise UsageError("no tracks to choose a gate from")
+    idx = np.arange(n) if n <= max_tracks else np.sort(np.random.default_rng(seed).choice(n, max_tracks, replace=False))
+    sub = tracks.subset(idx)
+    dt = fine_step(sub)
+    chunks = smooth(sub, dt=dt)
+    pos, vel, ok = decimated(chunks, len(sub))
+    gate, _ = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
+    L = grid_length(cfg, gate, pos, ok)
+    # the fine time step of the path follower is frozen too (it is a batch statistic)
+    return p.replace(gate=json.dumps({**gate.to_dict(), "fine_dt": dt}), gate_radius=None, arc_length=L)
+
+
+def frozen_dt(spec) -> float | None:
+    """The fine time step stored by :func:`freeze` in a JSON gate description."""
+    if isinstance(spec, str) and spec.lstrip().startswith("{"):
+        try:
+            v = json.loads(spec).get("fine_dt")
+        except (ValueError, AttributeError):
+            return None
+        return float(v) if v is not None else None
+    return None
+
+
+def grid_length(cfg: dict, gate: Gate, pos, ok) -> float:
+    """Grid length: given; or arc_factor x the gate radius, but at least ``POST_FRACTION``
+    of the median path length after the gate (a small gate, e.g. when every track comes
+    from one approach so that the paths never cross and the circle shrinks to the common
+    entry lane, must not shrink the grid below what separates the movements); or (first
+    detection) the median path length."""
+    if cfg["arc_length"] is not None:
+        return float(cfg["arc_length"])
+    step = np.where(ok[:, 1:], np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1)), 0.0)
+    if gate.kind == "first":
+        return float(np.median(np.sum(step, axis=1)))
+    L = float(cfg["arc_factor"]) * float(gate.radius)
+    inside = gate.inside(pos.reshape(-1, 2)).reshape(pos.shape[:2]) & ok
+    enters = inside.any(axis=1)
+    if enters.any():
+        first = np.argmax(inside, axis=1)
+        after = np.arange(step.shape[1])[None, :] >= first[:, None]
+        post = np.sum(np.where(after, step, 0.0), axis=1)[enters]
+        L = max(L, POST_FRACTION * float(np.median(post)))
+    return L
+
+
+def arc_settings(p) -> dict:
+    """The arc parameters of a :class:`tracelab.method.stages.Params` (defaults if absent)."""
+    return {
+        "gate": getattr(p, "gate", "auto"),
+        "gate_radius": getattr(p, "gate_radius", None),
+        "arc_length": getattr(p, "arc_length", None),
+        "arc_factor": getattr(p, "arc_factor", 2.0),
+        "arc_n": getattr(p, "arc_n", 60),
+    }
+
+
+def reconstruct(tracks: Tracks, p, hyper=None):
+    """Tracks -> :class:`tracelab.method.stages.Trajectories` on the arc-length grid (module
+    docstring). ``traj.extra``: ``model_arc`` (gate and follower settings, stored in the
+    model; with ``online_error``, the covariance the online classifier adds), ``arc_counts``
+    (gated, inside_aligned, inside_low_confidence, outside_aligned, dropped_never_gated,
+    dropped_too_little_motion), ``arc_dropped`` [(source, track_id, reason)], per track
+    ``arc_start`` (u0: 0 for tracks entering the gate), ``arc_inside`` (aligned by arc
+    position: first seen inside the gate, or passing by it), ``arc_passed_outside`` and
+    ``arc_low_confidence`` (bool), ``arc_closest_approach`` (auto circle only).
+
+    The returned trajectories contain only the tracks kept: ``track_id`` / ``source`` say
+    which."""
+    cfg = arc_settings(p)
+    n = len(tracks)
+    if n == 0:
+        raise UsageError("no tracks to reconstruct")
+    chunks = smooth(tracks, hyper, dt=frozen_dt(cfg["gate"]))
+    where = np.zeros((n, 2), dtype=np.int64)  # (chunk, row) of every track
+    for ci, c in enumerate(chunks):
+        where[c.idx, 0] = ci
+        where[c.idx, 1] = np.arange(c.idx.size)
+    theta = np.concatenate([c.theta for c in chunks])[np.argsort(np.concatenate([c.idx for c in chunks]))]
+    sigma2 = np.concatenate([c.sigma2 for c in chunks])[np.argsort(np.concatenate([c.idx for c in chunks]))]
+    loglik = np.concatenate([c.loglik for c in chunks])[np.argsort(np.concatenate([c.idx for c in chunks]))]
+    pos, vel, ok = decimated(chunks, n)
+    gate, dmin = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
+
+    L = grid_length(cfg, gate, pos, ok)
+    N = int(cfg["arc_n"])
+    grid = Grid.arc(L, N)
+    spacing = L / (N - 1)
+    eps = EPS_FRACTION * spacing
+    paths: list = [None] * n
+    for c in chunks:
+        G = c.te.shape[1]
+        fine_ok = np.arange(G)[None, :] <= c.last[:, None]
+        is_v, S, depart = follow(c.pos, c.te, fine_ok, eps, moving(c.vel, c.vel_var))
+        for j, path in enumerate(build_paths(c.pos, c.te, is_v, S, depart, c.last)):
+            paths[c.idx[j]] = path
+
+    counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0,
+              "dropped_never_gated": 0, "dropped_too_little_motion": 0}
+    dropped = []
+    state = []
+    s_gate = np.zeros(n)
+    for b, path in enumerate(paths):
+        st, sg = entry(path, gate)
+        state.append(st)
+        s_gate[b] = sg
+    state = np.array(state)
+    gated = np.flatnonzero(state == "gated")
+    inside = np.flatnonzero(state == "inside")
+    never = np.flatnonzero(state == "never")
+    if gated.size == 0:
+        raise UsageError(f"no track crosses the gate ({gate.kind}); use gate='first' or give entry lines")
+    counts["gated"] = int(gated.size)
+
+    tv = np.zeros((gated.size, 3, N))
+    for j, b in enumerate(gated):
+        tv[j] = sample(paths[b], s_gate[b], grid.values, spacing)[0]
+    templates, tmpl_t = tv[:, :2], tv[:, 2]
+
+    def match(path):
+        own_len = float(path.s[-1])
+        r = np.arange(0.0, min(own_len, L) + 1e-9, spacing)
+        pts, _ = path.at(r)
+        u0j, cost = align_path(pts, r, templates, grid.values, spacing)
+        order = np.argsort(cost)[:ALIGN_NEIGHBOURS]
+        order = order[np.isfinite(cost[order])]
+        if order.size == 0:
+            return 0.0, np.argsort(np.hypot(*(templates[:, :, 0] - pts[0]).T))[:ALIGN_NEIGHBOURS], True
+        low = bool(np.sqrt(cost[order[0]]) > 2 * spacing or own_len < ALIGN_SPACINGS * spacing)
+        return float(np.median(u0j[order])), order, low
+
+    # tracks that pass by the gate without entering it are aligned like inside starts
+    # when their path matches the crossing tracks' paths; dropped otherwise
+    # an inside start that hardly moves (a parked vehicle, a vehicle waiting when the
+    # recording ends) says nothing about a movement: dropped
+    still = np.array([paths[b].s[-1] < ALIGN_SPACINGS * spacing for b in inside], dtype=bool)
+    for b in inside[still]:
+        dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "too_little_motion_inside_gate"))
+    counts["dropped_too_little_motion"] = int(still.sum())
+    inside = inside[~still]
+    matched = {int(b): match(paths[b]) for b in inside}
+    passed = []
+    for b in never:
+        m = match(paths[b]) if gate.kind == "circle" else (0.0, None, True)
+        if m[2]:
+            dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "never_crosses_gate"))
+        else:
+            matched[int(b)] = m
+            passed.append(int(b))
+    counts["dropped_never_gated"] = len(dropped) - counts["dropped_too_little_motion"]
+    counts["outside_aligned"] = len(passed)
+
+    keep = np.sort(np.concatenate([gated, inside, np.asarray(passed, dtype=np.int64)]))
+    pos_in = {int(b): i for i, b in enumerate(keep)}
+    K = keep.size
+    values = np.zeros((K, 3, N))
+    valid = np.zeros((K, N), dtype=bool)
+    start = np.zeros(K)
+    low = np.zeros(K, dtype=bool)
+    is_inside = np.zeros(K, dtype=bool)
+    is_passed = np.zeros(K, dtype=bool)
+    toff = np.zeros(K)  # track clock = t(u) + toff
+    for b in gated:
+        i = pos_in[int(b)]
+        values[i], valid[i] = sample(paths[b], s_gate[b], grid.values, spacing)
+        toff[i] = paths[b].at(np.array([s_gate[b]]))[1][0]
+    for b, (u0, order, lowc) in matched.items():
+        i = pos_in[int(b)]
+        path = paths[b]
+        is_inside[i] = True
+        is_passed[i] = b in passed
+        low[i] = lowc
+        start[i] = u0
+        v, vd = sample(path, -u0, grid.values, spacing)  # own arc = u - u0
+        head = grid.values < u0
+        t_u0 = float(np.mean([np.interp(u0, grid.values, tmpl_t[j]) for j in order]))  # mean, like the head
+        v[2] = v[2] + t_u0  # v[2] is relative to own arc 0 (first point) since -u0 < 0 clips
+        v[2] = np.where(head, np.mean(tmpl_t[order], axis=0), v[2])
+        v[:2, head] = np.mean(templates[order][:, :, head], axis=0)
+        values[i] = v
+        valid[i] = vd & ~head
+        toff[i] = paths[b].td[0] - t_u0
+        if not is_passed[i]:
+            counts["inside_low_confidence" if low[i] else "inside_aligned"] += 1
+
+    # posterior variances at the grid points: x, y from the GP at the grid point times;
+    # t: the mean position variance over the squared local speed (at least a tenth of the
+    # track's median speed)
+    var = np.zeros((K, 3, N))
+    for i, b in enumerate(keep):
+        c = chunks[where[b, 0]]
+        j = where[b, 1]
+        te = c.te[j]
+        tt = np.clip(values[i, 2] + toff[i], te[0], te[-1])
+        vx = np.interp(tt, te, c.var[j, :, 0])
+        vy = np.interp(tt, te, c.var[j, :, 1])
+        var[i, 0], var[i, 1] = vx, vy
+        sp = np.hypot(np.interp(tt, te, c.vel[j, :, 0]), np.interp(tt, te, c.vel[j, :, 1]))
+        sp_ref = max(float(np.median(sp)), 1e-12)
+        var[i, 2] = 0.5 * (vx + vy) / np.maximum(sp, 0.1 * sp_ref) ** 2
+    med_speed = []
+    for b in gated:
+        pth = paths[b]
+        dt = pth.ta[-1] - pth.td[0]
+        if dt > 0:
+            med_speed.append((pth.s[-1] - pth.s[0]) / dt)
+    speed = float(np.median(med_speed)) if med_speed else 1.0
+
+    model_arc = {
+        "gate": gate.to_dict(), "eps": eps, "spacing": spacing, "length": L, "n": N,
+        "speed": speed, "gate_spec": str(cfg["gate"]), "counts": dict(counts),
+    }
+    g_rows = np.array([pos_in[int(b)] for b in gated])
+    E = online_error(grid, values[g_rows], var[g_rows], theta[gated], sigma2[gated], tracks.subset(gated), model_arc)
+    model_arc["online_error"] = np.round(E, 8).tolist()
+    extra = {
+        "model_arc": model_arc,
+        "arc_counts": counts,
+        "arc_dropped": dropped,
+        "arc_start": start,
+        "arc_inside": is_inside,
+        "arc_low_confidence": low,
+        "arc_passed_outside": is_passed,
+    }
+    if dmin is not None:
+        extra["arc_closest_approach"] = dmin[keep]
+    return Trajectories(
+        grid, ("x", "y", "t"), values, var, valid, theta[keep], sigma2[keep], loglik[keep],
+        tracks.source[keep].copy(), tracks.track_id[keep].copy(), extra,
+    )
+
+
+def online_error(grid: Grid, values, var, theta, sigma2, tracks: Tracks, cfg: dict, max_tracks: int = 300, seed: int = 0):
+    """Covariance (2, N, N) of the difference between the online path (what
+    :class:`ArcClassifier` sees: filtered positions, followed online, the median
+    hyperparameters) and the offline one the model is built from, over (a sample of) the
+    tracks that cross the gate; grid points the online path never reached count as no
+    difference. The replay uses a one-cluster model of the same tracks (only the path
+    following matters here)."""
+    n = len(tracks)
+    idx = np.arange(n)
+    if n > max_tracks:
+        idx = np.sort(np.random.default_rng(seed).choice(n, size=max_tracks, replace=False))
+    if idx.size < 2:
+        return np.zeros((2, grid.n, grid.n))
+    m = fit_model(values[idx], np.zeros(idx.size, dtype=np.int64), grid, ("x", "y", "t"), noise_var=var[idx],
+                  hyper_theta=np.median(theta, axis=0), hyper_sigma2=np.median(sigma2, axis=0))
+    m.arc = ArcState.from_dict({k: v for k, v in cfg.items() if k != "online_error"})
+    sub = tracks.subset(idx)
+    clf = ArcClassifier(m, rule="nearest", capacity=idx.size, record=True)
+    replay_rows(clf, sub)
+    err = np.nan_to_num(clf.values - values[idx][:, :2], nan=0.0)
+    return np.einsum("bdn,bdm->dnm", err, err) / idx.size

@@ -1,0 +1,393 @@
+"""Online arc-length classification (docs/method.md §9, §5, §7).
+
+Each observation updates the track's Kalman filter (:class:`tracelab.method.align.kalman.OnlineKalman`,
+the model's median hyperparameters; prior: position variance 10^6 sigma2, velocity variance
+(5 v)^2 with v the median training speed); the filtered position is followed with the same
+dead band as offline (:func:`tracelab.method.align.arc.path.follow`); when the path enters the
+gate, and then every time the arc passes the next grid point, the interpolated position there
+is appended to the incremental prefix distances (:class:`ArcDistances`, built on
+:class:`tracelab.method.align.online.PrefixMahalanobis`: the leading block of a Cholesky
+factor is the factor of the leading block, docs/method.md §5). A stationary vehicle adds no
+arc length, so no grid point and no change of decision.
+
+A track first seen inside the gate is aligned to the cluster mean paths once it has moved
+``ALIGN_SPACINGS`` grid spacings; its distances run over the grid points j0..N-1 from its
+start arc on (the leading block of the trailing covariance block, factorised once per start
+index, :class:`Window`); while its path matches some cluster mean paths much better than
+others (RMS within one grid spacing of the best) only those are candidates, re-matched every
+grid spacing. A track passing by a circular gate is aligned the same way once it moves away
+from the centre (undecided if it matches no movement). The model describes smoothed paths,
+the classifier sees online ones: the covariance of their difference (measured in training,
+``ArcState.online_error``) is added to every cluster and threshold covariance. Before the
+first grid point the decision is -1; at the end of a track nothing is extrapolated.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracelab.errors import ModelError, UsageError
+from tracelab.method.align.kalman import OnlineKalman
+from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
+from tracelab.method.align.online import RULES, PrefixMahalanobis, decide
+from tracelab.method.model import TrafficModel
+
+__all__ = ["ArcClassifier", "ArcDistances", "Window"]
+
+
+class Window:
+    """Prefix distances over the grid points j0..N-1 (tracks first seen inside the gate)."""
+
+    def __init__(self, dist: "ArcDistances", j0: int):
+        m, di = dist.model, dist.di
+        cov = dist.cov[:, :, j0:, j0:]
+        self.clusters = PrefixMahalanobis(m.mean[:, di, j0:], np.linalg.cholesky(cov), 4)
+        self.thresholds = None
+        if m.thr_pairs.shape[0]:
+            tc = dist.thr_cov[:, :, j0:, j0:]
+            self.thresholds = PrefixMahalanobis(m.thr_mean[:, di, j0:], np.linalg.cholesky(tc), 4)
+        self.slot: dict[int, int] = {}
+
+    def slot_of(self, track: int) -> int:
+        if track not in self.slot:
+            s = len(self.slot)
+            self.slot[track] = s
+            cap = self.clusters.k.shape[0]
+            if s >= cap:
+                self.clusters.grow(2 * cap)
+                if self.thresholds is not None:
+                    self.thresholds.grow(2 * cap)
+        return self.slot[track]
+
+
+class ArcDistances:
+    """Per track: the next grid index ``k``, the first grid index ``j0`` of its window, and
+    the prefix distances to the clusters and threshold distributions (with the online error
+    covariance added); ``record``: keep the grid values pushed (``values`` (cap, 2, N))."""
+
+    def __init__(self, model: TrafficModel, rule: str, capacity: int, record: bool = False):
+        self.model = model
+        self.rule = rule
+        self.N = model.grid.n
+        self.di = model.dim_index()
+        # the model describes offline (smoothed) paths; what the classifier sees is the
+        # online (filtered, followed) path: add the covariance of the difference, measured
+        # on training tracks (see offline.online_error), to every cluster and threshold
+        self.cov = model.cov[:, self.di]
+        self.thr_cov = model.thr_cov[:, self.di] if model.thr_pairs.shape[0] else None
+        E = model.arc.online_error
+        if E is not None:
+            E = np.asarray(E, dtype=np.float64)
+            self.cov = self.cov + E[None]
+            self.thr_cov = self.thr_cov + E[None] if self.thr_cov is not None else None
+            chol = np.linalg.cholesky(self.cov)
+            thr_chol = np.linalg.cholesky(self.thr_cov) if self.thr_cov is not None else None
+        else:
+            chol = model.chol[:, self.di]
+            thr_chol = model.thr_chol[:, self.di] if self.thr_cov is not None else None
+        self.clusters = PrefixMahalanobis(model.mean[:, self.di], chol, capacity)
+        self.thresholds = PrefixMahalanobis(model.thr_mean[:, self.di], thr_chol, capacity) if thr_chol is not None else None
+        self.record = record
+        self.values = np.full((capacity, 2, self.N), np.nan) if record else None
+        self.windows: dict[int, Window] = {}
+        self.k = np.zeros(capacity, dtype=np.int64)  # next grid index
+        self.j0 = np.zeros(capacity, dtype=np.int64)
+
+    def ensure(self, cap: int) -> None:
+        old = self.k.shape[0]
+        if cap <= old:
+            return
+        self.k = np.concatenate([self.k, np.zeros(cap - old, dtype=np.int64)])
+        self.j0 = np.concatenate([self.j0, np.zeros(cap - old, dtype=np.int64)])
+        self.clusters.grow(cap)
+        if self.thresholds is not None:
+            self.thresholds.grow(cap)
+        if self.record:
+            v = self.values
+            self.values = np.full((cap, 2, self.N), np.nan)
+            self.values[: v.shape[0]] = v
+
+    def start_at(self, tr: int, j0: int) -> None:
+        """Track ``tr`` starts at grid index ``j0`` (a window of its own when j0 > 0)."""
+        if j0 > 0 and j0 < self.N and j0 not in self.windows:
+            self.windows[j0] = Window(self, j0)
+        self.j0[tr] = self.k[tr] = j0
+
+    def push(self, tr: np.ndarray, v: np.ndarray) -> None:
+        """Append positions v (m, 2) at the next grid point of tracks tr."""
+        if self.record:
+            self.values[tr, :, self.k[tr]] = v
+        main = self.j0[tr] == 0
+        if main.any():
+            self.clusters.push(tr[main], v[main])
+            if self.thresholds is not None:
+                self.thresholds.push(tr[main], v[main])
+        if not main.all():
+            j0s = self.j0[tr]
+            for j0 in np.unique(j0s[~main]):
+                sel = np.flatnonzero(j0s == j0)
+                w = self.windows[int(j0)]
+                sl = np.array([w.slot_of(int(q)) for q in tr[sel]])
+                w.clusters.push(sl, v[sel])
+                if w.thresholds is not None:
+                    w.thresholds.push(sl, v[sel])
+        self.k[tr] += 1
+
+    def current(self, idx, eligible: dict):
+        """(distances (m, K), thresholds (m, T), decisions (m,)); ``eligible``: per aligned
+        inside start, the clusters its path matches."""
+        idx = np.asarray(idx, dtype=np.int64)
+        T = self.model.thr_pairs.shape[0]
+        dist = self.clusters.distance(idx)
+        thr = self.thresholds.distance(idx) if self.thresholds is not None else np.zeros((idx.size, 0))
+        for i in np.flatnonzero(self.j0[idx] > 0):
+            w = self.windows[int(self.j0[idx[i]])]
+            sl = np.array([w.slot_of(int(idx[i]))])
+            dist[i] = w.clusters.distance(sl)[0]
+            if T:
+                thr[i] = w.thresholds.distance(sl)[0]
+        dd = dist
+        el = [i for i, q in enumerate(idx.tolist()) if q in eligible]
+        if el:
+            dd = dist.copy()
+            for i in el:
+                dd[i, ~eligible[int(idx[i])]] = np.inf
+        dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
+        none = (self.k[idx] - self.j0[idx]) <= 0
+        dec = np.where(none, -1, dec)
+        dist = np.where(none[:, None], 0.0, dist)
+        thr = np.where(none[:, None], 0.0, thr) if T else thr
+        return dist, thr, dec
+
+    def filled(self, idx) -> np.ndarray:
+        idx = np.asarray(idx, dtype=np.int64)
+        return self.k[idx] - self.j0[idx]
+
+
+class ArcClassifier:
+    """Online arc-length classification for ``along="arc"`` models (module docstring).
+
+    ``step(idx, t, x, y)``: one new observation for each of the tracks ``idx`` (distinct
+    within a call; times increasing per track) -> ``(distances (m, K), thresholds (m, T),
+    decision (m,))``; decision -1 and zero distances before the first grid point.
+    """
+
+    OUTSIDE, GATED, PENDING = 1, 2, 3
+
+    def __init__(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1, record: bool = False):
+        if model.along != "arc":
+            raise UsageError(f"ArcClassifier needs an arc-length model, this one is along {model.along!r}")
+        if rule not in RULES:
+            raise UsageError(f"rule must be one of {', '.join(RULES)}, not {rule!r}")
+        state = model.arc
+        if state is None:
+            raise ModelError("the model has no arc-length gate settings; re-create it with tracelab run --along arc")
+        if not np.all(np.isfinite(model.hyper_theta)) or not np.all(np.isfinite(model.hyper_sigma2)):
+            raise ModelError("the model has no online reconstruction hyperparameters")
+        self.model = model
+        self.rule = rule
+        self.gate = state.gate
+        self.eps = float(state.eps)
+        self.spacing = float(state.spacing)
+        self.grid = model.grid.values
+        self.N = self.grid.shape[0]
+        sigma2 = np.asarray(model.hyper_sigma2, dtype=np.float64)
+        v0 = 5.0 * float(state.speed if state.speed is not None else 1.0)
+        p0 = np.stack([1e6 * sigma2, np.full(2, v0**2)], axis=1)
+        self.kf = OnlineKalman(model.hyper_theta, sigma2, p0, capacity)
+        self.dist = ArcDistances(model, rule, capacity, record)
+        self.mean_paths = model.mean[:, [model.dims.index("x"), model.dims.index("y")]]  # (K, 2, N)
+        self.buffers: dict[int, list] = {}  # inside starts: path vertices (own arc, position)
+        self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
+        self.checked: dict[int, float] = {}  # own arc at the last match
+        self.s_buf0: dict[int, float] = {}  # arc where a buffer starts (passing tracks)
+        self.passing: set[int] = set()  # tracks aligned because they passed by the gate
+        self.cap = 0
+        self.anchor = np.zeros((0, 2))
+        self.s = np.zeros(0)
+        self.phase = np.zeros(0, dtype=np.int64)
+        self.s_gate = np.zeros(0)  # grid coordinate u = s - s_gate
+        self.dmin = np.zeros(0)  # closest approach to the gate centre so far
+        self.ensure(capacity)
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Cluster covariances of the classifying dimensions, online error included."""
+        return self.dist.cov
+
+    @property
+    def values(self):
+        """Grid values pushed per track (cap, 2, N) when ``record``, else None."""
+        return self.dist.values
+
+    def ensure(self, cap: int) -> None:
+        if cap <= self.cap:
+            return
+        new = max(cap, 2 * self.cap)
+        more = new - self.cap
+        self.anchor = np.concatenate([self.anchor, np.zeros((more, 2))])
+        self.s = np.concatenate([self.s, np.zeros(more)])
+        self.phase = np.concatenate([self.phase, np.zeros(more, dtype=np.int64)])
+        self.s_gate = np.concatenate([self.s_gate, np.zeros(more)])
+        self.dmin = np.concatenate([self.dmin, np.full(more, np.inf)])
+        self.cap = new
+        self.kf.ensure(new)
+        self.dist.ensure(new)
+
+    def current(self, idx):
+        return self.dist.current(idx, self.eligible)
+
+    def filled(self, idx) -> np.ndarray:
+        return self.dist.filled(idx)
+
+    # -- path following ----------------------------------------------------------
+    def _fill(self, tr, a, b, sa, sb):
+        """Grid points on the segments a -> b (arc sa -> sb, grid coordinates) of tracks tr."""
+        k = self.dist.k[tr].copy()
+        while True:
+            todo = (k < self.N) & (self.grid[np.minimum(k, self.N - 1)] <= sb + 1e-12)
+            if not todo.any():
+                break
+            sel = np.flatnonzero(todo)
+            u = self.grid[k[sel]]
+            ds = sb[sel] - sa[sel]
+            f = np.where(ds > 0, (u - sa[sel]) / np.where(ds > 0, ds, 1.0), 1.0)
+            f = np.clip(f, 0.0, 1.0)
+            v = a[sel] + f[:, None] * (b[sel] - a[sel])
+            self.dist.push(tr[sel], v)
+            k[sel] += 1
+
+    def _match(self, tr: int):
+        """Alignment of an inside start's path so far to every cluster mean path:
+        (u0 (K,), cost (K,)); also refreshes the set of clusters whose mean path the path
+        matches (RMS within one grid spacing of the best match)."""
+        buf = self.buffers[tr]
+        s = np.array([q[0] for q in buf])
+        pts = np.array([q[1] for q in buf])
+        path = Path(s, pts, s, s)
+        r = np.arange(0.0, min(s[-1], self.grid[-1]) + 1e-9, self.spacing)
+        pr, _ = path.at(r)
+        u0, cost = align_path(pr, r, self.mean_paths, self.grid, self.spacing)
+        rms = np.sqrt(cost)
+        best = float(np.min(rms))
+        self.eligible[tr] = rms <= best + self.spacing if np.isfinite(best) else np.ones(rms.shape[0], dtype=bool)
+        self.checked[tr] = float(s[-1])
+        return u0, cost, s, pts
+
+    def _align_pending(self, tr: int) -> None:
+        u0, cost, s, pts = self._match(tr)
+        c = int(np.argmin(cost))
+        if tr in self.passing and not np.sqrt(cost[c]) <= 2 * self.spacing:
+            # passed by the gate and matches no movement: stays undecided
+            self.phase[tr] = self.OUTSIDE
+            for d in (self.buffers, self.eligible, self.checked):
+                d.pop(tr, None)
+            return
+        u = float(u0[c]) if np.isfinite(cost[c]) else 0.0
+        j0 = int(np.searchsorted(self.grid, u - 1e-9, side="left"))
+        self.phase[tr] = self.GATED
+        self.s_gate[tr] = self.s_buf0.get(tr, 0.0) - u  # u = (s - s_buf0) + u0
+        self.dist.start_at(tr, min(j0, self.N))
+        if j0 >= self.N:
+            return
+        # grid points already travelled over
+        trs = np.array([tr])
+        for i in range(s.shape[0] - 1):
+            self._fill(trs, pts[i: i + 1], pts[i + 1: i + 2], np.array([s[i] + u]), np.array([s[i + 1] + u]))
+
+    def _start(self, f: np.ndarray, pos: np.ndarray) -> None:
+        """First observations of tracks ``f`` at filtered positions ``pos`` (m, 2)."""
+        self.anchor[f] = pos
+        self.s[f] = 0.0
+        if self.gate.kind == "first":
+            self.phase[f] = self.GATED
+            self.s_gate[f] = 0.0
+            self._fill(f, pos, pos, np.zeros(f.size), np.zeros(f.size))
+        else:
+            ins = self.gate.inside(pos)
+            self.phase[f] = np.where(ins, self.PENDING, self.OUTSIDE)
+            for j in np.flatnonzero(ins):
+                self.buffers[int(f[j])] = [(0.0, pos[j].copy())]
+
+    def _pass_by(self, o: np.ndarray, bo: np.ndarray, sbo: np.ndarray, tr: np.ndarray, ph: np.ndarray) -> None:
+        """Tracks ``o`` outside a circular gate, not entering it on this step, now at ``bo``:
+        once a track moves away from the centre, align it like an inside start (once)."""
+        dc = np.hypot(bo[:, 0] - self.gate.centre[0], bo[:, 1] - self.gate.centre[1])
+        self.dmin[o] = np.minimum(self.dmin[o], dc)
+        away = (dc > self.dmin[o] + self.spacing) & (self.dmin[o] < 2 * self.gate.radius)
+        for j in np.flatnonzero(away):
+            q = int(o[j])
+            if q in self.passing:
+                continue
+            self.passing.add(q)
+            self.phase[q] = self.PENDING
+            self.s_buf0[q] = float(sbo[j])
+            self.buffers[q] = [(0.0, bo[j].copy())]
+            ph[np.flatnonzero(tr == q)] = -1  # nothing more for it this step
+
+    def _advance(self, tr, a, b, dd) -> None:
+        """Tracks ``tr`` moved from their anchors ``a`` to ``b`` (distance ``dd``)."""
+        sa = self.s[tr].copy()
+        sb = sa + dd
+        ph = self.phase[tr]
+        out = ph == self.OUTSIDE
+        if out.any():
+            fr = self.gate.entry_fraction(a[out], b[out])
+            hit = np.isfinite(fr)
+            o = tr[out][hit]
+            self.s_gate[o] = sa[out][hit] + fr[hit] * dd[out][hit]
+            self.phase[o] = self.GATED
+            if self.gate.kind == "circle":
+                self._pass_by(tr[out][~hit], b[out][~hit], sb[out][~hit], tr, ph)
+        gt = self.phase[tr] == self.GATED
+        if gt.any():
+            g = tr[gt]
+            self._fill(g, a[gt], b[gt], sa[gt] - self.s_gate[g], sb[gt] - self.s_gate[g])
+        for j in np.flatnonzero(ph == self.PENDING):
+            q = int(tr[j])
+            rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
+            self.buffers[q].append((rel, b[j].copy()))
+            if rel >= ALIGN_SPACINGS * self.spacing:
+                self._align_pending(q)
+        if self.eligible:  # aligned inside starts: extend their path, re-match
+            keys = np.fromiter(self.eligible.keys(), dtype=np.int64)
+            for j in np.flatnonzero((ph == self.GATED) & np.isin(tr, keys)):
+                q = int(tr[j])
+                rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
+                self.buffers[q].append((rel, b[j].copy()))
+                if rel >= self.checked[q] + self.spacing and self.checked[q] < self.grid[-1]:
+                    self._match(q)
+        self.anchor[tr] = b
+        self.s[tr] = sb
+
+    def step(self, idx, t, x, y):
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.size == 0:
+            return self.current(idx)
+        self.ensure(int(idx.max()) + 1)
+        ks = self.kf.step(idx, t, x, y)
+        first = ks.first
+        m = ks.m_f.reshape(-1, 2, 2)
+        pos = m[:, :, 0]  # (m, 2) filtered positions
+        if first.any():
+            self._start(idx[first], pos[first])
+        rest = ~first
+        if rest.any():
+            r = idx[rest]
+            p = pos[rest]
+            a = self.anchor[r].copy()
+            d = np.hypot(p[:, 0] - a[:, 0], p[:, 1] - a[:, 1])
+            Pr = ks.P_f.reshape(-1, 2, 2, 2)[rest]
+            mv = (d >= self.eps) & moving(m[rest][:, :, 1], Pr[:, :, 1, 1])
+            if mv.any():
+                self._advance(r[mv], a[mv], p[mv], d[mv])
+        return self.current(idx)
+
+    def finish(self, idx):
+        """End of tracks: a pending inside start is aligned with what it has; no extension."""
+        idx = np.asarray(idx, dtype=np.int64)
+        for q in idx:
+            q = int(q)
+            if q in self.buffers and self.phase[q] == self.PENDING and len(self.buffers[q]) > 1:
+                self._align_pending(q)
+        return self.current(idx)

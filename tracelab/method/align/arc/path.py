@@ -1,0 +1,205 @@
+"""Path polylines of the arc-length alignment (docs/method.md §9).
+
+* :func:`follow`: the dead-band path follower. A new vertex is taken when the position is at
+  least ``eps`` (``EPS_FRACTION`` of the grid spacing) from the last vertex *and* the
+  posterior velocity differs from zero (:func:`moving`: vx^2/var_x + vy^2/var_y >=
+  ``MOVING_CHI2``, 99 % for 2 dof). The arc length s(t) is the length of that polyline, so a
+  vehicle standing still adds none even though its smoothed position jitters; each vertex
+  keeps the last time the vehicle was near it (waiting time goes to where it waited).
+* :class:`Path`: one track's polyline (arc, positions, arrival and departure times),
+  linearly interpolated in arc (:meth:`Path.at`).
+* :func:`entry`: where a path enters a gate (s at the first entering segment).
+* :func:`sample`: x(u), y(u), t(u) on the grid u = s0 + grid; beyond the path's end the
+  values continue straight along the heading of the last ``TAIL_SPACINGS`` grid spacings,
+  and t at the final speed (at least half the median moving speed), marked invalid.
+* :func:`align_path`: the start arc u0 of a path that starts inside the gate (or passes by
+  it), by projecting its first point on template paths (heading within 60 deg) and scoring
+  the mean squared distance along the path from there, points beyond the grid end costing
+  one grid spacing squared.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tracelab.data.gate import Gate
+
+__all__ = ["moving", "follow", "Path", "build_paths", "entry", "tail", "sample", "align_path", "EPS_FRACTION",
+           "MOVING_CHI2", "TAIL_SPACINGS", "ALIGN_SPACINGS", "ALIGN_NEIGHBOURS"]
+
+EPS_FRACTION = 0.5  #: dead band of the path follower, as a fraction of the grid spacing
+MOVING_CHI2 = 9.21  #: a vertex needs the velocity to differ from 0 (chi-square, 2 dof, 99 %)
+TAIL_SPACINGS = 2.0  #: the final heading and speed are taken over this much path
+ALIGN_SPACINGS = 3.0  #: path needed (in grid spacings) before an inside start is aligned
+ALIGN_NEIGHBOURS = 5  #: inside-gate starts: matches whose start arcs are combined
+
+
+def moving(vel: np.ndarray, vel_var: np.ndarray) -> np.ndarray:
+    """Whether the posterior velocity is distinguishable from 0: ``vel``, ``vel_var``
+    (..., 2) -> (...) bool, ``vx^2/var_x + vy^2/var_y >= MOVING_CHI2``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.sum(vel * vel / np.maximum(vel_var, 1e-300), axis=-1)
+    return q >= MOVING_CHI2
+
+
+def follow(pos: np.ndarray, t: np.ndarray, ok: np.ndarray, eps: float, mv_ok: np.ndarray | None = None):
+    """Dead-band path follower over (B, G, 2) positions at times (B, G) (``ok`` False after
+    a track's end; ``mv_ok`` (B, G): the vehicle is moving, see :func:`moving`; a vertex is
+    only taken where it is). Returns per step: vertex flag (B, G) and cumulative arc (B, G),
+    and the time each vertex was last occupied (B, G)."""
+    B, G, _ = pos.shape
+    anchor = pos[:, 0].copy()
+    s = np.zeros(B)
+    is_v = np.zeros((B, G), dtype=bool)
+    is_v[:, 0] = True
+    S = np.zeros((B, G))
+    last_t = t[:, 0].copy()
+    depart = np.zeros((B, G))  # for vertex steps: time the vehicle last was at the previous vertex
+    for g in range(1, G):
+        d = np.hypot(pos[:, g, 0] - anchor[:, 0], pos[:, g, 1] - anchor[:, 1])
+        mv = ok[:, g] & (d >= eps)
+        if mv_ok is not None:
+            mv &= mv_ok[:, g]
+        still = ok[:, g] & ~mv
+        depart[:, g] = last_t
+        s = s + np.where(mv, d, 0.0)
+        anchor = np.where(mv[:, None], pos[:, g], anchor)
+        last_t = np.where(mv | still, t[:, g], last_t)
+        is_v[:, g] = mv
+        S[:, g] = s
+    return is_v, S, depart
+
+
+@dataclass
+class Path:
+    """One track's path polyline: arc ``s`` (n,), positions ``p`` (n, 2), arrival time
+    ``ta`` (n,) and departure time ``td`` (n,) at each vertex (td >= ta: waiting)."""
+
+    s: np.ndarray
+    p: np.ndarray
+    ta: np.ndarray
+    td: np.ndarray
+
+    def at(self, u: np.ndarray):
+        """Positions (m, 2) and times (m,) at arc ``u`` (clipped to the path)."""
+        s = self.s
+        if s.shape[0] == 1:
+            return np.repeat(self.p, u.shape[0], 0), np.full(u.shape[0], self.td[0])
+        uc = np.clip(u, s[0], s[-1])
+        i = np.clip(np.searchsorted(s, uc, side="right") - 1, 0, s.shape[0] - 2)
+        ds = s[i + 1] - s[i]
+        f = np.where(ds > 0, (uc - s[i]) / np.where(ds > 0, ds, 1.0), 0.0)
+        p = self.p[i] + f[:, None] * (self.p[i + 1] - self.p[i])
+        tt = self.td[i] + f * (self.ta[i + 1] - self.td[i])
+        return p, tt
+
+
+def build_paths(pos, te, is_v, S, depart, last) -> list[Path]:
+    out = []
+    for b in range(pos.shape[0]):
+        v = np.flatnonzero(is_v[b, : last[b] + 1])
+        s = S[b, v]
+        p = pos[b, v]
+        ta = te[b, v]
+        td = np.empty_like(ta)
+        td[:-1] = depart[b, v[1:]]
+        td[-1] = te[b, last[b]]
+        out.append(Path(s, p, ta, np.maximum(td, ta)))
+    return out
+
+
+def entry(path: Path, gate: Gate) -> tuple[str, float]:
+    """('gated', s at the gate) | ('inside', 0) | ('never', nan)."""
+    if gate.kind == "first":
+        return "gated", 0.0
+    if gate.inside(path.p[:1])[0]:
+        return "inside", 0.0
+    if path.s.shape[0] < 2:
+        return "never", np.nan
+    f = gate.entry_fraction(path.p[:-1], path.p[1:])
+    hit = np.flatnonzero(np.isfinite(f))
+    if hit.size == 0:
+        return "never", np.nan
+    i = hit[0]
+    return "gated", float(path.s[i] + f[i] * (path.s[i + 1] - path.s[i]))
+
+
+def tail(path: Path, u_from: float, spacing: float):
+    """Final heading (2,) and speed of a path over its last TAIL_SPACINGS spacings."""
+    s_end = path.s[-1]
+    back = min(TAIL_SPACINGS * spacing, s_end - path.s[0])
+    (p0, p1), (t0, t1) = path.at(np.array([s_end - back, s_end]))
+    d = p1 - p0
+    n = float(np.hypot(*d))
+    if n <= 0:
+        return np.zeros(2), np.nan
+    seg = np.diff(path.s)
+    dt = path.ta[1:] - path.td[:-1]
+    sp = seg[dt > 0] / dt[dt > 0]
+    med = float(np.median(sp)) if sp.size else np.nan
+    v = back / (t1 - t0) if t1 > t0 else med
+    if np.isfinite(med):
+        v = max(v, 0.5 * med)
+    return d / n, v
+
+
+def sample(path: Path, s0: float, grid: np.ndarray, spacing: float):
+    """x, y, t (3, N) at arc ``s0 + grid`` (t relative to the time at s0) and valid (N,).
+    Beyond the path's end: straight along the final heading, t at the final speed."""
+    u = s0 + grid
+    p, tt = path.at(u)
+    (_, ), (tg,) = path.at(np.array([s0]))
+    valid = u <= path.s[-1] + 1e-9
+    if not valid.all():
+        h, v = tail(path, s0, spacing)
+        extra = u[~valid] - path.s[-1]
+        p[~valid] = path.p[-1] + extra[:, None] * h[None, :]
+        tend = path.ta[-1]
+        tt[~valid] = tend + extra / v if np.isfinite(v) and v > 0 else tend
+    return np.stack([p[:, 0], p[:, 1], tt - tg]), valid
+
+
+def align_path(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np.ndarray, tau: float):
+    """Align a path that starts inside the gate to template paths on the grid.
+
+    ``first`` (M, 2): the path's points at own arc ``r`` (M,) from its first point (r[0] =
+    0); ``templates`` (J, 2, N) on ``grid``. For each template: u0 = arc of the projection
+    of the first point (heading consistent within 60 deg where the path moved), cost =
+    mean squared distance between the path and the template at u0 + r, where points that
+    fall beyond the grid end count as an error of ``tau`` (one grid spacing): an alignment
+    near the end of the grid explains little of the path and must not win by comparing
+    few points. Returns (u0 (J,), cost (J,))."""
+    J, _, N = templates.shape
+    T = templates.transpose(0, 2, 1)  # (J, N, 2)
+    seg = T[:, 1:] - T[:, :-1]  # (J, N-1, 2)
+    L2 = np.maximum(np.sum(seg * seg, axis=-1), 1e-300)
+    w = first[0][None, None, :] - T[:, :-1]
+    f = np.clip(np.sum(w * seg, axis=-1) / L2, 0.0, 1.0)
+    proj = T[:, :-1] + f[..., None] * seg
+    d2 = np.sum((proj - first[0]) ** 2, axis=-1)  # (J, N-1)
+    if first.shape[0] > 1 and r[-1] > 0:
+        h = first[min(first.shape[0] - 1, int(np.ceil(ALIGN_SPACINGS)))] - first[0]  # initial heading
+        h = h / max(np.hypot(*h), 1e-300)
+        tang = seg / np.sqrt(L2)[..., None]
+        bad = np.sum(tang * h, axis=-1) < 0.5
+        d2 = np.where(bad, np.inf, d2)
+    i = np.argmin(d2, axis=1)
+    jj = np.arange(J)
+    u0 = grid[i] + f[jj, i] * (grid[i + 1] - grid[i])
+    ok = np.isfinite(d2[jj, i])
+    uq = u0[:, None] + r[None, :]  # (J, M)
+    inside = uq <= grid[-1]
+    inside[:, 0] = True
+    # linear interpolation on the uniform grid, all templates at once
+    h = (grid[-1] - grid[0]) / (N - 1)
+    q = np.clip((uq - grid[0]) / h, 0.0, N - 1.0)
+    i0 = np.minimum(q.astype(np.int64), N - 2)
+    fr = q - i0
+    tx = (1 - fr) * np.take_along_axis(templates[:, 0], i0, 1) + fr * np.take_along_axis(templates[:, 0], i0 + 1, 1)
+    ty = (1 - fr) * np.take_along_axis(templates[:, 1], i0, 1) + fr * np.take_along_axis(templates[:, 1], i0 + 1, 1)
+    e2 = (tx - first[None, :, 0]) ** 2 + (ty - first[None, :, 1]) ** 2
+    cost = np.sum(np.where(inside, e2, tau * tau), axis=1) / inside.shape[1]
+    cost = np.where(ok, cost, np.inf)
+    return u0, cost

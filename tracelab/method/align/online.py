@@ -1,0 +1,180 @@
+"""The alignment-neutral online pieces: incremental prefix distances, the decision rule and
+the frame-by-frame replay.
+
+* :class:`PrefixMahalanobis`: Mahalanobis distances over the observed prefix of the grid,
+  updated incrementally. With L the (precomputed) lower Cholesky factor of a cluster's
+  covariance, the leading k x k block of L is the Cholesky factor of the leading block of
+  the covariance (docs/method.md §5), so with w = L_k^-1 (v_k - m_k) the squared distance
+  over the first k points is |w|^2, and one more grid point extends w by one
+  forward-substitution step: w_k = (r_k - L[k, :k] . w[:k]) / L[k, k]. Cost per new point:
+  O(k) per cluster and dimension, no inversion. The distance of a track to a cluster is the
+  sum over the classifying dimensions (x and y) of the per-dimension distances, as in the
+  paper.
+* :func:`decide`: the decision rule. ``"nearest"``: the nearest cluster. ``"exclusion"``
+  (the paper's straight-exclusion rule, generalised, docs/method.md §6): let c* be the
+  nearest cluster and d the default cluster of c*'s approach group; d is excluded when the
+  distance to d exceeds the distance to any threshold distribution between d and another
+  cluster of the group; the decision is d unless excluded, else the nearest other member of
+  the group. With one approach and K = 3 this is exactly the paper's rule.
+* :func:`replay_rows` / :func:`replay`: feed many tracks to an online classifier frame by
+  frame, all tracks at once, and collect the per-frame table (:class:`Replay`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tracelab.data.detections import Tracks
+from tracelab.errors import UsageError
+from tracelab.method.model import TrafficModel
+
+__all__ = ["PrefixMahalanobis", "decide", "RULES", "Replay", "replay_rows", "replay"]
+
+RULES = ("exclusion", "nearest")
+
+
+class PrefixMahalanobis:
+    """Incremental prefix Mahalanobis distances to G Gaussians over a grid, for many tracks.
+
+    ``mean`` (G, D, N), ``chol`` (G, D, N, N) lower factors. State per track: the filled
+    prefix length ``k`` and the forward-substitution vectors ``w`` (stored as
+    (capacity, N, G*D) so that a prefix is a contiguous slice).
+    """
+
+    def __init__(self, mean: np.ndarray, chol: np.ndarray, capacity: int):
+        mean = np.asarray(mean, dtype=np.float64)
+        chol = np.asarray(chol, dtype=np.float64)
+        self.G, self.D, self.N = mean.shape
+        GD = self.G * self.D
+        self.mean_t = np.ascontiguousarray(mean.reshape(GD, self.N).T)  # (N, GD)
+        # rows of L: Lrows[j, n, gd] = L[g, d, j, n]
+        self.Lrows = np.ascontiguousarray(chol.reshape(GD, self.N, self.N).transpose(1, 2, 0))  # (N, N, GD)
+        self.diag_t = np.ascontiguousarray(np.einsum("gnn->ng", chol.reshape(GD, self.N, self.N)))  # (N, GD)
+        self.w = np.zeros((capacity, self.N, GD))
+        self.d2 = np.zeros((capacity, GD))
+        self.k = np.zeros(capacity, dtype=np.int64)
+
+    def grow(self, capacity: int) -> None:
+        old = self.w.shape[0]
+        if capacity <= old:
+            return
+        GD = self.G * self.D
+        self.w = np.concatenate([self.w, np.zeros((capacity - old, self.N, GD))])
+        self.d2 = np.concatenate([self.d2, np.zeros((capacity - old, GD))])
+        self.k = np.concatenate([self.k, np.zeros(capacity - old, dtype=np.int64)])
+
+    def reset(self, idx) -> None:
+        self.w[idx] = 0.0
+        self.d2[idx] = 0.0
+        self.k[idx] = 0
+
+    def push(self, idx: np.ndarray, v: np.ndarray) -> None:
+        """Append the value ``v`` (m, D) at each track's next grid point (tracks distinct)."""
+        idx = np.asarray(idx)
+        if idx.size == 0:
+            return
+        j_all = self.k[idx]
+        if np.any(j_all >= self.N):
+            raise ValueError("grid is already full for some tracks")
+        vt = np.tile(np.asarray(v, dtype=np.float64), (1, self.G))  # (m, G*D), g-major like mean_t
+        for j in np.unique(j_all):
+            sel = j_all == j
+            ii = idx[sel]
+            r = vt[sel] - self.mean_t[j]
+            if j:
+                dot = np.einsum("mng,ng->mg", self.w[ii, :j], self.Lrows[j, :j])
+                r = r - dot
+            wj = r / self.diag_t[j]
+            self.w[ii, j] = wj
+            self.d2[ii] += wj * wj
+            self.k[ii] = j + 1
+
+    def distance(self, idx=None) -> np.ndarray:
+        """(m, G): sum over dimensions of the prefix Mahalanobis distances."""
+        d2 = self.d2 if idx is None else self.d2[idx]
+        return np.sqrt(d2).reshape(d2.shape[0], self.G, self.D).sum(axis=-1)
+
+
+def decide(model: TrafficModel, dist: np.ndarray, thr: np.ndarray, rule: str = "exclusion") -> np.ndarray:
+    """Decision per row from cluster distances (m, K) and threshold distances (m, T)."""
+    if rule not in RULES:
+        raise UsageError(f"rule must be one of {', '.join(RULES)}, not {rule!r}")
+    dist = np.asarray(dist)
+    nearest = np.argmin(dist, axis=1)
+    if rule == "nearest" or model.thr_pairs.shape[0] == 0:
+        return nearest
+    K = model.k
+    pairs = model.thr_pairs
+    viol = dist[:, pairs[:, 0]] > thr  # (m, T)
+    excluded = np.zeros((dist.shape[0], K), dtype=bool)
+    for d in np.unique(pairs[:, 0]):
+        excluded[:, d] = viol[:, pairs[:, 0] == d].any(axis=1)
+    default_of_group = -np.ones(int(model.groups.max()) + 1, dtype=np.int64)
+    default_of_group[model.groups[model.defaults]] = np.flatnonzero(model.defaults)
+    g = model.groups[nearest]
+    d = default_of_group[g]  # (m,) -1 where the group has no default
+    rows = np.arange(dist.shape[0])
+    has_default = d >= 0
+    keep_default = has_default & ~excluded[rows, np.maximum(d, 0)]
+    # nearest member of the group other than its default
+    same_group = model.groups[None, :] == g[:, None]
+    other = same_group & (np.arange(K)[None, :] != d[:, None])
+    masked = np.where(other, dist, np.inf)
+    alt = np.argmin(masked, axis=1)
+    alt = np.where(np.isfinite(masked[rows, alt]), alt, nearest)
+    out = np.where(has_default, np.where(keep_default, d, alt), nearest)
+    return out
+
+
+@dataclass
+class Replay:
+    """Per-frame output of a replay: one row per observation (plus one final row per track
+    at the horizon, ``final`` True, after extrapolation)."""
+
+    track: np.ndarray  # (R,) index into the replayed Tracks
+    t: np.ndarray  # (R,) time since the track's start [s]
+    k: np.ndarray  # (R,) grid points filled
+    distances: np.ndarray  # (R, K)
+    thresholds: np.ndarray  # (R, T)
+    decision: np.ndarray  # (R,)
+    final: np.ndarray  # (R,) bool
+
+    def final_decisions(self, n_tracks: int) -> np.ndarray:
+        out = -np.ones(n_tracks, dtype=np.int64)
+        out[self.track[self.final]] = self.decision[self.final]
+        return out
+
+
+def replay_rows(clf, tracks: Tracks, horizon: float | None = None) -> list:
+    """Feed every track to an online classifier ``clf`` (``step(idx, t, x, y)`` returning
+    distances, thresholds and decisions; ``filled(idx)``), frame by frame, all tracks at once
+    (observations after ``horizon`` left out); one tuple of per-frame arrays per step:
+    ``(track, t, k, distances, thresholds, decision, final=False)``."""
+    n = len(tracks)
+    t, x, y, mask = tracks.padded()
+    if horizon is not None:
+        mask = mask & (t <= horizon + 1e-9)
+    rows = []
+    for i in range(t.shape[1] if n else 0):
+        idx = np.flatnonzero(mask[:, i])
+        if idx.size == 0:
+            continue
+        d, th, dec = clf.step(idx, t[idx, i], x[idx, i], y[idx, i])
+        rows.append((idx, t[idx, i], clf.filled(idx), d, th, dec, np.zeros(idx.size, dtype=bool)))
+    return rows
+
+
+def replay(clf, tracks: Tracks, horizon: float | None, t_end: np.ndarray) -> Replay:
+    """Replay every track of ``tracks`` through ``clf`` (:func:`replay_rows`), then
+    ``clf.finish`` every track; the final row of track i is at time ``t_end[i]``. Rows are
+    sorted by track, time, final."""
+    n = len(tracks)
+    rows = replay_rows(clf, tracks, horizon)
+    idx = np.arange(n)
+    d, th, dec = clf.finish(idx)
+    rows.append((idx, t_end, clf.filled(idx), d, th, dec, np.ones(n, dtype=bool)))
+    cat = [np.concatenate([r[j] for r in rows]) for j in range(7)]
+    order = np.lexsort((cat[6], cat[1], cat[0]))
+    return Replay(*[c[order] for c in cat])
