@@ -1,4 +1,4 @@
-"""2-Wasserstein distance and barycenters of Gaussians (NOTES.md item 3).
+"""2-Wasserstein distance and barycenters of Gaussians (docs/method.md §3).
 
 For Gaussians N(m1, S1), N(m2, S2)::
 

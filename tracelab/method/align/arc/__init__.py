@@ -93,7 +93,6 @@ import numpy as np
 
 from tracelab.data.detections import Tracks
 from tracelab.data.gate import Gate, load_lines
-from tracelab.data.grid import Grid
 from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories
 from tracelab.method.align.arc.gate import GATE_MARGIN, auto_radius, closest_approach, resolve_gate, scene_centre

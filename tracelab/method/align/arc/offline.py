@@ -29,7 +29,15 @@ from tracelab.errors import UsageError
 from tracelab.method.align.arc.gate import resolve_gate
 from tracelab.method.align.arc.online import ArcClassifier
 from tracelab.method.align.arc.path import (
-    ALIGN_NEIGHBOURS, ALIGN_SPACINGS, EPS_FRACTION, align_path, build_paths, entry, follow, moving, sample,
+    ALIGN_NEIGHBOURS,
+    ALIGN_SPACINGS,
+    EPS_FRACTION,
+    align_path,
+    build_paths,
+    entry,
+    follow,
+    moving,
+    sample,
 )
 from tracelab.method.align.arc.sampling import decimated, fine_step, smooth
 from tracelab.method.align.online import replay_rows

@@ -27,8 +27,8 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.errors import ModelError, UsageError
-from tracelab.method.align.kalman import OnlineKalman
 from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
+from tracelab.method.align.kalman import OnlineKalman
 from tracelab.method.align.online import RULES, PrefixMahalanobis, decide
 from tracelab.method.model import TrafficModel
 
