@@ -176,3 +176,13 @@ def test_one_classify_tracks_for_both_alignments(small_arc):
     assert np.all(r.t[r.final] == trt.model.grid.values[-1])
     vals = align.get(trt.model).online_grid_values(trt.model, tet)
     assert vals.shape == (len(tet), 2, trt.model.grid.n) and np.all(np.isfinite(vals))
+
+
+def test_reconstruction_summary_for_the_manifest(small_arc):
+    _, tr, _ = small_arc
+    a = align.get(tr.trajectories)
+    counts = a.reconstruct_counts(tr.trajectories)
+    assert counts["gate"].startswith("circle r=") and counts["gated"] == tr.trajectories.extra["arc_counts"]["gated"]
+    assert a.dropped(tr.trajectories) == tr.trajectories.extra["arc_dropped"]
+    t = align.get("time")
+    assert t.reconstruct_counts(tr.trajectories) == {} and t.dropped(tr.trajectories) == []

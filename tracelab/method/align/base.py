@@ -27,9 +27,9 @@ __all__ = ["Alignment", "param"]
 
 
 def param(p, name: str):
-    """A method parameter from a :class:`Params` or a plain dict of them (Params default when absent)."""
+    """A method parameter from a :class:`Params` or a plain dict of them (None when absent)."""
     if isinstance(p, Mapping):
-        return p.get(name, getattr(Params, name))
+        return p.get(name)
     return getattr(p, name)
 
 
@@ -72,6 +72,15 @@ class Alignment(ABC):
     def online_error(self, traj: Trajectories, tracks: Tracks | None, p0: np.ndarray, seed: int = 0) -> np.ndarray | None:
         """The covariance (2, N, N) of the online minus the offline reconstruction that the
         model adds to every cluster (None: the model's default regulariser)."""
+
+    def reconstruct_counts(self, traj: Trajectories) -> dict:
+        """What the reconstruction reports beyond the track count (arc: the gate and the
+        alignment counts), in the order the session manifest lists them."""
+        return {}
+
+    def dropped(self, traj: Trajectories) -> list:
+        """Tracks the reconstruction left out: ``[(source, track_id, reason)]``."""
+        return []
 
     @abstractmethod
     def attach(self, model: TrafficModel, traj: Trajectories) -> None:

@@ -18,6 +18,10 @@ the frame-by-frame replay.
   the group. With one approach and K = 3 this is exactly the paper's rule.
 * :func:`replay_rows` / :func:`replay`: feed many tracks to an online classifier frame by
   frame, all tracks at once, and collect the per-frame table (:class:`Replay`).
+* :func:`error_sample` / :func:`online_error_moment`: the online-error covariance both
+  alignments add to the model, E = 1/J sum_j e_j e_j^T with e_j the online minus the offline
+  reconstruction of training track j over the grid, per classifying dimension, on a seeded
+  sample of at most ``max_tracks`` tracks.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ from tracelab.data.detections import Tracks
 from tracelab.errors import UsageError
 from tracelab.method.model import TrafficModel
 
-__all__ = ["PrefixMahalanobis", "decide", "RULES", "Replay", "replay_rows", "replay"]
+__all__ = ["PrefixMahalanobis", "decide", "RULES", "Replay", "replay_rows", "replay", "error_sample",
+           "online_error_moment"]
 
 RULES = ("exclusion", "nearest")
 
@@ -178,3 +183,18 @@ def replay(clf, tracks: Tracks, horizon: float | None, t_end: np.ndarray) -> Rep
     cat = [np.concatenate([r[j] for r in rows]) for j in range(7)]
     order = np.lexsort((cat[6], cat[1], cat[0]))
     return Replay(*[c[order] for c in cat])
+
+
+def error_sample(n: int, max_tracks: int = 300, seed: int = 0) -> np.ndarray:
+    """Indices (sorted) of the tracks the online error is measured on: all ``n``, or a seeded
+    sample of ``max_tracks``."""
+    idx = np.arange(n)
+    if n > max_tracks:
+        idx = np.sort(np.random.default_rng(seed).choice(n, size=max_tracks, replace=False))
+    return idx
+
+
+def online_error_moment(online: np.ndarray, offline: np.ndarray) -> np.ndarray:
+    """Second moment (D, N, N) of ``online - offline`` ((J, D, N) each) over the J tracks."""
+    err = online - offline
+    return np.einsum("bdn,bdm->dnm", err, err) / err.shape[0]

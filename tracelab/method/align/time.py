@@ -31,7 +31,7 @@ from tracelab.data.trajectories import Trajectories
 from tracelab.errors import UsageError
 from tracelab.method.align.base import Alignment, param
 from tracelab.method.align.kalman import OnlineKalman, online_prior, rts_interpolate
-from tracelab.method.align.online import RULES, PrefixMahalanobis, decide
+from tracelab.method.align.online import RULES, PrefixMahalanobis, decide, error_sample, online_error_moment
 from tracelab.method.gp import statespace as ss
 from tracelab.method.gp.fit import reconstruct as gp_reconstruct
 from tracelab.method.model import TrafficModel
@@ -155,14 +155,11 @@ def online_error_cov(traj: Trajectories, tracks: Tracks, p0, max_tracks: int = 3
     """Second moment (D, N, N) of the difference between the online reconstruction (what the
     classifier sees: causal, with the median hyperparameters) and the offline smoothed
     reconstruction the model is built from, over (a sample of) the training tracks."""
-    n = len(tracks)
-    idx = np.arange(n)
-    if n > max_tracks:
-        idx = np.sort(np.random.default_rng(seed).choice(n, size=max_tracks, replace=False))
+    idx = error_sample(len(tracks), max_tracks, seed)
     theta, sigma2 = traj.hyper_median()
     rec = OnlineReconstructor(traj.grid.values, theta, sigma2, p0, capacity=idx.size)
-    err = online_values(rec, tracks.subset(idx), horizon=float(traj.grid.values[-1])) - traj.values[idx][:, :2]
-    return np.einsum("bdn,bdm->dnm", err, err) / idx.size
+    online = online_values(rec, tracks.subset(idx), horizon=float(traj.grid.values[-1]))
+    return online_error_moment(online, traj.values[idx][:, :2])
 
 
 class OnlineClassifier:

@@ -131,6 +131,20 @@ class ArcAlignment(Alignment):
     def online_error(self, traj: Trajectories, tracks: Tracks | None, p0: np.ndarray, seed: int = 0) -> None:
         return None
 
+    def reconstruct_counts(self, traj: Trajectories) -> dict:
+        if "model_arc" not in traj.extra:
+            return {}
+        g = traj.extra["model_arc"].get("gate", {})
+        if g.get("kind") == "circle":
+            counts = {"gate": f"circle r={g['radius']:.4g} at ({g['centre'][0]:.4g}, {g['centre'][1]:.4g})"}
+        else:
+            counts = {"gate": str(g.get("kind"))}
+        counts.update({k: int(v) for k, v in traj.extra.get("arc_counts", {}).items() if v})
+        return counts
+
+    def dropped(self, traj: Trajectories) -> list:
+        return list(traj.extra.get("arc_dropped", []))
+
     def attach(self, model: TrafficModel, traj: Trajectories) -> None:
         if "model_arc" in traj.extra:
             model.arc = ArcState.from_dict(traj.extra["model_arc"])

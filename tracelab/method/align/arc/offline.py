@@ -40,10 +40,11 @@ from tracelab.method.align.arc.path import (
     sample,
 )
 from tracelab.method.align.arc.sampling import decimated, fine_step, smooth
-from tracelab.method.align.online import replay_rows
+from tracelab.method.align.online import error_sample, online_error_moment, replay_rows
 from tracelab.method.model import ArcState, fit_model
 
-__all__ = ["freeze", "frozen_dt", "grid_length", "arc_settings", "reconstruct", "online_error", "POST_FRACTION"]
+__all__ = ["freeze", "frozen_dt", "grid_length", "smooth_and_gate", "arc_settings", "reconstruct", "online_error",
+           "POST_FRACTION"]
 
 POST_FRACTION = 0.5  #: the grid is at least this share of the median path length after the gate
 
@@ -60,10 +61,7 @@ def freeze(tracks: Tracks, p, max_tracks: int = 4000, seed: int = 0):
     idx = np.arange(n) if n <= max_tracks else np.sort(np.random.default_rng(seed).choice(n, max_tracks, replace=False))
     sub = tracks.subset(idx)
     dt = fine_step(sub)
-    chunks = smooth(sub, dt=dt)
-    pos, vel, ok = decimated(chunks, len(sub))
-    gate, _ = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
-    L = grid_length(cfg, gate, pos, ok)
+    _, gate, _, L = smooth_and_gate(sub, cfg, dt=dt)
     # the fine time step of the path follower is frozen too (it is a batch statistic)
     return p.replace(gate=json.dumps({**gate.to_dict(), "fine_dt": dt}), gate_radius=None, arc_length=L)
 
@@ -101,6 +99,16 @@ def grid_length(cfg: dict, gate: Gate, pos, ok) -> float:
     return L
 
 
+def smooth_and_gate(tracks: Tracks, cfg: dict, hyper=None, dt: float | None = None):
+    """What :func:`freeze` chooses and :func:`reconstruct` starts from: the tracks smoothed on
+    their fine time grids (chunks), the gate, the closest approaches to an auto circle's
+    centre (else None) and the grid length."""
+    chunks = smooth(tracks, hyper, dt=dt)
+    pos, vel, ok = decimated(chunks, len(tracks))
+    gate, dmin = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
+    return chunks, gate, dmin, grid_length(cfg, gate, pos, ok)
+
+
 def arc_settings(p) -> dict:
     """The arc parameters of a :class:`tracelab.method.stages.Params` (defaults if absent)."""
     return {
@@ -128,7 +136,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     n = len(tracks)
     if n == 0:
         raise UsageError("no tracks to reconstruct")
-    chunks = smooth(tracks, hyper, dt=frozen_dt(cfg["gate"]))
+    chunks, gate, dmin, L = smooth_and_gate(tracks, cfg, hyper, dt=frozen_dt(cfg["gate"]))
     where = np.zeros((n, 2), dtype=np.int64)  # (chunk, row) of every track
     for ci, c in enumerate(chunks):
         where[c.idx, 0] = ci
@@ -136,10 +144,6 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     theta = np.concatenate([c.theta for c in chunks])[np.argsort(np.concatenate([c.idx for c in chunks]))]
     sigma2 = np.concatenate([c.sigma2 for c in chunks])[np.argsort(np.concatenate([c.idx for c in chunks]))]
     loglik = np.concatenate([c.loglik for c in chunks])[np.argsort(np.concatenate([c.idx for c in chunks]))]
-    pos, vel, ok = decimated(chunks, n)
-    gate, dmin = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
-
-    L = grid_length(cfg, gate, pos, ok)
     N = int(cfg["arc_n"])
     grid = Grid.arc(L, N)
     spacing = L / (N - 1)
@@ -294,10 +298,7 @@ def online_error(grid: Grid, values, var, theta, sigma2, tracks: Tracks, cfg: di
     tracks that cross the gate; grid points the online path never reached count as no
     difference. The replay uses a one-cluster model of the same tracks (only the path
     following matters here)."""
-    n = len(tracks)
-    idx = np.arange(n)
-    if n > max_tracks:
-        idx = np.sort(np.random.default_rng(seed).choice(n, size=max_tracks, replace=False))
+    idx = error_sample(len(tracks), max_tracks, seed)
     if idx.size < 2:
         return np.zeros((2, grid.n, grid.n))
     m = fit_model(values[idx], np.zeros(idx.size, dtype=np.int64), grid, ("x", "y", "t"), noise_var=var[idx],
@@ -306,5 +307,6 @@ def online_error(grid: Grid, values, var, theta, sigma2, tracks: Tracks, cfg: di
     sub = tracks.subset(idx)
     clf = ArcClassifier(m, rule="nearest", capacity=idx.size, record=True)
     replay_rows(clf, sub)
-    err = np.nan_to_num(clf.values - values[idx][:, :2], nan=0.0)
-    return np.einsum("bdn,bdm->dnm", err, err) / idx.size
+    offline = values[idx][:, :2]
+    online = np.where(np.isnan(clf.values), offline, clf.values)  # not reached: no difference
+    return online_error_moment(online, offline)
