@@ -1,4 +1,4 @@
-"""Where the arc-length grid starts (docs/method.md §9): a :class:`Gate` is a circle (centre,
+"""Where the arc-length grid starts (docs/method.md §20.3): a :class:`Gate` is a circle (centre,
 radius), a set of entry lines (segments; "inside" is the convex hull of their end points and
 a track enters when it crosses a line moving towards their centroid) or the first detection.
 

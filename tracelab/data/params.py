@@ -1,6 +1,6 @@
 """Every parameter of the method, in one JSON-able frozen dataclass (:class:`Params`).
 
-``along`` selects the alignment of the model grid (docs/method.md §9): ``"arc"`` (arc
+``along`` selects the alignment of the model grid (docs/method.md §9, §20): ``"arc"`` (arc
 length from a gate, the default of ``tracelab run`` and of :class:`Params`) or ``"time"``
 (the paper: seconds since the first detection). :data:`DEFAULT_ALONG` is the one place that
 default is written; every caller that wants the paper's time grid passes ``along="time"``.

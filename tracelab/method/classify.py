@@ -2,10 +2,10 @@
 
 * :class:`PrefixMahalanobis`, :func:`decide`, :class:`Replay`, :func:`replay_rows`: the
   alignment-neutral pieces (:mod:`tracelab.method.align.online`: incremental prefix
-  distances, docs/method.md §5; the straight-exclusion rule, docs/method.md §6).
+  distances, docs/method.md §5, §14; the straight-exclusion rule, docs/method.md §6, §15).
 * :class:`OnlineReconstructor`, :class:`OnlineClassifier`, :func:`online_values`: the time
   alignment's online reconstruction and classifier (:mod:`tracelab.method.align.time`,
-  hyperparameters the median of the training fits, docs/method.md §7); the arc-length one is
+  hyperparameters the median of the training fits, docs/method.md §7, §16); the arc-length one is
   :class:`tracelab.method.align.arc.ArcClassifier`.
 * :func:`classify_tracks`: the batch API, replaying many tracks frame by frame through the
   model's own online classifier (chosen by :func:`tracelab.method.align.get`) and returning

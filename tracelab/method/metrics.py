@@ -3,7 +3,7 @@
 * :func:`cluster_scores`: purity, adjusted Rand index, and the cluster -> movement map
   (majority class of each cluster's training members; several clusters may map to one
   movement when automatic K over-clusters).
-* :func:`classification_times`: docs/method.md §8 — the earliest time after which the
+* :func:`classification_times`: docs/method.md §8, §18 — the earliest time after which the
   decision equals the true class and stays so until the end of the replay (the final row,
   at the horizon, included); ``inf`` when the final decision is wrong.
 * :func:`summarise_times`: median and 90th percentile per true class.

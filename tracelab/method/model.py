@@ -8,30 +8,30 @@ and cluster labels, :func:`fit_model` computes for each cluster k and dimension 
     M_k,d  = mean over the J_k member trajectories                      (N,)
     K_k,d  = 1/(J_k - 1) sum_j (v_j - M)(v_j - M)^T   + regularisation   (N, N)
 
-(docs/method.md §4: the average, not the sum; J_k - 1, not N - 1) and its lower Cholesky
+(docs/method.md §4, §13: the average, not the sum; J_k - 1, not N - 1) and its lower Cholesky
 factor, precomputed once for the online classifier (docs/method.md §5).
 
 Regularisation (documented choice). An empirical 60x60 covariance from a few hundred smooth
 curves is near-singular, and nearly zero at the grid start where every track is aligned.
 We add an *observation term*: a classified track is itself a noisy reconstruction, so its
 distance to a cluster must count that noise. It is ``extra_cov`` when given (the covariance
-of the online reconstruction error, see :func:`tracelab.method.stages.build_model`), else the median
+of the online reconstruction error, see :meth:`tracelab.method.align.base.Alignment.online_error`), else the median
 posterior variance of the training reconstructions at each grid point (``noise_var``). A
 jitter of ``jitter`` (default 1e-6) times the mean diagonal keeps every factorisation well
 conditioned. The choice is recorded in the model file.
 
-Threshold distributions (docs/method.md §6, generalised). Clusters are grouped by where they
+Threshold distributions (docs/method.md §6, §15, generalised). Clusters are grouped by where they
 start (clusters whose mean start points are within ``group_radius`` of each other, default a
 quarter of the median mean-path length, share an approach). In every group with more than one
 cluster, the *default* cluster is the one whose mean path turns least (the straight movement),
 and for each other cluster j of the group a threshold distribution is the equal-weight W2
-barycenter of the default and j, per dimension (docs/method.md §3). The barycenter is taken between the
+barycenter of the default and j, per dimension (docs/method.md §3, §12). The barycenter is taken between the
 movements' own covariances, and the observation term above is added to it afterwards, as to
 every cluster: it describes the classified track, not the movements (taking the barycenter
 of the regularised covariances instead made straight vehicles settle 0.2 s later).
 
 The fitted state of the arc-length alignment (gate, grid spacing, dead band, online error
-covariance, counts; docs/method.md §9) is a typed :class:`ArcState` of the model
+covariance, counts; docs/method.md §20) is a typed :class:`ArcState` of the model
 (``TrafficModel.arc``), None for time-grid models.
 
 Saved as a versioned ``.npz`` of plain arrays plus a JSON metadata string (no pickle;
@@ -276,7 +276,7 @@ def fit_model(
     online reconstruction hyperparameters for x and y (median of the training fits).
     ``default_cluster`` forces a single group with that default (the paper's set-up).
     ``extra_cov`` (D, N, N): a covariance added to every cluster's (the online
-    reconstruction error, see :func:`tracelab.method.stages.build_model`); ``online_p0``: the
+    reconstruction error, see :meth:`tracelab.method.align.base.Alignment.online_error`); ``online_p0``: the
     online reconstruction prior stored with the model.
     """
     values = np.asarray(values, dtype=np.float64)

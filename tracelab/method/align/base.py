@@ -5,7 +5,7 @@ preprocessing horizon, the grid, the fitted state chosen once for many batches
 (:meth:`Alignment.freeze`), the offline reconstruction, the online-error covariance the model
 adds to its clusters, the fitted state stored with the model, and the online classifier.
 The two implementations are :class:`tracelab.method.align.time.TimeAlignment` (the paper) and
-:class:`tracelab.method.align.arc.ArcAlignment` (arc length from a gate, docs/method.md §9);
+:class:`tracelab.method.align.arc.ArcAlignment` (arc length from a gate, docs/method.md §20);
 :func:`tracelab.method.align.get` is the one place that picks one.
 """
 

@@ -4,7 +4,7 @@ Per track and axis (x, y), the Wiener-velocity GP of :mod:`tracelab.method.gp.st
 in state-space form, state ``[position, velocity]``, with *fixed* hyperparameters ``theta``,
 ``sigma2`` (the median of the training fits, docs/method.md §7). Causal prior at a track's
 first observation z0 (the offline prior centres on a least-squares line through the whole
-series, which is not available online; docs/method.md §1): position ~ N(z0, ``p0[:, 0]``),
+series, which is not available online; docs/method.md §10, §16): position ~ N(z0, ``p0[:, 0]``),
 velocity ~ N(0, ``p0[:, 1]``), per axis. Each observation is one predict step over the time
 since the track's previous observation (0 at the first) and one update.
 

@@ -4,14 +4,14 @@ the frame-by-frame replay.
 * :class:`PrefixMahalanobis`: Mahalanobis distances over the observed prefix of the grid,
   updated incrementally. With L the (precomputed) lower Cholesky factor of a cluster's
   covariance, the leading k x k block of L is the Cholesky factor of the leading block of
-  the covariance (docs/method.md §5), so with w = L_k^-1 (v_k - m_k) the squared distance
+  the covariance (docs/method.md §5, §14), so with w = L_k^-1 (v_k - m_k) the squared distance
   over the first k points is |w|^2, and one more grid point extends w by one
   forward-substitution step: w_k = (r_k - L[k, :k] . w[:k]) / L[k, k]. Cost per new point:
   O(k) per cluster and dimension, no inversion. The distance of a track to a cluster is the
   sum over the classifying dimensions (x and y) of the per-dimension distances, as in the
   paper.
 * :func:`decide`: the decision rule. ``"nearest"``: the nearest cluster. ``"exclusion"``
-  (the paper's straight-exclusion rule, generalised, docs/method.md §6): let c* be the
+  (the paper's straight-exclusion rule, generalised, docs/method.md §6, §15): let c* be the
   nearest cluster and d the default cluster of c*'s approach group; d is excluded when the
   distance to d exceeds the distance to any threshold distribution between d and another
   cluster of the group; the decision is d unless excluded, else the nearest other member of
@@ -19,7 +19,7 @@ the frame-by-frame replay.
 * :func:`replay_rows` / :func:`replay`: feed many tracks to an online classifier frame by
   frame, all tracks at once, and collect the per-frame table (:class:`Replay`).
 * :func:`error_sample` / :func:`online_error_moment`: the online-error covariance both
-  alignments add to the model, E = 1/J sum_j e_j e_j^T with e_j the online minus the offline
+  alignments add to the model (docs/method.md §17), E = 1/J sum_j e_j e_j^T with e_j the online minus the offline
   reconstruction of training track j over the grid, per classifying dimension, on a seeded
   sample of at most ``max_tracks`` tracks.
 """

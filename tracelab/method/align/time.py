@@ -3,8 +3,8 @@ modelled over the next ``horizon`` seconds, on ``N = round(horizon * rate)`` poi
 
 Offline, each track is reconstructed on the grid by the Wiener-velocity GP with its own
 fitted hyperparameters (:func:`tracelab.method.gp.fit.reconstruct`; the start pinned,
-docs/method.md §1-2). Online (:class:`OnlineReconstructor`), one Kalman filter per track and
-axis with the median training hyperparameters (docs/method.md §7;
+docs/method.md §1, §2, §9-§11). Online (:class:`OnlineReconstructor`), one Kalman filter per track and
+axis with the median training hyperparameters (docs/method.md §7, §16;
 :class:`tracelab.method.align.kalman.OnlineKalman`) fills each grid point g as soon as an
 observation at t >= g arrives, with the exact GP posterior mean at g given all observations
 so far (a one-interval RTS step between the filtered states around g). A filled grid point
@@ -15,7 +15,7 @@ The causal prior (:func:`online_prior`): position variance 100 sigma2, velocity 
 
 The model's covariance includes the online reconstruction error (:func:`online_error_cov`):
 the second moment over (a sample of) the training tracks of the difference between the
-online reconstruction and the offline one the model is built from.
+online reconstruction and the offline one the model is built from (docs/method.md §17).
 """
 
 from __future__ import annotations

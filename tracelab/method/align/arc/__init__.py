@@ -1,4 +1,4 @@
-r"""Arc-length parameterisation (``along="arc"``, docs/method.md §9): tracks on a path-length grid from a gate.
+r"""Arc-length parameterisation (``along="arc"``, docs/method.md §20): tracks on a path-length grid from a gate.
 
 Why. The paper aligns every track at its first detection and models the next 3 s. On real
 intersections vehicles are first seen 20-40 m before the junction and many wait at the stop

@@ -1,4 +1,4 @@
-"""Choosing the gate of the arc-length grid from the data (docs/method.md §9).
+"""Choosing the gate of the arc-length grid from the data (docs/method.md §20.3).
 
 * :func:`scene_centre`: the point where paths of the most tracks cross at the most
   different headings. Per histogram cell of the smoothed paths the score is

@@ -1,4 +1,4 @@
-"""Offline arc-length reconstruction (docs/method.md §9): tracks -> trajectories on the grid
+"""Offline arc-length reconstruction (docs/method.md §20.1-§20.5, §17): tracks -> trajectories on the grid
 u = 0 .. L of path length from the gate, dimensions x(u), y(u) and t(u) (the time since the
 gate: the speed profile).
 
@@ -110,7 +110,7 @@ def smooth_and_gate(tracks: Tracks, cfg: dict, hyper=None, dt: float | None = No
 
 
 def arc_settings(p) -> dict:
-    """The arc parameters of a :class:`tracelab.method.stages.Params` (defaults if absent)."""
+    """The arc parameters of a :class:`tracelab.data.params.Params` (defaults if absent)."""
     return {
         "gate": getattr(p, "gate", "auto"),
         "gate_radius": getattr(p, "gate_radius", None),
@@ -121,7 +121,7 @@ def arc_settings(p) -> dict:
 
 
 def reconstruct(tracks: Tracks, p, hyper=None):
-    """Tracks -> :class:`tracelab.method.stages.Trajectories` on the arc-length grid (module
+    """Tracks -> :class:`tracelab.data.trajectories.Trajectories` on the arc-length grid (module
     docstring). ``traj.extra``: ``model_arc`` (gate and follower settings, stored in the
     model; with ``online_error``, the covariance the online classifier adds), ``arc_counts``
     (gated, inside_aligned, inside_low_confidence, outside_aligned, dropped_never_gated,

@@ -1,4 +1,4 @@
-"""Online arc-length classification (docs/method.md §9, §5, §7).
+"""Online arc-length classification (docs/method.md §20.6, §5, §7, §17).
 
 Each observation updates the track's Kalman filter (:class:`tracelab.method.align.kalman.OnlineKalman`,
 the model's median hyperparameters; prior: position variance 10^6 sigma2, velocity variance

@@ -1,4 +1,4 @@
-"""Path polylines of the arc-length alignment (docs/method.md §9).
+"""Path polylines of the arc-length alignment (docs/method.md §20.2, §20.5).
 
 * :func:`follow`: the dead-band path follower. A new vertex is taken when the position is at
   least ``eps`` (``EPS_FRACTION`` of the grid spacing) from the last vertex *and* the

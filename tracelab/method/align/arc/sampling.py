@@ -1,4 +1,4 @@
-"""The arc-length alignment's first step (docs/method.md §9): every track smoothed by the
+"""The arc-length alignment's first step (docs/method.md §20.1): every track smoothed by the
 Wiener-velocity GP in time (:func:`tracelab.method.gp.fit.reconstruct`, hyperparameters
 fitted per track unless given) on its own uniform fine time grid, at most ``dt`` apart
 (half the median observation interval, :func:`fine_step`; at most ``FINE_MAX`` points),
