@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
 
-from tracelab.method.classify import OnlineReconstructor, PrefixMahalanobis, decide
 from tracelab.data.grid import Grid
-from tracelab.method.model import fit_model
+from tracelab.errors import ModelError
+from tracelab.method.classify import OnlineReconstructor, PrefixMahalanobis, decide
+from tracelab.method.model import fit_model, load_model
 
 
 def _spd(rng, n):
@@ -89,8 +90,6 @@ def test_decide_exclusion_rule_and_nearest():
 
 
 def test_model_save_load_roundtrip(tmp_path):
-    from tracelab.errors import ModelError
-    from tracelab.method.model import load_model
 
     m = _toy_model()
     path = m.save(tmp_path / "model.npz")

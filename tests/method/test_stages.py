@@ -1,8 +1,14 @@
 import numpy as np
 import pytest
 
-from tracelab.method import stages
+import tracelab.stages as alias
+from tracelab.data.params import DEFAULT_ALONG, Params
+from tracelab.data.trajectories import Trajectories
+from tracelab.errors import UsageError
 from tracelab.experiments.evaluate import score
+from tracelab.method import stages
+from tracelab.method.cluster import cluster
+from tracelab.pipeline.core import RUN_DEFAULTS, param_dict
 from tracelab.synth.simulate import simulate
 
 
@@ -53,7 +59,6 @@ def test_split_and_concat_reconstruction_is_identical(paper_setup):
 
 
 def test_params_validation():
-    from tracelab.errors import UsageError
 
     with pytest.raises(UsageError):
         stages.Params(along="space")
@@ -66,7 +71,6 @@ def test_params_validation():
 
 
 def test_auto_k_skips_clusterings_with_a_singleton():
-    from tracelab.method.cluster import cluster
 
     rng = np.random.default_rng(0)
     groups = [rng.normal(c, 0.1, (30, 4)) for c in (0.0, 5.0, 10.0)]
@@ -75,7 +79,13 @@ def test_auto_k_skips_clusterings_with_a_singleton():
     assert r.k == 3 and np.bincount(r.labels).min() >= 2
     assert 4 not in r.silhouette and 2 in r.silhouette  # K=4 isolates the odd point: skipped
     # when every K would leave a singleton, a clear user error rather than a failed model
-    from tracelab.errors import UsageError
 
     with pytest.raises(UsageError, match="at least 2 tracks"):
         cluster(np.concatenate([groups[0], [[50.0] * 4]]), k=None, k_range=(2, 2))
+
+
+def test_params_and_trajectories_live_in_data_and_keep_their_import_paths():
+    assert alias.Params is stages.Params is Params and alias.Trajectories is stages.Trajectories is Trajectories
+    # one default for the grid: the dataclass, tracelab run and the parameter dict agree
+    assert Params().along == RUN_DEFAULTS["along"] == param_dict()["along"] == DEFAULT_ALONG
+    assert stages.Params(along="time", k=3).along == "time"  # the README's example

@@ -10,9 +10,11 @@ import pytest
 
 from tracelab.data.detections import Detections
 from tracelab.errors import InputError, UsageError
+from tracelab.experiments.evaluate import score
 from tracelab.method import stages
 from tracelab.method.align import arc
 from tracelab.method.align.arc import path as arcpath
+from tracelab.method.cluster import majority_map
 from tracelab.method.model import ArcState, load_model
 from tracelab.synth.simulate import simulate
 
@@ -295,7 +297,6 @@ def test_stationary_vehicle_keeps_its_decision(realistic):
 def test_realistic_end_to_end_arc_beats_time(realistic):
     from sklearn.metrics import adjusted_rand_score
 
-    from tracelab.method.cluster import majority_map
 
     sim, te, p, res = realistic
     truth = np.array([sim.labels[i] for i in res.trajectories.track_id])
@@ -342,7 +343,6 @@ def test_entry_lines_gate_end_to_end(realistic, tmp_path):
     assert side and side <= dropped
     assert out.extra["arc_counts"]["dropped_never_gated"] == len(dropped)
     # the online classifier uses the same lines
-    from tracelab.method.cluster import majority_map
 
     cl = stages.cluster_tracks(out, pl)
     model = stages.build_model(out, cl.labels, pl)
@@ -416,8 +416,6 @@ def test_one_approach_scene_keeps_a_grid_long_enough_to_separate_movements():
     # the paper's set-up: every track comes from one lane, so paths never cross and the auto
     # circle shrinks to the common entry lane; the grid must still reach where the movements
     # part (at least half the median path after the gate)
-    from tracelab.experiments.evaluate import score
-    from tracelab.synth.simulate import simulate
 
     train, test = simulate(n_tracks=300, seed=20, approaches=1), simulate(n_tracks=200, seed=21, approaches=1)
     p = stages.Params(along="arc")
