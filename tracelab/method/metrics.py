@@ -20,7 +20,7 @@ __all__ = ["cluster_scores", "map_decisions", "final_accuracy", "classification_
 
 
 def cluster_scores(labels: np.ndarray, truth: np.ndarray) -> dict:
-    from sklearn.metrics import adjusted_rand_score
+    from sklearn.metrics import adjusted_rand_score  # lazy: scikit-learn costs about 1 s to import
 
     truth = np.asarray(truth).astype(str)
     m = majority_map(labels, truth)
