@@ -32,6 +32,7 @@ from tracelab.method.align.arc.path import (
     ALIGN_NEIGHBOURS,
     ALIGN_SPACINGS,
     EPS_FRACTION,
+    Path,
     align_path,
     build_paths,
     entry,
@@ -43,8 +44,8 @@ from tracelab.method.align.arc.sampling import decimated, fine_step, smooth
 from tracelab.method.align.online import error_sample, online_error_moment, replay_rows
 from tracelab.method.model import ArcState, fit_model
 
-__all__ = ["freeze", "frozen_dt", "grid_length", "smooth_and_gate", "arc_settings", "reconstruct", "online_error",
-           "POST_FRACTION"]
+__all__ = ["freeze", "frozen_dt", "grid_length", "smooth_and_gate", "arc_settings", "track_paths", "grid_variances",
+           "median_speed", "reconstruct", "online_error", "POST_FRACTION"]
 
 POST_FRACTION = 0.5  #: the grid is at least this share of the median path length after the gate
 
@@ -120,6 +121,50 @@ def arc_settings(p) -> dict:
     }
 
 
+def track_paths(chunks: list, n: int, eps: float) -> list[Path]:
+    """The path polyline of every track (in the tracks' order) from its smoothed chunk."""
+    paths: list = [None] * n
+    for c in chunks:
+        G = c.te.shape[1]
+        fine_ok = np.arange(G)[None, :] <= c.last[:, None]
+        is_v, S, depart = follow(c.pos, c.te, fine_ok, eps, moving(c.vel, c.vel_var))
+        for j, path in enumerate(build_paths(c.pos, c.te, is_v, S, depart, c.last)):
+            paths[c.idx[j]] = path
+    return paths
+
+
+def grid_variances(chunks: list, where: np.ndarray, keep: np.ndarray, values: np.ndarray, toff: np.ndarray) -> np.ndarray:
+    """Posterior variances (K, 3, N) at the grid points of the kept tracks: x, y from the GP
+    at the grid point times (``values[:, 2] + toff`` on the track's clock); t: the mean
+    position variance over the squared local speed (at least a tenth of the track's median
+    speed). ``where`` (n, 2): (chunk, row) of every track."""
+    K, _, N = values.shape
+    var = np.zeros((K, 3, N))
+    for i, b in enumerate(keep):
+        c = chunks[where[b, 0]]
+        j = where[b, 1]
+        te = c.te[j]
+        tt = np.clip(values[i, 2] + toff[i], te[0], te[-1])
+        vx = np.interp(tt, te, c.var[j, :, 0])
+        vy = np.interp(tt, te, c.var[j, :, 1])
+        var[i, 0], var[i, 1] = vx, vy
+        sp = np.hypot(np.interp(tt, te, c.vel[j, :, 0]), np.interp(tt, te, c.vel[j, :, 1]))
+        sp_ref = max(float(np.median(sp)), 1e-12)
+        var[i, 2] = 0.5 * (vx + vy) / np.maximum(sp, 0.1 * sp_ref) ** 2
+    return var
+
+
+def median_speed(paths: list[Path]) -> float:
+    """Median over the paths of (path length) / (time from leaving the first vertex to
+    reaching the last); 1 when no path moved."""
+    med_speed = []
+    for pth in paths:
+        dt = pth.ta[-1] - pth.td[0]
+        if dt > 0:
+            med_speed.append((pth.s[-1] - pth.s[0]) / dt)
+    return float(np.median(med_speed)) if med_speed else 1.0
+
+
 def reconstruct(tracks: Tracks, p, hyper=None):
     """Tracks -> :class:`tracelab.data.trajectories.Trajectories` on the arc-length grid (module
     docstring). ``traj.extra``: ``model_arc`` (gate and follower settings, stored in the
@@ -148,13 +193,7 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     grid = Grid.arc(L, N)
     spacing = L / (N - 1)
     eps = EPS_FRACTION * spacing
-    paths: list = [None] * n
-    for c in chunks:
-        G = c.te.shape[1]
-        fine_ok = np.arange(G)[None, :] <= c.last[:, None]
-        is_v, S, depart = follow(c.pos, c.te, fine_ok, eps, moving(c.vel, c.vel_var))
-        for j, path in enumerate(build_paths(c.pos, c.te, is_v, S, depart, c.last)):
-            paths[c.idx[j]] = path
+    paths = track_paths(chunks, n, eps)
 
     counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0,
               "dropped_never_gated": 0, "dropped_too_little_motion": 0}
@@ -244,28 +283,8 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         if not is_passed[i]:
             counts["inside_low_confidence" if low[i] else "inside_aligned"] += 1
 
-    # posterior variances at the grid points: x, y from the GP at the grid point times;
-    # t: the mean position variance over the squared local speed (at least a tenth of the
-    # track's median speed)
-    var = np.zeros((K, 3, N))
-    for i, b in enumerate(keep):
-        c = chunks[where[b, 0]]
-        j = where[b, 1]
-        te = c.te[j]
-        tt = np.clip(values[i, 2] + toff[i], te[0], te[-1])
-        vx = np.interp(tt, te, c.var[j, :, 0])
-        vy = np.interp(tt, te, c.var[j, :, 1])
-        var[i, 0], var[i, 1] = vx, vy
-        sp = np.hypot(np.interp(tt, te, c.vel[j, :, 0]), np.interp(tt, te, c.vel[j, :, 1]))
-        sp_ref = max(float(np.median(sp)), 1e-12)
-        var[i, 2] = 0.5 * (vx + vy) / np.maximum(sp, 0.1 * sp_ref) ** 2
-    med_speed = []
-    for b in gated:
-        pth = paths[b]
-        dt = pth.ta[-1] - pth.td[0]
-        if dt > 0:
-            med_speed.append((pth.s[-1] - pth.s[0]) / dt)
-    speed = float(np.median(med_speed)) if med_speed else 1.0
+    var = grid_variances(chunks, where, keep, values, toff)
+    speed = median_speed([paths[b] for b in gated])
 
     model_arc = {
         "gate": gate.to_dict(), "eps": eps, "spacing": spacing, "length": L, "n": N,
