@@ -8,8 +8,10 @@ The Python API mirrors the CLI (see :mod:`tracelab.api`)::
 
 ``tracelab.api.classify`` and ``tracelab.api.audit`` mirror ``tracelab classify`` and
 ``tracelab audit`` (they are not re-exported here: ``tracelab.method.classify`` and
-``tracelab.pipeline.audit`` are the modules of the same names). Imports are lazy, so
-``import tracelab`` costs nothing.
+``tracelab.pipeline.audit`` are the modules of the same names). ``tracelab`` is the top
+package of every layer, so it imports nothing itself (importing ``tracelab.api`` here would
+be a cycle: every subpackage import runs this file first); the three names are resolved on
+first use by :func:`__getattr__`.
 """
 
 __version__ = "0.1.0"

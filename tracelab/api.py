@@ -40,42 +40,31 @@ Every function raises :class:`tracelab.errors.TracelabError` subclasses for bad 
 
 from __future__ import annotations
 
+from tracelab.pipeline import RUN_DEFAULTS, classify_log
+from tracelab.pipeline import run as _run
+from tracelab.pipeline.audit import audit as _audit
 from tracelab.session.directory import Session
 
 __all__ = ["Session", "run", "classify", "audit", "RUN_DEFAULTS"]
 
 
-def __getattr__(name):
-    if name == "RUN_DEFAULTS":
-        from tracelab.pipeline.core import RUN_DEFAULTS
-
-        return RUN_DEFAULTS
-    raise AttributeError(name)
-
-
 def run(logs=(), test=(), *, session=None, params=None, holdout=None, force=False, rrd=None, ingest_options=None,
         console=None, **overrides):
-    """``tracelab run``: see :func:`tracelab.pipeline.core.run`. Returns a
-    :class:`~tracelab.pipeline.core.RunResult` (``.session``, ``.summary``, ``.report``)."""
-    from tracelab.pipeline.core import run as _run
-
+    """``tracelab run``: see :func:`tracelab.pipeline.run.run`. Returns a
+    :class:`~tracelab.pipeline.run.RunResult` (``.session``, ``.summary``, ``.report``)."""
     return _run(logs, test, session=session, params=params, holdout=holdout, force=force, rrd=rrd,
                 ingest_options=ingest_options, console=console, **overrides)
 
 
 def classify(log, model, *, out=None, rule=None, ingest_options=None, console=None):
-    """``tracelab classify``: see :func:`tracelab.pipeline.core.classify_log`. ``model``: a
+    """``tracelab classify``: see :func:`tracelab.pipeline.replay.classify_log`. ``model``: a
     ``model.npz``, a session directory or a :class:`~tracelab.method.model.TrafficModel`."""
-    from tracelab.pipeline.core import classify_log
-
     return classify_log(log, model, out=out, rule=rule, ingest_options=ingest_options, console=console)
 
 
 def audit(*targets, session=None, outlier_p: float = 1e-3, max_outliers: int = 50, console=None, **run_kwargs) -> dict:
     """``tracelab audit``: see :func:`tracelab.pipeline.audit.audit`. ``targets``: logs and/or
     session directories (or one list of them)."""
-    from tracelab.pipeline.audit import audit as _audit
-
     if len(targets) == 1 and isinstance(targets[0], (list, tuple)):
         targets = tuple(targets[0])
     return _audit(list(targets), session=session, console=console, outlier_p=outlier_p, max_outliers=max_outliers, **run_kwargs)

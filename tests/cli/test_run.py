@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tracelab.session.artifacts import hash_file
+from tracelab.session.files import hash_file
 from tracelab.method.model import load_model
 from tracelab.synth.simulate import simulate
 from tracelab.ingest.tableio import write_detections, write_labels
@@ -151,7 +151,7 @@ def test_kill_at_many_times_then_resume(log, reference, tmp_path):
 
 
 def test_corrupted_artifact_is_recomputed(log, tmp_path):
-    from tracelab.pipeline import core as pipeline
+    import tracelab.pipeline as pipeline
 
     S = tmp_path / "S"
     pipeline.run([log], session=S, k=3)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tracelab.pipeline import audit as au
-from tracelab.pipeline import core as pipeline
+import tracelab.pipeline as pipeline
 from tracelab.data.detections import Detections
 from tracelab.synth.simulate import simulate
 from tracelab.ingest.tableio import write_detections, write_labels

@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from tracelab.session import artifacts as A
+from tracelab.session import files as A
 from tracelab.errors import UsageError
 from tracelab.session.directory import MANIFEST, Session, is_session
 

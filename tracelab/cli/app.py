@@ -15,6 +15,7 @@ import importlib
 import sys
 
 from tracelab import __version__
+from tracelab.cli.console import Console
 from tracelab.errors import TracelabError
 
 COMMANDS = ["run", "simulate", "ingest", "evaluate", "classify", "audit", "view"]
@@ -45,8 +46,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tracelab.cli.console import Console
-
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -8,11 +8,12 @@ only the JSON document.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import sys
 
 from rich.console import Console as _RichConsole
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from tracelab.data.jsonsafe import dumps, json_safe  # noqa: F401  (re-exported for the commands)
@@ -52,8 +53,6 @@ class Console:
     def table(self, title: str | None, columns: list[str], rows: list[list]) -> None:
         if self.quiet > 0:
             return
-        from rich.markup import escape
-
         t = Table(title=escape(title) if title else None, title_justify="left")
         for c in columns:
             t.add_column(escape(str(c)), overflow="fold")
@@ -67,8 +66,6 @@ class Console:
         if self.quiet > 0 or not self.err.is_terminal:
             yield lambda n=1: None
             return
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
         with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=self.err, transient=True) as p:
             task = p.add_task(description, total=total)
             yield lambda n=1: p.advance(task, n)

@@ -12,12 +12,17 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from pathlib import Path
 
 import numpy as np
 
-from tracelab.method import metrics, stages
+from tracelab.method import stages
 from tracelab.method.classify import OnlineClassifier, classify_tracks
+from tracelab.method.gp.fit import fit
 from tracelab.method.model import TrafficModel
+from tracelab.pipeline import chain
+from tracelab.pipeline.report import score as score_tracks
+from tracelab.synth.simulate import simulate
 
 PAPER_TABLE_I = {
     "reconstruction": 835.0,
@@ -70,9 +75,7 @@ def _warm_up() -> None:
     Table I compares the computations, not a process's start-up (MATLAB's start-up is not in
     the paper's figures either). The cold-start cost of a whole run is measured by
     ``bench/run.py``."""
-    import sklearn.cluster  # noqa: F401
-
-    from tracelab.method.gp.fit import fit
+    import sklearn.cluster  # noqa: F401  # lazy: scikit-learn (about 1 s) is loaded here on purpose, before the timings
 
     t = np.linspace(0.0, 1.0, 8)[None, :]
     fit(t, np.sin(t), np.ones_like(t, dtype=bool))
@@ -89,23 +92,21 @@ def _finite(x):
 
 
 def score(model, train_res, test_res, train_labels: dict, test_labels: dict, replay=None) -> dict:
-    """Clustering and classification scores against ground-truth movement labels."""
+    """Clustering and classification scores against ground-truth movement labels
+    (:func:`tracelab.pipeline.report.score`)."""
     # arc-length reconstruction may drop tracks (never reaching the gate): the clustered
     # tracks are those of the trajectories
-    truth_train = np.array([train_labels.get(str(i), "") for i in train_res.trajectories.track_id])
-    truth_test = np.array([test_labels.get(str(i), "") for i in test_res.tracks.track_id])
-    cs = metrics.cluster_scores(train_res.clusters.labels, truth_train)
-    cmap = cs["cluster_to_movement"]
+    truth_train = np.array([train_labels.get(str(i), "") for i in train_res.trajectories.track_id], dtype=object)
+    truth_test = np.array([test_labels.get(str(i), "") for i in test_res.tracks.track_id], dtype=object)
     replay = test_res.replay if replay is None else replay
-    final = replay.final_decisions(len(test_res.tracks))
-    acc = metrics.final_accuracy(final, truth_test, cmap)
-    times = metrics.classification_times(replay, truth_test, cmap)
+    sc = score_tracks(replay.final_decisions(len(test_res.tracks)), truth_test, replay=replay,
+                      cluster_labels=train_res.clusters.labels, cluster_truth=truth_train)
     return {
-        "clustering": cs,
-        "final_accuracy": acc,
-        "classification_time_s": metrics.summarise_times(times, truth_test),
-        "_times": times,
-        "_truth": truth_test,
+        "clustering": sc["clustering"],
+        "final_accuracy": float("nan") if sc["accuracy"] is None else sc["accuracy"],
+        "classification_time_s": sc["by_movement"] or {},
+        "_times": sc["times"],
+        "_truth": sc["truth"].astype(str),
     }
 
 
@@ -118,8 +119,6 @@ def evaluate(
     params: stages.Params | None = None,
     plots_dir=None,
 ) -> dict:
-    from tracelab.synth.simulate import simulate
-
     base = params or stages.Params()
     t0 = time.perf_counter()
     train_sim = simulate(n_tracks=n_tracks, seed=seed, approaches=approaches, realistic=realistic)
@@ -134,8 +133,8 @@ def evaluate(
     _warm_up()
     for a in along:
         p = base.replace(along=a)
-        tr = stages.train(train_sim.detections, p)
-        te = stages.test(tr.model, test_sim.detections, p)
+        tr = chain.train(train_sim.detections, p)
+        te = chain.test(tr.model, test_sim.detections, p)
         sc = score(tr.model, tr, te, train_sim.labels, test_sim.labels)
         run = {
             "params": p.to_dict(),
@@ -181,12 +180,10 @@ def evaluate(
 
 
 def _plots(plots_dir, along: str, sc: dict) -> list[str]:
-    import matplotlib
+    import matplotlib  # lazy: matplotlib (optional figures) only with --plots
 
     matplotlib.use("Agg")
-    from pathlib import Path
-
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: see above
 
     out = []
     d = Path(plots_dir)

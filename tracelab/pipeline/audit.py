@@ -38,8 +38,13 @@ import math
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import solve_triangular
+from scipy.stats import chi2
 
 from tracelab.errors import UsageError
+from tracelab.method.cluster import endpoint_features, majority_map
+from tracelab.pipeline.run import run
+from tracelab.session.directory import Session, is_session
 
 __all__ = ["audit", "audit_session", "distribution", "mahalanobis", "R95"]
 
@@ -71,8 +76,6 @@ def mahalanobis(values: np.ndarray, valid: np.ndarray, model) -> tuple[np.ndarra
     """Squared Mahalanobis distances (B, K) of trajectories ``values`` (B, D, N; the
     model's dims) to every cluster over their leading valid grid points, summed over the
     classified dimensions, and the degrees of freedom (B,)."""
-    from scipy.linalg import solve_triangular
-
     di = model.dim_index()
     B, N = values.shape[0], values.shape[2]
     n_valid = np.argmin(np.concatenate([valid, np.zeros((B, 1), dtype=bool)], axis=1), axis=1)  # leading run
@@ -169,8 +172,6 @@ def _by_source(det, horizon: float | None) -> dict[str, dict]:
 
 def audit_session(sess, *, outlier_p: float = 1e-3, max_outliers: int = 50) -> dict:
     """The audit of one session's artifacts (see the module docstring)."""
-    from scipy.stats import chi2
-
     ing = sess.json("ingest.json")
     pre = sess.json("preprocess.json")
     params = sess.manifest.get("params", {})
@@ -230,8 +231,6 @@ def audit_session(sess, *, outlier_p: float = 1e-3, max_outliers: int = 50) -> d
     sizes = np.bincount(clusters.labels, minlength=clusters.k).tolist()
     cl_info = [{"cluster": c, "name": model.names[c], "size": sizes[c]} for c in range(clusters.k)]
     if "movement" in ctbl.column_names:
-        from tracelab.method.cluster import majority_map
-
         mv = np.asarray(ctbl.column("movement").to_pylist(), dtype=object)
         mm = majority_map(clusters.labels, mv)
         for c in cl_info:
@@ -287,8 +286,6 @@ def audit_session(sess, *, outlier_p: float = 1e-3, max_outliers: int = 50) -> d
 
 def calibration(traj, split, model, clusters) -> dict:
     """Fraction of held-out grid points inside their cluster's ellipses (module docstring)."""
-    from tracelab.method.cluster import endpoint_features
-
     test = split == "test"
     sample = "held-out"
     if not test.any():
@@ -328,8 +325,6 @@ def audit(targets, *, session=None, console=None, outlier_p: float = 1e-3, max_o
     """Audit sessions and/or logs. Session directories are audited as they are; logs are
     run through the pipeline (cached) in ``session`` (default the run default) first.
     Returns ``{"schema": "audit/1", "sessions": [...]}``."""
-    from tracelab.session.directory import Session, is_session
-
     targets = [targets] if isinstance(targets, (str, Path)) else list(targets)
     if not targets:
         raise UsageError("give at least one log or session directory to audit")
@@ -338,8 +333,6 @@ def audit(targets, *, session=None, console=None, outlier_p: float = 1e-3, max_o
         (sessions if is_session(t) else logs).append(t)
     reports = []
     if logs:
-        from tracelab.pipeline.core import run
-
         res = run(logs, session=session, console=console, **run_kwargs)
         reports.append(audit_session(res.session, outlier_p=outlier_p, max_outliers=max_outliers))
     for s in sessions:

@@ -1,4 +1,6 @@
-"""The session directory: atomic files, hashes, table schemas, the manifest."""
+"""The session directory: :mod:`~tracelab.session.files` (atomic writes, hashes),
+:mod:`~tracelab.session.tables` (schemas, to/from tables), :mod:`~tracelab.session.hooks`
+(crash-test hook points), :mod:`~tracelab.session.directory` (:class:`Session`, the manifest)."""
 
 from tracelab.session.directory import Session
 

@@ -30,14 +30,25 @@ whose size, mtime and inode are unchanged is not re-read.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import platform
+import re
 import time
+from importlib import metadata
 from pathlib import Path
 
-from tracelab.session.artifacts import Artifact, atomic_write_json, hash_file, read_verified
+import numpy as np
+
+from tracelab import __version__
 from tracelab.errors import UsageError
+from tracelab.ingest.tableio import arrow_to_detections
+from tracelab.method.model import load_model
+from tracelab.session.files import Artifact, atomic_write_json, hash_file, read_verified
+from tracelab.session.hooks import debug_hook
+from tracelab.session.tables import (clusters_from_table, labels_from_table, read_table, tracks_from_table,
+                                     trajectories_from_table)
 
 __all__ = ["Session", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
 
@@ -52,8 +63,6 @@ def is_session(path) -> bool:
 
 
 def dependency_versions() -> dict[str, str | None]:
-    from importlib import metadata
-
     out = {"python": platform.python_version()}
     for d in _DEPS:
         try:
@@ -61,12 +70,6 @@ def dependency_versions() -> dict[str, str | None]:
         except metadata.PackageNotFoundError:
             out[d] = None
     return out
-
-
-def _tracelab_version() -> str:
-    from tracelab import __version__
-
-    return __version__
 
 
 class Session:
@@ -109,12 +112,10 @@ class Session:
 
     def save_manifest(self) -> None:
         self.manifest["updated"] = _now()
-        self.manifest["tracelab_version"] = _tracelab_version()
+        self.manifest["tracelab_version"] = __version__
         atomic_write_json(self.path / MANIFEST, self.manifest)
 
     def _clean_tmp(self) -> None:
-        import re
-
         for p in self.path.glob(".*.tmp-*"):
             m = re.search(r"\.tmp-(\d+)", p.name)  # also ".model.npz.tmp-PID.tmp" (model.save's own temporary)
             if not m:
@@ -128,8 +129,6 @@ class Session:
         """Take the session for this process (an advisory ``flock`` on ``.lock``, released
         when the process ends, even by SIGKILL). A second run on the same session fails with
         :class:`UsageError` instead of interleaving its writes."""
-        import fcntl
-
         if getattr(self, "_lock_fd", None) is not None:
             return
         fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
@@ -146,8 +145,6 @@ class Session:
     def unlock(self) -> None:
         fd = getattr(self, "_lock_fd", None)
         if fd is not None:
-            import fcntl
-
             fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)
             self._lock_fd = None
@@ -212,8 +209,6 @@ class Session:
         if extra:
             rec.update(extra)
         self.manifest["stages"][name] = rec
-        from tracelab.pipeline.core import debug_hook
-
         debug_hook("before_manifest", name)
         self.save_manifest()
         debug_hook("committed", name)
@@ -239,51 +234,35 @@ class Session:
         return any(a["path"] == name for rec in self.manifest["stages"].values() for a in rec.get("artifacts", []))
 
     def table(self, name: str, kind: str):
-        from tracelab.session.artifacts import read_table
-
         return read_table(self._bytes(name), kind, where=str(self.path / name))
 
     def json(self, name: str):
         return json.loads(self._bytes(name))
 
     def model(self):
-        from tracelab.method.model import load_model
-
         self._bytes("model.npz")  # verified
         return load_model(self.path / "model.npz")
 
     def detections(self, name: str = "detections.parquet"):
-        from tracelab.ingest.tableio import arrow_to_detections
-
         tbl, _ = self.table(name, "detections")
         return arrow_to_detections(tbl, where=str(self.path / name))
 
     def tracks(self, split: str | None = None):
-        from tracelab.session.artifacts import tracks_from_table
-
         tbl, _ = self.table("tracks.parquet", "tracks")
         tracks, sp = tracks_from_table(tbl)
         if split is None:
             return tracks, sp
-        import numpy as np
-
         return tracks.subset(np.flatnonzero(sp == split)), sp[sp == split]
 
     def trajectories(self, split: str | None = None):
-        from tracelab.session.artifacts import trajectories_from_table
-
         tbl, meta = self.table("trajectories.parquet", "trajectories")
         return trajectories_from_table(tbl, meta, split)
 
     def clusters(self):
-        from tracelab.session.artifacts import clusters_from_table
-
         tbl, meta = self.table("clusters.parquet", "clusters")
         return clusters_from_table(tbl, meta), tbl
 
     def labels(self) -> dict:
-        from tracelab.session.artifacts import labels_from_table
-
         if not self.has("labels.parquet"):
             return {}
         tbl, _ = self.table("labels.parquet", "labels")

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from tracelab.cli.commands.run import add_ingest_options, add_param_options, ingest_options_from_args, params_from_args
+from tracelab.data.jsonsafe import json_safe
+from tracelab.errors import UsageError
+from tracelab.pipeline import RUN_DEFAULTS
+from tracelab.pipeline.audit import audit
+
 
 def register(sub, common) -> None:
-    from tracelab.pipeline.core import RUN_DEFAULTS
-
     p = sub.add_parser(
         "audit",
         parents=[common],
@@ -22,8 +26,6 @@ def register(sub, common) -> None:
     p.add_argument("--outlier-p", type=float, default=1e-3, metavar="P", help="chi2 tail probability for outliers (default 1e-3)")
     p.add_argument("--max-outliers", type=int, default=50, metavar="N", help="list at most N outliers (default 50)")
     p.add_argument("--json", action="store_true", help="print the audit as JSON on stdout")
-    from tracelab.cli.commands.run import add_ingest_options, add_param_options
-
     add_ingest_options(p)
     add_param_options(p)
     p.set_defaults(func=handler)
@@ -37,20 +39,12 @@ def _q(d: dict, unit: str = "s", scale: float = 1.0) -> str:
 
 
 def handler(args, console) -> int:
-    from tracelab.pipeline.audit import audit
-    from tracelab.cli.commands.run import params_from_args
-    from tracelab.errors import UsageError
-
     if not 0 < args.outlier_p < 1:
         raise UsageError(f"--outlier-p must be in (0, 1), not {args.outlier_p:g}")
-    from tracelab.cli.commands.run import ingest_options_from_args
-
     rep = audit(args.targets, session=args.session, console=console, outlier_p=args.outlier_p,
                 max_outliers=args.max_outliers, holdout=args.holdout, ingest_options=ingest_options_from_args(args),
                 **params_from_args(args))
     if args.json:
-        from tracelab.session.artifacts import json_safe
-
         console.json(json_safe(rep))
         return 0
     for s in rep["sessions"]:

@@ -3,6 +3,10 @@ classifier, frame by frame; writes the per-frame table and the final decision pe
 
 from __future__ import annotations
 
+from tracelab.cli.commands.run import add_ingest_options, ingest_options_from_args
+from tracelab.data.jsonsafe import json_safe
+from tracelab.pipeline import classify_log
+
 
 def register(sub, common) -> None:
     p = sub.add_parser(
@@ -18,8 +22,6 @@ def register(sub, common) -> None:
     p.add_argument("--model", required=True, metavar="MODEL_OR_SESSION", help="model.npz or session directory")
     p.add_argument("--out", default="tracelab-classify", metavar="DIR", help="output directory (default ./tracelab-classify)")
     p.add_argument("--rule", choices=("exclusion", "nearest"), default=None, help="decision rule (default: the model's)")
-    from tracelab.cli.commands.run import add_ingest_options
-
     add_ingest_options(p)
     p.add_argument("--all", action="store_true", help="list every track's decision on the terminal (default: the first 20)")
     p.add_argument("--json", action="store_true", help="print the summary (with every track's decision) as JSON on stdout")
@@ -27,16 +29,10 @@ def register(sub, common) -> None:
 
 
 def handler(args, console) -> int:
-    from tracelab.pipeline.core import classify_log
-
-    from tracelab.cli.commands.run import ingest_options_from_args
-
     opts = ingest_options_from_args(args)
     res = classify_log(args.log, args.model, out=args.out, rule=args.rule, ingest_options=opts, console=console)
     s = res.summary
     if args.json:
-        from tracelab.session.artifacts import json_safe
-
         console.json(json_safe(s))
         return 0
     rows = s["final"] if args.all else s["final"][:20]

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from tracelab.cli.console import dumps
 from tracelab.errors import UsageError
+from tracelab.experiments.evaluate import PAPER_TABLE_I, TABLE_I_ROWS, evaluate
+from tracelab.method.stages import Params
 
 
 def register(sub, common):
@@ -26,17 +29,13 @@ def register(sub, common):
 
 
 def run(args, console) -> int:
-    from tracelab.method import stages
-    from tracelab.cli.console import dumps
-    from tracelab.experiments.evaluate import PAPER_TABLE_I, TABLE_I_ROWS, evaluate
-
     if args.tracks < 10:
         raise UsageError("--tracks must be at least 10")
     along = tuple(a.strip() for a in args.along.split(",") if a.strip())
     for a in along:
         if a not in ("time", "arc"):
             raise UsageError(f"--along takes time, arc or time,arc; not {a!r}")
-    params = stages.Params(k=args.k, rule=args.rule, seed=args.seed)
+    params = Params(k=args.k, rule=args.rule, seed=args.seed)
     rep = evaluate(args.approaches, args.tracks, args.seed, args.realistic, along, params, args.plots)
     if args.json == "-":
         console.json(rep)

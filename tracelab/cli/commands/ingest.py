@@ -2,7 +2,7 @@
 
 Streams: with ``-o out.parquet`` (or ``.csv``) chunks go straight into a Parquet / CSV
 writer, so memory stays bounded whatever the log size; the file appears only when the
-ingest succeeded (it is written to ``OUT.partial`` first). Always ends with a summary
+ingest succeeded (it is written to a temporary next to it first). Always ends with a summary
 (``--json``: the summary document on stdout). ``--list`` prints topics, types, message
 counts and whether an adapter handles each, and reads no messages.
 """
@@ -12,7 +12,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import pyarrow as pa
+
+from tracelab import ingest
+from tracelab.data.detections import Detections
 from tracelab.errors import TracelabError, UsageError
+from tracelab.ingest.table import parse_mapping
+from tracelab.ingest.tableio import detections_to_arrow
+from tracelab.session.tables import TableWriter
 
 
 def register(sub, common) -> None:
@@ -57,8 +64,6 @@ def register(sub, common) -> None:
 
 
 def _options(args) -> dict:
-    from tracelab.ingest.table import parse_mapping
-
     o = {
         "topics": args.topics,
         "time": args.time,
@@ -77,8 +82,6 @@ def _options(args) -> dict:
 
 
 def run(args, console) -> int:
-    from tracelab import ingest
-
     opts = _options(args)
     if args.list:
         return _list(args, console, opts)
@@ -118,26 +121,18 @@ def run(args, console) -> int:
 
 
 class _Sink:
-    """Streams chunks into OUT.partial (Parquet or CSV), renamed to OUT on success."""
+    """Streams chunks into OUT (Parquet or CSV) through the session's streaming table writer:
+    a temporary next to OUT, renamed to OUT on success, removed on failure."""
 
     def __init__(self, out: Path):
         self.out = out
-        self.tmp = out.with_name(out.name + ".partial")
-        self.writer = None
-        self.schema = None
-        self.csv = out.suffix.lower() == ".csv"
+        # the canonical Arrow table (tableio's schema and metadata), built straight from the
+        # object columns (no per-row string copies: memory stays flat for big chunks)
+        self.schema = detections_to_arrow(Detections.empty()).schema
+        fmt = "csv" if out.suffix.lower() == ".csv" else "parquet"
+        self.writer = TableWriter(out, None, self.schema, fmt=fmt, compression="snappy")
 
-    def _arrow(self, chunk):
-        """The canonical Arrow table (tableio's schema and metadata), built straight from the
-        object columns (no per-row string copies: memory stays flat for big chunks)."""
-        import pyarrow as pa
-
-        from tracelab.ingest.tableio import detections_to_arrow
-
-        if self.schema is None:
-            from tracelab.data.detections import Detections
-
-            self.schema = detections_to_arrow(Detections.empty()).schema
+    def write(self, chunk) -> None:
         cols = [
             pa.array(chunk.t, pa.float64()),
             pa.array(chunk.track_id, pa.string()),
@@ -145,36 +140,13 @@ class _Sink:
             pa.array(chunk.y, pa.float64()),
             pa.array(chunk.source, pa.string()),
         ]
-        return pa.Table.from_arrays(cols, schema=self.schema)
-
-    def write(self, chunk) -> None:
-        tbl = self._arrow(chunk)
-        if self.writer is None:
-            if self.csv:
-                import pyarrow.csv as pacsv
-
-                self.writer = pacsv.CSVWriter(str(self.tmp), tbl.schema)
-            else:
-                import pyarrow.parquet as pq
-
-                self.writer = pq.ParquetWriter(str(self.tmp), tbl.schema)
-        self.writer.write_table(tbl)
+        self.writer.write(pa.Table.from_arrays(cols, schema=self.schema))
 
     def close(self) -> None:
-        if self.writer is None:  # no rows at all: still write a valid empty table
-            from tracelab.data.detections import Detections
-
-            self.write(Detections.empty())
         self.writer.close()
-        os.replace(self.tmp, self.out)
 
     def abort(self) -> None:
-        try:
-            if self.writer is not None:
-                self.writer.close()
-        finally:
-            if self.tmp.exists():
-                self.tmp.unlink()
+        self.writer.abort()
 
 
 def _print_summary(console, s: dict, args, out) -> None:
@@ -201,8 +173,6 @@ def _print_summary(console, s: dict, args, out) -> None:
 
 
 def _list(args, console, opts) -> int:
-    from tracelab import ingest
-
     result = []
     for p in args.paths:
         for r in ingest.list_topics(p, **opts):

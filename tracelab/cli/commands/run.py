@@ -9,6 +9,11 @@ option (``--k``, ``--along``, ``--min-duration``, ...).
 from __future__ import annotations
 
 import argparse
+import json
+
+from tracelab.data.jsonsafe import json_safe
+from tracelab.errors import UsageError
+from tracelab.pipeline import RUN_DEFAULTS, param_fields, run
 
 PARAM_HELP = {
     "along": "model grid: time (the paper) or arc (arc length)",
@@ -28,10 +33,7 @@ PARAM_HELP = {
 
 
 def _param_fields():
-    """(name, type, default, annotation) of every stages.Params field (read without
-    importing the numeric stages; see tracelab.pipeline.core.param_fields)."""
-    from tracelab.pipeline.core import param_fields
-
+    """(name, type, default, annotation) of every stages.Params field."""
     out = []
     for name, ann, default in param_fields():
         base = ann.replace(" ", "").split("|")[0]
@@ -41,8 +43,6 @@ def _param_fields():
 
 
 def add_param_options(p: argparse.ArgumentParser) -> None:
-    from tracelab.pipeline.core import RUN_DEFAULTS
-
     g = p.add_argument_group("method parameters (default: tracelab.method.stages.Params)")
     for name, typ, default, ann in _param_fields():
         if name == "along":
@@ -68,10 +68,6 @@ def add_ingest_options(p: argparse.ArgumentParser) -> None:
 
 
 def ingest_options_from_args(args) -> dict:
-    import json
-
-    from tracelab.errors import UsageError
-
     opts = {}
     if getattr(args, "topic", None):
         opts["topics"] = list(args.topic)
@@ -91,8 +87,6 @@ def params_from_args(args) -> dict:
 
 
 def register(sub, common) -> None:
-    from tracelab.pipeline.core import RUN_DEFAULTS
-
     p = sub.add_parser(
         "run",
         parents=[common],
@@ -115,15 +109,11 @@ def register(sub, common) -> None:
 
 
 def handler(args, console) -> int:
-    from tracelab.pipeline.core import run
-
     opts = ingest_options_from_args(args)
     res = run(args.logs, args.test, session=args.session, holdout=args.holdout, force=args.force, rrd=args.rrd,
               ingest_options=opts, console=console, **params_from_args(args))
     s = res.summary
     if args.json:
-        from tracelab.session.artifacts import json_safe
-
         console.json(json_safe(s))
         return 0
     print_summary(console, s)

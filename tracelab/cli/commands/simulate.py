@@ -12,6 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from tracelab.errors import UsageError
+from tracelab.ingest.tableio import labels_path_for, write_labels
+from tracelab.synth import writers
+from tracelab.synth.simulate import simulate
 
 
 def register(sub, common) -> None:
@@ -75,10 +78,6 @@ def parse_params(items: list[str]) -> dict:
 
 
 def run(args, console) -> int:
-    from tracelab.synth import writers
-    from tracelab.synth.simulate import simulate
-    from tracelab.ingest.tableio import labels_path_for, write_labels
-
     if args.tracks <= 0:
         raise UsageError(f"--tracks must be positive (got {args.tracks})")
     if args.approaches not in (1, 4):

@@ -18,6 +18,13 @@ import subprocess
 from pathlib import Path
 
 from tracelab.errors import InputError, UsageError
+from tracelab.ingest.tableio import read_detections
+from tracelab.method.model import load_model
+from tracelab.method.stages import Params
+from tracelab.pipeline import chain
+from tracelab.pipeline.recording import session_inputs
+from tracelab.session.directory import Session, is_session
+from tracelab.sinks.rerun.record import DEFAULT_MAX_REPLAY, TestInput, write_recording
 
 
 def register(sub, common) -> None:
@@ -39,51 +46,37 @@ def register(sub, common) -> None:
 
 
 def _max_replay(v):
-    from tracelab.sinks.rerun.record import DEFAULT_MAX_REPLAY
-
     if v is None:
         return DEFAULT_MAX_REPLAY
     return None if v < 0 else v
 
 
 def inputs_from_session(path: Path) -> dict:
-    """See :func:`tracelab.sinks.rerun.record.session_inputs`."""
-    from tracelab.sinks.rerun.record import session_inputs
-    from tracelab.session.directory import Session
-
+    """See :func:`tracelab.pipeline.recording.session_inputs`."""
     return session_inputs(Session(path, create=False))
 
 
 def inputs_from_model(model_path: Path, det_path: Path | None) -> dict:
     """A model ``.npz`` (and optionally a detections table, classified here)."""
-    from tracelab.method import stages
-    from tracelab.method.model import load_model
-    from tracelab.sinks.rerun.record import TestInput
-
     model = load_model(model_path)
     out: dict = {"model": model, "recording_id": f"model:{model_path.name}" + (f":{det_path.name}" if det_path else "")}
     if det_path is None:
         return out
-    from tracelab.ingest.tableio import read_detections
-
     det = read_detections(det_path)
     method = model.params.get("method", {}) if isinstance(model.params, dict) else {}
     try:
-        p = stages.Params.from_dict(method) if method else stages.Params()
+        p = Params.from_dict(method) if method else Params()
     except (UsageError, TypeError):
-        p = stages.Params()
-    tracks, _ = stages.preprocess(det, p)
-    if len(tracks) == 0:
+        p = Params()
+    res = chain.test(model, det, p)
+    if len(res.tracks) == 0:
         raise InputError(f"{det_path}: no usable tracks after preprocessing")
     out["detections"] = det
-    out["test"] = TestInput(tracks, stages.classify(model, tracks, p), rule=p.rule)
+    out["test"] = TestInput(res.tracks, res.replay, rule=p.rule)
     return out
 
 
 def run(args, console) -> int:
-    from tracelab.sinks.rerun.record import write_recording
-    from tracelab.session.directory import is_session
-
     target = Path(args.target)
     if target.is_dir():
         if not is_session(target):

@@ -1,51 +1,44 @@
-"""Session artifacts on disk: Parquet tables (versioned schemas), JSON, content hashes.
+"""Session tables: Parquet with versioned schemas, and the conversions of the pipeline's
+values (tracks, trajectories, clusters, labels, classifications, final decisions) to and from
+them.
 
 Every table is plain Parquet that pandas, polars and duckdb read as it is. Its key-value
 metadata carries ``tracelab.schema`` = ``"<kind>/<version>"`` (e.g. ``"tracks/1"``) and,
 where a reader needs more than the columns (the model grid, cluster names),
 ``tracelab.meta`` = a JSON object. The schemas are documented in ``docs/ARTIFACTS.md``;
 a reader here refuses a table of another kind or version with :class:`FormatError`.
-
-Writes are crash safe: a file is written to a temporary name in the same directory,
-flushed and fsync'ed, hashed, then renamed over the final name (``os.replace`` is atomic
-on POSIX), so a final name only ever holds a complete file. The content hash (BLAKE2b,
-256 bits, streamed in 1 MiB blocks) of every artifact is returned to the caller, which
-records it in the session manifest; :func:`read_verified` re-hashes the bytes on load and
-refuses a file whose hash differs (a half-written or altered artifact is never taken as
-valid).
+Tables are written through :class:`tracelab.session.files.AtomicFile` (crash safe, hashed):
+whole by :func:`write_table`, chunk by chunk (bounded memory) by :class:`TableWriter`.
 
 Per-track tables carry ``source`` and ``track_id`` (both strings; a track is the pair).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from tracelab.data.jsonsafe import dumps, json_safe
+from tracelab.data.detections import Tracks
+from tracelab.data.grid import Grid
+from tracelab.data.jsonsafe import dumps
 from tracelab.errors import FormatError
+from tracelab.method.classify import Replay
+from tracelab.method.cluster import ClusterResult
+from tracelab.method.stages import Trajectories
+from tracelab.session.files import Artifact, AtomicFile
 
 __all__ = [
     "SCHEMA_KEY",
     "META_KEY",
     "VERSIONS",
-    "Artifact",
-    "hash_file",
-    "hash_bytes",
-    "fsync_dir",
-    "atomic_write_bytes",
-    "atomic_write_json",
-    "json_safe",
     "write_table",
     "TableWriter",
-    "read_verified",
     "read_table",
     "table_meta",
     "tracks_to_table",
@@ -56,6 +49,8 @@ __all__ = [
     "clusters_from_table",
     "labels_to_table",
     "labels_from_table",
+    "classifications_schema",
+    "classifications_meta",
     "classifications_to_table",
     "replay_from_table",
     "final_to_table",
@@ -73,114 +68,12 @@ VERSIONS = {
     "classifications": 1,
     "final": 1,
 }
-_BLOCK = 1 << 20
-_HASH = "blake2b"
-
-
-def _hasher():
-    return hashlib.blake2b(digest_size=32)
-
-
-def hash_bytes(data) -> str:
-    h = _hasher()
-    h.update(data)
-    return h.hexdigest()
-
-
-def hash_file(path) -> str:
-    """BLAKE2b-256 of a file's content (hex), streamed: constant memory for any size. A
-    directory (e.g. a ROS 2 bag) hashes every file under it in sorted order, with its
-    relative path."""
-    path = Path(path)
-    h = _hasher()
-    if path.is_dir():
-        for f in sorted(p for p in path.rglob("*") if p.is_file()):
-            h.update(str(f.relative_to(path)).encode() + b"\0")
-            h.update(hash_file(f).encode())
-        return h.hexdigest()
-    with open(path, "rb", buffering=0) as f:
-        buf = bytearray(_BLOCK)
-        view = memoryview(buf)
-        while True:
-            n = f.readinto(buf)
-            if not n:
-                break
-            h.update(view[:n])
-    return h.hexdigest()
-
-
-@dataclass(frozen=True)
-class Artifact:
-    """What the manifest records of one artifact file."""
-
-    name: str  # file name inside the session directory
-    size: int
-    blake2b: str
-    schema: str | None = None
-
-    def to_dict(self) -> dict:
-        d = {"path": self.name, "size": self.size, _HASH: self.blake2b}
-        if self.schema:
-            d["schema"] = self.schema
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Artifact":
-        return cls(d["path"], int(d["size"]), d[_HASH], d.get("schema"))
-
-
-def fsync_dir(path) -> None:
-    try:
-        fd = os.open(str(path), os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def _hook(point: str, name: str) -> None:
-    """Test hook (see tracelab.pipeline.core.debug_hook); imported lazily to avoid a cycle."""
-    from tracelab.pipeline.core import debug_hook
-
-    debug_hook(point, name)
-
-
-def _finish(tmp: Path, path: Path, schema: str | None) -> Artifact:
-    digest = hash_file(tmp)
-    size = tmp.stat().st_size
-    _hook("tmp_written", path.name)
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
-    _hook("renamed", path.name)
-    return Artifact(path.name, size, digest, schema)
-
-
-def atomic_write_bytes(path, data: bytes, schema: str | None = None) -> Artifact:
-    path = Path(path)
-    tmp = _tmp_name(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    return _finish(tmp, path, schema)
-
-
-def atomic_write_json(path, obj, schema: str | None = None) -> Artifact:
-    return atomic_write_bytes(path, (dumps(json_safe(obj), indent=1) + "\n").encode(), schema)
 
 
 def _schema_md(kind: str, meta: dict | None) -> dict:
     md = {SCHEMA_KEY: f"{kind}/{VERSIONS[kind]}"}
     if meta is not None:
-            md[META_KEY] = dumps(meta, indent=None)
+        md[META_KEY] = dumps(meta, indent=None)
     return md
 
 
@@ -195,56 +88,62 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
     path = Path(path)
     if kind != "detections" or SCHEMA_KEY.encode() not in (table.schema.metadata or {}):
         table = _with_md(table, kind, meta)
-    tmp = _tmp_name(path)
-    with open(tmp, "wb") as f:
-        pq.write_table(table, f, compression="zstd")
-        f.flush()
-        os.fsync(f.fileno())
-    return _finish(tmp, path, f"{kind}/{VERSIONS[kind]}")
+    with AtomicFile(path, f"{kind}/{VERSIONS[kind]}") as af:
+        with open(af.tmp, "wb") as f:
+            pq.write_table(table, f, compression="zstd")
+    return af.artifact
 
 
 class TableWriter:
-    """Streaming Parquet writer (bounded memory) with the same atomic finish:
-    ``with TableWriter(path, kind, schema, meta) as w: w.write(batch_table)``;
-    ``w.artifact`` afterwards."""
+    """The streaming table writer (bounded memory), atomic like every artifact:
+    ``with TableWriter(path, kind, schema, meta) as w: w.write(batch_table)``; ``w.artifact``
+    afterwards. ``kind`` None keeps ``schema``'s own metadata (no session schema is
+    recorded); ``fmt`` "parquet" (``compression``, default zstd) or "csv"."""
 
-    def __init__(self, path, kind: str, schema: pa.Schema, meta: dict | None = None):
+    def __init__(self, path, kind: str | None, schema: pa.Schema, meta: dict | None = None, *, fmt: str = "parquet",
+                 compression: str = "zstd"):
         self.path = Path(path)
         self.kind = kind
-        md = {k.encode(): v.encode() for k, v in _schema_md(kind, meta).items()}
-        self.schema = schema.with_metadata(md)
-        self.tmp = _tmp_name(self.path)
+        if kind is not None:
+            schema = schema.with_metadata({k.encode(): v.encode() for k, v in _schema_md(kind, meta).items()})
+        self.schema = schema
+        self._file = AtomicFile(self.path, f"{kind}/{VERSIONS[kind]}" if kind is not None else None)
+        self.tmp = self._file.tmp
         self._f = open(self.tmp, "wb")
-        self._w = pq.ParquetWriter(self._f, self.schema, compression="zstd")
+        if fmt == "csv":
+            self._w = pacsv.CSVWriter(self._f, schema)
+        elif fmt == "parquet":
+            self._w = pq.ParquetWriter(self._f, schema, compression=compression)
+        else:
+            raise ValueError(f"unknown table format {fmt!r}")
         self.artifact: Artifact | None = None
 
     def write(self, table: pa.Table) -> None:
         self._w.write_table(table.cast(self.schema))
 
+    def _close(self, exc_type=None, exc=None, tb=None) -> None:
+        try:
+            self._w.close()
+        finally:
+            self._f.close()
+            self._file.__exit__(exc_type, exc, tb)
+        self.artifact = self._file.artifact
+
+    def close(self) -> Artifact:
+        """Finish: the file appears under its final name; returns its Artifact."""
+        self._close()
+        return self.artifact
+
+    def abort(self) -> None:
+        """Give up: the temporary is removed, the final name untouched."""
+        self._close(RuntimeError, None, None)
+
     def __enter__(self):
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        self._w.close()
-        self._f.flush()
-        os.fsync(self._f.fileno())
-        self._f.close()
-        if exc_type is not None:
-            self.tmp.unlink(missing_ok=True)
-            return False
-        self.artifact = _finish(self.tmp, self.path, f"{self.kind}/{VERSIONS[self.kind]}")
+        self._close(exc_type, exc, tb)
         return False
-
-
-def read_verified(path, expect: str | None) -> bytes | None:
-    """The bytes of ``path`` if its BLAKE2b equals ``expect`` (None: no check), else None."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError:
-        return None
-    if expect is not None and hash_bytes(data) != expect:
-        return None
-    return data
 
 
 def _check_kind(tbl: pa.Table, kind: str, where: str) -> dict:
@@ -322,8 +221,6 @@ def tracks_to_table(tracks, split: np.ndarray | None = None) -> pa.Table:
 
 def tracks_from_table(tbl: pa.Table):
     """``(Tracks, split)`` from a ``tracks/1`` table (track order preserved)."""
-    from tracelab.data.detections import Tracks
-
     source = _np_str(tbl.column("source"))
     tid = _np_str(tbl.column("track_id"))
     starts = _runs(source, tid)
@@ -399,12 +296,7 @@ def _unjson(v):
 
 def trajectories_from_table(tbl: pa.Table, meta: dict, split: str | None = None):
     """``(Trajectories, split)``; ``split`` "train"/"test" keeps only those tracks."""
-    from tracelab.data.grid import Grid
-    from tracelab.method.stages import Trajectories
-
     if split is not None:
-        import pyarrow.compute as pc
-
         tbl = tbl.filter(pc.equal(tbl.column("split"), split))
     grid = Grid.from_dict(meta["grid"])
     dims = tuple(meta["dims"])
@@ -451,9 +343,7 @@ def clusters_to_table(source, track_id, result, movement=None) -> tuple[pa.Table
     return pa.table(cols), meta
 
 
-def clusters_from_table(tbl: pa.Table, meta: dict):
-    from tracelab.method.cluster import ClusterResult
-
+def clusters_from_table(tbl: pa.Table, meta: dict) -> ClusterResult:
     return ClusterResult(
         _np(tbl.column("cluster"), np.int64), int(meta["k"]), np.asarray(meta["centers"], dtype=np.float64),
         {int(k): float(v) for k, v in meta.get("silhouette", {}).items()},
@@ -512,8 +402,6 @@ def classifications_to_table(replay, tracks, offset: int = 0) -> pa.Table:
 def replay_from_table(tbl: pa.Table, tracks):
     """A :class:`tracelab.method.classify.Replay` (track indices into ``tracks``) from a
     ``classifications/1`` table."""
-    from tracelab.method.classify import Replay
-
     index = {(s, i): j for j, (s, i) in enumerate(zip(tracks.source.tolist(), tracks.track_id.tolist()))}
     src = _np_str(tbl.column("source"))
     tid = _np_str(tbl.column("track_id"))

@@ -3,17 +3,15 @@ polars and duckdb as they are; writes are atomic and hashed."""
 
 from __future__ import annotations
 
-import hashlib
-import os
-
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tracelab.session import artifacts as A
-from tracelab.method import stages
 from tracelab.errors import FormatError
+from tracelab.method import stages
+from tracelab.session import files as F
+from tracelab.session import tables as T
 from tracelab.synth.simulate import simulate
 
 
@@ -26,45 +24,22 @@ def small():
     return sim, p, tr, te
 
 
-def test_hash_file_streams_large_files_and_matches_blake2b(tmp_path):
-    data = os.urandom(3 * (1 << 20) + 12345)  # several blocks plus a tail
-    f = tmp_path / "big.bin"
-    f.write_bytes(data)
-    assert A.hash_file(f) == hashlib.blake2b(data, digest_size=32).hexdigest()
-    assert A.hash_bytes(data) == A.hash_file(f)
-    (tmp_path / "d").mkdir()
-    (tmp_path / "d" / "a").write_bytes(b"1")
-    h1 = A.hash_file(tmp_path / "d")
-    (tmp_path / "d" / "a").write_bytes(b"2")
-    assert A.hash_file(tmp_path / "d") != h1
-
-
-def test_atomic_write_leaves_no_temporary_and_records_hash(tmp_path):
-    art = A.atomic_write_json(tmp_path / "x.json", {"a": 1})
-    assert [p.name for p in tmp_path.iterdir()] == ["x.json"]
-    assert art.blake2b == A.hash_file(tmp_path / "x.json")
-    assert art.size == (tmp_path / "x.json").stat().st_size
-    assert A.read_verified(tmp_path / "x.json", art.blake2b) is not None
-    assert A.read_verified(tmp_path / "x.json", "0" * 64) is None
-    assert A.read_verified(tmp_path / "missing.json", None) is None
-
-
 def test_tracks_round_trip_and_schema_metadata(tmp_path, small):
     sim, p, tr, te = small
     split = np.where(np.arange(len(tr.tracks)) % 3 == 0, "test", "train").astype(object)
-    art = A.write_table(tmp_path / "tracks.parquet", A.tracks_to_table(tr.tracks, split), "tracks")
+    art = T.write_table(tmp_path / "tracks.parquet", T.tracks_to_table(tr.tracks, split), "tracks")
     assert art.schema == "tracks/1"
-    schema, _ = A.table_meta(tmp_path / "tracks.parquet")
+    schema, _ = T.table_meta(tmp_path / "tracks.parquet")
     assert schema == "tracks/1"
-    tbl, _ = A.read_table(tmp_path / "tracks.parquet", "tracks")
-    back, sp = A.tracks_from_table(tbl)
+    tbl, _ = T.read_table(tmp_path / "tracks.parquet", "tracks")
+    back, sp = T.tracks_from_table(tbl)
     for name in ("t", "x", "y", "offsets", "t0"):
         np.testing.assert_array_equal(getattr(back, name), getattr(tr.tracks, name))
     assert back.source.tolist() == tr.tracks.source.tolist()
     assert back.track_id.tolist() == tr.tracks.track_id.tolist()
     assert sp.tolist() == split.tolist()
     with pytest.raises(FormatError, match="trajectories/1"):
-        A.read_table(tmp_path / "tracks.parquet", "trajectories")
+        T.read_table(tmp_path / "tracks.parquet", "trajectories")
 
 
 def test_trajectories_round_trip(tmp_path, small):
@@ -72,11 +47,11 @@ def test_trajectories_round_trip(tmp_path, small):
     traj = tr.trajectories
     traj.extra["score"] = np.arange(len(traj), dtype=np.float64)
     traj.extra["note"] = {"a": 1}
-    tbl, meta = A.trajectories_to_table(traj)
+    tbl, meta = T.trajectories_to_table(traj)
     assert tbl.num_rows == len(traj) * traj.grid.n
-    A.write_table(tmp_path / "traj.parquet", tbl, "trajectories", meta)
-    tbl2, meta2 = A.read_table(tmp_path / "traj.parquet", "trajectories")
-    back, split = A.trajectories_from_table(tbl2, meta2)
+    T.write_table(tmp_path / "traj.parquet", tbl, "trajectories", meta)
+    tbl2, meta2 = T.read_table(tmp_path / "traj.parquet", "trajectories")
+    back, split = T.trajectories_from_table(tbl2, meta2)
     np.testing.assert_array_equal(back.values, traj.values)
     np.testing.assert_array_equal(back.var, traj.var)
     np.testing.assert_array_equal(back.valid, traj.valid)
@@ -92,26 +67,26 @@ def test_trajectories_round_trip(tmp_path, small):
 
 def test_clusters_and_classifications_round_trip(tmp_path, small):
     sim, p, tr, te = small
-    tbl, meta = A.clusters_to_table(tr.trajectories.source, tr.trajectories.track_id, tr.clusters,
+    tbl, meta = T.clusters_to_table(tr.trajectories.source, tr.trajectories.track_id, tr.clusters,
                                     [sim.labels[i] for i in tr.trajectories.track_id])
-    A.write_table(tmp_path / "clusters.parquet", tbl, "clusters", meta)
-    t2, m2 = A.read_table(tmp_path / "clusters.parquet", "clusters")
-    res = A.clusters_from_table(t2, m2)
+    T.write_table(tmp_path / "clusters.parquet", tbl, "clusters", meta)
+    t2, m2 = T.read_table(tmp_path / "clusters.parquet", "clusters")
+    res = T.clusters_from_table(t2, m2)
     np.testing.assert_array_equal(res.labels, tr.clusters.labels)
     np.testing.assert_allclose(res.centers, tr.clusters.centers)
     assert res.k == tr.clusters.k
 
     model = tr.model
-    schema = A.classifications_schema(model.k, model.thr_pairs.shape[0])
+    schema = T.classifications_schema(model.k, model.thr_pairs.shape[0])
     half = len(te.tracks) // 2
-    with A.TableWriter(tmp_path / "cls.parquet", "classifications", schema, A.classifications_meta(model)) as w:
+    with T.TableWriter(tmp_path / "cls.parquet", "classifications", schema, T.classifications_meta(model)) as w:
         for idx in (np.arange(half), np.arange(half, len(te.tracks))):
             sub = te.tracks.subset(idx)
-            w.write(A.classifications_to_table(stages.classify(model, sub, p), sub))
-    assert w.artifact.blake2b == A.hash_file(tmp_path / "cls.parquet")
-    t3, m3 = A.read_table(tmp_path / "cls.parquet", "classifications")
+            w.write(T.classifications_to_table(stages.classify(model, sub, p), sub))
+    assert w.artifact.blake2b == F.hash_file(tmp_path / "cls.parquet")
+    t3, m3 = T.read_table(tmp_path / "cls.parquet", "classifications")
     assert m3["clusters"] == {str(c): model.names[c] for c in range(model.k)}
-    rp = A.replay_from_table(t3, te.tracks)
+    rp = T.replay_from_table(t3, te.tracks)
     np.testing.assert_array_equal(rp.track, te.replay.track)
     np.testing.assert_array_equal(rp.decision, te.replay.decision)
     np.testing.assert_array_equal(rp.final, te.replay.final)
@@ -127,12 +102,12 @@ def test_pandas_polars_duckdb_read_artifacts_as_they_are(tmp_path, small):
     import polars as pl
 
     sim, p, tr, te = small
-    tbl, meta = A.trajectories_to_table(tr.trajectories)
-    A.write_table(tmp_path / "trajectories.parquet", tbl, "trajectories", meta)
+    tbl, meta = T.trajectories_to_table(tr.trajectories)
+    T.write_table(tmp_path / "trajectories.parquet", tbl, "trajectories", meta)
     model = tr.model
-    A.write_table(tmp_path / "classifications.parquet", A.classifications_to_table(te.replay, te.tracks), "classifications",
-                  A.classifications_meta(model))
-    A.write_table(tmp_path / "final.parquet", A.final_to_table(te.tracks, te.final, model.names), "final")
+    T.write_table(tmp_path / "classifications.parquet", T.classifications_to_table(te.replay, te.tracks), "classifications",
+                  T.classifications_meta(model))
+    T.write_table(tmp_path / "final.parquet", T.final_to_table(te.tracks, te.final, model.names), "final")
 
     df = pd.read_parquet(tmp_path / "classifications.parquet")
     assert {"source", "track_id", "t", "decision"} <= set(df.columns)
@@ -152,16 +127,16 @@ def test_pandas_polars_duckdb_read_artifacts_as_they_are(tmp_path, small):
 def test_foreign_or_truncated_parquet_is_refused(tmp_path):
     pq.write_table(pa.table({"a": [1, 2]}), tmp_path / "plain.parquet")
     with pytest.raises(FormatError, match="schema"):
-        A.read_table(tmp_path / "plain.parquet", "tracks")
+        T.read_table(tmp_path / "plain.parquet", "tracks")
     data = (tmp_path / "plain.parquet").read_bytes()
     (tmp_path / "half.parquet").write_bytes(data[: len(data) // 2])
     with pytest.raises(FormatError, match="not a readable Parquet"):
-        A.read_table(tmp_path / "half.parquet", "tracks")
+        T.read_table(tmp_path / "half.parquet", "tracks")
 
 
 def test_json_artifacts_are_strict_json(tmp_path):
     import json
 
-    A.atomic_write_json(tmp_path / "r.json", {"a": float("nan"), "b": [np.inf, np.float32(1.5)], "c": np.arange(2),
+    F.atomic_write_json(tmp_path / "r.json", {"a": float("nan"), "b": [np.inf, np.float32(1.5)], "c": np.arange(2),
                                               "d": np.bool_(True), 3: np.int64(4)})
     assert json.loads((tmp_path / "r.json").read_text()) == {"a": None, "b": [None, 1.5], "c": [0, 1], "d": True, "3": 4}

@@ -7,8 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tracelab.pipeline import core as pipeline
-
+import tracelab.pipeline as pipeline
 from tracelab.method import stages
 from tracelab.errors import InputError, UsageError
 from tracelab.session.directory import Session
@@ -175,7 +174,12 @@ def test_param_fields_match_the_dataclass():
 
     fields = pipeline.param_fields()
     assert [(n, d) for n, _, d in fields] == [(f.name, f.default) for f in dataclasses.fields(stages.Params)]
-    assert pipeline.resolve_params().to_dict() == pipeline.param_dict()
+    # the annotations are the text the CLI turns into option types (tracelab.cli.commands.run)
+    ann = {n: a for n, a, _ in fields}
+    assert ann["max_duration"] == "float | None" and ann["k"] == "int | None" and ann["rule"] == "str"
+    d = pipeline.param_dict()
+    assert d["along"] == pipeline.RUN_DEFAULTS["along"]  # the run default, not the dataclass's
+    assert pipeline.resolve_params().to_dict() == d
 
 
 def test_api_docstring_example_runs(tmp_path, monkeypatch, capsys):

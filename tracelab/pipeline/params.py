@@ -1,0 +1,102 @@
+"""The run's parameters and cache keys: :data:`RUN_DEFAULTS`, the stages and the method
+parameters each uses, and the key a stage is cached under.
+
+The cache key of a stage is a hash of the content hashes of its inputs, the parameters that
+stage uses (:data:`STAGE_PARAMS`; a parameter not listed there counts for every stage from
+preprocessing on), the artifact schema versions and the tracelab version.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+import numpy as np
+
+from tracelab import __version__
+from tracelab.method.stages import Params
+from tracelab.session.tables import VERSIONS
+
+__all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "ARC_PARAMS", "param_fields", "param_dict", "resolve_params",
+           "stage_params", "stage_key", "digest"]
+
+#: defaults of ``tracelab run`` / :func:`tracelab.pipeline.run` that differ from (or are not)
+#: method parameters; the ONE place to change them.
+RUN_DEFAULTS = {
+    "along": "arc",  # the model grid: arc length from a gate (README "Results": time fails on real junctions)
+    "holdout": 0.2,  # fraction of tracks held out for testing when no --test logs are given
+    "session": "tracelab-session",  # session directory, relative to the working directory
+    "chunk": 2000,  # tracks per reconstruction / classification batch (bounds memory)
+}
+
+STAGES = ("ingest", "preprocess", "reconstruct", "cluster", "model", "classify", "evaluate")
+#: the method parameters each stage uses (stages.Params fields)
+STAGE_PARAMS = {
+    "ingest": (),
+    "preprocess": ("along", "horizon", "min_duration", "max_duration", "nonfinite"),
+    "reconstruct": ("along", "horizon", "rate"),
+    "cluster": ("k", "k_min", "k_max", "seed"),
+    "model": ("jitter", "default_cluster"),
+    "classify": ("rule",),
+    "evaluate": (),
+}
+#: parameters of the arc-length grid only: they count (for reconstruct) when along="arc"
+ARC_PARAMS = ("gate", "gate_radius", "arc_length", "arc_factor", "arc_n")
+
+
+def param_fields() -> list[tuple[str, str, object]]:
+    """``(name, annotation, default)`` of every :class:`tracelab.method.stages.Params` field."""
+    return [(f.name, f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type)), f.default)
+            for f in dataclasses.fields(Params)]
+
+
+def param_dict(params=None, **overrides) -> dict:
+    """The method parameters as a plain dict: Params defaults, RUN_DEFAULTS, ``params``
+    (a Params or a dict), then overrides (None values ignored). Not validated: see
+    :func:`resolve_params`."""
+    base = {name: default for name, _, default in param_fields()}
+    base["along"] = RUN_DEFAULTS["along"]
+    if params is not None:
+        base.update(params.to_dict() if hasattr(params, "to_dict") else dict(params))
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    return base
+
+
+def resolve_params(params=None, **overrides) -> Params:
+    """A validated :class:`tracelab.method.stages.Params` (see :func:`param_dict`)."""
+    return Params.from_dict(param_dict(params, **overrides))
+
+
+def stage_params(stage: str, d: dict) -> dict:
+    """The parameters (of the dict ``d``) that count for ``stage``'s cache key."""
+    known = {n for names in STAGE_PARAMS.values() for n in names} | set(ARC_PARAMS)
+    out = {n: d[n] for n in STAGE_PARAMS[stage]}
+    if stage == "reconstruct" and d.get("along") == "arc":
+        out.update({n: d[n] for n in ARC_PARAMS if n in d})
+    if stage not in ("ingest", "evaluate"):
+        out.update({n: v for n, v in d.items() if n not in known})  # new parameters: conservative
+    return out
+
+
+def stage_key(stage: str, inputs: dict, params: dict) -> str:
+    """The cache key of ``stage`` with these input hashes and (all) parameters."""
+    doc = {"stage": stage, "tracelab": __version__, "schemas": VERSIONS, "inputs": inputs,
+           "params": stage_params(stage, params)}
+    return hashlib.blake2b(json.dumps(doc, sort_keys=True, default=str).encode(), digest_size=16).hexdigest()
+
+
+def digest(*parts) -> str:
+    """BLAKE2b of arrays and strings (dtype, shape and bytes; object arrays as text)."""
+    h = hashlib.blake2b(digest_size=32)
+    for a in parts:
+        if isinstance(a, str):
+            h.update(b"s" + a.encode())
+            continue
+        a = np.asarray(a)
+        h.update(f"{a.dtype.str if a.dtype != object else 'O'}{a.shape}".encode())
+        if a.dtype == object:
+            h.update("\x1f".join(map(str, a.reshape(-1).tolist())).encode())
+        else:
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()

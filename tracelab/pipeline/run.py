@@ -1,0 +1,212 @@
+"""``tracelab run``: the stages end to end inside a :class:`~tracelab.session.directory.Session`,
+cached by content.
+
+Stages (the bodies are :mod:`tracelab.pipeline.steps`; the numeric work is
+:mod:`tracelab.method.stages`, chained by :mod:`tracelab.pipeline.chain`)::
+
+    ingest       input logs                      -> detections.parquet [test_detections.parquet]
+                                                    [labels.parquet] ingest.json
+    preprocess   detections                      -> tracks.parquet (split train/test) preprocess.json
+    reconstruct  tracks                          -> trajectories.parquet
+    cluster      trajectories (train)            -> clusters.parquet
+    model        trajectories, clusters          -> model.npz
+    classify     model, tracks (test), labels    -> classifications.parquet final.parquet
+    evaluate     everything above                -> report.json
+
+A stage whose key (:func:`tracelab.pipeline.params.stage_key`) and artifact hashes match the
+manifest is reused; changing a parameter therefore reruns the stages downstream of it only,
+and ``force=True`` reruns all.
+
+Units of work that could run as tasks on a distributed engine, unchanged: ingestion is per
+input (:class:`~tracelab.pipeline.inputs.InputStream`, chunk by chunk), reconstruction and
+classification per batch of tracks (``RUN_DEFAULTS["chunk"]``; results are concatenated in
+order and do not depend on the batching), and every stage reads only its input artifacts
+from the session. Crash-test hooks: :mod:`tracelab.session.hooks`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tracelab.data.jsonsafe import dumps
+from tracelab.errors import UsageError
+from tracelab.method.stages import Params
+from tracelab.pipeline import recording, steps
+from tracelab.pipeline.inputs import Input, resolve_inputs
+from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, param_dict, param_fields, stage_key
+from tracelab.pipeline.report import run_summary
+from tracelab.session.directory import Session, dependency_versions
+from tracelab.session.files import atomic_write_json
+
+__all__ = ["run", "RunResult", "RunContext", "Quiet"]
+
+
+class Quiet:
+    """The console protocol the pipeline needs, silent (for the Python API)."""
+
+    def info(self, msg): ...
+
+    def debug(self, msg): ...
+
+    def warn(self, msg): ...
+
+    @contextlib.contextmanager
+    def progress(self, description, total=None):
+        yield lambda n=1: None
+
+
+@dataclass
+class RunResult:
+    """What :func:`run` returns: the session, the summary (the same as ``--json``) and
+    each stage's record for this run."""
+
+    session: object
+    summary: dict
+    stages: dict = field(default_factory=dict)
+
+    @property
+    def report(self) -> dict:
+        return self.summary.get("report", {})
+
+    def model(self):
+        return self.session.model()
+
+
+def run(
+    logs=(),
+    test=(),
+    *,
+    session=None,
+    params=None,
+    holdout: float | None = None,
+    force: bool = False,
+    rrd=None,
+    ingest_options: dict | None = None,
+    console=None,
+    **overrides,
+) -> RunResult:
+    """Run the pipeline on ``logs`` (training; none: the bundled sample) and optionally
+    ``test`` logs, in the session directory ``session`` (default
+    ``RUN_DEFAULTS["session"]``). ``params``: a :class:`~tracelab.method.stages.Params` or dict;
+    keyword overrides (``k=3``, ``along="arc"``, ...) win. Returns a :class:`RunResult`."""
+    con = console or Quiet()
+    t_start = time.perf_counter()
+    logs = [logs] if isinstance(logs, (str, os.PathLike)) else list(logs or [])
+    test = [test] if isinstance(test, (str, os.PathLike)) else list(test or [])
+    pdict = param_dict(params, **overrides)
+    unknown = set(pdict) - {n for n, _, _ in param_fields()}
+    if unknown:
+        raise UsageError(f"unknown parameters: {', '.join(sorted(unknown))}")
+    holdout = RUN_DEFAULTS["holdout"] if holdout is None else float(holdout)
+    if not 0 <= holdout < 1:
+        raise UsageError(f"holdout must be in [0, 1), not {holdout:g}")
+    if test:
+        holdout = 0.0
+    ingest_options = dict(ingest_options or {})
+    sess = session if isinstance(session, Session) else Session(session or RUN_DEFAULTS["session"])
+    sess.lock()
+    try:
+        return _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options)
+    finally:
+        sess.unlock()
+
+
+def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options) -> RunResult:
+    inputs, notes = resolve_inputs(sess, logs, test)
+    for n in notes:
+        con.info(n)
+    config = {"params": pdict, "holdout": holdout, "inputs": [i.to_dict() for i in inputs], "ingest_options": ingest_options}
+    cfg = sess.file("config.json")
+    if not cfg.is_file() or cfg.read_text() != dumps(config, indent=1) + "\n":
+        atomic_write_json(cfg, config)
+    sess.manifest.update({
+        "inputs": [i.to_dict() for i in inputs], "params": pdict, "holdout": holdout,
+        "ingest_options": ingest_options, "dependencies": dependency_versions(), "complete": False,
+    })
+    sess.save_manifest()
+
+    ctx = RunContext(sess, pdict, con, force, holdout, inputs, ingest_options)
+    for stage in STAGES:
+        ctx.do(stage)
+    if rrd is not None:
+        ctx.record(rrd)
+    sess.manifest["complete"] = True
+    sess.manifest["last_run"] = {"seconds": time.perf_counter() - t_start,
+                                 "stages": {k: {"seconds": v["seconds"], "cached": v["cached"]} for k, v in ctx.ran.items()}}
+    sess.save_manifest()
+    summary = run_summary(sess, ctx.ran, ctx.pdict, ctx.holdout, time.perf_counter() - t_start)
+    return RunResult(sess, summary, ctx.ran)
+
+
+class RunContext:
+    """State of one run: its session, parameters and inputs; which stages ran, what they cost."""
+
+    def __init__(self, sess, pdict, con, force, holdout, inputs: list[Input], ingest_options):
+        self.sess, self.pdict, self.con, self.force, self.holdout = sess, pdict, con, force, holdout
+        self.inputs, self.ingest_options = inputs, ingest_options
+        self.ran: dict[str, dict] = {}
+        self._p = None
+
+    @property
+    def p(self) -> Params:
+        """The validated Params, built when a stage first has to run (values were validated
+        when cached)."""
+        if self._p is None:
+            self._p = Params.from_dict(self.pdict)
+            self.pdict = self._p.to_dict()
+        return self._p
+
+    def inputs_of(self, stage: str) -> dict:
+        """The content hashes a stage's cache key covers."""
+        h = self.sess.artifact_hashes
+        if stage == "ingest":
+            return {"inputs": [(i.role, i.label, i.blake2b, i.simulated) for i in self.inputs], "options": self.ingest_options}
+        if stage == "preprocess":  # the detections only (not the importer's summary)
+            ing = h("ingest")
+            return {"detections": ing.get("detections.parquet"), "test_detections": ing.get("test_detections.parquet"),
+                    "holdout": self.holdout}
+        if stage == "reconstruct":
+            return {"tracks": h("preprocess").get("tracks.parquet")}
+        train_traj = (self.sess.stage("reconstruct") or {}).get("train_digest") or h("reconstruct")
+        if stage == "cluster":
+            train_labels = (self.sess.stage("ingest") or {}).get("train_labels_digest") or h("ingest").get("labels.parquet")
+            return {"train_trajectories": train_traj, "labels": train_labels}
+        if stage == "model":
+            return {"train_trajectories": train_traj, "cluster": h("cluster")}
+        if stage == "classify":
+            return {"model": h("model"), "tracks": h("preprocess").get("tracks.parquet"), "cluster": h("cluster"),
+                    "labels": h("ingest").get("labels.parquet")}
+        return {s: h(s) for s in STAGES[:-1]}
+
+    def do(self, stage: str) -> None:
+        key = stage_key(stage, self.inputs_of(stage), self.pdict)
+        if not self.force and self.sess.check(stage, key):
+            rec = self.sess.stage(stage)
+            self.ran[stage] = {"seconds": 0.0, "cached": True, "computed_s": rec["seconds"], "counts": rec.get("counts", {})}
+            self.con.debug(f"{stage}: cached")
+            return
+        if self._p is None:
+            self.p  # noqa: B018 - validate the parameters before running anything
+            key = stage_key(stage, self.inputs_of(stage), self.pdict)
+        t0 = time.perf_counter()
+        body = steps.BODIES[stage]
+        if stage in steps.OWN_PROGRESS:
+            artifacts, counts, extra = body(self)
+        else:
+            with self.con.progress(stage, total=None):
+                artifacts, counts, extra = body(self)
+        dt = time.perf_counter() - t0
+        self.sess.commit(stage, key, artifacts, dt, counts, extra)
+        self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "counts": counts}
+        self.con.debug(f"{stage}: {dt:.2f} s {counts}")
+
+    def record(self, rrd) -> None:
+        """Write the session's Rerun recording (the same as ``tracelab view SESSION``)."""
+        t0 = time.perf_counter()
+        recording.write_session_recording(self.sess, Path(rrd))
+        self.ran["record"] = {"seconds": time.perf_counter() - t0, "cached": False, "computed_s": time.perf_counter() - t0,
+                              "counts": {"rrd": str(rrd)}}

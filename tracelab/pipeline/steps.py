@@ -1,0 +1,242 @@
+"""The session body of every stage of ``tracelab run``: read the previous artifacts from the
+session, call the chain (:mod:`tracelab.pipeline.chain`), write the artifacts.
+
+Each body is ``body(ctx) -> (artifacts, counts, extra)``: ``ctx`` a
+:class:`tracelab.pipeline.run.RunContext` (session, parameters, console, inputs), ``extra``
+the fields added to the stage's manifest record (digests of what the next stages read) or
+None. :data:`BODIES` maps stage names to bodies.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+
+import numpy as np
+
+from tracelab.data.detections import Detections
+from tracelab.errors import InputError, UsageError
+from tracelab.ingest.tableio import detections_to_arrow
+from tracelab.method import metrics, stages
+from tracelab.method.model import MODEL_VERSION
+from tracelab.pipeline import chain
+from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
+from tracelab.pipeline.params import RUN_DEFAULTS, digest
+from tracelab.pipeline.report import cluster_map, evaluate_session
+from tracelab.session.files import AtomicFile, atomic_write_json
+from tracelab.session.tables import (TableWriter, classifications_meta, classifications_schema, classifications_to_table,
+                                     clusters_to_table, final_to_table, labels_to_table, tracks_to_table,
+                                     trajectories_to_table, write_table)
+
+__all__ = ["BODIES", "classify_into", "write_model"]
+
+_DETECTIONS = {"train": "detections.parquet", "test": "test_detections.parquet"}
+
+
+def ingest(ctx):
+    """Stream every input chunk by chunk into detections.parquet (test inputs into
+    test_detections.parquet): one chunk in memory at a time, whatever the log size."""
+    schema = detections_to_arrow(Detections.empty()).schema
+    roles = [r for r in ("train", "test") if any(i.role == r for i in ctx.inputs)]
+    totals = {r: [0, 0] for r in roles}  # detections, tracks
+    labelled: dict[tuple[str, str], str] = {}
+    train_labelled: set[tuple[str, str]] = set()
+    summaries = []
+    with contextlib.ExitStack() as stack:
+        writers = {r: stack.enter_context(TableWriter(ctx.sess.file(_DETECTIONS[r]), "detections", schema)) for r in roles}
+        with ctx.con.progress("ingest", total=len(ctx.inputs)) as adv:
+            for inp in ctx.inputs:
+                stream = InputStream(inp, ctx.ingest_options)
+                keys: set[tuple[str, str]] = set()
+                n = 0
+                for det in stream:
+                    writers[inp.role].write(detections_to_arrow(det))
+                    n += len(det)
+                    keys.update(track_keys(det))
+                if stream.labels:
+                    for s_, i_ in keys:
+                        m = stream.labels.get(i_)
+                        if m is not None:
+                            labelled[(s_, i_)] = str(m)
+                            if inp.role == "train":
+                                train_labelled.add((s_, i_))
+                totals[inp.role][0] += n
+                totals[inp.role][1] += len(keys)
+                summaries.append({"input": inp.to_dict(), "summary": stream.summary, "tracks": len(keys), "detections": n,
+                                  "sources": sorted({s_ for s_, _ in keys})})
+                adv(1)
+    arts = [writers[r].artifact for r in roles]
+    counts = {"inputs": len(ctx.inputs), "detections": totals["train"][0], "tracks_in": totals["train"][1]}
+    if "test" in totals:
+        counts.update(test_detections=totals["test"][0], test_tracks_in=totals["test"][1])
+    if labelled:
+        ks = sorted(labelled)
+        arts.append(write_table(ctx.sess.file("labels.parquet"),
+                                labels_to_table([k[0] for k in ks], [k[1] for k in ks], [labelled[k] for k in ks]), "labels"))
+        counts["labelled_tracks"] = len(ks)
+    arts.append(atomic_write_json(ctx.sess.file("ingest.json"), {"schema": "ingest/1", "inputs": summaries}))
+    # what clustering reads of the labels: the training tracks' (test logs do not retrain)
+    tl = sorted(train_labelled)
+    extra = {"train_labels_digest": digest("\x1e".join(f"{a}\x1f{b}\x1f{labelled[(a, b)]}" for a, b in tl))}
+    if counts["detections"] == 0:
+        raise InputError("the training logs hold no detections")
+    return arts, counts, extra
+
+
+def preprocess(ctx):
+    sess, p = ctx.sess, ctx.p
+    det = sess.detections()
+    tracks, rep = stages.preprocess(det, p)
+    del det
+    reports = {"train": rep.to_dict()}
+    if sess.has("test_detections.parquet") and "test_detections.parquet" in sess.artifact_hashes("ingest"):
+        tdet = sess.detections("test_detections.parquet")
+        ttracks, trep = stages.preprocess(tdet, p)
+        del tdet
+        reports["test"] = trep.to_dict()
+        split = np.concatenate([np.full(len(tracks), "train", dtype=object), np.full(len(ttracks), "test", dtype=object)])
+        tracks = concat_tracks([tracks, ttracks])
+    else:
+        split = np.where(holdout_mask(tracks.source, tracks.track_id, ctx.holdout), "test", "train").astype(object)
+    n_train = int(np.sum(split == "train"))
+    if n_train < 2:
+        held = int(np.sum(split == "test"))
+        hint = f"; {held} held out for testing (--holdout 0 keeps every track for training)" if held and ctx.holdout > 0 else ""
+        raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2 "
+                         f"({', '.join(f'{k} {v}' for k, v in sorted(rep.counts.items())) or 'nothing dropped'}){hint}")
+    arts = [write_table(sess.file("tracks.parquet"), tracks_to_table(tracks, split), "tracks")]
+    arts.append(atomic_write_json(sess.file("preprocess.json"), {"schema": "preprocess/1", "holdout": ctx.holdout, "reports": reports}))
+    counts = {"kept": len(tracks), "train": n_train, "test": int(np.sum(split == "test"))}
+    for role, r in reports.items():
+        for k, v in r["counts"].items():
+            counts[f"{role}_{k}" if role == "test" else k] = v
+    return arts, counts, None
+
+
+def _arc_counts(ctx, traj, counts: dict) -> None:
+    """The arc reconstruction's gate, counts and dropped tracks (warned, and in the manifest)."""
+    g = traj.extra["model_arc"].get("gate", {})
+    if g.get("kind") == "circle":
+        counts["gate"] = f"circle r={g['radius']:.4g} at ({g['centre'][0]:.4g}, {g['centre'][1]:.4g})"
+    else:
+        counts["gate"] = str(g.get("kind"))
+    counts.update({k: int(v) for k, v in traj.extra.get("arc_counts", {}).items() if v})
+    dropped = traj.extra.get("arc_dropped", [])
+    for src, tid, why in dropped[:20]:
+        ctx.con.warn(f"track '{tid}' of '{src}' not reconstructed: {why}")
+    if len(dropped) > 20:
+        ctx.con.warn(f"... and {len(dropped) - 20} more tracks not reconstructed (listed in the manifest)")
+    if dropped:
+        counts["dropped_tracks"] = [{"source": a, "track_id": b, "reason": c} for a, b, c in dropped]
+
+
+def reconstruct(ctx):
+    tracks, split = ctx.sess.tracks()
+    n = len(tracks)
+    with ctx.con.progress("reconstruct", total=n) as adv:
+        # one gate and grid length for every batch, chosen from the training tracks only
+        traj = chain.reconstruct(tracks, ctx.p, gate_from=tracks.subset(np.flatnonzero(split == "train")),
+                                 chunk=int(RUN_DEFAULTS["chunk"]), advance=adv)
+    # a reconstruction may leave tracks out (e.g. arc length: never reaching the gate)
+    of = dict(zip(zip(tracks.source.tolist(), tracks.track_id.tolist()), split.tolist()))
+    tsplit = np.array([of[k] for k in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=object)
+    counts = {"tracks": len(traj), "grid_points": int(traj.grid.n), "along": traj.grid.along}
+    if len(traj) != n:
+        counts["not_reconstructed"] = n - len(traj)
+    if "model_arc" in traj.extra:
+        _arc_counts(ctx, traj, counts)
+    del tracks
+    if not np.any(tsplit == "train"):
+        raise UsageError("no training track could be reconstructed")
+    tbl, meta = trajectories_to_table(traj, tsplit)
+    art = write_table(ctx.sess.file("trajectories.parquet"), tbl, "trajectories", meta)
+    # what clustering and modelling read: the training trajectories only, so that other
+    # test logs (or another holdout draw of the same training tracks) do not retrain
+    tr = np.flatnonzero(tsplit == "train")
+    extra = {"train_digest": digest(traj.grid.values, traj.values[tr], traj.var[tr], traj.valid[tr], traj.theta[tr],
+                                    traj.sigma2[tr], traj.loglik[tr], traj.source[tr], traj.track_id[tr],
+                                    json.dumps(meta, sort_keys=True, default=str))}
+    return [art], counts, extra
+
+
+def cluster(ctx):
+    traj, _ = ctx.sess.trajectories("train")
+    res = stages.cluster_tracks(traj, ctx.p)
+    labels = ctx.sess.labels()
+    movement = None
+    if labels:
+        movement = np.array([labels.get((s, i), "") for s, i in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=object)
+    tbl, meta = clusters_to_table(traj.source, traj.track_id, res, movement)
+    art = write_table(ctx.sess.file("clusters.parquet"), tbl, "clusters", meta)
+    sizes = np.bincount(res.labels, minlength=res.k).tolist()
+    return [art], {"k": int(res.k), "sizes": sizes}, None
+
+
+def write_model(model, path):
+    """Save a TrafficModel atomically (the session's writer); returns its Artifact."""
+    with AtomicFile(path, f"model/{MODEL_VERSION}") as af:
+        model.save(af.tmp)
+    return af.artifact
+
+
+def model(ctx):
+    traj, _ = ctx.sess.trajectories("train")
+    res, _ = ctx.sess.clusters()
+    tracks = None
+    if traj.grid.along == "time":
+        # the training tracks: the model's covariance includes the online reconstruction
+        # error measured on them (stages.build_model; the arc model does not read them)
+        tracks, _ = ctx.sess.tracks("train")
+    m = chain.build_model(traj, res.labels, ctx.p, tracks=tracks)
+    art = write_model(m, ctx.sess.file("model.npz"))
+    return [art], {"k": int(m.k), "thresholds": int(m.thr_pairs.shape[0])}, None
+
+
+def classify_into(out_dir, model, tracks, p, truth=None, cmap=None, advance=None):
+    """Replay ``tracks`` through ``model`` into ``out_dir/classifications.parquet`` (per
+    frame, batch by batch) and ``out_dir/final.parquet`` (per track; with ``truth``, the
+    movements, the decisions mapped by ``cmap`` and the classification times). Returns
+    ``(artifacts, final decisions, frames, final table)``."""
+    n = len(tracks)
+    final = -np.ones(n, dtype=np.int64)
+    frames = 0
+    ctime = np.full(n, np.inf) if truth is not None else None
+    schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
+    with TableWriter(out_dir / "classifications.parquet", "classifications", schema, classifications_meta(model)) as w:
+        for idx, sub, rp in chain.classify_batches(model, tracks, p, int(RUN_DEFAULTS["chunk"]), advance):
+            w.write(classifications_to_table(rp, sub))
+            final[idx] = rp.final_decisions(len(sub))
+            frames += int(rp.track.size)
+            if truth is not None:
+                ctime[idx] = metrics.classification_times(rp, truth[idx], cmap)
+    predicted = metrics.map_decisions(final, cmap) if truth is not None else None
+    ftbl = final_to_table(tracks, final, model.names, truth, predicted, ctime)
+    arts = [w.artifact, write_table(out_dir / "final.parquet", ftbl, "final")]
+    return arts, final, frames, ftbl
+
+
+def classify(ctx):
+    sess = ctx.sess
+    model = sess.model()
+    tracks, _ = sess.tracks("test")
+    labels = sess.labels()
+    truth = cmap = None
+    if labels:
+        truth = np.array([labels.get((s, i), "") for s, i in zip(tracks.source.tolist(), tracks.track_id.tolist())], dtype=object)
+        cmap = cluster_map(sess)
+    with ctx.con.progress("classify", total=len(tracks)) as adv:
+        arts, _, frames, _ = classify_into(sess.path, model, tracks, ctx.p, truth, cmap, adv)
+    return arts, {"tracks": len(tracks), "frames": frames}, None
+
+
+def evaluate(ctx):
+    rep = evaluate_session(ctx.sess)
+    art = atomic_write_json(ctx.sess.file("report.json"), rep)
+    counts = {k: rep[k] for k in ("accuracy", "purity") if rep.get(k) is not None}
+    return [art], counts, None
+
+
+BODIES = {"ingest": ingest, "preprocess": preprocess, "reconstruct": reconstruct, "cluster": cluster, "model": model,
+          "classify": classify, "evaluate": evaluate}
+#: stages that draw their own progress bars
+OWN_PROGRESS = ("ingest", "reconstruct", "classify")
