@@ -21,11 +21,11 @@ __all__ = ["Session", "run", "open_log", "__version__"]
 
 def __getattr__(name):
     if name in ("Session", "run"):
-        from tracelab import api
+        from tracelab import api  # lazy: the top package imports no layer (every layer imports it first)
 
         return getattr(api, name)
     if name == "open_log":
-        from tracelab.ingest import open as open_log
+        from tracelab.ingest import open as open_log  # lazy: as above
 
         return open_log
     raise AttributeError(f"module 'tracelab' has no attribute {name!r}")

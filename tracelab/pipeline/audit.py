@@ -39,7 +39,6 @@ from pathlib import Path
 
 import numpy as np
 from scipy.linalg import solve_triangular
-from scipy.stats import chi2
 
 from tracelab.errors import UsageError
 from tracelab.method.cluster import endpoint_features, majority_map
@@ -172,6 +171,8 @@ def _by_source(det, horizon: float | None) -> dict[str, dict]:
 
 def audit_session(sess, *, outlier_p: float = 1e-3, max_outliers: int = 50) -> dict:
     """The audit of one session's artifacts (see the module docstring)."""
+    from scipy.stats import chi2  # lazy: scipy.stats takes about 0.5 s to import; only the audit needs it
+
     ing = sess.json("ingest.json")
     pre = sess.json("preprocess.json")
     params = sess.manifest.get("params", {})

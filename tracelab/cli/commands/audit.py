@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-from tracelab.cli.commands.run import add_ingest_options, add_param_options, ingest_options_from_args, params_from_args
+from tracelab.cli.commands import HELP
+from tracelab.cli.commands.run import (
+    add_ingest_options,
+    add_param_options,
+    ingest_options_from_args,
+    params_from_args,
+)
 from tracelab.data.jsonsafe import json_safe
 from tracelab.errors import UsageError
 from tracelab.pipeline import RUN_DEFAULTS
@@ -13,7 +19,7 @@ def register(sub, common) -> None:
     p = sub.add_parser(
         "audit",
         parents=[common],
-        help="audit logs or sessions: per-topic counts, durations, intervals, drops, clusters, outliers, calibration",
+        help=HELP["audit"],
         description="Audit session directories as they are, or logs (run through the cached pipeline first, in "
         "--session). Per file and topic: messages, detections, tracks, durations and sampling intervals, dropped-frame "
         "rate, tracks dropped/truncated/extrapolated by reason; then clusters and their sizes, tracks far from every "

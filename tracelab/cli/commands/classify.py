@@ -3,6 +3,7 @@ classifier, frame by frame; writes the per-frame table and the final decision pe
 
 from __future__ import annotations
 
+from tracelab.cli.commands import HELP
 from tracelab.cli.commands.run import add_ingest_options, ingest_options_from_args
 from tracelab.data.jsonsafe import json_safe
 from tracelab.pipeline import classify_log
@@ -12,7 +13,7 @@ def register(sub, common) -> None:
     p = sub.add_parser(
         "classify",
         parents=[common],
-        help="replay a log through the online classifier (per-frame table, final decision per track)",
+        help=HELP["classify"],
         description="Replay every track of LOG frame by frame through the online classifier of a traffic model "
         "(a model.npz or a session directory) and write OUT/classifications.parquet (one row per frame: t, decision, "
         "one distance column per cluster) and OUT/final.parquet (final decision per track). With a session and a "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from tracelab.cli.commands import HELP
 from tracelab.cli.console import dumps
 from tracelab.errors import UsageError
 from tracelab.experiments.evaluate import PAPER_TABLE_I, TABLE_I_ROWS, evaluate
@@ -12,7 +13,7 @@ from tracelab.method.stages import Params
 
 def register(sub, common):
     p = sub.add_parser(
-        "evaluate", parents=[common], help="train and test on simulated intersections; Table I and accuracy",
+        "evaluate", parents=[common], help=HELP["evaluate"],
         description="Train on simulated tracks, test on a separate simulated set, and print the paper's "
         "Table I beside tracelab's timings, clustering purity, final accuracy and classification times.",
     )

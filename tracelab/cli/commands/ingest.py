@@ -15,6 +15,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from tracelab import ingest
+from tracelab.cli.commands import HELP
 from tracelab.data.detections import Detections
 from tracelab.errors import TracelabError, UsageError
 from tracelab.ingest.table import parse_mapping
@@ -26,7 +27,7 @@ def register(sub, common) -> None:
     p = sub.add_parser(
         "ingest",
         parents=[common],
-        help="read MCAP, ROS 1/2 bags, track tables or video into a detections table",
+        help=HELP["ingest"],
         description="Read robot logs (MCAP, ROS 1 .bag, ROS 2 bag directories / .db3), track tables "
         "(CSV, Parquet, whitespace frame/id/x/y) or video into tracelab's detections table "
         "(t, track_id, x, y, source), and print what was read and skipped.",

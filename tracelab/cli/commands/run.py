@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from tracelab.cli.commands import HELP
 from tracelab.data.jsonsafe import json_safe
 from tracelab.errors import UsageError
 from tracelab.pipeline import RUN_DEFAULTS, param_fields, run
@@ -90,7 +91,7 @@ def register(sub, common) -> None:
     p = sub.add_parser(
         "run",
         parents=[common],
-        help="run the pipeline end to end in a cached session (default: on the bundled sample)",
+        help=HELP["run"],
         description="Ingest LOGs, reconstruct, cluster, build the traffic model, classify held-out or --test "
         "tracks and report, inside a session directory. Stages whose inputs and parameters did not change are "
         "reused from the session. Exit codes: 0 ok, 1 failure, 2 bad usage or input.",

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tracelab.cli.commands import HELP
 from tracelab.errors import UsageError
 from tracelab.ingest.tableio import labels_path_for, write_labels
 from tracelab.synth import writers
@@ -21,7 +22,7 @@ def register(sub, common) -> None:
     p = sub.add_parser(
         "simulate",
         parents=[common],
-        help="write a simulated intersection recording (detections + ground-truth labels)",
+        help=HELP["simulate"],
         description="Simulate vehicles crossing a four-way intersection and write the detections "
         "(csv, parquet, or a log/video format if installed) and a <OUT>.labels.csv sidecar.",
     )

@@ -17,6 +17,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+from tracelab.cli.commands import HELP
 from tracelab.errors import InputError, UsageError
 from tracelab.ingest.tableio import read_detections
 from tracelab.method.model import load_model
@@ -31,7 +32,7 @@ def register(sub, common) -> None:
     p = sub.add_parser(
         "view",
         parents=[common],
-        help="write (and optionally open) the Rerun recording of a session or a model",
+        help=HELP["view"],
         description="Write the .rrd recording of a run: detections, reconstructions, the traffic model with its "
         "2-sigma ellipses and threshold distributions, and the classification replay, with a default blueprint.",
     )
