@@ -1,0 +1,31 @@
+"""The one chain of the stages (tracelab.pipeline.chain)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracelab.method import stages
+from tracelab.pipeline import chain
+from tracelab.synth.simulate import simulate
+
+
+def test_batches_cover_every_index_once():
+    assert [b.tolist() for b in chain.batches(5, 2)] == [[0, 1], [2, 3], [4]]
+    assert [b.tolist() for b in chain.batches(3, None)] == [[0, 1, 2]]
+    assert list(chain.batches(0, 4)) == []
+
+
+def test_batched_chain_equals_one_batch():
+    sim = simulate(n_tracks=60, seed=5)
+    p = stages.Params(k=3)
+    tr = chain.train(sim.detections, p)
+    assert set(tr.timings_s) == {"preprocess", "reconstruction", "clustering", "modeling"}
+    traj = chain.reconstruct(tr.tracks, p, gate_from=tr.tracks, chunk=7)
+    np.testing.assert_allclose(traj.values, tr.trajectories.values, rtol=0, atol=1e-9)
+    # the model does not depend on the order of the training tracks given for the online error
+    rev = tr.tracks.subset(np.arange(len(tr.tracks))[::-1])
+    m = chain.build_model(tr.trajectories, tr.clusters.labels, p, tracks=rev)
+    np.testing.assert_array_equal(m.cov, tr.model.cov)
+    te = chain.test(tr.model, simulate(n_tracks=20, seed=6).detections, p)
+    final = np.concatenate([rp.final_decisions(len(sub)) for _, sub, rp in chain.classify_batches(tr.model, te.tracks, p, 3)])
+    np.testing.assert_array_equal(final, te.final)
