@@ -1,0 +1,87 @@
+"""Shared fixtures: the repository's paths, the bundled sample logs, the optional real data.
+
+* ``repo_root`` / ``ROOT``: the clone (the directory holding ``pyproject.toml``);
+* ``sample_logs`` / ``SAMPLE_LOGS``: ``<repo>/sample_logs`` (bundled, always present);
+* ``real_data_dir`` / ``REAL_DATA``: the optional real recordings, not in the repository:
+  ``$TRACELAB_REAL_DATA`` if set, else ``<repo>/../shared/data/real``; in a git worktree the
+  main clone's ``../shared/data/real`` is tried too (so a worktree sees the same data);
+* ``real_file(name)``: the path of one real recording, or the test is *skipped* with a reason
+  saying where it was looked for (the only skip the suite allows: the data is optional).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE_LOGS = ROOT / "sample_logs"
+
+
+def main_clone(root: Path) -> Path | None:
+    """The main working tree of a git worktree (``.git`` is then a file ``gitdir: <main>/.git/worktrees/x``)."""
+    dotgit = root / ".git"
+    if not dotgit.is_file():
+        return None
+    line = dotgit.read_text().strip()
+    if not line.startswith("gitdir:"):
+        return None
+    gitdir = Path(line.split(":", 1)[1].strip())
+    # <main>/.git/worktrees/<name>
+    return gitdir.parents[2] if len(gitdir.parents) >= 3 and gitdir.parent.name == "worktrees" else None
+
+
+def real_data_candidates(root: Path = ROOT) -> list[Path]:
+    out = []
+    if os.environ.get("TRACELAB_REAL_DATA"):
+        out.append(Path(os.environ["TRACELAB_REAL_DATA"]))
+    out.append(root.parent / "shared" / "data" / "real")
+    main = main_clone(root)
+    if main is not None:
+        out.append(main.parent / "shared" / "data" / "real")
+    return out
+
+
+def _find_real_data() -> Path:
+    cands = real_data_candidates()
+    return next((c for c in cands if c.is_dir()), cands[0])
+
+
+REAL_DATA = _find_real_data()
+
+
+def real_path(name: str) -> Path:
+    """The path of a real recording (it may not exist: see :func:`real_file`)."""
+    return REAL_DATA / name
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return ROOT
+
+
+@pytest.fixture(scope="session")
+def sample_logs() -> Path:
+    assert SAMPLE_LOGS.is_dir(), f"bundled sample logs missing: {SAMPLE_LOGS}"
+    return SAMPLE_LOGS
+
+
+@pytest.fixture(scope="session")
+def real_data_dir() -> Path:
+    return REAL_DATA
+
+
+@pytest.fixture(scope="session")
+def real_file():
+    """``real_file("vtp-crossroad-DJI_0592.txt")`` -> Path, or skip when the optional data is absent."""
+
+    def get(name: str) -> Path:
+        p = real_path(name)
+        if not p.is_file():
+            looked = ", ".join(str(c / name) for c in real_data_candidates())
+            pytest.skip(f"optional real recording {name!r} not found (looked in {looked}; set TRACELAB_REAL_DATA)")
+        return p
+
+    return get
