@@ -299,9 +299,9 @@ def test_rosbag2_definitions_recorded_as_unknown(tmp_path):
 
 def test_rosbag2_service_event_topic(tmp_path):
     bag = _rosbag2(tmp_path, service=True)
-    from rosbags.highlevel import AnyReader
+    from rosbags.highlevel import AnyReader, AnyReaderError
 
-    with pytest.raises(Exception):
+    with pytest.raises(AnyReaderError):
         with AnyReader([bag]):
             pass
     res = ingest.open(bag)

@@ -91,8 +91,9 @@ def test_missing_and_empty(tmp_path):
 
 
 def test_video_dispatch(tmp_path):
-    cv2 = pytest.importorskip("cv2")
-    pytest.importorskip("tracelab.ingest.video")
+    import cv2
+
+    import tracelab.ingest.video  # noqa: F401
     p = tmp_path / "clip.avi"
     w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (160, 120))
     if not w.isOpened():

@@ -4,6 +4,7 @@ import pytest
 from tracelab.method.classify import OnlineReconstructor, PrefixMahalanobis, decide
 from tracelab.data.grid import Grid
 from tracelab.method.model import fit_model
+from tracelab.errors import UsageError
 
 
 def _spd(rng, n):
@@ -136,5 +137,5 @@ def test_online_reconstructor_matches_dense_gp():
         for d, z in enumerate([x, y]):
             want = _dense_posterior_mean(t[: i + 1], z[: i + 1], grid[j], theta[d], sigma2[d], p0[d])
             assert v[d] == pytest.approx(want, rel=1e-7, abs=1e-7)
-    with pytest.raises(Exception):
+    with pytest.raises(UsageError, match="increasing time order"):
         rec.step(np.array([0]), np.array([t[-1] - 1.0]), np.array([0.0]), np.array([0.0]))

@@ -194,7 +194,7 @@ def test_api_docstring_example_runs(tmp_path, monkeypatch, capsys):
 
 
 def test_rrd_recording_is_written_from_the_session(logs, tmp_path):
-    pytest.importorskip("rerun")
+    import rerun  # noqa: F401
     r = pipeline.run([logs / "train.parquet"], session=tmp_path / "S", k=3, along="time", rrd=tmp_path / "run.rrd")
     assert (tmp_path / "run.rrd").stat().st_size > 1000
     assert r.stages["record"]["counts"]["rrd"] == str(tmp_path / "run.rrd")
@@ -224,7 +224,7 @@ def test_several_logs_same_names_and_chunked_ingest(logs, tmp_path):
 
 
 def test_arc_grid_batches_share_one_gate(logs, tmp_path, monkeypatch):
-    pytest.importorskip("tracelab.method.align.arc")
+    import tracelab.method.align.arc  # noqa: F401
     log = logs / "train.parquet"
     pipeline.run([log], session=tmp_path / "A", k=3, along="arc")
     monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 45)

@@ -9,10 +9,11 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-rr = pytest.importorskip("rerun")
+import rerun as rr
 from rerun.chunk import RrdReader  # noqa: E402
 
 from tracelab.sinks.rerun import record
+from tracelab.errors import UsageError
 
 from tracelab.method import stages  # noqa: E402
 from tracelab.sinks.rerun.record import ELLIPSE_POINTS, TestInput, TrainInput, VideoInput, write_recording  # noqa: E402
@@ -205,7 +206,7 @@ def test_pixels_and_video_overlays(tmp_path, run):
     pts = rb.column("Points2D:positions").to_pylist()
     assert [len(p) for p in pts] == [3] * 10
     np.testing.assert_allclose(np.asarray(rb.column("Boxes2D:half_sizes").to_pylist()[0]), [[10, 5]] * 3, atol=1e-4)
-    with pytest.raises(Exception):
+    with pytest.raises(UsageError, match="units"):
         write_recording(tmp_path / "bad.rrd", model=tr.model, units="furlongs")
 
 
@@ -237,7 +238,7 @@ def test_view_command_from_model(tmp_path, run):
 
 def test_view_session_matches_run_rrd(tmp_path):
     """``tracelab run --rrd`` and ``tracelab view SESSION`` give the same recording."""
-    pytest.importorskip("tracelab.pipeline.core")
+    import tracelab.pipeline.core  # noqa: F401
     from tracelab.cli.app import main
     from tracelab.ingest.tableio import write_detections
 
@@ -251,9 +252,9 @@ def test_view_session_matches_run_rrd(tmp_path):
     assert reader.recordings()[0].recording_id.startswith("tracelab-")
     assert any(e.startswith("/map/replay/") for e in ents)
     assert any(e.startswith("/map/train/") and e.endswith("/trajectories") for e in ents)
-    if shutil.which("rerun"):
-        r = subprocess.run(["rerun", "rrd", "compare", str(run_rrd), str(view_rrd)], capture_output=True, text=True, timeout=60)
-        assert r.returncode == 0, r.stderr[-2000:]
+    assert shutil.which("rerun"), "the rerun CLI (installed with rerun-sdk, a hard dependency) is not on PATH"
+    r = subprocess.run(["rerun", "rrd", "compare", str(run_rrd), str(view_rrd)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
     # not a session
     (tmp_path / "empty").mkdir()
     assert main(["view", str(tmp_path / "empty"), "-q"]) == 2
@@ -262,7 +263,7 @@ def test_view_session_matches_run_rrd(tmp_path):
 def test_video_file_frames(tmp_path, run):
     """A real video through the importer: frames stored (mp4v is not decodable by Rerun, so
     JPEG frames), centroids and boxes per frame on the frame timeline."""
-    pytest.importorskip("cv2")
+    import cv2  # noqa: F401
     from tracelab.ingest import video as iv
     from tracelab.synth.videosim import render_video
 
@@ -334,7 +335,7 @@ def test_clear_after_and_example_tabs(tmp_path, run):
 def test_view_video_session(tmp_path):
     """An uncalibrated video through ``tracelab run``: ``view`` shows the map in pixels and the
     video frames with the tracked centroids on the frame timeline."""
-    pytest.importorskip("cv2")
+    import cv2  # noqa: F401
     from tracelab.cli.app import main
     from tracelab.synth.videosim import render_video
 
