@@ -1,0 +1,88 @@
+"""Clustering: the endpoint features, automatic K (silhouette with its parsimony rule and the
+minimum cluster size), stable labels, majority map and purity (issue 17).
+
+Automatic K (docs/method.md): among the K in the range whose every cluster has at least
+``min_size`` members, the *smallest* K whose mean silhouette is within ``silhouette_tol``
+(0.01) of the highest. The data below are built so that the rule matters: the highest
+silhouette is at K = 3 but K = 2 is within 0.01 of it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tracelab.errors import UsageError
+from tracelab.method.cluster import cluster, endpoint_features, majority_map, purity
+
+
+def _two_groups_one_split(sep: float) -> np.ndarray:
+    """60 points at 0, and 30 + 30 points at 20 and 20 + sep (x only, sd 0.5, 4-D)."""
+    rng = np.random.default_rng(0)
+    a = rng.normal([0, 0, 0, 0], 0.5, size=(60, 4))
+    b1 = rng.normal([20, 0, 0, 0], 0.5, size=(30, 4))
+    b2 = rng.normal([20 + sep, 0, 0, 0], 0.5, size=(30, 4))
+    return np.concatenate([a, b1, b2])
+
+
+def test_automatic_k_prefers_the_smallest_k_within_the_tolerance():
+    r = cluster(_two_groups_one_split(7.5), k=None, k_range=(2, 6))
+    s = r.silhouette
+    assert sorted(s) == [2, 3, 4, 5, 6]
+    best = max(s, key=s.get)
+    # the premise: K = 3 scores highest, K = 2 within 0.01 of it
+    assert best == 3 and 0 < s[3] - s[2] < 0.01, s
+    assert r.k == 2
+    assert np.bincount(r.labels).tolist() == [60, 60]
+    # without the tolerance, the highest silhouette wins
+    r0 = cluster(_two_groups_one_split(7.5), k=None, k_range=(2, 6), silhouette_tol=0.0)
+    assert r0.k == 3 and np.bincount(r0.labels).tolist() == [60, 30, 30]
+
+
+def test_automatic_k_takes_a_clearly_better_k():
+    r = cluster(_two_groups_one_split(8.5), k=None, k_range=(2, 6))
+    s = r.silhouette
+    assert s[3] - s[2] > 0.01, s  # the premise
+    assert r.k == 3
+
+
+def test_automatic_k_skips_k_with_a_cluster_too_small_to_model():
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rng.normal([0, 0, 0, 0], 0.5, (60, 4)), rng.normal([20, 0, 0, 0], 0.5, (40, 4)), [[10, 30, 0, 0]]])
+    # with single-member clusters allowed, K = 3 isolates the outlier and scores highest
+    r1 = cluster(X, k=None, k_range=(2, 4), min_size=1)
+    assert r1.k == 3 and np.bincount(r1.labels).tolist() == [60, 40, 1]
+    # the default (a covariance needs two members): K = 3 and 4 are not candidates
+    r = cluster(X, k=None, k_range=(2, 4))
+    assert r.k == 2 and sorted(r.silhouette) == [2]
+
+
+def test_labels_ordered_by_size_and_given_k():
+    rng = np.random.default_rng(1)
+    X = np.concatenate([rng.normal([0, 0, 0, 0], 0.3, (10, 4)), rng.normal([9, 0, 0, 0], 0.3, (30, 4)),
+                        rng.normal([0, 9, 0, 0], 0.3, (20, 4))])
+    r = cluster(X, k=3)
+    assert r.k == 3 and r.silhouette == {}
+    assert np.bincount(r.labels).tolist() == [30, 20, 10]  # 0 the largest
+    assert np.all(r.labels[10:40] == 0) and np.all(r.labels[40:] == 1) and np.all(r.labels[:10] == 2)
+    np.testing.assert_allclose(r.centers[0], [9, 0, 0, 0], atol=0.3)
+    with pytest.raises(UsageError):
+        cluster(X, k=61)
+    with pytest.raises(UsageError):
+        cluster(X[:2], k=None)
+
+
+def test_endpoint_features():
+    v = np.arange(2 * 3 * 4, dtype=float).reshape(2, 3, 4)  # (B, D=(t, x, y), N)
+    f = endpoint_features(v, ("t", "x", "y"))
+    # [x(g0), y(g0), x(gN), y(gN)]
+    assert f.tolist() == [[4, 8, 7, 11], [16, 20, 19, 23]]
+
+
+def test_majority_map_and_purity():
+    labels = np.array([5, 5, 5, 1, 1, 0])
+    truth = np.array(["L", "S", "L", "R", "R", "S"])
+    assert majority_map(labels, truth) == {0: "S", 1: "R", 5: "L"}
+    assert purity(labels, truth) == pytest.approx(5 / 6)  # only the S in cluster 5 is off
+    assert purity(np.zeros(4, dtype=int), np.array(["a", "b", "b", "b"])) == pytest.approx(3 / 4)
+    assert purity(np.array([0, 1, 2, 3]), np.array(["a", "b", "b", "b"])) == 1.0
