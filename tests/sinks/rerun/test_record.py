@@ -9,7 +9,6 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-import rerun as rr
 from rerun.chunk import RrdReader  # noqa: E402
 
 from tracelab.sinks.rerun import record
@@ -264,6 +263,7 @@ def test_video_file_frames(tmp_path, run):
     """A real video through the importer: frames stored (mp4v is not decodable by Rerun, so
     JPEG frames), centroids and boxes per frame on the frame timeline."""
     import cv2  # noqa: F401
+
     from tracelab.ingest import video as iv
     from tracelab.synth.videosim import render_video
 
@@ -336,6 +336,7 @@ def test_view_video_session(tmp_path):
     """An uncalibrated video through ``tracelab run``: ``view`` shows the map in pixels and the
     video frames with the tracked centroids on the frame timeline."""
     import cv2  # noqa: F401
+
     from tracelab.cli.app import main
     from tracelab.synth.videosim import render_video
 
