@@ -1,7 +1,7 @@
 """Clustering: the endpoint features, automatic K (silhouette with its parsimony rule and the
 minimum cluster size), stable labels, majority map and purity (issue 17).
 
-Automatic K (docs/method.md): among the K in the range whose every cluster has at least
+Automatic K (docs/method.md §19): among the K in the range whose every cluster has at least
 ``min_size`` members, the *smallest* K whose mean silhouette is within ``silhouette_tol``
 (0.01) of the highest. The data below are built so that the rule matters: the highest
 silhouette is at K = 3 but K = 2 is within 0.01 of it.

@@ -1,6 +1,6 @@
 """The reported scores on small cases computed by hand from their definitions (issue 17).
 
-Definitions (docs/method.md; the paper's errata, item 8):
+Definitions (docs/method.md §8 and §18 "Classification time as computed", §19):
 
 * purity: the fraction of tracks whose cluster's majority movement is their own movement;
 * adjusted Rand index (Hubert & Arabie): with the contingency table n_ij (cluster i,
