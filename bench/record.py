@@ -2,7 +2,7 @@
 
 Simulates a training and a test set (paper mode, one approach), reconstructs, clusters
 (K = 3), fits the model and classifies the test set with the ordinary stages, then times only
-:func:`tracelab.sinks.rerun.record.write_recording`. Targets (issue 5): written in under 3 s, file under
+:func:`tracelab.sinks.rerun.write_recording`. Targets (issue 5): written in under 3 s, file under
 50 MB. Prints the figures and their ratio to the targets, for the default replay cap
 (``DEFAULT_MAX_REPLAY`` test tracks) and for every test track replayed.
 
@@ -15,8 +15,6 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
-
-import numpy as np
 
 TARGET_S = 3.0
 TARGET_MB = 50.0
@@ -43,8 +41,7 @@ def build(n: int, seed: int = 0):
 
 
 def main(argv=None) -> int:
-    from tracelab.sinks.rerun.record import DEFAULT_MAX_REPLAY, TestInput, TrainInput, write_recording
-    import tracelab.sinks.rerun.record as record
+    from tracelab.sinks.rerun import DEFAULT_MAX_REPLAY, TestInput, TrainInput, write_recording
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tracks", type=int, default=1000)

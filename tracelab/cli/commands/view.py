@@ -47,8 +47,8 @@ def _max_replay(v):
 
 
 def inputs_from_session(path: Path) -> dict:
-    """See :func:`tracelab.sinks.rerun.record.session_inputs`."""
-    from tracelab.sinks.rerun.record import session_inputs
+    """See :func:`tracelab.pipeline.recording.session_inputs`."""
+    from tracelab.pipeline.recording import session_inputs
     from tracelab.session.directory import Session
 
     return session_inputs(Session(path, create=False))

@@ -1,0 +1,61 @@
+"""The default blueprint: the map, the distances time series (one example track per movement,
+and all replayed tracks), the decision text log, and the video view with video input; sent
+with the recording (make_active, make_default). View and container ids are derived from the
+recording id (uuid5), so the blueprint is deterministic."""
+
+from __future__ import annotations
+
+import uuid
+
+
+def fix_ids(node, seed: str, path: str = "root") -> None:
+    """Deterministic blueprint ids (uuid5 of the recording id and the node's place)."""
+    if hasattr(node, "id"):
+        node.id = uuid.uuid5(uuid.NAMESPACE_URL, f"tracelab:{seed}:{path}")
+    contents = getattr(node, "contents", None)
+    if isinstance(contents, (list, tuple)):
+        for i, child in enumerate(contents):
+            if hasattr(child, "id"):
+                fix_ids(child, seed, f"{path}/{i}")
+
+
+def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tracelab", examples: list[str] | None = None):
+    """Map view | (video), distances time series, decision text log.
+
+    ``examples``: replay entity paths shown in the first distances tab (one example track per
+    movement reads at a glance; every replayed track in the second tab)."""
+    import rerun.blueprint as rrb  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
+
+    map_view = rrb.Spatial2DView(name=f"map [{units}]", origin="/", contents=["+ /map/**"])
+    all_series = rrb.TimeSeriesView(name="distances: all replayed tracks", origin="/map/replay")
+    if examples:
+        ex = rrb.TimeSeriesView(name="distances: one track per movement", origin="/map/replay",
+                                contents=[f"+ /{e.lstrip('/')}" for e in examples])
+        series = rrb.Tabs(ex, all_series, active_tab=0)
+    else:
+        series = all_series
+    log = rrb.TextLogView(name="decisions", origin="/map/replay")
+    right = [series, log]
+    if video:
+        right.insert(0, rrb.Spatial2DView(name="video [px]", origin="/video"))
+    root = rrb.Horizontal(map_view, rrb.Vertical(*right, row_shares=[2, 2, 1] if video else [3, 1]), column_shares=[3, 2])
+    fix_ids(root, seed)
+    return rrb.Blueprint(root, rrb.TimePanel(timeline="time", expanded=True), collapse_panels=False)
+
+
+def send_blueprint(rec, application_id: str, blueprint) -> None:
+    """``rec.send_blueprint(blueprint)`` without the wall-clock ``log_time`` column that the
+    SDK's internal blueprint stream adds (rerun 0.41 ``blueprint.api.create_in_memory_blueprint``
+    creates it with log_time enabled): the same steps with log_time disabled. The blueprint
+    store's own id stays random (the SDK draws it); its contents are deterministic."""
+    import rerun_bindings as bindings  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
+    from rerun.recording_stream import RecordingStream  # lazy: as above
+
+    bp = blueprint.to_blueprint()
+    stream = RecordingStream._from_native(
+        bindings.new_blueprint(application_id=application_id, make_default=False, make_thread_default=False, default_enabled=True)
+    )
+    stream.set_log_time_enabled(False)
+    stream.set_time("blueprint", sequence=0)
+    bp._log_to_stream(stream)
+    bindings.send_blueprint(stream.memory_recording().storage, True, True, recording=rec.to_native())

@@ -1,0 +1,163 @@
+"""Where and how things are drawn: entity paths, colours, radii and the ellipse geometry.
+
+Entity layout (K clusters, T threshold distributions; ``<c>`` a cluster name, ``<thr>`` a
+threshold name such as ``thr_c1_c0``, ``<track>`` ``"<source>:<track_id>"`` escaped)
+-------------------------------------------------------------------------------------------
+Static (logged once, ``static=True``):
+
+* ``/map``                             a ``Transform3D`` flipping y when units are metres (the
+  2-D view draws y down, so without it a map would be mirrored and left turns would look like
+  right turns); logged values are the model's own coordinates. Pixels: no flip.
+* ``/map/detections/<source>``         raw detections, ``Points2D`` (one entity per source;
+  more than ``MAX_SOURCE_ENTITIES`` sources share ``/map/detections/all``)
+* ``/map/train/<c>/points``            training track points of cluster c, ``Points2D``
+* ``/map/train/<c>/trajectories``      reconstructed training trajectories, ``LineStrips2D``
+  (one strip per track)
+* ``/map/test/<c>/points``             test track points by final decision, ``Points2D``
+* ``/map/model/<c>/mean``              cluster mean path, one strip
+* ``/map/model/<c>/ellipses``          2-sigma ellipses at the N model grid points, N closed strips
+* ``/map/thresholds/<thr>/mean`` and ``.../ellipses``  the same for each Wasserstein threshold
+  distribution
+
+Temporal: ``/map/replay/<track>`` (see :mod:`tracelab.sinks.rerun.replay`) and ``/video/*``
+(see :mod:`tracelab.sinks.rerun.video`).
+
+Entity count: 5 + 4K + 2T + sources + replayed tracks (+ 2 with video).
+
+What the ellipses show: at grid point n, the 2-sigma contour (Mahalanobis radius 2) of the
+model's marginal 2-D Gaussian of the position (x(g_n), y(g_n)): centre the cluster mean, and
+covariance [[Kx[n,n], Cxy[n]], [Cxy[n], Ky[n,n]]] where Kx, Ky are the (regularised) per-
+dimension covariances. The model keeps x and y independent (no cross term), so Cxy = 0 and the
+ellipses are axis-aligned; they are still drawn as rotated ellipses from the eigen-decomposition
+(a model attribute ``cov_xy`` (K, N), if present, is used) so a cross term drops in later.
+Threshold ellipses use the barycenter covariances the same way.
+"""
+
+from __future__ import annotations
+
+import colorsys
+
+import numpy as np
+import pyarrow as pa
+
+from tracelab.data.detections import Tracks
+from tracelab.method.model import TrafficModel
+
+DEFAULT_MAX_REPLAY = 200
+CLEAR_AFTER = 1.0  # s after a replayed track's last row before its marker and path are cleared
+MAX_SOURCE_ENTITIES = 32
+ELLIPSE_POINTS = 33  # points per closed ellipse strip (first == last)
+N_SIGMA = 2.0
+
+#: cluster colours (RGB), cycled; tab10 without grey
+PALETTE = np.array(
+    [
+        [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+        [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207],
+    ],
+    dtype=np.uint8,
+)
+GREY = np.array([150, 150, 150], dtype=np.uint8)
+
+
+# ------------------------------------------------------------------------------ entity paths
+def entity_name(s: str) -> str:
+    """One escaped entity path part."""
+    import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
+
+    return rr.escape_entity_path_part(str(s) if str(s) else "_")
+
+
+def replay_path(tracks: Tracks, i: int) -> str:
+    """Entity path of replayed track i: ``map/replay/<source>:<track_id>`` (escaped; the
+    source is left out when empty)."""
+    src, tid = str(tracks.source[i]), str(tracks.track_id[i])
+    return f"map/replay/{entity_name(f'{src}:{tid}' if src else tid)}"
+
+
+def cluster_names(model: TrafficModel) -> list[str]:
+    return list(model.names) if model.names else [f"c{c}" for c in range(model.k)]
+
+
+def threshold_names(model: TrafficModel) -> list[str]:
+    names = model.names or [f"c{c}" for c in range(model.k)]
+    return [f"thr_{names[a]}_{names[b]}" for a, b in model.thr_pairs]
+
+
+# ----------------------------------------------------------------------------------- colours
+def cluster_colors(k: int) -> np.ndarray:
+    """(k, 3) uint8: the palette, or for more clusters than it holds, k evenly spaced hues."""
+    if k <= len(PALETTE):
+        return PALETTE[:k].copy()
+    return np.array([[round(255 * c) for c in colorsys.hsv_to_rgb(i / k, 0.75, 0.9)] for i in range(k)], dtype=np.uint8)
+
+
+def threshold_colors(model: TrafficModel) -> np.ndarray:
+    """Each threshold distribution: the mean of its pair's colours, lightened."""
+    cc = cluster_colors(model.k).astype(np.float64)
+    if model.thr_pairs.shape[0] == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    mix = 0.5 * (cc[model.thr_pairs[:, 0]] + cc[model.thr_pairs[:, 1]])
+    return np.clip(0.6 * mix + 0.4 * 255, 0, 255).astype(np.uint8)
+
+
+class Style:
+    """Names, colours and radii of one model's recording (shared by every writer)."""
+
+    def __init__(self, model: TrafficModel, units: str):
+        self.model = model
+        self.units = units
+        self.names = cluster_names(model)
+        self.colors = cluster_colors(model.k)
+        self.ix, self.iy = model.dims.index("x"), model.dims.index("y")
+        scale = 1.0 if units == "m" else 10.0
+        self.r_point = 0.06 * scale
+        self.r_line = 0.04 * scale
+
+    def decision_colors(self, dec: np.ndarray) -> np.ndarray:
+        """Colour of each decision as packed 0xRRGGBBAA; -1 (no decision yet, arc models
+        before the gate): grey."""
+        dec = np.asarray(dec, dtype=np.int64)
+        rgb = np.where((dec >= 0)[:, None], self.colors[np.clip(dec, 0, None) % len(self.colors)], GREY).astype(np.uint32)
+        return (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | np.uint32(255)
+
+    def name_of(self, d) -> str:
+        return self.names[int(d)] if 0 <= int(d) < len(self.names) else "undecided"
+
+
+# ---------------------------------------------------------------------------------- geometry
+def ellipse_strips(centers: np.ndarray, covs: np.ndarray, n_sigma: float = N_SIGMA, n_points: int = ELLIPSE_POINTS) -> np.ndarray:
+    """Closed ellipse polylines (M, n_points, 2) for M 2-D Gaussians: centres (M, 2), covariances
+    (M, 2, 2); the contour at Mahalanobis radius ``n_sigma``, rotated by the eigenvectors."""
+    centers = np.asarray(centers, dtype=np.float64)
+    covs = np.asarray(covs, dtype=np.float64)
+    w, V = np.linalg.eigh(covs)  # (M, 2), (M, 2, 2) columns eigenvectors
+    a = np.linspace(0.0, 2.0 * np.pi, n_points)
+    a[-1] = 0.0  # exactly closed
+    unit = np.stack([np.cos(a), np.sin(a)], axis=-1)  # (P, 2)
+    scaled = unit[None] * (n_sigma * np.sqrt(np.clip(w, 0.0, None)))[:, None, :]  # (M, P, 2)
+    return centers[:, None, :] + np.einsum("mij,mpj->mpi", V, scaled)
+
+
+def xy_cov(mean: np.ndarray, cov: np.ndarray, ix: int, iy: int, cross: np.ndarray | None):
+    """Per group g and grid point n: centres (G, N, 2) and 2x2 covariances (G, N, 2, 2)."""
+    G, _, N = mean.shape
+    centers = np.stack([mean[:, ix], mean[:, iy]], axis=-1)
+    vx = np.einsum("gnn->gn", cov[:, ix])
+    vy = np.einsum("gnn->gn", cov[:, iy])
+    c = np.zeros((G, N)) if cross is None else np.asarray(cross, dtype=np.float64)
+    S = np.empty((G, N, 2, 2))
+    S[..., 0, 0], S[..., 1, 1], S[..., 0, 1], S[..., 1, 0] = vx, vy, c, c
+    return centers, S
+
+
+def strips_array(points: np.ndarray, lengths: np.ndarray):
+    """``LineStrip2D`` Arrow array of len(lengths) strips, strip j the next lengths[j] rows of
+    ``points`` (P, 2): built directly, the SDK's per-strip conversion is the bottleneck."""
+    import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
+
+    pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    inner = pa.FixedSizeListArray.from_arrays(pa.array(pts, type=pa.float32()), 2)
+    dt = rr.components.LineStrip2DBatch._ARROW_DATATYPE
+    return pa.ListArray.from_arrays(pa.array(offsets, type=pa.int32()), inner.cast(dt.value_type), type=dt)
