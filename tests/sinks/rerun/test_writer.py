@@ -109,14 +109,22 @@ def test_layout_static_geometry_and_ellipses(tmp_path, run):
     for i, name in enumerate(thr):
         _, (strips,) = _col(ents[f"/map/thresholds/{layout.entity_name(name)}/ellipses"], "LineStrips2D:strips")
         assert len(strips) == m.grid.n
-    # map flip for metres; no other timelines than time/frame anywhere (no log_time/log_tick)
+    # map flip for metres; no other timelines than time/frame/track_time anywhere (no log_time/log_tick)
     assert "/map" in ents
     for e, batches in ents.items():
         for static, tl, _ in batches:
-            assert tl <= {"time", "frame"}, (e, tl)
-    # entity count bounded: static + one per replayed track
-    n_static = 1 + 4 * m.k + 2 * len(thr) + 1 + m.k  # map, model+train, thresholds, detections, test points
-    assert len(ents) <= n_static + len(te.tracks)
+            assert tl <= {"time", "frame", "track_time"}, (e, tl)
+    # entity count bounded: static + two per replayed track (the track, its decisions)
+    n_static = 1 + 4 * m.k + 2 * len(thr) + 1 + m.k + 1  # map, model+train, thresholds, detections, test points, labels
+    assert len(ents) <= n_static + 2 * len(te.tracks)
+    # draw order: raw data under the model, the labels on top
+    def order(e):
+        rb = ents[e][0][2]
+        return next(rb.column(n).to_pylist()[0][0] for n in rb.schema.names if n.endswith(":draw_order"))
+    det = next(e for e in ents if e.startswith("/map/detections/"))
+    c0 = names[0]
+    assert order(det) < order(f"/map/train/{c0}/trajectories") < order(f"/map/model/{c0}/ellipses") \
+        < order(f"/map/model/{c0}/mean") < order("/map/labels")
 
 
 def test_replay_series_equal_classifier_output(tmp_path, run):
@@ -124,31 +132,43 @@ def test_replay_series_equal_classifier_output(tmp_path, run):
     m, rp, tracks = tr.model, te.replay, te.tracks
     path = _write(tmp_path / "b.rrd", run)
     _, ents = _read(path)
-    replay_ents = [e for e in ents if e.startswith("/map/replay/")]
+    replay_ents = [e for e in ents if e.startswith("/map/replay/") and not e.endswith("/decision")]
     assert len(replay_ents) == len(tracks)
     for i in (0, len(tracks) // 2, len(tracks) - 1):
         e = _replay_path(te, i)
         rows = np.flatnonzero(rp.track == i)
         rows = rows[np.lexsort((rp.final[rows], rp.t[rows]))]
         t_ns, scal = _col(ents[e], "Scalars:scalars")
-        assert len(scal) == rows.size
-        np.testing.assert_allclose(np.asarray(scal), np.concatenate([rp.distances[rows], rp.thresholds[rows]], axis=1))
-        np.testing.assert_allclose(np.asarray(t_ns) / NS, rp.t[rows] + tracks.t0[i], atol=1e-6)
-        # series names and colours match the map
+        assert len(scal) == rows.size + 1 and scal[-1] == []
+        np.testing.assert_allclose(np.asarray(scal[:-1]), np.concatenate([rp.distances[rows], rp.thresholds[rows]], axis=1))
+        np.testing.assert_allclose(np.asarray(t_ns[:-1]) / NS, rp.t[rows] + tracks.t0[i], atol=1e-6)
+        # series names and colours match the map's labels
         _, names = _col(ents[e], "SeriesLines:names")
-        assert names[0] == list(m.names) + layout.threshold_names(m)
-        # position rows and the reconstruction so far (k grid points at each row)
-        _, pos = _col(ents[e], "Points2D:positions")
-        assert len(pos) == rows.size
+        _, map_labels = _col(ents["/map/labels"], "Points2D:labels")
+        assert names[0] == map_labels[0] + layout.threshold_names(m)
+        assert all(lab.startswith(f"{m.names[c]} ") for c, lab in enumerate(map_labels[0]))
+        # the per-track clock: seconds since the track's first detection, so tracks overlay from 0
+        (rb,) = [rb for static, _, rb in ents[e] if not static]  # one chunk per replayed track
         ts, xs, ys = tracks.track(i)
+        np.testing.assert_allclose(rb.column("track_time").cast("int64").to_numpy()[: rows.size] / NS, rp.t[rows] - ts[0], atol=1e-6)
+        # position rows and the reconstruction so far (k grid points at each row), then the
+        # empty row that takes them off the map
+        _, pos = _col(ents[e], "Points2D:positions")
+        assert len(pos) == rows.size + 1 and pos[-1] == []
         np.testing.assert_allclose(pos[0][0], [xs[0], ys[0]], atol=1e-4)
         _, strips = _col(ents[e], "LineStrips2D:strips")
-        assert [len(s[0]) for s in strips] == rp.k[rows].tolist()
+        assert [len(s[0]) for s in strips[:-1]] == rp.k[rows].tolist() and strips[-1] == []
         # one text log entry per decision change (the first decision included)
-        _, texts = _col(ents[e], "TextLog:text")
+        t_dec, texts = _col(ents[e + "/decision"], "TextLog:text")
         dec = rp.decision[rows]
-        assert len(texts) == 1 + int(np.sum(dec[1:] != dec[:-1]))
+        changes = np.flatnonzero(np.concatenate([[True], dec[1:] != dec[:-1]]))
+        assert len(texts) == changes.size
         assert texts[-1][0].split(": ")[1].startswith(m.names[dec[-1]])
+        # the decision marker: on the decided cluster's curve where the decision took its final value
+        _, marks = _col(ents[e + "/decision"], "Scalars:scalars")
+        assert [len(v) for v in marks[:-1]] == [0] * (changes.size - 1)
+        np.testing.assert_allclose(marks[-1], [rp.distances[rows[changes[-1]], dec[-1]]])
+        np.testing.assert_allclose(np.asarray(t_dec) / NS, rp.t[rows[changes]] + tracks.t0[i], atol=1e-6)
 
 
 def test_blueprint_embedded(tmp_path, run):
@@ -168,7 +188,7 @@ def test_replay_cap(tmp_path, run):
     _, _, te = run
     path = _write(tmp_path / "d.rrd", run, max_replay=7)
     _, ents = _read(path)
-    replay = [e for e in ents if e.startswith("/map/replay/")]
+    replay = [e for e in ents if e.startswith("/map/replay/") and not e.endswith("/decision")]
     assert len(replay) == 7
     path = _write(tmp_path / "e.rrd", run, max_replay=0)
     _, ents = _read(path)
@@ -223,7 +243,7 @@ def test_view_command_from_model(tmp_path, run):
     assert main(["view", str(model_path), "--detections", str(det_path), "--rrd", str(out), "-q"]) == 0
     reader, ents = _read(out)
     assert reader.recordings()[0].recording_id == "model:model.npz:det.csv"
-    assert len([e for e in ents if e.startswith("/map/replay/")]) == 12
+    assert len([e for e in ents if e.startswith("/map/replay/") and not e.endswith("/decision")]) == 12
     assert main(["view", str(tmp_path / "missing"), "-q"]) == 2
 
 
@@ -286,14 +306,15 @@ def test_arc_model_undecided_rows(tmp_path):
     e = _replay_path(te, i)
     rows = np.flatnonzero(rp.track == i)
     rows = rows[np.lexsort((rp.final[rows], rp.t[rows]))]
-    _, texts = _col(ents[e], "TextLog:text")
+    _, texts = _col(ents[e + "/decision"], "TextLog:text")
     assert "undecided" in texts[0][0]
     _, cols = _col(ents[e], "Points2D:colors")
     grey = int.from_bytes(bytes([*layout.GREY, 255]), "big")
     assert cols[0][0] == grey
     _, scal = _col(ents[e], "Scalars:scalars")
-    np.testing.assert_allclose(np.asarray(scal), np.concatenate([rp.distances[rows], rp.thresholds[rows]], axis=1))
+    np.testing.assert_allclose(np.asarray(scal[:-1]), np.concatenate([rp.distances[rows], rp.thresholds[rows]], axis=1))
     _, strips = _col(ents[e], "LineStrips2D:strips")
+    strips = strips[:-1]  # the last row is the empty one after the track ended
     ts, _, _ = te.tracks.track(i)
     assert len(strips[0][0]) == 1 and len(strips[-1][0]) <= len(ts)
 
@@ -304,11 +325,11 @@ def test_clear_after_and_example_tabs(tmp_path, run):
     reader, ents = _read(path)
     i = 0
     e = _replay_path(te, i)
-    t_ns, clears = _col(ents[e], "Clear:is_recursive")
-    _, scal = _col(ents[e], "Scalars:scalars")
+    t_ns, pos = _col(ents[e], "Points2D:positions")
     rows = np.flatnonzero(te.replay.track == i)
     t_end = te.replay.t[rows].max() + te.tracks.t0[i]
-    assert len(clears) == 1 and abs(t_ns[0] / NS - (t_end + 2.0)) < 1e-6
+    # the marker and path leave the map clear_after seconds after the last row: an empty row
+    assert pos[-1] == [] and all(len(p) == 1 for p in pos[:-1]) and abs(t_ns[-1] / NS - (t_end + 2.0)) < 1e-6
     # the blueprint's first distances tab holds one example track per final decision
     queries = []
     for ch in reader.stream(store=reader.blueprints()[0]):
@@ -316,10 +337,14 @@ def test_clear_after_and_example_tabs(tmp_path, run):
         if "ViewContents:query" in rb.schema.names:
             queries.extend(q for row in rb.column("ViewContents:query").to_pylist() for q in row)
     n_moves = np.unique(te.final).size
-    assert sum(q.startswith("+ /map/replay/") for q in queries) == n_moves
+    # the same examples on the map, in the first distances tab and in the decisions log
+    ex = [q for q in queries if q.startswith("+ /map/replay/")]
+    assert len(set(ex)) == n_moves and len(ex) == 3 * n_moves
+    assert "- /map/replay/**" in queries
     path = _write(tmp_path / "g.rrd", run, clear_after=None)
     _, ents = _read(path)
-    assert not _col(ents[e], "Clear:is_recursive")[1]
+    _, pos = _col(ents[e], "Points2D:positions")
+    assert all(len(p) == 1 for p in pos)
 
 
 @pytest.mark.slow
@@ -344,3 +369,47 @@ def test_view_video_session(tmp_path):
     det = Session(sess, create=False).detections()
     n_pts = sum(len(p) for _, _, rb in ents["/video/tracks"] for p in rb.column("Points2D:positions").to_pylist())
     assert n_pts == len(det)
+
+
+def _blueprint_values(reader):
+    """blueprint entity path -> {column: first value}."""
+    out = defaultdict(dict)
+    for ch in reader.stream(store=reader.blueprints()[0]):
+        rb = ch.to_record_batch()
+        for n in rb.schema.names:
+            if ":" in n:
+                out[ch.entity_path][n] = rb.column(n).to_pylist()[0]
+    return out
+
+
+def test_blueprint_opens_on_the_model(tmp_path, run):
+    _, tr, _ = run
+    m = tr.model
+    reader = RrdReader(_write(tmp_path / "bp.rrd", run))
+    bp = _blueprint_values(reader)
+    # thresholds and training points present but hidden on the map
+    hidden = {e.split("/overrides")[1].removesuffix("/visualizers") for e, cols in bp.items()
+              if cols.get("EntityBehavior:visible") == [False]}
+    assert hidden == {"/map/thresholds", *(f"/map/train/{c}/points" for c in m.names)}
+    # the map opens on the model region (y flipped: the map's metres are drawn y up)
+    (bounds,) = [c["VisualBounds2D:range"][0] for c in bp.values() if "VisualBounds2D:range" in c]
+    (x0, x1), (y0, y1) = layout.model_bounds(m)
+    np.testing.assert_allclose(bounds["x_range"], [x0, x1])
+    np.testing.assert_allclose(bounds["y_range"], [-y1, -y0])
+    # the per-track clock first; the decision log shows its body only; no legend over the curves
+    (tl,) = [c["TimePanelBlueprint:timeline"] for c in bp.values() if "TimePanelBlueprint:timeline" in c]
+    assert tl == ["track_time"]
+    (cols,) = [c["TextLogColumns:text_log_columns"] for c in bp.values() if "TextLogColumns:text_log_columns" in c]
+    assert [c["kind"] for c in cols if c["visible"]] == [3]  # Body
+    legends = [c["PlotLegend:visible"] for c in bp.values() if "PlotLegend:visible" in c]
+    assert legends and all(v == [False] for v in legends)
+
+
+@pytest.mark.skipif(shutil.which("rerun") is None, reason="rerun CLI not on PATH")
+def test_rrd_stats_one_chunk_per_entity(tmp_path, run):
+    path = _write(tmp_path / "s.rrd", run)
+    r = subprocess.run(["rerun", "rrd", "stats", str(path)], capture_output=True, text=True, timeout=120, check=True)
+    out = r.stdout + r.stderr
+    assert "Optimization check" in out
+    assert "unoptimized" not in out, out[-1500:]
+    assert "excess:                    0 chunks" in out or "excess: 0 chunks" in " ".join(out.split())

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import uuid
 
+from tracelab.sinks.rerun.layout import TRACK_TIMELINE
+
 
 def fix_ids(node, seed: str, path: str = "root") -> None:
     """Deterministic blueprint ids (uuid5 of the recording id and the node's place)."""
@@ -19,28 +21,51 @@ def fix_ids(node, seed: str, path: str = "root") -> None:
                 fix_ids(child, seed, f"{path}/{i}")
 
 
-def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tracelab", examples: list[str] | None = None):
+def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tracelab", examples: list[str] | None = None,
+                      bounds=None, hidden: list[str] | None = None, timeline: str = TRACK_TIMELINE):
     """Map view | (video), distances time series, decision text log.
 
-    ``examples``: replay entity paths shown in the first distances tab (one example track per
-    movement reads at a glance; every replayed track in the second tab)."""
+    ``examples``: replay entity paths shown in the first distances tab, on the map and in the
+    decision log (one example track per movement reads at a glance; every replayed track in
+    the second distances tab). ``bounds``: ``(x_range, y_range)`` the map view opens on (in
+    the view's coordinates, i.e. y flipped for metres). ``hidden``: entity paths present but
+    hidden on the map (the threshold distributions, the training points). ``timeline``: the
+    timeline the recording opens on (the per-track clock, so replayed tracks overlay from 0)."""
     import rerun.blueprint as rrb  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
 
-    map_view = rrb.Spatial2DView(name=f"map [{units}]", origin="/", contents=["+ /map/**"])
-    all_series = rrb.TimeSeriesView(name="distances: all replayed tracks", origin="/map/replay")
-    if examples:
-        ex = rrb.TimeSeriesView(name="distances: one track per movement", origin="/map/replay",
-                                contents=[f"+ /{e.lstrip('/')}" for e in examples])
-        series = rrb.Tabs(ex, all_series, active_tab=0)
+    ex = [f"/{e.lstrip('/')}" for e in (examples or [])]
+    map_contents = ["+ /map/**"]
+    if ex:
+        map_contents += ["- /map/replay/**", *[f"+ {e}/**" for e in ex]]
+    map_view = rrb.Spatial2DView(
+        name=f"map [{units}]", origin="/", contents=map_contents,
+        visual_bounds=rrb.VisualBounds2D(x_range=bounds[0], y_range=bounds[1]) if bounds is not None else None,
+        overrides={h: rrb.EntityBehavior(visible=False) for h in (hidden or [])} or None,
+    )
+    legend = rrb.PlotLegend(visible=False)  # it would cover curves; the colours are the map's labels
+    all_series = rrb.TimeSeriesView(name="distances: all replayed tracks", origin="/map/replay", plot_legend=legend)
+    if ex:
+        ex_view = rrb.TimeSeriesView(name="distances: one track per movement", origin="/map/replay",
+                                     contents=[f"+ {e}/**" for e in ex], plot_legend=legend)
+        series = rrb.Tabs(ex_view, all_series, active_tab=0)
     else:
         series = all_series
-    log = rrb.TextLogView(name="decisions", origin="/map/replay")
+    log = rrb.TextLogView(
+        name="decisions", origin="/map/replay", contents=[f"+ {e}/**" for e in ex] if ex else "$origin/**",
+        columns=rrb.TextLogColumns(  # the body says which track, what and when: nothing cut off
+            timeline_columns=[rrb.encodings.TimelineColumn(timeline, visible=False)],
+            text_log_columns=[rrb.encodings.TextLogColumn("Body"),
+                              rrb.encodings.TextLogColumn("EntityPath", visible=False),
+                              rrb.encodings.TextLogColumn("LogLevel", visible=False)],
+        ),
+    )
     right = [series, log]
     if video:
         right.insert(0, rrb.Spatial2DView(name="video [px]", origin="/video"))
-    root = rrb.Horizontal(map_view, rrb.Vertical(*right, row_shares=[2, 2, 1] if video else [3, 1]), column_shares=[3, 2])
+    root = rrb.Horizontal(map_view, rrb.Vertical(*right, row_shares=[2, 2, 1] if video else [3, 2]), column_shares=[3, 2])
     fix_ids(root, seed)
-    return rrb.Blueprint(root, rrb.TimePanel(timeline="time", expanded=True), collapse_panels=False)
+    return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(timeline=timeline, state="collapsed"))
 
 
 def send_blueprint(rec, application_id: str, blueprint) -> None:

@@ -16,11 +16,14 @@ from tracelab.method.model import TrafficModel
 @dataclass
 class TrainInput:
     """Training set: tracks, their cluster labels and (optionally) their reconstruction,
-    anything with ``.mean`` (B, 2+, G) or the (B, 2+, G) array itself (x, y first)."""
+    anything with ``.mean`` (B, 2+, G) or the (B, 2+, G) array itself (x, y first).
+    ``movements`` (optional, one per track, "" unknown): ground-truth movement labels; each
+    cluster is then named after its most common one (else after its geometry)."""
 
     tracks: Tracks
     labels: np.ndarray
     reconstruction: Any = None
+    movements: np.ndarray | None = None
 
 
 @dataclass

@@ -58,6 +58,15 @@ PALETTE = np.array(
     dtype=np.uint8,
 )
 GREY = np.array([150, 150, 150], dtype=np.uint8)
+DETECTION_RGBA = np.array([128, 128, 128, 70], dtype=np.uint8)  # raw detections: faint, under everything
+FAINT_ALPHA = 110  # training / test points: the cluster colour, translucent
+
+#: 2-D draw order, bottom to top: the model reads first, the raw data sits underneath
+DRAW_ORDER = {
+    "detections": -30.0, "train_points": -25.0, "test_points": -22.0, "train_trajectories": -20.0,
+    "thresholds": 0.0, "ellipses": 10.0, "mean": 15.0, "replay_path": 40.0, "replay_point": 45.0, "labels": 60.0,
+}
+TRACK_TIMELINE = "track_time"  # the replay's per-track clock: seconds since the track's first detection
 
 
 # ------------------------------------------------------------------------------ entity paths
@@ -77,6 +86,11 @@ def replay_path(tracks: Tracks, i: int) -> str:
 
 def cluster_names(model: TrafficModel) -> list[str]:
     return list(model.names) if model.names else [f"c{c}" for c in range(model.k)]
+
+
+def label_entity() -> str:
+    """The one entity holding one label per cluster (at its exit)."""
+    return "map/labels"
 
 
 def threshold_names(model: TrafficModel) -> list[str]:
@@ -101,13 +115,22 @@ def threshold_colors(model: TrafficModel) -> np.ndarray:
     return np.clip(0.6 * mix + 0.4 * 255, 0, 255).astype(np.uint8)
 
 
-class Style:
-    """Names, colours and radii of one model's recording (shared by every writer)."""
+def with_alpha(rgb: np.ndarray, alpha: int) -> np.ndarray:
+    """(.., 3) uint8 colours -> (.., 4) with the given alpha."""
+    rgb = np.asarray(rgb, dtype=np.uint8)
+    return np.concatenate([rgb, np.full(rgb.shape[:-1] + (1,), alpha, np.uint8)], axis=-1)
 
-    def __init__(self, model: TrafficModel, units: str):
+
+class Style:
+    """Names, colours and radii of one model's recording (shared by every writer). ``names``:
+    the entity path parts (the model's cluster names); ``labels``: what a person reads (the
+    cluster name and its movement when known, see :func:`movement_labels`)."""
+
+    def __init__(self, model: TrafficModel, units: str, labels: list[str] | None = None):
         self.model = model
         self.units = units
         self.names = cluster_names(model)
+        self.labels = list(labels) if labels is not None else list(self.names)
         self.colors = cluster_colors(model.k)
         self.ix, self.iy = model.dims.index("x"), model.dims.index("y")
         scale = 1.0 if units == "m" else 10.0
@@ -122,7 +145,110 @@ class Style:
         return (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | np.uint32(255)
 
     def name_of(self, d) -> str:
-        return self.names[int(d)] if 0 <= int(d) < len(self.names) else "undecided"
+        return self.labels[int(d)] if 0 <= int(d) < len(self.labels) else "undecided"
+
+
+# ---------------------------------------------------------------------------- movement names
+_SIDES = ("E", "N", "W", "S")  # direction of angle 0, 90, 180, 270 degrees (y up)
+
+
+def _side(v: np.ndarray) -> str:
+    return _SIDES[int(np.round(np.arctan2(v[1], v[0]) / (0.5 * np.pi))) % 4]
+
+
+def movement_from_directions(entry: np.ndarray, exit_: np.ndarray) -> str:
+    """"S→E right": where the movement comes from (the side opposite its entry heading), where
+    it leaves to (its exit heading), and the turn between the two headings (y up)."""
+    if not (np.all(np.isfinite(entry)) and np.all(np.isfinite(exit_))) or not np.any(entry) or not np.any(exit_):
+        return ""
+    turn = np.degrees(np.arctan2(entry[0] * exit_[1] - entry[1] * exit_[0], entry @ exit_))
+    kind = ("straight" if abs(turn) < 45 else "U-turn" if abs(turn) > 150 else "left" if turn > 0 else "right")
+    return f"{_side(-entry)}→{_side(exit_)} {kind}"
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.divide(v, n, out=np.zeros_like(v), where=n > 0)
+
+
+def track_directions(tracks: Tracks, y_up: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Per track, unit entry and exit headings (B, 2): over its first and last quarter of
+    points (zero for tracks of fewer than 2 points)."""
+    a, b = tracks.offsets[:-1], tracks.offsets[1:]
+    n = b - a
+    q = np.maximum(1, n // 4)
+    ok = n >= 2
+    i0, i1 = a, np.minimum(a + q, b - 1)
+    j0, j1 = np.maximum(b - 1 - q, a), b - 1
+    sy = 1.0 if y_up else -1.0
+    xy = np.stack([tracks.x, sy * np.asarray(tracks.y, dtype=np.float64)], axis=1)
+    entry = np.where(ok[:, None], _unit(xy[np.where(ok, i1, 0)] - xy[np.where(ok, i0, 0)]), 0.0)
+    exit_ = np.where(ok[:, None], _unit(xy[np.where(ok, j1, 0)] - xy[np.where(ok, j0, 0)]), 0.0)
+    return entry, exit_
+
+
+def movement_labels(model: TrafficModel, *, tracks: Tracks | None = None, labels: np.ndarray | None = None,
+                    movements: np.ndarray | None = None, y_up: bool = True) -> list[str]:
+    """What each cluster reads as: its name and its movement, from the training tracks'
+    movement labels when given (the most common label among its members), else from the
+    geometry of its member tracks (or of the model's mean path without tracks), e.g.
+    ``"c0 S→E right"``. A cluster with neither keeps its bare name."""
+    names = cluster_names(model)
+    out = list(names)
+    lab = None if labels is None else np.asarray(labels, dtype=np.int64)
+    if movements is not None and lab is not None:
+        mv = np.asarray(movements, dtype=object).astype(str)
+        for c in range(model.k):
+            vals, counts = np.unique(mv[(lab == c) & (mv != "") & (mv != "None")], return_counts=True)
+            if vals.size:
+                out[c] = f"{names[c]} {vals[np.argmax(counts)]}"
+        return out
+    ix, iy = model.dims.index("x"), model.dims.index("y")
+    if tracks is not None and lab is not None and len(tracks) == lab.size:
+        entry, exit_ = track_directions(tracks, y_up=y_up)
+        for c in range(model.k):
+            mv = movement_from_directions(entry[lab == c].sum(axis=0), exit_[lab == c].sum(axis=0))
+            out[c] = f"{names[c]} {mv}" if mv else names[c]
+        return out
+    sy = 1.0 if y_up else -1.0
+    for c in range(model.k):
+        p = np.stack([model.mean[c, ix], sy * model.mean[c, iy]], axis=1)
+        q = max(1, p.shape[0] // 4)
+        mv = movement_from_directions(p[q] - p[0], p[-1] - p[-1 - q]) if p.shape[0] >= 2 else ""
+        out[c] = f"{names[c]} {mv}" if mv else names[c]
+    return out
+
+
+def label_positions(paths: list[np.ndarray], gap: tuple[float, float], beyond: float = 0.0) -> np.ndarray:
+    """One label position per path (P_c, 2): just past its exit (``beyond`` map units further
+    along its last heading, off the ellipses of the same colour), else moved back along the
+    path while its box (``gap`` = (width, height) of a label, in map units) overlaps a label
+    already placed; past the exit when no point of the path's last half is free."""
+    gx, gy = gap
+    placed: list[np.ndarray] = []
+    for p in paths:
+        p = np.asarray(p, dtype=np.float64)
+        head = _unit(p[-1] - p[max(0, p.shape[0] - 1 - max(1, p.shape[0] // 10))]) if p.shape[0] > 1 else np.zeros(2)
+        cands = np.concatenate([(p[-1] + beyond * head)[None], p[::-1][: max(1, (p.shape[0] + 1) // 2)]])
+        pick = cands[0]
+        for cand in cands:
+            if all(abs(cand[0] - q[0]) >= gx or abs(cand[1] - q[1]) >= gy for q in placed):
+                pick = cand
+                break
+        placed.append(pick)
+    return np.array(placed, dtype=np.float64).reshape(-1, 2)
+
+
+def model_bounds(model: TrafficModel, margin: float = 0.12) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(x_range, y_range) of the model region (cluster means and their 2-sigma ellipses), with
+    ``margin`` of its size on each side; in the model's coordinates."""
+    ix, iy = model.dims.index("x"), model.dims.index("y")
+    centers, S = xy_cov(model.mean, model.cov, ix, iy, getattr(model, "cov_xy", None))
+    r = N_SIGMA * np.sqrt(np.clip(np.stack([S[..., 0, 0], S[..., 1, 1]], axis=-1), 0.0, None))
+    lo = np.nanmin((centers - r).reshape(-1, 2), axis=0)
+    hi = np.nanmax((centers + r).reshape(-1, 2), axis=0)
+    pad = margin * np.maximum(hi - lo, 1e-9).max()
+    return (float(lo[0] - pad), float(hi[0] + pad)), (float(lo[1] - pad), float(hi[1] + pad))
 
 
 # ---------------------------------------------------------------------------------- geometry

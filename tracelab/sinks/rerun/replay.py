@@ -29,6 +29,8 @@ import numpy as np
 from tracelab.errors import UsageError
 from tracelab.sinks.rerun.inputs import TestInput, VideoInput, online_values
 from tracelab.sinks.rerun.layout import (
+    DRAW_ORDER,
+    TRACK_TIMELINE,
     Style,
     replay_path,
     strips_array,
@@ -120,7 +122,7 @@ class ReplayWriter:
         tracks, rp = test.tracks, test.replay
         K, T = m.k, m.thr_pairs.shape[0]
         values32, vals_of = self._values(test, chosen)
-        series_names = list(st.names) + threshold_names(m)
+        series_names = list(st.labels) + threshold_names(m)
         series_colors = np.concatenate([st.colors, threshold_colors(m)]) if T else st.colors
         series = rr.SeriesLines(names=series_names, colors=series_colors, widths=[1.5] * K + [1.0] * T)
         # rows of every chosen track, sorted by (track, t, final); per-row values computed for
@@ -137,7 +139,8 @@ class ReplayWriter:
         col_all = st.decision_colors(dec_all)
         scal_all = np.concatenate([rp.distances[order], rp.thresholds[order]], axis=1)
         k_all = np.asarray(rp.k[order], dtype=np.int64)
-        static = [series, rr.Points2D.from_fields(radii=[2.0 * st.r_point]), rr.LineStrips2D.from_fields(radii=[st.r_line])]
+        static = [series, rr.Points2D.from_fields(radii=[4.0 * st.r_point], draw_order=DRAW_ORDER["replay_point"]),
+                  rr.LineStrips2D.from_fields(radii=[0.6 * st.r_line], draw_order=DRAW_ORDER["replay_path"])]
         ents = {}
         for j, i in enumerate(chosen):
             a, b = lo[j], hi[j]
@@ -164,33 +167,64 @@ class ReplayWriter:
             col = col_all[a:b]
             t_log = t_log_all[a:b]
             frames = frame_all[a:b]
+            t_rel = t_rows - ts[0]  # the per-track clock: seconds since the track's first detection
+            n = b - a
+            lengths = np.ones(n, dtype=np.int64)
+            if self.clear_after is not None:  # one more row, empty: the marker and path leave the map
+                t_end = t_log[-1:] + self.clear_after
+                t_log = np.concatenate([t_log, t_end])
+                frames = np.concatenate([frames, [max(int(frame_of(t_end)[0]), int(frames[-1]) + 1)]])
+                t_rel = np.concatenate([t_rel, t_rel[-1:] + self.clear_after])
+                lengths = np.concatenate([lengths, [0]])
             self.rec.log(path, *static, static=True)
             self.rec.send_columns(
                 path,
-                indexes=[self.time_col(t_log), rr.TimeColumn("frame", sequence=frames)],
+                indexes=self.indexes(t_log, frames, t_rel),
                 columns=[
-                    *rr.Points2D.columns(positions=pos, colors=col),
-                    *rr.LineStrips2D.columns(strips=strips_array(strips_pts, k), colors=col),
-                    *rr.Scalars.columns(scalars=scal_all[a:b]),
+                    *rr.Points2D.columns(positions=pos, colors=col).partition(lengths),
+                    *rr.LineStrips2D.columns(strips=strips_array(strips_pts, k), colors=col).partition(lengths),
+                    *rr.Scalars.columns(scalars=scal_all[a:b].reshape(-1)).partition(lengths * (K + T)),
                 ],
             )
-            if self.clear_after is not None:  # hide the track's marker and path once it has ended
-                self.rec.send_columns(
-                    path,
-                    indexes=[self.time_col(t_log[-1:] + self.clear_after),
-                             rr.TimeColumn("frame", sequence=[max(int(frame_of(t_log[-1:] + self.clear_after)[0]), int(frames[-1]) + 1)])],
-                    columns=rr.Clear.columns(is_recursive=[False]),
-                )
-            dec = dec_all[a:b]
-            ci = np.flatnonzero(np.concatenate([[True], dec[1:] != dec[:-1]]))
-            texts = [
-                f"{tracks.track_id[i]}: {st.name_of(dec[c])}" + (f" (was {st.name_of(dec[c - 1])})" if c else "")
-                + f" at t={t_rows[c]:.2f} s" + (", final" if final[c] else "")
-                for c in ci
-            ]
-            self.rec.send_columns(
-                path,
-                indexes=[self.time_col(t_log[ci]), rr.TimeColumn("frame", sequence=frames[ci])],
-                columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(ci), color=col[ci]),
-            )
+            self.log_decisions(path, tracks.track_id[i], dec_all[a:b], final, scal_all[a:b], t_rows,
+                               (t_log[:n], frames[:n], t_rel[:n]), col)
         return ents
+
+    def indexes(self, t_log: np.ndarray, frames: np.ndarray, t_rel: np.ndarray) -> list:
+        import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
+
+        return [self.time_col(t_log), rr.TimeColumn("frame", sequence=frames),
+                rr.TimeColumn(TRACK_TIMELINE, duration=np.asarray(t_rel, dtype=np.float64))]
+
+    def log_decisions(self, path: str, track_id, dec: np.ndarray, final: np.ndarray, scal: np.ndarray, t_rows: np.ndarray,
+                      times: tuple, col: np.ndarray) -> None:
+        """``<path>/decision``: a text log row whenever the decision changes (the first one
+        included), and a marker on the distance plot where the decision took its final value
+        (on the decided cluster's curve, in its colour)."""
+        import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
+
+        st = self.style
+        ci = np.flatnonzero(np.concatenate([[True], dec[1:] != dec[:-1]]))
+        texts = [
+            f"{track_id}: {st.name_of(dec[c])}" + (f" (was {st.name_of(dec[c - 1])})" if c else "")
+            + f" at t={t_rows[c]:.2f} s" + (", final" if final[c] else "")
+            for c in ci
+        ]
+        last = int(ci[-1])
+        decided = int(dec[last]) >= 0
+        marker = np.zeros(len(ci), dtype=np.int64)
+        marker[-1] = 1 if decided else 0
+        value = scal[last, int(dec[last])] if decided else np.zeros(0)
+        t_log, frames, t_rel = times
+        dpath = f"{path}/decision"
+        self.rec.send_columns(
+            dpath,
+            indexes=self.indexes(t_log[ci], frames[ci], t_rel[ci]),
+            columns=[
+                *rr.TextLog.columns(text=texts, level=["INFO"] * len(ci), color=col[ci]),
+                *rr.Scalars.columns(scalars=np.atleast_1d(value).astype(np.float64)).partition(marker),
+                # the marker's style on its own row (temporal, not a static log per track: one chunk per entity)
+                *rr.SeriesPoints.columns(colors=col[last:last + 1][: int(decided)], markers=["diamond"] * int(decided),
+                                         marker_sizes=[6.0] * int(decided), names=["decision"] * int(decided)).partition(marker),
+            ],
+        )

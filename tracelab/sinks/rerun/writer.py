@@ -34,13 +34,22 @@ from tracelab.sinks.rerun.inputs import (
 from tracelab.sinks.rerun.layout import (
     CLEAR_AFTER,
     DEFAULT_MAX_REPLAY,
+    DETECTION_RGBA,
+    DRAW_ORDER,
+    FAINT_ALPHA,
     GREY,
     MAX_SOURCE_ENTITIES,
     Style,
+    cluster_names,
     ellipse_strips,
     entity_name,
+    label_entity,
+    label_positions,
+    model_bounds,
+    movement_labels,
     threshold_colors,
     threshold_names,
+    with_alpha,
     xy_cov,
 )
 from tracelab.sinks.rerun.replay import (
@@ -72,8 +81,15 @@ class MapWriter:
             col = st.colors[c]
             rr_strips = ellipse_strips(centers[c], S[c]).astype(np.float32)
             self.rec.log(f"{base}/mean", rr.LineStrips2D([centers[c].astype(np.float32)], colors=[col], radii=[2 * st.r_line],
-                                                         labels=[st.names[c]], show_labels=True), static=True)
-            self.rec.log(f"{base}/ellipses", rr.LineStrips2D(rr_strips, colors=[col], radii=[0.5 * st.r_line]), static=True)
+                                                         draw_order=DRAW_ORDER["mean"]), static=True)
+            self.rec.log(f"{base}/ellipses", rr.LineStrips2D(rr_strips, colors=[with_alpha(col, 200)], radii=[0.5 * st.r_line],
+                                                             draw_order=DRAW_ORDER["ellipses"]), static=True)
+        # one label per cluster, at the exit of its mean path, kept apart from the others
+        (x0, x1), (y0, y1) = model_bounds(m)
+        span = max(x1 - x0, y1 - y0)  # the map opens on these bounds: a label is ~1/8 of it wide, 1/25 high
+        pos = label_positions(list(centers), gap=(0.13 * span, 0.04 * span), beyond=0.05 * span)
+        self.rec.log(label_entity(), rr.Points2D(pos.astype(np.float32), colors=st.colors, radii=[1.5 * st.r_line],
+                                                 labels=st.labels, show_labels=True, draw_order=DRAW_ORDER["labels"]), static=True)
         if m.thr_pairs.shape[0]:
             tcross = getattr(m, "thr_cov_xy", None)
             tc, tS = xy_cov(m.thr_mean, m.thr_cov, st.ix, st.iy, tcross)
@@ -81,28 +97,28 @@ class MapWriter:
             for i, name in enumerate(threshold_names(m)):
                 base = f"map/thresholds/{entity_name(name)}"
                 self.rec.log(f"{base}/mean", rr.LineStrips2D([tc[i].astype(np.float32)], colors=[tcol[i]], radii=[1.5 * st.r_line],
-                                                             labels=[name]), static=True)
+                                                             labels=[name], draw_order=DRAW_ORDER["thresholds"]), static=True)
                 self.rec.log(f"{base}/ellipses", rr.LineStrips2D(ellipse_strips(tc[i], tS[i]).astype(np.float32), colors=[tcol[i]],
-                                                                 radii=[0.5 * st.r_line]), static=True)
+                                                                 radii=[0.5 * st.r_line], draw_order=DRAW_ORDER["thresholds"]), static=True)
 
     def log_detections(self, det: Detections) -> None:
         import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
 
         if len(det) == 0:
             return
-        r = 0.5 * self.style.r_point
+        r, col, order_ = 0.3 * self.style.r_point, DETECTION_RGBA, DRAW_ORDER["detections"]
         src = np.asarray(det.source).astype(str)
         uniq, inv = np.unique(src, return_inverse=True)
         xy = np.stack([det.x, det.y], axis=1).astype(np.float32)
         if len(uniq) > MAX_SOURCE_ENTITIES:
-            self.rec.log("map/detections/all", rr.Points2D(xy, colors=[GREY], radii=[r]), static=True)
+            self.rec.log("map/detections/all", rr.Points2D(xy, colors=[col], radii=[r], draw_order=order_), static=True)
             return
         order = np.argsort(inv, kind="stable")
         bounds = np.searchsorted(inv[order], np.arange(len(uniq) + 1))
         for j, s in enumerate(uniq):
             rows = order[bounds[j]:bounds[j + 1]]
-            self.rec.log(f"map/detections/{entity_name(s or 'detections')}", rr.Points2D(xy[rows], colors=[GREY], radii=[r]),
-                         static=True)
+            self.rec.log(f"map/detections/{entity_name(s or 'detections')}",
+                         rr.Points2D(xy[rows], colors=[col], radii=[r], draw_order=order_), static=True)
 
     def log_train(self, train: TrainInput) -> None:
         import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
@@ -123,12 +139,14 @@ class MapWriter:
             col = st.colors[c]
             sel = lab_row == c
             if sel.any():
-                self.rec.log(f"{base}/points", rr.Points2D(xy[sel], colors=[col], radii=[0.5 * st.r_point]), static=True)
+                self.rec.log(f"{base}/points", rr.Points2D(xy[sel], colors=[with_alpha(col, FAINT_ALPHA)], radii=[0.3 * st.r_point],
+                                                           draw_order=DRAW_ORDER["train_points"]), static=True)
             if rec_mean is not None:
                 members = labels == c
                 if members.any():
                     strips = np.stack([rec_mean[members, 0], rec_mean[members, 1]], axis=-1).astype(np.float32)
-                    self.rec.log(f"{base}/trajectories", rr.LineStrips2D(strips, colors=[col], radii=[0.3 * st.r_line]), static=True)
+                    self.rec.log(f"{base}/trajectories", rr.LineStrips2D(strips, colors=[with_alpha(col, FAINT_ALPHA)], radii=[0.25 * st.r_line],
+                                                                         draw_order=DRAW_ORDER["train_trajectories"]), static=True)
 
     def log_test_points(self, tracks: Tracks, final: np.ndarray) -> None:
         import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
@@ -141,10 +159,12 @@ class MapWriter:
             sel = fr == c
             if sel.any():
                 self.rec.log(f"map/test/{entity_name(st.names[c])}/points",
-                             rr.Points2D(xy[sel], colors=[st.colors[c]], radii=[0.4 * st.r_point]), static=True)
+                             rr.Points2D(xy[sel], colors=[with_alpha(st.colors[c], FAINT_ALPHA)], radii=[0.3 * st.r_point],
+                                         draw_order=DRAW_ORDER["test_points"]), static=True)
         sel = fr < 0
         if sel.any():
-            self.rec.log("map/test/undecided/points", rr.Points2D(xy[sel], colors=[GREY], radii=[0.4 * st.r_point]), static=True)
+            self.rec.log("map/test/undecided/points", rr.Points2D(xy[sel], colors=[with_alpha(GREY, FAINT_ALPHA)], radii=[0.3 * st.r_point],
+                                                                  draw_order=DRAW_ORDER["test_points"]), static=True)
 
 
 def write_recording(
@@ -160,6 +180,7 @@ def write_recording(
     units: str | None = None,
     max_replay: int | None = DEFAULT_MAX_REPLAY,
     clear_after: float | None = CLEAR_AFTER,
+    connect: str | None = None,
 ) -> Path:
     """Write the ``.rrd`` recording of a run (see the module docstring for the layout).
 
@@ -169,7 +190,8 @@ def write_recording(
     ``params["units"]``, else metres). ``max_replay``: replay at most this many test tracks
     (None: all). ``clear_after``: seconds after its last row at which a replayed track's marker
     and path are cleared (``rr.Clear``; None: they stay on the map). ``recording_id``: a fixed string (the session name) so that identical runs give
-    identical recordings. Returns the path written.
+    identical recordings. ``connect``: a Rerun gRPC proxy URL (``rerun+http://HOST:PORT/proxy``, a
+    running viewer) that receives the same stream as the file. Returns the path written.
     """
     import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
 
@@ -200,12 +222,21 @@ def write_recording(
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
     tmp = path.with_name(path.name + ".tmp")
-    rec.save(tmp)
+    if connect:
+        rec.set_sinks(rr.FileSink(str(tmp)), rr.GrpcSink(connect))
+    else:
+        rec.save(tmp)
     try:
         examples = example_paths(test, chosen, model.k) if test is not None else []
+        labels = movement_labels(model, tracks=train.tracks if train is not None else None,
+                                 labels=train.labels if train is not None else None,
+                                 movements=train.movements if train is not None else None, y_up=units == "m")
+        (x0, x1), (y0, y1) = model_bounds(model)
+        view_bounds = ((x0, x1), (-y1, -y0) if units == "m" else (y0, y1))  # the map's y flip for metres
+        hidden = ["/map/thresholds"] + [f"/map/train/{entity_name(n)}/points" for n in cluster_names(model)]
         send_blueprint(rec, application_id, default_blueprint(video=video is not None, units=units, seed=str(recording_id),
-                                                              examples=examples))
-        style = Style(model, units)
+                                                              examples=examples, bounds=view_bounds, hidden=hidden))
+        style = Style(model, units, labels)
         w = MapWriter(rec, style)
         if units == "m":
             rec.log("map", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
