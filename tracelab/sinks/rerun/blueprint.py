@@ -22,7 +22,8 @@ def fix_ids(node, seed: str, path: str = "root") -> None:
 
 
 def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tracelab", examples: list[str] | None = None,
-                      bounds=None, hidden: list[str] | None = None, timeline: str = TRACK_TIMELINE):
+                      bounds=None, hidden: list[str] | None = None, timeline: str = TRACK_TIMELINE,
+                      y_max: float | None = None):
     """Map view | (video), distances time series, decision text log.
 
     ``examples``: replay entity paths shown in the first distances tab, on the map and in the
@@ -30,7 +31,8 @@ def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tra
     the second distances tab). ``bounds``: ``(x_range, y_range)`` the map view opens on (in
     the view's coordinates, i.e. y flipped for metres). ``hidden``: entity paths present but
     hidden on the map (the threshold distributions, the training points). ``timeline``: the
-    timeline the recording opens on (the per-track clock, so replayed tracks overlay from 0)."""
+    timeline the recording opens on (the per-track clock, so replayed tracks overlay from 0).
+    ``y_max``: the distances range the example tab opens on (zoom out to see all)."""
     import rerun.blueprint as rrb  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
 
     ex = [f"/{e.lstrip('/')}" for e in (examples or [])]
@@ -46,7 +48,8 @@ def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tra
     all_series = rrb.TimeSeriesView(name="distances: all replayed tracks", origin="/map/replay", plot_legend=legend)
     if ex:
         ex_view = rrb.TimeSeriesView(name="distances: one track per movement", origin="/map/replay",
-                                     contents=[f"+ {e}/**" for e in ex], plot_legend=legend)
+                                     contents=[f"+ {e}/**" for e in ex], plot_legend=legend,
+                                     axis_y=rrb.ScalarAxis(range=(0.0, y_max)) if y_max else None)
         series = rrb.Tabs(ex_view, all_series, active_tab=0)
     else:
         series = all_series

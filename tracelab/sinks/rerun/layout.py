@@ -133,9 +133,17 @@ class Style:
         self.labels = list(labels) if labels is not None else list(self.names)
         self.colors = cluster_colors(model.k)
         self.ix, self.iy = model.dims.index("x"), model.dims.index("y")
-        scale = 1.0 if units == "m" else 10.0
-        self.r_point = 0.06 * scale
-        self.r_line = 0.04 * scale
+        # radii in UI points (negative: Rerun's screen-space radii), the same on a 40 m sample,
+        # a 200 m crossroad or a 4K video
+        self.r_detection = -0.6
+        self.r_point = -1.0  # training and test points
+        self.r_track = -0.5  # training trajectories
+        self.r_ellipse = -0.6
+        self.r_mean = -2.0
+        self.r_threshold = -0.6
+        self.r_label = -2.5
+        self.r_marker = -5.0  # the replayed vehicle
+        self.r_path = -1.2  # its reconstruction so far
 
     def decision_colors(self, dec: np.ndarray) -> np.ndarray:
         """Colour of each decision as packed 0xRRGGBBAA; -1 (no decision yet, arc models

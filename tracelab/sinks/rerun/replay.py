@@ -48,15 +48,36 @@ def choose_replay(n: int, max_replay: int | None) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, n - 1, max_replay)).astype(np.int64))
 
 
-def example_paths(test: TestInput, chosen: np.ndarray, k: int) -> list[str]:
+def example_tracks(test: TestInput, chosen: np.ndarray, k: int) -> np.ndarray:
     """One replayed track per final decision (the first of each), for the blueprint."""
     final = test.replay.final_decisions(len(test.tracks))
     out = []
     for c in range(k):
         hit = chosen[final[chosen] == c]
         if hit.size:
-            out.append(replay_path(test.tracks, int(hit[0])))
-    return out
+            out.append(int(hit[0]))
+    return np.array(out, dtype=np.int64)
+
+
+def example_paths(test: TestInput, chosen: np.ndarray, k: int) -> list[str]:
+    """The entity paths of :func:`example_tracks`."""
+    return [replay_path(test.tracks, int(i)) for i in example_tracks(test, chosen, k)]
+
+
+def distance_range(test: TestInput, tracks: np.ndarray, factor: float = 2.5) -> float | None:
+    """An upper end for the distances plot of these tracks: ``factor`` x the largest distance
+    to the cluster each was finally assigned to, so that the deciding curves are not squashed
+    by the far clusters' (which grow much faster); None without a decided track."""
+    rp = test.replay
+    final = rp.final_decisions(len(test.tracks))
+    top = 0.0
+    for i in np.asarray(tracks, dtype=np.int64):
+        c = int(final[i])
+        if c >= 0:
+            d = rp.distances[rp.track == i, c]
+            d = d[np.isfinite(d)]
+            top = max(top, float(d.max()) if d.size else 0.0)
+    return factor * top if top > 0 else None
 
 
 def frame_mapper(times: np.ndarray, video: VideoInput | None):
@@ -78,6 +99,67 @@ def frame_mapper(times: np.ndarray, video: VideoInput | None):
         return np.searchsorted(uniq, np.round(np.asarray(t, dtype=np.float64), 6))
 
     return frame_of
+
+
+class _Sliced:
+    """A ready column for ``send_columns`` (a time or component column): its Arrow list array
+    over every track's rows, sent as zero-copy slices, one per track (building the columns once
+    instead of once per track is most of the replay's write time)."""
+
+    def __init__(self, array, descriptor=None, timeline: str | None = None):
+        self.array, self.descriptor, self.timeline = array, descriptor, timeline
+
+    def slice(self, a: int, b: int) -> _Sliced:
+        return _Sliced(self.array.slice(a, b - a), self.descriptor, self.timeline)
+
+    def component_descriptor(self):
+        return self.descriptor
+
+    def timeline_name(self) -> str:
+        return self.timeline
+
+    def as_arrow_array(self):
+        return self.array
+
+
+class _Rows:
+    """Rows of many tracks, appended per track as named arrays, concatenated at the end."""
+
+    def __init__(self):
+        self.parts: dict[str, list] = {}
+        self.n = 0
+
+    def add(self, **cols) -> None:
+        for k, v in cols.items():
+            self.parts.setdefault(k, []).append(v)
+        self.n += len(cols["t_log"])
+
+    def cat(self, name: str) -> np.ndarray:
+        return np.concatenate(self.parts[name])
+
+    def columns(self, rr, writer: ReplayWriter, decisions: bool = False) -> tuple[list[_Sliced], list[_Sliced]]:
+        """(time columns, component columns), each over all rows."""
+        indexes = [writer.time_col(self.cat("t_log")), rr.TimeColumn("frame", sequence=self.cat("frame")),
+                   rr.TimeColumn(TRACK_TIMELINE, duration=self.cat("t_rel"))]
+        idx = [_Sliced(c.as_arrow_array(), timeline=c.timeline_name()) for c in indexes]
+        if decisions:
+            mark = self.cat("mark")
+            values = np.array([v for v in self.parts["mark_value"] if v is not None], dtype=np.float64)
+            col = self.cat("col")
+            nm = int(mark.sum())
+            cols = [*rr.TextLog.columns(text=self.cat("text").tolist(), level=["INFO"] * self.n, color=col),
+                    *rr.Scalars.columns(scalars=values).partition(mark.astype(np.int64)),
+                    # the marker's style on its own row (temporal, not one static log per track)
+                    *rr.SeriesPoints.columns(colors=col[mark], markers=["diamond"] * nm, marker_sizes=[6.0] * nm,
+                                             names=["decision"] * nm).partition(mark.astype(np.int64))]
+        else:
+            present = self.cat("present").astype(np.int64)
+            k = self.cat("k")
+            width = self.parts["scal"][0].shape[1]
+            cols = [*rr.Points2D.columns(positions=self.cat("obs").astype(np.float32), colors=self.cat("col")).partition(present),
+                    *rr.LineStrips2D.columns(strips=strips_array(self.cat("strips_pts"), k), colors=self.cat("col")).partition(present),
+                    *rr.Scalars.columns(scalars=self.cat("scal").reshape(-1)).partition(present * width)]
+        return idx, [_Sliced(c.as_arrow_array(), descriptor=c.component_descriptor()) for c in cols]
 
 
 class ReplayWriter:
@@ -139,15 +221,14 @@ class ReplayWriter:
         col_all = st.decision_colors(dec_all)
         scal_all = np.concatenate([rp.distances[order], rp.thresholds[order]], axis=1)
         k_all = np.asarray(rp.k[order], dtype=np.int64)
-        static = [series, rr.Points2D.from_fields(radii=[4.0 * st.r_point], draw_order=DRAW_ORDER["replay_point"]),
-                  rr.LineStrips2D.from_fields(radii=[0.6 * st.r_line], draw_order=DRAW_ORDER["replay_path"])]
-        ents = {}
+        static = [series, rr.Points2D.from_fields(radii=[st.r_marker], draw_order=DRAW_ORDER["replay_point"]),
+                  rr.LineStrips2D.from_fields(radii=[st.r_path], draw_order=DRAW_ORDER["replay_path"])]
+        data, dec_rows = _Rows(), _Rows()  # every track's rows, concatenated; sent as slices
+        tracks_done = []
         for j, i in enumerate(chosen):
             a, b = lo[j], hi[j]
             if a == b:
                 continue
-            path = replay_path(tracks, i)
-            ents[int(i)] = path
             t_rows = t_o[a:b]
             final = rp.final[order[a:b]]
             ts, xs, ys = tracks.track(i)
@@ -155,7 +236,6 @@ class ReplayWriter:
             # (horizon) row repeats the last observation at or before the horizon
             obs = np.searchsorted(ts, t_rows + 1e-9, side="right") - 1
             obs = np.clip(np.where(final, obs, np.minimum(obs, np.searchsorted(ts, t_rows - 1e-9, side="left"))), 0, len(ts) - 1)
-            pos = np.stack([xs[obs], ys[obs]], axis=1).astype(np.float32)
             if values32 is not None:
                 k = k_all[a:b]
                 v = values32[vals_of[int(i)]]
@@ -163,68 +243,40 @@ class ReplayWriter:
                 k = obs + 1
                 v = np.stack([xs, ys], axis=1).astype(np.float32)
             tot = int(k.sum())
-            strips_pts = v[np.arange(tot) - np.repeat(np.cumsum(k) - k, k)] if tot else np.zeros((0, 2), np.float32)
-            col = col_all[a:b]
-            t_log = t_log_all[a:b]
-            frames = frame_all[a:b]
+            t_log, frames = t_log_all[a:b], frame_all[a:b]
             t_rel = t_rows - ts[0]  # the per-track clock: seconds since the track's first detection
             n = b - a
-            lengths = np.ones(n, dtype=np.int64)
-            if self.clear_after is not None:  # one more row, empty: the marker and path leave the map
+            # the data rows, then (clear_after) one empty row: the marker and path leave the map
+            d0 = data.n
+            data.add(t_log=t_log, frame=frames, t_rel=t_rel, present=np.ones(n, bool), obs=np.stack([xs[obs], ys[obs]], axis=1),
+                     strips_pts=v[np.arange(tot) - np.repeat(np.cumsum(k) - k, k)] if tot else np.zeros((0, 2), np.float32),
+                     k=k, col=col_all[a:b], scal=scal_all[a:b])
+            if self.clear_after is not None:
                 t_end = t_log[-1:] + self.clear_after
-                t_log = np.concatenate([t_log, t_end])
-                frames = np.concatenate([frames, [max(int(frame_of(t_end)[0]), int(frames[-1]) + 1)]])
-                t_rel = np.concatenate([t_rel, t_rel[-1:] + self.clear_after])
-                lengths = np.concatenate([lengths, [0]])
+                data.add(t_log=t_end, frame=np.array([max(int(frame_of(t_end)[0]), int(frames[-1]) + 1)]),
+                         t_rel=t_rel[-1:] + self.clear_after, present=np.zeros(1, bool))
+            # the decision rows: each change (the first decision included); a marker where the
+            # decision took its final value, on the decided cluster's curve
+            dec = dec_all[a:b]
+            ci = np.flatnonzero(np.concatenate([[True], dec[1:] != dec[:-1]]))
+            last, decided = int(ci[-1]), int(dec[ci[-1]]) >= 0
+            e0 = dec_rows.n
+            dec_rows.add(t_log=t_log[ci], frame=frames[ci], t_rel=t_rel[ci], col=col_all[a:b][ci],
+                         text=np.array([f"{tracks.track_id[i]}: {st.name_of(dec[c])}" + (f" (was {st.name_of(dec[c - 1])})" if c else "")
+                                        + f" at t={t_rows[c]:.2f} s" + (", final" if final[c] else "") for c in ci], dtype=object),
+                         mark=(np.arange(ci.size) == ci.size - 1) & decided,
+                         mark_value=scal_all[a + last, int(dec[last])] if decided else None)
+            tracks_done.append((int(i), d0, data.n, e0, dec_rows.n))
+        ents = {}
+        if not tracks_done:
+            return ents
+        dcols = data.columns(rr, self)
+        ecols = dec_rows.columns(rr, self, decisions=True)
+        for i, d0, d1, e0, e1 in tracks_done:
+            path = replay_path(tracks, i)
+            ents[i] = path
             self.rec.log(path, *static, static=True)
-            self.rec.send_columns(
-                path,
-                indexes=self.indexes(t_log, frames, t_rel),
-                columns=[
-                    *rr.Points2D.columns(positions=pos, colors=col).partition(lengths),
-                    *rr.LineStrips2D.columns(strips=strips_array(strips_pts, k), colors=col).partition(lengths),
-                    *rr.Scalars.columns(scalars=scal_all[a:b].reshape(-1)).partition(lengths * (K + T)),
-                ],
-            )
-            self.log_decisions(path, tracks.track_id[i], dec_all[a:b], final, scal_all[a:b], t_rows,
-                               (t_log[:n], frames[:n], t_rel[:n]), col)
+            self.rec.send_columns(path, indexes=[c.slice(d0, d1) for c in dcols[0]], columns=[c.slice(d0, d1) for c in dcols[1]])
+            self.rec.send_columns(f"{path}/decision", indexes=[c.slice(e0, e1) for c in ecols[0]],
+                                  columns=[c.slice(e0, e1) for c in ecols[1]])
         return ents
-
-    def indexes(self, t_log: np.ndarray, frames: np.ndarray, t_rel: np.ndarray) -> list:
-        import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
-
-        return [self.time_col(t_log), rr.TimeColumn("frame", sequence=frames),
-                rr.TimeColumn(TRACK_TIMELINE, duration=np.asarray(t_rel, dtype=np.float64))]
-
-    def log_decisions(self, path: str, track_id, dec: np.ndarray, final: np.ndarray, scal: np.ndarray, t_rows: np.ndarray,
-                      times: tuple, col: np.ndarray) -> None:
-        """``<path>/decision``: a text log row whenever the decision changes (the first one
-        included), and a marker on the distance plot where the decision took its final value
-        (on the decided cluster's curve, in its colour)."""
-        import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
-
-        st = self.style
-        ci = np.flatnonzero(np.concatenate([[True], dec[1:] != dec[:-1]]))
-        texts = [
-            f"{track_id}: {st.name_of(dec[c])}" + (f" (was {st.name_of(dec[c - 1])})" if c else "")
-            + f" at t={t_rows[c]:.2f} s" + (", final" if final[c] else "")
-            for c in ci
-        ]
-        last = int(ci[-1])
-        decided = int(dec[last]) >= 0
-        marker = np.zeros(len(ci), dtype=np.int64)
-        marker[-1] = 1 if decided else 0
-        value = scal[last, int(dec[last])] if decided else np.zeros(0)
-        t_log, frames, t_rel = times
-        dpath = f"{path}/decision"
-        self.rec.send_columns(
-            dpath,
-            indexes=self.indexes(t_log[ci], frames[ci], t_rel[ci]),
-            columns=[
-                *rr.TextLog.columns(text=texts, level=["INFO"] * len(ci), color=col[ci]),
-                *rr.Scalars.columns(scalars=np.atleast_1d(value).astype(np.float64)).partition(marker),
-                # the marker's style on its own row (temporal, not a static log per track: one chunk per entity)
-                *rr.SeriesPoints.columns(colors=col[last:last + 1][: int(decided)], markers=["diamond"] * int(decided),
-                                         marker_sizes=[6.0] * int(decided), names=["decision"] * int(decided)).partition(marker),
-            ],
-        )

@@ -47,6 +47,7 @@ from tracelab.sinks.rerun.layout import (
     label_positions,
     model_bounds,
     movement_labels,
+    replay_path,
     threshold_colors,
     threshold_names,
     with_alpha,
@@ -55,7 +56,8 @@ from tracelab.sinks.rerun.layout import (
 from tracelab.sinks.rerun.replay import (
     ReplayWriter,
     choose_replay,
-    example_paths,
+    distance_range,
+    example_tracks,
     frame_mapper,
 )
 from tracelab.sinks.rerun.video import log_video
@@ -80,15 +82,15 @@ class MapWriter:
             base = f"map/model/{entity_name(st.names[c])}"
             col = st.colors[c]
             rr_strips = ellipse_strips(centers[c], S[c]).astype(np.float32)
-            self.rec.log(f"{base}/mean", rr.LineStrips2D([centers[c].astype(np.float32)], colors=[col], radii=[2 * st.r_line],
+            self.rec.log(f"{base}/mean", rr.LineStrips2D([centers[c].astype(np.float32)], colors=[col], radii=[st.r_mean],
                                                          draw_order=DRAW_ORDER["mean"]), static=True)
-            self.rec.log(f"{base}/ellipses", rr.LineStrips2D(rr_strips, colors=[with_alpha(col, 200)], radii=[0.5 * st.r_line],
+            self.rec.log(f"{base}/ellipses", rr.LineStrips2D(rr_strips, colors=[with_alpha(col, 170)], radii=[st.r_ellipse],
                                                              draw_order=DRAW_ORDER["ellipses"]), static=True)
         # one label per cluster, at the exit of its mean path, kept apart from the others
         (x0, x1), (y0, y1) = model_bounds(m)
         span = max(x1 - x0, y1 - y0)  # the map opens on these bounds: a label is ~1/8 of it wide, 1/25 high
         pos = label_positions(list(centers), gap=(0.13 * span, 0.04 * span), beyond=0.05 * span)
-        self.rec.log(label_entity(), rr.Points2D(pos.astype(np.float32), colors=st.colors, radii=[1.5 * st.r_line],
+        self.rec.log(label_entity(), rr.Points2D(pos.astype(np.float32), colors=st.colors, radii=[st.r_label],
                                                  labels=st.labels, show_labels=True, draw_order=DRAW_ORDER["labels"]), static=True)
         if m.thr_pairs.shape[0]:
             tcross = getattr(m, "thr_cov_xy", None)
@@ -96,17 +98,17 @@ class MapWriter:
             tcol = threshold_colors(m)
             for i, name in enumerate(threshold_names(m)):
                 base = f"map/thresholds/{entity_name(name)}"
-                self.rec.log(f"{base}/mean", rr.LineStrips2D([tc[i].astype(np.float32)], colors=[tcol[i]], radii=[1.5 * st.r_line],
+                self.rec.log(f"{base}/mean", rr.LineStrips2D([tc[i].astype(np.float32)], colors=[tcol[i]], radii=[2 * st.r_threshold],
                                                              labels=[name], draw_order=DRAW_ORDER["thresholds"]), static=True)
                 self.rec.log(f"{base}/ellipses", rr.LineStrips2D(ellipse_strips(tc[i], tS[i]).astype(np.float32), colors=[tcol[i]],
-                                                                 radii=[0.5 * st.r_line], draw_order=DRAW_ORDER["thresholds"]), static=True)
+                                                                 radii=[st.r_threshold], draw_order=DRAW_ORDER["thresholds"]), static=True)
 
     def log_detections(self, det: Detections) -> None:
         import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
 
         if len(det) == 0:
             return
-        r, col, order_ = 0.3 * self.style.r_point, DETECTION_RGBA, DRAW_ORDER["detections"]
+        r, col, order_ = self.style.r_detection, DETECTION_RGBA, DRAW_ORDER["detections"]
         src = np.asarray(det.source).astype(str)
         uniq, inv = np.unique(src, return_inverse=True)
         xy = np.stack([det.x, det.y], axis=1).astype(np.float32)
@@ -139,13 +141,13 @@ class MapWriter:
             col = st.colors[c]
             sel = lab_row == c
             if sel.any():
-                self.rec.log(f"{base}/points", rr.Points2D(xy[sel], colors=[with_alpha(col, FAINT_ALPHA)], radii=[0.3 * st.r_point],
+                self.rec.log(f"{base}/points", rr.Points2D(xy[sel], colors=[with_alpha(col, FAINT_ALPHA)], radii=[st.r_point],
                                                            draw_order=DRAW_ORDER["train_points"]), static=True)
             if rec_mean is not None:
                 members = labels == c
                 if members.any():
                     strips = np.stack([rec_mean[members, 0], rec_mean[members, 1]], axis=-1).astype(np.float32)
-                    self.rec.log(f"{base}/trajectories", rr.LineStrips2D(strips, colors=[with_alpha(col, FAINT_ALPHA)], radii=[0.25 * st.r_line],
+                    self.rec.log(f"{base}/trajectories", rr.LineStrips2D(strips, colors=[with_alpha(col, FAINT_ALPHA)], radii=[st.r_track],
                                                                          draw_order=DRAW_ORDER["train_trajectories"]), static=True)
 
     def log_test_points(self, tracks: Tracks, final: np.ndarray) -> None:
@@ -159,11 +161,11 @@ class MapWriter:
             sel = fr == c
             if sel.any():
                 self.rec.log(f"map/test/{entity_name(st.names[c])}/points",
-                             rr.Points2D(xy[sel], colors=[with_alpha(st.colors[c], FAINT_ALPHA)], radii=[0.3 * st.r_point],
+                             rr.Points2D(xy[sel], colors=[with_alpha(st.colors[c], FAINT_ALPHA)], radii=[st.r_point],
                                          draw_order=DRAW_ORDER["test_points"]), static=True)
         sel = fr < 0
         if sel.any():
-            self.rec.log("map/test/undecided/points", rr.Points2D(xy[sel], colors=[with_alpha(GREY, FAINT_ALPHA)], radii=[0.3 * st.r_point],
+            self.rec.log("map/test/undecided/points", rr.Points2D(xy[sel], colors=[with_alpha(GREY, FAINT_ALPHA)], radii=[st.r_point],
                                                                   draw_order=DRAW_ORDER["test_points"]), static=True)
 
 
@@ -227,7 +229,9 @@ def write_recording(
     else:
         rec.save(tmp)
     try:
-        examples = example_paths(test, chosen, model.k) if test is not None else []
+        ex_idx = example_tracks(test, chosen, model.k) if test is not None else np.zeros(0, np.int64)
+        examples = [replay_path(test.tracks, int(i)) for i in ex_idx]
+        y_max = distance_range(test, ex_idx) if ex_idx.size else None
         labels = movement_labels(model, tracks=train.tracks if train is not None else None,
                                  labels=train.labels if train is not None else None,
                                  movements=train.movements if train is not None else None, y_up=units == "m")
@@ -235,7 +239,8 @@ def write_recording(
         view_bounds = ((x0, x1), (-y1, -y0) if units == "m" else (y0, y1))  # the map's y flip for metres
         hidden = ["/map/thresholds"] + [f"/map/train/{entity_name(n)}/points" for n in cluster_names(model)]
         send_blueprint(rec, application_id, default_blueprint(video=video is not None, units=units, seed=str(recording_id),
-                                                              examples=examples, bounds=view_bounds, hidden=hidden))
+                                                              examples=examples, bounds=view_bounds, hidden=hidden,
+                                                              y_max=y_max))
         style = Style(model, units, labels)
         w = MapWriter(rec, style)
         if units == "m":
