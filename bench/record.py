@@ -3,7 +3,8 @@
 Simulates a training and a test set (paper mode, one approach), reconstructs, clusters
 (K = 3), fits the model and classifies the test set with the ordinary stages, then times only
 :func:`tracelab.sinks.rerun.write_recording`. Targets (issue 5): written in under 3 s, file under
-50 MB. Prints the figures and their ratio to the targets, for the default replay cap
+50 MB; and (issue 13) ``rerun rrd stats`` of the replay-all file without its "unoptimized"
+warning. Prints the figures and their ratio to the targets, for the default replay cap
 (``DEFAULT_MAX_REPLAY`` test tracks) and for every test track replayed.
 
     python bench/record.py [--tracks 1000] [--out DIR]
@@ -40,8 +41,29 @@ def build(n: int, seed: int = 0):
     return train_sim, tr, te, values
 
 
+def chunk_check(path: Path) -> bool:
+    """``rerun rrd stats``: one temporal chunk per entity, no "unoptimized" warning (issue 13)."""
+    import shutil
+    import subprocess
+
+    if shutil.which("rerun") is None:
+        print("rerun CLI not on PATH: chunk check skipped")
+        return True
+    r = subprocess.run(["rerun", "rrd", "stats", str(path)], capture_output=True, text=True, check=False)
+    out = r.stdout + r.stderr
+    lines = [ln.strip() for ln in out.splitlines() if ln.strip().startswith(("- effective", "- excess", "num_chunks ="))]
+    warned = "unoptimized" in out
+    print(f"{'rrd stats of ' + path.name:45s} {'; '.join(lines)}   {'unoptimized warning: MISSED' if warned else 'no unoptimized warning: ok'}")
+    return r.returncode == 0 and not warned
+
+
 def main(argv=None) -> int:
-    from tracelab.sinks.rerun import DEFAULT_MAX_REPLAY, TestInput, TrainInput, write_recording
+    from tracelab.sinks.rerun import (
+        DEFAULT_MAX_REPLAY,
+        TestInput,
+        TrainInput,
+        write_recording,
+    )
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tracks", type=int, default=1000)
@@ -72,6 +94,7 @@ def main(argv=None) -> int:
         ok &= good
         print(f"{label:45s} write {dt:6.2f} s ({dt / TARGET_S:4.2f} x target {TARGET_S:.0f} s; cpu {cpu:5.2f} s)   "
               f"file {mb:6.1f} MB ({mb / TARGET_MB:4.2f} x target {TARGET_MB:.0f} MB)   {'ok' if good else 'MISSED'}")
+    ok &= chunk_check(out / "bench-all.rrd")
     try:
         import os
 

@@ -63,7 +63,7 @@ def main(argv=None) -> int:
         failed = []
         for name, opts in SHOTS.items():
             cmd = [sys.executable, tool, str(rrd), str(a.out / name), "--size", a.size, *opts]
-            r = subprocess.run(cmd, capture_output=True, text=True)
+            r = subprocess.run(cmd, capture_output=True, text=True, check=False)
             print(f"{name:18s} {'ok' if r.returncode == 0 else f'FAILED ({r.returncode})'}  {r.stdout.strip() or r.stderr.strip()[-300:]}",
                   flush=True)
             if r.returncode != 0:

@@ -413,3 +413,24 @@ def test_rrd_stats_one_chunk_per_entity(tmp_path, run):
     assert "Optimization check" in out
     assert "unoptimized" not in out, out[-1500:]
     assert "excess:                    0 chunks" in out or "excess: 0 chunks" in " ".join(out.split())
+
+
+def test_movement_labels_name_clusters_everywhere(tmp_path, run):
+    """Ground-truth movement labels name each cluster on the map, in the plot and in the log."""
+    train_sim, tr, te = run
+    truth = np.array([train_sim.labels[str(t)] for t in tr.tracks.track_id], dtype=object)
+    path = write_recording(tmp_path / "mv.rrd", model=tr.model, recording_id="mv", detections=train_sim.detections,
+                           train=TrainInput(tr.tracks, tr.clusters.labels, tr.trajectories, movements=truth),
+                           test=TestInput(te.tracks, te.replay))
+    _, ents = _read(path)
+    _, (labels,) = _col(ents["/map/labels"], "Points2D:labels")
+    want = layout.movement_labels(tr.model, labels=tr.clusters.labels, movements=truth)
+    assert labels == want and all(lab.split(" ", 1)[1] in set(truth) for lab in labels)
+    e = _replay_path(te, 0)
+    _, names = _col(ents[e], "SeriesLines:names")
+    assert names[0][: tr.model.k] == want
+    _, texts = _col(ents[e + "/decision"], "TextLog:text")
+    final = int(te.replay.final_decisions(len(te.tracks))[0])
+    assert want[final] in texts[-1][0]
+    with pytest.raises(UsageError, match="movement label"):
+        write_recording(tmp_path / "bad.rrd", model=tr.model, train=TrainInput(tr.tracks, tr.clusters.labels, movements=truth[:3]))

@@ -1,6 +1,10 @@
 """The default blueprint: the map, the distances time series (one example track per movement,
 and all replayed tracks), the decision text log, and the video view with video input; sent
-with the recording (make_active, make_default). View and container ids are derived from the
+with the recording (make_active, make_default). It opens on the interesting part: the map
+framed on the model region with the example tracks highlighted and the threshold distributions
+hidden, the per-track timeline, the decision log showing its body only (track, decision and
+time in one readable column), no legend over the curves (the colours are the map's labels) and
+the blueprint / selection panels collapsed. View and container ids are derived from the
 recording id (uuid5), so the blueprint is deterministic."""
 
 from __future__ import annotations

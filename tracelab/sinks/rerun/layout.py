@@ -17,12 +17,20 @@ Static (logged once, ``static=True``):
 * ``/map/model/<c>/mean``              cluster mean path, one strip
 * ``/map/model/<c>/ellipses``          2-sigma ellipses at the N model grid points, N closed strips
 * ``/map/thresholds/<thr>/mean`` and ``.../ellipses``  the same for each Wasserstein threshold
-  distribution
+  distribution (hidden by the default blueprint, one click to show)
+* ``/map/labels``                      one label per cluster (``Points2D``), just past the exit of
+  its mean path, moved back along the path when it would overlap another: the cluster name and
+  its movement, from the training tracks' labels when given, else from geometry ("c0 S→E right")
+
+Draw order (:data:`DRAW_ORDER`, bottom to top): detections (faint grey), training points (hidden
+by default), test points, training trajectories (translucent), thresholds, model ellipses, model
+means, the replayed vehicle's path and marker, labels. Radii are in UI points, so the map reads
+the same at any scale. The default blueprint opens the map on :func:`model_bounds`.
 
 Temporal: ``/map/replay/<track>`` (see :mod:`tracelab.sinks.rerun.replay`) and ``/video/*``
 (see :mod:`tracelab.sinks.rerun.video`).
 
-Entity count: 5 + 4K + 2T + sources + replayed tracks (+ 2 with video).
+Entity count: 6 + 4K + 2T + sources + 2 x replayed tracks (+ 2 with video).
 
 What the ellipses show: at grid point n, the 2-sigma contour (Mahalanobis radius 2) of the
 model's marginal 2-D Gaussian of the position (x(g_n), y(g_n)): centre the cluster mean, and

@@ -1,17 +1,23 @@
-"""The online classification replay: one entity per replayed track, on the log's clock.
+"""The online classification replay: two entities per replayed track, on three timelines.
 
-Timelines ``time``: source log time = track t + ``Tracks.t0``, a duration in seconds or a
-timestamp when it looks like Unix time; ``frame``: the frame sequence, see :func:`frame_mapper`.
+Timelines: ``track_time`` (the one the recording opens on): seconds since the track's first
+detection, so that replayed tracks overlay from 0 as in the paper's Figure 7; ``time``: source
+log time = track t + ``Tracks.t0``, a duration in seconds or a timestamp when it looks like Unix
+time; ``frame``: the frame sequence, see :func:`frame_mapper`.
 
-``/map/replay/<track>``: ONE entity per replayed track holding ``Points2D`` (the current
-observation, coloured by the current decision), ``LineStrips2D`` (the online reconstruction on
-the model grid so far), ``Scalars`` (K + T columns: the prefix Mahalanobis distance to each
-cluster, then the distance to each threshold distribution; names and colours from the map,
-``SeriesLines`` static) and ``TextLog`` (a row whenever the decision changes, the first
-decision included; decision -1, "undecided", is grey). Arc-length models do not expose their
-online path, so there the "reconstruction so far" is the observed path so far. A ``Clear``
-``clear_after`` seconds (default 1 s) after a track's last row takes its marker and path off
-the map (the plot keeps its series; the text log keeps its entries).
+``/map/replay/<track>``: ``Points2D`` (the current observation, coloured by the current
+decision), ``LineStrips2D`` (the online reconstruction on the model grid so far) and
+``Scalars`` (K + T columns: the prefix Mahalanobis distance to each cluster, then the distance
+to each threshold distribution; names (the clusters' labels) and colours from the map,
+``SeriesLines`` static). Arc-length models do not expose their online path, so there the
+"reconstruction so far" is the observed path so far. ``clear_after`` seconds (default 1 s)
+after a track's last row, one more row with empty lists takes its marker and path off the map
+(the plot keeps its series). One temporal chunk per entity.
+
+``/map/replay/<track>/decision``: ``TextLog`` (a row whenever the decision changes, the first
+decision included; decision -1, "undecided", is grey) and, on the row where the decision took
+its final value, a ``Scalars`` marker (``SeriesPoints``, a diamond in the decided cluster's
+colour) on the decided cluster's distance curve.
 
 The replay is capped at ``max_replay`` tracks (default 200, evenly spaced over the test set so
 all movements appear; ``None`` replays every test track); the remaining test tracks still

@@ -191,8 +191,8 @@ def write_recording(
     table; ``video``: :class:`VideoInput`. ``units``: ``"m"`` or ``"px"`` (default: the model's
     ``params["units"]``, else metres). ``max_replay``: replay at most this many test tracks
     (None: all). ``clear_after``: seconds after its last row at which a replayed track's marker
-    and path are cleared (``rr.Clear``; None: they stay on the map). ``recording_id``: a fixed string (the session name) so that identical runs give
-    identical recordings. ``connect``: a Rerun gRPC proxy URL (``rerun+http://HOST:PORT/proxy``, a
+    and path leave the map (a last row with empty lists; None: they stay). ``recording_id``: a fixed
+    string (the session name) so that identical runs give identical recordings. ``connect``: a Rerun gRPC proxy URL (``rerun+http://HOST:PORT/proxy``, a
     running viewer) that receives the same stream as the file. Returns the path written.
     """
     import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
@@ -206,6 +206,9 @@ def write_recording(
         raise UsageError(f"units must be 'm' or 'px', not {units!r}")
     if "x" not in model.dims or "y" not in model.dims:
         raise UsageError(f"the model has no x and y dimensions (dims {model.dims})")
+    if train is not None and train.movements is not None and len(train.movements) != len(train.labels):
+        raise UsageError(f"one movement label per training track is needed ({len(train.labels)} tracks, "
+                         f"{len(train.movements)} movement labels)")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
 
