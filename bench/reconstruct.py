@@ -163,7 +163,7 @@ def main(argv=None):
           f"median {int(np.median(tracks.lengths))}); report {rep.counts}")
 
     # tracelab: all tracks, both dimensions; both backends (numba kernels, numpy fallback)
-    backends = ["numpy"] + (["numba"] if ss._numba_kernel is not None else [])
+    backends = ["numpy"] + (["numba"] if ss.NUMBA_AVAILABLE else [])
     default = ss.BACKEND
     runs = {}
 

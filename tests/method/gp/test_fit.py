@@ -224,7 +224,7 @@ def test_fit_many_series_against_dense_slow():
 
 
 def test_numba_and_numpy_backends_agree():
-    if ss._numba_kernel is None:
+    if not ss.NUMBA_AVAILABLE:
         pytest.skip("numba not installed (or TRACELAB_GP_BACKEND=numpy): only the numpy path exists")
     series = vehicle_series(18, 30) + [(np.array([0.0, 0.3, 0.9]), np.full(3, 5e5))]
     T, Z, M = pad(series)

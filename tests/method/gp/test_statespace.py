@@ -11,6 +11,7 @@ import pytest
 
 from tracelab.errors import InputError
 from tracelab.method.gp import statespace as ss
+from tracelab.method.gp.kalman import CHUNK
 
 KAPPA = 100.0  # the documented default prior: P0 = KAPPA * diag(theta D^3/3 + s2, theta D + s2/D^2)
 
@@ -135,7 +136,7 @@ def random_batch(rng, B=12):
 @pytest.fixture(params=["numpy", "numba"])
 def backend(request):
     """Run a test with the numpy implementation and with the numba kernels."""
-    if request.param == "numba" and ss._numba_smooth is None:
+    if request.param == "numba" and not ss.NUMBA_AVAILABLE:
         pytest.skip("numba not installed (or TRACELAB_GP_BACKEND=numpy)")
     saved = ss.BACKEND
     ss.BACKEND = request.param
@@ -180,7 +181,7 @@ def test_smooth_large_batch_evaluated_in_blocks(backend):
     T, Z, M = pad(series)
     th, s2 = rng.uniform(0.5, 5.0, 300), rng.uniform(0.01, 0.3, 300)
     te = np.linspace(-0.5, 4.0, 80)
-    assert 300 * 80 > ss._CHUNK
+    assert 300 * 80 > CHUNK
     post = ss.smooth(T, Z, M, th, s2, te)
     for i in (0, 150, 204, 205, 299):
         t, z = series[i]

@@ -40,6 +40,7 @@ import numpy as np
 
 from tracelab.errors import InputError
 from tracelab.method.gp import statespace as ss
+from tracelab.method.gp.batch import prepare, with_steps
 
 __all__ = ["GRID", "SIGMA_FLOOR", "Hyper", "Reconstruction", "fit", "reconstruct"]
 
@@ -105,8 +106,8 @@ def fit(t, z, mask) -> Hyper:
     if np.any(mask.sum(axis=1) < 1):
         raise InputError("every series needs at least one observation")
     # one batch per dimension; times, mask, durations are shared
-    bts = [ss._prepare(t, z[:, j, :], mask) for j in range(K)]
-    bt = ss._with_steps(bts[0])
+    bts = [prepare(t, z[:, j, :], mask) for j in range(K)]
+    bt = with_steps(bts[0])
     D3 = bt.D**3
     zr = np.stack([b.zr for b in bts], axis=1)  # (L, K, B)
     icpt = np.stack([b.line[0] for b in bts])  # (K, B)
@@ -116,7 +117,7 @@ def fit(t, z, mask) -> Hyper:
     # grid: covariance (R, B) shared by the K mean series (K, R, B)
     R = GRID.shape[0]
     r = 10.0 ** GRID[:, None] * D3[None, :]
-    th, ll = ss._profile(bt, r, zr=zr, line=(icpt, slope), sigma2_min=smin)
+    th, ll = ss.profile(bt, r, zr=zr, line=(icpt, slope), sigma2_min=smin)
     # candidates: the best grid point of every series, plus the best other local maximum
     # of the grid profile if it comes within SECOND_MARGIN of the best (bimodal profiles:
     # a narrow peak between grid points can beat a broad plateau elsewhere)
@@ -183,7 +184,7 @@ def _refine(sub, smin, lo, x1, hi, flo, f1, fhi, t1):
         close = np.abs(v - x1) < tol
         v = np.where(close, np.where(right, x1 + tol, x1 - tol), v)
         v = np.clip(v, GRID[0], GRID[-1])
-        tv, fv = ss._profile(sub, 10.0**v * D3, sigma2_min=smin)
+        tv, fv = ss.profile(sub, 10.0**v * D3, sigma2_min=smin)
         better = fv > f1
         above = v > x1
         # bracket update
