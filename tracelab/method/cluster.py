@@ -4,8 +4,15 @@ As in the paper, the features are the reconstructed positions at the first and l
 point, ``[x(g_0), y(g_0), x(g_N), y(g_N)]`` (for the arc-length grid: where the track enters
 the gate and where it is a fixed path length later). K is given, or chosen automatically over
 a range by the mean silhouette coefficient (the smallest K whose silhouette is within 0.01 of
-the highest: past the true number of movements the curve is flat). scikit-learn's KMeans does the k-means++ seeding and Lloyd iterations,
-single-threaded (the data are tiny; threads only cost start-up time).
+the highest: past the true number of movements the curve is flat).
+
+k-means is scikit-learn's algorithm (``KMeans(init="k-means++", n_init, random_state=seed)``,
+Lloyd iterations, tolerance 1e-4 of the mean feature variance, the best of ``n_init`` runs
+by inertia) re-implemented here in vectorised numpy with the same random draws: the same
+seeds, hence the same partitions, without importing scikit-learn (3 s cold) or starting its
+thread pool.  Only the low bits of the centres and silhouettes can differ (sums taken in
+another order); ``tests/method/test_cluster.py`` holds labels, K, centres and silhouettes to
+scikit-learn's.  The silhouette reuses one pairwise distance matrix for every K.
 """
 
 from __future__ import annotations
@@ -13,11 +20,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-
+from threadpoolctl import threadpool_limits
 
 from tracelab.errors import UsageError
 
-__all__ = ["endpoint_features", "ClusterResult", "cluster", "purity", "majority_map"]
+__all__ = ["ClusterResult", "cluster", "endpoint_features", "kmeans", "majority_map", "purity", "silhouette"]
 
 
 def endpoint_features(values: np.ndarray, dims: tuple[str, ...] = ("x", "y")) -> np.ndarray:
@@ -35,16 +42,167 @@ class ClusterResult:
     silhouette: dict[int, float] = field(default_factory=dict)  # K -> score (auto K only)
 
 
-def _silhouette(X: np.ndarray, labels: np.ndarray, sample: int, rng) -> float:
-    from sklearn.metrics import silhouette_score
+# ----------------------------------------------------------------------------------------
+# k-means (scikit-learn's Lloyd k-means with k-means++ seeding, in numpy)
 
+
+def _sq_dist(A, X, x_sq):
+    """Squared distances ``(len(A), len(X))`` as scikit-learn computes them
+    (``-2 A X' + |A|^2 + |X|^2``, clipped at 0)."""
+    d = -2 * (A @ X.T)
+    d += np.einsum("ij,ij->i", A, A)[:, None]
+    d += x_sq[None, :]
+    np.maximum(d, 0, out=d)
+    return d
+
+
+def _kmeans_pp(X, k, x_sq, rs):
+    """k-means++ seeding with ``2 + log(k)`` local trials (scikit-learn's draws)."""
+    n = X.shape[0]
+    w = np.ones(n)
+    trials = 2 + int(np.log(k))
+    centers = np.empty((k, X.shape[1]))
+    cid = rs.choice(n, p=w / w.sum())
+    centers[0] = X[cid]
+    closest = _sq_dist(X[cid][None, :], X, x_sq)
+    pot = closest @ w
+    for c in range(1, k):
+        vals = rs.uniform(size=trials) * pot
+        cand = np.searchsorted(np.cumsum(w * closest), vals)
+        np.clip(cand, None, closest.size - 1, out=cand)
+        dc = _sq_dist(X[cand], X, x_sq)
+        np.minimum(closest, dc, out=dc)
+        cpot = dc @ w.reshape(-1, 1)
+        best = np.argmin(cpot)
+        pot = cpot[best]
+        closest = dc[best]
+        centers[c] = X[cand[best]]
+    return centers
+
+
+def _assign(X, centers):
+    d = -2.0 * (X @ centers.T)
+    d += np.einsum("ij,ij->i", centers, centers)[None, :]
+    return np.argmin(d, axis=1)
+
+
+def _update(X, labels, old, k):
+    """New centres (means of the members); an empty cluster takes the point farthest
+    from its centre, as scikit-learn does."""
+    F = X.shape[1]
+    weight = np.bincount(labels, minlength=k).astype(np.float64)
+    # one pass: bin label * F + f gets X[i, f], members added in sample order as sklearn does
+    sums = np.bincount((labels[:, None] * F + np.arange(F)).ravel(), weights=X.ravel(), minlength=k * F).reshape(k, F)
+    empty = np.flatnonzero(weight == 0)
+    if empty.size:
+        dist = ((X - old[labels]) ** 2).sum(axis=1)
+        if np.max(dist) > 0:
+            far = np.argpartition(dist, -empty.size)[: -empty.size - 1 : -1]
+            for j, i in zip(empty, far):
+                sums[labels[i]] -= X[i]
+                sums[j] = X[i]
+                weight[j] = 1.0
+                weight[labels[i]] -= 1.0
+    big = np.argmax(weight)
+    pos = weight > 0
+    sums[pos] *= (1.0 / weight[pos])[:, None]
+    sums[~pos] = sums[big]
+    return sums
+
+
+def _lloyd(X, centers, max_iter, tol):
+    k = centers.shape[0]
+    labels_old = np.full(X.shape[0], -1)
+    strict = False
+    for _ in range(max_iter):
+        labels = _assign(X, centers)
+        new = _update(X, labels, centers, k)
+        shift = np.sqrt(((new - centers) ** 2).sum(axis=1))
+        centers = new
+        if np.array_equal(labels, labels_old):
+            strict = True
+            break
+        if (shift**2).sum() <= tol:
+            break
+        labels_old = labels
+    if not strict:
+        labels = _assign(X, centers)
+    inertia = float(((X - centers[labels]) ** 2).sum())
+    return labels, inertia, centers
+
+
+def _same_clustering(a, b, k):
+    """True if every label of ``a`` maps onto a single label of ``b``."""
+    first = np.full(k, -1)
+    seen, idx = np.unique(a, return_index=True)
+    first[seen] = b[idx]
+    return bool(np.all(first[a] == b))
+
+
+def kmeans(X: np.ndarray, k: int, n_init: int = 4, seed: int = 0, max_iter: int = 300, tol: float = 1e-4):
+    """``KMeans(n_clusters=k, init="k-means++", n_init=n_init, random_state=seed)`` of
+    scikit-learn: returns ``(labels, centers, inertia)`` of the best of ``n_init`` runs."""
+    X = np.array(X, dtype=np.float64, order="C")
+    n = X.shape[0]
+    if not 1 <= k <= n:
+        raise UsageError(f"cannot make {k} clusters from {n} tracks")
+    rs = np.random.RandomState(seed)
+    tol = float(np.mean(np.var(X, axis=0)) * tol)
+    mean = X.mean(axis=0)
+    X -= mean
+    x_sq = np.einsum("ij,ij->i", X, X)
+    best = None
+    for _ in range(n_init):
+        labels, inertia, centers = _lloyd(X, _kmeans_pp(X, k, x_sq, rs), max_iter, tol)
+        if best is None or (inertia < best[1] and not _same_clustering(labels, best[0], k)):
+            best = (labels, inertia, centers)
+    labels, inertia, centers = best
+    return labels, centers + mean, inertia
+
+
+# ----------------------------------------------------------------------------------------
+# silhouette
+
+
+def _distances(X):
+    """Euclidean distance matrix as scikit-learn computes it (zero diagonal)."""
+    x_sq = np.einsum("ij,ij->i", X, X)
+    d = _sq_dist(X, X, x_sq)
+    np.fill_diagonal(d, 0.0)
+    return np.sqrt(d, out=d)
+
+
+def silhouette(X: np.ndarray, labels: np.ndarray, dist: np.ndarray | None = None) -> float:
+    """Mean silhouette coefficient (``sklearn.metrics.silhouette_score``); ``dist``: the
+    distance matrix of ``X`` if already computed."""
+    labels = np.asarray(labels)
+    uniq, lab = np.unique(labels, return_inverse=True)
+    if uniq.size < 2:
+        return -1.0
+    d = _distances(np.asarray(X, dtype=np.float64)) if dist is None else dist
+    n = lab.shape[0]
+    freq = np.bincount(lab)
+    onehot = np.zeros((n, uniq.size))
+    onehot[np.arange(n), lab] = 1.0
+    sums = d @ onehot  # (n, K) distance of every point to every cluster
+    intra = sums[np.arange(n), lab]
+    sums[np.arange(n), lab] = np.inf
+    inter = (sums / freq).min(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        intra = intra / (freq - 1)[lab]
+        s = (inter - intra) / np.maximum(intra, inter)
+    return float(np.mean(np.nan_to_num(s)))
+
+
+def _silhouette(X: np.ndarray, labels: np.ndarray, sample: int, rng, dist) -> float:
     n = X.shape[0]
     if n > sample:
         idx = rng.choice(n, size=sample, replace=False)
-        X, labels = X[idx], labels[idx]
-    if np.unique(labels).size < 2:
-        return -1.0
-    return float(silhouette_score(X, labels))
+        return silhouette(X[idx], labels[idx])
+    return silhouette(X, labels, dist)
+
+
+# ----------------------------------------------------------------------------------------
 
 
 def cluster(
@@ -61,19 +219,13 @@ def cluster(
     silhouette, among the K whose every cluster has at least ``min_size`` members (a
     covariance needs two): the smallest K whose mean silhouette is within
     ``silhouette_tol`` of the highest."""
-
-
-    from threadpoolctl import threadpool_limits
-
-    # a few thousand 4-D points: threads only add start-up cost and contend on a busy machine
+    # a few thousand 4-D points: BLAS threads only add start-up cost and contend on a busy machine
     with threadpool_limits(1):
         return _cluster(np.asarray(features, dtype=np.float64), k, k_range, seed, n_init, silhouette_sample, min_size,
                         silhouette_tol)
 
 
 def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouette_tol) -> ClusterResult:
-    from sklearn.cluster import KMeans  # lazy: a cached pipeline run never needs sklearn
-
     n = X.shape[0]
     if k is not None and (k < 1 or k > n):
         raise UsageError(f"cannot make {k} clusters from {n} tracks")
@@ -83,28 +235,30 @@ def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouett
         lo, hi = max(2, k_range[0]), min(k_range[1], n - 1)
         if hi < lo:
             raise UsageError(f"too few tracks ({n}) to choose the number of clusters automatically")
+        dist = _distances(X) if n <= silhouette_sample else None
         fits = {}
         for kk in range(lo, hi + 1):
-            km = KMeans(n_clusters=kk, init="k-means++", n_init=n_init, random_state=seed).fit(X)
-            if np.bincount(km.labels_, minlength=kk).min() < min_size:
+            fit = kmeans(X, kk, n_init=n_init, seed=seed)
+            if np.bincount(fit[0], minlength=kk).min() < min_size:
                 continue  # a cluster too small to model (its covariance needs >= 2 tracks)
-            scores[kk] = _silhouette(X, km.labels_, silhouette_sample, rng)
-            fits[kk] = km
+            scores[kk] = _silhouette(X, fit[0], silhouette_sample, rng, dist)
+            fits[kk] = fit
         if not fits:
             raise UsageError(f"no K in {lo}..{hi} gives clusters of at least {min_size} tracks each; pass K or more data")
         # parsimony: the smallest K whose silhouette is within `silhouette_tol` of the best
         # (past the true number of movements the curve is flat, and splitting an elongated
         # cluster, e.g. fast and slow vehicles of one movement, can gain a few thousandths)
         top = max(scores.values())
-        km = fits[min(kk for kk, v in scores.items() if v >= top - silhouette_tol)]
+        k = min(kk for kk, v in scores.items() if v >= top - silhouette_tol)
+        labels, centers, _ = fits[k]
     else:
-        km = KMeans(n_clusters=k, init="k-means++", n_init=n_init, random_state=seed).fit(X)
+        labels, centers, _ = kmeans(X, k, n_init=n_init, seed=seed)
     # relabel by decreasing size, then by centre coordinates, so labels are stable
-    counts = np.bincount(km.labels_, minlength=km.n_clusters)
-    order = np.lexsort((km.cluster_centers_[:, 1], km.cluster_centers_[:, 0], -counts))
+    counts = np.bincount(labels, minlength=k)
+    order = np.lexsort((centers[:, 1], centers[:, 0], -counts))
     remap = np.empty_like(order)
     remap[order] = np.arange(order.size)
-    return ClusterResult(remap[km.labels_], int(km.n_clusters), km.cluster_centers_[order], scores)
+    return ClusterResult(remap[labels], int(k), centers[order], scores)
 
 
 def majority_map(labels: np.ndarray, truth: np.ndarray) -> dict[int, str]:
