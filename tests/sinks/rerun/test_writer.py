@@ -9,7 +9,6 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-import rerun as rr
 from rerun.chunk import RrdReader
 
 from tracelab.errors import UsageError
