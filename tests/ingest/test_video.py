@@ -17,7 +17,7 @@ from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, TracelabError, UsageError
 from tracelab.ingest.homography import Homography, from_correspondences, load, parse_points, resolve
 from tracelab.ingest import video
-from tracelab.ingest.video import _Clock
+from tracelab.ingest.video import Clock
 from tracelab.synth.videosim import render_video
 
 REAL = Path(__file__).parents[2] / ".." / "shared" / "data" / "real" / "car-detection.mp4"
@@ -235,16 +235,16 @@ def test_anchor_bottom_uses_box_bottom(synth):
 
 
 def test_clock_container_stamps_fallback_and_repair():
-    c = _Clock(25.0)
+    c = Clock(25.0)
     # variable frame rate / dropped frames: container stamps are kept as they are
     ts = [c(i, ms) for i, ms in enumerate([0.0, 40.0, 80.0, 200.0, 240.0])]
     assert ts == [0.0, 0.04, 0.08, 0.2, 0.24] and c.source == "container" and c.nonmonotonic == 0
     # a stamp going backwards is replaced by previous + 1/fps and counted
-    c = _Clock(25.0)
+    c = Clock(25.0)
     ts = [c(i, ms) for i, ms in enumerate([0.0, 40.0, 80.0, 60.0, 160.0])]
     assert ts[3] == pytest.approx(0.12) and ts[4] == pytest.approx(0.16) and c.nonmonotonic == 1
     # no stamps at all (0 for every frame): frame index / fps
-    c = _Clock(10.0)
+    c = Clock(10.0)
     ts = [c(i, 0.0) for i in range(4)]
     assert ts == pytest.approx([0.0, 0.1, 0.2, 0.3]) and c.source == "frame_index"
 

@@ -16,8 +16,8 @@ Formats are detected from the path (suffix, directory layout) and the file's fir
 (:func:`detect`): MCAP (``mcap.py``), ROS 1 bags and ROS 2 bags — a directory with
 ``metadata.yaml`` or a bare ``.db3`` storage file (``rosbag.py``), CSV / Parquet /
 whitespace-separated track tables (``table.py``) and video (``tracelab.ingest.video``,
-imported lazily). A bare ``.mcap`` file is read by the MCAP importer whether or not it was
-written by rosbag2 (same content, faster decoding).
+which imports OpenCV only when a video is read). A bare ``.mcap`` file is read by the MCAP
+importer whether or not it was written by rosbag2 (same content, faster decoding).
 
 Messages become detections through one small adapter per message type
 (``tracelab.ingest.messages.ADAPTERS``: vision_msgs Detection2D/3D(Array) in the 4.x and
@@ -64,6 +64,8 @@ from typing import Iterator
 
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
+from tracelab.ingest import mcap, rosbag, table, video
+from tracelab.ingest.mcap import MAGIC as MCAP_MAGIC
 from tracelab.ingest.summary import DEFAULT_CHUNK, Collector, Summary
 
 __all__ = ["open", "iter_chunks", "list_topics", "detect", "IngestResult", "Options", "ChunkStream", "FORMATS"]
@@ -172,8 +174,6 @@ def detect(path) -> str:
     if not head:
         raise FormatError(f"{path}: the file is empty")
     suffix = path.suffix.lower()
-    from tracelab.ingest.mcap import MAGIC as MCAP_MAGIC
-
     if head.startswith(MCAP_MAGIC):
         return "mcap"
     if head.startswith(b"#ROSBAG V"):
@@ -242,16 +242,10 @@ class ChunkStream:
     def _read_one(self, path: Path, fmt: str) -> Iterator[Detections]:
         s, c, o = self._summary, self._collector, self.opts
         if fmt == "mcap":
-            from tracelab.ingest import mcap
-
             yield from mcap.read(path, o, s, c)
         elif fmt in ("bag", "rosbag2", "rosbag2-storage"):
-            from tracelab.ingest import rosbag
-
             yield from rosbag.read(path, fmt, o, s, c)
         elif fmt in ("table", "parquet"):
-            from tracelab.ingest import table
-
             yield from table.read(path, fmt, o, s, c)
         elif fmt == "video":
             yield from self._video(path)
@@ -259,10 +253,6 @@ class ChunkStream:
             raise UsageError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
 
     def _video(self, path: Path) -> Iterator[Detections]:
-        try:
-            from tracelab.ingest import video
-        except ImportError as e:
-            raise FormatError(f"{path}: video input needs tracelab.ingest.video, which is not available ({e})") from None
         vopts = dict(self.opts.extra)
         known = set(getattr(video, "DEFAULTS", {}))
         for k, v in self.opts.association.items():
@@ -324,15 +314,9 @@ def list_topics(path, **options) -> list[dict]:
     opts = Options.from_kwargs(options)
     fmt = opts.format or detect(path)
     if fmt == "mcap":
-        from tracelab.ingest import mcap
-
         return mcap.list_topics(path, opts)
     if fmt in ("bag", "rosbag2", "rosbag2-storage"):
-        from tracelab.ingest import rosbag
-
         return rosbag.list_topics(path, fmt, opts)
     if fmt in ("table", "parquet"):
-        from tracelab.ingest import table
-
         return table.list_topics(path, fmt, opts)
     return [{"topic": "", "type": fmt, "messages": None, "adapter": fmt, "note": ""}]

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from tracelab.errors import FormatError, InputError
 
@@ -101,6 +102,7 @@ def _any_three_collinear(p: np.ndarray) -> bool:
 
 def from_correspondences(image_points, world_points, source: str = "") -> Homography:
     """Estimate the pixel-to-world homography from >= 4 correspondences."""
+    # lazy: OpenCV is heavy and only needed for video/homography fitting
     import cv2
 
     try:
@@ -162,8 +164,6 @@ def load(path) -> Homography:
         raise InputError(f"cannot read calibration file '{path}': {e.strerror or e}") from None
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
             data = yaml.safe_load(text)
         else:
             data = json.loads(text)

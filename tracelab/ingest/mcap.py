@@ -18,15 +18,27 @@ goes to the adapter registered for its schema name (``tracelab.ingest.messages``
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import struct
 from pathlib import Path
 from typing import Iterator
 
+import lz4.frame
+import zstandard
+
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError
-from tracelab.ingest.messages import TopicContext, fast_cdr, find_adapter, normalise_type, ros_msgtype, types_from_definition, vision4_layout
+from tracelab.ingest.messages import (
+    TopicContext,
+    fast_cdr,
+    find_adapter,
+    normalise_type,
+    ros_msgtype,
+    types_from_definition,
+    vision4_layout,
+)
 from tracelab.ingest.summary import Collector, Summary
 
 __all__ = ["read", "list_topics", "MAGIC"]
@@ -64,6 +76,7 @@ def _decoder_for(channel, schema, opts, cache: dict):
         key = ("ros", schema.id)
         ts = cache.get(key)
         if ts is None:
+            # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
             from rosbags.typesys import Stores, get_typestore
 
             ts = get_typestore(Stores.EMPTY)
@@ -90,6 +103,7 @@ def _decoder_for(channel, schema, opts, cache: dict):
             dec.fast = True
         return dec, fields
     if enc == "protobuf":
+        # lazy: protobuf decoding (mcap_protobuf) is heavy and only needed for protobuf channels
         from mcap_protobuf.decoder import DecoderFactory
 
         fac = cache.setdefault("pb", DecoderFactory())
@@ -183,10 +197,9 @@ class _State:
     def chunk(self, data: bytes):
         """Walk the records of a decompressed chunk (messages parsed in place); yields
         whenever the collector has a full chunk of detections."""
+        # lazy: the mcap readers are only needed for MCAP inputs
         from mcap.data_stream import ReadDataStream
         from mcap.records import Channel, Schema
-        import io
-
         o, end = 0, len(data)
         head = _MSG_HEAD.unpack_from
         u64 = _U64.unpack_from
@@ -251,12 +264,8 @@ def _parse_chunk(body: bytes) -> bytes:
         raise _Damaged("chunk shorter than its header says")
     raw = body[o : o + dlen]
     if comp == "zstd":
-        import zstandard
-
         return zstandard.decompress(raw, usize)
     if comp == "lz4":
-        import lz4.frame
-
         return lz4.frame.decompress(raw)
     if comp == "":
         return raw
@@ -272,18 +281,12 @@ def read(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[D
     repeats what was read). A file that ends or breaks before DataEnd is damaged: every
     complete chunk before the break has been delivered.
     """
+    # lazy: the mcap readers are only needed for MCAP inputs
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Schema
 
-    try:
-        import zstandard
-
-        zerr: tuple = (zstandard.ZstdError,)
-    except ImportError:  # pragma: no cover
-        zerr = ()
+    zerr: tuple = (zstandard.ZstdError,)
     errors = (_Damaged, struct.error, EOFError, ValueError, UnicodeDecodeError, IndexError, MemoryError) + zerr
-
-    import io
 
     path = Path(path)
     size = path.stat().st_size
@@ -359,6 +362,7 @@ def _skip_unhandled(ch: _Channel, summary: Summary) -> None:
 def list_topics(path: Path, opts) -> list[dict]:
     """Topics, types, message counts and adapter of an MCAP file (from its summary
     section when present, otherwise by a streaming scan)."""
+    # lazy: the mcap readers are only needed for MCAP inputs
     from mcap.reader import make_reader
 
     path = Path(path)
@@ -376,8 +380,11 @@ def list_topics(path: Path, opts) -> list[dict]:
             rows.append(_row(c, summary.statistics.channel_message_counts.get(cid, 0)))
         return rows
     # no summary (truncated / streamed file): count by scanning
+    # lazy: the mcap readers are only needed for MCAP inputs
     from mcap.exceptions import McapError
     from mcap.records import Channel, Message, Schema
+
+    # lazy: the mcap readers are only needed for MCAP inputs
     from mcap.stream_reader import StreamReader
 
     schemas, channels, counts, cache = {}, {}, {}, {}

@@ -33,6 +33,8 @@ import struct as _struct
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from tracelab.errors import UsageError
+
 __all__ = [
     "ADAPTERS",
     "TopicContext",
@@ -370,6 +372,7 @@ def types_from_definition(fmt: str, text: str, msgtype: str) -> dict:
     """rosbags ``Typesdict`` from a stored definition: ``fmt`` ``"msg"`` (``.msg`` text,
     possibly several concatenated with ``MSG:`` separators, ROS 1 or 2) or ``"idl"``
     (one IDL, or several with ``IDL:`` separators). Raises on text that does not parse."""
+    # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.typesys import get_types_from_idl, get_types_from_msg
 
     if fmt == "idl":
@@ -385,6 +388,7 @@ def types_from_definition(fmt: str, text: str, msgtype: str) -> dict:
 
 def extra_types() -> dict:
     """rosbags ``Typesdict`` of the message types tracelab knows beyond the rosbags stores."""
+    # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.typesys import get_types_from_msg
 
     out: dict = {}
@@ -407,9 +411,8 @@ _DISTROS = {
 def default_typestore(distro: str = "humble"):
     """A rosbags typestore for ``distro`` (``humble``, ``jazzy``, ``noetic``, ...) plus
     :data:`VISION_MSGS_DEFS`; used when a log does not store its type definitions."""
+    # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.typesys import Stores, get_typestore
-
-    from tracelab.errors import UsageError
 
     key = _DISTROS.get(distro.lower().replace("ros2_", "").replace("ros1_", ""), distro.upper())
     try:

@@ -28,9 +28,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import yaml
+
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, TracelabError
-from tracelab.ingest.messages import TopicContext, default_typestore, fast_cdr, find_adapter, normalise_type, types_from_definition, vision4_layout
+from tracelab.ingest.messages import (
+    TopicContext,
+    default_typestore,
+    fast_cdr,
+    find_adapter,
+    normalise_type,
+    types_from_definition,
+    vision4_layout,
+)
 from tracelab.ingest.summary import Collector, Summary
 
 __all__ = ["read", "list_topics"]
@@ -109,8 +119,6 @@ def _storage_files(path: Path) -> list[Path]:
     meta = path / "metadata.yaml"
     if meta.exists():
         try:
-            import yaml
-
             info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information", {})
             files = [path / p for p in info.get("relative_file_paths", []) or []]
         except Exception:
@@ -140,6 +148,7 @@ class _Opened:
 
 
 def _open(path: Path, fmt: str, summary: Summary) -> _Opened:
+    # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.rosbag1 import Reader as Reader1
     from rosbags.rosbag2 import Reader as Reader2
 
@@ -194,6 +203,7 @@ def _fmt(msgdef) -> str:
 
 def _decoder(conn, ros1: bool, opts, cache: dict):
     """(decode fn, field names) for a connection, or raise ValueError(reason)."""
+    # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.typesys import Stores, get_typestore
 
     msgtype = conn.msgtype
@@ -357,6 +367,7 @@ def _read_messages(opened: _Opened, wanted: list, states: dict, opts, summary, c
 
 
 def _reread_storage(path: Path, short: list, opts, summary, collector, cache) -> Iterator[Detections]:
+    # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.rosbag2 import Reader as Reader2
 
     for s in short:

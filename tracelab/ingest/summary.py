@@ -12,10 +12,11 @@ association (``tracelab.ingest.associate``).
 from __future__ import annotations
 
 import math
+
 import numpy as np
 
 from tracelab.data.detections import Detections
-from tracelab.errors import UsageError
+from tracelab.ingest.associate import Associator
 
 __all__ = ["Summary", "Collector", "DEFAULT_CHUNK"]
 
@@ -99,13 +100,6 @@ class _AssocState:
     DRAIN_EVERY = 256
 
     def __init__(self, opts: dict, tstat: dict):
-        try:
-            from tracelab.ingest.associate import Associator
-        except ImportError as e:  # the association module is another engineer's
-            raise UsageError(
-                "these detections carry no track ids and tracelab.ingest.associate is not available "
-                f"to associate them ({e})"
-            ) from None
         kw = {k: v for k, v in opts.items() if v is not None}
         gate = kw.pop("gate", None)
         self.assoc = Associator(gate, **kw) if gate is not None else Associator(**kw)

@@ -27,15 +27,18 @@ error names the columns found and the option to pass.
 from __future__ import annotations
 
 import builtins
-
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
 
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
 from tracelab.ingest.summary import Collector, Summary
+from tracelab.ingest.tableio import SCHEMA, SCHEMA_KEY, read_detections
 
 __all__ = ["read", "list_topics", "layout", "parse_mapping"]
 
@@ -117,8 +120,6 @@ def layout(path: Path, fmt: str, opts) -> dict:
     if cols_map and not preset:
         preset = "columns"
     if fmt == "parquet":
-        import pyarrow.parquet as pq
-
         try:
             schema = pq.ParquetFile(path).schema_arrow
             names = list(schema.names)
@@ -216,10 +217,6 @@ def layout(path: Path, fmt: str, opts) -> dict:
 def _check_schema_version(path: Path, schema) -> None:
     """A Parquet file written by tracelab carries ``tracelab.schema``; refuse other versions
     (the same rule as ``tracelab.ingest.tableio.read_detections``)."""
-    try:
-        from tracelab.ingest.tableio import SCHEMA, SCHEMA_KEY
-    except ImportError:  # pragma: no cover - tableio is part of the package
-        return
     ver = (schema.metadata or {}).get(SCHEMA_KEY.encode())
     if ver is not None and ver.decode(errors="replace") != SCHEMA:
         raise FormatError(f"{path}: schema '{ver.decode(errors='replace')}' is not supported (expected '{SCHEMA}')")
@@ -241,16 +238,11 @@ def _batches(path: Path, lay: dict, chunk: int) -> Iterator[dict]:
     """Yield dicts of numpy columns t, id, x, y[, source]."""
     wanted = {k: lay[k] for k in ("t", "id", "x", "y", "source") if lay.get(k)}
     if lay["kind"] == "parquet":
-        import pyarrow.parquet as pq
-
         pf = pq.ParquetFile(path)
         for b in pf.iter_batches(batch_size=chunk, columns=list(dict.fromkeys(wanted.values()))):
             yield {k: b.column(v).to_numpy(zero_copy_only=False) for k, v in wanted.items()}
         return
     if lay["header"] and lay["delimiter"]:
-        import pyarrow as pa
-        import pyarrow.csv as pacsv
-
         types = {wanted["id"]: pa.string()}
         if "source" in wanted:
             types[wanted["source"]] = pa.string()
@@ -315,8 +307,6 @@ _COMPRESSED = (".gz", ".bz2", ".zst", ".lz4")
 
 def _read_compressed(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
     """A compressed canonical CSV, read whole through ``tracelab.ingest.tableio``."""
-    from tracelab.ingest.tableio import read_detections
-
     det = read_detections(path)
     summary.inputs[-1]["preset"] = "canonical"
     base = opts.label_for(path)
@@ -371,8 +361,6 @@ def list_topics(path: Path, fmt: str, opts) -> list[dict]:
     lay = layout(Path(path), fmt, opts)
     n = None
     if fmt == "parquet":
-        import pyarrow.parquet as pq
-
         n = pq.ParquetFile(path).metadata.num_rows
     return [{"topic": "", "type": f"table:{lay['preset']}", "messages": n, "adapter": lay["preset"], "note": f"columns {lay['t']}, {lay['id']}, {lay['x']}, {lay['y']}"}]
 

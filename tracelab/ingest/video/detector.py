@@ -1,0 +1,199 @@
+"""Background subtraction, morphology and blob filtering for one video (see
+:mod:`tracelab.ingest.video`)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["Detector"]
+
+
+class Detector:
+    """Background subtraction, morphology and blob filtering for one video."""
+
+    def __init__(self, size: tuple[int, int], o: dict, roi: np.ndarray | None):
+        # lazy: OpenCV is heavy and only needed for video
+        import cv2
+
+        self.cv2 = cv2
+        w, h = size
+        self.scale = min(1.0, int(o["max_width"]) / w)
+        self.pw, self.ph = max(1, round(w * self.scale)), max(1, round(h * self.scale))
+        diag = math.hypot(self.pw, self.ph)
+        area = self.pw * self.ph
+        self.min_area = o["min_area"] * area
+        self.max_area = o["max_area"] * area
+        self.max_aspect = float(o["max_aspect"])
+        self.min_fill = float(o["min_fill"])
+        self.split_growth = float(o["split_growth"])
+        self.stand_speed = float(o["stand_speed"]) * diag  # processing px / s
+        self.hold = bool(o["hold_standing"])
+        self.bg_img: np.ndarray | None = None
+        self.shadow_join = bool(o["shadow_join"]) and bool(o["shadows"])
+        # odd sizes: even kernels shift the mask (and every centroid) by half a pixel per pass
+        k_open = max(1, int(round(o["open_size"] * diag))) | 1
+        k_close = max(1, int(round(o["close_size"] * diag))) | 1
+        self.k_open = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_open, k_open)) if k_open > 1 else None
+        # a square closing is separable (an order of magnitude faster than an ellipse)
+        self.k_close = cv2.getStructuringElement(cv2.MORPH_RECT, (k_close, k_close)) if k_close > 1 else None
+        if o["subtractor"] == "mog2":
+            vt = 25.0 if o["var_threshold"] is None else float(o["var_threshold"])
+            self.bg = cv2.createBackgroundSubtractorMOG2(int(o["history"]), vt, bool(o["shadows"]))
+            self.bg.setBackgroundRatio(float(o["background_ratio"]))
+            self.bg.setNMixtures(int(o["mixtures"]))
+        else:
+            vt = 400.0 if o["var_threshold"] is None else float(o["var_threshold"])
+            self.bg = cv2.createBackgroundSubtractorKNN(int(o["history"]), vt, bool(o["shadows"]))
+        self.roi = None
+        if roi is not None:
+            self.roi = roi if self.scale == 1.0 else cv2.resize(roi, (self.pw, self.ph), interpolation=cv2.INTER_NEAREST)
+        self.normalize = bool(o["normalize_exposure"])
+        step = max(1, int(round(min(self.pw, self.ph) / 60)))
+        self.sub = (slice(None, None, step), slice(None, None, step))
+        self.sub_roi = None if self.roi is None else self.roi[self.sub] > 0
+        self.ref_q: np.ndarray | None = None
+        self.ramp = np.arange(256, dtype=np.float64)[:, None]
+
+    def _normalise(self, img: np.ndarray) -> np.ndarray:
+        s = img[self.sub]
+        s = s[self.sub_roi] if self.sub_roi is not None else s.reshape(-1, s.shape[-1])
+        q = np.percentile(s, (20, 50, 80), axis=0)
+        if self.ref_q is None:
+            self.ref_q = q
+            return img
+        gain = (self.ref_q[2] - self.ref_q[0]) / np.maximum(q[2] - q[0], 1.0)
+        gain = np.clip(gain, 0.25, 4.0)
+        off = self.ref_q[1] - gain * q[1]
+        lut = np.clip(self.ramp * gain[None, :] + off[None, :], 0, 255).astype(np.uint8)
+        return self.cv2.LUT(img, lut.reshape(256, 1, -1))
+
+    def _standing(self, tracks) -> list:
+        """Boxes (processing px, int) and last blob areas of standing tracked vehicles."""
+        if not self.hold or tracks is None or len(tracks) < 4 or len(tracks[0]) == 0:
+            return []
+        _, areas, boxes, speed = tracks[:4]
+        out = []
+        s = self.scale
+        for j in np.flatnonzero(speed * s < self.stand_speed):
+            x0, y0, x1, y1 = boxes[j] * s
+            x0, y0 = max(int(np.floor(x0)) - 1, 0), max(int(np.floor(y0)) - 1, 0)
+            x1, y1 = min(int(np.ceil(x1)) + 1, self.pw), min(int(np.ceil(y1)) + 1, self.ph)
+            if x1 > x0 and y1 > y0:
+                out.append(((x0, y0, x1, y1), areas[j] * s * s))
+        return out
+
+    def _held_detections(self, img, held) -> list:
+        """A standing vehicle is still there if its box differs from the road image over at
+        least half its last blob area; its detection is the centroid and box of those
+        pixels (so that moving off shows as motion and ends the standing state)."""
+        out = []
+        for (x0, y0, x1, y1), a in held:
+            d = self.cv2.absdiff(img[y0:y1, x0:x1], self.bg_img[y0:y1, x0:x1]).max(axis=2) > 30
+            n = int(np.count_nonzero(d))
+            if n >= 0.5 * a:
+                vv, uu = np.nonzero(d)
+                out.append((np.array([uu.mean() + x0, vv.mean() + y0]),
+                            (uu.min() + x0, vv.min() + y0, uu.max() + x0 + 1, vv.max() + y0 + 1), n))
+        return out
+
+    def __call__(self, frame: np.ndarray, predictions: np.ndarray | None = None):
+        """Blobs of one frame: centroids (n, 2), boxes (n, 4), areas (n,) in original pixels.
+
+        ``predictions``: ``(positions (k, 2), last blob areas (k,))`` of tracked vehicles
+        (original pixels).  A blob that contains two or more predicted positions and is
+        larger than ``split_growth`` times the largest of those vehicles' last blobs is one
+        that vehicles merged into (a queue, vehicles passing close): its pixels are split
+        by nearest prediction.  (The growth test keeps a spurious track that sits on a
+        fragment of a vehicle from cutting that vehicle in two.)
+        """
+        cv2 = self.cv2
+        img = frame if self.scale == 1.0 else cv2.resize(frame, (self.pw, self.ph), interpolation=cv2.INTER_AREA)
+        if self.normalize:
+            img = self._normalise(img)
+        # standing vehicles: the model must not learn them (they would fade into the
+        # background); their boxes are fed from the last road image instead, and their
+        # presence is checked against it below
+        held = self._standing(predictions)
+        if self.bg_img is None:
+            self.bg_img = img.copy()
+        img_in = img
+        if held:
+            img_in = img.copy()
+            for (x0, y0, x1, y1), _ in held:
+                img_in[y0:y1, x0:x1] = self.bg_img[y0:y1, x0:x1]
+        m = self.bg.apply(img_in)
+        _, fg = cv2.threshold(m, 254, 255, cv2.THRESH_BINARY)  # shadows (127) are not foreground
+        if self.roi is not None:
+            fg = cv2.bitwise_and(fg, self.roi)
+        if self.k_open is not None:
+            fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, self.k_open)
+        if self.shadow_join and self.k_close is not None:
+            # dark parts of a vehicle (windscreen, roof glass) come out as "shadow": take
+            # shadow pixels next to foreground into the blob, so they do not split it
+            _, sh = cv2.threshold(m, 100, 255, cv2.THRESH_BINARY)  # foreground or shadow
+            near = cv2.dilate(fg, self.k_close)
+            fg = cv2.bitwise_or(fg, cv2.bitwise_and(sh, near))
+        if self.k_close is not None:
+            fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, self.k_close)
+        self.last_mask = fg  # for inspection (the array of this frame, not a copy)
+        held_out = self._held_detections(img, held)
+        # the road image: every pixel that is neither foreground nor under a held vehicle
+        free = cv2.bitwise_not(cv2.dilate(fg, self.k_close) if self.k_close is not None else fg)
+        for (x0, y0, x1, y1), _ in held:
+            free[y0:y1, x0:x1] = 0
+        cv2.copyTo(img, free, self.bg_img)
+        n, labels, stats, cents = cv2.connectedComponentsWithStats(fg, connectivity=8)
+        inside: dict[int, list] = {}
+        prev_area: dict[int, float] = {}
+        if predictions is not None and len(predictions[0]) >= 2 and n > 1:
+            pp = np.asarray(predictions[0], dtype=np.float64) * self.scale
+            pa = np.asarray(predictions[1], dtype=np.float64) * self.scale ** 2
+            pi = np.round(pp).astype(np.int64)
+            ok = (pi[:, 0] >= 0) & (pi[:, 0] < self.pw) & (pi[:, 1] >= 0) & (pi[:, 1] < self.ph)
+            for j in np.flatnonzero(ok):
+                lab = int(labels[pi[j, 1], pi[j, 0]])
+                if lab:
+                    inside.setdefault(lab, []).append(pp[j])
+                    prev_area[lab] = max(prev_area.get(lab, 0.0), float(pa[j]))
+        out_c, out_b, out_a = [], [], []
+        for k in range(1, n):
+            a = stats[k, cv2.CC_STAT_AREA]
+            if a < self.min_area:
+                continue
+            x, y, w, h = stats[k, :4]
+            preds = inside.get(k, [])
+            if len(preds) >= 2 and a > self.split_growth * prev_area[k]:  # merged: split by nearest prediction
+                pts = np.argwhere(labels[y:y + h, x:x + w] == k)[:, ::-1].astype(np.float64) + (x, y)
+                pr = np.asarray(preds)
+                d2 = ((pts[:, None, :] - pr[None, :, :]) ** 2).sum(-1)
+                part = d2.argmin(1)
+                for j in range(pr.shape[0]):
+                    q = pts[part == j]
+                    if q.shape[0] < self.min_area / 2:
+                        continue
+                    lo, hi = q.min(0), q.max(0) + 1
+                    out_c.append(q.mean(0))
+                    out_b.append((lo[0], lo[1], hi[0], hi[1]))
+                    out_a.append(q.shape[0])
+                continue
+            if a > self.max_area:
+                continue
+            sub = (labels[y:y + h, x:x + w] == k).astype(np.uint8)
+            (_, _), (rw, rh), _ = cv2.minAreaRect(cv2.findNonZero(sub))
+            rw, rh = max(rw, 1.0), max(rh, 1.0)
+            if max(rw, rh) / min(rw, rh) > self.max_aspect or a / (rw * rh) < self.min_fill:
+                continue
+            out_c.append(cents[k])
+            out_b.append((x, y, x + w, y + h))
+            out_a.append(a)
+        for c, b, a in held_out:
+            out_c.append(c)
+            out_b.append(b)
+            out_a.append(a)
+        if not out_c:
+            return np.empty((0, 2)), np.empty((0, 4)), np.empty(0)
+        inv = 1.0 / self.scale
+        return (np.asarray(out_c, np.float64) * inv, np.asarray(out_b, np.float64) * inv,
+                np.asarray(out_a, np.float64) * inv * inv)
