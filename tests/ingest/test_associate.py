@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracelab.ingest.associate import Associator, associate_frames
 from tracelab.errors import InputError, UsageError
+from tracelab.ingest.associate import Associator, associate_frames
 
 
 def _frames(tracks: dict[str, np.ndarray], times: np.ndarray, clutter=None):

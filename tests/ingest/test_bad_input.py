@@ -216,7 +216,7 @@ def _rosbag2(tmp_path: Path, name="bag2", extra_custom=False, service=False) -> 
     from rosbags.typesys import get_types_from_msg
 
     from tracelab.ingest.messages import default_typestore
-    from tracelab.synth.logwriters import _det2d_dict, _pose_dict, _to_obj, frames
+    from tracelab.synth.logwriters import det2d_dict, frames, pose_dict, to_obj
 
     ts = default_typestore()
     ts.register(get_types_from_msg("float64 a\n", "my_msgs/msg/Thing"))
@@ -236,12 +236,12 @@ def _rosbag2(tmp_path: Path, name="bag2", extra_custom=False, service=False) -> 
             else None
         )
         for t_ns, ids, xs, ys in frames(_det()):
-            m = _det2d_dict(t_ns, ids, xs, ys, "map")
-            w.write(c_det, t_ns, ts.serialize_cdr(_to_obj(ts, "vision_msgs/msg/Detection2DArray", m), "vision_msgs/msg/Detection2DArray"))
-            p = _pose_dict(t_ns, xs[0], ys[0] + 100.0, "map")
-            w.write(c_pose, t_ns, ts.serialize_cdr(_to_obj(ts, "geometry_msgs/msg/PoseStamped", p), "geometry_msgs/msg/PoseStamped"))
+            m = det2d_dict(t_ns, ids, xs, ys, "map")
+            w.write(c_det, t_ns, ts.serialize_cdr(to_obj(ts, "vision_msgs/msg/Detection2DArray", m), "vision_msgs/msg/Detection2DArray"))
+            p = pose_dict(t_ns, xs[0], ys[0] + 100.0, "map")
+            w.write(c_pose, t_ns, ts.serialize_cdr(to_obj(ts, "geometry_msgs/msg/PoseStamped", p), "geometry_msgs/msg/PoseStamped"))
             if c_cust is not None:
-                w.write(c_cust, t_ns, ts.serialize_cdr(_to_obj(ts, "my_msgs/msg/Thing", {"a": 1.0}), "my_msgs/msg/Thing"))
+                w.write(c_cust, t_ns, ts.serialize_cdr(to_obj(ts, "my_msgs/msg/Thing", {"a": 1.0}), "my_msgs/msg/Thing"))
             if c_srv is not None:
                 w.write(c_srv, t_ns, b"\x00\x01\x00\x00" + b"\x00" * 16)
     return path
@@ -392,7 +392,7 @@ def test_duplicate_ids_across_topics_stay_distinct(tmp_path):
     from mcap_ros2.writer import Writer
 
     from tracelab.ingest.messages import default_typestore
-    from tracelab.synth.logwriters import _det2d_dict
+    from tracelab.synth.logwriters import det2d_dict
 
     ts = default_typestore()
     p = tmp_path / "two.mcap"
@@ -401,8 +401,8 @@ def test_duplicate_ids_across_topics_stay_distinct(tmp_path):
         s = w.register_msgdef("vision_msgs/msg/Detection2DArray", ts.generate_msgdef("vision_msgs/msg/Detection2DArray", ros_version=2)[0])
         for i in range(5):
             t = 10**9 + i * 10**8
-            w.write_message("/cam_left/tracks", s, _det2d_dict(t, ["1", "2"], [float(i), 5.0], [0.0, 1.0], "left"), log_time=t)
-            w.write_message("/cam_right/tracks", s, _det2d_dict(t, ["1"], [-float(i)], [9.0], "right"), log_time=t)
+            w.write_message("/cam_left/tracks", s, det2d_dict(t, ["1", "2"], [float(i), 5.0], [0.0, 1.0], "left"), log_time=t)
+            w.write_message("/cam_right/tracks", s, det2d_dict(t, ["1"], [-float(i)], [9.0], "right"), log_time=t)
         w.finish()
     res = ingest.open(p)
     det = res.detections
@@ -412,9 +412,9 @@ def test_duplicate_ids_across_topics_stay_distinct(tmp_path):
 
 
 def test_header_time_without_stamp_falls_back_to_log_time(tmp_path):
-    from tracelab.ingest.messages import _plain_xy, TopicContext
+    from tracelab.ingest.messages import TopicContext, plain_xy
 
-    stamp, rows = _plain_xy({"x": 1.0, "y": 2.0}, TopicContext("/turtle1/pose"))
+    stamp, rows = plain_xy({"x": 1.0, "y": 2.0}, TopicContext("/turtle1/pose"))
     assert stamp is None and rows == [("turtle1", 1.0, 2.0)]
     assert not math.isnan(rows[0][1])
 
@@ -440,7 +440,7 @@ def test_mcap_channel_problems_reported_per_topic(tmp_path):
     from mcap.writer import Writer
 
     from tracelab.ingest.messages import default_typestore
-    from tracelab.synth.logwriters import _det2d_dict
+    from tracelab.synth.logwriters import det2d_dict
 
     ts = default_typestore()
     p = tmp_path / "bad_channels.mcap"
@@ -454,7 +454,7 @@ def test_mcap_channel_problems_reported_per_topic(tmp_path):
         c_broken = w.register_channel(topic="/broken", message_encoding="cdr", schema_id=broken)
         for i in range(5):
             t = 10**9 + i * 10**8
-            w.add_message(channel_id=c_good, log_time=t, publish_time=t, data=json.dumps(_det2d_dict(t, ["a"], [float(i)], [0.0], "map")).encode())
+            w.add_message(channel_id=c_good, log_time=t, publish_time=t, data=json.dumps(det2d_dict(t, ["a"], [float(i)], [0.0], "map")).encode())
             w.add_message(channel_id=c_none, log_time=t, publish_time=t, data=b"\x00\x01\x00\x00abcd")
             w.add_message(channel_id=c_broken, log_time=t, publish_time=t, data=b"\x00\x01\x00\x00abcd")
         w.add_message(channel_id=c_good, log_time=2 * 10**9, publish_time=2 * 10**9, data=b"{not json")

@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 import tracelab.ingest as ingest
-from tracelab.ingest.messages import ADAPTERS, default_typestore, get_path, id_from_topic, normalise_type
+from tracelab.ingest.messages import (
+    ADAPTERS,
+    default_typestore,
+    get_path,
+    id_from_topic,
+    normalise_type,
+)
 
 
 def _stamp(i):
@@ -185,7 +191,7 @@ def test_ros1_bag_older_vision_layout_with_tracking_id(tmp_path):
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-    from tracelab.synth.logwriters import _to_obj
+    from tracelab.synth.logwriters import to_obj
 
     ts = get_typestore(Stores.ROS1_NOETIC)
     for name, text in ROS1_VISION.items():
@@ -197,7 +203,7 @@ def test_ros1_bag_older_vision_layout_with_tracking_id(tmp_path):
         for i in range(5):
             ns, st = _stamp(i)
             m = {"header": {"stamp": st}, "detections": [{"bbox": {"center": {"x": float(i), "y": 4.0}}, "is_tracking": True, "tracking_id": "t9"}]}
-            w.write(c, ns, ts.serialize_ros1(_to_obj(ts, mt, m), mt))
+            w.write(c, ns, ts.serialize_ros1(to_obj(ts, mt, m), mt))
     det = ingest.open(p).detections
     assert set(det.track_id) == {"t9"} and det.x.tolist() == [0.0, 1.0, 2.0, 3.0, 4.0] and set(det.y) == {4.0}
 
@@ -217,7 +223,11 @@ def test_fast_cdr_path_matches_generic(tmp_path):
     from mcap.reader import make_reader
 
     from tracelab.data.detections import Detections
-    from tracelab.ingest.messages import TopicContext, decode_detection2darray_cdr, vision4_layout
+    from tracelab.ingest.messages import (
+        TopicContext,
+        decode_detection2darray_cdr,
+        vision4_layout,
+    )
     from tracelab.synth.logwriters import write_mcap
 
     d = Detections.from_arrays(np.tile(np.arange(5) * 0.1, 2), ["a"] * 5 + ["bb"] * 5, np.random.rand(10), np.random.rand(10))
@@ -260,7 +270,11 @@ def test_fast_ros1_path_matches_generic(tmp_path):
     from rosbags.rosbag1 import Reader
 
     from tracelab.data.detections import Detections
-    from tracelab.ingest.messages import TopicContext, decode_detection2darray_ros1, vision4_layout
+    from tracelab.ingest.messages import (
+        TopicContext,
+        decode_detection2darray_ros1,
+        vision4_layout,
+    )
     from tracelab.synth.logwriters import write_bag
 
     d = Detections.from_arrays(np.tile(np.arange(5) * 0.1 + 3, 2), ["a"] * 5 + ["bb"] * 5, np.random.rand(10), np.random.rand(10))

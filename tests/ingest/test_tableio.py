@@ -9,10 +9,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tracelab.synth import writers
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
-from tracelab.synth.simulate import simulate
 from tracelab.ingest.tableio import (
     SCHEMA,
     find_labels,
@@ -22,6 +20,8 @@ from tracelab.ingest.tableio import (
     write_detections,
     write_labels,
 )
+from tracelab.synth import writers
+from tracelab.synth.simulate import simulate
 
 
 def _det():

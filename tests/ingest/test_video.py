@@ -15,8 +15,14 @@ import pytest
 
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, TracelabError, UsageError
-from tracelab.ingest.homography import Homography, from_correspondences, load, parse_points, resolve
 from tracelab.ingest import video
+from tracelab.ingest.homography import (
+    Homography,
+    from_correspondences,
+    load,
+    parse_points,
+    resolve,
+)
 from tracelab.ingest.video import Clock
 from tracelab.synth.videosim import render_video
 

@@ -70,9 +70,8 @@ def test_frames_and_options(det, tmp_path):
 
 
 def test_sim_result_accepted(tmp_path):
-    from tracelab.synth.simulate import simulate
-
     import tracelab.ingest as ingest
+    from tracelab.synth.simulate import simulate
 
     sim = simulate(n_tracks=3, seed=1)
     p = tmp_path / "sim.mcap"

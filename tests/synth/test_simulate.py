@@ -10,8 +10,8 @@ import pytest
 from tracelab.cli.app import main
 from tracelab.data.detections import prepare, to_tracks, validate
 from tracelab.errors import UsageError
-from tracelab.synth.simulate import BOX, movement_names, simulate
 from tracelab.ingest.tableio import labels_path_for, read_detections, read_labels
+from tracelab.synth.simulate import BOX, movement_names, simulate
 
 
 @pytest.fixture(scope="module")

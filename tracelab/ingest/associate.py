@@ -42,7 +42,7 @@ from scipy.optimize import linear_sum_assignment
 from tracelab.data.detections import Detections
 from tracelab.errors import InputError, UsageError
 
-__all__ = ["Associator", "associate_frames", "AssociationReport"]
+__all__ = ["Associator", "associate_frames", "AssociationReport", "PendingRows", "frame_payload", "gated_assignment", "check_parameters", "frame_points"]
 
 
 @dataclass
@@ -58,6 +58,103 @@ class AssociationReport:
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
+
+
+class PendingRows:
+    """Detection rows of an :class:`Associator` not yet emitted (chunks of arrays)."""
+
+    def __init__(self) -> None:
+        self.t: list[np.ndarray] = []
+        self.xy: list[np.ndarray] = []
+        self.uid: list[np.ndarray] = []
+        self.index: list[np.ndarray] = []
+        self.payload: list[np.ndarray] = []
+
+    def __bool__(self) -> bool:
+        return bool(self.t)
+
+    def add(self, t: float, pts: np.ndarray, uids: np.ndarray, first_index: int, payload: np.ndarray | None) -> None:
+        n = pts.shape[0]
+        self.t.append(np.full(n, t))
+        self.xy.append(pts.copy())
+        self.uid.append(uids)
+        self.index.append(np.arange(first_index, first_index + n))
+        self.payload.append(payload if payload is not None else np.empty((n, 0)))
+
+    def take(self, done_of) -> tuple[np.ndarray, ...]:
+        """Remove and return ``(t, xy, uid, index, payload)`` of the rows whose track
+        ``done_of(uid) -> bool mask`` says are done; the others stay pending."""
+        t = np.concatenate(self.t)
+        xy = np.concatenate(self.xy)
+        uid = np.concatenate(self.uid)
+        index = np.concatenate(self.index)
+        pay = np.concatenate(self.payload)
+        done = done_of(uid)
+        self.t, self.xy, self.uid, self.index, self.payload = [t[~done]], [xy[~done]], [uid[~done]], [index[~done]], [pay[~done]]
+        return t[done], xy[done], uid[done], index[done], pay[done]
+
+
+def frame_payload(payload, n: int, width: int | None) -> np.ndarray | None:
+    """``payload`` of one frame's ``n`` detections as an (n, k) float array, checked against
+    the ``width`` k of earlier frames (``None``: no frame had one yet)."""
+    if payload is None:
+        if width:
+            raise UsageError("payload given in earlier frames but not in this one")
+        return None
+    payload = np.asarray(payload, dtype=np.float64)
+    if payload.ndim != 2:
+        payload = payload.reshape(n, -1) if n and payload.size % n == 0 else payload.reshape(-1, 1)
+    if payload.shape[0] != n:
+        raise UsageError(f"payload has {payload.shape[0]} rows for {n} points")
+    if width is not None and payload.shape[1] != width:
+        raise UsageError(f"payload width changed from {width} to {payload.shape[1]}")
+    return payload
+
+
+def check_parameters(gate, gate_rate, max_speed, birth_hits, death_misses, tentative_misses, velocity_smoothing) -> None:
+    """Raise :class:`UsageError` for association parameters out of range."""
+    for name, v in (("gate", gate), ("gate_rate", gate_rate), ("max_speed", max_speed)):
+        if not np.isfinite(v) or v < 0:
+            raise UsageError(f"association {name} must be a finite number >= 0 (got {v})")
+    if gate <= 0:
+        raise UsageError(f"association gate must be > 0 (got {gate})")
+    for name, v in (("birth_hits", birth_hits), ("death_misses", death_misses), ("tentative_misses", tentative_misses)):
+        if int(v) != v or v < 1:
+            raise UsageError(f"association {name} must be an integer >= 1 (got {v})")
+    if not 0 < velocity_smoothing <= 1:
+        raise UsageError(f"velocity_smoothing must be in (0, 1] (got {velocity_smoothing})")
+
+
+def gated_assignment(pred: np.ndarray, radius: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian matching of predictions ``pred`` (k, 2) with gate radii ``radius`` (k,) to
+    detections ``d`` (n, 2): index arrays ``(rows, cols)`` of the pairs within their gate."""
+    cost = np.sqrt(((pred[:, None, :] - d[None, :, :]) ** 2).sum(-1))
+    ok = cost <= radius[:, None]
+    if not ok.any():
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    big = 10.0 * (float(radius.max()) + 1.0) * (min(pred.shape[0], d.shape[0]) + 1)
+    r, c = linear_sum_assignment(np.where(ok, cost, big))
+    keep = ok[r, c]
+    return r[keep], c[keep]
+
+
+def frame_points(t, points, t_prev: float) -> tuple[float, np.ndarray]:
+    """One frame's time and (n, 2) points, checked: finite, time not before ``t_prev``."""
+    t = float(t)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if not np.isfinite(t):
+        raise InputError(f"frame time must be finite (got {t})")
+    if t < t_prev:
+        raise InputError(f"frame times must not decrease (got {t} after {t_prev})")
+    if not np.all(np.isfinite(pts)):
+        raise InputError("detection positions must be finite (drop NaN/inf rows before association)")
+    return t, pts
+
+
+def _outputs(det, index, pay, with_index, with_payload):
+    if not (with_index or with_payload):
+        return det
+    return (det,) + ((index,) if with_index else ()) + ((pay,) if with_payload else ())
 
 
 class Associator:
@@ -87,16 +184,7 @@ class Associator:
         velocity_smoothing: float = 0.5,
         id_prefix: str = "",
     ) -> None:
-        for name, v in (("gate", gate), ("gate_rate", gate_rate), ("max_speed", max_speed)):
-            if not np.isfinite(v) or v < 0:
-                raise UsageError(f"association {name} must be a finite number >= 0 (got {v})")
-        if gate <= 0:
-            raise UsageError(f"association gate must be > 0 (got {gate})")
-        for name, v in (("birth_hits", birth_hits), ("death_misses", death_misses), ("tentative_misses", tentative_misses)):
-            if int(v) != v or v < 1:
-                raise UsageError(f"association {name} must be an integer >= 1 (got {v})")
-        if not 0 < velocity_smoothing <= 1:
-            raise UsageError(f"velocity_smoothing must be in (0, 1] (got {velocity_smoothing})")
+        check_parameters(gate, gate_rate, max_speed, birth_hits, death_misses, tentative_misses, velocity_smoothing)
         self.gate = float(gate)
         self.gate_rate = float(gate_rate)
         self.max_speed = float(max_speed)
@@ -122,12 +210,7 @@ class Associator:
         self._next_id = 1
         self._label: dict[int, str] = {}  # uid -> id string, for confirmed tracks
         self._dead: set[int] = set()  # uids that ended (confirmed or not) and still have pending rows
-        # pending detection rows (chunks) not yet emitted by drain/finish
-        self._rows_t: list[np.ndarray] = []
-        self._rows_xy: list[np.ndarray] = []
-        self._rows_uid: list[np.ndarray] = []
-        self._rows_index: list[np.ndarray] = []
-        self._rows_payload: list[np.ndarray] = []
+        self._rows = PendingRows()  # detection rows not yet emitted by drain/finish
         self._payload_width: int | None = None
         self._n_seen = 0
         self._t_prev = -np.inf
@@ -143,15 +226,8 @@ class Associator:
         pred = self._pos[rows] + self._vel[rows] * dt[:, None]
         radius = self.gate + self.gate_rate * dt
         radius = radius + np.where(self._hits[rows] < 2, self.max_speed * dt, 0.0)
-        d = pts[cols]
-        cost = np.sqrt(((pred[:, None, :] - d[None, :, :]) ** 2).sum(-1))
-        ok = cost <= radius[:, None]
-        if not ok.any():
-            return np.empty(0, np.int64), np.empty(0, np.int64)
-        big = 10.0 * (float(radius.max()) + 1.0) * (min(rows.size, cols.size) + 1)
-        r, c = linear_sum_assignment(np.where(ok, cost, big))
-        keep = ok[r, c]
-        return rows[r[keep]], cols[c[keep]]
+        r, c = gated_assignment(pred, radius, pts[cols])
+        return rows[r], cols[c]
 
     def predict(self, t: float, confirmed_only: bool = True, with_payload: bool = False):
         """Constant-velocity predicted positions (k, 2) of the live tracks at time ``t``.
@@ -186,28 +262,12 @@ class Associator:
         """
         if self._finished:
             raise UsageError("Associator.step called after finish(); create a new Associator")
-        t = float(t)
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        if not np.isfinite(t):
-            raise InputError(f"frame time must be finite (got {t})")
-        if t < self._t_prev:
-            raise InputError(f"frame times must not decrease (got {t} after {self._t_prev})")
-        if not np.all(np.isfinite(pts)):
-            raise InputError("detection positions must be finite (drop NaN/inf rows before association)")
+        t, pts = frame_points(t, points, self._t_prev)
         n = pts.shape[0]
-        if payload is not None:
-            payload = np.asarray(payload, dtype=np.float64)
-            if payload.ndim != 2:
-                payload = payload.reshape(n, -1) if n and payload.size % n == 0 else payload.reshape(-1, 1)
-            if payload.shape[0] != n:
-                raise UsageError(f"payload has {payload.shape[0]} rows for {n} points")
-            if self._payload_width is None:
-                self._payload_width = payload.shape[1]
-                self._lastpay = np.zeros((self._uid.size, payload.shape[1]))
-            elif payload.shape[1] != self._payload_width:
-                raise UsageError(f"payload width changed from {self._payload_width} to {payload.shape[1]}")
-        elif self._payload_width:
-            raise UsageError("payload given in earlier frames but not in this one")
+        payload = frame_payload(payload, n, self._payload_width)
+        if payload is not None and self._payload_width is None:
+            self._payload_width = payload.shape[1]
+            self._lastpay = np.zeros((self._uid.size, payload.shape[1]))
         self.report.frames += 1
         self.report.detections += n
         same_time = t == self._t_prev
@@ -283,19 +343,12 @@ class Associator:
         dead = np.where(self._conf, self._misses >= self.death_misses, self._misses >= self.tentative_misses)
         if dead.any():
             self._dead.update(int(u) for u in self._uid[dead])
-            alive = ~dead
-            self._uid, self._pos, self._vel = self._uid[alive], self._pos[alive], self._vel[alive]
-            self._tlast, self._hits, self._misses, self._conf = (
-                self._tlast[alive], self._hits[alive], self._misses[alive], self._conf[alive])
-            self._lastpay = self._lastpay[alive]
+            for name in ("_uid", "_pos", "_vel", "_tlast", "_hits", "_misses", "_conf", "_lastpay"):  # live-track arrays
+                setattr(self, name, getattr(self, name)[~dead])
 
         # pending rows
         if n:
-            self._rows_t.append(np.full(n, t))
-            self._rows_xy.append(pts.copy())
-            self._rows_uid.append(uids)
-            self._rows_index.append(np.arange(self._n_seen, self._n_seen + n))
-            self._rows_payload.append(payload if payload is not None else np.empty((n, 0)))
+            self._rows.add(t, pts, uids, self._n_seen, payload)
         self._n_seen += n
         label = self._label
         return np.array([label.get(int(u), "") for u in uids], dtype=object)
@@ -303,25 +356,13 @@ class Associator:
     # ------------------------------------------------------------------ output
     def _emit(self, final: bool) -> tuple[Detections, np.ndarray, np.ndarray]:
         width = self._payload_width or 0
-        if not self._rows_t:
+        if not self._rows:
             return Detections.empty(), np.empty(0, np.int64), np.empty((0, width))
-        t = np.concatenate(self._rows_t)
-        xy = np.concatenate(self._rows_xy)
-        uid = np.concatenate(self._rows_uid)
-        index = np.concatenate(self._rows_index)
-        pay = np.concatenate(self._rows_payload)
         if final:
-            done = np.ones(uid.size, bool)
+            t, xy, uid, index, pay = self._rows.take(lambda u: np.ones(u.size, bool))
         else:
             dead = np.fromiter(self._dead, np.int64, len(self._dead))
-            done = np.isin(uid, dead)
-        # keep rows that are not done
-        self._rows_t = [t[~done]]
-        self._rows_xy = [xy[~done]]
-        self._rows_uid = [uid[~done]]
-        self._rows_index = [index[~done]]
-        self._rows_payload = [pay[~done]]
-        t, xy, uid, index, pay = t[done], xy[done], uid[done], index[done], pay[done]
+            t, xy, uid, index, pay = self._rows.take(lambda u: np.isin(u, dead))
         if final:
             self._dead.update(int(u) for u in self._uid)
         # unconfirmed ones are dropped and counted
@@ -340,12 +381,6 @@ class Associator:
         ids = np.array([self._label[int(u)] for u in uid], dtype=object)
         return Detections.from_arrays(t, ids, xy[:, 0], xy[:, 1]), index, pay
 
-    @staticmethod
-    def _out(det, index, pay, with_index, with_payload):
-        if not (with_index or with_payload):
-            return det
-        return (det,) + ((index,) if with_index else ()) + ((pay,) if with_payload else ())
-
     def drain(self, with_index: bool = False, with_payload: bool = False):
         """Return the rows of confirmed tracks that have ended since the last call.
 
@@ -355,7 +390,7 @@ class Associator:
         can join per-detection data; ``with_payload=True`` also returns the payload rows
         given to :meth:`step`.  Returns ``det`` or a tuple ``(det[, index][, payload])``.
         """
-        return self._out(*self._emit(final=False), with_index, with_payload)
+        return _outputs(*self._emit(final=False), with_index, with_payload)
 
     def finish(self, with_index: bool = False, with_payload: bool = False):
         """End all tracks and return every confirmed track's rows not yet drained.
@@ -366,7 +401,7 @@ class Associator:
         out = self._emit(final=True)
         self._finished = True
         self._uid = self._uid[:0]
-        return self._out(*out, with_index, with_payload)
+        return _outputs(*out, with_index, with_payload)
 
 
 def associate_frames(t, x, y, gate: float = 2.0, *, frame_period: float | None = None,

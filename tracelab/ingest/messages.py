@@ -234,7 +234,7 @@ def _pose_cov_stamped(msg, ctx):
 
 
 @adapter("turtlesim/Pose", "geometry_msgs/Point", "geometry_msgs/Pose2D", "plain_xy")
-def _plain_xy(msg, ctx):
+def plain_xy(msg, ctx):
     """Messages with plain ``x``, ``y`` fields (turtlesim/Pose and the like)."""
     x, y = _xy(msg)
     return stamp_of(msg), [(_topic_track_id(msg, ctx), x, y)]

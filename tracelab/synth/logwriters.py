@@ -73,7 +73,7 @@ def _stamp(t_ns: int) -> dict:
 _COV = [0.0] * 36
 
 
-def _det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids=False, hypotheses=0) -> dict:
+def det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids=False, hypotheses=0) -> dict:
     hdr = {"stamp": _stamp(t_ns), "frame_id": frame_id}
     dets = []
     for i, x, y in zip(ids, xs, ys):
@@ -98,7 +98,7 @@ def _det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids=False, hypotheses=0) -> d
     return {"header": hdr, "detections": dets}
 
 
-def _pose_dict(t_ns, x, y, frame_id) -> dict:
+def pose_dict(t_ns, x, y, frame_id) -> dict:
     return {
         "header": {"stamp": _stamp(t_ns), "frame_id": frame_id},
         "pose": {"position": {"x": x, "y": y, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
@@ -117,9 +117,9 @@ def _messages(det, message, frame_id, topic, empty_ids, hypotheses):
     for t_ns, ids, xs, ys in frames(det):
         if message == "posestamped":
             for i, x, y in zip(ids, xs, ys):
-                yield _pose_topic(i), POSE, t_ns, _pose_dict(t_ns, x, y, frame_id)
+                yield _pose_topic(i), POSE, t_ns, pose_dict(t_ns, x, y, frame_id)
         else:
-            yield topic, DET2D, t_ns, _det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids, hypotheses)
+            yield topic, DET2D, t_ns, det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids, hypotheses)
 
 
 def _typestore(ros1: bool = False):
@@ -128,7 +128,7 @@ def _typestore(ros1: bool = False):
     return default_typestore("noetic" if ros1 else "humble")
 
 
-def _to_obj(ts, msgtype: str, value):
+def to_obj(ts, msgtype: str, value):
     """Build a rosbags message object of ``msgtype`` from a nested dict."""
     fields = ts.fielddefs[msgtype][1]
     cls = ts.types[msgtype]
@@ -148,7 +148,7 @@ def _field_obj(ts, kind, spec, v):
             return "" if typ == "string" else (0.0 if typ.startswith("float") else 0)
         return v
     if kind == Nodetype.NAME:
-        return _to_obj(ts, spec, v or {})
+        return to_obj(ts, spec, v or {})
     if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
         (ekind, espec), n = spec
         if ekind == Nodetype.BASE:
@@ -158,7 +158,7 @@ def _field_obj(ts, kind, spec, v):
             dtype = {"float64": np.float64, "float32": np.float32, "uint8": np.uint8, "int32": np.int32}.get(typ, np.float64)
             arr = np.asarray(v if v is not None else ([0] * (n if kind == Nodetype.ARRAY else 0)), dtype=dtype)
             return arr
-        return [_to_obj(ts, espec, e) for e in (v or [])]
+        return [to_obj(ts, espec, e) for e in (v or [])]
     raise TypeError(f"unsupported field kind {kind}")
 
 
@@ -242,7 +242,7 @@ def _feed(w, ts, serialize, messages) -> None:
         c = conns.get(top)
         if c is None:
             c = conns[top] = w.add_connection(top, mt, typestore=ts)
-        w.write(c, t_ns, serialize(_to_obj(ts, mt, msg), mt))
+        w.write(c, t_ns, serialize(to_obj(ts, mt, msg), mt))
 
 
 def write_rosbag2(path: Path, sim, storage="sqlite3", message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, **_):
