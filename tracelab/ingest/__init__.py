@@ -56,7 +56,9 @@ and, where it applies, ``salvage`` and ``associated``. ``source`` of every detec
 from __future__ import annotations
 
 import builtins
+import difflib
 import fnmatch
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,7 +70,8 @@ from tracelab.ingest import mcap, rosbag, table, video
 from tracelab.ingest.mcap import MAGIC as MCAP_MAGIC
 from tracelab.ingest.summary import DEFAULT_CHUNK, Collector, Summary
 
-__all__ = ["open", "iter_chunks", "list_topics", "detect", "IngestResult", "Options", "ChunkStream", "FORMATS"]
+__all__ = ["open", "iter_chunks", "list_topics", "detect", "IngestResult", "Options", "ChunkStream", "FORMATS", "LIMITS",
+           "KNOWN_OPTIONS", "TIME_MODES"]
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm"}
 TABLE_SUFFIXES = {".csv", ".tsv", ".txt", ".parquet", ".pq", ".dat", ".ndjson"}
@@ -79,6 +82,39 @@ FORMATS = ("mcap", "bag", "rosbag2", "rosbag2-storage", "table", "parquet", "vid
 class IngestResult:
     detections: Detections
     summary: dict
+
+
+#: resource limits (options of the same names): far above any sane log, low enough that a
+#: crafted file cannot take the machine's memory (every import stays below ~500 MB)
+LIMITS = {
+    "max_chunk_bytes": 128 << 20,  # uncompressed bytes of one MCAP / ROS 1 bag chunk
+    "max_id_length": 1024,  # characters of a track id or a source name
+    "max_tracks": 1_000_000,  # distinct tracks of one ingest
+}
+
+_CORE = ("topics", "time", "id_field", "json_fields", "distro", "salvage", "chunk_size", "format")
+_ASSOC = ("gate", "birth_hits", "death_misses")
+_TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units", "nonfinite")
+_VIDEO = tuple(video.DEFAULTS) + ("roi", "homography", "fps", "chunk_frames")
+KNOWN_OPTIONS = _CORE + _ASSOC + _TABLE + tuple(LIMITS) + tuple(k for k in _VIDEO if k not in _ASSOC)
+TIME_MODES = ("auto", "detection", "header", "log")
+
+
+def _positive(name: str, v, integer: bool = False):
+    try:
+        ok = not isinstance(v, bool) and math.isfinite(float(v)) and float(v) > 0 and (not integer or float(v) == int(v))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise UsageError(f"ingest option {name} must be a {'whole ' if integer else ''}number > 0 (got {v!r})")
+    return int(v) if integer else float(v)
+
+
+def _unknown(keys) -> None:
+    k = sorted(keys)[0]
+    near = difflib.get_close_matches(k, KNOWN_OPTIONS, n=1, cutoff=0.6)
+    hint = f"did you mean '{near[0]}'?" if near else f"known: {', '.join(sorted(KNOWN_OPTIONS))}"
+    raise UsageError(f"unknown ingest option '{k}' ({hint})")
 
 
 @dataclass
@@ -95,34 +131,56 @@ class Options:
     extra: dict = field(default_factory=dict)  # passed to the video importer
     format: str | None = None
     labels: dict = field(default_factory=dict)  # path -> source label (see label_for)
-
-    _ASSOC = ("gate", "birth_hits", "death_misses")
-    _TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units")
+    limits: dict = field(default_factory=lambda: dict(LIMITS))
 
     @classmethod
     def from_kwargs(cls, kw: dict) -> "Options":
-        kw = dict(kw)
+        """Options from keywords, every one validated (:class:`UsageError`, one line)."""
+        kw = {k: v for k, v in dict(kw).items() if v is not None}
+        unknown = set(kw) - set(KNOWN_OPTIONS)
+        if unknown:
+            _unknown(unknown)
         o = cls()
         topics = kw.pop("topics", None)
         if isinstance(topics, str):
             topics = [topics]
+        if topics is not None and not all(isinstance(x, str) and x for x in topics):
+            raise UsageError(f"ingest option topics must be topic names or globs (got {topics!r})")
         o.topics = list(topics) if topics else None
         o.time = kw.pop("time", "auto") or "auto"
-        if o.time not in ("auto", "header", "log"):
-            raise UsageError(f"time must be 'auto', 'header' or 'log', not {o.time!r}")
+        if o.time not in TIME_MODES:
+            raise UsageError(f"time must be one of {', '.join(repr(m) for m in TIME_MODES)}, not {o.time!r}")
         o.id_field = kw.pop("id_field", None)
         o.json_fields = kw.pop("json_fields", None)
         o.distro = kw.pop("distro", None)
-        o.salvage = bool(kw.pop("salvage", False))
-        o.chunk_size = int(kw.pop("chunk_size", DEFAULT_CHUNK) or DEFAULT_CHUNK)
+        salvage = kw.pop("salvage", False)
+        if not isinstance(salvage, bool) and salvage not in (0, 1):
+            raise UsageError(f"ingest option salvage must be true or false (got {salvage!r})")
+        o.salvage = bool(salvage)
+        o.chunk_size = _positive("chunk_size", kw.pop("chunk_size", DEFAULT_CHUNK), integer=True)
         o.format = kw.pop("format", None)
-        for k in cls._ASSOC:
+        if o.format is not None and o.format not in FORMATS:
+            raise UsageError(f"unknown input format {o.format!r}; use one of {', '.join(FORMATS)}")
+        for k in LIMITS:
+            if k in kw:
+                o.limits[k] = _positive(k, kw.pop(k), integer=True)
+        for k in ("gate", "frame_rate", "fps"):
+            if k in kw:
+                kw[k] = _positive(k, kw[k])
+        for k in ("birth_hits", "death_misses"):
+            if k in kw:
+                kw[k] = _positive(k, kw[k], integer=True)
+        if kw.get("nonfinite", "error") not in ("error", "drop"):
+            raise UsageError(f"ingest option nonfinite must be 'error' or 'drop' (got {kw['nonfinite']!r})")
+        for k in _ASSOC:
             if k in kw:
                 o.association[k] = kw.pop(k)
-        for k in cls._TABLE:
+        for k in _TABLE:
             if k in kw:
                 o.table[k] = kw.pop(k)
         o.extra = kw
+        if kw:  # video options: checked here, before anything is read
+            video.check_options({k: v for k, v in kw.items() if k in video.DEFAULTS})
         return o
 
     def label_for(self, path) -> str:

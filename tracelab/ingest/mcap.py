@@ -18,18 +18,26 @@ goes to the adapter registered for its schema name (``tracelab.ingest.messages``
 
 from __future__ import annotations
 
-import io
 import json
-import os
-import struct
 from pathlib import Path
 from typing import Iterator
 
-import lz4.frame
-import zstandard
+from mcap.exceptions import EndOfFile, InvalidMagic, RecordLengthLimitExceeded
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema, Statistics
+from mcap.stream_reader import CRCValidationError
 
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError
+from tracelab.ingest.mcapio import (
+    MAGIC,
+    READ_ERRORS,
+    ChunkDamage,
+    chunk_data,
+    chunk_records,
+    footer_index,
+    stream_records,
+    summary_crc_ok,
+)
 from tracelab.ingest.messages import (
     TopicContext,
     fast_cdr,
@@ -42,8 +50,6 @@ from tracelab.ingest.messages import (
 from tracelab.ingest.summary import Collector, Summary
 
 __all__ = ["read", "list_topics", "MAGIC"]
-
-MAGIC = b"\x89MCAP0\r\n"
 
 def _first(e: BaseException) -> str:
     text = str(e).strip()
@@ -140,21 +146,14 @@ def _setup_channel(channel, schemas, path_name, opts, summary, cache) -> _Channe
     return ch
 
 
-_READ_ERRORS = (struct.error, EOFError, ValueError, KeyError, IndexError, MemoryError, OSError)
-
-
-_MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
-_U64 = struct.Struct("<Q")
-_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
-
-
 class _State:
-    """Per-file reading state shared by the chunked and unchunked paths."""
+    """Per-file reading state: schemas, channels and per-channel message counts."""
 
     def __init__(self, path: Path, opts, summary: Summary, collector: Collector):
         self.path, self.opts, self.summary, self.collector = path, opts, summary, collector
         self.schemas: dict = {}
         self.channels: dict[int, _Channel] = {}
+        self.counts: dict[int, int] = {}  # messages read per channel id (known or not)
         self.cache: dict = {}
         self.time_mode = opts.time
 
@@ -165,9 +164,18 @@ class _State:
         if rec.id not in self.channels:
             self.channels[rec.id] = _setup_channel(rec, self.schemas, self.opts.label_for(self.path), self.opts, self.summary, self.cache)
 
+    def record(self, rec) -> None:
+        if isinstance(rec, Message):
+            self.message(rec.channel_id, rec.log_time, rec.data)
+        elif isinstance(rec, Channel):
+            self.channel(rec)
+        elif isinstance(rec, Schema):
+            self.schema(rec)
+
     def message(self, channel_id: int, log_time: int, data) -> None:
         summary = self.summary
         summary.messages_read += 1
+        self.counts[channel_id] = self.counts.get(channel_id, 0) + 1
         ch = self.channels.get(channel_id)
         if ch is None:
             summary.skip("unknown_channel")
@@ -194,160 +202,159 @@ class _State:
             t = stamp * 1e-9
         self.collector.add(ch.source, ch.tstat, t, rows)
 
-    def chunk(self, data: bytes):
-        """Walk the records of a decompressed chunk (messages parsed in place); yields
-        whenever the collector has a full chunk of detections."""
-        # lazy: the mcap readers are only needed for MCAP inputs
-        from mcap.data_stream import ReadDataStream
-        from mcap.records import Channel, Schema
-        o, end = 0, len(data)
-        head = _MSG_HEAD.unpack_from
-        u64 = _U64.unpack_from
-        while o < end:
-            op = data[o]
-            (length,) = u64(data, o + 1)
-            body = o + 9
-            nxt = body + length
-            if nxt > end:
-                raise ValueError("record runs past the end of its chunk")
-            if op == _OP_MESSAGE:
-                cid, _seq, log_time, _pub = head(data, body)
-                self.message(cid, log_time, data[body + 22 : nxt])
-                if self.collector.ready():
-                    yield True
-            elif op == _OP_SCHEMA:
-                self.schema(Schema.read(ReadDataStream(io.BytesIO(data[body:nxt]))))
-            elif op == _OP_CHANNEL:
-                self.channel(Channel.read(ReadDataStream(io.BytesIO(data[body:nxt]))))
-            o = nxt
+
+def _framing_problem(e: BaseException, at: int) -> str:
+    if isinstance(e, EndOfFile):
+        return f"truncated: the file ends inside a record or before its DataEnd record (after byte {at})"
+    if isinstance(e, InvalidMagic):
+        return "bad magic: not the start of an MCAP file"
+    if isinstance(e, RecordLengthLimitExceeded):
+        return f"a record after byte {at} claims more bytes than the file holds"
+    if isinstance(e, CRCValidationError):
+        return "data section CRC mismatch (bytes outside the chunks changed)"
+    return f"unreadable record after byte {at} ({_first(e)})"
 
 
-_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
-_OP_FOOTER, _OP_CHUNK, _OP_DATA_END = 0x02, 0x06, 0x0F
+class _Damage:
+    """What a read lost: problems, chunks, bytes."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.problems: list[str] = []
+        self.chunks_read = 0
+        self.chunks_lost = 0
+        self.bytes_lost = 0
+        self.messages_lost: int | None = None
+
+    def add(self, problem: str, salvage: bool, path: Path, summary: Summary, messages: int) -> None:
+        self.problems.append(problem)
+        if not salvage:
+            self.report(path, summary, messages, salvage)
+
+    def report(self, path: Path, summary: Summary, messages: int, salvage: bool) -> None:
+        size, lost = self.size, min(self.bytes_lost, self.size)
+        summary.salvage = {
+            "path": str(path),
+            "error": self.problems[0],
+            "problems": self.problems[:20],
+            "bytes_read": size - lost,
+            "bytes_lost": lost,
+            "fraction_lost": round(lost / size, 4) if size else 0.0,
+            "messages_recovered": messages,
+            "chunks_read": self.chunks_read,
+            "chunks_lost": self.chunks_lost,
+            "messages_lost": self.messages_lost,
+        }
+        more = f" (+{len(self.problems) - 1} more)" if len(self.problems) > 1 else ""
+        lost_msgs = "an unknown number of" if self.messages_lost is None else str(self.messages_lost)
+        note = (
+            f"{path.name}: truncated or damaged MCAP ({self.problems[0]}{more}): recovered {messages} messages; "
+            f"lost {self.chunks_lost} chunk(s), {lost_msgs} message(s), {lost} bytes ({100.0 * lost / max(size, 1):.1f}% of the file)"
+        )
+        summary.warn(note)
+        if not salvage:
+            raise FormatError(note + "; pass --salvage (salvage=True) to accept what can be recovered")
 
 
-class _Damaged(Exception):
-    """The file ends (or breaks) before its data section does."""
-
-
-def _read_exact(f, n: int) -> bytes:
-    data = f.read(n)
-    if len(data) != n:
-        raise _Damaged(f"file ends inside a record ({len(data)} of {n} bytes)")
-    return data
-
-
-def _skip(f, n: int) -> None:
-    if f.seekable():
-        pos = f.tell()
-        end = f.seek(0, 2)
-        if pos + n > end:
-            raise _Damaged("file ends inside a record")
-        f.seek(pos + n)
-    else:
-        while n > 0:
-            got = len(f.read(min(n, 1 << 20)))
-            if not got:
-                raise _Damaged("file ends inside a record")
-            n -= got
-
-
-def _parse_chunk(body: bytes) -> bytes:
-    """The decompressed records of a Chunk record body."""
-    start, end, usize, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
-    o = _CHUNK_HEAD.size
-    comp = body[o : o + clen].decode()
-    o += clen
-    (dlen,) = _U64.unpack_from(body, o)
-    o += 8
-    if o + dlen > len(body):
-        raise _Damaged("chunk shorter than its header says")
-    raw = body[o : o + dlen]
-    if comp == "zstd":
-        return zstandard.decompress(raw, usize)
-    if comp == "lz4":
-        return lz4.frame.decompress(raw)
-    if comp == "":
-        return raw
-    raise _Damaged(f"unsupported chunk compression '{comp}'")
+def _resync(f, size: int, after: int, st: _State):
+    """Records from the first chunk that starts after byte ``after`` (from the summary's
+    chunk index), or None; registers the summary's schemas and channels."""
+    idx = footer_index(f, size)
+    if idx is None:
+        return None, size
+    nxt = next((s for s in idx.chunk_starts if s > after), None)
+    if nxt is None:
+        return None, size
+    for rec in idx.schemas.values():
+        st.schema(rec)
+    for rec in idx.channels.values():
+        st.channel(rec)
+    f.seek(nxt)
+    return stream_records(f, size, skip_magic=True), nxt
 
 
 def read(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
-    """Yield Detections chunks from an MCAP file (see module docstring).
-
-    One forward pass over the top-level records: Chunk records are read whole,
-    decompressed and walked; Schema / Channel / Message records outside chunks are parsed;
-    everything else is skipped, and reading stops at DataEnd (the summary section only
-    repeats what was read). A file that ends or breaks before DataEnd is damaged: every
-    complete chunk before the break has been delivered.
-    """
-    # lazy: the mcap readers are only needed for MCAP inputs
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Schema
-
-    zerr: tuple = (zstandard.ZstdError,)
-    errors = (_Damaged, struct.error, EOFError, ValueError, UnicodeDecodeError, IndexError, MemoryError) + zerr
-
+    """Yield Detections chunks from an MCAP file (see module docstring)."""
     path = Path(path)
     size = path.stat().st_size
+    limit = int(opts.limits["max_chunk_bytes"])
+    salvage = bool(opts.salvage)
     st = _State(path, opts, summary, collector)
-    good_pos = 0
-    damaged = None
+    dmg = _Damage(size)
+    m0 = summary.messages_read
+    stats = None
+    crcs = [0, 0]  # chunks with / without a CRC
+    summary_start = footer = None
     with path.open("rb") as f:
-        try:
-            if _read_exact(f, 8) != MAGIC:
-                raise _Damaged("bad magic")
-            good_pos = 8
-            while True:
-                head = f.read(9)
-                if not head:
-                    raise _Damaged("file ends before its DataEnd record")
-                if len(head) < 9:
-                    raise _Damaged("file ends inside a record header")
-                op = head[0]
-                (length,) = _U64.unpack_from(head, 1)
-                if length > size:
-                    raise _Damaged(f"record length {length} exceeds the file size")
-                if op == _OP_CHUNK:
-                    for _ in st.chunk(_parse_chunk(_read_exact(f, length))):
-                        yield collector.flush()
-                elif op == _OP_MESSAGE:
-                    body = _read_exact(f, length)
-                    cid, _seq, log_time, _pub = _MSG_HEAD.unpack_from(body, 0)
-                    st.message(cid, log_time, body[22:])
-                elif op == _OP_SCHEMA:
-                    st.schema(Schema.read(ReadDataStream(io.BytesIO(_read_exact(f, length)))))
-                elif op == _OP_CHANNEL:
-                    st.channel(Channel.read(ReadDataStream(io.BytesIO(_read_exact(f, length)))))
-                elif op in (_OP_DATA_END, _OP_FOOTER):
-                    good_pos = size
-                    break
-                else:
-                    _skip(f, length)
-                good_pos = f.tell()
-                if collector.ready():
-                    yield collector.flush()
-        except errors as e:
-            damaged = e
-    if damaged is not None:
-        lost = size - good_pos
-        summary.salvage = {
-            "path": str(path),
-            "error": f"{type(damaged).__name__}: {damaged}".strip(": ") if not isinstance(damaged, _Damaged) else str(damaged),
-            "bytes_read": good_pos,
-            "bytes_lost": lost,
-            "fraction_lost": round(lost / size, 4) if size else 0.0,
-            "messages_recovered": summary.messages_read,
-        }
-        note = (
-            f"{path.name}: truncated or damaged MCAP ({summary.salvage['error']}): recovered {summary.messages_read} "
-            f"messages from the complete chunks; lost the last {lost} bytes ({100.0 * lost / max(size, 1):.1f}% of the file)"
-        )
-        summary.warn(note)
-        if not opts.salvage:
-            if len(collector):
+        records = stream_records(f, size)
+        good = 0  # end of the last record read whole
+        while records is not None:
+            try:
+                rec = next(records)
+            except StopIteration:
+                break
+            except READ_ERRORS as e:
+                dmg.add(_framing_problem(e, good), salvage, path, summary, summary.messages_read - m0)
+                records, nxt = _resync(f, size, good, st)
+                dmg.bytes_lost += nxt - good
+                good = nxt
+                continue
+            if isinstance(rec, Chunk):
+                crcs[0 if rec.uncompressed_crc else 1] += 1
+                try:
+                    for r in chunk_records(chunk_data(rec, limit)):
+                        st.record(r)
+                        if collector.ready():
+                            yield collector.flush()
+                    dmg.chunks_read += 1
+                except ChunkDamage as e:
+                    dmg.chunks_lost += 1
+                    dmg.bytes_lost += f.tell() - good
+                    dmg.add(f"chunk {dmg.chunks_read + dmg.chunks_lost} (bytes {good}-{f.tell()}): {e}", salvage, path, summary,
+                            summary.messages_read - m0)
+            elif isinstance(rec, Statistics):
+                stats = rec
+            elif isinstance(rec, DataEnd):
+                summary_start = f.tell()
+            elif isinstance(rec, Footer):
+                footer = rec, f.tell()
+            else:
+                st.record(rec)
+            good = f.tell()
+            if collector.ready():
                 yield collector.flush()
-            raise FormatError(note + "; pass --salvage (salvage=True) to accept what was recovered")
+        if stats is not None and footer is not None and summary_start is not None:
+            if not summary_crc_ok(f, size, summary_start, footer[1], footer[0].summary_crc):
+                summary.warn(f"{path.name}: the MCAP summary section is damaged (CRC mismatch); the read was not cross-checked against it")
+                stats = None
+    read_n = summary.messages_read - m0
+    if stats is not None:
+        _cross_check(stats, st.counts, read_n, dmg, salvage, path, summary)
+    summary.inputs[-1]["integrity"] = {
+        "chunks_with_crc": crcs[0], "chunks_without_crc": crcs[1], "statistics_checked": stats is not None,
+    }
+    if dmg.problems:
+        dmg.report(path, summary, read_n, salvage)
+
+
+def _cross_check(stats, counts: dict, read_n: int, dmg: _Damage, salvage: bool, path: Path, summary: Summary) -> None:
+    """Compare what was read with the summary's Statistics record."""
+    expected = int(stats.message_count)
+    seen = dmg.chunks_read + dmg.chunks_lost
+    if read_n != expected or seen != int(stats.chunk_count):
+        dmg.messages_lost = max(expected - read_n, 0)
+        dmg.chunks_lost = max(dmg.chunks_lost, int(stats.chunk_count) - dmg.chunks_read)
+        if not dmg.problems:
+            dmg.add(f"the summary's Statistics record counts {expected} messages in {stats.chunk_count} chunks, "
+                    f"the data section holds {read_n} in {seen}", salvage, path, summary, read_n)
+        return
+    bad = sorted(cid for cid, n in stats.channel_message_counts.items() if counts.get(cid, 0) != n)
+    if bad and not dmg.problems:
+        dmg.messages_lost = 0
+        dmg.add(f"per-channel message counts differ from the summary's Statistics record (channel {bad[0]})",
+                salvage, path, summary, read_n)
+    elif dmg.problems:
+        dmg.messages_lost = max(expected - read_n, 0)
 
 
 def _skip_unhandled(ch: _Channel, summary: Summary) -> None:
@@ -361,52 +368,41 @@ def _skip_unhandled(ch: _Channel, summary: Summary) -> None:
 
 def list_topics(path: Path, opts) -> list[dict]:
     """Topics, types, message counts and adapter of an MCAP file (from its summary
-    section when present, otherwise by a streaming scan)."""
-    # lazy: the mcap readers are only needed for MCAP inputs
-    from mcap.reader import make_reader
-
+    section when present and intact, otherwise by a streaming scan that stops at damage)."""
     path = Path(path)
-    summary = None
-    try:
-        with path.open("rb") as f:
-            summary = make_reader(f).get_summary()
-    except Exception:
-        summary = None
-    rows = []
-    if summary is not None and summary.statistics is not None:
-        cache: dict = {}
-        for cid, ch in sorted(summary.channels.items()):
-            c = _setup_channel(ch, summary.schemas, path.name, opts, Summary(), cache)
-            rows.append(_row(c, summary.statistics.channel_message_counts.get(cid, 0)))
-        return rows
-    # no summary (truncated / streamed file): count by scanning
-    # lazy: the mcap readers are only needed for MCAP inputs
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Schema
-
-    # lazy: the mcap readers are only needed for MCAP inputs
-    from mcap.stream_reader import StreamReader
-
-    schemas, channels, counts, cache = {}, {}, {}, {}
-    s = Summary()
+    size = path.stat().st_size
+    cache: dict = {}
     with path.open("rb") as f:
-        it = StreamReader(f, record_size_limit=max(os.path.getsize(path), 1 << 20)).records
-        while True:
-            try:
-                rec = next(it)
-            except StopIteration:
-                break
-            except _READ_ERRORS + (McapError,):
-                break
-            except Exception:
-                break
+        idx = footer_index(f, size)
+        if idx is not None and idx.statistics is not None:
+            rows = []
+            for cid, ch in sorted(idx.channels.items()):
+                c = _setup_channel(ch, idx.schemas, path.name, opts, Summary(), cache)
+                rows.append(_row(c, idx.statistics.channel_message_counts.get(cid, 0)))
+            return rows
+        # no summary (truncated / streamed file): count by scanning
+        f.seek(0)
+        st = _State(path, opts, Summary(), Collector(Summary()))
+        limit = int(opts.limits["max_chunk_bytes"])
+
+        def count(rec):
             if isinstance(rec, Message):
-                counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
+                st.counts[rec.channel_id] = st.counts.get(rec.channel_id, 0) + 1
             elif isinstance(rec, Schema):
-                schemas.setdefault(rec.id, rec)
-            elif isinstance(rec, Channel) and rec.id not in channels:
-                channels[rec.id] = _setup_channel(rec, schemas, path.name, opts, s, cache)
-    return [_row(c, counts.get(cid, 0)) for cid, c in sorted(channels.items())]
+                st.schema(rec)
+            elif isinstance(rec, Channel) and rec.id not in st.channels:
+                st.channels[rec.id] = _setup_channel(rec, st.schemas, path.name, opts, st.summary, cache)
+
+        try:
+            for rec in stream_records(f, size):
+                if isinstance(rec, Chunk):
+                    for r in chunk_records(chunk_data(rec, limit)):
+                        count(r)
+                else:
+                    count(rec)
+        except (ChunkDamage,) + READ_ERRORS:
+            pass
+    return [_row(c, st.counts.get(cid, 0)) for cid, c in sorted(st.channels.items())]
 
 
 def _row(c: _Channel, count: int) -> dict:

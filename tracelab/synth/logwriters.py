@@ -26,11 +26,13 @@ The labels sidecar is written by ``tracelab.synth.writers`` (the simulator's reg
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 
 from tracelab.errors import UsageError
+from tracelab.ingest.messages import default_typestore
 
 __all__ = ["LOG_WRITERS", "frames", "write_mcap", "write_mcap_json", "write_bag", "write_rosbag2"]
 
@@ -123,8 +125,6 @@ def _messages(det, message, frame_id, topic, empty_ids, hypotheses):
 
 
 def _typestore(ros1: bool = False):
-    from tracelab.ingest.messages import default_typestore
-
     return default_typestore("noetic" if ros1 else "humble")
 
 
@@ -140,6 +140,7 @@ def to_obj(ts, msgtype: str, value):
 
 
 def _field_obj(ts, kind, spec, v):
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
     from rosbags.interfaces import Nodetype
 
     if kind == Nodetype.BASE:
@@ -162,15 +163,19 @@ def _field_obj(ts, kind, spec, v):
     raise TypeError(f"unsupported field kind {kind}")
 
 
-def write_mcap(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, chunk_size=1 << 20, **_):
-    """MCAP with ROS 2 CDR messages, written by ``mcap_ros2.writer`` (``chunk_size`` bytes a chunk)."""
+def write_mcap(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, chunk_size=1 << 20,
+               compression="zstd", **_):
+    """MCAP with ROS 2 CDR messages, written by ``mcap_ros2.writer`` (``chunk_size`` bytes a chunk,
+    ``compression`` ``"zstd"``, ``"lz4"`` or ``"none"``)."""
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
+    from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
 
     message = _check_message(message)
     ts = _typestore()
     path = Path(path)
     with path.open("wb") as f:
-        w = Writer(f, chunk_size=int(chunk_size))
+        w = Writer(f, chunk_size=int(chunk_size), compression=CompressionType[str(compression).upper()])
         schemas = {}
         for top, mt, t_ns, msg in _messages(_det(sim), message, frame_id, topic, empty_ids, hypotheses):
             sch = schemas.get(mt)
@@ -202,6 +207,7 @@ def _jsonschema(msgtype: str) -> bytes:
 
 def write_mcap_json(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, **_):
     """MCAP with JSON messages (``jsonschema`` schemas), written by ``mcap.writer``."""
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
     from mcap.writer import Writer
 
     message = _check_message(message)
@@ -223,6 +229,7 @@ def write_mcap_json(path: Path, sim, message="detection2darray", frame_id="map",
 
 def write_bag(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, **_):
     """ROS 1 bag, written by ``rosbags.rosbag1.Writer`` (definitions stored in the bag)."""
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
     from rosbags.rosbag1 import Writer
 
     message = _check_message(message)
@@ -247,8 +254,7 @@ def _feed(w, ts, serialize, messages) -> None:
 
 def write_rosbag2(path: Path, sim, storage="sqlite3", message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, **_):
     """rosbag2 directory (metadata.yaml + storage file), written by ``rosbags.rosbag2.Writer``."""
-    import shutil
-
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     message = _check_message(message)

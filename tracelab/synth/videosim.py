@@ -98,7 +98,7 @@ def top_down_homography(bounds, size) -> np.ndarray:
 def perspective_homography(bounds, size, tilt: float = 0.45) -> np.ndarray:
     """World -> pixel matrix of an oblique view: the top-down view of ``bounds`` warped so
     that the far (top) edge is ``1 - tilt`` times as wide as the near one."""
-    import cv2
+    import cv2  # lazy: OpenCV is heavy and only needed to render video
 
     w, h = size
     W = top_down_homography(bounds, size)
@@ -150,7 +150,7 @@ def _tracks_from(sim_or_tracks):
 
 # ----------------------------------------------------------------------------- rendering
 def _background(size, W, rng, bounds):
-    import cv2
+    import cv2  # lazy: OpenCV is heavy and only needed to render video
 
     w, h = size
     low = rng.normal(0, 1, (h // 40 + 2, w // 40 + 2)).astype(np.float32)
@@ -235,7 +235,7 @@ def render_video(path, sim_or_tracks, *, size=(640, 480), homography=None, bound
         that would come closer than ``margin`` [m] to a vehicle already kept (their ids
         are in ``truth.dropped``).  ``"keep"`` renders them all.
     """
-    import cv2
+    import cv2  # lazy: OpenCV is heavy and only needed to render video
 
     path = Path(path)
     w, h = (int(size[0]), int(size[1]))

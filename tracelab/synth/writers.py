@@ -23,7 +23,7 @@ from typing import Callable
 from tracelab.errors import UsageError
 from tracelab.ingest.tableio import write_detections
 
-__all__ = ["WRITERS", "PROVIDERS", "get_writer", "available_formats", "format_for_path", "DEFAULT_FORMAT"]
+__all__ = ["WRITERS", "PROVIDERS", "get_writer", "available_formats", "format_for_path", "check_output_name", "DEFAULT_FORMAT"]
 
 DEFAULT_FORMAT = "parquet"
 
@@ -88,16 +88,37 @@ def get_writer(fmt: str) -> Callable:
     return writers[fmt]
 
 
-def format_for_path(path) -> str:
-    """The format implied by an output path's suffix (``.csv`` -> csv, ``.parquet`` ->
-    parquet, ``.mcap`` -> mcap, ...), :data:`DEFAULT_FORMAT` when the suffix says nothing."""
-    name = Path(path).name.lower()
-    if name.endswith(".csv.gz"):
-        return "csv"
+def _suffixes() -> dict[str, str]:
     suffixes = dict(_KNOWN_SUFFIXES)
     suffixes.update(_SUFFIXES)
     for module, _ in PROVIDERS:
         mod = _provider(module)
         if mod is not None:
             suffixes.update({k.lower(): v for k, v in (getattr(mod, "SUFFIXES", None) or {}).items()})
-    return suffixes.get(Path(name).suffix, DEFAULT_FORMAT)
+    return suffixes
+
+
+def check_output_name(path, fmt: str) -> None:
+    """Refuse an output name whose suffix belongs to no format or to another one than ``fmt``
+    (``out.txt`` would get Parquet bytes); names without a suffix are accepted."""
+    name = Path(path).name.lower()
+    suffix = ".csv" if name.endswith(".csv.gz") else Path(name).suffix
+    if not suffix:
+        return
+    suffixes = _suffixes()
+    own = sorted(s for s, f in suffixes.items() if f == fmt)
+    if suffix in own or not own:
+        return
+    if suffix not in suffixes:
+        raise UsageError(f"cannot write {fmt} to '{Path(path).name}': '{suffix}' is not an output suffix "
+                         f"(use {' or '.join(own)}, or another format with --format)")
+    raise UsageError(f"'{Path(path).name}' names a {suffixes[suffix]} file but the format is {fmt}: use {' or '.join(own)}")
+
+
+def format_for_path(path) -> str:
+    """The format implied by an output path's suffix (``.csv`` -> csv, ``.parquet`` ->
+    parquet, ``.mcap`` -> mcap, ...), :data:`DEFAULT_FORMAT` when the suffix says nothing."""
+    name = Path(path).name.lower()
+    if name.endswith(".csv.gz"):
+        return "csv"
+    return _suffixes().get(Path(name).suffix, DEFAULT_FORMAT)

@@ -89,6 +89,7 @@ def run(args, console) -> int:
     out = Path(args.out)
     fmt = args.fmt or writers.format_for_path(out)
     write = writers.get_writer(fmt)
+    writers.check_output_name(out, fmt)
     sim = simulate(
         n_tracks=args.tracks, seed=args.seed, approaches=args.approaches, realistic=args.realistic, rate=args.rate, **params
     )
