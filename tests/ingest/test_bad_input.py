@@ -16,6 +16,10 @@ import numpy as np
 import pytest
 
 import tracelab.ingest as ingest
+from tests.ingest.fuzzing import FAILURES as FUZZ_FAILURES
+from tests.ingest.fuzzing import FORMATS as FUZZ_FORMATS
+from tests.ingest.fuzzing import OUTCOMES as FUZZ_OUTCOMES
+from tests.ingest.fuzzing import Fuzzer
 from tracelab.cli.app import main
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError
@@ -470,51 +474,29 @@ def test_mcap_channel_problems_reported_per_topic(tmp_path):
     assert rows["/raw"]["adapter"] is None and rows["/tracks"]["adapter"] == "vision_msgs/Detection2DArray"
 
 
-SAMPLES = Path(__file__).resolve().parents[2] / "sample_logs"
+@pytest.mark.parametrize("name", FUZZ_FORMATS)
+def test_damaged_files_fuzz(tmp_path, name):
+    """Seeded mutants (truncate, flip, zero, duplicate, huge length; a stable seed per file
+    and mutant, the same under every PYTHONHASHSEED): each ends in a one-line error, the
+    original detections, or a change the summary reports; never a traceback, a hang or a
+    silent change (bench/fuzz.py runs thousands and prints the table)."""
+    fz = Fuzzer(name, tmp_path)
+    outcomes = [fz.run(trial) for trial in range(20)]
+    bad = [(k, o, d) for k, o, d in outcomes if o in FUZZ_FAILURES]
+    assert not bad, bad
+    assert {o for _, o, _ in outcomes} <= set(FUZZ_OUTCOMES)
 
 
-@pytest.mark.parametrize(
-    "name",
-    ["small.mcap", "small-json.mcap", "small.bag", "small_rosbag2_sqlite", "small_rosbag2_mcap", "small.csv", "small.parquet"],
-)
-def test_damaged_files_never_raise_anything_but_user_errors(tmp_path, name):
-    """Random truncations, byte flips and zeroed runs: a TracelabError or a result, never
-    any other exception."""
-    import random
-    import shutil
+def test_fuzz_seeds_are_stable():
+    """The seed of a mutant does not depend on the process (hash() would)."""
+    import subprocess
+    import sys
 
-    from tracelab.errors import TracelabError
-
-    rng = random.Random(hash(name) & 0xFFFF)
-    src = SAMPLES / name
-    for trial in range(25):
-        if src.is_dir():
-            target_dir = tmp_path / f"d{trial}"
-            shutil.copytree(src, target_dir)
-            victim = next(f for f in target_dir.iterdir() if f.suffix in (".db3", ".mcap"))
-            path = target_dir
-        else:
-            victim = path = tmp_path / f"f{trial}{src.suffix}"
-            shutil.copy(src, victim)
-        d = bytearray(victim.read_bytes())
-        kind = trial % 3
-        if kind == 0:
-            d = d[: rng.randrange(1, len(d))]
-        elif kind == 1:
-            for _ in range(rng.randint(1, 20)):
-                d[rng.randrange(len(d))] = rng.randrange(256)
-        else:
-            i = rng.randrange(len(d))
-            n = min(len(d) - i, rng.randint(10, 500))
-            d[i : i + n] = bytes(n)
-        victim.write_bytes(bytes(d))
-        for salvage in (False, True):
-            try:
-                res = ingest.open(path, salvage=salvage)
-            except TracelabError as e:
-                assert str(e).strip() and "\n" not in str(e).strip()
-            else:
-                assert res.summary["detections"] == len(res.detections)
+    code = "from tests.ingest.fuzzing import seed_for; print(seed_for('small.mcap', 3))"
+    root = Path(__file__).resolve().parents[2]
+    got = {subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                          env={"PYTHONHASHSEED": str(h), "PATH": "/usr/bin:/bin"}).stdout.strip() for h in (0, 7, 10)}
+    assert len(got) == 1 and got != {""}
 
 
 def test_rosbag2_metadata_promises_more_than_storage_holds(tmp_path):
