@@ -89,7 +89,7 @@ class IngestResult:
 LIMITS = {
     "max_chunk_bytes": 128 << 20,  # uncompressed bytes of one MCAP / ROS 1 bag chunk
     "max_id_length": 1024,  # characters of a track id or a source name
-    "max_tracks": 1_000_000,  # distinct tracks of one ingest
+    "max_tracks": 500_000,  # distinct tracks of one ingest (~300 bytes of bookkeeping each)
 }
 
 _CORE = ("topics", "time", "id_field", "json_fields", "distro", "salvage", "chunk_size", "format")
@@ -271,7 +271,9 @@ class ChunkStream:
             raise UsageError("no input paths given")
         self.opts = Options.from_kwargs(options)
         self._summary = Summary()
-        self._collector = Collector(self._summary, self.opts.chunk_size, self.opts.association)
+        lim = self.opts.limits
+        self._collector = Collector(self._summary, self.opts.chunk_size, self.opts.association,
+                                    max_id_length=lim["max_id_length"], max_tracks=lim["max_tracks"])
         self._gen = self._run()
 
     @property

@@ -23,11 +23,14 @@ directly (and a warning says so). A sqlite storage that rosbags cannot open at a
 
 from __future__ import annotations
 
+import bz2
 import sqlite3
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import lz4.frame
 import yaml
 
 from tracelab.data.detections import Detections
@@ -147,7 +150,56 @@ class _Opened:
         return self.reader.messages(connections=conns)
 
 
-def _open(path: Path, fmt: str, summary: Summary) -> _Opened:
+def _chunk_size(f, pos: int) -> int | None:
+    """The uncompressed ``size`` field of the ROS 1 bag chunk record at ``pos``."""
+    f.seek(pos)
+    head = f.read(4)
+    if len(head) != 4:
+        return None
+    (n,) = struct.unpack("<I", head)
+    fields = f.read(min(n, 4096))
+    i = 0
+    while i + 4 <= len(fields):
+        (k,) = struct.unpack_from("<I", fields, i)
+        name, _, value = fields[i + 4 : i + 4 + k].partition(b"=")
+        if name == b"size" and len(value) == 4:
+            return struct.unpack("<I", value)[0]
+        i += 4 + k
+    return None
+
+
+def _bounded(decompressor, size: int, limit: int, where: str):
+    """A chunk decompressor that never returns (or allocates) more than the chunk's ``size``."""
+    kind = getattr(decompressor, "__module__", "") or ""
+
+    def run(data: bytes) -> bytes:
+        if "lz4" in kind:
+            out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
+        elif "bz2" in kind:
+            out = bz2.BZ2Decompressor().decompress(data, max_length=size + 1)
+        else:
+            out = decompressor(data)
+        if len(out) != size:
+            raise FormatError(f"{where}: a chunk decompresses to {'more than ' if len(out) > size else ''}{len(out)} bytes, its header says {size}")
+        return out
+
+    if size > limit:
+        raise FormatError(f"{where}: a chunk claims {size} uncompressed bytes, over the limit max_chunk_bytes={limit} "
+                          "(raise it with --ingest-option max_chunk_bytes=N if the bag is genuine)")
+    return run
+
+
+def _bound_chunks(reader, path: Path, limit: int) -> None:
+    """Replace each chunk's decompressor by one bounded by the chunk's declared size."""
+    with Path(path).open("rb") as f:
+        for pos, ch in list(reader.chunks.items()):
+            size = _chunk_size(f, pos)
+            if size is None:
+                raise FormatError(f"{path}: a chunk record at byte {pos} has no size field (damaged bag)")
+            reader.chunks[pos] = ch._replace(decompressor=_bounded(ch.decompressor, size, limit, str(path)))
+
+
+def _open(path: Path, fmt: str, summary: Summary, limit: int = 1 << 62) -> _Opened:
     # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.rosbag1 import Reader as Reader1
     from rosbags.rosbag2 import Reader as Reader2
@@ -158,6 +210,11 @@ def _open(path: Path, fmt: str, summary: Summary) -> _Opened:
             r.open()
         except Exception as e:  # ReaderError, struct.error, AssertionError, ... on a damaged bag
             raise FormatError(f"{path}: cannot read the ROS 1 bag, it is truncated or damaged ({_msg(e)}); reindex it with 'rosbag reindex' first") from None
+        try:
+            _bound_chunks(r, path, limit)
+        except BaseException:
+            r.close()
+            raise
         return _Opened(r, "rosbag1", r.close)
     target = path
     if fmt == "rosbag2" and not (path / "metadata.yaml").exists():
@@ -279,7 +336,7 @@ def _setup(conns, base: str, ros1: bool, opts, summary: Summary, cache: dict) ->
 def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
     path = Path(path)
     ros1 = fmt == "bag"
-    opened = _open(path, fmt, summary)
+    opened = _open(path, fmt, summary, int(opts.limits["max_chunk_bytes"]))
     summary.inputs[-1]["reader"] = opened.how
     cache: dict = {}
     try:

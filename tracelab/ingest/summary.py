@@ -16,6 +16,7 @@ import math
 import numpy as np
 
 from tracelab.data.detections import Detections
+from tracelab.errors import InputError
 from tracelab.ingest.associate import Associator
 
 __all__ = ["Summary", "Collector", "DEFAULT_CHUNK"]
@@ -121,24 +122,39 @@ class _AssocState:
 class Collector:
     """Accumulates rows into Detections chunks of about ``chunk_size`` rows."""
 
-    def __init__(self, summary: Summary, chunk_size: int = DEFAULT_CHUNK, association: dict | None = None):
+    def __init__(self, summary: Summary, chunk_size: int = DEFAULT_CHUNK, association: dict | None = None,
+                 max_id_length: int = 1024, max_tracks: int = 500_000):
         self.summary = summary
         self.chunk_size = int(chunk_size)
         self.association = dict(association or {})
+        self.max_id_length = int(max_id_length)
+        self.max_tracks = int(max_tracks)
         self._t: list[float] = []
         self._id: list[str] = []
         self._x: list[float] = []
         self._y: list[float] = []
         self._src: list[str] = []
-        self._intern: dict[str, str] = {}
-        self._last_t: dict[tuple[str, str], float] = {}
-        self._id_first_source: dict[str, str] = {}
+        self._strings: dict[str, str] = {}
+        self._last_t: dict[str, dict[str, float]] = {}  # source -> track id -> last time
         self._assoc: dict[str, _AssocState] = {}
+
+    def intern(self, s: str, what: str = "track id") -> str:
+        """The one shared object for string ``s`` (checked against ``max_id_length``)."""
+        got = self._strings.get(s)
+        if got is None:
+            if len(s) > self.max_id_length:
+                raise InputError(f"a {what} of {len(s)} characters ('{s[:40]}...') exceeds the limit max_id_length={self.max_id_length} "
+                                 "(raise it with --ingest-option max_id_length=N if the log is genuine)")
+            got = self._strings[s] = s
+        return got
 
     def _new_track(self, key: tuple[str, str]) -> None:
         src, tid = key
-        first = self._id_first_source.setdefault(tid, src)
-        if first != src:
+        if self.summary.tracks >= self.max_tracks:
+            raise InputError(f"more than {self.max_tracks} distinct tracks: over the limit max_tracks "
+                             "(raise it with --ingest-option max_tracks=N if the log is genuine)")
+        first = next((s for s, seen in self._last_t.items() if s != src and tid in seen), None) if len(self._last_t) > 1 else None
+        if first is not None:
             self.summary.duplicate_ids_across_sources += 1
             self.summary.warn(
                 f"track id '{tid}' occurs in more than one source (e.g. '{first}' and '{src}'); "
@@ -154,12 +170,14 @@ class Collector:
             if source in self._assoc and math.isfinite(t):  # an empty frame: misses for live tracks
                 self._associate(source, tstat, t, [])
             return 0
-        intern = self._intern
-        source = intern.setdefault(source, source)
+        intern = self._strings
+        source = self.intern(source, "source name") if source not in intern else intern[source]
         isfinite = math.isfinite
         kept = 0
         unassoc = None
-        last = self._last_t
+        last = self._last_t.get(source)
+        if last is None:
+            last = self._last_t[source] = {}
         if not isfinite(t):
             self.summary.drop("nonfinite_time", len(rows))
             return 0
@@ -172,14 +190,13 @@ class Collector:
                     unassoc = []
                 unassoc.append((x, y))
                 continue
-            tid = intern.setdefault(tid, tid)
-            key = (source, tid)
-            prev = last.get(key)
+            tid = intern.get(tid) or self.intern(tid)
+            prev = last.get(tid)
             if prev is None:
-                self._new_track(key)
+                self._new_track((source, tid))
             elif t < prev:
                 self.summary.non_monotonic_times += 1
-            last[key] = t
+            last[tid] = t
             self._t.append(t)
             self._id.append(tid)
             self._x.append(x)
@@ -208,13 +225,13 @@ class Collector:
         n = len(det)
         if not n:
             return
-        intern = self._intern
+        intern = self._strings
         for tid, t, x, y in zip(det.track_id.tolist(), det.t.tolist(), det.x.tolist(), det.y.tolist()):
-            tid = intern.setdefault(tid, tid)
-            key = (source, tid)
-            if key not in self._last_t:
-                self._new_track(key)
-            self._last_t[key] = t
+            tid = intern.get(tid) or self.intern(tid)
+            last = self._last_t.setdefault(source, {})
+            if tid not in last:
+                self._new_track((source, tid))
+            last[tid] = t
             self._t.append(t)
             self._id.append(tid)
             self._x.append(x)
@@ -273,10 +290,10 @@ class Collector:
         if not keep.all():
             t, tid, x, y = t[keep], tid[keep], x[keep], y[keep]
             n = t.shape[0]
-        source = self._intern.setdefault(source, source)
-        intern = self._intern
+        source = self.intern(source, "source name")
+        intern = self._strings
         ids = np.empty(n, dtype=object)
-        ids[:] = [intern.setdefault(v, v) for v in tid.tolist()]
+        ids[:] = [intern.get(v) or self.intern(v) for v in tid.tolist()]
         # track bookkeeping on the distinct ids of this chunk
         if n:
             uniq, first_idx, inv = np.unique(ids.astype(str), return_index=True, return_inverse=True)
@@ -288,15 +305,15 @@ class Collector:
             # per-track first / last times for the cross-chunk check
             starts = np.flatnonzero(np.concatenate([[True], ~same]))
             ends = np.append(starts[1:], n) - 1
+            last = self._last_t.setdefault(source, {})
             for k, u in enumerate(uniq.tolist()):
                 tid_obj = ids[first_idx[k]]
-                key = (source, tid_obj)
-                prev = self._last_t.get(key)
+                prev = last.get(tid_obj)
                 if prev is None:
-                    self._new_track(key)
+                    self._new_track((source, tid_obj))
                 elif ts[starts[k]] < prev:
                     self.summary.non_monotonic_times += 1
-                self._last_t[key] = float(ts[ends[k]])
+                last[tid_obj] = float(ts[ends[k]])
         src = np.empty(n, dtype=object)
         src[:] = source
         tstat["detections"] += n

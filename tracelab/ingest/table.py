@@ -32,6 +32,7 @@ from typing import Iterator
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
@@ -234,13 +235,56 @@ def _id_strings(col) -> np.ndarray:
     return np.array(["" if v is None else str(v) for v in arr.tolist()], dtype=object)
 
 
-def _batches(path: Path, lay: dict, chunk: int) -> Iterator[dict]:
+def _check_row_groups(path: Path, pf, limit: int) -> None:
+    """Refuse a Parquet row group whose column chunk decompresses to more than ``limit`` bytes."""
+    md = pf.metadata
+    for g in range(md.num_row_groups):
+        rg = md.row_group(g)
+        for c in range(rg.num_columns):
+            size = rg.column(c).total_uncompressed_size
+            if size > limit:
+                raise FormatError(f"{path}: column '{rg.column(c).path_in_schema}' of row group {g} holds {size} uncompressed bytes, "
+                                  f"over the limit max_chunk_bytes={limit} (raise it with --ingest-option max_chunk_bytes=N if genuine)")
+
+
+def _column(col, max_len: int, path: Path, name: str) -> np.ndarray:
+    """A column as numpy; strings (plain or dictionary-encoded) checked against ``max_len``
+    before any Python string is made, dictionary values shared (one object per distinct id)."""
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    typ = col.type
+    if pa.types.is_dictionary(typ):
+        values = col.dictionary
+        _check_lengths(values, max_len, path, name)
+        vals = values.to_numpy(zero_copy_only=False)
+        idx = col.indices.to_numpy(zero_copy_only=False)
+        if col.null_count:
+            vals = np.append(vals.astype(object), None)
+            idx = np.where(col.is_null().to_numpy(zero_copy_only=False), len(vals) - 1, idx)
+        return vals[idx.astype(np.int64)]
+    if pa.types.is_string(typ) or pa.types.is_large_string(typ) or pa.types.is_binary(typ) or pa.types.is_large_binary(typ):
+        _check_lengths(col, max_len, path, name)
+    return col.to_numpy(zero_copy_only=False)
+
+
+def _check_lengths(arr, max_len: int, path: Path, name: str) -> None:
+    if len(arr) == 0:
+        return
+    longest = pc.max(pc.binary_length(arr)).as_py() or 0
+    if longest > max_len:
+        raise InputError(f"{path}: column '{name}' holds a value of {longest} bytes, over the limit max_id_length={max_len} "
+                         "(raise it with --ingest-option max_id_length=N if genuine)")
+
+
+def _batches(path: Path, lay: dict, chunk: int, limits: dict) -> Iterator[dict]:
     """Yield dicts of numpy columns t, id, x, y[, source]."""
     wanted = {k: lay[k] for k in ("t", "id", "x", "y", "source") if lay.get(k)}
     if lay["kind"] == "parquet":
-        pf = pq.ParquetFile(path)
+        strings = [wanted[k] for k in ("id", "source") if k in wanted]
+        pf = pq.ParquetFile(path, read_dictionary=strings)
+        _check_row_groups(path, pf, limits["max_chunk_bytes"])
         for b in pf.iter_batches(batch_size=chunk, columns=list(dict.fromkeys(wanted.values()))):
-            yield {k: b.column(v).to_numpy(zero_copy_only=False) for k, v in wanted.items()}
+            yield {k: _column(b.column(v), limits["max_id_length"], path, v) for k, v in wanted.items()}
         return
     if lay["header"] and lay["delimiter"]:
         types = {wanted["id"]: pa.string()}
@@ -255,7 +299,7 @@ def _batches(path: Path, lay: dict, chunk: int) -> Iterator[dict]:
             convert_options=pacsv.ConvertOptions(column_types=types, include_columns=list(dict.fromkeys(wanted.values())), strings_can_be_null=False),
         )
         for b in reader:
-            yield {k: b.column(v).to_numpy(zero_copy_only=False) for k, v in wanted.items()}
+            yield {k: _column(b.column(v), limits["max_id_length"], path, v) for k, v in wanted.items()}
         return
     # whitespace-separated text (with or without a header line)
     idx = {k: lay["names"].index(v) for k, v in wanted.items()}
@@ -334,7 +378,7 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
     base = opts.label_for(path)
     tstat = summary.topic(base, "", f"table:{lay['preset']}", lay["preset"])
     try:
-        for b in _batches(path, lay, max(1024, opts.chunk_size)):
+        for b in _batches(path, lay, max(1024, opts.chunk_size), opts.limits):
             n = len(b["t"])
             summary.messages_read += n
             tstat["messages"] += n

@@ -29,11 +29,17 @@ def register(sub, common) -> None:
     p.add_argument("--list", action="store_true", help="list topics, types, counts and adapters; read no messages")
     p.add_argument("--json", action="store_true", help="print the summary (or --list) as JSON on stdout")
     p.add_argument("--topics", nargs="+", default=None, metavar="TOPIC", help="topic names or globs to read (default: all)")
-    p.add_argument("--time", choices=["auto", "header", "log"], default="auto", help="timestamps: header stamp, log time, or auto (header when present)")
+    p.add_argument("--time", choices=["auto", "detection", "header", "log"], default="auto",
+                   help="timestamps: each detection's own header stamp, the message (array) header stamp, the log time, "
+                   "or auto (the detection's stamp when set, else the message's, else log time)")
     p.add_argument("--id-field", default=None, help="field path with the track id of per-object messages (e.g. header.frame_id); default: from the topic name")
     p.add_argument("--json-fields", default=None, metavar="MAP", help="field paths for JSON messages without an adapter: list=objects,id=id,x=pos.x,y=pos.y[,t=stamp]")
     p.add_argument("--distro", default=None, help="ROS distro typestore for logs without stored definitions (humble, jazzy, noetic, ...)")
     p.add_argument("--salvage", action="store_true", help="accept what can be recovered from a truncated MCAP")
+    p.add_argument("--max-chunk-bytes", type=int, default=None, metavar="N",
+                   help="refuse MCAP / bag chunks and Parquet column chunks larger than this once decompressed (default 128 MiB)")
+    p.add_argument("--max-id-length", type=int, default=None, metavar="N", help="refuse track ids / sources longer than this (default 1024)")
+    p.add_argument("--max-tracks", type=int, default=None, metavar="N", help="refuse more distinct tracks than this (default 500000)")
     p.add_argument("--format", dest="input_format", default=None, help="force the input format (mcap, bag, rosbag2, rosbag2-storage, table, parquet, video)")
     g = p.add_argument_group("tables")
     g.add_argument("--preset", choices=["canonical", "interaction", "frames", "columns"], default=None, help="table layout (default: detected from the header)")
@@ -41,6 +47,8 @@ def register(sub, common) -> None:
     g.add_argument("--time-unit", choices=["s", "ms", "us", "ns", "frame"], default=None, help="unit of the time column")
     g.add_argument("--frame-rate", type=float, default=None, help="frames per second (frame-numbered tables)")
     g.add_argument("--units", default=None, help="position unit to record in the summary (m, px, ...)")
+    g.add_argument("--nonfinite", choices=["error", "drop"], default=None,
+                   help="table rows with NaN/inf t, x or y: error (default) or drop and count them")
     g.add_argument("--delimiter", default=None, help="column delimiter (default: detected; 'tab', 'space')")
     v = p.add_argument_group("video")
     v.add_argument("--homography", default=None, metavar="POINTS_OR_FILE",
@@ -69,7 +77,7 @@ def _options(args) -> dict:
         "format": args.input_format,
     }
     for k in ("preset", "columns", "time_unit", "frame_rate", "units", "delimiter", "gate", "birth_hits", "death_misses",
-              "homography", "roi", "subtractor"):
+              "homography", "roi", "subtractor", "nonfinite", "max_chunk_bytes", "max_id_length", "max_tracks"):
         v = getattr(args, k)
         if v is not None:
             o[k] = v
