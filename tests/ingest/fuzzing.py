@@ -110,6 +110,9 @@ def _reported(s: dict, ref: dict) -> bool:
         for k, v in (s.get(key) or {}).items():
             if v > (ref.get(key) or {}).get(k, 0):
                 return True
+    for key in ("duplicate_rows", "non_monotonic_times", "duplicate_ids_across_sources"):
+        if (s.get(key) or 0) > (ref.get(key) or 0):
+            return True
     return bool(set(s.get("warnings", [])) - set(ref.get("warnings", [])))
 
 

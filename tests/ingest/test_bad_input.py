@@ -362,7 +362,9 @@ def test_nonfinite_positions_dropped_and_counted(tmp_path):
 def test_nonfinite_in_tables(tmp_path):
     p = tmp_path / "nan.csv"
     p.write_text("t,track_id,x,y\n0,a,1,2\n0.1,a,nan,2\n0.2,a,inf,3\n0.3,a,4,5\n")
-    res = ingest.open(p)
+    with pytest.raises(InputError, match="row 2 .*--nonfinite drop"):  # the documented default: error
+        ingest.open(p)
+    res = ingest.open(p, nonfinite="drop")
     assert res.summary["rows_dropped"] == {"nonfinite_position": 2} and len(res.detections) == 2
 
 

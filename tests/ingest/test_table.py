@@ -118,3 +118,53 @@ def test_parquet_schema_version_checked(tmp_path):
     pq.write_table(tbl, p)
     with pytest.raises(FormatError, match="detections/9"):
         ingest.open(p)
+
+
+# honest tables (issue 14) ------------------------------------------------------------------
+
+
+def test_csv_cut_inside_a_number_drops_and_reports_the_partial_row(tmp_path):
+    from tracelab.ingest import open as ingest_open
+
+    p = tmp_path / "cut.csv"
+    p.write_text("t,track_id,x,y\n0,a,1,2\n0.1,a,3,2\n0.2,a,12.3,4")  # cut from '...,4.25\n'
+    res = ingest_open(p)
+    assert len(res.detections) == 2 and res.summary["rows_dropped"] == {"partial_final_row": 1}
+    assert any("ends inside its last row" in w for w in res.summary["warnings"])
+    whole = tmp_path / "whole.csv"
+    whole.write_text("t,track_id,x,y\n0,a,1,2\n0.1,a,3,2\n0.2,a,12.3,4\n")
+    assert len(ingest_open(whole).detections) == 3 and ingest_open(whole).summary["rows_dropped"] == {}
+
+
+def test_malformed_line_is_a_one_line_error(tmp_path, capsys):
+    from tracelab.cli.app import main
+
+    p = tmp_path / "bad.csv"
+    p.write_text("t,track_id,x,y\n0,a,1,2\n0.1,a,3\n0.2,a,4,5\n")
+    assert main(["ingest", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len([ln for ln in err.splitlines() if ln.startswith("error:")]) == 1
+
+
+def test_duplicate_rows_are_counted(tmp_path):
+    from tracelab.ingest import open as ingest_open
+
+    p = tmp_path / "dup.csv"
+    p.write_text("t,track_id,x,y\n0,a,1,2\n0.1,a,3,2\n0.2,a,4,5\n0.1,a,3,2\n0.1,b,3,2\n")
+    res = ingest_open(p)
+    assert res.summary["duplicate_rows"] == 1 and len(res.detections) == 5  # b's row is not a duplicate
+    assert any("duplicate_rows" in w for w in res.summary["warnings"])
+    clean = tmp_path / "clean.csv"
+    clean.write_text("t,track_id,x,y\n0,a,1,2\n0.1,a,3,2\n")
+    assert "duplicate_rows" not in ingest_open(clean).summary
+
+
+def test_nonfinite_default_is_error_for_tables(tmp_path, capsys):
+    from tracelab.cli.app import main
+
+    p = tmp_path / "nan.csv"
+    p.write_text("t,track_id,x,y\n0,a,1,2\n0.1,a,nan,2\n0.3,a,4,5\n")
+    assert main(["ingest", str(p)]) == 2
+    assert "--nonfinite drop" in capsys.readouterr().err
+    assert main(["ingest", str(p), "--nonfinite", "drop", "--json"]) == 0
+    assert '"nonfinite_position": 1' in capsys.readouterr().out

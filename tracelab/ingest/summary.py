@@ -38,6 +38,7 @@ class Summary:
         self.units: dict[str, str] = {"t": "s", "x": "m", "y": "m"}
         self.non_monotonic_times = 0
         self.duplicate_ids_across_sources = 0
+        self.duplicate_rows = 0  # rows identical to an earlier row of their track (t, x, y)
         self.tracks = 0
         self.associated: dict[str, dict] = {}
         self.salvage: dict | None = None
@@ -86,6 +87,8 @@ class Summary:
             "warnings": self.warnings,
             "units": self.units,
         }
+        if self.duplicate_rows:
+            d["duplicate_rows"] = self.duplicate_rows
         if self.associated:
             d["associated"] = self.associated
         if self.salvage is not None:
@@ -276,11 +279,21 @@ class Collector:
         self._t, self._id, self._x, self._y, self._src = [], [], [], [], []
         return det
 
-    def add_arrays(self, source: str, tstat: dict, t: np.ndarray, tid: np.ndarray, x: np.ndarray, y: np.ndarray) -> Detections:
-        """Vectorised path for tables: returns the clean chunk directly (not buffered)."""
+    def add_arrays(self, source: str, tstat: dict, t: np.ndarray, tid: np.ndarray, x: np.ndarray, y: np.ndarray,
+                   nonfinite: str = "drop", where: str = "", first_row: int = 0) -> Detections:
+        """Vectorised path for tables: returns the clean chunk directly (not buffered).
+
+        ``nonfinite``: rows with NaN/inf t, x or y are dropped and counted (``"drop"``) or
+        refused (``"error"``: :class:`InputError` naming the first such row, ``first_row`` being
+        the chunk's first row number in ``where``)."""
         n = t.shape[0]
         ok = np.isfinite(x) & np.isfinite(y)
         okt = np.isfinite(t)
+        if nonfinite == "error" and not (ok.all() and okt.all()):
+            i = int(np.flatnonzero(~(ok & okt))[0])
+            nbad = int((~(ok & okt)).sum())
+            raise InputError(f"{where or source}: row {first_row + i + 1} (track '{tid[i]}') has a non-finite t, x or y "
+                             f"({nbad} such rows in this chunk); clean the table or pass --nonfinite drop (nonfinite=drop)")
         if (~okt).any():
             self.summary.drop("nonfinite_time", int((~okt).sum()))
         bad = ~ok & okt
@@ -302,6 +315,14 @@ class Collector:
             ts = t[order]
             same = inv[order][1:] == inv[order][:-1]
             self.summary.non_monotonic_times += int(np.count_nonzero(same & (ts[1:] < ts[:-1])))
+            # exact duplicates (same track, t, x and y), wherever they are in the chunk
+            dup_order = np.lexsort((y, x, t, inv))
+            di, dt_, dx, dy = inv[dup_order], t[dup_order], x[dup_order], y[dup_order]
+            dups = int(np.count_nonzero((di[1:] == di[:-1]) & (dt_[1:] == dt_[:-1]) & (dx[1:] == dx[:-1]) & (dy[1:] == dy[:-1])))
+            if dups:
+                self.summary.duplicate_rows += dups
+                self.summary.warn(f"{source}: rows repeated exactly (same track, t, x, y); kept and counted in duplicate_rows",
+                                  once_key="dup-rows:" + source)
             # per-track first / last times for the cross-chunk check
             starts = np.flatnonzero(np.concatenate([[True], ~same]))
             ends = np.append(starts[1:], n) - 1

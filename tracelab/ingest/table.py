@@ -362,7 +362,35 @@ def _read_compressed(path: Path, opts, summary: Summary, collector: Collector) -
         m = src == s
         name = s or base
         ts = tstat if name == base else summary.topic(name, "", "table:canonical", "canonical")
-        yield collector.add_arrays(name, ts, det.t[m], det.track_id[m], det.x[m], det.y[m])
+        yield collector.add_arrays(name, ts, det.t[m], det.track_id[m], det.x[m], det.y[m], opts.table.get("nonfinite", "error"), str(path))
+
+
+def _ends_inside_a_line(path: Path) -> bool:
+    """Whether a text table's last byte is not a line end (the file was cut)."""
+    size = path.stat().st_size
+    if size == 0:
+        return False
+    with builtins.open(path, "rb") as f:
+        f.seek(size - 1)
+        return f.read(1) not in (b"\n", b"\r")
+
+
+def _without_partial_last_row(path: Path, lay: dict, batches, summary: Summary) -> Iterator[dict]:
+    """The batches, the last row dropped (and counted) when a text table ends inside it: a
+    file cut mid-row can end inside a number that still parses (``12.3`` of ``12.34``)."""
+    cut = lay["kind"] != "parquet" and _ends_inside_a_line(path)
+    prev = None
+    for b in batches:
+        if prev is not None:
+            yield prev
+        prev = b
+    if prev is None:
+        return
+    if cut and len(prev["t"]):
+        prev = {k: v[:-1] for k, v in prev.items()}
+        summary.drop("partial_final_row")
+        summary.warn(f"{path.name}: the file ends inside its last row (cut?); that row was dropped")
+    yield prev
 
 
 def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
@@ -377,8 +405,10 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
         summary.warn(f"{path.name}: times are frame numbers (no frame rate given); pass --frame-rate HZ (frame_rate=) to get seconds")
     base = opts.label_for(path)
     tstat = summary.topic(base, "", f"table:{lay['preset']}", lay["preset"])
+    nonfinite = opts.table.get("nonfinite", "error")
+    row0 = 0
     try:
-        for b in _batches(path, lay, max(1024, opts.chunk_size), opts.limits):
+        for b in _without_partial_last_row(path, lay, _batches(path, lay, max(1024, opts.chunk_size), opts.limits), summary):
             n = len(b["t"])
             summary.messages_read += n
             tstat["messages"] += n
@@ -392,9 +422,10 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
                     m = src == s
                     name = s or base
                     ts = summary.topic(name, "", f"table:{lay['preset']}", lay["preset"]) if name != base else tstat
-                    yield collector.add_arrays(name, ts, t[m], ids[m], x[m], y[m])
+                    yield collector.add_arrays(name, ts, t[m], ids[m], x[m], y[m], nonfinite, str(path), row0)
             else:
-                yield collector.add_arrays(base, tstat, t, ids, x, y)
+                yield collector.add_arrays(base, tstat, t, ids, x, y, nonfinite, str(path), row0)
+            row0 += n
     except (InputError, FormatError, UsageError):
         raise
     except Exception as e:  # pyarrow parse errors etc.: one line
