@@ -47,7 +47,7 @@ from tracelab.ingest.messages import (
     types_from_definition,
     vision4_layout,
 )
-from tracelab.ingest.summary import Collector, Summary
+from tracelab.ingest.summary import Collector, Summary, message_time
 
 __all__ = ["read", "list_topics", "MAGIC"]
 
@@ -194,13 +194,8 @@ class _State:
             summary.warn(f"{ch.source}: cannot decode a '{ch.msgtype}' message ({_first(e)}); skipped", once_key="dec:" + ch.source)
             return
         mode = self.time_mode
-        if mode == "log" or stamp is None:
-            if mode == "header" and stamp is None:
-                summary.warn(f"{ch.source}: messages carry no header stamp; using log time", once_key="nostamp:" + ch.source)
-            t = log_time * 1e-9
-        else:
-            t = stamp * 1e-9
-        self.collector.add(ch.source, ch.tstat, t, rows)
+        t = message_time(mode, stamp, log_time, summary, ch.source)
+        self.collector.add(ch.source, ch.tstat, t, rows, row_times=mode in ("auto", "detection"))
 
 
 def _framing_problem(e: BaseException, at: int) -> str:

@@ -202,7 +202,7 @@ def _vision_array(msg, ctx):
     rows = []
     for d in get(msg, "detections") or ():
         x, y = _vision_center(get(d, "bbox"))
-        rows.append((_vision_id(d), x, y))
+        rows.append((_vision_id(d), x, y, stamp_of(d)))
     return stamp_of(msg), rows
 
 
@@ -429,6 +429,7 @@ def default_typestore(distro: str = "humble"):
 
 _U32 = _struct.Struct("<I")
 _I32U32 = _struct.Struct("<iI")
+_I32U32U32 = _struct.Struct("<iII")  # sec, nanosec, frame_id length
 _D2 = _struct.Struct("<dd")
 _RESULT_DOUBLES = 1 + 3 + 4 + 36  # score, position, orientation, covariance
 
@@ -483,7 +484,7 @@ def decode_detection2darray_cdr(data) -> tuple:
     d2 = _D2.unpack_from
     for _ in range(count):
         o += -o & 3
-        (n,) = u32(b, o + 8)  # header stamp (8 bytes), frame_id length
+        dsec, dnsec, n = _I32U32U32.unpack_from(b, o)  # the detection's header stamp, frame_id length
         o += 12 + n
         o += -o & 3
         (nres,) = u32(b, o)
@@ -500,7 +501,7 @@ def decode_detection2darray_cdr(data) -> tuple:
         (n,) = u32(b, o)
         tid = bytes(b[o + 4 : o + 3 + n]).decode() if n > 1 else None
         o += 4 + n
-        append((tid, x, y))
+        append((tid, x, y, (dsec * 1_000_000_000 + dnsec) or None))
     if o > len(b):
         raise ValueError("message shorter than its layout")
     ns = sec * 1_000_000_000 + nsec
@@ -523,7 +524,7 @@ def decode_detection2darray_ros1(data) -> tuple:
     append = rows.append
     d2 = _D2.unpack_from
     for _ in range(count):
-        (n,) = u32(b, o + 12)
+        _dseq, dsec, dnsec, n = _U32x4.unpack_from(b, o)
         o += 16 + n
         (nres,) = u32(b, o)
         o += 4
@@ -535,7 +536,7 @@ def decode_detection2darray_ros1(data) -> tuple:
         (n,) = u32(b, o)
         tid = bytes(b[o + 4 : o + 4 + n]).decode() if n else None
         o += 4 + n
-        append((tid, x, y))
+        append((tid, x, y, (dsec * 1_000_000_000 + dnsec) or None))
     if o > len(b):
         raise ValueError("message shorter than its layout")
     ns = sec * 1_000_000_000 + nsec

@@ -44,7 +44,7 @@ from tracelab.ingest.messages import (
     types_from_definition,
     vision4_layout,
 )
-from tracelab.ingest.summary import Collector, Summary
+from tracelab.ingest.summary import Collector, Summary, message_time
 
 __all__ = ["read", "list_topics"]
 
@@ -410,11 +410,8 @@ def _read_messages(opened: _Opened, wanted: list, states: dict, opts, summary, c
                 summary.skip("decode_error", topic=s.source)
                 summary.warn(f"{s.source}: cannot decode a '{s.msgtype}' message ({_msg(e)}); skipped", once_key="dec:" + s.source)
                 continue
-            if time_mode == "log" or stamp is None:
-                t = ts_ns * 1e-9
-            else:
-                t = stamp * 1e-9
-            collector.add(s.source, s.tstat, t, rows)
+            t = message_time(time_mode, stamp, ts_ns, summary, s.source)
+            collector.add(s.source, s.tstat, t, rows, row_times=time_mode in ("auto", "detection"))
             if collector.ready():
                 yield collector.flush()
     except TracelabError:

@@ -19,7 +19,7 @@ from tracelab.data.detections import Detections
 from tracelab.errors import InputError
 from tracelab.ingest.associate import Associator
 
-__all__ = ["Summary", "Collector", "DEFAULT_CHUNK"]
+__all__ = ["Summary", "Collector", "DEFAULT_CHUNK", "message_time"]
 
 DEFAULT_CHUNK = 100_000
 
@@ -97,6 +97,18 @@ class Summary:
         return d
 
 
+def message_time(mode: str, stamp: int | None, log_time_ns: int, summary: Summary, source: str) -> float:
+    """A message's time [s] under ``--time`` ``mode``: the log time (``"log"``), else its
+    header stamp, the log time when it has none (warned once per source under ``"header"``
+    and ``"detection"``, where a stamp was asked for). Per-detection stamps (the 4th element
+    of an adapter row) override it in :meth:`Collector.add` under ``"auto"`` and ``"detection"``."""
+    if mode == "log" or stamp is None:
+        if mode in ("header", "detection") and stamp is None:
+            summary.warn(f"{source}: messages carry no header stamp; using log time", once_key="nostamp:" + source)
+        return log_time_ns * 1e-9
+    return stamp * 1e-9
+
+
 class _AssocState:
     """Frame-to-frame association for one source whose detections carry no ids
     (``tracelab.ingest.associate.Associator``; rows come out as tracks end, via ``drain``)."""
@@ -166,9 +178,10 @@ class Collector:
             )
         self.summary.tracks += 1
 
-    def add(self, source: str, tstat: dict, t: float, rows) -> int:
-        """Add the rows of one message (``[(track_id | None, x, y), ...]``) at time ``t`` [s].
-        Returns the number of detections kept."""
+    def add(self, source: str, tstat: dict, t: float, rows, row_times: bool = False) -> int:
+        """Add the rows of one message (``[(track_id | None, x, y[, stamp_ns]), ...]``) at time
+        ``t`` [s]; with ``row_times`` a row's own non-zero ``stamp_ns`` (a detection's header)
+        is its time. Returns the number of detections kept."""
         if not rows:
             if source in self._assoc and math.isfinite(t):  # an empty frame: misses for live tracks
                 self._associate(source, tstat, t, [])
@@ -184,7 +197,10 @@ class Collector:
         if not isfinite(t):
             self.summary.drop("nonfinite_time", len(rows))
             return 0
-        for tid, x, y in rows:
+        t_msg = t
+        for row in rows:
+            tid, x, y = row[0], row[1], row[2]
+            t = row[3] * 1e-9 if row_times and len(row) > 3 and row[3] else t_msg
             if not (isfinite(x) and isfinite(y)):
                 self.summary.drop("nonfinite_position")
                 continue
@@ -207,7 +223,7 @@ class Collector:
             self._src.append(source)
             kept += 1
         if unassoc is not None:
-            self._associate(source, tstat, t, unassoc)
+            self._associate(source, tstat, t_msg, unassoc)
         tstat["detections"] += kept
         self.summary.detections += kept
         return kept
