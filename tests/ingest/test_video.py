@@ -432,3 +432,40 @@ def test_cli_homography_maps_real_video_to_metres_and_rejects_degenerate_points(
     assert main(["ingest", str(REAL), "--homography", "0,0:0,0;1,1:1,1;2,2:2,2;3,3:3,3"]) == 2
     err = capsys.readouterr().err
     assert "collinear" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_lost_frames_are_warned_in_the_human_summary(tmp_path, synth, capsys):
+    """A cut video: the lost frames are a warning of the summary, on stderr, not only a
+    count in the JSON (issue 14)."""
+    from tracelab.cli.app import main
+
+    path, _ = synth
+    data = path.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[: len(data) // 2])
+    res = video.read(cut)
+    assert any("lost: truncated or damaged video" in w for w in res.summary["warnings"])
+    assert main(["ingest", str(cut)]) == 0
+    err = capsys.readouterr().err
+    assert f"of the 80 frames the container lists ({80 - res.frames} lost" in err
+
+
+def test_decode_errors_are_counted_not_printed(tmp_path, synth, capfd):
+    """Damaged frame data in the middle of the file: FFmpeg's complaints are captured and
+    counted (decode_errors, a warning), never printed on the terminal."""
+    path, _ = synth
+    data = bytearray(path.read_bytes())
+    n = len(data)
+    for k in range(3):  # zero three runs inside the MJPG frames
+        i = n * (k + 2) // 6
+        data[i : i + 2000] = bytes(2000)
+    bad = tmp_path / "bad.avi"
+    bad.write_bytes(bytes(data))
+    capfd.readouterr()
+    res = video.read(bad)
+    out, err = capfd.readouterr()
+    s = res.summary
+    assert s["decode_errors"] > 0 or s["frames_missing"] > 0
+    assert s["warnings"] and err == ""  # nothing leaked from FFmpeg
+    if s["decode_errors"]:
+        assert any("decoder reported" in w for w in s["warnings"])

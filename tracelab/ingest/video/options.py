@@ -4,18 +4,59 @@ from __future__ import annotations
 
 import math
 import os
+import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from tracelab.errors import FormatError, InputError, UsageError
 
-# FFmpeg prints its own complaints ("moov atom not found", "overread") on stderr; the
-# importer's one-line errors and summary say it all.  Read by OpenCV when FFmpeg is first
-# used, so set at import; a user's own OPENCV_FFMPEG_LOGLEVEL is respected.
-os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+# FFmpeg reports decode errors ("moov atom not found", "error while decoding MB") on stderr:
+# at level 16 (errors) they are captured around each decode call (FFmpegLog) and counted in
+# the summary, never printed.  Read by OpenCV when FFmpeg is first used, so set at import;
+# a user's own OPENCV_FFMPEG_LOGLEVEL is respected.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "16")
 
-__all__ = ["SUFFIXES", "DEFAULTS", "check_options", "open_capture", "load_roi", "Clock"]
+__all__ = ["SUFFIXES", "DEFAULTS", "check_options", "open_capture", "load_roi", "Clock", "FFmpegLog"]
+
+
+class FFmpegLog:
+    """Captures what FFmpeg / OpenCV's log write on file descriptors 1 and 2 during
+    ``with log:`` blocks (each decode call), so that decode errors are counted instead of
+    printed (OpenCV logs FFmpeg's messages as ``[OPENCV:FFMPEG:16] ...``)."""
+
+    MAX_BYTES = 1 << 20
+    FDS = (1, 2)
+
+    def __init__(self):
+        self.tmp = tempfile.TemporaryFile()
+        self.saved: list[int] = []
+
+    def __enter__(self):
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (AttributeError, ValueError, OSError):
+                pass
+        self.saved = [os.dup(fd) for fd in self.FDS]
+        for fd in self.FDS:
+            os.dup2(self.tmp.fileno(), fd)
+        return self
+
+    def __exit__(self, *exc):
+        for fd, saved in zip(self.FDS, self.saved):
+            os.dup2(saved, fd)
+            os.close(saved)
+        self.saved = []
+        return False
+
+    def lines(self) -> list[str]:
+        """Every line captured so far (at most :data:`MAX_BYTES` of them), then closes the file."""
+        self.tmp.seek(0)
+        text = self.tmp.read(self.MAX_BYTES).decode(errors="replace")
+        self.tmp.close()
+        return [ln.strip() for ln in text.splitlines() if ln.strip()]
 
 SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm")
 
@@ -103,10 +144,13 @@ def open_capture(path):
         raise InputError(f"video file '{p}' is not readable (permission denied)")
     if p.stat().st_size == 0:
         raise FormatError(f"video file '{p}' is empty")
-    # FFmpeg would print its own complaints ("moov atom not found") on stderr; the one-line
-    # error below says it all (a user's own OPENCV_FFMPEG_LOGLEVEL is respected)
-    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-    cap = cv2.VideoCapture(str(p))
+    # FFmpeg's own complaints ("moov atom not found") are captured: the one-line error
+    # below says it all
+    log = FFmpegLog()
+    with log:
+        # one decoding thread: FFmpeg then reports its errors inside the read calls, where they are captured
+        cap = cv2.VideoCapture(str(p), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, 1])
+    log.lines()
     if not cap.isOpened():
         cap.release()
         raise FormatError(f"cannot decode video '{p}': not a video OpenCV/FFmpeg can read, or corrupt")

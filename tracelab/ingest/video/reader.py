@@ -15,7 +15,13 @@ from tracelab.ingest.associate import Associator
 from tracelab.ingest.homography import Homography
 from tracelab.ingest.homography import resolve as resolve_homography
 from tracelab.ingest.video.detector import Detector
-from tracelab.ingest.video.options import Clock, check_options, load_roi, open_capture
+from tracelab.ingest.video.options import (
+    Clock,
+    FFmpegLog,
+    check_options,
+    load_roi,
+    open_capture,
+)
 
 __all__ = ["VideoResult", "FrameBlobs", "Stream", "read", "iter_frames_detections", "iter_chunks"]
 
@@ -76,6 +82,7 @@ class Stream:
         self.dropped_flicker_blobs = 0
         self.dropped_stationary_blobs = 0
         self.t_first = self.t_last = None
+        self.decoder_messages: list[str] = []
 
     def _init_detector(self, frame: np.ndarray) -> None:
         h, w = frame.shape[:2]
@@ -89,9 +96,11 @@ class Stream:
         import cv2
 
         cap = self.cap
+        log = FFmpegLog()
         try:
             while True:
-                ok, frame = cap.read()
+                with log:
+                    ok, frame = cap.read()
                 if not ok or frame is None:
                     break
                 if self.detector is None:
@@ -107,6 +116,7 @@ class Stream:
                 yield fb
         finally:
             cap.release()
+            self.decoder_messages = log.lines()
         if self.frames == 0:
             raise FormatError(f"video '{self.path}' has no decodable frames (empty or corrupt)")
 
@@ -210,7 +220,24 @@ class Stream:
         }
         if self.homography is not None:
             s["homography_rms_error"] = self.homography.rms_error
+        s["decode_errors"] = len(self.decoder_messages)
+        s["warnings"] = self.warnings(s)
         return s
+
+    def warnings(self, s: dict) -> list[str]:
+        """What the human summary must show: lost frames, decode errors, repaired stamps."""
+        out = []
+        name = self.path.name
+        if s["frames_missing"]:
+            out.append(f"{name}: decoded {s['frames']} of the {s['frames_expected']} frames the container lists "
+                       f"({s['frames_missing']} lost: truncated or damaged video)")
+        if s["decode_errors"]:
+            out.append(f"{name}: the decoder reported {s['decode_errors']} error(s) (damaged frames were concealed or "
+                       f"dropped; detections near them may be wrong), first: {self.decoder_messages[0][:160]}")
+        if s["timestamps_nonmonotonic"]:
+            out.append(f"{name}: {s['timestamps_nonmonotonic']} frame timestamps missing or not increasing, replaced by "
+                       "previous + 1/fps")
+        return out
 
 
 def iter_frames_detections(path, **options) -> Iterator[FrameBlobs]:
