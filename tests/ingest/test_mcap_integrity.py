@@ -171,4 +171,19 @@ def test_statistics_checked_on_intact_files(twelve):
     p, _, _, full = twelve
     res = ingest.open(p)
     assert "salvage" not in res.summary and len(res.detections) == N_TRACKS * N_FRAMES
-    assert res.summary["inputs"][0]["integrity"] == {"chunks_with_crc": 12, "chunks_without_crc": 0, "statistics_checked": True}
+    assert "integrity" not in res.summary["inputs"][0]  # everything was checked
+
+
+def test_what_could_not_be_checked_is_said(tmp_path):
+    from mcap.writer import Writer
+
+    p = tmp_path / "nocrc.mcap"
+    with p.open("wb") as f:
+        w = Writer(f, enable_crcs=False, use_statistics=False)
+        w.start()
+        sid = w.register_schema("Thing", "jsonschema", b"{}")
+        cid = w.register_channel("/tracks", "json", sid)
+        w.add_message(cid, log_time=1, publish_time=1, data=b'{"x": 1, "y": 2, "id": "a"}')
+        w.finish()
+    integ = ingest.open(p).summary["inputs"][0]["integrity"]
+    assert integ == {"chunks_with_crc": 0, "chunks_without_crc": 1, "statistics_checked": False}

@@ -30,26 +30,35 @@ without ids are associated into tracks (``tracelab.ingest.associate``).
 Options (keywords of :func:`open` / :func:`iter_chunks`):
 
 * ``topics``: names or globs (``"/tracks"``, ``"/vehicles/*/pose"``); default all.
-* ``time``: ``"auto"`` (header stamp when present, else log time; default), ``"header"``,
-  ``"log"``.
+* ``time``: ``"auto"`` (each detection's own header stamp when set, else the message's
+  header stamp, else the log time; default), ``"detection"`` (the same, warning when a
+  message has no stamp), ``"header"`` (the message's / array's header stamp), ``"log"``.
 * ``id_field``: field path giving the track id of per-object messages (PoseStamped,
   Odometry, ...), e.g. ``"header.frame_id"``; default: from the topic name.
 * ``json_fields``: ``{"list", "id", "x", "y", "t"}`` field paths for JSON messages of
   types without an adapter.
 * ``distro``: rosbags typestore for logs without stored definitions (``humble``, ``noetic``,
   ...).
-* ``salvage``: accept what can be recovered from a truncated MCAP instead of failing.
+* ``salvage``: accept what can be recovered from a truncated or damaged MCAP instead of
+  failing (damaged chunks skipped, the loss reported).
+* limits (:data:`LIMITS`): ``max_chunk_bytes`` (an MCAP / ROS 1 bag chunk or a Parquet
+  column chunk once decompressed, 128 MiB), ``max_id_length`` (1024 characters),
+  ``max_tracks`` (500 000); a file over a limit is refused with the option to raise.
 * ``gate``, ``birth_hits``, ``death_misses``: association of id-less detections.
 * table options: ``preset`` (``canonical``, ``interaction``, ``frames``, ``columns``),
   ``columns`` (``{"t": .., "id": .., "x": .., "y": ..}``), ``time_unit`` (``s``, ``ms``,
-  ``us``, ``ns``, ``frame``), ``frame_rate``, ``delimiter``, ``units``.
+  ``us``, ``ns``, ``frame``), ``frame_rate``, ``delimiter``, ``units``, ``nonfinite``
+  (``"error"``, the default: a row with NaN/inf is refused; ``"drop"``: dropped, counted).
+
+Every option is checked by :meth:`Options.from_kwargs` before anything is read: an unknown
+key is refused with the nearest known one, rates and sizes must be positive.
 * ``chunk_size``: rows per chunk (default 100 000).
 
 The summary: ``inputs`` (path, format), ``messages_read``, ``detections``, ``tracks``,
 ``skipped`` (messages, by reason), ``rows_dropped`` (detections, by reason),
 ``non_monotonic_times``, ``duplicate_ids_across_sources``, ``topics`` (per source
 ``"file:topic"``: type, messages, detections, adapter, skipped), ``warnings``, ``units``
-and, where it applies, ``salvage`` and ``associated``. ``source`` of every detection is
+and, where it applies, ``salvage``, ``associated`` and ``duplicate_rows``. ``source`` of every detection is
 ``"<file name>:<topic>"`` (tables: the file name, or its own ``source`` column).
 """
 

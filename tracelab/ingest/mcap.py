@@ -1,17 +1,23 @@
 """MCAP importer: ROS 2 CDR (``ros2msg`` / ``ros2idl``), ROS 1, JSON and protobuf channels.
 
-Reading is a single forward pass over the top-level records (a stream reader: it never
-seeks back and holds one chunk in memory at a time), so memory does not grow with the
-file, the summary section is never needed, and a truncated file still yields every
-complete chunk before the damage: the reader stops at the first record it cannot read
-(short reads, ``struct.error``, bad compression data are all caught), the loss is reported
-in ``summary["salvage"]`` and :class:`FormatError` is raised at the end unless
-``salvage=True``. Schema and Channel records are parsed with ``mcap.records``; chunks are
-walked in place (``mcap``'s own ``StreamReader`` also parses every MessageIndex of the
-summary section, a third of the time on small messages).
+Records come from the ``mcap`` library (:mod:`tracelab.ingest.mcapio`): one forward pass of
+:class:`mcap.stream_reader.StreamReader` over the top-level records (Chunk records whole, so
+one chunk is in memory at a time), each chunk decompressed by streaming into no more than
+it claims and at most ``max_chunk_bytes``, its CRC checked, its records parsed by
+``mcap.records``. What was read is then checked against the file itself: the data-section
+CRC of DataEnd and the summary's CRC when the writer set them, and the summary's
+Statistics record (messages per channel, chunks). Any damage is a :class:`FormatError`
+naming it, unless ``salvage=True``: then a damaged chunk is skipped and reading goes on with
+the next one (past a broken record through the summary's chunk index), and
+``summary["salvage"]`` says what was lost (chunks, messages, bytes).
+``summary["inputs"][i]["integrity"]``, present when something could not be checked, says
+what: chunks written without a CRC (damage inside them cannot be detected) or no Statistics
+record to cross-check.
 
 Decoding: CDR goes through rosbags' generated deserialisers (about 3x faster than
-``mcap_ros2``'s dynamic decoder), built from the schema stored in the file; JSON through
+``mcap_ros2``'s dynamic decoder), built from the schema stored in the file, and
+vision_msgs 4.x Detection2DArray through a direct reader of its bytes
+(:func:`tracelab.ingest.messages.fast_cdr`, several times faster again); JSON through
 ``json.loads``; protobuf through ``mcap_protobuf``'s decoder factory. Each decoded message
 goes to the adapter registered for its schema name (``tracelab.ingest.messages``).
 """
@@ -325,9 +331,10 @@ def read(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[D
     read_n = summary.messages_read - m0
     if stats is not None:
         _cross_check(stats, st.counts, read_n, dmg, salvage, path, summary)
-    summary.inputs[-1]["integrity"] = {
-        "chunks_with_crc": crcs[0], "chunks_without_crc": crcs[1], "statistics_checked": stats is not None,
-    }
+    if crcs[1] or stats is None:  # what could not be checked (nothing is added for a file checked throughout)
+        summary.inputs[-1]["integrity"] = {
+            "chunks_with_crc": crcs[0], "chunks_without_crc": crcs[1], "statistics_checked": stats is not None,
+        }
     if dmg.problems:
         dmg.report(path, summary, read_n, salvage)
 
