@@ -16,6 +16,10 @@ import numpy as np
 import pytest
 
 import tracelab.ingest as ingest
+from tests.ingest.fuzzing import FAILURES as FUZZ_FAILURES
+from tests.ingest.fuzzing import FORMATS as FUZZ_FORMATS
+from tests.ingest.fuzzing import OUTCOMES as FUZZ_OUTCOMES
+from tests.ingest.fuzzing import Fuzzer
 from tracelab.cli.app import main
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError
@@ -216,7 +220,7 @@ def _rosbag2(tmp_path: Path, name="bag2", extra_custom=False, service=False) -> 
     from rosbags.typesys import get_types_from_msg
 
     from tracelab.ingest.messages import default_typestore
-    from tracelab.synth.logwriters import _det2d_dict, _pose_dict, _to_obj, frames
+    from tracelab.synth.logwriters import det2d_dict, frames, pose_dict, to_obj
 
     ts = default_typestore()
     ts.register(get_types_from_msg("float64 a\n", "my_msgs/msg/Thing"))
@@ -236,12 +240,12 @@ def _rosbag2(tmp_path: Path, name="bag2", extra_custom=False, service=False) -> 
             else None
         )
         for t_ns, ids, xs, ys in frames(_det()):
-            m = _det2d_dict(t_ns, ids, xs, ys, "map")
-            w.write(c_det, t_ns, ts.serialize_cdr(_to_obj(ts, "vision_msgs/msg/Detection2DArray", m), "vision_msgs/msg/Detection2DArray"))
-            p = _pose_dict(t_ns, xs[0], ys[0] + 100.0, "map")
-            w.write(c_pose, t_ns, ts.serialize_cdr(_to_obj(ts, "geometry_msgs/msg/PoseStamped", p), "geometry_msgs/msg/PoseStamped"))
+            m = det2d_dict(t_ns, ids, xs, ys, "map")
+            w.write(c_det, t_ns, ts.serialize_cdr(to_obj(ts, "vision_msgs/msg/Detection2DArray", m), "vision_msgs/msg/Detection2DArray"))
+            p = pose_dict(t_ns, xs[0], ys[0] + 100.0, "map")
+            w.write(c_pose, t_ns, ts.serialize_cdr(to_obj(ts, "geometry_msgs/msg/PoseStamped", p), "geometry_msgs/msg/PoseStamped"))
             if c_cust is not None:
-                w.write(c_cust, t_ns, ts.serialize_cdr(_to_obj(ts, "my_msgs/msg/Thing", {"a": 1.0}), "my_msgs/msg/Thing"))
+                w.write(c_cust, t_ns, ts.serialize_cdr(to_obj(ts, "my_msgs/msg/Thing", {"a": 1.0}), "my_msgs/msg/Thing"))
             if c_srv is not None:
                 w.write(c_srv, t_ns, b"\x00\x01\x00\x00" + b"\x00" * 16)
     return path
@@ -358,7 +362,9 @@ def test_nonfinite_positions_dropped_and_counted(tmp_path):
 def test_nonfinite_in_tables(tmp_path):
     p = tmp_path / "nan.csv"
     p.write_text("t,track_id,x,y\n0,a,1,2\n0.1,a,nan,2\n0.2,a,inf,3\n0.3,a,4,5\n")
-    res = ingest.open(p)
+    with pytest.raises(InputError, match="row 2 .*--nonfinite drop"):  # the documented default: error
+        ingest.open(p)
+    res = ingest.open(p, nonfinite="drop")
     assert res.summary["rows_dropped"] == {"nonfinite_position": 2} and len(res.detections) == 2
 
 
@@ -392,7 +398,7 @@ def test_duplicate_ids_across_topics_stay_distinct(tmp_path):
     from mcap_ros2.writer import Writer
 
     from tracelab.ingest.messages import default_typestore
-    from tracelab.synth.logwriters import _det2d_dict
+    from tracelab.synth.logwriters import det2d_dict
 
     ts = default_typestore()
     p = tmp_path / "two.mcap"
@@ -401,8 +407,8 @@ def test_duplicate_ids_across_topics_stay_distinct(tmp_path):
         s = w.register_msgdef("vision_msgs/msg/Detection2DArray", ts.generate_msgdef("vision_msgs/msg/Detection2DArray", ros_version=2)[0])
         for i in range(5):
             t = 10**9 + i * 10**8
-            w.write_message("/cam_left/tracks", s, _det2d_dict(t, ["1", "2"], [float(i), 5.0], [0.0, 1.0], "left"), log_time=t)
-            w.write_message("/cam_right/tracks", s, _det2d_dict(t, ["1"], [-float(i)], [9.0], "right"), log_time=t)
+            w.write_message("/cam_left/tracks", s, det2d_dict(t, ["1", "2"], [float(i), 5.0], [0.0, 1.0], "left"), log_time=t)
+            w.write_message("/cam_right/tracks", s, det2d_dict(t, ["1"], [-float(i)], [9.0], "right"), log_time=t)
         w.finish()
     res = ingest.open(p)
     det = res.detections
@@ -412,9 +418,9 @@ def test_duplicate_ids_across_topics_stay_distinct(tmp_path):
 
 
 def test_header_time_without_stamp_falls_back_to_log_time(tmp_path):
-    from tracelab.ingest.messages import _plain_xy, TopicContext
+    from tracelab.ingest.messages import TopicContext, plain_xy
 
-    stamp, rows = _plain_xy({"x": 1.0, "y": 2.0}, TopicContext("/turtle1/pose"))
+    stamp, rows = plain_xy({"x": 1.0, "y": 2.0}, TopicContext("/turtle1/pose"))
     assert stamp is None and rows == [("turtle1", 1.0, 2.0)]
     assert not math.isnan(rows[0][1])
 
@@ -440,7 +446,7 @@ def test_mcap_channel_problems_reported_per_topic(tmp_path):
     from mcap.writer import Writer
 
     from tracelab.ingest.messages import default_typestore
-    from tracelab.synth.logwriters import _det2d_dict
+    from tracelab.synth.logwriters import det2d_dict
 
     ts = default_typestore()
     p = tmp_path / "bad_channels.mcap"
@@ -454,7 +460,7 @@ def test_mcap_channel_problems_reported_per_topic(tmp_path):
         c_broken = w.register_channel(topic="/broken", message_encoding="cdr", schema_id=broken)
         for i in range(5):
             t = 10**9 + i * 10**8
-            w.add_message(channel_id=c_good, log_time=t, publish_time=t, data=json.dumps(_det2d_dict(t, ["a"], [float(i)], [0.0], "map")).encode())
+            w.add_message(channel_id=c_good, log_time=t, publish_time=t, data=json.dumps(det2d_dict(t, ["a"], [float(i)], [0.0], "map")).encode())
             w.add_message(channel_id=c_none, log_time=t, publish_time=t, data=b"\x00\x01\x00\x00abcd")
             w.add_message(channel_id=c_broken, log_time=t, publish_time=t, data=b"\x00\x01\x00\x00abcd")
         w.add_message(channel_id=c_good, log_time=2 * 10**9, publish_time=2 * 10**9, data=b"{not json")
@@ -470,51 +476,29 @@ def test_mcap_channel_problems_reported_per_topic(tmp_path):
     assert rows["/raw"]["adapter"] is None and rows["/tracks"]["adapter"] == "vision_msgs/Detection2DArray"
 
 
-SAMPLES = Path(__file__).resolve().parents[2] / "sample_logs"
+@pytest.mark.parametrize("name", FUZZ_FORMATS)
+def test_damaged_files_fuzz(tmp_path, name):
+    """Seeded mutants (truncate, flip, zero, duplicate, huge length; a stable seed per file
+    and mutant, the same under every PYTHONHASHSEED): each ends in a one-line error, the
+    original detections, or a change the summary reports; never a traceback, a hang or a
+    silent change (bench/fuzz.py runs thousands and prints the table)."""
+    fz = Fuzzer(name, tmp_path)
+    outcomes = [fz.run(trial) for trial in range(20)]
+    bad = [(k, o, d) for k, o, d in outcomes if o in FUZZ_FAILURES]
+    assert not bad, bad
+    assert {o for _, o, _ in outcomes} <= set(FUZZ_OUTCOMES)
 
 
-@pytest.mark.parametrize(
-    "name",
-    ["small.mcap", "small-json.mcap", "small.bag", "small_rosbag2_sqlite", "small_rosbag2_mcap", "small.csv", "small.parquet"],
-)
-def test_damaged_files_never_raise_anything_but_user_errors(tmp_path, name):
-    """Random truncations, byte flips and zeroed runs: a TracelabError or a result, never
-    any other exception."""
-    import random
-    import shutil
+def test_fuzz_seeds_are_stable():
+    """The seed of a mutant does not depend on the process (hash() would)."""
+    import subprocess
+    import sys
 
-    from tracelab.errors import TracelabError
-
-    rng = random.Random(hash(name) & 0xFFFF)
-    src = SAMPLES / name
-    for trial in range(25):
-        if src.is_dir():
-            target_dir = tmp_path / f"d{trial}"
-            shutil.copytree(src, target_dir)
-            victim = next(f for f in target_dir.iterdir() if f.suffix in (".db3", ".mcap"))
-            path = target_dir
-        else:
-            victim = path = tmp_path / f"f{trial}{src.suffix}"
-            shutil.copy(src, victim)
-        d = bytearray(victim.read_bytes())
-        kind = trial % 3
-        if kind == 0:
-            d = d[: rng.randrange(1, len(d))]
-        elif kind == 1:
-            for _ in range(rng.randint(1, 20)):
-                d[rng.randrange(len(d))] = rng.randrange(256)
-        else:
-            i = rng.randrange(len(d))
-            n = min(len(d) - i, rng.randint(10, 500))
-            d[i : i + n] = bytes(n)
-        victim.write_bytes(bytes(d))
-        for salvage in (False, True):
-            try:
-                res = ingest.open(path, salvage=salvage)
-            except TracelabError as e:
-                assert str(e).strip() and "\n" not in str(e).strip()
-            else:
-                assert res.summary["detections"] == len(res.detections)
+    code = "from tests.ingest.fuzzing import seed_for; print(seed_for('small.mcap', 3))"
+    root = Path(__file__).resolve().parents[2]
+    got = {subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                          env={"PYTHONHASHSEED": str(h), "PATH": "/usr/bin:/bin"}).stdout.strip() for h in (0, 7, 10)}
+    assert len(got) == 1 and got != {""}
 
 
 def test_rosbag2_metadata_promises_more_than_storage_holds(tmp_path):

@@ -27,15 +27,19 @@ error names the columns found and the option to pass.
 from __future__ import annotations
 
 import builtins
-
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
 
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
 from tracelab.ingest.summary import Collector, Summary
+from tracelab.ingest.tableio import SCHEMA, SCHEMA_KEY, read_detections
 
 __all__ = ["read", "list_topics", "layout", "parse_mapping"]
 
@@ -117,8 +121,6 @@ def layout(path: Path, fmt: str, opts) -> dict:
     if cols_map and not preset:
         preset = "columns"
     if fmt == "parquet":
-        import pyarrow.parquet as pq
-
         try:
             schema = pq.ParquetFile(path).schema_arrow
             names = list(schema.names)
@@ -216,10 +218,6 @@ def layout(path: Path, fmt: str, opts) -> dict:
 def _check_schema_version(path: Path, schema) -> None:
     """A Parquet file written by tracelab carries ``tracelab.schema``; refuse other versions
     (the same rule as ``tracelab.ingest.tableio.read_detections``)."""
-    try:
-        from tracelab.ingest.tableio import SCHEMA, SCHEMA_KEY
-    except ImportError:  # pragma: no cover - tableio is part of the package
-        return
     ver = (schema.metadata or {}).get(SCHEMA_KEY.encode())
     if ver is not None and ver.decode(errors="replace") != SCHEMA:
         raise FormatError(f"{path}: schema '{ver.decode(errors='replace')}' is not supported (expected '{SCHEMA}')")
@@ -237,20 +235,58 @@ def _id_strings(col) -> np.ndarray:
     return np.array(["" if v is None else str(v) for v in arr.tolist()], dtype=object)
 
 
-def _batches(path: Path, lay: dict, chunk: int) -> Iterator[dict]:
+def _check_row_groups(path: Path, pf, limit: int) -> None:
+    """Refuse a Parquet row group whose column chunk decompresses to more than ``limit`` bytes."""
+    md = pf.metadata
+    for g in range(md.num_row_groups):
+        rg = md.row_group(g)
+        for c in range(rg.num_columns):
+            size = rg.column(c).total_uncompressed_size
+            if size > limit:
+                raise FormatError(f"{path}: column '{rg.column(c).path_in_schema}' of row group {g} holds {size} uncompressed bytes, "
+                                  f"over the limit max_chunk_bytes={limit} (raise it with --ingest-option max_chunk_bytes=N if genuine)")
+
+
+def _column(col, max_len: int, path: Path, name: str) -> np.ndarray:
+    """A column as numpy; strings (plain or dictionary-encoded) checked against ``max_len``
+    before any Python string is made, dictionary values shared (one object per distinct id)."""
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    typ = col.type
+    if pa.types.is_dictionary(typ):
+        values = col.dictionary
+        _check_lengths(values, max_len, path, name)
+        vals = values.to_numpy(zero_copy_only=False)
+        idx = col.indices.to_numpy(zero_copy_only=False)
+        if col.null_count:
+            vals = np.append(vals.astype(object), None)
+            idx = np.where(col.is_null().to_numpy(zero_copy_only=False), len(vals) - 1, idx)
+        return vals[idx.astype(np.int64)]
+    if pa.types.is_string(typ) or pa.types.is_large_string(typ) or pa.types.is_binary(typ) or pa.types.is_large_binary(typ):
+        _check_lengths(col, max_len, path, name)
+    return col.to_numpy(zero_copy_only=False)
+
+
+def _check_lengths(arr, max_len: int, path: Path, name: str) -> None:
+    if len(arr) == 0:
+        return
+    longest = pc.max(pc.binary_length(arr)).as_py() or 0
+    if longest > max_len:
+        raise InputError(f"{path}: column '{name}' holds a value of {longest} bytes, over the limit max_id_length={max_len} "
+                         "(raise it with --ingest-option max_id_length=N if genuine)")
+
+
+def _batches(path: Path, lay: dict, chunk: int, limits: dict) -> Iterator[dict]:
     """Yield dicts of numpy columns t, id, x, y[, source]."""
     wanted = {k: lay[k] for k in ("t", "id", "x", "y", "source") if lay.get(k)}
     if lay["kind"] == "parquet":
-        import pyarrow.parquet as pq
-
-        pf = pq.ParquetFile(path)
+        strings = [wanted[k] for k in ("id", "source") if k in wanted]
+        pf = pq.ParquetFile(path, read_dictionary=strings)
+        _check_row_groups(path, pf, limits["max_chunk_bytes"])
         for b in pf.iter_batches(batch_size=chunk, columns=list(dict.fromkeys(wanted.values()))):
-            yield {k: b.column(v).to_numpy(zero_copy_only=False) for k, v in wanted.items()}
+            yield {k: _column(b.column(v), limits["max_id_length"], path, v) for k, v in wanted.items()}
         return
     if lay["header"] and lay["delimiter"]:
-        import pyarrow as pa
-        import pyarrow.csv as pacsv
-
         types = {wanted["id"]: pa.string()}
         if "source" in wanted:
             types[wanted["source"]] = pa.string()
@@ -263,7 +299,7 @@ def _batches(path: Path, lay: dict, chunk: int) -> Iterator[dict]:
             convert_options=pacsv.ConvertOptions(column_types=types, include_columns=list(dict.fromkeys(wanted.values())), strings_can_be_null=False),
         )
         for b in reader:
-            yield {k: b.column(v).to_numpy(zero_copy_only=False) for k, v in wanted.items()}
+            yield {k: _column(b.column(v), limits["max_id_length"], path, v) for k, v in wanted.items()}
         return
     # whitespace-separated text (with or without a header line)
     idx = {k: lay["names"].index(v) for k, v in wanted.items()}
@@ -315,8 +351,6 @@ _COMPRESSED = (".gz", ".bz2", ".zst", ".lz4")
 
 def _read_compressed(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
     """A compressed canonical CSV, read whole through ``tracelab.ingest.tableio``."""
-    from tracelab.ingest.tableio import read_detections
-
     det = read_detections(path)
     summary.inputs[-1]["preset"] = "canonical"
     base = opts.label_for(path)
@@ -328,7 +362,35 @@ def _read_compressed(path: Path, opts, summary: Summary, collector: Collector) -
         m = src == s
         name = s or base
         ts = tstat if name == base else summary.topic(name, "", "table:canonical", "canonical")
-        yield collector.add_arrays(name, ts, det.t[m], det.track_id[m], det.x[m], det.y[m])
+        yield collector.add_arrays(name, ts, det.t[m], det.track_id[m], det.x[m], det.y[m], opts.table.get("nonfinite", "error"), str(path))
+
+
+def _ends_inside_a_line(path: Path) -> bool:
+    """Whether a text table's last byte is not a line end (the file was cut)."""
+    size = path.stat().st_size
+    if size == 0:
+        return False
+    with builtins.open(path, "rb") as f:
+        f.seek(size - 1)
+        return f.read(1) not in (b"\n", b"\r")
+
+
+def _without_partial_last_row(path: Path, lay: dict, batches, summary: Summary) -> Iterator[dict]:
+    """The batches, the last row dropped (and counted) when a text table ends inside it: a
+    file cut mid-row can end inside a number that still parses (``12.3`` of ``12.34``)."""
+    cut = lay["kind"] != "parquet" and _ends_inside_a_line(path)
+    prev = None
+    for b in batches:
+        if prev is not None:
+            yield prev
+        prev = b
+    if prev is None:
+        return
+    if cut and len(prev["t"]):
+        prev = {k: v[:-1] for k, v in prev.items()}
+        summary.drop("partial_final_row")
+        summary.warn(f"{path.name}: the file ends inside its last row (cut?); that row was dropped")
+    yield prev
 
 
 def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
@@ -343,8 +405,10 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
         summary.warn(f"{path.name}: times are frame numbers (no frame rate given); pass --frame-rate HZ (frame_rate=) to get seconds")
     base = opts.label_for(path)
     tstat = summary.topic(base, "", f"table:{lay['preset']}", lay["preset"])
+    nonfinite = opts.table.get("nonfinite", "error")
+    row0 = 0
     try:
-        for b in _batches(path, lay, max(1024, opts.chunk_size)):
+        for b in _without_partial_last_row(path, lay, _batches(path, lay, max(1024, opts.chunk_size), opts.limits), summary):
             n = len(b["t"])
             summary.messages_read += n
             tstat["messages"] += n
@@ -358,9 +422,10 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
                     m = src == s
                     name = s or base
                     ts = summary.topic(name, "", f"table:{lay['preset']}", lay["preset"]) if name != base else tstat
-                    yield collector.add_arrays(name, ts, t[m], ids[m], x[m], y[m])
+                    yield collector.add_arrays(name, ts, t[m], ids[m], x[m], y[m], nonfinite, str(path), row0)
             else:
-                yield collector.add_arrays(base, tstat, t, ids, x, y)
+                yield collector.add_arrays(base, tstat, t, ids, x, y, nonfinite, str(path), row0)
+            row0 += n
     except (InputError, FormatError, UsageError):
         raise
     except Exception as e:  # pyarrow parse errors etc.: one line
@@ -371,8 +436,6 @@ def list_topics(path: Path, fmt: str, opts) -> list[dict]:
     lay = layout(Path(path), fmt, opts)
     n = None
     if fmt == "parquet":
-        import pyarrow.parquet as pq
-
         n = pq.ParquetFile(path).metadata.num_rows
     return [{"topic": "", "type": f"table:{lay['preset']}", "messages": n, "adapter": lay["preset"], "note": f"columns {lay['t']}, {lay['id']}, {lay['x']}, {lay['y']}"}]
 

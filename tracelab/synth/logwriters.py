@@ -26,11 +26,13 @@ The labels sidecar is written by ``tracelab.synth.writers`` (the simulator's reg
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 
 from tracelab.errors import UsageError
+from tracelab.ingest.messages import default_typestore
 
 __all__ = ["LOG_WRITERS", "frames", "write_mcap", "write_mcap_json", "write_bag", "write_rosbag2"]
 
@@ -73,7 +75,7 @@ def _stamp(t_ns: int) -> dict:
 _COV = [0.0] * 36
 
 
-def _det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids=False, hypotheses=0) -> dict:
+def det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids=False, hypotheses=0) -> dict:
     hdr = {"stamp": _stamp(t_ns), "frame_id": frame_id}
     dets = []
     for i, x, y in zip(ids, xs, ys):
@@ -98,7 +100,7 @@ def _det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids=False, hypotheses=0) -> d
     return {"header": hdr, "detections": dets}
 
 
-def _pose_dict(t_ns, x, y, frame_id) -> dict:
+def pose_dict(t_ns, x, y, frame_id) -> dict:
     return {
         "header": {"stamp": _stamp(t_ns), "frame_id": frame_id},
         "pose": {"position": {"x": x, "y": y, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
@@ -117,18 +119,16 @@ def _messages(det, message, frame_id, topic, empty_ids, hypotheses):
     for t_ns, ids, xs, ys in frames(det):
         if message == "posestamped":
             for i, x, y in zip(ids, xs, ys):
-                yield _pose_topic(i), POSE, t_ns, _pose_dict(t_ns, x, y, frame_id)
+                yield _pose_topic(i), POSE, t_ns, pose_dict(t_ns, x, y, frame_id)
         else:
-            yield topic, DET2D, t_ns, _det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids, hypotheses)
+            yield topic, DET2D, t_ns, det2d_dict(t_ns, ids, xs, ys, frame_id, empty_ids, hypotheses)
 
 
 def _typestore(ros1: bool = False):
-    from tracelab.ingest.messages import default_typestore
-
     return default_typestore("noetic" if ros1 else "humble")
 
 
-def _to_obj(ts, msgtype: str, value):
+def to_obj(ts, msgtype: str, value):
     """Build a rosbags message object of ``msgtype`` from a nested dict."""
     fields = ts.fielddefs[msgtype][1]
     cls = ts.types[msgtype]
@@ -140,6 +140,7 @@ def _to_obj(ts, msgtype: str, value):
 
 
 def _field_obj(ts, kind, spec, v):
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
     from rosbags.interfaces import Nodetype
 
     if kind == Nodetype.BASE:
@@ -148,7 +149,7 @@ def _field_obj(ts, kind, spec, v):
             return "" if typ == "string" else (0.0 if typ.startswith("float") else 0)
         return v
     if kind == Nodetype.NAME:
-        return _to_obj(ts, spec, v or {})
+        return to_obj(ts, spec, v or {})
     if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
         (ekind, espec), n = spec
         if ekind == Nodetype.BASE:
@@ -158,19 +159,23 @@ def _field_obj(ts, kind, spec, v):
             dtype = {"float64": np.float64, "float32": np.float32, "uint8": np.uint8, "int32": np.int32}.get(typ, np.float64)
             arr = np.asarray(v if v is not None else ([0] * (n if kind == Nodetype.ARRAY else 0)), dtype=dtype)
             return arr
-        return [_to_obj(ts, espec, e) for e in (v or [])]
+        return [to_obj(ts, espec, e) for e in (v or [])]
     raise TypeError(f"unsupported field kind {kind}")
 
 
-def write_mcap(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, chunk_size=1 << 20, **_):
-    """MCAP with ROS 2 CDR messages, written by ``mcap_ros2.writer`` (``chunk_size`` bytes a chunk)."""
+def write_mcap(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, chunk_size=1 << 20,
+               compression="zstd", **_):
+    """MCAP with ROS 2 CDR messages, written by ``mcap_ros2.writer`` (``chunk_size`` bytes a chunk,
+    ``compression`` ``"zstd"``, ``"lz4"`` or ``"none"``)."""
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
+    from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
 
     message = _check_message(message)
     ts = _typestore()
     path = Path(path)
     with path.open("wb") as f:
-        w = Writer(f, chunk_size=int(chunk_size))
+        w = Writer(f, chunk_size=int(chunk_size), compression=CompressionType[str(compression).upper()])
         schemas = {}
         for top, mt, t_ns, msg in _messages(_det(sim), message, frame_id, topic, empty_ids, hypotheses):
             sch = schemas.get(mt)
@@ -202,6 +207,7 @@ def _jsonschema(msgtype: str) -> bytes:
 
 def write_mcap_json(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, **_):
     """MCAP with JSON messages (``jsonschema`` schemas), written by ``mcap.writer``."""
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
     from mcap.writer import Writer
 
     message = _check_message(message)
@@ -223,6 +229,7 @@ def write_mcap_json(path: Path, sim, message="detection2darray", frame_id="map",
 
 def write_bag(path: Path, sim, message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, **_):
     """ROS 1 bag, written by ``rosbags.rosbag1.Writer`` (definitions stored in the bag)."""
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
     from rosbags.rosbag1 import Writer
 
     message = _check_message(message)
@@ -242,13 +249,12 @@ def _feed(w, ts, serialize, messages) -> None:
         c = conns.get(top)
         if c is None:
             c = conns[top] = w.add_connection(top, mt, typestore=ts)
-        w.write(c, t_ns, serialize(_to_obj(ts, mt, msg), mt))
+        w.write(c, t_ns, serialize(to_obj(ts, mt, msg), mt))
 
 
 def write_rosbag2(path: Path, sim, storage="sqlite3", message="detection2darray", frame_id="map", topic="/tracks", empty_ids=False, hypotheses=0, **_):
     """rosbag2 directory (metadata.yaml + storage file), written by ``rosbags.rosbag2.Writer``."""
-    import shutil
-
+    # lazy: the rosbags / mcap writers are only needed for the log format being written
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     message = _check_message(message)
