@@ -15,9 +15,9 @@ import time
 
 import numpy as np
 
+from tracelab.data.detections import Tracks
 from tracelab.method import stages
 from tracelab.method.classify import OnlineClassifier
-from tracelab.data.detections import Tracks
 from tracelab.synth.simulate import simulate
 
 PAPER_STEP_S = 0.04 + 0.0003

@@ -52,8 +52,8 @@ SMALL = {
 
 
 def _write(out: Path, fmt: str, sim, opts: dict) -> None:
-    from tracelab.synth import writers
     from tracelab.ingest.tableio import labels_path_for, write_labels
+    from tracelab.synth import writers
 
     if out.exists():
         shutil.rmtree(out) if out.is_dir() else out.unlink()

@@ -14,7 +14,7 @@ be a cycle: every subpackage import runs this file first); the three names are r
 first use by :func:`__getattr__`.
 """
 
-__version__ = "0.1.0"
+from tracelab.version import __version__
 
 __all__ = ["Session", "run", "open_log", "__version__"]
 

@@ -17,10 +17,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tracelab.session.files import hash_file
-from tracelab.method.model import load_model
-from tracelab.synth.simulate import simulate
 from tracelab.ingest.tableio import write_detections, write_labels
+from tracelab.method.model import load_model
+from tracelab.session.files import hash_file
+from tracelab.synth.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[2]
 DETERMINISTIC = ("detections.parquet", "tracks.parquet", "trajectories.parquet", "clusters.parquet",

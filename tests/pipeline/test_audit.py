@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from tracelab.pipeline import audit as au
 import tracelab.pipeline as pipeline
 from tracelab.data.detections import Detections
-from tracelab.synth.simulate import simulate
 from tracelab.ingest.tableio import write_detections, write_labels
+from tracelab.pipeline import audit as au
+from tracelab.synth.simulate import simulate
 
 
 def test_distribution_figures():

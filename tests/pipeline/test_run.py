@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pandas as pd
 import pytest
 
 import tracelab.pipeline as pipeline
-from tracelab.method import stages
 from tracelab.errors import InputError, UsageError
+from tracelab.ingest.tableio import write_detections, write_labels
+from tracelab.method import stages
 from tracelab.session.directory import Session
 from tracelab.synth.simulate import simulate
-from tracelab.ingest.tableio import write_detections, write_labels
 
 
 def _write_log(path, n, seed):

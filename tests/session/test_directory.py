@@ -7,8 +7,8 @@ import os
 
 import pytest
 
-from tracelab.session import files as A
 from tracelab.errors import UsageError
+from tracelab.session import files as A
 from tracelab.session.directory import MANIFEST, Session, is_session
 
 

@@ -15,10 +15,10 @@ import argparse
 import importlib
 import sys
 
-from tracelab import __version__
 from tracelab.cli.commands import HELP
 from tracelab.cli.console import Console
 from tracelab.errors import TracelabError
+from tracelab.version import __version__
 
 COMMANDS = list(HELP)
 

@@ -77,7 +77,7 @@ def mahalanobis(values: np.ndarray, valid: np.ndarray, model) -> tuple[np.ndarra
     model's dims) to every cluster over their leading valid grid points, summed over the
     classified dimensions, and the degrees of freedom (B,)."""
     di = model.dim_index()
-    B, N = values.shape[0], values.shape[2]
+    B = values.shape[0]
     n_valid = np.argmin(np.concatenate([valid, np.zeros((B, 1), dtype=bool)], axis=1), axis=1)  # leading run
     d2 = np.zeros((B, model.k))
     for k in range(model.k):
@@ -102,7 +102,7 @@ def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
     Clusters with fewer than ``min_members`` (at least 3) members keep the in-sample
     distance."""
     di = model.dim_index()
-    B, N = values.shape[0], values.shape[2]
+    B = values.shape[0]
     n_valid = np.argmin(np.concatenate([valid, np.zeros((B, 1), dtype=bool)], axis=1), axis=1)
     out = np.zeros(B)
     for k in range(model.k):

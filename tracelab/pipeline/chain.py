@@ -19,8 +19,7 @@ import numpy as np
 
 from tracelab.data.detections import Detections, Report, Tracks
 from tracelab.errors import UsageError
-from tracelab.method import stages
-from tracelab.method import align
+from tracelab.method import align, stages
 from tracelab.method.classify import Replay
 from tracelab.method.cluster import ClusterResult
 from tracelab.method.model import TrafficModel

@@ -3,9 +3,21 @@
 ``report``). Kept for ``bench/run.py`` and ``tests/sinks/rerun/test_record.py``; import from
 :mod:`tracelab.pipeline` instead."""
 
-from tracelab.pipeline import (RUN_DEFAULTS, STAGES, ClassifyResult, RunResult, classify_log, evaluate_session,
-                               holdout_mask, load_model_or_session, param_dict, param_fields, resolve_params, run,
-                               sample_logs)
+from tracelab.pipeline import (
+                               RUN_DEFAULTS,
+                               STAGES,
+                               ClassifyResult,
+                               RunResult,
+                               classify_log,
+                               evaluate_session,
+                               holdout_mask,
+                               load_model_or_session,
+                               param_dict,
+                               param_fields,
+                               resolve_params,
+                               run,
+                               sample_logs,
+)
 from tracelab.pipeline.params import STAGE_PARAMS
 
 __all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "run", "RunResult", "classify_log", "ClassifyResult", "sample_logs",

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-import tracelab
 from tracelab import ingest
 from tracelab.data.detections import Detections, Tracks
 from tracelab.errors import InputError
@@ -50,7 +49,7 @@ class Input:
 
 def sample_logs() -> Path | None:
     """The bundled sample log (``sample_logs/intersection.*`` next to the package), if any."""
-    d = Path(tracelab.__file__).resolve().parents[1] / "sample_logs"
+    d = Path(__file__).resolve().parents[2] / "sample_logs"
     for suf in _SAMPLE_SUFFIXES:
         p = d / f"{SAMPLE_STEM}{suf}"
         if p.exists():

@@ -14,9 +14,9 @@ import json
 
 import numpy as np
 
-from tracelab import __version__
 from tracelab.data.params import DEFAULT_ALONG, Params
 from tracelab.session.tables import VERSIONS
+from tracelab.version import __version__
 
 __all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "ARC_PARAMS", "param_fields", "param_dict", "resolve_params",
            "stage_params", "stage_key", "digest"]

@@ -24,9 +24,18 @@ from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, t
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
 from tracelab.pipeline.report import cluster_map, evaluate_session
 from tracelab.session.files import AtomicFile, atomic_write_json
-from tracelab.session.tables import (TableWriter, classifications_meta, classifications_schema, classifications_to_table,
-                                     clusters_to_table, final_to_table, labels_to_table, tracks_to_table,
-                                     trajectories_to_table, write_table)
+from tracelab.session.tables import (
+    TableWriter,
+    classifications_meta,
+    classifications_schema,
+    classifications_to_table,
+    clusters_to_table,
+    final_to_table,
+    labels_to_table,
+    tracks_to_table,
+    trajectories_to_table,
+    write_table,
+)
 
 __all__ = ["BODIES", "classify_into", "write_model"]
 

@@ -41,14 +41,19 @@ from pathlib import Path
 
 import numpy as np
 
-from tracelab import __version__
 from tracelab.errors import UsageError
 from tracelab.ingest.tableio import arrow_to_detections
 from tracelab.method.model import load_model
 from tracelab.session.files import Artifact, atomic_write_json, hash_file, read_verified
 from tracelab.session.hooks import debug_hook
-from tracelab.session.tables import (clusters_from_table, labels_from_table, read_table, tracks_from_table,
-                                     trajectories_from_table)
+from tracelab.session.tables import (
+    clusters_from_table,
+    labels_from_table,
+    read_table,
+    tracks_from_table,
+    trajectories_from_table,
+)
+from tracelab.version import __version__
 
 __all__ = ["Session", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
 
