@@ -8,7 +8,7 @@ from tracelab.errors import UsageError
 from tracelab.experiments.evaluate import score
 from tracelab.method import stages
 from tracelab.method.cluster import cluster
-from tracelab.pipeline.core import RUN_DEFAULTS, param_dict
+from tracelab.pipeline.params import RUN_DEFAULTS, param_dict
 from tracelab.synth.simulate import simulate
 
 

@@ -17,7 +17,7 @@ import pytest
 import tracelab
 from tracelab.errors import UsageError
 from tracelab.ingest.tableio import write_detections, write_labels
-from tracelab.session.artifacts import hash_file
+from tracelab.session.files import hash_file
 from tracelab.synth.simulate import simulate
 
 OUTPUTS = ("trajectories.parquet", "clusters.parquet", "model.npz", "classifications.parquet", "final.parquet",

@@ -7,7 +7,7 @@
     classify(TrafficModel, Tracks, Params)    -> Replay            (per-frame table)
 
 No I/O, no printing, no global state: the session layer (``tracelab.session.directory`` /
-``tracelab.pipeline.core``) persists and caches each artifact, and per-log ingestion or
+``tracelab.pipeline``) persists and caches each artifact, and per-log ingestion or
 per-track reconstruction can run as independent tasks (a ``Tracks`` batch can be split
 and the resulting ``Trajectories`` concatenated with :meth:`Trajectories.concat`).
 :func:`train` and :func:`test` chain them for the common case. Everything that depends on

@@ -102,7 +102,7 @@ def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
     Clusters with fewer than ``min_members`` (at least 3) members keep the in-sample
     distance."""
     di = model.dim_index()
-    B = values.shape[0]
+    B, N = values.shape[0], values.shape[2]
     n_valid = np.argmin(np.concatenate([valid, np.zeros((B, 1), dtype=bool)], axis=1), axis=1)
     out = np.zeros(B)
     for k in range(model.k):
