@@ -227,6 +227,9 @@ def test_pixels_and_video_overlays(tmp_path, run):
     pts = rb.column("Points2D:positions").to_pylist()
     assert [len(p) for p in pts] == [3] * 10
     np.testing.assert_allclose(np.asarray(rb.column("Boxes2D:half_sizes").to_pylist()[0]), [[10, 5]] * 3, atol=1e-4)
+    # with video the recording opens on the frame timeline, where the frames are
+    (tl,) = [c["TimePanelBlueprint:timeline"] for c in _blueprint_values(RrdReader(path)).values() if "TimePanelBlueprint:timeline" in c]
+    assert tl == ["frame"]
     with pytest.raises(UsageError, match="units"):
         write_recording(tmp_path / "bad.rrd", model=tr.model, units="furlongs")
 

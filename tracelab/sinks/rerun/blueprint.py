@@ -35,7 +35,8 @@ def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tra
     the second distances tab). ``bounds``: ``(x_range, y_range)`` the map view opens on (in
     the view's coordinates, i.e. y flipped for metres). ``hidden``: entity paths present but
     hidden on the map (the threshold distributions, the training points). ``timeline``: the
-    timeline the recording opens on (the per-track clock, so replayed tracks overlay from 0).
+    timeline the recording opens on (the per-track clock, so replayed tracks overlay from 0;
+    ``frame`` for recordings with video, whose frames are on that timeline only).
     ``y_max``: the distances range the example tab opens on (zoom out to see all)."""
     import rerun.blueprint as rrb  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
 

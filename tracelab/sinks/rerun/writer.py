@@ -39,6 +39,7 @@ from tracelab.sinks.rerun.layout import (
     FAINT_ALPHA,
     GREY,
     MAX_SOURCE_ENTITIES,
+    TRACK_TIMELINE,
     Style,
     cluster_names,
     ellipse_strips,
@@ -243,7 +244,9 @@ def write_recording(
         hidden = ["/map/thresholds"] + [f"/map/train/{entity_name(n)}/points" for n in cluster_names(model)]
         send_blueprint(rec, application_id, default_blueprint(video=video is not None, units=units, seed=str(recording_id),
                                                               examples=examples, bounds=view_bounds, hidden=hidden,
-                                                              y_max=y_max))
+                                                              y_max=y_max,
+                                                              # with video, open where the video plays along the map
+                                                              timeline="frame" if video is not None else TRACK_TIMELINE))
         style = Style(model, units, labels)
         w = MapWriter(rec, style)
         if units == "m":
