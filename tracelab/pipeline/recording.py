@@ -11,6 +11,7 @@ from tracelab.data.detections import Report
 from tracelab.errors import UsageError
 from tracelab.pipeline.chain import TestResult, TrainResult
 from tracelab.session.tables import replay_from_table
+from tracelab.sinks.rerun.inputs import TrainInput, coerce
 from tracelab.sinks.rerun.record import VideoInput, write_recording
 
 __all__ = ["results_for_record", "session_inputs", "session_units", "session_video", "write_session_recording"]
@@ -56,6 +57,12 @@ def session_inputs(s) -> dict:
         out["video"] = video
     if s.has("classifications.parquet") and s.has("clusters.parquet"):
         out["train"], out["test"], out["detections"] = results_for_record(s)
+        labels = s.labels()
+        if labels:  # clusters named after the ground-truth movements of their members
+            train = coerce(out["train"], TrainInput, "train")
+            train.movements = np.array([labels.get((str(a), str(b)), "") for a, b in
+                                        zip(train.tracks.source.tolist(), train.tracks.track_id.tolist())], dtype=object)
+            out["train"] = train
     elif s.has("detections.parquet"):
         out["detections"] = s.detections()
     return out

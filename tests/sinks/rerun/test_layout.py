@@ -32,7 +32,7 @@ def _model_and_sim():
     from tracelab.synth.simulate import simulate
 
     sim = simulate(n_tracks=90, seed=0)
-    tr = stages.train(sim.detections, stages.Params(k=3))
+    tr = stages.train(sim.detections, stages.Params(along="time", k=3))
     truth = np.array([sim.labels[str(t)] for t in tr.tracks.track_id], dtype=object)
     return tr, truth
 

@@ -25,7 +25,7 @@ needs_rerun = pytest.mark.skipif(shutil.which("rerun") is None, reason="rerun CL
 
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory):
-    tr = stages.train(simulate(n_tracks=60, seed=0).detections, stages.Params(k=3))
+    tr = stages.train(simulate(n_tracks=60, seed=0).detections, stages.Params(along="time", k=3))
     return tr.model.save(tmp_path_factory.mktemp("view") / "model.npz")
 
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from tracelab.data.detections import Tracks
 from tracelab.errors import UsageError
+from tracelab.method import classify
 from tracelab.method.model import TrafficModel
 
 
@@ -118,10 +119,6 @@ def online_values(model: TrafficModel, tracks: Tracks, rule: str = "exclusion", 
     compares with the clusters, recomputed with the classifier's own online reconstructor
     (:func:`tracelab.method.classify.online_values`). Filled grid points never change, so the first k
     points are the reconstruction after k points were filled."""
-    from tracelab.method import (
-        classify,  # lazy: imports numba through gp.statespace (~1 s), only needed here
-    )
-
     n = len(tracks)
     if n == 0:
         return np.zeros((0, 2, model.grid.n))
