@@ -2,7 +2,7 @@
 
 Trains on one simulated set and tests on a separate one (a different seed), then reports
 Table I (timings) beside the paper's numbers, clustering purity / ARI, final accuracy and
-per-class classification times (NOTES.md item 8), the same figures for a plain baseline
+per-class classification times (docs/method.md §8), the same figures for a plain baseline
 (nearest cluster mean by Euclidean distance over the prefix), and optional Fig. 7-style
 histograms. Several parameterisations (``along="time"`` and ``"arc"``) can be run side by
 side on the same data.
