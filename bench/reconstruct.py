@@ -15,13 +15,16 @@
 3. tracelab: ``tracelab.method.gp.fit.reconstruct`` (fit + smooth) of all tracks, both
    dimensions, on ``np.linspace(0, 3, 60)``.
 
-Prints the log-likelihood agreement on the subset and the times; the last line is
-``speedup_vs_sklearn: X``.
+Prints the log-likelihood agreement on the subset, then every figure beside its target
+(issue 15: fit + smooth of 1000 tracks x 2 dims <= 10 ms, >= 1000x scikit-learn) and the
+baselines measured in the same run (scikit-learn, tracelab's numpy backend, the numba
+kernels on one thread).  The last line is ``speedup_vs_sklearn: X``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import warnings
@@ -36,6 +39,7 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 from sklearn.gaussian_process.kernels import Hyperparameter, Kernel  # noqa: E402
 
 from tracelab.data.detections import Detections, prepare  # noqa: E402
+from tracelab.method.gp import kernels  # noqa: E402
 from tracelab.method.gp import statespace as ss  # noqa: E402
 from tracelab.method.gp.fit import SIGMA_FLOOR, reconstruct  # noqa: E402
 
@@ -167,8 +171,11 @@ def main(argv=None):
     default = ss.BACKEND
     runs = {}
 
-    def run_tracelab(backend):
+    def run_tracelab(backend, threads=None, key=None):
         ss.BACKEND = backend
+        saved = os.environ.get("TRACELAB_THREADS")
+        if threads is not None:
+            os.environ["TRACELAB_THREADS"] = str(threads)
         try:
             out, ts = None, []
             for _ in range(a.repeat):
@@ -177,7 +184,12 @@ def main(argv=None):
                 ts.append(time.perf_counter() - t0)
         finally:
             ss.BACKEND = default
-        runs.setdefault(backend, []).extend(ts)
+            if threads is not None:
+                if saved is None:
+                    os.environ.pop("TRACELAB_THREADS", None)
+                else:
+                    os.environ["TRACELAB_THREADS"] = saved
+        runs.setdefault(key or backend, []).extend(ts)
         return out
 
     t0 = time.perf_counter()
@@ -185,6 +197,8 @@ def main(argv=None):
     cold = time.perf_counter() - t0
     for be in backends:
         rec = run_tracelab(be)
+    if default == "numba":
+        run_tracelab("numba", threads=1, key="numba, 1 thread")
 
     # sklearn on a random subset, scaled linearly
     rng = np.random.default_rng(a.seed + 1)
@@ -204,8 +218,10 @@ def main(argv=None):
         sk_sub = time.perf_counter() - t0
     sk_all = sk_sub * B / len(sub)
     rec = run_tracelab(default)  # again after sklearn: the machine may be shared
+    if default == "numba":
+        run_tracelab("numba", threads=1, key="numba, 1 thread")
     print(f"tracelab first call in this process ({default} backend, includes loading numba's cache): {cold * 1e3:.1f} ms")
-    for be in backends:
+    for be in runs:
         ts = np.array(runs[be])
         print(f"tracelab fit+smooth, {B} tracks x 2 dims ({2 * B} series), {be} backend: median {np.median(ts) * 1e3:.1f} ms, "
               f"min {ts.min() * 1e3:.1f} ms over {ts.size} runs")
@@ -219,9 +235,23 @@ def main(argv=None):
           f"min = {diff.min():.2e}, max = {diff.max():.2e}")
     print(f"posterior mean on the grid, max |tracelab - sklearn| (each at its own fit): median "
           f"{np.median(dmean):.2e}, 99th percentile {np.percentile(dmean, 99):.2e}")
+    sk_x = sk_all / tl
+    print(f"\nagainst the targets (machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
+          f"{kernels.n_threads()} kernel threads; every baseline measured in this run):")
+    print(f"  {'figure':<44} {'measured':>10} {'target':>10}  baseline (same run)")
+    row = "  {:<44} {:>10} {:>10}  {}"
+    base = f"numpy backend {np.median(runs['numpy']) * 1e3:.1f} ms"
+    if "numba, 1 thread" in runs:
+        base += f", numba 1 thread {np.median(runs['numba, 1 thread']) * 1e3:.1f} ms"
+    ok1 = tl <= 0.010
+    print(row.format(f"fit + smooth, {B} tracks x 2 dims ({default})", f"{tl * 1e3:.1f} ms", "<= 10 ms", base)
+          + ("" if ok1 else "  MISS"))
+    ok2 = sk_x >= 1000
+    print(row.format("speed-up over scikit-learn", f"{sk_x:.0f}x", ">= 1000x", f"scikit-learn {sk_all:.2f} s (scaled)")
+          + ("" if ok2 else "  MISS"))
     print(f"speedup = sklearn scaled time / tracelab median ({default} backend)"
           + (f"; numpy backend alone: {sk_all / np.median(runs['numpy']):.1f}x" if default != "numpy" else ""))
-    print(f"speedup_vs_sklearn: {sk_all / tl:.1f}")
+    print(f"speedup_vs_sklearn: {sk_x:.1f}")
 
 
 if __name__ == "__main__":

@@ -248,3 +248,33 @@ def test_numba_and_numpy_backends_agree():
     np.testing.assert_allclose(p_nb[1], p_np[1], rtol=1e-10)
     np.testing.assert_allclose(h_nb.loglik, h_np.loglik, rtol=1e-10)
     np.testing.assert_allclose(h_nb.theta, h_np.theta, rtol=1e-6)
+
+
+def test_threads_and_blocks_do_not_change_the_bits(monkeypatch):
+    """The compiled kernels split the tracks into blocks and the blocks over threads: any
+    split gives the same numbers, bit for bit (also across a block boundary: 70 tracks)."""
+    tracks = _tracks(19, 70)
+    grid = np.linspace(0, 3, 25)
+    runs = []
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv("TRACELAB_THREADS", threads)
+        runs.append(reconstruct(tracks, grid))
+    for other in runs[1:]:
+        for name in ("mean", "var", "vel", "vel_var", "theta", "sigma2", "loglik"):
+            np.testing.assert_array_equal(getattr(other, name), getattr(runs[0], name))
+    # fit() of the (B, K, L) form agrees with reconstruct's fit of the same tracks
+    t, x, y, mask = tracks.padded()
+    h = fit(t, np.stack([x, y], axis=1), mask)
+    np.testing.assert_array_equal(h.theta, runs[0].theta)
+    np.testing.assert_array_equal(h.sigma2, runs[0].sigma2)
+
+
+def test_warm_up_loads_the_kernels():
+    from tracelab.method.gp import kernels
+    from tracelab.method.gp.fit import warm_up
+
+    th = warm_up(background=True)
+    if th is not None:
+        th.join()
+        assert kernels.compiled() is not None
+    assert warm_up(background=False) is None

@@ -34,15 +34,17 @@ likelihood is unimodal in ``theta``, so the constrained maximiser is
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from tracelab.errors import InputError
+from tracelab.method.gp import kernels
 from tracelab.method.gp import statespace as ss
 from tracelab.method.gp.batch import prepare, with_steps
 
-__all__ = ["GRID", "SIGMA_FLOOR", "Hyper", "Reconstruction", "fit", "reconstruct"]
+__all__ = ["GRID", "SIGMA_FLOOR", "Hyper", "Reconstruction", "fit", "fit_batch", "reconstruct", "warm_up"]
 
 GRID = np.linspace(-10.0, 4.0, 21)
 SIGMA_FLOOR = 1e-4
@@ -105,15 +107,43 @@ def fit(t, z, mask) -> Hyper:
         return Hyper(e, e.copy(), e.copy())
     if np.any(mask.sum(axis=1) < 1):
         raise InputError("every series needs at least one observation")
-    # one batch per dimension; times, mask, durations are shared
-    bts = [prepare(t, z[:, j, :], mask) for j in range(K)]
-    bt = with_steps(bts[0])
-    D3 = bt.D**3
-    zr = np.stack([b.zr for b in bts], axis=1)  # (L, K, B)
-    icpt = np.stack([b.line[0] for b in bts])  # (K, B)
-    slope = np.stack([b.line[1] for b in bts])
-    smin = np.stack([_sigma2_min(b) for b in bts])  # (K, B)
+    # one batch of K * B series: dimension k of track j in row k * B + j
+    bt = prepare(np.tile(t, (K, 1)), z.transpose(1, 0, 2).reshape(K * B, L), np.tile(mask, (K, 1)))
+    theta, sigma2, ll = fit_batch(bt, K)
+    out = (theta.T, sigma2.T, ll.T)  # (B, K)
+    if squeeze:
+        out = tuple(a[:, 0] for a in out)
+    return Hyper(*(np.ascontiguousarray(a) for a in out))
 
+
+def fit_batch(bt, K: int):
+    """:func:`fit` of ``K * B`` prepared series (:func:`tracelab.method.gp.batch.prepare`;
+    dimension ``k`` of track ``j`` in row ``k * B + j``, the dimensions of a track sharing
+    its times and mask).  Returns ``(theta, sigma2, loglik)``, each ``(K, B)``."""
+    KB = bt.n.shape[0]
+    B = KB // K
+    smin = _sigma2_min(bt)
+    if ss.use_numba():
+        th, s2, ll = kernels.fit_tracks(bt, K, smin, GRID, SECOND_MARGIN, N_REFINE, _GOLD)
+        return th.reshape(K, B), s2.reshape(K, B), ll.reshape(K, B)
+    return _fit_numpy(bt, K, smin.reshape(K, B))
+
+
+def _fit_numpy(btk, K, smin):
+    """The optimiser in numpy (the reference of the compiled kernel)."""
+    KB = btk.n.shape[0]
+    B = KB // K
+    L = btk.dt.shape[0]
+    first = slice(0, B)
+    bt = with_steps(replace(
+        btk, s=btk.s[first], dt=btk.dt[:, first], w=btk.w[:, first], zr=btk.zr[:, first], n=btk.n[first],
+        t1=btk.t1[first], zref=btk.zref[first], D=btk.D[first], line=(btk.line[0][first], btk.line[1][first]),
+        spread=btk.spread[first], dt2h=None, dt3t=None, nw=None,
+    ))
+    D3 = bt.D**3
+    zr = btk.zr.reshape(L, K, B)
+    icpt = btk.line[0].reshape(K, B)
+    slope = btk.line[1].reshape(K, B)
     # grid: covariance (R, B) shared by the K mean series (K, R, B)
     R = GRID.shape[0]
     r = 10.0 ** GRID[:, None] * D3[None, :]
@@ -157,11 +187,7 @@ def fit(t, z, mask) -> Hyper:
     D3k = np.broadcast_to(D3, (K, B)).reshape(KB)
     theta = tb.reshape(K, B)
     sigma2 = np.maximum(tb * 10.0**xb * D3k, smin.reshape(KB)).reshape(K, B)
-    f1 = fb.reshape(K, B)
-    out = (theta.T, sigma2.T, f1.T)  # (B, K)
-    if squeeze:
-        out = tuple(a[:, 0] for a in out)
-    return Hyper(*(np.ascontiguousarray(a) for a in out))
+    return theta, sigma2, fb.reshape(K, B)
 
 
 def _refine(sub, smin, lo, x1, hi, flo, f1, fhi, t1):
@@ -215,23 +241,44 @@ def reconstruct(tracks, t_eval, hyper=None) -> Reconstruction:
     if B == 0:
         e3, e2 = np.empty((0, 2, G)), np.empty((0, 2))
         return Reconstruction(e3, e3, e3, e3, e2, e2, e2, t_eval)
+    # one batch of 2B series (x then y) for the fit and the smoother
+    bt = prepare(np.concatenate([t, t]), np.concatenate([x, y]), np.concatenate([mask, mask]))
     if hyper is None:
-        hyper = fit(t, np.stack([x, y], axis=1), mask)
-        theta, sigma2 = hyper.theta, hyper.sigma2
+        if np.any(mask.sum(axis=1) < 1):
+            raise InputError("every series needs at least one observation")
+        theta, sigma2, _ = fit_batch(bt, 2)
+        theta, sigma2 = np.ascontiguousarray(theta.T), np.ascontiguousarray(sigma2.T)
     else:
         theta, sigma2 = (hyper.theta, hyper.sigma2) if isinstance(hyper, Hyper) else hyper
         theta = np.broadcast_to(np.asarray(theta, dtype=np.float64), (B, 2))
         sigma2 = np.broadcast_to(np.asarray(sigma2, dtype=np.float64), (B, 2))
-    t2 = np.concatenate([t, t])
-    z2 = np.concatenate([x, y])
-    m2 = np.concatenate([mask, mask])
     te = t_eval if t_eval.ndim == 1 else np.concatenate([t_eval, t_eval])
-    post = ss.smooth(t2, z2, m2, theta.T.reshape(-1), sigma2.T.reshape(-1), te)
-
-    def split(a):
-        return np.ascontiguousarray(a.reshape(2, B, G).transpose(1, 0, 2))
-
+    mean, var, vel, vel_var, ll = ss.smooth_tracks(bt, B, theta.T.reshape(-1), sigma2.T.reshape(-1), te)
     return Reconstruction(
-        split(post.mean), split(post.var), split(post.vel), split(post.vel_var),
-        np.ascontiguousarray(theta), np.ascontiguousarray(sigma2), np.ascontiguousarray(post.loglik.reshape(2, B).T), t_eval,
+        mean, var, vel, vel_var, np.ascontiguousarray(theta), np.ascontiguousarray(sigma2),
+        np.ascontiguousarray(ll.reshape(2, B).T), t_eval,
     )
+
+
+def warm_up(background: bool = True) -> threading.Thread | None:
+    """Load the compiled kernels :func:`reconstruct` uses (compiling them at the first run
+    after an install: seconds) by reconstructing two tiny tracks, in a background thread
+    by default, so that a caller can overlap it with work that does not need them (e.g.
+    reading the input).  A no-op without numba.  Returns the thread (or ``None``)."""
+    if not ss.use_numba():
+        return None
+
+    def run():
+        t = np.array([[0.0, 0.5, 1.0], [0.0, 0.4, 0.4]])
+        x = np.array([[0.0, 1.0, 2.1], [5.0, 5.5, 5.5]])
+        mask = np.array([[True, True, True], [True, True, False]])
+        bt = prepare(np.concatenate([t, t]), np.concatenate([x, -x]), np.concatenate([mask, mask]))
+        theta, sigma2, _ = fit_batch(bt, 2)
+        ss.smooth_tracks(bt, 2, theta.reshape(-1), sigma2.reshape(-1), np.linspace(0.0, 1.0, 3))
+
+    if not background:
+        run()
+        return None
+    th = threading.Thread(target=run, name="tracelab-gp-warm-up", daemon=True)
+    th.start()
+    return th

@@ -108,14 +108,18 @@ __all__ = [
     "profile",
     "profile_loglik",
     "smooth",
+    "smooth_batch",
+    "smooth_tracks",
     "update",
+    "use_numba",
 ]
 
 NUMBA_AVAILABLE = kernels.numba_available()
 BACKEND = "numba" if NUMBA_AVAILABLE else "numpy"
 
 
-def _use_numba() -> bool:
+def use_numba() -> bool:
+    """True when the numba kernels are selected (``BACKEND``) and available."""
     return BACKEND == "numba" and kernels.compiled() is not None
 
 
@@ -240,7 +244,7 @@ def profile(bt: Batch, r, zr=None, line=None, sigma2_min=None):
         if sigma2_min is not None:
             sigma2_min = np.asarray(sigma2_min)[None, :]
     rel = r / bt.D**3
-    if _use_numba() and rel.min() >= 1e-12 and rel.max() <= 1e8:
+    if use_numba() and rel.min() >= 1e-12 and rel.max() <= 1e8:
         # (the kernel's product accumulation of log det is safe on this range)
         q, logdet = kernels.profile_qld(bt, r, zr, icpt, slope)
     else:
@@ -273,23 +277,41 @@ def smooth(t, z, mask, theta, sigma2, t_eval, prior=None) -> Posterior:
     same clock as ``t``; before the first observation the state is extrapolated back
     without process noise, after the last one with constant velocity and growing
     variance) and the exact log marginal likelihood, for ``(B, L)`` series."""
-    bt = prepare(t, z, mask)
-    B = bt.s.shape[0]
-    theta = check_hyper(theta, B, "theta")
-    sigma2 = check_hyper(sigma2, B, "sigma2")
+    return smooth_batch(prepare(t, z, mask), theta, sigma2, t_eval, prior)
+
+
+def smooth_batch(bt: Batch, theta, sigma2, t_eval, prior=None) -> Posterior:
+    """:func:`smooth` of series already prepared (:func:`tracelab.method.gp.batch.prepare`)."""
+    N = bt.s.shape[0]
+    mean, var, vel, vel_var, ll = smooth_tracks(bt, N, theta, sigma2, t_eval, prior)
+    return Posterior(mean[:, 0], var[:, 0], vel[:, 0], vel_var[:, 0], ll)
+
+
+def smooth_tracks(bt: Batch, tracks: int, theta, sigma2, t_eval, prior=None):
+    """:func:`smooth_batch` of ``K * tracks`` series, dimension ``k`` of track ``b`` in
+    row ``k * tracks + b``: ``(mean, var, vel, vel_var)`` of shape ``(tracks, K, G)`` and
+    the log likelihood ``(K * tracks,)``."""
+    N = bt.s.shape[0]
+    K = N // tracks
+    theta = check_hyper(theta, N, "theta")
+    sigma2 = check_hyper(sigma2, N, "sigma2")
     t_eval = np.asarray(t_eval, dtype=np.float64)
     if t_eval.ndim == 1:
-        t_eval = np.broadcast_to(t_eval[None, :], (B, t_eval.shape[0]))
-    if t_eval.ndim != 2 or t_eval.shape[0] != B:
-        raise InputError(f"t_eval must be (G,) or ({B}, G), got {t_eval.shape}")
+        t_eval = t_eval[None, :]
+    elif t_eval.ndim != 2 or t_eval.shape[0] != N:
+        raise InputError(f"t_eval must be (G,) or ({N}, G), got {t_eval.shape}")
     m1, m2, pa, pb, pc = prior_arrays(bt, theta, sigma2, prior)
-    if _use_numba():
-        out, ll = kernels.smooth_series(bt, theta, sigma2, m1, m2, pa, pb, pc, t_eval - bt.t1[:, None])
-        return Posterior(out[0] + bt.zref[:, None], out[1], out[2], out[3], ll)
+    if use_numba():
+        out, ll = kernels.smooth_series(bt, theta, sigma2, m1, m2, pa, pb, pc, t_eval, tracks)
+        return out[0], out[1], out[2], out[3], ll
     q, logdet, F, Pp = kalman_filter(bt.dt, step_noise(bt.dt, theta), bt.w, 1.0 - bt.w, bt.zr, sigma2, (pa, pb, pc),
                                      (m1, m2), store=True)
     ll = -0.5 * (bt.n * LOG2PI + logdet + q)
     Sm = rts_smooth(bt.dt, F, Pp)
-    mean, var, vel, vel_var = evaluate(bt, theta, F, Pp, Sm, t_eval - bt.t1[:, None])
-    return Posterior(mean + bt.zref[:, None], var, vel, vel_var, ll)
+    tau = np.broadcast_to(t_eval, (N, t_eval.shape[1])) - bt.t1[:, None]
+    mean, var, vel, vel_var = evaluate(bt, theta, F, Pp, Sm, tau)
 
+    def split(a):
+        return np.ascontiguousarray(a.reshape(K, tracks, -1).transpose(1, 0, 2))
+
+    return split(mean + bt.zref[:, None]), split(var), split(vel), split(vel_var), ll
