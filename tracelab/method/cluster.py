@@ -81,54 +81,77 @@ def _kmeans_pp(X, k, x_sq, rs):
 
 
 def _assign(X, centers):
-    d = -2.0 * (X @ centers.T)
-    d += np.einsum("ij,ij->i", centers, centers)[None, :]
-    return np.argmin(d, axis=1)
+    """Nearest centre of every point for each of the centre sets ``centers (R, K, F)``:
+    ``(R, n)`` labels."""
+    R, k, F = centers.shape
+    c = centers.reshape(R * k, F)
+    d = -2.0 * (X @ c.T)
+    d += np.einsum("ij,ij->i", c, c)[None, :]
+    return np.argmin(d.reshape(X.shape[0], R, k), axis=2).T
 
 
 def _update(X, labels, old, k):
-    """New centres (means of the members); an empty cluster takes the point farthest
-    from its centre, as scikit-learn does."""
+    """New centres ``(R, K, F)`` (means of the members) of each run ``labels (R, n)``; an
+    empty cluster takes the point farthest from its centre, as scikit-learn does."""
+    R, n = labels.shape
     F = X.shape[1]
-    weight = np.bincount(labels, minlength=k).astype(np.float64)
-    # one pass: bin label * F + f gets X[i, f], members added in sample order as sklearn does
-    sums = np.bincount((labels[:, None] * F + np.arange(F)).ravel(), weights=X.ravel(), minlength=k * F).reshape(k, F)
-    empty = np.flatnonzero(weight == 0)
-    if empty.size:
-        dist = ((X - old[labels]) ** 2).sum(axis=1)
-        if np.max(dist) > 0:
-            far = np.argpartition(dist, -empty.size)[: -empty.size - 1 : -1]
-            for j, i in zip(empty, far):
-                sums[labels[i]] -= X[i]
-                sums[j] = X[i]
-                weight[j] = 1.0
-                weight[labels[i]] -= 1.0
-    big = np.argmax(weight)
-    pos = weight > 0
-    sums[pos] *= (1.0 / weight[pos])[:, None]
-    sums[~pos] = sums[big]
+    # one pass: bin (run, label, f) gets X[i, f], members added in sample order as sklearn does
+    bins = (((np.arange(R)[:, None] * k + labels)[:, :, None]) * F + np.arange(F)).ravel()
+    sums = np.bincount(bins, weights=np.broadcast_to(X, (R, n, F)).ravel(), minlength=R * k * F).reshape(R, k, F)
+    weight = np.bincount((np.arange(R)[:, None] * k + labels).ravel(), minlength=R * k).astype(np.float64).reshape(R, k)
+    for r in np.flatnonzero((weight == 0).any(axis=1)):
+        _relocate(X, labels[r], old[r], sums[r], weight[r])
+    for r in range(R):
+        big = np.argmax(weight[r])
+        pos = weight[r] > 0
+        sums[r][pos] *= (1.0 / weight[r][pos])[:, None]
+        sums[r][~pos] = sums[r][big]
     return sums
 
 
-def _lloyd(X, centers, max_iter, tol):
-    k = centers.shape[0]
-    labels_old = np.full(X.shape[0], -1)
-    strict = False
+def _relocate(X, labels, old, sums, weight):
+    """Empty clusters take the points farthest from their centres (in place)."""
+    empty = np.flatnonzero(weight == 0)
+    dist = ((X - old[labels]) ** 2).sum(axis=1)
+    if np.max(dist) > 0:
+        far = np.argpartition(dist, -empty.size)[: -empty.size - 1 : -1]
+        for j, i in zip(empty, far):
+            sums[labels[i]] -= X[i]
+            sums[j] = X[i]
+            weight[j] = 1.0
+            weight[labels[i]] -= 1.0
+
+
+def _lloyd(X, inits, max_iter, tol):
+    """Lloyd iterations from each of the ``R`` initial centre sets ``inits (R, K, F)``, run
+    side by side (each run stops at its own iteration, as if run alone); returns a list
+    of ``(labels, inertia, centers)``."""
+    R, k, _ = inits.shape
+    n = X.shape[0]
+    centers = inits.copy()
+    labels = np.empty((R, n), dtype=np.int64)
+    labels_old = np.full((R, n), -1, dtype=np.int64)
+    active = np.ones(R, dtype=bool)
+    strict = np.zeros(R, dtype=bool)
     for _ in range(max_iter):
-        labels = _assign(X, centers)
-        new = _update(X, labels, centers, k)
-        shift = np.sqrt(((new - centers) ** 2).sum(axis=1))
-        centers = new
-        if np.array_equal(labels, labels_old):
-            strict = True
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
             break
-        if (shift**2).sum() <= tol:
-            break
-        labels_old = labels
-    if not strict:
-        labels = _assign(X, centers)
-    inertia = float(((X - centers[labels]) ** 2).sum())
-    return labels, inertia, centers
+        old = centers[idx]
+        lab = _assign(X, old)
+        new = _update(X, lab, old, k)
+        shift = np.sqrt(((new - old) ** 2).sum(axis=2))
+        centers[idx] = new
+        labels[idx] = lab
+        same = np.all(lab == labels_old[idx], axis=1)
+        strict[idx[same]] = True
+        active[idx[same | ((shift**2).sum(axis=1) <= tol)]] = False
+        labels_old[idx] = lab
+    out = []
+    for r in range(R):
+        lab = labels[r] if strict[r] else _assign(X, centers[r : r + 1])[0]
+        out.append((lab, float(((X - centers[r][lab]) ** 2).sum()), centers[r]))
+    return out
 
 
 def _same_clustering(a, b, k):
@@ -151,9 +174,9 @@ def kmeans(X: np.ndarray, k: int, n_init: int = 4, seed: int = 0, max_iter: int 
     mean = X.mean(axis=0)
     X -= mean
     x_sq = np.einsum("ij,ij->i", X, X)
+    inits = np.stack([_kmeans_pp(X, k, x_sq, rs) for _ in range(n_init)])  # the draws in sklearn's order
     best = None
-    for _ in range(n_init):
-        labels, inertia, centers = _lloyd(X, _kmeans_pp(X, k, x_sq, rs), max_iter, tol)
+    for labels, inertia, centers in _lloyd(X, inits, max_iter, tol):
         if best is None or (inertia < best[1] and not _same_clustering(labels, best[0], k)):
             best = (labels, inertia, centers)
     labels, inertia, centers = best
