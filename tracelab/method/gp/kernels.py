@@ -62,6 +62,8 @@ def n_threads() -> int:
 
 
 _pool: dict = {}
+if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's worker threads
+    os.register_at_fork(after_in_child=_pool.clear)
 
 
 def _f64(x):
