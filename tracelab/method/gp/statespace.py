@@ -6,7 +6,7 @@ padding repeats the last time, see :meth:`tracelab.data.detections.Tracks.padded
 must be non-decreasing along each row. Everything is vectorised over series; the only
 Python loop runs over the ``L`` time steps, and all 2x2 algebra is written out.
 
-Model (paper section "Trajectory Reconstruction", NOTES.md errata 1 and 2)
+Model (paper section "Trajectory Reconstruction"; docs/method.md §1, §2)
 --------------------------------------------------------------------------
 State ``x = [position, velocity]``, with ``s = t - t1`` the time since the series'
 first observation ``t1``::
