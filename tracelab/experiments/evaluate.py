@@ -18,7 +18,7 @@ import numpy as np
 
 from tracelab.method import stages
 from tracelab.method.classify import OnlineClassifier, classify_tracks
-from tracelab.method.gp.fit import fit
+from tracelab.method.gp import fit as gp_fit
 from tracelab.method.model import TrafficModel
 from tracelab.pipeline import chain
 from tracelab.pipeline.report import score as score_tracks
@@ -71,14 +71,11 @@ def online_step_times(model: TrafficModel, tracks, n_tracks: int = 50, rule: str
 
 
 def _warm_up() -> None:
-    """Import scikit-learn and load the GP kernels (numba's cache) before anything is timed:
-    Table I compares the computations, not a process's start-up (MATLAB's start-up is not in
-    the paper's figures either). The cold-start cost of a whole run is measured by
+    """Load the GP kernels (numba's cache, or compile them) before anything is timed: Table I
+    compares the computations, not a process's start-up (MATLAB's start-up is not in the
+    paper's figures either). The cold-start cost of a whole run is measured by
     ``bench/run.py``."""
-    import sklearn.cluster  # noqa: F401  # lazy: scikit-learn (about 1 s) is loaded here on purpose, before the timings
-
-    t = np.linspace(0.0, 1.0, 8)[None, :]
-    fit(t, np.sin(t), np.ones_like(t, dtype=bool))
+    gp_fit.warm_up(background=False)
 
 
 def _finite(x):
