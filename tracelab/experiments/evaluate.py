@@ -18,7 +18,7 @@ import numpy as np
 
 from tracelab.method import stages
 from tracelab.method.classify import OnlineClassifier, classify_tracks
-from tracelab.method.gp import fit as gp_fit
+from tracelab.method.gp.fit import warm_up as warm_up_kernels
 from tracelab.method.model import TrafficModel
 from tracelab.pipeline import chain
 from tracelab.pipeline.report import score as score_tracks
@@ -75,7 +75,7 @@ def _warm_up() -> None:
     compares the computations, not a process's start-up (MATLAB's start-up is not in the
     paper's figures either). The cold-start cost of a whole run is measured by
     ``bench/run.py``."""
-    gp_fit.warm_up(background=False)
+    warm_up_kernels(background=False)
 
 
 def _finite(x):
