@@ -1,0 +1,269 @@
+r"""Conditional Gaussians over the model grid, incrementally (issue 16).
+
+A cluster's model is a Gaussian over the grid values ``z`` of its dimensions. The points
+are ordered *interleaved*: row ``r = j * D + d`` is dimension ``d`` at grid point ``j``, so
+the prefix of the first ``k`` grid points is the leading ``k D`` rows. With ``L`` the lower
+Cholesky factor of the covariance (``Sigma = L L^T``) and ``w = L_p^{-1} (z_p - mu_p)`` the
+forward-substitution vector of the observed prefix:
+
+    E[z_f | z_p]   = mu_f + L_fp w                      (because Sigma_fp = L_fp L_pp^T)
+    Cov[z_f | z_p] = Sigma_ff - L_fp L_fp^T = L_ff L_ff^T
+
+so the conditional mean of *every* point, ``cm = mu + L[:, :p] w``, is kept per track and
+cluster, and one more observed row ``r`` costs ``w_r = (z_r - cm_r) / L_rr`` and
+``cm += L[:, r] w_r`` (a triangular update of length R, no refactorisation; rows < r of
+column r are 0, so the observed entries of ``cm`` equal the observations). The
+conditional covariances do not depend on the values: ``cond_blocks`` tabulates, for every
+prefix length k and future point f, the D x D block ``Cov[z_f | first k points]`` and
+``cond_cross`` the covariance of dimension ``d`` at point k (the next one) with every
+future point, once per model.
+
+Independent dimensions are the block-diagonal special case (``L[jd, j'd'] = 0`` for d != d');
+:func:`joint_covariance` estimates the cross-dimension blocks from the training
+trajectories (shrunk towards the independent model).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracelab.errors import ModelError
+
+__all__ = ["interleave", "interleaved_chol", "cond_blocks", "cond_cross", "joint_covariance", "Incremental"]
+
+
+def interleave(cov_dims: np.ndarray) -> np.ndarray:
+    """Per-dimension covariances (K, D, N, N) -> block-diagonal interleaved (K, N D, N D)."""
+    K, D, N, _ = cov_dims.shape
+    out = np.zeros((K, N, D, N, D))
+    for d in range(D):
+        out[:, :, d, :, d] = cov_dims[:, d]
+    return out.reshape(K, N * D, N * D)
+
+
+def interleaved_chol(cov: np.ndarray, what: str = "a cluster") -> np.ndarray:
+    try:
+        return np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise ModelError(f"the joint covariance of {what} is not positive definite; use independent dimensions") from None
+
+
+def cond_blocks(L: np.ndarray, D: int) -> np.ndarray:
+    """(K, N + 1, N, D, D): ``Cov[z_f | first k points]`` for k = 0..N (zero for f < k)."""
+    K, R, _ = L.shape
+    N = R // D
+    Lf = L.reshape(K, N, D, R)
+    out = np.zeros((K, N + 1, N, D, D))
+    for a in range(D):
+        for b in range(a, D):
+            prod = Lf[:, :, a, :] * Lf[:, :, b, :]  # (K, N, R)
+            rc = np.cumsum(prod[:, :, ::-1], axis=-1)[:, :, ::-1]  # sum over i >= column
+            v = rc[:, :, ::D]  # (K, N, N): column k D
+            v = np.concatenate([v, np.zeros((K, N, 1))], axis=-1)  # k = N: nothing left
+            out[:, :, :, a, b] = v.transpose(0, 2, 1)
+            out[:, :, :, b, a] = out[:, :, :, a, b]
+    f = np.arange(N)
+    k = np.arange(N + 1)
+    out[:, f[None, :] < k[:, None]] = 0.0
+    return out
+
+
+def cond_cross(L: np.ndarray, D: int, d: int) -> np.ndarray:
+    """(K, N, N, D): ``Cov[z_(k, d), z_f | first k points]`` for every next point k."""
+    K, R, _ = L.shape
+    N = R // D
+    out = np.zeros((K, N, N, D))
+    Lf = L.reshape(K, N, D, R)
+    for k in range(N):
+        r = k * D + d
+        cols = slice(k * D, r + 1)  # row r of L is zero beyond column r
+        out[:, k] = np.einsum("ki,kfei->kfe", L[:, r, cols], Lf[:, :, :, cols])
+    return out
+
+
+def joint_covariance(values: np.ndarray, labels: np.ndarray, cov_dims: np.ndarray, shrink: float = 0.5) -> np.ndarray:
+    """Joint (K, N D, N D) interleaved covariance: the model's own per-dimension blocks
+    ``cov_dims`` (K, D, N, N, regularised) on the diagonal, the empirical cross-dimension
+    blocks of the training ``values`` (B, D, N) with cluster ``labels`` times ``shrink`` off
+    it (shrinkage towards the independent model: with ~50-100 members per cluster and
+    3 N dimensions the raw estimate is rank deficient). ``shrink`` is halved until the
+    result is positive definite."""
+    K, D, N, _ = cov_dims.shape
+    out = np.empty((K, N * D, N * D))
+    for c in range(K):
+        v = values[labels == c]
+        if v.shape[0] < 2:
+            raise ModelError(f"cluster {c} has fewer than 2 training trajectories for a joint covariance")
+        r = v - v.mean(axis=0)
+        emp = np.einsum("jdn,jem->dnem", r, r) / (v.shape[0] - 1)  # (D, N, D, N)
+        s = float(shrink)
+        while True:
+            C = emp * s
+            for d in range(D):
+                C[d, :, d, :] = cov_dims[c, d]
+            full = C.transpose(1, 0, 3, 2).reshape(N * D, N * D)
+            try:
+                np.linalg.cholesky(full)
+                break
+            except np.linalg.LinAlgError:
+                s *= 0.5
+                if s < 1e-3:
+                    full = interleave(cov_dims[c: c + 1])[0]
+                    break
+        out[c] = full
+    return out
+
+
+class Incremental:
+    """Conditional means ``cm`` (cap, K, D, N) of every grid point given each track's
+    observed points, for K Gaussians with interleaved factors ``L`` (K, R, R), and the
+    log-likelihood ``ll`` (cap, K) of the observed values of the dimensions ``like_dims``.
+
+    A track observes the grid points from its *window* start ``j0`` on (0 for tracks that
+    enter at the start of the grid): window ``j0`` uses the factor of the trailing block
+    ``Sigma[j0:, j0:]``, made once when the first track needs it. All windows' columns,
+    diagonals and conditional tables live in flat pools indexed per window, so that one
+    update or one lookup serves every track of a batch at once.
+
+    ``block`` True: the factors are block diagonal (independent dimensions) and each grid
+    point updates its D dimensions at once (D times cheaper)."""
+
+    def __init__(self, mean: np.ndarray, L: np.ndarray, like_dims, capacity: int, block: bool, cross_dim: int | None = None):
+        self.K, self.D, self.N = mean.shape
+        self.mu = np.ascontiguousarray(mean)  # (K, D, N)
+        self.L = L
+        self.block = block
+        self.cross_dim = cross_dim
+        self.like = np.zeros(self.D, dtype=bool)
+        self.like[list(like_dims)] = True
+        self.j0s: list[int] = []
+        self.wid: dict[int, int] = {}
+        self.col, self.diag, self.T, self.C = [], [], [], []
+        self.base = np.zeros((0, 4), dtype=np.int64)  # per window: column, T, C, diagonal offsets
+        self.cap = 0
+        self.cm = np.zeros((0, self.K, self.D, self.N))
+        self.ll = np.zeros((0, self.K))
+        self.k = np.zeros(0, dtype=np.int64)  # next grid point (absolute)
+        self.w = np.zeros(0, dtype=np.int64)  # window id, -1: none yet
+        self.ensure(capacity)
+
+    def ensure(self, cap: int) -> None:
+        if cap <= self.cap:
+            return
+        new = max(cap, 2 * self.cap)
+        o = self.cap
+        cm = np.empty((new, self.K, self.D, self.N))
+        cm[:o] = self.cm
+        cm[o:] = self.mu
+        self.cm = cm
+        self.ll = np.concatenate([self.ll, np.zeros((new - o, self.K))])
+        self.k = np.concatenate([self.k, np.zeros(new - o, dtype=np.int64)])
+        self.w = np.concatenate([self.w, np.full(new - o, -1, dtype=np.int64)])
+        self.cap = new
+
+    def reset(self, idx) -> None:
+        self.cm[idx] = self.mu
+        self.ll[idx] = 0.0
+        self.k[idx] = 0
+        self.w[idx] = -1
+
+    # -- windows -------------------------------------------------------------------
+    def window(self, j0: int) -> int:
+        if j0 in self.wid:
+            return self.wid[j0]
+        K, D, N = self.K, self.D, self.N
+        R0 = j0 * D
+        L = self.L
+        if j0:
+            S = L[:, R0:, :] @ L[:, R0:, :].transpose(0, 2, 1)
+            Lw = np.linalg.cholesky(0.5 * (S + S.transpose(0, 2, 1)))
+        else:
+            Lw = L
+        Nw = N - j0
+        Rw = Nw * D
+        Lr = Lw.reshape(K, Nw, D, Nw, D)
+        if self.block:  # column j of dimension d, its own rows: (Nw, K, D, N) placed at j0..
+            col = np.zeros((Nw, K, D, N))
+            col[..., j0:] = np.einsum("kfdjd->jkdf", Lr)
+        else:  # column r = j D + d, all rows: (Rw, K, D, N)
+            col = np.zeros((Rw, K, D, N))
+            col[..., j0:] = Lw.reshape(K, Nw, D, Rw).transpose(3, 0, 2, 1)
+        diag = np.einsum("krr->rk", Lw).reshape(Nw, D, K).transpose(0, 2, 1)  # (Nw, K, D)
+        T = cond_blocks(Lw, D).reshape(-1, D, D)
+        C = cond_cross(Lw, D, self.cross_dim).reshape(-1, D) if self.cross_dim is not None else np.zeros((0, D))
+        prev = (self.base[-1] + [self.col[-1].shape[0], self.T[-1].shape[0], self.C[-1].shape[0], self.diag[-1].shape[0]]
+                if self.j0s else np.zeros(4, dtype=np.int64))
+        self.base = np.vstack([self.base, prev[None]])
+        self.col.append(col)
+        self.diag.append(diag)
+        self.T.append(T)
+        self.C.append(C)
+        self._col = np.concatenate(self.col)
+        self._diag = np.concatenate(self.diag)
+        self._T = np.concatenate(self.T)
+        self._C = np.concatenate(self.C)
+        self.j0s.append(j0)
+        self._j0 = np.asarray(self.j0s, dtype=np.int64)
+        self.wid[j0] = len(self.j0s) - 1
+        return self.wid[j0]
+
+    def start(self, idx, j0) -> None:
+        """Tracks ``idx`` start observing at grid point ``j0`` (m,)."""
+        for q, j in zip(np.asarray(idx).tolist(), np.asarray(j0).tolist()):
+            self.w[q] = self.window(int(j))
+            self.k[q] = int(j)
+
+    def nw(self, w):
+        return self.N - self._j0[w]
+
+    def tables(self, w, c, k, f) -> np.ndarray:
+        """``Cov[z_f | observed up to (absolute) k]`` (..., D, D) for windows ``w``,
+        clusters ``c``, absolute grid points ``f`` (broadcast)."""
+        j0 = self._j0[w]
+        nw = self.N - j0
+        fr = np.clip(f - j0, 0, nw - 1)
+        return self._T[self.base[w, 1] + ((c * (nw + 1) + (k - j0)) * nw + fr)]
+
+    def cross(self, w, c, k, f) -> np.ndarray:
+        """``Cov[z_(k, cross_dim), z_f | observed up to k]`` (..., D)."""
+        j0 = self._j0[w]
+        nw = self.N - j0
+        fr = np.clip(f - j0, 0, nw - 1)
+        kr = np.clip(k - j0, 0, nw - 1)
+        return self._C[self.base[w, 2] + ((c * nw + kr) * nw + fr)]
+
+    # -- observing -----------------------------------------------------------------
+    def push(self, idx: np.ndarray, z: np.ndarray, known: np.ndarray | None = None) -> None:
+        """Observe the next grid point of the (distinct, started) tracks ``idx``: values
+        ``z`` (m, K, D) (per Gaussian: a dimension may be measured relative to each
+        cluster's own reference), ``known`` (m, D) False where a value is unknown (taken at
+        its conditional mean: ``w = 0``, no likelihood)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.size == 0:
+            return
+        j = self.k[idx]
+        w = self.w[idx]
+        jr = j - self._j0[w]
+        m = idx.size
+        kn = np.ones((m, self.D), dtype=bool) if known is None else np.asarray(known, dtype=bool)
+        cm = self.cm[idx]  # (m, K, D, N)
+        rows = np.arange(m)
+        like = self.like[None, None, :] & kn[:, None, :]
+        if self.block:
+            ci = self.base[w, 0] + jr
+            dg = self._diag[self.base[w, 3] + jr]  # (m, K, D)
+            wv = (z - cm[rows, :, :, j]) / dg
+            wv = np.where(kn[:, None, :], wv, 0.0)
+            cm += self._col[ci] * wv[..., None]
+            self.ll[idx] += np.sum(np.where(like, -0.5 * wv * wv - np.log(dg), 0.0), axis=-1)
+        else:
+            for d in range(self.D):
+                ci = self.base[w, 0] + jr * self.D + d
+                dg = self._diag[self.base[w, 3] + jr][:, :, d]  # (m, K)
+                wv = (z[:, :, d] - cm[rows, :, d, j]) / dg
+                wv = np.where(kn[:, d, None], wv, 0.0)
+                cm += self._col[ci] * wv[..., None, None]
+                if self.like[d]:
+                    self.ll[idx] += np.where(kn[:, d, None], -0.5 * wv * wv - np.log(dg), 0.0)
+        self.cm[idx] = cm
+        self.k[idx] = j + 1

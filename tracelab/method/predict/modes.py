@@ -1,0 +1,129 @@
+"""Modes of a :class:`tracelab.method.predict.predictor.Predictor` step: which movements,
+their weights, and each mode's positions at the horizons (see
+:mod:`tracelab.method.predict.horizon` for the maths)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracelab.method.predict import horizon as hz
+
+__all__ = ["predict_modes"]
+
+
+def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
+    from tracelab.method.predict.predictor import Prediction
+
+    m, K, M, H = idx.size, P.model.k, P.M, P.tau.size
+    post = P.posterior(idx)
+    have = P.win[idx] >= 0
+    order = np.argsort(-np.nan_to_num(post, nan=-1.0), axis=1, kind="stable")[:, :M]
+    wts = np.take_along_axis(np.nan_to_num(post, nan=0.0), order, axis=1)
+    keep = wts >= P.min_weight
+    keep[:, 0] = True
+    keep &= have[:, None]
+    wts = np.where(keep, wts, 0.0)
+    s = wts.sum(axis=1, keepdims=True)
+    wts = np.divide(wts, s, out=np.zeros_like(wts), where=s > 0)
+    movement = np.where(keep, order, -1)
+    if order.shape[1] < M:  # fewer clusters than modes
+        pad = M - order.shape[1]
+        movement = np.pad(movement, ((0, 0), (0, pad)), constant_values=-1)
+        wts = np.pad(wts, ((0, 0), (0, pad)))
+    mean = np.full((m, M, H, 2), np.nan)
+    cov = np.full((m, M, H, 2, 2), np.nan)
+    status = np.full((m, M, H), hz.BEYOND, dtype=np.int8)
+    standing = P.is_standing(idx)
+    p_now, c_now, vel, _ = P._kf(idx)
+    nm = ~have
+    if nm.any():  # no grid point yet: the filter's constant velocity, said so
+        mean[nm, 0], cov[nm, 0] = P.cv(idx[nm])
+        status[nm, 0] = hz.NO_MODEL
+        wts[nm, 0] = 1.0
+    r, jm = np.nonzero(movement >= 0)
+    args = (P, idx[r], movement[r, jm], t[r], p_now[r], c_now[r], vel[r])
+    if P.arc:
+        st = standing[r]
+        for mask, fn in ((~st, _arc_moving), (st, _arc_standing)):
+            if mask.any():
+                a = tuple(x[mask] if isinstance(x, np.ndarray) else x for x in args)
+                mean[r[mask], jm[mask]], cov[r[mask], jm[mask]], status[r[mask], jm[mask]] = fn(*a)
+    elif r.size:
+        mean[r, jm], cov[r, jm], status[r, jm] = _time(*args)
+    dec = np.full(m, -1, dtype=np.int64) if decision is None else np.asarray(decision)
+    return Prediction(idx, t, P.tau, movement, wts, mean, cov, status, post, standing, dec)
+
+
+def _t_now(P, tr, c, t, k):
+    """Time since the gate in each cluster's own reference (tracks without a reference
+    point: the conditional mean time of their last grid point)."""
+    ref = np.isfinite(P.t_ref[tr])
+    last = P.inc.cm[tr, c, P.ti, np.maximum(k - 1, 0)]
+    return np.where(ref, t - np.nan_to_num(P.t_ref[tr]) + P.off[tr, c], last)
+
+
+def _arc_moving(P, tr, c, t, p_now, c_now, vel):
+    inc, ti = P.inc, P.ti
+    w, k = inc.w[tr], inc.k[tr]
+    N = inc.N
+    u_now = P.clf.s[tr] - P.clf.s_gate[tr]
+    t_now = _t_now(P, tr, c, t, k)
+    tm = inc.cm[tr, c, ti]  # (P, N)
+    kc = np.minimum(k, N - 1)
+    g = np.zeros(tr.size)
+    rv = np.ones(tr.size)
+    ok = (k < N) & P.condition
+    if ok.any():  # the current time, as a pseudo-observation of the time at the next point
+        v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * P.speed)
+        dtk = np.maximum(P.grid[kc] - u_now, 0.0) / v
+        var_k = inc.tables(w, c, kc, kc)[:, ti, ti]
+        rv = var_k + (0.3 * dtk) ** 2 + 0.05**2
+        g = np.where(ok, (t_now + dtk - tm[np.arange(tr.size), kc]) / rv, 0.0)
+        f = np.arange(N)[None, :]
+        tm = tm + inc.cross(w[:, None], c[:, None], kc[:, None], f)[..., ti] * g[:, None]
+    a, b, cur, beyond, tmm, target = hz.arc_cross(tm, k, t_now, P.tau)
+    tr2, cc, ww, kk = tr[:, None], c[:, None], w[:, None], k[:, None]
+    Xa = inc.cm[tr2, cc, :, a]  # (P, H, D)
+    Xb = inc.cm[tr2, cc, :, b]
+    Ca, Cb = inc.tables(ww, cc, kk, a), inc.tables(ww, cc, kk, b)  # (P, H, D, D)
+    if ok.any():
+        kq = kc[:, None]
+        for X, C, j in ((Xa, Ca, a), (Xb, Cb, b)):
+            cr = inc.cross(ww, cc, kq, j) * ok[:, None, None]  # (P, H, D)
+            X += cr * g[:, None, None]
+            C -= cr[..., :, None] * cr[..., None, :] / rv[:, None, None, None]
+    Xa = np.where(cur[..., None], p_now[:, None], Xa[..., P.xy])
+    Ca = np.where(cur[..., None, None], 0.0, Ca)
+    for i, ea in enumerate(P.xy):
+        for j, eb in enumerate(P.xy):
+            Ca[..., ea, eb] += np.where(cur, c_now[:, None, i, j], 0.0)
+    ta = np.where(cur, t_now[:, None], np.take_along_axis(tmm, a, axis=1))
+    tb = np.take_along_axis(tmm, b, axis=1)
+    mean, cov = hz.arc_assemble(Xa, Xb[..., P.xy], ta, tb, Ca, Cb, target, beyond, P.xy, ti)
+    return mean, cov, np.where(beyond, hz.BEYOND, hz.OK)
+
+
+def _arc_standing(P, tr, c, t, p_now, c_now, vel):
+    inc = P.inc
+    w, k = inc.w[tr], inc.k[tr]
+    u_now = P.clf.s[tr] - P.clf.s_gate[tr]
+    cm = inc.cm[tr, c][:, P.xy].transpose(0, 2, 1)  # (P, N, 2)
+    f = np.arange(inc.N)[None, :]
+    cc = inc.tables(w[:, None], c[:, None], k[:, None], f)  # (P, N, D, D)
+    cc = cc[..., P.xy, :][..., :, P.xy]
+    return hz.arc_standing(P.grid, u_now, p_now, c_now, cm, cc, k, P.tau, P.wait_rate, P.accel, P.speed)
+
+
+def _time(P, tr, c, t, p_now, c_now, vel):
+    inc = P.inc
+    w, k = inc.w[tr], inc.k[tr]
+    a, b, alpha, beyond = hz.time_cross(P.grid, t, P.tau)
+    tr2, cc, ww, kk = tr[:, None], c[:, None], w[:, None], k[:, None]
+    Xa, Xb = inc.cm[tr2, cc, :, a][..., P.xy], inc.cm[tr2, cc, :, b][..., P.xy]
+    Ca = inc.tables(ww, cc, kk, a)[..., P.xy, :][..., :, P.xy]
+    Cb = inc.tables(ww, cc, kk, b)[..., P.xy, :][..., :, P.xy]
+    mean = (1 - alpha)[..., None] * Xa + alpha[..., None] * Xb
+    cov = (1 - alpha)[..., None, None] * Ca + alpha[..., None, None] * Cb
+    mean = np.where(beyond[..., None], np.nan, mean)
+    cov = np.where(beyond[..., None, None], np.nan, cov)
+    return mean, cov, np.where(beyond, hz.BEYOND, hz.OK)

@@ -1,0 +1,292 @@
+"""The batched, incremental trajectory predictor (issue 16).
+
+:class:`Predictor` is fed like the online classifier (``step(idx, t, x, y)``: one new
+observation for each of the distinct tracks ``idx``, times since each track's start) and
+runs one inside (:class:`tracelab.method.align.arc.ArcClassifier` with ``record=True``, or
+:class:`tracelab.method.classify.OnlineClassifier`). After each step it reads what the
+classifier filled (the grid values so far: ``values`` along arc, the prefix vectors along
+time) and conditions every cluster's Gaussian on them incrementally
+(:class:`tracelab.method.predict.gaussian.Incremental`), the time since the gate at each
+grid point taken from the observation times around it. It returns per track:
+
+* the posterior probability of every movement, ``p(c | prefix) ~ counts_c N(prefix; mu_c,
+  Sigma_c)^temperature`` over the classifying dimensions (x, y; the classifier's own
+  covariances, online error term included);
+* up to ``max_modes`` (6) modes, the most probable movements (weights renormalised over the
+  modes kept, each at least ``min_weight``);
+* per mode and horizon, the mean position and its 2 x 2 covariance (see
+  :mod:`tracelab.method.predict.horizon` for the arc-length inversion, standing vehicles and
+  the end of the modelled region), and a status per (mode, horizon).
+
+A track with no grid point yet (before the gate, or a start inside it not aligned yet) has
+no model prediction: one mode, movement -1, with the constant-velocity prediction of the
+classifier's Kalman filter, status ``no_model``.
+
+Tracks first seen inside the gate are conditioned on the grid points from their start
+index on: the trailing block of each cluster's covariance, factorised once per start index
+(start indices rounded down to multiples of ``window_step``; the points between are taken at
+their conditional mean).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tracelab.errors import ModelError, UsageError
+from tracelab.method.align.arc import ArcClassifier, moving
+from tracelab.method.classify import OnlineClassifier
+from tracelab.method.gp import statespace as ss
+from tracelab.method.model import TrafficModel
+from tracelab.method.predict import horizon as hz
+from tracelab.method.predict.gaussian import Incremental, interleave, interleaved_chol
+
+__all__ = ["Predictor", "Prediction", "DEFAULT_HORIZONS", "horizon_limit", "check_horizons"]
+
+DEFAULT_HORIZONS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+
+
+@dataclass
+class Prediction:
+    """Predictions of m tracks at one step, M modes, H horizons."""
+
+    track: np.ndarray  # (m,)
+    t: np.ndarray  # (m,) time of the observation [s since the track's start]
+    horizons: np.ndarray  # (H,)
+    movement: np.ndarray  # (m, M) cluster of each mode, -1: no mode / no model
+    weight: np.ndarray  # (m, M) mode weights (sum 1 over the modes present)
+    mean: np.ndarray  # (m, M, H, 2)
+    cov: np.ndarray  # (m, M, H, 2, 2)
+    status: np.ndarray  # (m, M, H) horizon.OK / STANDING / BEYOND / NO_MODEL
+    posterior: np.ndarray  # (m, K) probability of every movement (NaN rows: no model yet)
+    standing: np.ndarray  # (m,) bool
+    decision: np.ndarray  # (m,) the classifier's decision
+
+
+def horizon_limit(model: TrafficModel) -> float:
+    """The longest horizon the model can answer: the grid's span along time; along arc,
+    the longest mean time from the gate to the end of the grid of any cluster."""
+    if model.along == "time":
+        return float(model.grid.values[-1] - model.grid.values[0])
+    ti = model.dims.index("t")
+    return float(np.max(model.mean[:, ti, -1] - model.mean[:, ti, 0]))
+
+
+def check_horizons(model: TrafficModel, horizons) -> np.ndarray:
+    h = np.atleast_1d(np.asarray(horizons, dtype=np.float64))
+    if h.size == 0 or not np.all(np.isfinite(h)) or np.any(h <= 0):
+        raise UsageError(f"horizons must be positive numbers of seconds (got {', '.join(f'{v:g}' for v in h) or 'none'})")
+    lim = horizon_limit(model)
+    if np.any(h > lim):
+        raise UsageError(f"horizon {h.max():g} s is past the model ({lim:.2f} s from the start of its grid); use shorter horizons")
+    return np.sort(h)
+
+
+class Predictor:
+    """Multimodal probabilistic prediction from a :class:`TrafficModel` (module docstring).
+
+    ``joint`` (K, N D, N D): an interleaved joint covariance of the dimensions (see
+    :func:`tracelab.method.predict.gaussian.joint_covariance`); None: independent dimensions,
+    as the model stores them. ``wait_rate`` [1/s] and ``accel`` (units/s^2) describe
+    standing vehicles (defaults: 0.25 /s and the model's median speed / 2.5 s)."""
+
+    def __init__(self, model: TrafficModel, horizons=DEFAULT_HORIZONS, *, rule: str | None = None, capacity: int = 1,
+                 max_modes: int = 6, min_weight: float = 1e-3, temperature: float = 1.0, joint: np.ndarray | None = None,
+                 wait_rate: float = 0.25, accel: float | None = None, window_step: int = 3, condition: bool = True):
+        if not 1 <= int(max_modes) <= 6:
+            raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
+        for name in ("x", "y"):
+            if name not in model.dims:
+                raise ModelError(f"the model has no {name!r} dimension; prediction needs x and y")
+        self.model = model
+        self.arc = model.along == "arc"
+        if self.arc and "t" not in model.dims:
+            raise ModelError("the arc-length model has no 't' dimension (time since the gate); re-create it with tracelab run --along arc")
+        self.tau = check_horizons(model, horizons)
+        rule = rule or model.params.get("rule") or "exclusion"
+        self.clf = (ArcClassifier(model, rule=rule, capacity=capacity, record=True) if self.arc
+                    else OnlineClassifier(model, rule=rule, capacity=capacity))
+        self.dims = model.dims
+        self.xy = [model.dims.index("x"), model.dims.index("y")]
+        self.ti = model.dims.index("t") if "t" in model.dims else None
+        self.D = len(model.dims)
+        self.M = int(max_modes)
+        self.min_weight = float(min_weight)
+        self.temperature = float(temperature)
+        self.condition = bool(condition)
+        self.log_prior = np.log(np.asarray(model.counts, dtype=np.float64) / np.sum(model.counts))
+        cov = np.array(model.cov, dtype=np.float64)
+        cfg = model.params.get("arc") or {}
+        E = cfg.get("online_error")
+        if self.arc and E is not None:  # as the classifier: what the online path adds
+            E = np.asarray(E, dtype=np.float64)
+            for i, d in enumerate(self.xy):
+                cov[:, d] += E[i]
+        if joint is not None:
+            J = np.array(joint, dtype=np.float64)
+            J = J.reshape(model.k, model.grid.n, self.D, model.grid.n, self.D)
+            for i, d in enumerate(self.xy):  # diagonal blocks: the model's own (with the online term)
+                J[:, :, d, :, d] = cov[:, d]
+            L = interleaved_chol(J.reshape(model.k, model.grid.n * self.D, -1))
+        else:
+            L = interleave(np.linalg.cholesky(cov))
+        self.L = L
+        self.joint = joint is not None
+        self.grid = model.grid.values
+        self.speed = float(cfg.get("speed", 1.0)) if self.arc else 1.0
+        self.wait_rate = float(wait_rate)
+        self.accel = float(accel) if accel is not None else self.speed / 2.5
+        self.window_step = max(1, int(window_step))
+        self.inc = Incremental(model.mean, L, self.xy, capacity, block=not self.joint, cross_dim=self.ti)
+        self.cap = 0
+        self._grow(capacity)
+        self.timing = {"classification": 0.0, "prediction": 0.0, "steps": 0}
+
+    # -- state ---------------------------------------------------------------------
+    def _grow(self, cap: int) -> None:
+        if cap <= self.cap:
+            return
+        new = max(cap, 2 * self.cap)
+        o = self.cap
+        self.inc.ensure(new)
+        t_ref = np.full(new, np.nan)
+        t_ref[:o] = self.t_ref if o else t_ref[:0]
+        off = np.zeros((new, self.model.k))
+        off[:o] = self.off if o else off[:0]
+        self.t_ref, self.off = t_ref, off
+        self.cap = new
+
+    @property
+    def win(self) -> np.ndarray:
+        """(cap,) window id of each track (-1: no grid point yet)."""
+        return self.inc.w
+
+    def _kf(self, idx):
+        """Filtered (x, y) position (m, 2), its covariance (m, 2, 2), velocity (m, 2) and
+        velocity variance (m, 2) of the classifier's Kalman filter."""
+        c = self.clf if self.arc else self.clf.recon
+        m, P = c.m[idx], c.P[idx]
+        cov = np.zeros((idx.size, 2, 2))
+        cov[:, 0, 0], cov[:, 1, 1] = P[:, 0, 0, 0], P[:, 1, 0, 0]
+        return m[:, :, 0], cov, m[:, :, 1], P[:, :, 1, 1]
+
+    # -- feeding -------------------------------------------------------------------
+    def step(self, idx, t, x, y) -> Prediction:
+        import time
+
+        idx = np.asarray(idx, dtype=np.int64)
+        t = np.asarray(t, dtype=np.float64)
+        t0 = time.perf_counter()
+        if idx.size:
+            self._grow(int(idx.max()) + 1)
+            (self.clf.ensure if self.arc else self.clf.recon.ensure)(int(idx.max()) + 1)
+            if not self.arc:
+                self.clf.prefix.grow(self.clf.recon.capacity)
+        s0 = self.clf.s[idx].copy() if self.arc else None
+        t_prev = (self.clf.t_last if self.arc else self.clf.recon.t_last)[idx].copy()
+        _, _, dec = self.clf.step(idx, t, np.asarray(x, float), np.asarray(y, float))
+        t1 = time.perf_counter()
+        self._consume(idx, t, s0, t_prev)
+        out = self.predict(idx, t, dec)
+        self.timing["classification"] += t1 - t0
+        self.timing["prediction"] += time.perf_counter() - t1
+        self.timing["steps"] += 1
+        return out
+
+    def _consume(self, idx, t, s0, t_prev) -> None:
+        """Condition on the grid points the classifier filled in this step."""
+        clf, inc = self.clf, self.inc
+        k_new = clf.k[idx] if self.arc else clf.prefix.k[idx]
+        j0 = clf.j0[idx] if self.arc else np.zeros(idx.size, dtype=np.int64)
+        new = (inc.w[idx] < 0) & (k_new > j0)
+        if new.any():
+            inc.start(idx[new], (j0[new] // self.window_step) * self.window_step)
+        if not np.any((inc.w[idx] >= 0) & (inc.k[idx] < k_new)):
+            return
+        t_prev = np.where(np.isfinite(t_prev), t_prev, t)
+        sa = sb = None
+        if self.arc:
+            sg = clf.s_gate[idx]
+            sa, sb = s0 - sg, clf.s[idx] - sg
+        while True:
+            todo = np.flatnonzero((inc.w[idx] >= 0) & (inc.k[idx] < k_new))
+            if todo.size == 0:
+                break
+            self._push(idx[todo], j0[todo], t[todo], t_prev[todo], None if sa is None else sa[todo], None if sb is None else sb[todo])
+
+    def _push(self, tr, j0, t, t_prev, sa, sb) -> None:
+        inc = self.inc
+        m, K, D = tr.size, self.model.k, self.D
+        j = inc.k[tr]
+        z = np.zeros((m, K, D))
+        known = np.ones((m, D), dtype=bool)
+        head = j < j0  # between the window's start and the track's: unknown
+        if self.arc:
+            v = self.clf.values[tr, :, j]  # (m, 2)
+        else:
+            pf = self.clf.prefix
+            v = pf.mean_t[j][:, :2] + np.einsum("mnd,mnd->md", pf.w[tr][:, :, :2], pf.Lrows[j][:, :, :2])
+        for i, d in enumerate(self.xy):
+            z[:, :, d] = v[:, i, None]
+            known[:, d] = ~head
+        if self.ti is not None:
+            u = self.grid[j]
+            ds = sb - sa
+            f = np.clip(np.where(ds > 0, (u - sa) / np.where(ds > 0, ds, 1.0), 1.0), 0.0, 1.0)
+            tj = t_prev + f * (t - t_prev)
+            kt = (u >= sa - 1e-9) & ~head
+            first = kt & ~np.isfinite(self.t_ref[tr])
+            if first.any():  # the reference point: its time is the clusters' own conditional mean
+                self.t_ref[tr[first]] = tj[first]
+                self.off[tr[first]] = inc.cm[tr[first], :, self.ti, j[first]]
+            z[:, :, self.ti] = (tj - self.t_ref[tr])[:, None] + self.off[tr]
+            known[:, self.ti] = kt & np.isfinite(self.t_ref[tr])
+        inc.push(tr, np.nan_to_num(z), known)
+
+    def finish(self, idx) -> None:
+        """End of tracks (nothing is extrapolated)."""
+        self.clf.finish(np.asarray(idx, dtype=np.int64)) if self.arc else None
+
+    # -- prediction ----------------------------------------------------------------
+    def posterior(self, idx) -> np.ndarray:
+        """(m, K) movement probabilities given each track's prefix (NaN: no grid point yet)."""
+        K = self.model.k
+        out = np.full((idx.size, K), np.nan)
+        have = self.win[idx] >= 0
+        out[have] = self.temperature * self.inc.ll[idx[have]] + self.log_prior[None]
+        if self.arc and self.clf.eligible:
+            for i in np.flatnonzero(have):
+                el = self.clf.eligible.get(int(idx[i]))
+                if el is not None:
+                    out[i, ~el] = -np.inf
+        mx = np.max(out, axis=1, keepdims=True)
+        e = np.exp(out - np.where(np.isfinite(mx), mx, 0.0))
+        return e / np.sum(e, axis=1, keepdims=True)
+
+    def predict(self, idx, t, decision=None) -> Prediction:
+        from tracelab.method.predict.modes import predict_modes
+
+        return predict_modes(self, np.asarray(idx, dtype=np.int64), np.asarray(t, dtype=np.float64), decision)
+
+    def cv(self, idx):
+        """Constant velocity from the classifier's Kalman filter: mean (m, H, 2), cov (m, H, 2, 2)."""
+        c = self.clf if self.arc else self.clf.recon
+        theta = self.model.hyper_theta
+        m, P = c.m[idx], c.P[idx]  # (m, 2, 2), (m, 2, 2, 2)
+        H = self.tau.size
+        mm = np.broadcast_to(m[:, None], (idx.size, H, 2, 2)).reshape(-1, 2)
+        PP = np.broadcast_to(P[:, None], (idx.size, H, 2, 2, 2)).reshape(-1, 2, 2)
+        dt = np.broadcast_to(self.tau[None, :, None], (idx.size, H, 2)).reshape(-1)
+        th = np.broadcast_to(theta[None, None, :], (idx.size, H, 2)).reshape(-1)
+        m2, P2 = ss.predict(mm, PP, dt, th)
+        mean = m2[:, 0].reshape(idx.size, H, 2)
+        var = P2[:, 0, 0].reshape(idx.size, H, 2)
+        cov = np.zeros((idx.size, H, 2, 2))
+        cov[..., 0, 0], cov[..., 1, 1] = var[..., 0], var[..., 1]
+        return mean, cov
+
+    def is_standing(self, idx) -> np.ndarray:
+        _, _, vel, vvar = self._kf(idx)
+        sp = np.hypot(vel[:, 0], vel[:, 1])
+        return ~moving(vel, vvar) | (sp < 0.1 * self.speed) if self.arc else np.zeros(idx.size, dtype=bool)
