@@ -8,6 +8,12 @@
 """
 
 from tracelab.method.predict.horizon import STATUS_NAMES
-from tracelab.method.predict.predictor import DEFAULT_HORIZONS, Prediction, Predictor, check_horizons, horizon_limit
+from tracelab.method.predict.predictor import (
+    DEFAULT_HORIZONS,
+    Prediction,
+    Predictor,
+    check_horizons,
+    horizon_limit,
+)
 
-__all__ = ["Predictor", "Prediction", "DEFAULT_HORIZONS", "STATUS_NAMES", "check_horizons", "horizon_limit"]
+__all__ = ["DEFAULT_HORIZONS", "STATUS_NAMES", "Prediction", "Predictor", "check_horizons", "horizon_limit"]

@@ -29,7 +29,7 @@ import numpy as np
 
 from tracelab.errors import ModelError
 
-__all__ = ["interleave", "interleaved_chol", "cond_blocks", "cond_cross", "joint_covariance", "Incremental"]
+__all__ = ["Incremental", "cond_blocks", "cond_cross", "interleave", "interleaved_chol", "joint_covariance"]
 
 
 def interleave(cov_dims: np.ndarray) -> np.ndarray:

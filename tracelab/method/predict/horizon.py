@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["OK", "STANDING", "BEYOND", "NO_MODEL", "STATUS_NAMES", "arc_cross", "arc_assemble", "arc_standing", "time_cross", "departure_distance"]
+__all__ = ["BEYOND", "NO_MODEL", "OK", "STANDING", "STATUS_NAMES", "arc_assemble", "arc_cross", "arc_standing", "departure_distance", "time_cross"]
 
 OK, STANDING, BEYOND, NO_MODEL = 0, 1, 2, 3
 STATUS_NAMES = ("ok", "standing", "beyond_model", "no_model")
@@ -96,7 +96,6 @@ def arc_standing(grid, u_now, p_now, c_now, cm, cc, k, tau, wait_rate, accel, sp
     departure would leave the grid)."""
     xy = list(xy)
     P, F, _ = cm.shape
-    H = tau.shape[0]
     wq = (np.arange(Q) + 0.5) / Q  # nodes as fractions of tau
     w = tau[:, None] * wq[None, :]  # (H, Q) departure times
     mass = wait_rate * np.exp(-wait_rate * w) * (tau[:, None] / Q)  # (H, Q)

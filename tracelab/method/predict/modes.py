@@ -14,7 +14,7 @@ __all__ = ["predict_modes"]
 def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
     from tracelab.method.predict.predictor import Prediction
 
-    m, K, M, H = idx.size, P.model.k, P.M, P.tau.size
+    m, M, H = idx.size, P.M, P.tau.size
     post = P.posterior(idx)
     have = P.win[idx] >= 0
     order = np.argsort(-np.nan_to_num(post, nan=-1.0), axis=1, kind="stable")[:, :M]
@@ -34,7 +34,7 @@ def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
     cov = np.full((m, M, H, 2, 2), np.nan)
     status = np.full((m, M, H), hz.BEYOND, dtype=np.int8)
     standing = P.is_standing(idx)
-    p_now, c_now, vel, _ = P._kf(idx)
+    p_now, c_now, vel, _ = P.kalman_state(idx)
     nm = ~have
     if nm.any():  # no grid point yet: the filter's constant velocity, said so
         mean[nm, 0], cov[nm, 0] = P.cv(idx[nm])
@@ -44,6 +44,8 @@ def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
     args = (P, idx[r], movement[r, jm], t[r], p_now[r], c_now[r], vel[r])
     if P.arc:
         st = standing[r]
+        if not P.condition:
+            st = np.zeros_like(st)
         for mask, fn in ((~st, _arc_moving), (st, _arc_standing)):
             if mask.any():
                 a = tuple(x[mask] if isinstance(x, np.ndarray) else x for x in args)
@@ -62,7 +64,35 @@ def _t_now(P, tr, c, t, k):
     return np.where(ref, t - np.nan_to_num(P.t_ref[tr]) + P.off[tr, c], last)
 
 
+def _arc_unconditioned(P, tr, c, t, p_now, c_now, vel):
+    """Ablation: the cluster's unconditioned mean and covariance, the vehicle placed on the
+    mean time profile at its current arc."""
+    inc, ti, N = P.inc, P.ti, P.inc.N
+    u_now = P.clf.s[tr] - P.clf.s_gate[tr]
+    mu = inc.mu[c]  # (P, D, N)
+    tmu = mu[:, ti]
+    h = P.grid[1] - P.grid[0]
+    q = np.clip((u_now - P.grid[0]) / h, 0.0, N - 1.0)
+    i0 = np.minimum(q.astype(np.int64), N - 2)
+    fr = q - i0
+    rows = np.arange(tr.size)
+    t_now = (1 - fr) * tmu[rows, i0] + fr * tmu[rows, i0 + 1]
+    k = np.minimum(i0 + 1, N - 1)
+    a, b, cur, beyond, tmm, target = hz.arc_cross(tmu, k, t_now, P.tau)
+    cc = c[:, None]
+    Xa, Xb = mu[rows[:, None], :, a], mu[rows[:, None], :, b]
+    w0 = np.zeros_like(cc)
+    Ca, Cb = inc.tables(w0, cc, w0, a), inc.tables(w0, cc, w0, b)
+    Xa = np.where(cur[..., None], p_now[:, None], Xa[..., P.xy])
+    ta = np.where(cur, t_now[:, None], np.take_along_axis(tmm, a, axis=1))
+    tb = np.take_along_axis(tmm, b, axis=1)
+    mean, cov = hz.arc_assemble(Xa, Xb[..., P.xy], ta, tb, Ca, Cb, target, beyond, P.xy, ti)
+    return mean, cov, np.where(beyond, hz.BEYOND, hz.OK)
+
+
 def _arc_moving(P, tr, c, t, p_now, c_now, vel):
+    if not P.condition:
+        return _arc_unconditioned(P, tr, c, t, p_now, c_now, vel)
     inc, ti = P.inc, P.ti
     w, k = inc.w[tr], inc.k[tr]
     N = inc.N
@@ -72,7 +102,7 @@ def _arc_moving(P, tr, c, t, p_now, c_now, vel):
     kc = np.minimum(k, N - 1)
     g = np.zeros(tr.size)
     rv = np.ones(tr.size)
-    ok = (k < N) & P.condition
+    ok = k < N
     if ok.any():  # the current time, as a pseudo-observation of the time at the next point
         v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * P.speed)
         dtk = np.maximum(P.grid[kc] - u_now, 0.0) / v

@@ -39,10 +39,9 @@ from tracelab.method.align.arc import ArcClassifier, moving
 from tracelab.method.classify import OnlineClassifier
 from tracelab.method.gp import statespace as ss
 from tracelab.method.model import TrafficModel
-from tracelab.method.predict import horizon as hz
 from tracelab.method.predict.gaussian import Incremental, interleave, interleaved_chol
 
-__all__ = ["Predictor", "Prediction", "DEFAULT_HORIZONS", "horizon_limit", "check_horizons"]
+__all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
 
 DEFAULT_HORIZONS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 
@@ -139,6 +138,7 @@ class Predictor:
         self.accel = float(accel) if accel is not None else self.speed / 2.5
         self.window_step = max(1, int(window_step))
         self.inc = Incremental(model.mean, L, self.xy, capacity, block=not self.joint, cross_dim=self.ti)
+        self.inc.window(0)  # window id 0: the whole grid
         self.cap = 0
         self._grow(capacity)
         self.timing = {"classification": 0.0, "prediction": 0.0, "steps": 0}
@@ -162,7 +162,7 @@ class Predictor:
         """(cap,) window id of each track (-1: no grid point yet)."""
         return self.inc.w
 
-    def _kf(self, idx):
+    def kalman_state(self, idx):
         """Filtered (x, y) position (m, 2), its covariance (m, 2, 2), velocity (m, 2) and
         velocity variance (m, 2) of the classifier's Kalman filter."""
         c = self.clf if self.arc else self.clf.recon
@@ -287,6 +287,6 @@ class Predictor:
         return mean, cov
 
     def is_standing(self, idx) -> np.ndarray:
-        _, _, vel, vvar = self._kf(idx)
+        _, _, vel, vvar = self.kalman_state(idx)
         sp = np.hypot(vel[:, 0], vel[:, 1])
         return ~moving(vel, vvar) | (sp < 0.1 * self.speed) if self.arc else np.zeros(idx.size, dtype=bool)

@@ -1,0 +1,63 @@
+"""Standing-vehicle parameters of the predictor, measured on training tracks.
+
+A vehicle is *standing* while its speed (displacement over ``window`` seconds of
+detections, centred) is below ``still_fraction`` of the model's median speed. Over all
+training tracks, the remaining wait is taken as exponential: its rate is the number of
+standing episodes that ended with a departure over the total standing time (the maximum
+likelihood estimate, episodes cut by the end of a track counting as censored). The
+acceleration after departing is ``2 d / T^2`` with ``d`` the median path travelled ``T`` =
+``depart_s`` seconds after the end of an episode.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracelab.data.detections import Tracks
+
+__all__ = ["standing_parameters"]
+
+
+def _speed(t, x, y, window):
+    """Speed at each detection from the positions ``window``/2 before and after it."""
+    h = 0.5 * window
+    xa, xb = np.interp(t - h, t, x), np.interp(t + h, t, x)
+    ya, yb = np.interp(t - h, t, y), np.interp(t + h, t, y)
+    ta, tb = np.maximum(t - h, t[0]), np.minimum(t + h, t[-1])
+    return np.hypot(xb - xa, yb - ya) / np.maximum(tb - ta, 1e-9)
+
+
+def standing_parameters(tracks: Tracks, speed: float, still_fraction: float = 0.1, window: float = 1.0,
+                        depart_s: float = 2.0, min_wait: float = 0.5) -> dict:
+    """``{"wait_rate", "accel", "episodes", "standing_s"}`` from ``tracks``; defaults
+    (0.25 /s, speed / 2.5 s) where there are too few episodes (fewer than 5)."""
+    thr = still_fraction * speed
+    ended = 0
+    total = 0.0
+    dists = []
+    for i in range(len(tracks)):
+        t, x, y = tracks.track(i)
+        if t.size < 3:
+            continue
+        still = _speed(t, x, y, window) < thr
+        if not still.any():
+            continue
+        edges = np.diff(np.concatenate([[0], still.astype(np.int8), [0]]))
+        starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # stop: first moving index
+        for a, b in zip(starts, stops):
+            dur = t[b - 1] - t[a]
+            if dur < min_wait:
+                continue
+            total += dur
+            if b < t.size:  # departed
+                ended += 1
+                t_end = t[b - 1]
+                if t[-1] >= t_end + depart_s:
+                    p0 = np.array([x[b - 1], y[b - 1]])
+                    p1 = np.array([np.interp(t_end + depart_s, t, x), np.interp(t_end + depart_s, t, y)])
+                    dists.append(float(np.hypot(*(p1 - p0))))
+    if ended < 5 or total <= 0:
+        return {"wait_rate": 0.25, "accel": speed / 2.5, "episodes": ended, "standing_s": total, "default": True}
+    d = float(np.median(dists)) if dists else 0.5 * speed * depart_s
+    return {"wait_rate": ended / total, "accel": max(2.0 * d / depart_s**2, 1e-6), "episodes": ended,
+            "standing_s": total, "default": False}
