@@ -17,7 +17,7 @@ import sys
 from tracelab import __version__
 from tracelab.errors import TracelabError
 
-COMMANDS = ["run", "simulate", "ingest", "evaluate", "classify", "audit", "view"]
+COMMANDS = ["run", "simulate", "ingest", "evaluate", "classify", "audit", "view", "predict"]
 
 
 class _Parser(argparse.ArgumentParser):

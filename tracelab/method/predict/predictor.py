@@ -92,7 +92,8 @@ class Predictor:
 
     def __init__(self, model: TrafficModel, horizons=DEFAULT_HORIZONS, *, rule: str | None = None, capacity: int = 1,
                  max_modes: int = 6, min_weight: float = 1e-3, temperature: float = 1.0, joint: np.ndarray | None = None,
-                 wait_rate: float = 0.25, accel: float | None = None, window_step: int = 3, condition: bool = True):
+                 wait_rate: float = 0.25, accel: float | None = None, window_step: int = 3, condition: bool = True,
+                 detection_noise: bool = True):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
@@ -114,6 +115,10 @@ class Predictor:
         self.min_weight = float(min_weight)
         self.temperature = float(temperature)
         self.condition = bool(condition)
+        # a future position is observed as a detection: its noise (the model's median
+        # observation variance per axis) is added to every predicted covariance
+        s2 = np.asarray(model.hyper_sigma2, dtype=np.float64)
+        self.noise = np.diag(np.where(np.isfinite(s2), s2, 0.0)) if detection_noise else np.zeros((2, 2))
         self.log_prior = np.log(np.asarray(model.counts, dtype=np.float64) / np.sum(model.counts))
         cov = np.array(model.cov, dtype=np.float64)
         cfg = model.params.get("arc") or {}
@@ -267,7 +272,9 @@ class Predictor:
     def predict(self, idx, t, decision=None) -> Prediction:
         from tracelab.method.predict.modes import predict_modes
 
-        return predict_modes(self, np.asarray(idx, dtype=np.int64), np.asarray(t, dtype=np.float64), decision)
+        pr = predict_modes(self, np.asarray(idx, dtype=np.int64), np.asarray(t, dtype=np.float64), decision)
+        pr.cov += self.noise
+        return pr
 
     def cv(self, idx):
         """Constant velocity from the classifier's Kalman filter: mean (m, H, 2), cov (m, H, 2, 2)."""
@@ -284,7 +291,7 @@ class Predictor:
         var = P2[:, 0, 0].reshape(idx.size, H, 2)
         cov = np.zeros((idx.size, H, 2, 2))
         cov[..., 0, 0], cov[..., 1, 1] = var[..., 0], var[..., 1]
-        return mean, cov
+        return mean, cov + self.noise
 
     def is_standing(self, idx) -> np.ndarray:
         _, _, vel, vvar = self.kalman_state(idx)
