@@ -10,7 +10,13 @@ from tracelab.errors import ModelError, UsageError
 from tracelab.method import stages
 from tracelab.method.predict import Predictor, check_horizons, horizon_limit
 from tracelab.method.predict import horizon as hz
-from tracelab.method.predict.gaussian import Incremental, cond_blocks, cond_cross, interleave, joint_covariance
+from tracelab.method.predict.gaussian import (
+    Incremental,
+    cond_blocks,
+    cond_cross,
+    interleave,
+    joint_covariance,
+)
 from tracelab.synth.simulate import simulate
 
 
@@ -201,7 +207,7 @@ def test_predictor_weights_modes_and_shapes(small):
         np.testing.assert_allclose(pr.weight.sum(axis=1), 1.0, atol=1e-12)
         have = np.isfinite(pr.posterior).all(axis=1)
         np.testing.assert_allclose(pr.posterior[have].sum(axis=1), 1.0, atol=1e-12)
-        assert np.all((pr.weight[:, 1:] <= pr.weight[:, :-1] + 1e-15))
+        assert np.all(pr.weight[:, 1:] <= pr.weight[:, :-1] + 1e-15)
         ok = np.isin(pr.status, (hz.OK, hz.STANDING)) & (pr.weight[:, :, None] > 0)
         assert np.all(np.isfinite(pr.mean[ok]))
         ev = np.linalg.eigvalsh(pr.cov[ok])

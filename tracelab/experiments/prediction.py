@@ -283,7 +283,10 @@ def _summary(sc: dict, sel: np.ndarray, tau: np.ndarray, scored) -> dict:
             min_ade = np.nanmin(np.where(np.isfinite(em).all(axis=2), em.mean(axis=2), np.nan), axis=1) if em.shape[1] else ade
         f = fde_all[:, j]
         ok = np.isfinite(f)
-        mean = lambda v: float(np.nanmean(v[ok])) if ok.any() else None
+
+        def mean(v, ok=ok):
+            return float(np.nanmean(v[ok])) if ok.any() else None
+
         out[f"{h:g}s"] = {"n": int(ok.sum()), "ade": mean(ade), "fde": mean(f), "min_ade": mean(min_ade),
                           "min_fde": mean(sc["min_fde"][sel][:, j]), "nll": mean(sc["nll"][sel][:, j]),
                           "inside95": mean(sc["inside95"][sel][:, j])}
