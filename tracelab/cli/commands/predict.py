@@ -80,8 +80,8 @@ def prediction_table(pr, tracks, names):
 
     from tracelab.method.predict import STATUS_NAMES
 
-    m, M, H = pr.status.shape
-    present = (pr.weight > 0)
+    H = pr.status.shape[2]
+    present = pr.weight > 0
     r, j = np.nonzero(present)
     r = np.repeat(r, H)
     j = np.repeat(j, H)
