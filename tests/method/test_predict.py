@@ -243,3 +243,21 @@ def test_bad_horizons_and_models(small):
         Predictor(dataclasses.replace(model, params={**model.params, "arc": {}}), HZ)
     with pytest.raises(ModelError, match="'t'"):
         Predictor(dataclasses.replace(model, dims=("x", "y", "s")), HZ)
+
+
+def test_compiled_and_numpy_paths_agree(small, monkeypatch):
+    from tracelab.method.predict import kernels
+
+    if kernels.BACKEND != "numba":
+        pytest.skip("numba not available")
+    model, tracks = small
+    a = _replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
+    monkeypatch.setattr(kernels, "push_block", None)
+    monkeypatch.setattr(kernels, "arc_moving", None)
+    b = _replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
+    for pa, pb in zip(a, b):
+        np.testing.assert_array_equal(pa.movement, pb.movement)
+        np.testing.assert_array_equal(pa.status, pb.status)
+        np.testing.assert_allclose(pa.weight, pb.weight, atol=1e-10)
+        np.testing.assert_allclose(pa.mean, pb.mean, atol=1e-8, equal_nan=True)
+        np.testing.assert_allclose(pa.cov, pb.cov, atol=1e-8, equal_nan=True)

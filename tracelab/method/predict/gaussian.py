@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.errors import ModelError
+from tracelab.method.predict import kernels
 
 __all__ = ["Incremental", "cond_blocks", "cond_cross", "interleave", "interleaved_chol", "joint_covariance"]
 
@@ -198,12 +199,12 @@ class Incremental:
         self.diag.append(diag)
         self.T.append(T)
         self.C.append(C)
-        self._col = np.concatenate(self.col)
-        self._diag = np.concatenate(self.diag)
-        self._T = np.concatenate(self.T)
-        self._C = np.concatenate(self.C)
+        self.pool_col = np.concatenate(self.col)
+        self.pool_diag = np.concatenate(self.diag)
+        self.pool_T = np.concatenate(self.T)
+        self.pool_C = np.concatenate(self.C)
         self.j0s.append(j0)
-        self._j0 = np.asarray(self.j0s, dtype=np.int64)
+        self.j0_of = np.asarray(self.j0s, dtype=np.int64)
         self.wid[j0] = len(self.j0s) - 1
         return self.wid[j0]
 
@@ -214,23 +215,23 @@ class Incremental:
             self.k[q] = int(j)
 
     def nw(self, w):
-        return self.N - self._j0[w]
+        return self.N - self.j0_of[w]
 
     def tables(self, w, c, k, f) -> np.ndarray:
         """``Cov[z_f | observed up to (absolute) k]`` (..., D, D) for windows ``w``,
         clusters ``c``, absolute grid points ``f`` (broadcast)."""
-        j0 = self._j0[w]
+        j0 = self.j0_of[w]
         nw = self.N - j0
         fr = np.clip(f - j0, 0, nw - 1)
-        return self._T[self.base[w, 1] + ((c * (nw + 1) + (k - j0)) * nw + fr)]
+        return self.pool_T[self.base[w, 1] + ((c * (nw + 1) + (k - j0)) * nw + fr)]
 
     def cross(self, w, c, k, f) -> np.ndarray:
         """``Cov[z_(k, cross_dim), z_f | observed up to k]`` (..., D)."""
-        j0 = self._j0[w]
+        j0 = self.j0_of[w]
         nw = self.N - j0
         fr = np.clip(f - j0, 0, nw - 1)
         kr = np.clip(k - j0, 0, nw - 1)
-        return self._C[self.base[w, 2] + ((c * nw + kr) * nw + fr)]
+        return self.pool_C[self.base[w, 2] + ((c * nw + kr) * nw + fr)]
 
     # -- observing -----------------------------------------------------------------
     def push(self, idx: np.ndarray, z: np.ndarray, known: np.ndarray | None = None) -> None:
@@ -243,26 +244,31 @@ class Incremental:
             return
         j = self.k[idx]
         w = self.w[idx]
-        jr = j - self._j0[w]
+        jr = j - self.j0_of[w]
         m = idx.size
         kn = np.ones((m, self.D), dtype=bool) if known is None else np.asarray(known, dtype=bool)
+        if self.block and kernels.push_block is not None:
+            kernels.push_block(self.cm, self.ll, idx, j, w, np.ascontiguousarray(z, dtype=np.float64), np.ascontiguousarray(kn),
+                               self.like, self.pool_col, self.pool_diag, self.base, self.j0_of)
+            self.k[idx] = j + 1
+            return
         cm = self.cm[idx]  # (m, K, D, N)
         rows = np.arange(m)
         like = self.like[None, None, :] & kn[:, None, :]
         if self.block:
             ci = self.base[w, 0] + jr
-            dg = self._diag[self.base[w, 3] + jr]  # (m, K, D)
+            dg = self.pool_diag[self.base[w, 3] + jr]  # (m, K, D)
             wv = (z - cm[rows, :, :, j]) / dg
             wv = np.where(kn[:, None, :], wv, 0.0)
-            cm += self._col[ci] * wv[..., None]
+            cm += self.pool_col[ci] * wv[..., None]
             self.ll[idx] += np.sum(np.where(like, -0.5 * wv * wv - np.log(dg), 0.0), axis=-1)
         else:
             for d in range(self.D):
                 ci = self.base[w, 0] + jr * self.D + d
-                dg = self._diag[self.base[w, 3] + jr][:, :, d]  # (m, K)
+                dg = self.pool_diag[self.base[w, 3] + jr][:, :, d]  # (m, K)
                 wv = (z[:, :, d] - cm[rows, :, d, j]) / dg
                 wv = np.where(kn[:, d, None], wv, 0.0)
-                cm += self._col[ci] * wv[..., None, None]
+                cm += self.pool_col[ci] * wv[..., None, None]
                 if self.like[d]:
                     self.ll[idx] += np.where(kn[:, d, None], -0.5 * wv * wv - np.log(dg), 0.0)
         self.cm[idx] = cm

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.method.predict import horizon as hz
+from tracelab.method.predict import kernels
 
 __all__ = ["predict_modes"]
 
@@ -98,6 +99,13 @@ def _arc_moving(P, tr, c, t, p_now, c_now, vel):
     N = inc.N
     u_now = P.clf.s[tr] - P.clf.s_gate[tr]
     t_now = _t_now(P, tr, c, t, k)
+    if kernels.arc_moving is not None:
+        n, H = tr.size, P.tau.size
+        mean, cov, st = np.empty((n, H, 2)), np.empty((n, H, 2, 2)), np.empty((n, H), dtype=np.int8)
+        v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * P.speed)
+        kernels.arc_moving(inc.cm, inc.pool_T, inc.pool_C, inc.base, inc.j0_of, P.grid, np.asarray(P.xy, dtype=np.int64), ti, tr, c, w,
+                           k, t_now, u_now, np.ascontiguousarray(p_now), np.ascontiguousarray(c_now), v, P.tau, mean, cov, st)
+        return mean, cov, st
     tm = inc.cm[tr, c, ti]  # (P, N)
     kc = np.minimum(k, N - 1)
     g = np.zeros(tr.size)

@@ -260,11 +260,10 @@ class Predictor:
         out = np.full((idx.size, K), np.nan)
         have = self.win[idx] >= 0
         out[have] = self.temperature * self.inc.ll[idx[have]] + self.log_prior[None]
-        if self.arc and self.clf.eligible:
-            for i in np.flatnonzero(have):
-                el = self.clf.eligible.get(int(idx[i]))
-                if el is not None:
-                    out[i, ~el] = -np.inf
+        if self.arc and self.clf.eligible:  # inside starts: only the movements their path matches
+            keys = np.fromiter(self.clf.eligible.keys(), dtype=np.int64)
+            for i in np.flatnonzero(have & np.isin(idx, keys)):
+                out[i, ~self.clf.eligible[int(idx[i])]] = -np.inf
         mx = np.max(out, axis=1, keepdims=True)
         e = np.exp(out - np.where(np.isfinite(mx), mx, 0.0))
         return e / np.sum(e, axis=1, keepdims=True)

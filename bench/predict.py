@@ -1,0 +1,178 @@
+"""Trajectory prediction: per-step cost, and accuracy against the baselines.
+
+    python bench/predict.py [--tracks 1000] [--batch 1000] [--model PATH] [--cost] [--sim] [--vtp PATH] [--json OUT]
+
+``--cost`` (default when nothing else is asked): a realistic four-approach arc model
+(trained on ``--tracks`` simulated tracks, or ``--model``); per step, for one track (median
+over the steps of 30 test tracks fed one at a time) and for a batch of ``--batch`` tracks
+stepping together (median over the steps where most of the batch reports), the time of
+the classification (the classifier's own step) and of the prediction on top of it (6
+horizons, up to 6 modes). Targets: batch of 1000 <= 5 ms, one track <= 0.3 ms.
+
+``--sim``: the scoring protocol of :mod:`tracelab.experiments.prediction` on a second
+simulated recording (``--test`` tracks), ``history`` window and full.
+``--vtp PATH``: the VTP crossroad (frame rate 30, labels from scripts/vtp_labels.py),
+5-fold cross-validation by track.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tracelab.experiments import prediction as ep
+from tracelab.method import stages
+from tracelab.method.cluster import majority_map
+from tracelab.method.model import load_model
+from tracelab.method.predict import Predictor
+from tracelab.synth.simulate import simulate
+
+
+def steps(model, tracks, n, min_share=0.5, **kw):
+    idx_all = np.arange(n) % len(tracks)
+    tr = tracks.subset(idx_all)
+    P = Predictor(model, capacity=n, **kw)
+    t, x, y, mask = tr.padded()
+    cls, pred = [], []
+    for i in range(t.shape[1]):
+        idx = np.flatnonzero(mask[:, i])
+        if idx.size == 0:
+            continue
+        c0, p0 = P.timing["classification"], P.timing["prediction"]
+        P.step(idx, t[idx, i], x[idx, i], y[idx, i])
+        if idx.size >= min_share * n:
+            cls.append(P.timing["classification"] - c0)
+            pred.append(P.timing["prediction"] - p0)
+    return np.array(cls), np.array(pred)
+
+
+def cost(model, tracks, batch: int, **kw) -> dict:
+    c1, p1 = [], []
+    for i in range(min(30, len(tracks))):
+        c, p = steps(model, tracks.subset([i]), 1, **kw)
+        c1.append(c)
+        p1.append(p)
+    c1, p1 = np.concatenate(c1), np.concatenate(p1)
+    cb, pb = steps(model, tracks, batch, **kw)
+    return {"one_track_ms": {"classification": 1e3 * float(np.median(c1)), "prediction": 1e3 * float(np.median(p1))},
+            f"batch_{batch}_ms": {"classification": 1e3 * float(np.median(cb)), "prediction": 1e3 * float(np.median(pb)),
+                                  "prediction_p90": 1e3 * float(np.percentile(pb, 90))}}
+
+
+def classes_of(labels_train: dict, labels_test: dict):
+    mov = sorted({v for v in list(labels_train.values()) + list(labels_test.values()) if v})
+    return mov, {m: i for i, m in enumerate(mov)}
+
+
+def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, **kw) -> dict:
+    mov, ci = classes_of(lab_train, lab_test)
+    ids = tr.trajectories.track_id
+    lab = np.array([lab_train.get(str(i)) or "" for i in ids], dtype=object)
+    known = lab != ""
+    c2m = majority_map(tr.clusters.labels[known], lab[known].astype(str))
+    cc = np.array([ci.get(c2m.get(c, ""), -1) for c in range(tr.model.k)])
+    trc = np.array([ci.get(lab_train.get(str(i)) or "", -1) for i in tr.tracks.track_id])
+    tec = np.array([ci.get(lab_test.get(str(i)) or "", -1) for i in test_tracks.track_id])
+    return ep.score(tr.model, tr.tracks, trc, test_tracks, tec, cc, len(mov), history=history, predictor=kw)
+
+
+def brief(r: dict) -> dict:
+    out = {"windows": r["windows"], "no_model": r["no_model"], "beyond_model": r["beyond_model"]}
+    for grp in ("moving", "standing"):
+        out[grp] = {name: {h: {k: (round(v, 3) if isinstance(v, float) else v) for k, v in s.items()}
+                           for h, s in m[grp].items()} for name, m in r["methods"].items()}
+    out["movement"] = {name: m["moving"] for name, m in r["movement"].items()}
+    return out
+
+
+def vtp(path: str, folds: int, history: str, **kw) -> dict:
+    from tracelab import ingest
+
+    spec = importlib.util.spec_from_file_location("vtp_labels", Path(__file__).resolve().parents[1] / "scripts" / "vtp_labels.py")
+    vl = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(vl)
+    det = ingest.open(path, frame_rate=30.0).detections
+    labels = vl.movement_labels(det)
+    ids = np.array(sorted(labels))
+    fold = np.random.default_rng(0).permutation(np.arange(ids.size) % folds)
+    p = stages.Params(along="arc")
+    parts = []
+    for f in range(folds):
+        test_ids = set(ids[fold == f])
+        m = np.array([str(t) in test_ids for t in det.track_id])
+        pp = p
+        while True:
+            try:
+                tr = stages.train(det.take(~m), pp)
+                break
+            except Exception as e:  # the model needs two tracks per cluster: fewer clusters (as scripts/vtp_labels.py)
+                if "fewer than" not in str(e):
+                    raise
+                tracks, _ = stages.preprocess(det.take(~m), pp)
+                k = stages.cluster_tracks(stages.reconstruct(tracks, pp), pp).k
+                pp = pp.replace(k_max=k - 1)
+        test, _ = stages.preprocess(det.take(m), p)
+        parts.append(score_split(tr, test, labels, labels, history, **kw))
+    # pool the folds: window-weighted means
+    out = {}
+    for name in parts[0]["methods"]:
+        out[name] = {}
+        for h in parts[0]["methods"][name]["moving"]:
+            rows = [q["methods"][name]["moving"][h] for q in parts]
+            n = sum(r["n"] for r in rows)
+            out[name][h] = {k: (sum(r[k] * r["n"] for r in rows if r[k] is not None) / max(n, 1)) for k in ("fde", "min_fde", "ade", "nll", "inside95")}
+            out[name][h]["n"] = n
+    return {"folds": folds, "moving": out}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tracks", type=int, default=1000)
+    ap.add_argument("--test", type=int, default=300)
+    ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--model", default=None)
+    ap.add_argument("--cost", action="store_true")
+    ap.add_argument("--sim", action="store_true")
+    ap.add_argument("--history", default="window,full")
+    ap.add_argument("--vtp", default=None)
+    ap.add_argument("--temperature", type=float, default=1.0)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    kw = {"temperature": a.temperature}
+    res = {}
+    if a.cost or a.sim or not a.vtp:
+        train = simulate(a.tracks, seed=0, approaches=4, realistic=True)
+        test = simulate(a.test, seed=1, approaches=4, realistic=True)
+        p = stages.Params(along="arc")
+        t0 = time.perf_counter()
+        tr = stages.train(train.detections, p)
+        print(f"trained on {a.tracks} tracks in {time.perf_counter() - t0:.1f} s: K={tr.model.k}")
+        model = load_model(a.model) if a.model else tr.model
+        test_tracks, _ = stages.preprocess(test.detections, p)
+        if a.cost or not a.sim:
+            res["cost"] = cost(model, test_tracks, a.batch, **kw)
+            print("cost", json.dumps(res["cost"]))
+        if a.sim:
+            for h in a.history.split(","):
+                r = score_split(tr, test_tracks, train.labels, test.labels, h, **kw)
+                res[f"sim_{h}"] = brief(r)
+                print(f"[sim, history {h}]", json.dumps(res[f"sim_{h}"]))
+    if a.vtp:
+        for h in a.history.split(","):
+            res[f"vtp_{h}"] = vtp(a.vtp, 5, h, **kw)
+            print(f"[vtp, history {h}]", json.dumps(res[f"vtp_{h}"]))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

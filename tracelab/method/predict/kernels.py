@@ -1,0 +1,151 @@
+"""Compiled loops of the predictor's two hot paths (numba when it imports, as
+:mod:`tracelab.method.gp.statespace`; ``TRACELAB_GP_BACKEND=numpy`` or no numba: the
+numpy paths of :mod:`.gaussian` and :mod:`.modes` are used instead). Same formulas:
+
+* ``push_block``: one grid point per track, independent dimensions (``Incremental.push``);
+* ``arc_moving``: positions at the horizons of moving (track, mode) pairs along arc
+  (``modes._arc_moving``: the pseudo-observation of the current time, the crossing of the
+  conditional t(u) with a running maximum, the linearised covariance).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+__all__ = ["BACKEND", "push_block", "arc_moving"]
+
+
+def _push_block(cm, ll, idx, j, wid, z, known, like, col, diag, base, j0s):
+    K, D, N = cm.shape[1], cm.shape[2], cm.shape[3]
+    for i in range(idx.shape[0]):
+        q = idx[i]
+        jj = j[i]
+        w = wid[i]
+        jr = jj - j0s[w]
+        ci = base[w, 0] + jr
+        di = base[w, 3] + jr
+        for c in range(K):
+            for d in range(D):
+                if not known[i, d]:
+                    continue
+                dg = diag[di, c, d]
+                wv = (z[i, c, d] - cm[q, c, d, jj]) / dg
+                for f in range(jj, N):
+                    cm[q, c, d, f] += col[ci, c, d, f] * wv
+                if like[d]:
+                    ll[q, c] += -0.5 * wv * wv - np.log(dg)
+
+
+def _arc_moving(cm, T, C, base, j0s, grid, xy, ti, tr, cl, wid, k, t_now, u_now, p_now, c_now, v, tau,
+                out_mean, out_cov, out_status):
+    N = cm.shape[3]
+    D = cm.shape[2]
+    H = tau.shape[0]
+    Ca = np.zeros((D, D))
+    Cb = np.zeros((D, D))
+    cra = np.zeros(D)
+    crb = np.zeros(D)
+    for p in range(tr.shape[0]):
+        q, c, w, kk = tr[p], cl[p], wid[p], k[p]
+        j0 = j0s[w]
+        nw = N - j0
+        kc = min(kk, N - 1)
+        has = kk < N
+        g = 0.0
+        rv = 1.0
+        tbase = base[w, 1] + (c * (nw + 1) + (kk - j0)) * nw - j0  # + f
+        cbase = base[w, 2] + (c * nw + (kc - j0)) * nw - j0  # + f
+        if has:
+            dtk = max(grid[kc] - u_now[p], 0.0) / v[p]
+            rv = T[tbase + kc, ti, ti] + (0.3 * dtk) ** 2 + 0.0025
+            g = (t_now[p] + dtk - cm[q, c, ti, kc]) / rv
+        f = kk
+        run = t_now[p]
+        a = -1  # -1: the vehicle itself
+        ta = t_now[p]
+        for h in range(H):
+            target = t_now[p] + tau[h]
+            found = False
+            while f < N:
+                tf = cm[q, c, ti, f] + (C[cbase + f, ti] * g if has else 0.0)
+                r2 = max(run, tf)
+                if r2 >= target:
+                    run = r2
+                    found = True
+                    break
+                run = r2
+                a = f
+                ta = run
+                f += 1
+            if not found:
+                for h2 in range(h, H):
+                    out_status[p, h2] = 2
+                    for e in range(2):
+                        out_mean[p, h2, e] = np.nan
+                        for e2 in range(2):
+                            out_cov[p, h2, e, e2] = np.nan
+                break
+            tb = run
+            # the two points around the crossing and their conditional (x, y, t) covariances
+            for e in range(D):
+                crb[e] = C[cbase + f, e] if has else 0.0
+                for e2 in range(D):
+                    Cb[e, e2] = T[tbase + f, e, e2]
+            for e in range(D):
+                for e2 in range(D):
+                    Cb[e, e2] -= crb[e] * crb[e2] / rv
+            xbx = cm[q, c, xy[0], f] + crb[xy[0]] * g
+            xby = cm[q, c, xy[1], f] + crb[xy[1]] * g
+            if a < 0:
+                xax, xay = p_now[p, 0], p_now[p, 1]
+                for e in range(D):
+                    for e2 in range(D):
+                        Ca[e, e2] = 0.0
+                Ca[xy[0], xy[0]] = c_now[p, 0, 0]
+                Ca[xy[0], xy[1]] = c_now[p, 0, 1]
+                Ca[xy[1], xy[0]] = c_now[p, 1, 0]
+                Ca[xy[1], xy[1]] = c_now[p, 1, 1]
+            else:
+                for e in range(D):
+                    cra[e] = C[cbase + a, e] if has else 0.0
+                    for e2 in range(D):
+                        Ca[e, e2] = T[tbase + a, e, e2]
+                for e in range(D):
+                    for e2 in range(D):
+                        Ca[e, e2] -= cra[e] * cra[e2] / rv
+                xax = cm[q, c, xy[0], a] + cra[xy[0]] * g
+                xay = cm[q, c, xy[1], a] + cra[xy[1]] * g
+            dt = max(tb - ta, 1e-9)
+            al = min(max((target - ta) / dt, 0.0), 1.0)
+            out_mean[p, h, 0] = (1 - al) * xax + al * xbx
+            out_mean[p, h, 1] = (1 - al) * xay + al * xby
+            V0 = (xbx - xax) / dt
+            V1 = (xby - xay) / dt
+            vt = (1 - al) * Ca[ti, ti] + al * Cb[ti, ti]
+            c0t = (1 - al) * Ca[xy[0], ti] + al * Cb[xy[0], ti]
+            c1t = (1 - al) * Ca[xy[1], ti] + al * Cb[xy[1], ti]
+            c00 = (1 - al) * Ca[xy[0], xy[0]] + al * Cb[xy[0], xy[0]]
+            c01 = (1 - al) * Ca[xy[0], xy[1]] + al * Cb[xy[0], xy[1]]
+            c11 = (1 - al) * Ca[xy[1], xy[1]] + al * Cb[xy[1], xy[1]]
+            out_cov[p, h, 0, 0] = c00 - 2 * V0 * c0t + V0 * V0 * vt
+            out_cov[p, h, 1, 1] = c11 - 2 * V1 * c1t + V1 * V1 * vt
+            x01 = c01 - (V0 * c1t + c0t * V1) + V0 * V1 * vt
+            out_cov[p, h, 0, 1] = x01
+            out_cov[p, h, 1, 0] = x01
+            out_status[p, h] = 0
+
+
+def _compile():
+    if os.environ.get("TRACELAB_GP_BACKEND", "").lower() == "numpy":
+        return None, None, "numpy"
+    try:
+        import numba  # lazy: optional JIT, as the GP kernels
+    except ImportError:  # pragma: no cover - numba is optional
+        return None, None, "numpy"
+    jit = numba.njit(cache=True, nogil=True)
+    return jit(_push_block), jit(_arc_moving), "numba"
+
+
+push_block, arc_moving, BACKEND = _compile()
