@@ -175,14 +175,14 @@ def test_standing_mixture_mass_and_limits():
 
 
 # --------------------------------------------------------------------- on a real model
-HZ = (0.5, 1.0)  # the paper-mode scene's grid covers ~1.8 s after the gate
+HZ = (0.5, 1.0, 2.0)
 
 @pytest.fixture(scope="module")
 def small():
-    sim = simulate(n_tracks=160, seed=5, approaches=1)
+    sim = simulate(n_tracks=160, seed=5, approaches=1, realistic=True)
     p = stages.Params(along="arc", k=3)
     tr = stages.train(sim.detections, p)
-    test = simulate(n_tracks=30, seed=6, approaches=1)
+    test = simulate(n_tracks=30, seed=6, approaches=1, realistic=True)
     tracks, _ = stages.preprocess(test.detections, p)
     return tr.model, tracks
 
@@ -201,9 +201,9 @@ def test_predictor_weights_modes_and_shapes(small):
     model, tracks = small
     P = Predictor(model, HZ, capacity=len(tracks))
     preds = _replay(P, tracks)
-    seen_model = False
+    seen_model = seen_standing = False
     for pr in preds:
-        assert pr.mean.shape == (pr.track.size, 6, 2, 2) and pr.cov.shape == (pr.track.size, 6, 2, 2, 2)
+        assert pr.mean.shape == (pr.track.size, 6, 3, 2) and pr.cov.shape == (pr.track.size, 6, 3, 2, 2)
         np.testing.assert_allclose(pr.weight.sum(axis=1), 1.0, atol=1e-12)
         have = np.isfinite(pr.posterior).all(axis=1)
         np.testing.assert_allclose(pr.posterior[have].sum(axis=1), 1.0, atol=1e-12)
@@ -213,7 +213,10 @@ def test_predictor_weights_modes_and_shapes(small):
         ev = np.linalg.eigvalsh(pr.cov[ok])
         assert np.all(ev > 0)
         seen_model |= bool(np.any(pr.movement[:, 0] >= 0))
-    assert seen_model
+        seen_standing |= bool(np.any(pr.status == hz.STANDING))
+        beyond = pr.status == hz.BEYOND
+        assert np.all(np.isnan(pr.mean[beyond]))
+    assert seen_model and seen_standing
 
 
 def test_predictor_batch_equals_one_track(small):
@@ -254,6 +257,7 @@ def test_compiled_and_numpy_paths_agree(small, monkeypatch):
     a = _replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
     monkeypatch.setattr(kernels, "push_block", None)
     monkeypatch.setattr(kernels, "arc_moving", None)
+    monkeypatch.setattr(kernels, "arc_standing", None)
     b = _replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
     for pa, pb in zip(a, b):
         np.testing.assert_array_equal(pa.movement, pb.movement)

@@ -121,8 +121,9 @@ def arc_standing(grid, u_now, p_now, c_now, cm, cc, k, tau, wait_rate, accel, sp
     d0 = p_now[:, None, :] - mean
     cov = (np.einsum("hq,phqe,phqf->phef", mass, dp, dp) + np.einsum("hq,phqef->phef", mass, Cq)
            + stay[None, :, None, None] * (d0[..., :, None] * d0[..., None, :] + c_now[:, None]))
-    status = np.where(beyond, BEYOND, STANDING)
-    return mean, cov, status
+    mean = np.where(beyond[..., None], np.nan, mean)
+    cov = np.where(beyond[..., None, None], np.nan, cov)
+    return mean, cov, np.where(beyond, BEYOND, STANDING)
 
 
 def time_cross(grid: np.ndarray, t_now: np.ndarray, tau: np.ndarray):

@@ -5,7 +5,8 @@ numpy paths of :mod:`.gaussian` and :mod:`.modes` are used instead). Same formul
 * ``push_block``: one grid point per track, independent dimensions (``Incremental.push``);
 * ``arc_moving``: positions at the horizons of moving (track, mode) pairs along arc
   (``modes._arc_moving``: the pseudo-observation of the current time, the crossing of the
-  conditional t(u) with a running maximum, the linearised covariance).
+  conditional t(u) with a running maximum, the linearised covariance);
+* ``arc_standing``: the waiting / departing mixture of standing pairs (``horizon.arc_standing``).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import os
 
 import numpy as np
 
-__all__ = ["BACKEND", "push_block", "arc_moving"]
+__all__ = ["BACKEND", "arc_moving", "push_block"]
 
 
 def _push_block(cm, ll, idx, j, wid, z, known, like, col, diag, base, j0s):
@@ -137,15 +138,81 @@ def _arc_moving(cm, T, C, base, j0s, grid, xy, ti, tr, cl, wid, k, t_now, u_now,
             out_status[p, h] = 0
 
 
+def _arc_standing(cm, T, base, j0s, grid, xy, tr, cl, wid, k, u_now, p_now, c_now, tau, wait_rate, accel, speed, Q,
+                  out_mean, out_cov, out_status):
+    N = cm.shape[3]
+    H = tau.shape[0]
+    h0 = grid[1] - grid[0]
+    t1 = speed / accel
+    px = np.zeros(Q + 1)
+    py = np.zeros(Q + 1)
+    ms = np.zeros(Q + 1)
+    cxx = np.zeros(Q + 1)
+    cxy = np.zeros(Q + 1)
+    cyy = np.zeros(Q + 1)
+    for p in range(tr.shape[0]):
+        q, c, w, kk = tr[p], cl[p], wid[p], k[p]
+        j0 = j0s[w]
+        nw = N - j0
+        tbase = base[w, 1] + (c * (nw + 1) + (kk - j0)) * nw - j0
+        for h in range(H):
+            tot = 0.0
+            beyond = False
+            for n in range(Q):
+                wq = (n + 0.5) / Q * tau[h]
+                m = wait_rate * np.exp(-wait_rate * wq) * tau[h] / Q
+                dl = tau[h] - wq
+                d = 0.5 * accel * dl * dl if dl <= t1 else 0.5 * speed * t1 + speed * (dl - t1)
+                u = u_now[p] + d
+                if u > grid[N - 1]:
+                    beyond = True
+                uc = min(max(u, grid[0]), grid[N - 1])
+                qq = (uc - grid[0]) / h0
+                i0 = min(max(int(qq), 0), N - 2)
+                fr = qq - i0
+                i0 = min(max(i0, kk - 1), N - 2)
+                if u <= u_now[p] + 1e-12:
+                    px[n], py[n] = p_now[p, 0], p_now[p, 1]
+                else:
+                    px[n] = (1 - fr) * cm[q, c, xy[0], i0] + fr * cm[q, c, xy[0], i0 + 1]
+                    py[n] = (1 - fr) * cm[q, c, xy[1], i0] + fr * cm[q, c, xy[1], i0 + 1]
+                ms[n] = m
+                tot += m
+                cxx[n] = T[tbase + i0 + 1, xy[0], xy[0]]
+                cxy[n] = T[tbase + i0 + 1, xy[0], xy[1]]
+                cyy[n] = T[tbase + i0 + 1, xy[1], xy[1]]
+            stay = min(max(1.0 - tot, 0.0), 1.0)
+            px[Q], py[Q], ms[Q] = p_now[p, 0], p_now[p, 1], stay
+            cxx[Q], cxy[Q], cyy[Q] = c_now[p, 0, 0], c_now[p, 0, 1], c_now[p, 1, 1]
+            mx = 0.0
+            my = 0.0
+            for n in range(Q + 1):
+                mx += ms[n] * px[n]
+                my += ms[n] * py[n]
+            sxx = 0.0
+            sxy = 0.0
+            syy = 0.0
+            for n in range(Q + 1):
+                dx, dy = px[n] - mx, py[n] - my
+                sxx += ms[n] * (dx * dx + cxx[n])
+                sxy += ms[n] * (dx * dy + cxy[n])
+                syy += ms[n] * (dy * dy + cyy[n])
+            if beyond:
+                mx = my = sxx = sxy = syy = np.nan
+            out_mean[p, h, 0], out_mean[p, h, 1] = mx, my
+            out_cov[p, h, 0, 0], out_cov[p, h, 0, 1], out_cov[p, h, 1, 0], out_cov[p, h, 1, 1] = sxx, sxy, sxy, syy
+            out_status[p, h] = 2 if beyond else 1
+
+
 def _compile():
     if os.environ.get("TRACELAB_GP_BACKEND", "").lower() == "numpy":
-        return None, None, "numpy"
+        return None, None, None, "numpy"
     try:
         import numba  # lazy: optional JIT, as the GP kernels
     except ImportError:  # pragma: no cover - numba is optional
-        return None, None, "numpy"
+        return None, None, None, "numpy"
     jit = numba.njit(cache=True, nogil=True)
-    return jit(_push_block), jit(_arc_moving), "numba"
+    return jit(_push_block), jit(_arc_moving), jit(_arc_standing), "numba"
 
 
-push_block, arc_moving, BACKEND = _compile()
+push_block, arc_moving, arc_standing, BACKEND = _compile()

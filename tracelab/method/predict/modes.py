@@ -145,6 +145,13 @@ def _arc_standing(P, tr, c, t, p_now, c_now, vel):
     inc = P.inc
     w, k = inc.w[tr], inc.k[tr]
     u_now = P.clf.s[tr] - P.clf.s_gate[tr]
+    if kernels.arc_standing is not None:
+        n, H = tr.size, P.tau.size
+        mean, cov, st = np.empty((n, H, 2)), np.empty((n, H, 2, 2)), np.empty((n, H), dtype=np.int8)
+        kernels.arc_standing(inc.cm, inc.pool_T, inc.base, inc.j0_of, P.grid, np.asarray(P.xy, dtype=np.int64), tr, c, w, k,
+                             u_now, np.ascontiguousarray(p_now), np.ascontiguousarray(c_now), P.tau, P.wait_rate, P.accel,
+                             P.speed, 8, mean, cov, st)
+        return mean, cov, st
     cm = inc.cm[tr, c][:, P.xy].transpose(0, 2, 1)  # (P, N, 2)
     f = np.arange(inc.N)[None, :]
     cc = inc.tables(w[:, None], c[:, None], k[:, None], f)  # (P, N, D, D)
