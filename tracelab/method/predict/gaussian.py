@@ -273,3 +273,38 @@ class Incremental:
                     self.ll[idx] += np.where(kn[:, d, None], -0.5 * wv * wv - np.log(dg), 0.0)
         self.cm[idx] = cm
         self.k[idx] = j + 1
+
+
+def regime_components(mean, cov, values, labels, ti: int, min_members: int = 8, wait_s: float = 1.0):
+    """Split every cluster into the tracks that stopped on the way and the ones that did
+    not (*regimes*): a cluster's t(u) mixes both (waits of 1-10 s at the stop line), and
+    its Gaussian conditional would add the mean wait to a vehicle driving through.
+
+    A training trajectory ``values`` (B, D, N) *stopped* when one grid interval took more
+    than ``wait_s`` seconds longer than its median interval. Each regime with at least
+    ``min_members`` tracks gets its own mean and covariance: the regime's empirical
+    covariance plus the cluster's regularisation (the model's ``cov`` minus the cluster's
+    empirical covariance: jitter and observation term); otherwise the cluster stays whole.
+    Returns ``(mean (C, D, N), cov (C, D, N, N), cluster (C,), counts (C,), stops (C,) bool)``."""
+    K = mean.shape[0]
+    dt = np.diff(values[:, ti], axis=1)
+    stopped = np.max(dt - np.median(dt, axis=1, keepdims=True), axis=1) > wait_s
+    out_m, out_c, out_k, out_n, out_s = [], [], [], [], []
+    for c in range(K):
+        v = values[labels == c]
+        st = stopped[labels == c]
+        emp = np.einsum("jdn,jdm->dnm", v - v.mean(0), v - v.mean(0)) / max(v.shape[0] - 1, 1)
+        reg = cov[c] - emp
+        parts = [(st, True), (~st, False)]
+        if min(int(st.sum()), int((~st).sum())) < min_members:
+            parts = [(np.ones(v.shape[0], dtype=bool), None)]
+        for sel, flag in parts:
+            vs = v[sel]
+            m = vs.mean(0)
+            e = np.einsum("jdn,jdm->dnm", vs - m, vs - m) / max(vs.shape[0] - 1, 1)
+            out_m.append(m if flag is not None else mean[c])
+            out_c.append(e + reg if flag is not None else cov[c])
+            out_k.append(c)
+            out_n.append(int(sel.sum()))
+            out_s.append(bool(flag))
+    return np.stack(out_m), np.stack(out_c), np.asarray(out_k), np.asarray(out_n, dtype=np.float64), np.asarray(out_s)

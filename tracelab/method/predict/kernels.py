@@ -39,7 +39,7 @@ def _push_block(cm, ll, idx, j, wid, z, known, like, col, diag, base, j0s):
                     ll[q, c] += -0.5 * wv * wv - np.log(dg)
 
 
-def _arc_moving(cm, T, C, base, j0s, grid, xy, ti, tr, cl, wid, k, t_now, u_now, p_now, c_now, v, tau,
+def _arc_moving(cm, T, C, base, j0s, grid, xy, ti, tr, cl, wid, k, t_now, u_now, p_now, c_now, v, tau, pace_sd,
                 out_mean, out_cov, out_status):
     N = cm.shape[3]
     D = cm.shape[2]
@@ -60,7 +60,7 @@ def _arc_moving(cm, T, C, base, j0s, grid, xy, ti, tr, cl, wid, k, t_now, u_now,
         cbase = base[w, 2] + (c * nw + (kc - j0)) * nw - j0  # + f
         if has:
             dtk = max(grid[kc] - u_now[p], 0.0) / v[p]
-            rv = T[tbase + kc, ti, ti] + (0.3 * dtk) ** 2 + 0.0025
+            rv = T[tbase + kc, ti, ti] + (pace_sd * dtk) ** 2 + 0.0025
             g = (t_now[p] + dtk - cm[q, c, ti, kc]) / rv
         f = kk
         run = t_now[p]

@@ -16,7 +16,7 @@ def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
     from tracelab.method.predict.predictor import Prediction
 
     m, M, H = idx.size, P.M, P.tau.size
-    post = P.posterior(idx)
+    post = P.posterior(idx, t)
     have = P.win[idx] >= 0
     order = np.argsort(-np.nan_to_num(post, nan=-1.0), axis=1, kind="stable")[:, :M]
     wts = np.take_along_axis(np.nan_to_num(post, nan=0.0), order, axis=1)
@@ -26,11 +26,15 @@ def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
     wts = np.where(keep, wts, 0.0)
     s = wts.sum(axis=1, keepdims=True)
     wts = np.divide(wts, s, out=np.zeros_like(wts), where=s > 0)
-    movement = np.where(keep, order, -1)
-    if order.shape[1] < M:  # fewer clusters than modes
+    comp = np.where(keep, order, -1)
+    if order.shape[1] < M:  # fewer components than modes
         pad = M - order.shape[1]
-        movement = np.pad(movement, ((0, 0), (0, pad)), constant_values=-1)
+        comp = np.pad(comp, ((0, 0), (0, pad)), constant_values=-1)
         wts = np.pad(wts, ((0, 0), (0, pad)))
+    movement = np.where(comp >= 0, P.comp_cluster[np.maximum(comp, 0)], -1)
+    onehot = np.zeros((P.C, P.model.k))
+    onehot[np.arange(P.C), P.comp_cluster] = 1.0
+    post_k = post @ onehot
     mean = np.full((m, M, H, 2), np.nan)
     cov = np.full((m, M, H, 2, 2), np.nan)
     status = np.full((m, M, H), hz.BEYOND, dtype=np.int8)
@@ -41,8 +45,8 @@ def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
         mean[nm, 0], cov[nm, 0] = P.cv(idx[nm])
         status[nm, 0] = hz.NO_MODEL
         wts[nm, 0] = 1.0
-    r, jm = np.nonzero(movement >= 0)
-    args = (P, idx[r], movement[r, jm], t[r], p_now[r], c_now[r], vel[r])
+    r, jm = np.nonzero(comp >= 0)
+    args = (P, idx[r], comp[r, jm], t[r], p_now[r], c_now[r], vel[r])
     if P.arc:
         st = standing[r]
         if not P.condition:
@@ -54,7 +58,7 @@ def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
     elif r.size:
         mean[r, jm], cov[r, jm], status[r, jm] = _time(*args)
     dec = np.full(m, -1, dtype=np.int64) if decision is None else np.asarray(decision)
-    return Prediction(idx, t, P.tau, movement, wts, mean, cov, status, post, standing, dec)
+    return Prediction(idx, t, P.tau, movement, wts, mean, cov, status, post_k, standing, dec)
 
 
 def _t_now(P, tr, c, t, k):
@@ -104,7 +108,7 @@ def _arc_moving(P, tr, c, t, p_now, c_now, vel):
         mean, cov, st = np.empty((n, H, 2)), np.empty((n, H, 2, 2)), np.empty((n, H), dtype=np.int8)
         v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * P.speed)
         kernels.arc_moving(inc.cm, inc.pool_T, inc.pool_C, inc.base, inc.j0_of, P.grid, np.asarray(P.xy, dtype=np.int64), ti, tr, c, w,
-                           k, t_now, u_now, np.ascontiguousarray(p_now), np.ascontiguousarray(c_now), v, P.tau, mean, cov, st)
+                           k, t_now, u_now, np.ascontiguousarray(p_now), np.ascontiguousarray(c_now), v, P.tau, P.pace_sd, mean, cov, st)
         return mean, cov, st
     tm = inc.cm[tr, c, ti]  # (P, N)
     kc = np.minimum(k, N - 1)
@@ -115,7 +119,7 @@ def _arc_moving(P, tr, c, t, p_now, c_now, vel):
         v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * P.speed)
         dtk = np.maximum(P.grid[kc] - u_now, 0.0) / v
         var_k = inc.tables(w, c, kc, kc)[:, ti, ti]
-        rv = var_k + (0.3 * dtk) ** 2 + 0.05**2
+        rv = var_k + (P.pace_sd * dtk) ** 2 + 0.05**2
         g = np.where(ok, (t_now + dtk - tm[np.arange(tr.size), kc]) / rv, 0.0)
         f = np.arange(N)[None, :]
         tm = tm + inc.cross(w[:, None], c[:, None], kc[:, None], f)[..., ti] * g[:, None]

@@ -39,7 +39,7 @@ from tracelab.method.align.arc import ArcClassifier, moving
 from tracelab.method.classify import OnlineClassifier
 from tracelab.method.gp import statespace as ss
 from tracelab.method.model import TrafficModel
-from tracelab.method.predict.gaussian import Incremental, interleave, interleaved_chol
+from tracelab.method.predict.gaussian import Incremental, interleave, interleaved_chol, regime_components
 
 __all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
 
@@ -93,7 +93,8 @@ class Predictor:
     def __init__(self, model: TrafficModel, horizons=DEFAULT_HORIZONS, *, rule: str | None = None, capacity: int = 1,
                  max_modes: int = 6, min_weight: float = 1e-3, temperature: float = 1.0, joint: np.ndarray | None = None,
                  wait_rate: float = 0.25, accel: float | None = None, window_step: int = 3, condition: bool = True,
-                 detection_noise: bool = True):
+                 detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
+                 t_noise: float = 0.0, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
@@ -115,14 +116,36 @@ class Predictor:
         self.min_weight = float(min_weight)
         self.temperature = float(temperature)
         self.condition = bool(condition)
+        self.pace_sd = float(pace_sd)  # relative sd of the time to the next point at the current speed
+        self.t_prefix = bool(t_prefix)  # condition on the times at the filled grid points (else: the pace only)
         # a future position is observed as a detection: its noise (the model's median
         # observation variance per axis) is added to every predicted covariance
         s2 = np.asarray(model.hyper_sigma2, dtype=np.float64)
         self.noise = np.diag(np.where(np.isfinite(s2), s2, 0.0)) if detection_noise else np.zeros((2, 2))
-        self.log_prior = np.log(np.asarray(model.counts, dtype=np.float64) / np.sum(model.counts))
-        cov = np.array(model.cov, dtype=np.float64)
+        # components: the clusters, or (``regimes`` = training (values, labels)) each cluster
+        # split into the tracks that stopped and the ones that did not
+        mean, cov = model.mean, np.array(model.cov, dtype=np.float64)
+        self.comp_cluster = np.arange(model.k)
+        counts = np.asarray(model.counts, dtype=np.float64)
+        self.comp_stops = np.zeros(model.k, dtype=bool)
+        if regimes is not None:
+            if self.ti is None or joint is not None:
+                raise UsageError("regimes need an arc-length model with independent dimensions")
+            mean, cov, self.comp_cluster, counts, self.comp_stops = regime_components(mean, cov, *regimes, ti=self.ti)
+        self.C = self.comp_cluster.size
+        self.like_pace = (regimes is not None) if like_pace is None else bool(like_pace)
+        self.log_prior = np.log(counts / np.sum(counts))
         cfg = model.params.get("arc") or {}
         E = cfg.get("online_error")
+        # shrinkage of the conditioning: a covariance of 60 points estimated from tens of
+        # tracks is nearly singular and its regressions overfit; extra white noise of
+        # t_noise [s] on t and xy_noise on x, y (measured in bench/predict.py)
+        eyeN = np.eye(model.grid.n)
+        if self.ti is not None and t_noise > 0:
+            cov[:, self.ti] += float(t_noise) ** 2 * eyeN
+        if xy_noise > 0:
+            for d in self.xy:
+                cov[:, d] += float(xy_noise) ** 2 * eyeN
         if self.arc and E is not None:  # as the classifier: what the online path adds
             E = np.asarray(E, dtype=np.float64)
             for i, d in enumerate(self.xy):
@@ -130,7 +153,7 @@ class Predictor:
         if joint is not None:
             J = np.array(joint, dtype=np.float64)
             J = J.reshape(model.k, model.grid.n, self.D, model.grid.n, self.D)
-            for i, d in enumerate(self.xy):  # diagonal blocks: the model's own (with the online term)
+            for d in range(self.D):  # diagonal blocks: the model's own (with the online term)
                 J[:, :, d, :, d] = cov[:, d]
             L = interleaved_chol(J.reshape(model.k, model.grid.n * self.D, -1))
         else:
@@ -142,7 +165,8 @@ class Predictor:
         self.wait_rate = float(wait_rate)
         self.accel = float(accel) if accel is not None else self.speed / 2.5
         self.window_step = max(1, int(window_step))
-        self.inc = Incremental(model.mean, L, self.xy, capacity, block=not self.joint, cross_dim=self.ti)
+        like = self.xy + ([self.ti] if like_t and self.ti is not None else [])
+        self.inc = Incremental(mean, L, like, capacity, block=not self.joint, cross_dim=self.ti)
         self.inc.window(0)  # window id 0: the whole grid
         self.cap = 0
         self._grow(capacity)
@@ -157,7 +181,7 @@ class Predictor:
         self.inc.ensure(new)
         t_ref = np.full(new, np.nan)
         t_ref[:o] = self.t_ref if o else t_ref[:0]
-        off = np.zeros((new, self.model.k))
+        off = np.zeros((new, self.C))
         off[:o] = self.off if o else off[:0]
         self.t_ref, self.off = t_ref, off
         self.cap = new
@@ -222,7 +246,7 @@ class Predictor:
 
     def _push(self, tr, j0, t, t_prev, sa, sb) -> None:
         inc = self.inc
-        m, K, D = tr.size, self.model.k, self.D
+        m, K, D = tr.size, self.C, self.D
         j = inc.k[tr]
         z = np.zeros((m, K, D))
         known = np.ones((m, D), dtype=bool)
@@ -246,7 +270,7 @@ class Predictor:
                 self.t_ref[tr[first]] = tj[first]
                 self.off[tr[first]] = inc.cm[tr[first], :, self.ti, j[first]]
             z[:, :, self.ti] = (tj - self.t_ref[tr])[:, None] + self.off[tr]
-            known[:, self.ti] = kt & np.isfinite(self.t_ref[tr])
+            known[:, self.ti] = kt & np.isfinite(self.t_ref[tr]) & (self.t_prefix | first)
         inc.push(tr, np.nan_to_num(z), known)
 
     def finish(self, idx) -> None:
@@ -254,19 +278,44 @@ class Predictor:
         self.clf.finish(np.asarray(idx, dtype=np.int64)) if self.arc else None
 
     # -- prediction ----------------------------------------------------------------
-    def posterior(self, idx) -> np.ndarray:
-        """(m, K) movement probabilities given each track's prefix (NaN: no grid point yet)."""
-        K = self.model.k
+    def posterior(self, idx, t=None) -> np.ndarray:
+        """(m, C) component probabilities given each track's prefix (NaN: no grid point yet);
+        the components are the clusters unless ``regimes`` split them (``comp_cluster``).
+        With ``like_pace`` (along arc, ``t`` given) the likelihood also counts the current
+        pace: the time the vehicle needs at its filtered speed to the next grid point
+        against each component's conditional time there."""
+        K = self.C
         out = np.full((idx.size, K), np.nan)
         have = self.win[idx] >= 0
         out[have] = self.temperature * self.inc.ll[idx[have]] + self.log_prior[None]
+        if self.like_pace and self.arc and t is not None and have.any():
+            out[have] += self.temperature * self._pace(idx[have], np.asarray(t, dtype=np.float64)[have])
         if self.arc and self.clf.eligible:  # inside starts: only the movements their path matches
-            keys = np.fromiter(self.clf.eligible.keys(), dtype=np.int64)
-            for i in np.flatnonzero(have & np.isin(idx, keys)):
-                out[i, ~self.clf.eligible[int(idx[i])]] = -np.inf
+            el = self.clf.eligible
+            rows = np.flatnonzero(have & np.isin(idx, np.fromiter(el.keys(), dtype=np.int64)))
+            if rows.size:
+                mask = np.array([el[q] for q in idx[rows].tolist()], dtype=bool)[:, self.comp_cluster]
+                out[rows] = np.where(mask, out[rows], -np.inf)
         mx = np.max(out, axis=1, keepdims=True)
         e = np.exp(out - np.where(np.isfinite(mx), mx, 0.0))
         return e / np.sum(e, axis=1, keepdims=True)
+
+    def _pace(self, tr, t) -> np.ndarray:
+        inc, ti, N = self.inc, self.ti, self.inc.N
+        k = inc.k[tr]
+        ok = k < N
+        kc = np.minimum(k, N - 1)
+        _, _, vel, _ = self.kalman_state(tr)
+        v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * self.speed)
+        dtk = np.maximum(self.grid[kc] - (self.clf.s[tr] - self.clf.s_gate[tr]), 0.0) / v
+        ref = np.isfinite(self.t_ref[tr])
+        last = inc.cm[tr, :, ti, np.maximum(k - 1, 0)]  # (m, C)
+        t_now = np.where(ref[:, None], (t - np.nan_to_num(self.t_ref[tr]))[:, None] + self.off[tr], last)
+        c = np.arange(self.C)[None, :]
+        var = inc.tables(inc.w[tr][:, None], c, k[:, None] + 0 * c, kc[:, None] + 0 * c)[..., ti, ti] if ok.any() else 0.0
+        rv = var + ((self.pace_sd * dtk) ** 2 + 0.05**2)[:, None]
+        e = t_now + dtk[:, None] - inc.cm[tr, :, ti, kc]
+        return np.where(ok[:, None], -0.5 * e * e / rv - 0.5 * np.log(rv), 0.0)
 
     def predict(self, idx, t, decision=None) -> Prediction:
         from tracelab.method.predict.modes import predict_modes
