@@ -72,7 +72,12 @@ def classes_of(labels_train: dict, labels_test: dict):
     return mov, {m: i for i, m in enumerate(mov)}
 
 
-def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, **kw) -> dict:
+def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, regimes: bool = True, **kw) -> dict:
+    """Score on ``test_tracks`` with the model of the training result ``tr`` (its
+    trajectories and clusters give the predictor's regime components unless ``regimes``
+    is False)."""
+    if regimes:
+        kw = {**kw, "regimes": (tr.trajectories.values, tr.clusters.labels)}
     mov, ci = classes_of(lab_train, lab_test)
     ids = tr.trajectories.track_id
     lab = np.array([lab_train.get(str(i)) or "" for i in ids], dtype=object)
@@ -93,7 +98,7 @@ def brief(r: dict) -> dict:
     return out
 
 
-def vtp(path: str, folds: int, history: str, **kw) -> dict:
+def vtp(path: str, folds: int, history: str, regimes: bool = True, **kw) -> dict:
     from tracelab import ingest
 
     spec = importlib.util.spec_from_file_location("vtp_labels", Path(__file__).resolve().parents[1] / "scripts" / "vtp_labels.py")
@@ -120,7 +125,7 @@ def vtp(path: str, folds: int, history: str, **kw) -> dict:
                 k = stages.cluster_tracks(stages.reconstruct(tracks, pp), pp).k
                 pp = pp.replace(k_max=k - 1)
         test, _ = stages.preprocess(det.take(m), p)
-        parts.append(score_split(tr, test, labels, labels, history, **kw))
+        parts.append(score_split(tr, test, labels, labels, history, regimes=regimes, **kw))
     # pool the folds: window-weighted means
     out = {}
     for name in parts[0]["methods"]:
@@ -144,9 +149,12 @@ def main(argv=None) -> int:
     ap.add_argument("--history", default="window,full")
     ap.add_argument("--vtp", default=None)
     ap.add_argument("--temperature", type=float, default=1.0)
+    ap.add_argument("--no-regimes", action="store_true", help="one component per cluster (no stopped / not stopped split)")
+    ap.add_argument("--joint", type=float, default=None, metavar="SHRINK", help="joint x/y/t covariance with this shrinkage")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     kw = {"temperature": a.temperature}
+    reg = not a.no_regimes and a.joint is None
     res = {}
     if a.cost or a.sim or not a.vtp:
         train = simulate(a.tracks, seed=0, approaches=4, realistic=True)
@@ -162,12 +170,17 @@ def main(argv=None) -> int:
             print("cost", json.dumps(res["cost"]))
         if a.sim:
             for h in a.history.split(","):
-                r = score_split(tr, test_tracks, train.labels, test.labels, h, **kw)
+                kj = dict(kw)
+                if a.joint is not None:
+                    from tracelab.method.predict.gaussian import joint_covariance
+
+                    kj["joint"] = joint_covariance(tr.trajectories.values, tr.clusters.labels, tr.model.cov, shrink=a.joint)
+                r = score_split(tr, test_tracks, train.labels, test.labels, h, regimes=reg, **kj)
                 res[f"sim_{h}"] = brief(r)
                 print(f"[sim, history {h}]", json.dumps(res[f"sim_{h}"]))
     if a.vtp:
         for h in a.history.split(","):
-            res[f"vtp_{h}"] = vtp(a.vtp, 5, h, **kw)
+            res[f"vtp_{h}"] = vtp(a.vtp, 5, h, regimes=reg, **kw)
             print(f"[vtp, history {h}]", json.dumps(res[f"vtp_{h}"]))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1, default=str) + "\n")

@@ -45,6 +45,7 @@ def test_predict_writes_the_documented_table(session):
     r = tl("predict", d / "test.parquet", "--model", d / "S", "--horizons", "0.5,1", "--out", d / "O", "--json", check=0)
     s = json.loads(r.stdout)
     assert s["tracks"] == 12 and s["tracks_in_model_region"] > 0 and s["horizons_s"] == [0.5, 1.0]
+    assert s["components"] in ("regimes", "clusters") and s["standing"]["wait_rate"] > 0
     f = pq.ParquetFile(d / "O" / "predictions.parquet")
     meta = json.loads(f.schema_arrow.metadata[b"tracelab"])
     assert meta["schema"] == "tracelab.predictions" and meta["version"] == 1

@@ -36,6 +36,7 @@ import numpy as np
 from tracelab.data.detections import Tracks
 from tracelab.method.predict import Predictor
 from tracelab.method.predict import horizon as hz
+from tracelab.method.predict.calibrate import standing_parameters
 
 __all__ = ["Windows", "ctrv_baseline", "knn_baseline", "make_windows", "mixture_scores", "replay", "score", "window_tracks"]
 
@@ -306,6 +307,9 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
         d = test_tracks.durations
         speed = float(np.median([np.sum(np.hypot(np.diff(test_tracks.track(i)[1]), np.diff(test_tracks.track(i)[2]))) / max(d[i], 1e-9)
                                  for i in range(len(test_tracks))]))
+    if "wait_rate" not in kw and "accel" not in kw:  # standing vehicles, measured on the training tracks
+        sp = standing_parameters(train_tracks, speed)
+        kw.update(wait_rate=sp["wait_rate"], accel=sp["accel"])
     win = make_windows(test_tracks, speed, horizons=tau)
     W = win.track.size
     if history == "window":
@@ -346,7 +350,8 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
            "no_model": float(np.mean(res["status"][:, 0, 0] == hz.NO_MODEL)) if W else None,
            "beyond_model": {f"{h:g}s": float(np.mean(res["status"][:, 0, int(np.argmin(np.abs(tau - h)))] == hz.BEYOND)) if W else None
                             for h in scored},
-           "methods": {}, "movement": {}, "timing": timing}
+           "methods": {}, "movement": {}, "timing": timing,
+           "predictor": {k: v for k, v in kw.items() if isinstance(v, (int, float, bool, str))}}
     for name, sc in methods.items():
         # every method on the windows where the predictor has a position (the common support)
         masked = {k: np.where(ours_ok[:, None] if v.ndim == 3 else ours_ok, v, np.nan) for k, v in sc.items()}

@@ -113,8 +113,9 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
     from tracelab.method.predict import STATUS_NAMES, Predictor
     from tracelab.pipeline.core import load_model_or_session
 
-    model, _ = load_model_or_session(model_path)
+    model, sess = load_model_or_session(model_path)
     P0 = Predictor(model, parse_horizons(horizons) if not isinstance(horizons, tuple) else horizons, max_modes=modes)
+    kw, components = _from_session(sess, model)
     path = Path(log)
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
@@ -126,7 +127,7 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
     n = len(tracks)
     if n == 0:
         raise InputError(f"{path}: no track left after preprocessing ({rep.counts}); nothing to predict")
-    P = Predictor(model, P0.tau, max_modes=modes, capacity=n)
+    P = Predictor(model, P0.tau, max_modes=modes, capacity=n, **kw)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"schema": SCHEMA, "version": VERSION, "model": str(model_path), "log": str(path), "along": model.along,
@@ -162,7 +163,34 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
     return {"log": str(path), "model": str(model_path), "tracks": n, "tracks_in_model_region": int(reached.sum()),
             "rows": rows, "horizons_s": P.tau.tolist(), "status_rows": dict(zip(STATUS_NAMES, counts.tolist())),
             "timing_ms_per_step": {k: 1e3 * v / max(P.timing["steps"], 1) for k, v in P.timing.items() if k != "steps"},
-            "output": str(out / "predictions.parquet"), "schema": SCHEMA, "version": VERSION}
+            "output": str(out / "predictions.parquet"), "schema": SCHEMA, "version": VERSION, "components": components,
+            "standing": {k: kw[k] for k in ("wait_rate", "accel") if k in kw}}
+
+
+def _from_session(sess, model):
+    """Predictor options a session provides: the regime components (its training
+    trajectories and clusters) and the standing-vehicle parameters (its training tracks).
+    A model file alone: one component per cluster, default standing parameters."""
+    import numpy as np
+
+    from tracelab.method.predict.calibrate import standing_parameters
+
+    if sess is None or model.along != "arc" or not (sess.has("trajectories.parquet") and sess.has("clusters.parquet")):
+        return {}, "clusters"
+    traj, _ = sess.trajectories("train")
+    _, ctbl = sess.clusters()
+    key = {(s, i): c for s, i, c in zip(ctbl.column("source").to_pylist(), ctbl.column("track_id").to_pylist(),
+                                        ctbl.column("cluster").to_pylist())}
+    lab = np.array([key.get((str(s), str(i)), -1) for s, i in zip(traj.source, traj.track_id)], dtype=np.int64)
+    kw = {}
+    if np.all(lab >= 0) and lab.size and traj.values.shape[1:] == model.mean.shape[1:]:
+        kw["regimes"] = (traj.values, lab)
+    if sess.has("tracks.parquet"):
+        tr = sess.tracks("train")
+        tr = tr[0] if isinstance(tr, tuple) else tr
+        sp = standing_parameters(tr, float((model.params.get("arc") or {}).get("speed", 1.0)))
+        kw.update(wait_rate=sp["wait_rate"], accel=sp["accel"])
+    return kw, "regimes" if "regimes" in kw else "clusters"
 
 
 def _subset(pr, keep):

@@ -39,7 +39,12 @@ from tracelab.method.align.arc import ArcClassifier, moving
 from tracelab.method.classify import OnlineClassifier
 from tracelab.method.gp import statespace as ss
 from tracelab.method.model import TrafficModel
-from tracelab.method.predict.gaussian import Incremental, interleave, interleaved_chol, regime_components
+from tracelab.method.predict.gaussian import (
+    Incremental,
+    interleave,
+    interleaved_chol,
+    regime_components,
+)
 
 __all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
 
@@ -94,7 +99,7 @@ class Predictor:
                  max_modes: int = 6, min_weight: float = 1e-3, temperature: float = 1.0, joint: np.ndarray | None = None,
                  wait_rate: float = 0.25, accel: float | None = None, window_step: int = 3, condition: bool = True,
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
-                 t_noise: float = 0.0, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True):
+                 t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
