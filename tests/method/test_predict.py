@@ -265,3 +265,28 @@ def test_compiled_and_numpy_paths_agree(small, monkeypatch):
         np.testing.assert_allclose(pa.weight, pb.weight, atol=1e-10)
         np.testing.assert_allclose(pa.mean, pb.mean, atol=1e-8, equal_nan=True)
         np.testing.assert_allclose(pa.cov, pb.cov, atol=1e-8, equal_nan=True)
+
+
+def test_time_grid_model():
+    """Along time: positions interpolate the conditional grid; past the grid: beyond_model."""
+    sim = simulate(n_tracks=90, seed=7)
+    p = stages.Params(along="time", k=3)
+    tr = stages.train(sim.detections, p)
+    tracks, _ = stages.preprocess(simulate(n_tracks=10, seed=8).detections, p)
+    P = Predictor(tr.model, (0.5, 1.0), capacity=len(tracks))
+    preds = _replay(P, tracks)
+    for pr in preds:
+        np.testing.assert_allclose(pr.weight.sum(axis=1), 1.0, atol=1e-12)
+        late = pr.t + 1.0 > tr.model.grid.values[-1] + 1e-9
+        assert np.all(pr.status[late][:, :, 1][pr.weight[late] > 0] == hz.BEYOND)
+        ok = pr.status == hz.OK
+        assert np.all(np.isfinite(pr.mean[ok])) and np.all(np.linalg.eigvalsh(pr.cov[ok]) > 0)
+    # early on, the prediction 0.5 s ahead is near where the vehicle will be
+    t, x, y, mask = tracks.padded()
+    errs = []
+    for pr in preds:
+        for i, q in enumerate(pr.track):
+            if 0.4 < pr.t[i] < 1.0:
+                tq = pr.t[i] + 0.5
+                errs.append(np.hypot(pr.mean[i, 0, 0, 0] - np.interp(tq, t[q], x[q]), pr.mean[i, 0, 0, 1] - np.interp(tq, t[q], y[q])))
+    assert np.median(errs) < 1.0
