@@ -290,3 +290,27 @@ def test_time_grid_model():
                 tq = pr.t[i] + 0.5
                 errs.append(np.hypot(pr.mean[i, 0, 0, 0] - np.interp(tq, t[q], x[q]), pr.mean[i, 0, 0, 1] - np.interp(tq, t[q], y[q])))
     assert np.median(errs) < 1.0
+
+
+def test_standing_parameters_from_tracks():
+    from tracelab.data.detections import Tracks
+    from tracelab.method.predict.calibrate import standing_parameters
+
+    rng = np.random.default_rng(9)
+    ts, xs, ys, off = [], [], [], [0]
+    waits = rng.uniform(2.0, 8.0, 12)
+    for w in waits:  # drive 3 s at 8 m/s, stand w s, leave at 2 m/s^2
+        t = np.arange(0.0, 3.0 + w + 6.0, 0.1)
+        s = np.where(t < 3, 8 * t, 24.0)
+        dep = t - 3 - w
+        s = np.where(dep > 0, 24.0 + np.minimum(0.5 * 2.0 * dep**2, 16 + 8 * (dep - 4)), s)
+        ts.append(t)
+        xs.append(s + 0.02 * rng.standard_normal(t.size))
+        ys.append(0.02 * rng.standard_normal(t.size))
+        off.append(off[-1] + t.size)
+    tr = Tracks(np.concatenate(ts), np.concatenate(xs), np.concatenate(ys), np.array(off), np.array([""] * 12, dtype=object),
+                np.array([str(i) for i in range(12)], dtype=object), np.zeros(12))
+    p = standing_parameters(tr, speed=8.0)
+    assert p["episodes"] == 12 and not p["default"]
+    assert p["wait_rate"] == pytest.approx(12 / waits.sum(), rel=0.25)
+    assert 1.0 < p["accel"] < 8.0

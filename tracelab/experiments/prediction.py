@@ -296,9 +296,10 @@ def _summary(sc: dict, sel: np.ndarray, tau: np.ndarray, scored) -> dict:
 
 def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tracks, test_class: np.ndarray,
           cluster_class: np.ndarray, n_classes: int, *, history: str = "window", horizons=HORIZONS, scored=SCORED,
-          predictor: dict | None = None, baselines: bool = True, seed: int = 0) -> dict:
+          predictor: dict | None = None, baselines: bool = True, seed: int = 0, calibrate: bool = True) -> dict:
     """Score the predictor and the baselines on the windows of ``test_tracks`` (module
-    docstring). ``*_class`` (n,): each track's movement as a class index (-1 unknown);
+    docstring). ``calibrate``: the temperature of the movement probabilities is fitted on
+    training windows (:func:`fit_temperature`) unless ``predictor`` sets one. ``*_class`` (n,): each track's movement as a class index (-1 unknown);
     ``cluster_class`` (K,): the class of each cluster (the training majority)."""
     tau = np.asarray(horizons, dtype=np.float64)
     kw = dict(predictor or {})
@@ -307,6 +308,8 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
         d = test_tracks.durations
         speed = float(np.median([np.sum(np.hypot(np.diff(test_tracks.track(i)[1]), np.diff(test_tracks.track(i)[2]))) / max(d[i], 1e-9)
                                  for i in range(len(test_tracks))]))
+    if calibrate and "temperature" not in kw:  # movement probabilities, calibrated on training windows
+        kw["temperature"] = fit_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, seed=seed)
     if "wait_rate" not in kw and "accel" not in kw:  # standing vehicles, measured on the training tracks
         sp = standing_parameters(train_tracks, speed)
         kw.update(wait_rate=sp["wait_rate"], accel=sp["accel"])
@@ -359,3 +362,66 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
     for name, p in probs.items():
         out["movement"][name] = {g: movement_scores(p[m], truth_cls[m]) for g, m in groups.items()}
     return out
+
+
+def fit_temperature(model, tracks: Tracks, track_class: np.ndarray, cluster_class: np.ndarray, n_classes: int, kw: dict,
+                    betas=(1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.02), max_tracks: int = 300, seed: int = 0) -> float:
+    """The temperature (the exponent of the prefix likelihoods) that minimises the
+    negative log-probability of the true movement on windows of (at most ``max_tracks``)
+    training tracks, full history. The replay runs once at temperature 1; the posterior
+    at temperature b is ``softmax(b (log p - log prior) + log prior)`` per component,
+    then summed per movement."""
+    rng = np.random.default_rng(seed)
+    idx = np.arange(len(tracks)) if len(tracks) <= max_tracks else np.sort(rng.choice(len(tracks), max_tracks, replace=False))
+    sub = tracks.subset(idx)
+    speed = float((model.params.get("arc") or {}).get("speed", 1.0))
+    win = make_windows(sub, speed, horizons=(1.0,))
+    if win.track.size == 0:
+        return 1.0
+    capture = np.array([sub.offsets[b] + np.searchsorted(sub.track(b)[0], te + 1e-9, side="right") - 1
+                        for b, te in zip(win.track.tolist(), win.t_end.tolist())], dtype=np.int64)
+    base = {k: v for k, v in kw.items() if k != "temperature"}
+    holder = {}
+
+    def make(cap):
+        holder["P"] = Predictor(model, (1.0,), capacity=cap, **base)
+        return holder["P"]
+
+    n = len(sub)
+    P = make(max(1, n))
+    t, x, y, mask = sub.padded()
+    want = np.zeros_like(mask)
+    for r in capture.tolist():
+        b = int(np.searchsorted(sub.offsets, r, side="right") - 1)
+        want[b, r - sub.offsets[b]] = True
+    rows, post = [], []
+    for i in range(t.shape[1]):
+        ii = np.flatnonzero(mask[:, i])
+        if ii.size == 0:
+            continue
+        P.step(ii, t[ii, i], x[ii, i], y[ii, i])
+        sel = ii[want[ii, i]]
+        if sel.size:
+            rows.append(sel)
+            post.append(P.posterior(sel, t[sel, i]))  # components, temperature 1
+    if not rows:
+        return 1.0
+    tr_idx = np.concatenate(rows)
+    lp = np.log(np.maximum(np.concatenate(post), 1e-300)) - P.log_prior[None]
+    ok = np.isfinite(lp).all(axis=1)
+    y_true = track_class[idx][tr_idx]
+    ok &= y_true >= 0
+    cls_of_comp = cluster_class[P.comp_cluster]
+    best, best_nll = 1.0, np.inf
+    for b in betas:
+        z = b * lp[ok] + P.log_prior[None]
+        z = np.exp(z - z.max(axis=1, keepdims=True))
+        z /= z.sum(axis=1, keepdims=True)
+        pc = np.zeros((z.shape[0], n_classes))
+        for c in range(P.C):
+            if cls_of_comp[c] >= 0:
+                pc[:, cls_of_comp[c]] += z[:, c]
+        nll = -np.mean(np.log(np.maximum(pc[np.arange(z.shape[0]), y_true[ok]], 1e-12)))
+        if nll < best_nll:
+            best, best_nll = float(b), nll
+    return best

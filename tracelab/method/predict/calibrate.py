@@ -1,7 +1,9 @@
 """Standing-vehicle parameters of the predictor, measured on training tracks.
 
-A vehicle is *standing* while its speed (displacement over ``window`` seconds of
-detections, centred) is below ``still_fraction`` of the model's median speed. Over all
+A vehicle is *standing* from when its speed (displacement over ``window`` seconds of
+detections, centred) falls below ``still_fraction`` of the model's median speed until it
+exceeds three times that (hysteresis: detection noise makes the speed of a standing
+vehicle flicker). Over all
 training tracks, the remaining wait is taken as exponential: its rate is the number of
 standing episodes that ended with a departure over the total standing time (the maximum
 likelihood estimate, episodes cut by the end of a track counting as censored). The
@@ -39,10 +41,17 @@ def standing_parameters(tracks: Tracks, speed: float, still_fraction: float = 0.
         t, x, y = tracks.track(i)
         if t.size < 3:
             continue
-        still = _speed(t, x, y, window) < thr
-        if not still.any():
+        sp = _speed(t, x, y, window)
+        # hysteresis: standing below thr, moving again only above 3 thr (detection noise
+        # makes a standing vehicle's speed flicker around thr)
+        state = np.zeros(t.size, dtype=bool)
+        s_ = False
+        for j in range(t.size):
+            s_ = sp[j] < thr if not s_ else sp[j] < 3 * thr
+            state[j] = s_
+        if not state.any():
             continue
-        edges = np.diff(np.concatenate([[0], still.astype(np.int8), [0]]))
+        edges = np.diff(np.concatenate([[0], state.astype(np.int8), [0]]))
         starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # stop: first moving index
         for a, b in zip(starts, stops):
             dur = t[b - 1] - t[a]
@@ -59,5 +68,5 @@ def standing_parameters(tracks: Tracks, speed: float, still_fraction: float = 0.
     if ended < 5 or total <= 0:
         return {"wait_rate": 0.25, "accel": speed / 2.5, "episodes": ended, "standing_s": total, "default": True}
     d = float(np.median(dists)) if dists else 0.5 * speed * depart_s
-    return {"wait_rate": ended / total, "accel": max(2.0 * d / depart_s**2, 1e-6), "episodes": ended,
-            "standing_s": total, "default": False}
+    return {"wait_rate": float(ended / total), "accel": float(max(2.0 * d / depart_s**2, 1e-6)), "episodes": ended,
+            "standing_s": float(total), "default": False}
