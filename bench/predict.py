@@ -167,7 +167,10 @@ def main(argv=None) -> int:
         test_tracks, _ = stages.preprocess(test.detections, p)
         if a.cost or not a.sim:
             res["cost"] = cost(model, test_tracks, a.batch, **kw)
-            print("cost", json.dumps(res["cost"]))
+            print("cost (one component per cluster)", json.dumps(res["cost"]))
+            if reg and not a.model:
+                res["cost_regimes"] = cost(model, test_tracks, a.batch, regimes=(tr.trajectories.values, tr.clusters.labels), **kw)
+                print("cost (regime components)", json.dumps(res["cost_regimes"]))
         if a.sim:
             for h in a.history.split(","):
                 kj = dict(kw)

@@ -4,17 +4,34 @@ their weights, and each mode's positions at the horizons (see
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from tracelab.method.predict import horizon as hz
 from tracelab.method.predict import kernels
 
-__all__ = ["predict_modes"]
+__all__ = ["Prediction", "pace_loglik", "predict_modes"]
+
+
+@dataclass
+class Prediction:
+    """Predictions of m tracks at one step, M modes, H horizons."""
+
+    track: np.ndarray  # (m,)
+    t: np.ndarray  # (m,) time of the observation [s since the track's start]
+    horizons: np.ndarray  # (H,)
+    movement: np.ndarray  # (m, M) cluster of each mode, -1: no mode / no model
+    weight: np.ndarray  # (m, M) mode weights (sum 1 over the modes present)
+    mean: np.ndarray  # (m, M, H, 2)
+    cov: np.ndarray  # (m, M, H, 2, 2)
+    status: np.ndarray  # (m, M, H) horizon.OK / STANDING / BEYOND / NO_MODEL
+    posterior: np.ndarray  # (m, K) probability of every movement (NaN rows: no model yet)
+    standing: np.ndarray  # (m,) bool
+    decision: np.ndarray  # (m,) the classifier's decision
 
 
 def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
-    from tracelab.method.predict.predictor import Prediction
-
     m, M, H = idx.size, P.M, P.tau.size
     post = P.posterior(idx, t)
     have = P.win[idx] >= 0
@@ -176,3 +193,23 @@ def _time(P, tr, c, t, p_now, c_now, vel):
     mean = np.where(beyond[..., None], np.nan, mean)
     cov = np.where(beyond[..., None, None], np.nan, cov)
     return mean, cov, np.where(beyond, hz.BEYOND, hz.OK)
+
+
+def pace_loglik(P, tr, t) -> np.ndarray:
+    """(m, C) log-likelihood of the current pace: the time to the next grid point at the
+    filtered speed against each component's conditional time there."""
+    inc, ti, N = P.inc, P.ti, P.inc.N
+    k = inc.k[tr]
+    ok = k < N
+    kc = np.minimum(k, N - 1)
+    _, _, vel, _ = P.kalman_state(tr)
+    v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * P.speed)
+    dtk = np.maximum(P.grid[kc] - (P.clf.s[tr] - P.clf.s_gate[tr]), 0.0) / v
+    ref = np.isfinite(P.t_ref[tr])
+    last = inc.cm[tr, :, ti, np.maximum(k - 1, 0)]  # (m, C)
+    t_now = np.where(ref[:, None], (t - np.nan_to_num(P.t_ref[tr]))[:, None] + P.off[tr], last)
+    c = np.arange(P.C)[None, :]
+    var = inc.tables(inc.w[tr][:, None], c, k[:, None] + 0 * c, kc[:, None] + 0 * c)[..., ti, ti] if ok.any() else 0.0
+    rv = var + ((P.pace_sd * dtk) ** 2 + 0.05**2)[:, None]
+    e = t_now + dtk[:, None] - inc.cm[tr, :, ti, kc]
+    return np.where(ok[:, None], -0.5 * e * e / rv - 0.5 * np.log(rv), 0.0)

@@ -30,7 +30,7 @@ their conditional mean).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
 
 import numpy as np
 
@@ -45,27 +45,11 @@ from tracelab.method.predict.gaussian import (
     interleaved_chol,
     regime_components,
 )
+from tracelab.method.predict.modes import Prediction, pace_loglik, predict_modes
 
 __all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
 
 DEFAULT_HORIZONS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
-
-
-@dataclass
-class Prediction:
-    """Predictions of m tracks at one step, M modes, H horizons."""
-
-    track: np.ndarray  # (m,)
-    t: np.ndarray  # (m,) time of the observation [s since the track's start]
-    horizons: np.ndarray  # (H,)
-    movement: np.ndarray  # (m, M) cluster of each mode, -1: no mode / no model
-    weight: np.ndarray  # (m, M) mode weights (sum 1 over the modes present)
-    mean: np.ndarray  # (m, M, H, 2)
-    cov: np.ndarray  # (m, M, H, 2, 2)
-    status: np.ndarray  # (m, M, H) horizon.OK / STANDING / BEYOND / NO_MODEL
-    posterior: np.ndarray  # (m, K) probability of every movement (NaN rows: no model yet)
-    standing: np.ndarray  # (m,) bool
-    decision: np.ndarray  # (m,) the classifier's decision
 
 
 def horizon_limit(model: TrafficModel) -> float:
@@ -207,8 +191,6 @@ class Predictor:
 
     # -- feeding -------------------------------------------------------------------
     def step(self, idx, t, x, y) -> Prediction:
-        import time
-
         idx = np.asarray(idx, dtype=np.int64)
         t = np.asarray(t, dtype=np.float64)
         t0 = time.perf_counter()
@@ -294,7 +276,7 @@ class Predictor:
         have = self.win[idx] >= 0
         out[have] = self.temperature * self.inc.ll[idx[have]] + self.log_prior[None]
         if self.like_pace and self.arc and t is not None and have.any():
-            out[have] += self.temperature * self._pace(idx[have], np.asarray(t, dtype=np.float64)[have])
+            out[have] += self.temperature * pace_loglik(self, idx[have], np.asarray(t, dtype=np.float64)[have])
         if self.arc and self.clf.eligible:  # inside starts: only the movements their path matches
             el = self.clf.eligible
             rows = np.flatnonzero(have & np.isin(idx, np.fromiter(el.keys(), dtype=np.int64)))
@@ -305,26 +287,7 @@ class Predictor:
         e = np.exp(out - np.where(np.isfinite(mx), mx, 0.0))
         return e / np.sum(e, axis=1, keepdims=True)
 
-    def _pace(self, tr, t) -> np.ndarray:
-        inc, ti, N = self.inc, self.ti, self.inc.N
-        k = inc.k[tr]
-        ok = k < N
-        kc = np.minimum(k, N - 1)
-        _, _, vel, _ = self.kalman_state(tr)
-        v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * self.speed)
-        dtk = np.maximum(self.grid[kc] - (self.clf.s[tr] - self.clf.s_gate[tr]), 0.0) / v
-        ref = np.isfinite(self.t_ref[tr])
-        last = inc.cm[tr, :, ti, np.maximum(k - 1, 0)]  # (m, C)
-        t_now = np.where(ref[:, None], (t - np.nan_to_num(self.t_ref[tr]))[:, None] + self.off[tr], last)
-        c = np.arange(self.C)[None, :]
-        var = inc.tables(inc.w[tr][:, None], c, k[:, None] + 0 * c, kc[:, None] + 0 * c)[..., ti, ti] if ok.any() else 0.0
-        rv = var + ((self.pace_sd * dtk) ** 2 + 0.05**2)[:, None]
-        e = t_now + dtk[:, None] - inc.cm[tr, :, ti, kc]
-        return np.where(ok[:, None], -0.5 * e * e / rv - 0.5 * np.log(rv), 0.0)
-
     def predict(self, idx, t, decision=None) -> Prediction:
-        from tracelab.method.predict.modes import predict_modes
-
         pr = predict_modes(self, np.asarray(idx, dtype=np.int64), np.asarray(t, dtype=np.float64), decision)
         pr.cov += self.noise
         return pr
