@@ -149,11 +149,12 @@ def main(argv=None) -> int:
     ap.add_argument("--history", default="window,full")
     ap.add_argument("--vtp", default=None)
     ap.add_argument("--temperature", type=float, default=1.0)
+    ap.add_argument("--calibrate", action="store_true", help="fit the temperature on training windows (ignores --temperature)")
     ap.add_argument("--no-regimes", action="store_true", help="one component per cluster (no stopped / not stopped split)")
     ap.add_argument("--joint", type=float, default=None, metavar="SHRINK", help="joint x/y/t covariance with this shrinkage")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
-    kw = {"temperature": a.temperature}
+    kw = {} if a.calibrate else {"temperature": a.temperature}
     reg = not a.no_regimes and a.joint is None
     res = {}
     if a.cost or a.sim or not a.vtp:
