@@ -87,11 +87,15 @@ def test_predictor_beats_constant_velocity_on_realistic_simulator():
     mov = sorted(set(a.labels.values()) | set(b.labels.values()))
     ci = {m: i for i, m in enumerate(mov)}
     c2m = majority_map(tr.clusters.labels, np.array([a.labels[i] for i in tr.trajectories.track_id]))
-    r = ep.score(tr.model, tr.tracks, np.array([ci[a.labels[i]] for i in tr.tracks.track_id]), test,
-                 np.array([ci[b.labels[i]] for i in test.track_id]), np.array([ci[c2m[c]] for c in range(tr.model.k)]),
-                 len(mov), history="full")
+    args = (tr.model, tr.tracks, np.array([ci[a.labels[i]] for i in tr.tracks.track_id]), test,
+            np.array([ci[b.labels[i]] for i in test.track_id]), np.array([ci[c2m[c]] for c in range(tr.model.k)]), len(mov))
+    r = ep.score(*args, history="full")  # temperature fitted on training windows
     ours, cv = r["methods"]["predictor"]["moving"]["3s"], r["methods"]["cv"]["moving"]["3s"]
     assert ours["n"] > 100
     assert ours["fde"] < 0.9 * cv["fde"]
     assert ours["min_fde"] < ours["fde"]
     assert 0.6 < ours["inside95"] <= 1.0
+    # the fitted temperature calibrates the movement probabilities better than the raw likelihoods
+    raw = ep.score(*args, history="full", predictor={"temperature": 1.0}, baselines=False)
+    assert r["predictor"]["temperature"] < 1.0
+    assert r["movement"]["predictor"]["all"]["ece"] < raw["movement"]["predictor"]["all"]["ece"]

@@ -29,6 +29,7 @@ unconditioned mean, an ablation).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -272,6 +273,13 @@ def knn_baseline(train: Windows, train_future: np.ndarray, train_class: np.ndarr
 
 # ------------------------------------------------------------------------------ scoring
 def _summary(sc: dict, sel: np.ndarray, tau: np.ndarray, scored) -> dict:
+    with np.errstate(all="ignore"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: windows without a prediction
+            return _summary_rows(sc, sel, tau, scored)
+
+
+def _summary_rows(sc: dict, sel: np.ndarray, tau: np.ndarray, scored) -> dict:
     out = {}
     for h in scored:
         j = int(np.argmin(np.abs(tau - h)))
