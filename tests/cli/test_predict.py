@@ -23,7 +23,7 @@ COLUMNS = ["source", "track_id", "t", "horizon_s", "mode", "movement", "weight",
 def tl(*args, check=None):
     e = dict(os.environ)
     e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
-    r = subprocess.run([sys.executable, "-m", "tracelab", *map(str, args)], capture_output=True, text=True, env=e, timeout=600)
+    r = subprocess.run([sys.executable, "-m", "tracelab", *map(str, args)], capture_output=True, text=True, env=e, timeout=600, check=False)
     if check is not None:
         assert r.returncode == check, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
     return r
