@@ -282,7 +282,7 @@ def test_time_grid_model():
         ok = pr.status == hz.OK
         assert np.all(np.isfinite(pr.mean[ok])) and np.all(np.linalg.eigvalsh(pr.cov[ok]) > 0)
     # early on, the prediction 0.5 s ahead is near where the vehicle will be
-    t, x, y, mask = tracks.padded()
+    t, x, y, _ = tracks.padded()
     errs = []
     for pr in preds:
         for i, q in enumerate(pr.track):

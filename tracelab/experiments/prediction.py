@@ -273,10 +273,9 @@ def knn_baseline(train: Windows, train_future: np.ndarray, train_class: np.ndarr
 
 # ------------------------------------------------------------------------------ scoring
 def _summary(sc: dict, sel: np.ndarray, tau: np.ndarray, scored) -> dict:
-    with np.errstate(all="ignore"):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: windows without a prediction
-            return _summary_rows(sc, sel, tau, scored)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: windows without a prediction
+        return _summary_rows(sc, sel, tau, scored)
 
 
 def _summary_rows(sc: dict, sel: np.ndarray, tau: np.ndarray, scored) -> dict:
