@@ -41,7 +41,8 @@ def register(sub, common) -> None:
     )
     p.add_argument("log", metavar="LOG", help="the log to predict")
     p.add_argument("--model", required=True, metavar="MODEL_OR_SESSION", help="model.npz or session directory")
-    p.add_argument("--horizons", default=None, metavar="S[,S...]", help="horizons in seconds (default 0.5,1,...,3)")
+    p.add_argument("--horizons", default=None, metavar="S[,S...]",
+                   help="horizons in seconds (default 0.5,1,...,3, those within the model's span)")
     p.add_argument("--modes", type=int, default=6, help="at most this many modes per observation (1..6, default 6)")
     p.add_argument("--every", type=float, default=0.0, metavar="S", help="predict at most every S seconds per track (default: every frame)")
     p.add_argument("--out", default="tracelab-predict", metavar="DIR", help="output directory (default ./tracelab-predict)")
@@ -54,10 +55,9 @@ def register(sub, common) -> None:
 
 def parse_horizons(text):
     from tracelab.errors import UsageError
-    from tracelab.method.predict import DEFAULT_HORIZONS
 
     if text is None:
-        return DEFAULT_HORIZONS
+        return None
     try:
         return tuple(float(v) for v in str(text).replace(" ", "").split(",") if v)
     except ValueError:
@@ -110,11 +110,20 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
     from tracelab import ingest
     from tracelab.errors import InputError
     from tracelab.method import stages
-    from tracelab.method.predict import STATUS_NAMES, Predictor
+    from tracelab.method.predict import (
+        DEFAULT_HORIZONS,
+        STATUS_NAMES,
+        Predictor,
+        horizon_limit,
+    )
     from tracelab.pipeline.core import load_model_or_session
 
     model, sess = load_model_or_session(model_path)
-    P0 = Predictor(model, parse_horizons(horizons) if not isinstance(horizons, tuple) else horizons, max_modes=modes)
+    if horizons is None:  # the default horizons the model can answer (0.5 .. 3 s)
+        horizons = tuple(h for h in DEFAULT_HORIZONS if h <= horizon_limit(model)) or DEFAULT_HORIZONS
+    elif isinstance(horizons, str):
+        horizons = parse_horizons(horizons)
+    P0 = Predictor(model, horizons, max_modes=modes)
     kw, components = _from_session(sess, model)
     path = Path(log)
     if not path.exists():
