@@ -35,8 +35,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sklearn.gaussian_process import GaussianProcessRegressor  # noqa: E402
-from threadpoolctl import threadpool_limits  # noqa: E402
 from sklearn.gaussian_process.kernels import Hyperparameter, Kernel  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 from tracelab.data.detections import Detections, prepare  # noqa: E402
 from tracelab.method.gp import kernels  # noqa: E402

@@ -245,8 +245,8 @@ def main(argv=None) -> int:
         print(f"\n{sum(ok)} of {len(ok)} targets met")
         return 0 if all(ok) else 1
     # 10k tracks: peak memory
-    from tracelab.synth.simulate import simulate
     from tracelab.ingest.tableio import write_detections, write_labels
+    from tracelab.synth.simulate import simulate
 
     big = work / f"sim{a.tracks_large}.parquet"
     if not big.exists():

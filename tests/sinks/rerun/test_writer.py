@@ -8,7 +8,6 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
-
 from rerun.chunk import RrdReader
 
 from tracelab.errors import UsageError

@@ -12,4 +12,5 @@ HELP = {
     "classify": "replay a log through the online classifier (per-frame table, final decision per track)",
     "audit": "audit logs or sessions: per-topic counts, durations, intervals, drops, clusters, outliers, calibration",
     "view": "write (and optionally open) the Rerun recording of a session or a model",
+    "predict": "replay a log through the trajectory predictor (modes, weights, mean and covariance per horizon)",
 }

@@ -9,7 +9,16 @@
 """
 
 from tracelab.method.gp.fit import Hyper, Reconstruction, fit, reconstruct
-from tracelab.method.gp.statespace import Posterior, Prior, default_prior, loglik, predict, profile_loglik, smooth, update
+from tracelab.method.gp.statespace import (
+    Posterior,
+    Prior,
+    default_prior,
+    loglik,
+    predict,
+    profile_loglik,
+    smooth,
+    update,
+)
 
 __all__ = [
     "Hyper",
