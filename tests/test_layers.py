@@ -93,6 +93,9 @@ LAZY_ALLOWED = (
     "scipy.interpolate",
     "scipy.signal",
     "scipy.spatial",
+    # tracelab modules that exist only to hold code compiled by a heavy optional library
+    # (importing them imports and compiles it): lazy like the library itself
+    "tracelab.method.gp.numba_kernels",
 )
 
 

@@ -46,9 +46,8 @@ def compiled():
 
 def _load():
     try:
-        from tracelab.method.gp import (
-            numba_kernels,  # lazy: imports numba (heavy, optional; compiles or loads its cache)
-        )
+        # lazy: imports numba (heavy, optional; compiles or loads its cache)
+        from tracelab.method.gp import numba_kernels
     except ImportError:  # pragma: no cover - numba is optional
         return None
     return numba_kernels
