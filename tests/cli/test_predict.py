@@ -83,7 +83,7 @@ def test_model_without_arc_settings_exit_2(session):
 
     d = session
     m = load_model(d / "S" / "model.npz")
-    m.params = {k: v for k, v in m.params.items() if k != "arc"}
+    m.arc = None  # a model file without its fitted arc state
     m.save(d / "broken.npz")
     r = tl("predict", d / "test.parquet", "--model", d / "broken.npz", "--horizons", "0.5", "--out", d / "br", check=2)
     lines = [x for x in r.stderr.strip().splitlines() if x]

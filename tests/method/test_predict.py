@@ -243,7 +243,7 @@ def test_bad_horizons_and_models(small):
     import dataclasses
 
     with pytest.raises(ModelError):
-        Predictor(dataclasses.replace(model, params={**model.params, "arc": {}}), HZ)
+        Predictor(dataclasses.replace(model, arc=None), HZ)
     with pytest.raises(ModelError, match="'t'"):
         Predictor(dataclasses.replace(model, dims=("x", "y", "s")), HZ)
 

@@ -310,7 +310,7 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
     ``cluster_class`` (K,): the class of each cluster (the training majority)."""
     tau = np.asarray(horizons, dtype=np.float64)
     kw = dict(predictor or {})
-    speed = float((model.params.get("arc") or {}).get("speed", np.nan))
+    speed = float((model.arc.to_dict() if model.arc is not None else {}).get("speed", np.nan))
     if not np.isfinite(speed):
         d = test_tracks.durations
         speed = float(np.median([np.sum(np.hypot(np.diff(test_tracks.track(i)[1]), np.diff(test_tracks.track(i)[2]))) / max(d[i], 1e-9)
@@ -381,7 +381,7 @@ def fit_temperature(model, tracks: Tracks, track_class: np.ndarray, cluster_clas
     rng = np.random.default_rng(seed)
     idx = np.arange(len(tracks)) if len(tracks) <= max_tracks else np.sort(rng.choice(len(tracks), max_tracks, replace=False))
     sub = tracks.subset(idx)
-    speed = float((model.params.get("arc") or {}).get("speed", 1.0))
+    speed = float((model.arc.to_dict() if model.arc is not None else {}).get("speed", 1.0))
     win = make_windows(sub, speed, horizons=(1.0,))
     if win.track.size == 0:
         return 1.0

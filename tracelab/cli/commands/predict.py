@@ -192,7 +192,7 @@ def _from_session(sess, model):
     if sess.has("tracks.parquet"):
         tr = sess.tracks("train")
         tr = tr[0] if isinstance(tr, tuple) else tr
-        sp = standing_parameters(tr, float((model.params.get("arc") or {}).get("speed", 1.0)))
+        sp = standing_parameters(tr, float((model.arc.to_dict() if model.arc is not None else {}).get("speed", 1.0)))
         kw.update(wait_rate=sp["wait_rate"], accel=sp["accel"])
     return kw, "regimes" if "regimes" in kw else "clusters"
 

@@ -35,7 +35,8 @@ import time
 import numpy as np
 
 from tracelab.errors import ModelError, UsageError
-from tracelab.method.align.arc import ArcClassifier, moving
+from tracelab.method.align.arc import ArcClassifier
+from tracelab.method.align.arc.path import moving
 from tracelab.method.classify import OnlineClassifier
 from tracelab.method.gp import statespace as ss
 from tracelab.method.model import TrafficModel
@@ -124,7 +125,10 @@ class Predictor:
         self.C = self.comp_cluster.size
         self.like_pace = (regimes is not None) if like_pace is None else bool(like_pace)
         self.log_prior = np.log(counts / np.sum(counts))
-        cfg = model.params.get("arc") or {}
+        if self.arc and model.arc is None:
+            raise ModelError("the arc-length model has no fitted arc state (gate, grid spacing); "
+                             "re-create it with tracelab run --along arc")
+        cfg = model.arc.to_dict() if model.arc is not None else {}
         E = cfg.get("online_error")
         # shrinkage of the conditioning: a covariance of 60 points estimated from tens of
         # tracks is nearly singular and its regressions overfit; extra white noise of
@@ -183,7 +187,7 @@ class Predictor:
     def kalman_state(self, idx):
         """Filtered (x, y) position (m, 2), its covariance (m, 2, 2), velocity (m, 2) and
         velocity variance (m, 2) of the classifier's Kalman filter."""
-        c = self.clf if self.arc else self.clf.recon
+        c = self.clf.kf if self.arc else self.clf.recon.kf
         m, P = c.m[idx], c.P[idx]
         cov = np.zeros((idx.size, 2, 2))
         cov[:, 0, 0], cov[:, 1, 1] = P[:, 0, 0, 0], P[:, 1, 0, 0]
@@ -200,7 +204,7 @@ class Predictor:
             if not self.arc:
                 self.clf.prefix.grow(self.clf.recon.capacity)
         s0 = self.clf.s[idx].copy() if self.arc else None
-        t_prev = (self.clf.t_last if self.arc else self.clf.recon.t_last)[idx].copy()
+        t_prev = (self.clf.kf if self.arc else self.clf.recon.kf).t_last[idx].copy()
         _, _, dec = self.clf.step(idx, t, np.asarray(x, float), np.asarray(y, float))
         t1 = time.perf_counter()
         self._consume(idx, t, s0, t_prev)
@@ -213,8 +217,8 @@ class Predictor:
     def _consume(self, idx, t, s0, t_prev) -> None:
         """Condition on the grid points the classifier filled in this step."""
         clf, inc = self.clf, self.inc
-        k_new = clf.k[idx] if self.arc else clf.prefix.k[idx]
-        j0 = clf.j0[idx] if self.arc else np.zeros(idx.size, dtype=np.int64)
+        k_new = clf.dist.k[idx] if self.arc else clf.prefix.k[idx]
+        j0 = clf.dist.j0[idx] if self.arc else np.zeros(idx.size, dtype=np.int64)
         new = (inc.w[idx] < 0) & (k_new > j0)
         if new.any():
             inc.start(idx[new], (j0[new] // self.window_step) * self.window_step)
@@ -294,7 +298,7 @@ class Predictor:
 
     def cv(self, idx):
         """Constant velocity from the classifier's Kalman filter: mean (m, H, 2), cov (m, H, 2, 2)."""
-        c = self.clf if self.arc else self.clf.recon
+        c = self.clf.kf if self.arc else self.clf.recon.kf
         theta = self.model.hyper_theta
         m, P = c.m[idx], c.P[idx]  # (m, 2, 2), (m, 2, 2, 2)
         H = self.tau.size
