@@ -16,8 +16,8 @@ Formats are detected from the path (suffix, directory layout) and the file's fir
 (:func:`detect`): MCAP (``mcap.py``), ROS 1 bags and ROS 2 bags — a directory with
 ``metadata.yaml`` or a bare ``.db3`` storage file (``rosbag.py``), CSV / Parquet /
 whitespace-separated track tables (``table.py``) and video (``tracelab.ingest.video``,
-imported lazily). A bare ``.mcap`` file is read by the MCAP importer whether or not it was
-written by rosbag2 (same content, faster decoding).
+which imports OpenCV only when a video is read). A bare ``.mcap`` file is read by the MCAP
+importer whether or not it was written by rosbag2 (same content, faster decoding).
 
 Messages become detections through one small adapter per message type
 (``tracelab.ingest.messages.ADAPTERS``: vision_msgs Detection2D/3D(Array) in the 4.x and
@@ -30,33 +30,44 @@ without ids are associated into tracks (``tracelab.ingest.associate``).
 Options (keywords of :func:`open` / :func:`iter_chunks`):
 
 * ``topics``: names or globs (``"/tracks"``, ``"/vehicles/*/pose"``); default all.
-* ``time``: ``"auto"`` (header stamp when present, else log time; default), ``"header"``,
-  ``"log"``.
+* ``time``: ``"auto"`` (each detection's own header stamp when set, else the message's
+  header stamp, else the log time; default), ``"detection"`` (the same, warning when a
+  message has no stamp), ``"header"`` (the message's / array's header stamp), ``"log"``.
 * ``id_field``: field path giving the track id of per-object messages (PoseStamped,
   Odometry, ...), e.g. ``"header.frame_id"``; default: from the topic name.
 * ``json_fields``: ``{"list", "id", "x", "y", "t"}`` field paths for JSON messages of
   types without an adapter.
 * ``distro``: rosbags typestore for logs without stored definitions (``humble``, ``noetic``,
   ...).
-* ``salvage``: accept what can be recovered from a truncated MCAP instead of failing.
+* ``salvage``: accept what can be recovered from a truncated or damaged MCAP instead of
+  failing (damaged chunks skipped, the loss reported).
+* limits (:data:`LIMITS`): ``max_chunk_bytes`` (an MCAP / ROS 1 bag chunk or a Parquet
+  column chunk once decompressed, 128 MiB), ``max_id_length`` (1024 characters),
+  ``max_tracks`` (500 000); a file over a limit is refused with the option to raise.
 * ``gate``, ``birth_hits``, ``death_misses``: association of id-less detections.
 * table options: ``preset`` (``canonical``, ``interaction``, ``frames``, ``columns``),
   ``columns`` (``{"t": .., "id": .., "x": .., "y": ..}``), ``time_unit`` (``s``, ``ms``,
-  ``us``, ``ns``, ``frame``), ``frame_rate``, ``delimiter``, ``units``.
+  ``us``, ``ns``, ``frame``), ``frame_rate``, ``delimiter``, ``units``, ``nonfinite``
+  (``"error"``, the default: a row with NaN/inf is refused; ``"drop"``: dropped, counted).
+
+Every option is checked by :meth:`Options.from_kwargs` before anything is read: an unknown
+key is refused with the nearest known one, rates and sizes must be positive.
 * ``chunk_size``: rows per chunk (default 100 000).
 
 The summary: ``inputs`` (path, format), ``messages_read``, ``detections``, ``tracks``,
 ``skipped`` (messages, by reason), ``rows_dropped`` (detections, by reason),
 ``non_monotonic_times``, ``duplicate_ids_across_sources``, ``topics`` (per source
 ``"file:topic"``: type, messages, detections, adapter, skipped), ``warnings``, ``units``
-and, where it applies, ``salvage`` and ``associated``. ``source`` of every detection is
+and, where it applies, ``salvage``, ``associated`` and ``duplicate_rows``. ``source`` of every detection is
 ``"<file name>:<topic>"`` (tables: the file name, or its own ``source`` column).
 """
 
 from __future__ import annotations
 
 import builtins
+import difflib
 import fnmatch
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,9 +75,12 @@ from typing import Iterator
 
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
+from tracelab.ingest import mcap, rosbag, table, video
+from tracelab.ingest.mcap import MAGIC as MCAP_MAGIC
 from tracelab.ingest.summary import DEFAULT_CHUNK, Collector, Summary
 
-__all__ = ["open", "iter_chunks", "list_topics", "detect", "IngestResult", "Options", "ChunkStream", "FORMATS"]
+__all__ = ["open", "iter_chunks", "list_topics", "detect", "IngestResult", "Options", "ChunkStream", "FORMATS", "LIMITS",
+           "KNOWN_OPTIONS", "TIME_MODES"]
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm"}
 TABLE_SUFFIXES = {".csv", ".tsv", ".txt", ".parquet", ".pq", ".dat", ".ndjson"}
@@ -77,6 +91,39 @@ FORMATS = ("mcap", "bag", "rosbag2", "rosbag2-storage", "table", "parquet", "vid
 class IngestResult:
     detections: Detections
     summary: dict
+
+
+#: resource limits (options of the same names): far above any sane log, low enough that a
+#: crafted file cannot take the machine's memory (every import stays below ~500 MB)
+LIMITS = {
+    "max_chunk_bytes": 128 << 20,  # uncompressed bytes of one MCAP / ROS 1 bag chunk
+    "max_id_length": 1024,  # characters of a track id or a source name
+    "max_tracks": 500_000,  # distinct tracks of one ingest (~300 bytes of bookkeeping each)
+}
+
+_CORE = ("topics", "time", "id_field", "json_fields", "distro", "salvage", "chunk_size", "format")
+_ASSOC = ("gate", "birth_hits", "death_misses")
+_TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units", "nonfinite")
+_VIDEO = tuple(video.DEFAULTS) + ("roi", "homography", "fps", "chunk_frames")
+KNOWN_OPTIONS = _CORE + _ASSOC + _TABLE + tuple(LIMITS) + tuple(k for k in _VIDEO if k not in _ASSOC)
+TIME_MODES = ("auto", "detection", "header", "log")
+
+
+def _positive(name: str, v, integer: bool = False):
+    try:
+        ok = not isinstance(v, bool) and math.isfinite(float(v)) and float(v) > 0 and (not integer or float(v) == int(v))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise UsageError(f"ingest option {name} must be a {'whole ' if integer else ''}number > 0 (got {v!r})")
+    return int(v) if integer else float(v)
+
+
+def _unknown(keys) -> None:
+    k = sorted(keys)[0]
+    near = difflib.get_close_matches(k, KNOWN_OPTIONS, n=1, cutoff=0.6)
+    hint = f"did you mean '{near[0]}'?" if near else f"known: {', '.join(sorted(KNOWN_OPTIONS))}"
+    raise UsageError(f"unknown ingest option '{k}' ({hint})")
 
 
 @dataclass
@@ -93,34 +140,56 @@ class Options:
     extra: dict = field(default_factory=dict)  # passed to the video importer
     format: str | None = None
     labels: dict = field(default_factory=dict)  # path -> source label (see label_for)
-
-    _ASSOC = ("gate", "birth_hits", "death_misses")
-    _TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units")
+    limits: dict = field(default_factory=lambda: dict(LIMITS))
 
     @classmethod
     def from_kwargs(cls, kw: dict) -> "Options":
-        kw = dict(kw)
+        """Options from keywords, every one validated (:class:`UsageError`, one line)."""
+        kw = {k: v for k, v in dict(kw).items() if v is not None}
+        unknown = set(kw) - set(KNOWN_OPTIONS)
+        if unknown:
+            _unknown(unknown)
         o = cls()
         topics = kw.pop("topics", None)
         if isinstance(topics, str):
             topics = [topics]
+        if topics is not None and not all(isinstance(x, str) and x for x in topics):
+            raise UsageError(f"ingest option topics must be topic names or globs (got {topics!r})")
         o.topics = list(topics) if topics else None
         o.time = kw.pop("time", "auto") or "auto"
-        if o.time not in ("auto", "header", "log"):
-            raise UsageError(f"time must be 'auto', 'header' or 'log', not {o.time!r}")
+        if o.time not in TIME_MODES:
+            raise UsageError(f"time must be one of {', '.join(repr(m) for m in TIME_MODES)}, not {o.time!r}")
         o.id_field = kw.pop("id_field", None)
         o.json_fields = kw.pop("json_fields", None)
         o.distro = kw.pop("distro", None)
-        o.salvage = bool(kw.pop("salvage", False))
-        o.chunk_size = int(kw.pop("chunk_size", DEFAULT_CHUNK) or DEFAULT_CHUNK)
+        salvage = kw.pop("salvage", False)
+        if not isinstance(salvage, bool) and salvage not in (0, 1):
+            raise UsageError(f"ingest option salvage must be true or false (got {salvage!r})")
+        o.salvage = bool(salvage)
+        o.chunk_size = _positive("chunk_size", kw.pop("chunk_size", DEFAULT_CHUNK), integer=True)
         o.format = kw.pop("format", None)
-        for k in cls._ASSOC:
+        if o.format is not None and o.format not in FORMATS:
+            raise UsageError(f"unknown input format {o.format!r}; use one of {', '.join(FORMATS)}")
+        for k in LIMITS:
+            if k in kw:
+                o.limits[k] = _positive(k, kw.pop(k), integer=True)
+        for k in ("gate", "frame_rate", "fps"):
+            if k in kw:
+                kw[k] = _positive(k, kw[k])
+        for k in ("birth_hits", "death_misses"):
+            if k in kw:
+                kw[k] = _positive(k, kw[k], integer=True)
+        if kw.get("nonfinite", "error") not in ("error", "drop"):
+            raise UsageError(f"ingest option nonfinite must be 'error' or 'drop' (got {kw['nonfinite']!r})")
+        for k in _ASSOC:
             if k in kw:
                 o.association[k] = kw.pop(k)
-        for k in cls._TABLE:
+        for k in _TABLE:
             if k in kw:
                 o.table[k] = kw.pop(k)
         o.extra = kw
+        if kw:  # video options: checked here, before anything is read
+            video.check_options({k: v for k, v in kw.items() if k in video.DEFAULTS})
         return o
 
     def label_for(self, path) -> str:
@@ -172,8 +241,6 @@ def detect(path) -> str:
     if not head:
         raise FormatError(f"{path}: the file is empty")
     suffix = path.suffix.lower()
-    from tracelab.ingest.mcap import MAGIC as MCAP_MAGIC
-
     if head.startswith(MCAP_MAGIC):
         return "mcap"
     if head.startswith(b"#ROSBAG V"):
@@ -213,7 +280,9 @@ class ChunkStream:
             raise UsageError("no input paths given")
         self.opts = Options.from_kwargs(options)
         self._summary = Summary()
-        self._collector = Collector(self._summary, self.opts.chunk_size, self.opts.association)
+        lim = self.opts.limits
+        self._collector = Collector(self._summary, self.opts.chunk_size, self.opts.association,
+                                    max_id_length=lim["max_id_length"], max_tracks=lim["max_tracks"])
         self._gen = self._run()
 
     @property
@@ -242,16 +311,10 @@ class ChunkStream:
     def _read_one(self, path: Path, fmt: str) -> Iterator[Detections]:
         s, c, o = self._summary, self._collector, self.opts
         if fmt == "mcap":
-            from tracelab.ingest import mcap
-
             yield from mcap.read(path, o, s, c)
         elif fmt in ("bag", "rosbag2", "rosbag2-storage"):
-            from tracelab.ingest import rosbag
-
             yield from rosbag.read(path, fmt, o, s, c)
         elif fmt in ("table", "parquet"):
-            from tracelab.ingest import table
-
             yield from table.read(path, fmt, o, s, c)
         elif fmt == "video":
             yield from self._video(path)
@@ -259,10 +322,6 @@ class ChunkStream:
             raise UsageError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
 
     def _video(self, path: Path) -> Iterator[Detections]:
-        try:
-            from tracelab.ingest import video
-        except ImportError as e:
-            raise FormatError(f"{path}: video input needs tracelab.ingest.video, which is not available ({e})") from None
         vopts = dict(self.opts.extra)
         known = set(getattr(video, "DEFAULTS", {}))
         for k, v in self.opts.association.items():
@@ -324,15 +383,9 @@ def list_topics(path, **options) -> list[dict]:
     opts = Options.from_kwargs(options)
     fmt = opts.format or detect(path)
     if fmt == "mcap":
-        from tracelab.ingest import mcap
-
         return mcap.list_topics(path, opts)
     if fmt in ("bag", "rosbag2", "rosbag2-storage"):
-        from tracelab.ingest import rosbag
-
         return rosbag.list_topics(path, fmt, opts)
     if fmt in ("table", "parquet"):
-        from tracelab.ingest import table
-
         return table.list_topics(path, fmt, opts)
     return [{"topic": "", "type": fmt, "messages": None, "adapter": fmt, "note": ""}]

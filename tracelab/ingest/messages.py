@@ -33,6 +33,8 @@ import struct as _struct
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from tracelab.errors import UsageError
+
 __all__ = [
     "ADAPTERS",
     "TopicContext",
@@ -200,7 +202,7 @@ def _vision_array(msg, ctx):
     rows = []
     for d in get(msg, "detections") or ():
         x, y = _vision_center(get(d, "bbox"))
-        rows.append((_vision_id(d), x, y))
+        rows.append((_vision_id(d), x, y, stamp_of(d)))
     return stamp_of(msg), rows
 
 
@@ -232,7 +234,7 @@ def _pose_cov_stamped(msg, ctx):
 
 
 @adapter("turtlesim/Pose", "geometry_msgs/Point", "geometry_msgs/Pose2D", "plain_xy")
-def _plain_xy(msg, ctx):
+def plain_xy(msg, ctx):
     """Messages with plain ``x``, ``y`` fields (turtlesim/Pose and the like)."""
     x, y = _xy(msg)
     return stamp_of(msg), [(_topic_track_id(msg, ctx), x, y)]
@@ -370,6 +372,7 @@ def types_from_definition(fmt: str, text: str, msgtype: str) -> dict:
     """rosbags ``Typesdict`` from a stored definition: ``fmt`` ``"msg"`` (``.msg`` text,
     possibly several concatenated with ``MSG:`` separators, ROS 1 or 2) or ``"idl"``
     (one IDL, or several with ``IDL:`` separators). Raises on text that does not parse."""
+    # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.typesys import get_types_from_idl, get_types_from_msg
 
     if fmt == "idl":
@@ -385,6 +388,7 @@ def types_from_definition(fmt: str, text: str, msgtype: str) -> dict:
 
 def extra_types() -> dict:
     """rosbags ``Typesdict`` of the message types tracelab knows beyond the rosbags stores."""
+    # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.typesys import get_types_from_msg
 
     out: dict = {}
@@ -407,9 +411,8 @@ _DISTROS = {
 def default_typestore(distro: str = "humble"):
     """A rosbags typestore for ``distro`` (``humble``, ``jazzy``, ``noetic``, ...) plus
     :data:`VISION_MSGS_DEFS`; used when a log does not store its type definitions."""
+    # lazy: the rosbags readers/typesys are heavy and only needed for ROS inputs
     from rosbags.typesys import Stores, get_typestore
-
-    from tracelab.errors import UsageError
 
     key = _DISTROS.get(distro.lower().replace("ros2_", "").replace("ros1_", ""), distro.upper())
     try:
@@ -426,6 +429,7 @@ def default_typestore(distro: str = "humble"):
 
 _U32 = _struct.Struct("<I")
 _I32U32 = _struct.Struct("<iI")
+_I32U32U32 = _struct.Struct("<iII")  # sec, nanosec, frame_id length
 _D2 = _struct.Struct("<dd")
 _RESULT_DOUBLES = 1 + 3 + 4 + 36  # score, position, orientation, covariance
 
@@ -480,7 +484,7 @@ def decode_detection2darray_cdr(data) -> tuple:
     d2 = _D2.unpack_from
     for _ in range(count):
         o += -o & 3
-        (n,) = u32(b, o + 8)  # header stamp (8 bytes), frame_id length
+        dsec, dnsec, n = _I32U32U32.unpack_from(b, o)  # the detection's header stamp, frame_id length
         o += 12 + n
         o += -o & 3
         (nres,) = u32(b, o)
@@ -497,7 +501,7 @@ def decode_detection2darray_cdr(data) -> tuple:
         (n,) = u32(b, o)
         tid = bytes(b[o + 4 : o + 3 + n]).decode() if n > 1 else None
         o += 4 + n
-        append((tid, x, y))
+        append((tid, x, y, (dsec * 1_000_000_000 + dnsec) or None))
     if o > len(b):
         raise ValueError("message shorter than its layout")
     ns = sec * 1_000_000_000 + nsec
@@ -520,7 +524,7 @@ def decode_detection2darray_ros1(data) -> tuple:
     append = rows.append
     d2 = _D2.unpack_from
     for _ in range(count):
-        (n,) = u32(b, o + 12)
+        _dseq, dsec, dnsec, n = _U32x4.unpack_from(b, o)
         o += 16 + n
         (nres,) = u32(b, o)
         o += 4
@@ -532,7 +536,7 @@ def decode_detection2darray_ros1(data) -> tuple:
         (n,) = u32(b, o)
         tid = bytes(b[o + 4 : o + 4 + n]).decode() if n else None
         o += 4 + n
-        append((tid, x, y))
+        append((tid, x, y, (dsec * 1_000_000_000 + dnsec) or None))
     if o > len(b):
         raise ValueError("message shorter than its layout")
     ns = sec * 1_000_000_000 + nsec

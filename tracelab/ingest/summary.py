@@ -12,12 +12,14 @@ association (``tracelab.ingest.associate``).
 from __future__ import annotations
 
 import math
+
 import numpy as np
 
 from tracelab.data.detections import Detections
-from tracelab.errors import UsageError
+from tracelab.errors import InputError
+from tracelab.ingest.associate import Associator
 
-__all__ = ["Summary", "Collector", "DEFAULT_CHUNK"]
+__all__ = ["Summary", "Collector", "DEFAULT_CHUNK", "message_time"]
 
 DEFAULT_CHUNK = 100_000
 
@@ -36,6 +38,7 @@ class Summary:
         self.units: dict[str, str] = {"t": "s", "x": "m", "y": "m"}
         self.non_monotonic_times = 0
         self.duplicate_ids_across_sources = 0
+        self.duplicate_rows = 0  # rows identical to an earlier row of their track (t, x, y)
         self.tracks = 0
         self.associated: dict[str, dict] = {}
         self.salvage: dict | None = None
@@ -84,12 +87,26 @@ class Summary:
             "warnings": self.warnings,
             "units": self.units,
         }
+        if self.duplicate_rows:
+            d["duplicate_rows"] = self.duplicate_rows
         if self.associated:
             d["associated"] = self.associated
         if self.salvage is not None:
             d["salvage"] = self.salvage
         d.update(self.extra)
         return d
+
+
+def message_time(mode: str, stamp: int | None, log_time_ns: int, summary: Summary, source: str) -> float:
+    """A message's time [s] under ``--time`` ``mode``: the log time (``"log"``), else its
+    header stamp, the log time when it has none (warned once per source under ``"header"``
+    and ``"detection"``, where a stamp was asked for). Per-detection stamps (the 4th element
+    of an adapter row) override it in :meth:`Collector.add` under ``"auto"`` and ``"detection"``."""
+    if mode == "log" or stamp is None:
+        if mode in ("header", "detection") and stamp is None:
+            summary.warn(f"{source}: messages carry no header stamp; using log time", once_key="nostamp:" + source)
+        return log_time_ns * 1e-9
+    return stamp * 1e-9
 
 
 class _AssocState:
@@ -99,13 +116,6 @@ class _AssocState:
     DRAIN_EVERY = 256
 
     def __init__(self, opts: dict, tstat: dict):
-        try:
-            from tracelab.ingest.associate import Associator
-        except ImportError as e:  # the association module is another engineer's
-            raise UsageError(
-                "these detections carry no track ids and tracelab.ingest.associate is not available "
-                f"to associate them ({e})"
-            ) from None
         kw = {k: v for k, v in opts.items() if v is not None}
         gate = kw.pop("gate", None)
         self.assoc = Associator(gate, **kw) if gate is not None else Associator(**kw)
@@ -127,24 +137,39 @@ class _AssocState:
 class Collector:
     """Accumulates rows into Detections chunks of about ``chunk_size`` rows."""
 
-    def __init__(self, summary: Summary, chunk_size: int = DEFAULT_CHUNK, association: dict | None = None):
+    def __init__(self, summary: Summary, chunk_size: int = DEFAULT_CHUNK, association: dict | None = None,
+                 max_id_length: int = 1024, max_tracks: int = 500_000):
         self.summary = summary
         self.chunk_size = int(chunk_size)
         self.association = dict(association or {})
+        self.max_id_length = int(max_id_length)
+        self.max_tracks = int(max_tracks)
         self._t: list[float] = []
         self._id: list[str] = []
         self._x: list[float] = []
         self._y: list[float] = []
         self._src: list[str] = []
-        self._intern: dict[str, str] = {}
-        self._last_t: dict[tuple[str, str], float] = {}
-        self._id_first_source: dict[str, str] = {}
+        self._strings: dict[str, str] = {}
+        self._last_t: dict[str, dict[str, float]] = {}  # source -> track id -> last time
         self._assoc: dict[str, _AssocState] = {}
+
+    def intern(self, s: str, what: str = "track id") -> str:
+        """The one shared object for string ``s`` (checked against ``max_id_length``)."""
+        got = self._strings.get(s)
+        if got is None:
+            if len(s) > self.max_id_length:
+                raise InputError(f"a {what} of {len(s)} characters ('{s[:40]}...') exceeds the limit max_id_length={self.max_id_length} "
+                                 "(raise it with --ingest-option max_id_length=N if the log is genuine)")
+            got = self._strings[s] = s
+        return got
 
     def _new_track(self, key: tuple[str, str]) -> None:
         src, tid = key
-        first = self._id_first_source.setdefault(tid, src)
-        if first != src:
+        if self.summary.tracks >= self.max_tracks:
+            raise InputError(f"more than {self.max_tracks} distinct tracks: over the limit max_tracks "
+                             "(raise it with --ingest-option max_tracks=N if the log is genuine)")
+        first = next((s for s, seen in self._last_t.items() if s != src and tid in seen), None) if len(self._last_t) > 1 else None
+        if first is not None:
             self.summary.duplicate_ids_across_sources += 1
             self.summary.warn(
                 f"track id '{tid}' occurs in more than one source (e.g. '{first}' and '{src}'); "
@@ -153,23 +178,29 @@ class Collector:
             )
         self.summary.tracks += 1
 
-    def add(self, source: str, tstat: dict, t: float, rows) -> int:
-        """Add the rows of one message (``[(track_id | None, x, y), ...]``) at time ``t`` [s].
-        Returns the number of detections kept."""
+    def add(self, source: str, tstat: dict, t: float, rows, row_times: bool = False) -> int:
+        """Add the rows of one message (``[(track_id | None, x, y[, stamp_ns]), ...]``) at time
+        ``t`` [s]; with ``row_times`` a row's own non-zero ``stamp_ns`` (a detection's header)
+        is its time. Returns the number of detections kept."""
         if not rows:
             if source in self._assoc and math.isfinite(t):  # an empty frame: misses for live tracks
                 self._associate(source, tstat, t, [])
             return 0
-        intern = self._intern
-        source = intern.setdefault(source, source)
+        intern = self._strings
+        source = self.intern(source, "source name") if source not in intern else intern[source]
         isfinite = math.isfinite
         kept = 0
         unassoc = None
-        last = self._last_t
+        last = self._last_t.get(source)
+        if last is None:
+            last = self._last_t[source] = {}
         if not isfinite(t):
             self.summary.drop("nonfinite_time", len(rows))
             return 0
-        for tid, x, y in rows:
+        t_msg = t
+        for row in rows:
+            tid, x, y = row[0], row[1], row[2]
+            t = row[3] * 1e-9 if row_times and len(row) > 3 and row[3] else t_msg
             if not (isfinite(x) and isfinite(y)):
                 self.summary.drop("nonfinite_position")
                 continue
@@ -178,14 +209,13 @@ class Collector:
                     unassoc = []
                 unassoc.append((x, y))
                 continue
-            tid = intern.setdefault(tid, tid)
-            key = (source, tid)
-            prev = last.get(key)
+            tid = intern.get(tid) or self.intern(tid)
+            prev = last.get(tid)
             if prev is None:
-                self._new_track(key)
+                self._new_track((source, tid))
             elif t < prev:
                 self.summary.non_monotonic_times += 1
-            last[key] = t
+            last[tid] = t
             self._t.append(t)
             self._id.append(tid)
             self._x.append(x)
@@ -193,7 +223,7 @@ class Collector:
             self._src.append(source)
             kept += 1
         if unassoc is not None:
-            self._associate(source, tstat, t, unassoc)
+            self._associate(source, tstat, t_msg, unassoc)
         tstat["detections"] += kept
         self.summary.detections += kept
         return kept
@@ -214,13 +244,13 @@ class Collector:
         n = len(det)
         if not n:
             return
-        intern = self._intern
+        intern = self._strings
         for tid, t, x, y in zip(det.track_id.tolist(), det.t.tolist(), det.x.tolist(), det.y.tolist()):
-            tid = intern.setdefault(tid, tid)
-            key = (source, tid)
-            if key not in self._last_t:
-                self._new_track(key)
-            self._last_t[key] = t
+            tid = intern.get(tid) or self.intern(tid)
+            last = self._last_t.setdefault(source, {})
+            if tid not in last:
+                self._new_track((source, tid))
+            last[tid] = t
             self._t.append(t)
             self._id.append(tid)
             self._x.append(x)
@@ -265,11 +295,21 @@ class Collector:
         self._t, self._id, self._x, self._y, self._src = [], [], [], [], []
         return det
 
-    def add_arrays(self, source: str, tstat: dict, t: np.ndarray, tid: np.ndarray, x: np.ndarray, y: np.ndarray) -> Detections:
-        """Vectorised path for tables: returns the clean chunk directly (not buffered)."""
+    def add_arrays(self, source: str, tstat: dict, t: np.ndarray, tid: np.ndarray, x: np.ndarray, y: np.ndarray,
+                   nonfinite: str = "drop", where: str = "", first_row: int = 0) -> Detections:
+        """Vectorised path for tables: returns the clean chunk directly (not buffered).
+
+        ``nonfinite``: rows with NaN/inf t, x or y are dropped and counted (``"drop"``) or
+        refused (``"error"``: :class:`InputError` naming the first such row, ``first_row`` being
+        the chunk's first row number in ``where``)."""
         n = t.shape[0]
         ok = np.isfinite(x) & np.isfinite(y)
         okt = np.isfinite(t)
+        if nonfinite == "error" and not (ok.all() and okt.all()):
+            i = int(np.flatnonzero(~(ok & okt))[0])
+            nbad = int((~(ok & okt)).sum())
+            raise InputError(f"{where or source}: row {first_row + i + 1} (track '{tid[i]}') has a non-finite t, x or y "
+                             f"({nbad} such rows in this chunk); clean the table or pass --nonfinite drop (nonfinite=drop)")
         if (~okt).any():
             self.summary.drop("nonfinite_time", int((~okt).sum()))
         bad = ~ok & okt
@@ -279,10 +319,10 @@ class Collector:
         if not keep.all():
             t, tid, x, y = t[keep], tid[keep], x[keep], y[keep]
             n = t.shape[0]
-        source = self._intern.setdefault(source, source)
-        intern = self._intern
+        source = self.intern(source, "source name")
+        intern = self._strings
         ids = np.empty(n, dtype=object)
-        ids[:] = [intern.setdefault(v, v) for v in tid.tolist()]
+        ids[:] = [intern.get(v) or self.intern(v) for v in tid.tolist()]
         # track bookkeeping on the distinct ids of this chunk
         if n:
             uniq, first_idx, inv = np.unique(ids.astype(str), return_index=True, return_inverse=True)
@@ -291,18 +331,26 @@ class Collector:
             ts = t[order]
             same = inv[order][1:] == inv[order][:-1]
             self.summary.non_monotonic_times += int(np.count_nonzero(same & (ts[1:] < ts[:-1])))
+            # exact duplicates (same track, t, x and y), wherever they are in the chunk
+            dup_order = np.lexsort((y, x, t, inv))
+            di, dt_, dx, dy = inv[dup_order], t[dup_order], x[dup_order], y[dup_order]
+            dups = int(np.count_nonzero((di[1:] == di[:-1]) & (dt_[1:] == dt_[:-1]) & (dx[1:] == dx[:-1]) & (dy[1:] == dy[:-1])))
+            if dups:
+                self.summary.duplicate_rows += dups
+                self.summary.warn(f"{source}: rows repeated exactly (same track, t, x, y); kept and counted in duplicate_rows",
+                                  once_key="dup-rows:" + source)
             # per-track first / last times for the cross-chunk check
             starts = np.flatnonzero(np.concatenate([[True], ~same]))
             ends = np.append(starts[1:], n) - 1
+            last = self._last_t.setdefault(source, {})
             for k, u in enumerate(uniq.tolist()):
                 tid_obj = ids[first_idx[k]]
-                key = (source, tid_obj)
-                prev = self._last_t.get(key)
+                prev = last.get(tid_obj)
                 if prev is None:
-                    self._new_track(key)
+                    self._new_track((source, tid_obj))
                 elif ts[starts[k]] < prev:
                     self.summary.non_monotonic_times += 1
-                self._last_t[key] = float(ts[ends[k]])
+                last[tid_obj] = float(ts[ends[k]])
         src = np.empty(n, dtype=object)
         src[:] = source
         tstat["detections"] += n

@@ -2,7 +2,7 @@
 
 Streams: with ``-o out.parquet`` (or ``.csv``) chunks go straight into a Parquet / CSV
 writer, so memory stays bounded whatever the log size; the file appears only when the
-ingest succeeded (it is written to ``OUT.partial`` first). Always ends with a summary
+ingest succeeded (it is written to a temporary next to it first). Always ends with a summary
 (``--json``: the summary document on stdout). ``--list`` prints topics, types, message
 counts and whether an adapter handles each, and reads no messages.
 """
@@ -12,14 +12,22 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import pyarrow as pa
+
+from tracelab import ingest
+from tracelab.cli.commands import HELP
+from tracelab.data.detections import Detections
 from tracelab.errors import TracelabError, UsageError
+from tracelab.ingest.table import parse_mapping
+from tracelab.ingest.tableio import detections_to_arrow
+from tracelab.session.tables import TableWriter
 
 
 def register(sub, common) -> None:
     p = sub.add_parser(
         "ingest",
         parents=[common],
-        help="read MCAP, ROS 1/2 bags, track tables or video into a detections table",
+        help=HELP["ingest"],
         description="Read robot logs (MCAP, ROS 1 .bag, ROS 2 bag directories / .db3), track tables "
         "(CSV, Parquet, whitespace frame/id/x/y) or video into tracelab's detections table "
         "(t, track_id, x, y, source), and print what was read and skipped.",
@@ -29,11 +37,17 @@ def register(sub, common) -> None:
     p.add_argument("--list", action="store_true", help="list topics, types, counts and adapters; read no messages")
     p.add_argument("--json", action="store_true", help="print the summary (or --list) as JSON on stdout")
     p.add_argument("--topics", nargs="+", default=None, metavar="TOPIC", help="topic names or globs to read (default: all)")
-    p.add_argument("--time", choices=["auto", "header", "log"], default="auto", help="timestamps: header stamp, log time, or auto (header when present)")
+    p.add_argument("--time", choices=["auto", "detection", "header", "log"], default="auto",
+                   help="timestamps: each detection's own header stamp, the message (array) header stamp, the log time, "
+                   "or auto (the detection's stamp when set, else the message's, else log time)")
     p.add_argument("--id-field", default=None, help="field path with the track id of per-object messages (e.g. header.frame_id); default: from the topic name")
     p.add_argument("--json-fields", default=None, metavar="MAP", help="field paths for JSON messages without an adapter: list=objects,id=id,x=pos.x,y=pos.y[,t=stamp]")
     p.add_argument("--distro", default=None, help="ROS distro typestore for logs without stored definitions (humble, jazzy, noetic, ...)")
     p.add_argument("--salvage", action="store_true", help="accept what can be recovered from a truncated MCAP")
+    p.add_argument("--max-chunk-bytes", type=int, default=None, metavar="N",
+                   help="refuse MCAP / bag chunks and Parquet column chunks larger than this once decompressed (default 128 MiB)")
+    p.add_argument("--max-id-length", type=int, default=None, metavar="N", help="refuse track ids / sources longer than this (default 1024)")
+    p.add_argument("--max-tracks", type=int, default=None, metavar="N", help="refuse more distinct tracks than this (default 500000)")
     p.add_argument("--format", dest="input_format", default=None, help="force the input format (mcap, bag, rosbag2, rosbag2-storage, table, parquet, video)")
     g = p.add_argument_group("tables")
     g.add_argument("--preset", choices=["canonical", "interaction", "frames", "columns"], default=None, help="table layout (default: detected from the header)")
@@ -41,6 +55,8 @@ def register(sub, common) -> None:
     g.add_argument("--time-unit", choices=["s", "ms", "us", "ns", "frame"], default=None, help="unit of the time column")
     g.add_argument("--frame-rate", type=float, default=None, help="frames per second (frame-numbered tables)")
     g.add_argument("--units", default=None, help="position unit to record in the summary (m, px, ...)")
+    g.add_argument("--nonfinite", choices=["error", "drop"], default=None,
+                   help="table rows with NaN/inf t, x or y: error (default) or drop and count them")
     g.add_argument("--delimiter", default=None, help="column delimiter (default: detected; 'tab', 'space')")
     v = p.add_argument_group("video")
     v.add_argument("--homography", default=None, metavar="POINTS_OR_FILE",
@@ -57,8 +73,6 @@ def register(sub, common) -> None:
 
 
 def _options(args) -> dict:
-    from tracelab.ingest.table import parse_mapping
-
     o = {
         "topics": args.topics,
         "time": args.time,
@@ -69,7 +83,7 @@ def _options(args) -> dict:
         "format": args.input_format,
     }
     for k in ("preset", "columns", "time_unit", "frame_rate", "units", "delimiter", "gate", "birth_hits", "death_misses",
-              "homography", "roi", "subtractor"):
+              "homography", "roi", "subtractor", "nonfinite", "max_chunk_bytes", "max_id_length", "max_tracks"):
         v = getattr(args, k)
         if v is not None:
             o[k] = v
@@ -77,8 +91,6 @@ def _options(args) -> dict:
 
 
 def run(args, console) -> int:
-    from tracelab import ingest
-
     opts = _options(args)
     if args.list:
         return _list(args, console, opts)
@@ -118,26 +130,18 @@ def run(args, console) -> int:
 
 
 class _Sink:
-    """Streams chunks into OUT.partial (Parquet or CSV), renamed to OUT on success."""
+    """Streams chunks into OUT (Parquet or CSV) through the session's streaming table writer:
+    a temporary next to OUT, renamed to OUT on success, removed on failure."""
 
     def __init__(self, out: Path):
         self.out = out
-        self.tmp = out.with_name(out.name + ".partial")
-        self.writer = None
-        self.schema = None
-        self.csv = out.suffix.lower() == ".csv"
+        # the canonical Arrow table (tableio's schema and metadata), built straight from the
+        # object columns (no per-row string copies: memory stays flat for big chunks)
+        self.schema = detections_to_arrow(Detections.empty()).schema
+        fmt = "csv" if out.suffix.lower() == ".csv" else "parquet"
+        self.writer = TableWriter(out, None, self.schema, fmt=fmt, compression="snappy")
 
-    def _arrow(self, chunk):
-        """The canonical Arrow table (tableio's schema and metadata), built straight from the
-        object columns (no per-row string copies: memory stays flat for big chunks)."""
-        import pyarrow as pa
-
-        from tracelab.ingest.tableio import detections_to_arrow
-
-        if self.schema is None:
-            from tracelab.data.detections import Detections
-
-            self.schema = detections_to_arrow(Detections.empty()).schema
+    def write(self, chunk) -> None:
         cols = [
             pa.array(chunk.t, pa.float64()),
             pa.array(chunk.track_id, pa.string()),
@@ -145,36 +149,13 @@ class _Sink:
             pa.array(chunk.y, pa.float64()),
             pa.array(chunk.source, pa.string()),
         ]
-        return pa.Table.from_arrays(cols, schema=self.schema)
-
-    def write(self, chunk) -> None:
-        tbl = self._arrow(chunk)
-        if self.writer is None:
-            if self.csv:
-                import pyarrow.csv as pacsv
-
-                self.writer = pacsv.CSVWriter(str(self.tmp), tbl.schema)
-            else:
-                import pyarrow.parquet as pq
-
-                self.writer = pq.ParquetWriter(str(self.tmp), tbl.schema)
-        self.writer.write_table(tbl)
+        self.writer.write(pa.Table.from_arrays(cols, schema=self.schema))
 
     def close(self) -> None:
-        if self.writer is None:  # no rows at all: still write a valid empty table
-            from tracelab.data.detections import Detections
-
-            self.write(Detections.empty())
         self.writer.close()
-        os.replace(self.tmp, self.out)
 
     def abort(self) -> None:
-        try:
-            if self.writer is not None:
-                self.writer.close()
-        finally:
-            if self.tmp.exists():
-                self.tmp.unlink()
+        self.writer.abort()
 
 
 def _print_summary(console, s: dict, args, out) -> None:
@@ -201,8 +182,6 @@ def _print_summary(console, s: dict, args, out) -> None:
 
 
 def _list(args, console, opts) -> int:
-    from tracelab import ingest
-
     result = []
     for p in args.paths:
         for r in ingest.list_topics(p, **opts):

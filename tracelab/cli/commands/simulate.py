@@ -11,14 +11,18 @@ from pathlib import Path
 
 import numpy as np
 
+from tracelab.cli.commands import HELP
 from tracelab.errors import UsageError
+from tracelab.ingest.tableio import labels_path_for, write_labels
+from tracelab.synth import writers
+from tracelab.synth.simulate import simulate
 
 
 def register(sub, common) -> None:
     p = sub.add_parser(
         "simulate",
         parents=[common],
-        help="write a simulated intersection recording (detections + ground-truth labels)",
+        help=HELP["simulate"],
         description="Simulate vehicles crossing a four-way intersection and write the detections "
         "(csv, parquet, or a log/video format if installed) and a <OUT>.labels.csv sidecar.",
     )
@@ -75,10 +79,6 @@ def parse_params(items: list[str]) -> dict:
 
 
 def run(args, console) -> int:
-    from tracelab.synth import writers
-    from tracelab.synth.simulate import simulate
-    from tracelab.ingest.tableio import labels_path_for, write_labels
-
     if args.tracks <= 0:
         raise UsageError(f"--tracks must be positive (got {args.tracks})")
     if args.approaches not in (1, 4):
@@ -89,6 +89,7 @@ def run(args, console) -> int:
     out = Path(args.out)
     fmt = args.fmt or writers.format_for_path(out)
     write = writers.get_writer(fmt)
+    writers.check_output_name(out, fmt)
     sim = simulate(
         n_tracks=args.tracks, seed=args.seed, approaches=args.approaches, realistic=args.realistic, rate=args.rate, **params
     )
