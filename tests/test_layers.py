@@ -150,9 +150,14 @@ def collect_imports(files: dict[str, Path], package: str) -> list[Imp]:
         is_pkg = _is_package(mod, files)
 
         def commented(line, lines=lines):
-            here = lines[line - 1]
-            above = lines[line - 2] if line >= 2 else ""
-            return "# lazy:" in here or above.strip().startswith("# lazy:")
+            """``# lazy:`` on the import's line, or on the line above the block of consecutive
+            import lines it belongs to (one comment may explain a group of imports)."""
+            if "# lazy:" in lines[line - 1]:
+                return True
+            i = line - 2
+            while i >= 0 and lines[i].strip().startswith(("import ", "from ")):
+                i -= 1
+            return i >= 0 and lines[i].strip().startswith("# lazy:")
 
         def visit(node, lazy, in_getattr):
             for child in ast.iter_child_nodes(node):
@@ -458,8 +463,11 @@ def fake(tmp_path):
         "from tracelab.ingest.mcap import read\n"  # sideways
         "import numpy as np\n"
         "def f():\n"
-        "    import sklearn  # lazy: heavy\n"
         "    import cv2\n"  # allowed library, no comment
+        "    import sklearn  # lazy: heavy\n"
+        "    # lazy: both readers are heavy\n"
+        "    import rosbags.rosbag1\n"
+        "    from rosbags.rosbag2 import Reader\n"
         "    import json\n"  # stdlib inside a function
         "    from tracelab.errors import E\n"  # internal lazy
         "    return importlib.import_module('tracelab.session.x')\n"  # internal lazy, upward
@@ -502,7 +510,7 @@ def test_checker_finds_lazy_imports(fake):
     assert any("imports json inside" in s for s in v)
     assert any("imports tracelab.errors inside" in s for s in v)
     assert any("imports tracelab.session.x inside" in s for s in v)
-    assert not any("sklearn" in s or "api" in s for s in v)  # commented / the root's __getattr__
+    assert not any("sklearn" in s or "rosbags" in s or "api" in s for s in v)  # commented / the root's __getattr__
 
 
 def test_checker_finds_private_names(fake):
@@ -519,5 +527,5 @@ def test_checker_finds_sizes(fake):
     _, files, _ = fake
     v = size_violations(files, "tracelab")
     assert len(v) == 2, v
-    assert any("model.py: module has 609 lines" in s for s in v)
+    assert any("model.py: module has 612 lines" in s for s in v)
     assert any("class Big has 251 lines" in s for s in v)
