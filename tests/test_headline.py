@@ -71,26 +71,17 @@ def test_paper_setup_along_arc(paper):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="README (Results, 'Arc also keeps the paper's set-up') and docs/method.md say straight 0.56 s; "
-    "the code gives 0.548 s: the documents should say 0.55 s",
-)
 def test_paper_setup_along_arc_straight_median(paper):
+    """README (Results, 'Arc also keeps the paper's set-up') and docs/method.md: straight 0.55 s."""
     ct = paper["runs"]["arc"]["classification_time_s"]["S_straight"]
-    assert _within(ct["median"], 0.56, 2), ct
+    assert _within(ct["median"], 0.55, 2), ct
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="README (Results, paper set-up) says the nearest-cluster rule settles straight vehicles at 0.16 s; "
-    "the code (unchanged since the golden artifacts, eval.json other_rule) gives 0.1547 s: the README "
-    "should say 0.15 s",
-)
 def test_paper_setup_nearest_rule_straight_median(paper):
+    """README (Results, paper set-up): the nearest-cluster rule settles straight vehicles at 0.15 s."""
     o = paper["runs"]["time"]["other_rule"]["classification_time_s"]["S_straight"]
-    assert _within(o["median"], 0.16, 2), o
+    assert _within(o["median"], 0.15, 2), o
 
 
 @pytest.fixture(scope="module")

@@ -44,3 +44,10 @@ def test_dict_round_trip():
     g = Grid.arc(3.0, n=7)
     back = Grid.from_dict(g.to_dict())
     assert back.along == g.along and np.array_equal(back.values, g.values) and back.values.dtype == np.float64
+
+
+def test_grids_compare_by_alignment_and_points():
+    assert Grid.time(3.0, 20.0) == Grid.time(3.0, 20.0)
+    assert Grid.time(3.0, 20.0) != Grid.time(3.0, 10.0)
+    assert Grid.arc(3.0, 60) != Grid.time(3.0, 20.0)
+    assert len({Grid.arc(5.0, 10), Grid.arc(5.0, 10)}) == 1

@@ -152,7 +152,7 @@ def test_summaries_median_p90_never():
     assert s["y"]["p90"] == math.inf and s["y"]["median"] == pytest.approx(0.55) and s["y"]["never"] == 1
     s = metrics.summarise_times(np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1]), np.array(["x"] * 11))
     assert s["x"]["median"] == pytest.approx(0.6) and s["x"]["p90"] == pytest.approx(1.0)
-    # all never: the median is infinite (the p90 too: see the xfail below)
+    # all never: the median is infinite (the p90 too: see the test below)
     s = metrics.summarise_times(np.array([math.inf, math.inf]), np.array(["z", "z"]))
     assert s["z"]["median"] == math.inf and s["z"]["n"] == 2 and s["z"]["never"] == 2
 
@@ -162,13 +162,6 @@ def test_map_decisions():
     assert out.tolist() == ["b", "a", "a", ""]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG tracelab/method/metrics.py summarise_times: np.percentile interpolates between a finite "
-    "value and inf as b - (b - a) * (1 - w) when the weight w >= 0.5, i.e. inf - inf = NaN: the p90 "
-    "of a class with never-settling tracks is reported as NaN instead of inf",
-)
-@pytest.mark.filterwarnings("ignore:invalid value encountered in subtract:RuntimeWarning")
 def test_p90_reaching_into_never_settling_tracks_is_infinite():
     # 0.2 0.4 0.6 0.8 inf: p90 at position 0.9 * 4 = 3.6, 0.6 of the way from 0.8 to inf: inf
     s = metrics.summarise_times(np.array([0.2, 0.4, 0.6, 0.8, math.inf]), np.array(["a"] * 5))

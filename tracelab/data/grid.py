@@ -29,10 +29,20 @@ UNITS = {"time": "s", "arc": "m"}
 GRID_COLUMNS = {"time": "t", "arc": "s"}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Grid:
     along: str
     values: np.ndarray
+
+    def __eq__(self, other) -> bool:
+        """Same alignment and the same grid points (a dataclass's ``==`` would compare the
+        arrays element-wise and fail)."""
+        if not isinstance(other, Grid):
+            return NotImplemented
+        return self.along == other.along and np.array_equal(self.values, other.values)
+
+    def __hash__(self) -> int:
+        return hash((self.along, self.values.tobytes()))
 
     def __post_init__(self):
         if self.along not in ALONG:

@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tracelab.method.classify import Replay
@@ -71,6 +73,14 @@ def classification_times(replay: Replay, truth: np.ndarray, cluster_to_movement:
     return out
 
 
+def _p90(v: np.ndarray) -> float:
+    """The 90th percentile (linear interpolation) of times that may be infinite (never
+    settled): numpy interpolates towards inf as inf - inf = NaN; the percentile is then inf."""
+    with np.errstate(invalid="ignore"):
+        q = float(np.percentile(v, 90))
+    return math.inf if math.isnan(q) and np.isinf(v).any() else q
+
+
 def summarise_times(times: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, float]]:
     truth = np.asarray(truth).astype(str)
     out = {}
@@ -79,7 +89,7 @@ def summarise_times(times: np.ndarray, truth: np.ndarray) -> dict[str, dict[str,
         fin = v[np.isfinite(v)]
         out[cls] = {
             "median": float(np.median(v)) if v.size else float("nan"),
-            "p90": float(np.percentile(v, 90)) if v.size else float("nan"),
+            "p90": _p90(v) if v.size else float("nan"),
             "n": int(v.size),
             "never": int(v.size - fin.size),
         }
