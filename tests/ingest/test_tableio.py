@@ -172,3 +172,34 @@ def test_writer_registry_picks_up_provider_modules(tmp_path, monkeypatch):
     monkeypatch.setattr(writers, "PROVIDERS", (("tl_provider_broken", "EXTRA"),))
     with pytest.raises(ModuleNotFoundError):
         writers.available_formats()
+
+
+def test_own_parquet_has_page_checksums_that_reads_verify(tmp_path):
+    """pyarrow writes no page checksums by default: a flipped bit inside a data page would be
+    a silently changed value. Ours carry them, and the readers check them (issue 14)."""
+    import random
+
+    import tracelab.ingest as ingest
+    from tracelab.errors import TracelabError
+
+    det = simulate(30, seed=2).detections
+    p = tmp_path / "d.parquet"
+    writers.get_writer("parquet")(p, simulate(30, seed=2))
+    data = p.read_bytes()
+    md = pq.ParquetFile(p).metadata
+    rng = random.Random(5)
+    changed = 0
+    for k in range(40):
+        col = md.row_group(0).column(k % md.num_columns)
+        start = col.dictionary_page_offset if col.has_dictionary_page else col.data_page_offset
+        j = rng.randrange(start, start + col.total_compressed_size)  # inside the column chunk's pages
+        d = bytearray(data)
+        d[j] ^= 1 << rng.randrange(8)
+        q = tmp_path / f"m{k}.parquet"
+        q.write_bytes(bytes(d))
+        try:
+            got = ingest.open(q).detections
+        except TracelabError:
+            continue
+        changed += not (np.array_equal(got.x, det.x) and np.array_equal(got.y, det.y) and np.array_equal(got.t, det.t))
+    assert changed == 0

@@ -281,7 +281,7 @@ def _batches(path: Path, lay: dict, chunk: int, limits: dict) -> Iterator[dict]:
     wanted = {k: lay[k] for k in ("t", "id", "x", "y", "source") if lay.get(k)}
     if lay["kind"] == "parquet":
         strings = [wanted[k] for k in ("id", "source") if k in wanted]
-        pf = pq.ParquetFile(path, read_dictionary=strings)
+        pf = pq.ParquetFile(path, read_dictionary=strings, page_checksum_verification=True)
         _check_row_groups(path, pf, limits["max_chunk_bytes"])
         for b in pf.iter_batches(batch_size=chunk, columns=list(dict.fromkeys(wanted.values()))):
             yield {k: _column(b.column(v), limits["max_id_length"], path, v) for k, v in wanted.items()}

@@ -139,7 +139,7 @@ def write_detections(path, det: Detections, fmt: str | None = None) -> Path:
         raise FormatError(f"unknown table format '{fmt}'; use csv or parquet")
     tbl = detections_to_arrow(det)
     if fmt == "parquet":
-        pq.write_table(tbl, path)
+        pq.write_table(tbl, path, write_page_checksum=True)  # readers verify them (page damage is detected)
     else:
         low = path.name.lower()
         if low.endswith(_COMPRESSION):
@@ -166,7 +166,7 @@ def read_detections(path, fmt: str | None = None) -> Detections:
         raise InputError(f"{path}: no such file")
     try:
         if fmt == "parquet":
-            tbl = pq.read_table(path)
+            tbl = pq.read_table(path, page_checksum_verification=True)
         else:
             if path.stat().st_size == 0:
                 raise FormatError(f"{path}: empty file; expected a CSV header t,track_id,x,y[,source]")
