@@ -36,6 +36,7 @@ __all__ = ["MAGIC", "ChunkDamage", "ChunkTooLarge", "READ_ERRORS", "chunk_data",
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER = struct.Struct("<BQQQI")  # opcode, length (20), summary_start, summary_offset_start, summary_crc
 _BLOCK = 1 << 20
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
 
 #: what the ``mcap`` readers (and the decompressors) raise on damaged bytes
 READ_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, IndexError, OverflowError, MemoryError,
@@ -92,8 +93,7 @@ def chunk_records(data: bytes) -> Iterator[Schema | Channel | Message]:
     end = len(data)
     try:
         while stream.count < end:
-            op = stream.read1()
-            length = stream.read8()
+            op, length = _RECORD_HEAD.unpack(stream.read(9))
             start = stream.count
             if start + length > end:
                 raise ChunkDamage(f"a record of {length} bytes runs past the end of its chunk")
