@@ -516,3 +516,21 @@ def test_rosbag2_metadata_promises_more_than_storage_holds(tmp_path):
     assert len(res.detections) == N_DET + N_POSE  # nothing read twice
     assert s["skipped"] == {"missing_from_storage": 10}
     assert any("storage holds 30" in w for w in s["warnings"])
+
+
+def test_rosbag2_sqlite_schema_with_bytes_that_are_not_utf8(tmp_path):
+    """Issue 17: a mutant found by the old (hash-seeded) fuzzer under PYTHONHASHSEED=18 and 44:
+    sqlite's own schema text holds a byte that is not UTF-8, and Python's sqlite3 raised a raw
+    UnicodeDecodeError. Now a one-line FormatError."""
+    import shutil
+
+    bag = tmp_path / "bag"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "sample_logs" / "small_rosbag2_sqlite", bag)
+    db = next(bag.glob("*.db3"))
+    data = bytearray(db.read_bytes())
+    i = data.find(b"topics")
+    data[i + 4] = 0xB1  # inside the name of the first table sqlite_master lists
+    db.write_bytes(bytes(data))
+    with pytest.raises(FormatError, match="damaged") as e:
+        ingest.open(bag)
+    assert "\n" not in str(e.value)

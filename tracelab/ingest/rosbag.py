@@ -75,13 +75,13 @@ class _SqliteRaw:
             self.db = sqlite3.connect(f"file:{self.path}?mode=ro&immutable=1", uri=True)
             self.db.text_factory = lambda b: b.decode("utf-8", errors="replace")
             tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        except sqlite3.Error as e:
+        except (sqlite3.Error, UnicodeDecodeError) as e:  # a damaged schema can hold bytes that are not UTF-8
             raise FormatError(f"{self.path}: not a readable rosbag2 sqlite3 storage, truncated or damaged ({_msg(e)})") from None
         if not {"topics", "messages"} <= tables:
             raise FormatError(f"{self.path}: SQLite file without rosbag2 'topics' and 'messages' tables")
         try:
             self._index(tables)
-        except sqlite3.Error as e:
+        except (sqlite3.Error, UnicodeDecodeError) as e:
             raise FormatError(f"{self.path}: not a readable rosbag2 sqlite3 storage, truncated or damaged ({_msg(e)})") from None
 
     def _index(self, tables) -> None:
