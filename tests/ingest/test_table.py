@@ -168,3 +168,14 @@ def test_nonfinite_default_is_error_for_tables(tmp_path, capsys):
     assert "--nonfinite drop" in capsys.readouterr().err
     assert main(["ingest", str(p), "--nonfinite", "drop", "--json"]) == 0
     assert '"nonfinite_position": 1' in capsys.readouterr().out
+
+
+def test_whitespace_table_line_without_end_is_refused(tmp_path):
+    """A whitespace table whose line never ends would be read whole as one line: refused past 1 MiB."""
+    from tracelab.errors import FormatError
+    from tracelab.ingest import open as ingest_open
+
+    p = tmp_path / "long.txt"
+    p.write_text("0 1 1.0 2.0\n1 1 2.0 2.0\n2 1 " + "3" * (2 << 20) + " 2.0\n")
+    with pytest.raises(FormatError, match="a line longer than"):
+        ingest_open(p, frame_rate=10)

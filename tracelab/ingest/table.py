@@ -304,7 +304,8 @@ def _batches(path: Path, lay: dict, chunk: int, limits: dict) -> Iterator[dict]:
     # whitespace-separated text (with or without a header line)
     idx = {k: lay["names"].index(v) for k, v in wanted.items()}
     delim = lay["delimiter"]
-    with builtins.open(path, "r", encoding="utf-8-sig") as f:
+    with builtins.open(path, "r", encoding="utf-8-sig") as raw:
+        f = _bounded_lines(raw, path, _MAX_LINE)
         if lay["header"]:
             for line in f:
                 if line.strip() and not line.lstrip().startswith("#"):
@@ -320,6 +321,21 @@ def _batches(path: Path, lay: dict, chunk: int, limits: dict) -> Iterator[dict]:
             if not lines:
                 return
             yield _parse_text(lines, idx, delim, path)
+
+
+_MAX_LINE = 1 << 20  # characters of one line of a whitespace table (a row is a few dozen)
+
+
+def _bounded_lines(f, path: Path, limit: int) -> Iterator[str]:
+    """The lines of text file ``f``, refusing one longer than ``limit`` characters (a file
+    without line ends would otherwise be read whole as one line)."""
+    while True:
+        line = f.readline(limit + 1)
+        if not line:
+            return
+        if len(line) > limit:
+            raise FormatError(f"{path}: a line longer than {limit} characters: not a whitespace track table")
+        yield line
 
 
 def _parse_text(lines: list[str], idx: dict, delim, path) -> dict:
