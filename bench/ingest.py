@@ -85,8 +85,8 @@ def throughput(tmp: Path) -> list[dict]:
 
 def _generic_rosbags(path: Path) -> dict:
     """Same reader, the fast path switched off (rosbags' generated deserialiser + adapter)."""
-    import tracelab.ingest.mcap as m
     import tracelab.ingest as ingest
+    import tracelab.ingest.mcap as m
 
     orig = m.vision4_layout
     m.vision4_layout = lambda *a, **k: False
