@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tracelab.method import stages  # noqa: E402
+from tracelab import stages  # noqa: E402
 from tracelab.method.cluster import majority_map  # noqa: E402
 from tracelab.synth.simulate import simulate  # noqa: E402
 

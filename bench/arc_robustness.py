@@ -15,8 +15,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from tracelab import stages  # noqa: E402
 from tracelab.data.detections import Detections  # noqa: E402
-from tracelab.method import stages  # noqa: E402
 from tracelab.method.cluster import majority_map  # noqa: E402
 from tracelab.synth.simulate import simulate  # noqa: E402
 

@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
+from tracelab import stages
 from tracelab.data.detections import Tracks
-from tracelab.method import stages
 from tracelab.method.classify import OnlineClassifier
 from tracelab.synth.simulate import simulate
 

@@ -28,8 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from tracelab import stages
 from tracelab.experiments import prediction as ep
-from tracelab.method import stages
 from tracelab.method.cluster import majority_map
 from tracelab.method.model import load_model
 from tracelab.method.predict import Predictor

@@ -22,7 +22,7 @@ TARGET_MB = 50.0
 
 
 def build(n: int, seed: int = 0):
-    from tracelab.method import stages
+    from tracelab import stages
     from tracelab.method.classify import online_values
     from tracelab.synth.simulate import simulate
 

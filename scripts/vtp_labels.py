@@ -39,8 +39,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tracelab import ingest
-from tracelab.method import stages  # noqa: E402
+from tracelab import (
+    ingest,
+    stages,  # noqa: E402
+)
 from tracelab.method.cluster import majority_map  # noqa: E402
 
 DEFAULT = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "vtp-crossroad-DJI_0592.txt"

@@ -112,7 +112,7 @@ def _bench_arc():
 
 @pytest.fixture(scope="module")
 def realistic_arc():
-    from tracelab.method import stages
+    from tracelab import stages
     from tracelab.synth.simulate import simulate
 
     bench = _bench_arc()

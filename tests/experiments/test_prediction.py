@@ -76,7 +76,7 @@ def test_windows_and_constant_velocity_baselines():
 
 @pytest.mark.slow
 def test_predictor_beats_constant_velocity_on_realistic_simulator():
-    from tracelab.method import stages
+    from tracelab import stages
     from tracelab.method.cluster import majority_map
     from tracelab.synth.simulate import simulate
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tracelab import stages
 from tracelab.errors import ModelError, UsageError
-from tracelab.method import stages
 from tracelab.method.predict import Predictor, check_horizons, horizon_limit
 from tracelab.method.predict import horizon as hz
 from tracelab.method.predict.gaussian import (

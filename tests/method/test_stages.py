@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 
 import tracelab.stages as alias
+from tracelab import stages
 from tracelab.data.params import DEFAULT_ALONG, Params
 from tracelab.data.trajectories import Trajectories
 from tracelab.errors import UsageError
 from tracelab.experiments.evaluate import score
-from tracelab.method import stages
 from tracelab.method.cluster import cluster
 from tracelab.pipeline.params import RUN_DEFAULTS, param_dict
 from tracelab.synth.simulate import simulate

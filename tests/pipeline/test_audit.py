@@ -41,7 +41,7 @@ def test_per_source_intervals_durations_and_dropped_frames():
 def test_mahalanobis_matches_dense_computation():
     rng = np.random.default_rng(0)
     sim = simulate(n_tracks=60, seed=5)
-    from tracelab.method import stages
+    from tracelab import stages
 
     tr = stages.train(sim.detections, stages.Params(along="time", k=3))
     m = tr.model
@@ -124,7 +124,7 @@ def test_audit_of_an_mcap_log_reports_messages_per_topic(tmp_path):
 
 
 def test_leave_one_out_distance_matches_refitting_without_the_track():
-    from tracelab.method import stages
+    from tracelab import stages
 
     sim = simulate(n_tracks=60, seed=5)
     tr = stages.train(sim.detections, stages.Params(along="time", k=3))

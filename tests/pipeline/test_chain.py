@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracelab.method import stages
+from tracelab import stages
 from tracelab.pipeline import chain
 from tracelab.synth.simulate import simulate
 

@@ -7,9 +7,9 @@ import pandas as pd
 import pytest
 
 import tracelab.pipeline as pipeline
+from tracelab import stages
 from tracelab.errors import InputError, UsageError
 from tracelab.ingest.tableio import write_detections, write_labels
-from tracelab.method import stages
 from tracelab.session.directory import Session
 from tracelab.synth.simulate import simulate
 

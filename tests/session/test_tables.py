@@ -8,8 +8,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from tracelab import stages
 from tracelab.errors import FormatError
-from tracelab.method import stages
 from tracelab.session import files as F
 from tracelab.session import tables as T
 from tracelab.synth.simulate import simulate

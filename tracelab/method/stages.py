@@ -18,9 +18,6 @@ the grid's coordinate (time or arc length) is asked of the alignment
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
-
 import numpy as np
 
 from tracelab.data.detections import Detections, Report, Tracks, prepare
@@ -35,7 +32,7 @@ from tracelab.method.cluster import ClusterResult, cluster, endpoint_features
 from tracelab.method.model import TrafficModel, fit_model
 
 __all__ = ["Params", "Trajectories", "DEFAULT_ALONG", "preprocess", "reconstruct", "cluster_tracks", "build_model",
-           "classify", "online_error_cov", "train", "test"]
+           "classify", "online_error_cov"]
 
 
 def preprocess(det: Detections, p: Params) -> tuple[Tracks, Report]:
@@ -83,55 +80,3 @@ def build_model(traj: Trajectories, labels: np.ndarray, p: Params, tracks: Track
 def classify(model: TrafficModel, tracks: Tracks, p: Params) -> Replay:
     """Replay tracks frame by frame through the model's online classifier (Problem 3)."""
     return align.get(model).classify_tracks(model, tracks, rule=p.rule)
-
-
-@dataclass
-class TrainResult:
-    tracks: Tracks
-    report: Report
-    trajectories: Trajectories
-    clusters: ClusterResult
-    model: TrafficModel
-    timings_s: dict
-
-
-@dataclass
-class TestResult:
-    tracks: Tracks
-    report: Report
-    replay: Replay
-    final: np.ndarray
-    timings_s: dict
-
-
-def train(det: Detections, p: Params) -> TrainResult:
-    timings = {}
-    t0 = time.perf_counter()
-    tracks, rep = preprocess(det, p)
-    timings["preprocess"] = time.perf_counter() - t0
-    if len(tracks) < 2:
-        raise UsageError(f"only {len(tracks)} usable tracks after preprocessing; need at least 2 ({rep.counts})")
-    t0 = time.perf_counter()
-    traj = reconstruct(tracks, p)
-    timings["reconstruction"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    cl = cluster_tracks(traj, p)
-    timings["clustering"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    model = build_model(traj, cl.labels, p, tracks=tracks)
-    timings["modeling"] = time.perf_counter() - t0
-    return TrainResult(tracks, rep, traj, cl, model, timings)
-
-
-def test(model: TrafficModel, det: Detections, p: Params) -> TestResult:
-    timings = {}
-    t0 = time.perf_counter()
-    tracks, rep = preprocess(det, p)
-    timings["preprocess"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    replay = classify(model, tracks, p)
-    timings["classification"] = time.perf_counter() - t0
-    return TestResult(tracks, rep, replay, replay.final_decisions(len(tracks)), timings)
-
-
-test.__test__ = False  # not a pytest test function

@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
+from tracelab import stages
 from tracelab.data.detections import Detections
 from tracelab.errors import InputError, UsageError
 from tracelab.experiments.evaluate import score
-from tracelab.method import stages
 from tracelab.method.align import arc
 from tracelab.method.align.arc import path as arcpath
 from tracelab.method.cluster import majority_map

@@ -9,11 +9,12 @@ import json
 import numpy as np
 import pytest
 
+from tracelab import stages
 from tracelab.data.gate import Gate
 from tracelab.data.grid import Grid
 from tracelab.data.params import DEFAULT_ALONG, Params
 from tracelab.errors import ModelError, UsageError
-from tracelab.method import align, classify, stages
+from tracelab.method import align, classify
 from tracelab.method.align import arc
 from tracelab.method.align.kalman import OnlineKalman
 from tracelab.method.align.time import OnlineReconstructor

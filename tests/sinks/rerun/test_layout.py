@@ -28,7 +28,7 @@ def test_movement_from_directions_compass_and_turn():
 
 
 def _model_and_sim():
-    from tracelab.method import stages
+    from tracelab import stages
     from tracelab.synth.simulate import simulate
 
     sim = simulate(n_tracks=90, seed=0)

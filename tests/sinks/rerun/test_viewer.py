@@ -15,9 +15,9 @@ import pytest
 
 pytest.importorskip("rerun")
 
+from tracelab import stages
 from tracelab.cli.app import main
 from tracelab.cli.commands import view
-from tracelab.method import stages
 from tracelab.synth.simulate import simulate
 
 needs_rerun = pytest.mark.skipif(shutil.which("rerun") is None, reason="rerun CLI not on PATH")

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
+from tracelab import stages
 from tracelab.errors import UsageError
-from tracelab.method import stages
 from tracelab.sinks.rerun import layout
 from tracelab.sinks.rerun.inputs import TestInput, TrainInput, VideoInput
 from tracelab.sinks.rerun.layout import ELLIPSE_POINTS
