@@ -51,6 +51,7 @@ import numpy as np
 from tracelab.data.gate import Gate
 from tracelab.data.grid import Grid
 from tracelab.errors import ModelError, UsageError
+from tracelab.method.modelfile import read_model_file
 from tracelab.method.wasserstein import barycenter2
 
 MODEL_VERSION = 1
@@ -184,22 +185,12 @@ class TrafficModel:
         return load_model(path)
 
 
-def load_model(path) -> TrafficModel:
+def load_model(path, data: bytes | None = None) -> TrafficModel:
+    """The model of file ``path`` (or of its content ``data``, read and verified by the
+    caller), validated by :func:`tracelab.method.modelfile.read_model_file`: a damaged or
+    inconsistent file raises :class:`ModelError` naming it and what is wrong."""
     path = Path(path)
-    if not path.is_file():
-        raise ModelError(f"model file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            a = {k: z[k] for k in z.files}
-    except Exception as e:  # zip/format errors
-        raise ModelError(f"{path} is not a tracelab model file ({type(e).__name__}); re-create it with tracelab run") from None
-    if "meta" not in a:
-        raise ModelError(f"{path} is not a tracelab model file (no metadata)")
-    meta = json.loads(str(a["meta"]))
-    if meta.get("schema") != MODEL_SCHEMA:
-        raise ModelError(f"{path} is not a tracelab model file (schema {meta.get('schema')!r})")
-    if meta.get("version") != MODEL_VERSION:
-        raise ModelError(f"{path} has model version {meta.get('version')}, this tracelab reads {MODEL_VERSION}; re-create it")
+    a, meta = read_model_file(path, MODEL_SCHEMA, MODEL_VERSION, data)
     params = dict(meta["params"])
     arc = params.pop("arc", None)
     return TrafficModel(
@@ -207,8 +198,15 @@ def load_model(path) -> TrafficModel:
         counts=a["counts"], groups=a["groups"], defaults=a["defaults"].astype(bool), thr_pairs=a["thr_pairs"],
         thr_mean=a["thr_mean"], thr_cov=a["thr_cov"], thr_chol=a["thr_chol"], hyper_theta=a["hyper_theta"],
         hyper_sigma2=a["hyper_sigma2"], names=list(meta["names"]), classify_dims=tuple(meta["classify_dims"]),
-        params=params, online_p0=a["online_p0"], arc=None if arc is None else ArcState.from_dict(arc),
+        params=params, online_p0=a["online_p0"], arc=None if arc is None else _arc_state(arc, path),
     )
+
+
+def _arc_state(d: dict, path: Path) -> ArcState:
+    try:
+        return ArcState.from_dict(d)
+    except ModelError as e:
+        raise ModelError(f"{path}: {e}") from None
 
 
 def _turning(mean_xy: np.ndarray) -> np.ndarray:

@@ -171,7 +171,13 @@ def _by_source(det, horizon: float | None) -> dict[str, dict]:
 
 
 def audit_session(sess, *, outlier_p: float = 1e-3, max_outliers: int = 50) -> dict:
-    """The audit of one session's artifacts (see the module docstring)."""
+    """The audit of one session's artifacts (see the module docstring), read under the
+    session's shared lock from one complete run (:meth:`Session.reading`)."""
+    with sess.reading():
+        return _audit_session(sess, outlier_p, max_outliers)
+
+
+def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
     from scipy.stats import chi2  # lazy: scipy.stats takes about 0.5 s to import; only the audit needs it
 
     ing = sess.json("ingest.json")

@@ -43,7 +43,13 @@ def session_inputs(s) -> dict:
     """``write_recording`` keyword arguments rebuilt from a :class:`tracelab.session.directory.Session`'s
     artifacts (train/test via :func:`results_for_record`), with the recording id
     ``tracelab-<model stage key[:12]>``, the units (pixels when every input is an
-    uncalibrated video) and the video overlay of a one-video session."""
+    uncalibrated video) and the video overlay of a one-video session. Read under the session's
+    shared lock, from one complete run (:meth:`Session.reading`)."""
+    with s.reading():
+        return _session_inputs(s)
+
+
+def _session_inputs(s) -> dict:
     try:
         key = s.manifest["stages"]["model"]["key"]
     except (KeyError, TypeError):

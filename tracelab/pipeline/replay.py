@@ -42,9 +42,10 @@ def load_model_or_session(path) -> tuple[TrafficModel, Session | None]:
         if not is_session(path):
             raise ModelError(f"{path} is a directory but not a tracelab session (no manifest.json)")
         sess = Session(path, create=False)
-        if not sess.has("model.npz"):
-            raise ModelError(f"session {path} has no model yet; run tracelab run --session {path}")
-        return sess.model(), sess
+        with sess.reading():  # the manifest as of now, complete, no run writing
+            if not sess.has("model.npz"):
+                raise ModelError(f"session {path} has no model yet; run tracelab run --session {path}")
+            return sess.model(), sess
     return load_model(path), None
 
 
@@ -66,8 +67,11 @@ def classify_log(log, model, *, out=None, rule: str | None = None, ingest_option
     con = console or Quiet()
     sess = None
     model_name = str(model) if isinstance(model, (str, os.PathLike)) else "(in memory)"
+    cmap = {}
     if isinstance(model, (str, os.PathLike)):
         model, sess = load_model_or_session(model)
+        if sess is not None and sess.has("clusters.parquet"):
+            cmap = cluster_map(sess)  # of the same run as the model (else refused: Session.reading)
     p = params_of_model(model, rule=rule)
     path = Path(log)
     if not path.exists():
@@ -79,7 +83,6 @@ def classify_log(log, model, *, out=None, rule: str | None = None, ingest_option
     n_in = det.n_tracks()
     del det
     n = len(tracks)
-    cmap = cluster_map(sess) if sess is not None and sess.has("clusters.parquet") else {}
     movement = None
     if labels and cmap:
         movement = np.array([labels.get(i, "") for i in tracks.track_id.tolist()], dtype=object)

@@ -132,6 +132,9 @@ def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, inge
     ctx = RunContext(sess, pdict, con, force, holdout, inputs, ingest_options)
     for stage in STAGES:
         ctx.do(stage)
+        if stage == "ingest":  # the importers' warnings, once per run, whether ingest ran or was cached
+            for w in steps.ingest_warnings(sess.json("ingest.json")):
+                con.warn(f"ingest: {w}")
     if rrd is not None:
         ctx.record(rrd)
     sess.manifest["complete"] = True

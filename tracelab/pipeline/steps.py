@@ -23,7 +23,7 @@ from tracelab.pipeline import chain
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
 from tracelab.pipeline.report import cluster_map, evaluate_session
-from tracelab.session.files import AtomicFile, atomic_write_json
+from tracelab.session.files import atomic_write_bytes, atomic_write_json
 from tracelab.session.tables import (
     TableWriter,
     classifications_meta,
@@ -37,7 +37,7 @@ from tracelab.session.tables import (
     write_table,
 )
 
-__all__ = ["BODIES", "classify_into", "write_model"]
+__all__ = ["BODIES", "classify_into", "ingest_warnings", "write_model"]
 
 _DETECTIONS = {"train": "detections.parquet", "test": "test_detections.parquet"}
 
@@ -90,6 +90,49 @@ def ingest(ctx):
     if counts["detections"] == 0:
         raise InputError("the training logs hold no detections")
     return arts, counts, extra
+
+
+_COUNTED = (("skipped", "messages skipped"), ("rows_dropped", "detections dropped"))
+_SCALARS = (("non_monotonic_times", "times going backwards within a track"),
+            ("duplicate_ids_across_sources", "track ids occurring in more than one source"),
+            ("duplicate_rows", "rows repeated exactly (kept)"))
+MAX_WARNINGS = 10
+
+
+def ingest_warnings(ingest_json: dict) -> list[str]:
+    """The importers' warnings of ``ingest.json``, one line per kind over every input, with
+    counts: messages skipped and detections dropped by reason, times going backwards,
+    duplicated ids and rows, then each distinct warning of the importers (those naming no
+    count, at most ``MAX_WARNINGS``) with the number of inputs it came from."""
+    items = ingest_json.get("inputs") or []
+    n_inputs = len(items)
+    out = []
+
+    def of(k: int) -> str:
+        return f" in {k} of {n_inputs} inputs" if n_inputs > 1 else ""
+
+    for key, what in _COUNTED:
+        tot: dict[str, list[int]] = {}
+        for it in items:
+            for reason, n in ((it.get("summary") or {}).get(key) or {}).items():
+                if isinstance(n, (int, float)) and n:
+                    t = tot.setdefault(str(reason), [0, 0])
+                    t[0] += int(n)
+                    t[1] += 1
+        out += [f"{n} {what} ({reason}){of(k)}" for reason, (n, k) in sorted(tot.items())]
+    for key, what in _SCALARS:
+        vals = [int(n) for it in items if isinstance(n := (it.get("summary") or {}).get(key), (int, float)) and n]
+        if vals:
+            out.append(f"{sum(vals)} {what}{of(len(vals))}")
+    seen: dict[str, int] = {}
+    for it in items:
+        for w in (it.get("summary") or {}).get("warnings") or []:
+            seen[str(w)] = seen.get(str(w), 0) + 1
+    for w, k in list(seen.items())[:MAX_WARNINGS]:
+        out.append(w + (f" ({k} inputs)" if k > 1 else ""))
+    if len(seen) > MAX_WARNINGS:
+        out.append(f"... and {len(seen) - MAX_WARNINGS} more warnings of the importers (see ingest.json)")
+    return out
 
 
 def preprocess(ctx):
@@ -179,9 +222,7 @@ def cluster(ctx):
 
 def write_model(model, path):
     """Save a TrafficModel atomically (the session's writer); returns its Artifact."""
-    with AtomicFile(path, f"model/{MODEL_VERSION}") as af:
-        model.save(af.tmp)
-    return af.artifact
+    return atomic_write_bytes(path, model.to_npz_bytes(), f"model/{MODEL_VERSION}")
 
 
 def model(ctx):

@@ -30,7 +30,7 @@ whose size, mtime and inode are unchanged is not re-read.
 
 from __future__ import annotations
 
-import fcntl
+import contextlib
 import json
 import os
 import platform
@@ -46,6 +46,7 @@ from tracelab.ingest.tableio import arrow_to_detections
 from tracelab.method.model import load_model
 from tracelab.session.files import Artifact, atomic_write_json, hash_file, read_verified
 from tracelab.session.hooks import debug_hook
+from tracelab.session.lock import SessionLock
 from tracelab.session.tables import (
     clusters_from_table,
     labels_from_table,
@@ -93,6 +94,8 @@ class Session:
             except OSError as e:
                 raise UsageError(f"cannot create the session directory {self.path}: {e.strerror or e}") from None
         self.manifest = self._load_manifest()
+        self._lock = SessionLock(self.path)
+        self._served = False  # an artifact was read by this Session (see reading())
         self._clean_tmp()
 
     # ------------------------------------------------------------------ manifest
@@ -127,32 +130,55 @@ class Session:
                 continue
             pid = int(m.group(1))
             if pid != os.getpid() and not _alive(pid):
-                p.unlink(missing_ok=True)
+                try:
+                    p.unlink(missing_ok=True)  # a link is removed, never followed
+                except OSError:
+                    pass  # a read-only session: leave it
 
     # ------------------------------------------------------------------ locking
     def lock(self) -> None:
-        """Take the session for this process (an advisory ``flock`` on ``.lock``, released
-        when the process ends, even by SIGKILL). A second run on the same session fails with
-        :class:`UsageError` instead of interleaving its writes."""
-        if getattr(self, "_lock_fd", None) is not None:
-            return
-        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-            os.close(fd)
-            raise UsageError(f"session {self.path} is in use by another tracelab run (pid {other}); wait or use another --session") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, str(os.getpid()).encode(), 0)
-        self._lock_fd = fd
+        """Take the session for this process's run (:meth:`SessionLock.exclusive`): a second
+        run on the same session fails with :class:`UsageError` instead of interleaving its
+        writes; readers are waited for a little (they hold the lock for seconds)."""
+        self._lock.exclusive()
 
     def unlock(self) -> None:
-        fd = getattr(self, "_lock_fd", None)
-        if fd is not None:
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            os.close(fd)
-            self._lock_fd = None
+        if self._lock.mode == "exclusive":
+            self._lock.release()
+
+    @contextlib.contextmanager
+    def reading(self):
+        """Hold the session for a group of reads (re-entrant): a shared lock, so no run can
+        start writing meanwhile; a run in progress is refused at once
+        (:meth:`SessionLock.shared`). On the first hold the manifest is re-read under the
+        lock and must be complete (a run killed or failed between stages leaves artifacts of
+        two runs: refused, never read as one); once this Session has served an artifact, a
+        manifest changed by a later run is refused too (reopen the session), so that one
+        Session never mixes two runs. The run's own Session (holding the exclusive lock)
+        reads without these checks."""
+        if self._lock.mode == "exclusive":
+            yield self
+            return
+        self._lock.shared()
+        try:
+            if self._lock.depth == 1:
+                self._refresh()
+            yield self
+        finally:
+            self._lock.release()
+
+    def _refresh(self) -> None:
+        if not (self.path / MANIFEST).is_file():
+            raise UsageError(f"{self.path} is not a tracelab session (no {MANIFEST}); create one with tracelab run")
+        m = self._load_manifest()
+        if m.get("complete") is False:
+            raise UsageError(
+                f"session {self.path} is incomplete: its last run (pid {self._lock.holder()}) stopped between stages "
+                "(killed or failed), so its artifacts may come from two runs; run that tracelab run again to finish it"
+            )
+        if self._served and m.get("stages") != self.manifest.get("stages"):
+            raise UsageError(f"session {self.path} was changed by another run since it was opened here; open it again")
+        self.manifest = m
 
     # ------------------------------------------------------------------ inputs
     def input_hash(self, path) -> str:
@@ -225,7 +251,13 @@ class Session:
 
     # ------------------------------------------------------------------ readers
     def _bytes(self, name: str) -> bytes:
-        """Verified content of an artifact listed in the manifest."""
+        """Verified content of an artifact listed in the manifest (read under :meth:`reading`)."""
+        with self.reading():
+            data = self._verified(name)
+        self._served = True
+        return data
+
+    def _verified(self, name: str) -> bytes:
         for rec in self.manifest["stages"].values():
             for a in rec.get("artifacts", []):
                 if a["path"] == name:
@@ -245,8 +277,7 @@ class Session:
         return json.loads(self._bytes(name))
 
     def model(self):
-        self._bytes("model.npz")  # verified
-        return load_model(self.path / "model.npz")
+        return load_model(self.path / "model.npz", data=self._bytes("model.npz"))  # the verified bytes, validated
 
     def detections(self, name: str = "detections.parquet"):
         tbl, _ = self.table(name, "detections")

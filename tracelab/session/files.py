@@ -1,15 +1,16 @@
 """Crash-safe files and content hashes: the one atomic writer of tracelab.
 
-A file is written to a temporary name in the target directory (``tempfile``: ``.NAME.tmp-PID-*``,
-so that :class:`tracelab.session.directory.Session` can remove the leftovers of a killed
-process), flushed and fsync'ed, hashed, then renamed over the final name (``os.replace`` is
+A file is written to a temporary made by ``tempfile.mkstemp`` in the target directory (a random
+name ``.NAME.tmp-PID-*``, the pid so that :class:`tracelab.session.directory.Session` can remove
+the leftovers of a killed process; created with ``O_EXCL | O_NOFOLLOW`` and written through its
+own descriptor: a planted name or link is never written through), flushed and fsync'ed, hashed, then renamed over the final name (``os.replace`` is
 atomic on POSIX) and the directory fsync'ed: a final name only ever holds a complete file. The
 content hash (BLAKE2b, 256 bits, streamed in 1 MiB blocks) is returned in an
 :class:`Artifact`, which the session records in its manifest; :func:`read_verified` re-hashes
 the bytes on load and refuses a file whose hash differs.
 
-:class:`AtomicFile` is the writer; any code that writes a file by path (a Parquet writer, numpy,
-a Rerun recording stream) writes ``AtomicFile.tmp`` and gets the rename on success, the
+:class:`AtomicFile` is the writer; code that writes a file object writes ``AtomicFile.open()``,
+code that only takes a path (a Rerun recording stream) writes ``AtomicFile.tmp``, and gets the rename on success, the
 temporary removed on error. :func:`atomic_write_bytes` / :func:`atomic_write_json` are the
 one-call forms.
 """
@@ -18,11 +19,13 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 from tracelab.data.jsonsafe import dumps, json_safe
+from tracelab.errors import UsageError
 from tracelab.session.hooks import debug_hook
 
 __all__ = ["Artifact", "AtomicFile", "hash_bytes", "hash_file", "fsync_dir", "finish", "atomic_write_bytes",
@@ -97,14 +100,6 @@ def fsync_dir(path) -> None:
         os.close(fd)
 
 
-def _fsync_file(path: Path) -> None:
-    fd = os.open(str(path), os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 _UMASK: list[int] = []
 
 
@@ -117,22 +112,64 @@ def _file_mode() -> int:
     return 0o666 & ~_UMASK[0]
 
 
-def finish(tmp, path, schema: str | None = None) -> Artifact:
-    """Hash the complete, fsync'ed temporary ``tmp`` and rename it to ``path``."""
+def _same_file(a: os.stat_result, b: os.stat_result) -> bool:
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def _hash_fd(fd: int) -> tuple[str, int]:
+    """BLAKE2b and size of the whole content of an open file (read from offset 0)."""
+    h = _hasher()
+    off = 0
+    while True:
+        b = os.pread(fd, _BLOCK, off)
+        if not b:
+            break
+        h.update(b)
+        off += len(b)
+    return h.hexdigest(), off
+
+
+def finish(tmp, path, schema: str | None = None, fd: int | None = None) -> Artifact:
+    """Hash the complete, fsync'ed temporary ``tmp`` and rename it to ``path``. With ``fd``
+    (the temporary's own descriptor) the content is hashed through it, and ``tmp`` must
+    still be that very file (not replaced, e.g. by a symbolic link) before and after the
+    rename: else :class:`UsageError` and nothing is left under ``path``'s name by us."""
     tmp, path = Path(tmp), Path(path)
-    digest = hash_file(tmp)
-    size = tmp.stat().st_size
+    if fd is None:
+        digest, size = hash_file(tmp), tmp.stat().st_size
+    else:
+        mine = os.fstat(fd)
+        try:
+            now = os.lstat(tmp)
+        except OSError:
+            now = None
+        if now is None or not stat.S_ISREG(now.st_mode) or not _same_file(now, mine):
+            raise UsageError(f"{tmp} was replaced while tracelab wrote it (by a link or another file); "
+                             f"{path} is left as it was")
+        digest, size = _hash_fd(fd)
     debug_hook("tmp_written", path.name)
     os.replace(tmp, path)
+    if fd is not None:
+        now = os.lstat(path)
+        if not stat.S_ISREG(now.st_mode) or not _same_file(now, os.fstat(fd)):  # swapped between check and rename
+            path.unlink(missing_ok=True)
+            raise UsageError(f"{tmp} was replaced while tracelab wrote it (by a link or another file); {path} removed")
     fsync_dir(path.parent)
     debug_hook("renamed", path.name)
     return Artifact(path.name, size, digest, schema)
 
 
 class AtomicFile:
-    """``with AtomicFile(path, schema) as f:`` write the file at ``f.tmp`` (by path or
-    ``open(f.tmp, "wb")``); on a clean exit it is fsync'ed, hashed and renamed to ``path``
-    and ``f.artifact`` is its record; on an exception the temporary is removed."""
+    """``with AtomicFile(path, schema) as f:`` write the file through ``f.open()`` (a binary
+    file object on the temporary's own descriptor: nothing is ever opened by name, so no
+    link can redirect the write) or, for writers that only take a path, at ``f.tmp``; on a
+    clean exit it is fsync'ed, hashed and renamed to ``path`` and ``f.artifact`` is its
+    record; on an exception the temporary is removed.
+
+    The temporary is made by :func:`tempfile.mkstemp` in the target's directory
+    (``O_CREAT | O_EXCL | O_NOFOLLOW``, a random name ``.NAME.tmp-PID-XXXXXXXX``): a name
+    planted in advance, a link or not, is never opened, only avoided. Before the rename the
+    temporary is checked to still be the file made here (same inode, a regular file)."""
 
     def __init__(self, path, schema: str | None = None):
         self.path = Path(path)
@@ -140,26 +177,48 @@ class AtomicFile:
         fd, name = tempfile.mkstemp(prefix=f".{self.path.name}.tmp-{os.getpid()}-", dir=self.path.parent)
         try:
             os.fchmod(fd, _file_mode())
-        finally:
+        except BaseException:
             os.close(fd)
+            Path(name).unlink(missing_ok=True)
+            raise
+        self._fd: int | None = fd
         self.tmp = Path(name)
         self.artifact: Artifact | None = None
+
+    def open(self):
+        """A binary file object writing the temporary through its descriptor (closing it
+        leaves the descriptor to this AtomicFile)."""
+        if self._fd is None:
+            raise ValueError("the AtomicFile is finished")
+        return os.fdopen(os.dup(self._fd), "wb")
+
+    def _close_fd(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
     def __enter__(self) -> "AtomicFile":
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         if exc_type is not None:
+            self._close_fd()
             self.tmp.unlink(missing_ok=True)
             return False
-        _fsync_file(self.tmp)
-        self.artifact = finish(self.tmp, self.path, self.schema)
+        try:
+            os.fsync(self._fd)
+            self.artifact = finish(self.tmp, self.path, self.schema, fd=self._fd)
+        except BaseException:
+            self.tmp.unlink(missing_ok=True)
+            raise
+        finally:
+            self._close_fd()
         return False
 
 
 def atomic_write_bytes(path, data: bytes, schema: str | None = None) -> Artifact:
     with AtomicFile(path, schema) as af:
-        with open(af.tmp, "wb") as f:
+        with af.open() as f:
             f.write(data)
     return af.artifact
 

@@ -89,7 +89,7 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
     if kind != "detections" or SCHEMA_KEY.encode() not in (table.schema.metadata or {}):
         table = _with_md(table, kind, meta)
     with AtomicFile(path, f"{kind}/{VERSIONS[kind]}") as af:
-        with open(af.tmp, "wb") as f:
+        with af.open() as f:
             pq.write_table(table, f, compression="zstd")
     return af.artifact
 
@@ -109,7 +109,7 @@ class TableWriter:
         self.schema = schema
         self._file = AtomicFile(self.path, f"{kind}/{VERSIONS[kind]}" if kind is not None else None)
         self.tmp = self._file.tmp
-        self._f = open(self.tmp, "wb")
+        self._f = self._file.open()
         if fmt == "csv":
             self._w = pacsv.CSVWriter(self._f, schema)
         elif fmt == "parquet":

@@ -23,6 +23,7 @@ import numpy as np
 from tracelab.data.detections import Detections, Tracks
 from tracelab.errors import UsageError
 from tracelab.method.model import TrafficModel
+from tracelab.session.files import AtomicFile
 from tracelab.sinks.rerun.blueprint import default_blueprint, send_blueprint
 from tracelab.sinks.rerun.inputs import (
     TestInput,
@@ -227,7 +228,8 @@ def write_recording(
                              batcher_config=rr.ChunkBatcherConfig.NEVER())
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
-    tmp = path.with_name(path.name + ".tmp")
+    out = AtomicFile(path)  # a fresh random temporary beside the file: no planted name or link is written through
+    tmp = out.tmp
     if connect:
         rec.set_sinks(rr.FileSink(str(tmp)), rr.GrpcSink(connect))
     else:
@@ -263,7 +265,11 @@ def write_recording(
         if video is not None:
             log_video(rec, video)
         rec.flush()
-    finally:
+    except BaseException as e:
         rec.disconnect()
-    tmp.replace(path)
+        out.__exit__(type(e), e, e.__traceback__)
+        raise
+    rec.disconnect()
+    with out:
+        pass
     return path
