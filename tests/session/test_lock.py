@@ -112,16 +112,20 @@ def test_incomplete_manifest_is_refused(tmp_path):
     assert Session(s.path, create=False)._bytes("a.bin") == b"A1"
 
 
-@pytest.mark.parametrize("kind", ["symlink", "hardlink"])
+@pytest.mark.parametrize("kind", ["symlink", "hardlink", "fifo"])
 def test_planted_lock_link_is_refused_and_its_target_untouched(tmp_path, kind):
     s = _session(tmp_path)
     victim = tmp_path / "victim.txt"
     victim.write_text("precious data\n")
     (s.path / ".lock").unlink(missing_ok=True)
-    (os.symlink if kind == "symlink" else os.link)(victim, s.path / ".lock")
-    with pytest.raises(UsageError, match=r"\.lock is a (symbolic|hard) link"):
+    if kind == "fifo":
+        os.mkfifo(s.path / ".lock")  # would block an open without O_NONBLOCK
+    else:
+        (os.symlink if kind == "symlink" else os.link)(victim, s.path / ".lock")
+    why = r"\.lock is (a symbolic link|a hard link|not a regular file)"
+    with pytest.raises(UsageError, match=why):
         Session(s.path).lock()
-    with pytest.raises(UsageError, match=r"\.lock is a (symbolic|hard) link"):
+    with pytest.raises(UsageError, match=why):
         Session(s.path, create=False)._bytes("a.bin")
     assert victim.read_text() == "precious data\n"
 

@@ -236,6 +236,9 @@ def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
     model = sess.model()
     clusters, ctbl = sess.clusters()
     traj, tsplit = sess.trajectories()
+    if model.k != clusters.k or len(model.names) != clusters.k:
+        raise UsageError(f"session {sess.path}: its model has {model.k} clusters, its clustering {clusters.k}; "
+                         "they come from different runs: run tracelab run again")
     sizes = np.bincount(clusters.labels, minlength=clusters.k).tolist()
     cl_info = [{"cluster": c, "name": model.names[c], "size": sizes[c]} for c in range(clusters.k)]
     if "movement" in ctbl.column_names:

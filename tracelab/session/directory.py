@@ -23,6 +23,13 @@ truncated or foreign file, a run killed half-way) makes the stage run again. The
 is rewritten atomically after every stage, so a killed run leaves a consistent session
 that the next run resumes from.
 
+Readers and runs (:mod:`tracelab.session.lock`): a run holds ``.lock`` exclusively; readers
+(:meth:`Session.reading`, taken by every artifact read) hold it shared and refuse, in one line
+naming the pid, a session with a run in progress. A run marks the manifest ``complete: false``
+before its first stage and ``true`` after its last: a manifest left incomplete (a run killed or
+failed between stages, whose artifacts may come from two runs) is refused by readers until a
+run finishes it.
+
 Input files are identified by content (BLAKE2b, streamed). Hashing a 1 GB log takes about
 a second, so the manifest keeps a cache ``path -> (size, mtime_ns, inode, hash)``: a file
 whose size, mtime and inode are unchanged is not re-read.
