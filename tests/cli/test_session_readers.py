@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -56,7 +57,7 @@ def _one_line_exit_2(r, *needles):
         assert n in lines[0], (n, lines[0])
 
 
-def test_readers_refuse_a_session_left_between_stages_by_a_killed_run(log, tmp_path):
+def test_readers_refuse_a_session_left_between_stages_by_a_killed_run(log, tmp_path, capsys):
     S = tmp_path / "S"
     r = tl("run", log, "--session", S, "--k", "3", "--along", "time", "-q")
     assert r.returncode == 0, r.stderr
@@ -76,6 +77,20 @@ def test_readers_refuse_a_session_left_between_stages_by_a_killed_run(log, tmp_p
         tracelab.Session(S).model()
     # the bare model file is still a consistent (old) model: it may be read on its own
     assert tracelab.Session(S).file("model.npz").is_file()
+    # even marked complete (as by hand, or a manifest without the flag), the mismatch is refused
+    S2 = tmp_path / "S2"
+    shutil.copytree(S, S2, ignore=shutil.ignore_patterns(".lock"))
+    m["complete"] = True
+    (S2 / "manifest.json").write_text(json.dumps(m))
+    from tracelab.cli.app import main
+
+    for args in (["audit", S2], ["view", S2, "--rrd", tmp_path / "v.rrd"],
+                 ["classify", other, "--model", S2, "--out", tmp_path / "out"]):
+        rc = main([str(a) for a in args])
+        err = capsys.readouterr().err
+        assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, (args, err)
+        assert "its model has 3 clusters, its clustering 4" in err, err
+    assert not (tmp_path / "v.rrd").exists() and not (tmp_path / "out" / "final.parquet").exists()
     # the next run finishes the session; the readers then see one run, K = 4 throughout
     r = tl("run", log, "--session", S, "--k", "4", "--along", "time", "-q")
     assert r.returncode == 0, r.stderr

@@ -30,6 +30,9 @@ def results_for_record(sess):
     traj, _ = sess.trajectories("train")
     clusters, _ = sess.clusters()
     model = sess.model()
+    if model.k != clusters.k:
+        raise UsageError(f"session {sess.path}: its model has {model.k} clusters, its clustering {clusters.k}; they "
+                         "come from different runs: run tracelab run again")
     train = TrainResult(tracks.subset(tr_idx), rep(pre["train"]), traj, clusters, model, {})
     test_tracks = tracks.subset(te_idx)
     tbl, _ = sess.table("classifications.parquet", "classifications")

@@ -45,7 +45,12 @@ def load_model_or_session(path) -> tuple[TrafficModel, Session | None]:
         with sess.reading():  # the manifest as of now, complete, no run writing
             if not sess.has("model.npz"):
                 raise ModelError(f"session {path} has no model yet; run tracelab run --session {path}")
-            return sess.model(), sess
+            model = sess.model()
+            k = ((sess.stage("cluster") or {}).get("counts") or {}).get("k")
+            if k is not None and k != model.k:
+                raise ModelError(f"session {path}: its model has {model.k} clusters, its clustering {k}; they come "
+                                 "from different runs: run tracelab run again")
+            return model, sess
     return load_model(path), None
 
 
