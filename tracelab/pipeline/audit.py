@@ -171,7 +171,13 @@ def _by_source(det, horizon: float | None) -> dict[str, dict]:
 
 
 def audit_session(sess, *, outlier_p: float = 1e-3, max_outliers: int = 50) -> dict:
-    """The audit of one session's artifacts (see the module docstring)."""
+    """The audit of one session's artifacts (see the module docstring), read under the
+    session's shared lock from one complete run (:meth:`Session.reading`)."""
+    with sess.reading():
+        return _audit_session(sess, outlier_p, max_outliers)
+
+
+def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
     from scipy.stats import chi2  # lazy: scipy.stats takes about 0.5 s to import; only the audit needs it
 
     ing = sess.json("ingest.json")
@@ -230,6 +236,9 @@ def audit_session(sess, *, outlier_p: float = 1e-3, max_outliers: int = 50) -> d
     model = sess.model()
     clusters, ctbl = sess.clusters()
     traj, tsplit = sess.trajectories()
+    if model.k != clusters.k or len(model.names) != clusters.k:
+        raise UsageError(f"session {sess.path}: its model has {model.k} clusters, its clustering {clusters.k}; "
+                         "they come from different runs: run tracelab run again")
     sizes = np.bincount(clusters.labels, minlength=clusters.k).tolist()
     cl_info = [{"cluster": c, "name": model.names[c], "size": sizes[c]} for c in range(clusters.k)]
     if "movement" in ctbl.column_names:
