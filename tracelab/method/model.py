@@ -43,6 +43,8 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -175,9 +177,16 @@ class TrafficModel:
     def save(self, path) -> Path:
         """Convenience: write :meth:`to_npz_bytes` to ``path`` (via a temporary file)."""
         path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(self.to_npz_bytes())
-        tmp.replace(path)
+        # a temporary of a random name in the target's directory, created exclusively (never
+        # through a planted link), then renamed over the target
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(self.to_npz_bytes())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
         return path
 
     @classmethod

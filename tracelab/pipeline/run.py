@@ -107,6 +107,8 @@ def run(
     if test:
         holdout = 0.0
     ingest_options = dict(ingest_options or {})
+    if pdict.get("nonfinite") == "drop":  # --nonfinite drop also lets the table importers drop such rows
+        ingest_options.setdefault("nonfinite", "drop")
     sess = session if isinstance(session, Session) else Session(session or RUN_DEFAULTS["session"])
     sess.lock()
     try:

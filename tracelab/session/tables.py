@@ -90,7 +90,7 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
         table = _with_md(table, kind, meta)
     with AtomicFile(path, f"{kind}/{VERSIONS[kind]}") as af:
         with af.open() as f:
-            pq.write_table(table, f, compression="zstd")
+            pq.write_table(table, f, compression="zstd", write_page_checksum=True)
     return af.artifact
 
 
@@ -113,7 +113,7 @@ class TableWriter:
         if fmt == "csv":
             self._w = pacsv.CSVWriter(self._f, schema)
         elif fmt == "parquet":
-            self._w = pq.ParquetWriter(self._f, schema, compression=compression)
+            self._w = pq.ParquetWriter(self._f, schema, compression=compression, write_page_checksum=True)
         else:
             raise ValueError(f"unknown table format {fmt!r}")
         self.artifact: Artifact | None = None

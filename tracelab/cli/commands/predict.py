@@ -33,7 +33,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from tracelab import ingest
 from tracelab.cli.commands import HELP
@@ -43,6 +42,7 @@ from tracelab.method import stages
 from tracelab.method.predict import DEFAULT_HORIZONS, STATUS_NAMES, Predictor, horizon_limit
 from tracelab.method.predict.calibrate import standing_parameters
 from tracelab.pipeline import load_model_or_session
+from tracelab.session.tables import TableWriter
 
 SCHEMA = "tracelab.predictions"
 VERSION = 1
@@ -144,8 +144,7 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
     reached = np.zeros(n, dtype=bool)
     rows = 0
     counts = np.zeros(len(STATUS_NAMES), dtype=np.int64)
-    tmp = out / "predictions.parquet.tmp"
-    with pq.ParquetWriter(tmp, schema) as w:
+    with TableWriter(out / "predictions.parquet", None, schema) as w:
         for i in range(t.shape[1]):
             idx = np.flatnonzero(mask[:, i])
             if idx.size == 0:
@@ -160,12 +159,10 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
             tbl = prediction_table(sub, tracks, list(model.names)).replace_schema_metadata(schema.metadata)
             counts += np.bincount(sub.status[sub.weight > 0].ravel(), minlength=len(STATUS_NAMES))
             rows += tbl.num_rows
-            w.write_table(tbl)
-    if not reached.any():
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"no track of {path} reaches the model region ({model.along} grid of the model); "
-                         "predict a log of the same scene as the model")
-    tmp.replace(out / "predictions.parquet")
+            w.write(tbl)
+        if not reached.any():  # nothing is written (the writer's temporary is removed)
+            raise InputError(f"no track of {path} reaches the model region ({model.along} grid of the model); "
+                             "predict a log of the same scene as the model")
     return {"log": str(path), "model": str(model_path), "tracks": n, "tracks_in_model_region": int(reached.sum()),
             "rows": rows, "horizons_s": P.tau.tolist(), "status_rows": dict(zip(STATUS_NAMES, counts.tolist())),
             "timing_ms_per_step": {k: 1e3 * v / max(P.timing["steps"], 1) for k, v in P.timing.items() if k != "steps"},
