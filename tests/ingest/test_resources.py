@@ -28,11 +28,15 @@ LIMIT_MB = 500
 GIB = 1 << 30
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
+# peak RSS of this process's own memory: VmHWM (reset at exec). getrusage's ru_maxrss is not
+# used: Linux carries it over from the forking parent across exec, so a child of a large
+# pytest process would report the parent's size
 _RUN = (
-    "import resource, sys\n"
+    "import sys\n"
     "from tracelab.cli.app import main\n"
     "rc = main(sys.argv[1:])\n"
-    "print('PEAK_RSS_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+    "hwm = next(l for l in open('/proc/self/status') if l.startswith('VmHWM:')).split()[1]\n"
+    "print('PEAK_RSS_KB', hwm, file=sys.stderr)\n"
     "sys.exit(rc)\n"
 )
 
