@@ -1,0 +1,176 @@
+"""Accuracy on the harder realistic scene (rare movements, U-turns, a second lane, fragments,
+outliers; :mod:`tracelab.synth.rare`) and optionally the VTP crossroad (issue 11).
+
+    python bench/accuracy.py [--tracks 1500] [--seed 0] [--vtp PATH [--folds 5]] [--json OUT]
+
+Simulator: trains (``along="arc"``, K automatic) on one recording (``--seed``) and tests on
+another (``--seed + 1``); clusters are mapped to movements by their training majority.
+Reports, on the test tracks: accuracy on all tracks (an ``unknown`` or undecided final
+decision counts as wrong), accuracy on the decided tracks and the fraction unknown; the
+accuracy per movement-frequency band (by the movement's number of *training* tracks:
+< 10, 10-40, 40-150, > 150); accuracy of fragments, second-lane vehicles, U-turns and outliers;
+and **wrong-approach decisions on tracks seen entering** (first detection outside the
+model's gate, on the track's own entry arm): decisions whose movement starts on another
+arm than the track's own.
+
+VTP (``--vtp``): 5-fold cross-validation by track as in ``scripts/vtp_labels.py`` (its labels
+and fold draw), reporting the same decided / unknown figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tracelab import stages  # the README path: train/test wherever they live
+from tracelab.method.cluster import majority_map
+from tracelab.synth.rare import arm_of_movement, simulate_rare
+
+ARM_ANGLE = {"S": -90.0, "E": 0.0, "N": 90.0, "W": 180.0}  #: direction of each arm from the centre [deg]
+BANDS = ((0, 10), (10, 40), (40, 150), (150, 10**9))
+UNKNOWN = -2
+
+
+def _pred(final, c2m):
+    return np.array([c2m.get(int(c), "unknown" if c == UNKNOWN else "undecided" if c < 0 else f"c{int(c)}")
+                     for c in final], dtype=object)
+
+
+def _acc(ok):
+    return float(np.mean(ok)) if np.size(ok) else float("nan")
+
+
+def run_sim(n: int, seed: int, p: stages.Params) -> dict:
+    t0 = time.perf_counter()
+    train = simulate_rare(n, seed=seed)
+    test = simulate_rare(n, seed=seed + 1)
+    tr = stages.train(train.detections, p)
+    t_train = time.perf_counter() - t0
+    ids = tr.trajectories.track_id
+    lab = np.array([train.labels[str(i)] for i in ids], dtype=object)
+    c2m = majority_map(tr.clusters.labels, lab.astype(str))
+    te = stages.test(tr.model, test.detections, p)
+    tt = test.tracks
+    pos = {str(t): i for i, t in enumerate(tt["track_id"])}
+    j = np.array([pos[str(t)] for t in te.tracks.track_id])
+    truth = tt["movement"][j]
+    pred = _pred(te.final, c2m)
+    ok = pred == truth
+    unknown = te.final == UNKNOWN
+    decided = te.final >= 0
+    n_train = Counter(lab.tolist())
+    bands = {}
+    for lo, hi in BANDS:
+        s = np.array([lo <= n_train.get(m, 0) < hi for m in truth])
+        if s.any():
+            bands[f"{lo}-{hi if hi < 10**9 else 'inf'}"] = {"n": int(s.sum()), "accuracy": _acc(ok[s]),
+                                                          "movements": sorted({m for m in truth[s]})}
+    gate = tr.model.arc.gate
+    first = tt["first_xy"][j]
+    arm_t = np.array([arm_of_movement(m) for m in truth], dtype=object)
+    # seen entering: first detected outside the gate, on its own entry arm (a fragment first
+    # seen on its exit leg, beyond the junction, has not been seen entering)
+    ang = np.degrees(np.arctan2(first[:, 1], first[:, 0]))
+    arm_ang = np.array([ARM_ANGLE[a] for a in arm_t])
+    on_arm = np.abs((ang - arm_ang + 180.0) % 360.0 - 180.0) < 45.0
+    entering = ~gate.inside(first) & on_arm
+    arm_p = np.array([arm_of_movement(m) if "_to_" in m else "" for m in pred], dtype=object)
+    wrong_app = entering & decided & (arm_p != arm_t)
+    flags = {k: tt[k][j] for k in ("fragment", "lane2", "uturn", "outlier")}
+    sizes = np.bincount(tr.clusters.labels, minlength=tr.clusters.k)
+    return {
+        "train_s": round(t_train, 1), "k": int(tr.clusters.k), "cluster_sizes": sizes.tolist(),
+        "cluster_to_movement": {int(c): m for c, m in sorted(c2m.items())},
+        "movements_without_cluster": sorted(set(n_train) - set(c2m.values())),
+        "test_tracks": len(truth), "accuracy": _acc(ok), "decided_accuracy": _acc(ok[decided]),
+        "unknown_fraction": float(np.mean(unknown)), "undecided": int(np.sum(te.final == -1)),
+        "bands": bands,
+        "subsets": {k: {"n": int(v.sum()), "accuracy": _acc(ok[v])} for k, v in flags.items()},
+        "whole_accuracy": _acc(ok[~flags["fragment"] & ~flags["outlier"]]),
+        "entering": int(entering.sum()), "wrong_approach_entering": int(wrong_app.sum()),
+        "wrong_approach_examples": Counter(f"{a}->{b}" for a, b in zip(truth[wrong_app], pred[wrong_app])).most_common(8),
+        "errors": Counter(f"{a}->{b}" for a, b in zip(truth[~ok], pred[~ok])).most_common(12),
+    }
+
+
+def run_vtp(path: str, folds: int, seed: int, p: stages.Params) -> dict:
+    spec = importlib.util.spec_from_file_location("vtp_labels", Path(__file__).resolve().parents[1] / "scripts" / "vtp_labels.py")
+    vl = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(vl)
+    from tracelab import ingest
+
+    det = ingest.open(path, frame_rate=30.0).detections
+    labels = vl.movement_labels(det)
+    ids = np.array(sorted(labels))
+    fold = np.random.default_rng(seed).permutation(np.arange(ids.size) % folds)
+    n = correct = unknown = decided_ok = decided = 0
+    errors, ks = Counter(), []
+    for f in range(folds):
+        test_ids = set(ids[fold == f])
+        m = np.array([str(t) in test_ids for t in det.track_id])
+        tr = stages.train(det.take(~m), p)
+        tl = np.array([labels.get(str(i)) for i in tr.trajectories.track_id], dtype=object)
+        kn = np.array([v is not None for v in tl])
+        c2m = majority_map(tr.clusters.labels[kn], tl[kn].astype(str))
+        te = stages.test(tr.model, det.take(m), p)
+        lt = np.array([labels.get(str(i)) for i in te.tracks.track_id], dtype=object)
+        kt = np.array([v is not None for v in lt])
+        pred = _pred(te.final, c2m)
+        ok = pred[kt] == lt[kt]
+        n += int(kt.sum())
+        correct += int(ok.sum())
+        unknown += int(np.sum(te.final[kt] == UNKNOWN))
+        dec = te.final[kt] >= 0
+        decided += int(dec.sum())
+        decided_ok += int(ok[dec].sum())
+        errors.update(f"{a}->{b}" for a, b in zip(lt[kt][~ok], pred[kt][~ok]))
+        ks.append(int(tr.clusters.k))
+    return {"n": n, "accuracy": correct / max(n, 1), "decided_accuracy": decided_ok / max(decided, 1),
+            "unknown_fraction": unknown / max(n, 1), "k_per_fold": ks, "errors": errors.most_common()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tracks", type=int, default=1500)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--k-max", type=int, default=24)
+    ap.add_argument("--vtp", default=None)
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--no-sim", action="store_true")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    p = stages.Params(along="arc", k_max=a.k_max, seed=a.seed)
+    res = {}
+    if not a.no_sim:
+        r = res["sim"] = run_sim(a.tracks, a.seed, p)
+        print(f"[sim] K={r['k']} sizes {r['cluster_sizes']}; movements without a cluster {r['movements_without_cluster']}")
+        print(f"[sim] accuracy {r['accuracy']:.4f}, on decided {r['decided_accuracy']:.4f}, unknown {r['unknown_fraction']:.4f} "
+              f"(undecided {r['undecided']}), whole tracks {r['whole_accuracy']:.4f}")
+        for b, v in r["bands"].items():
+            print(f"    band {b:>9} training tracks: {v['n']:4d} test tracks, accuracy {v['accuracy']:.4f}")
+        for k, v in r["subsets"].items():
+            print(f"    {k:>9}: {v['n']:4d}, accuracy {v['accuracy']:.4f}")
+        print(f"[sim] wrong-approach decisions on {r['entering']} tracks seen entering: {r['wrong_approach_entering']} "
+              f"{r['wrong_approach_examples']}")
+        print(f"    errors {r['errors']}")
+    if a.vtp:
+        v = res["vtp"] = run_vtp(a.vtp, a.folds, a.seed, stages.Params(along="arc", seed=a.seed))
+        print(f"[vtp] {a.folds}-fold CV by track: accuracy {v['accuracy']:.4f} on {v['n']}, decided {v['decided_accuracy']:.4f}, "
+              f"unknown {v['unknown_fraction']:.4f}; K per fold {v['k_per_fold']}")
+        print(f"    errors {v['errors']}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
