@@ -3,7 +3,11 @@
 Each sub-command lives in ``tracelab/cli/commands/<name>.py`` and exposes
 ``register(sub, common)`` which adds its parser (with ``set_defaults(func=handler)``); only the
 command being run is imported (:func:`build_parser`). Handlers take the parsed
-``args`` and a :class:`tracelab.cli.console.Console` and return an exit code.
+``args`` and a :class:`tracelab.cli.console.Console` and return an exit code; the console and
+the mapping of errors to exit codes are in :mod:`tracelab.cli.execute`, loaded only when a
+command runs. This module itself imports argparse and nothing heavy: ``tracelab --help``,
+``--version`` and bad usage never load numpy, rich or any layer below the CLI (issue 15;
+``tests/cli/test_startup.py``).
 
 Exit codes: 0 ok, 1 failure (a bug or an unexpected condition), 2 bad usage or bad input.
 User errors (:class:`tracelab.errors.TracelabError`) print one line, never a traceback.
@@ -16,11 +20,14 @@ import importlib
 import sys
 
 from tracelab.cli.commands import HELP
-from tracelab.cli.console import Console
-from tracelab.errors import TracelabError
 from tracelab.version import __version__
 
 COMMANDS = list(HELP)
+#: the module of each command's parser and handler (imported for the command named only)
+COMMAND_MODULE = "tracelab.cli.commands.{}"
+#: the module that runs a parsed command (console, errors -> exit codes): rich + numpy, so it is
+#: imported by name when a command runs, like the command modules, never for --help
+EXECUTE_MODULE = "tracelab.cli.execute"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,7 +56,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     chosen = set(COMMANDS) if argv == "all" else {_chosen(argv)}
     for name in COMMANDS:
         if name in chosen:
-            importlib.import_module(f"tracelab.cli.commands.{name}").register(sub, common)
+            importlib.import_module(COMMAND_MODULE.format(name)).register(sub, common)
         else:
             sub.add_parser(name, parents=[common], help=HELP[name])
     return p
@@ -61,17 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    console = Console(quiet=args.quiet, verbose=args.verbose, json_mode=bool(getattr(args, "json", False)))
-    try:
-        return int(args.func(args, console) or 0)
-    except TracelabError as e:
-        console.error(str(e))
-        return e.exit_code
-    except KeyboardInterrupt:
-        console.error("interrupted")
-        return 130
-    except BrokenPipeError:
-        return 0
+    return importlib.import_module(EXECUTE_MODULE).execute(args)
 
 
 if __name__ == "__main__":

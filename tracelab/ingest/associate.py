@@ -37,7 +37,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from tracelab.data.detections import Detections
 from tracelab.errors import InputError, UsageError
@@ -133,6 +132,8 @@ def gated_assignment(pred: np.ndarray, radius: np.ndarray, d: np.ndarray) -> tup
     if not ok.any():
         return np.empty(0, np.int64), np.empty(0, np.int64)
     big = 10.0 * (float(radius.max()) + 1.0) * (min(pred.shape[0], d.shape[0]) + 1)
+    from scipy.optimize import linear_sum_assignment  # lazy: scipy.optimize, ~0.5 s on every ingest path
+
     r, c = linear_sum_assignment(np.where(ok, cost, big))
     keep = ok[r, c]
     return r[keep], c[keep]

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
 
 from tracelab.data.gate import Gate, load_lines
 from tracelab.errors import InputError, UsageError
@@ -76,6 +75,8 @@ def scene_centre(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, bins: int 
     with np.errstate(divide="ignore", invalid="ignore"):
         r_ax = np.where(n > 0, np.hypot(C, S) / n, 1.0)
     score = (n * (1.0 - r_ax)).reshape(nx, ny)
+    from scipy.ndimage import gaussian_filter  # lazy: scipy.ndimage, ~0.3 s; only gate detection needs it
+
     score = gaussian_filter(score, 1.5)
     i, j = np.unravel_index(np.argmax(score), score.shape)
     w = 3

@@ -1,0 +1,89 @@
+"""Start-up of the command line (issue 15): what ``tracelab --help`` loads.
+
+Not a timing test (timings depend on the machine's load; ``bench/startup.py`` measures
+them): each case runs in a fresh interpreter and checks ``sys.modules`` afterwards, so a
+heavy import slipping back onto the help path fails here whatever the load.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+#: never loaded by ``import tracelab.cli.app`` + parsing ``--help`` / ``--version`` / bad usage
+HEAVY = ("numpy", "scipy", "pyarrow", "pandas", "rich", "numba", "sklearn", "rerun", "cv2", "mcap", "rosbags")
+#: nor any tracelab module below the CLI, nor the CLI's runner and console
+LAYERS = ("tracelab.data", "tracelab.ingest", "tracelab.method", "tracelab.synth", "tracelab.session",
+          "tracelab.sinks", "tracelab.pipeline", "tracelab.experiments", "tracelab.api",
+          "tracelab.cli.console", "tracelab.cli.execute")
+
+PROBE = r"""
+import json, sys
+from tracelab.cli import app
+code = None
+argv = json.loads(sys.argv[1])
+if argv is None:
+    app.build_parser([])
+    app.build_parser(["--help"])
+else:
+    try:
+        code = app.main(argv)
+    except SystemExit as e:
+        code = e.code
+print(json.dumps({"code": code, "modules": sorted(sys.modules)}))
+"""
+
+
+def _loaded(argv, code=PROBE):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-c", code, json.dumps(argv)], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    return out["code"], out["modules"]
+
+
+def _heavy(modules):
+    return sorted(m for m in modules if any(m == h or m.startswith(h + ".") for h in HEAVY + LAYERS))
+
+
+@pytest.mark.parametrize(
+    "argv, code",
+    [
+        (None, None),  # import + build the parser
+        (["--help"], 0),
+        ([], 2),  # no command: the help, exit 2
+        (["--version"], 0),
+        (["bogus"], 2),  # bad usage
+        (["-q", "--help"], 0),
+    ],
+)
+def test_help_path_loads_nothing_heavy(argv, code):
+    got, modules = _loaded(argv)
+    assert got == code
+    assert "argparse" in modules and "tracelab.cli.app" in modules  # the probe did run the CLI
+    assert _heavy(modules) == []
+
+
+def test_import_tracelab_loads_nothing_heavy():
+    _, modules = _loaded(None, code="import json, sys\nimport tracelab\n"
+                         "print(json.dumps({'code': None, 'modules': sorted(sys.modules)}))")
+    assert "tracelab" in modules
+    assert _heavy(modules) == []
+
+
+def test_the_probe_sees_a_heavy_import():
+    """The check can fail: running a command loads the runner, its console and numpy."""
+    got, modules = _loaded(["simulate", "--help"])
+    assert got == 0
+    assert "numpy" in _heavy(modules) and "tracelab.synth.simulate" in modules
+    got, modules = _loaded(["classify", str(ROOT / "no-such.mcap"), "--model", str(ROOT / "no-such")])
+    assert got == 2
+    assert {"rich", "tracelab.cli.execute", "tracelab.cli.console"} <= set(_heavy(modules))
