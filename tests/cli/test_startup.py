@@ -63,6 +63,15 @@ def _heavy(modules):
         (["--version"], 0),
         (["bogus"], 2),  # bad usage
         (["-q", "--help"], 0),
+        # a command's --help and bad usage load its parser (argparse), not its handler; run and
+        # audit are not here: their parsers read the method parameters' defaults from the pipeline
+        (["simulate", "--help"], 0),
+        (["ingest", "--help"], 0),
+        (["evaluate", "--help"], 0),
+        (["classify", "--help"], 0),
+        (["view", "--help"], 0),
+        (["classify"], 2),  # missing arguments
+        (["simulate", "--no-such-flag"], 2),
     ],
 )
 def test_help_path_loads_nothing_heavy(argv, code):
@@ -80,10 +89,30 @@ def test_import_tracelab_loads_nothing_heavy():
 
 
 def test_the_probe_sees_a_heavy_import():
-    """The check can fail: running a command loads the runner, its console and numpy."""
-    got, modules = _loaded(["simulate", "--help"])
+    """The check can fail: ``run --help`` loads the pipeline (numpy ...); running a command loads
+    its handler, the runner and its console."""
+    got, modules = _loaded(["run", "--help"])
     assert got == 0
-    assert "numpy" in _heavy(modules) and "tracelab.synth.simulate" in modules
+    assert "numpy" in _heavy(modules) and "tracelab.pipeline" in modules
+    assert "tracelab.cli.commands.run" not in modules  # the parser only, not the handler
     got, modules = _loaded(["classify", str(ROOT / "no-such.mcap"), "--model", str(ROOT / "no-such")])
     assert got == 2
     assert {"rich", "tracelab.cli.execute", "tracelab.cli.console"} <= set(_heavy(modules))
+
+
+def _help(parser, name):
+    return parser._subparsers._group_actions[0].choices[name].format_help()
+
+
+def test_a_command_without_parser_module_registers_from_its_handler_module(monkeypatch):
+    """The fallback for a command whose ``register`` is in its handler module (as every command's
+    was): same parser, byte for byte, and ``func`` set by that ``register``."""
+    from tracelab.cli import app
+    from tracelab.cli.commands import classify
+
+    light = {name: _help(app.build_parser([name]), name) for name in app.COMMANDS}
+    monkeypatch.setattr(app, "PARSER_MODULE", "tracelab.cli.parsers.no_such_{}")
+    for name in app.COMMANDS:
+        assert _help(app.build_parser([name]), name) == light[name], name
+    args = app.build_parser(["classify"]).parse_args(["classify", "x.mcap", "--model", "m"])
+    assert args.func is classify.handler

@@ -1,13 +1,16 @@
 """Command-line entry point: parse, dispatch to a command module, print.
 
-Each sub-command lives in ``tracelab/cli/commands/<name>.py`` and exposes
-``register(sub, common)`` which adds its parser (with ``set_defaults(func=handler)``); only the
-command being run is imported (:func:`build_parser`). Handlers take the parsed
-``args`` and a :class:`tracelab.cli.console.Console` and return an exit code; the console and
-the mapping of errors to exit codes are in :mod:`tracelab.cli.execute`, loaded only when a
-command runs. This module itself imports argparse and nothing heavy: ``tracelab --help``,
-``--version`` and bad usage never load numpy, rich or any layer below the CLI (issue 15;
-``tests/cli/test_startup.py``).
+A sub-command is three things: its one-line help in :data:`tracelab.cli.commands.HELP` (the
+table of commands, in order), its parser in ``tracelab/cli/parsers/<name>.py``
+(``register(sub, common)``, argparse only, returns the parser) and its handler
+``handler(args, console) -> int`` in ``tracelab/cli/commands/<name>.py``. Only the command
+named on the command line is imported: its parser module to parse, then its handler module to
+run (:func:`build_parser`, :func:`main`). A command without a parser module registers itself
+from its handler module (``register(sub, common)`` with ``set_defaults(func=handler)``), as
+every command did before. The console and the mapping of errors to exit codes are in
+:mod:`tracelab.cli.execute`, loaded only when a command runs. This module imports argparse and
+nothing heavy: ``tracelab --help``, ``--version`` and bad usage never load numpy, rich or any
+layer below the CLI (issue 15; ``tests/cli/test_startup.py``).
 
 Exit codes: 0 ok, 1 failure (a bug or an unexpected condition), 2 bad usage or bad input.
 User errors (:class:`tracelab.errors.TracelabError`) print one line, never a traceback.
@@ -17,13 +20,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 
 from tracelab.cli.commands import HELP
 from tracelab.version import __version__
 
 COMMANDS = list(HELP)
-#: the module of each command's parser and handler (imported for the command named only)
+#: each command's parser (argparse only) and handler modules, imported for the command named only
+PARSER_MODULE = "tracelab.cli.parsers.{}"
 COMMAND_MODULE = "tracelab.cli.commands.{}"
 #: the module that runs a parsed command (console, errors -> exit codes): rich + numpy, so it is
 #: imported by name when a command runs, like the command modules, never for --help
@@ -44,6 +49,14 @@ def _chosen(argv: list[str] | None) -> str | None:
     return None
 
 
+def _register(name: str, sub, common) -> None:
+    """The full parser of one command: from its parser module, else from its handler module."""
+    module = PARSER_MODULE.format(name)
+    if importlib.util.find_spec(module) is None:
+        module = COMMAND_MODULE.format(name)
+    importlib.import_module(module).register(sub, common)
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; only the command named in ``argv`` (all, when ``argv`` is ``"all"``) is
     imported and registered in full, the others are listed by name and help."""
@@ -56,7 +69,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     chosen = set(COMMANDS) if argv == "all" else {_chosen(argv)}
     for name in COMMANDS:
         if name in chosen:
-            importlib.import_module(COMMAND_MODULE.format(name)).register(sub, common)
+            _register(name, sub, common)
         else:
             sub.add_parser(name, parents=[common], help=HELP[name])
     return p
@@ -65,9 +78,11 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
+    if args.command is None:
         parser.print_help()
         return 2
+    if not getattr(args, "func", None):
+        args.func = importlib.import_module(COMMAND_MODULE.format(args.command)).handler
     return importlib.import_module(EXECUTE_MODULE).execute(args)
 
 

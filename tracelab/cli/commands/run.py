@@ -8,64 +8,14 @@ option (``--k``, ``--along``, ``--min-duration``, ...).
 
 from __future__ import annotations
 
-import argparse
 import json
 
-from tracelab.cli.commands import HELP
+from tracelab.cli.parsers import run as parser
+from tracelab.cli.parsers.options import add_ingest_options  # noqa: F401  (re-exported: classify, predict)
+from tracelab.cli.parsers.params import PARAM_HELP, add_param_options  # noqa: F401  (re-exported)
 from tracelab.data.jsonsafe import json_safe
 from tracelab.errors import UsageError
-from tracelab.pipeline import RUN_DEFAULTS, param_fields, run
-
-PARAM_HELP = {
-    "along": "model grid: time (the paper) or arc (arc length)",
-    "horizon": "common track horizon [s]",
-    "rate": "grid rate [Hz] (60 points over 3 s at 20)",
-    "min_duration": "drop tracks shorter than this [s]",
-    "max_duration": "drop tracks longer than this [s] (None: no limit)",
-    "nonfinite": "rows with NaN/inf: error or drop",
-    "k": "number of clusters (None: chosen by silhouette)",
-    "k_min": "smallest K tried when choosing K",
-    "k_max": "largest K tried when choosing K",
-    "seed": "k-means++ seed",
-    "jitter": "covariance jitter (times the mean diagonal)",
-    "default_cluster": "force one approach group with this default cluster",
-    "rule": "decision rule: exclusion (the paper) or nearest",
-}
-
-
-def _param_fields():
-    """(name, type, default, annotation) of every stages.Params field."""
-    out = []
-    for name, ann, default in param_fields():
-        base = ann.replace(" ", "").split("|")[0]
-        typ = {"int": int, "float": float, "str": str}.get(base, str)
-        out.append((name, typ, default, ann))
-    return out
-
-
-def add_param_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("method parameters (default: tracelab.method.stages.Params)")
-    for name, typ, default, ann in _param_fields():
-        if name == "along":
-            default = RUN_DEFAULTS["along"]
-        flag = "--" + name.replace("_", "-")
-        help_ = PARAM_HELP.get(name, name)
-        extra = {}
-        if name == "along":
-            extra["choices"] = ("time", "arc")
-        if name == "nonfinite":
-            extra["choices"] = ("error", "drop")
-        if name == "rule":
-            extra["choices"] = ("exclusion", "nearest")
-        g.add_argument(flag, dest=f"param_{name}", type=typ, default=None, metavar=name.upper() if not extra else None,
-                       help=f"{help_} (default {default})", **extra)
-
-
-def add_ingest_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--topic", action="append", default=None, metavar="TOPIC", help="only these log topics (globs allowed; repeatable)")
-    p.add_argument("--ingest-option", action="append", default=None, metavar="KEY=VALUE",
-                   help="an importer option (see tracelab.ingest), e.g. time_unit=frame, frame_rate=25; VALUE is "
-                   "JSON if it parses as JSON, else a string (repeatable)")
+from tracelab.pipeline import run
 
 
 def ingest_options_from_args(args) -> dict:
@@ -88,25 +38,8 @@ def params_from_args(args) -> dict:
 
 
 def register(sub, common) -> None:
-    p = sub.add_parser(
-        "run",
-        parents=[common],
-        help=HELP["run"],
-        description="Ingest LOGs, reconstruct, cluster, build the traffic model, classify held-out or --test "
-        "tracks and report, inside a session directory. Stages whose inputs and parameters did not change are "
-        "reused from the session. Exit codes: 0 ok, 1 failure, 2 bad usage or input.",
-    )
-    p.add_argument("logs", nargs="*", metavar="LOG", help="training logs (mcap, bag, ROS 2 bag, csv, parquet, video); none: the bundled sample")
-    p.add_argument("--test", nargs="+", default=[], metavar="LOG", help="test logs (default: hold out a fraction of the tracks)")
-    p.add_argument("--session", default=None, metavar="DIR", help=f"session directory (default ./{RUN_DEFAULTS['session']})")
-    p.add_argument("--holdout", type=float, default=None, metavar="FRACTION",
-                   help=f"fraction of tracks held out for testing without --test (default {RUN_DEFAULTS['holdout']}; 0 disables)")
-    p.add_argument("--force", action="store_true", help="rerun every stage, ignoring the cache")
-    p.add_argument("--rrd", default=None, metavar="PATH", help="also write a Rerun recording")
-    add_ingest_options(p)
-    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    add_param_options(p)
-    p.set_defaults(func=handler)
+    """Add the ``run`` parser (:mod:`tracelab.cli.parsers.run`) with this module's handler."""
+    parser.register(sub, common).set_defaults(func=handler)
 
 
 def handler(args, console) -> int:

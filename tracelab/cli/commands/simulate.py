@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tracelab.cli.commands import HELP
+from tracelab.cli.parsers import simulate as parser
 from tracelab.errors import UsageError
 from tracelab.ingest.tableio import labels_path_for, write_labels
 from tracelab.synth import writers
@@ -19,29 +19,8 @@ from tracelab.synth.simulate import simulate
 
 
 def register(sub, common) -> None:
-    p = sub.add_parser(
-        "simulate",
-        parents=[common],
-        help=HELP["simulate"],
-        description="Simulate vehicles crossing a four-way intersection and write the detections "
-        "(csv, parquet, or a log/video format if installed) and a <OUT>.labels.csv sidecar.",
-    )
-    p.add_argument("out", metavar="OUT", help="output file (or directory for directory formats)")
-    p.add_argument("--tracks", type=int, default=1000, help="number of vehicles (default 1000)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--approaches", type=int, default=1, help="1: one source lane as in the paper; 4: every arm (default 1)")
-    p.add_argument("--realistic", action="store_true", help="harder scene: long tracks, stops, side street, mid-scene starts, 10 Hz")
-    p.add_argument("--format", dest="fmt", default=None, help="output format (default: from OUT's suffix, else parquet)")
-    p.add_argument("--rate", type=float, default=None, help="camera rate in Hz (default 20, or 10 with --realistic)")
-    p.add_argument(
-        "--param",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a simulation parameter, e.g. noise=0.3 or drop_rate=0.1,0.2 (repeatable; see tracelab.synth.simulate.DEFAULTS)",
-    )
-    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
-    p.set_defaults(func=run)
+    """Add the ``simulate`` parser (:mod:`tracelab.cli.parsers.simulate`) with this module's handler."""
+    parser.register(sub, common).set_defaults(func=handler)
 
 
 def _check_writable(out: Path) -> None:
@@ -78,7 +57,7 @@ def parse_params(items: list[str]) -> dict:
     return out
 
 
-def run(args, console) -> int:
+def handler(args, console) -> int:
     if args.tracks <= 0:
         raise UsageError(f"--tracks must be positive (got {args.tracks})")
     if args.approaches not in (1, 4):

@@ -28,7 +28,7 @@ import tempfile
 from pathlib import Path
 from urllib.parse import urlparse
 
-from tracelab.cli.commands import HELP
+from tracelab.cli.parsers import view as parser
 from tracelab.errors import InputError, UsageError
 from tracelab.ingest.tableio import read_detections
 from tracelab.method.model import load_model
@@ -40,27 +40,8 @@ from tracelab.sinks.rerun.record import DEFAULT_MAX_REPLAY, TestInput, write_rec
 
 
 def register(sub, common) -> None:
-    p = sub.add_parser(
-        "view",
-        parents=[common],
-        help=HELP["view"],
-        description="Write the .rrd recording of a run: detections, reconstructions, the traffic model with its "
-        "2-sigma ellipses and threshold distributions, and the classification replay, with a default blueprint.",
-    )
-    p.add_argument("target", metavar="RUN_OR_SESSION", help="a session directory, or a model .npz (with --detections)")
-    p.add_argument("--rrd", type=Path, default=None, help="output .rrd (default: SESSION/recording.rrd or MODEL.rrd)")
-    launch = p.add_mutually_exclusive_group()
-    launch.add_argument("--spawn", action="store_true", help="open the recording in the Rerun viewer (fails with its error if it cannot start)")
-    launch.add_argument("--connect", metavar="ADDRESS", default=None,
-                        help="stream the recording to a running viewer: HOST:PORT, PORT or rerun+http://HOST:PORT/proxy")
-    launch.add_argument("--serve", action="store_true", help="serve the web viewer with the recording (http://BIND:9090) until Ctrl-C")
-    p.add_argument("--bind", default="127.0.0.1", metavar="IP",
-                   help="address the spawned or served viewer listens on (default 127.0.0.1; 0.0.0.0: every interface)")
-    p.add_argument("--detections", type=Path, default=None, help="with a model .npz: a detections table (csv/parquet) to classify")
-    p.add_argument("--max-replay", type=int, default=None, metavar="N",
-                   help="replay at most N test tracks (default 200; 0: none; -1: all)")
-    p.add_argument("--recording-id", default=None, help="recording id (default: derived from the session/model name)")
-    p.set_defaults(func=run)
+    """Add the ``view`` parser (:mod:`tracelab.cli.parsers.view`) with this module's handler."""
+    parser.register(sub, common).set_defaults(func=handler)
 
 
 def _max_replay(v):
@@ -94,7 +75,7 @@ def inputs_from_model(model_path: Path, det_path: Path | None) -> dict:
     return out
 
 
-def run(args, console) -> int:
+def handler(args, console) -> int:
     target = Path(args.target)
     if target.is_dir():
         if not is_session(target):
