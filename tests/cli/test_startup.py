@@ -7,6 +7,8 @@ heavy import slipping back onto the help path fails here whatever the load.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import subprocess
@@ -101,7 +103,12 @@ def test_the_probe_sees_a_heavy_import():
 
 
 def _help(parser, name):
-    return parser._subparsers._group_actions[0].choices[name].format_help()
+    """What ``tracelab NAME --help`` prints with this parser."""
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as e:
+        parser.parse_args([name, "--help"])
+    assert e.value.code == 0
+    return out.getvalue()
 
 
 def test_a_command_without_parser_module_registers_from_its_handler_module(monkeypatch):
