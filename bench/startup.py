@@ -60,14 +60,18 @@ def main(argv=None) -> int:
     ap.add_argument("--run", action="store_true", help="also time one cold `tracelab run` on the bundled sample")
     a = ap.parse_args(argv)
 
-    variants = [("this", os.environ.get("PYTHONPATH"))]
+    here = os.environ.get("PYTHONPATH")
+    variants = [("this", os.pathsep.join(str(Path(p).resolve()) for p in here.split(os.pathsep)) if here else None)]
     if a.baseline:
         variants.insert(0, ("baseline", str(Path(a.baseline).resolve())))
     times = {(v, c): [] for v, _ in variants for c, _ in CASES}
-    for _ in range(a.n):
-        for c, args in CASES:
-            for v, src in variants:
-                times[v, c].append(once(args, _env(src)))
+    # every interpreter starts in an empty directory: ``-m``/``-c`` put the working directory
+    # first on sys.path, so a checkout there would shadow PYTHONPATH
+    with tempfile.TemporaryDirectory() as empty:
+        for _ in range(a.n):
+            for c, args in CASES:
+                for v, src in variants:
+                    times[v, c].append(once(args, _env(src), cwd=empty))
     if a.run:
         for v, src in variants:
             with tempfile.TemporaryDirectory() as d:
