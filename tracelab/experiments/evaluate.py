@@ -2,7 +2,7 @@
 
 Trains on one simulated set and tests on a separate one (a different seed), then reports
 Table I (timings) beside the paper's numbers, clustering purity / ARI, final accuracy and
-per-class classification times (NOTES.md item 8), the same figures for a plain baseline
+per-class classification times (docs/method.md §8), the same figures for a plain baseline
 (nearest cluster mean by Euclidean distance over the prefix), and optional Fig. 7-style
 histograms. Several parameterisations (``along="time"`` and ``"arc"``) can be run side by
 side on the same data.
@@ -18,7 +18,7 @@ import numpy as np
 
 from tracelab.method import stages
 from tracelab.method.classify import OnlineClassifier, classify_tracks
-from tracelab.method.gp.fit import fit
+from tracelab.method.gp.fit import warm_up as warm_up_kernels
 from tracelab.method.model import TrafficModel
 from tracelab.pipeline import chain
 from tracelab.pipeline.report import score as score_tracks
@@ -71,14 +71,11 @@ def online_step_times(model: TrafficModel, tracks, n_tracks: int = 50, rule: str
 
 
 def _warm_up() -> None:
-    """Import scikit-learn and load the GP kernels (numba's cache) before anything is timed:
-    Table I compares the computations, not a process's start-up (MATLAB's start-up is not in
-    the paper's figures either). The cold-start cost of a whole run is measured by
+    """Load the GP kernels (numba's cache, or compile them) before anything is timed: Table I
+    compares the computations, not a process's start-up (MATLAB's start-up is not in the
+    paper's figures either). The cold-start cost of a whole run is measured by
     ``bench/run.py``."""
-    import sklearn.cluster  # noqa: F401  # lazy: scikit-learn (about 1 s) is loaded here on purpose, before the timings
-
-    t = np.linspace(0.0, 1.0, 8)[None, :]
-    fit(t, np.sin(t), np.ones_like(t, dtype=bool))
+    warm_up_kernels(background=False)
 
 
 def _finite(x):
