@@ -72,6 +72,7 @@ def _heavy(modules):
         (["evaluate", "--help"], 0),
         (["classify", "--help"], 0),
         (["view", "--help"], 0),
+        (["predict", "--help"], 0),
         (["classify"], 2),  # missing arguments
         (["simulate", "--no-such-flag"], 2),
     ],

@@ -36,8 +36,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from tracelab import ingest
-from tracelab.cli.commands import HELP
-from tracelab.cli.commands.run import add_ingest_options, ingest_options_from_args
+from tracelab.cli.commands.run import ingest_options_from_args
+from tracelab.cli.parsers import predict as parser
 from tracelab.errors import InputError, UsageError
 from tracelab.method import stages
 from tracelab.method.predict import DEFAULT_HORIZONS, STATUS_NAMES, Predictor, horizon_limit
@@ -49,24 +49,8 @@ VERSION = 1
 
 
 def register(sub, common) -> None:
-    p = sub.add_parser(
-        "predict", parents=[common],
-        help=HELP["predict"],
-        description="Replay every track of LOG frame by frame through the multimodal trajectory predictor of a traffic "
-        "model (a model.npz or a session directory) and write OUT/predictions.parquet (one row per observation, mode "
-        "and horizon).",
-    )
-    p.add_argument("log", metavar="LOG", help="the log to predict")
-    p.add_argument("--model", required=True, metavar="MODEL_OR_SESSION", help="model.npz or session directory")
-    p.add_argument("--horizons", default=None, metavar="S[,S...]",
-                   help="horizons in seconds (default 0.5,1,...,3, those within the model's span)")
-    p.add_argument("--modes", type=int, default=6, help="at most this many modes per observation (1..6, default 6)")
-    p.add_argument("--every", type=float, default=0.0, metavar="S", help="predict at most every S seconds per track (default: every frame)")
-    p.add_argument("--out", default="tracelab-predict", metavar="DIR", help="output directory (default ./tracelab-predict)")
-
-    add_ingest_options(p)
-    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    p.set_defaults(func=handler)
+    """Add the ``predict`` parser (:mod:`tracelab.cli.parsers.predict`) with this module's handler."""
+    parser.register(sub, common).set_defaults(func=handler)
 
 
 def parse_horizons(text):
