@@ -9,6 +9,7 @@ default is written; every caller that wants the paper's time grid passes ``along
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 from tracelab.data.grid import ALONG, Grid
@@ -53,6 +54,10 @@ class Params:
     def __post_init__(self):
         if self.along not in ALONG:
             raise UsageError(f"along must be one of {', '.join(ALONG)}, not {self.along!r}")
+        for name in ("horizon", "rate"):  # checked whatever the alignment: a nonsense value is never ignored
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise UsageError(f"{name} must be a positive number of {'seconds' if name == 'horizon' else 'points per second'} (got {v!r})")
         if self.k is not None and self.k < 1:
             raise UsageError(f"k must be at least 1, not {self.k}")
         if not (self.k_min >= 2 and self.k_max >= self.k_min):
