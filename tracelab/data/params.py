@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 
 from tracelab.data.grid import ALONG, Grid
@@ -56,7 +57,7 @@ class Params:
             raise UsageError(f"along must be one of {', '.join(ALONG)}, not {self.along!r}")
         for name in ("horizon", "rate"):  # checked whatever the alignment: a nonsense value is never ignored
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (math.isfinite(v) and v > 0):
                 raise UsageError(f"{name} must be a positive number of {'seconds' if name == 'horizon' else 'points per second'} (got {v!r})")
         if self.k is not None and self.k < 1:
             raise UsageError(f"k must be at least 1, not {self.k}")
