@@ -189,7 +189,7 @@ def main(argv=None) -> int:
     work = Path(a.keep or tempfile.mkdtemp(prefix="tracelab-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(ROOT))
-    from tracelab.pipeline.core import sample_logs
+    from tracelab.pipeline.inputs import sample_logs
 
     sample = sample_logs()
     print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; python {sys.version.split()[0]}")

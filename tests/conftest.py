@@ -12,12 +12,29 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE_LOGS = ROOT / "sample_logs"
+
+
+def tracelab_cli(*args, env=None, cwd=None, check=None, timeout=300):
+    """``python -m tracelab ARGS`` in a fresh process running this clone's code (PYTHONPATH),
+    with no crash-test hook unless ``env`` sets ``TRACELAB_DEBUG_HOOK``; with ``check``, the
+    exit code is asserted (stdout/stderr tails in the message)."""
+    e = dict(os.environ)
+    e.pop("TRACELAB_DEBUG_HOOK", None)
+    e.update(env or {})
+    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-m", "tracelab", *map(str, args)], capture_output=True, text=True, env=e,
+                       cwd=cwd, timeout=timeout)
+    if check is not None:
+        assert r.returncode == check, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
+    return r
 
 
 def main_clone(root: Path) -> Path | None:

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from tests.conftest import tracelab_cli
 from tracelab.data.detections import Detections
 from tracelab.ingest.tableio import write_detections
 from tracelab.synth.simulate import simulate
@@ -21,12 +19,7 @@ COLUMNS = ["source", "track_id", "t", "horizon_s", "mode", "movement", "weight",
 
 
 def tl(*args, check=None):
-    e = dict(os.environ)
-    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
-    r = subprocess.run([sys.executable, "-m", "tracelab", *map(str, args)], capture_output=True, text=True, env=e, timeout=600, check=False)
-    if check is not None:
-        assert r.returncode == check, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
-    return r
+    return tracelab_cli(*args, check=check, timeout=600)
 
 
 @pytest.fixture(scope="module")

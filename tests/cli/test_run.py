@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from tests.conftest import tracelab_cli
 from tracelab.ingest.tableio import write_detections, write_labels
 from tracelab.method.model import load_model
 from tracelab.session.files import hash_file
@@ -27,16 +28,7 @@ DETERMINISTIC = ("detections.parquet", "tracks.parquet", "trajectories.parquet",
                  "classifications.parquet", "final.parquet", "labels.parquet", "report.json")
 
 
-def tl(*args, env=None, cwd=None, check=None):
-    e = dict(os.environ)
-    e.pop("TRACELAB_DEBUG_HOOK", None)
-    e.update(env or {})
-    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
-    r = subprocess.run([sys.executable, "-m", "tracelab", *map(str, args)], capture_output=True, text=True, env=e,
-                       cwd=cwd, timeout=300)
-    if check is not None:
-        assert r.returncode == check, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
-    return r
+tl = tracelab_cli
 
 
 @pytest.fixture(scope="module")

@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 import tracelab
+from tests.conftest import tracelab_cli
 from tracelab.errors import UsageError
 from tracelab.ingest.tableio import write_detections, write_labels
 from tracelab.synth.simulate import simulate
@@ -36,8 +37,7 @@ def _env(hook=None):
 
 
 def tl(*args, hook=None):
-    return subprocess.run([sys.executable, "-m", "tracelab", *map(str, args)], capture_output=True, text=True,
-                          env=_env(hook), timeout=300)
+    return tracelab_cli(*args, env={"TRACELAB_DEBUG_HOOK": hook} if hook else None)
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ from tracelab.data.detections import Report
 from tracelab.errors import UsageError
 from tracelab.pipeline.chain import TestResult, TrainResult
 from tracelab.session.tables import replay_from_table
-from tracelab.sinks.rerun.inputs import TrainInput, coerce
-from tracelab.sinks.rerun.record import VideoInput, write_recording
+from tracelab.sinks.rerun.inputs import TrainInput, VideoInput, coerce
+from tracelab.sinks.rerun.writer import write_recording
 
 __all__ = ["results_for_record", "session_inputs", "session_units", "session_video", "write_session_recording"]
 

@@ -36,7 +36,7 @@ from tracelab.method.stages import Params
 from tracelab.pipeline import chain
 from tracelab.pipeline.recording import session_inputs
 from tracelab.session.directory import Session, is_session
-from tracelab.sinks.rerun.record import DEFAULT_MAX_REPLAY, TestInput, write_recording
+from tracelab.sinks.rerun import DEFAULT_MAX_REPLAY, TestInput, write_recording
 
 
 def register(sub, common) -> None:
