@@ -469,3 +469,73 @@ def test_decode_errors_are_counted_not_printed(tmp_path, synth, capfd):
     assert s["warnings"] and err == ""  # nothing leaked from FFmpeg
     if s["decode_errors"]:
         assert any("decoder reported" in w for w in s["warnings"])
+
+
+def _by_track(det: Detections) -> tuple:
+    """Rows in (track, time) order, as comparable arrays."""
+    o = np.lexsort((det.t, det.track_id.astype(str)))
+    return det.track_id[o].astype(str), det.t[o], det.x[o], det.y[o], det.source[o].astype(str)
+
+
+def _assert_same(a: Detections, b: Detections) -> None:
+    ra, rb = _by_track(a), _by_track(b)
+    assert len(a) == len(b)
+    np.testing.assert_array_equal(ra[0], rb[0])  # ids included
+    for u, v in zip(ra[1:], rb[1:]):
+        np.testing.assert_array_equal(u, v)
+
+
+def _chunked_equals_whole(path, sizes):
+    whole = video.read(path)
+    assert whole.summary["tracks"] >= 2
+    for n in sizes:
+        gen = video.iter_chunks(path, chunk_frames=n)
+        parts = []
+        while True:
+            try:
+                parts.append(next(gen))
+            except StopIteration as stop:
+                summary = stop.value
+                break
+        assert len(parts) >= 2, n
+        # a track is emitted once, whole: no id in two chunks
+        ids = [set(p.track_id.astype(str)) for p in parts]
+        assert sum(map(len, ids)) == len(set().union(*ids))
+        _assert_same(Detections.concat(parts), whole.detections)
+        assert {k: v for k, v in summary.items()} == whole.summary
+    return whole
+
+
+def test_chunked_video_equals_whole_synthetic(tmp_path):
+    """Streaming keeps the tracker's state across chunks: the ids (and every row) are the
+    same whatever the chunk size (issue 14: an earlier attempt renumbered ids per chunk)."""
+    from tracelab.synth.simulate import simulate
+
+    path = tmp_path / "traffic.avi"
+    sim = simulate(12, seed=5, approaches=4, realistic=True)
+    render_video(path, sim, size=(320, 240), bounds=(-30, 30, -22.5, 22.5), fps=20, duration=25, seed=5)
+    whole = _chunked_equals_whole(path, (1, 7, 60))
+    assert whole.summary["tracks"] >= 5
+    assert sorted(set(whole.detections.track_id), key=int) == [str(i) for i in range(1, whole.summary["tracks"] + 1)]
+
+
+def test_chunked_video_equals_whole_real(real_file):
+    _chunked_equals_whole(real_file("car-detection.mp4"), (5, 50))
+
+
+def test_facade_streams_video_in_chunks(synth):
+    """The importer facade yields a video's tracks in chunks as they end (chunk_frames),
+    equal to the whole read, with the summary and warnings counted once."""
+    from tracelab import ingest
+
+    path, _ = synth
+    whole = video.read(path)
+    stream = ingest.iter_chunks(path, chunk_frames=5)
+    parts = list(stream)
+    assert len(parts) >= 2
+    _assert_same(Detections.concat(parts), whole.detections)
+    s = stream.summary
+    assert s["detections"] == len(whole.detections) and s["tracks"] == whole.summary["tracks"]
+    assert s["messages_read"] == whole.frames
+    with pytest.raises(UsageError, match="chunk_frames"):
+        list(ingest.iter_chunks(path, chunk_frames=0))

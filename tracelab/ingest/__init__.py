@@ -173,6 +173,8 @@ class Options:
         for k in LIMITS:
             if k in kw:
                 o.limits[k] = _positive(k, kw.pop(k), integer=True)
+        if "chunk_frames" in kw:
+            kw["chunk_frames"] = _positive("chunk_frames", kw["chunk_frames"], integer=True)
         for k in ("gate", "frame_rate", "fps"):
             if k in kw:
                 kw[k] = _positive(k, kw[k])
@@ -322,34 +324,38 @@ class ChunkStream:
             raise UsageError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
 
     def _video(self, path: Path) -> Iterator[Detections]:
+        """Tracks of a video, streamed: each chunk holds the tracks that ended in the last
+        ``chunk_frames`` frames (default 500), so memory is flat in the video's length; the
+        ids do not depend on the chunking (:func:`tracelab.ingest.video.iter_chunks`)."""
         vopts = dict(self.opts.extra)
         known = set(getattr(video, "DEFAULTS", {}))
         for k, v in self.opts.association.items():
             if k in known:
                 vopts.setdefault(k, v)
-        res = video.read(path, **vopts)
-        det = res.detections
-        vs = dict(res.summary or {})
-        self._summary.messages_read += int(vs.get("frames", vs.get("messages_read", 0)) or 0)
-        self._summary.detections += len(det)
-        self._summary.topics[path.name] = {
-            "topic": "",
-            "type": "video",
-            "messages": int(vs.get("frames", 0) or 0),
-            "detections": len(det),
-            "adapter": "video",
-        }
+        vopts["chunk_frames"] = vopts.get("chunk_frames") or video.CHUNK_FRAMES
+        gen = video.iter_chunks(path, **vopts)
+        n = 0
+        entry = self._summary.topics[path.name] = {"topic": "", "type": "video", "messages": 0, "detections": 0,
+                                                   "adapter": "video"}
+        while True:
+            try:
+                det = next(gen)
+            except StopIteration as stop:
+                vs = dict(stop.value or {})
+                break
+            n += len(det)
+            entry["detections"] = n
+            self._summary.detections += len(det)
+            self._summary.tracks += det.n_tracks()
+            yield det
+        self._summary.messages_read += int(vs.get("frames", 0) or 0)
+        entry["messages"] = int(vs.get("frames", 0) or 0)
         for w in vs.get("warnings", []) or []:
             self._summary.warn(str(w))
         units = vs.get("units")
         if isinstance(units, str):
             self._summary.units = {"t": "s", "x": units, "y": units}
-        elif isinstance(units, dict):
-            self._summary.units = dict(units)
         self._summary.extra.setdefault("video", {})[str(path)] = vs
-        if len(det):
-            self._summary.tracks += det.n_tracks()
-            yield det
 
 
 def source_labels(paths: list[Path]) -> dict[str, str]:

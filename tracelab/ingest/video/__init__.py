@@ -47,6 +47,7 @@ from tracelab.ingest.video.options import (
            open_capture,
 )
 from tracelab.ingest.video.reader import (
+           CHUNK_FRAMES,
            FrameBlobs,
            Stream,
            VideoResult,
@@ -55,5 +56,5 @@ from tracelab.ingest.video.reader import (
            read,
 )
 
-__all__ = ["VideoResult", "FrameBlobs", "read", "iter_frames_detections", "iter_chunks", "SUFFIXES", "DEFAULTS",
+__all__ = ["CHUNK_FRAMES", "VideoResult", "FrameBlobs", "read", "iter_frames_detections", "iter_chunks", "SUFFIXES", "DEFAULTS",
            "Clock", "Detector", "Stream", "check_options", "load_roi", "open_capture"]

@@ -23,7 +23,7 @@ from tracelab.ingest.video.options import (
     open_capture,
 )
 
-__all__ = ["VideoResult", "FrameBlobs", "Stream", "read", "iter_frames_detections", "iter_chunks"]
+__all__ = ["VideoResult", "FrameBlobs", "Stream", "read", "iter_frames_detections", "iter_chunks", "CHUNK_FRAMES"]
 
 
 @dataclass
@@ -144,8 +144,16 @@ class Stream:
             return np.column_stack([(b[:, 0] + b[:, 2]) / 2, b[:, 3]])
         return c
 
-    def to_output(self, det: Detections, payload: np.ndarray) -> tuple[Detections, np.ndarray, np.ndarray]:
-        """Drop stationary tracks, apply the homography; payload: box (4), anchor pixel (2)."""
+    def to_output(self, det: Detections, payload: np.ndarray,
+                  ended: dict[str, int] | None = None) -> tuple[Detections, np.ndarray, np.ndarray]:
+        """Drop stationary tracks, apply the homography; payload: box (4), anchor pixel (2).
+
+        Output ids are contiguous ("1", "2", ...; dropped tracks leave no gaps) and given
+        in the order the tracks ended: by ``ended[id]`` (the frame at which the associator
+        ended the track; absent: alive at the end of the video), then by the associator's
+        id.  A track is emitted whole once it has ended, so the ids do not depend on how
+        the stream is cut into chunks."""
+        ended = {} if ended is None else ended
         if len(det):
             keep = self._plausible(det.track_id, det.t, payload[:, 4:6])
             det, payload = det.take(keep), payload[keep]
@@ -153,9 +161,9 @@ class Stream:
         px = payload[:, 4:6]
         x, y = det.x, det.y
         ids = det.track_id
-        if len(det):  # contiguous output ids "1", "2", ... (dropped tracks leave no gaps)
+        if len(det):
             uniq, inv = np.unique(ids.astype(str), return_inverse=True)
-            order = np.argsort([int(u) for u in uniq])
+            order = sorted(range(uniq.size), key=lambda j: (ended.get(uniq[j], math.inf), int(uniq[j])))
             rank = np.empty(uniq.size, np.int64)
             rank[order] = np.arange(uniq.size)
             ids = np.array([str(self.next_id + r) for r in range(uniq.size)], dtype=object)[rank[inv]]
@@ -275,11 +283,26 @@ def _run(path, options, chunk_frames: int | None):
                 standing_since.pop(tid, None)
         return pos, pay[:, 6], pay[:, :4], speed
 
+    live: set[str] = set()  # confirmed tracks alive after the last frame
+    ended: dict[str, int] = {}  # confirmed track -> frame at which it ended (until emitted)
+
+    def emit(det: Detections, pay: np.ndarray):
+        out = st.to_output(det, pay, ended)
+        for tid in np.unique(det.track_id.astype(str)) if len(det) else ():
+            ended.pop(tid, None)
+            extent.pop(tid, None)
+            standing_since.pop(tid, None)
+        return out
+
     for fb in st.frames_blobs(predict):
         if assoc is None:
             assoc = st.associator()
         px = st.anchor(fb.centroids, fb.boxes)
         ids = assoc.step(fb.t, px, payload=np.column_stack([fb.boxes, px, fb.areas]))
+        now = set(assoc.live_ids())
+        for tid in live - now:
+            ended[tid] = fb.index
+        live = now
         for tid, (u, v) in zip(ids, px):
             if tid:
                 e = extent.get(tid)
@@ -290,18 +313,24 @@ def _run(path, options, chunk_frames: int | None):
         if chunk_frames and st.frames % chunk_frames == 0:
             det, pay = assoc.drain(with_payload=True)
             if len(det):
-                yield st.to_output(det, pay)
+                yield emit(det, pay)
     det, pay = assoc.finish(with_payload=True)
     if len(det) or not chunk_frames:
-        yield st.to_output(det, pay)
+        yield emit(det, pay)
     return st.summary(assoc)
 
 
-def iter_chunks(path, *, chunk_frames: int = 500, **options) -> Iterator[Detections]:
+#: frames between two chunks of :func:`iter_chunks` (and of the facade's video stream)
+CHUNK_FRAMES = 500
+
+
+def iter_chunks(path, *, chunk_frames: int = CHUNK_FRAMES, **options) -> Iterator[Detections]:
     """Yield :class:`Detections` of the tracks that ended, every ``chunk_frames`` frames.
 
-    Memory stays bounded by the live tracks.  The summary is the generator's return value
-    (``StopIteration.value``) for callers that drive it by hand.
+    Memory stays bounded by the live tracks.  The tracker keeps its state across chunks
+    and every track is emitted whole, once it has ended, so the concatenated chunks equal
+    :func:`read`'s detections (ids included) whatever ``chunk_frames`` is.  The summary is
+    the generator's return value (``StopIteration.value``) for callers that drive it by hand.
     """
     if int(chunk_frames) < 1:
         raise UsageError(f"chunk_frames must be >= 1 (got {chunk_frames})")
