@@ -197,3 +197,47 @@ def test_limits_are_options(tmp_path):
     assert rc == 0, err
     rc, _, err = _ingest(p, "--max-id-length", "0")
     assert rc == 2 and "max_id_length" in err and "Traceback" not in err
+
+
+def _gzip_csv_bomb(path: Path, n: int, row: bytes = b"0,a,0,0\n") -> Path:
+    """A gzip'd canonical CSV whose ``n`` decompressed bytes are one short row repeated
+    (deflate at level 9: about 1,000 to 1)."""
+    import zlib
+
+    c = zlib.compressobj(9, zlib.DEFLATED, 31)
+    block = (row * ((1 << 20) // len(row) + 1))[: 1 << 20]
+    with open(path, "wb") as f:
+        f.write(c.compress(b"t,track_id,x,y\n"))
+        for _ in range(n >> 20):
+            f.write(c.compress(block))
+        f.write(c.flush())
+    return path
+
+
+def test_gzip_csv_bomb_over_the_limit(tmp_path):
+    """1.5 MB of gzip, 1 GiB of CSV rows: decompressed by streaming and refused at the limit
+    (issue 14: the whole file used to be decompressed and parsed at once, 6.6 GB peak for a
+    quarter of it)."""
+    p = _gzip_csv_bomb(tmp_path / "bomb.csv.gz", GIB)
+    assert p.stat().st_size < 2_000_000
+    rc, rss, err = _ingest(p, "--max-decompressed-bytes", str(128 << 20))
+    assert rc == 2 and f"max_decompressed_bytes={128 << 20}" in err and "Traceback" not in err, err
+    assert rss < LIMIT_MB, rss
+
+
+def test_gzip_bomb_of_zeros_is_a_clean_error(tmp_path):
+    """A header and then 1 GiB of NUL bytes (no line end): a one-line error, bounded memory."""
+    p = _gzip_csv_bomb(tmp_path / "zeros.csv.gz", GIB, row=b"\0")
+    rc, rss, err = _ingest(p)
+    assert rc == 2 and "Traceback" not in err and len([ln for ln in err.splitlines() if ln.startswith("error")]) == 1, err
+    assert rss < LIMIT_MB, rss
+
+
+@pytest.mark.slow
+def test_gzip_csv_bomb_read_whole_with_flat_memory(tmp_path):
+    """The 1 GiB bomb under the default limit (2 GiB) is read whole, every row counted,
+    in bounded memory."""
+    p = _gzip_csv_bomb(tmp_path / "bomb.csv.gz", GIB)
+    rc, rss, err = _ingest(p, "--json")
+    assert rc == 0 and "Traceback" not in err, err
+    assert rss < LIMIT_MB, rss

@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import tracelab.ingest as ingest
-from tracelab.errors import InputError, UsageError
+from tracelab.errors import FormatError, InputError, UsageError
 
 
 def test_interaction_preset(tmp_path):
@@ -179,3 +179,59 @@ def test_whitespace_table_line_without_end_is_refused(tmp_path):
     p.write_text("0 1 1.0 2.0\n1 1 2.0 2.0\n2 1 " + "3" * (2 << 20) + " 2.0\n")
     with pytest.raises(FormatError, match="a line longer than"):
         ingest_open(p, frame_rate=10)
+
+
+def _compress(data: bytes, path, codec: str) -> None:
+    with pa.CompressedOutputStream(str(path), codec) as out:
+        out.write(data)
+
+
+@pytest.mark.parametrize("suffix,codec", [(".gz", "gzip"), (".bz2", "bz2"), (".zst", "zstd"), (".lz4", "lz4")])
+def test_compressed_csv_is_streamed_like_the_plain_one(tmp_path, suffix, codec):
+    """A compressed CSV goes through the same streaming reader as a plain one (any preset,
+    chunked), decompressed as it is read; its decompressed size is reported."""
+    rows = "".join(f"{k},{k % 7},{k * 0.5},{-k * 0.25}\n" for k in range(30_000))
+    data = ("t,track_id,x,y\n" + rows).encode()
+    plain = tmp_path / "d.csv"
+    plain.write_bytes(data)
+    comp = tmp_path / f"d.csv{suffix}"
+    _compress(data, comp, codec)
+    assert comp.stat().st_size < len(data)
+    stream = ingest.iter_chunks(comp, chunk_size=1024)
+    parts = list(stream)
+    assert len(parts) >= 2  # streamed in chunks, not read whole
+    got = ingest.open(comp, chunk_size=1024).detections
+    want = ingest.open(plain).detections
+    for col in ("t", "x", "y"):
+        np.testing.assert_array_equal(getattr(got, col), getattr(want, col))
+    assert got.track_id.tolist() == want.track_id.tolist()
+    assert stream.summary["inputs"][0]["decompressed_bytes"] == len(data)
+    # an interaction table, compressed, is read with its preset too
+    inter = tmp_path / f"i.csv{suffix}"
+    _compress(b"track_id,frame_id,timestamp_ms,x,y\n1,1,100,0,0\n1,2,200,1,0\n", inter, codec)
+    res = ingest.open(inter)
+    assert res.summary["inputs"][0]["preset"] == "interaction"
+    np.testing.assert_allclose(res.detections.t, [0.1, 0.2])
+
+
+def test_compressed_csv_cut_or_damaged_or_over_the_limit(tmp_path):
+    data = ("t,track_id,x,y\n" + "".join(f"{k},a,0,{k}.25\n" for k in range(5000))).encode()
+    # the compressed stream is whole but the CSV inside ends in the middle of a number
+    cut = tmp_path / "cut.csv.gz"
+    _compress(data[:-2], cut, "gzip")  # ...,4999.2
+    res = ingest.open(cut)
+    assert res.summary["rows_dropped"] == {"partial_final_row": 1}
+    assert len(res.detections) == 4999
+    # the compressed file itself cut: a one-line error, never a partial read passed as whole
+    whole = tmp_path / "w.csv.gz"
+    _compress(data, whole, "gzip")
+    trunc = tmp_path / "trunc.csv.gz"
+    trunc.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
+    with pytest.raises(FormatError, match="decompress"):
+        ingest.open(trunc)
+    # over the decompressed-size limit: refused, naming the option
+    with pytest.raises(InputError, match="max_decompressed_bytes=10000"):
+        ingest.open(whole, max_decompressed_bytes=10_000)
+    assert len(ingest.open(whole, max_decompressed_bytes=len(data)).detections) == 5000
+    with pytest.raises(UsageError, match="max_decompressed_bytes"):
+        ingest.open(whole, max_decompressed_bytes=0)

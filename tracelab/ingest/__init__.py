@@ -43,7 +43,9 @@ Options (keywords of :func:`open` / :func:`iter_chunks`):
   failing (damaged chunks skipped, the loss reported).
 * limits (:data:`LIMITS`): ``max_chunk_bytes`` (an MCAP / ROS 1 bag chunk or a Parquet
   column chunk once decompressed, 128 MiB), ``max_id_length`` (1024 characters),
-  ``max_tracks`` (500 000); a file over a limit is refused with the option to raise.
+  ``max_tracks`` (500 000), ``max_decompressed_bytes`` (a compressed table such as
+  ``log.csv.gz`` once decompressed, 2 GiB; it is streamed, never held whole); a file over
+  a limit is refused with the option to raise.
 * ``gate``, ``birth_hits``, ``death_misses``: association of id-less detections.
 * table options: ``preset`` (``canonical``, ``interaction``, ``frames``, ``columns``),
   ``columns`` (``{"t": .., "id": .., "x": .., "y": ..}``), ``time_unit`` (``s``, ``ms``,
@@ -78,6 +80,7 @@ from tracelab.errors import FormatError, InputError, UsageError
 from tracelab.ingest import mcap, rosbag, table, video
 from tracelab.ingest.mcap import MAGIC as MCAP_MAGIC
 from tracelab.ingest.summary import DEFAULT_CHUNK, Collector, Summary
+from tracelab.ingest.tableio import MAX_DECOMPRESSED_BYTES
 
 __all__ = ["open", "iter_chunks", "list_topics", "detect", "IngestResult", "Options", "ChunkStream", "FORMATS", "LIMITS",
            "KNOWN_OPTIONS", "TIME_MODES"]
@@ -99,6 +102,7 @@ LIMITS = {
     "max_chunk_bytes": 128 << 20,  # uncompressed bytes of one MCAP / ROS 1 bag chunk
     "max_id_length": 1024,  # characters of a track id or a source name
     "max_tracks": 500_000,  # distinct tracks of one ingest (~300 bytes of bookkeeping each)
+    "max_decompressed_bytes": MAX_DECOMPRESSED_BYTES,  # a compressed table (.csv.gz, ...) once decompressed
 }
 
 _CORE = ("topics", "time", "id_field", "json_fields", "distro", "salvage", "chunk_size", "format")

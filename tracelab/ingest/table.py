@@ -7,7 +7,7 @@ preset          columns                                                      tim
 =============== ============================================================ =========
 ``canonical``   ``t, track_id, x, y[, source]`` (tracelab's own, see         seconds
                 ``tracelab.ingest.tableio``: same schema and version check, but
-                streamed in batches; compressed CSV goes through tableio)
+                streamed in batches)
 ``interaction`` ``track_id, frame_id, timestamp_ms, x, y, ...`` (INTERACTION) ms
 ``frames``      no header, whitespace / tab separated ``frame id x y ...``   frames
                 (ETH/UCY-style, ``vtp-crossroad-DJI_0592.txt``), or a header
@@ -18,6 +18,10 @@ preset          columns                                                      tim
                 "y": ..}`` (``t`` may be a frame column with ``frame_rate``)
 =============== ============================================================ =========
 
+Text tables compressed as ``.gz``, ``.bz2``, ``.zst`` or ``.lz4`` (``log.csv.gz``) are read
+the same way, decompressed by streaming (never whole), at most ``max_decompressed_bytes``
+(2 GiB by default; more is refused: a decompression bomb costs neither memory nor hours).
+
 Frame numbers become seconds with ``frame_rate`` [Hz]; without it ``t`` stays in frames
 and ``summary["units"]["t"]`` says ``"frame"`` (with a warning). ``units`` names the
 position unit (default ``m``, ``px`` for the ``frames`` preset). When no preset fits, the
@@ -27,6 +31,7 @@ error names the columns found and the option to pass.
 from __future__ import annotations
 
 import builtins
+import io
 from pathlib import Path
 from typing import Iterator
 
@@ -39,12 +44,15 @@ import pyarrow.parquet as pq
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
 from tracelab.ingest.summary import Collector, Summary
-from tracelab.ingest.tableio import SCHEMA, SCHEMA_KEY, read_detections
+from tracelab.ingest.tableio import MAX_DECOMPRESSED_BYTES, SCHEMA, SCHEMA_KEY, DecompressedFile, is_compressed
 
 __all__ = ["read", "list_topics", "layout", "parse_mapping"]
 
 _UNIT = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 _BATCH = 200_000
+# bytes of CSV read per batch of ``chunk`` rows: short rows ("0,a,0,0", 8 bytes: a bomb's)
+# must not make a batch of millions of rows (its Python strings would take GBs)
+_ROW_BYTES = 16
 
 
 def _first_line_of(e: BaseException) -> str:
@@ -52,8 +60,15 @@ def _first_line_of(e: BaseException) -> str:
     return text.splitlines()[0].strip() if text else ""
 
 
-def _first_line(path: Path) -> str:
-    with builtins.open(path, "rb") as f:
+def _open_binary(path: Path, limits: dict | None):
+    """The table's bytes: the file, or its decompressed stream (:class:`DecompressedFile`)."""
+    if is_compressed(path):
+        return DecompressedFile(path, (limits or {}).get("max_decompressed_bytes", MAX_DECOMPRESSED_BYTES))
+    return builtins.open(path, "rb")
+
+
+def _first_line(path: Path, limits: dict | None = None) -> str:
+    with _open_binary(path, limits) as f:
         raw = f.read(65536)
     try:
         text = raw.decode("utf-8-sig")
@@ -129,7 +144,7 @@ def layout(path: Path, fmt: str, opts) -> dict:
         delim, header = None, True
         _check_schema_version(path, schema)
     else:
-        line = _first_line(path)
+        line = _first_line(path, getattr(opts, "limits", None))
         delim = _delimiter(line, topt.get("delimiter"))
         fields = [f.strip().strip('"') for f in (line.split(delim) if delim else line.split())]
         header = not all(_is_number(f) for f in fields if f)
@@ -276,8 +291,9 @@ def _check_lengths(arr, max_len: int, path: Path, name: str) -> None:
                          "(raise it with --ingest-option max_id_length=N if genuine)")
 
 
-def _batches(path: Path, lay: dict, chunk: int, limits: dict) -> Iterator[dict]:
-    """Yield dicts of numpy columns t, id, x, y[, source]."""
+def _batches(path: Path, lay: dict, chunk: int, limits: dict, src=None) -> Iterator[dict]:
+    """Yield dicts of numpy columns t, id, x, y[, source]; ``src``: the open (decompressed)
+    byte stream of a compressed text table."""
     wanted = {k: lay[k] for k in ("t", "id", "x", "y", "source") if lay.get(k)}
     if lay["kind"] == "parquet":
         strings = [wanted[k] for k in ("id", "source") if k in wanted]
@@ -293,8 +309,11 @@ def _batches(path: Path, lay: dict, chunk: int, limits: dict) -> Iterator[dict]:
         for k in ("t", "x", "y"):
             types.setdefault(wanted[k], pa.float64())
         reader = pacsv.open_csv(
-            path,
-            read_options=pacsv.ReadOptions(block_size=int(min(16 << 20, max(1 << 16, chunk * 48)))),
+            path if src is None else src,
+            # a Python stream (decompressed) is read on this thread: a background reader
+            # calling into Python could outlive the interpreter (a crash at exit)
+            read_options=pacsv.ReadOptions(block_size=int(min(16 << 20, max(1 << 16, chunk * _ROW_BYTES))),
+                                           use_threads=src is None),
             parse_options=pacsv.ParseOptions(delimiter=lay["delimiter"]),
             convert_options=pacsv.ConvertOptions(column_types=types, include_columns=list(dict.fromkeys(wanted.values())), strings_can_be_null=False),
         )
@@ -304,7 +323,8 @@ def _batches(path: Path, lay: dict, chunk: int, limits: dict) -> Iterator[dict]:
     # whitespace-separated text (with or without a header line)
     idx = {k: lay["names"].index(v) for k, v in wanted.items()}
     delim = lay["delimiter"]
-    with builtins.open(path, "r", encoding="utf-8-sig") as raw:
+    text = builtins.open(path, "r", encoding="utf-8-sig") if src is None else io.TextIOWrapper(io.BufferedReader(src), encoding="utf-8-sig")
+    with text as raw:
         f = _bounded_lines(raw, path, _MAX_LINE)
         if lay["header"]:
             for line in f:
@@ -362,25 +382,6 @@ def _parse_text(lines: list[str], idx: dict, delim, path) -> dict:
     return out
 
 
-_COMPRESSED = (".gz", ".bz2", ".zst", ".lz4")
-
-
-def _read_compressed(path: Path, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
-    """A compressed canonical CSV, read whole through ``tracelab.ingest.tableio``."""
-    det = read_detections(path)
-    summary.inputs[-1]["preset"] = "canonical"
-    base = opts.label_for(path)
-    tstat = summary.topic(base, "", "table:canonical", "canonical")
-    summary.messages_read += len(det)
-    tstat["messages"] += len(det)
-    src = det.source.astype(str)
-    for s in np.unique(src).tolist() if len(det) else []:
-        m = src == s
-        name = s or base
-        ts = tstat if name == base else summary.topic(name, "", "table:canonical", "canonical")
-        yield collector.add_arrays(name, ts, det.t[m], det.track_id[m], det.x[m], det.y[m], opts.table.get("nonfinite", "error"), str(path))
-
-
 def _ends_inside_a_line(path: Path) -> bool:
     """Whether a text table's last byte is not a line end (the file was cut)."""
     size = path.stat().st_size
@@ -391,10 +392,10 @@ def _ends_inside_a_line(path: Path) -> bool:
         return f.read(1) not in (b"\n", b"\r")
 
 
-def _without_partial_last_row(path: Path, lay: dict, batches, summary: Summary) -> Iterator[dict]:
+def _without_partial_last_row(path: Path, lay: dict, batches, summary: Summary, src=None) -> Iterator[dict]:
     """The batches, the last row dropped (and counted) when a text table ends inside it: a
-    file cut mid-row can end inside a number that still parses (``12.3`` of ``12.34``)."""
-    cut = lay["kind"] != "parquet" and _ends_inside_a_line(path)
+    file cut mid-row can end inside a number that still parses (``12.3`` of ``12.34``).
+    ``src``: the decompressed stream of a compressed table (its last byte tells)."""
     prev = None
     for b in batches:
         if prev is not None:
@@ -402,6 +403,12 @@ def _without_partial_last_row(path: Path, lay: dict, batches, summary: Summary) 
         prev = b
     if prev is None:
         return
+    if lay["kind"] == "parquet":
+        cut = False
+    elif src is not None:
+        cut = src.last_byte not in (b"\n", b"\r")
+    else:
+        cut = _ends_inside_a_line(path)
     if cut and len(prev["t"]):
         prev = {k: v[:-1] for k, v in prev.items()}
         summary.drop("partial_final_row")
@@ -411,9 +418,6 @@ def _without_partial_last_row(path: Path, lay: dict, batches, summary: Summary) 
 
 def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
     path = Path(path)
-    if path.suffix.lower() in _COMPRESSED:
-        yield from _read_compressed(path, opts, summary, collector)
-        return
     lay = layout(path, fmt, opts)
     summary.inputs[-1]["preset"] = lay["preset"]
     summary.units = {"t": lay["units_t"], "x": lay["units_xy"], "y": lay["units_xy"]}
@@ -423,8 +427,10 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
     tstat = summary.topic(base, "", f"table:{lay['preset']}", lay["preset"])
     nonfinite = opts.table.get("nonfinite", "error")
     row0 = 0
+    raw = _open_binary(path, opts.limits) if lay["kind"] != "parquet" and is_compressed(path) else None
+    batches = _batches(path, lay, max(1024, opts.chunk_size), opts.limits, raw)
     try:
-        for b in _without_partial_last_row(path, lay, _batches(path, lay, max(1024, opts.chunk_size), opts.limits), summary):
+        for b in _without_partial_last_row(path, lay, batches, summary, raw):
             n = len(b["t"])
             summary.messages_read += n
             tstat["messages"] += n
@@ -446,6 +452,12 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
         raise
     except Exception as e:  # pyarrow parse errors etc.: one line
         raise FormatError(f"{path}: cannot parse the table ({type(e).__name__}: {_first_line_of(e)})") from None
+    finally:
+        if raw is not None:
+            batches.close()
+            raw.close()
+    if raw is not None:
+        summary.inputs[-1]["decompressed_bytes"] = raw.total
 
 
 def list_topics(path: Path, fmt: str, opts) -> list[dict]:

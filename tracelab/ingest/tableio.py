@@ -26,6 +26,7 @@ sidecar is ``OUT`` with its suffix replaced by ``.labels.csv``: ``sim.parquet`` 
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -50,6 +51,9 @@ __all__ = [
     "read_labels",
     "labels_path_for",
     "find_labels",
+    "DecompressedFile",
+    "is_compressed",
+    "MAX_DECOMPRESSED_BYTES",
 ]
 
 SCHEMA = "detections/1"
@@ -59,6 +63,61 @@ _ARROW_SCHEMA = pa.schema(
     [("t", pa.float64()), ("track_id", pa.string()), ("x", pa.float64()), ("y", pa.float64()), ("source", pa.string())]
 )
 _COMPRESSION = (".gz", ".bz2", ".zst", ".lz4")
+_CODECS = {".gz": "gzip", ".bz2": "bz2", ".zst": "zstd", ".lz4": "lz4"}
+#: default bound on the decompressed bytes of one compressed table (a gzip bomb of a few MB
+#: could otherwise expand to many GB: read by streaming, it costs time, not memory)
+MAX_DECOMPRESSED_BYTES = 2 << 30
+
+
+def is_compressed(path) -> bool:
+    """Whether ``path`` ends in a compression suffix (.gz, .bz2, .zst, .lz4)."""
+    return Path(path).suffix.lower() in _COMPRESSION
+
+
+class DecompressedFile(io.RawIOBase):
+    """The decompressed bytes of a ``.gz``/``.bz2``/``.zst``/``.lz4`` file, streamed (never
+    held whole), refusing to yield more than ``limit`` bytes (:class:`InputError` naming
+    the option ``max_decompressed_bytes``).  ``total`` counts the bytes read so far;
+    ``last_byte`` is the last one (to tell a file cut inside its last row)."""
+
+    def __init__(self, path, limit: int = MAX_DECOMPRESSED_BYTES):
+        super().__init__()
+        self.path = Path(path)
+        self.limit = int(limit)
+        self.total = 0
+        self.last_byte = b""
+        codec = _CODECS[self.path.suffix.lower()]
+        try:
+            self._raw = pa.OSFile(str(self.path), "rb")
+        except (OSError, pa.ArrowInvalid) as e:
+            raise InputError(f"{self.path}: cannot open ({e})") from None
+        self._stream = pa.CompressedInputStream(self._raw, codec)
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        try:
+            data = self._stream.read(min(len(b), self.limit + 1 - self.total))
+        except (OSError, pa.ArrowInvalid) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise FormatError(f"{self.path}: cannot decompress after {self.total} bytes (damaged or cut?): {first}") from None
+        k = len(data)
+        if k:
+            self.total += k
+            if self.total > self.limit:
+                raise InputError(f"{self.path}: decompresses to more than {self.limit} bytes, over the limit "
+                                 f"max_decompressed_bytes={self.limit} (a decompression bomb? raise it with "
+                                 "--ingest-option max_decompressed_bytes=N if genuine)")
+            b[:k] = data
+            self.last_byte = data[-1:]
+        return k
+
+    def close(self) -> None:
+        if not self.closed:
+            self._stream.close()
+            self._raw.close()
+        super().close()
 
 
 def table_format(path) -> str:
@@ -143,7 +202,7 @@ def write_detections(path, det: Detections, fmt: str | None = None) -> Path:
     else:
         low = path.name.lower()
         if low.endswith(_COMPRESSION):
-            codec = {".gz": "gzip", ".bz2": "bz2", ".zst": "zstd", ".lz4": "lz4"}[Path(low).suffix]
+            codec = _CODECS[Path(low).suffix]
             with pa.CompressedOutputStream(str(path), codec) as out:
                 pacsv.write_csv(tbl, out)
         else:
@@ -151,9 +210,10 @@ def write_detections(path, det: Detections, fmt: str | None = None) -> Path:
     return path
 
 
-def read_detections(path, fmt: str | None = None) -> Detections:
+def read_detections(path, fmt: str | None = None, max_decompressed_bytes: int = MAX_DECOMPRESSED_BYTES) -> Detections:
     """Read a canonical detections table; ``fmt`` ``"csv"`` or ``"parquet"``, by default
-    from the suffix.
+    from the suffix.  A compressed CSV is decompressed by streaming, at most
+    ``max_decompressed_bytes`` (:class:`InputError` beyond).
 
     Raises :class:`InputError` if the file does not exist and :class:`FormatError` if it
     cannot be decoded or lacks the canonical columns.
@@ -174,7 +234,12 @@ def read_detections(path, fmt: str | None = None) -> Detections:
                 column_types={"track_id": pa.string(), "source": pa.string(), "t": pa.float64(), "x": pa.float64(), "y": pa.float64()},
                 strings_can_be_null=False,
             )
-            tbl = pacsv.read_csv(path, convert_options=opts)
+            if is_compressed(path):
+                with DecompressedFile(path, max_decompressed_bytes) as f:
+                    # read on this thread (a background reader must not call into Python)
+                    tbl = pacsv.read_csv(f, read_options=pacsv.ReadOptions(use_threads=False), convert_options=opts)
+            else:
+                tbl = pacsv.read_csv(path, convert_options=opts)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError, OSError) as e:
         if isinstance(e, FileNotFoundError):
             raise InputError(f"{path}: no such file") from e

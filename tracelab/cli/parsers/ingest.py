@@ -31,6 +31,8 @@ def register(sub, common) -> argparse.ArgumentParser:
     p.add_argument("--max-chunk-bytes", type=int, default=None, metavar="N",
                    help="refuse MCAP / bag chunks and Parquet column chunks larger than this once decompressed (default 128 MiB)")
     p.add_argument("--max-id-length", type=int, default=None, metavar="N", help="refuse track ids / sources longer than this (default 1024)")
+    p.add_argument("--max-decompressed-bytes", type=int, default=None, metavar="N",
+                   help="refuse a compressed table (.csv.gz, .bz2, .zst, .lz4) larger than this once decompressed (default 2 GiB)")
     p.add_argument("--max-tracks", type=int, default=None, metavar="N", help="refuse more distinct tracks than this (default 500000)")
     p.add_argument("--format", dest="input_format", default=None, help="force the input format (mcap, bag, rosbag2, rosbag2-storage, table, parquet, video)")
     g = p.add_argument_group("tables")
