@@ -58,7 +58,7 @@ def _write(out: Path, fmt: str, sim, opts: dict) -> None:
     if out.exists():
         shutil.rmtree(out) if out.is_dir() else out.unlink()
     writers.get_writer(fmt)(out, sim, **opts)
-    write_labels(labels_path_for(out), sim.labels)
+    writers.atomic_output(labels_path_for(out), sim.labels, write=write_labels)
 
 
 def make(out_dir: Path) -> list[Path]:

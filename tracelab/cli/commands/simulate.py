@@ -76,7 +76,7 @@ def handler(args, console) -> int:
     labels_path = labels_path_for(out)
     try:
         write(out, sim)
-        write_labels(labels_path, sim.labels)
+        writers.atomic_output(labels_path, sim.labels, write=write_labels)
     except OSError as e:
         raise UsageError(f"cannot write {e.filename or out}: {e.strerror or e}") from e
 
