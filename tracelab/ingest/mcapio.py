@@ -5,7 +5,8 @@
   checked; a chunk that fails raises :class:`ChunkDamage` and the reader can go on with
   the next one.
 * :func:`chunk_records`: the Schema, Channel and Message records of decompressed chunk data
-  (parsed by ``mcap.records``), lazily, each record's length checked against its body.
+  (messages cut from the buffer with ``struct``, schemas and channels parsed by
+  ``mcap.records`` from their own bodies), lazily, each record's length checked.
 * :func:`footer_index`: the summary section located from the footer (chunk offsets,
   schemas, channels, statistics) for a salvage that must jump past damage.
 * :func:`summary_crc_ok`: the footer's summary CRC checked over the file's bytes.
@@ -37,6 +38,8 @@ MAGIC = b"\x89MCAP0\r\n"
 _FOOTER = struct.Struct("<BQQQI")  # opcode, length (20), summary_start, summary_offset_start, summary_crc
 _BLOCK = 1 << 20
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_OP_MESSAGE, _OP_CHANNEL, _OP_SCHEMA = int(Opcode.MESSAGE), int(Opcode.CHANNEL), int(Opcode.SCHEMA)
 
 #: what the ``mcap`` readers (and the decompressors) raise on damaged bytes
 READ_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, IndexError, OverflowError, MemoryError,
@@ -88,33 +91,36 @@ def chunk_data(chunk: Chunk, max_bytes: int) -> bytes:
 
 def chunk_records(data: bytes) -> Iterator[Schema | Channel | Message]:
     """Schema, Channel and Message records of decompressed chunk ``data``, in order; other
-    records are skipped. Raises :class:`ChunkDamage` on a record that does not fit its body."""
-    stream = ReadDataStream(io.BytesIO(data))
+    records are skipped. Raises :class:`ChunkDamage` on a record that does not fit its body.
+
+    Message records (nearly all of a chunk) are cut straight from the buffer with one
+    ``struct`` call (channel id, sequence, log and publish time, then the data): the
+    ``mcap`` library's stream reader costs about eight Python calls a record (measured on
+    ``sample_logs/intersection.mcap``, best of 7: 152k -> 193k detections per CPU-second).
+    Schema and Channel records (a few per file) are parsed by ``mcap.records`` from their
+    own body, so that no field can run past it."""
     end = len(data)
+    pos = 0
+    head = _RECORD_HEAD.unpack_from
+    msg = _MESSAGE_HEAD.unpack_from
     try:
-        while stream.count < end:
-            op, length = _RECORD_HEAD.unpack(stream.read(9))
-            start = stream.count
-            if start + length > end:
+        while pos < end:
+            if pos + 9 > end:
+                raise ChunkDamage(f"a record header runs past the end of its chunk ({end - pos} bytes left)")
+            op, length = head(data, pos)
+            start = pos + 9
+            pos = start + length
+            if pos > end:
                 raise ChunkDamage(f"a record of {length} bytes runs past the end of its chunk")
-            if op == Opcode.MESSAGE:
+            if op == _OP_MESSAGE:
                 if length < 22:
                     raise ChunkDamage(f"a message record of {length} bytes is shorter than its header")
-                rec = Message.read(stream, length)
-            elif op == Opcode.CHANNEL:
-                rec = Channel.read(stream)
-            elif op == Opcode.SCHEMA:
-                rec = Schema.read(stream)
-            else:
-                if length:
-                    stream.read(length)
-                continue
-            used = stream.count - start
-            if used > length:
-                raise ChunkDamage(f"a {type(rec).__name__} record's fields run past its {length}-byte body")
-            if used < length:
-                stream.read(length - used)
-            yield rec
+                channel_id, sequence, log_time, publish_time = msg(data, start)
+                yield Message(channel_id=channel_id, sequence=sequence, log_time=log_time, publish_time=publish_time,
+                              data=data[start + 22 : pos])
+            elif op == _OP_CHANNEL or op == _OP_SCHEMA:
+                stream = ReadDataStream(io.BytesIO(data[start:pos]))
+                yield Channel.read(stream) if op == _OP_CHANNEL else Schema.read(stream)
     except READ_ERRORS as e:
         raise ChunkDamage(f"broken record inside a chunk ({type(e).__name__})") from None
 
