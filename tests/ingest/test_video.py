@@ -7,12 +7,12 @@ decoded by OpenCV.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from tests.conftest import real_path
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, TracelabError, UsageError
 from tracelab.ingest import video
@@ -26,7 +26,7 @@ from tracelab.ingest.homography import (
 from tracelab.ingest.video import Clock
 from tracelab.synth.videosim import render_video
 
-REAL = Path(__file__).parents[2] / ".." / "shared" / "data" / "real" / "car-detection.mp4"
+REAL = real_path("car-detection.mp4")  # found from a git worktree too (tests/conftest.py)
 
 # The cars in car-detection.mp4 (768x432, 12.5 fps, 377 frames), counted by eye from the
 # frames written as PNG: contact sheets of every 10th frame, then every 4th / 2nd frame
