@@ -55,5 +55,6 @@ class Trajectories:
                    cat("loglik"), cat("source"), cat("track_id"), extra)
 
     def hyper_median(self) -> tuple[np.ndarray, np.ndarray]:
-        """Online reconstruction hyperparameters: the median of the training fits (docs/method.md §7)."""
-        return np.median(self.theta, axis=0), np.median(self.sigma2, axis=0)
+        """Online reconstruction hyperparameters: the median of the training fits (docs/method.md §7, §21)."""
+        th = np.median(self.theta.mean(axis=1))
+        return np.full(self.theta.shape[1], th), np.median(self.sigma2, axis=0)
