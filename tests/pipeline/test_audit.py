@@ -136,12 +136,16 @@ def test_leave_one_out_distance_matches_refitting_without_the_track():
         members = np.flatnonzero(lab == k)
         rest = members[members != j]
         want = 0.0
+        # the weight of the cluster's own covariance against the pooled prior (method.md §22)
+        nu = m.params["prior_tracks"]
+        assert nu > 0
+        w = (members.size - 1) / (members.size - 1 + nu)
         for d in m.dim_index():
             V = v[members, d]
             S = np.cov(V, rowvar=False)
-            reg = m.cov[k, d] - S  # the model's regulariser
+            reg = m.cov[k, d] - w * S  # the model's regulariser and prior
             Vr = v[rest, d]
-            C = np.cov(Vr, rowvar=False) + reg
+            C = w * np.cov(Vr, rowvar=False) + reg
             r = v[j, d] - Vr.mean(axis=0)
             want += r @ np.linalg.solve(C, r)
         assert own[j] == pytest.approx(want, rel=1e-6)

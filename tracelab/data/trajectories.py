@@ -9,7 +9,7 @@ import numpy as np
 
 from tracelab.data.grid import Grid
 
-__all__ = ["Trajectories"]
+__all__ = ["Trajectories", "online_hyper"]
 
 
 @dataclass
@@ -56,5 +56,14 @@ class Trajectories:
 
     def hyper_median(self) -> tuple[np.ndarray, np.ndarray]:
         """Online reconstruction hyperparameters: the median of the training fits (docs/method.md §7, §21)."""
-        th = np.median(self.theta.mean(axis=1))
-        return np.full(self.theta.shape[1], th), np.median(self.sigma2, axis=0)
+        return online_hyper(self.theta, self.sigma2)
+
+
+def online_hyper(theta: np.ndarray, sigma2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The online filter's hyperparameters from per-track fits ``theta``, ``sigma2`` (B, 2):
+    theta pooled over the axes (the median of the per-track mean, one value for both; a
+    vehicle's acceleration noise does not follow the frame's axes), sigma2 the median per
+    axis (docs/method.md §7, §21)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    th = float(np.median(theta.mean(axis=1)))
+    return np.full(theta.shape[1], th), np.median(np.asarray(sigma2, dtype=np.float64), axis=0)

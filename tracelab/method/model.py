@@ -59,9 +59,13 @@ from tracelab.method.wasserstein import barycenter2
 MODEL_VERSION = 1
 MODEL_SCHEMA = "tracelab.model"
 
-__all__ = ["TrafficModel", "ArcState", "fit_model", "load_model", "MODEL_VERSION"]
+__all__ = ["TrafficModel", "ArcState", "fit_model", "shrink_to_pooled", "load_model", "MODEL_VERSION", "PRIOR_TRACKS"]
 
-_ARC_FIELDS = ("gate", "eps", "spacing", "length", "n", "speed", "gate_spec", "counts", "online_error")
+#: the weight, in tracks, of the pooled prior a movement's spread is shrunk towards
+#: (docs/method.md §22): a movement resting on clearly more tracks keeps its own spread
+PRIOR_TRACKS = 5.0
+
+_ARC_FIELDS = ("gate", "eps", "spacing", "length", "n", "speed", "gate_spec", "counts", "online_error", "entry")
 
 
 @dataclass
@@ -83,13 +87,15 @@ class ArcState:
     gate_spec: str | None = None
     counts: dict | None = None
     online_error: np.ndarray | None = None
+    entry: dict | None = None
     other: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """The JSON form stored in the model file (``meta["params"]["arc"]``)."""
         d = {"gate": self.gate.to_dict(), "eps": self.eps, "spacing": self.spacing, "length": self.length, "n": self.n}
         opt = {"speed": self.speed, "gate_spec": self.gate_spec, "counts": self.counts,
-               "online_error": None if self.online_error is None else np.asarray(self.online_error).tolist()}
+               "online_error": None if self.online_error is None else np.asarray(self.online_error).tolist(),
+               "entry": None if self.entry is None else {k: np.asarray(v).tolist() for k, v in self.entry.items()}}
         d.update({k: v for k, v in opt.items() if v is not None})
         d.update(self.other)
         return d
@@ -99,9 +105,14 @@ class ArcState:
         try:
             E = d.get("online_error")
             counts = d.get("counts")
+            en = d.get("entry")
+            if en is not None:
+                en = {"mean": np.asarray(en["mean"], dtype=np.float64).reshape(-1, 2),
+                      "cov": np.asarray(en["cov"], dtype=np.float64).reshape(-1, 2, 2),
+                      "n": np.asarray(en["n"], dtype=np.int64).reshape(-1)}
             return cls(Gate.from_dict(d["gate"]), d["eps"], d["spacing"], d["length"], d["n"], d.get("speed"),
                        d.get("gate_spec"), None if counts is None else dict(counts),
-                       None if E is None else np.asarray(E, dtype=np.float64),
+                       None if E is None else np.asarray(E, dtype=np.float64), en,
                        {k: v for k, v in d.items() if k not in _ARC_FIELDS})
         except (KeyError, TypeError, ValueError, AttributeError):
             raise ModelError("the model's arc-length state is incomplete; re-create it with tracelab run --along arc") from None
@@ -250,6 +261,27 @@ def _groups_by_start(start: np.ndarray, radius: float) -> np.ndarray:
     return group
 
 
+def shrink_to_pooled(cov: np.ndarray, counts: np.ndarray, prior_tracks: float, spatial: list[int]) -> np.ndarray:
+    """Movement covariances (K, D, N, N) from ``counts`` members each, shrunk towards the
+    pooled covariance of all movements with the weight of ``prior_tracks`` tracks:
+    ``S_c' = ((n_c - 1) S_c + nu S_0) / (n_c - 1 + nu)`` (the mean of an inverse-Wishart
+    posterior with prior scale S_0; docs/method.md §22). S_0 pools the within-movement
+    scatter of every movement; over the ``spatial`` dims (x, y) it is isotropic (the mean of
+    the x and y scatter, one shape for both: movements head every way, so a movement's
+    across-path spread lies in x for one and in y for another). A movement resting on a
+    few tracks is then no narrower than the data of the scene supports; one resting on
+    hundreds keeps its own spread."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if prior_tracks <= 0:
+        return cov
+    dof = np.maximum(np.asarray(counts, dtype=np.float64) - 1.0, 0.0)
+    pooled = np.einsum("k,kdnm->dnm", dof, cov) / max(dof.sum(), 1.0)
+    if len(spatial) > 1:
+        pooled[spatial] = pooled[spatial].mean(axis=0)
+    w = (dof / (dof + float(prior_tracks)))[:, None, None, None]
+    return w * cov + (1.0 - w) * pooled[None]
+
+
 def _chol(S: np.ndarray, what: str) -> np.ndarray:
     try:
         return np.linalg.cholesky(S)
@@ -274,6 +306,7 @@ def fit_model(
     min_members: int = 2,
     extra_cov: np.ndarray | None = None,
     online_p0: np.ndarray | None = None,
+    prior_tracks: float = 0.0,
 ) -> TrafficModel:
     """Build the traffic model from reconstructed trajectories.
 
@@ -284,7 +317,8 @@ def fit_model(
     ``default_cluster`` forces a single group with that default (the paper's set-up).
     ``extra_cov`` (D, N, N): a covariance added to every cluster's (the online
     reconstruction error, see :meth:`tracelab.method.align.base.Alignment.online_error`); ``online_p0``: the
-    online reconstruction prior stored with the model.
+    online reconstruction prior stored with the model. ``prior_tracks`` > 0: every movement's
+    covariance is shrunk towards the pooled one with that weight in tracks (:func:`shrink_to_pooled`).
     """
     values = np.asarray(values, dtype=np.float64)
     labels = np.asarray(labels)
@@ -303,6 +337,8 @@ def fit_model(
     for c in range(k):
         r = values[labels == c] - mean[c]  # (J, D, N)
         cov[c] = np.einsum("jdn,jdm->dnm", r, r) / (counts[c] - 1)
+    if prior_tracks > 0:
+        cov = shrink_to_pooled(cov, counts, prior_tracks, [dims.index(d) for d in ("x", "y") if d in dims])
     # the spread of the movement itself (made positive definite by the jitter), and the
     # observation term: what a classified track's reconstruction adds to it
     eye = np.eye(N)
@@ -361,5 +397,6 @@ def fit_model(
                 "regulariser": ("online reconstruction error covariance" if extra_cov is not None else
                                 "median posterior variance" if noise_var is not None else "jitter only"),
                 "group_radius": None if group_radius is None else float(group_radius),
+                "prior_tracks": float(prior_tracks),
                 "default_cluster": default_cluster},
     )

@@ -29,7 +29,7 @@ from tracelab.method.align.kalman import online_prior
 from tracelab.method.align.time import online_error_cov
 from tracelab.method.classify import Replay
 from tracelab.method.cluster import ClusterResult, cluster, endpoint_features
-from tracelab.method.model import TrafficModel, fit_model
+from tracelab.method.model import PRIOR_TRACKS, TrafficModel, fit_model
 
 __all__ = ["Params", "Trajectories", "DEFAULT_ALONG", "preprocess", "reconstruct", "cluster_tracks", "build_model",
            "classify", "online_error_cov"]
@@ -71,9 +71,10 @@ def build_model(traj: Trajectories, labels: np.ndarray, p: Params, tracks: Track
     model = fit_model(
         traj.values, labels, traj.grid, traj.dims, noise_var=None if extra is not None else traj.var, jitter=p.jitter,
         hyper_theta=theta, hyper_sigma2=sigma2, default_cluster=p.default_cluster, extra_cov=extra, online_p0=p0,
+        prior_tracks=PRIOR_TRACKS,
     )
     model.params.update({"method": p.to_dict()})
-    al.attach(model, traj)
+    al.attach(model, traj, labels)
     return model
 
 

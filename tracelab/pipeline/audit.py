@@ -12,7 +12,9 @@ and per source (``"<file>:<topic>"``):
 
 and for the model:
 
-* clusters and their sizes;
+* clusters and their sizes, the clusters whose model rests on fewer than ``FEW_TRACKS``
+  tracks (flagged: their spread is mostly the pooled prior, docs/method.md §22), and along
+  arc how many members of each were seen entering the gate;
 * outliers: tracks far from every cluster. For each reconstructed track (training and
   held out) and cluster, the squared Mahalanobis distance of its trajectory over the model
   grid, summed over the classified dimensions (x, y: d2 = sum_d |L_kd^-1 (v_d - m_kd)|^2,
@@ -42,13 +44,16 @@ from scipy.linalg import solve_triangular
 
 from tracelab.errors import UsageError
 from tracelab.method import align
+from tracelab.method.align.arc.entry import shrink_weight
 from tracelab.method.cluster import endpoint_features, majority_map
+from tracelab.method.model import PRIOR_TRACKS
 from tracelab.pipeline.run import run
 from tracelab.session.directory import Session, is_session
 
 __all__ = ["audit", "audit_session", "distribution", "mahalanobis", "R95"]
 
 LOO_MIN = 10  # leave-one-out only in clusters this large: a covariance from fewer is degenerate
+FEW_TRACKS = 10  # a cluster's model resting on fewer tracks is flagged (its spread is mostly the pooled prior)
 ROBUST_Z = 5.0  # MADs above the median log(d2/dof) of the training tracks
 R95 = math.sqrt(-2.0 * math.log(0.05))  # 2.4477: radius of the 95% ellipse of a 2-D Gaussian
 _Q = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
@@ -98,16 +103,20 @@ def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
     distance cannot exceed about the cluster size, so a gross outlier hides inside its own
     cluster (masking). Leaving it out: mean m_j = (J m - v_j) / (J - 1), empirical
     covariance S_j = (sum_i r_i r_i^T - J/(J-1) r_j r_j^T) / (J - 2) with r = v - m, plus the
-    model's regulariser (its covariance minus the empirical one, unchanged).
+    model's regulariser (its covariance minus the empirical one, unchanged). A model whose
+    covariances were shrunk towards the pooled one (``params["prior_tracks"]``, docs/method.md
+    §22) keeps the cluster's weight w on the empirical part: C_j = w S_j + (cov - w S).
     Clusters with fewer than ``min_members`` (at least 3) members keep the in-sample
     distance."""
     di = model.dim_index()
     B, N = values.shape[0], values.shape[2]
     n_valid = np.argmin(np.concatenate([valid, np.zeros((B, 1), dtype=bool)], axis=1), axis=1)
     out = np.zeros(B)
+    prior = float((model.params or {}).get("prior_tracks") or 0.0)
     for k in range(model.k):
         members = np.flatnonzero(labels == k)
         J = members.size
+        wk = float(shrink_weight(max(J - 1, 0), prior))
         for d in di:
             V = values[members, d, :]
             m = V.mean(axis=0)
@@ -116,11 +125,11 @@ def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
             if J < max(3, min_members):
                 w = np.linalg.solve(model.chol[k, d][None], (V - model.mean[k, d])[..., None])[..., 0]
             else:
-                reg = model.cov[k, d] - G / (J - 1)
+                reg = model.cov[k, d] - wk * G / (J - 1)
                 w = np.empty((J, N))
                 for a in range(0, J, chunk):
                     r = R[a:a + chunk]
-                    C = (G[None] - (J / (J - 1)) * r[:, :, None] * r[:, None, :]) / (J - 2) + reg[None]
+                    C = wk * (G[None] - (J / (J - 1)) * r[:, :, None] * r[:, None, :]) / (J - 2) + reg[None]
                     L = np.linalg.cholesky(C)
                     w[a:a + chunk] = np.linalg.solve(L, (J / (J - 1) * r)[..., None])[..., 0]
             cs = np.cumsum(w * w, axis=1)
@@ -240,7 +249,13 @@ def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
         raise UsageError(f"session {sess.path}: its model has {model.k} clusters, its clustering {clusters.k}; "
                          "they come from different runs: run tracelab run again")
     sizes = np.bincount(clusters.labels, minlength=clusters.k).tolist()
-    cl_info = [{"cluster": c, "name": model.names[c], "size": sizes[c]} for c in range(clusters.k)]
+    cl_info = [{"cluster": c, "name": model.names[c], "size": sizes[c], "few_tracks": sizes[c] < FEW_TRACKS,
+                "own_spread_weight": float(shrink_weight(max(sizes[c] - 1, 0), PRIOR_TRACKS))}
+               for c in range(clusters.k)]
+    entry = model.arc.entry if model.arc is not None else None
+    if entry is not None and len(entry["n"]) == clusters.k:
+        for c in cl_info:  # members seen entering the gate: the evidence of the movement's approach
+            c["seen_entering"] = int(entry["n"][c["cluster"]])
     if "movement" in ctbl.column_names:
         mv = np.asarray(ctbl.column("movement").to_pylist(), dtype=object)
         mm = majority_map(clusters.labels, mv)
@@ -289,7 +304,8 @@ def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
         "params": params,
         "files": files,
         "preprocess": {r: v["counts"] for r, v in pre["reports"].items()},
-        "clusters": {"k": int(clusters.k), "sizes": sizes, "clusters": cl_info},
+        "clusters": {"k": int(clusters.k), "sizes": sizes, "clusters": cl_info, "few_tracks_below": FEW_TRACKS,
+                     "few_tracks": [c["cluster"] for c in cl_info if c["few_tracks"]]},
         "outliers": outliers,
         "calibration": calib,
     }

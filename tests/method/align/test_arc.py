@@ -260,8 +260,14 @@ def test_model_file_records_along_and_gate(realistic, tmp_path):
     assert m.along == "arc"
     assert isinstance(m.arc, ArcState) and "arc" not in m.params
     assert m.arc.gate.to_dict() == res.trajectories.extra["model_arc"]["gate"]
-    # the typed state writes back exactly what the reconstruction measured
-    assert json.dumps(m.arc.to_dict(), sort_keys=True) == json.dumps(res.trajectories.extra["model_arc"], sort_keys=True)
+    # the typed state writes back exactly what the reconstruction measured, plus where
+    # each cluster enters the gate (measured from the clusters' members)
+    d = m.arc.to_dict()
+    entry = d.pop("entry")
+    assert json.dumps(d, sort_keys=True) == json.dumps(res.trajectories.extra["model_arc"], sort_keys=True)
+    assert np.asarray(entry["mean"]).shape == (m.k, 2) and np.asarray(entry["cov"]).shape == (m.k, 2, 2)
+    np.testing.assert_array_equal(m.arc.entry["mean"], res.model.arc.entry["mean"])
+    np.testing.assert_array_equal(m.arc.entry["n"], res.model.arc.entry["n"])
     assert m.dims == ("x", "y", "t") and m.classify_dims == ("x", "y")
 
 

@@ -122,7 +122,8 @@ def test_model_file_keeps_the_arc_state_in_its_metadata(tmp_path):
     raw = m.to_npz_bytes()
     meta = json.loads(_meta(raw))
     assert meta["params"]["arc"] == json.loads(json.dumps(m.arc.to_dict()))
-    assert set(meta["params"]) == {"jitter", "regulariser", "group_radius", "default_cluster", "method", "arc"}
+    assert set(meta["params"]) == {"jitter", "regulariser", "group_radius", "default_cluster", "prior_tracks", "method",
+                                   "arc"}
     path = m.save(tmp_path / "m.npz")
     m2 = load_model(path)
     assert isinstance(m2.arc, ArcState) and "arc" not in m2.params

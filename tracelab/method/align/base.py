@@ -83,8 +83,8 @@ class Alignment(ABC):
         return []
 
     @abstractmethod
-    def attach(self, model: TrafficModel, traj: Trajectories) -> None:
-        """Store the fitted alignment state of ``traj`` on ``model``."""
+    def attach(self, model: TrafficModel, traj: Trajectories, labels: np.ndarray) -> None:
+        """Store the fitted alignment state of ``traj`` (cluster ``labels``) on ``model``."""
 
     @abstractmethod
     def classifier(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1):

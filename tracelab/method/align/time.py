@@ -260,7 +260,7 @@ class TimeAlignment(Alignment):
     def online_error(self, traj: Trajectories, tracks: Tracks | None, p0: np.ndarray, seed: int = 0) -> np.ndarray | None:
         return None if tracks is None else online_error_cov(traj, tracks, p0, seed=seed)
 
-    def attach(self, model: TrafficModel, traj: Trajectories) -> None:
+    def attach(self, model: TrafficModel, traj: Trajectories, labels: np.ndarray) -> None:
         return None
 
     def classifier(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1) -> OnlineClassifier:

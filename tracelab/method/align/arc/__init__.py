@@ -95,13 +95,14 @@ from tracelab.data.detections import Tracks
 from tracelab.data.gate import Gate, load_lines
 from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories
+from tracelab.method.align.arc.entry import entry_stats
 from tracelab.method.align.arc.gate import GATE_MARGIN, auto_radius, closest_approach, resolve_gate, scene_centre
 from tracelab.method.align.arc.offline import arc_settings, freeze, online_error, reconstruct
 from tracelab.method.align.arc.online import ArcClassifier
 from tracelab.method.align.arc.path import EPS_FRACTION
 from tracelab.method.align.base import Alignment
 from tracelab.method.align.online import Replay
-from tracelab.method.model import ArcState, TrafficModel
+from tracelab.method.model import PRIOR_TRACKS, ArcState, TrafficModel
 
 __all__ = [
     "ArcAlignment", "Gate", "resolve_gate", "scene_centre", "closest_approach", "auto_radius", "load_lines",
@@ -145,9 +146,15 @@ class ArcAlignment(Alignment):
     def dropped(self, traj: Trajectories) -> list:
         return list(traj.extra.get("arc_dropped", []))
 
-    def attach(self, model: TrafficModel, traj: Trajectories) -> None:
-        if "model_arc" in traj.extra:
-            model.arc = ArcState.from_dict(traj.extra["model_arc"])
+    def attach(self, model: TrafficModel, traj: Trajectories, labels: np.ndarray) -> None:
+        if "model_arc" not in traj.extra:
+            return
+        model.arc = ArcState.from_dict(traj.extra["model_arc"])
+        # where each movement enters the gate, from its members seen entering (docs/method.md §22)
+        seen = traj.valid[:, 0] & ~np.asarray(traj.extra.get("arc_inside", np.zeros(len(traj), bool)), dtype=bool)
+        ix, iy = traj.dims.index("x"), traj.dims.index("y")
+        mean, cov, n = entry_stats(traj.values[:, [ix, iy], 0], seen, labels, model.k, PRIOR_TRACKS)
+        model.arc.entry = {"mean": mean, "cov": cov, "n": n}
 
     def classifier(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1) -> ArcClassifier:
         return ArcClassifier(model, rule=rule, capacity=capacity)

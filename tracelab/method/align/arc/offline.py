@@ -24,7 +24,7 @@ import numpy as np
 from tracelab.data.detections import Tracks
 from tracelab.data.gate import Gate
 from tracelab.data.grid import Grid
-from tracelab.data.trajectories import Trajectories
+from tracelab.data.trajectories import Trajectories, online_hyper
 from tracelab.errors import UsageError
 from tracelab.method.align.arc.gate import resolve_gate
 from tracelab.method.align.arc.online import ArcClassifier
@@ -320,8 +320,9 @@ def online_error(grid: Grid, values, var, theta, sigma2, tracks: Tracks, cfg: di
     idx = error_sample(len(tracks), max_tracks, seed)
     if idx.size < 2:
         return np.zeros((2, grid.n, grid.n))
+    th, s2 = online_hyper(theta, sigma2)
     m = fit_model(values[idx], np.zeros(idx.size, dtype=np.int64), grid, ("x", "y", "t"), noise_var=var[idx],
-                  hyper_theta=np.median(theta, axis=0), hyper_sigma2=np.median(sigma2, axis=0))
+                  hyper_theta=th, hyper_sigma2=s2)
     m.arc = ArcState.from_dict({k: v for k, v in cfg.items() if k != "online_error"})
     sub = tracks.subset(idx)
     clf = ArcClassifier(m, rule="nearest", capacity=idx.size, record=True)

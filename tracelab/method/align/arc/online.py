@@ -27,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.errors import ModelError, UsageError
+from tracelab.method.align.arc.entry import approach_mask
 from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
 from tracelab.method.align.kalman import OnlineKalman
 from tracelab.method.align.online import RULES, PrefixMahalanobis, decide
@@ -92,6 +93,13 @@ class ArcDistances:
         self.windows: dict[int, Window] = {}
         self.k = np.zeros(capacity, dtype=np.int64)  # next grid index
         self.j0 = np.zeros(capacity, dtype=np.int64)
+        # candidates by approach of tracks seen entering (all True: no evidence); entry.py
+        self.approach = np.ones((capacity, model.k), dtype=bool)
+        en = model.arc.entry if model.arc is not None else None
+        self.entry = None
+        if en is not None and np.asarray(en["mean"]).shape[0] == model.k:
+            E0 = None if E is None else np.array([E[0, 0, 0], E[1, 0, 0]])
+            self.entry = (np.asarray(en["mean"]), np.asarray(en["cov"]), E0)
 
     def ensure(self, cap: int) -> None:
         old = self.k.shape[0]
@@ -99,6 +107,7 @@ class ArcDistances:
             return
         self.k = np.concatenate([self.k, np.zeros(cap - old, dtype=np.int64)])
         self.j0 = np.concatenate([self.j0, np.zeros(cap - old, dtype=np.int64)])
+        self.approach = np.concatenate([self.approach, np.ones((cap - old, self.approach.shape[1]), dtype=bool)])
         self.clusters.grow(cap)
         if self.thresholds is not None:
             self.thresholds.grow(cap)
@@ -106,6 +115,14 @@ class ArcDistances:
             v = self.values
             self.values = np.full((cap, 2, self.N), np.nan)
             self.values[: v.shape[0]] = v
+
+    def entered(self, tr: np.ndarray, e: np.ndarray) -> None:
+        """Tracks ``tr`` were seen entering the gate at ``e`` (m, 2): only the clusters of
+        the approach groups their entry fits stay candidates (entry.approach_mask)."""
+        if self.entry is None or len(tr) == 0:
+            return
+        mean, cov, E0 = self.entry
+        self.approach[tr] = approach_mask(e, mean, cov, self.model.groups, E0)
 
     def start_at(self, tr: int, j0: int) -> None:
         """Track ``tr`` starts at grid index ``j0`` (a window of its own when j0 > 0)."""
@@ -146,10 +163,11 @@ class ArcDistances:
             dist[i] = w.clusters.distance(sl)[0]
             if T:
                 thr[i] = w.thresholds.distance(sl)[0]
-        dd = dist
+        ap = self.approach[idx]
+        dd = np.where(ap, dist, np.inf) if not ap.all() else dist
         el = [i for i, q in enumerate(idx.tolist()) if q in eligible]
         if el:
-            dd = dist.copy()
+            dd = dd.copy()
             for i in el:
                 dd[i, ~eligible[int(idx[i])]] = np.inf
         dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
@@ -337,6 +355,8 @@ class ArcClassifier:
             o = tr[out][hit]
             self.s_gate[o] = sa[out][hit] + fr[hit] * dd[out][hit]
             self.phase[o] = self.GATED
+            ao, bo = a[out][hit], b[out][hit]
+            self.dist.entered(o, ao + fr[hit][:, None] * (bo - ao))
             if self.gate.kind == "circle":
                 self._pass_by(tr[out][~hit], b[out][~hit], sb[out][~hit], tr, ph)
         gt = self.phase[tr] == self.GATED
