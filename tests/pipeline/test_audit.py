@@ -139,7 +139,9 @@ def test_leave_one_out_distance_matches_refitting_without_the_track():
         # the weight of the cluster's own covariance against the pooled prior (method.md §22)
         nu = m.params["prior_tracks"]
         assert nu > 0
-        w = (members.size - 1) / (members.size - 1 + nu)
+        dof = members.size - 1
+        nu_k = nu * max(0.0, 1.0 - dof / v.shape[2])  # the prior fades as the members reach full rank
+        w = dof / (dof + nu_k)
         for d in m.dim_index():
             V = v[members, d]
             S = np.cov(V, rowvar=False)

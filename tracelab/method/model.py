@@ -59,7 +59,7 @@ from tracelab.method.wasserstein import barycenter2
 MODEL_VERSION = 1
 MODEL_SCHEMA = "tracelab.model"
 
-__all__ = ["TrafficModel", "ArcState", "fit_model", "shrink_to_pooled", "load_model", "MODEL_VERSION", "PRIOR_TRACKS"]
+__all__ = ["TrafficModel", "ArcState", "fit_model", "shrink_to_pooled", "shrink_weights", "load_model", "MODEL_VERSION", "PRIOR_TRACKS"]
 
 #: the weight, in tracks, of the pooled prior a movement's spread is shrunk towards
 #: (docs/method.md §22): a movement resting on clearly more tracks keeps its own spread
@@ -263,9 +263,12 @@ def _groups_by_start(start: np.ndarray, radius: float) -> np.ndarray:
 
 def shrink_to_pooled(cov: np.ndarray, counts: np.ndarray, prior_tracks: float, spatial: list[int]) -> np.ndarray:
     """Movement covariances (K, D, N, N) from ``counts`` members each, shrunk towards the
-    pooled covariance of all movements with the weight of ``prior_tracks`` tracks:
-    ``S_c' = ((n_c - 1) S_c + nu S_0) / (n_c - 1 + nu)`` (the mean of an inverse-Wishart
-    posterior with prior scale S_0; docs/method.md §22). S_0 pools the within-movement
+    pooled covariance of all movements: ``S_c' = ((n_c - 1) S_c + nu_c S_0) / (n_c - 1 + nu_c)``
+    (the mean of an inverse-Wishart posterior with prior scale S_0; docs/method.md §22) with
+    the prior's weight ``nu_c = prior_tracks * max(0, 1 - (n_c - 1) / N)`` in tracks: the
+    sample covariance of n members has rank n - 1, so the prior completes what the members
+    cannot span on N grid points and fades out as they reach full rank (a movement of N + 1
+    or more tracks keeps its own covariance). S_0 pools the within-movement
     scatter of every movement; over the ``spatial`` dims (x, y) it is isotropic (the mean of
     the x and y scatter, one shape for both: movements head every way, so a movement's
     across-path spread lies in x for one and in y for another). A movement resting on a
@@ -278,8 +281,16 @@ def shrink_to_pooled(cov: np.ndarray, counts: np.ndarray, prior_tracks: float, s
     pooled = np.einsum("k,kdnm->dnm", dof, cov) / max(dof.sum(), 1.0)
     if len(spatial) > 1:
         pooled[spatial] = pooled[spatial].mean(axis=0)
-    w = (dof / (dof + float(prior_tracks)))[:, None, None, None]
+    w = shrink_weights(dof, prior_tracks, cov.shape[-1])[:, None, None, None]
     return w * cov + (1.0 - w) * pooled[None]
+
+
+def shrink_weights(dof: np.ndarray, prior_tracks: float, n_points: int) -> np.ndarray:
+    """Weight of each movement's own covariance (:func:`shrink_to_pooled`) from its degrees
+    of freedom ``dof`` = members - 1 on ``n_points`` grid points."""
+    dof = np.asarray(dof, dtype=np.float64)
+    nu = float(prior_tracks) * np.maximum(0.0, 1.0 - dof / max(int(n_points), 1))
+    return np.where(dof + nu > 0, dof / np.maximum(dof + nu, 1e-300), 1.0)
 
 
 def _chol(S: np.ndarray, what: str) -> np.ndarray:

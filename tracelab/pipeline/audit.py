@@ -44,9 +44,8 @@ from scipy.linalg import solve_triangular
 
 from tracelab.errors import UsageError
 from tracelab.method import align
-from tracelab.method.align.arc.entry import shrink_weight
 from tracelab.method.cluster import endpoint_features, majority_map
-from tracelab.method.model import PRIOR_TRACKS
+from tracelab.method.model import shrink_weights
 from tracelab.pipeline.run import run
 from tracelab.session.directory import Session, is_session
 
@@ -116,7 +115,7 @@ def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
     for k in range(model.k):
         members = np.flatnonzero(labels == k)
         J = members.size
-        wk = float(shrink_weight(max(J - 1, 0), prior))
+        wk = float(shrink_weights(max(J - 1, 0), prior, N))
         for d in di:
             V = values[members, d, :]
             m = V.mean(axis=0)
@@ -250,7 +249,8 @@ def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
                          "they come from different runs: run tracelab run again")
     sizes = np.bincount(clusters.labels, minlength=clusters.k).tolist()
     cl_info = [{"cluster": c, "name": model.names[c], "size": sizes[c], "few_tracks": sizes[c] < FEW_TRACKS,
-                "own_spread_weight": float(shrink_weight(max(sizes[c] - 1, 0), PRIOR_TRACKS))}
+                "own_spread_weight": float(shrink_weights(max(sizes[c] - 1, 0), model.params.get("prior_tracks") or 0.0,
+                                                          model.grid.n))}
                for c in range(clusters.k)]
     entry = model.arc.entry if model.arc is not None else None
     if entry is not None and len(entry["n"]) == clusters.k:

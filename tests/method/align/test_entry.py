@@ -63,15 +63,19 @@ def test_approach_mask_is_a_likelihood_ratio_between_groups():
 
 
 def test_shrink_to_pooled_weights_by_members():
-    N = 4
+    N = 8
     big = np.stack([np.eye(N) * 4.0, np.eye(N) * 1.0])  # x, y of a movement of 101 tracks
+    mid = np.stack([np.eye(N) * 2.0, np.eye(N) * 2.0])  # 5 tracks
     small = np.stack([np.eye(N) * 0.01, np.eye(N) * 0.01])  # 3 tracks, nearly singular
-    cov = np.stack([big, small])
-    out = shrink_to_pooled(cov, np.array([101, 3]), 5.0, [0, 1])
-    # the large movement keeps (almost) its own spread: weight 100 / 105
-    assert np.allclose(out[0, 0], (100 * 4.0 + 5 * (100 * 2.5 + 2 * 0.01) / 102) / 105 * np.eye(N))
-    # the small one: weight 2 / 7 on itself, the rest the pooled isotropic shape
-    pooled = (100 * 2.5 + 2 * 0.01) / 102
-    assert np.allclose(out[1, 1], (2 * 0.01 + 5 * pooled) / 7 * np.eye(N))
+    cov = np.stack([big, mid, small])
+    out = shrink_to_pooled(cov, np.array([101, 5, 3]), 5.0, [0, 1])
+    pooled = (100 * 2.5 + 4 * 2.0 + 2 * 0.01) / 106  # dof-weighted, isotropic over x and y
+    # full rank (100 members - 1 >= N): its own covariance, untouched
+    assert np.array_equal(out[0], big)
+    # 5 tracks: dof 4, prior weight 5 (1 - 4/8) = 2.5
+    assert np.allclose(out[1, 0], (4 * 2.0 + 2.5 * pooled) / 6.5 * np.eye(N))
+    # 3 tracks: dof 2, prior weight 5 (1 - 2/8) = 3.75; the rest the pooled isotropic shape
+    assert np.allclose(out[2, 1], (2 * 0.01 + 3.75 * pooled) / 5.75 * np.eye(N))
+    assert np.linalg.eigvalsh(out[2, 0]).min() > 0.5 * pooled
     # no prior: unchanged
-    assert np.array_equal(shrink_to_pooled(cov, np.array([101, 3]), 0.0, [0, 1]), cov)
+    assert np.array_equal(shrink_to_pooled(cov, np.array([101, 5, 3]), 0.0, [0, 1]), cov)
