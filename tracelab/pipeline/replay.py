@@ -13,6 +13,7 @@ import numpy as np
 
 from tracelab.errors import InputError, ModelError
 from tracelab.method import stages
+from tracelab.method.align.online import UNDECIDED, UNKNOWN
 from tracelab.method.model import TrafficModel, load_model
 from tracelab.method.stages import Params
 from tracelab.pipeline.inputs import Input, read_input
@@ -101,7 +102,9 @@ def classify_log(log, model, *, out=None, rule: str | None = None, ingest_option
         "preprocess": rep.counts, "decisions": {model.names[c]: counts[c] for c in range(model.k)},
         "accuracy": accuracy, "rule": p.rule, "along": p.along,
         "outputs": {"classifications": str(cls_path), "final": str(final_path)},
-        "final": [{"source": s, "track_id": i, "decision": int(d), "name": model.names[d] if d >= 0 else None}
+        "unknown": int(np.sum(final == UNKNOWN)), "undecided": int(np.sum(final == UNDECIDED)),
+        "final": [{"source": s, "track_id": i, "decision": int(d),
+                   "name": model.names[d] if d >= 0 else "unknown" if d == UNKNOWN else None}
                   for s, i, d in zip(tracks.source.tolist(), tracks.track_id.tolist(), final.tolist())],
     }
     return ClassifyResult(summary_out, cls_path, final_path, ftbl)

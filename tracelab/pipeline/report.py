@@ -8,6 +8,7 @@ import numpy as np
 
 from tracelab.data.jsonsafe import json_safe
 from tracelab.method import metrics
+from tracelab.method.align.online import UNDECIDED, UNKNOWN
 from tracelab.method.cluster import majority_map
 
 __all__ = ["score", "cluster_map", "evaluate_session", "run_summary"]
@@ -89,6 +90,11 @@ def evaluate_session(sess) -> dict:
         "labels": "movement" in ctbl.column_names,
         "purity": None, "ari": None, "accuracy": None, "cluster_to_movement": None, "classification_time_s": None,
     }
+    fdec = np.asarray(ftbl.column("decision").to_numpy(), dtype=np.int64) if ftbl.num_rows else np.zeros(0, np.int64)
+    # final decisions that name no movement: -1 undecided (no grid point reached), -2 unknown
+    # (no movement plausible, docs/method.md §22); accuracy counts them as wrong
+    rep["undecided"] = int(np.sum(fdec == UNDECIDED))
+    rep["unknown"] = int(np.sum(fdec == UNKNOWN))
     rep["kept"] = rep["train_tracks"] + rep["test_tracks"]
     if "movement" in ctbl.column_names:
         labelled = "movement" in ftbl.column_names and ftbl.num_rows
@@ -107,6 +113,9 @@ def evaluate_session(sess) -> dict:
         if sc["accuracy"] is not None:
             fin = sc["times"][np.isfinite(sc["times"])]
             rep["accuracy"] = sc["accuracy"]
+            dec = final[truth != ""] >= 0
+            rep["decided_accuracy"] = (metrics.final_accuracy(final[truth != ""][dec], truth[truth != ""][dec].astype(str),
+                                                              sc["cluster_to_movement"]) if dec.any() else None)
             rep["classification_time_s"] = {
                 "median": float(np.median(fin)) if fin.size else None,
                 "mean": float(np.mean(fin)) if fin.size else None,
@@ -128,6 +137,8 @@ def run_summary(sess, ran: dict, pdict: dict, holdout: float, total_s: float) ->
         "clusters": rep["k"],
         "cluster_sizes": rep["cluster_sizes"],
         "accuracy": rep["accuracy"],
+        "unknown": rep.get("unknown", 0),
+        "undecided": rep.get("undecided", 0),
         "purity": rep["purity"],
         "classification_time_median_s": (rep["classification_time_s"] or {}).get("median"),
         "stages": {k: {"seconds": round(v["seconds"], 4), "cached": v["cached"], "computed_s": round(v["computed_s"], 4),

@@ -433,3 +433,36 @@ def test_one_approach_scene_keeps_a_grid_long_enough_to_separate_movements():
     sc = score(tr.model, tr, te, train.labels, test.labels)
     assert sc["clustering"]["k"] == 3 and sc["clustering"]["purity"] == 1.0
     assert sc["final_accuracy"] >= 0.97
+
+
+def test_unknown_when_no_movement_is_plausible(realistic):
+    """A vehicle that leaves the junction where no training movement went is 'unknown'
+    (-2), not the least implausible movement; the same vehicle on its real path is decided
+    (docs/method.md §22)."""
+    from tracelab.method.align.online import UNKNOWN
+
+    sim, te, p, res = realistic
+    tracks, _ = stages.preprocess(te.detections, p)
+    gate = res.model.arc.gate
+    b = next(i for i in range(len(tracks))
+             if not gate.inside(np.c_[tracks.track(i)[1][:1], tracks.track(i)[2][:1]])[0]
+             and np.ptp(tracks.track(i)[1]) + np.ptp(tracks.track(i)[2]) > 60)
+    t, x, y = tracks.track(b)
+
+    def final(xs, ys):
+        clf = arc.ArcClassifier(res.model, capacity=1)
+        for i in range(len(t)):
+            d, th, dec = clf.step(np.array([0]), t[i:i + 1], xs[i:i + 1], ys[i:i + 1])
+        return int(dec[0])
+
+    assert final(x, y) >= 0
+    # inside the gate the vehicle drifts off sideways, 1 m per metre driven (a diagonal no
+    # movement takes), ending tens of metres from every movement's path
+    r = np.hypot(x - gate.centre[0], y - gate.centre[1])
+    inside = np.flatnonzero(r < gate.radius)
+    i0 = int(inside[0])
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    off = np.where(np.arange(len(t)) >= i0, s - s[i0], 0.0)
+    hx, hy = np.diff(x[i0:i0 + 5]).sum(), np.diff(y[i0:i0 + 5]).sum()
+    nx, ny = -hy / np.hypot(hx, hy), hx / np.hypot(hx, hy)
+    assert final(x + off * nx, y + off * ny) == UNKNOWN

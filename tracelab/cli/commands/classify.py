@@ -27,6 +27,7 @@ def handler(args, console) -> int:
     if len(rows) < len(s["final"]):
         console.info(f"... {len(s['final']) - len(rows)} more (--all to list them)")
     dec = ", ".join(f"{k} {v}" for k, v in s["decisions"].items())
+    dec += "".join(f", {k} {s[k]}" for k in ("unknown", "undecided") if s.get(k))
     acc = f", accuracy {100 * s['accuracy']:.1f}%" if s["accuracy"] is not None else ""
     console.info(f"{s['tracks']} of {s['tracks_in']} tracks classified ({dec}){acc}; {s['frames']} frames")
     dropped = {k: v for k, v in s["preprocess"].items() if k.startswith("dropped")}

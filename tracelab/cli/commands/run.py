@@ -68,6 +68,13 @@ def print_summary(console, s: dict) -> None:
         rows.append(["cluster purity", _pct(s["purity"])])
     if s["accuracy"] is not None:
         rows.append(["accuracy (final decision)", _pct(s["accuracy"])])
+        da = s.get("report", {}).get("decided_accuracy")
+        if (s.get("unknown") or s.get("undecided")) and da is not None:
+            rows.append(["accuracy of the decided", _pct(da)])
+    if s.get("unknown"):
+        rows.append(["unknown (no movement plausible)", f"{s['unknown']} of {s['test_tracks']} test tracks"])
+    if s.get("undecided"):
+        rows.append(["undecided (never reached the grid)", f"{s['undecided']} of {s['test_tracks']} test tracks"])
     if s.get("classification_time_median_s") is not None:
         rows.append(["classification time (median)", f"{s['classification_time_median_s']:.2f} s"])
     if s["accuracy"] is None:

@@ -29,15 +29,24 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import chdtri
 
 from tracelab.data.detections import Tracks
 from tracelab.errors import UsageError
 from tracelab.method.model import TrafficModel
 
-__all__ = ["PrefixMahalanobis", "decide", "RULES", "Replay", "replay_rows", "replay", "error_sample",
+__all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf", "Replay", "replay_rows", "replay", "error_sample",
            "online_error_moment"]
 
 RULES = ("exclusion", "nearest")
+UNDECIDED = -1  #: decision before the first grid point
+UNKNOWN = -2  #: decision when no movement is plausible (arc length: every candidate far beyond its chi-square quantile)
+P_UNKNOWN = 1e-9  #: a track less likely than this under every candidate movement is "unknown"
+
+
+def chi2_isf(p: float, df: np.ndarray) -> np.ndarray:
+    """Upper ``p`` quantile of chi-square with ``df`` degrees of freedom."""
+    return chdtri(np.maximum(np.asarray(df, dtype=np.float64), 1.0), p)
 
 
 class PrefixMahalanobis:
@@ -95,6 +104,12 @@ class PrefixMahalanobis:
             self.w[ii, j] = wj
             self.d2[ii] += wj * wj
             self.k[ii] = j + 1
+
+    def d2_total(self, idx=None) -> np.ndarray:
+        """(m, G): the squared prefix Mahalanobis distances summed over dimensions
+        (chi-square with D k degrees of freedom under the model)."""
+        d2 = self.d2 if idx is None else self.d2[idx]
+        return d2.reshape(d2.shape[0], self.G, self.D).sum(axis=-1)
 
     def distance(self, idx=None) -> np.ndarray:
         """(m, G): sum over dimensions of the prefix Mahalanobis distances."""

@@ -30,7 +30,7 @@ from tracelab.errors import ModelError, UsageError
 from tracelab.method.align.arc.entry import approach_mask
 from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
 from tracelab.method.align.kalman import OnlineKalman
-from tracelab.method.align.online import RULES, PrefixMahalanobis, decide
+from tracelab.method.align.online import P_UNKNOWN, RULES, UNDECIDED, UNKNOWN, PrefixMahalanobis, chi2_isf, decide
 from tracelab.method.model import TrafficModel
 
 __all__ = ["ArcClassifier", "ArcDistances", "Window"]
@@ -156,11 +156,13 @@ class ArcDistances:
         idx = np.asarray(idx, dtype=np.int64)
         T = self.model.thr_pairs.shape[0]
         dist = self.clusters.distance(idx)
+        d2 = self.clusters.d2_total(idx)
         thr = self.thresholds.distance(idx) if self.thresholds is not None else np.zeros((idx.size, 0))
         for i in np.flatnonzero(self.j0[idx] > 0):
             w = self.windows[int(self.j0[idx[i]])]
             sl = np.array([w.slot_of(int(idx[i]))])
             dist[i] = w.clusters.distance(sl)[0]
+            d2[i] = w.clusters.d2_total(sl)[0]
             if T:
                 thr[i] = w.thresholds.distance(sl)[0]
         ap = self.approach[idx]
@@ -171,8 +173,15 @@ class ArcDistances:
             for i in el:
                 dd[i, ~eligible[int(idx[i])]] = np.inf
         dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
-        none = (self.k[idx] - self.j0[idx]) <= 0
-        dec = np.where(none, -1, dec)
+        filled = self.k[idx] - self.j0[idx]
+        # no candidate plausible: every candidate's d2 beyond its chi-square (1 - P_UNKNOWN)
+        # quantile with 2 k dof (docs/method.md §22)
+        cand = np.isfinite(dd)
+        q = chi2_isf(P_UNKNOWN, 2 * np.maximum(filled, 1))
+        implausible = ~np.any(cand & (d2 <= q[:, None]), axis=1)
+        dec = np.where(implausible, UNKNOWN, dec)
+        none = filled <= 0
+        dec = np.where(none, UNDECIDED, dec)
         dist = np.where(none[:, None], 0.0, dist)
         thr = np.where(none[:, None], 0.0, thr) if T else thr
         return dist, thr, dec
