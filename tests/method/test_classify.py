@@ -89,6 +89,44 @@ def test_decide_exclusion_rule_and_nearest():
     np.testing.assert_array_equal(decide(m, dist, thrs, "nearest"), [1, 1, 2, 0])
 
 
+def _two_lane_model():
+    """One approach: a straight movement in two parallel lanes (0, 1) and a turn (2)."""
+    grid = Grid.time(3.0, 20.0)
+    rng = np.random.default_rng(2)
+    t = grid.values
+    curves, labels = [], []
+    for c, (lane, hx) in enumerate([(0.0, 0), (3.5, 0), (0.0, 1)]):
+        for _ in range(40):
+            x = lane + hx * (t / 3.0) ** 2 * 10 + rng.normal(0, 0.2) + rng.normal(0, 0.02, t.size)
+            y = 8 * t + rng.normal(0, 0.3) + rng.normal(0, 0.02, t.size)
+            curves.append(np.stack([x, y]))
+            labels.append(c)
+    return fit_model(np.array(curves), np.array(labels), grid, hyper_theta=[1, 1], hyper_sigma2=[0.01, 0.01],
+                     group_radius=10.0)
+
+
+def test_a_movement_in_two_lanes_has_two_defaults():
+    m = _two_lane_model()
+    assert np.unique(m.groups).size == 1
+    assert m.defaults.tolist() == [True, True, False]  # both straight lanes are defaults
+    assert sorted(map(tuple, m.thr_pairs.tolist())) == [(0, 2), (1, 2)]  # no threshold between the lanes
+    order = {tuple(p): i for i, p in enumerate(m.thr_pairs.tolist())}
+
+    def thr(a, b):
+        out = np.zeros(2)
+        out[order[(0, 2)]], out[order[(1, 2)]] = a, b
+        return out
+
+    dist = np.array([
+        [9.0, 2.0, 3.0],   # lane 0 excluded (9 > 5), lane 1 not (2 < 4): lane 1, not the turn
+        [2.0, 9.0, 1.5],   # lane 1 excluded, lane 0 not: lane 0 although the turn is nearer
+        [9.0, 8.0, 3.0],   # both lanes excluded: the turn
+        [3.0, 2.5, 9.0],   # neither excluded: the nearer lane
+    ])
+    thrs = np.stack([thr(5, 4), thr(4, 4), thr(5, 5), thr(6, 6)])
+    np.testing.assert_array_equal(decide(m, dist, thrs, "exclusion"), [1, 0, 2, 1])
+
+
 def test_model_save_load_roundtrip(tmp_path):
 
     m = _toy_model()

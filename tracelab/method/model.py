@@ -59,11 +59,15 @@ from tracelab.method.wasserstein import barycenter2
 MODEL_VERSION = 1
 MODEL_SCHEMA = "tracelab.model"
 
-__all__ = ["TrafficModel", "ArcState", "fit_model", "shrink_to_pooled", "shrink_weights", "load_model", "MODEL_VERSION", "PRIOR_TRACKS"]
+__all__ = ["TrafficModel", "ArcState", "fit_model", "shrink_to_pooled", "shrink_weights", "load_model", "MODEL_VERSION", "PRIOR_TRACKS",
+           "CO_DEFAULT_TURN"]
 
 #: the weight, in tracks, of the pooled prior a movement's spread is shrunk towards
 #: (docs/method.md §22): a movement resting on clearly more tracks keeps its own spread
 PRIOR_TRACKS = 5.0
+#: clusters of an approach group turning at most this much more than its straightest one
+#: [rad] (a quarter of a right-angle turn) are all its defaults (co-defaults, docs/method.md §23)
+CO_DEFAULT_TURN = np.pi / 8
 
 _ARC_FIELDS = ("gate", "eps", "spacing", "length", "n", "speed", "gate_spec", "counts", "online_error", "entry")
 
@@ -383,9 +387,15 @@ def fit_model(
         members = np.flatnonzero(groups == g)
         if members.size < 2:
             continue
-        d = default_cluster if default_cluster is not None else int(members[np.argmin(turn[members])])
-        defaults[d] = True
-        pairs.extend((d, int(j)) for j in members if j != d)
+        if default_cluster is not None:
+            ds = [int(default_cluster)]
+        else:
+            # the straightest movement, and every other as straight (the same movement in
+            # another lane): co-defaults (docs/method.md §23)
+            tmin = float(np.min(turn[members]))
+            ds = [int(j) for j in members if turn[j] <= tmin + CO_DEFAULT_TURN]
+        defaults[ds] = True
+        pairs.extend((d, int(j)) for d in ds for j in members if j not in ds)
     T = len(pairs)
     thr_mean = np.empty((T, D, N))
     thr_cov = np.empty((T, D, N, N))

@@ -11,11 +11,13 @@ the frame-by-frame replay.
   sum over the classifying dimensions (x and y) of the per-dimension distances, as in the
   paper.
 * :func:`decide`: the decision rule. ``"nearest"``: the nearest cluster. ``"exclusion"``
-  (the paper's straight-exclusion rule, generalised, docs/method.md §6, §15): let c* be the
-  nearest cluster and d the default cluster of c*'s approach group; d is excluded when the
-  distance to d exceeds the distance to any threshold distribution between d and another
-  cluster of the group; the decision is d unless excluded, else the nearest other member of
-  the group. With one approach and K = 3 this is exactly the paper's rule.
+  (the paper's straight-exclusion rule, generalised, docs/method.md §6, §15, §23): let c* be
+  the nearest cluster and D the default clusters of c*'s approach group (its straightest
+  movement, with co-defaults: the same movement in other lanes); a default d is excluded
+  when the distance to d exceeds the distance to any threshold distribution between d and
+  another (non-default) cluster of the group; the decision is the nearest default not
+  excluded, else the nearest non-default member of the group. With one approach and K = 3
+  this is exactly the paper's rule.
 * :func:`replay_rows` / :func:`replay`: feed many tracks to an online classifier frame by
   frame, all tracks at once, and collect the per-frame table (:class:`Replay`).
 * :func:`error_sample` / :func:`online_error_moment`: the online-error covariance both
@@ -131,21 +133,21 @@ def decide(model: TrafficModel, dist: np.ndarray, thr: np.ndarray, rule: str = "
     excluded = np.zeros((dist.shape[0], K), dtype=bool)
     for d in np.unique(pairs[:, 0]):
         excluded[:, d] = viol[:, pairs[:, 0] == d].any(axis=1)
-    default_of_group = -np.ones(int(model.groups.max()) + 1, dtype=np.int64)
-    default_of_group[model.groups[model.defaults]] = np.flatnonzero(model.defaults)
-    g = model.groups[nearest]
-    d = default_of_group[g]  # (m,) -1 where the group has no default
     rows = np.arange(dist.shape[0])
-    has_default = d >= 0
-    keep_default = has_default & ~excluded[rows, np.maximum(d, 0)]
-    # nearest member of the group other than its default
-    same_group = model.groups[None, :] == g[:, None]
-    other = same_group & (np.arange(K)[None, :] != d[:, None])
+    g = model.groups[nearest]
+    same_group = model.groups[None, :] == g[:, None]  # (m, K)
+    is_default = same_group & model.defaults[None, :]
+    has_default = is_default.any(axis=1)
+    # the nearest default (co-defaults: one movement in several lanes) not excluded
+    dd = np.where(is_default & ~excluded, dist, np.inf)
+    best_default = np.argmin(dd, axis=1)
+    keep_default = has_default & np.isfinite(dd[rows, best_default])
+    # else the nearest member of the group that is not a default
+    other = same_group & ~model.defaults[None, :]
     masked = np.where(other, dist, np.inf)
     alt = np.argmin(masked, axis=1)
     alt = np.where(np.isfinite(masked[rows, alt]), alt, nearest)
-    out = np.where(has_default, np.where(keep_default, d, alt), nearest)
-    return out
+    return np.where(has_default, np.where(keep_default, best_default, alt), nearest)
 
 
 @dataclass
