@@ -308,16 +308,22 @@ def _batches(path: Path, lay: dict, chunk: int, limits: dict, src=None) -> Itera
             types[wanted["source"]] = pa.string()
         for k in ("t", "x", "y"):
             types.setdefault(wanted[k], pa.float64())
-        reader = pacsv.open_csv(
-            path if src is None else src,
-            # a Python stream (decompressed) is read on this thread: a background reader
-            # calling into Python could outlive the interpreter (a crash at exit)
-            read_options=pacsv.ReadOptions(block_size=int(min(16 << 20, max(1 << 16, chunk * _ROW_BYTES))),
-                                           use_threads=src is None),
-            parse_options=pacsv.ParseOptions(delimiter=lay["delimiter"]),
-            convert_options=pacsv.ConvertOptions(column_types=types, include_columns=list(dict.fromkeys(wanted.values())), strings_can_be_null=False),
-        )
-        for b in reader:
+        block = int(min(16 << 20, max(1 << 16, chunk * _ROW_BYTES)))
+        parse = pacsv.ParseOptions(delimiter=lay["delimiter"])
+        convert = pacsv.ConvertOptions(column_types=types, include_columns=list(dict.fromkeys(wanted.values())),
+                                       strings_can_be_null=False)
+        if src is None:
+            reader = pacsv.open_csv(path, read_options=pacsv.ReadOptions(block_size=block), parse_options=parse,
+                                    convert_options=convert)
+            batches = iter(reader)
+        else:
+            # a decompressed (Python) stream: cut into blocks of whole lines on this thread and
+            # parse each from memory, so that no Arrow thread ever calls into Python (a reader
+            # thread still inside a Python read when the interpreter exits crashes it)
+            batches = (b for part in _csv_line_blocks(src, path, block)
+                       for b in pacsv.read_csv(pa.BufferReader(part), read_options=pacsv.ReadOptions(use_threads=False),
+                                               parse_options=parse, convert_options=convert).to_batches())
+        for b in batches:
             yield {k: _column(b.column(v), limits["max_id_length"], path, v) for k, v in wanted.items()}
         return
     # whitespace-separated text (with or without a header line)
@@ -344,6 +350,33 @@ def _batches(path: Path, lay: dict, chunk: int, limits: dict, src=None) -> Itera
 
 
 _MAX_LINE = 1 << 20  # characters of one line of a whitespace table (a row is a few dozen)
+
+
+def _csv_line_blocks(src, path: Path, block: int) -> Iterator[bytes]:
+    """The header line plus about ``block`` bytes of whole lines at a time, from a byte
+    stream; a line longer than ``_MAX_LINE`` bytes is an error (bounded memory)."""
+    header, carry = b"", b""
+    while True:
+        data = src.read(block)
+        if not data:
+            break
+        carry += data
+        if not header:
+            cut = carry.find(b"\n")
+            if cut < 0:
+                if len(carry) > _MAX_LINE:
+                    raise FormatError(f"{path}: the header line is longer than {_MAX_LINE} bytes (not a CSV table?)")
+                continue
+            header, carry = carry[: cut + 1], carry[cut + 1:]
+        cut = carry.rfind(b"\n")
+        if cut < 0:
+            if len(carry) > _MAX_LINE:
+                raise FormatError(f"{path}: a line longer than {_MAX_LINE} bytes (not a CSV table?)")
+            continue
+        yield header + carry[: cut + 1]
+        carry = carry[cut + 1:]
+    if carry or not header:
+        yield (header or b"") + carry
 
 
 def _bounded_lines(f, path: Path, limit: int) -> Iterator[str]:
