@@ -168,3 +168,18 @@ def test_p90_reaching_into_never_settling_tracks_is_infinite():
     assert s["a"]["p90"] == math.inf
     s = metrics.summarise_times(np.array([math.inf, math.inf]), np.array(["z", "z"]))
     assert s["z"]["p90"] == math.inf
+
+
+def test_adjusted_rand_index_equals_scikit_learn():
+    from sklearn.metrics import adjusted_rand_score
+
+    from tracelab.method.metrics import adjusted_rand_index
+
+    rng = np.random.default_rng(0)
+    for n, ka, kb in [(2, 1, 1), (2, 2, 2), (10, 3, 2), (200, 5, 7), (1000, 12, 12), (50, 50, 1), (30, 1, 30)]:
+        a = rng.integers(0, ka, n)
+        b = np.where(rng.random(n) < 0.7, a, rng.integers(0, kb, n))
+        assert adjusted_rand_index(a, b) == pytest.approx(adjusted_rand_score(a, b), abs=1e-12), (n, ka, kb)
+    labels = np.repeat(np.arange(4), 25)
+    assert adjusted_rand_index(labels, (labels + 1) % 4) == 1.0  # a relabelling
+    assert adjusted_rand_index(np.array(["a", "b", "a"]), np.array([3, 1, 3])) == 1.0

@@ -18,17 +18,38 @@ import numpy as np
 from tracelab.method.classify import Replay
 from tracelab.method.cluster import majority_map, purity
 
-__all__ = ["cluster_scores", "map_decisions", "final_accuracy", "classification_times", "summarise_times"]
+__all__ = ["adjusted_rand_index", "cluster_scores", "map_decisions", "final_accuracy", "classification_times", "summarise_times"]
+
+
+def adjusted_rand_index(a: np.ndarray, b: np.ndarray) -> float:
+    """Adjusted Rand index of two labelings (Hubert & Arabie 1985), from their contingency
+    table: (sum_ij C(n_ij, 2) - E) / (M - E), E = sum_i C(a_i, 2) sum_j C(b_j, 2) / C(n, 2),
+    M = (sum_i C(a_i, 2) + sum_j C(b_j, 2)) / 2; 1.0 when the two labelings are the same
+    trivial one (M = E). Equal to scikit-learn's ``adjusted_rand_score`` (tested), without
+    importing it (about 1 s)."""
+    _, ia = np.unique(np.asarray(a), return_inverse=True)
+    _, ib = np.unique(np.asarray(b), return_inverse=True)
+    n = ia.size
+    if n < 2:
+        return 1.0
+    nij = np.bincount(ia * (ib.max() + 1) + ib).astype(np.float64)
+    comb = lambda v: v * (v - 1) / 2.0  # noqa: E731
+    s = comb(nij).sum()
+    sa = comb(np.bincount(ia).astype(np.float64)).sum()
+    sb = comb(np.bincount(ib).astype(np.float64)).sum()
+    expected = sa * sb / comb(float(n))
+    top = 0.5 * (sa + sb)
+    if top == expected:
+        return 1.0
+    return float((s - expected) / (top - expected))
 
 
 def cluster_scores(labels: np.ndarray, truth: np.ndarray) -> dict:
-    from sklearn.metrics import adjusted_rand_score  # lazy: scikit-learn costs about 1 s to import
-
     truth = np.asarray(truth).astype(str)
     m = majority_map(labels, truth)
     return {
         "purity": purity(labels, truth),
-        "ari": float(adjusted_rand_score(truth, labels)),
+        "ari": adjusted_rand_index(truth, labels),
         "k": int(np.unique(labels).size),
         "n_movements": int(np.unique(truth).size),
         "cluster_to_movement": {int(c): v for c, v in m.items()},
