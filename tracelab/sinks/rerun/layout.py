@@ -49,6 +49,7 @@ import numpy as np
 import pyarrow as pa
 
 from tracelab.data.detections import Tracks
+from tracelab.method.align.online import UNKNOWN
 from tracelab.method.model import TrafficModel
 
 DEFAULT_MAX_REPLAY = 200
@@ -155,13 +156,15 @@ class Style:
 
     def decision_colors(self, dec: np.ndarray) -> np.ndarray:
         """Colour of each decision as packed 0xRRGGBBAA; -1 (no decision yet, arc models
-        before the gate): grey."""
+        before the gate) and -2 (unknown): grey."""
         dec = np.asarray(dec, dtype=np.int64)
         rgb = np.where((dec >= 0)[:, None], self.colors[np.clip(dec, 0, None) % len(self.colors)], GREY).astype(np.uint32)
         return (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | np.uint32(255)
 
     def name_of(self, d) -> str:
-        return self.labels[int(d)] if 0 <= int(d) < len(self.labels) else "undecided"
+        """The label of a decision: its cluster's, "unknown" (-2: no movement plausible) or
+        "undecided" (-1)."""
+        return self.labels[int(d)] if 0 <= int(d) < len(self.labels) else "unknown" if int(d) == UNKNOWN else "undecided"
 
 
 # ---------------------------------------------------------------------------- movement names

@@ -22,6 +22,7 @@ import numpy as np
 
 from tracelab.data.detections import Detections, Tracks
 from tracelab.errors import UsageError
+from tracelab.method.align.online import UNKNOWN
 from tracelab.method.model import TrafficModel
 from tracelab.session.files import AtomicFile
 from tracelab.sinks.rerun.blueprint import default_blueprint, send_blueprint
@@ -165,10 +166,11 @@ class MapWriter:
                 self.rec.log(f"map/test/{entity_name(st.names[c])}/points",
                              rr.Points2D(xy[sel], colors=[with_alpha(st.colors[c], FAINT_ALPHA)], radii=[st.r_point],
                                          draw_order=DRAW_ORDER["test_points"]), static=True)
-        sel = fr < 0
-        if sel.any():
-            self.rec.log("map/test/undecided/points", rr.Points2D(xy[sel], colors=[with_alpha(GREY, FAINT_ALPHA)], radii=[st.r_point],
-                                                                  draw_order=DRAW_ORDER["test_points"]), static=True)
+        for name, sel in (("undecided", (fr < 0) & (fr != UNKNOWN)), ("unknown", fr == UNKNOWN)):
+            if sel.any():
+                self.rec.log(f"map/test/{name}/points", rr.Points2D(xy[sel], colors=[with_alpha(GREY, FAINT_ALPHA)],
+                                                                    radii=[st.r_point], draw_order=DRAW_ORDER["test_points"]),
+                             static=True)
 
 
 def write_recording(
