@@ -175,3 +175,14 @@ def test_online_reconstructor_matches_dense_gp():
             assert v[d] == pytest.approx(want, rel=1e-7, abs=1e-7)
     with pytest.raises(UsageError, match="increasing time order"):
         rec.step(np.array([0]), np.array([t[-1] - 1.0]), np.array([0.0]), np.array([0.0]))
+
+
+def test_chi2_quantiles_of_even_dof_equal_scipy():
+    from scipy.stats import chi2
+
+    from tracelab.method.align.online import chi2_isf_even
+
+    for p in (1e-3, 1e-9, 1e-30):
+        q = chi2_isf_even(p, 150)
+        k = np.arange(151)
+        np.testing.assert_allclose(q, chi2.isf(p, 2 * np.maximum(k, 1)), rtol=1e-10)

@@ -28,16 +28,16 @@ the frame-by-frame replay.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import chdtri
 
 from tracelab.data.detections import Tracks
 from tracelab.errors import UsageError
 from tracelab.method.model import TrafficModel
 
-__all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf", "Replay", "replay_rows", "replay", "error_sample",
+__all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "replay_rows", "replay", "error_sample",
            "online_error_moment"]
 
 RULES = ("exclusion", "nearest")
@@ -46,9 +46,37 @@ UNKNOWN = -2  #: decision when no movement is plausible (arc length: every candi
 P_UNKNOWN = 1e-9  #: a track less likely than this under every candidate movement is "unknown"
 
 
-def chi2_isf(p: float, df: np.ndarray) -> np.ndarray:
-    """Upper ``p`` quantile of chi-square with ``df`` degrees of freedom."""
-    return chdtri(np.maximum(np.asarray(df, dtype=np.float64), 1.0), p)
+def chi2_isf_even(p: float, k_max: int) -> np.ndarray:
+    """Upper ``p`` quantiles (k_max + 1,) of chi-square with 2 k degrees of freedom, k = 0..k_max
+    (entry 0: that of k = 1). For even dof the survival function is a Poisson sum,
+    P(chi2_2k > x) = P(Poisson(x / 2) <= k - 1), evaluated in log space and inverted by
+    bisection (no scipy: scipy.special costs a quarter of a second to import)."""
+    ks = np.arange(1, max(int(k_max), 1) + 1)
+    lp = math.log(p)
+    i = np.arange(int(ks[-1]))
+    lgam = np.array([math.lgamma(v + 1.0) for v in i])
+
+    def log_sf(x: np.ndarray) -> np.ndarray:  # (m,) for each k in ks
+        y = x / 2.0
+        t = i[None, :] * np.log(y)[:, None] - y[:, None] - lgam[None, :]  # (m, K) log Poisson pmf
+        t = np.where(i[None, :] < ks[:, None], t, -np.inf)
+        mx = t.max(axis=1)
+        return mx + np.log(np.exp(t - mx[:, None]).sum(axis=1))
+
+    lo = np.zeros(ks.size)
+    hi = np.full(ks.size, 2.0 * ks + 20.0)
+    while True:  # the quantile lies below hi
+        bad = log_sf(hi) > lp
+        if not bad.any():
+            break
+        hi = np.where(bad, 2.0 * hi, hi)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        above = log_sf(np.maximum(mid, 1e-300)) > lp
+        lo = np.where(above, mid, lo)
+        hi = np.where(above, hi, mid)
+    q = 0.5 * (lo + hi)
+    return np.concatenate([q[:1], q])
 
 
 class PrefixMahalanobis:

@@ -30,7 +30,7 @@ from tracelab.errors import ModelError, UsageError
 from tracelab.method.align.arc.entry import approach_mask
 from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
 from tracelab.method.align.kalman import OnlineKalman
-from tracelab.method.align.online import P_UNKNOWN, RULES, UNDECIDED, UNKNOWN, PrefixMahalanobis, chi2_isf, decide
+from tracelab.method.align.online import P_UNKNOWN, RULES, UNDECIDED, UNKNOWN, PrefixMahalanobis, chi2_isf_even, decide
 from tracelab.method.model import TrafficModel
 
 __all__ = ["ArcClassifier", "ArcDistances", "Window"]
@@ -93,6 +93,7 @@ class ArcDistances:
         self.windows: dict[int, Window] = {}
         self.k = np.zeros(capacity, dtype=np.int64)  # next grid index
         self.j0 = np.zeros(capacity, dtype=np.int64)
+        self.unknown_q = chi2_isf_even(P_UNKNOWN, self.N)  # chi-square quantile per grid points filled (2 dof each)
         # candidates by approach of tracks seen entering (all True: no evidence); entry.py
         self.approach = np.ones((capacity, model.k), dtype=bool)
         en = model.arc.entry if model.arc is not None else None
@@ -177,7 +178,7 @@ class ArcDistances:
         # no candidate plausible: every candidate's d2 beyond its chi-square (1 - P_UNKNOWN)
         # quantile with 2 k dof (docs/method.md §22)
         cand = np.isfinite(dd)
-        q = chi2_isf(P_UNKNOWN, 2 * np.maximum(filled, 1))
+        q = self.unknown_q[np.clip(filled, 0, self.N)]
         implausible = ~np.any(cand & (d2 <= q[:, None]), axis=1)
         dec = np.where(implausible, UNKNOWN, dec)
         none = filled <= 0
