@@ -54,12 +54,13 @@ from tracelab.data.gate import Gate
 from tracelab.data.grid import Grid
 from tracelab.errors import ModelError, UsageError
 from tracelab.method.modelfile import read_model_file
+from tracelab.method.modelstats import blocked_moments
 from tracelab.method.wasserstein import barycenter2
 
 MODEL_VERSION = 1
 MODEL_SCHEMA = "tracelab.model"
 
-__all__ = ["TrafficModel", "ArcState", "fit_model", "load_model", "MODEL_VERSION"]
+__all__ = ["TrafficModel", "ArcState", "fit_model", "model_from_moments", "load_model", "MODEL_VERSION"]
 
 _ARC_FIELDS = ("gate", "eps", "spacing", "length", "n", "speed", "gate_spec", "counts", "online_error")
 
@@ -297,19 +298,50 @@ def fit_model(
     if k == 0 or np.any(counts < min_members):
         bad = np.flatnonzero(counts < min_members).tolist()
         raise ModelError(f"clusters {bad} have fewer than {min_members} tracks: use fewer clusters or more data")
-    B, D, N = values.shape
-    mean = np.stack([values[labels == c].mean(axis=0) for c in range(k)])  # (K, D, N)
-    cov = np.empty((k, D, N, N))
-    for c in range(k):
-        r = values[labels == c] - mean[c]  # (J, D, N)
-        cov[c] = np.einsum("jdn,jdm->dnm", r, r) / (counts[c] - 1)
+    # mean (K, D, N) and covariance (K, D, N, N) per cluster, block by block of the training
+    # order (modelstats.BLOCK), as a distributed run merges them
+    mom = blocked_moments(values, labels, k)
+    mean, cov = mom.mean, mom.cov()
+    noise_median = None if noise_var is None else np.median(np.asarray(noise_var, dtype=np.float64), axis=0)
+    return model_from_moments(
+        mean, cov, counts, grid, dims, noise_median=noise_median, jitter=jitter, hyper_theta=hyper_theta,
+        hyper_sigma2=hyper_sigma2, group_radius=group_radius, default_cluster=default_cluster,
+        classify_dims=classify_dims, names=names, extra_cov=extra_cov, online_p0=online_p0,
+    )
+
+
+def model_from_moments(
+    mean: np.ndarray,
+    cov: np.ndarray,
+    counts: np.ndarray,
+    grid: Grid,
+    dims: tuple[str, ...] = ("x", "y"),
+    *,
+    noise_median: np.ndarray | None = None,
+    jitter: float = 1e-6,
+    hyper_theta=None,
+    hyper_sigma2=None,
+    group_radius: float | None = None,
+    default_cluster: int | None = None,
+    classify_dims: tuple[str, ...] = ("x", "y"),
+    names: list[str] | None = None,
+    extra_cov: np.ndarray | None = None,
+    online_p0: np.ndarray | None = None,
+) -> TrafficModel:
+    """The traffic model from each cluster's ``mean`` (K, D, N), unbiased covariance ``cov``
+    (K, D, N, N) and member ``counts`` (K,): the regularisation, groups, defaults and
+    threshold distributions of :func:`fit_model` (which computes the moments from the
+    trajectories and calls this; a distributed run merges them from partitions,
+    :mod:`tracelab.method.modelstats`). ``noise_median`` (D, N): the median posterior
+    variance of the training fits (:func:`fit_model`'s ``noise_var`` reduced)."""
+    k, D, N = mean.shape
     # the spread of the movement itself (made positive definite by the jitter), and the
     # observation term: what a classified track's reconstruction adds to it
     eye = np.eye(N)
     cov = cov + (jitter * np.einsum("kdnn->kd", cov) / N)[..., None, None] * eye
     obs = np.zeros((D, N, N))
-    if noise_var is not None:
-        obs = obs + np.einsum("dn,nm->dnm", np.median(np.asarray(noise_var, dtype=np.float64), axis=0), eye)
+    if noise_median is not None:
+        obs = obs + np.einsum("dn,nm->dnm", np.asarray(noise_median, dtype=np.float64), eye)
     if extra_cov is not None:
         obs = obs + np.asarray(extra_cov, dtype=np.float64)
     movement_cov = cov
@@ -359,7 +391,7 @@ def fit_model(
         online_p0=np.asarray(online_p0 if online_p0 is not None else np.full((2, 2), np.nan), dtype=np.float64),
         params={"jitter": jitter,
                 "regulariser": ("online reconstruction error covariance" if extra_cov is not None else
-                                "median posterior variance" if noise_var is not None else "jitter only"),
+                                "median posterior variance" if noise_median is not None else "jitter only"),
                 "group_radius": None if group_radius is None else float(group_radius),
                 "default_cluster": default_cluster},
     )

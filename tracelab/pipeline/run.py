@@ -36,6 +36,7 @@ from tracelab.data.jsonsafe import dumps
 from tracelab.errors import UsageError
 from tracelab.method.stages import Params
 from tracelab.pipeline import recording, steps
+from tracelab.pipeline.distributed import driver, engine
 from tracelab.pipeline.inputs import Input, resolve_inputs
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, param_dict, param_fields, stage_key
 from tracelab.pipeline.report import run_summary
@@ -87,12 +88,18 @@ def run(
     rrd=None,
     ingest_options: dict | None = None,
     console=None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    client=None,
     **overrides,
 ) -> RunResult:
     """Run the pipeline on ``logs`` (training; none: the bundled sample) and optionally
     ``test`` logs, in the session directory ``session`` (default
     ``RUN_DEFAULTS["session"]``). ``params``: a :class:`~tracelab.method.stages.Params` or dict;
-    keyword overrides (``k=3``, ``along="arc"``, ...) win. Returns a :class:`RunResult`."""
+    keyword overrides (``k=3``, ``along="arc"``, ...) win. ``workers`` (a local Dask cluster of
+    that many processes), ``scheduler`` (an existing Dask scheduler's address) or ``client`` (a
+    ``distributed.Client``): run the stages on Dask, partition by partition, with the same
+    artifacts (:mod:`tracelab.pipeline.distributed`). Returns a :class:`RunResult`."""
     con = console or Quiet()
     t_start = time.perf_counter()
     logs = [logs] if isinstance(logs, (str, os.PathLike)) else list(logs or [])
@@ -109,15 +116,18 @@ def run(
     ingest_options = dict(ingest_options or {})
     if pdict.get("nonfinite") == "drop":  # --nonfinite drop also lets the table importers drop such rows
         ingest_options.setdefault("nonfinite", "drop")
+    dist = {"workers": workers, "scheduler": scheduler, "client": client}
+    if engine.wanted(**dist) and rrd is not None:
+        raise UsageError("--rrd is not available with --workers/--scheduler yet; run tracelab view on a single-process session")
     sess = session if isinstance(session, Session) else Session(session or RUN_DEFAULTS["session"])
     sess.lock()
     try:
-        return _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options)
+        return _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options, dist)
     finally:
         sess.unlock()
 
 
-def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options) -> RunResult:
+def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options, dist=None) -> RunResult:
     inputs, notes = resolve_inputs(sess, logs, test)
     for n in notes:
         con.info(n)
@@ -132,11 +142,15 @@ def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, inge
     sess.save_manifest()
 
     ctx = RunContext(sess, pdict, con, force, holdout, inputs, ingest_options)
-    for stage in STAGES:
-        ctx.do(stage)
-        if stage == "ingest":  # the importers' warnings, once per run, whether ingest ran or was cached
-            for w in steps.ingest_warnings(sess.json("ingest.json")):
-                con.warn(f"ingest: {w}")
+    if dist and engine.wanted(**dist):
+        with engine.engine(console=con, **dist) as client:
+            ctx.ran = driver.run_stages(sess, con, client, inputs, ctx.p.to_dict(), holdout, force, ingest_options)
+    else:
+        for stage in STAGES:
+            ctx.do(stage)
+            if stage == "ingest":  # the importers' warnings, once per run, whether ingest ran or was cached
+                for w in steps.ingest_warnings(sess.json("ingest.json")):
+                    con.warn(f"ingest: {w}")
     if rrd is not None:
         ctx.record(rrd)
     sess.manifest["complete"] = True

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from tracelab.cli.commands import HELP
-from tracelab.cli.parsers.options import add_ingest_options
+from tracelab.cli.parsers.options import add_engine_options, add_ingest_options
 from tracelab.cli.parsers.params import add_param_options
 from tracelab.pipeline import RUN_DEFAULTS
 
@@ -27,6 +27,7 @@ def register(sub, common) -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="rerun every stage, ignoring the cache")
     p.add_argument("--rrd", default=None, metavar="PATH", help="also write a Rerun recording")
     add_ingest_options(p)
+    add_engine_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     add_param_options(p)
     return p

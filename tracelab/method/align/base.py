@@ -64,6 +64,12 @@ class Alignment(ABC):
         """``p`` with what is chosen from the data fixed, so that batches of ``tracks``
         reconstructed separately share one grid (identity when nothing is chosen)."""
 
+    def freeze_sample(self, n: int) -> np.ndarray:
+        """Indices of the ``n`` tracks that :meth:`freeze` reads (the same choice it makes
+        itself), so that a distributed run gathers only those: ``freeze(tracks.subset(idx))``
+        equals ``freeze(tracks)``. Default: none (nothing is chosen from the data)."""
+        return np.zeros(0, dtype=np.int64)
+
     @abstractmethod
     def reconstruct(self, tracks: Tracks, p: Params, hyper=None) -> Trajectories:
         """Batched reconstruction of every track onto the model grid (Problem 1)."""

@@ -96,7 +96,7 @@ from tracelab.data.gate import Gate, load_lines
 from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories
 from tracelab.method.align.arc.gate import GATE_MARGIN, auto_radius, closest_approach, resolve_gate, scene_centre
-from tracelab.method.align.arc.offline import arc_settings, freeze, online_error, reconstruct
+from tracelab.method.align.arc.offline import arc_settings, freeze, freeze_sample, online_error, reconstruct
 from tracelab.method.align.arc.online import ArcClassifier
 from tracelab.method.align.arc.path import EPS_FRACTION
 from tracelab.method.align.base import Alignment
@@ -124,6 +124,9 @@ class ArcAlignment(Alignment):
 
     def freeze(self, tracks: Tracks, p: Params) -> Params:
         return freeze(tracks, p)
+
+    def freeze_sample(self, n: int) -> np.ndarray:
+        return freeze_sample(n)
 
     def reconstruct(self, tracks: Tracks, p: Params, hyper=None) -> Trajectories:
         return reconstruct(tracks, p, hyper=hyper)

@@ -59,12 +59,17 @@ def freeze(tracks: Tracks, p, max_tracks: int = 4000, seed: int = 0):
     n = len(tracks)
     if n == 0:
         raise UsageError("no tracks to choose a gate from")
-    idx = np.arange(n) if n <= max_tracks else np.sort(np.random.default_rng(seed).choice(n, max_tracks, replace=False))
-    sub = tracks.subset(idx)
+    sub = tracks.subset(freeze_sample(n, max_tracks, seed))
     dt = fine_step(sub)
     _, gate, _, L = smooth_and_gate(sub, cfg, dt=dt)
     # the fine time step of the path follower is frozen too (it is a batch statistic)
     return p.replace(gate=json.dumps({**gate.to_dict(), "fine_dt": dt}), gate_radius=None, arc_length=L)
+
+
+def freeze_sample(n: int, max_tracks: int = 4000, seed: int = 0) -> np.ndarray:
+    """Indices (sorted) of the tracks :func:`freeze` chooses the gate from, of ``n``: all,
+    or a seeded sample of ``max_tracks`` (a distributed run gathers only these)."""
+    return np.arange(n) if n <= max_tracks else np.sort(np.random.default_rng(seed).choice(n, max_tracks, replace=False))
 
 
 def frozen_dt(spec) -> float | None:

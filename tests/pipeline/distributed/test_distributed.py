@@ -1,0 +1,178 @@
+"""``tracelab run --workers/--scheduler`` (issue 12): the artifacts of the single-process
+run, on a LocalCluster of 2 worker processes."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
+import pytest
+
+import tracelab.pipeline as pipeline
+from tests.conftest import ROOT, tracelab_cli
+from tests.pipeline.distributed.conftest import write_logs
+from tracelab.pipeline.distributed.tasks import KILL_ONCE_ENV
+from tracelab.pipeline.run import Quiet
+from tracelab.session.files import read_verified
+
+CHUNK = 100  # several reconstruction and classification batches on 320 tracks
+
+
+def _model_close(a, b, rtol=1e-9):
+    """Every array of two model files equal to ``rtol`` relative to the array's scale."""
+    ma, mb = np.load(a), np.load(b)
+    assert sorted(ma.files) == sorted(mb.files)
+    for k in ma.files:
+        x, y = ma[k], mb[k]
+        assert x.shape == y.shape, k
+        if x.dtype.kind == "f":
+            scale = float(np.max(np.abs(x))) if x.size else 1.0
+            assert np.all(np.abs(x - y) <= rtol * scale), (k, float(np.max(np.abs(x - y))) / scale)
+        else:
+            assert np.array_equal(x, y), k
+
+
+def _tables_equal(a, b) -> bool:
+    """Same columns, same values (NaN equal to NaN, which arrow's ``equals`` does not do)."""
+    if a.column_names != b.column_names or a.num_rows != b.num_rows:
+        return False
+    for c in a.column_names:
+        x, y = a.column(c).to_numpy(), b.column(c).to_numpy()
+        if x.dtype.kind == "f" and not np.array_equal(x, y, equal_nan=True):
+            return False
+        if x.dtype.kind != "f" and not np.array_equal(x, y):
+            return False
+    return True
+
+
+def _same_artifacts(single, dist):
+    assert pq.read_table(single / "clusters.parquet").equals(pq.read_table(dist / "clusters.parquet"))
+    _model_close(single / "model.npz", dist / "model.npz")
+    for name in ("trajectories", "classifications"):
+        a = pq.read_table(single / f"{name}.parquet")
+        b = pads.dataset(dist / name, format="parquet").to_table()
+        assert a.num_rows == b.num_rows > 0
+        assert _tables_equal(a.select(b.column_names), b), name
+    assert _tables_equal(pq.read_table(single / "final.parquet"), pq.read_table(dist / "final.parquet"))
+
+
+@pytest.fixture(scope="module")
+def runs(logs4, dask_client, tmp_path_factory, request):
+    mp = pytest.MonkeyPatch()
+    mp.setitem(pipeline.RUN_DEFAULTS, "chunk", CHUNK)
+    root = tmp_path_factory.mktemp("runs")
+    single = pipeline.run(logs4, session=root / "single")
+    dist = pipeline.run(logs4, session=root / "dist", client=dask_client)
+    request.addfinalizer(mp.undo)
+    return root, single, dist
+
+
+def test_artifacts_equal_single_process(runs):
+    root, single, dist = runs
+    assert dist.summary["stages"]["reconstruct"]["counts"]["tracks"] == 320
+    assert len(list((root / "dist" / "trajectories").glob("part-*.parquet"))) == 4  # 320 tracks, batches of 100
+    assert len(list((root / "dist" / "detections").glob("part-*.parquet"))) == 4  # one per input file
+    _same_artifacts(root / "single", root / "dist")
+    assert dist.report["accuracy"] == single.report["accuracy"]
+    assert dist.report["purity"] == single.report["purity"]
+
+
+def test_partitioned_tables_are_one_dataset(runs):
+    root, _, _ = runs
+    pd = pytest.importorskip("pandas")
+    pl = pytest.importorskip("polars")
+    duckdb = pytest.importorskip("duckdb")
+    d = root / "dist" / "trajectories"
+    n = pads.dataset(d, format="parquet").count_rows()
+    assert len(pd.read_parquet(d)) == n
+    assert pl.read_parquet(str(d / "*.parquet")).height == n
+    assert duckdb.sql(f"select count(*) from read_parquet('{d}/*.parquet')").fetchall()[0][0] == n
+    det = pads.dataset(root / "dist" / "detections", format="parquet").count_rows()
+    assert det == pq.read_table(root / "single" / "detections.parquet").num_rows
+
+
+def test_manifest_lists_every_partition_with_its_hash(runs):
+    root, _, dist = runs
+    man = dist.session.manifest
+    listed = {a["path"]: a["blake2b"] for r in man["stages"].values() for a in r.get("artifacts", [])}
+    for folder in ("detections", "tracks", "trajectories", "classifications"):
+        files = sorted((root / "dist" / folder).glob("part-*"))
+        assert files
+        for f in files:
+            rel = f"{folder}/{f.name}"
+            assert rel in listed, rel
+            assert read_verified(f, listed[rel]) is not None
+    parts = man["stages"]["preprocess"]["partitions"]
+    assert [q["index"] for q in parts] == [0, 1, 2, 3] and all(q["key"] for q in parts)
+
+
+def test_changing_one_input_recomputes_only_its_partition(tmp_path, dask_client):
+    logs = write_logs(tmp_path / "logs", 3, 30)
+    pipeline.run(logs, session=tmp_path / "s", client=dask_client)
+    again = pipeline.run(logs, session=tmp_path / "s", client=dask_client)
+    assert again.summary["stages"]["preprocess"]["counts"]["partitions_reused"] == 3
+    assert again.summary["stages"]["reconstruct"]["counts"]["partitions_reused"] == 1
+    write_logs(tmp_path / "other", 1, 30, seed0=7)[0].replace(logs[1])  # new content for input 1
+    third = pipeline.run(logs, session=tmp_path / "s", client=dask_client)
+    assert third.summary["stages"]["preprocess"]["counts"]["partitions_reused"] == 2
+    single = pipeline.run(logs, session=tmp_path / "single")
+    _same_artifacts(tmp_path / "single", tmp_path / "s")
+    assert third.report["accuracy"] == single.report["accuracy"]
+
+
+def test_a_corrupt_file_among_20_is_reported_and_the_others_complete(tmp_path, dask_client):
+    logs = write_logs(tmp_path / "logs", 20, 8)
+    data = logs[7].read_bytes()
+    logs[7].write_bytes(data[: len(data) // 2] + b"\x00garbage" * 64)
+    warnings = []
+
+    class Console(Quiet):
+        def warn(self, msg):
+            warnings.append(msg)
+
+    res = pipeline.run(logs, session=tmp_path / "s", client=dask_client, console=Console())
+    ing = res.summary["stages"]["ingest"]["counts"]
+    assert ing["failed_inputs"] == 1 and ing["inputs"] == 20
+    assert len(list((tmp_path / "s" / "detections").glob("part-*.parquet"))) == 19
+    assert any(str(logs[7]) in w for w in warnings), warnings
+    assert res.report["kept"] == 19 * 8
+
+
+def test_unreachable_scheduler_one_line_exit_2(tmp_path, logs4):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nothing listens there
+    addr = f"tcp://127.0.0.1:{port}"
+    t0 = time.perf_counter()
+    r = tracelab_cli("run", logs4[0], "--session", tmp_path / "s", "--scheduler", addr, timeout=120)
+    dt = time.perf_counter() - t0
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and addr in lines[0] and "Traceback" not in r.stderr, r.stderr
+    assert dt < 20, dt  # the connect timeout is 4 s; the rest is the interpreter's start-up
+
+
+def test_a_killed_worker_is_retried_and_the_artifacts_are_equal(runs, logs4, tmp_path, monkeypatch):
+    root, _, _ = runs
+    marker = tmp_path / "killed"
+    monkeypatch.setenv(KILL_ONCE_ENV, str(marker))  # inherited by the worker processes started below
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", CHUNK)
+    pipeline.run(logs4, session=tmp_path / "s", workers=2)
+    assert marker.exists()  # a worker did die
+    _same_artifacts(root / "single", tmp_path / "s")
+
+
+def test_a_plain_run_does_not_import_dask(tmp_path, logs4):
+    code = ("import sys, tracelab.pipeline as p; p.run([sys.argv[1]], session=sys.argv[2]); "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')]; "
+            "print('DASK', bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code, str(logs4[0]), str(tmp_path / "s")], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
+    assert r.returncode == 0, (r.stdout[-500:], r.stderr[-2000:])
+

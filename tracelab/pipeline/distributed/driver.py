@@ -1,0 +1,343 @@
+"""The client's side of a distributed run (:mod:`tracelab.pipeline.distributed`).
+
+Partitions: one per input file (ingest + preprocess, :func:`.tasks.prepare_partition`);
+then the tracks in the order of the single-process run (training inputs' tracks sorted by
+(source, track_id), then the test inputs') are cut into the same batches of
+``RUN_DEFAULTS["chunk"]`` tracks the single-process run reconstructs and classifies, one
+task each. What is gathered to the client is small and exactly what the single-process
+computation reads: the tracks the gate is frozen from (a bounded sample), per training
+track its clustering features (4 floats), hyperparameters and the first grid values, the
+posterior variances (whose median regularises the model), and per batch the model's
+sufficient statistics (:mod:`tracelab.method.modelstats`), merged in batch order. Every
+partition has its own cache key, listed with its part files in the manifest; a rerun
+recomputes only the partitions whose key changed.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pyarrow as pa
+
+from tracelab.data.detections import Detections, to_tracks
+from tracelab.data.params import Params
+from tracelab.data.trajectories import Trajectories
+from tracelab.errors import InputError, ModelError, UsageError
+from tracelab.method import align
+from tracelab.method.align.kalman import online_prior
+from tracelab.method.cluster import cluster as kmeans
+from tracelab.method.model import model_from_moments
+from tracelab.method.modelstats import blocks, merge_all
+from tracelab.pipeline import chain
+from tracelab.pipeline.distributed import tasks
+from tracelab.pipeline.params import RUN_DEFAULTS, digest, stage_key
+from tracelab.pipeline.report import cluster_map, evaluate_session
+from tracelab.pipeline.steps import ingest_warnings, write_model
+from tracelab.session.files import Artifact, atomic_write_json, read_verified
+from tracelab.session.tables import clusters_to_table, final_to_table, labels_to_table, write_table
+
+__all__ = ["run_stages"]
+
+
+class Driver:
+    """One distributed run: the session, the client, the parameters, what ran."""
+
+    def __init__(self, sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict):
+        self.sess, self.con, self.client, self.inputs = sess, con, client, inputs
+        self.p = Params.from_dict(pdict)
+        self.pdict = self.p.to_dict()
+        self.holdout, self.force, self.options = holdout, force, ingest_options
+        self.dir = str(sess.path)
+        self.chunk = int(RUN_DEFAULTS["chunk"])
+        self.ran: dict[str, dict] = {}
+        self.failed: list[str] = []
+
+    # ------------------------------------------------------------------ tasks
+    def cached(self, stage: str, b: int, key: str) -> bool:
+        """Whether partition ``b`` of ``stage`` was finished with ``key`` and its files are intact."""
+        if self.force:
+            return False
+        rec = self.sess.stage(stage) or {}
+        for part in rec.get("partitions", []):
+            if part.get("index") == b and part.get("key") == key:
+                return all(read_verified(self.sess.path / a["path"], a["blake2b"]) is not None for a in part["artifacts"])
+        return False
+
+    def map(self, what: str, calls: list) -> list:
+        """Run ``calls`` [(function, args)] as tasks, with a progress bar; results in order."""
+        # lazy: Dask is imported only for a distributed run
+        from distributed import as_completed
+
+        futs = [self.client.submit(fn, *args, pure=False, retries=2) for fn, args in calls]
+        pos = {f.key: i for i, f in enumerate(futs)}
+        out = [None] * len(futs)
+        with self.con.progress(f"{what} ({len(futs)} tasks)", total=len(futs)) as adv:
+            for fut in as_completed(futs):
+                out[pos[fut.key]] = fut.result()
+                adv(1)
+        return out
+
+    def commit(self, stage: str, arts: list[dict], counts: dict, t0: float, extra: dict | None = None, key: str = "") -> None:
+        dt = time.perf_counter() - t0
+        self.sess.commit(stage, key or stage_key(stage, {"distributed": True}, self.pdict),
+                         [Artifact.from_dict(a) for a in arts], dt, counts, extra)
+        self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "counts": counts}
+
+    # ------------------------------------------------------------------ stages
+    def prepare(self):
+        t0 = time.perf_counter()
+        calls, keys, reused = [], [], 0
+        for i, inp in enumerate(self.inputs):
+            key = stage_key("preprocess", {"input": (inp.role, inp.label, inp.blake2b, inp.simulated), "options": self.options,
+                                          "holdout": self.holdout}, self.pdict)
+            keys.append(key)
+            hit = self.cached("preprocess", i, key)
+            reused += hit
+            calls.append((tasks.partition_summary, (self.dir, i)) if hit
+                         else (tasks.prepare_partition, (self.dir, i, inp, self.options, self.pdict, self.holdout)))
+        res = self.map("ingest + preprocess", calls)
+        prev = {q["index"]: q for q in (self.sess.stage("preprocess") or {}).get("partitions", [])}
+        parts, ok = [], []
+        for i, r in enumerate(res):
+            if "error" in r:
+                self.failed.append(f"{self.inputs[i].path}: {r['error']}")
+                self.con.warn(f"input skipped: {self.inputs[i].path}: {r['error']}")
+                continue
+            arts = r.get("artifacts") or prev[i]["artifacts"]
+            parts.append({"index": i, "input": str(self.inputs[i].path), "key": keys[i], "artifacts": arts})
+            ok.append(r)
+        if not ok:
+            raise InputError(f"no input could be read ({len(self.failed)} failed; first: {self.failed[0]})")
+        self.parts = ok
+        self.write_ingest(ok, parts, t0)
+        self.order(ok)
+        rep_tot = {}
+        for r in ok:
+            role = r["side"]["input"]["role"]
+            for k, v in r["side"]["report"]["counts"].items():
+                name = f"test_{k}" if role == "test" and any(i.role == "test" for i in self.inputs) else k
+                rep_tot[name] = rep_tot.get(name, 0) + v
+        n_train = int(np.sum(self.split == "train"))
+        if n_train < 2:
+            raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2")
+        counts = {"kept": int(self.split.size), "train": n_train, "test": int(np.sum(self.split == "test")), **rep_tot,
+                  "partitions": len(calls), "partitions_reused": reused}
+        reports = {}
+        for role in ("train", "test"):
+            rs = [r["side"]["report"] for r in ok if r["side"]["input"]["role"] == role]
+            if rs:
+                c: dict = {}
+                for x in rs:
+                    for k, v in x["counts"].items():
+                        c[k] = c.get(k, 0) + v
+                reports[role] = {"counts": dict(sorted(c.items())), "dropped": [d for x in rs for d in x["dropped"]]}
+        js = atomic_write_json(self.sess.file("preprocess.json"), {"schema": "preprocess/1", "holdout": self.holdout,
+                                                                   "reports": reports}).to_dict()
+        arts = [a for q in parts for a in q["artifacts"][1:]] + [js]
+        self.commit("preprocess", arts, counts, t0, {"partitions": parts})
+
+    def write_ingest(self, ok, parts, t0) -> None:
+        summaries = [{k: r["side"][k] for k in ("input", "summary", "tracks", "detections", "sources")} for r in ok]
+        arts = [q["artifacts"][0] for q in parts]
+        labelled = {(s, i): m for r in ok for s, i, m in r["side"]["labels"]}
+        self.labels = labelled
+        train = [r for r in ok if r["side"]["input"]["role"] == "train"]
+        test = [r for r in ok if r["side"]["input"]["role"] == "test"]
+        counts = {"inputs": len(self.inputs), "detections": sum(r["side"]["detections"] for r in train),
+                  "tracks_in": sum(r["side"]["tracks"] for r in train)}
+        if test:
+            counts.update(test_detections=sum(r["side"]["detections"] for r in test),
+                          test_tracks_in=sum(r["side"]["tracks"] for r in test))
+        if self.failed:
+            counts["failed_inputs"] = len(self.failed)
+        if labelled:
+            ks = sorted(labelled)
+            arts.append(write_table(self.sess.file("labels.parquet"), labels_to_table(
+                [k[0] for k in ks], [k[1] for k in ks], [labelled[k] for k in ks]), "labels").to_dict())
+            counts["labelled_tracks"] = len(ks)
+        arts.append(atomic_write_json(self.sess.file("ingest.json"), {"schema": "ingest/1", "inputs": summaries,
+                                                                      "failed": self.failed}).to_dict())
+        tl = sorted(k for r in train for k in map(tuple, (x[:2] for x in r["side"]["labels"])))
+        extra = {"train_labels_digest": digest("\x1e".join(f"{a}\x1f{b}\x1f{labelled[(a, b)]}" for a, b in tl))}
+        self.commit("ingest", arts, counts, t0, extra)
+        for w in ingest_warnings({"inputs": summaries}):
+            self.con.warn(f"ingest: {w}")
+
+    def order(self, ok) -> None:
+        """The global track order of the single-process run: rows (partition, local index)."""
+        rows, keys, split = [], [], []
+        for role in ("train", "test"):
+            rr = [r for r in ok if r["side"]["input"]["role"] == role]
+            if not rr:
+                continue
+            key = np.concatenate([np.char.add(np.char.add(r["source"].astype(str), "\x1f"), r["track_id"].astype(str))
+                                  for r in rr])
+            loc = np.concatenate([np.stack([np.full(len(r["source"]), r["index"]), np.arange(len(r["source"]))], axis=1)
+                                  for r in rr]).astype(np.int64)
+            sp = np.concatenate([r["split"] for r in rr])
+            o = np.argsort(key, kind="stable")
+            dup = key[o][1:] == key[o][:-1]
+            if dup.any():
+                s_, i_ = key[o][1:][dup][0].split("\x1f", 1)
+                raise UsageError(f"track '{i_}' of source '{s_}' occurs in more than one input; a distributed run "
+                                 "needs each track in one file (rename the sources or run without --workers)")
+            rows.append(loc[o])
+            keys.append(key[o])
+            split.append(sp[o])
+        self.rows = np.concatenate(rows)
+        self.split = np.concatenate(split)
+
+
+def reconstruct(d: Driver) -> None:
+    t0 = time.perf_counter()
+    al = align.get(d.p)
+    train_rows = d.rows[d.split == "train"]
+    sample = al.freeze_sample(len(train_rows))
+    frozen = d.pdict
+    if sample.size:
+        r = d.map("gate", [(tasks.freeze_gate, (d.dir, train_rows[sample], d.pdict))])[0]
+        if "error" in r:
+            raise UsageError(r["error"])
+        frozen = r["pdict"]
+    hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
+    calls, keys, reused = [], [], 0
+    for b, idx in enumerate(chain.batches(len(d.rows), d.chunk)):
+        rows = d.rows[idx]
+        key = digest(json.dumps(frozen, sort_keys=True), rows,
+                     "\x1f".join(hashes[q] for q in sorted(set(rows[:, 0].tolist()))))
+        keys.append(key)
+        hit = d.cached("reconstruct", b, key)
+        reused += hit
+        calls.append((tasks.batch_summary, (d.dir, b)) if hit else (tasks.reconstruct_batch, (d.dir, b, rows, frozen)))
+    res = d.map("reconstruct", calls)
+    for r in res:
+        if "error" in r:
+            raise UsageError(r["error"])
+    prev = {q["index"]: q for q in (d.sess.stage("reconstruct") or {}).get("partitions", [])}
+    parts = [{"index": b, "key": keys[b], "artifacts": r.get("artifacts") or prev[b]["artifacts"]} for b, r in enumerate(res)]
+    d.batches = res
+    cat = lambda f: np.concatenate([r[f] for r in res])  # noqa: E731
+    d.tsplit = cat("split")
+    if not np.any(d.tsplit == "train"):
+        raise UsageError("no training track could be reconstructed")
+    g = res[0]["grid"]
+    n = int(sum(r["n"] for r in res))
+    counts = {"tracks": n, "grid_points": int(g.n), "along": g.along, "partitions": len(calls), "partitions_reused": reused}
+    if n != len(d.rows):
+        counts["not_reconstructed"] = len(d.rows) - n
+    for r in res:
+        for k, v in r["counts"].items():
+            counts[k] = counts.get(k, 0) + v if isinstance(v, int) else v
+    dropped = [d for r in res for d in r["dropped"]]
+    for s_, i_, why in dropped[:20]:
+        d.con.warn(f"track '{i_}' of '{s_}' not reconstructed: {why}")
+    if dropped:
+        counts["dropped_tracks"] = [{"source": a, "track_id": b, "reason": c} for a, b, c in dropped]
+    arts = [a for q in parts for a in q["artifacts"]]
+    d.commit("reconstruct", arts, counts, t0, {"partitions": parts, "frozen": frozen})
+
+
+def cluster(d: Driver) -> None:
+    t0 = time.perf_counter()
+    res = d.batches
+    feats = np.concatenate([r["features"] for r in res])
+    if feats.shape[0] < 2:
+        raise UsageError(f"need at least 2 reconstructed tracks to cluster, got {feats.shape[0]}")
+    cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed)
+    tr = d.tsplit == "train"
+    src = np.concatenate([r["source"] for r in res])[tr]
+    tid = np.concatenate([r["track_id"] for r in res])[tr]
+    movement = None
+    if d.labels:
+        movement = np.array([d.labels.get((s, i), "") for s, i in zip(src.tolist(), tid.tolist())], dtype=object)
+    tbl, meta = clusters_to_table(src, tid, cl, movement)
+    art = write_table(d.sess.file("clusters.parquet"), tbl, "clusters", meta).to_dict()
+    d.clusters = cl
+    d.commit("cluster", [art], {"k": int(cl.k), "sizes": np.bincount(cl.labels, minlength=cl.k).tolist()}, t0)
+
+
+def model(d: Driver) -> None:
+    t0 = time.perf_counter()
+    res, cl, p = d.batches, d.clusters, d.p
+    ntr = [int(len(r["features"])) for r in res]
+    bounds = np.concatenate([[0], np.cumsum(ntr)])
+    calls = []
+    for a, z in blocks(int(bounds[-1])):
+        pieces = [(b, max(a, bounds[b]) - bounds[b], min(z, bounds[b + 1]) - bounds[b]) for b in range(len(res))
+                  if bounds[b] < z and bounds[b + 1] > a]
+        calls.append((tasks.block_moments, (d.dir, pieces, cl.labels[a:z], cl.k)))
+    mom = d.map("model moments", calls)
+    for r in mom:
+        if "error" in r:
+            raise UsageError(r["error"])
+    m = merge_all([r["moments"] for r in mom])
+    if np.any(m.count < 2):
+        bad = np.flatnonzero(m.count < 2).tolist()
+        raise ModelError(f"clusters {bad} have fewer than 2 tracks: use fewer clusters or more data")
+    g, dims = res[0]["grid"], res[0]["dims"]
+    theta = np.median(np.concatenate([r["theta"] for r in res]), axis=0)
+    sigma2 = np.median(np.concatenate([r["sigma2"] for r in res]), axis=0)
+    p0 = online_prior(np.concatenate([r["head"] for r in res]), g.values, theta, sigma2)
+    noise = np.median(np.concatenate([r["var"] for r in res]), axis=0)
+    model = model_from_moments(m.mean, m.cov(), m.count, g, dims, noise_median=noise, jitter=p.jitter,
+                               hyper_theta=theta, hyper_sigma2=sigma2, default_cluster=p.default_cluster, online_p0=p0)
+    model.params.update({"method": p.to_dict()})
+    D, N = len(dims), g.n
+    holder = Trajectories(g, dims, np.zeros((0, D, N)), np.zeros((0, D, N)), np.zeros((0, N), dtype=bool),
+                          np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=object),
+                          np.zeros(0, dtype=object), dict(res[0]["extra"]))
+    align.get(g).attach(model, holder)
+    art = write_model(model, d.sess.file("model.npz")).to_dict()
+    d.commit("model", [art], {"k": int(model.k), "thresholds": int(model.thr_pairs.shape[0])}, t0)
+
+
+def classify(d: Driver) -> None:
+    t0 = time.perf_counter()
+    test_rows = d.rows[d.split == "test"]
+    truth = cmap = None
+    if d.labels:
+        by_part = {r["index"]: (r["source"], r["track_id"]) for r in d.parts}
+        truth = np.array([d.labels.get((str(by_part[q][0][j]), str(by_part[q][1][j])), "") for q, j in test_rows],
+                         dtype=object)
+        cmap = cluster_map(d.sess)
+    calls = [(tasks.classify_batch, (d.dir, b, test_rows[idx], d.pdict,
+                                     None if truth is None else truth[idx], cmap))
+             for b, idx in enumerate(chain.batches(len(test_rows), d.chunk))]
+    res = d.map("classify", calls)
+    for r in res:
+        if "error" in r:
+            raise UsageError(r["error"])
+    model = d.sess.model()
+    if res:
+        ftbl = pa.concat_tables([r["final"] for r in res])
+    else:
+        empty = to_tracks(Detections.empty())
+        ftbl = final_to_table(empty, np.zeros(0, dtype=np.int64), model.names, None if truth is None else truth,
+                              None if truth is None else truth, None if truth is None else np.zeros(0))
+    arts = [a for r in res for a in r["artifacts"]]
+    arts.append(write_table(d.sess.file("final.parquet"), ftbl, "final").to_dict())
+    d.commit("classify", arts, {"tracks": int(len(test_rows)), "frames": int(sum(r["frames"] for r in res))}, t0,
+                {"partitions": [{"index": b, "artifacts": r["artifacts"]} for b, r in enumerate(res)]})
+
+
+def evaluate(d: Driver) -> None:
+    t0 = time.perf_counter()
+    rep = evaluate_session(d.sess)
+    art = atomic_write_json(d.sess.file("report.json"), rep).to_dict()
+    d.commit("evaluate", [art], {k: rep[k] for k in ("accuracy", "purity") if rep.get(k) is not None}, t0)
+
+
+def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict) -> dict:
+    """Every stage of ``tracelab run`` on the Dask ``client``; returns what ran (as
+    :class:`tracelab.pipeline.run.RunContext` records it)."""
+    p = Params.from_dict(pdict)
+    if align.get(p).model_needs_tracks:
+        raise UsageError(f"a distributed run supports along='arc' (the default) only, not along={p.along!r}; "
+                         "run without --workers/--scheduler")
+    d = Driver(sess, con, client, inputs, pdict, holdout, force, ingest_options)
+    d.prepare()
+    for stage in (reconstruct, cluster, model, classify, evaluate):
+        stage(d)
+    return d.ran

@@ -1,0 +1,259 @@
+"""The tasks of a distributed run, executed on the Dask workers (plain functions of
+picklable arguments). Each reads its inputs from the session directory, writes its part
+files there atomically (:class:`tracelab.session.files.AtomicFile`, hashed) and returns a
+small summary; a user error (a corrupt input, ...) is returned as ``{"error": message}``
+so that the client reports it and the other partitions go on.
+
+Layout inside the session (one Parquet file per partition, together one dataset)::
+
+    detections/part-IIIII.parquet      the detections of input I
+    tracks/part-IIIII.parquet          its preprocessed tracks (with the train/test split)
+    tracks/part-IIIII.json             its importer summary, preprocessing report, labels
+    trajectories/part-BBBBB.parquet    the reconstruction of batch B of the global track order
+    classifications/part-BBBBB.parquet the per-frame classification of test batch B
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from tracelab.data.detections import Detections
+from tracelab.data.params import Params
+from tracelab.errors import TracelabError
+from tracelab.ingest.tableio import arrow_to_detections, detections_to_arrow
+from tracelab.method import align, metrics, modelstats, stages
+from tracelab.method.cluster import endpoint_features
+from tracelab.method.model import load_model
+from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
+from tracelab.session.files import atomic_write_json
+from tracelab.session.tables import (
+    TableWriter,
+    classifications_meta,
+    classifications_schema,
+    classifications_to_table,
+    final_to_table,
+    read_table,
+    tracks_from_table,
+    tracks_to_table,
+    trajectories_from_table,
+    trajectories_to_table,
+    write_table,
+)
+
+__all__ = ["part_name", "prepare_partition", "partition_summary", "freeze_gate", "reconstruct_batch", "batch_summary",
+           "block_moments", "classify_batch", "KILL_ONCE_ENV"]
+
+#: crash test: a worker whose environment names a marker file that does not exist yet
+#: creates it and kills its own process in its first reconstruction task
+KILL_ONCE_ENV = "TRACELAB_TEST_KILL_WORKER_ONCE"
+
+
+def part_name(folder: str, i: int, suffix: str = ".parquet") -> str:
+    return f"{folder}/part-{i:05d}{suffix}"
+
+
+def _write(sess_dir: Path, name: str, fn) -> dict:
+    path = sess_dir / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    art = fn(path)
+    return dataclasses.replace(art, name=name).to_dict()
+
+
+def _errors(fn):
+    """Run ``fn``; a user error becomes ``{"error": message}``."""
+    try:
+        return fn()
+    except TracelabError as e:
+        return {"error": str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}
+
+
+# ----------------------------------------------------------------------------- ingest + preprocess
+def prepare_partition(sess_dir, i: int, inp, options: dict, pdict: dict, holdout: float) -> dict:
+    """Ingest input ``inp`` (streamed into its detections part), preprocess it, write its
+    tracks part and summary; return :func:`partition_summary` (or the error)."""
+    return _errors(lambda: _prepare(Path(sess_dir), i, inp, options, pdict, holdout))
+
+
+def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: float) -> dict:
+    p = Params.from_dict(pdict)
+    schema = detections_to_arrow(Detections.empty()).schema
+    stream = InputStream(inp, options)
+    keys: set = set()
+    n = 0
+    name = part_name("detections", i)
+    (sess_dir / "detections").mkdir(parents=True, exist_ok=True)
+    with TableWriter(sess_dir / name, "detections", schema) as w:
+        for det in stream:
+            w.write(detections_to_arrow(det))
+            n += len(det)
+            keys.update(track_keys(det))
+    det_art = dataclasses.replace(w.artifact, name=name).to_dict()
+    tbl, _ = read_table(str(sess_dir / name), "detections")
+    det = arrow_to_detections(tbl, where=str(sess_dir / name))
+    del tbl
+    tracks, rep = stages.preprocess(det, p)
+    del det
+    if inp.role == "test":
+        split = np.full(len(tracks), "test", dtype=object)
+    else:
+        split = np.where(holdout_mask(tracks.source, tracks.track_id, holdout), "test", "train").astype(object)
+    tr_art = _write(sess_dir, part_name("tracks", i), lambda pth: write_table(pth, tracks_to_table(tracks, split), "tracks"))
+    labels = []
+    if stream.labels:
+        labels = sorted([s_, i_, str(m)] for s_, i_ in keys if (m := stream.labels.get(i_)) is not None)
+    side = {"schema": "partition/1", "index": i, "input": inp.to_dict(), "summary": stream.summary, "tracks": len(keys),
+            "detections": n, "sources": sorted({s_ for s_, _ in keys}), "report": rep.to_dict(), "labels": labels}
+    js_art = _write(sess_dir, part_name("tracks", i, ".json"), lambda pth: atomic_write_json(pth, side))
+    out = partition_summary(sess_dir, i)
+    out["artifacts"] = [det_art, tr_art, js_art]
+    return out
+
+
+def partition_summary(sess_dir, i: int) -> dict:
+    """What the client needs of a prepared partition: its summary sidecar and the keys
+    and split of its tracks (a few strings per track), read from its part files."""
+    sess_dir = Path(sess_dir)
+    side = json.loads((sess_dir / part_name("tracks", i, ".json")).read_text())
+    tbl = pq.read_table(sess_dir / part_name("tracks", i), columns=["source", "track_id", "split"])
+    src = np.asarray(tbl.column("source").to_pylist(), dtype=object)
+    tid = np.asarray(tbl.column("track_id").to_pylist(), dtype=object)
+    first = np.ones(src.shape[0], dtype=bool)
+    first[1:] = (src[1:] != src[:-1]) | (tid[1:] != tid[:-1])
+    split = np.asarray(tbl.column("split").to_pylist(), dtype=object)
+    return {"index": i, "side": side, "source": src[first], "track_id": tid[first], "split": split[first]}
+
+
+def _gather_tracks(sess_dir: Path, rows: np.ndarray, parts: list[int]):
+    """The tracks at ``rows`` ((partition, local index) pairs, in that order)."""
+    loaded = {}
+    for q in parts:
+        tbl, _ = read_table(str(sess_dir / part_name("tracks", q)), "tracks")
+        loaded[q] = tracks_from_table(tbl)
+    pieces, splits = [], []
+    for q in parts:
+        sel = rows[rows[:, 0] == q, 1]
+        tr, sp = loaded[q]
+        pieces.append(tr.subset(sel))
+        splits.append(sp[sel])
+    tracks = concat_tracks(pieces)
+    split = np.concatenate(splits)
+    # back to the order of ``rows``
+    order = np.concatenate([np.flatnonzero(rows[:, 0] == q) for q in parts])
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    return tracks.subset(inv), split[inv]
+
+
+# ----------------------------------------------------------------------------- gate
+def freeze_gate(sess_dir, rows: np.ndarray, pdict: dict) -> dict:
+    """The frozen parameters (arc: the gate chosen from the sampled training tracks ``rows``)."""
+    def go():
+        p = Params.from_dict(pdict)
+        parts = sorted(set(rows[:, 0].tolist()))
+        tracks, _ = _gather_tracks(Path(sess_dir), rows, parts)
+        return {"pdict": align.get(p).freeze(tracks, p).to_dict()}
+    return _errors(go)
+
+
+# ----------------------------------------------------------------------------- reconstruction
+def _maybe_die(b: int) -> None:
+    marker = os.environ.get(KILL_ONCE_ENV)
+    if marker and b == 0:
+        try:
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            return
+        os.close(fd)
+        os._exit(1)
+
+
+def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict) -> dict:
+    """Reconstruct the tracks at ``rows`` (one batch of the global order) with the frozen
+    parameters, write ``trajectories/part-B``; return :func:`batch_summary`."""
+    def go():
+        _maybe_die(b)
+        sd = Path(sess_dir)
+        p = Params.from_dict(pdict_frozen)
+        parts = sorted(set(rows[:, 0].tolist()))
+        tracks, split = _gather_tracks(sd, rows, parts)
+        traj = stages.reconstruct(tracks, p)
+        of = dict(zip(zip(tracks.source.tolist(), tracks.track_id.tolist()), split.tolist()))
+        tsplit = np.array([of[k] for k in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=object)
+        tbl, meta = trajectories_to_table(traj, tsplit)
+        art = _write(sd, part_name("trajectories", b), lambda pth: write_table(pth, tbl, "trajectories", meta))
+        out = _summary(traj, tsplit)
+        out["artifacts"] = [art]
+        return out
+    return _errors(go)
+
+
+def _read_traj(sess_dir: Path, b: int):
+    tbl, meta = read_table(str(sess_dir / part_name("trajectories", b)), "trajectories")
+    return trajectories_from_table(tbl, meta)
+
+
+def batch_summary(sess_dir, b: int) -> dict:
+    """The summary of a reconstructed batch, from its part file (a cached batch)."""
+    return _errors(lambda: _summary(*_read_traj(Path(sess_dir), b)))
+
+
+def _summary(traj, tsplit) -> dict:
+    """Per track: keys and split; per training track: the clustering features, the fitted
+    hyperparameters, the two first grid values of x and y (the online prior) and the
+    posterior variances (their median regularises the model); the alignment's counts,
+    dropped tracks and fitted state."""
+    tr = np.flatnonzero(tsplit == "train")
+    al = align.get(traj.grid)
+    return {
+        "source": traj.source, "track_id": traj.track_id, "split": tsplit, "n": len(traj),
+        "features": endpoint_features(traj.values[tr], traj.dims), "theta": traj.theta[tr], "sigma2": traj.sigma2[tr],
+        "head": traj.values[tr][:, :2, :2], "var": traj.var[tr], "grid": traj.grid, "dims": traj.dims,
+        "counts": al.reconstruct_counts(traj), "dropped": al.dropped(traj),
+        "extra": {k: v for k, v in traj.extra.items() if not (isinstance(v, np.ndarray) and v.shape[:1] == (len(traj),))},
+    }
+
+
+def block_moments(sess_dir, pieces: list, labels: np.ndarray, k: int):
+    """The model's sufficient statistics of one block of the training trajectories
+    (:func:`tracelab.method.modelstats.blocks`): ``pieces`` [(batch, start, stop)] its
+    training rows in the batches' part files, ``labels`` their clusters, in order."""
+    def go():
+        vals = []
+        for b, lo, hi in pieces:
+            traj, split = _read_traj(Path(sess_dir), b)
+            vals.append(traj.values[np.flatnonzero(split == "train")[lo:hi]])
+        return {"moments": modelstats.moments(np.concatenate(vals), labels, k)}
+    return _errors(go)
+
+
+# ----------------------------------------------------------------------------- classification
+def classify_batch(sess_dir, b: int, rows: np.ndarray, pdict: dict, truth, cmap) -> dict:
+    """Replay the test tracks at ``rows`` through the session's model, write
+    ``classifications/part-B``; return the rows of ``final.parquet`` and the frame count."""
+    def go():
+        sd = Path(sess_dir)
+        p = Params.from_dict(pdict)
+        model = load_model(sd / "model.npz")
+        parts = sorted(set(rows[:, 0].tolist()))
+        sub, _ = _gather_tracks(sd, rows, parts)
+        rp = stages.classify(model, sub, p)
+        schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
+        name = part_name("classifications", b)
+        (sd / "classifications").mkdir(parents=True, exist_ok=True)
+        with TableWriter(sd / name, "classifications", schema, classifications_meta(model)) as w:
+            w.write(classifications_to_table(rp, sub))
+        final = rp.final_decisions(len(sub))
+        predicted = ctime = None
+        if truth is not None:
+            ctime = metrics.classification_times(rp, truth, cmap)
+            predicted = metrics.map_decisions(final, cmap)
+        ftbl = final_to_table(sub, final, model.names, truth, predicted, ctime)
+        return {"artifacts": [dataclasses.replace(w.artifact, name=name).to_dict()], "final": ftbl,
+                "frames": int(rp.track.size)}
+    return _errors(go)
