@@ -49,17 +49,21 @@ __all__ = ["Session", "run", "classify", "audit", "RUN_DEFAULTS"]
 
 
 def run(logs=(), test=(), *, session=None, params=None, holdout=None, force=False, rrd=None, ingest_options=None,
-        console=None, **overrides):
+        console=None, workers=None, scheduler=None, client=None, **overrides):
     """``tracelab run``: see :func:`tracelab.pipeline.run.run`. Returns a
-    :class:`~tracelab.pipeline.run.RunResult` (``.session``, ``.summary``, ``.report``)."""
+    :class:`~tracelab.pipeline.run.RunResult` (``.session``, ``.summary``, ``.report``).
+    ``workers=N`` / ``scheduler="tcp://host:8786"`` / ``client=distributed.Client(...)``: on Dask."""
     return _run(logs, test, session=session, params=params, holdout=holdout, force=force, rrd=rrd,
-                ingest_options=ingest_options, console=console, **overrides)
+                ingest_options=ingest_options, console=console, workers=workers, scheduler=scheduler, client=client,
+                **overrides)
 
 
-def classify(log, model, *, out=None, rule=None, ingest_options=None, console=None):
+def classify(log, model, *, out=None, rule=None, ingest_options=None, console=None, workers=None, scheduler=None,
+             client=None):
     """``tracelab classify``: see :func:`tracelab.pipeline.replay.classify_log`. ``model``: a
     ``model.npz``, a session directory or a :class:`~tracelab.method.model.TrafficModel`."""
-    return classify_log(log, model, out=out, rule=rule, ingest_options=ingest_options, console=console)
+    return classify_log(log, model, out=out, rule=rule, ingest_options=ingest_options, console=console,
+                        workers=workers, scheduler=scheduler, client=client)
 
 
 def audit(*targets, session=None, outlier_p: float = 1e-3, max_outliers: int = 50, console=None, **run_kwargs) -> dict:

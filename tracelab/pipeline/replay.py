@@ -15,6 +15,7 @@ from tracelab.errors import InputError, ModelError
 from tracelab.method import stages
 from tracelab.method.model import TrafficModel, load_model
 from tracelab.method.stages import Params
+from tracelab.pipeline.distributed import driver, engine
 from tracelab.pipeline.inputs import Input, read_input
 from tracelab.pipeline.report import cluster_map, score
 from tracelab.pipeline.run import Quiet
@@ -65,10 +66,13 @@ def params_of_model(model: TrafficModel, **overrides) -> Params:
     return Params.from_dict(method)
 
 
-def classify_log(log, model, *, out=None, rule: str | None = None, ingest_options: dict | None = None, console=None) -> ClassifyResult:
+def classify_log(log, model, *, out=None, rule: str | None = None, ingest_options: dict | None = None, console=None,
+                 workers: int | None = None, scheduler: str | None = None, client=None) -> ClassifyResult:
     """Replay the tracks of ``log`` frame by frame through the online classifier of
     ``model`` (a ``model.npz``, a session directory or a TrafficModel). Writes
-    ``OUT/classifications.parquet`` (per frame) and ``OUT/final.parquet`` (per track)."""
+    ``OUT/classifications.parquet`` (per frame) and ``OUT/final.parquet`` (per track).
+    ``workers`` / ``scheduler`` / ``client``: the batches of tracks replayed as Dask tasks,
+    the per-frame table then partitioned, ``OUT/classifications/part-B.parquet``."""
     con = console or Quiet()
     sess = None
     model_name = str(model) if isinstance(model, (str, os.PathLike)) else "(in memory)"
@@ -91,11 +95,17 @@ def classify_log(log, model, *, out=None, rule: str | None = None, ingest_option
     movement = None
     if labels and cmap:
         movement = np.array([labels.get(i, "") for i in tracks.track_id.tolist()], dtype=object)
-    with con.progress("classify", total=n) as adv:
-        arts, final, frames, ftbl = classify_into(out, model, tracks, p, movement, cmap, adv)
+    dist = {"workers": workers, "scheduler": scheduler, "client": client}
+    if engine.wanted(**dist):
+        with engine.engine(console=con, **dist) as c:
+            arts, final, frames, ftbl = driver.classify_on(c, con, out, model, tracks, p, movement, cmap)
+    else:
+        with con.progress("classify", total=n) as adv:
+            arts, final, frames, ftbl = classify_into(out, model, tracks, p, movement, cmap, adv)
     accuracy = score(final, movement, cmap=cmap)["accuracy"] if movement is not None else None
     counts = np.bincount(final[final >= 0], minlength=model.k).tolist() if n else [0] * model.k
-    cls_path, final_path = out / arts[0].name, out / arts[1].name
+    cls_path = out / ("classifications" if engine.wanted(**dist) else arts[0].name)
+    final_path = out / arts[-1].name
     summary_out = {
         "log": str(path), "model": model_name, "tracks_in": int(n_in), "tracks": n, "frames": frames,
         "preprocess": rep.counts, "decisions": {model.names[c]: counts[c] for c in range(model.k)},

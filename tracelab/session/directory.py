@@ -47,6 +47,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from tracelab.errors import UsageError
 from tracelab.ingest.tableio import arrow_to_detections
@@ -277,8 +278,22 @@ class Session:
     def has(self, name: str) -> bool:
         return any(a["path"] == name for rec in self.manifest["stages"].values() for a in rec.get("artifacts", []))
 
+    def parts(self, name: str) -> list[str]:
+        """The part files of the partitioned form of table ``name`` (``trajectories.parquet``
+        -> ``trajectories/part-*.parquet``, written by a distributed run), in order."""
+        stem = name[: -len(".parquet")] if name.endswith(".parquet") else name
+        return sorted(a["path"] for rec in self.manifest["stages"].values() for a in rec.get("artifacts", [])
+                      if a["path"].startswith(f"{stem}/part-") and a["path"].endswith(".parquet"))
+
     def table(self, name: str, kind: str):
-        return read_table(self._bytes(name), kind, where=str(self.path / name))
+        """``(table, meta)`` of artifact ``name``; a partitioned table (:meth:`parts`) is read
+        part by part, verified, and concatenated (the first part's metadata)."""
+        parts = [] if self.has(name) else self.parts(name)
+        if not parts:
+            return read_table(self._bytes(name), kind, where=str(self.path / name))
+        tables = [read_table(self._bytes(q), kind, where=str(self.path / q)) for q in parts]
+        first, meta = tables[0]
+        return pa.concat_tables([t.replace_schema_metadata(first.schema.metadata) for t, _ in tables]), meta
 
     def json(self, name: str):
         return json.loads(self._bytes(name))

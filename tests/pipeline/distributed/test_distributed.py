@@ -14,6 +14,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import pytest
 
+import tracelab.api as api
 import tracelab.pipeline as pipeline
 from tests.conftest import ROOT, tracelab_cli
 from tests.pipeline.distributed.conftest import write_logs
@@ -176,3 +177,24 @@ def test_a_plain_run_does_not_import_dask(tmp_path, logs4):
                        env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
     assert r.returncode == 0, (r.stdout[-500:], r.stderr[-2000:])
 
+
+
+def test_classify_distributed_equals_single_process(runs, logs4, dask_client, tmp_path, monkeypatch):
+    root, _, _ = runs
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 30)  # 80 tracks: 3 tasks
+    one = pipeline.classify_log(logs4[2], root / "single", out=tmp_path / "one")
+    dist = pipeline.classify_log(logs4[2], root / "single", out=tmp_path / "dist", client=dask_client)
+    assert len(list((tmp_path / "dist" / "classifications").glob("part-*.parquet"))) == 3
+    a = pq.read_table(tmp_path / "one" / "classifications.parquet")
+    b = pads.dataset(tmp_path / "dist" / "classifications", format="parquet").to_table()
+    assert _tables_equal(a, b)
+    assert _tables_equal(pq.read_table(one.final), pq.read_table(dist.final))
+    assert dist.summary["accuracy"] == one.summary["accuracy"] and dist.summary["final"] == one.summary["final"]
+
+
+def test_audit_of_a_distributed_session_equals_the_single_process_one(runs):
+    root, _, _ = runs
+    a = api.audit(root / "single")["sessions"][0]
+    b = api.audit(root / "dist")["sessions"][0]
+    for key in ("files", "preprocess", "clusters", "outliers", "calibration"):
+        assert a[key] == b[key], key

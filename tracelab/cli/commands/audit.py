@@ -26,7 +26,7 @@ def handler(args, console) -> int:
         raise UsageError(f"--outlier-p must be in (0, 1), not {args.outlier_p:g}")
     rep = audit(args.targets, session=args.session, console=console, outlier_p=args.outlier_p,
                 max_outliers=args.max_outliers, holdout=args.holdout, ingest_options=ingest_options_from_args(args),
-                **params_from_args(args))
+                **_engine(args), **params_from_args(args))
     if args.json:
         console.json(json_safe(rep))
         return 0
@@ -77,3 +77,9 @@ def print_session(console, s: dict) -> None:
             f"{100 * c['inside']:.1f}% inside the 95% ellipses (expected 95%); "
             f"{100 * c['inside_2sigma']:.1f}% inside the 2-sigma ellipses (expected {100 * c['expected_2sigma']:.1f}%)"
         )
+
+
+def _engine(args) -> dict:
+    """``--workers`` / ``--scheduler``, passed to the run of the logs (only when given: a
+    session audited as it is runs nothing)."""
+    return {k: getattr(args, k) for k in ("workers", "scheduler") if getattr(args, k, None) is not None}

@@ -16,7 +16,8 @@ def register(sub, common) -> None:
 
 def handler(args, console) -> int:
     opts = ingest_options_from_args(args)
-    res = classify_log(args.log, args.model, out=args.out, rule=args.rule, ingest_options=opts, console=console)
+    res = classify_log(args.log, args.model, out=args.out, rule=args.rule, ingest_options=opts, console=console,
+                       workers=args.workers, scheduler=args.scheduler)
     s = res.summary
     if args.json:
         console.json(json_safe(s))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from tracelab.cli.commands import HELP
-from tracelab.cli.parsers.options import add_ingest_options
+from tracelab.cli.parsers.options import add_engine_options, add_ingest_options
 from tracelab.cli.parsers.params import add_param_options
 from tracelab.pipeline import RUN_DEFAULTS
 
@@ -28,5 +28,6 @@ def register(sub, common) -> argparse.ArgumentParser:
     p.add_argument("--max-outliers", type=int, default=50, metavar="N", help="list at most N outliers (default 50)")
     p.add_argument("--json", action="store_true", help="print the audit as JSON on stdout")
     add_ingest_options(p)
+    add_engine_options(p)
     add_param_options(p)
     return p

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from tracelab.cli.commands import HELP
-from tracelab.cli.parsers.options import add_ingest_options
+from tracelab.cli.parsers.options import add_engine_options, add_ingest_options
 
 
 def register(sub, common) -> argparse.ArgumentParser:
@@ -23,6 +23,7 @@ def register(sub, common) -> argparse.ArgumentParser:
     p.add_argument("--out", default="tracelab-classify", metavar="DIR", help="output directory (default ./tracelab-classify)")
     p.add_argument("--rule", choices=("exclusion", "nearest"), default=None, help="decision rule (default: the model's)")
     add_ingest_options(p)
+    add_engine_options(p)
     p.add_argument("--all", action="store_true", help="list every track's decision on the terminal (default: the first 20)")
     p.add_argument("--json", action="store_true", help="print the summary (with every track's decision) as JSON on stdout")
     return p

@@ -38,7 +38,7 @@ from tracelab.pipeline.steps import ingest_warnings, write_model
 from tracelab.session.files import Artifact, atomic_write_json, read_verified
 from tracelab.session.tables import clusters_to_table, final_to_table, labels_to_table, write_table
 
-__all__ = ["run_stages"]
+__all__ = ["run_stages", "classify_on"]
 
 
 class Driver:
@@ -341,3 +341,28 @@ def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bo
     for stage in (reconstruct, cluster, model, classify, evaluate):
         stage(d)
     return d.ran
+
+
+def classify_on(client, con, out, model, tracks, p: Params, truth=None, cmap=None):
+    """``tracelab classify --workers/--scheduler``: ``tracks`` replayed through ``model`` in
+    batches of ``RUN_DEFAULTS["chunk"]`` tracks, one task each, into
+    ``OUT/classifications/part-B.parquet``; ``OUT/final.parquet`` written here. Returns
+    ``(artifacts, final decisions, frames, final table)`` like
+    :func:`tracelab.pipeline.steps.classify_into`."""
+    d = Driver.__new__(Driver)
+    d.client, d.con = client, con
+    pdict = p.to_dict()
+    calls = [(tasks.classify_tracks, (str(out), b, tracks.subset(idx), model, pdict,
+                                      None if truth is None else truth[idx], cmap))
+             for b, idx in enumerate(chain.batches(len(tracks), int(RUN_DEFAULTS["chunk"])))]
+    res = d.map("classify", calls)
+    for r in res:
+        if "error" in r:
+            raise UsageError(r["error"])
+    if not res:
+        raise UsageError("no track to classify")
+    ftbl = pa.concat_tables([r["final"] for r in res])
+    arts = [Artifact.from_dict(a) for r in res for a in r["artifacts"]]
+    arts.append(write_table(out / "final.parquet", ftbl, "final"))
+    final = np.asarray(ftbl.column("decision").to_numpy(), dtype=np.int64)
+    return arts, final, int(sum(r["frames"] for r in res)), ftbl

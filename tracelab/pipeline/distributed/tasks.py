@@ -47,7 +47,8 @@ from tracelab.session.tables import (
 )
 
 __all__ = ["part_name", "prepare_partition", "partition_summary", "freeze_gate", "reconstruct_batch", "batch_summary",
-           "block_moments", "classify_batch", "KILL_ONCE_ENV"]
+           "block_moments", "classify_batch", "classify_tracks",
+           "KILL_ONCE_ENV"]
 
 #: crash test: a worker whose environment names a marker file that does not exist yet
 #: creates it and kills its own process in its first reconstruction task
@@ -234,26 +235,36 @@ def block_moments(sess_dir, pieces: list, labels: np.ndarray, k: int):
 
 # ----------------------------------------------------------------------------- classification
 def classify_batch(sess_dir, b: int, rows: np.ndarray, pdict: dict, truth, cmap) -> dict:
-    """Replay the test tracks at ``rows`` through the session's model, write
-    ``classifications/part-B``; return the rows of ``final.parquet`` and the frame count."""
+    """Replay the session's test tracks at ``rows`` through the session's model into
+    ``classifications/part-B``; :func:`classify_tracks`."""
     def go():
         sd = Path(sess_dir)
-        p = Params.from_dict(pdict)
-        model = load_model(sd / "model.npz")
         parts = sorted(set(rows[:, 0].tolist()))
         sub, _ = _gather_tracks(sd, rows, parts)
-        rp = stages.classify(model, sub, p)
+        return classify_tracks(sd, b, sub, load_model(sd / "model.npz"), pdict, truth, cmap)
+    return _errors(go)
+
+
+def classify_tracks(out_dir, b: int, tracks, model, pdict: dict, truth=None, cmap=None) -> dict:
+    """Replay ``tracks`` through ``model`` (``tracelab classify``'s batches too) into
+    ``OUT/classifications/part-B.parquet``; return its record, the rows of ``final.parquet``
+    (with ``truth``: the movements, mapped decisions and classification times) and the
+    frame count."""
+    def go():
+        out = Path(out_dir)
+        p = Params.from_dict(pdict)
+        rp = stages.classify(model, tracks, p)
         schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
         name = part_name("classifications", b)
-        (sd / "classifications").mkdir(parents=True, exist_ok=True)
-        with TableWriter(sd / name, "classifications", schema, classifications_meta(model)) as w:
-            w.write(classifications_to_table(rp, sub))
-        final = rp.final_decisions(len(sub))
+        (out / "classifications").mkdir(parents=True, exist_ok=True)
+        with TableWriter(out / name, "classifications", schema, classifications_meta(model)) as w:
+            w.write(classifications_to_table(rp, tracks))
+        final = rp.final_decisions(len(tracks))
         predicted = ctime = None
         if truth is not None:
             ctime = metrics.classification_times(rp, truth, cmap)
             predicted = metrics.map_decisions(final, cmap)
-        ftbl = final_to_table(sub, final, model.names, truth, predicted, ctime)
+        ftbl = final_to_table(tracks, final, model.names, truth, predicted, ctime)
         return {"artifacts": [dataclasses.replace(w.artifact, name=name).to_dict()], "final": ftbl,
                 "frames": int(rp.track.size)}
     return _errors(go)
