@@ -116,12 +116,13 @@ def test_manifest_lists_every_partition_with_its_hash(runs):
 def test_changing_one_input_recomputes_only_its_partition(tmp_path, dask_client):
     logs = write_logs(tmp_path / "logs", 3, 30)
     pipeline.run(logs, session=tmp_path / "s", client=dask_client)
+    os.utime(logs[0], (time.time() + 5, time.time() + 5))  # touched: same content
     again = pipeline.run(logs, session=tmp_path / "s", client=dask_client)
-    assert again.summary["stages"]["preprocess"]["counts"]["partitions_reused"] == 3
-    assert again.summary["stages"]["reconstruct"]["counts"]["partitions_reused"] == 1
+    assert all(v["cached"] for v in again.summary["stages"].values()), again.summary["stages"]
     write_logs(tmp_path / "other", 1, 30, seed0=7)[0].replace(logs[1])  # new content for input 1
     third = pipeline.run(logs, session=tmp_path / "s", client=dask_client)
     assert third.summary["stages"]["preprocess"]["counts"]["partitions_reused"] == 2
+    assert not third.summary["stages"]["model"]["cached"]
     single = pipeline.run(logs, session=tmp_path / "single")
     _same_artifacts(tmp_path / "single", tmp_path / "s")
     assert third.report["accuracy"] == single.report["accuracy"]

@@ -29,10 +29,10 @@ from tracelab.method import align
 from tracelab.method.align.kalman import online_prior
 from tracelab.method.cluster import cluster as kmeans
 from tracelab.method.model import model_from_moments
-from tracelab.method.modelstats import blocks, merge_all
+from tracelab.method.modelstats import BLOCK, blocks, merge_all
 from tracelab.pipeline import chain
 from tracelab.pipeline.distributed import tasks
-from tracelab.pipeline.params import RUN_DEFAULTS, digest, stage_key
+from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
 from tracelab.pipeline.report import cluster_map, evaluate_session
 from tracelab.pipeline.steps import ingest_warnings, write_model
 from tracelab.session.files import Artifact, atomic_write_json, read_verified
@@ -53,6 +53,24 @@ class Driver:
         self.chunk = int(RUN_DEFAULTS["chunk"])
         self.ran: dict[str, dict] = {}
         self.failed: list[str] = []
+        self.keys = [stage_key("preprocess", {"input": (i.role, i.label, i.blake2b, i.simulated), "options": self.options,
+                                              "holdout": self.holdout}, self.pdict) for i in self.inputs]
+        #: what every stage of this run depends on: the partitions' keys and the batching
+        self.run_key = digest(json.dumps([self.keys, self.chunk, BLOCK], sort_keys=True))
+
+    def stage_key(self, stage: str) -> str:
+        return stage_key(stage, {"distributed": self.run_key}, self.pdict)
+
+    def all_cached(self) -> bool:
+        """Whether every stage was finished with this run's key and its files are intact."""
+        if self.force or not all(self.sess.check(s, self.stage_key(s)) for s in STAGES):
+            return False
+        for s in STAGES:
+            rec = self.sess.stage(s)
+            self.ran[s] = {"seconds": 0.0, "cached": True, "computed_s": rec["seconds"], "counts": rec.get("counts", {})}
+        for w in ingest_warnings(self.sess.json("ingest.json")):
+            self.con.warn(f"ingest: {w}")
+        return True
 
     # ------------------------------------------------------------------ tasks
     def cached(self, stage: str, b: int, key: str) -> bool:
@@ -81,7 +99,7 @@ class Driver:
 
     def commit(self, stage: str, arts: list[dict], counts: dict, t0: float, extra: dict | None = None, key: str = "") -> None:
         dt = time.perf_counter() - t0
-        self.sess.commit(stage, key or stage_key(stage, {"distributed": True}, self.pdict),
+        self.sess.commit(stage, key or self.stage_key(stage),
                          [Artifact.from_dict(a) for a in arts], dt, counts, extra)
         self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "counts": counts}
 
@@ -90,8 +108,7 @@ class Driver:
         t0 = time.perf_counter()
         calls, keys, reused = [], [], 0
         for i, inp in enumerate(self.inputs):
-            key = stage_key("preprocess", {"input": (inp.role, inp.label, inp.blake2b, inp.simulated), "options": self.options,
-                                          "holdout": self.holdout}, self.pdict)
+            key = self.keys[i]
             keys.append(key)
             hit = self.cached("preprocess", i, key)
             reused += hit
@@ -337,6 +354,9 @@ def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bo
         raise UsageError(f"a distributed run supports along='arc' (the default) only, not along={p.along!r}; "
                          "run without --workers/--scheduler")
     d = Driver(sess, con, client, inputs, pdict, holdout, force, ingest_options)
+    if d.all_cached():
+        con.debug("distributed run: every stage cached")
+        return d.ran
     d.prepare()
     for stage in (reconstruct, cluster, model, classify, evaluate):
         stage(d)

@@ -12,7 +12,7 @@ import os
 
 from tracelab.errors import UsageError
 
-__all__ = ["CONNECT_TIMEOUT_S", "wanted", "engine"]
+__all__ = ["CONNECT_TIMEOUT_S", "wanted", "engine", "Lazy", "connect", "local_cluster"]
 
 #: seconds to wait for a scheduler address to answer
 CONNECT_TIMEOUT_S = 4.0
@@ -23,43 +23,78 @@ def wanted(workers=None, scheduler=None, client=None) -> bool:
     return workers is not None or scheduler is not None or client is not None
 
 
+class Lazy:
+    """A ``distributed.Client`` made on first use (:meth:`get`): a run whose every partition
+    is cached starts no cluster."""
+
+    def __init__(self, make):
+        self.make, self.client, self.close = make, None, None
+
+    def get(self):
+        if self.client is None:
+            self.client, self.close = self.make()
+        return self.client
+
+    def submit(self, *args, **kwargs):
+        return self.get().submit(*args, **kwargs)
+
+
 @contextlib.contextmanager
 def engine(workers=None, scheduler=None, client=None, console=None):
-    """Yield a connected ``distributed.Client`` (see the module docstring)."""
+    """Yield a :class:`Lazy` client (see the module docstring): the caller's, an existing
+    scheduler's (connected at once, so that an address that does not answer fails fast) or
+    a LocalCluster's (started when the first task is submitted, stopped on exit)."""
     given = [n for n, v in (("workers", workers), ("scheduler", scheduler), ("client", client)) if v is not None]
     if len(given) > 1:
         raise UsageError(f"give one of --workers, --scheduler or client=, not {' and '.join(given)}")
     if client is not None:
-        yield client
+        yield Lazy(lambda: (client, None))
         return
-    # lazy: Dask is an optional engine, imported only for a distributed run
-    from distributed import Client, LocalCluster
-
     if scheduler is not None:
+        c = connect(scheduler)
         try:
-            c = Client(str(scheduler), timeout=CONNECT_TIMEOUT_S)
-        except (OSError, TimeoutError, ValueError) as e:
-            raise UsageError(f"the Dask scheduler at {scheduler} does not answer ({type(e).__name__}); "
-                             "start one with `dask scheduler` or use --workers N") from None
-        try:
-            yield c
+            yield Lazy(lambda: (c, None))
         finally:
             c.close()
         return
     n = int(workers)
     if n < 1:
         raise UsageError(f"--workers must be at least 1, not {n}")
+    lazy = Lazy(lambda: local_cluster(n, console))
+    try:
+        yield lazy
+    finally:
+        if lazy.close is not None:
+            lazy.close()
+
+
+def connect(scheduler):
+    """A client of the scheduler at ``scheduler``; one line naming it when it does not answer."""
+    # lazy: Dask is an optional engine, imported only for a distributed run
+    from distributed import Client
+
+    try:
+        return Client(str(scheduler), timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise UsageError(f"the Dask scheduler at {scheduler} does not answer ({type(e).__name__}); "
+                         "start one with `dask scheduler` or use --workers N") from None
+
+
+def local_cluster(n: int, console=None):
+    """``(client, close)`` of a new LocalCluster of ``n`` single-threaded worker processes."""
+    # lazy: Dask is an optional engine, imported only for a distributed run
+    from distributed import Client, LocalCluster
+
     # one thread per worker process: the numeric core is single-threaded numpy per task
     env = {"OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.ERROR, env=env)
-    try:
-        c = Client(cluster)
-        try:
-            if console is not None:
-                console.info(f"dask: {n} local workers, dashboard {c.dashboard_link}")
-            yield c
-        finally:
-            c.close()
-    finally:
+    c = Client(cluster)
+    if console is not None:
+        console.info(f"dask: {n} local worker processes, dashboard {c.dashboard_link}")
+
+    def close():
+        c.close()
         cluster.close()
+
+    return c, close
