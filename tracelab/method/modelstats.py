@@ -103,3 +103,73 @@ def blocked_moments(values: np.ndarray, labels: np.ndarray, k: int, block: int |
     """:func:`moments` of each block of :func:`blocks`, merged in order."""
     labels = np.asarray(labels)
     return merge_all([moments(values[a:b], labels[a:b], k) for a, b in blocks(labels.shape[0], block)])
+
+
+# ----------------------------------------------------------------------------- exact median
+#: order statistics per part and column kept for bracketing the median (:func:`order_stats`)
+SAMPLES = 256
+
+
+def order_stats(x: np.ndarray, m: int = SAMPLES) -> tuple[np.ndarray, np.ndarray]:
+    """``(positions (P,), values (P, ...))``: the order statistics of ``x`` (n, ...) along
+    axis 0 at P <= m + 1 evenly spaced ranks, the smallest and the largest included (a part's
+    summary for :func:`median_bracket`)."""
+    n = x.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0,) + x.shape[1:])
+    pos = np.unique(np.round(np.linspace(0, n - 1, min(n, m + 1))).astype(np.int64))
+    return pos, np.sort(x, axis=0)[pos]
+
+
+def _median_ranks(n: int) -> tuple[int, int]:
+    return (n - 1) // 2, n // 2
+
+
+def median_bracket(parts: list[tuple[int, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)`` per column such that the median's order statistics over the union of
+    the parts lie in ``(lo, hi]``, from each part's ``(n, positions, values)`` of
+    :func:`order_stats` alone: at a threshold t between a part's sampled ranks, the part's
+    count of values <= t is known to within the gap between them."""
+    parts = [q for q in parts if q[0] > 0]
+    total = sum(q[0] for q in parts)
+    k_lo, k_hi = _median_ranks(total)
+    shape = parts[0][2].shape[1:]
+    lo, hi = np.full(shape, -np.inf), np.empty(shape)
+    for col in np.ndindex(*shape):
+        cand = np.unique(np.concatenate([v[(slice(None),) + col] for _, _, v in parts]))
+        low = np.zeros(cand.size, dtype=np.int64)  # guaranteed count of values <= t
+        up = np.zeros(cand.size, dtype=np.int64)  # at most this many values <= t
+        for n, pos, v in parts:
+            s = v[(slice(None),) + col]
+            j = np.searchsorted(s, cand, side="right")  # sampled values <= t
+            low += np.where(j > 0, pos[np.maximum(j - 1, 0)] + 1, 0)
+            up += np.where(j >= pos.size, n, pos[np.minimum(j, pos.size - 1)])
+        below = np.flatnonzero(up <= k_lo)
+        if below.size:
+            lo[col] = cand[below[-1]]
+        hi[col] = cand[np.flatnonzero(low >= k_hi + 1)[0]]
+    return lo, hi
+
+
+def bracket_part(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A part's ``(count of values <= lo per column, [values in (lo, hi] of each column])``."""
+    below = np.sum(x <= lo, axis=0)
+    inside = (x > lo) & (x <= hi)
+    flat = x.reshape(x.shape[0], -1)
+    ins = inside.reshape(x.shape[0], -1)
+    return below, [flat[ins[:, c], c] for c in range(flat.shape[1])]
+
+
+def median_from_brackets(parts: list[tuple[np.ndarray, list[np.ndarray]]], total: int) -> np.ndarray:
+    """The exact median per column (``np.median`` over the union of the parts: the middle
+    value, or the mean of the two middle values) from every part's :func:`bracket_part`."""
+    k_lo, k_hi = _median_ranks(total)
+    below = np.sum([b for b, _ in parts], axis=0)
+    out = np.empty(below.shape)
+    flat = out.reshape(-1)
+    bl = below.reshape(-1)
+    for c in range(flat.size):
+        v = np.sort(np.concatenate([vals[c] for _, vals in parts]))
+        a, b = v[k_lo - bl[c]], v[k_hi - bl[c]]
+        flat[c] = np.mean(np.array([a, b])) if k_lo != k_hi else a
+    return out

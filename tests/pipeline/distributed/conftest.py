@@ -3,11 +3,10 @@ simulated MCAP logs (issue 12)."""
 
 from __future__ import annotations
 
-import logging
-
 import pytest
 
 from tracelab.ingest.tableio import labels_path_for, write_labels
+from tracelab.pipeline.distributed.engine import local_cluster
 from tracelab.synth.logwriters import write_mcap
 from tracelab.synth.simulate import simulate
 
@@ -27,13 +26,10 @@ def write_logs(folder, n_files: int, tracks: int, seed0: int = 0):
 
 @pytest.fixture(scope="session")
 def dask_client():
-    distributed = pytest.importorskip("distributed")
-    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                       silence_logs=logging.ERROR)
-    client = distributed.Client(cluster)
+    pytest.importorskip("distributed")
+    client, close = local_cluster(2)  # the cluster --workers 2 starts
     yield client
-    client.close()
-    cluster.close()
+    close()
 
 
 @pytest.fixture(scope="session")

@@ -3,6 +3,7 @@ run, on a LocalCluster of 2 worker processes."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -18,6 +19,7 @@ import tracelab.api as api
 import tracelab.pipeline as pipeline
 from tests.conftest import ROOT, tracelab_cli
 from tests.pipeline.distributed.conftest import write_logs
+from tracelab.method import modelstats
 from tracelab.pipeline.distributed.tasks import KILL_ONCE_ENV
 from tracelab.pipeline.run import Quiet
 from tracelab.session.files import read_verified
@@ -67,6 +69,7 @@ def _same_artifacts(single, dist):
 def runs(logs4, dask_client, tmp_path_factory, request):
     mp = pytest.MonkeyPatch()
     mp.setitem(pipeline.RUN_DEFAULTS, "chunk", CHUNK)
+    mp.setattr(modelstats, "BLOCK", 64)  # the model's moments in 5 blocks of training tracks
     root = tmp_path_factory.mktemp("runs")
     single = pipeline.run(logs4, session=root / "single")
     dist = pipeline.run(logs4, session=root / "dist", client=dask_client)
@@ -199,3 +202,27 @@ def test_audit_of_a_distributed_session_equals_the_single_process_one(runs):
     b = api.audit(root / "dist")["sessions"][0]
     for key in ("files", "preprocess", "clusters", "outliers", "calibration"):
         assert a[key] == b[key], key
+
+
+def test_a_killed_client_resumes_from_the_finished_partitions(tmp_path, logs4):
+    s = tmp_path / "s"
+    # the client dies after every reconstruction task finished, before the manifest records them
+    r = tracelab_cli("run", *logs4, "--session", s, "--workers", "2", "-q",
+                     env={"TRACELAB_DEBUG_HOOK": "kill=before_manifest:reconstruct"}, timeout=300)
+    assert r.returncode == -9, (r.returncode, r.stderr[-2000:])
+    assert "reconstruct" not in json.loads((s / "manifest.json").read_text())["stages"]
+    r = tracelab_cli("run", *logs4, "--session", s, "--workers", "2", "--json", check=0, timeout=300)
+    st = json.loads(r.stdout)["stages"]
+    assert st["preprocess"]["counts"]["partitions_reused"] == 4
+    assert st["reconstruct"]["counts"]["partitions_reused"] == st["reconstruct"]["counts"]["partitions"] == 1
+    c = st["reconstruct"]["counts"]
+    assert pads.dataset(s / "trajectories", format="parquet").count_rows() == c["tracks"] * c["grid_points"] == 320 * 60
+    assert json.loads((s / "manifest.json").read_text())["complete"] is True
+
+
+def test_time_alignment_artifacts_equal_single_process(tmp_path, dask_client, monkeypatch):
+    logs = write_logs(tmp_path / "logs", 2, 40)
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 30)
+    pipeline.run(logs, session=tmp_path / "single", along="time")
+    pipeline.run(logs, session=tmp_path / "dist", along="time", client=dask_client)
+    _same_artifacts(tmp_path / "single", tmp_path / "dist")

@@ -6,9 +6,11 @@ then the tracks in the order of the single-process run (training inputs' tracks 
 ``RUN_DEFAULTS["chunk"]`` tracks the single-process run reconstructs and classifies, one
 task each. What is gathered to the client is small and exactly what the single-process
 computation reads: the tracks the gate is frozen from (a bounded sample), per training
-track its clustering features (4 floats), hyperparameters and the first grid values, the
-posterior variances (whose median regularises the model), and per batch the model's
-sufficient statistics (:mod:`tracelab.method.modelstats`), merged in batch order. Every
+track its clustering features (4 floats), hyperparameters and the first grid values; per
+block of training tracks the model's sufficient statistics (:mod:`tracelab.method.modelstats`),
+merged in block order; and for the median posterior variance that regularises the model, 256
+order statistics per batch and grid point, then only the values inside the bracket they
+give (exact: :func:`tracelab.method.modelstats.median_bracket`). Every
 partition has its own cache key, listed with its part files in the manifest; a rerun
 recomputes only the partitions whose key changed.
 """
@@ -27,9 +29,10 @@ from tracelab.data.trajectories import Trajectories
 from tracelab.errors import InputError, ModelError, UsageError
 from tracelab.method import align
 from tracelab.method.align.kalman import online_prior
+from tracelab.method.align.online import error_sample
 from tracelab.method.cluster import cluster as kmeans
 from tracelab.method.model import model_from_moments
-from tracelab.method.modelstats import BLOCK, blocks, merge_all
+from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge_all
 from tracelab.pipeline import chain
 from tracelab.pipeline.distributed import tasks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
@@ -38,7 +41,10 @@ from tracelab.pipeline.steps import ingest_warnings, write_model
 from tracelab.session.files import Artifact, atomic_write_json, read_verified
 from tracelab.session.tables import clusters_to_table, final_to_table, labels_to_table, write_table
 
-__all__ = ["run_stages", "classify_on"]
+__all__ = ["run_stages", "classify_on", "FOLDERS"]
+
+#: the part folder of the partitioned stages (where their done records are)
+FOLDERS = {"preprocess": "tracks", "reconstruct": "trajectories"}
 
 
 class Driver:
@@ -73,15 +79,22 @@ class Driver:
         return True
 
     # ------------------------------------------------------------------ tasks
-    def cached(self, stage: str, b: int, key: str) -> bool:
-        """Whether partition ``b`` of ``stage`` was finished with ``key`` and its files are intact."""
+    def cached(self, stage: str, b: int, key: str) -> list[dict] | None:
+        """The artifacts of partition ``b`` of ``stage`` if it was finished with ``key`` and its
+        files are intact (from the manifest, else from the partition's own done record)."""
         if self.force:
-            return False
-        rec = self.sess.stage(stage) or {}
-        for part in rec.get("partitions", []):
-            if part.get("index") == b and part.get("key") == key:
-                return all(read_verified(self.sess.path / a["path"], a["blake2b"]) is not None for a in part["artifacts"])
-        return False
+            return None
+        folder = FOLDERS[stage]
+        recs = [q for q in (self.sess.stage(stage) or {}).get("partitions", []) if q.get("index") == b]
+        try:
+            recs.append(json.loads((self.sess.path / tasks.done_name(folder, b)).read_text()))
+        except (OSError, ValueError):
+            pass
+        for rec in recs:
+            if rec.get("key") == key and rec.get("artifacts") and all(
+                    read_verified(self.sess.path / a["path"], a["blake2b"]) is not None for a in rec["artifacts"]):
+                return rec["artifacts"]
+        return None
 
     def map(self, what: str, calls: list) -> list:
         """Run ``calls`` [(function, args)] as tasks, with a progress bar; results in order."""
@@ -106,23 +119,23 @@ class Driver:
     # ------------------------------------------------------------------ stages
     def prepare(self):
         t0 = time.perf_counter()
-        calls, keys, reused = [], [], 0
+        calls, keys, reused, hits = [], [], 0, {}
         for i, inp in enumerate(self.inputs):
             key = self.keys[i]
             keys.append(key)
             hit = self.cached("preprocess", i, key)
-            reused += hit
+            hits[i] = hit
+            reused += hit is not None
             calls.append((tasks.partition_summary, (self.dir, i)) if hit
-                         else (tasks.prepare_partition, (self.dir, i, inp, self.options, self.pdict, self.holdout)))
+                         else (tasks.prepare_partition, (self.dir, i, inp, self.options, self.pdict, self.holdout, key)))
         res = self.map("ingest + preprocess", calls)
-        prev = {q["index"]: q for q in (self.sess.stage("preprocess") or {}).get("partitions", [])}
         parts, ok = [], []
         for i, r in enumerate(res):
             if "error" in r:
                 self.failed.append(f"{self.inputs[i].path}: {r['error']}")
                 self.con.warn(f"input skipped: {self.inputs[i].path}: {r['error']}")
                 continue
-            arts = r.get("artifacts") or prev[i]["artifacts"]
+            arts = r.get("artifacts") or hits[i]
             parts.append({"index": i, "input": str(self.inputs[i].path), "key": keys[i], "artifacts": arts})
             ok.append(r)
         if not ok:
@@ -204,6 +217,7 @@ class Driver:
             keys.append(key[o])
             split.append(sp[o])
         self.rows = np.concatenate(rows)
+        self.row_keys = np.concatenate(keys)
         self.split = np.concatenate(split)
 
 
@@ -213,27 +227,31 @@ def reconstruct(d: Driver) -> None:
     train_rows = d.rows[d.split == "train"]
     sample = al.freeze_sample(len(train_rows))
     frozen = d.pdict
-    if sample.size:
+    hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
+    gate_key = digest(json.dumps(d.pdict, sort_keys=True), train_rows[sample],
+                      "\x1f".join(hashes[q] for q in sorted(set(train_rows[sample][:, 0].tolist()))))
+    prev = d.sess.stage("reconstruct") or {}
+    if sample.size and not d.force and prev.get("gate_key") == gate_key and prev.get("frozen"):
+        frozen = prev["frozen"]  # the same sampled tracks: the same gate
+    elif sample.size:
         r = d.map("gate", [(tasks.freeze_gate, (d.dir, train_rows[sample], d.pdict))])[0]
         if "error" in r:
             raise UsageError(r["error"])
         frozen = r["pdict"]
-    hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
-    calls, keys, reused = [], [], 0
+    calls, keys, reused, hits = [], [], 0, {}
     for b, idx in enumerate(chain.batches(len(d.rows), d.chunk)):
         rows = d.rows[idx]
         key = digest(json.dumps(frozen, sort_keys=True), rows,
                      "\x1f".join(hashes[q] for q in sorted(set(rows[:, 0].tolist()))))
         keys.append(key)
-        hit = d.cached("reconstruct", b, key)
-        reused += hit
-        calls.append((tasks.batch_summary, (d.dir, b)) if hit else (tasks.reconstruct_batch, (d.dir, b, rows, frozen)))
+        hit = hits[b] = d.cached("reconstruct", b, key)
+        reused += hit is not None
+        calls.append((tasks.batch_summary, (d.dir, b)) if hit else (tasks.reconstruct_batch, (d.dir, b, rows, frozen, key)))
     res = d.map("reconstruct", calls)
     for r in res:
         if "error" in r:
             raise UsageError(r["error"])
-    prev = {q["index"]: q for q in (d.sess.stage("reconstruct") or {}).get("partitions", [])}
-    parts = [{"index": b, "key": keys[b], "artifacts": r.get("artifacts") or prev[b]["artifacts"]} for b, r in enumerate(res)]
+    parts = [{"index": b, "key": keys[b], "artifacts": r.get("artifacts") or hits[b]} for b, r in enumerate(res)]
     d.batches = res
     cat = lambda f: np.concatenate([r[f] for r in res])  # noqa: E731
     d.tsplit = cat("split")
@@ -253,7 +271,7 @@ def reconstruct(d: Driver) -> None:
     if dropped:
         counts["dropped_tracks"] = [{"source": a, "track_id": b, "reason": c} for a, b, c in dropped]
     arts = [a for q in parts for a in q["artifacts"]]
-    d.commit("reconstruct", arts, counts, t0, {"partitions": parts, "frozen": frozen})
+    d.commit("reconstruct", arts, counts, t0, {"partitions": parts, "frozen": frozen, "gate_key": gate_key})
 
 
 def cluster(d: Driver) -> None:
@@ -297,9 +315,20 @@ def model(d: Driver) -> None:
     theta = np.median(np.concatenate([r["theta"] for r in res]), axis=0)
     sigma2 = np.median(np.concatenate([r["sigma2"] for r in res]), axis=0)
     p0 = online_prior(np.concatenate([r["head"] for r in res]), g.values, theta, sigma2)
-    noise = np.median(np.concatenate([r["var"] for r in res]), axis=0)
+    extra = online_error_of(d, bounds, theta, sigma2, p0) if align.get(g).model_needs_tracks else None
+    noise = None
+    if extra is None:
+        # the median posterior variance, exact, without gathering the variances: bracketed from
+        # each batch's order statistics, then only the values inside the bracket are gathered
+        lo, hi = median_bracket([r["var"] for r in res])
+        br = d.map("model regulariser", [(tasks.var_bracket, (d.dir, b, lo, hi)) for b in range(len(res))])
+        for r in br:
+            if "error" in r:
+                raise UsageError(r["error"])
+        noise = median_from_brackets([r["bracket"] for r in br], int(bounds[-1]))
     model = model_from_moments(m.mean, m.cov(), m.count, g, dims, noise_median=noise, jitter=p.jitter,
-                               hyper_theta=theta, hyper_sigma2=sigma2, default_cluster=p.default_cluster, online_p0=p0)
+                               hyper_theta=theta, hyper_sigma2=sigma2, default_cluster=p.default_cluster,
+                               extra_cov=extra, online_p0=p0)
     model.params.update({"method": p.to_dict()})
     D, N = len(dims), g.n
     holder = Trajectories(g, dims, np.zeros((0, D, N)), np.zeros((0, D, N)), np.zeros((0, N), dtype=bool),
@@ -308,6 +337,28 @@ def model(d: Driver) -> None:
     align.get(g).attach(model, holder)
     art = write_model(model, d.sess.file("model.npz")).to_dict()
     d.commit("model", [art], {"k": int(model.k), "thresholds": int(model.thr_pairs.shape[0])}, t0)
+
+
+def online_error_of(d: Driver, bounds: np.ndarray, theta, sigma2, p0) -> np.ndarray:
+    """The online-error covariance of an alignment that measures it on (a seeded sample of)
+    the training tracks (time), on that sample only (:func:`.tasks.online_error`)."""
+    idx = error_sample(int(bounds[-1]), seed=d.p.seed)
+    batch = np.searchsorted(bounds, idx, side="right") - 1
+    pieces = [(int(b), idx[batch == b] - bounds[b]) for b in np.unique(batch)]
+    keys = []
+    for b, loc in pieces:
+        r = d.batches[b]
+        tr = np.flatnonzero(r["split"] == "train")[loc]
+        keys += [f"{s_}\x1f{i_}" for s_, i_ in zip(r["source"][tr].tolist(), r["track_id"][tr].tolist())]
+    where = {k: j for j, k in enumerate(keys)}
+    hit = np.flatnonzero(np.isin(d.row_keys, np.asarray(keys, dtype=d.row_keys.dtype)))
+    track_rows = np.empty((len(keys), 2), dtype=np.int64)
+    for j in hit:
+        track_rows[where[str(d.row_keys[j])]] = d.rows[j]
+    r = d.map("online error", [(tasks.online_error, (d.dir, pieces, track_rows, theta, sigma2, p0, d.p.seed))])[0]
+    if "error" in r:
+        raise UsageError(r["error"])
+    return r["cov"]
 
 
 def classify(d: Driver) -> None:
@@ -349,10 +400,6 @@ def evaluate(d: Driver) -> None:
 def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict) -> dict:
     """Every stage of ``tracelab run`` on the Dask ``client``; returns what ran (as
     :class:`tracelab.pipeline.run.RunContext` records it)."""
-    p = Params.from_dict(pdict)
-    if align.get(p).model_needs_tracks:
-        raise UsageError(f"a distributed run supports along='arc' (the default) only, not along={p.along!r}; "
-                         "run without --workers/--scheduler")
     d = Driver(sess, con, client, inputs, pdict, holdout, force, ingest_options)
     if d.all_cached():
         con.debug("distributed run: every stage cached")

@@ -83,12 +83,18 @@ def connect(scheduler):
 def local_cluster(n: int, console=None):
     """``(client, close)`` of a new LocalCluster of ``n`` single-threaded worker processes."""
     # lazy: Dask is an optional engine, imported only for a distributed run
+    import dask
     from distributed import Client, LocalCluster
 
-    # one thread per worker process: the numeric core is single-threaded numpy per task
-    env = {"OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                           silence_logs=logging.ERROR, env=env)
+    # one thread per worker process, and the GP kernels single-threaded in it (the workers
+    # share the cores); glibc's malloc left as it is: Dask's MALLOC_TRIM_THRESHOLD_=65536 for
+    # its workers turns off the dynamic mmap threshold, and the reconstruction's temporaries
+    # then cost 4x the time (measured: 18 s instead of 4.8 s for a batch of 2000 tracks)
+    env = {"OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+           "TRACELAB_THREADS": os.environ.get("TRACELAB_THREADS", "1")}
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=logging.ERROR, env=env)
     c = Client(cluster)
     if console is not None:
         console.info(f"dask: {n} local worker processes, dashboard {c.dashboard_link}")

@@ -8,9 +8,10 @@ Layout inside the session (one Parquet file per partition, together one dataset)
 
     detections/part-IIIII.parquet      the detections of input I
     tracks/part-IIIII.parquet          its preprocessed tracks (with the train/test split)
-    tracks/part-IIIII.json             its importer summary, preprocessing report, labels
     trajectories/part-BBBBB.parquet    the reconstruction of batch B of the global track order
     classifications/part-BBBBB.parquet the per-frame classification of test batch B
+    partitions/tracks-IIIII.json       input I's importer summary, preprocessing report, labels
+    partitions/*.done.json             a finished partition's cache key and file hashes
 """
 
 from __future__ import annotations
@@ -46,8 +47,8 @@ from tracelab.session.tables import (
     write_table,
 )
 
-__all__ = ["part_name", "prepare_partition", "partition_summary", "freeze_gate", "reconstruct_batch", "batch_summary",
-           "block_moments", "classify_batch", "classify_tracks",
+__all__ = ["part_name", "side_name", "done_name", "prepare_partition", "partition_summary", "freeze_gate", "reconstruct_batch", "batch_summary",
+           "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks",
            "KILL_ONCE_ENV"]
 
 #: crash test: a worker whose environment names a marker file that does not exist yet
@@ -57,6 +58,11 @@ KILL_ONCE_ENV = "TRACELAB_TEST_KILL_WORKER_ONCE"
 
 def part_name(folder: str, i: int, suffix: str = ".parquet") -> str:
     return f"{folder}/part-{i:05d}{suffix}"
+
+
+def side_name(folder: str, i: int, suffix: str) -> str:
+    """A partition's JSON sidecar, outside the dataset folders (which hold Parquet only)."""
+    return f"partitions/{folder}-{i:05d}{suffix}"
 
 
 def _write(sess_dir: Path, name: str, fn) -> dict:
@@ -75,13 +81,24 @@ def _errors(fn):
 
 
 # ----------------------------------------------------------------------------- ingest + preprocess
-def prepare_partition(sess_dir, i: int, inp, options: dict, pdict: dict, holdout: float) -> dict:
+def done_name(folder: str, i: int) -> str:
+    """The record a task writes last, beside its part files: its cache key and their
+    hashes, so that a client killed before its manifest commit resumes from the finished
+    partitions."""
+    return side_name(folder, i, ".done.json")
+
+
+def _done(sess_dir: Path, folder: str, i: int, key: str, arts: list[dict]) -> None:
+    atomic_write_json(sess_dir / done_name(folder, i), {"key": key, "artifacts": arts})
+
+
+def prepare_partition(sess_dir, i: int, inp, options: dict, pdict: dict, holdout: float, key: str = "") -> dict:
     """Ingest input ``inp`` (streamed into its detections part), preprocess it, write its
     tracks part and summary; return :func:`partition_summary` (or the error)."""
-    return _errors(lambda: _prepare(Path(sess_dir), i, inp, options, pdict, holdout))
+    return _errors(lambda: _prepare(Path(sess_dir), i, inp, options, pdict, holdout, key))
 
 
-def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: float) -> dict:
+def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: float, key: str) -> dict:
     p = Params.from_dict(pdict)
     schema = detections_to_arrow(Detections.empty()).schema
     stream = InputStream(inp, options)
@@ -110,9 +127,10 @@ def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: f
         labels = sorted([s_, i_, str(m)] for s_, i_ in keys if (m := stream.labels.get(i_)) is not None)
     side = {"schema": "partition/1", "index": i, "input": inp.to_dict(), "summary": stream.summary, "tracks": len(keys),
             "detections": n, "sources": sorted({s_ for s_, _ in keys}), "report": rep.to_dict(), "labels": labels}
-    js_art = _write(sess_dir, part_name("tracks", i, ".json"), lambda pth: atomic_write_json(pth, side))
+    js_art = _write(sess_dir, side_name("tracks", i, ".json"), lambda pth: atomic_write_json(pth, side))
     out = partition_summary(sess_dir, i)
     out["artifacts"] = [det_art, tr_art, js_art]
+    _done(sess_dir, "tracks", i, key, out["artifacts"])
     return out
 
 
@@ -120,7 +138,7 @@ def partition_summary(sess_dir, i: int) -> dict:
     """What the client needs of a prepared partition: its summary sidecar and the keys
     and split of its tracks (a few strings per track), read from its part files."""
     sess_dir = Path(sess_dir)
-    side = json.loads((sess_dir / part_name("tracks", i, ".json")).read_text())
+    side = json.loads((sess_dir / side_name("tracks", i, ".json")).read_text())
     tbl = pq.read_table(sess_dir / part_name("tracks", i), columns=["source", "track_id", "split"])
     src = np.asarray(tbl.column("source").to_pylist(), dtype=object)
     tid = np.asarray(tbl.column("track_id").to_pylist(), dtype=object)
@@ -174,7 +192,7 @@ def _maybe_die(b: int) -> None:
         os._exit(1)
 
 
-def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict) -> dict:
+def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, key: str = "") -> dict:
     """Reconstruct the tracks at ``rows`` (one batch of the global order) with the frozen
     parameters, write ``trajectories/part-B``; return :func:`batch_summary`."""
     def go():
@@ -190,6 +208,7 @@ def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict) ->
         art = _write(sd, part_name("trajectories", b), lambda pth: write_table(pth, tbl, "trajectories", meta))
         out = _summary(traj, tsplit)
         out["artifacts"] = [art]
+        _done(sd, "trajectories", b, key, out["artifacts"])
         return out
     return _errors(go)
 
@@ -207,14 +226,16 @@ def batch_summary(sess_dir, b: int) -> dict:
 def _summary(traj, tsplit) -> dict:
     """Per track: keys and split; per training track: the clustering features, the fitted
     hyperparameters, the two first grid values of x and y (the online prior) and the
-    posterior variances (their median regularises the model); the alignment's counts,
+    order statistics of the posterior variances (to bracket their median, which regularises
+    the model: :func:`var_bracket`); the alignment's counts,
     dropped tracks and fitted state."""
     tr = np.flatnonzero(tsplit == "train")
     al = align.get(traj.grid)
     return {
         "source": traj.source, "track_id": traj.track_id, "split": tsplit, "n": len(traj),
         "features": endpoint_features(traj.values[tr], traj.dims), "theta": traj.theta[tr], "sigma2": traj.sigma2[tr],
-        "head": traj.values[tr][:, :2, :2], "var": traj.var[tr], "grid": traj.grid, "dims": traj.dims,
+        "head": traj.values[tr][:, :2, :2], "var": (int(tr.size),) + modelstats.order_stats(traj.var[tr]),
+        "grid": traj.grid, "dims": traj.dims,
         "counts": al.reconstruct_counts(traj), "dropped": al.dropped(traj),
         "extra": {k: v for k, v in traj.extra.items() if not (isinstance(v, np.ndarray) and v.shape[:1] == (len(traj),))},
     }
@@ -230,6 +251,36 @@ def block_moments(sess_dir, pieces: list, labels: np.ndarray, k: int):
             traj, split = _read_traj(Path(sess_dir), b)
             vals.append(traj.values[np.flatnonzero(split == "train")[lo:hi]])
         return {"moments": modelstats.moments(np.concatenate(vals), labels, k)}
+    return _errors(go)
+
+
+def var_bracket(sess_dir, b: int, lo: np.ndarray, hi: np.ndarray) -> dict:
+    """The posterior variances of batch ``b``'s training trajectories counted below ``lo``
+    and listed in ``(lo, hi]``, per column (:func:`tracelab.method.modelstats.bracket_part`)."""
+    def go():
+        traj, split = _read_traj(Path(sess_dir), b)
+        return {"bracket": modelstats.bracket_part(traj.var[split == "train"], lo, hi)}
+    return _errors(go)
+
+
+def online_error(sess_dir, pieces: list, track_rows: np.ndarray, theta, sigma2, p0, seed: int) -> dict:
+    """The alignment's online-error covariance (time: measured on a sample of the training
+    tracks) on the sampled training trajectories ``pieces`` [(batch, local training
+    indices)] and their tracks ``track_rows``, with the hyperparameters of all of them (the
+    medians ``theta``, ``sigma2``: every sampled track is given them, so that the sample's
+    median is theirs)."""
+    def go():
+        sd = Path(sess_dir)
+        subs = []
+        for b, loc in pieces:
+            traj, split = _read_traj(sd, b)
+            subs.append(traj.subset(np.flatnonzero(split == "train")[loc]))
+        sub = type(subs[0]).concat(subs) if len(subs) > 1 else subs[0]
+        n = len(sub)
+        sub = dataclasses.replace(sub, theta=np.tile(np.asarray(theta, dtype=np.float64), (n, 1)),
+                                  sigma2=np.tile(np.asarray(sigma2, dtype=np.float64), (n, 1)))
+        tracks, _ = _gather_tracks(sd, track_rows, sorted(set(track_rows[:, 0].tolist())))
+        return {"cov": align.get(sub.grid).online_error(sub, tracks, p0, seed=seed)}
     return _errors(go)
 
 
