@@ -212,6 +212,7 @@ def test_a_killed_client_resumes_from_the_finished_partitions(tmp_path, logs4):
     assert r.returncode == -9, (r.returncode, r.stderr[-2000:])
     assert "reconstruct" not in json.loads((s / "manifest.json").read_text())["stages"]
     r = tracelab_cli("run", *logs4, "--session", s, "--workers", "2", "--json", check=0, timeout=300)
+    assert "dashboard http://" in r.stderr  # the LocalCluster's dashboard address, printed
     st = json.loads(r.stdout)["stages"]
     assert st["preprocess"]["counts"]["partitions_reused"] == 4
     assert st["reconstruct"]["counts"]["partitions_reused"] == st["reconstruct"]["counts"]["partitions"] == 1
