@@ -17,11 +17,11 @@ A stage whose key (:func:`tracelab.pipeline.params.stage_key`) and artifact hash
 manifest is reused; changing a parameter therefore reruns the stages downstream of it only,
 and ``force=True`` reruns all.
 
-Units of work that could run as tasks on a distributed engine, unchanged: ingestion is per
-input (:class:`~tracelab.pipeline.inputs.InputStream`, chunk by chunk), reconstruction and
-classification per batch of tracks (``RUN_DEFAULTS["chunk"]``; results are concatenated in
-order and do not depend on the batching), and every stage reads only its input artifacts
-from the session. Crash-test hooks: :mod:`tracelab.session.hooks`.
+Units of work: ingestion is per input (:class:`~tracelab.pipeline.inputs.InputStream`, chunk
+by chunk), reconstruction and classification per batch of tracks (``RUN_DEFAULTS["chunk"]``),
+and every stage reads only its input artifacts from the session. With ``workers`` /
+``scheduler`` / ``client`` they run as Dask tasks (:mod:`tracelab.pipeline.distributed`), with
+the same artifacts. Crash-test hooks: :mod:`tracelab.session.hooks`.
 """
 
 from __future__ import annotations

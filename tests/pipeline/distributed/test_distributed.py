@@ -147,6 +147,10 @@ def test_a_corrupt_file_among_20_is_reported_and_the_others_complete(tmp_path, d
     assert len(list((tmp_path / "s" / "detections").glob("part-*.parquet"))) == 19
     assert any(str(logs[7]) in w for w in warnings), warnings
     assert res.report["kept"] == 19 * 8
+    warnings.clear()
+    again = pipeline.run(logs, session=tmp_path / "s", client=dask_client, console=Console())
+    assert all(v["cached"] for v in again.summary["stages"].values())
+    assert any(str(logs[7]) in w for w in warnings), warnings  # still reported when nothing reruns
 
 
 def test_unreachable_scheduler_one_line_exit_2(tmp_path, logs4):

@@ -74,7 +74,10 @@ class Driver:
         for s in STAGES:
             rec = self.sess.stage(s)
             self.ran[s] = {"seconds": 0.0, "cached": True, "computed_s": rec["seconds"], "counts": rec.get("counts", {})}
-        for w in ingest_warnings(self.sess.json("ingest.json")):
+        ing = self.sess.json("ingest.json")
+        for f in ing.get("failed") or []:
+            self.con.warn(f"input skipped: {f}")
+        for w in ingest_warnings(ing):
             self.con.warn(f"ingest: {w}")
         return True
 
