@@ -64,6 +64,12 @@ class Alignment(ABC):
         """``p`` with what is chosen from the data fixed, so that batches of ``tracks``
         reconstructed separately share one grid (identity when nothing is chosen)."""
 
+    def freeze_sample(self, n: int) -> np.ndarray:
+        """Indices of the ``n`` tracks that :meth:`freeze` reads (the same choice it makes
+        itself), so that a distributed run gathers only those: ``freeze(tracks.subset(idx))``
+        equals ``freeze(tracks)``. Default: none (nothing is chosen from the data)."""
+        return np.zeros(0, dtype=np.int64)
+
     @abstractmethod
     def reconstruct(self, tracks: Tracks, p: Params, hyper=None) -> Trajectories:
         """Batched reconstruction of every track onto the model grid (Problem 1)."""
@@ -82,9 +88,15 @@ class Alignment(ABC):
         """Tracks the reconstruction left out: ``[(source, track_id, reason)]``."""
         return []
 
+    def attach_inputs(self, traj: Trajectories) -> dict:
+        """Per-track arrays of ``traj`` that :meth:`attach` needs besides its fitted state (a
+        distributed run gathers them from every partition); none by default."""
+        return {}
+
     @abstractmethod
-    def attach(self, model: TrafficModel, traj: Trajectories, labels: np.ndarray) -> None:
-        """Store the fitted alignment state of ``traj`` (cluster ``labels``) on ``model``."""
+    def attach(self, model: TrafficModel, traj: Trajectories, labels: np.ndarray, inputs: dict | None = None) -> None:
+        """Store the fitted alignment state of ``traj`` (cluster ``labels``) on ``model``;
+        ``inputs``: :meth:`attach_inputs` of the trajectories (None: of ``traj``)."""
 
     @abstractmethod
     def classifier(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1):

@@ -97,7 +97,7 @@ from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories
 from tracelab.method.align.arc.entry import entry_stats
 from tracelab.method.align.arc.gate import GATE_MARGIN, auto_radius, closest_approach, resolve_gate, scene_centre
-from tracelab.method.align.arc.offline import arc_settings, freeze, online_error, reconstruct
+from tracelab.method.align.arc.offline import arc_settings, freeze, freeze_sample, online_error, reconstruct
 from tracelab.method.align.arc.online import ArcClassifier
 from tracelab.method.align.arc.path import EPS_FRACTION
 from tracelab.method.align.base import Alignment
@@ -126,6 +126,9 @@ class ArcAlignment(Alignment):
     def freeze(self, tracks: Tracks, p: Params) -> Params:
         return freeze(tracks, p)
 
+    def freeze_sample(self, n: int) -> np.ndarray:
+        return freeze_sample(n)
+
     def reconstruct(self, tracks: Tracks, p: Params, hyper=None) -> Trajectories:
         return reconstruct(tracks, p, hyper=hyper)
 
@@ -146,14 +149,20 @@ class ArcAlignment(Alignment):
     def dropped(self, traj: Trajectories) -> list:
         return list(traj.extra.get("arc_dropped", []))
 
-    def attach(self, model: TrafficModel, traj: Trajectories, labels: np.ndarray) -> None:
+    def attach_inputs(self, traj: Trajectories) -> dict:
+        """Each track's entry point on the gate (grid point 0) and whether it was seen
+        entering (not first seen inside the gate, grid point 0 observed)."""
+        seen = traj.valid[:, 0] & ~np.asarray(traj.extra.get("arc_inside", np.zeros(len(traj), bool)), dtype=bool)
+        ix, iy = traj.dims.index("x"), traj.dims.index("y")
+        return {"entry": traj.values[:, [ix, iy], 0], "seen": seen}
+
+    def attach(self, model: TrafficModel, traj: Trajectories, labels: np.ndarray, inputs: dict | None = None) -> None:
         if "model_arc" not in traj.extra:
             return
         model.arc = ArcState.from_dict(traj.extra["model_arc"])
         # where each movement enters the gate, from its members seen entering (docs/method.md §22)
-        seen = traj.valid[:, 0] & ~np.asarray(traj.extra.get("arc_inside", np.zeros(len(traj), bool)), dtype=bool)
-        ix, iy = traj.dims.index("x"), traj.dims.index("y")
-        mean, cov, n = entry_stats(traj.values[:, [ix, iy], 0], seen, labels, model.k, PRIOR_TRACKS)
+        inputs = self.attach_inputs(traj) if inputs is None else inputs
+        mean, cov, n = entry_stats(inputs["entry"], inputs["seen"], labels, model.k, PRIOR_TRACKS)
         model.arc.entry = {"mean": mean, "cov": cov, "n": n}
 
     def classifier(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1) -> ArcClassifier:

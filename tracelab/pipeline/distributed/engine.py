@@ -1,0 +1,106 @@
+"""The Dask client of a distributed run: ``workers=N`` starts a ``LocalCluster`` of N worker
+processes (stopped afterwards), ``scheduler=ADDRESS`` connects to an existing
+``dask scheduler``, ``client=`` uses a ``distributed.Client`` the caller owns. Dask is
+imported here, lazily, only when one of them is given: a single-process run never
+imports it."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+
+from tracelab.errors import UsageError
+
+__all__ = ["CONNECT_TIMEOUT_S", "wanted", "engine", "Lazy", "connect", "local_cluster"]
+
+#: seconds to wait for a scheduler address to answer
+CONNECT_TIMEOUT_S = 4.0
+
+
+def wanted(workers=None, scheduler=None, client=None) -> bool:
+    """Whether any of the distributed options is given."""
+    return workers is not None or scheduler is not None or client is not None
+
+
+class Lazy:
+    """A ``distributed.Client`` made on first use (:meth:`get`): a run whose every partition
+    is cached starts no cluster."""
+
+    def __init__(self, make):
+        self.make, self.client, self.close = make, None, None
+
+    def get(self):
+        if self.client is None:
+            self.client, self.close = self.make()
+        return self.client
+
+    def submit(self, *args, **kwargs):
+        return self.get().submit(*args, **kwargs)
+
+
+@contextlib.contextmanager
+def engine(workers=None, scheduler=None, client=None, console=None):
+    """Yield a :class:`Lazy` client (see the module docstring): the caller's, an existing
+    scheduler's (connected at once, so that an address that does not answer fails fast) or
+    a LocalCluster's (started when the first task is submitted, stopped on exit)."""
+    given = [n for n, v in (("workers", workers), ("scheduler", scheduler), ("client", client)) if v is not None]
+    if len(given) > 1:
+        raise UsageError(f"give one of --workers, --scheduler or client=, not {' and '.join(given)}")
+    if client is not None:
+        yield Lazy(lambda: (client, None))
+        return
+    if scheduler is not None:
+        c = connect(scheduler)
+        try:
+            yield Lazy(lambda: (c, None))
+        finally:
+            c.close()
+        return
+    n = int(workers)
+    if n < 1:
+        raise UsageError(f"--workers must be at least 1, not {n}")
+    lazy = Lazy(lambda: local_cluster(n, console))
+    try:
+        yield lazy
+    finally:
+        if lazy.close is not None:
+            lazy.close()
+
+
+def connect(scheduler):
+    """A client of the scheduler at ``scheduler``; one line naming it when it does not answer."""
+    # lazy: Dask is an optional engine, imported only for a distributed run
+    from distributed import Client
+
+    try:
+        return Client(str(scheduler), timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise UsageError(f"the Dask scheduler at {scheduler} does not answer ({type(e).__name__}); "
+                         "start one with `dask scheduler` or use --workers N") from None
+
+
+def local_cluster(n: int, console=None):
+    """``(client, close)`` of a new LocalCluster of ``n`` single-threaded worker processes."""
+    # lazy: Dask is an optional engine, imported only for a distributed run
+    import dask
+    from distributed import Client, LocalCluster
+
+    # one thread per worker process, and the GP kernels single-threaded in it (the workers
+    # share the cores); glibc's malloc left as it is: Dask's MALLOC_TRIM_THRESHOLD_=65536 for
+    # its workers turns off the dynamic mmap threshold, and the reconstruction's temporaries
+    # then cost 4x the time (measured: 18 s instead of 4.8 s for a batch of 2000 tracks)
+    env = {"OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+           "TRACELAB_THREADS": os.environ.get("TRACELAB_THREADS", "1")}
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=logging.ERROR, env=env)
+    c = Client(cluster)
+    if console is not None:
+        console.info(f"dask: {n} local worker processes, dashboard {c.dashboard_link}")
+
+    def close():
+        c.close()
+        cluster.close()
+
+    return c, close
