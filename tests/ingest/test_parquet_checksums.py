@@ -15,6 +15,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+from tests.conftest import ROOT
 from tracelab.data.detections import Detections
 from tracelab.ingest.tableio import write_detections
 
@@ -141,3 +142,18 @@ def test_the_header_parser_tells_with_and_without(tmp_path):
     pq.write_table(pq.read_table(ours), plain)
     assert all(4 in f for _, _, f in _pages(ours))
     assert not any(4 in f for _, _, f in _pages(plain))
+
+
+def test_damaged_size_statistics_are_a_clean_error_not_an_abort():
+    """Mutant 1311 of bench/fuzz.py on small.parquet (a flipped byte in the footer's size
+    statistics): pyarrow's column-chunk metadata accessor aborted the whole process (an
+    uncaught C++ exception); it must be one clean error. Run in a child process, since an
+    abort would take pytest with it."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.path.insert(0, '.'); from tests.ingest.fuzzing import Fuzzer; "
+            "print(Fuzzer('small.parquet').run(1311)[1])")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-500:]
+    assert r.stdout.strip().splitlines()[-1] in ("clean error", "faithful", "counted change"), r.stdout

@@ -42,7 +42,7 @@ Options (keywords of :func:`open` / :func:`iter_chunks`):
 * ``salvage``: accept what can be recovered from a truncated or damaged MCAP instead of
   failing (damaged chunks skipped, the loss reported).
 * limits (:data:`LIMITS`): ``max_chunk_bytes`` (an MCAP / ROS 1 bag chunk or a Parquet
-  column chunk once decompressed, 128 MiB), ``max_id_length`` (1024 characters),
+  row group once decompressed, 128 MiB), ``max_id_length`` (1024 characters),
   ``max_tracks`` (500 000), ``max_decompressed_bytes`` (a compressed table such as
   ``log.csv.gz`` once decompressed, 2 GiB; it is streamed, never held whole); a file over
   a limit is refused with the option to raise.

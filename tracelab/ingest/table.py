@@ -251,15 +251,17 @@ def _id_strings(col) -> np.ndarray:
 
 
 def _check_row_groups(path: Path, pf, limit: int) -> None:
-    """Refuse a Parquet row group whose column chunk decompresses to more than ``limit`` bytes."""
+    """Refuse a Parquet row group that decompresses to more than ``limit`` bytes (its
+    ``total_byte_size``, all columns). The per-column sizes are not read: pyarrow's
+    column-chunk metadata accessor aborts the process (an uncaught C++ exception, no Python
+    error) on a damaged size-statistics histogram, which the readers below report as an
+    ordinary error."""
     md = pf.metadata
     for g in range(md.num_row_groups):
-        rg = md.row_group(g)
-        for c in range(rg.num_columns):
-            size = rg.column(c).total_uncompressed_size
-            if size > limit:
-                raise FormatError(f"{path}: column '{rg.column(c).path_in_schema}' of row group {g} holds {size} uncompressed bytes, "
-                                  f"over the limit max_chunk_bytes={limit} (raise it with --ingest-option max_chunk_bytes=N if genuine)")
+        size = md.row_group(g).total_byte_size
+        if size > limit:
+            raise FormatError(f"{path}: row group {g} holds {size} uncompressed bytes, over the limit "
+                              f"max_chunk_bytes={limit} (raise it with --ingest-option max_chunk_bytes=N if genuine)")
 
 
 def _column(col, max_len: int, path: Path, name: str) -> np.ndarray:
