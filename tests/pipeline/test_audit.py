@@ -171,3 +171,27 @@ def test_audit_of_a_real_drone_recording(tmp_path):
     assert src["durations_s"]["min"] > 0 and src["preprocess"]["kept"] + sum(src["preprocess"]["dropped"].values()) == src["tracks"]
     assert s["clusters"]["k"] >= 2 and s["calibration"]["points"] > 0
     assert 0 <= s["outliers"]["fraction"] < 0.25
+
+
+def test_audit_reports_small_clusters_and_purity_evidence(tmp_path):
+    """Per cluster: few_tracks (< FEW_TRACKS), the weight of its own spread, the members seen
+    entering (arc) and a silhouette equal to the members' mean of silhouette_samples."""
+    from tracelab.method.cluster import endpoint_features, silhouette_samples
+    from tracelab.session.directory import Session
+
+    sim = simulate(n_tracks=200, seed=4, approaches=4)
+    write_detections(tmp_path / "log.parquet", sim.detections)
+    rep = au.audit([tmp_path / "log.parquet"], session=tmp_path / "S", along="arc", k=12)
+    cl = rep["sessions"][0]["clusters"]
+    s = Session(tmp_path / "S")
+    clusters, _ = s.clusters()
+    traj, split = s.trajectories()
+    tr = np.flatnonzero(split == "train")
+    sil = silhouette_samples(endpoint_features(traj.values[tr], traj.dims), clusters.labels)
+    for c in cl["clusters"]:
+        m = clusters.labels == c["cluster"]
+        assert c["silhouette"] == pytest.approx(float(sil[m].mean()), abs=1e-12)
+        assert c["few_tracks"] == (c["size"] < au.FEW_TRACKS)
+        assert 0 < c["own_spread_weight"] <= 1
+        assert 0 <= c["seen_entering"] <= c["size"]
+    assert cl["few_tracks"] == [c["cluster"] for c in cl["clusters"] if c["size"] < au.FEW_TRACKS]

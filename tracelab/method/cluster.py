@@ -24,7 +24,7 @@ from threadpoolctl import threadpool_limits
 
 from tracelab.errors import UsageError
 
-__all__ = ["ClusterResult", "cluster", "endpoint_features", "kmeans", "majority_map", "purity", "silhouette"]
+__all__ = ["ClusterResult", "cluster", "endpoint_features", "kmeans", "majority_map", "purity", "silhouette", "silhouette_samples"]
 
 
 def endpoint_features(values: np.ndarray, dims: tuple[str, ...] = ("x", "y")) -> np.ndarray:
@@ -198,10 +198,17 @@ def _distances(X):
 def silhouette(X: np.ndarray, labels: np.ndarray, dist: np.ndarray | None = None) -> float:
     """Mean silhouette coefficient (``sklearn.metrics.silhouette_score``); ``dist``: the
     distance matrix of ``X`` if already computed."""
+    s = silhouette_samples(X, labels, dist)
+    return -1.0 if s is None else float(np.mean(s))
+
+
+def silhouette_samples(X: np.ndarray, labels: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray | None:
+    """Silhouette coefficient of every point (``sklearn.metrics.silhouette_samples``; 0 for
+    a point alone in its cluster); None with fewer than 2 clusters."""
     labels = np.asarray(labels)
     uniq, lab = np.unique(labels, return_inverse=True)
     if uniq.size < 2:
-        return -1.0
+        return None
     d = _distances(np.asarray(X, dtype=np.float64)) if dist is None else dist
     n = lab.shape[0]
     freq = np.bincount(lab)
@@ -214,7 +221,7 @@ def silhouette(X: np.ndarray, labels: np.ndarray, dist: np.ndarray | None = None
     with np.errstate(divide="ignore", invalid="ignore"):
         intra = intra / (freq - 1)[lab]
         s = (inter - intra) / np.maximum(intra, inter)
-    return float(np.mean(np.nan_to_num(s)))
+    return np.where(freq[lab] > 1, np.nan_to_num(s), 0.0)
 
 
 def _silhouette(X: np.ndarray, labels: np.ndarray, sample: int, rng, dist) -> float:

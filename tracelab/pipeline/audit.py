@@ -13,8 +13,10 @@ and per source (``"<file>:<topic>"``):
 and for the model:
 
 * clusters and their sizes, the clusters whose model rests on fewer than ``FEW_TRACKS``
-  tracks (flagged: their spread is mostly the pooled prior, docs/method.md §22), and along
-  arc how many members of each were seen entering the gate;
+  tracks (flagged: their spread leans on the pooled prior, docs/method.md §22), and along
+  arc how many members of each were seen entering the gate, and each cluster's mean
+  silhouette on the clustering features (evidence of its purity: near 0 or below, it
+  overlaps another cluster);
 * outliers: tracks far from every cluster. For each reconstructed track (training and
   held out) and cluster, the squared Mahalanobis distance of its trajectory over the model
   grid, summed over the classified dimensions (x, y: d2 = sum_d |L_kd^-1 (v_d - m_kd)|^2,
@@ -44,7 +46,7 @@ from scipy.linalg import solve_triangular
 
 from tracelab.errors import UsageError
 from tracelab.method import align
-from tracelab.method.cluster import endpoint_features, majority_map
+from tracelab.method.cluster import endpoint_features, majority_map, silhouette_samples
 from tracelab.method.model import shrink_weights
 from tracelab.pipeline.run import run
 from tracelab.session.directory import Session, is_session
@@ -52,7 +54,8 @@ from tracelab.session.directory import Session, is_session
 __all__ = ["audit", "audit_session", "distribution", "mahalanobis", "R95"]
 
 LOO_MIN = 10  # leave-one-out only in clusters this large: a covariance from fewer is degenerate
-FEW_TRACKS = 10  # a cluster's model resting on fewer tracks is flagged (its spread is mostly the pooled prior)
+SILHOUETTE_SAMPLE = 2000  # training tracks the per-cluster silhouettes are measured on (n^2 distances)
+FEW_TRACKS = 10  # a cluster's model resting on fewer tracks is flagged (its spread leans on the pooled prior)
 ROBUST_Z = 5.0  # MADs above the median log(d2/dof) of the training tracks
 R95 = math.sqrt(-2.0 * math.log(0.05))  # 2.4477: radius of the 95% ellipse of a 2-D Gaussian
 _Q = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
@@ -261,6 +264,18 @@ def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
         mm = majority_map(clusters.labels, mv)
         for c in cl_info:
             c["movement"] = mm.get(c["cluster"])
+    # evidence of each cluster's purity: the mean silhouette of its members on the clustering
+    # features (near 1: apart from every other cluster; near 0 or below: it overlaps another,
+    # a mixed or split movement), on a seeded sample of at most SILHOUETTE_SAMPLE tracks
+    tr_rows = np.flatnonzero(tsplit == "train")
+    if tr_rows.size == clusters.labels.size and clusters.k > 1:
+        pick = np.arange(tr_rows.size)
+        if pick.size > SILHOUETTE_SAMPLE:
+            pick = np.sort(np.random.default_rng(0).choice(pick.size, SILHOUETTE_SAMPLE, replace=False))
+        sil = silhouette_samples(endpoint_features(traj.values[tr_rows[pick]], traj.dims), clusters.labels[pick])
+        for c in cl_info:
+            m = clusters.labels[pick] == c["cluster"]
+            c["silhouette"] = float(np.mean(sil[m])) if m.any() else None
     # the trajectory values in the model's dims
     idx = [traj.dims.index(d) for d in model.dims]
     values = traj.values[:, idx, :]

@@ -61,14 +61,16 @@ def print_session(console, s: dict) -> None:
     cl = s["clusters"]
     has_mv = any("movement" in c for c in cl["clusters"])
     has_in = any("seen_entering" in c for c in cl["clusters"])
+    has_sil = any(c.get("silhouette") is not None for c in cl["clusters"])
     console.table(f"{cl['k']} clusters", ["cluster", "name", "tracks"] + (["seen entering"] if has_in else [])
-                  + (["movement"] if has_mv else []),
+                  + (["silhouette"] if has_sil else []) + (["movement"] if has_mv else []),
                   [[c["cluster"], c["name"], c["size"]] + ([c.get("seen_entering", "-")] if has_in else [])
+                   + ([f"{c['silhouette']:.2f}" if c.get("silhouette") is not None else "-"] if has_sil else [])
                    + ([c.get("movement") or "-"] if has_mv else []) for c in cl["clusters"]])
     few = cl.get("few_tracks") or []
     if few:
         console.warn(f"{len(few)} of {cl['k']} clusters rest on fewer than {cl['few_tracks_below']} tracks "
-                     f"({', '.join(str(c) for c in few)}): their spread is mostly the scene's pooled spread; "
+                     f"({', '.join(str(c) for c in few)}): their spread leans on the scene's pooled spread; "
                      "more training data would model them better")
     o = s["outliers"]
     if o["tracks"]:
