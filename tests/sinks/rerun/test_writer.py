@@ -309,7 +309,13 @@ def test_arc_model_undecided_rows(tmp_path):
     rows = np.flatnonzero(rp.track == i)
     rows = rows[np.lexsort((rp.final[rows], rp.t[rows]))]
     _, texts = _col(ents[e + "/decision"], "TextLog:text")
-    assert "undecided" in texts[0][0]
+    # the undecided start is not logged as a decision: the first entry is the first cluster
+    # decided (no "was undecided"), unless the track never decides
+    dec = rp.decision[rows]
+    if np.any(dec >= 0):
+        assert "undecided" not in texts[0][0] and texts[0][0].startswith(f"{te.tracks.track_id[i]}: ")
+    else:
+        assert len(texts) == 1 and "undecided" in texts[0][0]
     _, cols = _col(ents[e], "Points2D:colors")
     grey = int.from_bytes(bytes([*layout.GREY, 255]), "big")
     assert cols[0][0] == grey

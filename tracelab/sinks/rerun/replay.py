@@ -33,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.errors import UsageError
+from tracelab.method.align.online import UNDECIDED
 from tracelab.sinks.rerun.inputs import TestInput, VideoInput, online_values
 from tracelab.sinks.rerun.layout import (
     DRAW_ORDER,
@@ -261,14 +262,18 @@ class ReplayWriter:
                 t_end = t_log[-1:] + self.clear_after
                 data.add(t_log=t_end, frame=np.array([max(int(frame_of(t_end)[0]), int(frames[-1]) + 1)]),
                          t_rel=t_rel[-1:] + self.clear_after, present=np.zeros(1, bool))
-            # the decision rows: each change (the first decision included); a marker where the
-            # decision took its final value, on the decided cluster's curve
+            # the decision rows: each change (the first decision included, the undecided start
+            # before it left out unless the track never decides); a marker where the decision
+            # took its final value, on the decided cluster's curve
             dec = dec_all[a:b]
             ci = np.flatnonzero(np.concatenate([[True], dec[1:] != dec[:-1]]))
+            if ci.size > 1 and dec[ci[0]] == UNDECIDED:
+                ci = ci[1:]
             last, decided = int(ci[-1]), int(dec[ci[-1]]) >= 0
             e0 = dec_rows.n
             dec_rows.add(t_log=t_log[ci], frame=frames[ci], t_rel=t_rel[ci], col=col_all[a:b][ci],
-                         text=np.array([f"{tracks.track_id[i]}: {st.name_of(dec[c])}" + (f" (was {st.name_of(dec[c - 1])})" if c else "")
+                         text=np.array([f"{tracks.track_id[i]}: {st.name_of(dec[c])}"
+                                        + (f" (was {st.name_of(dec[c - 1])})" if c and dec[c - 1] != UNDECIDED else "")
                                         + f" at t={t_rows[c]:.2f} s" + (", final" if final[c] else "") for c in ci], dtype=object),
                          mark=(np.arange(ci.size) == ci.size - 1) & decided,
                          mark_value=scal_all[a + last, int(dec[last])] if decided else None)
