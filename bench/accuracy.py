@@ -32,12 +32,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tracelab import stages  # the README path: train/test wherever they live
+from tracelab.method.align.online import UNKNOWN
 from tracelab.method.cluster import majority_map
 from tracelab.synth.rare import arm_of_movement, simulate_rare
 
 ARM_ANGLE = {"S": -90.0, "E": 0.0, "N": 90.0, "W": 180.0}  #: direction of each arm from the centre [deg]
 BANDS = ((0, 10), (10, 40), (40, 150), (150, 10**9))
-UNKNOWN = -2
 
 
 def _pred(final, c2m):

@@ -44,20 +44,25 @@ def test_prefix_mahalanobis_matches_direct_solve():
             raise ValueError
 
 
-def _toy_model(three_groups=False):
+def _curves_model(movements, seed, **kw):
+    """A model of 40 simulated tracks per movement ``(lane offset, bend)``, all heading +y
+    (bend -1 / 0 / 1: left-ish / straight / right-ish)."""
     grid = Grid.time(3.0, 20.0)
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(seed)
     t = grid.values
     curves, labels = [], []
-    heads = [(0, 1), (-1, 1), (1, 1)]  # straight (0), left-ish, right-ish
-    for c, (hx, hy) in enumerate(heads):
+    for c, (lane, hx) in enumerate(movements):
         for _ in range(40):
-            bend = hx * (t / 3.0) ** 2 * 10
-            x = bend + rng.normal(0, 0.2) + rng.normal(0, 0.02, t.size)
+            x = lane + hx * (t / 3.0) ** 2 * 10 + rng.normal(0, 0.2) + rng.normal(0, 0.02, t.size)
             y = 8 * t + rng.normal(0, 0.3) + rng.normal(0, 0.02, t.size)
             curves.append(np.stack([x, y]))
             labels.append(c)
-    return fit_model(np.array(curves), np.array(labels), grid, hyper_theta=[1, 1], hyper_sigma2=[0.01, 0.01])
+    return fit_model(np.array(curves), np.array(labels), grid, hyper_theta=[1, 1], hyper_sigma2=[0.01, 0.01], **kw)
+
+
+def _toy_model():
+    """One approach: straight (0), left-ish (1), right-ish (2)."""
+    return _curves_model([(0.0, 0), (0.0, -1), (0.0, 1)], seed=1)
 
 
 def test_model_groups_defaults_and_thresholds():
@@ -91,18 +96,7 @@ def test_decide_exclusion_rule_and_nearest():
 
 def _two_lane_model():
     """One approach: a straight movement in two parallel lanes (0, 1) and a turn (2)."""
-    grid = Grid.time(3.0, 20.0)
-    rng = np.random.default_rng(2)
-    t = grid.values
-    curves, labels = [], []
-    for c, (lane, hx) in enumerate([(0.0, 0), (3.5, 0), (0.0, 1)]):
-        for _ in range(40):
-            x = lane + hx * (t / 3.0) ** 2 * 10 + rng.normal(0, 0.2) + rng.normal(0, 0.02, t.size)
-            y = 8 * t + rng.normal(0, 0.3) + rng.normal(0, 0.02, t.size)
-            curves.append(np.stack([x, y]))
-            labels.append(c)
-    return fit_model(np.array(curves), np.array(labels), grid, hyper_theta=[1, 1], hyper_sigma2=[0.01, 0.01],
-                     group_radius=10.0)
+    return _curves_model([(0.0, 0), (3.5, 0), (0.0, 1)], seed=2, group_radius=10.0)
 
 
 def test_a_movement_in_two_lanes_has_two_defaults():

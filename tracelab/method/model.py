@@ -160,6 +160,12 @@ class TrafficModel:
         names = self.classify_dims if names is None else names
         return np.array([self.dims.index(n) for n in names])
 
+    def own_spread_weights(self) -> np.ndarray:
+        """(K,) weight of each cluster's own covariance against the pooled prior it was
+        shrunk towards (:func:`shrink_to_pooled`; all 1 for a model built without)."""
+        prior = float((self.params or {}).get("prior_tracks") or 0.0)
+        return shrink_weights(np.maximum(np.asarray(self.counts) - 1, 0), prior, self.grid.n)
+
     def sd(self) -> np.ndarray:
         """Standard deviation per cluster, dim and grid point (K, D, N)."""
         return np.sqrt(np.einsum("kdnn->kdn", self.cov))

@@ -47,7 +47,6 @@ from scipy.linalg import solve_triangular
 from tracelab.errors import UsageError
 from tracelab.method import align
 from tracelab.method.cluster import endpoint_features, majority_map, silhouette_samples
-from tracelab.method.model import shrink_weights
 from tracelab.pipeline.run import run
 from tracelab.session.directory import Session, is_session
 
@@ -114,11 +113,11 @@ def loo_own_distance(values: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
     B, N = values.shape[0], values.shape[2]
     n_valid = np.argmin(np.concatenate([valid, np.zeros((B, 1), dtype=bool)], axis=1), axis=1)
     out = np.zeros(B)
-    prior = float((model.params or {}).get("prior_tracks") or 0.0)
+    own = model.own_spread_weights()
     for k in range(model.k):
         members = np.flatnonzero(labels == k)
         J = members.size
-        wk = float(shrink_weights(max(J - 1, 0), prior, N))
+        wk = float(own[k])
         for d in di:
             V = values[members, d, :]
             m = V.mean(axis=0)
@@ -251,10 +250,9 @@ def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
         raise UsageError(f"session {sess.path}: its model has {model.k} clusters, its clustering {clusters.k}; "
                          "they come from different runs: run tracelab run again")
     sizes = np.bincount(clusters.labels, minlength=clusters.k).tolist()
+    own_w = model.own_spread_weights()
     cl_info = [{"cluster": c, "name": model.names[c], "size": sizes[c], "few_tracks": sizes[c] < FEW_TRACKS,
-                "own_spread_weight": float(shrink_weights(max(sizes[c] - 1, 0), model.params.get("prior_tracks") or 0.0,
-                                                          model.grid.n))}
-               for c in range(clusters.k)]
+                "own_spread_weight": float(own_w[c])} for c in range(clusters.k)]
     entry = model.arc.entry if model.arc is not None else None
     if entry is not None and len(entry["n"]) == clusters.k:
         for c in cl_info:  # members seen entering the gate: the evidence of the movement's approach

@@ -113,9 +113,10 @@ def evaluate_session(sess) -> dict:
         if sc["accuracy"] is not None:
             fin = sc["times"][np.isfinite(sc["times"])]
             rep["accuracy"] = sc["accuracy"]
-            dec = final[truth != ""] >= 0
-            rep["decided_accuracy"] = (metrics.final_accuracy(final[truth != ""][dec], truth[truth != ""][dec].astype(str),
-                                                              sc["cluster_to_movement"]) if dec.any() else None)
+            lab = truth != ""
+            dec = lab & (final >= 0)
+            rep["decided_accuracy"] = (metrics.final_accuracy(final[dec], truth[dec].astype(str), sc["cluster_to_movement"])
+                                       if dec.any() else None)
             rep["classification_time_s"] = {
                 "median": float(np.median(fin)) if fin.size else None,
                 "mean": float(np.mean(fin)) if fin.size else None,

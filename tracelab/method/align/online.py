@@ -28,6 +28,7 @@ the frame-by-frame replay.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -46,11 +47,13 @@ UNKNOWN = -2  #: decision when no movement is plausible (arc length: every candi
 P_UNKNOWN = 1e-9  #: a track less likely than this under every candidate movement is "unknown"
 
 
+@functools.lru_cache(maxsize=32)
 def chi2_isf_even(p: float, k_max: int) -> np.ndarray:
     """Upper ``p`` quantiles (k_max + 1,) of chi-square with 2 k degrees of freedom, k = 0..k_max
     (entry 0: that of k = 1). For even dof the survival function is a Poisson sum,
     P(chi2_2k > x) = P(Poisson(x / 2) <= k - 1), evaluated in log space and inverted by
-    bisection (no scipy: scipy.special costs a quarter of a second to import)."""
+    bisection (no scipy: scipy.special costs a quarter of a second to import); cached per
+    (p, k_max), read-only."""
     ks = np.arange(1, max(int(k_max), 1) + 1)
     lp = math.log(p)
     i = np.arange(int(ks[-1]))
@@ -76,7 +79,9 @@ def chi2_isf_even(p: float, k_max: int) -> np.ndarray:
         lo = np.where(above, mid, lo)
         hi = np.where(above, hi, mid)
     q = 0.5 * (lo + hi)
-    return np.concatenate([q[:1], q])
+    out = np.concatenate([q[:1], q])
+    out.flags.writeable = False  # cached: shared by every classifier of the same grid
+    return out
 
 
 class PrefixMahalanobis:

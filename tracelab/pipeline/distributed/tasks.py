@@ -235,7 +235,7 @@ def _summary(traj, tsplit) -> dict:
         "source": traj.source, "track_id": traj.track_id, "split": tsplit, "n": len(traj),
         "features": endpoint_features(traj.values[tr], traj.dims), "theta": traj.theta[tr], "sigma2": traj.sigma2[tr],
         "head": traj.values[tr][:, :2, :2], "var": (int(tr.size),) + modelstats.order_stats(traj.var[tr]),
-        "grid": traj.grid, "dims": traj.dims, "attach": al.attach_inputs(traj.subset(tr)),
+        "grid": traj.grid, "dims": traj.dims, "attach": {k: v[tr] for k, v in al.attach_inputs(traj).items()},
         "counts": al.reconstruct_counts(traj), "dropped": al.dropped(traj),
         "extra": {k: v for k, v in traj.extra.items() if not (isinstance(v, np.ndarray) and v.shape[:1] == (len(traj),))},
     }

@@ -26,18 +26,11 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["INLIER_SD", "P_ENTRY", "entry_stats", "shrink_weight", "approach_mask"]
+__all__ = ["INLIER_SD", "P_ENTRY", "entry_stats", "approach_mask"]
 
 INLIER_SD = 3.5  #: members farther than this many robust standard deviations from the median entry are outliers
 P_ENTRY = 1e-4  #: a group explaining an entry this much less likely than the best group is ruled out
-_CHI2_2DOF = float(-2.0 * np.log(P_ENTRY))  # -2 ln of the likelihood ratio
-
-
-def shrink_weight(n: np.ndarray, prior_tracks: float) -> np.ndarray:
-    """Weight of a movement's own estimate from ``n`` members against a prior worth
-    ``prior_tracks`` tracks: n / (n + nu)."""
-    n = np.asarray(n, dtype=np.float64)
-    return n / (n + float(prior_tracks)) if prior_tracks > 0 else np.ones_like(n)
+_LR_D2 = float(-2.0 * np.log(P_ENTRY))  # the likelihood ratio P_ENTRY as a difference of d2
 
 
 def entry_stats(entry: np.ndarray, seen: np.ndarray, labels: np.ndarray, k: int, prior_tracks: float):
@@ -56,9 +49,8 @@ def entry_stats(entry: np.ndarray, seen: np.ndarray, labels: np.ndarray, k: int,
             continue
         med = np.median(e, axis=0)
         sd = 1.4826 * np.median(np.abs(e - med), axis=0)
-        r = e - med
-        keep = np.all(np.abs(r) <= INLIER_SD * np.maximum(sd, 1e-12), axis=1) if np.all(sd > 0) else np.ones(len(e), bool)
-        e = e[keep]
+        if np.all(sd > 0):
+            e = e[np.all(np.abs(e - med) <= INLIER_SD * sd, axis=1)]
         mean[c] = e.mean(axis=0)
         r = e - mean[c]
         scat[c] = r.T @ r
@@ -67,7 +59,7 @@ def entry_stats(entry: np.ndarray, seen: np.ndarray, labels: np.ndarray, k: int,
     own = np.where(dof[:, None, None] > 0, scat / np.maximum(dof, 1)[:, None, None], 0.0)
     # pooled isotropic spread (a rotation of the frame leaves it unchanged)
     s2 = float(np.trace(scat.sum(axis=0)) / (2.0 * max(dof.sum(), 1)))
-    w = shrink_weight(dof, prior_tracks)[:, None, None]
+    w = (dof / (dof + prior_tracks) if prior_tracks > 0 else np.ones(k))[:, None, None]  # weight of the own spread
     cov = w * own + (1.0 - w) * s2 * np.eye(2)
     cov[n == 0] = np.nan
     return mean, cov, n
@@ -83,9 +75,8 @@ def approach_mask(e: np.ndarray, mean: np.ndarray, cov: np.ndarray, groups: np.n
     if extra is not None:
         C = C + np.diag(np.asarray(extra, dtype=np.float64))[None]
     known = np.all(np.isfinite(mean), axis=1) & np.all(np.isfinite(C), axis=(1, 2))
-    out = np.ones((e.shape[0], K), dtype=bool)
     if not known.any() or e.shape[0] == 0:
-        return out
+        return np.ones((e.shape[0], K), dtype=bool)
     r = e[:, None, :] - np.where(known[:, None], mean, 0.0)[None]  # (m, K, 2)
     Ci = np.linalg.inv(np.where(known[:, None, None], C, np.eye(2)))
     d2 = np.einsum("mki,kij,mkj->mk", r, Ci, r)
@@ -98,5 +89,5 @@ def approach_mask(e: np.ndarray, mean: np.ndarray, cov: np.ndarray, groups: np.n
     best = gd2.min(axis=1, keepdims=True)
     # a group none of whose clusters has entry evidence cannot be ruled out
     no_evidence = np.array([not known[groups == g].any() for g in range(ng)], dtype=bool)
-    allowed = (gd2 <= best + _CHI2_2DOF) | no_evidence[None]
+    allowed = (gd2 <= best + _LR_D2) | no_evidence[None]
     return allowed[:, groups]
