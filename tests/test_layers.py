@@ -96,6 +96,7 @@ LAZY_ALLOWED = (
     # tracelab modules that exist only to hold code compiled by a heavy optional library
     # (importing them imports and compiles it): lazy like the library itself
     "tracelab.method.gp.numba_kernels",
+    "tracelab.method.align.online_kernels",
 )
 
 

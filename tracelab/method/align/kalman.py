@@ -47,9 +47,9 @@ class OnlineKalman:
     """Batched Kalman filters, one per track slot and axis (module docstring)."""
 
     def __init__(self, theta, sigma2, p0, capacity: int = 1):
-        self.theta = np.asarray(theta, dtype=np.float64).reshape(2)
-        self.sigma2 = np.asarray(sigma2, dtype=np.float64).reshape(2)
-        self.p0 = np.asarray(p0, dtype=np.float64).reshape(2, 2)
+        self.theta = np.ascontiguousarray(np.asarray(theta, dtype=np.float64).reshape(2))
+        self.sigma2 = np.ascontiguousarray(np.asarray(sigma2, dtype=np.float64).reshape(2))
+        self.p0 = np.ascontiguousarray(np.asarray(p0, dtype=np.float64).reshape(2, 2))
         self.capacity = 0
         self.m = np.zeros((0, 2, 2))
         self.P = np.zeros((0, 2, 2, 2))

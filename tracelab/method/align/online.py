@@ -20,6 +20,11 @@ the frame-by-frame replay.
   this is exactly the paper's rule.
 * :func:`replay_rows` / :func:`replay`: feed many tracks to an online classifier frame by
   frame, all tracks at once, and collect the per-frame table (:class:`Replay`).
+* :func:`compiled`: the compiled online kernels (:mod:`tracelab.method.align.online_kernels`,
+  numba), or None: without numba, with ``TRACELAB_GP_BACKEND=numpy``, or for a classifier
+  built with ``backend="numpy"`` (:func:`kernels_for`). The numpy code of this package is the
+  reference they are tested against; :class:`RuleArrays` is the decision rule in the form
+  the kernels take.
 * :func:`error_sample` / :func:`online_error_moment`: the online-error covariance both
   alignments add to the model (docs/method.md §17), E = 1/J sum_j e_j e_j^T with e_j the online minus the offline
   reconstruction of training track j over the grid, per classifying dimension, on a seeded
@@ -36,15 +41,67 @@ import numpy as np
 
 from tracelab.data.detections import Tracks
 from tracelab.errors import UsageError
+from tracelab.method.gp.kernels import numba_available
 from tracelab.method.model import TrafficModel
 
 __all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "replay_rows", "replay", "error_sample",
-           "online_error_moment"]
+           "online_error_moment", "compiled", "kernels_for", "BACKENDS", "RuleArrays"]
 
 RULES = ("exclusion", "nearest")
 UNDECIDED = -1  #: decision before the first grid point
 UNKNOWN = -2  #: decision when no movement is plausible (arc length: every candidate far beyond its chi-square quantile)
 P_UNKNOWN = 1e-9  #: a track less likely than this under every candidate movement is "unknown"
+BACKENDS = ("numba", "numpy")  #: the online classifiers' ``backend`` (None: numba when available)
+
+_loaded: dict = {}
+
+
+def compiled():
+    """The module of compiled online kernels (:mod:`tracelab.method.align.online_kernels`), or
+    ``None`` without numba or with ``TRACELAB_GP_BACKEND=numpy``. Loaded at the first call
+    (numba's on-disk cache after the first run)."""
+    if "kernels" not in _loaded:
+        mod = None
+        if numba_available():
+            try:
+                # lazy: imports numba (heavy, optional) and loads or compiles the kernels
+                from tracelab.method.align import online_kernels as mod
+            except ImportError:  # pragma: no cover - numba is optional
+                mod = None
+        _loaded["kernels"] = mod
+    return _loaded["kernels"]
+
+
+def kernels_for(backend: str | None):
+    """The compiled kernels a classifier built with ``backend`` uses (None: numpy)."""
+    if backend is not None and backend not in BACKENDS:
+        raise UsageError(f"backend must be one of {', '.join(BACKENDS)}, not {backend!r}")
+    return None if backend == "numpy" else compiled()
+
+
+@dataclass(frozen=True)
+class RuleArrays:
+    """The decision rule of a model in the kernels' form (:func:`decide`)."""
+
+    groups: np.ndarray  # (K,) int64
+    defaults: np.ndarray  # (K,) bool
+    pairs: np.ndarray  # (T, 2) int64
+    nearest_only: bool
+
+    @classmethod
+    def of(cls, model: TrafficModel, rule: str) -> "RuleArrays":
+        if rule not in RULES:
+            raise UsageError(f"rule must be one of {', '.join(RULES)}, not {rule!r}")
+        pairs = np.ascontiguousarray(np.asarray(model.thr_pairs, dtype=np.int64).reshape(-1, 2))
+        return cls(np.ascontiguousarray(model.groups, dtype=np.int64), np.ascontiguousarray(model.defaults, dtype=np.bool_),
+                   pairs, rule == "nearest")
+
+    def decide(self, kern, dist: np.ndarray, thr: np.ndarray) -> np.ndarray:
+        """:func:`decide` in one compiled call (``kern``: :func:`compiled`)."""
+        dec = np.empty(dist.shape[0], dtype=np.int64)
+        kern.decide_rows(np.ascontiguousarray(dist, dtype=np.float64), np.ascontiguousarray(thr, dtype=np.float64),
+                         self.groups, self.defaults, self.pairs, self.nearest_only, dec)
+        return dec
 
 
 @functools.lru_cache(maxsize=32)
@@ -84,6 +141,12 @@ def chi2_isf_even(p: float, k_max: int) -> np.ndarray:
     return out
 
 
+def _rank(tr: np.ndarray) -> np.ndarray:
+    """Position of each entry within its run of equal consecutive values of ``tr``."""
+    new = np.r_[True, tr[1:] != tr[:-1]]
+    return np.arange(tr.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
+
+
 class PrefixMahalanobis:
     """Incremental prefix Mahalanobis distances to G Gaussians over a grid, for many tracks.
 
@@ -92,7 +155,7 @@ class PrefixMahalanobis:
     (capacity, N, G*D) so that a prefix is a contiguous slice).
     """
 
-    def __init__(self, mean: np.ndarray, chol: np.ndarray, capacity: int):
+    def __init__(self, mean: np.ndarray, chol: np.ndarray, capacity: int, kernels=None):
         mean = np.asarray(mean, dtype=np.float64)
         chol = np.asarray(chol, dtype=np.float64)
         self.G, self.D, self.N = mean.shape
@@ -104,6 +167,7 @@ class PrefixMahalanobis:
         self.w = np.zeros((capacity, self.N, GD))
         self.d2 = np.zeros((capacity, GD))
         self.k = np.zeros(capacity, dtype=np.int64)
+        self.kernels = kernels if self.D == 2 else None  # the compiled push takes two dimensions
 
     def grow(self, capacity: int) -> None:
         old = self.w.shape[0]
@@ -120,13 +184,18 @@ class PrefixMahalanobis:
         self.k[idx] = 0
 
     def push(self, idx: np.ndarray, v: np.ndarray) -> None:
-        """Append the value ``v`` (m, D) at each track's next grid point (tracks distinct)."""
+        """Append the value ``v`` (m, D) at each track's next grid point (tracks distinct);
+        one compiled call with ``kernels`` (:func:`compiled`)."""
         idx = np.asarray(idx)
         if idx.size == 0:
             return
         j_all = self.k[idx]
         if np.any(j_all >= self.N):
             raise ValueError("grid is already full for some tracks")
+        if self.kernels is not None:
+            self.push_decide(self.kernels, np.ascontiguousarray(idx, dtype=np.int64), j_all,
+                             np.ascontiguousarray(v, dtype=np.float64), np.zeros(0, dtype=np.int64), _NO_RULE, 0)
+            return
         vt = np.tile(np.asarray(v, dtype=np.float64), (1, self.G))  # (m, G*D), g-major like mean_t
         for j in np.unique(j_all):
             sel = j_all == j
@@ -140,6 +209,39 @@ class PrefixMahalanobis:
             self.d2[ii] += wj * wj
             self.k[ii] = j + 1
 
+    def push_points(self, tr: np.ndarray, j: np.ndarray, v: np.ndarray) -> None:
+        """Append the values ``v[i]`` (F, D) at grid point ``j[i]`` of tracks ``tr[i]``, a
+        track's points consecutive and in order from its next one (one compiled call with
+        ``kernels``, else one :meth:`push` per rank)."""
+        tr = np.ascontiguousarray(tr, dtype=np.int64)
+        if tr.size == 0:
+            return
+        if self.kernels is not None:
+            if np.any(j != self.k[tr] + _rank(tr)):
+                raise ValueError("grid points must follow each track's last one")
+            self.push_decide(self.kernels, tr, np.ascontiguousarray(j, dtype=np.int64), np.ascontiguousarray(v, dtype=np.float64),
+                             np.zeros(0, dtype=np.int64), _NO_RULE, 0)
+            return
+        rank = _rank(tr)
+        for r in range(int(rank.max()) + 1):
+            sel = rank == r
+            if np.any(j[sel] != self.k[tr[sel]]):
+                raise ValueError("grid points must follow each track's last one")
+            self.push(tr[sel], v[sel])
+
+    def push_decide(self, kern, tr: np.ndarray, j: np.ndarray, v: np.ndarray, idx: np.ndarray, rule: RuleArrays, K: int):
+        """The compiled :meth:`push` of the values ``v[i]`` (m, 2) at grid point ``j[i]`` (each
+        track's next, in order) of tracks ``tr[i]``, then ``(distance (n, K), distance to the
+        thresholds (n, G - K), decision (n,))`` of the tracks ``idx`` (two dimensions only)."""
+        n = idx.shape[0]
+        dist = np.empty((n, K))
+        thr = np.empty((n, self.G - K))
+        dec = np.empty(n, dtype=np.int64)
+        if kern.push_decide(tr, j, v, idx, self.w, self.d2, self.k, self.mean_t, self.Lrows, self.diag_t,
+                            rule.groups, rule.defaults, rule.pairs, rule.nearest_only, dist, thr, dec) < 0:
+            raise ValueError("grid is already full for some tracks")
+        return dist, thr, dec
+
     def d2_total(self, idx=None) -> np.ndarray:
         """(m, G): the squared prefix Mahalanobis distances summed over dimensions
         (chi-square with D k degrees of freedom under the model)."""
@@ -150,6 +252,9 @@ class PrefixMahalanobis:
         """(m, G): sum over dimensions of the prefix Mahalanobis distances."""
         d2 = self.d2 if idx is None else self.d2[idx]
         return np.sqrt(d2).reshape(d2.shape[0], self.G, self.D).sum(axis=-1)
+
+
+_NO_RULE = RuleArrays(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.bool_), np.zeros((0, 2), dtype=np.int64), True)
 
 
 def decide(model: TrafficModel, dist: np.ndarray, thr: np.ndarray, rule: str = "exclusion") -> np.ndarray:

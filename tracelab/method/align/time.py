@@ -31,7 +31,15 @@ from tracelab.data.trajectories import Trajectories
 from tracelab.errors import UsageError
 from tracelab.method.align.base import Alignment, param
 from tracelab.method.align.kalman import OnlineKalman, online_prior, rts_interpolate
-from tracelab.method.align.online import RULES, PrefixMahalanobis, decide, error_sample, online_error_moment
+from tracelab.method.align.online import (
+    RULES,
+    PrefixMahalanobis,
+    RuleArrays,
+    decide,
+    error_sample,
+    kernels_for,
+    online_error_moment,
+)
 from tracelab.method.gp import statespace as ss
 from tracelab.method.gp.fit import reconstruct as gp_reconstruct
 from tracelab.method.model import TrafficModel
@@ -45,12 +53,14 @@ class OnlineReconstructor:
     ``theta``, ``sigma2`` (2,): the fixed hyperparameters for x, y; ``p0`` (2 axes x
     [position, velocity]): the prior variances at a track's first observation (see
     :func:`online_prior`). :meth:`step` fills grid points, :meth:`finish` extrapolates the
-    rest of the grid (constant velocity)."""
+    rest of the grid (constant velocity). ``backend``: ``"numba"`` (the default when numba is
+    available: :meth:`step_flat` in one compiled call) or ``"numpy"`` (the reference)."""
 
-    def __init__(self, grid: np.ndarray, theta, sigma2, p0, capacity: int = 1):
-        self.grid = np.asarray(grid, dtype=np.float64)
+    def __init__(self, grid: np.ndarray, theta, sigma2, p0, capacity: int = 1, backend: str | None = None):
+        self.grid = np.ascontiguousarray(grid, dtype=np.float64)
         self.kf = OnlineKalman(theta, sigma2, p0, 0)
         self.k = np.zeros(0, dtype=np.int64)
+        self.kernels = kernels_for(backend)
         self.ensure(capacity)
 
     @property
@@ -67,6 +77,27 @@ class OnlineReconstructor:
         self.kf.reset(idx)
         self.k[idx] = 0
 
+    def step_flat(self, idx, t, x, y) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`step` as flat arrays ``(track, grid index, values (F, 2))``, each track's
+        grid points consecutive and in order (one compiled call with numba)."""
+        idx = np.ascontiguousarray(idx, dtype=np.int64)
+        if self.kernels is None:
+            if idx.size:
+                self.ensure(int(idx.max()) + 1)
+            k_before = self.k.copy()
+            return _flatten(self.step(idx, t, x, y), k_before)
+        if idx.size:
+            self.ensure(int(idx.max()) + 1)
+        kf = self.kf
+        cap = idx.size * self.grid.shape[0]
+        tr, j, v = np.empty(cap, dtype=np.int64), np.empty(cap, dtype=np.int64), np.empty((cap, 2))
+        cnt = self.kernels.kalman_fill(idx, np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64),
+                                       np.ascontiguousarray(y, dtype=np.float64), kf.m, kf.P, kf.t_last, kf.theta,
+                                       kf.sigma2, kf.p0, self.grid, self.k, tr, j, v)
+        if cnt < 0:
+            raise UsageError("observations of a track must arrive in increasing time order")
+        return tr[:cnt], j[:cnt], v[:cnt]
+
     def step(self, idx, t, x, y) -> list[tuple[np.ndarray, np.ndarray]]:
         """One observation for each of the (distinct) tracks ``idx``; returns the grid points
         filled, in order, as a list of ``(track indices, values (m, 2))``: each entry fills
@@ -75,6 +106,11 @@ class OnlineReconstructor:
         t = np.asarray(t, dtype=np.float64)
         if idx.size == 0:
             return []
+        if self.kernels is not None:
+            tr, _, v = self.step_flat(idx, t, x, y)
+            new = np.r_[True, tr[1:] != tr[:-1]] if tr.size else np.zeros(0, dtype=bool)
+            rank = np.arange(tr.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
+            return [(tr[rank == r], v[rank == r]) for r in range(int(rank.max()) + 1 if rank.size else 0)]
         self.ensure(int(idx.max()) + 1)
         n = idx.size
         ks = self.kf.step(idx, t, x, y)
@@ -104,6 +140,14 @@ class OnlineReconstructor:
         self.k[idx] = k_new
         return filled
 
+    def finish_flat(self, idx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`finish` as flat arrays (as :meth:`step_flat`)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.size:
+            self.ensure(int(idx.max()) + 1)
+        k_before = self.k.copy()
+        return _flatten(self.finish(idx), k_before)
+
     def finish(self, idx) -> list[tuple[np.ndarray, np.ndarray]]:
         """Fill the rest of the grid of tracks that ended (constant-velocity extrapolation)."""
         idx = np.asarray(idx, dtype=np.int64)
@@ -127,6 +171,19 @@ class OnlineReconstructor:
         return filled
 
 
+def _flatten(filled, k_before: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(track, grid index, values)`` of a list of filled grid points by rank (as
+    :meth:`OnlineReconstructor.step` and ``finish`` return them), each track's points
+    consecutive and in order; ``k_before``: the grid points each track had filled before."""
+    if not filled:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+    tr = np.concatenate([f[0] for f in filled])
+    rank = np.concatenate([np.full(f[0].size, r, dtype=np.int64) for r, f in enumerate(filled)])
+    order = np.lexsort((rank, tr))
+    tr = tr[order]
+    return tr, k_before[tr] + rank[order], np.concatenate([f[1] for f in filled])[order]
+
+
 def online_values(recon: OnlineReconstructor, tracks: Tracks, horizon: float | None = None) -> np.ndarray:
     """Replay ``tracks`` through ``recon`` and return the grid values it fills (B, 2, N),
     after extrapolating each track to the end of the grid."""
@@ -137,17 +194,12 @@ def online_values(recon: OnlineReconstructor, tracks: Tracks, horizon: float | N
     t, x, y, mask = tracks.padded()
     if horizon is not None:
         mask = mask & (t <= horizon + 1e-9)
-    cursor = np.zeros(n, dtype=np.int64)
-
-    def put(filled):
-        for sel, v in filled:
-            out[sel, :, cursor[sel]] = v
-            cursor[sel] += 1
-
     for i in range(t.shape[1] if n else 0):
         idx = np.flatnonzero(mask[:, i])
-        put(recon.step(idx, t[idx, i], x[idx, i], y[idx, i]))
-    put(recon.finish(np.arange(n)))
+        tr, j, v = recon.step_flat(idx, t[idx, i], x[idx, i], y[idx, i])
+        out[tr, :, j] = v
+    tr, j, v = recon.finish_flat(np.arange(n))
+    out[tr, :, j] = v
     return out
 
 
@@ -168,10 +220,12 @@ class OnlineClassifier:
     ``step(idx, t, x, y)`` takes one new observation for each of the tracks ``idx`` (distinct
     within a call; times since each track's start, increasing per track) and returns
     ``(distances (m, K), threshold_distances (m, T), decision (m,))``. ``timing`` accumulates
-    the seconds spent in reconstruction and in classification.
+    the seconds spent in reconstruction and in classification. ``backend``: ``"numba"`` (the
+    default when numba is available: two compiled calls per step, one for the reconstruction
+    and one for the distances and decisions) or ``"numpy"`` (the reference).
     """
 
-    def __init__(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1):
+    def __init__(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1, backend: str | None = None):
         if model.along != "time":
             raise UsageError(f"OnlineClassifier needs a time-grid model, this one is along {model.along!r}")
         if not np.all(np.isfinite(model.hyper_theta)) or not np.all(np.isfinite(model.hyper_sigma2)):
@@ -181,7 +235,10 @@ class OnlineClassifier:
         self.model = model
         self.rule = rule
         di = model.dim_index()
-        self.recon = OnlineReconstructor(model.grid.values, model.hyper_theta, model.hyper_sigma2, model.online_p0, capacity)
+        self.recon = OnlineReconstructor(model.grid.values, model.hyper_theta, model.hyper_sigma2, model.online_p0, capacity,
+                                         backend=backend)
+        self.kernels = self.recon.kernels
+        self.rule_arrays = RuleArrays.of(model, rule)
         # clusters and threshold distributions in one incremental state (G = K + T)
         self.prefix = PrefixMahalanobis(
             np.concatenate([model.mean[:, di], model.thr_mean[:, di]]),
@@ -206,6 +263,14 @@ class OnlineClassifier:
         idx = np.asarray(idx, dtype=np.int64)
         if idx.size:
             self._ensure(int(idx.max()) + 1)
+        if self.kernels is not None:
+            tr, j, v = self.recon.step_flat(idx, t, x, y)
+            t1 = time.perf_counter()
+            out = self.prefix.push_decide(self.kernels, tr, j, v, np.ascontiguousarray(idx), self.rule_arrays, self.model.k)
+            self.timing["reconstruction"] += t1 - t0
+            self.timing["classification"] += time.perf_counter() - t1
+            self.timing["steps"] += 1
+            return out
         filled = self.recon.step(idx, t, x, y)
         t1 = time.perf_counter()
         self._push(filled)
@@ -220,6 +285,10 @@ class OnlineClassifier:
         idx = np.asarray(idx, dtype=np.int64)
         if idx.size:
             self._ensure(int(idx.max()) + 1)
+        if self.kernels is not None:
+            tr, j, v = self.recon.finish_flat(idx)
+            return self.prefix.push_decide(self.kernels, tr, j, np.ascontiguousarray(v), np.ascontiguousarray(idx),
+                                           self.rule_arrays, self.model.k)
         self._push(self.recon.finish(idx))
         return self.current(idx)
 

@@ -30,7 +30,17 @@ from tracelab.errors import ModelError, UsageError
 from tracelab.method.align.arc.entry import approach_mask
 from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
 from tracelab.method.align.kalman import OnlineKalman
-from tracelab.method.align.online import P_UNKNOWN, RULES, UNDECIDED, UNKNOWN, PrefixMahalanobis, chi2_isf_even, decide
+from tracelab.method.align.online import (
+    P_UNKNOWN,
+    RULES,
+    UNDECIDED,
+    UNKNOWN,
+    PrefixMahalanobis,
+    RuleArrays,
+    chi2_isf_even,
+    decide,
+    kernels_for,
+)
 from tracelab.method.model import TrafficModel
 
 __all__ = ["ArcClassifier", "ArcDistances", "Window"]
@@ -42,11 +52,11 @@ class Window:
     def __init__(self, dist: "ArcDistances", j0: int):
         m, di = dist.model, dist.di
         cov = dist.cov[:, :, j0:, j0:]
-        self.clusters = PrefixMahalanobis(m.mean[:, di, j0:], np.linalg.cholesky(cov), 4)
+        self.clusters = PrefixMahalanobis(m.mean[:, di, j0:], np.linalg.cholesky(cov), 4, dist.kernels)
         self.thresholds = None
         if m.thr_pairs.shape[0]:
             tc = dist.thr_cov[:, :, j0:, j0:]
-            self.thresholds = PrefixMahalanobis(m.thr_mean[:, di, j0:], np.linalg.cholesky(tc), 4)
+            self.thresholds = PrefixMahalanobis(m.thr_mean[:, di, j0:], np.linalg.cholesky(tc), 4, dist.kernels)
         self.slot: dict[int, int] = {}
 
     def slot_of(self, track: int) -> int:
@@ -64,10 +74,13 @@ class Window:
 class ArcDistances:
     """Per track: the next grid index ``k``, the first grid index ``j0`` of its window, and
     the prefix distances to the clusters and threshold distributions (with the online error
-    covariance added); ``record``: keep the grid values pushed (``values`` (cap, 2, N))."""
+    covariance added); ``record``: keep the grid values pushed (``values`` (cap, 2, N));
+    ``kernels``: the compiled online kernels (:func:`tracelab.method.align.online.compiled`) or None (numpy)."""
 
-    def __init__(self, model: TrafficModel, rule: str, capacity: int, record: bool = False):
+    def __init__(self, model: TrafficModel, rule: str, capacity: int, record: bool = False, kernels=None):
         self.model = model
+        self.kernels = kernels
+        self.rule_arrays = RuleArrays.of(model, rule)
         self.rule = rule
         self.N = model.grid.n
         self.di = model.dim_index()
@@ -86,8 +99,9 @@ class ArcDistances:
         else:
             chol = model.chol[:, self.di]
             thr_chol = model.thr_chol[:, self.di] if self.thr_cov is not None else None
-        self.clusters = PrefixMahalanobis(model.mean[:, self.di], chol, capacity)
-        self.thresholds = PrefixMahalanobis(model.thr_mean[:, self.di], thr_chol, capacity) if thr_chol is not None else None
+        self.clusters = PrefixMahalanobis(model.mean[:, self.di], chol, capacity, kernels)
+        self.thresholds = (PrefixMahalanobis(model.thr_mean[:, self.di], thr_chol, capacity, kernels)
+                           if thr_chol is not None else None)
         self.record = record
         self.values = np.full((capacity, 2, self.N), np.nan) if record else None
         self.windows: dict[int, Window] = {}
@@ -131,25 +145,32 @@ class ArcDistances:
             self.windows[j0] = Window(self, j0)
         self.j0[tr] = self.k[tr] = j0
 
-    def push(self, tr: np.ndarray, v: np.ndarray) -> None:
-        """Append positions v (m, 2) at the next grid point of tracks tr."""
+    def push_points(self, tr: np.ndarray, v: np.ndarray) -> None:
+        """Append positions v (F, 2) at the next grid points of tracks tr (a track may
+        repeat: its points consecutive and in order)."""
+        if tr.size == 0:
+            return
+        new = np.r_[True, tr[1:] != tr[:-1]]
+        starts = np.flatnonzero(new)
+        j = self.k[tr] + (np.arange(tr.size) - starts[np.cumsum(new) - 1])
         if self.record:
-            self.values[tr, :, self.k[tr]] = v
-        main = self.j0[tr] == 0
+            self.values[tr, :, j] = v
+        j0s = self.j0[tr]
+        main = j0s == 0
         if main.any():
-            self.clusters.push(tr[main], v[main])
+            self.clusters.push_points(tr[main], j[main], v[main])
             if self.thresholds is not None:
-                self.thresholds.push(tr[main], v[main])
+                self.thresholds.push_points(tr[main], j[main], v[main])
         if not main.all():
-            j0s = self.j0[tr]
             for j0 in np.unique(j0s[~main]):
                 sel = np.flatnonzero(j0s == j0)
                 w = self.windows[int(j0)]
-                sl = np.array([w.slot_of(int(q)) for q in tr[sel]])
-                w.clusters.push(sl, v[sel])
+                sl = np.array([w.slot_of(int(q)) for q in tr[sel]], dtype=np.int64)
+                w.clusters.push_points(sl, j[sel] - j0, v[sel])
                 if w.thresholds is not None:
-                    w.thresholds.push(sl, v[sel])
-        self.k[tr] += 1
+                    w.thresholds.push_points(sl, j[sel] - j0, v[sel])
+        ends = np.r_[starts[1:], tr.size] - 1
+        self.k[tr[ends]] = j[ends] + 1
 
     def current(self, idx, eligible: dict):
         """(distances (m, K), thresholds (m, T), decisions (m,)); ``eligible``: per aligned
@@ -173,7 +194,12 @@ class ArcDistances:
             dd = dd.copy()
             for i in el:
                 dd[i, ~eligible[int(idx[i])]] = np.inf
-        dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
+        if not idx.size:
+            dec = np.zeros(0, dtype=np.int64)
+        elif self.kernels is not None:
+            dec = self.rule_arrays.decide(self.kernels, dd, thr)
+        else:
+            dec = decide(self.model, dd, thr, self.rule)
         filled = self.k[idx] - self.j0[idx]
         # no candidate plausible: every candidate's d2 beyond its chi-square (1 - P_UNKNOWN)
         # quantile with 2 k dof (docs/method.md §22)
@@ -198,11 +224,14 @@ class ArcClassifier:
     ``step(idx, t, x, y)``: one new observation for each of the tracks ``idx`` (distinct
     within a call; times increasing per track) -> ``(distances (m, K), thresholds (m, T),
     decision (m,))``; decision -1 and zero distances before the first grid point.
+    ``backend``: ``"numba"`` (the default when numba is available: the prefix distances and
+    the decisions in compiled calls) or ``"numpy"`` (the reference).
     """
 
     OUTSIDE, GATED, PENDING = 1, 2, 3
 
-    def __init__(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1, record: bool = False):
+    def __init__(self, model: TrafficModel, rule: str = "exclusion", capacity: int = 1, record: bool = False,
+                 backend: str | None = None):
         if model.along != "arc":
             raise UsageError(f"ArcClassifier needs an arc-length model, this one is along {model.along!r}")
         if rule not in RULES:
@@ -223,7 +252,8 @@ class ArcClassifier:
         v0 = 5.0 * float(state.speed if state.speed is not None else 1.0)
         p0 = np.stack([1e6 * sigma2, np.full(2, v0**2)], axis=1)
         self.kf = OnlineKalman(model.hyper_theta, sigma2, p0, capacity)
-        self.dist = ArcDistances(model, rule, capacity, record)
+        self.kernels = kernels_for(backend)
+        self.dist = ArcDistances(model, rule, capacity, record, self.kernels)
         self.mean_paths = model.mean[:, [model.dims.index("x"), model.dims.index("y")]]  # (K, 2, N)
         self.buffers: dict[int, list] = {}  # inside starts: path vertices (own arc, position)
         self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
@@ -271,19 +301,18 @@ class ArcClassifier:
     # -- path following ----------------------------------------------------------
     def _fill(self, tr, a, b, sa, sb):
         """Grid points on the segments a -> b (arc sa -> sb, grid coordinates) of tracks tr."""
-        k = self.dist.k[tr].copy()
-        while True:
-            todo = (k < self.N) & (self.grid[np.minimum(k, self.N - 1)] <= sb + 1e-12)
-            if not todo.any():
-                break
-            sel = np.flatnonzero(todo)
-            u = self.grid[k[sel]]
-            ds = sb[sel] - sa[sel]
-            f = np.where(ds > 0, (u - sa[sel]) / np.where(ds > 0, ds, 1.0), 1.0)
-            f = np.clip(f, 0.0, 1.0)
-            v = a[sel] + f[:, None] * (b[sel] - a[sel])
-            self.dist.push(tr[sel], v)
-            k[sel] += 1
+        k = self.dist.k[tr]
+        cnt = np.maximum(np.searchsorted(self.grid, sb + 1e-12, side="right") - k, 0)
+        total = int(cnt.sum())
+        if not total:
+            return
+        # every (track, grid point) pair at once, a track's points consecutive and in order
+        sel = np.repeat(np.arange(tr.size), cnt)
+        u = self.grid[k[sel] + (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt))]
+        ds = sb[sel] - sa[sel]
+        f = np.where(ds > 0, (u - sa[sel]) / np.where(ds > 0, ds, 1.0), 1.0)
+        f = np.clip(f, 0.0, 1.0)
+        self.dist.push_points(tr[sel], a[sel] + f[:, None] * (b[sel] - a[sel]))
 
     def _match(self, tr: int):
         """Alignment of an inside start's path so far to every cluster mean path:

@@ -1,0 +1,213 @@
+"""The compiled (numba) online kernels: imported only through
+:func:`tracelab.method.align.online.compiled`.
+
+Two calls per online step for a whole batch of tracks, instead of a few dozen numpy calls:
+
+* :func:`kalman_fill` — the time alignment's online reconstruction
+  (:class:`tracelab.method.align.time.OnlineReconstructor`): the Kalman predict and update of
+  each track and axis (:class:`tracelab.method.align.kalman.OnlineKalman`) and the grid points
+  the observation fills (the one-interval RTS step).
+* :func:`push_decide` — the forward-substitution extension of every cluster's and threshold's
+  prefix distance by those grid points (:class:`tracelab.method.align.online.PrefixMahalanobis`),
+  then the distances and the decision of each track (:func:`tracelab.method.align.online.decide`).
+* :func:`decide_rows` — the decision rule alone, for rows of distances.
+
+Every kernel performs, per track, the floating-point operations of the numpy code it
+replaces (no fastmath, so no reassociation or FMA contraction); the one reordering is the
+dot product of a forward-substitution step, summed here in grid order (numpy's einsum may
+block it), which changes the last bits of a distance, not the decisions. The numpy code
+stays the reference the tests hold these kernels to.
+
+State arrays are those of the numpy classes, modified in place: Kalman means ``m (cap, 2, 2)``
+(track, axis, [position, velocity]), covariances ``P (cap, 2, 2, 2)``, the time of each track's
+last observation ``t_last`` (NaN before the first), the grid points filled ``k (cap,)``, and
+the prefix state ``w (cap, N, GD)``, ``d2 (cap, GD)``, ``kp (cap,)`` (column ``g * 2 + d``:
+distribution g, axis d).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["kalman_fill", "push_decide", "decide_rows"]
+
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def _push(tr, j, v0, v1, w, d2, kp, mean_t, Lrows, diag_t):  # pragma: no cover - compiled
+    """Append (v0, v1) at grid point j of track slot tr to every distribution's prefix."""
+    GD = mean_t.shape[1]
+    for gd in range(GD):
+        r = (v0 if gd % 2 == 0 else v1) - mean_t[j, gd]
+        acc = 0.0
+        for n in range(j):
+            acc += w[tr, n, gd] * Lrows[j, n, gd]
+        if j:
+            r = r - acc
+        wj = r / diag_t[j, gd]
+        w[tr, j, gd] = wj
+        d2[tr, gd] += wj * wj
+    kp[tr] = j + 1
+
+
+@_jit
+def _argmin(row, allowed, use_mask):  # pragma: no cover - compiled
+    """np.argmin over ``row`` where ``allowed`` (others +inf) and whether that minimum is finite."""
+    best = 0
+    bv = np.inf
+    for i in range(row.shape[0]):
+        v = row[i] if (not use_mask or allowed[i]) else np.inf
+        if i == 0 or v < bv:
+            best, bv = i, v
+    return best, np.isfinite(bv)
+
+
+@_jit
+def _decide(dist, thr, groups, defaults, pairs, nearest_only, excluded, allowed):  # pragma: no cover - compiled
+    """:func:`tracelab.method.align.online.decide` for one row (scratch ``excluded``, ``allowed`` (K,))."""
+    K = dist.shape[0]
+    nearest, _ = _argmin(dist, allowed, False)
+    if nearest_only or pairs.shape[0] == 0:
+        return nearest
+    for c in range(K):
+        excluded[c] = False
+    for p in range(pairs.shape[0]):
+        if dist[pairs[p, 0]] > thr[p]:
+            excluded[pairs[p, 0]] = True
+    g = groups[nearest]
+    has_default = False
+    for c in range(K):
+        allowed[c] = groups[c] == g and defaults[c] and not excluded[c]
+        has_default = has_default or (groups[c] == g and defaults[c])
+    if not has_default:
+        return nearest
+    best_default, keep = _argmin(dist, allowed, True)
+    if keep:
+        return best_default
+    for c in range(K):
+        allowed[c] = groups[c] == g and not defaults[c]
+    alt, ok = _argmin(dist, allowed, True)
+    return alt if ok else nearest
+
+
+@_jit
+def kalman_fill(idx, t, x, y, m, P, t_last, theta, sigma2, p0, grid, k, out_tr, out_j, out_v):  # pragma: no cover
+    """One observation ``(t, x, y)[i]`` for each of the distinct track slots ``idx[i]``: the
+    Kalman step of both axes, then the grid points it fills (module docstring), listed in
+    order as ``(out_tr, out_j, out_v)[:count]`` (track slot, grid index, (x, y)); each
+    output needs room for ``len(idx) * N`` rows. Returns ``count``, or -1, changing nothing,
+    when some time is before its track's previous observation."""
+    n = idx.shape[0]
+    for i in range(n):
+        if t[i] < t_last[idx[i]]:
+            return -1
+    count = 0
+    for i in range(n):
+        tr = idx[i]
+        ti = t[i]
+        first = np.isnan(t_last[tr])
+        t_prev = ti if first else t_last[tr]
+        dt = ti - t_prev
+        kk = k[tr]
+        k_new = np.searchsorted(grid, ti + 1e-12, side="right")
+        if k_new < kk:
+            k_new = kk
+        for ax in range(2):
+            z = x[i] if ax == 0 else y[i]
+            th = theta[ax]
+            s2 = sigma2[ax]
+            if first:
+                m0, m1 = z, 0.0
+                a, b, c = p0[ax, 0], 0.0, p0[ax, 1]
+            else:
+                m0, m1 = m[tr, ax, 0], m[tr, ax, 1]
+                a, b, c = P[tr, ax, 0, 0], P[tr, ax, 0, 1], P[tr, ax, 1, 1]
+            # predict over dt (statespace.predict)
+            bt = b + dt * c
+            pa = a + dt * (b + bt) + th * dt**3.0 / 3.0
+            pb = bt + th * (dt * dt) / 2.0
+            pc = c + th * dt
+            mp0 = m0 + dt * m1
+            mp1 = m1 + 0.0 * dt
+            # update (statespace.update)
+            S = pa + s2
+            gain = 1.0 / S
+            k1, k2 = pa * gain, pb * gain
+            f = 0.0 + s2 * gain
+            e = z - mp0
+            mf0 = mp0 + k1 * e
+            mf1 = mp1 + k2 * e
+            m[tr, ax, 0], m[tr, ax, 1] = mf0, mf1
+            P[tr, ax, 0, 0] = pa * f
+            P[tr, ax, 0, 1] = pb * f
+            P[tr, ax, 1, 0] = pb * f
+            P[tr, ax, 1, 1] = pc - k2 * pb
+            for r in range(k_new - kk):
+                gg = grid[kk + r]
+                ga = max(gg - t_prev, 0.0)
+                gb = max(ti - gg, 0.0)
+                if first:  # extrapolate back along the velocity
+                    val = mf0 - mf1 * gb
+                elif gb <= 0:
+                    val = mf0
+                else:  # the state at gg predicted from the previous observation, then the RTS step
+                    gbt = b + ga * c
+                    ga2 = a + ga * (b + gbt) + th * ga**3.0 / 3.0
+                    gb2 = gbt + th * (ga * ga) / 2.0
+                    mg0 = m0 + ga * m1
+                    c00 = ga2 + gb * gb2
+                    det = pa * pc - pb * pb
+                    if det == 0:
+                        det = np.finfo(np.float64).tiny
+                    r0 = mf0 - mp0
+                    r1 = mf1 - mp1
+                    u0 = pc / det * r0 + -pb / det * r1
+                    u1 = -pb / det * r0 + pa / det * r1
+                    val = mg0 + c00 * u0 + gb2 * u1
+                out_v[count + r, ax] = val
+        for r in range(k_new - kk):
+            out_tr[count + r] = tr
+            out_j[count + r] = kk + r
+        count += k_new - kk
+        t_last[tr] = ti
+        k[tr] = k_new
+    return count
+
+
+@_jit
+def push_decide(ptr, pj, pv, idx, w, d2, kp, mean_t, Lrows, diag_t, groups, defaults, pairs, nearest_only,
+                dist_out, thr_out, dec_out):  # pragma: no cover - compiled
+    """Append the values ``pv[i]`` (x, y) at grid point ``pj[i]`` of track slot ``ptr[i]``, in
+    order, to every distribution's prefix; then the distances (sum over the two axes),
+    thresholds and decision of each track ``idx[i]`` in row i of the outputs. Returns -1,
+    pushing nothing, when some grid index is beyond the grid; else 0."""
+    N = mean_t.shape[0]
+    for i in range(ptr.shape[0]):
+        if pj[i] >= N:
+            return -1
+    for i in range(ptr.shape[0]):
+        _push(ptr[i], pj[i], pv[i, 0], pv[i, 1], w, d2, kp, mean_t, Lrows, diag_t)
+    K = dist_out.shape[1]
+    T = thr_out.shape[1]
+    excluded = np.empty(K, dtype=np.bool_)
+    allowed = np.empty(K, dtype=np.bool_)
+    for i in range(idx.shape[0]):
+        tr = idx[i]
+        for g in range(K):
+            dist_out[i, g] = np.sqrt(d2[tr, 2 * g]) + np.sqrt(d2[tr, 2 * g + 1])
+        for p in range(T):
+            thr_out[i, p] = np.sqrt(d2[tr, 2 * (K + p)]) + np.sqrt(d2[tr, 2 * (K + p) + 1])
+        dec_out[i] = _decide(dist_out[i], thr_out[i], groups, defaults, pairs, nearest_only, excluded, allowed)
+    return 0
+
+
+@_jit
+def decide_rows(dist, thr, groups, defaults, pairs, nearest_only, dec_out):  # pragma: no cover - compiled
+    """:func:`tracelab.method.align.online.decide` for every row of ``dist`` (m, K), ``thr`` (m, T)."""
+    K = dist.shape[1]
+    excluded = np.empty(K, dtype=np.bool_)
+    allowed = np.empty(K, dtype=np.bool_)
+    for i in range(dist.shape[0]):
+        dec_out[i] = _decide(dist[i], thr[i], groups, defaults, pairs, nearest_only, excluded, allowed)
