@@ -22,9 +22,9 @@ the frame-by-frame replay.
   frame, all tracks at once, and collect the per-frame table (:class:`Replay`).
 * :func:`compiled`: the compiled online kernels (:mod:`tracelab.method.align.online_kernels`,
   numba), or None: without numba, with ``TRACELAB_GP_BACKEND=numpy``, or for a classifier
-  built with ``backend="numpy"`` (:func:`kernels_for`). The numpy code of this package is the
-  reference they are tested against; :class:`RuleArrays` is the decision rule in the form
-  the kernels take.
+  built with ``backend="numpy"`` or under ``TRACELAB_ONLINE_BACKEND=numpy``
+  (:func:`kernels_for`). The numpy code of this package is the reference they are tested
+  against; :class:`RuleArrays` is the decision rule in the form the kernels take.
 * :func:`error_sample` / :func:`online_error_moment`: the online-error covariance both
   alignments add to the model (docs/method.md §17), E = 1/J sum_j e_j e_j^T with e_j the online minus the offline
   reconstruction of training track j over the grid, per classifying dimension, on a seeded
@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,7 +74,10 @@ def compiled():
 
 
 def kernels_for(backend: str | None):
-    """The compiled kernels a classifier built with ``backend`` uses (None: numpy)."""
+    """The compiled kernels a classifier built with ``backend`` uses (None: numpy).
+    ``backend=None``: ``TRACELAB_ONLINE_BACKEND`` if set, else numba when available."""
+    if backend is None:
+        backend = os.environ.get("TRACELAB_ONLINE_BACKEND", "").lower() or None
     if backend is not None and backend not in BACKENDS:
         raise UsageError(f"backend must be one of {', '.join(BACKENDS)}, not {backend!r}")
     return None if backend == "numpy" else compiled()
