@@ -172,3 +172,42 @@ def test_backend_is_checked(time_case):
         OnlineClassifier(model, backend="cuda")
     with pytest.raises(UsageError, match="rule"):
         RuleArrays.of(model, "farthest")
+
+
+def test_match_kernel_equals_path_at_and_align_path_to_the_bit(arc_case):
+    """Paths of 1..80 vertices (one vertex, standing still, beyond the grid's end, heading
+    against every template) against the model's mean paths: u0 and cost bit for bit."""
+    from tracelab.method.align.arc.online import HEAD
+    from tracelab.method.align.arc.path import Path, align_path
+
+    model, _ = arc_case
+    templates = np.ascontiguousarray(model.mean[:, [model.dims.index("x"), model.dims.index("y")]])
+    grid = np.ascontiguousarray(model.grid.values)
+    tau = float(model.arc.spacing)
+    rng = np.random.default_rng(5)
+    kern = compiled()
+    seen_inf = seen_tail = 0
+    for trial in range(300):
+        j = rng.integers(templates.shape[0])
+        n = int(rng.integers(1, 80))
+        start = rng.integers(0, grid.size - 1)
+        base = templates[j, :, start:].T  # follow a mean path from some grid point on, with noise
+        idx = np.minimum(np.sort(rng.integers(0, base.shape[0], n)), base.shape[0] - 1)
+        pts = base[idx] + rng.normal(0, rng.choice([0.1, 2.0]), (n, 2))
+        if trial % 7 == 0:
+            pts = pts[::-1].copy()  # driving against the movement
+        if trial % 11 == 0:
+            pts[1:] = pts[0]  # standing still
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+        r = np.arange(0.0, min(s[-1], grid[-1]) + 1e-9, tau)
+        pr, _ = Path(s, pts, s, s).at(r)
+        u0_want, cost_want = align_path(pr, r, templates, grid, tau)
+        u0, cost = np.empty(templates.shape[0]), np.empty(templates.shape[0])
+        assert kern.match_path(s, pts, r, templates, grid, tau, HEAD, u0, cost) == 0
+        np.testing.assert_array_equal(u0, u0_want)
+        np.testing.assert_array_equal(cost, cost_want)
+        seen_inf += int(np.isinf(cost_want).any())
+        seen_tail += int(np.any(u0_want[:, None] + r[None, :] > grid[-1]))
+    assert seen_inf and seen_tail
+    long_r = np.arange(129.0)
+    assert kern.match_path(s, pts, long_r, templates, grid, tau, HEAD, u0, cost) == -1  # numpy's halves: not compiled

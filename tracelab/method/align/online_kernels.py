@@ -11,6 +11,11 @@ Two calls per online step for a whole batch of tracks, instead of a few dozen nu
   prefix distance by those grid points (:class:`tracelab.method.align.online.PrefixMahalanobis`),
   then the distances and the decision of each track (:func:`tracelab.method.align.online.decide`).
 * :func:`decide_rows` — the decision rule alone, for rows of distances.
+* :func:`match_path` — an inside start's path matched to the cluster mean paths (the arc
+  alignment: :meth:`tracelab.method.align.arc.path.Path.at` and
+  :func:`tracelab.method.align.arc.path.align_path` in one call); its mean squared errors are
+  summed in numpy's pairwise order, so the costs are numpy's to the bit (paths read at up
+  to 128 points; longer ones take the numpy path).
 
 Every kernel performs, per track, the floating-point operations of the numpy code it
 replaces (no fastmath, so no reassociation or FMA contraction); the one reordering is the
@@ -30,7 +35,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["kalman_fill", "push_decide", "decide_rows"]
+__all__ = ["kalman_fill", "push_decide", "decide_rows", "match_path"]
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
@@ -211,3 +216,95 @@ def decide_rows(dist, thr, groups, defaults, pairs, nearest_only, dec_out):  # p
     allowed = np.empty(K, dtype=np.bool_)
     for i in range(dist.shape[0]):
         dec_out[i] = _decide(dist[i], thr[i], groups, defaults, pairs, nearest_only, excluded, allowed)
+
+
+@_jit
+def _pairwise_sum(a, n):  # pragma: no cover - compiled
+    """``np.sum`` of ``a[:n]`` (contiguous, n <= 128) in numpy's order: sequential below 8
+    values, else 8 accumulators combined pairwise, then the rest (no recursion: a cached
+    recursive numba function can crash when loaded)."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    r = a[:8].copy()
+    i = 8
+    while i < n - (n % 8):
+        for q in range(8):
+            r[q] += a[i + q]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@_jit
+def match_path(s, pts, r, templates, grid, tau, head, u0_out, cost_out):  # pragma: no cover - compiled
+    """The path with vertices ``pts`` (n, 2) at arc ``s`` (n,), read at own arc ``r`` (M,)
+    (``Path.at``), aligned to each template path ``templates`` (J, 2, N) on ``grid``
+    (``align_path``, heading from the path's point ``head``, tolerance ``tau``): writes
+    ``u0_out`` (J,) and ``cost_out`` (J,) and returns 0; -1 (nothing written) when M > 128
+    (numpy sums longer rows in halves)."""
+    n = s.shape[0]
+    M = r.shape[0]
+    if M > 128 or M < 1:
+        return -1
+    J, _, N = templates.shape
+    first = np.empty((M, 2))
+    for m in range(M):
+        if n == 1:
+            first[m, 0], first[m, 1] = pts[0, 0], pts[0, 1]
+            continue
+        uc = min(max(r[m], s[0]), s[n - 1])
+        i = np.searchsorted(s, uc, side="right") - 1
+        i = min(max(i, 0), n - 2)
+        ds = s[i + 1] - s[i]
+        f = (uc - s[i]) / ds if ds > 0 else 0.0
+        for c in range(2):
+            first[m, c] = pts[i, c] + f * (pts[i + 1, c] - pts[i, c])
+    heading = M > 1 and r[M - 1] > 0
+    h0 = h1 = 0.0
+    if heading:
+        hi = min(M - 1, head)
+        h0, h1 = first[hi, 0] - first[0, 0], first[hi, 1] - first[0, 1]
+        hn = max(np.hypot(h0, h1), 1e-300)
+        h0, h1 = h0 / hn, h1 / hn
+    hg = (grid[N - 1] - grid[0]) / (N - 1)
+    e = np.empty(M)
+    for j in range(J):
+        best, bd, bf = 0, np.inf, 0.0
+        for q in range(N - 1):
+            s0 = templates[j, 0, q + 1] - templates[j, 0, q]
+            s1 = templates[j, 1, q + 1] - templates[j, 1, q]
+            L2 = max(s0 * s0 + s1 * s1, 1e-300)
+            w0 = first[0, 0] - templates[j, 0, q]
+            w1 = first[0, 1] - templates[j, 1, q]
+            f = min(max((w0 * s0 + w1 * s1) / L2, 0.0), 1.0)
+            p0 = templates[j, 0, q] + f * s0 - first[0, 0]
+            p1 = templates[j, 1, q] + f * s1 - first[0, 1]
+            d2 = p0 * p0 + p1 * p1
+            if heading:
+                sq = np.sqrt(L2)
+                if (s0 / sq) * h0 + (s1 / sq) * h1 < 0.5:
+                    d2 = np.inf
+            if q == 0 or d2 < bd:
+                best, bd, bf = q, d2, f
+        u0 = grid[best] + bf * (grid[best + 1] - grid[best])
+        u0_out[j] = u0
+        for m in range(M):
+            uq = u0 + r[m]
+            if m > 0 and not uq <= grid[N - 1]:
+                e[m] = tau * tau
+                continue
+            qq = min(max((uq - grid[0]) / hg, 0.0), N - 1.0)
+            i0 = min(int(qq), N - 2)
+            fr = qq - i0
+            tx = (1 - fr) * templates[j, 0, i0] + fr * templates[j, 0, i0 + 1]
+            ty = (1 - fr) * templates[j, 1, i0] + fr * templates[j, 1, i0 + 1]
+            dx, dy = tx - first[m, 0], ty - first[m, 1]
+            e[m] = dx * dx + dy * dy
+        cost_out[j] = _pairwise_sum(e, M) / M if np.isfinite(bd) else np.inf
+    return 0

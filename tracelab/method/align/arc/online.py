@@ -45,6 +45,8 @@ from tracelab.method.model import TrafficModel
 
 __all__ = ["ArcClassifier", "ArcDistances", "Window"]
 
+HEAD = int(np.ceil(ALIGN_SPACINGS))  #: the path point align_path takes the initial heading from
+
 
 class Window:
     """Prefix distances over the grid points j0..N-1 (tracks first seen inside the gate)."""
@@ -180,20 +182,23 @@ class ArcDistances:
         dist = self.clusters.distance(idx)
         d2 = self.clusters.d2_total(idx)
         thr = self.thresholds.distance(idx) if self.thresholds is not None else np.zeros((idx.size, 0))
-        for i in np.flatnonzero(self.j0[idx] > 0):
-            w = self.windows[int(self.j0[idx[i]])]
-            sl = np.array([w.slot_of(int(idx[i]))])
-            dist[i] = w.clusters.distance(sl)[0]
-            d2[i] = w.clusters.d2_total(sl)[0]
+        wr = np.flatnonzero(self.j0[idx] > 0)  # rows of inside starts: their windows' distances
+        j0s = self.j0[idx[wr]]
+        for j0 in np.unique(j0s):
+            rows = wr[j0s == j0]
+            w = self.windows[int(j0)]
+            sl = np.array([w.slot_of(q) for q in idx[rows].tolist()], dtype=np.int64)
+            dist[rows] = w.clusters.distance(sl)
+            d2[rows] = w.clusters.d2_total(sl)
             if T:
-                thr[i] = w.thresholds.distance(sl)[0]
+                thr[rows] = w.thresholds.distance(sl)
         ap = self.approach[idx]
         dd = np.where(ap, dist, np.inf) if not ap.all() else dist
         el = [i for i, q in enumerate(idx.tolist()) if q in eligible]
         if el:
+            ok = np.array([eligible[q] for q in idx[el].tolist()], dtype=bool).reshape(len(el), -1)
             dd = dd.copy()
-            for i in el:
-                dd[i, ~eligible[int(idx[i])]] = np.inf
+            dd[el] = np.where(ok, dd[el], np.inf)
         if not idx.size:
             dec = np.zeros(0, dtype=np.int64)
         elif self.kernels is not None:
@@ -246,7 +251,7 @@ class ArcClassifier:
         self.gate = state.gate
         self.eps = float(state.eps)
         self.spacing = float(state.spacing)
-        self.grid = model.grid.values
+        self.grid = np.ascontiguousarray(model.grid.values, dtype=np.float64)
         self.N = self.grid.shape[0]
         sigma2 = np.asarray(model.hyper_sigma2, dtype=np.float64)
         v0 = 5.0 * float(state.speed if state.speed is not None else 1.0)
@@ -254,7 +259,7 @@ class ArcClassifier:
         self.kf = OnlineKalman(model.hyper_theta, sigma2, p0, capacity)
         self.kernels = kernels_for(backend)
         self.dist = ArcDistances(model, rule, capacity, record, self.kernels)
-        self.mean_paths = model.mean[:, [model.dims.index("x"), model.dims.index("y")]]  # (K, 2, N)
+        self.mean_paths = np.ascontiguousarray(model.mean[:, [model.dims.index("x"), model.dims.index("y")]])  # (K, 2, N)
         self.buffers: dict[int, list] = {}  # inside starts: path vertices (own arc, position)
         self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
         self.checked: dict[int, float] = {}  # own arc at the last match
@@ -321,10 +326,13 @@ class ArcClassifier:
         buf = self.buffers[tr]
         s = np.array([q[0] for q in buf])
         pts = np.array([q[1] for q in buf])
-        path = Path(s, pts, s, s)
         r = np.arange(0.0, min(s[-1], self.grid[-1]) + 1e-9, self.spacing)
-        pr, _ = path.at(r)
-        u0, cost = align_path(pr, r, self.mean_paths, self.grid, self.spacing)
+        u0, cost = np.empty(self.mean_paths.shape[0]), np.empty(self.mean_paths.shape[0])
+        # Path.at and align_path in one compiled call, the same bits (-1: a path too long for it)
+        if self.kernels is None or self.kernels.match_path(s, pts, r, self.mean_paths, self.grid, float(self.spacing),
+                                                           HEAD, u0, cost) < 0:
+            pr, _ = Path(s, pts, s, s).at(r)
+            u0, cost = align_path(pr, r, self.mean_paths, self.grid, self.spacing)
         rms = np.sqrt(cost)
         best = float(np.min(rms))
         self.eligible[tr] = rms <= best + self.spacing if np.isfinite(best) else np.ones(rms.shape[0], dtype=bool)
