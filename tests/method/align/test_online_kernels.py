@@ -211,3 +211,22 @@ def test_match_kernel_equals_path_at_and_align_path_to_the_bit(arc_case):
     assert seen_inf and seen_tail
     long_r = np.arange(129.0)
     assert kern.match_path(s, pts, long_r, templates, grid, tau, HEAD, u0, cost) == -1  # numpy's halves: not compiled
+
+
+def test_warm_up_compiles_the_signatures_the_classifiers_use(time_case, arc_case):
+    """After the warm-up and real replays of both alignments, every kernel has exactly one
+    compiled signature: the warm-up's inputs have the classifiers' types (so it leaves
+    nothing to compile for the first real step)."""
+    from tracelab.method.align.online import warm_up
+
+    for along in ("time", "arc"):
+        assert warm_up(along, background=False) is None
+    th = warm_up("arc")
+    th.join()
+    for model, tracks in (time_case, arc_case):
+        sub = tracks.subset(np.arange(40))
+        clf = (OnlineClassifier if model.along == "time" else arc.ArcClassifier)(model, capacity=len(sub))
+        replay(clf, sub, None, sub.durations)
+    kern = compiled()
+    for name in ("kalman_fill", "push_decide", "decide_rows", "match_path"):
+        assert len(getattr(kern, name).signatures) == 1, name

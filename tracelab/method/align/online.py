@@ -24,7 +24,8 @@ the frame-by-frame replay.
   numba), or None: without numba, with ``TRACELAB_GP_BACKEND=numpy``, or for a classifier
   built with ``backend="numpy"`` or under ``TRACELAB_ONLINE_BACKEND=numpy``
   (:func:`kernels_for`). The numpy code of this package is the reference they are tested
-  against; :class:`RuleArrays` is the decision rule in the form the kernels take.
+  against; :class:`RuleArrays` is the decision rule in the form the kernels take;
+  :func:`warm_up` loads (or, at the first run after an install, compiles) them in the background.
 * :func:`error_sample` / :func:`online_error_moment`: the online-error covariance both
   alignments add to the model (docs/method.md §17), E = 1/J sum_j e_j e_j^T with e_j the online minus the offline
   reconstruction of training track j over the grid, per classifying dimension, on a seeded
@@ -36,6 +37,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,7 +48,7 @@ from tracelab.method.gp.kernels import numba_available
 from tracelab.method.model import TrafficModel
 
 __all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "replay_rows", "replay", "error_sample",
-           "online_error_moment", "compiled", "kernels_for", "BACKENDS", "RuleArrays"]
+           "online_error_moment", "compiled", "kernels_for", "BACKENDS", "RuleArrays", "warm_up"]
 
 RULES = ("exclusion", "nearest")
 UNDECIDED = -1  #: decision before the first grid point
@@ -71,6 +73,43 @@ def compiled():
                 mod = None
         _loaded["kernels"] = mod
     return _loaded["kernels"]
+
+
+def warm_up(along: str = "time", background: bool = True) -> threading.Thread | None:
+    """Load the compiled kernels an online classifier along ``along`` uses (compiling them at
+    the first run after an install: seconds; numba's cache afterwards) by calling each on
+    tiny inputs of the types the classifiers pass, in a background thread by default (so
+    that a caller overlaps it with work that does not need them). A no-op without numba.
+    Returns the thread (or ``None``)."""
+    if not numba_available():
+        return None
+
+    def run():
+        kern = compiled()
+        if kern is None:
+            return
+        i1, f1, N = np.zeros(1, dtype=np.int64), np.zeros(1), 3
+        grid = np.arange(float(N))
+        if along == "time":
+            kern.kalman_fill(i1, f1, f1, f1, np.zeros((1, 2, 2)), np.zeros((1, 2, 2, 2)), np.full(1, np.nan), np.ones(2),
+                             np.ones(2), np.ones((2, 2)), grid, i1.copy(), np.zeros(N, dtype=np.int64),
+                             np.zeros(N, dtype=np.int64), np.zeros((N, 2)))
+        rule = RuleArrays(i1, np.ones(1, dtype=np.bool_), np.zeros((0, 2), dtype=np.int64), False)
+        ones = np.ones((N, 2))
+        kern.push_decide(i1, i1, np.zeros((1, 2)), i1, np.zeros((1, N, 2)), np.zeros((1, 2)), i1.copy(), ones,
+                         np.zeros((N, N, 2)), ones, rule.groups, rule.defaults, rule.pairs, rule.nearest_only,
+                         np.zeros((1, 1)), np.zeros((1, 0)), i1.copy())
+        if along == "arc":
+            rule.decide(kern, np.zeros((1, 1)), np.zeros((1, 0)))
+            kern.match_path(np.array([0.0, 1.0]), np.zeros((2, 2)), np.zeros(1), np.zeros((1, 2, N)), grid, 1.0, 3,
+                            np.zeros(1), np.zeros(1))
+
+    if not background:
+        run()
+        return None
+    th = threading.Thread(target=run, name="tracelab-online-warm-up", daemon=True)
+    th.start()
+    return th
 
 
 def kernels_for(backend: str | None):
