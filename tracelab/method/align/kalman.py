@@ -65,6 +65,7 @@ class OnlineKalman:
         self.m = grow(self.m, 0.0, (2, 2))
         self.P = grow(self.P, 0.0, (2, 2, 2))
         self.t_last = grow(self.t_last, np.nan, ())
+        self._k0 = np.zeros(new, dtype=np.int64)  # no grid: nothing filled (step_filtered)
         self.capacity = new
 
     def reset(self, idx) -> None:
@@ -100,6 +101,21 @@ class OnlineKalman:
         self.P[idx] = P_f.reshape(-1, 2, 2, 2)
         self.t_last[idx] = t
         return KalmanStep(first, t_prev, th, m_prev, P_prev, m_pred, P_pred, m_f, P_f)
+
+    def step_filtered(self, kern, idx, t, x, y) -> np.ndarray:
+        """:meth:`step` in one compiled call (``kern``: the online kernels), keeping only the
+        filtered states (``m[idx]``, ``P[idx]``); returns which observations were their
+        track's first."""
+        idx = np.ascontiguousarray(idx, dtype=np.int64)
+        if idx.size:
+            self.ensure(int(idx.max()) + 1)
+        first = np.isnan(self.t_last[idx])
+        none_f, none_i = np.zeros(0), np.zeros(0, dtype=np.int64)
+        if kern.kalman_fill(idx, np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64),
+                            np.ascontiguousarray(y, dtype=np.float64), self.m, self.P, self.t_last, self.theta,
+                            self.sigma2, self.p0, none_f, self._k0, none_i, none_i, np.zeros((0, 2))) < 0:
+            raise UsageError("observations of a track must arrive in increasing time order")
+        return first
 
 
 def rts_interpolate(mg, Pg, b, m_pred, P_pred, m_f):

@@ -48,6 +48,28 @@ __all__ = ["ArcClassifier", "ArcDistances", "Window"]
 HEAD = int(np.ceil(ALIGN_SPACINGS))  #: the path point align_path takes the initial heading from
 
 
+class PathBuffer:
+    """An inside start's path so far: own arc ``s`` (n,) and vertices ``p`` (n, 2), appended in place."""
+
+    def __init__(self, s0: float, p0: np.ndarray):
+        self.s, self.p, self.n = np.empty(16), np.empty((16, 2)), 0
+        self.append(s0, p0)
+
+    def append(self, s: float, p: np.ndarray) -> None:
+        if self.n == self.s.shape[0]:
+            self.s = np.concatenate([self.s, np.empty(self.n)])
+            self.p = np.concatenate([self.p, np.empty((self.n, 2))])
+        self.s[self.n] = s
+        self.p[self.n] = p
+        self.n += 1
+
+    def __len__(self) -> int:
+        return self.n
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.s[: self.n], self.p[: self.n]
+
+
 class Window:
     """Prefix distances over the grid points j0..N-1 (tracks first seen inside the gate)."""
 
@@ -260,7 +282,7 @@ class ArcClassifier:
         self.kernels = kernels_for(backend)
         self.dist = ArcDistances(model, rule, capacity, record, self.kernels)
         self.mean_paths = np.ascontiguousarray(model.mean[:, [model.dims.index("x"), model.dims.index("y")]])  # (K, 2, N)
-        self.buffers: dict[int, list] = {}  # inside starts: path vertices (own arc, position)
+        self.buffers: dict[int, PathBuffer] = {}  # inside starts: path vertices (own arc, position)
         self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
         self.checked: dict[int, float] = {}  # own arc at the last match
         self.s_buf0: dict[int, float] = {}  # arc where a buffer starts (passing tracks)
@@ -323,9 +345,7 @@ class ArcClassifier:
         """Alignment of an inside start's path so far to every cluster mean path:
         (u0 (K,), cost (K,)); also refreshes the set of clusters whose mean path the path
         matches (RMS within one grid spacing of the best match)."""
-        buf = self.buffers[tr]
-        s = np.array([q[0] for q in buf])
-        pts = np.array([q[1] for q in buf])
+        s, pts = self.buffers[tr].arrays()
         r = np.arange(0.0, min(s[-1], self.grid[-1]) + 1e-9, self.spacing)
         u0, cost = np.empty(self.mean_paths.shape[0]), np.empty(self.mean_paths.shape[0])
         # Path.at and align_path in one compiled call, the same bits (-1: a path too long for it)
@@ -372,7 +392,7 @@ class ArcClassifier:
             ins = self.gate.inside(pos)
             self.phase[f] = np.where(ins, self.PENDING, self.OUTSIDE)
             for j in np.flatnonzero(ins):
-                self.buffers[int(f[j])] = [(0.0, pos[j].copy())]
+                self.buffers[int(f[j])] = PathBuffer(0.0, pos[j])
 
     def _pass_by(self, o: np.ndarray, bo: np.ndarray, sbo: np.ndarray, tr: np.ndarray, ph: np.ndarray) -> None:
         """Tracks ``o`` outside a circular gate, not entering it on this step, now at ``bo``:
@@ -387,7 +407,7 @@ class ArcClassifier:
             self.passing.add(q)
             self.phase[q] = self.PENDING
             self.s_buf0[q] = float(sbo[j])
-            self.buffers[q] = [(0.0, bo[j].copy())]
+            self.buffers[q] = PathBuffer(0.0, bo[j])
             ph[np.flatnonzero(tr == q)] = -1  # nothing more for it this step
 
     def _advance(self, tr, a, b, dd) -> None:
@@ -413,7 +433,7 @@ class ArcClassifier:
         for j in np.flatnonzero(ph == self.PENDING):
             q = int(tr[j])
             rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
-            self.buffers[q].append((rel, b[j].copy()))
+            self.buffers[q].append(rel, b[j])
             if rel >= ALIGN_SPACINGS * self.spacing:
                 self._align_pending(q)
         if self.eligible:  # aligned inside starts: extend their path, re-match
@@ -421,7 +441,7 @@ class ArcClassifier:
             for j in np.flatnonzero((ph == self.GATED) & np.isin(tr, keys)):
                 q = int(tr[j])
                 rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
-                self.buffers[q].append((rel, b[j].copy()))
+                self.buffers[q].append(rel, b[j])
                 if rel >= self.checked[q] + self.spacing and self.checked[q] < self.grid[-1]:
                     self._match(q)
         self.anchor[tr] = b
@@ -432,9 +452,12 @@ class ArcClassifier:
         if idx.size == 0:
             return self.current(idx)
         self.ensure(int(idx.max()) + 1)
-        ks = self.kf.step(idx, t, x, y)
-        first = ks.first
-        m = ks.m_f.reshape(-1, 2, 2)
+        if self.kernels is not None:
+            first = self.kf.step_filtered(self.kernels, idx, t, x, y)
+            m, P_f = self.kf.m[idx], self.kf.P[idx]
+        else:
+            ks = self.kf.step(idx, t, x, y)
+            first, m, P_f = ks.first, ks.m_f.reshape(-1, 2, 2), ks.P_f.reshape(-1, 2, 2, 2)
         pos = m[:, :, 0]  # (m, 2) filtered positions
         if first.any():
             self._start(idx[first], pos[first])
@@ -444,7 +467,7 @@ class ArcClassifier:
             p = pos[rest]
             a = self.anchor[r].copy()
             d = np.hypot(p[:, 0] - a[:, 0], p[:, 1] - a[:, 1])
-            Pr = ks.P_f.reshape(-1, 2, 2, 2)[rest]
+            Pr = P_f[rest]
             mv = (d >= self.eps) & moving(m[rest][:, :, 1], Pr[:, :, 1, 1])
             if mv.any():
                 self._advance(r[mv], a[mv], p[mv], d[mv])
