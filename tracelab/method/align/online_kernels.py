@@ -41,16 +41,19 @@ _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_jit
-def _push(tr, j, v0, v1, w, d2, kp, mean_t, Lrows, diag_t):  # pragma: no cover - compiled
-    """Append (v0, v1) at grid point j of track slot tr to every distribution's prefix."""
+def _push(tr, j, v0, v1, w, d2, kp, mean_t, Lrows, diag_t, acc):  # pragma: no cover - compiled
+    """Append (v0, v1) at grid point j of track slot tr to every distribution's prefix
+    (``acc``: scratch (GD,); the dot products run over the grid points in order, every
+    distribution side by side)."""
     GD = mean_t.shape[1]
+    acc[:] = 0.0
+    for n in range(j):
+        for gd in range(GD):
+            acc[gd] += w[tr, n, gd] * Lrows[j, n, gd]
     for gd in range(GD):
         r = (v0 if gd % 2 == 0 else v1) - mean_t[j, gd]
-        acc = 0.0
-        for n in range(j):
-            acc += w[tr, n, gd] * Lrows[j, n, gd]
         if j:
-            r = r - acc
+            r = r - acc[gd]
         wj = r / diag_t[j, gd]
         w[tr, j, gd] = wj
         d2[tr, gd] += wj * wj
@@ -192,8 +195,9 @@ def push_decide(ptr, pj, pv, idx, w, d2, kp, mean_t, Lrows, diag_t, groups, defa
     for i in range(ptr.shape[0]):
         if pj[i] >= N:
             return -1
+    acc = np.empty(mean_t.shape[1])
     for i in range(ptr.shape[0]):
-        _push(ptr[i], pj[i], pv[i, 0], pv[i, 1], w, d2, kp, mean_t, Lrows, diag_t)
+        _push(ptr[i], pj[i], pv[i, 0], pv[i, 1], w, d2, kp, mean_t, Lrows, diag_t, acc)
     K = dist_out.shape[1]
     T = thr_out.shape[1]
     excluded = np.empty(K, dtype=np.bool_)
