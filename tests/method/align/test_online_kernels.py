@@ -228,5 +228,5 @@ def test_warm_up_compiles_the_signatures_the_classifiers_use(time_case, arc_case
         clf = (OnlineClassifier if model.along == "time" else arc.ArcClassifier)(model, capacity=len(sub))
         replay(clf, sub, None, sub.durations)
     kern = compiled()
-    for name in ("kalman_fill", "push_decide", "decide_rows", "match_path"):
+    for name in ("kalman_fill", "push_decide", "match_path"):
         assert len(getattr(kern, name).signatures) == 1, name

@@ -90,17 +90,15 @@ def warm_up(along: str = "time", background: bool = True) -> threading.Thread | 
             return
         i1, f1, N = np.zeros(1, dtype=np.int64), np.zeros(1), 3
         grid = np.arange(float(N))
-        if along == "time":
-            kern.kalman_fill(i1, f1, f1, f1, np.zeros((1, 2, 2)), np.zeros((1, 2, 2, 2)), np.full(1, np.nan), np.ones(2),
-                             np.ones(2), np.ones((2, 2)), grid, i1.copy(), np.zeros(N, dtype=np.int64),
-                             np.zeros(N, dtype=np.int64), np.zeros((N, 2)))
+        kern.kalman_fill(i1, f1, f1, f1, np.zeros((1, 2, 2)), np.zeros((1, 2, 2, 2)), np.full(1, np.nan), np.ones(2),
+                         np.ones(2), np.ones((2, 2)), grid, i1.copy(), np.zeros(N, dtype=np.int64),
+                         np.zeros(N, dtype=np.int64), np.zeros((N, 2)))
         rule = RuleArrays(i1, np.ones(1, dtype=np.bool_), np.zeros((0, 2), dtype=np.int64), False)
         ones = np.ones((N, 2))
         kern.push_decide(i1, i1, np.zeros((1, 2)), i1, np.zeros((1, N, 2)), np.zeros((1, 2)), i1.copy(), ones,
                          np.zeros((N, N, 2)), ones, rule.groups, rule.defaults, rule.pairs, rule.nearest_only,
                          np.zeros((1, 1)), np.zeros((1, 0)), i1.copy())
         if along == "arc":
-            rule.decide(kern, np.zeros((1, 1)), np.zeros((1, 0)))
             kern.match_path(np.array([0.0, 1.0]), np.zeros((2, 2)), np.zeros(1), np.zeros((1, 2, N)), grid, 1.0, 3,
                             np.zeros(1), np.zeros(1))
 

@@ -10,7 +10,8 @@ Two calls per online step for a whole batch of tracks, instead of a few dozen nu
 * :func:`push_decide` — the forward-substitution extension of every cluster's and threshold's
   prefix distance by those grid points (:class:`tracelab.method.align.online.PrefixMahalanobis`),
   then the distances and the decision of each track (:func:`tracelab.method.align.online.decide`).
-* :func:`decide_rows` — the decision rule alone, for rows of distances.
+* :func:`decide_rows` — the decision rule alone, for rows of distances (what the tests hold
+  the compiled rule to; the classifiers decide inside :func:`push_decide`, or with numpy).
 * :func:`match_path` — an inside start's path matched to the cluster mean paths (the arc
   alignment: :meth:`tracelab.method.align.arc.path.Path.at` and
   :func:`tracelab.method.align.arc.path.align_path` in one call); its mean squared errors are

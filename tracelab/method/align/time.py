@@ -61,6 +61,7 @@ class OnlineReconstructor:
         self.kf = OnlineKalman(theta, sigma2, p0, 0)
         self.k = np.zeros(0, dtype=np.int64)
         self.kernels = kernels_for(backend)
+        self._out = None
         self.ensure(capacity)
 
     @property
@@ -89,14 +90,16 @@ class OnlineReconstructor:
         if idx.size:
             self.ensure(int(idx.max()) + 1)
         kf = self.kf
-        cap = idx.size * self.grid.shape[0]
-        tr, j, v = np.empty(cap, dtype=np.int64), np.empty(cap, dtype=np.int64), np.empty((cap, 2))
+        cap = idx.size * self.grid.shape[0]  # at most every grid point of every track
+        if self._out is None or self._out[0].shape[0] < cap:  # scratch kept between steps
+            self._out = (np.empty(cap, dtype=np.int64), np.empty(cap, dtype=np.int64), np.empty((cap, 2)))
+        tr, j, v = self._out
         cnt = self.kernels.kalman_fill(idx, np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64),
                                        np.ascontiguousarray(y, dtype=np.float64), kf.m, kf.P, kf.t_last, kf.theta,
                                        kf.sigma2, kf.p0, self.grid, self.k, tr, j, v)
         if cnt < 0:
             raise UsageError("observations of a track must arrive in increasing time order")
-        return tr[:cnt], j[:cnt], v[:cnt]
+        return tr[:cnt].copy(), j[:cnt].copy(), v[:cnt].copy()
 
     def step(self, idx, t, x, y) -> list[tuple[np.ndarray, np.ndarray]]:
         """One observation for each of the (distinct) tracks ``idx``; returns the grid points

@@ -36,7 +36,6 @@ from tracelab.method.align.online import (
     UNDECIDED,
     UNKNOWN,
     PrefixMahalanobis,
-    RuleArrays,
     chi2_isf_even,
     decide,
     kernels_for,
@@ -104,7 +103,6 @@ class ArcDistances:
     def __init__(self, model: TrafficModel, rule: str, capacity: int, record: bool = False, kernels=None):
         self.model = model
         self.kernels = kernels
-        self.rule_arrays = RuleArrays.of(model, rule)
         self.rule = rule
         self.N = model.grid.n
         self.di = model.dim_index()
@@ -221,12 +219,8 @@ class ArcDistances:
             ok = np.array([eligible[q] for q in idx[el].tolist()], dtype=bool).reshape(len(el), -1)
             dd = dd.copy()
             dd[el] = np.where(ok, dd[el], np.inf)
-        if not idx.size:
-            dec = np.zeros(0, dtype=np.int64)
-        elif self.kernels is not None:
-            dec = self.rule_arrays.decide(self.kernels, dd, thr)
-        else:
-            dec = decide(self.model, dd, thr, self.rule)
+        # numpy's decide: once per step for the batch, not worth a compiled kernel's first-run compile
+        dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
         filled = self.k[idx] - self.j0[idx]
         # no candidate plausible: every candidate's d2 beyond its chi-square (1 - P_UNKNOWN)
         # quantile with 2 k dof (docs/method.md §22)
