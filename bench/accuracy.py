@@ -13,6 +13,18 @@ and **wrong-approach decisions on tracks seen entering** (first detection outsid
 model's gate, on the track's own entry arm): decisions whose movement starts on another
 arm than the track's own.
 
+**Ceiling** (docs/method.md §24): a test track whose observed part lies entirely where its
+movement still overlaps another movement cannot be told apart by anyone. Reference paths: the
+mean arc-grid path of each (movement, lane) over the training tracks seen entering and
+reaching the grid's end (not outliers). A test track is *indistinguishable* if none of its
+detections projects inside its own reference path (never observed on the modelled span), or
+if every detection that does lies within ``--overlap-m`` (1 m, four times the simulator's
+detection noise) of another movement's reference path. Reported: how many tracks (and
+fragments) are, how many errors are of that kind, and the ceiling ``1 - (indistinguishable
+errors) / tracks`` (every other error fixed, those left). ``--oracle``: the same test with a
+model built on the *true* movement labels (one cluster per movement: what a perfect clustering
+gives).
+
 VTP (``--vtp``): 5-fold cross-validation by track as in ``scripts/vtp_labels.py`` (its labels
 and fold draw), reporting the same decided / unknown figures.
 """
@@ -34,6 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tracelab import stages  # the README path: train/test wherever they live
 from tracelab.method.align.online import UNKNOWN
 from tracelab.method.cluster import majority_map
+from tracelab.pipeline import chain
 from tracelab.synth.rare import arm_of_movement, simulate_rare
 
 ARM_ANGLE = {"S": -90.0, "E": 0.0, "N": 90.0, "W": 180.0}  #: direction of each arm from the centre [deg]
@@ -49,7 +62,60 @@ def _acc(ok):
     return float(np.mean(ok)) if np.size(ok) else float("nan")
 
 
-def run_sim(n: int, seed: int, p: stages.Params) -> dict:
+def _reference_paths(tr, train) -> tuple[list[np.ndarray], list[tuple[str, bool]]]:
+    """Mean (N, 2) path of each (movement, lane) over the training tracks seen entering that
+    reach the grid's end (not outliers, not cut), at least 2 of them."""
+    traj = tr.trajectories
+    pos = {str(t): i for i, t in enumerate(train.tracks["track_id"])}
+    j = np.array([pos[str(t)] for t in traj.track_id])
+    inside = np.asarray(traj.extra.get("arc_inside", np.zeros(len(traj), bool)), dtype=bool)
+    ok = traj.valid[:, 0] & traj.valid[:, -1] & ~inside & ~train.tracks["outlier"][j] & ~train.tracks["fragment"][j]
+    mov, lane = train.tracks["movement"][j].astype(str), train.tracks["lane2"][j]
+    ix, iy = traj.dims.index("x"), traj.dims.index("y")
+    refs, keys = [], []
+    for m in sorted(set(mov.tolist())):
+        for ln in (False, True):
+            s = ok & (mov == m) & (lane == ln)
+            if s.sum() >= 2:
+                refs.append(traj.values[s][:, [ix, iy], :].mean(axis=0).T)
+                keys.append((m, bool(ln)))
+    return refs, keys
+
+
+def _polyline_distance(P: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance of points ``P`` (m, 2) to the polyline ``R`` (N, 2) and whether the nearest
+    point is inside it (not beyond either end)."""
+    a, ab = R[:-1], np.diff(R, axis=0)
+    t = np.einsum("mnk,nk->mn", P[:, None, :] - a[None], ab) / np.maximum(np.einsum("nk,nk->n", ab, ab), 1e-12)
+    tc = np.clip(t, 0.0, 1.0)
+    d = np.linalg.norm(P[:, None, :] - (a[None] + tc[..., None] * ab[None]), axis=-1)
+    j = np.argmin(d, axis=1)
+    tj = t[np.arange(len(P)), j]
+    inside = ~(((j == 0) & (tj < 0)) | ((j == len(R) - 2) & (tj > 1)))
+    return d[np.arange(len(P)), j], inside
+
+
+def indistinguishable(tracks, truth, lane2, refs, keys, tol: float) -> np.ndarray:
+    """(n,) bool: test tracks whose observed part on the modelled span lies within ``tol``
+    of another movement's reference path everywhere, or off the span (module docstring)."""
+    out = np.zeros(len(tracks), dtype=bool)
+    for i in range(len(tracks)):
+        a, b = tracks.offsets[i], tracks.offsets[i + 1]
+        P = np.c_[tracks.x[a:b], tracks.y[a:b]]
+        own = [q for q, k in enumerate(keys) if k == (truth[i], bool(lane2[i]))] or \
+              [q for q, k in enumerate(keys) if k[0] == truth[i]]
+        if not own:
+            continue
+        _, inside = _polyline_distance(P, refs[own[0]])
+        if not inside.any():
+            out[i] = True
+            continue
+        Pi = P[inside]
+        out[i] = any(np.max(_polyline_distance(Pi, R)[0]) < tol for R, k in zip(refs, keys) if k[0] != truth[i])
+    return out
+
+
+def run_sim(n: int, seed: int, p: stages.Params, overlap_m: float = 1.0, oracle: bool = False) -> dict:
     t0 = time.perf_counter()
     train = simulate_rare(n, seed=seed)
     test = simulate_rare(n, seed=seed + 1)
@@ -86,6 +152,30 @@ def run_sim(n: int, seed: int, p: stages.Params) -> dict:
     arm_p = np.array([arm_of_movement(m) if "_to_" in m else "" for m in pred], dtype=object)
     wrong_app = entering & decided & (arm_p != arm_t)
     flags = {k: tt[k][j] for k in ("fragment", "lane2", "uturn", "outlier")}
+    refs, keys = _reference_paths(tr, train)
+    amb = indistinguishable(te.tracks, truth, flags["lane2"], refs, keys, overlap_m)
+    err = ~ok
+    band_of = {}
+    for lo, hi in BANDS:
+        s = np.array([lo <= n_train.get(m, 0) < hi for m in truth])
+        if s.any() and (s & ~amb).any():
+            band_of[f"{lo}-{hi if hi < 10**9 else 'inf'}"] = _acc(ok[s & ~amb])
+    ceiling = {
+        "overlap_m": overlap_m, "indistinguishable": int(amb.sum()),
+        "fragments": int(flags["fragment"].sum()), "indistinguishable_fragments": int((amb & flags["fragment"]).sum()),
+        "errors": int(err.sum()), "indistinguishable_errors": int((amb & err).sum()),
+        "fragment_errors": int((err & flags["fragment"]).sum()),
+        "indistinguishable_fragment_errors": int((err & amb & flags["fragment"]).sum()),
+        "ceiling": 1.0 - float((amb & err).sum()) / max(len(truth), 1),
+        "accuracy_distinguishable": _acc(ok[~amb]), "bands_distinguishable": band_of,
+    }
+    seen_whole = entering & ~flags["fragment"] & ~flags["outlier"]
+    if oracle:  # one cluster per true movement: what a perfect clustering gives
+        names = sorted(set(lab.astype(str).tolist()))
+        om = chain.build_model(tr.trajectories, np.array([names.index(m) for m in lab.astype(str)]), p, tracks=tr.tracks)
+        ok_o = _pred(stages.test(om, test.detections, p).final, dict(enumerate(names))) == truth
+        ceiling["oracle_accuracy"] = _acc(ok_o)
+        ceiling["oracle_whole_accuracy"] = _acc(ok_o[~flags["fragment"] & ~flags["outlier"]])
     sizes = np.bincount(tr.clusters.labels, minlength=tr.clusters.k)
     return {
         "train_s": round(t_train, 1), "k": int(tr.clusters.k), "cluster_sizes": sizes.tolist(),
@@ -96,6 +186,8 @@ def run_sim(n: int, seed: int, p: stages.Params) -> dict:
         "bands": bands,
         "subsets": {k: {"n": int(v.sum()), "accuracy": _acc(ok[v])} for k, v in flags.items()},
         "whole_accuracy": _acc(ok[~flags["fragment"] & ~flags["outlier"]]),
+        "seen_entering_whole_accuracy": _acc(ok[seen_whole]), "seen_entering_whole": int(seen_whole.sum()),
+        "ceiling": ceiling,
         "entering": int(entering.sum()), "wrong_approach_entering": int(wrong_app.sum()),
         "wrong_approach_examples": Counter(f"{a}->{b}" for a, b in zip(truth[wrong_app], pred[wrong_app])).most_common(8),
         "errors": Counter(f"{a}->{b}" for a, b in zip(truth[~ok], pred[~ok])).most_common(12),
@@ -146,12 +238,14 @@ def main(argv=None) -> int:
     ap.add_argument("--vtp", default=None)
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--no-sim", action="store_true")
+    ap.add_argument("--overlap-m", type=float, default=1.0, help="paths closer than this cannot be told apart [m]")
+    ap.add_argument("--oracle", action="store_true", help="also test a model built on the true movement labels")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     p = stages.Params(along="arc", k_max=a.k_max, seed=a.seed)
     res = {}
     if not a.no_sim:
-        r = res["sim"] = run_sim(a.tracks, a.seed, p)
+        r = res["sim"] = run_sim(a.tracks, a.seed, p, a.overlap_m, a.oracle)
         print(f"[sim] K={r['k']} sizes {r['cluster_sizes']}; movements without a cluster {r['movements_without_cluster']}")
         print(f"[sim] accuracy {r['accuracy']:.4f}, on decided {r['decided_accuracy']:.4f}, unknown {r['unknown_fraction']:.4f} "
               f"(undecided {r['undecided']}), whole tracks {r['whole_accuracy']:.4f}")
@@ -162,6 +256,15 @@ def main(argv=None) -> int:
         print(f"[sim] wrong-approach decisions on {r['entering']} tracks seen entering: {r['wrong_approach_entering']} "
               f"{r['wrong_approach_examples']}")
         print(f"    errors {r['errors']}")
+        c = r["ceiling"]
+        print(f"[sim] whole tracks seen entering: {r['seen_entering_whole']}, accuracy {r['seen_entering_whole_accuracy']:.4f}")
+        print(f"[ceiling] {c['indistinguishable']} tracks indistinguishable within {c['overlap_m']} m "
+              f"({c['indistinguishable_fragments']} of {c['fragments']} fragments); errors {c['errors']}, of them "
+              f"indistinguishable {c['indistinguishable_errors']} (fragments: {c['indistinguishable_fragment_errors']} of "
+              f"{c['fragment_errors']}); ceiling {c['ceiling']:.4f}; accuracy on the distinguishable {c['accuracy_distinguishable']:.4f}")
+        print("    bands on the distinguishable: " + ", ".join(f"{b} {v:.4f}" for b, v in c["bands_distinguishable"].items()))
+        if "oracle_accuracy" in c:
+            print(f"[oracle] true-label model: accuracy {c['oracle_accuracy']:.4f}, whole tracks {c['oracle_whole_accuracy']:.4f}")
     if a.vtp:
         v = res["vtp"] = run_vtp(a.vtp, a.folds, a.seed, stages.Params(along="arc", seed=a.seed))
         print(f"[vtp] {a.folds}-fold CV by track: accuracy {v['accuracy']:.4f} on {v['n']}, decided {v['decided_accuracy']:.4f}, "
