@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from tracelab.errors import UsageError
-from tracelab.method.cluster import cluster, endpoint_features, majority_map, purity
+from tracelab.method.cluster import cluster, endpoint_features, majority_map, purity, split_distinct
 
 
 def _two_groups_one_split(sep: float) -> np.ndarray:
@@ -26,7 +26,8 @@ def _two_groups_one_split(sep: float) -> np.ndarray:
 
 
 def test_automatic_k_prefers_the_smallest_k_within_the_tolerance():
-    r = cluster(_two_groups_one_split(7.5), k=None, k_range=(2, 6))
+    # the silhouette rule alone (the split of distinct groups off: the tests below)
+    r = cluster(_two_groups_one_split(7.5), k=None, k_range=(2, 6), split=False)
     s = r.silhouette
     assert sorted(s) == [2, 3, 4, 5, 6]
     best = max(s, key=s.get)
@@ -35,8 +36,58 @@ def test_automatic_k_prefers_the_smallest_k_within_the_tolerance():
     assert r.k == 2
     assert np.bincount(r.labels).tolist() == [60, 60]
     # without the tolerance, the highest silhouette wins
-    r0 = cluster(_two_groups_one_split(7.5), k=None, k_range=(2, 6), silhouette_tol=0.0)
+    r0 = cluster(_two_groups_one_split(7.5), k=None, k_range=(2, 6), silhouette_tol=0.0, split=False)
     assert r0.k == 3 and np.bincount(r0.labels).tolist() == [60, 30, 30]
+    # the two parts at 20 and 27.5 lie 15 standard deviations apart: distinct, split off again
+    r1 = cluster(_two_groups_one_split(7.5), k=None, k_range=(2, 6))
+    assert r1.k == 3 and np.bincount(r1.labels).tolist() == [60, 30, 30]
+    assert set(r1.labels[60:90].tolist()) != set(r1.labels[90:].tolist())
+
+
+def _blobs_and_a_few(n_small: int, far: float, seed: int = 0) -> np.ndarray:
+    """Four blobs of 300 (sd 1.5, 4-D) and ``n_small`` points ``far`` from the first blob."""
+    rng = np.random.default_rng(seed)
+    c = np.array([[0, 0, 0, 30], [30, 0, 0, 0], [0, 30, 30, 30], [30, 30, 30, 0]], float)
+    small = c[0] + [far, 0, 0, 0] + rng.normal(0, 1.5, (n_small, 4))
+    return np.concatenate([ci + rng.normal(0, 1.5, (300, 4)) for ci in c] + [small])
+
+
+@pytest.mark.parametrize("n_small", [3, 5, 12])
+def test_a_distinct_small_group_keeps_its_own_cluster(n_small):
+    X = _blobs_and_a_few(n_small, far=12.0)
+    # the premise: k-means with the silhouette merges it into the first blob (K = 5 splits a
+    # blob instead, whose silhouette is far lower)
+    r0 = cluster(X, k=None, k_range=(2, 8), split=False)
+    assert r0.k == 4
+    assert len(set(r0.labels[-n_small:].tolist())) == 1 and r0.labels[-n_small] == r0.labels[0]
+    r = cluster(X, k=None, k_range=(2, 8))
+    assert r.k == 5
+    small = r.labels[-n_small:]
+    assert len(set(small.tolist())) == 1 and np.sum(r.labels == small[0]) == n_small
+    assert np.all(np.bincount(r.labels)[:4] == 300)
+    assert r.centers.shape == (5, 4)
+    np.testing.assert_allclose(r.centers[r.labels[-1]], X[-n_small:].mean(axis=0))
+
+
+def test_split_needs_three_members_and_a_clear_gap():
+    # two far points are not a movement: a covariance needs more, they stay where k-means put them
+    assert cluster(_blobs_and_a_few(2, far=12.0), k=None, k_range=(2, 8)).k == 4
+    # one spread-out Gaussian movement (the halves lie 2.7 sd apart) and a uniform stretch
+    # (1.7 sd): never split
+    rng = np.random.default_rng(1)
+    g = rng.normal(0, [6.0, 1.0, 1.0, 1.0], (400, 4))
+    u = np.c_[rng.uniform(-10, 10, 400), rng.normal(0, 0.5, (400, 3))]
+    for X in (g, u):
+        lab = split_distinct(X, np.zeros(len(X), dtype=np.int64), k_max=8)
+        assert np.all(lab == 0)
+    # the cap: at most k_max clusters
+    X = _blobs_and_a_few(5, far=12.0)
+    assert cluster(X, k=None, k_range=(2, 4)).k == 4
+
+
+def test_a_given_k_is_not_split():
+    r = cluster(_blobs_and_a_few(5, far=12.0), k=4)
+    assert r.k == 4
 
 
 def test_automatic_k_takes_a_clearly_better_k():

@@ -4,7 +4,10 @@ As in the paper, the features are the reconstructed positions at the first and l
 point, ``[x(g_0), y(g_0), x(g_N), y(g_N)]`` (for the arc-length grid: where the track enters
 the gate and where it is a fixed path length later). K is given, or chosen automatically over
 a range by the mean silhouette coefficient (the smallest K whose silhouette is within 0.01 of
-the highest: past the true number of movements the curve is flat).
+the highest: past the true number of movements the curve is flat); then a cluster that
+still holds a distinct group of at least 3 members (a rare movement or a second lane that
+k-means or the parsimony merged into a neighbour) is split in two (:func:`split_distinct`,
+docs/method.md §24).
 
 k-means is scikit-learn's algorithm (``KMeans(init="k-means++", n_init, random_state=seed)``,
 Lloyd iterations, tolerance 1e-4 of the mean feature variance, the best of ``n_init`` runs
@@ -24,7 +27,15 @@ from threadpoolctl import threadpool_limits
 
 from tracelab.errors import UsageError
 
-__all__ = ["ClusterResult", "cluster", "endpoint_features", "kmeans", "majority_map", "purity", "silhouette", "silhouette_samples"]
+__all__ = ["ClusterResult", "cluster", "split_distinct", "SPLIT_SEPARATION", "SPLIT_MIN", "endpoint_features", "kmeans", "majority_map", "purity", "silhouette", "silhouette_samples"]
+
+
+#: a cluster is split in two when its parts lie this many pooled standard deviations apart
+#: along the line through their centres (docs/method.md §24); the halves of one Gaussian
+#: lie 2.7 apart, of a uniform stretch 1.7
+SPLIT_SEPARATION = 4.0
+#: the smaller part of such a split has at least this many members (a distinct small movement)
+SPLIT_MIN = 3
 
 
 def endpoint_features(values: np.ndarray, dims: tuple[str, ...] = ("x", "y")) -> np.ndarray:
@@ -244,18 +255,21 @@ def cluster(
     silhouette_sample: int = 2000,
     min_size: int = 2,
     silhouette_tol: float = 0.01,
+    split: bool = True,
 ) -> ClusterResult:
     """k-means++ on ``features`` (B, F); ``k=None`` picks K in ``k_range`` (inclusive) by
     silhouette, among the K whose every cluster has at least ``min_size`` members (a
     covariance needs two): the smallest K whose mean silhouette is within
-    ``silhouette_tol`` of the highest."""
+    ``silhouette_tol`` of the highest; then (``split``) every distinct group of at least
+    ``SPLIT_MIN`` members that a cluster still holds is split off (:func:`split_distinct`,
+    up to the top of ``k_range``). A given ``k`` is kept as it is."""
     # a few thousand 4-D points: BLAS threads only add start-up cost and contend on a busy machine
     with threadpool_limits(1):
         return _cluster(np.asarray(features, dtype=np.float64), k, k_range, seed, n_init, silhouette_sample, min_size,
-                        silhouette_tol)
+                        silhouette_tol, split)
 
 
-def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouette_tol) -> ClusterResult:
+def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouette_tol, split=True) -> ClusterResult:
     n = X.shape[0]
     if k is not None and (k < 1 or k > n):
         raise UsageError(f"cannot make {k} clusters from {n} tracks")
@@ -281,6 +295,12 @@ def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouett
         top = max(scores.values())
         k = min(kk for kk, v in scores.items() if v >= top - silhouette_tol)
         labels, centers, _ = fits[k]
+        # a distinct small movement (or lane) merged into a neighbour by k-means or by the
+        # parsimony rule is split off again (docs/method.md §24)
+        labels = split_distinct(X, labels, hi) if split else labels
+        if int(labels.max()) + 1 > k:
+            k = int(labels.max()) + 1
+            centers = np.stack([X[labels == c].mean(axis=0) for c in range(k)])
     else:
         labels, centers, _ = kmeans(X, k, n_init=n_init, seed=seed)
     # relabel by decreasing size, then by centre coordinates, so labels are stable
@@ -289,6 +309,54 @@ def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouett
     remap = np.empty_like(order)
     remap[order] = np.arange(order.size)
     return ClusterResult(remap[labels], int(k), centers[order], scores)
+
+
+def _two_means_far(Y: np.ndarray):
+    """2-means of ``Y`` (n, F) from its mean and its farthest point from the mean (a small
+    distinct group far from the bulk is found whatever its size): labels (n,) and centres."""
+    Y = Y - Y.mean(axis=0)
+    far = Y[np.argmax(np.einsum("ij,ij->i", Y, Y))]
+    tol = float(np.mean(np.var(Y, axis=0)) * 1e-4)
+    labels, _, centers = _lloyd(Y, np.stack([np.zeros_like(far), far])[None], 300, tol)[0]
+    return labels, centers
+
+
+def _separation(Y: np.ndarray, labels: np.ndarray, centers: np.ndarray) -> float:
+    """Distance between the two parts' centres in pooled standard deviations of the members
+    along the line through the centres."""
+    d = centers[1] - centers[0]
+    gap = float(np.linalg.norm(d))
+    if gap == 0:
+        return 0.0
+    proj = (Y - Y.mean(axis=0) - centers[labels]) @ (d / gap)
+    return gap / max(float(np.sqrt(np.sum(proj**2) / max(Y.shape[0] - 2, 1))), 1e-12 * gap)
+
+
+def split_distinct(X: np.ndarray, labels: np.ndarray, k_max: int, min_part: int = SPLIT_MIN,
+                   separation: float = SPLIT_SEPARATION) -> np.ndarray:
+    """Split off the distinct groups that a cluster holds (docs/method.md §24): each cluster
+    is cut in two by 2-means from its farthest member; the cut is kept when both parts have
+    at least ``min_part`` members and lie ``separation`` pooled standard deviations apart
+    along the line through their centres (two movements, or two lanes, not the two halves
+    of one spread-out movement), and repeated on the parts, up to ``k_max`` clusters.
+    Returns new labels 0..K'-1 (the first K as given)."""
+    X = np.asarray(X, dtype=np.float64)
+    labels = np.asarray(labels).copy()
+    k = int(labels.max()) + 1 if labels.size else 0
+    todo = list(range(k))
+    while todo and k < k_max:
+        c = todo.pop(0)
+        idx = np.flatnonzero(labels == c)
+        if idx.size < 2 * min_part:
+            continue
+        sub, cen = _two_means_far(X[idx])
+        n1 = int(sub.sum())
+        if min(n1, idx.size - n1) < min_part or _separation(X[idx], sub, cen) < separation:
+            continue
+        labels[idx[sub == 1]] = k
+        todo.extend([c, k])
+        k += 1
+    return labels
 
 
 def majority_map(labels: np.ndarray, truth: np.ndarray) -> dict[int, str]:
