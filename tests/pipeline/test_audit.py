@@ -194,4 +194,5 @@ def test_audit_reports_small_clusters_and_purity_evidence(tmp_path):
         assert c["few_tracks"] == (c["size"] < au.FEW_TRACKS)
         assert 0 < c["own_spread_weight"] <= 1
         assert 0 <= c["seen_entering"] <= c["size"]
+        assert c["partial_members"] == int(np.sum(~traj.valid[tr][m].all(axis=1)))
     assert cl["few_tracks"] == [c["cluster"] for c in cl["clusters"] if c["size"] < au.FEW_TRACKS]

@@ -16,7 +16,8 @@ and for the model:
   tracks (flagged: their spread leans on the pooled prior, docs/method.md §22), and along
   arc how many members of each were seen entering the gate, and each cluster's mean
   silhouette on the clustering features (evidence of its purity: near 0 or below, it
-  overlaps another cluster);
+  overlaps another cluster), and how many of its members were not observed over the whole
+  model grid (``partial_members``: fragments, tracks first seen inside the gate);
 * outliers: tracks far from every cluster. For each reconstructed track (training and
   held out) and cluster, the squared Mahalanobis distance of its trajectory over the model
   grid, summed over the classified dimensions (x, y: d2 = sum_d |L_kd^-1 (v_d - m_kd)|^2,
@@ -262,10 +263,16 @@ def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
         mm = majority_map(clusters.labels, mv)
         for c in cl_info:
             c["movement"] = mm.get(c["cluster"])
+    # members not observed over the whole model grid (fragments, tracks first seen inside the
+    # gate or lost before its end): modelled from extended values, docs/method.md §24
+    tr_rows = np.flatnonzero(tsplit == "train")
+    if tr_rows.size == clusters.labels.size:
+        partial = np.bincount(clusters.labels[~traj.valid[tr_rows].all(axis=1)], minlength=clusters.k)
+        for c in cl_info:
+            c["partial_members"] = int(partial[c["cluster"]])
     # evidence of each cluster's purity: the mean silhouette of its members on the clustering
     # features (near 1: apart from every other cluster; near 0 or below: it overlaps another,
     # a mixed or split movement), on a seeded sample of at most SILHOUETTE_SAMPLE tracks
-    tr_rows = np.flatnonzero(tsplit == "train")
     if tr_rows.size == clusters.labels.size and clusters.k > 1:
         pick = np.arange(tr_rows.size)
         if pick.size > SILHOUETTE_SAMPLE:
