@@ -10,7 +10,7 @@ decision counts as wrong), accuracy on the decided tracks and the fraction unkno
 accuracy per movement-frequency band (by the movement's number of *training* tracks:
 < 10, 10-40, 40-150, > 150); accuracy of fragments, second-lane vehicles, U-turns and outliers;
 and **wrong-approach decisions on tracks seen entering** (first detection outside the
-model's gate, on the track's own entry arm): decisions whose movement starts on another
+model's gate, on the track's own entry arm, and a later one inside it): decisions whose movement starts on another
 arm than the track's own.
 
 **Ceiling** (docs/method.md §24): a test track whose observed part lies entirely where its
@@ -148,7 +148,11 @@ def run_sim(n: int, seed: int, p: stages.Params, overlap_m: float = 1.0, oracle:
     ang = np.degrees(np.arctan2(first[:, 1], first[:, 0]))
     arm_ang = np.array([ARM_ANGLE[a] for a in arm_t])
     on_arm = np.abs((ang - arm_ang + 180.0) % 360.0 - 180.0) < 45.0
-    entering = ~gate.inside(first) & on_arm
+    # ... and then crossed into the gate (a U-turn's fragment on its exit leg starts outside
+    # the gate on its own arm, leaving: it never entered)
+    te_in = gate.inside(np.c_[te.tracks.x, te.tracks.y]).astype(np.int64)
+    reaches = np.add.reduceat(te_in, te.tracks.offsets[:-1]) > 0 if len(te.tracks) else np.zeros(0, dtype=bool)
+    entering = ~gate.inside(first) & on_arm & reaches
     arm_p = np.array([arm_of_movement(m) if "_to_" in m else "" for m in pred], dtype=object)
     wrong_app = entering & decided & (arm_p != arm_t)
     flags = {k: tt[k][j] for k in ("fragment", "lane2", "uturn", "outlier")}
