@@ -96,7 +96,11 @@ LAZY_ALLOWED = (
     # tracelab modules that exist only to hold code compiled by a heavy optional library
     # (importing them imports and compiles it): lazy like the library itself
     "tracelab.method.gp.numba_kernels",
+    "tracelab.method.gp.gp_aot",
 )
+# compiled extension modules inside the package (built at install, no .py source, importing
+# nothing of tracelab): leaves of the import graph, like external libraries
+EXTENSIONS = ("tracelab.method.gp.gp_aot",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,7 +237,7 @@ def layer_of(mod: str, package: str) -> tuple[int, str]:
 
 def _internal_target(imp: Imp, files, package: str = PACKAGE) -> str | None:
     """The tracelab module an import lands on (longest known prefix), or None if external."""
-    if not _internal(imp.target, package):
+    if not _internal(imp.target, package) or imp.target in EXTENSIONS:
         return None
     t = imp.target
     while t and t not in files:

@@ -116,15 +116,16 @@ def fit(t, z, mask) -> Hyper:
     return Hyper(*(np.ascontiguousarray(a) for a in out))
 
 
-def fit_batch(bt, K: int):
+def fit_batch(bt, K: int, nk=None):
     """:func:`fit` of ``K * B`` prepared series (:func:`tracelab.method.gp.batch.prepare`;
     dimension ``k`` of track ``j`` in row ``k * B + j``, the dimensions of a track sharing
-    its times and mask).  Returns ``(theta, sigma2, loglik)``, each ``(K, B)``."""
+    its times and mask).  Returns ``(theta, sigma2, loglik)``, each ``(K, B)``.  ``nk``: the
+    compiled kernels to use (default :func:`tracelab.method.gp.kernels.compiled`)."""
     KB = bt.n.shape[0]
     B = KB // K
     smin = _sigma2_min(bt)
-    if ss.use_numba():
-        th, s2, ll = kernels.fit_tracks(bt, K, smin, GRID, SECOND_MARGIN, N_REFINE, _GOLD)
+    if nk is not None or ss.use_numba():
+        th, s2, ll = kernels.fit_tracks(bt, K, smin, GRID, SECOND_MARGIN, N_REFINE, _GOLD, nk=nk)
         return th.reshape(K, B), s2.reshape(K, B), ll.reshape(K, B)
     return _fit_numpy(bt, K, smin.reshape(K, B))
 

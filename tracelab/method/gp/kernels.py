@@ -10,38 +10,99 @@ from numba's on-disk cache afterwards.  That module, and numba, are imported at 
 call, so importing the package (or the online filter, which needs only numpy) does not
 pay for them.  :func:`compiled` returns ``None`` when numba is missing or
 ``TRACELAB_GP_BACKEND=numpy`` is set.
+
+Ahead of time: when the install built the extension ``gp_aot`` (:mod:`tracelab.method.gp.aot`,
+the same kernels compiled by numba's ``pycc``; bit for bit the same results) from the
+present ``numba_kernels.py``, :func:`compiled` loads it instead: milliseconds, no numba
+import, no compilation at the first run after an install; one thread (it holds the GIL).
+``TRACELAB_GP_BACKEND=jit`` ignores it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import os
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from tracelab.method.gp.batch import KAPPA, LOG2PI, Batch
 
-__all__ = ["compiled", "fit_tracks", "n_threads", "numba_available", "profile_qld", "smooth_series"]
+__all__ = ["aot_kernels", "compiled", "fit_tracks", "jit_kernels", "n_threads", "numba_available", "profile_qld",
+           "smooth_series", "source_digest", "aot_namespace"]
+
+_SOURCE = Path(__file__).with_name("numba_kernels.py")
+
+
+def _backend() -> str:
+    return os.environ.get("TRACELAB_GP_BACKEND", "").lower()
 
 
 def numba_available() -> bool:
-    """True when numba is installed and not disabled by ``TRACELAB_GP_BACKEND=numpy``
-    (checked without importing numba)."""
-    if os.environ.get("TRACELAB_GP_BACKEND", "").lower() == "numpy":
+    """True when the compiled kernels can be had (the ahead-of-time extension, or numba
+    installed) and are not disabled by ``TRACELAB_GP_BACKEND=numpy`` (checked without
+    importing numba)."""
+    if _backend() == "numpy":
         return False
-    return importlib.util.find_spec("numba") is not None
+    return importlib.util.find_spec("numba") is not None or aot_kernels() is not None
 
 
 _compiled: dict = {}
 
 
 def compiled():
-    """The module of compiled kernels (:mod:`tracelab.method.gp.numba_kernels`), or
-    ``None`` without numba."""
+    """The compiled kernels (``fit``, ``smooth``, ``qld``, ``BLOCK``, ``NOGIL``): the
+    ahead-of-time extension when it matches the source, else the JIT module
+    :mod:`tracelab.method.gp.numba_kernels`; ``None`` without either."""
     if "kernels" not in _compiled:
-        _compiled["kernels"] = _load() if numba_available() else None
+        k = None
+        if numba_available():
+            k = (aot_kernels() if _backend() != "jit" else None) or jit_kernels()
+        _compiled["kernels"] = k
     return _compiled["kernels"]
+
+
+def aot_kernels():
+    """The kernels of the ahead-of-time extension ``gp_aot`` (:mod:`tracelab.method.gp.aot`)
+    when it was built from the present ``numba_kernels.py``, else ``None``."""
+    if "aot" not in _compiled:
+        _compiled["aot"] = _load_aot()
+    return _compiled["aot"]
+
+
+def _load_aot():
+    if importlib.util.find_spec("tracelab.method.gp.gp_aot") is None:
+        return None
+    try:
+        # lazy: the compiled extension (optional, built at install; loads in milliseconds)
+        import tracelab.method.gp.gp_aot as gp_aot
+    except ImportError:  # pragma: no cover - a broken build
+        return None
+    return aot_namespace(gp_aot, _SOURCE.read_bytes())
+
+
+def aot_namespace(mod, source: bytes):
+    """The kernels of a loaded ahead-of-time extension ``mod`` if it was built from the
+    kernels' source ``source`` (the bytes of ``numba_kernels.py``), else ``None``."""
+    if mod.source_digest() != source_digest(source):
+        return None
+    return SimpleNamespace(fit=mod.fit, smooth=mod.smooth, qld=mod.qld, BLOCK=int(mod.block()), NOGIL=False, kind="aot")
+
+
+def source_digest(data: bytes) -> int:
+    """The digest of the kernels' source the extension records (a positive int64)."""
+    return int(hashlib.blake2b(data, digest_size=8).hexdigest()[:15], 16)
+
+
+def jit_kernels():
+    """The JIT kernels (:mod:`tracelab.method.gp.numba_kernels`, compiled at the first use
+    on a machine, then loaded from numba's cache), or ``None`` without numba."""
+    if "jit" not in _compiled:
+        _compiled["jit"] = _load() if importlib.util.find_spec("numba") is not None else None
+    return _compiled["jit"]
 
 
 def _load():
@@ -73,10 +134,10 @@ def _f64(x):
     return x if x.flags.writeable else x.copy()
 
 
-def _run_split(fn, n_items: int, min_items: int):
+def _run_split(fn, n_items: int, min_items: int, nogil: bool = True):
     """``fn(i0, i1)`` over ``0 .. n_items`` split in contiguous ranges, one per thread when
-    there are at least ``min_items`` items per thread (the kernels release the GIL)."""
-    nt = min(n_threads(), max(1, n_items // min_items))
+    there are at least ``min_items`` items per thread (and the kernels release the GIL)."""
+    nt = min(n_threads(), max(1, n_items // min_items)) if nogil else 1
     if nt <= 1:
         fn(0, n_items)
         return
@@ -101,12 +162,13 @@ def profile_qld(bt: Batch, r, zr, icpt, slope):
     return q, logdet
 
 
-def fit_tracks(bt: Batch, K: int, smin, grid, margin, n_refine, gold):
+def fit_tracks(bt: Batch, K: int, smin, grid, margin, n_refine, gold, nk=None):
     """The optimiser of :func:`tracelab.method.gp.fit.fit` in one compiled call:
     ``(theta, sigma2, loglik)``, each ``(K * B,)``, for a batch of ``K * B`` series
     (dimension ``k`` of track ``j`` in row ``k * B + j``, all dimensions of a track sharing
-    its times and mask); ``smin`` the noise floors ``(K * B,)``."""
-    nk = compiled()
+    its times and mask); ``smin`` the noise floors ``(K * B,)``; ``nk`` the kernels
+    (default :func:`compiled`)."""
+    nk = nk or compiled()
     KB = bt.n.shape[0]
     B = KB // K
     D3 = bt.D**3
@@ -114,19 +176,20 @@ def fit_tracks(bt: Batch, K: int, smin, grid, margin, n_refine, gold):
     args = (int(B), _f64(bt.dt), _f64(bt.w), _f64(bt.zr), _f64(bt.line[0]), _f64(bt.line[1]), _f64(smin),
             _f64(bt.n), _f64(bt.D), _f64(D3), _f64(bt.n * np.log(D3)), _f64(grid), _f64(10.0**grid), KAPPA, LOG2PI,
             float(margin), int(n_refine), float(gold), theta, sigma2, loglik)
-    _run_split(lambda b0, b1: nk.fit(*args, b0, b1), (B + nk.BLOCK - 1) // nk.BLOCK, 4)
+    _run_split(lambda b0, b1: nk.fit(*args, b0, b1), (B + nk.BLOCK - 1) // nk.BLOCK, 4, getattr(nk, "NOGIL", True))
     return theta, sigma2, loglik
 
 
-def smooth_series(bt: Batch, theta, sigma2, m1, m2, pa, pb, pc, t_eval, tracks: int):
+def smooth_series(bt: Batch, theta, sigma2, m1, m2, pa, pb, pc, t_eval, tracks: int, nk=None):
     """Posterior ``out (4, tracks, K, G)`` (mean, var, vel, vel_var) at ``t_eval``
     (``(1, G)`` or ``(N, G)``, the data's clock) of ``N = K * tracks`` series (series
-    ``k * tracks + b`` at ``[:, b, k]``), and the log likelihood ``(N,)``."""
-    nk = compiled()
+    ``k * tracks + b`` at ``[:, b, k]``), and the log likelihood ``(N,)``; ``nk`` the
+    kernels (default :func:`compiled`)."""
+    nk = nk or compiled()
     N = bt.n.shape[0]
     out = np.empty((4, tracks, N // tracks, t_eval.shape[1]))
     ll = np.empty(N)
     args = (_f64(bt.s), _f64(bt.w), _f64(bt.zr), _f64(bt.zref), _f64(bt.t1), _f64(theta), _f64(sigma2), _f64(m1),
             _f64(m2), _f64(pa), _f64(pb), _f64(pc), _f64(t_eval), out, ll)
-    _run_split(lambda j0, j1: nk.smooth(*args, j0, j1), N, 128)
+    _run_split(lambda j0, j1: nk.smooth(*args, j0, j1), N, 128, getattr(nk, "NOGIL", True))
     return out, ll
