@@ -25,7 +25,7 @@ import numpy as np
 from tracelab.data.gate import Gate, load_lines
 from tracelab.errors import InputError, UsageError
 
-__all__ = ["scene_centre", "closest_approach", "auto_radius", "resolve_gate", "GATE_MARGIN", "SUPPORT_FRACTION",
+__all__ = ["scene_centre", "gaussian_smooth", "closest_approach", "auto_radius", "resolve_gate", "GATE_MARGIN", "SUPPORT_FRACTION",
            "FRAGMENT_FRACTION"]
 
 GATE_MARGIN = 1.1  #: auto gate radius = margin x largest supported closest approach
@@ -74,10 +74,7 @@ def scene_centre(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, bins: int 
     S = np.bincount(ucell, s2 / nrm, nx * ny)
     with np.errstate(divide="ignore", invalid="ignore"):
         r_ax = np.where(n > 0, np.hypot(C, S) / n, 1.0)
-    score = (n * (1.0 - r_ax)).reshape(nx, ny)
-    from scipy.ndimage import gaussian_filter  # lazy: scipy.ndimage, ~0.3 s; only gate detection needs it
-
-    score = gaussian_filter(score, 1.5)
+    score = gaussian_smooth((n * (1.0 - r_ax)).reshape(nx, ny), 1.5)
     i, j = np.unravel_index(np.argmax(score), score.shape)
     w = 3
     sub = score[max(0, i - w): i + w + 1, max(0, j - w): j + w + 1]
@@ -87,6 +84,26 @@ def scene_centre(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, bins: int 
     ci = float(np.sum(wt * gi) / np.sum(wt))
     cj = float(np.sum(wt * gj) / np.sum(wt))
     return np.array([lo[0] + (ci + 0.5) * h, lo[1] + (cj + 0.5) * h])
+
+
+def gaussian_smooth(a: np.ndarray, sigma: float, truncate: float = 4.0) -> np.ndarray:
+    """A 2-D array smoothed by a Gaussian of ``sigma`` cells (radius ``truncate`` sigma),
+    edges mirrored: the operations of ``scipy.ndimage.gaussian_filter`` in their order (the
+    symmetric taps summed in pairs, the first axis first), without importing scipy.ndimage
+    (a third of a second or more)."""
+    r = int(truncate * float(sigma) + 0.5)
+    x = np.arange(-r, r + 1)
+    w = np.exp(-0.5 / (sigma * sigma) * x**2)
+    w = w / w.sum()
+    out = np.asarray(a, dtype=np.float64)
+    for axis in (0, 1):
+        n = out.shape[axis]
+        xp = np.moveaxis(np.pad(out, [(r, r) if k == axis else (0, 0) for k in range(2)], mode="symmetric"), axis, 0)
+        acc = xp[r: r + n] * w[r]
+        for j in range(r, 0, -1):
+            acc = acc + (xp[r - j: r - j + n] + xp[r + j: r + j + n]) * w[r + j]
+        out = np.moveaxis(acc, 0, axis)
+    return np.ascontiguousarray(out)
 
 
 def closest_approach(pos: np.ndarray, valid: np.ndarray, centre) -> np.ndarray:
