@@ -67,8 +67,8 @@ class Gate:
             cross = (ra >= self.radius) & (rb < self.radius)
             # |da + f (db - da)| = R, smallest root in [0, 1]
             e = db - da
-            A = np.sum(e * e, axis=1)
-            B = 2 * np.sum(da * e, axis=1)
+            A = e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1]  # np.sum(e * e, axis=1), faster
+            B = 2 * (da[:, 0] * e[:, 0] + da[:, 1] * e[:, 1])
             C = ra**2 - self.radius**2
             disc = np.sqrt(np.maximum(B * B - 4 * A * C, 0.0))
             with np.errstate(divide="ignore", invalid="ignore"):

@@ -33,9 +33,9 @@ from tracelab.method.align.arc.path import (
     ALIGN_SPACINGS,
     EPS_FRACTION,
     Path,
+    PathSet,
     align_path,
     build_paths,
-    entry,
     follow,
     moving,
     sample,
@@ -45,6 +45,7 @@ from tracelab.method.align.online import error_sample, online_error_moment, repl
 from tracelab.method.model import ArcState, fit_model
 
 __all__ = ["freeze", "frozen_dt", "grid_length", "smooth_and_gate", "arc_settings", "track_paths", "grid_variances",
+           "interp_rows",
            "median_speed", "reconstruct", "online_error", "POST_FRACTION"]
 
 POST_FRACTION = 0.5  #: the grid is at least this share of the median path length after the gate
@@ -142,21 +143,49 @@ def grid_variances(chunks: list, where: np.ndarray, keep: np.ndarray, values: np
     """Posterior variances (K, 3, N) at the grid points of the kept tracks: x, y from the GP
     at the grid point times (``values[:, 2] + toff`` on the track's clock); t: the mean
     position variance over the squared local speed (at least a tenth of the track's median
-    speed). ``where`` (n, 2): (chunk, row) of every track."""
+    speed). ``where`` (n, 2): (chunk, row) of every track. The tracks of one chunk at once
+    (:func:`interp_rows`: ``np.interp`` of each row)."""
     K, _, N = values.shape
     var = np.zeros((K, 3, N))
-    for i, b in enumerate(keep):
-        c = chunks[where[b, 0]]
-        j = where[b, 1]
+    ck = where[keep, 0]
+    for ci in np.unique(ck):
+        c = chunks[ci]
+        i = np.flatnonzero(ck == ci)
+        j = where[keep[i], 1]
         te = c.te[j]
-        tt = np.clip(values[i, 2] + toff[i], te[0], te[-1])
-        vx = np.interp(tt, te, c.var[j, :, 0])
-        vy = np.interp(tt, te, c.var[j, :, 1])
+        tt = np.clip(values[i, 2] + toff[i, None], te[:, :1], te[:, -1:])
+        vx, vy, sx, sy = interp_rows(tt, te, [c.var[j, :, 0], c.var[j, :, 1], c.vel[j, :, 0], c.vel[j, :, 1]])
         var[i, 0], var[i, 1] = vx, vy
-        sp = np.hypot(np.interp(tt, te, c.vel[j, :, 0]), np.interp(tt, te, c.vel[j, :, 1]))
-        sp_ref = max(float(np.median(sp)), 1e-12)
-        var[i, 2] = 0.5 * (vx + vy) / np.maximum(sp, 0.1 * sp_ref) ** 2
+        sp = np.hypot(sx, sy)
+        sp_ref = np.maximum(np.median(sp, axis=1), 1e-12)
+        var[i, 2] = 0.5 * (vx + vy) / np.maximum(sp, 0.1 * sp_ref[:, None]) ** 2
     return var
+
+
+def interp_rows(x: np.ndarray, xp: np.ndarray, fps: list) -> list:
+    """``np.interp(x[r], xp[r], fp[r])`` of every row ``r`` (``x`` (m, N) within each row's
+    ``[xp[0], xp[-1]]``, ``xp`` (m, G) non-decreasing) for each ``fp`` (m, G) of ``fps``:
+    numpy's operations (the segment ``xp[j] <= x < xp[j + 1]``, ``slope * (x - xp[j]) +
+    fp[j]``, ``fp[j]`` at a knot or at the end, the other end where that is NaN)."""
+    m, G = xp.shape
+    r = np.arange(m)[:, None]
+    j = np.sum(xp[:, None, :] <= x[:, :, None], axis=2) - 1
+    j = np.clip(j, 0, G - 1)
+    j1 = np.minimum(j + 1, G - 1)
+    x0, x1 = xp[r, j], xp[r, j1]
+    at_knot = (j == G - 1) | (x0 == x)
+    out = []
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for fp in fps:
+            f0, f1 = fp[r, j], fp[r, j1]
+            slope = (f1 - f0) / (x1 - x0)
+            y = slope * (x - x0) + f0
+            bad = np.isnan(y)
+            if bad.any():
+                y2 = slope * (x - x1) + f1
+                y = np.where(bad, np.where(np.isnan(y2) & (f0 == f1), f0, y2), y)
+            out.append(np.where(at_knot, f0, y))
+    return out
 
 
 def median_speed(paths: list[Path]) -> float:
@@ -203,13 +232,8 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0,
               "dropped_never_gated": 0, "dropped_too_little_motion": 0}
     dropped = []
-    state = []
-    s_gate = np.zeros(n)
-    for b, path in enumerate(paths):
-        st, sg = entry(path, gate)
-        state.append(st)
-        s_gate[b] = sg
-    state = np.array(state)
+    pset = PathSet.of(paths)
+    state, s_gate = pset.entry(gate)
     gated = np.flatnonzero(state == "gated")
     inside = np.flatnonzero(state == "inside")
     never = np.flatnonzero(state == "never")
@@ -217,9 +241,8 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         raise UsageError(f"no track crosses the gate ({gate.kind}); use gate='first' or give entry lines")
     counts["gated"] = int(gated.size)
 
-    tv = np.zeros((gated.size, 3, N))
-    for j, b in enumerate(gated):
-        tv[j] = sample(paths[b], s_gate[b], grid.values, spacing)[0]
+    gset = pset.rows(gated)
+    tv, tvalid = gset.sample(s_gate[gated], grid.values, spacing)
     templates, tmpl_t = tv[:, :2], tv[:, 2]
 
     def match(path):
@@ -265,10 +288,9 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     is_inside = np.zeros(K, dtype=bool)
     is_passed = np.zeros(K, dtype=bool)
     toff = np.zeros(K)  # track clock = t(u) + toff
-    for b in gated:
-        i = pos_in[int(b)]
-        values[i], valid[i] = sample(paths[b], s_gate[b], grid.values, spacing)
-        toff[i] = paths[b].at(np.array([s_gate[b]]))[1][0]
+    g_rows = np.array([pos_in[int(b)] for b in gated], dtype=np.int64)
+    values[g_rows], valid[g_rows] = tv, tvalid
+    toff[g_rows] = gset.at(s_gate[gated][:, None])[1][:, 0]
     for b, (u0, order, lowc) in matched.items():
         i = pos_in[int(b)]
         path = paths[b]
@@ -295,7 +317,6 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         "gate": gate.to_dict(), "eps": eps, "spacing": spacing, "length": L, "n": N,
         "speed": speed, "gate_spec": str(cfg["gate"]), "counts": dict(counts),
     }
-    g_rows = np.array([pos_in[int(b)] for b in gated])
     E = online_error(grid, values[g_rows], var[g_rows], theta[gated], sigma2[gated], tracks.subset(gated), model_arc)
     model_arc["online_error"] = np.round(E, 8).tolist()
     extra = {

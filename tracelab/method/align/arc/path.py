@@ -26,7 +26,7 @@ import numpy as np
 
 from tracelab.data.gate import Gate
 
-__all__ = ["moving", "follow", "Path", "build_paths", "entry", "tail", "sample", "align_path", "EPS_FRACTION",
+__all__ = ["moving", "follow", "Path", "build_paths", "entry", "tail", "sample", "align_path", "PathSet", "EPS_FRACTION",
            "MOVING_CHI2", "TAIL_SPACINGS", "ALIGN_SPACINGS", "ALIGN_NEIGHBOURS"]
 
 EPS_FRACTION = 0.5  #: dead band of the path follower, as a fraction of the grid spacing
@@ -203,3 +203,128 @@ def align_path(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np
     cost = np.sum(np.where(inside, e2, tau * tau), axis=1) / inside.shape[1]
     cost = np.where(ok, cost, np.inf)
     return u0, cost
+
+
+@dataclass
+class PathSet:
+    """Many paths padded side by side (``s``, ``ta``, ``td`` (B, V), ``p`` (B, V, 2), ``nv``
+    (B,) vertices; padding repeats the last vertex): :func:`entry`, :meth:`Path.at` and
+    :func:`sample` of all of them at once, with the operations of the one-path functions
+    (the same numbers, bit for bit)."""
+
+    s: np.ndarray
+    p: np.ndarray
+    ta: np.ndarray
+    td: np.ndarray
+    nv: np.ndarray
+
+    @classmethod
+    def of(cls, paths: list[Path]) -> "PathSet":
+        nv = np.array([pt.s.shape[0] for pt in paths], dtype=np.int64)
+        B, V = len(paths), int(nv.max()) if paths else 1
+        last = np.minimum(np.arange(V)[None, :], nv[:, None] - 1)
+        s, ta, td, p = np.empty((B, V)), np.empty((B, V)), np.empty((B, V)), np.empty((B, V, 2))
+        for b, pt in enumerate(paths):
+            k = last[b]
+            s[b], ta[b], td[b], p[b] = pt.s[k], pt.ta[k], pt.td[k], pt.p[k]
+        return cls(s, p, ta, td, nv)
+
+    def rows(self, idx) -> "PathSet":
+        return PathSet(self.s[idx], self.p[idx], self.ta[idx], self.td[idx], self.nv[idx])
+
+    @property
+    def end(self) -> np.ndarray:
+        return self.s[np.arange(self.nv.shape[0]), self.nv - 1]
+
+    def at(self, u: np.ndarray):
+        """:meth:`Path.at` of every path: ``u`` (B, M) -> positions (B, M, 2), times (B, M)."""
+        B, V = self.s.shape
+        r = np.arange(B)[:, None]
+        uc = np.clip(u, self.s[:, :1], self.end[:, None])
+        valid_v = np.arange(V)[None, :] < self.nv[:, None]
+        # np.searchsorted(s, uc, side="right") of each row: the vertices at or before uc
+        cnt = np.sum((self.s[:, None, :] <= uc[:, :, None]) & valid_v[:, None, :], axis=2)
+        i = np.clip(cnt - 1, 0, np.maximum(self.nv - 2, 0)[:, None])
+        i1 = np.minimum(i + 1, V - 1)
+        ds = self.s[r, i1] - self.s[r, i]
+        f = np.where(ds > 0, (uc - self.s[r, i]) / np.where(ds > 0, ds, 1.0), 0.0)
+        p = self.p[r, i] + f[..., None] * (self.p[r, i1] - self.p[r, i])
+        tt = self.td[r, i] + f * (self.ta[r, i1] - self.td[r, i])
+        one = self.nv == 1  # a single vertex: there, at its departure time
+        if one.any():
+            p[one] = self.p[one, :1]
+            tt[one] = self.td[one, :1]
+        return p, tt
+
+    def entry(self, gate: Gate) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`entry` of every path: state (B,) ('gated' | 'inside' | 'never') and s at
+        the gate (B,) (0 inside, NaN never)."""
+        B, V = self.s.shape
+        if gate.kind == "first":
+            return np.full(B, "gated", dtype=object), np.zeros(B)
+        state = np.full(B, "never", dtype=object)
+        sg = np.full(B, np.nan)
+        ins = gate.inside(self.p[:, 0])
+        if V > 1:
+            f = gate.entry_fraction(self.p[:, :-1].reshape(-1, 2), self.p[:, 1:].reshape(-1, 2)).reshape(B, V - 1)
+            hit = np.isfinite(f) & (np.arange(V - 1)[None, :] < (self.nv - 1)[:, None])
+            any_hit = hit.any(axis=1) & ~ins
+            i = np.argmax(hit, axis=1)
+            r = np.arange(B)
+            fi = f[r, i]
+            sg = np.where(any_hit, self.s[r, i] + fi * (self.s[r, np.minimum(i + 1, V - 1)] - self.s[r, i]), sg)
+            state[any_hit] = "gated"
+        state[ins] = "inside"
+        sg[ins] = 0.0
+        return state, sg
+
+    def tail(self, spacing: float):
+        """:func:`tail` of every path: final headings (B, 2) and speeds (B,)."""
+        B, V = self.s.shape
+        s_end = self.end
+        back = np.minimum(TAIL_SPACINGS * spacing, s_end - self.s[:, 0])
+        pp, tt = self.at(np.stack([s_end - back, s_end], axis=1))
+        d = pp[:, 1] - pp[:, 0]
+        n = np.hypot(d[:, 0], d[:, 1])
+        med = np.full(B, np.nan)  # np.median of each path's segment speeds (NaN: none)
+        if V > 1:
+            seg = np.diff(self.s, axis=1)
+            dt = self.ta[:, 1:] - self.td[:, :-1]
+            use = (dt > 0) & (np.arange(V - 1)[None, :] < (self.nv - 1)[:, None])
+            sp = np.sort(np.where(use, seg / np.where(use, dt, 1.0), np.inf), axis=1)
+            c = use.sum(axis=1)
+            r = np.arange(B)
+            lo, hi = sp[r, np.maximum(c - 1, 0) // 2], sp[r, np.minimum(c // 2, V - 2)]
+            med = np.where(c > 0, np.where(c % 2 == 1, lo, (lo + hi) / 2.0), np.nan)
+        t0, t1 = tt[:, 0], tt[:, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v = np.where(t1 > t0, back / (t1 - t0), med)
+        v = np.where(np.isfinite(med) & (0.5 * med > v), 0.5 * med, v)  # max(v, 0.5 med)
+        moved = n > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h = np.where(moved[:, None], d / np.where(moved, n, 1.0)[:, None], 0.0)
+        return h, np.where(moved, v, np.nan)
+
+    def sample(self, s0: np.ndarray, grid: np.ndarray, spacing: float):
+        """:func:`sample` of every path at its own ``s0`` (B,): x, y, t (B, 3, N) and valid (B, N)."""
+        u = s0[:, None] + grid[None, :]
+        p, tt = self.at(u)
+        tg = self.at(s0[:, None])[1][:, 0]
+        s_end = self.end
+        valid = u <= s_end[:, None] + 1e-9
+        short = np.flatnonzero(~valid.all(axis=1))
+        if short.size:
+            sub = self.rows(short)
+            h, v = sub.tail(spacing)
+            last = sub.nv - 1
+            r = np.arange(short.size)
+            extra = u[short] - s_end[short, None]
+            inv = ~valid[short]
+            pe = sub.p[r, last][:, None, :] + extra[..., None] * h[:, None, :]
+            tend = sub.ta[r, last]
+            good = np.isfinite(v) & (v > 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                te = np.where(good[:, None], tend[:, None] + extra / np.where(good, v, 1.0)[:, None], tend[:, None])
+            p[short] = np.where(inv[..., None], pe, p[short])
+            tt[short] = np.where(inv, te, tt[short])
+        return np.stack([p[..., 0], p[..., 1], tt - tg[:, None]], axis=1), valid

@@ -1,0 +1,87 @@
+"""The batched path operations of the arc alignment (PathSet, interp_rows) give bit for
+bit the numbers of the one-path functions they replace (entry, Path.at, tail, sample,
+np.interp), on ragged random paths with waits, single-vertex paths and every gate kind."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tracelab.data.gate import Gate
+from tracelab.method.align.arc.offline import interp_rows
+from tracelab.method.align.arc.path import Path, PathSet, entry, sample, tail
+
+
+def _paths(rng, n=60):
+    out = []
+    for b in range(n):
+        m = 1 if b % 17 == 0 else int(rng.integers(2, 40))
+        step = rng.uniform(0.0, 2.0, m) * (rng.random(m) > 0.1)  # some zero-length steps
+        step[0] = 0.0
+        s = np.cumsum(step)
+        ang = np.cumsum(rng.normal(0, 0.2, m)) + rng.uniform(0, 2 * np.pi)
+        p = np.stack([np.cumsum(step * np.cos(ang)), np.cumsum(step * np.sin(ang))], axis=1) + rng.uniform(-20, 20, 2)
+        ta = np.cumsum(rng.uniform(0.05, 0.5, m))
+        td = ta + rng.uniform(0, 1.0, m) * (rng.random(m) < 0.3)  # waits at some vertices
+        if b % 11 == 0:
+            ta = np.full(m, ta[0])  # no time passes: no segment speed
+            td = ta.copy()
+        out.append(Path(s, p, ta, td))
+    return out
+
+
+GATES = [Gate("circle", (0.0, 0.0), 8.0), Gate("first"),
+         Gate("lines", (0.0, 0.0), 10.0, (((-10.0, -10.0), (-10.0, 10.0)), ((10.0, 10.0), (10.0, -10.0)),
+                                          ((-10.0, 10.0), (10.0, 10.0)), ((10.0, -10.0), (-10.0, -10.0))))]
+
+
+@pytest.mark.parametrize("gate", GATES, ids=[g.kind for g in GATES])
+def test_pathset_entry_is_entry(gate):
+    paths = _paths(np.random.default_rng(1))
+    state, sg = PathSet.of(paths).entry(gate)
+    ref = [entry(p, gate) for p in paths]
+    assert list(state) == [r[0] for r in ref]
+    np.testing.assert_array_equal(sg, np.array([r[1] for r in ref]))
+    if gate.kind != "first":
+        assert {"gated", "inside", "never"} <= set(state)
+
+
+def test_pathset_at_tail_sample_are_the_one_path_functions():
+    rng = np.random.default_rng(2)
+    paths = _paths(rng)
+    ps = PathSet.of(paths)
+    u = rng.uniform(-3, 60, (len(paths), 25))
+    p, t = ps.at(u)
+    for b, pt in enumerate(paths):
+        pr, tr = pt.at(u[b])
+        np.testing.assert_array_equal(p[b], pr)
+        np.testing.assert_array_equal(t[b], tr)
+    spacing = 1.3
+    h, v = ps.tail(spacing)
+    for b, pt in enumerate(paths):
+        hr, vr = tail(pt, 0.0, spacing)
+        np.testing.assert_array_equal(h[b], hr)
+        np.testing.assert_array_equal(v[b], vr)
+    grid = np.linspace(0.0, 50.0, 40)
+    s0 = rng.uniform(-5, 10, len(paths))
+    vals, valid = ps.sample(s0, grid, spacing)
+    assert not valid.all() and valid.any()
+    for b, pt in enumerate(paths):
+        vr, dr = sample(pt, s0[b], grid, spacing)
+        np.testing.assert_array_equal(vals[b], vr)
+        np.testing.assert_array_equal(valid[b], dr)
+
+
+def test_interp_rows_is_np_interp():
+    rng = np.random.default_rng(3)
+    m, G = 30, 50
+    xp = np.sort(rng.uniform(0, 10, (m, G)), axis=1)
+    xp[:, -5:] = xp[:, -6:-5]  # padding repeats the last time
+    xp[::4, 10] = xp[::4, 9]  # a repeated knot
+    x = rng.uniform(xp[:, :1], xp[:, -1:], (m, 70))
+    x[:, 0], x[:, 1], x[:, 2] = xp[:, 0], xp[:, -1], xp[:, 20]  # both ends, a knot
+    fps = [rng.normal(0, 1, (m, G)), rng.exponential(1, (m, G))]
+    got = interp_rows(x, xp, fps)
+    for k, fp in enumerate(fps):
+        for r in range(m):
+            np.testing.assert_array_equal(got[k][r], np.interp(x[r], xp[r], fp[r]))
