@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 
 from tracelab.cli.commands import HELP
@@ -75,7 +76,28 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return p
 
 
+class _PandasAbsent:
+    """A meta-path finder that reports pandas missing (see :func:`main`)."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ModuleNotFoundError("pandas is not used by the tracelab command line", name=name)
+        return None
+
+
+def _without_pandas() -> None:
+    """pyarrow imports pandas (0.2-0.7 s) at its first array or table whenever pandas is
+    installed, only for its pandas conversions, which no command uses: the command-line
+    process (``main()`` from the console script or ``python -m tracelab``, not a caller that
+    passes ``argv``) declares pandas absent, unless already imported or
+    ``TRACELAB_ALLOW_PANDAS=1`` (issue 15)."""
+    if "pandas" not in sys.modules and os.environ.get("TRACELAB_ALLOW_PANDAS", "") != "1":
+        sys.meta_path.insert(0, _PandasAbsent())
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        _without_pandas()
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     if args.command is None:
