@@ -178,9 +178,12 @@ def table_meta(path) -> tuple[str | None, dict]:
 
 
 # --------------------------------------------------------------------------- helpers
-def _str(a) -> pa.Array:
+def _str(a, take=None) -> pa.Array:
+    """A string array of ``a`` (``a[take]`` when ``take`` is given: the few distinct values
+    converted once, then gathered, instead of converting every repeated string)."""
     a = np.asarray(a, dtype=object)
-    return pa.array(a, pa.string()) if a.size else pa.array([], pa.string())
+    arr = pa.array(a, pa.string()) if a.size else pa.array([], pa.string())
+    return arr if take is None else arr.take(pa.array(np.asarray(take, dtype=np.int64)))
 
 
 def _np_str(col) -> np.ndarray:
@@ -209,9 +212,9 @@ def tracks_to_table(tracks, split: np.ndarray | None = None) -> pa.Table:
     rt = tracks.row_track()
     split = np.full(len(tracks), "train", dtype=object) if split is None else np.asarray(split, dtype=object)
     return pa.table({
-        "source": _str(tracks.source[rt]),
-        "track_id": _str(tracks.track_id[rt]),
-        "split": _str(split[rt]),
+        "source": _str(tracks.source, rt),
+        "track_id": _str(tracks.track_id, rt),
+        "split": _str(split, rt),
         "t": pa.array(tracks.t, pa.float64()),
         "x": pa.array(tracks.x, pa.float64()),
         "y": pa.array(tracks.y, pa.float64()),
@@ -251,10 +254,11 @@ def trajectories_to_table(traj, split: np.ndarray | None = None) -> pa.Table:
         raise ValueError(f"dimension name {gc!r} collides with the grid column")
     rep = lambda a: np.repeat(np.asarray(a), N)  # noqa: E731
     split = np.full(B, "train", dtype=object) if split is None else np.asarray(split, dtype=object)
+    rows = np.repeat(np.arange(B), N)
     cols = {
-        "source": _str(rep(traj.source)) if B else _str([]),
-        "track_id": _str(rep(traj.track_id)) if B else _str([]),
-        "split": _str(rep(split)) if B else _str([]),
+        "source": _str(traj.source, rows) if B else _str([]),
+        "track_id": _str(traj.track_id, rows) if B else _str([]),
+        "split": _str(split, rows) if B else _str([]),
         "i": pa.array(np.tile(np.arange(N, dtype=np.int32), B), pa.int32()),
         gc: pa.array(np.tile(traj.grid.values, B), pa.float64()),
     }
