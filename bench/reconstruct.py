@@ -195,10 +195,24 @@ def main(argv=None):
     t0 = time.perf_counter()
     reconstruct(tracks, grid)
     cold = time.perf_counter() - t0
+    kinds = {}  # the compiled kernels: ahead of time (one thread) and JIT (threads)
+    if default == "numba":
+        kinds = {k: kernels.select(k) for k in ("aot", "jit")}
+        kinds = {k: v for k, v in kinds.items() if v is not None}
+        kernels.select(None)
+    compiled_kind = getattr(kernels.compiled(), "kind", "jit") if default == "numba" else "numpy"
+
+    def run_kinds():
+        for k in kinds:
+            kernels.select(k)
+            run_tracelab("numba", key=f"numba {k}")
+            if k == "jit":
+                run_tracelab("numba", threads=1, key="numba jit, 1 thread")
+        kernels.select(None)
+
     for be in backends:
         rec = run_tracelab(be)
-    if default == "numba":
-        run_tracelab("numba", threads=1, key="numba, 1 thread")
+    run_kinds()
 
     # sklearn on a random subset, scaled linearly
     rng = np.random.default_rng(a.seed + 1)
@@ -218,9 +232,9 @@ def main(argv=None):
         sk_sub = time.perf_counter() - t0
     sk_all = sk_sub * B / len(sub)
     rec = run_tracelab(default)  # again after sklearn: the machine may be shared
-    if default == "numba":
-        run_tracelab("numba", threads=1, key="numba, 1 thread")
-    print(f"tracelab first call in this process ({default} backend, includes loading numba's cache): {cold * 1e3:.1f} ms")
+    run_kinds()
+    print(f"tracelab first call in this process ({default} backend, {compiled_kind} kernels; includes loading them): "
+          f"{cold * 1e3:.1f} ms")
     for be in runs:
         ts = np.array(runs[be])
         print(f"tracelab fit+smooth, {B} tracks x 2 dims ({2 * B} series), {be} backend: median {np.median(ts) * 1e3:.1f} ms, "
@@ -241,11 +255,14 @@ def main(argv=None):
     print(f"  {'figure':<44} {'measured':>10} {'target':>10}  baseline (same run)")
     row = "  {:<44} {:>10} {:>10}  {}"
     base = f"numpy backend {np.median(runs['numpy']) * 1e3:.1f} ms"
-    if "numba, 1 thread" in runs:
-        base += f", numba 1 thread {np.median(runs['numba, 1 thread']) * 1e3:.1f} ms"
     ok1 = tl <= 0.010
-    print(row.format(f"fit + smooth, {B} tracks x 2 dims ({default})", f"{tl * 1e3:.1f} ms", "<= 10 ms", base)
-          + ("" if ok1 else "  MISS"))
+    print(row.format(f"fit + smooth, {B} tracks x 2 dims ({default}, {compiled_kind})", f"{tl * 1e3:.1f} ms", "<= 10 ms",
+                     base) + ("" if ok1 else "  MISS"))
+    for key in ("numba aot", "numba jit", "numba jit, 1 thread"):
+        if key in runs:
+            m = float(np.median(runs[key]))
+            print(row.format(f"  the same, {key[6:]} kernels", f"{m * 1e3:.1f} ms", "<= 10 ms", base)
+                  + ("" if m <= 0.010 else "  MISS"))
     ok2 = sk_x >= 1000
     print(row.format("speed-up over scikit-learn", f"{sk_x:.0f}x", ">= 1000x", f"scikit-learn {sk_all:.2f} s (scaled)")
           + ("" if ok2 else "  MISS"))

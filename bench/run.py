@@ -147,34 +147,37 @@ def cold_cluster(work, repeat):
     return med, {w: float(np.median(v)) for w, v in cpu.items()}, ks
 
 
-def fresh_install(work, mode, sample):
-    """(first run s, second run s, install s) of ``tracelab run`` after ``pip install`` of
-    the repository into a new virtual environment."""
+def fresh_install(work, mode, sample, root=ROOT, tag=""):
+    """(first run s, second run s, install s, [CPU s of each run]) of ``tracelab run`` after ``pip install`` of
+    the repository ``root`` into a new virtual environment (``tag`` names its directory)."""
     import shutil
 
-    venv = work / f"venv-{mode}"
+    venv = work / f"venv-{mode}{tag}"
     if venv.exists():
         shutil.rmtree(venv)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "venv", *(["--system-site-packages"] if mode == "shared" else []), str(venv)],
                    check=True)
     py = venv / "bin" / "python"
-    pip = [str(py), "-m", "pip", "install", "-q", *(["--no-deps"] if mode == "shared" else []), str(ROOT)]
+    pip = [str(py), "-m", "pip", "install", "-q", *(["--no-deps"] if mode == "shared" else []), str(root)]
     subprocess.run(pip, check=True, cwd=work)
     install = time.perf_counter() - t0
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "NUMBA_CACHE_DIR", "TRACELAB_DEBUG_HOOK")}
-    walls = []
+    walls, cpus = [], []
     for i in (1, 2):
-        S = work / f"session-venv-{mode}-{i}"
+        S = work / f"session-venv-{mode}{tag}-{i}"
         if S.exists():
             shutil.rmtree(S)
         args = [str(py), "-m", "tracelab", "run", *([str(sample)] if sample else []), "--session", str(S), "--json"]
         t0 = time.perf_counter()
-        p = subprocess.run(args, cwd=work, env=env, capture_output=True, text=True)
+        p = subprocess.Popen(args, cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        err = p.stderr.read()
+        _, status, ru = os.wait4(p.pid, 0)
         walls.append(time.perf_counter() - t0)
-        if p.returncode != 0:
-            raise SystemExit(f"fresh-install run failed ({p.returncode}):\n{p.stderr[-3000:]}")
-    return walls[0], walls[1], install
+        cpus.append(ru.ru_utime + ru.ru_stime)
+        if os.waitstatus_to_exitcode(status) != 0:
+            raise SystemExit(f"fresh-install run failed:\n{err.decode()[-3000:]}")
+    return walls[0], walls[1], install, cpus
 
 
 def main(argv=None) -> int:
@@ -184,6 +187,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="fresh-process repeats (medians)")
     ap.add_argument("--fresh-install", choices=("shared", "empty"), default=None,
                     help="also time the first run after pip install into a new virtual environment")
+    ap.add_argument("--fresh-baseline", default=None, metavar="REPO",
+                    help="with --fresh-install: also install this other checkout (e.g. the main branch) the same way, "
+                         "as the baseline of the same run")
     ap.add_argument("--skip-large", action="store_true", help="skip the 10,000-track memory run")
     a = ap.parse_args(argv)
     work = Path(a.keep or tempfile.mkdtemp(prefix="tracelab-bench-"))
@@ -236,10 +242,15 @@ def main(argv=None) -> int:
           f"scikit-learn {cpu['sklearn']:.2f} s")
 
     if a.fresh_install:
-        first, second, install = fresh_install(work, a.fresh_install, sample)
+        first, second, install, cpus = fresh_install(work, a.fresh_install, sample)
+        base = f" (CPU {cpus[0]:.2f} s / {cpus[1]:.2f} s)"
+        if a.fresh_baseline:
+            b1, b2, bi, bc = fresh_install(work, a.fresh_install, sample, root=Path(a.fresh_baseline), tag="-baseline")
+            base += (f"; {a.fresh_baseline} installed the same way: first run {b1:.2f} s (CPU {bc[0]:.2f} s), "
+                     f"second {b2:.2f} s (CPU {bc[1]:.2f} s)")
         print(f"\nfresh install ({a.fresh_install} virtual environment, pip install took {install:.0f} s):")
         ok.append(row("first run after a fresh install (wall)", first, 3.0, "s",
-                      baseline=f"second run of that install {second:.2f} s, dev tree cold {cold:.2f} s"))
+                      baseline=f"second run of that install {second:.2f} s, dev tree cold {cold:.2f} s" + base))
 
     if a.skip_large:
         print(f"\n{sum(ok)} of {len(ok)} targets met")

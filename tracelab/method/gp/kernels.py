@@ -31,7 +31,7 @@ import numpy as np
 
 from tracelab.method.gp.batch import KAPPA, LOG2PI, Batch
 
-__all__ = ["aot_kernels", "compiled", "fit_tracks", "jit_kernels", "n_threads", "numba_available", "profile_qld",
+__all__ = ["aot_kernels", "compiled", "select", "fit_tracks", "jit_kernels", "n_threads", "numba_available", "profile_qld",
            "smooth_series", "source_digest", "aot_namespace"]
 
 _SOURCE = Path(__file__).with_name("numba_kernels.py")
@@ -63,6 +63,17 @@ def compiled():
             k = (aot_kernels() if _backend() != "jit" else None) or jit_kernels()
         _compiled["kernels"] = k
     return _compiled["kernels"]
+
+
+def select(kind: str | None = None):
+    """Choose the compiled kernels for this process: ``"aot"`` or ``"jit"`` (``None``: as at
+    start-up, see :func:`compiled`); returns them (``None`` if that kind is unavailable)."""
+    if kind not in (None, "aot", "jit"):
+        raise ValueError(f"unknown kernels {kind!r}")
+    _compiled.pop("kernels", None)
+    if kind is not None:
+        _compiled["kernels"] = aot_kernels() if kind == "aot" else jit_kernels()
+    return compiled()
 
 
 def aot_kernels():
