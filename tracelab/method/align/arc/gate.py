@@ -25,7 +25,7 @@ import numpy as np
 from tracelab.data.gate import Gate, load_lines
 from tracelab.errors import InputError, UsageError
 
-__all__ = ["scene_centre", "gaussian_smooth", "closest_approach", "auto_radius", "resolve_gate", "GATE_MARGIN", "SUPPORT_FRACTION",
+__all__ = ["scene_centre", "gaussian_smooth", "used_width", "closest_approach", "auto_radius", "resolve_gate", "GATE_MARGIN", "SUPPORT_FRACTION",
            "FRAGMENT_FRACTION"]
 
 GATE_MARGIN = 1.1  #: auto gate radius = margin x largest supported closest approach
@@ -128,6 +128,12 @@ def auto_radius(d: np.ndarray, margin: float = GATE_MARGIN, support: float = SUP
     return float(margin * scale)
 
 
+def used_width(valid: np.ndarray) -> int:
+    """Columns of a padded (B, G) mask up to the last True of any row (at least 1)."""
+    cols = np.flatnonzero(valid.any(axis=0))
+    return int(cols[-1]) + 1 if cols.size else 1
+
+
 def resolve_gate(spec: str, pos, vel, valid, radius: float | None = None) -> tuple[Gate, np.ndarray | None]:
     """Gate from a spec (``"auto"``, ``"first"`` or a JSON path) and the smoothed paths.
     Returns the gate and, for the auto circle, the per-track closest approach. The auto
@@ -142,8 +148,9 @@ def resolve_gate(spec: str, pos, vel, valid, radius: float | None = None) -> tup
         except (json.JSONDecodeError, KeyError, TypeError, ValueError):
             raise UsageError(f"gate {spec[:60]!r} is not a gate description (JSON with kind, centre, radius, lines)") from None
     if spec == "auto":
-        c = scene_centre(pos, vel, valid)
-        d = closest_approach(pos, valid, c)
+        w = used_width(valid)  # the padding columns beyond every track's last point change nothing
+        c = scene_centre(pos[:, :w], vel[:, :w], valid[:, :w])
+        d = closest_approach(pos[:, :w], valid[:, :w], c)
         step = np.where(valid[:, 1:] & valid[:, :-1], np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1)), 0.0)
         plen = step.sum(axis=1)
         full = plen >= FRAGMENT_FRACTION * np.median(plen)

@@ -26,7 +26,7 @@ from tracelab.data.gate import Gate
 from tracelab.data.grid import Grid
 from tracelab.data.trajectories import Trajectories, online_hyper
 from tracelab.errors import UsageError
-from tracelab.method.align.arc.gate import resolve_gate
+from tracelab.method.align.arc.gate import resolve_gate, used_width
 from tracelab.method.align.arc.online import ArcClassifier
 from tracelab.method.align.arc.path import (
     ALIGN_NEIGHBOURS,
@@ -96,7 +96,9 @@ def grid_length(cfg: dict, gate: Gate, pos, ok) -> float:
     if gate.kind == "first":
         return float(np.median(np.sum(step, axis=1)))
     L = float(cfg["arc_factor"]) * float(gate.radius)
-    inside = gate.inside(pos.reshape(-1, 2)).reshape(pos.shape[:2]) & ok
+    w = used_width(ok)  # only the columns some track reaches (the sums below keep the full width)
+    inside = np.zeros(ok.shape, dtype=bool)
+    inside[:, :w] = gate.inside(pos[:, :w].reshape(-1, 2)).reshape(pos.shape[0], w) & ok[:, :w]
     enters = inside.any(axis=1)
     if enters.any():
         first = np.argmax(inside, axis=1)
