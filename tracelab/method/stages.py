@@ -42,9 +42,12 @@ def preprocess(det: Detections, p: Params) -> tuple[Tracks, Report]:
     return prepare(det, nonfinite=p.nonfinite, horizon=horizon, min_duration=p.min_duration, max_duration=p.max_duration)
 
 
-def reconstruct(tracks: Tracks, p: Params, hyper: tuple[np.ndarray, np.ndarray] | None = None) -> Trajectories:
-    """Batched GP reconstruction of every track onto the model grid (Problem 1)."""
-    return align.get(p).reconstruct(tracks, p, hyper=hyper)
+def reconstruct(tracks: Tracks, p: Params, hyper: tuple[np.ndarray, np.ndarray] | None = None,
+                model_extras: bool = True) -> Trajectories:
+    """Batched GP reconstruction of every track onto the model grid (Problem 1).
+    ``model_extras`` False: a batch after the first of one reconstruction, whose per-run
+    extras (arc: the online error, counts) :meth:`Trajectories.concat` drops anyway."""
+    return align.get(p).reconstruct(tracks, p, hyper=hyper, model_extras=model_extras)
 
 
 def cluster_tracks(traj: Trajectories, p: Params) -> ClusterResult:

@@ -70,8 +70,9 @@ def reconstruct(tracks: Tracks, p: Params, *, gate_from: Tracks | None = None, c
         p = align.get(p).freeze(gate_from, p)
     advance = advance or _noop
     parts = []
-    for idx in batches(len(tracks), chunk):
-        parts.append(stages.reconstruct(tracks.subset(idx), p))
+    for k, idx in enumerate(batches(len(tracks), chunk)):
+        # Trajectories.concat keeps the first batch's per-run extras: the others skip them
+        parts.append(stages.reconstruct(tracks.subset(idx), p, model_extras=k == 0))
         advance(idx.size)
     return Trajectories.concat(parts) if len(parts) > 1 else parts[0]
 

@@ -71,8 +71,9 @@ class Alignment(ABC):
         return np.zeros(0, dtype=np.int64)
 
     @abstractmethod
-    def reconstruct(self, tracks: Tracks, p: Params, hyper=None) -> Trajectories:
-        """Batched reconstruction of every track onto the model grid (Problem 1)."""
+    def reconstruct(self, tracks: Tracks, p: Params, hyper=None, model_extras: bool = True) -> Trajectories:
+        """Batched reconstruction of every track onto the model grid (Problem 1);
+        ``model_extras`` False may skip what only the first batch's trajectories keep."""
 
     @abstractmethod
     def online_error(self, traj: Trajectories, tracks: Tracks | None, p0: np.ndarray, seed: int = 0) -> np.ndarray | None:

@@ -129,8 +129,8 @@ class ArcAlignment(Alignment):
     def freeze_sample(self, n: int) -> np.ndarray:
         return freeze_sample(n)
 
-    def reconstruct(self, tracks: Tracks, p: Params, hyper=None) -> Trajectories:
-        return reconstruct(tracks, p, hyper=hyper)
+    def reconstruct(self, tracks: Tracks, p: Params, hyper=None, model_extras: bool = True) -> Trajectories:
+        return reconstruct(tracks, p, hyper=hyper, with_online_error=model_extras)
 
     def online_error(self, traj: Trajectories, tracks: Tracks | None, p0: np.ndarray, seed: int = 0) -> None:
         return None

@@ -201,7 +201,7 @@ def median_speed(paths: list[Path]) -> float:
     return float(np.median(med_speed)) if med_speed else 1.0
 
 
-def reconstruct(tracks: Tracks, p, hyper=None):
+def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
     """Tracks -> :class:`tracelab.data.trajectories.Trajectories` on the arc-length grid (module
     docstring). ``traj.extra``: ``model_arc`` (gate and follower settings, stored in the
     model; with ``online_error``, the covariance the online classifier adds), ``arc_counts``
@@ -212,7 +212,8 @@ def reconstruct(tracks: Tracks, p, hyper=None):
     ``arc_low_confidence`` (bool), ``arc_closest_approach`` (auto circle only).
 
     The returned trajectories contain only the tracks kept: ``track_id`` / ``source`` say
-    which."""
+    which. ``with_online_error`` False: ``model_arc`` without ``online_error`` (no replay; a batch after the
+    first, whose model extras :meth:`Trajectories.concat` drops)."""
     cfg = arc_settings(p)
     n = len(tracks)
     if n == 0:
@@ -319,8 +320,9 @@ def reconstruct(tracks: Tracks, p, hyper=None):
         "gate": gate.to_dict(), "eps": eps, "spacing": spacing, "length": L, "n": N,
         "speed": speed, "gate_spec": str(cfg["gate"]), "counts": dict(counts),
     }
-    E = online_error(grid, values[g_rows], var[g_rows], theta[gated], sigma2[gated], tracks.subset(gated), model_arc)
-    model_arc["online_error"] = np.round(E, 8).tolist()
+    if with_online_error:
+        E = online_error(grid, values[g_rows], var[g_rows], theta[gated], sigma2[gated], tracks.subset(gated), model_arc)
+        model_arc["online_error"] = np.round(E, 8).tolist()
     extra = {
         "model_arc": model_arc,
         "arc_counts": counts,
