@@ -76,3 +76,18 @@ def test_padded_layout():
 def test_length_mismatch_is_an_input_error():
     with pytest.raises(InputError):
         Detections.from_arrays([0, 1, 2], ["a"] * 3, [0, 1], [0, 1, 2])
+
+
+def test_track_keys_are_the_ranks_of_the_joined_key_strings():
+    """track_keys (hashing the distinct pairs) gives numpy's ranks of source + "\\x1f" +
+    track_id, edge cases included: trailing NULs (numpy strips them), the separator inside
+    a field, an int beside its string, empty strings."""
+    rng = np.random.default_rng(5)
+    tid = np.array(["a", "a\x00", "b\x1fc", "b", 1, "1", "", "x"] * 3 + [f"v{i}" for i in rng.integers(0, 50, 300)],
+                   dtype=object)
+    src = np.array(["s", "s", "s", "s\x1fb", "s", "s", "", "s\x00"] * 3 + [f"l{i}" for i in rng.integers(0, 3, 300)],
+                   dtype=object)
+    det = Detections(np.zeros(tid.size), tid, np.zeros(tid.size), np.zeros(tid.size), src)
+    key = np.char.add(np.char.add(src.astype(str), "\x1f"), tid.astype(str))
+    np.testing.assert_array_equal(det.track_keys(), np.unique(key, return_inverse=True)[1])
+    assert Detections(np.zeros(0), tid[:0], np.zeros(0), np.zeros(0), src[:0]).track_keys().shape == (0,)

@@ -96,10 +96,19 @@ class Detections:
         return Detections(self.t[idx], self.track_id[idx], self.x[idx], self.y[idx], self.source[idx])
 
     def track_keys(self) -> np.ndarray:
-        """Integer code per row identifying its (source, track_id) track."""
-        key = np.char.add(np.char.add(self.source.astype(str), "\x1f"), self.track_id.astype(str))
-        _, codes = np.unique(key, return_inverse=True)
-        return codes
+        """Integer code per row identifying its (source, track_id) track: the rank of the
+        string ``source + "\\x1f" + track_id`` among the distinct ones (numpy's string
+        conversion and order). The distinct (source, track_id) pairs are found by hashing,
+        so only they are converted and sorted (not every row's key)."""
+        if len(self) == 0:
+            return np.zeros(0, dtype=np.int64)
+        cs, us = _factorize(self.source)
+        ct, ut = _factorize(self.track_id)
+        pair = cs * np.int64(len(ut)) + ct
+        upair, inv = np.unique(pair, return_inverse=True)
+        key = np.char.add(np.char.add(us[upair // len(ut)].astype(str), "\x1f"), ut[upair % len(ut)].astype(str))
+        _, rank = np.unique(key, return_inverse=True)
+        return rank[inv.reshape(-1)]
 
     def n_tracks(self) -> int:
         return int(np.unique(self.track_keys()).shape[0]) if len(self) else 0
@@ -132,6 +141,15 @@ class Report:
             "counts": dict(sorted(self.counts.items())),
             "dropped": [{"source": s, "track_id": i, "reason": r} for s, i, r in self.dropped],
         }
+
+
+def _factorize(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(codes, uniques)`` of a 1-D array by hashing (first-seen order): ``uniques[codes] == a``."""
+    seen: dict = {}
+    codes = np.fromiter((seen.setdefault(v, len(seen)) for v in a.tolist()), dtype=np.int64, count=a.shape[0])
+    uniq = np.empty(len(seen), dtype=object)
+    uniq[:] = list(seen)
+    return codes, uniq
 
 
 def _describe(source: str, track_id: str) -> str:
