@@ -145,10 +145,11 @@ class Report:
 
 def _factorize(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(codes, uniques)`` of a 1-D array by hashing (first-seen order): ``uniques[codes] == a``."""
-    seen: dict = {}
-    codes = np.fromiter((seen.setdefault(v, len(seen)) for v in a.tolist()), dtype=np.int64, count=a.shape[0])
-    uniq = np.empty(len(seen), dtype=object)
-    uniq[:] = list(seen)
+    values = a.tolist()
+    index = {v: i for i, v in enumerate(dict.fromkeys(values))}
+    codes = np.fromiter(map(index.__getitem__, values), dtype=np.int64, count=len(values))
+    uniq = np.empty(len(index), dtype=object)
+    uniq[:] = list(index)
     return codes, uniq
 
 
