@@ -222,19 +222,29 @@ def tracks_to_table(tracks, split: np.ndarray | None = None) -> pa.Table:
     })
 
 
+def _arrow_runs(a: pa.ChunkedArray, b: pa.ChunkedArray) -> np.ndarray:
+    """:func:`_runs` of two Arrow string columns, compared in Arrow (no Python strings)."""
+    n = len(a)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    change = pc.or_(pc.not_equal(a.slice(1), a.slice(0, n - 1)), pc.not_equal(b.slice(1), b.slice(0, n - 1)))
+    ch = np.asarray(change.to_numpy(zero_copy_only=False), dtype=bool)
+    return np.concatenate([[0], np.flatnonzero(ch) + 1]).astype(np.int64)
+
+
 def tracks_from_table(tbl: pa.Table):
-    """``(Tracks, split)`` from a ``tracks/1`` table (track order preserved)."""
-    source = _np_str(tbl.column("source"))
-    tid = _np_str(tbl.column("track_id"))
-    starts = _runs(source, tid)
-    offsets = np.append(starts, source.shape[0]).astype(np.int64)
+    """``(Tracks, split)`` from a ``tracks/1`` table (track order preserved); the string
+    columns are compared in Arrow and only each track's first row converted."""
+    scol, tcol = tbl.column("source"), tbl.column("track_id")
+    starts = _arrow_runs(scol, tcol)
+    first = pa.array(starts, pa.int64())
+    offsets = np.append(starts, len(scol)).astype(np.int64)
     t0 = _np(tbl.column("t0"))
-    split = _np_str(tbl.column("split"))
     tracks = Tracks(
         _np(tbl.column("t")), _np(tbl.column("x")), _np(tbl.column("y")), offsets,
-        source[starts], tid[starts], t0[starts] if starts.size else np.zeros(0),
+        _np_str(scol.take(first)), _np_str(tcol.take(first)), t0[starts] if starts.size else np.zeros(0),
     )
-    return tracks, split[starts]
+    return tracks, _np_str(tbl.column("split").take(first))
 
 
 # --------------------------------------------------------------------------- trajectories
