@@ -113,8 +113,13 @@ def smooth_and_gate(tracks: Tracks, cfg: dict, hyper=None, dt: float | None = No
     their fine time grids (chunks), the gate, the closest approaches to an auto circle's
     centre (else None) and the grid length."""
     chunks = smooth(tracks, hyper, dt=dt)
+    spec = cfg["gate"]
+    if cfg["arc_length"] is not None and isinstance(spec, str) and spec.lstrip().startswith("{"):
+        # gate and length frozen (see freeze): neither needs the decimated paths
+        gate, dmin = resolve_gate(spec, None, None, None, cfg["gate_radius"])
+        return chunks, gate, dmin, float(cfg["arc_length"])
     pos, vel, ok = decimated(chunks, len(tracks))
-    gate, dmin = resolve_gate(cfg["gate"], pos, vel, ok, cfg["gate_radius"])
+    gate, dmin = resolve_gate(spec, pos, vel, ok, cfg["gate_radius"])
     return chunks, gate, dmin, grid_length(cfg, gate, pos, ok)
 
 
