@@ -169,7 +169,7 @@ def main(argv=None):
     # tracelab: all tracks, both dimensions; both backends (numba kernels, numpy fallback)
     backends = ["numpy"] + (["numba"] if ss.NUMBA_AVAILABLE else [])
     default = ss.BACKEND
-    runs = {}
+    runs, cpu = {}, {}  # wall and CPU (process_time: all threads) seconds per call
 
     def run_tracelab(backend, threads=None, key=None):
         ss.BACKEND = backend
@@ -177,11 +177,12 @@ def main(argv=None):
         if threads is not None:
             os.environ["TRACELAB_THREADS"] = str(threads)
         try:
-            out, ts = None, []
+            out, ts, cs = None, [], []
             for _ in range(a.repeat):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 out = reconstruct(tracks, grid)
                 ts.append(time.perf_counter() - t0)
+                cs.append(time.process_time() - c0)
         finally:
             ss.BACKEND = default
             if threads is not None:
@@ -190,6 +191,7 @@ def main(argv=None):
                 else:
                     os.environ["TRACELAB_THREADS"] = saved
         runs.setdefault(key or backend, []).extend(ts)
+        cpu.setdefault(key or backend, []).extend(cs)
         return out
 
     t0 = time.perf_counter()
@@ -236,9 +238,10 @@ def main(argv=None):
     print(f"tracelab first call in this process ({default} backend, {compiled_kind} kernels; includes loading them): "
           f"{cold * 1e3:.1f} ms")
     for be in runs:
-        ts = np.array(runs[be])
+        ts, cs = np.array(runs[be]), np.array(cpu[be])
         print(f"tracelab fit+smooth, {B} tracks x 2 dims ({2 * B} series), {be} backend: median {np.median(ts) * 1e3:.1f} ms, "
-              f"min {ts.min() * 1e3:.1f} ms over {ts.size} runs")
+              f"min {ts.min() * 1e3:.1f} ms over {ts.size} runs; CPU median {np.median(cs) * 1e3:.1f} ms, "
+              f"min {cs.min() * 1e3:.1f} ms")
     tl = float(np.median(runs[default]))
     ll_sk, ll_tl = np.array(ll_sk), np.array(ll_tl)
     diff = ll_tl - ll_sk
