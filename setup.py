@@ -6,6 +6,7 @@ The extension ``tracelab.method.gp.gp_aot`` is built by :func:`tracelab.method.g
 without it and the kernels are JIT-compiled at their first use, as before.
 """
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -13,24 +14,24 @@ from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
 ROOT = Path(__file__).resolve().parent
+BUILD = "import sys; sys.path.insert(0, sys.argv[1]); from tracelab.method.gp import aot; aot.build(sys.argv[2], sys.argv[3])"
 
 
 class BuildKernels(build_ext):
-    """``build_ext`` of the one pycc extension (no C sources of its own)."""
+    """``build_ext`` of the one pycc extension (no C sources of its own), in a child process
+    so that any failure (even an abort inside LLVM) leaves the install going without it."""
 
     def build_extension(self, ext):
         out = Path(self.get_ext_fullpath(ext.name))
         out.parent.mkdir(parents=True, exist_ok=True)
-        sys.path.insert(0, str(ROOT))
-        try:
-            from tracelab.method.gp import aot
-
-            aot.build(out.parent, out.name)
-        except Exception as e:  # optional: any failure leaves the JIT kernels
-            print(f"warning: the ahead-of-time GP kernels were not built ({type(e).__name__}: {e}); "
+        r = subprocess.run([sys.executable, "-c", BUILD, str(ROOT), str(out.parent), out.name])
+        if r.returncode != 0 or not out.exists():
+            print(f"warning: the ahead-of-time GP kernels were not built (exit {r.returncode}); "
                   "they will be JIT-compiled at their first use", file=sys.stderr)
-        finally:
-            sys.path.remove(str(ROOT))
+
+    def copy_extensions_to_source(self):  # editable installs: only what was built
+        self.extensions = [e for e in self.extensions if Path(self.get_ext_fullpath(e.name)).exists()]
+        super().copy_extensions_to_source()
 
 
 setup(ext_modules=[Extension("tracelab.method.gp.gp_aot", sources=[])], cmdclass={"build_ext": BuildKernels})
