@@ -29,9 +29,5 @@ class BuildKernels(build_ext):
             print(f"warning: the ahead-of-time GP kernels were not built (exit {r.returncode}); "
                   "they will be JIT-compiled at their first use", file=sys.stderr)
 
-    def copy_extensions_to_source(self):  # editable installs: only what was built
-        self.extensions = [e for e in self.extensions if Path(self.get_ext_fullpath(e.name)).exists()]
-        super().copy_extensions_to_source()
 
-
-setup(ext_modules=[Extension("tracelab.method.gp.gp_aot", sources=[])], cmdclass={"build_ext": BuildKernels})
+setup(ext_modules=[Extension("tracelab.method.gp.gp_aot", sources=[], optional=True)], cmdclass={"build_ext": BuildKernels})
