@@ -178,9 +178,12 @@ def table_meta(path) -> tuple[str | None, dict]:
 
 
 # --------------------------------------------------------------------------- helpers
-def _str(a) -> pa.Array:
+def _str(a, take=None) -> pa.Array:
+    """A string array of ``a`` (``a[take]`` when ``take`` is given: the few distinct values
+    converted once, then gathered, instead of converting every repeated string)."""
     a = np.asarray(a, dtype=object)
-    return pa.array(a, pa.string()) if a.size else pa.array([], pa.string())
+    arr = pa.array(a, pa.string()) if a.size else pa.array([], pa.string())
+    return arr if take is None else arr.take(pa.array(np.asarray(take, dtype=np.int64)))
 
 
 def _np_str(col) -> np.ndarray:
@@ -209,9 +212,9 @@ def tracks_to_table(tracks, split: np.ndarray | None = None) -> pa.Table:
     rt = tracks.row_track()
     split = np.full(len(tracks), "train", dtype=object) if split is None else np.asarray(split, dtype=object)
     return pa.table({
-        "source": _str(tracks.source[rt]),
-        "track_id": _str(tracks.track_id[rt]),
-        "split": _str(split[rt]),
+        "source": _str(tracks.source, rt),
+        "track_id": _str(tracks.track_id, rt),
+        "split": _str(split, rt),
         "t": pa.array(tracks.t, pa.float64()),
         "x": pa.array(tracks.x, pa.float64()),
         "y": pa.array(tracks.y, pa.float64()),
@@ -219,19 +222,29 @@ def tracks_to_table(tracks, split: np.ndarray | None = None) -> pa.Table:
     })
 
 
+def _arrow_runs(a: pa.ChunkedArray, b: pa.ChunkedArray) -> np.ndarray:
+    """:func:`_runs` of two Arrow string columns, compared in Arrow (no Python strings)."""
+    n = len(a)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    change = pc.or_(pc.not_equal(a.slice(1), a.slice(0, n - 1)), pc.not_equal(b.slice(1), b.slice(0, n - 1)))
+    ch = np.asarray(change.to_numpy(zero_copy_only=False), dtype=bool)
+    return np.concatenate([[0], np.flatnonzero(ch) + 1]).astype(np.int64)
+
+
 def tracks_from_table(tbl: pa.Table):
-    """``(Tracks, split)`` from a ``tracks/1`` table (track order preserved)."""
-    source = _np_str(tbl.column("source"))
-    tid = _np_str(tbl.column("track_id"))
-    starts = _runs(source, tid)
-    offsets = np.append(starts, source.shape[0]).astype(np.int64)
+    """``(Tracks, split)`` from a ``tracks/1`` table (track order preserved); the string
+    columns are compared in Arrow and only each track's first row converted."""
+    scol, tcol = tbl.column("source"), tbl.column("track_id")
+    starts = _arrow_runs(scol, tcol)
+    first = pa.array(starts, pa.int64())
+    offsets = np.append(starts, len(scol)).astype(np.int64)
     t0 = _np(tbl.column("t0"))
-    split = _np_str(tbl.column("split"))
     tracks = Tracks(
         _np(tbl.column("t")), _np(tbl.column("x")), _np(tbl.column("y")), offsets,
-        source[starts], tid[starts], t0[starts] if starts.size else np.zeros(0),
+        _np_str(scol.take(first)), _np_str(tcol.take(first)), t0[starts] if starts.size else np.zeros(0),
     )
-    return tracks, split[starts]
+    return tracks, _np_str(tbl.column("split").take(first))
 
 
 # --------------------------------------------------------------------------- trajectories
@@ -251,10 +264,11 @@ def trajectories_to_table(traj, split: np.ndarray | None = None) -> pa.Table:
         raise ValueError(f"dimension name {gc!r} collides with the grid column")
     rep = lambda a: np.repeat(np.asarray(a), N)  # noqa: E731
     split = np.full(B, "train", dtype=object) if split is None else np.asarray(split, dtype=object)
+    rows = np.repeat(np.arange(B), N)
     cols = {
-        "source": _str(rep(traj.source)) if B else _str([]),
-        "track_id": _str(rep(traj.track_id)) if B else _str([]),
-        "split": _str(rep(split)) if B else _str([]),
+        "source": _str(traj.source, rows) if B else _str([]),
+        "track_id": _str(traj.track_id, rows) if B else _str([]),
+        "split": _str(split, rows) if B else _str([]),
         "i": pa.array(np.tile(np.arange(N, dtype=np.int32), B), pa.int32()),
         gc: pa.array(np.tile(traj.grid.values, B), pa.float64()),
     }
