@@ -76,7 +76,9 @@ def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, 
     """Score on ``test_tracks`` with the model of the training result ``tr`` (its
     trajectories and clusters give the predictor's regime components unless ``regimes``
     is False)."""
-    if regimes:
+    if kw.get("method") == "path":  # the path predictor's members: the training trajectories
+        kw = {**kw, "members": (tr.trajectories.values, tr.clusters.labels)}
+    elif regimes:
         kw = {**kw, "regimes": (tr.trajectories.values, tr.clusters.labels)}
     mov, ci = classes_of(lab_train, lab_test)
     ids = tr.trajectories.track_id
@@ -152,9 +154,13 @@ def main(argv=None) -> int:
     ap.add_argument("--calibrate", action="store_true", help="fit the temperature on training windows (ignores --temperature)")
     ap.add_argument("--no-regimes", action="store_true", help="one component per cluster (no stopped / not stopped split)")
     ap.add_argument("--joint", type=float, default=None, metavar="SHRINK", help="joint x/y/t covariance with this shrinkage")
+    ap.add_argument("--method", default="grid", choices=("grid", "path"), help="the Predictor's method (path: tracelab.method.predict.path)")
+    ap.add_argument("--split", default="0.25,0.75", help="path method: the progress groups' quantile cuts ('' : one group per movement)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     kw = {} if a.calibrate else {"temperature": a.temperature}
+    if a.method == "path":
+        kw.update(method="path", path_opts={"split": tuple(float(v) for v in a.split.split(",") if v)})
     reg = not a.no_regimes and a.joint is None
     res = {}
     if a.cost or a.sim or not a.vtp:

@@ -275,6 +275,12 @@ class Incremental:
         self.k[idx] = j + 1
 
 
+def _psd(a: np.ndarray) -> np.ndarray:
+    """(..., N, N) symmetric -> its nearest positive semi-definite (eigenvalues clipped at 0)."""
+    lam, V = np.linalg.eigh(0.5 * (a + np.swapaxes(a, -1, -2)))
+    return np.einsum("...ij,...j,...kj->...ik", V, np.maximum(lam, 0.0), V)
+
+
 def regime_components(mean, cov, values, labels, ti: int, min_members: int = 8, wait_s: float = 1.0):
     """Split every cluster into the tracks that stopped on the way and the ones that did
     not (*regimes*): a cluster's t(u) mixes both (waits of 1-10 s at the stop line), and
@@ -294,7 +300,7 @@ def regime_components(mean, cov, values, labels, ti: int, min_members: int = 8, 
         v = values[labels == c]
         st = stopped[labels == c]
         emp = np.einsum("jdn,jdm->dnm", v - v.mean(0), v - v.mean(0)) / max(v.shape[0] - 1, 1)
-        reg = cov[c] - emp
+        reg = _psd(cov[c] - emp)  # the model's cov may be shrunk: its difference is not always PSD
         parts = [(st, True), (~st, False)]
         if min(int(st.sum()), int((~st).sum())) < min_members:
             parts = [(np.ones(v.shape[0], dtype=bool), None)]

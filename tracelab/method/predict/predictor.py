@@ -47,6 +47,7 @@ from tracelab.method.predict.gaussian import (
     regime_components,
 )
 from tracelab.method.predict.modes import Prediction, pace_loglik, predict_modes
+from tracelab.method.predict.pathmodes import make_path, path_posterior, path_state, predict_path_modes
 
 __all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
 
@@ -84,7 +85,8 @@ class Predictor:
                  max_modes: int = 6, min_weight: float = 1e-3, temperature: float = 1.0, joint: np.ndarray | None = None,
                  wait_rate: float = 0.25, accel: float | None = None, window_step: int = 3, condition: bool = True,
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
-                 t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True):
+                 t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
+                 method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
@@ -164,6 +166,10 @@ class Predictor:
         self.cap = 0
         self._grow(capacity)
         self.timing = {"classification": 0.0, "prediction": 0.0, "steps": 0}
+        if method not in ("grid", "path") or (method == "path" and not self.arc):
+            raise UsageError(f"prediction method must be 'grid' or (along arc) 'path', not {method!r}")
+        self.path_weights, self.path_reach = str(path_weights), float(path_reach)
+        self.path = make_path(self, members, dict(path_opts or {})) if method == "path" else None
 
     # -- state ---------------------------------------------------------------------
     def _grow(self, cap: int) -> None:
@@ -275,6 +281,8 @@ class Predictor:
         With ``like_pace`` (along arc, ``t`` given) the likelihood also counts the current
         pace: the time the vehicle needs at its filtered speed to the next grid point
         against each component's conditional time there."""
+        if self.path is not None:
+            return path_posterior(self, idx, path_state(self, idx))
         K = self.C
         out = np.full((idx.size, K), np.nan)
         have = self.win[idx] >= 0
@@ -292,28 +300,34 @@ class Predictor:
         return e / np.sum(e, axis=1, keepdims=True)
 
     def predict(self, idx, t, decision=None) -> Prediction:
-        pr = predict_modes(self, np.asarray(idx, dtype=np.int64), np.asarray(t, dtype=np.float64), decision)
+        fn = predict_modes if self.path is None else predict_path_modes
+        pr = fn(self, np.asarray(idx, dtype=np.int64), np.asarray(t, dtype=np.float64), decision)
         pr.cov += self.noise
         return pr
 
     def cv(self, idx):
         """Constant velocity from the classifier's Kalman filter: mean (m, H, 2), cov (m, H, 2, 2)."""
-        c = self.clf.kf if self.arc else self.clf.recon.kf
-        theta = self.model.hyper_theta
-        m, P = c.m[idx], c.P[idx]  # (m, 2, 2), (m, 2, 2, 2)
-        H = self.tau.size
-        mm = np.broadcast_to(m[:, None], (idx.size, H, 2, 2)).reshape(-1, 2)
-        PP = np.broadcast_to(P[:, None], (idx.size, H, 2, 2, 2)).reshape(-1, 2, 2)
-        dt = np.broadcast_to(self.tau[None, :, None], (idx.size, H, 2)).reshape(-1)
-        th = np.broadcast_to(theta[None, None, :], (idx.size, H, 2)).reshape(-1)
-        m2, P2 = ss.predict(mm, PP, dt, th)
-        mean = m2[:, 0].reshape(idx.size, H, 2)
-        var = P2[:, 0, 0].reshape(idx.size, H, 2)
-        cov = np.zeros((idx.size, H, 2, 2))
-        cov[..., 0, 0], cov[..., 1, 1] = var[..., 0], var[..., 1]
-        return mean, cov + self.noise
+        return constant_velocity(self, idx)
 
     def is_standing(self, idx) -> np.ndarray:
         _, _, vel, vvar = self.kalman_state(idx)
         sp = np.hypot(vel[:, 0], vel[:, 1])
         return ~moving(vel, vvar) | (sp < 0.1 * self.speed) if self.arc else np.zeros(idx.size, dtype=bool)
+
+
+def constant_velocity(pr, idx):
+    """Constant velocity from the Kalman filter of predictor ``pr``'s classifier: mean (m, H, 2), cov (m, H, 2, 2)."""
+    c = pr.clf.kf if pr.arc else pr.clf.recon.kf
+    theta = pr.model.hyper_theta
+    m, P = c.m[idx], c.P[idx]  # (m, 2, 2), (m, 2, 2, 2)
+    H = pr.tau.size
+    mm = np.broadcast_to(m[:, None], (idx.size, H, 2, 2)).reshape(-1, 2)
+    PP = np.broadcast_to(P[:, None], (idx.size, H, 2, 2, 2)).reshape(-1, 2, 2)
+    dt = np.broadcast_to(pr.tau[None, :, None], (idx.size, H, 2)).reshape(-1)
+    th = np.broadcast_to(theta[None, None, :], (idx.size, H, 2)).reshape(-1)
+    m2, P2 = ss.predict(mm, PP, dt, th)
+    mean = m2[:, 0].reshape(idx.size, H, 2)
+    var = P2[:, 0, 0].reshape(idx.size, H, 2)
+    cov = np.zeros((idx.size, H, 2, 2))
+    cov[..., 0, 0], cov[..., 1, 1] = var[..., 0], var[..., 1]
+    return mean, cov + pr.noise

@@ -1,0 +1,265 @@
+r"""Prediction along each movement's path, from any position near it (issue 16).
+
+The grid predictor (:mod:`.gaussian`) needs the vehicle's own grid prefix: a track seen
+for one second before the gate, or first seen inside it and not aligned yet, has none. Here
+a vehicle is placed on every movement by its *path state* alone and advanced along the
+movement's training trajectories:
+
+* each cluster's mean path ``X(u)`` on the model grid, extended by straight lines before
+  the gate (``pre`` metres, the entry heading) and after the end (``post`` metres, the exit
+  heading); the training trajectories of the cluster (its *members*) are extended alike,
+  their time since the gate ``t_j(u)`` linearly at their own first / last speed;
+* the vehicle is projected onto each extended mean path: arc ``s``, across-path offset
+  ``d`` (positive to the left);
+* its future along the path is the members' own: a member at ``s`` at time ``t_j(s)`` is
+  at ``u_j = t_j^{-1}(t_j(s) + tau)`` after ``tau``; its position there, shifted across the
+  path by ``decay(tau) (d - d_j(s))`` (the vehicle's offset from the member's, fading with
+  ``exp(-tau / decay_s)``), is one sample of the vehicle's position; the samples are
+  weighted by a Gaussian kernel of the members' speed at ``s`` around the vehicle's
+  filtered speed (the along-path state). Mean and covariance of the weighted samples are
+  the mode's. This is tabulated once per model on (cluster, arc point, speed bin), so a
+  query is a projection and a bilinear look-up;
+* the evidence for the movement: the across-path offset against the members' spread at
+  ``s``, the heading of the filtered velocity against the path's, and the density of the
+  vehicle's speed among the members' at ``s`` (kernel density, the same kernel).
+
+Without training trajectories the members are drawn from each cluster's Gaussian.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["PathTables", "sample_members"]
+
+
+def sample_members(mean: np.ndarray, cov: np.ndarray, n: int = 64, seed: int = 0, ti: int = 2):
+    """``n`` trajectories per cluster drawn from the model's Gaussians (K, D, N), (K, D, N, N);
+    times made increasing. Returns ``(values (K n, D, N), labels (K n,))``."""
+    rng = np.random.default_rng(seed)
+    K, D, N = mean.shape
+    L = np.linalg.cholesky(cov + 1e-9 * np.eye(N))
+    e = rng.standard_normal((K, n, D, N))
+    v = mean[:, None] + np.einsum("kdij,kndj->kndi", L, e)
+    t = v[:, :, ti]
+    eps = 1e-3 * np.arange(N)
+    v[:, :, ti] = np.maximum.accumulate(t - eps, axis=-1) + eps
+    return v.reshape(K * n, D, N), np.repeat(np.arange(K), n)
+
+
+def _unit(a):
+    return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-9)
+
+
+class PathTables:
+    """Tables of the path predictor for one model (module docstring).
+
+    ``grid`` (N,) arc grid, ``mean`` (K, D, N) the clusters' means, ``members`` (B, D, N)
+    training trajectories with cluster ``labels`` (B,), ``tau`` (H,) horizons [s]."""
+
+    def __init__(self, grid, mean, members, labels, tau, xy=(0, 1), ti=2, pre=40.0, post=60.0, dv=0.5, v_max=None,
+                 sigma_v=0.8, decay_s=4.0, heading_sd=0.15, lateral_floor=0.3, split=()):
+        grid = np.asarray(grid, dtype=np.float64)
+        self.tau = np.asarray(tau, dtype=np.float64)
+        K, N = mean.shape[0], grid.size
+        h = float(grid[1] - grid[0])
+        n_pre, n_post = int(np.ceil(pre / h)), int(np.ceil(post / h))
+        self.h, self.n_pre, self.N = h, n_pre, N
+        self.u = grid[0] + h * np.arange(-n_pre, N + n_post)
+        E = self.u.size
+        xy = list(xy)
+        self.K, self.E = K, E
+        self.sigma_v, self.decay_s, self.heading_sd = float(sigma_v), float(decay_s), float(heading_sd)
+        Xm = mean[:, xy].transpose(0, 2, 1)  # (K, N, 2)
+        q = min(3, N - 1)
+        T0, T1 = _unit(Xm[:, q] - Xm[:, 0]), _unit(Xm[:, -1] - Xm[:, -1 - q])
+        self.X = self._extend(Xm, T0, T1, grid)  # (K, E, 2)
+        T = _unit(np.gradient(self.X, axis=1))
+        self.T = T
+        self.Nrm = np.stack([-T[..., 1], T[..., 0]], -1)  # left normal
+        lab = np.asarray(labels, dtype=np.int64)
+        Xj = members[:, xy].transpose(0, 2, 1)
+        Xe = self._extend(Xj, T0[lab], T1[lab], grid)  # (B, E, 2)
+        tj = members[:, ti]
+        v0 = np.clip(q * h / np.maximum(tj[:, q] - tj[:, 0], 1e-6), 0.5, 40.0)
+        v1 = np.clip(q * h / np.maximum(tj[:, -1] - tj[:, -1 - q], 1e-6), 1.0, 40.0)
+        te = np.concatenate([tj[:, :1] + (self.u[None, :n_pre] - grid[0]) / v0[:, None], tj,
+                             tj[:, -1:] + (self.u[None, n_pre + N:] - grid[-1]) / v1[:, None]], axis=1)
+        te = np.maximum.accumulate(te, axis=1)
+        vj = h / np.maximum(np.gradient(te, axis=1), 1e-6)  # (B, E) speed along the path
+        dj = np.einsum("bec,bec->be", Xe - self.X[lab], self.Nrm[lab])  # (B, E) across-path offset
+        vmax = float(v_max) if v_max is not None else float(np.percentile(vj, 99.5)) + 2.0
+        self.vb = np.arange(0.0, vmax + dv, dv)
+        self.dv = float(dv)
+        V, H = self.vb.size, self.tau.size
+        self.bounds = np.asarray(split, dtype=np.float64)
+        G = self.bounds.size + 1
+        self.G = G
+        decay = np.exp(-self.tau / self.decay_s)  # (H,)
+        self.A = np.zeros((K, V, E, G, H, 2))
+        self.B = np.zeros((K, V, E, G, H, 2))
+        self.C = np.zeros((K, V, E, G, H, 3))  # xx, xy, yy
+        self.W = np.zeros((K, V, E, G))  # share of each progress group
+        self.beyond = np.zeros((K, V, E, G, H))  # weighted share of samples past the extended end
+        self.U = np.zeros((K, V, E, G, H))  # weighted mean arc reached
+        self.logv = np.full((K, V, E), -50.0)  # log density of the speed among the members
+        self.lat_var = np.zeros((K, E))
+        self.count = np.zeros(K)
+        for c in range(K):
+            J = np.flatnonzero(lab == c)
+            if J.size == 0:
+                continue
+            self.count[c] = J.size
+            self.lat_var[c] = np.mean(dj[J] ** 2, axis=0) + lateral_floor**2
+            self._cluster(c, Xe[J], te[J], dj[J], vj[J], decay)
+
+    def _cluster(self, c, Xe, te, dj, vj, decay):
+        J = te.shape[0]
+        P, Bv, past, us = self._samples(Xe, te, dj, c, decay)  # (J, E, H, 2) x2, (J, E, H) x2
+        lw = -0.5 * ((vj[None] - self.vb[:, None, None]) / self.sigma_v) ** 2  # (V, J, E)
+        mx = lw.max(axis=1, keepdims=True)
+        w = np.exp(lw - mx)
+        sw = w.sum(axis=1, keepdims=True)
+        self.logv[c] = (np.log(sw[:, 0] / J) + mx[:, 0]) - 0.5 * np.log(2 * np.pi * self.sigma_v**2)
+        w = w / sw
+        # progress groups: the members ordered by the arc they reach at the last horizon,
+        # cut at the weighted quantiles ``bounds``
+        order = np.argsort(us[:, :, -1], axis=0, kind="stable")  # (J, E)
+        wo = np.take_along_axis(w, order[None], axis=1)
+        mid = np.cumsum(wo, axis=1) - 0.5 * wo
+        g_sorted = np.searchsorted(self.bounds, mid)  # (V, J, E)
+        g = np.empty_like(g_sorted)
+        np.put_along_axis(g, np.broadcast_to(order[None], g.shape), g_sorted, axis=1)
+        for k in range(self.G):
+            wk = w * (g == k)
+            Wk = wk.sum(axis=1)  # (V, E)
+            self.W[c, :, :, k] = Wk
+            wn = wk / np.maximum(Wk[:, None], 1e-12)
+            A = np.einsum("vje,jehk->vehk", wn, P)
+            self.A[c, :, :, k] = A
+            self.B[c, :, :, k] = np.einsum("vje,jehk->vehk", wn, Bv)
+            self.beyond[c, :, :, k] = np.einsum("vje,jeh->veh", wn, past)
+            self.U[c, :, :, k] = np.einsum("vje,jeh->veh", wn, us)
+            r = P[None] - A[:, None]  # (V, J, E, H, 2)
+            neff = Wk**2 / np.maximum(np.sum(wk * wk, axis=1), 1e-12)  # (V, E)
+            infl = (1.0 + 1.0 / np.maximum(neff, 1.0))[..., None]
+            self.C[c, :, :, k, :, 0] = np.einsum("vje,vjeh->veh", wn, r[..., 0] ** 2) * infl
+            self.C[c, :, :, k, :, 1] = np.einsum("vje,vjeh->veh", wn, r[..., 0] * r[..., 1]) * infl
+            self.C[c, :, :, k, :, 2] = np.einsum("vje,vjeh->veh", wn, r[..., 1] ** 2) * infl
+
+    def _extend(self, X, T0, T1, grid):
+        u = self.u
+        pre = X[:, :1] + (u[None, : self.n_pre, None] - grid[0]) * T0[:, None]
+        post = X[:, -1:] + (u[None, self.n_pre + self.N:, None] - grid[-1]) * T1[:, None]
+        return np.concatenate([pre, X, post], axis=1)
+
+    def _samples(self, Xe, te, dj, c, decay):
+        """Per member, arc point and horizon: the position sample (without the vehicle's own
+        offset), its normal (times the decay) and whether it is past the extended end."""
+        Jn, E = te.shape
+        H = self.tau.size
+        tgt = te[:, :, None] + self.tau[None, None, :]  # (J, E, H)
+        us = np.empty((Jn, E, H))
+        for j in range(Jn):
+            us[j] = np.interp(tgt[j], te[j], self.u)
+        past = tgt > te[:, -1:, None]
+        qf = np.clip((us - self.u[0]) / self.h, 0.0, E - 1.0)
+        i0 = np.minimum(qf.astype(np.int64), E - 2)
+        fr = (qf - i0)[..., None]
+        rows = np.arange(Jn)[:, None, None]
+        Xs = (1 - fr) * Xe[rows, i0] + fr * Xe[rows, i0 + 1]
+        Ns = _unit((1 - fr) * self.Nrm[c][i0] + fr * self.Nrm[c][i0 + 1])
+        Bv = decay[None, None, :, None] * Ns
+        P = Xs - Bv * dj[:, :, None, None]
+        return P, Bv, past.astype(np.float64), us
+
+    # -- queries ---------------------------------------------------------------------
+    def project(self, p: np.ndarray):
+        """Arc ``s`` (m, K), across-path offset ``d`` (m, K), point index ``i`` and fraction
+        of every position ``p`` (m, 2) on every cluster's extended mean path."""
+        X = self.X  # (K, E, 2)
+        m = p.shape[0]
+        d2 = np.sum((p[:, None, None, :] - X[None]) ** 2, axis=-1)  # (m, K, E)
+        i = np.argmin(d2, axis=-1)
+        best_s = np.zeros((m, self.K))
+        best_d = np.full((m, self.K), np.inf)
+        kk = np.arange(self.K)[None, :]
+        for off in (-1, 0):  # the segments before and after the nearest point
+            a = np.clip(i + off, 0, self.E - 2)
+            Pa, Pb = X[kk, a], X[kk, a + 1]
+            seg = Pb - Pa
+            f = np.clip(np.sum((p[:, None] - Pa) * seg, -1) / np.maximum(np.sum(seg * seg, -1), 1e-12), 0.0, 1.0)
+            foot = Pa + f[..., None] * seg
+            dist = np.hypot(*(p[:, None] - foot).transpose(2, 0, 1))
+            better = dist < best_d
+            best_d = np.where(better, dist, best_d)
+            best_s = np.where(better, self.u[a] + f * self.h, best_s)
+        q = np.clip((best_s - self.u[0]) / self.h, 0.0, self.E - 1.0)
+        i0 = np.minimum(q.astype(np.int64), self.E - 2)
+        fr = q - i0
+        nrm = (1 - fr)[..., None] * self.Nrm[kk, i0] + fr[..., None] * self.Nrm[kk, i0 + 1]
+        foot = (1 - fr)[..., None] * self.X[kk, i0] + fr[..., None] * self.X[kk, i0 + 1]
+        d = np.sum((p[:, None] - foot) * nrm, -1)
+        end = (best_s <= self.u[0] + 1e-9) | (best_s >= self.u[-1] - 1e-9)
+        return best_s, d, i0, fr, end
+
+    def evidence(self, s, d, i0, fr, end, vel, vvar, speed):
+        """(m, K) log-likelihood of the path state: offset, heading, speed (module docstring)."""
+        kk = np.arange(self.K)[None, :]
+        lv = (1 - fr) * self.lat_var[kk, i0] + fr * self.lat_var[kk, i0 + 1]
+        ll = -0.5 * d * d / lv - 0.5 * np.log(lv)
+        sp = np.hypot(vel[:, 0], vel[:, 1])
+        T = self.T[kk, i0]
+        cosang = np.sum(vel[:, None] * T, -1) / np.maximum(sp[:, None], 1e-9)
+        sinang = (vel[:, None, 0] * T[..., 1] - vel[:, None, 1] * T[..., 0]) / np.maximum(sp[:, None], 1e-9)
+        ang = np.arctan2(sinang, cosang)
+        hv = self.heading_sd**2 + np.sum(vvar, axis=1)[:, None] / np.maximum(sp[:, None] ** 2, 1e-6)
+        ll += np.where(hv < 1.0, -0.5 * ang * ang / hv - 0.5 * np.log(hv), -0.5 * np.log(1.0))  # slow: no heading
+        ll += self._speed_term(speed, i0, fr)
+        return np.where(end, -np.inf, ll)
+
+    def _bins(self, speed):
+        qv = np.clip(speed / self.dv, 0.0, self.vb.size - 1.0)
+        v0 = np.minimum(qv.astype(np.int64), self.vb.size - 2)
+        return v0, qv - v0
+
+    def _speed_term(self, speed, i0, fr):
+        v0, fv = self._bins(speed)
+        kk = np.arange(self.K)[None, :]
+        v0, fv = v0[:, None], fv[:, None]
+        out = 0.0
+        for wv, vi in ((1 - fv, v0), (fv, v0 + 1)):
+            out = out + wv * ((1 - fr) * self.logv[kk, vi, i0] + fr * self.logv[kk, vi, i0 + 1])
+        return out
+
+    def cell(self, s, speed):
+        """Bilinear weights of the (speed bin, arc point) cells around each query: a list
+        of (weight (P,), speed bin (P,), arc point (P,))."""
+        q = np.clip((s - self.u[0]) / self.h, 0.0, self.E - 1.0)
+        i0 = np.minimum(q.astype(np.int64), self.E - 2)
+        fr = q - i0
+        v0, fv = self._bins(speed)
+        return [(wv * ws, vi, ii) for wv, vi in ((1 - fv, v0), (fv, v0 + 1)) for ws, ii in ((1 - fr, i0), (fr, i0 + 1))]
+
+    def group_weights(self, s, speed):
+        """(m, K, G) share of each progress group for queries at arc ``s`` (m, K), ``speed`` (m,)."""
+        kk = np.arange(self.K)[None, :]
+        out = 0.0
+        for w, vi, ii in self.cell(s, speed[:, None] + 0 * s):
+            out = out + w[..., None] * self.W[kk, vi, ii]
+        return out
+
+    def modes(self, c, g, s, d, speed):
+        """Mean (P, H, 2), covariance (P, H, 2, 2), the share past the extended end (P, H) and
+        the mean arc reached (P, H) of P (cluster ``c``, group ``g``, arc ``s``, offset ``d``,
+        speed) queries."""
+        mean = cov3 = bey = arc = 0.0
+        for wc, vi, ii in self.cell(s, speed):
+            w = wc[:, None, None]
+            mean = mean + w * (self.A[c, vi, ii, g] + d[:, None, None] * self.B[c, vi, ii, g])
+            cov3 = cov3 + w * self.C[c, vi, ii, g]
+            bey = bey + w[..., 0] * self.beyond[c, vi, ii, g]
+            arc = arc + w[..., 0] * self.U[c, vi, ii, g]
+        cov = np.empty(cov3.shape[:-1] + (2, 2))
+        cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 0], cov[..., 1, 1] = cov3[..., 0], cov3[..., 1], cov3[..., 1], cov3[..., 2]
+        return mean, cov, bey, arc

@@ -1,0 +1,99 @@
+"""Modes of a :class:`tracelab.method.predict.predictor.Predictor` step with the path
+predictor (:mod:`tracelab.method.predict.path`): which movements, their weights from the
+path state (and the grid prefix where the track has one), and each mode's positions."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracelab.method.predict import horizon as hz
+from tracelab.method.predict.modes import Prediction
+from tracelab.method.predict.path import PathTables, sample_members
+
+__all__ = ["EXTENDED", "make_path", "path_posterior", "predict_path_modes"]
+
+EXTENDED = 4  # the position lies on the straight extension of the path past the modelled region
+
+
+def make_path(P, members, opts: dict) -> PathTables:
+    """The path tables of predictor ``P``: from ``members`` (training (values, labels)) or,
+    without them, from trajectories drawn from the model's Gaussians."""
+    model = P.model
+    if members is None:
+        members = sample_members(model.mean, np.asarray(model.cov, dtype=np.float64), ti=P.ti)
+    vals, labels = members
+    return PathTables(model.grid.values, model.mean, np.asarray(vals, dtype=np.float64), labels, P.tau, xy=P.xy, ti=P.ti, **opts)
+
+
+def path_state(P, idx):
+    p_now, c_now, vel, vvar = P.kalman_state(idx)
+    sp = np.hypot(vel[:, 0], vel[:, 1])
+    s, d, i0, fr, end = P.path.project(p_now)
+    ev = P.path.evidence(s, d, i0, fr, end, vel, vvar, sp)
+    kk = np.arange(P.path.K)[None, :]
+    lv = (1 - fr) * P.path.lat_var[kk, i0] + fr * P.path.lat_var[kk, i0 + 1]
+    near = np.any((np.abs(d) < P.path_reach * np.sqrt(lv)) & ~end, axis=1)
+    return {"s": s, "d": d, "ev": ev, "speed": sp, "near": near, "p": p_now, "c": c_now, "vel": vel}
+
+
+def path_posterior(P, idx, st) -> np.ndarray:
+    """(m, K) movement probabilities (NaN rows: near no path)."""
+    z = P.temperature * st["ev"] + P.log_prior[None]
+    if P.path_weights == "grid":  # the classifier's prefix likelihood where there is one
+        have = P.win[idx] >= 0
+        z[have] = P.temperature * P.inc.ll[idx[have]] + P.log_prior[None]
+    elif P.path_weights == "both":
+        have = P.win[idx] >= 0
+        z[have] += P.temperature * P.inc.ll[idx[have]]
+    mx = np.max(z, axis=1, keepdims=True)
+    ok = np.isfinite(mx[:, 0]) & st["near"]
+    e = np.exp(z - np.where(np.isfinite(mx), mx, 0.0))
+    out = e / np.maximum(np.sum(e, axis=1, keepdims=True), 1e-300)
+    out[~ok] = np.nan
+    return out
+
+
+def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Prediction:
+    m, M, H = idx.size, P.M, P.tau.size
+    st = path_state(P, idx)
+    post = path_posterior(P, idx, st)
+    have = np.isfinite(post).all(axis=1)
+    K, G = post.shape[1], P.path.G
+    # candidates: every (movement, progress group), weight = movement probability x group share
+    cand = (np.nan_to_num(post, nan=0.0)[:, :, None] * P.path.group_weights(st["s"], st["speed"])).reshape(m, K * G)
+    order = np.argsort(-cand, axis=1, kind="stable")[:, :M]
+    wts = np.take_along_axis(cand, order, axis=1)
+    keep = wts >= P.min_weight * np.maximum(wts[:, :1], 1e-300)
+    keep[:, 0] = True
+    keep &= have[:, None]
+    wts = np.where(keep, wts, 0.0)
+    sw = wts.sum(axis=1, keepdims=True)
+    wts = np.divide(wts, sw, out=np.zeros_like(wts), where=sw > 0)
+    comp = np.where(keep, order, -1)
+    if comp.shape[1] < M:
+        comp = np.pad(comp, ((0, 0), (0, M - comp.shape[1])), constant_values=-1)
+        wts = np.pad(wts, ((0, 0), (0, M - wts.shape[1])))
+    mean = np.full((m, M, H, 2), np.nan)
+    cov = np.full((m, M, H, 2, 2), np.nan)
+    status = np.full((m, M, H), hz.BEYOND, dtype=np.int8)
+    standing = P.is_standing(idx)
+    nm = ~have
+    if nm.any():
+        mean[nm, 0], cov[nm, 0] = P.cv(idx[nm])
+        status[nm, 0] = hz.NO_MODEL
+        wts[nm, 0] = 1.0
+    r, jm = np.nonzero(comp >= 0)
+    if r.size:
+        c, g = comp[r, jm] // G, comp[r, jm] % G
+        mu, cv, bey, arc = P.path.modes(c, g, st["s"][r, c], st["d"][r, c], st["speed"][r])
+        cv = cv + st["c"][r][:, None]
+        past = bey > 0.5
+        ext = arc > P.grid[-1]
+        sts = np.where(past, hz.BEYOND, np.where(ext, EXTENDED, np.where(standing[r, None], hz.STANDING, hz.OK)))
+        mean[r, jm] = np.where(past[..., None], np.nan, mu)
+        cov[r, jm] = np.where(past[..., None, None], np.nan, cv)
+        status[r, jm] = sts
+    movement = np.where(comp >= 0, comp // G, -1)
+    dec = np.full(m, -1, dtype=np.int64) if decision is None else np.asarray(decision)
+    post_k = post if K == P.model.k else post[:, : P.model.k]
+    return Prediction(idx, t, P.tau, movement, wts, mean, cov, status, post_k, standing, dec)
