@@ -77,7 +77,7 @@ def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, 
     trajectories and clusters give the predictor's regime components unless ``regimes``
     is False)."""
     if kw.get("method") == "path":  # the path predictor's members: the training trajectories
-        kw = {**kw, "members": (tr.trajectories.values, tr.clusters.labels)}
+        kw = {**kw, "members": (tr.trajectories.values, tr.clusters.labels, tr.trajectories.track_id)}
     elif regimes:
         kw = {**kw, "regimes": (tr.trajectories.values, tr.clusters.labels)}
     mov, ci = classes_of(lab_train, lab_test)

@@ -99,3 +99,31 @@ def test_predictor_beats_constant_velocity_on_realistic_simulator():
     raw = ep.score(*args, history="full", predictor={"temperature": 1.0}, baselines=False)
     assert r["predictor"]["temperature"] < 1.0
     assert r["movement"]["predictor"]["all"]["ece"] < raw["movement"]["predictor"]["all"]["ece"]
+
+
+@pytest.mark.slow
+def test_path_predictor_calibrated_on_held_out_training_windows():
+    from tracelab import stages
+    from tracelab.method.cluster import majority_map
+    from tracelab.synth.simulate import simulate
+
+    a, b = simulate(500, seed=0, approaches=4, realistic=True), simulate(80, seed=1, approaches=4, realistic=True)
+    p = stages.Params(along="arc")
+    tr = stages.train(a.detections, p)
+    test, _ = stages.preprocess(b.detections, p)
+    mov = sorted(set(a.labels.values()) | set(b.labels.values()))
+    ci = {m: i for i, m in enumerate(mov)}
+    c2m = majority_map(tr.clusters.labels, np.array([a.labels[i] for i in tr.trajectories.track_id]))
+    args = (tr.model, tr.tracks, np.array([ci[a.labels[i]] for i in tr.tracks.track_id]), test,
+            np.array([ci[b.labels[i]] for i in test.track_id]), np.array([ci[c2m[c]] for c in range(tr.model.k)]), len(mov))
+    members = (tr.trajectories.values, tr.clusters.labels, tr.trajectories.track_id)
+    r = ep.score(*args, history="window", predictor={"method": "path", "members": members})
+    assert r["no_model"] == 0.0  # a prediction from the first second on, before the gate too
+    ours, cv = r["methods"]["predictor"]["moving"]["3s"], r["methods"]["cv"]["moving"]["3s"]
+    assert ours["n"] > 100
+    assert ours["fde"] < 0.85 * cv["fde"]
+    assert ours["min_fde"] < 0.5 * ours["fde"]
+    scale = np.asarray(r["predictor"]["cov_scale"])
+    assert scale.shape == (len(ep.HORIZONS),) and np.all(scale > 1.0)  # the groups' own spread is too narrow
+    for h in ("1s", "2s", "3s"):
+        assert 0.88 < r["methods"]["predictor"]["moving"][h]["inside95"] < 0.99

@@ -31,7 +31,7 @@ def _straight_members(speeds, offsets, N=21, h=1.0):
 
 def test_projection_arc_and_signed_offset():
     grid, mean, v, lab = _straight_members([5.0, 5.0], [0.0, 0.0])
-    T = PathTables(grid, mean, v, lab, TAU, pre=10.0, post=10.0)
+    T = PathTables(grid, mean, v, lab, TAU, speed=5.0, pre_s=2.0, post_s=2.0)
     p = np.array([[7.3, 0.0], [4.0, 1.5], [4.0, -2.0], [-6.0, 0.5]])
     s, d, _, _, end = T.project(p)
     np.testing.assert_allclose(s[:, 0], [7.3, 4.0, 4.0, -6.0], atol=1e-9)  # before the gate: the straight extension
@@ -43,7 +43,8 @@ def test_members_future_weighted_by_speed():
     # members at 4 and 8 m/s: a vehicle at 8 m/s follows the fast ones, at 6 m/s it is between
     speeds = [4.0] * 10 + [8.0] * 10
     grid, mean, v, lab = _straight_members(speeds, [0.0] * 20)
-    T = PathTables(grid, mean, v, lab, TAU, pre=10.0, post=30.0, sigma_v=0.5, decay_s=1e9)
+    T = PathTables(grid, mean, v, lab, TAU, speed=5.0, pre_s=2.0, post_s=6.0, sigma_v=0.1, decay_s=1e9,
+                   split=(), warp=1.0, anchor="path")
     c, g = np.zeros(2, dtype=np.int64), np.zeros(2, dtype=np.int64)
     mu, cov, bey, arc = T.modes(c, g, np.array([5.0, 5.0]), np.zeros(2), np.array([8.0, 6.0]))
     np.testing.assert_allclose(mu[0, :, 0], 5.0 + 8.0 * TAU, atol=1e-3)
@@ -56,10 +57,10 @@ def test_members_future_weighted_by_speed():
 def test_offset_carried_and_decaying():
     grid, mean, v, lab = _straight_members([5.0] * 4, [0.0] * 4)
     c = g = np.zeros(1, dtype=np.int64)
-    keep = PathTables(grid, mean, v, lab, TAU, pre=5.0, post=20.0, decay_s=1e9)
+    keep = PathTables(grid, mean, v, lab, TAU, speed=5.0, pre_s=1.0, post_s=4.0, decay_s=1e9, split=(), anchor="path")
     mu, _, _, _ = keep.modes(c, g, np.array([3.0]), np.array([1.0]), np.array([5.0]))
     np.testing.assert_allclose(mu[0, :, 1], 1.0, atol=1e-9)
-    fade = PathTables(grid, mean, v, lab, TAU, pre=5.0, post=20.0, decay_s=1.0)
+    fade = PathTables(grid, mean, v, lab, TAU, speed=5.0, pre_s=1.0, post_s=4.0, decay_s=1.0, split=(), anchor="path")
     mu, _, _, _ = fade.modes(c, g, np.array([3.0]), np.array([1.0]), np.array([5.0]))
     np.testing.assert_allclose(mu[0, :, 1], np.exp(-TAU), atol=1e-9)
 
@@ -68,12 +69,29 @@ def test_progress_groups_split_stop_and_go():
     # half the members stop for 3 s at x = 10, half drive through at the same speed
     grid, mean, v, lab = _straight_members([5.0] * 20, [0.0] * 20)
     v[:10, 2] += np.where(grid > 10.0, 3.0, 0.0)[None]
-    T = PathTables(grid, mean, v, lab, TAU, pre=5.0, post=30.0, split=(0.5,), decay_s=1e9)
+    T = PathTables(grid, mean, v, lab, TAU, speed=5.0, pre_s=1.0, post_s=6.0, split=(0.5,), decay_s=1e9)
     W = T.group_weights(np.array([[8.0]]), np.array([5.0]))
     np.testing.assert_allclose(W[0, 0], [0.5, 0.5], atol=1e-6)
     c = np.zeros(2, dtype=np.int64)
-    mu, _, _, _ = T.modes(c, np.array([0, 1]), np.array([8.0, 8.0]), np.zeros(2), np.array([5.0, 5.0]))
+    p = np.array([[8.0, 0.0], [8.0, 0.0]])
+    mu, _, _, _ = T.modes(c, np.array([0, 1]), np.array([8.0, 8.0]), np.zeros(2), np.array([5.0, 5.0]), p)
     assert mu[0, -1, 0] < 11.0 and abs(mu[1, -1, 0] - 18.0) < 1e-6  # the stoppers wait at x = 10, the others go on
+
+
+def test_member_anchor_and_time_warp():
+    # members on two lanes (y = -1, +1) at 4 m/s; a vehicle between them at 6 m/s: the
+    # members' displacements from where they pass it, their time run 1.5 times faster
+    grid, mean, v, lab = _straight_members([4.0] * 6, [-1.0, 1.0] * 3)
+    T = PathTables(grid, mean, v, lab, TAU, speed=5.0, pre_s=1.0, post_s=8.0, split=(), warp=2.0)
+    one = np.zeros(1, dtype=np.int64)
+    p = np.array([[6.0, 0.3]])
+    mu, cov, _, _ = T.modes(one, one, np.array([6.0]), np.array([0.3]), np.array([6.0]), p)
+    np.testing.assert_allclose(mu[0, :, 0], 6.0 + 6.0 * TAU, atol=1e-6)
+    np.testing.assert_allclose(mu[0, :, 1], 0.3, atol=1e-9)
+    np.testing.assert_allclose(cov[0], 0.0, atol=1e-9)
+    slow = PathTables(grid, mean, v, lab, TAU, speed=5.0, pre_s=1.0, post_s=8.0, split=(), warp=1.0)
+    mu, _, _, _ = slow.modes(one, one, np.array([6.0]), np.array([0.3]), np.array([6.0]), p)
+    np.testing.assert_allclose(mu[0, :, 0], 6.0 + 4.0 * TAU, atol=1e-6)  # no warp: the members' own pace
 
 
 def test_sampled_members_follow_the_model():

@@ -2,7 +2,8 @@
 prediction benchmark.
 
 Windows: along each test track, every ``every`` (1) s, ``observed`` (1) s seen and
-``future`` (3) s to predict, kept when the track is observed until the end of the future.
+``future`` (3) s to predict, kept when the track is observed until the end of the future
+and has at least two detections in the observed second.
 ``history="window"`` (the benchmark): the predictor sees only the observed second (each
 window is replayed as a track of its own); ``"full"``: the online use, the predictor has
 followed the track from its first detection. Truth: the track's own detections,
@@ -68,6 +69,8 @@ def make_windows(tracks: Tracks, speed: float, observed=1.0, future=3.0, every=1
         t, x, y = tracks.track(i)
         ends = np.arange(t[0] + observed, t[-1] - future + 1e-9, every)
         for te in ends:
+            if np.count_nonzero((t > te - observed - 1e-9) & (t <= te + 1e-9)) < 2:
+                continue  # a gap over the observed second: nothing to predict from
             q = te + tau
             tx, ty = _interp(t, x, q, max_gap), _interp(t, y, q, max_gap)
             pq = te - np.array([observed, 0.5 * observed, 0.0])
@@ -316,10 +319,16 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
         speed = float(np.median([np.sum(np.hypot(np.diff(test_tracks.track(i)[1]), np.diff(test_tracks.track(i)[2]))) / max(d[i], 1e-9)
                                  for i in range(len(test_tracks))]))
     if calibrate and "temperature" not in kw:  # movement probabilities, calibrated on training windows
-        kw["temperature"] = fit_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, seed=seed)
+        if kw.get("method") == "path":
+            kw["temperature"] = fit_path_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, speed,
+                                                     history=history, seed=seed, objective=kw.pop("calibrate_objective", "nll"))
+        else:
+            kw["temperature"] = fit_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, seed=seed)
     if "wait_rate" not in kw and "accel" not in kw:  # standing vehicles, measured on the training tracks
         sp = standing_parameters(train_tracks, speed)
         kw.update(wait_rate=sp["wait_rate"], accel=sp["accel"])
+    if calibrate and "cov_scale" not in kw:  # the 95 % regions, calibrated on held-out training windows
+        kw["cov_scale"] = fit_cov_scale(model, train_tracks, kw, speed, tau, history=history, seed=seed)
     win = make_windows(test_tracks, speed, horizons=tau)
     W = win.track.size
     if history == "window":
@@ -361,7 +370,8 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
            "beyond_model": {f"{h:g}s": float(np.mean(res["status"][:, 0, int(np.argmin(np.abs(tau - h)))] == hz.BEYOND)) if W else None
                             for h in scored},
            "methods": {}, "movement": {}, "timing": timing,
-           "predictor": {k: v for k, v in kw.items() if isinstance(v, (int, float, bool, str))}}
+           "predictor": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in kw.items()
+                         if isinstance(v, (int, float, bool, str)) or k == "cov_scale"}}
     for name, sc in methods.items():
         # every method on the windows where the predictor has a position (the common support)
         masked = {k: np.where(ours_ok[:, None] if v.ndim == 3 else ours_ok, v, np.nan) for k, v in sc.items()}
@@ -432,3 +442,83 @@ def fit_temperature(model, tracks: Tracks, track_class: np.ndarray, cluster_clas
         if nll < best_nll:
             best, best_nll = float(b), nll
     return best
+
+
+def _held_out(model, tracks: Tracks, kw: dict, speed: float, tau, history: str, max_tracks: int, seed: int):
+    """Calibration windows of training tracks, and the predictor's arguments for them: with
+    the path method's ``members`` given with their track ids (``(values, labels, track_id)``),
+    members of half the tracks, windows of the other half (no window's own future in the
+    tables); otherwise in-sample. Returns ``(kw, windows, replay input, capture rows)``."""
+    rng = np.random.default_rng(seed)
+    kw = dict(kw)
+    cal = np.arange(len(tracks))
+    mem = kw.get("members")
+    if mem is not None and len(mem) > 2:
+        ids = np.asarray(tracks.track_id).astype(str)
+        half = rng.permutation(len(tracks)) % 2 == 0
+        keep = np.isin(np.asarray(mem[2]).astype(str), ids[half])
+        kw["members"] = (np.asarray(mem[0])[keep], np.asarray(mem[1])[keep], np.asarray(mem[2])[keep])
+        cal = np.flatnonzero(~half)
+    if cal.size > max_tracks:
+        cal = np.sort(rng.choice(cal, max_tracks, replace=False))
+    sub = tracks.subset(cal)
+    win = make_windows(sub, speed, horizons=tau)
+    if history == "window":
+        tin = window_tracks(sub, win)
+        capture = tin.offsets[1:] - 1
+    else:
+        tin = sub
+        capture = np.array([sub.offsets[b] + np.searchsorted(sub.track(b)[0], te + 1e-9, side="right") - 1
+                            for b, te in zip(win.track.tolist(), win.t_end.tolist())], dtype=np.int64)
+    return kw, win, tin, capture, cal
+
+
+def fit_path_temperature(model, tracks: Tracks, track_class: np.ndarray, cluster_class: np.ndarray, n_classes: int, kw: dict,
+                         speed: float, history: str = "window", betas=(1.0, 0.7, 0.5, 0.4, 0.3, 0.2, 0.15, 0.1, 0.05),
+                         max_tracks: int = 300, seed: int = 0, objective: str = "nll") -> float:
+    """:func:`fit_temperature` on held-out windows (:func:`_held_out`) with the scoring's
+    own history: the temperature minimising the negative log-probability of the true
+    movement (``objective="nll"``) or the expected calibration error (``"ece"``)."""
+    kw, win, tin, capture, cal = _held_out(model, tracks, {**kw, "temperature": 1.0}, speed, (1.0,), history, max_tracks, seed)
+    if win.track.size == 0:
+        return 1.0
+    P = Predictor(model, (1.0,), capacity=1, **kw)
+    res = replay(lambda cap: Predictor(model, (1.0,), capacity=cap, **kw), tin, capture)
+    y = np.asarray(track_class)[cal][win.track]
+    lp = np.log(np.maximum(res["posterior"], 1e-300)) - P.log_prior[None, : model.k]
+    ok = np.isfinite(lp).all(axis=1) & (y >= 0)
+    best, best_nll = 1.0, np.inf
+    for b in betas:
+        z = b * lp[ok] + P.log_prior[None, : model.k]
+        z = np.exp(z - z.max(axis=1, keepdims=True))
+        z /= z.sum(axis=1, keepdims=True)
+        pc = np.zeros((z.shape[0], n_classes))
+        for c in range(model.k):
+            if cluster_class[c] >= 0:
+                pc[:, cluster_class[c]] += z[:, c]
+        nll = -np.mean(np.log(np.maximum(pc[np.arange(z.shape[0]), y[ok]], 1e-12)))
+        if objective == "ece":
+            nll = movement_scores(pc, y[ok])["ece"]
+        if nll < best_nll:
+            best, best_nll = float(b), nll
+    return best
+
+
+def fit_cov_scale(model, tracks: Tracks, kw: dict, speed: float, tau, history: str = "window", target: float = 0.95,
+                  scales=(0.6, 0.8, 1.0, 1.25, 1.6, 2.0, 2.5, 3.2, 4.0, 5.0, 6.5), max_tracks: int = 300, seed: int = 0) -> np.ndarray:
+    """Per horizon, the factor on the predicted covariances that puts ``target`` of the true
+    positions of moving vehicles inside the mixtures' 95 % regions, on held-out windows of
+    training tracks (:func:`_held_out`)."""
+    kw, win, tin, capture, _ = _held_out(model, tracks, {**kw, "cov_scale": 1.0}, speed, tau, history, max_tracks, seed)
+    mv = ~win.standing
+    if mv.sum() < 20:
+        return np.ones(len(tau))
+    res = replay(lambda cap: Predictor(model, tau, capacity=cap, **kw), tin, capture)
+    cover = np.array([np.nanmean(mixture_scores(res["weight"][mv], res["mean"][mv], res["cov"][mv] * s, win.truth[mv],
+                                                seed=seed)["inside95"], axis=0) for s in scales])  # (S, H)
+    out = np.ones(len(tau))
+    ls = np.log(np.asarray(scales, dtype=np.float64))
+    for h in range(len(tau)):
+        c = np.maximum.accumulate(np.nan_to_num(cover[:, h], nan=0.0))  # coverage grows with the scale
+        out[h] = float(np.exp(np.interp(target, c + 1e-9 * np.arange(c.size), ls)))
+    return out

@@ -47,6 +47,26 @@ def sample_members(mean: np.ndarray, cov: np.ndarray, n: int = 64, seed: int = 0
     return v.reshape(K * n, D, N), np.repeat(np.arange(K), n)
 
 
+def _nearest_arc(paths: np.ndarray, Q: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(J, E) arc on each polyline ``paths`` (J, E, 2) (vertices at arcs ``u``) nearest to each point ``Q`` (E, 2)."""
+    J, E, _ = paths.shape
+    d2 = np.sum((paths[:, None, :, :] - Q[None, :, None, :]) ** 2, axis=-1)  # (J, Eq, E)
+    i = np.argmin(d2, axis=-1)
+    best = np.full(i.shape, np.inf)
+    out = np.zeros(i.shape)
+    rows = np.arange(J)[:, None]
+    for off in (-1, 0):
+        a = np.clip(i + off, 0, E - 2)
+        Pa, Pb = paths[rows, a], paths[rows, a + 1]
+        seg = Pb - Pa
+        f = np.clip(np.sum((Q[None] - Pa) * seg, -1) / np.maximum(np.sum(seg * seg, -1), 1e-12), 0.0, 1.0)
+        dist = np.sum((Q[None] - Pa - f[..., None] * seg) ** 2, -1)
+        better = dist < best
+        best = np.where(better, dist, best)
+        out = np.where(better, u[a] + f * (u[a + 1] - u[a]), out)
+    return out
+
+
 def _unit(a):
     return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-9)
 
@@ -57,19 +77,30 @@ class PathTables:
     ``grid`` (N,) arc grid, ``mean`` (K, D, N) the clusters' means, ``members`` (B, D, N)
     training trajectories with cluster ``labels`` (B,), ``tau`` (H,) horizons [s]."""
 
-    def __init__(self, grid, mean, members, labels, tau, xy=(0, 1), ti=2, pre=40.0, post=60.0, dv=0.5, v_max=None,
-                 sigma_v=0.8, decay_s=4.0, heading_sd=0.15, lateral_floor=0.3, split=()):
+    def __init__(self, grid, mean, members, labels, tau, xy=(0, 1), ti=2, speed=None, pre_s=6.5, post_s=10.0, dv=0.08,
+                 sigma_v=0.13, decay_s=30.0, heading_sd=0.15, lateral_floor=0.25, split=(0.25, 0.75), warp=1.5, anchor="member"):
+        # lengths and speeds in the model's own units: ``speed`` (the model's median speed,
+        # default: the members' median) scales ``dv``, ``sigma_v`` (fractions of it) and the
+        # extensions ``pre_s`` / ``post_s`` (seconds at it); ``lateral_floor`` is a fraction
+        # of the grid spacing
         grid = np.asarray(grid, dtype=np.float64)
         self.tau = np.asarray(tau, dtype=np.float64)
         K, N = mean.shape[0], grid.size
         h = float(grid[1] - grid[0])
-        n_pre, n_post = int(np.ceil(pre / h)), int(np.ceil(post / h))
+        tj = members[:, ti]
+        S = float(speed) if speed is not None else float(np.median((grid[-1] - grid[0]) / np.maximum(tj[:, -1] - tj[:, 0], 1e-9)))
+        self.speed = S
+        dv, sigma_v, lateral_floor = dv * S, sigma_v * S, lateral_floor * h
+        n_pre, n_post = int(np.ceil(pre_s * S / h)), int(np.ceil(post_s * S / h))
         self.h, self.n_pre, self.N = h, n_pre, N
         self.u = grid[0] + h * np.arange(-n_pre, N + n_post)
         E = self.u.size
         xy = list(xy)
         self.K, self.E = K, E
-        self.sigma_v, self.decay_s, self.heading_sd = float(sigma_v), float(decay_s), float(heading_sd)
+        if anchor not in ("member", "path"):
+            raise ValueError(f"anchor must be 'member' or 'path', not {anchor!r}")
+        self.anchor = anchor
+        self.sigma_v, self.decay_s, self.heading_sd, self.warp = float(sigma_v), float(decay_s), float(heading_sd), max(float(warp), 1.0)
         Xm = mean[:, xy].transpose(0, 2, 1)  # (K, N, 2)
         q = min(3, N - 1)
         T0, T1 = _unit(Xm[:, q] - Xm[:, 0]), _unit(Xm[:, -1] - Xm[:, -1 - q])
@@ -80,15 +111,14 @@ class PathTables:
         lab = np.asarray(labels, dtype=np.int64)
         Xj = members[:, xy].transpose(0, 2, 1)
         Xe = self._extend(Xj, T0[lab], T1[lab], grid)  # (B, E, 2)
-        tj = members[:, ti]
-        v0 = np.clip(q * h / np.maximum(tj[:, q] - tj[:, 0], 1e-6), 0.5, 40.0)
-        v1 = np.clip(q * h / np.maximum(tj[:, -1] - tj[:, -1 - q], 1e-6), 1.0, 40.0)
+        v0 = np.clip(q * h / np.maximum(tj[:, q] - tj[:, 0], 1e-9), 0.08 * S, 6.0 * S)
+        v1 = np.clip(q * h / np.maximum(tj[:, -1] - tj[:, -1 - q], 1e-9), 0.16 * S, 6.0 * S)
         te = np.concatenate([tj[:, :1] + (self.u[None, :n_pre] - grid[0]) / v0[:, None], tj,
                              tj[:, -1:] + (self.u[None, n_pre + N:] - grid[-1]) / v1[:, None]], axis=1)
         te = np.maximum.accumulate(te, axis=1)
-        vj = h / np.maximum(np.gradient(te, axis=1), 1e-6)  # (B, E) speed along the path
+        vj = h / np.maximum(np.gradient(te, axis=1), 1e-9)  # (B, E) speed along the path
         dj = np.einsum("bec,bec->be", Xe - self.X[lab], self.Nrm[lab])  # (B, E) across-path offset
-        vmax = float(v_max) if v_max is not None else float(np.percentile(vj, 99.5)) + 2.0
+        vmax = float(np.percentile(vj, 99.5)) * self.warp + 0.3 * S  # faster vehicles: the top bin
         self.vb = np.arange(0.0, vmax + dv, dv)
         self.dv = float(dv)
         V, H = self.vb.size, self.tau.size
@@ -97,7 +127,7 @@ class PathTables:
         self.G = G
         decay = np.exp(-self.tau / self.decay_s)  # (H,)
         self.A = np.zeros((K, V, E, G, H, 2))
-        self.B = np.zeros((K, V, E, G, H, 2))
+        self.B = np.zeros((K, V, E, G, H, 2) if anchor == "path" else (K, 1, 1, 1, 1, 2))  # the offset's term (anchor path)
         self.C = np.zeros((K, V, E, G, H, 3))  # xx, xy, yy
         self.W = np.zeros((K, V, E, G))  # share of each progress group
         self.beyond = np.zeros((K, V, E, G, H))  # weighted share of samples past the extended end
@@ -115,37 +145,50 @@ class PathTables:
 
     def _cluster(self, c, Xe, te, dj, vj, decay):
         J = te.shape[0]
-        P, Bv, past, us = self._samples(Xe, te, dj, c, decay)  # (J, E, H, 2) x2, (J, E, H) x2
+        at = None
+        if self.anchor == "member":  # each member where it comes nearest to the mean path's point
+            sj = _nearest_arc(Xe, self.X[c], self.u)  # (J, E)
+            at = np.stack([np.interp(sj[j], self.u, te[j]) for j in range(J)])
+            vj = np.stack([np.interp(sj[j], self.u, vj[j]) for j in range(J)])
+            at = (at, np.stack([np.stack([np.interp(sj[j], self.u, Xe[j, :, e]) for e in range(2)], -1) for j in range(J)]))
         lw = -0.5 * ((vj[None] - self.vb[:, None, None]) / self.sigma_v) ** 2  # (V, J, E)
         mx = lw.max(axis=1, keepdims=True)
         w = np.exp(lw - mx)
         sw = w.sum(axis=1, keepdims=True)
         self.logv[c] = (np.log(sw[:, 0] / J) + mx[:, 0]) - 0.5 * np.log(2 * np.pi * self.sigma_v**2)
         w = w / sw
-        # progress groups: the members ordered by the arc they reach at the last horizon,
-        # cut at the weighted quantiles ``bounds``
+        for vi in range(self.vb.size):
+            # a member at another speed than the vehicle's: its future time-warped by the
+            # ratio of the speeds (at most ``warp`` either way)
+            r = np.clip(self.vb[vi] / np.maximum(vj, 1e-9), 1.0 / self.warp, self.warp)  # (J, E)
+            P, Bv, past, us = self._samples(Xe, te, dj, c, decay, r, at)  # (J, E, H, 2) x2, (J, E, H) x2
+            self._groups(c, vi, w[vi], P, Bv, past, us)
+
+    def _groups(self, c, vi, w, P, Bv, past, us):
+        """Weighted statistics of one speed bin: progress groups (the members ordered by the
+        arc they reach at the last horizon, cut at the weighted quantiles ``bounds``)."""
         order = np.argsort(us[:, :, -1], axis=0, kind="stable")  # (J, E)
-        wo = np.take_along_axis(w, order[None], axis=1)
-        mid = np.cumsum(wo, axis=1) - 0.5 * wo
-        g_sorted = np.searchsorted(self.bounds, mid)  # (V, J, E)
-        g = np.empty_like(g_sorted)
-        np.put_along_axis(g, np.broadcast_to(order[None], g.shape), g_sorted, axis=1)
+        wo = np.take_along_axis(w, order, axis=0)
+        mid = np.cumsum(wo, axis=0) - 0.5 * wo
+        g = np.empty_like(order)
+        np.put_along_axis(g, order, np.searchsorted(self.bounds, mid), axis=0)
         for k in range(self.G):
             wk = w * (g == k)
-            Wk = wk.sum(axis=1)  # (V, E)
-            self.W[c, :, :, k] = Wk
-            wn = wk / np.maximum(Wk[:, None], 1e-12)
-            A = np.einsum("vje,jehk->vehk", wn, P)
-            self.A[c, :, :, k] = A
-            self.B[c, :, :, k] = np.einsum("vje,jehk->vehk", wn, Bv)
-            self.beyond[c, :, :, k] = np.einsum("vje,jeh->veh", wn, past)
-            self.U[c, :, :, k] = np.einsum("vje,jeh->veh", wn, us)
-            r = P[None] - A[:, None]  # (V, J, E, H, 2)
-            neff = Wk**2 / np.maximum(np.sum(wk * wk, axis=1), 1e-12)  # (V, E)
-            infl = (1.0 + 1.0 / np.maximum(neff, 1.0))[..., None]
-            self.C[c, :, :, k, :, 0] = np.einsum("vje,vjeh->veh", wn, r[..., 0] ** 2) * infl
-            self.C[c, :, :, k, :, 1] = np.einsum("vje,vjeh->veh", wn, r[..., 0] * r[..., 1]) * infl
-            self.C[c, :, :, k, :, 2] = np.einsum("vje,vjeh->veh", wn, r[..., 1] ** 2) * infl
+            Wk = wk.sum(axis=0)  # (E,)
+            self.W[c, vi, :, k] = Wk
+            wn = wk / np.maximum(Wk[None], 1e-12)
+            A = np.einsum("je,jehk->ehk", wn, P)
+            self.A[c, vi, :, k] = A
+            if self.anchor == "path":
+                self.B[c, vi, :, k] = np.einsum("je,jehk->ehk", wn, Bv)
+            self.beyond[c, vi, :, k] = np.einsum("je,jeh->eh", wn, past)
+            self.U[c, vi, :, k] = np.einsum("je,jeh->eh", wn, us)
+            r = P - A[None]  # (J, E, H, 2)
+            neff = Wk**2 / np.maximum(np.sum(wk * wk, axis=0), 1e-12)  # (E,)
+            infl = (1.0 + 1.0 / np.maximum(neff, 1.0))[:, None]
+            self.C[c, vi, :, k, :, 0] = np.einsum("je,jeh->eh", wn, r[..., 0] ** 2) * infl
+            self.C[c, vi, :, k, :, 1] = np.einsum("je,jeh->eh", wn, r[..., 0] * r[..., 1]) * infl
+            self.C[c, vi, :, k, :, 2] = np.einsum("je,jeh->eh", wn, r[..., 1] ** 2) * infl
 
     def _extend(self, X, T0, T1, grid):
         u = self.u
@@ -153,13 +196,15 @@ class PathTables:
         post = X[:, -1:] + (u[None, self.n_pre + self.N:, None] - grid[-1]) * T1[:, None]
         return np.concatenate([pre, X, post], axis=1)
 
-    def _samples(self, Xe, te, dj, c, decay):
+    def _samples(self, Xe, te, dj, c, decay, warp, at=None):
         """Per member, arc point and horizon: the position sample (without the vehicle's own
-        offset), its normal (times the decay) and whether it is past the extended end."""
+        offset), its normal (times the decay), whether it is past the extended end and the
+        arc reached, the member's time run ``warp`` (J, E) times faster. ``at``: (times (J, E),
+        positions (J, E, 2)) of the members at their anchors: samples are displacements from there."""
         Jn, E = te.shape
-        H = self.tau.size
-        tgt = te[:, :, None] + self.tau[None, None, :]  # (J, E, H)
-        us = np.empty((Jn, E, H))
+        t_at = te if at is None else at[0]
+        tgt = t_at[:, :, None] + self.tau[None, None, :] * warp[:, :, None]  # (J, E, H)
+        us = np.empty(tgt.shape)
         for j in range(Jn):
             us[j] = np.interp(tgt[j], te[j], self.u)
         past = tgt > te[:, -1:, None]
@@ -169,6 +214,8 @@ class PathTables:
         rows = np.arange(Jn)[:, None, None]
         Xs = (1 - fr) * Xe[rows, i0] + fr * Xe[rows, i0 + 1]
         Ns = _unit((1 - fr) * self.Nrm[c][i0] + fr * self.Nrm[c][i0 + 1])
+        if at is not None:
+            return Xs - at[1][:, :, None, :], np.zeros_like(Xs), past.astype(np.float64), us
         Bv = decay[None, None, :, None] * Ns
         P = Xs - Bv * dj[:, :, None, None]
         return P, Bv, past.astype(np.float64), us
@@ -249,17 +296,22 @@ class PathTables:
             out = out + w[..., None] * self.W[kk, vi, ii]
         return out
 
-    def modes(self, c, g, s, d, speed):
+    def modes(self, c, g, s, d, speed, p=None):
         """Mean (P, H, 2), covariance (P, H, 2, 2), the share past the extended end (P, H) and
         the mean arc reached (P, H) of P (cluster ``c``, group ``g``, arc ``s``, offset ``d``,
-        speed) queries."""
+        speed) queries; ``p`` (P, 2) the vehicles' positions (the members' displacements are
+        added to them when the samples are anchored on the members)."""
         mean = cov3 = bey = arc = 0.0
         for wc, vi, ii in self.cell(s, speed):
             w = wc[:, None, None]
-            mean = mean + w * (self.A[c, vi, ii, g] + d[:, None, None] * self.B[c, vi, ii, g])
+            mean = mean + w * self.A[c, vi, ii, g]
+            if self.anchor == "path":
+                mean = mean + w * d[:, None, None] * self.B[c, vi, ii, g]
             cov3 = cov3 + w * self.C[c, vi, ii, g]
             bey = bey + w[..., 0] * self.beyond[c, vi, ii, g]
             arc = arc + w[..., 0] * self.U[c, vi, ii, g]
+        if self.anchor == "member":
+            mean = mean + p[:, None, :]
         cov = np.empty(cov3.shape[:-1] + (2, 2))
         cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 0], cov[..., 1, 1] = cov3[..., 0], cov3[..., 1], cov3[..., 1], cov3[..., 2]
         return mean, cov, bey, arc

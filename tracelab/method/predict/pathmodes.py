@@ -21,7 +21,8 @@ def make_path(P, members, opts: dict) -> PathTables:
     model = P.model
     if members is None:
         members = sample_members(model.mean, np.asarray(model.cov, dtype=np.float64), ti=P.ti)
-    vals, labels = members
+    vals, labels = members[0], members[1]
+    opts = {"speed": P.speed, **opts}
     return PathTables(model.grid.values, model.mean, np.asarray(vals, dtype=np.float64), labels, P.tau, xy=P.xy, ti=P.ti, **opts)
 
 
@@ -60,7 +61,11 @@ def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Pred
     have = np.isfinite(post).all(axis=1)
     K, G = post.shape[1], P.path.G
     # candidates: every (movement, progress group), weight = movement probability x group share
-    cand = (np.nan_to_num(post, nan=0.0)[:, :, None] * P.path.group_weights(st["s"], st["speed"])).reshape(m, K * G)
+    standing = P.is_standing(idx)
+    gw = P.path.group_weights(st["s"], st["speed"])
+    if P.path_standing:  # standing: one mode per movement, the waiting / departing mixture
+        gw[standing] = np.eye(G)[0]
+    cand = (np.nan_to_num(post, nan=0.0)[:, :, None] * gw).reshape(m, K * G)
     order = np.argsort(-cand, axis=1, kind="stable")[:, :M]
     wts = np.take_along_axis(cand, order, axis=1)
     keep = wts >= P.min_weight * np.maximum(wts[:, :1], 1e-300)
@@ -76,7 +81,6 @@ def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Pred
     mean = np.full((m, M, H, 2), np.nan)
     cov = np.full((m, M, H, 2, 2), np.nan)
     status = np.full((m, M, H), hz.BEYOND, dtype=np.int8)
-    standing = P.is_standing(idx)
     nm = ~have
     if nm.any():
         mean[nm, 0], cov[nm, 0] = P.cv(idx[nm])
@@ -85,7 +89,7 @@ def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Pred
     r, jm = np.nonzero(comp >= 0)
     if r.size:
         c, g = comp[r, jm] // G, comp[r, jm] % G
-        mu, cv, bey, arc = P.path.modes(c, g, st["s"][r, c], st["d"][r, c], st["speed"][r])
+        mu, cv, bey, arc = P.path.modes(c, g, st["s"][r, c], st["d"][r, c], st["speed"][r], st["p"][r])
         cv = cv + st["c"][r][:, None]
         past = bey > 0.5
         ext = arc > P.grid[-1]
@@ -93,7 +97,23 @@ def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Pred
         mean[r, jm] = np.where(past[..., None], np.nan, mu)
         cov[r, jm] = np.where(past[..., None, None], np.nan, cv)
         status[r, jm] = sts
+        if P.path_standing and standing[r].any():
+            q = standing[r]
+            mean[r[q], jm[q]], cov[r[q], jm[q]], status[r[q], jm[q]] = _standing(P, c[q], st["s"][r[q], c[q]], st["d"][r[q], c[q]],
+                                                                                st["p"][r[q]], st["c"][r[q]])
     movement = np.where(comp >= 0, comp // G, -1)
     dec = np.full(m, -1, dtype=np.int64) if decision is None else np.asarray(decision)
     post_k = post if K == P.model.k else post[:, : P.model.k]
     return Prediction(idx, t, P.tau, movement, wts, mean, cov, status, post_k, standing, dec)
+
+
+def _standing(P, c, s, d, p_now, c_now):
+    """Standing (track, mode) pairs: the waiting / departing mixture of
+    :func:`tracelab.method.predict.horizon.arc_standing` along the cluster's extended mean
+    path shifted by the vehicle's offset, the path's across spread as its covariance."""
+    T = P.path
+    X = T.X[c] + d[:, None, None] * T.Nrm[c]  # (P, E, 2)
+    lv = T.lat_var[c]  # (P, E)
+    cc = lv[..., None, None] * T.Nrm[c][..., :, None] * T.Nrm[c][..., None, :] + 1e-4 * np.eye(2)
+    k = np.clip(np.searchsorted(T.u, s, side="right"), 1, T.E - 1)
+    return hz.arc_standing(T.u, s, p_now, c_now, X, cc, k, P.tau, P.wait_rate, P.accel, P.speed)

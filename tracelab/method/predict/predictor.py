@@ -86,7 +86,8 @@ class Predictor:
                  wait_rate: float = 0.25, accel: float | None = None, window_step: int = 3, condition: bool = True,
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
                  t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
-                 method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None):
+                 method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None,
+                 path_standing: bool = True, cov_scale=1.0):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
@@ -168,7 +169,9 @@ class Predictor:
         self.timing = {"classification": 0.0, "prediction": 0.0, "steps": 0}
         if method not in ("grid", "path") or (method == "path" and not self.arc):
             raise UsageError(f"prediction method must be 'grid' or (along arc) 'path', not {method!r}")
-        self.path_weights, self.path_reach = str(path_weights), float(path_reach)
+        self.path_weights, self.path_reach, self.path_standing = str(path_weights), float(path_reach), bool(path_standing)
+        # covariance calibration: a factor per horizon (experiments.prediction.fit_cov_scale)
+        self.cov_scale = np.broadcast_to(np.asarray(cov_scale, dtype=np.float64), self.tau.shape).copy()
         self.path = make_path(self, members, dict(path_opts or {})) if method == "path" else None
 
     # -- state ---------------------------------------------------------------------
@@ -302,7 +305,7 @@ class Predictor:
     def predict(self, idx, t, decision=None) -> Prediction:
         fn = predict_modes if self.path is None else predict_path_modes
         pr = fn(self, np.asarray(idx, dtype=np.int64), np.asarray(t, dtype=np.float64), decision)
-        pr.cov += self.noise
+        pr.cov = (pr.cov + self.noise) * self.cov_scale[None, None, :, None, None]
         return pr
 
     def cv(self, idx):
