@@ -161,3 +161,24 @@ def test_path_method_checked(small):
     tr, _ = small
     with pytest.raises(UsageError, match="method"):
         Predictor(tr.model, TAU, method="nearest")
+
+
+def test_compiled_projection_agrees(monkeypatch):
+    from tracelab.method.predict import kernels
+
+    if kernels.BACKEND != "numba":
+        pytest.skip("numba not available")
+    rng = np.random.default_rng(3)
+    grid = np.arange(30.0)
+    mean = np.zeros((2, 3, 30))
+    mean[0, 0], mean[0, 1] = grid, 0.02 * grid**2  # a bend
+    mean[1, 0], mean[1, 1] = -grid, 5.0 + 0 * grid
+    mean[:, 2] = grid / 5.0
+    v = np.repeat(mean, 3, axis=0)
+    T = PathTables(grid, mean, v, np.repeat([0, 1], 3), TAU, speed=5.0, split=())
+    p = rng.uniform(-30, 30, size=(200, 2))
+    a = T.project(p)
+    monkeypatch.setattr(kernels, "project", None)
+    b = T.project(p)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, atol=1e-9)

@@ -6,7 +6,8 @@ numpy paths of :mod:`.gaussian` and :mod:`.modes` are used instead). Same formul
 * ``arc_moving``: positions at the horizons of moving (track, mode) pairs along arc
   (``modes._arc_moving``: the pseudo-observation of the current time, the crossing of the
   conditional t(u) with a running maximum, the linearised covariance);
-* ``arc_standing``: the waiting / departing mixture of standing pairs (``horizon.arc_standing``).
+* ``arc_standing``: the waiting / departing mixture of standing pairs (``horizon.arc_standing``);
+* ``project``: the arc of positions on the path predictor's extended mean paths (``path.PathTables.project``).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import os
 
 import numpy as np
 
-__all__ = ["BACKEND", "arc_moving", "push_block"]
+__all__ = ["BACKEND", "arc_moving", "project", "push_block"]
 
 
 def _push_block(cm, ll, idx, j, wid, z, known, like, col, diag, base, j0s):
@@ -204,15 +205,41 @@ def _arc_standing(cm, T, base, j0s, grid, xy, tr, cl, wid, k, u_now, p_now, c_no
             out_status[p, h] = 2 if beyond else 1
 
 
+def _project(p, X, u, h, out_s):
+    """Arc of every point ``p`` (m, 2) on every polyline ``X`` (K, E, 2) (vertices at arcs
+    ``u``, spacing ``h``): the nearest of the two segments around the nearest vertex."""
+    K, E = X.shape[0], X.shape[1]
+    for i in range(p.shape[0]):
+        px, py = p[i, 0], p[i, 1]
+        for c in range(K):
+            best, bi = 1e300, 0
+            for e in range(E):
+                dx, dy = px - X[c, e, 0], py - X[c, e, 1]
+                d2 = dx * dx + dy * dy
+                if d2 < best:
+                    best, bi = d2, e
+            bd, bs = 1e300, 0.0
+            for off in range(-1, 1):
+                a = min(max(bi + off, 0), E - 2)
+                sx, sy = X[c, a + 1, 0] - X[c, a, 0], X[c, a + 1, 1] - X[c, a, 1]
+                ss = max(sx * sx + sy * sy, 1e-12)
+                f = min(max(((px - X[c, a, 0]) * sx + (py - X[c, a, 1]) * sy) / ss, 0.0), 1.0)
+                fx, fy = px - X[c, a, 0] - f * sx, py - X[c, a, 1] - f * sy
+                dd = np.sqrt(fx * fx + fy * fy)
+                if dd < bd:
+                    bd, bs = dd, u[a] + f * h
+            out_s[i, c] = bs
+
+
 def _compile():
     if os.environ.get("TRACELAB_GP_BACKEND", "").lower() == "numpy":
-        return None, None, None, "numpy"
+        return None, None, None, None, "numpy"
     try:
         import numba  # lazy: optional JIT, as the GP kernels
     except ImportError:  # pragma: no cover - numba is optional
-        return None, None, None, "numpy"
+        return None, None, None, None, "numpy"
     jit = numba.njit(cache=True, nogil=True)
-    return jit(_push_block), jit(_arc_moving), jit(_arc_standing), "numba"
+    return jit(_push_block), jit(_arc_moving), jit(_arc_standing), jit(_project), "numba"
 
 
-push_block, arc_moving, arc_standing, BACKEND = _compile()
+push_block, arc_moving, arc_standing, project, BACKEND = _compile()

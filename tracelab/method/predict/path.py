@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from tracelab.method.predict import kernels
+
 __all__ = ["PathTables", "sample_members"]
 
 
@@ -226,21 +228,25 @@ class PathTables:
         of every position ``p`` (m, 2) on every cluster's extended mean path."""
         X = self.X  # (K, E, 2)
         m = p.shape[0]
-        d2 = np.sum((p[:, None, None, :] - X[None]) ** 2, axis=-1)  # (m, K, E)
-        i = np.argmin(d2, axis=-1)
-        best_s = np.zeros((m, self.K))
-        best_d = np.full((m, self.K), np.inf)
         kk = np.arange(self.K)[None, :]
-        for off in (-1, 0):  # the segments before and after the nearest point
-            a = np.clip(i + off, 0, self.E - 2)
-            Pa, Pb = X[kk, a], X[kk, a + 1]
-            seg = Pb - Pa
-            f = np.clip(np.sum((p[:, None] - Pa) * seg, -1) / np.maximum(np.sum(seg * seg, -1), 1e-12), 0.0, 1.0)
-            foot = Pa + f[..., None] * seg
-            dist = np.hypot(*(p[:, None] - foot).transpose(2, 0, 1))
-            better = dist < best_d
-            best_d = np.where(better, dist, best_d)
-            best_s = np.where(better, self.u[a] + f * self.h, best_s)
+        if kernels.project is not None:
+            best_s = np.empty((m, self.K))
+            kernels.project(np.ascontiguousarray(p, dtype=np.float64), X, self.u, self.h, best_s)
+        else:
+            d2 = np.sum((p[:, None, None, :] - X[None]) ** 2, axis=-1)  # (m, K, E)
+            i = np.argmin(d2, axis=-1)
+            best_s = np.zeros((m, self.K))
+            best_d = np.full((m, self.K), np.inf)
+            for off in (-1, 0):  # the segments before and after the nearest point
+                a = np.clip(i + off, 0, self.E - 2)
+                Pa, Pb = X[kk, a], X[kk, a + 1]
+                seg = Pb - Pa
+                f = np.clip(np.sum((p[:, None] - Pa) * seg, -1) / np.maximum(np.sum(seg * seg, -1), 1e-12), 0.0, 1.0)
+                foot = Pa + f[..., None] * seg
+                dist = np.hypot(*(p[:, None] - foot).transpose(2, 0, 1))
+                better = dist < best_d
+                best_d = np.where(better, dist, best_d)
+                best_s = np.where(better, self.u[a] + f * self.h, best_s)
         q = np.clip((best_s - self.u[0]) / self.h, 0.0, self.E - 1.0)
         i0 = np.minimum(q.astype(np.int64), self.E - 2)
         fr = q - i0
