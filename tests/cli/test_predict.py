@@ -81,3 +81,116 @@ def test_model_without_arc_settings_exit_2(session):
     r = tl("predict", d / "test.parquet", "--model", d / "broken.npz", "--horizons", "0.5", "--out", d / "br", check=2)
     lines = [x for x in r.stderr.strip().splitlines() if x]
     assert len(lines) == 1 and "arc" in lines[0]
+
+
+def _one_line(r):
+    """The one error line (a run's warnings before it aside), no traceback."""
+    lines = [x for x in r.stderr.strip().splitlines() if x and not x.startswith("warning:")]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
+    return lines[0]
+
+
+def test_model_without_a_time_dimension_exit_2(session):
+    import dataclasses
+
+    from tracelab.method.model import load_model
+
+    d = session
+    m = load_model(d / "S" / "model.npz")
+    xy = slice(0, 2)  # x, y: the arc model without t (the time since the gate)
+    m = dataclasses.replace(m, dims=("x", "y"), mean=m.mean[:, xy], cov=m.cov[:, xy], chol=m.chol[:, xy],
+                            thr_mean=m.thr_mean[:, xy], thr_cov=m.thr_cov[:, xy], thr_chol=m.thr_chol[:, xy])
+    m.save(d / "no_t.npz")
+    r = tl("predict", d / "test.parquet", "--model", d / "no_t.npz", "--out", d / "no_t", check=2)
+    assert "'t' dimension" in _one_line(r)
+    assert not (d / "no_t" / "predictions.parquet").exists()
+
+
+@pytest.mark.parametrize("what, model", [("not a tracelab session", "empty_dir"), ("not a tracelab model", "garbage.npz"),
+                                         ("not found", "missing.npz")])
+def test_not_a_model_exit_2(session, what, model):
+    d = session
+    (d / "empty_dir").mkdir(exist_ok=True)
+    (d / "garbage.npz").write_bytes(b"not a model")
+    r = tl("predict", d / "test.parquet", "--model", d / model, "--out", d / "nm", check=2)
+    assert what in _one_line(r)
+
+
+def test_run_writes_the_predictions_of_its_test_tracks(session):
+    """tracelab run: predictions.parquet in the session, listed in the manifest, one
+    predicted observation per test-track frame, the same columns as tracelab predict."""
+    d = session
+    r = tl("run", d / "train.parquet", "--test", d / "test.parquet", "--session", d / "R", "--k", "3", "--along", "arc",
+           "--json", check=0)
+    s = json.loads(r.stdout)
+    st = s["stages"]["predict"]
+    assert not st["cached"] and "predictions.parquet" in s["artifacts"]
+    man = json.loads((d / "R" / "manifest.json").read_text())
+    art = man["stages"]["predict"]["artifacts"][0]
+    assert art["path"] == "predictions.parquet" and art["schema"] == "predictions/1"
+    f = pq.ParquetFile(d / "R" / "predictions.parquet")
+    assert f.schema_arrow.metadata[b"tracelab.schema"] == b"predictions/1"
+    meta = json.loads(f.schema_arrow.metadata[b"tracelab.meta"])
+    tbl = f.read().to_pandas()
+    assert list(tbl.columns) == COLUMNS and len(tbl) == st["counts"]["rows"]
+    assert sorted(set(tbl["horizon_s"])) == meta["horizons_s"] == st["counts"]["horizons_s"]
+    # every frame of every test track (the classifier's frames, its final horizon row aside)
+    frames = pq.read_table(d / "R" / "classifications.parquet").to_pandas()
+    frames = frames[~frames["final"]]
+    obs = tbl.drop_duplicates(["track_id", "t"])
+    assert len(obs) == st["counts"]["observations"] == len(frames.drop_duplicates(["track_id", "t_log"]))
+    w = tbl.groupby(["track_id", "t", "horizon_s"])["weight"].sum()
+    np.testing.assert_allclose(w.to_numpy(), 1.0, atol=1e-9)
+    # cached on the second run; --predict-every reruns the predict stage only, with fewer rows
+    s2 = json.loads(tl("run", d / "train.parquet", "--test", d / "test.parquet", "--session", d / "R", "--k", "3",
+                       "--along", "arc", "--json", check=0).stdout)
+    assert all(v["cached"] for v in s2["stages"].values())
+    s3 = json.loads(tl("run", d / "train.parquet", "--test", d / "test.parquet", "--session", d / "R", "--k", "3",
+                       "--along", "arc", "--predict-every", "1", "--json", check=0).stdout)
+    assert {k for k, v in s3["stages"].items() if not v["cached"]} == {"predict"}
+    t3 = pq.read_table(d / "R" / "predictions.parquet").to_pandas()
+    assert 0 < len(t3) < len(tbl) / 5
+    gaps = t3.drop_duplicates(["track_id", "t"]).groupby("track_id")["t"].diff().dropna()
+    assert gaps.min() >= 1 - 1e-6
+    # --no-predictions: no table, no record
+    s4 = json.loads(tl("run", d / "train.parquet", "--test", d / "test.parquet", "--session", d / "R", "--k", "3",
+                       "--along", "arc", "--no-predictions", "--json", check=0).stdout)
+    assert "predict" not in s4["stages"] and "predictions.parquet" not in s4["artifacts"]
+    assert not (d / "R" / "predictions.parquet").exists()
+    assert "predict" not in json.loads((d / "R" / "manifest.json").read_text())["stages"]
+
+
+def test_run_along_time_predicts_too(session):
+    d = session
+    r = tl("run", d / "train.parquet", "--test", d / "test.parquet", "--session", d / "T", "--k", "3", "--along", "time",
+           "--predict-horizons", "1,2", "--json", check=0)
+    s = json.loads(r.stdout)
+    tbl = pq.read_table(d / "T" / "predictions.parquet").to_pandas()
+    assert s["stages"]["predict"]["counts"]["horizons_s"] == [1.0, 2.0] and sorted(set(tbl["horizon_s"])) == [1.0, 2.0]
+    ok = tbl[tbl["status"] == "ok"]
+    assert len(ok) > 0 and set(ok["movement"]) <= {"c0", "c1", "c2"}
+
+
+@pytest.mark.parametrize("opts, what", [(["--predict-horizons", "0"], "positive"), (["--predict-horizons=-1,1"], "positive"),
+                                        (["--predict-horizons", "x"], "comma"), (["--predict-horizons", "1000"], "past the model"),
+                                        (["--predict-every=-1"], "--predict-every"),
+                                        (["--no-predictions", "--predict-every", "1"], "--no-predictions")])
+def test_run_bad_prediction_options_exit_2(session, opts, what):
+    d = session
+    r = tl("run", d / "train.parquet", "--test", d / "test.parquet", "--session", d / "B", "--k", "3", "--along", "arc", *opts,
+           check=2)
+    assert what in _one_line(r)
+
+
+def test_run_with_test_tracks_outside_the_model_region_exit_2(session):
+    d = session
+    det = simulate(n_tracks=6, seed=34).detections
+    far = Detections.from_arrays(det.t, det.track_id, det.x + 5000.0, det.y + 5000.0, det.source)
+    write_detections(d / "far_test.parquet", far)
+    r = tl("run", d / "train.parquet", "--test", d / "far_test.parquet", "--session", d / "F", "--k", "3", "--along", "arc",
+           check=2)
+    line = _one_line(r)
+    assert "model region" in line and "--no-predictions" in line
+    assert not (d / "F" / "predictions.parquet").exists()
+    tl("run", d / "train.parquet", "--test", d / "far_test.parquet", "--session", d / "F", "--k", "3", "--along", "arc",
+       "--no-predictions", check=0)

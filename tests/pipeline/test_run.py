@@ -41,10 +41,10 @@ def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
     S = tmp_path / "S"
     log = logs / "train.parquet"
     r1 = pipeline.run([log], session=S, k=3, along="time")
-    assert _ran(r1) == set(pipeline.STAGES)
+    assert _ran(r1) == set(pipeline.STAGES) | {"predict"}
     assert set(r1.summary["artifacts"]) >= {
         "detections.parquet", "tracks.parquet", "trajectories.parquet", "clusters.parquet", "model.npz",
-        "classifications.parquet", "final.parquet", "report.json", "labels.parquet",
+        "classifications.parquet", "final.parquet", "report.json", "labels.parquet", "predictions.parquet",
     }
     s = r1.summary
     assert s["tracks_in"] == 200 and s["kept"] == s["train_tracks"] + s["test_tracks"]
@@ -61,10 +61,10 @@ def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
 
     # a classification parameter: classify and evaluate only
     r3 = pipeline.run([log], session=S, k=3, along="time", rule="nearest")
-    assert _ran(r3) == {"classify", "evaluate"}
+    assert _ran(r3) == {"classify", "predict", "evaluate"}
     # a clustering parameter: cluster onwards
     r4 = pipeline.run([log], session=S, k=2, along="time")
-    assert _ran(r4) == {"cluster", "model", "classify", "evaluate"}
+    assert _ran(r4) == {"cluster", "model", "classify", "predict", "evaluate"}
     assert r4.summary["clusters"] == 2
     # a preprocessing parameter that changes nothing (no track is that short): preprocess
     # reruns, writes identical tracks, and everything downstream is reused (keys are content)
@@ -72,14 +72,14 @@ def test_first_run_then_cached_then_partial_reruns(logs, tmp_path):
     assert _ran(r5) == {"preprocess"}
     # one that drops tracks: everything after ingest
     r5 = pipeline.run([log], session=S, k=2, along="time", min_duration=3.0)
-    assert _ran(r5) == set(pipeline.STAGES) - {"ingest"}
+    assert _ran(r5) == (set(pipeline.STAGES) | {"predict"}) - {"ingest"}
     assert r5.summary["kept"] < s["kept"]
     # back to earlier parameters: recomputed (one artifact per stage), equal results
     r6 = pipeline.run([log], session=S, k=3, along="time")
     assert r6.summary["accuracy"] == s["accuracy"] and r6.summary["cluster_sizes"] == s["cluster_sizes"]
     # --force reruns everything
     r7 = pipeline.run([log], session=S, k=3, along="time", force=True)
-    assert _ran(r7) == set(pipeline.STAGES)
+    assert _ran(r7) == set(pipeline.STAGES) | {"predict"}
     # the manifest records provenance
     m = Session(S).manifest
     assert m["complete"] is True
@@ -249,7 +249,7 @@ def test_other_test_logs_do_not_retrain(logs, tmp_path):
     r1 = pipeline.run([logs / "train.parquet"], [logs / "test.parquet"], session=S, k=3, along="time")
     model_hash = r1.session.artifact_hashes("model")
     r2 = pipeline.run([logs / "train.parquet"], [other], session=S, k=3, along="time")
-    assert _ran(r2) == {"ingest", "preprocess", "reconstruct", "classify", "evaluate"}  # not cluster, model
+    assert _ran(r2) == {"ingest", "preprocess", "reconstruct", "classify", "predict", "evaluate"}  # not cluster, model
     assert r2.session.artifact_hashes("model") == model_hash
     assert r2.summary["test_tracks"] == 50 and r2.summary["accuracy"] >= 0.9
     fin = pd.read_parquet(S / "final.parquet")

@@ -39,6 +39,7 @@ STAGE_PARAMS = {
     "cluster": ("k", "k_min", "k_max", "seed"),
     "model": ("jitter", "default_cluster"),
     "classify": ("rule",),
+    "predict": ("rule",),  # not in STAGES: tracelab run adds it after classify unless predictions are off
     "evaluate": (),
 }
 #: parameters of the arc-length grid only: they count (for reconstruct) when along="arc"

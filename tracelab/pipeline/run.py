@@ -11,7 +11,14 @@ Stages (the bodies are :mod:`tracelab.pipeline.steps`; the numeric work is
     cluster      trajectories (train)            -> clusters.parquet
     model        trajectories, clusters          -> model.npz
     classify     model, tracks (test), labels    -> classifications.parquet final.parquet
+    predict      model, tracks (test) [train]    -> predictions.parquet (unless predictions=False)
     evaluate     everything above                -> report.json
+
+``predict`` (issue 16) is not one of :data:`~tracelab.pipeline.params.STAGES` (the stages
+every run has): it runs after ``classify`` when ``predictions`` is true (the default), with
+``predict_every`` / ``predict_horizons`` (:mod:`tracelab.pipeline.predictions`); with
+``predictions=False`` a previous run's predictions are removed from the session. A
+distributed run writes them in this process after the Dask stages.
 
 A stage whose key (:func:`tracelab.pipeline.params.stage_key`) and artifact hashes match the
 manifest is reused; changing a parameter therefore reruns the stages downstream of it only,
@@ -39,6 +46,7 @@ from tracelab.pipeline import recording, steps
 from tracelab.pipeline.distributed import driver, engine
 from tracelab.pipeline.inputs import Input, resolve_inputs
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, param_dict, param_fields, stage_key
+from tracelab.pipeline.predictions import PREDICT_DEFAULTS
 from tracelab.pipeline.report import run_summary
 from tracelab.session.directory import Session, dependency_versions
 from tracelab.session.files import atomic_write_json
@@ -91,6 +99,9 @@ def run(
     workers: int | None = None,
     scheduler: str | None = None,
     client=None,
+    predictions: bool = True,
+    predict_every: float | None = None,
+    predict_horizons=None,
     **overrides,
 ) -> RunResult:
     """Run the pipeline on ``logs`` (training; none: the bundled sample) and optionally
@@ -99,7 +110,11 @@ def run(
     keyword overrides (``k=3``, ``along="arc"``, ...) win. ``workers`` (a local Dask cluster of
     that many processes), ``scheduler`` (an existing Dask scheduler's address) or ``client`` (a
     ``distributed.Client``): run the stages on Dask, partition by partition, with the same
-    artifacts (:mod:`tracelab.pipeline.distributed`). Returns a :class:`RunResult`."""
+    artifacts (:mod:`tracelab.pipeline.distributed`). ``predictions`` (default True): also
+    write the trajectory predictions of the test tracks (``predictions.parquet``), every
+    ``predict_every`` seconds of each track (default 0: every frame the classifier saw) at
+    ``predict_horizons`` (default: 0.5 .. 3 s by 0.5 s, those within the model's span).
+    Returns a :class:`RunResult`."""
     con = console or Quiet()
     t_start = time.perf_counter()
     logs = [logs] if isinstance(logs, (str, os.PathLike)) else list(logs or [])
@@ -116,18 +131,41 @@ def run(
     ingest_options = dict(ingest_options or {})
     if pdict.get("nonfinite") == "drop":  # --nonfinite drop also lets the table importers drop such rows
         ingest_options.setdefault("nonfinite", "drop")
+    predict = _predict_options(predictions, predict_every, predict_horizons)
     dist = {"workers": workers, "scheduler": scheduler, "client": client}
     if engine.wanted(**dist) and rrd is not None:
         raise UsageError("--rrd is not available with --workers/--scheduler yet; run tracelab view on a single-process session")
     sess = session if isinstance(session, Session) else Session(session or RUN_DEFAULTS["session"])
     sess.lock()
     try:
-        return _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options, dist)
+        return _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options, dist, predict)
     finally:
         sess.unlock()
 
 
-def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options, dist=None) -> RunResult:
+def _predict_options(on, every, horizons) -> dict | None:
+    """The options of the ``predict`` stage (None: predictions off), checked."""
+    if not on:
+        if every is not None or horizons is not None:
+            raise UsageError("--predict-every / --predict-horizons need predictions (drop --no-predictions)")
+        return None
+    every = PREDICT_DEFAULTS["every"] if every is None else float(every)
+    if not every >= 0 or every != every:
+        raise UsageError(f"--predict-every must be 0 (every frame) or a positive number of seconds, not {every:g}")
+    if isinstance(horizons, str):
+        try:
+            horizons = [float(v) for v in horizons.replace(" ", "").split(",") if v]
+        except ValueError:
+            raise UsageError(f"--predict-horizons must be comma-separated seconds, e.g. 1,2,3 (got {horizons!r})") from None
+    if horizons is not None:
+        horizons = [float(h) for h in horizons]
+        if not horizons or not all(h > 0 for h in horizons):  # past the model: checked when the model is there
+            raise UsageError(f"--predict-horizons must be positive numbers of seconds (got {', '.join(f'{h:g}' for h in horizons) or 'none'})")
+    return {"every": every, "modes": PREDICT_DEFAULTS["modes"], "horizons": horizons}
+
+
+def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options, dist=None,
+                predict=None) -> RunResult:
     inputs, notes = resolve_inputs(sess, logs, test)
     for n in notes:
         con.info(n)
@@ -141,16 +179,19 @@ def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, inge
     })
     sess.save_manifest()
 
-    ctx = RunContext(sess, pdict, con, force, holdout, inputs, ingest_options)
+    ctx = RunContext(sess, pdict, con, force, holdout, inputs, ingest_options, predict)
     if dist and engine.wanted(**dist):
         with engine.engine(console=con, **dist) as client:
             ctx.ran = driver.run_stages(sess, con, client, inputs, ctx.p.to_dict(), holdout, force, ingest_options)
+        ctx.predictions()  # in this process, from the artifacts the Dask stages wrote
     else:
         for stage in STAGES:
             ctx.do(stage)
             if stage == "ingest":  # the importers' warnings, once per run, whether ingest ran or was cached
                 for w in steps.ingest_warnings(sess.json("ingest.json")):
                     con.warn(f"ingest: {w}")
+            if stage == "classify":
+                ctx.predictions()
     if rrd is not None:
         ctx.record(rrd)
     sess.manifest["complete"] = True
@@ -164,9 +205,10 @@ def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, inge
 class RunContext:
     """State of one run: its session, parameters and inputs; which stages ran, what they cost."""
 
-    def __init__(self, sess, pdict, con, force, holdout, inputs: list[Input], ingest_options):
+    def __init__(self, sess, pdict, con, force, holdout, inputs: list[Input], ingest_options, predict: dict | None = None):
         self.sess, self.pdict, self.con, self.force, self.holdout = sess, pdict, con, force, holdout
         self.inputs, self.ingest_options = inputs, ingest_options
+        self.predict = predict  # the predict stage's options; None: predictions off
         self.ran: dict[str, dict] = {}
         self._p = None
 
@@ -199,6 +241,10 @@ class RunContext:
         if stage == "classify":
             return {"model": h("model"), "tracks": h("preprocess").get("tracks.parquet"), "cluster": h("cluster"),
                     "labels": h("ingest").get("labels.parquet")}
+        if stage == "predict":  # the training trajectories and clusters give the regime components
+            # (a distributed run's tracks are partitions: every one of them)
+            return {"model": h("model"), "tracks": h("preprocess").get("tracks.parquet") or h("preprocess"),
+                    "cluster": h("cluster"), "train_trajectories": train_traj, "options": self.predict}
         return {s: h(s) for s in STAGES[:-1]}
 
     def do(self, stage: str) -> None:
@@ -222,6 +268,18 @@ class RunContext:
         self.sess.commit(stage, key, artifacts, dt, counts, extra)
         self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "counts": counts}
         self.con.debug(f"{stage}: {dt:.2f} s {counts}")
+
+    def predictions(self) -> None:
+        """The ``predict`` stage when predictions are on; off: a previous run's predictions
+        leave the session (they may not match this run's model)."""
+        if self.predict is not None:
+            self.do("predict")
+            return
+        if self.sess.stage("predict") is not None:
+            self.sess.manifest["stages"].pop("predict")
+            self.sess.save_manifest()
+            self.sess.file("predictions.parquet").unlink(missing_ok=True)
+            self.con.debug("predict: off (the previous predictions removed)")
 
     def record(self, rrd) -> None:
         """Write the session's Rerun recording (the same as ``tracelab view SESSION``)."""

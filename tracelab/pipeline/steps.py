@@ -19,9 +19,11 @@ from tracelab.errors import InputError, UsageError
 from tracelab.ingest.tableio import detections_to_arrow
 from tracelab.method import align, metrics, stages
 from tracelab.method.model import MODEL_VERSION
+from tracelab.method.predict import STATUS_NAMES
 from tracelab.pipeline import chain
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
+from tracelab.pipeline.predictions import predict_into, resolve_horizons, session_options
 from tracelab.pipeline.report import cluster_map, evaluate_session
 from tracelab.session.files import atomic_write_bytes, atomic_write_json
 from tracelab.session.tables import (
@@ -282,7 +284,35 @@ def evaluate(ctx):
     return [art], counts, None
 
 
+def predict(ctx):
+    """The trajectory predictions of the test tracks (``predictions.parquet``, schema
+    ``predictions/1``): every track replayed through the predictor, at every frame the
+    classifier saw (or every ``ctx.predict["every"]`` seconds), at the model's default
+    horizons (or ``ctx.predict["horizons"]``)."""
+    sess, opts = ctx.sess, ctx.predict
+    model = sess.model()
+    tracks, _ = sess.tracks("test")
+    tau = resolve_horizons(model, opts.get("horizons"))
+    kw, components = session_options(sess, model)
+    kw["rule"] = ctx.p.rule
+    meta = {"along": model.along, "horizons_s": list(tau), "max_modes": int(opts["modes"]), "every_s": float(opts["every"]),
+            "components": components, "status": list(STATUS_NAMES), "names": list(model.names)}
+    if len(tracks) == 0:
+        return [], {"tracks": 0, "rows": 0, "skipped": "no test tracks"}, None
+    try:
+        with ctx.con.progress("predict", total=len(tracks)) as adv:
+            art, s = predict_into(sess.file("predictions.parquet"), model, tracks, tau, modes=int(opts["modes"]),
+                                  every=float(opts["every"]), options=kw, meta=meta, chunk=int(RUN_DEFAULTS["chunk"]),
+                                  advance=adv, where="the test tracks")
+    except InputError as e:
+        raise InputError(f"{e} (or run without predictions: --no-predictions)") from None
+    counts = {"tracks": s["tracks"], "rows": s["rows"], "observations": s["observations"],
+              "tracks_in_model_region": s["tracks_in_model_region"], "horizons_s": s["horizons_s"], "components": components,
+              "status_rows": s["status_rows"], "ms_per_step": s["timing_ms_per_step"]}
+    return [art], counts, None
+
+
 BODIES = {"ingest": ingest, "preprocess": preprocess, "reconstruct": reconstruct, "cluster": cluster, "model": model,
-          "classify": classify, "evaluate": evaluate}
+          "classify": classify, "predict": predict, "evaluate": evaluate}
 #: stages that draw their own progress bars
-OWN_PROGRESS = ("ingest", "reconstruct", "classify")
+OWN_PROGRESS = ("ingest", "reconstruct", "classify", "predict")

@@ -30,6 +30,7 @@ from tracelab.data.jsonsafe import dumps
 from tracelab.errors import FormatError
 from tracelab.method.classify import Replay
 from tracelab.method.cluster import ClusterResult
+from tracelab.method.predict import STATUS_NAMES
 from tracelab.method.stages import Trajectories
 from tracelab.session.files import Artifact, AtomicFile
 
@@ -54,6 +55,8 @@ __all__ = [
     "classifications_to_table",
     "replay_from_table",
     "final_to_table",
+    "predictions_schema",
+    "predictions_to_table",
 ]
 
 SCHEMA_KEY = "tracelab.schema"
@@ -67,6 +70,7 @@ VERSIONS = {
     "clusters": 1,
     "classifications": 1,
     "final": 1,
+    "predictions": 1,  # tracelab run (the test tracks) and tracelab predict --out
 }
 
 
@@ -98,14 +102,16 @@ class TableWriter:
     """The streaming table writer (bounded memory), atomic like every artifact:
     ``with TableWriter(path, kind, schema, meta) as w: w.write(batch_table)``; ``w.artifact``
     afterwards. ``kind`` None keeps ``schema``'s own metadata (no session schema is
-    recorded); ``fmt`` "parquet" (``compression``, default zstd) or "csv"."""
+    recorded); ``fmt`` "parquet" (``compression``, default zstd) or "csv". ``extra``: more
+    key-value metadata (strings) beside the session schema's."""
 
     def __init__(self, path, kind: str | None, schema: pa.Schema, meta: dict | None = None, *, fmt: str = "parquet",
-                 compression: str = "zstd"):
+                 compression: str = "zstd", extra: dict | None = None):
         self.path = Path(path)
         self.kind = kind
         if kind is not None:
-            schema = schema.with_metadata({k.encode(): v.encode() for k, v in _schema_md(kind, meta).items()})
+            md = {**(extra or {}), **_schema_md(kind, meta)}
+            schema = schema.with_metadata({k.encode(): v.encode() for k, v in md.items()})
         self.schema = schema
         self._file = AtomicFile(self.path, f"{kind}/{VERSIONS[kind]}" if kind is not None else None)
         self.tmp = self._file.tmp
@@ -439,3 +445,36 @@ def final_to_table(tracks, final: np.ndarray, names: list[str], movement=None, p
         ct = np.asarray(classification_time, dtype=np.float64)
         cols["classification_time"] = pa.array(np.where(np.isfinite(ct), ct, np.nan), pa.float64())
     return pa.table(cols)
+
+
+def predictions_schema() -> pa.Schema:
+    """``predictions/1``: one row per (observation, mode, horizon) of the trajectory
+    predictor (docs/ARTIFACTS.md): source, track_id, t (the observation's log time),
+    horizon_s, mode (0 = most probable), movement (the mode's cluster name, "" for
+    no_model), weight, x, y (mean at t + horizon_s), cov_xx, cov_xy, cov_yy, status."""
+    f64 = pa.float64()
+    return pa.schema([("source", pa.string()), ("track_id", pa.string()), ("t", f64), ("horizon_s", f64), ("mode", pa.int32()),
+                      ("movement", pa.string()), ("weight", f64), ("x", f64), ("y", f64), ("cov_xx", f64), ("cov_xy", f64),
+                      ("cov_yy", f64), ("status", pa.string())])
+
+
+def predictions_to_table(pr, tracks, names: list[str]) -> pa.Table:
+    """One step's :class:`tracelab.method.predict.Prediction` (track indices into
+    ``tracks``) -> rows of ``predictions/1`` (the modes present only, each at every horizon)."""
+    H = pr.status.shape[2]
+    present = pr.weight > 0
+    r, j = np.nonzero(present)
+    r = np.repeat(r, H)
+    j = np.repeat(j, H)
+    h = np.tile(np.arange(H), int(present.sum()))
+    tr = pr.track[r]
+    nm = np.asarray(list(names) + [""], dtype=object)
+    cov = pr.cov[r, j, h]
+    cols = {
+        "source": _str(tracks.source[tr]), "track_id": _str(tracks.track_id[tr]), "t": pa.array(pr.t[r] + tracks.t0[tr]),
+        "horizon_s": pa.array(np.asarray(pr.horizons, dtype=np.float64)[h]), "mode": pa.array(j.astype(np.int32)),
+        "movement": _str(nm[pr.movement[r, j]]), "weight": pa.array(pr.weight[r, j]), "x": pa.array(pr.mean[r, j, h, 0]),
+        "y": pa.array(pr.mean[r, j, h, 1]), "cov_xx": pa.array(cov[:, 0, 0]), "cov_xy": pa.array(cov[:, 0, 1]),
+        "cov_yy": pa.array(cov[:, 1, 1]), "status": _str(np.asarray(STATUS_NAMES, dtype=object)[pr.status[r, j, h]]),
+    }
+    return pa.table(cols, schema=predictions_schema())

@@ -26,6 +26,13 @@ def register(sub, common) -> argparse.ArgumentParser:
                    help=f"fraction of tracks held out for testing without --test (default {RUN_DEFAULTS['holdout']}; 0 disables)")
     p.add_argument("--force", action="store_true", help="rerun every stage, ignoring the cache")
     p.add_argument("--rrd", default=None, metavar="PATH", help="also write a Rerun recording")
+    g = p.add_argument_group("predictions (the test tracks' trajectory predictions, predictions.parquet)")
+    g.add_argument("--no-predictions", dest="predictions", action="store_false",
+                   help="do not predict (a previous run's predictions.parquet is removed)")
+    g.add_argument("--predict-every", type=float, default=None, metavar="S",
+                   help="predict each test track at most every S seconds (default 0: every frame the classifier saw)")
+    g.add_argument("--predict-horizons", default=None, metavar="S[,S...]",
+                   help="horizons in seconds (default 0.5,1,...,3, those within the model's span)")
     add_ingest_options(p)
     add_engine_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")

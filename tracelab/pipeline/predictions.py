@@ -1,0 +1,146 @@
+"""Trajectory predictions of tracks replayed frame by frame (issue 16): the one replay loop
+behind ``tracelab predict`` and the ``predict`` stage of ``tracelab run``.
+
+:func:`predict_into` feeds every track's observations, frame after frame, into one batched
+:class:`tracelab.method.predict.Predictor` (``chunk`` tracks at a time) and streams the rows
+of the ``predictions/1`` table (:func:`tracelab.session.tables.predictions_to_table`) into a
+:class:`tracelab.session.tables.TableWriter`. ``every`` thins the rows: at most one
+predicted observation per track every ``every`` seconds (0: every frame, which is the
+classifier's frames: the rows of ``classifications.parquet``). :func:`session_options` gives
+the predictor what a session knows beyond the model: the regime components (its training
+trajectories and clusters) and the standing-vehicle parameters (its training tracks).
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields, replace
+
+import numpy as np
+
+from tracelab.errors import InputError, ModelError
+from tracelab.method.predict import DEFAULT_HORIZONS, STATUS_NAMES, Predictor, check_horizons, horizon_limit
+from tracelab.method.predict.calibrate import standing_parameters
+from tracelab.pipeline.chain import batches
+from tracelab.session.tables import TableWriter, predictions_schema, predictions_to_table
+
+__all__ = ["PREDICT_DEFAULTS", "check_model", "default_horizons", "resolve_horizons", "session_options", "predict_into"]
+
+#: defaults of the predictions of ``tracelab run`` (the ``predict`` stage)
+PREDICT_DEFAULTS = {
+    "every": 0.0,  # seconds between predicted observations of a track (0: every frame the classifier saw)
+    "modes": 6,  # at most this many modes per observation
+}
+
+
+def check_model(model) -> None:
+    """A :class:`tracelab.errors.ModelError` naming what to fix when ``model`` lacks what
+    prediction needs: x and y dimensions; along arc, the time since the gate (``t``) and
+    the fitted arc state (checked here, before the horizons are, since the model's span is
+    read from them)."""
+    missing = [d for d in ("x", "y") if d not in model.dims]
+    if missing:
+        raise ModelError(f"the model has no {' or '.join(repr(d) for d in missing)} dimension (dims {', '.join(model.dims)}); "
+                         "prediction needs x and y: re-create it with tracelab run")
+    if model.along == "arc" and "t" not in model.dims:
+        raise ModelError("the arc-length model has no 't' dimension (time since the gate), which prediction needs; "
+                         "re-create it with tracelab run --along arc")
+    if model.along == "arc" and model.arc is None:
+        raise ModelError("the arc-length model has no fitted arc state (gate, grid spacing); "
+                         "re-create it with tracelab run --along arc")
+
+
+def default_horizons(model) -> tuple[float, ...]:
+    """The default horizons (0.5 .. 3 s by 0.5 s) the model can answer (its span; at least 0.5 s)."""
+    lim = horizon_limit(model)
+    return tuple(h for h in DEFAULT_HORIZONS if h <= lim + 1e-9) or DEFAULT_HORIZONS[:1]
+
+
+def resolve_horizons(model, horizons=None) -> tuple[float, ...]:
+    """``horizons`` checked against ``model`` (None: :func:`default_horizons`); a
+    :class:`tracelab.errors.UsageError` names what to fix (a ModelError when the model lacks
+    what prediction needs: :func:`check_model`)."""
+    check_model(model)
+    if horizons is None:
+        horizons = default_horizons(model)
+    return tuple(float(h) for h in check_horizons(model, horizons).tolist())
+
+
+def session_options(sess, model) -> tuple[dict, str]:
+    """``(Predictor keyword arguments, components)`` a session provides for ``model``: along
+    arc, the regime components (each cluster split into the training tracks that stopped
+    and those that did not) and the standing-vehicle parameters measured on its training
+    tracks; ``components`` is "regimes" or "clusters" (one component per cluster: a model
+    file alone, or a time model)."""
+    if sess is None or model.along != "arc" or not (sess.has("trajectories.parquet") and sess.has("clusters.parquet")):
+        return {}, "clusters"
+    traj, _ = sess.trajectories("train")
+    _, ctbl = sess.clusters()
+    key = {(s, i): c for s, i, c in zip(ctbl.column("source").to_pylist(), ctbl.column("track_id").to_pylist(),
+                                        ctbl.column("cluster").to_pylist())}
+    lab = np.array([key.get((str(s), str(i)), -1) for s, i in zip(traj.source, traj.track_id)], dtype=np.int64)
+    kw = {}
+    if lab.size and np.all(lab >= 0) and traj.values.shape[1:] == model.mean.shape[1:]:
+        kw["regimes"] = (traj.values, lab)
+    if sess.has("tracks.parquet"):
+        tr = sess.tracks("train")
+        tr = tr[0] if isinstance(tr, tuple) else tr
+        sp = standing_parameters(tr, float((model.arc.to_dict() if model.arc is not None else {}).get("speed", 1.0)))
+        kw.update(wait_rate=sp["wait_rate"], accel=sp["accel"])
+    return kw, "regimes" if "regimes" in kw else "clusters"
+
+
+def _subset(pr, keep):
+    return replace(pr, **{f.name: getattr(pr, f.name)[keep] for f in fields(pr) if f.name != "horizons"})
+
+
+def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS["modes"], every: float = 0.0,
+                 options: dict | None = None, meta: dict | None = None, chunk: int | None = None,
+                 schema_metadata: dict | None = None, advance=None, where: str = "the log") -> tuple[object, dict]:
+    """Replay ``tracks`` through the predictor of ``model`` into the table ``path``
+    (the session schema ``predictions/1`` with ``meta``; ``schema_metadata``: more
+    key-value metadata). Returns ``(artifact, summary)``; the summary counts
+    the tracks, those reaching the model region, rows, predicted observations and rows by
+    status, and the predictor's time per step. Raises :class:`tracelab.errors.InputError`
+    (nothing written) when no track reaches the model region."""
+    n = len(tracks)
+    tau = resolve_horizons(model, horizons)
+    schema = predictions_schema()
+    names = list(model.names)
+    reached = np.zeros(n, dtype=bool)
+    rows = observations = 0
+    counts = np.zeros(len(STATUS_NAMES), dtype=np.int64)
+    timing = {"classification": 0.0, "prediction": 0.0, "steps": 0}
+    with TableWriter(path, "predictions", schema, meta, extra=schema_metadata) as w:
+        for idx in batches(n, chunk):
+            sub = tracks.subset(idx)
+            P = Predictor(model, tau, max_modes=modes, capacity=max(idx.size, 1), **(options or {}))
+            t, x, y, mask = sub.padded()
+            last = np.full(idx.size, -np.inf)
+            for i in range(t.shape[1]):
+                ii = np.flatnonzero(mask[:, i])
+                if ii.size == 0:
+                    continue
+                pr = P.step(ii, t[ii, i], x[ii, i], y[ii, i])
+                reached[idx[ii]] |= pr.movement[:, 0] >= 0
+                keep = t[ii, i] >= last[ii] + every - 1e-9
+                if not keep.any():
+                    continue
+                last[ii[keep]] = t[ii[keep], i]
+                part = _subset(pr, keep)
+                tbl = predictions_to_table(part, sub, names)
+                counts += np.bincount(part.status[part.weight > 0].ravel(), minlength=len(STATUS_NAMES))
+                rows += tbl.num_rows
+                observations += int(keep.sum())
+                w.write(tbl)
+            for k in ("classification", "prediction", "steps"):
+                timing[k] += P.timing[k]
+            if advance is not None:
+                advance(idx.size)
+        if n and not reached.any():  # nothing is written (the writer's temporary is removed)
+            raise InputError(f"no track of {where} reaches the model region ({model.along} grid of the model); "
+                             "predict tracks of the same scene as the model")
+    steps = max(timing["steps"], 1)
+    return w.artifact, {"tracks": n, "tracks_in_model_region": int(reached.sum()), "rows": rows,
+                        "observations": observations, "horizons_s": list(tau), "max_modes": int(modes), "every_s": float(every),
+                        "status_rows": dict(zip(STATUS_NAMES, counts.tolist())),
+                        "timing_ms_per_step": {k: 1e3 * timing[k] / steps for k in ("classification", "prediction")}}
