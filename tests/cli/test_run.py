@@ -25,7 +25,7 @@ from tracelab.synth.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[2]
 DETERMINISTIC = ("detections.parquet", "tracks.parquet", "trajectories.parquet", "clusters.parquet",
-                 "classifications.parquet", "final.parquet", "labels.parquet", "report.json")
+                 "classifications.parquet", "final.parquet", "labels.parquet", "report.json", "predictions.parquet")
 
 
 tl = tracelab_cli
@@ -64,7 +64,7 @@ def _same_results(S: Path, ref: Path) -> None:
 def test_json_summary_and_artifacts(reference):
     S, s = reference
     assert s["tracks_in"] == 200 and s["clusters"] == 3 and s["accuracy"] >= 0.9
-    assert set(s["stages"]) == {"ingest", "preprocess", "reconstruct", "cluster", "model", "classify", "evaluate"}
+    assert set(s["stages"]) == {"ingest", "preprocess", "reconstruct", "cluster", "model", "classify", "predict", "evaluate"}
     assert all(not v["cached"] for v in s["stages"].values())
     for name in DETERMINISTIC + ("model.npz", "manifest.json", "config.json", "ingest.json", "preprocess.json"):
         assert (S / name).is_file(), name
@@ -119,13 +119,13 @@ def test_kill_after_some_milliseconds_then_resume(log, reference, tmp_path):
     S = tmp_path / "S"
     base = ["run", log, "--session", S, "--k", "3", "--along", "time", "-q"]
     # pause 0.4 s after every committed stage so that the kills land at different stages
-    # (7 stages x 0.4 s of pauses: a kill before 2.8 s always lands inside the run)
+    # (8 stages x 0.4 s of pauses: a kill before 2.8 s always lands inside the run)
     for ms in (1500, 2600):
         assert _kill_after(base, ms, env={"TRACELAB_DEBUG_HOOK": "sleep=0.4"}) == -signal.SIGKILL
     tl(*base, check=0)
     m = json.loads((S / "manifest.json").read_text())
     assert m["complete"] and m["last_run"]["stages"].keys() == {"ingest", "preprocess", "reconstruct", "cluster", "model",
-                                                                "classify", "evaluate"}
+                                                                "classify", "predict", "evaluate"}
     _same_results(S, ref)
 
 

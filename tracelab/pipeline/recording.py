@@ -12,6 +12,7 @@ from tracelab.errors import UsageError
 from tracelab.pipeline.chain import TestResult, TrainResult
 from tracelab.session.tables import replay_from_table
 from tracelab.sinks.rerun.inputs import TrainInput, VideoInput, coerce
+from tracelab.sinks.rerun.prediction import PredictionInput
 from tracelab.sinks.rerun.writer import write_recording
 
 __all__ = ["results_for_record", "session_inputs", "session_units", "session_video", "write_session_recording"]
@@ -46,7 +47,8 @@ def session_inputs(s) -> dict:
     """``write_recording`` keyword arguments rebuilt from a :class:`tracelab.session.directory.Session`'s
     artifacts (train/test via :func:`results_for_record`), with the recording id
     ``tracelab-<model stage key[:12]>``, the units (pixels when every input is an
-    uncalibrated video) and the video overlay of a one-video session. Read under the session's
+    uncalibrated video), the video overlay of a one-video session and the test tracks'
+    trajectory predictions when the session has them. Read under the session's
     shared lock, from one complete run (:meth:`Session.reading`)."""
     with s.reading():
         return _session_inputs(s)
@@ -66,6 +68,9 @@ def _session_inputs(s) -> dict:
         out["video"] = video
     if s.has("classifications.parquet") and s.has("clusters.parquet"):
         out["train"], out["test"], out["detections"] = results_for_record(s)
+        if s.has("predictions.parquet"):  # the trajectory predictions of the test tracks (tracelab run)
+            tbl, _ = s.table("predictions.parquet", "predictions")
+            out["predictions"] = PredictionInput.from_table(tbl, list(out["model"].names))
         labels = s.labels()
         if labels:  # clusters named after the ground-truth movements of their members
             train = coerce(out["train"], TrainInput, "train")

@@ -27,7 +27,7 @@ def fix_ids(node, seed: str, path: str = "root") -> None:
 
 def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tracelab", examples: list[str] | None = None,
                       bounds=None, hidden: list[str] | None = None, timeline: str = TRACK_TIMELINE,
-                      y_max: float | None = None):
+                      y_max: float | None = None, predictions: bool = False):
     """Map view | (video), distances time series, decision text log.
 
     ``examples``: replay entity paths shown in the first distances tab, on the map and in the
@@ -37,13 +37,19 @@ def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tra
     hidden on the map (the threshold distributions, the training points). ``timeline``: the
     timeline the recording opens on (the per-track clock, so replayed tracks overlay from 0;
     ``frame`` for recordings with video, whose frames are on that timeline only).
-    ``y_max``: the distances range the example tab opens on (zoom out to see all)."""
+    ``y_max``: the distances range the example tab opens on (zoom out to see all).
+    ``predictions``: the recording has trajectory predictions (``/map/predict``, see
+    :mod:`tracelab.sinks.rerun.prediction`): the example tracks' are on the map, and their
+    movement probabilities in a plot under the distances."""
     import rerun.blueprint as rrb  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
 
     ex = [f"/{e.lstrip('/')}" for e in (examples or [])]
     map_contents = ["+ /map/**"]
+    pex = ["/map/predict/" + e[len("/map/replay/"):] for e in ex if e.startswith("/map/replay/")]
     if ex:
         map_contents += ["- /map/replay/**", *[f"+ {e}/**" for e in ex]]
+        if predictions:
+            map_contents += ["- /map/predict/**", *[f"+ {e}/**" for e in pex]]
     map_view = rrb.Spatial2DView(
         name=f"map [{units}]", origin="/", contents=map_contents,
         visual_bounds=rrb.VisualBounds2D(x_range=bounds[0], y_range=bounds[1]) if bounds is not None else None,
@@ -68,9 +74,16 @@ def default_blueprint(*, video: bool = False, units: str = "m", seed: str = "tra
         ),
     )
     right = [series, log]
+    shares = [3, 2]
+    if predictions:
+        right.insert(1, rrb.TimeSeriesView(name="movement probability (prediction)", origin="/map/predict",
+                                           contents=[f"+ {e}/movement" for e in pex] if pex else "$origin/**",
+                                           axis_y=rrb.ScalarAxis(range=(0.0, 1.0)), plot_legend=legend))
+        shares = [3, 2, 2]
     if video:
         right.insert(0, rrb.Spatial2DView(name="video [px]", origin="/video"))
-    root = rrb.Horizontal(map_view, rrb.Vertical(*right, row_shares=[2, 2, 1] if video else [3, 2]), column_shares=[3, 2])
+        shares = [2, 2, 1, 1] if predictions else [2, 2, 1]
+    root = rrb.Horizontal(map_view, rrb.Vertical(*right, row_shares=shares), column_shares=[3, 2])
     fix_ids(root, seed)
     return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(timeline=timeline, state="collapsed"))

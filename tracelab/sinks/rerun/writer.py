@@ -56,6 +56,12 @@ from tracelab.sinks.rerun.layout import (
     with_alpha,
     xy_cov,
 )
+from tracelab.sinks.rerun.prediction import (
+    DEFAULT_MAX_TRACKS,
+    PredictionInput,
+    PredictionWriter,
+    check_predictions,
+)
 from tracelab.sinks.rerun.replay import (
     ReplayWriter,
     choose_replay,
@@ -187,6 +193,8 @@ def write_recording(
     max_replay: int | None = DEFAULT_MAX_REPLAY,
     clear_after: float | None = CLEAR_AFTER,
     connect: str | None = None,
+    predictions: PredictionInput | None = None,
+    max_predict: int | None = DEFAULT_MAX_TRACKS,
 ) -> Path:
     """Write the ``.rrd`` recording of a run (see the module docstring for the layout).
 
@@ -197,7 +205,10 @@ def write_recording(
     (None: all). ``clear_after``: seconds after its last row at which a replayed track's marker
     and path leave the map (a last row with empty lists; None: they stay). ``recording_id``: a fixed
     string (the session name) so that identical runs give identical recordings. ``connect``: a Rerun gRPC proxy URL (``rerun+http://HOST:PORT/proxy``, a
-    running viewer) that receives the same stream as the file. Returns the path written.
+    running viewer) that receives the same stream as the file. ``predictions``: the
+    trajectory predictions of the test tracks (:class:`tracelab.sinks.rerun.prediction.PredictionInput`),
+    drawn beside the replay of at most ``max_predict`` replayed tracks (the example tracks
+    first; None: every replayed track). Returns the path written.
     """
     import rerun as rr  # lazy: rerun is heavy (~0.5 s) and optional for the rest of tracelab
 
@@ -213,6 +224,9 @@ def write_recording(
     if train is not None and train.movements is not None and len(train.movements) != len(train.labels):
         raise UsageError(f"one movement label per training track is needed ({len(train.labels)} tracks, "
                          f"{len(train.movements)} movement labels)")
+    check_predictions(predictions)
+    if predictions is not None and test is None:
+        raise UsageError("predictions are drawn beside the replay of the test tracks: give test too")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
 
@@ -248,7 +262,7 @@ def write_recording(
         hidden = ["/map/thresholds"] + [f"/map/train/{entity_name(n)}/points" for n in cluster_names(model)]
         send_blueprint(rec, application_id, default_blueprint(video=video is not None, units=units, seed=str(recording_id),
                                                               examples=examples, bounds=view_bounds, hidden=hidden,
-                                                              y_max=y_max,
+                                                              y_max=y_max, predictions=predictions is not None,
                                                               # with video, open where the video plays along the map
                                                               timeline="frame" if video is not None else TRACK_TIMELINE))
         style = Style(model, units, labels)
@@ -263,7 +277,11 @@ def write_recording(
         if test is not None:
             final = test.replay.final_decisions(len(test.tracks))
             w.log_test_points(test.tracks, final)
-            ReplayWriter(rec, style, time_kind, clear_after=clear_after).log(test, chosen, frame_of)
+            rw = ReplayWriter(rec, style, time_kind, clear_after=clear_after)
+            ents = rw.log(test, chosen, frame_of)
+            if predictions is not None:
+                PredictionWriter(rec, style, rw.time_col, clear_after=clear_after).log(
+                    predictions, test.tracks, np.array(sorted(ents), dtype=np.int64), ents, frame_of, max_predict, first=ex_idx)
         if video is not None:
             log_video(rec, video)
         rec.flush()
