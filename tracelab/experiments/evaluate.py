@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tracelab.experiments import predscore
 from tracelab.method import stages
 from tracelab.method.classify import OnlineClassifier, classify_tracks
 from tracelab.method.gp.fit import warm_up as warm_up_kernels
@@ -115,7 +116,11 @@ def evaluate(
     along=("time",),
     params: stages.Params | None = None,
     plots_dir=None,
+    prediction: bool = True,
 ) -> dict:
+    """The paper's experiment (module docstring) for each parameterisation of ``along``;
+    ``prediction``: also score the trajectory predictor and its baselines on the test set
+    (:mod:`tracelab.experiments.predscore`, under ``runs[<along>]["prediction"]``)."""
     base = params or stages.Params()
     t0 = time.perf_counter()
     train_sim = simulate(n_tracks=n_tracks, seed=seed, approaches=approaches, realistic=realistic)
@@ -162,6 +167,8 @@ def evaluate(
         osc = score(tr.model, tr, te, train_sim.labels, test_sim.labels, replay=orp)
         run["other_rule"] = {"rule": other, "final_accuracy": osc["final_accuracy"],
                              "classification_time_s": osc["classification_time_s"]}
+        if prediction:
+            run["prediction"] = _prediction(tr, te, train_sim.labels, test_sim.labels)
         if plots_dir is not None:
             run["plots"] = _plots(plots_dir, a, sc)
         report["runs"][a] = run
@@ -174,6 +181,16 @@ def evaluate(
         "classification_time_s": first["classification_time_s"],
     })
     return _finite(report)
+
+
+def _prediction(tr, te, train_labels: dict, test_labels: dict) -> dict:
+    """The prediction scores of the trained model on the test tracks (INTERACTION protocol)."""
+    def truth(ids):
+        return np.array([train_labels.get(str(i)) or test_labels.get(str(i)) or "" for i in ids], dtype=object)
+
+    tt = np.array([test_labels.get(str(i), "") for i in te.tracks.track_id], dtype=object)
+    return predscore.score_split(tr.model, tr.tracks, truth(tr.tracks.track_id), te.tracks, tt, tr.trajectories,
+                                 tr.clusters.labels, truth(tr.trajectories.track_id))
 
 
 def _plots(plots_dir, along: str, sc: dict) -> list[str]:

@@ -13,6 +13,7 @@ trajectories and clusters) and the standing-vehicle parameters (its training tra
 
 from __future__ import annotations
 
+import json
 from dataclasses import fields, replace
 
 import numpy as np
@@ -23,7 +24,7 @@ from tracelab.method.predict.calibrate import standing_parameters
 from tracelab.pipeline.chain import batches
 from tracelab.session.tables import TableWriter, predictions_schema, predictions_to_table
 
-__all__ = ["PREDICT_DEFAULTS", "check_model", "default_horizons", "resolve_horizons", "session_options", "predict_into"]
+__all__ = ["PREDICT_DEFAULTS", "check_model", "default_horizons", "make_predictor", "resolve_horizons", "session_options", "predict_into"]
 
 #: defaults of the predictions of ``tracelab run`` (the ``predict`` stage)
 PREDICT_DEFAULTS = {
@@ -89,6 +90,21 @@ def session_options(sess, model) -> tuple[dict, str]:
     return kw, "regimes" if "regimes" in kw else "clusters"
 
 
+def make_predictor(model, tau, *, modes: int, capacity: int, options: dict | None = None) -> tuple[Predictor, str | None]:
+    """``(Predictor, note)``: with the regime components of ``options`` when they factorise;
+    when they do not (a component's covariance not positive definite), one component per
+    cluster instead, and ``note`` says so (the run reports it; nothing is hidden)."""
+    kw = dict(options or {})
+    try:
+        return Predictor(model, tau, max_modes=modes, capacity=capacity, **kw), None
+    except np.linalg.LinAlgError as e:
+        if "regimes" not in kw:
+            raise ModelError(f"the model's covariances do not factorise for prediction ({e}); re-create it with tracelab run") from None
+        kw.pop("regimes")
+        return (Predictor(model, tau, max_modes=modes, capacity=capacity, **kw),
+                f"regime components not positive definite ({e}): one component per cluster instead")
+
+
 def _subset(pr, keep):
     return replace(pr, **{f.name: getattr(pr, f.name)[keep] for f in fields(pr) if f.name != "horizons"})
 
@@ -110,10 +126,18 @@ def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS
     rows = observations = 0
     counts = np.zeros(len(STATUS_NAMES), dtype=np.int64)
     timing = {"classification": 0.0, "prediction": 0.0, "steps": 0}
+    opts = dict(options or {})
+    _, note = make_predictor(model, tau, modes=modes, capacity=1, options=opts)  # regimes or clusters: decided once
+    if note is not None:
+        opts.pop("regimes", None)
+    components = "regimes" if "regimes" in opts else "clusters"
+    meta = {**(meta or {}), "components": components}
+    if schema_metadata and "tracelab" in schema_metadata:  # the predict command's description, the same
+        schema_metadata = {**schema_metadata, "tracelab": json.dumps({**json.loads(schema_metadata["tracelab"]), "components": components})}
     with TableWriter(path, "predictions", schema, meta, extra=schema_metadata) as w:
         for idx in batches(n, chunk):
             sub = tracks.subset(idx)
-            P = Predictor(model, tau, max_modes=modes, capacity=max(idx.size, 1), **(options or {}))
+            P, _ = make_predictor(model, tau, modes=modes, capacity=max(idx.size, 1), options=opts)
             t, x, y, mask = sub.padded()
             last = np.full(idx.size, -np.inf)
             for i in range(t.shape[1]):
@@ -143,4 +167,5 @@ def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS
     return w.artifact, {"tracks": n, "tracks_in_model_region": int(reached.sum()), "rows": rows,
                         "observations": observations, "horizons_s": list(tau), "max_modes": int(modes), "every_s": float(every),
                         "status_rows": dict(zip(STATUS_NAMES, counts.tolist())),
-                        "timing_ms_per_step": {k: 1e3 * timing[k] / steps for k in ("classification", "prediction")}}
+                        "timing_ms_per_step": {k: 1e3 * timing[k] / steps for k in ("classification", "prediction")},
+                        "components": components, "note": note}

@@ -293,10 +293,10 @@ def predict(ctx):
     model = sess.model()
     tracks, _ = sess.tracks("test")
     tau = resolve_horizons(model, opts.get("horizons"))
-    kw, components = session_options(sess, model)
+    kw, _ = session_options(sess, model)
     kw["rule"] = ctx.p.rule
     meta = {"along": model.along, "horizons_s": list(tau), "max_modes": int(opts["modes"]), "every_s": float(opts["every"]),
-            "components": components, "status": list(STATUS_NAMES), "names": list(model.names)}
+            "status": list(STATUS_NAMES), "names": list(model.names)}
     if len(tracks) == 0:
         return [], {"tracks": 0, "rows": 0, "skipped": "no test tracks"}, None
     try:
@@ -307,8 +307,11 @@ def predict(ctx):
     except InputError as e:
         raise InputError(f"{e} (or run without predictions: --no-predictions)") from None
     counts = {"tracks": s["tracks"], "rows": s["rows"], "observations": s["observations"],
-              "tracks_in_model_region": s["tracks_in_model_region"], "horizons_s": s["horizons_s"], "components": components,
-              "status_rows": s["status_rows"], "ms_per_step": s["timing_ms_per_step"]}
+              "tracks_in_model_region": s["tracks_in_model_region"], "horizons_s": s["horizons_s"],
+              "components": s["components"], "status_rows": s["status_rows"], "ms_per_step": s["timing_ms_per_step"]}
+    if s["note"]:
+        counts["note"] = s["note"]
+        ctx.con.warn(f"predict: {s['note']}")
     return [art], counts, None
 
 

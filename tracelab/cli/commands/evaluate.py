@@ -24,7 +24,8 @@ def handler(args, console) -> int:
         if a not in ("time", "arc"):
             raise UsageError(f"--along takes time, arc or time,arc; not {a!r}")
     params = Params(k=args.k, rule=args.rule, seed=args.seed)
-    rep = evaluate(args.approaches, args.tracks, args.seed, args.realistic, along, params, args.plots)
+    rep = evaluate(args.approaches, args.tracks, args.seed, args.realistic, along, params, args.plots,
+                   prediction=args.prediction)
     if args.json == "-":
         console.json(rep)
     elif args.json:
@@ -60,11 +61,45 @@ def handler(args, console) -> int:
             console.info(f"[{a}] rule {orr['rule']}: final accuracy {orr['final_accuracy']:.2%}")
         if "baseline" in r:
             console.info(f"[{a}] baseline (nearest mean, Euclidean): final accuracy {r['baseline']['final_accuracy']:.2%}")
+        if "prediction" in r:
+            print_prediction(console, a, r["prediction"])
         for p in r.get("plots", []):
             console.info(f"wrote {p}")
     if args.json and args.json != "-":
         console.info(f"wrote {args.json}")
     return 0
+
+
+def print_prediction(console, along: str, pr: dict) -> None:
+    """The prediction scores: per method, moving and standing vehicles, the final errors at
+    1, 2, 3 s, minFDE, NLL and the share in the 95 % region at 3 s."""
+    if pr.get("skipped"):
+        console.info(f"[{along}] trajectory prediction not scored: {pr['skipped']}")
+        return
+    if pr.get("note"):
+        console.warn(f"[{along}] prediction: {pr['note']}")
+    for grp in ("moving", "standing"):
+        rows = []
+        for name, m in pr["methods"].items():
+            g = m.get(grp) or {}
+            if not g or not any((g.get(h) or {}).get("n") for h in g):
+                continue
+
+            def v(h, k, g=g):
+                x = (g.get(h) or {}).get(k)
+                return "-" if x is None else f"{100 * x:.0f}%" if k == "inside95" else f"{x:.2f}"
+
+            rows.append([name, (g.get("3s") or {}).get("n", 0), v("1s", "fde"), v("2s", "fde"), v("3s", "fde"),
+                         v("3s", "min_fde"), v("3s", "nll"), v("3s", "inside95")])
+        if rows:
+            console.table(f"Trajectory prediction [m] ({along}, {grp}; 1 s observed, 3 s predicted; ADE, NLL, "
+                          "1-2 s in the JSON)", ["method", "n", "FDE1", "FDE2", "FDE3", "minFDE3", "NLL3", "in95%3"], rows)
+    mv = pr.get("movement") or {}
+    for name, m in mv.items():
+        g = m.get("moving") or {}
+        if g.get("n"):
+            console.info(f"[{along}] movement probabilities ({name}, moving): Brier {g['brier']:.3f}, ECE {g['ece']:.3f}"
+                         f" ({g['n']} windows)")
 
 
 def _t(d: dict, cls: str, key: str) -> str:

@@ -22,5 +22,8 @@ def register(sub, common) -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=None, help="number of clusters (default: chosen by silhouette)")
     p.add_argument("--rule", default="exclusion", choices=["exclusion", "nearest"], help="decision rule")
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH", help="write the report as JSON (to PATH, or stdout)")
+    p.add_argument("--no-prediction", dest="prediction", action="store_false",
+                   help="do not score the trajectory predictor and its baselines (INTERACTION protocol; needs tracks "
+                   "of at least 4 s, e.g. --realistic)")
     p.add_argument("--plots", type=Path, default=None, metavar="DIR", help="write Fig. 7-style histograms as PNG")
     return p
