@@ -72,7 +72,10 @@ def session_options(sess, model) -> tuple[dict, str]:
     and those that did not) and the standing-vehicle parameters measured on its training
     tracks; ``components`` is "regimes" or "clusters" (one component per cluster: a model
     file alone, or a time model)."""
-    if sess is None or model.along != "arc" or not (sess.has("trajectories.parquet") and sess.has("clusters.parquet")):
+    def there(name):  # whole, or in partitions (a distributed run)
+        return sess.has(name) or bool(sess.parts(name))
+
+    if sess is None or model.along != "arc" or not (there("trajectories.parquet") and there("clusters.parquet")):
         return {}, "clusters"
     traj, _ = sess.trajectories("train")
     _, ctbl = sess.clusters()
@@ -82,7 +85,7 @@ def session_options(sess, model) -> tuple[dict, str]:
     kw = {}
     if lab.size and np.all(lab >= 0) and traj.values.shape[1:] == model.mean.shape[1:]:
         kw["regimes"] = (traj.values, lab)
-    if sess.has("tracks.parquet"):
+    if there("tracks.parquet"):
         tr = sess.tracks("train")
         tr = tr[0] if isinstance(tr, tuple) else tr
         sp = standing_parameters(tr, float((model.arc.to_dict() if model.arc is not None else {}).get("speed", 1.0)))
