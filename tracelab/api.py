@@ -38,7 +38,7 @@ Example (runnable; it simulates its own data)::
     print(report["sessions"][0]["calibration"]["inside"])    # near 0.95
 
     preds = pd.read_parquet(d / "session" / "predictions.parquet")  # the test tracks' predictions
-    out = tl.predict(d / "log.parquet", d / "session", out=d / "pred")  # any log, through the predictor
+    pout = tl.predict(d / "log.parquet", d / "session", out=d / "pred")  # any log, through the predictor
     scores = tl.score_predictions(d / "session")              # per horizon, moving / standing, baselines
 
 Every function raises :class:`tracelab.errors.TracelabError` subclasses for bad input
