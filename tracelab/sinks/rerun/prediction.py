@@ -6,7 +6,7 @@ timelines of :mod:`tracelab.sinks.rerun.replay`):
 
 * ``/map/predict/<track>/paths``     ``LineStrips2D``: one strip per mode, from the vehicle's
   position through the mode's mean positions at the predicted horizons, in the mode's cluster
-  colour with the opacity of its weight (grey: ``no_model``, the online filter's constant
+  colour (lightened) with the opacity of its weight (grey: ``no_model``, the online filter's constant
   velocity);
 * ``/map/predict/<track>/ellipses``  ``LineStrips2D``: each mode's 95 % ellipse (the contour
   at Mahalanobis radius sqrt(chi2_2(0.95)) = 2.45 of its 2 x 2 covariance) at the horizons
@@ -98,9 +98,11 @@ class PredictionWriter:
         self.rec, self.style, self.time_col, self.clear_after = rec, style, time_col, clear_after
 
     def colors(self, movement: np.ndarray, weight: np.ndarray) -> np.ndarray:
-        """Packed RGBA per mode: its cluster's colour (grey without one), opacity 50 + 205 w."""
+        """Packed RGBA per mode: its cluster's colour lightened (40 % white, so that it stands
+        out from the cluster's own mean path; grey without a cluster), opacity 50 + 205 w."""
         st = self.style
         rgb = np.where((movement >= 0)[:, None], st.colors[np.clip(movement, 0, None) % len(st.colors)], 150)
+        rgb = np.rint(0.6 * rgb + 0.4 * 255).astype(np.int64)
         a = np.clip(50 + 205 * np.nan_to_num(weight), 0, 255)
         return _packed(np.concatenate([rgb, a[:, None]], axis=1))
 
@@ -192,7 +194,7 @@ class PredictionWriter:
                         rr.TimeColumn(TRACK_TIMELINE, duration=t_rel[s])]
 
             base = predict_path(paths[i])
-            self.rec.log(f"{base}/paths", rr.LineStrips2D.from_fields(radii=[-2.0], draw_order=DRAW_ORDER["paths"]), static=True)
+            self.rec.log(f"{base}/paths", rr.LineStrips2D.from_fields(radii=[-2.5], draw_order=DRAW_ORDER["paths"]), static=True)
             self.rec.log(f"{base}/ellipses", rr.LineStrips2D.from_fields(radii=[-0.9], draw_order=DRAW_ORDER["ellipses"]), static=True)
             self.rec.log(f"{base}/truth", rr.LineStrips2D.from_fields(radii=[-0.8], colors=[TRUTH_RGBA],
                                                                       draw_order=DRAW_ORDER["truth"]), static=True)
