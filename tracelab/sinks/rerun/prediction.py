@@ -12,7 +12,7 @@ timelines of :mod:`tracelab.sinks.rerun.replay`):
   at Mahalanobis radius sqrt(chi2_2(0.95)) = 2.45 of its 2 x 2 covariance) at the horizons
   1, 2 and 3 s that were predicted;
 * ``/map/predict/<track>/truth``     ``LineStrips2D`` (the track's own positions over the
-  next ``max(horizons)`` seconds, white) and ``/map/predict/<track>/truth/at``
+  next ``max(horizons)`` seconds, pale yellow) and ``/map/predict/<track>/truth/at``
   ``Points2D`` (its true positions at the ellipse horizons): what did happen, beside what
   was predicted;
 * ``/map/predict/<track>/movement``  ``Scalars``: the probability of every movement (the
@@ -40,7 +40,7 @@ ELLIPSE_HORIZONS = (1.0, 2.0, 3.0)
 N_SIGMA_95 = float(np.sqrt(-2.0 * np.log(0.05)))  # the 95 % contour of a 2-D Gaussian (chi2 with 2 dof)
 ELLIPSE_POINTS = 25
 DEFAULT_MAX_TRACKS = 50
-TRUTH_RGBA = np.uint32(0xE8E8E8A0)  # the truth: light grey, half transparent (the prediction reads first)
+TRUTH_RGBA = np.uint32(0xFFF0AAB4)  # the truth: pale yellow, translucent (no cluster colour, not the grey of the detections)
 DRAW_ORDER = {"ellipses": 30.0, "paths": 35.0, "truth": 38.0, "truth_at": 39.0}
 
 
