@@ -41,7 +41,10 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             digests = goldens.produce(ROOT, Path(tmp))
     if a.check:
-        diffs = goldens.compare_dirs(goldens.load(a.out), digests)
+        ref = goldens.load(a.out)
+        diffs = [f"{run}: {d}" for run in sorted(set(ref) | set(digests))
+                 for d in (goldens.compare_dirs(ref[run], digests[run]) if run in ref and run in digests
+                           else [f"run {'missing' if run in ref else 'not in the reference'}"])]
         print("\n".join(diffs) or "same")
         return 1 if diffs else 0
     goldens.write(digests, a.out)
