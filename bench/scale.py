@@ -79,10 +79,13 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
-def measured_run(args: list[str]) -> dict:
+def measured_run(args: list[str], threads: int | None = None) -> dict:
     """``python -m tracelab run ARGS`` timed, with the peak RSS of the client and of every
-    descendant process."""
+    descendant process; ``threads``: ``TRACELAB_THREADS`` of the run (default: the GP
+    kernels' own choice, one thread per CPU)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    if threads is not None:
+        env["TRACELAB_THREADS"] = str(threads)
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "tracelab", "run", *map(str, args), "--json", "-q"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -115,29 +118,69 @@ def measured_run(args: list[str]) -> dict:
             "worker_rss_mb": sorted((h / 2**20 for h in workers.values()), reverse=True),
             "other_rss_mb": sorted((h / 2**20 for pid, h in others.items() if pid not in workers), reverse=True),
             "tracks": summary["tracks_in"], "accuracy": summary["accuracy"],
+            "stage_s": {k: round(v["seconds"], 2) for k, v in summary["stages"].items()},
             "cached": [k for k, v in summary["stages"].items() if v["cached"]]}
 
 
-def bench_size(n: int, per_file: int, root: Path, workers: int) -> dict:
+def bench_size(n: int, per_file: int, root: Path, workers: int, single: bool = True, changed: bool = True,
+               fleet: Path | None = None) -> dict:
     n_files = max(1, n // per_file)
     t0 = time.perf_counter()
-    logs = write_fleet(root / f"fleet-{n}", n_files, per_file)
+    if fleet is not None:
+        logs = [fleet / f"log{i:04d}.mcap" for i in range(n_files)]
+        missing = [p for p in logs if not p.exists()]
+        if missing:
+            raise SystemExit(f"--fleet {fleet}: {len(missing)} of the {n_files} logs missing (first {missing[0].name})")
+    else:
+        logs = write_fleet(root / f"fleet-{n}", n_files, per_file)
     gen = time.perf_counter() - t0
     sess = root / f"sessions-{n}"
-    single = measured_run([*logs, "--session", sess / "single"])
-    dist = measured_run([*logs, "--session", sess / "dist", "--workers", workers])
+    out = {"tracks": n, "files": n_files, "generate_s": gen}
+    if single:
+        # the single-process run as it is (its GP kernels use a thread per CPU), and on one
+        # thread (what one worker process does): the two baselines of the speed-up
+        out["single"] = measured_run([*logs, "--session", sess / "single"])
+        out["single_1thread"] = measured_run([*logs, "--session", sess / "single1", "--force"], threads=1)
+    out["workers"] = dist = measured_run([*logs, "--session", sess / "dist", "--workers", workers, "--force"])
     os.utime(logs[n_files // 2])
-    touched = measured_run([*logs, "--session", sess / "dist", "--workers", workers])
+    out["touched_rerun"] = measured_run([*logs, "--session", sess / "dist", "--workers", workers])
+    if not changed:
+        return out
     other = write_fleet(root / f"other-{n}", 1, per_file, seed0=10**6)[0]
     changed_path = logs[n_files // 2]
     backup = changed_path.read_bytes()
     changed_path.write_bytes(other.read_bytes())
     try:
-        changed = measured_run([*logs, "--session", sess / "dist", "--workers", workers])
+        out["changed_rerun"] = measured_run([*logs, "--session", sess / "dist", "--workers", workers])
     finally:
         changed_path.write_bytes(backup)
-    return {"tracks": n, "files": n_files, "generate_s": gen, "single": single, "workers": dist, "touched_rerun": touched,
-            "changed_rerun": changed}
+    del dist
+    return out
+
+
+def _stages(r: dict) -> str:
+    return ", ".join(f"{k} {v:.0f}" for k, v in r["stage_s"].items())
+
+
+def report(r: dict, workers: int) -> None:
+    d, t = r["workers"], r["touched_rerun"]
+    print(f"{r['tracks']} tracks in {r['files']} files (generated in {r['generate_s']:.0f} s)")
+    for name, label in (("single", "single-process"), ("single_1thread", "single, 1 thread")):
+        if name in r:
+            s = r[name]
+            print(f"  {label:17s}{s['wall_s']:8.1f} s  client peak RSS {s['client_rss_mb']:7.0f} MB  [s: {_stages(s)}]")
+    print(f"  --workers {workers}       {d['wall_s']:8.1f} s  client peak RSS {d['client_rss_mb']:7.0f} MB  "
+          f"workers {', '.join(f'{w:.0f}' for w in d['worker_rss_mb'])} MB  [s: {_stages(d)}]")
+    if "single" in r:
+        print(f"  speed-up single / workers: {r['single']['wall_s'] / d['wall_s']:.2f}x (target >= 1.7 at 100k); "
+              f"single on 1 thread / workers: {r['single_1thread']['wall_s'] / d['wall_s']:.2f}x")
+    print(f"  rerun after touching 1 file: {t['wall_s']:.1f} s = {100 * t['wall_s'] / d['wall_s']:.1f}% of cold "
+          f"(target <= 5%); stages cached: {', '.join(t['cached']) or 'none'}")
+    if "changed_rerun" in r:
+        c = r["changed_rerun"]
+        print(f"  rerun after changing 1 file: {c['wall_s']:.1f} s = {100 * c['wall_s'] / d['wall_s']:.1f}% of cold")
+    acc = [f"{k} {r[k]['accuracy']}" for k in ("single", "single_1thread", "workers") if k in r]
+    print(f"  accuracy {', '.join(acc)}", flush=True)
 
 
 def main(argv=None) -> int:
@@ -147,24 +190,24 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="keep the logs and sessions here (default: a temporary directory)")
     ap.add_argument("--json", default=None, metavar="OUT", help="also write the figures as JSON")
+    ap.add_argument("--single-max", type=int, default=100000,
+                    help="run the single-process baselines only up to this size (default 100000: a single process "
+                         "holds every track, about 35 GB at 1 M)")
+    ap.add_argument("--no-changed", action="store_true", help="skip the rerun after changing one file's content")
+    ap.add_argument("--fleet", default=None, help="take the first N/per-file logs of this folder of logNNNN.mcap "
+                                                  "(written by an earlier run) instead of writing them")
     a = ap.parse_args(argv)
     sizes = [int(s) for s in a.sizes.split(",") if s.strip()]
     with tempfile.TemporaryDirectory(prefix="tracelab-scale-") as tmp:
         root = Path(a.out) if a.out else Path(tmp)
         rows = []
         for n in sizes:
-            r = bench_size(n, a.per_file, root, a.workers)
+            r = bench_size(n, a.per_file, root, a.workers, single=n <= a.single_max, changed=not a.no_changed,
+                           fleet=Path(a.fleet) if a.fleet else None)
             rows.append(r)
-            s, d, t, c = r["single"], r["workers"], r["touched_rerun"], r["changed_rerun"]
-            print(f"{n} tracks in {r['files']} files (generated in {r['generate_s']:.0f} s)")
-            print(f"  single-process   {s['wall_s']:8.1f} s  client peak RSS {s['client_rss_mb']:7.0f} MB")
-            print(f"  --workers {a.workers}     {d['wall_s']:8.1f} s  client peak RSS {d['client_rss_mb']:7.0f} MB  "
-                  f"workers {', '.join(f'{w:.0f}' for w in d['worker_rss_mb'])} MB")
-            print(f"  speed-up single / workers: {s['wall_s'] / d['wall_s']:.2f}x (target >= 1.7 at 100k)")
-            print(f"  rerun after touching 1 file: {t['wall_s']:.1f} s = {100 * t['wall_s'] / d['wall_s']:.1f}% of cold "
-                  f"(target <= 5%); stages cached: {', '.join(t['cached']) or 'none'}")
-            print(f"  rerun after changing 1 file: {c['wall_s']:.1f} s = {100 * c['wall_s'] / d['wall_s']:.1f}% of cold")
-            print(f"  accuracy single {s['accuracy']}, workers {d['accuracy']}")
+            report(r, a.workers)
+            if a.json:  # after each size: a long run leaves the figures of the sizes it finished
+                Path(a.json).write_text(json.dumps(rows, indent=1))
         if a.json:
             Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0

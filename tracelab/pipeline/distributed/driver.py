@@ -107,9 +107,16 @@ class Driver:
         futs = [self.client.submit(fn, *args, pure=False, retries=2) for fn, args in calls]
         pos = {f.key: i for i, f in enumerate(futs)}
         out = [None] * len(futs)
-        with self.con.progress(f"{what} ({len(futs)} tasks)", total=len(futs)) as adv:
-            for fut in as_completed(futs):
+        # the client keeps no future once its result is here, so that the workers drop each
+        # result as it is gathered (holding the list would keep every result of the map in
+        # the workers' memory until its end: memory growing with the data size)
+        pending = as_completed(futs)
+        del futs
+        with self.con.progress(f"{what} ({len(out)} tasks)", total=len(out)) as adv:
+            for fut in pending:
                 out[pos[fut.key]] = fut.result()
+                fut.release()
+                del fut
                 adv(1)
         return out
 
