@@ -10,7 +10,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import pytest
@@ -18,51 +17,13 @@ import pytest
 import tracelab.api as api
 import tracelab.pipeline as pipeline
 from tests.conftest import ROOT, tracelab_cli
-from tests.pipeline.distributed.conftest import write_logs
+from tests.pipeline.distributed.conftest import same_artifacts, tables_equal, write_logs
 from tracelab.method import modelstats
 from tracelab.pipeline.distributed.tasks import KILL_ONCE_ENV
 from tracelab.pipeline.run import Quiet
 from tracelab.session.files import read_verified
 
 CHUNK = 100  # several reconstruction and classification batches on 320 tracks
-
-
-def _model_close(a, b, rtol=1e-9):
-    """Every array of two model files equal to ``rtol`` relative to the array's scale."""
-    ma, mb = np.load(a), np.load(b)
-    assert sorted(ma.files) == sorted(mb.files)
-    for k in ma.files:
-        x, y = ma[k], mb[k]
-        assert x.shape == y.shape, k
-        if x.dtype.kind == "f":
-            scale = float(np.max(np.abs(x))) if x.size else 1.0
-            assert np.all(np.abs(x - y) <= rtol * scale), (k, float(np.max(np.abs(x - y))) / scale)
-        else:
-            assert np.array_equal(x, y), k
-
-
-def _tables_equal(a, b) -> bool:
-    """Same columns, same values (NaN equal to NaN, which arrow's ``equals`` does not do)."""
-    if a.column_names != b.column_names or a.num_rows != b.num_rows:
-        return False
-    for c in a.column_names:
-        x, y = a.column(c).to_numpy(), b.column(c).to_numpy()
-        if x.dtype.kind == "f" and not np.array_equal(x, y, equal_nan=True):
-            return False
-        if x.dtype.kind != "f" and not np.array_equal(x, y):
-            return False
-    return True
-
-
-def _same_artifacts(single, dist):
-    assert pq.read_table(single / "clusters.parquet").equals(pq.read_table(dist / "clusters.parquet"))
-    _model_close(single / "model.npz", dist / "model.npz")
-    for name in ("trajectories", "classifications"):
-        a = pq.read_table(single / f"{name}.parquet")
-        b = pads.dataset(dist / name, format="parquet").to_table()
-        assert a.num_rows == b.num_rows > 0
-        assert _tables_equal(a.select(b.column_names), b), name
-    assert _tables_equal(pq.read_table(single / "final.parquet"), pq.read_table(dist / "final.parquet"))
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +43,7 @@ def test_artifacts_equal_single_process(runs):
     assert dist.summary["stages"]["reconstruct"]["counts"]["tracks"] == 320
     assert len(list((root / "dist" / "trajectories").glob("part-*.parquet"))) == 4  # 320 tracks, batches of 100
     assert len(list((root / "dist" / "detections").glob("part-*.parquet"))) == 4  # one per input file
-    _same_artifacts(root / "single", root / "dist")
+    same_artifacts(root / "single", root / "dist")
     assert dist.report["accuracy"] == single.report["accuracy"]
     assert dist.report["purity"] == single.report["purity"]
 
@@ -127,7 +88,7 @@ def test_changing_one_input_recomputes_only_its_partition(tmp_path, dask_client)
     assert third.summary["stages"]["preprocess"]["counts"]["partitions_reused"] == 2
     assert not third.summary["stages"]["model"]["cached"]
     single = pipeline.run(logs, session=tmp_path / "single")
-    _same_artifacts(tmp_path / "single", tmp_path / "s")
+    same_artifacts(tmp_path / "single", tmp_path / "s")
     assert third.report["accuracy"] == single.report["accuracy"]
 
 
@@ -174,7 +135,7 @@ def test_a_killed_worker_is_retried_and_the_artifacts_are_equal(runs, logs4, tmp
     monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", CHUNK)
     pipeline.run(logs4, session=tmp_path / "s", workers=2)
     assert marker.exists()  # a worker did die
-    _same_artifacts(root / "single", tmp_path / "s")
+    same_artifacts(root / "single", tmp_path / "s")
 
 
 def test_a_plain_run_does_not_import_dask(tmp_path, logs4):
@@ -195,8 +156,8 @@ def test_classify_distributed_equals_single_process(runs, logs4, dask_client, tm
     assert len(list((tmp_path / "dist" / "classifications").glob("part-*.parquet"))) == 3
     a = pq.read_table(tmp_path / "one" / "classifications.parquet")
     b = pads.dataset(tmp_path / "dist" / "classifications", format="parquet").to_table()
-    assert _tables_equal(a, b)
-    assert _tables_equal(pq.read_table(one.final), pq.read_table(dist.final))
+    assert tables_equal(a, b)
+    assert tables_equal(pq.read_table(one.final), pq.read_table(dist.final))
     assert dist.summary["accuracy"] == one.summary["accuracy"] and dist.summary["final"] == one.summary["final"]
 
 
@@ -230,4 +191,4 @@ def test_time_alignment_artifacts_equal_single_process(tmp_path, dask_client, mo
     monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 30)
     pipeline.run(logs, session=tmp_path / "single", along="time")
     pipeline.run(logs, session=tmp_path / "dist", along="time", client=dask_client)
-    _same_artifacts(tmp_path / "single", tmp_path / "dist")
+    same_artifacts(tmp_path / "single", tmp_path / "dist")

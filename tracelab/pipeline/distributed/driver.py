@@ -27,6 +27,7 @@ from tracelab.data.detections import Detections, to_tracks
 from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories, online_hyper
 from tracelab.errors import InputError, ModelError, UsageError
+from tracelab.ingest.partition import mcap_ranges
 from tracelab.method import align
 from tracelab.method.align.kalman import online_prior
 from tracelab.method.align.online import error_sample
@@ -43,8 +44,26 @@ from tracelab.session.tables import clusters_to_table, final_to_table, labels_to
 
 __all__ = ["run_stages", "classify_on", "FOLDERS"]
 
+#: a file larger than ``max_bytes`` whose format has an index (MCAP chunk indexes) is cut in
+#: time ranges of at most that many bytes of chunks each, every track in the range where it is
+#: first seen, read from a window ``margin_s`` wider on both sides
+#: (:mod:`tracelab.ingest.partition`)
+PARTITIONING = {"max_bytes": 256 << 20, "margin_s": 300.0}
+
 #: the part folder of the partitioned stages (where their done records are)
 FOLDERS = {"preprocess": "tracks", "reconstruct": "trajectories"}
+
+
+def plan_partitions(inputs) -> list:
+    """``[(input, time range or None)]``: one partition per input, a large MCAP file's time
+    ranges (:data:`PARTITIONING`) one each."""
+    out = []
+    for inp in inputs:
+        rr = None
+        if inp.path is not None and inp.simulated is None and inp.path.is_file():
+            rr = mcap_ranges(inp.path, int(PARTITIONING["max_bytes"]), float(PARTITIONING["margin_s"]))
+        out.extend([(inp, r) for r in rr] if rr else [(inp, None)])
+    return out
 
 
 class Driver:
@@ -52,6 +71,8 @@ class Driver:
 
     def __init__(self, sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict):
         self.sess, self.con, self.client, self.inputs = sess, con, client, inputs
+        #: the partitions: (input, time range or None), a large indexed file cut in ranges
+        self.plan = plan_partitions(inputs)
         self.p = Params.from_dict(pdict)
         self.pdict = self.p.to_dict()
         self.holdout, self.force, self.options = holdout, force, ingest_options
@@ -60,7 +81,8 @@ class Driver:
         self.ran: dict[str, dict] = {}
         self.failed: list[str] = []
         self.keys = [stage_key("preprocess", {"input": (i.role, i.label, i.blake2b, i.simulated), "options": self.options,
-                                              "holdout": self.holdout}, self.pdict) for i in self.inputs]
+                                              "holdout": self.holdout, **({"range": r.to_dict()} if r else {})},
+                               self.pdict) for i, r in self.plan]
         #: what every stage of this run depends on: the partitions' keys and the batching
         self.run_key = digest(json.dumps([self.keys, self.chunk, BLOCK], sort_keys=True))
 
@@ -130,23 +152,27 @@ class Driver:
     def prepare(self):
         t0 = time.perf_counter()
         calls, keys, reused, hits = [], [], 0, {}
-        for i, inp in enumerate(self.inputs):
+        for i, (inp, rng) in enumerate(self.plan):
             key = self.keys[i]
             keys.append(key)
             hit = self.cached("preprocess", i, key)
             hits[i] = hit
             reused += hit is not None
             calls.append((tasks.partition_summary, (self.dir, i)) if hit
-                         else (tasks.prepare_partition, (self.dir, i, inp, self.options, self.pdict, self.holdout, key)))
+                         else (tasks.prepare_partition, (self.dir, i, inp, self.options, self.pdict, self.holdout, key, rng)))
         res = self.map("ingest + preprocess", calls)
         parts, ok = [], []
         for i, r in enumerate(res):
             if "error" in r:
-                self.failed.append(f"{self.inputs[i].path}: {r['error']}")
-                self.con.warn(f"input skipped: {self.inputs[i].path}: {r['error']}")
+                inp, rng = self.plan[i]
+                where = f"{inp.path}" + (f" (time range {rng.index + 1}/{rng.count})" if rng else "")
+                self.failed.append(f"{where}: {r['error']}")
+                self.con.warn(f"input skipped: {where}: {r['error']}")
                 continue
             arts = r.get("artifacts") or hits[i]
-            parts.append({"index": i, "input": str(self.inputs[i].path), "key": keys[i], "artifacts": arts})
+            inp, rng = self.plan[i]
+            parts.append({"index": i, "input": str(inp.path), "key": keys[i], "artifacts": arts,
+                          **({"time_range": rng.to_dict()} if rng else {})})
             ok.append(r)
         if not ok:
             raise InputError(f"no input could be read ({len(self.failed)} failed; first: {self.failed[0]})")

@@ -27,7 +27,9 @@ import pyarrow.parquet as pq
 from tracelab.data.detections import Detections
 from tracelab.data.params import Params
 from tracelab.errors import TracelabError
-from tracelab.ingest.tableio import arrow_to_detections, detections_to_arrow
+from tracelab.ingest import LIMITS
+from tracelab.ingest.partition import RangeError, TimeRange, owned, write_window
+from tracelab.ingest.tableio import arrow_to_detections, detections_to_arrow, find_labels
 from tracelab.method import align, metrics, modelstats, stages
 from tracelab.method.cluster import endpoint_features
 from tracelab.method.model import load_model
@@ -92,22 +94,54 @@ def _done(sess_dir: Path, folder: str, i: int, key: str, arts: list[dict]) -> No
     atomic_write_json(sess_dir / done_name(folder, i), {"key": key, "artifacts": arts})
 
 
-def prepare_partition(sess_dir, i: int, inp, options: dict, pdict: dict, holdout: float, key: str = "") -> dict:
-    """Ingest input ``inp`` (streamed into its detections part), preprocess it, write its
+def prepare_partition(sess_dir, i: int, inp, options: dict, pdict: dict, holdout: float, key: str = "",
+                      rng: TimeRange | None = None) -> dict:
+    """Ingest input ``inp`` (streamed into its detections part; with ``rng``, only the tracks
+    of that time range of it: :mod:`tracelab.ingest.partition`), preprocess it, write its
     tracks part and summary; return :func:`partition_summary` (or the error)."""
-    return _errors(lambda: _prepare(Path(sess_dir), i, inp, options, pdict, holdout, key))
+    return _errors(lambda: _prepare(Path(sess_dir), i, inp, options, pdict, holdout, key, rng))
 
 
-def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: float, key: str) -> dict:
+def _range_chunks(sess_dir: Path, i: int, inp, options: dict, rng: TimeRange):
+    """``(detections chunks, stream)`` of time range ``rng`` of ``inp``: its window copied into
+    a scratch MCAP file of the same name, read by the importer, the range's own tracks kept."""
+    scratch = sess_dir / "partitions" / f"window-{i:05d}"
+    scratch.mkdir(parents=True, exist_ok=True)
+    sub = scratch / inp.path.name
+    try:
+        write_window(inp.path, sub, rng, int(options.get("max_chunk_bytes") or LIMITS["max_chunk_bytes"]))
+        stream = InputStream(dataclasses.replace(inp, path=sub), options)
+        det = Detections.concat(list(stream))
+    finally:
+        sub.unlink(missing_ok=True)
+        scratch.rmdir()
+    if stream.summary.get("associated"):
+        raise RangeError(f"{inp.path.name}: its detections carry no track ids (associated frame to frame); "
+                         "time ranges need ids: run without them")
+    if len(det):
+        key = np.char.add(np.char.add(det.source.astype(str), "\x1f"), det.track_id.astype(str))
+        det = det.take(np.flatnonzero(owned(np.asarray(det.t, dtype=np.float64), key, rng, inp.path.name)))
+    stream.summary["inputs"] = [dict(x, path=str(inp.path)) for x in stream.summary.get("inputs", [])]
+    stream.summary["time_range"] = rng.to_dict()
+    stream.labels = find_labels(inp.path)
+    return [det], stream
+
+
+def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: float, key: str,
+             rng: TimeRange | None = None) -> dict:
     p = Params.from_dict(pdict)
     schema = detections_to_arrow(Detections.empty()).schema
-    stream = InputStream(inp, options)
+    if rng is None:
+        stream = InputStream(inp, options)
+        chunks = stream
+    else:
+        chunks, stream = _range_chunks(sess_dir, i, inp, options, rng)
     keys: set = set()
     n = 0
     name = part_name("detections", i)
     (sess_dir / "detections").mkdir(parents=True, exist_ok=True)
     with TableWriter(sess_dir / name, "detections", schema) as w:
-        for det in stream:
+        for det in chunks:
             w.write(detections_to_arrow(det))
             n += len(det)
             keys.update(track_keys(det))
