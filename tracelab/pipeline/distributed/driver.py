@@ -177,6 +177,7 @@ class Driver:
         if not ok:
             raise InputError(f"no input could be read ({len(self.failed)} failed; first: {self.failed[0]})")
         self.parts = ok
+        self.index_tracks(ok)
         self.write_ingest(ok, parts, t0)
         self.order(ok)
         rep_tot = {}
@@ -204,11 +205,25 @@ class Driver:
         arts = [a for q in parts for a in q["artifacts"][1:]] + [js]
         self.commit("preprocess", arts, counts, t0, {"partitions": parts})
 
+    def index_tracks(self, ok) -> None:
+        """Every prepared track's source, id and labelled movement, one array each over the
+        partitions; track ``j`` of partition ``q`` at ``self.off[q] + j``."""
+        self.off = np.full(max(r["index"] for r in ok) + 1, -1, dtype=np.int64)
+        n = 0
+        for r in ok:
+            self.off[r["index"]] = n
+            n += len(r["source"])
+        cat = lambda f: np.concatenate([r[f] for r in ok]) if n else np.zeros(0, dtype=object)  # noqa: E731
+        self.src_all, self.tid_all, self.mov_all = cat("source"), cat("track_id"), cat("movement")
+        self.labelled = any(len(r["labels"][0]) for r in ok)
+
+    def at(self, rows: np.ndarray) -> np.ndarray:
+        """Indices into :meth:`index_tracks`'s arrays of ``rows`` ((partition, local index) pairs)."""
+        return self.off[rows[:, 0]] + rows[:, 1] if len(rows) else np.zeros(0, dtype=np.int64)
+
     def write_ingest(self, ok, parts, t0) -> None:
         summaries = [{k: r["side"][k] for k in ("input", "summary", "tracks", "detections", "sources")} for r in ok]
         arts = [q["artifacts"][0] for q in parts]
-        labelled = {(s, i): m for r in ok for s, i, m in r["side"]["labels"]}
-        self.labels = labelled
         train = [r for r in ok if r["side"]["input"]["role"] == "train"]
         test = [r for r in ok if r["side"]["input"]["role"] == "test"]
         counts = {"inputs": len(self.inputs), "detections": sum(r["side"]["detections"] for r in train),
@@ -218,22 +233,28 @@ class Driver:
                           test_tracks_in=sum(r["side"]["tracks"] for r in test))
         if self.failed:
             counts["failed_inputs"] = len(self.failed)
-        if labelled:
-            ks = sorted(labelled)
-            arts.append(write_table(self.sess.file("labels.parquet"), labels_to_table(
-                [k[0] for k in ks], [k[1] for k in ks], [labelled[k] for k in ks]), "labels").to_dict())
-            counts["labelled_tracks"] = len(ks)
+        if self.labelled:
+            ls, li, lm = (np.concatenate([r["labels"][c] for r in ok]) for c in range(3))
+            o = _key_order(ls, li)
+            arts.append(write_table(self.sess.file("labels.parquet"), labels_to_table(ls[o], li[o], lm[o]),
+                                    "labels").to_dict())
+            counts["labelled_tracks"] = int(o.size)
         arts.append(atomic_write_json(self.sess.file("ingest.json"), {"schema": "ingest/1", "inputs": summaries,
                                                                       "failed": self.failed}).to_dict())
-        tl = sorted(k for r in train for k in map(tuple, (x[:2] for x in r["side"]["labels"])))
-        extra = {"train_labels_digest": digest("\x1e".join(f"{a}\x1f{b}\x1f{labelled[(a, b)]}" for a, b in tl))}
+        if train:
+            ts, ti, tm = (np.concatenate([r["labels"][c] for r in train]) for c in range(3))
+        else:
+            ts = ti = tm = np.zeros(0, dtype=object)
+        o = _key_order(ts, ti)
+        extra = {"train_labels_digest": digest("\x1e".join(f"{a}\x1f{b}\x1f{m}" for a, b, m in
+                                                             zip(ts[o].tolist(), ti[o].tolist(), tm[o].tolist())))}
         self.commit("ingest", arts, counts, t0, extra)
         for w in ingest_warnings({"inputs": summaries}):
             self.con.warn(f"ingest: {w}")
 
     def order(self, ok) -> None:
         """The global track order of the single-process run: rows (partition, local index)."""
-        rows, keys, split = [], [], []
+        rows, split = [], []
         for role in ("train", "test"):
             rr = [r for r in ok if r["side"]["input"]["role"] == role]
             if not rr:
@@ -250,11 +271,17 @@ class Driver:
                 raise UsageError(f"track '{i_}' of source '{s_}' occurs in more than one input; a distributed run "
                                  "needs each track in one file (rename the sources or run without --workers)")
             rows.append(loc[o])
-            keys.append(key[o])
             split.append(sp[o])
+            del key
         self.rows = np.concatenate(rows)
-        self.row_keys = np.concatenate(keys)
         self.split = np.concatenate(split)
+
+
+def _key_order(source: np.ndarray, track_id: np.ndarray) -> np.ndarray:
+    """The order of (source, track id) pairs sorted as tuples."""
+    if source.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.argsort(np.char.add(np.char.add(source.astype(str), "\x1f"), track_id.astype(str)), kind="stable")
 
 
 def reconstruct(d: Driver) -> None:
@@ -282,7 +309,7 @@ def reconstruct(d: Driver) -> None:
         keys.append(key)
         hit = hits[b] = d.cached("reconstruct", b, key)
         reused += hit is not None
-        calls.append((tasks.batch_summary, (d.dir, b)) if hit else (tasks.reconstruct_batch, (d.dir, b, rows, frozen, key)))
+        calls.append((tasks.batch_summary, (d.dir, b, rows)) if hit else (tasks.reconstruct_batch, (d.dir, b, rows, frozen, key)))
     res = d.map("reconstruct", calls)
     for r in res:
         if "error" in r:
@@ -291,6 +318,8 @@ def reconstruct(d: Driver) -> None:
     d.batches = res
     cat = lambda f: np.concatenate([r[f] for r in res])  # noqa: E731
     d.tsplit = cat("split")
+    # the rows of the reconstructed tracks, in the order of the trajectories
+    d.trows = np.concatenate([d.rows[idx][r["pos"]] for idx, r in zip(chain.batches(len(d.rows), d.chunk), res)])
     if not np.any(d.tsplit == "train"):
         raise UsageError("no training track could be reconstructed")
     g = res[0]["grid"]
@@ -317,12 +346,9 @@ def cluster(d: Driver) -> None:
     if feats.shape[0] < 2:
         raise UsageError(f"need at least 2 reconstructed tracks to cluster, got {feats.shape[0]}")
     cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed)
-    tr = d.tsplit == "train"
-    src = np.concatenate([r["source"] for r in res])[tr]
-    tid = np.concatenate([r["track_id"] for r in res])[tr]
-    movement = None
-    if d.labels:
-        movement = np.array([d.labels.get((s, i), "") for s, i in zip(src.tolist(), tid.tolist())], dtype=object)
+    at = d.at(d.trows[d.tsplit == "train"])
+    src, tid = d.src_all[at], d.tid_all[at]
+    movement = d.mov_all[at] if d.labelled else None
     tbl, meta = clusters_to_table(src, tid, cl, movement)
     art = write_table(d.sess.file("clusters.parquet"), tbl, "clusters", meta).to_dict()
     d.clusters = cl
@@ -381,16 +407,8 @@ def online_error_of(d: Driver, bounds: np.ndarray, theta, sigma2, p0) -> np.ndar
     idx = error_sample(int(bounds[-1]), seed=d.p.seed)
     batch = np.searchsorted(bounds, idx, side="right") - 1
     pieces = [(int(b), idx[batch == b] - bounds[b]) for b in np.unique(batch)]
-    keys = []
-    for b, loc in pieces:
-        r = d.batches[b]
-        tr = np.flatnonzero(r["split"] == "train")[loc]
-        keys += [f"{s_}\x1f{i_}" for s_, i_ in zip(r["source"][tr].tolist(), r["track_id"][tr].tolist())]
-    where = {k: j for j, k in enumerate(keys)}
-    hit = np.flatnonzero(np.isin(d.row_keys, np.asarray(keys, dtype=d.row_keys.dtype)))
-    track_rows = np.empty((len(keys), 2), dtype=np.int64)
-    for j in hit:
-        track_rows[where[str(d.row_keys[j])]] = d.rows[j]
+    # the sampled training trajectories' tracks, in the order of the pieces
+    track_rows = d.trows[d.tsplit == "train"][np.concatenate([idx[batch == b] for b, _ in pieces])]
     r = d.map("online error", [(tasks.online_error, (d.dir, pieces, track_rows, theta, sigma2, p0, d.p.seed))])[0]
     if "error" in r:
         raise UsageError(r["error"])
@@ -401,10 +419,8 @@ def classify(d: Driver) -> None:
     t0 = time.perf_counter()
     test_rows = d.rows[d.split == "test"]
     truth = cmap = None
-    if d.labels:
-        by_part = {r["index"]: (r["source"], r["track_id"]) for r in d.parts}
-        truth = np.array([d.labels.get((str(by_part[q][0][j]), str(by_part[q][1][j])), "") for q, j in test_rows],
-                         dtype=object)
+    if d.labelled:
+        truth = d.mov_all[d.at(test_rows)]
         cmap = cluster_map(d.sess)
     calls = [(tasks.classify_batch, (d.dir, b, test_rows[idx], d.pdict,
                                      None if truth is None else truth[idx], cmap))

@@ -168,18 +168,46 @@ def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: f
     return out
 
 
-def partition_summary(sess_dir, i: int) -> dict:
-    """What the client needs of a prepared partition: its summary sidecar and the keys
-    and split of its tracks (a few strings per track), read from its part files."""
-    sess_dir = Path(sess_dir)
-    side = json.loads((sess_dir / side_name("tracks", i, ".json")).read_text())
+def _interned(a: np.ndarray) -> np.ndarray:
+    """An object array of strings whose equal values are one object (pickled once: a source
+    or split name repeated on every track costs a pointer a track, not a string)."""
+    if a.size == 0:
+        return a.astype(object)
+    u, inv = np.unique(a.astype(str), return_inverse=True)
+    return np.asarray(u.astype(object), dtype=object)[inv]
+
+
+def _track_keys_of(sess_dir: Path, i: int):
+    """Per track of partition ``i`` (in its order): source, track id, split."""
     tbl = pq.read_table(sess_dir / part_name("tracks", i), columns=["source", "track_id", "split"])
     src = np.asarray(tbl.column("source").to_pylist(), dtype=object)
     tid = np.asarray(tbl.column("track_id").to_pylist(), dtype=object)
     first = np.ones(src.shape[0], dtype=bool)
     first[1:] = (src[1:] != src[:-1]) | (tid[1:] != tid[:-1])
     split = np.asarray(tbl.column("split").to_pylist(), dtype=object)
-    return {"index": i, "side": side, "source": src[first], "track_id": tid[first], "split": split[first]}
+    return src[first], tid[first], split[first]
+
+
+def partition_summary(sess_dir, i: int) -> dict:
+    """What the client needs of a prepared partition: its summary sidecar (its labels as
+    arrays) and per track its key, split and labelled movement ("" when none), read from its
+    part files; repeated strings shared (:func:`_interned`), so a track costs the client
+    about its track id."""
+    sess_dir = Path(sess_dir)
+    side = json.loads((sess_dir / side_name("tracks", i, ".json")).read_text())
+    src, tid, split = _track_keys_of(sess_dir, i)
+    src, split = _interned(src), _interned(split)
+    lab = side.pop("labels")
+    of = {(a, b): m for a, b, m in lab}
+    movement = _interned(np.array([of.get(k, "") for k in zip(src.tolist(), tid.tolist())], dtype=object))
+    # the labelled tracks (preprocessing may have dropped some): the same string objects as
+    # the tracks' where they are kept
+    same = {k: j for j, k in enumerate(zip(src.tolist(), tid.tolist()))}
+    lab_src = _interned(np.array([a for a, _, _ in lab], dtype=object))
+    lab_tid = np.array([tid[same[(a, b)]] if (a, b) in same else b for a, b, _ in lab], dtype=object)
+    lab_mov = _interned(np.array([m for _, _, m in lab], dtype=object))
+    return {"index": i, "side": side, "source": src, "track_id": tid, "split": split, "movement": movement,
+            "labels": (lab_src, lab_tid, lab_mov)}
 
 
 def _gather_tracks(sess_dir: Path, rows: np.ndarray, parts: list[int]):
@@ -236,11 +264,11 @@ def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, ke
         parts = sorted(set(rows[:, 0].tolist()))
         tracks, split = _gather_tracks(sd, rows, parts)
         traj = stages.reconstruct(tracks, p)
-        of = dict(zip(zip(tracks.source.tolist(), tracks.track_id.tolist()), split.tolist()))
-        tsplit = np.array([of[k] for k in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=object)
+        pos = _positions(traj, tracks.source, tracks.track_id)
+        tsplit = split[pos]
         tbl, meta = trajectories_to_table(traj, tsplit)
         art = _write(sd, part_name("trajectories", b), lambda pth: write_table(pth, tbl, "trajectories", meta))
-        out = _summary(traj, tsplit)
+        out = _summary(traj, tsplit, pos)
         out["artifacts"] = [art]
         _done(sd, "trajectories", b, key, out["artifacts"])
         return out
@@ -252,13 +280,32 @@ def _read_traj(sess_dir: Path, b: int):
     return trajectories_from_table(tbl, meta)
 
 
-def batch_summary(sess_dir, b: int) -> dict:
-    """The summary of a reconstructed batch, from its part file (a cached batch)."""
-    return _errors(lambda: _summary(*_read_traj(Path(sess_dir), b)))
+def _positions(traj, source, track_id) -> np.ndarray:
+    """Where each reconstructed track of ``traj`` is among the batch's tracks (keys
+    ``source``, ``track_id`` in the order of its rows)."""
+    at = {k: j for j, k in enumerate(zip(source.tolist(), track_id.tolist()))}
+    return np.array([at[k] for k in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=np.int64)
 
 
-def _summary(traj, tsplit) -> dict:
-    """Per track: keys and split; per training track: the clustering features, the fitted
+def batch_summary(sess_dir, b: int, rows: np.ndarray) -> dict:
+    """The summary of a reconstructed batch (its tracks at ``rows``), from its part files (a
+    cached batch)."""
+    def go():
+        sd = Path(sess_dir)
+        traj, tsplit = _read_traj(sd, b)
+        src = np.empty(len(rows), dtype=object)
+        tid = np.empty(len(rows), dtype=object)
+        for q in sorted(set(rows[:, 0].tolist())):
+            m = rows[:, 0] == q
+            s_, i_, _ = _track_keys_of(sd, q)
+            src[m], tid[m] = s_[rows[m, 1]], i_[rows[m, 1]]
+        return _summary(traj, tsplit, _positions(traj, src, tid))
+    return _errors(go)
+
+
+def _summary(traj, tsplit, pos) -> dict:
+    """Per track: its position among the batch's rows (``pos``: the client knows their keys)
+    and split; per training track: the clustering features, the fitted
     hyperparameters, the two first grid values of x and y (the online prior) and the
     order statistics of the posterior variances (to bracket their median, which regularises
     the model: :func:`var_bracket`); the alignment's counts,
@@ -266,7 +313,7 @@ def _summary(traj, tsplit) -> dict:
     tr = np.flatnonzero(tsplit == "train")
     al = align.get(traj.grid)
     return {
-        "source": traj.source, "track_id": traj.track_id, "split": tsplit, "n": len(traj),
+        "pos": pos, "split": _interned(np.asarray(tsplit, dtype=object)), "n": len(traj),
         "features": endpoint_features(traj.values[tr], traj.dims), "theta": traj.theta[tr], "sigma2": traj.sigma2[tr],
         "head": traj.values[tr][:, :2, :2], "var": (int(tr.size),) + modelstats.order_stats(traj.var[tr]),
         "grid": traj.grid, "dims": traj.dims, "attach": {k: v[tr] for k, v in al.attach_inputs(traj).items()},
