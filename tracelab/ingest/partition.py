@@ -1,4 +1,5 @@
-"""Time-range partitions of one large MCAP log (issue 12), from its chunk index.
+"""Time-range partitions of one large MCAP log or ROS 1 bag (issue 12), from its chunk index
+(MCAP ChunkIndex records, bag ChunkInfo records).
 
 A distributed run cuts a file larger than a byte budget into consecutive time ranges of
 whole chunks (:func:`mcap_ranges`, from the summary section's ChunkIndex records: no
@@ -26,7 +27,9 @@ from mcap.records import Chunk
 from tracelab.errors import InputError
 from tracelab.ingest.mcapio import MAGIC, READ_ERRORS, chunk_data, chunk_records, stream_records
 
-__all__ = ["TimeRange", "RangeError", "mcap_ranges", "write_window", "owned"]
+__all__ = ["TimeRange", "RangeError", "plan_ranges", "mcap_ranges", "bag_ranges", "write_window", "owned"]
+
+_BAG_MAGIC = b"#ROSBAG V2.0\n"
 
 
 class RangeError(InputError):
@@ -45,6 +48,7 @@ class TimeRange:
     start: int
     stop: int | None
     margin: int
+    fmt: str = "mcap"  # or "bag"
 
     @property
     def window(self) -> tuple[int, int | None]:
@@ -52,7 +56,7 @@ class TimeRange:
 
     def to_dict(self) -> dict:
         return {"index": self.index, "count": self.count, "start_ns": self.start, "stop_ns": self.stop,
-                "margin_ns": self.margin}
+                "margin_ns": self.margin, "format": self.fmt}
 
 
 def _summary(path: Path):
@@ -75,44 +79,136 @@ def _summary(path: Path):
     return summ
 
 
-def mcap_ranges(path, max_bytes: int, margin_s: float) -> list[TimeRange] | None:
-    """The time ranges of ``path``: consecutive chunks (in log-time order) grouped so that each
-    range's chunks hold at most ``max_bytes`` (compressed; a chunk larger than that is a range
-    of its own); None when the file is not larger than ``max_bytes`` or has no usable index."""
-    path = Path(path)
-    try:
-        if path.stat().st_size <= max_bytes:
-            return None
-    except OSError:
+def _group(chunks: list[tuple[int, int]], max_bytes: int, margin_s: float, fmt: str) -> list[TimeRange] | None:
+    """Ranges of consecutive ``chunks`` [(start time ns, bytes)] in time order, at most
+    ``max_bytes`` each (a larger chunk is a range of its own)."""
+    if len(chunks) < 2:
         return None
-    summ = _summary(path)
-    if summ is None or len(summ.chunk_indexes) < 2:
-        return None
-    idx = summ.chunk_indexes
+    chunks = sorted(chunks)
     starts, size = [], 0
-    for c in idx:
-        if not starts or size + int(c.chunk_length) > max_bytes:
-            starts.append(int(c.message_start_time))
+    for t, nb in chunks:
+        if not starts or size + nb > max_bytes:
+            starts.append(t)
             size = 0
-        size += int(c.chunk_length)
+        size += nb
     starts = sorted(set(starts))
     if len(starts) < 2:
         return None
     margin = int(round(margin_s * 1e9))
     n = len(starts)
     # the first range also owns anything before its first chunk's start, the last anything after
-    return [TimeRange(i, n, starts[i] if i else int(idx[0].message_start_time) - margin,
-                      starts[i + 1] if i + 1 < n else None, margin) for i in range(n)]
+    return [TimeRange(i, n, starts[i] if i else chunks[0][0] - margin, starts[i + 1] if i + 1 < n else None, margin, fmt)
+            for i in range(n)]
+
+
+def _larger(path: Path, max_bytes: int) -> bool:
+    try:
+        return path.stat().st_size > max_bytes
+    except OSError:
+        return False
+
+
+def mcap_ranges(path, max_bytes: int, margin_s: float) -> list[TimeRange] | None:
+    """The time ranges of an MCAP file: consecutive chunks (in log-time order) grouped so that
+    each range's chunks hold at most ``max_bytes`` (compressed); None when the file is not
+    larger than ``max_bytes`` or has no usable index."""
+    path = Path(path)
+    if not _larger(path, max_bytes):
+        return None
+    summ = _summary(path)
+    if summ is None:
+        return None
+    return _group([(int(c.message_start_time), int(c.chunk_length)) for c in summ.chunk_indexes], max_bytes, margin_s,
+                  "mcap")
+
+
+def _bag(path: Path):
+    """An open ``rosbags`` ROS 1 reader of ``path`` (its index read), or None."""
+    # lazy: the rosbags reader, only to plan or read the ranges of a large bag
+    from rosbags.rosbag1 import Reader
+
+    try:
+        with path.open("rb") as f:
+            if f.read(len(_BAG_MAGIC)) != _BAG_MAGIC:
+                return None
+        r = Reader(path)
+        r.open()
+        return r
+    except Exception:  # rosbags raises its own errors on a damaged index: no ranges, the importer reports it
+        return None
+
+
+def bag_ranges(path, max_bytes: int, margin_s: float) -> list[TimeRange] | None:
+    """The time ranges of a ROS 1 bag from its ChunkInfo records (chunk sizes from their
+    positions), like :func:`mcap_ranges`."""
+    path = Path(path)
+    if not _larger(path, max_bytes):
+        return None
+    r = _bag(path)
+    if r is None:
+        return None
+    try:
+        pos = sorted(int(c.pos) for c in r.chunk_infos) + [path.stat().st_size]
+        size = {p: b - p for p, b in zip(pos, pos[1:])}
+        return _group([(int(c.start_time), size[int(c.pos)]) for c in r.chunk_infos], max_bytes, margin_s, "bag")
+    finally:
+        r.close()
+
+
+def plan_ranges(path, max_bytes: int, margin_s: float) -> list[TimeRange] | None:
+    """:func:`mcap_ranges` or :func:`bag_ranges` by the file's magic; None for other formats."""
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(_BAG_MAGIC))
+    except OSError:
+        return None
+    if head.startswith(MAGIC):
+        return mcap_ranges(path, max_bytes, margin_s)
+    if head.startswith(_BAG_MAGIC):
+        return bag_ranges(path, max_bytes, margin_s)
+    return None
+
+
+def _write_bag_window(src: Path, dst: Path, rng: TimeRange) -> int:
+    # lazy: the rosbags writer, only for a time-range partition of a bag
+    from rosbags.rosbag1 import Writer
+
+    r = _bag(src)
+    if r is None:
+        raise InputError(f"{src.name}: its chunk index is no longer readable")
+    w0, w1 = rng.window
+    n = 0
+    try:
+        dst.unlink(missing_ok=True)
+        with Writer(dst) as w:
+            conns = {}
+            for c in r.connections:
+                conns[c.id] = w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest,
+                                               callerid=c.ext.callerid, latching=c.ext.latching)
+            for c, t, raw in r.messages(start=max(w0, 0), stop=w1):
+                w.write(conns[c.id], t, raw)
+                n += 1
+    except InputError:
+        raise
+    except Exception as e:  # rosbags' errors on damaged chunks
+        raise InputError(f"{src.name}: unreadable in time range {rng.index + 1}/{rng.count} ({type(e).__name__}); "
+                         "read the file without time ranges to salvage it") from None
+    finally:
+        r.close()
+    return n
 
 
 def write_window(src, dst, rng: TimeRange, max_chunk_bytes: int) -> int:
-    """Copy the messages of ``src`` whose log time is inside ``rng.window`` into a new MCAP
-    file ``dst`` (same schemas, channels and message bytes), reading only the chunks that
-    overlap it; returns the number of messages copied."""
+    """Copy the messages of ``src`` whose log time is inside ``rng.window`` into a new file
+    ``dst`` of the same format (same schemas / connections and message bytes), reading only
+    the chunks that overlap it; returns the number of messages copied."""
     # lazy: the mcap writer, only for a time-range partition
     from mcap.writer import CompressionType, Writer
 
     src, dst = Path(src), Path(dst)
+    if rng.fmt == "bag":
+        return _write_bag_window(src, dst, rng)
     w0, w1 = rng.window
     summ = _summary(src)
     if summ is None:

@@ -11,9 +11,11 @@ import pytest
 import tracelab.pipeline as pipeline
 from tests.pipeline.distributed.conftest import same_artifacts, write_logs
 from tracelab import ingest
-from tracelab.ingest.partition import RangeError, mcap_ranges, owned, write_window
+from tracelab.ingest.partition import RangeError, bag_ranges, mcap_ranges, owned, plan_ranges, write_window
 from tracelab.method import modelstats
 from tracelab.pipeline.distributed import driver
+from tracelab.synth.logwriters import write_bag
+from tracelab.synth.simulate import simulate
 
 CHUNK = 16 << 10  # bytes of an MCAP chunk: a 200-track log has about 20 of them
 RANGE_BYTES = 60 << 10  # bytes of chunks per time range: 5 ranges of such a log
@@ -28,10 +30,28 @@ def big_logs(tmp_path_factory):
     return write_logs(tmp_path_factory.mktemp("big"), 2, 200, seed0=11, chunk_size=CHUNK)
 
 
-def test_ranges_own_every_track_once_and_whole(big_logs, tmp_path):
-    path = big_logs[0]
-    ranges = mcap_ranges(path, RANGE_BYTES, 10.0)
-    assert ranges is not None and len(ranges) >= 4
+@pytest.fixture(scope="module")
+def big_bag(tmp_path_factory):
+    p = tmp_path_factory.mktemp("bag") / "big.bag"
+    write_bag(p, simulate(n_tracks=300, seed=5, approaches=4))  # 1 MiB chunks: 2 of them
+    return p
+
+
+def test_mcap_ranges_own_every_track_once_and_whole(big_logs, tmp_path):
+    ranges = mcap_ranges(big_logs[0], RANGE_BYTES, 10.0)
+    assert ranges is not None and len(ranges) >= 4 and all(r.fmt == "mcap" for r in ranges)
+    assert plan_ranges(big_logs[0], RANGE_BYTES, 10.0) == ranges
+    _own_every_track_once_and_whole(big_logs[0], ranges, tmp_path)
+
+
+def test_bag_ranges_own_every_track_once_and_whole(big_bag, tmp_path):
+    ranges = bag_ranges(big_bag, 1 << 20, 10.0)
+    assert ranges is not None and len(ranges) == 2 and all(r.fmt == "bag" for r in ranges)
+    assert plan_ranges(big_bag, 1 << 20, 10.0) == ranges
+    _own_every_track_once_and_whole(big_bag, ranges, tmp_path)
+
+
+def _own_every_track_once_and_whole(path, ranges, tmp_path):
     assert [r.index for r in ranges] == list(range(len(ranges))) and ranges[-1].stop is None
     assert all(a.stop == b.start for a, b in zip(ranges, ranges[1:]))
     res = ingest.open(path)
@@ -42,7 +62,7 @@ def test_ranges_own_every_track_once_and_whole(big_logs, tmp_path):
         sub = tmp_path / f"r{r.index}" / path.name
         sub.parent.mkdir()
         copied = write_window(path, sub, r, 1 << 30)
-        assert 0 < copied < messages / 2  # a bounded slice: never the whole file
+        assert 0 < copied < messages * (1 / len(ranges) + 0.25)  # a bounded slice, not the whole file
         det = ingest.open(sub).detections
         mine = owned(np.asarray(det.t, dtype=np.float64), _keys(det), r, path.name)
         keys = _keys(det)[mine]

@@ -27,7 +27,7 @@ from tracelab.data.detections import Detections, to_tracks
 from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories, online_hyper
 from tracelab.errors import InputError, ModelError, UsageError
-from tracelab.ingest.partition import mcap_ranges
+from tracelab.ingest.partition import plan_ranges
 from tracelab.method import align
 from tracelab.method.align.kalman import online_prior
 from tracelab.method.align.online import error_sample
@@ -44,7 +44,7 @@ from tracelab.session.tables import clusters_to_table, final_to_table, labels_to
 
 __all__ = ["run_stages", "classify_on", "FOLDERS"]
 
-#: a file larger than ``max_bytes`` whose format has an index (MCAP chunk indexes) is cut in
+#: a file larger than ``max_bytes`` whose format has an index (MCAP chunk indexes, bag chunk infos) is cut in
 #: time ranges of at most that many bytes of chunks each, every track in the range where it is
 #: first seen, read from a window ``margin_s`` wider on both sides
 #: (:mod:`tracelab.ingest.partition`)
@@ -55,13 +55,13 @@ FOLDERS = {"preprocess": "tracks", "reconstruct": "trajectories"}
 
 
 def plan_partitions(inputs) -> list:
-    """``[(input, time range or None)]``: one partition per input, a large MCAP file's time
-    ranges (:data:`PARTITIONING`) one each."""
+    """``[(input, time range or None)]``: one partition per input, a large MCAP file's or ROS 1
+    bag's time ranges (:data:`PARTITIONING`) one each."""
     out = []
     for inp in inputs:
         rr = None
         if inp.path is not None and inp.simulated is None and inp.path.is_file():
-            rr = mcap_ranges(inp.path, int(PARTITIONING["max_bytes"]), float(PARTITIONING["margin_s"]))
+            rr = plan_ranges(inp.path, int(PARTITIONING["max_bytes"]), float(PARTITIONING["margin_s"]))
         out.extend([(inp, r) for r in rr] if rr else [(inp, None)])
     return out
 
