@@ -36,6 +36,7 @@ from tracelab.method.model import PRIOR_TRACKS, model_from_moments
 from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge_all
 from tracelab.pipeline import chain
 from tracelab.pipeline.distributed import tasks
+from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
 from tracelab.pipeline.report import cluster_map, evaluate_session
 from tracelab.pipeline.steps import ingest_warnings, write_model
@@ -284,6 +285,26 @@ def _key_order(source: np.ndarray, track_id: np.ndarray) -> np.ndarray:
     return np.argsort(np.char.add(np.char.add(source.astype(str), "\x1f"), track_id.astype(str)), kind="stable")
 
 
+#: partitions read by one task gathering the gate's sample
+GATHER_PARTS = 8
+
+
+def gather_sample(d: Driver, rows: np.ndarray):
+    """The tracks at ``rows`` (the gate's bounded sample), read by tasks of a few partitions
+    each, in the order of ``rows``."""
+    qs = np.unique(rows[:, 0])
+    groups = [qs[a:a + GATHER_PARTS] for a in range(0, qs.size, GATHER_PARTS)]
+    picks = [np.flatnonzero(np.isin(rows[:, 0], g)) for g in groups]
+    res = d.map("gate sample", [(tasks.take_tracks, (d.dir, rows[i])) for i in picks])
+    for r in res:
+        if "error" in r:
+            raise UsageError(r["error"])
+    order = np.concatenate(picks)
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    return concat_tracks([r["tracks"] for r in res]).subset(inv)
+
+
 def reconstruct(d: Driver) -> None:
     t0 = time.perf_counter()
     al = align.get(d.p)
@@ -297,7 +318,7 @@ def reconstruct(d: Driver) -> None:
     if sample.size and not d.force and prev.get("gate_key") == gate_key and prev.get("frozen"):
         frozen = prev["frozen"]  # the same sampled tracks: the same gate
     elif sample.size:
-        r = d.map("gate", [(tasks.freeze_gate, (d.dir, train_rows[sample], d.pdict))])[0]
+        r = d.map("gate", [(tasks.freeze_gate, (gather_sample(d, train_rows[sample]), d.pdict))])[0]
         if "error" in r:
             raise UsageError(r["error"])
         frozen = r["pdict"]

@@ -49,7 +49,7 @@ from tracelab.session.tables import (
     write_table,
 )
 
-__all__ = ["part_name", "side_name", "done_name", "prepare_partition", "partition_summary", "freeze_gate", "reconstruct_batch", "batch_summary",
+__all__ = ["part_name", "side_name", "done_name", "prepare_partition", "partition_summary", "freeze_gate", "take_tracks", "reconstruct_batch", "batch_summary",
            "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks",
            "KILL_ONCE_ENV"]
 
@@ -211,17 +211,17 @@ def partition_summary(sess_dir, i: int) -> dict:
 
 
 def _gather_tracks(sess_dir: Path, rows: np.ndarray, parts: list[int]):
-    """The tracks at ``rows`` ((partition, local index) pairs, in that order)."""
-    loaded = {}
-    for q in parts:
-        tbl, _ = read_table(str(sess_dir / part_name("tracks", q)), "tracks")
-        loaded[q] = tracks_from_table(tbl)
+    """The tracks at ``rows`` ((partition, local index) pairs, in that order); one partition
+    in memory at a time besides the tracks taken from those before it."""
     pieces, splits = [], []
     for q in parts:
+        tbl, _ = read_table(str(sess_dir / part_name("tracks", q)), "tracks")
+        tr, sp = tracks_from_table(tbl)
+        del tbl
         sel = rows[rows[:, 0] == q, 1]
-        tr, sp = loaded[q]
         pieces.append(tr.subset(sel))
         splits.append(sp[sel])
+        del tr, sp
     tracks = concat_tracks(pieces)
     split = np.concatenate(splits)
     # back to the order of ``rows``
@@ -231,13 +231,17 @@ def _gather_tracks(sess_dir: Path, rows: np.ndarray, parts: list[int]):
     return tracks.subset(inv), split[inv]
 
 
+def take_tracks(sess_dir, rows: np.ndarray) -> dict:
+    """The tracks at ``rows`` (of a few partitions), to be gathered: the arc gate's sample is
+    collected by several of these in parallel, not by one task reading every partition."""
+    return _errors(lambda: {"tracks": _gather_tracks(Path(sess_dir), rows, sorted(set(rows[:, 0].tolist())))[0]})
+
+
 # ----------------------------------------------------------------------------- gate
-def freeze_gate(sess_dir, rows: np.ndarray, pdict: dict) -> dict:
-    """The frozen parameters (arc: the gate chosen from the sampled training tracks ``rows``)."""
+def freeze_gate(tracks, pdict: dict) -> dict:
+    """The frozen parameters (arc: the gate chosen from the sampled training ``tracks``)."""
     def go():
         p = Params.from_dict(pdict)
-        parts = sorted(set(rows[:, 0].tolist()))
-        tracks, _ = _gather_tracks(Path(sess_dir), rows, parts)
         return {"pdict": align.get(p).freeze(tracks, p).to_dict()}
     return _errors(go)
 
