@@ -2,16 +2,21 @@
 simulated fleet, in the same run.
 
     python bench/scale.py [--sizes 10000,100000,1000000] [--per-file 1000] [--out DIR] [--json OUT]
+                          [--single-max 100000] [--no-changed] [--fleet DIR]
 
 For each size, ``size / per_file`` MCAP files of ``per_file`` simulated vehicles each (4
-approaches, seeds 0..; with their label sidecars) are written once, then run (each in a
-fresh ``python -m tracelab run`` process, new session): single-process, then ``--workers
-2``; then, on the ``--workers 2`` session: one file touched (same content) and rerun, and one
-file's content replaced and rerun. Measured: wall time of each run; peak RSS (VmHWM) of the
-client process and of every other process of its tree (the LocalCluster's worker processes,
-their nannies), sampled from /proc every 0.2 s while it runs. Printed: the times, the
-speed-up ``single / workers`` and the rerun time as a share of the cold ``--workers 2`` time
-(the baseline measured in the same run), the peak RSS of the client and of the largest worker.
+approaches, seeds 0..; with their label sidecars) are written once (or taken from ``--fleet``),
+then run (each in a fresh ``python -m tracelab run`` process, new session): single-process as
+it is (its GP kernels use one thread per CPU, so it already uses both cores in the
+reconstruction) and single-process on one thread (``TRACELAB_THREADS=1``, what one worker
+does), both only up to ``--single-max`` tracks (a single process holds every track); then
+``--workers 2``; then, on the ``--workers 2`` session: one file touched (same content) and
+rerun, and (unless ``--no-changed``) one file's content replaced and rerun. Measured: wall
+time of each run and of its stages; peak RSS (VmHWM) of the client process and of every
+other process of its tree (the LocalCluster's worker processes, their nannies), sampled from
+/proc every 0.2 s while it runs. Printed: the times, the speed-ups ``single / workers`` and
+``single on 1 thread / workers``, the rerun time as a share of the cold ``--workers 2`` time
+(the baselines measured in the same run), the peak RSS of the client and of each worker.
 """
 
 from __future__ import annotations
