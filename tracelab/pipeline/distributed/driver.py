@@ -33,7 +33,7 @@ from tracelab.method.align.kalman import online_prior
 from tracelab.method.align.online import error_sample
 from tracelab.method.cluster import cluster as kmeans
 from tracelab.method.model import PRIOR_TRACKS, model_from_moments
-from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge_all
+from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge
 from tracelab.pipeline import chain
 from tracelab.pipeline.distributed import tasks
 from tracelab.pipeline.inputs import concat_tracks
@@ -124,24 +124,39 @@ class Driver:
 
     def map(self, what: str, calls: list) -> list:
         """Run ``calls`` [(function, args)] as tasks, with a progress bar; results in order."""
+        out = [None] * len(calls)
+
+        def keep(i, r):
+            out[i] = r
+
+        self.fold(what, calls, keep)
+        return out
+
+    def fold(self, what: str, calls: list, step) -> None:
+        """Run ``calls`` [(function, args)] as tasks, with a progress bar, and call
+        ``step(i, result)`` in the order of ``calls`` as soon as the results before it are
+        in (a result that comes early waits for them: only those are held)."""
         # lazy: Dask is imported only for a distributed run
         from distributed import as_completed
 
         futs = [self.client.submit(fn, *args, pure=False, retries=2) for fn, args in calls]
         pos = {f.key: i for i, f in enumerate(futs)}
-        out = [None] * len(futs)
+        early: dict = {}
+        nxt = 0
         # the client keeps no future once its result is here, so that the workers drop each
         # result as it is gathered (holding the list would keep every result of the map in
         # the workers' memory until its end: memory growing with the data size)
         pending = as_completed(futs)
         del futs
-        with self.con.progress(f"{what} ({len(out)} tasks)", total=len(out)) as adv:
+        with self.con.progress(f"{what} ({len(calls)} tasks)", total=len(calls)) as adv:
             for fut in pending:
-                out[pos[fut.key]] = fut.result()
+                early[pos[fut.key]] = fut.result()
                 fut.release()
                 del fut
+                while nxt in early:
+                    step(nxt, early.pop(nxt))
+                    nxt += 1
                 adv(1)
-        return out
 
     def commit(self, stage: str, arts: list[dict], counts: dict, t0: float, extra: dict | None = None, key: str = "") -> None:
         dt = time.perf_counter() - t0
@@ -266,9 +281,10 @@ class Driver:
                                   for r in rr]).astype(np.int64)
             sp = np.concatenate([r["split"] for r in rr])
             o = np.argsort(key, kind="stable")
-            dup = key[o][1:] == key[o][:-1]
+            key = key[o]
+            dup = key[1:] == key[:-1]
             if dup.any():
-                s_, i_ = key[o][1:][dup][0].split("\x1f", 1)
+                s_, i_ = key[1:][dup][0].split("\x1f", 1)
                 raise UsageError(f"track '{i_}' of source '{s_}' occurs in more than one input; a distributed run "
                                  "needs each track in one file (rename the sources or run without --workers)")
             rows.append(loc[o])
@@ -386,11 +402,17 @@ def model(d: Driver) -> None:
         pieces = [(b, max(a, bounds[b]) - bounds[b], min(z, bounds[b + 1]) - bounds[b]) for b in range(len(res))
                   if bounds[b] < z and bounds[b + 1] > a]
         calls.append((tasks.block_moments, (d.dir, pieces, cl.labels[a:z], cl.k)))
-    mom = d.map("model moments", calls)
-    for r in mom:
+    # folded in block order as the blocks come in (the left fold of merge_all, without
+    # holding every block's scatter matrices: K x D x N x N floats each)
+    acc: list = []
+
+    def fold(i, r):
         if "error" in r:
             raise UsageError(r["error"])
-    m = merge_all([r["moments"] for r in mom])
+        acc[:] = [r["moments"] if not acc else merge(acc[0], r["moments"])]
+
+    d.fold("model moments", calls, fold)
+    m = acc[0]
     if np.any(m.count < 2):
         bad = np.flatnonzero(m.count < 2).tolist()
         raise ModelError(f"clusters {bad} have fewer than 2 tracks: use fewer clusters or more data")
