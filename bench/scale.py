@@ -12,7 +12,8 @@ reconstruction) and single-process on one thread (``TRACELAB_THREADS=1``, what o
 does), both only up to ``--single-max`` tracks (a single process holds every track); then
 ``--workers 2``; then, on the ``--workers 2`` session: one file touched (same content) and
 rerun, and (unless ``--no-changed``) one file's content replaced and rerun. Measured: wall
-time of each run and of its stages; peak RSS (VmHWM) of the client process and of every
+time of each run and of its stages, CPU seconds of its process tree (client, nannies, workers:
+the cost of the run whatever else loads the machine); peak RSS (VmHWM) of the client process and of every
 other process of its tree (the LocalCluster's worker processes, their nannies), sampled from
 /proc every 0.2 s while it runs. Printed: the times, the speed-ups ``single / workers`` and
 ``single on 1 thread / workers``, the rerun time as a share of the cold ``--workers 2`` time
@@ -24,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -91,6 +93,7 @@ def measured_run(args: list[str], threads: int | None = None) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     if threads is not None:
         env["TRACELAB_THREADS"] = str(threads)
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "tracelab", "run", *map(str, args), "--json", "-q"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -111,6 +114,10 @@ def measured_run(args: list[str], threads: int | None = None) -> dict:
     th.start()
     out, err = proc.communicate()
     wall = time.perf_counter() - t0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # CPU seconds of the whole process tree (the client waits for its nannies, they for their
+    # workers): what the run costs whatever else loads the machine
+    cpu = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
     done.set()
     th.join()
     if proc.returncode != 0:
@@ -119,7 +126,7 @@ def measured_run(args: list[str], threads: int | None = None) -> dict:
     others = {pid: h for pid, h in peaks.items() if pid != proc.pid}
     # the worker processes are the descendants running the worker (spawned by the nannies)
     workers = {pid: h for pid, h in others.items() if "spawn" in names.get(pid, "") or "multiprocessing" in names.get(pid, "")}
-    return {"wall_s": wall, "client_rss_mb": peaks.get(proc.pid, 0) / 2**20,
+    return {"wall_s": wall, "cpu_s": cpu, "client_rss_mb": peaks.get(proc.pid, 0) / 2**20,
             "worker_rss_mb": sorted((h / 2**20 for h in workers.values()), reverse=True),
             "other_rss_mb": sorted((h / 2**20 for pid, h in others.items() if pid not in workers), reverse=True),
             "tracks": summary["tracks_in"], "accuracy": summary["accuracy"],
@@ -173,8 +180,8 @@ def report(r: dict, workers: int) -> None:
     for name, label in (("single", "single-process"), ("single_1thread", "single, 1 thread")):
         if name in r:
             s = r[name]
-            print(f"  {label:17s}{s['wall_s']:8.1f} s  client peak RSS {s['client_rss_mb']:7.0f} MB  [s: {_stages(s)}]")
-    print(f"  --workers {workers}       {d['wall_s']:8.1f} s  client peak RSS {d['client_rss_mb']:7.0f} MB  "
+            print(f"  {label:17s}{s['wall_s']:8.1f} s  cpu {s['cpu_s']:7.1f} s  client peak RSS {s['client_rss_mb']:7.0f} MB  [s: {_stages(s)}]")
+    print(f"  --workers {workers}       {d['wall_s']:8.1f} s  cpu {d['cpu_s']:7.1f} s  client peak RSS {d['client_rss_mb']:7.0f} MB  "
           f"workers {', '.join(f'{w:.0f}' for w in d['worker_rss_mb'])} MB  [s: {_stages(d)}]")
     if "single" in r:
         print(f"  speed-up single / workers: {r['single']['wall_s'] / d['wall_s']:.2f}x (target >= 1.7 at 100k); "
