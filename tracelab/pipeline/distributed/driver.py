@@ -27,14 +27,16 @@ from tracelab.data.detections import Detections, to_tracks
 from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories, online_hyper
 from tracelab.errors import InputError, ModelError, UsageError
+from tracelab.ingest.partition import plan_ranges
 from tracelab.method import align
 from tracelab.method.align.kalman import online_prior
 from tracelab.method.align.online import error_sample
 from tracelab.method.cluster import cluster as kmeans
 from tracelab.method.model import PRIOR_TRACKS, model_from_moments
-from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge_all
+from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge
 from tracelab.pipeline import chain
 from tracelab.pipeline.distributed import tasks
+from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
 from tracelab.pipeline.report import cluster_map, evaluate_session
 from tracelab.pipeline.steps import ingest_warnings, write_model
@@ -43,8 +45,26 @@ from tracelab.session.tables import clusters_to_table, final_to_table, labels_to
 
 __all__ = ["run_stages", "classify_on", "FOLDERS"]
 
+#: a file larger than ``max_bytes`` whose format has an index (MCAP chunk indexes, bag chunk infos) is cut in
+#: time ranges of at most that many bytes of chunks each, every track in the range where it is
+#: first seen, read from a window ``margin_s`` wider on both sides
+#: (:mod:`tracelab.ingest.partition`)
+PARTITIONING = {"max_bytes": 256 << 20, "margin_s": 300.0}
+
 #: the part folder of the partitioned stages (where their done records are)
 FOLDERS = {"preprocess": "tracks", "reconstruct": "trajectories"}
+
+
+def plan_partitions(inputs) -> list:
+    """``[(input, time range or None)]``: one partition per input, a large MCAP file's or ROS 1
+    bag's time ranges (:data:`PARTITIONING`) one each."""
+    out = []
+    for inp in inputs:
+        rr = None
+        if inp.path is not None and inp.simulated is None and inp.path.is_file():
+            rr = plan_ranges(inp.path, int(PARTITIONING["max_bytes"]), float(PARTITIONING["margin_s"]))
+        out.extend([(inp, r) for r in rr] if rr else [(inp, None)])
+    return out
 
 
 class Driver:
@@ -52,6 +72,8 @@ class Driver:
 
     def __init__(self, sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict):
         self.sess, self.con, self.client, self.inputs = sess, con, client, inputs
+        #: the partitions: (input, time range or None), a large indexed file cut in ranges
+        self.plan = plan_partitions(inputs)
         self.p = Params.from_dict(pdict)
         self.pdict = self.p.to_dict()
         self.holdout, self.force, self.options = holdout, force, ingest_options
@@ -60,7 +82,8 @@ class Driver:
         self.ran: dict[str, dict] = {}
         self.failed: list[str] = []
         self.keys = [stage_key("preprocess", {"input": (i.role, i.label, i.blake2b, i.simulated), "options": self.options,
-                                              "holdout": self.holdout}, self.pdict) for i in self.inputs]
+                                              "holdout": self.holdout, **({"range": r.to_dict()} if r else {})},
+                               self.pdict) for i, r in self.plan]
         #: what every stage of this run depends on: the partitions' keys and the batching
         self.run_key = digest(json.dumps([self.keys, self.chunk, BLOCK], sort_keys=True))
 
@@ -101,17 +124,39 @@ class Driver:
 
     def map(self, what: str, calls: list) -> list:
         """Run ``calls`` [(function, args)] as tasks, with a progress bar; results in order."""
+        out = [None] * len(calls)
+
+        def keep(i, r):
+            out[i] = r
+
+        self.fold(what, calls, keep)
+        return out
+
+    def fold(self, what: str, calls: list, step) -> None:
+        """Run ``calls`` [(function, args)] as tasks, with a progress bar, and call
+        ``step(i, result)`` in the order of ``calls`` as soon as the results before it are
+        in (a result that comes early waits for them: only those are held)."""
         # lazy: Dask is imported only for a distributed run
         from distributed import as_completed
 
         futs = [self.client.submit(fn, *args, pure=False, retries=2) for fn, args in calls]
         pos = {f.key: i for i, f in enumerate(futs)}
-        out = [None] * len(futs)
-        with self.con.progress(f"{what} ({len(futs)} tasks)", total=len(futs)) as adv:
-            for fut in as_completed(futs):
-                out[pos[fut.key]] = fut.result()
+        early: dict = {}
+        nxt = 0
+        # the client keeps no future once its result is here, so that the workers drop each
+        # result as it is gathered (holding the list would keep every result of the map in
+        # the workers' memory until its end: memory growing with the data size)
+        pending = as_completed(futs)
+        del futs
+        with self.con.progress(f"{what} ({len(calls)} tasks)", total=len(calls)) as adv:
+            for fut in pending:
+                early[pos[fut.key]] = fut.result()
+                fut.release()
+                del fut
+                while nxt in early:
+                    step(nxt, early.pop(nxt))
+                    nxt += 1
                 adv(1)
-        return out
 
     def commit(self, stage: str, arts: list[dict], counts: dict, t0: float, extra: dict | None = None, key: str = "") -> None:
         dt = time.perf_counter() - t0
@@ -123,27 +168,32 @@ class Driver:
     def prepare(self):
         t0 = time.perf_counter()
         calls, keys, reused, hits = [], [], 0, {}
-        for i, inp in enumerate(self.inputs):
+        for i, (inp, rng) in enumerate(self.plan):
             key = self.keys[i]
             keys.append(key)
             hit = self.cached("preprocess", i, key)
             hits[i] = hit
             reused += hit is not None
             calls.append((tasks.partition_summary, (self.dir, i)) if hit
-                         else (tasks.prepare_partition, (self.dir, i, inp, self.options, self.pdict, self.holdout, key)))
+                         else (tasks.prepare_partition, (self.dir, i, inp, self.options, self.pdict, self.holdout, key, rng)))
         res = self.map("ingest + preprocess", calls)
         parts, ok = [], []
         for i, r in enumerate(res):
             if "error" in r:
-                self.failed.append(f"{self.inputs[i].path}: {r['error']}")
-                self.con.warn(f"input skipped: {self.inputs[i].path}: {r['error']}")
+                inp, rng = self.plan[i]
+                where = f"{inp.path}" + (f" (time range {rng.index + 1}/{rng.count})" if rng else "")
+                self.failed.append(f"{where}: {r['error']}")
+                self.con.warn(f"input skipped: {where}: {r['error']}")
                 continue
             arts = r.get("artifacts") or hits[i]
-            parts.append({"index": i, "input": str(self.inputs[i].path), "key": keys[i], "artifacts": arts})
+            inp, rng = self.plan[i]
+            parts.append({"index": i, "input": str(inp.path), "key": keys[i], "artifacts": arts,
+                          **({"time_range": rng.to_dict()} if rng else {})})
             ok.append(r)
         if not ok:
             raise InputError(f"no input could be read ({len(self.failed)} failed; first: {self.failed[0]})")
         self.parts = ok
+        self.index_tracks(ok)
         self.write_ingest(ok, parts, t0)
         self.order(ok)
         rep_tot = {}
@@ -171,11 +221,25 @@ class Driver:
         arts = [a for q in parts for a in q["artifacts"][1:]] + [js]
         self.commit("preprocess", arts, counts, t0, {"partitions": parts})
 
+    def index_tracks(self, ok) -> None:
+        """Every prepared track's source, id and labelled movement, one array each over the
+        partitions; track ``j`` of partition ``q`` at ``self.off[q] + j``."""
+        self.off = np.full(max(r["index"] for r in ok) + 1, -1, dtype=np.int64)
+        n = 0
+        for r in ok:
+            self.off[r["index"]] = n
+            n += len(r["source"])
+        cat = lambda f: np.concatenate([r[f] for r in ok]) if n else np.zeros(0, dtype=object)  # noqa: E731
+        self.src_all, self.tid_all, self.mov_all = cat("source"), cat("track_id"), cat("movement")
+        self.labelled = any(len(r["labels"][0]) for r in ok)
+
+    def at(self, rows: np.ndarray) -> np.ndarray:
+        """Indices into :meth:`index_tracks`'s arrays of ``rows`` ((partition, local index) pairs)."""
+        return self.off[rows[:, 0]] + rows[:, 1] if len(rows) else np.zeros(0, dtype=np.int64)
+
     def write_ingest(self, ok, parts, t0) -> None:
         summaries = [{k: r["side"][k] for k in ("input", "summary", "tracks", "detections", "sources")} for r in ok]
         arts = [q["artifacts"][0] for q in parts]
-        labelled = {(s, i): m for r in ok for s, i, m in r["side"]["labels"]}
-        self.labels = labelled
         train = [r for r in ok if r["side"]["input"]["role"] == "train"]
         test = [r for r in ok if r["side"]["input"]["role"] == "test"]
         counts = {"inputs": len(self.inputs), "detections": sum(r["side"]["detections"] for r in train),
@@ -185,22 +249,28 @@ class Driver:
                           test_tracks_in=sum(r["side"]["tracks"] for r in test))
         if self.failed:
             counts["failed_inputs"] = len(self.failed)
-        if labelled:
-            ks = sorted(labelled)
-            arts.append(write_table(self.sess.file("labels.parquet"), labels_to_table(
-                [k[0] for k in ks], [k[1] for k in ks], [labelled[k] for k in ks]), "labels").to_dict())
-            counts["labelled_tracks"] = len(ks)
+        if self.labelled:
+            ls, li, lm = (np.concatenate([r["labels"][c] for r in ok]) for c in range(3))
+            o = _key_order(ls, li)
+            arts.append(write_table(self.sess.file("labels.parquet"), labels_to_table(ls[o], li[o], lm[o]),
+                                    "labels").to_dict())
+            counts["labelled_tracks"] = int(o.size)
         arts.append(atomic_write_json(self.sess.file("ingest.json"), {"schema": "ingest/1", "inputs": summaries,
                                                                       "failed": self.failed}).to_dict())
-        tl = sorted(k for r in train for k in map(tuple, (x[:2] for x in r["side"]["labels"])))
-        extra = {"train_labels_digest": digest("\x1e".join(f"{a}\x1f{b}\x1f{labelled[(a, b)]}" for a, b in tl))}
+        if train:
+            ts, ti, tm = (np.concatenate([r["labels"][c] for r in train]) for c in range(3))
+        else:
+            ts = ti = tm = np.zeros(0, dtype=object)
+        o = _key_order(ts, ti)
+        extra = {"train_labels_digest": digest("\x1e".join(f"{a}\x1f{b}\x1f{m}" for a, b, m in
+                                                             zip(ts[o].tolist(), ti[o].tolist(), tm[o].tolist())))}
         self.commit("ingest", arts, counts, t0, extra)
         for w in ingest_warnings({"inputs": summaries}):
             self.con.warn(f"ingest: {w}")
 
     def order(self, ok) -> None:
         """The global track order of the single-process run: rows (partition, local index)."""
-        rows, keys, split = [], [], []
+        rows, split = [], []
         for role in ("train", "test"):
             rr = [r for r in ok if r["side"]["input"]["role"] == role]
             if not rr:
@@ -211,17 +281,44 @@ class Driver:
                                   for r in rr]).astype(np.int64)
             sp = np.concatenate([r["split"] for r in rr])
             o = np.argsort(key, kind="stable")
-            dup = key[o][1:] == key[o][:-1]
+            key = key[o]
+            dup = key[1:] == key[:-1]
             if dup.any():
-                s_, i_ = key[o][1:][dup][0].split("\x1f", 1)
+                s_, i_ = key[1:][dup][0].split("\x1f", 1)
                 raise UsageError(f"track '{i_}' of source '{s_}' occurs in more than one input; a distributed run "
                                  "needs each track in one file (rename the sources or run without --workers)")
             rows.append(loc[o])
-            keys.append(key[o])
             split.append(sp[o])
+            del key
         self.rows = np.concatenate(rows)
-        self.row_keys = np.concatenate(keys)
         self.split = np.concatenate(split)
+
+
+def _key_order(source: np.ndarray, track_id: np.ndarray) -> np.ndarray:
+    """The order of (source, track id) pairs sorted as tuples."""
+    if source.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.argsort(np.char.add(np.char.add(source.astype(str), "\x1f"), track_id.astype(str)), kind="stable")
+
+
+#: partitions read by one task gathering the gate's sample
+GATHER_PARTS = 8
+
+
+def gather_sample(d: Driver, rows: np.ndarray):
+    """The tracks at ``rows`` (the gate's bounded sample), read by tasks of a few partitions
+    each, in the order of ``rows``."""
+    qs = np.unique(rows[:, 0])
+    groups = [qs[a:a + GATHER_PARTS] for a in range(0, qs.size, GATHER_PARTS)]
+    picks = [np.flatnonzero(np.isin(rows[:, 0], g)) for g in groups]
+    res = d.map("gate sample", [(tasks.take_tracks, (d.dir, rows[i])) for i in picks])
+    for r in res:
+        if "error" in r:
+            raise UsageError(r["error"])
+    order = np.concatenate(picks)
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    return concat_tracks([r["tracks"] for r in res]).subset(inv)
 
 
 def reconstruct(d: Driver) -> None:
@@ -237,7 +334,7 @@ def reconstruct(d: Driver) -> None:
     if sample.size and not d.force and prev.get("gate_key") == gate_key and prev.get("frozen"):
         frozen = prev["frozen"]  # the same sampled tracks: the same gate
     elif sample.size:
-        r = d.map("gate", [(tasks.freeze_gate, (d.dir, train_rows[sample], d.pdict))])[0]
+        r = d.map("gate", [(tasks.freeze_gate, (gather_sample(d, train_rows[sample]), d.pdict))])[0]
         if "error" in r:
             raise UsageError(r["error"])
         frozen = r["pdict"]
@@ -249,7 +346,7 @@ def reconstruct(d: Driver) -> None:
         keys.append(key)
         hit = hits[b] = d.cached("reconstruct", b, key)
         reused += hit is not None
-        calls.append((tasks.batch_summary, (d.dir, b)) if hit else (tasks.reconstruct_batch, (d.dir, b, rows, frozen, key)))
+        calls.append((tasks.batch_summary, (d.dir, b, rows)) if hit else (tasks.reconstruct_batch, (d.dir, b, rows, frozen, key)))
     res = d.map("reconstruct", calls)
     for r in res:
         if "error" in r:
@@ -258,6 +355,8 @@ def reconstruct(d: Driver) -> None:
     d.batches = res
     cat = lambda f: np.concatenate([r[f] for r in res])  # noqa: E731
     d.tsplit = cat("split")
+    # the rows of the reconstructed tracks, in the order of the trajectories
+    d.trows = np.concatenate([d.rows[idx][r["pos"]] for idx, r in zip(chain.batches(len(d.rows), d.chunk), res)])
     if not np.any(d.tsplit == "train"):
         raise UsageError("no training track could be reconstructed")
     g = res[0]["grid"]
@@ -284,12 +383,9 @@ def cluster(d: Driver) -> None:
     if feats.shape[0] < 2:
         raise UsageError(f"need at least 2 reconstructed tracks to cluster, got {feats.shape[0]}")
     cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed)
-    tr = d.tsplit == "train"
-    src = np.concatenate([r["source"] for r in res])[tr]
-    tid = np.concatenate([r["track_id"] for r in res])[tr]
-    movement = None
-    if d.labels:
-        movement = np.array([d.labels.get((s, i), "") for s, i in zip(src.tolist(), tid.tolist())], dtype=object)
+    at = d.at(d.trows[d.tsplit == "train"])
+    src, tid = d.src_all[at], d.tid_all[at]
+    movement = d.mov_all[at] if d.labelled else None
     tbl, meta = clusters_to_table(src, tid, cl, movement)
     art = write_table(d.sess.file("clusters.parquet"), tbl, "clusters", meta).to_dict()
     d.clusters = cl
@@ -306,11 +402,17 @@ def model(d: Driver) -> None:
         pieces = [(b, max(a, bounds[b]) - bounds[b], min(z, bounds[b + 1]) - bounds[b]) for b in range(len(res))
                   if bounds[b] < z and bounds[b + 1] > a]
         calls.append((tasks.block_moments, (d.dir, pieces, cl.labels[a:z], cl.k)))
-    mom = d.map("model moments", calls)
-    for r in mom:
+    # folded in block order as the blocks come in (the left fold of merge_all, without
+    # holding every block's scatter matrices: K x D x N x N floats each)
+    acc: list = []
+
+    def fold(i, r):
         if "error" in r:
             raise UsageError(r["error"])
-    m = merge_all([r["moments"] for r in mom])
+        acc[:] = [r["moments"] if not acc else merge(acc[0], r["moments"])]
+
+    d.fold("model moments", calls, fold)
+    m = acc[0]
     if np.any(m.count < 2):
         bad = np.flatnonzero(m.count < 2).tolist()
         raise ModelError(f"clusters {bad} have fewer than 2 tracks: use fewer clusters or more data")
@@ -348,16 +450,8 @@ def online_error_of(d: Driver, bounds: np.ndarray, theta, sigma2, p0) -> np.ndar
     idx = error_sample(int(bounds[-1]), seed=d.p.seed)
     batch = np.searchsorted(bounds, idx, side="right") - 1
     pieces = [(int(b), idx[batch == b] - bounds[b]) for b in np.unique(batch)]
-    keys = []
-    for b, loc in pieces:
-        r = d.batches[b]
-        tr = np.flatnonzero(r["split"] == "train")[loc]
-        keys += [f"{s_}\x1f{i_}" for s_, i_ in zip(r["source"][tr].tolist(), r["track_id"][tr].tolist())]
-    where = {k: j for j, k in enumerate(keys)}
-    hit = np.flatnonzero(np.isin(d.row_keys, np.asarray(keys, dtype=d.row_keys.dtype)))
-    track_rows = np.empty((len(keys), 2), dtype=np.int64)
-    for j in hit:
-        track_rows[where[str(d.row_keys[j])]] = d.rows[j]
+    # the sampled training trajectories' tracks, in the order of the pieces
+    track_rows = d.trows[d.tsplit == "train"][np.concatenate([idx[batch == b] for b, _ in pieces])]
     r = d.map("online error", [(tasks.online_error, (d.dir, pieces, track_rows, theta, sigma2, p0, d.p.seed))])[0]
     if "error" in r:
         raise UsageError(r["error"])
@@ -368,10 +462,8 @@ def classify(d: Driver) -> None:
     t0 = time.perf_counter()
     test_rows = d.rows[d.split == "test"]
     truth = cmap = None
-    if d.labels:
-        by_part = {r["index"]: (r["source"], r["track_id"]) for r in d.parts}
-        truth = np.array([d.labels.get((str(by_part[q][0][j]), str(by_part[q][1][j])), "") for q, j in test_rows],
-                         dtype=object)
+    if d.labelled:
+        truth = d.mov_all[d.at(test_rows)]
         cmap = cluster_map(d.sess)
     calls = [(tasks.classify_batch, (d.dir, b, test_rows[idx], d.pdict,
                                      None if truth is None else truth[idx], cmap))

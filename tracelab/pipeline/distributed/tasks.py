@@ -27,7 +27,9 @@ import pyarrow.parquet as pq
 from tracelab.data.detections import Detections
 from tracelab.data.params import Params
 from tracelab.errors import TracelabError
-from tracelab.ingest.tableio import arrow_to_detections, detections_to_arrow
+from tracelab.ingest import LIMITS
+from tracelab.ingest.partition import RangeError, TimeRange, owned, write_window
+from tracelab.ingest.tableio import arrow_to_detections, detections_to_arrow, find_labels
 from tracelab.method import align, metrics, modelstats, stages
 from tracelab.method.cluster import endpoint_features
 from tracelab.method.model import load_model
@@ -47,7 +49,7 @@ from tracelab.session.tables import (
     write_table,
 )
 
-__all__ = ["part_name", "side_name", "done_name", "prepare_partition", "partition_summary", "freeze_gate", "reconstruct_batch", "batch_summary",
+__all__ = ["part_name", "side_name", "done_name", "prepare_partition", "partition_summary", "freeze_gate", "take_tracks", "reconstruct_batch", "batch_summary",
            "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks",
            "KILL_ONCE_ENV"]
 
@@ -92,22 +94,54 @@ def _done(sess_dir: Path, folder: str, i: int, key: str, arts: list[dict]) -> No
     atomic_write_json(sess_dir / done_name(folder, i), {"key": key, "artifacts": arts})
 
 
-def prepare_partition(sess_dir, i: int, inp, options: dict, pdict: dict, holdout: float, key: str = "") -> dict:
-    """Ingest input ``inp`` (streamed into its detections part), preprocess it, write its
+def prepare_partition(sess_dir, i: int, inp, options: dict, pdict: dict, holdout: float, key: str = "",
+                      rng: TimeRange | None = None) -> dict:
+    """Ingest input ``inp`` (streamed into its detections part; with ``rng``, only the tracks
+    of that time range of it: :mod:`tracelab.ingest.partition`), preprocess it, write its
     tracks part and summary; return :func:`partition_summary` (or the error)."""
-    return _errors(lambda: _prepare(Path(sess_dir), i, inp, options, pdict, holdout, key))
+    return _errors(lambda: _prepare(Path(sess_dir), i, inp, options, pdict, holdout, key, rng))
 
 
-def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: float, key: str) -> dict:
+def _range_chunks(sess_dir: Path, i: int, inp, options: dict, rng: TimeRange):
+    """``(detections chunks, stream)`` of time range ``rng`` of ``inp``: its window copied into
+    a scratch MCAP file of the same name, read by the importer, the range's own tracks kept."""
+    scratch = sess_dir / "partitions" / f"window-{i:05d}"
+    scratch.mkdir(parents=True, exist_ok=True)
+    sub = scratch / inp.path.name
+    try:
+        write_window(inp.path, sub, rng, int(options.get("max_chunk_bytes") or LIMITS["max_chunk_bytes"]))
+        stream = InputStream(dataclasses.replace(inp, path=sub), options)
+        det = Detections.concat(list(stream))
+    finally:
+        sub.unlink(missing_ok=True)
+        scratch.rmdir()
+    if stream.summary.get("associated"):
+        raise RangeError(f"{inp.path.name}: its detections carry no track ids (associated frame to frame); "
+                         "time ranges need ids: run without them")
+    if len(det):
+        key = np.char.add(np.char.add(det.source.astype(str), "\x1f"), det.track_id.astype(str))
+        det = det.take(np.flatnonzero(owned(np.asarray(det.t, dtype=np.float64), key, rng, inp.path.name)))
+    stream.summary["inputs"] = [dict(x, path=str(inp.path)) for x in stream.summary.get("inputs", [])]
+    stream.summary["time_range"] = rng.to_dict()
+    stream.labels = find_labels(inp.path)
+    return [det], stream
+
+
+def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: float, key: str,
+             rng: TimeRange | None = None) -> dict:
     p = Params.from_dict(pdict)
     schema = detections_to_arrow(Detections.empty()).schema
-    stream = InputStream(inp, options)
+    if rng is None:
+        stream = InputStream(inp, options)
+        chunks = stream
+    else:
+        chunks, stream = _range_chunks(sess_dir, i, inp, options, rng)
     keys: set = set()
     n = 0
     name = part_name("detections", i)
     (sess_dir / "detections").mkdir(parents=True, exist_ok=True)
     with TableWriter(sess_dir / name, "detections", schema) as w:
-        for det in stream:
+        for det in chunks:
             w.write(detections_to_arrow(det))
             n += len(det)
             keys.update(track_keys(det))
@@ -134,32 +168,60 @@ def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: f
     return out
 
 
-def partition_summary(sess_dir, i: int) -> dict:
-    """What the client needs of a prepared partition: its summary sidecar and the keys
-    and split of its tracks (a few strings per track), read from its part files."""
-    sess_dir = Path(sess_dir)
-    side = json.loads((sess_dir / side_name("tracks", i, ".json")).read_text())
+def _interned(a: np.ndarray) -> np.ndarray:
+    """An object array of strings whose equal values are one object (pickled once: a source
+    or split name repeated on every track costs a pointer a track, not a string)."""
+    if a.size == 0:
+        return a.astype(object)
+    u, inv = np.unique(a.astype(str), return_inverse=True)
+    return np.asarray(u.astype(object), dtype=object)[inv]
+
+
+def _track_keys_of(sess_dir: Path, i: int):
+    """Per track of partition ``i`` (in its order): source, track id, split."""
     tbl = pq.read_table(sess_dir / part_name("tracks", i), columns=["source", "track_id", "split"])
     src = np.asarray(tbl.column("source").to_pylist(), dtype=object)
     tid = np.asarray(tbl.column("track_id").to_pylist(), dtype=object)
     first = np.ones(src.shape[0], dtype=bool)
     first[1:] = (src[1:] != src[:-1]) | (tid[1:] != tid[:-1])
     split = np.asarray(tbl.column("split").to_pylist(), dtype=object)
-    return {"index": i, "side": side, "source": src[first], "track_id": tid[first], "split": split[first]}
+    return src[first], tid[first], split[first]
+
+
+def partition_summary(sess_dir, i: int) -> dict:
+    """What the client needs of a prepared partition: its summary sidecar (its labels as
+    arrays) and per track its key, split and labelled movement ("" when none), read from its
+    part files; repeated strings shared (:func:`_interned`), so a track costs the client
+    about its track id."""
+    sess_dir = Path(sess_dir)
+    side = json.loads((sess_dir / side_name("tracks", i, ".json")).read_text())
+    src, tid, split = _track_keys_of(sess_dir, i)
+    src, split = _interned(src), _interned(split)
+    lab = side.pop("labels")
+    of = {(a, b): m for a, b, m in lab}
+    movement = _interned(np.array([of.get(k, "") for k in zip(src.tolist(), tid.tolist())], dtype=object))
+    # the labelled tracks (preprocessing may have dropped some): the same string objects as
+    # the tracks' where they are kept
+    same = {k: j for j, k in enumerate(zip(src.tolist(), tid.tolist()))}
+    lab_src = _interned(np.array([a for a, _, _ in lab], dtype=object))
+    lab_tid = np.array([tid[same[(a, b)]] if (a, b) in same else b for a, b, _ in lab], dtype=object)
+    lab_mov = _interned(np.array([m for _, _, m in lab], dtype=object))
+    return {"index": i, "side": side, "source": src, "track_id": tid, "split": split, "movement": movement,
+            "labels": (lab_src, lab_tid, lab_mov)}
 
 
 def _gather_tracks(sess_dir: Path, rows: np.ndarray, parts: list[int]):
-    """The tracks at ``rows`` ((partition, local index) pairs, in that order)."""
-    loaded = {}
-    for q in parts:
-        tbl, _ = read_table(str(sess_dir / part_name("tracks", q)), "tracks")
-        loaded[q] = tracks_from_table(tbl)
+    """The tracks at ``rows`` ((partition, local index) pairs, in that order); one partition
+    in memory at a time besides the tracks taken from those before it."""
     pieces, splits = [], []
     for q in parts:
+        tbl, _ = read_table(str(sess_dir / part_name("tracks", q)), "tracks")
+        tr, sp = tracks_from_table(tbl)
+        del tbl
         sel = rows[rows[:, 0] == q, 1]
-        tr, sp = loaded[q]
         pieces.append(tr.subset(sel))
         splits.append(sp[sel])
+        del tr, sp
     tracks = concat_tracks(pieces)
     split = np.concatenate(splits)
     # back to the order of ``rows``
@@ -169,13 +231,17 @@ def _gather_tracks(sess_dir: Path, rows: np.ndarray, parts: list[int]):
     return tracks.subset(inv), split[inv]
 
 
+def take_tracks(sess_dir, rows: np.ndarray) -> dict:
+    """The tracks at ``rows`` (of a few partitions), to be gathered: the arc gate's sample is
+    collected by several of these in parallel, not by one task reading every partition."""
+    return _errors(lambda: {"tracks": _gather_tracks(Path(sess_dir), rows, sorted(set(rows[:, 0].tolist())))[0]})
+
+
 # ----------------------------------------------------------------------------- gate
-def freeze_gate(sess_dir, rows: np.ndarray, pdict: dict) -> dict:
-    """The frozen parameters (arc: the gate chosen from the sampled training tracks ``rows``)."""
+def freeze_gate(tracks, pdict: dict) -> dict:
+    """The frozen parameters (arc: the gate chosen from the sampled training ``tracks``)."""
     def go():
         p = Params.from_dict(pdict)
-        parts = sorted(set(rows[:, 0].tolist()))
-        tracks, _ = _gather_tracks(Path(sess_dir), rows, parts)
         return {"pdict": align.get(p).freeze(tracks, p).to_dict()}
     return _errors(go)
 
@@ -202,11 +268,11 @@ def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, ke
         parts = sorted(set(rows[:, 0].tolist()))
         tracks, split = _gather_tracks(sd, rows, parts)
         traj = stages.reconstruct(tracks, p)
-        of = dict(zip(zip(tracks.source.tolist(), tracks.track_id.tolist()), split.tolist()))
-        tsplit = np.array([of[k] for k in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=object)
+        pos = _positions(traj, tracks.source, tracks.track_id)
+        tsplit = split[pos]
         tbl, meta = trajectories_to_table(traj, tsplit)
         art = _write(sd, part_name("trajectories", b), lambda pth: write_table(pth, tbl, "trajectories", meta))
-        out = _summary(traj, tsplit)
+        out = _summary(traj, tsplit, pos)
         out["artifacts"] = [art]
         _done(sd, "trajectories", b, key, out["artifacts"])
         return out
@@ -218,13 +284,32 @@ def _read_traj(sess_dir: Path, b: int):
     return trajectories_from_table(tbl, meta)
 
 
-def batch_summary(sess_dir, b: int) -> dict:
-    """The summary of a reconstructed batch, from its part file (a cached batch)."""
-    return _errors(lambda: _summary(*_read_traj(Path(sess_dir), b)))
+def _positions(traj, source, track_id) -> np.ndarray:
+    """Where each reconstructed track of ``traj`` is among the batch's tracks (keys
+    ``source``, ``track_id`` in the order of its rows)."""
+    at = {k: j for j, k in enumerate(zip(source.tolist(), track_id.tolist()))}
+    return np.array([at[k] for k in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=np.int64)
 
 
-def _summary(traj, tsplit) -> dict:
-    """Per track: keys and split; per training track: the clustering features, the fitted
+def batch_summary(sess_dir, b: int, rows: np.ndarray) -> dict:
+    """The summary of a reconstructed batch (its tracks at ``rows``), from its part files (a
+    cached batch)."""
+    def go():
+        sd = Path(sess_dir)
+        traj, tsplit = _read_traj(sd, b)
+        src = np.empty(len(rows), dtype=object)
+        tid = np.empty(len(rows), dtype=object)
+        for q in sorted(set(rows[:, 0].tolist())):
+            m = rows[:, 0] == q
+            s_, i_, _ = _track_keys_of(sd, q)
+            src[m], tid[m] = s_[rows[m, 1]], i_[rows[m, 1]]
+        return _summary(traj, tsplit, _positions(traj, src, tid))
+    return _errors(go)
+
+
+def _summary(traj, tsplit, pos) -> dict:
+    """Per track: its position among the batch's rows (``pos``: the client knows their keys)
+    and split; per training track: the clustering features, the fitted
     hyperparameters, the two first grid values of x and y (the online prior) and the
     order statistics of the posterior variances (to bracket their median, which regularises
     the model: :func:`var_bracket`); the alignment's counts,
@@ -232,7 +317,7 @@ def _summary(traj, tsplit) -> dict:
     tr = np.flatnonzero(tsplit == "train")
     al = align.get(traj.grid)
     return {
-        "source": traj.source, "track_id": traj.track_id, "split": tsplit, "n": len(traj),
+        "pos": pos, "split": _interned(np.asarray(tsplit, dtype=object)), "n": len(traj),
         "features": endpoint_features(traj.values[tr], traj.dims), "theta": traj.theta[tr], "sigma2": traj.sigma2[tr],
         "head": traj.values[tr][:, :2, :2], "var": (int(tr.size),) + modelstats.order_stats(traj.var[tr]),
         "grid": traj.grid, "dims": traj.dims, "attach": {k: v[tr] for k, v in al.attach_inputs(traj).items()},
