@@ -66,9 +66,9 @@ def _session_inputs(s) -> dict:
     video = session_video(s, units)
     if video is not None:
         out["video"] = video
-    if s.has("classifications.parquet") and s.has("clusters.parquet"):
+    if s.has_table("classifications.parquet") and s.has_table("clusters.parquet"):
         out["train"], out["test"], out["detections"] = results_for_record(s)
-        if s.has("predictions.parquet"):  # the trajectory predictions of the test tracks (tracelab run)
+        if s.has_table("predictions.parquet"):  # the trajectory predictions of the test tracks (tracelab run)
             tbl, _ = s.table("predictions.parquet", "predictions")
             out["predictions"] = PredictionInput.from_table(tbl, list(out["model"].names))
         labels = s.labels()
@@ -77,7 +77,7 @@ def _session_inputs(s) -> dict:
             train.movements = np.array([labels.get((str(a), str(b)), "") for a, b in
                                         zip(train.tracks.source.tolist(), train.tracks.track_id.tolist())], dtype=object)
             out["train"] = train
-    elif s.has("detections.parquet"):
+    elif s.has_table("detections.parquet"):
         out["detections"] = s.detections()
     return out
 
@@ -129,7 +129,7 @@ def session_video(s, units: str | None):
     fps = float(vs.get("fps") or 0.0)
     if not fps > 0:
         return None
-    dets = [s.detections(name) for name in ("detections.parquet", "test_detections.parquet") if s.has(name)]
+    dets = [s.detections(name) for name in ("detections.parquet", "test_detections.parquet") if s.has_table(name)]
     dets = [d for d in dets if len(d)]
     if not dets:
         return None

@@ -133,8 +133,6 @@ def run(
         ingest_options.setdefault("nonfinite", "drop")
     predict = _predict_options(predictions, predict_every, predict_horizons)
     dist = {"workers": workers, "scheduler": scheduler, "client": client}
-    if engine.wanted(**dist) and rrd is not None:
-        raise UsageError("--rrd is not available with --workers/--scheduler yet; run tracelab view on a single-process session")
     sess = session if isinstance(session, Session) else Session(session or RUN_DEFAULTS["session"])
     sess.lock()
     try:

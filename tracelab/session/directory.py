@@ -278,6 +278,11 @@ class Session:
     def has(self, name: str) -> bool:
         return any(a["path"] == name for rec in self.manifest["stages"].values() for a in rec.get("artifacts", []))
 
+    def has_table(self, name: str) -> bool:
+        """True when table ``name`` is recorded whole or partitioned (:meth:`parts`: a
+        distributed run); :meth:`table` reads either form."""
+        return self.has(name) or bool(self.parts(name))
+
     def parts(self, name: str) -> list[str]:
         """The part files of the partitioned form of table ``name`` (``trajectories.parquet``
         -> ``trajectories/part-*.parquet``, written by a distributed run), in order."""

@@ -192,3 +192,22 @@ def test_time_alignment_artifacts_equal_single_process(tmp_path, dask_client, mo
     pipeline.run(logs, session=tmp_path / "single", along="time")
     pipeline.run(logs, session=tmp_path / "dist", along="time", client=dask_client)
     same_artifacts(tmp_path / "single", tmp_path / "dist")
+
+
+def test_rrd_of_a_distributed_run_equals_the_single_process_one(runs, logs4, dask_client, tmp_path):
+    """``--rrd`` with ``--workers``: the recording is written from the partitioned session and
+    equals the single-process run's (before, only the model was recorded)."""
+    import shutil
+
+    from tracelab.pipeline.recording import write_session_recording
+    from tracelab.session.directory import Session
+
+    root, _, _ = runs
+    dist_rrd = tmp_path / "dist.rrd"
+    res = pipeline.run(logs4, session=root / "dist", client=dask_client, rrd=dist_rrd)
+    assert res.summary["stages"]["record"]["counts"]["rrd"] == str(dist_rrd)
+    one_rrd = write_session_recording(Session(root / "single", create=False), tmp_path / "single.rrd")
+    assert dist_rrd.stat().st_size > 10 * 2**10 and abs(dist_rrd.stat().st_size - one_rrd.stat().st_size) < 2**10
+    assert shutil.which("rerun"), "the rerun CLI (installed with rerun-sdk) is not on PATH"
+    r = subprocess.run(["rerun", "rrd", "compare", str(one_rrd), str(dist_rrd)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
