@@ -217,16 +217,20 @@ def test_warm_up_compiles_the_signatures_the_classifiers_use(time_case, arc_case
     """After the warm-up and real replays of both alignments, every kernel has exactly one
     compiled signature: the warm-up's inputs have the classifiers' types (so it leaves
     nothing to compile for the first real step)."""
-    from tracelab.method.align.online import warm_up
+    from tracelab.method.align.online import select, warm_up
 
-    for along in ("time", "arc"):
-        assert warm_up(along, background=False) is None
-    th = warm_up("arc")
-    th.join()
-    for model, tracks in (time_case, arc_case):
-        sub = tracks.subset(np.arange(40))
-        clf = (OnlineClassifier if model.along == "time" else arc.ArcClassifier)(model, capacity=len(sub))
-        replay(clf, sub, None, sub.durations)
-    kern = compiled()
+    kern = select("jit")  # the ahead-of-time kernels (if built) have no signatures to count
+    try:
+        for along in ("time", "arc"):
+            assert warm_up(along, background=False) is None
+        th = warm_up("arc")
+        th.join()
+        for model, tracks in (time_case, arc_case):
+            sub = tracks.subset(np.arange(40))
+            clf = (OnlineClassifier if model.along == "time" else arc.ArcClassifier)(model, capacity=len(sub))
+            assert clf.kernels is kern
+            replay(clf, sub, None, sub.durations)
+    finally:
+        select(None)
     for name in ("kalman_fill", "push_decide", "match_path"):
         assert len(getattr(kern, name).signatures) == 1, name

@@ -21,7 +21,8 @@ the frame-by-frame replay.
 * :func:`replay_rows` / :func:`replay`: feed many tracks to an online classifier frame by
   frame, all tracks at once, and collect the per-frame table (:class:`Replay`).
 * :func:`compiled`: the compiled online kernels (:mod:`tracelab.method.align.online_kernels`,
-  numba), or None: without numba, with ``TRACELAB_GP_BACKEND=numpy``, or for a classifier
+  numba; ahead of time, the extension built at install by :mod:`tracelab.method.align.aot`,
+  bit for bit the same), or None: without numba, with ``TRACELAB_GP_BACKEND=numpy``, or for a classifier
   built with ``backend="numpy"`` or under ``TRACELAB_ONLINE_BACKEND=numpy``
   (:func:`kernels_for`). The numpy code of this package is the reference they are tested
   against; :class:`RuleArrays` is the decision rule in the form the kernels take;
@@ -35,20 +36,23 @@ the frame-by-frame replay.
 from __future__ import annotations
 
 import functools
+import importlib.util
 import math
 import os
 import threading
 from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from tracelab.data.detections import Tracks
 from tracelab.errors import UsageError
-from tracelab.method.gp.kernels import numba_available
+from tracelab.method.gp.kernels import numba_available, source_digest
 from tracelab.method.model import TrafficModel
 
 __all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "replay_rows", "replay", "error_sample",
-           "online_error_moment", "compiled", "kernels_for", "BACKENDS", "RuleArrays", "warm_up"]
+           "online_error_moment", "compiled", "select", "aot_kernels", "jit_kernels", "aot_namespace", "KERNELS", "kernels_for", "BACKENDS", "RuleArrays", "warm_up"]
 
 RULES = ("exclusion", "nearest")
 UNDECIDED = -1  #: decision before the first grid point
@@ -57,22 +61,76 @@ P_UNKNOWN = 1e-9  #: a track less likely than this under every candidate movemen
 BACKENDS = ("numba", "numpy")  #: the online classifiers' ``backend`` (None: numba when available)
 
 _loaded: dict = {}
+_SOURCE = Path(__file__).with_name("online_kernels.py")
+KERNELS = ("kalman_fill", "push_decide", "decide_rows", "match_path")  #: what :func:`compiled` holds
+
+
+def _gp_backend() -> str:
+    return os.environ.get("TRACELAB_GP_BACKEND", "").lower()
 
 
 def compiled():
-    """The module of compiled online kernels (:mod:`tracelab.method.align.online_kernels`), or
-    ``None`` without numba or with ``TRACELAB_GP_BACKEND=numpy``. Loaded at the first call
-    (numba's on-disk cache after the first run)."""
+    """The compiled online kernels (:data:`KERNELS`), or ``None`` with
+    ``TRACELAB_GP_BACKEND=numpy`` or without them: the ahead-of-time extension ``online_aot``
+    (:mod:`tracelab.method.align.aot`, built at install; milliseconds, no numba) when it was
+    built from the present ``online_kernels.py`` and ``TRACELAB_GP_BACKEND`` is not ``jit``,
+    else the JIT module :mod:`tracelab.method.align.online_kernels` (numba's on-disk cache
+    after the first run). Chosen at the first call."""
     if "kernels" not in _loaded:
         mod = None
-        if numba_available():
+        if _gp_backend() != "numpy":
+            mod = (aot_kernels() if _gp_backend() != "jit" else None) or jit_kernels()
+        _loaded["kernels"] = mod
+    return _loaded["kernels"]
+
+
+def select(kind=None):
+    """Choose the compiled online kernels for this process (for classifiers built from now
+    on): ``"aot"``, ``"jit"``, ``None`` (as at start-up, see :func:`compiled`) or a kernels
+    object (:func:`aot_namespace`); returns them (``None`` if that kind is unavailable)."""
+    if isinstance(kind, str) and kind not in ("aot", "jit"):
+        raise ValueError(f"unknown kernels {kind!r}")
+    _loaded.pop("kernels", None)
+    if kind is not None:
+        _loaded["kernels"] = aot_kernels() if kind == "aot" else jit_kernels() if kind == "jit" else kind
+    return compiled()
+
+
+def aot_kernels():
+    """The kernels of the ahead-of-time extension ``online_aot`` when it was built from the
+    present ``online_kernels.py``, else ``None``."""
+    if "aot" not in _loaded:
+        mod = None
+        if importlib.util.find_spec("tracelab.method.align.online_aot") is not None:
+            try:
+                # lazy: the compiled extension (optional, built at install; loads in milliseconds)
+                import tracelab.method.align.online_aot as mod
+            except ImportError:  # pragma: no cover - a broken build
+                mod = None
+        _loaded["aot"] = None if mod is None else aot_namespace(mod, _SOURCE.read_bytes())
+    return _loaded["aot"]
+
+
+def aot_namespace(mod, source: bytes):
+    """The kernels of a loaded ahead-of-time extension ``mod`` if it was built from the
+    kernels' source ``source`` (the bytes of ``online_kernels.py``), else ``None``."""
+    if mod.source_digest() != source_digest(source):
+        return None
+    return SimpleNamespace(kind="aot", **{name: getattr(mod, name) for name in KERNELS})
+
+
+def jit_kernels():
+    """The JIT kernels (:mod:`tracelab.method.align.online_kernels`), or ``None`` without numba."""
+    if "jit" not in _loaded:
+        mod = None
+        if importlib.util.find_spec("numba") is not None:
             try:
                 # lazy: imports numba (heavy, optional) and loads or compiles the kernels
                 from tracelab.method.align import online_kernels as mod
             except ImportError:  # pragma: no cover - numba is optional
                 mod = None
-        _loaded["kernels"] = mod
-    return _loaded["kernels"]
+        _loaded["jit"] = mod
+    return _loaded["jit"]
 
 
 def warm_up(along: str = "time", background: bool = True) -> threading.Thread | None:

@@ -1,17 +1,21 @@
-"""Ahead-of-time build of the GP kernels (numba's ``pycc``): run at install by ``setup.py``
+"""Ahead-of-time builds of the numba kernels (numba's ``pycc``): run at install by ``setup.py``
 (or by hand, ``python -m tracelab.method.gp.aot [OUTPUT_DIR]``), never at run time.
 
-The extension module :data:`MODULE` (``gp_aot*.so`` beside this file) holds the kernels of
-:mod:`tracelab.method.gp.numba_kernels` compiled from the same Python functions by the same
-LLVM with the same flags (``error_model="numpy"``, no fastmath), so its results are bit for
-bit those of the JIT kernels (``tests/method/gp/test_aot.py``).  Loading it takes
-milliseconds and imports neither numba nor scipy: a fresh install compiles nothing at its
-first run, and a cold process does not pay numba's start-up (~1 s).  It also exports
-``source_digest()``, the digest of ``numba_kernels.py`` it was built from:
-:mod:`tracelab.method.gp.kernels` uses it only while the source is unchanged (after an edit,
-the JIT kernels again).  Compiled for the installing machine's CPU (``TRACELAB_AOT_CPU``
-overrides it, e.g. ``generic`` for a portable build).  Unlike the JIT kernels the exported
-functions hold the GIL: one thread.
+:func:`build_extension` is the one mechanism: it compiles the kernels of a numba module, from
+the same Python functions by the same LLVM with the same flags (``error_model="numpy"``, no
+fastmath), into an extension module whose results are bit for bit those of the JIT kernels;
+the extension also exports ``source_digest()``, the digest (:func:`source_digest`) of the
+kernels' source it was built from, so that a loader uses it only while that source is
+unchanged (after an edit, the JIT kernels again), plus any integer constants asked for.
+Loading one takes milliseconds and imports neither numba nor scipy: a fresh install compiles
+nothing at its first run, and a cold process does not pay numba's start-up (~1 s). Compiled
+for the installing machine's CPU (``TRACELAB_AOT_CPU`` overrides it, e.g. ``generic`` for a
+portable build). Unlike the JIT kernels the exported functions hold the GIL: one thread.
+
+Two extensions are built this way (``setup.py``): :data:`MODULE` (``gp_aot*.so`` beside this
+file, the GP kernels of :mod:`tracelab.method.gp.numba_kernels`, :func:`build`; loaded by
+:mod:`tracelab.method.gp.kernels`, ``tests/method/gp/test_aot.py``) and the online kernels
+(:mod:`tracelab.method.align.aot`).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from numba.pycc import CC
 from tracelab.method.gp import numba_kernels as nk
 from tracelab.method.gp.kernels import source_digest
 
-__all__ = ["MODULE", "SIGNATURES", "build"]
+__all__ = ["MODULE", "SIGNATURES", "build", "build_extension"]
 
 MODULE = "gp_aot"
 SOURCE = Path(__file__).with_name("numba_kernels.py")
@@ -50,28 +54,32 @@ class _NumpyErrorFlags(Flags):
         self.error_model = "numpy"
 
 
-def build(output_dir, output_file: str | None = None, cpu: str | None = None) -> Path:
-    """Compile the extension into ``output_dir`` (file name ``output_file``, default the
-    platform's name for :data:`MODULE`); returns its path."""
-    digest = source_digest(SOURCE.read_bytes())
-    block = nk.BLOCK
-    cc = CC(MODULE)
+def _constant(value: int):
+    def fn():
+        return value
+
+    return fn
+
+
+def build_extension(module: str, kernels, signatures: dict, source: Path, output_dir, output_file: str | None = None,
+                    cpu: str | None = None, constants: dict | None = None) -> Path:
+    """Compile the JIT kernels ``signatures`` (name -> pycc signature) of the numba module
+    ``kernels`` (whose source file is ``source``) into the extension module ``module`` in
+    ``output_dir`` (file name ``output_file``, default the platform's name for ``module``),
+    exporting also ``source_digest()`` and each of ``constants`` (name -> int) as ``i8()``;
+    returns its path."""
+    digest = source_digest(Path(source).read_bytes())
+    cc = CC(module)
     cc.output_dir = str(output_dir)
     if output_file:
         cc.output_file = output_file
     cc.target_cpu = cpu if cpu is not None else os.environ.get("TRACELAB_AOT_CPU", "host")
     cc.verbose = False
-    for name, sig in SIGNATURES.items():
-        cc.export(name, sig)(getattr(nk, name).py_func)
-
-    def digest_fn():
-        return digest
-
-    def block_fn():
-        return block
-
-    cc.export("source_digest", "i8()")(digest_fn)
-    cc.export("block", "i8()")(block_fn)
+    for name, sig in signatures.items():
+        cc.export(name, sig)(getattr(kernels, name).py_func)
+    cc.export("source_digest", "i8()")(_constant(digest))
+    for name, value in (constants or {}).items():
+        cc.export(name, "i8()")(_constant(int(value)))
     saved = pycc_compiler.Flags
     pycc_compiler.Flags = _NumpyErrorFlags
     try:
@@ -79,6 +87,12 @@ def build(output_dir, output_file: str | None = None, cpu: str | None = None) ->
     finally:
         pycc_compiler.Flags = saved
     return Path(cc.output_dir) / cc.output_file
+
+
+def build(output_dir, output_file: str | None = None, cpu: str | None = None) -> Path:
+    """Compile the GP extension :data:`MODULE` into ``output_dir`` (file name ``output_file``,
+    default the platform's name for it); returns its path."""
+    return build_extension(MODULE, nk, SIGNATURES, SOURCE, output_dir, output_file, cpu, {"block": nk.BLOCK})
 
 
 if __name__ == "__main__":  # pragma: no cover - build entry point
