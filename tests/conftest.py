@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -102,3 +103,21 @@ def real_file():
         return p
 
     return get
+
+
+def stop_process_group(proc: subprocess.Popen, timeout: float = 10) -> None:
+    """Stop a process started with ``start_new_session=True`` and everything it started: the
+    ``rerun`` entry point is a Python wrapper whose viewer binary is its child, and
+    terminating only the wrapper left the viewer running (orphaned) after the test."""
+    def group(sig):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+    group(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pass
+    group(signal.SIGKILL)  # whatever of the group is still there
+    proc.wait(timeout=timeout)

@@ -20,6 +20,7 @@ import pytest
 pytest.importorskip("rerun")
 Image = pytest.importorskip("PIL.Image")  # pillow: a dependency of rerun-sdk
 
+from tests.conftest import stop_process_group
 from tracelab.cli.app import main
 from tracelab.method.model import load_model
 from tracelab.sinks.rerun.layout import TRACK_TIMELINE, cluster_colors
@@ -77,11 +78,7 @@ def _render_map(rrd: Path, workdir: Path, at_s: float, timeline: str = TRACK_TIM
                     break
             return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_process_group(proc)
 
 
 @pytest.mark.slow

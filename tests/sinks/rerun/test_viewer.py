@@ -15,6 +15,7 @@ import pytest
 
 pytest.importorskip("rerun")
 
+from tests.conftest import stop_process_group
 from tracelab import stages
 from tracelab.cli.app import main
 from tracelab.cli.commands import view
@@ -123,8 +124,4 @@ def test_connect_streams_to_a_running_viewer(tmp_path, model_path):
             assert st is not None and any("model:model.npz" in r.store_id for r in st.recordings), st
             assert {v.view_class for v in st.views} >= {"2D", "TimeSeries", "TextLog"}
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_process_group(proc)
