@@ -126,7 +126,7 @@ def _replay(P, tracks):
     return out
 
 
-@pytest.mark.parametrize("members", [True, False])
+@pytest.mark.parametrize("members", [True, pytest.param(False, marks=pytest.mark.slow)])  # drawn members: 80 s
 def test_path_predictor_modes_from_the_first_detection(small, members):
     tr, tracks = small
     mem = (tr.trajectories.values, tr.clusters.labels) if members else None
