@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-__all__ = ["BACKEND", "arc_moving", "project", "push_block"]
+__all__ = ["BACKEND", "arc_moving", "project", "push_block"]  # noqa: F822  (defined on first use: __getattr__)
 
 
 def _push_block(cm, ll, idx, j, wid, z, known, like, col, diag, base, j0s):
@@ -242,4 +242,14 @@ def _compile():
     return jit(_push_block), jit(_arc_moving), jit(_arc_standing), jit(_project), "numba"
 
 
-push_block, arc_moving, arc_standing, project, BACKEND = _compile()
+_NAMES = ("push_block", "arc_moving", "arc_standing", "project", "BACKEND")
+
+
+def __getattr__(name):
+    """The kernels (and ``BACKEND``) on first use, not at import: importing the predictor's
+    package (the session's table schemas do, for ``STATUS_NAMES``) must not import numba
+    (0.18 s and about 27 MB in every command's process)."""
+    if name not in _NAMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals().update(zip(_NAMES, _compile()))
+    return globals()[name]
