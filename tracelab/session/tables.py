@@ -27,10 +27,10 @@ import pyarrow.parquet as pq
 from tracelab.data.detections import Tracks
 from tracelab.data.grid import GRID_COLUMNS, Grid
 from tracelab.data.jsonsafe import dumps
+from tracelab.data.status import STATUS_NAMES
 from tracelab.errors import FormatError
 from tracelab.method.classify import Replay
 from tracelab.method.cluster import ClusterResult
-from tracelab.method.predict import STATUS_NAMES
 from tracelab.method.stages import Trajectories
 from tracelab.session.files import Artifact, AtomicFile
 

@@ -31,10 +31,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from tracelab.data.status import BEYOND, NO_MODEL, OK, STANDING, STATUS_NAMES
+
 __all__ = ["BEYOND", "NO_MODEL", "OK", "STANDING", "STATUS_NAMES", "arc_assemble", "arc_cross", "arc_standing", "departure_distance", "time_cross"]
 
-OK, STANDING, BEYOND, NO_MODEL = 0, 1, 2, 3
-STATUS_NAMES = ("ok", "standing", "beyond_model", "no_model", "extended")  # extended: the path predictor's straight continuation past the grid
 
 
 def arc_cross(tm: np.ndarray, k: np.ndarray, t_now: np.ndarray, tau: np.ndarray):

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from tracelab.data.status import EXTENDED
 from tracelab.method.predict import horizon as hz
 from tracelab.method.predict.modes import Prediction
 from tracelab.method.predict.path import PathTables, sample_members
 
 __all__ = ["EXTENDED", "make_path", "path_posterior", "predict_path_modes"]
 
-EXTENDED = 4  # the position lies on the straight extension of the path past the modelled region
 
 
 def make_path(P, members, opts: dict) -> PathTables:
