@@ -71,3 +71,23 @@ def test_aot_kernels_equal_the_jit_kernels_bit_for_bit(built):
 def test_aot_kernels_are_refused_when_the_source_changed(built):
     assert kernels.aot_namespace(built, SOURCE) is not None
     assert kernels.aot_namespace(built, SOURCE + b"\n# edited\n") is None
+
+
+@pytest.mark.slow
+def test_aot_kernels_release_the_gil_and_threads_give_the_same_bits(built, monkeypatch):
+    aot = kernels.aot_namespace(built, SOURCE)
+    assert aot.NOGIL is True  # built with release_gil: the batch kernels run on threads
+    rng = np.random.default_rng(5)
+    t, z, mask = _tracks(rng, 300, 30)  # enough blocks and series for two threads
+    B = t.shape[0]
+    bt = prepare(np.concatenate([t, t]), np.concatenate([z[:, 0], z[:, 1]]), np.concatenate([mask, mask]))
+    runs = []
+    for threads in ("1", "2"):
+        monkeypatch.setenv("TRACELAB_THREADS", threads)
+        f = fit_batch(bt, 2, nk=aot)
+        theta, sigma2 = f[0].reshape(-1), f[1].reshape(-1)
+        m1, m2, pa, pb, pc = prior_arrays(bt, theta, sigma2, None)
+        te = np.linspace(-0.5, 55.0, 37)[None, :]
+        runs.append(f + kernels.smooth_series(bt, theta, sigma2, m1, m2, pa, pb, pc, te, B, nk=aot))
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)

@@ -11,6 +11,7 @@ import pytest
 
 from tracelab.errors import InputError
 from tracelab.method.gp import statespace as ss
+from tracelab.method.gp.batch import prepare, prepare_tracks
 from tracelab.method.gp.kalman import CHUNK
 
 KAPPA = 100.0  # the documented default prior: P0 = KAPPA * diag(theta D^3/3 + s2, theta D + s2/D^2)
@@ -328,3 +329,26 @@ def test_input_errors():
         ss.smooth(T, np.zeros((1, 3)), np.ones((1, 3), bool), [1.0], [1.0], [0.0])
     with pytest.raises(InputError):
         ss.loglik(np.zeros((1, 3)), np.zeros((1, 3)), np.ones((1, 3), bool), [-1.0], [1.0])
+
+
+def test_prepare_tracks_is_prepare_of_the_stacked_dimensions_bit_for_bit():
+    rng = np.random.default_rng(11)
+    B, L = 37, 23
+    t = np.sort(rng.uniform(0, 5, (B, L)), axis=1) + rng.uniform(-1e5, 1e5, (B, 1))
+    mask = rng.uniform(size=(B, L)) < 0.8
+    mask[0] = False
+    mask[0, 3] = True  # one observation
+    mask[1, :] = True
+    t[2] = t[2, 0]  # zero duration
+    zs = [rng.normal(0, 1, (B, L)).cumsum(axis=1) + 4e5 * k for k in range(3)]
+    zs[1][5] = 7.0  # a constant series
+    for K in (1, 2, 3):
+        a = prepare(np.concatenate([t] * K), np.concatenate(zs[:K]), np.concatenate([mask] * K))
+        b = prepare_tracks(t, zs[:K], mask)
+        for f in ("s", "dt", "w", "zr", "n", "t1", "zref", "D", "spread"):
+            assert getattr(b, f).shape == getattr(a, f).shape, f
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+        for x, y in zip(b.line, a.line):
+            np.testing.assert_array_equal(x, y)
+    with pytest.raises(InputError):
+        prepare_tracks(t, [zs[0], zs[1][:, :-1]], mask)

@@ -10,7 +10,10 @@ unchanged (after an edit, the JIT kernels again), plus any integer constants ask
 Loading one takes milliseconds and imports neither numba nor scipy: a fresh install compiles
 nothing at its first run, and a cold process does not pay numba's start-up (~1 s). Compiled
 for the installing machine's CPU (``TRACELAB_AOT_CPU`` overrides it, e.g. ``generic`` for a
-portable build). Unlike the JIT kernels the exported functions hold the GIL: one thread.
+portable build). With ``release_gil`` (the GP kernels) the exported functions release the GIL
+like the JIT kernels (``nogil=True``), so :mod:`tracelab.method.gp.kernels` runs them on threads
+over disjoint blocks; pycc cannot build ``parallel=True`` kernels (no threading layer without
+numba), threads over a GIL-free kernel are the equivalent.
 
 Two extensions are built this way (``setup.py``): :data:`MODULE` (``gp_aot*.so`` beside this
 file, the GP kernels of :mod:`tracelab.method.gp.numba_kernels`, :func:`build`; loaded by
@@ -54,6 +57,14 @@ class _NumpyErrorFlags(Flags):
         self.error_model = "numpy"
 
 
+class _NumpyErrorNogilFlags(_NumpyErrorFlags):
+    """The same, and the exported wrappers release the GIL (the JIT kernels' ``nogil=True``)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.release_gil = True
+
+
 def _constant(value: int):
     def fn():
         return value
@@ -62,12 +73,13 @@ def _constant(value: int):
 
 
 def build_extension(module: str, kernels, signatures: dict, source: Path, output_dir, output_file: str | None = None,
-                    cpu: str | None = None, constants: dict | None = None) -> Path:
+                    cpu: str | None = None, constants: dict | None = None, release_gil: bool = False) -> Path:
     """Compile the JIT kernels ``signatures`` (name -> pycc signature) of the numba module
     ``kernels`` (whose source file is ``source``) into the extension module ``module`` in
     ``output_dir`` (file name ``output_file``, default the platform's name for ``module``),
     exporting also ``source_digest()`` and each of ``constants`` (name -> int) as ``i8()``;
-    returns its path."""
+    returns its path.  ``release_gil``: the exported kernels release the GIL while they run
+    (numba's ``nogil``; the pycc wrapper honours the flag), so that threads can share them."""
     digest = source_digest(Path(source).read_bytes())
     cc = CC(module)
     cc.output_dir = str(output_dir)
@@ -81,7 +93,7 @@ def build_extension(module: str, kernels, signatures: dict, source: Path, output
     for name, value in (constants or {}).items():
         cc.export(name, "i8()")(_constant(int(value)))
     saved = pycc_compiler.Flags
-    pycc_compiler.Flags = _NumpyErrorFlags
+    pycc_compiler.Flags = _NumpyErrorNogilFlags if release_gil else _NumpyErrorFlags
     try:
         cc.compile()
     finally:
@@ -92,7 +104,8 @@ def build_extension(module: str, kernels, signatures: dict, source: Path, output
 def build(output_dir, output_file: str | None = None, cpu: str | None = None) -> Path:
     """Compile the GP extension :data:`MODULE` into ``output_dir`` (file name ``output_file``,
     default the platform's name for it); returns its path."""
-    return build_extension(MODULE, nk, SIGNATURES, SOURCE, output_dir, output_file, cpu, {"block": nk.BLOCK})
+    return build_extension(MODULE, nk, SIGNATURES, SOURCE, output_dir, output_file, cpu, {"block": nk.BLOCK, "nogil": 1},
+                           release_gil=True)
 
 
 if __name__ == "__main__":  # pragma: no cover - build entry point

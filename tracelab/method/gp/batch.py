@@ -17,7 +17,8 @@ import numpy as np
 
 from tracelab.errors import InputError
 
-__all__ = ["KAPPA", "LOG2PI", "Batch", "check_hyper", "default_cov", "pack_cov", "prepare", "prior_arrays", "with_steps"]
+__all__ = ["KAPPA", "LOG2PI", "Batch", "check_hyper", "default_cov", "pack_cov", "prepare", "prepare_tracks", "prior_arrays",
+           "with_steps"]
 
 KAPPA = 100.0
 LOG2PI = float(np.log(2.0 * np.pi))
@@ -54,15 +55,25 @@ class Batch:
 
 def prepare(t, z, mask) -> Batch:
     """Validate padded ``(B, L)`` series and move each to its own origin (see the module docstring)."""
+    return prepare_tracks(t, [z], mask)
+
+
+def prepare_tracks(t, zs, mask) -> Batch:
+    """:func:`prepare` of ``K = len(zs)`` dimensions sharing the times ``t`` and ``mask``
+    ``(B, L)`` (e.g. x and y of tracks): the batch of ``K * B`` series, dimension ``k`` of
+    track ``b`` in row ``k * B + b``, exactly (bit for bit) ``prepare`` of the stacked
+    arrays; what depends only on the times and the mask is computed once."""
     t = np.asarray(t, dtype=np.float64)
-    z = np.asarray(z, dtype=np.float64)
+    zs = [np.asarray(z, dtype=np.float64) for z in zs]
     mask = np.asarray(mask, dtype=bool)
-    if t.ndim != 2 or z.shape != t.shape or mask.shape != t.shape:
-        raise InputError(f"t, z, mask must be (B, L) arrays of one shape, got {t.shape}, {z.shape}, {mask.shape}")
+    K = len(zs)
+    if t.ndim != 2 or mask.shape != t.shape or any(z.shape != t.shape for z in zs):
+        shapes = ", ".join(str(z.shape) for z in zs)
+        raise InputError(f"t, z, mask must be (B, L) arrays of one shape, got {t.shape}, {shapes}, {mask.shape}")
     B, L = t.shape
     if L == 0:
         raise InputError("series must have at least one time step")
-    if not np.all(np.isfinite(t)) or not np.all(np.isfinite(np.where(mask, z, 0.0))):
+    if not np.all(np.isfinite(t)) or not all(np.all(np.isfinite(np.where(mask, z, 0.0))) for z in zs):
         raise InputError("t and observed z must be finite")
     rows = np.arange(B)
     first = np.argmax(mask, axis=1)
@@ -73,23 +84,34 @@ def prepare(t, z, mask) -> Batch:
         raise InputError("times must be non-decreasing along each series")
     D = s[rows, last]
     D = np.where(D > 0, D, 1.0)
-    zref = np.where(mask[rows, first], z[rows, first], 0.0)
     w = mask.astype(np.float64)
-    zr = np.where(mask, z - zref[:, None], 0.0)
     n = w.sum(axis=1)
     nn = np.maximum(n, 1.0)
     sbar = (w * s).sum(axis=1) / nn
-    zbar = zr.sum(axis=1) / nn
     ds = (s - sbar[:, None]) * w
     sxx = (ds * ds).sum(axis=1)
-    sxz = (ds * (zr - zbar[:, None])).sum(axis=1)
-    slope = np.where(sxx > 0, sxz / np.where(sxx > 0, sxx, 1.0), 0.0)
-    icpt = zbar - slope * sbar
-    dev = (zr - zbar[:, None]) * w
-    spread = np.sqrt((dev * dev).sum(axis=1) / nn)
     dt = np.zeros((L, B))
     dt[1:] = np.diff(s, axis=1).T
-    return Batch(s, dt, np.ascontiguousarray(w.T), np.ascontiguousarray(zr.T), n, t1, zref, D, (icpt, slope), spread)
+    wT = np.ascontiguousarray(w.T)
+
+    def rep(a):  # the time-only (B,) / (B, L) arrays, once per dimension
+        return a if K == 1 else np.concatenate([a] * K)
+
+    z = zs[0] if K == 1 else np.concatenate(zs)
+    mk, firstk, nnk = rep(mask), rep(first), rep(nn)
+    rk = np.arange(K * B)
+    zref = np.where(mk[rk, firstk], z[rk, firstk], 0.0)
+    zr = np.where(mk, z - zref[:, None], 0.0)
+    zbar = zr.sum(axis=1) / nnk
+    sxz = (rep(ds) * (zr - zbar[:, None])).sum(axis=1)
+    sxxk = rep(sxx)
+    slope = np.where(sxxk > 0, sxz / np.where(sxxk > 0, sxxk, 1.0), 0.0)
+    icpt = zbar - slope * rep(sbar)
+    dev = (zr - zbar[:, None]) * rep(w)
+    spread = np.sqrt((dev * dev).sum(axis=1) / nnk)
+    if K > 1:
+        dt, wT = np.tile(dt, (1, K)), np.tile(wT, (1, K))
+    return Batch(rep(s), dt, wT, np.ascontiguousarray(zr.T), rep(n), rep(t1), zref, rep(D), (icpt, slope), spread)
 
 
 def with_steps(bt: Batch) -> Batch:

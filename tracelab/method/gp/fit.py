@@ -42,7 +42,7 @@ import numpy as np
 from tracelab.errors import InputError
 from tracelab.method.gp import kernels
 from tracelab.method.gp import statespace as ss
-from tracelab.method.gp.batch import prepare, with_steps
+from tracelab.method.gp.batch import prepare_tracks, with_steps
 
 __all__ = ["GRID", "SIGMA_FLOOR", "Hyper", "Reconstruction", "fit", "fit_batch", "reconstruct", "warm_up"]
 
@@ -108,7 +108,7 @@ def fit(t, z, mask) -> Hyper:
     if np.any(mask.sum(axis=1) < 1):
         raise InputError("every series needs at least one observation")
     # one batch of K * B series: dimension k of track j in row k * B + j
-    bt = prepare(np.tile(t, (K, 1)), z.transpose(1, 0, 2).reshape(K * B, L), np.tile(mask, (K, 1)))
+    bt = prepare_tracks(t, [z[:, k] for k in range(K)], mask)
     theta, sigma2, ll = fit_batch(bt, K)
     out = (theta.T, sigma2.T, ll.T)  # (B, K)
     if squeeze:
@@ -243,7 +243,7 @@ def reconstruct(tracks, t_eval, hyper=None) -> Reconstruction:
         e3, e2 = np.empty((0, 2, G)), np.empty((0, 2))
         return Reconstruction(e3, e3, e3, e3, e2, e2, e2, t_eval)
     # one batch of 2B series (x then y) for the fit and the smoother
-    bt = prepare(np.concatenate([t, t]), np.concatenate([x, y]), np.concatenate([mask, mask]))
+    bt = prepare_tracks(t, [x, y], mask)
     if hyper is None:
         if np.any(mask.sum(axis=1) < 1):
             raise InputError("every series needs at least one observation")
@@ -273,7 +273,7 @@ def warm_up(background: bool = True) -> threading.Thread | None:
         t = np.array([[0.0, 0.5, 1.0], [0.0, 0.4, 0.4]])
         x = np.array([[0.0, 1.0, 2.1], [5.0, 5.5, 5.5]])
         mask = np.array([[True, True, True], [True, True, False]])
-        bt = prepare(np.concatenate([t, t]), np.concatenate([x, -x]), np.concatenate([mask, mask]))
+        bt = prepare_tracks(t, [x, -x], mask)
         theta, sigma2, _ = fit_batch(bt, 2)
         ss.smooth_tracks(bt, 2, theta.reshape(-1), sigma2.reshape(-1), np.linspace(0.0, 1.0, 3))
 

@@ -14,7 +14,8 @@ pay for them.  :func:`compiled` returns ``None`` when numba is missing or
 Ahead of time: when the install built the extension ``gp_aot`` (:mod:`tracelab.method.gp.aot`,
 the same kernels compiled by numba's ``pycc``; bit for bit the same results) from the
 present ``numba_kernels.py``, :func:`compiled` loads it instead: milliseconds, no numba
-import, no compilation at the first run after an install; one thread (it holds the GIL).
+import, no compilation at the first run after an install; threads as for the JIT kernels
+when it was built with the GIL released (``nogil()``), else one thread.
 ``TRACELAB_GP_BACKEND=jit`` ignores it.
 """
 
@@ -100,7 +101,8 @@ def aot_namespace(mod, source: bytes):
     kernels' source ``source`` (the bytes of ``numba_kernels.py``), else ``None``."""
     if mod.source_digest() != source_digest(source):
         return None
-    return SimpleNamespace(fit=mod.fit, smooth=mod.smooth, qld=mod.qld, BLOCK=int(mod.block()), NOGIL=False, kind="aot")
+    nogil = bool(mod.nogil()) if hasattr(mod, "nogil") else False  # built with the GIL released
+    return SimpleNamespace(fit=mod.fit, smooth=mod.smooth, qld=mod.qld, BLOCK=int(mod.block()), NOGIL=nogil, kind="aot")
 
 
 def source_digest(data: bytes) -> int:
