@@ -80,7 +80,8 @@ def prepare_tracks(t, zs, mask) -> Batch:
     last = L - 1 - np.argmax(mask[:, ::-1], axis=1)
     t1 = t[rows, first]
     s = np.maximum(t - t1[:, None], 0.0)
-    if np.any(np.diff(s, axis=1) < 0):
+    steps = np.diff(s, axis=1)
+    if np.any(steps < 0):
         raise InputError("times must be non-decreasing along each series")
     D = s[rows, last]
     D = np.where(D > 0, D, 1.0)
@@ -91,7 +92,7 @@ def prepare_tracks(t, zs, mask) -> Batch:
     ds = (s - sbar[:, None]) * w
     sxx = (ds * ds).sum(axis=1)
     dt = np.zeros((L, B))
-    dt[1:] = np.diff(s, axis=1).T
+    dt[1:] = steps.T
     wT = np.ascontiguousarray(w.T)
 
     def rep(a):  # the time-only (B,) / (B, L) arrays, once per dimension
