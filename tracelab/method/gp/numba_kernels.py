@@ -323,14 +323,16 @@ def smooth(s, w, zr, zref, t1, theta, sigma2, m0a, m0b, p0a, p0b, p0c, te, out, 
     (``N = K * T``: dimension ``k`` of track ``b`` is series ``k * T + b``) and ``ll (N,)``,
     for the series ``j0 .. j1 - 1`` (several threads can share the work).
     """
-    work = np.empty((15, s.shape[1]))  # filtered, predicted, smoothed moments of one series
+    work = np.empty((23, s.shape[1]))  # filtered, predicted, smoothed moments of one series, gain inputs
     for j in range(j0, j1):
         _smooth_one(j, s, w, zr, zref, t1, theta, sigma2, m0a, m0b, p0a, p0b, p0c, te, out, ll, work)
 
 
 @_jit
 def _smooth_one(j, s, w, zr, zref, t1, theta, sigma2, m0a, m0b, p0a, p0b, p0c, te, out, ll, work):  # pragma: no cover
-    """Series ``j`` of :func:`smooth` (``work (15, L)``: scratch)."""
+    """Series ``j`` of :func:`smooth` (``work (23, L)``: scratch; rows 15-22 keep, per step,
+    what the smoother's gain at the next step needs: the inverse of the predicted covariance
+    and the smoothed minus predicted moments, reused by the evaluation between steps)."""
     L = s.shape[1]
     G = te.shape[1]
     T = out.shape[1]
@@ -340,6 +342,7 @@ def _smooth_one(j, s, w, zr, zref, t1, theta, sigma2, m0a, m0b, p0a, p0b, p0c, t
     Fa, Fb, Fc, Fm1, Fm2 = work[0], work[1], work[2], work[3], work[4]
     Pa, Pb, Pc, Pm1, Pm2 = work[5], work[6], work[7], work[8], work[9]
     Sa, Sb, Sc, Sm1, Sm2 = work[10], work[11], work[12], work[13], work[14]
+    I11, I12, I22, Dm1, Dm2, Da, Db, Dc = work[15], work[16], work[17], work[18], work[19], work[20], work[21], work[22]
     th, s2 = theta[j], sigma2[j]
     a, b, c, m1, m2 = p0a[j], p0b[j], p0c[j], m0a[j], m0b[j]
     acc = 0.0
@@ -379,6 +382,8 @@ def _smooth_one(j, s, w, zr, zref, t1, theta, sigma2, m0a, m0b, p0a, p0b, p0c, t
         g22 = c21 * i12 + fc * i22
         dm1, dm2 = Sm1[k + 1] - Pm1[k + 1], Sm2[k + 1] - Pm2[k + 1]
         da, db, dc = Sa[k + 1] - pa, Sb[k + 1] - pb, Sc[k + 1] - pc
+        I11[k + 1], I12[k + 1], I22[k + 1] = i11, i12, i22
+        Dm1[k + 1], Dm2[k + 1], Da[k + 1], Db[k + 1], Dc[k + 1] = dm1, dm2, da, db, dc
         Sm1[k] = Fm1[k] + g11 * dm1 + g12 * dm2
         Sm2[k] = Fm2[k] + g21 * dm1 + g22 * dm2
         h11, h12 = g11 * da + g12 * db, g11 * db + g12 * dc
@@ -412,15 +417,13 @@ def _smooth_one(j, s, w, zr, zref, t1, theta, sigma2, m0a, m0b, p0a, p0b, p0c, t
             kn = k + 1
             d = s[j, kn] - t
             c11, c21 = a + d * b, b + d * c
-            pa, pb, pc = Pa[kn], Pb[kn], Pc[kn]
-            det = pa * pc - pb * pb
-            i11, i12, i22 = pc / det, -pb / det, pa / det
+            i11, i12, i22 = I11[kn], I12[kn], I22[kn]
             g11 = c11 * i11 + b * i12
             g12 = c11 * i12 + b * i22
             g21 = c21 * i11 + c * i12
             g22 = c21 * i12 + c * i22
-            dm1, dm2 = Sm1[kn] - Pm1[kn], Sm2[kn] - Pm2[kn]
-            da, db, dc = Sa[kn] - pa, Sb[kn] - pb, Sc[kn] - pc
+            dm1, dm2 = Dm1[kn], Dm2[kn]
+            da, db, dc = Da[kn], Db[kn], Dc[kn]
             out[0, jb, jk, i] = (m1 + g11 * dm1 + g12 * dm2) + zref[j]
             out[2, jb, jk, i] = m2 + g21 * dm1 + g22 * dm2
             out[1, jb, jk, i] = a + g11 * (g11 * da + 2.0 * g12 * db) + g12 * g12 * dc
