@@ -169,7 +169,7 @@ def main(argv=None):
     # tracelab: all tracks, both dimensions; both backends (numba kernels, numpy fallback)
     backends = ["numpy"] + (["numba"] if ss.NUMBA_AVAILABLE else [])
     default = ss.BACKEND
-    runs, cpu = {}, {}  # wall and CPU (process_time: all threads) seconds per call
+    runs, cpu, thr = {}, {}, {}  # wall, CPU (process_time: all threads), the calling thread's CPU, seconds per call
 
     def run_tracelab(backend, threads=None, key=None):
         ss.BACKEND = backend
@@ -177,12 +177,13 @@ def main(argv=None):
         if threads is not None:
             os.environ["TRACELAB_THREADS"] = str(threads)
         try:
-            out, ts, cs = None, [], []
+            out, ts, cs, hs = None, [], [], []
             for _ in range(a.repeat):
-                t0, c0 = time.perf_counter(), time.process_time()
+                t0, c0, h0 = time.perf_counter(), time.process_time(), time.thread_time()
                 out = reconstruct(tracks, grid)
                 ts.append(time.perf_counter() - t0)
                 cs.append(time.process_time() - c0)
+                hs.append(time.thread_time() - h0)
         finally:
             ss.BACKEND = default
             if threads is not None:
@@ -192,6 +193,7 @@ def main(argv=None):
                     os.environ["TRACELAB_THREADS"] = saved
         runs.setdefault(key or backend, []).extend(ts)
         cpu.setdefault(key or backend, []).extend(cs)
+        thr.setdefault(key or backend, []).extend(hs)
         return out
 
     t0 = time.perf_counter()
@@ -221,7 +223,7 @@ def main(argv=None):
     ll_sk, ll_tl, dmean = [], [], []
     # one BLAS thread: fastest for these small matrices (threads only add contention)
     with threadpool_limits(1):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in sub:
             t, x, y = tracks.track(i)
             for d, z in enumerate((x, y)):
@@ -231,6 +233,7 @@ def main(argv=None):
                 ll_tl.append(rec.loglik[i, d])
                 dmean.append(np.max(np.abs(mu - rec.mean[i, d])))
         sk_sub = time.perf_counter() - t0
+        sk_cpu = (time.process_time() - c0) * B / len(sub)
     sk_all = sk_sub * B / len(sub)
     rec = run_tracelab(default)  # again after sklearn: the machine may be shared
     run_kinds()
@@ -254,14 +257,16 @@ def main(argv=None):
     sk_x = sk_all / tl
     print(f"\nagainst the targets (machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
           f"{kernels.n_threads()} kernel threads; every baseline measured in this run):")
-    print("  (tracelab: wall median / best of the runs / CPU best; the machine may be shared, see the load)")
-    print(f"  {'figure':<44} {'measured':>24} {'target':>10}  baseline (same run)")
-    row = "  {:<44} {:>24} {:>10}  {}"
+    print("  (tracelab: wall median / best of the runs / CPU best / the calling thread's CPU best, which on an idle\n"
+          "   machine is the wall time of the threaded runs: the threads split the kernels evenly)")
+    print(f"  {'figure':<44} {'measured':>31} {'target':>10}  baseline (same run)")
+    row = "  {:<44} {:>31} {:>10}  {}"
     base = f"numpy backend {np.median(runs['numpy']) * 1e3:.1f} ms"
 
     def fig(key):
-        ts, cs = np.array(runs[key]), np.array(cpu[key])
-        return f"{np.median(ts) * 1e3:.1f} / {ts.min() * 1e3:.1f} / {cs.min() * 1e3:.1f} ms", float(ts.min())
+        ts, cs, hs = np.array(runs[key]), np.array(cpu[key]), np.array(thr[key])
+        return (f"{np.median(ts) * 1e3:.1f} / {ts.min() * 1e3:.1f} / {cs.min() * 1e3:.1f} / {hs.min() * 1e3:.1f} ms",
+                float(ts.min()))
 
     txt, best = fig(default)
     print(row.format(f"fit + smooth, {B} tracks x 2 dims ({default}, {compiled_kind})", txt, "<= 10 ms", base)
@@ -275,6 +280,9 @@ def main(argv=None):
     print(row.format("speed-up over scikit-learn (wall medians)", f"{sk_x:.0f}x", ">= 1000x",
                      f"scikit-learn {sk_all:.2f} s (scaled)")
           + ("" if ok2 else "  MISS"))
+    sk_c = sk_cpu / float(np.min(cpu[default]))
+    print(row.format("speed-up over scikit-learn (CPU: sklearn / best)", f"{sk_c:.0f}x", ">= 1000x",
+                     f"scikit-learn {sk_cpu:.2f} s CPU (scaled)") + ("" if sk_c >= 1000 else "  MISS"))
     print(f"speedup = sklearn scaled time / tracelab median ({default} backend)"
           + (f"; numpy backend alone: {sk_all / np.median(runs['numpy']):.1f}x" if default != "numpy" else ""))
     print(f"speedup_vs_sklearn: {sk_x:.1f}")
