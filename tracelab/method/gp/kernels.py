@@ -15,7 +15,11 @@ Ahead of time: when the install built the extension ``gp_aot`` (:mod:`tracelab.m
 the same kernels compiled by numba's ``pycc``; bit for bit the same results) from the
 present ``numba_kernels.py``, :func:`compiled` loads it instead: milliseconds, no numba
 import, no compilation at the first run after an install; threads as for the JIT kernels
-when it was built with the GIL released (``nogil()``), else one thread.
+when it was built with the GIL released (``nogil()``), else one thread.  pycc cannot build
+``parallel=True`` (prange) kernels, so both kinds share the same split over threads; the
+extension is preferred (measured, 1000 tracks x 2 dims, 2 threads, machine shared: 17-18 ms
+CPU, 10.4-11.3 ms on the calling thread, against 20-27 ms CPU and 12-17 ms for the JIT kernels
+in a process where numba's JIT ran; one thread: 17-18 ms against 19-25 ms).
 ``TRACELAB_GP_BACKEND=jit`` ignores it.
 """
 
