@@ -194,7 +194,8 @@ def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, inge
         ctx.record(rrd)
     sess.manifest["complete"] = True
     sess.manifest["last_run"] = {"seconds": time.perf_counter() - t_start,
-                                 "stages": {k: {"seconds": v["seconds"], "cached": v["cached"]} for k, v in ctx.ran.items()}}
+                                 "stages": {k: {"seconds": v["seconds"], "cached": v["cached"], "cpu_seconds": v.get("cpu_s", 0.0)}
+                                            for k, v in ctx.ran.items()}}
     sess.save_manifest()
     summary = run_summary(sess, ctx.ran, ctx.pdict, ctx.holdout, time.perf_counter() - t_start)
     return RunResult(sess, summary, ctx.ran)
@@ -255,16 +256,18 @@ class RunContext:
         if self._p is None:
             self.p  # noqa: B018 - validate the parameters before running anything
             key = stage_key(stage, self.inputs_of(stage), self.pdict)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         body = steps.BODIES[stage]
         if stage in steps.OWN_PROGRESS:
             artifacts, counts, extra = body(self)
         else:
             with self.con.progress(stage, total=None):
                 artifacts, counts, extra = body(self)
-        dt = time.perf_counter() - t0
-        self.sess.commit(stage, key, artifacts, dt, counts, extra)
-        self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "counts": counts}
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        # the CPU time of the process (every thread) beside the wall time: on a shared
+        # machine it says more about the stage's cost
+        self.sess.commit(stage, key, artifacts, dt, counts, {**(extra or {}), "cpu_seconds": round(cpu, 6)})
+        self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "cpu_s": cpu, "counts": counts}
         self.con.debug(f"{stage}: {dt:.2f} s {counts}")
 
     def predictions(self) -> None:

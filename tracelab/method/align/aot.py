@@ -36,6 +36,8 @@ SIGNATURES = {
     "decide_rows": f"void({_F2}, {_F2}, {_I1}, {_B1}, {_I2}, b1, {_I1})",
     # s, pts, r, templates, grid, tau, head, u0_out, cost_out
     "match_path": f"i8({_F1}, {_F2}, {_F1}, {_F3}, {_F1}, f8, i8, {_F1}, {_F1})",
+    # ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_out
+    "match_paths": f"i8({_I1}, {_F1}, {_F2}, {_I1}, {_F3}, {_F1}, f8, i8, i8, {_F2}, {_F2})",
 }
 
 

@@ -62,7 +62,7 @@ BACKENDS = ("numba", "numpy")  #: the online classifiers' ``backend`` (None: num
 
 _loaded: dict = {}
 _SOURCE = Path(__file__).with_name("online_kernels.py")
-KERNELS = ("kalman_fill", "push_decide", "decide_rows", "match_path")  #: what :func:`compiled` holds
+KERNELS = ("kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths")  #: what :func:`compiled` holds
 
 
 def _gp_backend() -> str:

@@ -17,6 +17,9 @@ Two calls per online step for a whole batch of tracks, instead of a few dozen nu
   :func:`tracelab.method.align.arc.path.align_path` in one call); its mean squared errors are
   summed in numpy's pairwise order, so the costs are numpy's to the bit (paths read at up
   to 128 points; longer ones take the numpy path).
+* :func:`match_paths` — :func:`match_path` of many paths (the offline arc reconstruction's
+  inside starts against the gated tracks' paths), exact for each path's few best templates
+  only: the others are ruled out by a lower bound of their cost and get inf.
 
 Every kernel performs, per track, the floating-point operations of the numpy code it
 replaces (no fastmath, so no reassociation or FMA contraction); the one reordering is the
@@ -36,7 +39,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["kalman_fill", "push_decide", "decide_rows", "match_path"]
+__all__ = ["kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths"]
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
@@ -312,4 +315,171 @@ def match_path(s, pts, r, templates, grid, tau, head, u0_out, cost_out):  # prag
             dx, dy = tx - first[m, 0], ty - first[m, 1]
             e[m] = dx * dx + dy * dy
         cost_out[j] = _pairwise_sum(e, M) / M if np.isfinite(bd) else np.inf
+    return 0
+
+
+@_jit
+def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_out):  # pragma: no cover - compiled
+    """:func:`match_path` of many paths at once, exact for the ``keep`` best templates of each:
+    path ``b`` has vertices ``pts[ptr[b]:ptr[b + 1]]`` (arc ``s[...]``) and is read at own arc
+    ``m * tau``, ``m < M[b]``. Templates are tried in the order of a lower bound of their
+    cost (each point's squared distance to the template's bounding box, capped at ``tau^2``
+    beyond the first point: a template point at the grid end counts ``tau^2``); a template
+    whose bound, or whose partial sum of squared errors, exceeds the ``keep``-th smallest cost
+    found so far cannot be among the ``keep`` best and gets cost inf and u0 NaN; every other
+    template gets :func:`match_path`'s u0 and cost, to the bit. Returns 0, or -1 (nothing
+    written) when some ``M[b] > 128``."""
+    B = ptr.shape[0] - 1
+    J, _, N = templates.shape
+    Mmax = 1
+    for b in range(B):
+        if M[b] > 128 or M[b] < 1:
+            return -1
+        Mmax = max(Mmax, M[b])
+    lo = np.empty((J, 2))
+    hi = np.empty((J, 2))
+    for j in range(J):
+        for c in range(2):
+            a, z = templates[j, c, 0], templates[j, c, 0]
+            for q in range(1, N):
+                a = min(a, templates[j, c, q])
+                z = max(z, templates[j, c, q])
+            # widened by a relative 1e-9: an interpolated template point may fall an ulp outside
+            lo[j, c], hi[j, c] = a - 1e-9 * (1.0 + abs(a)), z + 1e-9 * (1.0 + abs(z))
+    hg = (grid[N - 1] - grid[0]) / (N - 1)
+    tau2 = tau * tau
+    first = np.empty((Mmax, 2))
+    e = np.empty(Mmax)
+    key = np.empty(J)
+    best = np.empty(max(keep, 1))
+    fst = np.zeros(min(J, 4 * keep + 4), dtype=np.int64)
+    done = np.zeros(J, dtype=np.bool_)
+    for b in range(B):
+        p0, p1 = ptr[b], ptr[b + 1]
+        n = p1 - p0
+        Mb = M[b]
+        for m in range(Mb):
+            if n == 1:
+                first[m, 0], first[m, 1] = pts[p0, 0], pts[p0, 1]
+                continue
+            uc = min(max(m * tau, s[p0]), s[p1 - 1])
+            i = np.searchsorted(s[p0:p1], uc, side="right") - 1
+            i = min(max(i, 0), n - 2) + p0
+            ds = s[i + 1] - s[i]
+            f = (uc - s[i]) / ds if ds > 0 else 0.0
+            for c in range(2):
+                first[m, c] = pts[i, c] + f * (pts[i + 1, c] - pts[i, c])
+        heading = Mb > 1 and (Mb - 1) * tau > 0
+        h0 = h1 = 0.0
+        if heading:
+            hi_ = min(Mb - 1, head)
+            h0, h1 = first[hi_, 0] - first[0, 0], first[hi_, 1] - first[0, 1]
+            hn = max(np.hypot(h0, h1), 1e-300)
+            h0, h1 = h0 / hn, h1 / hn
+        # coarse bound (every ``step``-th point) for the order and the stop, the full one per template
+        step = max(1, Mb // 8)
+        for j in range(J):
+            lb = 0.0
+            for m in range(0, Mb, step):
+                dx = max(lo[j, 0] - first[m, 0], 0.0, first[m, 0] - hi[j, 0])
+                dy = max(lo[j, 1] - first[m, 1], 0.0, first[m, 1] - hi[j, 1])
+                d = dx * dx + dy * dy
+                lb += min(d, tau2) if m > 0 else d
+            key[j] = lb
+        # the templates of the smallest bounds first (a short list, no sort), then all the
+        # others in order: those whose bound exceeds the keep-th best cost so far are out
+        nf = min(J, 4 * keep + 4)
+        nfill = 0
+        for j in range(J):
+            if nfill < nf or key[j] < key[fst[nfill - 1]]:
+                k = min(nfill, nf - 1)
+                while k > 0 and key[fst[k - 1]] > key[j]:
+                    fst[k] = fst[k - 1]
+                    k -= 1
+                fst[k] = j
+                nfill = min(nfill + 1, nf)
+        done[:] = False
+        for k in range(nf):
+            done[fst[k]] = True
+        nb = 0
+        thr = np.inf
+        for jj in range(nf + J):
+            if jj < nf:
+                j = fst[jj]
+            else:
+                j = jj - nf
+                if done[j]:
+                    continue
+            if key[j] * (1.0 - 1e-9) > thr * Mb:
+                cost_out[b, j] = np.inf
+                u0_out[b, j] = np.nan
+                continue
+            if nb == keep and step > 1:
+                lb = 0.0
+                for m in range(Mb):
+                    dx = max(lo[j, 0] - first[m, 0], 0.0, first[m, 0] - hi[j, 0])
+                    dy = max(lo[j, 1] - first[m, 1], 0.0, first[m, 1] - hi[j, 1])
+                    d = dx * dx + dy * dy
+                    lb += min(d, tau2) if m > 0 else d
+                if lb * (1.0 - 1e-9) > thr * Mb:
+                    cost_out[b, j] = np.inf
+                    u0_out[b, j] = np.nan
+                    continue
+            bq, bd, bf = 0, np.inf, 0.0
+            for q in range(N - 1):
+                s0 = templates[j, 0, q + 1] - templates[j, 0, q]
+                s1 = templates[j, 1, q + 1] - templates[j, 1, q]
+                L2 = max(s0 * s0 + s1 * s1, 1e-300)
+                w0 = first[0, 0] - templates[j, 0, q]
+                w1 = first[0, 1] - templates[j, 1, q]
+                f = min(max((w0 * s0 + w1 * s1) / L2, 0.0), 1.0)
+                q0 = templates[j, 0, q] + f * s0 - first[0, 0]
+                q1 = templates[j, 1, q] + f * s1 - first[0, 1]
+                d2 = q0 * q0 + q1 * q1
+                if heading:
+                    sq = np.sqrt(L2)
+                    if (s0 / sq) * h0 + (s1 / sq) * h1 < 0.5:
+                        d2 = np.inf
+                if q == 0 or d2 < bd:
+                    bq, bd, bf = q, d2, f
+            u0 = grid[bq] + bf * (grid[bq + 1] - grid[bq])
+            u0_out[b, j] = u0
+            if not np.isfinite(bd):
+                cost_out[b, j] = np.inf
+                continue
+            lim = thr * Mb * (1.0 + 1e-9)
+            acc = 0.0
+            out = False
+            for m in range(Mb):
+                uq = u0 + m * tau
+                if m > 0 and not uq <= grid[N - 1]:
+                    e[m] = tau2
+                else:
+                    qq = min(max((uq - grid[0]) / hg, 0.0), N - 1.0)
+                    i0 = min(int(qq), N - 2)
+                    fr = qq - i0
+                    tx = (1 - fr) * templates[j, 0, i0] + fr * templates[j, 0, i0 + 1]
+                    ty = (1 - fr) * templates[j, 1, i0] + fr * templates[j, 1, i0 + 1]
+                    dx, dy = tx - first[m, 0], ty - first[m, 1]
+                    e[m] = dx * dx + dy * dy
+                acc += e[m]
+                if acc > lim:
+                    out = True
+                    break
+            if out:
+                cost_out[b, j] = np.inf
+                u0_out[b, j] = np.nan
+                continue
+            cost = _pairwise_sum(e, Mb) / Mb
+            cost_out[b, j] = cost
+            if keep > 0:  # insert into the sorted keep smallest costs
+                k = min(nb, keep - 1)
+                if nb < keep or cost < best[k]:
+                    while k > 0 and best[k - 1] > cost:
+                        best[k] = best[k - 1]
+                        k -= 1
+                    best[k] = cost
+                    nb = min(nb + 1, keep)
+                    if nb == keep:
+                        thr = best[keep - 1]
     return 0

@@ -34,19 +34,18 @@ from tracelab.method.align.arc.path import (
     EPS_FRACTION,
     Path,
     PathSet,
-    align_path,
     build_paths,
     follow,
+    match_paths,
     moving,
-    sample,
 )
 from tracelab.method.align.arc.sampling import decimated, fine_step, smooth
-from tracelab.method.align.online import error_sample, online_error_moment, replay_rows
+from tracelab.method.align.online import compiled, error_sample, online_error_moment, replay_rows
 from tracelab.method.model import ArcState, fit_model
 
 __all__ = ["freeze", "frozen_dt", "grid_length", "smooth_and_gate", "arc_settings", "track_paths", "grid_variances",
            "interp_rows",
-           "median_speed", "reconstruct", "online_error", "POST_FRACTION"]
+           "match_starts", "interp_grid", "fill_aligned", "median_speed", "reconstruct", "online_error", "POST_FRACTION"]
 
 POST_FRACTION = 0.5  #: the grid is at least this share of the median path length after the gate
 
@@ -206,6 +205,87 @@ def median_speed(paths: list[Path]) -> float:
     return float(np.median(med_speed)) if med_speed else 1.0
 
 
+def match_starts(paths: list[Path], idx: np.ndarray, templates: np.ndarray, grid: np.ndarray, spacing: float, L: float,
+                 kernels=None) -> dict:
+    """The alignment of the paths ``paths`` of the tracks ``idx`` (first seen inside the gate,
+    or passing by it) to the gated tracks' paths ``templates`` (J, 2, N): ``{track: (u0,
+    neighbours, low confidence)}``, u0 the median start arc of the ``ALIGN_NEIGHBOURS`` best
+    (finite) matches (:func:`.path.match_paths`); none: u0 = 0, the templates starting
+    nearest, low confidence; low confidence also when the best match is worse than two
+    spacings RMS or the path shorter than ``ALIGN_SPACINGS`` spacings."""
+    if not len(paths):
+        return {}
+    u0j, cost = match_paths(paths, templates, grid, spacing, L, kernels, keep=ALIGN_NEIGHBOURS)
+    order = np.argsort(cost, axis=1)[:, :ALIGN_NEIGHBOURS]
+    ocost = np.take_along_axis(cost, order, 1)
+    fin = np.isfinite(ocost)
+    full = fin.all(axis=1)
+    med = np.median(np.take_along_axis(u0j, order, 1), axis=1)
+    own = np.array([float(pt.s[-1]) for pt in paths])
+    lowc = (np.sqrt(ocost[:, 0]) > 2 * spacing) | (own < ALIGN_SPACINGS * spacing)
+    out = {}
+    for k, b in enumerate(idx.tolist()):
+        if full[k]:
+            out[b] = (float(med[k]), order[k], bool(lowc[k]))
+            continue
+        o = order[k][fin[k]]
+        if o.size == 0:
+            p0 = paths[k].p[0]
+            out[b] = (0.0, np.argsort(np.hypot(*(templates[:, :, 0] - p0).T))[:ALIGN_NEIGHBOURS], True)
+        else:
+            out[b] = (float(np.median(u0j[k, o])), o, bool(lowc[k]))
+    return out
+
+
+def interp_grid(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """``np.interp(x[i], xp, fp[i])`` of every row ``i`` (``x`` (m,), ``xp`` (N,) increasing,
+    ``fp`` (m, N)): numpy's operations (left / right values outside ``xp``, ``fp[j]`` at a
+    knot and at the end, ``slope * (x - xp[j]) + fp[j]``, the other end where that is NaN)."""
+    N = xp.shape[0]
+    r = np.arange(x.shape[0])
+    j = np.searchsorted(xp, x, side="right") - 1
+    jc = np.clip(j, 0, N - 2)
+    x0, x1 = xp[jc], xp[jc + 1]
+    f0, f1 = fp[r, jc], fp[r, jc + 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope = (f1 - f0) / (x1 - x0)
+        y = slope * (x - x0) + f0
+        bad = np.isnan(y)
+        if bad.any():
+            y2 = slope * (x - x1) + f1
+            y = np.where(bad, np.where(np.isnan(y2) & (f0 == f1), f0, y2), y)
+    y = np.where(x0 == x, f0, y)
+    y = np.where(j >= N - 1, fp[:, -1], y)
+    return np.where(j < 0, fp[:, 0], y)
+
+
+def fill_aligned(pset: PathSet, u0: np.ndarray, order: list, templates: np.ndarray, tmpl_t: np.ndarray,
+                 grid: np.ndarray, spacing: float):
+    """Values (B, 3, N), valid (B, N) and clock offsets (B,) of aligned tracks (paths
+    ``pset``, start arcs ``u0``, neighbour templates ``order``): the own path sampled at
+    ``u - u0``, t from the neighbours' mean time at u0, the head ``u < u0`` the neighbours'
+    mean (invalid). The operations of the one-track code, the tracks with the same number of
+    neighbours at once."""
+    B, N = u0.shape[0], grid.shape[0]
+    v, vd = pset.sample(-u0, grid, spacing)  # own arc = u - u0
+    head = grid[None, :] < u0[:, None]
+    nk = np.array([len(o) for o in order], dtype=np.int64)
+    t_u0 = np.zeros(B)
+    mt = np.zeros((B, N))
+    mxy = np.zeros((B, 2, N))
+    for k in np.unique(nk):
+        rows = np.flatnonzero(nk == k)
+        o = np.array([order[i] for i in rows], dtype=np.int64).reshape(rows.size, k)
+        ti = interp_grid(np.repeat(u0[rows], k), grid, tmpl_t[o.ravel()]).reshape(rows.size, k)
+        t_u0[rows] = np.mean(ti, axis=1)  # mean, like the head
+        mt[rows] = np.mean(tmpl_t[o], axis=1)
+        mxy[rows] = np.mean(templates[o], axis=1)
+    v[:, 2] = v[:, 2] + t_u0[:, None]  # v[:, 2] is relative to own arc 0 (first point) since -u0 < 0 clips
+    v[:, 2] = np.where(head, mt, v[:, 2])
+    v[:, :2] = np.where(head[:, None, :], mxy, v[:, :2])
+    return v, vd & ~head, pset.td[:, 0] - t_u0
+
+
 def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
     """Tracks -> :class:`tracelab.data.trajectories.Trajectories` on the arc-length grid (module
     docstring). ``traj.extra``: ``model_arc`` (gate and follower settings, stored in the
@@ -253,18 +333,6 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
     tv, tvalid = gset.sample(s_gate[gated], grid.values, spacing)
     templates, tmpl_t = tv[:, :2], tv[:, 2]
 
-    def match(path):
-        own_len = float(path.s[-1])
-        r = np.arange(0.0, min(own_len, L) + 1e-9, spacing)
-        pts, _ = path.at(r)
-        u0j, cost = align_path(pts, r, templates, grid.values, spacing)
-        order = np.argsort(cost)[:ALIGN_NEIGHBOURS]
-        order = order[np.isfinite(cost[order])]
-        if order.size == 0:
-            return 0.0, np.argsort(np.hypot(*(templates[:, :, 0] - pts[0]).T))[:ALIGN_NEIGHBOURS], True
-        low = bool(np.sqrt(cost[order[0]]) > 2 * spacing or own_len < ALIGN_SPACINGS * spacing)
-        return float(np.median(u0j[order])), order, low
-
     # tracks that pass by the gate without entering it are aligned like inside starts
     # when their path matches the crossing tracks' paths; dropped otherwise
     # an inside start that hardly moves (a parked vehicle, a vehicle waiting when the
@@ -274,10 +342,13 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
         dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "too_little_motion_inside_gate"))
     counts["dropped_too_little_motion"] = int(still.sum())
     inside = inside[~still]
-    matched = {int(b): match(paths[b]) for b in inside}
+    kern = compiled()
+    matched = match_starts([paths[b] for b in inside], inside, templates, grid.values, spacing, L, kern)
     passed = []
+    found = match_starts([paths[b] for b in never], never, templates, grid.values, spacing, L, kern) \
+        if gate.kind == "circle" else {}
     for b in never:
-        m = match(paths[b]) if gate.kind == "circle" else (0.0, None, True)
+        m = found.get(int(b), (0.0, None, True))
         if m[2]:
             dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "never_crosses_gate"))
         else:
@@ -299,24 +370,19 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
     g_rows = np.array([pos_in[int(b)] for b in gated], dtype=np.int64)
     values[g_rows], valid[g_rows] = tv, tvalid
     toff[g_rows] = gset.at(s_gate[gated][:, None])[1][:, 0]
-    for b, (u0, order, lowc) in matched.items():
-        i = pos_in[int(b)]
-        path = paths[b]
-        is_inside[i] = True
-        is_passed[i] = b in passed
-        low[i] = lowc
-        start[i] = u0
-        v, vd = sample(path, -u0, grid.values, spacing)  # own arc = u - u0
-        head = grid.values < u0
-        t_u0 = float(np.mean([np.interp(u0, grid.values, tmpl_t[j]) for j in order]))  # mean, like the head
-        v[2] = v[2] + t_u0  # v[2] is relative to own arc 0 (first point) since -u0 < 0 clips
-        v[2] = np.where(head, np.mean(tmpl_t[order], axis=0), v[2])
-        v[:2, head] = np.mean(templates[order][:, :, head], axis=0)
-        values[i] = v
-        valid[i] = vd & ~head
-        toff[i] = paths[b].td[0] - t_u0
-        if not is_passed[i]:
-            counts["inside_low_confidence" if low[i] else "inside_aligned"] += 1
+    if matched:
+        mb = np.array(list(matched), dtype=np.int64)
+        mi = np.array([pos_in[int(b)] for b in mb], dtype=np.int64)
+        u0 = np.array([m[0] for m in matched.values()])
+        is_inside[mi] = True
+        is_passed[mi] = np.isin(mb, np.asarray(passed, dtype=np.int64))
+        low[mi] = [m[2] for m in matched.values()]
+        start[mi] = u0
+        values[mi], valid[mi], toff[mi] = fill_aligned(pset.rows(mb), u0, [m[1] for m in matched.values()],
+                                                       templates, tmpl_t, grid.values, spacing)
+        ins = ~is_passed[mi]
+        counts["inside_low_confidence"] += int(np.sum(low[mi] & ins))
+        counts["inside_aligned"] += int(np.sum(~low[mi] & ins))
 
     var = grid_variances(chunks, where, keep, values, toff)
     speed = median_speed([paths[b] for b in gated])

@@ -26,7 +26,8 @@ import numpy as np
 
 from tracelab.data.gate import Gate
 
-__all__ = ["moving", "follow", "Path", "build_paths", "entry", "tail", "sample", "align_path", "PathSet", "EPS_FRACTION",
+__all__ = ["moving", "follow", "Path", "build_paths", "entry", "tail", "sample", "align_path", "match_paths", "PathSet",
+           "EPS_FRACTION",
            "MOVING_CHI2", "TAIL_SPACINGS", "ALIGN_SPACINGS", "ALIGN_NEIGHBOURS"]
 
 EPS_FRACTION = 0.5  #: dead band of the path follower, as a fraction of the grid spacing
@@ -202,6 +203,41 @@ def align_path(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np
     e2 = (tx - first[None, :, 0]) ** 2 + (ty - first[None, :, 1]) ** 2
     cost = np.sum(np.where(inside, e2, tau * tau), axis=1) / inside.shape[1]
     cost = np.where(ok, cost, np.inf)
+    return u0, cost
+
+
+def match_paths(paths: list[Path], templates: np.ndarray, grid: np.ndarray, tau: float, length: float, kernels=None,
+                keep: int | None = None):
+    """:func:`align_path` of every path of ``paths`` (each read with :meth:`Path.at` at own arc
+    ``0, tau, ...`` up to the smaller of its length and ``length``) to ``templates`` (J, 2, N)
+    on ``grid``: ``(u0 (B, J), cost (B, J))``. ``kernels``: the compiled online kernels
+    (:func:`tracelab.method.align.online.compiled`: both steps in one call, to the bit), None:
+    numpy. ``keep``: only each path's ``keep`` smallest costs (and their u0) are needed: with
+    the kernels, templates that cannot be among them are ruled out by a lower bound of their
+    cost (cost inf, u0 NaN; the rest to the bit)."""
+    templates = np.ascontiguousarray(templates, dtype=np.float64)
+    grid = np.ascontiguousarray(grid, dtype=np.float64)
+    J = templates.shape[0]
+    B = len(paths)
+    u0 = np.empty((B, J))
+    cost = np.empty((B, J))
+    head = int(np.ceil(ALIGN_SPACINGS))
+    if B and keep is not None and kernels is not None and hasattr(kernels, "match_paths"):
+        nv = np.array([pt.s.shape[0] for pt in paths], dtype=np.int64)
+        ptr = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
+        s = np.ascontiguousarray(np.concatenate([pt.s for pt in paths]), dtype=np.float64)
+        p = np.ascontiguousarray(np.concatenate([pt.p for pt in paths]), dtype=np.float64)
+        stop = np.minimum(s[ptr[1:] - 1], length) + 1e-9
+        M = np.ceil(stop / tau).astype(np.int64)  # len(np.arange(0.0, stop, tau))
+        if kernels.match_paths(ptr, s, p, M, templates, grid, float(tau), head, int(keep), u0, cost) == 0:
+            return u0, cost
+    for b, path in enumerate(paths):
+        r = np.arange(0.0, min(float(path.s[-1]), length) + 1e-9, tau)
+        if kernels is None or kernels.match_path(np.ascontiguousarray(path.s, dtype=np.float64),
+                                                 np.ascontiguousarray(path.p, dtype=np.float64), r, templates, grid,
+                                                 float(tau), head, u0[b], cost[b]) < 0:
+            pts, _ = path.at(r)
+            u0[b], cost[b] = align_path(pts, r, templates, grid, tau)
     return u0, cost
 
 
