@@ -9,7 +9,7 @@ import pytest
 
 from tracelab.data.gate import Gate
 from tracelab.method.align.arc.offline import interp_rows
-from tracelab.method.align.arc.path import Path, PathSet, entry, sample, tail
+from tracelab.method.align.arc.path import Path, Paths, PathSet, build_flat, build_paths, entry, follow, sample, tail
 
 
 def _paths(rng, n=60):
@@ -85,3 +85,29 @@ def test_interp_rows_is_np_interp():
     for k, fp in enumerate(fps):
         for r in range(m):
             np.testing.assert_array_equal(got[k][r], np.interp(x[r], xp[r], fp[r]))
+
+
+def test_flat_paths_are_the_per_track_paths():
+    """build_flat (all tracks' polylines in flat arrays) gives build_paths' paths, and Paths
+    rows / PathSet.of give the same arrays as from the list."""
+    rng = np.random.default_rng(4)
+    B, G = 12, 90
+    t = np.cumsum(rng.uniform(0.05, 0.15, (B, G)), axis=1)
+    pos = np.cumsum(rng.normal(0, 0.4, (B, G, 2)) * rng.uniform(0, 1, (B, G, 1)) ** 3, axis=1)
+    last = rng.integers(1, G, B)
+    ok = np.arange(G)[None, :] <= last[:, None]
+    is_v, S, depart = follow(pos, t, ok, 0.3)
+    want = build_paths(pos, t, is_v, S, depart, last)
+    got = build_flat(pos, t, is_v, S, depart, last)
+    assert len(got) == B and max(p.s.size for p in want) > 3
+    for b in range(B):
+        for f in ("s", "p", "ta", "td"):
+            np.testing.assert_array_equal(getattr(got[b], f), getattr(want[b], f))
+    idx = np.array([5, 0, 11, 5])
+    sub = got.rows(idx)
+    a, c = PathSet.of(sub), PathSet.of([want[i] for i in idx])
+    for f in ("s", "p", "ta", "td", "nv"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(c, f))
+    again = Paths.of(want)
+    np.testing.assert_array_equal(again.ptr, got.ptr)
+    np.testing.assert_array_equal(again.end, [p.s[-1] for p in want])

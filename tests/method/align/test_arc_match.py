@@ -10,7 +10,7 @@ import pytest
 
 from tracelab import stages
 from tracelab.method.align.arc.offline import match_starts
-from tracelab.method.align.arc.path import ALIGN_NEIGHBOURS, Path, align_path, match_paths
+from tracelab.method.align.arc.path import ALIGN_NEIGHBOURS, Path, Paths, align_path, match_paths
 from tracelab.method.align.online import compiled
 from tracelab.synth.simulate import simulate
 
@@ -73,6 +73,7 @@ def test_match_starts_is_the_same_with_and_without_the_kernel(case):
     templates, grid, tau = case
     paths = random_paths(templates, grid, 60, seed=2)
     idx = np.arange(len(paths)) * 3
+    paths = Paths.of(paths)
     fast = match_starts(paths, idx, templates, grid, tau, float(grid[-1]), compiled())
     slow = match_starts(paths, idx, templates, grid, tau, float(grid[-1]), None)
     assert list(fast) == list(slow) == idx.tolist()
@@ -87,6 +88,8 @@ def test_long_paths_take_the_numpy_path(case):
     paths = random_paths(templates, grid, 5, seed=3)
     long = [Path(p.s * 50, p.p, p.s, p.s) for p in paths]
     length = 200 * tau
+    assert match_paths(Paths.of(long), templates, grid, tau, length, compiled(), keep=ALIGN_NEIGHBOURS)[1].tobytes() == \
+        match_paths(long, templates, grid, tau, length, compiled(), keep=ALIGN_NEIGHBOURS)[1].tobytes()
     got = match_paths(long, templates, grid, tau, length, compiled(), keep=ALIGN_NEIGHBOURS)
     want = match_paths(long, templates, grid, tau, length, None)
     np.testing.assert_array_equal(got[1], want[1])

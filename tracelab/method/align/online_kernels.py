@@ -346,6 +346,15 @@ def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_o
                 z = max(z, templates[j, c, q])
             # widened by a relative 1e-9: an interpolated template point may fall an ulp outside
             lo[j, c], hi[j, c] = a - 1e-9 * (1.0 + abs(a)), z + 1e-9 * (1.0 + abs(z))
+    # per template segment: the difference, its squared length and unit tangent (as match_path computes them)
+    seg = np.empty((J, max(N - 1, 1), 5))
+    for j in range(J):
+        for q in range(N - 1):
+            s0 = templates[j, 0, q + 1] - templates[j, 0, q]
+            s1 = templates[j, 1, q + 1] - templates[j, 1, q]
+            L2 = max(s0 * s0 + s1 * s1, 1e-300)
+            sq = np.sqrt(L2)
+            seg[j, q, 0], seg[j, q, 1], seg[j, q, 2], seg[j, q, 3], seg[j, q, 4] = s0, s1, L2, s0 / sq, s1 / sq
     hg = (grid[N - 1] - grid[0]) / (N - 1)
     tau2 = tau * tau
     first = np.empty((Mmax, 2))
@@ -427,19 +436,21 @@ def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_o
                     continue
             bq, bd, bf = 0, np.inf, 0.0
             for q in range(N - 1):
-                s0 = templates[j, 0, q + 1] - templates[j, 0, q]
-                s1 = templates[j, 1, q + 1] - templates[j, 1, q]
-                L2 = max(s0 * s0 + s1 * s1, 1e-300)
-                w0 = first[0, 0] - templates[j, 0, q]
-                w1 = first[0, 1] - templates[j, 1, q]
-                f = min(max((w0 * s0 + w1 * s1) / L2, 0.0), 1.0)
-                q0 = templates[j, 0, q] + f * s0 - first[0, 0]
-                q1 = templates[j, 1, q] + f * s1 - first[0, 1]
-                d2 = q0 * q0 + q1 * q1
-                if heading:
-                    sq = np.sqrt(L2)
-                    if (s0 / sq) * h0 + (s1 / sq) * h1 < 0.5:
-                        d2 = np.inf
+                s0, s1, L2 = seg[j, q, 0], seg[j, q, 1], seg[j, q, 2]
+                if heading and seg[j, q, 3] * h0 + seg[j, q, 4] * h1 < 0.5:
+                    d2 = np.inf  # the projection's f is still the template's (kept at q == 0)
+                    if q > 0:
+                        continue
+                    w0 = first[0, 0] - templates[j, 0, q]
+                    w1 = first[0, 1] - templates[j, 1, q]
+                    f = min(max((w0 * s0 + w1 * s1) / L2, 0.0), 1.0)
+                else:
+                    w0 = first[0, 0] - templates[j, 0, q]
+                    w1 = first[0, 1] - templates[j, 1, q]
+                    f = min(max((w0 * s0 + w1 * s1) / L2, 0.0), 1.0)
+                    q0 = templates[j, 0, q] + f * s0 - first[0, 0]
+                    q1 = templates[j, 1, q] + f * s1 - first[0, 1]
+                    d2 = q0 * q0 + q1 * q1
                 if q == 0 or d2 < bd:
                     bq, bd, bf = q, d2, f
             u0 = grid[bq] + bf * (grid[bq + 1] - grid[bq])

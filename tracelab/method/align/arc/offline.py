@@ -32,9 +32,9 @@ from tracelab.method.align.arc.path import (
     ALIGN_NEIGHBOURS,
     ALIGN_SPACINGS,
     EPS_FRACTION,
-    Path,
+    Paths,
     PathSet,
-    build_paths,
+    build_flat,
     follow,
     match_paths,
     moving,
@@ -133,16 +133,17 @@ def arc_settings(p) -> dict:
     }
 
 
-def track_paths(chunks: list, n: int, eps: float) -> list[Path]:
+def track_paths(chunks: list, n: int, eps: float) -> Paths:
     """The path polyline of every track (in the tracks' order) from its smoothed chunk."""
-    paths: list = [None] * n
+    parts, idx = [], []
     for c in chunks:
         G = c.te.shape[1]
         fine_ok = np.arange(G)[None, :] <= c.last[:, None]
         is_v, S, depart = follow(c.pos, c.te, fine_ok, eps, moving(c.vel, c.vel_var))
-        for j, path in enumerate(build_paths(c.pos, c.te, is_v, S, depart, c.last)):
-            paths[c.idx[j]] = path
-    return paths
+        parts.append(build_flat(c.pos, c.te, is_v, S, depart, c.last))
+        idx.append(c.idx)
+    allp = Paths.concat(parts)
+    return allp.rows(np.argsort(np.concatenate(idx), kind="stable"))
 
 
 def grid_variances(chunks: list, where: np.ndarray, keep: np.ndarray, values: np.ndarray, toff: np.ndarray) -> np.ndarray:
@@ -194,18 +195,16 @@ def interp_rows(x: np.ndarray, xp: np.ndarray, fps: list) -> list:
     return out
 
 
-def median_speed(paths: list[Path]) -> float:
+def median_speed(paths: Paths) -> float:
     """Median over the paths of (path length) / (time from leaving the first vertex to
     reaching the last); 1 when no path moved."""
-    med_speed = []
-    for pth in paths:
-        dt = pth.ta[-1] - pth.td[0]
-        if dt > 0:
-            med_speed.append((pth.s[-1] - pth.s[0]) / dt)
-    return float(np.median(med_speed)) if med_speed else 1.0
+    a, z = paths.ptr[:-1], paths.ptr[1:] - 1
+    dt = paths.ta[z] - paths.td[a]
+    ok = dt > 0
+    return float(np.median((paths.s[z][ok] - paths.s[a][ok]) / dt[ok])) if ok.any() else 1.0
 
 
-def match_starts(paths: list[Path], idx: np.ndarray, templates: np.ndarray, grid: np.ndarray, spacing: float, L: float,
+def match_starts(paths: Paths, idx: np.ndarray, templates: np.ndarray, grid: np.ndarray, spacing: float, L: float,
                  kernels=None) -> dict:
     """The alignment of the paths ``paths`` of the tracks ``idx`` (first seen inside the gate,
     or passing by it) to the gated tracks' paths ``templates`` (J, 2, N): ``{track: (u0,
@@ -221,7 +220,7 @@ def match_starts(paths: list[Path], idx: np.ndarray, templates: np.ndarray, grid
     fin = np.isfinite(ocost)
     full = fin.all(axis=1)
     med = np.median(np.take_along_axis(u0j, order, 1), axis=1)
-    own = np.array([float(pt.s[-1]) for pt in paths])
+    own = paths.end
     lowc = (np.sqrt(ocost[:, 0]) > 2 * spacing) | (own < ALIGN_SPACINGS * spacing)
     out = {}
     for k, b in enumerate(idx.tolist()):
@@ -337,15 +336,15 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
     # when their path matches the crossing tracks' paths; dropped otherwise
     # an inside start that hardly moves (a parked vehicle, a vehicle waiting when the
     # recording ends) says nothing about a movement: dropped
-    still = np.array([paths[b].s[-1] < ALIGN_SPACINGS * spacing for b in inside], dtype=bool)
+    still = paths.end[inside] < ALIGN_SPACINGS * spacing
     for b in inside[still]:
         dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "too_little_motion_inside_gate"))
     counts["dropped_too_little_motion"] = int(still.sum())
     inside = inside[~still]
     kern = compiled()
-    matched = match_starts([paths[b] for b in inside], inside, templates, grid.values, spacing, L, kern)
+    matched = match_starts(paths.rows(inside), inside, templates, grid.values, spacing, L, kern)
     passed = []
-    found = match_starts([paths[b] for b in never], never, templates, grid.values, spacing, L, kern) \
+    found = match_starts(paths.rows(never), never, templates, grid.values, spacing, L, kern) \
         if gate.kind == "circle" else {}
     for b in never:
         m = found.get(int(b), (0.0, None, True))
@@ -385,7 +384,7 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
         counts["inside_aligned"] += int(np.sum(~low[mi] & ins))
 
     var = grid_variances(chunks, where, keep, values, toff)
-    speed = median_speed([paths[b] for b in gated])
+    speed = median_speed(paths.rows(gated))
 
     model_arc = {
         "gate": gate.to_dict(), "eps": eps, "spacing": spacing, "length": L, "n": N,

@@ -26,7 +26,7 @@ import numpy as np
 
 from tracelab.data.gate import Gate
 
-__all__ = ["moving", "follow", "Path", "build_paths", "entry", "tail", "sample", "align_path", "match_paths", "PathSet",
+__all__ = ["moving", "follow", "Path", "Paths", "build_paths", "build_flat", "entry", "tail", "sample", "align_path", "match_paths", "PathSet",
            "EPS_FRACTION",
            "MOVING_CHI2", "TAIL_SPACINGS", "ALIGN_SPACINGS", "ALIGN_NEIGHBOURS"]
 
@@ -109,6 +109,70 @@ def build_paths(pos, te, is_v, S, depart, last) -> list[Path]:
         td[-1] = te[b, last[b]]
         out.append(Path(s, p, ta, np.maximum(td, ta)))
     return out
+
+
+def build_flat(pos, te, is_v, S, depart, last) -> "Paths":
+    """:func:`build_paths` of every track at once, as one :class:`Paths` (the same numbers)."""
+    B, G = is_v.shape
+    mask = is_v & (np.arange(G)[None, :] <= last[:, None])
+    rows, cols = np.nonzero(mask)
+    nv = mask.sum(axis=1)
+    ptr = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
+    ta = te[rows, cols]
+    is_last = np.zeros(rows.size, dtype=bool)
+    is_last[ptr[1:] - 1] = True
+    nxt = np.minimum(np.arange(rows.size) + 1, rows.size - 1)
+    td = np.where(is_last, te[rows, last[rows]], depart[rows, cols[nxt]])
+    return Paths(ptr, S[rows, cols], pos[rows, cols], ta, np.maximum(td, ta))
+
+
+@dataclass
+class Paths:
+    """Many paths in flat arrays: path ``b``'s vertices are ``ptr[b]:ptr[b + 1]`` of ``s``,
+    ``p`` (T, 2), ``ta``, ``td``; ``paths[b]`` is its :class:`Path` (views)."""
+
+    ptr: np.ndarray
+    s: np.ndarray
+    p: np.ndarray
+    ta: np.ndarray
+    td: np.ndarray
+
+    def __len__(self) -> int:
+        return self.ptr.shape[0] - 1
+
+    def __getitem__(self, b) -> Path:
+        a, z = int(self.ptr[b]), int(self.ptr[b + 1])
+        return Path(self.s[a:z], self.p[a:z], self.ta[a:z], self.td[a:z])
+
+    @property
+    def nv(self) -> np.ndarray:
+        return np.diff(self.ptr)
+
+    @property
+    def end(self) -> np.ndarray:
+        """Arc at each path's last vertex."""
+        return self.s[self.ptr[1:] - 1]
+
+    def rows(self, idx) -> "Paths":
+        """The paths ``idx`` (in that order)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        nv = self.nv[idx]
+        ptr = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
+        g = np.repeat(self.ptr[idx] - ptr[:-1], nv) + np.arange(int(ptr[-1]))
+        return Paths(ptr, self.s[g], self.p[g], self.ta[g], self.td[g])
+
+    @classmethod
+    def of(cls, paths: list[Path]) -> "Paths":
+        """From one :class:`Path` per path."""
+        ptr = np.concatenate([[0], np.cumsum([pt.s.shape[0] for pt in paths], dtype=np.int64)]).astype(np.int64)
+        return cls(ptr, *(np.concatenate([getattr(pt, f) for pt in paths]) if paths else np.zeros((0, 2) if f == "p" else 0)
+                          for f in ("s", "p", "ta", "td")))
+
+    @classmethod
+    def concat(cls, parts: list["Paths"]) -> "Paths":
+        off = np.cumsum([0] + [int(q.ptr[-1]) for q in parts])
+        ptr = np.concatenate([[0]] + [q.ptr[1:] + o for q, o in zip(parts, off)]).astype(np.int64)
+        return cls(ptr, *(np.concatenate([getattr(q, f) for q in parts]) for f in ("s", "p", "ta", "td")))
 
 
 def entry(path: Path, gate: Gate) -> tuple[str, float]:
@@ -206,7 +270,7 @@ def align_path(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np
     return u0, cost
 
 
-def match_paths(paths: list[Path], templates: np.ndarray, grid: np.ndarray, tau: float, length: float, kernels=None,
+def match_paths(paths, templates: np.ndarray, grid: np.ndarray, tau: float, length: float, kernels=None,
                 keep: int | None = None):
     """:func:`align_path` of every path of ``paths`` (each read with :meth:`Path.at` at own arc
     ``0, tau, ...`` up to the smaller of its length and ``length``) to ``templates`` (J, 2, N)
@@ -223,10 +287,10 @@ def match_paths(paths: list[Path], templates: np.ndarray, grid: np.ndarray, tau:
     cost = np.empty((B, J))
     head = int(np.ceil(ALIGN_SPACINGS))
     if B and keep is not None and kernels is not None and hasattr(kernels, "match_paths"):
-        nv = np.array([pt.s.shape[0] for pt in paths], dtype=np.int64)
-        ptr = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
-        s = np.ascontiguousarray(np.concatenate([pt.s for pt in paths]), dtype=np.float64)
-        p = np.ascontiguousarray(np.concatenate([pt.p for pt in paths]), dtype=np.float64)
+        flat = paths if isinstance(paths, Paths) else Paths.of(paths)
+        ptr = np.ascontiguousarray(flat.ptr, dtype=np.int64)
+        s = np.ascontiguousarray(flat.s, dtype=np.float64)
+        p = np.ascontiguousarray(flat.p, dtype=np.float64)
         stop = np.minimum(s[ptr[1:] - 1], length) + 1e-9
         M = np.ceil(stop / tau).astype(np.int64)  # len(np.arange(0.0, stop, tau))
         if kernels.match_paths(ptr, s, p, M, templates, grid, float(tau), head, int(keep), u0, cost) == 0:
@@ -255,7 +319,13 @@ class PathSet:
     nv: np.ndarray
 
     @classmethod
-    def of(cls, paths: list[Path]) -> "PathSet":
+    def of(cls, paths) -> "PathSet":
+        """Padded from a list of :class:`Path` or a :class:`Paths`."""
+        if isinstance(paths, Paths):
+            nv = paths.nv
+            V = int(nv.max()) if len(paths) else 1
+            g = np.minimum(np.arange(V)[None, :], nv[:, None] - 1) + paths.ptr[:-1, None]
+            return cls(paths.s[g], paths.p[g], paths.ta[g], paths.td[g], nv)
         nv = np.array([pt.s.shape[0] for pt in paths], dtype=np.int64)
         B, V = len(paths), int(nv.max()) if paths else 1
         last = np.minimum(np.arange(V)[None, :], nv[:, None] - 1)
