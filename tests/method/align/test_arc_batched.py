@@ -9,7 +9,18 @@ import pytest
 
 from tracelab.data.gate import Gate
 from tracelab.method.align.arc.offline import interp_rows
-from tracelab.method.align.arc.path import Path, Paths, PathSet, build_flat, build_paths, entry, follow, sample, tail
+from tracelab.method.align.arc.path import (
+    Path,
+    Paths,
+    PathSet,
+    build_flat,
+    build_paths,
+    count_le,
+    entry,
+    follow,
+    sample,
+    tail,
+)
 
 
 def _paths(rng, n=60):
@@ -111,3 +122,18 @@ def test_flat_paths_are_the_per_track_paths():
     again = Paths.of(want)
     np.testing.assert_array_equal(again.ptr, got.ptr)
     np.testing.assert_array_equal(again.end, [p.s[-1] for p in want])
+
+
+def test_count_le_is_the_broadcast_comparison():
+    """count_le (a stable sort per row) against the R x M x V comparison it replaces: ties
+    between values and queries, repeated values, NaN queries, small and large rows."""
+    rng = np.random.default_rng(9)
+    for R, V, M in ((1, 1, 1), (3, 5, 4), (40, 120, 60), (7, 300, 33)):
+        a = np.sort(np.round(rng.uniform(0, 10, (R, V)), 1), axis=1)
+        q = np.round(rng.uniform(-1, 11, (R, M)), 1)
+        q[:, : min(M, 3)] = a[:, : min(M, 3)]  # exact ties
+        if M > 5:
+            q[0, 5] = np.nan
+        want = np.sum(a[:, None, :] <= q[:, :, None], axis=2)
+        np.testing.assert_array_equal(count_le(a, q), want)
+        np.testing.assert_array_equal(count_le(a, np.sort(q, axis=1)), np.sum(a[:, None, :] <= np.sort(q, axis=1)[:, :, None], axis=2))

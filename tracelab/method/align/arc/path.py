@@ -26,7 +26,7 @@ import numpy as np
 
 from tracelab.data.gate import Gate
 
-__all__ = ["moving", "follow", "Path", "Paths", "build_paths", "build_flat", "entry", "tail", "sample", "align_path", "match_paths", "PathSet",
+__all__ = ["count_le", "moving", "follow", "Path", "Paths", "build_paths", "build_flat", "entry", "tail", "sample", "align_path", "match_paths", "PathSet",
            "EPS_FRACTION",
            "MOVING_CHI2", "TAIL_SPACINGS", "ALIGN_SPACINGS", "ALIGN_NEIGHBOURS"]
 
@@ -35,6 +35,26 @@ MOVING_CHI2 = 9.21  #: a vertex needs the velocity to differ from 0 (chi-square,
 TAIL_SPACINGS = 2.0  #: the final heading and speed are taken over this much path
 ALIGN_SPACINGS = 3.0  #: path needed (in grid spacings) before an inside start is aligned
 ALIGN_NEIGHBOURS = 5  #: inside-gate starts: matches whose start arcs are combined
+
+
+def count_le(a: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Per row, how many of ``a[r]`` (R, V) are ``<= q[r, m]`` (``q`` (R, M)): the
+    same integers as ``np.sum(a[:, None, :] <= q[:, :, None], axis=2)``, from one stable sort
+    of each row's values and queries side by side (a value equal to a query sorts before it)
+    instead of R x M x V comparisons."""
+    R, V = a.shape
+    M = q.shape[1]
+    if V * M <= 64:
+        return np.sum(a[:, None, :] <= q[:, :, None], axis=2)
+    order = np.argsort(np.concatenate([a, q], axis=1), axis=1, kind="stable")
+    before = np.cumsum(order < V, axis=1)  # values at or before each sorted position
+    out = np.empty((R, V + M), dtype=before.dtype)
+    np.put_along_axis(out, order, before, axis=1)
+    res = out[:, V:]
+    nan = np.isnan(q)
+    if nan.any():  # NaN compares false (it would sort after every value)
+        res[nan] = 0
+    return res
 
 
 def moving(vel: np.ndarray, vel_var: np.ndarray) -> np.ndarray:
@@ -347,9 +367,9 @@ class PathSet:
         B, V = self.s.shape
         r = np.arange(B)[:, None]
         uc = np.clip(u, self.s[:, :1], self.end[:, None])
-        valid_v = np.arange(V)[None, :] < self.nv[:, None]
-        # np.searchsorted(s, uc, side="right") of each row: the vertices at or before uc
-        cnt = np.sum((self.s[:, None, :] <= uc[:, :, None]) & valid_v[:, None, :], axis=2)
+        # np.searchsorted(s, uc, side="right") of each row: the vertices at or before uc (the
+        # padding repeats the last vertex, at or after uc: at most nv)
+        cnt = np.minimum(count_le(self.s, uc), self.nv[:, None])
         i = np.clip(cnt - 1, 0, np.maximum(self.nv - 2, 0)[:, None])
         i1 = np.minimum(i + 1, V - 1)
         ds = self.s[r, i1] - self.s[r, i]
