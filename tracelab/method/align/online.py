@@ -159,6 +159,9 @@ def warm_up(along: str = "time", background: bool = True) -> threading.Thread | 
         if along == "arc":
             kern.match_path(np.array([0.0, 1.0]), np.zeros((2, 2)), np.zeros(1), np.zeros((1, 2, N)), grid, 1.0, 3,
                             np.zeros(1), np.zeros(1))
+            # the offline arc reconstruction's batched matching (tracelab.method.align.arc.path.match_paths)
+            kern.match_paths(np.array([0, 2]), np.array([0.0, 1.0]), np.zeros((2, 2)), np.ones(1, dtype=np.int64),
+                             np.zeros((1, 2, N)), grid, 1.0, 3, 5, np.zeros((1, 1)), np.zeros((1, 1)))
 
     if not background:
         run()
