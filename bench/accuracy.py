@@ -32,8 +32,10 @@ and fold draw), reporting the same decided / unknown figures.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.util
 import json
+import pickle
 import sys
 import time
 from collections import Counter
@@ -115,12 +117,32 @@ def indistinguishable(tracks, truth, lane2, refs, keys, tol: float) -> np.ndarra
     return out
 
 
-def run_sim(n: int, seed: int, p: stages.Params, overlap_m: float = 1.0, oracle: bool = False) -> dict:
+def train_sim(n: int, seed: int, p: stages.Params, cache: str | None = None):
+    """(train recording, test recording, TrainResult, training seconds); ``cache``: a
+    directory where the trained result is kept (pickled) and reused by later runs of the same
+    ``n``, ``seed`` and parameters (a classification change needs no retraining; delete the
+    directory after a change to reconstruction, clustering or modelling)."""
+    key = None
+    if cache:
+        key = Path(cache) / f"sim_n{n}_s{seed}_{hashlib.sha1(repr(p).encode()).hexdigest()[:10]}.pkl"
+        if key.exists():
+            with key.open("rb") as f:
+                train, tr, t_train = pickle.load(f)
+            return train, simulate_rare(n, seed=seed + 1), tr, t_train
     t0 = time.perf_counter()
     train = simulate_rare(n, seed=seed)
-    test = simulate_rare(n, seed=seed + 1)
     tr = stages.train(train.detections, p)
     t_train = time.perf_counter() - t0
+    if key is not None:
+        key.parent.mkdir(parents=True, exist_ok=True)
+        with key.open("wb") as f:
+            pickle.dump((train, tr, t_train), f)
+    return train, simulate_rare(n, seed=seed + 1), tr, t_train
+
+
+def run_sim(n: int, seed: int, p: stages.Params, overlap_m: float = 1.0, oracle: bool = False,
+            cache: str | None = None) -> dict:
+    train, test, tr, t_train = train_sim(n, seed, p, cache)
     ids = tr.trajectories.track_id
     lab = np.array([train.labels[str(i)] for i in ids], dtype=object)
     c2m = majority_map(tr.clusters.labels, lab.astype(str))
@@ -174,6 +196,17 @@ def run_sim(n: int, seed: int, p: stages.Params, overlap_m: float = 1.0, oracle:
         "accuracy_distinguishable": _acc(ok[~amb]), "bands_distinguishable": band_of,
     }
     seen_whole = entering & ~flags["fragment"] & ~flags["outlier"]
+    # error classes (exclusive, in this order; docs/method.md §24, §26)
+    first_in = gate.inside(first)
+    classes = {"indistinguishable": amb, "outlier": ~amb & flags["outlier"],
+               "whole_first_inside": ~amb & ~flags["outlier"] & ~flags["fragment"] & first_in}
+    rest = ~np.logical_or.reduce(list(classes.values()))
+    classes["fragment"] = rest & flags["fragment"]
+    classes["whole_seen_entering"] = rest & ~flags["fragment"] & entering
+    classes["other"] = rest & ~flags["fragment"] & ~entering
+    breakdown = {k: {"tracks": int(v.sum()), "errors": int((v & err).sum()),
+                     "examples": Counter(f"{a}->{b}" for a, b in zip(truth[v & err], pred[v & err])).most_common(6)}
+                 for k, v in classes.items()}
     if oracle:  # one cluster per true movement: what a perfect clustering gives
         names = sorted(set(lab.astype(str).tolist()))
         om = chain.build_model(tr.trajectories, np.array([names.index(m) for m in lab.astype(str)]), p, tracks=tr.tracks)
@@ -191,7 +224,7 @@ def run_sim(n: int, seed: int, p: stages.Params, overlap_m: float = 1.0, oracle:
         "subsets": {k: {"n": int(v.sum()), "accuracy": _acc(ok[v])} for k, v in flags.items()},
         "whole_accuracy": _acc(ok[~flags["fragment"] & ~flags["outlier"]]),
         "seen_entering_whole_accuracy": _acc(ok[seen_whole]), "seen_entering_whole": int(seen_whole.sum()),
-        "ceiling": ceiling,
+        "ceiling": ceiling, "error_classes": breakdown,
         "entering": int(entering.sum()), "wrong_approach_entering": int(wrong_app.sum()),
         "wrong_approach_examples": Counter(f"{a}->{b}" for a, b in zip(truth[wrong_app], pred[wrong_app])).most_common(8),
         "errors": Counter(f"{a}->{b}" for a, b in zip(truth[~ok], pred[~ok])).most_common(12),
@@ -245,11 +278,12 @@ def main(argv=None) -> int:
     ap.add_argument("--overlap-m", type=float, default=1.0, help="paths closer than this cannot be told apart [m]")
     ap.add_argument("--oracle", action="store_true", help="also test a model built on the true movement labels")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--cache", default=None, help="keep the trained simulator models here and reuse them (classification changes)")
     a = ap.parse_args(argv)
     p = stages.Params(along="arc", k_max=a.k_max, seed=a.seed)
     res = {}
     if not a.no_sim:
-        r = res["sim"] = run_sim(a.tracks, a.seed, p, a.overlap_m, a.oracle)
+        r = res["sim"] = run_sim(a.tracks, a.seed, p, a.overlap_m, a.oracle, a.cache)
         print(f"[sim] K={r['k']} sizes {r['cluster_sizes']}; movements without a cluster {r['movements_without_cluster']}")
         print(f"[sim] accuracy {r['accuracy']:.4f}, on decided {r['decided_accuracy']:.4f}, unknown {r['unknown_fraction']:.4f} "
               f"(undecided {r['undecided']}), whole tracks {r['whole_accuracy']:.4f}")
@@ -267,6 +301,11 @@ def main(argv=None) -> int:
               f"indistinguishable {c['indistinguishable_errors']} (fragments: {c['indistinguishable_fragment_errors']} of "
               f"{c['fragment_errors']}); ceiling {c['ceiling']:.4f}; accuracy on the distinguishable {c['accuracy_distinguishable']:.4f}")
         print("    bands on the distinguishable: " + ", ".join(f"{b} {v:.4f}" for b, v in c["bands_distinguishable"].items()))
+        print("[classes] " + "; ".join(f"{k} {v['errors']}/{v['tracks']}" for k, v in r["error_classes"].items())
+              + " (errors/tracks)")
+        for k, v in r["error_classes"].items():
+            if v["errors"]:
+                print(f"    {k}: {v['examples']}")
         if "oracle_accuracy" in c:
             print(f"[oracle] true-label model: accuracy {c['oracle_accuracy']:.4f}, whole tracks {c['oracle_whole_accuracy']:.4f}")
     if a.vtp:

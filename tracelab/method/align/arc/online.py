@@ -29,6 +29,7 @@ import numpy as np
 from tracelab.errors import ModelError, UsageError
 from tracelab.method.align.arc.entry import approach_mask
 from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
+from tracelab.method.align.arc.shifted import ShiftedDistances
 from tracelab.method.align.kalman import OnlineKalman
 from tracelab.method.align.online import (
     P_UNKNOWN,
@@ -194,9 +195,11 @@ class ArcDistances:
         ends = np.r_[starts[1:], tr.size] - 1
         self.k[tr[ends]] = j[ends] + 1
 
-    def current(self, idx, eligible: dict):
+    def current(self, idx, eligible: dict, shifted: dict | None = None):
         """(distances (m, K), thresholds (m, T), decisions (m,)); ``eligible``: per aligned
-        inside start, the clusters its path matches."""
+        inside start, the clusters its path matches; ``shifted``: per aligned inside start,
+        its distances with each cluster aligned on its own (:class:`ShiftedDistances`), which
+        replace those of its window."""
         idx = np.asarray(idx, dtype=np.int64)
         T = self.model.thr_pairs.shape[0]
         dist = self.clusters.distance(idx)
@@ -212,6 +215,11 @@ class ArcDistances:
             d2[rows] = w.clusters.d2_total(sl)
             if T:
                 thr[rows] = w.thresholds.distance(sl)
+        filled = self.k[idx] - self.j0[idx]
+        compared = filled.copy()  # grid points the distances run over
+        if shifted:
+            for i in [i for i, q in enumerate(idx.tolist()) if shifted.get(q) is not None]:
+                dist[i], thr[i], d2[i], compared[i] = shifted[int(idx[i])]
         ap = self.approach[idx]
         dd = np.where(ap, dist, np.inf) if not ap.all() else dist
         el = [i for i, q in enumerate(idx.tolist()) if q in eligible]
@@ -221,11 +229,10 @@ class ArcDistances:
             dd[el] = np.where(ok, dd[el], np.inf)
         # numpy's decide: once per step for the batch, not worth a compiled kernel's first-run compile
         dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
-        filled = self.k[idx] - self.j0[idx]
         # no candidate plausible: every candidate's d2 beyond its chi-square (1 - P_UNKNOWN)
         # quantile with 2 k dof (docs/method.md §22)
         cand = np.isfinite(dd)
-        q = self.unknown_q[np.clip(filled, 0, self.N)]
+        q = self.unknown_q[np.clip(compared, 0, self.N)]
         implausible = ~np.any(cand & (d2 <= q[:, None]), axis=1)
         dec = np.where(implausible, UNKNOWN, dec)
         none = filled <= 0
@@ -276,6 +283,10 @@ class ArcClassifier:
         self.kernels = kernels_for(backend)
         self.dist = ArcDistances(model, rule, capacity, record, self.kernels)
         self.mean_paths = np.ascontiguousarray(model.mean[:, [model.dims.index("x"), model.dims.index("y")]])  # (K, 2, N)
+        d = self.dist
+        self.shift = ShiftedDistances(model.mean[:, d.di], d.cov, model.thr_mean[:, d.di] if d.thr_cov is not None else None,
+                                      d.thr_cov, model.thr_pairs, self.grid)
+        self.shifted: dict[int, tuple] = {}  # inside starts: distances with each cluster aligned on its own
         self.buffers: dict[int, PathBuffer] = {}  # inside starts: path vertices (own arc, position)
         self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
         self.checked: dict[int, float] = {}  # own arc at the last match
@@ -314,7 +325,7 @@ class ArcClassifier:
         self.dist.ensure(new)
 
     def current(self, idx):
-        return self.dist.current(idx, self.eligible)
+        return self.dist.current(idx, self.eligible, self.shifted)
 
     def filled(self, idx) -> np.ndarray:
         return self.dist.filled(idx)
@@ -351,6 +362,7 @@ class ArcClassifier:
         best = float(np.min(rms))
         self.eligible[tr] = rms <= best + self.spacing if np.isfinite(best) else np.ones(rms.shape[0], dtype=bool)
         self.checked[tr] = float(s[-1])
+        self.shifted[tr] = self.shift(s, pts, u0, self.eligible[tr])
         return u0, cost, s, pts
 
     def _align_pending(self, tr: int) -> None:
@@ -359,7 +371,7 @@ class ArcClassifier:
         if tr in self.passing and not np.sqrt(cost[c]) <= 2 * self.spacing:
             # passed by the gate and matches no movement: stays undecided
             self.phase[tr] = self.OUTSIDE
-            for d in (self.buffers, self.eligible, self.checked):
+            for d in (self.buffers, self.eligible, self.checked, self.shifted):
                 d.pop(tr, None)
             return
         u = float(u0[c]) if np.isfinite(cost[c]) else 0.0
@@ -474,4 +486,6 @@ class ArcClassifier:
             q = int(q)
             if q in self.buffers and self.phase[q] == self.PENDING and len(self.buffers[q]) > 1:
                 self._align_pending(q)
+            elif q in self.eligible and self.buffers[q].arrays()[0][-1] > self.checked[q] < self.grid[-1]:
+                self._match(q)  # the path since the last re-match
         return self.current(idx)

@@ -1,0 +1,91 @@
+"""Inside starts compared with each movement from its own start arc (arc/shifted.py, docs/method.md §26)."""
+
+import numpy as np
+
+from tracelab.method.align.arc.path import Path
+from tracelab.method.align.arc.shifted import ShiftedDistances, windows
+from tracelab.method.align.online import PrefixMahalanobis
+
+N = 24
+GRID = np.arange(float(N))
+
+
+def _spd(rng, n):
+    a = rng.normal(size=(n, n))
+    return a @ a.T / n + 0.5 * np.eye(n)
+
+
+def _scene(seed=0, K=3, T=2):
+    rng = np.random.default_rng(seed)
+    mean = rng.normal(size=(K, 2, N)).cumsum(axis=2)
+    cov = np.stack([np.stack([_spd(rng, N) for _ in range(2)]) for _ in range(K)])
+    thr_mean = rng.normal(size=(T, 2, N)).cumsum(axis=2)
+    thr_cov = np.stack([np.stack([_spd(rng, N) for _ in range(2)]) for _ in range(T)])
+    pairs = np.array([[0, 1], [0, 2]])[:T]
+    return mean, cov, thr_mean, thr_cov, pairs
+
+
+def _track(rng, length=9.5):
+    s = np.linspace(0.0, length, 14)
+    p = np.c_[np.cos(s / 4.0), np.sin(s / 3.0)] * 3.0 + rng.normal(scale=0.1, size=(14, 2))
+    return s, p
+
+
+def test_windows_count_the_grid_points_covered():
+    j0, n = windows(GRID, np.array([2.0, 2.5, 20.2, np.inf]), 3.0)
+    np.testing.assert_array_equal(j0[:3], [2, 3, 21])
+    np.testing.assert_array_equal(n, [4, 3, 3, 0])  # 2..5; 3, 4, 5; 21..23 (the grid's end)
+
+
+def test_equals_prefix_mahalanobis_over_each_window():
+    """At whole-grid start arcs, each movement's distance is the incremental prefix distance
+    of the trailing block from its own start index, over the same number of points."""
+    mean, cov, thr_mean, thr_cov, pairs = _scene()
+    rng = np.random.default_rng(1)
+    s, p = _track(rng)
+    sd = ShiftedDistances(mean, cov, thr_mean, thr_cov, pairs, GRID)
+    u0 = np.array([3.0, 7.0, 11.0])
+    dist, thr, d2, n = sd(s, p, u0, np.ones(3, dtype=bool))
+    assert n == 10  # own arc 0..9.5 covers grid points u0 .. u0 + 9
+    pos, _ = Path(s, p, s, s).at(np.arange(float(n)))
+    for k, j0 in enumerate([3, 7, 11]):
+        ref = PrefixMahalanobis(mean[k:k + 1, :, j0:], np.linalg.cholesky(cov[k:k + 1, :, j0:, j0:]), 1)
+        for i in range(n):
+            ref.push(np.array([0]), pos[i:i + 1])
+        np.testing.assert_allclose(d2[k], ref.d2_total([0])[0, 0], rtol=1e-9)
+        np.testing.assert_allclose(dist[k], ref.distance([0])[0, 0], rtol=1e-9)
+    for t, (d, _) in enumerate(pairs):  # thresholds at their default's alignment
+        j0 = int(u0[d])
+        ref = PrefixMahalanobis(thr_mean[t:t + 1, :, j0:], np.linalg.cholesky(thr_cov[t:t + 1, :, j0:, j0:]), 1)
+        for i in range(n):
+            ref.push(np.array([0]), pos[i:i + 1])
+        np.testing.assert_allclose(thr[t], ref.distance([0])[0, 0], rtol=1e-9)
+
+
+def test_candidates_share_the_fewest_points_and_others_are_infinite():
+    mean, cov, thr_mean, thr_cov, pairs = _scene()
+    s, p = _track(np.random.default_rng(2))
+    sd = ShiftedDistances(mean, cov, thr_mean, thr_cov, pairs, GRID)
+    # movement 2 starts 4 points before the grid's end: every candidate is compared over 4
+    dist, thr, d2, n = sd(s, p, np.array([1.0, 5.0, 20.0]), np.array([True, False, True]))
+    assert n == 4
+    assert np.isinf(dist[1]) and np.isinf(d2[1]) and np.all(np.isfinite(dist[[0, 2]]))
+    assert np.all(np.isfinite(thr))  # default 0 is a candidate
+    _, thr2, _, _ = sd(s, p, np.array([1.0, 5.0, 20.0]), np.array([False, True, True]))
+    assert np.all(np.isinf(thr2))  # its default is no candidate
+    assert sd(s, p, np.array([np.inf, 30.0, 1.0]), np.array([True, True, False])) is None
+
+
+def test_a_track_on_a_movement_from_mid_path_is_near_it_only_at_its_own_arc():
+    """A vehicle first seen 7.3 along movement 1, exactly on its mean path: distance ~0 from
+    there, while the same track aligned at another movement's start arc (8.9, the common
+    alignment before §26) is far from movement 1."""
+    mean, cov, thr_mean, thr_cov, pairs = _scene(3)
+    u_own = 7.3
+    s = np.linspace(0.0, 12.0, 121)
+    on = np.stack([np.interp(u_own + s, GRID, mean[1, d]) for d in range(2)], axis=1)
+    sd = ShiftedDistances(mean, cov, thr_mean, thr_cov, pairs, GRID)
+    own = sd(s, on, np.array([np.inf, u_own, np.inf]), np.array([False, True, False]))
+    other = sd(s, on, np.array([np.inf, 8.9, np.inf]), np.array([False, True, False]))
+    assert own[2][1] < 1e-3 * other[2][1]
+    assert other[2][1] > 1.0

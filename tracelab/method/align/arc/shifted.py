@@ -1,0 +1,94 @@
+"""Prefix distances of a track first seen inside the gate, aligned to each movement on its own
+(docs/method.md §26).
+
+A track first seen inside the gate (or passing by it) has no entry: its start arc differs per
+movement. A vehicle first seen at the centre of the junction is 10 m along a straight movement
+from the gate but 7 m along a right turn and 15 m along a U-turn into the same exit. Aligning
+it once, at the start arc of the best-matching mean path, compares it with every other
+movement several metres ahead of or behind where it is on that movement's path, so the
+other movements get distances that measure the offset, not the shape, and the best match
+wins whatever the remaining path says.
+
+:class:`ShiftedDistances` compares the track with each candidate movement k from that
+movement's own start arc ``u0[k]`` (the projection of its first point on k's mean path,
+:func:`.path.align_path`): grid point j of k against the track's position at its own arc
+``grid[j] - u0[k]``, over the grid points the track has covered. Every candidate is compared
+over the same number of grid points (the fewest any candidate has: a movement on which the
+track started nearer the grid's end has fewer), so the distances are comparable. The squared
+Mahalanobis distance over the window j0..j0+n-1 uses the window's block of the covariance
+(online error included), solved directly (a few candidates, at most a few dozen points).
+Threshold distributions (the exclusion rule) are compared at the alignment of their default
+movement. Computed from the track's path buffer whenever the classifier re-matches it (every
+grid spacing), so nothing is kept per (track, movement).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracelab.method.align.arc.path import Path
+
+__all__ = ["ShiftedDistances", "windows"]
+
+
+def windows(grid: np.ndarray, u0: np.ndarray, s_end: float) -> tuple[np.ndarray, np.ndarray]:
+    """First grid index (K,) and number of grid points (K,) of each movement's window: the
+    grid points u with u0[k] <= u <= u0[k] + s_end (0 points where u0 is not finite)."""
+    fin = np.isfinite(u0)
+    uu = np.where(fin, u0, 0.0)
+    j0 = np.searchsorted(grid, uu - 1e-9, side="left")
+    j1 = np.searchsorted(grid, uu + s_end + 1e-9, side="right")
+    return j0, np.where(fin, np.maximum(j1 - j0, 0), 0)
+
+
+class ShiftedDistances:
+    """Distances of one inside start's path to each movement from its own start arc.
+
+    ``mean`` (K, D, N), ``cov`` (K, D, N, N): the classifying dimensions of the clusters
+    (online error included); ``thr_mean`` (T, D, N), ``thr_cov`` (T, D, N, N) and ``pairs``
+    (T, 2) the threshold distributions (T may be 0); ``grid`` (N,)."""
+
+    def __init__(self, mean, cov, thr_mean, thr_cov, pairs, grid):
+        self.mean, self.cov = np.asarray(mean, dtype=np.float64), np.asarray(cov, dtype=np.float64)
+        self.T = 0 if thr_cov is None else int(np.asarray(pairs).reshape(-1, 2).shape[0])
+        self.thr_mean = None if self.T == 0 else np.asarray(thr_mean, dtype=np.float64)
+        self.thr_cov = None if self.T == 0 else np.asarray(thr_cov, dtype=np.float64)
+        self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        self.grid = np.asarray(grid, dtype=np.float64)
+
+    def _d2(self, mean, cov, rows, j0, u0, n, path):
+        """Squared distances (R, D) of the track to the Gaussians ``rows`` (R,) over n grid
+        points from ``j0`` (R,), the track read at its own arc grid - ``u0`` (R,)."""
+        jj = j0[:, None] + np.arange(n)[None, :]  # (R, n)
+        pos, _ = path.at((self.grid[jj] - u0[:, None]).ravel())
+        res = pos.reshape(rows.size, n, 2).transpose(0, 2, 1) - mean[rows[:, None], :, jj].transpose(0, 2, 1)  # (R, D, n)
+        blocks = np.stack([cov[r, :, a:a + n, a:a + n] for r, a in zip(rows.tolist(), j0.tolist())])  # (R, D, n, n)
+        sol = np.linalg.solve(blocks, res[..., None])[..., 0]
+        return np.maximum(np.sum(res * sol, axis=-1), 0.0)
+
+    def __call__(self, s: np.ndarray, pts: np.ndarray, u0: np.ndarray, cand: np.ndarray):
+        """``s`` (M,), ``pts`` (M, 2): the track's path so far (own arc from its first point);
+        ``u0`` (K,): its start arc on each movement; ``cand`` (K,) bool: the candidates.
+        Returns ``(distance (K,), thresholds (T,), d2 (K,), n)`` — the sum over dimensions of
+        the distances (inf for non-candidates), the threshold distances (inf where the
+        default is no candidate), the squared distances summed over dimensions, and the
+        number of grid points compared — or None when no candidate has a grid point."""
+        j0, cnt = windows(self.grid, u0, float(s[-1]))
+        cand = np.asarray(cand, dtype=bool) & (cnt > 0)
+        if not cand.any():
+            return None
+        n = int(cnt[cand].min())
+        path = Path(s, pts, s, s)
+        K = self.mean.shape[0]
+        dist, d2 = np.full(K, np.inf), np.full(K, np.inf)
+        rows = np.flatnonzero(cand)
+        q = self._d2(self.mean, self.cov, rows, j0[rows], u0[rows], n, path)
+        dist[rows] = np.sqrt(q).sum(axis=1)
+        d2[rows] = q.sum(axis=1)
+        thr = np.full(self.T, np.inf)
+        if self.T:
+            t = np.flatnonzero(cand[self.pairs[:, 0]])
+            if t.size:
+                d = self.pairs[t, 0]
+                thr[t] = np.sqrt(self._d2(self.thr_mean, self.thr_cov, t, j0[d], u0[d], n, path)).sum(axis=1)
+        return dist, thr, d2, n
