@@ -20,7 +20,7 @@ def _scene(seed=0, K=3, T=2):
     mean = rng.normal(size=(K, 2, N)).cumsum(axis=2)
     cov = np.stack([np.stack([_spd(rng, N) for _ in range(2)]) for _ in range(K)])
     thr_mean = rng.normal(size=(T, 2, N)).cumsum(axis=2)
-    thr_cov = np.stack([np.stack([_spd(rng, N) for _ in range(2)]) for _ in range(T)])
+    thr_cov = np.stack([np.stack([_spd(rng, N) for _ in range(2)]) for _ in range(T)]) if T else None
     pairs = np.array([[0, 1], [0, 2]])[:T]
     return mean, cov, thr_mean, thr_cov, pairs
 
@@ -45,7 +45,7 @@ def test_equals_prefix_mahalanobis_over_each_window():
     s, p = _track(rng)
     sd = ShiftedDistances(mean, cov, thr_mean, thr_cov, pairs, GRID)
     u0 = np.array([3.0, 7.0, 11.0])
-    dist, thr, d2, n = sd(s, p, u0, np.ones(3, dtype=bool))
+    dist, thr, d2, n, score = sd(s, p, u0, np.ones(3, dtype=bool))
     assert n == 10  # own arc 0..9.5 covers grid points u0 .. u0 + 9
     pos, _ = Path(s, p, s, s).at(np.arange(float(n)))
     for k, j0 in enumerate([3, 7, 11]):
@@ -54,6 +54,8 @@ def test_equals_prefix_mahalanobis_over_each_window():
             ref.push(np.array([0]), pos[i:i + 1])
         np.testing.assert_allclose(d2[k], ref.d2_total([0])[0, 0], rtol=1e-9)
         np.testing.assert_allclose(dist[k], ref.distance([0])[0, 0], rtol=1e-9)
+        logdet = sum(np.linalg.slogdet(cov[k, d, j0:j0 + n, j0:j0 + n])[1] for d in range(2))
+        np.testing.assert_allclose(score[k], d2[k] + logdet, rtol=1e-9)
     for t, (d, _) in enumerate(pairs):  # thresholds at their default's alignment
         j0 = int(u0[d])
         ref = PrefixMahalanobis(thr_mean[t:t + 1, :, j0:], np.linalg.cholesky(thr_cov[t:t + 1, :, j0:, j0:]), 1)
@@ -67,11 +69,11 @@ def test_candidates_share_the_fewest_points_and_others_are_infinite():
     s, p = _track(np.random.default_rng(2))
     sd = ShiftedDistances(mean, cov, thr_mean, thr_cov, pairs, GRID)
     # movement 2 starts 4 points before the grid's end: every candidate is compared over 4
-    dist, thr, d2, n = sd(s, p, np.array([1.0, 5.0, 20.0]), np.array([True, False, True]))
+    dist, thr, d2, n, score = sd(s, p, np.array([1.0, 5.0, 20.0]), np.array([True, False, True]))
     assert n == 4
-    assert np.isinf(dist[1]) and np.isinf(d2[1]) and np.all(np.isfinite(dist[[0, 2]]))
+    assert np.isinf(dist[1]) and np.isinf(d2[1]) and np.isinf(score[1]) and np.all(np.isfinite(dist[[0, 2]]))
     assert np.all(np.isfinite(thr))  # default 0 is a candidate
-    _, thr2, _, _ = sd(s, p, np.array([1.0, 5.0, 20.0]), np.array([False, True, True]))
+    _, thr2, _, _, _ = sd(s, p, np.array([1.0, 5.0, 20.0]), np.array([False, True, True]))
     assert np.all(np.isinf(thr2))  # its default is no candidate
     assert sd(s, p, np.array([np.inf, 30.0, 1.0]), np.array([True, True, False])) is None
 
@@ -89,3 +91,19 @@ def test_a_track_on_a_movement_from_mid_path_is_near_it_only_at_its_own_arc():
     other = sd(s, on, np.array([np.inf, 8.9, np.inf]), np.array([False, True, False]))
     assert own[2][1] < 1e-3 * other[2][1]
     assert other[2][1] > 1.0
+
+
+def test_the_score_prefers_the_tight_movement_a_wide_one_sits_near():
+    """Two movements with the same mean path, one four times as wide: a track on that path
+    (within the tight one's spread) has the smaller distance to the wide one, the higher
+    likelihood under the tight one."""
+    mean, cov, _, _, _ = _scene(4, K=1, T=0)
+    mean = np.concatenate([mean, mean])
+    cov = np.concatenate([cov, 16.0 * cov])
+    rng = np.random.default_rng(5)
+    s = np.linspace(0.0, 10.0, 101)
+    on = np.stack([np.interp(2.0 + s, GRID, mean[0, d]) for d in range(2)], axis=1) + rng.normal(scale=0.3, size=(101, 2))
+    dist, _, _, n, score = ShiftedDistances(mean, cov, None, None, np.zeros((0, 2)), GRID)(s, on, np.array([2.0, 2.0]),
+                                                                                         np.ones(2, dtype=bool))
+    assert n == 11
+    assert dist[1] < dist[0] and score[0] < score[1]

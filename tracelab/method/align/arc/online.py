@@ -46,6 +46,7 @@ from tracelab.method.model import TrafficModel
 __all__ = ["ArcClassifier", "ArcDistances", "Window"]
 
 HEAD = int(np.ceil(ALIGN_SPACINGS))  #: the path point align_path takes the initial heading from
+CANDIDATE_SPACINGS = 2.0  #: an inside start's candidates: mean paths within this RMS (grid spacings) of its best match
 
 
 class PathBuffer:
@@ -217,9 +218,15 @@ class ArcDistances:
                 thr[rows] = w.thresholds.distance(sl)
         filled = self.k[idx] - self.j0[idx]
         compared = filled.copy()  # grid points the distances run over
-        if shifted:
-            for i in [i for i, q in enumerate(idx.tolist()) if shifted.get(q) is not None]:
-                dist[i], thr[i], d2[i], compared[i] = shifted[int(idx[i])]
+        sh = [i for i, q in enumerate(idx.tolist()) if shifted and shifted.get(q) is not None]
+        own = {}  # inside starts: distances to their candidates, each aligned on its own
+        for i in sh:
+            sd, st, s2, compared[i], _ = shifted[int(idx[i])]
+            own[i] = sd
+            c = np.isfinite(sd)
+            dist[i, c], d2[i, c] = sd[c], s2[c]
+            if T:
+                thr[i] = np.where(np.isfinite(st), st, thr[i])
         ap = self.approach[idx]
         dd = np.where(ap, dist, np.inf) if not ap.all() else dist
         el = [i for i, q in enumerate(idx.tolist()) if q in eligible]
@@ -227,8 +234,12 @@ class ArcDistances:
             ok = np.array([eligible[q] for q in idx[el].tolist()], dtype=bool).reshape(len(el), -1)
             dd = dd.copy()
             dd[el] = np.where(ok, dd[el], np.inf)
+        for i in sh:  # their own candidates
+            dd[i] = own[i]
         # numpy's decide: once per step for the batch, not worth a compiled kernel's first-run compile
         dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
+        for i in sh:  # inside starts: the most probable candidate (docs/method.md §26)
+            dec[i] = int(np.argmin(shifted[int(idx[i])][4]))
         # no candidate plausible: every candidate's d2 beyond its chi-square (1 - P_UNKNOWN)
         # quantile with 2 k dof (docs/method.md §22)
         cand = np.isfinite(dd)
@@ -362,7 +373,8 @@ class ArcClassifier:
         best = float(np.min(rms))
         self.eligible[tr] = rms <= best + self.spacing if np.isfinite(best) else np.ones(rms.shape[0], dtype=bool)
         self.checked[tr] = float(s[-1])
-        self.shifted[tr] = self.shift(s, pts, u0, self.eligible[tr])
+        self.shifted[tr] = self.shift(s, pts, u0, rms <= best + CANDIDATE_SPACINGS * self.spacing if np.isfinite(best)
+                                      else self.eligible[tr])
         return u0, cost, s, pts
 
     def _align_pending(self, tr: int) -> None:

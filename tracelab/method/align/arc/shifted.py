@@ -17,9 +17,18 @@ over the same number of grid points (the fewest any candidate has: a movement on
 track started nearer the grid's end has fewer), so the distances are comparable. The squared
 Mahalanobis distance over the window j0..j0+n-1 uses the window's block of the covariance
 (online error included), solved directly (a few candidates, at most a few dozen points).
-Threshold distributions (the exclusion rule) are compared at the alignment of their default
-movement. Computed from the track's path buffer whenever the classifier re-matches it (every
-grid spacing), so nothing is kept per (track, movement).
+Threshold distributions are compared at the alignment of their default movement (they are
+reported; the decision does not use them). Computed from the track's path buffer whenever the
+classifier re-matches it (every grid spacing), so nothing is kept per (track, movement).
+
+The decision for such a track is the candidate of the highest Gaussian likelihood over the
+window, ``d2 + log det`` smallest, not the exclusion rule: the rule keeps an approach's
+straight movement until the prefix from the entry excludes it, and an inside start has
+neither an entry nor an approach. The distance alone (without the determinant) favours the
+widest movement: a U-turn, whose radius varies from vehicle to vehicle, took straight
+vehicles first seen at the centre of the junction. The candidates are the movements whose
+mean path the track's path matches within ``CANDIDATE_SPACINGS`` (2) grid spacings RMS of the
+best match (:mod:`.online`).
 """
 
 from __future__ import annotations
@@ -56,23 +65,27 @@ class ShiftedDistances:
         self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         self.grid = np.asarray(grid, dtype=np.float64)
 
-    def _d2(self, mean, cov, rows, j0, u0, n, path):
+    def _d2(self, mean, cov, rows, j0, u0, n, path, logdet: bool = False):
         """Squared distances (R, D) of the track to the Gaussians ``rows`` (R,) over n grid
-        points from ``j0`` (R,), the track read at its own arc grid - ``u0`` (R,)."""
+        points from ``j0`` (R,), the track read at its own arc grid - ``u0`` (R,) (and the
+        log determinants (R, D) of the blocks with ``logdet``)."""
         jj = j0[:, None] + np.arange(n)[None, :]  # (R, n)
         pos, _ = path.at((self.grid[jj] - u0[:, None]).ravel())
         res = pos.reshape(rows.size, n, 2).transpose(0, 2, 1) - mean[rows[:, None], :, jj].transpose(0, 2, 1)  # (R, D, n)
         blocks = np.stack([cov[r, :, a:a + n, a:a + n] for r, a in zip(rows.tolist(), j0.tolist())])  # (R, D, n, n)
         sol = np.linalg.solve(blocks, res[..., None])[..., 0]
-        return np.maximum(np.sum(res * sol, axis=-1), 0.0)
+        d2 = np.maximum(np.sum(res * sol, axis=-1), 0.0)
+        return (d2, np.linalg.slogdet(blocks)[1]) if logdet else d2
 
     def __call__(self, s: np.ndarray, pts: np.ndarray, u0: np.ndarray, cand: np.ndarray):
         """``s`` (M,), ``pts`` (M, 2): the track's path so far (own arc from its first point);
         ``u0`` (K,): its start arc on each movement; ``cand`` (K,) bool: the candidates.
-        Returns ``(distance (K,), thresholds (T,), d2 (K,), n)`` — the sum over dimensions of
-        the distances (inf for non-candidates), the threshold distances (inf where the
-        default is no candidate), the squared distances summed over dimensions, and the
-        number of grid points compared — or None when no candidate has a grid point."""
+        Returns ``(distance (K,), thresholds (T,), d2 (K,), n, score (K,))`` — the sum over
+        dimensions of the distances (inf for non-candidates), the threshold distances (inf
+        where the default is no candidate), the squared distances summed over dimensions, the
+        number of grid points compared and the decision score, minus twice the Gaussian log
+        likelihood up to a constant (``d2 + log det``, inf for non-candidates) — or None when
+        no candidate has a grid point."""
         j0, cnt = windows(self.grid, u0, float(s[-1]))
         cand = np.asarray(cand, dtype=bool) & (cnt > 0)
         if not cand.any():
@@ -82,13 +95,15 @@ class ShiftedDistances:
         K = self.mean.shape[0]
         dist, d2 = np.full(K, np.inf), np.full(K, np.inf)
         rows = np.flatnonzero(cand)
-        q = self._d2(self.mean, self.cov, rows, j0[rows], u0[rows], n, path)
+        q, ld = self._d2(self.mean, self.cov, rows, j0[rows], u0[rows], n, path, logdet=True)
         dist[rows] = np.sqrt(q).sum(axis=1)
         d2[rows] = q.sum(axis=1)
+        score = np.full(K, np.inf)
+        score[rows] = d2[rows] + ld.sum(axis=1)
         thr = np.full(self.T, np.inf)
         if self.T:
             t = np.flatnonzero(cand[self.pairs[:, 0]])
             if t.size:
                 d = self.pairs[t, 0]
                 thr[t] = np.sqrt(self._d2(self.thr_mean, self.thr_cov, t, j0[d], u0[d], n, path)).sum(axis=1)
-        return dist, thr, d2, n
+        return dist, thr, d2, n, score
