@@ -57,7 +57,7 @@ __all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UN
 RULES = ("exclusion", "nearest")
 UNDECIDED = -1  #: decision before the first grid point
 UNKNOWN = -2  #: decision when no movement is plausible (arc length: every candidate far beyond its chi-square quantile)
-P_UNKNOWN = 1e-9  #: a track less likely than this under every candidate movement is "unknown"
+P_UNKNOWN = 1e-20  #: a track less likely than this under every candidate movement is "unknown" (docs/method.md §26)
 BACKENDS = ("numba", "numpy")  #: the online classifiers' ``backend`` (None: numba when available)
 
 _loaded: dict = {}
