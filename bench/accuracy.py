@@ -1,7 +1,7 @@
 """Accuracy on the harder realistic scene (rare movements, U-turns, a second lane, fragments,
 outliers; :mod:`tracelab.synth.rare`) and optionally the VTP crossroad (issue 11).
 
-    python bench/accuracy.py [--tracks 1500] [--seed 0] [--vtp PATH [--folds 5]] [--json OUT]
+    python bench/accuracy.py [--tracks 1500] [--seed 0] [--vtp PATH [--folds 5]] [--json OUT] [--cache DIR]
 
 Simulator: trains (``along="arc"``, K automatic) on one recording (``--seed``) and tests on
 another (``--seed + 1``); clusters are mapped to movements by their training majority.
@@ -24,6 +24,14 @@ fragments) are, how many errors are of that kind, and the ceiling ``1 - (indisti
 errors) / tracks`` (every other error fixed, those left). ``--oracle``: the same test with a
 model built on the *true* movement labels (one cluster per movement: what a perfect clustering
 gives).
+
+**Error classes** (``[classes]``, docs/method.md §26): every test track falls in one of, in
+this order, indistinguishable, outlier, whole track first seen inside the gate, fragment,
+whole track seen entering, other; errors and tracks are counted per class.
+
+``--cache DIR``: the trained simulator models are kept there and reused (a change to the
+online classification needs no retraining; empty the directory after any change to
+reconstruction, clustering or modelling). VTP is always retrained.
 
 VTP (``--vtp``): 5-fold cross-validation by track as in ``scripts/vtp_labels.py`` (its labels
 and fold draw), reporting the same decided / unknown figures.

@@ -15,7 +15,10 @@ A track first seen inside the gate is aligned to the cluster mean paths once it 
 start arc on (the leading block of the trailing covariance block, factorised once per start
 index, :class:`Window`); while its path matches some cluster mean paths much better than
 others (RMS within one grid spacing of the best) only those are candidates, re-matched every
-grid spacing. A track passing by a circular gate is aligned the same way once it moves away
+grid spacing. Their decisions (docs/method.md §26, :mod:`.shifted`): each candidate movement (mean
+path within ``CANDIDATE_SPACINGS`` RMS of the best match) is compared from its own start
+arc, over as many grid points as the fewest of them, and the most likely one (``d2 + log
+det``) is named. A track passing by a circular gate is aligned the same way once it moves away
 from the centre (undecided if it matches no movement). The model describes smoothed paths,
 the classifier sees online ones: the covariance of their difference (measured in training,
 ``ArcState.online_error``) is added to every cluster and threshold covariance. Before the
