@@ -65,13 +65,13 @@ class ShiftedDistances:
         self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         self.grid = np.asarray(grid, dtype=np.float64)
 
-    def _d2(self, mean, cov, rows, j0, u0, n, path, logdet: bool = False):
-        """Squared distances (R, D) of the track to the Gaussians ``rows`` (R,) over n grid
-        points from ``j0`` (R,), the track read at its own arc grid - ``u0`` (R,) (and the
-        log determinants (R, D) of the blocks with ``logdet``)."""
+    @staticmethod
+    def _d2(mean, cov, rows, j0, pos, n, logdet: bool = False):
+        """Squared distances (R, D) of the track's positions ``pos`` (R, D, n) to the
+        Gaussians ``rows`` (R,) over n grid points from ``j0`` (R,) (and the log determinants
+        (R, D) of the blocks with ``logdet``)."""
         jj = j0[:, None] + np.arange(n)[None, :]  # (R, n)
-        pos, _ = path.at((self.grid[jj] - u0[:, None]).ravel())
-        res = pos.reshape(rows.size, n, 2).transpose(0, 2, 1) - mean[rows[:, None], :, jj].transpose(0, 2, 1)  # (R, D, n)
+        res = pos - mean[rows[:, None], :, jj].transpose(0, 2, 1)  # (R, D, n)
         blocks = np.stack([cov[r, :, a:a + n, a:a + n] for r, a in zip(rows.tolist(), j0.tolist())])  # (R, D, n, n)
         sol = np.linalg.solve(blocks, res[..., None])[..., 0]
         d2 = np.maximum(np.sum(res * sol, axis=-1), 0.0)
@@ -91,11 +91,13 @@ class ShiftedDistances:
         if not cand.any():
             return None
         n = int(cnt[cand].min())
-        path = Path(s, pts, s, s)
         K = self.mean.shape[0]
         dist, d2 = np.full(K, np.inf), np.full(K, np.inf)
         rows = np.flatnonzero(cand)
-        q, ld = self._d2(self.mean, self.cov, rows, j0[rows], u0[rows], n, path, logdet=True)
+        # the track read at its own arc grid - u0 on each candidate's window (R, D, n)
+        u = self.grid[j0[rows][:, None] + np.arange(n)[None, :]] - u0[rows][:, None]
+        pos = Path(s, pts, s, s).at(u.ravel())[0].reshape(rows.size, n, 2).transpose(0, 2, 1)
+        q, ld = self._d2(self.mean, self.cov, rows, j0[rows], pos, n, logdet=True)
         dist[rows] = np.sqrt(q).sum(axis=1)
         d2[rows] = q.sum(axis=1)
         score = np.full(K, np.inf)
@@ -105,5 +107,6 @@ class ShiftedDistances:
             t = np.flatnonzero(cand[self.pairs[:, 0]])
             if t.size:
                 d = self.pairs[t, 0]
-                thr[t] = np.sqrt(self._d2(self.thr_mean, self.thr_cov, t, j0[d], u0[d], n, path)).sum(axis=1)
+                at = np.searchsorted(rows, d)  # the default's row: the track read at its alignment
+                thr[t] = np.sqrt(self._d2(self.thr_mean, self.thr_cov, t, j0[d], pos[at], n)).sum(axis=1)
         return dist, thr, d2, n, score
