@@ -2,7 +2,8 @@
 simulated fleet, in the same run.
 
     python bench/scale.py [--sizes 10000,100000,1000000] [--per-file 1000] [--out DIR] [--json OUT]
-                          [--single-max 100000] [--no-changed] [--fleet DIR]
+                          [--single-max 100000] [--no-changed] [--fleet DIR] [--no-predictions]
+                          [--baseline-code DIR] [--warm-from PATTERN] [--only-client]
 
 For each size, ``size / per_file`` MCAP files of ``per_file`` simulated vehicles each (4
 approaches, seeds 0..; with their label sidecars) are written once (or taken from ``--fleet``),
@@ -18,6 +19,19 @@ other process of its tree (the LocalCluster's worker processes, their nannies), 
 /proc every 0.2 s while it runs. Printed: the times, the speed-ups ``single / workers`` and
 ``single on 1 thread / workers``, the rerun time as a share of the cold ``--workers 2`` time
 (the baselines measured in the same run), the peak RSS of the client and of each worker.
+
+The client's memory per track (what bounds the size of a run: issue 12 asks for a million
+tracks in less than 1 GB): ``--baseline-code DIR`` also runs ``--workers N`` with the code of
+another tree (e.g. a checkout of the previous commit) on the same logs, before this tree's, and
+prints both client peaks and, over two or more sizes, the growth per track of each.
+``--warm-from PATTERN`` (``{n}`` replaced by the size, e.g. ``/tmp/x/sessions-{n}/dist``):
+those ``--workers`` runs start from copies of that finished session with its whole-run
+stages invalidated, so that the partitions of ingest, preprocessing and reconstruction are
+reused (the client still gathers every partition's summary, as in a cold run) and
+clustering, the model, classification and evaluation are recomputed: the client's work
+without the workers' hours. ``--only-client``: only those runs (no single-process, no
+reruns). ``--no-predictions``: every run without the ``predict`` stage (which runs in the
+client process, on every test track, even in a distributed run).
 """
 
 from __future__ import annotations
@@ -26,6 +40,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -86,11 +101,16 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
-def measured_run(args: list[str], threads: int | None = None) -> dict:
+#: extra arguments of every run (``--no-predictions``)
+RUN_ARGS: list[str] = []
+
+
+def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT) -> dict:
     """``python -m tracelab run ARGS`` timed, with the peak RSS of the client and of every
     descendant process; ``threads``: ``TRACELAB_THREADS`` of the run (default: the GP
-    kernels' own choice, one thread per CPU)."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    kernels' own choice, one thread per CPU); ``code``: the tree whose tracelab runs."""
+    env = dict(os.environ, PYTHONPATH=str(code), OMP_NUM_THREADS="1")
+    args = [*args, *RUN_ARGS]
     if threads is not None:
         env["TRACELAB_THREADS"] = str(threads)
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -134,8 +154,35 @@ def measured_run(args: list[str], threads: int | None = None) -> dict:
             "cached": [k for k, v in summary["stages"].items() if v["cached"]]}
 
 
+def warm_copy(src: Path, dst: Path) -> Path:
+    """A copy of the finished session ``src`` whose whole-run stages will run again (its
+    per-partition records and files kept: reused by a run with the same inputs)."""
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    m["stages"].pop("evaluate", None)  # a distributed run is cached only when every stage is
+    (dst / "manifest.json").write_text(json.dumps(m, indent=1))
+    return dst
+
+
+def client_runs(logs: list[Path], sess: Path, workers: int, baseline: Path | None, warm: Path | None,
+                mine: bool = True) -> dict:
+    """The ``--workers`` run with ``baseline``'s code then (``mine``) with this tree's, cold
+    (fresh sessions) or from copies of the finished session ``warm``."""
+    out = {}
+    for name, code in (("baseline", baseline), ("workers", ROOT if mine else None)):
+        if code is None:
+            continue
+        s = warm_copy(warm, sess / f"warm-{name}") if warm is not None else sess / f"cold-{name}"
+        out[name] = measured_run([*logs, "--session", s, "--workers", workers, *(() if warm else ("--force",))], code=code)
+        out[name]["code"] = str(code)
+    return out
+
+
 def bench_size(n: int, per_file: int, root: Path, workers: int, single: bool = True, changed: bool = True,
-               fleet: Path | None = None) -> dict:
+               fleet: Path | None = None, baseline: Path | None = None, warm: Path | None = None,
+               only_client: bool = False) -> dict:
     n_files = max(1, n // per_file)
     t0 = time.perf_counter()
     if fleet is not None:
@@ -148,6 +195,14 @@ def bench_size(n: int, per_file: int, root: Path, workers: int, single: bool = T
     gen = time.perf_counter() - t0
     sess = root / f"sessions-{n}"
     out = {"tracks": n, "files": n_files, "generate_s": gen}
+    only_client = only_client or warm is not None
+    if baseline is not None or only_client:
+        # the baseline's run first; this tree's here too when only the client runs are wanted
+        # (else it is the --workers run below)
+        out.update(client_runs(logs, sess, workers, baseline, warm, mine=only_client))
+        out["warm"] = warm is not None
+        if only_client:
+            return out
     if single:
         # the single-process run as it is (its GP kernels use a thread per CPU), and on one
         # thread (what one worker process does): the two baselines of the speed-up
@@ -175,14 +230,22 @@ def _stages(r: dict) -> str:
 
 
 def report(r: dict, workers: int) -> None:
-    d, t = r["workers"], r["touched_rerun"]
+    d, t = r["workers"], r.get("touched_rerun")
     print(f"{r['tracks']} tracks in {r['files']} files (generated in {r['generate_s']:.0f} s)")
+    if "baseline" in r:
+        b = r["baseline"]
+        print(f"  baseline code, --workers {workers}{' (warm partitions)' if r.get('warm') else ''}: {b['wall_s']:.1f} s  "
+              f"client peak RSS {b['client_rss_mb']:.0f} MB  workers {', '.join(f'{w:.0f}' for w in b['worker_rss_mb'])} MB  "
+              f"({b['code']})")
     for name, label in (("single", "single-process"), ("single_1thread", "single, 1 thread")):
         if name in r:
             s = r[name]
             print(f"  {label:17s}{s['wall_s']:8.1f} s  cpu {s['cpu_s']:7.1f} s  client peak RSS {s['client_rss_mb']:7.0f} MB  [s: {_stages(s)}]")
     print(f"  --workers {workers}       {d['wall_s']:8.1f} s  cpu {d['cpu_s']:7.1f} s  client peak RSS {d['client_rss_mb']:7.0f} MB  "
           f"workers {', '.join(f'{w:.0f}' for w in d['worker_rss_mb'])} MB  [s: {_stages(d)}]")
+    if t is None:
+        print(f"  (client runs only{', warm partitions' if r.get('warm') else ''}) accuracy {d['accuracy']}", flush=True)
+        return
     if "single" in r:
         print(f"  speed-up single / workers: {r['single']['wall_s'] / d['wall_s']:.2f}x (target >= 1.7 at 100k); "
               f"single on 1 thread / workers: {r['single_1thread']['wall_s'] / d['wall_s']:.2f}x")
@@ -208,21 +271,47 @@ def main(argv=None) -> int:
     ap.add_argument("--no-changed", action="store_true", help="skip the rerun after changing one file's content")
     ap.add_argument("--fleet", default=None, help="take the first N/per-file logs of this folder of logNNNN.mcap "
                                                   "(written by an earlier run) instead of writing them")
+    ap.add_argument("--no-predictions", action="store_true", help="run every tracelab run with --no-predictions")
+    ap.add_argument("--baseline-code", default=None, metavar="DIR",
+                    help="also run --workers N with the tracelab of this tree (same logs), before this tree's")
+    ap.add_argument("--warm-from", default=None, metavar="PATTERN",
+                    help="the --workers runs start from copies of this finished session ({n}: the size), its "
+                         "partitions reused, clustering, model, classification and evaluation recomputed")
+    ap.add_argument("--only-client", action="store_true", help="only the --workers runs (and the baseline's)")
     a = ap.parse_args(argv)
+    if a.no_predictions:
+        RUN_ARGS.append("--no-predictions")
     sizes = [int(s) for s in a.sizes.split(",") if s.strip()]
     with tempfile.TemporaryDirectory(prefix="tracelab-scale-") as tmp:
         root = Path(a.out) if a.out else Path(tmp)
         rows = []
         for n in sizes:
             r = bench_size(n, a.per_file, root, a.workers, single=n <= a.single_max, changed=not a.no_changed,
-                           fleet=Path(a.fleet) if a.fleet else None)
+                           fleet=Path(a.fleet) if a.fleet else None,
+                           baseline=Path(a.baseline_code) if a.baseline_code else None,
+                           warm=Path(a.warm_from.format(n=n)) if a.warm_from else None, only_client=a.only_client)
             rows.append(r)
             report(r, a.workers)
             if a.json:  # after each size: a long run leaves the figures of the sizes it finished
                 Path(a.json).write_text(json.dumps(rows, indent=1))
         if a.json:
             Path(a.json).write_text(json.dumps(rows, indent=1))
+        growth(rows)
     return 0
+
+
+def growth(rows: list[dict]) -> None:
+    """The client's peak RSS growth per track between the smallest and the largest size, of
+    each code measured, and what it extrapolates to at a million tracks."""
+    if len(rows) < 2:
+        return
+    a, z = rows[0], rows[-1]
+    for name in ("baseline", "workers"):
+        if name in a and name in z:
+            per = (z[name]["client_rss_mb"] - a[name]["client_rss_mb"]) * 2**20 / (z["tracks"] - a["tracks"])
+            at_1m = a[name]["client_rss_mb"] + per * (10**6 - a["tracks"]) / 2**20
+            print(f"client growth ({name}): {per:.0f} B per track from {a['tracks']} to {z['tracks']} tracks; "
+                  f"extrapolated to 1 M tracks: {at_1m:.0f} MB (target < 1024)", flush=True)
 
 
 if __name__ == "__main__":

@@ -91,14 +91,23 @@ def _kmeans_pp(X, k, x_sq, rs):
     return centers
 
 
+#: points per block of :func:`_assign`'s distance matrix (its memory is bounded, not
+#: ``n x R x K`` floats; a row's distances do not depend on the block it is in)
+ASSIGN_ROWS = 1 << 14
+
+
 def _assign(X, centers):
     """Nearest centre of every point for each of the centre sets ``centers (R, K, F)``:
     ``(R, n)`` labels."""
     R, k, F = centers.shape
     c = centers.reshape(R * k, F)
-    d = -2.0 * (X @ c.T)
-    d += np.einsum("ij,ij->i", c, c)[None, :]
-    return np.argmin(d.reshape(X.shape[0], R, k), axis=2).T
+    cc = np.einsum("ij,ij->i", c, c)[None, :]
+    out = np.empty((R, X.shape[0]), dtype=np.intp)
+    for a in range(0, X.shape[0], ASSIGN_ROWS):
+        d = -2.0 * (X[a : a + ASSIGN_ROWS] @ c.T)
+        d += cc
+        out[:, a : a + ASSIGN_ROWS] = np.argmin(d.reshape(d.shape[0], R, k), axis=2).T
+    return out
 
 
 def _update(X, labels, old, k):
@@ -106,10 +115,14 @@ def _update(X, labels, old, k):
     empty cluster takes the point farthest from its centre, as scikit-learn does."""
     R, n = labels.shape
     F = X.shape[1]
-    # one pass: bin (run, label, f) gets X[i, f], members added in sample order as sklearn does
-    bins = (((np.arange(R)[:, None] * k + labels)[:, :, None]) * F + np.arange(F)).ravel()
-    sums = np.bincount(bins, weights=np.broadcast_to(X, (R, n, F)).ravel(), minlength=R * k * F).reshape(R, k, F)
-    weight = np.bincount((np.arange(R)[:, None] * k + labels).ravel(), minlength=R * k).astype(np.float64).reshape(R, k)
+    # bin (run, label, f) gets X[i, f], members added in sample order as sklearn does (one
+    # bincount per run and feature: no R x n x F index array)
+    sums = np.empty((R, k, F))
+    weight = np.empty((R, k))
+    for r in range(R):
+        weight[r] = np.bincount(labels[r], minlength=k)
+        for f in range(F):
+            sums[r, :, f] = np.bincount(labels[r], weights=X[:, f], minlength=k)
     for r in np.flatnonzero((weight == 0).any(axis=1)):
         _relocate(X, labels[r], old[r], sums[r], weight[r])
     for r in range(R):
@@ -286,7 +299,7 @@ def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouett
             if np.bincount(fit[0], minlength=kk).min() < min_size:
                 continue  # a cluster too small to model (its covariance needs >= 2 tracks)
             scores[kk] = _silhouette(X, fit[0], silhouette_sample, rng, dist)
-            fits[kk] = fit
+            fits[kk] = (fit[0].astype(np.min_scalar_type(kk)), fit[1])  # labels kept compact: a byte a track
         if not fits:
             raise UsageError(f"no K in {lo}..{hi} gives clusters of at least {min_size} tracks each; pass K or more data")
         # parsimony: the smallest K whose silhouette is within `silhouette_tol` of the best
@@ -294,7 +307,8 @@ def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouett
         # cluster, e.g. fast and slow vehicles of one movement, can gain a few thousandths)
         top = max(scores.values())
         k = min(kk for kk, v in scores.items() if v >= top - silhouette_tol)
-        labels, centers, _ = fits[k]
+        labels, centers = fits[k][0].astype(np.int64), fits[k][1]
+        del fits
         # a distinct small movement (or lane) merged into a neighbour by k-means or by the
         # parsimony rule is split off again (docs/method.md §24)
         labels = split_distinct(X, labels, hi) if split else labels

@@ -36,6 +36,7 @@ from tracelab.method.model import PRIOR_TRACKS, model_from_moments
 from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge
 from tracelab.pipeline import chain
 from tracelab.pipeline.distributed import tasks
+from tracelab.pipeline.distributed.gathered import Batches, key_order, labels_digest
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
 from tracelab.pipeline.report import cluster_map, evaluate_session
@@ -192,10 +193,12 @@ class Driver:
             ok.append(r)
         if not ok:
             raise InputError(f"no input could be read ({len(self.failed)} failed; first: {self.failed[0]})")
-        self.parts = ok
         self.index_tracks(ok)
         self.write_ingest(ok, parts, t0)
         self.order(ok)
+        for r in ok:  # the per-track arrays are in index_tracks's and order's arrays now
+            for f in ("source", "track_id", "split", "movement", "labels"):
+                r.pop(f, None)
         rep_tot = {}
         for r in ok:
             role = r["side"]["input"]["role"]
@@ -251,7 +254,7 @@ class Driver:
             counts["failed_inputs"] = len(self.failed)
         if self.labelled:
             ls, li, lm = (np.concatenate([r["labels"][c] for r in ok]) for c in range(3))
-            o = _key_order(ls, li)
+            o = key_order(ls, li)
             arts.append(write_table(self.sess.file("labels.parquet"), labels_to_table(ls[o], li[o], lm[o]),
                                     "labels").to_dict())
             counts["labelled_tracks"] = int(o.size)
@@ -261,9 +264,9 @@ class Driver:
             ts, ti, tm = (np.concatenate([r["labels"][c] for r in train]) for c in range(3))
         else:
             ts = ti = tm = np.zeros(0, dtype=object)
-        o = _key_order(ts, ti)
-        extra = {"train_labels_digest": digest("\x1e".join(f"{a}\x1f{b}\x1f{m}" for a, b, m in
-                                                             zip(ts[o].tolist(), ti[o].tolist(), tm[o].tolist())))}
+        o = key_order(ts, ti)
+        extra = {"train_labels_digest": labels_digest(ts[o], ti[o], tm[o])}
+        del ts, ti, tm, o
         self.commit("ingest", arts, counts, t0, extra)
         for w in ingest_warnings({"inputs": summaries}):
             self.con.warn(f"ingest: {w}")
@@ -275,30 +278,22 @@ class Driver:
             rr = [r for r in ok if r["side"]["input"]["role"] == role]
             if not rr:
                 continue
-            key = np.concatenate([np.char.add(np.char.add(r["source"].astype(str), "\x1f"), r["track_id"].astype(str))
-                                  for r in rr])
+            src = np.concatenate([r["source"] for r in rr])
+            tid = np.concatenate([r["track_id"] for r in rr])
             loc = np.concatenate([np.stack([np.full(len(r["source"]), r["index"]), np.arange(len(r["source"]))], axis=1)
                                   for r in rr]).astype(np.int64)
             sp = np.concatenate([r["split"] for r in rr])
-            o = np.argsort(key, kind="stable")
-            key = key[o]
-            dup = key[1:] == key[:-1]
-            if dup.any():
-                s_, i_ = key[1:][dup][0].split("\x1f", 1)
-                raise UsageError(f"track '{i_}' of source '{s_}' occurs in more than one input; a distributed run "
-                                 "needs each track in one file (rename the sources or run without --workers)")
+            o, same = key_order(src, tid, dups=True)
+            if same.any():
+                j = o[1:][same][0]
+                raise UsageError(f"track '{tid[j]}' of source '{src[j]}' occurs in more than one input; a distributed "
+                                 "run needs each track in one file (rename the sources or run without --workers)")
             rows.append(loc[o])
             split.append(sp[o])
-            del key
+            del src, tid, loc, sp
         self.rows = np.concatenate(rows)
         self.split = np.concatenate(split)
 
-
-def _key_order(source: np.ndarray, track_id: np.ndarray) -> np.ndarray:
-    """The order of (source, track id) pairs sorted as tuples."""
-    if source.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    return np.argsort(np.char.add(np.char.add(source.astype(str), "\x1f"), track_id.astype(str)), kind="stable")
 
 
 #: partitions read by one task gathering the gate's sample
@@ -347,27 +342,31 @@ def reconstruct(d: Driver) -> None:
         hit = hits[b] = d.cached("reconstruct", b, key)
         reused += hit is not None
         calls.append((tasks.batch_summary, (d.dir, b, rows)) if hit else (tasks.reconstruct_batch, (d.dir, b, rows, frozen, key)))
-    res = d.map("reconstruct", calls)
-    for r in res:
+    res = Batches()
+    parts: list[dict] = []
+    idxs = list(chain.batches(len(d.rows), d.chunk))
+
+    def take(b, r):
         if "error" in r:
             raise UsageError(r["error"])
-    parts = [{"index": b, "key": keys[b], "artifacts": r.get("artifacts") or hits[b]} for b, r in enumerate(res)]
+        parts.append({"index": b, "key": keys[b], "artifacts": r.get("artifacts") or hits[b]})
+        res.add(r, d.rows[idxs[b]])
+
+    d.fold("reconstruct", calls, take)
+    res.close()
     d.batches = res
-    cat = lambda f: np.concatenate([r[f] for r in res])  # noqa: E731
-    d.tsplit = cat("split")
-    # the rows of the reconstructed tracks, in the order of the trajectories
-    d.trows = np.concatenate([d.rows[idx][r["pos"]] for idx, r in zip(chain.batches(len(d.rows), d.chunk), res)])
+    d.tsplit, d.trows = res.split, res.rows
     if not np.any(d.tsplit == "train"):
         raise UsageError("no training track could be reconstructed")
-    g = res[0]["grid"]
-    n = int(sum(r["n"] for r in res))
+    g = res.grid
+    n = res.n
     counts = {"tracks": n, "grid_points": int(g.n), "along": g.along, "partitions": len(calls), "partitions_reused": reused}
     if n != len(d.rows):
         counts["not_reconstructed"] = len(d.rows) - n
-    for r in res:
-        for k, v in r["counts"].items():
+    for c in res.counts:
+        for k, v in c.items():
             counts[k] = counts.get(k, 0) + v if isinstance(v, int) else v
-    dropped = [d for r in res for d in r["dropped"]]
+    dropped = res.dropped
     for s_, i_, why in dropped[:20]:
         d.con.warn(f"track '{i_}' of '{s_}' not reconstructed: {why}")
     if dropped:
@@ -378,8 +377,7 @@ def reconstruct(d: Driver) -> None:
 
 def cluster(d: Driver) -> None:
     t0 = time.perf_counter()
-    res = d.batches
-    feats = np.concatenate([r["features"] for r in res])
+    feats = d.batches.features
     if feats.shape[0] < 2:
         raise UsageError(f"need at least 2 reconstructed tracks to cluster, got {feats.shape[0]}")
     cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed)
@@ -395,11 +393,13 @@ def cluster(d: Driver) -> None:
 def model(d: Driver) -> None:
     t0 = time.perf_counter()
     res, cl, p = d.batches, d.clusters, d.p
-    ntr = [int(len(r["features"])) for r in res]
-    bounds = np.concatenate([[0], np.cumsum(ntr)])
+    nb = len(res.ntr)
+    bounds = np.concatenate([[0], np.cumsum(res.ntr)]).astype(np.int64)
     calls = []
     for a, z in blocks(int(bounds[-1])):
-        pieces = [(b, max(a, bounds[b]) - bounds[b], min(z, bounds[b + 1]) - bounds[b]) for b in range(len(res))
+        lo_b = int(np.searchsorted(bounds, a, side="right")) - 1
+        hi_b = int(np.searchsorted(bounds, z, side="left"))
+        pieces = [(b, max(a, bounds[b]) - bounds[b], min(z, bounds[b + 1]) - bounds[b]) for b in range(max(lo_b, 0), min(hi_b, nb))
                   if bounds[b] < z and bounds[b + 1] > a]
         calls.append((tasks.block_moments, (d.dir, pieces, cl.labels[a:z], cl.k)))
     # folded in block order as the blocks come in (the left fold of merge_all, without
@@ -416,16 +416,16 @@ def model(d: Driver) -> None:
     if np.any(m.count < 2):
         bad = np.flatnonzero(m.count < 2).tolist()
         raise ModelError(f"clusters {bad} have fewer than 2 tracks: use fewer clusters or more data")
-    g, dims = res[0]["grid"], res[0]["dims"]
-    theta, sigma2 = online_hyper(np.concatenate([r["theta"] for r in res]), np.concatenate([r["sigma2"] for r in res]))
-    p0 = online_prior(np.concatenate([r["head"] for r in res]), g.values, theta, sigma2)
+    g, dims = res.grid, res.dims
+    theta, sigma2 = online_hyper(res.theta, res.sigma2)
+    p0 = online_prior(res.head, g.values, theta, sigma2)
     extra = online_error_of(d, bounds, theta, sigma2, p0) if align.get(g).model_needs_tracks else None
     noise = None
     if extra is None:
         # the median posterior variance, exact, without gathering the variances: bracketed from
         # each batch's order statistics, then only the values inside the bracket are gathered
-        lo, hi = median_bracket([r["var"] for r in res])
-        br = d.map("model regulariser", [(tasks.var_bracket, (d.dir, b, lo, hi)) for b in range(len(res))])
+        lo, hi = median_bracket(res.var)
+        br = d.map("model regulariser", [(tasks.var_bracket, (d.dir, b, lo, hi)) for b in range(nb)])
         for r in br:
             if "error" in r:
                 raise UsageError(r["error"])
@@ -437,10 +437,10 @@ def model(d: Driver) -> None:
     D, N = len(dims), g.n
     holder = Trajectories(g, dims, np.zeros((0, D, N)), np.zeros((0, D, N)), np.zeros((0, N), dtype=bool),
                           np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=object),
-                          np.zeros(0, dtype=object), dict(res[0]["extra"]))
-    keys = res[0]["attach"].keys()
-    align.get(g).attach(model, holder, cl.labels, {k: np.concatenate([r["attach"][k] for r in res]) for k in keys})
+                          np.zeros(0, dtype=object), dict(res.extra))
+    align.get(g).attach(model, holder, cl.labels, dict(res.attach))
     art = write_model(model, d.sess.file("model.npz")).to_dict()
+    d.batches = None  # the reconstructed batches' summaries end with the model (classification reads the model)
     d.commit("model", [art], {"k": int(model.k), "thresholds": int(model.thr_pairs.shape[0])}, t0)
 
 

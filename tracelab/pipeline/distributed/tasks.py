@@ -307,6 +307,14 @@ def batch_summary(sess_dir, b: int, rows: np.ndarray) -> dict:
     return _errors(go)
 
 
+#: order statistics per batch and grid point of the posterior variances that the client keeps
+#: until the model (:func:`tracelab.method.modelstats.median_bracket`): fewer than its default
+#: (256) keeps the client's memory per training track small (64: 3 x 60 grid values x 65 floats
+#: per 2000-track batch, about 60 bytes a track); the median stays exact, its bracket is wider
+#: (more values inside it gathered by :func:`var_bracket`, a few MB at a million tracks)
+VAR_SAMPLES = 64
+
+
 def _summary(traj, tsplit, pos) -> dict:
     """Per track: its position among the batch's rows (``pos``: the client knows their keys)
     and split; per training track: the clustering features, the fitted
@@ -319,7 +327,7 @@ def _summary(traj, tsplit, pos) -> dict:
     return {
         "pos": pos, "split": _interned(np.asarray(tsplit, dtype=object)), "n": len(traj),
         "features": endpoint_features(traj.values[tr], traj.dims), "theta": traj.theta[tr], "sigma2": traj.sigma2[tr],
-        "head": traj.values[tr][:, :2, :2], "var": (int(tr.size),) + modelstats.order_stats(traj.var[tr]),
+        "head": traj.values[tr][:, :2, :2], "var": (int(tr.size),) + modelstats.order_stats(traj.var[tr], VAR_SAMPLES),
         "grid": traj.grid, "dims": traj.dims, "attach": {k: v[tr] for k, v in al.attach_inputs(traj).items()},
         "counts": al.reconstruct_counts(traj), "dropped": al.dropped(traj),
         "extra": {k: v for k, v in traj.extra.items() if not (isinstance(v, np.ndarray) and v.shape[:1] == (len(traj),))},
