@@ -35,7 +35,7 @@ from tracelab.method.cluster import cluster as kmeans
 from tracelab.method.model import PRIOR_TRACKS, model_from_moments
 from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge
 from tracelab.pipeline import chain
-from tracelab.pipeline.distributed import tasks
+from tracelab.pipeline.distributed import engine, tasks
 from tracelab.pipeline.distributed.gathered import Batches, key_order, labels_digest
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
@@ -500,8 +500,10 @@ def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bo
         con.debug("distributed run: every stage cached")
         return d.ran
     d.prepare()
+    engine.release_memory()
     for stage in (reconstruct, cluster, model, classify, evaluate):
         stage(d)
+        engine.release_memory()
     return d.ran
 
 
