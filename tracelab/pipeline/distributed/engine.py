@@ -32,18 +32,27 @@ def _libc():
         return None
 
 
-def release_memory(tune: bool = False) -> None:
-    """Give the freed heap back to the system (glibc ``malloc_trim``); ``tune``: also fix
-    glibc's thresholds low for the rest of the process (as Dask does for its workers), so
-    that the client of a distributed run, which gathers and frees summaries partition after
-    partition, does not keep their high-water mark (measured on a 30,000-track run: 0.8 KB
-    a track of client peak instead of 1.25)."""
+#: the thresholds after a distributed run (:func:`release_memory` ``tune=False``): the largest
+#: that glibc's own dynamic thresholds reach (which setting them once switches off)
+MALLOC_AFTER = {"mmap": 32 << 20, "trim": 64 << 20}
+
+
+def release_memory(tune: bool | None = None) -> None:
+    """Give the freed heap back to the system (glibc ``malloc_trim``). ``tune=True``: fix
+    glibc's thresholds low (as Dask does for its workers), so that the client of a
+    distributed run, which gathers and frees summaries partition after partition, does not
+    keep their high-water mark (measured on warm 10,000 / 30,000-track runs: the client's peak
+    grew 0.7 KB a track instead of 1.25); it costs the client's own numeric work about twice
+    its CPU time (every large array freshly mapped: k-means of 200,000 points 14 s instead of
+    7), which is why ``tune=False`` sets them back high when the distributed stages end (the
+    ``predict`` stage then runs in this process)."""
     libc = _libc()
     if libc is None:
         return
-    if tune:
-        libc.mallopt(_M_MMAP, MALLOC_THRESHOLD)
-        libc.mallopt(_M_TRIM, MALLOC_THRESHOLD)
+    if tune is not None:
+        mmap_, trim = (MALLOC_THRESHOLD, MALLOC_THRESHOLD) if tune else (MALLOC_AFTER["mmap"], MALLOC_AFTER["trim"])
+        libc.mallopt(_M_MMAP, mmap_)
+        libc.mallopt(_M_TRIM, trim)
     libc.malloc_trim(0)
 
 
@@ -77,6 +86,13 @@ def engine(workers=None, scheduler=None, client=None, console=None):
     if len(given) > 1:
         raise UsageError(f"give one of --workers, --scheduler or client=, not {' and '.join(given)}")
     release_memory(tune=True)
+    try:
+        yield from _engine(workers, scheduler, client, console)
+    finally:
+        release_memory(tune=False)
+
+
+def _engine(workers, scheduler, client, console):
     if client is not None:
         yield Lazy(lambda: (client, None))
         return
