@@ -93,7 +93,7 @@ class Driver:
 
     def all_cached(self) -> bool:
         """Whether every stage was finished with this run's key and its files are intact."""
-        if self.force or not all(self.sess.check(s, self.stage_key(s)) for s in STAGES):
+        if self.force or not all(self.intact(s, self.stage_key(s)) for s in STAGES):
             return False
         for s in STAGES:
             rec = self.sess.stage(s)
@@ -103,6 +103,25 @@ class Driver:
             self.con.warn(f"input skipped: {f}")
         for w in ingest_warnings(ing):
             self.con.warn(f"ingest: {w}")
+        return True
+
+    def intact(self, stage: str, key: str) -> bool:
+        """:meth:`tracelab.session.directory.Session.check`, one artifact in memory at a time
+        (``check`` holds the bytes of all of a stage's artifacts together: every trajectory
+        part of a large run, 0.45 GB of client memory at 150,000 tracks)."""
+        rec = self.sess.stage(stage)
+        if not rec or rec.get("key") != key:
+            return False
+        for a in rec.get("artifacts", []):
+            art = Artifact.from_dict(a)
+            p = self.sess.path / art.name
+            try:
+                if p.stat().st_size != art.size:
+                    return False
+            except OSError:
+                return False
+            if read_verified(p, art.blake2b) is None:
+                return False
         return True
 
     # ------------------------------------------------------------------ tasks
