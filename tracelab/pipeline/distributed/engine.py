@@ -7,15 +7,53 @@ imports it."""
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
 import os
 
 from tracelab.errors import UsageError
 
-__all__ = ["CONNECT_TIMEOUT_S", "wanted", "engine", "Lazy", "connect", "local_cluster"]
+__all__ = ["CONNECT_TIMEOUT_S", "wanted", "engine", "Lazy", "connect", "local_cluster", "release_memory"]
 
 #: seconds to wait for a scheduler address to answer
 CONNECT_TIMEOUT_S = 4.0
+
+
+#: glibc's mallopt parameters (malloc.h): M_TRIM_THRESHOLD, M_MMAP_THRESHOLD
+_M_TRIM, _M_MMAP = -1, -3
+#: bytes: blocks this large are mapped (and unmapped when freed), free heap beyond this is trimmed
+MALLOC_THRESHOLD = 1 << 16
+
+
+def _libc():
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: nothing to tune
+        return None
+
+
+#: the thresholds after a distributed run (:func:`release_memory` ``tune=False``): the largest
+#: that glibc's own dynamic thresholds reach (which setting them once switches off)
+MALLOC_AFTER = {"mmap": 32 << 20, "trim": 64 << 20}
+
+
+def release_memory(tune: bool | None = None) -> None:
+    """Give the freed heap back to the system (glibc ``malloc_trim``). ``tune=True``: fix
+    glibc's thresholds low (as Dask does for its workers), so that the client of a
+    distributed run, which gathers and frees summaries partition after partition, does not
+    keep their high-water mark (measured on warm 10,000 / 30,000-track runs: the client's peak
+    grew 0.7 KB a track instead of 1.25); it costs the client's own numeric work about twice
+    its CPU time (every large array freshly mapped: k-means of 200,000 points 14 s instead of
+    7), which is why ``tune=False`` sets them back high when the distributed stages end (the
+    ``predict`` stage then runs in this process)."""
+    libc = _libc()
+    if libc is None:
+        return
+    if tune is not None:
+        mmap_, trim = (MALLOC_THRESHOLD, MALLOC_THRESHOLD) if tune else (MALLOC_AFTER["mmap"], MALLOC_AFTER["trim"])
+        libc.mallopt(_M_MMAP, mmap_)
+        libc.mallopt(_M_TRIM, trim)
+    libc.malloc_trim(0)
 
 
 def wanted(workers=None, scheduler=None, client=None) -> bool:
@@ -47,6 +85,14 @@ def engine(workers=None, scheduler=None, client=None, console=None):
     given = [n for n, v in (("workers", workers), ("scheduler", scheduler), ("client", client)) if v is not None]
     if len(given) > 1:
         raise UsageError(f"give one of --workers, --scheduler or client=, not {' and '.join(given)}")
+    release_memory(tune=True)
+    try:
+        yield from _engine(workers, scheduler, client, console)
+    finally:
+        release_memory(tune=False)
+
+
+def _engine(workers, scheduler, client, console):
     if client is not None:
         yield Lazy(lambda: (client, None))
         return
