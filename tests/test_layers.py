@@ -99,10 +99,11 @@ LAZY_ALLOWED = (
     "tracelab.method.align.online_kernels",
     "tracelab.method.gp.gp_aot",
     "tracelab.method.align.online_aot",
+    "tracelab.method.predict.predict_aot",
 )
 # compiled extension modules inside the package (built at install, no .py source, importing
 # nothing of tracelab): leaves of the import graph, like external libraries
-EXTENSIONS = ("tracelab.method.gp.gp_aot", "tracelab.method.align.online_aot")
+EXTENSIONS = ("tracelab.method.gp.gp_aot", "tracelab.method.align.online_aot", "tracelab.method.predict.predict_aot")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -313,4 +313,4 @@ def regime_components(mean, cov, values, labels, ti: int, min_members: int = 8, 
             out_k.append(c)
             out_n.append(int(sel.sum()))
             out_s.append(bool(flag))
-    return np.stack(out_m), np.stack(out_c), np.asarray(out_k), np.asarray(out_n, dtype=np.float64), np.asarray(out_s)
+    return np.stack(out_m), np.stack(out_c), np.asarray(out_k, dtype=np.int64), np.asarray(out_n, dtype=np.float64), np.asarray(out_s)

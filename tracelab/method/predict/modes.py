@@ -11,7 +11,7 @@ import numpy as np
 from tracelab.method.predict import horizon as hz
 from tracelab.method.predict import kernels
 
-__all__ = ["Prediction", "pace_loglik", "predict_modes"]
+__all__ = ["Prediction", "compiled_modes", "pace_loglik", "predict_modes"]
 
 
 @dataclass
@@ -31,10 +31,20 @@ class Prediction:
     decision: np.ndarray  # (m,) the classifier's decision
 
 
+def compiled_modes(P) -> bool:
+    """Whether :func:`predict_modes` takes the fused kernel (``kernels.modes_arc``): along arc,
+    conditioned, with the compiled per-pair kernels it stands in for (turning those off,
+    as the tests do, takes the numpy path)."""
+    return bool(P.arc and P.condition and kernels.modes_arc is not None and kernels.arc_moving is not None
+                and kernels.arc_standing is not None)
+
+
 def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
     m, M, H = idx.size, P.M, P.tau.size
     post = P.posterior(idx, t)
     have = P.win[idx] >= 0
+    if compiled_modes(P):
+        return _modes_compiled(P, idx, t, decision, post, have)
     order = np.argsort(-np.nan_to_num(post, nan=-1.0), axis=1, kind="stable")[:, :M]
     wts = np.take_along_axis(np.nan_to_num(post, nan=0.0), order, axis=1)
     keep = wts >= P.min_weight
@@ -74,6 +84,40 @@ def predict_modes(P, idx: np.ndarray, t: np.ndarray, decision=None):
                 mean[r[mask], jm[mask]], cov[r[mask], jm[mask]], status[r[mask], jm[mask]] = fn(*a)
     elif r.size:
         mean[r, jm], cov[r, jm], status[r, jm] = _time(*args)
+    dec = np.full(m, -1, dtype=np.int64) if decision is None else np.asarray(decision)
+    return Prediction(idx, t, P.tau, movement, wts, mean, cov, status, post_k, standing, dec)
+
+
+def _modes_compiled(P, idx, t, decision, post, have):
+    """:func:`predict_modes` along arc in one compiled call (``kernels.modes_arc``; the same
+    formulas, per pair, as :func:`_arc_moving` and :func:`_arc_standing`), the detection
+    noise and covariance scale of :meth:`Predictor.predict` included."""
+    m, M, H = idx.size, P.M, P.tau.size
+    inc = P.inc
+    mean = np.full((m, M, H, 2), np.nan)
+    cov = np.full((m, M, H, 2, 2), np.nan)
+    status = np.full((m, M, H), hz.BEYOND, dtype=np.int8)
+    movement = np.empty((m, M), dtype=np.int64)
+    wts = np.empty((m, M))
+    comp = np.empty((m, M), dtype=np.int64)
+    standing = P.is_standing(idx)
+    p_now, c_now, vel, _ = P.kalman_state(idx)
+    p_now = np.ascontiguousarray(p_now)
+    v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * P.speed)
+    u_now = P.clf.s[idx] - P.clf.s_gate[idx]
+    kernels.modes_arc(np.ascontiguousarray(post, dtype=np.float64), np.ascontiguousarray(have), np.ascontiguousarray(standing, dtype=bool),
+                      np.ascontiguousarray(P.comp_cluster, dtype=np.int64), P.min_weight, inc.cm, inc.pool_T, inc.pool_C, inc.base, inc.j0_of, P.grid, P.xy_idx, P.ti, idx,
+                      inc.w, inc.k, t, P.t_ref, P.off, u_now, p_now, c_now, v, P.tau, P.pace_sd, P.wait_rate, P.accel, P.speed, 8,
+                      P.noise, P.cov_scale, movement, wts, comp, mean, cov, status)
+    nm = ~have
+    if nm.any():  # no grid point yet: the filter's constant velocity, said so (noise and scale as Predictor.predict)
+        mean[nm, 0], cvc = P.cv(idx[nm])
+        cov[nm, 0] = (cvc + P.noise) * P.cov_scale[None, :, None, None]
+        status[nm, 0] = hz.NO_MODEL
+        wts[nm, 0] = 1.0
+    onehot = np.zeros((P.C, P.model.k))
+    onehot[np.arange(P.C), P.comp_cluster] = 1.0
+    post_k = post @ onehot
     dec = np.full(m, -1, dtype=np.int64) if decision is None else np.asarray(decision)
     return Prediction(idx, t, P.tau, movement, wts, mean, cov, status, post_k, standing, dec)
 

@@ -40,13 +40,15 @@ from tracelab.method.align.arc.path import moving
 from tracelab.method.classify import OnlineClassifier
 from tracelab.method.gp import statespace as ss
 from tracelab.method.model import TrafficModel
+from tracelab.method.predict import kernels
+from tracelab.method.predict.fused import consume_compiled, posterior_compiled
 from tracelab.method.predict.gaussian import (
     Incremental,
     interleave,
     interleaved_chol,
     regime_components,
 )
-from tracelab.method.predict.modes import Prediction, pace_loglik, predict_modes
+from tracelab.method.predict.modes import Prediction, compiled_modes, pace_loglik, predict_modes
 from tracelab.method.predict.pathmodes import make_path, path_posterior, path_state, predict_path_modes
 
 __all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
@@ -118,7 +120,7 @@ class Predictor:
         # components: the clusters, or (``regimes`` = training (values, labels)) each cluster
         # split into the tracks that stopped and the ones that did not
         mean, cov = model.mean, np.array(model.cov, dtype=np.float64)
-        self.comp_cluster = np.arange(model.k)
+        self.comp_cluster = np.arange(model.k, dtype=np.int64)
         counts = np.asarray(model.counts, dtype=np.float64)
         self.comp_stops = np.zeros(model.k, dtype=bool)
         if regimes is not None:
@@ -156,7 +158,8 @@ class Predictor:
             L = interleave(np.linalg.cholesky(cov))
         self.L = L
         self.joint = joint is not None
-        self.grid = model.grid.values
+        self.grid = np.array(model.grid.values, dtype=np.float64)  # own, writable, C order: what the kernels take
+        self.xy_idx = np.asarray(self.xy, dtype=np.int64)
         self.speed = float(cfg.get("speed", 1.0)) if self.arc else 1.0
         self.wait_rate = float(wait_rate)
         self.accel = float(accel) if accel is not None else self.speed / 2.5
@@ -166,7 +169,7 @@ class Predictor:
         self.inc.window(0)  # window id 0: the whole grid
         self.cap = 0
         self._grow(capacity)
-        self.timing = {"classification": 0.0, "prediction": 0.0, "steps": 0}
+        self.timing, self.clock = {"classification": 0.0, "prediction": 0.0, "steps": 0}, time.perf_counter  # (a benchmark may set time.thread_time)
         if method not in ("grid", "path") or (method == "path" and not self.arc):
             raise UsageError(f"prediction method must be 'grid' or (along arc) 'path', not {method!r}")
         self.path_weights, self.path_reach, self.path_standing = str(path_weights), float(path_reach), bool(path_standing)
@@ -204,9 +207,9 @@ class Predictor:
 
     # -- feeding -------------------------------------------------------------------
     def step(self, idx, t, x, y) -> Prediction:
-        idx = np.asarray(idx, dtype=np.int64)
-        t = np.asarray(t, dtype=np.float64)
-        t0 = time.perf_counter()
+        idx = np.ascontiguousarray(idx, dtype=np.int64)
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        t0 = self.clock()
         if idx.size:
             self._grow(int(idx.max()) + 1)
             (self.clf.ensure if self.arc else self.clf.recon.ensure)(int(idx.max()) + 1)
@@ -215,11 +218,11 @@ class Predictor:
         s0 = self.clf.s[idx].copy() if self.arc else None
         t_prev = (self.clf.kf if self.arc else self.clf.recon.kf).t_last[idx].copy()
         _, _, dec = self.clf.step(idx, t, np.asarray(x, float), np.asarray(y, float))
-        t1 = time.perf_counter()
+        t1 = self.clock()
         self._consume(idx, t, s0, t_prev)
         out = self.predict(idx, t, dec)
         self.timing["classification"] += t1 - t0
-        self.timing["prediction"] += time.perf_counter() - t1
+        self.timing["prediction"] += self.clock() - t1
         self.timing["steps"] += 1
         return out
 
@@ -238,6 +241,8 @@ class Predictor:
         if self.arc:
             sg = clf.s_gate[idx]
             sa, sb = s0 - sg, clf.s[idx] - sg
+        if consume_compiled(self, idx, t, t_prev, sa, sb, k_new, j0):  # the loop below in one compiled call
+            return
         while True:
             todo = np.flatnonzero((inc.w[idx] >= 0) & (inc.k[idx] < k_new))
             if todo.size == 0:
@@ -286,6 +291,8 @@ class Predictor:
         against each component's conditional time there."""
         if self.path is not None:
             return path_posterior(self, idx, path_state(self, idx))
+        if self.arc and kernels.posterior is not None and kernels.arc_moving is not None:
+            return posterior_compiled(self, idx, t)
         K = self.C
         out = np.full((idx.size, K), np.nan)
         have = self.win[idx] >= 0
@@ -305,7 +312,9 @@ class Predictor:
     def predict(self, idx, t, decision=None) -> Prediction:
         fn = predict_modes if self.path is None else predict_path_modes
         pr = fn(self, np.asarray(idx, dtype=np.int64), np.asarray(t, dtype=np.float64), decision)
-        pr.cov = (pr.cov + self.noise) * self.cov_scale[None, None, :, None, None]
+        if self.path is not None or not compiled_modes(self):  # (the compiled modes add them themselves)
+            np.add(pr.cov, self.noise, out=pr.cov)  # in place: (m, M, H, 2, 2)
+            np.multiply(pr.cov, self.cov_scale[None, None, :, None, None], out=pr.cov)
         return pr
 
     def cv(self, idx):
@@ -315,7 +324,7 @@ class Predictor:
     def is_standing(self, idx) -> np.ndarray:
         _, _, vel, vvar = self.kalman_state(idx)
         sp = np.hypot(vel[:, 0], vel[:, 1])
-        return ~moving(vel, vvar) | (sp < 0.1 * self.speed) if self.arc else np.zeros(idx.size, dtype=bool)
+        return ~moving(vel, vvar) | (sp < 0.1 * self.speed) if self.arc else np.zeros(vel.shape[0], dtype=bool)
 
 
 def constant_velocity(pr, idx):
