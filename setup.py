@@ -3,8 +3,9 @@ first run after an install).  Everything else is in pyproject.toml.
 
 Each extension is built by the ``build`` of its builder module (numba's pycc and a C compiler,
 the mechanism of :mod:`tracelab.method.gp.aot`): the GP kernels ``tracelab.method.gp.gp_aot``
-(:mod:`tracelab.method.gp.aot`) and the online kernels ``tracelab.method.align.online_aot``
-(:mod:`tracelab.method.align.aot`).  Each is optional: when one cannot be built the install
+(:mod:`tracelab.method.gp.aot`), the online kernels ``tracelab.method.align.online_aot``
+(:mod:`tracelab.method.align.aot`) and the predictor's kernels
+``tracelab.method.predict.predict_aot`` (:mod:`tracelab.method.predict.aot`).  Each is optional: when one cannot be built the install
 goes on without it and those kernels are JIT-compiled at their first use, as before.
 """
 
@@ -19,6 +20,7 @@ ROOT = Path(__file__).resolve().parent
 BUILDERS = {  # extension -> the module whose build(output_dir, output_file) compiles it
     "tracelab.method.gp.gp_aot": "tracelab.method.gp.aot",
     "tracelab.method.align.online_aot": "tracelab.method.align.aot",
+    "tracelab.method.predict.predict_aot": "tracelab.method.predict.aot",
 }
 BUILD = ("import importlib, sys; sys.path.insert(0, sys.argv[1]); "
          "importlib.import_module(sys.argv[2]).build(sys.argv[3], sys.argv[4])")

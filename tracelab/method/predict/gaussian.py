@@ -199,10 +199,9 @@ class Incremental:
         self.diag.append(diag)
         self.T.append(T)
         self.C.append(C)
-        self.pool_col = np.concatenate(self.col)
-        self.pool_diag = np.concatenate(self.diag)
-        self.pool_T = np.concatenate(self.T)
-        self.pool_C = np.concatenate(self.C)
+        # C order (np.concatenate keeps its inputs' layout): what the compiled kernels take
+        self.pool_col, self.pool_diag, self.pool_T, self.pool_C = (np.ascontiguousarray(np.concatenate(a))
+                                                                   for a in (self.col, self.diag, self.T, self.C))
         self.j0s.append(j0)
         self.j0_of = np.asarray(self.j0s, dtype=np.int64)
         self.wid[j0] = len(self.j0s) - 1

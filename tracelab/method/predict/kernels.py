@@ -1,13 +1,25 @@
-"""Compiled loops of the predictor's two hot paths (numba when it imports, as
-:mod:`tracelab.method.gp.statespace`; ``TRACELAB_GP_BACKEND=numpy`` or no numba: the
-numpy paths of :mod:`.gaussian` and :mod:`.modes` are used instead). Same formulas:
+"""Compiled loops of the predictor (numba; ``TRACELAB_GP_BACKEND=numpy`` or no numba: the
+numpy paths of :mod:`.gaussian`, :mod:`.modes` and :mod:`.predictor` are used instead, and
+stay the reference the tests hold these kernels to). Same formulas, per track:
 
-* ``push_block``: one grid point per track, independent dimensions (``Incremental.push``);
-* ``arc_moving``: positions at the horizons of moving (track, mode) pairs along arc
-  (``modes._arc_moving``: the pseudo-observation of the current time, the crossing of the
-  conditional t(u) with a running maximum, the linearised covariance);
-* ``arc_standing``: the waiting / departing mixture of standing pairs (``horizon.arc_standing``);
+* ``consume``: every grid point the classifier filled in a step, its values and the time at
+  it, conditioned on (``Predictor._consume`` and ``_push``); ``push_block``: one grid
+  point per track, independent dimensions (``Incremental.push``);
+* ``posterior``: the movement probabilities (``Predictor.posterior``, the pace term included);
+* ``modes_arc``: the modes of a step along arc and every mode's positions at the horizons
+  (``modes.predict_modes``), by the per-pair routines of ``arc_moving`` (``modes._arc_moving``:
+  the pseudo-observation of the current time, the crossing of the conditional t(u) with a
+  running maximum, the linearised covariance) and ``arc_standing`` (the waiting / departing
+  mixture, ``horizon.arc_standing``);
 * ``project``: the arc of positions on the path predictor's extended mean paths (``path.PathTables.project``).
+
+Compiled on first use (module ``__getattr__``): the ahead-of-time extension
+:data:`AOT_MODULE` (built at install by :mod:`tracelab.method.predict.aot`, the mechanism of
+:mod:`tracelab.method.gp.aot`; loads in milliseconds, no numba) while it was built from this
+file's present source and ``TRACELAB_GP_BACKEND`` is not ``jit``, else numba's JIT
+(``cache=True``; error_model "numpy", as the extension). The extension's functions check
+nothing, so they are called through :func:`_guarded` (every argument against
+:data:`SIGNATURES`).
 """
 
 from __future__ import annotations
@@ -22,7 +34,7 @@ import numpy as np
 from tracelab.method.gp.kernels import source_digest
 
 __all__ = ["AOT_MODULE", "BACKEND", "HELPERS", "KERNELS", "KIND", "SIGNATURES", "aot_kernels", "aot_namespace",  # noqa: F822
-           "arc_moving", "arc_standing", "consume", "jit_namespace", "modes_arc", "posterior", "project", "push_block"]  # (first use: __getattr__)
+           "arc_moving", "arc_standing", "consume", "jit_namespace", "modes_arc", "posterior", "project", "push_block", "select"]  # (first use: __getattr__)
 
 
 def _push_point(cm, ll, q, jj, w, z, kn, like, col, diag, base, j0s):
@@ -468,7 +480,7 @@ def jit_namespace():
 
 
 def _spec(types):
-    return tuple((_DTYPES[t[:2]], t.count(":"), None) if "[" in t else (None, 0, _SCALARS[t]) for t in types)
+    return tuple((_DTYPES[t[:2]], t.count(",") + 1, None) if "[" in t else (None, 0, _SCALARS[t]) for t in types)
 
 
 def _guarded(fn, name: str):
@@ -528,6 +540,27 @@ def _load():
 _NAMES = KERNELS + ("BACKEND", "KIND")
 
 
+def _install(ns) -> None:
+    globals().update({k: getattr(ns, k) if ns is not None else None for k in KERNELS})
+    globals().update(BACKEND="numba" if ns is not None else "numpy", KIND=None if ns is None else ns.kind)
+
+
+def select(kind=None):
+    """Choose this process's kernels: ``"aot"``, ``"jit"``, ``"numpy"`` (none), a namespace
+    (:func:`aot_namespace`, :func:`jit_namespace`) or None (as at start-up, :func:`_load`);
+    returns the namespace (None: the numpy paths)."""
+    if kind is None:
+        ns = _load()
+    elif isinstance(kind, str):
+        if kind not in ("aot", "jit", "numpy"):
+            raise ValueError(f"unknown kernels {kind!r}")
+        ns = aot_kernels() if kind == "aot" else jit_namespace() if kind == "jit" else None
+    else:
+        ns = kind
+    _install(ns)
+    return ns
+
+
 def __getattr__(name):
     """The kernels (and ``BACKEND``: "numba" or "numpy"; ``KIND``: "aot", "jit" or None) on
     first use, not at import: importing the predictor's package (the session's table schemas
@@ -535,7 +568,5 @@ def __getattr__(name):
     command's process). Each kernel is None on the numpy path."""
     if name not in _NAMES:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    ns = _load()
-    globals().update({k: getattr(ns, k) if ns is not None else None for k in KERNELS})
-    globals().update(BACKEND="numba" if ns is not None else "numpy", KIND=None if ns is None else ns.kind)
+    _install(_load())
     return globals()[name]
