@@ -7,7 +7,11 @@
 over the steps of 30 test tracks fed one at a time) and for a batch of ``--batch`` tracks
 stepping together (median over the steps where most of the batch reports), the time of
 the classification (the classifier's own step) and of the prediction on top of it (6
-horizons, up to 6 modes). Targets: batch of 1000 <= 5 ms, one track <= 0.3 ms.
+horizons, up to 6 modes). Targets: batch of 1000 <= 5 ms, one track <= 0.3 ms. Measured
+as CPU time of the thread (``--clock cpu``, the default: the machine is shared) or wall
+time (``--clock wall``); the baseline of the same run is the numpy reference path
+(``TRACELAB_GP_BACKEND=numpy``: the same predictor without its compiled kernels), and the
+kernels used are named (``aot``: the extension built at install, ``jit``: numba's JIT).
 
 ``--sim``: the scoring protocol of :mod:`tracelab.experiments.prediction` on a second
 simulated recording (``--test`` tracks), ``history`` window and full.
@@ -32,14 +36,17 @@ from tracelab import stages
 from tracelab.experiments import prediction as ep
 from tracelab.method.cluster import majority_map
 from tracelab.method.model import load_model
-from tracelab.method.predict import Predictor
+from tracelab.method.predict import Predictor, kernels
 from tracelab.synth.simulate import simulate
 
+CLOCK = {"cpu": time.thread_time, "wall": time.perf_counter}
 
-def steps(model, tracks, n, min_share=0.5, **kw):
+
+def steps(model, tracks, n, min_share=0.5, clock="cpu", **kw):
     idx_all = np.arange(n) % len(tracks)
     tr = tracks.subset(idx_all)
     P = Predictor(model, capacity=n, **kw)
+    P.clock = CLOCK[clock]
     t, x, y, mask = tr.padded()
     cls, pred = [], []
     for i in range(t.shape[1]):
@@ -54,7 +61,27 @@ def steps(model, tracks, n, min_share=0.5, **kw):
     return np.array(cls), np.array(pred)
 
 
-def cost(model, tracks, batch: int, **kw) -> dict:
+def cost(model, tracks, batch: int, baseline: bool = True, **kw) -> dict:
+    """The per-step costs with the compiled kernels, and (``baseline``) with the numpy
+    reference path in the same run; each figure beside its target."""
+    kind = kernels.KIND
+    out = {"kernels": kind, **_cost(model, tracks, batch, **kw)}
+    if baseline and kind is not None:
+        kernels.select("numpy")
+        try:
+            out["numpy_reference"] = _cost(model, tracks, batch, **kw)
+        finally:
+            kernels.select(None)
+    for key, target in (("one_track_ms", 0.3), (f"batch_{batch}_ms", 5.0)):
+        got = out[key]["prediction"]
+        ref = out.get("numpy_reference", {}).get(key, {}).get("prediction")
+        print(f"  {'ok  ' if got <= target else 'MISS'} prediction per step, {key[:-3].replace('_', ' '):<14} {got:7.3f} ms "
+              f"target <= {target:g} ms (classification {out[key]['classification']:.3f} ms)"
+              + (f"; numpy reference {ref:.3f} ms ({ref / got:.1f}x)" if ref else "") + f" [{kw.get('clock', 'cpu')}, kernels {kind}]")
+    return out
+
+
+def _cost(model, tracks, batch: int, **kw) -> dict:
     c1, p1 = [], []
     for i in range(min(30, len(tracks))):
         c, p = steps(model, tracks.subset([i]), 1, **kw)
@@ -156,6 +183,8 @@ def main(argv=None) -> int:
     ap.add_argument("--joint", type=float, default=None, metavar="SHRINK", help="joint x/y/t covariance with this shrinkage")
     ap.add_argument("--method", default="grid", choices=("grid", "path"), help="the Predictor's method (path: tracelab.method.predict.path)")
     ap.add_argument("--split", default="0.25,0.75", help="path method: the progress groups' quantile cuts ('' : one group per movement)")
+    ap.add_argument("--clock", default="cpu", choices=tuple(CLOCK), help="--cost: CPU time of the thread (default) or wall time")
+    ap.add_argument("--no-baseline", action="store_true", help="--cost: skip the numpy reference path")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     kw = {} if a.calibrate else {"temperature": a.temperature}
@@ -173,10 +202,13 @@ def main(argv=None) -> int:
         model = load_model(a.model) if a.model else tr.model
         test_tracks, _ = stages.preprocess(test.detections, p)
         if a.cost or not a.sim:
-            res["cost"] = cost(model, test_tracks, a.batch, **kw)
+            kc = {**kw, "clock": a.clock, "baseline": not a.no_baseline}
+            print("cost (one component per cluster):")
+            res["cost"] = cost(model, test_tracks, a.batch, **kc)
             print("cost (one component per cluster)", json.dumps(res["cost"]))
             if reg and not a.model:
-                res["cost_regimes"] = cost(model, test_tracks, a.batch, regimes=(tr.trajectories.values, tr.clusters.labels), **kw)
+                print("cost (regime components, as tracelab run):")
+                res["cost_regimes"] = cost(model, test_tracks, a.batch, regimes=(tr.trajectories.values, tr.clusters.labels), **kc)
                 print("cost (regime components)", json.dumps(res["cost_regimes"]))
         if a.sim:
             for h in a.history.split(","):

@@ -1,0 +1,81 @@
+"""The predictor's compiled steps (kernels.consume, kernels.posterior, kernels.modes_arc) against
+the numpy reference path (TRACELAB_GP_BACKEND=numpy: the same predictor without its kernels), at
+the tolerances of tests/method/test_predict.py: regime components with the pace term, the
+unconditioned ablation, covariance scales, along arc and along time."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from tracelab import stages
+from tracelab.method.predict import Predictor, kernels
+from tracelab.method.predict import horizon as hz
+from tracelab.synth.simulate import simulate
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba not installed")
+HZ = (0.5, 1.0, 2.0, 3.0)
+
+
+@pytest.fixture(scope="module")
+def arc_case():
+    p = stages.Params(along="arc", k=3)
+    tr = stages.train(simulate(160, seed=5, approaches=1, realistic=True).detections, p)
+    return tr, stages.preprocess(simulate(30, seed=6, approaches=1, realistic=True).detections, p)[0]
+
+
+def _replay(P, tracks):
+    t, x, y, mask = tracks.padded()
+    out = []
+    for i in range(t.shape[1]):
+        idx = np.flatnonzero(mask[:, i])
+        if idx.size:
+            out.append(P.step(idx, t[idx, i], x[idx, i], y[idx, i]))
+    return out
+
+
+def _both(make, tracks):
+    kernels.select(None)
+    assert kernels.BACKEND == "numba"
+    a = _replay(make(), tracks)
+    kernels.select("numpy")
+    try:
+        assert kernels.modes_arc is None and kernels.consume is None
+        b = _replay(make(), tracks)
+    finally:
+        kernels.select(None)
+    assert len(a) == len(b) > 0
+    for pa, pb in zip(a, b):
+        np.testing.assert_array_equal(pa.movement, pb.movement)
+        np.testing.assert_array_equal(pa.status, pb.status)
+        np.testing.assert_array_equal(pa.standing, pb.standing)
+        np.testing.assert_allclose(pa.weight, pb.weight, atol=1e-10)
+        np.testing.assert_allclose(pa.posterior, pb.posterior, atol=1e-10, equal_nan=True)
+        np.testing.assert_allclose(pa.mean, pb.mean, atol=1e-8, equal_nan=True)
+        np.testing.assert_allclose(pa.cov, pb.cov, atol=1e-8, equal_nan=True)
+    return a
+
+
+def test_compiled_steps_equal_the_numpy_reference_with_regimes_and_pace(arc_case):
+    tr, tracks = arc_case
+    regimes = (tr.trajectories.values, tr.clusters.labels)
+    scale = np.linspace(1.0, 2.0, len(HZ))
+    a = _both(lambda: Predictor(tr.model, HZ, capacity=len(tracks), regimes=regimes, cov_scale=scale, temperature=0.7), tracks)
+    st = np.concatenate([p.status.ravel() for p in a])
+    assert {hz.OK, hz.STANDING, hz.BEYOND, hz.NO_MODEL} <= set(np.unique(st).tolist())  # every branch was taken
+    assert max(int(np.sum(p.weight > 0, axis=1).max()) for p in a) > 1  # several modes
+
+
+def test_compiled_steps_equal_the_numpy_reference_unconditioned_and_one_mode(arc_case):
+    tr, tracks = arc_case
+    _both(lambda: Predictor(tr.model, HZ, capacity=len(tracks), condition=False), tracks)
+    _both(lambda: Predictor(tr.model, HZ, capacity=len(tracks), max_modes=1, like_pace=True), tracks)
+
+
+def test_compiled_steps_equal_the_numpy_reference_along_time():
+    p = stages.Params(along="time", k=3)
+    tr = stages.train(simulate(90, seed=7).detections, p)
+    tracks, _ = stages.preprocess(simulate(10, seed=8).detections, p)
+    _both(lambda: Predictor(tr.model, (0.5, 1.0), capacity=len(tracks)), tracks)
