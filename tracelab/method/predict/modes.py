@@ -8,10 +8,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tracelab.method.align.arc.path import moving
 from tracelab.method.predict import horizon as hz
 from tracelab.method.predict import kernels
 
-__all__ = ["Prediction", "compiled_modes", "pace_loglik", "predict_modes"]
+__all__ = ["Prediction", "compiled_modes", "pace_loglik", "predict_modes", "standing_of"]
 
 
 @dataclass
@@ -29,6 +30,12 @@ class Prediction:
     posterior: np.ndarray  # (m, K) probability of every movement (NaN rows: no model yet)
     standing: np.ndarray  # (m,) bool
     decision: np.ndarray  # (m,) the classifier's decision
+
+
+def standing_of(P, vel, vvar) -> np.ndarray:
+    """Standing, from the filter's velocity (m, 2) and its variance (m, 2) (along arc; never along time)."""
+    sp = np.hypot(vel[:, 0], vel[:, 1])
+    return ~moving(vel, vvar) | (sp < 0.1 * P.speed) if P.arc else np.zeros(vel.shape[0], dtype=bool)
 
 
 def compiled_modes(P) -> bool:
@@ -100,8 +107,8 @@ def _modes_compiled(P, idx, t, decision, post, have):
     movement = np.empty((m, M), dtype=np.int64)
     wts = np.empty((m, M))
     comp = np.empty((m, M), dtype=np.int64)
-    standing = P.is_standing(idx)
-    p_now, c_now, vel, _ = P.kalman_state(idx)
+    p_now, c_now, vel, vvar = P.kalman_state(idx)
+    standing = standing_of(P, vel, vvar)
     p_now = np.ascontiguousarray(p_now)
     v = np.maximum(np.hypot(vel[:, 0], vel[:, 1]), 0.2 * P.speed)
     u_now = P.clf.s[idx] - P.clf.s_gate[idx]

@@ -36,7 +36,6 @@ import numpy as np
 
 from tracelab.errors import ModelError, UsageError
 from tracelab.method.align.arc import ArcClassifier
-from tracelab.method.align.arc.path import moving
 from tracelab.method.classify import OnlineClassifier
 from tracelab.method.gp import statespace as ss
 from tracelab.method.model import TrafficModel
@@ -48,7 +47,7 @@ from tracelab.method.predict.gaussian import (
     interleaved_chol,
     regime_components,
 )
-from tracelab.method.predict.modes import Prediction, compiled_modes, pace_loglik, predict_modes
+from tracelab.method.predict.modes import Prediction, compiled_modes, pace_loglik, predict_modes, standing_of
 from tracelab.method.predict.pathmodes import make_path, path_posterior, path_state, predict_path_modes
 
 __all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
@@ -322,9 +321,7 @@ class Predictor:
         return constant_velocity(self, idx)
 
     def is_standing(self, idx) -> np.ndarray:
-        _, _, vel, vvar = self.kalman_state(idx)
-        sp = np.hypot(vel[:, 0], vel[:, 1])
-        return ~moving(vel, vvar) | (sp < 0.1 * self.speed) if self.arc else np.zeros(vel.shape[0], dtype=bool)
+        return standing_of(self, *self.kalman_state(idx)[2:])
 
 
 def constant_velocity(pr, idx):
