@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -49,6 +50,9 @@ def _env():
     return e
 
 
+CPU: list = []  #: CPU time (user + sys, s) of every child :func:`timed` ran, in order
+
+
 def timed(args, cwd) -> tuple[float, int, str, str]:
     """(wall s, peak RSS bytes, stdout, stderr) of ``python ARGS`` (wall includes start-up);
     the child's CPU time (user + sys, s) is appended to ``CPU``."""
@@ -56,9 +60,21 @@ def timed(args, cwd) -> tuple[float, int, str, str]:
     p = subprocess.Popen([sys.executable, *args], cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     out, err = p.communicate()
     wall = time.perf_counter() - t0
+    CPU.append(_child_cpu())
     if p.returncode != 0:
         raise SystemExit(f"{' '.join(map(str, args))} failed ({p.returncode}):\n{err.decode()[-3000:]}")
     return wall, 0, out.decode(), err.decode()
+
+
+_last_children = [0.0]
+
+
+def _child_cpu() -> float:
+    """CPU time (user + sys) of the children reaped since the previous call."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    total = ru.ru_utime + ru.ru_stime
+    d, _last_children[0] = total - _last_children[0], total
+    return d
 
 
 def cpu_timed(args, cwd) -> tuple[float, float, str]:
@@ -206,7 +222,8 @@ def main(argv=None) -> int:
 
         shutil.rmtree(S)
     run = ["-m", "tracelab", "run", "--session", str(S), "--json"]
-    colds, warms = [], []
+    colds, warms, cold_cpu, warm_cpu = [], [], [], []
+    _child_cpu()
     for _ in range(max(1, a.repeat)):
         if S.exists():
             import shutil
@@ -219,7 +236,10 @@ def main(argv=None) -> int:
         assert all(v["cached"] for v in s2["stages"].values()), "second run was not fully cached"
         colds.append(cold)
         warms.append(warm)
+        cold_cpu.append(CPU[-2])
+        warm_cpu.append(CPU[-1])
     cold, warm = sorted(colds)[len(colds) // 2], sorted(warms)[len(warms) // 2]
+    ccpu, wcpu = sorted(cold_cpu)[len(cold_cpu) // 2], sorted(warm_cpu)[len(warm_cpu) // 2]
     imp = subprocess.run([sys.executable, "-X", "importtime", *run], cwd=work, env=_env(), capture_output=True, text=True)
     mods = {ln.split("|")[-1].strip().split(".")[0] for ln in imp.stderr.splitlines() if ln.startswith("import time:")}
     heavy = sorted(m for m in HEAVY if m in mods)
@@ -228,7 +248,7 @@ def main(argv=None) -> int:
           f"accuracy {s['accuracy']}")
     print("  stage times (last cold run): " + ", ".join(f"{k} {v['seconds']:.2f}s" for k, v in s["stages"].items()))
     ok = [row(f"cold run, fresh process (wall, median of {len(colds)})", cold, 3.0, "s",
-              baseline=f"cached rerun {warm:.2f} s"),
+              baseline=f"cached rerun {warm:.2f} s; CPU (user + sys) cold {ccpu:.2f} s, cached {wcpu:.2f} s"),
           row("cached rerun, fresh process (wall)", warm, 2.0, "s"),
           row("cached speed-up (cold / cached)", cold / warm, 5.0, "x", better="higher")]
     print(f"  heavy modules imported by the cached run: {', '.join(heavy) or 'none'}")
