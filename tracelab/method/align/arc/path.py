@@ -26,7 +26,8 @@ import numpy as np
 
 from tracelab.data.gate import Gate
 
-__all__ = ["moving", "follow", "Path", "build_paths", "entry", "tail", "sample", "align_path", "PathSet", "EPS_FRACTION",
+__all__ = ["count_le", "moving", "follow", "Path", "Paths", "build_paths", "build_flat", "entry", "tail", "sample", "align_path", "match_paths", "PathSet",
+           "EPS_FRACTION",
            "MOVING_CHI2", "TAIL_SPACINGS", "ALIGN_SPACINGS", "ALIGN_NEIGHBOURS"]
 
 EPS_FRACTION = 0.5  #: dead band of the path follower, as a fraction of the grid spacing
@@ -34,6 +35,26 @@ MOVING_CHI2 = 9.21  #: a vertex needs the velocity to differ from 0 (chi-square,
 TAIL_SPACINGS = 2.0  #: the final heading and speed are taken over this much path
 ALIGN_SPACINGS = 3.0  #: path needed (in grid spacings) before an inside start is aligned
 ALIGN_NEIGHBOURS = 5  #: inside-gate starts: matches whose start arcs are combined
+
+
+def count_le(a: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Per row, how many of ``a[r]`` (R, V) are ``<= q[r, m]`` (``q`` (R, M)): the
+    same integers as ``np.sum(a[:, None, :] <= q[:, :, None], axis=2)``, from one stable sort
+    of each row's values and queries side by side (a value equal to a query sorts before it)
+    instead of R x M x V comparisons."""
+    R, V = a.shape
+    M = q.shape[1]
+    if V * M <= 64:
+        return np.sum(a[:, None, :] <= q[:, :, None], axis=2)
+    order = np.argsort(np.concatenate([a, q], axis=1), axis=1, kind="stable")
+    before = np.cumsum(order < V, axis=1)  # values at or before each sorted position
+    out = np.empty((R, V + M), dtype=before.dtype)
+    np.put_along_axis(out, order, before, axis=1)
+    res = out[:, V:]
+    nan = np.isnan(q)
+    if nan.any():  # NaN compares false (it would sort after every value)
+        res[nan] = 0
+    return res
 
 
 def moving(vel: np.ndarray, vel_var: np.ndarray) -> np.ndarray:
@@ -108,6 +129,70 @@ def build_paths(pos, te, is_v, S, depart, last) -> list[Path]:
         td[-1] = te[b, last[b]]
         out.append(Path(s, p, ta, np.maximum(td, ta)))
     return out
+
+
+def build_flat(pos, te, is_v, S, depart, last) -> "Paths":
+    """:func:`build_paths` of every track at once, as one :class:`Paths` (the same numbers)."""
+    B, G = is_v.shape
+    mask = is_v & (np.arange(G)[None, :] <= last[:, None])
+    rows, cols = np.nonzero(mask)
+    nv = mask.sum(axis=1)
+    ptr = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
+    ta = te[rows, cols]
+    is_last = np.zeros(rows.size, dtype=bool)
+    is_last[ptr[1:] - 1] = True
+    nxt = np.minimum(np.arange(rows.size) + 1, rows.size - 1)
+    td = np.where(is_last, te[rows, last[rows]], depart[rows, cols[nxt]])
+    return Paths(ptr, S[rows, cols], pos[rows, cols], ta, np.maximum(td, ta))
+
+
+@dataclass
+class Paths:
+    """Many paths in flat arrays: path ``b``'s vertices are ``ptr[b]:ptr[b + 1]`` of ``s``,
+    ``p`` (T, 2), ``ta``, ``td``; ``paths[b]`` is its :class:`Path` (views)."""
+
+    ptr: np.ndarray
+    s: np.ndarray
+    p: np.ndarray
+    ta: np.ndarray
+    td: np.ndarray
+
+    def __len__(self) -> int:
+        return self.ptr.shape[0] - 1
+
+    def __getitem__(self, b) -> Path:
+        a, z = int(self.ptr[b]), int(self.ptr[b + 1])
+        return Path(self.s[a:z], self.p[a:z], self.ta[a:z], self.td[a:z])
+
+    @property
+    def nv(self) -> np.ndarray:
+        return np.diff(self.ptr)
+
+    @property
+    def end(self) -> np.ndarray:
+        """Arc at each path's last vertex."""
+        return self.s[self.ptr[1:] - 1]
+
+    def rows(self, idx) -> "Paths":
+        """The paths ``idx`` (in that order)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        nv = self.nv[idx]
+        ptr = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
+        g = np.repeat(self.ptr[idx] - ptr[:-1], nv) + np.arange(int(ptr[-1]))
+        return Paths(ptr, self.s[g], self.p[g], self.ta[g], self.td[g])
+
+    @classmethod
+    def of(cls, paths: list[Path]) -> "Paths":
+        """From one :class:`Path` per path."""
+        ptr = np.concatenate([[0], np.cumsum([pt.s.shape[0] for pt in paths], dtype=np.int64)]).astype(np.int64)
+        return cls(ptr, *(np.concatenate([getattr(pt, f) for pt in paths]) if paths else np.zeros((0, 2) if f == "p" else 0)
+                          for f in ("s", "p", "ta", "td")))
+
+    @classmethod
+    def concat(cls, parts: list["Paths"]) -> "Paths":
+        off = np.cumsum([0] + [int(q.ptr[-1]) for q in parts])
+        ptr = np.concatenate([[0]] + [q.ptr[1:] + o for q, o in zip(parts, off)]).astype(np.int64)
+        return cls(ptr, *(np.concatenate([getattr(q, f) for q in parts]) for f in ("s", "p", "ta", "td")))
 
 
 def entry(path: Path, gate: Gate) -> tuple[str, float]:
@@ -205,6 +290,41 @@ def align_path(first: np.ndarray, r: np.ndarray, templates: np.ndarray, grid: np
     return u0, cost
 
 
+def match_paths(paths, templates: np.ndarray, grid: np.ndarray, tau: float, length: float, kernels=None,
+                keep: int | None = None):
+    """:func:`align_path` of every path of ``paths`` (each read with :meth:`Path.at` at own arc
+    ``0, tau, ...`` up to the smaller of its length and ``length``) to ``templates`` (J, 2, N)
+    on ``grid``: ``(u0 (B, J), cost (B, J))``. ``kernels``: the compiled online kernels
+    (:func:`tracelab.method.align.online.compiled`: both steps in one call, to the bit), None:
+    numpy. ``keep``: only each path's ``keep`` smallest costs (and their u0) are needed: with
+    the kernels, templates that cannot be among them are ruled out by a lower bound of their
+    cost (cost inf, u0 NaN; the rest to the bit)."""
+    templates = np.ascontiguousarray(templates, dtype=np.float64)
+    grid = np.ascontiguousarray(grid, dtype=np.float64)
+    J = templates.shape[0]
+    B = len(paths)
+    u0 = np.empty((B, J))
+    cost = np.empty((B, J))
+    head = int(np.ceil(ALIGN_SPACINGS))
+    if B and keep is not None and kernels is not None and hasattr(kernels, "match_paths"):
+        flat = paths if isinstance(paths, Paths) else Paths.of(paths)
+        ptr = np.ascontiguousarray(flat.ptr, dtype=np.int64)
+        s = np.ascontiguousarray(flat.s, dtype=np.float64)
+        p = np.ascontiguousarray(flat.p, dtype=np.float64)
+        stop = np.minimum(s[ptr[1:] - 1], length) + 1e-9
+        M = np.ceil(stop / tau).astype(np.int64)  # len(np.arange(0.0, stop, tau))
+        if kernels.match_paths(ptr, s, p, M, templates, grid, float(tau), head, int(keep), u0, cost) == 0:
+            return u0, cost
+    for b, path in enumerate(paths):
+        r = np.arange(0.0, min(float(path.s[-1]), length) + 1e-9, tau)
+        if kernels is None or kernels.match_path(np.ascontiguousarray(path.s, dtype=np.float64),
+                                                 np.ascontiguousarray(path.p, dtype=np.float64), r, templates, grid,
+                                                 float(tau), head, u0[b], cost[b]) < 0:
+            pts, _ = path.at(r)
+            u0[b], cost[b] = align_path(pts, r, templates, grid, tau)
+    return u0, cost
+
+
 @dataclass
 class PathSet:
     """Many paths padded side by side (``s``, ``ta``, ``td`` (B, V), ``p`` (B, V, 2), ``nv``
@@ -219,7 +339,13 @@ class PathSet:
     nv: np.ndarray
 
     @classmethod
-    def of(cls, paths: list[Path]) -> "PathSet":
+    def of(cls, paths) -> "PathSet":
+        """Padded from a list of :class:`Path` or a :class:`Paths`."""
+        if isinstance(paths, Paths):
+            nv = paths.nv
+            V = int(nv.max()) if len(paths) else 1
+            g = np.minimum(np.arange(V)[None, :], nv[:, None] - 1) + paths.ptr[:-1, None]
+            return cls(paths.s[g], paths.p[g], paths.ta[g], paths.td[g], nv)
         nv = np.array([pt.s.shape[0] for pt in paths], dtype=np.int64)
         B, V = len(paths), int(nv.max()) if paths else 1
         last = np.minimum(np.arange(V)[None, :], nv[:, None] - 1)
@@ -241,9 +367,9 @@ class PathSet:
         B, V = self.s.shape
         r = np.arange(B)[:, None]
         uc = np.clip(u, self.s[:, :1], self.end[:, None])
-        valid_v = np.arange(V)[None, :] < self.nv[:, None]
-        # np.searchsorted(s, uc, side="right") of each row: the vertices at or before uc
-        cnt = np.sum((self.s[:, None, :] <= uc[:, :, None]) & valid_v[:, None, :], axis=2)
+        # np.searchsorted(s, uc, side="right") of each row: the vertices at or before uc (the
+        # padding repeats the last vertex, at or after uc: at most nv)
+        cnt = np.minimum(count_le(self.s, uc), self.nv[:, None])
         i = np.clip(cnt - 1, 0, np.maximum(self.nv - 2, 0)[:, None])
         i1 = np.minimum(i + 1, V - 1)
         ds = self.s[r, i1] - self.s[r, i]
