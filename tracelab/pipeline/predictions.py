@@ -130,7 +130,9 @@ def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS
     counts = np.zeros(len(STATUS_NAMES), dtype=np.int64)
     timing = {"classification": 0.0, "prediction": 0.0, "steps": 0}
     opts = dict(options or {})
-    _, note = make_predictor(model, tau, modes=modes, capacity=1, options=opts)  # regimes or clusters: decided once
+    parts = list(batches(n, chunk))
+    # regimes or clusters, decided once, by the first batch's predictor (which replays that batch)
+    first, note = make_predictor(model, tau, modes=modes, capacity=max(parts[0].size if parts else 1, 1), options=opts)
     if note is not None:
         opts.pop("regimes", None)
     components = "regimes" if "regimes" in opts else "clusters"
@@ -138,9 +140,9 @@ def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS
     if schema_metadata and "tracelab" in schema_metadata:  # the predict command's description, the same
         schema_metadata = {**schema_metadata, "tracelab": json.dumps({**json.loads(schema_metadata["tracelab"]), "components": components})}
     with TableWriter(path, "predictions", schema, meta, extra=schema_metadata) as w:
-        for idx in batches(n, chunk):
+        for b, idx in enumerate(parts):
             sub = tracks.subset(idx)
-            P, _ = make_predictor(model, tau, modes=modes, capacity=max(idx.size, 1), options=opts)
+            P = first if b == 0 else make_predictor(model, tau, modes=modes, capacity=max(idx.size, 1), options=opts)[0]
             t, x, y, mask = sub.padded()
             last = np.full(idx.size, -np.inf)
             for i in range(t.shape[1]):
