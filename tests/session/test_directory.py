@@ -31,6 +31,7 @@ def test_commit_writes_manifest_and_validates_by_key_and_hash(tmp_path):
     assert again.valid("s", "k1") == {"s.bin": b"hello"}
     assert again.valid("s", "k2") is None  # another key
     assert again.valid("other", "k1") is None
+    assert again.check("s", "k1") and not again.check("s", "k2") and not again.check("other", "k1")
 
 
 @pytest.mark.parametrize("damage", ["truncate", "same-size-edit", "delete"])
@@ -49,6 +50,7 @@ def test_damaged_artifact_is_never_valid(tmp_path, damage):
     else:
         p.unlink()
     assert Session(tmp_path / "S").valid("s", "k1") is None
+    assert not Session(tmp_path / "S").check("s", "k1")  # the streamed check too
     with pytest.raises(UsageError, match="does not match the manifest"):
         Session(tmp_path / "S")._bytes("s.bin")
 

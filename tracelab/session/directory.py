@@ -231,8 +231,20 @@ class Session:
         return out
 
     def check(self, name: str, key: str) -> bool:
-        """Like :meth:`valid` without keeping the bytes."""
-        return self.valid(name, key) is not None
+        """Like :meth:`valid` without keeping the bytes: each artifact is hashed as a stream
+        (constant memory; a stage's artifacts can be gigabytes)."""
+        rec = self.stage(name)
+        if not rec or rec.get("key") != key:
+            return False
+        for a in rec.get("artifacts", []):
+            art = Artifact.from_dict(a)
+            p = self.path / art.name
+            try:
+                if not p.is_file() or p.stat().st_size != art.size or hash_file(p) != art.blake2b:
+                    return False
+            except OSError:
+                return False
+        return True
 
     def commit(self, name: str, key: str, artifacts: list[Artifact], seconds: float, counts: dict | None = None,
                extra: dict | None = None) -> dict:
