@@ -306,7 +306,7 @@ def _summary_rows(sc: dict, sel: np.ndarray, tau: np.ndarray, scored) -> dict:
 
 def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tracks, test_class: np.ndarray,
           cluster_class: np.ndarray, n_classes: int, *, history: str = "window", horizons=HORIZONS, scored=SCORED,
-          predictor: dict | None = None, baselines: bool = True, seed: int = 0, calibrate: bool = True) -> dict:
+          predictor: dict | None = None, baselines: bool = True, seed: int = 0, calibrate: bool = True, keep: bool = False) -> dict:
     """Score the predictor and the baselines on the windows of ``test_tracks`` (module
     docstring). ``calibrate``: the temperature of the movement probabilities is fitted on
     training windows (:func:`fit_temperature`) unless ``predictor`` sets one. ``*_class`` (n,): each track's movement as a class index (-1 unknown);
@@ -378,6 +378,9 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
         out["methods"][name] = {g: _summary(masked, m, tau, scored) for g, m in groups.items()}
     for name, p in probs.items():
         out["movement"][name] = {g: movement_scores(p[m], truth_cls[m]) for g, m in groups.items()}
+    if keep:
+        out["raw"] = {"windows": win, "replay": res, "truth_class": truth_cls, "kw": kw, "probs": probs,
+                      "knn": (modes, top) if baselines else None}
     return out
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from tracelab.method.predict import kernels
 
-__all__ = ["PathTables", "sample_members"]
+__all__ = ["PathTables", "nearest_arc", "sample_members"]
 
 
 def sample_members(mean: np.ndarray, cov: np.ndarray, n: int = 64, seed: int = 0, ti: int = 2):
@@ -49,7 +49,7 @@ def sample_members(mean: np.ndarray, cov: np.ndarray, n: int = 64, seed: int = 0
     return v.reshape(K * n, D, N), np.repeat(np.arange(K), n)
 
 
-def _nearest_arc(paths: np.ndarray, Q: np.ndarray, u: np.ndarray) -> np.ndarray:
+def nearest_arc(paths: np.ndarray, Q: np.ndarray, u: np.ndarray) -> np.ndarray:
     """(J, E) arc on each polyline ``paths`` (J, E, 2) (vertices at arcs ``u``) nearest to each point ``Q`` (E, 2)."""
     J, E, _ = paths.shape
     d2 = np.sum((paths[:, None, :, :] - Q[None, :, None, :]) ** 2, axis=-1)  # (J, Eq, E)
@@ -137,6 +137,7 @@ class PathTables:
         self.logv = np.full((K, V, E), -50.0)  # log density of the speed among the members
         self.lat_var = np.zeros((K, E))
         self.count = np.zeros(K)
+        self.mem_X, self.mem_t, self.mem_v, self.mem_labels = Xe, te, vj, lab  # extended members (kinematic.MemberMotion)
         for c in range(K):
             J = np.flatnonzero(lab == c)
             if J.size == 0:
@@ -149,7 +150,7 @@ class PathTables:
         J = te.shape[0]
         at = None
         if self.anchor == "member":  # each member where it comes nearest to the mean path's point
-            sj = _nearest_arc(Xe, self.X[c], self.u)  # (J, E)
+            sj = nearest_arc(Xe, self.X[c], self.u)  # (J, E)
             at = np.stack([np.interp(sj[j], self.u, te[j]) for j in range(J)])
             vj = np.stack([np.interp(sj[j], self.u, vj[j]) for j in range(J)])
             at = (at, np.stack([np.stack([np.interp(sj[j], self.u, Xe[j, :, e]) for e in range(2)], -1) for j in range(J)]))
@@ -268,7 +269,7 @@ class PathTables:
         ang = np.arctan2(sinang, cosang)
         hv = self.heading_sd**2 + np.sum(vvar, axis=1)[:, None] / np.maximum(sp[:, None] ** 2, 1e-6)
         ll += np.where(hv < 1.0, -0.5 * ang * ang / hv - 0.5 * np.log(hv), -0.5 * np.log(1.0))  # slow: no heading
-        ll += self._speed_term(speed, i0, fr)
+        ll += self.speed_term(speed, i0, fr)
         return np.where(end, -np.inf, ll)
 
     def _bins(self, speed):
@@ -276,7 +277,7 @@ class PathTables:
         v0 = np.minimum(qv.astype(np.int64), self.vb.size - 2)
         return v0, qv - v0
 
-    def _speed_term(self, speed, i0, fr):
+    def speed_term(self, speed, i0, fr):
         v0, fv = self._bins(speed)
         kk = np.arange(self.K)[None, :]
         v0, fv = v0[:, None], fv[:, None]

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.method.predict import horizon as hz
+from tracelab.method.predict.kinematic import History, MemberMotion
 from tracelab.method.predict.modes import Prediction
 from tracelab.method.predict.path import PathTables, sample_members
 
@@ -23,18 +24,36 @@ def make_path(P, members, opts: dict) -> PathTables:
         members = sample_members(model.mean, np.asarray(model.cov, dtype=np.float64), ti=P.ti)
     vals, labels = members[0], members[1]
     opts = {"speed": P.speed, **opts}
-    return PathTables(model.grid.values, model.mean, np.asarray(vals, dtype=np.float64), labels, P.tau, xy=P.xy, ti=P.ti, **opts)
+    motion = opts.pop("motion", None)  # dict of kinematic.MemberMotion options: members matched on the recent motion
+    T = PathTables(model.grid.values, model.mean, np.asarray(vals, dtype=np.float64), labels, P.tau, xy=P.xy, ti=P.ti, **opts)
+    T.motion = MemberMotion(T, **({} if motion is True else motion)) if motion else None
+    T.history = History() if motion else None
+    return T
 
 
 def path_state(P, idx):
     p_now, c_now, vel, vvar = P.kalman_state(idx)
     sp = np.hypot(vel[:, 0], vel[:, 1])
-    s, d, i0, fr, end = P.path.project(p_now)
-    ev = P.path.evidence(s, d, i0, fr, end, vel, vvar, sp)
+    T = P.path
+    s, d, i0, fr, end = T.project(p_now)
+    ev = T.evidence(s, d, i0, fr, end, vel, vvar, sp)
+    mo = None
+    if T.motion is not None:  # the speed term from the members matched on speed and recent progress
+        t = P.clf.kf.t_last[idx]
+        p_back, age = T.history.at(idx, t, T.motion.back)
+        s_back = T.project(p_back)[0]
+        has_a = age >= T.motion.min_back
+        a = (s - s_back) / np.maximum(age, 1e-9)[:, None]
+        K = T.K
+        cc = np.broadcast_to(np.arange(K)[None], s.shape).reshape(-1)
+        rep = lambda q: np.repeat(q, K)
+        me = T.motion.evidence(cc, s.reshape(-1), rep(sp), a.reshape(-1), rep(has_a)).reshape(s.shape)
+        ev = np.where(end, -np.inf, ev - T.speed_term(sp, i0, fr) + me)
+        mo = {"a": a, "has_a": has_a}
     kk = np.arange(P.path.K)[None, :]
     lv = (1 - fr) * P.path.lat_var[kk, i0] + fr * P.path.lat_var[kk, i0 + 1]
     near = np.any((np.abs(d) < P.path_reach * np.sqrt(lv)) & ~end, axis=1)
-    return {"s": s, "d": d, "ev": ev, "speed": sp, "near": near, "p": p_now, "c": c_now, "vel": vel}
+    return {"s": s, "d": d, "ev": ev, "speed": sp, "near": near, "p": p_now, "c": c_now, "vel": vel, "motion": mo}
 
 
 def path_posterior(P, idx, st) -> np.ndarray:
@@ -57,12 +76,19 @@ def path_posterior(P, idx, st) -> np.ndarray:
 def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Prediction:
     m, M, H = idx.size, P.M, P.tau.size
     st = path_state(P, idx)
+    if P.path.history is not None:
+        P.path.history.record(idx, t, st["p"])
     post = path_posterior(P, idx, st)
     have = np.isfinite(post).all(axis=1)
     K, G = post.shape[1], P.path.G
     # candidates: every (movement, progress group), weight = movement probability x group share
     standing = P.is_standing(idx)
-    gw = P.path.group_weights(st["s"], st["speed"])
+    mw = None
+    if st["motion"] is None:
+        gw = P.path.group_weights(st["s"], st["speed"])
+    else:
+        mw = _motion_groups(P, st, K, G)
+        gw = mw[2].reshape(m, K, G)
     if P.path_standing:  # standing: one mode per movement, the waiting / departing mixture
         gw[standing] = np.eye(G)[0]
     cand = (np.nan_to_num(post, nan=0.0)[:, :, None] * gw).reshape(m, K * G)
@@ -89,7 +115,12 @@ def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Pred
     r, jm = np.nonzero(comp >= 0)
     if r.size:
         c, g = comp[r, jm] // G, comp[r, jm] % G
-        mu, cv, bey, arc = P.path.modes(c, g, st["s"][r, c], st["d"][r, c], st["speed"][r], st["p"][r])
+        if mw is None:
+            mu, cv, bey, arc = P.path.modes(c, g, st["s"][r, c], st["d"][r, c], st["speed"][r], st["p"][r])
+        else:
+            q = r * K + c
+            mu, cv, bey, arc = P.path.motion.group(c, st["s"][r, c], mw[0][q], mw[1][q], g)
+            mu = mu + st["p"][r][:, None, :]
         cv = cv + st["c"][r][:, None]
         past = bey > 0.5
         ext = arc > P.grid[-1]
@@ -105,6 +136,15 @@ def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Pred
     dec = np.full(m, -1, dtype=np.int64) if decision is None else np.asarray(decision)
     post_k = post if K == P.model.k else post[:, : P.model.k]
     return Prediction(idx, t, P.tau, movement, wts, mean, cov, status, post_k, standing, dec)
+
+
+def _motion_groups(P, st, K, G):
+    """Member weights, groups and group shares of every (track, cluster) (rows track-major)."""
+    m = st["s"].shape[0]
+    cc = np.broadcast_to(np.arange(K)[None], (m, K)).reshape(-1)
+    rep = lambda q: np.repeat(q, K)
+    return P.path.motion.assign(cc, st["s"].reshape(-1), rep(st["speed"]), st["motion"]["a"].reshape(-1),
+                                rep(st["motion"]["has_a"]))
 
 
 def _standing(P, c, s, d, p_now, c_now):
