@@ -156,11 +156,13 @@ def main(argv=None) -> int:
     ap.add_argument("--joint", type=float, default=None, metavar="SHRINK", help="joint x/y/t covariance with this shrinkage")
     ap.add_argument("--method", default="grid", choices=("grid", "path"), help="the Predictor's method (path: tracelab.method.predict.path)")
     ap.add_argument("--split", default="0.25,0.75", help="path method: the progress groups' quantile cuts ('' : one group per movement)")
+    ap.add_argument("--path-opts", default=None, metavar="JSON",
+                    help='path method: more PathTables options, e.g. \'{"motion": {"warp": 1.5}}\' (tracelab.method.predict.kinematic)')
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     kw = {} if a.calibrate else {"temperature": a.temperature}
     if a.method == "path":
-        kw.update(method="path", path_opts={"split": tuple(float(v) for v in a.split.split(",") if v)})
+        kw.update(method="path", path_opts={"split": tuple(float(v) for v in a.split.split(",") if v), **json.loads(a.path_opts or "{}")})
     reg = not a.no_regimes and a.joint is None
     res = {}
     if a.cost or a.sim or not a.vtp:

@@ -379,7 +379,7 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
     for name, p in probs.items():
         out["movement"][name] = {g: movement_scores(p[m], truth_cls[m]) for g, m in groups.items()}
     if keep:
-        out["raw"] = {"windows": win, "replay": res, "truth_class": truth_cls, "kw": kw, "probs": probs,
+        out["raw"] = {"windows": win, "replay": res, "horizons": tau, "truth_class": truth_cls, "kw": kw, "probs": probs,
                       "knn": (modes, top) if baselines else None}
     return out
 

@@ -61,14 +61,41 @@ def test_braking_vehicle_follows_the_braking_members(a, x2):
     M = MemberMotion(T, back=1.0, sigma_a=0.05)
     c = np.zeros(1, dtype=np.int64)
     s, sp = np.array([36.0]), np.array([5.0])
-    w, g, share = M.assign(c, s, sp, np.array([a]), np.array([True]))
+    w, g, share, _ = M.assign(c, s, sp, np.array([a]), np.array([True]))
     np.testing.assert_allclose(share, 1.0)
     mu, cov, bey, arc = M.group(c, s, w, g, np.zeros(1, dtype=np.int64))
     assert abs(mu[0, -1, 0] - x2) < 0.3
     # without the recent motion: both groups, between them, and their spread
-    w0, g0, _ = M.assign(c, s, sp, np.array([a]), np.array([False]))
+    w0, g0, _, _ = M.assign(c, s, sp, np.array([a]), np.array([False]))
     mu0, cov0, _, _ = M.group(c, s, w0, g0, np.zeros(1, dtype=np.int64))
     assert 7.5 < mu0[0, -1, 0] < 9.5 and cov0[0, -1, 0, 0] > 4 * cov[0, -1, 0, 0]
     # the evidence: a braking vehicle is likelier among braking members than a cruising one at 7 m/s
     ev = M.evidence(np.zeros(2, dtype=np.int64), np.array([36.0, 36.0]), sp.repeat(2), np.array([a, 7.0]), np.array([True, True]))
     assert ev[0] > ev[1] + 5
+
+
+def test_scott_bandwidth_follows_the_members_spread():
+    grid, mean, v, lab = _members()
+    T = PathTables(grid, mean, v, lab, TAU, speed=5.0, pre_s=1.0, post_s=4.0, split=())
+    M = MemberMotion(T, back=1.0, bandwidth="scott", floor=0.03)
+    e = int(np.argmin(np.abs(T.u - 36.0)))
+    # at x = 36 the speeds agree (the floor), the past speeds are 5 and 6: sd 0.51 x 20^(-1/6)
+    assert M.hv[0, e] == pytest.approx(0.15, rel=0.3)
+    assert M.ha[0, e] == pytest.approx(0.513 * 20 ** (-1 / 6), rel=0.1)
+    c = np.zeros(1, dtype=np.int64)
+    w, g, _, _ = M.assign(c, np.array([36.0]), np.array([5.0]), np.array([6.0]), np.array([True]))
+    assert w[0, 10:].sum() > 0.95  # still told apart
+    with pytest.raises(ValueError, match="bandwidth"):
+        MemberMotion(T, bandwidth="silverman")
+
+
+def test_warp_runs_the_members_time_at_the_vehicles_speed():
+    grid, mean, v, lab = _members()
+    v, lab = v[:10], lab[:10]  # the cruising members, 5 m/s
+    T = PathTables(grid, v.mean(axis=0, keepdims=True), v, lab, TAU, speed=5.0, pre_s=1.0, post_s=8.0, split=())
+    c, k = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
+    for warp, expect in ((1.0, 5.0), (1.5, 6.0)):  # a vehicle at 6 m/s: 6 m per second with the warp
+        M = MemberMotion(T, warp=warp)
+        w, g, _, rt = M.assign(c, np.array([20.0]), np.array([6.0]), np.array([6.0]), np.array([False]))
+        mu, _, _, _ = M.group(c, np.array([20.0]), w, g, k, rt)
+        np.testing.assert_allclose(mu[0, :, 0], expect * TAU, atol=0.05)

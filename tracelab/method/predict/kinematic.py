@@ -12,6 +12,11 @@ on the same path since its filtered position ``back`` seconds ago. A member weig
     w_j = exp(-(v - v_j)^2 / (2 sigma_v^2) - (a - a_j)^2 / (2 sigma_a^2))
 
 (the second term left out while the vehicle has less than ``min_back`` seconds of history).
+``bandwidth="fixed"``: ``sigma_v`` is the path tables' and ``sigma_a`` a fixed fraction of the
+model's median speed; ``"scott"``: per cluster and arc point, the members' own spread of
+``v_j`` and ``a_j`` times ``n^(-1/6)`` (Scott's rule in two dimensions, ``n`` the cluster's
+members; at least ``floor`` times the median speed), so a cluster of few members is matched
+loosely and a large one closely.
 The sum of the weights (a kernel density of the vehicle's motion among the members at ``s``)
 is the movement's speed evidence, in place of the speed-only density; the members' own
 displacements over ``tau`` from their anchors (no time warp: the members are matched on the
@@ -77,21 +82,30 @@ class MemberMotion:
     ``T``: the path tables (kept members), ``back`` [s], ``sigma_a`` (a fraction of the
     model's median speed), ``min_back`` [s]."""
 
-    def __init__(self, T: PathTables, back: float = 1.0, sigma_a: float = 0.1, min_back: float = 0.5):
+    def __init__(self, T: PathTables, back: float = 1.0, sigma_a: float = 0.1, min_back: float = 0.5, bandwidth: str = "fixed",
+                 floor: float = 0.03, warp: float = 1.0, dt: float = 0.25, evidence: bool = True):
+        if bandwidth not in ("fixed", "scott"):
+            raise ValueError(f"bandwidth must be 'fixed' or 'scott', not {bandwidth!r}")
         self.back, self.min_back = float(back), float(min_back)
+        self.use_evidence = bool(evidence)  # False: the movement evidence keeps the speed-only density
         self.sigma_v, self.sigma_a = T.sigma_v, float(sigma_a) * T.speed
         self.bounds = T.bounds
-        K, E, H = T.K, T.E, T.tau.size
+        K, E = T.K, T.E
         lab = T.mem_labels
         J = max(1, int(np.max(np.bincount(lab, minlength=K))))
         self.J = J
         self.valid = np.zeros((K, J), dtype=bool)
         self.v = np.zeros((K, J, E))
         self.a = np.zeros((K, J, E))
-        self.D = np.zeros((K, J, E, H, 2), dtype=np.float32)
-        self.U = np.zeros((K, J, E, H), dtype=np.float32)
-        self.past = np.zeros((K, J, E, H), dtype=bool)
-        u, tau = T.u, T.tau
+        # warp > 1: each member's time run v / v_j times faster (at most ``warp`` either way),
+        # its displacements kept on a time grid of step ``dt`` up to warp x the last horizon
+        self.warp, self.tau = max(float(warp), 1.0), T.tau
+        self.tg = T.tau if self.warp == 1.0 else float(dt) * np.arange(int(np.ceil(T.tau[-1] * self.warp / dt)) + 2)
+        Hg = self.tg.size
+        self.D = np.zeros((K, J, E, Hg, 2), dtype=np.float32)
+        self.U = np.zeros((K, J, E, Hg), dtype=np.float32)
+        self.past = np.zeros((K, J, E, Hg), dtype=bool)
+        u, tau = T.u, self.tg
         for c in range(K):
             sel = np.flatnonzero(lab == c)
             if sel.size == 0:
@@ -111,6 +125,14 @@ class MemberMotion:
                 self.D[c, r] = pos - ap[:, None, :]
                 self.valid[c, r] = True
         self.u0, self.h, self.E = float(u[0]), float(T.h), E
+        self.hv = np.full((K, E), self.sigma_v)
+        self.ha = np.full((K, E), self.sigma_a)
+        if bandwidth == "scott":
+            n = np.maximum(self.valid.sum(axis=1), 2)[:, None]
+            for name, arr in (("hv", self.v), ("ha", self.a)):
+                x = np.where(self.valid[:, :, None], arr, np.nan)
+                sd = np.sqrt(np.nanmean((x - np.nanmean(x, axis=1, keepdims=True)) ** 2, axis=1) * n / (n - 1))
+                setattr(self, name, np.maximum(np.nan_to_num(sd, nan=0.0) * n ** (-1.0 / 6.0), float(floor) * T.speed))
 
     def _at(self, s):
         q = np.clip((s - self.u0) / self.h, 0.0, self.E - 1.0)
@@ -123,9 +145,14 @@ class MemberMotion:
         i0, fr = self._at(s)
         vj = (1 - fr)[:, None] * self.v[c, :, i0] + fr[:, None] * self.v[c, :, i0 + 1]
         aj = (1 - fr)[:, None] * self.a[c, :, i0] + fr[:, None] * self.a[c, :, i0 + 1]
-        lw = -0.5 * ((v[:, None] - vj) / self.sigma_v) ** 2
-        lw = lw - np.where(has_a[:, None], 0.5 * ((a[:, None] - aj) / self.sigma_a) ** 2, 0.0)
+        sv, sa = self.bw(c, i0, fr)
+        lw = -0.5 * ((v[:, None] - vj) / sv[:, None]) ** 2
+        lw = lw - np.where(has_a[:, None], 0.5 * ((a[:, None] - aj) / sa[:, None]) ** 2, 0.0)
         return np.where(self.valid[c], lw, -np.inf)
+
+    def bw(self, c, i0, fr):
+        """The kernel's bandwidths (P,) of speed and mean past speed at the queries' points."""
+        return ((1 - fr) * self.hv[c, i0] + fr * self.hv[c, i0 + 1]), ((1 - fr) * self.ha[c, i0] + fr * self.ha[c, i0 + 1])
 
     def evidence(self, c, s, v, a, has_a):
         """(P,) log density of the vehicle's motion among the members (the speed term)."""
@@ -133,7 +160,8 @@ class MemberMotion:
         mx = np.max(lw, axis=1)
         mxs = np.where(np.isfinite(mx), mx, 0.0)
         n = np.maximum(self.valid[c].sum(axis=1), 1)
-        norm = np.log(2 * np.pi * self.sigma_v**2) * 0.5 + np.where(has_a, 0.5 * np.log(2 * np.pi * self.sigma_a**2), 0.0)
+        sv, sa = self.bw(c, *self._at(s))
+        norm = np.log(2 * np.pi * sv**2) * 0.5 + np.where(has_a, 0.5 * np.log(2 * np.pi * sa**2), 0.0)
         out = mxs + np.log(np.maximum(np.sum(np.exp(lw - mxs[:, None]), axis=1), 1e-300)) - np.log(n) - norm
         return np.maximum(out, -50.0)
 
@@ -145,7 +173,8 @@ class MemberMotion:
         w = np.exp(lw - np.where(np.isfinite(mx), mx, 0.0))
         w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
         i0, fr = self._at(s)
-        u_end = (1 - fr)[:, None] * self.U[c, :, i0, -1] + fr[:, None] * self.U[c, :, i0 + 1, -1]  # (P, J)
+        rt = self._ratio(c, i0, fr, v)
+        u_end = self._warped((1 - fr)[:, None, None] * self.U[c, :, i0] + fr[:, None, None] * self.U[c, :, i0 + 1], rt)[..., -1]  # (P, J)
         order = np.argsort(np.where(w > 0, u_end, np.inf), axis=1, kind="stable")
         wo = np.take_along_axis(w, order, axis=1)
         mid = np.cumsum(wo, axis=1) - 0.5 * wo
@@ -153,17 +182,38 @@ class MemberMotion:
         np.put_along_axis(g, order, np.searchsorted(self.bounds, mid), axis=1)
         G = self.bounds.size + 1
         share = np.stack([np.sum(w * (g == k), axis=1) for k in range(G)], axis=1)
-        return w, g, share
+        return w, g, share, rt
 
-    def group(self, c, s, w, g, k):
+    def _ratio(self, c, i0, fr, v):
+        """(P, J) the members' time-run factors ``v / v_j`` (None without the warp)."""
+        if self.warp == 1.0:
+            return None
+        vj = (1 - fr)[:, None] * self.v[c, :, i0] + fr[:, None] * self.v[c, :, i0 + 1]
+        return np.clip(v[:, None] / np.maximum(vj, 1e-9), 1.0 / self.warp, self.warp)
+
+    def _warped(self, X, rt):
+        """``X`` (P, J, Hg, ...) on the time grid read at the horizons times ``rt`` (P, J)."""
+        if rt is None:
+            return X
+        q = np.clip(self.tau[None, None, :] * rt[..., None] / (self.tg[1] - self.tg[0]), 0.0, self.tg.size - 1.0)  # (P, J, H)
+        i = np.minimum(q.astype(np.int64), self.tg.size - 2)
+        f = q - i
+        extra = X.ndim - 3
+        ix = i.reshape(i.shape + (1,) * extra)
+        fx = f.reshape(f.shape + (1,) * extra)
+        a = np.take_along_axis(X, ix, axis=2)
+        b = np.take_along_axis(X, ix + 1, axis=2)
+        return (1 - fx) * a + fx * b
+
+    def group(self, c, s, w, g, k, rt=None):
         """Mean displacement (P, H, 2), covariance (P, H, 2, 2), share past the extended end
         (P, H) and mean arc reached (P, H) of group ``k`` (P,) of queries (cluster ``c``,
         arc ``s``) with the member weights and groups of :meth:`assign`."""
         i0, fr = self._at(s)
         f3 = fr[:, None, None]
-        D = (1 - f3[..., None]) * self.D[c, :, i0] + f3[..., None] * self.D[c, :, i0 + 1]  # (P, J, H, 2)
-        U = (1 - f3) * self.U[c, :, i0] + f3 * self.U[c, :, i0 + 1]  # (P, J, H)
-        past = (1 - f3) * self.past[c, :, i0] + f3 * self.past[c, :, i0 + 1]
+        D = self._warped((1 - f3[..., None]) * self.D[c, :, i0] + f3[..., None] * self.D[c, :, i0 + 1], rt)  # (P, J, H, 2)
+        U = self._warped((1 - f3) * self.U[c, :, i0] + f3 * self.U[c, :, i0 + 1], rt)  # (P, J, H)
+        past = self._warped((1 - f3) * self.past[c, :, i0] + f3 * self.past[c, :, i0 + 1], rt)
         wk = w * (g == k[:, None])
         Wk = wk.sum(axis=1)
         wn = wk / np.maximum(Wk[:, None], 1e-300)

@@ -25,9 +25,11 @@ def make_path(P, members, opts: dict) -> PathTables:
     vals, labels = members[0], members[1]
     opts = {"speed": P.speed, **opts}
     motion = opts.pop("motion", None)  # dict of kinematic.MemberMotion options: members matched on the recent motion
+    split_standing = bool(opts.pop("split_standing", False))  # standing: a waiting and a departing mode per movement
     T = PathTables(model.grid.values, model.mean, np.asarray(vals, dtype=np.float64), labels, P.tau, xy=P.xy, ti=P.ti, **opts)
     T.motion = MemberMotion(T, **({} if motion is True else motion)) if motion else None
     T.history = History() if motion else None
+    T.split_standing = split_standing and T.G >= 2
     return T
 
 
@@ -47,8 +49,9 @@ def path_state(P, idx):
         K = T.K
         cc = np.broadcast_to(np.arange(K)[None], s.shape).reshape(-1)
         rep = lambda q: np.repeat(q, K)
-        me = T.motion.evidence(cc, s.reshape(-1), rep(sp), a.reshape(-1), rep(has_a)).reshape(s.shape)
-        ev = np.where(end, -np.inf, ev - T.speed_term(sp, i0, fr) + me)
+        if T.motion.use_evidence:
+            me = T.motion.evidence(cc, s.reshape(-1), rep(sp), a.reshape(-1), rep(has_a)).reshape(s.shape)
+            ev = np.where(end, -np.inf, ev - T.speed_term(sp, i0, fr) + me)
         mo = {"a": a, "has_a": has_a}
     kk = np.arange(P.path.K)[None, :]
     lv = (1 - fr) * P.path.lat_var[kk, i0] + fr * P.path.lat_var[kk, i0 + 1]
@@ -90,7 +93,8 @@ def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Pred
         mw = _motion_groups(P, st, K, G)
         gw = mw[2].reshape(m, K, G)
     if P.path_standing:  # standing: one mode per movement, the waiting / departing mixture
-        gw[standing] = np.eye(G)[0]
+        stay = float(_stay(P)[-1])
+        gw[standing] = np.r_[stay, 1.0 - stay, np.zeros(G - 2)] if P.path.split_standing else np.eye(G)[0]
     cand = (np.nan_to_num(post, nan=0.0)[:, :, None] * gw).reshape(m, K * G)
     order = np.argsort(-cand, axis=1, kind="stable")[:, :M]
     wts = np.take_along_axis(cand, order, axis=1)
@@ -119,7 +123,7 @@ def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Pred
             mu, cv, bey, arc = P.path.modes(c, g, st["s"][r, c], st["d"][r, c], st["speed"][r], st["p"][r])
         else:
             q = r * K + c
-            mu, cv, bey, arc = P.path.motion.group(c, st["s"][r, c], mw[0][q], mw[1][q], g)
+            mu, cv, bey, arc = P.path.motion.group(c, st["s"][r, c], mw[0][q], mw[1][q], g, None if mw[3] is None else mw[3][q])
             mu = mu + st["p"][r][:, None, :]
         cv = cv + st["c"][r][:, None]
         past = bey > 0.5
@@ -131,7 +135,7 @@ def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Pred
         if P.path_standing and standing[r].any():
             q = standing[r]
             mean[r[q], jm[q]], cov[r[q], jm[q]], status[r[q], jm[q]] = _standing(P, c[q], st["s"][r[q], c[q]], st["d"][r[q], c[q]],
-                                                                                st["p"][r[q]], st["c"][r[q]])
+                                                                                st["p"][r[q]], st["c"][r[q]], g[q])
     movement = np.where(comp >= 0, comp // G, -1)
     dec = np.full(m, -1, dtype=np.int64) if decision is None else np.asarray(decision)
     post_k = post if K == P.model.k else post[:, : P.model.k]
@@ -147,10 +151,41 @@ def _motion_groups(P, st, K, G):
                                 rep(st["motion"]["has_a"]))
 
 
-def _standing(P, c, s, d, p_now, c_now):
+def _standing(P, c, s, d, p_now, c_now, g):
     """Standing (track, mode) pairs: the waiting / departing mixture of
     :func:`tracelab.method.predict.horizon.arc_standing` along the cluster's extended mean
-    path shifted by the vehicle's offset, the path's across spread as its covariance."""
+    path shifted by the vehicle's offset, the path's across spread as its covariance. With
+    ``split_standing`` the mixture is cut at the last horizon ``tau_H``: group 0 still waits
+    then (its position, the filter's covariance), group 1 has left by then (the mixture's
+    part that departs before ``tau_H``; at a shorter horizon ``tau`` a share of it has not
+    left yet)."""
+    mean, cov, status = _standing_mixture(P, c, s, d, p_now, c_now)
+    if not P.path.split_standing:
+        return mean, cov, status
+    stay = _stay(P)  # (H,) still waiting at each horizon
+    sH = stay[-1]
+    pp = p_now[:, None, :]
+    m2 = cov + mean[..., :, None] * mean[..., None, :]  # second moments of the whole mixture
+    m2_wait = pp[..., :, None] * pp[..., None, :] + c_now[:, None]
+    a = ((stay - sH) / (1.0 - sH))[None, :, None]  # departing by tau_H, not yet by tau: at p_now
+    dep = (mean - stay[None, :, None] * pp) / (1.0 - sH)  # (1 - stay) mean_departed / (1 - sH)
+    mean_g = dep + a * pp
+    m2_g = (m2 - stay[None, :, None, None] * m2_wait) / (1.0 - sH) + a[..., None] * m2_wait
+    cov_g = m2_g - mean_g[..., :, None] * mean_g[..., None, :]
+    cov_g = 0.5 * (cov_g + np.swapaxes(cov_g, -1, -2)) + 1e-6 * np.eye(2)
+    wait = g == 0
+    mean = np.where(wait[:, None, None], np.broadcast_to(pp, mean.shape), mean_g)
+    cov = np.where(wait[:, None, None, None], np.broadcast_to(c_now[:, None] + 1e-6 * np.eye(2), cov.shape), cov_g)
+    return mean, cov, status
+
+
+def _stay(P, Q=8):
+    """(H,) share still waiting at each horizon, as :func:`horizon.arc_standing` integrates it."""
+    w = P.tau[:, None] * ((np.arange(Q) + 0.5) / Q)[None, :]
+    return np.clip(1.0 - np.sum(P.wait_rate * np.exp(-P.wait_rate * w) * (P.tau[:, None] / Q), axis=1), 0.0, 1.0)
+
+
+def _standing_mixture(P, c, s, d, p_now, c_now):
     T = P.path
     X = T.X[c] + d[:, None, None] * T.Nrm[c]  # (P, E, 2)
     lv = T.lat_var[c]  # (P, E)
