@@ -320,8 +320,12 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
                                  for i in range(len(test_tracks))]))
     if calibrate and "temperature" not in kw:  # movement probabilities, calibrated on training windows
         if kw.get("method") == "path":
-            kw["temperature"] = fit_path_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, speed,
-                                                     history=history, seed=seed, objective=kw.pop("calibrate_objective", "nll"))
+            top = kw.pop("calibrate_top", False)
+            kw["temperature"], recal = fit_path_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, speed,
+                                                            history=history, seed=seed,
+                                                            objective=kw.pop("calibrate_objective", "nll"), top_map=True)
+            if top and recal is not None:  # the top probability recalibrated on the same held-out windows
+                kw["path_opts"] = {**(kw.get("path_opts") or {}), "recalibrate": recal}
         else:
             kw["temperature"] = fit_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, seed=seed)
     if "wait_rate" not in kw and "accel" not in kw:  # standing vehicles, measured on the training tracks
@@ -478,19 +482,23 @@ def _held_out(model, tracks: Tracks, kw: dict, speed: float, tau, history: str, 
 
 def fit_path_temperature(model, tracks: Tracks, track_class: np.ndarray, cluster_class: np.ndarray, n_classes: int, kw: dict,
                          speed: float, history: str = "window", betas=(1.0, 0.7, 0.5, 0.4, 0.3, 0.2, 0.15, 0.1, 0.05),
-                         max_tracks: int = 300, seed: int = 0, objective: str = "nll") -> float:
+                         max_tracks: int = 300, seed: int = 0, objective: str = "nll", top_map: bool = False):
     """:func:`fit_temperature` on held-out windows (:func:`_held_out`) with the scoring's
     own history: the temperature minimising the negative log-probability of the true
-    movement (``objective="nll"``) or the expected calibration error (``"ece"``)."""
+    movement (``objective="nll"``) or the expected calibration error (``"ece"``).
+    ``top_map``: also return the top-label map (confidences, accuracies) at that
+    temperature: the held-out windows in 10 bins of equal count of their largest cluster
+    probability, the share whose most probable cluster has the true movement, made
+    increasing (None with fewer than 50 windows)."""
     kw, win, tin, capture, cal = _held_out(model, tracks, {**kw, "temperature": 1.0}, speed, (1.0,), history, max_tracks, seed)
     if win.track.size == 0:
-        return 1.0
+        return (1.0, None) if top_map else 1.0
     P = Predictor(model, (1.0,), capacity=1, **kw)
     res = replay(lambda cap: Predictor(model, (1.0,), capacity=cap, **kw), tin, capture)
     y = np.asarray(track_class)[cal][win.track]
     lp = np.log(np.maximum(res["posterior"], 1e-300)) - P.log_prior[None, : model.k]
     ok = np.isfinite(lp).all(axis=1) & (y >= 0)
-    best, best_nll = 1.0, np.inf
+    best, best_nll, best_z = 1.0, np.inf, None
     for b in betas:
         z = b * lp[ok] + P.log_prior[None, : model.k]
         z = np.exp(z - z.max(axis=1, keepdims=True))
@@ -503,8 +511,18 @@ def fit_path_temperature(model, tracks: Tracks, track_class: np.ndarray, cluster
         if objective == "ece":
             nll = movement_scores(pc, y[ok])["ece"]
         if nll < best_nll:
-            best, best_nll = float(b), nll
-    return best
+            best, best_nll, best_z = float(b), nll, z
+    if not top_map:
+        return best
+    if not np.isfinite(best_nll) or best_z.shape[0] < 50:
+        return best, None
+    p1 = best_z.max(axis=1)
+    hit = cluster_class[np.argmax(best_z, axis=1)] == y[ok]
+    order = np.argsort(p1, kind="stable")
+    bins = np.array_split(order, 10)
+    conf = np.array([p1[b].mean() for b in bins])
+    acc = np.maximum.accumulate(np.array([hit[b].mean() for b in bins]))
+    return best, (conf.tolist(), acc.tolist())
 
 
 def fit_cov_scale(model, tracks: Tracks, kw: dict, speed: float, tau, history: str = "window", target: float = 0.95,

@@ -99,3 +99,16 @@ def test_warp_runs_the_members_time_at_the_vehicles_speed():
         w, g, _, rt = M.assign(c, np.array([20.0]), np.array([6.0]), np.array([6.0]), np.array([False]))
         mu, _, _, _ = M.group(c, np.array([20.0]), w, g, k, rt)
         np.testing.assert_allclose(mu[0, :, 0], expect * TAU, atol=0.05)
+
+
+def test_top_label_recalibration_keeps_rows_summing_to_one():
+    from tracelab.method.predict.pathmodes import top_label
+
+    p = np.array([[0.9, 0.05, 0.05], [0.5, 0.3, 0.2], [1.0, 0.0, 0.0]])
+    q = top_label(p, np.array([0.4, 0.95]), np.array([0.35, 0.7]))
+    np.testing.assert_allclose(q.sum(axis=1), 1.0)
+    np.testing.assert_allclose(q[:, 0], [0.35 + 0.35 * 0.5 / 0.55, 0.35 + 0.35 * 0.1 / 0.55, 0.7])
+    np.testing.assert_allclose(q[2, 1:], [0.15, 0.15])  # all on one: the rest shared evenly
+    np.testing.assert_allclose(q[0, 1:] / q[0, 1:].sum(), [0.5, 0.5])  # the others keep their ratios
+    low = top_label(np.array([[0.5, 0.5]]), np.array([0.0, 1.0]), np.array([0.0, 0.1]))
+    np.testing.assert_allclose(low, [[0.5, 0.5]])  # never below 1 / K

@@ -11,7 +11,7 @@ from tracelab.method.predict.kinematic import History, MemberMotion
 from tracelab.method.predict.modes import Prediction
 from tracelab.method.predict.path import PathTables, sample_members
 
-__all__ = ["EXTENDED", "make_path", "path_posterior", "predict_path_modes"]
+__all__ = ["EXTENDED", "make_path", "path_posterior", "predict_path_modes", "top_label"]
 
 EXTENDED = 4  # the position lies on the straight extension of the path past the modelled region
 
@@ -26,10 +26,12 @@ def make_path(P, members, opts: dict) -> PathTables:
     opts = {"speed": P.speed, **opts}
     motion = opts.pop("motion", None)  # dict of kinematic.MemberMotion options: members matched on the recent motion
     split_standing = bool(opts.pop("split_standing", False))  # standing: a waiting and a departing mode per movement
+    recal = opts.pop("recalibrate", None)  # (confidences, accuracies): a map of the top probability (experiments.prediction)
     T = PathTables(model.grid.values, model.mean, np.asarray(vals, dtype=np.float64), labels, P.tau, xy=P.xy, ti=P.ti, **opts)
     T.motion = MemberMotion(T, **({} if motion is True else motion)) if motion else None
     T.history = History() if motion else None
     T.split_standing = split_standing and T.G >= 2
+    T.recal = None if recal is None else (np.asarray(recal[0], dtype=np.float64), np.asarray(recal[1], dtype=np.float64))
     return T
 
 
@@ -72,7 +74,25 @@ def path_posterior(P, idx, st) -> np.ndarray:
     ok = np.isfinite(mx[:, 0]) & st["near"]
     e = np.exp(z - np.where(np.isfinite(mx), mx, 0.0))
     out = e / np.maximum(np.sum(e, axis=1, keepdims=True), 1e-300)
+    if P.path.recal is not None:
+        out = top_label(out, *P.path.recal)
     out[~ok] = np.nan
+    return out
+
+
+def top_label(p: np.ndarray, conf: np.ndarray, acc: np.ndarray) -> np.ndarray:
+    """Top-label recalibration: the largest probability of each row ``p`` (m, K) mapped
+    through the increasing piecewise-linear ``conf -> acc`` (at least ``1 / K``), the
+    others scaled to keep the row's sum (shared evenly when they were all 0)."""
+    i = np.argmax(p, axis=1)
+    rows = np.arange(p.shape[0])
+    p1 = p[rows, i]
+    f = np.clip(np.interp(p1, conf, acc), 1.0 / p.shape[1], 1.0)
+    rest = 1.0 - p1
+    some = rest > 1e-12
+    scale = np.divide(1.0 - f, rest, out=np.zeros_like(p1), where=some)
+    out = np.where(some[:, None], p * scale[:, None], ((1.0 - f) / max(p.shape[1] - 1, 1))[:, None])  # all on one: the rest evenly
+    out[rows, i] = f
     return out
 
 
