@@ -112,3 +112,12 @@ def test_top_label_recalibration_keeps_rows_summing_to_one():
     np.testing.assert_allclose(q[0, 1:] / q[0, 1:].sum(), [0.5, 0.5])  # the others keep their ratios
     low = top_label(np.array([[0.5, 0.5]]), np.array([0.0, 1.0]), np.array([0.0, 0.1]))
     np.testing.assert_allclose(low, [[0.5, 0.5]])  # never below 1 / K
+
+
+def test_top_label_keeps_the_most_probable():
+    from tracelab.method.predict.pathmodes import top_label
+
+    p = np.array([[0.4, 0.35, 0.25]])
+    q = top_label(p, np.array([0.0, 1.0]), np.array([0.0, 0.5]))  # 0.4 -> 0.2 would put 0.35 first
+    assert np.argmax(q[0]) == 0 and q[0, 0] == pytest.approx(q[0, 1])
+    np.testing.assert_allclose(q.sum(), 1.0)

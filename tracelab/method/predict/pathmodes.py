@@ -83,11 +83,14 @@ def path_posterior(P, idx, st) -> np.ndarray:
 def top_label(p: np.ndarray, conf: np.ndarray, acc: np.ndarray) -> np.ndarray:
     """Top-label recalibration: the largest probability of each row ``p`` (m, K) mapped
     through the increasing piecewise-linear ``conf -> acc`` (at least ``1 / K``), the
-    others scaled to keep the row's sum (shared evenly when they were all 0)."""
+    others scaled to keep the row's sum (shared evenly when they were all 0); never so low
+    that the second one would overtake the first."""
     i = np.argmax(p, axis=1)
     rows = np.arange(p.shape[0])
     p1 = p[rows, i]
     f = np.clip(np.interp(p1, conf, acc), 1.0 / p.shape[1], 1.0)
+    p2 = np.partition(p, -2, axis=1)[:, -2] if p.shape[1] > 1 else np.zeros_like(p1)
+    f = np.maximum(f, p2 / np.maximum(1.0 - p1 + p2, 1e-300))  # the top stays the top
     rest = 1.0 - p1
     some = rest > 1e-12
     scale = np.divide(1.0 - f, rest, out=np.zeros_like(p1), where=some)
