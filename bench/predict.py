@@ -158,11 +158,14 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="0.25,0.75", help="path method: the progress groups' quantile cuts ('' : one group per movement)")
     ap.add_argument("--path-opts", default=None, metavar="JSON",
                     help='path method: more PathTables options, e.g. \'{"motion": {"warp": 1.5}}\' (tracelab.method.predict.kinematic)')
+    ap.add_argument("--calibrate-top", action="store_true", help="path method: also a top-label map of the movement probabilities")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     kw = {} if a.calibrate else {"temperature": a.temperature}
     if a.method == "path":
         kw.update(method="path", path_opts={"split": tuple(float(v) for v in a.split.split(",") if v), **json.loads(a.path_opts or "{}")})
+    if a.calibrate_top:
+        kw["calibrate_top"] = True
     reg = not a.no_regimes and a.joint is None
     res = {}
     if a.cost or a.sim or not a.vtp:
