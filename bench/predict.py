@@ -178,10 +178,10 @@ def main(argv=None) -> int:
         model = load_model(a.model) if a.model else tr.model
         test_tracks, _ = stages.preprocess(test.detections, p)
         if a.cost or not a.sim:
-            res["cost"] = cost(model, test_tracks, a.batch, **kw)
+            res["cost"] = cost(model, test_tracks, a.batch, **{k: v for k, v in kw.items() if k != "calibrate_top"})
             print("cost (one component per cluster)", json.dumps(res["cost"]))
             if reg and not a.model:
-                res["cost_regimes"] = cost(model, test_tracks, a.batch, regimes=(tr.trajectories.values, tr.clusters.labels), **kw)
+                res["cost_regimes"] = cost(model, test_tracks, a.batch, regimes=(tr.trajectories.values, tr.clusters.labels), **{k: v for k, v in kw.items() if k != "calibrate_top"})
                 print("cost (regime components)", json.dumps(res["cost_regimes"]))
         if a.sim:
             for h in a.history.split(","):
