@@ -185,11 +185,16 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="0.25,0.75", help="path method: the progress groups' quantile cuts ('' : one group per movement)")
     ap.add_argument("--clock", default="cpu", choices=tuple(CLOCK), help="--cost: CPU time of the thread (default) or wall time")
     ap.add_argument("--no-baseline", action="store_true", help="--cost: skip the numpy reference path")
+    ap.add_argument("--path-opts", default=None, metavar="JSON",
+                    help='path method: more PathTables options, e.g. \'{"motion": {"warp": 1.5}}\' (tracelab.method.predict.kinematic)')
+    ap.add_argument("--calibrate-top", action="store_true", help="path method: also a top-label map of the movement probabilities")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     kw = {} if a.calibrate else {"temperature": a.temperature}
     if a.method == "path":
-        kw.update(method="path", path_opts={"split": tuple(float(v) for v in a.split.split(",") if v)})
+        kw.update(method="path", path_opts={"split": tuple(float(v) for v in a.split.split(",") if v), **json.loads(a.path_opts or "{}")})
+    if a.calibrate_top:
+        kw["calibrate_top"] = True
     reg = not a.no_regimes and a.joint is None
     res = {}
     if a.cost or a.sim or not a.vtp:
@@ -202,7 +207,7 @@ def main(argv=None) -> int:
         model = load_model(a.model) if a.model else tr.model
         test_tracks, _ = stages.preprocess(test.detections, p)
         if a.cost or not a.sim:
-            kc = {**kw, "clock": a.clock, "baseline": not a.no_baseline}
+            kc = {**{k: v for k, v in kw.items() if k != "calibrate_top"}, "clock": a.clock, "baseline": not a.no_baseline}
             print("cost (one component per cluster):")
             res["cost"] = cost(model, test_tracks, a.batch, **kc)
             print("cost (one component per cluster)", json.dumps(res["cost"]))
