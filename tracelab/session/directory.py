@@ -52,7 +52,7 @@ import pyarrow as pa
 from tracelab.errors import UsageError
 from tracelab.ingest.tableio import arrow_to_detections
 from tracelab.method.model import load_model
-from tracelab.session.files import Artifact, atomic_write_json, hash_file, read_verified
+from tracelab.session.files import Artifact, atomic_write_json, file_intact, hash_file, read_verified
 from tracelab.session.hooks import debug_hook
 from tracelab.session.lock import SessionLock
 from tracelab.session.tables import (
@@ -236,15 +236,7 @@ class Session:
         rec = self.stage(name)
         if not rec or rec.get("key") != key:
             return False
-        for a in rec.get("artifacts", []):
-            art = Artifact.from_dict(a)
-            p = self.path / art.name
-            try:
-                if not p.is_file() or p.stat().st_size != art.size or hash_file(p) != art.blake2b:
-                    return False
-            except OSError:
-                return False
-        return True
+        return all(file_intact(self.path, Artifact.from_dict(a)) for a in rec.get("artifacts", []))
 
     def commit(self, name: str, key: str, artifacts: list[Artifact], seconds: float, counts: dict | None = None,
                extra: dict | None = None) -> dict:

@@ -28,7 +28,7 @@ from tracelab.data.jsonsafe import dumps, json_safe
 from tracelab.errors import UsageError
 from tracelab.session.hooks import debug_hook
 
-__all__ = ["Artifact", "AtomicFile", "hash_bytes", "hash_file", "fsync_dir", "finish", "atomic_write_bytes",
+__all__ = ["Artifact", "AtomicFile", "hash_bytes", "hash_file", "file_intact", "fsync_dir", "finish", "atomic_write_bytes",
            "atomic_write_json", "read_verified"]
 
 _BLOCK = 1 << 20
@@ -225,6 +225,16 @@ def atomic_write_bytes(path, data: bytes, schema: str | None = None) -> Artifact
 
 def atomic_write_json(path, obj, schema: str | None = None) -> Artifact:
     return atomic_write_bytes(path, (dumps(json_safe(obj), indent=1) + "\n").encode(), schema)
+
+
+def file_intact(root, art: Artifact) -> bool:
+    """Whether the file of ``art`` under ``root`` is there with its recorded size and hash,
+    hashed as a stream (constant memory)."""
+    p = Path(root) / art.name
+    try:
+        return p.is_file() and p.stat().st_size == art.size and hash_file(p) == art.blake2b
+    except OSError:
+        return False
 
 
 def read_verified(path, expect: str | None) -> bytes | None:
