@@ -52,7 +52,7 @@ import pyarrow as pa
 from tracelab.errors import UsageError
 from tracelab.ingest.tableio import arrow_to_detections
 from tracelab.method.model import load_model
-from tracelab.session.files import Artifact, atomic_write_json, file_intact, hash_file, read_verified
+from tracelab.session.files import Artifact, atomic_write_json, hash_file, read_verified, stage_intact
 from tracelab.session.hooks import debug_hook
 from tracelab.session.lock import SessionLock
 from tracelab.session.tables import (
@@ -231,12 +231,8 @@ class Session:
         return out
 
     def check(self, name: str, key: str) -> bool:
-        """Like :meth:`valid` without keeping the bytes: each artifact is hashed as a stream
-        (constant memory; a stage's artifacts can be gigabytes)."""
-        rec = self.stage(name)
-        if not rec or rec.get("key") != key:
-            return False
-        return all(file_intact(self.path, Artifact.from_dict(a)) for a in rec.get("artifacts", []))
+        """Like :meth:`valid` without keeping the bytes (:func:`tracelab.session.files.stage_intact`)."""
+        return stage_intact(self.path, self.stage(name), key)
 
     def commit(self, name: str, key: str, artifacts: list[Artifact], seconds: float, counts: dict | None = None,
                extra: dict | None = None) -> dict:

@@ -28,7 +28,7 @@ from tracelab.data.jsonsafe import dumps, json_safe
 from tracelab.errors import UsageError
 from tracelab.session.hooks import debug_hook
 
-__all__ = ["Artifact", "AtomicFile", "hash_bytes", "hash_file", "file_intact", "fsync_dir", "finish", "atomic_write_bytes",
+__all__ = ["Artifact", "AtomicFile", "hash_bytes", "hash_file", "stage_intact", "fsync_dir", "finish", "atomic_write_bytes",
            "atomic_write_json", "read_verified"]
 
 _BLOCK = 1 << 20
@@ -227,14 +227,21 @@ def atomic_write_json(path, obj, schema: str | None = None) -> Artifact:
     return atomic_write_bytes(path, (dumps(json_safe(obj), indent=1) + "\n").encode(), schema)
 
 
-def file_intact(root, art: Artifact) -> bool:
-    """Whether the file of ``art`` under ``root`` is there with its recorded size and hash,
-    hashed as a stream (constant memory)."""
-    p = Path(root) / art.name
-    try:
-        return p.is_file() and p.stat().st_size == art.size and hash_file(p) == art.blake2b
-    except OSError:
+def stage_intact(root, rec: dict | None, key: str) -> bool:
+    """Whether the stage record ``rec`` (None: no such stage) has the key ``key`` and every
+    artifact it lists is under ``root`` with its recorded size and hash, each hashed as a
+    stream (constant memory: a stage's artifacts can be gigabytes)."""
+    if not rec or rec.get("key") != key:
         return False
+    for a in rec.get("artifacts", []):
+        art = Artifact.from_dict(a)
+        p = Path(root) / art.name
+        try:
+            if not p.is_file() or p.stat().st_size != art.size or hash_file(p) != art.blake2b:
+                return False
+        except OSError:
+            return False
+    return True
 
 
 def read_verified(path, expect: str | None) -> bytes | None:
