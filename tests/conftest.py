@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import subprocess
@@ -121,3 +122,16 @@ def stop_process_group(proc: subprocess.Popen, timeout: float = 10) -> None:
         pass
     group(signal.SIGKILL)  # whatever of the group is still there
     proc.wait(timeout=timeout)
+
+
+def build_aot(out: Path, builder: str, name: str):
+    """An ahead-of-time kernel extension built into the directory ``out`` by the ``build``
+    entry point of the module ``builder`` (the one setup.py runs), in a child process, and
+    loaded as the module ``name``."""
+    r = subprocess.run([sys.executable, "-c", f"import sys; from {builder} import build; print(build(sys.argv[1]))", str(out)],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    spec = importlib.util.spec_from_file_location(name, r.stdout.strip().splitlines()[-1])
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.method.predict.cases import replay, small_arc
 from tracelab import stages
 from tracelab.errors import ModelError, UsageError
 from tracelab.method.predict import Predictor, check_horizons, horizon_limit
@@ -179,28 +180,14 @@ HZ = (0.5, 1.0, 2.0)
 
 @pytest.fixture(scope="module")
 def small():
-    sim = simulate(n_tracks=160, seed=5, approaches=1, realistic=True)
-    p = stages.Params(along="arc", k=3)
-    tr = stages.train(sim.detections, p)
-    test = simulate(n_tracks=30, seed=6, approaches=1, realistic=True)
-    tracks, _ = stages.preprocess(test.detections, p)
+    tr, tracks = small_arc()
     return tr.model, tracks
-
-
-def _replay(P, tracks):
-    t, x, y, mask = tracks.padded()
-    out = []
-    for i in range(t.shape[1]):
-        idx = np.flatnonzero(mask[:, i])
-        if idx.size:
-            out.append(P.step(idx, t[idx, i], x[idx, i], y[idx, i]))
-    return out
 
 
 def test_predictor_weights_modes_and_shapes(small):
     model, tracks = small
     P = Predictor(model, HZ, capacity=len(tracks))
-    preds = _replay(P, tracks)
+    preds = replay(P, tracks)
     seen_model = seen_standing = False
     for pr in preds:
         assert pr.mean.shape == (pr.track.size, 6, 3, 2) and pr.cov.shape == (pr.track.size, 6, 3, 2, 2)
@@ -221,9 +208,9 @@ def test_predictor_weights_modes_and_shapes(small):
 
 def test_predictor_batch_equals_one_track(small):
     model, tracks = small
-    a = _replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
+    a = replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
     q = 4
-    b = _replay(Predictor(model, HZ, capacity=1), tracks.subset([q]))
+    b = replay(Predictor(model, HZ, capacity=1), tracks.subset([q]))
     rows = [pr for pr in a if q in pr.track]
     assert len(rows) == len(b)
     for pa, pb in zip(rows, b):
@@ -254,11 +241,11 @@ def test_compiled_and_numpy_paths_agree(small, monkeypatch):
     if kernels.BACKEND != "numba":
         pytest.skip("numba not available")
     model, tracks = small
-    a = _replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
+    a = replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
     monkeypatch.setattr(kernels, "push_block", None)
     monkeypatch.setattr(kernels, "arc_moving", None)
     monkeypatch.setattr(kernels, "arc_standing", None)
-    b = _replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
+    b = replay(Predictor(model, HZ, capacity=len(tracks)), tracks)
     for pa, pb in zip(a, b):
         np.testing.assert_array_equal(pa.movement, pb.movement)
         np.testing.assert_array_equal(pa.status, pb.status)
@@ -274,7 +261,7 @@ def test_time_grid_model():
     tr = stages.train(sim.detections, p)
     tracks, _ = stages.preprocess(simulate(n_tracks=10, seed=8).detections, p)
     P = Predictor(tr.model, (0.5, 1.0), capacity=len(tracks))
-    preds = _replay(P, tracks)
+    preds = replay(P, tracks)
     for pr in preds:
         np.testing.assert_allclose(pr.weight.sum(axis=1), 1.0, atol=1e-12)
         late = pr.t + 1.0 > tr.model.grid.values[-1] + 1e-9

@@ -7,12 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracelab import stages
+from tests.method.predict.cases import replay, small_arc
 from tracelab.errors import UsageError
 from tracelab.method.predict import STATUS_NAMES, Predictor
 from tracelab.method.predict import horizon as hz
 from tracelab.method.predict.path import PathTables, sample_members
-from tracelab.synth.simulate import simulate
 
 TAU = np.array([0.5, 1.0, 2.0])
 
@@ -108,22 +107,7 @@ def test_sampled_members_follow_the_model():
 
 @pytest.fixture(scope="module")
 def small():
-    sim = simulate(n_tracks=160, seed=5, approaches=1, realistic=True)
-    p = stages.Params(along="arc", k=3)
-    tr = stages.train(sim.detections, p)
-    test = simulate(n_tracks=30, seed=6, approaches=1, realistic=True)
-    tracks, _ = stages.preprocess(test.detections, p)
-    return tr, tracks
-
-
-def _replay(P, tracks):
-    t, x, y, mask = tracks.padded()
-    out = []
-    for i in range(t.shape[1]):
-        idx = np.flatnonzero(mask[:, i])
-        if idx.size:
-            out.append(P.step(idx, t[idx, i], x[idx, i], y[idx, i]))
-    return out
+    return small_arc()
 
 
 @pytest.mark.parametrize("members", [True, pytest.param(False, marks=pytest.mark.slow)])  # drawn members: 80 s
@@ -131,7 +115,7 @@ def test_path_predictor_modes_from_the_first_detection(small, members):
     tr, tracks = small
     mem = (tr.trajectories.values, tr.clusters.labels) if members else None
     P = Predictor(tr.model, TAU, capacity=len(tracks), method="path", members=mem, path_opts={"split": (0.25, 0.75)})
-    preds = _replay(P, tracks)
+    preds = replay(P, tracks)
     first = preds[0]
     assert np.all(first.movement[:, 0] >= 0)  # a prediction from the first detection on, not only in the grid
     for pr in preds:
@@ -146,9 +130,9 @@ def test_path_predictor_modes_from_the_first_detection(small, members):
 def test_path_predictor_batch_equals_one_track(small):
     tr, tracks = small
     mem = (tr.trajectories.values, tr.clusters.labels)
-    a = _replay(Predictor(tr.model, TAU, capacity=len(tracks), method="path", members=mem), tracks)
+    a = replay(Predictor(tr.model, TAU, capacity=len(tracks), method="path", members=mem), tracks)
     q = 3
-    b = _replay(Predictor(tr.model, TAU, capacity=1, method="path", members=mem), tracks.subset([q]))
+    b = replay(Predictor(tr.model, TAU, capacity=1, method="path", members=mem), tracks.subset([q]))
     rows = [pr for pr in a if q in pr.track]
     assert len(rows) == len(b)
     for pa, pb in zip(rows, b):

@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, build_aot
 from tracelab import stages
 from tracelab.method.align import arc, online
 from tracelab.method.align.online import RuleArrays, aot_namespace, jit_kernels, replay, select
@@ -29,15 +29,7 @@ FIELDS = ("track", "t", "k", "decision", "final", "distances", "thresholds")
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     """The extension built into a temporary directory by its build entry point, loaded."""
-    out = tmp_path_factory.mktemp("online_aot")
-    r = subprocess.run([sys.executable, "-c", "import sys; from tracelab.method.align import aot; print(aot.build(sys.argv[1]))",
-                        str(out)], cwd=ROOT, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
-    path = r.stdout.strip().splitlines()[-1]
-    spec = importlib.util.spec_from_file_location("online_aot", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return build_aot(tmp_path_factory.mktemp("online_aot"), "tracelab.method.align.aot", "online_aot")
 
 
 @pytest.fixture(scope="module")

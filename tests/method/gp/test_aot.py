@@ -5,13 +5,11 @@ match the source they were built from."""
 from __future__ import annotations
 
 import importlib.util
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, build_aot
 from tracelab.method.gp import kernels
 from tracelab.method.gp.batch import prepare, prior_arrays
 from tracelab.method.gp.fit import fit_batch
@@ -24,15 +22,7 @@ SOURCE = (ROOT / "tracelab" / "method" / "gp" / "numba_kernels.py").read_bytes()
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     """The extension built into a temporary directory by its build entry point, loaded."""
-    out = tmp_path_factory.mktemp("aot")
-    r = subprocess.run([sys.executable, "-c", "import sys; from tracelab.method.gp import aot; print(aot.build(sys.argv[1]))",
-                        str(out)], cwd=ROOT, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
-    path = r.stdout.strip().splitlines()[-1]
-    spec = importlib.util.spec_from_file_location("gp_aot", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return build_aot(tmp_path_factory.mktemp("aot"), "tracelab.method.gp.aot", "gp_aot")
 
 
 def _tracks(rng, B, L):

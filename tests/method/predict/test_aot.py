@@ -14,7 +14,8 @@ import sys
 import numpy as np
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, build_aot
+from tests.method.predict.cases import replay, small_arc
 from tracelab import stages
 from tracelab.method.predict import Predictor, kernels
 from tracelab.method.predict.gaussian import Incremental, interleave
@@ -30,37 +31,16 @@ HZ = (0.5, 1.0, 2.0, 3.0)
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     """The extension built into a temporary directory by its build entry point, loaded."""
-    out = tmp_path_factory.mktemp("predict_aot")
-    r = subprocess.run([sys.executable, "-c", "import sys; from tracelab.method.predict import aot; print(aot.build(sys.argv[1]))",
-                        str(out)], cwd=ROOT, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
-    path = r.stdout.strip().splitlines()[-1]
-    spec = importlib.util.spec_from_file_location("predict_aot", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return build_aot(tmp_path_factory.mktemp("predict_aot"), "tracelab.method.predict.aot", "predict_aot")
 
 
 @pytest.fixture(scope="module")
 def cases():
     """A realistic arc model (standing vehicles, inside starts) with its training result (for
     the regime components and the path predictor's members), and a time model; test tracks."""
-    out = {}
-    for along, realistic in (("arc", True), ("time", False)):
-        p = stages.Params(along=along, k=3)
-        tr = stages.train(simulate(160, seed=5, approaches=1, realistic=realistic).detections, p)
-        out[along] = (tr, stages.preprocess(simulate(30, seed=6, approaches=1, realistic=realistic).detections, p)[0])
-    return out
-
-
-def _replay(P, tracks):
-    t, x, y, mask = tracks.padded()
-    out = []
-    for i in range(t.shape[1]):
-        idx = np.flatnonzero(mask[:, i])
-        if idx.size:
-            out.append(P.step(idx, t[idx, i], x[idx, i], y[idx, i]))
-    return out
+    p = stages.Params(along="time", k=3)
+    tr = stages.train(simulate(160, seed=5, approaches=1).detections, p)
+    return {"arc": small_arc(), "time": (tr, stages.preprocess(simulate(30, seed=6, approaches=1).detections, p)[0])}
 
 
 def _predictions(ns, cases):
@@ -73,17 +53,17 @@ def _predictions(ns, cases):
         tr, tracks = cases["arc"]
         regimes = (tr.trajectories.values, tr.clusters.labels)
         members = (tr.trajectories.values, tr.clusters.labels, tr.trajectories.track_id)
-        res["arc"] = _replay(Predictor(tr.model, HZ, capacity=len(tracks)), tracks)
-        res["regimes"] = _replay(Predictor(tr.model, HZ, capacity=len(tracks), regimes=regimes), tracks)
-        res["path"] = _replay(Predictor(tr.model, HZ, capacity=len(tracks), method="path", members=members), tracks.subset(range(8)))
+        res["arc"] = replay(Predictor(tr.model, HZ, capacity=len(tracks)), tracks)
+        res["regimes"] = replay(Predictor(tr.model, HZ, capacity=len(tracks), regimes=regimes), tracks)
+        res["path"] = replay(Predictor(tr.model, HZ, capacity=len(tracks), method="path", members=members), tracks.subset(range(8)))
         saved = kernels.modes_arc
         kernels.modes_arc = None  # the per-pair kernels (arc_moving, arc_standing)
         try:
-            res["pairs"] = _replay(Predictor(tr.model, HZ, capacity=len(tracks)), tracks)
+            res["pairs"] = replay(Predictor(tr.model, HZ, capacity=len(tracks)), tracks)
         finally:
             kernels.modes_arc = saved
         tr, tracks = cases["time"]
-        res["time"] = _replay(Predictor(tr.model, (0.5, 1.0), capacity=len(tracks)), tracks)
+        res["time"] = replay(Predictor(tr.model, (0.5, 1.0), capacity=len(tracks)), tracks)
         rng = np.random.default_rng(1)
         K, D, N = 2, 3, 7
         S = rng.standard_normal((K, D, N, N))

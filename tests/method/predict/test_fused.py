@@ -10,6 +10,7 @@ import importlib.util
 import numpy as np
 import pytest
 
+from tests.method.predict.cases import replay, small_arc
 from tracelab import stages
 from tracelab.method.predict import Predictor, kernels
 from tracelab.method.predict import horizon as hz
@@ -21,29 +22,17 @@ HZ = (0.5, 1.0, 2.0, 3.0)
 
 @pytest.fixture(scope="module")
 def arc_case():
-    p = stages.Params(along="arc", k=3)
-    tr = stages.train(simulate(160, seed=5, approaches=1, realistic=True).detections, p)
-    return tr, stages.preprocess(simulate(30, seed=6, approaches=1, realistic=True).detections, p)[0]
-
-
-def _replay(P, tracks):
-    t, x, y, mask = tracks.padded()
-    out = []
-    for i in range(t.shape[1]):
-        idx = np.flatnonzero(mask[:, i])
-        if idx.size:
-            out.append(P.step(idx, t[idx, i], x[idx, i], y[idx, i]))
-    return out
+    return small_arc()
 
 
 def _both(make, tracks):
     kernels.select(None)
     assert kernels.BACKEND == "numba"
-    a = _replay(make(), tracks)
+    a = replay(make(), tracks)
     kernels.select("numpy")
     try:
         assert kernels.modes_arc is None and kernels.consume is None
-        b = _replay(make(), tracks)
+        b = replay(make(), tracks)
     finally:
         kernels.select(None)
     assert len(a) == len(b) > 0
