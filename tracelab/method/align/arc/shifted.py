@@ -16,7 +16,11 @@ movement's own start arc ``u0[k]`` (the projection of its first point on k's mea
 over the same number of grid points (the fewest any candidate has: a movement on which the
 track started nearer the grid's end has fewer), so the distances are comparable. The squared
 Mahalanobis distance over the window j0..j0+n-1 uses the window's block of the covariance
-(online error included), solved directly (a few candidates, at most a few dozen points).
+(online error included): the window's block is the leading block of the trailing block from
+j0, so its Cholesky factor is the leading block of the trailing block's, and so is the inverse
+of that factor: each (Gaussian, j0) is factorised and inverted once, when first needed, and a
+distance over n points is then a triangular product (n^2, not a solve's n^3) with the log
+determinant a running sum of the factor's log diagonal.
 Threshold distributions are compared at the alignment of their default movement (they are
 reported; the decision does not use them). Computed from the track's path buffer whenever the
 classifier re-matches it (every grid spacing), so nothing is kept per (track, movement).
@@ -64,18 +68,36 @@ class ShiftedDistances:
         self.thr_cov = None if self.T == 0 else np.asarray(thr_cov, dtype=np.float64)
         self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         self.grid = np.asarray(grid, dtype=np.float64)
+        self.factors: dict[tuple, tuple] = {}  # (which, Gaussian, start index) -> :meth:`_factor`
 
-    @staticmethod
-    def _d2(mean, cov, rows, j0, pos, n, logdet: bool = False):
+    def _factor(self, which: str, r: int, a: int):
+        """Inverse Cholesky factor (D, N-a, N-a) of the trailing block from grid index ``a``
+        of Gaussian ``r`` of ``which`` ("clusters" or "thresholds") and the running sums
+        (D, N-a+1) of its log diagonal (the log determinant of the leading n x n block is twice
+        the n-th), computed once."""
+        key = (which, r, a)
+        f = self.factors.get(key)
+        if f is None:
+            cov = self.cov if which == "clusters" else self.thr_cov
+            L = np.linalg.cholesky(cov[r, :, a:, a:])
+            eye = np.broadcast_to(np.eye(L.shape[-1]), L.shape)
+            inv = np.linalg.solve(L, eye)  # lower triangular, as L
+            logs = np.zeros((L.shape[0], L.shape[-1] + 1))
+            logs[:, 1:] = np.cumsum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+            f = self.factors[key] = (inv, logs)
+        return f
+
+    def _d2(self, which, mean, rows, j0, pos, n, logdet: bool = False):
         """Squared distances (R, D) of the track's positions ``pos`` (R, D, n) to the
-        Gaussians ``rows`` (R,) over n grid points from ``j0`` (R,) (and the log determinants
-        (R, D) of the blocks with ``logdet``)."""
+        Gaussians ``rows`` (R,) of ``which`` over n grid points from ``j0`` (R,) (and the log
+        determinants (R, D) of the blocks with ``logdet``)."""
         jj = j0[:, None] + np.arange(n)[None, :]  # (R, n)
         res = pos - mean[rows[:, None], :, jj].transpose(0, 2, 1)  # (R, D, n)
-        blocks = np.stack([cov[r, :, a:a + n, a:a + n] for r, a in zip(rows.tolist(), j0.tolist())])  # (R, D, n, n)
-        sol = np.linalg.solve(blocks, res[..., None])[..., 0]
-        d2 = np.maximum(np.sum(res * sol, axis=-1), 0.0)
-        return (d2, np.linalg.slogdet(blocks)[1]) if logdet else d2
+        fs = [self._factor(which, r, a) for r, a in zip(rows.tolist(), j0.tolist())]
+        inv = np.stack([f[0][:, :n, :n] for f in fs])  # (R, D, n, n)
+        z = np.matmul(inv, res[..., None])[..., 0]
+        d2 = np.einsum("rdn,rdn->rd", z, z)
+        return (d2, 2.0 * np.stack([f[1][:, n] for f in fs])) if logdet else d2
 
     def __call__(self, s: np.ndarray, pts: np.ndarray, u0: np.ndarray, cand: np.ndarray):
         """``s`` (M,), ``pts`` (M, 2): the track's path so far (own arc from its first point);
@@ -97,7 +119,7 @@ class ShiftedDistances:
         # the track read at its own arc grid - u0 on each candidate's window (R, D, n)
         u = self.grid[j0[rows][:, None] + np.arange(n)[None, :]] - u0[rows][:, None]
         pos = Path(s, pts, s, s).at(u.ravel())[0].reshape(rows.size, n, 2).transpose(0, 2, 1)
-        q, ld = self._d2(self.mean, self.cov, rows, j0[rows], pos, n, logdet=True)
+        q, ld = self._d2("clusters", self.mean, rows, j0[rows], pos, n, logdet=True)
         dist[rows] = np.sqrt(q).sum(axis=1)
         d2[rows] = q.sum(axis=1)
         score = np.full(K, np.inf)
@@ -108,5 +130,5 @@ class ShiftedDistances:
             if t.size:
                 d = self.pairs[t, 0]
                 at = np.searchsorted(rows, d)  # the default's row: the track read at its alignment
-                thr[t] = np.sqrt(self._d2(self.thr_mean, self.thr_cov, t, j0[d], pos[at], n)).sum(axis=1)
+                thr[t] = np.sqrt(self._d2("thresholds", self.thr_mean, t, j0[d], pos[at], n)).sum(axis=1)
         return dist, thr, d2, n, score
