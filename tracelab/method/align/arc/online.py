@@ -15,10 +15,7 @@ A track first seen inside the gate is aligned to the cluster mean paths once it 
 start arc on (the leading block of the trailing covariance block, factorised once per start
 index, :class:`Window`); while its path matches some cluster mean paths much better than
 others (RMS within one grid spacing of the best) only those are candidates, re-matched every
-grid spacing. Their decisions (docs/method.md §26, :mod:`.shifted`): each candidate movement (mean
-path within ``CANDIDATE_SPACINGS`` RMS of the best match) is compared from its own start
-arc, over as many grid points as the fewest of them, and the most likely one (``d2 + log
-det``) is named. A track passing by a circular gate is aligned the same way once it moves away
+grid spacing. A track passing by a circular gate is aligned the same way once it moves away
 from the centre (undecided if it matches no movement). The model describes smoothed paths,
 the classifier sees online ones: the covariance of their difference (measured in training,
 ``ArcState.online_error``) is added to every cluster and threshold covariance. Before the
@@ -32,7 +29,6 @@ import numpy as np
 from tracelab.errors import ModelError, UsageError
 from tracelab.method.align.arc.entry import approach_mask
 from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
-from tracelab.method.align.arc.shifted import ShiftedDistances
 from tracelab.method.align.kalman import OnlineKalman
 from tracelab.method.align.online import (
     P_UNKNOWN,
@@ -49,7 +45,6 @@ from tracelab.method.model import TrafficModel
 __all__ = ["ArcClassifier", "ArcDistances", "Window"]
 
 HEAD = int(np.ceil(ALIGN_SPACINGS))  #: the path point align_path takes the initial heading from
-CANDIDATE_SPACINGS = 2.0  #: an inside start's candidates: mean paths within this RMS (grid spacings) of its best match
 
 
 class PathBuffer:
@@ -199,11 +194,9 @@ class ArcDistances:
         ends = np.r_[starts[1:], tr.size] - 1
         self.k[tr[ends]] = j[ends] + 1
 
-    def current(self, idx, eligible: dict, shifted: dict | None = None):
+    def current(self, idx, eligible: dict):
         """(distances (m, K), thresholds (m, T), decisions (m,)); ``eligible``: per aligned
-        inside start, the clusters its path matches; ``shifted``: per aligned inside start,
-        its distances with each cluster aligned on its own (:class:`ShiftedDistances`), which
-        replace those of its window."""
+        inside start, the clusters its path matches."""
         idx = np.asarray(idx, dtype=np.int64)
         T = self.model.thr_pairs.shape[0]
         dist = self.clusters.distance(idx)
@@ -219,17 +212,6 @@ class ArcDistances:
             d2[rows] = w.clusters.d2_total(sl)
             if T:
                 thr[rows] = w.thresholds.distance(sl)
-        filled = self.k[idx] - self.j0[idx]
-        compared = filled.copy()  # grid points the distances run over
-        sh = [i for i, q in enumerate(idx.tolist()) if shifted and shifted.get(q) is not None]
-        own = {}  # inside starts: distances to their candidates, each aligned on its own
-        for i in sh:
-            sd, st, s2, compared[i], _ = shifted[int(idx[i])]
-            own[i] = sd
-            c = np.isfinite(sd)
-            dist[i, c], d2[i, c] = sd[c], s2[c]
-            if T:
-                thr[i] = np.where(np.isfinite(st), st, thr[i])
         ap = self.approach[idx]
         dd = np.where(ap, dist, np.inf) if not ap.all() else dist
         el = [i for i, q in enumerate(idx.tolist()) if q in eligible]
@@ -237,16 +219,13 @@ class ArcDistances:
             ok = np.array([eligible[q] for q in idx[el].tolist()], dtype=bool).reshape(len(el), -1)
             dd = dd.copy()
             dd[el] = np.where(ok, dd[el], np.inf)
-        for i in sh:  # their own candidates
-            dd[i] = own[i]
         # numpy's decide: once per step for the batch, not worth a compiled kernel's first-run compile
         dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
-        for i in sh:  # inside starts: the most probable candidate (docs/method.md §26)
-            dec[i] = int(np.argmin(shifted[int(idx[i])][4]))
+        filled = self.k[idx] - self.j0[idx]
         # no candidate plausible: every candidate's d2 beyond its chi-square (1 - P_UNKNOWN)
         # quantile with 2 k dof (docs/method.md §22)
         cand = np.isfinite(dd)
-        q = self.unknown_q[np.clip(compared, 0, self.N)]
+        q = self.unknown_q[np.clip(filled, 0, self.N)]
         implausible = ~np.any(cand & (d2 <= q[:, None]), axis=1)
         dec = np.where(implausible, UNKNOWN, dec)
         none = filled <= 0
@@ -297,10 +276,6 @@ class ArcClassifier:
         self.kernels = kernels_for(backend)
         self.dist = ArcDistances(model, rule, capacity, record, self.kernels)
         self.mean_paths = np.ascontiguousarray(model.mean[:, [model.dims.index("x"), model.dims.index("y")]])  # (K, 2, N)
-        d = self.dist
-        self.shift = ShiftedDistances(model.mean[:, d.di], d.cov, model.thr_mean[:, d.di] if d.thr_cov is not None else None,
-                                      d.thr_cov, model.thr_pairs, self.grid)
-        self.shifted: dict[int, tuple] = {}  # inside starts: distances with each cluster aligned on its own
         self.buffers: dict[int, PathBuffer] = {}  # inside starts: path vertices (own arc, position)
         self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
         self.checked: dict[int, float] = {}  # own arc at the last match
@@ -339,7 +314,7 @@ class ArcClassifier:
         self.dist.ensure(new)
 
     def current(self, idx):
-        return self.dist.current(idx, self.eligible, self.shifted)
+        return self.dist.current(idx, self.eligible)
 
     def filled(self, idx) -> np.ndarray:
         return self.dist.filled(idx)
@@ -376,8 +351,6 @@ class ArcClassifier:
         best = float(np.min(rms))
         self.eligible[tr] = rms <= best + self.spacing if np.isfinite(best) else np.ones(rms.shape[0], dtype=bool)
         self.checked[tr] = float(s[-1])
-        self.shifted[tr] = self.shift(s, pts, u0, rms <= best + CANDIDATE_SPACINGS * self.spacing if np.isfinite(best)
-                                      else self.eligible[tr])
         return u0, cost, s, pts
 
     def _align_pending(self, tr: int) -> None:
@@ -386,7 +359,7 @@ class ArcClassifier:
         if tr in self.passing and not np.sqrt(cost[c]) <= 2 * self.spacing:
             # passed by the gate and matches no movement: stays undecided
             self.phase[tr] = self.OUTSIDE
-            for d in (self.buffers, self.eligible, self.checked, self.shifted):
+            for d in (self.buffers, self.eligible, self.checked):
                 d.pop(tr, None)
             return
         u = float(u0[c]) if np.isfinite(cost[c]) else 0.0
@@ -501,6 +474,4 @@ class ArcClassifier:
             q = int(q)
             if q in self.buffers and self.phase[q] == self.PENDING and len(self.buffers[q]) > 1:
                 self._align_pending(q)
-            elif q in self.eligible and self.buffers[q].arrays()[0][-1] > self.checked[q] < self.grid[-1]:
-                self._match(q)  # the path since the last re-match
         return self.current(idx)
