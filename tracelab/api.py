@@ -109,6 +109,10 @@ def score_predictions(session, *, history: str = "window", baselines: bool = Tru
     """The trajectory prediction scores of a session of ``tracelab run`` with ground-truth
     labels, on its test tracks (the INTERACTION protocol: 1 s observed, 3 s predicted, every
     1 s; per horizon 1, 2, 3 s, moving and standing vehicles apart, with the baselines):
-    see :mod:`tracelab.experiments.predscore`."""
+    see :mod:`tracelab.experiments.predscore`. ``warnings``: one line per group and horizon
+    where the predictor's 95 % regions hold far fewer than 95 % of the true positions
+    (:func:`tracelab.experiments.predscore.overconfident`)."""
     s = session if isinstance(session, Session) else Session(session, create=False)
-    return predscore.score_session(s, history=history, baselines=baselines)
+    res = predscore.score_session(s, history=history, baselines=baselines)
+    res["warnings"] = predscore.overconfident(res)  # 95 % regions far too narrow for this data, named
+    return res

@@ -77,3 +77,16 @@ def test_evaluate_cli_reports_prediction_scores(tmp_path):
     text = r.stdout + r.stderr
     assert "Trajectory prediction" in text and "moving" in text and "standing" in text
     assert "movement probabilities (predictor, moving)" in text
+
+
+def test_overconfident_regions_are_named():
+    """A 95 % region that holds far fewer true positions is reported, per group and horizon;
+    a calibrated one, a baseline's, or one over too few windows is not."""
+    from tracelab.experiments.predscore import overconfident
+
+    res = {"methods": {"predictor": {"moving": {"1s": {"n": 200, "inside95": 0.93}, "3s": {"n": 200, "inside95": 0.31}},
+                                     "standing": {"3s": {"n": 12, "inside95": 0.2}}},
+                       "cv": {"moving": {"3s": {"n": 200, "inside95": 0.5}}}}}
+    lines = overconfident(res)
+    assert len(lines) == 1 and "31%" in lines[0] and "3s" in lines[0] and "moving" in lines[0] and "200 windows" in lines[0]
+    assert overconfident(res, method="cv") and not overconfident({"methods": {}})

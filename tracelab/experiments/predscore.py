@@ -24,7 +24,7 @@ from tracelab.method.cluster import majority_map
 from tracelab.method.model import TrafficModel
 from tracelab.pipeline.predictions import make_predictor
 
-__all__ = ["score_split", "score_session", "brief"]
+__all__ = ["score_split", "score_session", "brief", "overconfident"]
 
 
 def _classes(train_truth, test_truth):
@@ -110,4 +110,27 @@ def brief(res: dict, group: str = "moving") -> dict:
     for name, m in res["methods"].items():
         out[name] = {h: {k: s.get(k) for k in ("n", "ade", "fde", "min_fde", "nll", "inside95")} for h, s in m[group].items()}
     out["movement_ece"] = {name: (m.get(group) or {}).get("ece") for name, m in res.get("movement", {}).items()}
+    return out
+
+
+#: a 95 % region holding less than this share of the true positions is overconfident (for 30
+#: or more windows the binomial standard deviation around 95 % is at most 4 points: 80 % is
+#: far outside what chance gives)
+COVERAGE_FLOOR = 0.80
+COVERAGE_MIN_WINDOWS = 30
+
+
+def overconfident(res: dict, method: str = "predictor", floor: float = COVERAGE_FLOOR,
+                  min_windows: int = COVERAGE_MIN_WINDOWS) -> list[str]:
+    """One line per vehicle group (moving, standing) and horizon where the 95 % regions of
+    ``method`` hold less than ``floor`` of the true positions over at least ``min_windows``
+    windows: its predicted covariances are too narrow for this data (a result that would
+    otherwise be read as calibrated). Empty when none is."""
+    out = []
+    for grp, g in ((res.get("methods") or {}).get(method) or {}).items():
+        for h, s in (g or {}).items():
+            x, n = s.get("inside95"), s.get("n") or 0
+            if x is not None and n >= min_windows and x < floor:
+                out.append(f"the predicted 95 % regions hold only {x:.0%} of the true positions at {h} ({grp}, {n} windows): "
+                           "the predicted uncertainty is too narrow for this data")
     return out

@@ -8,6 +8,7 @@ from tracelab.cli.console import dumps
 from tracelab.cli.parsers import evaluate as parser
 from tracelab.errors import UsageError
 from tracelab.experiments.evaluate import PAPER_TABLE_I, TABLE_I_ROWS, evaluate
+from tracelab.experiments.predscore import overconfident
 from tracelab.method.stages import Params
 
 
@@ -94,6 +95,8 @@ def print_prediction(console, along: str, pr: dict) -> None:
         if rows:
             console.table(f"Trajectory prediction [m] ({along}, {grp}; 1 s observed, 3 s predicted; ADE, NLL, "
                           "1-2 s in the JSON)", ["method", "n", "FDE1", "FDE2", "FDE3", "minFDE3", "NLL3", "in95%3"], rows)
+    for line in overconfident(pr):
+        console.warn(f"[{along}] prediction: {line}")
     mv = pr.get("movement") or {}
     for name, m in mv.items():
         g = m.get("moving") or {}
