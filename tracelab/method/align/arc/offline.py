@@ -44,7 +44,7 @@ from tracelab.method.align.arc.sampling import decimated, fine_step, smooth
 from tracelab.method.align.online import compiled, error_sample, online_error_moment, replay_rows
 from tracelab.method.model import ArcState, fit_model
 
-__all__ = ["freeze", "frozen_dt", "grid_length", "smooth_and_gate", "arc_settings", "track_paths", "grid_variances",
+__all__ = ["freeze", "frozen_dt", "grid_length", "smooth_and_gate", "arc_settings", "track_paths", "grid_variances", "segment",
            "interp_rows",
            "match_starts", "interp_grid", "fill_aligned", "median_speed", "reconstruct", "online_error", "POST_FRACTION"]
 
@@ -182,18 +182,20 @@ def interp_rows(x: np.ndarray, xp: np.ndarray, fps: list) -> list:
     j1 = np.minimum(j + 1, G - 1)
     x0, x1 = xp[r, j], xp[r, j1]
     at_knot = (j == G - 1) | (x0 == x)
-    out = []
+    return [np.where(at_knot, fp[r, j], segment(x, x0, x1, fp[r, j], fp[r, j1])) for fp in fps]
+
+
+def segment(x, x0, x1, f0, f1):
+    """numpy's interpolation on the segment (x0, f0)-(x1, f1): ``slope * (x - x0) + f0``,
+    from the other end where that is NaN (an infinite value at one end)."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        for fp in fps:
-            f0, f1 = fp[r, j], fp[r, j1]
-            slope = (f1 - f0) / (x1 - x0)
-            y = slope * (x - x0) + f0
-            bad = np.isnan(y)
-            if bad.any():
-                y2 = slope * (x - x1) + f1
-                y = np.where(bad, np.where(np.isnan(y2) & (f0 == f1), f0, y2), y)
-            out.append(np.where(at_knot, f0, y))
-    return out
+        slope = (f1 - f0) / (x1 - x0)
+        y = slope * (x - x0) + f0
+        bad = np.isnan(y)
+        if bad.any():
+            y2 = slope * (x - x1) + f1
+            y = np.where(bad, np.where(np.isnan(y2) & (f0 == f1), f0, y2), y)
+    return y
 
 
 def median_speed(paths: Paths) -> float:
@@ -246,15 +248,8 @@ def interp_grid(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
     j = np.searchsorted(xp, x, side="right") - 1
     jc = np.clip(j, 0, N - 2)
     x0, x1 = xp[jc], xp[jc + 1]
-    f0, f1 = fp[r, jc], fp[r, jc + 1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        slope = (f1 - f0) / (x1 - x0)
-        y = slope * (x - x0) + f0
-        bad = np.isnan(y)
-        if bad.any():
-            y2 = slope * (x - x1) + f1
-            y = np.where(bad, np.where(np.isnan(y2) & (f0 == f1), f0, y2), y)
-    y = np.where(x0 == x, f0, y)
+    f0 = fp[r, jc]
+    y = np.where(x0 == x, f0, segment(x, x0, x1, f0, fp[r, jc + 1]))
     y = np.where(j >= N - 1, fp[:, -1], y)
     return np.where(j < 0, fp[:, 0], y)
 
