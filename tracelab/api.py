@@ -111,7 +111,10 @@ def score_predictions(session, *, history: str = "window", baselines: bool = Tru
     1 s; per horizon 1, 2, 3 s, moving and standing vehicles apart, with the baselines):
     see :mod:`tracelab.experiments.predscore`. ``warnings``: one line per group and horizon
     where the predictor's 95 % regions hold far fewer than 95 % of the true positions
-    (:func:`tracelab.experiments.predscore.overconfident`)."""
+    (:func:`tracelab.experiments.predscore.overconfident`). ``history="full"`` (vehicles
+    followed from their first detection: what the session's predictions are) scores them
+    with the session's ``calibration.json``; ``"window"`` (the benchmark's 1 s history) fits
+    the scoring's own; ``calibration`` in the result says which."""
     s = session if isinstance(session, Session) else Session(session, create=False)
     res = predscore.score_session(s, history=history, baselines=baselines)
     res["warnings"] = predscore.overconfident(res)  # 95 % regions far too narrow for this data, named

@@ -194,3 +194,19 @@ def test_run_with_test_tracks_outside_the_model_region_exit_2(session):
     assert not (d / "F" / "predictions.parquet").exists()
     tl("run", d / "train.parquet", "--test", d / "far_test.parquet", "--session", d / "F", "--k", "3", "--along", "arc",
        "--no-predictions", check=0)
+
+
+def test_predictions_of_a_session_are_calibrated_and_of_a_model_file_said_not(session):
+    d = session
+    cal = json.loads((d / "S" / "calibration.json").read_text())
+    assert cal["schema"] == "prediction-calibration" and cal["version"] == 1 and cal["history"] == "full"
+    assert len(cal["cov_scale"]) == len(cal["horizons_s"]) and cal["held_out_tracks"] > 0
+    man = json.loads((d / "S" / "manifest.json").read_text())
+    assert "calibration.json" in {a["path"] for a in man["stages"]["predict"]["artifacts"]}
+    meta = json.loads(pq.ParquetFile(d / "S" / "predictions.parquet").schema_arrow.metadata[b"tracelab.meta"])
+    assert meta["calibration"]["cov_scale"] == cal["cov_scale"]
+    r = tl("predict", d / "test.parquet", "--model", d / "S", "--horizons", "0.5", "--out", d / "C", "--json", check=0)
+    assert json.loads(r.stdout)["calibrated"] is (cal["fitted"] is True) and "not calibrated" not in r.stderr
+    r = tl("predict", d / "test.parquet", "--model", d / "S" / "model.npz", "--horizons", "0.5", "--out", d / "U", check=0)
+    lines = [x for x in r.stderr.strip().splitlines() if "not calibrated" in x]
+    assert len(lines) == 1 and "--model SESSION" in lines[0]

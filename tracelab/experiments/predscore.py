@@ -23,6 +23,8 @@ from tracelab.experiments import prediction as ep
 from tracelab.method.cluster import majority_map
 from tracelab.method.model import TrafficModel
 from tracelab.pipeline.predictions import make_predictor
+from tracelab.pipeline.uncertainty import NAME as CALIBRATION
+from tracelab.pipeline.uncertainty import options_of as calibration_options
 
 __all__ = ["score_split", "score_session", "brief", "overconfident"]
 
@@ -33,11 +35,15 @@ def _classes(train_truth, test_truth):
 
 
 def score_split(model: TrafficModel, train_tracks, train_truth, test_tracks, test_truth, traj, cluster_labels,
-                traj_truth, *, history: str = "window", baselines: bool = True) -> dict:
+                traj_truth, *, history: str = "window", baselines: bool = True, calibration: dict | None = None) -> dict:
     """Scores of ``model`` on ``test_tracks``. ``*_truth``: the movement of each track ("" unknown);
     ``traj`` / ``cluster_labels`` / ``traj_truth``: the clustered training trajectories, their
     clusters and movements (along arc they give the predictor its regime components, and
-    the clusters their movement)."""
+    the clusters their movement). ``calibration``: a ``prediction-calibration/1`` record (a
+    session's ``calibration.json``): scored with its temperature and factors, with
+    ``history="full"`` (what the session's predictions are); otherwise the scoring fits
+    its own on the training tracks (:func:`tracelab.experiments.prediction.score`), and
+    ``calibration`` in the result says which."""
     mov, ci = _classes(train_truth, test_truth)
     if not mov:
         raise UsageError("prediction scores need ground-truth movement labels (a .labels.csv beside the log)")
@@ -69,8 +75,12 @@ def score_split(model: TrafficModel, train_tracks, train_truth, test_tracks, tes
         _, note = make_predictor(model, (1.0,), modes=6, capacity=1, options=kw)
         if note is not None:
             kw.pop("regimes")
+    own = calibration_options(calibration, ep.HORIZONS) if history == "full" else {}
+    kw.update(own)
     res = ep.score(model, train_tracks, trc, test_tracks, tec, cc, len(mov), history=history, predictor=kw,
                    baselines=baselines)
+    res["calibration"] = ("the session's (cross-fitted on held-out training tracks)" if own else
+                          f"fitted by the scoring on the training tracks ({history} history)")
     res["components"] = "regimes" if "regimes" in kw else "clusters"
     res["test_tracks_left_out"] = {"gap_over_1s": left_out}
     if note:
@@ -98,8 +108,10 @@ def score_session(sess, *, history: str = "window", baselines: bool = True) -> d
     def truth(src, ids):
         return np.array([labels.get((str(s), str(i)), "") for s, i in zip(src, ids)], dtype=object)
 
+    cal = sess.json(CALIBRATION) if sess.has(CALIBRATION) else None
     return score_split(model, train, truth(train.source, train.track_id), test, truth(test.source, test.track_id), traj,
-                       clusters.labels, truth(traj.source, traj.track_id), history=history, baselines=baselines)
+                       clusters.labels, truth(traj.source, traj.track_id), history=history, baselines=baselines,
+                       calibration=cal)
 
 
 def brief(res: dict, group: str = "moving") -> dict:

@@ -22,6 +22,7 @@ from tracelab.errors import InputError, ModelError
 from tracelab.method.predict import DEFAULT_HORIZONS, STATUS_NAMES, Predictor, check_horizons, horizon_limit
 from tracelab.method.predict.calibrate import standing_parameters
 from tracelab.pipeline.chain import batches
+from tracelab.pipeline.uncertainty import NAME, options_of
 from tracelab.session.tables import TableWriter, predictions_schema, predictions_to_table
 
 __all__ = ["PREDICT_DEFAULTS", "check_model", "default_horizons", "make_predictor", "resolve_horizons", "session_options", "predict_into"]
@@ -66,23 +67,27 @@ def resolve_horizons(model, horizons=None) -> tuple[float, ...]:
     return tuple(float(h) for h in check_horizons(model, horizons).tolist())
 
 
-def session_options(sess, model) -> tuple[dict, str]:
+def session_options(sess, model, tau=None) -> tuple[dict, str]:
     """``(Predictor keyword arguments, components)`` a session provides for ``model``: along
     arc, the regime components (each cluster split into the training tracks that stopped
     and those that did not) and the standing-vehicle parameters measured on its training
-    tracks; ``components`` is "regimes" or "clusters" (one component per cluster: a model
-    file alone, or a time model)."""
+    tracks; the calibration of its ``calibration.json`` (:mod:`tracelab.pipeline.uncertainty`,
+    the factors at the horizons ``tau``); ``components`` is "regimes" or "clusters" (one
+    component per cluster: a model file alone, or a time model)."""
     def there(name):  # whole, or in partitions (a distributed run)
         return sess.has(name) or bool(sess.parts(name))
 
+    cal = options_of(sess.json(NAME)) if sess is not None and sess.has(NAME) else {}
+    if cal and tau is not None:
+        cal = options_of(sess.json(NAME), tau)
     if sess is None or model.along != "arc" or not (there("trajectories.parquet") and there("clusters.parquet")):
-        return {}, "clusters"
+        return cal, "clusters"
     traj, _ = sess.trajectories("train")
     _, ctbl = sess.clusters()
     key = {(s, i): c for s, i, c in zip(ctbl.column("source").to_pylist(), ctbl.column("track_id").to_pylist(),
                                         ctbl.column("cluster").to_pylist())}
     lab = np.array([key.get((str(s), str(i)), -1) for s, i in zip(traj.source, traj.track_id)], dtype=np.int64)
-    kw = {}
+    kw = dict(cal)
     if lab.size and np.all(lab >= 0) and traj.values.shape[1:] == model.mean.shape[1:]:
         kw["regimes"] = (traj.values, lab)
     if there("tracks.parquet"):

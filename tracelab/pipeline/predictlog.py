@@ -41,7 +41,7 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
         raise UsageError(f"--modes must be 1..6 (got {modes})")
     if not every >= 0:
         raise UsageError(f"--every must be 0 (every frame) or a positive number of seconds, not {every:g}")
-    kw, _ = session_options(sess, model)
+    kw, _ = session_options(sess, model, tau)
     path = Path(log)
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
@@ -62,4 +62,5 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
     _, s = predict_into(out / "predictions.parquet", model, tracks, tau, modes=int(modes), every=float(every), options=kw,
                         meta=meta, schema_metadata={"tracelab": json.dumps(meta)}, where=str(path))
     return {"log": str(path), "model": str(model_path), **s, "output": str(out / "predictions.parquet"), "schema": SCHEMA,
-            "version": VERSION, "standing": {k: kw[k] for k in ("wait_rate", "accel") if k in kw}}
+            "version": VERSION, "standing": {k: kw[k] for k in ("wait_rate", "accel") if k in kw},
+            "calibrated": "cov_scale" in kw}

@@ -20,7 +20,7 @@ from tracelab.ingest.tableio import detections_to_arrow
 from tracelab.method import align, metrics, stages
 from tracelab.method.model import MODEL_VERSION
 from tracelab.method.predict import STATUS_NAMES
-from tracelab.pipeline import chain
+from tracelab.pipeline import chain, uncertainty
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
 from tracelab.pipeline.predictions import predict_into, resolve_horizons, session_options
@@ -295,8 +295,17 @@ def predict(ctx):
     tau = resolve_horizons(model, opts.get("horizons"))
     kw, _ = session_options(sess, model)
     kw["rule"] = ctx.p.rule
+    arts, cal = [], None
+    if opts.get("calibrate", True) and len(tracks):
+        cal = uncertainty.session_calibration(sess, model, ctx.p, kw, tau, seed=ctx.p.seed)
+        arts.append(atomic_write_json(sess.file(uncertainty.NAME), cal, f"{uncertainty.SCHEMA}/{uncertainty.VERSION}"))
+        kw.update(uncertainty.options_of(cal, tau))
+        for w in uncertainty.warnings_of(cal):
+            ctx.con.warn(f"predict: {w}")
     meta = {"along": model.along, "horizons_s": list(tau), "max_modes": int(opts["modes"]), "every_s": float(opts["every"]),
-            "status": list(STATUS_NAMES), "names": list(model.names)}
+            "status": list(STATUS_NAMES), "names": list(model.names),
+            "calibration": None if cal is None else {k: cal[k] for k in ("fitted", "temperature", "prior_power", "cov_scale",
+                                                                          "horizons_s")}}
     if len(tracks) == 0:
         return [], {"tracks": 0, "rows": 0, "skipped": "no test tracks"}, None
     try:
@@ -306,13 +315,17 @@ def predict(ctx):
                                   advance=adv, where="the test tracks")
     except InputError as e:
         raise InputError(f"{e} (or run without predictions: --no-predictions)") from None
+    arts.insert(0, art)  # the predictions first, then their calibration
     counts = {"tracks": s["tracks"], "rows": s["rows"], "observations": s["observations"],
               "tracks_in_model_region": s["tracks_in_model_region"], "horizons_s": s["horizons_s"],
               "components": s["components"], "status_rows": s["status_rows"], "ms_per_step": s["timing_ms_per_step"]}
+    if cal is not None:
+        counts["calibration"] = {k: cal.get(k) for k in ("fitted", "temperature", "cov_scale", "coverage", "saturated",
+                                                         "held_out_tracks")}
     if s["note"]:
         counts["note"] = s["note"]
         ctx.con.warn(f"predict: {s['note']}")
-    return [art], counts, None
+    return arts, counts, None
 
 
 BODIES = {"ingest": ingest, "preprocess": preprocess, "reconstruct": reconstruct, "cluster": cluster, "model": model,

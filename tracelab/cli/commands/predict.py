@@ -45,6 +45,9 @@ def handler(args, console) -> int:
                     out=args.out, ingest_options=ingest_options_from_args(args), console=console)
     if s.get("note"):
         console.warn(f"predict: {s['note']}")
+    if not s.get("calibrated"):
+        console.warn("predict: the predicted uncertainty is not calibrated (a model file has no calibration): pass the session "
+                     "of a tracelab run (--model SESSION) for 95 % regions fitted on its held-out training tracks")
     if args.json:
         console.json(s)
         return 0

@@ -88,7 +88,7 @@ class Predictor:
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
                  t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
                  method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None,
-                 path_standing: bool = True, cov_scale=1.0):
+                 path_standing: bool = True, cov_scale=1.0, prior_power: float = 1.0):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
@@ -128,7 +128,9 @@ class Predictor:
             mean, cov, self.comp_cluster, counts, self.comp_stops = regime_components(mean, cov, *regimes, ti=self.ti)
         self.C = self.comp_cluster.size
         self.like_pace = (regimes is not None) if like_pace is None else bool(like_pace)
-        self.log_prior = np.log(counts / np.sum(counts))
+        # the mode weights: prior^prior_power x likelihood^temperature (both equal: the
+        # posterior tempered, its most probable movement unchanged; heldout.crossfit)
+        self.log_prior = float(prior_power) * np.log(counts / np.sum(counts))
         if self.arc and model.arc is None:
             raise ModelError("the arc-length model has no fitted arc state (gate, grid spacing); "
                              "re-create it with tracelab run --along arc")
@@ -167,7 +169,7 @@ class Predictor:
         self.inc = Incremental(mean, L, like, capacity, block=not self.joint, cross_dim=self.ti)
         self.inc.window(0)  # window id 0: the whole grid
         self.cap = 0
-        self._grow(capacity)
+        _grow(self, capacity)
         self.timing, self.clock = {"classification": 0.0, "prediction": 0.0, "steps": 0}, time.perf_counter  # (a benchmark may set time.thread_time)
         if method not in ("grid", "path") or (method == "path" and not self.arc):
             raise UsageError(f"prediction method must be 'grid' or (along arc) 'path', not {method!r}")
@@ -177,19 +179,6 @@ class Predictor:
         self.path = make_path(self, members, dict(path_opts or {})) if method == "path" else None
 
     # -- state ---------------------------------------------------------------------
-    def _grow(self, cap: int) -> None:
-        if cap <= self.cap:
-            return
-        new = max(cap, 2 * self.cap)
-        o = self.cap
-        self.inc.ensure(new)
-        t_ref = np.full(new, np.nan)
-        t_ref[:o] = self.t_ref if o else t_ref[:0]
-        off = np.zeros((new, self.C))
-        off[:o] = self.off if o else off[:0]
-        self.t_ref, self.off = t_ref, off
-        self.cap = new
-
     @property
     def win(self) -> np.ndarray:
         """(cap,) window id of each track (-1: no grid point yet)."""
@@ -206,11 +195,24 @@ class Predictor:
 
     # -- feeding -------------------------------------------------------------------
     def step(self, idx, t, x, y) -> Prediction:
+        """Feed one observation of each track of ``idx`` (:meth:`observe`) and predict them all."""
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        dec = self.observe(idx, t, x, y)
+        t1 = self.clock()
+        out = self.predict(idx, t, dec)
+        self.timing["prediction"] += self.clock() - t1
+        return out
+
+    def observe(self, idx, t, x, y) -> np.ndarray:
+        """Feed one observation of each track of ``idx`` (classifier step, conditioning on
+        the grid points it filled) without predicting; returns the classifier's decisions
+        (for :meth:`predict` of any of them, now: a replay that wants predictions at some
+        frames only)."""
         idx = np.ascontiguousarray(idx, dtype=np.int64)
         t = np.ascontiguousarray(t, dtype=np.float64)
         t0 = self.clock()
         if idx.size:
-            self._grow(int(idx.max()) + 1)
+            _grow(self, int(idx.max()) + 1)
             (self.clf.ensure if self.arc else self.clf.recon.ensure)(int(idx.max()) + 1)
             if not self.arc:
                 self.clf.prefix.grow(self.clf.recon.capacity)
@@ -219,11 +221,10 @@ class Predictor:
         _, _, dec = self.clf.step(idx, t, np.asarray(x, float), np.asarray(y, float))
         t1 = self.clock()
         self._consume(idx, t, s0, t_prev)
-        out = self.predict(idx, t, dec)
         self.timing["classification"] += t1 - t0
         self.timing["prediction"] += self.clock() - t1
         self.timing["steps"] += 1
-        return out
+        return dec
 
     def _consume(self, idx, t, s0, t_prev) -> None:
         """Condition on the grid points the classifier filled in this step."""
@@ -322,6 +323,21 @@ class Predictor:
 
     def is_standing(self, idx) -> np.ndarray:
         return standing_of(self, *self.kalman_state(idx)[2:])
+
+
+def _grow(pr: Predictor, cap: int) -> None:
+    """Room for ``cap`` tracks in predictor ``pr``'s per-track state."""
+    if cap <= pr.cap:
+        return
+    new = max(cap, 2 * pr.cap)
+    o = pr.cap
+    pr.inc.ensure(new)
+    t_ref = np.full(new, np.nan)
+    t_ref[:o] = pr.t_ref if o else t_ref[:0]
+    off = np.zeros((new, pr.C))
+    off[:o] = pr.off if o else off[:0]
+    pr.t_ref, pr.off = t_ref, off
+    pr.cap = new
 
 
 def constant_velocity(pr, idx):
