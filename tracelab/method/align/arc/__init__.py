@@ -79,7 +79,8 @@ the cluster mean paths once it has moved ``ALIGN_SPACINGS`` grid spacings; its d
 over the window of grid points from its start arc on (the leading block of the trailing
 covariance block, factorised once per start index); as long as its path matches some
 cluster mean paths much better than others (RMS within one grid spacing of the best), only
-those are candidates, re-matched every grid spacing. A track passing by a circular gate is
+those are candidates, re-matched every grid spacing; each candidate is compared from its own
+start arc and the most likely one named (docs/method.md §26). A track passing by a circular gate is
 aligned the same way once it moves away from the centre (undecided if it matches no
 movement). The model describes smoothed paths, the classifier sees online ones: the
 covariance of their difference, measured on training tracks (:func:`.offline.online_error`, stored in

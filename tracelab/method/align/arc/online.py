@@ -15,7 +15,11 @@ A track first seen inside the gate is aligned to the cluster mean paths once it 
 start arc on (the leading block of the trailing covariance block, factorised once per start
 index, :class:`Window`); while its path matches some cluster mean paths much better than
 others (RMS within one grid spacing of the best) only those are candidates, re-matched every
-grid spacing. A track passing by a circular gate is aligned the same way once it moves away
+grid spacing. Their decisions (docs/method.md §26, :mod:`.shifted`): each candidate movement (mean
+path within ``CANDIDATE_SPACINGS`` RMS of the best match) is compared from its own start
+arc, over as many grid points as the fewest of them, extended at every grid point passed;
+the most likely one (``d2 + log det``) is named, or, when every candidate starts on one arm
+(the approach inferred), the rule decides on these distances. A track passing by a circular gate is aligned the same way once it moves away
 from the centre (undecided if it matches no movement). The model describes smoothed paths,
 the classifier sees online ones: the covariance of their difference (measured in training,
 ``ArcState.online_error``) is added to every cluster and threshold covariance. Before the
@@ -29,6 +33,7 @@ import numpy as np
 from tracelab.errors import ModelError, UsageError
 from tracelab.method.align.arc.entry import approach_mask
 from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
+from tracelab.method.align.arc.shifted import ShiftedDistances
 from tracelab.method.align.kalman import OnlineKalman
 from tracelab.method.align.online import (
     P_UNKNOWN,
@@ -45,6 +50,7 @@ from tracelab.method.model import TrafficModel
 __all__ = ["ArcClassifier", "ArcDistances", "Window"]
 
 HEAD = int(np.ceil(ALIGN_SPACINGS))  #: the path point align_path takes the initial heading from
+CANDIDATE_SPACINGS = 2.0  #: an inside start's candidates: mean paths within this RMS (grid spacings) of its best match
 
 
 class PathBuffer:
@@ -194,9 +200,11 @@ class ArcDistances:
         ends = np.r_[starts[1:], tr.size] - 1
         self.k[tr[ends]] = j[ends] + 1
 
-    def current(self, idx, eligible: dict):
+    def current(self, idx, eligible: dict, shifted: ShiftedDistances | None = None):
         """(distances (m, K), thresholds (m, T), decisions (m,)); ``eligible``: per aligned
-        inside start, the clusters its path matches."""
+        inside start, the clusters its path matches; ``shifted``: the aligned inside starts'
+        distances with each cluster aligned on its own (:class:`ShiftedDistances`), which
+        replace those of their windows."""
         idx = np.asarray(idx, dtype=np.int64)
         T = self.model.thr_pairs.shape[0]
         dist = self.clusters.distance(idx)
@@ -212,6 +220,19 @@ class ArcDistances:
             d2[rows] = w.clusters.d2_total(sl)
             if T:
                 thr[rows] = w.thresholds.distance(sl)
+        filled = self.k[idx] - self.j0[idx]
+        compared = filled.copy()  # grid points the distances run over
+        sh = np.zeros(0, dtype=np.int64)
+        if shifted is not None and idx.size:
+            act = np.flatnonzero(shifted.active[np.minimum(idx, shifted.cap - 1)] & (idx < shifted.cap))
+            if act.size:
+                ok, sd, st, s2, n, score = shifted.distances(idx[act])
+                sh, sd, st, s2, n, score = act[ok], sd[ok], st[ok], s2[ok], n[ok], score[ok]
+                compared[sh] = n
+                c = np.isfinite(sd)
+                dist[sh], d2[sh] = np.where(c, sd, dist[sh]), np.where(c, s2, d2[sh])
+                if T:
+                    thr[sh] = np.where(np.isfinite(st), st, thr[sh])
         ap = self.approach[idx]
         dd = np.where(ap, dist, np.inf) if not ap.all() else dist
         el = [i for i, q in enumerate(idx.tolist()) if q in eligible]
@@ -219,13 +240,23 @@ class ArcDistances:
             ok = np.array([eligible[q] for q in idx[el].tolist()], dtype=bool).reshape(len(el), -1)
             dd = dd.copy()
             dd[el] = np.where(ok, dd[el], np.inf)
+        if sh.size:  # their own candidates
+            dd = dd.copy() if dd is dist else dd
+            dd[sh] = sd
         # numpy's decide: once per step for the batch, not worth a compiled kernel's first-run compile
         dec = decide(self.model, dd, thr, self.rule) if idx.size else np.zeros(0, dtype=np.int64)
-        filled = self.k[idx] - self.j0[idx]
+        if sh.size:
+            # inside starts: the most probable candidate (docs/method.md §26), unless every
+            # candidate starts on one arm: its approach is then inferred, and the rule decides
+            # as for a track seen entering
+            fin = np.isfinite(score)
+            g = self.model.groups[None, :]
+            one = np.where(fin, g, -1).max(axis=1) == np.where(fin, g, np.iinfo(np.int64).max).min(axis=1)
+            dec[sh] = np.where(one, dec[sh], np.argmin(score, axis=1))
         # no candidate plausible: every candidate's d2 beyond its chi-square (1 - P_UNKNOWN)
         # quantile with 2 k dof (docs/method.md §22)
         cand = np.isfinite(dd)
-        q = self.unknown_q[np.clip(filled, 0, self.N)]
+        q = self.unknown_q[np.clip(compared, 0, self.N)]
         implausible = ~np.any(cand & (d2 <= q[:, None]), axis=1)
         dec = np.where(implausible, UNKNOWN, dec)
         none = filled <= 0
@@ -237,6 +268,18 @@ class ArcDistances:
     def filled(self, idx) -> np.ndarray:
         idx = np.asarray(idx, dtype=np.int64)
         return self.k[idx] - self.j0[idx]
+
+
+def _shifted(d: ArcDistances, grid: np.ndarray, capacity: int) -> ShiftedDistances:
+    m = d.model
+    return ShiftedDistances(m.mean[:, d.di], d.cov, m.thr_mean[:, d.di] if d.thr_cov is not None else None, d.thr_cov,
+                            m.thr_pairs, grid, capacity)
+
+
+def _released(shift: ShiftedDistances, idx, out):
+    """``out``, the tracks ``idx`` ended: their pairs are freed."""
+    shift.drop(idx)
+    return out
 
 
 class ArcClassifier:
@@ -276,6 +319,7 @@ class ArcClassifier:
         self.kernels = kernels_for(backend)
         self.dist = ArcDistances(model, rule, capacity, record, self.kernels)
         self.mean_paths = np.ascontiguousarray(model.mean[:, [model.dims.index("x"), model.dims.index("y")]])  # (K, 2, N)
+        self.shift = _shifted(self.dist, self.grid, capacity)  # inside starts, each movement from its own start arc
         self.buffers: dict[int, PathBuffer] = {}  # inside starts: path vertices (own arc, position)
         self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
         self.checked: dict[int, float] = {}  # own arc at the last match
@@ -312,9 +356,10 @@ class ArcClassifier:
         self.cap = new
         self.kf.ensure(new)
         self.dist.ensure(new)
+        self.shift.ensure(new)
 
     def current(self, idx):
-        return self.dist.current(idx, self.eligible)
+        return self.dist.current(idx, self.eligible, self.shift)
 
     def filled(self, idx) -> np.ndarray:
         return self.dist.filled(idx)
@@ -351,6 +396,8 @@ class ArcClassifier:
         best = float(np.min(rms))
         self.eligible[tr] = rms <= best + self.spacing if np.isfinite(best) else np.ones(rms.shape[0], dtype=bool)
         self.checked[tr] = float(s[-1])
+        self.shift.align(tr, u0, rms <= best + CANDIDATE_SPACINGS * self.spacing if np.isfinite(best)
+                         else self.eligible[tr], s, pts)
         return u0, cost, s, pts
 
     def _align_pending(self, tr: int) -> None:
@@ -361,6 +408,7 @@ class ArcClassifier:
             self.phase[tr] = self.OUTSIDE
             for d in (self.buffers, self.eligible, self.checked):
                 d.pop(tr, None)
+            self.shift.drop(tr)
             return
         u = float(u0[c]) if np.isfinite(cost[c]) else 0.0
         j0 = int(np.searchsorted(self.grid, u - 1e-9, side="left"))
@@ -432,12 +480,19 @@ class ArcClassifier:
                 self._align_pending(q)
         if self.eligible:  # aligned inside starts: extend their path, re-match
             keys = np.fromiter(self.eligible.keys(), dtype=np.int64)
-            for j in np.flatnonzero((ph == self.GATED) & np.isin(tr, keys)):
+            js = np.flatnonzero((ph == self.GATED) & np.isin(tr, keys))
+            seg = []  # each path's last segment: own arc from, to, and the position it starts at
+            for j in js.tolist():
                 q = int(tr[j])
                 rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
-                self.buffers[q].append(rel, b[j])
+                buf = self.buffers[q]
+                seg.append((buf.s[buf.n - 1], rel, *buf.p[buf.n - 1]))
+                buf.append(rel, b[j])
                 if rel >= self.checked[q] + self.spacing and self.checked[q] < self.grid[-1]:
                     self._match(q)
+            if js.size:  # the grid points of each candidate passed on this segment (shifted.py)
+                g = np.array(seg)
+                self.shift.extend(tr[js], g[:, 2:], b[js], g[:, 0], g[:, 1])
         self.anchor[tr] = b
         self.s[tr] = sb
 
@@ -474,4 +529,6 @@ class ArcClassifier:
             q = int(q)
             if q in self.buffers and self.phase[q] == self.PENDING and len(self.buffers[q]) > 1:
                 self._align_pending(q)
-        return self.current(idx)
+            elif q in self.eligible and self.buffers[q].arrays()[0][-1] > self.checked[q] < self.grid[-1]:
+                self._match(q)  # the path since the last re-match
+        return _released(self.shift, idx, self.current(idx))

@@ -1,0 +1,319 @@
+"""Prefix distances of tracks first seen inside the gate, aligned to each movement on its own
+(docs/method.md §26).
+
+A track first seen inside the gate (or passing by it) has no entry: its start arc differs per
+movement. A vehicle first seen at the centre of the junction is 10 m along a straight movement
+from the gate but 7 m along a right turn and 15 m along a U-turn into the same exit. Aligning
+it once, at the start arc of the best-matching mean path, compares it with every other
+movement several metres ahead of or behind where it is on that movement's path, so the
+other movements get distances that measure the offset, not the shape, and the best match
+wins whatever the remaining path says.
+
+:class:`ShiftedDistances` compares each such track with each candidate movement k from that
+movement's own start arc ``u0[k]`` (the projection of its first point on k's mean path,
+:func:`.path.align_path`; fixed once the track is aligned): grid point j of k against the
+track's position at its own arc ``grid[j] - u0[k]``. Every candidate is compared over the
+same number of grid points (the fewest any candidate has: a movement on which the track
+started nearer the grid's end has fewer), so the distances are comparable.
+
+Incremental, as :class:`tracelab.method.align.online.PrefixMahalanobis` is for the main
+stream: the window j0..j0+n-1 of a Gaussian is the leading block of its trailing block from
+j0, whose Cholesky factor is the leading block of the trailing block's factor. Each
+(Gaussian, j0) is factorised once, when a track first needs it (a pool of padded factors and
+the running sums of their log diagonals: the log determinant of the leading n x n block is
+twice the n-th); each (track, Gaussian) keeps its forward-substitution vector, extended by one
+entry per grid point the track's path passes (one row of the factor, n operations), so the
+distances follow the path at every grid point, not only at a re-match, and a re-match costs
+nothing but a new pair for a movement that became a candidate. Threshold distributions are
+compared at the alignment of their default movement (reported; the decision does not use
+them).
+
+The decision for such a track (:mod:`.online`): when its candidates start on more than one
+arm, the candidate of the highest Gaussian likelihood over the window, ``d2 + log det``
+smallest, not the exclusion rule: the rule keeps an approach's straight movement until the
+prefix from the entry excludes it, and such a track has no known approach. The distance alone
+(without the determinant) favours the widest movement: a U-turn, whose radius varies from
+vehicle to vehicle, took straight vehicles first seen at the centre of the junction. When
+every candidate starts on one arm (a vehicle first seen on its approach, before the movements
+part) the approach is inferred and the rule decides on these distances, as for a track seen
+entering. The candidates are the movements whose mean path the track's path matches within
+``CANDIDATE_SPACINGS`` (2) grid spacings RMS of the best match.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracelab.method.align.arc.path import Path
+
+__all__ = ["ShiftedDistances", "windows"]
+
+TOL = 1e-9  #: a grid point at own arc up to this beyond the path's end counts as covered
+
+
+def windows(grid: np.ndarray, u0: np.ndarray, s_end: float) -> tuple[np.ndarray, np.ndarray]:
+    """First grid index (K,) and number of grid points (K,) of each movement's window: the
+    grid points u with u0[k] <= u <= u0[k] + s_end (0 points where u0 is not finite)."""
+    fin = np.isfinite(u0)
+    uu = np.where(fin, u0, 0.0)
+    j0 = np.searchsorted(grid, uu - TOL, side="left")
+    j1 = np.searchsorted(grid, uu + s_end + TOL, side="right")
+    return j0, np.where(fin, np.maximum(j1 - j0, 0), 0)
+
+
+def _grow(a: np.ndarray, n: int, fill) -> np.ndarray:
+    out = np.full((n,) + a.shape[1:], fill, dtype=a.dtype)
+    out[: a.shape[0]] = a
+    return out
+
+
+class ShiftedDistances:
+    """Incremental distances of inside starts to each movement from its own start arc.
+
+    ``mean`` (K, D, N), ``cov`` (K, D, N, N): the classifying dimensions of the clusters
+    (online error included); ``thr_mean`` (T, D, N), ``thr_cov`` (T, D, N, N) and ``pairs``
+    (T, 2) the threshold distributions (T may be 0); ``grid`` (N,). Per track: :meth:`align`
+    at every (re-)match, :meth:`extend` when its path grows, :meth:`distances` for the
+    decision, :meth:`drop` at its end."""
+
+    def __init__(self, mean, cov, thr_mean, thr_cov, pairs, grid, capacity: int = 1):
+        mean, cov = np.asarray(mean, dtype=np.float64), np.asarray(cov, dtype=np.float64)
+        self.K, self.D, self.N = mean.shape
+        self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        self.T = 0 if thr_cov is None else int(self.pairs.shape[0])
+        if self.T:
+            mean = np.concatenate([mean, np.asarray(thr_mean, dtype=np.float64)])
+            cov = np.concatenate([cov, np.asarray(thr_cov, dtype=np.float64)])
+        self.mean, self.cov = mean, cov  # (G, D, N), (G, D, N, N): clusters, then thresholds
+        self.G = mean.shape[0]
+        self.by = np.r_[np.arange(self.K), self.pairs[: self.T, 0]].astype(np.int64)  # cluster each Gaussian is read at
+        self.grid = np.asarray(grid, dtype=np.float64)
+        self.fslot = np.full((self.G, self.N), -1, dtype=np.int64)  # factors of trailing blocks, padded to N x N
+        self.fL = np.zeros((0, self.D, self.N, self.N))
+        self.flog = np.zeros((0, self.D, self.N + 1))  # running sums of the log diagonal
+        self.nf = 0
+        # (track, Gaussian) pairs: forward-substitution vectors and state
+        self.z = np.zeros((16, self.D, self.N))
+        self.c2 = np.zeros((16, self.D, self.N + 1))  # running sums of z^2: the squared distance over the first n points
+        self.pg = np.zeros(16, dtype=np.int64)  # Gaussian
+        self.pj0 = np.zeros(16, dtype=np.int64)  # first grid index of the window
+        self.pn = np.zeros(16, dtype=np.int64)  # grid points pushed
+        self.pu = np.zeros(16)  # start arc of the cluster it is read at
+        self.np_ = 0
+        self.free: list[int] = []
+        self.pending: list[tuple[np.ndarray, np.ndarray]] = []  # fills of new pairs, pushed in one batch
+        self.pending_tr: set[int] = set()
+        self.seen: dict[int, bytes] = {}  # per track: its last match (candidates, start arcs)
+        self.cap = 0  # per track: pair rows, candidates, start arcs
+        self.row = np.zeros((0, self.G), dtype=np.int64)  # per Gaussian, -1: none
+        self.cand = np.zeros((0, self.K), dtype=bool)
+        self.u0 = np.zeros((0, self.K))
+        self.active = np.zeros(0, dtype=bool)
+        self.ensure(capacity)
+
+    def ensure(self, cap: int) -> None:
+        if cap <= self.cap:
+            return
+        new = max(cap, 2 * self.cap)
+        self.row = _grow(self.row, new, -1)
+        self.cand = _grow(self.cand, new, False)
+        self.u0 = _grow(self.u0, new, np.nan)
+        self.active = _grow(self.active, new, False)
+        self.cap = new
+
+    # -- factors and pairs -------------------------------------------------------
+    def _factor(self, g: int, a: int) -> int:
+        f = int(self.fslot[g, a])
+        if f >= 0:
+            return f
+        if self.nf == self.fL.shape[0]:
+            n = max(8, 2 * self.nf)
+            self.fL, self.flog = _grow(self.fL, n, 0.0), _grow(self.flog, n, 0.0)
+        f = self.nf
+        m = self.N - a
+        L = np.linalg.cholesky(self.cov[g, :, a:, a:])  # (D, m, m)
+        self.fL[f, :, :m, :m] = L
+        logs = np.cumsum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+        self.flog[f, :, 1:m + 1] = logs
+        self.flog[f, :, m + 1:] = logs[:, -1:]
+        self.fslot[g, a] = f
+        self.nf += 1
+        return f
+
+    def _new_pairs(self, tr: int, g: np.ndarray, j0: np.ndarray, u: np.ndarray) -> None:
+        """Pairs of track ``tr`` with Gaussians ``g``, windows from ``j0``, read at start arcs ``u``."""
+        n = g.size
+        take = min(n, len(self.free))
+        reuse = [self.free.pop() for _ in range(take)]
+        fresh = n - take
+        if self.np_ + fresh > self.z.shape[0]:
+            m = max(2 * self.z.shape[0], self.np_ + fresh)
+            self.z, self.c2 = _grow(self.z, m, 0.0), _grow(self.c2, m, 0.0)
+            self.pg, self.pj0, self.pn = _grow(self.pg, m, 0), _grow(self.pj0, m, 0), _grow(self.pn, m, 0)
+            self.pu = _grow(self.pu, m, 0.0)
+        p = np.r_[np.array(reuse, dtype=np.int64), np.arange(self.np_, self.np_ + fresh)]
+        self.np_ += fresh
+        self.z[p] = 0.0
+        self.c2[p, :, 0] = 0.0
+        self.pg[p], self.pj0[p], self.pn[p], self.pu[p] = g, j0, 0, u
+        self.row[tr, g] = p
+
+    def _push(self, p: np.ndarray, pos: np.ndarray) -> None:
+        """Append positions ``pos`` (F, D) at the next grid points of pairs ``p`` (a pair may
+        repeat: its points consecutive and in order): one forward-substitution step each."""
+        if p.size == 0:
+            return
+        new = np.r_[True, p[1:] != p[:-1]]
+        rank = np.arange(p.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
+        for r in range(int(rank.max()) + 1):
+            sel = np.flatnonzero(rank == r)
+            q = p[sel]
+            m = self.pn[q]  # index within the window
+            g = self.pg[q]
+            res = pos[sel] - self.mean[g, :, self.pj0[q] + m]  # (F, D)
+            fs = self.fslot[g, self.pj0[q]]
+            rowm = self.fL[fs, :, m, :]  # (F, D, N): row m of each factor
+            dot = np.einsum("fdn,fdn->fd", rowm, self.z[q])  # the entries before m (z is 0 from m on)
+            diag = self.fL[fs, :, m, m]  # (F, D)
+            zm = (res - dot) / diag
+            self.z[q, :, m] = zm
+            self.c2[q, :, m + 1] = self.c2[q, :, m] + zm * zm
+            self.pn[q] = m + 1
+
+    def _targets(self, p: np.ndarray, s_end: np.ndarray) -> np.ndarray:
+        """Grid points (count) of pairs ``p`` covered by own arc ``s_end`` (per pair)."""
+        j1 = np.searchsorted(self.grid, self.pu[p] + s_end + TOL, side="right")
+        return np.maximum(np.minimum(j1, self.N) - self.pj0[p], 0)
+
+    # -- per track ---------------------------------------------------------------
+    def align(self, tr: int, u0: np.ndarray, cand: np.ndarray, s: np.ndarray, pts: np.ndarray) -> None:
+        """Track ``tr`` (re-)matched: its start arcs ``u0`` (K,) on the clusters, its
+        candidates ``cand`` (K,), its path so far ``s`` (M,), ``pts`` (M, D). A candidate (or
+        the threshold of a candidate default) without a pair gets one, a pair whose start arc
+        moved is refilled, and a pair left behind while its cluster was no candidate catches
+        up, from the whole path."""
+        key = cand.tobytes() + u0.tobytes()
+        if self.seen.get(tr) == key:
+            return  # the same match: extend keeps its pairs up to date
+        self.seen[tr] = key
+        if tr >= self.cap:
+            self.ensure(tr + 1)
+        cand = cand & np.isfinite(u0)
+        if self.active[tr] and u0.tobytes() == self.u0[tr].tobytes() and not (cand > self.cand[tr]).any():
+            self.cand[tr] = cand  # no new candidate: extend keeps theirs up to date
+            return
+        if tr in self.pending_tr:
+            self.flush()
+        self.cand[tr], self.u0[tr], self.active[tr] = cand, u0, True
+        need = np.flatnonzero(cand[self.by])
+        kk = self.by[need]
+        p = self.row[tr, need]
+        moved = (p >= 0) & (self.pu[np.maximum(p, 0)] != u0[kk])
+        self.free.extend(p[moved].tolist())
+        self.row[tr, need[moved]] = -1
+        j0s = np.searchsorted(self.grid, u0[kk] - TOL, side="left")
+        make = (self.row[tr, need] < 0) & (j0s < self.N)
+        if make.any():
+            g, j0 = need[make], j0s[make]
+            for f in np.flatnonzero(self.fslot[g, j0] < 0).tolist():
+                self._factor(int(g[f]), int(j0[f]))
+            self._new_pairs(tr, g, j0, u0[kk[make]])
+        fp = self.row[tr, need]
+        fp = fp[fp >= 0]
+        cnt = np.maximum(self._targets(fp, np.full(fp.size, float(s[-1]))) - self.pn[fp], 0)
+        total = int(cnt.sum())
+        if not total:
+            return
+        pp = np.repeat(fp, cnt)
+        j = self.pj0[pp] + self.pn[pp] + (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        pos, _ = Path(s, pts, s, s).at(self.grid[j] - self.pu[pp])
+        self.pending.append((pp, pos))
+        self.pending_tr.add(tr)
+
+    def flush(self) -> None:
+        """Push the fills of the pairs created since the last flush (one batch)."""
+        if self.pending:
+            pp = np.concatenate([p for p, _ in self.pending])
+            pos = np.concatenate([q for _, q in self.pending])
+            self.pending, self.pending_tr = [], set()
+            self._push(pp, pos)
+
+    def extend(self, tr: np.ndarray, a: np.ndarray, b: np.ndarray, sa: np.ndarray, sb: np.ndarray) -> None:
+        """Aligned tracks ``tr`` (distinct) moved along their path's last segment, own arc
+        ``sa`` -> ``sb`` (positions ``a`` -> ``b``, (m, D)): the grid points passed are pushed."""
+        self.flush()
+        tr = np.asarray(tr, dtype=np.int64)
+        if tr.size == 0:
+            return
+        rows = self.row[tr]  # (m, G)
+        i, g = np.nonzero((rows >= 0) & self.cand[tr][:, self.by])  # the candidates' pairs only
+        if i.size == 0:
+            return
+        p = rows[i, g]
+        cnt = self._targets(p, sb[i]) - self.pn[p]
+        cnt = np.maximum(cnt, 0)
+        total = int(cnt.sum())
+        if not total:
+            return
+        sel = np.repeat(np.arange(p.size), cnt)
+        pp = p[sel]
+        j = self.pj0[pp] + self.pn[pp] + (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        u = self.grid[j] - self.pu[pp]
+        ii = i[sel]
+        ds = sb[ii] - sa[ii]
+        f = np.clip(np.where(ds > 0, (u - sa[ii]) / np.where(ds > 0, ds, 1.0), 1.0), 0.0, 1.0)
+        self._push(pp, a[ii] + f[:, None] * (b[ii] - a[ii]))
+
+    def drop(self, tr) -> None:
+        """Forget tracks ``tr`` (their pairs are reused)."""
+        self.flush()
+        for q in np.atleast_1d(np.asarray(tr, dtype=np.int64)).tolist():
+            if q >= self.cap or not self.active[q]:
+                continue
+            r = self.row[q]
+            self.free.extend(r[r >= 0].tolist())
+            self.row[q] = -1
+            self.seen.pop(q, None)
+            self.cand[q] = False
+            self.active[q] = False
+
+    def distances(self, tr: np.ndarray):
+        """For tracks ``tr`` (m,): ``(ok (m,), distance (m, K), thresholds (m, T), d2 (m, K),
+        n (m,), score (m, K))`` — ok: the track has a candidate with a grid point; the sum over
+        dimensions of the distances over the n grid points every candidate has (inf for
+        non-candidates), the threshold distances (inf where the default is no candidate),
+        the squared distances summed over dimensions, n, and the decision score, minus twice
+        the Gaussian log likelihood up to a constant (``d2 + log det``, inf for non-candidates)."""
+        self.flush()
+        tr = np.asarray(tr, dtype=np.int64)
+        m, K, T = tr.size, self.K, self.T
+        rows = self.row[tr]  # (m, G)
+        rc = rows[:, :K]
+        have = self.cand[tr] & (rc >= 0)
+        cnt = np.where(have, self.pn[np.maximum(rc, 0)], 0)
+        have &= cnt > 0
+        ok = have.any(axis=1)
+        n = np.where(ok, np.min(np.where(have, cnt, np.iinfo(np.int64).max), axis=1), 0)
+        dist, d2, score = np.full((m, K), np.inf), np.full((m, K), np.inf), np.full((m, K), np.inf)
+        thr = np.full((m, T), np.inf)
+        i, k = np.nonzero(have)
+        if i.size:
+            q, ld = self._d2(rows[i, k], n[i], logdet=True)
+            dist[i, k] = np.sqrt(q).sum(axis=1)
+            d2[i, k] = q.sum(axis=1)
+            score[i, k] = d2[i, k] + ld
+        if T:
+            rt = rows[:, K:]
+            i, t = np.nonzero(have[:, self.pairs[:, 0]] & (rt >= 0))
+            if i.size:
+                thr[i, t] = np.sqrt(self._d2(rt[i, t], n[i])).sum(axis=1)
+        return ok, dist, thr, d2, n, score
+
+    def _d2(self, p: np.ndarray, n: np.ndarray, logdet: bool = False):
+        """Squared distances (F, D) of pairs ``p`` over their first ``n`` (F,) grid points
+        (and the log determinants (F,) of the blocks, summed over dimensions, with ``logdet``)."""
+        q = self.c2[p, :, n]  # (F, D)
+        if not logdet:
+            return q
+        f = self.fslot[self.pg[p], self.pj0[p]]
+        return q, 2.0 * self.flog[f, :, n].sum(axis=1)
