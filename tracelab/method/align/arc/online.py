@@ -481,18 +481,18 @@ class ArcClassifier:
         if self.eligible:  # aligned inside starts: extend their path, re-match
             keys = np.fromiter(self.eligible.keys(), dtype=np.int64)
             js = np.flatnonzero((ph == self.GATED) & np.isin(tr, keys))
-            seg = []  # each path's last segment: own arc from, to, and the position it starts at
+            s0, s1 = [], []  # each path's last segment, own arc (from a, its last vertex, to b)
             for j in js.tolist():
                 q = int(tr[j])
                 rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
                 buf = self.buffers[q]
-                seg.append((buf.s[buf.n - 1], rel, *buf.p[buf.n - 1]))
+                s0.append(buf.s[buf.n - 1])
+                s1.append(rel)
                 buf.append(rel, b[j])
                 if rel >= self.checked[q] + self.spacing and self.checked[q] < self.grid[-1]:
                     self._match(q)
             if js.size:  # the grid points of each candidate passed on this segment (shifted.py)
-                g = np.array(seg)
-                self.shift.extend(tr[js], g[:, 2:], b[js], g[:, 0], g[:, 1])
+                self.shift.extend(tr[js], a[js], b[js], np.array(s0), np.array(s1))
         self.anchor[tr] = b
         self.s[tr] = sb
 

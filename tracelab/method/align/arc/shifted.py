@@ -44,8 +44,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from tracelab.method.align.arc.path import Path
-
 __all__ = ["ShiftedDistances", "windows"]
 
 TOL = 1e-9  #: a grid point at own arc up to this beyond the path's end counts as covered
@@ -59,6 +57,21 @@ def windows(grid: np.ndarray, u0: np.ndarray, s_end: float) -> tuple[np.ndarray,
     j0 = np.searchsorted(grid, uu - TOL, side="left")
     j1 = np.searchsorted(grid, uu + s_end + TOL, side="right")
     return j0, np.where(fin, np.maximum(j1 - j0, 0), 0)
+
+
+def _path_at(paths: list, ii: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Positions (F, D) of paths ``paths[ii]`` ((own arc (M,), vertices (M, D)) each) at own arc
+    ``u`` (F,) within them, as :meth:`.path.Path.at`; ``ii`` ascending."""
+    nv = np.array([q[0].shape[0] for q in paths])
+    off = np.cumsum(nv) - nv
+    S, P = np.concatenate([q[0] for q in paths]), np.concatenate([q[1] for q in paths])
+    cuts = np.searchsorted(ii, np.arange(len(paths) + 1))
+    loc = np.concatenate([np.searchsorted(q[0], u[cuts[b]:cuts[b + 1]], side="right") for b, q in enumerate(paths)])
+    k = off[ii] + np.clip(loc - 1, 0, np.maximum(nv[ii] - 2, 0))
+    k1 = np.minimum(k + 1, off[ii] + nv[ii] - 1)
+    ds = S[k1] - S[k]
+    f = np.where(ds > 0, (u - S[k]) / np.where(ds > 0, ds, 1.0), 0.0)
+    return P[k] + f[:, None] * (P[k1] - P[k])
 
 
 def _grow(a: np.ndarray, n: int, fill) -> np.ndarray:
@@ -101,8 +114,7 @@ class ShiftedDistances:
         self.pu = np.zeros(16)  # start arc of the cluster it is read at
         self.np_ = 0
         self.free: list[int] = []
-        self.pending: list[tuple[np.ndarray, np.ndarray]] = []  # fills of new pairs, pushed in one batch
-        self.pending_tr: set[int] = set()
+        self.todo: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # tracks aligned since the last flush: their paths
         self.seen: dict[int, bytes] = {}  # per track: its last match (candidates, start arcs)
         self.cap = 0  # per track: pair rows, candidates, start arcs
         self.row = np.zeros((0, self.G), dtype=np.int64)  # per Gaussian, -1: none
@@ -140,8 +152,8 @@ class ShiftedDistances:
         self.nf += 1
         return f
 
-    def _new_pairs(self, tr: int, g: np.ndarray, j0: np.ndarray, u: np.ndarray) -> None:
-        """Pairs of track ``tr`` with Gaussians ``g``, windows from ``j0``, read at start arcs ``u``."""
+    def _new_pairs(self, tr: np.ndarray, g: np.ndarray, j0: np.ndarray, u: np.ndarray) -> None:
+        """Pairs of tracks ``tr`` with Gaussians ``g``, windows from ``j0``, read at start arcs ``u``."""
         n = g.size
         take = min(n, len(self.free))
         reuse = [self.free.pop() for _ in range(take)]
@@ -202,41 +214,42 @@ class ShiftedDistances:
         if self.active[tr] and u0.tobytes() == self.u0[tr].tobytes() and not (cand > self.cand[tr]).any():
             self.cand[tr] = cand  # no new candidate: extend keeps theirs up to date
             return
-        if tr in self.pending_tr:
-            self.flush()
         self.cand[tr], self.u0[tr], self.active[tr] = cand, u0, True
-        need = np.flatnonzero(cand[self.by])
-        kk = self.by[need]
-        p = self.row[tr, need]
-        moved = (p >= 0) & (self.pu[np.maximum(p, 0)] != u0[kk])
-        self.free.extend(p[moved].tolist())
-        self.row[tr, need[moved]] = -1
-        j0s = np.searchsorted(self.grid, u0[kk] - TOL, side="left")
-        make = (self.row[tr, need] < 0) & (j0s < self.N)
-        if make.any():
-            g, j0 = need[make], j0s[make]
+        self.todo[tr] = (s, pts)  # new pairs made and filled in one batch for every track (flush)
+
+    def flush(self) -> None:
+        """Make and fill, from the whole path, the pairs the tracks aligned since the last
+        flush need (all those tracks at once)."""
+        if not self.todo:
+            return
+        trs = np.fromiter(self.todo.keys(), dtype=np.int64, count=len(self.todo))
+        paths = list(self.todo.values())
+        self.todo = {}
+        need = self.cand[trs][:, self.by]  # (B, G)
+        ub = self.u0[trs][:, self.by]
+        p = self.row[trs]
+        moved = need & (p >= 0) & (self.pu[np.maximum(p, 0)] != ub)
+        if moved.any():
+            self.free.extend(p[moved].tolist())
+            p = np.where(moved, -1, p)
+            self.row[trs] = p
+        j0s = np.searchsorted(self.grid, np.where(need, ub, 0.0) - TOL, side="left")
+        i, g = np.nonzero(need & (p < 0) & (j0s < self.N))
+        if i.size:
+            j0 = j0s[i, g]
             for f in np.flatnonzero(self.fslot[g, j0] < 0).tolist():
                 self._factor(int(g[f]), int(j0[f]))
-            self._new_pairs(tr, g, j0, u0[kk[make]])
-        fp = self.row[tr, need]
-        fp = fp[fp >= 0]
-        cnt = np.maximum(self._targets(fp, np.full(fp.size, float(s[-1]))) - self.pn[fp], 0)
+            self._new_pairs(trs[i], g, j0, ub[i, g])
+        i, g = np.nonzero(need & (self.row[trs] >= 0))
+        fp = self.row[trs[i], g]
+        send = np.array([q[0][-1] for q in paths])
+        cnt = np.maximum(self._targets(fp, send[i]) - self.pn[fp], 0)
         total = int(cnt.sum())
         if not total:
             return
-        pp = np.repeat(fp, cnt)
+        pp, ii = np.repeat(fp, cnt), np.repeat(i, cnt)
         j = self.pj0[pp] + self.pn[pp] + (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt))
-        pos, _ = Path(s, pts, s, s).at(self.grid[j] - self.pu[pp])
-        self.pending.append((pp, pos))
-        self.pending_tr.add(tr)
-
-    def flush(self) -> None:
-        """Push the fills of the pairs created since the last flush (one batch)."""
-        if self.pending:
-            pp = np.concatenate([p for p, _ in self.pending])
-            pos = np.concatenate([q for _, q in self.pending])
-            self.pending, self.pending_tr = [], set()
-            self._push(pp, pos)
+        self._push(pp, _path_at(paths, ii, np.clip(self.grid[j] - self.pu[pp], 0.0, send[ii])))
 
     def extend(self, tr: np.ndarray, a: np.ndarray, b: np.ndarray, sa: np.ndarray, sb: np.ndarray) -> None:
         """Aligned tracks ``tr`` (distinct) moved along their path's last segment, own arc
