@@ -65,6 +65,9 @@ def cost(model, tracks, batch: int, baseline: bool = True, **kw) -> dict:
     """The per-step costs with the compiled kernels, and (``baseline``) with the numpy
     reference path in the same run; each figure beside its target."""
     kind = kernels.KIND
+    if kw.get("method") == "path":  # the path tables built once (about 10 s), shared by every predictor of the run
+        P = Predictor(model, capacity=1, **{k: v for k, v in kw.items() if k != "clock"})
+        kw = {**kw, "members": P.path, "path_opts": None}
     out = {"kernels": kind, **_cost(model, tracks, batch, **kw)}
     if baseline and kind is not None:
         kernels.select("numpy")
@@ -208,10 +211,12 @@ def main(argv=None) -> int:
         test_tracks, _ = stages.preprocess(test.detections, p)
         if a.cost or not a.sim:
             kc = {**{k: v for k, v in kw.items() if k != "calibrate_top"}, "clock": a.clock, "baseline": not a.no_baseline}
+            if a.method == "path" and not a.model:  # the path method's members: the training trajectories, as the scoring's
+                kc["members"] = (tr.trajectories.values, tr.clusters.labels)
             print("cost (one component per cluster):")
             res["cost"] = cost(model, test_tracks, a.batch, **kc)
             print("cost (one component per cluster)", json.dumps(res["cost"]))
-            if reg and not a.model:
+            if reg and not a.model and a.method != "path":  # (the path method has one component per cluster)
                 print("cost (regime components, as tracelab run):")
                 res["cost_regimes"] = cost(model, test_tracks, a.batch, regimes=(tr.trajectories.values, tr.clusters.labels), **kc)
                 print("cost (regime components)", json.dumps(res["cost_regimes"]))

@@ -23,7 +23,7 @@ from tracelab.synth.simulate import simulate
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba not installed")
 
-SOURCE = (ROOT / "tracelab" / "method" / "predict" / "kernels.py").read_bytes()
+SOURCE = kernels.source_bytes()  # kernels.py and pathkernels.py
 FIELDS = ("track", "movement", "weight", "mean", "cov", "status", "posterior", "standing", "decision")
 HZ = (0.5, 1.0, 2.0, 3.0)
 
@@ -46,7 +46,7 @@ def cases():
 def _predictions(ns, cases):
     """Every kind of replay the predictor makes, with the kernels ``ns`` selected: arc (one
     component per cluster; regime components with the pace term; the per-pair kernels instead
-    of the fused modes; the path method), time; and pushes into an Incremental directly."""
+    of the fused modes; the path method, its compiled step and its numpy one), time; and pushes into an Incremental directly."""
     kernels.select(ns)
     try:
         res = {}
@@ -56,6 +56,8 @@ def _predictions(ns, cases):
         res["arc"] = replay(Predictor(tr.model, HZ, capacity=len(tracks)), tracks)
         res["regimes"] = replay(Predictor(tr.model, HZ, capacity=len(tracks), regimes=regimes), tracks)
         res["path"] = replay(Predictor(tr.model, HZ, capacity=len(tracks), method="path", members=members), tracks.subset(range(8)))
+        res["path_both"] = replay(Predictor(tr.model, HZ, capacity=len(tracks), method="path", members=members, path_weights="both"),
+                                  tracks.subset(range(4)))  # (the numpy path step: the compiled projection)
         saved = kernels.modes_arc
         kernels.modes_arc = None  # the per-pair kernels (arc_moving, arc_standing)
         try:

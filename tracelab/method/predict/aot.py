@@ -5,13 +5,14 @@ for bit their results, a digest of the source): run at install by ``setup.py`` (
 
 The extension :data:`MODULE` (``predict_aot*.so`` beside this file) is loaded by
 :func:`tracelab.method.predict.kernels.aot_kernels` while ``kernels.py`` is the source it was
-built from; its functions are called through a guard that checks every argument against
+built from (with :mod:`tracelab.method.predict.pathkernels`, the path predictor's kernel); its functions are called through a guard that checks every argument against
 :data:`tracelab.method.predict.kernels.SIGNATURES` (a pycc function checks nothing).
 """
 
 from __future__ import annotations
 
 import sys
+import tempfile
 from pathlib import Path
 
 from tracelab.method.gp.aot import build_extension
@@ -31,7 +32,10 @@ def build(output_dir, output_file: str | None = None, cpu: str | None = None) ->
     ns = kernels.jit_namespace()
     if ns is None:
         raise RuntimeError("numba is not installed: the predictor's kernels cannot be compiled ahead of time")
-    return build_extension(MODULE, ns, SIGNATURES, SOURCE, output_dir, output_file, cpu)
+    with tempfile.TemporaryDirectory() as tmp:  # the digest is of both kernel sources (kernels.source_bytes)
+        src = Path(tmp) / "source"
+        src.write_bytes(kernels.source_bytes())
+        return build_extension(MODULE, ns, SIGNATURES, src, output_dir, output_file, cpu)
 
 
 if __name__ == "__main__":  # pragma: no cover - build entry point

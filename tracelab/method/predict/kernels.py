@@ -11,12 +11,14 @@ stay the reference the tests hold these kernels to). Same formulas, per track:
   the pseudo-observation of the current time, the crossing of the conditional t(u) with a
   running maximum, the linearised covariance) and ``arc_standing`` (the waiting / departing
   mixture, ``horizon.arc_standing``);
-* ``project``: the arc of positions on the path predictor's extended mean paths (``path.PathTables.project``).
+* ``project``: the arc of positions on the path predictor's extended mean paths (``path.PathTables.project``);
+* ``path_step``: a whole step of the path predictor (``pathmodes.predict_path_modes``), its
+  source in :mod:`.pathkernels` (compiled and exported here, in the same extension).
 
 Compiled on first use (module ``__getattr__``): the ahead-of-time extension
 :data:`AOT_MODULE` (built at install by :mod:`tracelab.method.predict.aot`, the mechanism of
 :mod:`tracelab.method.gp.aot`; loads in milliseconds, no numba) while it was built from this
-file's present source and ``TRACELAB_GP_BACKEND`` is not ``jit``, else numba's JIT
+file's and :mod:`.pathkernels`' present source (:func:`source_bytes`) and ``TRACELAB_GP_BACKEND`` is not ``jit``, else numba's JIT
 (``cache=True``; error_model "numpy", as the extension). The extension's functions check
 nothing, so they are called through :func:`_guarded` (every argument against
 :data:`SIGNATURES`).
@@ -32,9 +34,11 @@ from types import SimpleNamespace
 import numpy as np
 
 from tracelab.method.gp.kernels import source_digest
+from tracelab.method.predict import pathkernels
 
 __all__ = ["AOT_MODULE", "BACKEND", "HELPERS", "KERNELS", "KIND", "SIGNATURES", "aot_kernels", "aot_namespace",  # noqa: F822
-           "arc_moving", "arc_standing", "consume", "jit_namespace", "modes_arc", "posterior", "project", "push_block", "select"]  # (first use: __getattr__)
+           "arc_moving", "arc_standing", "consume", "jit_namespace", "modes_arc", "path_step", "posterior", "project", "push_block",
+           "select", "source_bytes"]  # (first use: __getattr__)
 
 
 def _push_point(cm, ll, q, jj, w, z, kn, like, col, diag, base, j0s):
@@ -452,8 +456,9 @@ SIGNATURES = {
     "posterior": ("void", (_F2, _F1, "f8", _I1, _B1, _B2, "b1", _F4, _F3, _I2, _I1, _F1, "i8", _I1, _I1, _F1, _F1, _F2, _F1, _F1,
                            "f8", _F2)),
     "project": ("void", (_F2, _F3, _F1, "f8", _F2)),
+    **pathkernels.SIGNATURES,
 }
-KERNELS = tuple(SIGNATURES)  #: the exported kernels, by name (each the function ``_<name>`` here)
+KERNELS = tuple(SIGNATURES)  #: the exported kernels, by name (each the function ``_<name>`` here, or of :mod:`.pathkernels`)
 HELPERS = ("_push_point", "_finite", "_point", "_moving_one", "_departures", "_standing_one")  #: compiled functions the kernels call
 _DTYPES = {"f8": np.float64, "i8": np.int64, "b1": np.bool_, "i1": np.int8}
 _SCALARS = {"f8": float, "i8": int, "b1": bool}
@@ -476,7 +481,14 @@ def jit_namespace():
     for name in HELPERS:  # the kernels resolve these globals when they compile
         if not hasattr(g[name], "py_func"):
             g[name] = jit(g[name])
-    return SimpleNamespace(kind="jit", **{name: jit(g["_" + name]) for name in KERNELS})
+    pathkernels.compile_helpers(jit)
+    src = {**{name: g.get("_" + name) for name in KERNELS}, **pathkernels.SOURCES}
+    return SimpleNamespace(kind="jit", **{name: jit(src[name]) for name in KERNELS})
+
+
+def source_bytes() -> bytes:
+    """The kernels' source (this file and :mod:`.pathkernels`): what the extension's digest is of."""
+    return Path(__file__).read_bytes() + Path(pathkernels.__file__).read_bytes()
 
 
 def _spec(types):
@@ -509,7 +521,7 @@ def _guarded(fn, name: str):
 
 def aot_namespace(mod, source: bytes):
     """The kernels of a loaded ahead-of-time extension ``mod`` (guarded: :func:`_guarded`)
-    if it was built from ``source`` (the bytes of this file), else None."""
+    if it was built from ``source`` (:func:`source_bytes`), else None."""
     if mod.source_digest() != source_digest(source):
         return None
     return SimpleNamespace(kind="aot", **{name: _guarded(getattr(mod, name), name) for name in KERNELS})
@@ -525,7 +537,7 @@ def aot_kernels():
         import tracelab.method.predict.predict_aot as mod
     except ImportError:  # pragma: no cover - a broken build
         return None
-    return aot_namespace(mod, Path(__file__).read_bytes())
+    return aot_namespace(mod, source_bytes())
 
 
 def _load():

@@ -107,6 +107,7 @@ class PathTables:
         q = min(3, N - 1)
         T0, T1 = _unit(Xm[:, q] - Xm[:, 0]), _unit(Xm[:, -1] - Xm[:, -1 - q])
         self.X = self._extend(Xm, T0, T1, grid)  # (K, E, 2)
+        self.seg = np.sqrt(np.sum(np.diff(self.X, axis=1) ** 2, axis=-1)).max(axis=1) * (1.0 + 1e-9) + 1e-9  # (K,) longest segment, a little more
         T = _unit(np.gradient(self.X, axis=1))
         self.T = T
         self.Nrm = np.stack([-T[..., 1], T[..., 0]], -1)  # left normal

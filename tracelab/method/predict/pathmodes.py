@@ -7,10 +7,12 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.data.status import EXTENDED
+from tracelab.errors import UsageError
 from tracelab.method.predict import horizon as hz
 from tracelab.method.predict.kinematic import History, MemberMotion
 from tracelab.method.predict.modes import Prediction
 from tracelab.method.predict.path import PathTables, sample_members
+from tracelab.method.predict.pathfused import path_compiled, predict_path_compiled
 
 __all__ = ["EXTENDED", "make_path", "path_posterior", "predict_path_modes", "top_label"]
 
@@ -18,8 +20,14 @@ __all__ = ["EXTENDED", "make_path", "path_posterior", "predict_path_modes", "top
 
 def make_path(P, members, opts: dict) -> PathTables:
     """The path tables of predictor ``P``: from ``members`` (training (values, labels)) or,
-    without them, from trajectories drawn from the model's Gaussians."""
+    without them, from trajectories drawn from the model's Gaussians; ``members`` may also be
+    the tables of another predictor of the same model and horizons (reused as they are, as a
+    benchmark does; they hold no per-track state without the ``motion`` option)."""
     model = P.model
+    if isinstance(members, PathTables):
+        if members.history is not None or members.tau.shape != P.tau.shape or np.any(members.tau != P.tau) or opts:
+            raise UsageError("path tables can be reused only for the same horizons, without options or the motion option")
+        return members
     if members is None:
         members = sample_members(model.mean, np.asarray(model.cov, dtype=np.float64), ti=P.ti)
     vals, labels = members[0], members[1]
@@ -100,6 +108,8 @@ def top_label(p: np.ndarray, conf: np.ndarray, acc: np.ndarray) -> np.ndarray:
 
 
 def predict_path_modes(P, idx: np.ndarray, t: np.ndarray, decision=None) -> Prediction:
+    if path_compiled(P):  # the whole step in one kernel call (the code below is its reference)
+        return predict_path_compiled(P, idx, t, decision)
     m, M, H = idx.size, P.M, P.tau.size
     st = path_state(P, idx)
     if P.path.history is not None:

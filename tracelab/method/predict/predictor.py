@@ -48,6 +48,7 @@ from tracelab.method.predict.gaussian import (
     regime_components,
 )
 from tracelab.method.predict.modes import Prediction, compiled_modes, pace_loglik, predict_modes, standing_of
+from tracelab.method.predict.pathfused import path_compiled
 from tracelab.method.predict.pathmodes import make_path, path_posterior, path_state, predict_path_modes
 
 __all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
@@ -218,7 +219,8 @@ class Predictor:
         t_prev = (self.clf.kf if self.arc else self.clf.recon.kf).t_last[idx].copy()
         _, _, dec = self.clf.step(idx, t, np.asarray(x, float), np.asarray(y, float))
         t1 = self.clock()
-        self._consume(idx, t, s0, t_prev)
+        if self.path is None or self.path_weights != "path":  # (the path method reads no grid prefix then)
+            self._consume(idx, t, s0, t_prev)
         out = self.predict(idx, t, dec)
         self.timing["classification"] += t1 - t0
         self.timing["prediction"] += self.clock() - t1
@@ -311,7 +313,7 @@ class Predictor:
     def predict(self, idx, t, decision=None) -> Prediction:
         fn = predict_modes if self.path is None else predict_path_modes
         pr = fn(self, np.asarray(idx, dtype=np.int64), np.asarray(t, dtype=np.float64), decision)
-        if self.path is not None or not compiled_modes(self):  # (the compiled modes add them themselves)
+        if not (compiled_modes(self) if self.path is None else path_compiled(self)):  # (the compiled steps add them themselves)
             np.add(pr.cov, self.noise, out=pr.cov)  # in place: (m, M, H, 2, 2)
             np.multiply(pr.cov, self.cov_scale[None, None, :, None, None], out=pr.cov)
         return pr
