@@ -167,9 +167,16 @@ def validate(det: Detections, nonfinite: str = "error", min_points: int = 3) -> 
       (``rows_duplicate_merged`` counts rows removed);
     * tracks with fewer than ``min_points`` points are dropped (``dropped_too_few_points``).
     """
+    det, rep, _ = _validate(det, nonfinite, min_points)
+    return det, rep
+
+
+def _validate(det: Detections, nonfinite: str, min_points: int) -> tuple[Detections, Report, np.ndarray | None]:
+    """:func:`validate`, and the rows' track codes of the result (ordered, the same tracks as
+    ``track_keys`` gives; None when empty), so that :func:`prepare` does not hash them again."""
     rep = Report()
     if len(det) == 0:
-        return det, rep
+        return det, rep, None
     bad = ~(np.isfinite(det.t) & np.isfinite(det.x) & np.isfinite(det.y))
     if bad.any():
         if nonfinite == "error":
@@ -184,7 +191,7 @@ def validate(det: Detections, nonfinite: str = "error", min_points: int = 3) -> 
         rep.add("rows_nonfinite", int(bad.sum()))
         det = det.take(~bad)
         if len(det) == 0:
-            return det, rep
+            return det, rep, None
 
     codes = det.track_keys()
     order = np.lexsort((det.t, codes))
@@ -218,7 +225,8 @@ def validate(det: Detections, nonfinite: str = "error", min_points: int = 3) -> 
         rep.add("dropped_too_few_points", int(short.sum()))
         keep_row = np.repeat(~short, lengths)
         det = det.take(keep_row)
-    return det, rep
+        codes = codes[keep_row]
+    return det, rep, codes
 
 
 @dataclass(frozen=True)
@@ -279,11 +287,8 @@ class Tracks:
             idx = np.flatnonzero(idx)
         lengths = self.lengths[idx]
         offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-        rows = (
-            np.concatenate([np.arange(self.offsets[i], self.offsets[i + 1]) for i in idx])
-            if len(idx)
-            else np.empty(0, dtype=np.int64)
-        )
+        # the rows of the tracks idx, in order: each track's first row, then its next ones
+        rows = np.repeat(self.offsets[idx] - offsets[:-1], lengths) + np.arange(offsets[-1], dtype=np.int64)
         return Tracks(self.t[rows], self.x[rows], self.y[rows], offsets, self.source[idx], self.track_id[idx], self.t0[idx])
 
     def to_detections(self, absolute_time: bool = False) -> Detections:
@@ -301,8 +306,13 @@ def to_tracks(det: Detections) -> Tracks:
     codes = det.track_keys()
     if np.any(np.diff(codes) < 0) or np.any((np.diff(codes) == 0) & (np.diff(det.t) <= 0)):
         raise ValueError("to_tracks needs a validated table: call detections.validate first")
+    return _grouped(det, codes)
+
+
+def _grouped(det: Detections, codes: np.ndarray) -> Tracks:
+    """The tracks of a validated, non-empty table whose rows' track codes are ``codes``."""
     starts = np.flatnonzero(np.concatenate([[True], codes[1:] != codes[:-1]]))
-    offsets = np.append(starts, n).astype(np.int64)
+    offsets = np.append(starts, len(det)).astype(np.int64)
     return Tracks(det.t.copy(), det.x.copy(), det.y.copy(), offsets, det.source[starts], det.track_id[starts], np.zeros(starts.shape[0]))
 
 
@@ -374,6 +384,6 @@ def homogenise(
 
 def prepare(det: Detections, nonfinite: str = "error", **homogenise_kw) -> tuple[Tracks, Report]:
     """validate -> to_tracks -> homogenise, with the reports merged."""
-    clean, rep1 = validate(det, nonfinite=nonfinite)
-    tracks, rep2 = homogenise(to_tracks(clean), **homogenise_kw)
+    clean, rep1, codes = _validate(det, nonfinite, 3)
+    tracks, rep2 = homogenise(to_tracks(clean) if codes is None or len(clean) == 0 else _grouped(clean, codes), **homogenise_kw)
     return tracks, rep1.merge(rep2)

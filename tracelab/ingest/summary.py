@@ -322,10 +322,16 @@ class Collector:
         source = self.intern(source, "source name")
         intern = self._strings
         ids = np.empty(n, dtype=object)
-        ids[:] = [intern.get(v) or self.intern(v) for v in tid.tolist()]
         # track bookkeeping on the distinct ids of this chunk
         if n:
-            uniq, first_idx, inv = np.unique(ids.astype(str), return_index=True, return_inverse=True)
+            tid = np.asarray(tid, dtype=object)
+            uniq, first_idx, inv = np.unique(tid.astype(str), return_index=True, return_inverse=True)
+            # one interned object per distinct id (interned in the order of first occurrence)
+            shared = np.empty(uniq.size, dtype=object)
+            for k in np.argsort(first_idx, kind="stable").tolist():
+                v = tid[first_idx[k]]
+                shared[k] = intern.get(v) or self.intern(v)
+            ids[:] = shared[inv.reshape(-1)]
             # non-monotonic rows within the chunk (stable order per track)
             order = np.argsort(inv, kind="stable")
             ts = t[order]

@@ -39,6 +39,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from threadpoolctl import threadpool_limits
+
 from tracelab.data.jsonsafe import dumps
 from tracelab.errors import UsageError
 from tracelab.method.stages import Params
@@ -258,11 +260,16 @@ class RunContext:
             key = stage_key(stage, self.inputs_of(stage), self.pdict)
         t0, c0 = time.perf_counter(), time.process_time()
         body = steps.BODIES[stage]
-        if stage in steps.OWN_PROGRESS:
-            artifacts, counts, extra = body(self)
-        else:
-            with self.con.progress(stage, total=None):
+        # one BLAS thread: the stages' matrices are small (at most a few hundred rows), where
+        # OpenBLAS threads only spin; on a busy machine they cost far more CPU than they save
+        # (the predict stage of 20 k tracks: 15.8 -> 7.7 s CPU, an eigh of 3 x 60 x 60 126 ->
+        # 1 ms; the Dask workers already run with OMP_NUM_THREADS=1). Results are the same.
+        with threadpool_limits(1, user_api="blas"):
+            if stage in steps.OWN_PROGRESS:
                 artifacts, counts, extra = body(self)
+            else:
+                with self.con.progress(stage, total=None):
+                    artifacts, counts, extra = body(self)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         # the CPU time of the process (every thread) beside the wall time: on a shared
         # machine it says more about the stage's cost

@@ -17,56 +17,99 @@ import numpy as np
 
 from tracelab.data.detections import Tracks
 
-__all__ = ["standing_parameters"]
+__all__ = ["interp_rows", "standing_parameters"]
 
 
-def _speed(t, x, y, window):
-    """Speed at each detection from the positions ``window``/2 before and after it."""
+def interp_rows(t: np.ndarray, fs, a: np.ndarray, b: np.ndarray, q: np.ndarray, lo: np.ndarray | None = None,
+                hi: np.ndarray | None = None) -> list[np.ndarray]:
+    """``np.interp(q[i], t[a[i]:b[i]], f[a[i]:b[i]])`` for every query ``i`` and every ``f``
+    of ``fs`` at once, with numpy's arithmetic (the same bits): ``t`` strictly increasing
+    within each row range; the answer's knot (the last at or before ``q``) is known to be in
+    ``[lo - 1, hi - 1]`` (default ``[a - 1, b - 1]``), where a vectorised binary search
+    finds it. Then numpy's rules: the end values outside, a knot's own value on it (and at
+    the last one), else ``slope * (q - t_j) + f_j``, ``slope = (f_j+1 - f_j) / (t_j+1 - t_j)``."""
+    lo = np.array(a if lo is None else lo, dtype=np.int64)
+    hi = np.array(b if hi is None else hi, dtype=np.int64)  # the count of knots <= q in [a, b) is in [lo, hi]
+    last = t.size - 1
+    for _ in range(int(np.max(hi - lo, initial=0)).bit_length()):  # every bracket halves each time
+        mid = (lo + hi) >> 1
+        le = (lo < hi) & (t[np.minimum(mid, last)] <= q)
+        np.copyto(lo, mid + 1, where=le)
+        np.copyto(hi, mid, where=~le & (lo < hi))
+    j = lo - 1  # the last knot <= q (a - 1: none)
+    jj = np.clip(j, 0, last)
+    nx = np.minimum(jj + 1, last)
+    left = j < a
+    at_knot = (j >= b - 1) | (t[jj] == q)
+    out = []
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for f in fs:
+            slope = (f[nx] - f[jj]) / (t[nx] - t[jj])
+            inner = slope * (q - t[jj]) + f[jj]
+            out.append(np.where(left, f[np.minimum(a, last)], np.where(at_knot, f[jj], inner)))
+    return out
+
+
+def _speeds(tracks: Tracks, window: float) -> np.ndarray:
+    """Speed at each detection of every track from the positions ``window``/2 before and
+    after it (interpolated within its track; clipped at its ends)."""
+    t, x, y = tracks.t, tracks.x, tracks.y
     h = 0.5 * window
-    xa, xb = np.interp(t - h, t, x), np.interp(t + h, t, x)
-    ya, yb = np.interp(t - h, t, y), np.interp(t + h, t, y)
-    ta, tb = np.maximum(t - h, t[0]), np.minimum(t + h, t[-1])
+    rt = tracks.row_track()
+    a, b = tracks.offsets[:-1][rt], tracks.offsets[1:][rt]
+    k = np.arange(t.size, dtype=np.int64)
+    qa, qb = t - h, t + h
+    xa, ya = interp_rows(t, (x, y), a, b, qa, hi=k)  # the knot before t - h is before k (h > 0)
+    xb, yb = interp_rows(t, (x, y), a, b, qb, lo=k + 1)  # the one before t + h: at k or after
+    ta, tb = np.maximum(qa, t[a]), np.minimum(qb, t[b - 1])
     return np.hypot(xb - xa, yb - ya) / np.maximum(tb - ta, 1e-9)
 
 
 def standing_parameters(tracks: Tracks, speed: float, still_fraction: float = 0.1, window: float = 1.0,
                         depart_s: float = 2.0, min_wait: float = 0.5) -> dict:
     """``{"wait_rate", "accel", "episodes", "standing_s"}`` from ``tracks``; defaults
-    (0.25 /s, speed / 2.5 s) where there are too few episodes (fewer than 5)."""
+    (0.25 /s, speed / 2.5 s) where there are too few episodes (fewer than 5). Every track at
+    once (no loop over tracks or detections)."""
     thr = still_fraction * speed
-    ended = 0
-    total = 0.0
-    dists = []
-    for i in range(len(tracks)):
-        t, x, y = tracks.track(i)
-        if t.size < 3:
-            continue
-        sp = _speed(t, x, y, window)
+    keep = tracks.lengths >= 3
+    if not keep.all():
+        tracks = tracks.subset(np.flatnonzero(keep))
+    total, ended, dists = 0.0, 0, np.zeros(0)
+    if tracks.t.size:
+        t, x, y, off = tracks.t, tracks.x, tracks.y, tracks.offsets
+        sp = _speeds(tracks, window)
         # hysteresis: standing below thr, moving again only above 3 thr (detection noise
-        # makes a standing vehicle's speed flicker around thr)
-        state = np.zeros(t.size, dtype=bool)
-        s_ = False
-        for j in range(t.size):
-            s_ = sp[j] < thr if not s_ else sp[j] < 3 * thr
-            state[j] = s_
-        if not state.any():
-            continue
-        edges = np.diff(np.concatenate([[0], state.astype(np.int8), [0]]))
-        starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # stop: first moving index
-        for a, b in zip(starts, stops):
-            dur = t[b - 1] - t[a]
-            if dur < min_wait:
-                continue
-            total += dur
-            if b < t.size:  # departed
-                ended += 1
-                t_end = t[b - 1]
-                if t[-1] >= t_end + depart_s:
-                    p0 = np.array([x[b - 1], y[b - 1]])
-                    p1 = np.array([np.interp(t_end + depart_s, t, x), np.interp(t_end + depart_s, t, y)])
-                    dists.append(float(np.hypot(*(p1 - p0))))
+        # makes a standing vehicle's speed flicker around thr); in between the state holds:
+        # the state is that of the last decisive detection of the track (moving if none)
+        below = sp < thr
+        decisive = below | ~(sp < 3 * thr)
+        k = np.arange(t.size, dtype=np.int64)
+        last = np.maximum.accumulate(np.where(decisive, k, -1))
+        first_row = off[:-1][tracks.row_track()]
+        state = (last >= first_row) & below[np.maximum(last, 0)]
+        # episodes: runs of standing detections within a track (a run cannot cross tracks)
+        prev = np.concatenate([[False], state[:-1]])
+        prev[off[:-1]] = False
+        nxt = np.concatenate([state[1:], [False]])
+        nxt[off[1:] - 1] = False
+        ep_a, ep_last = np.flatnonzero(state & ~prev), np.flatnonzero(state & ~nxt)  # first, last row of each
+        dur = t[ep_last] - t[ep_a]
+        ok = ~(dur < min_wait)
+        ep_last, dur = ep_last[ok], dur[ok]
+        if dur.size:
+            total = float(np.cumsum(np.concatenate([[0.0], dur]))[-1])  # summed in order, as a loop would
+        tr_end = off[1:][tracks.row_track()[ep_last]]  # exclusive end row of the episode's track
+        departed = ep_last + 1 < tr_end
+        ended = int(np.count_nonzero(departed))
+        el, te = ep_last[departed], tr_end[departed]
+        t_end = t[el]
+        far = t[te - 1] >= t_end + depart_s
+        el, te, q = el[far], te[far], t_end[far] + depart_s
+        a_tr = off[:-1][tracks.row_track()[el]]
+        x1, y1 = interp_rows(t, (x, y), a_tr, te, q, lo=el + 1)  # the knot before q: at el or after
+        dists = np.hypot(x1 - x[el], y1 - y[el])
     if ended < 5 or total <= 0:
         return {"wait_rate": 0.25, "accel": speed / 2.5, "episodes": ended, "standing_s": total, "default": True}
-    d = float(np.median(dists)) if dists else 0.5 * speed * depart_s
+    d = float(np.median(dists)) if dists.size else 0.5 * speed * depart_s
     return {"wait_rate": float(ended / total), "accel": float(max(2.0 * d / depart_s**2, 1e-6)), "episodes": ended,
             "standing_s": float(total), "default": False}

@@ -277,7 +277,15 @@ class Incremental:
 def _psd(a: np.ndarray) -> np.ndarray:
     """(..., N, N) symmetric -> its nearest positive semi-definite (eigenvalues clipped at 0)."""
     lam, V = np.linalg.eigh(0.5 * (a + np.swapaxes(a, -1, -2)))
-    return np.einsum("...ij,...j,...kj->...ik", V, np.maximum(lam, 0.0), V)
+    return (V * np.maximum(lam, 0.0)[..., None, :]) @ np.swapaxes(V, -1, -2)  # V diag(lam+) V^T (BLAS)
+
+
+def _scatter(v: np.ndarray, n: int) -> np.ndarray:
+    """(D, N, N) per-dimension scatter of the centred rows ``v`` (B, D, N), over ``n - 1``:
+    ``sum_j v_jdn v_jdm / max(n - 1, 1)``, one matrix product per dimension (BLAS; an einsum
+    over thousands of tracks took a second per predictor)."""
+    vt = np.ascontiguousarray(v.transpose(1, 0, 2))  # (D, B, N)
+    return (np.swapaxes(vt, 1, 2) @ vt) / max(n - 1, 1)
 
 
 def regime_components(mean, cov, values, labels, ti: int, min_members: int = 8, wait_s: float = 1.0):
@@ -298,17 +306,21 @@ def regime_components(mean, cov, values, labels, ti: int, min_members: int = 8, 
     for c in range(K):
         v = values[labels == c]
         st = stopped[labels == c]
-        emp = np.einsum("jdn,jdm->dnm", v - v.mean(0), v - v.mean(0)) / max(v.shape[0] - 1, 1)
-        reg = _psd(cov[c] - emp)  # the model's cov may be shrunk: its difference is not always PSD
         parts = [(st, True), (~st, False)]
         if min(int(st.sum()), int((~st).sum())) < min_members:
             parts = [(np.ones(v.shape[0], dtype=bool), None)]
+        else:  # the regularisation, needed only when the cluster is split
+            emp = _scatter(v - v.mean(0), v.shape[0])
+            reg = _psd(cov[c] - emp)  # the model's cov may be shrunk: its difference is not always PSD
         for sel, flag in parts:
-            vs = v[sel]
-            m = vs.mean(0)
-            e = np.einsum("jdn,jdm->dnm", vs - m, vs - m) / max(vs.shape[0] - 1, 1)
-            out_m.append(m if flag is not None else mean[c])
-            out_c.append(e + reg if flag is not None else cov[c])
+            if flag is None:
+                out_m.append(mean[c])
+                out_c.append(cov[c])
+            else:
+                vs = v[sel]
+                m = vs.mean(0)
+                out_m.append(m)
+                out_c.append(_scatter(vs - m, vs.shape[0]) + reg)
             out_k.append(c)
             out_n.append(int(sel.sum()))
             out_s.append(bool(flag))
