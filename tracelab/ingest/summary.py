@@ -337,10 +337,13 @@ class Collector:
             ts = t[order]
             same = inv[order][1:] == inv[order][:-1]
             self.summary.non_monotonic_times += int(np.count_nonzero(same & (ts[1:] < ts[:-1])))
-            # exact duplicates (same track, t, x and y), wherever they are in the chunk
-            dup_order = np.lexsort((y, x, t, inv))
-            di, dt_, dx, dy = inv[dup_order], t[dup_order], x[dup_order], y[dup_order]
-            dups = int(np.count_nonzero((di[1:] == di[:-1]) & (dt_[1:] == dt_[:-1]) & (dx[1:] == dx[:-1]) & (dy[1:] == dy[:-1])))
+            # exact duplicates (same track, t, x and y), wherever they are in the chunk (none
+            # when every track's times strictly increase: no sort needed then)
+            dups = 0
+            if np.any(same & (ts[1:] <= ts[:-1])):
+                dup_order = np.lexsort((y, x, t, inv))
+                di, dt_, dx, dy = inv[dup_order], t[dup_order], x[dup_order], y[dup_order]
+                dups = int(np.count_nonzero((di[1:] == di[:-1]) & (dt_[1:] == dt_[:-1]) & (dx[1:] == dx[:-1]) & (dy[1:] == dy[:-1])))
             if dups:
                 self.summary.duplicate_rows += dups
                 self.summary.warn(f"{source}: rows repeated exactly (same track, t, x, y); kept and counted in duplicate_rows",

@@ -133,15 +133,26 @@ def table_format(path) -> str:
     raise FormatError(f"{path}: unknown table format '{last or Path(path).name}'; use a .csv or .parquet file")
 
 
+def _string_array(a: np.ndarray) -> pa.Array:
+    """``a`` as an Arrow string array, each value as ``str`` gives it: values that are all
+    ``str`` already go to Arrow as they are (a third of the CPU of the conversion through
+    numpy's unicode array and new Python strings, which any other value takes)."""
+    if a.dtype == object:
+        vals = a.tolist()
+        if set(map(type, vals)) <= {str}:
+            return pa.array(vals, pa.string())
+    return pa.array(a.astype(str).tolist(), pa.string())
+
+
 def detections_to_arrow(det: Detections) -> pa.Table:
     """The canonical Arrow table of a :class:`Detections` (schema metadata included)."""
     tbl = pa.table(
         {
             "t": pa.array(det.t, pa.float64()),
-            "track_id": pa.array(det.track_id.astype(str).tolist() if len(det) else [], pa.string()),
+            "track_id": _string_array(det.track_id) if len(det) else pa.array([], pa.string()),
             "x": pa.array(det.x, pa.float64()),
             "y": pa.array(det.y, pa.float64()),
-            "source": pa.array(det.source.astype(str).tolist() if len(det) else [], pa.string()),
+            "source": _string_array(det.source) if len(det) else pa.array([], pa.string()),
         },
         schema=_ARROW_SCHEMA,
     )

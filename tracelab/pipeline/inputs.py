@@ -160,8 +160,8 @@ def track_keys(det) -> set[tuple[str, str]]:
     """The (source, track_id) pairs of a detections chunk."""
     if not len(det):
         return set()
-    key = np.unique(np.char.add(np.char.add(det.source.astype(str), "\x1f"), det.track_id.astype(str)))
-    return {tuple(k.split("\x1f", 1)) for k in key.tolist()}
+    # the distinct pairs by hashing the row values, then each made a str once
+    return {(str(s), str(i)) for s, i in set(zip(det.source.tolist(), det.track_id.tolist()))}
 
 
 def concat_tracks(parts) -> Tracks:

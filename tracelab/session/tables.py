@@ -166,10 +166,9 @@ def read_table(source, kind: str, where: str | None = None) -> tuple[pa.Table, d
     """Read a Parquet artifact (a path or bytes) of schema ``kind``: ``(table, meta)``."""
     where = where or (str(source) if not isinstance(source, (bytes, bytearray)) else kind)
     try:
-        if isinstance(source, (bytes, bytearray)):
-            tbl = pq.read_table(pa.BufferReader(source))
-        else:
-            tbl = pq.read_table(source)
+        # one file: ParquetFile reads it as read_table does, without importing pyarrow.dataset
+        # (and pandas with it: 0.7 s of CPU, once per process)
+        tbl = pq.ParquetFile(pa.BufferReader(source) if isinstance(source, (bytes, bytearray)) else source).read()
     except (pa.ArrowInvalid, OSError) as e:
         raise FormatError(f"{where}: not a readable Parquet file ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
     return tbl, _check_kind(tbl, kind, where)
@@ -340,9 +339,10 @@ def trajectories_from_table(tbl: pa.Table, meta: dict, split: str | None = None)
         if c.startswith("extra_"):
             a = tbl.column(c).to_numpy(zero_copy_only=False).reshape(B, N)
             extra[c[6:]] = a[:, 0] if np.all(a == a[:, :1]) else a
-    source = _np_str(tbl.column("source"))[first] if B else np.zeros(0, dtype=object)
-    tid = _np_str(tbl.column("track_id"))[first] if B else np.zeros(0, dtype=object)
-    spl = _np_str(tbl.column("split"))[first] if B else np.zeros(0, dtype=object)
+    take = pa.array(first, pa.int64())  # each track's first row: only those strings converted
+    source = _np_str(tbl.column("source").take(take)) if B else np.zeros(0, dtype=object)
+    tid = _np_str(tbl.column("track_id").take(take)) if B else np.zeros(0, dtype=object)
+    spl = _np_str(tbl.column("split").take(take)) if B else np.zeros(0, dtype=object)
     traj = Trajectories(grid, dims, values, var, valid, hyp("theta"), hyp("sigma2"), hyp("loglik"), source, tid, extra)
     return traj, spl
 
