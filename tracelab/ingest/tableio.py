@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
@@ -185,7 +186,11 @@ def arrow_to_detections(tbl: pa.Table, where: str = "table") -> Detections:
     def text(name):
         col = tbl.column(name)
         if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
-            return np.array(col.fill_null("").to_pylist(), dtype=object)
+            # each distinct value made a Python str once (Arrow hashes the rows), then gathered
+            arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+            enc = pc.dictionary_encode(arr.fill_null(""))
+            values = np.asarray(enc.dictionary.to_numpy(zero_copy_only=False), dtype=object)
+            return values[np.asarray(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int64)] if len(arr) else np.empty(0, dtype=object)
         if col.null_count:
             raise FormatError(f"{where}: column '{name}' has {col.null_count} empty values")
         # numbers (e.g. integer ids): Detections gives them their canonical string form

@@ -485,10 +485,11 @@ def predictions_to_table(pr, tracks, names: list[str]) -> pa.Table:
     nm = np.asarray(list(names) + [""], dtype=object)
     cov = pr.cov[r, j, h]
     cols = {
-        "source": _str(tracks.source[tr]), "track_id": _str(tracks.track_id[tr]), "t": pa.array(pr.t[r] + tracks.t0[tr]),
+        # strings: the few distinct values converted once, then gathered (not one per row)
+        "source": _str(tracks.source, tr), "track_id": _str(tracks.track_id, tr), "t": pa.array(pr.t[r] + tracks.t0[tr]),
         "horizon_s": pa.array(np.asarray(pr.horizons, dtype=np.float64)[h]), "mode": pa.array(j.astype(np.int32)),
-        "movement": _str(nm[pr.movement[r, j]]), "weight": pa.array(pr.weight[r, j]), "x": pa.array(pr.mean[r, j, h, 0]),
+        "movement": _str(nm, pr.movement[r, j] % len(nm)), "weight": pa.array(pr.weight[r, j]), "x": pa.array(pr.mean[r, j, h, 0]),
         "y": pa.array(pr.mean[r, j, h, 1]), "cov_xx": pa.array(cov[:, 0, 0]), "cov_xy": pa.array(cov[:, 0, 1]),
-        "cov_yy": pa.array(cov[:, 1, 1]), "status": _str(np.asarray(STATUS_NAMES, dtype=object)[pr.status[r, j, h]]),
+        "cov_yy": pa.array(cov[:, 1, 1]), "status": _str(np.asarray(STATUS_NAMES, dtype=object), pr.status[r, j, h]),
     }
     return pa.table(cols, schema=predictions_schema())
