@@ -87,6 +87,13 @@ def _with_md(table: pa.Table, kind: str, meta: dict | None) -> pa.Table:
     return table.replace_schema_metadata(md)
 
 
+def dictionary_columns(schema: pa.Schema) -> list[str]:
+    """The columns Parquet dictionary-encodes: all but the floating-point ones (their values
+    rarely repeat; trying a dictionary on them and falling back cost a third of the writing
+    time of the trajectories table, and the files come out smaller without)."""
+    return [f.name for f in schema if not pa.types.is_floating(f.type)]
+
+
 def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> Artifact:
     """Write ``table`` as Parquet of schema ``kind`` atomically; returns its record."""
     path = Path(path)
@@ -94,7 +101,7 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
         table = _with_md(table, kind, meta)
     with AtomicFile(path, f"{kind}/{VERSIONS[kind]}") as af:
         with af.open() as f:
-            pq.write_table(table, f, compression="zstd", write_page_checksum=True)
+            pq.write_table(table, f, compression="zstd", write_page_checksum=True, use_dictionary=dictionary_columns(table.schema))
     return af.artifact
 
 
@@ -119,7 +126,8 @@ class TableWriter:
         if fmt == "csv":
             self._w = pacsv.CSVWriter(self._f, schema)
         elif fmt == "parquet":
-            self._w = pq.ParquetWriter(self._f, schema, compression=compression, write_page_checksum=True)
+            self._w = pq.ParquetWriter(self._f, schema, compression=compression, write_page_checksum=True,
+                                       use_dictionary=dictionary_columns(schema))
         else:
             raise ValueError(f"unknown table format {fmt!r}")
         self.artifact: Artifact | None = None

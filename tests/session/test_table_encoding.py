@@ -1,0 +1,35 @@
+"""Session tables: floating-point columns are written without a dictionary (plain), the others
+with one, and read back equal."""
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tracelab.session.tables import TableWriter, dictionary_columns, write_table
+
+
+def _encodings(path):
+    md = pq.ParquetFile(path).metadata
+    rg = md.row_group(0)
+    return {rg.column(i).path_in_schema: set(rg.column(i).encodings) for i in range(rg.num_columns)}
+
+
+def test_floats_plain_others_dictionary(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 5000
+    tbl = pa.table({"source": pa.array(np.array(["a", "b"], dtype=object)[rng.integers(0, 2, n)], pa.string()),
+                    "i": pa.array(rng.integers(0, 60, n).astype(np.int32)), "x": pa.array(rng.standard_normal(n)),
+                    "ok": pa.array(rng.random(n) < 0.5)})
+    assert dictionary_columns(tbl.schema) == ["source", "i", "ok"]
+    p = tmp_path / "t.parquet"
+    write_table(p, tbl, "detections")
+    enc = _encodings(p)
+    assert not any("DICTIONARY" in e for e in enc["x"]) and any("DICTIONARY" in e for e in enc["source"])
+    back = pq.read_table(p)
+    assert back.select(tbl.column_names).equals(tbl)
+    q = tmp_path / "w.parquet"
+    with TableWriter(q, None, tbl.schema) as w:
+        w.write(tbl)
+    enc = _encodings(q)
+    assert not any("DICTIONARY" in e for e in enc["x"]) and any("DICTIONARY" in e for e in enc["i"])
+    assert pq.read_table(q).equals(tbl)
