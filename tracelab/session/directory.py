@@ -38,6 +38,7 @@ whose size, mtime and inode are unchanged is not re-read.
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import os
 import platform
@@ -67,6 +68,8 @@ from tracelab.version import __version__
 __all__ = ["Session", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
 
 MANIFEST = "manifest.json"
+#: tables the run's own Session keeps in memory after reading them (see Session.table)
+TABLES_KEPT = 3
 SESSION_SCHEMA = "tracelab.session"
 SESSION_VERSION = 1
 _DEPS = ("numpy", "scipy", "scikit-learn", "pyarrow", "rich", "rerun-sdk", "mcap", "rosbags", "opencv-python-headless")
@@ -84,6 +87,51 @@ def dependency_versions() -> dict[str, str | None]:
         except metadata.PackageNotFoundError:
             out[d] = None
     return out
+
+
+class TableCache:
+    """The last ``kept`` tables the run's own Session read (it holds the exclusive lock:
+    nobody else writes the session), by name and the manifest's content hashes, so that the
+    stages reading one artifact (the trajectories: cluster, model, predict; the tracks:
+    reconstruct, classify, predict) read and verify it once. The tables are immutable; the
+    metadata is handed out as copies."""
+
+    def __init__(self, kept: int = TABLES_KEPT):
+        self.kept = int(kept)
+        self._d: dict = {}
+
+    @staticmethod
+    def key(manifest: dict, name: str, kind: str, parts: list[str]):
+        """The key of table ``name`` (or its ``parts``); None when one is not in the manifest."""
+        hashes = {a["path"]: a["blake2b"] for rec in manifest["stages"].values() for a in rec.get("artifacts", [])}
+        got = tuple(hashes.get(q) for q in (parts or [name]))
+        return None if None in got else (name, kind, got)
+
+    def get(self, key):
+        if key is None or key not in self._d:
+            return None
+        tbl, meta = self._d[key]
+        return tbl, copy.deepcopy(meta)
+
+    def put(self, key, tbl, meta) -> tuple:
+        """Keep ``(tbl, meta)`` under ``key`` (None: not kept); returns them."""
+        if key is not None:
+            self._d.pop(key, None)
+            self._d[key] = (tbl, copy.deepcopy(meta))
+            while len(self._d) > self.kept:
+                self._d.pop(next(iter(self._d)))
+        return tbl, meta
+
+
+def read_parts(sess, name: str, kind: str, parts: list[str]):
+    """``(table, meta)`` of artifact ``name`` of ``sess`` read and verified, or, with ``parts``
+    (a distributed run's partitions), each part read, verified and concatenated (the first
+    part's metadata)."""
+    if not parts:
+        return read_table(sess._bytes(name), kind, where=str(sess.path / name))
+    tables = [read_table(sess._bytes(q), kind, where=str(sess.path / q)) for q in parts]
+    first, meta = tables[0]
+    return pa.concat_tables([t.replace_schema_metadata(first.schema.metadata) for t, _ in tables]), meta
 
 
 class Session:
@@ -104,6 +152,7 @@ class Session:
         self.manifest = self._load_manifest()
         self._lock = SessionLock(self.path)
         self._served = False  # an artifact was read by this Session (see reading())
+        self._tables = TableCache()  # the run's own reads of tables (see table())
         self._clean_tmp()
 
     # ------------------------------------------------------------------ manifest
@@ -291,14 +340,11 @@ class Session:
                       if a["path"].startswith(f"{stem}/part-") and a["path"].endswith(".parquet"))
 
     def table(self, name: str, kind: str):
-        """``(table, meta)`` of artifact ``name``; a partitioned table (:meth:`parts`) is read
-        part by part, verified, and concatenated (the first part's metadata)."""
+        """``(table, meta)`` of artifact ``name`` (or of its parts: :meth:`parts`, :func:`read_parts`);
+        the run's own Session keeps the last tables it read (:class:`TableCache`)."""
         parts = [] if self.has(name) else self.parts(name)
-        if not parts:
-            return read_table(self._bytes(name), kind, where=str(self.path / name))
-        tables = [read_table(self._bytes(q), kind, where=str(self.path / q)) for q in parts]
-        first, meta = tables[0]
-        return pa.concat_tables([t.replace_schema_metadata(first.schema.metadata) for t, _ in tables]), meta
+        key = TableCache.key(self.manifest, name, kind, parts) if self._lock.mode == "exclusive" else None
+        return self._tables.get(key) or self._tables.put(key, *read_parts(self, name, kind, parts))
 
     def json(self, name: str):
         return json.loads(self._bytes(name))

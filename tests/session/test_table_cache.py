@@ -1,0 +1,45 @@
+"""The run's own Session reads a table once (TableCache); a reader Session, or an artifact
+whose content hash changed, reads the file again."""
+
+import numpy as np
+import pyarrow as pa
+
+from tracelab.session.directory import Session, TableCache
+from tracelab.session.tables import write_table
+
+
+def _artifact(sess, values):
+    tbl = pa.table({"t": pa.array(np.asarray(values, dtype=np.float64)), "track_id": pa.array(["a"] * len(values)),
+                    "x": pa.array(np.zeros(len(values))), "y": pa.array(np.zeros(len(values))),
+                    "source": pa.array([""] * len(values))})
+    return write_table(sess.file("detections.parquet"), tbl, "detections")
+
+
+def test_run_session_reads_a_table_once(tmp_path):
+    sess = Session(tmp_path / "S")
+    sess.lock()
+    try:
+        sess.commit("ingest", "k1", [_artifact(sess, [1.0, 2.0])], 0.0)
+        a, meta_a = sess.table("detections.parquet", "detections")
+        b, meta_b = sess.table("detections.parquet", "detections")
+        assert b is a and meta_b == meta_a and meta_b is not meta_a  # the same table, a copy of its metadata
+        # a new artifact under the same name: its hash differs, so it is read again
+        sess.commit("ingest", "k2", [_artifact(sess, [3.0])], 0.0)
+        c, _ = sess.table("detections.parquet", "detections")
+        assert c is not a and c.column("t").to_pylist() == [3.0]
+    finally:
+        sess.unlock()
+    reader = Session(tmp_path / "S", create=False)  # not the run's own: reads the file each time
+    r1, _ = reader.table("detections.parquet", "detections")
+    r2, _ = reader.table("detections.parquet", "detections")
+    assert r1 is not r2 and r1.equals(r2)
+
+
+def test_cache_keeps_the_last_tables():
+    c = TableCache(kept=2)
+    for i in range(3):
+        c.put(("n", "k", (str(i),)), pa.table({"a": [i]}), {"i": i})
+    assert c.get(("n", "k", ("0",))) is None
+    assert c.get(("n", "k", ("2",)))[1] == {"i": 2}
+    assert c.get(None) is None
+    assert TableCache.key({"stages": {}}, "x.parquet", "detections", []) is None
