@@ -322,19 +322,28 @@ class Collector:
         source = self.intern(source, "source name")
         intern = self._strings
         ids = np.empty(n, dtype=object)
-        ids[:] = [intern.get(v) or self.intern(v) for v in tid.tolist()]
         # track bookkeeping on the distinct ids of this chunk
         if n:
-            uniq, first_idx, inv = np.unique(ids.astype(str), return_index=True, return_inverse=True)
+            tid = np.asarray(tid, dtype=object)
+            uniq, first_idx, inv = np.unique(tid.astype(str), return_index=True, return_inverse=True)
+            # one interned object per distinct id (interned in the order of first occurrence)
+            shared = np.empty(uniq.size, dtype=object)
+            for k in np.argsort(first_idx, kind="stable").tolist():
+                v = tid[first_idx[k]]
+                shared[k] = intern.get(v) or self.intern(v)
+            ids[:] = shared[inv.reshape(-1)]
             # non-monotonic rows within the chunk (stable order per track)
             order = np.argsort(inv, kind="stable")
             ts = t[order]
             same = inv[order][1:] == inv[order][:-1]
             self.summary.non_monotonic_times += int(np.count_nonzero(same & (ts[1:] < ts[:-1])))
-            # exact duplicates (same track, t, x and y), wherever they are in the chunk
-            dup_order = np.lexsort((y, x, t, inv))
-            di, dt_, dx, dy = inv[dup_order], t[dup_order], x[dup_order], y[dup_order]
-            dups = int(np.count_nonzero((di[1:] == di[:-1]) & (dt_[1:] == dt_[:-1]) & (dx[1:] == dx[:-1]) & (dy[1:] == dy[:-1])))
+            # exact duplicates (same track, t, x and y), wherever they are in the chunk (none
+            # when every track's times strictly increase: no sort needed then)
+            dups = 0
+            if np.any(same & (ts[1:] <= ts[:-1])):
+                dup_order = np.lexsort((y, x, t, inv))
+                di, dt_, dx, dy = inv[dup_order], t[dup_order], x[dup_order], y[dup_order]
+                dups = int(np.count_nonzero((di[1:] == di[:-1]) & (dt_[1:] == dt_[:-1]) & (dx[1:] == dx[:-1]) & (dy[1:] == dy[:-1])))
             if dups:
                 self.summary.duplicate_rows += dups
                 self.summary.warn(f"{source}: rows repeated exactly (same track, t, x, y); kept and counted in duplicate_rows",

@@ -87,6 +87,13 @@ def _with_md(table: pa.Table, kind: str, meta: dict | None) -> pa.Table:
     return table.replace_schema_metadata(md)
 
 
+def dictionary_columns(schema: pa.Schema) -> list[str]:
+    """The columns Parquet dictionary-encodes: all but the floating-point ones (their values
+    rarely repeat; trying a dictionary on them and falling back cost a third of the writing
+    time of the trajectories table, and the files come out smaller without)."""
+    return [f.name for f in schema if not pa.types.is_floating(f.type)]
+
+
 def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> Artifact:
     """Write ``table`` as Parquet of schema ``kind`` atomically; returns its record."""
     path = Path(path)
@@ -94,7 +101,7 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
         table = _with_md(table, kind, meta)
     with AtomicFile(path, f"{kind}/{VERSIONS[kind]}") as af:
         with af.open() as f:
-            pq.write_table(table, f, compression="zstd", write_page_checksum=True)
+            pq.write_table(table, f, compression="zstd", write_page_checksum=True, use_dictionary=dictionary_columns(table.schema))
     return af.artifact
 
 
@@ -119,7 +126,8 @@ class TableWriter:
         if fmt == "csv":
             self._w = pacsv.CSVWriter(self._f, schema)
         elif fmt == "parquet":
-            self._w = pq.ParquetWriter(self._f, schema, compression=compression, write_page_checksum=True)
+            self._w = pq.ParquetWriter(self._f, schema, compression=compression, write_page_checksum=True,
+                                       use_dictionary=dictionary_columns(schema))
         else:
             raise ValueError(f"unknown table format {fmt!r}")
         self.artifact: Artifact | None = None
@@ -166,10 +174,9 @@ def read_table(source, kind: str, where: str | None = None) -> tuple[pa.Table, d
     """Read a Parquet artifact (a path or bytes) of schema ``kind``: ``(table, meta)``."""
     where = where or (str(source) if not isinstance(source, (bytes, bytearray)) else kind)
     try:
-        if isinstance(source, (bytes, bytearray)):
-            tbl = pq.read_table(pa.BufferReader(source))
-        else:
-            tbl = pq.read_table(source)
+        # one file: ParquetFile reads it as read_table does, without importing pyarrow.dataset
+        # (and pandas with it: 0.7 s of CPU, once per process)
+        tbl = pq.ParquetFile(pa.BufferReader(source) if isinstance(source, (bytes, bytearray)) else source).read()
     except (pa.ArrowInvalid, OSError) as e:
         raise FormatError(f"{where}: not a readable Parquet file ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
     return tbl, _check_kind(tbl, kind, where)
@@ -340,9 +347,10 @@ def trajectories_from_table(tbl: pa.Table, meta: dict, split: str | None = None)
         if c.startswith("extra_"):
             a = tbl.column(c).to_numpy(zero_copy_only=False).reshape(B, N)
             extra[c[6:]] = a[:, 0] if np.all(a == a[:, :1]) else a
-    source = _np_str(tbl.column("source"))[first] if B else np.zeros(0, dtype=object)
-    tid = _np_str(tbl.column("track_id"))[first] if B else np.zeros(0, dtype=object)
-    spl = _np_str(tbl.column("split"))[first] if B else np.zeros(0, dtype=object)
+    take = pa.array(first, pa.int64())  # each track's first row: only those strings converted
+    source = _np_str(tbl.column("source").take(take)) if B else np.zeros(0, dtype=object)
+    tid = _np_str(tbl.column("track_id").take(take)) if B else np.zeros(0, dtype=object)
+    spl = _np_str(tbl.column("split").take(take)) if B else np.zeros(0, dtype=object)
     traj = Trajectories(grid, dims, values, var, valid, hyp("theta"), hyp("sigma2"), hyp("loglik"), source, tid, extra)
     return traj, spl
 
@@ -485,10 +493,11 @@ def predictions_to_table(pr, tracks, names: list[str]) -> pa.Table:
     nm = np.asarray(list(names) + [""], dtype=object)
     cov = pr.cov[r, j, h]
     cols = {
-        "source": _str(tracks.source[tr]), "track_id": _str(tracks.track_id[tr]), "t": pa.array(pr.t[r] + tracks.t0[tr]),
+        # strings: the few distinct values converted once, then gathered (not one per row)
+        "source": _str(tracks.source, tr), "track_id": _str(tracks.track_id, tr), "t": pa.array(pr.t[r] + tracks.t0[tr]),
         "horizon_s": pa.array(np.asarray(pr.horizons, dtype=np.float64)[h]), "mode": pa.array(j.astype(np.int32)),
-        "movement": _str(nm[pr.movement[r, j]]), "weight": pa.array(pr.weight[r, j]), "x": pa.array(pr.mean[r, j, h, 0]),
+        "movement": _str(nm, pr.movement[r, j] % len(nm)), "weight": pa.array(pr.weight[r, j]), "x": pa.array(pr.mean[r, j, h, 0]),
         "y": pa.array(pr.mean[r, j, h, 1]), "cov_xx": pa.array(cov[:, 0, 0]), "cov_xy": pa.array(cov[:, 0, 1]),
-        "cov_yy": pa.array(cov[:, 1, 1]), "status": _str(np.asarray(STATUS_NAMES, dtype=object)[pr.status[r, j, h]]),
+        "cov_yy": pa.array(cov[:, 1, 1]), "status": _str(np.asarray(STATUS_NAMES, dtype=object), pr.status[r, j, h]),
     }
     return pa.table(cols, schema=predictions_schema())
