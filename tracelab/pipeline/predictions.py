@@ -24,7 +24,8 @@ from tracelab.method.predict.calibrate import standing_parameters
 from tracelab.pipeline.chain import batches
 from tracelab.session.tables import TableWriter, predictions_schema, predictions_to_table
 
-__all__ = ["PREDICT_DEFAULTS", "check_model", "default_horizons", "make_predictor", "resolve_horizons", "session_options", "predict_into"]
+__all__ = ["PREDICT_DEFAULTS", "check_model", "default_horizons", "make_predictor", "components_of", "resolve_horizons",
+           "session_options", "predict_into", "replay_batch", "predict_summary", "predict_counts"]
 
 #: defaults of the predictions of ``tracelab run`` (the ``predict`` stage)
 PREDICT_DEFAULTS = {
@@ -101,15 +102,53 @@ def make_predictor(model, tau, *, modes: int, capacity: int, options: dict | Non
     try:
         return Predictor(model, tau, max_modes=modes, capacity=capacity, **kw), None
     except np.linalg.LinAlgError as e:
-        if "regimes" not in kw:
+        if components_of(kw) != "regimes":
             raise ModelError(f"the model's covariances do not factorise for prediction ({e}); re-create it with tracelab run") from None
-        kw.pop("regimes")
+        kw.pop("regimes", None)
+        kw.pop("components", None)
         return (Predictor(model, tau, max_modes=modes, capacity=capacity, **kw),
                 f"regime components not positive definite ({e}): one component per cluster instead")
 
 
+def components_of(options: dict) -> str:
+    """"regimes" when the predictor options split the clusters into regimes (``regimes``, or
+    their ``components`` computed elsewhere), else "clusters"."""
+    return "regimes" if "regimes" in options or "components" in options else "clusters"
+
+
 def _subset(pr, keep):
     return replace(pr, **{f.name: getattr(pr, f.name)[keep] for f in fields(pr) if f.name != "horizons"})
+
+
+def replay_batch(P, sub, names, every: float, write) -> dict:
+    """Feed the tracks ``sub`` frame by frame into the fresh predictor ``P`` (capacity at
+    least ``len(sub)``), ``write(table)`` the rows of each frame (``predictions/1``; at most
+    one observation per track every ``every`` seconds); returns per track whether it reached
+    the model region (``reached``), and the rows, predicted observations and rows by status
+    (``status``, over :data:`STATUS_NAMES`) written."""
+    n = len(sub)
+    reached = np.zeros(n, dtype=bool)
+    rows = observations = 0
+    counts = np.zeros(len(STATUS_NAMES), dtype=np.int64)
+    t, x, y, mask = sub.padded()
+    last = np.full(n, -np.inf)
+    for i in range(t.shape[1]):
+        ii = np.flatnonzero(mask[:, i])
+        if ii.size == 0:
+            continue
+        pr = P.step(ii, t[ii, i], x[ii, i], y[ii, i])
+        reached[ii] |= pr.movement[:, 0] >= 0
+        keep = t[ii, i] >= last[ii] + every - 1e-9
+        if not keep.any():
+            continue
+        last[ii[keep]] = t[ii[keep], i]
+        part = _subset(pr, keep)
+        tbl = predictions_to_table(part, sub, names)
+        counts += np.bincount(part.status[part.weight > 0].ravel(), minlength=len(STATUS_NAMES))
+        rows += tbl.num_rows
+        observations += int(keep.sum())
+        write(tbl)
+    return {"reached": reached, "rows": rows, "observations": observations, "status": counts}
 
 
 def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS["modes"], every: float = 0.0,
@@ -135,32 +174,19 @@ def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS
     first, note = make_predictor(model, tau, modes=modes, capacity=max(parts[0].size if parts else 1, 1), options=opts)
     if note is not None:
         opts.pop("regimes", None)
-    components = "regimes" if "regimes" in opts else "clusters"
+        opts.pop("components", None)
+    components = components_of(opts)
     meta = {**(meta or {}), "components": components}
     if schema_metadata and "tracelab" in schema_metadata:  # the predict command's description, the same
         schema_metadata = {**schema_metadata, "tracelab": json.dumps({**json.loads(schema_metadata["tracelab"]), "components": components})}
     with TableWriter(path, "predictions", schema, meta, extra=schema_metadata) as w:
         for b, idx in enumerate(parts):
-            sub = tracks.subset(idx)
             P = first if b == 0 else make_predictor(model, tau, modes=modes, capacity=max(idx.size, 1), options=opts)[0]
-            t, x, y, mask = sub.padded()
-            last = np.full(idx.size, -np.inf)
-            for i in range(t.shape[1]):
-                ii = np.flatnonzero(mask[:, i])
-                if ii.size == 0:
-                    continue
-                pr = P.step(ii, t[ii, i], x[ii, i], y[ii, i])
-                reached[idx[ii]] |= pr.movement[:, 0] >= 0
-                keep = t[ii, i] >= last[ii] + every - 1e-9
-                if not keep.any():
-                    continue
-                last[ii[keep]] = t[ii[keep], i]
-                part = _subset(pr, keep)
-                tbl = predictions_to_table(part, sub, names)
-                counts += np.bincount(part.status[part.weight > 0].ravel(), minlength=len(STATUS_NAMES))
-                rows += tbl.num_rows
-                observations += int(keep.sum())
-                w.write(tbl)
+            r = replay_batch(P, tracks.subset(idx), names, every, w.write)
+            reached[idx] |= r["reached"]
+            rows += r["rows"]
+            observations += r["observations"]
+            counts += r["status"]
             for k in ("classification", "prediction", "steps"):
                 timing[k] += P.timing[k]
             if advance is not None:
@@ -168,9 +194,27 @@ def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS
         if n and not reached.any():  # nothing is written (the writer's temporary is removed)
             raise InputError(f"no track of {where} reaches the model region ({model.along} grid of the model); "
                              "predict tracks of the same scene as the model")
+    return w.artifact, predict_summary(n, int(reached.sum()), rows, observations, tau, modes, every, counts, timing,
+                                       components, note)
+
+
+def predict_summary(n: int, reached: int, rows: int, observations: int, tau, modes: int, every: float, status,
+                    timing: dict, components: str, note) -> dict:
+    """The summary of :func:`predict_into` (a distributed run's predict stage: reduced from
+    its partitions' counts)."""
     steps = max(timing["steps"], 1)
-    return w.artifact, {"tracks": n, "tracks_in_model_region": int(reached.sum()), "rows": rows,
-                        "observations": observations, "horizons_s": list(tau), "max_modes": int(modes), "every_s": float(every),
-                        "status_rows": dict(zip(STATUS_NAMES, counts.tolist())),
-                        "timing_ms_per_step": {k: 1e3 * timing[k] / steps for k in ("classification", "prediction")},
-                        "components": components, "note": note}
+    return {"tracks": n, "tracks_in_model_region": int(reached), "rows": int(rows),
+            "observations": int(observations), "horizons_s": list(tau), "max_modes": int(modes), "every_s": float(every),
+            "status_rows": dict(zip(STATUS_NAMES, np.asarray(status).tolist())),
+            "timing_ms_per_step": {k: 1e3 * timing[k] / steps for k in ("classification", "prediction")},
+            "components": components, "note": note}
+
+
+def predict_counts(s: dict) -> dict:
+    """The ``predict`` stage's counts in the manifest, from a :func:`predict_summary`."""
+    counts = {"tracks": s["tracks"], "rows": s["rows"], "observations": s["observations"],
+              "tracks_in_model_region": s["tracks_in_model_region"], "horizons_s": s["horizons_s"],
+              "components": s["components"], "status_rows": s["status_rows"], "ms_per_step": s["timing_ms_per_step"]}
+    if s["note"]:
+        counts["note"] = s["note"]
+    return counts

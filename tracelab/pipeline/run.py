@@ -18,7 +18,8 @@ Stages (the bodies are :mod:`tracelab.pipeline.steps`; the numeric work is
 every run has): it runs after ``classify`` when ``predictions`` is true (the default), with
 ``predict_every`` / ``predict_horizons`` (:mod:`tracelab.pipeline.predictions`); with
 ``predictions=False`` a previous run's predictions are removed from the session. A
-distributed run writes them in this process after the Dask stages.
+distributed run writes them as Dask tasks too, one part per batch of test tracks
+(:mod:`tracelab.pipeline.distributed.predicting`).
 
 A stage whose key (:func:`tracelab.pipeline.params.stage_key`) and artifact hashes match the
 manifest is reused; changing a parameter therefore reruns the stages downstream of it only,
@@ -180,8 +181,9 @@ def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, inge
     ctx = RunContext(sess, pdict, con, force, holdout, inputs, ingest_options, predict)
     if dist and engine.wanted(**dist):
         with engine.engine(console=con, **dist) as client:
-            ctx.ran = driver.run_stages(sess, con, client, inputs, ctx.p.to_dict(), holdout, force, ingest_options)
-        ctx.predictions()  # in this process, from the artifacts the Dask stages wrote
+            ctx.ran = driver.run_stages(sess, con, client, inputs, ctx.p.to_dict(), holdout, force, ingest_options, predict)
+        if predict is None:  # (on: a Dask stage, predictions/part-BBBBB.parquet)
+            ctx.predictions()
     else:
         for stage in STAGES:
             ctx.do(stage)
@@ -277,9 +279,11 @@ class RunContext:
             self.do("predict")
             return
         if self.sess.stage("predict") is not None:
-            self.sess.manifest["stages"].pop("predict")
+            rec = self.sess.manifest["stages"].pop("predict")
             self.sess.save_manifest()
             self.sess.file("predictions.parquet").unlink(missing_ok=True)
+            for a in rec.get("artifacts", []):  # a distributed run's parts and spec
+                self.sess.file(a["path"]).unlink(missing_ok=True)
             self.con.debug("predict: off (the previous predictions removed)")
 
     def record(self, rrd) -> None:

@@ -23,7 +23,7 @@ from tracelab.method.predict import STATUS_NAMES
 from tracelab.pipeline import chain
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
-from tracelab.pipeline.predictions import predict_into, resolve_horizons, session_options
+from tracelab.pipeline.predictions import predict_counts, predict_into, resolve_horizons, session_options
 from tracelab.pipeline.report import cluster_map, evaluate_session
 from tracelab.session.files import atomic_write_bytes, atomic_write_json
 from tracelab.session.tables import (
@@ -306,11 +306,8 @@ def predict(ctx):
                                   advance=adv, where="the test tracks")
     except InputError as e:
         raise InputError(f"{e} (or run without predictions: --no-predictions)") from None
-    counts = {"tracks": s["tracks"], "rows": s["rows"], "observations": s["observations"],
-              "tracks_in_model_region": s["tracks_in_model_region"], "horizons_s": s["horizons_s"],
-              "components": s["components"], "status_rows": s["status_rows"], "ms_per_step": s["timing_ms_per_step"]}
+    counts = predict_counts(s)
     if s["note"]:
-        counts["note"] = s["note"]
         ctx.con.warn(f"predict: {s['note']}")
     return [art], counts, None
 

@@ -88,7 +88,7 @@ class Predictor:
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
                  t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
                  method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None,
-                 path_standing: bool = True, cov_scale=1.0):
+                 path_standing: bool = True, cov_scale=1.0, components=None):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
@@ -116,18 +116,20 @@ class Predictor:
         # observation variance per axis) is added to every predicted covariance
         s2 = np.asarray(model.hyper_sigma2, dtype=np.float64)
         self.noise = np.diag(np.where(np.isfinite(s2), s2, 0.0)) if detection_noise else np.zeros((2, 2))
-        # components: the clusters, or (``regimes`` = training (values, labels)) each cluster
-        # split into the tracks that stopped and the ones that did not
+        # components: the clusters, or (``regimes`` = training (values, labels); ``components``: their
+        # regime_components, computed elsewhere) each cluster split into stopped and not stopped
         mean, cov = model.mean, np.array(model.cov, dtype=np.float64)
         self.comp_cluster = np.arange(model.k, dtype=np.int64)
         counts = np.asarray(model.counts, dtype=np.float64)
         self.comp_stops = np.zeros(model.k, dtype=bool)
-        if regimes is not None:
+        split = regimes is not None or components is not None
+        if split:
             if self.ti is None or joint is not None:
                 raise UsageError("regimes need an arc-length model with independent dimensions")
-            mean, cov, self.comp_cluster, counts, self.comp_stops = regime_components(mean, cov, *regimes, ti=self.ti)
+            comps = components if components is not None else regime_components(mean, cov, *regimes, ti=self.ti)
+            mean, cov, self.comp_cluster, counts, self.comp_stops = (np.array(c) for c in comps)
         self.C = self.comp_cluster.size
-        self.like_pace = (regimes is not None) if like_pace is None else bool(like_pace)
+        self.like_pace = split if like_pace is None else bool(like_pace)
         self.log_prior = np.log(counts / np.sum(counts))
         if self.arc and model.arc is None:
             raise ModelError("the arc-length model has no fitted arc state (gate, grid spacing); "

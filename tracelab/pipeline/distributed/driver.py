@@ -35,7 +35,7 @@ from tracelab.method.cluster import cluster as kmeans
 from tracelab.method.model import PRIOR_TRACKS, model_from_moments
 from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge
 from tracelab.pipeline import chain
-from tracelab.pipeline.distributed import engine, tasks
+from tracelab.pipeline.distributed import engine, predicting, tasks
 from tracelab.pipeline.distributed.gathered import Batches, key_order, labels_digest
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
@@ -53,7 +53,7 @@ __all__ = ["run_stages", "classify_on", "FOLDERS"]
 PARTITIONING = {"max_bytes": 256 << 20, "margin_s": 300.0}
 
 #: the part folder of the partitioned stages (where their done records are)
-FOLDERS = {"preprocess": "tracks", "reconstruct": "trajectories"}
+FOLDERS = {"preprocess": "tracks", "reconstruct": "trajectories", "predict": "predictions"}
 
 
 def plan_partitions(inputs) -> list:
@@ -71,8 +71,10 @@ def plan_partitions(inputs) -> list:
 class Driver:
     """One distributed run: the session, the client, the parameters, what ran."""
 
-    def __init__(self, sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict):
+    def __init__(self, sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict,
+                 predict: dict | None = None):
         self.sess, self.con, self.client, self.inputs = sess, con, client, inputs
+        self.predict = predict  # the predict stage's options (None: predictions off)
         #: the partitions: (input, time range or None), a large indexed file cut in ranges
         self.plan = plan_partitions(inputs)
         self.p = Params.from_dict(pdict)
@@ -93,9 +95,12 @@ class Driver:
 
     def all_cached(self) -> bool:
         """Whether every stage was finished with this run's key and its files are intact."""
-        if self.force or not all(self.intact(s, self.stage_key(s)) for s in STAGES):
+        stages = {s: self.stage_key(s) for s in STAGES}
+        if self.predict is not None:
+            stages["predict"] = predicting.predict_key(self, self.predict)
+        if self.force or not all(self.intact(s, k) for s, k in stages.items()):
             return False
-        for s in STAGES:
+        for s in stages:
             rec = self.sess.stage(s)
             self.ran[s] = {"seconds": 0.0, "cached": True, "computed_s": rec["seconds"], "counts": rec.get("counts", {})}
         ing = self.sess.json("ingest.json")
@@ -128,19 +133,8 @@ class Driver:
     def cached(self, stage: str, b: int, key: str) -> list[dict] | None:
         """The artifacts of partition ``b`` of ``stage`` if it was finished with ``key`` and its
         files are intact (from the manifest, else from the partition's own done record)."""
-        if self.force:
-            return None
-        folder = FOLDERS[stage]
-        recs = [q for q in (self.sess.stage(stage) or {}).get("partitions", []) if q.get("index") == b]
-        try:
-            recs.append(json.loads((self.sess.path / tasks.done_name(folder, b)).read_text()))
-        except (OSError, ValueError):
-            pass
-        for rec in recs:
-            if rec.get("key") == key and rec.get("artifacts") and all(
-                    read_verified(self.sess.path / a["path"], a["blake2b"]) is not None for a in rec["artifacts"]):
-                return rec["artifacts"]
-        return None
+        rec = None if self.force else tasks.cached_record(self.sess, stage, FOLDERS[stage], b, key)
+        return None if rec is None else rec["artifacts"]
 
     def map(self, what: str, calls: list) -> list:
         """Run ``calls`` [(function, args)] as tasks, with a progress bar; results in order."""
@@ -460,6 +454,7 @@ def model(d: Driver) -> None:
     align.get(g).attach(model, holder, cl.labels, dict(res.attach))
     art = write_model(model, d.sess.file("model.npz")).to_dict()
     d.batches = None  # the reconstructed batches' summaries end with the model (classification reads the model)
+    d.train_bounds = bounds  # the training trajectories of each batch (the predictor's regimes read them)
     d.commit("model", [art], {"k": int(model.k), "thresholds": int(model.thr_pairs.shape[0])}, t0)
 
 
@@ -511,19 +506,26 @@ def evaluate(d: Driver) -> None:
     d.commit("evaluate", [art], {k: rep[k] for k in ("accuracy", "purity") if rep.get(k) is not None}, t0)
 
 
-def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict) -> dict:
-    """Every stage of ``tracelab run`` on the Dask ``client``; returns what ran (as
+def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict,
+               predict: dict | None = None) -> dict:
+    """Every stage of ``tracelab run`` on the Dask ``client`` (``predict``: the predict
+    stage's options, None: no predictions, :mod:`.predicting`); returns what ran (as
     :class:`tracelab.pipeline.run.RunContext` records it)."""
-    d = Driver(sess, con, client, inputs, pdict, holdout, force, ingest_options)
+    d = Driver(sess, con, client, inputs, pdict, holdout, force, ingest_options, predict)
     if d.all_cached():
         con.debug("distributed run: every stage cached")
         return d.ran
     d.prepare()
     engine.release_memory()
-    for stage in (reconstruct, cluster, model, classify, evaluate):
+    for stage in (reconstruct, cluster, model, classify, predict_stage, evaluate):
         stage(d)
         engine.release_memory()
     return d.ran
+
+
+def predict_stage(d: Driver) -> None:
+    if d.predict is not None:
+        predicting.predict(d, d.predict)
 
 
 def classify_on(client, con, out, model, tracks, p: Params, truth=None, cmap=None):

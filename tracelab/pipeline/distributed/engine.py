@@ -45,7 +45,7 @@ def release_memory(tune: bool | None = None) -> None:
     grew 0.7 KB a track instead of 1.25); it costs the client's own numeric work about twice
     its CPU time (every large array freshly mapped: k-means of 200,000 points 14 s instead of
     7), which is why ``tune=False`` sets them back high when the distributed stages end (the
-    ``predict`` stage then runs in this process)."""
+    client then has no more numeric work of its own)."""
     libc = _libc()
     if libc is None:
         return

@@ -10,6 +10,7 @@ Layout inside the session (one Parquet file per partition, together one dataset)
     tracks/part-IIIII.parquet          its preprocessed tracks (with the train/test split)
     trajectories/part-BBBBB.parquet    the reconstruction of batch B of the global track order
     classifications/part-BBBBB.parquet the per-frame classification of test batch B
+    predictions/part-BBBBB.parquet     the trajectory predictions of test batch B (:mod:`.predicttasks`)
     partitions/tracks-IIIII.json       input I's importer summary, preprocessing report, labels
     partitions/*.done.json             a finished partition's cache key and file hashes
 """
@@ -34,7 +35,7 @@ from tracelab.method import align, metrics, modelstats, stages
 from tracelab.method.cluster import endpoint_features
 from tracelab.method.model import load_model
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
-from tracelab.session.files import atomic_write_json
+from tracelab.session.files import atomic_write_json, read_verified
 from tracelab.session.tables import (
     TableWriter,
     classifications_meta,
@@ -49,7 +50,8 @@ from tracelab.session.tables import (
     write_table,
 )
 
-__all__ = ["part_name", "side_name", "done_name", "prepare_partition", "partition_summary", "freeze_gate", "take_tracks", "reconstruct_batch", "batch_summary",
+__all__ = ["part_name", "side_name", "done_name", "cached_record", "write_part", "write_done", "user_errors", "gather_tracks",
+           "prepare_partition", "partition_summary", "freeze_gate", "take_tracks", "reconstruct_batch", "batch_summary",
            "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks",
            "KILL_ONCE_ENV"]
 
@@ -67,14 +69,14 @@ def side_name(folder: str, i: int, suffix: str) -> str:
     return f"partitions/{folder}-{i:05d}{suffix}"
 
 
-def _write(sess_dir: Path, name: str, fn) -> dict:
+def write_part(sess_dir: Path, name: str, fn) -> dict:
     path = sess_dir / name
     path.parent.mkdir(parents=True, exist_ok=True)
     art = fn(path)
     return dataclasses.replace(art, name=name).to_dict()
 
 
-def _errors(fn):
+def user_errors(fn):
     """Run ``fn``; a user error becomes ``{"error": message}``."""
     try:
         return fn()
@@ -90,8 +92,26 @@ def done_name(folder: str, i: int) -> str:
     return side_name(folder, i, ".done.json")
 
 
-def _done(sess_dir: Path, folder: str, i: int, key: str, arts: list[dict]) -> None:
-    atomic_write_json(sess_dir / done_name(folder, i), {"key": key, "artifacts": arts})
+def write_done(sess_dir: Path, folder: str, i: int, key: str, arts: list[dict], summary: dict | None = None) -> None:
+    """The done record of partition ``i`` (``summary``: what the client reduces, kept with it)."""
+    atomic_write_json(sess_dir / done_name(folder, i), {"key": key, "artifacts": arts,
+                                                        **({"summary": summary} if summary is not None else {})})
+
+
+def cached_record(sess, stage: str, folder: str, i: int, key: str) -> dict | None:
+    """The record of partition ``i`` of ``stage`` (its parts in ``folder``) if it was finished
+    with ``key`` and its files are intact: from the manifest, else from the partition's done
+    record (with its ``summary`` where the stage keeps one)."""
+    recs = [q for q in (sess.stage(stage) or {}).get("partitions", []) if q.get("index") == i]
+    try:
+        recs.append(json.loads((sess.path / done_name(folder, i)).read_text()))
+    except (OSError, ValueError):
+        pass
+    for rec in recs:
+        if rec.get("key") == key and rec.get("artifacts") and all(
+                read_verified(sess.path / a["path"], a["blake2b"]) is not None for a in rec["artifacts"]):
+            return rec
+    return None
 
 
 def prepare_partition(sess_dir, i: int, inp, options: dict, pdict: dict, holdout: float, key: str = "",
@@ -99,7 +119,7 @@ def prepare_partition(sess_dir, i: int, inp, options: dict, pdict: dict, holdout
     """Ingest input ``inp`` (streamed into its detections part; with ``rng``, only the tracks
     of that time range of it: :mod:`tracelab.ingest.partition`), preprocess it, write its
     tracks part and summary; return :func:`partition_summary` (or the error)."""
-    return _errors(lambda: _prepare(Path(sess_dir), i, inp, options, pdict, holdout, key, rng))
+    return user_errors(lambda: _prepare(Path(sess_dir), i, inp, options, pdict, holdout, key, rng))
 
 
 def _range_chunks(sess_dir: Path, i: int, inp, options: dict, rng: TimeRange):
@@ -155,16 +175,16 @@ def _prepare(sess_dir: Path, i: int, inp, options: dict, pdict: dict, holdout: f
         split = np.full(len(tracks), "test", dtype=object)
     else:
         split = np.where(holdout_mask(tracks.source, tracks.track_id, holdout), "test", "train").astype(object)
-    tr_art = _write(sess_dir, part_name("tracks", i), lambda pth: write_table(pth, tracks_to_table(tracks, split), "tracks"))
+    tr_art = write_part(sess_dir, part_name("tracks", i), lambda pth: write_table(pth, tracks_to_table(tracks, split), "tracks"))
     labels = []
     if stream.labels:
         labels = sorted([s_, i_, str(m)] for s_, i_ in keys if (m := stream.labels.get(i_)) is not None)
     side = {"schema": "partition/1", "index": i, "input": inp.to_dict(), "summary": stream.summary, "tracks": len(keys),
             "detections": n, "sources": sorted({s_ for s_, _ in keys}), "report": rep.to_dict(), "labels": labels}
-    js_art = _write(sess_dir, side_name("tracks", i, ".json"), lambda pth: atomic_write_json(pth, side))
+    js_art = write_part(sess_dir, side_name("tracks", i, ".json"), lambda pth: atomic_write_json(pth, side))
     out = partition_summary(sess_dir, i)
     out["artifacts"] = [det_art, tr_art, js_art]
-    _done(sess_dir, "tracks", i, key, out["artifacts"])
+    write_done(sess_dir, "tracks", i, key, out["artifacts"])
     return out
 
 
@@ -210,7 +230,7 @@ def partition_summary(sess_dir, i: int) -> dict:
             "labels": (lab_src, lab_tid, lab_mov)}
 
 
-def _gather_tracks(sess_dir: Path, rows: np.ndarray, parts: list[int]):
+def gather_tracks(sess_dir: Path, rows: np.ndarray, parts: list[int]):
     """The tracks at ``rows`` ((partition, local index) pairs, in that order); one partition
     in memory at a time besides the tracks taken from those before it."""
     pieces, splits = [], []
@@ -234,7 +254,7 @@ def _gather_tracks(sess_dir: Path, rows: np.ndarray, parts: list[int]):
 def take_tracks(sess_dir, rows: np.ndarray) -> dict:
     """The tracks at ``rows`` (of a few partitions), to be gathered: the arc gate's sample is
     collected by several of these in parallel, not by one task reading every partition."""
-    return _errors(lambda: {"tracks": _gather_tracks(Path(sess_dir), rows, sorted(set(rows[:, 0].tolist())))[0]})
+    return user_errors(lambda: {"tracks": gather_tracks(Path(sess_dir), rows, sorted(set(rows[:, 0].tolist())))[0]})
 
 
 # ----------------------------------------------------------------------------- gate
@@ -243,7 +263,7 @@ def freeze_gate(tracks, pdict: dict) -> dict:
     def go():
         p = Params.from_dict(pdict)
         return {"pdict": align.get(p).freeze(tracks, p).to_dict()}
-    return _errors(go)
+    return user_errors(go)
 
 
 # ----------------------------------------------------------------------------- reconstruction
@@ -266,17 +286,17 @@ def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, ke
         sd = Path(sess_dir)
         p = Params.from_dict(pdict_frozen)
         parts = sorted(set(rows[:, 0].tolist()))
-        tracks, split = _gather_tracks(sd, rows, parts)
+        tracks, split = gather_tracks(sd, rows, parts)
         traj = stages.reconstruct(tracks, p)
         pos = _positions(traj, tracks.source, tracks.track_id)
         tsplit = split[pos]
         tbl, meta = trajectories_to_table(traj, tsplit)
-        art = _write(sd, part_name("trajectories", b), lambda pth: write_table(pth, tbl, "trajectories", meta))
+        art = write_part(sd, part_name("trajectories", b), lambda pth: write_table(pth, tbl, "trajectories", meta))
         out = _summary(traj, tsplit, pos)
         out["artifacts"] = [art]
-        _done(sd, "trajectories", b, key, out["artifacts"])
+        write_done(sd, "trajectories", b, key, out["artifacts"])
         return out
-    return _errors(go)
+    return user_errors(go)
 
 
 def _read_traj(sess_dir: Path, b: int):
@@ -304,7 +324,7 @@ def batch_summary(sess_dir, b: int, rows: np.ndarray) -> dict:
             s_, i_, _ = _track_keys_of(sd, q)
             src[m], tid[m] = s_[rows[m, 1]], i_[rows[m, 1]]
         return _summary(traj, tsplit, _positions(traj, src, tid))
-    return _errors(go)
+    return user_errors(go)
 
 
 #: order statistics per batch and grid point of the posterior variances that the client keeps
@@ -344,7 +364,7 @@ def block_moments(sess_dir, pieces: list, labels: np.ndarray, k: int):
             traj, split = _read_traj(Path(sess_dir), b)
             vals.append(traj.values[np.flatnonzero(split == "train")[lo:hi]])
         return {"moments": modelstats.moments(np.concatenate(vals), labels, k)}
-    return _errors(go)
+    return user_errors(go)
 
 
 def var_bracket(sess_dir, b: int, lo: np.ndarray, hi: np.ndarray) -> dict:
@@ -353,7 +373,7 @@ def var_bracket(sess_dir, b: int, lo: np.ndarray, hi: np.ndarray) -> dict:
     def go():
         traj, split = _read_traj(Path(sess_dir), b)
         return {"bracket": modelstats.bracket_part(traj.var[split == "train"], lo, hi)}
-    return _errors(go)
+    return user_errors(go)
 
 
 def online_error(sess_dir, pieces: list, track_rows: np.ndarray, theta, sigma2, p0, seed: int) -> dict:
@@ -372,9 +392,9 @@ def online_error(sess_dir, pieces: list, track_rows: np.ndarray, theta, sigma2, 
         n = len(sub)
         sub = dataclasses.replace(sub, theta=np.tile(np.asarray(theta, dtype=np.float64), (n, 1)),
                                   sigma2=np.tile(np.asarray(sigma2, dtype=np.float64), (n, 1)))
-        tracks, _ = _gather_tracks(sd, track_rows, sorted(set(track_rows[:, 0].tolist())))
+        tracks, _ = gather_tracks(sd, track_rows, sorted(set(track_rows[:, 0].tolist())))
         return {"cov": align.get(sub.grid).online_error(sub, tracks, p0, seed=seed)}
-    return _errors(go)
+    return user_errors(go)
 
 
 # ----------------------------------------------------------------------------- classification
@@ -384,9 +404,9 @@ def classify_batch(sess_dir, b: int, rows: np.ndarray, pdict: dict, truth, cmap)
     def go():
         sd = Path(sess_dir)
         parts = sorted(set(rows[:, 0].tolist()))
-        sub, _ = _gather_tracks(sd, rows, parts)
+        sub, _ = gather_tracks(sd, rows, parts)
         return classify_tracks(sd, b, sub, load_model(sd / "model.npz"), pdict, truth, cmap)
-    return _errors(go)
+    return user_errors(go)
 
 
 def classify_tracks(out_dir, b: int, tracks, model, pdict: dict, truth=None, cmap=None) -> dict:
@@ -411,4 +431,4 @@ def classify_tracks(out_dir, b: int, tracks, model, pdict: dict, truth=None, cma
         ftbl = final_to_table(tracks, final, model.names, truth, predicted, ctime)
         return {"artifacts": [dataclasses.replace(w.artifact, name=name).to_dict()], "final": ftbl,
                 "frames": int(rp.track.size)}
-    return _errors(go)
+    return user_errors(go)

@@ -1,0 +1,179 @@
+"""The ``predict`` stage of a distributed run, the client's side (the tasks are
+:mod:`.predicttasks`): the test tracks' trajectory predictions written by the workers as
+``predictions/part-BBBBB.parquet``, one part per batch of ``RUN_DEFAULTS["chunk"]`` test
+tracks in the single-process order (its batches), the same rows as the single-process
+``predictions.parquet``.
+
+What the predictor needs of the training data is reduced exactly, without gathering it:
+along arc, the regime components (computed per cluster on the workers, from that cluster's
+training trajectories) and the standing-vehicle parameters (the standing episodes of every
+training track, a few floats per track, summed in the single-process order). The client
+writes them once into the spec file ``partitions/predictor.npz``; every worker loads it
+with the model once. The client gathers no test track and no prediction row: the stage's
+counts are reduced from each part's counts. Every part has its own cache key (the spec's
+key, its rows and the hashes of the tracks parts they come from), listed with its file in
+the manifest and in its done record, so that a rerun recomputes only the parts whose key
+changed.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from tracelab.errors import InputError, UsageError
+from tracelab.method.predict import STATUS_NAMES
+from tracelab.method.predict.calibrate import standing_from_episodes
+from tracelab.pipeline import chain
+from tracelab.pipeline.distributed import predicttasks as pt
+from tracelab.pipeline.distributed import tasks
+from tracelab.pipeline.params import digest, stage_key
+from tracelab.pipeline.predictions import make_predictor, predict_counts, predict_summary, resolve_horizons
+
+__all__ = ["REGIME_TRACKS", "predict_key", "predict"]
+
+#: at most about this many training trajectories in one task of the regime components
+#: (their grid values: 3 x 60 floats each)
+REGIME_TRACKS = 100_000
+
+
+def predict_key(d, opts: dict) -> str:
+    """The stage's key: every partition of the run (its run key) and the options."""
+    return stage_key("predict", {"distributed": d.run_key, "options": opts}, d.pdict)
+
+
+def _groups(sizes: np.ndarray, n_train: int) -> list[list[int]]:
+    """Clusters cut in order into groups of similar total size (at least 2 when there are
+    2 clusters, else at most :data:`REGIME_TRACKS` tracks each where a cluster allows)."""
+    k = int(sizes.size)
+    n = min(k, max(2, -(-n_train // REGIME_TRACKS)))
+    edges = np.searchsorted(np.cumsum(sizes), np.arange(1, n) * (n_train / n), side="left")
+    cuts = sorted(set(np.clip(edges + 1, 1, k - 1).tolist())) if k > 1 else []
+    bounds = [0, *cuts, k]
+    return [list(range(a, z)) for a, z in zip(bounds[:-1], bounds[1:]) if z > a]
+
+
+def regimes(d, model):
+    """The regime components of the model's clusters (``regime_components``'s five arrays,
+    clusters in order), or None when the trajectories do not match the model's grid."""
+    lab, bounds = np.asarray(d.clusters.labels, dtype=np.int64), d.train_bounds
+    k, ti = int(model.k), model.dims.index("t")
+    calls = []
+    for cs in _groups(np.bincount(lab, minlength=k), int(lab.size)):
+        pieces = []
+        for b in range(len(bounds) - 1):
+            lb = lab[bounds[b]:bounds[b + 1]]
+            sel = np.flatnonzero(np.isin(lb, cs))
+            if sel.size:
+                pieces.append((b, sel, lb[sel]))
+        calls.append((pt.regime_group, (d.dir, cs, pieces, np.asarray(model.mean)[cs],
+                                        np.array(model.cov, dtype=np.float64)[cs], ti)))
+    parts = []
+    for r in d.map("predictor regimes", calls):
+        if "error" in r:
+            raise UsageError(r["error"])
+        parts.extend(r["components"])
+    parts.sort(key=lambda c: c["cluster"])
+    if any(tuple(c["shape"]) != tuple(model.mean.shape[1:]) for c in parts):
+        return None
+    return (np.concatenate([c["mean"] for c in parts]), np.concatenate([c["cov"] for c in parts]),
+            np.concatenate([np.full(len(c["counts"]), c["cluster"], dtype=np.int64) for c in parts]),
+            np.concatenate([c["counts"] for c in parts]), np.concatenate([c["stops"] for c in parts]))
+
+
+def standing(d, speed: float) -> dict:
+    """The standing-vehicle parameters of the training tracks (their episodes gathered per
+    tracks partition, ordered as the single-process run orders the tracks)."""
+    train = d.rows[d.split == "train"]
+    qs = np.unique(train[:, 0])
+    pos = [np.flatnonzero(train[:, 0] == q) for q in qs]
+    res = d.map("standing episodes", [(pt.standing_part, (d.dir, int(q), train[p, 1], speed)) for q, p in zip(qs, pos)])
+    eps, at = [], []
+    for r, p in zip(res, pos):
+        if "error" in r:
+            raise UsageError(r["error"])
+        eps.append(r["episodes"])
+        at.append(p[r["episodes"]["track"]])
+    o = np.argsort(np.concatenate(at), kind="stable") if at else np.zeros(0, dtype=np.int64)
+    ep = {f: np.concatenate([e[f] for e in eps])[o] for f in ("duration", "departed", "distance")} if eps else \
+        {"duration": np.zeros(0), "departed": np.zeros(0, dtype=bool), "distance": np.zeros(0)}
+    return standing_from_episodes(ep, speed)
+
+
+def _spec(d, model, opts: dict):
+    """``(spec, components)`` of the predictor (see the module docstring) and its note."""
+    tau = resolve_horizons(model, opts.get("horizons"))
+    kw, comps = {}, None
+    if model.along == "arc":  # as session_options: the regimes and the standing parameters of the training tracks
+        comps = regimes(d, model)
+        sp = standing(d, float((model.arc.to_dict() if model.arc is not None else {}).get("speed", 1.0)))
+        kw.update(wait_rate=sp["wait_rate"], accel=sp["accel"])
+    kw["rule"] = d.p.rule
+    modes, every = int(opts["modes"]), float(opts["every"])
+    _, note = make_predictor(model, tau, modes=modes, capacity=1,
+                             options={**kw, **({"components": comps} if comps is not None else {})})
+    if note is not None:
+        comps = None
+    meta = {"along": model.along, "horizons_s": list(tau), "max_modes": modes, "every_s": every,
+            "status": list(STATUS_NAMES), "names": list(model.names),
+            "components": "regimes" if comps is not None else "clusters"}
+    spec = {"tau": list(tau), "modes": modes, "every": every, "options": kw, "meta": meta}
+    model_hash = d.sess.artifact_hashes("model")["model.npz"]
+    spec["key"] = digest(model_hash, json.dumps(spec, sort_keys=True), *(comps if comps is not None else ()))
+    return spec, comps, note
+
+
+def predict(d, opts: dict) -> None:
+    """The stage (``opts``: the run's predict options): parts, manifest record, counts."""
+    t0 = time.perf_counter()
+    key = predict_key(d, opts)
+    test_rows = d.rows[d.split == "test"]
+    if len(test_rows) == 0:
+        d.commit("predict", [], {"tracks": 0, "rows": 0, "skipped": "no test tracks"}, t0, key=key)
+        return
+    model = d.sess.model()
+    spec, comps, note = _spec(d, model, opts)
+    spec_art = pt.write_spec(d.sess.path, spec, comps)
+    hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
+    calls, keys, hits = [], [], {}
+    idxs = list(chain.batches(len(test_rows), d.chunk))
+    for b, idx in enumerate(idxs):
+        rows = test_rows[idx]
+        k = digest(spec["key"], rows, "\x1f".join(hashes[q] for q in sorted(set(rows[:, 0].tolist()))))
+        keys.append(k)
+        hits[b] = None if d.force else tasks.cached_record(d.sess, "predict", "predictions", b, k)
+        if hits[b] is None or "summary" not in hits[b]:
+            hits[b] = None
+            calls.append((b, (pt.predict_batch, (d.dir, b, rows, spec["key"], k))))
+    res = dict(zip([b for b, _ in calls], d.map("predict", [c for _, c in calls])))
+    parts, tot = [], {"reached": 0, "rows": 0, "observations": 0, "status": np.zeros(len(STATUS_NAMES), dtype=np.int64),
+                      "timing": {"classification": 0.0, "prediction": 0.0, "steps": 0}}
+    errors = [r["error"] for r in res.values() if "error" in r]
+    for b in range(len(idxs)):
+        r = hits[b] if hits[b] is not None else res[b]
+        if "error" in r:
+            continue
+        s = r["summary"]
+        parts.append({"index": b, "key": keys[b], "artifacts": r["artifacts"], "summary": s})
+        for f in ("reached", "rows", "observations"):
+            tot[f] += int(s[f])
+        tot["status"] += np.asarray(s["status"], dtype=np.int64)
+        for f in tot["timing"]:
+            tot["timing"][f] += s["timing"][f]
+    if errors:
+        raise UsageError(errors[0])
+    if not tot["reached"]:  # nothing is kept (as the single-process stage writes nothing)
+        for q in parts:
+            for a in q["artifacts"]:
+                (d.sess.path / a["path"]).unlink(missing_ok=True)
+        raise InputError(f"no track of the test tracks reaches the model region ({model.along} grid of the model); "
+                         "predict tracks of the same scene as the model (or run without predictions: --no-predictions)")
+    s = predict_summary(len(test_rows), tot["reached"], tot["rows"], tot["observations"], spec["tau"], spec["modes"],
+                        spec["every"], tot["status"], tot["timing"], spec["meta"]["components"], note)
+    counts = {**predict_counts(s), "partitions": len(idxs), "partitions_reused": len(idxs) - len(calls)}
+    if note:
+        d.con.warn(f"predict: {note}")
+    arts = [spec_art] + [a for q in parts for a in q["artifacts"]]
+    d.commit("predict", arts, counts, t0, {"partitions": parts}, key=key)

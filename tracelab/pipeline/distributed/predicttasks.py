@@ -1,0 +1,147 @@
+"""The worker tasks of a distributed run's ``predict`` stage (:mod:`.predicting` is the
+client's side): what the predictor needs of the training data, reduced exactly, and the
+test tracks' predictions, one task and one ``predictions/part-BBBBB.parquet`` per batch.
+
+* :func:`regime_group`: the regime components (:func:`tracelab.method.predict.gaussian.regime_components`)
+  of a few clusters, from their training trajectories only (read from the trajectory parts,
+  in the single-process order): a cluster's components depend on its own trajectories alone,
+  so computed cluster by cluster they are the single-process values bit for bit.
+* :func:`standing_part`: the standing episodes of one tracks partition's training tracks
+  (:func:`tracelab.method.predict.calibrate.standing_episodes`), reduced by the client in the
+  single-process track order.
+* :func:`predict_batch`: the test tracks of one batch replayed through the predictor
+  (:func:`tracelab.pipeline.predictions.replay_batch`, the loop of the single-process stage).
+  The model and the predictor's options (the spec file the client writes once,
+  ``partitions/predictor.npz``) are loaded once per worker process and kept
+  (:data:`SPECS`); a task builds only the predictor's per-track state (about 0.1 s) and
+  returns small counts, never rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from tracelab.method.model import load_model
+from tracelab.method.predict.calibrate import standing_episodes
+from tracelab.method.predict.gaussian import regime_components
+from tracelab.pipeline.distributed.tasks import gather_tracks, part_name, user_errors, write_done
+from tracelab.pipeline.predictions import make_predictor, replay_batch
+from tracelab.session.files import atomic_write_bytes
+from tracelab.session.tables import TableWriter, predictions_schema, read_table, table_meta, tracks_from_table
+
+__all__ = ["SPEC_NAME", "SPECS", "write_spec", "regime_group", "standing_part", "predict_batch"]
+
+#: the predictor's spec in the session (model hash, horizons, options, regime components)
+SPEC_NAME = "partitions/predictor.npz"
+#: on a worker process: spec key -> (model, horizons, modes, every, predictor options, table meta);
+#: the last few specs only
+SPECS: dict = {}
+KEEP_SPECS = 2
+_COMPONENTS = ("mean", "cov", "cluster", "counts", "stops")
+
+
+def write_spec(sess_dir: Path, spec: dict, components) -> dict:
+    """Write the spec file (``spec``, JSON-able, with its ``key``; the regime components or
+    None) into the session; returns its artifact record."""
+    arrays = {"spec": np.frombuffer(json.dumps(spec, sort_keys=True).encode(), dtype=np.uint8)}
+    if components is not None:
+        arrays.update({f"comp_{n}": np.asarray(a) for n, a in zip(_COMPONENTS, components)})
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    (sess_dir / SPEC_NAME).parent.mkdir(parents=True, exist_ok=True)
+    art = atomic_write_bytes(sess_dir / SPEC_NAME, buf.getvalue(), "predictor-spec/1")
+    return dataclasses.replace(art, name=SPEC_NAME).to_dict()
+
+
+def _spec(sess_dir: Path, key: str):
+    if key in SPECS:
+        return SPECS[key]
+    with np.load(sess_dir / SPEC_NAME) as z:
+        spec = json.loads(bytes(z["spec"]).decode())
+        comps = tuple(np.array(z[f"comp_{n}"]) for n in _COMPONENTS) if "comp_mean" in z.files else None
+    if spec["key"] != key:
+        raise RuntimeError(f"{SPEC_NAME} is not the spec of this run (another run wrote it)")
+    kw = dict(spec["options"])
+    if comps is not None:
+        kw["components"] = comps
+    model = load_model(sess_dir / "model.npz")
+    while len(SPECS) >= KEEP_SPECS:
+        SPECS.pop(next(iter(SPECS)))
+    SPECS[key] = (model, tuple(spec["tau"]), int(spec["modes"]), float(spec["every"]), kw, spec["meta"])
+    return SPECS[key]
+
+
+def _train_values(sess_dir: Path, b: int) -> np.ndarray:
+    """(B, D, N) grid values of the training trajectories of trajectory part ``b`` (as
+    :func:`tracelab.session.tables.trajectories_from_table` builds them), reading only their columns."""
+    path = sess_dir / part_name("trajectories", b)
+    _, meta = table_meta(path)
+    dims, N = list(meta["dims"]), int(meta["n"])
+    tbl = pq.read_table(path, columns=dims + ["split"])
+    B = tbl.num_rows // N
+    train = np.asarray(tbl.column("split").to_numpy(zero_copy_only=False), dtype=object)[np.arange(B) * N] == "train"
+    vals = np.stack([np.asarray(tbl.column(d).to_numpy(zero_copy_only=False), dtype=np.float64).reshape(B, N)
+                     for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
+    return vals[train]
+
+
+def regime_group(sess_dir, clusters: list[int], pieces: list, mean: np.ndarray, cov: np.ndarray, ti: int) -> dict:
+    """The regime components of ``clusters`` (``mean``, ``cov``: the model's, theirs only):
+    ``pieces`` [(batch, local training indices, their clusters)] the members, in order."""
+    def go():
+        sd = Path(sess_dir)
+        members: dict[int, list] = {c: [] for c in clusters}
+        for b, loc, lab in pieces:
+            vals = _train_values(sd, b)[loc]
+            for c in clusters:
+                if np.any(lab == c):
+                    members[c].append(vals[lab == c])
+            del vals
+        out = []
+        for j, c in enumerate(clusters):
+            v = np.concatenate(members.pop(c))
+            m, cv, _, n, st = regime_components(mean[j:j + 1], cov[j:j + 1], v, np.zeros(v.shape[0], dtype=np.int64), ti=ti)
+            out.append({"cluster": c, "mean": m, "cov": cv, "counts": n, "stops": st, "shape": list(v.shape[1:])})
+        return {"components": out}
+    return user_errors(go)
+
+
+def standing_part(sess_dir, q: int, loc: np.ndarray, speed: float) -> dict:
+    """The standing episodes of the tracks at local indices ``loc`` of tracks partition ``q``
+    (``track``: the position in ``loc``)."""
+    def go():
+        path = Path(sess_dir) / part_name("tracks", q)
+        tbl, _ = read_table(str(path), "tracks")
+        tracks, _ = tracks_from_table(tbl)
+        del tbl
+        return {"episodes": standing_episodes(tracks.subset(np.asarray(loc, dtype=np.int64)), speed)}
+    return user_errors(go)
+
+
+def predict_batch(sess_dir, b: int, rows: np.ndarray, spec_key: str, key: str = "") -> dict:
+    """Replay the test tracks at ``rows`` (batch ``b`` of the test order) through the
+    predictor of the spec ``spec_key`` into ``predictions/part-B``; return its record and
+    counts (``summary``: tracks, tracks reaching the model region, rows, observations, rows
+    by status, the predictor's timings)."""
+    def go():
+        sd = Path(sess_dir)
+        model, tau, modes, every, kw, meta = _spec(sd, spec_key)
+        tracks, _ = gather_tracks(sd, rows, sorted(set(rows[:, 0].tolist())))
+        P, _ = make_predictor(model, tau, modes=modes, capacity=max(len(tracks), 1), options=kw)
+        name = part_name("predictions", b)
+        (sd / "predictions").mkdir(parents=True, exist_ok=True)
+        with TableWriter(sd / name, "predictions", predictions_schema(), meta) as w:
+            r = replay_batch(P, tracks, list(model.names), every, w.write)
+        arts = [dataclasses.replace(w.artifact, name=name).to_dict()]
+        summary = {"tracks": len(tracks), "reached": int(r["reached"].sum()), "rows": int(r["rows"]),
+                   "observations": int(r["observations"]), "status": r["status"].tolist(),
+                   "timing": {k: float(v) for k, v in P.timing.items()}}
+        write_done(sd, "predictions", b, key, arts, summary)
+        return {"artifacts": arts, "summary": summary}
+    return user_errors(go)
