@@ -30,8 +30,8 @@ stages invalidated, so that the partitions of ingest, preprocessing and reconstr
 reused (the client still gathers every partition's summary, as in a cold run) and
 clustering, the model, classification and evaluation are recomputed: the client's work
 without the workers' hours. ``--only-client``: only those runs (no single-process, no
-reruns). ``--no-predictions``: every run without the ``predict`` stage (which runs in the
-client process, on every test track, even in a distributed run).
+reruns). ``--no-predictions``: every run without the ``predict`` stage (in a distributed run
+a Dask stage too, one task per batch of test tracks).
 """
 
 from __future__ import annotations

@@ -155,8 +155,9 @@ def bracket_part(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndar
     """A part's ``(count of values <= lo per column, [values in (lo, hi] of each column])``."""
     below = np.sum(x <= lo, axis=0)
     inside = (x > lo) & (x <= hi)
-    flat = x.reshape(x.shape[0], -1)
-    ins = inside.reshape(x.shape[0], -1)
+    cols = int(np.prod(x.shape[1:]))  # (not -1: a batch of test tracks only has no rows)
+    flat = x.reshape(x.shape[0], cols)
+    ins = inside.reshape(x.shape[0], cols)
     return below, [flat[ins[:, c], c] for c in range(flat.shape[1])]
 
 

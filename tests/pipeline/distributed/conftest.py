@@ -77,3 +77,24 @@ def same_artifacts(single, dist):
         assert a.num_rows == b.num_rows > 0
         assert tables_equal(a.select(b.column_names), b), name
     assert tables_equal(pq.read_table(single / "final.parquet"), pq.read_table(dist / "final.parquet"))
+    same_predictions(single, dist)
+
+
+#: the order in which the predictions of two runs are compared
+PREDICTION_KEYS = ("source", "track_id", "t", "horizon_s", "mode")
+
+
+def same_predictions(single, dist):
+    """The single-process ``predictions.parquet`` and the distributed ``predictions/`` parts:
+    the same rows (sorted by source, track_id, t, horizon_s, mode) and the same metadata."""
+    order = [(k, "ascending") for k in PREDICTION_KEYS]
+    a = pq.read_table(single / "predictions.parquet")
+    parts = sorted((dist / "predictions").glob("part-*.parquet"))
+    assert parts and not (dist / "predictions.parquet").exists()
+    b = pads.dataset(dist / "predictions", format="parquet").to_table()
+    assert a.num_rows == b.num_rows > 0
+    assert tables_equal(a.sort_by(order), b.sort_by(order)), "predictions"
+    meta = pq.read_schema(single / "predictions.parquet").metadata
+    for q in parts:
+        m = pq.read_schema(q).metadata
+        assert m[b"tracelab.meta"] == meta[b"tracelab.meta"] and m[b"tracelab.schema"] == meta[b"tracelab.schema"]

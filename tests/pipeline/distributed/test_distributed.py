@@ -17,7 +17,7 @@ import pytest
 import tracelab.api as api
 import tracelab.pipeline as pipeline
 from tests.conftest import ROOT, tracelab_cli
-from tests.pipeline.distributed.conftest import same_artifacts, tables_equal, write_logs
+from tests.pipeline.distributed.conftest import same_artifacts, same_predictions, tables_equal, write_logs
 from tracelab.method import modelstats
 from tracelab.pipeline.distributed.tasks import KILL_ONCE_ENV
 from tracelab.pipeline.run import Quiet
@@ -60,13 +60,15 @@ def test_partitioned_tables_are_one_dataset(runs):
     assert duckdb.sql(f"select count(*) from read_parquet('{d}/*.parquet')").fetchall()[0][0] == n
     det = pads.dataset(root / "dist" / "detections", format="parquet").count_rows()
     assert det == pq.read_table(root / "single" / "detections.parquet").num_rows
+    pred = pd.read_parquet(root / "dist" / "predictions")
+    assert len(pred) == pq.read_table(root / "single" / "predictions.parquet").num_rows > 0
 
 
 def test_manifest_lists_every_partition_with_its_hash(runs):
     root, _, dist = runs
     man = dist.session.manifest
     listed = {a["path"]: a["blake2b"] for r in man["stages"].values() for a in r.get("artifacts", [])}
-    for folder in ("detections", "tracks", "trajectories", "classifications"):
+    for folder in ("detections", "tracks", "trajectories", "classifications", "predictions"):
         files = sorted((root / "dist" / folder).glob("part-*"))
         assert files
         for f in files:
@@ -75,6 +77,8 @@ def test_manifest_lists_every_partition_with_its_hash(runs):
             assert read_verified(f, listed[rel]) is not None
     parts = man["stages"]["preprocess"]["partitions"]
     assert [q["index"] for q in parts] == [0, 1, 2, 3] and all(q["key"] for q in parts)
+    pred = man["stages"]["predict"]["partitions"]
+    assert pred and [q["index"] for q in pred] == list(range(len(pred))) and all(q["key"] and q["summary"] for q in pred)
 
 
 def test_changing_one_input_recomputes_only_its_partition(tmp_path, dask_client):
@@ -211,3 +215,35 @@ def test_rrd_of_a_distributed_run_equals_the_single_process_one(runs, logs4, das
     assert shutil.which("rerun"), "the rerun CLI (installed with rerun-sdk) is not on PATH"
     r = subprocess.run(["rerun", "rrd", "compare", str(one_rrd), str(dist_rrd)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def _without_partitions(counts: dict) -> dict:
+    return {k: v for k, v in counts.items() if k not in ("partitions", "partitions_reused", "ms_per_step")}
+
+
+def test_predictions_per_test_batch_and_only_the_changed_batches_recomputed(tmp_path, dask_client, monkeypatch):
+    """The predict stage on the workers: one part per batch of test tracks, the rows and counts
+    of the single-process run; a test log replaced: only the batches of its tracks predicted
+    again (the model is the same)."""
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 10)
+    train = write_logs(tmp_path / "train", 2, 40)
+    test = write_logs(tmp_path / "test", 3, 16, seed0=20)
+    dist = pipeline.run(train, test, session=tmp_path / "s", client=dask_client)
+    single = pipeline.run(train, test, session=tmp_path / "single")
+    same_predictions(tmp_path / "single", tmp_path / "s")
+    c = dist.summary["stages"]["predict"]["counts"]
+    assert c["partitions"] == len(list((tmp_path / "s" / "predictions").glob("part-*.parquet"))) >= 4
+    assert c["partitions_reused"] == 0 and c["components"] == "regimes"
+    assert _without_partitions(c) == _without_partitions(single.summary["stages"]["predict"]["counts"])
+    # the last test log replaced: the batches of the tracks before it are reused
+    final = pq.read_table(tmp_path / "s" / "final.parquet")
+    before = sum(1 for src in final.column("source").to_pylist() if not src.startswith(test[-1].name))
+    write_logs(tmp_path / "other", 1, 16, seed0=40)[0].replace(test[-1])
+    again = pipeline.run(train, test, session=tmp_path / "s", client=dask_client)
+    c2 = again.summary["stages"]["predict"]["counts"]
+    assert c2["partitions_reused"] == before // 10 > 0 and c2["partitions"] > c2["partitions_reused"]
+    pipeline.run(train, test, session=tmp_path / "single")
+    same_predictions(tmp_path / "single", tmp_path / "s")
+    # predictions off: the parts leave the session
+    pipeline.run(train, test, session=tmp_path / "s", client=dask_client, predictions=False)
+    assert not list((tmp_path / "s" / "predictions").glob("part-*.parquet"))

@@ -49,7 +49,7 @@ _COMPONENTS = ("mean", "cov", "cluster", "counts", "stops")
 def write_spec(sess_dir: Path, spec: dict, components) -> dict:
     """Write the spec file (``spec``, JSON-able, with its ``key``; the regime components or
     None) into the session; returns its artifact record."""
-    arrays = {"spec": np.frombuffer(json.dumps(spec, sort_keys=True).encode(), dtype=np.uint8)}
+    arrays = {"spec": np.frombuffer(json.dumps(spec).encode(), dtype=np.uint8)}  # (the meta in its order)
     if components is not None:
         arrays.update({f"comp_{n}": np.asarray(a) for n, a in zip(_COMPONENTS, components)})
     buf = io.BytesIO()
