@@ -115,8 +115,10 @@ def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT)
         env["TRACELAB_THREADS"] = str(threads)
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
+    # cwd: ``python -m`` puts the working directory first on sys.path, so run from ``code``
+    # (from another tree's directory, that tree's tracelab would run instead of ``code``'s)
     proc = subprocess.Popen([sys.executable, "-m", "tracelab", "run", *map(str, args), "--json", "-q"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=str(code))
     peaks: dict[int, int] = {}
     names: dict[int, str] = {}
     done = threading.Event()
