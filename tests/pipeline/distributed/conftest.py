@@ -7,7 +7,9 @@ import numpy as np
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import pytest
+from threadpoolctl import threadpool_limits
 
+import tracelab.pipeline as pipeline
 from tracelab.ingest.tableio import labels_path_for, write_labels
 from tracelab.pipeline.distributed.engine import local_cluster
 from tracelab.synth.logwriters import write_mcap
@@ -26,6 +28,15 @@ def write_logs(folder, n_files: int, tracks: int, seed0: int = 0, **mcap_options
         write_labels(labels_path_for(p), sim.labels)
         paths.append(p)
     return paths
+
+
+def single_run(*args, **kwargs):
+    """``pipeline.run`` in this process with BLAS on one thread, as every worker of the
+    LocalCluster runs (``OMP_NUM_THREADS=1``): the predictor's small matrix products round
+    differently on two BLAS threads (the single-process predictions themselves then differ
+    in the 13th digit between ``OMP_NUM_THREADS=1`` and 2), the other artifacts do not."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        return pipeline.run(*args, **kwargs)
 
 
 @pytest.fixture(scope="session")

@@ -17,7 +17,7 @@ import pytest
 import tracelab.api as api
 import tracelab.pipeline as pipeline
 from tests.conftest import ROOT, tracelab_cli
-from tests.pipeline.distributed.conftest import same_artifacts, same_predictions, tables_equal, write_logs
+from tests.pipeline.distributed.conftest import same_artifacts, same_predictions, single_run, tables_equal, write_logs
 from tracelab.method import modelstats
 from tracelab.pipeline.distributed.tasks import KILL_ONCE_ENV
 from tracelab.pipeline.run import Quiet
@@ -32,7 +32,7 @@ def runs(logs4, dask_client, tmp_path_factory, request):
     mp.setitem(pipeline.RUN_DEFAULTS, "chunk", CHUNK)
     mp.setattr(modelstats, "BLOCK", 64)  # the model's moments in 5 blocks of training tracks
     root = tmp_path_factory.mktemp("runs")
-    single = pipeline.run(logs4, session=root / "single")
+    single = single_run(logs4, session=root / "single")
     dist = pipeline.run(logs4, session=root / "dist", client=dask_client)
     request.addfinalizer(mp.undo)
     return root, single, dist
@@ -91,7 +91,7 @@ def test_changing_one_input_recomputes_only_its_partition(tmp_path, dask_client)
     third = pipeline.run(logs, session=tmp_path / "s", client=dask_client)
     assert third.summary["stages"]["preprocess"]["counts"]["partitions_reused"] == 2
     assert not third.summary["stages"]["model"]["cached"]
-    single = pipeline.run(logs, session=tmp_path / "single")
+    single = single_run(logs, session=tmp_path / "single")
     same_artifacts(tmp_path / "single", tmp_path / "s")
     assert third.report["accuracy"] == single.report["accuracy"]
 
@@ -193,7 +193,7 @@ def test_a_killed_client_resumes_from_the_finished_partitions(tmp_path, logs4):
 def test_time_alignment_artifacts_equal_single_process(tmp_path, dask_client, monkeypatch):
     logs = write_logs(tmp_path / "logs", 2, 40)
     monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 30)
-    pipeline.run(logs, session=tmp_path / "single", along="time")
+    single_run(logs, session=tmp_path / "single", along="time")
     pipeline.run(logs, session=tmp_path / "dist", along="time", client=dask_client)
     same_artifacts(tmp_path / "single", tmp_path / "dist")
 
@@ -229,7 +229,7 @@ def test_predictions_per_test_batch_and_only_the_changed_batches_recomputed(tmp_
     train = write_logs(tmp_path / "train", 2, 40)
     test = write_logs(tmp_path / "test", 3, 16, seed0=20)
     dist = pipeline.run(train, test, session=tmp_path / "s", client=dask_client)
-    single = pipeline.run(train, test, session=tmp_path / "single")
+    single = single_run(train, test, session=tmp_path / "single")
     same_predictions(tmp_path / "single", tmp_path / "s")
     c = dist.summary["stages"]["predict"]["counts"]
     assert c["partitions"] == len(list((tmp_path / "s" / "predictions").glob("part-*.parquet"))) >= 4
@@ -242,7 +242,7 @@ def test_predictions_per_test_batch_and_only_the_changed_batches_recomputed(tmp_
     again = pipeline.run(train, test, session=tmp_path / "s", client=dask_client)
     c2 = again.summary["stages"]["predict"]["counts"]
     assert c2["partitions_reused"] == before // 10 > 0 and c2["partitions"] > c2["partitions_reused"]
-    pipeline.run(train, test, session=tmp_path / "single")
+    single_run(train, test, session=tmp_path / "single")
     same_predictions(tmp_path / "single", tmp_path / "s")
     # predictions off: the parts leave the session
     pipeline.run(train, test, session=tmp_path / "s", client=dask_client, predictions=False)

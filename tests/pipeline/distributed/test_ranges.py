@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import tracelab.pipeline as pipeline
-from tests.pipeline.distributed.conftest import same_artifacts, write_logs
+from tests.pipeline.distributed.conftest import same_artifacts, single_run, write_logs
 from tracelab import ingest
 from tracelab.ingest.partition import RangeError, bag_ranges, mcap_ranges, owned, plan_ranges, write_window
 from tracelab.method import modelstats
@@ -98,7 +98,7 @@ def test_run_on_time_ranges_equals_single_process(big_logs, dask_client, tmp_pat
     monkeypatch.setattr(modelstats, "BLOCK", 64)
     monkeypatch.setitem(driver.PARTITIONING, "max_bytes", RANGE_BYTES)
     monkeypatch.setitem(driver.PARTITIONING, "margin_s", 10.0)
-    single = pipeline.run(big_logs, session=tmp_path / "single")
+    single = single_run(big_logs, session=tmp_path / "single")
     dist = pipeline.run(big_logs, session=tmp_path / "dist", client=dask_client)
     parts = dist.session.manifest["stages"]["preprocess"]["partitions"]
     n_ranges = [len(mcap_ranges(p, RANGE_BYTES, 10.0)) for p in big_logs]

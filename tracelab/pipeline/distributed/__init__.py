@@ -8,4 +8,6 @@ distributed, partition by partition, with the same artifacts as the single-proce
   inputs from and writing its part files into the session, returning small summaries.
 * :mod:`.driver`: the client's side: partitions, per-partition cache keys, the exact
   gathers (gate sample, clustering features, model moments), the manifest records.
+* :mod:`.predicting` / :mod:`.predicttasks`: the ``predict`` stage, the client's and the
+  workers' sides (one task and one predictions part per batch of test tracks).
 """
