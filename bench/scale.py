@@ -129,7 +129,9 @@ def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT)
                 h = _hwm(pid)
                 if h is not None:
                     peaks[pid] = max(peaks.get(pid, 0), h)
-                    names.setdefault(pid, _cmdline(pid))
+                    # read again each time: a process just forked shows its parent's command line
+                    # until it execs (a worker then counted as "other")
+                    names[pid] = _cmdline(pid) or names.get(pid, "")
             done.wait(0.2)
 
     th = threading.Thread(target=sample, daemon=True)

@@ -75,6 +75,7 @@ def regimes(d, model):
         if "error" in r:
             raise UsageError(r["error"])
         parts.extend(r["components"])
+        d.task_cpu += r["cpu_s"]
     parts.sort(key=lambda c: c["cluster"])
     if any(tuple(c["shape"]) != tuple(model.mean.shape[1:]) for c in parts):
         return None
@@ -96,6 +97,7 @@ def standing(d, speed: float) -> dict:
             raise UsageError(r["error"])
         eps.append(r["episodes"])
         at.append(p[r["episodes"]["track"]])
+        d.task_cpu += r["cpu_s"]
     o = np.argsort(np.concatenate(at), kind="stable") if at else np.zeros(0, dtype=np.int64)
     ep = {f: np.concatenate([e[f] for e in eps])[o] for f in ("duration", "departed", "distance")} if eps else \
         {"duration": np.zeros(0), "departed": np.zeros(0, dtype=bool), "distance": np.zeros(0)}
@@ -127,7 +129,8 @@ def _spec(d, model, opts: dict):
 
 def predict(d, opts: dict) -> None:
     """The stage (``opts``: the run's predict options): parts, manifest record, counts."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
+    d.task_cpu = 0.0  # the CPU seconds of the stage's tasks (in the workers)
     key = predict_key(d, opts)
     test_rows = d.rows[d.split == "test"]
     if len(test_rows) == 0:
@@ -162,6 +165,7 @@ def predict(d, opts: dict) -> None:
         tot["status"] += np.asarray(s["status"], dtype=np.int64)
         for f in tot["timing"]:
             tot["timing"][f] += s["timing"][f]
+        d.task_cpu += float(s.get("cpu_s", 0.0)) if hits[b] is None else 0.0
     if errors:
         raise UsageError(errors[0])
     if not tot["reached"]:  # nothing is kept (as the single-process stage writes nothing)
@@ -176,4 +180,6 @@ def predict(d, opts: dict) -> None:
     if note:
         d.con.warn(f"predict: {note}")
     arts = [spec_art] + [a for q in parts for a in q["artifacts"]]
-    d.commit("predict", arts, counts, t0, {"partitions": parts}, key=key)
+    # CPU seconds: the client's and its tasks' (a single-process stage records its process's)
+    d.commit("predict", arts, counts, t0, {"partitions": parts, "cpu_seconds": round(time.process_time() - c0 + d.task_cpu, 6),
+                                           "task_cpu_seconds": round(d.task_cpu, 6)}, key=key)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -95,6 +96,7 @@ def regime_group(sess_dir, clusters: list[int], pieces: list, mean: np.ndarray, 
     """The regime components of ``clusters`` (``mean``, ``cov``: the model's, theirs only):
     ``pieces`` [(batch, local training indices, their clusters)] the members, in order."""
     def go():
+        c0 = time.process_time()
         sd = Path(sess_dir)
         members: dict[int, list] = {c: [] for c in clusters}
         for b, loc, lab in pieces:
@@ -108,7 +110,7 @@ def regime_group(sess_dir, clusters: list[int], pieces: list, mean: np.ndarray, 
             v = np.concatenate(members.pop(c))
             m, cv, _, n, st = regime_components(mean[j:j + 1], cov[j:j + 1], v, np.zeros(v.shape[0], dtype=np.int64), ti=ti)
             out.append({"cluster": c, "mean": m, "cov": cv, "counts": n, "stops": st, "shape": list(v.shape[1:])})
-        return {"components": out}
+        return {"components": out, "cpu_s": time.process_time() - c0}
     return user_errors(go)
 
 
@@ -116,11 +118,13 @@ def standing_part(sess_dir, q: int, loc: np.ndarray, speed: float) -> dict:
     """The standing episodes of the tracks at local indices ``loc`` of tracks partition ``q``
     (``track``: the position in ``loc``)."""
     def go():
+        c0 = time.process_time()
         path = Path(sess_dir) / part_name("tracks", q)
         tbl, _ = read_table(str(path), "tracks")
         tracks, _ = tracks_from_table(tbl)
         del tbl
-        return {"episodes": standing_episodes(tracks.subset(np.asarray(loc, dtype=np.int64)), speed)}
+        ep = standing_episodes(tracks.subset(np.asarray(loc, dtype=np.int64)), speed)
+        return {"episodes": ep, "cpu_s": time.process_time() - c0}
     return user_errors(go)
 
 
@@ -128,8 +132,9 @@ def predict_batch(sess_dir, b: int, rows: np.ndarray, spec_key: str, key: str = 
     """Replay the test tracks at ``rows`` (batch ``b`` of the test order) through the
     predictor of the spec ``spec_key`` into ``predictions/part-B``; return its record and
     counts (``summary``: tracks, tracks reaching the model region, rows, observations, rows
-    by status, the predictor's timings)."""
+    by status, the predictor's timings, the task's CPU seconds ``cpu_s``)."""
     def go():
+        c0 = time.process_time()
         sd = Path(sess_dir)
         model, tau, modes, every, kw, meta = _spec(sd, spec_key)
         tracks, _ = gather_tracks(sd, rows, sorted(set(rows[:, 0].tolist())))
@@ -141,7 +146,7 @@ def predict_batch(sess_dir, b: int, rows: np.ndarray, spec_key: str, key: str = 
         arts = [dataclasses.replace(w.artifact, name=name).to_dict()]
         summary = {"tracks": len(tracks), "reached": int(r["reached"].sum()), "rows": int(r["rows"]),
                    "observations": int(r["observations"]), "status": r["status"].tolist(),
-                   "timing": {k: float(v) for k, v in P.timing.items()}}
+                   "timing": {k: float(v) for k, v in P.timing.items()}, "cpu_s": time.process_time() - c0}
         write_done(sd, "predictions", b, key, arts, summary)
         return {"artifacts": arts, "summary": summary}
     return user_errors(go)
