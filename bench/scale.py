@@ -30,8 +30,8 @@ stages invalidated, so that the partitions of ingest, preprocessing and reconstr
 reused (the client still gathers every partition's summary, as in a cold run) and
 clustering, the model, classification and evaluation are recomputed: the client's work
 without the workers' hours. ``--only-client``: only those runs (no single-process, no
-reruns). ``--no-predictions``: every run without the ``predict`` stage (which runs in the
-client process, on every test track, even in a distributed run).
+reruns). ``--no-predictions``: every run without the ``predict`` stage (in a distributed run
+a Dask stage too, one task per batch of test tracks).
 """
 
 from __future__ import annotations
@@ -115,8 +115,10 @@ def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT)
         env["TRACELAB_THREADS"] = str(threads)
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
+    # cwd: ``python -m`` puts the working directory first on sys.path, so run from ``code``
+    # (from another tree's directory, that tree's tracelab would run instead of ``code``'s)
     proc = subprocess.Popen([sys.executable, "-m", "tracelab", "run", *map(str, args), "--json", "-q"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=str(code))
     peaks: dict[int, int] = {}
     names: dict[int, str] = {}
     done = threading.Event()
@@ -127,7 +129,9 @@ def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT)
                 h = _hwm(pid)
                 if h is not None:
                     peaks[pid] = max(peaks.get(pid, 0), h)
-                    names.setdefault(pid, _cmdline(pid))
+                    # read again each time: a process just forked shows its parent's command line
+                    # until it execs (a worker then counted as "other")
+                    names[pid] = _cmdline(pid) or names.get(pid, "")
             done.wait(0.2)
 
     th = threading.Thread(target=sample, daemon=True)

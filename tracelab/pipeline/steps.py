@@ -23,7 +23,7 @@ from tracelab.method.predict import STATUS_NAMES
 from tracelab.pipeline import chain, uncertainty
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
-from tracelab.pipeline.predictions import predict_into, resolve_horizons, session_options
+from tracelab.pipeline.predictions import predict_counts, predict_into, resolve_horizons, session_options
 from tracelab.pipeline.report import cluster_map, evaluate_session
 from tracelab.session.files import atomic_write_bytes, atomic_write_json
 from tracelab.session.tables import (
@@ -304,8 +304,7 @@ def predict(ctx):
             ctx.con.warn(f"predict: {w}")
     meta = {"along": model.along, "horizons_s": list(tau), "max_modes": int(opts["modes"]), "every_s": float(opts["every"]),
             "status": list(STATUS_NAMES), "names": list(model.names),
-            "calibration": None if cal is None else {k: cal[k] for k in ("fitted", "temperature", "prior_power", "cov_scale",
-                                                                          "horizons_s")}}
+            "calibration": uncertainty.meta_of(cal)}
     if len(tracks) == 0:
         return [], {"tracks": 0, "rows": 0, "skipped": "no test tracks"}, None
     try:
@@ -316,14 +315,10 @@ def predict(ctx):
     except InputError as e:
         raise InputError(f"{e} (or run without predictions: --no-predictions)") from None
     arts.insert(0, art)  # the predictions first, then their calibration
-    counts = {"tracks": s["tracks"], "rows": s["rows"], "observations": s["observations"],
-              "tracks_in_model_region": s["tracks_in_model_region"], "horizons_s": s["horizons_s"],
-              "components": s["components"], "status_rows": s["status_rows"], "ms_per_step": s["timing_ms_per_step"]}
+    counts = predict_counts(s)
     if cal is not None:
-        counts["calibration"] = {k: cal.get(k) for k in ("fitted", "temperature", "cov_scale", "coverage", "saturated",
-                                                         "held_out_tracks")}
+        counts["calibration"] = uncertainty.brief(cal)
     if s["note"]:
-        counts["note"] = s["note"]
         ctx.con.warn(f"predict: {s['note']}")
     return arts, counts, None
 

@@ -21,20 +21,43 @@ from tracelab.data.trajectories import Trajectories
 from tracelab.method.predict.heldout import LARGEST, crossfit
 from tracelab.pipeline.chain import build_model
 
-__all__ = ["NAME", "SCHEMA", "VERSION", "calibrate", "options_of", "session_calibration", "warnings_of"]
+__all__ = ["NAME", "POOL", "SCHEMA", "VERSION", "brief", "calibrate", "meta_of", "options_of", "pool_rows",
+           "session_calibration", "warnings_of"]
 
 NAME = "calibration.json"
+#: the calibration reads at most this many training trajectories (a seeded choice, the same
+#: in a single-process and a distributed run): its fold models are built from them
+POOL = 2000
 
 SCHEMA = "prediction-calibration"
 VERSION = 1
 
 
+def pool_rows(n: int, seed: int = 0) -> np.ndarray:
+    """The training trajectories (indices, in order) a calibration reads of ``n``: all of
+    them up to :data:`POOL`, else a seeded choice of :data:`POOL`."""
+    if n <= POOL:
+        return np.arange(n, dtype=np.int64)
+    return np.sort(np.random.default_rng(seed).choice(n, POOL, replace=False)).astype(np.int64)
+
+
 def calibrate(model, tracks: Tracks, traj: Trajectories, traj_labels: np.ndarray, p: Params, kw: dict, tau, *,
-              seed: int = 0) -> dict:
+              seed: int = 0, pooled: bool = False) -> dict:
     """The ``calibration.json`` record of ``model`` (built from ``traj`` clustered as
     ``traj_labels`` and the training ``tracks``) for a predictor with keyword arguments
-    ``kw`` at horizons ``tau`` (module docstring)."""
+    ``kw`` at horizons ``tau`` (module docstring), from the trajectories of
+    :func:`pool_rows` (``pooled``: ``traj`` is that pool already) and their tracks, in the
+    trajectories' order."""
     traj_labels = np.asarray(traj_labels, dtype=np.int64)
+    if not pooled:
+        keep = pool_rows(len(traj), seed)
+        if keep.size < len(traj):
+            traj, traj_labels = traj.subset(keep), traj_labels[keep]
+    at = {(str(s), str(i)): j for j, (s, i) in enumerate(zip(tracks.source, tracks.track_id))}
+    mine = np.array([at.get((str(s), str(i)), -1) for s, i in zip(traj.source, traj.track_id)], dtype=np.int64)
+    if np.any(mine < 0):
+        traj, traj_labels, mine = traj.subset(np.flatnonzero(mine >= 0)), traj_labels[mine >= 0], mine[mine >= 0]
+    tracks = tracks.subset(mine)  # the pool's tracks, in its order
     key = {(str(s), str(i)): j for j, (s, i) in enumerate(zip(traj.source, traj.track_id))}
     row = np.array([key.get((str(s), str(i)), -1) for s, i in zip(tracks.source, tracks.track_id)], dtype=np.int64)
     labels = np.where(row >= 0, traj_labels[np.maximum(row, 0)], -1)
@@ -59,8 +82,17 @@ def calibrate(model, tracks: Tracks, traj: Trajectories, traj_labels: np.ndarray
 
     res = crossfit(model, tracks, labels, kw, tau, refit, seed=seed)
     return {"schema": SCHEMA, "version": VERSION, "method": "cross-fitted on held-out training tracks", **res,
-            "prior_power": res["temperature"],
-            "largest_factor": float(LARGEST)}
+            "prior_power": res["temperature"], "pool_tracks": int(len(traj)), "largest_factor": float(LARGEST)}
+
+
+def brief(cal: dict) -> dict:
+    """The calibration's figures in the ``predict`` stage's counts."""
+    return {k: cal.get(k) for k in ("fitted", "temperature", "cov_scale", "coverage", "saturated", "held_out_tracks")}
+
+
+def meta_of(cal: dict | None) -> dict | None:
+    """The calibration's part of the predictions' ``tracelab.meta``."""
+    return None if cal is None else {k: cal[k] for k in ("fitted", "temperature", "prior_power", "cov_scale", "horizons_s")}
 
 
 def session_calibration(sess, model, p: Params, kw: dict, tau, *, seed: int = 0) -> dict:

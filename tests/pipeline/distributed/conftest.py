@@ -7,7 +7,9 @@ import numpy as np
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import pytest
+from threadpoolctl import threadpool_limits
 
+import tracelab.pipeline as pipeline
 from tracelab.ingest.tableio import labels_path_for, write_labels
 from tracelab.pipeline.distributed.engine import local_cluster
 from tracelab.synth.logwriters import write_mcap
@@ -26,6 +28,15 @@ def write_logs(folder, n_files: int, tracks: int, seed0: int = 0, **mcap_options
         write_labels(labels_path_for(p), sim.labels)
         paths.append(p)
     return paths
+
+
+def single_run(*args, **kwargs):
+    """``pipeline.run`` in this process with BLAS on one thread, as every worker of the
+    LocalCluster runs (``OMP_NUM_THREADS=1``): the predictor's small matrix products round
+    differently on two BLAS threads (the single-process predictions themselves then differ
+    in the 13th digit between ``OMP_NUM_THREADS=1`` and 2), the other artifacts do not."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        return pipeline.run(*args, **kwargs)
 
 
 @pytest.fixture(scope="session")
@@ -77,3 +88,24 @@ def same_artifacts(single, dist):
         assert a.num_rows == b.num_rows > 0
         assert tables_equal(a.select(b.column_names), b), name
     assert tables_equal(pq.read_table(single / "final.parquet"), pq.read_table(dist / "final.parquet"))
+    same_predictions(single, dist)
+
+
+#: the order in which the predictions of two runs are compared
+PREDICTION_KEYS = ("source", "track_id", "t", "horizon_s", "mode")
+
+
+def same_predictions(single, dist):
+    """The single-process ``predictions.parquet`` and the distributed ``predictions/`` parts:
+    the same rows (sorted by source, track_id, t, horizon_s, mode) and the same metadata."""
+    order = [(k, "ascending") for k in PREDICTION_KEYS]
+    a = pq.read_table(single / "predictions.parquet")
+    parts = sorted((dist / "predictions").glob("part-*.parquet"))
+    assert parts and not (dist / "predictions.parquet").exists()
+    b = pads.dataset(dist / "predictions", format="parquet").to_table()
+    assert a.num_rows == b.num_rows > 0
+    assert tables_equal(a.sort_by(order), b.sort_by(order)), "predictions"
+    meta = pq.read_schema(single / "predictions.parquet").metadata
+    for q in parts:
+        m = pq.read_schema(q).metadata
+        assert m[b"tracelab.meta"] == meta[b"tracelab.meta"] and m[b"tracelab.schema"] == meta[b"tracelab.schema"]

@@ -204,7 +204,11 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
     capture = capture_rows(tracks, win)
     tracks, capture = _through_last(tracks, win.track, capture)  # nothing after a track's last window end is needed
     base = {k: v for k, v in kw.items() if k not in ("temperature", "cov_scale", "prior_power")}
-    P = Predictor(model, tau, capacity=max(1, len(tracks)), **base)
+    try:
+        P = Predictor(model, tau, capacity=max(1, len(tracks)), **base)
+    except np.linalg.LinAlgError:  # regime components that do not factorise: one per cluster (as make_predictor)
+        base.pop("regimes", None)
+        P = Predictor(model, tau, capacity=max(1, len(tracks)), **base)
     log_prior = P.log_prior.copy()
     t, x, y, mask = tracks.padded()
     where = np.full(mask.shape, -1, dtype=np.int64)  # window of each captured (track, frame)

@@ -89,7 +89,7 @@ class Predictor:
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
                  t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
                  method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None,
-                 path_standing: bool = True, cov_scale=1.0, prior_power: float = 1.0):
+                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
@@ -117,20 +117,21 @@ class Predictor:
         # observation variance per axis) is added to every predicted covariance
         s2 = np.asarray(model.hyper_sigma2, dtype=np.float64)
         self.noise = np.diag(np.where(np.isfinite(s2), s2, 0.0)) if detection_noise else np.zeros((2, 2))
-        # components: the clusters, or (``regimes`` = training (values, labels)) each cluster
-        # split into the tracks that stopped and the ones that did not
+        # components: the clusters, or (``regimes`` = training (values, labels); ``components``: their
+        # regime_components, computed elsewhere) each cluster split into stopped and not stopped
         mean, cov = model.mean, np.array(model.cov, dtype=np.float64)
         self.comp_cluster = np.arange(model.k, dtype=np.int64)
         counts = np.asarray(model.counts, dtype=np.float64)
         self.comp_stops = np.zeros(model.k, dtype=bool)
-        if regimes is not None:
+        split = regimes is not None or components is not None
+        if split:
             if self.ti is None or joint is not None:
                 raise UsageError("regimes need an arc-length model with independent dimensions")
-            mean, cov, self.comp_cluster, counts, self.comp_stops = regime_components(mean, cov, *regimes, ti=self.ti)
+            comps = components if components is not None else regime_components(mean, cov, *regimes, ti=self.ti)
+            mean, cov, self.comp_cluster, counts, self.comp_stops = (np.array(c) for c in comps)
         self.C = self.comp_cluster.size
-        self.like_pace = (regimes is not None) if like_pace is None else bool(like_pace)
-        # the mode weights: prior^prior_power x likelihood^temperature (both equal: the
-        # posterior tempered, its most probable movement unchanged; heldout.crossfit)
+        self.like_pace = split if like_pace is None else bool(like_pace)
+        # mode weights: prior^prior_power x likelihood^temperature (equal: the posterior tempered)
         self.log_prior = float(prior_power) * np.log(counts / np.sum(counts))
         if self.arc and model.arc is None:
             raise ModelError("the arc-length model has no fitted arc state (gate, grid spacing); "
@@ -205,10 +206,9 @@ class Predictor:
         return out
 
     def observe(self, idx, t, x, y) -> np.ndarray:
-        """Feed one observation of each track of ``idx`` (classifier step, conditioning on
-        the grid points it filled) without predicting; returns the classifier's decisions
-        (for :meth:`predict` of any of them, now: a replay that wants predictions at some
-        frames only)."""
+        """Feed one observation of each track of ``idx`` (classifier step, conditioning on the
+        grid points it filled) without predicting; returns the decisions (for :meth:`predict`
+        of any of them now: a replay wanting predictions at some frames only)."""
         idx = np.ascontiguousarray(idx, dtype=np.int64)
         t = np.ascontiguousarray(t, dtype=np.float64)
         t0 = self.clock()
