@@ -61,15 +61,17 @@ __all__ = ["Session", "run", "classify", "predict", "evaluate", "score_predictio
 
 def run(logs=(), test=(), *, session=None, params=None, holdout=None, force=False, rrd=None, ingest_options=None,
         console=None, workers=None, scheduler=None, client=None, predictions=True, predict_every=None, predict_horizons=None,
-        **overrides):
+        predict_calibration=True, **overrides):
     """``tracelab run``: see :func:`tracelab.pipeline.run.run`. Returns a
     :class:`~tracelab.pipeline.run.RunResult` (``.session``, ``.summary``, ``.report``).
     ``workers=N`` / ``scheduler="tcp://host:8786"`` / ``client=distributed.Client(...)``: on Dask.
     ``predictions=False``: no ``predictions.parquet`` (``--no-predictions``); ``predict_every``
-    / ``predict_horizons``: ``--predict-every`` / ``--predict-horizons``."""
+    / ``predict_horizons`` / ``predict_calibration``: ``--predict-every`` / ``--predict-horizons`` /
+    ``--no-calibration``."""
     return _run(logs, test, session=session, params=params, holdout=holdout, force=force, rrd=rrd,
                 ingest_options=ingest_options, console=console, workers=workers, scheduler=scheduler, client=client,
-                predictions=predictions, predict_every=predict_every, predict_horizons=predict_horizons, **overrides)
+                predictions=predictions, predict_every=predict_every, predict_horizons=predict_horizons,
+                predict_calibration=predict_calibration, **overrides)
 
 
 def classify(log, model, *, out=None, rule=None, ingest_options=None, console=None, workers=None, scheduler=None,

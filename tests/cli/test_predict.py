@@ -210,3 +210,17 @@ def test_predictions_of_a_session_are_calibrated_and_of_a_model_file_said_not(se
     r = tl("predict", d / "test.parquet", "--model", d / "S" / "model.npz", "--horizons", "0.5", "--out", d / "U", check=0)
     lines = [x for x in r.stderr.strip().splitlines() if "not calibrated" in x]
     assert len(lines) == 1 and "--model SESSION" in lines[0]
+
+
+def test_no_calibration_predicts_with_the_models_own_uncertainty(session):
+    d = session
+    r = tl("run", d / "train.parquet", "--session", d / "N", "--k", "3", "--along", "arc", "--no-calibration", "--json",
+           check=0)
+    s = json.loads(r.stdout)
+    assert s["stages"]["predict"]["counts"]["calibration"].startswith("off")
+    assert not (d / "N" / "calibration.json").exists()
+    meta = json.loads(pq.ParquetFile(d / "N" / "predictions.parquet").schema_arrow.metadata[b"tracelab.meta"])
+    assert meta["calibration"] is None
+    r = tl("run", d / "train.parquet", "--session", d / "N", "--no-predictions", "--no-calibration", check=2)
+    lines = [x for x in r.stderr.strip().splitlines() if x]
+    assert len(lines) == 1 and "--no-calibration need predictions" in lines[0]

@@ -105,6 +105,7 @@ def run(
     predictions: bool = True,
     predict_every: float | None = None,
     predict_horizons=None,
+    predict_calibration: bool = True,
     **overrides,
 ) -> RunResult:
     """Run the pipeline on ``logs`` (training; none: the bundled sample) and optionally
@@ -116,8 +117,9 @@ def run(
     artifacts (:mod:`tracelab.pipeline.distributed`). ``predictions`` (default True): also
     write the trajectory predictions of the test tracks (``predictions.parquet``), every
     ``predict_every`` seconds of each track (default 0: every frame the classifier saw) at
-    ``predict_horizons`` (default: 0.5 .. 3 s by 0.5 s, those within the model's span).
-    Returns a :class:`RunResult`."""
+    ``predict_horizons`` (default: 0.5 .. 3 s by 0.5 s, those within the model's span),
+    calibrated on held-out training tracks unless ``predict_calibration`` is False
+    (:mod:`tracelab.pipeline.uncertainty`). Returns a :class:`RunResult`."""
     con = console or Quiet()
     t_start = time.perf_counter()
     logs = [logs] if isinstance(logs, (str, os.PathLike)) else list(logs or [])
@@ -134,7 +136,7 @@ def run(
     ingest_options = dict(ingest_options or {})
     if pdict.get("nonfinite") == "drop":  # --nonfinite drop also lets the table importers drop such rows
         ingest_options.setdefault("nonfinite", "drop")
-    predict = _predict_options(predictions, predict_every, predict_horizons)
+    predict = _predict_options(predictions, predict_every, predict_horizons, predict_calibration)
     dist = {"workers": workers, "scheduler": scheduler, "client": client}
     sess = session if isinstance(session, Session) else Session(session or RUN_DEFAULTS["session"])
     sess.lock()
@@ -144,11 +146,11 @@ def run(
         sess.unlock()
 
 
-def _predict_options(on, every, horizons) -> dict | None:
+def _predict_options(on, every, horizons, calibrate: bool = True) -> dict | None:
     """The options of the ``predict`` stage (None: predictions off), checked."""
     if not on:
-        if every is not None or horizons is not None:
-            raise UsageError("--predict-every / --predict-horizons need predictions (drop --no-predictions)")
+        if every is not None or horizons is not None or not calibrate:
+            raise UsageError("--predict-every / --predict-horizons / --no-calibration need predictions (drop --no-predictions)")
         return None
     every = PREDICT_DEFAULTS["every"] if every is None else float(every)
     if not every >= 0 or every != every:
@@ -162,7 +164,10 @@ def _predict_options(on, every, horizons) -> dict | None:
         horizons = [float(h) for h in horizons]
         if not horizons or not all(h > 0 for h in horizons):  # past the model: checked when the model is there
             raise UsageError(f"--predict-horizons must be positive numbers of seconds (got {', '.join(f'{h:g}' for h in horizons) or 'none'})")
-    return {"every": every, "modes": PREDICT_DEFAULTS["modes"], "horizons": horizons}
+    opts = {"every": every, "modes": PREDICT_DEFAULTS["modes"], "horizons": horizons}
+    if not calibrate:  # (only then in the options: the default's cache key is unchanged)
+        opts["calibrate"] = False
+    return opts
 
 
 def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, ingest_options, dist=None,

@@ -302,6 +302,8 @@ def predict(ctx):
         kw.update(uncertainty.options_of(cal, tau))
         for w in uncertainty.warnings_of(cal):
             ctx.con.warn(f"predict: {w}")
+    else:
+        sess.file(uncertainty.NAME).unlink(missing_ok=True)  # an earlier run's: not this one's
     meta = {"along": model.along, "horizons_s": list(tau), "max_modes": int(opts["modes"]), "every_s": float(opts["every"]),
             "status": list(STATUS_NAMES), "names": list(model.names),
             "calibration": uncertainty.meta_of(cal)}
@@ -316,8 +318,7 @@ def predict(ctx):
         raise InputError(f"{e} (or run without predictions: --no-predictions)") from None
     arts.insert(0, art)  # the predictions first, then their calibration
     counts = predict_counts(s)
-    if cal is not None:
-        counts["calibration"] = uncertainty.brief(cal)
+    counts["calibration"] = uncertainty.brief(cal) if cal is not None else "off (--no-calibration)"
     if s["note"]:
         ctx.con.warn(f"predict: {s['note']}")
     return arts, counts, None

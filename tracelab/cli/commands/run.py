@@ -47,7 +47,7 @@ def handler(args, console) -> int:
     res = run(args.logs, args.test, session=args.session, holdout=args.holdout, force=args.force, rrd=args.rrd,
               ingest_options=opts, console=console, workers=getattr(args, "workers", None),
               scheduler=getattr(args, "scheduler", None), predictions=args.predictions, predict_every=args.predict_every,
-              predict_horizons=args.predict_horizons, **params_from_args(args))
+              predict_horizons=args.predict_horizons, predict_calibration=args.calibration, **params_from_args(args))
     s = res.summary
     if args.json:
         console.json(json_safe(s))

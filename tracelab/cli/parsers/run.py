@@ -33,6 +33,9 @@ def register(sub, common) -> argparse.ArgumentParser:
                    help="predict each test track at most every S seconds (default 0: every frame the classifier saw)")
     g.add_argument("--predict-horizons", default=None, metavar="S[,S...]",
                    help="horizons in seconds (default 0.5,1,...,3, those within the model's span)")
+    g.add_argument("--no-calibration", dest="calibration", action="store_false",
+                   help="do not calibrate the predicted uncertainty on held-out training tracks (calibration.json; "
+                        "faster, but the 95 %% regions are then the model's own, too narrow on new data)")
     add_ingest_options(p)
     add_engine_options(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")

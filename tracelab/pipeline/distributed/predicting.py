@@ -146,6 +146,7 @@ def _spec(d, model, opts: dict):
     if note is not None:
         comps = None
     cal = None
+    d.sess.file(uncertainty.NAME).unlink(missing_ok=True)  # an earlier run's (rewritten below when calibrating)
     if opts.get("calibrate", True):
         cal = calibration(d, model, {**kw, **({"components": comps} if comps is not None else {})}, tau)
         kw.update({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in uncertainty.options_of(cal, tau).items()})
@@ -214,8 +215,7 @@ def predict(d, opts: dict) -> None:
     s = predict_summary(len(test_rows), tot["reached"], tot["rows"], tot["observations"], spec["tau"], spec["modes"],
                         spec["every"], tot["status"], tot["timing"], spec["meta"]["components"], note)
     counts = {**predict_counts(s), "partitions": len(idxs), "partitions_reused": len(idxs) - len(calls)}
-    if cal is not None:
-        counts["calibration"] = uncertainty.brief(cal)
+    counts["calibration"] = uncertainty.brief(cal) if cal is not None else "off (--no-calibration)"
     if note:
         d.con.warn(f"predict: {note}")
     arts = [spec_art] + cal_arts + [a for q in parts for a in q["artifacts"]]
