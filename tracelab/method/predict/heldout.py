@@ -311,10 +311,15 @@ def fit_cov_scale(model, tracks: Tracks, kw: dict, speed: float, tau, history: s
     if mv.sum() < 20:
         return np.ones(len(tau))
     res = replay(lambda cap: Predictor(model, tau, capacity=cap, **kw), tin, capture)
-    cover = np.array([np.nanmean(mixture_scores(res["weight"][mv], res["mean"][mv], res["cov"][mv] * s, win.truth[mv],
-                                                seed=seed)["inside95"], axis=0) for s in scales])  # (S, H)
+    rows = []  # the coverage at each factor (S, H), in order, until every horizon has reached the target:
+    for s in scales:  # the interpolation below reads nothing past that, so the result is the whole grid's
+        rows.append(np.nanmean(mixture_scores(res["weight"][mv], res["mean"][mv], res["cov"][mv] * s, win.truth[mv],
+                                              seed=seed)["inside95"], axis=0))
+        if np.all(np.max(np.nan_to_num(np.array(rows), nan=0.0), axis=0) >= target):
+            break
+    cover = np.array(rows)
     out = np.ones(len(tau))
-    ls = np.log(np.asarray(scales, dtype=np.float64))
+    ls = np.log(np.asarray(scales[:len(rows)], dtype=np.float64))
     for h in range(len(tau)):
         c = np.maximum.accumulate(np.nan_to_num(cover[:, h], nan=0.0))  # coverage grows with the scale
         out[h] = float(np.exp(np.interp(target, c + 1e-9 * np.arange(c.size), ls)))
