@@ -78,9 +78,7 @@ def session_options(sess, model, tau=None) -> tuple[dict, str]:
     def there(name):  # whole, or in partitions (a distributed run)
         return sess.has(name) or bool(sess.parts(name))
 
-    cal = options_of(sess.json(NAME)) if sess is not None and sess.has(NAME) else {}
-    if cal and tau is not None:
-        cal = options_of(sess.json(NAME), tau)
+    cal = options_of(sess.json(NAME), tau) if sess is not None and sess.has(NAME) else {}
     if sess is None or model.along != "arc" or not (there("trajectories.parquet") and there("clusters.parquet")):
         return cal, "clusters"
     traj, _ = sess.trajectories("train")

@@ -57,19 +57,14 @@ def calibrate(model, tracks: Tracks, traj: Trajectories, traj_labels: np.ndarray
     mine = np.array([at.get((str(s), str(i)), -1) for s, i in zip(traj.source, traj.track_id)], dtype=np.int64)
     if np.any(mine < 0):
         traj, traj_labels, mine = traj.subset(np.flatnonzero(mine >= 0)), traj_labels[mine >= 0], mine[mine >= 0]
-    tracks = tracks.subset(mine)  # the pool's tracks, in its order
-    key = {(str(s), str(i)): j for j, (s, i) in enumerate(zip(traj.source, traj.track_id))}
-    row = np.array([key.get((str(s), str(i)), -1) for s, i in zip(tracks.source, tracks.track_id)], dtype=np.int64)
-    labels = np.where(row >= 0, traj_labels[np.maximum(row, 0)], -1)
+    tracks = tracks.subset(mine)  # the pool's tracks, in its order: track i is trajectory i
 
     def refit(keep: np.ndarray):
-        mine = np.zeros(len(traj), dtype=bool)
-        mine[row[keep & (row >= 0)]] = True
-        cnt = np.bincount(traj_labels[mine], minlength=model.k)
+        cnt = np.bincount(traj_labels[keep], minlength=model.k)
         kept = np.flatnonzero(cnt >= 2)
         new = np.full(model.k, -1, dtype=np.int64)
         new[kept] = np.arange(kept.size)
-        rows = np.flatnonzero(mine & (new[traj_labels] >= 0))
+        rows = np.flatnonzero(keep & (new[traj_labels] >= 0))
         lab = new[traj_labels[rows]]
         sub = traj.subset(rows)
         m = build_model(sub, lab, p, tracks=tracks.subset(np.flatnonzero(keep)))
@@ -80,7 +75,7 @@ def calibrate(model, tracks: Tracks, traj: Trajectories, traj_labels: np.ndarray
             kw_f["members"] = (sub.values, lab, sub.track_id)
         return m, kw_f, kept
 
-    res = crossfit(model, tracks, labels, kw, tau, refit, seed=seed)
+    res = crossfit(model, tracks, traj_labels, kw, tau, refit, seed=seed)
     return {"schema": SCHEMA, "version": VERSION, "method": "cross-fitted on held-out training tracks", **res,
             "prior_power": res["temperature"], "pool_tracks": int(len(traj)), "largest_factor": float(LARGEST)}
 

@@ -6,12 +6,13 @@ covariance scales; and the projection's pruned nearest-vertex search against a f
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 
 import numpy as np
 import pytest
 
-from tests.method.predict.cases import small_arc
+from tests.method.predict.cases import replay, small_arc
 from tracelab.data import status as hz
 from tracelab.method.predict import Predictor, kernels, pathkernels
 from tracelab.method.predict.pathfused import path_compiled
@@ -27,15 +28,11 @@ def arc_case():
 
 
 def _replay(P, tracks) -> list:
-    t, x, y, mask = tracks.padded()
-    x = x.copy()
-    x[list(FAR)] += 400.0
-    out = []
-    for i in range(t.shape[1]):
-        idx = np.flatnonzero(mask[:, i])
-        if idx.size:
-            out.append(P.step(idx, t[idx, i], x[idx, i], y[idx, i]))
-    return out
+    """:func:`tests.method.predict.cases.replay` with the tracks of ``FAR`` shifted 400 m."""
+    x = tracks.x.copy()
+    for i in FAR:
+        x[tracks.offsets[i]:tracks.offsets[i + 1]] += 400.0
+    return replay(P, dataclasses.replace(tracks, x=x))
 
 
 def _both(make, tracks, compiled=True):

@@ -286,17 +286,15 @@ def fit_factors(crit: np.ndarray, target: float = 0.95, hi: float = LARGEST) -> 
     that is beyond ``hi``. Also the coverage at the factors and unscaled, and the windows."""
     H = crit.shape[1]
     f, got, one, n = np.ones(H), np.full(H, np.nan), np.full(H, np.nan), np.zeros(H, dtype=np.int64)
+    sat = np.zeros(H, dtype=bool)
     for h in range(H):
         c = crit[:, h][~np.isnan(crit[:, h])]
         n[h] = c.size
         if c.size:
-            f[h] = float(np.quantile(c, target, method="inverted_cdf"))
+            q = float(np.quantile(c, target, method="inverted_cdf"))
+            sat[h] = not np.isfinite(q)
+            f[h] = hi if sat[h] else q
             one[h] = float(np.mean(c <= 1.0))
-    sat = ~np.isfinite(f)
-    f = np.where(sat, hi, f)
-    for h in range(H):
-        c = crit[:, h][~np.isnan(crit[:, h])]
-        if c.size:
             got[h] = float(np.mean(c <= f[h] * (1 + 1e-12)))
     return {"factor": f, "coverage": got, "unscaled": one, "windows": n, "saturated": sat}
 

@@ -140,15 +140,10 @@ class Region:
         """(W, H) float: 1 where the truth lies inside the region with the covariances times
         ``scale`` (H,) (None: 1), NaN where there is no prediction or no truth."""
         W, H = self.shape
-        s = np.broadcast_to(np.ones(H) if scale is None else np.asarray(scale, dtype=np.float64), (W, H)).reshape(-1)
-        lp = _logsum(self.q_truth / s[:, None], self.const)
-        q = self.A / s[:, None, None] + self.B * (2.0 / np.sqrt(s))[:, None, None] + self.C
-        lps = _logsum(q, self.const[:, None])
-        with np.errstate(invalid="ignore"):  # rows without any mode (-inf everywhere): no region, left out
-            thr = np.quantile(lps, 0.05, axis=1)
-        out = (lp >= thr).astype(float)
-        out[~self.has] = np.nan
-        return out.reshape(W, H)
+        s = np.broadcast_to(np.ones(H) if scale is None else np.asarray(scale, dtype=np.float64), (W, H))
+        out = self._inside_rows(s).astype(float)
+        out[~self.has.reshape(W, H)] = np.nan
+        return out
 
     def critical_scale(self, lo: float, hi: float, iters: int = 8) -> np.ndarray:
         """(W, H): the smallest factor on the covariances (bisection in log between ``lo`` and
