@@ -24,6 +24,7 @@ from tracelab.ingest.homography import (
     resolve,
 )
 from tracelab.ingest.video import Clock
+from tracelab.ingest.video.detector import components, sample_quantiles
 from tracelab.synth.videosim import render_video
 
 REAL = real_path("car-detection.mp4")  # found from a git worktree too (tests/conftest.py)
@@ -539,3 +540,86 @@ def test_facade_streams_video_in_chunks(synth):
     assert s["messages_read"] == whole.frames
     with pytest.raises(UsageError, match="chunk_frames"):
         list(ingest.iter_chunks(path, chunk_frames=0))
+
+
+# ----------------------------------------------------------------------------- detector internals
+def _detector(size=(640, 480), roi=None):
+    return video.Detector(size, video.check_options({}), roi)
+
+
+def test_exposure_quantiles_equal_numpy_percentile():
+    """The histogram quantiles are np.percentile's, bit for bit, with and without an ROI."""
+    rng = np.random.default_rng(5)
+    w, h = 320, 240  # subsampled every 4th pixel: 4800 samples per channel
+    roi = video.load_roi("20,15;300,30;250,235;10,200", (w, h))
+    for d in (_detector((w, h)), _detector((w, h), roi=roi)):
+        for k in range(18):
+            kind = k % 3
+            if kind == 0:
+                img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+            elif kind == 1:  # narrow: many ties, interpolation between equal order statistics
+                img = np.clip(rng.normal(rng.uniform(0, 255), rng.uniform(0.2, 20), (h, w, 3)), 0, 255).astype(np.uint8)
+            else:  # a few grey levels with gaps: interpolation across a gap
+                img = (rng.integers(0, 3, (h, w, 3)) * 100 + rng.integers(0, 2, (h, w, 3)) * 55).astype(np.uint8)
+            s = img[d.sub]
+            s = s[d.roi[d.sub] > 0] if d.roi is not None else s.reshape(-1, 3)
+            assert np.array_equal(sample_quantiles(img[d.sub], d.sub_mask), np.percentile(s, (20, 50, 80), axis=0))
+    # an ROI that holds no pixel of the subsample grid: no normalisation (was an IndexError)
+    tiny = np.zeros((h, w), np.uint8)
+    tiny[1:3, 1:3] = 255
+    d = _detector((w, h), roi=tiny)
+    img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    assert sample_quantiles(img[d.sub], d.sub_mask) is None and d._normalise(img) is img
+
+
+def test_components_on_the_foreground_box_equal_the_whole_frame():
+    """Labelling the foreground's bounding box gives the whole frame's labels (same order),
+    stats and centroids bit for bit, for boxes at odd and even offsets and touching edges."""
+    rng = np.random.default_rng(6)
+    w, h = 320, 240
+    for k in range(100):
+        fg = np.zeros((h, w), np.uint8)
+        for _ in range(int(rng.integers(1, 9))):
+            x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+            if rng.random() < 0.5:
+                cv2.circle(fg, (x, y), int(rng.integers(1, 15)), 255, -1)
+            else:
+                cv2.rectangle(fg, (x, y), (x + int(rng.integers(1, 30)), y + int(rng.integers(1, 20))), 255, -1)
+        fg[rng.integers(0, h, 30), rng.integers(0, w, 30)] = 255  # specks: many tiny components
+        n0, lab0, st0, c0 = cv2.connectedComponentsWithStatsWithAlgorithm(fg, 8, cv2.CV_32S, cv2.CCL_GRANA)
+        n, lab, (x0, y0), st, c = components(fg)
+        assert n == n0 and x0 % 2 == 0 and y0 % 2 == 0
+        assert np.array_equal(st[1:], st0[1:]) and np.array_equal(c[1:], c0[1:])
+        hh, ww = lab.shape
+        assert np.array_equal(lab, lab0[y0:y0 + hh, x0:x0 + ww])
+        outside = np.ones((h, w), bool)
+        outside[y0:y0 + hh, x0:x0 + ww] = False
+        assert not lab0[outside].any()
+    n, lab, _, _, _ = components(np.zeros((h, w), np.uint8))
+    assert n == 1 and lab.size == 0
+
+
+def test_masks_on_the_foreground_box_equal_the_whole_frame():
+    """The shadow join, closing and road-image mask computed around the opened foreground
+    equal the same operations on the whole frame, bit for bit (blobs at the edges too)."""
+    rng = np.random.default_rng(7)
+    w, h = 320, 240
+    for shadow_join in (True, False):
+        d = video.Detector((w, h), video.check_options({"shadow_join": shadow_join}), None)
+        for k in range(40):
+            m = np.zeros((h, w), np.uint8)
+            for _ in range(int(rng.integers(0, 6))):
+                x, y = int(rng.integers(-10, w)), int(rng.integers(-10, h))
+                val = 255 if rng.random() < 0.7 else 127  # foreground or shadow
+                cv2.rectangle(m, (x, y), (x + int(rng.integers(2, 40)), y + int(rng.integers(2, 30))), val, -1)
+            m[rng.integers(0, h, 40), rng.integers(0, w, 40)] = 255  # speckle for the opening
+            # the whole-frame reference
+            _, fg = cv2.threshold(m, 254, 255, cv2.THRESH_BINARY)
+            fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, d.k_open)
+            if shadow_join:
+                _, sh = cv2.threshold(m, 100, 255, cv2.THRESH_BINARY)
+                fg = cv2.bitwise_or(fg, cv2.bitwise_and(sh, cv2.dilate(fg, d.k_close)))
+            fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, d.k_close)
+            free = cv2.bitwise_not(cv2.dilate(fg, d.k_close))
+            got_fg, got_free = d._mask(m)
+            assert np.array_equal(got_fg, fg) and np.array_equal(got_free, free)

@@ -7,7 +7,62 @@ import math
 
 import numpy as np
 
-__all__ = ["Detector"]
+__all__ = ["Detector", "sample_quantiles", "components"]
+
+_Q_FRAC = np.array([20.0, 50.0, 80.0]) / 100
+
+
+def sample_quantiles(s: np.ndarray, mask: np.ndarray | None) -> np.ndarray | None:
+    """Per-channel 20/50/80 % quantiles of an (h, w, c) uint8 sample (where ``mask`` is
+    non-zero), (3, c): exactly ``np.percentile(samples, (20, 50, 80), axis=0)`` (linear
+    interpolation between order statistics), read off the channels' histograms instead of
+    sorting the samples (``None``: no sample pixel)."""
+    import cv2  # lazy: OpenCV is heavy and only needed for video
+
+    s = np.ascontiguousarray(s)
+    c = s.shape[2]
+    hist = np.stack([cv2.calcHist([s], [k], mask, [256], [0, 256]).ravel() for k in range(c)])
+    cum = np.cumsum(hist.astype(np.int64).ravel())  # counts <= v; channel k adds k * n
+    n = int(cum[255])  # samples per channel
+    if n == 0:
+        return None
+    virt = (n - 1) * _Q_FRAC
+    lo = np.floor(virt)
+    g = (virt - lo)[:, None]
+    lo = lo.astype(np.int64)
+    ranks = np.concatenate([lo, np.minimum(lo + 1, n - 1)])[:, None] + np.arange(c) * n
+    v = (np.searchsorted(cum, ranks, side="right") - np.arange(c) * 256).astype(np.float64)
+    a, b = v[:3], v[3:]
+    d = b - a
+    # numpy's lerp: from below under one half, from above at or past it
+    return np.where(g >= 0.5, b - d * (1 - g), a + d * g)
+
+
+def components(fg: np.ndarray):
+    """8-connected components of a mask: ``(n, labels, (x0, y0), stats, centroids)``,
+    labelled on the bounding box of the foreground only (``labels`` covers the frame
+    from ``(x0, y0)``; stats and centroids are in frame pixels).
+
+    Grana's block-based labelling (the same labels, raster order, stats and centroids as
+    the default algorithm, about 4x faster: 3.3 -> 0.8 ms a 640x480 frame) run on the
+    crop, whose origin is even so that its 2x2 blocks lie on the frame's grid: then the
+    labels come in the same order as on the whole frame, and the centroids, sums of
+    pixel coordinates over areas, are recomputed from the crop's exactly (the sums are
+    integers), so everything equals the whole frame's labelling bit for bit."""
+    import cv2  # lazy: OpenCV is heavy and only needed for video
+
+    x0, y0, w, h = cv2.boundingRect(fg)
+    if w == 0:
+        return 1, np.zeros((0, 0), np.int32), (0, 0), np.zeros((1, 5), np.int32), np.zeros((1, 2))
+    w, h, x0, y0 = w + (x0 & 1), h + (y0 & 1), x0 & ~1, y0 & ~1
+    n, labels, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(
+        fg[y0:y0 + h, x0:x0 + w], 8, cv2.CV_32S, cv2.CCL_GRANA)
+    if x0 or y0:
+        a = stats[:, cv2.CC_STAT_AREA, None].astype(np.float64)
+        cents = (np.round(cents * a) + a * (x0, y0)) / np.maximum(a, 1.0)
+        stats[:, 0] += x0
+        stats[:, 1] += y0
+    return n, labels, (x0, y0), stats, cents
 
 
 class Detector:
@@ -52,14 +107,14 @@ class Detector:
         self.normalize = bool(o["normalize_exposure"])
         step = max(1, int(round(min(self.pw, self.ph) / 60)))
         self.sub = (slice(None, None, step), slice(None, None, step))
-        self.sub_roi = None if self.roi is None else self.roi[self.sub] > 0
+        self.sub_mask = None if self.roi is None else np.ascontiguousarray(self.roi[self.sub])
         self.ref_q: np.ndarray | None = None
         self.ramp = np.arange(256, dtype=np.float64)[:, None]
 
     def _normalise(self, img: np.ndarray) -> np.ndarray:
-        s = img[self.sub]
-        s = s[self.sub_roi] if self.sub_roi is not None else s.reshape(-1, s.shape[-1])
-        q = np.percentile(s, (20, 50, 80), axis=0)
+        q = sample_quantiles(img[self.sub], self.sub_mask)
+        if q is None:  # the ROI holds no pixel of the subsample: nothing to normalise against
+            return img
         if self.ref_q is None:
             self.ref_q = q
             return img
@@ -98,6 +153,46 @@ class Detector:
                             (uu.min() + x0, vv.min() + y0, uu.max() + x0 + 1, vv.max() + y0 + 1), n))
         return out
 
+    def _mask(self, m: np.ndarray):
+        """Foreground (shadows out, except shadow pixels next to foreground), opened and
+        closed, and the road image's free pixels (neither foreground nor next to it).
+
+        After the opening, everything lies within three closing radii of the opened
+        foreground (the shadow join, the closing, the dilation of the free pixels), so it
+        is computed on that box only: dilations see zeros beyond it as they would on the
+        whole frame, and an erosion reaching past it only meets pixels that are
+        background on either count (the same masks bit for bit)."""
+        cv2 = self.cv2
+        _, fg = cv2.threshold(m, 254, 255, cv2.THRESH_BINARY)  # shadows (127) are not foreground
+        if self.roi is not None:
+            fg = cv2.bitwise_and(fg, self.roi)
+        if self.k_open is not None:
+            fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, self.k_open)
+        if self.k_close is None:
+            return fg, cv2.bitwise_not(fg)
+        bx, by, bw, bh = cv2.boundingRect(fg)
+        if bw == 0:
+            return fg, np.full_like(fg, 255)
+        g = 3 * (self.k_close.shape[0] // 2) + 1
+        x0, y0, x1, y1 = max(bx - g, 0), max(by - g, 0), min(bx + bw + g, fg.shape[1]), min(by + bh + g, fg.shape[0])
+        whole = (x1 - x0) * (y1 - y0) > 0.7 * fg.size  # copying in and out would cost what the box saves
+        if whole:
+            x0, y0, x1, y1 = 0, 0, fg.shape[1], fg.shape[0]
+        f = fg[y0:y1, x0:x1]
+        if self.shadow_join:
+            # dark parts of a vehicle (windscreen, roof glass) come out as "shadow": take
+            # shadow pixels next to foreground into the blob, so they do not split it
+            _, sh = cv2.threshold(m[y0:y1, x0:x1], 100, 255, cv2.THRESH_BINARY)  # foreground or shadow
+            f = cv2.bitwise_or(f, cv2.bitwise_and(sh, cv2.dilate(f, self.k_close)))
+        f = cv2.morphologyEx(f, cv2.MORPH_CLOSE, self.k_close)
+        if whole:
+            return f, cv2.bitwise_not(cv2.dilate(f, self.k_close))
+        out = np.zeros_like(fg)
+        out[y0:y1, x0:x1] = f
+        free = np.full_like(fg, 255)
+        free[y0:y1, x0:x1] = cv2.bitwise_not(cv2.dilate(f, self.k_close))
+        return out, free
+
     def __call__(self, frame: np.ndarray, predictions: np.ndarray | None = None):
         """Blobs of one frame: centroids (n, 2), boxes (n, 4), areas (n,) in original pixels.
 
@@ -124,36 +219,20 @@ class Detector:
             for (x0, y0, x1, y1), _ in held:
                 img_in[y0:y1, x0:x1] = self.bg_img[y0:y1, x0:x1]
         m = self.bg.apply(img_in)
-        _, fg = cv2.threshold(m, 254, 255, cv2.THRESH_BINARY)  # shadows (127) are not foreground
-        if self.roi is not None:
-            fg = cv2.bitwise_and(fg, self.roi)
-        if self.k_open is not None:
-            fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, self.k_open)
-        if self.shadow_join and self.k_close is not None:
-            # dark parts of a vehicle (windscreen, roof glass) come out as "shadow": take
-            # shadow pixels next to foreground into the blob, so they do not split it
-            _, sh = cv2.threshold(m, 100, 255, cv2.THRESH_BINARY)  # foreground or shadow
-            near = cv2.dilate(fg, self.k_close)
-            fg = cv2.bitwise_or(fg, cv2.bitwise_and(sh, near))
-        if self.k_close is not None:
-            fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, self.k_close)
+        fg, free = self._mask(m)
         self.last_mask = fg  # for inspection (the array of this frame, not a copy)
         held_out = self._held_detections(img, held)
-        # the road image: every pixel that is neither foreground nor under a held vehicle
-        free = cv2.bitwise_not(cv2.dilate(fg, self.k_close) if self.k_close is not None else fg)
         for (x0, y0, x1, y1), _ in held:
             free[y0:y1, x0:x1] = 0
         cv2.copyTo(img, free, self.bg_img)
-        # Grana's block-based labelling: the same labels (raster order), stats and centroids as
-        # the default algorithm, about 4x faster here (3.3 -> 0.8 ms a 640x480 frame)
-        n, labels, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(fg, 8, cv2.CV_32S, cv2.CCL_GRANA)
+        n, labels, (lx, ly), stats, cents = components(fg)
         inside: dict[int, list] = {}
         prev_area: dict[int, float] = {}
         if predictions is not None and len(predictions[0]) >= 2 and n > 1:
             pp = np.asarray(predictions[0], dtype=np.float64) * self.scale
             pa = np.asarray(predictions[1], dtype=np.float64) * self.scale ** 2
-            pi = np.round(pp).astype(np.int64)
-            ok = (pi[:, 0] >= 0) & (pi[:, 0] < self.pw) & (pi[:, 1] >= 0) & (pi[:, 1] < self.ph)
+            pi = np.round(pp).astype(np.int64) - (lx, ly)  # in the labelled crop
+            ok = (pi[:, 0] >= 0) & (pi[:, 0] < labels.shape[1]) & (pi[:, 1] >= 0) & (pi[:, 1] < labels.shape[0])
             for j in np.flatnonzero(ok):
                 lab = int(labels[pi[j, 1], pi[j, 0]])
                 if lab:
@@ -167,7 +246,7 @@ class Detector:
             x, y, w, h = stats[k, :4]
             preds = inside.get(k, [])
             if len(preds) >= 2 and a > self.split_growth * prev_area[k]:  # merged: split by nearest prediction
-                pts = np.argwhere(labels[y:y + h, x:x + w] == k)[:, ::-1].astype(np.float64) + (x, y)
+                pts = np.argwhere(labels[y - ly:y - ly + h, x - lx:x - lx + w] == k)[:, ::-1].astype(np.float64) + (x, y)
                 pr = np.asarray(preds)
                 d2 = ((pts[:, None, :] - pr[None, :, :]) ** 2).sum(-1)
                 part = d2.argmin(1)
@@ -182,7 +261,7 @@ class Detector:
                 continue
             if a > self.max_area:
                 continue
-            sub = (labels[y:y + h, x:x + w] == k).astype(np.uint8)
+            sub = (labels[y - ly:y - ly + h, x - lx:x - lx + w] == k).astype(np.uint8)
             (_, _), (rw, rh), _ = cv2.minAreaRect(cv2.findNonZero(sub))
             rw, rh = max(rw, 1.0), max(rh, 1.0)
             if max(rw, rh) / min(rw, rh) > self.max_aspect or a / (rw * rh) < self.min_fill:

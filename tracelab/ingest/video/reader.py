@@ -97,10 +97,11 @@ class Stream:
 
         cap = self.cap
         log = FFmpegLog()
+        frame = None  # decoded into the same buffer every frame (the detector keeps no reference to it)
         try:
             while True:
                 with log:
-                    ok, frame = cap.read()
+                    ok, frame = cap.read(frame)
                 if not ok or frame is None:
                     break
                 if self.detector is None:
