@@ -85,6 +85,30 @@ def test_split_needs_three_members_and_a_clear_gap():
     assert cluster(X, k=None, k_range=(2, 4)).k == 4
 
 
+def test_a_handful_of_outliers_among_many_tracks_is_not_a_movement():
+    # 5 points 12 sd off one of two groups: a movement of its own among 1000 tracks, but
+    # among 100 000 (1 in 20 000 vehicles) outliers of that movement, which a cluster of
+    # their own would turn into a model with a say in every decision on its approach
+    rng = np.random.default_rng(2)
+    few = np.array([12.0, 0, 0, 0]) + rng.normal(0, 1.0, (5, 4))
+
+    def data(n):
+        a = rng.normal(0, 1.0, (n // 2, 4))
+        b = np.array([0, 40.0, 0, 0]) + rng.normal(0, 1.0, (n - n // 2 - 5, 4))
+        return np.concatenate([a, b, few]), np.r_[np.zeros(n // 2, np.int64), np.ones(n - n // 2, np.int64)]
+
+    X, lab = data(1000)
+    out = split_distinct(X, lab, k_max=8)
+    assert out.max() == 2 and np.all(out[-5:] == 2) and np.sum(out == 2) == 5
+    X, lab = data(100_000)
+    assert np.array_equal(split_distinct(X, lab, k_max=8), lab)
+    # a group holding its share is still split off at that size: 1 in 5000
+    X2 = np.concatenate([X, np.array([12.0, 0, 0, 0]) + rng.normal(0, 1.0, (15, 4))])
+    lab2 = np.r_[lab, np.ones(15, np.int64)]
+    out = split_distinct(X2, lab2, k_max=8)
+    assert out.max() == 2 and np.sum(out == 2) == 20
+
+
 def test_a_given_k_is_not_split():
     r = cluster(_blobs_and_a_few(5, far=12.0), k=4)
     assert r.k == 4

@@ -27,7 +27,7 @@ from threadpoolctl import threadpool_limits
 
 from tracelab.errors import UsageError
 
-__all__ = ["ClusterResult", "cluster", "split_distinct", "SPLIT_SEPARATION", "SPLIT_MIN", "endpoint_features", "kmeans", "majority_map", "purity", "silhouette", "silhouette_samples"]
+__all__ = ["ClusterResult", "cluster", "split_distinct", "SPLIT_SEPARATION", "SPLIT_MIN", "SPLIT_SHARE", "endpoint_features", "kmeans", "majority_map", "purity", "silhouette", "silhouette_samples"]
 
 
 #: a cluster is split in two when its parts lie this many pooled standard deviations apart
@@ -36,6 +36,11 @@ __all__ = ["ClusterResult", "cluster", "split_distinct", "SPLIT_SEPARATION", "SP
 SPLIT_SEPARATION = 4.0
 #: the smaller part of such a split has at least this many members (a distinct small movement)
 SPLIT_MIN = 3
+#: ... and at least this share of all the tracks clustered: in 800 000 tracks, groups of 3 to
+#: 13 outliers of one 66 000-track movement were split off as four clusters, and the one of 3
+#: members took 10 % of the test tracks (docs/method.md §24); a movement of 1 in 10 000
+#: vehicles is still kept
+SPLIT_SHARE = 1e-4
 
 
 def endpoint_features(values: np.ndarray, dims: tuple[str, ...] = ("x", "y")) -> np.ndarray:
@@ -346,16 +351,19 @@ def _separation(Y: np.ndarray, labels: np.ndarray, centers: np.ndarray) -> float
     return gap / max(float(np.sqrt(np.sum(proj**2) / max(Y.shape[0] - 2, 1))), 1e-12 * gap)
 
 
-def split_distinct(X: np.ndarray, labels: np.ndarray, k_max: int, min_part: int = SPLIT_MIN,
+def split_distinct(X: np.ndarray, labels: np.ndarray, k_max: int, min_part: int | None = None,
                    separation: float = SPLIT_SEPARATION) -> np.ndarray:
     """Split off the distinct groups that a cluster holds (docs/method.md §24): each cluster
     is cut in two by 2-means from its farthest member; the cut is kept when both parts have
     at least ``min_part`` members and lie ``separation`` pooled standard deviations apart
     along the line through their centres (two movements, or two lanes, not the two halves
     of one spread-out movement), and repeated on the parts, up to ``k_max`` clusters.
+    ``min_part`` (default: ``SPLIT_MIN``, or ``SPLIT_SHARE`` of the tracks when more).
     Returns new labels 0..K'-1 (the first K as given)."""
     X = np.asarray(X, dtype=np.float64)
     labels = np.asarray(labels).copy()
+    if min_part is None:
+        min_part = max(SPLIT_MIN, int(np.ceil(SPLIT_SHARE * labels.size)))
     k = int(labels.max()) + 1 if labels.size else 0
     todo = list(range(k))
     while todo and k < k_max:

@@ -65,6 +65,19 @@ def test_scene_centre_is_where_paths_cross_not_where_traffic_is_densest():
     assert np.hypot(*(est - c)) < 3.0
 
 
+def test_scene_centre_unmoved_by_a_few_tracks_far_away():
+    # two tracks 5 km away (a distant road, a track in other coordinates): 2 % of the
+    # positions, so the 99th percentile lies out there and one cell of the first histogram
+    # holds the whole junction; the centre is still found, as without them
+    c = np.array([512.0, -230.0])
+    pos, vel, ok = _crossing_paths(c)
+    alone = arc.scene_centre(pos, vel, ok)
+    far = pos[:2] + np.array([5000.0, 3000.0])
+    est = arc.scene_centre(np.concatenate([pos, far]), np.concatenate([vel, vel[:2]]), np.ones((pos.shape[0] + 2, pos.shape[1]), bool))
+    assert np.hypot(*(est - c)) < 3.0
+    assert np.hypot(*(est - alone)) < 1.0
+
+
 def test_circle_entry_fraction():
     g = arc.Gate("circle", (0.0, 0.0), 10.0)
     a = np.array([[-20.0, 0.0], [-20.0, 0.0], [-5.0, 0.0], [-20.0, 20.0]])

@@ -39,7 +39,13 @@ def scene_centre(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, bins: int 
     Histogram cells score (tracks through the cell) x (1 - axial mean resultant length of
     their headings): high where many tracks cross at different headings, low along a road
     (all headings on one axis). The peak of the smoothed score, refined by the
-    score-weighted centroid of the cells around it."""
+    score-weighted centroid of the cells around it.
+
+    The histogram spans the 1st to 99th percentiles of the positions. When a few tracks lie
+    far from the rest (a vehicle on a distant road, a track in other coordinates) that span
+    is mostly empty and a cell can hold the whole junction: then the histogram is drawn
+    again over the positions near the peak (their percentiles, while they fill less than a
+    quarter of the span), up to ``ZOOMS`` times."""
     B, G, _ = pos.shape
     speed = np.hypot(vel[..., 0], vel[..., 1])
     ok = valid & np.isfinite(speed)
@@ -51,9 +57,31 @@ def scene_centre(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, bins: int 
     p = pos[moving]
     lo = np.percentile(p, 1, axis=0)
     hi = np.percentile(p, 99, axis=0)
-    h = float(np.max(hi - lo)) / bins
-    if not h > 0:
+    if not float(np.max(hi - lo)) > 0:
         return np.median(p, axis=0)
+    c = _score_peak(pos, vel, moving, lo, hi, bins)
+    for _ in range(ZOOMS):
+        span = float(np.max(hi - lo))
+        near = p[np.max(np.abs(p - c), axis=1) <= span / 4]
+        if near.shape[0] < 10:
+            break
+        nlo, nhi = np.percentile(near, 1, axis=0), np.percentile(near, 99, axis=0)
+        if not 0 < float(np.max(nhi - nlo)) < span / 4:  # the positions around the peak fill the span
+            break
+        lo, hi = nlo, nhi
+        inside = moving & np.all((pos >= lo) & (pos <= hi), axis=-1)  # (the far ones not piled on the edges)
+        c = _score_peak(pos, vel, inside, lo, hi, bins)
+    return c
+
+
+ZOOMS = 3  #: at most this many finer histograms around the peak (:func:`scene_centre`)
+
+
+def _score_peak(pos, vel, sel, lo, hi, bins: int) -> np.ndarray:
+    """The peak of the crossing score over the histogram of ``bins`` cells across the
+    largest side of [lo, hi], of the positions ``sel`` (B, G) (:func:`scene_centre`)."""
+    B, G, _ = pos.shape
+    h = float(np.max(hi - lo)) / bins
     nx = int(np.ceil((hi[0] - lo[0]) / h)) + 1
     ny = int(np.ceil((hi[1] - lo[1]) / h)) + 1
     ix = np.clip(((pos[..., 0] - lo[0]) / h).astype(np.int64), 0, nx - 1)
@@ -61,7 +89,6 @@ def scene_centre(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, bins: int 
     cell = ix * ny + iy
     ang2 = 2 * np.arctan2(vel[..., 1], vel[..., 0])
     tr = np.broadcast_to(np.arange(B)[:, None], (B, G))
-    sel = moving
     key = tr[sel] * (nx * ny) + cell[sel]
     uk, inv = np.unique(key, return_inverse=True)
     c2 = np.bincount(inv, np.cos(ang2[sel]), uk.shape[0])
