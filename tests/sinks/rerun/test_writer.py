@@ -75,7 +75,7 @@ def test_layout_static_geometry_and_ellipses(tmp_path, run):
     assert store.recording_id == "test-session" and store.application_id == "tracelab"
     names = m.names
     for c in names:
-        for leaf in ("model/{}/mean", "model/{}/ellipses", "train/{}/points", "train/{}/trajectories"):
+        for leaf in ("model/{}/mean", "model/{}/ellipses", "model/{}/band", "train/{}/points", "train/{}/trajectories"):
             e = "/map/" + leaf.format(c)
             assert e in ents, e
             assert all(static for static, _, _ in ents[e]), f"{e} must be static"
@@ -100,6 +100,22 @@ def test_layout_static_geometry_and_ellipses(tmp_path, run):
             np.testing.assert_allclose(m.mean[c, iy, n] - e[:, 1].min(), 2 * sy, rtol=1e-3, atol=1e-4)
         _, (mean,) = _col(ents[f"/map/model/{names[c]}/mean"], "LineStrips2D:strips")
         np.testing.assert_allclose(np.asarray(mean[0])[:, 0], m.mean[c, ix], rtol=1e-5, atol=1e-4)
+        # the band: at each grid point, the two points of its 2-sd ellipse farthest to either
+        # side of the mean path (on the ellipse, and no point of it reaches farther)
+        _, (band,) = _col(ents[f"/map/model/{names[c]}/band"], "LineStrips2D:strips")
+        assert len(band) == 2 and all(len(b) == m.grid.n for b in band)
+        mu = np.stack([m.mean[c, ix], m.mean[c, iy]], axis=-1)
+        tan = np.gradient(mu, axis=0)
+        for n in range(1, m.grid.n - 1):
+            if np.hypot(*tan[n]) < 1e-6:
+                continue
+            u = np.array([-tan[n, 1], tan[n, 0]]) / np.hypot(*tan[n])
+            S = np.diag([m.cov[c, ix, n, n], m.cov[c, iy, n, n]])
+            reach = 2 * np.sqrt(u @ S @ u)  # how far the ellipse reaches along the normal
+            for side, b in zip((1, -1), band):
+                d = np.asarray(b[n], np.float64) - mu[n]
+                np.testing.assert_allclose(d @ np.linalg.solve(S, d), 4.0, rtol=2e-3)  # on the 2-sd ellipse
+                np.testing.assert_allclose(side * d @ u, reach, rtol=2e-3, atol=1e-4)
     assert total == m.k * m.grid.n
     # threshold distributions, same layout
     thr = layout.threshold_names(m)
@@ -113,7 +129,7 @@ def test_layout_static_geometry_and_ellipses(tmp_path, run):
         for static, tl, _ in batches:
             assert tl <= {"time", "frame", "track_time"}, (e, tl)
     # entity count bounded: static + two per replayed track (the track, its decisions)
-    n_static = 1 + 4 * m.k + 2 * len(thr) + 1 + m.k + 1  # map, model+train, thresholds, detections, test points, labels
+    n_static = 1 + 5 * m.k + 2 * len(thr) + 1 + m.k + 1  # map, model+train, thresholds, detections, test points, labels
     assert len(ents) <= n_static + 2 * len(te.tracks)
     # draw order: raw data under the model, the labels on top
     def order(e):
@@ -394,10 +410,11 @@ def test_blueprint_opens_on_the_model(tmp_path, run):
     m = tr.model
     reader = RrdReader(_write(tmp_path / "bp.rrd", run))
     bp = _blueprint_values(reader)
-    # thresholds and training points present but hidden on the map
+    # thresholds, training points and the stacked model ellipses present but hidden on the map
     hidden = {e.split("/overrides")[1].removesuffix("/visualizers") for e, cols in bp.items()
               if cols.get("EntityBehavior:visible") == [False]}
-    assert hidden == {"/map/thresholds", *(f"/map/train/{c}/points" for c in m.names)}
+    assert hidden == {"/map/thresholds", *(f"/map/train/{c}/points" for c in m.names),
+                      *(f"/map/model/{c}/ellipses" for c in m.names)}
     # the map opens on the model region (y flipped: the map's metres are drawn y up)
     (bounds,) = [c["VisualBounds2D:range"][0] for c in bp.values() if "VisualBounds2D:range" in c]
     (x0, x1), (y0, y1) = layout.model_bounds(m)

@@ -15,7 +15,12 @@ Static (logged once, ``static=True``):
   (one strip per track)
 * ``/map/test/<c>/points``             test track points by final decision, ``Points2D``
 * ``/map/model/<c>/mean``              cluster mean path, one strip
-* ``/map/model/<c>/ellipses``          2-sigma ellipses at the N model grid points, N closed strips
+* ``/map/model/<c>/band``              the edges of the band the 2-sigma ellipses sweep (two
+  strips: where each ellipse reaches farthest to either side of the mean path): what the map
+  shows of the spread, readable where movements overlap
+* ``/map/model/<c>/ellipses``          2-sigma ellipses at the N model grid points, N closed
+  strips (hidden by the default blueprint, one click to show: 60 stacked ellipses per movement
+  covered the tracks drawn under them)
 * ``/map/thresholds/<thr>/mean`` and ``.../ellipses``  the same for each Wasserstein threshold
   distribution (hidden by the default blueprint, one click to show)
 * ``/map/labels``                      one label per cluster (``Points2D``), just past the exit of
@@ -23,14 +28,14 @@ Static (logged once, ``static=True``):
   its movement, from the training tracks' labels when given, else from geometry ("c0 S→E right")
 
 Draw order (:data:`DRAW_ORDER`, bottom to top): detections (faint grey), training points (hidden
-by default), test points, training trajectories (translucent), thresholds, model ellipses, model
-means, the replayed vehicle's path and marker, labels. Radii are in UI points, so the map reads
+by default), test points, training trajectories (translucent), thresholds, model ellipses and
+bands, model means, the replayed vehicle's path and marker, labels. Radii are in UI points, so the map reads
 the same at any scale. The default blueprint opens the map on :func:`model_bounds`.
 
 Temporal: ``/map/replay/<track>`` (see :mod:`tracelab.sinks.rerun.replay`) and ``/video/*``
 (see :mod:`tracelab.sinks.rerun.video`).
 
-Entity count: 6 + 4K + 2T + sources + 2 x replayed tracks (+ 2 with video).
+Entity count: 6 + 5K + 2T + sources + 2 x replayed tracks (+ 2 with video).
 
 What the ellipses show: at grid point n, the 2-sigma contour (Mahalanobis radius 2) of the
 model's marginal 2-D Gaussian of the position (x(g_n), y(g_n)): centre the cluster mean, and
@@ -69,6 +74,7 @@ PALETTE = np.array(
 GREY = np.array([150, 150, 150], dtype=np.uint8)
 DETECTION_RGBA = np.array([128, 128, 128, 70], dtype=np.uint8)  # raw detections: faint, under everything
 FAINT_ALPHA = 110  # training / test points: the cluster colour, translucent
+TRAJECTORY_ALPHA = 45  # training trajectories: hundreds overlap, a haze under the model's band and mean
 
 #: 2-D draw order, bottom to top: the model reads first, the raw data sits underneath
 DRAW_ORDER = {
@@ -148,6 +154,7 @@ class Style:
         self.r_point = -1.0  # training and test points
         self.r_track = -0.5  # training trajectories
         self.r_ellipse = -0.6
+        self.r_band = -0.9  # thinner than the mean (-2): the spread reads as the edges of the path
         self.r_mean = -2.0
         self.r_threshold = -0.6
         self.r_label = -2.5
@@ -282,6 +289,28 @@ def ellipse_strips(centers: np.ndarray, covs: np.ndarray, n_sigma: float = N_SIG
     unit = np.stack([np.cos(a), np.sin(a)], axis=-1)  # (P, 2)
     scaled = unit[None] * (n_sigma * np.sqrt(np.clip(w, 0.0, None)))[:, None, :]  # (M, P, 2)
     return centers[:, None, :] + np.einsum("mij,mpj->mpi", V, scaled)
+
+
+def band_strips(centers: np.ndarray, covs: np.ndarray, n_sigma: float = N_SIGMA) -> np.ndarray:
+    """The two edges (2, N, 2) of the band a path's ellipses sweep: at each of its N points,
+    the points of the ``n_sigma`` ellipse farthest to the left and to the right of the path
+    (``c ± n_sigma S u / sqrt(u' S u)`` for ``u`` the unit normal), i.e. where the ellipse
+    touches the band's edge. The normal is that of the path through the neighbouring points;
+    where the path stands still, that of the nearest point where it moves (none: x)."""
+    c = np.asarray(centers, dtype=np.float64)
+    S = np.asarray(covs, dtype=np.float64)
+    tan = np.gradient(c, axis=0) if len(c) > 1 else np.zeros_like(c)
+    norm = np.hypot(tan[:, 0], tan[:, 1])
+    moves = norm > 1e-9 * max(1.0, float(np.abs(c).max(initial=0.0)))
+    if not moves.any():
+        tan, norm, moves = np.tile([1.0, 0.0], (len(c), 1)), np.ones(len(c)), np.ones(len(c), bool)
+    idx = np.flatnonzero(moves)
+    near = idx[np.clip(np.searchsorted(idx, np.arange(len(c))), 0, len(idx) - 1)]  # the next moving point (or last)
+    u = tan[near] / norm[near][:, None]
+    u = np.stack([-u[:, 1], u[:, 0]], axis=-1)  # the left normal
+    Su = np.einsum("nij,nj->ni", S, u)
+    reach = n_sigma * Su / np.sqrt(np.clip(np.einsum("ni,ni->n", u, Su), 1e-300, None))[:, None]
+    return np.stack([c + reach, c - reach])
 
 
 def xy_cov(mean: np.ndarray, cov: np.ndarray, ix: int, iy: int, cross: np.ndarray | None):

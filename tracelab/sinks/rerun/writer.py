@@ -42,7 +42,9 @@ from tracelab.sinks.rerun.layout import (
     GREY,
     MAX_SOURCE_ENTITIES,
     TRACK_TIMELINE,
+    TRAJECTORY_ALPHA,
     Style,
+    band_strips,
     cluster_names,
     ellipse_strips,
     entity_name,
@@ -95,6 +97,8 @@ class MapWriter:
                                                          draw_order=DRAW_ORDER["mean"]), static=True)
             self.rec.log(f"{base}/ellipses", rr.LineStrips2D(rr_strips, colors=[with_alpha(col, 170)], radii=[st.r_ellipse],
                                                              draw_order=DRAW_ORDER["ellipses"]), static=True)
+            self.rec.log(f"{base}/band", rr.LineStrips2D(band_strips(centers[c], S[c]).astype(np.float32), colors=[with_alpha(col, 255)],
+                                                         radii=[st.r_band], draw_order=DRAW_ORDER["ellipses"]), static=True)
         # one label per cluster, at the exit of its mean path, kept apart from the others
         (x0, x1), (y0, y1) = model_bounds(m)
         span = max(x1 - x0, y1 - y0)  # the map opens on these bounds: a label is ~1/8 of it wide, 1/25 high
@@ -156,7 +160,7 @@ class MapWriter:
                 members = labels == c
                 if members.any():
                     strips = np.stack([rec_mean[members, 0], rec_mean[members, 1]], axis=-1).astype(np.float32)
-                    self.rec.log(f"{base}/trajectories", rr.LineStrips2D(strips, colors=[with_alpha(col, FAINT_ALPHA)], radii=[st.r_track],
+                    self.rec.log(f"{base}/trajectories", rr.LineStrips2D(strips, colors=[with_alpha(col, TRAJECTORY_ALPHA)], radii=[st.r_track],
                                                                          draw_order=DRAW_ORDER["train_trajectories"]), static=True)
 
     def log_test_points(self, tracks: Tracks, final: np.ndarray) -> None:
@@ -259,7 +263,8 @@ def write_recording(
                                  movements=train.movements if train is not None else None, y_up=units == "m")
         (x0, x1), (y0, y1) = model_bounds(model)
         view_bounds = ((x0, x1), (-y1, -y0) if units == "m" else (y0, y1))  # the map's y flip for metres
-        hidden = ["/map/thresholds"] + [f"/map/train/{entity_name(n)}/points" for n in cluster_names(model)]
+        hidden = ["/map/thresholds"] + [f"/map/{part}/{entity_name(n)}/{leaf}" for n in cluster_names(model)
+                                        for part, leaf in (("train", "points"), ("model", "ellipses"))]
         send_blueprint(rec, application_id, default_blueprint(video=video is not None, units=units, seed=str(recording_id),
                                                               examples=examples, bounds=view_bounds, hidden=hidden,
                                                               y_max=y_max, predictions=predictions is not None,
