@@ -190,6 +190,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-baseline", action="store_true", help="--cost: skip the numpy reference path")
     ap.add_argument("--path-opts", default=None, metavar="JSON",
                     help='path method: more PathTables options, e.g. \'{"motion": {"warp": 1.5}}\' (tracelab.method.predict.kinematic)')
+    ap.add_argument("--predictor-opts", default=None, metavar="JSON",
+                    help='more Predictor options, e.g. \'{"merge": 0.1}\' or \'{"like_t": true}\' (docs/method.md §29)')
     ap.add_argument("--calibrate-top", action="store_true", help="path method: also a top-label map of the movement probabilities")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
@@ -198,6 +200,7 @@ def main(argv=None) -> int:
         kw.update(method="path", path_opts={"split": tuple(float(v) for v in a.split.split(",") if v), **json.loads(a.path_opts or "{}")})
     if a.calibrate_top:
         kw["calibrate_top"] = True
+    kw.update(json.loads(a.predictor_opts or "{}"))
     reg = not a.no_regimes and a.joint is None
     res = {}
     if a.cost or a.sim or not a.vtp:

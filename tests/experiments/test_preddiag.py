@@ -41,3 +41,15 @@ def test_breakdown_splits_along_and_across():
     assert abs(b["oracle_true_mixture"] - (np.hypot(2.0, 1.0) + 0.0 + 3.0) / 3) < 1e-9
     assert b["cv"]["fde"] == 0.0 and b["cv"]["across_mae"] == 0.0
     assert abs(b["oracle_true_mode"] - (np.hypot(2.0, 1.0) + 0.0 + 3.0) / 3) < 1e-9
+
+
+def test_places_by_distance_to_the_gate_and_direction():
+    from tracelab.experiments.preddiag import PLACES, places
+
+    past = np.array([[[-50.0, 0.0], [-47.0, 0.0], [-45.0, 0.0]],  # outside, coming in
+                     [[-25.0, 0.0], [-23.0, 0.0], [-20.0, 0.0]],  # inside the gate, coming in
+                     [[-6.0, 0.0], [-3.0, 0.0], [0.0, 1.0]],  # near the centre
+                     [[15.0, 0.0], [18.0, 0.0], [21.0, 0.0]],  # leaving
+                     [[38.0, 0.0], [41.0, 0.0], [44.0, 0.0]]])  # outside, leaving
+    got = [PLACES[i] for i in places(past, (0.0, 0.0), 34.0)]
+    assert got == ["approach_out", "approach", "inside", "exit", "exit_out"]

@@ -12,7 +12,13 @@ At one horizon, on the moving windows whose true movement is known:
   mean path (its most probable cluster): arc of the prediction minus arc of the truth
   (timing, speed) and across-path offset difference (which way it went, lane position),
   for the predictor's most probable mode, constant velocity and the nearest training
-  windows.
+  windows;
+* ``where`` (with ``gate``: its centre and radius): the same by where the vehicle is at the
+  window's end, from its distance ``r`` to the gate's centre and whether it came nearer
+  over the observed second: ``approach_out`` (outside the gate, coming in), ``approach``,
+  ``inside`` (``r`` under ``inner`` times the radius), ``exit``, ``exit_out``; per place the
+  windows, the share whose most probable mode is right, the predictor's and constant
+  velocity's FDE, and the predictor's FDE on the right and the wrong windows.
 """
 
 from __future__ import annotations
@@ -21,7 +27,9 @@ import warnings
 
 import numpy as np
 
-__all__ = ["breakdown"]
+__all__ = ["PLACES", "breakdown", "places"]
+
+PLACES = ("approach_out", "approach", "inside", "exit", "exit_out")
 
 
 def _stats(e, al, ac, ok, correct):
@@ -33,10 +41,23 @@ def _stats(e, al, ac, ok, correct):
                 "along_mean": f(al[o]), "along_mae": f(np.abs(al[o])), "across_mae": f(np.abs(ac[o]))}
 
 
-def breakdown(res: dict, cluster_class: np.ndarray, path, horizon: float = 3.0) -> dict:
+def places(past: np.ndarray, centre, radius: float, inner: float = 0.4) -> np.ndarray:
+    """(W,) index into :data:`PLACES` of each window's place (module docstring) from its
+    observed positions ``past`` (W, 3, 2), the first and the last used."""
+    c = np.asarray(centre, dtype=np.float64)
+    r0 = np.hypot(*(past[:, -1] - c).T)
+    r1 = np.hypot(*(past[:, 0] - c).T)
+    coming = r0 < r1
+    out = np.where(coming, 1, 3)
+    out = np.where(r0 < inner * radius, 2, out)
+    return np.where(r0 > radius, np.where(coming, 0, 4), out)
+
+
+def breakdown(res: dict, cluster_class: np.ndarray, path, horizon: float = 3.0, gate=None) -> dict:
     """The breakdown (module docstring) of ``res`` (a score with ``keep=True``);
     ``cluster_class`` (K,) the movement of each cluster, ``path`` the
-    :class:`tracelab.method.predict.path.PathTables` of the model (for the projection)."""
+    :class:`tracelab.method.predict.path.PathTables` of the model (for the projection);
+    ``gate`` ``(centre, radius)``: also the split by place."""
     raw = res["raw"]
     win, rp, y = raw["windows"], raw["replay"], np.asarray(raw["truth_class"])
     cc = np.asarray(cluster_class)
@@ -63,6 +84,14 @@ def breakdown(res: dict, cluster_class: np.ndarray, path, horizon: float = 3.0) 
     out["cv"] = _stats(*split(rp["cv_mean"][:, h]), ok, correct)
     if raw.get("knn") is not None:
         out["knn"] = _stats(*split(raw["knn"][1][:, h]), ok, correct)
+    if gate is not None:
+        pl = places(win.past, gate[0], float(gate[1]))
+        e_top, e_cv = np.hypot(*(top - T).T), np.hypot(*(rp["cv_mean"][:, h] - T).T)
+        f = lambda v, sel: float(np.mean(v[sel])) if sel.any() else None
+        out["where"] = {name: {"n": int((ok & (pl == i)).sum()), "top_correct": f(correct, ok & (pl == i)),
+                               "fde": f(e_top, ok & (pl == i)), "fde_cv": f(e_cv, ok & (pl == i)),
+                               "fde_correct": f(e_top, ok & (pl == i) & correct), "fde_wrong": f(e_top, ok & (pl == i) & ~correct)}
+                        for i, name in enumerate(PLACES)}
     err = np.hypot(*(rp["mean"][:, :, h] - T[:, None]).transpose(2, 0, 1))  # (W, M)
     true_mode = (mv >= 0) & (cc[np.clip(mv, 0, None)] == y[:, None]) & np.isfinite(err)
     e_or = np.min(np.where(true_mode, err, np.inf), axis=1)

@@ -143,15 +143,22 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
         speed = float(np.median([np.sum(np.hypot(np.diff(test_tracks.track(i)[1]), np.diff(test_tracks.track(i)[2]))) / max(d[i], 1e-9)
                                  for i in range(len(test_tracks))]))
     if calibrate and "temperature" not in kw:  # movement probabilities, calibrated on training windows
+        # the whole posterior tempered (prior_power = temperature): the most probable movement
+        # is the untempered one (tempering the likelihoods alone drifts it to the prior's favourite)
+        post_t = kw.pop("temper_posterior", True)
         if kw.get("method") == "path":
             top = kw.pop("calibrate_top", False)
             kw["temperature"], recal = fit_path_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, speed,
                                                             history=history, seed=seed,
-                                                            objective=kw.pop("calibrate_objective", "nll"), top_map=True)
+                                                            objective=kw.pop("calibrate_objective", "nll"), top_map=True,
+                                                            posterior=post_t)
             if top and recal is not None:  # the top probability recalibrated on the same held-out windows
                 kw["path_opts"] = {**(kw.get("path_opts") or {}), "recalibrate": recal}
         else:
-            kw["temperature"] = fit_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, seed=seed)
+            kw["temperature"] = fit_temperature(model, train_tracks, train_class, cluster_class, n_classes, kw, seed=seed,
+                                                posterior=post_t)
+        if post_t:
+            kw["prior_power"] = kw["temperature"]
     if "wait_rate" not in kw and "accel" not in kw:  # standing vehicles, measured on the training tracks
         sp = standing_parameters(train_tracks, speed)
         kw.update(wait_rate=sp["wait_rate"], accel=sp["accel"])

@@ -103,14 +103,16 @@ def best_temperature(terms: list, n_classes: int, betas=BETAS, posterior: bool =
 
 
 def fit_temperature(model, tracks: Tracks, track_class: np.ndarray, cluster_class: np.ndarray, n_classes: int, kw: dict,
-                    betas=BETAS, max_tracks: int = 300, seed: int = 0) -> float:
+                    betas=BETAS, max_tracks: int = 300, seed: int = 0, posterior: bool = True) -> float:
     """The temperature (the exponent of the prefix likelihoods) that minimises the
     negative log-probability of the true movement on windows of (at most ``max_tracks``)
     training tracks, full history. The replay runs once at temperature 1; the posterior
-    at temperature b is ``softmax(b (log p - log prior) + log prior)`` per component,
-    then summed per movement."""
+    at temperature b is ``softmax(b log p)`` per component (``posterior``: the whole
+    posterior tempered, the most probable component unchanged; the predictor then takes
+    ``prior_power=b``) or ``softmax(b (log p - log prior) + log prior)`` (the likelihoods
+    only), then summed per movement."""
     terms = temperature_terms(model, tracks, track_class, cluster_class, kw, max_tracks=max_tracks, seed=seed)
-    return best_temperature([terms], n_classes, betas)[0]
+    return best_temperature([terms], n_classes, betas, posterior=posterior)[0]
 
 
 def _held_out(model, tracks: Tracks, kw: dict, speed: float, tau, history: str, max_tracks: int, seed: int):
@@ -143,7 +145,7 @@ def _held_out(model, tracks: Tracks, kw: dict, speed: float, tau, history: str, 
 
 def fit_path_temperature(model, tracks: Tracks, track_class: np.ndarray, cluster_class: np.ndarray, n_classes: int, kw: dict,
                          speed: float, history: str = "window", betas=(1.0, 0.7, 0.5, 0.4, 0.3, 0.2, 0.15, 0.1, 0.05),
-                         max_tracks: int = 300, seed: int = 0, objective: str = "nll", top_map: bool = False):
+                         max_tracks: int = 300, seed: int = 0, objective: str = "nll", top_map: bool = False, posterior: bool = True):
     """:func:`fit_temperature` on held-out windows (:func:`_held_out`) with the scoring's
     own history: the temperature minimising the negative log-probability of the true
     movement (``objective="nll"``) or the expected calibration error (``"ece"``).
@@ -161,7 +163,7 @@ def fit_path_temperature(model, tracks: Tracks, track_class: np.ndarray, cluster
     ok = np.isfinite(lp).all(axis=1) & (y >= 0)
     best, best_nll, best_z = 1.0, np.inf, None
     for b in betas:
-        z = b * lp[ok] + P.log_prior[None, : model.k]
+        z = b * (lp[ok] + P.log_prior[None, : model.k]) if posterior else b * lp[ok] + P.log_prior[None, : model.k]
         z = np.exp(z - z.max(axis=1, keepdims=True))
         z /= z.sum(axis=1, keepdims=True)
         pc = np.zeros((z.shape[0], n_classes))

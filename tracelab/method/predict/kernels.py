@@ -34,7 +34,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from tracelab.method.gp.kernels import source_digest
-from tracelab.method.predict import pathkernels
+from tracelab.method.predict import pathkernels, standkernels
 
 __all__ = ["AOT_MODULE", "BACKEND", "HELPERS", "KERNELS", "KIND", "SIGNATURES", "aot_kernels", "aot_namespace",  # noqa: F822
            "arc_moving", "arc_standing", "consume", "jit_namespace", "modes_arc", "path_step", "posterior", "project", "push_block",
@@ -220,24 +220,9 @@ def _arc_moving(cm, T, C, base, j0s, grid, xy, ti, tr, cl, wid, k, t_now, u_now,
                     c_now[p], v[p], tau, pace_sd, noise, scale, Ca, Cb, out_mean[p], out_cov[p], out_status[p])
 
 
-def _departures(tau, wait_rate, accel, speed, Q):
-    """Per horizon and node (H, Q): the probability mass of departing then, and the arc
-    travelled after it (the same for every standing pair)."""
-    H = tau.shape[0]
-    t1 = speed / accel
-    mass, dist = np.empty((H, Q)), np.empty((H, Q))
-    for h in range(H):
-        for n in range(Q):
-            wq = (n + 0.5) / Q * tau[h]
-            mass[h, n] = wait_rate * np.exp(-wait_rate * wq) * tau[h] / Q
-            dl = tau[h] - wq
-            dist[h, n] = 0.5 * accel * dl * dl if dl <= t1 else 0.5 * speed * t1 + speed * (dl - t1)
-    return mass, dist
-
-
 def _standing_one(cm, T, base, j0s, grid, xy, q, c, w, kk, u_now, p0, p1, cn, mass, dist, noise, scale, px, py, ms, cxx, cxy, cyy,
                   om, oc, ost):
-    """One standing (track, mode) pair of ``_arc_standing`` (``mass``, ``dist``: :func:`_departures`;
+    """One standing (track, mode) pair of ``_arc_standing`` (``mass``, ``dist``: ``standkernels.departures``;
     the detection ``noise`` added to the covariances, times ``scale``; scratch ``px`` .. ``cyy`` (Q + 1,))."""
     N = cm.shape[3]
     H, Q = mass.shape
@@ -268,37 +253,14 @@ def _standing_one(cm, T, base, j0s, grid, xy, q, c, w, kk, u_now, p0, p1, cn, ma
             cxx[n] = T[tbase + i0 + 1, xy[0], xy[0]]
             cxy[n] = T[tbase + i0 + 1, xy[0], xy[1]]
             cyy[n] = T[tbase + i0 + 1, xy[1], xy[1]]
-        stay = min(max(1.0 - tot, 0.0), 1.0)
-        px[Q], py[Q], ms[Q] = p0, p1, stay
-        cxx[Q], cxy[Q], cyy[Q] = cn[0, 0], cn[0, 1], cn[1, 1]
-        mx = 0.0
-        my = 0.0
-        for n in range(Q + 1):
-            mx += ms[n] * px[n]
-            my += ms[n] * py[n]
-        sxx = 0.0
-        sxy = 0.0
-        syy = 0.0
-        for n in range(Q + 1):
-            dx, dy = px[n] - mx, py[n] - my
-            sxx += ms[n] * (dx * dx + cxx[n])
-            sxy += ms[n] * (dx * dy + cxy[n])
-            syy += ms[n] * (dy * dy + cyy[n])
-        if beyond:
-            mx = my = sxx = sxy = syy = np.nan
-        om[h, 0], om[h, 1] = mx, my
-        oc[h, 0, 0] = (sxx + noise[0, 0]) * scale[h]
-        oc[h, 0, 1] = (sxy + noise[0, 1]) * scale[h]
-        oc[h, 1, 0] = (sxy + noise[1, 0]) * scale[h]
-        oc[h, 1, 1] = (syy + noise[1, 1]) * scale[h]
-        ost[h] = 2 if beyond else 1
+        standkernels.finish_mixture(h, tot, beyond, p0, p1, cn, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost)
 
 
 def _arc_standing(cm, T, base, j0s, grid, xy, tr, cl, wid, k, u_now, p_now, c_now, tau, wait_rate, accel, speed, Q,
                   out_mean, out_cov, out_status):
     px, py, ms = np.zeros(Q + 1), np.zeros(Q + 1), np.zeros(Q + 1)
     cxx, cxy, cyy = np.zeros(Q + 1), np.zeros(Q + 1), np.zeros(Q + 1)
-    mass, dist = _departures(tau, wait_rate, accel, speed, Q)
+    mass, dist = standkernels.departures(tau, wait_rate, accel, speed, Q)
     noise, scale = np.zeros((2, 2)), np.ones(tau.shape[0])
     for p in range(tr.shape[0]):
         _standing_one(cm, T, base, j0s, grid, xy, tr[p], cl[p], wid[p], k[p], u_now[p], p_now[p, 0], p_now[p, 1], c_now[p], mass,
@@ -320,7 +282,7 @@ def _modes_arc(post, have, standing, comp_cluster, min_weight, cm, T, C, base, j
     Ca, Cb = np.zeros(8), np.zeros(8)
     px, py, ms = np.zeros(Q + 1), np.zeros(Q + 1), np.zeros(Q + 1)
     cxx, cxy, cyy = np.zeros(Q + 1), np.zeros(Q + 1), np.zeros(Q + 1)
-    mass, dist = _departures(tau, wait_rate, accel, speed, Q)
+    mass, dist = standkernels.departures(tau, wait_rate, accel, speed, Q)
     used = np.zeros(Cn, dtype=np.bool_)
     order = np.zeros(M, dtype=np.int64)
     nsel = min(M, Cn)
@@ -459,7 +421,7 @@ SIGNATURES = {
     **pathkernels.SIGNATURES,
 }
 KERNELS = tuple(SIGNATURES)  #: the exported kernels, by name (each the function ``_<name>`` here, or of :mod:`.pathkernels`)
-HELPERS = ("_push_point", "_finite", "_point", "_moving_one", "_departures", "_standing_one")  #: compiled functions the kernels call
+HELPERS = ("_push_point", "_finite", "_point", "_moving_one", "_standing_one")  #: compiled functions the kernels call
 _DTYPES = {"f8": np.float64, "i8": np.int64, "b1": np.bool_, "i1": np.int8}
 _SCALARS = {"f8": float, "i8": int, "b1": bool}
 AOT_MODULE = "tracelab.method.predict.predict_aot"
@@ -481,14 +443,15 @@ def jit_namespace():
     for name in HELPERS:  # the kernels resolve these globals when they compile
         if not hasattr(g[name], "py_func"):
             g[name] = jit(g[name])
+    standkernels.compile_helpers(jit)  # (before the kernels that call them compile)
     pathkernels.compile_helpers(jit)
     src = {**{name: g.get("_" + name) for name in KERNELS}, **pathkernels.SOURCES}
     return SimpleNamespace(kind="jit", **{name: jit(src[name]) for name in KERNELS})
 
 
 def source_bytes() -> bytes:
-    """The kernels' source (this file and :mod:`.pathkernels`): what the extension's digest is of."""
-    return Path(__file__).read_bytes() + Path(pathkernels.__file__).read_bytes()
+    """The kernels' source (this file, :mod:`.pathkernels` and :mod:`.standkernels`): what the extension's digest is of."""
+    return Path(__file__).read_bytes() + Path(pathkernels.__file__).read_bytes() + Path(standkernels.__file__).read_bytes()
 
 
 def _spec(types):

@@ -69,6 +69,33 @@ def nearest_arc(paths: np.ndarray, Q: np.ndarray, u: np.ndarray) -> np.ndarray:
     return out
 
 
+def speed_weights(vj, vb, sigma_v, sigma_w, pool_neff=None):
+    """The members' speed kernel at every speed bin ``vb`` (V,) and arc point, from their
+    speeds ``vj`` (J, E): the log density of the speed among them (V, E) (width
+    ``sigma_v``, the evidence) and the samples' normalised weights (V, J, E). The weights'
+    kernel has width ``sigma_w`` (wider: the members' shapes pooled, each run at the
+    vehicle's speed); with ``pool_neff``, the ``sigma_v`` kernel's weights are kept where
+    they rest on at least that many members (effective number ``n_eff``) and shrunk
+    towards the ``sigma_w`` kernel's by the share missing, ``1 - n_eff / pool_neff``."""
+    J = vj.shape[0]
+    lw = -0.5 * ((vj[None] - vb[:, None, None]) / sigma_v) ** 2  # (V, J, E)
+    mx = lw.max(axis=1, keepdims=True)
+    w = np.exp(lw - mx)
+    sw = w.sum(axis=1, keepdims=True)
+    logv = (np.log(sw[:, 0] / J) + mx[:, 0]) - 0.5 * np.log(2 * np.pi * sigma_v**2)
+    w = w / sw
+    if sigma_w == sigma_v:
+        return logv, w
+    lw = -0.5 * ((vj[None] - vb[:, None, None]) / sigma_w) ** 2
+    ww = np.exp(lw - lw.max(axis=1, keepdims=True))
+    ww /= ww.sum(axis=1, keepdims=True)
+    if pool_neff is None:
+        return logv, ww
+    neff = 1.0 / np.maximum(np.sum(w * w, axis=1, keepdims=True), 1e-300)  # (V, 1, E)
+    lam = np.clip(1.0 - neff / pool_neff, 0.0, 1.0)
+    return logv, (1.0 - lam) * w + lam * ww
+
+
 def _unit(a):
     return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-9)
 
@@ -80,7 +107,8 @@ class PathTables:
     training trajectories with cluster ``labels`` (B,), ``tau`` (H,) horizons [s]."""
 
     def __init__(self, grid, mean, members, labels, tau, xy=(0, 1), ti=2, speed=None, pre_s=6.5, post_s=10.0, dv=0.08,
-                 sigma_v=0.13, decay_s=30.0, heading_sd=0.15, lateral_floor=0.25, split=(0.25, 0.75), warp=1.5, anchor="member"):
+                 sigma_v=0.13, decay_s=30.0, heading_sd=0.15, lateral_floor=0.25, split=(0.25, 0.75), warp=1.5, anchor="member",
+                 sigma_w=None, pool_neff=None):
         # lengths and speeds in the model's own units: ``speed`` (the model's median speed,
         # default: the members' median) scales ``dv``, ``sigma_v`` (fractions of it) and the
         # extensions ``pre_s`` / ``post_s`` (seconds at it); ``lateral_floor`` is a fraction
@@ -92,7 +120,9 @@ class PathTables:
         tj = members[:, ti]
         S = float(speed) if speed is not None else float(np.median((grid[-1] - grid[0]) / np.maximum(tj[:, -1] - tj[:, 0], 1e-9)))
         self.speed = S
+        sigma_w = sigma_v if sigma_w is None else sigma_w  # the samples' kernel (speed_weights)
         dv, sigma_v, lateral_floor = dv * S, sigma_v * S, lateral_floor * h
+        self.sigma_w, self.pool_neff = float(sigma_w) * S, (None if pool_neff is None else float(pool_neff))
         n_pre, n_post = int(np.ceil(pre_s * S / h)), int(np.ceil(post_s * S / h))
         self.h, self.n_pre, self.N = h, n_pre, N
         self.u = grid[0] + h * np.arange(-n_pre, N + n_post)
@@ -155,12 +185,7 @@ class PathTables:
             at = np.stack([np.interp(sj[j], self.u, te[j]) for j in range(J)])
             vj = np.stack([np.interp(sj[j], self.u, vj[j]) for j in range(J)])
             at = (at, np.stack([np.stack([np.interp(sj[j], self.u, Xe[j, :, e]) for e in range(2)], -1) for j in range(J)]))
-        lw = -0.5 * ((vj[None] - self.vb[:, None, None]) / self.sigma_v) ** 2  # (V, J, E)
-        mx = lw.max(axis=1, keepdims=True)
-        w = np.exp(lw - mx)
-        sw = w.sum(axis=1, keepdims=True)
-        self.logv[c] = (np.log(sw[:, 0] / J) + mx[:, 0]) - 0.5 * np.log(2 * np.pi * self.sigma_v**2)
-        w = w / sw
+        self.logv[c], w = speed_weights(vj, self.vb, self.sigma_v, self.sigma_w, self.pool_neff)
         for vi in range(self.vb.size):
             # a member at another speed than the vehicle's: its future time-warped by the
             # ratio of the speeds (at most ``warp`` either way)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.data.status import BEYOND, EXTENDED, OK, STANDING
+from tracelab.method.predict import standkernels
 
 __all__ = ["HELPERS", "SIGNATURES", "SOURCES", "compile_helpers"]
 
@@ -89,20 +90,6 @@ def _cell(x, x0, h, n):
     return i, q - i
 
 
-def _departures(tau, wait_rate, accel, speed, Q):
-    """(H, Q) mass of departing at each node and the arc travelled after it (``kernels._departures``)."""
-    H = tau.shape[0]
-    t1 = speed / accel
-    mass, dist = np.empty((H, Q)), np.empty((H, Q))
-    for h in range(H):
-        for n in range(Q):
-            wq = (n + 0.5) / Q * tau[h]
-            mass[h, n] = wait_rate * np.exp(-wait_rate * wq) * tau[h] / Q
-            dl = tau[h] - wq
-            dist[h, n] = 0.5 * accel * dl * dl if dl <= t1 else 0.5 * speed * t1 + speed * (dl - t1)
-    return mass, dist
-
-
 def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost):
     """One standing (track, movement) pair: the waiting / departing mixture along cluster
     ``c``'s extended mean path shifted by the offset ``d``, the path's across spread
@@ -138,29 +125,7 @@ def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, noise, s
             cxx[n] = lv * nx * nx + 1e-4
             cxy[n] = lv * nx * ny
             cyy[n] = lv * ny * ny + 1e-4
-        px[Q], py[Q], ms[Q] = p0, p1, min(max(1.0 - tot, 0.0), 1.0)
-        cxx[Q], cxy[Q], cyy[Q] = cn[0, 0], cn[0, 1], cn[1, 1]
-        mx = 0.0
-        my = 0.0
-        for n in range(Q + 1):
-            mx += ms[n] * px[n]
-            my += ms[n] * py[n]
-        sxx = 0.0
-        sxy = 0.0
-        syy = 0.0
-        for n in range(Q + 1):
-            dx, dy = px[n] - mx, py[n] - my
-            sxx += ms[n] * (dx * dx + cxx[n])
-            sxy += ms[n] * (dx * dy + cxy[n])
-            syy += ms[n] * (dy * dy + cyy[n])
-        if beyond:
-            mx = my = sxx = sxy = syy = np.nan
-        om[h, 0], om[h, 1] = mx, my
-        oc[h, 0, 0] = (sxx + noise[0, 0]) * scale[h]
-        oc[h, 0, 1] = (sxy + noise[0, 1]) * scale[h]
-        oc[h, 1, 0] = (sxy + noise[1, 0]) * scale[h]
-        oc[h, 1, 1] = (syy + noise[1, 1]) * scale[h]
-        ost[h] = BEYOND if beyond else STANDING
+        standkernels.finish_mixture(h, tot, beyond, p0, p1, cn, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost)
 
 
 def _table_mode(A, B, C3, Bey, U, anchor_path, c, g, s, d, sp, u0, h, E, v_dv, V, G, p0, p1, cn, grid_end, standing, noise,
@@ -227,7 +192,7 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, logv, dv, headin
     px, py, ms = np.zeros(Q + 1), np.zeros(Q + 1), np.zeros(Q + 1)
     cxx, cxy, cyy = np.zeros(Q + 1), np.zeros(Q + 1), np.zeros(Q + 1)
     cn = np.zeros((2, 2))
-    mass, dist = _departures(tau, wait_rate, accel, speed, Q)
+    mass, dist = standkernels.departures(tau, wait_rate, accel, speed, Q)
     nsel = min(M, K * G)
     for i in range(m):
         q = idx[i]
@@ -347,7 +312,7 @@ SIGNATURES = {
                            _F2, "b1[::1]", "i8[:, ::1]", _F2, _F4, _F5, "i1[:, :, ::1]")),
 }
 SOURCES = {"path_step": _path_step}  #: name -> the Python function compiled as that kernel
-HELPERS = ("_nearest_vertex", "_arc_of", "_cell", "_departures", "_standing_path", "_table_mode")  #: compiled functions the kernels call
+HELPERS = ("_nearest_vertex", "_arc_of", "_cell", "_standing_path", "_table_mode")  #: compiled functions the kernels call
 
 
 def compile_helpers(jit) -> None:

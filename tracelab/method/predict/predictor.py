@@ -47,6 +47,7 @@ from tracelab.method.predict.gaussian import (
     interleaved_chol,
     regime_components,
 )
+from tracelab.method.predict.merge import merged
 from tracelab.method.predict.modes import Prediction, compiled_modes, pace_loglik, predict_modes, standing_of
 from tracelab.method.predict.pathfused import path_compiled
 from tracelab.method.predict.pathmodes import make_path, path_posterior, path_state, predict_path_modes
@@ -89,7 +90,7 @@ class Predictor:
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
                  t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
                  method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None,
-                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0):
+                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0, merge: float = 0.0):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
@@ -178,7 +179,7 @@ class Predictor:
         self.path_weights, self.path_reach, self.path_standing = str(path_weights), float(path_reach), bool(path_standing)
         # covariance calibration: a factor per horizon (experiments.prediction.fit_cov_scale)
         self.cov_scale = np.broadcast_to(np.asarray(cov_scale, dtype=np.float64), self.tau.shape).copy()
-        self.path = make_path(self, members, dict(path_opts or {})) if method == "path" else None
+        self.path, self.merge_radius = (make_path(self, members, dict(path_opts or {})) if method == "path" else None), float(merge) * self.speed * self.tau
 
     # -- state ---------------------------------------------------------------------
     @property
@@ -317,7 +318,7 @@ class Predictor:
         if not (compiled_modes(self) if self.path is None else path_compiled(self)):  # (the compiled steps add them themselves)
             np.add(pr.cov, self.noise, out=pr.cov)  # in place: (m, M, H, 2, 2)
             np.multiply(pr.cov, self.cov_scale[None, None, :, None, None], out=pr.cov)
-        return pr
+        return merged(self, pr)
 
     def cv(self, idx):
         """Constant velocity from the classifier's Kalman filter: mean (m, H, 2), cov (m, H, 2, 2)."""

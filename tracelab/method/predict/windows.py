@@ -108,7 +108,7 @@ def replay(make, tracks: Tracks, capture: np.ndarray) -> dict:
     out = {"movement": np.full((W, M), -1), "weight": np.zeros((W, M)), "mean": np.full((W, M, H, 2), np.nan),
            "cov": np.full((W, M, H, 2, 2), np.nan), "status": np.zeros((W, M, H), dtype=np.int8),
            "posterior": np.full((W, K), np.nan), "cv_mean": np.full((W, H, 2), np.nan), "cv_cov": np.full((W, H, 2, 2), np.nan),
-           "vel": np.full((W, 2), np.nan), "pos": np.full((W, 2), np.nan)}
+           "vel": np.full((W, 2), np.nan), "pos": np.full((W, 2), np.nan), "decision": np.full(W, -1, dtype=np.int64)}
     want = np.zeros_like(mask)
     for r in capture.tolist():
         b = int(np.searchsorted(tracks.offsets, r, side="right") - 1)
@@ -126,6 +126,7 @@ def replay(make, tracks: Tracks, capture: np.ndarray) -> dict:
             j = np.array([pos[int(row[idx[s], i])] for s in sel])
             for k in ("movement", "weight", "mean", "cov", "status", "posterior"):
                 out[k][j] = getattr(pr, k)
+            out["decision"][j] = np.asarray(dec)[sel]
             out["cv_mean"][j], out["cv_cov"][j] = P.cv(idx[sel])
             p_now, _, vel, _ = P.kalman_state(idx[sel])
             out["pos"][j], out["vel"][j] = p_now, vel
