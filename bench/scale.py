@@ -14,7 +14,8 @@ does), both only up to ``--single-max`` tracks (a single process holds every tra
 ``--workers 2``; then, on the ``--workers 2`` session: one file touched (same content) and
 rerun, and (unless ``--no-changed``) one file's content replaced and rerun. Measured: wall
 time of each run and of its stages, CPU seconds of its process tree (client, nannies, workers:
-the cost of the run whatever else loads the machine); peak RSS (VmHWM) of the client process and of every
+the cost of the run whatever else loads the machine) and the mean 1-minute load average while it
+ran; peak RSS (VmHWM) of the client process and of every
 other process of its tree (the LocalCluster's worker processes, their nannies), sampled from
 /proc every 0.2 s while it runs. Printed: the times, the speed-ups ``single / workers`` and
 ``single on 1 thread / workers``, the rerun time as a share of the cold ``--workers 2`` time
@@ -121,10 +122,12 @@ def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT)
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=str(code))
     peaks: dict[int, int] = {}
     names: dict[int, str] = {}
+    loads: list[float] = []  # the 1-minute load average while it runs (other users of the machine)
     done = threading.Event()
 
     def sample():
         while not done.is_set():
+            loads.append(os.getloadavg()[0])
             for pid in [proc.pid] + _children(proc.pid):
                 h = _hwm(pid)
                 if h is not None:
@@ -150,7 +153,7 @@ def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT)
     others = {pid: h for pid, h in peaks.items() if pid != proc.pid}
     # the worker processes are the descendants running the worker (spawned by the nannies)
     workers = {pid: h for pid, h in others.items() if "spawn" in names.get(pid, "") or "multiprocessing" in names.get(pid, "")}
-    return {"wall_s": wall, "cpu_s": cpu, "client_rss_mb": peaks.get(proc.pid, 0) / 2**20,
+    return {"wall_s": wall, "cpu_s": cpu, "load_avg": sum(loads) / max(len(loads), 1), "client_rss_mb": peaks.get(proc.pid, 0) / 2**20,
             "worker_rss_mb": sorted((h / 2**20 for h in workers.values()), reverse=True),
             "other_rss_mb": sorted((h / 2**20 for pid, h in others.items() if pid not in workers), reverse=True),
             "tracks": summary["tracks_in"], "accuracy": summary["accuracy"],
@@ -244,15 +247,18 @@ def report(r: dict, workers: int) -> None:
     for name, label in (("single", "single-process"), ("single_1thread", "single, 1 thread")):
         if name in r:
             s = r[name]
-            print(f"  {label:17s}{s['wall_s']:8.1f} s  cpu {s['cpu_s']:7.1f} s  client peak RSS {s['client_rss_mb']:7.0f} MB  [s: {_stages(s)}]")
-    print(f"  --workers {workers}       {d['wall_s']:8.1f} s  cpu {d['cpu_s']:7.1f} s  client peak RSS {d['client_rss_mb']:7.0f} MB  "
+            print(f"  {label:17s}{s['wall_s']:8.1f} s  cpu {s['cpu_s']:7.1f} s  load {s['load_avg']:4.1f}  "
+                  f"client peak RSS {s['client_rss_mb']:7.0f} MB  [s: {_stages(s)}]")
+    print(f"  --workers {workers}       {d['wall_s']:8.1f} s  cpu {d['cpu_s']:7.1f} s  load {d['load_avg']:4.1f}  "
+          f"client peak RSS {d['client_rss_mb']:7.0f} MB  "
           f"workers {', '.join(f'{w:.0f}' for w in d['worker_rss_mb'])} MB  [s: {_stages(d)}]")
     if t is None:
         print(f"  (client runs only{', warm partitions' if r.get('warm') else ''}) accuracy {d['accuracy']}", flush=True)
         return
     if "single" in r:
         print(f"  speed-up single / workers: {r['single']['wall_s'] / d['wall_s']:.2f}x (target >= 1.7 at 100k); "
-              f"single on 1 thread / workers: {r['single_1thread']['wall_s'] / d['wall_s']:.2f}x")
+              f"single on 1 thread / workers: {r['single_1thread']['wall_s'] / d['wall_s']:.2f}x; "
+              f"CPU seconds workers / single: {d['cpu_s'] / max(r['single']['cpu_s'], 1e-9):.2f}")
     print(f"  rerun after touching 1 file: {t['wall_s']:.1f} s = {100 * t['wall_s'] / d['wall_s']:.1f}% of cold "
           f"(target <= 5%); stages cached: {', '.join(t['cached']) or 'none'}")
     if "changed_rerun" in r:

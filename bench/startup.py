@@ -45,12 +45,20 @@ def _env(src: str | None) -> dict:
 
 
 def once(args: list[str], env: dict, cwd: str | None = None) -> float:
+    """Wall seconds of one fresh interpreter (its CPU seconds, user + sys, appended to ``CPU``)."""
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, *args], env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.Popen([sys.executable, *args], env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    err = p.stderr.read()
+    _, status, ru = os.wait4(p.pid, 0)
     dt = time.perf_counter() - t0
-    if r.returncode != 0:
-        raise SystemExit(f"{' '.join(args)} failed (exit {r.returncode}):\n{r.stderr.decode()[-2000:]}")
+    code = os.waitstatus_to_exitcode(status)
+    if code != 0:
+        raise SystemExit(f"{' '.join(args)} failed (exit {code}):\n{err.decode()[-2000:]}")
+    CPU.append(ru.ru_utime + ru.ru_stime)
     return dt
+
+
+CPU: list[float] = []  # the CPU seconds of the interpreters, in order (a busy machine stretches wall times, not these)
 
 
 def main(argv=None) -> int:
@@ -65,6 +73,7 @@ def main(argv=None) -> int:
     if a.baseline:
         variants.insert(0, ("baseline", str(Path(a.baseline).resolve())))
     times = {(v, c): [] for v, _ in variants for c, _ in CASES}
+    cpu = {(v, c): [] for v, _ in variants for c, _ in CASES}
     # every interpreter starts in an empty directory: ``-m``/``-c`` put the working directory
     # first on sys.path, so a checkout there would shadow PYTHONPATH
     with tempfile.TemporaryDirectory() as empty:
@@ -72,6 +81,7 @@ def main(argv=None) -> int:
             for c, args in CASES:
                 for v, src in variants:
                     times[v, c].append(once(args, _env(src), cwd=empty))
+                    cpu[v, c].append(CPU[-1])
     if a.run:
         for v, src in variants:
             with tempfile.TemporaryDirectory() as d:
@@ -89,6 +99,10 @@ def main(argv=None) -> int:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"({a.n} runs per case, load average {load:.1f} on {os.cpu_count()} cores; "
           "`python -c pass` is the floor under the same load)")
+    print("CPU seconds (user + sys) of the same interpreters, median / min:")
+    for c, _ in CASES:
+        print(f"{c:<18}" + "".join(f"{v:>10} {statistics.median(cpu[v, c]):.3f}s / {min(cpu[v, c]):.3f}s" for v, _ in variants)
+              + (f"   target <= {TARGETS[c]:.1f}s" if c in TARGETS else ""))
     return 0
 
 

@@ -8,6 +8,7 @@ import pytest
 
 import tracelab.pipeline as pipeline
 from tracelab import stages
+from tracelab.data.detections import Detections
 from tracelab.errors import InputError, UsageError
 from tracelab.ingest.tableio import write_detections, write_labels
 from tracelab.session.directory import Session
@@ -254,3 +255,40 @@ def test_other_test_logs_do_not_retrain(logs, tmp_path):
     assert r2.summary["test_tracks"] == 50 and r2.summary["accuracy"] >= 0.9
     fin = pd.read_parquet(S / "final.parquet")
     assert set(fin["source"]) == {"other.parquet"}
+
+
+def test_a_cached_stage_repeats_its_warnings_and_the_summary_carries_them(tmp_path):
+    # a vehicle driving past far from the junction never crosses the arc gate: the
+    # reconstruct stage drops it and warns; a rerun finds the stage cached and must say it
+    # again, and the API's summary (its console is silent) must hold the line
+    sim = simulate(n_tracks=120, seed=5)
+    det = sim.detections
+    one = det.track_id == det.track_id[0]
+    far = Detections.from_arrays(det.t[one], np.full(int(one.sum()), "far-away"), det.x[one] + 5000.0, det.y[one])
+    log = tmp_path / "log.parquet"
+    write_detections(log, Detections.concat([det, far]))
+    S = tmp_path / "S"
+    r1 = pipeline.run([log], session=S, k=3, along="arc", predictions=False)
+    said = [w for w in r1.summary["warnings"] if "'far-away'" in w]
+    assert len(said) == 1 and "not reconstructed" in said[0] and "never_crosses_gate" in said[0]
+    assert Session(S).stage("reconstruct")["warnings"] == said
+
+    class Loud:  # a console that keeps what it is told (the CLI's prints it)
+        def __init__(self):
+            self.warned = []
+
+        def info(self, msg): ...
+
+        def debug(self, msg): ...
+
+        def warn(self, msg):
+            self.warned.append(msg)
+
+        def progress(self, description, total=None):
+            return pipeline.Quiet().progress(description, total)
+
+    con = Loud()
+    r2 = pipeline.run([log], session=S, k=3, along="arc", predictions=False, console=con)
+    assert _ran(r2) == set()
+    assert said[0] in con.warned and said[0] in r2.summary["warnings"]
+    assert con.warned == r2.summary["warnings"]

@@ -19,6 +19,7 @@ from dataclasses import fields, replace
 import numpy as np
 
 from tracelab.errors import InputError, ModelError
+from tracelab.method.align.online import Recorder
 from tracelab.method.predict import DEFAULT_HORIZONS, STATUS_NAMES, Predictor, check_horizons, horizon_limit
 from tracelab.method.predict.calibrate import standing_parameters
 from tracelab.pipeline.chain import batches
@@ -68,30 +69,36 @@ def resolve_horizons(model, horizons=None) -> tuple[float, ...]:
     return tuple(float(h) for h in check_horizons(model, horizons).tolist())
 
 
-def session_options(sess, model, tau=None) -> tuple[dict, str]:
+def session_options(sess, model, tau=None, train=None) -> tuple[dict, str]:
     """``(Predictor keyword arguments, components)`` a session provides for ``model``: along
     arc, the regime components (each cluster split into the training tracks that stopped
     and those that did not) and the standing-vehicle parameters measured on its training
     tracks; the calibration of its ``calibration.json`` (:mod:`tracelab.pipeline.uncertainty`,
     the factors at the horizons ``tau``); ``components`` is "regimes" or "clusters" (one
-    component per cluster: a model file alone, or a time model)."""
+    component per cluster: a model file alone, or a time model). ``train``: a function returning the session's
+    :func:`tracelab.pipeline.uncertainty.train_inputs` (read once for the calibration too)."""
     def there(name):  # whole, or in partitions (a distributed run)
         return sess.has(name) or bool(sess.parts(name))
 
     cal = options_of(sess.json(NAME), tau) if sess is not None and sess.has(NAME) else {}
     if sess is None or model.along != "arc" or not (there("trajectories.parquet") and there("clusters.parquet")):
         return cal, "clusters"
-    traj, _ = sess.trajectories("train")
-    _, ctbl = sess.clusters()
-    key = {(s, i): c for s, i, c in zip(ctbl.column("source").to_pylist(), ctbl.column("track_id").to_pylist(),
-                                        ctbl.column("cluster").to_pylist())}
-    lab = np.array([key.get((str(s), str(i)), -1) for s, i in zip(traj.source, traj.track_id)], dtype=np.int64)
+    tr = None
+    if train is not None and there("tracks.parquet"):
+        tr, traj, lab = train()
+    else:
+        traj, _ = sess.trajectories("train")
+        _, ctbl = sess.clusters()
+        key = {(s, i): c for s, i, c in zip(ctbl.column("source").to_pylist(), ctbl.column("track_id").to_pylist(),
+                                            ctbl.column("cluster").to_pylist())}
+        lab = np.array([key.get((str(s), str(i)), -1) for s, i in zip(traj.source, traj.track_id)], dtype=np.int64)
     kw = dict(cal)
     if lab.size and np.all(lab >= 0) and traj.values.shape[1:] == model.mean.shape[1:]:
         kw["regimes"] = (traj.values, lab)
     if there("tracks.parquet"):
-        tr = sess.tracks("train")
-        tr = tr[0] if isinstance(tr, tuple) else tr
+        if tr is None:
+            tr = sess.tracks("train")
+            tr = tr[0] if isinstance(tr, tuple) else tr
         sp = standing_parameters(tr, float((model.arc.to_dict() if model.arc is not None else {}).get("speed", 1.0)))
         kw.update(wait_rate=sp["wait_rate"], accel=sp["accel"])
     return kw, "regimes" if "regimes" in kw else "clusters"
@@ -156,13 +163,17 @@ def replay_batch(P, sub, names, every: float, write) -> dict:
 
 def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS["modes"], every: float = 0.0,
                  options: dict | None = None, meta: dict | None = None, chunk: int | None = None,
-                 schema_metadata: dict | None = None, advance=None, where: str = "the log") -> tuple[object, dict]:
+                 schema_metadata: dict | None = None, advance=None, where: str = "the log",
+                 classified=None) -> tuple[object, dict]:
     """Replay ``tracks`` through the predictor of ``model`` into the table ``path``
     (the session schema ``predictions/1`` with ``meta``; ``schema_metadata``: more
     key-value metadata). Returns ``(artifact, summary)``; the summary counts
     the tracks, those reaching the model region, rows, predicted observations and rows by
     status, and the predictor's time per step. Raises :class:`tracelab.errors.InputError`
-    (nothing written) when no track reaches the model region."""
+    (nothing written) when no track reaches the model region. ``classified(idx, batch,
+    recorder)``: called after each batch with the :class:`tracelab.method.align.online.Recorder`
+    of the predictor's classifier (its ``replay(t_end)``: the classifier's own replay of the
+    batch), for the classify stage's tables from the same replay."""
     n = len(tracks)
     tau = resolve_horizons(model, horizons)
     schema = predictions_schema()
@@ -185,7 +196,11 @@ def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS
     with TableWriter(path, "predictions", schema, meta, extra=schema_metadata) as w:
         for b, idx in enumerate(parts):
             P = first if b == 0 else make_predictor(model, tau, modes=modes, capacity=max(idx.size, 1), options=opts)[0]
-            r = replay_batch(P, tracks.subset(idx), names, every, w.write)
+            rec = Recorder(P.clf) if classified is not None else None
+            sub = tracks.subset(idx)
+            r = replay_batch(P, sub, names, every, w.write)
+            if rec is not None:
+                classified(idx, sub, rec)
             reached[idx] |= r["reached"]
             rows += r["rows"]
             observations += r["observations"]

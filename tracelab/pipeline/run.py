@@ -54,7 +54,7 @@ from tracelab.pipeline.report import run_summary
 from tracelab.session.directory import Session, dependency_versions
 from tracelab.session.files import atomic_write_json
 
-__all__ = ["run", "RunResult", "RunContext", "Quiet"]
+__all__ = ["run", "RunResult", "RunContext", "Quiet", "WarningLog"]
 
 
 class Quiet:
@@ -69,6 +69,24 @@ class Quiet:
     @contextlib.contextmanager
     def progress(self, description, total=None):
         yield lambda n=1: None
+
+
+class WarningLog:
+    """A console that keeps every warning it passes on (``lines``), so the run's summary (the
+    API's result, ``--json``) carries them and a stage's record keeps its own, to repeat them
+    when the stage is cached: the Python API's default console is silent, and a cached stage
+    does not run again. ``forward=False``: it holds them back (``lines``) and says nothing."""
+
+    def __init__(self, con, forward: bool = True):
+        self.con, self.lines, self.forward = con, [], forward
+
+    def warn(self, msg):
+        self.lines.append(str(msg))
+        if self.forward:
+            self.con.warn(msg)
+
+    def __getattr__(self, name):  # info, debug, progress, ... as the wrapped console
+        return getattr(self.con, name)
 
 
 @dataclass
@@ -120,7 +138,7 @@ def run(
     ``predict_horizons`` (default: 0.5 .. 3 s by 0.5 s, those within the model's span),
     calibrated on held-out training tracks unless ``predict_calibration`` is False
     (:mod:`tracelab.pipeline.uncertainty`). Returns a :class:`RunResult`."""
-    con = console or Quiet()
+    con = WarningLog(console or Quiet())
     t_start = time.perf_counter()
     logs = [logs] if isinstance(logs, (str, os.PathLike)) else list(logs or [])
     test = [test] if isinstance(test, (str, os.PathLike)) else list(test or [])
@@ -207,6 +225,7 @@ def _run_locked(sess, con, t_start, logs, test, pdict, holdout, force, rrd, inge
                                             for k, v in ctx.ran.items()}}
     sess.save_manifest()
     summary = run_summary(sess, ctx.ran, ctx.pdict, ctx.holdout, time.perf_counter() - t_start)
+    summary["warnings"] = list(con.lines)
     return RunResult(sess, summary, ctx.ran)
 
 
@@ -219,6 +238,7 @@ class RunContext:
         self.predict = predict  # the predict stage's options; None: predictions off
         self.ran: dict[str, dict] = {}
         self._p = None
+        self._traj: dict = {}
 
     @property
     def p(self) -> Params:
@@ -228,6 +248,18 @@ class RunContext:
             self._p = Params.from_dict(self.pdict)
             self.pdict = self._p.to_dict()
         return self._p
+
+    def trajectories(self, split: str | None = None):
+        """``sess.trajectories(split)``, read and converted once per run and reconstruction
+        (the cluster, model and predict stages all read the training ones); its arrays
+        read-only, since every stage sees the same ones."""
+        key = (split, tuple(sorted(self.sess.artifact_hashes("reconstruct").items())))
+        if key not in self._traj:
+            traj, sp = self.sess.trajectories(split)
+            for a in (traj.values, traj.var, traj.valid, traj.theta, traj.sigma2, traj.loglik):
+                a.flags.writeable = False
+            self._traj = {key: (traj, sp)}  # (the last one only)
+        return self._traj[key]
 
     def inputs_of(self, stage: str) -> dict:
         """The content hashes a stage's cache key covers."""
@@ -261,11 +293,16 @@ class RunContext:
             rec = self.sess.stage(stage)
             self.ran[stage] = {"seconds": 0.0, "cached": True, "computed_s": rec["seconds"], "counts": rec.get("counts", {})}
             self.con.debug(f"{stage}: cached")
+            for w in rec.get("warnings", []):  # what it said when it ran still holds
+                self.con.warn(w)
             return
         if self._p is None:
             self.p  # noqa: B018 - validate the parameters before running anything
             key = stage_key(stage, self.inputs_of(stage), self.pdict)
+        if stage == "classify" and self._shared(key):
+            return
         t0, c0 = time.perf_counter(), time.process_time()
+        said = len(self.con.lines) if isinstance(self.con, WarningLog) else None
         body = steps.BODIES[stage]
         # one BLAS thread: the stages' matrices are small (at most a few hundred rows), where
         # OpenBLAS threads only spin; on a busy machine they cost far more CPU than they save
@@ -280,15 +317,57 @@ class RunContext:
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         # the CPU time of the process (every thread) beside the wall time: on a shared
         # machine it says more about the stage's cost
-        self.sess.commit(stage, key, artifacts, dt, counts, {**(extra or {}), "cpu_seconds": round(cpu, 6)})
+        extra = {**(extra or {}), "cpu_seconds": round(cpu, 6)}
+        if said is not None and len(self.con.lines) > said:
+            extra["warnings"] = self.con.lines[said:]
+        self.sess.commit(stage, key, artifacts, dt, counts, extra)
         self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "cpu_s": cpu, "counts": counts}
         self.con.debug(f"{stage}: {dt:.2f} s {counts}")
 
+    def _shared(self, key: str) -> bool:
+        """The classify stage (key ``key``, to run) and, when it has to run too, the predict
+        stage in one replay of the test tracks (:func:`tracelab.pipeline.steps.classify_predict`),
+        each committed as if run alone (the classify stage first; each its own share of the
+        time). False (nothing done) when predictions are off or cached, or the replays
+        differ; any error: False too, and the stages run one after the other (where it is
+        raised again, by the stage it belongs to)."""
+        if self.predict is None:
+            return False
+        key_p = stage_key("predict", self.inputs_of("predict"), self.pdict)
+        if not self.force and self.sess.check("predict", key_p):
+            return False
+        t0, c0 = time.perf_counter(), time.process_time()
+        con, self.con = self.con, WarningLog(self.con, forward=False)  # its warnings said once it has worked (else the stages say them)
+        try:
+            with threadpool_limits(1, user_api="blas"):  # (as do)
+                res = steps.classify_predict(self)
+        except Exception as e:  # noqa: BLE001 - the stages alone raise it where it belongs
+            con.debug(f"classify + predict in one replay: {type(e).__name__}; one after the other")
+            return False
+        finally:
+            held, self.con = self.con.lines, con
+        if res is None:
+            return False
+        for w in held:  # (the predict stage's: classifying warns nothing)
+            con.warn(w)
+        (arts_c, counts_c, dt_c, cpu_c), (arts_p, counts_p, extra_p) = res
+        if held:
+            extra_p = {**(extra_p or {}), "warnings": held}
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        for stage, k, arts, sec, cp, counts, extra in (("classify", key, arts_c, dt_c, cpu_c, counts_c, None),
+                                                        ("predict", key_p, arts_p, dt - dt_c, cpu - cpu_c, counts_p, extra_p)):
+            self.sess.commit(stage, k, arts, sec, counts, {**(extra or {}), "cpu_seconds": round(cp, 6), "replay": "shared"})
+            self.ran[stage] = {"seconds": sec, "cached": False, "computed_s": sec, "cpu_s": cp, "counts": counts}
+            self.con.debug(f"{stage}: {sec:.2f} s {counts} (one replay)")
+        return True
+
     def predictions(self) -> None:
-        """The ``predict`` stage when predictions are on; off: a previous run's predictions
-        leave the session (they may not match this run's model)."""
+        """The ``predict`` stage when predictions are on (unless it ran with the classify
+        stage: :meth:`_shared`); off: a previous run's predictions leave the session (they
+        may not match this run's model)."""
         if self.predict is not None:
-            self.do("predict")
+            if "predict" not in self.ran:
+                self.do("predict")
             return
         if self.sess.stage("predict") is not None:
             rec = self.sess.manifest["stages"].pop("predict")

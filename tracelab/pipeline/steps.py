@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import time
+from pathlib import Path
 
 import numpy as np
 
@@ -39,7 +41,7 @@ from tracelab.session.tables import (
     write_table,
 )
 
-__all__ = ["BODIES", "classify_into", "ingest_warnings", "write_model"]
+__all__ = ["BODIES", "Classified", "classify_into", "classify_predict", "ingest_warnings", "write_model"]
 
 _DETECTIONS = {"train": "detections.parquet", "test": "test_detections.parquet"}
 
@@ -210,7 +212,7 @@ def reconstruct(ctx):
 
 
 def cluster(ctx):
-    traj, _ = ctx.sess.trajectories("train")
+    traj, _ = ctx.trajectories("train")
     res = stages.cluster_tracks(traj, ctx.p)
     labels = ctx.sess.labels()
     movement = None
@@ -228,7 +230,7 @@ def write_model(model, path):
 
 
 def model(ctx):
-    traj, _ = ctx.sess.trajectories("train")
+    traj, _ = ctx.trajectories("train")
     res, _ = ctx.sess.clusters()
     tracks = None
     if align.get(traj.grid).model_needs_tracks:
@@ -240,31 +242,55 @@ def model(ctx):
     return [art], {"k": int(m.k), "thresholds": int(m.thr_pairs.shape[0])}, None
 
 
+class Classified:
+    """The classify stage's tables, batch by batch: ``add(idx, sub, replay)`` of every batch of
+    ``tracks`` (in any order), then ``close()`` -> ``(artifacts, final decisions, frames,
+    final table)`` (:func:`classify_into`), or ``abort()``."""
+
+    def __init__(self, out_dir, model, tracks, truth=None, cmap=None):
+        self.out_dir, self.model, self.tracks, self.truth, self.cmap = Path(out_dir), model, tracks, truth, cmap
+        n = len(tracks)
+        self.final = -np.ones(n, dtype=np.int64)
+        self.frames = 0
+        self.ctime = np.full(n, np.inf) if truth is not None else None
+        schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
+        self.w = TableWriter(self.out_dir / "classifications.parquet", "classifications", schema, classifications_meta(model))
+
+    def add(self, idx, sub, rp) -> None:
+        self.w.write(classifications_to_table(rp, sub))
+        self.final[idx] = rp.final_decisions(len(sub))
+        self.frames += int(rp.track.size)
+        if self.truth is not None:
+            self.ctime[idx] = metrics.classification_times(rp, self.truth[idx], self.cmap)
+
+    def close(self):
+        art = self.w.close()
+        predicted = metrics.map_decisions(self.final, self.cmap) if self.truth is not None else None
+        ftbl = final_to_table(self.tracks, self.final, self.model.names, self.truth, predicted, self.ctime)
+        return [art, write_table(self.out_dir / "final.parquet", ftbl, "final")], self.final, self.frames, ftbl
+
+    def abort(self) -> None:
+        self.w.abort()
+
+
 def classify_into(out_dir, model, tracks, p, truth=None, cmap=None, advance=None):
     """Replay ``tracks`` through ``model`` into ``out_dir/classifications.parquet`` (per
     frame, batch by batch) and ``out_dir/final.parquet`` (per track; with ``truth``, the
     movements, the decisions mapped by ``cmap`` and the classification times). Returns
     ``(artifacts, final decisions, frames, final table)``."""
-    n = len(tracks)
-    final = -np.ones(n, dtype=np.int64)
-    frames = 0
-    ctime = np.full(n, np.inf) if truth is not None else None
-    schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
-    with TableWriter(out_dir / "classifications.parquet", "classifications", schema, classifications_meta(model)) as w:
+    out = Classified(out_dir, model, tracks, truth, cmap)
+    try:
         for idx, sub, rp in chain.classify_batches(model, tracks, p, int(RUN_DEFAULTS["chunk"]), advance):
-            w.write(classifications_to_table(rp, sub))
-            final[idx] = rp.final_decisions(len(sub))
-            frames += int(rp.track.size)
-            if truth is not None:
-                ctime[idx] = metrics.classification_times(rp, truth[idx], cmap)
-    predicted = metrics.map_decisions(final, cmap) if truth is not None else None
-    ftbl = final_to_table(tracks, final, model.names, truth, predicted, ctime)
-    arts = [w.artifact, write_table(out_dir / "final.parquet", ftbl, "final")]
-    return arts, final, frames, ftbl
+            out.add(idx, sub, rp)
+    except BaseException:
+        out.abort()
+        raise
+    return out.close()
 
 
-def classify(ctx):
-    sess = ctx.sess
+def _test_inputs(sess):
+    """The classify stage's inputs: the model, the test tracks, their true movements and the
+    cluster map (None, None without labels)."""
     model = sess.model()
     tracks, _ = sess.tracks("test")
     labels = sess.labels()
@@ -272,6 +298,12 @@ def classify(ctx):
     if labels:
         truth = np.array([labels.get((s, i), "") for s, i in zip(tracks.source.tolist(), tracks.track_id.tolist())], dtype=object)
         cmap = cluster_map(sess)
+    return model, tracks, truth, cmap
+
+
+def classify(ctx):
+    sess = ctx.sess
+    model, tracks, truth, cmap = _test_inputs(sess)
     with ctx.con.progress("classify", total=len(tracks)) as adv:
         arts, _, frames, _ = classify_into(sess.path, model, tracks, ctx.p, truth, cmap, adv)
     return arts, {"tracks": len(tracks), "frames": frames}, None
@@ -284,20 +316,29 @@ def evaluate(ctx):
     return [art], counts, None
 
 
-def predict(ctx):
+def predict(ctx, model=None, tracks=None, classified=None):
     """The trajectory predictions of the test tracks (``predictions.parquet``, schema
     ``predictions/1``): every track replayed through the predictor, at every frame the
     classifier saw (or every ``ctx.predict["every"]`` seconds), at the model's default
-    horizons (or ``ctx.predict["horizons"]``)."""
+    horizons (or ``ctx.predict["horizons"]``). ``model``, ``tracks``: the session's, when
+    read already; ``classified``: the classify stage's tables from the same replay
+    (:func:`classify_predict`)."""
     sess, opts = ctx.sess, ctx.predict
-    model = sess.model()
-    tracks, _ = sess.tracks("test")
+    model = sess.model() if model is None else model
+    tracks = sess.tracks("test")[0] if tracks is None else tracks
     tau = resolve_horizons(model, opts.get("horizons"))
-    kw, _ = session_options(sess, model)
+    loaded = []  # the training inputs, read once for both
+
+    def train():
+        if not loaded:
+            loaded.append(uncertainty.train_inputs(sess, ctx.trajectories("train")[0]))
+        return loaded[0]
+
+    kw, _ = session_options(sess, model, train=train)
     kw["rule"] = ctx.p.rule
     arts, cal = [], None
     if opts.get("calibrate", True) and len(tracks):
-        cal = uncertainty.session_calibration(sess, model, ctx.p, kw, tau, seed=ctx.p.seed)
+        cal = uncertainty.session_calibration(sess, model, ctx.p, kw, tau, seed=ctx.p.seed, train=train())
         arts.append(atomic_write_json(sess.file(uncertainty.NAME), cal, f"{uncertainty.SCHEMA}/{uncertainty.VERSION}"))
         kw.update(uncertainty.options_of(cal, tau))
         for w in uncertainty.warnings_of(cal):
@@ -313,7 +354,7 @@ def predict(ctx):
         with ctx.con.progress("predict", total=len(tracks)) as adv:
             art, s = predict_into(sess.file("predictions.parquet"), model, tracks, tau, modes=int(opts["modes"]),
                                   every=float(opts["every"]), options=kw, meta=meta, chunk=int(RUN_DEFAULTS["chunk"]),
-                                  advance=adv, where="the test tracks")
+                                  advance=adv, where="the test tracks", classified=classified)
     except InputError as e:
         raise InputError(f"{e} (or run without predictions: --no-predictions)") from None
     arts.insert(0, art)  # the predictions first, then their calibration
@@ -322,6 +363,44 @@ def predict(ctx):
     if s["note"]:
         ctx.con.warn(f"predict: {s['note']}")
     return arts, counts, None
+
+
+def classify_predict(ctx):
+    """The classify and predict stages in one replay of the test tracks: the predictor steps
+    its own online classifier (the same classifier, the same batches), whose every step is
+    recorded (:class:`tracelab.method.align.online.Recorder`) into the classify stage's
+    tables; the same artifacts as the two stages one after the other, one classifier run
+    instead of two. Returns ``(classify (artifacts, counts, seconds, CPU seconds), predict
+    (artifacts, counts, extra))``, or None when the replays differ (no test tracks, or
+    observations past the classifier's horizon, which the predictor sees): then the stages
+    run one after the other."""
+    sess = ctx.sess
+    model, tracks, truth, cmap = _test_inputs(sess)
+    horizon = align.get(model).replay_horizon(model)
+    if len(tracks) == 0 or (horizon is not None and float(np.max(tracks.t)) > horizon + 1e-9):
+        return None
+    out = Classified(sess.path, model, tracks, truth, cmap)
+    cost = [0.0, 0.0]  # the classify stage's share: its classifier's steps and its tables
+    final_times = align.get(model).final_times
+
+    def classified(idx, sub, rec):
+        t0, c0 = time.perf_counter(), time.process_time()
+        if rec.frames != sub.t.size:  # the predictor did not step its classifier frame by frame: the stages alone
+            raise RuntimeError(f"the predictor's classifier saw {rec.frames} of {sub.t.size} observations")
+        out.add(idx, sub, rec.replay(final_times(model, sub)))
+        cost[0] += rec.seconds + time.perf_counter() - t0
+        cost[1] += rec.cpu_seconds + time.process_time() - c0
+
+    try:
+        pred = predict(ctx, model, tracks, classified)
+    except BaseException:
+        out.abort()
+        raise
+    t0, c0 = time.perf_counter(), time.process_time()
+    arts, _, frames, _ = out.close()
+    cost[0] += time.perf_counter() - t0
+    cost[1] += time.process_time() - c0
+    return (arts, {"tracks": len(tracks), "frames": frames}, cost[0], cost[1]), pred
 
 
 BODIES = {"ingest": ingest, "preprocess": preprocess, "reconstruct": reconstruct, "cluster": cluster, "model": model,

@@ -13,16 +13,20 @@ Schema ``prediction-calibration/1`` (docs/ARTIFACTS.md).
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from tracelab.data.detections import Tracks
+from tracelab.data.jsonsafe import json_safe
 from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories
 from tracelab.method.predict.heldout import LARGEST, crossfit
 from tracelab.pipeline.chain import build_model
+from tracelab.pipeline.params import digest
 
-__all__ = ["NAME", "POOL", "SCHEMA", "VERSION", "brief", "calibrate", "meta_of", "options_of", "pool_rows",
-           "session_calibration", "warnings_of"]
+__all__ = ["NAME", "POOL", "SCHEMA", "VERSION", "brief", "cache_key", "calibrate", "meta_of", "options_of", "pool_rows",
+           "session_calibration", "train_inputs", "warnings_of"]
 
 NAME = "calibration.json"
 #: the calibration reads at most this many training trajectories (a seeded choice, the same
@@ -80,6 +84,27 @@ def calibrate(model, tracks: Tracks, traj: Trajectories, traj_labels: np.ndarray
             "prior_power": res["temperature"], "pool_tracks": int(len(traj)), "largest_factor": float(LARGEST)}
 
 
+def cache_key(model_hash: str, pool: tuple, kw: dict, tau, pdict: dict) -> str:
+    """The own cache key of a ``calibration.json``: what :func:`calibrate` reads, and nothing
+    of the test tracks (a rerun whose test logs alone changed reuses the calibration). The
+    model (``model_hash``: its file's hash), the pool (``pool``: strings and arrays that
+    identify its training tracks, their trajectories and clusters, e.g. the rows of the
+    tracks, the hashes of the partitions they come from, the frozen reconstruction
+    parameters and the clusters), the predictor's options ``kw`` (arrays hashed), the
+    horizons ``tau``, the method parameters ``pdict`` (the seed among them) and this
+    module's schema version."""
+    plain, arrays = {}, []
+    for k in sorted(kw):
+        v = kw[k]
+        seq = v if isinstance(v, (tuple, list)) else (v,)
+        if any(isinstance(x, np.ndarray) for x in seq):
+            arrays.append(digest(k, *seq))
+        else:
+            plain[k] = v
+    spec = json.dumps(json_safe({"kw": plain, "tau": [float(t) for t in tau], "params": pdict}), sort_keys=True)
+    return digest(f"{SCHEMA}/{VERSION}", model_hash, spec, *arrays, *pool)
+
+
 def brief(cal: dict) -> dict:
     """The calibration's figures in the ``predict`` stage's counts."""
     return {k: cal.get(k) for k in ("fitted", "temperature", "cov_scale", "coverage", "saturated", "held_out_tracks")}
@@ -90,15 +115,24 @@ def meta_of(cal: dict | None) -> dict | None:
     return None if cal is None else {k: cal[k] for k in ("fitted", "temperature", "prior_power", "cov_scale", "horizons_s")}
 
 
-def session_calibration(sess, model, p: Params, kw: dict, tau, *, seed: int = 0) -> dict:
-    """:func:`calibrate` of a session's model from its training tracks, trajectories and
-    clusters."""
+def train_inputs(sess, traj: Trajectories | None = None) -> tuple[Tracks, Trajectories, np.ndarray]:
+    """A session's training tracks, training trajectories (``traj``: when read already) and
+    each trajectory's cluster (-1: none): what :func:`session_calibration` and the
+    predictor's options (:func:`tracelab.pipeline.predictions.session_options`) read, read
+    once for both."""
     tracks, _ = sess.tracks("train")
-    traj, _ = sess.trajectories("train")
+    traj = sess.trajectories("train")[0] if traj is None else traj
     _, ctbl = sess.clusters()
     key = {(str(s), str(i)): c for s, i, c in zip(ctbl.column("source").to_pylist(), ctbl.column("track_id").to_pylist(),
                                                   ctbl.column("cluster").to_pylist())}
     lab = np.array([key.get((str(s), str(i)), -1) for s, i in zip(traj.source, traj.track_id)], dtype=np.int64)
+    return tracks, traj, lab
+
+
+def session_calibration(sess, model, p: Params, kw: dict, tau, *, seed: int = 0, train=None) -> dict:
+    """:func:`calibrate` of a session's model from its training tracks, trajectories and
+    clusters (``train``: :func:`train_inputs` of the session, when read already)."""
+    tracks, traj, lab = train_inputs(sess) if train is None else train
     base = {k: v for k, v in kw.items() if k not in ("temperature", "cov_scale", "prior_power")}
     return calibrate(model, tracks, traj, lab, p, base, tau, seed=seed)
 

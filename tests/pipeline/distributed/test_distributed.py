@@ -90,6 +90,7 @@ def test_changing_one_input_recomputes_only_its_partition(tmp_path, dask_client)
     write_logs(tmp_path / "other", 1, 30, seed0=7)[0].replace(logs[1])  # new content for input 1
     third = pipeline.run(logs, session=tmp_path / "s", client=dask_client)
     assert third.summary["stages"]["preprocess"]["counts"]["partitions_reused"] == 2
+    assert third.session.manifest["stages"]["predict"]["calibration_reused"] is False  # a training input changed
     assert not third.summary["stages"]["model"]["cached"]
     single = single_run(logs, session=tmp_path / "single")
     same_artifacts(tmp_path / "single", tmp_path / "s")
@@ -235,15 +236,43 @@ def test_predictions_per_test_batch_and_only_the_changed_batches_recomputed(tmp_
     assert c["partitions"] == len(list((tmp_path / "s" / "predictions").glob("part-*.parquet"))) >= 4
     assert c["partitions_reused"] == 0 and c["components"] == "regimes"
     assert _without_partitions(c) == _without_partitions(single.summary["stages"]["predict"]["counts"])
-    # the last test log replaced: the batches of the tracks before it are reused
+    rec = dist.session.manifest["stages"]["predict"]
+    assert rec["calibration_key"] and rec["calibration_reused"] is False
+    cal = (tmp_path / "s" / "calibration.json").read_bytes()
+    # the last test log replaced: the batches of the tracks before it are reused, and the
+    # calibration (training tracks only) is not fitted again
     final = pq.read_table(tmp_path / "s" / "final.parquet")
     before = sum(1 for src in final.column("source").to_pylist() if not src.startswith(test[-1].name))
     write_logs(tmp_path / "other", 1, 16, seed0=40)[0].replace(test[-1])
     again = pipeline.run(train, test, session=tmp_path / "s", client=dask_client)
     c2 = again.summary["stages"]["predict"]["counts"]
     assert c2["partitions_reused"] == before // 10 > 0 and c2["partitions"] > c2["partitions_reused"]
+    rec2 = again.session.manifest["stages"]["predict"]
+    assert rec2["calibration_reused"] is True and rec2["calibration_key"] == rec["calibration_key"]
+    assert (tmp_path / "s" / "calibration.json").read_bytes() == cal and c2["calibration"] == c["calibration"]
     single_run(train, test, session=tmp_path / "single")
     same_predictions(tmp_path / "single", tmp_path / "s")
     # predictions off: the parts leave the session
     pipeline.run(train, test, session=tmp_path / "s", client=dask_client, predictions=False)
     assert not list((tmp_path / "s" / "predictions").glob("part-*.parquet"))
+
+
+def test_a_cached_distributed_run_repeats_the_stages_warnings(tmp_path, dask_client):
+    """A track far from the junction is dropped by the reconstruction with a warning; a rerun
+    whose every stage is cached says it again (and the summary holds it)."""
+    from tracelab.data.detections import Detections
+    from tracelab.ingest.tableio import write_detections
+    from tracelab.synth.simulate import simulate
+
+    logs = write_logs(tmp_path / "logs", 2, 40)
+    det = simulate(n_tracks=1, seed=3).detections
+    far = tmp_path / "logs" / "far.parquet"
+    write_detections(far, Detections.from_arrays(det.t, ["far-away"] * len(det), det.x + 5000.0, det.y))
+    S = tmp_path / "s"
+    r1 = pipeline.run([*logs, far], session=S, client=dask_client, predictions=False)
+    said = [w for w in r1.summary["warnings"] if "'far-away'" in w]
+    assert len(said) == 1 and "never_crosses_gate" in said[0]
+    r2 = pipeline.run([*logs, far], session=S, client=dask_client, predictions=False)
+    assert all(v["cached"] for v in r2.stages.values())
+    assert said[0] in r2.summary["warnings"]
+    assert sorted(r2.summary["warnings"]) == sorted(r1.summary["warnings"])

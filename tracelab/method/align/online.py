@@ -40,6 +40,7 @@ import importlib.util
 import math
 import os
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -51,7 +52,7 @@ from tracelab.errors import UsageError
 from tracelab.method.gp.kernels import numba_available, source_digest
 from tracelab.method.model import TrafficModel
 
-__all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "replay_rows", "replay", "error_sample",
+__all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "Recorder", "replay_rows", "replay", "error_sample",
            "online_error_moment", "compiled", "select", "aot_kernels", "jit_kernels", "aot_namespace", "KERNELS", "kernels_for", "BACKENDS", "RuleArrays", "warm_up"]
 
 RULES = ("exclusion", "nearest")
@@ -432,14 +433,59 @@ def replay(clf, tracks: Tracks, horizon: float | None, t_end: np.ndarray) -> Rep
     """Replay every track of ``tracks`` through ``clf`` (:func:`replay_rows`), then
     ``clf.finish`` every track; the final row of track i is at time ``t_end[i]``. Rows are
     sorted by track, time, final."""
-    n = len(tracks)
-    rows = replay_rows(clf, tracks, horizon)
+    return _finished(clf, replay_rows(clf, tracks, horizon), t_end)
+
+
+def _finished(clf, rows: list, t_end: np.ndarray) -> Replay:
+    """The :class:`Replay` of the per-frame ``rows`` of :func:`replay_rows` and the final
+    rows (``clf.finish`` of every track, at times ``t_end``)."""
+    n = len(t_end)
     idx = np.arange(n)
     d, th, dec = clf.finish(idx)
-    rows.append((idx, t_end, clf.filled(idx), d, th, dec, np.ones(n, dtype=bool)))
+    rows = [*rows, (idx, np.asarray(t_end), clf.filled(idx), d, th, dec, np.ones(n, dtype=bool))]
     cat = [np.concatenate([r[j] for r in rows]) for j in range(7)]
     order = np.lexsort((cat[6], cat[1], cat[0]))
     return Replay(*[c[order] for c in cat])
+
+
+class Recorder:
+    """The rows of :func:`replay_rows` of an online classifier driven by someone else (the
+    predictor of :mod:`tracelab.method.predict` steps its own classifier): each
+    ``clf.step`` is recorded as it happens (its time, wall and CPU, in ``seconds`` and
+    ``cpu_seconds``), and :meth:`replay` ends the tracks and returns the :class:`Replay`
+    that :func:`replay` of the same frames gives. Fed every frame of every track, no
+    horizon: the same rows as a replay of its own, one classifier run instead of two."""
+
+    def __init__(self, clf):
+        self.clf, self.rows, self._step = clf, [], clf.step
+        self.seconds = self.cpu_seconds = 0.0
+        clf.step = self._record  # on this instance only
+
+    def _record(self, idx, t, x, y):
+        t0, c0 = time.perf_counter(), time.process_time()
+        d, th, dec = self._step(idx, t, x, y)
+        idx = np.asarray(idx, dtype=np.int64)
+        self.rows.append((idx, np.array(t, dtype=np.float64), self.clf.filled(idx), d, th, np.array(dec),
+                          np.zeros(idx.size, dtype=bool)))
+        self.seconds += time.perf_counter() - t0
+        self.cpu_seconds += time.process_time() - c0
+        return d, th, dec
+
+    @property
+    def frames(self) -> int:
+        """Observations recorded so far."""
+        return sum(int(r[0].size) for r in self.rows)
+
+    def replay(self, t_end: np.ndarray) -> Replay:
+        """Finish every track (final rows at ``t_end``) and return the replay; the
+        classifier's own ``step`` again."""
+        t0, c0 = time.perf_counter(), time.process_time()
+        del self.clf.step
+        rp = _finished(self.clf, self.rows, t_end)
+        self.rows = []
+        self.seconds += time.perf_counter() - t0
+        self.cpu_seconds += time.process_time() - c0
+        return rp
 
 
 def error_sample(n: int, max_tracks: int = 300, seed: int = 0) -> np.ndarray:

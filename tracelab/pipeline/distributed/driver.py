@@ -56,6 +56,13 @@ PARTITIONING = {"max_bytes": 256 << 20, "margin_s": 300.0}
 FOLDERS = {"preprocess": "tracks", "reconstruct": "trajectories", "predict": "predictions"}
 
 
+def said_since(con, mark: int) -> tuple[list[str], int]:
+    """The warnings ``con`` said since its ``mark``-th, and its new mark (a console that keeps
+    them: :class:`tracelab.pipeline.run.WarningLog`; else none)."""
+    lines = getattr(con, "lines", [])
+    return lines[mark:], len(lines)
+
+
 def plan_partitions(inputs) -> list:
     """``[(input, time range or None)]``: one partition per input, a large MCAP file's or ROS 1
     bag's time ranges (:data:`PARTITIONING`) one each."""
@@ -84,6 +91,7 @@ class Driver:
         self.chunk = int(RUN_DEFAULTS["chunk"])
         self.ran: dict[str, dict] = {}
         self.failed: list[str] = []
+        self.mark = said_since(con, 0)[1]  # the warnings said before a stage is committed are its own
         self.keys = [stage_key("preprocess", {"input": (i.role, i.label, i.blake2b, i.simulated), "options": self.options,
                                               "holdout": self.holdout, **({"range": r.to_dict()} if r else {})},
                                self.pdict) for i, r in self.plan]
@@ -108,6 +116,9 @@ class Driver:
             self.con.warn(f"input skipped: {f}")
         for w in ingest_warnings(ing):
             self.con.warn(f"ingest: {w}")
+        for s in stages:  # what each stage said when it ran still holds
+            for w in self.sess.stage(s).get("warnings", []):
+                self.con.warn(w)
         return True
 
     def intact(self, stage: str, key: str) -> bool:
@@ -174,6 +185,9 @@ class Driver:
 
     def commit(self, stage: str, arts: list[dict], counts: dict, t0: float, extra: dict | None = None, key: str = "") -> None:
         dt = time.perf_counter() - t0
+        said, self.mark = said_since(self.con, self.mark)
+        if said and stage != "ingest":  # (the importers' warnings are said from ingest.json, cached or not)
+            extra = {**(extra or {}), "warnings": said}
         self.sess.commit(stage, key or self.stage_key(stage),
                          [Artifact.from_dict(a) for a in arts], dt, counts, extra)
         self.ran[stage] = {"seconds": dt, "cached": False, "computed_s": dt, "counts": counts}

@@ -33,9 +33,9 @@ from tracelab.pipeline.distributed import tasks
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import digest, stage_key
 from tracelab.pipeline.predictions import make_predictor, predict_counts, predict_summary, resolve_horizons
-from tracelab.session.files import atomic_write_json
+from tracelab.session.files import atomic_write_json, read_verified
 
-__all__ = ["REGIME_TRACKS", "predict_key", "predict"]
+__all__ = ["REGIME_TRACKS", "predict_key", "predict", "calibration_key"]
 
 #: at most about this many training trajectories in one task of the regime components
 #: (their grid values: 3 x 60 floats each)
@@ -107,6 +107,33 @@ def standing(d, speed: float) -> dict:
     return standing_from_episodes(ep, speed)
 
 
+def calibration_key(d, model, kw: dict, tau) -> str:
+    """The calibration's own cache key (:func:`tracelab.pipeline.uncertainty.cache_key`): the
+    model, the predictor's options (the regime components among them), the horizons, the
+    parameters and the pool, identified without reading it: the rows of its training tracks,
+    the hashes of the tracks partitions they come from, the frozen reconstruction parameters
+    (a trajectory is its track reconstructed with them) and the pool's clusters. The test
+    tracks are not in it."""
+    idx = uncertainty.pool_rows(int(d.train_bounds[-1]), d.p.seed)
+    rows = d.trows[d.tsplit == "train"][idx]
+    hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
+    frozen = (d.sess.stage("reconstruct") or {}).get("frozen")
+    pool = (rows, "\x1f".join(hashes[q] for q in sorted(set(rows[:, 0].tolist()))), json.dumps(frozen, sort_keys=True),
+            np.asarray(d.clusters.labels, dtype=np.int64)[idx])
+    return uncertainty.cache_key(d.sess.artifact_hashes("model")["model.npz"], pool, kw, tau, d.pdict)
+
+
+def reused_calibration(d, key: str) -> tuple[dict, dict] | None:
+    """``(record, artifact)`` of the previous run's ``calibration.json`` when it was made
+    with the cache key ``key`` and its file is intact (else None: calibrate again)."""
+    prev = d.sess.stage("predict") or {}
+    if d.force or prev.get("calibration_key") != key:
+        return None
+    art = next((a for a in prev.get("artifacts", []) if a["path"] == uncertainty.NAME), None)
+    data = None if art is None else read_verified(d.sess.file(uncertainty.NAME), art["blake2b"])
+    return None if data is None else (json.loads(data), art)
+
+
 def calibration(d, model, kw: dict, tau) -> dict:
     """The predictor's calibration (:func:`tracelab.pipeline.uncertainty.calibrate`) from the
     training trajectories of :func:`tracelab.pipeline.uncertainty.pool_rows` and their
@@ -146,9 +173,19 @@ def _spec(d, model, opts: dict):
     if note is not None:
         comps = None
     cal = None
-    d.sess.file(uncertainty.NAME).unlink(missing_ok=True)  # an earlier run's (rewritten below when calibrating)
+    d.cal_key, d.cal_art = None, None  # the calibration's cache key; its file's record when reused
     if opts.get("calibrate", True):
-        cal = calibration(d, model, {**kw, **({"components": comps} if comps is not None else {})}, tau)
+        full = {**kw, **({"components": comps} if comps is not None else {})}
+        d.cal_key = calibration_key(d, model, full, tau)
+        old = reused_calibration(d, d.cal_key)
+        if old is not None:
+            cal, d.cal_art = old
+        else:
+            d.sess.file(uncertainty.NAME).unlink(missing_ok=True)  # an earlier run's (rewritten by predict)
+            cal = calibration(d, model, full, tau)
+    else:
+        d.sess.file(uncertainty.NAME).unlink(missing_ok=True)
+    if cal is not None:
         kw.update({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in uncertainty.options_of(cal, tau).items()})
     meta = {"along": model.along, "horizons_s": list(tau), "max_modes": modes, "every_s": every,
             "status": list(STATUS_NAMES), "names": list(model.names), "calibration": uncertainty.meta_of(cal),
@@ -173,8 +210,8 @@ def predict(d, opts: dict) -> None:
     spec_art = pt.write_spec(d.sess.path, spec, comps)
     cal_arts = []
     if cal is not None:
-        cal_arts.append(atomic_write_json(d.sess.file(uncertainty.NAME), cal,
-                                          f"{uncertainty.SCHEMA}/{uncertainty.VERSION}").to_dict())
+        cal_arts.append(d.cal_art or atomic_write_json(d.sess.file(uncertainty.NAME), cal,
+                                                       f"{uncertainty.SCHEMA}/{uncertainty.VERSION}").to_dict())
         for w in uncertainty.warnings_of(cal):
             d.con.warn(f"predict: {w}")
     hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
@@ -220,5 +257,8 @@ def predict(d, opts: dict) -> None:
         d.con.warn(f"predict: {note}")
     arts = [spec_art] + cal_arts + [a for q in parts for a in q["artifacts"]]
     # CPU seconds: the client's and its tasks' (a single-process stage records its process's)
-    d.commit("predict", arts, counts, t0, {"partitions": parts, "cpu_seconds": round(time.process_time() - c0 + d.task_cpu, 6),
-                                           "task_cpu_seconds": round(d.task_cpu, 6)}, key=key)
+    extra = {"partitions": parts, "cpu_seconds": round(time.process_time() - c0 + d.task_cpu, 6),
+             "task_cpu_seconds": round(d.task_cpu, 6)}
+    if d.cal_key is not None:  # calibration.json's own key, and whether this run reused it
+        extra.update(calibration_key=d.cal_key, calibration_reused=d.cal_art is not None)
+    d.commit("predict", arts, counts, t0, extra, key=key)
