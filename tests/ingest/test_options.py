@@ -48,3 +48,27 @@ def test_cli_refuses_bad_values(tmp_path, capsys):
 def test_run_ingest_option_typo_is_refused(capsys):
     assert main(["run", SMALL, "--ingest-option", "frame_rat=30", "--session", "/nonexistent/never-created"]) == 2
     assert "did you mean 'frame_rate'" in capsys.readouterr().err
+
+
+def test_an_option_of_another_kind_of_input_is_reported_not_dropped_silently():
+    plain = ingest.iter_chunks("sample_logs/small.mcap")
+    with_rate = ingest.iter_chunks(["sample_logs/small.mcap", "sample_logs/small.bag", SMALL], frame_rate=30, topics=["/tracks"])
+    a = list(plain)
+    b = list(with_rate)
+    warns = with_rate.summary["warnings"]
+    said = [w for w in warns if "not used" in w]
+    # frame_rate is a table's option: said for the MCAP and the bag (each format once), not for the CSV;
+    # topics is a log's: said for the CSV
+    assert any("small.mcap" in w and "frame_rate applies to track tables, not to mcap inputs" in w for w in said), warns
+    assert any("small.bag" in w and "frame_rate" in w and "bag inputs" in w for w in said), warns
+    assert any("small.csv" in w and "topics applies to robot logs" in w for w in said), warns
+    assert len(said) == 3
+    n = len(a[0])
+    assert sum(len(d) for d in b) > n and b[0].x[:n].tolist() == a[0].x.tolist()  # the MCAP read as without it
+    assert not [w for w in plain.summary["warnings"] if "not used" in w]
+
+
+def test_run_takes_frame_rate_like_ingest(capsys):
+    assert main(["run", SMALL, "--frame-rate", "0", "--session", "/nonexistent/never-created"]) == 2
+    err = capsys.readouterr().err
+    assert "frame_rate must be a number > 0" in err and "Traceback" not in err

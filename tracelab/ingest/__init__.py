@@ -105,12 +105,28 @@ LIMITS = {
     "max_decompressed_bytes": MAX_DECOMPRESSED_BYTES,  # a compressed table (.csv.gz, ...) once decompressed
 }
 
-_CORE = ("topics", "time", "id_field", "json_fields", "distro", "salvage", "chunk_size", "format")
+_LOG = ("topics", "time", "id_field", "json_fields", "distro", "salvage")  # robot logs (MCAP, bags) only
+_CORE = _LOG + ("chunk_size", "format")
 _ASSOC = ("gate", "birth_hits", "death_misses")
 _TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units", "nonfinite")
 _VIDEO = tuple(video.DEFAULTS) + ("roi", "homography", "fps", "chunk_frames")
 KNOWN_OPTIONS = _CORE + _ASSOC + _TABLE + tuple(LIMITS) + tuple(k for k in _VIDEO if k not in _ASSOC)
 TIME_MODES = ("auto", "detection", "header", "log")
+#: the options a format reads besides the common ones (chunk_size, format, limits, association)
+_FORMAT_OPTIONS = {"log": _LOG, "table": _TABLE, "video": _VIDEO}
+_FAMILY = {"mcap": "log", "bag": "log", "rosbag2": "log", "rosbag2-storage": "log", "table": "table", "parquet": "table",
+           "video": "video"}
+_FAMILY_NAME = {"log": "robot logs (MCAP, bags)", "table": "track tables", "video": "video"}
+
+
+def unused_options(given, fmt: str) -> list[str]:
+    """The options of ``given`` (names) that an input of format ``fmt`` does not read: they
+    belong to another kind of input (``frame_rate`` is a table's, ``topics`` a log's)."""
+    fam = _FAMILY.get(fmt)
+    if fam is None:
+        return []
+    other = {k for f, ks in _FORMAT_OPTIONS.items() if f != fam for k in ks} - set(_FORMAT_OPTIONS[fam]) - set(_ASSOC)
+    return sorted(k for k in given if k in other)
 
 
 def _positive(name: str, v, integer: bool = False):
@@ -145,6 +161,7 @@ class Options:
     format: str | None = None
     labels: dict = field(default_factory=dict)  # path -> source label (see label_for)
     limits: dict = field(default_factory=lambda: dict(LIMITS))
+    given: tuple = ()  # the names of the options given (see unused_options)
 
     @classmethod
     def from_kwargs(cls, kw: dict) -> "Options":
@@ -154,6 +171,7 @@ class Options:
         if unknown:
             _unknown(unknown)
         o = cls()
+        o.given = tuple(sorted(kw))
         topics = kw.pop("topics", None)
         if isinstance(topics, str):
             topics = [topics]
@@ -304,7 +322,15 @@ class ChunkStream:
     def _run(self) -> Iterator[Detections]:
         fmts = [(p, self.opts.format or detect(p)) for p in self.paths]  # fail early on any bad path
         self.opts.labels = source_labels(self.paths)
+        told = set()
         for p, fmt in fmts:
+            unused = unused_options(self.opts.given, fmt)
+            if unused and (fmt, tuple(unused)) not in told:  # said once per format, never silently dropped
+                told.add((fmt, tuple(unused)))
+                owner = sorted({_FAMILY_NAME[f] for f, ks in _FORMAT_OPTIONS.items() for k in unused if k in ks})
+                self._summary.warn(f"{p.name}: ingest option{'s' if len(unused) > 1 else ''} {', '.join(unused)} "
+                                   f"{'apply' if len(unused) > 1 else 'applies'} to {' and '.join(owner)}, not to "
+                                   f"{fmt} inputs: not used")
             entry = {"path": str(p), "format": fmt}
             if fmt in ("mcap", "bag", "rosbag2", "rosbag2-storage"):
                 entry["time"] = self.opts.time

@@ -157,8 +157,9 @@ def warnings_of(cal: dict | None) -> list[str]:
         return []
     if not cal.get("fitted"):
         return [f"the predicted uncertainty is not calibrated: too few moving windows of held-out training tracks "
-                f"({max(cal.get('moving_windows') or [0])}; tracks observed for at least {cal.get('needs_track_s', 4.0):g} s "
-                "are needed)"]
+                f"({max(cal.get('moving_windows') or [0])}; a window needs a moving track observed for at least "
+                f"{cal.get('needs_track_s', 4.0):g} s with 2 or more detections in its first second: are the times in "
+                "seconds? a frame-numbered table needs --frame-rate)"]
     out = []
     if cal.get("extrapolated"):
         out.append(f"the predicted uncertainty at {', '.join(f'{h:g}' for h in cal['extrapolated'])} s is calibrated with the "

@@ -22,6 +22,8 @@ def ingest_options_from_args(args) -> dict:
     opts = {}
     if getattr(args, "topic", None):
         opts["topics"] = list(args.topic)
+    if getattr(args, "frame_rate", None) is not None:
+        opts["frame_rate"] = args.frame_rate
     for kv in getattr(args, "ingest_option", None) or []:
         k, sep, v = kv.partition("=")
         if not sep or not k:
