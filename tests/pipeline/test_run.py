@@ -8,6 +8,7 @@ import pytest
 
 import tracelab.pipeline as pipeline
 from tracelab import stages
+from tracelab.cli.app import main
 from tracelab.data.detections import Detections
 from tracelab.errors import InputError, UsageError
 from tracelab.ingest.tableio import write_detections, write_labels
@@ -292,3 +293,25 @@ def test_a_cached_stage_repeats_its_warnings_and_the_summary_carries_them(tmp_pa
     assert _ran(r2) == set()
     assert said[0] in con.warned and said[0] in r2.summary["warnings"]
     assert con.warned == r2.summary["warnings"]
+
+
+def test_the_gate_of_an_earlier_session_gives_its_grid_and_the_same_model_on_the_same_data(logs, tmp_path, capsys):
+    log = logs / "train.parquet"
+    a = pipeline.run([log], session=tmp_path / "A", k=3, along="arc", predictions=False)
+    other = logs / "test.parquet"  # other data, the reference's gate and grid
+    b = pipeline.run([log], session=tmp_path / "B", k=3, along="arc", predictions=False, gate=str(tmp_path / "A"))
+    c = pipeline.run([other], session=tmp_path / "C", k=3, along="arc", predictions=False, gate=str(tmp_path / "A" / "model.npz"))
+    ma, mb, mc = a.session.model(), b.session.model(), c.session.model()
+    assert ma.arc.gate_spec == mb.arc.gate_spec == mc.arc.gate_spec and ma.arc.gate_spec.startswith("{")
+    np.testing.assert_array_equal(ma.grid.values, mc.grid.values)
+    for f in ("mean", "cov", "chol"):
+        np.testing.assert_array_equal(getattr(ma, f), getattr(mb, f))  # nothing chosen differently
+    assert b.session.manifest["params"]["gate"] == ma.arc.gate_spec  # the gate itself is the parameter (cache key)
+    bad = [(str(tmp_path), "a directory but not a tracelab session"), (str(tmp_path / "no.npz"), "--gate"),
+           (str(tmp_path / "nothing"), "or an earlier session or model.npz along arc")]
+    pipeline.run([log], session=tmp_path / "T", k=3, along="time", predictions=False)
+    bad.append((str(tmp_path / "T"), "along time, it has no gate"))
+    for spec, want in bad:
+        assert main(["run", str(log), "--session", str(tmp_path / "X"), "--gate", spec, "--no-predictions"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and want in err[0] and "Traceback" not in err[0], err

@@ -121,7 +121,7 @@ def load_lines(path) -> Gate:
     try:
         d = json.loads(path.read_text())
     except FileNotFoundError:
-        raise UsageError(f"gate file not found: {path} (gate must be 'auto', 'first' or a JSON file of entry lines)") from None
+        raise UsageError(f"gate file not found: {path} (gate must be 'auto', 'first', a JSON file of entry lines, or an earlier session or model.npz along arc)") from None
     except json.JSONDecodeError as e:
         raise InputError(f"{path} is not valid JSON ({e.msg} at line {e.lineno})") from None
     items = d.get("lines") if isinstance(d, dict) else d

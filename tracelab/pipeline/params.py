@@ -11,15 +11,19 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 
 from tracelab.data.params import DEFAULT_ALONG, Params
+from tracelab.errors import ModelError, UsageError
+from tracelab.method.model import load_model
+from tracelab.session.directory import Session, is_session
 from tracelab.session.tables import VERSIONS
 from tracelab.version import __version__
 
-__all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "ARC_PARAMS", "param_fields", "param_dict", "resolve_params",
-           "stage_params", "stage_key", "digest"]
+__all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "ARC_PARAMS", "param_fields", "param_dict", "reference_gate",
+           "resolve_params", "stage_params", "stage_key", "digest"]
 
 #: defaults of ``tracelab run`` / :func:`tracelab.pipeline.run` that differ from (or are not)
 #: method parameters; the ONE place to change them.
@@ -60,8 +64,49 @@ def param_dict(params=None, **overrides) -> dict:
     base["along"] = RUN_DEFAULTS["along"]
     if params is not None:
         base.update(params.to_dict() if hasattr(params, "to_dict") else dict(params))
+    given = {k for k, v in overrides.items() if v is not None}
     base.update({k: v for k, v in overrides.items() if v is not None})
-    return base
+    if isinstance(params, dict):
+        given |= set(params)
+    return reference_gate(base, keep_n="arc_n" in given)
+
+
+def reference_gate(d: dict, keep_n: bool = False) -> dict:
+    """``d`` with a ``gate`` that names an earlier session directory or a ``model.npz``
+    (along arc) replaced by that model's frozen gate (centre, radius or entry lines, fine
+    time step) and grid (``arc_length``; ``arc_n`` too unless ``keep_n``): the same grid as
+    the reference, so that models of several runs (days, fleets) compare point by point, and
+    nothing of the gate is chosen from the data, so that a changed input file does not move
+    it (a distributed run then reconstructs only the partitions that changed)."""
+    spec = d.get("gate")
+    if d.get("along") != "arc" or not isinstance(spec, str) or spec in ("auto", "first") or spec.lstrip().startswith("{"):
+        return d
+    path = Path(spec)
+    if not (path.is_dir() or path.suffix == ".npz"):
+        return d  # a JSON file of entry lines (the gate module reads it)
+    if path.is_dir():
+        if not is_session(path):
+            raise UsageError(f"--gate {spec}: a directory but not a tracelab session (no manifest.json)")
+        sess = Session(path, create=False)
+        with sess.reading():  # the manifest as of now, no run writing
+            if not sess.has("model.npz"):
+                raise UsageError(f"--gate {spec}: the session has no model yet (run tracelab run --session {spec} first)")
+            model = sess.model()
+    else:
+        try:
+            model = load_model(path)
+        except FileNotFoundError:
+            raise UsageError(f"--gate {spec}: no such model file") from None
+        except ModelError as e:
+            raise UsageError(f"--gate {spec}: {e}") from None
+    if model.arc is None:
+        raise UsageError(f"--gate {spec}: that model's grid is along {model.along}, it has no gate (use a model along arc)")
+    a = model.arc
+    frozen = a.gate_spec if isinstance(a.gate_spec, str) and a.gate_spec.lstrip().startswith("{") else json.dumps(a.gate.to_dict())
+    out = {**d, "gate": frozen, "gate_radius": None, "arc_length": float(a.length)}
+    if not keep_n:
+        out["arc_n"] = int(a.n)
+    return out
 
 
 def resolve_params(params=None, **overrides) -> Params:

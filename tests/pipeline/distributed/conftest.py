@@ -79,7 +79,7 @@ def tables_equal(a, b) -> bool:
     return True
 
 
-def same_artifacts(single, dist):
+def same_artifacts(single, dist, predictions: bool = True):
     assert pq.read_table(single / "clusters.parquet").equals(pq.read_table(dist / "clusters.parquet"))
     model_close(single / "model.npz", dist / "model.npz")
     for name in ("trajectories", "classifications"):
@@ -88,7 +88,8 @@ def same_artifacts(single, dist):
         assert a.num_rows == b.num_rows > 0
         assert tables_equal(a.select(b.column_names), b), name
     assert tables_equal(pq.read_table(single / "final.parquet"), pq.read_table(dist / "final.parquet"))
-    same_predictions(single, dist)
+    if predictions:
+        same_predictions(single, dist)
 
 
 #: the order in which the predictions of two runs are compared

@@ -276,3 +276,24 @@ def test_a_cached_distributed_run_repeats_the_stages_warnings(tmp_path, dask_cli
     assert all(v["cached"] for v in r2.stages.values())
     assert said[0] in r2.summary["warnings"]
     assert sorted(r2.summary["warnings"]) == sorted(r1.summary["warnings"])
+
+
+def test_with_an_earlier_sessions_gate_a_changed_input_reconstructs_only_its_batches(tmp_path, dask_client, monkeypatch):
+    """``gate=`` an earlier session: nothing of the gate is chosen from the data, so new
+    content in one input leaves every other reconstruction batch cached; the artifacts still
+    equal the single-process run's with the same gate. (With ``auto`` the same change moves
+    the gate chosen from a sample of every input, and every batch is reconstructed again.)"""
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 30)
+    logs = write_logs(tmp_path / "logs", 3, 30)
+    ref = single_run(logs, session=tmp_path / "ref", predictions=False)
+    frozen = json.loads(ref.session.model().arc.gate_spec)
+    first = pipeline.run(logs, session=tmp_path / "s", client=dask_client, predictions=False, gate=str(tmp_path / "ref"))
+    assert json.loads(first.session.model().arc.gate_spec) == frozen
+    rec = first.summary["stages"]["reconstruct"]["counts"]
+    write_logs(tmp_path / "other", 1, 30, seed0=7)[0].replace(logs[2])  # new content for the last input
+    again = pipeline.run(logs, session=tmp_path / "s", client=dask_client, predictions=False, gate=str(tmp_path / "ref"))
+    c = again.summary["stages"]["reconstruct"]["counts"]
+    assert c["partitions"] == rec["partitions"] >= 3
+    assert c["partitions_reused"] == c["partitions"] - 1  # the last input's 30 tracks: one batch of 30
+    single_run(logs, session=tmp_path / "single", predictions=False, gate=str(tmp_path / "ref"))
+    same_artifacts(tmp_path / "single", tmp_path / "s", predictions=False)

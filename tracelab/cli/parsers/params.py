@@ -26,6 +26,12 @@ PARAM_HELP = {
     "jitter": "covariance jitter (times the mean diagonal)",
     "default_cluster": "force one approach group with this default cluster",
     "rule": "decision rule: exclusion (the paper) or nearest",
+    "gate": "where the arc-length grid starts (along arc): auto (a circle from the data), first (each track's first "
+            "detection), a JSON file of entry lines, or an earlier session / model.npz (its gate and grid, frozen)",
+    "gate_radius": "radius of the auto gate circle (None: from the data)",
+    "arc_length": "length of the arc-length grid (None: arc_factor x the gate radius)",
+    "arc_factor": "arc-length grid length over the gate radius",
+    "arc_n": "points of the arc-length grid",
 }
 
 

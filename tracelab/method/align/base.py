@@ -64,10 +64,11 @@ class Alignment(ABC):
         """``p`` with what is chosen from the data fixed, so that batches of ``tracks``
         reconstructed separately share one grid (identity when nothing is chosen)."""
 
-    def freeze_sample(self, n: int) -> np.ndarray:
+    def freeze_sample(self, n: int, p: Params | None = None) -> np.ndarray:
         """Indices of the ``n`` tracks that :meth:`freeze` reads (the same choice it makes
         itself), so that a distributed run gathers only those: ``freeze(tracks.subset(idx))``
-        equals ``freeze(tracks)``. Default: none (nothing is chosen from the data)."""
+        equals ``freeze(tracks)``; none when ``p`` already fixes everything. Default: none
+        (nothing is chosen from the data)."""
         return np.zeros(0, dtype=np.int64)
 
     @abstractmethod

@@ -347,7 +347,7 @@ def reconstruct(d: Driver) -> None:
     t0 = time.perf_counter()
     al = align.get(d.p)
     train_rows = d.rows[d.split == "train"]
-    sample = al.freeze_sample(len(train_rows))
+    sample = al.freeze_sample(len(train_rows), d.p)
     frozen = d.pdict
     hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
     gate_key = digest(json.dumps(d.pdict, sort_keys=True), train_rows[sample],

@@ -98,7 +98,7 @@ from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories
 from tracelab.method.align.arc.entry import entry_stats
 from tracelab.method.align.arc.gate import GATE_MARGIN, auto_radius, closest_approach, resolve_gate, scene_centre
-from tracelab.method.align.arc.offline import arc_settings, freeze, freeze_sample, online_error, reconstruct
+from tracelab.method.align.arc.offline import arc_settings, freeze, freeze_sample, is_frozen, online_error, reconstruct
 from tracelab.method.align.arc.online import ArcClassifier
 from tracelab.method.align.arc.path import EPS_FRACTION
 from tracelab.method.align.base import Alignment
@@ -127,8 +127,8 @@ class ArcAlignment(Alignment):
     def freeze(self, tracks: Tracks, p: Params) -> Params:
         return freeze(tracks, p)
 
-    def freeze_sample(self, n: int) -> np.ndarray:
-        return freeze_sample(n)
+    def freeze_sample(self, n: int, p: Params | None = None) -> np.ndarray:
+        return np.zeros(0, dtype=np.int64) if p is not None and is_frozen(p) else freeze_sample(n)
 
     def reconstruct(self, tracks: Tracks, p: Params, hyper=None, model_extras: bool = True) -> Trajectories:
         return reconstruct(tracks, p, hyper=hyper, with_online_error=model_extras)

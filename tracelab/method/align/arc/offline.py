@@ -44,7 +44,7 @@ from tracelab.method.align.arc.sampling import decimated, fine_step, smooth
 from tracelab.method.align.online import compiled, error_sample, online_error_moment, replay_rows
 from tracelab.method.model import ArcState, fit_model
 
-__all__ = ["freeze", "frozen_dt", "grid_length", "smooth_and_gate", "arc_settings", "track_paths", "grid_variances", "segment",
+__all__ = ["freeze", "frozen_dt", "is_frozen", "grid_length", "smooth_and_gate", "arc_settings", "track_paths", "grid_variances", "segment",
            "interp_rows",
            "match_starts", "interp_grid", "fill_aligned", "median_speed", "reconstruct", "online_error", "POST_FRACTION"]
 
@@ -56,6 +56,8 @@ def freeze(tracks: Tracks, p, max_tracks: int = 4000, seed: int = 0):
     of) ``tracks``, and return ``p`` with them fixed (``gate`` a JSON gate description,
     ``arc_length`` set), so that batches of tracks reconstructed separately share one gate
     and one grid and their :class:`Trajectories` can be concatenated."""
+    if is_frozen(p):  # a gate already chosen (e.g. an earlier session's, --gate SESSION): nothing to choose
+        return p
     cfg = arc_settings(p)
     n = len(tracks)
     if n == 0:
@@ -71,6 +73,12 @@ def freeze_sample(n: int, max_tracks: int = 4000, seed: int = 0) -> np.ndarray:
     """Indices (sorted) of the tracks :func:`freeze` chooses the gate from, of ``n``: all,
     or a seeded sample of ``max_tracks`` (a distributed run gathers only these)."""
     return np.arange(n) if n <= max_tracks else np.sort(np.random.default_rng(seed).choice(n, max_tracks, replace=False))
+
+
+def is_frozen(p) -> bool:
+    """Whether ``p`` already fixes what :func:`freeze` chooses: a JSON gate with its fine
+    time step and the grid length."""
+    return frozen_dt(p.gate) is not None and p.arc_length is not None
 
 
 def frozen_dt(spec) -> float | None:
