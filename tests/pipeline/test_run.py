@@ -12,6 +12,7 @@ from tracelab.cli.app import main
 from tracelab.data.detections import Detections
 from tracelab.errors import InputError, UsageError
 from tracelab.ingest.tableio import write_detections, write_labels
+from tracelab.pipeline.report import FEW_TRACKS
 from tracelab.session.directory import Session
 from tracelab.synth.simulate import simulate
 
@@ -315,3 +316,22 @@ def test_the_gate_of_an_earlier_session_gives_its_grid_and_the_same_model_on_the
         assert main(["run", str(log), "--session", str(tmp_path / "X"), "--gate", spec, "--no-predictions"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and want in err[0] and "Traceback" not in err[0], err
+
+
+def test_a_run_resting_on_too_little_says_so(tmp_path):
+    """No test track left by the holdout, and clusters of fewer than FEW_TRACKS members:
+    warnings in the summary (and said again by a cached run), not just zeros in a table."""
+    log = tmp_path / "few.parquet"
+    _write_log(log, 12, 3)
+    res = pipeline.run([log], session=tmp_path / "s", k=2, along="time", predictions=False, holdout=0.01)
+    w = res.summary["warnings"]
+    assert res.summary["stages"]["preprocess"]["counts"]["test"] == 0
+    assert any(x.startswith("no test tracks: holding out 1% of 12 tracks") for x in w), w
+    assert any(x.startswith("2 of 2 clusters rest on fewer than 10 training tracks") for x in w), w
+    again = pipeline.run([log], session=tmp_path / "s", k=2, along="time", predictions=False, holdout=0.01)
+    assert all(v["cached"] for v in again.summary["stages"].values()) and again.summary["warnings"] == w
+    big = tmp_path / "big.parquet"
+    _write_log(big, 200, 4)
+    res = pipeline.run([big], session=tmp_path / "b", k=3, along="time", predictions=False)
+    sizes = res.summary["stages"]["cluster"]["counts"]["sizes"]
+    assert min(sizes) >= FEW_TRACKS and not any("rest on fewer" in x or "no test tracks" in x for x in res.summary["warnings"])

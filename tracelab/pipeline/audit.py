@@ -48,6 +48,7 @@ from scipy.linalg import solve_triangular
 from tracelab.errors import UsageError
 from tracelab.method import align
 from tracelab.method.cluster import endpoint_features, majority_map, silhouette_samples
+from tracelab.pipeline.report import FEW_TRACKS
 from tracelab.pipeline.run import run
 from tracelab.session.directory import Session, is_session
 
@@ -55,7 +56,6 @@ __all__ = ["audit", "audit_session", "distribution", "mahalanobis", "R95"]
 
 LOO_MIN = 10  # leave-one-out only in clusters this large: a covariance from fewer is degenerate
 SILHOUETTE_SAMPLE = 2000  # training tracks the per-cluster silhouettes are measured on (n^2 distances)
-FEW_TRACKS = 10  # a cluster's model resting on fewer tracks is flagged (its spread leans on the pooled prior)
 ROBUST_Z = 5.0  # MADs above the median log(d2/dof) of the training tracks
 R95 = math.sqrt(-2.0 * math.log(0.05))  # 2.4477: radius of the 95% ellipse of a 2-D Gaussian
 _Q = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)

@@ -150,3 +150,27 @@ def run_summary(sess, ran: dict, pdict: dict, holdout: float, total_s: float) ->
         "holdout": holdout,
         "report": rep,
     }
+
+
+#: a cluster whose model rests on fewer training tracks is flagged (the run's warning, the audit)
+FEW_TRACKS = 10
+
+
+def split_warnings(n_train: int, n_test: int, holdout: float, test_logs: bool) -> list[str]:
+    """The run's warning when the holdout left no test track: nothing is classified, scored
+    or predicted, which a summary of zeros would not say."""
+    if n_test or test_logs or not holdout > 0:
+        return []
+    return [f"no test tracks: holding out {holdout:.0%} of {n_train} tracks (by track, --holdout) left none, so nothing "
+            "is classified, scored or predicted (give --test LOG, or more tracks)"]
+
+
+def cluster_warnings(sizes, few: int = FEW_TRACKS) -> list[str]:
+    """One line naming the clusters whose model rests on fewer than ``few`` training tracks:
+    their spread leans on the pooled shape and their decisions on little evidence."""
+    small = [(c, int(n)) for c, n in enumerate(sizes) if n < few]
+    if not small:
+        return []
+    shown = ", ".join(f"c{c} {n}" for c, n in small[:8]) + (", ..." if len(small) > 8 else "")
+    return [f"{len(small)} of {len(sizes)} clusters rest on fewer than {few} training tracks ({shown}): their models are "
+            "rough (more data, or fewer clusters: --k-max, --k; tracelab audit lists them)"]

@@ -26,7 +26,7 @@ from tracelab.pipeline import chain, uncertainty
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
 from tracelab.pipeline.predictions import predict_counts, predict_into, resolve_horizons, session_options
-from tracelab.pipeline.report import cluster_map, evaluate_session
+from tracelab.pipeline.report import cluster_map, cluster_warnings, evaluate_session, split_warnings
 from tracelab.session.files import atomic_write_bytes, atomic_write_json
 from tracelab.session.tables import (
     TableWriter,
@@ -163,6 +163,8 @@ def preprocess(ctx):
     arts = [write_table(sess.file("tracks.parquet"), tracks_to_table(tracks, split), "tracks")]
     arts.append(atomic_write_json(sess.file("preprocess.json"), {"schema": "preprocess/1", "holdout": ctx.holdout, "reports": reports}))
     counts = {"kept": len(tracks), "train": n_train, "test": int(np.sum(split == "test"))}
+    for w in split_warnings(n_train, counts["test"], ctx.holdout, "test" in reports):
+        ctx.con.warn(w)
     for role, r in reports.items():
         for k, v in r["counts"].items():
             counts[f"{role}_{k}" if role == "test" else k] = v
@@ -221,6 +223,8 @@ def cluster(ctx):
     tbl, meta = clusters_to_table(traj.source, traj.track_id, res, movement)
     art = write_table(ctx.sess.file("clusters.parquet"), tbl, "clusters", meta)
     sizes = np.bincount(res.labels, minlength=res.k).tolist()
+    for w in cluster_warnings(sizes):
+        ctx.con.warn(w)
     return [art], {"k": int(res.k), "sizes": sizes}, None
 
 

@@ -39,7 +39,7 @@ from tracelab.pipeline.distributed import engine, predicting, tasks
 from tracelab.pipeline.distributed.gathered import Batches, key_order, labels_digest
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
-from tracelab.pipeline.report import cluster_map, evaluate_session
+from tracelab.pipeline.report import cluster_map, cluster_warnings, evaluate_session, split_warnings
 from tracelab.pipeline.steps import ingest_warnings, write_model
 from tracelab.session.files import Artifact, atomic_write_json, read_verified
 from tracelab.session.tables import clusters_to_table, final_to_table, labels_to_table, write_table
@@ -237,6 +237,8 @@ class Driver:
             raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2")
         counts = {"kept": int(self.split.size), "train": n_train, "test": int(np.sum(self.split == "test")), **rep_tot,
                   "partitions": len(calls), "partitions_reused": reused}
+        for w in split_warnings(n_train, counts["test"], self.holdout, any(i.role == "test" for i in self.inputs)):
+            self.con.warn(w)
         reports = {}
         for role in ("train", "test"):
             rs = [r["side"]["report"] for r in ok if r["side"]["input"]["role"] == role]
@@ -414,7 +416,10 @@ def cluster(d: Driver) -> None:
     tbl, meta = clusters_to_table(src, tid, cl, movement)
     art = write_table(d.sess.file("clusters.parquet"), tbl, "clusters", meta).to_dict()
     d.clusters = cl
-    d.commit("cluster", [art], {"k": int(cl.k), "sizes": np.bincount(cl.labels, minlength=cl.k).tolist()}, t0)
+    sizes = np.bincount(cl.labels, minlength=cl.k).tolist()
+    for w in cluster_warnings(sizes):
+        d.con.warn(w)
+    d.commit("cluster", [art], {"k": int(cl.k), "sizes": sizes}, t0)
 
 
 def model(d: Driver) -> None:
