@@ -32,7 +32,11 @@ import numpy as np
 
 from tracelab.method.predict import kernels
 
-__all__ = ["PathTables", "nearest_arc", "sample_members"]
+__all__ = ["POOL_COV", "PathTables", "nearest_arc", "sample_members", "shrink_covariance"]
+
+#: prior strength (in members) of the pooled spread each progress group's covariance is shrunk
+#: towards (:func:`shrink_covariance`); 0: none (the groups' own spread only)
+POOL_COV = 3.0
 
 
 def sample_members(mean: np.ndarray, cov: np.ndarray, n: int = 64, seed: int = 0, ti: int = 2):
@@ -96,6 +100,63 @@ def speed_weights(vj, vb, sigma_v, sigma_w, pool_neff=None):
     return logv, (1.0 - lam) * w + lam * ww
 
 
+def _frame(C, tang):
+    """(along, across, cross) components of covariances ``C`` (..., 3: xx, xy, yy) in the frame
+    of the unit tangents ``tang`` (..., 2) (across: the left normal)."""
+    a, b = tang[..., 0], tang[..., 1]
+    xx, xy, yy = C[..., 0], C[..., 1], C[..., 2]
+    return np.stack([a * a * xx + 2 * a * b * xy + b * b * yy, b * b * xx - 2 * a * b * xy + a * a * yy,
+                     a * b * (yy - xx) + (a * a - b * b) * xy], -1)
+
+
+def _unframe(F, tang):
+    """Inverse of :func:`_frame`: (xx, xy, yy) of (along, across, cross) components ``F``."""
+    a, b = tang[..., 0], tang[..., 1]
+    al, ac, cr = F[..., 0], F[..., 1], F[..., 2]
+    return np.stack([a * a * al + b * b * ac - 2 * a * b * cr, a * b * (al - ac) + (a * a - b * b) * cr,
+                     b * b * al + a * a * ac + 2 * a * b * cr], -1)
+
+
+def shrink_covariance(C, neff, U, T, u, n0):
+    r"""Shrink each progress group's spread towards a pooled one, in place (issue 16).
+
+    ``C`` (K, V, E, G, H, 3): the groups' weighted sample covariances (xx, xy, yy; divisor
+    the weights' sum) of the samples of (cluster, speed bin, arc point, group) at each
+    horizon, resting on ``neff`` (K, V, E, G) effective members; ``U`` (K, V, E, G, H) the
+    mean arc reached, ``T`` (K, E, 2) the mean paths' unit tangents at the arcs ``u``.
+    A group of one or two members has (almost) no spread of its own; its mode would be
+    overconfident whatever factor the calibration puts on it. Each covariance is taken into
+    the frame of its path at the arc reached (along, across, cross term) and pooled, per speed
+    bin and horizon, over every cluster, arc point and group with the pooled-variance weights
+    (each group counts its effective members, its degrees of freedom are ``neff - 1``):
+
+    .. math:: P_{vh} = \frac{\sum n S + n_0 P_h}{\sum (n - 1)^+ + n_0},
+
+    where ``P_h`` is the same pool over every speed bin (a speed bin resting on few members
+    leans on it). Each group's covariance becomes ``(n S + n_0 P) / (n + n_0)`` with ``P``
+    turned back into the group's frame: the pooled shape is worth ``n0`` members."""
+    K, V, E, G, H, _ = C.shape
+    h = float(u[1] - u[0])
+    num = np.zeros((V, H, 3))
+    dof = np.zeros((V, 1, 1))
+    frames = []
+    for c in range(K):  # one cluster at a time (the tables are large)
+        q = np.clip((U[c] - u[0]) / h, 0.0, E - 1.0)
+        i0 = np.minimum(q.astype(np.int64), E - 2)
+        fr = (q - i0)[..., None]
+        t = _unit((1 - fr) * T[c][i0] + fr * T[c][i0 + 1])  # (V, E, G, H, 2)
+        frames.append(t)
+        n = neff[c][..., None, None]  # (V, E, G, 1, 1)
+        num += np.sum(n * _frame(C[c], t), axis=(1, 2))
+        dof += np.sum(np.maximum(n - 1.0, 0.0), axis=(1, 2))
+    P_h = num.sum(axis=0) / max(float(dof.sum()), 1e-12)  # (H, 3)
+    P = (num + n0 * P_h[None]) / (dof + n0)  # (V, H, 3)
+    for c in range(K):
+        n = neff[c][..., None, None]
+        C[c] = (n * C[c] + n0 * _unframe(P[:, None, None], frames[c])) / (n + n0)
+    return C
+
+
 def _unit(a):
     return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-9)
 
@@ -108,7 +169,7 @@ class PathTables:
 
     def __init__(self, grid, mean, members, labels, tau, xy=(0, 1), ti=2, speed=None, pre_s=6.5, post_s=10.0, dv=0.08,
                  sigma_v=0.13, decay_s=30.0, heading_sd=0.15, lateral_floor=0.25, split=(0.25, 0.75), warp=1.5, anchor="member",
-                 sigma_w=None, pool_neff=None):
+                 sigma_w=None, pool_neff=None, pool_cov=POOL_COV):
         # lengths and speeds in the model's own units: ``speed`` (the model's median speed,
         # default: the members' median) scales ``dv``, ``sigma_v`` (fractions of it) and the
         # extensions ``pre_s`` / ``post_s`` (seconds at it); ``lateral_floor`` is a fraction
@@ -163,6 +224,7 @@ class PathTables:
         self.B = np.zeros((K, V, E, G, H, 2) if anchor == "path" else (K, 1, 1, 1, 1, 2))  # the offset's term (anchor path)
         self.C = np.zeros((K, V, E, G, H, 3))  # xx, xy, yy
         self.W = np.zeros((K, V, E, G))  # share of each progress group
+        self.neff = np.zeros((K, V, E, G))  # effective number of members of each group's samples
         self.beyond = np.zeros((K, V, E, G, H))  # weighted share of samples past the extended end
         self.U = np.zeros((K, V, E, G, H))  # weighted mean arc reached
         self.logv = np.full((K, V, E), -50.0)  # log density of the speed among the members
@@ -176,6 +238,10 @@ class PathTables:
             self.count[c] = J.size
             self.lat_var[c] = np.mean(dj[J] ** 2, axis=0) + lateral_floor**2
             self._cluster(c, Xe[J], te[J], dj[J], vj[J], decay)
+        self.pool_cov = float(pool_cov or 0.0)
+        if self.pool_cov > 0:  # each group's spread shrunk towards the pooled shape (shrink_covariance)
+            shrink_covariance(self.C, self.neff, self.U, self.T, self.u, self.pool_cov)
+        self.C *= (1.0 + 1.0 / np.maximum(self.neff, 1.0))[..., None, None]  # a new vehicle around a mean of neff members
 
     def _cluster(self, c, Xe, te, dj, vj, decay):
         J = te.shape[0]
@@ -213,11 +279,10 @@ class PathTables:
             self.beyond[c, vi, :, k] = np.einsum("je,jeh->eh", wn, past)
             self.U[c, vi, :, k] = np.einsum("je,jeh->eh", wn, us)
             r = P - A[None]  # (J, E, H, 2)
-            neff = Wk**2 / np.maximum(np.sum(wk * wk, axis=0), 1e-12)  # (E,)
-            infl = (1.0 + 1.0 / np.maximum(neff, 1.0))[:, None]
-            self.C[c, vi, :, k, :, 0] = np.einsum("je,jeh->eh", wn, r[..., 0] ** 2) * infl
-            self.C[c, vi, :, k, :, 1] = np.einsum("je,jeh->eh", wn, r[..., 0] * r[..., 1]) * infl
-            self.C[c, vi, :, k, :, 2] = np.einsum("je,jeh->eh", wn, r[..., 1] ** 2) * infl
+            self.neff[c, vi, :, k] = Wk**2 / np.maximum(np.sum(wk * wk, axis=0), 1e-12)  # (E,)
+            self.C[c, vi, :, k, :, 0] = np.einsum("je,jeh->eh", wn, r[..., 0] ** 2)  # (the inflation and pooling: __init__)
+            self.C[c, vi, :, k, :, 1] = np.einsum("je,jeh->eh", wn, r[..., 0] * r[..., 1])
+            self.C[c, vi, :, k, :, 2] = np.einsum("je,jeh->eh", wn, r[..., 1] ** 2)
 
     def _extend(self, X, T0, T1, grid):
         u = self.u
