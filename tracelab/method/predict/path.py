@@ -220,14 +220,23 @@ class PathTables:
         G = self.bounds.size + 1
         self.G = G
         decay = np.exp(-self.tau / self.decay_s)  # (H,)
-        self.A = np.zeros((K, V, E, G, H, 2))
+        # the tables, as views of two arrays laid out for the compiled step's look-ups
+        # (pathkernels): ``packed`` (K, V, G, E, H, 7): per horizon the mean (2), covariance
+        # (3), share past the end and arc reached of (cluster, speed bin, group, arc point), so
+        # the two arc points of a look-up are adjacent; ``cells`` (K, V, E, 1 + G): the speed's
+        # log density and the groups' shares
+        self.packed = np.zeros((K, V, G, E, H, 7))
+        tv = self.packed.transpose(0, 1, 3, 2, 4, 5)  # (K, V, E, G, H, 7)
+        self.A = tv[..., 0:2]  # mean displacement (member anchor) or position (path anchor)
         self.B = np.zeros((K, V, E, G, H, 2) if anchor == "path" else (K, 1, 1, 1, 1, 2))  # the offset's term (anchor path)
-        self.C = np.zeros((K, V, E, G, H, 3))  # xx, xy, yy
-        self.W = np.zeros((K, V, E, G))  # share of each progress group
+        self.C = tv[..., 2:5]  # xx, xy, yy
+        self.beyond = tv[..., 5]  # weighted share of samples past the extended end
+        self.U = tv[..., 6]  # weighted mean arc reached
+        self.cells = np.zeros((K, V, E, 1 + G))
+        self.cells[..., 0] = -50.0
+        self.logv = self.cells[..., 0]  # log density of the speed among the members
+        self.W = self.cells[..., 1:]  # share of each progress group
         self.neff = np.zeros((K, V, E, G))  # effective number of members of each group's samples
-        self.beyond = np.zeros((K, V, E, G, H))  # weighted share of samples past the extended end
-        self.U = np.zeros((K, V, E, G, H))  # weighted mean arc reached
-        self.logv = np.full((K, V, E), -50.0)  # log density of the speed among the members
         self.lat_var = np.zeros((K, E))
         self.count = np.zeros(K)
         self.mem_X, self.mem_t, self.mem_v, self.mem_labels = Xe, te, vj, lab  # extended members (kinematic.MemberMotion)

@@ -128,34 +128,40 @@ def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, noise, s
         standkernels.finish_mixture(h, tot, beyond, p0, p1, cn, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost)
 
 
-def _table_mode(A, B, C3, Bey, U, anchor_path, c, g, s, d, sp, u0, h, E, v_dv, V, G, p0, p1, cn, grid_end, standing, noise,
+def _table_mode(tab, B, anchor_path, c, g, s, d, sp, u0, h, E, v_dv, V, G, p0, p1, cn, grid_end, standing, noise,
                 scale, om, oc, ost):
     """One moving (track, mode) pair: the bilinear look-up of the tables at (speed, arc)
-    (``PathTables.modes``; the tables as rows ``((c V + speed bin) E + arc point) G + group``:
-    ``A``, ``B`` (H 2), ``C3`` (H 3), ``Bey``, ``U`` (H)), the filter's covariance ``cn``
-    added, then the noise and scale."""
+    (``PathTables.modes``; ``tab``: ``PathTables.packed`` as rows ``((c V + speed bin) G +
+    group) E + arc point``, per horizon mean (2), covariance (3), share past the end, arc
+    reached; ``B`` (H 2) as rows ``((c V + speed bin) E + arc point) G + group``), the
+    filter's covariance ``cn`` added, then the noise and scale."""
     H = om.shape[0]
     i0, fr = _cell(s, u0, h, E)
     v0, fv = _cell(sp, 0.0, v_dv, V)
-    r00 = ((c * V + v0) * E + i0) * G + g  # the four cells: (v0, i0), (v0, i0 + 1), (v0 + 1, i0), (v0 + 1, i0 + 1)
-    r01, r10 = r00 + G, r00 + E * G
-    r11 = r10 + G
+    r00 = ((c * V + v0) * G + g) * E + i0  # the four cells: (v0, i0), (v0, i0 + 1), (v0 + 1, i0), (v0 + 1, i0 + 1)
+    r01, r10 = r00 + 1, r00 + G * E
+    r11 = r10 + 1
+    b00 = ((c * V + v0) * E + i0) * G + g  # (the same cells of B)
+    b01, b10 = b00 + G, b00 + E * G
+    b11 = b10 + G
     w00, w01, w10, w11 = (1 - fv) * (1 - fr), (1 - fv) * fr, fv * (1 - fr), fv * fr
     for hh in range(H):
         m0 = m1 = c0 = c1 = c2 = bey = arc = 0.0
+        o = 7 * hh
         for k in range(4):
             r = r00 if k == 0 else (r01 if k == 1 else (r10 if k == 2 else r11))
             w = w00 if k == 0 else (w01 if k == 1 else (w10 if k == 2 else w11))
-            m0 = m0 + w * A[r, 2 * hh]
-            m1 = m1 + w * A[r, 2 * hh + 1]
+            m0 = m0 + w * tab[r, o]
+            m1 = m1 + w * tab[r, o + 1]
             if anchor_path:
-                m0 = m0 + w * d * B[r, 2 * hh]
-                m1 = m1 + w * d * B[r, 2 * hh + 1]
-            c0 = c0 + w * C3[r, 3 * hh]
-            c1 = c1 + w * C3[r, 3 * hh + 1]
-            c2 = c2 + w * C3[r, 3 * hh + 2]
-            bey = bey + w * Bey[r, hh]
-            arc = arc + w * U[r, hh]
+                rb = b00 if k == 0 else (b01 if k == 1 else (b10 if k == 2 else b11))
+                m0 = m0 + w * d * B[rb, 2 * hh]
+                m1 = m1 + w * d * B[rb, 2 * hh + 1]
+            c0 = c0 + w * tab[r, o + 2]
+            c1 = c1 + w * tab[r, o + 3]
+            c2 = c2 + w * tab[r, o + 4]
+            bey = bey + w * tab[r, o + 5]
+            arc = arc + w * tab[r, o + 6]
         if not anchor_path:
             m0 = m0 + p0
             m1 = m1 + p1
@@ -172,18 +178,20 @@ def _table_mode(A, B, C3, Bey, U, anchor_path, c, g, s, d, sp, u0, h, E, v_dv, V
         oc[hh, 1, 1] = ((c2 + cn[1, 1]) + noise[1, 1]) * scale[hh]
 
 
-def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, logv, dv, heading_sd, reach, temperature, log_prior, chi2, slow,
-               path_standing, min_weight, W, A, B, anchor_path, C3, Bey, U, grid_end, tau, wait_rate, accel, speed, Q, noise, scale,
+def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, heading_sd, reach, temperature, log_prior, chi2, slow,
+               path_standing, min_weight, tab, B, anchor_path, grid_end, tau, wait_rate, accel, speed, Q, noise, scale,
                post, standing, movement, wts, mean, cov, status):
     """One step of the path predictor for the tracks ``idx`` (module docstring): the
     classifier's Kalman filter ``kf_m`` (cap, 2, 2) (per axis: position, velocity), ``kf_P``
-    (cap, 2, 2, 2); the path tables (``u`` the extended arc, spacing ``h``; ``W`` as rows
-    ``(c V + speed bin) E + arc point``, the others as :func:`_table_mode` takes them); outputs ``post`` (m, K), ``standing`` (m,), ``movement``,
+    (cap, 2, 2, 2); the path tables (``u`` the extended arc, spacing ``h``; ``cells``:
+    ``PathTables.cells`` as rows ``(c V + speed bin) E + arc point``, the speed's log density
+    and the groups' shares; ``tab`` and ``B`` as :func:`_table_mode` takes them); outputs ``post`` (m, K), ``standing`` (m,), ``movement``,
     ``wts`` (m, M), ``mean`` (m, M, H, 2), ``cov`` (m, M, H, 2, 2), ``status`` (m, M, H), every
     element written (rows without a movement near: NaN posterior, no mode, for the caller)."""
     m = idx.shape[0]
     K, E = X.shape[0], X.shape[1]
-    V, G = logv.shape[1], W.shape[1]
+    G = cells.shape[1] - 1
+    V = cells.shape[0] // max(K * E, 1)
     M, H = wts.shape[1], tau.shape[0]
     s, d, z, cand = np.empty(K), np.empty(K), np.empty(K), np.empty(K * G)
     gw = np.empty(G)
@@ -231,8 +239,9 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, logv, dv, headin
                 ll += -0.5 * ang * ang / hv + lhv
             else:
                 ll += lhv
-            st = (1 - fv) * ((1 - fr) * logv[c, v0, i0] + fr * logv[c, v0, i0 + 1])
-            st = st + fv * ((1 - fr) * logv[c, v0 + 1, i0] + fr * logv[c, v0 + 1, i0 + 1])
+            rv = (c * V + v0) * E + i0
+            st = (1 - fv) * ((1 - fr) * cells[rv, 0] + fr * cells[rv + 1, 0])
+            st = st + fv * ((1 - fr) * cells[rv + E, 0] + fr * cells[rv + E + 1, 0])
             z[c] = temperature * (ll + st) + log_prior[c]
         # the movement probabilities
         mx = -np.inf
@@ -261,7 +270,7 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, logv, dv, headin
                     acc = 0.0
                     for a in range(2):
                         for b in range(2):
-                            acc = acc + ((1 - fv) if a == 0 else fv) * ((1 - fr) if b == 0 else fr) * W[(c * V + v0 + a) * E + i0 + b, g]
+                            acc = acc + ((1 - fv) if a == 0 else fv) * ((1 - fr) if b == 0 else fr) * cells[(c * V + v0 + a) * E + i0 + b, 1 + g]
                     gw[g] = acc
             for g in range(G):
                 cand[c * G + g] = pc * gw[g]
@@ -300,15 +309,15 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, logv, dv, headin
                 _standing_path(X, Nrm, u, lat_var, c, s[c], d[c], p0, p1, cn, mass, dist, noise, scale, px, py, ms, cxx, cxy, cyy,
                                mean[i, r], cov[i, r], status[i, r])
             else:
-                _table_mode(A, B, C3, Bey, U, anchor_path, c, g, s[c], d[c], sp, u[0], h, E, dv, V, G, p0, p1, cn, grid_end,
+                _table_mode(tab, B, anchor_path, c, g, s[c], d[c], sp, u[0], h, E, dv, V, G, p0, p1, cn, grid_end,
                             stand, noise, scale, mean[i, r], cov[i, r], status[i, r])
 
 
 _F1, _F2, _F3, _F4, _F5, _F6 = "f8[::1]", "f8[:, ::1]", "f8[:, :, ::1]", "f8[:, :, :, ::1]", "f8[:, :, :, :, ::1]", "f8[:, :, :, :, :, ::1]"
 #: pycc signatures of the kernels here (merged into :data:`tracelab.method.predict.kernels.SIGNATURES`)
 SIGNATURES = {
-    "path_step": ("void", ("i8[::1]", _F3, _F4, _F3, _F1, _F3, _F3, _F1, "f8", _F2, _F3, "f8", "f8", "f8", "f8", _F1, "f8", "f8", "b1", "f8",
-                           _F2, _F2, _F2, "b1", _F2, _F2, _F2, "f8", _F1, "f8", "f8", "f8", "i8", _F2, _F1,
+    "path_step": ("void", ("i8[::1]", _F3, _F4, _F3, _F1, _F3, _F3, _F1, "f8", _F2, _F2, "f8", "f8", "f8", "f8", _F1, "f8", "f8", "b1", "f8",
+                           _F2, _F2, "b1", "f8", _F1, "f8", "f8", "f8", "i8", _F2, _F1,
                            _F2, "b1[::1]", "i8[:, ::1]", _F2, _F4, _F5, "i1[:, :, ::1]")),
 }
 SOURCES = {"path_step": _path_step}  #: name -> the Python function compiled as that kernel
