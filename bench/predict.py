@@ -37,6 +37,9 @@ from tracelab.experiments import prediction as ep
 from tracelab.method.cluster import majority_map
 from tracelab.method.model import load_model
 from tracelab.method.predict import Predictor, kernels
+from tracelab.method.predict.calibrate import standing_parameters
+from tracelab.pipeline.uncertainty import brief as cal_brief
+from tracelab.pipeline.uncertainty import calibrate as crossfit_calibration
 from tracelab.synth.simulate import simulate
 
 CLOCK = {"cpu": time.thread_time, "wall": time.perf_counter}
@@ -102,14 +105,32 @@ def classes_of(labels_train: dict, labels_test: dict):
     return mov, {m: i for i, m in enumerate(mov)}
 
 
-def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, regimes: bool = True, **kw) -> dict:
+def crossfit_options(tr, kw: dict) -> tuple[dict, dict]:
+    """The predictor options ``kw`` with the calibration a session of the training result
+    ``tr`` would store (``tracelab.pipeline.uncertainty.calibrate``: cross-fitted on held-out
+    training tracks followed from their first detection), and that calibration's summary."""
+    speed = float((tr.model.arc.to_dict() if tr.model.arc is not None else {}).get("speed", 1.0))
+    sp = standing_parameters(tr.tracks, speed)
+    base = {**kw, "wait_rate": sp["wait_rate"], "accel": sp["accel"]}
+    cal = crossfit_calibration(tr.model, tr.tracks, tr.trajectories, tr.clusters.labels, stages.Params(along="arc"), base,
+                               np.asarray(ep.HORIZONS, dtype=np.float64))
+    out = {**base, "temperature": cal["temperature"], "prior_power": cal["prior_power"], "cov_scale": np.asarray(cal["cov_scale"])}
+    return out, cal_brief(cal)
+
+
+def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, regimes: bool = True, crossfit: bool = False,
+                **kw) -> dict:
     """Score on ``test_tracks`` with the model of the training result ``tr`` (its
     trajectories and clusters give the predictor's regime components unless ``regimes``
-    is False)."""
+    is False). ``crossfit``: calibrated as a session is (:func:`crossfit_options`), not by
+    the scoring's own fit."""
     if kw.get("method") == "path":  # the path predictor's members: the training trajectories
         kw = {**kw, "members": (tr.trajectories.values, tr.clusters.labels, tr.trajectories.track_id)}
     elif regimes:
         kw = {**kw, "regimes": (tr.trajectories.values, tr.clusters.labels)}
+    cal = None
+    if crossfit:
+        kw, cal = crossfit_options(tr, kw)
     mov, ci = classes_of(lab_train, lab_test)
     ids = tr.trajectories.track_id
     lab = np.array([lab_train.get(str(i)) or "" for i in ids], dtype=object)
@@ -118,7 +139,10 @@ def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, 
     cc = np.array([ci.get(c2m.get(c, ""), -1) for c in range(tr.model.k)])
     trc = np.array([ci.get(lab_train.get(str(i)) or "", -1) for i in tr.tracks.track_id])
     tec = np.array([ci.get(lab_test.get(str(i)) or "", -1) for i in test_tracks.track_id])
-    return ep.score(tr.model, tr.tracks, trc, test_tracks, tec, cc, len(mov), history=history, predictor=kw)
+    r = ep.score(tr.model, tr.tracks, trc, test_tracks, tec, cc, len(mov), history=history, predictor=kw)
+    if cal is not None:
+        r["crossfit"] = cal
+    return r
 
 
 def brief(r: dict) -> dict:
@@ -127,6 +151,8 @@ def brief(r: dict) -> dict:
         out[grp] = {name: {h: {k: (round(v, 3) if isinstance(v, float) else v) for k, v in s.items()}
                            for h, s in m[grp].items()} for name, m in r["methods"].items()}
     out["movement"] = {name: m["moving"] for name, m in r["movement"].items()}
+    if "crossfit" in r:
+        out["crossfit"] = r["crossfit"]
     return out
 
 
@@ -167,7 +193,10 @@ def vtp(path: str, folds: int, history: str, regimes: bool = True, **kw) -> dict
             n = sum(r["n"] for r in rows)
             out[name][h] = {k: (sum(r[k] * r["n"] for r in rows if r[k] is not None) / max(n, 1)) for k in ("fde", "min_fde", "ade", "nll", "inside95")}
             out[name][h]["n"] = n
-    return {"folds": folds, "moving": out}
+    res = {"folds": folds, "moving": out}
+    if "crossfit" in parts[0]:
+        res["crossfit"] = [q["crossfit"] for q in parts]
+    return res
 
 
 def main(argv=None) -> int:
@@ -193,6 +222,8 @@ def main(argv=None) -> int:
     ap.add_argument("--predictor-opts", default=None, metavar="JSON",
                     help='more Predictor options, e.g. \'{"merge": 0.1}\' or \'{"like_t": true}\' (docs/method.md §29)')
     ap.add_argument("--calibrate-top", action="store_true", help="path method: also a top-label map of the movement probabilities")
+    ap.add_argument("--crossfit", action="store_true",
+                    help="calibrated as a session is (cross-fitted on held-out training tracks; use with --history full), not by the scoring's fit")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     kw = {} if a.calibrate else {"temperature": a.temperature}
@@ -201,6 +232,8 @@ def main(argv=None) -> int:
     if a.calibrate_top:
         kw["calibrate_top"] = True
     kw.update(json.loads(a.predictor_opts or "{}"))
+    if a.crossfit:
+        kw["crossfit"] = True
     reg = not a.no_regimes and a.joint is None
     res = {}
     if a.cost or a.sim or not a.vtp:
@@ -213,7 +246,7 @@ def main(argv=None) -> int:
         model = load_model(a.model) if a.model else tr.model
         test_tracks, _ = stages.preprocess(test.detections, p)
         if a.cost or not a.sim:
-            kc = {**{k: v for k, v in kw.items() if k != "calibrate_top"}, "clock": a.clock, "baseline": not a.no_baseline}
+            kc = {**{k: v for k, v in kw.items() if k not in ("calibrate_top", "crossfit")}, "clock": a.clock, "baseline": not a.no_baseline}
             if a.method == "path" and not a.model:  # the path method's members: the training trajectories, as the scoring's
                 kc["members"] = (tr.trajectories.values, tr.clusters.labels)
             print("cost (one component per cluster):")
