@@ -19,6 +19,9 @@ movement's training trajectories:
   filtered speed (the along-path state). Mean and covariance of the weighted samples are
   the mode's. This is tabulated once per model on (cluster, arc point, speed bin), so a
   query is a projection and a bilinear look-up;
+* a mode resting on few members has little spread of its own: each group's covariance is
+  shrunk towards the spread pooled over every cluster in the frame of the path
+  (:func:`shrink_covariance`, worth ``pool_cov`` members);
 * the evidence for the movement: the across-path offset against the members' spread at
   ``s``, the heading of the filtered velocity against the path's, and the density of the
   vehicle's speed among the members' at ``s`` (kernel density, the same kernel).
@@ -157,6 +160,21 @@ def shrink_covariance(C, neff, U, T, u, n0):
     return C
 
 
+def _tables(K, V, E, G, H):
+    """The path tables, as views of two arrays laid out for the compiled step's look-ups
+    (:mod:`.pathkernels`): ``packed`` (K, V, G, E, H, 7), per horizon the mean (2),
+    covariance (3: xx, xy, yy), share of samples past the extended end and mean arc reached
+    of (cluster, speed bin, progress group, arc point), so the two arc points of a look-up
+    are adjacent; ``cells`` (K, V, E, 1 + G): the log density of the speed among the members
+    (-50 where none) and the groups' shares. Returns ``(packed, A, C, beyond, U, cells,
+    logv, W)``, the others as (K, V, E, G, ...) views."""
+    packed = np.zeros((K, V, G, E, H, 7))
+    tv = packed.transpose(0, 1, 3, 2, 4, 5)  # (K, V, E, G, H, 7)
+    cells = np.zeros((K, V, E, 1 + G))
+    cells[..., 0] = -50.0
+    return packed, tv[..., 0:2], tv[..., 2:5], tv[..., 5], tv[..., 6], cells, cells[..., 0], cells[..., 1:]
+
+
 def _unit(a):
     return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-9)
 
@@ -220,22 +238,8 @@ class PathTables:
         G = self.bounds.size + 1
         self.G = G
         decay = np.exp(-self.tau / self.decay_s)  # (H,)
-        # the tables, as views of two arrays laid out for the compiled step's look-ups
-        # (pathkernels): ``packed`` (K, V, G, E, H, 7): per horizon the mean (2), covariance
-        # (3), share past the end and arc reached of (cluster, speed bin, group, arc point), so
-        # the two arc points of a look-up are adjacent; ``cells`` (K, V, E, 1 + G): the speed's
-        # log density and the groups' shares
-        self.packed = np.zeros((K, V, G, E, H, 7))
-        tv = self.packed.transpose(0, 1, 3, 2, 4, 5)  # (K, V, E, G, H, 7)
-        self.A = tv[..., 0:2]  # mean displacement (member anchor) or position (path anchor)
+        self.packed, self.A, self.C, self.beyond, self.U, self.cells, self.logv, self.W = _tables(K, V, E, G, H)
         self.B = np.zeros((K, V, E, G, H, 2) if anchor == "path" else (K, 1, 1, 1, 1, 2))  # the offset's term (anchor path)
-        self.C = tv[..., 2:5]  # xx, xy, yy
-        self.beyond = tv[..., 5]  # weighted share of samples past the extended end
-        self.U = tv[..., 6]  # weighted mean arc reached
-        self.cells = np.zeros((K, V, E, 1 + G))
-        self.cells[..., 0] = -50.0
-        self.logv = self.cells[..., 0]  # log density of the speed among the members
-        self.W = self.cells[..., 1:]  # share of each progress group
         self.neff = np.zeros((K, V, E, G))  # effective number of members of each group's samples
         self.lat_var = np.zeros((K, E))
         self.count = np.zeros(K)
