@@ -31,8 +31,9 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.errors import ModelError, UsageError
+from tracelab.method.align.arc.buffers import PathBuffers, match_paths_so_far, segment_points, segments
 from tracelab.method.align.arc.entry import approach_mask
-from tracelab.method.align.arc.path import ALIGN_SPACINGS, Path, align_path, moving
+from tracelab.method.align.arc.path import ALIGN_SPACINGS, moving
 from tracelab.method.align.arc.shifted import ShiftedDistances
 from tracelab.method.align.kalman import OnlineKalman
 from tracelab.method.align.online import (
@@ -53,28 +54,6 @@ HEAD = int(np.ceil(ALIGN_SPACINGS))  #: the path point align_path takes the init
 CANDIDATE_SPACINGS = 2.0  #: an inside start's candidates: mean paths within this RMS (grid spacings) of its best match
 
 
-class PathBuffer:
-    """An inside start's path so far: own arc ``s`` (n,) and vertices ``p`` (n, 2), appended in place."""
-
-    def __init__(self, s0: float, p0: np.ndarray):
-        self.s, self.p, self.n = np.empty(16), np.empty((16, 2)), 0
-        self.append(s0, p0)
-
-    def append(self, s: float, p: np.ndarray) -> None:
-        if self.n == self.s.shape[0]:
-            self.s = np.concatenate([self.s, np.empty(self.n)])
-            self.p = np.concatenate([self.p, np.empty((self.n, 2))])
-        self.s[self.n] = s
-        self.p[self.n] = p
-        self.n += 1
-
-    def __len__(self) -> int:
-        return self.n
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.s[: self.n], self.p[: self.n]
-
-
 class Window:
     """Prefix distances over the grid points j0..N-1 (tracks first seen inside the gate)."""
 
@@ -86,18 +65,32 @@ class Window:
         if m.thr_pairs.shape[0]:
             tc = dist.thr_cov[:, :, j0:, j0:]
             self.thresholds = PrefixMahalanobis(m.thr_mean[:, di, j0:], np.linalg.cholesky(tc), 4, dist.kernels)
-        self.slot: dict[int, int] = {}
+        self.slot = np.full(0, -1, dtype=np.int64)  # per track: its row in this window (-1: none yet)
+        self.used = 0
 
-    def slot_of(self, track: int) -> int:
-        if track not in self.slot:
-            s = len(self.slot)
-            self.slot[track] = s
+    def slots_of(self, tr: np.ndarray) -> np.ndarray:
+        """The rows of tracks ``tr`` in this window (new tracks get the next free rows)."""
+        tr = np.asarray(tr, dtype=np.int64)
+        if tr.size == 0:
+            return tr
+        top = int(tr.max()) + 1
+        if top > self.slot.shape[0]:
+            self.slot = np.concatenate([self.slot, np.full(max(top, 2 * self.slot.shape[0]) - self.slot.shape[0], -1,
+                                                           dtype=np.int64)])
+        s = self.slot[tr]
+        if (s < 0).any():
+            new = np.unique(tr[s < 0])
+            self.slot[new] = np.arange(self.used, self.used + new.size)
+            self.used += new.size
             cap = self.clusters.k.shape[0]
-            if s >= cap:
-                self.clusters.grow(2 * cap)
+            if self.used > cap:
+                while cap < self.used:
+                    cap *= 2
+                self.clusters.grow(cap)
                 if self.thresholds is not None:
-                    self.thresholds.grow(2 * cap)
-        return self.slot[track]
+                    self.thresholds.grow(cap)
+            s = self.slot[tr]
+        return s
 
 
 class ArcDistances:
@@ -193,16 +186,17 @@ class ArcDistances:
             for j0 in np.unique(j0s[~main]):
                 sel = np.flatnonzero(j0s == j0)
                 w = self.windows[int(j0)]
-                sl = np.array([w.slot_of(int(q)) for q in tr[sel]], dtype=np.int64)
+                sl = w.slots_of(tr[sel])
                 w.clusters.push_points(sl, j[sel] - j0, v[sel])
                 if w.thresholds is not None:
                     w.thresholds.push_points(sl, j[sel] - j0, v[sel])
         ends = np.r_[starts[1:], tr.size] - 1
         self.k[tr[ends]] = j[ends] + 1
 
-    def current(self, idx, eligible: dict, shifted: ShiftedDistances | None = None):
-        """(distances (m, K), thresholds (m, T), decisions (m,)); ``eligible``: per aligned
-        inside start, the clusters its path matches; ``shifted``: the aligned inside starts'
+    def current(self, idx, eligible: np.ndarray | None = None, shifted: ShiftedDistances | None = None):
+        """(distances (m, K), thresholds (m, T), decisions (m,)); ``eligible`` (cap, K): per
+        track the clusters its path matches (aligned inside starts; every cluster for the
+        others), None: every cluster for every track; ``shifted``: the aligned inside starts'
         distances with each cluster aligned on its own (:class:`ShiftedDistances`), which
         replace those of their windows."""
         idx = np.asarray(idx, dtype=np.int64)
@@ -215,7 +209,7 @@ class ArcDistances:
         for j0 in np.unique(j0s):
             rows = wr[j0s == j0]
             w = self.windows[int(j0)]
-            sl = np.array([w.slot_of(q) for q in idx[rows].tolist()], dtype=np.int64)
+            sl = w.slots_of(idx[rows])
             dist[rows] = w.clusters.distance(sl)
             d2[rows] = w.clusters.d2_total(sl)
             if T:
@@ -235,11 +229,10 @@ class ArcDistances:
                     thr[sh] = np.where(np.isfinite(st), st, thr[sh])
         ap = self.approach[idx]
         dd = np.where(ap, dist, np.inf) if not ap.all() else dist
-        el = [i for i, q in enumerate(idx.tolist()) if q in eligible]
-        if el:
-            ok = np.array([eligible[q] for q in idx[el].tolist()], dtype=bool).reshape(len(el), -1)
-            dd = dd.copy()
-            dd[el] = np.where(ok, dd[el], np.inf)
+        if eligible is not None and idx.size:
+            ok = eligible[idx]
+            if not ok.all():
+                dd = np.where(ok, dd, np.inf)
         if sh.size:  # their own candidates
             dd = dd.copy() if dd is dist else dd
             dd[sh] = sd
@@ -320,11 +313,12 @@ class ArcClassifier:
         self.dist = ArcDistances(model, rule, capacity, record, self.kernels)
         self.mean_paths = np.ascontiguousarray(model.mean[:, [model.dims.index("x"), model.dims.index("y")]])  # (K, 2, N)
         self.shift = _shifted(self.dist, self.grid, capacity)  # inside starts, each movement from its own start arc
-        self.buffers: dict[int, PathBuffer] = {}  # inside starts: path vertices (own arc, position)
+        self.paths = PathBuffers()  # inside starts: path vertices (own arc, position)
         self.eligible: dict[int, np.ndarray] = {}  # inside starts: clusters their path matches
-        self.checked: dict[int, float] = {}  # own arc at the last match
-        self.s_buf0: dict[int, float] = {}  # arc where a buffer starts (passing tracks)
-        self.passing: set[int] = set()  # tracks aligned because they passed by the gate
+        self.allowed = np.ones((0, model.k), dtype=bool)  # the same per track (every cluster for the others)
+        self.checked = np.zeros(0)  # own arc at the last match (inside starts)
+        self.s_buf0 = np.zeros(0)  # arc where a path starts (passing tracks; 0 for inside starts)
+        self.passing = np.zeros(0, dtype=bool)  # tracks aligned because they passed by the gate
         self.cap = 0
         self.anchor = np.zeros((0, 2))
         self.s = np.zeros(0)
@@ -353,74 +347,75 @@ class ArcClassifier:
         self.phase = np.concatenate([self.phase, np.zeros(more, dtype=np.int64)])
         self.s_gate = np.concatenate([self.s_gate, np.zeros(more)])
         self.dmin = np.concatenate([self.dmin, np.full(more, np.inf)])
+        self.allowed = np.concatenate([self.allowed, np.ones((more, self.allowed.shape[1]), dtype=bool)])
+        self.checked = np.concatenate([self.checked, np.zeros(more)])
+        self.s_buf0 = np.concatenate([self.s_buf0, np.zeros(more)])
+        self.passing = np.concatenate([self.passing, np.zeros(more, dtype=bool)])
+        self.paths.ensure(new)
         self.cap = new
         self.kf.ensure(new)
         self.dist.ensure(new)
         self.shift.ensure(new)
 
     def current(self, idx):
-        return self.dist.current(idx, self.eligible, self.shift)
+        return self.dist.current(idx, self.allowed if self.eligible else None, self.shift)
 
     def filled(self, idx) -> np.ndarray:
         return self.dist.filled(idx)
 
     # -- path following ----------------------------------------------------------
     def _fill(self, tr, a, b, sa, sb):
-        """Grid points on the segments a -> b (arc sa -> sb, grid coordinates) of tracks tr."""
-        k = self.dist.k[tr]
-        cnt = np.maximum(np.searchsorted(self.grid, sb + 1e-12, side="right") - k, 0)
-        total = int(cnt.sum())
-        if not total:
-            return
-        # every (track, grid point) pair at once, a track's points consecutive and in order
-        sel = np.repeat(np.arange(tr.size), cnt)
-        u = self.grid[k[sel] + (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt))]
-        ds = sb[sel] - sa[sel]
-        f = np.where(ds > 0, (u - sa[sel]) / np.where(ds > 0, ds, 1.0), 1.0)
-        f = np.clip(f, 0.0, 1.0)
-        self.dist.push_points(tr[sel], a[sel] + f[:, None] * (b[sel] - a[sel]))
+        """Grid points on the segments a -> b (arc sa -> sb, grid coordinates) of tracks tr
+        (a track may repeat: its segments consecutive and in order along its path)."""
+        tr_v = segment_points(self.grid, self.dist.k[tr], tr, a, b, sa, sb)
+        if tr_v is not None:
+            self.dist.push_points(*tr_v)
 
-    def _match(self, tr: int):
-        """Alignment of an inside start's path so far to every cluster mean path:
-        (u0 (K,), cost (K,)); also refreshes the set of clusters whose mean path the path
-        matches (RMS within one grid spacing of the best match)."""
-        s, pts = self.buffers[tr].arrays()
-        r = np.arange(0.0, min(s[-1], self.grid[-1]) + 1e-9, self.spacing)
-        u0, cost = np.empty(self.mean_paths.shape[0]), np.empty(self.mean_paths.shape[0])
-        # Path.at and align_path in one compiled call, the same bits (-1: a path too long for it)
-        if self.kernels is None or self.kernels.match_path(s, pts, r, self.mean_paths, self.grid, float(self.spacing),
-                                                           HEAD, u0, cost) < 0:
-            pr, _ = Path(s, pts, s, s).at(r)
-            u0, cost = align_path(pr, r, self.mean_paths, self.grid, self.spacing)
-        rms = np.sqrt(cost)
-        best = float(np.min(rms))
-        self.eligible[tr] = rms <= best + self.spacing if np.isfinite(best) else np.ones(rms.shape[0], dtype=bool)
-        self.checked[tr] = float(s[-1])
-        self.shift.align(tr, u0, rms <= best + CANDIDATE_SPACINGS * self.spacing if np.isfinite(best)
-                         else self.eligible[tr], s, pts)
-        return u0, cost, s, pts
+    def _match(self, tr: np.ndarray):
+        """Alignment of the paths so far of inside starts ``tr`` (distinct) to every cluster
+        mean path: (u0 (m, K), cost (m, K)) and the paths (offsets, own arc, vertices, as
+        :meth:`.buffers.PathBuffers.flat`); also refreshes the clusters whose mean path each
+        path matches (RMS within one grid spacing of the best match) and its candidates."""
+        tr = np.asarray(tr, dtype=np.int64)
+        u0, cost, (ptr, s, pts), send, el, cand = match_paths_so_far(self.paths, tr, self.mean_paths, self.grid, self.spacing,
+                                                                     HEAD, CANDIDATE_SPACINGS, self.kernels)
+        if tr.size == 0:
+            return u0, cost, (ptr, s, pts)
+        self.checked[tr] = send
+        self.allowed[tr] = el
+        for i, q in enumerate(tr.tolist()):
+            self.eligible[q] = el[i]
+            self.shift.align(q, u0[i], cand[i], s[ptr[i]: ptr[i + 1]], pts[ptr[i]: ptr[i + 1]])
+        return u0, cost, (ptr, s, pts)
 
-    def _align_pending(self, tr: int) -> None:
-        u0, cost, s, pts = self._match(tr)
-        c = int(np.argmin(cost))
-        if tr in self.passing and not np.sqrt(cost[c]) <= 2 * self.spacing:
-            # passed by the gate and matches no movement: stays undecided
-            self.phase[tr] = self.OUTSIDE
-            for d in (self.buffers, self.eligible, self.checked):
-                d.pop(tr, None)
-            self.shift.drop(tr)
+    def _align_pending(self, tr: np.ndarray) -> None:
+        """Align the inside starts ``tr`` (distinct, pending) at their best-matching cluster."""
+        tr = np.asarray(tr, dtype=np.int64)
+        if tr.size == 0:
             return
-        u = float(u0[c]) if np.isfinite(cost[c]) else 0.0
-        j0 = int(np.searchsorted(self.grid, u - 1e-9, side="left"))
-        self.phase[tr] = self.GATED
-        self.s_gate[tr] = self.s_buf0.get(tr, 0.0) - u  # u = (s - s_buf0) + u0
-        self.dist.start_at(tr, min(j0, self.N))
-        if j0 >= self.N:
-            return
-        # grid points already travelled over
-        trs = np.array([tr])
-        for i in range(s.shape[0] - 1):
-            self._fill(trs, pts[i: i + 1], pts[i + 1: i + 2], np.array([s[i] + u]), np.array([s[i + 1] + u]))
+        u0, cost, (ptr, s, pts) = self._match(tr)
+        rows, c = np.arange(tr.size), np.argmin(cost, axis=1)
+        cc = cost[rows, c]
+        off = self.passing[tr] & ~(np.sqrt(cc) <= 2 * self.spacing)
+        for q in tr[off].tolist():  # passed by the gate and matches no movement: stays undecided
+            self.eligible.pop(q, None)
+            self.shift.drop(q)
+        self.phase[tr[off]] = self.OUTSIDE
+        self.allowed[tr[off]] = True
+        self.paths.drop(tr[off])
+        q, rows = tr[~off], rows[~off]
+        u = np.where(np.isfinite(cc[~off]), u0[rows, c[~off]], 0.0)
+        j0 = np.searchsorted(self.grid, u - 1e-9, side="left")
+        self.phase[q] = self.GATED
+        self.s_gate[q] = self.s_buf0[q] - u  # u = (s - s_buf0) + u0
+        for i, j in zip(q.tolist(), np.minimum(j0, self.N).tolist()):
+            self.dist.start_at(i, j)
+        go = j0 < self.N
+        q, rows, u = q[go], rows[go], u[go]
+        # grid points already travelled over: every segment of those paths, in order
+        sg, nseg = segments(ptr, rows), ptr[rows + 1] - ptr[rows] - 1  # each segment's first vertex, segments per path
+        us = np.repeat(u, nseg)
+        self._fill(np.repeat(q, nseg), pts[sg], pts[sg + 1], s[sg] + us, s[sg + 1] + us)
 
     def _start(self, f: np.ndarray, pos: np.ndarray) -> None:
         """First observations of tracks ``f`` at filtered positions ``pos`` (m, 2)."""
@@ -433,8 +428,7 @@ class ArcClassifier:
         else:
             ins = self.gate.inside(pos)
             self.phase[f] = np.where(ins, self.PENDING, self.OUTSIDE)
-            for j in np.flatnonzero(ins):
-                self.buffers[int(f[j])] = PathBuffer(0.0, pos[j])
+            self.paths.start(f[ins], np.zeros(int(ins.sum())), pos[ins])
 
     def _pass_by(self, o: np.ndarray, bo: np.ndarray, sbo: np.ndarray, tr: np.ndarray, ph: np.ndarray) -> None:
         """Tracks ``o`` outside a circular gate, not entering it on this step, now at ``bo``:
@@ -442,15 +436,16 @@ class ArcClassifier:
         dc = np.hypot(bo[:, 0] - self.gate.centre[0], bo[:, 1] - self.gate.centre[1])
         self.dmin[o] = np.minimum(self.dmin[o], dc)
         away = (dc > self.dmin[o] + self.spacing) & (self.dmin[o] < 2 * self.gate.radius)
-        for j in np.flatnonzero(away):
-            q = int(o[j])
-            if q in self.passing:
-                continue
-            self.passing.add(q)
-            self.phase[q] = self.PENDING
-            self.s_buf0[q] = float(sbo[j])
-            self.buffers[q] = PathBuffer(0.0, bo[j])
-            ph[np.flatnonzero(tr == q)] = -1  # nothing more for it this step
+        j = np.flatnonzero(away)
+        j = j[~self.passing[o[j]]]
+        if j.size == 0:
+            return
+        q = o[j]
+        self.passing[q] = True
+        self.phase[q] = self.PENDING
+        self.s_buf0[q] = sbo[j]
+        self.paths.start(q, np.zeros(q.size), bo[j])
+        ph[np.isin(tr, q)] = -1  # nothing more for them this step
 
     def _advance(self, tr, a, b, dd) -> None:
         """Tracks ``tr`` moved from their anchors ``a`` to ``b`` (distance ``dd``)."""
@@ -472,27 +467,23 @@ class ArcClassifier:
         if gt.any():
             g = tr[gt]
             self._fill(g, a[gt], b[gt], sa[gt] - self.s_gate[g], sb[gt] - self.s_gate[g])
-        for j in np.flatnonzero(ph == self.PENDING):
-            q = int(tr[j])
-            rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
-            self.buffers[q].append(rel, b[j])
-            if rel >= ALIGN_SPACINGS * self.spacing:
-                self._align_pending(q)
+        js = np.flatnonzero(ph == self.PENDING)
+        if js.size:
+            q = tr[js]
+            rel = sb[js] - self.s_buf0[q]
+            self.paths.append(q, rel, b[js])
+            self._align_pending(q[rel >= ALIGN_SPACINGS * self.spacing])
         if self.eligible:  # aligned inside starts: extend their path, re-match
-            keys = np.fromiter(self.eligible.keys(), dtype=np.int64)
-            js = np.flatnonzero((ph == self.GATED) & np.isin(tr, keys))
-            s0, s1 = [], []  # each path's last segment, own arc (from a, its last vertex, to b)
-            for j in js.tolist():
-                q = int(tr[j])
-                rel = float(sb[j]) - self.s_buf0.get(q, 0.0)
-                buf = self.buffers[q]
-                s0.append(buf.s[buf.n - 1])
-                s1.append(rel)
-                buf.append(rel, b[j])
-                if rel >= self.checked[q] + self.spacing and self.checked[q] < self.grid[-1]:
-                    self._match(q)
-            if js.size:  # the grid points of each candidate passed on this segment (shifted.py)
-                self.shift.extend(tr[js], a[js], b[js], np.array(s0), np.array(s1))
+            js = np.flatnonzero((ph == self.GATED) & np.isin(tr, np.fromiter(self.eligible.keys(), dtype=np.int64)))
+            if js.size:
+                q = tr[js]
+                rel = sb[js] - self.s_buf0[q]
+                s0 = self.paths.last(q)  # each path's last segment, own arc (from a, its last vertex, to b)
+                self.paths.append(q, rel, b[js])
+                chk = self.checked[q]
+                self._match(q[(rel >= chk + self.spacing) & (chk < self.grid[-1])])
+                # the grid points of each candidate passed on this segment (shifted.py)
+                self.shift.extend(q, a[js], b[js], s0, rel)
         self.anchor[tr] = b
         self.s[tr] = sb
 
@@ -525,10 +516,12 @@ class ArcClassifier:
     def finish(self, idx):
         """End of tracks: a pending inside start is aligned with what it has; no extension."""
         idx = np.asarray(idx, dtype=np.int64)
-        for q in idx:
-            q = int(q)
-            if q in self.buffers and self.phase[q] == self.PENDING and len(self.buffers[q]) > 1:
-                self._align_pending(q)
-            elif q in self.eligible and self.buffers[q].arrays()[0][-1] > self.checked[q] < self.grid[-1]:
-                self._match(q)  # the path since the last re-match
+        q = idx[idx < self.cap]
+        q = q[self.paths.has(q)]
+        pend = q[self.phase[q] == self.PENDING]
+        pend = pend[self.paths.count(pend) > 1]
+        el = q[np.isin(q, np.fromiter(self.eligible.keys(), dtype=np.int64))]
+        el = el[(self.paths.last(el) > self.checked[el]) & (self.checked[el] < self.grid[-1])]
+        self._align_pending(pend)
+        self._match(el)  # the path since the last re-match
         return _released(self.shift, idx, self.current(idx))
