@@ -247,7 +247,10 @@ def _id_strings(col) -> np.ndarray:
         return np.array([repr(float(v)) for v in arr], dtype=object)
     if arr.dtype.kind in "iu":
         return arr.astype(str).astype(object)
-    return np.array(["" if v is None else str(v) for v in arr.tolist()], dtype=object)
+    vals = arr.tolist()
+    if arr.dtype == object and set(map(type, vals)) <= {str}:
+        return arr.astype(object)  # str already: the same objects, without a Python loop
+    return np.array(["" if v is None else str(v) for v in vals], dtype=object)
 
 
 def _check_row_groups(path: Path, pf, limit: int) -> None:

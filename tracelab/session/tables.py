@@ -415,7 +415,7 @@ def classifications_to_table(replay, tracks, offset: int = 0) -> pa.Table:
     K = replay.distances.shape[1]
     T = replay.thresholds.shape[1]
     cols = {
-        "source": _str(tracks.source[tr]), "track_id": _str(tracks.track_id[tr]),
+        "source": _str(tracks.source, tr), "track_id": _str(tracks.track_id, tr),
         "t": pa.array(replay.t, pa.float64()), "t_log": pa.array(replay.t + tracks.t0[tr], pa.float64()),
         "k": pa.array(np.asarray(replay.k, dtype=np.int32)), "decision": pa.array(np.asarray(replay.decision, dtype=np.int32)),
         "final": pa.array(np.asarray(replay.final, dtype=bool)),
