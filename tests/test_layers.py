@@ -51,6 +51,7 @@ MAX_CLASS_LINES = 250
 LAYERS = {
     "errors": 0,
     "version": 0,  # where ``__version__`` may live so that lower layers need not import the root package
+    "defaults": 0,  # the defaults the command line's help shows (imports nothing)
     "data": 1,
     "ingest": 2,
     "method": 2,

@@ -66,7 +66,10 @@ def _heavy(modules):
         (["bogus"], 2),  # bad usage
         (["-q", "--help"], 0),
         # a command's --help and bad usage load its parser (argparse), not its handler; run and
-        # audit are not here: their parsers read the method parameters' defaults from the pipeline
+        # audit read the method parameters' defaults from tracelab.defaults, not the pipeline
+        (["run", "--help"], 0),
+        (["audit", "--help"], 0),
+        (["run", "--no-such-flag"], 2),
         (["simulate", "--help"], 0),
         (["ingest", "--help"], 0),
         (["evaluate", "--help"], 0),
@@ -91,12 +94,25 @@ def test_import_tracelab_loads_nothing_heavy():
     assert _heavy(modules) == []
 
 
-def test_the_probe_sees_a_heavy_import():
-    """The check can fail: ``run --help`` loads the pipeline (numpy ...); running a command loads
-    its handler, the runner and its console."""
-    got, modules = _loaded(["run", "--help"])
-    assert got == 0
+def test_the_help_lists_the_params_fields():
+    """The table the parsers read the method parameters from (:data:`tracelab.defaults.PARAMS`,
+    importing nothing) is the Params dataclass's fields, names, annotations and defaults; the
+    run defaults are the pipeline's."""
+    from tracelab import defaults
+    from tracelab.pipeline import RUN_DEFAULTS, param_fields
+
+    assert list(defaults.PARAMS) == param_fields()
+    assert RUN_DEFAULTS is defaults.RUN_DEFAULTS
+
+
+def test_the_probe_sees_a_heavy_import(tmp_path):
+    """The check can fail: ``audit`` of a log loads the pipeline (numpy ...) before it finds the
+    log missing (exit 2); running a command loads its handler, the runner and its console."""
+    got, modules = _loaded(["audit", str(ROOT / "no-such.mcap"), "--session", str(tmp_path / "session")])
+    assert got == 2
     assert "numpy" in _heavy(modules) and "tracelab.pipeline" in modules
+    got, modules = _loaded(["run", "--help"])
+    assert got == 0 and "tracelab.cli.parsers.run" in modules
     assert "tracelab.cli.commands.run" not in modules  # the parser only, not the handler
     got, modules = _loaded(["classify", str(ROOT / "no-such.mcap"), "--model", str(ROOT / "no-such")])
     assert got == 2

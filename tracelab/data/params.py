@@ -2,7 +2,7 @@
 
 ``along`` selects the alignment of the model grid (docs/method.md §9, §20): ``"arc"`` (arc
 length from a gate, the default of ``tracelab run`` and of :class:`Params`) or ``"time"``
-(the paper: seconds since the first detection). :data:`DEFAULT_ALONG` is the one place that
+(the paper: seconds since the first detection). :data:`DEFAULT_ALONG` (:mod:`tracelab.defaults`) is the one place that
 default is written; every caller that wants the paper's time grid passes ``along="time"``.
 """
 
@@ -14,12 +14,11 @@ import numbers
 from dataclasses import dataclass
 
 from tracelab.data.grid import ALONG, Grid
+from tracelab.defaults import DEFAULT_ALONG
 from tracelab.errors import UsageError
 
 __all__ = ["Params", "DEFAULT_ALONG"]
 
-#: the model grid of ``tracelab run``, the API and :class:`Params` when ``along`` is not given
-DEFAULT_ALONG = "arc"
 
 
 @dataclass(frozen=True)

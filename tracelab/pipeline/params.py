@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tracelab.data.params import DEFAULT_ALONG, Params
+from tracelab.data.params import Params
+from tracelab.defaults import RUN_DEFAULTS
 from tracelab.errors import ModelError, UsageError
 from tracelab.method.model import load_model
 from tracelab.session.directory import Session, is_session
@@ -27,12 +28,6 @@ __all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "ARC_PARAMS", "param_fields
 
 #: defaults of ``tracelab run`` / :func:`tracelab.pipeline.run` that differ from (or are not)
 #: method parameters; the ONE place to change them.
-RUN_DEFAULTS = {
-    "along": DEFAULT_ALONG,  # the model grid: arc length from a gate (README "Results": time fails on real junctions)
-    "holdout": 0.2,  # fraction of tracks held out for testing when no --test logs are given
-    "session": "tracelab-session",  # session directory, relative to the working directory
-    "chunk": 2000,  # tracks per reconstruction / classification batch (bounds memory)
-}
 
 STAGES = ("ingest", "preprocess", "reconstruct", "cluster", "model", "classify", "evaluate")
 #: the method parameters each stage uses (stages.Params fields)

@@ -1,16 +1,16 @@
 """The method parameters as options (``--k``, ``--along``, ...), one per field of
 :class:`tracelab.method.stages.Params`, for ``run`` and ``audit``.
 
-The flags and their defaults are read from the pipeline (:data:`tracelab.pipeline.RUN_DEFAULTS`,
-:func:`tracelab.pipeline.param_fields`), the one place they are defined: building these two
-parsers imports the pipeline (``tracelab run --help`` costs what ``tracelab run`` costs to start).
+The flags and their defaults are read from :mod:`tracelab.defaults` (:data:`~tracelab.defaults.RUN_DEFAULTS`,
+and :data:`~tracelab.defaults.PARAMS`, the table of the Params fields), a module that imports
+nothing: building these two parsers imports neither numpy nor the pipeline.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from tracelab.pipeline import RUN_DEFAULTS, param_fields
+from tracelab.defaults import PARAMS, RUN_DEFAULTS
 
 PARAM_HELP = {
     "along": "model grid: time (the paper) or arc (arc length)",
@@ -38,7 +38,7 @@ PARAM_HELP = {
 def _param_fields():
     """(name, type, default, annotation) of every stages.Params field."""
     out = []
-    for name, ann, default in param_fields():
+    for name, ann, default in PARAMS:
         base = ann.replace(" ", "").split("|")[0]
         typ = {"int": int, "float": float, "str": str}.get(base, str)
         out.append((name, typ, default, ann))

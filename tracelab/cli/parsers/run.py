@@ -7,7 +7,7 @@ import argparse
 from tracelab.cli.commands import HELP
 from tracelab.cli.parsers.options import add_engine_options, add_ingest_options
 from tracelab.cli.parsers.params import add_param_options
-from tracelab.pipeline import RUN_DEFAULTS
+from tracelab.defaults import RUN_DEFAULTS
 
 
 def register(sub, common) -> argparse.ArgumentParser:
