@@ -115,6 +115,21 @@ def joint_covariance(values: np.ndarray, labels: np.ndarray, cov_dims: np.ndarra
     return out
 
 
+def _appended(pool: np.ndarray | None, block: np.ndarray) -> np.ndarray:
+    """``np.concatenate([pool, block])`` as the leading rows of a C-order buffer that ``pool``
+    (None: empty) is the leading rows of, reallocated at twice the size when full."""
+    used = 0 if pool is None else pool.shape[0]
+    buf = None if pool is None else (pool.base if pool.base is not None and pool.base.flags.c_contiguous else pool)
+    need = used + block.shape[0]
+    if buf is None or buf.shape[0] < need or buf.shape[1:] != block.shape[1:]:
+        grown = np.empty((max(need, 2 * used),) + block.shape[1:], dtype=np.result_type(block, *([] if pool is None else [pool])))
+        if used:
+            grown[:used] = pool
+        buf = grown
+    buf[used:need] = block
+    return buf[:need]
+
+
 class Incremental:
     """Conditional means ``cm`` (cap, K, D, N) of every grid point given each track's
     observed points, for K Gaussians with interleaved factors ``L`` (K, R, R), and the
@@ -199,9 +214,11 @@ class Incremental:
         self.diag.append(diag)
         self.T.append(T)
         self.C.append(C)
-        # C order (np.concatenate keeps its inputs' layout): what the compiled kernels take
-        self.pool_col, self.pool_diag, self.pool_T, self.pool_C = (np.ascontiguousarray(np.concatenate(a))
-                                                                   for a in (self.col, self.diag, self.T, self.C))
+        # each pool the leading rows of a C-order buffer (what the compiled kernels take), grown
+        # by doubling: a new window is copied in once, not every pool again
+        self.pool_col, self.pool_diag, self.pool_T, self.pool_C = (
+            _appended(getattr(self, name, None), a[-1]) for name, a in
+            (("pool_col", self.col), ("pool_diag", self.diag), ("pool_T", self.T), ("pool_C", self.C)))
         self.j0s.append(j0)
         self.j0_of = np.asarray(self.j0s, dtype=np.int64)
         self.wid[j0] = len(self.j0s) - 1
