@@ -205,15 +205,16 @@ class ArcDistances:
         d2 = self.clusters.d2_total(idx)
         thr = self.thresholds.distance(idx) if self.thresholds is not None else np.zeros((idx.size, 0))
         wr = np.flatnonzero(self.j0[idx] > 0)  # rows of inside starts: their windows' distances
-        j0s = self.j0[idx[wr]]
-        for j0 in np.unique(j0s):
-            rows = wr[j0s == j0]
-            w = self.windows[int(j0)]
-            sl = w.slots_of(idx[rows])
-            dist[rows] = w.clusters.distance(sl)
-            d2[rows] = w.clusters.d2_total(sl)
+        if wr.size:  # each window's squared distances gathered, then reduced at once (as PrefixMahalanobis does)
+            j0s = self.j0[idx[wr]]
+            parts = [(wr[j0s == j0], self.windows[int(j0)]) for j0 in np.unique(j0s).tolist()]
+            parts = [(rows, w, w.slots_of(idx[rows])) for rows, w in parts]
+            rows = np.concatenate([p[0] for p in parts])
+            q = np.concatenate([w.clusters.d2[sl] for _, w, sl in parts]).reshape(rows.size, -1, self.clusters.D)
+            dist[rows], d2[rows] = np.sqrt(q).sum(axis=-1), q.sum(axis=-1)
             if T:
-                thr[rows] = w.thresholds.distance(sl)
+                q = np.concatenate([w.thresholds.d2[sl] for _, w, sl in parts]).reshape(rows.size, -1, self.clusters.D)
+                thr[rows] = np.sqrt(q).sum(axis=-1)
         filled = self.k[idx] - self.j0[idx]
         compared = filled.copy()  # grid points the distances run over
         sh = np.zeros(0, dtype=np.int64)
