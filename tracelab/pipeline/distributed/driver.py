@@ -35,7 +35,7 @@ from tracelab.method.cluster import cluster as kmeans
 from tracelab.method.model import PRIOR_TRACKS, model_from_moments
 from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge
 from tracelab.pipeline import chain
-from tracelab.pipeline.distributed import engine, predicting, tasks
+from tracelab.pipeline.distributed import engine, predicting, predicttasks, tasks
 from tracelab.pipeline.distributed.gathered import Batches, key_order, labels_digest
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
@@ -492,19 +492,37 @@ def online_error_of(d: Driver, bounds: np.ndarray, theta, sigma2, p0) -> np.ndar
 
 
 def classify(d: Driver) -> None:
+    """The classify stage; with predictions on, the predict stage too, in one replay of each
+    batch of test tracks (:func:`.predicttasks.classify_predict_batch`, as the single-process
+    run does), each stage committed as if run alone (its share of the time)."""
     t0 = time.perf_counter()
     test_rows = d.rows[d.split == "test"]
     truth = cmap = None
     if d.labelled:
         truth = d.mov_all[d.at(test_rows)]
         cmap = cluster_map(d.sess)
-    calls = [(tasks.classify_batch, (d.dir, b, test_rows[idx], d.pdict,
-                                     None if truth is None else truth[idx], cmap))
-             for b, idx in enumerate(chain.batches(len(test_rows), d.chunk))]
-    res = d.map("classify", calls)
+    batches = [(b, test_rows[idx], None if truth is None else truth[idx])
+               for b, idx in enumerate(chain.batches(len(test_rows), d.chunk))]
+    st = predicting.start(d, d.predict) if d.predict is not None and batches else None
+    todo = {b: k for b, _, k in st["todo"]} if st is not None else {}
+    calls = [(predicttasks.classify_predict_batch, (d.dir, b, rows, d.pdict, tr, cmap, st["spec"]["key"], todo[b]))
+             if b in todo else (tasks.classify_batch, (d.dir, b, rows, d.pdict, tr, cmap)) for b, rows, tr in batches]
+    t1 = time.perf_counter()
+    got = d.map("classify + predict" if todo else "classify", calls)
+    res = [r["classify"] if b in todo and "classify" in r else r for (b, _, _), r in zip(batches, got)]
     for r in res:
         if "error" in r:
             raise UsageError(r["error"])
+    if st is not None:
+        # the classify stage's share of the replays' time: its CPU share of the shared tasks
+        shared = [r for (b, _, _), r in zip(batches, got) if b in todo]
+        c_cls = sum(r["classify_cpu_s"] for r in shared)
+        c_all = c_cls + sum(r["predict"]["summary"]["cpu_s"] for r in shared if "summary" in r["predict"])
+        dt_p = (time.perf_counter() - t1) * (1.0 - c_cls / c_all if c_all > 0 and len(shared) == len(res) else 0.0)
+        t0 += dt_p
+        st["t0"] -= dt_p
+        if shared:
+            st["extra"] = {"replay": "shared" if all(r["shared"] for r in shared) else "separate"}
     model = d.sess.model()
     if res:
         ftbl = pa.concat_tables([r["final"] for r in res])
@@ -515,7 +533,9 @@ def classify(d: Driver) -> None:
     arts = [a for r in res for a in r["artifacts"]]
     arts.append(write_table(d.sess.file("final.parquet"), ftbl, "final").to_dict())
     d.commit("classify", arts, {"tracks": int(len(test_rows)), "frames": int(sum(r["frames"] for r in res))}, t0,
-                {"partitions": [{"index": b, "artifacts": r["artifacts"]} for b, r in enumerate(res)]})
+             {"partitions": [{"index": b, "artifacts": r["artifacts"]} for b, r in enumerate(res)]})
+    if st is not None:
+        predicting.finish(d, st, {b: r["predict"] for (b, _, _), r in zip(batches, got) if b in todo})
 
 
 def evaluate(d: Driver) -> None:
@@ -543,7 +563,7 @@ def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bo
 
 
 def predict_stage(d: Driver) -> None:
-    if d.predict is not None:
+    if d.predict is not None and "predict" not in d.ran:  # (not with the classify stage: :func:`classify`)
         predicting.predict(d, d.predict)
 
 

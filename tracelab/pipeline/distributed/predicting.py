@@ -35,7 +35,7 @@ from tracelab.pipeline.params import digest, stage_key
 from tracelab.pipeline.predictions import make_predictor, predict_counts, predict_summary, resolve_horizons
 from tracelab.session.files import atomic_write_json, read_verified
 
-__all__ = ["REGIME_TRACKS", "predict_key", "predict", "calibration_key"]
+__all__ = ["REGIME_TRACKS", "predict_key", "predict", "start", "finish", "calibration_key"]
 
 #: at most about this many training trajectories in one task of the regime components
 #: (their grid values: 3 x 60 floats each)
@@ -198,13 +198,25 @@ def _spec(d, model, opts: dict):
 
 def predict(d, opts: dict) -> None:
     """The stage (``opts``: the run's predict options): parts, manifest record, counts."""
+    st = start(d, opts)
+    if st is None:
+        return
+    calls = [(b, (pt.predict_batch, (d.dir, b, rows, st["spec"]["key"], k))) for b, rows, k in st["todo"]]
+    finish(d, st, dict(zip([b for b, _ in calls], d.map("predict", [c for _, c in calls]))))
+
+
+def start(d, opts: dict) -> dict | None:
+    """The stage up to its tasks: the predictor's spec (written), its calibration, the parts'
+    keys; ``todo``: ``[(batch, rows, key)]`` of the parts to compute (the others cached).
+    None when there is no test track (the stage committed). Says nothing (:func:`finish`
+    says the stage's warnings: the classify stage may be committed in between)."""
     t0, c0 = time.perf_counter(), time.process_time()
     d.task_cpu = 0.0  # the CPU seconds of the stage's tasks (in the workers)
     key = predict_key(d, opts)
     test_rows = d.rows[d.split == "test"]
     if len(test_rows) == 0:
         d.commit("predict", [], {"tracks": 0, "rows": 0, "skipped": "no test tracks"}, t0, key=key)
-        return
+        return None
     model = d.sess.model()
     spec, comps, note, cal = _spec(d, model, opts)
     spec_art = pt.write_spec(d.sess.path, spec, comps)
@@ -212,10 +224,8 @@ def predict(d, opts: dict) -> None:
     if cal is not None:
         cal_arts.append(d.cal_art or atomic_write_json(d.sess.file(uncertainty.NAME), cal,
                                                        f"{uncertainty.SCHEMA}/{uncertainty.VERSION}").to_dict())
-        for w in uncertainty.warnings_of(cal):
-            d.con.warn(f"predict: {w}")
     hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
-    calls, keys, hits = [], [], {}
+    todo, keys, hits = [], [], {}
     idxs = list(chain.batches(len(test_rows), d.chunk))
     for b, idx in enumerate(idxs):
         rows = test_rows[idx]
@@ -224,17 +234,27 @@ def predict(d, opts: dict) -> None:
         hits[b] = None if d.force else tasks.cached_record(d.sess, "predict", "predictions", b, k)
         if hits[b] is None or "summary" not in hits[b]:
             hits[b] = None
-            calls.append((b, (pt.predict_batch, (d.dir, b, rows, spec["key"], k))))
-    res = dict(zip([b for b, _ in calls], d.map("predict", [c for _, c in calls])))
+            todo.append((b, rows, k))
+    return {"t0": t0, "c0": c0, "key": key, "n": len(test_rows), "model": model, "spec": spec, "note": note, "cal": cal,
+            "arts": [spec_art] + cal_arts, "idxs": idxs, "keys": keys, "hits": hits, "todo": todo}
+
+
+def finish(d, st: dict, res: dict) -> None:
+    """The stage from its parts' records ``res`` {batch: record} (:func:`start`'s ``todo``):
+    its warnings, counts and manifest record."""
+    t0, c0, spec, cal, note, hits = st["t0"], st["c0"], st["spec"], st["cal"], st["note"], st["hits"]
+    if cal is not None:
+        for w in uncertainty.warnings_of(cal):
+            d.con.warn(f"predict: {w}")
     parts, tot = [], {"reached": 0, "rows": 0, "observations": 0, "status": np.zeros(len(STATUS_NAMES), dtype=np.int64),
                       "timing": {"classification": 0.0, "prediction": 0.0, "steps": 0}}
     errors = [r["error"] for r in res.values() if "error" in r]
-    for b in range(len(idxs)):
+    for b in range(len(st["idxs"])):
         r = hits[b] if hits[b] is not None else res[b]
         if "error" in r:
             continue
         s = r["summary"]
-        parts.append({"index": b, "key": keys[b], "artifacts": r["artifacts"], "summary": s})
+        parts.append({"index": b, "key": st["keys"][b], "artifacts": r["artifacts"], "summary": s})
         for f in ("reached", "rows", "observations"):
             tot[f] += int(s[f])
         tot["status"] += np.asarray(s["status"], dtype=np.int64)
@@ -247,18 +267,19 @@ def predict(d, opts: dict) -> None:
         for q in parts:
             for a in q["artifacts"]:
                 (d.sess.path / a["path"]).unlink(missing_ok=True)
-        raise InputError(f"no track of the test tracks reaches the model region ({model.along} grid of the model); "
+        raise InputError(f"no track of the test tracks reaches the model region ({st['model'].along} grid of the model); "
                          "predict tracks of the same scene as the model (or run without predictions: --no-predictions)")
-    s = predict_summary(len(test_rows), tot["reached"], tot["rows"], tot["observations"], spec["tau"], spec["modes"],
+    s = predict_summary(st["n"], tot["reached"], tot["rows"], tot["observations"], spec["tau"], spec["modes"],
                         spec["every"], tot["status"], tot["timing"], spec["meta"]["components"], note)
-    counts = {**predict_counts(s), "partitions": len(idxs), "partitions_reused": len(idxs) - len(calls)}
+    idxs = st["idxs"]
+    counts = {**predict_counts(s), "partitions": len(idxs), "partitions_reused": len(idxs) - len(st["todo"])}
     counts["calibration"] = uncertainty.brief(cal) if cal is not None else "off (--no-calibration)"
     if note:
         d.con.warn(f"predict: {note}")
-    arts = [spec_art] + cal_arts + [a for q in parts for a in q["artifacts"]]
+    arts = st["arts"] + [a for q in parts for a in q["artifacts"]]
     # CPU seconds: the client's and its tasks' (a single-process stage records its process's)
     extra = {"partitions": parts, "cpu_seconds": round(time.process_time() - c0 + d.task_cpu, 6),
-             "task_cpu_seconds": round(d.task_cpu, 6)}
+             "task_cpu_seconds": round(d.task_cpu, 6), **st.get("extra", {})}
     if d.cal_key is not None:  # calibration.json's own key, and whether this run reused it
         extra.update(calibration_key=d.cal_key, calibration_reused=d.cal_art is not None)
-    d.commit("predict", arts, counts, t0, extra, key=key)
+    d.commit("predict", arts, counts, t0, extra, key=st["key"])

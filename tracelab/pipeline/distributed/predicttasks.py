@@ -28,10 +28,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from tracelab.data.params import Params
+from tracelab.errors import TracelabError
+from tracelab.method import align, stages
+from tracelab.method.align.online import Recorder
 from tracelab.method.model import load_model
 from tracelab.method.predict.calibrate import standing_episodes
 from tracelab.method.predict.gaussian import regime_components
-from tracelab.pipeline.distributed.tasks import gather_tracks, part_name, user_errors, write_done
+from tracelab.pipeline.distributed.tasks import classified, gather_tracks, part_name, user_errors, write_done
 from tracelab.pipeline.predictions import make_predictor, replay_batch
 from tracelab.session.files import atomic_write_bytes
 from tracelab.session.tables import (
@@ -43,7 +47,8 @@ from tracelab.session.tables import (
     trajectories_from_table,
 )
 
-__all__ = ["SPEC_NAME", "SPECS", "write_spec", "regime_group", "standing_part", "calibration_pool", "predict_batch"]
+__all__ = ["SPEC_NAME", "SPECS", "write_spec", "regime_group", "standing_part", "calibration_pool", "predict_batch",
+           "classify_predict_batch"]
 
 #: the predictor's spec in the session (model hash, horizons, options, regime components)
 SPEC_NAME = "partitions/predictor.npz"
@@ -161,17 +166,64 @@ def predict_batch(sess_dir, b: int, rows: np.ndarray, spec_key: str, key: str = 
     def go():
         c0 = time.process_time()
         sd = Path(sess_dir)
-        model, tau, modes, every, kw, meta = _spec(sd, spec_key)
+        spec = _spec(sd, spec_key)
         tracks, _ = gather_tracks(sd, rows, sorted(set(rows[:, 0].tolist())))
-        P, _ = make_predictor(model, tau, modes=modes, capacity=max(len(tracks), 1), options=kw)
-        name = part_name("predictions", b)
-        (sd / "predictions").mkdir(parents=True, exist_ok=True)
-        with TableWriter(sd / name, "predictions", predictions_schema(), meta) as w:
-            r = replay_batch(P, tracks, list(model.names), every, w.write)
-        arts = [dataclasses.replace(w.artifact, name=name).to_dict()]
-        summary = {"tracks": len(tracks), "reached": int(r["reached"].sum()), "rows": int(r["rows"]),
-                   "observations": int(r["observations"]), "status": r["status"].tolist(),
-                   "timing": {k: float(v) for k, v in P.timing.items()}, "cpu_s": time.process_time() - c0}
-        write_done(sd, "predictions", b, key, arts, summary)
-        return {"artifacts": arts, "summary": summary}
+        return _predicted(sd, b, tracks, spec, key, c0)[0]
+    return user_errors(go)
+
+
+def _predicted(sd: Path, b: int, tracks, spec, key: str, c0: float, record: bool = False):
+    """``(record, recorder)``: :func:`predict_batch` of ``tracks``; ``record``: with the
+    :class:`tracelab.method.align.online.Recorder` of the predictor's classifier (else None)."""
+    model, tau, modes, every, kw, meta = spec
+    P, _ = make_predictor(model, tau, modes=modes, capacity=max(len(tracks), 1), options=kw)
+    rec = Recorder(P.clf) if record else None
+    name = part_name("predictions", b)
+    (sd / "predictions").mkdir(parents=True, exist_ok=True)
+    with TableWriter(sd / name, "predictions", predictions_schema(), meta) as w:
+        r = replay_batch(P, tracks, list(model.names), every, w.write)
+    arts = [dataclasses.replace(w.artifact, name=name).to_dict()]
+    summary = {"tracks": len(tracks), "reached": int(r["reached"].sum()), "rows": int(r["rows"]),
+               "observations": int(r["observations"]), "status": r["status"].tolist(),
+               "timing": {k: float(v) for k, v in P.timing.items()},
+               # (the recorded classifier's steps are the classify stage's)
+               "cpu_s": time.process_time() - c0 - (rec.cpu_seconds if rec is not None else 0.0)}
+    write_done(sd, "predictions", b, key, arts, summary)
+    return {"artifacts": arts, "summary": summary}, rec
+
+
+def classify_predict_batch(sess_dir, b: int, rows: np.ndarray, pdict: dict, truth, cmap, spec_key: str,
+                           key: str = "") -> dict:
+    """:func:`.tasks.classify_batch` and :func:`predict_batch` of the test tracks at ``rows``
+    in one replay, as the single-process run does (:func:`tracelab.pipeline.steps.classify_predict`):
+    the tracks read and the model loaded once, the predictor's classifier recorded into the
+    classify stage's tables (one classifier run instead of two). When the two replays would
+    differ (observations past the classifier's horizon, which the predictor sees; the
+    predictor not stepping its classifier frame by frame; a prediction error), the
+    classifier replays the batch on its own. Returns ``{"classify": classify_batch's
+    record, "predict": predict_batch's record (or its error), "classify_cpu_s": the
+    classify stage's CPU seconds}``."""
+    def go():
+        c0 = time.process_time()
+        sd = Path(sess_dir)
+        spec = _spec(sd, spec_key)
+        model = spec[0]
+        tracks, _ = gather_tracks(sd, rows, sorted(set(rows[:, 0].tolist())))
+        al = align.get(model)
+        horizon = al.replay_horizon(model)
+        shared = not (horizon is not None and len(tracks) and float(np.max(tracks.t)) > horizon + 1e-9)
+        try:
+            pred, rec = _predicted(sd, b, tracks, spec, key, c0, record=shared)
+        except TracelabError as e:
+            pred, rec = {"error": str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}, None
+        c1 = time.process_time()
+        shared = rec is not None and rec.frames == tracks.t.size
+        if shared:
+            rp = rec.replay(al.final_times(model, tracks))
+            cpu = rec.cpu_seconds
+        else:
+            rp = stages.classify(model, tracks, Params.from_dict(pdict))
+            cpu = 0.0
+        cls = classified(sd, b, tracks, model, rp, truth, cmap)
+        return {"classify": cls, "predict": pred, "classify_cpu_s": cpu + time.process_time() - c1, "shared": shared}
     return user_errors(go)

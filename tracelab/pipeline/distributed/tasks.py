@@ -52,7 +52,7 @@ from tracelab.session.tables import (
 
 __all__ = ["part_name", "side_name", "done_name", "cached_record", "write_part", "write_done", "user_errors", "gather_tracks",
            "prepare_partition", "partition_summary", "freeze_gate", "take_tracks", "reconstruct_batch", "batch_summary",
-           "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks",
+           "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks", "classified",
            "KILL_ONCE_ENV"]
 
 #: crash test: a worker whose environment names a marker file that does not exist yet
@@ -287,7 +287,10 @@ def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, ke
         p = Params.from_dict(pdict_frozen)
         parts = sorted(set(rows[:, 0].tolist()))
         tracks, split = gather_tracks(sd, rows, parts)
-        traj = stages.reconstruct(tracks, p)
+        # the per-run extras (arc: the online error, a replay of 300 tracks) only in batch 0,
+        # the one whose extras the client keeps (:class:`.gathered.Batches`), as the
+        # single-process run computes them in its first batch only
+        traj = stages.reconstruct(tracks, p, model_extras=b == 0)
         pos = _positions(traj, tracks.source, tracks.track_id)
         tsplit = split[pos]
         tbl, meta = trajectories_to_table(traj, tsplit)
@@ -414,21 +417,24 @@ def classify_tracks(out_dir, b: int, tracks, model, pdict: dict, truth=None, cma
     ``OUT/classifications/part-B.parquet``; return its record, the rows of ``final.parquet``
     (with ``truth``: the movements, mapped decisions and classification times) and the
     frame count."""
-    def go():
-        out = Path(out_dir)
-        p = Params.from_dict(pdict)
-        rp = stages.classify(model, tracks, p)
-        schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
-        name = part_name("classifications", b)
-        (out / "classifications").mkdir(parents=True, exist_ok=True)
-        with TableWriter(out / name, "classifications", schema, classifications_meta(model)) as w:
-            w.write(classifications_to_table(rp, tracks))
-        final = rp.final_decisions(len(tracks))
-        predicted = ctime = None
-        if truth is not None:
-            ctime = metrics.classification_times(rp, truth, cmap)
-            predicted = metrics.map_decisions(final, cmap)
-        ftbl = final_to_table(tracks, final, model.names, truth, predicted, ctime)
-        return {"artifacts": [dataclasses.replace(w.artifact, name=name).to_dict()], "final": ftbl,
-                "frames": int(rp.track.size)}
-    return user_errors(go)
+    return user_errors(lambda: classified(out_dir, b, tracks, model, stages.classify(model, tracks, Params.from_dict(pdict)),
+                                          truth, cmap))
+
+
+def classified(out_dir, b: int, tracks, model, rp, truth=None, cmap=None) -> dict:
+    """:func:`classify_tracks`'s part file and record from the replay ``rp`` of ``tracks`` (the
+    classifier's own, or recorded from the predictor's: :func:`.predicttasks.classify_predict_batch`)."""
+    out = Path(out_dir)
+    schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
+    name = part_name("classifications", b)
+    (out / "classifications").mkdir(parents=True, exist_ok=True)
+    with TableWriter(out / name, "classifications", schema, classifications_meta(model)) as w:
+        w.write(classifications_to_table(rp, tracks))
+    final = rp.final_decisions(len(tracks))
+    predicted = ctime = None
+    if truth is not None:
+        ctime = metrics.classification_times(rp, truth, cmap)
+        predicted = metrics.map_decisions(final, cmap)
+    ftbl = final_to_table(tracks, final, model.names, truth, predicted, ctime)
+    return {"artifacts": [dataclasses.replace(w.artifact, name=name).to_dict()], "final": ftbl,
+            "frames": int(rp.track.size)}
