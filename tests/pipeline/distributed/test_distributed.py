@@ -44,6 +44,9 @@ def test_artifacts_equal_single_process(runs):
     assert len(list((root / "dist" / "trajectories").glob("part-*.parquet"))) == 4  # 320 tracks, batches of 100
     assert len(list((root / "dist" / "detections").glob("part-*.parquet"))) == 4  # one per input file
     same_artifacts(root / "single", root / "dist")
+    # the classify and predict stages in one replay of each test batch, as the single process
+    assert dist.session.manifest["stages"]["predict"]["replay"] == "shared"
+    assert single.session.manifest["stages"]["predict"]["replay"] == "shared"
     assert dist.report["accuracy"] == single.report["accuracy"]
     assert dist.report["purity"] == single.report["purity"]
 
@@ -252,6 +255,11 @@ def test_predictions_per_test_batch_and_only_the_changed_batches_recomputed(tmp_
     assert (tmp_path / "s" / "calibration.json").read_bytes() == cal and c2["calibration"] == c["calibration"]
     single_run(train, test, session=tmp_path / "single")
     same_predictions(tmp_path / "single", tmp_path / "s")
+    # the reused batches classified alone, the others in one replay with their predictions
+    assert tables_equal(pq.read_table(tmp_path / "single" / "final.parquet"), pq.read_table(tmp_path / "s" / "final.parquet"))
+    a = pq.read_table(tmp_path / "single" / "classifications.parquet")
+    b = pads.dataset(tmp_path / "s" / "classifications", format="parquet").to_table()
+    assert tables_equal(a.select(b.column_names), b)
     # predictions off: the parts leave the session
     pipeline.run(train, test, session=tmp_path / "s", client=dask_client, predictions=False)
     assert not list((tmp_path / "s" / "predictions").glob("part-*.parquet"))

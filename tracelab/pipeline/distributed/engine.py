@@ -138,7 +138,11 @@ def local_cluster(n: int, console=None):
     # then cost 4x the time (measured: 18 s instead of 4.8 s for a batch of 2000 tracks)
     env = {"OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
            "TRACELAB_THREADS": os.environ.get("TRACELAB_THREADS", "1")}
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+    # and the workers' statistical profiler off (a thread sampling every task thread's stack
+    # every 10 ms, for the dashboard's profile page; measured on a 30,000-track run: the
+    # workers' event-loop threads 4.0 -> 3.0 s of CPU each, of about 23 s per worker)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                          "distributed.worker.profile.enabled": False}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                                silence_logs=logging.ERROR, env=env)
     c = Client(cluster)

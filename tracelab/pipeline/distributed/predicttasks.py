@@ -15,6 +15,8 @@ test tracks' predictions, one task and one ``predictions/part-BBBBB.parquet`` pe
   ``partitions/predictor.npz``) are loaded once per worker process and kept
   (:data:`SPECS`); a task builds only the predictor's per-track state (about 0.1 s) and
   returns small counts, never rows.
+* :func:`classify_predict_batch`: the same, and the classify stage's part of the batch from
+  the same replay (the predictor's classifier recorded), as the single-process run does.
 """
 
 from __future__ import annotations
@@ -26,7 +28,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from tracelab.data.params import Params
 from tracelab.errors import TracelabError
@@ -35,14 +36,20 @@ from tracelab.method.align.online import Recorder
 from tracelab.method.model import load_model
 from tracelab.method.predict.calibrate import standing_episodes
 from tracelab.method.predict.gaussian import regime_components
-from tracelab.pipeline.distributed.tasks import classified, gather_tracks, part_name, user_errors, write_done
+from tracelab.pipeline.distributed.tasks import (
+    classified,
+    gather_tracks,
+    part_name,
+    train_grid_values,
+    user_errors,
+    write_done,
+)
 from tracelab.pipeline.predictions import make_predictor, replay_batch
 from tracelab.session.files import atomic_write_bytes
 from tracelab.session.tables import (
     TableWriter,
     predictions_schema,
     read_table,
-    table_meta,
     tracks_from_table,
     trajectories_from_table,
 )
@@ -90,20 +97,6 @@ def _spec(sess_dir: Path, key: str):
     return SPECS[key]
 
 
-def _train_values(sess_dir: Path, b: int) -> np.ndarray:
-    """(B, D, N) grid values of the training trajectories of trajectory part ``b`` (as
-    :func:`tracelab.session.tables.trajectories_from_table` builds them), reading only their columns."""
-    path = sess_dir / part_name("trajectories", b)
-    _, meta = table_meta(path)
-    dims, N = list(meta["dims"]), int(meta["n"])
-    tbl = pq.read_table(path, columns=dims + ["split"])
-    B = tbl.num_rows // N
-    train = np.asarray(tbl.column("split").to_numpy(zero_copy_only=False), dtype=object)[np.arange(B) * N] == "train"
-    vals = np.stack([np.asarray(tbl.column(d).to_numpy(zero_copy_only=False), dtype=np.float64).reshape(B, N)
-                     for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
-    return vals[train]
-
-
 def regime_group(sess_dir, clusters: list[int], pieces: list, mean: np.ndarray, cov: np.ndarray, ti: int) -> dict:
     """The regime components of ``clusters`` (``mean``, ``cov``: the model's, theirs only):
     ``pieces`` [(batch, local training indices, their clusters)] the members, in order."""
@@ -112,7 +105,7 @@ def regime_group(sess_dir, clusters: list[int], pieces: list, mean: np.ndarray, 
         sd = Path(sess_dir)
         members: dict[int, list] = {c: [] for c in clusters}
         for b, loc, lab in pieces:
-            vals = _train_values(sd, b)[loc]
+            vals = train_grid_values(sd, b)[loc]
             for c in clusters:
                 if np.any(lab == c):
                     members[c].append(vals[lab == c])

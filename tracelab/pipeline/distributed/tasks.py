@@ -43,6 +43,7 @@ from tracelab.session.tables import (
     classifications_to_table,
     final_to_table,
     read_table,
+    table_meta,
     tracks_from_table,
     tracks_to_table,
     trajectories_from_table,
@@ -52,7 +53,7 @@ from tracelab.session.tables import (
 
 __all__ = ["part_name", "side_name", "done_name", "cached_record", "write_part", "write_done", "user_errors", "gather_tracks",
            "prepare_partition", "partition_summary", "freeze_gate", "take_tracks", "reconstruct_batch", "batch_summary",
-           "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks", "classified",
+           "train_grid_values", "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks", "classified",
            "KILL_ONCE_ENV"]
 
 #: crash test: a worker whose environment names a marker file that does not exist yet
@@ -307,6 +308,22 @@ def _read_traj(sess_dir: Path, b: int):
     return trajectories_from_table(tbl, meta)
 
 
+def train_grid_values(sess_dir, b: int, prefix: str = "") -> np.ndarray:
+    """(B, D, N) grid values of the training trajectories of trajectory part ``b``: the
+    columns ``prefix + dim`` (``""``: the posterior means, ``"var_"``: their variances), as
+    :func:`tracelab.session.tables.trajectories_from_table` builds them, reading only those
+    columns and the split (a third of the part's bytes)."""
+    path = Path(sess_dir) / part_name("trajectories", b)
+    _, meta = table_meta(path)
+    dims, N = list(meta["dims"]), int(meta["n"])
+    tbl = pq.read_table(path, columns=[prefix + d for d in dims] + ["split"])
+    B = tbl.num_rows // N
+    train = np.asarray(tbl.column("split").to_numpy(zero_copy_only=False), dtype=object)[np.arange(B) * N] == "train"
+    vals = np.stack([np.asarray(tbl.column(prefix + d).to_numpy(zero_copy_only=False), dtype=np.float64).reshape(B, N)
+                     for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
+    return vals[train]
+
+
 def _positions(traj, source, track_id) -> np.ndarray:
     """Where each reconstructed track of ``traj`` is among the batch's tracks (keys
     ``source``, ``track_id`` in the order of its rows)."""
@@ -362,10 +379,7 @@ def block_moments(sess_dir, pieces: list, labels: np.ndarray, k: int):
     (:func:`tracelab.method.modelstats.blocks`): ``pieces`` [(batch, start, stop)] its
     training rows in the batches' part files, ``labels`` their clusters, in order."""
     def go():
-        vals = []
-        for b, lo, hi in pieces:
-            traj, split = _read_traj(Path(sess_dir), b)
-            vals.append(traj.values[np.flatnonzero(split == "train")[lo:hi]])
+        vals = [train_grid_values(sess_dir, b)[lo:hi] for b, lo, hi in pieces]
         return {"moments": modelstats.moments(np.concatenate(vals), labels, k)}
     return user_errors(go)
 
@@ -374,8 +388,7 @@ def var_bracket(sess_dir, b: int, lo: np.ndarray, hi: np.ndarray) -> dict:
     """The posterior variances of batch ``b``'s training trajectories counted below ``lo``
     and listed in ``(lo, hi]``, per column (:func:`tracelab.method.modelstats.bracket_part`)."""
     def go():
-        traj, split = _read_traj(Path(sess_dir), b)
-        return {"bracket": modelstats.bracket_part(traj.var[split == "train"], lo, hi)}
+        return {"bracket": modelstats.bracket_part(train_grid_values(sess_dir, b, "var_"), lo, hi)}
     return user_errors(go)
 
 
