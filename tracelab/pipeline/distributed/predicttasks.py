@@ -15,6 +15,8 @@ test tracks' predictions, one task and one ``predictions/part-BBBBB.parquet`` pe
   ``partitions/predictor.npz``) are loaded once per worker process and kept
   (:data:`SPECS`); a task builds only the predictor's per-track state (about 0.1 s) and
   returns small counts, never rows.
+* :func:`classify_predict_batch`: the same, and the classify stage's part of the batch from
+  the same replay (the predictor's classifier recorded), as the single-process run does.
 """
 
 from __future__ import annotations
@@ -26,24 +28,34 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
+from tracelab.data.params import Params
+from tracelab.errors import TracelabError
+from tracelab.method import align, stages
+from tracelab.method.align.online import Recorder
 from tracelab.method.model import load_model
 from tracelab.method.predict.calibrate import standing_episodes
 from tracelab.method.predict.gaussian import regime_components
-from tracelab.pipeline.distributed.tasks import gather_tracks, part_name, user_errors, write_done
+from tracelab.pipeline.distributed.tasks import (
+    classified,
+    gather_tracks,
+    part_name,
+    train_grid_values,
+    user_errors,
+    write_done,
+)
 from tracelab.pipeline.predictions import make_predictor, replay_batch
 from tracelab.session.files import atomic_write_bytes
 from tracelab.session.tables import (
     TableWriter,
     predictions_schema,
     read_table,
-    table_meta,
     tracks_from_table,
     trajectories_from_table,
 )
 
-__all__ = ["SPEC_NAME", "SPECS", "write_spec", "regime_group", "standing_part", "calibration_pool", "predict_batch"]
+__all__ = ["SPEC_NAME", "SPECS", "write_spec", "regime_group", "standing_part", "calibration_pool", "predict_batch",
+           "classify_predict_batch"]
 
 #: the predictor's spec in the session (model hash, horizons, options, regime components)
 SPEC_NAME = "partitions/predictor.npz"
@@ -85,20 +97,6 @@ def _spec(sess_dir: Path, key: str):
     return SPECS[key]
 
 
-def _train_values(sess_dir: Path, b: int) -> np.ndarray:
-    """(B, D, N) grid values of the training trajectories of trajectory part ``b`` (as
-    :func:`tracelab.session.tables.trajectories_from_table` builds them), reading only their columns."""
-    path = sess_dir / part_name("trajectories", b)
-    _, meta = table_meta(path)
-    dims, N = list(meta["dims"]), int(meta["n"])
-    tbl = pq.read_table(path, columns=dims + ["split"])
-    B = tbl.num_rows // N
-    train = np.asarray(tbl.column("split").to_numpy(zero_copy_only=False), dtype=object)[np.arange(B) * N] == "train"
-    vals = np.stack([np.asarray(tbl.column(d).to_numpy(zero_copy_only=False), dtype=np.float64).reshape(B, N)
-                     for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
-    return vals[train]
-
-
 def regime_group(sess_dir, clusters: list[int], pieces: list, mean: np.ndarray, cov: np.ndarray, ti: int) -> dict:
     """The regime components of ``clusters`` (``mean``, ``cov``: the model's, theirs only):
     ``pieces`` [(batch, local training indices, their clusters)] the members, in order."""
@@ -107,7 +105,7 @@ def regime_group(sess_dir, clusters: list[int], pieces: list, mean: np.ndarray, 
         sd = Path(sess_dir)
         members: dict[int, list] = {c: [] for c in clusters}
         for b, loc, lab in pieces:
-            vals = _train_values(sd, b)[loc]
+            vals = train_grid_values(sd, b)[loc]
             for c in clusters:
                 if np.any(lab == c):
                     members[c].append(vals[lab == c])
@@ -161,17 +159,64 @@ def predict_batch(sess_dir, b: int, rows: np.ndarray, spec_key: str, key: str = 
     def go():
         c0 = time.process_time()
         sd = Path(sess_dir)
-        model, tau, modes, every, kw, meta = _spec(sd, spec_key)
+        spec = _spec(sd, spec_key)
         tracks, _ = gather_tracks(sd, rows, sorted(set(rows[:, 0].tolist())))
-        P, _ = make_predictor(model, tau, modes=modes, capacity=max(len(tracks), 1), options=kw)
-        name = part_name("predictions", b)
-        (sd / "predictions").mkdir(parents=True, exist_ok=True)
-        with TableWriter(sd / name, "predictions", predictions_schema(), meta) as w:
-            r = replay_batch(P, tracks, list(model.names), every, w.write)
-        arts = [dataclasses.replace(w.artifact, name=name).to_dict()]
-        summary = {"tracks": len(tracks), "reached": int(r["reached"].sum()), "rows": int(r["rows"]),
-                   "observations": int(r["observations"]), "status": r["status"].tolist(),
-                   "timing": {k: float(v) for k, v in P.timing.items()}, "cpu_s": time.process_time() - c0}
-        write_done(sd, "predictions", b, key, arts, summary)
-        return {"artifacts": arts, "summary": summary}
+        return _predicted(sd, b, tracks, spec, key, c0)[0]
+    return user_errors(go)
+
+
+def _predicted(sd: Path, b: int, tracks, spec, key: str, c0: float, record: bool = False):
+    """``(record, recorder)``: :func:`predict_batch` of ``tracks``; ``record``: with the
+    :class:`tracelab.method.align.online.Recorder` of the predictor's classifier (else None)."""
+    model, tau, modes, every, kw, meta = spec
+    P, _ = make_predictor(model, tau, modes=modes, capacity=max(len(tracks), 1), options=kw)
+    rec = Recorder(P.clf) if record else None
+    name = part_name("predictions", b)
+    (sd / "predictions").mkdir(parents=True, exist_ok=True)
+    with TableWriter(sd / name, "predictions", predictions_schema(), meta) as w:
+        r = replay_batch(P, tracks, list(model.names), every, w.write)
+    arts = [dataclasses.replace(w.artifact, name=name).to_dict()]
+    summary = {"tracks": len(tracks), "reached": int(r["reached"].sum()), "rows": int(r["rows"]),
+               "observations": int(r["observations"]), "status": r["status"].tolist(),
+               "timing": {k: float(v) for k, v in P.timing.items()},
+               # (the recorded classifier's steps are the classify stage's)
+               "cpu_s": time.process_time() - c0 - (rec.cpu_seconds if rec is not None else 0.0)}
+    write_done(sd, "predictions", b, key, arts, summary)
+    return {"artifacts": arts, "summary": summary}, rec
+
+
+def classify_predict_batch(sess_dir, b: int, rows: np.ndarray, pdict: dict, truth, cmap, spec_key: str,
+                           key: str = "") -> dict:
+    """:func:`.tasks.classify_batch` and :func:`predict_batch` of the test tracks at ``rows``
+    in one replay, as the single-process run does (:func:`tracelab.pipeline.steps.classify_predict`):
+    the tracks read and the model loaded once, the predictor's classifier recorded into the
+    classify stage's tables (one classifier run instead of two). When the two replays would
+    differ (observations past the classifier's horizon, which the predictor sees; the
+    predictor not stepping its classifier frame by frame; a prediction error), the
+    classifier replays the batch on its own. Returns ``{"classify": classify_batch's
+    record, "predict": predict_batch's record (or its error), "classify_cpu_s": the
+    classify stage's CPU seconds}``."""
+    def go():
+        c0 = time.process_time()
+        sd = Path(sess_dir)
+        spec = _spec(sd, spec_key)
+        model = spec[0]
+        tracks, _ = gather_tracks(sd, rows, sorted(set(rows[:, 0].tolist())))
+        al = align.get(model)
+        horizon = al.replay_horizon(model)
+        shared = not (horizon is not None and len(tracks) and float(np.max(tracks.t)) > horizon + 1e-9)
+        try:
+            pred, rec = _predicted(sd, b, tracks, spec, key, c0, record=shared)
+        except TracelabError as e:
+            pred, rec = {"error": str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}, None
+        c1 = time.process_time()
+        shared = rec is not None and rec.frames == tracks.t.size
+        if shared:
+            rp = rec.replay(al.final_times(model, tracks))
+            cpu = rec.cpu_seconds
+        else:
+            rp = stages.classify(model, tracks, Params.from_dict(pdict))
+            cpu = 0.0
+        cls = classified(sd, b, tracks, model, rp, truth, cmap)
+        return {"classify": cls, "predict": pred, "classify_cpu_s": cpu + time.process_time() - c1, "shared": shared}
     return user_errors(go)

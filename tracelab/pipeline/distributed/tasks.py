@@ -43,6 +43,7 @@ from tracelab.session.tables import (
     classifications_to_table,
     final_to_table,
     read_table,
+    table_meta,
     tracks_from_table,
     tracks_to_table,
     trajectories_from_table,
@@ -52,7 +53,7 @@ from tracelab.session.tables import (
 
 __all__ = ["part_name", "side_name", "done_name", "cached_record", "write_part", "write_done", "user_errors", "gather_tracks",
            "prepare_partition", "partition_summary", "freeze_gate", "take_tracks", "reconstruct_batch", "batch_summary",
-           "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks",
+           "train_grid_values", "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks", "classified",
            "KILL_ONCE_ENV"]
 
 #: crash test: a worker whose environment names a marker file that does not exist yet
@@ -287,7 +288,10 @@ def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, ke
         p = Params.from_dict(pdict_frozen)
         parts = sorted(set(rows[:, 0].tolist()))
         tracks, split = gather_tracks(sd, rows, parts)
-        traj = stages.reconstruct(tracks, p)
+        # the per-run extras (arc: the online error, a replay of 300 tracks) only in batch 0,
+        # the one whose extras the client keeps (:class:`.gathered.Batches`), as the
+        # single-process run computes them in its first batch only
+        traj = stages.reconstruct(tracks, p, model_extras=b == 0)
         pos = _positions(traj, tracks.source, tracks.track_id)
         tsplit = split[pos]
         tbl, meta = trajectories_to_table(traj, tsplit)
@@ -302,6 +306,22 @@ def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, ke
 def _read_traj(sess_dir: Path, b: int):
     tbl, meta = read_table(str(sess_dir / part_name("trajectories", b)), "trajectories")
     return trajectories_from_table(tbl, meta)
+
+
+def train_grid_values(sess_dir, b: int, prefix: str = "") -> np.ndarray:
+    """(B, D, N) grid values of the training trajectories of trajectory part ``b``: the
+    columns ``prefix + dim`` (``""``: the posterior means, ``"var_"``: their variances), as
+    :func:`tracelab.session.tables.trajectories_from_table` builds them, reading only those
+    columns and the split (a third of the part's bytes)."""
+    path = Path(sess_dir) / part_name("trajectories", b)
+    _, meta = table_meta(path)
+    dims, N = list(meta["dims"]), int(meta["n"])
+    tbl = pq.read_table(path, columns=[prefix + d for d in dims] + ["split"])
+    B = tbl.num_rows // N
+    train = np.asarray(tbl.column("split").to_numpy(zero_copy_only=False), dtype=object)[np.arange(B) * N] == "train"
+    vals = np.stack([np.asarray(tbl.column(prefix + d).to_numpy(zero_copy_only=False), dtype=np.float64).reshape(B, N)
+                     for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
+    return vals[train]
 
 
 def _positions(traj, source, track_id) -> np.ndarray:
@@ -359,10 +379,7 @@ def block_moments(sess_dir, pieces: list, labels: np.ndarray, k: int):
     (:func:`tracelab.method.modelstats.blocks`): ``pieces`` [(batch, start, stop)] its
     training rows in the batches' part files, ``labels`` their clusters, in order."""
     def go():
-        vals = []
-        for b, lo, hi in pieces:
-            traj, split = _read_traj(Path(sess_dir), b)
-            vals.append(traj.values[np.flatnonzero(split == "train")[lo:hi]])
+        vals = [train_grid_values(sess_dir, b)[lo:hi] for b, lo, hi in pieces]
         return {"moments": modelstats.moments(np.concatenate(vals), labels, k)}
     return user_errors(go)
 
@@ -371,8 +388,7 @@ def var_bracket(sess_dir, b: int, lo: np.ndarray, hi: np.ndarray) -> dict:
     """The posterior variances of batch ``b``'s training trajectories counted below ``lo``
     and listed in ``(lo, hi]``, per column (:func:`tracelab.method.modelstats.bracket_part`)."""
     def go():
-        traj, split = _read_traj(Path(sess_dir), b)
-        return {"bracket": modelstats.bracket_part(traj.var[split == "train"], lo, hi)}
+        return {"bracket": modelstats.bracket_part(train_grid_values(sess_dir, b, "var_"), lo, hi)}
     return user_errors(go)
 
 
@@ -414,21 +430,24 @@ def classify_tracks(out_dir, b: int, tracks, model, pdict: dict, truth=None, cma
     ``OUT/classifications/part-B.parquet``; return its record, the rows of ``final.parquet``
     (with ``truth``: the movements, mapped decisions and classification times) and the
     frame count."""
-    def go():
-        out = Path(out_dir)
-        p = Params.from_dict(pdict)
-        rp = stages.classify(model, tracks, p)
-        schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
-        name = part_name("classifications", b)
-        (out / "classifications").mkdir(parents=True, exist_ok=True)
-        with TableWriter(out / name, "classifications", schema, classifications_meta(model)) as w:
-            w.write(classifications_to_table(rp, tracks))
-        final = rp.final_decisions(len(tracks))
-        predicted = ctime = None
-        if truth is not None:
-            ctime = metrics.classification_times(rp, truth, cmap)
-            predicted = metrics.map_decisions(final, cmap)
-        ftbl = final_to_table(tracks, final, model.names, truth, predicted, ctime)
-        return {"artifacts": [dataclasses.replace(w.artifact, name=name).to_dict()], "final": ftbl,
-                "frames": int(rp.track.size)}
-    return user_errors(go)
+    return user_errors(lambda: classified(out_dir, b, tracks, model, stages.classify(model, tracks, Params.from_dict(pdict)),
+                                          truth, cmap))
+
+
+def classified(out_dir, b: int, tracks, model, rp, truth=None, cmap=None) -> dict:
+    """:func:`classify_tracks`'s part file and record from the replay ``rp`` of ``tracks`` (the
+    classifier's own, or recorded from the predictor's: :func:`.predicttasks.classify_predict_batch`)."""
+    out = Path(out_dir)
+    schema = classifications_schema(model.k, int(model.thr_pairs.shape[0]))
+    name = part_name("classifications", b)
+    (out / "classifications").mkdir(parents=True, exist_ok=True)
+    with TableWriter(out / name, "classifications", schema, classifications_meta(model)) as w:
+        w.write(classifications_to_table(rp, tracks))
+    final = rp.final_decisions(len(tracks))
+    predicted = ctime = None
+    if truth is not None:
+        ctime = metrics.classification_times(rp, truth, cmap)
+        predicted = metrics.map_decisions(final, cmap)
+    ftbl = final_to_table(tracks, final, model.names, truth, predicted, ctime)
+    return {"artifacts": [dataclasses.replace(w.artifact, name=name).to_dict()], "final": ftbl,
+            "frames": int(rp.track.size)}
