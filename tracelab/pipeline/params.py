@@ -1,4 +1,5 @@
-"""The run's parameters and cache keys: :data:`RUN_DEFAULTS`, the stages and the method
+"""The run's parameters and cache keys: :data:`RUN_DEFAULTS` (defined in
+:mod:`tracelab.defaults`, which imports nothing, for the help paths), the stages and the method
 parameters each uses, and the key a stage is cached under.
 
 The cache key of a stage is a hash of the content hashes of its inputs, the parameters that
@@ -25,9 +26,6 @@ from tracelab.version import __version__
 
 __all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "ARC_PARAMS", "param_fields", "param_dict", "reference_gate",
            "resolve_params", "stage_params", "stage_key", "digest"]
-
-#: defaults of ``tracelab run`` / :func:`tracelab.pipeline.run` that differ from (or are not)
-#: method parameters; the ONE place to change them.
 
 STAGES = ("ingest", "preprocess", "reconstruct", "cluster", "model", "classify", "evaluate")
 #: the method parameters each stage uses (stages.Params fields)
