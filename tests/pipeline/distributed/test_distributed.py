@@ -133,7 +133,12 @@ def test_unreachable_scheduler_one_line_exit_2(tmp_path, logs4):
     assert r.returncode == 2, r.stderr[-2000:]
     lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and addr in lines[0] and "Traceback" not in r.stderr, r.stderr
-    assert dt < 20, dt  # the connect timeout is 4 s; the rest is the interpreter's start-up
+    # the connect timeout is 4 s; the rest is starting an interpreter that imports tracelab and
+    # Dask, measured now beside it (a shared machine can make that alone take 10 s or more)
+    t1 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import tracelab.pipeline, distributed"], check=True, timeout=120)
+    start = time.perf_counter() - t1
+    assert dt < 2 * start + 10, (dt, start)
 
 
 def test_a_killed_worker_is_retried_and_the_artifacts_are_equal(runs, logs4, tmp_path, monkeypatch):
