@@ -479,3 +479,26 @@ def test_unknown_when_no_movement_is_plausible(realistic):
     hx, hy = np.diff(x[i0:i0 + 5]).sum(), np.diff(y[i0:i0 + 5]).sum()
     nx, ny = -hy / np.hypot(hx, hy), hx / np.hypot(hx, hy)
     assert final(x + off * nx, y + off * ny) == UNKNOWN
+
+
+def test_online_path_is_the_classifiers_own_filtered_position(realistic):
+    """``ArcAlignment.online_path`` (what an arc replay draws as the path so far): after each
+    observation, the position the classifier's own Kalman filter holds, for every track at
+    once; smoother than the raw detections."""
+    _, te, p, res = realistic
+    tracks, _ = stages.preprocess(te.detections, p)
+    sub = tracks.subset(np.arange(12))
+    pos = arc.ArcAlignment().online_path(res.model, sub)
+    assert pos.shape == (int(sub.offsets[-1]), 2) and np.isfinite(pos).all()
+    clf = arc.ArcClassifier(res.model, capacity=1)
+    t, x, y = sub.track(5)
+    got = []
+    for i in range(len(t)):
+        clf.step(np.array([0]), t[i:i + 1], x[i:i + 1], y[i:i + 1])
+        got.append(clf.kf.m[0, :, 0].copy())
+    np.testing.assert_allclose(pos[sub.offsets[5]: sub.offsets[6]], np.array(got), rtol=0, atol=1e-9)
+    raw = np.stack([sub.x, sub.y], axis=1)
+    step = lambda a: np.sum(np.hypot(*np.diff(a, axis=0).T))  # noqa: E731
+    for j in range(len(sub)):
+        a, b = sub.offsets[j], sub.offsets[j + 1]
+        assert step(pos[a:b]) < step(raw[a:b])  # the detections' jitter filtered out

@@ -12,6 +12,7 @@ from rerun.chunk import RrdReader
 
 from tracelab import stages
 from tracelab.errors import UsageError
+from tracelab.method.align.arc import ArcAlignment
 from tracelab.sinks.rerun import layout
 from tracelab.sinks.rerun.inputs import TestInput, TrainInput, VideoInput
 from tracelab.sinks.rerun.layout import ELLIPSE_POINTS
@@ -458,3 +459,25 @@ def test_movement_labels_name_clusters_everywhere(tmp_path, run):
     assert want[final] in texts[-1][0]
     with pytest.raises(UsageError, match="movement label"):
         write_recording(tmp_path / "bad.rrd", model=tr.model, train=TrainInput(tr.tracks, tr.clusters.labels, movements=truth[:3]))
+
+
+def test_arc_replay_draws_the_classifiers_filtered_path(tmp_path):
+    """Along arc the replayed path so far is the classifier's filtered position after each
+    observation (``online_path``), not the raw detections; the marker stays on the raw one."""
+    p = stages.Params(along="arc", k=3)
+    train_sim = simulate(n_tracks=150, seed=0)
+    tr = stages.train(train_sim.detections, p)
+    te = stages.test(tr.model, simulate(n_tracks=12, seed=1).detections, p)
+    path = write_recording(tmp_path / "arc.rrd", model=tr.model, train=TrainInput(tr.tracks, tr.clusters.labels, tr.trajectories),
+                           test=TestInput(te.tracks, te.replay), detections=train_sim.detections, recording_id="arc")
+    _, ents = _read(path)
+    online = ArcAlignment().online_path(tr.model, te.tracks)
+    for i in (0, len(te.tracks) - 1):
+        ts, xs, ys = te.tracks.track(i)
+        mine = online[te.tracks.offsets[i]: te.tracks.offsets[i + 1]]
+        _, strips = _col(ents[_replay_path(te, i)], "LineStrips2D:strips")
+        _, pos = _col(ents[_replay_path(te, i)], "Points2D:positions")
+        last = np.asarray(strips[-2][0])  # the final row: the whole path so far
+        np.testing.assert_allclose(last, mine[: len(last)], atol=1e-4)
+        assert not np.allclose(last, np.stack([xs, ys], axis=1)[: len(last)], atol=1e-3)  # not the raw detections
+        np.testing.assert_allclose(pos[0][0], [xs[0], ys[0]], atol=1e-4)

@@ -111,6 +111,12 @@ class Alignment(ABC):
         """The online reconstruction (B, 2, N) the classifier compares with the clusters
         (None when this alignment does not recompute it)."""
 
+    def online_path(self, model: TrafficModel, tracks: Tracks) -> np.ndarray | None:
+        """Where the classifier places each observation of ``tracks`` (rows, 2), for an
+        alignment that does not recompute grid values (:meth:`online_grid_values`); None
+        when it does."""
+        return None
+
     @abstractmethod
     def replay_horizon(self, model: TrafficModel) -> float | None:
         """Observations after this time are left out of a replay (None: none)."""

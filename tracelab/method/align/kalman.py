@@ -22,7 +22,7 @@ import numpy as np
 from tracelab.errors import UsageError
 from tracelab.method.gp import statespace as ss
 
-__all__ = ["OnlineKalman", "KalmanStep", "online_prior", "rts_interpolate"]
+__all__ = ["OnlineKalman", "KalmanStep", "filter_tracks", "online_prior", "rts_interpolate"]
 
 
 @dataclass
@@ -116,6 +116,25 @@ class OnlineKalman:
                             self.sigma2, self.p0, none_f, self._k0, none_i, none_i, np.zeros((0, 2))) < 0:
             raise UsageError("observations of a track must arrive in increasing time order")
         return first
+
+
+def filter_tracks(kf: OnlineKalman, tracks) -> np.ndarray:
+    """The filtered position after each observation of ``tracks`` (a
+    :class:`tracelab.data.detections.Tracks`), ``(rows, 2)`` in the tracks' row order: every
+    track in its own slot (track i in slot i, reset first), all stepped observation by
+    observation at once, as a replay steps them."""
+    n = len(tracks)
+    out = np.zeros((int(tracks.offsets[-1]) if n else 0, 2))
+    if n == 0:
+        return out
+    kf.ensure(n)
+    kf.reset(np.arange(n))
+    t, x, y, mask = tracks.padded()
+    for j in range(t.shape[1]):
+        ii = np.flatnonzero(mask[:, j])
+        kf.step(ii, t[ii, j], x[ii, j], y[ii, j])
+        out[tracks.offsets[ii] + j] = kf.m[ii, :, 0]
+    return out
 
 
 def rts_interpolate(mg, Pg, b, m_pred, P_pred, m_f):

@@ -9,8 +9,10 @@ time; ``frame``: the frame sequence, see :func:`frame_mapper`.
 decision), ``LineStrips2D`` (the online reconstruction on the model grid so far) and
 ``Scalars`` (K + T columns: the prefix Mahalanobis distance to each cluster, then the distance
 to each threshold distribution; names (the clusters' labels) and colours from the map,
-``SeriesLines`` static). Arc-length models do not expose their online path, so there the
-"reconstruction so far" is the observed path so far. ``clear_after`` seconds (default 1 s)
+``SeriesLines`` static). Along arc length the classifier compares no grid reconstruction, so
+there the path so far is its Kalman filter's position after each observation
+(:meth:`tracelab.method.align.base.Alignment.online_path`): what its path follower reads, not
+the raw detections (the marker stays on the raw observation). ``clear_after`` seconds (default 1 s)
 after a track's last row, one more row with empty lists takes its marker and path off the map
 (the plot keeps its series). One temporal chunk per entity.
 
@@ -33,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.errors import UsageError
+from tracelab.method import align
 from tracelab.method.align.online import UNDECIDED
 from tracelab.sinks.rerun.inputs import TestInput, VideoInput, online_values
 from tracelab.sinks.rerun.layout import (
@@ -198,9 +201,17 @@ class ReplayWriter:
             if values.shape[0] != len(tracks) or values.shape[-1] != m.grid.n:
                 raise UsageError(f"test values must be ({len(tracks)}, 2, {m.grid.n}), got {values.shape}")
             vals_of = {int(i): int(i) for i in chosen}
-        else:  # arc-length models: the online path is not exposed; draw the observations so far
+        else:  # arc-length models: the classifier's filtered positions so far (align.online_path)
             return None, None
         return values[:, :2].transpose(0, 2, 1).astype(np.float32), vals_of  # (B, N, 2)
+
+    def _paths(self, test: TestInput, chosen: np.ndarray):
+        """Arc-length models: the classifier's filtered position after each observation of the
+        chosen tracks (rows of ``tracks.subset(chosen)``, float32) and its offsets, or (None,
+        None) when the alignment gives none."""
+        sub = test.tracks.subset(chosen)
+        pos = align.get(self.style.model).online_path(self.style.model, sub)
+        return (None, None) if pos is None else (pos.astype(np.float32), sub.offsets)
 
     def log(self, test: TestInput, chosen: np.ndarray, frame_of) -> dict:
         """Log every chosen track; returns track index -> entity path."""
@@ -211,6 +222,7 @@ class ReplayWriter:
         tracks, rp = test.tracks, test.replay
         K, T = m.k, m.thr_pairs.shape[0]
         values32, vals_of = self._values(test, chosen)
+        paths32, path_off = self._paths(test, chosen) if values32 is None else (None, None)
         series_names = list(st.labels) + threshold_names(m)
         series_colors = np.concatenate([st.colors, threshold_colors(m)]) if T else st.colors
         series = rr.SeriesLines(names=series_names, colors=series_colors, widths=[1.5] * K + [1.0] * T)
@@ -248,7 +260,8 @@ class ReplayWriter:
                 v = values32[vals_of[int(i)]]
             else:
                 k = obs + 1
-                v = np.stack([xs, ys], axis=1).astype(np.float32)
+                v = (paths32[path_off[j]: path_off[j + 1]] if paths32 is not None
+                     else np.stack([xs, ys], axis=1).astype(np.float32))
             tot = int(k.sum())
             t_log, frames = t_log_all[a:b], frame_all[a:b]
             t_rel = t_rows - ts[0]  # the per-track clock: seconds since the track's first detection

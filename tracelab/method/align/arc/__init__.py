@@ -99,9 +99,10 @@ from tracelab.data.trajectories import Trajectories
 from tracelab.method.align.arc.entry import entry_stats
 from tracelab.method.align.arc.gate import GATE_MARGIN, auto_radius, closest_approach, resolve_gate, scene_centre
 from tracelab.method.align.arc.offline import arc_settings, freeze, freeze_sample, is_frozen, online_error, reconstruct
-from tracelab.method.align.arc.online import ArcClassifier
+from tracelab.method.align.arc.online import ArcClassifier, online_filter
 from tracelab.method.align.arc.path import EPS_FRACTION
 from tracelab.method.align.base import Alignment
+from tracelab.method.align.kalman import filter_tracks
 from tracelab.method.align.online import Replay
 from tracelab.method.model import PRIOR_TRACKS, ArcState, TrafficModel
 
@@ -172,6 +173,10 @@ class ArcAlignment(Alignment):
     def online_grid_values(self, model: TrafficModel, tracks: Tracks, rule: str = "exclusion",
                            horizon: float | None = None) -> None:
         return None
+
+    def online_path(self, model: TrafficModel, tracks: Tracks) -> np.ndarray:
+        """The classifier's filtered positions (its path follower's input), per observation."""
+        return filter_tracks(online_filter(model, max(1, len(tracks))), tracks)
 
     def replay_horizon(self, model: TrafficModel) -> None:
         return None

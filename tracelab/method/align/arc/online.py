@@ -48,7 +48,7 @@ from tracelab.method.align.online import (
 )
 from tracelab.method.model import TrafficModel
 
-__all__ = ["ArcClassifier", "ArcDistances", "Window"]
+__all__ = ["ArcClassifier", "ArcDistances", "Window", "online_filter"]
 
 HEAD = int(np.ceil(ALIGN_SPACINGS))  #: the path point align_path takes the initial heading from
 CANDIDATE_SPACINGS = 2.0  #: an inside start's candidates: mean paths within this RMS (grid spacings) of its best match
@@ -276,6 +276,17 @@ def _released(shift: ShiftedDistances, idx, out):
     return out
 
 
+def online_filter(model: TrafficModel, capacity: int = 1) -> OnlineKalman:
+    """The arc classifier's Kalman filter of the positions (the model's online
+    hyperparameters; a flat prior on the first position, a velocity prior of 5 x the median
+    training speed)."""
+    state = model.arc
+    sigma2 = np.asarray(model.hyper_sigma2, dtype=np.float64)
+    v0 = 5.0 * float(state.speed if state is not None and state.speed is not None else 1.0)
+    p0 = np.stack([1e6 * sigma2, np.full(2, v0**2)], axis=1)
+    return OnlineKalman(model.hyper_theta, sigma2, p0, capacity)
+
+
 class ArcClassifier:
     """Online arc-length classification for ``along="arc"`` models (module docstring).
 
@@ -306,10 +317,7 @@ class ArcClassifier:
         self.spacing = float(state.spacing)
         self.grid = np.ascontiguousarray(model.grid.values, dtype=np.float64)
         self.N = self.grid.shape[0]
-        sigma2 = np.asarray(model.hyper_sigma2, dtype=np.float64)
-        v0 = 5.0 * float(state.speed if state.speed is not None else 1.0)
-        p0 = np.stack([1e6 * sigma2, np.full(2, v0**2)], axis=1)
-        self.kf = OnlineKalman(model.hyper_theta, sigma2, p0, capacity)
+        self.kf = online_filter(model, capacity)
         self.kernels = kernels_for(backend)
         self.dist = ArcDistances(model, rule, capacity, record, self.kernels)
         self.mean_paths = np.ascontiguousarray(model.mean[:, [model.dims.index("x"), model.dims.index("y")]])  # (K, 2, N)
