@@ -296,7 +296,8 @@ def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouett
     if k is None:
         lo, hi = max(2, k_range[0]), min(k_range[1], n - 1)
         if hi < lo:
-            raise UsageError(f"too few tracks ({n}) to choose the number of clusters automatically")
+            raise UsageError(f"too few tracks ({n}) to choose the number of clusters automatically (choosing needs "
+                             f"{lo + 1} or more for K >= {lo}); give the number, e.g. --k 1, or more tracks")
         dist = _distances(X) if n <= silhouette_sample else None
         fits = {}
         for kk in range(lo, hi + 1):
