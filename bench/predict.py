@@ -105,7 +105,7 @@ def classes_of(labels_train: dict, labels_test: dict):
     return mov, {m: i for i, m in enumerate(mov)}
 
 
-def crossfit_options(tr, kw: dict) -> tuple[dict, dict]:
+def crossfit_options(tr, kw: dict, standing_split: bool = True) -> tuple[dict, dict]:
     """The predictor options ``kw`` with the calibration a session of the training result
     ``tr`` would store (``tracelab.pipeline.uncertainty.calibrate``: cross-fitted on held-out
     training tracks followed from their first detection), and that calibration's summary."""
@@ -113,8 +113,10 @@ def crossfit_options(tr, kw: dict) -> tuple[dict, dict]:
     sp = standing_parameters(tr.tracks, speed)
     base = {**kw, "wait_rate": sp["wait_rate"], "accel": sp["accel"]}
     cal = crossfit_calibration(tr.model, tr.tracks, tr.trajectories, tr.clusters.labels, stages.Params(along="arc"), base,
-                               np.asarray(ep.HORIZONS, dtype=np.float64))
+                               np.asarray(ep.HORIZONS, dtype=np.float64), split_standing=standing_split)
     out = {**base, "temperature": cal["temperature"], "prior_power": cal["prior_power"], "cov_scale": np.asarray(cal["cov_scale"])}
+    if standing_split and cal.get("standing_temperature") is not None:
+        out["standing_temperature"] = cal["standing_temperature"]
     return out, cal_brief(cal)
 
 
@@ -130,7 +132,7 @@ def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, 
         kw = {**kw, "regimes": (tr.trajectories.values, tr.clusters.labels)}
     cal = None
     if crossfit:
-        kw, cal = crossfit_options(tr, kw)
+        kw, cal = crossfit_options(tr, kw, standing_split=kw.pop("standing_split", True))
     mov, ci = classes_of(lab_train, lab_test)
     ids = tr.trajectories.track_id
     lab = np.array([lab_train.get(str(i)) or "" for i in ids], dtype=object)
@@ -194,6 +196,10 @@ def vtp(path: str, folds: int, history: str, regimes: bool = True, **kw) -> dict
             out[name][h] = {k: (sum(r[k] * r["n"] for r in rows if r[k] is not None) / max(n, 1)) for k in ("fde", "min_fde", "ade", "nll", "inside95")}
             out[name][h]["n"] = n
     res = {"folds": folds, "moving": out}
+    mv = [q["movement"]["predictor"]["moving"] for q in parts]  # per fold; and the folds' window-weighted means
+    n = sum(m["n"] for m in mv)
+    res["movement"] = {"folds": mv, **{k: sum(m[k] * m["n"] for m in mv if m.get(k) is not None) / max(n, 1)
+                                        for k in ("ece", "brier", "nll", "accuracy")}, "n": n}
     if "crossfit" in parts[0]:
         res["crossfit"] = [q["crossfit"] for q in parts]
     return res

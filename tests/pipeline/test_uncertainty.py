@@ -62,7 +62,8 @@ def test_calibrate_a_training_run(case):
     assert ok and all(abs(c - 0.95) < 0.03 for c in ok)
     # the predictor takes them: its covariances are the unscaled ones times the factors
     kw = uncertainty.options_of(cal, tau)
-    assert set(kw) == {"temperature", "prior_power", "cov_scale"} and kw["prior_power"] == kw["temperature"] and np.allclose(kw["cov_scale"], cal["cov_scale"])
+    assert set(kw) == {"temperature", "standing_temperature", "prior_power", "cov_scale"} and kw["prior_power"] == kw["temperature"]
+    assert np.allclose(kw["cov_scale"], cal["cov_scale"]) and kw["standing_temperature"] in heldout.BETAS
     idx = np.arange(len(test))
     t, x, y, mask = test.padded()
     outs = []
@@ -89,6 +90,8 @@ def test_options_of_interpolates_the_factors_between_horizons():
     kw = uncertainty.options_of(cal, (0.5, 1.0, 2.0, 3.0, 4.0))
     np.testing.assert_allclose(kw["cov_scale"], [2.0, 2.0, 4.0, 8.0, 8.0])  # in log; the nearest beyond
     assert kw["temperature"] == kw["prior_power"] == 0.3
+    assert "standing_temperature" not in kw  # a version-1 record: its standing vehicles take the temperature
+    assert uncertainty.options_of({**cal, "standing_temperature": 0.01})["standing_temperature"] == 0.01
     assert uncertainty.options_of({**cal, "fitted": False}) == {} and uncertainty.options_of(None) == {}
 
 

@@ -8,7 +8,8 @@ from the other training tracks' trajectories and clusters (:func:`tracelab.pipel
 the same parameters), a cluster left with fewer than two tracks dropped. Online use is
 calibrated: the held-out tracks are followed from their first detection (``history="full"``).
 
-Schema ``prediction-calibration/1`` (docs/ARTIFACTS.md).
+Schema ``prediction-calibration/2`` (docs/ARTIFACTS.md): version 1 without
+``standing_temperature`` (a version-1 file reads: its standing vehicles take ``temperature``).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ NAME = "calibration.json"
 POOL = 2000
 
 SCHEMA = "prediction-calibration"
-VERSION = 1
+VERSION = 2
 
 
 def pool_rows(n: int, seed: int = 0) -> np.ndarray:
@@ -46,12 +47,12 @@ def pool_rows(n: int, seed: int = 0) -> np.ndarray:
 
 
 def calibrate(model, tracks: Tracks, traj: Trajectories, traj_labels: np.ndarray, p: Params, kw: dict, tau, *,
-              seed: int = 0, pooled: bool = False) -> dict:
+              seed: int = 0, pooled: bool = False, split_standing: bool = True) -> dict:
     """The ``calibration.json`` record of ``model`` (built from ``traj`` clustered as
     ``traj_labels`` and the training ``tracks``) for a predictor with keyword arguments
     ``kw`` at horizons ``tau`` (module docstring), from the trajectories of
     :func:`pool_rows` (``pooled``: ``traj`` is that pool already) and their tracks, in the
-    trajectories' order."""
+    trajectories' order. ``split_standing``: standing vehicles tempered apart (:func:`crossfit`)."""
     traj_labels = np.asarray(traj_labels, dtype=np.int64)
     if not pooled:
         keep = pool_rows(len(traj), seed)
@@ -79,7 +80,7 @@ def calibrate(model, tracks: Tracks, traj: Trajectories, traj_labels: np.ndarray
             kw_f["members"] = (sub.values, lab, sub.track_id)
         return m, kw_f, kept
 
-    res = crossfit(model, tracks, traj_labels, kw, tau, refit, seed=seed)
+    res = crossfit(model, tracks, traj_labels, kw, tau, refit, seed=seed, split_standing=split_standing)
     return {"schema": SCHEMA, "version": VERSION, "method": "cross-fitted on held-out training tracks", **res,
             "prior_power": res["temperature"], "pool_tracks": int(len(traj)), "largest_factor": float(LARGEST)}
 
@@ -107,12 +108,14 @@ def cache_key(model_hash: str, pool: tuple, kw: dict, tau, pdict: dict) -> str:
 
 def brief(cal: dict) -> dict:
     """The calibration's figures in the ``predict`` stage's counts."""
-    return {k: cal.get(k) for k in ("fitted", "temperature", "cov_scale", "coverage", "saturated", "held_out_tracks")}
+    return {k: cal.get(k) for k in ("fitted", "temperature", "standing_temperature", "cov_scale", "coverage", "saturated",
+                                    "held_out_tracks")}
 
 
 def meta_of(cal: dict | None) -> dict | None:
     """The calibration's part of the predictions' ``tracelab.meta``."""
-    return None if cal is None else {k: cal[k] for k in ("fitted", "temperature", "prior_power", "cov_scale", "horizons_s")}
+    return None if cal is None else {k: cal.get(k) for k in ("fitted", "temperature", "standing_temperature", "prior_power", "cov_scale",
+                                                             "horizons_s")}
 
 
 def train_inputs(sess, traj: Trajectories | None = None) -> tuple[Tracks, Trajectories, np.ndarray]:
@@ -133,20 +136,24 @@ def session_calibration(sess, model, p: Params, kw: dict, tau, *, seed: int = 0,
     """:func:`calibrate` of a session's model from its training tracks, trajectories and
     clusters (``train``: :func:`train_inputs` of the session, when read already)."""
     tracks, traj, lab = train_inputs(sess) if train is None else train
-    base = {k: v for k, v in kw.items() if k not in ("temperature", "cov_scale", "prior_power")}
+    base = {k: v for k, v in kw.items() if k not in ("temperature", "cov_scale", "prior_power", "standing_temperature")}
     return calibrate(model, tracks, traj, lab, p, base, tau, seed=seed)
 
 
 def options_of(cal: dict | None, tau=None) -> dict:
     """The predictor's keyword arguments of a calibration record (none when it was not
     fitted); ``tau``: the horizons predicted, when not the calibrated ones (the factors
-    interpolated in log between the calibrated horizons, the nearest one's beyond them)."""
+    interpolated in log between the calibrated horizons, the nearest one's beyond them).
+    ``standing_temperature`` only when the record has one (version 2)."""
     if not cal or not cal.get("fitted"):
         return {}
     f = np.asarray(cal["cov_scale"], dtype=np.float64)
     if tau is not None:
         f = np.exp(np.interp(np.asarray(tau, dtype=np.float64), np.asarray(cal["horizons_s"], dtype=np.float64), np.log(f)))
-    return {"temperature": float(cal["temperature"]), "prior_power": float(cal.get("prior_power", 1.0)), "cov_scale": f}
+    out = {"temperature": float(cal["temperature"]), "prior_power": float(cal.get("prior_power", 1.0)), "cov_scale": f}
+    if cal.get("standing_temperature") is not None:
+        out["standing_temperature"] = float(cal["standing_temperature"])
+    return out
 
 
 def warnings_of(cal: dict | None) -> list[str]:

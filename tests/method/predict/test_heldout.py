@@ -135,3 +135,21 @@ def test_tempering_the_posterior_keeps_the_most_probable_class():
     y = np.ones(40, dtype=np.int64)
     terms = (lp, log_prior, np.array([0, 1]), y)
     assert heldout.best_temperature([terms], 2, posterior=True)[0] == max(heldout.BETAS)
+
+
+def test_standing_windows_get_their_own_temperature():
+    # moving windows whose evidence is right, standing ones whose evidence points the wrong
+    # way: one pooled temperature is a compromise; split, each group gets its own extreme
+    log_prior = np.log([0.5, 0.5])
+    lp = np.log(np.array([[0.9, 0.1]] * 100)) - log_prior
+    y = np.r_[np.zeros(60), np.ones(40)].astype(np.int64)  # the last 40 (standing) are class 1
+    st = np.r_[np.zeros(60, dtype=bool), np.ones(40, dtype=bool)]
+    run = {"terms": (lp, log_prior, np.array([0, 1]), y), "standing": st}
+    b, b_s, nll, n_st = heldout._temperatures([run], 2, split=True)
+    assert (b, b_s, n_st) == (max(heldout.BETAS), min(heldout.BETAS), 40)
+    pooled = heldout.best_temperature([run["terms"]], 2, posterior=True)
+    assert nll < pooled[1]  # the split fits the held-out windows better
+    assert heldout._temperatures([run], 2, split=False)[:2] == (pooled[0], pooled[0])
+    few = {**run, "standing": np.r_[np.zeros(100 - heldout.MIN_GROUP + 1, dtype=bool), np.ones(heldout.MIN_GROUP - 1, dtype=bool)]}
+    b, b_s, _, _ = heldout._temperatures([few], 2, split=True)  # too few standing windows: the pooled temperature
+    assert b == b_s == heldout.best_temperature([few["terms"]], 2, posterior=True)[0]

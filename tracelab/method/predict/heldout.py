@@ -24,11 +24,13 @@ from tracelab.method.predict.mixture import Region, mixture_scores, movement_sco
 from tracelab.method.predict.predictor import Predictor
 from tracelab.method.predict.windows import capture_rows, make_windows, replay, window_tracks
 
-__all__ = ["BETAS", "LARGEST", "LOWEST", "SCALES", "best_temperature", "critical_scales", "crossfit", "fit_cov_scale",
+__all__ = ["BETAS", "LARGEST", "LOWEST", "MIN_GROUP", "SCALES", "best_temperature", "critical_scales", "crossfit", "fit_cov_scale",
            "fit_factors", "fit_path_temperature", "fit_temperature", "fold_replay", "temperature_terms"]
 
 #: the temperatures tried
-BETAS = (1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.02)
+BETAS = (1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.02, 0.01, 0.005)
+#: a group of windows (moving, standing) with fewer than this many takes the pooled temperature (:func:`crossfit`)
+MIN_GROUP = 30
 #: the smallest and largest covariance factors of a calibration (:func:`fit_factors`)
 LOWEST, LARGEST = 0.5, 64.0
 #: the covariance factors the scoring's :func:`fit_cov_scale` tries (in log between them)
@@ -75,12 +77,15 @@ def temperature_terms(model, tracks: Tracks, track_class: np.ndarray, cluster_cl
     return lp[ok], P.log_prior, np.asarray(cluster_class)[P.comp_cluster], y_true[ok]
 
 
-def best_temperature(terms: list, n_classes: int, betas=BETAS, posterior: bool = False) -> tuple[float, float | None]:
+def best_temperature(terms: list, n_classes: int, betas=BETAS, posterior: bool = False, rows: list | None = None) -> tuple[float, float | None]:
     """The temperature of ``betas`` minimising the mean negative log-probability of the true
     class over every window of ``terms`` (:func:`temperature_terms` of one or several
-    models: the folds of a cross-fit); ``(1.0, None)`` without windows. The likelihoods are
+    models: the folds of a cross-fit; ``rows``: a bool mask of the windows to count per
+    term); ``(1.0, None)`` without windows. The likelihoods are
     raised to it (``prior x likelihood^b``), or with ``posterior`` the whole posterior
     (``(prior x likelihood)^b``: the most probable class unchanged)."""
+    if rows is not None:
+        terms = [None if q is None else (q[0][r], q[1], q[2], q[3][r]) for q, r in zip(terms, rows)]
     terms = [q for q in terms if q is not None and q[0].shape[0]]
     if not terms:
         return 1.0, None
@@ -205,7 +210,7 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
         return None
     capture = capture_rows(tracks, win)
     tracks, capture = _through_last(tracks, win.track, capture)  # nothing after a track's last window end is needed
-    base = {k: v for k, v in kw.items() if k not in ("temperature", "cov_scale", "prior_power")}
+    base = {k: v for k, v in kw.items() if k not in ("temperature", "cov_scale", "prior_power", "standing_temperature")}
     try:
         P = Predictor(model, tau, capacity=max(1, len(tracks)), **base)
     except np.linalg.LinAlgError:  # regime components that do not factorise: one per cluster (as make_predictor)
@@ -224,6 +229,7 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
         mv = np.zeros(W, dtype=bool)
         mv[pick] = True
     lp = np.full((W, P.C), np.nan)
+    stand = np.zeros(W, dtype=bool)  # the predictor's own standing flag at each window end (its standing temperature)
     out = {b: (np.zeros((W, M)), np.full((W, M, H, 2), np.nan), np.full((W, M, H, 2, 2), np.nan)) for b in betas}
     for i in range(t.shape[1]):
         ii = np.flatnonzero(mask[:, i])
@@ -236,6 +242,7 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
         j = where[ii[sel], i]
         P.temperature, P.log_prior = 1.0, log_prior
         lp[j] = np.log(np.maximum(P.posterior(ii[sel], t[ii[sel], i]), 1e-300)) - log_prior[None]
+        stand[j] = P.is_standing(ii[sel])
         q = mv[j]
         if not q.any():
             continue
@@ -247,8 +254,38 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
     y_true = np.asarray(track_class)[win.track]
     ok = np.isfinite(lp).all(axis=1) & (y_true >= 0)
     P.temperature, P.log_prior = 1.0, log_prior
-    return {"terms": (lp[ok], log_prior, np.asarray(cluster_class)[P.comp_cluster], y_true[ok]),
+    return {"terms": (lp[ok], log_prior, np.asarray(cluster_class)[P.comp_cluster], y_true[ok]), "standing": stand[ok],
+            "preds_standing": stand[mv],
             "preds": {b: (w[mv], m[mv], c[mv], win.truth[mv]) for b, (w, m, c) in out.items()}}
+
+
+def _temperatures(runs: list, n_classes: int, split: bool) -> tuple[float, float, float | None, int]:
+    """``(moving temperature, standing temperature, held-out negative log-probability, standing
+    windows)`` of :func:`fold_replay` results ``runs``: one pooled temperature, or (``split``,
+    both groups with at least :data:`MIN_GROUP` windows) one per group, the standing flag the
+    predictor's own at each window end."""
+    terms = [r["terms"] for r in runs]
+    st = [r["standing"] for r in runs]
+    n_st = int(sum(int(s.sum()) for s in st))
+    n_mv = int(sum(s.size for s in st)) - n_st
+    beta, nll = best_temperature(terms, n_classes, posterior=True)
+    if not split or min(n_st, n_mv) < MIN_GROUP:
+        return beta, beta, nll, n_st
+    b_m, nll_m = best_temperature(terms, n_classes, posterior=True, rows=[~s for s in st])
+    b_s, nll_s = best_temperature(terms, n_classes, posterior=True, rows=st)
+    return b_m, b_s, (nll_m * n_mv + nll_s * n_st) / (n_mv + n_st), n_st
+
+
+def _at_temperatures(run: dict, beta: float, beta_s: float) -> tuple:
+    """The moving windows' predictions of a :func:`fold_replay` result at temperature ``beta``,
+    those the predictor calls standing at ``beta_s`` (the weights alone differ)."""
+    w, m, c, truth = run["preds"][beta]
+    ps = run["preds_standing"]
+    if beta_s == beta or not ps.any():
+        return w, m, c, truth
+    ws, ms, cs, _ = run["preds"][beta_s]
+    pick = lambda a, b: np.where(ps.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)  # noqa: E731
+    return pick(w, ws), pick(m, ms), pick(c, cs), truth
 
 
 def _through_last(tracks: Tracks, track: np.ndarray, capture: np.ndarray) -> tuple[Tracks, np.ndarray]:
@@ -327,7 +364,7 @@ def fit_cov_scale(model, tracks: Tracks, kw: dict, speed: float, tau, history: s
 
 
 def crossfit(model, tracks: Tracks, labels: np.ndarray, kw: dict, tau, refit, *, folds: int = 5, max_tracks: int = 200,
-             share: float = 0.2, max_windows: int = 1500, min_windows: int = 50, seed: int = 0) -> dict:
+             share: float = 0.2, max_windows: int = 1500, min_windows: int = 50, seed: int = 0, split_standing: bool = True) -> dict:
     """The temperature and the covariance factors of ``model``'s predictor (keyword
     arguments ``kw``) fitted on training windows that the predicting model did not see.
 
@@ -339,8 +376,12 @@ def crossfit(model, tracks: Tracks, labels: np.ndarray, kw: dict, tau, refit, *,
     tracks is dropped, as a movement missing from the training data is at test time). The
     true class of a held-out window is its track's cluster; the held-out tracks are followed
     from their first detection (the online use; :func:`fold_replay`); the factors are
-    fitted at the fitted temperature on at most ``max_windows`` moving windows. Returns a dict (the
-    ``prediction-calibration/1`` fields of docs/ARTIFACTS.md): ``temperature``,
+    fitted at the fitted temperature on at most ``max_windows`` moving windows. With
+    ``split_standing`` the windows whose vehicle the predictor calls standing at the window
+    end (:meth:`Predictor.is_standing`) get a temperature of their own
+    (``standing_temperature``; each group with fewer than :data:`MIN_GROUP` windows takes the
+    pooled one; :func:`_temperatures`). Returns a dict (the
+    ``prediction-calibration/2`` fields of docs/ARTIFACTS.md): ``temperature``, ``standing_temperature``,
     ``cov_scale`` (H,), the held-out ``coverage`` at the fitted factors, ``saturated``
     horizons, and the counts; a horizon with fewer than ``min_windows`` moving windows
     takes the factor of the longest shorter horizon that has them (``extrapolated``), and
@@ -363,17 +404,19 @@ def crossfit(model, tracks: Tracks, labels: np.ndarray, kw: dict, tau, refit, *,
                                 max_windows=int(np.ceil(max_windows / F)), seed=seed + f))
         folds_out.append({"held_out": int(out.size), "clusters": int(m_f.k)})
         used += int(out.size)
-    beta, nll = best_temperature([r["terms"] for r in runs if r is not None], model.k, posterior=True)
-    preds = [r["preds"][beta] for r in runs if r is not None]
+    runs = [r for r in runs if r is not None]
+    beta, beta_s, nll, n_st = _temperatures(runs, model.k, split_standing)
+    preds = [_at_temperatures(r, beta, beta_s) for r in runs]
     fit = fit_factors(critical_scales(preds, seed=seed) if preds else np.zeros((0, tau.size)))
     n_win = fit["windows"]
-    res = {"temperature": beta, "horizons_s": tau.tolist(), "history": "full", "held_out_tracks": used, "folds": F,
+    res = {"temperature": beta, "standing_temperature": beta_s, "standing_windows": n_st, "horizons_s": tau.tolist(), "history": "full", "held_out_tracks": used, "folds": F,
            "fold_models": folds_out, "moving_windows": n_win.tolist(), "movement_nll": nll,
            "needs_track_s": float(1.0 + tau.max())}
     ok = n_win >= min_windows
     if not ok.any():
         return {**res, "fitted": False, "cov_scale": np.ones(tau.size).tolist(), "coverage": None, "coverage_unscaled": None,
-                "saturated": [], "extrapolated": [], "temperature": beta if nll is not None else 1.0}
+                "saturated": [], "extrapolated": [], "temperature": beta if nll is not None else 1.0,
+                "standing_temperature": beta_s if nll is not None else 1.0}
     # a horizon with too few windows (tracks too short to reach it) takes the factor of the
     # longest horizon that has enough
     last = np.maximum.accumulate(np.where(ok, np.arange(tau.size), -1))

@@ -172,12 +172,14 @@ class Region:
 
 
 def movement_scores(prob: np.ndarray, truth: np.ndarray, bins: int = 10) -> dict:
-    """Brier score and expected calibration error of movement probabilities ``prob``
-    (n, C) against the true class ``truth`` (n,) (rows with NaN or truth < 0 left out)."""
+    """Brier score, expected calibration error (top label, ``bins`` equal-width bins) and
+    negative log-probability of the true class (``nll``, probabilities floored at 1e-12) of
+    movement probabilities ``prob`` (n, C) against the true class ``truth`` (n,) (rows with
+    NaN or truth < 0 left out)."""
     ok = np.isfinite(prob).all(axis=1) & (truth >= 0)
     p, y = prob[ok], truth[ok]
     if p.shape[0] == 0:
-        return {"brier": None, "ece": None, "n": 0}
+        return {"brier": None, "ece": None, "n": 0, "nll": None}
     onehot = np.zeros_like(p)
     onehot[np.arange(p.shape[0]), y] = 1.0
     brier = float(np.mean(np.sum((p - onehot) ** 2, axis=1)))
@@ -185,4 +187,5 @@ def movement_scores(prob: np.ndarray, truth: np.ndarray, bins: int = 10) -> dict
     hit = (p.argmax(axis=1) == y).astype(float)
     b = np.minimum((conf * bins).astype(np.int64), bins - 1)
     ece = sum(abs(hit[b == i].mean() - conf[b == i].mean()) * np.mean(b == i) for i in range(bins) if np.any(b == i))
-    return {"brier": brier, "ece": float(ece), "n": int(p.shape[0]), "accuracy": float(hit.mean())}
+    nll = float(-np.mean(np.log(np.maximum(p[np.arange(p.shape[0]), y], 1e-12))))
+    return {"brier": brier, "ece": float(ece), "n": int(p.shape[0]), "accuracy": float(hit.mean()), "nll": nll}

@@ -90,7 +90,7 @@ class Predictor:
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
                  t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
                  method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None,
-                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0, merge: float = 0.0):
+                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0, merge: float = 0.0, standing_temperature=None):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         for name in ("x", "y"):
@@ -111,6 +111,7 @@ class Predictor:
         self.M = int(max_modes)
         self.min_weight = float(min_weight)
         self.temperature = float(temperature)
+        self.standing_temperature = None if standing_temperature is None else float(standing_temperature)  # (standing_tempered)
         self.condition = bool(condition)
         self.pace_sd = float(pace_sd)  # relative sd of the time to the next point at the current speed
         self.t_prefix = bool(t_prefix)  # condition on the times at the filled grid points (else: the pace only)
@@ -281,8 +282,7 @@ class Predictor:
             known[:, self.ti] = kt & np.isfinite(self.t_ref[tr]) & (self.t_prefix | first)
         inc.push(tr, np.nan_to_num(z), known)
 
-    def finish(self, idx) -> None:
-        """End of tracks (nothing is extrapolated)."""
+    def finish(self, idx) -> None:  # end of tracks (nothing is extrapolated)
         self.clf.finish(np.asarray(idx, dtype=np.int64)) if self.arc else None
 
     # -- prediction ----------------------------------------------------------------
@@ -291,11 +291,11 @@ class Predictor:
         the components are the clusters unless ``regimes`` split them (``comp_cluster``).
         With ``like_pace`` (along arc, ``t`` given) the likelihood also counts the current
         pace: the time the vehicle needs at its filtered speed to the next grid point
-        against each component's conditional time there."""
+        against each component's conditional time there (standing vehicles: :func:`standing_tempered`)."""
         if self.path is not None:
-            return path_posterior(self, idx, path_state(self, idx))
+            return standing_tempered(self, idx, path_posterior(self, idx, path_state(self, idx)))
         if self.arc and kernels.posterior is not None and kernels.arc_moving is not None:
-            return posterior_compiled(self, idx, t)
+            return standing_tempered(self, idx, posterior_compiled(self, idx, t))
         K = self.C
         out = np.full((idx.size, K), np.nan)
         have = self.win[idx] >= 0
@@ -310,7 +310,7 @@ class Predictor:
                 out[rows] = np.where(mask, out[rows], -np.inf)
         mx = np.max(out, axis=1, keepdims=True)
         e = np.exp(out - np.where(np.isfinite(mx), mx, 0.0))
-        return e / np.sum(e, axis=1, keepdims=True)
+        return standing_tempered(self, idx, e / np.sum(e, axis=1, keepdims=True))
 
     def predict(self, idx, t, decision=None) -> Prediction:
         fn = predict_modes if self.path is None else predict_path_modes
@@ -326,6 +326,25 @@ class Predictor:
 
     def is_standing(self, idx) -> np.ndarray:
         return standing_of(self, *self.kalman_state(idx)[2:])
+
+
+def standing_tempered(pr: Predictor, idx, post: np.ndarray) -> np.ndarray:
+    """The component posterior ``post`` (m, C) of tracks ``idx`` with the rows of standing
+    vehicles (:meth:`Predictor.is_standing`) raised to ``standing_temperature / temperature``
+    and renormalised: with ``prior_power = temperature`` (a calibration's) their prior and
+    likelihoods to the power ``standing_temperature``. The order of a row's components, so
+    its most probable mode, is unchanged; ``standing_temperature`` None (or equal to
+    ``temperature``): ``post`` itself."""
+    b = pr.standing_temperature
+    if b is None or b == pr.temperature or post.shape[0] == 0:
+        return post
+    st = pr.is_standing(np.asarray(idx, dtype=np.int64)) & np.isfinite(post).all(axis=1)
+    if st.any():
+        with np.errstate(divide="ignore"):
+            z = (b / pr.temperature) * np.log(post[st])
+        z = np.exp(z - np.max(z, axis=1, keepdims=True))
+        post[st] = z / np.sum(z, axis=1, keepdims=True)
+    return post
 
 
 def _grow(pr: Predictor, cap: int) -> None:
