@@ -39,7 +39,7 @@ def score_split(model: TrafficModel, train_tracks, train_truth, test_tracks, tes
     """Scores of ``model`` on ``test_tracks``. ``*_truth``: the movement of each track ("" unknown);
     ``traj`` / ``cluster_labels`` / ``traj_truth``: the clustered training trajectories, their
     clusters and movements (along arc they give the predictor its regime components, and
-    the clusters their movement). ``calibration``: a ``prediction-calibration/1`` record (a
+    the clusters their movement). ``calibration``: a ``prediction-calibration`` record (version 1 or 2) (a
     session's ``calibration.json``): scored with its temperature and factors, with
     ``history="full"`` (what the session's predictions are); otherwise the scoring fits
     its own on the training tracks (:func:`tracelab.experiments.prediction.score`), and
