@@ -340,9 +340,8 @@ def standing_tempered(pr: Predictor, idx, post: np.ndarray) -> np.ndarray:
         return post
     st = pr.is_standing(np.asarray(idx, dtype=np.int64)) & np.isfinite(post).all(axis=1)
     if st.any():
-        with np.errstate(divide="ignore"):
-            z = (b / pr.temperature) * np.log(post[st])
-        z = np.exp(z - np.max(z, axis=1, keepdims=True))
+        z = post[st]
+        z = (z / np.max(z, axis=1, keepdims=True)) ** (b / pr.temperature)
         post[st] = z / np.sum(z, axis=1, keepdims=True)
     return post
 
