@@ -12,6 +12,7 @@ import pytest
 from tests.conftest import tracelab_cli
 from tracelab.data.detections import Detections
 from tracelab.ingest.tableio import write_detections
+from tracelab.pipeline import uncertainty
 from tracelab.synth.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -199,7 +200,7 @@ def test_run_with_test_tracks_outside_the_model_region_exit_2(session):
 def test_predictions_of_a_session_are_calibrated_and_of_a_model_file_said_not(session):
     d = session
     cal = json.loads((d / "S" / "calibration.json").read_text())
-    assert cal["schema"] == "prediction-calibration" and cal["version"] == 1 and cal["history"] == "full"
+    assert cal["schema"] == "prediction-calibration" and cal["version"] == uncertainty.VERSION == 2 and cal["history"] == "full"
     assert len(cal["cov_scale"]) == len(cal["horizons_s"]) and cal["held_out_tracks"] > 0
     man = json.loads((d / "S" / "manifest.json").read_text())
     assert "calibration.json" in {a["path"] for a in man["stages"]["predict"]["artifacts"]}
