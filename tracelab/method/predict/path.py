@@ -255,6 +255,7 @@ class PathTables:
         if self.pool_cov > 0:  # each group's spread shrunk towards the pooled shape (shrink_covariance)
             shrink_covariance(self.C, self.neff, self.U, self.T, self.u, self.pool_cov)
         self.C *= (1.0 + 1.0 / np.maximum(self.neff, 1.0))[..., None, None]  # a new vehicle around a mean of neff members
+        self.st_max = float(self.logv.max()) if self.logv.size else -np.inf  # the largest speed term (the compiled step's bound)
 
     def _cluster(self, c, Xe, te, dj, vj, decay):
         J = te.shape[0]

@@ -36,7 +36,7 @@ def predict_path_compiled(P, idx: np.ndarray, t: np.ndarray, decision=None) -> P
     mean, cov, status = np.empty((m, M, H, 2)), np.empty((m, M, H, 2, 2)), np.empty((m, M, H), dtype=np.int8)
     cells, tab = T.cells.reshape(-1, T.cells.shape[-1]), T.packed.reshape(-1, 7 * H)  # (views of the tables: pathkernels' layout)
     B = T.B.reshape(T.B.shape[0] * T.B.shape[1] * T.B.shape[2] * T.B.shape[3], -1)
-    kernels.path_step(idx, np.ascontiguousarray(kf.m), np.ascontiguousarray(kf.P), T.X, T.seg, T.Nrm, T.T, T.u, T.h, T.lat_var, cells,
+    kernels.path_step(idx, np.ascontiguousarray(kf.m), np.ascontiguousarray(kf.P), T.X, T.seg, T.Nrm, T.T, T.u, T.h, T.lat_var, cells, T.st_max,
                       T.dv, T.heading_sd, P.path_reach, P.temperature, P.log_prior, MOVING_CHI2, 0.1 * P.speed, P.path_standing,
                       P.min_weight, tab, B, T.anchor == "path", float(P.grid[-1]), P.tau, P.wait_rate,
                       P.accel, P.speed, 8, P.noise, P.cov_scale, post, standing, movement, wts, mean, cov, status)

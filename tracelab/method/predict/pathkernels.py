@@ -35,6 +35,12 @@ from tracelab.method.predict import standkernels
 __all__ = ["HELPERS", "SIGNATURES", "SOURCES", "compile_helpers"]
 
 
+#: margin [log units] by which a path's score bound must lie below the scores of the paths
+#: computed before it to be left out: more than the 746 below which exp gives 0, plus room
+#: for the bound's rounding
+SKIP = 746.0 + 4.0
+
+
 def _nearest_vertex(px, py, X, c, seg, dc):
     """The first vertex of polyline ``X[c]`` nearest to (px, py), as a full scan finds it,
     without computing every distance: the vertices in blocks of 12, the squared distance of
@@ -178,7 +184,7 @@ def _table_mode(tab, B, anchor_path, c, g, s, d, sp, u0, h, E, v_dv, V, G, p0, p
         oc[hh, 1, 1] = ((c2 + cn[1, 1]) + noise[1, 1]) * scale[hh]
 
 
-def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, heading_sd, reach, temperature, log_prior, chi2, slow,
+def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, st_max, dv, heading_sd, reach, temperature, log_prior, chi2, slow,
                path_standing, min_weight, tab, B, anchor_path, grid_end, tau, wait_rate, accel, speed, Q, noise, scale,
                post, standing, movement, wts, mean, cov, status):
     """One step of the path predictor for the tracks ``idx`` (module docstring): the
@@ -193,7 +199,8 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
     G = cells.shape[1] - 1
     V = cells.shape[0] // max(K * E, 1)
     M, H = wts.shape[1], tau.shape[0]
-    s, d, z, cand = np.empty(K), np.empty(K), np.empty(K), np.empty(K * G)
+    s, d, z, ub, cand = np.empty(K), np.empty(K), np.empty(K), np.empty(K), np.empty(K * G)
+    bound = temperature >= 0.0 and np.isfinite(st_max)  # (the scores' bound holds)
     gw = np.empty(G)
     vd = np.empty(E // 12 + 1)  # scratch of the projection
     order = np.zeros(M, dtype=np.int64)
@@ -216,6 +223,9 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
         hv = heading_sd * heading_sd + (vv0 + vv1) / max(sp * sp, 1e-6)
         lhv = -0.5 * np.log(hv) if hv < 1.0 else -0.5 * np.log(1.0)
         v0, fv = _cell(sp, 0.0, dv, V)
+        # pass 1: the projections, whether any path is near, the offset term and an upper
+        # bound of each path's score (heading term <= lhv, speed term <= st_max)
+        top, ubt = -1, -np.inf
         for c in range(K):
             sc = _arc_of(p0, p1, X, c, u, h, seg, vd)
             i0, fr = _cell(sc, u[0], h, E)
@@ -230,9 +240,26 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
             if abs(dc) < reach * np.sqrt(lv) and not end:
                 near = True
             if end:
+                z[c] = ub[c] = -np.inf
+                continue
+            z[c] = -0.5 * dc * dc / lv - 0.5 * np.log(lv)  # (the offset term, for now)
+            ub[c] = temperature * (z[c] + lhv + st_max) + log_prior[c] if bound else np.inf
+            if ub[c] > ubt:
+                top, ubt = c, ub[c]
+        # pass 2: the heading and speed terms, the best bound's path first; a path whose
+        # bound lies more than SKIP below a score already computed gets no probability
+        # (exp of less than -746 is 0 below, as in the numpy reference) and is left out
+        zlo = -np.inf
+        for k in range(K + 1):
+            c = top if k == 0 else k - 1
+            if c < 0 or (k > 0 and c == top) or not np.isfinite(z[c]):
+                continue
+            if ub[c] < zlo - SKIP:
                 z[c] = -np.inf
                 continue
-            ll = -0.5 * dc * dc / lv - 0.5 * np.log(lv)
+            sc, dc = s[c], d[c]
+            i0, fr = _cell(sc, u[0], h, E)
+            ll = z[c]
             if hv < 1.0:  # the heading (not of a slow vehicle)
                 tx, ty = Tg[c, i0, 0], Tg[c, i0, 1]
                 ang = np.arctan2((vx * ty - vy * tx) / spm, (vx * tx + vy * ty) / spm)
@@ -243,6 +270,7 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
             st = (1 - fv) * ((1 - fr) * cells[rv, 0] + fr * cells[rv + 1, 0])
             st = st + fv * ((1 - fr) * cells[rv + E, 0] + fr * cells[rv + E + 1, 0])
             z[c] = temperature * (ll + st) + log_prior[c]
+            zlo = max(zlo, z[c])
         # the movement probabilities
         mx = -np.inf
         for c in range(K):
@@ -316,7 +344,7 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
 _F1, _F2, _F3, _F4, _F5, _F6 = "f8[::1]", "f8[:, ::1]", "f8[:, :, ::1]", "f8[:, :, :, ::1]", "f8[:, :, :, :, ::1]", "f8[:, :, :, :, :, ::1]"
 #: pycc signatures of the kernels here (merged into :data:`tracelab.method.predict.kernels.SIGNATURES`)
 SIGNATURES = {
-    "path_step": ("void", ("i8[::1]", _F3, _F4, _F3, _F1, _F3, _F3, _F1, "f8", _F2, _F2, "f8", "f8", "f8", "f8", _F1, "f8", "f8", "b1", "f8",
+    "path_step": ("void", ("i8[::1]", _F3, _F4, _F3, _F1, _F3, _F3, _F1, "f8", _F2, _F2, "f8", "f8", "f8", "f8", "f8", _F1, "f8", "f8", "b1", "f8",
                            _F2, _F2, "b1", "f8", _F1, "f8", "f8", "f8", "i8", _F2, _F1,
                            _F2, "b1[::1]", "i8[:, ::1]", _F2, _F4, _F5, "i1[:, :, ::1]")),
 }
