@@ -52,10 +52,11 @@ def _both(make, tracks, compiled=True):
         for f in ("track", "movement", "status", "standing", "decision"):
             np.testing.assert_array_equal(getattr(pa, f), getattr(pb, f), err_msg=f)
         np.testing.assert_allclose(pa.weight, pb.weight, rtol=0, atol=1e-10)
-        np.testing.assert_allclose(pa.posterior, pb.posterior, rtol=0, atol=1e-10, equal_nan=True)
+        # (the kernel leaves out paths whose probability is below exp(-36) each: pathkernels.SKIP)
+        np.testing.assert_allclose(pa.posterior, pb.posterior, rtol=0, atol=1e-13 if compiled else 1e-10, equal_nan=True)
         np.testing.assert_allclose(pa.mean, pb.mean, rtol=0, atol=1e-8, equal_nan=True)
         np.testing.assert_allclose(pa.cov, pb.cov, rtol=1e-10, atol=1e-8, equal_nan=True)
-    return a
+    return a, b
 
 
 def _members(tr):
@@ -64,7 +65,10 @@ def _members(tr):
 
 def test_compiled_path_step_equals_the_numpy_reference(arc_case):
     tr, tracks = arc_case
-    a = _both(lambda: Predictor(tr.model, HZ, capacity=len(tracks), method="path", members=_members(tr)), tracks)
+    a, b = _both(lambda: Predictor(tr.model, HZ, capacity=len(tracks), method="path", members=_members(tr)), tracks)
+    pa, pb = (np.concatenate([p.posterior.ravel() for p in x]) for x in (a, b))
+    left = (pa == 0) & (pb > 0)  # paths the kernel left out (pathkernels.SKIP): some, each below exp(-36) in the reference
+    assert left.any() and pb[left].max() < np.exp(-36.0)
     st = np.concatenate([p.status.ravel() for p in a])
     assert {hz.OK, hz.STANDING, hz.BEYOND, hz.NO_MODEL, hz.EXTENDED} <= set(np.unique(st).tolist())  # every branch was taken
     assert max(int(np.sum(p.weight > 0, axis=1).max()) for p in a) == 6  # as many modes as allowed

@@ -11,6 +11,10 @@ no top-label map, one mode per standing movement), per track, in one call:
 * the filtered position projected onto every cluster's extended mean path (arc ``s``,
   across-path offset ``d``; ``PathTables.project``), the path-state evidence (offset,
   heading, speed density; ``PathTables.evidence``) and whether any path is near;
+* (the heading and speed terms only for the paths that can carry probability: a path whose
+  score's upper bound, offset term plus the largest heading and speed terms, lies more than
+  :data:`SKIP` below a score already computed, gets probability 0, below exp(-36) in the
+  numpy reference);
 * the movement probabilities (``path_posterior``) and whether the vehicle stands
   (``modes.standing_of``);
 * the candidates (movement, progress group), their weights (movement probability times the
@@ -35,10 +39,13 @@ from tracelab.method.predict import standkernels
 __all__ = ["HELPERS", "SIGNATURES", "SOURCES", "compile_helpers"]
 
 
-#: margin [log units] by which a path's score bound must lie below the scores of the paths
-#: computed before it to be left out: more than the 746 below which exp gives 0, plus room
-#: for the bound's rounding
-SKIP = 746.0 + 4.0
+#: margin [log units] by which a path's score bound must lie below a score already computed
+#: for the path to be left out (its heading and speed terms not computed, its probability 0):
+#: the probability it would have had is below exp(-SKIP + 4) = exp(-36) < 2.4e-16 (4: room
+#: for the bound's rounding; where no path is near, every probability is NaN anyway), far
+#: below the mode cut ``min_weight``, so only the movement probabilities differ from the
+#: numpy reference's, by less than K exp(-36) (the tests hold them to 1e-14)
+SKIP = 40.0
 
 
 def _nearest_vertex(px, py, X, c, seg, dc):
@@ -96,10 +103,13 @@ def _cell(x, x0, h, n):
     return i, q - i
 
 
-def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost):
+def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, dmax, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost,
+                   wk):
     """One standing (track, movement) pair: the waiting / departing mixture along cluster
     ``c``'s extended mean path shifted by the offset ``d``, the path's across spread
-    (``lat_var`` times the normal's outer product, plus 1e-4) as each point's covariance."""
+    (``lat_var`` times the normal's outer product, plus 1e-4) as each point's covariance.
+    The offset path and the spread at the vertices the nodes can reach (arc at most ``s``
+    plus ``dmax``, the largest of ``dist``) are computed once, into ``wk`` (5, E)."""
     E = u.shape[0]
     H, Q = mass.shape
     h0 = u[1] - u[0]
@@ -111,6 +121,15 @@ def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, noise, s
         else:
             hi = mid
     kk = min(max(lo, 1), E - 1)
+    ih, _ = _cell(min(max(s + dmax, u[0]), u[E - 1]), u[0], h0, E)  # (the nodes' i0 are at most ih: monotone in the arc)
+    ih = min(max(ih, kk - 1), E - 2)
+    for e in range(kk - 1, ih + 2):
+        wk[0, e] = X[c, e, 0] + d * Nrm[c, e, 0]
+        wk[1, e] = X[c, e, 1] + d * Nrm[c, e, 1]
+        lv, nx, ny = lat_var[c, e], Nrm[c, e, 0], Nrm[c, e, 1]
+        wk[2, e] = lv * nx * nx + 1e-4
+        wk[3, e] = lv * nx * ny
+        wk[4, e] = lv * ny * ny + 1e-4
     for h in range(H):
         tot = 0.0
         beyond = False
@@ -123,14 +142,11 @@ def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, noise, s
             if un <= s + 1e-12:
                 px[n], py[n] = p0, p1
             else:
-                px[n] = (1 - fr) * (X[c, i0, 0] + d * Nrm[c, i0, 0]) + fr * (X[c, i0 + 1, 0] + d * Nrm[c, i0 + 1, 0])
-                py[n] = (1 - fr) * (X[c, i0, 1] + d * Nrm[c, i0, 1]) + fr * (X[c, i0 + 1, 1] + d * Nrm[c, i0 + 1, 1])
+                px[n] = (1 - fr) * wk[0, i0] + fr * wk[0, i0 + 1]
+                py[n] = (1 - fr) * wk[1, i0] + fr * wk[1, i0 + 1]
             ms[n] = mass[h, n]
             tot += mass[h, n]
-            lv, nx, ny = lat_var[c, i0 + 1], Nrm[c, i0 + 1, 0], Nrm[c, i0 + 1, 1]
-            cxx[n] = lv * nx * nx + 1e-4
-            cxy[n] = lv * nx * ny
-            cyy[n] = lv * ny * ny + 1e-4
+            cxx[n], cxy[n], cyy[n] = wk[2, i0 + 1], wk[3, i0 + 1], wk[4, i0 + 1]
         standkernels.finish_mixture(h, tot, beyond, p0, p1, cn, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost)
 
 
@@ -208,6 +224,11 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, st_max, d
     cxx, cxy, cyy = np.zeros(Q + 1), np.zeros(Q + 1), np.zeros(Q + 1)
     cn = np.zeros((2, 2))
     mass, dist = standkernels.departures(tau, wait_rate, accel, speed, Q)
+    dmax = 0.0
+    for hh in range(H):
+        for n in range(Q):
+            dmax = max(dmax, dist[hh, n])
+    wk = np.empty((5, E))  # scratch of the standing pairs
     nsel = min(M, K * G)
     for i in range(m):
         q = idx[i]
@@ -247,8 +268,7 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, st_max, d
             if ub[c] > ubt:
                 top, ubt = c, ub[c]
         # pass 2: the heading and speed terms, the best bound's path first; a path whose
-        # bound lies more than SKIP below a score already computed gets no probability
-        # (exp of less than -746 is 0 below, as in the numpy reference) and is left out
+        # bound lies more than SKIP below a score already computed is left out (probability 0)
         zlo = -np.inf
         for k in range(K + 1):
             c = top if k == 0 else k - 1
@@ -334,8 +354,8 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, st_max, d
                 continue
             c, g = j // G, j % G
             if stand and path_standing:
-                _standing_path(X, Nrm, u, lat_var, c, s[c], d[c], p0, p1, cn, mass, dist, noise, scale, px, py, ms, cxx, cxy, cyy,
-                               mean[i, r], cov[i, r], status[i, r])
+                _standing_path(X, Nrm, u, lat_var, c, s[c], d[c], p0, p1, cn, mass, dist, dmax, noise, scale, px, py, ms, cxx, cxy,
+                               cyy, mean[i, r], cov[i, r], status[i, r], wk)
             else:
                 _table_mode(tab, B, anchor_path, c, g, s[c], d[c], sp, u[0], h, E, dv, V, G, p0, p1, cn, grid_end,
                             stand, noise, scale, mean[i, r], cov[i, r], status[i, r])
