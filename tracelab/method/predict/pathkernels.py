@@ -11,6 +11,10 @@ no top-label map, one mode per standing movement), per track, in one call:
 * the filtered position projected onto every cluster's extended mean path (arc ``s``,
   across-path offset ``d``; ``PathTables.project``), the path-state evidence (offset,
   heading, speed density; ``PathTables.evidence``) and whether any path is near;
+* (the heading and speed terms only for the paths that can carry probability: a path whose
+  score's upper bound, offset term plus the largest heading and speed terms, lies more than
+  :data:`SKIP` below a score already computed, gets probability 0, below exp(-36) in the
+  numpy reference);
 * the movement probabilities (``path_posterior``) and whether the vehicle stands
   (``modes.standing_of``);
 * the candidates (movement, progress group), their weights (movement probability times the
@@ -33,6 +37,15 @@ from tracelab.data.status import BEYOND, EXTENDED, OK, STANDING
 from tracelab.method.predict import standkernels
 
 __all__ = ["HELPERS", "SIGNATURES", "SOURCES", "compile_helpers"]
+
+
+#: margin [log units] by which a path's score bound must lie below a score already computed
+#: for the path to be left out (its heading and speed terms not computed, its probability 0):
+#: the probability it would have had is below exp(-SKIP + 4) = exp(-36) < 2.4e-16 (4: room
+#: for the bound's rounding; where no path is near, every probability is NaN anyway), far
+#: below the mode cut ``min_weight``, so only the movement probabilities differ from the
+#: numpy reference's, by less than K exp(-36) (the tests hold them to 1e-14)
+SKIP = 40.0
 
 
 def _nearest_vertex(px, py, X, c, seg, dc):
@@ -90,10 +103,13 @@ def _cell(x, x0, h, n):
     return i, q - i
 
 
-def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost):
+def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, dmax, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost,
+                   wk):
     """One standing (track, movement) pair: the waiting / departing mixture along cluster
     ``c``'s extended mean path shifted by the offset ``d``, the path's across spread
-    (``lat_var`` times the normal's outer product, plus 1e-4) as each point's covariance."""
+    (``lat_var`` times the normal's outer product, plus 1e-4) as each point's covariance.
+    The offset path and the spread at the vertices the nodes can reach (arc at most ``s``
+    plus ``dmax``, the largest of ``dist``) are computed once, into ``wk`` (5, E)."""
     E = u.shape[0]
     H, Q = mass.shape
     h0 = u[1] - u[0]
@@ -105,6 +121,15 @@ def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, noise, s
         else:
             hi = mid
     kk = min(max(lo, 1), E - 1)
+    ih, _ = _cell(min(max(s + dmax, u[0]), u[E - 1]), u[0], h0, E)  # (the nodes' i0 are at most ih: monotone in the arc)
+    ih = min(max(ih, kk - 1), E - 2)
+    for e in range(kk - 1, ih + 2):
+        wk[0, e] = X[c, e, 0] + d * Nrm[c, e, 0]
+        wk[1, e] = X[c, e, 1] + d * Nrm[c, e, 1]
+        lv, nx, ny = lat_var[c, e], Nrm[c, e, 0], Nrm[c, e, 1]
+        wk[2, e] = lv * nx * nx + 1e-4
+        wk[3, e] = lv * nx * ny
+        wk[4, e] = lv * ny * ny + 1e-4
     for h in range(H):
         tot = 0.0
         beyond = False
@@ -117,14 +142,11 @@ def _standing_path(X, Nrm, u, lat_var, c, s, d, p0, p1, cn, mass, dist, noise, s
             if un <= s + 1e-12:
                 px[n], py[n] = p0, p1
             else:
-                px[n] = (1 - fr) * (X[c, i0, 0] + d * Nrm[c, i0, 0]) + fr * (X[c, i0 + 1, 0] + d * Nrm[c, i0 + 1, 0])
-                py[n] = (1 - fr) * (X[c, i0, 1] + d * Nrm[c, i0, 1]) + fr * (X[c, i0 + 1, 1] + d * Nrm[c, i0 + 1, 1])
+                px[n] = (1 - fr) * wk[0, i0] + fr * wk[0, i0 + 1]
+                py[n] = (1 - fr) * wk[1, i0] + fr * wk[1, i0 + 1]
             ms[n] = mass[h, n]
             tot += mass[h, n]
-            lv, nx, ny = lat_var[c, i0 + 1], Nrm[c, i0 + 1, 0], Nrm[c, i0 + 1, 1]
-            cxx[n] = lv * nx * nx + 1e-4
-            cxy[n] = lv * nx * ny
-            cyy[n] = lv * ny * ny + 1e-4
+            cxx[n], cxy[n], cyy[n] = wk[2, i0 + 1], wk[3, i0 + 1], wk[4, i0 + 1]
         standkernels.finish_mixture(h, tot, beyond, p0, p1, cn, noise, scale, px, py, ms, cxx, cxy, cyy, om, oc, ost)
 
 
@@ -178,7 +200,7 @@ def _table_mode(tab, B, anchor_path, c, g, s, d, sp, u0, h, E, v_dv, V, G, p0, p
         oc[hh, 1, 1] = ((c2 + cn[1, 1]) + noise[1, 1]) * scale[hh]
 
 
-def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, heading_sd, reach, temperature, log_prior, chi2, slow,
+def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, st_max, dv, heading_sd, reach, temperature, log_prior, chi2, slow,
                path_standing, min_weight, tab, B, anchor_path, grid_end, tau, wait_rate, accel, speed, Q, noise, scale,
                post, standing, movement, wts, mean, cov, status):
     """One step of the path predictor for the tracks ``idx`` (module docstring): the
@@ -193,7 +215,8 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
     G = cells.shape[1] - 1
     V = cells.shape[0] // max(K * E, 1)
     M, H = wts.shape[1], tau.shape[0]
-    s, d, z, cand = np.empty(K), np.empty(K), np.empty(K), np.empty(K * G)
+    s, d, z, ub, cand = np.empty(K), np.empty(K), np.empty(K), np.empty(K), np.empty(K * G)
+    bound = temperature >= 0.0 and np.isfinite(st_max)  # (the scores' bound holds)
     gw = np.empty(G)
     vd = np.empty(E // 12 + 1)  # scratch of the projection
     order = np.zeros(M, dtype=np.int64)
@@ -201,6 +224,11 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
     cxx, cxy, cyy = np.zeros(Q + 1), np.zeros(Q + 1), np.zeros(Q + 1)
     cn = np.zeros((2, 2))
     mass, dist = standkernels.departures(tau, wait_rate, accel, speed, Q)
+    dmax = 0.0
+    for hh in range(H):
+        for n in range(Q):
+            dmax = max(dmax, dist[hh, n])
+    wk = np.empty((5, E))  # scratch of the standing pairs
     nsel = min(M, K * G)
     for i in range(m):
         q = idx[i]
@@ -216,6 +244,9 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
         hv = heading_sd * heading_sd + (vv0 + vv1) / max(sp * sp, 1e-6)
         lhv = -0.5 * np.log(hv) if hv < 1.0 else -0.5 * np.log(1.0)
         v0, fv = _cell(sp, 0.0, dv, V)
+        # pass 1: the projections, whether any path is near, the offset term and an upper
+        # bound of each path's score (heading term <= lhv, speed term <= st_max)
+        top, ubt = -1, -np.inf
         for c in range(K):
             sc = _arc_of(p0, p1, X, c, u, h, seg, vd)
             i0, fr = _cell(sc, u[0], h, E)
@@ -230,9 +261,25 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
             if abs(dc) < reach * np.sqrt(lv) and not end:
                 near = True
             if end:
+                z[c] = ub[c] = -np.inf
+                continue
+            z[c] = -0.5 * dc * dc / lv - 0.5 * np.log(lv)  # (the offset term, for now)
+            ub[c] = temperature * (z[c] + lhv + st_max) + log_prior[c] if bound else np.inf
+            if ub[c] > ubt:
+                top, ubt = c, ub[c]
+        # pass 2: the heading and speed terms, the best bound's path first; a path whose
+        # bound lies more than SKIP below a score already computed is left out (probability 0)
+        zlo = -np.inf
+        for k in range(K + 1):
+            c = top if k == 0 else k - 1
+            if c < 0 or (k > 0 and c == top) or not np.isfinite(z[c]):
+                continue
+            if ub[c] < zlo - SKIP:
                 z[c] = -np.inf
                 continue
-            ll = -0.5 * dc * dc / lv - 0.5 * np.log(lv)
+            sc, dc = s[c], d[c]
+            i0, fr = _cell(sc, u[0], h, E)
+            ll = z[c]
             if hv < 1.0:  # the heading (not of a slow vehicle)
                 tx, ty = Tg[c, i0, 0], Tg[c, i0, 1]
                 ang = np.arctan2((vx * ty - vy * tx) / spm, (vx * tx + vy * ty) / spm)
@@ -243,6 +290,7 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
             st = (1 - fv) * ((1 - fr) * cells[rv, 0] + fr * cells[rv + 1, 0])
             st = st + fv * ((1 - fr) * cells[rv + E, 0] + fr * cells[rv + E + 1, 0])
             z[c] = temperature * (ll + st) + log_prior[c]
+            zlo = max(zlo, z[c])
         # the movement probabilities
         mx = -np.inf
         for c in range(K):
@@ -306,8 +354,8 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
                 continue
             c, g = j // G, j % G
             if stand and path_standing:
-                _standing_path(X, Nrm, u, lat_var, c, s[c], d[c], p0, p1, cn, mass, dist, noise, scale, px, py, ms, cxx, cxy, cyy,
-                               mean[i, r], cov[i, r], status[i, r])
+                _standing_path(X, Nrm, u, lat_var, c, s[c], d[c], p0, p1, cn, mass, dist, dmax, noise, scale, px, py, ms, cxx, cxy,
+                               cyy, mean[i, r], cov[i, r], status[i, r], wk)
             else:
                 _table_mode(tab, B, anchor_path, c, g, s[c], d[c], sp, u[0], h, E, dv, V, G, p0, p1, cn, grid_end,
                             stand, noise, scale, mean[i, r], cov[i, r], status[i, r])
@@ -316,7 +364,7 @@ def _path_step(idx, kf_m, kf_P, X, seg, Nrm, Tg, u, h, lat_var, cells, dv, headi
 _F1, _F2, _F3, _F4, _F5, _F6 = "f8[::1]", "f8[:, ::1]", "f8[:, :, ::1]", "f8[:, :, :, ::1]", "f8[:, :, :, :, ::1]", "f8[:, :, :, :, :, ::1]"
 #: pycc signatures of the kernels here (merged into :data:`tracelab.method.predict.kernels.SIGNATURES`)
 SIGNATURES = {
-    "path_step": ("void", ("i8[::1]", _F3, _F4, _F3, _F1, _F3, _F3, _F1, "f8", _F2, _F2, "f8", "f8", "f8", "f8", _F1, "f8", "f8", "b1", "f8",
+    "path_step": ("void", ("i8[::1]", _F3, _F4, _F3, _F1, _F3, _F3, _F1, "f8", _F2, _F2, "f8", "f8", "f8", "f8", "f8", _F1, "f8", "f8", "b1", "f8",
                            _F2, _F2, "b1", "f8", _F1, "f8", "f8", "f8", "i8", _F2, _F1,
                            _F2, "b1[::1]", "i8[:, ::1]", _F2, _F4, _F5, "i1[:, :, ::1]")),
 }
