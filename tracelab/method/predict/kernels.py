@@ -440,11 +440,11 @@ def jit_namespace():
         return None
     jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     g = globals()
-    for name in HELPERS:  # the kernels resolve these globals when they compile
-        if not hasattr(g[name], "py_func"):
-            g[name] = jit(g[name])
-    standkernels.compile_helpers(jit)  # (before the kernels that call them compile)
-    pathkernels.compile_helpers(jit)
+    # the functions the kernels call, compiled in their modules' globals (where the kernels
+    # resolve them) before the kernels compile
+    standkernels.compile_helpers(g, HELPERS, jit)
+    standkernels.compile_helpers(vars(standkernels), standkernels.HELPERS, jit)
+    standkernels.compile_helpers(vars(pathkernels), pathkernels.HELPERS, jit)
     src = {**{name: g.get("_" + name) for name in KERNELS}, **pathkernels.SOURCES}
     return SimpleNamespace(kind="jit", **{name: jit(src[name]) for name in KERNELS})
 

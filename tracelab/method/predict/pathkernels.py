@@ -36,7 +36,7 @@ import numpy as np
 from tracelab.data.status import BEYOND, EXTENDED, OK, STANDING
 from tracelab.method.predict import standkernels
 
-__all__ = ["HELPERS", "SIGNATURES", "SOURCES", "compile_helpers"]
+__all__ = ["HELPERS", "SIGNATURES", "SOURCES"]
 
 
 #: margin [log units] by which a path's score bound must lie below a score already computed
@@ -371,11 +371,3 @@ SIGNATURES = {
 SOURCES = {"path_step": _path_step}  #: name -> the Python function compiled as that kernel
 HELPERS = ("_nearest_vertex", "_arc_of", "_cell", "_standing_path", "_table_mode")  #: compiled functions the kernels call
 
-
-def compile_helpers(jit) -> None:
-    """Replace the helpers by their compiled versions (``jit``: numba's decorator), in this
-    module's globals, where the kernels resolve them when they compile."""
-    g = globals()
-    for name in HELPERS:
-        if not hasattr(g[name], "py_func"):
-            g[name] = jit(g[name])

@@ -9,7 +9,7 @@ Python; nothing here imports numba. The numpy reference is ``horizon.arc_standin
   the detection noise, times the horizon's covariance scale.
 
 The callers reach these as ``standkernels.departures`` (module attributes, resolved when
-they compile, after :func:`compile_helpers`). numba's on-disk cache of a caller does not see
+they compile, after :func:`compile_helpers` of :data:`HELPERS`). numba's on-disk cache of a caller does not see
 edits here: after changing this file, clear ``__pycache__`` (the ahead-of-time extension's
 digest does cover it, :func:`tracelab.method.predict.kernels.source_bytes`).
 """
@@ -73,10 +73,10 @@ def finish_mixture(h, tot, beyond, p0, p1, cn, noise, scale, px, py, ms, cxx, cx
 HELPERS = ("departures", "finish_mixture")  #: compiled functions the kernels call
 
 
-def compile_helpers(jit) -> None:
-    """Replace the helpers by their compiled versions (``jit``: numba's decorator), in this
-    module's globals, where the kernels resolve them when they compile."""
-    g = globals()
-    for name in HELPERS:
-        if not hasattr(g[name], "py_func"):
-            g[name] = jit(g[name])
+def compile_helpers(namespace: dict, names, jit) -> None:
+    """Replace the functions ``names`` of a module's globals ``namespace`` by their compiled
+    versions (``jit``: numba's decorator), where its kernels resolve them when they compile:
+    this module's own (:data:`HELPERS`), the grid kernels' and the path kernels'."""
+    for name in names:
+        if not hasattr(namespace[name], "py_func"):
+            namespace[name] = jit(namespace[name])

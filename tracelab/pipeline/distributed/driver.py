@@ -36,7 +36,7 @@ from tracelab.method.model import PRIOR_TRACKS, model_from_moments
 from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge
 from tracelab.pipeline import chain
 from tracelab.pipeline.distributed import engine, predicting, predicttasks, tasks
-from tracelab.pipeline.distributed.gathered import Batches, key_order, labels_digest
+from tracelab.pipeline.distributed.gathered import Batches, key_order, labels_digest, part_hashes, sources_of
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
 from tracelab.pipeline.report import cluster_map, cluster_warnings, evaluate_session, split_warnings
@@ -351,9 +351,8 @@ def reconstruct(d: Driver) -> None:
     train_rows = d.rows[d.split == "train"]
     sample = al.freeze_sample(len(train_rows), d.p)
     frozen = d.pdict
-    hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
-    gate_key = digest(json.dumps(d.pdict, sort_keys=True), train_rows[sample],
-                      "\x1f".join(hashes[q] for q in sorted(set(train_rows[sample][:, 0].tolist()))))
+    hashes = part_hashes(d.sess)
+    gate_key = digest(json.dumps(d.pdict, sort_keys=True), train_rows[sample], sources_of(hashes, train_rows[sample]))
     prev = d.sess.stage("reconstruct") or {}
     if sample.size and not d.force and prev.get("gate_key") == gate_key and prev.get("frozen"):
         frozen = prev["frozen"]  # the same sampled tracks: the same gate
@@ -365,8 +364,7 @@ def reconstruct(d: Driver) -> None:
     calls, keys, reused, hits = [], [], 0, {}
     for b, idx in enumerate(chain.batches(len(d.rows), d.chunk)):
         rows = d.rows[idx]
-        key = digest(json.dumps(frozen, sort_keys=True), rows,
-                     "\x1f".join(hashes[q] for q in sorted(set(rows[:, 0].tolist()))))
+        key = digest(json.dumps(frozen, sort_keys=True), rows, sources_of(hashes, rows))
         keys.append(key)
         hit = hits[b] = d.cached("reconstruct", b, key)
         reused += hit is not None

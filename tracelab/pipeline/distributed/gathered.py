@@ -10,7 +10,18 @@ import hashlib
 
 import numpy as np
 
-__all__ = ["Batches", "key_order", "labels_digest"]
+__all__ = ["Batches", "key_order", "labels_digest", "part_hashes", "sources_of"]
+
+
+def part_hashes(sess) -> dict:
+    """The content hash of each tracks partition (the preprocess stage's parts) by index."""
+    return {q["index"]: q["artifacts"][1]["blake2b"] for q in sess.stage("preprocess")["partitions"]}
+
+
+def sources_of(hashes: dict, rows: np.ndarray) -> str:
+    """The hashes (of :func:`part_hashes`) of the partitions that ``rows`` (partition, index)
+    come from, joined: what a cache key of work on those rows covers of its inputs."""
+    return "\x1f".join(hashes[q] for q in np.unique(rows[:, 0]).tolist())
 
 
 class Batches:

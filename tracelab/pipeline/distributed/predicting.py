@@ -30,6 +30,7 @@ from tracelab.method.predict.calibrate import standing_from_episodes
 from tracelab.pipeline import chain, uncertainty
 from tracelab.pipeline.distributed import predicttasks as pt
 from tracelab.pipeline.distributed import tasks
+from tracelab.pipeline.distributed.gathered import part_hashes, sources_of
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import digest, stage_key
 from tracelab.pipeline.predictions import make_predictor, predict_counts, predict_summary, resolve_horizons
@@ -116,9 +117,8 @@ def calibration_key(d, model, kw: dict, tau) -> str:
     tracks are not in it."""
     idx = uncertainty.pool_rows(int(d.train_bounds[-1]), d.p.seed)
     rows = d.trows[d.tsplit == "train"][idx]
-    hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
     frozen = (d.sess.stage("reconstruct") or {}).get("frozen")
-    pool = (rows, "\x1f".join(hashes[q] for q in sorted(set(rows[:, 0].tolist()))), json.dumps(frozen, sort_keys=True),
+    pool = (rows, sources_of(part_hashes(d.sess), rows), json.dumps(frozen, sort_keys=True),
             np.asarray(d.clusters.labels, dtype=np.int64)[idx])
     return uncertainty.cache_key(d.sess.artifact_hashes("model")["model.npz"], pool, kw, tau, d.pdict)
 
@@ -224,12 +224,12 @@ def start(d, opts: dict) -> dict | None:
     if cal is not None:
         cal_arts.append(d.cal_art or atomic_write_json(d.sess.file(uncertainty.NAME), cal,
                                                        f"{uncertainty.SCHEMA}/{uncertainty.VERSION}").to_dict())
-    hashes = {q["index"]: q["artifacts"][1]["blake2b"] for q in d.sess.stage("preprocess")["partitions"]}
+    hashes = part_hashes(d.sess)
     todo, keys, hits = [], [], {}
     idxs = list(chain.batches(len(test_rows), d.chunk))
     for b, idx in enumerate(idxs):
         rows = test_rows[idx]
-        k = digest(spec["key"], rows, "\x1f".join(hashes[q] for q in sorted(set(rows[:, 0].tolist()))))
+        k = digest(spec["key"], rows, sources_of(hashes, rows))
         keys.append(k)
         hits[b] = None if d.force else tasks.cached_record(d.sess, "predict", "predictions", b, k)
         if hits[b] is None or "summary" not in hits[b]:
