@@ -130,3 +130,29 @@ def test_regime_components_equal_the_einsum_computation():
     assert got[2].tolist() == ok and len(ok) > K  # some cluster was split
     assert np.array_equal(got[0], np.stack(om))
     np.testing.assert_allclose(got[1], np.stack(oc), rtol=1e-12, atol=1e-14)
+
+
+def test_regime_components_are_reduced_block_by_block(monkeypatch):
+    """The regimes' statistics merged over blocks of the training order (as a distributed run
+    reduces them, no task holding a cluster's trajectories) equal the whole-cluster
+    computation to rounding; the split, the counts and the stop flags are the same."""
+    from tracelab.method import modelstats
+
+    rng = np.random.default_rng(3)
+    K, D, N, B = 3, 3, 10, 400
+    labels = rng.integers(0, K, B)
+    values = rng.standard_normal((K, D, N))[labels] + 0.3 * rng.standard_normal((B, D, N))
+    dt = rng.uniform(0.2, 0.4, (B, N))
+    dt[rng.random(B) < 0.3, N // 2] += 2.5
+    values[:, 2] = np.cumsum(dt, axis=1)
+    mean = np.stack([values[labels == c].mean(0) for c in range(K)])
+    cov = np.stack([np.stack([np.cov(values[labels == c][:, d].T) for d in range(D)]) + 0.01 * np.eye(N) for c in range(K)])
+    whole = regime_components(mean, cov, values, labels, ti=2)
+    monkeypatch.setattr(modelstats, "BLOCK", 37)  # 11 blocks, none aligned with a cluster
+    blocked = regime_components(mean, cov, values, labels, ti=2)
+    assert blocked[2].tolist() == whole[2].tolist() and blocked[2].size == 2 * K  # every cluster split
+    assert np.array_equal(blocked[3], whole[3]) and np.array_equal(blocked[4], whole[4])
+    assert blocked[4].tolist() == [True, False] * K  # the stopped regime first
+    np.testing.assert_allclose(blocked[0], whole[0], rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(blocked[1], whole[1], rtol=1e-11, atol=1e-13)
+    assert not np.array_equal(blocked[1], whole[1])  # reduced otherwise: rounding differs

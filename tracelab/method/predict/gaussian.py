@@ -28,9 +28,11 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.errors import ModelError
+from tracelab.method.modelstats import Moments, blocked_moments, merge
 from tracelab.method.predict import kernels
 
-__all__ = ["Incremental", "cond_blocks", "cond_cross", "interleave", "interleaved_chol", "joint_covariance"]
+__all__ = ["Incremental", "components_from_moments", "cond_blocks", "cond_cross", "interleave", "interleaved_chol", "joint_covariance",
+           "regime_components", "regime_labels", "stopped_of"]
 
 
 def interleave(cov_dims: np.ndarray) -> np.ndarray:
@@ -297,48 +299,65 @@ def _psd(a: np.ndarray) -> np.ndarray:
     return (V * np.maximum(lam, 0.0)[..., None, :]) @ np.swapaxes(V, -1, -2)  # V diag(lam+) V^T (BLAS)
 
 
-def _scatter(v: np.ndarray, n: int) -> np.ndarray:
-    """(D, N, N) per-dimension scatter of the centred rows ``v`` (B, D, N), over ``n - 1``:
-    ``sum_j v_jdn v_jdm / max(n - 1, 1)``, one matrix product per dimension (BLAS; an einsum
-    over thousands of tracks took a second per predictor)."""
-    vt = np.ascontiguousarray(v.transpose(1, 0, 2))  # (D, B, N)
-    return (np.swapaxes(vt, 1, 2) @ vt) / max(n - 1, 1)
+def stopped_of(values: np.ndarray, ti: int, wait_s: float = 1.0) -> np.ndarray:
+    """(B,) whether each training trajectory ``values`` (B, D, N) *stopped* on the way: one
+    grid interval of its time dimension ``ti`` took more than ``wait_s`` seconds longer
+    than its median interval."""
+    dt = np.diff(values[:, ti], axis=1)
+    return np.max(dt - np.median(dt, axis=1, keepdims=True), axis=1) > wait_s
+
+
+def regime_labels(values: np.ndarray, labels: np.ndarray, ti: int, wait_s: float = 1.0) -> np.ndarray:
+    """The regime group of each trajectory: ``2 c + stopped`` for cluster ``c`` (the labels
+    whose :func:`tracelab.method.modelstats.moments` over ``2 K`` groups
+    :func:`components_from_moments` takes)."""
+    return 2 * np.asarray(labels, dtype=np.int64) + stopped_of(values, ti, wait_s).astype(np.int64)
 
 
 def regime_components(mean, cov, values, labels, ti: int, min_members: int = 8, wait_s: float = 1.0):
     """Split every cluster into the tracks that stopped on the way and the ones that did
     not (*regimes*): a cluster's t(u) mixes both (waits of 1-10 s at the stop line), and
-    its Gaussian conditional would add the mean wait to a vehicle driving through.
-
-    A training trajectory ``values`` (B, D, N) *stopped* when one grid interval took more
-    than ``wait_s`` seconds longer than its median interval. Each regime with at least
-    ``min_members`` tracks gets its own mean and covariance: the regime's empirical
-    covariance plus the cluster's regularisation (the model's ``cov`` minus the cluster's
-    empirical covariance: jitter and observation term); otherwise the cluster stays whole.
-    Returns ``(mean (C, D, N), cov (C, D, N, N), cluster (C,), counts (C,), stops (C,) bool)``."""
+    its Gaussian conditional would add the mean wait to a vehicle driving through
+    (:func:`stopped_of` says which stopped). The regimes' statistics are the moments of the
+    ``2 K`` groups of :func:`regime_labels`, computed block by block of the training order
+    and merged in order (:func:`tracelab.method.modelstats.blocked_moments`), as the model's
+    are: a distributed run reduces the same blocks on its workers and gets the same values
+    without any task holding a cluster's trajectories (issue 12). Returns
+    :func:`components_from_moments`."""
     K = mean.shape[0]
-    dt = np.diff(values[:, ti], axis=1)
-    stopped = np.max(dt - np.median(dt, axis=1, keepdims=True), axis=1) > wait_s
+    rm = blocked_moments(values, regime_labels(values, labels, ti, wait_s), 2 * K)
+    return components_from_moments(mean, cov, rm, min_members)
+
+
+def components_from_moments(mean, cov, rm: Moments, min_members: int = 8):
+    """The regime components of the clusters of ``mean`` (K, D, N), ``cov`` (K, D, N, N) from
+    the moments ``rm`` of their ``2 K`` regime groups (:func:`regime_labels`). Each regime
+    with at least ``min_members`` tracks gets its own mean and covariance: the regime's
+    empirical covariance plus the cluster's regularisation (the model's ``cov`` minus the
+    cluster's empirical covariance: jitter and observation term); otherwise the cluster
+    stays whole. Returns ``(mean (C, D, N), cov (C, D, N, N), cluster (C,), counts (C,),
+    stops (C,) bool)``."""
+    K = mean.shape[0]
+    if rm.k != 2 * K:
+        raise ModelError(f"regime moments of {rm.k} groups for {K} clusters (need {2 * K})")
     out_m, out_c, out_k, out_n, out_s = [], [], [], [], []
     for c in range(K):
-        v = values[labels == c]
-        st = stopped[labels == c]
-        parts = [(st, True), (~st, False)]
-        if min(int(st.sum()), int((~st).sum())) < min_members:
-            parts = [(np.ones(v.shape[0], dtype=bool), None)]
-        else:  # the regularisation, needed only when the cluster is split
-            emp = _scatter(v - v.mean(0), v.shape[0])
-            reg = _psd(cov[c] - emp)  # the model's cov may be shrunk: its difference is not always PSD
-        for sel, flag in parts:
-            if flag is None:
-                out_m.append(mean[c])
-                out_c.append(cov[c])
-            else:
-                vs = v[sel]
-                m = vs.mean(0)
-                out_m.append(m)
-                out_c.append(_scatter(vs - m, vs.shape[0]) + reg)
+        go, st = (Moments(rm.count[j:j + 1], rm.mean[j:j + 1], rm.scatter[j:j + 1]) for j in (2 * c, 2 * c + 1))
+        n_st, n_go = int(st.count[0]), int(go.count[0])
+        if min(n_st, n_go) < min_members:
+            out_m.append(mean[c])
+            out_c.append(cov[c])
             out_k.append(c)
-            out_n.append(int(sel.sum()))
-            out_s.append(bool(flag))
+            out_n.append(n_st + n_go)
+            out_s.append(False)
+            continue
+        whole = merge(st, go)  # the regularisation, needed only when the cluster is split
+        reg = _psd(cov[c] - whole.scatter[0] / max(int(whole.count[0]) - 1, 1))  # the model's cov may be shrunk: its difference is not always PSD
+        for part, flag in ((st, True), (go, False)):
+            n = int(part.count[0])
+            out_m.append(part.mean[0])
+            out_c.append(part.scatter[0] / max(n - 1, 1) + reg)
+            out_k.append(c)
+            out_n.append(n)
+            out_s.append(flag)
     return np.stack(out_m), np.stack(out_c), np.asarray(out_k, dtype=np.int64), np.asarray(out_n, dtype=np.float64), np.asarray(out_s)

@@ -33,10 +33,17 @@ from tracelab.method.align.kalman import online_prior
 from tracelab.method.align.online import error_sample
 from tracelab.method.cluster import cluster as kmeans
 from tracelab.method.model import PRIOR_TRACKS, model_from_moments
-from tracelab.method.modelstats import BLOCK, blocks, median_bracket, median_from_brackets, merge
+from tracelab.method.modelstats import BLOCK, median_bracket, median_from_brackets, merge
 from tracelab.pipeline import chain
 from tracelab.pipeline.distributed import engine, predicting, predicttasks, tasks
-from tracelab.pipeline.distributed.gathered import Batches, key_order, labels_digest, part_hashes, sources_of
+from tracelab.pipeline.distributed.gathered import (
+    Batches,
+    block_pieces,
+    key_order,
+    labels_digest,
+    part_hashes,
+    sources_of,
+)
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
 from tracelab.pipeline.report import cluster_map, cluster_warnings, evaluate_session, split_warnings
@@ -425,13 +432,7 @@ def model(d: Driver) -> None:
     res, cl, p = d.batches, d.clusters, d.p
     nb = len(res.ntr)
     bounds = np.concatenate([[0], np.cumsum(res.ntr)]).astype(np.int64)
-    calls = []
-    for a, z in blocks(int(bounds[-1])):
-        lo_b = int(np.searchsorted(bounds, a, side="right")) - 1
-        hi_b = int(np.searchsorted(bounds, z, side="left"))
-        pieces = [(b, max(a, bounds[b]) - bounds[b], min(z, bounds[b + 1]) - bounds[b]) for b in range(max(lo_b, 0), min(hi_b, nb))
-                  if bounds[b] < z and bounds[b + 1] > a]
-        calls.append((tasks.block_moments, (d.dir, pieces, cl.labels[a:z], cl.k)))
+    calls = [(tasks.block_moments, (d.dir, pieces, cl.labels[a:z], cl.k)) for a, z, pieces in block_pieces(bounds)]
     # folded in block order as the blocks come in (the left fold of merge_all, without
     # holding every block's scatter matrices: K x D x N x N floats each)
     acc: list = []

@@ -10,7 +10,9 @@ import hashlib
 
 import numpy as np
 
-__all__ = ["Batches", "key_order", "labels_digest", "part_hashes", "sources_of"]
+from tracelab.method.modelstats import blocks
+
+__all__ = ["Batches", "block_pieces", "key_order", "labels_digest", "part_hashes", "sources_of"]
 
 
 def part_hashes(sess) -> dict:
@@ -22,6 +24,22 @@ def sources_of(hashes: dict, rows: np.ndarray) -> str:
     """The hashes (of :func:`part_hashes`) of the partitions that ``rows`` (partition, index)
     come from, joined: what a cache key of work on those rows covers of its inputs."""
     return "\x1f".join(hashes[q] for q in np.unique(rows[:, 0]).tolist())
+
+
+def block_pieces(bounds: np.ndarray) -> list[tuple[int, int, list]]:
+    """The blocks of the training order (:func:`tracelab.method.modelstats.blocks`) over the
+    reconstructed batches whose training trajectories start at ``bounds`` (nb + 1,):
+    ``[(start, stop, [(batch, local start, local stop), ...])]``, each block's rows in the
+    batches' part files, in order. The model's moments and the predictor's regime moments
+    are reduced over these blocks, as a single process reduces the same blocks."""
+    nb = len(bounds) - 1
+    out = []
+    for a, z in blocks(int(bounds[-1])):
+        lo_b = int(np.searchsorted(bounds, a, side="right")) - 1
+        hi_b = int(np.searchsorted(bounds, z, side="left"))
+        out.append((a, z, [(b, int(max(a, bounds[b]) - bounds[b]), int(min(z, bounds[b + 1]) - bounds[b]))
+                           for b in range(max(lo_b, 0), min(hi_b, nb)) if bounds[b] < z and bounds[b + 1] > a]))
+    return out
 
 
 class Batches:

@@ -5,8 +5,8 @@ tracks in the single-process order (its batches), the same rows as the single-pr
 ``predictions.parquet``.
 
 What the predictor needs of the training data is reduced exactly, without gathering it:
-along arc, the regime components (computed per cluster on the workers, from that cluster's
-training trajectories) and the standing-vehicle parameters (the standing episodes of every
+along arc, the regime components (the moments of each cluster's stopped and not stopped
+training trajectories, reduced block by block of the training order on the workers) and the standing-vehicle parameters (the standing episodes of every
 training track, a few floats per track, summed in the single-process order). The client
 writes them once into the spec file ``partitions/predictor.npz``; every worker loads it
 with the model once. The client gathers no test track and no prediction row: the stage's
@@ -25,67 +25,52 @@ import numpy as np
 
 from tracelab.data.trajectories import Trajectories
 from tracelab.errors import InputError, UsageError
+from tracelab.method.modelstats import merge
 from tracelab.method.predict import STATUS_NAMES
 from tracelab.method.predict.calibrate import standing_from_episodes
+from tracelab.method.predict.gaussian import components_from_moments
 from tracelab.pipeline import chain, uncertainty
 from tracelab.pipeline.distributed import predicttasks as pt
 from tracelab.pipeline.distributed import tasks
-from tracelab.pipeline.distributed.gathered import part_hashes, sources_of
+from tracelab.pipeline.distributed.gathered import block_pieces, part_hashes, sources_of
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import digest, stage_key
 from tracelab.pipeline.predictions import make_predictor, predict_counts, predict_summary, resolve_horizons
 from tracelab.session.files import atomic_write_json, read_verified
 
-__all__ = ["REGIME_TRACKS", "predict_key", "predict", "start", "finish", "calibration_key"]
-
-#: at most about this many training trajectories in one task of the regime components
-#: (their grid values: 3 x 60 floats each)
-REGIME_TRACKS = 100_000
-
+__all__ = ["predict_key", "predict", "start", "finish", "calibration_key"]
 
 def predict_key(d, opts: dict) -> str:
     """The stage's key: every partition of the run (its run key) and the options."""
     return stage_key("predict", {"distributed": d.run_key, "options": opts}, d.pdict)
 
 
-def _groups(sizes: np.ndarray, n_train: int) -> list[list[int]]:
-    """Clusters cut in order into groups of similar total size (at least 2 when there are
-    2 clusters, else at most :data:`REGIME_TRACKS` tracks each where a cluster allows)."""
-    k = int(sizes.size)
-    n = min(k, max(2, -(-n_train // REGIME_TRACKS)))
-    edges = np.searchsorted(np.cumsum(sizes), np.arange(1, n) * (n_train / n), side="left")
-    cuts = sorted(set(np.clip(edges + 1, 1, k - 1).tolist())) if k > 1 else []
-    bounds = [0, *cuts, k]
-    return [list(range(a, z)) for a, z in zip(bounds[:-1], bounds[1:]) if z > a]
-
-
 def regimes(d, model):
     """The regime components of the model's clusters (``regime_components``'s five arrays,
-    clusters in order), or None when the trajectories do not match the model's grid."""
-    lab, bounds = np.asarray(d.clusters.labels, dtype=np.int64), d.train_bounds
-    k, ti = int(model.k), model.dims.index("t")
-    calls = []
-    for cs in _groups(np.bincount(lab, minlength=k), int(lab.size)):
-        pieces = []
-        for b in range(len(bounds) - 1):
-            lb = lab[bounds[b]:bounds[b + 1]]
-            sel = np.flatnonzero(np.isin(lb, cs))
-            if sel.size:
-                pieces.append((b, sel, lb[sel]))
-        calls.append((pt.regime_group, (d.dir, cs, pieces, np.asarray(model.mean)[cs],
-                                        np.array(model.cov, dtype=np.float64)[cs], ti)))
-    parts = []
-    for r in d.map("predictor regimes", calls):
+    clusters in order), or None when the trajectories do not match the model's grid: the
+    moments of the regime groups reduced over the blocks of the training order on the
+    workers (:func:`.predicttasks.regime_block`), folded in block order as they come in
+    (as the model's moments are), so that no task holds more than one block's trajectories
+    and the values are the single-process run's bit for bit."""
+    lab, k, ti = np.asarray(d.clusters.labels, dtype=np.int64), int(model.k), model.dims.index("t")
+    calls = [(pt.regime_block, (d.dir, pieces, lab[a:z], k, ti)) for a, z, pieces in block_pieces(d.train_bounds)]
+    acc: list = []
+    shape = tuple(model.mean.shape[1:])
+    other: list = []
+
+    def fold(i, r):
         if "error" in r:
             raise UsageError(r["error"])
-        parts.extend(r["components"])
         d.task_cpu += r["cpu_s"]
-    parts.sort(key=lambda c: c["cluster"])
-    if any(tuple(c["shape"]) != tuple(model.mean.shape[1:]) for c in parts):
+        if tuple(r["shape"]) != shape:
+            other.append(i)
+        elif not other:
+            acc[:] = [r["moments"] if not acc else merge(acc[0], r["moments"])]
+
+    d.fold("predictor regimes", calls, fold)
+    if other or not acc:
         return None
-    return (np.concatenate([c["mean"] for c in parts]), np.concatenate([c["cov"] for c in parts]),
-            np.concatenate([np.full(len(c["counts"]), c["cluster"], dtype=np.int64) for c in parts]),
-            np.concatenate([c["counts"] for c in parts]), np.concatenate([c["stops"] for c in parts]))
+    return components_from_moments(np.asarray(model.mean), np.array(model.cov, dtype=np.float64), acc[0])
 
 
 def standing(d, speed: float) -> dict:

@@ -2,10 +2,11 @@
 client's side): what the predictor needs of the training data, reduced exactly, and the
 test tracks' predictions, one task and one ``predictions/part-BBBBB.parquet`` per batch.
 
-* :func:`regime_group`: the regime components (:func:`tracelab.method.predict.gaussian.regime_components`)
-  of a few clusters, from their training trajectories only (read from the trajectory parts,
-  in the single-process order): a cluster's components depend on its own trajectories alone,
-  so computed cluster by cluster they are the single-process values bit for bit.
+* :func:`regime_block`: the moments of the regime groups (each cluster's stopped and not
+  stopped training trajectories) of one block of the training order, the blocks the model's
+  moments are reduced over: folded in block order by the client they give the regime
+  components (:func:`tracelab.method.predict.gaussian.components_from_moments`) of the
+  single-process run bit for bit, and no task holds more than one block (issue 12).
 * :func:`standing_part`: the standing episodes of one tracks partition's training tracks
   (:func:`tracelab.method.predict.calibrate.standing_episodes`), reduced by the client in the
   single-process track order.
@@ -34,8 +35,9 @@ from tracelab.errors import TracelabError
 from tracelab.method import align, stages
 from tracelab.method.align.online import Recorder
 from tracelab.method.model import load_model
+from tracelab.method.modelstats import moments
 from tracelab.method.predict.calibrate import standing_episodes
-from tracelab.method.predict.gaussian import regime_components
+from tracelab.method.predict.gaussian import regime_labels
 from tracelab.pipeline.distributed.tasks import (
     classified,
     gather_tracks,
@@ -54,7 +56,7 @@ from tracelab.session.tables import (
     trajectories_from_table,
 )
 
-__all__ = ["SPEC_NAME", "SPECS", "write_spec", "regime_group", "standing_part", "calibration_pool", "predict_batch",
+__all__ = ["SPEC_NAME", "SPECS", "write_spec", "regime_block", "standing_part", "calibration_pool", "predict_batch",
            "classify_predict_batch"]
 
 #: the predictor's spec in the session (model hash, horizons, options, regime components)
@@ -97,25 +99,16 @@ def _spec(sess_dir: Path, key: str):
     return SPECS[key]
 
 
-def regime_group(sess_dir, clusters: list[int], pieces: list, mean: np.ndarray, cov: np.ndarray, ti: int) -> dict:
-    """The regime components of ``clusters`` (``mean``, ``cov``: the model's, theirs only):
-    ``pieces`` [(batch, local training indices, their clusters)] the members, in order."""
+def regime_block(sess_dir, pieces: list, labels: np.ndarray, k: int, ti: int) -> dict:
+    """The moments of the regime groups (:func:`tracelab.method.predict.gaussian.regime_labels`:
+    each cluster's stopped and not stopped trajectories) of one block of the training
+    trajectories (:func:`.gathered.block_pieces`: ``pieces`` [(batch, start, stop)], ``labels``
+    their clusters, in order), and the shape of a trajectory's grid values."""
     def go():
         c0 = time.process_time()
-        sd = Path(sess_dir)
-        members: dict[int, list] = {c: [] for c in clusters}
-        for b, loc, lab in pieces:
-            vals = train_grid_values(sd, b)[loc]
-            for c in clusters:
-                if np.any(lab == c):
-                    members[c].append(vals[lab == c])
-            del vals
-        out = []
-        for j, c in enumerate(clusters):
-            v = np.concatenate(members.pop(c))
-            m, cv, _, n, st = regime_components(mean[j:j + 1], cov[j:j + 1], v, np.zeros(v.shape[0], dtype=np.int64), ti=ti)
-            out.append({"cluster": c, "mean": m, "cov": cv, "counts": n, "stops": st, "shape": list(v.shape[1:])})
-        return {"components": out, "cpu_s": time.process_time() - c0}
+        v = np.concatenate([train_grid_values(sess_dir, b)[lo:hi] for b, lo, hi in pieces])
+        m = moments(v, regime_labels(v, labels, ti), 2 * int(k))
+        return {"moments": m, "shape": list(v.shape[1:]), "cpu_s": time.process_time() - c0}
     return user_errors(go)
 
 
