@@ -7,6 +7,7 @@ import os
 import stat
 
 import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from tracelab.session import files as F
@@ -71,3 +72,23 @@ def test_table_writer_streams_csv_and_abort_leaves_nothing(tmp_path):
     w.write(pa.table({"source": ["s"]}))
     w.abort()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv"]
+
+
+def test_table_writer_gathers_small_writes_into_row_groups(tmp_path, monkeypatch):
+    """A replay writes a few rows per frame: they are gathered into row groups of at least
+    ROW_GROUP_ROWS rows (one row group per write made files larger and slow to read), the
+    rows unchanged and in order; an error inside the writer's block writes nothing."""
+    monkeypatch.setattr(T, "ROW_GROUP_ROWS", 100)
+    schema = pa.schema([("a", pa.int64()), ("b", pa.float64())])
+    with T.TableWriter(tmp_path / "t.parquet", None, schema) as w:
+        for i in range(90):  # 270 rows
+            w.write(pa.table({"a": [3 * i, 3 * i + 1, 3 * i + 2], "b": [0.5 * i] * 3}))
+    pf = pq.ParquetFile(tmp_path / "t.parquet")
+    assert [pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)] == [102, 102, 66]
+    t = pf.read()
+    assert t.column("a").to_pylist() == list(range(270)) and t.column("b").to_pylist()[-1] == 44.5
+    with pytest.raises(RuntimeError, match="boom"):
+        with T.TableWriter(tmp_path / "u.parquet", None, schema) as w:
+            w.write(pa.table({"a": [1], "b": [1.0]}))
+            raise RuntimeError("boom")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.parquet"]

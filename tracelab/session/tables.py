@@ -105,6 +105,10 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
     return af.artifact
 
 
+#: rows per Parquet row group of a :class:`TableWriter` (what it holds at most before writing)
+ROW_GROUP_ROWS = 65_536
+
+
 class TableWriter:
     """The streaming table writer (bounded memory), atomic like every artifact:
     ``with TableWriter(path, kind, schema, meta) as w: w.write(batch_table)``; ``w.artifact``
@@ -123,6 +127,8 @@ class TableWriter:
         self._file = AtomicFile(self.path, f"{kind}/{VERSIONS[kind]}" if kind is not None else None)
         self.tmp = self._file.tmp
         self._f = self._file.open()
+        self._pending: list = []  # tables written but not yet flushed (write)
+        self._rows = 0
         if fmt == "csv":
             self._w = pacsv.CSVWriter(self._f, schema)
         elif fmt == "parquet":
@@ -133,9 +139,31 @@ class TableWriter:
         self.artifact: Artifact | None = None
 
     def write(self, table: pa.Table) -> None:
-        self._w.write_table(table.cast(self.schema))
+        """Append ``table``'s rows. Small tables are gathered (at most :data:`ROW_GROUP_ROWS`
+        rows held) and written together, as one Parquet row group: a replay writes a few rows per
+        frame, and a row group per frame made files several times larger and tens of times
+        slower to read."""
+        t = table.cast(self.schema)
+        self._pending.append(t)
+        self._rows += t.num_rows
+        if self._rows >= ROW_GROUP_ROWS:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._pending:
+            t = pa.concat_tables(self._pending)
+            self._pending, self._rows = [], 0
+            self._w.write_table(t)
 
     def _close(self, exc_type=None, exc=None, tb=None) -> None:
+        if exc_type is None:
+            try:
+                self._flush()
+            except BaseException as e:  # nothing half-written appears under the final name
+                self._pending = []
+                self._close(type(e), e, e.__traceback__)
+                raise
+        self._pending = []
         try:
             self._w.close()
         finally:
