@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tracelab.method.classify import Replay
-from tracelab.pipeline.report import score
+from tracelab.pipeline.report import dropped_warnings, score
 
 
 def _replay(rows):
@@ -37,3 +37,16 @@ def test_score_from_a_replay_and_without_labels():
     assert sc["times"].tolist() == [0.2, np.inf]
     none = score(np.array([0]), np.array([""], dtype=object), np.array([1.0]), cmap={0: "L"})
     assert none["accuracy"] is None and none["by_movement"] is None
+
+
+def test_dropped_tracks_are_warned_one_line_per_reason():
+    dropped = [("a.mcap", str(i), "never_crosses_gate") for i in range(7)] + [("b.mcap", "x", "too_little_motion_inside_gate"),
+                                                                              ("a.mcap", "y", "too_little_motion_inside_gate")]
+    lines = dropped_warnings(dropped)
+    assert len(lines) == 2
+    assert lines[0].startswith("7 tracks of 'a.mcap' not reconstructed: never_crosses_gate ('0', '1', '2', '3', '4', ...)")
+    assert "--gate-radius" in lines[0] and lines[0].endswith("all listed in the manifest")
+    assert lines[1].startswith("2 tracks not reconstructed: too_little_motion_inside_gate ('x' of 'b.mcap', 'y' of 'a.mcap')")
+    assert dropped_warnings([("s", "1", "some_new_reason")]) == [
+        "1 track of 's' not reconstructed: some_new_reason ('1'); all listed in the manifest"]
+    assert dropped_warnings([]) == []

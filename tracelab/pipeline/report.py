@@ -165,6 +165,32 @@ def split_warnings(n_train: int, n_test: int, holdout: float, test_logs: bool) -
             "is classified, scored or predicted (give --test LOG, or more tracks)"]
 
 
+#: what a dropped track's reason means and what changes it (:func:`dropped_warnings`)
+DROP_HINTS = {
+    "never_crosses_gate": "they never enter the arc-length gate (--gate, --gate-radius move it)",
+    "too_little_motion_inside_gate": "first seen inside the gate, they hardly move there (parked or waiting)",
+}
+
+
+def dropped_warnings(dropped, show: int = 5) -> list[str]:
+    """One line per reason of the tracks ``dropped`` [(source, track_id, reason)] by the
+    reconstruction: how many, the first ``show`` of them and what the reason means; every
+    one is listed in the manifest (a line per track flooded the console of a fleet)."""
+    by: dict[str, list] = {}
+    for src, tid, why in dropped:
+        by.setdefault(str(why), []).append((str(src), str(tid)))
+    out = []
+    for why, rows in sorted(by.items(), key=lambda kv: (-len(kv[1]), kv[0])):
+        srcs = {s for s, _ in rows}
+        name = (lambda s, t: f"'{t}'") if len(srcs) == 1 else (lambda s, t: f"'{t}' of '{s}'")
+        shown = ", ".join(name(s, t) for s, t in rows[:show]) + (", ..." if len(rows) > show else "")
+        where = f" of '{next(iter(srcs))}'" if len(srcs) == 1 else ""
+        hint = f"; {DROP_HINTS[why]}" if why in DROP_HINTS else ""
+        out.append(f"{len(rows)} track{'s' if len(rows) != 1 else ''}{where} not reconstructed: {why} ({shown}){hint}; "
+                   "all listed in the manifest")
+    return out
+
+
 def cluster_warnings(sizes, few: int = FEW_TRACKS) -> list[str]:
     """One line naming the clusters whose model rests on fewer than ``few`` training tracks:
     their spread leans on the pooled shape and their decisions on little evidence."""

@@ -26,7 +26,7 @@ from tracelab.pipeline import chain, uncertainty
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
 from tracelab.pipeline.predictions import predict_counts, predict_into, resolve_horizons, session_options
-from tracelab.pipeline.report import cluster_map, cluster_warnings, evaluate_session, split_warnings
+from tracelab.pipeline.report import cluster_map, cluster_warnings, dropped_warnings, evaluate_session, split_warnings
 from tracelab.session.files import atomic_write_bytes, atomic_write_json
 from tracelab.session.tables import (
     TableWriter,
@@ -177,10 +177,8 @@ def _alignment_counts(ctx, traj, counts: dict) -> None:
     al = align.get(traj.grid)
     counts.update(al.reconstruct_counts(traj))
     dropped = al.dropped(traj)
-    for src, tid, why in dropped[:20]:
-        ctx.con.warn(f"track '{tid}' of '{src}' not reconstructed: {why}")
-    if len(dropped) > 20:
-        ctx.con.warn(f"... and {len(dropped) - 20} more tracks not reconstructed (listed in the manifest)")
+    for w in dropped_warnings(dropped):
+        ctx.con.warn(w)
     if dropped:
         counts["dropped_tracks"] = [{"source": a, "track_id": b, "reason": c} for a, b, c in dropped]
 

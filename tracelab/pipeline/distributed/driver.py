@@ -46,7 +46,7 @@ from tracelab.pipeline.distributed.gathered import (
 )
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
-from tracelab.pipeline.report import cluster_map, cluster_warnings, evaluate_session, split_warnings
+from tracelab.pipeline.report import cluster_map, cluster_warnings, dropped_warnings, evaluate_session, split_warnings
 from tracelab.pipeline.steps import ingest_warnings, write_model
 from tracelab.session.files import Artifact, atomic_write_json, read_verified
 from tracelab.session.tables import clusters_to_table, final_to_table, labels_to_table, write_table
@@ -401,8 +401,8 @@ def reconstruct(d: Driver) -> None:
         for k, v in c.items():
             counts[k] = counts.get(k, 0) + v if isinstance(v, int) else v
     dropped = res.dropped
-    for s_, i_, why in dropped[:20]:
-        d.con.warn(f"track '{i_}' of '{s_}' not reconstructed: {why}")
+    for w in dropped_warnings(dropped):
+        d.con.warn(w)
     if dropped:
         counts["dropped_tracks"] = [{"source": a, "track_id": b, "reason": c} for a, b, c in dropped]
     arts = [a for q in parts for a in q["artifacts"]]
