@@ -335,3 +335,16 @@ def test_a_run_resting_on_too_little_says_so(tmp_path):
     res = pipeline.run([big], session=tmp_path / "b", k=3, along="time", predictions=False)
     sizes = res.summary["stages"]["cluster"]["counts"]["sizes"]
     assert min(sizes) >= FEW_TRACKS and not any("rest on fewer" in x or "no test tracks" in x for x in res.summary["warnings"])
+
+
+def test_too_few_training_tracks_names_what_was_dropped(tmp_path):
+    # one whole track and one of two detections (dropped by preprocessing): the error says
+    # which drop left too few, not the preprocessing's other counts (rows reordered)
+    t = np.arange(0.0, 5.0, 0.1)
+    det = Detections.from_arrays(np.concatenate([t[::-1], [0.0, 0.1]]), np.array(["a"] * t.size + ["b", "b"]),
+                                 np.concatenate([t[::-1], [1.0, 2.0]]), np.zeros(t.size + 2))
+    log = tmp_path / "two.parquet"
+    write_detections(log, det)
+    with pytest.raises(UsageError, match=r"only 1 usable training tracks after preprocessing; need at least 2 \(dropped: ") as e:
+        pipeline.run([log], session=tmp_path / "S", holdout=0.0)
+    assert "reordered" not in str(e.value)

@@ -158,8 +158,9 @@ def preprocess(ctx):
     if n_train < 2:
         held = int(np.sum(split == "test"))
         hint = f"; {held} held out for testing (--holdout 0 keeps every track for training)" if held and ctx.holdout > 0 else ""
+        drops = ", ".join(f"{k.removeprefix('dropped_')} {v}" for k, v in sorted(rep.counts.items()) if k.startswith("dropped") and v)
         raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2 "
-                         f"({', '.join(f'{k} {v}' for k, v in sorted(rep.counts.items())) or 'nothing dropped'}){hint}")
+                         f"({'dropped: ' + drops if drops else 'nothing dropped'}){hint}")
     arts = [write_table(sess.file("tracks.parquet"), tracks_to_table(tracks, split), "tracks")]
     arts.append(atomic_write_json(sess.file("preprocess.json"), {"schema": "preprocess/1", "holdout": ctx.holdout, "reports": reports}))
     counts = {"kept": len(tracks), "train": n_train, "test": int(np.sum(split == "test"))}
