@@ -196,3 +196,17 @@ def test_audit_reports_small_clusters_and_purity_evidence(tmp_path):
         assert 0 <= c["seen_entering"] <= c["size"]
         assert c["partial_members"] == int(np.sum(~traj.valid[tr][m].all(axis=1)))
     assert cl["few_tracks"] == [c["cluster"] for c in cl["clusters"] if c["size"] < au.FEW_TRACKS]
+
+
+def test_audit_counts_the_tracks_the_reconstruction_dropped(tmp_path):
+    # a vehicle driving past far from the junction is kept by preprocessing but never
+    # crosses the arc gate: the audit counts it per source and reason, as the run warned
+    sim = simulate(n_tracks=120, seed=5)
+    det = sim.detections
+    one = det.track_id == det.track_id[0]
+    far = Detections.from_arrays(det.t[one], np.full(int(one.sum()), "far-away"), det.x[one] + 5000.0, det.y[one])
+    write_detections(tmp_path / "log.parquet", Detections.concat([det, far]))
+    rep = au.audit([tmp_path / "log.parquet"], session=tmp_path / "S", along="arc", k=3, predictions=False)
+    src = rep["sessions"][0]["files"][0]["sources"][0]
+    assert src["preprocess"]["not_reconstructed"] == {"never_crosses_gate": 1}
+    assert src["preprocess"]["kept"] == 121

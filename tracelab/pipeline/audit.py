@@ -8,7 +8,8 @@ and per source (``"<file>:<topic>"``):
 * the dropped-frame rate: within a track, a gap of ``dt`` where the source's nominal frame
   interval (the median interval of that source) is ``h`` hides ``round(dt / h) - 1`` frames;
   the rate is hidden / (observed + hidden);
-* tracks dropped (by reason), truncated to the horizon and extrapolated to it;
+* tracks dropped (by reason), truncated to the horizon and extrapolated to it, and those
+  kept that the reconstruction dropped (``not_reconstructed``, by reason);
 
 and for the model:
 
@@ -211,6 +212,12 @@ def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
         for d in role["dropped"]:
             r = dropped.setdefault(d["source"], {})
             r[d["reason"]] = r.get(d["reason"], 0) + 1
+    # tracks kept by preprocessing that the reconstruction dropped (along arc: never entering
+    # the gate, hardly moving inside it), per source and reason, as the run warned them
+    unrec: dict[str, dict[str, int]] = {}
+    for d in ((sess.stage("reconstruct") or {}).get("counts") or {}).get("dropped_tracks", []):
+        r = unrec.setdefault(d["source"], {})
+        r[d["reason"]] = r.get(d["reason"], 0) + 1
     for s, rec in per_src.items():
         durs = rec.pop("_dur")
         trunc = ext = nk = 0
@@ -221,7 +228,8 @@ def _audit_session(sess, outlier_p: float, max_outliers: int) -> dict:
             if horizon is not None:
                 trunc += du > horizon + 1e-9
                 ext += du < horizon - 1e-9
-        rec["preprocess"] = {"kept": nk, "dropped": dropped.get(s, {}), "truncated": int(trunc), "extrapolated": int(ext)}
+        rec["preprocess"] = {"kept": nk, "dropped": dropped.get(s, {}), "truncated": int(trunc), "extrapolated": int(ext),
+                             "not_reconstructed": unrec.get(s, {})}
 
     files = []
     for item in ing["inputs"]:

@@ -47,10 +47,11 @@ def print_session(console, s: dict) -> None:
                            src.get("detections", 0), src.get("tracks", 0)])
             dist.append([name, _q(src.get("durations_s")), _q(src.get("intervals_s"), "ms", 1000.0),
                          "-" if rate is None else f"{100 * rate:.1f}%"])
-            prep.append([name, pp.get("kept", 0), drop, pp.get("truncated", 0), pp.get("extrapolated", 0)])
+            unrec = ", ".join(f"{k} {v}" for k, v in sorted(pp.get("not_reconstructed", {}).items())) or "0"
+            prep.append([name, pp.get("kept", 0), drop, pp.get("truncated", 0), pp.get("extrapolated", 0), unrec])
     console.table(f"audit of {s['session']}", ["source", "format", "messages", "detections", "tracks"], counts)
     console.table(None, ["source", "duration median [p5-p95]", "interval median [p5-p95]", "dropped frames"], dist)
-    console.table(None, ["source", "kept", "dropped (by reason)", "truncated", "extrapolated"], prep)
+    console.table(None, ["source", "kept", "dropped (by reason)", "truncated", "extrapolated", "not reconstructed"], prep)
     for f in s["files"]:
         if f.get("skipped"):
             console.info(f"{f['path']}: messages skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(f["skipped"].items())))
