@@ -42,7 +42,9 @@ def test_registry_names_and_helpers():
         "vision_msgs/Detection2DArray", "vision_msgs/Detection3DArray", "geometry_msgs/PointStamped",
         "geometry_msgs/PoseStamped", "geometry_msgs/PoseWithCovarianceStamped", "nav_msgs/Odometry",
         "autoware_perception_msgs/TrackedObjects", "autoware_auto_perception_msgs/TrackedObjects",
-        "turtlesim/Pose", "foxglove.SceneUpdate",
+        "turtlesim/Pose", "foxglove.SceneUpdate", "geometry_msgs/PoseArray", "derived_object_msgs/ObjectArray",
+        "radar_msgs/RadarTracks", "autoware_perception_msgs/PredictedObjects",
+        "autoware_auto_perception_msgs/DetectedObjects",
     ]:
         assert name in ADAPTERS
     assert normalise_type("vision_msgs/msg/Detection2DArray") == "vision_msgs/Detection2DArray"
@@ -285,3 +287,96 @@ def test_fast_ros1_path_matches_generic(tmp_path):
         for c, _, raw in r.messages():
             slow = ADAPTERS["vision_msgs/Detection2DArray"](ts.deserialize_ros1(raw, c.msgtype), TopicContext("/tracks"))
             assert decode_detection2darray_ros1(raw) == slow
+
+
+#: the message layouts (the fields the adapters read, as the packages define them)
+MORE_TYPES = {
+    "derived_object_msgs/msg/Object": (
+        "std_msgs/Header header\nuint32 id\nuint8 detection_level\nbool object_classified\ngeometry_msgs/Pose pose\n"
+        "geometry_msgs/Twist twist\ngeometry_msgs/Accel accel\nuint8 classification\n"
+    ),
+    "derived_object_msgs/msg/ObjectArray": "std_msgs/Header header\nderived_object_msgs/Object[] objects\n",
+    "unique_identifier_msgs/msg/UUID": "uint8[16] uuid\n",
+    "radar_msgs/msg/RadarTrack": (
+        "unique_identifier_msgs/UUID uuid\ngeometry_msgs/Point position\ngeometry_msgs/Vector3 velocity\n"
+        "geometry_msgs/Vector3 acceleration\ngeometry_msgs/Vector3 size\nuint16 classification\n"
+        "float32[6] position_covariance\n"
+    ),
+    "radar_msgs/msg/RadarTracks": "std_msgs/Header header\nradar_msgs/RadarTrack[] tracks\n",
+    "autoware_perception_msgs/msg/PredictedObjectKinematics": (
+        "geometry_msgs/PoseWithCovariance initial_pose_with_covariance\ngeometry_msgs/TwistWithCovariance initial_twist_with_covariance\n"
+    ),
+    "autoware_perception_msgs/msg/PredictedObject": (
+        "unique_identifier_msgs/UUID object_id\nfloat32 existence_probability\n"
+        "autoware_perception_msgs/PredictedObjectKinematics kinematics\n"
+    ),
+    "autoware_perception_msgs/msg/PredictedObjects": "std_msgs/Header header\nautoware_perception_msgs/PredictedObject[] objects\n",
+    "autoware_perception_msgs/msg/DetectedObjectKinematics": (
+        "geometry_msgs/PoseWithCovariance pose_with_covariance\nbool has_position_covariance\nuint8 orientation_availability\n"
+    ),
+    "autoware_perception_msgs/msg/DetectedObject": (
+        "float32 existence_probability\nautoware_perception_msgs/DetectedObjectKinematics kinematics\n"
+    ),
+    "autoware_perception_msgs/msg/DetectedObjects": "std_msgs/Header header\nautoware_perception_msgs/DetectedObject[] objects\n",
+}
+
+
+def _more_typestore():
+    from rosbags.typesys import get_types_from_msg
+
+    ts = default_typestore()
+    for name, text in MORE_TYPES.items():
+        ts.register(get_types_from_msg(text, name))
+    return ts
+
+
+def _pose(x, y):
+    return {"position": {"x": float(x), "y": float(y), "z": 0.0}, "orientation": {"w": 1.0}}
+
+
+def _pwc(x, y):
+    return {"pose": _pose(x, y), "covariance": [0.0] * 36}
+
+
+def test_carla_derived_objects_radar_tracks_and_autoware_predicted(tmp_path):
+    ts = _more_typestore()
+    uid = [list(range(16)), [7] * 16]
+    cases = {
+        "derived_object_msgs/msg/ObjectArray": lambda i, st: {"header": {"stamp": st}, "objects": [
+            {"header": {"stamp": st}, "id": 40 + k, "pose": _pose(i + k, 2 * k)} for k in range(2)]},
+        "radar_msgs/msg/RadarTracks": lambda i, st: {"header": {"stamp": st}, "tracks": [
+            {"uuid": {"uuid": uid[k]}, "position": {"x": float(i + k), "y": float(2 * k), "z": 0.0}} for k in range(2)]},
+        "autoware_perception_msgs/msg/PredictedObjects": lambda i, st: {"header": {"stamp": st}, "objects": [
+            {"object_id": {"uuid": uid[k]}, "existence_probability": 1.0,
+             "kinematics": {"initial_pose_with_covariance": _pwc(i + k, 2 * k)}} for k in range(2)]},
+    }
+    ids = {"derived_object_msgs/msg/ObjectArray": ["40", "41"],
+           "radar_msgs/msg/RadarTracks": [bytes(u).hex() for u in uid],
+           "autoware_perception_msgs/msg/PredictedObjects": [bytes(u).hex() for u in uid]}
+    for mt, make in cases.items():
+        msgs = [(_stamp(i)[0], make(i, _stamp(i)[1])) for i in range(4)]
+        p = _ros2_mcap(tmp_path / (mt.split("/")[-1] + ".mcap"), "/objects", mt, msgs, ts)
+        res = ingest.open(p)
+        det = res.detections
+        assert sorted(set(det.track_id)) == sorted(ids[mt]), mt
+        assert len(det) == 8 and res.summary["topics"][f"{p.name}:/objects"]["adapter"] == normalise_type(mt)
+        first = det.track_id == ids[mt][0]
+        assert det.x[first].tolist() == [0.0, 1.0, 2.0, 3.0] and det.y[~first].tolist() == [2.0] * 4, mt
+        np.testing.assert_allclose(np.unique(det.t), [1.0, 1.1, 1.2, 1.3])
+
+
+def test_detections_without_ids_pose_array_and_autoware_detected_are_associated(tmp_path):
+    ts = _more_typestore()
+    cases = {
+        "geometry_msgs/msg/PoseArray": lambda i, st: {"header": {"stamp": st}, "poses": [_pose(i, 0), _pose(-i, 50)]},
+        "autoware_perception_msgs/msg/DetectedObjects": lambda i, st: {"header": {"stamp": st}, "objects": [
+            {"existence_probability": 1.0, "kinematics": {"pose_with_covariance": _pwc(i, 0)}},
+            {"existence_probability": 1.0, "kinematics": {"pose_with_covariance": _pwc(-i, 50)}}]},
+    }
+    for mt, make in cases.items():
+        msgs = [(_stamp(i)[0], make(0.5 * i, _stamp(i)[1])) for i in range(6)]
+        det = ingest.open(_ros2_mcap(tmp_path / (mt.split("/")[-1] + ".mcap"), "/objects", mt, msgs, ts)).detections
+        assert len(det) == 12 and len(set(det.track_id)) == 2, mt  # two tracks, by association
+        for tid in set(det.track_id):
+            ys = set(det.y[det.track_id == tid].tolist())
+            assert ys in ({0.0}, {50.0}), mt  # each track keeps to its own object

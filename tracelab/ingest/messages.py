@@ -267,6 +267,61 @@ def _autoware_tracked(msg, ctx):
     return stamp_of(msg), rows
 
 
+@adapter(
+    "autoware_auto_perception_msgs/PredictedObjects",
+    "autoware_perception_msgs/PredictedObjects",
+)
+def _autoware_predicted(msg, ctx):
+    """Objects with their id and present pose (the predicted paths are not detections)."""
+    rows = []
+    for o in get(msg, "objects") or ():
+        pose = get(get(get(o, "kinematics"), "initial_pose_with_covariance"), "pose")
+        x, y = _xy(get(pose, "position"))
+        rows.append((_uuid_str(get(o, "object_id")), x, y))
+    return stamp_of(msg), rows
+
+
+@adapter(
+    "autoware_auto_perception_msgs/DetectedObjects",
+    "autoware_perception_msgs/DetectedObjects",
+)
+def _autoware_detected(msg, ctx):
+    """Detections without ids: associated into tracks frame to frame."""
+    rows = []
+    for o in get(msg, "objects") or ():
+        pose = get(get(get(o, "kinematics"), "pose_with_covariance"), "pose")
+        x, y = _xy(get(pose, "position"))
+        rows.append((None, x, y))
+    return stamp_of(msg), rows
+
+
+# CARLA (derived_object_msgs), radar_msgs, PoseArray ---------------------------------------
+
+
+@adapter("derived_object_msgs/ObjectArray")
+def _derived_objects(msg, ctx):
+    rows = []
+    for o in get(msg, "objects") or ():
+        x, y = _xy(get(get(o, "pose"), "position"))
+        rows.append((_id_str(get(o, "id")), x, y))
+    return stamp_of(msg), rows
+
+
+@adapter("radar_msgs/RadarTracks")
+def _radar_tracks(msg, ctx):
+    rows = []
+    for tr in get(msg, "tracks") or ():
+        x, y = _xy(get(tr, "position"))
+        rows.append((_uuid_str(get(tr, "uuid")), x, y))
+    return stamp_of(msg), rows
+
+
+@adapter("geometry_msgs/PoseArray")
+def _pose_array(msg, ctx):
+    """Poses without ids: associated into tracks frame to frame."""
+    return stamp_of(msg), [(None, *_xy(get(p, "position"))) for p in get(msg, "poses") or ()]
+
+
 # foxglove -----------------------------------------------------------------------------
 
 _PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
