@@ -140,6 +140,20 @@ def test_real_turtlesim_bag_two_tracks():
     assert np.all(np.isfinite(det.x)) and 0 < det.x.min() and det.x.max() < 12  # turtlesim's 11 m world
 
 
+def test_real_turtlesim_bag_tf_named():
+    # the turtles' tf frames (ROS 1 tf/tfMessage) read as tracks when /tf is named; the same
+    # positions as their pose topics (tf is broadcast from the pose)
+    bag = _real("turtlesim-example.bag")
+    pose = ingest.open(bag).detections
+    res = ingest.open(bag, topics=["/tf"])
+    det = res.detections
+    assert sorted(set(det.track_id)) == ["turtle1", "turtle2"] and len(det) == 2 * 1344
+    for tid in ("turtle1", "turtle2"):
+        a, b = pose.track_id == tid, det.track_id == tid
+        assert det.x[b].min() == pose.x[a].min() and det.x[b].max() == pose.x[a].max()
+    assert res.summary["skipped"]["topic_not_selected"] == res.summary["messages_read"] - 2688
+
+
 def test_real_vtp_table():
     res = ingest.open(_real("vtp-crossroad-DJI_0592.txt"), frame_rate=30)
     det = res.detections

@@ -380,3 +380,44 @@ def test_detections_without_ids_pose_array_and_autoware_detected_are_associated(
         for tid in set(det.track_id):
             ys = set(det.y[det.track_id == tid].tolist())
             assert ys in ({0.0}, {50.0}), mt  # each track keeps to its own object
+
+
+def _marker(ns, mid, kind, x, y, st, action=0):
+    return {"header": {"stamp": st, "frame_id": "map"}, "ns": ns, "id": mid, "type": kind, "action": action,
+            "pose": _pose(x, y), "scale": {"x": 1.0, "y": 1.0, "z": 1.0}, "color": {"a": 1.0},
+            "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False}
+
+
+def test_markers_are_read_only_from_a_named_topic_objects_only(tmp_path):
+    msgs = []
+    for i in range(5):
+        ns, st = _stamp(i)
+        msgs.append((ns, {"markers": [
+            _marker("cars", 1, 1, float(i), 0.0, st), _marker("cars", 2, 2, -float(i), 30.0, st),  # a cube, a sphere
+            _marker("lanes", 0, 4, 0.0, 0.0, st), _marker("labels", 1, 9, float(i), 1.0, st),  # a line strip, a text
+            _marker("cars", 3, 1, 0.0, 0.0, st, action=2)]}))  # a deletion
+    p = _ros2_mcap(tmp_path / "markers.mcap", "/tracker/markers", "visualization_msgs/msg/MarkerArray", msgs)
+    res = ingest.open(p)  # not named: skipped, and the warning says how to read it
+    assert len(res.detections) == 0 and res.summary["skipped"] == {"no_adapter": 5}
+    assert any("MarkerArray" in w and "--topic" in w for w in res.summary["warnings"])
+    res = ingest.open(p, topics=["/tracker/markers"])
+    det = res.detections
+    assert sorted(set(det.track_id)) == ["cars/1", "cars/2"] and len(det) == 10
+    assert det.x[det.track_id == "cars/1"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
+    np.testing.assert_allclose(np.unique(det.t), [1.0, 1.1, 1.2, 1.3, 1.4])  # each marker's header stamp
+    assert res.summary["rows_dropped"] == {"marker_delete": 5, "marker_not_an_object": 10}
+
+
+def test_tf_frames_are_tracks_on_a_named_topic(tmp_path):
+    msgs = []
+    for i in range(4):
+        ns, st = _stamp(i)
+        msgs.append((ns, {"transforms": [
+            {"header": {"stamp": st, "frame_id": "world"}, "child_frame_id": f"robot{k}",
+             "transform": {"translation": {"x": float(i + 10 * k), "y": 2.0, "z": 0.0}, "rotation": {"w": 1.0}}}
+            for k in range(2)]}))
+    p = _ros2_mcap(tmp_path / "tf.mcap", "/tf", "tf2_msgs/msg/TFMessage", msgs)
+    assert len(ingest.open(p).detections) == 0
+    det = ingest.open(p, topics=["/tf"]).detections
+    assert sorted(set(det.track_id)) == ["robot0", "robot1"] and len(det) == 8
+    assert det.x[det.track_id == "robot1"].tolist() == [10.0, 11.0, 12.0, 13.0]

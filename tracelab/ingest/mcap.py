@@ -48,6 +48,7 @@ from tracelab.ingest.messages import (
     TopicContext,
     fast_cdr,
     find_adapter,
+    named_only_hint,
     normalise_type,
     ros_msgtype,
     types_from_definition,
@@ -143,7 +144,8 @@ def _setup_channel(channel, schemas, path_name, opts, summary, cache) -> _Channe
     except ValueError as e:
         ch.problem = str(e)
         fields = None
-    name, fn = find_adapter(ch.msgtype, fields, opts.json_fields if channel.message_encoding == "json" else None)
+    name, fn = find_adapter(ch.msgtype, fields, opts.json_fields if channel.message_encoding == "json" else None,
+                            named=bool(opts.topics) and ch.selected)
     ch.adapt = fn
     if ch.decode is not None and getattr(ch.decode, "fast", False) and name == "vision_msgs/Detection2DArray":
         ch.decode, ch.adapt = fast_cdr(ch.decode, fn)
@@ -199,6 +201,8 @@ class _State:
             summary.skip("decode_error", topic=ch.source)
             summary.warn(f"{ch.source}: cannot decode a '{ch.msgtype}' message ({_first(e)}); skipped", once_key="dec:" + ch.source)
             return
+        if ch.ctx.dropped:
+            summary.take_drops(ch.ctx.dropped)
         mode = self.time_mode
         t = message_time(mode, stamp, log_time, summary, ch.source)
         self.collector.add(ch.source, ch.tstat, t, rows, row_times=mode in ("auto", "detection"))
@@ -365,7 +369,8 @@ def _skip_unhandled(ch: _Channel, summary: Summary) -> None:
         summary.warn(f"{ch.source}: cannot decode type '{ch.msgtype}': {ch.problem}; skipped", once_key="undec:" + ch.source)
     else:
         summary.skip("no_adapter", topic=ch.source)
-        summary.warn(f"{ch.source}: no adapter for message type '{ch.msgtype}'; skipped", once_key="noad:" + ch.source)
+        summary.warn(f"{ch.source}: no adapter for message type '{ch.msgtype}'; skipped{named_only_hint(ch.msgtype)}",
+                     once_key="noad:" + ch.source)
 
 
 def list_topics(path: Path, opts) -> list[dict]:

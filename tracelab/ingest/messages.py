@@ -37,9 +37,11 @@ from tracelab.errors import UsageError
 
 __all__ = [
     "ADAPTERS",
+    "NAMED_ONLY",
     "TopicContext",
     "adapter",
     "find_adapter",
+    "named_only_hint",
     "get",
     "get_path",
     "normalise_type",
@@ -52,6 +54,9 @@ __all__ = [
 AdapterFn = Callable[[Any, "TopicContext"], tuple]
 
 ADAPTERS: dict[str, AdapterFn] = {}
+#: types read only from a topic the user names (``--topic``): besides objects they carry
+#: lane lines, labels and sensor frames, which read from every topic would be taken for vehicles
+NAMED_ONLY: set[str] = set()
 
 
 def normalise_type(name: str | None) -> str:
@@ -61,12 +66,15 @@ def normalise_type(name: str | None) -> str:
     return name.replace("/msg/", "/")
 
 
-def adapter(*type_names: str):
-    """Register the decorated function as the adapter of ``type_names``."""
+def adapter(*type_names: str, named_only: bool = False):
+    """Register the decorated function as the adapter of ``type_names`` (``named_only``: used
+    only on topics the user names, :data:`NAMED_ONLY`)."""
 
     def deco(fn: AdapterFn) -> AdapterFn:
         for n in type_names:
             ADAPTERS[normalise_type(n)] = fn
+            if named_only:
+                NAMED_ONLY.add(normalise_type(n))
         return fn
 
     return deco
@@ -81,6 +89,7 @@ class TopicContext:
     topic_id: str = ""  # track id derived from the topic name
     id_field: str | None = None  # field path holding the track id (overrides topic_id)
     fields: dict = field(default_factory=dict)  # JSON field paths, see _json_fields
+    dropped: dict = field(default_factory=dict)  # reason -> items of messages an adapter left out (the reader counts them)
 
     def __post_init__(self):
         if not self.topic_id:
@@ -347,6 +356,55 @@ def _scene_update(msg, ctx):
     return stamp, rows
 
 
+# read from named topics only: visualization markers, tf --------------------------------
+
+#: marker types that stand for an object (arrow, cube, sphere, cylinder, mesh); lines, lists,
+#: points, texts and triangles do not
+_OBJECT_MARKERS = {0, 1, 2, 3, 10}
+
+
+def _marker_rows(markers, ctx):
+    rows = []
+    for m in markers:
+        if int(get(m, "action", 0) or 0) != 0:  # DELETE / DELETEALL: not a detection
+            ctx.dropped["marker_delete"] = ctx.dropped.get("marker_delete", 0) + 1
+            continue
+        if int(get(m, "type", 0) or 0) not in _OBJECT_MARKERS:
+            ctx.dropped["marker_not_an_object"] = ctx.dropped.get("marker_not_an_object", 0) + 1
+            continue
+        ns, mid = get(m, "ns", "") or "", _id_str(get(m, "id"))
+        x, y = _xy(get(get(m, "pose"), "position"))
+        rows.append((f"{ns}/{mid}" if ns else mid, x, y, stamp_of(m) or 0))
+    return rows
+
+
+@adapter("visualization_msgs/MarkerArray", named_only=True)
+def _marker_array(msg, ctx):
+    """Object markers (``ns/id``; arrows, cubes, spheres, cylinders, meshes), each at its
+    header's stamp; deletions and line, list, point and text markers are counted, not read."""
+    return None, _marker_rows(get(msg, "markers") or (), ctx)
+
+
+@adapter("visualization_msgs/Marker", named_only=True)
+def _marker(msg, ctx):
+    return stamp_of(msg), _marker_rows((msg,), ctx)
+
+
+@adapter("tf2_msgs/TFMessage", "tf/tfMessage", named_only=True)
+def _tf(msg, ctx):
+    """Each transform's child frame a track, at its translation and its header's stamp."""
+    rows = []
+    for tr in get(msg, "transforms") or ():
+        x, y = _xy(get(get(tr, "transform"), "translation"))
+        rows.append((_id_str(get(tr, "child_frame_id")), x, y, stamp_of(tr) or 0))
+    return None, rows
+
+
+def named_only_hint(msgtype: str) -> str:
+    """What to add to the "no adapter" warning of a :data:`NAMED_ONLY` type ("" otherwise)."""
+    return "; read only from a topic named with --topic" if normalise_type(msgtype) in NAMED_ONLY else ""
+
+
 # JSON with configurable field paths -----------------------------------------------------
 
 
@@ -374,13 +432,16 @@ def _json_fields(msg, ctx):
     return stamp, rows
 
 
-def find_adapter(msgtype: str, field_names=None, json_fields: dict | None = None) -> tuple[str | None, AdapterFn | None]:
+def find_adapter(msgtype: str, field_names=None, json_fields: dict | None = None, named: bool = False) -> tuple[str | None, AdapterFn | None]:
     """``(adapter name, function)`` for a type, or ``(None, None)``.
 
     Unknown types whose top-level fields include numeric ``x`` and ``y`` use the plain
-    x/y adapter; with ``json_fields`` given, unknown JSON types use the field paths.
+    x/y adapter; with ``json_fields`` given, unknown JSON types use the field paths. A type
+    of :data:`NAMED_ONLY` has its adapter only on a topic the user ``named``.
     """
     n = normalise_type(msgtype)
+    if n in NAMED_ONLY and not named:
+        return None, None
     if n in ADAPTERS:
         return n, ADAPTERS[n]
     if field_names is not None and {"x", "y"} <= set(field_names):

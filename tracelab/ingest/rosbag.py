@@ -40,6 +40,7 @@ from tracelab.ingest.messages import (
     default_typestore,
     fast_cdr,
     find_adapter,
+    named_only_hint,
     normalise_type,
     types_from_definition,
     vision4_layout,
@@ -321,7 +322,7 @@ def _setup(conns, base: str, ros1: bool, opts, summary: Summary, cache: dict) ->
                 s.problem = str(e)
             except Exception as e:  # TypesysError etc.
                 s.problem = _msg(e)
-        name, fn = find_adapter(c.msgtype, fields)
+        name, fn = find_adapter(c.msgtype, fields, named=bool(opts.topics) and s.selected)
         s.adapt = fn
         if s.decode is not None and getattr(s.decode, "fast", False) and name == "vision_msgs/Detection2DArray":
             s.decode, s.adapt = fast_cdr(s.decode, fn, ros1=ros1)
@@ -383,7 +384,7 @@ def _account_unread(states: dict, summary: Summary) -> list:
         e[2] += n
     for source, (s, reason, n) in unread.items():
         if reason == "no_adapter":
-            summary.warn(f"{source}: no adapter for message type '{s.msgtype}'; skipped ({n} messages)")
+            summary.warn(f"{source}: no adapter for message type '{s.msgtype}'; skipped ({n} messages){named_only_hint(s.msgtype)}")
         elif reason != "topic_not_selected":
             summary.warn(f"{source}: type '{s.msgtype}' skipped: {s.problem} ({n} messages)")
     return wanted
@@ -410,6 +411,8 @@ def _read_messages(opened: _Opened, wanted: list, states: dict, opts, summary, c
                 summary.skip("decode_error", topic=s.source)
                 summary.warn(f"{s.source}: cannot decode a '{s.msgtype}' message ({_msg(e)}); skipped", once_key="dec:" + s.source)
                 continue
+            if s.ctx.dropped:
+                summary.take_drops(s.ctx.dropped)
             t = message_time(time_mode, stamp, ts_ns, summary, s.source)
             collector.add(s.source, s.tstat, t, rows, row_times=time_mode in ("auto", "detection"))
             if collector.ready():

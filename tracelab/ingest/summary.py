@@ -54,6 +54,13 @@ class Summary:
     def drop(self, reason: str, n: int = 1) -> None:
         self.rows_dropped[reason] = self.rows_dropped.get(reason, 0) + n
 
+    def take_drops(self, dropped: dict) -> None:
+        """Count (as :meth:`drop`) and clear the items an adapter left out of a message
+        (:attr:`tracelab.ingest.messages.TopicContext.dropped`)."""
+        for reason, n in dropped.items():
+            self.drop(reason, n)
+        dropped.clear()
+
     def warn(self, msg: str, once_key: str | None = None) -> None:
         key = once_key or msg
         if key in self._warned:
