@@ -418,5 +418,5 @@ def _row(c: _Channel, count: int) -> dict:
         "type": c.msgtype,
         "messages": int(count),
         "adapter": c.tstat["adapter"] if c.decode is not None else None,
-        "note": c.problem or ("" if c.tstat["adapter"] else "no adapter"),
+        "note": c.problem or ("" if c.tstat["adapter"] else ("read only with --topic" if named_only_hint(c.msgtype) else "no adapter")),
     }

@@ -488,7 +488,7 @@ def list_topics(path: Path, fmt: str, opts) -> list[dict]:
                     "type": st.msgtype,
                     "messages": n,
                     "adapter": st.tstat["adapter"] if st.decode is not None else None,
-                    "note": st.problem or ("" if st.tstat["adapter"] else "no adapter"),
+                    "note": st.problem or ("" if st.tstat["adapter"] else ("read only with --topic" if named_only_hint(st.msgtype) else "no adapter")),
                 }
             else:
                 r["messages"] += n
