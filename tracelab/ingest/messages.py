@@ -263,45 +263,35 @@ def _uuid_str(u) -> str | None:
     return b.hex() if b else None
 
 
-@adapter(
-    "autoware_auto_perception_msgs/TrackedObjects",
-    "autoware_perception_msgs/TrackedObjects",
-)
-def _autoware_tracked(msg, ctx):
+def _objects(msg, items: str, position: str, track_id) -> tuple:
+    """The rows of an object list: each item of field ``items`` at its ``position`` (a
+    field path to a point), with ``track_id(item)`` (None: associated frame to frame)."""
     rows = []
-    for o in get(msg, "objects") or ():
-        pose = get(get(get(o, "kinematics"), "pose_with_covariance"), "pose")
-        x, y = _xy(get(pose, "position"))
-        rows.append((_uuid_str(get(o, "object_id")), x, y))
+    for o in get(msg, items) or ():
+        x, y = _xy(get_path(o, position, None))
+        rows.append((track_id(o), x, y))
     return stamp_of(msg), rows
 
 
-@adapter(
-    "autoware_auto_perception_msgs/PredictedObjects",
-    "autoware_perception_msgs/PredictedObjects",
-)
+def _object_uuid(o):
+    return _uuid_str(get(o, "object_id"))
+
+
+@adapter("autoware_auto_perception_msgs/TrackedObjects", "autoware_perception_msgs/TrackedObjects")
+def _autoware_tracked(msg, ctx):
+    return _objects(msg, "objects", "kinematics.pose_with_covariance.pose.position", _object_uuid)
+
+
+@adapter("autoware_auto_perception_msgs/PredictedObjects", "autoware_perception_msgs/PredictedObjects")
 def _autoware_predicted(msg, ctx):
     """Objects with their id and present pose (the predicted paths are not detections)."""
-    rows = []
-    for o in get(msg, "objects") or ():
-        pose = get(get(get(o, "kinematics"), "initial_pose_with_covariance"), "pose")
-        x, y = _xy(get(pose, "position"))
-        rows.append((_uuid_str(get(o, "object_id")), x, y))
-    return stamp_of(msg), rows
+    return _objects(msg, "objects", "kinematics.initial_pose_with_covariance.pose.position", _object_uuid)
 
 
-@adapter(
-    "autoware_auto_perception_msgs/DetectedObjects",
-    "autoware_perception_msgs/DetectedObjects",
-)
+@adapter("autoware_auto_perception_msgs/DetectedObjects", "autoware_perception_msgs/DetectedObjects")
 def _autoware_detected(msg, ctx):
     """Detections without ids: associated into tracks frame to frame."""
-    rows = []
-    for o in get(msg, "objects") or ():
-        pose = get(get(get(o, "kinematics"), "pose_with_covariance"), "pose")
-        x, y = _xy(get(pose, "position"))
-        rows.append((None, x, y))
-    return stamp_of(msg), rows
+    return _objects(msg, "objects", "kinematics.pose_with_covariance.pose.position", lambda o: None)
 
 
 # CARLA (derived_object_msgs), radar_msgs, PoseArray ---------------------------------------
@@ -309,20 +299,12 @@ def _autoware_detected(msg, ctx):
 
 @adapter("derived_object_msgs/ObjectArray")
 def _derived_objects(msg, ctx):
-    rows = []
-    for o in get(msg, "objects") or ():
-        x, y = _xy(get(get(o, "pose"), "position"))
-        rows.append((_id_str(get(o, "id")), x, y))
-    return stamp_of(msg), rows
+    return _objects(msg, "objects", "pose.position", lambda o: _id_str(get(o, "id")))
 
 
 @adapter("radar_msgs/RadarTracks")
 def _radar_tracks(msg, ctx):
-    rows = []
-    for tr in get(msg, "tracks") or ():
-        x, y = _xy(get(tr, "position"))
-        rows.append((_uuid_str(get(tr, "uuid")), x, y))
-    return stamp_of(msg), rows
+    return _objects(msg, "tracks", "position", lambda o: _uuid_str(get(o, "uuid")))
 
 
 @adapter("geometry_msgs/PoseArray")
