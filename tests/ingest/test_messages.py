@@ -395,7 +395,8 @@ def test_markers_are_read_only_from_a_named_topic_objects_only(tmp_path):
         msgs.append((ns, {"markers": [
             _marker("cars", 1, 1, float(i), 0.0, st), _marker("cars", 2, 2, -float(i), 30.0, st),  # a cube, a sphere
             _marker("lanes", 0, 4, 0.0, 0.0, st), _marker("labels", 1, 9, float(i), 1.0, st),  # a line strip, a text
-            _marker("cars", 3, 1, 0.0, 0.0, st, action=2)]}))  # a deletion
+            _marker("cars", 3, 1, 0.0, 0.0, st, action=2),  # a deletion
+            {**_marker("ego", 0, 10, 0.0, 0.0, st), "header": {"stamp": st, "frame_id": "base_link"}}]}))  # another frame
     p = _ros2_mcap(tmp_path / "markers.mcap", "/tracker/markers", "visualization_msgs/msg/MarkerArray", msgs)
     res = ingest.open(p)  # not named: skipped, and the warning says how to read it
     assert len(res.detections) == 0 and res.summary["skipped"] == {"no_adapter": 5}
@@ -405,7 +406,7 @@ def test_markers_are_read_only_from_a_named_topic_objects_only(tmp_path):
     assert sorted(set(det.track_id)) == ["cars/1", "cars/2"] and len(det) == 10
     assert det.x[det.track_id == "cars/1"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
     np.testing.assert_allclose(np.unique(det.t), [1.0, 1.1, 1.2, 1.3, 1.4])  # each marker's header stamp
-    assert res.summary["rows_dropped"] == {"marker_delete": 5, "marker_not_an_object": 10}
+    assert res.summary["rows_dropped"] == {"marker_delete": 5, "marker_not_an_object": 10, "other_frame": 5}
 
 
 def test_tf_frames_are_tracks_on_a_named_topic(tmp_path):
@@ -413,11 +414,13 @@ def test_tf_frames_are_tracks_on_a_named_topic(tmp_path):
     for i in range(4):
         ns, st = _stamp(i)
         msgs.append((ns, {"transforms": [
-            {"header": {"stamp": st, "frame_id": "world"}, "child_frame_id": f"robot{k}",
+            {"header": {"stamp": st, "frame_id": "world" if k < 2 else "robot0"}, "child_frame_id": f"robot{k}" if k < 2 else "laser",
              "transform": {"translation": {"x": float(i + 10 * k), "y": 2.0, "z": 0.0}, "rotation": {"w": 1.0}}}
-            for k in range(2)]}))
+            for k in range(3)]}))  # robot0 and robot1 in the world, a sensor on robot0
     p = _ros2_mcap(tmp_path / "tf.mcap", "/tf", "tf2_msgs/msg/TFMessage", msgs)
     assert len(ingest.open(p).detections) == 0
-    det = ingest.open(p, topics=["/tf"]).detections
+    res = ingest.open(p, topics=["/tf"])
+    det = res.detections
     assert sorted(set(det.track_id)) == ["robot0", "robot1"] and len(det) == 8
+    assert res.summary["rows_dropped"] == {"other_frame": 4}  # the sensor's offset is no position in the world
     assert det.x[det.track_id == "robot1"].tolist() == [10.0, 11.0, 12.0, 13.0]

@@ -90,6 +90,7 @@ class TopicContext:
     id_field: str | None = None  # field path holding the track id (overrides topic_id)
     fields: dict = field(default_factory=dict)  # JSON field paths, see _json_fields
     dropped: dict = field(default_factory=dict)  # reason -> items of messages an adapter left out (the reader counts them)
+    frame: str | None = None  # the coordinate frame of the topic's first object (markers, tf: see _in_frame)
 
     def __post_init__(self):
         if not self.topic_id:
@@ -345,6 +346,18 @@ def _scene_update(msg, ctx):
 _OBJECT_MARKERS = {0, 1, 2, 3, 10}
 
 
+def _in_frame(frame, ctx) -> bool:
+    """Whether an object given in ``frame`` is in the topic's frame (the first frame its
+    objects came in); one in another frame is counted (``other_frame``), not mixed in."""
+    frame = str(frame or "")
+    if ctx.frame is None:
+        ctx.frame = frame
+    if frame == ctx.frame:
+        return True
+    ctx.dropped["other_frame"] = ctx.dropped.get("other_frame", 0) + 1
+    return False
+
+
 def _marker_rows(markers, ctx):
     rows = []
     for m in markers:
@@ -353,6 +366,8 @@ def _marker_rows(markers, ctx):
             continue
         if int(get(m, "type", 0) or 0) not in _OBJECT_MARKERS:
             ctx.dropped["marker_not_an_object"] = ctx.dropped.get("marker_not_an_object", 0) + 1
+            continue
+        if not _in_frame(get(get(m, "header"), "frame_id"), ctx):
             continue
         ns, mid = get(m, "ns", "") or "", _id_str(get(m, "id"))
         x, y = _xy(get(get(m, "pose"), "position"))
@@ -363,7 +378,8 @@ def _marker_rows(markers, ctx):
 @adapter("visualization_msgs/MarkerArray", named_only=True)
 def _marker_array(msg, ctx):
     """Object markers (``ns/id``; arrows, cubes, spheres, cylinders, meshes), each at its
-    header's stamp; deletions and line, list, point and text markers are counted, not read."""
+    header's stamp; deletions, line, list, point and text markers and markers in another frame
+    than the topic's first (:func:`_in_frame`) are counted, not read."""
     return None, _marker_rows(get(msg, "markers") or (), ctx)
 
 
@@ -374,9 +390,13 @@ def _marker(msg, ctx):
 
 @adapter("tf2_msgs/TFMessage", "tf/tfMessage", named_only=True)
 def _tf(msg, ctx):
-    """Each transform's child frame a track, at its translation and its header's stamp."""
+    """Each transform's child frame a track, at its translation and its header's stamp; only
+    the transforms from the topic's first parent frame (:func:`_in_frame`: a robot's tf
+    also holds its sensors' frames in other parents, whose offsets are no positions in it)."""
     rows = []
     for tr in get(msg, "transforms") or ():
+        if not _in_frame(get(get(tr, "header"), "frame_id"), ctx):
+            continue
         x, y = _xy(get(get(tr, "transform"), "translation"))
         rows.append((_id_str(get(tr, "child_frame_id")), x, y, stamp_of(tr) or 0))
     return None, rows
