@@ -406,7 +406,7 @@ def test_markers_are_read_only_from_a_named_topic_objects_only(tmp_path):
     assert sorted(set(det.track_id)) == ["cars/1", "cars/2"] and len(det) == 10
     assert det.x[det.track_id == "cars/1"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
     np.testing.assert_allclose(np.unique(det.t), [1.0, 1.1, 1.2, 1.3, 1.4])  # each marker's header stamp
-    assert res.summary["rows_dropped"] == {"marker_delete": 5, "marker_not_an_object": 10, "other_frame": 5}
+    assert res.summary["rows_dropped"] == {"marker_delete": 5, "marker_not_an_object": 10, "not_in_frame 'map'": 5}
 
 
 def test_tf_frames_are_tracks_on_a_named_topic(tmp_path):
@@ -422,5 +422,5 @@ def test_tf_frames_are_tracks_on_a_named_topic(tmp_path):
     res = ingest.open(p, topics=["/tf"])
     det = res.detections
     assert sorted(set(det.track_id)) == ["robot0", "robot1"] and len(det) == 8
-    assert res.summary["rows_dropped"] == {"other_frame": 4}  # the sensor's offset is no position in the world
+    assert res.summary["rows_dropped"] == {"not_in_frame 'world'": 4}  # the sensor's offset is no position in the world
     assert det.x[det.track_id == "robot1"].tolist() == [10.0, 11.0, 12.0, 13.0]

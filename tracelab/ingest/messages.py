@@ -348,13 +348,15 @@ _OBJECT_MARKERS = {0, 1, 2, 3, 10}
 
 def _in_frame(frame, ctx) -> bool:
     """Whether an object given in ``frame`` is in the topic's frame (the first frame its
-    objects came in); one in another frame is counted (``other_frame``), not mixed in."""
+    objects came in); one in another frame is counted (``not_in_frame '<the topic's frame>'``),
+    not mixed in."""
     frame = str(frame or "")
     if ctx.frame is None:
         ctx.frame = frame
     if frame == ctx.frame:
         return True
-    ctx.dropped["other_frame"] = ctx.dropped.get("other_frame", 0) + 1
+    why = f"not_in_frame '{ctx.frame}'"  # the reason names the frame kept
+    ctx.dropped[why] = ctx.dropped.get(why, 0) + 1
     return False
 
 
