@@ -128,7 +128,7 @@ class TableWriter:
         self.tmp = self._file.tmp
         self._f = self._file.open()
         self._pending: list = []  # tables written but not yet flushed (write)
-        self._rows = 0
+        self._pending_rows = 0
         if fmt == "csv":
             self._w = pacsv.CSVWriter(self._f, schema)
         elif fmt == "parquet":
@@ -145,14 +145,14 @@ class TableWriter:
         slower to read."""
         t = table.cast(self.schema)
         self._pending.append(t)
-        self._rows += t.num_rows
-        if self._rows >= ROW_GROUP_ROWS:
+        self._pending_rows += t.num_rows
+        if self._pending_rows >= ROW_GROUP_ROWS:
             self._flush()
 
     def _flush(self) -> None:
         if self._pending:
             t = pa.concat_tables(self._pending)
-            self._pending, self._rows = [], 0
+            self._pending, self._pending_rows = [], 0
             self._w.write_table(t)
 
     def _close(self, exc_type=None, exc=None, tb=None) -> None:
