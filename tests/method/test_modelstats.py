@@ -52,3 +52,11 @@ def test_the_bracketed_median_is_numpys(seed):
     brackets = [ms.bracket_part(q, lo, hi) for q in parts]
     assert sum(sum(v.size for v in vals) for _, vals in brackets) < x.size  # not everything gathered
     assert np.array_equal(ms.median_from_brackets(brackets, x.shape[0]), np.median(x, axis=0))
+
+
+def test_blas_scatter_equals_the_einsum_to_rounding():
+    rng = np.random.default_rng(11)
+    v, lab = rng.standard_normal((300, 3, 20)), rng.integers(0, 4, 300)
+    a, b = ms.moments(v, lab, 4), ms.moments(v, lab, 4, blas=True)
+    assert np.array_equal(a.count, b.count) and np.array_equal(a.mean, b.mean)
+    np.testing.assert_allclose(b.scatter, a.scatter, rtol=1e-12, atol=1e-12)

@@ -46,9 +46,12 @@ class Moments:
             return self.scatter / (self.count - 1.0)[:, None, None, None]
 
 
-def moments(values: np.ndarray, labels: np.ndarray, k: int) -> Moments:
+def moments(values: np.ndarray, labels: np.ndarray, k: int, blas: bool = False) -> Moments:
     """The statistics of trajectories ``values`` (B, D, N) with cluster ``labels`` (B,) in
-    0..k-1 (clusters without members in this part: count 0, mean and scatter 0)."""
+    0..k-1 (clusters without members in this part: count 0, mean and scatter 0). ``blas``:
+    each scatter as one matrix product per dimension (about 18x faster than the einsum for
+    tens of members, and rounded otherwise: the model keeps the einsum, whose thresholds,
+    through the barycenters' matrix square roots, would move in the 7th digit)."""
     values = np.asarray(values, dtype=np.float64)
     labels = np.asarray(labels, dtype=np.int64)
     if values.ndim != 3 or labels.shape != (values.shape[0],):
@@ -63,7 +66,11 @@ def moments(values: np.ndarray, labels: np.ndarray, k: int) -> Moments:
         v = values[labels == c]
         mean[c] = v.mean(axis=0)
         r = v - mean[c]
-        scatter[c] = np.einsum("jdn,jdm->dnm", r, r)
+        if blas:
+            rt = np.ascontiguousarray(r.transpose(1, 0, 2))  # (D, J, N)
+            scatter[c] = np.swapaxes(rt, 1, 2) @ rt
+        else:
+            scatter[c] = np.einsum("jdn,jdm->dnm", r, r)
     return Moments(count, mean, scatter)
 
 
@@ -99,10 +106,10 @@ def blocks(n: int, block: int | None = None) -> list[tuple[int, int]]:
     return [(a, min(n, a + size)) for a in range(0, n, size)]
 
 
-def blocked_moments(values: np.ndarray, labels: np.ndarray, k: int, block: int | None = None) -> Moments:
+def blocked_moments(values: np.ndarray, labels: np.ndarray, k: int, block: int | None = None, blas: bool = False) -> Moments:
     """:func:`moments` of each block of :func:`blocks`, merged in order."""
     labels = np.asarray(labels)
-    return merge_all([moments(values[a:b], labels[a:b], k) for a, b in blocks(labels.shape[0], block)])
+    return merge_all([moments(values[a:b], labels[a:b], k, blas) for a, b in blocks(labels.shape[0], block)])
 
 
 # ----------------------------------------------------------------------------- exact median

@@ -325,7 +325,7 @@ def regime_components(mean, cov, values, labels, ti: int, min_members: int = 8, 
     without any task holding a cluster's trajectories (issue 12). Returns
     :func:`components_from_moments`."""
     K = mean.shape[0]
-    rm = blocked_moments(values, regime_labels(values, labels, ti, wait_s), 2 * K)
+    rm = blocked_moments(values, regime_labels(values, labels, ti, wait_s), 2 * K, blas=True)
     return components_from_moments(mean, cov, rm, min_members)
 
 

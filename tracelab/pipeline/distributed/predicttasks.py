@@ -107,7 +107,7 @@ def regime_block(sess_dir, pieces: list, labels: np.ndarray, k: int, ti: int) ->
     def go():
         c0 = time.process_time()
         v = np.concatenate([train_grid_values(sess_dir, b)[lo:hi] for b, lo, hi in pieces])
-        m = moments(v, regime_labels(v, labels, ti), 2 * int(k))
+        m = moments(v, regime_labels(v, labels, ti), 2 * int(k), blas=True)  # as regime_components
         return {"moments": m, "shape": list(v.shape[1:]), "cpu_s": time.process_time() - c0}
     return user_errors(go)
 
