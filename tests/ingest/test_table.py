@@ -235,3 +235,44 @@ def test_compressed_csv_cut_or_damaged_or_over_the_limit(tmp_path):
     assert len(ingest.open(whole, max_decompressed_bytes=len(data)).detections) == 5000
     with pytest.raises(UsageError, match="max_decompressed_bytes"):
         ingest.open(whole, max_decompressed_bytes=0)
+
+
+def _levelx(folder, with_meta: bool = True):
+    """A recording in the layout of the inD / rounD drone datasets: NN_tracks.csv, and (with
+    ``with_meta``) its NN_tracksMeta.csv (classes) and NN_recordingMeta.csv (frame rate)."""
+    rows = ["recordingId,trackId,frame,trackLifetime,xCenter,yCenter,heading,width,length,xVelocity,yVelocity"]
+    for tid, (x0, y0) in enumerate([(10.0, -5.0), (20.0, -8.0), (30.0, -2.0)]):
+        for f in range(50):
+            rows.append(f"0,{tid},{f + 10 * tid},{f},{x0 + 0.4 * f:.2f},{y0:.2f},0,2,4,10,0")
+    (folder / "00_tracks.csv").write_text("\n".join(rows) + "\n")
+    if with_meta:
+        (folder / "00_tracksMeta.csv").write_text(
+            "recordingId,trackId,initialFrame,finalFrame,numFrames,width,length,class\n"
+            "0,0,0,49,50,2,4,car\n0,1,10,59,50,2,12,truck_bus\n0,2,20,69,50,0.5,0.5,pedestrian\n")
+        (folder / "00_recordingMeta.csv").write_text(
+            "recordingId,locationId,frameRate,speedLimit,weekday,startTime,duration\n0,1,25,13.89,Tuesday,8,2.8\n")
+    return folder / "00_tracks.csv"
+
+
+def test_levelx_preset_frame_rate_and_vehicle_classes_from_the_recording_meta(tmp_path):
+    res = ingest.open(_levelx(tmp_path))
+    det = res.detections
+    s = res.summary
+    assert s["inputs"][0]["preset"] == "levelx" and s["units"] == {"t": "s", "x": "m", "y": "m"}
+    assert s["inputs"][0]["frame_rate"] == {"hz": 25.0, "from": "00_recordingMeta.csv"}
+    assert sorted(set(det.track_id)) == ["0", "1"]  # the pedestrian skipped, counted and warned
+    assert s["skipped"] == {"class_pedestrian": 50}
+    assert any("classes=all" in w and "00_tracksMeta.csv" in w for w in s["warnings"])
+    t1 = np.sort(det.t[det.track_id == "1"])
+    np.testing.assert_allclose(t1[:2], [10 / 25, 11 / 25])
+    assert det.x[det.track_id == "0"].min() == 10.0
+    assert sorted(set(ingest.open(tmp_path / "00_tracks.csv", classes="all").detections.track_id)) == ["0", "1", "2"]
+    assert sorted(set(ingest.open(tmp_path / "00_tracks.csv", classes="pedestrian").detections.track_id)) == ["2"]
+
+
+def test_levelx_without_its_meta_keeps_every_track_in_frames(tmp_path):
+    res = ingest.open(_levelx(tmp_path, with_meta=False))
+    assert len(set(res.detections.track_id)) == 3 and res.summary["units"]["t"] == "frame"
+    assert any("--frame-rate" in w for w in res.summary["warnings"])
+    res = ingest.open(tmp_path / "00_tracks.csv", frame_rate=25.0)
+    assert res.summary["units"]["t"] == "s"

@@ -47,7 +47,8 @@ Options (keywords of :func:`open` / :func:`iter_chunks`):
   ``log.csv.gz`` once decompressed, 2 GiB; it is streamed, never held whole); a file over
   a limit is refused with the option to raise.
 * ``gate``, ``birth_hits``, ``death_misses``: association of id-less detections.
-* table options: ``preset`` (``canonical``, ``interaction``, ``frames``, ``columns``),
+* table options: ``preset`` (``canonical``, ``interaction``, ``levelx``, ``frames``, ``columns``), ``classes``
+  (levelx: the road-user classes kept, comma-separated, or ``all``; default the vehicles),
   ``columns`` (``{"t": .., "id": .., "x": .., "y": ..}``), ``time_unit`` (``s``, ``ms``,
   ``us``, ``ns``, ``frame``), ``frame_rate``, ``delimiter``, ``units``, ``nonfinite``
   (``"error"``, the default: a row with NaN/inf is refused; ``"drop"``: dropped, counted).
@@ -108,7 +109,7 @@ LIMITS = {
 _LOG = ("topics", "time", "id_field", "json_fields", "distro", "salvage")  # robot logs (MCAP, bags) only
 _CORE = _LOG + ("chunk_size", "format")
 _ASSOC = ("gate", "birth_hits", "death_misses")
-_TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units", "nonfinite")
+_TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units", "nonfinite", "classes")
 _VIDEO = tuple(video.DEFAULTS) + ("roi", "homography", "fps", "chunk_frames")
 KNOWN_OPTIONS = _CORE + _ASSOC + _TABLE + tuple(LIMITS) + tuple(k for k in _VIDEO if k not in _ASSOC)
 TIME_MODES = ("auto", "detection", "header", "log")

@@ -14,6 +14,10 @@ preset          columns                                                      tim
                 with a frame column (``frame``, ``frame_id``, ...), an id
                 column (``id``, ``track_id``, ``agent_id``, ...), ``x``, ``y``;
                 units px
+``levelx``      ``trackId, frame, xCenter, yCenter, ...`` (the inD, rounD,       frames
+                exiD drone datasets; metres); the frame rate from the
+                recording's ``NN_recordingMeta.csv`` beside ``NN_tracks.csv``
+                (its ``frameRate``) unless ``frame_rate`` is given
 ``columns``     any header, with ``columns={"t": .., "id": .., "x": ..,     ``time_unit``
                 "y": ..}`` (``t`` may be a frame column with ``frame_rate``)
 =============== ============================================================ =========
@@ -127,6 +131,50 @@ def _id_col(lower: dict) -> str | None:
     return next((lower[c] for c in _ID_COLS if c in lower), None)
 
 
+#: the levelX classes kept by default: vehicles (pedestrians and bicycles move elsewhere and
+#: otherwise; ``classes=all`` keeps every class)
+VEHICLE_CLASSES = ("car", "truck_bus", "truck", "bus", "van", "trailer", "motorcycle")
+
+
+def _levelx_sibling(path: Path, what: str) -> Path | None:
+    """``NN_<what>.csv`` beside a levelX ``NN_tracks.csv`` (None when absent)."""
+    name = Path(path).name
+    if "tracks" not in name:
+        return None
+    p = Path(path).with_name(name.replace("tracks", what, 1).split(".")[0] + ".csv")
+    return p if p.is_file() and p.name != name else None
+
+
+def track_classes(path: Path) -> tuple[dict[str, str] | None, str | None]:
+    """``({trackId: class}, file name)`` of the levelX tracks meta beside a tracks table
+    (``NN_tracksMeta.csv``, its ``trackId`` and ``class`` columns), or ``(None, None)``."""
+    meta = _levelx_sibling(path, "tracksMeta")
+    if meta is None:
+        return None, None
+    try:
+        tbl = pacsv.read_csv(meta, convert_options=pacsv.ConvertOptions(include_columns=["trackId", "class"]))
+    except (pa.ArrowInvalid, OSError, KeyError):
+        return None, None
+    return dict(zip(_id_strings(tbl.column("trackId").to_numpy()).tolist(), [str(c) for c in tbl.column("class").to_pylist()])), meta.name
+
+
+def recording_frame_rate(path: Path) -> tuple[float | None, str | None]:
+    """``(frameRate, file name)`` of the levelX recording meta beside a tracks table
+    (``00_tracks.csv`` -> ``00_recordingMeta.csv``), or ``(None, None)`` when there is none
+    or it holds no positive frame rate."""
+    meta = _levelx_sibling(path, "recordingMeta")
+    if meta is None:
+        return None, None
+    try:
+        with builtins.open(meta, encoding="utf-8", errors="replace") as f:
+            head, row = f.readline(), f.readline()
+        cols = [c.strip() for c in head.split(",")]
+        fr = float(row.split(",")[cols.index("frameRate")])
+    except (OSError, ValueError, IndexError):
+        return None, None
+    return (fr, meta.name) if fr > 0 else (None, None)
+
+
 def layout(path: Path, fmt: str, opts) -> dict:
     """Decide how to read a table: ``{preset, kind, delimiter, header, names, t, id, x, y,
     source, scale, units_t, units_xy}``."""
@@ -162,6 +210,8 @@ def layout(path: Path, fmt: str, opts) -> dict:
             preset = "canonical"
         elif need("track_id", "frame_id", "timestamp_ms", "x", "y"):
             preset = "interaction"
+        elif need("trackid", "frame", "xcenter", "ycenter"):
+            preset = "levelx"
         elif _frame_col(lower) and _id_col(lower) and need("x", "y"):
             preset = "frames"
         else:
@@ -192,6 +242,18 @@ def layout(path: Path, fmt: str, opts) -> dict:
             lay.update(t=names[0], id=names[1], x=names[2], y=names[3])
         time_unit = "frame"
         units_xy = units_xy or "px"
+    elif preset == "levelx":
+        if not need("trackid", "frame", "xcenter", "ycenter"):
+            raise InputError(f"{path}: preset 'levelx' needs trackId, frame, xCenter, yCenter; found: {', '.join(names)}")
+        lay.update(t=lower["frame"], id=lower["trackid"], x=lower["xcenter"], y=lower["ycenter"])
+        time_unit = "frame"
+        if not frame_rate:
+            frame_rate, lay["frame_rate_from"] = recording_frame_rate(path)
+        keep = str(topt.get("classes") or ",".join(VEHICLE_CLASSES))
+        if keep != "all":
+            classes, lay["classes_from"] = track_classes(path)
+            if classes is not None:
+                lay["track_class"], lay["keep_classes"] = classes, {c.strip() for c in keep.split(",") if c.strip()}
     elif preset == "columns":
         missing = [k for k in ("t", "id", "x", "y") if k not in cols_map]
         if missing:
@@ -213,7 +275,7 @@ def layout(path: Path, fmt: str, opts) -> dict:
         if time_unit is None:
             time_unit = "frame" if frame_rate else "s"
     else:
-        raise UsageError(f"unknown table preset {preset!r}; use canonical, interaction, frames or columns")
+        raise UsageError(f"unknown table preset {preset!r}; use canonical, interaction, levelx, frames or columns")
     if time_unit == "frame":
         if frame_rate:
             fr = float(frame_rate)
@@ -454,6 +516,21 @@ def _without_partial_last_row(path: Path, lay: dict, batches, summary: Summary, 
     yield prev
 
 
+def _of_classes(lay: dict, path: Path, t, ids, x, y, summary: Summary, base: str):
+    """The rows of tracks whose class (``lay["track_class"]``) is kept; the others skipped,
+    counted per class (``class_<name>``) and warned once."""
+    u, inv = np.unique(ids.astype(str), return_inverse=True)
+    cls = np.array([lay["track_class"].get(i, "unknown") for i in u.tolist()], dtype=object)
+    ok_u = np.array([c in lay["keep_classes"] for c in cls.tolist()], dtype=bool)
+    ok = ok_u[inv]
+    if not ok.all():
+        for c in sorted(set(cls[~ok_u].tolist())):
+            summary.skip(f"class_{c}", int(np.sum(~ok & (cls[inv] == c))), topic=base)
+        summary.warn(f"{path.name}: road users other than {', '.join(sorted(lay['keep_classes']))} skipped (classes from "
+                     f"{lay['classes_from']}; --ingest-option classes=all keeps every class)", once_key="classes:" + str(path))
+    return t[ok], ids[ok], x[ok], y[ok]
+
+
 def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
     path = Path(path)
     lay = layout(path, fmt, opts)
@@ -461,6 +538,8 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
     summary.units = {"t": lay["units_t"], "x": lay["units_xy"], "y": lay["units_xy"]}
     if lay["units_t"] == "frame":
         summary.warn(f"{path.name}: times are frame numbers (no frame rate given); pass --frame-rate HZ (frame_rate=) to get seconds")
+    if lay.get("frame_rate_from"):
+        summary.inputs[-1]["frame_rate"] = {"hz": 1.0 / lay["scale"], "from": lay["frame_rate_from"]}
     base = opts.label_for(path)
     tstat = summary.topic(base, "", f"table:{lay['preset']}", lay["preset"])
     nonfinite = opts.table.get("nonfinite", "error")
@@ -476,6 +555,8 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
             x = np.asarray(b["x"], dtype=np.float64)
             y = np.asarray(b["y"], dtype=np.float64)
             ids = _id_strings(b["id"])
+            if "track_class" in lay:
+                t, ids, x, y = _of_classes(lay, path, t, ids, x, y, summary, base)
             if "source" in b:
                 src = _id_strings(b["source"])
                 for s in np.unique(src.astype(str)).tolist():

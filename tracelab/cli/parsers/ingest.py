@@ -36,7 +36,7 @@ def register(sub, common) -> argparse.ArgumentParser:
     p.add_argument("--max-tracks", type=int, default=None, metavar="N", help="refuse more distinct tracks than this (default 500000)")
     p.add_argument("--format", dest="input_format", default=None, help="force the input format (mcap, bag, rosbag2, rosbag2-storage, table, parquet, video)")
     g = p.add_argument_group("tables")
-    g.add_argument("--preset", choices=["canonical", "interaction", "frames", "columns"], default=None, help="table layout (default: detected from the header)")
+    g.add_argument("--preset", choices=["canonical", "interaction", "levelx", "frames", "columns"], default=None, help="table layout (default: detected from the header)")
     g.add_argument("--columns", default=None, metavar="MAP", help="column mapping t=COL,id=COL,x=COL,y=COL[,source=COL]")
     g.add_argument("--time-unit", choices=["s", "ms", "us", "ns", "frame"], default=None, help="unit of the time column")
     g.add_argument("--frame-rate", type=float, default=None, help="frames per second (frame-numbered tables)")
