@@ -11,6 +11,7 @@ import pytest
 
 import tracelab.ingest as ingest
 from tracelab.errors import FormatError, InputError, UsageError
+from tracelab.pipeline.steps import ingest_warnings
 
 
 def test_interaction_preset(tmp_path):
@@ -237,21 +238,21 @@ def test_compressed_csv_cut_or_damaged_or_over_the_limit(tmp_path):
         ingest.open(whole, max_decompressed_bytes=0)
 
 
-def _levelx(folder, with_meta: bool = True):
+def _levelx(folder, with_meta: bool = True, location: int = 1, rec: str = "00"):
     """A recording in the layout of the inD / rounD drone datasets: NN_tracks.csv, and (with
     ``with_meta``) its NN_tracksMeta.csv (classes) and NN_recordingMeta.csv (frame rate)."""
     rows = ["recordingId,trackId,frame,trackLifetime,xCenter,yCenter,heading,width,length,xVelocity,yVelocity"]
     for tid, (x0, y0) in enumerate([(10.0, -5.0), (20.0, -8.0), (30.0, -2.0)]):
         for f in range(50):
             rows.append(f"0,{tid},{f + 10 * tid},{f},{x0 + 0.4 * f:.2f},{y0:.2f},0,2,4,10,0")
-    (folder / "00_tracks.csv").write_text("\n".join(rows) + "\n")
+    (folder / f"{rec}_tracks.csv").write_text("\n".join(rows) + "\n")
     if with_meta:
-        (folder / "00_tracksMeta.csv").write_text(
+        (folder / f"{rec}_tracksMeta.csv").write_text(
             "recordingId,trackId,initialFrame,finalFrame,numFrames,width,length,class\n"
             "0,0,0,49,50,2,4,car\n0,1,10,59,50,2,12,truck_bus\n0,2,20,69,50,0.5,0.5,pedestrian\n")
-        (folder / "00_recordingMeta.csv").write_text(
-            "recordingId,locationId,frameRate,speedLimit,weekday,startTime,duration\n0,1,25,13.89,Tuesday,8,2.8\n")
-    return folder / "00_tracks.csv"
+        (folder / f"{rec}_recordingMeta.csv").write_text(
+            f"recordingId,locationId,frameRate,speedLimit,weekday,startTime,duration\n0,{location},25,13.89,Tuesday,8,2.8\n")
+    return folder / f"{rec}_tracks.csv"
 
 
 def test_levelx_preset_frame_rate_and_vehicle_classes_from_the_recording_meta(tmp_path):
@@ -259,7 +260,7 @@ def test_levelx_preset_frame_rate_and_vehicle_classes_from_the_recording_meta(tm
     det = res.detections
     s = res.summary
     assert s["inputs"][0]["preset"] == "levelx" and s["units"] == {"t": "s", "x": "m", "y": "m"}
-    assert s["inputs"][0]["frame_rate"] == {"hz": 25.0, "from": "00_recordingMeta.csv"}
+    assert s["inputs"][0]["frame_rate"] == {"hz": 25.0, "from": "00_recordingMeta.csv"} and s["inputs"][0]["location"] == "1"
     assert sorted(set(det.track_id)) == ["0", "1"]  # the pedestrian skipped, counted and warned
     assert s["skipped"] == {"class_pedestrian": 50}
     assert any("classes=all" in w and "00_tracksMeta.csv" in w for w in s["warnings"])
@@ -276,3 +277,12 @@ def test_levelx_without_its_meta_keeps_every_track_in_frames(tmp_path):
     assert any("--frame-rate" in w for w in res.summary["warnings"])
     res = ingest.open(tmp_path / "00_tracks.csv", frame_rate=25.0)
     assert res.summary["units"]["t"] == "s"
+
+
+def test_recordings_of_two_locations_in_one_run_are_warned(tmp_path):
+    a, b = _levelx(tmp_path, location=1, rec="00"), _levelx(tmp_path, location=4, rec="01")
+    items = [{"summary": ingest.open(p).summary} for p in (a, b)]
+    said = [w for w in ingest_warnings({"inputs": items}) if "locations" in w]
+    assert said == ["the inputs come from 2 locations (locationId 1, 4 of their recording meta): one model of one junction "
+                    "needs one run per location"]
+    assert not [w for w in ingest_warnings({"inputs": items[:1] * 2}) if "locations" in w]

@@ -158,21 +158,30 @@ def track_classes(path: Path) -> tuple[dict[str, str] | None, str | None]:
     return dict(zip(_id_strings(tbl.column("trackId").to_numpy()).tolist(), [str(c) for c in tbl.column("class").to_pylist()])), meta.name
 
 
-def recording_frame_rate(path: Path) -> tuple[float | None, str | None]:
-    """``(frameRate, file name)`` of the levelX recording meta beside a tracks table
-    (``00_tracks.csv`` -> ``00_recordingMeta.csv``), or ``(None, None)`` when there is none
-    or it holds no positive frame rate."""
+def recording_meta(path: Path) -> tuple[dict, str | None]:
+    """``({column: value}, file name)`` of the levelX recording meta beside a tracks table
+    (``00_tracks.csv`` -> ``00_recordingMeta.csv``: its first row, as strings), or
+    ``({}, None)`` when there is none."""
     meta = _levelx_sibling(path, "recordingMeta")
     if meta is None:
-        return None, None
+        return {}, None
     try:
         with builtins.open(meta, encoding="utf-8", errors="replace") as f:
             head, row = f.readline(), f.readline()
-        cols = [c.strip() for c in head.split(",")]
-        fr = float(row.split(",")[cols.index("frameRate")])
-    except (OSError, ValueError, IndexError):
+    except OSError:
+        return {}, None
+    return dict(zip([c.strip() for c in head.split(",")], [v.strip() for v in row.split(",")])), meta.name
+
+
+def recording_frame_rate(path: Path) -> tuple[float | None, str | None]:
+    """``(frameRate, file name)`` of the recording meta (:func:`recording_meta`), or
+    ``(None, None)`` when there is none or it holds no positive frame rate."""
+    meta, name = recording_meta(path)
+    try:
+        fr = float(meta["frameRate"])
+    except (KeyError, ValueError):
         return None, None
-    return (fr, meta.name) if fr > 0 else (None, None)
+    return (fr, name) if fr > 0 else (None, None)
 
 
 def layout(path: Path, fmt: str, opts) -> dict:
@@ -249,6 +258,9 @@ def layout(path: Path, fmt: str, opts) -> dict:
         time_unit = "frame"
         if not frame_rate:
             frame_rate, lay["frame_rate_from"] = recording_frame_rate(path)
+        loc = recording_meta(path)[0].get("locationId")
+        if loc:
+            lay["location"] = loc  # one junction per run: steps.ingest_warnings compares the inputs
         keep = str(topt.get("classes") or ",".join(VEHICLE_CLASSES))
         if keep != "all":
             classes, lay["classes_from"] = track_classes(path)
@@ -540,6 +552,8 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
         summary.warn(f"{path.name}: times are frame numbers (no frame rate given); pass --frame-rate HZ (frame_rate=) to get seconds")
     if lay.get("frame_rate_from"):
         summary.inputs[-1]["frame_rate"] = {"hz": 1.0 / lay["scale"], "from": lay["frame_rate_from"]}
+    if lay.get("location"):
+        summary.inputs[-1]["location"] = lay["location"]
     base = opts.label_for(path)
     tstat = summary.topic(base, "", f"table:{lay['preset']}", lay["preset"])
     nonfinite = opts.table.get("nonfinite", "error")

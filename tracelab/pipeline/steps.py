@@ -128,6 +128,10 @@ def ingest_warnings(ingest_json: dict) -> list[str]:
         vals = [int(n) for it in items if isinstance(n := (it.get("summary") or {}).get(key), (int, float)) and n]
         if vals:
             out.append(f"{sum(vals)} {what}{of(len(vals))}")
+    locs = sorted({str(q["location"]) for it in items for q in ((it.get("summary") or {}).get("inputs") or []) if q.get("location")})
+    if len(locs) > 1:  # e.g. inD's recordings of four junctions: one model would mix them
+        out.append(f"the inputs come from {len(locs)} locations (locationId {', '.join(locs)} of their recording meta): "
+                   "one model of one junction needs one run per location")
     seen: dict[str, int] = {}
     for it in items:
         for w in (it.get("summary") or {}).get("warnings") or []:
