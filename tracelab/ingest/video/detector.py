@@ -76,6 +76,8 @@ class Detector:
         w, h = size
         self.scale = min(1.0, int(o["max_width"]) / w)
         self.pw, self.ph = max(1, round(w * self.scale)), max(1, round(h * self.scale))
+        # per axis, as cv2.resize maps them (the rounded size may differ from w * scale a little)
+        self.sxy = np.array([self.pw / w, self.ph / h])
         diag = math.hypot(self.pw, self.ph)
         area = self.pw * self.ph
         self.min_area = o["min_area"] * area
@@ -229,7 +231,7 @@ class Detector:
         inside: dict[int, list] = {}
         prev_area: dict[int, float] = {}
         if predictions is not None and len(predictions[0]) >= 2 and n > 1:
-            pp = np.asarray(predictions[0], dtype=np.float64) * self.scale
+            pp = self.to_processing(np.asarray(predictions[0], dtype=np.float64))
             pa = np.asarray(predictions[1], dtype=np.float64) * self.scale ** 2
             pi = np.round(pp).astype(np.int64) - (lx, ly)  # in the labelled crop
             ok = (pi[:, 0] >= 0) & (pi[:, 0] < labels.shape[1]) & (pi[:, 1] >= 0) & (pi[:, 1] < labels.shape[0])
@@ -275,6 +277,27 @@ class Detector:
             out_a.append(a)
         if not out_c:
             return np.empty((0, 2)), np.empty((0, 4)), np.empty(0)
-        inv = 1.0 / self.scale
-        return (np.asarray(out_c, np.float64) * inv, np.asarray(out_b, np.float64) * inv,
-                np.asarray(out_a, np.float64) * inv * inv)
+        if self.scale == 1.0:
+            return np.asarray(out_c, np.float64), np.asarray(out_b, np.float64), np.asarray(out_a, np.float64)
+        inv = 1.0 / self.sxy
+        return (self.to_original(np.asarray(out_c, np.float64)), np.asarray(out_b, np.float64) * np.tile(inv, 2),
+                np.asarray(out_a, np.float64) * inv[0] * inv[1])
+
+    def to_original(self, p: np.ndarray) -> np.ndarray:
+        """Pixel positions (u, v) of the processing frame in the original frame's pixels.
+
+        Pixel ``i`` of the processing frame covers ``[i, i + 1)`` in its coordinates, i.e.
+        ``[i / s, (i + 1) / s)`` of the original (``s``: processing / original size, per
+        axis, as ``cv2.resize`` maps them): its centre ``i + 0.5`` maps to ``(i + 0.5) / s``,
+        the original's pixel ``(i + 0.5) / s - 0.5``.  (Box edges are edges: ``x / s``.)
+        Scaling centres by ``1 / s`` alone put every centroid ``(1 / s - 1) / 2`` px up and
+        to the left: half a pixel at half the resolution."""
+        if self.scale == 1.0:
+            return p
+        return (p + 0.5) / self.sxy - 0.5
+
+    def to_processing(self, p: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`to_original`: original pixel positions in processing pixels."""
+        if self.scale == 1.0:
+            return p
+        return (p + 0.5) * self.sxy - 0.5
