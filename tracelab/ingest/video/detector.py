@@ -133,12 +133,16 @@ class Detector:
         _, areas, boxes, speed = tracks[:4]
         out = []
         s = self.scale
+        sx, sy = self.sxy
         for j in np.flatnonzero(speed * s < self.stand_speed):
-            x0, y0, x1, y1 = boxes[j] * s
-            x0, y0 = max(int(np.floor(x0)) - 1, 0), max(int(np.floor(y0)) - 1, 0)
-            x1, y1 = min(int(np.ceil(x1)) + 1, self.pw), min(int(np.ceil(y1)) + 1, self.ph)
+            # the last box and a margin of one original pixel, in processing pixels (a margin
+            # of one processing pixel was two original ones at half the resolution: the box
+            # then took in more of a vehicle passing by, and grew on it)
+            x0, y0, x1, y1 = boxes[j]
+            x0, y0 = max(int(np.floor((x0 - 1) * sx)), 0), max(int(np.floor((y0 - 1) * sy)), 0)
+            x1, y1 = min(int(np.ceil((x1 + 1) * sx)), self.pw), min(int(np.ceil((y1 + 1) * sy)), self.ph)
             if x1 > x0 and y1 > y0:
-                out.append(((x0, y0, x1, y1), areas[j] * s * s))
+                out.append(((x0, y0, x1, y1), areas[j] * sx * sy))
         return out
 
     def _held_detections(self, img, held) -> list:
