@@ -12,6 +12,8 @@ runs on the machine) and from the wall clock, best of ``--repeat`` runs.
 that both see the same load, and prints the ratio; ``--profile`` adds a per-phase profile
 of one ingest per tree (cProfile: decode, exposure normalisation, background subtractor,
 morphology, connected components, blob filtering, association, homography, table).
+``--variant NAME=JSON`` adds this tree with ``read()`` options (e.g. ``half='{"max_width":
+320}'``: detection at half the resolution), interleaved the same way.
 
 Targets: issue 15: >= 200 frames/s at 640x480 on one core (issue 6: >= 60); peak memory
 constant in the video's length (long/short ratio close to 1); streamed through the
@@ -19,7 +21,7 @@ importer facade (``tracelab.ingest.iter_chunks``, chunks discarded as ``tracelab
 --output`` does) the peak (VmHWM) must not grow with the length (issue 14), whereas
 ``read`` holds every detection by design.
 
-    python bench/video.py [--seconds 30] [--fps 20] [--repeat 3] [--baseline TREE] [--profile] [--keep DIR]
+    python bench/video.py [--seconds 30] [--fps 20] [--repeat 3] [--baseline TREE] [--variant NAME=JSON] [--profile] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ import json, resource, sys, time
 from tracelab.ingest.video import read
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 t0, c0 = time.perf_counter(), time.process_time()
-res = read(sys.argv[1])
+res = read(sys.argv[1], **json.loads(sys.argv[2]))
 dt, cpu = time.perf_counter() - t0, time.process_time() - c0
 print(json.dumps({"frames": res.frames, "seconds": dt, "cpu": cpu, "fps": res.frames / dt, "fps_cpu": res.frames / cpu,
                   "tracks": res.summary["tracks"], "detections": len(res.detections),
@@ -69,11 +71,12 @@ print(json.dumps({"seconds": time.perf_counter() - t0, "detections": n, "peak_rs
 PROFILE_CHILD = PIN + r"""
 import cProfile, json, pstats, sys, time
 from tracelab.ingest.video import read
-read(sys.argv[1])  # warm: imports, first-use costs
+opts = json.loads(sys.argv[2])
+read(sys.argv[1], **opts)  # warm: imports, first-use costs
 pr = cProfile.Profile(time.process_time)  # CPU time: the machine may be busy
 c0 = time.process_time()
 pr.enable()
-res = read(sys.argv[1])
+res = read(sys.argv[1], **opts)
 pr.disable()
 cpu = time.process_time() - c0
 CV = {"read": "decode", "grab": "decode", "retrieve": "decode", "resize": "resize / colour",
@@ -140,22 +143,22 @@ def render(path: Path, seconds: float, fps: float, seed: int) -> dict:
             "mb": path.stat().st_size / 1e6}
 
 
-def ingest(path: Path, child: str = CHILD, tree: Path | None = None) -> dict:
+def ingest(path: Path, child: str = CHILD, tree: Path | None = None, opts: dict | None = None) -> dict:
     env = dict(os.environ)
     root = tree or Path(__file__).resolve().parents[1]
     env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
     # run from the tree: ``python -c`` puts the working directory first on sys.path
-    out = subprocess.run([sys.executable, "-c", child, str(Path(path).resolve())], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", child, str(Path(path).resolve()), json.dumps(opts or {})], capture_output=True, text=True,
                          env=env, cwd=root, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def best(path: Path, trees: dict, repeat: int) -> dict:
-    """Best-of-``repeat`` ingest of ``path`` per tree, the trees' runs interleaved."""
+    """Best-of-``repeat`` ingest of ``path`` per (tree, options), the runs interleaved."""
     runs: dict[str, list] = {k: [] for k in trees}
     for _ in range(repeat):
-        for k, tree in trees.items():
-            runs[k].append(ingest(path, CHILD, tree))
+        for k, (tree, opts) in trees.items():
+            runs[k].append(ingest(path, CHILD, tree, opts))
     out = {}
     for k, rs in runs.items():
         r = dict(min(rs, key=lambda r: r["cpu"]))
@@ -173,14 +176,19 @@ def main(argv=None) -> int:
     p.add_argument("--baseline", default=None, help="another tracelab checkout to measure in the same run")
     p.add_argument("--profile", action="store_true", help="per-phase profile (cProfile) of one ingest per tree")
     p.add_argument("--keep", default=None, help="directory to keep the rendered videos in")
+    p.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
+                   help='this tree with read() options, measured in the same run, e.g. half=\'{"max_width": 320}\'')
     a = p.parse_args(argv)
-    trees = {"this": None}
+    trees = {"this": (None, {})}
+    for v in a.variant:
+        name, _, spec = v.partition("=")
+        trees[name] = (None, json.loads(spec))
     if a.baseline:
         base = Path(a.baseline).resolve()
         if not (base / "tracelab" / "ingest" / "video").is_dir():
             print(f"--baseline {a.baseline}: not a tracelab checkout (no tracelab/ingest/video)", file=sys.stderr)
             return 2
-        trees["baseline"] = base
+        trees["baseline"] = (base, {})
     tmp = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="tracelab-bench-video-"))
     tmp.mkdir(parents=True, exist_ok=True)
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs", flush=True)
@@ -192,7 +200,7 @@ def main(argv=None) -> int:
               f"in {r['render_s']:.1f} s", flush=True)
         rows[name] = {"render": r, "runs": best(path, trees, a.repeat), "stream": ingest(path, STREAM_CHILD)}
         if a.profile and name == "short":
-            rows[name]["profile"] = {k: ingest(path, PROFILE_CHILD, t) for k, t in trees.items()}
+            rows[name]["profile"] = {k: ingest(path, PROFILE_CHILD, t, o) for k, (t, o) in trees.items()}
     for name, row in rows.items():
         for k, r in row["runs"].items():
             print(f"{name:5s} {k:8s}: {r['frames']:5d} frames  {r['fps_cpu']:6.1f} frames/s of CPU time on one core "
@@ -202,6 +210,14 @@ def main(argv=None) -> int:
     s, l = rows["short"]["runs"]["this"], rows["long"]["runs"]["this"]
     print(f"target >= {TARGET_FPS:.0f} frames/s (issue 15): short {s['fps_cpu']:.0f} ({s['fps_cpu'] / TARGET_FPS:.2f}x), "
           f"long {l['fps_cpu']:.0f} ({l['fps_cpu'] / TARGET_FPS:.2f}x)")
+    for k in trees:
+        if k in ("this", "baseline"):
+            continue
+        vs, vl = rows["short"]["runs"][k], rows["long"]["runs"][k]
+        print(f"target >= {TARGET_FPS:.0f} frames/s, {k} {json.dumps(trees[k][1])}: short {vs['fps_cpu']:.0f} "
+              f"({vs['fps_cpu'] / TARGET_FPS:.2f}x), long {vl['fps_cpu']:.0f} ({vl['fps_cpu'] / TARGET_FPS:.2f}x); "
+              f"{k}/this = {vs['fps_cpu'] / s['fps_cpu']:.2f}x short, {vl['fps_cpu'] / l['fps_cpu']:.2f}x long "
+              "(track quality of such settings: bench/video_quality.py)")
     if a.baseline:
         for name in rows:
             t, b = rows[name]["runs"]["this"], rows[name]["runs"]["baseline"]
