@@ -130,7 +130,8 @@ class Detector:
         """Boxes (processing px, int) and last blob areas of standing tracked vehicles."""
         if not self.hold or tracks is None or len(tracks) < 4 or len(tracks[0]) == 0:
             return []
-        _, areas, boxes, speed = tracks[:4]
+        pos, areas, boxes, speed = tracks[:4]
+        pos = self.to_processing(np.asarray(pos, dtype=np.float64))
         out = []
         s = self.scale
         sx, sy = self.sxy
@@ -142,17 +143,36 @@ class Detector:
             x0, y0 = max(int(np.floor((x0 - 1) * sx)), 0), max(int(np.floor((y0 - 1) * sy)), 0)
             x1, y1 = min(int(np.ceil((x1 + 1) * sx)), self.pw), min(int(np.ceil((y1 + 1) * sy)), self.ph)
             if x1 > x0 and y1 > y0:
-                out.append(((x0, y0, x1, y1), areas[j] * sx * sy))
+                out.append(((x0, y0, x1, y1), areas[j] * sx * sy, pos[j]))
         return out
 
     def _held_detections(self, img, held) -> list:
         """A standing vehicle is still there if its box differs from the road image over at
         least half its last blob area; its detection is the centroid and box of those
-        pixels (so that moving off shows as motion and ends the standing state)."""
+        pixels (so that moving off shows as motion and ends the standing state).
+
+        Of those pixels only the part at the vehicle's predicted position counts (the
+        pixels joined by the closing, as blobs are; else the part nearest to it): a
+        vehicle passing through the edge of the box would otherwise be taken into the
+        standing one's detection, pull its centroid and grow its box."""
+        cv2 = self.cv2
         out = []
-        for (x0, y0, x1, y1), a in held:
-            d = self.cv2.absdiff(img[y0:y1, x0:x1], self.bg_img[y0:y1, x0:x1]).max(axis=2) > 30
+        for (x0, y0, x1, y1), a, p in held:
+            d = cv2.absdiff(img[y0:y1, x0:x1], self.bg_img[y0:y1, x0:x1]).max(axis=2) > 30
             n = int(np.count_nonzero(d))
+            if n >= 0.5 * a and self.k_close is not None:
+                d8 = d.view(np.uint8)
+                k, lab = cv2.connectedComponents(cv2.morphologyEx(d8, cv2.MORPH_CLOSE, self.k_close), connectivity=8)
+                if k > 2:  # more than one part
+                    pu = min(max(int(round(p[0])) - x0, 0), x1 - x0 - 1)
+                    pv = min(max(int(round(p[1])) - y0, 0), y1 - y0 - 1)
+                    keep = int(lab[pv, pu])
+                    if keep == 0:
+                        vv, uu = np.nonzero(lab)
+                        i = int(np.argmin((uu - pu) ** 2 + (vv - pv) ** 2))
+                        keep = int(lab[vv[i], uu[i]])
+                    d = d & (lab == keep)
+                    n = int(np.count_nonzero(d))
             if n >= 0.5 * a:
                 vv, uu = np.nonzero(d)
                 out.append((np.array([uu.mean() + x0, vv.mean() + y0]),
@@ -222,13 +242,13 @@ class Detector:
         img_in = img
         if held:
             img_in = img.copy()
-            for (x0, y0, x1, y1), _ in held:
+            for (x0, y0, x1, y1), _, _ in held:
                 img_in[y0:y1, x0:x1] = self.bg_img[y0:y1, x0:x1]
         m = self.bg.apply(img_in)
         fg, free = self._mask(m)
         self.last_mask = fg  # for inspection (the array of this frame, not a copy)
         held_out = self._held_detections(img, held)
-        for (x0, y0, x1, y1), _ in held:
+        for (x0, y0, x1, y1), _, _ in held:
             free[y0:y1, x0:x1] = 0
         cv2.copyTo(img, free, self.bg_img)
         n, labels, (lx, ly), stats, cents = components(fg)
