@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-__all__ = ["Detector", "sample_quantiles", "components"]
+__all__ = ["Detector", "sample_quantiles", "components", "part_at"]
 
 _Q_FRAC = np.array([20.0, 50.0, 80.0]) / 100
 
@@ -63,6 +63,25 @@ def components(fg: np.ndarray):
         stats[:, 0] += x0
         stats[:, 1] += y0
     return n, labels, (x0, y0), stats, cents
+
+
+def part_at(d: np.ndarray, p, kernel: np.ndarray) -> np.ndarray:
+    """The part of the boolean mask ``d`` at pixel ``p`` (u, v; clipped to the mask), or
+    nearest to it: the 8-connected component of ``d`` closed with ``kernel`` (so that the
+    pieces of one vehicle stay together), and ``d``'s pixels in it."""
+    import cv2  # lazy: OpenCV is heavy and only needed for video
+
+    k, lab = cv2.connectedComponents(cv2.morphologyEx(d.view(np.uint8), cv2.MORPH_CLOSE, kernel), connectivity=8)
+    if k <= 2:  # one part (or none)
+        return d
+    h, w = d.shape
+    pu, pv = min(max(int(round(p[0])), 0), w - 1), min(max(int(round(p[1])), 0), h - 1)
+    keep = int(lab[pv, pu])
+    if keep == 0:
+        vv, uu = np.nonzero(lab)
+        i = int(np.argmin((uu - pu) ** 2 + (vv - pv) ** 2))
+        keep = int(lab[vv[i], uu[i]])
+    return d & (lab == keep)
 
 
 class Detector:
@@ -155,24 +174,13 @@ class Detector:
         pixels joined by the closing, as blobs are; else the part nearest to it): a
         vehicle passing through the edge of the box would otherwise be taken into the
         standing one's detection, pull its centroid and grow its box."""
-        cv2 = self.cv2
         out = []
         for (x0, y0, x1, y1), a, p in held:
-            d = cv2.absdiff(img[y0:y1, x0:x1], self.bg_img[y0:y1, x0:x1]).max(axis=2) > 30
+            d = self.cv2.absdiff(img[y0:y1, x0:x1], self.bg_img[y0:y1, x0:x1]).max(axis=2) > 30
             n = int(np.count_nonzero(d))
             if n >= 0.5 * a and self.k_close is not None:
-                d8 = d.view(np.uint8)
-                k, lab = cv2.connectedComponents(cv2.morphologyEx(d8, cv2.MORPH_CLOSE, self.k_close), connectivity=8)
-                if k > 2:  # more than one part
-                    pu = min(max(int(round(p[0])) - x0, 0), x1 - x0 - 1)
-                    pv = min(max(int(round(p[1])) - y0, 0), y1 - y0 - 1)
-                    keep = int(lab[pv, pu])
-                    if keep == 0:
-                        vv, uu = np.nonzero(lab)
-                        i = int(np.argmin((uu - pu) ** 2 + (vv - pv) ** 2))
-                        keep = int(lab[vv[i], uu[i]])
-                    d = d & (lab == keep)
-                    n = int(np.count_nonzero(d))
+                d = part_at(d, (p[0] - x0, p[1] - y0), self.k_close)
+                n = int(np.count_nonzero(d))
             if n >= 0.5 * a:
                 vv, uu = np.nonzero(d)
                 out.append((np.array([uu.mean() + x0, vv.mean() + y0]),
@@ -308,14 +316,11 @@ class Detector:
                 np.asarray(out_a, np.float64) * inv[0] * inv[1])
 
     def to_original(self, p: np.ndarray) -> np.ndarray:
-        """Pixel positions (u, v) of the processing frame in the original frame's pixels.
-
-        Pixel ``i`` of the processing frame covers ``[i, i + 1)`` in its coordinates, i.e.
-        ``[i / s, (i + 1) / s)`` of the original (``s``: processing / original size, per
-        axis, as ``cv2.resize`` maps them): its centre ``i + 0.5`` maps to ``(i + 0.5) / s``,
-        the original's pixel ``(i + 0.5) / s - 0.5``.  (Box edges are edges: ``x / s``.)
-        Scaling centres by ``1 / s`` alone put every centroid ``(1 / s - 1) / 2`` px up and
-        to the left: half a pixel at half the resolution."""
+        """Pixel positions (u, v) of the processing frame in the original's pixels: pixel
+        ``i`` covers ``[i / s, (i + 1) / s)`` of the original (``s`` = processing / original
+        size per axis, as ``cv2.resize`` maps them), its centre is the original's
+        ``(i + 0.5) / s - 0.5`` (``i / s`` was ``(1 / s - 1) / 2`` px off: 0.5 px at half
+        the resolution).  Box edges are edges: ``x / s``."""
         if self.scale == 1.0:
             return p
         return (p + 0.5) / self.sxy - 0.5
