@@ -141,3 +141,19 @@ def test_part_at_keeps_the_part_at_the_point():
     assert np.array_equal(part_at(d, (58, 25), k), d & ~want)
     # a single part: unchanged
     assert np.array_equal(part_at(want, (0, 0), k), want)
+
+
+def test_cli_max_width(capsys):
+    """``tracelab ingest --max-width 320``: the real clip is processed at 320x180 and gives
+    its four cars."""
+    import json
+
+    from tracelab.cli.app import main
+
+    _need_real()
+    assert main(["ingest", str(REAL), "--max-width", "320", "--json", "-q"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    s = next(iter(out["video"].values()))
+    assert s["processing_size"] == [320, 180] and s["frame_size"] == [768, 432]
+    assert out["tracks"] == s["tracks"] == 4
+    assert main(["ingest", str(REAL), "--max-width", "16"]) == 2  # below the 32 px floor: a usage error

@@ -39,7 +39,7 @@ def _options(args) -> dict:
         "format": args.input_format,
     }
     for k in ("preset", "columns", "time_unit", "frame_rate", "units", "delimiter", "gate", "birth_hits", "death_misses",
-              "homography", "roi", "subtractor", "nonfinite", "max_chunk_bytes", "max_id_length", "max_tracks",
+              "homography", "roi", "subtractor", "max_width", "nonfinite", "max_chunk_bytes", "max_id_length", "max_tracks",
               "max_decompressed_bytes"):
         v = getattr(args, k)
         if v is not None:

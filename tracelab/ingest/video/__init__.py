@@ -19,7 +19,10 @@ the video's length)::
   a global brightness change does not light up the whole frame as foreground.
 * **Scale**: frames wider than ``max_width`` are downscaled for detection; all size
   parameters are fractions of the frame (area, diagonal), so the same defaults work at
-  any resolution.  Coordinates are reported in the original pixels.
+  any resolution.  Coordinates are reported in the original pixels (a processing pixel's
+  centre is mapped to the centre of the original pixels it covers).  ``max_width=320``
+  processes 640x480 at half the resolution, about 2.4x faster (``bench/video.py``), with
+  tracks as good on the clips of ``bench/video_quality.py`` (README, "Faster video").
 * **Time**: from the container (``CAP_PROP_POS_MSEC``), so variable frame rates and
   dropped frames give non-uniform sampling; a container without stamps falls back to
   ``frame_index / fps``; non-monotonic stamps are replaced by ``previous + 1/fps`` and
