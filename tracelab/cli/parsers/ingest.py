@@ -53,7 +53,7 @@ def register(sub, common) -> argparse.ArgumentParser:
     v.add_argument("--subtractor", choices=["mog2", "knn"], default=None, help="background subtraction (default mog2)")
     v.add_argument("--max-width", type=int, default=None, metavar="PX",
                    help="detect on frames downscaled to at most this width (default 640; 320: 640x480 at half "
-                        "the resolution, 2.4x faster; coordinates stay in the original pixels)")
+                        "the resolution, 2.3-2.5x faster; coordinates stay in the original pixels)")
     a = p.add_argument_group("association (detections without track ids)")
     a.add_argument("--gate", type=float, default=None, help="association gate radius (position units)")
     a.add_argument("--birth-hits", type=int, default=None, help="hits that confirm a track")

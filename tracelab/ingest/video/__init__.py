@@ -21,7 +21,7 @@ the video's length)::
   parameters are fractions of the frame (area, diagonal), so the same defaults work at
   any resolution.  Coordinates are reported in the original pixels (a processing pixel's
   centre is mapped to the centre of the original pixels it covers).  ``max_width=320``
-  processes 640x480 at half the resolution, about 2.4x faster (``bench/video.py``), with
+  processes 640x480 at half the resolution, 2.3-2.5x faster (``bench/video.py``), with
   tracks as good on the clips of ``bench/video_quality.py`` (README, "Faster video").
 * **Time**: from the container (``CAP_PROP_POS_MSEC``), so variable frame rates and
   dropped frames give non-uniform sampling; a container without stamps falls back to
