@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-__all__ = ["Detector", "sample_quantiles", "components"]
+__all__ = ["Detector", "sample_quantiles", "components", "part_at"]
 
 _Q_FRAC = np.array([20.0, 50.0, 80.0]) / 100
 
@@ -65,6 +65,25 @@ def components(fg: np.ndarray):
     return n, labels, (x0, y0), stats, cents
 
 
+def part_at(d: np.ndarray, p, kernel: np.ndarray) -> np.ndarray:
+    """The part of the boolean mask ``d`` at pixel ``p`` (u, v; clipped to the mask), or
+    nearest to it: the 8-connected component of ``d`` closed with ``kernel`` (so that the
+    pieces of one vehicle stay together), and ``d``'s pixels in it."""
+    import cv2  # lazy: OpenCV is heavy and only needed for video
+
+    k, lab = cv2.connectedComponents(cv2.morphologyEx(d.view(np.uint8), cv2.MORPH_CLOSE, kernel), connectivity=8)
+    if k <= 2:  # one part (or none)
+        return d
+    h, w = d.shape
+    pu, pv = min(max(int(round(p[0])), 0), w - 1), min(max(int(round(p[1])), 0), h - 1)
+    keep = int(lab[pv, pu])
+    if keep == 0:
+        vv, uu = np.nonzero(lab)
+        i = int(np.argmin((uu - pu) ** 2 + (vv - pv) ** 2))
+        keep = int(lab[vv[i], uu[i]])
+    return d & (lab == keep)
+
+
 class Detector:
     """Background subtraction, morphology and blob filtering for one video."""
 
@@ -76,6 +95,8 @@ class Detector:
         w, h = size
         self.scale = min(1.0, int(o["max_width"]) / w)
         self.pw, self.ph = max(1, round(w * self.scale)), max(1, round(h * self.scale))
+        # per axis, as cv2.resize maps them (the rounded size may differ from w * scale a little)
+        self.sxy = np.array([self.pw / w, self.ph / h])
         diag = math.hypot(self.pw, self.ph)
         area = self.pw * self.ph
         self.min_area = o["min_area"] * area
@@ -128,25 +149,38 @@ class Detector:
         """Boxes (processing px, int) and last blob areas of standing tracked vehicles."""
         if not self.hold or tracks is None or len(tracks) < 4 or len(tracks[0]) == 0:
             return []
-        _, areas, boxes, speed = tracks[:4]
+        pos, areas, boxes, speed = tracks[:4]
+        pos = self.to_processing(np.asarray(pos, dtype=np.float64))
         out = []
         s = self.scale
+        sx, sy = self.sxy
         for j in np.flatnonzero(speed * s < self.stand_speed):
-            x0, y0, x1, y1 = boxes[j] * s
-            x0, y0 = max(int(np.floor(x0)) - 1, 0), max(int(np.floor(y0)) - 1, 0)
-            x1, y1 = min(int(np.ceil(x1)) + 1, self.pw), min(int(np.ceil(y1)) + 1, self.ph)
+            # the last box and a margin of one original pixel, in processing pixels (a margin
+            # of one processing pixel was two original ones at half the resolution: the box
+            # then took in more of a vehicle passing by, and grew on it)
+            x0, y0, x1, y1 = boxes[j]
+            x0, y0 = max(int(np.floor((x0 - 1) * sx)), 0), max(int(np.floor((y0 - 1) * sy)), 0)
+            x1, y1 = min(int(np.ceil((x1 + 1) * sx)), self.pw), min(int(np.ceil((y1 + 1) * sy)), self.ph)
             if x1 > x0 and y1 > y0:
-                out.append(((x0, y0, x1, y1), areas[j] * s * s))
+                out.append(((x0, y0, x1, y1), areas[j] * sx * sy, pos[j]))
         return out
 
     def _held_detections(self, img, held) -> list:
         """A standing vehicle is still there if its box differs from the road image over at
         least half its last blob area; its detection is the centroid and box of those
-        pixels (so that moving off shows as motion and ends the standing state)."""
+        pixels (so that moving off shows as motion and ends the standing state).
+
+        Of those pixels only the part at the vehicle's predicted position counts (the
+        pixels joined by the closing, as blobs are; else the part nearest to it): a
+        vehicle passing through the edge of the box would otherwise be taken into the
+        standing one's detection, pull its centroid and grow its box."""
         out = []
-        for (x0, y0, x1, y1), a in held:
+        for (x0, y0, x1, y1), a, p in held:
             d = self.cv2.absdiff(img[y0:y1, x0:x1], self.bg_img[y0:y1, x0:x1]).max(axis=2) > 30
             n = int(np.count_nonzero(d))
+            if n >= 0.5 * a and self.k_close is not None:
+                d = part_at(d, (p[0] - x0, p[1] - y0), self.k_close)
+                n = int(np.count_nonzero(d))
             if n >= 0.5 * a:
                 vv, uu = np.nonzero(d)
                 out.append((np.array([uu.mean() + x0, vv.mean() + y0]),
@@ -216,20 +250,20 @@ class Detector:
         img_in = img
         if held:
             img_in = img.copy()
-            for (x0, y0, x1, y1), _ in held:
+            for (x0, y0, x1, y1), _, _ in held:
                 img_in[y0:y1, x0:x1] = self.bg_img[y0:y1, x0:x1]
         m = self.bg.apply(img_in)
         fg, free = self._mask(m)
         self.last_mask = fg  # for inspection (the array of this frame, not a copy)
         held_out = self._held_detections(img, held)
-        for (x0, y0, x1, y1), _ in held:
+        for (x0, y0, x1, y1), _, _ in held:
             free[y0:y1, x0:x1] = 0
         cv2.copyTo(img, free, self.bg_img)
         n, labels, (lx, ly), stats, cents = components(fg)
         inside: dict[int, list] = {}
         prev_area: dict[int, float] = {}
         if predictions is not None and len(predictions[0]) >= 2 and n > 1:
-            pp = np.asarray(predictions[0], dtype=np.float64) * self.scale
+            pp = self.to_processing(np.asarray(predictions[0], dtype=np.float64))
             pa = np.asarray(predictions[1], dtype=np.float64) * self.scale ** 2
             pi = np.round(pp).astype(np.int64) - (lx, ly)  # in the labelled crop
             ok = (pi[:, 0] >= 0) & (pi[:, 0] < labels.shape[1]) & (pi[:, 1] >= 0) & (pi[:, 1] < labels.shape[0])
@@ -275,6 +309,24 @@ class Detector:
             out_a.append(a)
         if not out_c:
             return np.empty((0, 2)), np.empty((0, 4)), np.empty(0)
-        inv = 1.0 / self.scale
-        return (np.asarray(out_c, np.float64) * inv, np.asarray(out_b, np.float64) * inv,
-                np.asarray(out_a, np.float64) * inv * inv)
+        if self.scale == 1.0:
+            return np.asarray(out_c, np.float64), np.asarray(out_b, np.float64), np.asarray(out_a, np.float64)
+        inv = 1.0 / self.sxy
+        return (self.to_original(np.asarray(out_c, np.float64)), np.asarray(out_b, np.float64) * np.tile(inv, 2),
+                np.asarray(out_a, np.float64) * inv[0] * inv[1])
+
+    def to_original(self, p: np.ndarray) -> np.ndarray:
+        """Pixel positions (u, v) of the processing frame in the original's pixels: pixel
+        ``i`` covers ``[i / s, (i + 1) / s)`` of the original (``s`` = processing / original
+        size per axis, as ``cv2.resize`` maps them), its centre is the original's
+        ``(i + 0.5) / s - 0.5`` (``i / s`` was ``(1 / s - 1) / 2`` px off: 0.5 px at half
+        the resolution).  Box edges are edges: ``x / s``."""
+        if self.scale == 1.0:
+            return p
+        return (p + 0.5) / self.sxy - 0.5
+
+    def to_processing(self, p: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`to_original`: original pixel positions in processing pixels."""
+        if self.scale == 1.0:
+            return p
+        return (p + 0.5) * self.sxy - 0.5
