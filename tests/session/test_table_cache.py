@@ -43,3 +43,23 @@ def test_cache_keeps_the_last_tables():
     assert c.get(("n", "k", ("2",)))[1] == {"i": 2}
     assert c.get(None) is None
     assert TableCache.key({"stages": {}}, "x.parquet", "detections", []) is None
+
+
+def test_a_table_the_run_wrote_is_kept_as_read_back(tmp_path):
+    from tracelab.session.directory import write_kept
+    from tracelab.session.tables import read_table
+
+    sess = Session(tmp_path / "S")
+    sess.lock()
+    try:
+        tbl = pa.table({"source": pa.array(["s", "s"]), "track_id": pa.array(["a", "b"]), "x": pa.array([1.5, -0.0])})
+        art = write_kept(sess, "trajectories.parquet", tbl, "trajectories", {"grid": np.array([0.0, 1.0]).tolist(), "n": 2})
+        sess.commit("reconstruct", "k", [art], 0.0)
+        kept, meta = sess.table("trajectories.parquet", "trajectories")
+        back, meta_back = read_table((tmp_path / "S" / "trajectories.parquet").read_bytes(), "trajectories")
+        assert kept.equals(back, check_metadata=True) and meta == meta_back == {"grid": [0.0, 1.0], "n": 2}
+        assert sess.table("trajectories.parquet", "trajectories")[0] is kept  # not read again
+    finally:
+        sess.unlock()
+    reader = Session(tmp_path / "S", create=False)  # a reader's Session keeps nothing: it reads the file
+    assert reader.table("trajectories.parquet", "trajectories")[0].equals(kept, check_metadata=True)

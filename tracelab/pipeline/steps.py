@@ -27,6 +27,7 @@ from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, t
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
 from tracelab.pipeline.predictions import predict_counts, predict_into, resolve_horizons, session_options
 from tracelab.pipeline.report import cluster_map, cluster_warnings, evaluate_session, split_warnings
+from tracelab.session.directory import write_kept
 from tracelab.session.files import atomic_write_bytes, atomic_write_json
 from tracelab.session.tables import (
     TableWriter,
@@ -160,7 +161,7 @@ def preprocess(ctx):
         hint = f"; {held} held out for testing (--holdout 0 keeps every track for training)" if held and ctx.holdout > 0 else ""
         raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2 "
                          f"({', '.join(f'{k} {v}' for k, v in sorted(rep.counts.items())) or 'nothing dropped'}){hint}")
-    arts = [write_table(sess.file("tracks.parquet"), tracks_to_table(tracks, split), "tracks")]
+    arts = [write_kept(sess, "tracks.parquet", tracks_to_table(tracks, split), "tracks")]  # kept for the next stages
     arts.append(atomic_write_json(sess.file("preprocess.json"), {"schema": "preprocess/1", "holdout": ctx.holdout, "reports": reports}))
     counts = {"kept": len(tracks), "train": n_train, "test": int(np.sum(split == "test"))}
     for w in split_warnings(n_train, counts["test"], ctx.holdout, "test" in reports):
@@ -203,7 +204,7 @@ def reconstruct(ctx):
     if not np.any(tsplit == "train"):
         raise UsageError("no training track could be reconstructed")
     tbl, meta = trajectories_to_table(traj, tsplit)
-    art = write_table(ctx.sess.file("trajectories.parquet"), tbl, "trajectories", meta)
+    art = write_kept(ctx.sess, "trajectories.parquet", tbl, "trajectories", meta)  # kept for the next stages
     # what clustering and modelling read: the training trajectories only, so that other
     # test logs (or another holdout draw of the same training tracks) do not retrain
     tr = np.flatnonzero(tsplit == "train")

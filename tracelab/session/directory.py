@@ -57,19 +57,21 @@ from tracelab.session.files import Artifact, atomic_write_json, hash_file, read_
 from tracelab.session.hooks import debug_hook
 from tracelab.session.lock import SessionLock
 from tracelab.session.tables import (
+    as_read,
     clusters_from_table,
     labels_from_table,
     read_table,
     tracks_from_table,
     trajectories_from_table,
+    write_table,
 )
 from tracelab.version import __version__
 
-__all__ = ["Session", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
+__all__ = ["Session", "write_kept", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
 
 MANIFEST = "manifest.json"
 #: tables the run's own Session keeps in memory after reading them (see Session.table)
-TABLES_KEPT = 3
+TABLES_KEPT = 4
 SESSION_SCHEMA = "tracelab.session"
 SESSION_VERSION = 1
 _DEPS = ("numpy", "scipy", "scikit-learn", "pyarrow", "rich", "rerun-sdk", "mcap", "rosbags", "opencv-python-headless")
@@ -90,11 +92,12 @@ def dependency_versions() -> dict[str, str | None]:
 
 
 class TableCache:
-    """The last ``kept`` tables the run's own Session read (it holds the exclusive lock:
-    nobody else writes the session), by name and the manifest's content hashes, so that the
-    stages reading one artifact (the trajectories: cluster, model, predict; the tracks:
-    reconstruct, classify, predict) read and verify it once. The tables are immutable; the
-    metadata is handed out as copies."""
+    """The last ``kept`` tables the run's own Session read or wrote (it holds the exclusive
+    lock: nobody else writes the session), by name and the manifest's content hashes, the
+    least recently used dropped first, so that the stages reading one artifact (the
+    trajectories: cluster, model, predict; the tracks: reconstruct, classify, predict) read
+    and verify it once, or not at all when the run wrote it (:func:`write_kept`).
+    The tables are immutable; the metadata is handed out as copies."""
 
     def __init__(self, kept: int = TABLES_KEPT):
         self.kept = int(kept)
@@ -110,7 +113,7 @@ class TableCache:
     def get(self, key):
         if key is None or key not in self._d:
             return None
-        tbl, meta = self._d[key]
+        tbl, meta = self._d[key] = self._d.pop(key)  # now the most recently used
         return tbl, copy.deepcopy(meta)
 
     def put(self, key, tbl, meta) -> tuple:
@@ -121,6 +124,17 @@ class TableCache:
             while len(self._d) > self.kept:
                 self._d.pop(next(iter(self._d)))
         return tbl, meta
+
+
+def write_kept(sess: "Session", name: str, table: pa.Table, kind: str, meta: dict | None = None) -> Artifact:
+    """Write artifact ``name`` of ``sess`` (:func:`tracelab.session.tables.write_table`); the
+    run's own Session keeps it as :meth:`Session.table` would read it back
+    (:func:`tracelab.session.tables.as_read`, under the content hash written), so that the
+    next stages do not read, verify and decode it again."""
+    art = write_table(sess.file(name), table, kind, meta)
+    if sess._lock.mode == "exclusive":
+        sess._tables.put((name, kind, (art.blake2b,)), *as_read(table, kind, meta))
+    return art
 
 
 def read_parts(sess, name: str, kind: str, parts: list[str]):

@@ -39,6 +39,7 @@ __all__ = [
     "META_KEY",
     "VERSIONS",
     "write_table",
+    "as_read",
     "TableWriter",
     "read_table",
     "table_meta",
@@ -103,6 +104,15 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
         with af.open() as f:
             pq.write_table(table, f, compression="zstd", write_page_checksum=True, use_dictionary=dictionary_columns(table.schema))
     return af.artifact
+
+
+def as_read(table: pa.Table, kind: str, meta: dict | None = None) -> tuple[pa.Table, dict]:
+    """What :func:`read_table` returns of the file ``write_table(path, table, kind, meta)``
+    writes, without reading it: the table with the schema metadata written, and ``meta`` as
+    the file holds it (through its JSON)."""
+    if kind != "detections" or SCHEMA_KEY.encode() not in (table.schema.metadata or {}):
+        table = _with_md(table, kind, meta)
+    return table, _check_kind(table, kind, kind)
 
 
 class TableWriter:
