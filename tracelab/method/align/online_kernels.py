@@ -327,8 +327,10 @@ def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_o
     beyond the first point: a template point at the grid end counts ``tau^2``); a template
     whose bound, or whose partial sum of squared errors, exceeds the ``keep``-th smallest cost
     found so far cannot be among the ``keep`` best and gets cost inf and u0 NaN; every other
-    template gets :func:`match_path`'s u0 and cost, to the bit. Returns 0, or -1 (nothing
-    written) when some ``M[b] > 128``."""
+    template gets :func:`match_path`'s u0 and cost, to the bit. A template none of whose
+    segments lies along the path's heading (its cost inf in :func:`match_path`) is ruled out
+    before any bound (cost inf, u0 NaN; ``keep`` 0 rules nothing out). Returns 0, or -1 (nothing written) when some
+    ``M[b] > 128``."""
     B = ptr.shape[0] - 1
     J, _, N = templates.shape
     Mmax = 1
@@ -336,8 +338,8 @@ def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_o
         if M[b] > 128 or M[b] < 1:
             return -1
         Mmax = max(Mmax, M[b])
-    lo = np.empty((J, 2))
-    hi = np.empty((J, 2))
+    lo = np.empty((2, J))  # (axis, template): the templates side by side, for the coarse bound's loop
+    hi = np.empty((2, J))
     for j in range(J):
         for c in range(2):
             a, z = templates[j, c, 0], templates[j, c, 0]
@@ -345,7 +347,7 @@ def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_o
                 a = min(a, templates[j, c, q])
                 z = max(z, templates[j, c, q])
             # widened by a relative 1e-9: an interpolated template point may fall an ulp outside
-            lo[j, c], hi[j, c] = a - 1e-9 * (1.0 + abs(a)), z + 1e-9 * (1.0 + abs(z))
+            lo[c, j], hi[c, j] = a - 1e-9 * (1.0 + abs(a)), z + 1e-9 * (1.0 + abs(z))
     # per template segment: the difference, its squared length and unit tangent (as match_path computes them)
     seg = np.empty((J, max(N - 1, 1), 5))
     for j in range(J):
@@ -355,6 +357,15 @@ def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_o
             L2 = max(s0 * s0 + s1 * s1, 1e-300)
             sq = np.sqrt(L2)
             seg[j, q, 0], seg[j, q, 1], seg[j, q, 2], seg[j, q, 3], seg[j, q, 4] = s0, s1, L2, s0 / sq, s1 / sq
+    # per template the box of its segments' unit tangents: t . h <= (the box's corner along h) . h,
+    # also in floating point (rounding is monotone), so a corner below 0.5 rules the heading out
+    tlo = np.full((2, J), np.inf)
+    thi = np.full((2, J), -np.inf)
+    for j in range(J):
+        for q in range(N - 1):
+            for c in range(2):
+                tlo[c, j] = min(tlo[c, j], seg[j, q, 3 + c])
+                thi[c, j] = max(thi[c, j], seg[j, q, 3 + c])
     hg = (grid[N - 1] - grid[0]) / (N - 1)
     tau2 = tau * tau
     first = np.empty((Mmax, 2))
@@ -387,14 +398,21 @@ def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_o
             h0, h1 = h0 / hn, h1 / hn
         # coarse bound (every ``step``-th point) for the order and the stop, the full one per template
         step = max(1, Mb // 8)
-        for j in range(J):
-            lb = 0.0
-            for m in range(0, Mb, step):
-                dx = max(lo[j, 0] - first[m, 0], 0.0, first[m, 0] - hi[j, 0])
-                dy = max(lo[j, 1] - first[m, 1], 0.0, first[m, 1] - hi[j, 1])
-                d = dx * dx + dy * dy
-                lb += min(d, tau2) if m > 0 else d
-            key[j] = lb
+        # every template at once, point by point (a loop the compiler vectorises; each
+        # template's sum in the order of its points, as one template at a time would add it)
+        for m in range(0, Mb, step):
+            f0, f1 = first[m, 0], first[m, 1]
+            lx, ly, ux, uy = lo[0], lo[1], hi[0], hi[1]
+            if m == 0:
+                for j in range(J):
+                    dx = max(lx[j] - f0, 0.0, f0 - ux[j])
+                    dy = max(ly[j] - f1, 0.0, f1 - uy[j])
+                    key[j] = 0.0 + (dx * dx + dy * dy)
+            else:
+                for j in range(J):
+                    dx = max(lx[j] - f0, 0.0, f0 - ux[j])
+                    dy = max(ly[j] - f1, 0.0, f1 - uy[j])
+                    key[j] += min(dx * dx + dy * dy, tau2)
         # the templates of the smallest bounds first (a short list, no sort), then all the
         # others in order: those whose bound exceeds the keep-th best cost so far are out
         nf = min(J, 4 * keep + 4)
@@ -423,11 +441,23 @@ def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_o
                 cost_out[b, j] = np.inf
                 u0_out[b, j] = np.nan
                 continue
+            if heading and keep > 0:  # no segment along the path's heading: cost inf (align_path's), ruled out at once
+                along = not (thi[0, j] if h0 >= 0 else tlo[0, j]) * h0 + (thi[1, j] if h1 >= 0 else tlo[1, j]) * h1 < 0.5
+                if along:
+                    along = False
+                    for q in range(N - 1):
+                        if not seg[j, q, 3] * h0 + seg[j, q, 4] * h1 < 0.5:
+                            along = True
+                            break
+                if not along:
+                    cost_out[b, j] = np.inf
+                    u0_out[b, j] = np.nan
+                    continue
             if nb == keep and step > 1:
                 lb = 0.0
                 for m in range(Mb):
-                    dx = max(lo[j, 0] - first[m, 0], 0.0, first[m, 0] - hi[j, 0])
-                    dy = max(lo[j, 1] - first[m, 1], 0.0, first[m, 1] - hi[j, 1])
+                    dx = max(lo[0, j] - first[m, 0], 0.0, first[m, 0] - hi[0, j])
+                    dy = max(lo[1, j] - first[m, 1], 0.0, first[m, 1] - hi[1, j])
                     d = dx * dx + dy * dy
                     lb += min(d, tau2) if m > 0 else d
                 if lb * (1.0 - 1e-9) > thr * Mb:
