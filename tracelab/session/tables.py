@@ -332,22 +332,30 @@ def _unjson(v):
 
 
 def trajectories_from_table(tbl: pa.Table, meta: dict, split: str | None = None):
-    """``(Trajectories, split)``; ``split`` "train"/"test" keeps only those tracks."""
+    """``(Trajectories, split)``; ``split`` "train"/"test" keeps only those tracks (the rows
+    ``tbl.filter`` would keep, selected column by column from the columns read: the table
+    itself is not copied)."""
+    rows = None  # the rows kept (all: None)
     if split is not None:
-        tbl = tbl.filter(pc.equal(tbl.column("split"), split))
+        rows = np.asarray(pc.fill_null(pc.equal(tbl.column("split"), split), False).to_numpy(zero_copy_only=False), dtype=bool)
     grid = Grid.from_dict(meta["grid"])
     dims = tuple(meta["dims"])
     N = int(meta["n"])
-    R = tbl.num_rows
+    R = tbl.num_rows if rows is None else int(np.count_nonzero(rows))
     B = R // N
-    first = np.arange(B) * N
+
+    def kept(a):
+        return a if rows is None else a[rows]
 
     def per_row(name, dtype=np.float64):
-        return _np(tbl.column(name), dtype).reshape(B, N)
+        return kept(_np(tbl.column(name), dtype)).reshape(B, N)
 
     values = np.stack([per_row(d) for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
     var = np.stack([per_row(f"var_{d}") for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
     valid = per_row("valid", bool) if B else np.zeros((0, N), dtype=bool)
+
+    # each track's first row, in the table
+    first = np.arange(B) * N if rows is None else np.flatnonzero(rows)[np.arange(B) * N]
 
     def hyp(name):
         return np.stack([_np(tbl.column(f"{name}_{d}"))[first] for d in ("x", "y")], axis=1) if B else np.zeros((0, 2))
@@ -355,9 +363,9 @@ def trajectories_from_table(tbl: pa.Table, meta: dict, split: str | None = None)
     extra = {k: _unjson(v) for k, v in meta.get("extra", {}).items()}
     for c in tbl.column_names:
         if c.startswith("extra_"):
-            a = tbl.column(c).to_numpy(zero_copy_only=False).reshape(B, N)
+            a = kept(tbl.column(c).to_numpy(zero_copy_only=False)).reshape(B, N)
             extra[c[6:]] = a[:, 0] if np.all(a == a[:, :1]) else a
-    take = pa.array(first, pa.int64())  # each track's first row: only those strings converted
+    take = pa.array(first, pa.int64())  # only those strings converted
     source = _np_str(tbl.column("source").take(take)) if B else np.zeros(0, dtype=object)
     tid = _np_str(tbl.column("track_id").take(take)) if B else np.zeros(0, dtype=object)
     spl = _np_str(tbl.column("split").take(take)) if B else np.zeros(0, dtype=object)
