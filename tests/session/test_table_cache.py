@@ -63,3 +63,14 @@ def test_a_table_the_run_wrote_is_kept_as_read_back(tmp_path):
         sess.unlock()
     reader = Session(tmp_path / "S", create=False)  # a reader's Session keeps nothing: it reads the file
     assert reader.table("trajectories.parquet", "trajectories")[0].equals(kept, check_metadata=True)
+
+
+def test_cache_drops_the_least_recently_used_and_on_demand():
+    c = TableCache(kept=2)
+    c.put(("a", "k", ("0",)), pa.table({"a": [0]}), {})
+    c.put(("b", "k", ("1",)), pa.table({"a": [1]}), {})
+    assert c.get(("a", "k", ("0",))) is not None  # a now the most recently used
+    c.put(("c", "k", ("2",)), pa.table({"a": [2]}), {})
+    assert c.get(("b", "k", ("1",))) is None and c.get(("a", "k", ("0",))) is not None
+    c.drop("a")
+    assert c.get(("a", "k", ("0",))) is None and c.get(("c", "k", ("2",))) is not None

@@ -51,7 +51,7 @@ from tracelab.pipeline.inputs import Input, resolve_inputs
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, param_dict, param_fields, stage_key
 from tracelab.pipeline.predictions import PREDICT_DEFAULTS
 from tracelab.pipeline.report import run_summary
-from tracelab.session.directory import Session, dependency_versions
+from tracelab.session.directory import Session, dependency_versions, drop_kept
 from tracelab.session.files import atomic_write_json
 
 __all__ = ["run", "RunResult", "RunContext", "Quiet", "WarningLog"]
@@ -256,6 +256,7 @@ class RunContext:
         key = (split, tuple(sorted(self.sess.artifact_hashes("reconstruct").items())))
         if key not in self._traj:
             traj, sp = self.sess.trajectories(split)
+            drop_kept(self.sess, "trajectories.parquet")  # held converted from now on: the table's memory freed
             for a in (traj.values, traj.var, traj.valid, traj.theta, traj.sigma2, traj.loglik):
                 a.flags.writeable = False
             self._traj = {key: (traj, sp)}  # (the last one only)

@@ -67,7 +67,7 @@ from tracelab.session.tables import (
 )
 from tracelab.version import __version__
 
-__all__ = ["Session", "write_kept", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
+__all__ = ["Session", "write_kept", "drop_kept", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
 
 MANIFEST = "manifest.json"
 #: tables the run's own Session keeps in memory after reading them (see Session.table)
@@ -116,6 +116,11 @@ class TableCache:
         tbl, meta = self._d[key] = self._d.pop(key)  # now the most recently used
         return tbl, copy.deepcopy(meta)
 
+    def drop(self, name: str) -> None:
+        """Forget the tables of artifact ``name``."""
+        for k in [k for k in self._d if k[0] == name]:
+            del self._d[k]
+
     def put(self, key, tbl, meta) -> tuple:
         """Keep ``(tbl, meta)`` under ``key`` (None: not kept); returns them."""
         if key is not None:
@@ -135,6 +140,12 @@ def write_kept(sess: "Session", name: str, table: pa.Table, kind: str, meta: dic
     if sess._lock.mode == "exclusive":
         sess._tables.put((name, kind, (art.blake2b,)), *as_read(table, kind, meta))
     return art
+
+
+def drop_kept(sess: "Session", name: str) -> None:
+    """The run's own Session forgets the table of artifact ``name`` (the run holds what it
+    needs of it, e.g. the trajectories converted once): its memory is freed."""
+    sess._tables.drop(name)
 
 
 def read_parts(sess, name: str, kind: str, parts: list[str]):
