@@ -392,12 +392,23 @@ class PathSet:
         sg = np.full(B, np.nan)
         ins = gate.inside(self.p[:, 0])
         if V > 1:
-            f = gate.entry_fraction(self.p[:, :-1].reshape(-1, 2), self.p[:, 1:].reshape(-1, 2)).reshape(B, V - 1)
-            hit = np.isfinite(f) & (np.arange(V - 1)[None, :] < (self.nv - 1)[:, None])
-            any_hit = hit.any(axis=1) & ~ins
-            i = np.argmax(hit, axis=1)
             r = np.arange(B)
-            fi = f[r, i]
+            real = np.arange(V - 1)[None, :] < (self.nv - 1)[:, None]
+            if gate.kind == "circle":
+                # a segment enters the circle where entry_fraction is finite: from a vertex at
+                # or beyond the radius to one inside (its test, vertex by vertex); the fraction
+                # is then computed for each path's first such segment only
+                c = np.asarray(gate.centre)
+                rv = np.hypot(self.p[:, :, 0] - c[0], self.p[:, :, 1] - c[1])
+                hit = (rv[:, :-1] >= gate.radius) & (rv[:, 1:] < gate.radius) & real
+                i = np.argmax(hit, axis=1)
+                fi = gate.entry_fraction(self.p[r, i], self.p[r, i + 1])
+            else:
+                f = gate.entry_fraction(self.p[:, :-1].reshape(-1, 2), self.p[:, 1:].reshape(-1, 2)).reshape(B, V - 1)
+                hit = np.isfinite(f) & real
+                i = np.argmax(hit, axis=1)
+                fi = f[r, i]
+            any_hit = hit.any(axis=1) & ~ins
             sg = np.where(any_hit, self.s[r, i] + fi * (self.s[r, np.minimum(i + 1, V - 1)] - self.s[r, i]), sg)
             state[any_hit] = "gated"
         state[ins] = "inside"
