@@ -71,26 +71,27 @@ def follow(pos: np.ndarray, t: np.ndarray, ok: np.ndarray, eps: float, mv_ok: np
     only taken where it is). Returns per step: vertex flag (B, G) and cumulative arc (B, G),
     and the time each vertex was last occupied (B, G)."""
     B, G, _ = pos.shape
-    anchor = pos[:, 0].copy()
+    # time-major copies: each step reads and writes contiguous rows
+    px, py, tt = np.ascontiguousarray(pos[:, :, 0].T), np.ascontiguousarray(pos[:, :, 1].T), np.ascontiguousarray(t.T)
+    okT = np.ascontiguousarray(ok.T)
+    can = okT if mv_ok is None else okT & np.ascontiguousarray(mv_ok.T)  # where a vertex may be taken
+    ax, ay = px[0].copy(), py[0].copy()  # the anchor
     s = np.zeros(B)
-    is_v = np.zeros((B, G), dtype=bool)
-    is_v[:, 0] = True
-    S = np.zeros((B, G))
-    last_t = t[:, 0].copy()
-    depart = np.zeros((B, G))  # for vertex steps: time the vehicle last was at the previous vertex
+    is_v = np.zeros((G, B), dtype=bool)
+    is_v[0] = True
+    S = np.zeros((G, B))
+    last_t = tt[0].copy()
+    depart = np.zeros((G, B))  # for vertex steps: time the vehicle last was at the previous vertex
     for g in range(1, G):
-        d = np.hypot(pos[:, g, 0] - anchor[:, 0], pos[:, g, 1] - anchor[:, 1])
-        mv = ok[:, g] & (d >= eps)
-        if mv_ok is not None:
-            mv &= mv_ok[:, g]
-        still = ok[:, g] & ~mv
-        depart[:, g] = last_t
-        s = s + np.where(mv, d, 0.0)
-        anchor = np.where(mv[:, None], pos[:, g], anchor)
-        last_t = np.where(mv | still, t[:, g], last_t)
-        is_v[:, g] = mv
-        S[:, g] = s
-    return is_v, S, depart
+        d = np.hypot(px[g] - ax, py[g] - ay)
+        mv = np.logical_and(can[g], d >= eps, out=is_v[g])
+        depart[g] = last_t
+        np.add(s, d, out=s, where=mv)  # (s + 0.0 elsewhere: s itself, never -0.0)
+        np.copyto(ax, px[g], where=mv)
+        np.copyto(ay, py[g], where=mv)
+        np.copyto(last_t, tt[g], where=okT[g])  # moved or still: observed
+        S[g] = s
+    return np.ascontiguousarray(is_v.T), np.ascontiguousarray(S.T), np.ascontiguousarray(depart.T)
 
 
 @dataclass
