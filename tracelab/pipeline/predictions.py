@@ -24,7 +24,7 @@ from tracelab.method.predict import DEFAULT_HORIZONS, STATUS_NAMES, Predictor, c
 from tracelab.method.predict.calibrate import standing_parameters
 from tracelab.pipeline.chain import batches
 from tracelab.pipeline.uncertainty import NAME, options_of
-from tracelab.session.tables import TableWriter, predictions_schema, predictions_to_table
+from tracelab.session.tables import TableWriter, predictions_schema, predictions_to_table, track_strings
 
 __all__ = ["PREDICT_DEFAULTS", "check_model", "default_horizons", "make_predictor", "components_of", "resolve_horizons",
            "session_options", "predict_into", "replay_batch", "predict_summary", "predict_counts"]
@@ -142,6 +142,7 @@ def replay_batch(P, sub, names, every: float, write) -> dict:
     counts = np.zeros(len(STATUS_NAMES), dtype=np.int64)
     t, x, y, mask = sub.padded()
     last = np.full(n, -np.inf)
+    strings = track_strings(sub)  # converted once for every frame
     for i in range(t.shape[1]):
         ii = np.flatnonzero(mask[:, i])
         if ii.size == 0:
@@ -152,8 +153,8 @@ def replay_batch(P, sub, names, every: float, write) -> dict:
         if not keep.any():
             continue
         last[ii[keep]] = t[ii[keep], i]
-        part = _subset(pr, keep)
-        tbl = predictions_to_table(part, sub, names)
+        part = pr if keep.all() else _subset(pr, keep)
+        tbl = predictions_to_table(part, sub, names, strings)
         counts += np.bincount(part.status[part.weight > 0].ravel(), minlength=len(STATUS_NAMES))
         rows += tbl.num_rows
         observations += int(keep.sum())

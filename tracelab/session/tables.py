@@ -58,6 +58,7 @@ __all__ = [
     "final_to_table",
     "predictions_schema",
     "predictions_to_table",
+    "track_strings",
 ]
 
 SCHEMA_KEY = "tracelab.schema"
@@ -498,9 +499,16 @@ def predictions_schema() -> pa.Schema:
                       ("cov_yy", f64), ("status", pa.string())])
 
 
-def predictions_to_table(pr, tracks, names: list[str]) -> pa.Table:
+def track_strings(tracks) -> tuple[pa.Array, pa.Array]:
+    """The source and track_id strings of ``tracks`` as Arrow arrays, for
+    :func:`predictions_to_table` (converted once for every step of a replay)."""
+    return _str(tracks.source), _str(tracks.track_id)
+
+
+def predictions_to_table(pr, tracks, names: list[str], strings: tuple[pa.Array, pa.Array] | None = None) -> pa.Table:
     """One step's :class:`tracelab.method.predict.Prediction` (track indices into
-    ``tracks``) -> rows of ``predictions/1`` (the modes present only, each at every horizon)."""
+    ``tracks``) -> rows of ``predictions/1`` (the modes present only, each at every horizon).
+    ``strings``: :func:`track_strings` of ``tracks``, if already converted."""
     H = pr.status.shape[2]
     present = pr.weight > 0
     r, j = np.nonzero(present)
@@ -510,9 +518,11 @@ def predictions_to_table(pr, tracks, names: list[str]) -> pa.Table:
     tr = pr.track[r]
     nm = np.asarray(list(names) + [""], dtype=object)
     cov = pr.cov[r, j, h]
+    src, tid = track_strings(tracks) if strings is None else strings
+    take = pa.array(np.asarray(tr, dtype=np.int64))
     cols = {
         # strings: the few distinct values converted once, then gathered (not one per row)
-        "source": _str(tracks.source, tr), "track_id": _str(tracks.track_id, tr), "t": pa.array(pr.t[r] + tracks.t0[tr]),
+        "source": src.take(take), "track_id": tid.take(take), "t": pa.array(pr.t[r] + tracks.t0[tr]),
         "horizon_s": pa.array(np.asarray(pr.horizons, dtype=np.float64)[h]), "mode": pa.array(j.astype(np.int32)),
         "movement": _str(nm, pr.movement[r, j] % len(nm)), "weight": pa.array(pr.weight[r, j]), "x": pa.array(pr.mean[r, j, h, 0]),
         "y": pa.array(pr.mean[r, j, h, 1]), "cov_xx": pa.array(cov[:, 0, 0]), "cov_xy": pa.array(cov[:, 0, 1]),
