@@ -15,7 +15,7 @@ by inertia) re-implemented here in vectorised numpy with the same random draws: 
 seeds, hence the same partitions, without importing scikit-learn (3 s cold) or starting its
 thread pool.  Only the low bits of the centres and silhouettes can differ (sums taken in
 another order); ``tests/method/test_cluster.py`` holds labels, K, centres and silhouettes to
-scikit-learn's.  The silhouette reuses one pairwise distance matrix for every K.
+scikit-learn's.  The silhouette reuses one pairwise distance matrix for every K (or, on a sample, sums it block by block).
 """
 
 from __future__ import annotations
@@ -224,6 +224,25 @@ def _distances(X):
     return np.sqrt(d, out=d)
 
 
+#: rows per block of :func:`_cluster_sums` (a block of the distance matrix stays in cache)
+SUM_ROWS = 256
+
+
+def _cluster_sums(X, onehot):
+    """``_distances(X) @ onehot``, the distance matrix made and summed ``SUM_ROWS`` rows at a
+    time (each element by the same operations; the whole matrix is never held)."""
+    n = X.shape[0]
+    x_sq = np.einsum("ij,ij->i", X, X)
+    out = np.empty((n, onehot.shape[1]))
+    for a in range(0, n, SUM_ROWS):
+        d = _sq_dist(X[a : a + SUM_ROWS], X, x_sq)
+        r = np.arange(d.shape[0])
+        d[r, a + r] = 0.0  # the diagonal
+        np.sqrt(d, out=d)
+        out[a : a + SUM_ROWS] = d @ onehot
+    return out
+
+
 def silhouette(X: np.ndarray, labels: np.ndarray, dist: np.ndarray | None = None) -> float:
     """Mean silhouette coefficient (``sklearn.metrics.silhouette_score``); ``dist``: the
     distance matrix of ``X`` if already computed."""
@@ -238,12 +257,12 @@ def silhouette_samples(X: np.ndarray, labels: np.ndarray, dist: np.ndarray | Non
     uniq, lab = np.unique(labels, return_inverse=True)
     if uniq.size < 2:
         return None
-    d = _distances(np.asarray(X, dtype=np.float64)) if dist is None else dist
     n = lab.shape[0]
     freq = np.bincount(lab)
     onehot = np.zeros((n, uniq.size))
     onehot[np.arange(n), lab] = 1.0
-    sums = d @ onehot  # (n, K) distance of every point to every cluster
+    # (n, K) distance of every point to every cluster
+    sums = dist @ onehot if dist is not None else _cluster_sums(np.asarray(X, dtype=np.float64), onehot)
     intra = sums[np.arange(n), lab]
     sums[np.arange(n), lab] = np.inf
     inter = (sums / freq).min(axis=1)
