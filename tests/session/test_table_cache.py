@@ -74,3 +74,28 @@ def test_cache_drops_the_least_recently_used_and_on_demand():
     assert c.get(("b", "k", ("1",))) is None and c.get(("a", "k", ("0",))) is not None
     c.drop("a")
     assert c.get(("a", "k", ("0",))) is None and c.get(("c", "k", ("2",))) is not None
+
+
+def test_a_streamed_table_is_kept_whole_or_not_at_all(tmp_path):
+    from tracelab.session.directory import keep_written
+    from tracelab.session.tables import TableWriter, read_table
+
+    sess = Session(tmp_path / "S")
+    sess.lock()
+    try:
+        chunks = [pa.table({"t": pa.array([1.0, 2.0]), "track_id": pa.array(["a", "b"]), "x": pa.array([0.5, 1.5]),
+                            "y": pa.array([0.0, -0.0]), "source": pa.array(["s", "s"])}) for _ in range(3)]
+        with TableWriter(sess.file("detections.parquet"), "detections", chunks[0].schema, keep=6) as w:
+            for c in chunks:
+                w.write(c)
+        keep_written(sess, w.artifact, w.kept(), "detections")
+        sess.commit("ingest", "k", [w.artifact], 0.0)
+        kept, meta = sess.table("detections.parquet", "detections")
+        back, meta_back = read_table((tmp_path / "S" / "detections.parquet").read_bytes(), "detections")
+        assert kept.equals(back, check_metadata=True) and meta == meta_back
+        with TableWriter(sess.file("other.parquet"), "detections", chunks[0].schema, keep=5) as w2:
+            for c in chunks:
+                w2.write(c)
+        assert w2.kept() is None  # more rows than it may hold
+    finally:
+        sess.unlock()

@@ -27,7 +27,7 @@ from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, t
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
 from tracelab.pipeline.predictions import predict_counts, predict_into, resolve_horizons, session_options
 from tracelab.pipeline.report import cluster_map, cluster_warnings, evaluate_session, split_warnings
-from tracelab.session.directory import write_kept
+from tracelab.session.directory import keep_written, write_kept
 from tracelab.session.files import atomic_write_bytes, atomic_write_json
 from tracelab.session.tables import (
     TableWriter,
@@ -45,6 +45,9 @@ from tracelab.session.tables import (
 __all__ = ["BODIES", "Classified", "classify_into", "classify_predict", "ingest_warnings", "write_model"]
 
 _DETECTIONS = {"train": "detections.parquet", "test": "test_detections.parquet"}
+#: detections the ingest stage holds for the preprocess stage (which reads them whole), not to
+#: read them back; more (a large log): none held, ingest's memory stays one chunk
+KEEP_DETECTIONS = 5_000_000
 
 
 def ingest(ctx):
@@ -57,7 +60,9 @@ def ingest(ctx):
     train_labelled: set[tuple[str, str]] = set()
     summaries = []
     with contextlib.ExitStack() as stack:
-        writers = {r: stack.enter_context(TableWriter(ctx.sess.file(_DETECTIONS[r]), "detections", schema)) for r in roles}
+        # the detections written are also held (up to KEEP_DETECTIONS rows) for the preprocess stage
+        writers = {r: stack.enter_context(TableWriter(ctx.sess.file(_DETECTIONS[r]), "detections", schema, keep=KEEP_DETECTIONS))
+                   for r in roles}
         with ctx.con.progress("ingest", total=len(ctx.inputs)) as adv:
             for inp in ctx.inputs:
                 stream = InputStream(inp, ctx.ingest_options)
@@ -80,6 +85,9 @@ def ingest(ctx):
                                   "sources": sorted({s_ for s_, _ in keys})})
                 adv(1)
     arts = [writers[r].artifact for r in roles]
+    for r in roles:
+        if (kept := writers[r].kept()) is not None:
+            keep_written(ctx.sess, writers[r].artifact, kept, "detections")
     counts = {"inputs": len(ctx.inputs), "detections": totals["train"][0], "tracks_in": totals["train"][1]}
     if "test" in totals:
         counts.update(test_detections=totals["test"][0], test_tracks_in=totals["test"][1])

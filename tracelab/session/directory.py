@@ -67,7 +67,7 @@ from tracelab.session.tables import (
 )
 from tracelab.version import __version__
 
-__all__ = ["Session", "write_kept", "drop_kept", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
+__all__ = ["Session", "write_kept", "keep_written", "drop_kept", "MANIFEST", "SESSION_SCHEMA", "SESSION_VERSION", "is_session", "dependency_versions"]
 
 MANIFEST = "manifest.json"
 #: tables the run's own Session keeps in memory after reading them (see Session.table)
@@ -137,9 +137,16 @@ def write_kept(sess: "Session", name: str, table: pa.Table, kind: str, meta: dic
     (:func:`tracelab.session.tables.as_read`, under the content hash written), so that the
     next stages do not read, verify and decode it again."""
     art = write_table(sess.file(name), table, kind, meta)
-    if sess._lock.mode == "exclusive":
-        sess._tables.put((name, kind, (art.blake2b,)), *as_read(table, kind, meta))
+    keep_written(sess, art, table, kind, meta)
     return art
+
+
+def keep_written(sess: "Session", art: Artifact, table: pa.Table, kind: str, meta: dict | None = None) -> None:
+    """The run's own Session keeps ``table``, just written as ``art`` (by
+    :func:`write_kept`, or a :class:`tracelab.session.tables.TableWriter`), as
+    :meth:`Session.table` would read it back."""
+    if sess._lock.mode == "exclusive":
+        sess._tables.put((art.name, kind, (art.blake2b,)), *as_read(table, kind, meta))
 
 
 def drop_kept(sess: "Session", name: str) -> None:

@@ -121,10 +121,11 @@ class TableWriter:
     ``with TableWriter(path, kind, schema, meta) as w: w.write(batch_table)``; ``w.artifact``
     afterwards. ``kind`` None keeps ``schema``'s own metadata (no session schema is
     recorded); ``fmt`` "parquet" (``compression``, default zstd) or "csv". ``extra``: more
-    key-value metadata (strings) beside the session schema's."""
+    key-value metadata (strings) beside the session schema's. ``keep``: also hold the tables
+    written while they add up to at most this many rows (:meth:`kept`; 0: none)."""
 
     def __init__(self, path, kind: str | None, schema: pa.Schema, meta: dict | None = None, *, fmt: str = "parquet",
-                 compression: str = "zstd", extra: dict | None = None):
+                 compression: str = "zstd", extra: dict | None = None, keep: int = 0):
         self.path = Path(path)
         self.kind = kind
         if kind is not None:
@@ -142,9 +143,24 @@ class TableWriter:
         else:
             raise ValueError(f"unknown table format {fmt!r}")
         self.artifact: Artifact | None = None
+        self._keep, self._kept, self._rows = int(keep), ([] if keep > 0 else None), 0
 
     def write(self, table: pa.Table) -> None:
-        self._w.write_table(table.cast(self.schema))
+        table = table.cast(self.schema)
+        self._w.write_table(table)
+        if self._kept is not None:
+            self._rows += table.num_rows
+            if self._rows <= self._keep:
+                self._kept.append(table)
+            else:  # too many to hold: none
+                self._kept = None
+
+    def kept(self) -> pa.Table | None:
+        """The whole table written (its schema with the metadata written), when ``keep``
+        held every row; else None."""
+        if self._kept is None:
+            return None
+        return pa.concat_tables(self._kept) if self._kept else self.schema.empty_table()
 
     def _close(self, exc_type=None, exc=None, tb=None) -> None:
         try:
