@@ -27,6 +27,7 @@ from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, t
 from tracelab.pipeline.params import RUN_DEFAULTS, digest
 from tracelab.pipeline.predictions import predict_counts, predict_into, resolve_horizons, session_options
 from tracelab.pipeline.report import cluster_map, cluster_warnings, dropped_warnings, evaluate_session, split_warnings
+from tracelab.session.directory import keep_written, write_kept
 from tracelab.session.files import atomic_write_bytes, atomic_write_json
 from tracelab.session.tables import (
     TableWriter,
@@ -44,6 +45,9 @@ from tracelab.session.tables import (
 __all__ = ["BODIES", "Classified", "classify_into", "classify_predict", "ingest_warnings", "write_model"]
 
 _DETECTIONS = {"train": "detections.parquet", "test": "test_detections.parquet"}
+#: detections the ingest stage holds for the preprocess stage (which reads them whole), not to
+#: read them back; more (a large log): none held, ingest's memory stays one chunk
+KEEP_DETECTIONS = 5_000_000
 
 
 def ingest(ctx):
@@ -56,7 +60,9 @@ def ingest(ctx):
     train_labelled: set[tuple[str, str]] = set()
     summaries = []
     with contextlib.ExitStack() as stack:
-        writers = {r: stack.enter_context(TableWriter(ctx.sess.file(_DETECTIONS[r]), "detections", schema)) for r in roles}
+        # the detections written are also held (up to KEEP_DETECTIONS rows) for the preprocess stage
+        writers = {r: stack.enter_context(TableWriter(ctx.sess.file(_DETECTIONS[r]), "detections", schema, keep=KEEP_DETECTIONS))
+                   for r in roles}
         with ctx.con.progress("ingest", total=len(ctx.inputs)) as adv:
             for inp in ctx.inputs:
                 stream = InputStream(inp, ctx.ingest_options)
@@ -79,6 +85,9 @@ def ingest(ctx):
                                   "sources": sorted({s_ for s_, _ in keys})})
                 adv(1)
     arts = [writers[r].artifact for r in roles]
+    for r in roles:
+        if (kept := writers[r].kept()) is not None:
+            keep_written(ctx.sess, writers[r].artifact, kept, "detections")
     counts = {"inputs": len(ctx.inputs), "detections": totals["train"][0], "tracks_in": totals["train"][1]}
     if "test" in totals:
         counts.update(test_detections=totals["test"][0], test_tracks_in=totals["test"][1])
@@ -165,7 +174,7 @@ def preprocess(ctx):
         drops = ", ".join(f"{k.removeprefix('dropped_')} {v}" for k, v in sorted(rep.counts.items()) if k.startswith("dropped") and v)
         raise UsageError(f"only {n_train} usable training tracks after preprocessing; need at least 2 "
                          f"({'dropped: ' + drops if drops else 'nothing dropped'}){hint}")
-    arts = [write_table(sess.file("tracks.parquet"), tracks_to_table(tracks, split), "tracks")]
+    arts = [write_kept(sess, "tracks.parquet", tracks_to_table(tracks, split), "tracks")]  # kept for the next stages
     arts.append(atomic_write_json(sess.file("preprocess.json"), {"schema": "preprocess/1", "holdout": ctx.holdout, "reports": reports}))
     counts = {"kept": len(tracks), "train": n_train, "test": int(np.sum(split == "test"))}
     for w in split_warnings(n_train, counts["test"], ctx.holdout, "test" in reports):
@@ -206,7 +215,7 @@ def reconstruct(ctx):
     if not np.any(tsplit == "train"):
         raise UsageError("no training track could be reconstructed")
     tbl, meta = trajectories_to_table(traj, tsplit)
-    art = write_table(ctx.sess.file("trajectories.parquet"), tbl, "trajectories", meta)
+    art = write_kept(ctx.sess, "trajectories.parquet", tbl, "trajectories", meta)  # kept for the next stages
     # what clustering and modelling read: the training trajectories only, so that other
     # test logs (or another holdout draw of the same training tracks) do not retrain
     tr = np.flatnonzero(tsplit == "train")

@@ -39,6 +39,7 @@ __all__ = [
     "META_KEY",
     "VERSIONS",
     "write_table",
+    "as_read",
     "TableWriter",
     "read_table",
     "table_meta",
@@ -57,6 +58,7 @@ __all__ = [
     "final_to_table",
     "predictions_schema",
     "predictions_to_table",
+    "track_strings",
 ]
 
 SCHEMA_KEY = "tracelab.schema"
@@ -105,6 +107,15 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
     return af.artifact
 
 
+def as_read(table: pa.Table, kind: str, meta: dict | None = None) -> tuple[pa.Table, dict]:
+    """What :func:`read_table` returns of the file ``write_table(path, table, kind, meta)``
+    writes, without reading it: the table with the schema metadata written, and ``meta`` as
+    the file holds it (through its JSON)."""
+    if kind != "detections" or SCHEMA_KEY.encode() not in (table.schema.metadata or {}):
+        table = _with_md(table, kind, meta)
+    return table, _check_kind(table, kind, kind)
+
+
 #: rows per Parquet row group of a :class:`TableWriter` (what it holds at most before writing)
 ROW_GROUP_ROWS = 65_536
 
@@ -114,10 +125,11 @@ class TableWriter:
     ``with TableWriter(path, kind, schema, meta) as w: w.write(batch_table)``; ``w.artifact``
     afterwards. ``kind`` None keeps ``schema``'s own metadata (no session schema is
     recorded); ``fmt`` "parquet" (``compression``, default zstd) or "csv". ``extra``: more
-    key-value metadata (strings) beside the session schema's."""
+    key-value metadata (strings) beside the session schema's. ``keep``: also hold the tables
+    written while they add up to at most this many rows (:meth:`kept`; 0: none)."""
 
     def __init__(self, path, kind: str | None, schema: pa.Schema, meta: dict | None = None, *, fmt: str = "parquet",
-                 compression: str = "zstd", extra: dict | None = None):
+                 compression: str = "zstd", extra: dict | None = None, keep: int = 0):
         self.path = Path(path)
         self.kind = kind
         if kind is not None:
@@ -137,23 +149,37 @@ class TableWriter:
         else:
             raise ValueError(f"unknown table format {fmt!r}")
         self.artifact: Artifact | None = None
+        self._keep, self._kept, self._kept_rows = int(keep), ([] if keep > 0 else None), 0
 
     def write(self, table: pa.Table) -> None:
         """Append ``table``'s rows. Small tables are gathered (at most :data:`ROW_GROUP_ROWS`
         rows held) and written together, as one Parquet row group: a replay writes a few rows per
         frame, and a row group per frame made files several times larger and tens of times
-        slower to read."""
+        slower to read. With ``keep``, the tables are also held (:meth:`kept`)."""
         t = table.cast(self.schema)
         self._pending.append(t)
         self._pending_rows += t.num_rows
         if self._pending_rows >= ROW_GROUP_ROWS:
             self._flush()
+        if self._kept is not None:
+            self._kept_rows += t.num_rows
+            if self._kept_rows <= self._keep:
+                self._kept.append(t)
+            else:  # too many to hold: none
+                self._kept = None
 
     def _flush(self) -> None:
         if self._pending:
             t = pa.concat_tables(self._pending)
             self._pending, self._pending_rows = [], 0
             self._w.write_table(t)
+
+    def kept(self) -> pa.Table | None:
+        """The whole table written (its schema with the metadata written), when ``keep``
+        held every row; else None."""
+        if self._kept is None:
+            return None
+        return pa.concat_tables(self._kept) if self._kept else self.schema.empty_table()
 
     def _close(self, exc_type=None, exc=None, tb=None) -> None:
         if exc_type is None:
@@ -350,22 +376,30 @@ def _unjson(v):
 
 
 def trajectories_from_table(tbl: pa.Table, meta: dict, split: str | None = None):
-    """``(Trajectories, split)``; ``split`` "train"/"test" keeps only those tracks."""
+    """``(Trajectories, split)``; ``split`` "train"/"test" keeps only those tracks (the rows
+    ``tbl.filter`` would keep, selected column by column from the columns read: the table
+    itself is not copied)."""
+    rows = None  # the rows kept (all: None)
     if split is not None:
-        tbl = tbl.filter(pc.equal(tbl.column("split"), split))
+        rows = np.asarray(pc.fill_null(pc.equal(tbl.column("split"), split), False).to_numpy(zero_copy_only=False), dtype=bool)
     grid = Grid.from_dict(meta["grid"])
     dims = tuple(meta["dims"])
     N = int(meta["n"])
-    R = tbl.num_rows
+    R = tbl.num_rows if rows is None else int(np.count_nonzero(rows))
     B = R // N
-    first = np.arange(B) * N
+
+    def kept(a):
+        return a if rows is None else a[rows]
 
     def per_row(name, dtype=np.float64):
-        return _np(tbl.column(name), dtype).reshape(B, N)
+        return kept(_np(tbl.column(name), dtype)).reshape(B, N)
 
     values = np.stack([per_row(d) for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
     var = np.stack([per_row(f"var_{d}") for d in dims], axis=1) if B else np.zeros((0, len(dims), N))
     valid = per_row("valid", bool) if B else np.zeros((0, N), dtype=bool)
+
+    # each track's first row, in the table
+    first = np.arange(B) * N if rows is None else np.flatnonzero(rows)[np.arange(B) * N]
 
     def hyp(name):
         return np.stack([_np(tbl.column(f"{name}_{d}"))[first] for d in ("x", "y")], axis=1) if B else np.zeros((0, 2))
@@ -373,9 +407,9 @@ def trajectories_from_table(tbl: pa.Table, meta: dict, split: str | None = None)
     extra = {k: _unjson(v) for k, v in meta.get("extra", {}).items()}
     for c in tbl.column_names:
         if c.startswith("extra_"):
-            a = tbl.column(c).to_numpy(zero_copy_only=False).reshape(B, N)
+            a = kept(tbl.column(c).to_numpy(zero_copy_only=False)).reshape(B, N)
             extra[c[6:]] = a[:, 0] if np.all(a == a[:, :1]) else a
-    take = pa.array(first, pa.int64())  # each track's first row: only those strings converted
+    take = pa.array(first, pa.int64())  # only those strings converted
     source = _np_str(tbl.column("source").take(take)) if B else np.zeros(0, dtype=object)
     tid = _np_str(tbl.column("track_id").take(take)) if B else np.zeros(0, dtype=object)
     spl = _np_str(tbl.column("split").take(take)) if B else np.zeros(0, dtype=object)
@@ -508,9 +542,16 @@ def predictions_schema() -> pa.Schema:
                       ("cov_yy", f64), ("status", pa.string())])
 
 
-def predictions_to_table(pr, tracks, names: list[str]) -> pa.Table:
+def track_strings(tracks) -> tuple[pa.Array, pa.Array]:
+    """The source and track_id strings of ``tracks`` as Arrow arrays, for
+    :func:`predictions_to_table` (converted once for every step of a replay)."""
+    return _str(tracks.source), _str(tracks.track_id)
+
+
+def predictions_to_table(pr, tracks, names: list[str], strings: tuple[pa.Array, pa.Array] | None = None) -> pa.Table:
     """One step's :class:`tracelab.method.predict.Prediction` (track indices into
-    ``tracks``) -> rows of ``predictions/1`` (the modes present only, each at every horizon)."""
+    ``tracks``) -> rows of ``predictions/1`` (the modes present only, each at every horizon).
+    ``strings``: :func:`track_strings` of ``tracks``, if already converted."""
     H = pr.status.shape[2]
     present = pr.weight > 0
     r, j = np.nonzero(present)
@@ -520,9 +561,11 @@ def predictions_to_table(pr, tracks, names: list[str]) -> pa.Table:
     tr = pr.track[r]
     nm = np.asarray(list(names) + [""], dtype=object)
     cov = pr.cov[r, j, h]
+    src, tid = track_strings(tracks) if strings is None else strings
+    take = pa.array(np.asarray(tr, dtype=np.int64))
     cols = {
         # strings: the few distinct values converted once, then gathered (not one per row)
-        "source": _str(tracks.source, tr), "track_id": _str(tracks.track_id, tr), "t": pa.array(pr.t[r] + tracks.t0[tr]),
+        "source": src.take(take), "track_id": tid.take(take), "t": pa.array(pr.t[r] + tracks.t0[tr]),
         "horizon_s": pa.array(np.asarray(pr.horizons, dtype=np.float64)[h]), "mode": pa.array(j.astype(np.int32)),
         "movement": _str(nm, pr.movement[r, j] % len(nm)), "weight": pa.array(pr.weight[r, j]), "x": pa.array(pr.mean[r, j, h, 0]),
         "y": pa.array(pr.mean[r, j, h, 1]), "cov_xx": pa.array(cov[:, 0, 0]), "cov_xy": pa.array(cov[:, 0, 1]),
