@@ -178,7 +178,7 @@ def make_big_mcap(path: Path, gb: float) -> dict:
     """Write ~``gb`` GB of simulated Detection2DArray traffic; returns its figures."""
     from mcap.writer import CompressionType, Writer
 
-    from tracelab.ingest.messages import default_typestore
+    from tracelab.ingest.msgdefs import default_typestore
     from tracelab.synth.logwriters import frames
     from tracelab.synth.simulate import simulate
 

@@ -177,7 +177,7 @@ def _mcap_with_extra_topic(path: Path):
     """Detections on /tracks plus a std_msgs/String topic (no adapter)."""
     from mcap_ros2.writer import Writer
 
-    from tracelab.ingest.messages import default_typestore
+    from tracelab.ingest.msgdefs import default_typestore
 
     ts = default_typestore()
     with path.open("wb") as f:
@@ -219,7 +219,7 @@ def _rosbag2(tmp_path: Path, name="bag2", extra_custom=False, service=False) -> 
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import get_types_from_msg
 
-    from tracelab.ingest.messages import default_typestore
+    from tracelab.ingest.msgdefs import default_typestore
     from tracelab.synth.logwriters import det2d_dict, frames, pose_dict, to_obj
 
     ts = default_typestore()
@@ -371,7 +371,7 @@ def test_nonfinite_in_tables(tmp_path):
 def test_non_monotonic_times_counted(tmp_path):
     from mcap_ros2.writer import Writer
 
-    from tracelab.ingest.messages import default_typestore
+    from tracelab.ingest.msgdefs import default_typestore
 
     ts = default_typestore()
     p = tmp_path / "back.mcap"
@@ -397,7 +397,7 @@ def test_non_monotonic_times_counted(tmp_path):
 def test_duplicate_ids_across_topics_stay_distinct(tmp_path):
     from mcap_ros2.writer import Writer
 
-    from tracelab.ingest.messages import default_typestore
+    from tracelab.ingest.msgdefs import default_typestore
     from tracelab.synth.logwriters import det2d_dict
 
     ts = default_typestore()
@@ -445,7 +445,7 @@ def test_mcap_channel_problems_reported_per_topic(tmp_path):
     each reported for its topic; the good topic is still read."""
     from mcap.writer import Writer
 
-    from tracelab.ingest.messages import default_typestore
+    from tracelab.ingest.msgdefs import default_typestore
     from tracelab.synth.logwriters import det2d_dict
 
     ts = default_typestore()

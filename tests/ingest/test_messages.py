@@ -12,11 +12,11 @@ import pytest
 import tracelab.ingest as ingest
 from tracelab.ingest.messages import (
     ADAPTERS,
-    default_typestore,
     get_path,
     id_from_topic,
     normalise_type,
 )
+from tracelab.ingest.msgdefs import default_typestore
 
 
 def _stamp(i):
@@ -225,11 +225,8 @@ def test_fast_cdr_path_matches_generic(tmp_path):
     from mcap.reader import make_reader
 
     from tracelab.data.detections import Detections
-    from tracelab.ingest.messages import (
-        TopicContext,
-        decode_detection2darray_cdr,
-        vision4_layout,
-    )
+    from tracelab.ingest.messages import TopicContext
+    from tracelab.ingest.msgdefs import decode_detection2darray_cdr, vision4_layout
     from tracelab.synth.logwriters import write_mcap
 
     d = Detections.from_arrays(np.tile(np.arange(5) * 0.1, 2), ["a"] * 5 + ["bb"] * 5, np.random.rand(10), np.random.rand(10))
@@ -272,11 +269,8 @@ def test_fast_ros1_path_matches_generic(tmp_path):
     from rosbags.rosbag1 import Reader
 
     from tracelab.data.detections import Detections
-    from tracelab.ingest.messages import (
-        TopicContext,
-        decode_detection2darray_ros1,
-        vision4_layout,
-    )
+    from tracelab.ingest.messages import TopicContext
+    from tracelab.ingest.msgdefs import decode_detection2darray_ros1, vision4_layout
     from tracelab.synth.logwriters import write_bag
 
     d = Detections.from_arrays(np.tile(np.arange(5) * 0.1 + 3, 2), ["a"] * 5 + ["bb"] * 5, np.random.rand(10), np.random.rand(10))

@@ -12,7 +12,7 @@ from mcap_ros2.writer import Writer
 
 import tracelab.ingest as ingest
 from tracelab.cli.app import main
-from tracelab.ingest.messages import default_typestore
+from tracelab.ingest.msgdefs import default_typestore
 from tracelab.synth.logwriters import det2d_dict
 
 DET2D = "vision_msgs/msg/Detection2DArray"

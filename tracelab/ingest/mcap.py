@@ -17,7 +17,7 @@ record to cross-check.
 Decoding: CDR goes through rosbags' generated deserialisers (about 3x faster than
 ``mcap_ros2``'s dynamic decoder), built from the schema stored in the file, and
 vision_msgs 4.x Detection2DArray through a direct reader of its bytes
-(:func:`tracelab.ingest.messages.fast_cdr`, several times faster again); JSON through
+(:func:`tracelab.ingest.msgdefs.fast_cdr`, several times faster again); JSON through
 ``json.loads``; protobuf through ``mcap_protobuf``'s decoder factory. Each decoded message
 goes to the adapter registered for its schema name (``tracelab.ingest.messages``).
 """
@@ -46,14 +46,11 @@ from tracelab.ingest.mcapio import (
 )
 from tracelab.ingest.messages import (
     TopicContext,
-    fast_cdr,
     find_adapter,
     named_only_hint,
     normalise_type,
-    ros_msgtype,
-    types_from_definition,
-    vision4_layout,
 )
+from tracelab.ingest.msgdefs import fast_cdr, ros_msgtype, types_from_definition, vision4_layout
 from tracelab.ingest.summary import Collector, Summary, message_time
 
 __all__ = ["read", "list_topics", "MAGIC"]

@@ -37,14 +37,11 @@ from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, TracelabError
 from tracelab.ingest.messages import (
     TopicContext,
-    default_typestore,
-    fast_cdr,
     find_adapter,
     named_only_hint,
     normalise_type,
-    types_from_definition,
-    vision4_layout,
 )
+from tracelab.ingest.msgdefs import default_typestore, fast_cdr, types_from_definition, vision4_layout
 from tracelab.ingest.summary import Collector, Summary, message_time
 
 __all__ = ["read", "list_topics"]

@@ -47,6 +47,7 @@ import pyarrow.parquet as pq
 
 from tracelab.data.detections import Detections
 from tracelab.errors import FormatError, InputError, UsageError
+from tracelab.ingest import levelx
 from tracelab.ingest.summary import Collector, Summary
 from tracelab.ingest.tableio import MAX_DECOMPRESSED_BYTES, SCHEMA, SCHEMA_KEY, DecompressedFile, is_compressed
 
@@ -131,59 +132,6 @@ def _id_col(lower: dict) -> str | None:
     return next((lower[c] for c in _ID_COLS if c in lower), None)
 
 
-#: the levelX classes kept by default: vehicles (pedestrians and bicycles move elsewhere and
-#: otherwise; ``classes=all`` keeps every class)
-VEHICLE_CLASSES = ("car", "truck_bus", "truck", "bus", "van", "trailer", "motorcycle")
-
-
-def _levelx_sibling(path: Path, what: str) -> Path | None:
-    """``NN_<what>.csv`` beside a levelX ``NN_tracks.csv`` (None when absent)."""
-    name = Path(path).name
-    if "tracks" not in name:
-        return None
-    p = Path(path).with_name(name.replace("tracks", what, 1).split(".")[0] + ".csv")
-    return p if p.is_file() and p.name != name else None
-
-
-def track_classes(path: Path) -> tuple[dict[str, str] | None, str | None]:
-    """``({trackId: class}, file name)`` of the levelX tracks meta beside a tracks table
-    (``NN_tracksMeta.csv``, its ``trackId`` and ``class`` columns), or ``(None, None)``."""
-    meta = _levelx_sibling(path, "tracksMeta")
-    if meta is None:
-        return None, None
-    try:
-        tbl = pacsv.read_csv(meta, convert_options=pacsv.ConvertOptions(include_columns=["trackId", "class"]))
-    except (pa.ArrowInvalid, OSError, KeyError):
-        return None, None
-    return dict(zip(_id_strings(tbl.column("trackId").to_numpy()).tolist(), [str(c) for c in tbl.column("class").to_pylist()])), meta.name
-
-
-def recording_meta(path: Path) -> tuple[dict, str | None]:
-    """``({column: value}, file name)`` of the levelX recording meta beside a tracks table
-    (``00_tracks.csv`` -> ``00_recordingMeta.csv``: its first row, as strings), or
-    ``({}, None)`` when there is none."""
-    meta = _levelx_sibling(path, "recordingMeta")
-    if meta is None:
-        return {}, None
-    try:
-        with builtins.open(meta, encoding="utf-8", errors="replace") as f:
-            head, row = f.readline(), f.readline()
-    except OSError:
-        return {}, None
-    return dict(zip([c.strip() for c in head.split(",")], [v.strip() for v in row.split(",")])), meta.name
-
-
-def recording_frame_rate(path: Path) -> tuple[float | None, str | None]:
-    """``(frameRate, file name)`` of the recording meta (:func:`recording_meta`), or
-    ``(None, None)`` when there is none or it holds no positive frame rate."""
-    meta, name = recording_meta(path)
-    try:
-        fr = float(meta["frameRate"])
-    except (KeyError, ValueError):
-        return None, None
-    return (fr, name) if fr > 0 else (None, None)
-
-
 def layout(path: Path, fmt: str, opts) -> dict:
     """Decide how to read a table: ``{preset, kind, delimiter, header, names, t, id, x, y,
     source, scale, units_t, units_xy}``."""
@@ -257,13 +205,13 @@ def layout(path: Path, fmt: str, opts) -> dict:
         lay.update(t=lower["frame"], id=lower["trackid"], x=lower["xcenter"], y=lower["ycenter"])
         time_unit = "frame"
         if not frame_rate:
-            frame_rate, lay["frame_rate_from"] = recording_frame_rate(path)
-        loc = recording_meta(path)[0].get("locationId")
+            frame_rate, lay["frame_rate_from"] = levelx.recording_frame_rate(path)
+        loc = levelx.recording_meta(path)[0].get("locationId")
         if loc:
             lay["location"] = loc  # one junction per run: steps.ingest_warnings compares the inputs
-        keep = str(topt.get("classes") or ",".join(VEHICLE_CLASSES))
+        keep = str(topt.get("classes") or ",".join(levelx.VEHICLE_CLASSES))
         if keep != "all":
-            classes, lay["classes_from"] = track_classes(path)
+            classes, lay["classes_from"] = levelx.track_classes(path)
             if classes is not None:
                 lay["track_class"], lay["keep_classes"] = classes, {c.strip() for c in keep.split(",") if c.strip()}
     elif preset == "columns":
@@ -528,21 +476,6 @@ def _without_partial_last_row(path: Path, lay: dict, batches, summary: Summary, 
     yield prev
 
 
-def _of_classes(lay: dict, path: Path, t, ids, x, y, summary: Summary, base: str):
-    """The rows of tracks whose class (``lay["track_class"]``) is kept; the others skipped,
-    counted per class (``class_<name>``) and warned once."""
-    u, inv = np.unique(ids.astype(str), return_inverse=True)
-    cls = np.array([lay["track_class"].get(i, "unknown") for i in u.tolist()], dtype=object)
-    ok_u = np.array([c in lay["keep_classes"] for c in cls.tolist()], dtype=bool)
-    ok = ok_u[inv]
-    if not ok.all():
-        for c in sorted(set(cls[~ok_u].tolist())):
-            summary.skip(f"class_{c}", int(np.sum(~ok & (cls[inv] == c))), topic=base)
-        summary.warn(f"{path.name}: road users other than {', '.join(sorted(lay['keep_classes']))} skipped (classes from "
-                     f"{lay['classes_from']}; --ingest-option classes=all keeps every class)", once_key="classes:" + str(path))
-    return t[ok], ids[ok], x[ok], y[ok]
-
-
 def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> Iterator[Detections]:
     path = Path(path)
     lay = layout(path, fmt, opts)
@@ -570,7 +503,7 @@ def read(path: Path, fmt: str, opts, summary: Summary, collector: Collector) -> 
             y = np.asarray(b["y"], dtype=np.float64)
             ids = _id_strings(b["id"])
             if "track_class" in lay:
-                t, ids, x, y = _of_classes(lay, path, t, ids, x, y, summary, base)
+                t, ids, x, y = levelx.of_classes(lay, path, t, ids, x, y, summary, base)
             if "source" in b:
                 src = _id_strings(b["source"])
                 for s in np.unique(src.astype(str)).tolist():

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from tracelab.errors import UsageError
-from tracelab.ingest.messages import default_typestore
+from tracelab.ingest.msgdefs import default_typestore
 
 __all__ = ["LOG_WRITERS", "frames", "write_mcap", "write_mcap_json", "write_bag", "write_rosbag2"]
 
