@@ -401,6 +401,8 @@ def test_markers_are_read_only_from_a_named_topic_objects_only(tmp_path):
     assert det.x[det.track_id == "cars/1"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
     np.testing.assert_allclose(np.unique(det.t), [1.0, 1.1, 1.2, 1.3, 1.4])  # each marker's header stamp
     assert res.summary["rows_dropped"] == {"marker_delete": 5, "marker_not_an_object": 10, "not_in_frame 'map'": 5}
+    res = ingest.open(p, topics=["/tracker/markers"], frame="base_link")  # the frame chosen
+    assert set(res.detections.track_id) == {"ego/0"} and res.summary["rows_dropped"]["not_in_frame 'base_link'"] == 10
 
 
 def test_tf_frames_are_tracks_on_a_named_topic(tmp_path):

@@ -14,6 +14,7 @@ from tracelab.errors import InputError, UsageError
 from tracelab.ingest.tableio import write_detections, write_labels
 from tracelab.pipeline.report import FEW_TRACKS
 from tracelab.session.directory import Session
+from tracelab.synth.logwriters import write_mcap
 from tracelab.synth.simulate import simulate
 
 
@@ -348,3 +349,10 @@ def test_too_few_training_tracks_names_what_was_dropped(tmp_path):
     with pytest.raises(UsageError, match=r"only 1 usable training tracks after preprocessing; need at least 2 \(dropped: ") as e:
         pipeline.run([log], session=tmp_path / "S", holdout=0.0)
     assert "reordered" not in str(e.value)
+
+
+def test_no_detections_says_what_the_importers_skipped(tmp_path):
+    log = tmp_path / "log.mcap"
+    write_mcap(log, simulate(n_tracks=5, seed=1))
+    with pytest.raises(InputError, match=r"the training logs hold no detections \(messages skipped: topic_not_selected \d+\)"):
+        pipeline.run([log], session=tmp_path / "S", ingest_options={"topics": ["/no/such/topic"]})

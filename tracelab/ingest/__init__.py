@@ -39,6 +39,8 @@ Options (keywords of :func:`open` / :func:`iter_chunks`):
   types without an adapter.
 * ``distro``: rosbags typestore for logs without stored definitions (``humble``, ``noetic``,
   ...).
+* ``frame``: the coordinate frame markers and tf are read in (``"map"``, ``"world"``); default
+  each topic's first object's frame. Objects in another frame are counted, never mixed in.
 * ``salvage``: accept what can be recovered from a truncated or damaged MCAP instead of
   failing (damaged chunks skipped, the loss reported).
 * limits (:data:`LIMITS`): ``max_chunk_bytes`` (an MCAP / ROS 1 bag chunk or a Parquet
@@ -106,7 +108,7 @@ LIMITS = {
     "max_decompressed_bytes": MAX_DECOMPRESSED_BYTES,  # a compressed table (.csv.gz, ...) once decompressed
 }
 
-_LOG = ("topics", "time", "id_field", "json_fields", "distro", "salvage")  # robot logs (MCAP, bags) only
+_LOG = ("topics", "time", "id_field", "json_fields", "distro", "salvage", "frame")  # robot logs (MCAP, bags) only
 _CORE = _LOG + ("chunk_size", "format")
 _ASSOC = ("gate", "birth_hits", "death_misses")
 _TABLE = ("preset", "columns", "time_unit", "frame_rate", "delimiter", "units", "nonfinite", "classes")
@@ -155,6 +157,7 @@ class Options:
     json_fields: dict | None = None
     distro: str | None = None
     salvage: bool = False
+    frame: str | None = None
     chunk_size: int = DEFAULT_CHUNK
     association: dict = field(default_factory=dict)
     table: dict = field(default_factory=dict)
@@ -185,6 +188,10 @@ class Options:
         o.id_field = kw.pop("id_field", None)
         o.json_fields = kw.pop("json_fields", None)
         o.distro = kw.pop("distro", None)
+        frame = kw.pop("frame", None)
+        if frame is not None and not (isinstance(frame, str) and frame):
+            raise UsageError(f"ingest option frame must be a frame name such as map or world (got {frame!r})")
+        o.frame = frame
         salvage = kw.pop("salvage", False)
         if not isinstance(salvage, bool) and salvage not in (0, 1):
             raise UsageError(f"ingest option salvage must be true or false (got {salvage!r})")

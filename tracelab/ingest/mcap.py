@@ -134,7 +134,8 @@ def _setup_channel(channel, schemas, path_name, opts, summary, cache) -> _Channe
     ch.msgtype = schema.name if schema is not None else ""
     ch.source = f"{path_name}:{channel.topic}"
     ch.selected = opts.topic_selected(channel.topic)
-    ch.ctx = TopicContext(channel.topic, normalise_type(ch.msgtype), id_field=opts.id_field, fields=opts.json_fields or {})
+    ch.ctx = TopicContext(channel.topic, normalise_type(ch.msgtype), id_field=opts.id_field, fields=opts.json_fields or {},
+                         frame=opts.frame)
     ch.decode = ch.adapt = None
     try:
         ch.decode, fields = _decoder_for(channel, schema, opts, cache)

@@ -83,7 +83,7 @@ class TopicContext:
     id_field: str | None = None  # field path holding the track id (overrides topic_id)
     fields: dict = field(default_factory=dict)  # JSON field paths, see _json_fields
     dropped: dict = field(default_factory=dict)  # reason -> items of messages an adapter left out (the reader counts them)
-    frame: str | None = None  # the coordinate frame of the topic's first object (markers, tf: see _in_frame)
+    frame: str | None = None  # the frame objects are read in (the frame option, else the topic's first object's: _in_frame)
 
     def __post_init__(self):
         if not self.topic_id:
@@ -340,8 +340,8 @@ _OBJECT_MARKERS = {0, 1, 2, 3, 10}
 
 
 def _in_frame(frame, ctx) -> bool:
-    """Whether an object given in ``frame`` is in the topic's frame (the first frame its
-    objects came in); one in another frame is counted (``not_in_frame '<the topic's frame>'``),
+    """Whether an object given in ``frame`` is in the topic's frame (the ``frame`` option,
+    else the first frame its objects came in); one in another frame is counted (``not_in_frame '<the topic's frame>'``),
     not mixed in."""
     frame = str(frame or "")
     if ctx.frame is None:

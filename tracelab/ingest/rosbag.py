@@ -305,7 +305,8 @@ def _setup(conns, base: str, ros1: bool, opts, summary: Summary, cache: dict) ->
         s.msgtype = c.msgtype
         s.source = f"{base}:{c.topic}"
         s.selected = opts.topic_selected(c.topic)
-        s.ctx = TopicContext(c.topic, normalise_type(c.msgtype), id_field=opts.id_field, fields=opts.json_fields or {})
+        s.ctx = TopicContext(c.topic, normalise_type(c.msgtype), id_field=opts.id_field, fields=opts.json_fields or {},
+                         frame=opts.frame)
         s.problem = None
         s.read = 0
         fields = None

@@ -101,8 +101,22 @@ def ingest(ctx):
     tl = sorted(train_labelled)
     extra = {"train_labels_digest": digest("\x1e".join(f"{a}\x1f{b}\x1f{labelled[(a, b)]}" for a, b in tl))}
     if counts["detections"] == 0:
-        raise InputError("the training logs hold no detections")
+        raise InputError("the training logs hold no detections" + why_empty([q for q in summaries if q["input"].get("role") != "test"]))
     return arts, counts, extra
+
+
+def why_empty(summaries: list) -> str:
+    """What the importers skipped and dropped of inputs that gave no detection, for the
+    error: ``" (messages skipped: no_adapter 12; detections dropped: ...)"`` ("" if nothing)."""
+    parts = []
+    for key, what in (("skipped", "messages skipped"), ("rows_dropped", "detections dropped")):
+        tot: dict[str, int] = {}
+        for q in summaries:
+            for reason, n in ((q.get("summary") or {}).get(key) or {}).items():
+                tot[str(reason)] = tot.get(str(reason), 0) + int(n)
+        if tot:
+            parts.append(f"{what}: " + ", ".join(f"{r} {n}" for r, n in sorted(tot.items(), key=lambda kv: -kv[1])[:4]))
+    return f" ({'; '.join(parts)})" if parts else ""
 
 
 _COUNTED = (("skipped", "messages skipped"), ("rows_dropped", "detections dropped"))
