@@ -236,7 +236,7 @@ def test_classify_and_audit_commands(log, reference, tmp_path, capsys):
     s2 = json.loads(so)
     assert [r["decision"] for r in s2["final"]] == [r["decision"] for r in s["final"]] and s2["accuracy"] is None
     rc, so, _ = main(["classify", other, "--model", S, "--out", tmp_path / "o3"], capsys)
-    assert rc == 0 and "40 of 40 tracks classified" in so
+    assert rc == 0 and f"40 of 40 tracks replayed: {sum(s['decisions'].values())} decided (" in so
 
     rc, so, _ = main(["audit", S, "--json"], capsys)
     sess = json.loads(so)["sessions"][0]
@@ -247,6 +247,19 @@ def test_classify_and_audit_commands(log, reference, tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_classify_of_a_log_that_never_reaches_the_model_says_so(log, tmp_path, capsys):
+    # another scene's coordinates (5 km away) against an arc model: no track enters its
+    # gate, every one stays undecided, and the CLI says why
+    S = tmp_path / "S"
+    assert main(["run", log, "--session", S, "--along", "arc", "--k", "3", "--no-predictions", "-q"], capsys)[0] == 0
+    det = simulate(n_tracks=10, seed=34).detections
+    far = tmp_path / "far.parquet"
+    write_detections(far, type(det).from_arrays(det.t, det.track_id, det.x + 5000.0, det.y))
+    rc, so, se = main(["classify", far, "--model", S, "--out", tmp_path / "o"], capsys)
+    assert rc == 0 and "10 of 10 tracks replayed: 0 decided (none), undecided 10" in so
+    assert "no track reached the model's grid" in so + se
+
+
 def test_no_log_runs_the_bundled_sample(tmp_path):
     r = tl("run", "--json", cwd=tmp_path, check=0)
     s = json.loads(r.stdout)

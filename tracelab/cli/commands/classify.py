@@ -27,10 +27,14 @@ def handler(args, console) -> int:
                   [[r["source"], r["track_id"], r["decision"], r["name"]] for r in rows])
     if len(rows) < len(s["final"]):
         console.info(f"... {len(s['final']) - len(rows)} more (--all to list them)")
-    dec = ", ".join(f"{k} {v}" for k, v in s["decisions"].items())
-    dec += "".join(f", {k} {s[k]}" for k in ("unknown", "undecided") if s.get(k))
+    decided = sum(int(v) for v in s["decisions"].values())
+    dec = ", ".join(f"{k} {v}" for k, v in s["decisions"].items() if v) or "none"
+    rest = "".join(f", {k} {s[k]}" for k in ("unknown", "undecided") if s.get(k))
     acc = f", accuracy {100 * s['accuracy']:.1f}%" if s["accuracy"] is not None else ""
-    console.info(f"{s['tracks']} of {s['tracks_in']} tracks classified ({dec}){acc}; {s['frames']} frames")
+    console.info(f"{s['tracks']} of {s['tracks_in']} tracks replayed: {decided} decided ({dec}){rest}{acc}; {s['frames']} frames")
+    if s["tracks"] and s.get("undecided", 0) == s["tracks"]:
+        console.warn("no track reached the model's grid: is the log of the model's junction, in the model's units "
+                     "and clock (e.g. --frame-rate for a frame-numbered table)?")
     dropped = {k: v for k, v in s["preprocess"].items() if k.startswith("dropped")}
     if dropped:
         console.warn("not classified: " + ", ".join(f"{k[len('dropped_'):]} {v}" for k, v in sorted(dropped.items())))
