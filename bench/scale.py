@@ -19,7 +19,8 @@ ran; peak RSS (VmHWM) of the client process and of every
 other process of its tree (the LocalCluster's worker processes, their nannies), sampled from
 /proc every 0.2 s while it runs. Printed: the times, the speed-ups ``single / workers`` and
 ``single on 1 thread / workers``, the rerun time as a share of the cold ``--workers 2`` time
-(the baselines measured in the same run), the peak RSS of the client and of each worker.
+(the baselines measured in the same run), the peak RSS of the client and of each worker, and
+the largest worker RSS (VmRSS samples) while each stage ran (which stage holds the peak).
 
 The client's memory per track (what bounds the size of a run: issue 12 asks for a million
 tracks in less than 1 GB): ``--baseline-code DIR`` also runs ``--workers N`` with the code of
@@ -38,6 +39,7 @@ a Dask stage too, one task per batch of test tracks).
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import resource
@@ -79,6 +81,38 @@ def _hwm(pid: int) -> int | None:
     except OSError:
         return None
     return None
+
+
+def _rss(pid: int) -> int | None:
+    """VmRSS [bytes] of a live process, None when it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def by_stage(samples: list, session: Path, pids) -> dict:
+    """The largest resident memory [MB] any of ``pids`` had while each stage of the run ran
+    (``samples`` [(unix time, {pid: VmRSS})]; a stage's interval from the manifest: its
+    ``finished`` time less its ``seconds``): which stage holds the workers' peak."""
+    try:
+        stages = json.loads((Path(session) / "manifest.json").read_text())["stages"]
+    except (OSError, ValueError, KeyError):
+        return {}
+    out = {}
+    for name, st in stages.items():
+        try:
+            end = datetime.datetime.fromisoformat(st["finished"].replace("Z", "+00:00")).timestamp() + 1.0  # (whole seconds)
+        except (KeyError, ValueError, AttributeError):
+            continue
+        start = end - 1.0 - float(st.get("seconds") or 0.0)
+        vals = [r for t, d in samples if start <= t <= end for p, r in d.items() if p in pids]
+        if vals:
+            out[name] = round(max(vals) / 2**20)
+    return out
 
 
 def _children(pid: int) -> list[int]:
@@ -123,12 +157,15 @@ def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT)
     peaks: dict[int, int] = {}
     names: dict[int, str] = {}
     loads: list[float] = []  # the 1-minute load average while it runs (other users of the machine)
+    rss: list = []  # (unix time, {pid: VmRSS}) of every descendant: the workers' memory by stage
     done = threading.Event()
 
     def sample():
         while not done.is_set():
             loads.append(os.getloadavg()[0])
-            for pid in [proc.pid] + _children(proc.pid):
+            kids = _children(proc.pid)
+            rss.append((time.time(), {pid: r for pid in kids if (r := _rss(pid)) is not None}))
+            for pid in [proc.pid] + kids:
                 h = _hwm(pid)
                 if h is not None:
                     peaks[pid] = max(peaks.get(pid, 0), h)
@@ -155,6 +192,7 @@ def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT)
     workers = {pid: h for pid, h in others.items() if "spawn" in names.get(pid, "") or "multiprocessing" in names.get(pid, "")}
     return {"wall_s": wall, "cpu_s": cpu, "load_avg": sum(loads) / max(len(loads), 1), "client_rss_mb": peaks.get(proc.pid, 0) / 2**20,
             "worker_rss_mb": sorted((h / 2**20 for h in workers.values()), reverse=True),
+            "worker_rss_by_stage_mb": by_stage(rss, Path(args[args.index("--session") + 1]), set(workers)) if "--session" in args else {},
             "other_rss_mb": sorted((h / 2**20 for pid, h in others.items() if pid not in workers), reverse=True),
             "tracks": summary["tracks_in"], "accuracy": summary["accuracy"],
             "stage_s": {k: round(v["seconds"], 2) for k, v in summary["stages"].items()},
@@ -252,6 +290,8 @@ def report(r: dict, workers: int) -> None:
     print(f"  --workers {workers}       {d['wall_s']:8.1f} s  cpu {d['cpu_s']:7.1f} s  load {d['load_avg']:4.1f}  "
           f"client peak RSS {d['client_rss_mb']:7.0f} MB  "
           f"workers {', '.join(f'{w:.0f}' for w in d['worker_rss_mb'])} MB  [s: {_stages(d)}]")
+    if d.get("worker_rss_by_stage_mb"):
+        print("    largest worker RSS while each stage ran [MB]: " + ", ".join(f"{k} {v}" for k, v in d["worker_rss_by_stage_mb"].items()))
     if t is None:
         print(f"  (client runs only{', warm partitions' if r.get('warm') else ''}) accuracy {d['accuracy']}", flush=True)
         return
