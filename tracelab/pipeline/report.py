@@ -167,8 +167,8 @@ def split_warnings(n_train: int, n_test: int, holdout: float, test_logs: bool) -
 
 #: what a dropped track's reason means and what changes it (:func:`dropped_warnings`)
 DROP_HINTS = {
-    "never_crosses_gate": "they never enter the arc-length gate (--gate, --gate-radius move it)",
-    "too_little_motion_inside_gate": "first seen inside the gate, they hardly move there (parked or waiting)",
+    "never_crosses_gate": "the arc-length gate is never entered (--gate, --gate-radius move it)",
+    "too_little_motion_inside_gate": "first seen inside the gate and hardly moving there (parked or waiting)",
 }
 
 
