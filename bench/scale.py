@@ -72,26 +72,17 @@ def write_fleet(folder: Path, n_files: int, per_file: int, seed0: int = 0) -> li
     return out
 
 
-def _hwm(pid: int) -> int | None:
-    """VmHWM [bytes] of a live process, None when it is gone."""
+def _memory(pid: int) -> tuple[int, int] | None:
+    """``(VmHWM, VmRSS)`` [bytes] of a live process (one read of its status), None when it
+    is gone."""
+    got = {}
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) * 1024
+            if line.startswith(("VmHWM:", "VmRSS:")):
+                got[line[:5]] = int(line.split()[1]) * 1024
     except OSError:
         return None
-    return None
-
-
-def _rss(pid: int) -> int | None:
-    """VmRSS [bytes] of a live process, None when it is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        return None
-    return None
+    return (got["VmHWM"], got["VmRSS"]) if len(got) == 2 else None
 
 
 def by_stage(samples: list, session: Path, pids) -> dict:
@@ -163,15 +154,16 @@ def measured_run(args: list[str], threads: int | None = None, code: Path = ROOT)
     def sample():
         while not done.is_set():
             loads.append(os.getloadavg()[0])
-            kids = _children(proc.pid)
-            rss.append((time.time(), {pid: r for pid in kids if (r := _rss(pid)) is not None}))
-            for pid in [proc.pid] + kids:
-                h = _hwm(pid)
-                if h is not None:
-                    peaks[pid] = max(peaks.get(pid, 0), h)
+            now = {}
+            for pid in [proc.pid] + _children(proc.pid):
+                m = _memory(pid)
+                if m is not None:
+                    peaks[pid] = max(peaks.get(pid, 0), m[0])
+                    now[pid] = m[1]
                     # read again each time: a process just forked shows its parent's command line
                     # until it execs (a worker then counted as "other")
                     names[pid] = _cmdline(pid) or names.get(pid, "")
+            rss.append((time.time(), now))
             done.wait(0.2)
 
     th = threading.Thread(target=sample, daemon=True)

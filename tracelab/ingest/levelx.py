@@ -14,7 +14,7 @@ import pyarrow.csv as pacsv
 
 from tracelab.ingest.summary import Summary
 
-__all__ = ["VEHICLE_CLASSES", "sibling", "track_classes", "recording_meta", "recording_frame_rate", "of_classes"]
+__all__ = ["VEHICLE_CLASSES", "sibling", "track_classes", "recording_meta", "frame_rate_of", "of_classes"]
 
 #: the levelX classes kept by default: vehicles (pedestrians and bicycles move elsewhere and
 #: otherwise; ``classes=all`` keeps every class)
@@ -59,15 +59,13 @@ def recording_meta(path: Path) -> tuple[dict, str | None]:
     return dict(zip([c.strip() for c in head.split(",")], [v.strip() for v in row.split(",")])), meta.name
 
 
-def recording_frame_rate(path: Path) -> tuple[float | None, str | None]:
-    """``(frameRate, file name)`` of the recording meta (:func:`recording_meta`), or
-    ``(None, None)`` when there is none or it holds no positive frame rate."""
-    meta, name = recording_meta(path)
+def frame_rate_of(meta: dict) -> float | None:
+    """The positive ``frameRate`` of a recording meta (:func:`recording_meta`), else None."""
     try:
         fr = float(meta["frameRate"])
     except (KeyError, ValueError):
-        return None, None
-    return (fr, name) if fr > 0 else (None, None)
+        return None
+    return fr if fr > 0 else None
 
 
 def of_classes(lay: dict, path: Path, t, ids, x, y, summary: Summary, base: str):

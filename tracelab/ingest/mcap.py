@@ -47,6 +47,7 @@ from tracelab.ingest.mcapio import (
 from tracelab.ingest.messages import (
     TopicContext,
     find_adapter,
+    named_only,
     named_only_hint,
     normalise_type,
 )
@@ -416,5 +417,5 @@ def _row(c: _Channel, count: int) -> dict:
         "type": c.msgtype,
         "messages": int(count),
         "adapter": c.tstat["adapter"] if c.decode is not None else None,
-        "note": c.problem or ("" if c.tstat["adapter"] else ("read only with --topic" if named_only_hint(c.msgtype) else "no adapter")),
+        "note": c.problem or ("" if c.tstat["adapter"] else ("read only with --topic" if named_only(c.msgtype) else "no adapter")),
     }

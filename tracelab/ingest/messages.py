@@ -36,6 +36,7 @@ __all__ = [
     "TopicContext",
     "adapter",
     "find_adapter",
+    "named_only",
     "named_only_hint",
     "get",
     "get_path",
@@ -397,9 +398,14 @@ def _tf(msg, ctx):
     return None, rows
 
 
+def named_only(msgtype: str) -> bool:
+    """Whether ``msgtype`` is read only from a topic the user names (:data:`NAMED_ONLY`)."""
+    return normalise_type(msgtype) in NAMED_ONLY
+
+
 def named_only_hint(msgtype: str) -> str:
     """What to add to the "no adapter" warning of a :data:`NAMED_ONLY` type ("" otherwise)."""
-    return "; read only from a topic named with --topic" if normalise_type(msgtype) in NAMED_ONLY else ""
+    return "; read only from a topic named with --topic" if named_only(msgtype) else ""
 
 
 # JSON with configurable field paths -----------------------------------------------------
@@ -437,7 +443,7 @@ def find_adapter(msgtype: str, field_names=None, json_fields: dict | None = None
     of :data:`NAMED_ONLY` has its adapter only on a topic the user ``named``.
     """
     n = normalise_type(msgtype)
-    if n in NAMED_ONLY and not named:
+    if not named and named_only(n):
         return None, None
     if n in ADAPTERS:
         return n, ADAPTERS[n]

@@ -38,6 +38,7 @@ from tracelab.errors import FormatError, TracelabError
 from tracelab.ingest.messages import (
     TopicContext,
     find_adapter,
+    named_only,
     named_only_hint,
     normalise_type,
 )
@@ -486,7 +487,7 @@ def list_topics(path: Path, fmt: str, opts) -> list[dict]:
                     "type": st.msgtype,
                     "messages": n,
                     "adapter": st.tstat["adapter"] if st.decode is not None else None,
-                    "note": st.problem or ("" if st.tstat["adapter"] else ("read only with --topic" if named_only_hint(st.msgtype) else "no adapter")),
+                    "note": st.problem or ("" if st.tstat["adapter"] else ("read only with --topic" if named_only(st.msgtype) else "no adapter")),
                 }
             else:
                 r["messages"] += n

@@ -204,9 +204,10 @@ def layout(path: Path, fmt: str, opts) -> dict:
             raise InputError(f"{path}: preset 'levelx' needs trackId, frame, xCenter, yCenter; found: {', '.join(names)}")
         lay.update(t=lower["frame"], id=lower["trackid"], x=lower["xcenter"], y=lower["ycenter"])
         time_unit = "frame"
-        if not frame_rate:
-            frame_rate, lay["frame_rate_from"] = levelx.recording_frame_rate(path)
-        loc = levelx.recording_meta(path)[0].get("locationId")
+        rec, rec_name = levelx.recording_meta(path)  # read once: frame rate and location
+        if not frame_rate and (frame_rate := levelx.frame_rate_of(rec)) is not None:
+            lay["frame_rate_from"] = rec_name
+        loc = rec.get("locationId")
         if loc:
             lay["location"] = loc  # one junction per run: steps.ingest_warnings compares the inputs
         keep = str(topt.get("classes") or ",".join(levelx.VEHICLE_CLASSES))

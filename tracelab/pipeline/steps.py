@@ -109,14 +109,24 @@ def why_empty(summaries: list) -> str:
     """What the importers skipped and dropped of inputs that gave no detection, for the
     error: ``" (messages skipped: no_adapter 12; detections dropped: ...)"`` ("" if nothing)."""
     parts = []
-    for key, what in (("skipped", "messages skipped"), ("rows_dropped", "detections dropped")):
-        tot: dict[str, int] = {}
-        for q in summaries:
-            for reason, n in ((q.get("summary") or {}).get(key) or {}).items():
-                tot[str(reason)] = tot.get(str(reason), 0) + int(n)
+    for key, what in _COUNTED:
+        tot = counted(summaries, key)
         if tot:
-            parts.append(f"{what}: " + ", ".join(f"{r} {n}" for r, n in sorted(tot.items(), key=lambda kv: -kv[1])[:4]))
+            parts.append(f"{what}: " + ", ".join(f"{r} {n}" for r, (n, _) in sorted(tot.items(), key=lambda kv: -kv[1][0])[:4]))
     return f" ({'; '.join(parts)})" if parts else ""
+
+
+def counted(items: list, key: str) -> dict[str, list[int]]:
+    """``{reason: [count, inputs]}`` of an importer count (``key``: ``skipped`` or
+    ``rows_dropped``) over the ingest records ``items`` (each ``{"summary": ...}``)."""
+    tot: dict[str, list[int]] = {}
+    for it in items:
+        for reason, n in ((it.get("summary") or {}).get(key) or {}).items():
+            if isinstance(n, (int, float)) and n:
+                t = tot.setdefault(str(reason), [0, 0])
+                t[0] += int(n)
+                t[1] += 1
+    return tot
 
 
 _COUNTED = (("skipped", "messages skipped"), ("rows_dropped", "detections dropped"))
@@ -139,14 +149,7 @@ def ingest_warnings(ingest_json: dict) -> list[str]:
         return f" in {k} of {n_inputs} inputs" if n_inputs > 1 else ""
 
     for key, what in _COUNTED:
-        tot: dict[str, list[int]] = {}
-        for it in items:
-            for reason, n in ((it.get("summary") or {}).get(key) or {}).items():
-                if isinstance(n, (int, float)) and n:
-                    t = tot.setdefault(str(reason), [0, 0])
-                    t[0] += int(n)
-                    t[1] += 1
-        out += [f"{n} {what} ({reason}){of(k)}" for reason, (n, k) in sorted(tot.items())]
+        out += [f"{n} {what} ({reason}){of(k)}" for reason, (n, k) in sorted(counted(items, key).items())]
     for key, what in _SCALARS:
         vals = [int(n) for it in items if isinstance(n := (it.get("summary") or {}).get(key), (int, float)) and n]
         if vals:
