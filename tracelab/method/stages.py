@@ -43,11 +43,13 @@ def preprocess(det: Detections, p: Params) -> tuple[Tracks, Report]:
 
 
 def reconstruct(tracks: Tracks, p: Params, hyper: tuple[np.ndarray, np.ndarray] | None = None,
-                model_extras: bool = True) -> Trajectories:
+                model_extras: bool = True, templates: np.ndarray | None = None) -> Trajectories:
     """Batched GP reconstruction of every track onto the model grid (Problem 1).
     ``model_extras`` False: a batch after the first of one reconstruction, whose per-run
-    extras (arc: the online error, counts) :meth:`Trajectories.concat` drops anyway."""
-    return align.get(p).reconstruct(tracks, p, hyper=hyper, model_extras=model_extras)
+    extras (arc: the online error, counts) :meth:`Trajectories.concat` drops anyway.
+    ``templates``: what the alignment froze with the grid (:meth:`Alignment.frozen`), so
+    that batches are reconstructed alike (None: from ``tracks`` alone)."""
+    return align.get(p).reconstruct(tracks, p, hyper=hyper, model_extras=model_extras, templates=templates)
 
 
 def cluster_tracks(traj: Trajectories, p: Params) -> ClusterResult:

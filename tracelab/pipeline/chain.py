@@ -64,15 +64,17 @@ def batches(n: int, chunk: int | None) -> Iterator[np.ndarray]:
 def reconstruct(tracks: Tracks, p: Params, *, gate_from: Tracks | None = None, chunk: int | None = None,
                 advance: Callable | None = None) -> Trajectories:
     """GP reconstruction of ``tracks`` onto the model grid, ``chunk`` tracks at a time.
-    ``gate_from`` (arc length): choose the gate and grid length once from these tracks (the
-    training tracks) for every batch; None: from ``tracks`` (one batch only)."""
+    ``gate_from`` (arc length): choose the gate, the grid length and the alignment templates
+    once from (a sample of) these tracks (the training tracks) for every batch, so that a
+    track's trajectory does not depend on its batch; None: from ``tracks`` (one batch only)."""
+    templates = None
     if gate_from is not None:
-        p = align.get(p).freeze(gate_from, p)
+        p, templates = align.get(p).frozen(gate_from, p)
     advance = advance or _noop
     parts = []
     for k, idx in enumerate(batches(len(tracks), chunk)):
         # Trajectories.concat keeps the first batch's per-run extras: the others skip them
-        parts.append(stages.reconstruct(tracks.subset(idx), p, model_extras=k == 0))
+        parts.append(stages.reconstruct(tracks.subset(idx), p, model_extras=k == 0, templates=templates))
         advance(idx.size)
     return Trajectories.concat(parts) if len(parts) > 1 else parts[0]
 

@@ -64,6 +64,13 @@ class Alignment(ABC):
         """``p`` with what is chosen from the data fixed, so that batches of ``tracks``
         reconstructed separately share one grid (identity when nothing is chosen)."""
 
+    def frozen(self, tracks: Tracks, p: Params) -> tuple[Params, np.ndarray | None]:
+        """:meth:`freeze` and what every batch's :meth:`reconstruct` is given besides
+        (``templates``: arc, the sampled training tracks that cross the gate, which the tracks
+        first seen inside it are aligned to, so that a track's reconstruction does not depend
+        on its batch). Default: ``(freeze(tracks, p), None)``."""
+        return self.freeze(tracks, p), None
+
     def freeze_sample(self, n: int, p: Params | None = None) -> np.ndarray:
         """Indices of the ``n`` tracks that :meth:`freeze` reads (the same choice it makes
         itself), so that a distributed run gathers only those: ``freeze(tracks.subset(idx))``
@@ -72,9 +79,11 @@ class Alignment(ABC):
         return np.zeros(0, dtype=np.int64)
 
     @abstractmethod
-    def reconstruct(self, tracks: Tracks, p: Params, hyper=None, model_extras: bool = True) -> Trajectories:
+    def reconstruct(self, tracks: Tracks, p: Params, hyper=None, model_extras: bool = True,
+                    templates: np.ndarray | None = None) -> Trajectories:
         """Batched reconstruction of every track onto the model grid (Problem 1);
-        ``model_extras`` False may skip what only the first batch's trajectories keep."""
+        ``model_extras`` False may skip what only the first batch's trajectories keep;
+        ``templates``: the second item of :meth:`frozen` (None: from ``tracks`` themselves)."""
 
     @abstractmethod
     def online_error(self, traj: Trajectories, tracks: Tracks | None, p0: np.ndarray, seed: int = 0) -> np.ndarray | None:

@@ -320,7 +320,8 @@ class TimeAlignment(Alignment):
     def freeze(self, tracks: Tracks, p: Params) -> Params:
         return p
 
-    def reconstruct(self, tracks: Tracks, p: Params, hyper=None, model_extras: bool = True) -> Trajectories:
+    def reconstruct(self, tracks: Tracks, p: Params, hyper=None, model_extras: bool = True,
+                    templates: np.ndarray | None = None) -> Trajectories:
         grid = self.grid(p)
         rec = gp_reconstruct(tracks, grid.values, hyper=None if hyper is None else hyper)
         n = len(tracks)

@@ -361,21 +361,25 @@ def reconstruct(d: Driver) -> None:
     hashes = part_hashes(d.sess)
     gate_key = digest(json.dumps(d.pdict, sort_keys=True), train_rows[sample], sources_of(hashes, train_rows[sample]))
     prev = d.sess.stage("reconstruct") or {}
-    if sample.size and not d.force and prev.get("gate_key") == gate_key and prev.get("frozen"):
-        frozen = prev["frozen"]  # the same sampled tracks: the same gate
+    templates = prev.get("templates") if sample.size else None  # (arc) not intact or not there: the gate again
+    if sample.size and not d.force and prev.get("gate_key") == gate_key and prev.get("frozen") and "templates" in prev \
+            and (templates is None or read_verified(d.sess.path / templates["path"], templates["blake2b"]) is not None):
+        frozen = prev["frozen"]  # the same sampled tracks: the same gate and templates
     elif sample.size:
-        r = d.map("gate", [(tasks.freeze_gate, (gather_sample(d, train_rows[sample]), d.pdict))])[0]
+        r = d.map("gate", [(tasks.freeze_gate, (d.dir, gather_sample(d, train_rows[sample]), d.pdict))])[0]
         if "error" in r:
             raise UsageError(r["error"])
-        frozen = r["pdict"]
+        frozen, templates = r["pdict"], r["templates"]
+    tkey = templates["blake2b"] if templates else ""
     calls, keys, reused, hits = [], [], 0, {}
     for b, idx in enumerate(chain.batches(len(d.rows), d.chunk)):
         rows = d.rows[idx]
-        key = digest(json.dumps(frozen, sort_keys=True), rows, sources_of(hashes, rows))
+        key = digest(json.dumps(frozen, sort_keys=True), tkey, rows, sources_of(hashes, rows))
         keys.append(key)
         hit = hits[b] = d.cached("reconstruct", b, key)
         reused += hit is not None
-        calls.append((tasks.batch_summary, (d.dir, b, rows)) if hit else (tasks.reconstruct_batch, (d.dir, b, rows, frozen, key)))
+        calls.append((tasks.batch_summary, (d.dir, b, rows)) if hit else
+                     (tasks.reconstruct_batch, (d.dir, b, rows, frozen, key, templates)))
     res = Batches()
     parts: list[dict] = []
     idxs = list(chain.batches(len(d.rows), d.chunk))
@@ -405,8 +409,9 @@ def reconstruct(d: Driver) -> None:
         d.con.warn(w)
     if dropped:
         counts["dropped_tracks"] = [{"source": a, "track_id": b, "reason": c} for a, b, c in dropped]
-    arts = [a for q in parts for a in q["artifacts"]]
-    d.commit("reconstruct", arts, counts, t0, {"partitions": parts, "frozen": frozen, "gate_key": gate_key})
+    arts = [a for q in parts for a in q["artifacts"]] + ([templates] if templates else [])
+    d.commit("reconstruct", arts, counts, t0, {"partitions": parts, "frozen": frozen, "gate_key": gate_key,
+                                               "templates": templates})
 
 
 def cluster(d: Driver) -> None:

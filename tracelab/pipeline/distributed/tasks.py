@@ -13,11 +13,13 @@ Layout inside the session (one Parquet file per partition, together one dataset)
     predictions/part-BBBBB.parquet     the trajectory predictions of test batch B (:mod:`.predicttasks`)
     partitions/tracks-IIIII.json       input I's importer summary, preprocessing report, labels
     partitions/*.done.json             a finished partition's cache key and file hashes
+    partitions/alignment-templates.npy arc: the frozen alignment templates every batch reads
 """
 
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 from pathlib import Path
@@ -35,7 +37,7 @@ from tracelab.method import align, metrics, modelstats, stages
 from tracelab.method.cluster import endpoint_features
 from tracelab.method.model import load_model
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
-from tracelab.session.files import atomic_write_json, read_verified
+from tracelab.session.files import Artifact, AtomicFile, atomic_write_json, read_verified
 from tracelab.session.tables import (
     TableWriter,
     classifications_meta,
@@ -259,12 +261,36 @@ def take_tracks(sess_dir, rows: np.ndarray) -> dict:
 
 
 # ----------------------------------------------------------------------------- gate
-def freeze_gate(tracks, pdict: dict) -> dict:
-    """The frozen parameters (arc: the gate chosen from the sampled training ``tracks``)."""
+TEMPLATES = "partitions/alignment-templates.npy"  #: the frozen alignment templates (arc)
+
+
+def freeze_gate(sess_dir, tracks, pdict: dict) -> dict:
+    """The frozen parameters (arc: the gate chosen from the sampled training ``tracks``) and,
+    where the alignment freezes templates with them (:meth:`Alignment.frozen`), their
+    artifact ``TEMPLATES``, which every batch's :func:`reconstruct_batch` reads."""
     def go():
         p = Params.from_dict(pdict)
-        return {"pdict": align.get(p).freeze(tracks, p).to_dict()}
+        pf, templates = align.get(p).frozen(tracks, p)
+        out = {"pdict": pf.to_dict(), "templates": None}
+        if templates is not None:
+            def save(pth):
+                with AtomicFile(pth, "alignment-templates/1") as af, af.open() as fh:
+                    np.save(fh, np.ascontiguousarray(templates, dtype=np.float64), allow_pickle=False)
+                return af.artifact
+            out["templates"] = write_part(Path(sess_dir), TEMPLATES, save)
+        return out
     return user_errors(go)
+
+
+def read_templates(sess_dir: Path, art: dict | None) -> np.ndarray | None:
+    """The templates of :func:`freeze_gate` (``art`` its artifact; None: none), verified."""
+    if art is None:
+        return None
+    a = Artifact.from_dict(art)
+    data = read_verified(sess_dir / a.name, a.blake2b)
+    if data is None:
+        raise TracelabError(f"{sess_dir / a.name} is missing or changed; rerun with --force")
+    return np.load(io.BytesIO(data), allow_pickle=False)
 
 
 # ----------------------------------------------------------------------------- reconstruction
@@ -279,19 +305,22 @@ def _maybe_die(b: int) -> None:
         os._exit(1)
 
 
-def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, key: str = "") -> dict:
+def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, key: str = "",
+                      templates: dict | None = None) -> dict:
     """Reconstruct the tracks at ``rows`` (one batch of the global order) with the frozen
-    parameters, write ``trajectories/part-B``; return :func:`batch_summary`."""
+    parameters (and the frozen alignment templates, artifact ``templates``), write
+    ``trajectories/part-B``; return :func:`batch_summary`."""
     def go():
         _maybe_die(b)
         sd = Path(sess_dir)
         p = Params.from_dict(pdict_frozen)
+        tmpl = read_templates(sd, templates)
         parts = sorted(set(rows[:, 0].tolist()))
         tracks, split = gather_tracks(sd, rows, parts)
         # the per-run extras (arc: the online error, a replay of 300 tracks) only in batch 0,
         # the one whose extras the client keeps (:class:`.gathered.Batches`), as the
         # single-process run computes them in its first batch only
-        traj = stages.reconstruct(tracks, p, model_extras=b == 0)
+        traj = stages.reconstruct(tracks, p, model_extras=b == 0, templates=tmpl)
         pos = _positions(traj, tracks.source, tracks.track_id)
         tsplit = split[pos]
         tbl, meta = trajectories_to_table(traj, tsplit)

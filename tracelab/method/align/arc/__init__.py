@@ -98,7 +98,15 @@ from tracelab.data.params import Params
 from tracelab.data.trajectories import Trajectories
 from tracelab.method.align.arc.entry import entry_stats
 from tracelab.method.align.arc.gate import GATE_MARGIN, auto_radius, closest_approach, resolve_gate, scene_centre
-from tracelab.method.align.arc.offline import arc_settings, freeze, freeze_sample, is_frozen, online_error, reconstruct
+from tracelab.method.align.arc.offline import (
+    arc_settings,
+    freeze,
+    freeze_sample,
+    frozen,
+    is_frozen,
+    online_error,
+    reconstruct,
+)
 from tracelab.method.align.arc.online import ArcClassifier, online_filter
 from tracelab.method.align.arc.path import EPS_FRACTION
 from tracelab.method.align.base import Alignment
@@ -128,11 +136,15 @@ class ArcAlignment(Alignment):
     def freeze(self, tracks: Tracks, p: Params) -> Params:
         return freeze(tracks, p)
 
+    def frozen(self, tracks: Tracks, p: Params) -> tuple[Params, np.ndarray | None]:
+        return frozen(tracks, p)
+
     def freeze_sample(self, n: int, p: Params | None = None) -> np.ndarray:
         return np.zeros(0, dtype=np.int64) if p is not None and is_frozen(p) else freeze_sample(n)
 
-    def reconstruct(self, tracks: Tracks, p: Params, hyper=None, model_extras: bool = True) -> Trajectories:
-        return reconstruct(tracks, p, hyper=hyper, with_online_error=model_extras)
+    def reconstruct(self, tracks: Tracks, p: Params, hyper=None, model_extras: bool = True,
+                    templates: np.ndarray | None = None) -> Trajectories:
+        return reconstruct(tracks, p, hyper=hyper, with_online_error=model_extras, templates=templates)
 
     def online_error(self, traj: Trajectories, tracks: Tracks | None, p0: np.ndarray, seed: int = 0) -> None:
         return None

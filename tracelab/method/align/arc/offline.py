@@ -44,7 +44,7 @@ from tracelab.method.align.arc.sampling import decimated, fine_step, smooth
 from tracelab.method.align.online import compiled, error_sample, online_error_moment, replay_rows
 from tracelab.method.model import ArcState, fit_model
 
-__all__ = ["freeze", "frozen_dt", "is_frozen", "grid_length", "smooth_and_gate", "arc_settings", "track_paths", "grid_variances", "segment",
+__all__ = ["freeze", "frozen", "gated_templates", "frozen_dt", "is_frozen", "grid_length", "smooth_and_gate", "arc_settings", "track_paths", "grid_variances", "segment",
            "interp_rows",
            "match_starts", "interp_grid", "fill_aligned", "median_speed", "reconstruct", "online_error", "POST_FRACTION"]
 
@@ -56,17 +56,43 @@ def freeze(tracks: Tracks, p, max_tracks: int = 4000, seed: int = 0):
     of) ``tracks``, and return ``p`` with them fixed (``gate`` a JSON gate description,
     ``arc_length`` set), so that batches of tracks reconstructed separately share one gate
     and one grid and their :class:`Trajectories` can be concatenated."""
-    if is_frozen(p):  # a gate already chosen (e.g. an earlier session's, --gate SESSION): nothing to choose
-        return p
-    cfg = arc_settings(p)
+    return frozen(tracks, p, max_tracks, seed, with_templates=False)[0]
+
+
+def frozen(tracks: Tracks, p, max_tracks: int = 4000, seed: int = 0, with_templates: bool = True):
+    """:func:`freeze` and the alignment templates of the same sample: ``(p frozen,
+    templates (J, 3, N))``, the x, y, t on the grid of the sampled tracks that cross the
+    gate, in the sample's order (:func:`gated_templates`). :func:`reconstruct` given them
+    aligns every track first seen inside the gate (or passing by it) to these, whatever
+    batch it is in, so that batches are independent and a batch without a gated track
+    reconstructs. A ``p`` already frozen (an earlier session's gate, ``--gate SESSION``) is
+    returned as it is with no templates: nothing is chosen from the data then, so that a
+    changed input moves nothing of the other batches (each batch's tracks first seen inside
+    the gate are aligned to the batch's own gated tracks, as in one batch)."""
+    if is_frozen(p):
+        return p, None
     n = len(tracks)
     if n == 0:
         raise UsageError("no tracks to choose a gate from")
     sub = tracks.subset(freeze_sample(n, max_tracks, seed))
     dt = fine_step(sub)
-    _, gate, _, L = smooth_and_gate(sub, cfg, dt=dt)
+    chunks, gate, _, L = smooth_and_gate(sub, arc_settings(p), dt=dt)
     # the fine time step of the path follower is frozen too (it is a batch statistic)
-    return p.replace(gate=json.dumps({**gate.to_dict(), "fine_dt": dt}), gate_radius=None, arc_length=L)
+    p = p.replace(gate=json.dumps({**gate.to_dict(), "fine_dt": dt}), gate_radius=None, arc_length=L)
+    return p, gated_templates(chunks, len(sub), gate, L, arc_settings(p)) if with_templates else None
+
+
+def gated_templates(chunks: list, n: int, gate: Gate, L: float, cfg: dict) -> np.ndarray:
+    """x, y, t (J, 3, N) on the grid of the smoothed tracks (``chunks`` of ``n`` tracks) that
+    cross ``gate``, in their order: what tracks first seen inside the gate are aligned to."""
+    N = int(cfg["arc_n"])
+    spacing = L / (N - 1)
+    pset = PathSet.of(track_paths(chunks, n, EPS_FRACTION * spacing))
+    state, s_gate = pset.entry(gate)
+    gated = np.flatnonzero(state == "gated")
+    if gated.size == 0:
+        raise UsageError(f"no training track crosses the gate ({gate.kind}); use gate='first' or give entry lines")
+    return pset.rows(gated).sample(s_gate[gated], Grid.arc(L, N).values, spacing)[0]
 
 
 def freeze_sample(n: int, max_tracks: int = 4000, seed: int = 0) -> np.ndarray:
@@ -289,7 +315,7 @@ def fill_aligned(pset: PathSet, u0: np.ndarray, order: list, templates: np.ndarr
     return v, vd & ~head, pset.td[:, 0] - t_u0
 
 
-def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
+def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True, templates: np.ndarray | None = None):
     """Tracks -> :class:`tracelab.data.trajectories.Trajectories` on the arc-length grid (module
     docstring). ``traj.extra``: ``model_arc`` (gate and follower settings, stored in the
     model; with ``online_error``, the covariance the online classifier adds), ``arc_counts``
@@ -301,7 +327,9 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
 
     The returned trajectories contain only the tracks kept: ``track_id`` / ``source`` say
     which. ``with_online_error`` False: ``model_arc`` without ``online_error`` (no replay; a batch after the
-    first, whose model extras :meth:`Trajectories.concat` drops)."""
+    first, whose model extras :meth:`Trajectories.concat` drops). ``templates`` (J, 3, N) (:func:`frozen`):
+    what the tracks first seen inside the gate are aligned to; None: the batch's own tracks
+    that cross the gate (a batch is then reconstructed as if alone)."""
     cfg = arc_settings(p)
     n = len(tracks)
     if n == 0:
@@ -328,13 +356,17 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
     gated = np.flatnonzero(state == "gated")
     inside = np.flatnonzero(state == "inside")
     never = np.flatnonzero(state == "never")
-    if gated.size == 0:
+    if gated.size == 0 and (templates is None or with_online_error):
         raise UsageError(f"no track crosses the gate ({gate.kind}); use gate='first' or give entry lines")
     counts["gated"] = int(gated.size)
 
     gset = pset.rows(gated)
     tv, tvalid = gset.sample(s_gate[gated], grid.values, spacing)
-    templates, tmpl_t = tv[:, :2], tv[:, 2]
+    if templates is None:  # one batch: its own gated tracks
+        templates = tv
+    elif templates.shape[2] != N:
+        raise ValueError(f"alignment templates on {templates.shape[2]} grid points, the grid has {N}")
+    templates, tmpl_t = templates[:, :2], templates[:, 2]
 
     # tracks that pass by the gate without entering it are aligned like inside starts
     # when their path matches the crossing tracks' paths; dropped otherwise
@@ -388,7 +420,7 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
         counts["inside_aligned"] += int(np.sum(~low[mi] & ins))
 
     var = grid_variances(chunks, where, keep, values, toff)
-    speed = median_speed(paths.rows(gated))
+    speed = median_speed(paths.rows(gated)) if gated.size else float("nan")  # (nan: a later batch's, dropped)
 
     model_arc = {
         "gate": gate.to_dict(), "eps": eps, "spacing": spacing, "length": L, "n": N,
