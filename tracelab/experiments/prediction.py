@@ -142,6 +142,8 @@ def score(model, train_tracks: Tracks, train_class: np.ndarray, test_tracks: Tra
         d = test_tracks.durations
         speed = float(np.median([np.sum(np.hypot(np.diff(test_tracks.track(i)[1]), np.diff(test_tracks.track(i)[2]))) / max(d[i], 1e-9)
                                  for i in range(len(test_tracks))]))
+    if kw.get("method") == "auto":  # (each of its methods calibrated by the caller: auto={"grid": ..., "path": ..., "choice": ...})
+        calibrate = False
     if calibrate and "temperature" not in kw:  # movement probabilities, calibrated on training windows
         # the whole posterior tempered (prior_power = temperature): the most probable movement
         # is the untempered one (tempering the likelihoods alone drifts it to the prior's favourite)

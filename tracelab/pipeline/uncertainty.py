@@ -47,7 +47,7 @@ def pool_rows(n: int, seed: int = 0) -> np.ndarray:
 
 
 def calibrate(model, tracks: Tracks, traj: Trajectories, traj_labels: np.ndarray, p: Params, kw: dict, tau, *,
-              seed: int = 0, pooled: bool = False, split_standing: bool = True) -> dict:
+              seed: int = 0, pooled: bool = False, split_standing: bool = True, runs_out: list | None = None) -> dict:
     """The ``calibration.json`` record of ``model`` (built from ``traj`` clustered as
     ``traj_labels`` and the training ``tracks``) for a predictor with keyword arguments
     ``kw`` at horizons ``tau`` (module docstring), from the trajectories of
@@ -80,7 +80,7 @@ def calibrate(model, tracks: Tracks, traj: Trajectories, traj_labels: np.ndarray
             kw_f["members"] = (sub.values, lab, sub.track_id)
         return m, kw_f, kept
 
-    res = crossfit(model, tracks, traj_labels, kw, tau, refit, seed=seed, split_standing=split_standing)
+    res = crossfit(model, tracks, traj_labels, kw, tau, refit, seed=seed, split_standing=split_standing, runs_out=runs_out)
     return {"schema": SCHEMA, "version": VERSION, "method": "cross-fitted on held-out training tracks", **res,
             "prior_power": res["temperature"], "pool_tracks": int(len(traj)), "largest_factor": float(LARGEST)}
 

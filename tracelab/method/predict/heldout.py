@@ -20,12 +20,13 @@ from __future__ import annotations
 import numpy as np
 
 from tracelab.data.detections import Tracks
+from tracelab.method.predict.auto import METHODS, PLACES, place_of
 from tracelab.method.predict.mixture import Region, mixture_scores, movement_scores
 from tracelab.method.predict.predictor import Predictor
 from tracelab.method.predict.windows import capture_rows, make_windows, replay, window_tracks
 
 __all__ = ["BETAS", "LARGEST", "LOWEST", "MIN_GROUP", "SCALES", "best_temperature", "critical_scales", "crossfit", "fit_cov_scale",
-           "fit_factors", "fit_path_temperature", "fit_temperature", "fold_replay", "temperature_terms"]
+           "fit_choice", "fit_factors", "fit_path_temperature", "fit_temperature", "fold_replay", "temperature_terms"]
 
 #: the temperatures tried
 BETAS = (1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.02, 0.01, 0.005)
@@ -229,6 +230,8 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
         mv = np.zeros(W, dtype=bool)
         mv[pick] = True
     lp = np.full((W, P.C), np.nan)
+    place = np.zeros(W, dtype=np.int64)  # where the vehicle is at each window end (auto.place_of; the auto method's choice)
+    g = model.arc.gate if model.arc is not None else None
     stand = np.zeros(W, dtype=bool)  # the predictor's own standing flag at each window end (its standing temperature)
     out = {b: (np.zeros((W, M)), np.full((W, M, H, 2), np.nan), np.full((W, M, H, 2, 2), np.nan)) for b in betas}
     for i in range(t.shape[1]):
@@ -243,6 +246,8 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
         P.temperature, P.log_prior = 1.0, log_prior
         lp[j] = np.log(np.maximum(P.posterior(ii[sel], t[ii[sel], i]), 1e-300)) - log_prior[None]
         stand[j] = P.is_standing(ii[sel])
+        p_now, _, vel, _ = P.kalman_state(ii[sel])
+        place[j] = place_of(p_now, vel, None if g is None else g.centre, None if g is None else g.radius)
         q = mv[j]
         if not q.any():
             continue
@@ -255,7 +260,7 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
     ok = np.isfinite(lp).all(axis=1) & (y_true >= 0)
     P.temperature, P.log_prior = 1.0, log_prior
     return {"terms": (lp[ok], log_prior, np.asarray(cluster_class)[P.comp_cluster], y_true[ok]), "standing": stand[ok],
-            "preds_standing": stand[mv],
+            "preds_standing": stand[mv], "place": place[mv],
             "preds": {b: (w[mv], m[mv], c[mv], win.truth[mv]) for b, (w, m, c) in out.items()}}
 
 
@@ -364,7 +369,8 @@ def fit_cov_scale(model, tracks: Tracks, kw: dict, speed: float, tau, history: s
 
 
 def crossfit(model, tracks: Tracks, labels: np.ndarray, kw: dict, tau, refit, *, folds: int = 5, max_tracks: int = 200,
-             share: float = 0.2, max_windows: int = 1500, min_windows: int = 50, seed: int = 0, split_standing: bool = True) -> dict:
+             share: float = 0.2, max_windows: int = 1500, min_windows: int = 50, seed: int = 0, split_standing: bool = True,
+             runs_out: list | None = None) -> dict:
     """The temperature and the covariance factors of ``model``'s predictor (keyword
     arguments ``kw``) fitted on training windows that the predicting model did not see.
 
@@ -385,7 +391,9 @@ def crossfit(model, tracks: Tracks, labels: np.ndarray, kw: dict, tau, refit, *,
     ``cov_scale`` (H,), the held-out ``coverage`` at the fitted factors, ``saturated``
     horizons, and the counts; a horizon with fewer than ``min_windows`` moving windows
     takes the factor of the longest shorter horizon that has them (``extrapolated``), and
-    ``fitted`` is False (factors 1) when none has."""
+    ``fitted`` is False (factors 1) when none has. ``runs_out``: a list, extended by each
+    fold's held-out moving windows at the fitted temperatures (``(weight, mean, cov, truth)``
+    and their ``place``, for :func:`fit_choice`)."""
     labels = np.asarray(labels, dtype=np.int64)
     tau = np.asarray(tau, dtype=np.float64)
     n = len(tracks)
@@ -407,6 +415,8 @@ def crossfit(model, tracks: Tracks, labels: np.ndarray, kw: dict, tau, refit, *,
     runs = [r for r in runs if r is not None]
     beta, beta_s, nll, n_st = _temperatures(runs, model.k, split_standing)
     preds = [_at_temperatures(r, beta, beta_s) for r in runs]
+    if runs_out is not None:
+        runs_out.extend({"preds": q, "place": r["place"]} for q, r in zip(preds, runs))
     fit = fit_factors(critical_scales(preds, seed=seed) if preds else np.zeros((0, tau.size)))
     n_win = fit["windows"]
     res = {"temperature": beta, "standing_temperature": beta_s, "standing_windows": n_st, "horizons_s": tau.tolist(), "history": "full", "held_out_tracks": used, "folds": F,
@@ -425,3 +435,50 @@ def crossfit(model, tracks: Tracks, labels: np.ndarray, kw: dict, tau, refit, *,
     return {**res, "fitted": True, "cov_scale": fit["factor"][src].tolist(), "coverage": nan(fit["coverage"]),
             "coverage_unscaled": nan(fit["unscaled"]), "saturated": [float(h) for h in tau[fit["saturated"] & ok]],
             "extrapolated": [float(h) for h in tau[~ok]]}
+
+
+def fit_choice(runs: dict, min_windows: int = MIN_GROUP, z: float = 2.0) -> dict:
+    """The auto method's choice (:mod:`tracelab.method.predict.auto`) from held-out windows:
+    ``runs`` maps each method of :data:`METHODS` to its :func:`crossfit` ``runs_out`` (the same
+    folds and windows for both: the folds are seeded, the models rebuilt alike). Per place of
+    :data:`PLACES`, on the windows both methods predict at the longest horizon, the error of
+    each most probable mode there: the path method where its mean error is below the grid
+    method's by more than ``z`` standard errors of the paired difference, else the grid
+    method (the default: changed only on evidence). A place with fewer than ``min_windows``
+    windows takes the same test over all windows. Returns ``choice`` (a method name per
+    place) and, per place, the ``windows``, each method's mean error (``fde``) and the paired
+    difference path - grid with its standard error (``diff``, ``se``)."""
+    fde, place = {}, None
+    for name in METHODS:
+        e, pl = [], []
+        for r in runs[name]:
+            w, m, _, truth = r["preds"]
+            top = m[np.arange(w.shape[0]), np.argmax(w, axis=1), -1]
+            e.append(np.hypot(*(top - truth[:, -1]).T))
+            pl.append(r["place"])
+        fde[name] = np.concatenate(e) if e else np.zeros(0)
+        p = np.concatenate(pl) if pl else np.zeros(0, dtype=np.int64)
+        if place is not None and (p.shape != place.shape or np.any(p != place)):
+            raise ValueError("fit_choice: the methods' held-out windows differ (not the same folds)")
+        place = p
+    ok = np.isfinite(fde["grid"]) & np.isfinite(fde["path"])
+    mean = lambda v, sel: float(np.mean(v[sel])) if sel.any() else None  # noqa: E731
+
+    def test(sel):
+        d = fde["path"][sel] - fde["grid"][sel]
+        se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else np.inf
+        return ("path" if d.size and np.mean(d) + z * se < 0 else "grid"), (float(np.mean(d)) if d.size else None), se
+
+    overall = test(ok)[0]
+    out = {"choice": [], "places": list(PLACES), "windows": [], "fde": {k: [] for k in METHODS}, "diff": [], "se": [],
+           "overall": overall}
+    for i in range(len(PLACES)):
+        sel = ok & (place == i)
+        c, d, se = test(sel)
+        out["choice"].append(c if sel.sum() >= min_windows else overall)
+        out["windows"].append(int(sel.sum()))
+        out["diff"].append(d)
+        out["se"].append(se if np.isfinite(se) else None)
+        for k in METHODS:
+            out["fde"][k].append(mean(fde[k], sel))
+    return out

@@ -40,6 +40,7 @@ from tracelab.method.classify import OnlineClassifier
 from tracelab.method.gp import statespace as ss
 from tracelab.method.model import TrafficModel
 from tracelab.method.predict import kernels
+from tracelab.method.predict.auto import Hybrid
 from tracelab.method.predict.fused import consume_compiled, posterior_compiled
 from tracelab.method.predict.gaussian import (
     Incremental,
@@ -76,13 +77,26 @@ def check_horizons(model: TrafficModel, horizons) -> np.ndarray:
     return np.sort(h)
 
 
-class Predictor:
+class Methods:
+    """The base of :class:`Predictor`: ``Predictor(model, horizons, method="auto", ...)`` (along
+    arc) builds a :class:`tracelab.method.predict.auto.Hybrid` instead, a grid and a path
+    predictor, each track predicted by the one its place names (docs/method.md §31)."""
+
+    def __new__(cls, model: TrafficModel, horizons=DEFAULT_HORIZONS, **kw):
+        if kw.get("method") == "auto":
+            if model.along != "arc":
+                raise UsageError("prediction method 'auto' needs an arc-length model (it chooses between grid and path)")
+            return Hybrid(lambda **k: Predictor(model, horizons, **k), kw)
+        return super().__new__(cls)
+
+
+class Predictor(Methods):
     """Multimodal probabilistic prediction from a :class:`TrafficModel` (module docstring).
 
     ``joint`` (K, N D, N D): an interleaved joint covariance of the dimensions (see
     :func:`tracelab.method.predict.gaussian.joint_covariance`); None: independent dimensions,
     as the model stores them. ``wait_rate`` [1/s] and ``accel`` (units/s^2) describe
-    standing vehicles (defaults: 0.25 /s and the model's median speed / 2.5 s)."""
+    standing vehicles (defaults: 0.25 /s and the model's median speed / 2.5 s); ``method="auto"``: :class:`Methods`."""
 
     def __init__(self, model: TrafficModel, horizons=DEFAULT_HORIZONS, *, rule: str | None = None, capacity: int = 1,
                  max_modes: int = 6, min_weight: float = 1e-3, temperature: float = 1.0, joint: np.ndarray | None = None,
@@ -176,7 +190,7 @@ class Predictor:
         _grow(self, capacity)
         self.timing, self.clock = {"classification": 0.0, "prediction": 0.0, "steps": 0}, time.perf_counter  # (a benchmark may set time.thread_time)
         if method not in ("grid", "path") or (method == "path" and not self.arc):
-            raise UsageError(f"prediction method must be 'grid' or (along arc) 'path', not {method!r}")
+            raise UsageError(f"prediction method must be 'grid' or (along arc) 'path' or 'auto', not {method!r}")
         self.path_weights, self.path_reach, self.path_standing = str(path_weights), float(path_reach), bool(path_standing)
         # covariance calibration: a factor per horizon (experiments.prediction.fit_cov_scale)
         self.cov_scale = np.broadcast_to(np.asarray(cov_scale, dtype=np.float64), self.tau.shape).copy()
