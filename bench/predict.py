@@ -38,6 +38,7 @@ from tracelab.method.cluster import majority_map
 from tracelab.method.model import load_model
 from tracelab.method.predict import Predictor, kernels
 from tracelab.method.predict.calibrate import standing_parameters
+from tracelab.method.predict.heldout import fit_choice
 from tracelab.pipeline.uncertainty import brief as cal_brief
 from tracelab.pipeline.uncertainty import calibrate as crossfit_calibration
 from tracelab.synth.simulate import simulate
@@ -112,6 +113,8 @@ def crossfit_options(tr, kw: dict, standing_split: bool = True) -> tuple[dict, d
     speed = float((tr.model.arc.to_dict() if tr.model.arc is not None else {}).get("speed", 1.0))
     sp = standing_parameters(tr.tracks, speed)
     base = {**kw, "wait_rate": sp["wait_rate"], "accel": sp["accel"]}
+    if kw.get("method") == "auto":  # each method calibrated as it is alone, the choice from the same held-out windows
+        return auto_options(tr, base, standing_split)
     cal = crossfit_calibration(tr.model, tr.tracks, tr.trajectories, tr.clusters.labels, stages.Params(along="arc"), base,
                                np.asarray(ep.HORIZONS, dtype=np.float64), split_standing=standing_split)
     out = {**base, "temperature": cal["temperature"], "prior_power": cal["prior_power"], "cov_scale": np.asarray(cal["cov_scale"])}
@@ -120,15 +123,39 @@ def crossfit_options(tr, kw: dict, standing_split: bool = True) -> tuple[dict, d
     return out, cal_brief(cal)
 
 
+def auto_options(tr, base: dict, standing_split: bool = True) -> tuple[dict, dict]:
+    """The auto method's options (:mod:`tracelab.method.predict.auto`): the grid and the path
+    predictor each cross-fitted as :func:`crossfit_options` does alone, and the choice per
+    place fitted on the same held-out windows (:func:`heldout.fit_choice`)."""
+    tau = np.asarray(ep.HORIZONS, dtype=np.float64)
+    common = {k: v for k, v in base.items() if k not in ("method", "auto")}
+    subs, runs, briefs = {}, {}, {}
+    for name, drop in (("grid", ("members", "path_opts")), ("path", ("regimes",))):
+        kw_m = {**{k: v for k, v in common.items() if k not in drop}, "method": name}
+        runs[name] = []
+        cal = crossfit_calibration(tr.model, tr.tracks, tr.trajectories, tr.clusters.labels, stages.Params(along="arc"), kw_m,
+                                   tau, split_standing=standing_split, runs_out=runs[name])
+        subs[name] = {"temperature": cal["temperature"], "prior_power": cal["prior_power"], "cov_scale": np.asarray(cal["cov_scale"])}
+        if standing_split and cal.get("standing_temperature") is not None:
+            subs[name]["standing_temperature"] = cal["standing_temperature"]
+        briefs[name] = cal_brief(cal)
+    ch = fit_choice(runs)
+    r2 = lambda v: [None if q is None else round(q, 2) for q in v]  # noqa: E731
+    print(f"  auto choice {dict(zip(ch['places'], ch['choice']))} (held-out windows {ch['windows']}; FDE grid "
+          f"{r2(ch['fde']['grid'])} path {r2(ch['fde']['path'])}; path - grid {r2(ch['diff'])} se {r2(ch['se'])})")
+    out = {**common, "method": "auto", "auto": {**dict(base.get("auto") or {}), **subs, "choice": ch["choice"]}}
+    return out, {**briefs, "choice": ch}
+
+
 def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, regimes: bool = True, crossfit: bool = False,
-                **kw) -> dict:
+                keep: bool = False, baselines: bool = True, **kw) -> dict:
     """Score on ``test_tracks`` with the model of the training result ``tr`` (its
     trajectories and clusters give the predictor's regime components unless ``regimes``
     is False). ``crossfit``: calibrated as a session is (:func:`crossfit_options`), not by
     the scoring's own fit."""
-    if kw.get("method") == "path":  # the path predictor's members: the training trajectories
+    if kw.get("method") in ("path", "auto"):  # the path predictor's members: the training trajectories
         kw = {**kw, "members": (tr.trajectories.values, tr.clusters.labels, tr.trajectories.track_id)}
-    elif regimes:
+    if kw.get("method") != "path" and regimes:
         kw = {**kw, "regimes": (tr.trajectories.values, tr.clusters.labels)}
     cal = None
     if crossfit:
@@ -141,7 +168,10 @@ def score_split(tr, test_tracks, lab_train: dict, lab_test: dict, history: str, 
     cc = np.array([ci.get(c2m.get(c, ""), -1) for c in range(tr.model.k)])
     trc = np.array([ci.get(lab_train.get(str(i)) or "", -1) for i in tr.tracks.track_id])
     tec = np.array([ci.get(lab_test.get(str(i)) or "", -1) for i in test_tracks.track_id])
-    r = ep.score(tr.model, tr.tracks, trc, test_tracks, tec, cc, len(mov), history=history, predictor=kw)
+    r = ep.score(tr.model, tr.tracks, trc, test_tracks, tec, cc, len(mov), history=history, predictor=kw, keep=keep,
+                 baselines=baselines)
+    if keep:
+        r["raw"]["cluster_class"] = cc
     if cal is not None:
         r["crossfit"] = cal
     return r
@@ -219,7 +249,7 @@ def main(argv=None) -> int:
     ap.add_argument("--calibrate", action="store_true", help="fit the temperature on training windows (ignores --temperature)")
     ap.add_argument("--no-regimes", action="store_true", help="one component per cluster (no stopped / not stopped split)")
     ap.add_argument("--joint", type=float, default=None, metavar="SHRINK", help="joint x/y/t covariance with this shrinkage")
-    ap.add_argument("--method", default="grid", choices=("grid", "path"), help="the Predictor's method (path: tracelab.method.predict.path)")
+    ap.add_argument("--method", default="grid", choices=("grid", "path", "auto"), help="the Predictor's method (path: tracelab.method.predict.path)")
     ap.add_argument("--split", default="0.25,0.75", help="path method: the progress groups' quantile cuts ('' : one group per movement)")
     ap.add_argument("--clock", default="cpu", choices=tuple(CLOCK), help="--cost: CPU time of the thread (default) or wall time")
     ap.add_argument("--no-baseline", action="store_true", help="--cost: skip the numpy reference path")
@@ -233,8 +263,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     kw = {} if a.calibrate else {"temperature": a.temperature}
-    if a.method == "path":
-        kw.update(method="path", path_opts={"split": tuple(float(v) for v in a.split.split(",") if v), **json.loads(a.path_opts or "{}")})
+    if a.method in ("path", "auto"):
+        kw.update(method=a.method, path_opts={"split": tuple(float(v) for v in a.split.split(",") if v), **json.loads(a.path_opts or "{}")})
     if a.calibrate_top:
         kw["calibrate_top"] = True
     kw.update(json.loads(a.predictor_opts or "{}"))
