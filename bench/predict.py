@@ -69,8 +69,8 @@ def cost(model, tracks, batch: int, baseline: bool = True, **kw) -> dict:
     """The per-step costs with the compiled kernels, and (``baseline``) with the numpy
     reference path in the same run; each figure beside its target."""
     kind = kernels.KIND
-    if kw.get("method") == "path":  # the path tables built once (about 10 s), shared by every predictor of the run
-        P = Predictor(model, capacity=1, **{k: v for k, v in kw.items() if k != "clock"})
+    if kw.get("method") in ("path", "auto"):  # the path tables built once (about 10 s), shared by every predictor of the run
+        P = Predictor(model, capacity=1, method="path", **{k: v for k, v in kw.items() if k not in ("clock", "auto", "regimes", "method")})
         kw = {**kw, "members": P.path, "path_opts": None}
     out = {"kernels": kind, **_cost(model, tracks, batch, **kw)}
     if baseline and kind is not None:
@@ -283,7 +283,7 @@ def main(argv=None) -> int:
         test_tracks, _ = stages.preprocess(test.detections, p)
         if a.cost or not a.sim:
             kc = {**{k: v for k, v in kw.items() if k not in ("calibrate_top", "crossfit")}, "clock": a.clock, "baseline": not a.no_baseline}
-            if a.method == "path" and not a.model:  # the path method's members: the training trajectories, as the scoring's
+            if a.method in ("path", "auto") and not a.model:  # the path method's members: the training trajectories, as the scoring's
                 kc["members"] = (tr.trajectories.values, tr.clusters.labels)
             print("cost (one component per cluster):")
             res["cost"] = cost(model, test_tracks, a.batch, **kc)

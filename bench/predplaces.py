@@ -62,6 +62,7 @@ def run_split(tr, test, lab_tr, lab_te, methods, opts) -> dict:
         r = bp.score_split(tr, test, lab_tr, lab_te, "full", regimes=True, crossfit=True, keep=True, baselines=False, **kw)
         w = per_window(r)
         w["cpu_s"] = time.process_time() - t0
+        w["movement"] = r["movement"]["predictor"]["moving"]
         if name.startswith("auto"):
             w["choice"] = r["crossfit"]["choice"]
         out[name] = w
@@ -179,7 +180,13 @@ def main(argv=None) -> int:
         parts = fn()
         res = table(parts, methods)
         show(name, res, methods)
-        out[name] = {"places": res, "choice": [p["auto"]["choice"] for p in parts if "auto" in p],
+        ece = {}
+        for m in methods:  # the movement probabilities' ECE (moving windows), window-weighted over the splits
+            mv = [p[m]["movement"] for p in parts if p[m]["movement"].get("ece") is not None]
+            n = sum(q["n"] for q in mv)
+            ece[m] = {k: sum(q[k] * q["n"] for q in mv) / max(n, 1) for k in ("ece", "brier", "accuracy")}
+            print(f"  {m} movement ECE {ece[m]['ece']:.3f} Brier {ece[m]['brier']:.3f} accuracy {ece[m]['accuracy']:.3f} (n {n})")
+        out[name] = {"places": res, "movement": ece, "choice": [p["auto"]["choice"] for p in parts if "auto" in p],
                      "cpu_s": {m: sum(p[m]["cpu_s"] for p in parts) for m in methods}}
         if a.npz:
             arrs = {f"{m}_{k}_{i}": v for i, p in enumerate(parts) for m in methods for k, v in p[m].items()

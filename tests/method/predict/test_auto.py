@@ -91,7 +91,7 @@ def test_auto_is_the_chosen_method_row_by_row(arc_case, backend):
         kernels.select(None)
 
 
-def test_auto_needs_arc_and_known_keys(arc_case):
+def test_auto_unknown_key(arc_case):
     tr, _ = arc_case
     with pytest.raises(UsageError, match="unknown key"):
         Predictor(tr.model, HZ, method="auto", auto={"cv": {}})

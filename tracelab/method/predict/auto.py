@@ -7,9 +7,11 @@ two methods share is given once), feeds both every observation and, at each pred
 takes each track's modes, weights, positions, covariances and movement probabilities from
 the method its *place* names: ``choice`` holds one method per place of :data:`PLACES`
 (where the vehicle is relative to the gate, from the Kalman filter's position and
-velocity, :func:`place_of`). The choice is fitted on held-out training windows
-(:func:`tracelab.method.predict.heldout.fit_choice`): nothing of it is set by hand. Without
-a choice every place takes the grid method (the default method's predictions).
+velocity, :func:`place_of`); with ``fill`` (the default) a track whose chosen method's most
+probable mode has no position at the longest horizon (the grid method past its model) takes
+the other method's prediction where that has one. The choice is fitted on held-out training
+windows (:func:`tracelab.method.predict.heldout.fit_choice`): nothing of it is set by hand.
+Without a choice every place takes the grid method (the default method's predictions).
 
 The two predictors run the same classifier on the same observations, so their Kalman
 filters, decisions and constant-velocity predictions are identical; each keeps its own
