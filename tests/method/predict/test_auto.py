@@ -123,3 +123,19 @@ def test_fit_choice_per_place_on_evidence():
     np.testing.assert_allclose(ch["fde"]["path"][0], 2.0, atol=0.05)
     with pytest.raises(ValueError, match="differ"):
         fit_choice({"grid": [_run(g, place)], "path": [_run(p[:50], place[:50])]})
+
+
+def test_auto_timing_counts_both_predictors(arc_case):
+    """The pair's classification is the grid predictor's classifier; the path predictor's
+    (there only to predict) and both predictions count as prediction; a replay's
+    ``timing["prediction"] += dt`` reaches the sums."""
+    tr, tracks = arc_case
+    H = Predictor(tr.model, HZ, capacity=4, method="auto", members=(tr.trajectories.values, tr.clusters.labels))
+    replay(H, tracks.subset(np.arange(4)))
+    a, b = (s.timing for s in H.subs)
+    got = H.timing
+    assert got["classification"] == a["classification"] > 0
+    assert got["prediction"] == a["prediction"] + b["prediction"] + b["classification"]
+    before = H.timing["prediction"]
+    H.timing["prediction"] += 1.0
+    assert H.timing["prediction"] == pytest.approx(before + 1.0, abs=1e-9)

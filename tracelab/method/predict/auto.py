@@ -105,11 +105,14 @@ class Hybrid:
         self.path = self.subs[1].path
         self.last_methods = None  # (m,) the method (index into METHODS) of each track of the last predict
 
-    # the timing and clock of the pair (a benchmark sets the clock, reads the sums)
+    # the timing and clock of the pair (a benchmark sets the clock, reads the sums): the
+    # classification is the grid predictor's classifier; the path predictor's classifier,
+    # there only to predict, counts as prediction
     @property
     def timing(self) -> dict:
         a, b = (s.timing for s in self.subs)
-        return {k: a[k] + b[k] if k != "steps" else a[k] for k in a}
+        return _Timing(self, {"classification": a["classification"], "prediction": a["prediction"] + b["prediction"] + b["classification"],
+                              "steps": a["steps"]})
 
     @property
     def clock(self):
@@ -128,7 +131,10 @@ class Hybrid:
     def step(self, idx, t, x, y):
         t = np.ascontiguousarray(t, dtype=np.float64)
         dec = self.observe(idx, t, x, y)
-        return self.predict(idx, t, dec)
+        t1 = self.clock()
+        out = self.predict(idx, t, dec)
+        self.timing["prediction"] += self.clock() - t1
+        return out
 
     def places(self, idx) -> np.ndarray:
         """(m,) place of each track of ``idx`` now (:func:`place_of`)."""
@@ -204,6 +210,19 @@ class Hybrid:
     def finish(self, idx) -> None:
         for s in self.subs:
             s.finish(idx)
+
+
+class _Timing(dict):
+    """The pair's timing sums; a key set on it (``timing["prediction"] += dt``, as a replay
+    does) adds the change to the grid predictor's own."""
+
+    def __init__(self, owner, d):
+        super().__init__(d)
+        self.owner = owner
+
+    def __setitem__(self, k, v):
+        self.owner.subs[0].timing[k] += v - self[k]
+        super().__setitem__(k, v)
 
 
 _FIELDS = ("movement", "weight", "mean", "cov", "status", "posterior", "standing", "decision")
