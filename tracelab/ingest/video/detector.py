@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 
+from tracelab.ingest.video.background import RunningBackground
+
 __all__ = ["Detector", "sample_quantiles", "components", "part_at"]
 
 _Q_FRAC = np.array([20.0, 50.0, 80.0]) / 100
@@ -119,6 +121,9 @@ class Detector:
             self.bg = cv2.createBackgroundSubtractorMOG2(int(o["history"]), vt, bool(o["shadows"]))
             self.bg.setBackgroundRatio(float(o["background_ratio"]))
             self.bg.setNMixtures(int(o["mixtures"]))
+        elif o["subtractor"] == "running":
+            self.bg = RunningBackground(int(o["history"]), float(o["deviations"]), float(o["noise_floor"]),
+                                        float(o["foreground_rate"]), bool(o["shadows"]))
         else:
             vt = 400.0 if o["var_threshold"] is None else float(o["var_threshold"])
             self.bg = cv2.createBackgroundSubtractorKNN(int(o["history"]), vt, bool(o["shadows"]))

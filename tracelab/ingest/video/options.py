@@ -18,7 +18,7 @@ from tracelab.errors import FormatError, InputError, UsageError
 # a user's own OPENCV_FFMPEG_LOGLEVEL is respected.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "16")
 
-__all__ = ["SUFFIXES", "DEFAULTS", "check_options", "open_capture", "load_roi", "Clock", "FFmpegLog"]
+__all__ = ["SUFFIXES", "SUBTRACTORS", "DEFAULTS", "check_options", "open_capture", "load_roi", "Clock", "FFmpegLog"]
 
 
 class FFmpegLog:
@@ -58,15 +58,21 @@ class FFmpegLog:
         self.tmp.close()
         return [ln.strip() for ln in text.splitlines() if ln.strip()]
 
+#: the background subtractors (``subtractor`` option, ``--subtractor``)
+SUBTRACTORS = ("mog2", "knn", "running")
+
 SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm")
 
 #: Detection and tracking defaults; sizes are fractions of the frame (area or diagonal).
 DEFAULTS = dict(
-    subtractor="mog2",  # or "knn"
+    subtractor="mog2",  # or "knn", or "running" (ingest/video/background.py: a running mean, ~7x cheaper)
     history=500,  # frames the background model remembers
     var_threshold=None,  # MOG2 varThreshold (default 25) / KNN dist2Threshold (default 400)
     background_ratio=0.5,  # MOG2: a standing object joins the background after about
     #                        -ln(ratio) * history frames (OpenCV's 0.9: 0.1 * history)
+    deviations=4.0,  # running: foreground beyond this many mean absolute deviations of the pixel ...
+    noise_floor=15.0,  # ... and beyond this many grey levels (largest channel difference)
+    foreground_rate=0.1,  # running: foreground pixels are learned at this fraction of 1 / history
     mixtures=3,  # MOG2 Gaussians per pixel (OpenCV: 5; 3 is ~1.5x faster and enough for a road)
     shadows=True,  # detect shadows and exclude them from the foreground
     shadow_join=True,  # ... except shadow pixels within the closing distance of foreground
@@ -110,13 +116,13 @@ def check_options(opts: dict) -> dict:
         raise UsageError(f"unknown video option(s): {', '.join(sorted(unknown))}")
     o = dict(DEFAULTS)
     o.update({k: v for k, v in opts.items() if v is not None})
-    if o["subtractor"] not in ("mog2", "knn"):
-        raise UsageError(f"subtractor must be 'mog2' or 'knn' (got '{o['subtractor']}')")
+    if o["subtractor"] not in SUBTRACTORS:
+        raise UsageError(f"subtractor must be one of {', '.join(SUBTRACTORS)} (got '{o['subtractor']}')")
     if o["anchor"] not in ("centroid", "bottom"):
         raise UsageError(f"anchor must be 'centroid' or 'bottom' (got '{o['anchor']}')")
     for k in ("min_area", "max_area", "open_size", "close_size", "gate_frac", "gate_rate_frac", "max_speed_frac",
               "min_fill", "min_travel", "min_hit_ratio", "split_growth", "gate", "gate_rate", "max_speed",
-              "stand_speed", "max_hold"):
+              "stand_speed", "max_hold", "deviations", "noise_floor", "foreground_rate"):
         v = o[k]
         if v is None:
             continue

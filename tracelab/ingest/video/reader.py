@@ -344,7 +344,7 @@ def iter_chunks(path, *, chunk_frames: int = CHUNK_FRAMES, **options) -> Iterato
         yield det
 
 
-def read(path, *, homography=None, roi=None, subtractor: str = "mog2", **options) -> VideoResult:
+def read(path, *, homography=None, roi=None, subtractor: str | None = None, **options) -> VideoResult:
     """Read a video into tracks; see the module docstring and :data:`DEFAULTS`.
 
     ``homography``: anything :func:`tracelab.ingest.homography.resolve` accepts (point string,

@@ -1,0 +1,120 @@
+"""A per-pixel running-mean background model (``subtractor="running"``), cheaper than MOG2.
+
+Per pixel the model holds the mean colour ``mu`` (float32, per channel) and the mean
+absolute deviation ``spread`` (float32) of the largest channel difference
+``s = max_c |frame_c - mu_c|``, both exponential running means with rate
+``alpha = 1 / history`` (``1 / (2 n)`` over the first frames, as MOG2 starts, so that the
+model settles within a few frames).  A pixel is foreground when
+
+    s > max(deviations * spread, noise_floor)
+
+(for Gaussian noise of sd ``sigma`` per channel, ``spread`` is about ``1.4 sigma``).
+Foreground pixels are learned at ``foreground_rate * alpha`` (the spread not at all), so a
+vehicle that waits is taken into the background slowly instead of within ``history``
+frames; the background learns at ``alpha``.  With ``shadows`` a foreground pixel darker
+than the mean by a brightness ratio ``r`` in ``[shadow_ratio, 1)`` (channel sums) whose
+colour is that of the mean scaled by ``r`` (every channel within the pixel's threshold)
+is marked shadow (127), as MOG2 marks it; foreground is 255, background 0.
+
+The per-frame test is in 8-bit (one absolute difference, the channel maximum, one
+comparison against a threshold image); the float model, its 8-bit copy and the
+threshold image are updated every frame.  About 0.6 ms a 640x480 frame on one core
+against 4.3 ms for MOG2 with three mixtures (``bench/video.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["RunningBackground"]
+
+
+class RunningBackground:
+    """Running mean and spread per pixel; :meth:`apply` returns MOG2's mask convention."""
+
+    def __init__(self, history: int = 500, deviations: float = 4.0, noise_floor: float = 15.0,
+                 foreground_rate: float = 0.1, shadows: bool = True, shadow_ratio: float = 0.5,
+                 initial_spread: float = 4.0):
+        # lazy: OpenCV is heavy and only needed for video
+        import cv2
+
+        self.cv2 = cv2
+        self.history = max(1, int(history))
+        self.k = float(deviations)
+        self.floor = float(noise_floor)
+        self.fg_rate = float(foreground_rate)
+        self.shadows = bool(shadows)
+        self.shadow_ratio = float(shadow_ratio)
+        self.spread0 = float(initial_spread)
+        self.n = 0
+        self.mu: np.ndarray | None = None
+
+    def _start(self, img: np.ndarray) -> np.ndarray:
+        self.mu = img.astype(np.float32)
+        self.bg8 = img.copy()
+        h, w = img.shape[:2]
+        self.spread = np.full((h, w), self.spread0, np.float32)
+        self.thr = np.empty((h, w), np.uint8)
+        self._threshold()
+        self.n = 1
+        self.chan = [np.empty((h, w), np.uint8) for _ in range(img.shape[2])]
+        self.s = np.empty((h, w), np.uint8)
+        return np.zeros((h, w), np.uint8)
+
+    def _threshold(self) -> None:
+        cv2 = self.cv2
+        cv2.convertScaleAbs(self.spread, self.thr, alpha=self.k)
+        cv2.max(self.thr, self.floor, self.thr)
+
+    def apply(self, img: np.ndarray) -> np.ndarray:
+        """Foreground mask of ``img`` (uint8 BGR, the same size every call), and learn it."""
+        cv2 = self.cv2
+        if self.mu is None:
+            return self._start(img)
+        d = cv2.absdiff(img, self.bg8)
+        if d.ndim == 3 and d.shape[2] > 1:
+            cv2.split(d, self.chan)
+            s = cv2.max(self.chan[0], self.chan[1], self.s)
+            for c in self.chan[2:]:
+                cv2.max(s, c, s)
+        else:
+            s = d.reshape(d.shape[:2])
+        fg = cv2.compare(s, self.thr, cv2.CMP_GT)
+        self.n += 1
+        alpha = max(1.0 / self.history, 1.0 / (2 * self.n))
+        bx, by, bw, bh = cv2.boundingRect(fg)
+        if not bw:
+            cv2.accumulateWeighted(img, self.mu, alpha)
+            cv2.accumulateWeighted(s, self.spread, alpha)
+        else:
+            box = (slice(by, by + bh), slice(bx, bx + bw))
+            fb = fg[box]
+            kept = self.mu[box].copy()  # foreground pixels: put back, then learned slowly
+            cv2.accumulateWeighted(s, self.spread, alpha, mask=cv2.bitwise_not(fg))  # before shadows are marked
+            if self.shadows:
+                self._mark_shadows(img, fb, (bx, by), kept)
+            cv2.accumulateWeighted(img, self.mu, alpha)
+            cv2.copyTo(kept, fb, self.mu[box])
+            if self.fg_rate > 0:
+                cv2.accumulateWeighted(img[box], self.mu[box], alpha * self.fg_rate, mask=fb)
+        cv2.convertScaleAbs(self.mu, self.bg8)
+        self._threshold()
+        return fg
+
+    def _mark_shadows(self, img, fb, origin, mu_box) -> None:
+        """Foreground pixels of ``fb`` (the foreground in a box of the frame from
+        ``origin``) that are the mean colour ``mu_box`` darkened: set to 127."""
+        pts = self.cv2.findNonZero(fb)
+        if pts is None:
+            return
+        pts = pts.reshape(-1, 2)
+        u, v = pts[:, 0], pts[:, 1]
+        x0, y0 = origin
+        x = img[v + y0, u + x0].astype(np.float32)
+        m = mu_box[v, u]
+        r = x.sum(axis=1) / np.maximum(m.sum(axis=1), 1.0)
+        m *= r[:, None]
+        m -= x
+        np.abs(m, out=m)
+        sh = (r >= self.shadow_ratio) & (r < 1.0) & (m.max(axis=1) <= self.thr[v + y0, u + x0])
+        fb[v[sh], u[sh]] = 127
