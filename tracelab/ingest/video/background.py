@@ -34,7 +34,7 @@ class RunningBackground:
 
     def __init__(self, history: int = 500, deviations: float = 4.0, noise_floor: float = 15.0,
                  foreground_rate: float = 0.1, shadows: bool = True, shadow_ratio: float = 0.5,
-                 initial_spread: float = 4.0):
+                 initial_spread: float = 4.0, update_every: int = 2):
         # lazy: OpenCV is heavy and only needed for video
         import cv2
 
@@ -46,6 +46,7 @@ class RunningBackground:
         self.shadows = bool(shadows)
         self.shadow_ratio = float(shadow_ratio)
         self.spread0 = float(initial_spread)
+        self.every = max(1, int(update_every))
         self.n = 0
         self.mu: np.ndarray | None = None
 
@@ -81,8 +82,16 @@ class RunningBackground:
             s = d.reshape(d.shape[:2])
         fg = cv2.compare(s, self.thr, cv2.CMP_GT)
         self.n += 1
-        alpha = max(1.0 / self.history, 1.0 / (2 * self.n))
+        learn = self.n % self.every == 0 or self.n <= self.every * 8
         bx, by, bw, bh = cv2.boundingRect(fg)
+        if not learn:
+            if self.shadows and bw:
+                box = (slice(by, by + bh), slice(bx, bx + bw))
+                self._mark_shadows(img, fg[box], (bx, by), self.mu[box])
+            return fg
+        # the rate of one frame compounded over the frames since the last update
+        alpha = max(1.0 / self.history, 1.0 / (2 * self.n))
+        alpha = 1.0 - (1.0 - alpha) ** (1 if self.n <= self.every * 8 else self.every)
         if not bw:
             cv2.accumulateWeighted(img, self.mu, alpha)
             cv2.accumulateWeighted(s, self.spread, alpha)
