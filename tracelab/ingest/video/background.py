@@ -3,15 +3,18 @@
 Per pixel the model holds the mean colour ``mu`` (float32, per channel) and the mean
 absolute deviation ``spread`` (float32) of the largest channel difference
 ``s = max_c |frame_c - mu_c|``, both exponential running means with rate
-``alpha = 1 / history`` (``1 / (2 n)`` over the first frames, as MOG2 starts, so that the
-model settles within a few frames).  A pixel is foreground when
+``alpha = 1 / history`` (``1 / n`` at the ``n``-th frame while that is larger: the plain
+average of the frames so far, so that the model settles within a few frames and a vehicle
+standing in the first frame leaves no lasting ghost).  A pixel is foreground when
 
     s > max(deviations * spread, noise_floor)
 
 (for Gaussian noise of sd ``sigma`` per channel, ``spread`` is about ``1.4 sigma``).
-Foreground pixels are learned at ``foreground_rate * alpha`` (the spread not at all), so a
+Foreground pixels are learned at ``foreground_rate / history`` (the spread not at all;
+during the start-up the excess of ``alpha`` over ``1 / history`` everywhere), so a
 vehicle that waits is taken into the background slowly instead of within ``history``
-frames; the background learns at ``alpha``.  With ``shadows`` a foreground pixel darker
+frames; the background learns at ``alpha``.  The model is learned every
+``update_every``-th frame (2; the rate compounded), the foreground test is made on every one.  With ``shadows`` a foreground pixel darker
 than the mean by a brightness ratio ``r`` in ``[shadow_ratio, 1)`` (channel sums) whose
 colour is that of the mean scaled by ``r`` (every channel within the pixel's threshold)
 is marked shadow (127), as MOG2 marks it; foreground is 255, background 0.
@@ -90,8 +93,12 @@ class RunningBackground:
                 self._mark_shadows(img, fg[box], (bx, by), self.mu[box])
             return fg
         # the rate of one frame compounded over the frames since the last update
-        alpha = max(1.0 / self.history, 1.0 / (2 * self.n))
-        alpha = 1.0 - (1.0 - alpha) ** (1 if self.n <= self.every * 8 else self.every)
+        a_bg = max(1.0 / self.history, 1.0 / self.n)
+        # the start-up excess over 1 / history is learned everywhere: a vehicle in the first
+        # frame leaves a ghost where it stood, which must fade as fast as the model settles
+        a_fg = a_bg - (1.0 - self.fg_rate) / self.history
+        k = 1 if self.n <= self.every * 8 else self.every
+        alpha, a_fg = 1.0 - (1.0 - a_bg) ** k, 1.0 - (1.0 - a_fg) ** k
         if not bw:
             cv2.accumulateWeighted(img, self.mu, alpha)
             cv2.accumulateWeighted(s, self.spread, alpha)
@@ -104,8 +111,8 @@ class RunningBackground:
                 self._mark_shadows(img, fb, (bx, by), kept)
             cv2.accumulateWeighted(img, self.mu, alpha)
             cv2.copyTo(kept, fb, self.mu[box])
-            if self.fg_rate > 0:
-                cv2.accumulateWeighted(img[box], self.mu[box], alpha * self.fg_rate, mask=fb)
+            if a_fg > 0:
+                cv2.accumulateWeighted(img[box], self.mu[box], a_fg, mask=fb)
         cv2.convertScaleAbs(self.mu, self.bg8)
         self._threshold()
         return fg
