@@ -43,7 +43,7 @@ def test_object_is_foreground_shadow_is_marked_and_a_wait_is_not_learned_at_once
     rng = np.random.default_rng(1)
     base, frame = _road(rng)
     bg = RunningBackground()
-    for _ in range(100):
+    for _ in range(600):  # past the start-up (the rate 1 / n until it reaches 1 / history)
         bg.apply(frame())
     for k in range(1000):  # a red box stands for 1000 frames (50 s at 20 fps), a shadow beside it
         f = frame()
@@ -56,7 +56,7 @@ def test_object_is_foreground_shadow_is_marked_and_a_wait_is_not_learned_at_once
             assert (m[80:, :] != 0).mean() < 1e-2, k
     # with the foreground learned at the background's rate the box fades within that time
     bg = RunningBackground(foreground_rate=1.0)
-    for _ in range(100):
+    for _ in range(600):
         bg.apply(frame())
     for k in range(1000):
         f = frame()
@@ -150,9 +150,32 @@ def test_cli_bad_subtractor_is_one_line(capsys):
     assert not any("Traceback" in ln for ln in err)
 
 
+def _spans(res):
+    det = res.detections
+    f = np.round(det.t * 12.5).astype(int)
+    out = []
+    for tid in np.unique(det.track_id):
+        m = det.track_id == tid
+        v = res.pixels[m][np.argsort(det.t[m]), 1]
+        out.append((int(f[m].min()), int(f[m].max()), int(m.sum()), float(v[-1] - v[0])))
+    return sorted(out)
+
+
+@pytest.mark.slow
 def test_real_video_same_cars_as_mog2():
-    """car-detection.mp4: the four counted cars, each one track, as the default finds them."""
+    """car-detection.mp4: the same four tracks as the default (MOG2) finds, each within a
+    frame of MOG2's at either end, as many detections within two, the same crossing."""
     if not REAL.exists():
         pytest.skip(f"real video not available at {REAL}")
-    res = video.read(REAL, subtractor="running")
-    _check_real_tracks(res, (768, 432))
+    ours, ref = _spans(video.read(REAL, subtractor="running")), _spans(video.read(REAL))
+    assert len(ours) == len(ref) == 4, (ours, ref)
+    for (f0, f1, n, dv), (g0, g1, m, dw) in zip(ours, ref):
+        assert abs(f0 - g0) <= 1 and abs(f1 - g1) <= 1 and abs(n - m) <= 2, (ours, ref)
+        assert abs(dv - dw) <= 15 and abs(dv) > 0.85 * 432, (ours, ref)
+
+
+def test_real_video_by_eye_counts():
+    """car-detection.mp4 against the cars counted by eye (tests/ingest/test_video.py)."""
+    if not REAL.exists():
+        pytest.skip(f"real video not available at {REAL}")
+    _check_real_tracks(video.read(REAL, subtractor="running"), (768, 432))

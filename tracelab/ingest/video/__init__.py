@@ -3,7 +3,7 @@
 Pipeline, one frame at a time (frames are streamed, never held: memory is constant in
 the video's length)::
 
-    frame --exposure normalisation--> background subtraction (MOG2 | KNN)
+    frame --exposure normalisation--> background subtraction (MOG2 | KNN | running mean)
           --> foreground (shadows out, except shadow pixels next to foreground: a
               vehicle's dark glass) --> opening + closing --> connected components
           --> blobs holding >= 2 tracked vehicles' predictions and grown beyond their

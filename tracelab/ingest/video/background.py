@@ -4,24 +4,25 @@ Per pixel the model holds the mean colour ``mu`` (float32, per channel) and the 
 absolute deviation ``spread`` (float32) of the largest channel difference
 ``s = max_c |frame_c - mu_c|``, both exponential running means with rate
 ``alpha = 1 / history`` (``1 / n`` at the ``n``-th frame while that is larger: the plain
-average of the frames so far, so that the model settles within a few frames and a vehicle
-standing in the first frame leaves no lasting ghost).  A pixel is foreground when
+average of the frames so far, so that the model settles within a few frames).  A pixel is foreground when
 
     s > max(deviations * spread, noise_floor)
 
 (for Gaussian noise of sd ``sigma`` per channel, ``spread`` is about ``1.4 sigma``).
-Foreground pixels are learned at ``foreground_rate / history`` (the spread not at all;
-during the start-up the excess of ``alpha`` over ``1 / history`` everywhere), so a
-vehicle that waits is taken into the background slowly instead of within ``history``
-frames; the background learns at ``alpha``.  The model is learned every
-``update_every``-th frame (2; the rate compounded), the foreground test is made on every one.  With ``shadows`` a foreground pixel darker
-than the mean by a brightness ratio ``r`` in ``[shadow_ratio, 1)`` (channel sums) whose
+Foreground pixels are learned at ``foreground_rate / history`` (the spread not at all), so
+a vehicle that waits is taken into the background slowly instead of within ``history``
+frames; the background learns at ``alpha``.  Known weakness: a vehicle standing in the
+first frames is taken into the mean, and where it stood it leaves a ghost that, being
+foreground, fades at the slow rate (MOG2's mixture forgets it sooner).
+
+With ``shadows`` a foreground pixel darker than the mean by a brightness ratio ``r`` in ``[shadow_ratio, 1)`` (channel sums) whose
 colour is that of the mean scaled by ``r`` (every channel within the pixel's threshold)
 is marked shadow (127), as MOG2 marks it; foreground is 255, background 0.
 
 The per-frame test is in 8-bit (one absolute difference, the channel maximum, one
 comparison against a threshold image); the float model, its 8-bit copy and the
-threshold image are updated every frame.  About 0.6 ms a 640x480 frame on one core
+threshold image are learned every ``update_every``-th frame (2; the rate compounded over
+the frames between; every frame over the first 16).  About 0.6 ms a 640x480 frame on one core
 against 4.3 ms for MOG2 with three mixtures (``bench/video.py``).
 """
 
@@ -71,18 +72,14 @@ class RunningBackground:
         cv2.max(self.thr, self.floor, self.thr)
 
     def apply(self, img: np.ndarray) -> np.ndarray:
-        """Foreground mask of ``img`` (uint8 BGR, the same size every call), and learn it."""
+        """Foreground mask of ``img`` (uint8, (h, w, 3) BGR, the same size every call), and learn it."""
         cv2 = self.cv2
         if self.mu is None:
             return self._start(img)
-        d = cv2.absdiff(img, self.bg8)
-        if d.ndim == 3 and d.shape[2] > 1:
-            cv2.split(d, self.chan)
-            s = cv2.max(self.chan[0], self.chan[1], self.s)
-            for c in self.chan[2:]:
-                cv2.max(s, c, s)
-        else:
-            s = d.reshape(d.shape[:2])
+        cv2.split(cv2.absdiff(img, self.bg8), self.chan)
+        s = cv2.max(self.chan[0], self.chan[1], self.s)
+        for c in self.chan[2:]:
+            cv2.max(s, c, s)
         fg = cv2.compare(s, self.thr, cv2.CMP_GT)
         self.n += 1
         learn = self.n % self.every == 0 or self.n <= self.every * 8
@@ -93,20 +90,18 @@ class RunningBackground:
                 self._mark_shadows(img, fg[box], (bx, by), self.mu[box])
             return fg
         # the rate of one frame compounded over the frames since the last update
-        a_bg = max(1.0 / self.history, 1.0 / self.n)
-        # the start-up excess over 1 / history is learned everywhere: a vehicle in the first
-        # frame leaves a ghost where it stood, which must fade as fast as the model settles
-        a_fg = a_bg - (1.0 - self.fg_rate) / self.history
         k = 1 if self.n <= self.every * 8 else self.every
-        alpha, a_fg = 1.0 - (1.0 - a_bg) ** k, 1.0 - (1.0 - a_fg) ** k
+        a_bg = max(1.0 / self.history, 1.0 / self.n)
+        alpha, a_fg = 1.0 - (1.0 - a_bg) ** k, 1.0 - (1.0 - self.fg_rate / self.history) ** k
         if not bw:
             cv2.accumulateWeighted(img, self.mu, alpha)
             cv2.accumulateWeighted(s, self.spread, alpha)
         else:
             box = (slice(by, by + bh), slice(bx, bx + bw))
             fb = fg[box]
-            kept = self.mu[box].copy()  # foreground pixels: put back, then learned slowly
-            cv2.accumulateWeighted(s, self.spread, alpha, mask=cv2.bitwise_not(fg))  # before shadows are marked
+            free = cv2.bitwise_not(fg)
+            kept = self.mu[box].copy()  # foreground: put back, then learned at a_fg
+            cv2.accumulateWeighted(s, self.spread, alpha, mask=free)
             if self.shadows:
                 self._mark_shadows(img, fb, (bx, by), kept)
             cv2.accumulateWeighted(img, self.mu, alpha)
