@@ -22,8 +22,9 @@ is marked shadow (127), as MOG2 marks it; foreground is 255, background 0.
 The per-frame test is in 8-bit (one absolute difference, the channel maximum, one
 comparison against a threshold image); the float model, its 8-bit copy and the
 threshold image are learned every ``update_every``-th frame (2; the rate compounded over
-the frames between; every frame over the first 16).  About 0.6 ms a 640x480 frame on one core
-against 4.3 ms for MOG2 with three mixtures (``bench/video.py``).
+the frames between; every frame over the first 16).  MOG2 with three mixtures costs
+4.3 ms a 640x480 frame on one core; with this model the whole ingest runs 1.7-1.8x as
+many frames a second (``bench/video.py --variant running='{"subtractor": "running"}'``).
 """
 
 from __future__ import annotations
