@@ -86,6 +86,8 @@ CV = {"read": "decode", "grab": "decode", "retrieve": "decode", "resize": "resiz
       "connectedComponentsWithStatsWithAlgorithm": "connected components", "connectedComponentsWithStats": "connected components",
       "minAreaRect": "blob filtering", "findNonZero": "blob filtering", "absdiff": "blob filtering", "boundingRect": "connected components"}
 PY = [("ingest/video/detector.py:_normalise", "exposure normalisation"),
+      ("ingest/video/detector.py:normalise", "exposure normalisation"),
+      ("ingest/video/background.py", "background subtractor"),
       ("ingest/video/detector.py:sample_quantiles", "exposure normalisation"),
       ("ingest/video/detector.py:_mask", "morphology"), ("ingest/video/detector.py:components", "connected components"),
       ("ingest/video/detector.py:_standing", "standing vehicles"), ("ingest/video/detector.py:_held", "standing vehicles"),

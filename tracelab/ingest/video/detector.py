@@ -9,7 +9,7 @@ import numpy as np
 
 from tracelab.ingest.video.background import RunningBackground
 
-__all__ = ["Detector", "sample_quantiles", "components", "part_at"]
+__all__ = ["Detector", "Exposure", "sample_quantiles", "components", "part_at"]
 
 _Q_FRAC = np.array([20.0, 50.0, 80.0]) / 100
 
@@ -86,6 +86,46 @@ def part_at(d: np.ndarray, p, kernel: np.ndarray) -> np.ndarray:
     return d & (lab == keep)
 
 
+class Exposure:
+    """Exposure normalisation: every frame's per-channel 20/50/80 % quantiles (of the
+    subsample ``sub``, inside ``sub_mask``) mapped affinely onto the first frame's."""
+
+    def __init__(self, sub, sub_mask, size: tuple[int, int], planar: bool):
+        import cv2  # lazy: OpenCV is heavy and only needed for video
+
+        self.cv2 = cv2
+        self.sub, self.sub_mask = sub, sub_mask
+        self.ref_q: np.ndarray | None = None
+        self.ramp = np.arange(256, dtype=np.float64)[:, None]
+        self.planes = self.normalised = None
+        if planar:
+            w, h = size
+            self.planes = [np.empty((h, w), np.uint8) for _ in range(3)]
+            self.normalised = np.empty((h, w, 3), np.uint8)
+
+    def normalise(self, img: np.ndarray) -> np.ndarray:
+        q = sample_quantiles(img[self.sub], self.sub_mask)
+        if q is None:  # the ROI holds no pixel of the subsample: nothing to normalise against
+            return img
+        if self.ref_q is None:
+            self.ref_q = q
+            return img
+        gain = (self.ref_q[2] - self.ref_q[0]) / np.maximum(q[2] - q[0], 1.0)
+        gain = np.clip(gain, 0.25, 4.0)
+        off = self.ref_q[1] - gain * q[1]
+        if self.planes is not None:
+            # the same map per channel, rounded (the table truncates), on the channel planes:
+            # 0.34 against 0.79 ms a 640x480 frame for the table's LUT; kept to the running
+            # model so that MOG2 and KNN see the frames they always saw
+            cv2 = self.cv2
+            cv2.split(img, self.planes)
+            for k, p in enumerate(self.planes):
+                cv2.addWeighted(p, float(gain[k]), p, 0.0, float(off[k]), p)
+            return cv2.merge(self.planes, self.normalised)
+        lut = np.clip(self.ramp * gain[None, :] + off[None, :], 0, 255).astype(np.uint8)
+        return self.cv2.LUT(img, lut.reshape(256, 1, -1))
+
+
 class Detector:
     """Background subtraction, morphology and blob filtering for one video."""
 
@@ -134,34 +174,10 @@ class Detector:
         step = max(1, int(round(min(self.pw, self.ph) / 60)))
         self.sub = (slice(None, None, step), slice(None, None, step))
         self.sub_mask = None if self.roi is None else np.ascontiguousarray(self.roi[self.sub])
-        self.ref_q: np.ndarray | None = None
-        self.ramp = np.arange(256, dtype=np.float64)[:, None]
-        self.planes = self.normalised = None
-        if o["subtractor"] == "running":
-            self.planes = [np.empty((self.ph, self.pw), np.uint8) for _ in range(3)]
-            self.normalised = np.empty((self.ph, self.pw, 3), np.uint8)
+        self.exposure = Exposure(self.sub, self.sub_mask, (self.pw, self.ph), o["subtractor"] == "running")
 
     def _normalise(self, img: np.ndarray) -> np.ndarray:
-        q = sample_quantiles(img[self.sub], self.sub_mask)
-        if q is None:  # the ROI holds no pixel of the subsample: nothing to normalise against
-            return img
-        if self.ref_q is None:
-            self.ref_q = q
-            return img
-        gain = (self.ref_q[2] - self.ref_q[0]) / np.maximum(q[2] - q[0], 1.0)
-        gain = np.clip(gain, 0.25, 4.0)
-        off = self.ref_q[1] - gain * q[1]
-        if self.planes is not None:
-            # the same map per channel, rounded (the table truncates), on the channel planes:
-            # 0.34 against 0.79 ms a 640x480 frame for the table's LUT; kept to the running
-            # model so that MOG2 and KNN see the frames they always saw
-            cv2 = self.cv2
-            cv2.split(img, self.planes)
-            for k, p in enumerate(self.planes):
-                cv2.addWeighted(p, float(gain[k]), p, 0.0, float(off[k]), p)
-            return cv2.merge(self.planes, self.normalised)
-        lut = np.clip(self.ramp * gain[None, :] + off[None, :], 0, 255).astype(np.uint8)
-        return self.cv2.LUT(img, lut.reshape(256, 1, -1))
+        return self.exposure.normalise(img)
 
     def _standing(self, tracks) -> list:
         """Boxes (processing px, int) and last blob areas of standing tracked vehicles."""
