@@ -82,3 +82,18 @@ def test_open_api_result_types():
     first = {}
     for v in ids:
         assert first.setdefault(v, v) is v
+
+
+def test_ingest_of_a_table_warns_only_of_options_given(tmp_path, capsys):
+    """The parser's defaults (``--time auto``, no ``--salvage``) are not options the user gave:
+    a table (or a video) ingested without them gets no "not used" warning (every table and
+    video did); a log option given for a table still gets one."""
+    src = tmp_path / "t.csv"
+    src.write_text("t,track_id,x,y\n0,1,0,0\n0.1,1,1,0\n0.2,1,2,0\n")
+    assert main(["ingest", str(src)]) == 0
+    o, e = capsys.readouterr()
+    assert "not used" not in o + e
+    assert main(["ingest", str(src), "--salvage", "--time", "log"]) == 0
+    o, e = capsys.readouterr()
+    said = [ln for ln in (o + e).splitlines() if "not used" in ln]
+    assert len(said) == 1 and "salvage, time apply to robot logs" in said[0]

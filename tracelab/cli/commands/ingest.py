@@ -29,16 +29,14 @@ def register(sub, common) -> None:
 
 
 def _options(args) -> dict:
-    o = {
-        "topics": args.topics,
-        "time": args.time,
-        "id_field": args.id_field,
-        "json_fields": parse_mapping(args.json_fields, "--json-fields") or None,
-        "distro": args.distro,
-        "salvage": args.salvage,
-        "format": args.input_format,
-    }
-    for k in ("preset", "columns", "time_unit", "frame_rate", "units", "delimiter", "gate", "birth_hits", "death_misses",
+    """The importer options the user gave (the importer warns about any that does not apply
+    to an input's format, so the parser's defaults are left to the importer)."""
+    o = {"json_fields": parse_mapping(args.json_fields, "--json-fields") or None, "format": args.input_format}
+    if args.time != "auto":
+        o["time"] = args.time
+    if args.salvage:
+        o["salvage"] = True
+    for k in ("topics", "id_field", "distro", "preset", "columns", "time_unit", "frame_rate", "units", "delimiter", "gate", "birth_hits", "death_misses",
               "homography", "roi", "subtractor", "max_width", "nonfinite", "max_chunk_bytes", "max_id_length", "max_tracks",
               "max_decompressed_bytes"):
         v = getattr(args, k)
