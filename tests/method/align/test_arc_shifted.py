@@ -167,3 +167,30 @@ def test_the_score_prefers_the_tight_movement_a_wide_one_sits_near():
     _, dist, _, _, n, score = _once(sd, s, on, [2.0, 2.0], np.ones(2))
     assert n == 11
     assert dist[1] < dist[0] and score[0] < score[1]
+
+
+def test_align_many_equals_align_of_each_track():
+    """Several tracks (re-)matched in one call, some with the match they had, some with a new
+    candidate or moved start arcs, leave the distances bit for bit as one align per track."""
+    mean, cov, thr_mean, thr_cov, pairs = _scene(3)
+    rng = np.random.default_rng(4)
+    paths = [_track(rng, 12.0, 20) for _ in range(4)]
+    rounds = [  # (u0, cand) per track, per round
+        [(np.array([0.4, 2.0, 5.7]), [1, 1, 0]), (np.array([1.2, np.nan, 0.0]), [1, 0, 1]),
+         (np.array([3.0, 3.0, 3.0]), [1, 1, 1]), (np.array([0.0, 1.0, 2.0]), [0, 1, 1])],
+        [(np.array([0.4, 2.0, 5.7]), [1, 1, 0]), (np.array([1.2, np.nan, 0.0]), [1, 0, 0]),
+         (np.array([3.0, 3.5, 3.0]), [1, 1, 1]), (np.array([0.0, 1.0, 2.0]), [1, 1, 1])],
+    ]
+    one = ShiftedDistances(mean, cov, thr_mean, thr_cov, pairs, GRID)
+    many = ShiftedDistances(mean, cov, thr_mean, thr_cov, pairs, GRID)
+    for r, match in enumerate(rounds):
+        n = 8 + 6 * r  # the paths so far
+        for tr, (u0, cand) in enumerate(match):
+            one.align(tr, u0, np.asarray(cand, dtype=bool), paths[tr][0][:n], paths[tr][1][:n])
+        s = np.concatenate([q[0][:n] for q in paths])
+        p = np.concatenate([q[1][:n] for q in paths])
+        many.align_many(np.arange(4), np.stack([m[0] for m in match]), np.array([m[1] for m in match], dtype=bool),
+                        np.arange(5) * n, s, p)
+        a, b = one.distances(np.arange(4)), many.distances(np.arange(4))
+        for x, y in zip(a, b):
+            assert np.array_equal(np.asarray(x).view(np.uint8), np.asarray(y).view(np.uint8))

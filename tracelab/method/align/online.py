@@ -52,7 +52,7 @@ from tracelab.errors import UsageError
 from tracelab.method.gp.kernels import numba_available, source_digest
 from tracelab.method.model import TrafficModel
 
-__all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "Recorder", "replay_rows", "replay", "error_sample",
+__all__ = ["PrefixMahalanobis", "run_starts", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "Recorder", "replay_rows", "replay", "error_sample",
            "online_error_moment", "compiled", "select", "aot_kernels", "jit_kernels", "aot_namespace", "KERNELS", "kernels_for", "BACKENDS", "RuleArrays", "warm_up"]
 
 RULES = ("exclusion", "nearest")
@@ -244,9 +244,17 @@ def chi2_isf_even(p: float, k_max: int) -> np.ndarray:
     return out
 
 
+def run_starts(tr: np.ndarray) -> np.ndarray:
+    """Whether each entry of ``tr`` (1-d, non-empty) starts a run of equal consecutive values."""
+    new = np.empty(tr.shape[0], dtype=bool)
+    new[0] = True
+    np.not_equal(tr[1:], tr[:-1], out=new[1:])
+    return new
+
+
 def _rank(tr: np.ndarray) -> np.ndarray:
     """Position of each entry within its run of equal consecutive values of ``tr``."""
-    new = np.r_[True, tr[1:] != tr[:-1]]
+    new = run_starts(tr)
     return np.arange(tr.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
 
 
@@ -312,15 +320,16 @@ class PrefixMahalanobis:
             self.d2[ii] += wj * wj
             self.k[ii] = j + 1
 
-    def push_points(self, tr: np.ndarray, j: np.ndarray, v: np.ndarray) -> None:
+    def push_points(self, tr: np.ndarray, j: np.ndarray, v: np.ndarray, rank: np.ndarray | None = None) -> None:
         """Append the values ``v[i]`` (F, D) at grid point ``j[i]`` of tracks ``tr[i]``, a
         track's points consecutive and in order from its next one (one compiled call with
-        ``kernels``, else one :meth:`push` per rank)."""
+        ``kernels``, else one :meth:`push` per rank); ``rank``: each point's position within
+        its track's run, when the caller has it (else computed)."""
         tr = np.ascontiguousarray(tr, dtype=np.int64)
         if tr.size == 0:
             return
         if self.kernels is not None:
-            if np.any(j != self.k[tr] + _rank(tr)):
+            if np.any(j != self.k[tr] + (_rank(tr) if rank is None else rank)):
                 raise ValueError("grid points must follow each track's last one")
             self.push_decide(self.kernels, tr, np.ascontiguousarray(j, dtype=np.int64), np.ascontiguousarray(v, dtype=np.float64),
                              np.zeros(0, dtype=np.int64), _NO_RULE, 0)

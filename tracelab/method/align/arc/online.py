@@ -45,6 +45,7 @@ from tracelab.method.align.online import (
     chi2_isf_even,
     decide,
     kernels_for,
+    run_starts,
 )
 from tracelab.method.model import TrafficModel
 
@@ -171,27 +172,34 @@ class ArcDistances:
         repeat: its points consecutive and in order)."""
         if tr.size == 0:
             return
-        new = np.r_[True, tr[1:] != tr[:-1]]
+        new = run_starts(tr)
         starts = np.flatnonzero(new)
-        j = self.k[tr] + (np.arange(tr.size) - starts[np.cumsum(new) - 1])
+        rank = np.arange(tr.size) - starts[np.cumsum(new) - 1]  # a track's points: its runs are whole in every subset below
+        j = self.k[tr] + rank
         if self.record:
             self.values[tr, :, j] = v
         j0s = self.j0[tr]
         main = j0s == 0
-        if main.any():
-            self.clusters.push_points(tr[main], j[main], v[main])
-            if self.thresholds is not None:
-                self.thresholds.push_points(tr[main], j[main], v[main])
-        if not main.all():
-            for j0 in np.unique(j0s[~main]):
-                sel = np.flatnonzero(j0s == j0)
-                w = self.windows[int(j0)]
-                sl = w.slots_of(tr[sel])
-                w.clusters.push_points(sl, j[sel] - j0, v[sel])
-                if w.thresholds is not None:
-                    w.thresholds.push_points(sl, j[sel] - j0, v[sel])
-        ends = np.r_[starts[1:], tr.size] - 1
+        if main.all():
+            self._push_into(self.clusters, self.thresholds, tr, j, v, rank)
+        else:
+            if main.any():
+                self._push_into(self.clusters, self.thresholds, tr[main], j[main], v[main], rank[main])
+            order = np.flatnonzero(~main)
+            order = order[np.argsort(j0s[order], kind="stable")]  # by window, each in the order given
+            cut = np.flatnonzero(np.diff(j0s[order])) + 1
+            for sel in np.split(order, cut):
+                j0 = int(j0s[sel[0]])
+                w = self.windows[j0]
+                self._push_into(w.clusters, w.thresholds, w.slots_of(tr[sel]), j[sel] - j0, v[sel], rank[sel])
+        ends = np.append(starts[1:], tr.size) - 1
         self.k[tr[ends]] = j[ends] + 1
+
+    @staticmethod
+    def _push_into(clusters, thresholds, tr, j, v, rank) -> None:
+        clusters.push_points(tr, j, v, rank)
+        if thresholds is not None:
+            thresholds.push_points(tr, j, v, rank)
 
     def current(self, idx, eligible: np.ndarray | None = None, shifted: ShiftedDistances | None = None):
         """(distances (m, K), thresholds (m, T), decisions (m,)); ``eligible`` (cap, K): per
@@ -392,9 +400,8 @@ class ArcClassifier:
             return u0, cost, (ptr, s, pts)
         self.checked[tr] = send
         self.allowed[tr] = el
-        for i, q in enumerate(tr.tolist()):
-            self.eligible[q] = el[i]
-            self.shift.align(q, u0[i], cand[i], s[ptr[i]: ptr[i + 1]], pts[ptr[i]: ptr[i + 1]])
+        self.eligible.update(zip(tr.tolist(), el))
+        self.shift.align_many(tr, u0, cand, ptr, s, pts)
         return u0, cost, (ptr, s, pts)
 
     def _align_pending(self, tr: np.ndarray) -> None:

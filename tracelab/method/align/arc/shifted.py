@@ -115,12 +115,14 @@ class ShiftedDistances:
         self.np_ = 0
         self.free: list[int] = []
         self.todo: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # tracks aligned since the last flush: their paths
-        self.seen: dict[int, bytes] = {}  # per track: its last match (candidates, start arcs)
-        self.cap = 0  # per track: pair rows, candidates, start arcs
+        self.cap = 0  # per track: pair rows, candidates, start arcs, its last match
         self.row = np.zeros((0, self.G), dtype=np.int64)  # per Gaussian, -1: none
         self.cand = np.zeros((0, self.K), dtype=bool)
         self.u0 = np.zeros((0, self.K))
         self.active = np.zeros(0, dtype=bool)
+        self.seen = np.zeros(0, dtype=bool)  # per track: its last match (as given to align_many), if any
+        self.seen_cand = np.zeros((0, self.K), dtype=bool)
+        self.seen_u0 = np.zeros((0, self.K), dtype=np.int64)  # the bits of its start arcs
         self.ensure(capacity)
 
     def ensure(self, cap: int) -> None:
@@ -131,6 +133,10 @@ class ShiftedDistances:
         self.cand = _grow(self.cand, new, False)
         self.u0 = _grow(self.u0, new, np.nan)
         self.active = _grow(self.active, new, False)
+        # the last match of each track as given (candidates, bits of the start arcs)
+        self.seen = _grow(self.seen, new, False)
+        self.seen_cand = _grow(self.seen_cand, new, False)
+        self.seen_u0 = _grow(self.seen_u0, new, 0)
         self.cap = new
 
     # -- factors and pairs -------------------------------------------------------
@@ -175,8 +181,12 @@ class ShiftedDistances:
         repeat: its points consecutive and in order): one forward-substitution step each."""
         if p.size == 0:
             return
-        new = np.r_[True, p[1:] != p[:-1]]
+        new = np.empty(p.size, dtype=bool)
+        new[0] = True
+        np.not_equal(p[1:], p[:-1], out=new[1:])
         rank = np.arange(p.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
+        D, N = self.D, self.N
+        rows = self.fL.reshape(-1, N)  # row (f, d, m) of the factors at (f D + d) N + m
         for r in range(int(rank.max()) + 1):
             sel = np.flatnonzero(rank == r)
             q = p[sel]
@@ -184,9 +194,9 @@ class ShiftedDistances:
             g = self.pg[q]
             res = pos[sel] - self.mean[g, :, self.pj0[q] + m]  # (F, D)
             fs = self.fslot[g, self.pj0[q]]
-            rowm = self.fL[fs, :, m, :]  # (F, D, N): row m of each factor
-            dot = np.einsum("fdn,fdn->fd", rowm, self.z[q])  # the entries before m (z is 0 from m on)
-            diag = self.fL[fs, :, m, m]  # (F, D)
+            rowm = np.take(rows, (fs[:, None] * D + np.arange(D)) * N + m[:, None], axis=0)  # (F, D, N): row m of each factor
+            dot = np.einsum("fdn,fdn->fd", rowm, np.take(self.z, q, axis=0))  # the entries before m (z is 0 from m on)
+            diag = np.take_along_axis(rowm, m[:, None, None], axis=2)[:, :, 0]  # (F, D): L[m, m]
             zm = (res - dot) / diag
             self.z[q, :, m] = zm
             self.c2[q, :, m + 1] = self.c2[q, :, m] + zm * zm
@@ -200,22 +210,42 @@ class ShiftedDistances:
     # -- per track ---------------------------------------------------------------
     def align(self, tr: int, u0: np.ndarray, cand: np.ndarray, s: np.ndarray, pts: np.ndarray) -> None:
         """Track ``tr`` (re-)matched: its start arcs ``u0`` (K,) on the clusters, its
-        candidates ``cand`` (K,), its path so far ``s`` (M,), ``pts`` (M, D). A candidate (or
-        the threshold of a candidate default) without a pair gets one, a pair whose start arc
-        moved is refilled, and a pair left behind while its cluster was no candidate catches
-        up, from the whole path."""
-        key = cand.tobytes() + u0.tobytes()
-        if self.seen.get(tr) == key:
-            return  # the same match: extend keeps its pairs up to date
-        self.seen[tr] = key
-        if tr >= self.cap:
-            self.ensure(tr + 1)
-        cand = cand & np.isfinite(u0)
-        if self.active[tr] and u0.tobytes() == self.u0[tr].tobytes() and not (cand > self.cand[tr]).any():
-            self.cand[tr] = cand  # no new candidate: extend keeps theirs up to date
+        candidates ``cand`` (K,), its path so far ``s`` (M,), ``pts`` (M, D)
+        (:meth:`align_many` of one track)."""
+        self.align_many(np.array([tr], dtype=np.int64), np.asarray(u0, dtype=np.float64)[None], np.asarray(cand, dtype=bool)[None],
+                        np.array([0, len(s)], dtype=np.int64), s, pts)
+
+    def align_many(self, tr: np.ndarray, u0: np.ndarray, cand: np.ndarray, ptr: np.ndarray, s: np.ndarray, pts: np.ndarray) -> None:
+        """Tracks ``tr`` (m,) (distinct) (re-)matched: their start arcs ``u0`` (m, K) on the
+        clusters, candidates ``cand`` (m, K), paths so far ``s[ptr[i]:ptr[i + 1]]``,
+        ``pts[ptr[i]:ptr[i + 1]]`` (D columns). A candidate (or the threshold of a candidate
+        default) without a pair gets one, a pair whose start arc moved is refilled, and a pair
+        left behind while its cluster was no candidate catches up, from the whole path. The
+        same match as a track's last (candidates and start arcs to the bit): nothing changes
+        (extend keeps its pairs up to date)."""
+        tr = np.asarray(tr, dtype=np.int64)
+        if tr.size == 0:
             return
-        self.cand[tr], self.u0[tr], self.active[tr] = cand, u0, True
-        self.todo[tr] = (s, pts)  # new pairs made and filled in one batch for every track (flush)
+        if int(tr.max()) >= self.cap:
+            self.ensure(int(tr.max()) + 1)
+        u0 = np.ascontiguousarray(u0, dtype=np.float64)
+        bits = u0.view(np.int64)
+        ch = np.flatnonzero(~(self.seen[tr] & (self.seen_cand[tr] == cand).all(axis=1) & (self.seen_u0[tr] == bits).all(axis=1)))
+        if ch.size == 0:
+            return
+        q = tr[ch]
+        self.seen[q], self.seen_cand[q], self.seen_u0[q] = True, cand[ch], bits[ch]
+        c = cand[ch] & np.isfinite(u0[ch])
+        # no new candidate and the same start arcs: extend keeps theirs up to date
+        same = self.active[q] & (self.u0[q].view(np.int64) == bits[ch]).all(axis=1) & ~(c > self.cand[q]).any(axis=1)
+        self.cand[q] = c
+        nw = np.flatnonzero(~same)
+        if nw.size == 0:
+            return
+        qn = q[nw]
+        self.u0[qn], self.active[qn] = u0[ch[nw]], True
+        for i, t in zip(ch[nw].tolist(), qn.tolist()):  # new pairs made and filled in one batch for every track (flush)
+            self.todo[t] = (s[ptr[i]: ptr[i + 1]], pts[ptr[i]: ptr[i + 1]])
 
     def flush(self) -> None:
         """Make and fill, from the whole path, the pairs the tracks aligned since the last
@@ -286,7 +316,7 @@ class ShiftedDistances:
             r = self.row[q]
             self.free.extend(r[r >= 0].tolist())
             self.row[q] = -1
-            self.seen.pop(q, None)
+            self.seen[q] = False
             self.cand[q] = False
             self.active[q] = False
 
