@@ -4,7 +4,7 @@ import numpy as np
 
 from tracelab.method.align.arc.path import Path
 from tracelab.method.align.arc.shifted import ShiftedDistances, windows
-from tracelab.method.align.online import PrefixMahalanobis
+from tracelab.method.align.online import PrefixMahalanobis, dim_sum
 
 N = 24
 GRID = np.arange(float(N))
@@ -194,3 +194,15 @@ def test_align_many_equals_align_of_each_track():
         a, b = one.distances(np.arange(4)), many.distances(np.arange(4))
         for x, y in zip(a, b):
             assert np.array_equal(np.asarray(x).view(np.uint8), np.asarray(y).view(np.uint8))
+
+
+def test_dimension_sums_are_numpys_to_the_bit():
+    """The sums over the two axes without a reduction (online.dim_sum) are those of
+    ``reshape(..., G, D).sum(-1)``, signed zeros, infinities and NaN included."""
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(50, 12)) ** 3
+    a[::4, 0], a[::4, 1] = -0.0, -0.0
+    a[::5, 2], a[::6, 5], a[::7, 7] = np.inf, -np.inf, np.nan
+    for D in (2, 3):
+        ref = a.reshape(50, 12 // D, D).sum(axis=-1)
+        assert np.array_equal(dim_sum(a, D).view(np.int64), ref.view(np.int64))

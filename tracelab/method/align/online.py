@@ -52,7 +52,7 @@ from tracelab.errors import UsageError
 from tracelab.method.gp.kernels import numba_available, source_digest
 from tracelab.method.model import TrafficModel
 
-__all__ = ["PrefixMahalanobis", "run_starts", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "Recorder", "replay_rows", "replay", "error_sample",
+__all__ = ["PrefixMahalanobis", "run_starts", "dim_sum", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "Recorder", "replay_rows", "replay", "error_sample",
            "online_error_moment", "compiled", "select", "aot_kernels", "jit_kernels", "aot_namespace", "KERNELS", "kernels_for", "BACKENDS", "RuleArrays", "warm_up"]
 
 RULES = ("exclusion", "nearest")
@@ -358,12 +358,26 @@ class PrefixMahalanobis:
         """(m, G): the squared prefix Mahalanobis distances summed over dimensions
         (chi-square with D k degrees of freedom under the model)."""
         d2 = self.d2 if idx is None else self.d2[idx]
-        return d2.reshape(d2.shape[0], self.G, self.D).sum(axis=-1)
+        return dim_sum(d2, self.D)
 
     def distance(self, idx=None) -> np.ndarray:
         """(m, G): sum over dimensions of the prefix Mahalanobis distances."""
         d2 = self.d2 if idx is None else self.d2[idx]
-        return np.sqrt(d2).reshape(d2.shape[0], self.G, self.D).sum(axis=-1)
+        return dim_sum(np.sqrt(d2), self.D)
+
+    def distance_d2(self, idx) -> tuple[np.ndarray, np.ndarray]:
+        """``(distance(idx), d2_total(idx))`` from one gather of the tracks' state."""
+        d2 = self.d2[idx]
+        return dim_sum(np.sqrt(d2), self.D), dim_sum(d2, self.D)
+
+
+def dim_sum(a: np.ndarray, D: int) -> np.ndarray:
+    """(..., G * D) -> (..., G): the sums over each run of D columns, the bits of
+    ``a.reshape(..., G, D).sum(axis=-1)`` (for D = 2 numpy's ``(0 + a0) + a1``, without a
+    reduction over an axis of two)."""
+    if D == 2:
+        return np.add(a[..., 0::2], 0.0) + a[..., 1::2]
+    return a.reshape(a.shape[:-1] + (a.shape[-1] // D, D)).sum(axis=-1)
 
 
 _NO_RULE = RuleArrays(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.bool_), np.zeros((0, 2), dtype=np.int64), True)

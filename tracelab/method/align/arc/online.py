@@ -44,6 +44,7 @@ from tracelab.method.align.online import (
     PrefixMahalanobis,
     chi2_isf_even,
     decide,
+    dim_sum,
     kernels_for,
     run_starts,
 )
@@ -209,20 +210,20 @@ class ArcDistances:
         replace those of their windows."""
         idx = np.asarray(idx, dtype=np.int64)
         T = self.model.thr_pairs.shape[0]
-        dist = self.clusters.distance(idx)
-        d2 = self.clusters.d2_total(idx)
+        dist, d2 = self.clusters.distance_d2(idx)
         thr = self.thresholds.distance(idx) if self.thresholds is not None else np.zeros((idx.size, 0))
         wr = np.flatnonzero(self.j0[idx] > 0)  # rows of inside starts: their windows' distances
         if wr.size:  # each window's squared distances gathered, then reduced at once (as PrefixMahalanobis does)
+            D = self.clusters.D
             j0s = self.j0[idx[wr]]
             parts = [(wr[j0s == j0], self.windows[int(j0)]) for j0 in np.unique(j0s).tolist()]
             parts = [(rows, w, w.slots_of(idx[rows])) for rows, w in parts]
             rows = np.concatenate([p[0] for p in parts])
-            q = np.concatenate([w.clusters.d2[sl] for _, w, sl in parts]).reshape(rows.size, -1, self.clusters.D)
-            dist[rows], d2[rows] = np.sqrt(q).sum(axis=-1), q.sum(axis=-1)
+            q = np.concatenate([w.clusters.d2[sl] for _, w, sl in parts])
+            dist[rows], d2[rows] = dim_sum(np.sqrt(q), D), dim_sum(q, D)
             if T:
-                q = np.concatenate([w.thresholds.d2[sl] for _, w, sl in parts]).reshape(rows.size, -1, self.clusters.D)
-                thr[rows] = np.sqrt(q).sum(axis=-1)
+                q = np.concatenate([w.thresholds.d2[sl] for _, w, sl in parts])
+                thr[rows] = dim_sum(np.sqrt(q), D)
         filled = self.k[idx] - self.j0[idx]
         compared = filled.copy()  # grid points the distances run over
         sh = np.zeros(0, dtype=np.int64)

@@ -74,6 +74,14 @@ def _path_at(paths: list, ii: np.ndarray, u: np.ndarray) -> np.ndarray:
     return P[k] + f[:, None] * (P[k1] - P[k])
 
 
+def _dims(q: np.ndarray) -> np.ndarray:
+    """(F, D) -> (F,): ``q.sum(axis=1)`` to the bit (for D = 2 numpy's ``(0 + q0) + q1``
+    without a reduction over an axis of two)."""
+    if q.shape[1] == 2:
+        return np.add(q[:, 0], 0.0) + q[:, 1]
+    return q.sum(axis=1)
+
+
 def _grow(a: np.ndarray, n: int, fill) -> np.ndarray:
     out = np.full((n,) + a.shape[1:], fill, dtype=a.dtype)
     out[: a.shape[0]] = a
@@ -342,14 +350,14 @@ class ShiftedDistances:
         i, k = np.nonzero(have)
         if i.size:
             q, ld = self._d2(rows[i, k], n[i], logdet=True)
-            dist[i, k] = np.sqrt(q).sum(axis=1)
-            d2[i, k] = q.sum(axis=1)
+            dist[i, k] = _dims(np.sqrt(q))
+            d2[i, k] = _dims(q)
             score[i, k] = d2[i, k] + ld
         if T:
             rt = rows[:, K:]
             i, t = np.nonzero(have[:, self.pairs[:, 0]] & (rt >= 0))
             if i.size:
-                thr[i, t] = np.sqrt(self._d2(rt[i, t], n[i])).sum(axis=1)
+                thr[i, t] = _dims(np.sqrt(self._d2(rt[i, t], n[i])))
         return ok, dist, thr, d2, n, score
 
     def _d2(self, p: np.ndarray, n: np.ndarray, logdet: bool = False):
@@ -359,4 +367,4 @@ class ShiftedDistances:
         if not logdet:
             return q
         f = self.fslot[self.pg[p], self.pj0[p]]
-        return q, 2.0 * self.flog[f, :, n].sum(axis=1)
+        return q, 2.0 * _dims(self.flog[f, :, n])
