@@ -16,6 +16,7 @@ import pytest
 from tests.conftest import ROOT, build_aot
 from tracelab import stages
 from tracelab.method.align import arc, online
+from tracelab.method.align.arc.path import follow
 from tracelab.method.align.online import RuleArrays, aot_namespace, jit_kernels, replay, select
 from tracelab.method.align.time import OnlineClassifier, OnlineReconstructor, online_values
 from tracelab.synth.simulate import simulate
@@ -60,6 +61,11 @@ def _replays(kernels, cases):
             clf = arc.ArcClassifier(model, rule=rule, capacity=len(tracks), record=True)
             res["arc", rule] = replay(clf, tracks, None, tracks.durations)
             res["arc-values", rule] = (clf.values,)
+        rng = np.random.default_rng(2)  # the offline arc path follower
+        pos = np.cumsum(rng.normal(scale=0.3, size=(40, 90, 2)) * (rng.random((40, 90, 1)) < 0.7), axis=1)
+        t = np.cumsum(rng.uniform(0.02, 0.08, size=(40, 90)), axis=1)
+        ok = np.arange(90)[None, :] <= rng.integers(0, 90, size=40)[:, None]
+        res["follow"] = follow(pos, t, ok, 0.2, rng.random((40, 90)) < 0.8, kernels)
         model, tracks = cases["time"]
         args = (model.grid.values, model.hyper_theta, model.hyper_sigma2, model.online_p0)
         res["values"] = (online_values(OnlineReconstructor(*args), tracks, horizon=float(model.grid.values[-1])),)

@@ -11,6 +11,7 @@ import pytest
 from tracelab import stages
 from tracelab.errors import UsageError
 from tracelab.method.align import arc
+from tracelab.method.align.arc.path import follow
 from tracelab.method.align.online import UNDECIDED, UNKNOWN, RuleArrays, compiled, decide, replay
 from tracelab.method.align.time import OnlineClassifier, OnlineReconstructor, online_values
 from tracelab.synth.simulate import simulate
@@ -234,3 +235,22 @@ def test_warm_up_compiles_the_signatures_the_classifiers_use(time_case, arc_case
         select(None)
     for name in ("kalman_fill", "push_decide", "match_path"):
         assert len(getattr(kern, name).signatures) == 1, name
+
+
+def test_follow_kernel_equals_numpy_to_the_bit():
+    """The compiled path follower (offline arc reconstruction) gives numpy's vertex flags,
+    arcs and departure times bit for bit: tracks that stand (steps below the dead band),
+    end early (``ok`` False after their end) or are not moving (``mv_ok``)."""
+    rng = np.random.default_rng(11)
+    B, G = 57, 140
+    step = rng.normal(scale=0.4, size=(B, G, 2)) * (rng.random((B, G, 1)) < 0.7)  # standing stretches
+    pos = 100.0 * rng.normal(size=(B, 1, 2)) + np.cumsum(step, axis=1)
+    t = np.cumsum(rng.uniform(0.02, 0.08, size=(B, G)), axis=1)
+    ok = np.arange(G)[None, :] <= rng.integers(0, G, size=B)[:, None]
+    mv = rng.random((B, G)) < 0.8
+    for mv_ok in (None, mv):
+        ref = follow(pos, t, ok, 0.25, mv_ok)
+        got = follow(pos, t, ok, 0.25, mv_ok, compiled())
+        for a, b in zip(ref, got):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            assert np.array_equal(a.view(np.uint8), b.view(np.uint8))

@@ -24,7 +24,7 @@ MODULE = "online_aot"
 SOURCE = Path(__file__).with_name("online_kernels.py")
 
 _F1, _F2, _F3, _F4 = "f8[::1]", "f8[:, ::1]", "f8[:, :, ::1]", "f8[:, :, :, ::1]"
-_I1, _I2, _B1 = "i8[::1]", "i8[:, ::1]", "b1[::1]"
+_I1, _I2, _B1, _B2 = "i8[::1]", "i8[:, ::1]", "b1[::1]", "b1[:, ::1]"
 SIGNATURES = {
     # idx, t, x, y, m, P, t_last, theta, sigma2, p0, grid, k, out_tr, out_j, out_v
     "kalman_fill": f"i8({_I1}, {_F1}, {_F1}, {_F1}, {_F3}, {_F4}, {_F1}, {_F1}, {_F1}, {_F2}, {_F1}, {_I1}, "
@@ -38,6 +38,8 @@ SIGNATURES = {
     "match_path": f"i8({_F1}, {_F2}, {_F1}, {_F3}, {_F1}, f8, i8, {_F1}, {_F1})",
     # ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_out
     "match_paths": f"i8({_I1}, {_F1}, {_F2}, {_I1}, {_F3}, {_F1}, f8, i8, i8, {_F2}, {_F2})",
+    # pos, t, ok, can, eps, is_v, S, depart
+    "follow": f"void({_F3}, {_F2}, {_B2}, {_B2}, f8, {_B2}, {_F2}, {_F2})",
 }
 
 

@@ -63,7 +63,7 @@ BACKENDS = ("numba", "numpy")  #: the online classifiers' ``backend`` (None: num
 
 _loaded: dict = {}
 _SOURCE = Path(__file__).with_name("online_kernels.py")
-KERNELS = ("kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths")  #: what :func:`compiled` holds
+KERNELS = ("kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths", "follow")  #: what :func:`compiled` holds
 
 
 def _gp_backend() -> str:
@@ -163,6 +163,9 @@ def warm_up(along: str = "time", background: bool = True) -> threading.Thread | 
             # the offline arc reconstruction's batched matching (tracelab.method.align.arc.path.match_paths)
             kern.match_paths(np.array([0, 2]), np.array([0.0, 1.0]), np.zeros((2, 2)), np.ones(1, dtype=np.int64),
                              np.zeros((1, 2, N)), grid, 1.0, 3, 5, np.zeros((1, 1)), np.zeros((1, 1)))
+            # and its path follower (tracelab.method.align.arc.path.follow)
+            b2 = np.ones((1, N), dtype=np.bool_)
+            kern.follow(np.zeros((1, N, 2)), np.zeros((1, N)), b2, b2.copy(), 0.1, b2.copy(), np.zeros((1, N)), np.zeros((1, N)))
 
     if not background:
         run()

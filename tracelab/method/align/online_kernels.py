@@ -20,6 +20,9 @@ Two calls per online step for a whole batch of tracks, instead of a few dozen nu
 * :func:`match_paths` — :func:`match_path` of many paths (the offline arc reconstruction's
   inside starts against the gated tracks' paths), exact for each path's few best templates
   only: the others are ruled out by a lower bound of their cost and get inf.
+* :func:`follow` — the offline dead-band path follower
+  (:func:`tracelab.method.align.arc.path.follow`), track by track instead of fine time step
+  by fine time step over every track: the same operations, the same bits.
 
 Every kernel performs, per track, the floating-point operations of the numpy code it
 replaces (no fastmath, so no reassociation or FMA contraction); the one reordering is the
@@ -39,7 +42,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths"]
+__all__ = ["kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths", "follow"]
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
@@ -524,3 +527,29 @@ def match_paths(ptr, s, pts, M, templates, grid, tau, head, keep, u0_out, cost_o
                     if nb == keep:
                         thr = best[keep - 1]
     return 0
+
+
+@_jit
+def follow(pos, t, ok, can, eps, is_v, S, depart):  # pragma: no cover - compiled
+    """:func:`tracelab.method.align.arc.path.follow` of positions ``pos`` (B, G, 2) at times
+    ``t`` (B, G), observed where ``ok``, a vertex allowed where ``can`` (B, G): writes the
+    vertex flags ``is_v``, the cumulative arc ``S`` and the departure times ``depart`` (B, G)."""
+    B, G = t.shape
+    for b in range(B):
+        ax, ay = pos[b, 0, 0], pos[b, 0, 1]
+        s = 0.0
+        last_t = t[b, 0]
+        is_v[b, 0] = True
+        S[b, 0] = 0.0
+        depart[b, 0] = 0.0
+        for g in range(1, G):
+            d = np.hypot(pos[b, g, 0] - ax, pos[b, g, 1] - ay)
+            mv = can[b, g] and d >= eps
+            is_v[b, g] = mv
+            depart[b, g] = last_t
+            if mv:
+                s = s + d
+                ax, ay = pos[b, g, 0], pos[b, g, 1]
+            if ok[b, g]:
+                last_t = t[b, g]
+            S[b, g] = s

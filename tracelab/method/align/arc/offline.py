@@ -142,13 +142,14 @@ def arc_settings(p) -> dict:
     }
 
 
-def track_paths(chunks: list, n: int, eps: float) -> Paths:
-    """The path polyline of every track (in the tracks' order) from its smoothed chunk."""
+def track_paths(chunks: list, n: int, eps: float, kernels=None) -> Paths:
+    """The path polyline of every track (in the tracks' order) from its smoothed chunk
+    (``kernels``: the compiled online kernels for the follower, None: numpy)."""
     parts, idx = [], []
     for c in chunks:
         G = c.te.shape[1]
         fine_ok = np.arange(G)[None, :] <= c.last[:, None]
-        is_v, S, depart = follow(c.pos, c.te, fine_ok, eps, moving(c.vel, c.vel_var))
+        is_v, S, depart = follow(c.pos, c.te, fine_ok, eps, moving(c.vel, c.vel_var), kernels)
         parts.append(build_flat(c.pos, c.te, is_v, S, depart, c.last))
         idx.append(c.idx)
     allp = Paths.concat(parts)
@@ -318,7 +319,8 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
     grid = Grid.arc(L, N)
     spacing = L / (N - 1)
     eps = EPS_FRACTION * spacing
-    paths = track_paths(chunks, n, eps)
+    kern = compiled()
+    paths = track_paths(chunks, n, eps, kern)
 
     counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0,
               "dropped_never_gated": 0, "dropped_too_little_motion": 0}
@@ -345,7 +347,6 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True):
         dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "too_little_motion_inside_gate"))
     counts["dropped_too_little_motion"] = int(still.sum())
     inside = inside[~still]
-    kern = compiled()
     matched = match_starts(paths.rows(inside), inside, templates, grid.values, spacing, L, kern)
     passed = []
     found = match_starts(paths.rows(never), never, templates, grid.values, spacing, L, kern) \

@@ -65,12 +65,20 @@ def moving(vel: np.ndarray, vel_var: np.ndarray) -> np.ndarray:
     return q >= MOVING_CHI2
 
 
-def follow(pos: np.ndarray, t: np.ndarray, ok: np.ndarray, eps: float, mv_ok: np.ndarray | None = None):
+def follow(pos: np.ndarray, t: np.ndarray, ok: np.ndarray, eps: float, mv_ok: np.ndarray | None = None, kernels=None):
     """Dead-band path follower over (B, G, 2) positions at times (B, G) (``ok`` False after
     a track's end; ``mv_ok`` (B, G): the vehicle is moving, see :func:`moving`; a vertex is
     only taken where it is). Returns per step: vertex flag (B, G) and cumulative arc (B, G),
-    and the time each vertex was last occupied (B, G)."""
+    and the time each vertex was last occupied (B, G). ``kernels``: the compiled online
+    kernels (one call, the same bits), None: numpy."""
     B, G, _ = pos.shape
+    if kernels is not None and B and G:
+        okc = np.ascontiguousarray(ok, dtype=np.bool_)
+        can = okc if mv_ok is None else okc & np.asarray(mv_ok, dtype=np.bool_)
+        is_v, S, depart = np.empty((B, G), dtype=np.bool_), np.empty((B, G)), np.empty((B, G))
+        kernels.follow(np.ascontiguousarray(pos, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64), okc,
+                       np.ascontiguousarray(can), float(eps), is_v, S, depart)
+        return is_v, S, depart
     # time-major copies: each step reads and writes contiguous rows
     px, py, tt = np.ascontiguousarray(pos[:, :, 0].T), np.ascontiguousarray(pos[:, :, 1].T), np.ascontiguousarray(t.T)
     okT = np.ascontiguousarray(ok.T)
