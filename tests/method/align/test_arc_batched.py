@@ -21,6 +21,7 @@ from tracelab.method.align.arc.path import (
     sample,
     tail,
 )
+from tracelab.method.align.online import compiled
 
 
 def _paths(rng, n=60):
@@ -135,5 +136,14 @@ def test_count_le_is_the_broadcast_comparison():
         if M > 5:
             q[0, 5] = np.nan
         want = np.sum(a[:, None, :] <= q[:, :, None], axis=2)
-        np.testing.assert_array_equal(count_le(a, q), want)
-        np.testing.assert_array_equal(count_le(a, np.sort(q, axis=1)), np.sum(a[:, None, :] <= np.sort(q, axis=1)[:, :, None], axis=2))
+        for kern in (None, compiled()):  # numpy, and the compiled kernel when there is one
+            np.testing.assert_array_equal(count_le(a, q, kern), want)
+            np.testing.assert_array_equal(count_le(a, np.sort(q, axis=1), kern),
+                                          np.sum(a[:, None, :] <= np.sort(q, axis=1)[:, :, None], axis=2))
+            # rows not sorted, NaN among the values, infinities
+            u = rng.permutation(a.T).T.copy()
+            u[::2, 0] = np.nan
+            u[1::3, -1] = np.inf
+            qq = q.copy()
+            qq[:, -1] = np.inf
+            np.testing.assert_array_equal(count_le(u, qq, kern), np.sum(u[:, None, :] <= qq[:, :, None], axis=2))

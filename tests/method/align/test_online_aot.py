@@ -16,7 +16,7 @@ import pytest
 from tests.conftest import ROOT, build_aot
 from tracelab import stages
 from tracelab.method.align import arc, online
-from tracelab.method.align.arc.path import follow
+from tracelab.method.align.arc.path import count_le, follow
 from tracelab.method.align.online import RuleArrays, aot_namespace, jit_kernels, replay, select
 from tracelab.method.align.time import OnlineClassifier, OnlineReconstructor, online_values
 from tracelab.synth.simulate import simulate
@@ -66,6 +66,9 @@ def _replays(kernels, cases):
         t = np.cumsum(rng.uniform(0.02, 0.08, size=(40, 90)), axis=1)
         ok = np.arange(90)[None, :] <= rng.integers(0, 90, size=40)[:, None]
         res["follow"] = follow(pos, t, ok, 0.2, rng.random((40, 90)) < 0.8, kernels)
+        sv = np.sort(rng.uniform(0, 10, (40, 90)), axis=1)  # the path code's count of values at or below queries
+        sv[::3] = sv[::3, ::-1]  # rows not sorted too
+        res["count_le"] = (count_le(sv, rng.uniform(-1, 11, (40, 25)), kernels),)
         model, tracks = cases["time"]
         args = (model.grid.values, model.hyper_theta, model.hyper_sigma2, model.online_p0)
         res["values"] = (online_values(OnlineReconstructor(*args), tracks, horizon=float(model.grid.values[-1])),)

@@ -40,6 +40,8 @@ SIGNATURES = {
     "match_paths": f"i8({_I1}, {_F1}, {_F2}, {_I1}, {_F3}, {_F1}, f8, i8, i8, {_F2}, {_F2})",
     # pos, t, ok, can, eps, is_v, S, depart
     "follow": f"void({_F3}, {_F2}, {_B2}, {_B2}, f8, {_B2}, {_F2}, {_F2})",
+    # a, q, out
+    "count_le": f"void({_F2}, {_F2}, {_I2})",
 }
 
 

@@ -63,7 +63,7 @@ BACKENDS = ("numba", "numpy")  #: the online classifiers' ``backend`` (None: num
 
 _loaded: dict = {}
 _SOURCE = Path(__file__).with_name("online_kernels.py")
-KERNELS = ("kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths", "follow")  #: what :func:`compiled` holds
+KERNELS = ("kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths", "follow", "count_le")  #: what :func:`compiled` holds
 
 
 def _gp_backend() -> str:
@@ -166,6 +166,7 @@ def warm_up(along: str = "time", background: bool = True) -> threading.Thread | 
             # and its path follower (tracelab.method.align.arc.path.follow)
             b2 = np.ones((1, N), dtype=np.bool_)
             kern.follow(np.zeros((1, N, 2)), np.zeros((1, N)), b2, b2.copy(), 0.1, b2.copy(), np.zeros((1, N)), np.zeros((1, N)))
+            kern.count_le(np.zeros((1, N)), np.zeros((1, 2)), np.zeros((1, 2), dtype=np.int64))  # path.count_le
 
     if not background:
         run()

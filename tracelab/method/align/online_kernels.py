@@ -20,6 +20,9 @@ Two calls per online step for a whole batch of tracks, instead of a few dozen nu
 * :func:`match_paths` — :func:`match_path` of many paths (the offline arc reconstruction's
   inside starts against the gated tracks' paths), exact for each path's few best templates
   only: the others are ruled out by a lower bound of their cost and get inf.
+* :func:`count_le` — per row, how many values are at or below each query
+  (:func:`tracelab.method.align.arc.path.count_le`; integers: a binary search where the row
+  is sorted, else every comparison).
 * :func:`follow` — the offline dead-band path follower
   (:func:`tracelab.method.align.arc.path.follow`), track by track instead of fine time step
   by fine time step over every track: the same operations, the same bits.
@@ -42,7 +45,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths", "follow"]
+__all__ = ["kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths", "follow", "count_le"]
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
@@ -553,3 +556,36 @@ def follow(pos, t, ok, can, eps, is_v, S, depart):  # pragma: no cover - compile
             if ok[b, g]:
                 last_t = t[b, g]
             S[b, g] = s
+
+
+@_jit
+def count_le(a, q, out):  # pragma: no cover - compiled
+    """``out[r, m]`` = how many of ``a[r]`` (R, V) are ``<= q[r, m]`` (``q``, ``out`` (R, M)):
+    a binary search in a row sorted non-decreasing (no NaN), every comparison in another."""
+    R, V = a.shape
+    M = q.shape[1]
+    for r in range(R):
+        srt = True
+        for v in range(V - 1):
+            if not a[r, v] <= a[r, v + 1]:
+                srt = False
+                break
+        if V and not a[r, V - 1] == a[r, V - 1]:  # NaN last
+            srt = False
+        for m in range(M):
+            x = q[r, m]
+            if srt:
+                lo, hi = 0, V  # the first index whose value is above x (NaN x: none is at or below)
+                while lo < hi:
+                    mid = (lo + hi) >> 1
+                    if a[r, mid] <= x:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                out[r, m] = lo
+            else:
+                c = 0
+                for v in range(V):
+                    if a[r, v] <= x:
+                        c += 1
+                out[r, m] = c

@@ -186,7 +186,7 @@ def interp_rows(x: np.ndarray, xp: np.ndarray, fps: list) -> list:
     fp[j]``, ``fp[j]`` at a knot or at the end, the other end where that is NaN)."""
     m, G = xp.shape
     r = np.arange(m)[:, None]
-    j = count_le(xp, x) - 1
+    j = count_le(xp, x, compiled()) - 1
     j = np.clip(j, 0, G - 1)
     j1 = np.minimum(j + 1, G - 1)
     x0, x1 = xp[r, j], xp[r, j1]

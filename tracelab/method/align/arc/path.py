@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tracelab.data.gate import Gate
+from tracelab.method.align.online import compiled
 
 __all__ = ["count_le", "moving", "follow", "Path", "Paths", "build_paths", "build_flat", "entry", "tail", "sample", "align_path", "match_paths", "PathSet",
            "EPS_FRACTION",
@@ -37,13 +38,18 @@ ALIGN_SPACINGS = 3.0  #: path needed (in grid spacings) before an inside start i
 ALIGN_NEIGHBOURS = 5  #: inside-gate starts: matches whose start arcs are combined
 
 
-def count_le(a: np.ndarray, q: np.ndarray) -> np.ndarray:
+def count_le(a: np.ndarray, q: np.ndarray, kernels=None) -> np.ndarray:
     """Per row, how many of ``a[r]`` (R, V) are ``<= q[r, m]`` (``q`` (R, M)): the
     same integers as ``np.sum(a[:, None, :] <= q[:, :, None], axis=2)``, from one stable sort
     of each row's values and queries side by side (a value equal to a query sorts before it)
-    instead of R x M x V comparisons."""
+    instead of R x M x V comparisons; ``kernels``: the compiled online kernels (one call: a
+    binary search per query in a sorted row), None: numpy."""
     R, V = a.shape
     M = q.shape[1]
+    if kernels is not None and R and M:
+        out = np.empty((R, M), dtype=np.int64)
+        kernels.count_le(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(q, dtype=np.float64), out)
+        return out
     if V * M <= 64:
         return np.sum(a[:, None, :] <= q[:, :, None], axis=2)
     order = np.argsort(np.concatenate([a, q], axis=1), axis=1, kind="stable")
@@ -378,7 +384,7 @@ class PathSet:
         uc = np.clip(u, self.s[:, :1], self.end[:, None])
         # np.searchsorted(s, uc, side="right") of each row: the vertices at or before uc (the
         # padding repeats the last vertex, at or after uc: at most nv)
-        cnt = np.minimum(count_le(self.s, uc), self.nv[:, None])
+        cnt = np.minimum(count_le(self.s, uc, compiled()), self.nv[:, None])
         i = np.clip(cnt - 1, 0, np.maximum(self.nv - 2, 0)[:, None])
         i1 = np.minimum(i + 1, V - 1)
         ds = self.s[r, i1] - self.s[r, i]
