@@ -184,37 +184,6 @@ class ShiftedDistances:
         self.pg[p], self.pj0[p], self.pn[p], self.pu[p] = g, j0, 0, u
         self.row[tr, g] = p
 
-    def _push(self, p: np.ndarray, pos: np.ndarray) -> None:
-        """Append positions ``pos`` (F, D) at the next grid points of pairs ``p`` (a pair may
-        repeat: its points consecutive and in order): one forward-substitution step each."""
-        if p.size == 0:
-            return
-        new = np.empty(p.size, dtype=bool)
-        new[0] = True
-        np.not_equal(p[1:], p[:-1], out=new[1:])
-        rank = np.arange(p.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
-        D, N = self.D, self.N
-        rows = self.fL.reshape(-1, N)  # row (f, d, m) of the factors at (f D + d) N + m
-        for r in range(int(rank.max()) + 1):
-            sel = np.flatnonzero(rank == r)
-            q = p[sel]
-            m = self.pn[q]  # index within the window
-            g = self.pg[q]
-            res = pos[sel] - self.mean[g, :, self.pj0[q] + m]  # (F, D)
-            fs = self.fslot[g, self.pj0[q]]
-            rowm = np.take(rows, (fs[:, None] * D + np.arange(D)) * N + m[:, None], axis=0)  # (F, D, N): row m of each factor
-            dot = np.einsum("fdn,fdn->fd", rowm, np.take(self.z, q, axis=0))  # the entries before m (z is 0 from m on)
-            diag = np.take_along_axis(rowm, m[:, None, None], axis=2)[:, :, 0]  # (F, D): L[m, m]
-            zm = (res - dot) / diag
-            self.z[q, :, m] = zm
-            self.c2[q, :, m + 1] = self.c2[q, :, m] + zm * zm
-            self.pn[q] = m + 1
-
-    def _targets(self, p: np.ndarray, s_end: np.ndarray) -> np.ndarray:
-        """Grid points (count) of pairs ``p`` covered by own arc ``s_end`` (per pair)."""
-        j1 = np.searchsorted(self.grid, self.pu[p] + s_end + TOL, side="right")
-        return np.maximum(np.minimum(j1, self.N) - self.pj0[p], 0)
-
     # -- per track ---------------------------------------------------------------
     def align(self, tr: int, u0: np.ndarray, cand: np.ndarray, s: np.ndarray, pts: np.ndarray) -> None:
         """Track ``tr`` (re-)matched: its start arcs ``u0`` (K,) on the clusters, its
@@ -281,13 +250,13 @@ class ShiftedDistances:
         i, g = np.nonzero(need & (self.row[trs] >= 0))
         fp = self.row[trs[i], g]
         send = np.array([q[0][-1] for q in paths])
-        cnt = np.maximum(self._targets(fp, send[i]) - self.pn[fp], 0)
+        cnt = np.maximum(_targets(self, fp, send[i]) - self.pn[fp], 0)
         total = int(cnt.sum())
         if not total:
             return
         pp, ii = np.repeat(fp, cnt), np.repeat(i, cnt)
         j = self.pj0[pp] + self.pn[pp] + (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt))
-        self._push(pp, _path_at(paths, ii, np.clip(self.grid[j] - self.pu[pp], 0.0, send[ii])))
+        _push(self, pp, _path_at(paths, ii, np.clip(self.grid[j] - self.pu[pp], 0.0, send[ii])))
 
     def extend(self, tr: np.ndarray, a: np.ndarray, b: np.ndarray, sa: np.ndarray, sb: np.ndarray) -> None:
         """Aligned tracks ``tr`` (distinct) moved along their path's last segment, own arc
@@ -301,7 +270,7 @@ class ShiftedDistances:
         if i.size == 0:
             return
         p = rows[i, g]
-        cnt = self._targets(p, sb[i]) - self.pn[p]
+        cnt = _targets(self, p, sb[i]) - self.pn[p]
         cnt = np.maximum(cnt, 0)
         total = int(cnt.sum())
         if not total:
@@ -313,7 +282,7 @@ class ShiftedDistances:
         ii = i[sel]
         ds = sb[ii] - sa[ii]
         f = np.clip(np.where(ds > 0, (u - sa[ii]) / np.where(ds > 0, ds, 1.0), 1.0), 0.0, 1.0)
-        self._push(pp, a[ii] + f[:, None] * (b[ii] - a[ii]))
+        _push(self, pp, a[ii] + f[:, None] * (b[ii] - a[ii]))
 
     def drop(self, tr) -> None:
         """Forget tracks ``tr`` (their pairs are reused)."""
@@ -368,3 +337,36 @@ class ShiftedDistances:
             return q
         f = self.fslot[self.pg[p], self.pj0[p]]
         return q, 2.0 * _dims(self.flog[f, :, n])
+
+
+# -- the pairs' forward substitution (functions of a ShiftedDistances' state) ---------------
+def _push(self: "ShiftedDistances", p: np.ndarray, pos: np.ndarray) -> None:
+    """Append positions ``pos`` (F, D) at the next grid points of pairs ``p`` (a pair may
+    repeat: its points consecutive and in order): one forward-substitution step each."""
+    if p.size == 0:
+        return
+    new = np.empty(p.size, dtype=bool)
+    new[0] = True
+    np.not_equal(p[1:], p[:-1], out=new[1:])
+    rank = np.arange(p.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
+    D, N = self.D, self.N
+    rows = self.fL.reshape(-1, N)  # row (f, d, m) of the factors at (f D + d) N + m
+    for r in range(int(rank.max()) + 1):
+        sel = np.flatnonzero(rank == r)
+        q = p[sel]
+        m = self.pn[q]  # index within the window
+        g = self.pg[q]
+        res = pos[sel] - self.mean[g, :, self.pj0[q] + m]  # (F, D)
+        fs = self.fslot[g, self.pj0[q]]
+        rowm = np.take(rows, (fs[:, None] * D + np.arange(D)) * N + m[:, None], axis=0)  # (F, D, N): row m of each factor
+        dot = np.einsum("fdn,fdn->fd", rowm, np.take(self.z, q, axis=0))  # the entries before m (z is 0 from m on)
+        diag = np.take_along_axis(rowm, m[:, None, None], axis=2)[:, :, 0]  # (F, D): L[m, m]
+        zm = (res - dot) / diag
+        self.z[q, :, m] = zm
+        self.c2[q, :, m + 1] = self.c2[q, :, m] + zm * zm
+        self.pn[q] = m + 1
+
+def _targets(self: "ShiftedDistances", p: np.ndarray, s_end: np.ndarray) -> np.ndarray:
+    """Grid points (count) of pairs ``p`` covered by own arc ``s_end`` (per pair)."""
+    j1 = np.searchsorted(self.grid, self.pu[p] + s_end + TOL, side="right")
+    return np.maximum(np.minimum(j1, self.N) - self.pj0[p], 0)
