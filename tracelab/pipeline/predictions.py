@@ -22,6 +22,7 @@ from tracelab.errors import InputError, ModelError
 from tracelab.method.align.online import Recorder
 from tracelab.method.predict import DEFAULT_HORIZONS, STATUS_NAMES, Predictor, check_horizons, horizon_limit
 from tracelab.method.predict.calibrate import standing_parameters
+from tracelab.method.predict.gaussian import regime_components
 from tracelab.pipeline.chain import batches
 from tracelab.pipeline.uncertainty import NAME, options_of
 from tracelab.session.tables import TableWriter, predictions_schema, predictions_to_table, track_strings
@@ -120,6 +121,21 @@ def make_predictor(model, tau, *, modes: int, capacity: int, options: dict | Non
                 f"regime components not positive definite ({e}): one component per cluster instead")
 
 
+def shared_components(model, options: dict) -> dict:
+    """``options`` with the regime components of ``regimes`` computed once
+    (:func:`tracelab.method.predict.gaussian.regime_components`, as :class:`Predictor` computes
+    them; its ``components``), for the predictors of every batch; as given when the
+    predictor would refuse the regimes (no arc-length t dimension, a joint covariance) or
+    they do not decompose."""
+    if "regimes" not in options or "components" in options or options.get("joint") is not None or "t" not in model.dims:
+        return options
+    try:
+        comps = regime_components(model.mean, np.array(model.cov, dtype=np.float64), *options["regimes"], ti=model.dims.index("t"))
+    except np.linalg.LinAlgError:  # as given: the first predictor meets it (make_predictor)
+        return options
+    return {**{k: v for k, v in options.items() if k != "regimes"}, "components": comps}
+
+
 def components_of(options: dict) -> str:
     """"regimes" when the predictor options split the clusters into regimes (``regimes``, or
     their ``components`` computed elsewhere), else "clusters"."""
@@ -183,7 +199,7 @@ def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS
     rows = observations = 0
     counts = np.zeros(len(STATUS_NAMES), dtype=np.int64)
     timing = {"classification": 0.0, "prediction": 0.0, "steps": 0}
-    opts = dict(options or {})
+    opts = shared_components(model, dict(options or {}))
     parts = list(batches(n, chunk))
     # regimes or clusters, decided once, by the first batch's predictor (which replays that batch)
     first, note = make_predictor(model, tau, modes=modes, capacity=max(parts[0].size if parts else 1, 1), options=opts)
@@ -195,8 +211,11 @@ def predict_into(path, model, tracks, horizons, *, modes: int = PREDICT_DEFAULTS
     if schema_metadata and "tracelab" in schema_metadata:  # the predict command's description, the same
         schema_metadata = {**schema_metadata, "tracelab": json.dumps({**json.loads(schema_metadata["tracelab"]), "components": components})}
     with TableWriter(path, "predictions", schema, meta, extra=schema_metadata) as w:
+        P = first
         for b, idx in enumerate(parts):
-            P = first if b == 0 else make_predictor(model, tau, modes=modes, capacity=max(idx.size, 1), options=opts)[0]
+            if b:  # a fresh predictor of the same model and options, with the windows the last one made
+                prev, P = P, make_predictor(model, tau, modes=modes, capacity=max(idx.size, 1), options=opts)[0]
+                P.inc.adopt_windows(prev.inc)
             rec = Recorder(P.clf) if classified is not None else None
             sub = tracks.subset(idx)
             r = replay_batch(P, sub, names, every, w.write)

@@ -68,3 +68,28 @@ def test_compiled_steps_equal_the_numpy_reference_along_time():
     tr = stages.train(simulate(90, seed=7).detections, p)
     tracks, _ = stages.preprocess(simulate(10, seed=8).detections, p)
     _both(lambda: Predictor(tr.model, (0.5, 1.0), capacity=len(tracks)), tracks)
+
+
+def test_a_predictor_with_the_windows_of_the_last_batch_predicts_the_same_bits(arc_case):
+    """predict_into's later batches adopt the windows the predictor before them made
+    (Incremental.adopt_windows): the predictions of a batch are those of a predictor making
+    its own, to the bit, whether or not the batch needs windows the donor did not make."""
+    tr, tracks = arc_case
+    regimes = (tr.trajectories.values, tr.clusters.labels)
+    n = len(tracks)
+    first, rest = tracks.subset(np.arange(n // 2)), tracks.subset(np.arange(n // 2, n))
+    make = lambda: Predictor(tr.model, HZ, capacity=n, regimes=regimes)  # noqa: E731
+    donor = make()
+    replay(donor, first)
+    assert len(donor.inc.j0s) > 1  # windows beyond the whole grid's
+    for part in (rest, first):
+        own, adopted = make(), make()
+        assert adopted.inc.adopt_windows(donor.inc)
+        a, b = replay(own, part), replay(adopted, part)
+        assert len(a) == len(b) > 0
+        for pa, pb in zip(a, b):
+            for f in ("movement", "status", "weight", "mean", "cov", "posterior"):
+                x, y = np.asarray(getattr(pa, f)), np.asarray(getattr(pb, f))
+                assert x.shape == y.shape and np.array_equal(x.view(np.uint8), y.view(np.uint8)), f
+    other = Predictor(tr.model, HZ, capacity=n)  # the clusters, not their regimes: other Gaussians
+    assert not other.inc.adopt_windows(donor.inc)

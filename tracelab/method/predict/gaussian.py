@@ -117,11 +117,12 @@ def joint_covariance(values: np.ndarray, labels: np.ndarray, cov_dims: np.ndarra
     return out
 
 
-def _appended(pool: np.ndarray | None, block: np.ndarray) -> np.ndarray:
+def _appended(pool: np.ndarray | None, block: np.ndarray, own: bool = True) -> np.ndarray:
     """``np.concatenate([pool, block])`` as the leading rows of a C-order buffer that ``pool``
-    (None: empty) is the leading rows of, reallocated at twice the size when full."""
+    (None: empty) is the leading rows of, reallocated at twice the size when full (or when
+    not ``own``: the buffer is another's)."""
     used = 0 if pool is None else pool.shape[0]
-    buf = None if pool is None else (pool.base if pool.base is not None and pool.base.flags.c_contiguous else pool)
+    buf = None if pool is None or not own else (pool.base if pool.base is not None and pool.base.flags.c_contiguous else pool)
     need = used + block.shape[0]
     if buf is None or buf.shape[0] < need or buf.shape[1:] != block.shape[1:]:
         grown = np.empty((max(need, 2 * used),) + block.shape[1:], dtype=np.result_type(block, *([] if pool is None else [pool])))
@@ -163,6 +164,7 @@ class Incremental:
         self.ll = np.zeros((0, self.K))
         self.k = np.zeros(0, dtype=np.int64)  # next grid point (absolute)
         self.w = np.zeros(0, dtype=np.int64)  # window id, -1: none yet
+        self.borrowed = False  # the pools are another's (adopt_windows) until the next window
         self.ensure(capacity)
 
     def ensure(self, cap: int) -> None:
@@ -218,13 +220,33 @@ class Incremental:
         self.C.append(C)
         # each pool the leading rows of a C-order buffer (what the compiled kernels take), grown
         # by doubling: a new window is copied in once, not every pool again
+        own, self.borrowed = not self.borrowed, False
         self.pool_col, self.pool_diag, self.pool_T, self.pool_C = (
-            _appended(getattr(self, name, None), a[-1]) for name, a in
+            _appended(getattr(self, name, None), a[-1], own) for name, a in
             (("pool_col", self.col), ("pool_diag", self.diag), ("pool_T", self.T), ("pool_C", self.C)))
         self.j0s.append(j0)
         self.j0_of = np.asarray(self.j0s, dtype=np.int64)
         self.wid[j0] = len(self.j0s) - 1
         return self.wid[j0]
+
+    def adopt_windows(self, donor: "Incremental") -> bool:
+        """Take the windows ``donor`` made instead of making them again, when it is an
+        Incremental of the same Gaussians (factors and means the same to the bit, the same
+        layout; else nothing changes: False), before any track starts (ValueError after).
+        Its pools are shared, read only: the next window this one makes copies them first."""
+        if self.k.any() or (self.w >= 0).any():
+            raise ValueError("windows are adopted before any track starts")
+        bits = lambda a: np.ascontiguousarray(a).view(np.uint8)  # noqa: E731
+        if not (donor.L.shape == self.L.shape and donor.mu.shape == self.mu.shape and donor.block == self.block
+                and donor.cross_dim == self.cross_dim and np.array_equal(bits(donor.L), bits(self.L))
+                and np.array_equal(bits(donor.mu), bits(self.mu))):
+            return False
+        self.j0s, self.wid = list(donor.j0s), dict(donor.wid)
+        self.col, self.diag, self.T, self.C = list(donor.col), list(donor.diag), list(donor.T), list(donor.C)
+        self.base, self.j0_of = donor.base.copy(), donor.j0_of.copy()
+        self.pool_col, self.pool_diag, self.pool_T, self.pool_C = donor.pool_col, donor.pool_diag, donor.pool_T, donor.pool_C
+        self.borrowed = True
+        return True
 
     def start(self, idx, j0) -> None:
         """Tracks ``idx`` start observing at grid point ``j0`` (m,)."""
