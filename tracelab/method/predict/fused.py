@@ -38,11 +38,11 @@ def posterior_compiled(P, idx, t) -> np.ndarray:
     idx = np.ascontiguousarray(idx, dtype=np.int64)
     have = P.win[idx] >= 0
     allowed = np.ones((idx.size, P.C), dtype=bool)
-    if P.clf.eligible:  # inside starts: only the movements their path matches
-        el = P.clf.eligible
-        rows = np.flatnonzero(have & np.isin(idx, np.fromiter(el.keys(), dtype=np.int64)))
+    if P.clf.eligible:  # inside starts: only the movements their path matches (the classifier's
+        # ``allowed``: those of ``eligible``, every movement for the others)
+        rows = np.flatnonzero(have)
         if rows.size:
-            allowed[rows] = np.array([el[q] for q in idx[rows].tolist()], dtype=bool)[:, P.comp_cluster]
+            allowed[rows] = P.clf.allowed[idx[rows]][:, P.comp_cluster]
     pace = P.like_pace and t is not None
     if pace:
         _, _, vel, _ = P.kalman_state(idx)
