@@ -386,11 +386,15 @@ class PathSet:
         # padding repeats the last vertex, at or after uc: at most nv)
         cnt = np.minimum(count_le(self.s, uc, compiled()), self.nv[:, None])
         i = np.clip(cnt - 1, 0, np.maximum(self.nv - 2, 0)[:, None])
-        i1 = np.minimum(i + 1, V - 1)
-        ds = self.s[r, i1] - self.s[r, i]
-        f = np.where(ds > 0, (uc - self.s[r, i]) / np.where(ds > 0, ds, 1.0), 0.0)
-        p = self.p[r, i] + f[..., None] * (self.p[r, i1] - self.p[r, i])
-        tt = self.td[r, i] + f * (self.ta[r, i1] - self.td[r, i])
+        # the vertices i and i + 1 of each row, gathered once from the flat arrays
+        fi = r * V + i
+        fi1 = r * V + np.minimum(i + 1, V - 1)
+        s_i, p_i, p_i1 = self.s.take(fi), self.p.reshape(-1, 2).take(fi, axis=0), self.p.reshape(-1, 2).take(fi1, axis=0)
+        td_i = self.td.take(fi)
+        ds = self.s.take(fi1) - s_i
+        f = np.where(ds > 0, (uc - s_i) / np.where(ds > 0, ds, 1.0), 0.0)
+        p = p_i + f[..., None] * (p_i1 - p_i)
+        tt = td_i + f * (self.ta.take(fi1) - td_i)
         one = self.nv == 1  # a single vertex: there, at its departure time
         if one.any():
             p[one] = self.p[one, :1]
