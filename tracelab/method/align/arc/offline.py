@@ -188,10 +188,14 @@ def interp_rows(x: np.ndarray, xp: np.ndarray, fps: list) -> list:
     r = np.arange(m)[:, None]
     j = count_le(xp, x, compiled()) - 1
     j = np.clip(j, 0, G - 1)
-    j1 = np.minimum(j + 1, G - 1)
-    x0, x1 = xp[r, j], xp[r, j1]
+    fj, fj1 = r * G + j, r * G + np.minimum(j + 1, G - 1)  # flat indices of the knots j, j + 1 of each row
+    x0, x1 = xp.take(fj), xp.take(fj1)
     at_knot = (j == G - 1) | (x0 == x)
-    return [np.where(at_knot, fp[r, j], segment(x, x0, x1, fp[r, j], fp[r, j1])) for fp in fps]
+    out = []
+    for fp in fps:
+        f0 = fp.take(fj)
+        out.append(np.where(at_knot, f0, segment(x, x0, x1, f0, fp.take(fj1))))
+    return out
 
 
 def segment(x, x0, x1, f0, f1):
