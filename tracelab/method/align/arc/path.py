@@ -150,15 +150,16 @@ def build_flat(pos, te, is_v, S, depart, last) -> "Paths":
     """:func:`build_paths` of every track at once, as one :class:`Paths` (the same numbers)."""
     B, G = is_v.shape
     mask = is_v & (np.arange(G)[None, :] <= last[:, None])
-    rows, cols = np.nonzero(mask)
+    fi = np.flatnonzero(mask)  # the vertices, row by row (flat indices row * G + column)
+    rows = fi // G
     nv = mask.sum(axis=1)
     ptr = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
-    ta = te[rows, cols]
+    ta = te.take(fi)
     is_last = np.zeros(rows.size, dtype=bool)
     is_last[ptr[1:] - 1] = True
     nxt = np.minimum(np.arange(rows.size) + 1, rows.size - 1)
-    td = np.where(is_last, te[rows, last[rows]], depart[rows, cols[nxt]])
-    return Paths(ptr, S[rows, cols], pos[rows, cols], ta, np.maximum(td, ta))
+    td = np.where(is_last, te.take(rows * G + last[rows]), depart.take(rows * G + fi[nxt] % G))
+    return Paths(ptr, S.take(fi), pos.reshape(-1, 2).take(fi, axis=0), ta, np.maximum(td, ta))
 
 
 @dataclass
