@@ -52,7 +52,7 @@ from tracelab.errors import UsageError
 from tracelab.method.gp.kernels import numba_available, source_digest
 from tracelab.method.model import TrafficModel
 
-__all__ = ["PrefixMahalanobis", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "Recorder", "replay_rows", "replay", "error_sample",
+__all__ = ["PrefixMahalanobis", "run_starts", "dim_sum", "decide", "RULES", "UNDECIDED", "UNKNOWN", "P_UNKNOWN", "chi2_isf_even", "Replay", "Recorder", "replay_rows", "replay", "error_sample",
            "online_error_moment", "compiled", "select", "aot_kernels", "jit_kernels", "aot_namespace", "KERNELS", "kernels_for", "BACKENDS", "RuleArrays", "warm_up"]
 
 RULES = ("exclusion", "nearest")
@@ -63,7 +63,7 @@ BACKENDS = ("numba", "numpy")  #: the online classifiers' ``backend`` (None: num
 
 _loaded: dict = {}
 _SOURCE = Path(__file__).with_name("online_kernels.py")
-KERNELS = ("kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths")  #: what :func:`compiled` holds
+KERNELS = ("kalman_fill", "push_decide", "decide_rows", "match_path", "match_paths", "follow", "count_le")  #: what :func:`compiled` holds
 
 
 def _gp_backend() -> str:
@@ -163,6 +163,10 @@ def warm_up(along: str = "time", background: bool = True) -> threading.Thread | 
             # the offline arc reconstruction's batched matching (tracelab.method.align.arc.path.match_paths)
             kern.match_paths(np.array([0, 2]), np.array([0.0, 1.0]), np.zeros((2, 2)), np.ones(1, dtype=np.int64),
                              np.zeros((1, 2, N)), grid, 1.0, 3, 5, np.zeros((1, 1)), np.zeros((1, 1)))
+            # and its path follower (tracelab.method.align.arc.path.follow)
+            b2 = np.ones((1, N), dtype=np.bool_)
+            kern.follow(np.zeros((1, N, 2)), np.zeros((1, N)), b2, b2.copy(), 0.1, b2.copy(), np.zeros((1, N)), np.zeros((1, N)))
+            kern.count_le(np.zeros((1, N)), np.zeros((1, 2)), np.zeros((1, 2), dtype=np.int64))  # path.count_le
 
     if not background:
         run()
@@ -244,9 +248,17 @@ def chi2_isf_even(p: float, k_max: int) -> np.ndarray:
     return out
 
 
+def run_starts(tr: np.ndarray) -> np.ndarray:
+    """Whether each entry of ``tr`` (1-d, non-empty) starts a run of equal consecutive values."""
+    new = np.empty(tr.shape[0], dtype=bool)
+    new[0] = True
+    np.not_equal(tr[1:], tr[:-1], out=new[1:])
+    return new
+
+
 def _rank(tr: np.ndarray) -> np.ndarray:
     """Position of each entry within its run of equal consecutive values of ``tr``."""
-    new = np.r_[True, tr[1:] != tr[:-1]]
+    new = run_starts(tr)
     return np.arange(tr.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
 
 
@@ -312,15 +324,16 @@ class PrefixMahalanobis:
             self.d2[ii] += wj * wj
             self.k[ii] = j + 1
 
-    def push_points(self, tr: np.ndarray, j: np.ndarray, v: np.ndarray) -> None:
+    def push_points(self, tr: np.ndarray, j: np.ndarray, v: np.ndarray, rank: np.ndarray | None = None) -> None:
         """Append the values ``v[i]`` (F, D) at grid point ``j[i]`` of tracks ``tr[i]``, a
         track's points consecutive and in order from its next one (one compiled call with
-        ``kernels``, else one :meth:`push` per rank)."""
+        ``kernels``, else one :meth:`push` per rank); ``rank``: each point's position within
+        its track's run, when the caller has it (else computed)."""
         tr = np.ascontiguousarray(tr, dtype=np.int64)
         if tr.size == 0:
             return
         if self.kernels is not None:
-            if np.any(j != self.k[tr] + _rank(tr)):
+            if np.any(j != self.k[tr] + (_rank(tr) if rank is None else rank)):
                 raise ValueError("grid points must follow each track's last one")
             self.push_decide(self.kernels, tr, np.ascontiguousarray(j, dtype=np.int64), np.ascontiguousarray(v, dtype=np.float64),
                              np.zeros(0, dtype=np.int64), _NO_RULE, 0)
@@ -349,12 +362,26 @@ class PrefixMahalanobis:
         """(m, G): the squared prefix Mahalanobis distances summed over dimensions
         (chi-square with D k degrees of freedom under the model)."""
         d2 = self.d2 if idx is None else self.d2[idx]
-        return d2.reshape(d2.shape[0], self.G, self.D).sum(axis=-1)
+        return dim_sum(d2, self.D)
 
     def distance(self, idx=None) -> np.ndarray:
         """(m, G): sum over dimensions of the prefix Mahalanobis distances."""
         d2 = self.d2 if idx is None else self.d2[idx]
-        return np.sqrt(d2).reshape(d2.shape[0], self.G, self.D).sum(axis=-1)
+        return dim_sum(np.sqrt(d2), self.D)
+
+    def distance_d2(self, idx) -> tuple[np.ndarray, np.ndarray]:
+        """``(distance(idx), d2_total(idx))`` from one gather of the tracks' state."""
+        d2 = self.d2[idx]
+        return dim_sum(np.sqrt(d2), self.D), dim_sum(d2, self.D)
+
+
+def dim_sum(a: np.ndarray, D: int) -> np.ndarray:
+    """(..., G * D) -> (..., G): the sums over each run of D columns, the bits of
+    ``a.reshape(..., G, D).sum(axis=-1)`` (for D = 2 numpy's ``(0 + a0) + a1``, without a
+    reduction over an axis of two)."""
+    if D == 2:
+        return np.add(a[..., 0::2], 0.0) + a[..., 1::2]
+    return a.reshape(a.shape[:-1] + (a.shape[-1] // D, D)).sum(axis=-1)
 
 
 _NO_RULE = RuleArrays(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.bool_), np.zeros((0, 2), dtype=np.int64), True)

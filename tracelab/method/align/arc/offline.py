@@ -168,13 +168,14 @@ def arc_settings(p) -> dict:
     }
 
 
-def track_paths(chunks: list, n: int, eps: float) -> Paths:
-    """The path polyline of every track (in the tracks' order) from its smoothed chunk."""
+def track_paths(chunks: list, n: int, eps: float, kernels=None) -> Paths:
+    """The path polyline of every track (in the tracks' order) from its smoothed chunk
+    (``kernels``: the compiled online kernels for the follower, None: numpy)."""
     parts, idx = [], []
     for c in chunks:
         G = c.te.shape[1]
         fine_ok = np.arange(G)[None, :] <= c.last[:, None]
-        is_v, S, depart = follow(c.pos, c.te, fine_ok, eps, moving(c.vel, c.vel_var))
+        is_v, S, depart = follow(c.pos, c.te, fine_ok, eps, moving(c.vel, c.vel_var), kernels)
         parts.append(build_flat(c.pos, c.te, is_v, S, depart, c.last))
         idx.append(c.idx)
     allp = Paths.concat(parts)
@@ -211,12 +212,16 @@ def interp_rows(x: np.ndarray, xp: np.ndarray, fps: list) -> list:
     fp[j]``, ``fp[j]`` at a knot or at the end, the other end where that is NaN)."""
     m, G = xp.shape
     r = np.arange(m)[:, None]
-    j = count_le(xp, x) - 1
+    j = count_le(xp, x, compiled()) - 1
     j = np.clip(j, 0, G - 1)
-    j1 = np.minimum(j + 1, G - 1)
-    x0, x1 = xp[r, j], xp[r, j1]
+    fj, fj1 = r * G + j, r * G + np.minimum(j + 1, G - 1)  # flat indices of the knots j, j + 1 of each row
+    x0, x1 = xp.take(fj), xp.take(fj1)
     at_knot = (j == G - 1) | (x0 == x)
-    return [np.where(at_knot, fp[r, j], segment(x, x0, x1, fp[r, j], fp[r, j1])) for fp in fps]
+    out = []
+    for fp in fps:
+        f0 = fp.take(fj)
+        out.append(np.where(at_knot, f0, segment(x, x0, x1, f0, fp.take(fj1))))
+    return out
 
 
 def segment(x, x0, x1, f0, f1):
@@ -346,7 +351,8 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True, t
     grid = Grid.arc(L, N)
     spacing = L / (N - 1)
     eps = EPS_FRACTION * spacing
-    paths = track_paths(chunks, n, eps)
+    kern = compiled()
+    paths = track_paths(chunks, n, eps, kern)
 
     counts = {"gated": 0, "inside_aligned": 0, "inside_low_confidence": 0, "outside_aligned": 0,
               "dropped_never_gated": 0, "dropped_too_little_motion": 0}
@@ -377,7 +383,6 @@ def reconstruct(tracks: Tracks, p, hyper=None, with_online_error: bool = True, t
         dropped.append((str(tracks.source[b]), str(tracks.track_id[b]), "too_little_motion_inside_gate"))
     counts["dropped_too_little_motion"] = int(still.sum())
     inside = inside[~still]
-    kern = compiled()
     matched = match_starts(paths.rows(inside), inside, templates, grid.values, spacing, L, kern)
     passed = []
     found = match_starts(paths.rows(never), never, templates, grid.values, spacing, L, kern) \

@@ -44,7 +44,9 @@ from tracelab.method.align.online import (
     PrefixMahalanobis,
     chi2_isf_even,
     decide,
+    dim_sum,
     kernels_for,
+    run_starts,
 )
 from tracelab.method.model import TrafficModel
 
@@ -171,27 +173,34 @@ class ArcDistances:
         repeat: its points consecutive and in order)."""
         if tr.size == 0:
             return
-        new = np.r_[True, tr[1:] != tr[:-1]]
+        new = run_starts(tr)
         starts = np.flatnonzero(new)
-        j = self.k[tr] + (np.arange(tr.size) - starts[np.cumsum(new) - 1])
+        rank = np.arange(tr.size) - starts[np.cumsum(new) - 1]  # a track's points: its runs are whole in every subset below
+        j = self.k[tr] + rank
         if self.record:
             self.values[tr, :, j] = v
         j0s = self.j0[tr]
         main = j0s == 0
-        if main.any():
-            self.clusters.push_points(tr[main], j[main], v[main])
-            if self.thresholds is not None:
-                self.thresholds.push_points(tr[main], j[main], v[main])
-        if not main.all():
-            for j0 in np.unique(j0s[~main]):
-                sel = np.flatnonzero(j0s == j0)
-                w = self.windows[int(j0)]
-                sl = w.slots_of(tr[sel])
-                w.clusters.push_points(sl, j[sel] - j0, v[sel])
-                if w.thresholds is not None:
-                    w.thresholds.push_points(sl, j[sel] - j0, v[sel])
-        ends = np.r_[starts[1:], tr.size] - 1
+        if main.all():
+            self._push_into(self.clusters, self.thresholds, tr, j, v, rank)
+        else:
+            if main.any():
+                self._push_into(self.clusters, self.thresholds, tr[main], j[main], v[main], rank[main])
+            order = np.flatnonzero(~main)
+            order = order[np.argsort(j0s[order], kind="stable")]  # by window, each in the order given
+            cut = np.flatnonzero(np.diff(j0s[order])) + 1
+            for sel in np.split(order, cut):
+                j0 = int(j0s[sel[0]])
+                w = self.windows[j0]
+                self._push_into(w.clusters, w.thresholds, w.slots_of(tr[sel]), j[sel] - j0, v[sel], rank[sel])
+        ends = np.append(starts[1:], tr.size) - 1
         self.k[tr[ends]] = j[ends] + 1
+
+    @staticmethod
+    def _push_into(clusters, thresholds, tr, j, v, rank) -> None:
+        clusters.push_points(tr, j, v, rank)
+        if thresholds is not None:
+            thresholds.push_points(tr, j, v, rank)
 
     def current(self, idx, eligible: np.ndarray | None = None, shifted: ShiftedDistances | None = None):
         """(distances (m, K), thresholds (m, T), decisions (m,)); ``eligible`` (cap, K): per
@@ -201,20 +210,20 @@ class ArcDistances:
         replace those of their windows."""
         idx = np.asarray(idx, dtype=np.int64)
         T = self.model.thr_pairs.shape[0]
-        dist = self.clusters.distance(idx)
-        d2 = self.clusters.d2_total(idx)
+        dist, d2 = self.clusters.distance_d2(idx)
         thr = self.thresholds.distance(idx) if self.thresholds is not None else np.zeros((idx.size, 0))
         wr = np.flatnonzero(self.j0[idx] > 0)  # rows of inside starts: their windows' distances
         if wr.size:  # each window's squared distances gathered, then reduced at once (as PrefixMahalanobis does)
+            D = self.clusters.D
             j0s = self.j0[idx[wr]]
             parts = [(wr[j0s == j0], self.windows[int(j0)]) for j0 in np.unique(j0s).tolist()]
             parts = [(rows, w, w.slots_of(idx[rows])) for rows, w in parts]
             rows = np.concatenate([p[0] for p in parts])
-            q = np.concatenate([w.clusters.d2[sl] for _, w, sl in parts]).reshape(rows.size, -1, self.clusters.D)
-            dist[rows], d2[rows] = np.sqrt(q).sum(axis=-1), q.sum(axis=-1)
+            q = np.concatenate([w.clusters.d2[sl] for _, w, sl in parts])
+            dist[rows], d2[rows] = dim_sum(np.sqrt(q), D), dim_sum(q, D)
             if T:
-                q = np.concatenate([w.thresholds.d2[sl] for _, w, sl in parts]).reshape(rows.size, -1, self.clusters.D)
-                thr[rows] = np.sqrt(q).sum(axis=-1)
+                q = np.concatenate([w.thresholds.d2[sl] for _, w, sl in parts])
+                thr[rows] = dim_sum(np.sqrt(q), D)
         filled = self.k[idx] - self.j0[idx]
         compared = filled.copy()  # grid points the distances run over
         sh = np.zeros(0, dtype=np.int64)
@@ -392,9 +401,8 @@ class ArcClassifier:
             return u0, cost, (ptr, s, pts)
         self.checked[tr] = send
         self.allowed[tr] = el
-        for i, q in enumerate(tr.tolist()):
-            self.eligible[q] = el[i]
-            self.shift.align(q, u0[i], cand[i], s[ptr[i]: ptr[i + 1]], pts[ptr[i]: ptr[i + 1]])
+        self.eligible.update(zip(tr.tolist(), el))
+        self.shift.align_many(tr, u0, cand, ptr, s, pts)
         return u0, cost, (ptr, s, pts)
 
     def _align_pending(self, tr: np.ndarray) -> None:

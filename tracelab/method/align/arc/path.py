@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tracelab.data.gate import Gate
+from tracelab.method.align.online import compiled
 
 __all__ = ["count_le", "moving", "follow", "Path", "Paths", "build_paths", "build_flat", "entry", "tail", "sample", "align_path", "match_paths", "PathSet",
            "EPS_FRACTION",
@@ -37,13 +38,18 @@ ALIGN_SPACINGS = 3.0  #: path needed (in grid spacings) before an inside start i
 ALIGN_NEIGHBOURS = 5  #: inside-gate starts: matches whose start arcs are combined
 
 
-def count_le(a: np.ndarray, q: np.ndarray) -> np.ndarray:
+def count_le(a: np.ndarray, q: np.ndarray, kernels=None) -> np.ndarray:
     """Per row, how many of ``a[r]`` (R, V) are ``<= q[r, m]`` (``q`` (R, M)): the
     same integers as ``np.sum(a[:, None, :] <= q[:, :, None], axis=2)``, from one stable sort
     of each row's values and queries side by side (a value equal to a query sorts before it)
-    instead of R x M x V comparisons."""
+    instead of R x M x V comparisons; ``kernels``: the compiled online kernels (one call: a
+    binary search per query in a sorted row), None: numpy."""
     R, V = a.shape
     M = q.shape[1]
+    if kernels is not None and R and M:
+        out = np.empty((R, M), dtype=np.int64)
+        kernels.count_le(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(q, dtype=np.float64), out)
+        return out
     if V * M <= 64:
         return np.sum(a[:, None, :] <= q[:, :, None], axis=2)
     order = np.argsort(np.concatenate([a, q], axis=1), axis=1, kind="stable")
@@ -65,12 +71,20 @@ def moving(vel: np.ndarray, vel_var: np.ndarray) -> np.ndarray:
     return q >= MOVING_CHI2
 
 
-def follow(pos: np.ndarray, t: np.ndarray, ok: np.ndarray, eps: float, mv_ok: np.ndarray | None = None):
+def follow(pos: np.ndarray, t: np.ndarray, ok: np.ndarray, eps: float, mv_ok: np.ndarray | None = None, kernels=None):
     """Dead-band path follower over (B, G, 2) positions at times (B, G) (``ok`` False after
     a track's end; ``mv_ok`` (B, G): the vehicle is moving, see :func:`moving`; a vertex is
     only taken where it is). Returns per step: vertex flag (B, G) and cumulative arc (B, G),
-    and the time each vertex was last occupied (B, G)."""
+    and the time each vertex was last occupied (B, G). ``kernels``: the compiled online
+    kernels (one call, the same bits), None: numpy."""
     B, G, _ = pos.shape
+    if kernels is not None and B and G:
+        okc = np.ascontiguousarray(ok, dtype=np.bool_)
+        can = okc if mv_ok is None else okc & np.asarray(mv_ok, dtype=np.bool_)
+        is_v, S, depart = np.empty((B, G), dtype=np.bool_), np.empty((B, G)), np.empty((B, G))
+        kernels.follow(np.ascontiguousarray(pos, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64), okc,
+                       np.ascontiguousarray(can), float(eps), is_v, S, depart)
+        return is_v, S, depart
     # time-major copies: each step reads and writes contiguous rows
     px, py, tt = np.ascontiguousarray(pos[:, :, 0].T), np.ascontiguousarray(pos[:, :, 1].T), np.ascontiguousarray(t.T)
     okT = np.ascontiguousarray(ok.T)
@@ -136,15 +150,16 @@ def build_flat(pos, te, is_v, S, depart, last) -> "Paths":
     """:func:`build_paths` of every track at once, as one :class:`Paths` (the same numbers)."""
     B, G = is_v.shape
     mask = is_v & (np.arange(G)[None, :] <= last[:, None])
-    rows, cols = np.nonzero(mask)
+    fi = np.flatnonzero(mask)  # the vertices, row by row (flat indices row * G + column)
+    rows = fi // G
     nv = mask.sum(axis=1)
     ptr = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
-    ta = te[rows, cols]
+    ta = te.take(fi)
     is_last = np.zeros(rows.size, dtype=bool)
     is_last[ptr[1:] - 1] = True
     nxt = np.minimum(np.arange(rows.size) + 1, rows.size - 1)
-    td = np.where(is_last, te[rows, last[rows]], depart[rows, cols[nxt]])
-    return Paths(ptr, S[rows, cols], pos[rows, cols], ta, np.maximum(td, ta))
+    td = np.where(is_last, te.take(rows * G + last[rows]), depart.take(rows * G + fi[nxt] % G))
+    return Paths(ptr, S.take(fi), pos.reshape(-1, 2).take(fi, axis=0), ta, np.maximum(td, ta))
 
 
 @dataclass
@@ -370,13 +385,17 @@ class PathSet:
         uc = np.clip(u, self.s[:, :1], self.end[:, None])
         # np.searchsorted(s, uc, side="right") of each row: the vertices at or before uc (the
         # padding repeats the last vertex, at or after uc: at most nv)
-        cnt = np.minimum(count_le(self.s, uc), self.nv[:, None])
+        cnt = np.minimum(count_le(self.s, uc, compiled()), self.nv[:, None])
         i = np.clip(cnt - 1, 0, np.maximum(self.nv - 2, 0)[:, None])
-        i1 = np.minimum(i + 1, V - 1)
-        ds = self.s[r, i1] - self.s[r, i]
-        f = np.where(ds > 0, (uc - self.s[r, i]) / np.where(ds > 0, ds, 1.0), 0.0)
-        p = self.p[r, i] + f[..., None] * (self.p[r, i1] - self.p[r, i])
-        tt = self.td[r, i] + f * (self.ta[r, i1] - self.td[r, i])
+        # the vertices i and i + 1 of each row, gathered once from the flat arrays
+        fi = r * V + i
+        fi1 = r * V + np.minimum(i + 1, V - 1)
+        s_i, p_i, p_i1 = self.s.take(fi), self.p.reshape(-1, 2).take(fi, axis=0), self.p.reshape(-1, 2).take(fi1, axis=0)
+        td_i = self.td.take(fi)
+        ds = self.s.take(fi1) - s_i
+        f = np.where(ds > 0, (uc - s_i) / np.where(ds > 0, ds, 1.0), 0.0)
+        p = p_i + f[..., None] * (p_i1 - p_i)
+        tt = td_i + f * (self.ta.take(fi1) - td_i)
         one = self.nv == 1  # a single vertex: there, at its departure time
         if one.any():
             p[one] = self.p[one, :1]

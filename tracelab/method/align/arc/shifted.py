@@ -74,6 +74,14 @@ def _path_at(paths: list, ii: np.ndarray, u: np.ndarray) -> np.ndarray:
     return P[k] + f[:, None] * (P[k1] - P[k])
 
 
+def _dims(q: np.ndarray) -> np.ndarray:
+    """(F, D) -> (F,): ``q.sum(axis=1)`` to the bit (for D = 2 numpy's ``(0 + q0) + q1``
+    without a reduction over an axis of two)."""
+    if q.shape[1] == 2:
+        return np.add(q[:, 0], 0.0) + q[:, 1]
+    return q.sum(axis=1)
+
+
 def _grow(a: np.ndarray, n: int, fill) -> np.ndarray:
     out = np.full((n,) + a.shape[1:], fill, dtype=a.dtype)
     out[: a.shape[0]] = a
@@ -115,12 +123,14 @@ class ShiftedDistances:
         self.np_ = 0
         self.free: list[int] = []
         self.todo: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # tracks aligned since the last flush: their paths
-        self.seen: dict[int, bytes] = {}  # per track: its last match (candidates, start arcs)
-        self.cap = 0  # per track: pair rows, candidates, start arcs
+        self.cap = 0  # per track: pair rows, candidates, start arcs, its last match
         self.row = np.zeros((0, self.G), dtype=np.int64)  # per Gaussian, -1: none
         self.cand = np.zeros((0, self.K), dtype=bool)
         self.u0 = np.zeros((0, self.K))
         self.active = np.zeros(0, dtype=bool)
+        self.seen = np.zeros(0, dtype=bool)  # per track: its last match (as given to align_many), if any
+        self.seen_cand = np.zeros((0, self.K), dtype=bool)
+        self.seen_u0 = np.zeros((0, self.K), dtype=np.int64)  # the bits of its start arcs
         self.ensure(capacity)
 
     def ensure(self, cap: int) -> None:
@@ -131,6 +141,10 @@ class ShiftedDistances:
         self.cand = _grow(self.cand, new, False)
         self.u0 = _grow(self.u0, new, np.nan)
         self.active = _grow(self.active, new, False)
+        # the last match of each track as given (candidates, bits of the start arcs)
+        self.seen = _grow(self.seen, new, False)
+        self.seen_cand = _grow(self.seen_cand, new, False)
+        self.seen_u0 = _grow(self.seen_u0, new, 0)
         self.cap = new
 
     # -- factors and pairs -------------------------------------------------------
@@ -170,52 +184,45 @@ class ShiftedDistances:
         self.pg[p], self.pj0[p], self.pn[p], self.pu[p] = g, j0, 0, u
         self.row[tr, g] = p
 
-    def _push(self, p: np.ndarray, pos: np.ndarray) -> None:
-        """Append positions ``pos`` (F, D) at the next grid points of pairs ``p`` (a pair may
-        repeat: its points consecutive and in order): one forward-substitution step each."""
-        if p.size == 0:
-            return
-        new = np.r_[True, p[1:] != p[:-1]]
-        rank = np.arange(p.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
-        for r in range(int(rank.max()) + 1):
-            sel = np.flatnonzero(rank == r)
-            q = p[sel]
-            m = self.pn[q]  # index within the window
-            g = self.pg[q]
-            res = pos[sel] - self.mean[g, :, self.pj0[q] + m]  # (F, D)
-            fs = self.fslot[g, self.pj0[q]]
-            rowm = self.fL[fs, :, m, :]  # (F, D, N): row m of each factor
-            dot = np.einsum("fdn,fdn->fd", rowm, self.z[q])  # the entries before m (z is 0 from m on)
-            diag = self.fL[fs, :, m, m]  # (F, D)
-            zm = (res - dot) / diag
-            self.z[q, :, m] = zm
-            self.c2[q, :, m + 1] = self.c2[q, :, m] + zm * zm
-            self.pn[q] = m + 1
-
-    def _targets(self, p: np.ndarray, s_end: np.ndarray) -> np.ndarray:
-        """Grid points (count) of pairs ``p`` covered by own arc ``s_end`` (per pair)."""
-        j1 = np.searchsorted(self.grid, self.pu[p] + s_end + TOL, side="right")
-        return np.maximum(np.minimum(j1, self.N) - self.pj0[p], 0)
-
     # -- per track ---------------------------------------------------------------
     def align(self, tr: int, u0: np.ndarray, cand: np.ndarray, s: np.ndarray, pts: np.ndarray) -> None:
         """Track ``tr`` (re-)matched: its start arcs ``u0`` (K,) on the clusters, its
-        candidates ``cand`` (K,), its path so far ``s`` (M,), ``pts`` (M, D). A candidate (or
-        the threshold of a candidate default) without a pair gets one, a pair whose start arc
-        moved is refilled, and a pair left behind while its cluster was no candidate catches
-        up, from the whole path."""
-        key = cand.tobytes() + u0.tobytes()
-        if self.seen.get(tr) == key:
-            return  # the same match: extend keeps its pairs up to date
-        self.seen[tr] = key
-        if tr >= self.cap:
-            self.ensure(tr + 1)
-        cand = cand & np.isfinite(u0)
-        if self.active[tr] and u0.tobytes() == self.u0[tr].tobytes() and not (cand > self.cand[tr]).any():
-            self.cand[tr] = cand  # no new candidate: extend keeps theirs up to date
+        candidates ``cand`` (K,), its path so far ``s`` (M,), ``pts`` (M, D)
+        (:meth:`align_many` of one track)."""
+        self.align_many(np.array([tr], dtype=np.int64), np.asarray(u0, dtype=np.float64)[None], np.asarray(cand, dtype=bool)[None],
+                        np.array([0, len(s)], dtype=np.int64), s, pts)
+
+    def align_many(self, tr: np.ndarray, u0: np.ndarray, cand: np.ndarray, ptr: np.ndarray, s: np.ndarray, pts: np.ndarray) -> None:
+        """Tracks ``tr`` (m,) (distinct) (re-)matched: their start arcs ``u0`` (m, K) on the
+        clusters, candidates ``cand`` (m, K), paths so far ``s[ptr[i]:ptr[i + 1]]``,
+        ``pts[ptr[i]:ptr[i + 1]]`` (D columns). A candidate (or the threshold of a candidate
+        default) without a pair gets one, a pair whose start arc moved is refilled, and a pair
+        left behind while its cluster was no candidate catches up, from the whole path. The
+        same match as a track's last (candidates and start arcs to the bit): nothing changes
+        (extend keeps its pairs up to date)."""
+        tr = np.asarray(tr, dtype=np.int64)
+        if tr.size == 0:
             return
-        self.cand[tr], self.u0[tr], self.active[tr] = cand, u0, True
-        self.todo[tr] = (s, pts)  # new pairs made and filled in one batch for every track (flush)
+        if int(tr.max()) >= self.cap:
+            self.ensure(int(tr.max()) + 1)
+        u0 = np.ascontiguousarray(u0, dtype=np.float64)
+        bits = u0.view(np.int64)
+        ch = np.flatnonzero(~(self.seen[tr] & (self.seen_cand[tr] == cand).all(axis=1) & (self.seen_u0[tr] == bits).all(axis=1)))
+        if ch.size == 0:
+            return
+        q = tr[ch]
+        self.seen[q], self.seen_cand[q], self.seen_u0[q] = True, cand[ch], bits[ch]
+        c = cand[ch] & np.isfinite(u0[ch])
+        # no new candidate and the same start arcs: extend keeps theirs up to date
+        same = self.active[q] & (self.u0[q].view(np.int64) == bits[ch]).all(axis=1) & ~(c > self.cand[q]).any(axis=1)
+        self.cand[q] = c
+        nw = np.flatnonzero(~same)
+        if nw.size == 0:
+            return
+        qn = q[nw]
+        self.u0[qn], self.active[qn] = u0[ch[nw]], True
+        for i, t in zip(ch[nw].tolist(), qn.tolist()):  # new pairs made and filled in one batch for every track (flush)
+            self.todo[t] = (s[ptr[i]: ptr[i + 1]], pts[ptr[i]: ptr[i + 1]])
 
     def flush(self) -> None:
         """Make and fill, from the whole path, the pairs the tracks aligned since the last
@@ -243,13 +250,13 @@ class ShiftedDistances:
         i, g = np.nonzero(need & (self.row[trs] >= 0))
         fp = self.row[trs[i], g]
         send = np.array([q[0][-1] for q in paths])
-        cnt = np.maximum(self._targets(fp, send[i]) - self.pn[fp], 0)
+        cnt = np.maximum(_targets(self, fp, send[i]) - self.pn[fp], 0)
         total = int(cnt.sum())
         if not total:
             return
         pp, ii = np.repeat(fp, cnt), np.repeat(i, cnt)
         j = self.pj0[pp] + self.pn[pp] + (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt))
-        self._push(pp, _path_at(paths, ii, np.clip(self.grid[j] - self.pu[pp], 0.0, send[ii])))
+        _push(self, pp, _path_at(paths, ii, np.clip(self.grid[j] - self.pu[pp], 0.0, send[ii])))
 
     def extend(self, tr: np.ndarray, a: np.ndarray, b: np.ndarray, sa: np.ndarray, sb: np.ndarray) -> None:
         """Aligned tracks ``tr`` (distinct) moved along their path's last segment, own arc
@@ -263,7 +270,7 @@ class ShiftedDistances:
         if i.size == 0:
             return
         p = rows[i, g]
-        cnt = self._targets(p, sb[i]) - self.pn[p]
+        cnt = _targets(self, p, sb[i]) - self.pn[p]
         cnt = np.maximum(cnt, 0)
         total = int(cnt.sum())
         if not total:
@@ -275,7 +282,7 @@ class ShiftedDistances:
         ii = i[sel]
         ds = sb[ii] - sa[ii]
         f = np.clip(np.where(ds > 0, (u - sa[ii]) / np.where(ds > 0, ds, 1.0), 1.0), 0.0, 1.0)
-        self._push(pp, a[ii] + f[:, None] * (b[ii] - a[ii]))
+        _push(self, pp, a[ii] + f[:, None] * (b[ii] - a[ii]))
 
     def drop(self, tr) -> None:
         """Forget tracks ``tr`` (their pairs are reused)."""
@@ -286,7 +293,7 @@ class ShiftedDistances:
             r = self.row[q]
             self.free.extend(r[r >= 0].tolist())
             self.row[q] = -1
-            self.seen.pop(q, None)
+            self.seen[q] = False
             self.cand[q] = False
             self.active[q] = False
 
@@ -312,14 +319,14 @@ class ShiftedDistances:
         i, k = np.nonzero(have)
         if i.size:
             q, ld = self._d2(rows[i, k], n[i], logdet=True)
-            dist[i, k] = np.sqrt(q).sum(axis=1)
-            d2[i, k] = q.sum(axis=1)
+            dist[i, k] = _dims(np.sqrt(q))
+            d2[i, k] = _dims(q)
             score[i, k] = d2[i, k] + ld
         if T:
             rt = rows[:, K:]
             i, t = np.nonzero(have[:, self.pairs[:, 0]] & (rt >= 0))
             if i.size:
-                thr[i, t] = np.sqrt(self._d2(rt[i, t], n[i])).sum(axis=1)
+                thr[i, t] = _dims(np.sqrt(self._d2(rt[i, t], n[i])))
         return ok, dist, thr, d2, n, score
 
     def _d2(self, p: np.ndarray, n: np.ndarray, logdet: bool = False):
@@ -329,4 +336,37 @@ class ShiftedDistances:
         if not logdet:
             return q
         f = self.fslot[self.pg[p], self.pj0[p]]
-        return q, 2.0 * self.flog[f, :, n].sum(axis=1)
+        return q, 2.0 * _dims(self.flog[f, :, n])
+
+
+# -- the pairs' forward substitution (functions of a ShiftedDistances' state) ---------------
+def _push(self: "ShiftedDistances", p: np.ndarray, pos: np.ndarray) -> None:
+    """Append positions ``pos`` (F, D) at the next grid points of pairs ``p`` (a pair may
+    repeat: its points consecutive and in order): one forward-substitution step each."""
+    if p.size == 0:
+        return
+    new = np.empty(p.size, dtype=bool)
+    new[0] = True
+    np.not_equal(p[1:], p[:-1], out=new[1:])
+    rank = np.arange(p.size) - np.flatnonzero(new)[np.cumsum(new) - 1]
+    D, N = self.D, self.N
+    rows = self.fL.reshape(-1, N)  # row (f, d, m) of the factors at (f D + d) N + m
+    for r in range(int(rank.max()) + 1):
+        sel = np.flatnonzero(rank == r)
+        q = p[sel]
+        m = self.pn[q]  # index within the window
+        g = self.pg[q]
+        res = pos[sel] - self.mean[g, :, self.pj0[q] + m]  # (F, D)
+        fs = self.fslot[g, self.pj0[q]]
+        rowm = np.take(rows, (fs[:, None] * D + np.arange(D)) * N + m[:, None], axis=0)  # (F, D, N): row m of each factor
+        dot = np.einsum("fdn,fdn->fd", rowm, np.take(self.z, q, axis=0))  # the entries before m (z is 0 from m on)
+        diag = np.take_along_axis(rowm, m[:, None, None], axis=2)[:, :, 0]  # (F, D): L[m, m]
+        zm = (res - dot) / diag
+        self.z[q, :, m] = zm
+        self.c2[q, :, m + 1] = self.c2[q, :, m] + zm * zm
+        self.pn[q] = m + 1
+
+def _targets(self: "ShiftedDistances", p: np.ndarray, s_end: np.ndarray) -> np.ndarray:
+    """Grid points (count) of pairs ``p`` covered by own arc ``s_end`` (per pair)."""
+    j1 = np.searchsorted(self.grid, self.pu[p] + s_end + TOL, side="right")
+    return np.maximum(np.minimum(j1, self.N) - self.pj0[p], 0)
