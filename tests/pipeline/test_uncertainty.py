@@ -10,7 +10,7 @@ import pytest
 
 from tests.method.predict.cases import small_arc
 from tracelab.data.params import Params
-from tracelab.method.predict import Predictor, heldout
+from tracelab.method.predict import Predictor, heldout, predictor
 from tracelab.method.predict.windows import HORIZONS
 from tracelab.pipeline import uncertainty
 from tracelab.pipeline.chain import build_model
@@ -48,6 +48,31 @@ def test_crossfit_holds_every_track_out_of_the_model_that_predicts_it(case):
         if h not in res["extrapolated"]:
             assert k >= 50 and abs(c - 0.95) < 0.03, (h, c, k)
 
+
+
+def test_a_fold_model_shorter_than_the_horizons_predicts_what_it_can(case):
+    """A fold's model rests on fewer tracks than the run's, so its span can end before the
+    run's longest horizon (a short video scene: "horizon 2 s is past the model (1.99 s)" failed
+    the whole run). The fold replay predicts the horizons it answers and leaves the others NaN
+    (no window: a factor extrapolated from shorter ones)."""
+    tr, _ = case
+    lab = np.asarray(tr.clusters.labels)
+    lim = predictor.horizon_limit(tr.model)
+    tau = np.array([0.5, 1.0])
+    assert lim > 1.0
+    longer = np.r_[tau, lim + 0.5]
+    with pytest.raises(Exception, match="past the model"):
+        Predictor(tr.model, longer)
+    clusters = np.arange(tr.model.k)
+    b = heldout.fold_replay(tr.model, tr.tracks, lab, clusters, {}, longer, max_windows=200)
+    assert b is not None
+    for beta in heldout.BETAS:
+        w, m, c, _ = b["preds"][beta]
+        assert m.shape[2] == 3 and np.all(np.isnan(m[:, :, 2])) and np.all(np.isnan(c[:, :, 2]))
+        assert np.isfinite(m[:, :, :2]).any(axis=(1, 2, 3)).mean() > 0.5  # the answered horizons predicted
+    crit = heldout.critical_scales([b["preds"][1.0]])
+    assert np.all(np.isnan(crit[:, 2])) and np.isfinite(crit[:, :2]).any()  # no window at the unanswered one
+    assert heldout.fold_replay(tr.model, tr.tracks, lab, clusters, {}, np.array([lim + 1.0])) is None
 
 def test_calibrate_a_training_run(case):
     tr, test = case

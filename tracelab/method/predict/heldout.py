@@ -22,7 +22,7 @@ import numpy as np
 from tracelab.data.detections import Tracks
 from tracelab.method.predict.auto import METHODS, PLACES, place_of
 from tracelab.method.predict.mixture import Region, mixture_scores, movement_scores
-from tracelab.method.predict.predictor import Predictor
+from tracelab.method.predict.predictor import Predictor, horizon_limit
 from tracelab.method.predict.windows import capture_rows, make_windows, replay, window_tracks
 
 __all__ = ["BETAS", "LARGEST", "LOWEST", "MIN_GROUP", "SCALES", "best_temperature", "critical_scales", "crossfit", "fit_cov_scale",
@@ -203,7 +203,10 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
     ``(weight, mean, cov, truth)``, covariances unscaled). The temperature enters only the
     mode weights, when predicting, so one replay serves every temperature. At most
     ``max_windows`` moving windows (a random choice) are predicted (the temperature terms
-    come from every window). None without a window."""
+    come from every window). A horizon past ``model``'s span (a fold's model rests on fewer
+    tracks than the run's, so its span can be shorter) is not predicted: its positions stay
+    NaN, so it has no window and takes the factor of a shorter horizon (:func:`crossfit`'s
+    ``extrapolated``). None without a window, or when ``model`` answers none of ``tau``."""
     speed = float((model.arc.to_dict() if model.arc is not None else {}).get("speed", 1.0))
     tau = np.asarray(tau, dtype=np.float64)
     win = make_windows(tracks, speed, horizons=tau, future=float(tau.max()))
@@ -212,11 +215,14 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
     capture = capture_rows(tracks, win)
     tracks, capture = _through_last(tracks, win.track, capture)  # nothing after a track's last window end is needed
     base = {k: v for k, v in kw.items() if k not in ("temperature", "cov_scale", "prior_power", "standing_temperature")}
+    answered = tau <= horizon_limit(model) + 1e-9
+    if not answered.any():
+        return None
     try:
-        P = Predictor(model, tau, capacity=max(1, len(tracks)), **base)
+        P = Predictor(model, tau[answered], capacity=max(1, len(tracks)), **base)
     except np.linalg.LinAlgError:  # regime components that do not factorise: one per cluster (as make_predictor)
         base.pop("regimes", None)
-        P = Predictor(model, tau, capacity=max(1, len(tracks)), **base)
+        P = Predictor(model, tau[answered], capacity=max(1, len(tracks)), **base)
     log_prior = P.log_prior.copy()
     t, x, y, mask = tracks.padded()
     where = np.full(mask.shape, -1, dtype=np.int64)  # window of each captured (track, frame)
@@ -255,7 +261,9 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
         for b in betas:  # the posterior tempered: prior and likelihoods to the power b
             P.temperature, P.log_prior = float(b), float(b) * log_prior
             pr = P.predict(rows, t[rows, i], dec[sel][q])
-            out[b][0][j], out[b][1][j], out[b][2][j] = pr.weight, pr.mean, pr.cov
+            mean, cov = np.full((j.size, M, H, 2), np.nan), np.full((j.size, M, H, 2, 2), np.nan)
+            mean[:, :, answered], cov[:, :, answered] = pr.mean, pr.cov
+            out[b][0][j], out[b][1][j], out[b][2][j] = pr.weight, mean, cov
     y_true = np.asarray(track_class)[win.track]
     ok = np.isfinite(lp).all(axis=1) & (y_true >= 0)
     P.temperature, P.log_prior = 1.0, log_prior
