@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib.util
 import json
 import pickle
 import sys
@@ -52,6 +51,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/vtpfolds.py
+
+import vtpfolds
 
 from tracelab import stages  # the README path: train/test wherever they live
 from tracelab.method.align.online import UNKNOWN
@@ -240,20 +242,10 @@ def run_sim(n: int, seed: int, p: stages.Params, overlap_m: float = 1.0, oracle:
 
 
 def run_vtp(path: str, folds: int, seed: int, p: stages.Params) -> dict:
-    spec = importlib.util.spec_from_file_location("vtp_labels", Path(__file__).resolve().parents[1] / "scripts" / "vtp_labels.py")
-    vl = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(vl)
-    from tracelab import ingest
-
-    det = ingest.open(path, frame_rate=30.0).detections
-    labels = vl.movement_labels(det)
-    ids = np.array(sorted(labels))
-    fold = np.random.default_rng(seed).permutation(np.arange(ids.size) % folds)
+    det, labels, masks = vtpfolds.folds(path, folds, seed)
     n = correct = unknown = decided_ok = decided = 0
     errors, ks = Counter(), []
-    for f in range(folds):
-        test_ids = set(ids[fold == f])
-        m = np.array([str(t) in test_ids for t in det.track_id])
+    for m in masks:
         tr = stages.train(det.take(~m), p)
         tl = np.array([labels.get(str(i)) for i in tr.trajectories.track_id], dtype=object)
         kn = np.array([v is not None for v in tl])

@@ -22,7 +22,6 @@ simulated recording (``--test`` tracks), ``history`` window and full.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 import time
@@ -31,6 +30,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/vtpfolds.py
+
+import vtpfolds
 
 from tracelab import stages
 from tracelab.experiments import prediction as ep
@@ -189,31 +191,11 @@ def brief(r: dict) -> dict:
 
 
 def vtp(path: str, folds: int, history: str, regimes: bool = True, **kw) -> dict:
-    from tracelab import ingest
-
-    spec = importlib.util.spec_from_file_location("vtp_labels", Path(__file__).resolve().parents[1] / "scripts" / "vtp_labels.py")
-    vl = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(vl)
-    det = ingest.open(path, frame_rate=30.0).detections
-    labels = vl.movement_labels(det)
-    ids = np.array(sorted(labels))
-    fold = np.random.default_rng(0).permutation(np.arange(ids.size) % folds)
+    det, labels, masks = vtpfolds.folds(path, folds)
     p = stages.Params(along="arc")
     parts = []
-    for f in range(folds):
-        test_ids = set(ids[fold == f])
-        m = np.array([str(t) in test_ids for t in det.track_id])
-        pp = p
-        while True:
-            try:
-                tr = stages.train(det.take(~m), pp)
-                break
-            except Exception as e:  # the model needs two tracks per cluster: fewer clusters (as scripts/vtp_labels.py)
-                if "fewer than" not in str(e):
-                    raise
-                tracks, _ = stages.preprocess(det.take(~m), pp)
-                k = stages.cluster_tracks(stages.reconstruct(tracks, pp), pp).k
-                pp = pp.replace(k_max=k - 1)
+    for m in masks:
+        tr = vtpfolds.train_fewer_clusters(det.take(~m), p)
         test, _ = stages.preprocess(det.take(m), p)
         parts.append(score_split(tr, test, labels, labels, history, regimes=regimes, **kw))
     # pool the folds: window-weighted means

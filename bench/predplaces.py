@@ -24,8 +24,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/vtpfolds.py
 
-from tracelab import ingest, stages
+import vtpfolds
+
+from tracelab import stages
 from tracelab.experiments.preddiag import PLACES, places
 from tracelab.method.predict.mixture import mixture_scores
 from tracelab.synth.simulate import simulate
@@ -132,29 +135,11 @@ def sim(methods, opts):
 
 
 def vtp(path, methods, opts, folds=5):
-    spec = importlib.util.spec_from_file_location("vtp_labels", Path(__file__).resolve().parents[1] / "scripts" / "vtp_labels.py")
-    vl = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(vl)
-    det = ingest.open(path, frame_rate=30.0).detections
-    labels = vl.movement_labels(det)
-    ids = np.array(sorted(labels))
-    fold = np.random.default_rng(0).permutation(np.arange(ids.size) % folds)
+    det, labels, masks = vtpfolds.folds(path, folds)
     p = stages.Params(along="arc")
     parts = []
-    for f in range(folds):  # as bench/predict.py's vtp()
-        test_ids = set(ids[fold == f])
-        m = np.array([str(t) in test_ids for t in det.track_id])
-        pp = p
-        while True:
-            try:
-                tr = stages.train(det.take(~m), pp)
-                break
-            except Exception as e:
-                if "fewer than" not in str(e):
-                    raise
-                tracks, _ = stages.preprocess(det.take(~m), pp)
-                k = stages.cluster_tracks(stages.reconstruct(tracks, pp), pp).k
-                pp = pp.replace(k_max=k - 1)
+    for f, m in enumerate(masks):
+        tr = vtpfolds.train_fewer_clusters(det.take(~m), p)
         test, _ = stages.preprocess(det.take(m), p)
         parts.append(run_split(tr, test, labels, labels, methods, opts))
         print(f"  fold {f}: " + ", ".join(f"{k} {v['cpu_s']:.0f} s CPU" + (f" choice {v['choice']['choice']}" if "choice" in v else "")
