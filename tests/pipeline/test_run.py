@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -12,6 +14,7 @@ from tracelab.cli.app import main
 from tracelab.data.detections import Detections
 from tracelab.errors import InputError, UsageError
 from tracelab.ingest.tableio import write_detections, write_labels
+from tracelab.pipeline.params import NO_REFERENCE_TEMPLATES
 from tracelab.pipeline.report import FEW_TRACKS
 from tracelab.session.directory import Session
 from tracelab.synth.logwriters import write_mcap
@@ -308,7 +311,10 @@ def test_the_gate_of_an_earlier_session_gives_its_grid_and_the_same_model_on_the
     np.testing.assert_array_equal(ma.grid.values, mc.grid.values)
     for f in ("mean", "cov", "chol"):
         np.testing.assert_array_equal(getattr(ma, f), getattr(mb, f))  # nothing chosen differently
-    assert b.session.manifest["params"]["gate"] == ma.arc.gate_spec  # the gate itself is the parameter (cache key)
+    # the gate itself is the parameter (cache key), with the reference's templates by content
+    g = json.loads(b.session.manifest["params"]["gate"])
+    assert g.pop("templates")["blake2b"] == a.session.artifact_hashes("reconstruct")["alignment-templates.npy"]
+    assert json.dumps(g) == ma.arc.gate_spec
     bad = [(str(tmp_path), "a directory but not a tracelab session"), (str(tmp_path / "no.npz"), "--gate"),
            (str(tmp_path / "nothing"), "or an earlier session or model.npz along arc")]
     pipeline.run([log], session=tmp_path / "T", k=3, along="time", predictions=False)
@@ -317,6 +323,42 @@ def test_the_gate_of_an_earlier_session_gives_its_grid_and_the_same_model_on_the
         assert main(["run", str(log), "--session", str(tmp_path / "X"), "--gate", spec, "--no-predictions"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and want in err[0] and "Traceback" not in err[0], err
+
+
+def test_a_gate_frozen_to_an_earlier_session_aligns_inside_starts_to_its_templates(tmp_path, monkeypatch):
+    """``gate=`` an earlier session takes its alignment templates too: tracks first seen
+    inside the gate are aligned to the reference's gated training tracks whatever batch
+    they fall in (they were aligned to their own batch's gated tracks: the result depended
+    on the batching, and a batch with no gated track failed the run)."""
+    import shutil
+
+    sim = simulate(n_tracks=120, seed=5, approaches=4, realistic=True)
+    log = tmp_path / "log.parquet"
+    write_detections(log, sim.detections)
+    A = tmp_path / "A"
+    pipeline.run([log], session=A, k=4, along="arc", predictions=False)
+    ta, _ = Session(A).trajectories()
+    assert int(np.sum(ta.extra["arc_inside"])) >= 3  # the case at stake
+    ref = (A / "alignment-templates.npy").read_bytes()
+    monkeypatch.setitem(pipeline.RUN_DEFAULTS, "chunk", 25)  # five batches here, one in A
+    b = pipeline.run([log], session=tmp_path / "B", k=4, along="arc", predictions=False, gate=str(A))
+    assert (tmp_path / "B" / "alignment-templates.npy").read_bytes() == ref  # kept for a run frozen to B
+    tb, _ = Session(tmp_path / "B").trajectories()
+    assert tb.track_id.tolist() == ta.track_id.tolist()
+    # inside starts too: the same templates (the batches' own GP rounding apart)
+    np.testing.assert_allclose(tb.values, ta.values, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(tb.extra["arc_start"], ta.extra["arc_start"], rtol=0, atol=1e-9)
+    assert b.session.model().arc.gate_spec == Session(A).model().arc.gate_spec  # the reference stays out of the model
+    assert not any(w.startswith("--gate") for w in b.summary["warnings"])
+    # SESSION/model.npz names the same templates; a model file outside its session has none: said
+    c = pipeline.run([log], session=tmp_path / "C", k=4, along="arc", predictions=False, gate=str(A / "model.npz"))
+    assert not any(w.startswith("--gate") for w in c.summary["warnings"])
+    assert (tmp_path / "C" / "alignment-templates.npy").read_bytes() == ref
+    np.testing.assert_allclose(Session(tmp_path / "C").trajectories()[0].values, ta.values, rtol=0, atol=1e-9)
+    shutil.copy(A / "model.npz", tmp_path / "bare.npz")
+    d = pipeline.run([log], session=tmp_path / "D", k=4, along="arc", predictions=False, gate=str(tmp_path / "bare.npz"))
+    assert [w for w in d.summary["warnings"] if w.startswith("--gate")] == [NO_REFERENCE_TEMPLATES]
+    assert not (tmp_path / "D" / "alignment-templates.npy").exists()
 
 
 def test_a_run_resting_on_too_little_says_so(tmp_path):

@@ -24,8 +24,9 @@ from tracelab.method.classify import Replay
 from tracelab.method.cluster import ClusterResult
 from tracelab.method.model import TrafficModel
 from tracelab.method.stages import Params, Trajectories
+from tracelab.pipeline.params import gate_templates
 
-__all__ = ["TrainResult", "TestResult", "batches", "reconstruct", "align_tracks", "build_model", "classify_batches",
+__all__ = ["TrainResult", "TestResult", "batches", "freeze", "reconstruct", "align_tracks", "build_model", "classify_batches",
            "train", "test"]
 
 
@@ -61,15 +62,25 @@ def batches(n: int, chunk: int | None) -> Iterator[np.ndarray]:
         yield np.arange(a, min(n, a + step))
 
 
-def reconstruct(tracks: Tracks, p: Params, *, gate_from: Tracks | None = None, chunk: int | None = None,
-                advance: Callable | None = None) -> Trajectories:
+def freeze(p: Params, gate_from: Tracks, reference: np.ndarray | None = None) -> tuple[Params, np.ndarray | None]:
+    """``(p, templates)`` for reconstructing in batches (arc length): the gate, the grid
+    length and the alignment templates chosen once from (a sample of) ``gate_from`` (the
+    training tracks); with a gate already frozen (an earlier run's, ``--gate``) nothing is
+    chosen and the templates are that run's, ``reference`` (None: it kept none; each batch
+    then aligns its inside starts to its own gated tracks)."""
+    p, templates = align.get(p).frozen(gate_from, p)
+    return p, templates if templates is not None else reference
+
+
+def reconstruct(tracks: Tracks, p: Params, *, gate_from: Tracks | None = None, templates: np.ndarray | None = None,
+                chunk: int | None = None, advance: Callable | None = None) -> Trajectories:
     """GP reconstruction of ``tracks`` onto the model grid, ``chunk`` tracks at a time.
-    ``gate_from`` (arc length): choose the gate, the grid length and the alignment templates
-    once from (a sample of) these tracks (the training tracks) for every batch, so that a
-    track's trajectory does not depend on its batch; None: from ``tracks`` (one batch only)."""
-    templates = None
+    ``gate_from`` (arc length): :func:`freeze` from these tracks (the training tracks) for
+    every batch, so that a track's trajectory does not depend on its batch (``templates``:
+    its ``reference``); None: ``p`` and ``templates`` as given (None: from ``tracks``, one
+    batch only)."""
     if gate_from is not None:
-        p, templates = align.get(p).frozen(gate_from, p)
+        p, templates = freeze(p, gate_from, templates)
     advance = advance or _noop
     parts = []
     for k, idx in enumerate(batches(len(tracks), chunk)):
@@ -112,7 +123,8 @@ def train(det: Detections, p: Params) -> TrainResult:
     if len(tracks) < 2:
         raise UsageError(f"only {len(tracks)} usable tracks after preprocessing; need at least 2 ({rep.counts})")
     t0 = time.perf_counter()
-    traj = reconstruct(tracks, p)
+    p, reference, _ = gate_templates(p)  # a gate frozen to an earlier session: its templates
+    traj = reconstruct(tracks, p, templates=reference)
     timings["reconstruction"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     cl = stages.cluster_tracks(traj, p)

@@ -21,10 +21,13 @@ from tracelab.defaults import RUN_DEFAULTS
 from tracelab.errors import ModelError, UsageError
 from tracelab.method.model import load_model
 from tracelab.session.directory import Session, is_session
+from tracelab.session.files import hash_file
 from tracelab.session.tables import VERSIONS
+from tracelab.session.templates import read_templates, templates_artifact
 from tracelab.version import __version__
 
-__all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "ARC_PARAMS", "param_fields", "param_dict", "reference_gate",
+__all__ = ["RUN_DEFAULTS", "STAGES", "STAGE_PARAMS", "ARC_PARAMS", "TEMPLATES_KEY", "NO_REFERENCE_TEMPLATES", "param_fields", "param_dict",
+           "reference_gate", "gate_templates",
            "resolve_params", "stage_params", "stage_key", "digest"]
 
 STAGES = ("ingest", "preprocess", "reconstruct", "cluster", "model", "classify", "evaluate")
@@ -40,6 +43,12 @@ STAGE_PARAMS = {
     "evaluate": (),
 }
 #: parameters of the arc-length grid only: they count (for reconstruct) when along="arc"
+#: the key of a frozen gate's JSON naming the reference run's alignment templates
+TEMPLATES_KEY = "templates"
+#: said by a run frozen to a reference that kept no alignment templates
+NO_REFERENCE_TEMPLATES = ("--gate: the reference kept no alignment templates (a model file outside its session, or a "
+                          "session from an older tracelab), so tracks first seen inside the gate are aligned to the "
+                          "gated tracks of their own batch; give --gate a session run with this tracelab to align them alike")
 ARC_PARAMS = ("gate", "gate_radius", "arc_length", "arc_factor", "arc_n")
 
 
@@ -77,6 +86,7 @@ def reference_gate(d: dict, keep_n: bool = False) -> dict:
     path = Path(spec)
     if not (path.is_dir() or path.suffix == ".npz"):
         return d  # a JSON file of entry lines (the gate module reads it)
+    ref = None  # the reference session's alignment templates, where it kept them
     if path.is_dir():
         if not is_session(path):
             raise UsageError(f"--gate {spec}: a directory but not a tracelab session (no manifest.json)")
@@ -85,6 +95,7 @@ def reference_gate(d: dict, keep_n: bool = False) -> dict:
             if not sess.has("model.npz"):
                 raise UsageError(f"--gate {spec}: the session has no model yet (run tracelab run --session {spec} first)")
             model = sess.model()
+            ref = _templates_ref(sess)
     else:
         try:
             model = load_model(path)
@@ -92,14 +103,68 @@ def reference_gate(d: dict, keep_n: bool = False) -> dict:
             raise UsageError(f"--gate {spec}: no such model file") from None
         except ModelError as e:
             raise UsageError(f"--gate {spec}: {e}") from None
+        ref = _model_session_templates(path)
     if model.arc is None:
         raise UsageError(f"--gate {spec}: that model's grid is along {model.along}, it has no gate (use a model along arc)")
     a = model.arc
     frozen = a.gate_spec if isinstance(a.gate_spec, str) and a.gate_spec.lstrip().startswith("{") else json.dumps(a.gate.to_dict())
-    out = {**d, "gate": frozen, "gate_radius": None, "arc_length": float(a.length)}
+    g = json.loads(frozen)
+    g.pop(TEMPLATES_KEY, None)
+    if ref is not None:
+        g[TEMPLATES_KEY] = ref  # split off again by gate_templates() before the gate is used
+    out = {**d, "gate": json.dumps(g), "gate_radius": None, "arc_length": float(a.length)}
     if not keep_n:
         out["arc_n"] = int(a.n)
     return out
+
+
+def _templates_ref(sess: Session) -> dict | None:
+    """Where ``sess`` (read under its lock) keeps its alignment templates, by content."""
+    art = templates_artifact(sess.stage("reconstruct"))
+    if art is None:
+        return None
+    return {"session": str(sess.path.resolve()), "path": art["path"], "blake2b": art["blake2b"]}
+
+
+def _model_session_templates(path: Path) -> dict | None:
+    """The templates of the session a ``model.npz`` is the model of (None: a model file
+    elsewhere, or not the one its directory's manifest records)."""
+    if path.name != "model.npz" or not is_session(path.parent):
+        return None
+    sess = Session(path.parent, create=False)
+    with sess.reading():
+        if sess.artifact_hashes("model").get("model.npz") != hash_file(path):
+            return None
+        return _templates_ref(sess)
+
+
+def gate_templates(p: Params) -> tuple[Params, np.ndarray | None, bool]:
+    """``p`` with the reference to an earlier session's alignment templates taken out of its
+    gate (:func:`reference_gate` put it there, so that it is part of the parameters: the cache
+    keys), the templates it names (read and verified), and whether ``p`` is a gate frozen to
+    an earlier run (``--gate``; with None: one that kept no templates)."""
+    spec = p.gate
+    if p.along != "arc" or not isinstance(spec, str) or not spec.lstrip().startswith("{"):
+        return p, None, False
+    try:
+        g = json.loads(spec)
+    except ValueError:
+        return p, None, False  # the gate module names what is wrong with it
+    if not isinstance(g, dict) or "fine_dt" not in g:
+        return p, None, False  # entry lines given as JSON: nothing frozen
+    ref = g.pop(TEMPLATES_KEY, None)
+    if ref is None:
+        return p, None, True
+    p = p.replace(gate=json.dumps(g))
+    try:
+        where = Path(ref["session"]) / ref["path"]
+        templates = read_templates(where, ref["blake2b"])
+    except (KeyError, TypeError):
+        raise UsageError(f"gate: the reference to alignment templates {ref!r} is not one tracelab wrote") from None
+    if templates is None:
+        raise UsageError(f"--gate: the reference session's alignment templates {where} are missing or changed since "
+                         "its gate was read; give --gate again")
+    return p, templates, True
 
 
 def resolve_params(params=None, **overrides) -> Params:

@@ -24,7 +24,7 @@ from tracelab.method.model import MODEL_VERSION
 from tracelab.method.predict import STATUS_NAMES
 from tracelab.pipeline import chain, uncertainty
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
-from tracelab.pipeline.params import RUN_DEFAULTS, digest
+from tracelab.pipeline.params import NO_REFERENCE_TEMPLATES, RUN_DEFAULTS, digest, gate_templates
 from tracelab.pipeline.predictions import predict_counts, predict_into, resolve_horizons, session_options
 from tracelab.pipeline.report import cluster_map, cluster_warnings, dropped_warnings, evaluate_session, split_warnings
 from tracelab.session.directory import keep_written, write_kept
@@ -41,6 +41,7 @@ from tracelab.session.tables import (
     trajectories_to_table,
     write_table,
 )
+from tracelab.session.templates import TEMPLATES_FILE, write_templates
 
 __all__ = ["BODIES", "Classified", "classify_into", "classify_predict", "ingest_warnings", "write_model"]
 
@@ -217,10 +218,14 @@ def _alignment_counts(ctx, traj, counts: dict) -> None:
 def reconstruct(ctx):
     tracks, split = ctx.sess.tracks()
     n = len(tracks)
+    p, reference, referenced = gate_templates(ctx.p)
+    # one gate, grid length and set of alignment templates for every batch, chosen from the
+    # training tracks only (or an earlier session's, --gate)
+    p, templates = chain.freeze(p, tracks.subset(np.flatnonzero(split == "train")), reference)
+    if referenced and templates is None:
+        ctx.con.warn(NO_REFERENCE_TEMPLATES)
     with ctx.con.progress("reconstruct", total=n) as adv:
-        # one gate and grid length for every batch, chosen from the training tracks only
-        traj = chain.reconstruct(tracks, ctx.p, gate_from=tracks.subset(np.flatnonzero(split == "train")),
-                                 chunk=int(RUN_DEFAULTS["chunk"]), advance=adv)
+        traj = chain.reconstruct(tracks, p, templates=templates, chunk=int(RUN_DEFAULTS["chunk"]), advance=adv)
     # a reconstruction may leave tracks out (e.g. arc length: never reaching the gate)
     of = dict(zip(zip(tracks.source.tolist(), tracks.track_id.tolist()), split.tolist()))
     tsplit = np.array([of[k] for k in zip(traj.source.tolist(), traj.track_id.tolist())], dtype=object)
@@ -233,13 +238,16 @@ def reconstruct(ctx):
         raise UsageError("no training track could be reconstructed")
     tbl, meta = trajectories_to_table(traj, tsplit)
     art = write_kept(ctx.sess, "trajectories.parquet", tbl, "trajectories", meta)  # kept for the next stages
+    arts = [art]
+    if templates is not None:  # for a later run frozen to this one (--gate SESSION)
+        arts.append(write_templates(ctx.sess.file(TEMPLATES_FILE), templates))
     # what clustering and modelling read: the training trajectories only, so that other
     # test logs (or another holdout draw of the same training tracks) do not retrain
     tr = np.flatnonzero(tsplit == "train")
     extra = {"train_digest": digest(traj.grid.values, traj.values[tr], traj.var[tr], traj.valid[tr], traj.theta[tr],
                                     traj.sigma2[tr], traj.loglik[tr], traj.source[tr], traj.track_id[tr],
                                     json.dumps(meta, sort_keys=True, default=str))}
-    return [art], counts, extra
+    return arts, counts, extra
 
 
 def cluster(ctx):

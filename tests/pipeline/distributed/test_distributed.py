@@ -302,6 +302,9 @@ def test_with_an_earlier_sessions_gate_a_changed_input_reconstructs_only_its_bat
     frozen = json.loads(ref.session.model().arc.gate_spec)
     first = pipeline.run(logs, session=tmp_path / "s", client=dask_client, predictions=False, gate=str(tmp_path / "ref"))
     assert json.loads(first.session.model().arc.gate_spec) == frozen
+    # the reference's alignment templates, kept in this session for a run frozen to it
+    kept = (tmp_path / "s" / "partitions" / "alignment-templates.npy").read_bytes()
+    assert kept == (tmp_path / "ref" / "alignment-templates.npy").read_bytes()
     rec = first.summary["stages"]["reconstruct"]["counts"]
     write_logs(tmp_path / "other", 1, 30, seed0=7)[0].replace(logs[2])  # new content for the last input
     again = pipeline.run(logs, session=tmp_path / "s", client=dask_client, predictions=False, gate=str(tmp_path / "ref"))

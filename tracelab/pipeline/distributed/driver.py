@@ -45,7 +45,7 @@ from tracelab.pipeline.distributed.gathered import (
     sources_of,
 )
 from tracelab.pipeline.inputs import concat_tracks
-from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
+from tracelab.pipeline.params import NO_REFERENCE_TEMPLATES, RUN_DEFAULTS, STAGES, digest, gate_templates, stage_key
 from tracelab.pipeline.report import cluster_map, cluster_warnings, dropped_warnings, evaluate_session, split_warnings
 from tracelab.pipeline.steps import ingest_warnings, write_model
 from tracelab.session.files import Artifact, atomic_write_json, read_verified
@@ -354,22 +354,26 @@ def gather_sample(d: Driver, rows: np.ndarray):
 
 def reconstruct(d: Driver) -> None:
     t0 = time.perf_counter()
-    al = align.get(d.p)
+    p, reference, referenced = gate_templates(d.p)  # a gate frozen to an earlier run (--gate): its templates
     train_rows = d.rows[d.split == "train"]
-    sample = al.freeze_sample(len(train_rows), d.p)
-    frozen = d.pdict
+    sample = align.get(p).freeze_sample(len(train_rows), p)
+    frozen = pdict = p.to_dict()
     hashes = part_hashes(d.sess)
-    gate_key = digest(json.dumps(d.pdict, sort_keys=True), train_rows[sample], sources_of(hashes, train_rows[sample]))
+    gate_key = digest(json.dumps(pdict, sort_keys=True), train_rows[sample], sources_of(hashes, train_rows[sample]))
     prev = d.sess.stage("reconstruct") or {}
     templates = prev.get("templates") if sample.size else None  # (arc) not intact or not there: the gate again
     if sample.size and not d.force and prev.get("gate_key") == gate_key and prev.get("frozen") and "templates" in prev \
             and (templates is None or read_verified(d.sess.path / templates["path"], templates["blake2b"]) is not None):
         frozen = prev["frozen"]  # the same sampled tracks: the same gate and templates
     elif sample.size:
-        r = d.map("gate", [(tasks.freeze_gate, (d.dir, gather_sample(d, train_rows[sample]), d.pdict))])[0]
+        r = d.map("gate", [(tasks.freeze_gate, (d.dir, gather_sample(d, train_rows[sample]), pdict))])[0]
         if "error" in r:
             raise UsageError(r["error"])
         frozen, templates = r["pdict"], r["templates"]
+    elif reference is not None:  # the reference run's, kept in this session too (for a run frozen to it)
+        templates = tasks.save_templates(d.dir, reference)
+    elif referenced:
+        d.con.warn(NO_REFERENCE_TEMPLATES)
     tkey = templates["blake2b"] if templates else ""
     calls, keys, reused, hits = [], [], 0, {}
     for b, idx in enumerate(chain.batches(len(d.rows), d.chunk)):

@@ -19,7 +19,6 @@ Layout inside the session (one Parquet file per partition, together one dataset)
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import os
 from pathlib import Path
@@ -37,7 +36,7 @@ from tracelab.method import align, metrics, modelstats, stages
 from tracelab.method.cluster import endpoint_features
 from tracelab.method.model import load_model
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
-from tracelab.session.files import Artifact, AtomicFile, atomic_write_json, read_verified
+from tracelab.session.files import Artifact, atomic_write_json, read_verified
 from tracelab.session.tables import (
     TableWriter,
     classifications_meta,
@@ -52,9 +51,10 @@ from tracelab.session.tables import (
     trajectories_to_table,
     write_table,
 )
+from tracelab.session.templates import read_templates, write_templates
 
 __all__ = ["part_name", "side_name", "done_name", "cached_record", "write_part", "write_done", "user_errors", "gather_tracks",
-           "prepare_partition", "partition_summary", "freeze_gate", "take_tracks", "reconstruct_batch", "batch_summary",
+           "prepare_partition", "partition_summary", "freeze_gate", "save_templates", "load_templates", "take_tracks", "reconstruct_batch", "batch_summary",
            "train_grid_values", "block_moments", "var_bracket", "online_error", "classify_batch", "classify_tracks", "classified",
            "KILL_ONCE_ENV"]
 
@@ -273,24 +273,25 @@ def freeze_gate(sess_dir, tracks, pdict: dict) -> dict:
         pf, templates = align.get(p).frozen(tracks, p)
         out = {"pdict": pf.to_dict(), "templates": None}
         if templates is not None:
-            def save(pth):
-                with AtomicFile(pth, "alignment-templates/1") as af, af.open() as fh:
-                    np.save(fh, np.ascontiguousarray(templates, dtype=np.float64), allow_pickle=False)
-                return af.artifact
-            out["templates"] = write_part(Path(sess_dir), TEMPLATES, save)
+            out["templates"] = save_templates(Path(sess_dir), templates)
         return out
     return user_errors(go)
 
 
-def read_templates(sess_dir: Path, art: dict | None) -> np.ndarray | None:
+def save_templates(sess_dir, templates: np.ndarray) -> dict:
+    """Write the run's alignment templates as the session's artifact ``TEMPLATES``; its record."""
+    return write_part(Path(sess_dir), TEMPLATES, lambda pth: write_templates(pth, templates))
+
+
+def load_templates(sess_dir: Path, art: dict | None) -> np.ndarray | None:
     """The templates of :func:`freeze_gate` (``art`` its artifact; None: none), verified."""
     if art is None:
         return None
     a = Artifact.from_dict(art)
-    data = read_verified(sess_dir / a.name, a.blake2b)
-    if data is None:
+    out = read_templates(sess_dir / a.name, a.blake2b)
+    if out is None:
         raise TracelabError(f"{sess_dir / a.name} is missing or changed; rerun with --force")
-    return np.load(io.BytesIO(data), allow_pickle=False)
+    return out
 
 
 # ----------------------------------------------------------------------------- reconstruction
@@ -314,7 +315,7 @@ def reconstruct_batch(sess_dir, b: int, rows: np.ndarray, pdict_frozen: dict, ke
         _maybe_die(b)
         sd = Path(sess_dir)
         p = Params.from_dict(pdict_frozen)
-        tmpl = read_templates(sd, templates)
+        tmpl = load_templates(sd, templates)
         parts = sorted(set(rows[:, 0].tolist()))
         tracks, split = gather_tracks(sd, rows, parts)
         # the per-run extras (arc: the online error, a replay of 300 tracks) only in batch 0,
