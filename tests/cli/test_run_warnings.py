@@ -50,3 +50,29 @@ def test_warnings_are_aggregated_over_inputs():
         "5 messages skipped (crc) in 2 of 3 inputs", "1 messages skipped (decode) in 1 of 3 inputs",
         "4 times going backwards within a track in 1 of 3 inputs", "w1 (2 inputs)", "w2"]
     assert ingest_warnings({"inputs": []}) == []
+
+
+def test_the_summary_says_how_many_training_tracks_were_not_modelled(tmp_path, capsys):
+    """A vehicle that never crosses the arc gate is not reconstructed: the summary's "used"
+    row counts what was modelled and classified, and a "not modelled" row says what the
+    reconstruction left out (the stage counts and the warnings were the only place)."""
+    from tracelab.data.detections import Detections
+    from tracelab.ingest.tableio import write_detections
+
+    det = simulate(n_tracks=80, seed=5).detections
+    far = []
+    for j in range(3):
+        one = det.track_id == det.track_id[j * 40]
+        far.append(Detections.from_arrays(det.t[one], np.full(int(one.sum()), f"far-{j}"), det.x[one] + 5000.0, det.y[one]))
+    log = tmp_path / "log.parquet"
+    write_detections(log, Detections.concat([det, *far]))
+    rc, out, err = _main(["run", log, "--session", tmp_path / "S", "--k", "3", "--along", "arc", "--holdout", "0",
+                          "--no-predictions"], capsys)
+    assert rc == 0, err  # three vehicles on a distant road used to size the gate: no track crossed it
+    rows = {ln.split("│")[1].strip(): ln.split("│")[2].strip() for ln in out.splitlines() if ln.count("│") >= 3}
+    rec = json.loads((tmp_path / "S" / "manifest.json").read_text())["stages"]["reconstruct"]["counts"]
+    gone = {t["track_id"] for t in rec["dropped_tracks"]}
+    assert {"far-0", "far-1", "far-2"} <= gone and len(gone) <= 5
+    n = 83 - len(gone)
+    assert rows["used"].startswith(f"{n}: {n} training tracks modelled, 0 test tracks classified"), out
+    assert rows["not modelled"].startswith(f"{len(gone)} of 83 training tracks not"), out

@@ -502,3 +502,30 @@ def test_online_path_is_the_classifiers_own_filtered_position(realistic):
     for j in range(len(sub)):
         a, b = sub.offsets[j], sub.offsets[j + 1]
         assert step(pos[a:b]) < step(raw[a:b])  # the detections' jitter filtered out
+
+
+def test_vehicles_on_a_distant_road_do_not_size_the_auto_gate():
+    """Three vehicles on a road 5 km away are a group of closest approaches far out: they
+    sized the auto radius (about 5.5 km) until no track crossed the circle and the run
+    failed with "no training track crosses the gate". A group supports a radius only if its
+    tracks start outside the circle it makes."""
+    from tracelab.method.align.arc.gate import resolve_gate
+
+    s = np.linspace(-60.0, 60.0, 61)
+    paths = []
+    for k in range(40):  # straight through a junction at the origin, both axes, both ways, two lanes
+        off = (-1.0) ** k * (1.5 + 2.0 * (k % 4 >= 2))
+        a = s if k % 8 < 4 else -s
+        paths.append(np.c_[a, np.full_like(s, off)] if k % 2 else np.c_[np.full_like(s, off), a])
+    for k in range(3):
+        paths.append(np.c_[s + 10.0 * k, np.full_like(s, 5000.0)])
+    pos = np.stack(paths)
+    vel = np.gradient(pos, axis=1)
+    valid = np.ones(pos.shape[:2], dtype=bool)
+    gate, d = resolve_gate("auto", pos, vel, valid)
+    assert gate.kind == "circle" and np.hypot(*gate.centre) < 5.0
+    # junction-sized (the lanes' offsets), not the distant road's 5.5 km: every junction
+    # track starts outside the circle and comes inside it
+    r = np.hypot(pos[..., 0] - gate.centre[0], pos[..., 1] - gate.centre[1])
+    assert gate.radius < 15.0 and np.all(r[:40, 0] > gate.radius) and np.all(r[:40].min(axis=1) < gate.radius), gate
+    assert d[-3:].min() > 4000  # the far vehicles never come near: left out (never gated)

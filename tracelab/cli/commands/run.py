@@ -65,9 +65,15 @@ def _pct(v):
 def print_summary(console, s: dict) -> None:
     rows = [
         ["tracks in", s["tracks_in"]],
-        ["kept", f"{s['kept']} ({s['train_tracks']} train, {s['test_tracks']} test)"],
+        ["used", f"{s['kept']}: {s['train_tracks']} training tracks modelled, {s['test_tracks']} test tracks classified"],
         ["clusters", f"{s['clusters']} (sizes {', '.join(map(str, s['cluster_sizes']))})"],
     ]
+    # training tracks kept by preprocessing but left out by the reconstruction (e.g. never
+    # crossing the arc gate): said here, not only in the stage counts and the warnings
+    ptrain = ((s.get("stages") or {}).get("preprocess") or {}).get("counts", {}).get("train")
+    if isinstance(ptrain, int) and ptrain > s["train_tracks"]:
+        rows.insert(2, ["not modelled", f"{ptrain - s['train_tracks']} of {ptrain} training tracks not reconstructed "
+                                        "(listed in the manifest)"])
     if s["purity"] is not None:
         rows.append(["cluster purity", _pct(s["purity"])])
     if s["accuracy"] is not None:

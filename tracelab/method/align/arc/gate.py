@@ -181,7 +181,13 @@ def resolve_gate(spec: str, pos, vel, valid, radius: float | None = None) -> tup
         step = np.where(valid[:, 1:] & valid[:, :-1], np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1)), 0.0)
         plen = step.sum(axis=1)
         full = plen >= FRAGMENT_FRACTION * np.median(plen)
-        R = float(radius) if radius is not None else auto_radius(d[full] if full.sum() >= 3 else d)
+        # a group supports a radius only if its tracks enter the circle it makes (start
+        # outside it): vehicles on a distant road, never nearer than where they start, made
+        # a group far out that blew the gate up until no track crossed it
+        first = np.argmax(valid[:, :w], axis=1)
+        d0 = np.hypot(*(pos[np.arange(pos.shape[0]), first] - c).T)
+        use = full & (d0 > GATE_MARGIN * d / 0.9)
+        R = float(radius) if radius is not None else auto_radius(d[use] if use.sum() >= 3 else d[full] if full.sum() >= 3 else d)
         return Gate("circle", (float(c[0]), float(c[1])), R), d
     g = load_lines(spec)
     if radius is not None:
