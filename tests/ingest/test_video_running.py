@@ -13,6 +13,7 @@ from tracelab.data.detections import Detections
 from tracelab.errors import UsageError
 from tracelab.ingest import video
 from tracelab.ingest.video.background import RunningBackground
+from tracelab.ingest.video.detector import Exposure, sample_quantiles
 from tracelab.synth.videosim import render_video
 
 cv2 = pytest.importorskip("cv2")
@@ -179,3 +180,83 @@ def test_real_video_by_eye_counts():
     if not REAL.exists():
         pytest.skip(f"real video not available at {REAL}")
     _check_real_tracks(video.read(REAL, subtractor="running"), (768, 432))
+
+
+def test_ghost_of_an_object_in_the_first_frames_is_repaired():
+    """A box in the first three frames only: the model starts as the first frame, so without
+    the start-up sample its ghost stays foreground (learned at the slow rate); with it the
+    ghost is gone within a few frames.  A box driving in slowly over the same frames stays
+    foreground (a blob of which at most half looks like a ghost)."""
+    rng = np.random.default_rng(2)
+    _, frame = _road(rng)
+    for boot, gone in ((64, True), (0, False)):
+        bg = RunningBackground(bootstrap=boot)
+        for k in range(60):
+            f = frame()
+            if k < 3:
+                f[40:70, 30:80] = (40, 40, 200)
+            m = bg.apply(f)
+            if k == 12:
+                assert ((m[42:68, 32:78] == 255).mean() < 0.01) == gone, (boot, k)
+        assert ((m[42:68, 32:78] == 255).mean() < 0.01) == gone, boot
+        assert (bg.repaired > 0) == gone
+    bg = RunningBackground()
+    for k in range(70):
+        f = frame()
+        x1 = min(1 + k, 80)  # drives in from the left edge, 1 px a frame: 50 px long at frame 49
+        f[40:70, max(0, x1 - 50):x1] = (40, 40, 200)
+        m = bg.apply(f)
+        if k >= 10:
+            x0 = max(0, x1 - 50)
+            assert (m[42:68, x0 + 2:x1 - 2] == 255).mean() > 0.99, k
+    assert bg.samples is None  # dropped after the start-up
+
+
+def _leaving_car(path):
+    """A car in view from the first frame, driving off after 0.2 s."""
+    fps = 20.0
+    t = np.arange(0, 5, 1 / fps)
+    x = -10 + 6 * np.maximum(t - 0.2, 0)
+    return render_video(path, Detections.from_arrays(t, ["a"] * t.size, x, np.zeros(t.size)), size=(320, 240),
+                        bounds=(-20, 20, -15, 15), fps=fps, seed=4)
+
+
+def test_car_in_the_first_frame_leaves_no_ghost(tmp_path):
+    """Written and decoded by OpenCV: no blob stays where the car stood in the first frame
+    (without the start-up sample one stays there to the end), nor a tracked point without
+    the standing-vehicle hold.  (With it, MOG2 and this model alike keep a ghost whose track
+    began as the car's held as a standing vehicle: the detector's road image is the first frame.)"""
+    path = tmp_path / "leave.avi"
+    truth = _leaving_car(path)
+    k = np.flatnonzero((truth.track_id == "a") & (truth.frame == 0))[0]
+    u0, v0 = truth.u[k], truth.v[k]
+    late = 0
+    for fb in video.iter_frames_detections(path, subtractor="running"):
+        if fb.t > 2.5 and len(fb.areas):
+            late += int((np.hypot(fb.centroids[:, 0] - u0, fb.centroids[:, 1] - v0) < 8).sum())
+    assert late == 0
+    res = video.read(path, subtractor="running", hold_standing=False)
+    near = np.hypot(res.pixels[:, 0] - u0, res.pixels[:, 1] - v0) < 8
+    assert not (near & (res.detections.t > 2.5)).any()
+
+
+def test_exposure_map_equals_per_plane_add_weighted():
+    """The running model's exposure normalisation (one diagonal cv2.transform) gives the
+    values of the per-plane cv2.addWeighted it replaced, for gains and offsets of any size."""
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    ref = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    sub = (slice(None, None, 2), slice(None, None, 2))
+    for _ in range(20):
+        ex = Exposure(sub, None, (64, 48), True)
+        ex.normalise(ref)
+        frame = np.clip(img * rng.uniform(0.3, 3.0) + rng.uniform(-60, 60), 0, 255).astype(np.uint8)
+        got = ex.normalise(frame).copy()
+        q = ex.ref_q
+        f = sample_quantiles(frame[sub], None)
+        gain = np.clip((q[2] - q[0]) / np.maximum(f[2] - f[0], 1.0), 0.25, 4.0)
+        off = q[1] - gain * f[1]
+        planes = list(cv2.split(frame))
+        for k, p in enumerate(planes):
+            cv2.addWeighted(p, float(gain[k]), p, 0.0, float(off[k]), p)
+        assert np.array_equal(got, cv2.merge(planes))
