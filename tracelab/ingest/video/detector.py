@@ -97,11 +97,11 @@ class Exposure:
         self.sub, self.sub_mask = sub, sub_mask
         self.ref_q: np.ndarray | None = None
         self.ramp = np.arange(256, dtype=np.float64)[:, None]
-        self.planes = self.normalised = None
+        self.normalised = None
         if planar:
             w, h = size
-            self.planes = [np.empty((h, w), np.uint8) for _ in range(3)]
             self.normalised = np.empty((h, w, 3), np.uint8)
+            self.affine = np.zeros((3, 4))
 
     def normalise(self, img: np.ndarray) -> np.ndarray:
         q = sample_quantiles(img[self.sub], self.sub_mask)
@@ -113,15 +113,15 @@ class Exposure:
         gain = (self.ref_q[2] - self.ref_q[0]) / np.maximum(q[2] - q[0], 1.0)
         gain = np.clip(gain, 0.25, 4.0)
         off = self.ref_q[1] - gain * q[1]
-        if self.planes is not None:
-            # the same map per channel, rounded (the table truncates), on the channel planes:
-            # 0.34 against 0.79 ms a 640x480 frame for the table's LUT; kept to the running
-            # model so that MOG2 and KNN see the frames they always saw
-            cv2 = self.cv2
-            cv2.split(img, self.planes)
-            for k, p in enumerate(self.planes):
-                cv2.addWeighted(p, float(gain[k]), p, 0.0, float(off[k]), p)
-            return cv2.merge(self.planes, self.normalised)
+        if self.normalised is not None:
+            # the same map per channel, rounded (the table truncates), in one pass of a
+            # diagonal colour transform: 0.2 against 0.79 ms a 640x480 frame for the table's
+            # LUT (0.37 split into planes, three cv2.addWeighted and merged, whose values it
+            # equals); kept to the running model so that MOG2 and KNN see the frames they always saw
+            a = self.affine
+            a[(0, 1, 2), (0, 1, 2)] = gain
+            a[:, 3] = off
+            return self.cv2.transform(img, a, self.normalised)
         lut = np.clip(self.ramp * gain[None, :] + off[None, :], 0, 255).astype(np.uint8)
         return self.cv2.LUT(img, lut.reshape(256, 1, -1))
 
