@@ -12,6 +12,8 @@ runs on the machine) and from the wall clock, best of ``--repeat`` runs.
 that both see the same load, and prints the ratio; ``--profile`` adds a per-phase profile
 of one ingest per tree (cProfile: decode, exposure normalisation, background subtractor,
 morphology, connected components, blob filtering, association, homography, table).
+``--baseline-options JSON`` gives both trees of that comparison the same ``read()`` options
+(e.g. ``'{"subtractor": "running"}'``: the running model before and after a change).
 ``--variant NAME=JSON`` adds this tree with ``read()`` options (e.g. ``half='{"max_width":
 320}'``: detection at half the resolution), interleaved the same way.
 
@@ -89,7 +91,8 @@ PY = [("ingest/video/detector.py:_normalise", "exposure normalisation"),
       ("ingest/video/detector.py:normalise", "exposure normalisation"),
       ("ingest/video/background.py", "background subtractor"),
       ("ingest/video/detector.py:sample_quantiles", "exposure normalisation"),
-      ("ingest/video/detector.py:_mask", "morphology"), ("ingest/video/detector.py:components", "connected components"),
+      ("ingest/video/detector.py:_mask", "morphology"), ("ingest/video/detector.py:opened", "morphology"),
+      ("ingest/video/detector.py:components", "connected components"),
       ("ingest/video/detector.py:_standing", "standing vehicles"), ("ingest/video/detector.py:_held", "standing vehicles"),
       ("ingest/video/detector.py", "blob filtering"), ("ingest/associate.py", "association"),
       ("ingest/homography.py", "homography"), ("data/", "table"), ("ingest/video/options.py", "decode"),
@@ -176,12 +179,16 @@ def main(argv=None) -> int:
     p.add_argument("--fps", type=float, default=20.0)
     p.add_argument("--repeat", type=int, default=3, help="ingests per video and tree (best is reported)")
     p.add_argument("--baseline", default=None, help="another tracelab checkout to measure in the same run")
+    p.add_argument("--baseline-options", default="{}", metavar="JSON",
+                   help='read() options of the baseline tree (e.g. \'{"subtractor": "running"}\'), and of this tree\'s '
+                        'figure compared with it')
     p.add_argument("--profile", action="store_true", help="per-phase profile (cProfile) of one ingest per tree")
     p.add_argument("--keep", default=None, help="directory to keep the rendered videos in")
     p.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
                    help='this tree with read() options, measured in the same run, e.g. half=\'{"max_width": 320}\'')
     a = p.parse_args(argv)
-    trees = {"this": (None, {})}
+    base_opts = json.loads(a.baseline_options)
+    trees = {"this": (None, base_opts if a.baseline else {})}
     for v in a.variant:
         name, _, spec = v.partition("=")
         trees[name] = (None, json.loads(spec))
@@ -190,7 +197,7 @@ def main(argv=None) -> int:
         if not (base / "tracelab" / "ingest" / "video").is_dir():
             print(f"--baseline {a.baseline}: not a tracelab checkout (no tracelab/ingest/video)", file=sys.stderr)
             return 2
-        trees["baseline"] = (base, {})
+        trees["baseline"] = (base, base_opts)
     tmp = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="tracelab-bench-video-"))
     tmp.mkdir(parents=True, exist_ok=True)
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs", flush=True)

@@ -9,7 +9,7 @@ import numpy as np
 
 from tracelab.ingest.video.background import RunningBackground
 
-__all__ = ["Detector", "Exposure", "sample_quantiles", "components", "part_at"]
+__all__ = ["Detector", "Exposure", "sample_quantiles", "components", "part_at", "opened"]
 
 _Q_FRAC = np.array([20.0, 50.0, 80.0]) / 100
 
@@ -84,6 +84,34 @@ def part_at(d: np.ndarray, p, kernel: np.ndarray) -> np.ndarray:
         i = int(np.argmin((uu - pu) ** 2 + (vv - pv) ** 2))
         keep = int(lab[vv[i], uu[i]])
     return d & (lab == keep)
+
+
+def opened(m: np.ndarray, k_open, roi):
+    """Foreground of a subtractor's mask ``m`` (shadows out, in the ``roi`` mask if any),
+    opened with ``k_open`` (if any), and its bounding box.  Computed on the box of ``m``'s
+    non-zero pixels and a margin of the opening's radius: beyond it ``m`` is zero, so that
+    the erosion there is zero on either count and the dilation reaches no further (the
+    same mask bit for bit)."""
+    import cv2  # lazy: OpenCV is heavy and only needed for video
+
+    h, w = m.shape
+    bx, by, bw, bh = cv2.boundingRect(m)
+    r = k_open.shape[0] // 2 if k_open is not None else 0
+    x0, y0, x1, y1 = max(bx - r, 0), max(by - r, 0), min(bx + bw + r, w), min(by + bh + r, h)
+    whole = (x1 - x0) * (y1 - y0) > 0.7 * m.size
+    if whole:
+        x0, y0, x1, y1 = 0, 0, w, h
+    _, f = cv2.threshold(m[y0:y1, x0:x1], 254, 255, cv2.THRESH_BINARY)  # shadows (127) are not foreground
+    if roi is not None:
+        f = cv2.bitwise_and(f, roi[y0:y1, x0:x1])
+    if k_open is not None and bw:
+        f = cv2.morphologyEx(f, cv2.MORPH_OPEN, k_open)
+    bx, by, bw, bh = cv2.boundingRect(f)
+    if whole:
+        return f, (bx, by, bw, bh)
+    fg = np.zeros_like(m)
+    fg[y0:y1, x0:x1] = f
+    return fg, (bx + x0, by + y0, bw, bh)
 
 
 class Exposure:
@@ -231,14 +259,9 @@ class Detector:
         whole frame, and an erosion reaching past it only meets pixels that are
         background on either count (the same masks bit for bit)."""
         cv2 = self.cv2
-        _, fg = cv2.threshold(m, 254, 255, cv2.THRESH_BINARY)  # shadows (127) are not foreground
-        if self.roi is not None:
-            fg = cv2.bitwise_and(fg, self.roi)
-        if self.k_open is not None:
-            fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, self.k_open)
+        fg, (bx, by, bw, bh) = opened(m, self.k_open, self.roi)
         if self.k_close is None:
             return fg, cv2.bitwise_not(fg)
-        bx, by, bw, bh = cv2.boundingRect(fg)
         if bw == 0:
             return fg, np.full_like(fg, 255)
         g = 3 * (self.k_close.shape[0] // 2) + 1
