@@ -600,21 +600,30 @@ def test_components_on_the_foreground_box_equal_the_whole_frame():
 
 
 def test_masks_on_the_foreground_box_equal_the_whole_frame():
-    """The shadow join, closing and road-image mask computed around the opened foreground
-    equal the same operations on the whole frame, bit for bit (blobs at the edges too)."""
+    """The opening (around the subtractor's non-zero pixels), shadow join, closing and
+    road-image mask (around the opened foreground) equal the same operations on the whole
+    frame, bit for bit (blobs at the edges too, with and without an ROI)."""
     rng = np.random.default_rng(7)
     w, h = 320, 240
-    for shadow_join in (True, False):
-        d = video.Detector((w, h), video.check_options({"shadow_join": shadow_join}), None)
+    roi = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(roi, [np.array([[0, 30], [300, 0], [320, 240], [20, 200]], np.int32)], 255)
+    for shadow_join, mask in ((True, None), (False, None), (True, roi)):
+        d = video.Detector((w, h), video.check_options({"shadow_join": shadow_join}), mask)
         for k in range(40):
             m = np.zeros((h, w), np.uint8)
+            # every other frame all in a window (at the edges too): the boxes, not the whole frame
+            u0, v0, uw, vh = (0, 0, w, h) if k % 2 else (int(rng.integers(-40, w - 40)), int(rng.integers(-30, h - 30)), 120, 90)
             for _ in range(int(rng.integers(0, 6))):
-                x, y = int(rng.integers(-10, w)), int(rng.integers(-10, h))
+                x, y = int(rng.integers(u0 - 10, u0 + uw)), int(rng.integers(v0 - 10, v0 + vh))
                 val = 255 if rng.random() < 0.7 else 127  # foreground or shadow
                 cv2.rectangle(m, (x, y), (x + int(rng.integers(2, 40)), y + int(rng.integers(2, 30))), val, -1)
-            m[rng.integers(0, h, 40), rng.integers(0, w, 40)] = 255  # speckle for the opening
+            su = np.clip(rng.integers(u0, u0 + uw, 40), 0, w - 1)
+            sv = np.clip(rng.integers(v0, v0 + vh, 40), 0, h - 1)
+            m[sv, su] = 255  # speckle for the opening
             # the whole-frame reference
             _, fg = cv2.threshold(m, 254, 255, cv2.THRESH_BINARY)
+            if mask is not None:
+                fg = cv2.bitwise_and(fg, mask)
             fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, d.k_open)
             if shadow_join:
                 _, sh = cv2.threshold(m, 100, 255, cv2.THRESH_BINARY)
