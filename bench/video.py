@@ -12,7 +12,7 @@ runs on the machine) and from the wall clock, best of ``--repeat`` runs.
 that both see the same load, and prints the ratio; ``--profile`` adds a per-phase profile
 of one ingest per tree (cProfile: decode, exposure normalisation, background subtractor,
 morphology, connected components, blob filtering, association, homography, table).
-``--baseline-options JSON`` gives both trees of that comparison the same ``read()`` options
+``--options JSON`` are the ``read()`` options of this tree's figure and of the baseline's
 (e.g. ``'{"subtractor": "running"}'``: the running model before and after a change).
 ``--variant NAME=JSON`` adds this tree with ``read()`` options (e.g. ``half='{"max_width":
 320}'``: detection at half the resolution), interleaved the same way.
@@ -23,7 +23,7 @@ importer facade (``tracelab.ingest.iter_chunks``, chunks discarded as ``tracelab
 --output`` does) the peak (VmHWM) must not grow with the length (issue 14), whereas
 ``read`` holds every detection by design.
 
-    python bench/video.py [--seconds 30] [--fps 20] [--repeat 3] [--baseline TREE] [--variant NAME=JSON] [--profile] [--keep DIR]
+    python bench/video.py [--seconds 30] [--fps 20] [--repeat 3] [--baseline TREE] [--options JSON] [--variant NAME=JSON] [--profile] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -179,16 +179,16 @@ def main(argv=None) -> int:
     p.add_argument("--fps", type=float, default=20.0)
     p.add_argument("--repeat", type=int, default=3, help="ingests per video and tree (best is reported)")
     p.add_argument("--baseline", default=None, help="another tracelab checkout to measure in the same run")
-    p.add_argument("--baseline-options", default="{}", metavar="JSON",
-                   help='read() options of the baseline tree (e.g. \'{"subtractor": "running"}\'), and of this tree\'s '
-                        'figure compared with it')
+    p.add_argument("--options", default="{}", metavar="JSON",
+                   help='read() options of this tree\'s figure (the target line) and of the baseline\'s, e.g. '
+                        '\'{"subtractor": "running"}\'')
     p.add_argument("--profile", action="store_true", help="per-phase profile (cProfile) of one ingest per tree")
     p.add_argument("--keep", default=None, help="directory to keep the rendered videos in")
     p.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
                    help='this tree with read() options, measured in the same run, e.g. half=\'{"max_width": 320}\'')
     a = p.parse_args(argv)
-    base_opts = json.loads(a.baseline_options)
-    trees = {"this": (None, base_opts if a.baseline else {})}
+    base_opts = json.loads(a.options)
+    trees = {"this": (None, base_opts)}
     for v in a.variant:
         name, _, spec = v.partition("=")
         trees[name] = (None, json.loads(spec))

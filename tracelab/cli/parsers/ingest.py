@@ -51,7 +51,7 @@ def register(sub, common) -> argparse.ArgumentParser:
     v.add_argument("--roi", default=None, metavar="MASK_OR_POLYGON",
                    help="region of interest: a mask image, or a polygon 'u,v;u,v;...' in pixels")
     v.add_argument("--subtractor", choices=["mog2", "knn", "running"], default=None,
-                   help="background subtraction (default mog2; running: a per-pixel running mean of our own, 1.7x the frames/s)")
+                   help="background subtraction (default mog2; running: a per-pixel running mean of our own, 2.1x the frames/s)")
     v.add_argument("--max-width", type=int, default=None, metavar="PX",
                    help="detect on frames downscaled to at most this width (default 640; 320: 640x480 at half "
                         "the resolution, 2.3-2.5x faster; coordinates stay in the original pixels)")

@@ -40,8 +40,10 @@ The per-frame test is in 8-bit (one absolute difference, the channel maximum, on
 comparison against a threshold image); the float model, its 8-bit copy and the
 threshold image are learned every ``update_every``-th frame (2; the rate compounded over
 the frames between; every frame over the first 16).  MOG2 with three mixtures costs
-4.3 ms a 640x480 frame on one core; with this model the whole ingest runs 1.7-1.8x as
-many frames a second (``bench/video.py --variant running='{"subtractor": "running"}'``).
+4.3 ms a 640x480 frame on one core; with this model the whole ingest runs 2.1x as many
+frames a second, 272 / 243 against MOG2's 127 / 117 (the short / long clip of
+``bench/video.py --variant mog2='{"subtractor": "mog2"}' --options
+'{"subtractor": "running"}'``, CPU time, load 7-9).
 """
 
 from __future__ import annotations
