@@ -9,7 +9,7 @@ import numpy as np
 
 from tracelab.ingest.video.background import RunningBackground
 
-__all__ = ["Detector", "Exposure", "sample_quantiles", "components", "part_at"]
+__all__ = ["Detector", "Exposure", "sample_quantiles", "components", "part_at", "opened"]
 
 _Q_FRAC = np.array([20.0, 50.0, 80.0]) / 100
 
@@ -86,6 +86,34 @@ def part_at(d: np.ndarray, p, kernel: np.ndarray) -> np.ndarray:
     return d & (lab == keep)
 
 
+def opened(m: np.ndarray, k_open, roi):
+    """Foreground of a subtractor's mask ``m`` (shadows out, in the ``roi`` mask if any),
+    opened with ``k_open`` (if any), and its bounding box.  Computed on the box of ``m``'s
+    non-zero pixels and a margin of the opening's radius: beyond it ``m`` is zero, so that
+    the erosion there is zero on either count and the dilation reaches no further (the
+    same mask bit for bit)."""
+    import cv2  # lazy: OpenCV is heavy and only needed for video
+
+    h, w = m.shape
+    bx, by, bw, bh = cv2.boundingRect(m)
+    r = k_open.shape[0] // 2 if k_open is not None else 0
+    x0, y0, x1, y1 = max(bx - r, 0), max(by - r, 0), min(bx + bw + r, w), min(by + bh + r, h)
+    whole = (x1 - x0) * (y1 - y0) > 0.7 * m.size
+    if whole:
+        x0, y0, x1, y1 = 0, 0, w, h
+    _, f = cv2.threshold(m[y0:y1, x0:x1], 254, 255, cv2.THRESH_BINARY)  # shadows (127) are not foreground
+    if roi is not None:
+        f = cv2.bitwise_and(f, roi[y0:y1, x0:x1])
+    if k_open is not None and bw:
+        f = cv2.morphologyEx(f, cv2.MORPH_OPEN, k_open)
+    bx, by, bw, bh = cv2.boundingRect(f)
+    if whole:
+        return f, (bx, by, bw, bh)
+    fg = np.zeros_like(m)
+    fg[y0:y1, x0:x1] = f
+    return fg, (bx + x0, by + y0, bw, bh)
+
+
 class Exposure:
     """Exposure normalisation: every frame's per-channel 20/50/80 % quantiles (of the
     subsample ``sub``, inside ``sub_mask``) mapped affinely onto the first frame's."""
@@ -97,11 +125,11 @@ class Exposure:
         self.sub, self.sub_mask = sub, sub_mask
         self.ref_q: np.ndarray | None = None
         self.ramp = np.arange(256, dtype=np.float64)[:, None]
-        self.planes = self.normalised = None
+        self.normalised = None
         if planar:
             w, h = size
-            self.planes = [np.empty((h, w), np.uint8) for _ in range(3)]
             self.normalised = np.empty((h, w, 3), np.uint8)
+            self.affine = np.zeros((3, 4))
 
     def normalise(self, img: np.ndarray) -> np.ndarray:
         q = sample_quantiles(img[self.sub], self.sub_mask)
@@ -113,15 +141,15 @@ class Exposure:
         gain = (self.ref_q[2] - self.ref_q[0]) / np.maximum(q[2] - q[0], 1.0)
         gain = np.clip(gain, 0.25, 4.0)
         off = self.ref_q[1] - gain * q[1]
-        if self.planes is not None:
-            # the same map per channel, rounded (the table truncates), on the channel planes:
-            # 0.34 against 0.79 ms a 640x480 frame for the table's LUT; kept to the running
-            # model so that MOG2 and KNN see the frames they always saw
-            cv2 = self.cv2
-            cv2.split(img, self.planes)
-            for k, p in enumerate(self.planes):
-                cv2.addWeighted(p, float(gain[k]), p, 0.0, float(off[k]), p)
-            return cv2.merge(self.planes, self.normalised)
+        if self.normalised is not None:
+            # the same map per channel, rounded (the table truncates), in one pass of a
+            # diagonal colour transform: 0.2 against 0.79 ms a 640x480 frame for the table's
+            # LUT (0.37 split into planes, three cv2.addWeighted and merged, whose values it
+            # equals); kept to the running model so that MOG2 and KNN see the frames they always saw
+            a = self.affine
+            a[(0, 1, 2), (0, 1, 2)] = gain
+            a[:, 3] = off
+            return self.cv2.transform(img, a, self.normalised)
         lut = np.clip(self.ramp * gain[None, :] + off[None, :], 0, 255).astype(np.uint8)
         return self.cv2.LUT(img, lut.reshape(256, 1, -1))
 
@@ -231,14 +259,9 @@ class Detector:
         whole frame, and an erosion reaching past it only meets pixels that are
         background on either count (the same masks bit for bit)."""
         cv2 = self.cv2
-        _, fg = cv2.threshold(m, 254, 255, cv2.THRESH_BINARY)  # shadows (127) are not foreground
-        if self.roi is not None:
-            fg = cv2.bitwise_and(fg, self.roi)
-        if self.k_open is not None:
-            fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, self.k_open)
+        fg, (bx, by, bw, bh) = opened(m, self.k_open, self.roi)
         if self.k_close is None:
             return fg, cv2.bitwise_not(fg)
-        bx, by, bw, bh = cv2.boundingRect(fg)
         if bw == 0:
             return fg, np.full_like(fg, 255)
         g = 3 * (self.k_close.shape[0] // 2) + 1
