@@ -5,7 +5,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tracelab.session.tables import TableWriter, dictionary_columns, write_table
+from tracelab.session.tables import TableWriter, dictionary_columns, statistics_columns, write_table
 
 
 def _encodings(path):
@@ -33,3 +33,25 @@ def test_floats_plain_others_dictionary(tmp_path):
     enc = _encodings(q)
     assert not any("DICTIONARY" in e for e in enc["x"]) and any("DICTIONARY" in e for e in enc["i"])
     assert pq.read_table(q).equals(tbl)
+
+
+def _has_stats(path):
+    rg = pq.ParquetFile(path).metadata.row_group(0)
+    return {rg.column(i).path_in_schema: bool(rg.column(i).is_stats_set and rg.column(i).statistics.has_min_max)
+            for i in range(rg.num_columns)}
+
+
+def test_no_statistics_of_strings(tmp_path):
+    tbl = pa.table({"source": pa.array(["a", "b", "a"]), "track_id": pa.array(["1", "2", "3"]),
+                    "i": pa.array(np.array([3, 1, 2], dtype=np.int32)), "x": pa.array([0.5, -1.0, 2.0]),
+                    "ok": pa.array([True, False, True])})
+    assert statistics_columns(tbl.schema) == ["i", "x", "ok"]
+    p, q = tmp_path / "t.parquet", tmp_path / "w.parquet"
+    write_table(p, tbl, "detections")
+    with TableWriter(q, None, tbl.schema) as w:
+        w.write(tbl)
+    for path in (p, q):
+        assert _has_stats(path) == {"source": False, "track_id": False, "i": True, "x": True, "ok": True}
+        st = pq.ParquetFile(path).metadata.row_group(0).column(3).statistics
+        assert (st.min, st.max) == (-1.0, 2.0)
+        assert pq.read_table(path).select(tbl.column_names).equals(tbl)

@@ -16,6 +16,7 @@ Per-track tables carry ``source`` and ``track_id`` (both strings; a track is the
 from __future__ import annotations
 
 import json
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +97,19 @@ def dictionary_columns(schema: pa.Schema) -> list[str]:
     return [f.name for f in schema if not pa.types.is_floating(f.type)]
 
 
+def statistics_columns(schema: pa.Schema) -> list[str]:
+    """The columns Parquet writes min / max statistics of: all but the string ones (track ids,
+    sources, names: tracelab reads whole files and never prunes by them; their statistics
+    cost a sixth of the writing time of the large tables)."""
+    return [f.name for f in schema if not (pa.types.is_string(f.type) or pa.types.is_large_string(f.type))]
+
+
+def _parquet_options(schema: pa.Schema) -> dict:
+    """The Parquet writer options of every session table (whole or streamed)."""
+    return {"write_page_checksum": True, "use_dictionary": dictionary_columns(schema),
+            "write_statistics": statistics_columns(schema)}
+
+
 def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> Artifact:
     """Write ``table`` as Parquet of schema ``kind`` atomically; returns its record."""
     path = Path(path)
@@ -103,7 +117,7 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
         table = _with_md(table, kind, meta)
     with AtomicFile(path, f"{kind}/{VERSIONS[kind]}") as af:
         with af.open() as f:
-            pq.write_table(table, f, compression="zstd", write_page_checksum=True, use_dictionary=dictionary_columns(table.schema))
+            pq.write_table(table, f, compression="zstd", **_parquet_options(table.schema))
     return af.artifact
 
 
@@ -141,11 +155,13 @@ class TableWriter:
         self._f = self._file.open()
         self._pending: list = []  # tables written but not yet flushed (write)
         self._pending_rows = 0
+        # the Parquet row groups' thread (True: made at the first; None: written by the caller)
+        self._thread: ThreadPoolExecutor | bool | None = fmt == "parquet" or None
+        self._busy: Future | None = None  # the row group being written
         if fmt == "csv":
             self._w = pacsv.CSVWriter(self._f, schema)
         elif fmt == "parquet":
-            self._w = pq.ParquetWriter(self._f, schema, compression=compression, write_page_checksum=True,
-                                       use_dictionary=dictionary_columns(schema))
+            self._w = pq.ParquetWriter(self._f, schema, compression=compression, **_parquet_options(schema))
         else:
             raise ValueError(f"unknown table format {fmt!r}")
         self.artifact: Artifact | None = None
@@ -155,7 +171,10 @@ class TableWriter:
         """Append ``table``'s rows. Small tables are gathered (at most :data:`ROW_GROUP_ROWS`
         rows held) and written together, as one Parquet row group: a replay writes a few rows per
         frame, and a row group per frame made files several times larger and tens of times
-        slower to read. With ``keep``, the tables are also held (:meth:`kept`)."""
+        slower to read. A Parquet row group is encoded and written on a thread of this writer
+        while the caller goes on (Arrow releases the GIL: on two cores the encoding overlaps the
+        caller's work), in order, one at a time; its error is raised by the next write or the
+        close. With ``keep``, the tables are also held (:meth:`kept`)."""
         t = table.cast(self.schema)
         self._pending.append(t)
         self._pending_rows += t.num_rows
@@ -172,7 +191,19 @@ class TableWriter:
         if self._pending:
             t = pa.concat_tables(self._pending)
             self._pending, self._pending_rows = [], 0
-            self._w.write_table(t)
+            self._wait()
+            if self._thread is None:  # CSV: written here (pyarrow's CSV writer calls back into Python)
+                self._w.write_table(t)
+                return
+            if self._thread is True:
+                self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracelab-table")
+            self._busy = self._thread.submit(self._w.write_table, t)
+
+    def _wait(self) -> None:
+        """Wait for the row group being written (its error raised here)."""
+        if self._busy is not None:
+            busy, self._busy = self._busy, None
+            busy.result()
 
     def kept(self) -> pa.Table | None:
         """The whole table written (its schema with the metadata written), when ``keep``
@@ -185,12 +216,21 @@ class TableWriter:
         if exc_type is None:
             try:
                 self._flush()
+                self._wait()
             except BaseException as e:  # nothing half-written appears under the final name
                 self._pending = []
                 self._close(type(e), e, e.__traceback__)
                 raise
         self._pending = []
         try:
+            try:
+                self._wait()  # (failing: the file is given up anyway)
+            except BaseException:
+                pass
+            finally:
+                if not isinstance(self._thread, (bool, type(None))):
+                    self._thread.shutdown()
+                self._thread = None
             self._w.close()
         finally:
             self._f.close()
