@@ -5,7 +5,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tracelab.session.tables import TableWriter, dictionary_columns, statistics_columns, write_table
+from tracelab.session.encoding import dictionary_columns, statistics_columns
+from tracelab.session.tables import TableWriter, write_table
 
 
 def _encodings(path):
@@ -55,3 +56,29 @@ def test_no_statistics_of_strings(tmp_path):
         st = pq.ParquetFile(path).metadata.row_group(0).column(3).statistics
         assert (st.min, st.max) == (-1.0, 2.0)
         assert pq.read_table(path).select(tbl.column_names).equals(tbl)
+
+
+def test_streamed_row_groups_in_order_and_errors_raised(tmp_path, monkeypatch):
+    import tracelab.session.tables as T
+
+    monkeypatch.setattr(T, "ROW_GROUP_ROWS", 100)
+    parts = [pa.table({"i": pa.array(np.arange(k * 70, (k + 1) * 70, dtype=np.int32))}) for k in range(9)]
+    p = tmp_path / "s.parquet"
+    with TableWriter(p, None, parts[0].schema) as w:
+        for t in parts:
+            w.write(t)
+    assert pq.ParquetFile(p).metadata.num_row_groups == 5  # 140 rows each, the last 70
+    assert pq.read_table(p)["i"].to_numpy().tolist() == list(range(630))
+    # a row group failing on the writer's thread: raised by a later write or the close; nothing left
+    for more in (2, 0):
+        q = tmp_path / f"f{more}.parquet"
+        raised = False
+        try:
+            with TableWriter(q, None, parts[0].schema) as w:
+                real = w._w.write_table
+                monkeypatch.setattr(w._w, "write_table", lambda t: (_ for _ in ()).throw(OSError("disk full")) if t.num_rows else real(t))
+                for t in parts[:2 + more]:
+                    w.write(t)  # the first row group goes to the thread at the second
+        except OSError as e:
+            raised = "disk full" in str(e)
+        assert raised and not q.exists() and not list(tmp_path.glob(f".f{more}.parquet.tmp-*"))

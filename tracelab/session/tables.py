@@ -33,6 +33,7 @@ from tracelab.errors import FormatError
 from tracelab.method.classify import Replay
 from tracelab.method.cluster import ClusterResult
 from tracelab.method.stages import Trajectories
+from tracelab.session.encoding import parquet_options
 from tracelab.session.files import Artifact, AtomicFile
 
 __all__ = [
@@ -90,26 +91,6 @@ def _with_md(table: pa.Table, kind: str, meta: dict | None) -> pa.Table:
     return table.replace_schema_metadata(md)
 
 
-def dictionary_columns(schema: pa.Schema) -> list[str]:
-    """The columns Parquet dictionary-encodes: all but the floating-point ones (their values
-    rarely repeat; trying a dictionary on them and falling back cost a third of the writing
-    time of the trajectories table, and the files come out smaller without)."""
-    return [f.name for f in schema if not pa.types.is_floating(f.type)]
-
-
-def statistics_columns(schema: pa.Schema) -> list[str]:
-    """The columns Parquet writes min / max statistics of: all but the string ones (track ids,
-    sources, names: tracelab reads whole files and never prunes by them; their statistics
-    cost a sixth of the writing time of the large tables)."""
-    return [f.name for f in schema if not (pa.types.is_string(f.type) or pa.types.is_large_string(f.type))]
-
-
-def _parquet_options(schema: pa.Schema) -> dict:
-    """The Parquet writer options of every session table (whole or streamed)."""
-    return {"write_page_checksum": True, "use_dictionary": dictionary_columns(schema),
-            "write_statistics": statistics_columns(schema)}
-
-
 def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> Artifact:
     """Write ``table`` as Parquet of schema ``kind`` atomically; returns its record."""
     path = Path(path)
@@ -117,7 +98,7 @@ def write_table(path, table: pa.Table, kind: str, meta: dict | None = None) -> A
         table = _with_md(table, kind, meta)
     with AtomicFile(path, f"{kind}/{VERSIONS[kind]}") as af:
         with af.open() as f:
-            pq.write_table(table, f, compression="zstd", **_parquet_options(table.schema))
+            pq.write_table(table, f, compression="zstd", **parquet_options(table.schema))
     return af.artifact
 
 
@@ -161,7 +142,7 @@ class TableWriter:
         if fmt == "csv":
             self._w = pacsv.CSVWriter(self._f, schema)
         elif fmt == "parquet":
-            self._w = pq.ParquetWriter(self._f, schema, compression=compression, **_parquet_options(schema))
+            self._w = pq.ParquetWriter(self._f, schema, compression=compression, **parquet_options(schema))
         else:
             raise ValueError(f"unknown table format {fmt!r}")
         self.artifact: Artifact | None = None
