@@ -61,16 +61,24 @@ class Detections:
     x: np.ndarray
     y: np.ndarray
     source: np.ndarray
+    #: ``{"source" | "track_id": (codes, uniques)}``, what :func:`_factorize` gives of that very
+    #: array, when its reader had it already (Arrow's dictionary encoding of the column): not
+    #: hashed again by :meth:`track_keys`. Not carried by anything derived (take, concat ...)
+    factorized: dict = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
-    def from_arrays(cls, t, track_id, x, y, source=None) -> "Detections":
+    def from_arrays(cls, t, track_id, x, y, source=None, factorized: dict | None = None) -> "Detections":
+        """``factorized``: ``{name: (array, codes, uniques)}`` of columns given as ``array`` with
+        their first-seen factorization (kept where the column is that array)."""
         t = np.asarray(t, dtype=np.float64).reshape(-1)
         n = t.shape[0]
         x = np.asarray(x, dtype=np.float64).reshape(-1)
         y = np.asarray(y, dtype=np.float64).reshape(-1)
         if x.shape != (n,) or y.shape != (n,):
             raise InputError(f"columns t, x, y must have the same length (got {n}, {x.shape[0]}, {y.shape[0]})")
-        return cls(t, _as_str_array(track_id, n, "track_id"), x, y, _as_str_array(source, n, "source"))
+        cols = {"track_id": _as_str_array(track_id, n, "track_id"), "source": _as_str_array(source, n, "source")}
+        known = {k: (c, u) for k, (a, c, u) in (factorized or {}).items() if cols.get(k) is a and len(c) == n}
+        return cls(t, cols["track_id"], x, y, cols["source"], known)
 
     @classmethod
     def empty(cls) -> "Detections":
@@ -102,10 +110,10 @@ class Detections:
         so only they are converted and sorted (not every row's key)."""
         if len(self) == 0:
             return np.zeros(0, dtype=np.int64)
-        cs, us = _factorize(self.source)
-        ct, ut = _factorize(self.track_id)
+        cs, us = self.factorized.get("source") or _factorize(self.source)
+        ct, ut = self.factorized.get("track_id") or _factorize(self.track_id)
         pair = cs * np.int64(len(ut)) + ct
-        upair, inv = np.unique(pair, return_inverse=True)
+        upair, inv = _unique_codes(pair, len(us) * len(ut))
         key = np.char.add(np.char.add(us[upair // len(ut)].astype(str), "\x1f"), ut[upair % len(ut)].astype(str))
         _, rank = np.unique(key, return_inverse=True)
         return rank[inv.reshape(-1)]
@@ -151,6 +159,17 @@ def _factorize(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     uniq = np.empty(len(index), dtype=object)
     uniq[:] = list(index)
     return codes, uniq
+
+
+def _unique_codes(codes: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(codes, return_inverse=True)`` of integer codes in ``[0, m)``: by a table of
+    the ``m`` values when that is not much larger than the codes (no sort)."""
+    if m > 4 * codes.size + 1024:
+        return np.unique(codes, return_inverse=True)
+    present = np.zeros(m, dtype=bool)
+    present[codes] = True
+    rank = np.cumsum(present) - 1
+    return np.flatnonzero(present), rank[codes]
 
 
 def _describe(source: str, track_id: str) -> str:

@@ -183,14 +183,23 @@ def arrow_to_detections(tbl: pa.Table, where: str = "table") -> Detections:
         except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as e:
             raise FormatError(f"{where}: column '{name}' is not numeric ({col.type})") from e
 
+    factorized = {}
+
     def text(name):
         col = tbl.column(name)
         if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
-            # each distinct value made a Python str once (Arrow hashes the rows), then gathered
+            # each distinct value made a Python str once (Arrow hashes the rows), then gathered;
+            # the codes and values (in order of first appearance, as Detections.track_keys
+            # factorizes a column) kept for it
             arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+            if not len(arr):
+                return np.empty(0, dtype=object)
             enc = pc.dictionary_encode(arr.fill_null(""))
             values = np.asarray(enc.dictionary.to_numpy(zero_copy_only=False), dtype=object)
-            return values[np.asarray(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int64)] if len(arr) else np.empty(0, dtype=object)
+            codes = np.asarray(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int64)
+            out = values[codes]
+            factorized[name] = (out, codes, values)
+            return out
         if col.null_count:
             raise FormatError(f"{where}: column '{name}' has {col.null_count} empty values")
         # numbers (e.g. integer ids): Detections gives them their canonical string form
@@ -198,7 +207,8 @@ def arrow_to_detections(tbl: pa.Table, where: str = "table") -> Detections:
 
     n = tbl.num_rows
     source = text("source") if "source" in tbl.column_names else None
-    return Detections.from_arrays(num("t"), text("track_id") if n else np.empty(0, dtype=object), num("x"), num("y"), source)
+    return Detections.from_arrays(num("t"), text("track_id") if n else np.empty(0, dtype=object), num("x"), num("y"), source,
+                                  factorized=factorized)
 
 
 def write_detections(path, det: Detections, fmt: str | None = None) -> Path:
