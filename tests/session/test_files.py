@@ -92,3 +92,23 @@ def test_table_writer_gathers_small_writes_into_row_groups(tmp_path, monkeypatch
             w.write(pa.table({"a": [1], "b": [1.0]}))
             raise RuntimeError("boom")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.parquet"]
+
+
+def test_large_file_fsync_on_a_thread(tmp_path, monkeypatch):
+    data = os.urandom(F.FSYNC_THREAD_BYTES + 5)
+    art = F.atomic_write_bytes(tmp_path / "big.bin", data)
+    assert (tmp_path / "big.bin").read_bytes() == data and art.blake2b == F.hash_bytes(data) and art.size == len(data)
+    # the fsync failing on its thread: nothing under the final name, no temporary left, the error raised
+    calls = []
+
+    def bad(fd):
+        calls.append(fd)
+        raise OSError(5, "fsync failed")
+
+    monkeypatch.setattr(F.os, "fsync", bad)
+    with pytest.raises(OSError, match="fsync failed"):
+        F.atomic_write_bytes(tmp_path / "big2.bin", data)
+    assert calls and not (tmp_path / "big2.bin").exists() and not list(tmp_path.glob(".big2.bin.tmp-*"))
+    with pytest.raises(OSError, match="fsync failed"):  # a small file: fsync'ed in line, the same
+        F.atomic_write_bytes(tmp_path / "small.bin", b"x")
+    assert not (tmp_path / "small.bin").exists()

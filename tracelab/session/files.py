@@ -3,7 +3,7 @@
 A file is written to a temporary made by ``tempfile.mkstemp`` in the target directory (a random
 name ``.NAME.tmp-PID-*``, the pid so that :class:`tracelab.session.directory.Session` can remove
 the leftovers of a killed process; created with ``O_EXCL | O_NOFOLLOW`` and written through its
-own descriptor: a planted name or link is never written through), flushed and fsync'ed, hashed, then renamed over the final name (``os.replace`` is
+own descriptor: a planted name or link is never written through), flushed and fsync'ed (a large file on a thread while it is hashed), hashed, then renamed over the final name (``os.replace`` is
 atomic on POSIX) and the directory fsync'ed: a final name only ever holds a complete file. The
 content hash (BLAKE2b, 256 bits, streamed in 1 MiB blocks) is returned in an
 :class:`Artifact`, which the session records in its manifest; :func:`read_verified` re-hashes
@@ -21,6 +21,7 @@ import hashlib
 import os
 import stat
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from tracelab.data.jsonsafe import dumps, json_safe
 from tracelab.errors import UsageError
 from tracelab.session.hooks import debug_hook
 
-__all__ = ["Artifact", "AtomicFile", "hash_bytes", "hash_file", "stage_intact", "fsync_dir", "finish", "atomic_write_bytes",
+__all__ = ["Artifact", "AtomicFile", "hash_bytes", "hash_file", "stage_intact", "fsync_dir", "fsync_started", "finish", "atomic_write_bytes",
            "atomic_write_json", "read_verified"]
 
 _BLOCK = 1 << 20
@@ -129,11 +130,13 @@ def _hash_fd(fd: int) -> tuple[str, int]:
     return h.hexdigest(), off
 
 
-def finish(tmp, path, schema: str | None = None, fd: int | None = None) -> Artifact:
+def finish(tmp, path, schema: str | None = None, fd: int | None = None, synced=None) -> Artifact:
     """Hash the complete, fsync'ed temporary ``tmp`` and rename it to ``path``. With ``fd``
     (the temporary's own descriptor) the content is hashed through it, and ``tmp`` must
     still be that very file (not replaced, e.g. by a symbolic link) before and after the
-    rename: else :class:`UsageError` and nothing is left under ``path``'s name by us."""
+    rename: else :class:`UsageError` and nothing is left under ``path``'s name by us.
+    ``synced``: called after the hashing, before the rename (the wait for an fsync of the
+    temporary that ran meanwhile: :func:`fsync_started`)."""
     tmp, path = Path(tmp), Path(path)
     if fd is None:
         digest, size = hash_file(tmp), tmp.stat().st_size
@@ -147,6 +150,8 @@ def finish(tmp, path, schema: str | None = None, fd: int | None = None) -> Artif
             raise UsageError(f"{tmp} was replaced while tracelab wrote it (by a link or another file); "
                              f"{path} is left as it was")
         digest, size = _hash_fd(fd)
+    if synced is not None:
+        synced()
     debug_hook("tmp_written", path.name)
     os.replace(tmp, path)
     if fd is not None:
@@ -157,6 +162,32 @@ def finish(tmp, path, schema: str | None = None, fd: int | None = None) -> Artif
     fsync_dir(path.parent)
     debug_hook("renamed", path.name)
     return Artifact(path.name, size, digest, schema)
+
+
+#: files at least this large are fsync'ed on a thread while they are hashed (both wait on
+#: the kernel or hash without the GIL: the wall time of the two overlaps)
+FSYNC_THREAD_BYTES = 1 << 20
+
+
+def fsync_started(fd: int):
+    """``os.fsync(fd)`` started on a thread; returns the wait for it (raising its error)."""
+    err: list[BaseException] = []
+
+    def run():
+        try:
+            os.fsync(fd)
+        except BaseException as e:  # raised by the wait
+            err.append(e)
+
+    th = threading.Thread(target=run, name="tracelab-fsync", daemon=True)
+    th.start()
+
+    def wait():
+        th.join()
+        if err:
+            raise err[0]
+
+    return wait
 
 
 class AtomicFile:
@@ -205,13 +236,22 @@ class AtomicFile:
             self._close_fd()
             self.tmp.unlink(missing_ok=True)
             return False
+        wait = None
         try:
-            os.fsync(self._fd)
-            self.artifact = finish(self.tmp, self.path, self.schema, fd=self._fd)
+            if os.fstat(self._fd).st_size >= FSYNC_THREAD_BYTES:
+                wait = fsync_started(self._fd)  # the kernel writes it back while it is hashed
+            else:
+                os.fsync(self._fd)
+            self.artifact = finish(self.tmp, self.path, self.schema, fd=self._fd, synced=wait)
         except BaseException:
             self.tmp.unlink(missing_ok=True)
             raise
         finally:
+            if wait is not None:
+                try:
+                    wait()  # done (finish waited) or failing: not left running on a closed descriptor
+                except OSError:
+                    pass
             self._close_fd()
         return False
 
