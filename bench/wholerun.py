@@ -2,7 +2,7 @@
 stage by stage, beside a baseline tree measured in the same run.
 
     python bench/wholerun.py [--sizes 1000,20000,40000] [--along arc,time] [--baseline /work/main]
-                             [--no-predictions-too] [--work DIR] [--json OUT]
+                             [--no-predictions-too] [--check-equal] [--work DIR] [--json OUT]
 
 For each size a Parquet log of that many simulated vehicles (``simulate(n, seed=0,
 approaches=4)``, with its labels) is written once into ``--work``; then, per ``--along``,
@@ -67,6 +67,46 @@ def one_run(tree: Path, log: Path, along: str, session: Path, predictions: bool)
     return {"wall": wall, "cpu": ru.ru_utime + ru.ru_stime, "rss_mb": ru.ru_maxrss / 1024, "stages": stages}
 
 
+def differences(a: Path, b: Path) -> tuple[int, list[str]]:
+    """Compare two sessions' results: every column of every Parquet table (numbers as raw
+    bytes, the rest by value, with the schema and its metadata) and every ``model.npz``
+    array (raw bytes). ``(items compared, what differs)``."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    n, bad = 0, []
+    names = sorted({f.name for f in a.glob("*.parquet")} | {f.name for f in b.glob("*.parquet")})
+    for name in names:
+        if not (a / name).exists() or not (b / name).exists():
+            bad.append(f"{name}: in one session only")
+            continue
+        ta, tb = pq.read_table(a / name), pq.read_table(b / name)
+        if ta.schema != tb.schema or ta.schema.metadata != tb.schema.metadata:
+            bad.append(f"{name}: schema or metadata")
+        for c in ta.column_names:
+            n += 1
+            ca, cb = ta[c].combine_chunks(), tb[c].combine_chunks() if c in tb.column_names else None
+            if cb is None:
+                bad.append(f"{name}:{c} missing")
+            elif pa.types.is_floating(ca.type) or pa.types.is_integer(ca.type):
+                xa, xb = ca.to_numpy(zero_copy_only=False), cb.to_numpy(zero_copy_only=False)
+                if ca.type != cb.type or xa.tobytes() != xb.tobytes() or ca.null_count != cb.null_count:
+                    bad.append(f"{name}:{c}")
+            elif not ca.equals(cb):
+                bad.append(f"{name}:{c}")
+    if (a / "model.npz").exists() or (b / "model.npz").exists():
+        za, zb = np.load(a / "model.npz"), np.load(b / "model.npz")
+        if sorted(za.files) != sorted(zb.files):
+            bad.append("model.npz: arrays")
+        for k in za.files:
+            n += 1
+            x, y = za[k], zb[k] if k in zb.files else None
+            if y is None or x.dtype != y.dtype or x.shape != y.shape or x.tobytes() != y.tobytes():
+                bad.append(f"model.npz:{k}")
+    return n, bad
+
+
 def fmt_stages(st: dict) -> str:
     return ", ".join(f"{k} {v['wall']:.2f}" + (f"/{v['cpu']:.2f}" if v.get("cpu") is not None else "") for k, v in st.items())
 
@@ -77,6 +117,8 @@ def main(argv=None) -> int:
     ap.add_argument("--along", default="arc,time")
     ap.add_argument("--baseline", default=None, help="another checkout (e.g. /work/main), run the same way")
     ap.add_argument("--no-predictions-too", action="store_true")
+    ap.add_argument("--check-equal", action="store_true",
+                    help="compare the sessions of this tree and the baseline: every table column and model array")
     ap.add_argument("--work", default=None)
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
@@ -107,6 +149,11 @@ def main(argv=None) -> int:
                 if "baseline" in res:
                     b, t = res["baseline"], res["this"]
                     print(f"        baseline / this: wall {b['wall'] / t['wall']:.2f}x, CPU {b['cpu'] / t['cpu']:.2f}x")
+                    if a.check_equal:
+                        k, bad = differences(*(work / f"S-{name}-{n}-{along}-{int(pred)}" for name in ("this", "baseline")))
+                        res["equal"] = not bad
+                        print(f"        results: {k} columns and model arrays compared, "
+                              + (f"{len(bad)} differ: {', '.join(bad[:8])}" if bad else "all equal (raw bytes)"))
                 out.append({"tracks": n, "along": along, "predictions": pred, **res})
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1) + "\n")

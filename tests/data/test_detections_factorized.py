@@ -1,11 +1,13 @@
-"""Detections read from Arrow keep the columns' dictionary encoding (codes in order of first
+"""Detections read from Arrow (and the table reader's chunks) keep the columns' dictionary encoding (codes in order of first
 appearance): ``track_keys`` gives what hashing the strings again gives."""
 
 import numpy as np
 import pyarrow as pa
 
 from tracelab.data.detections import Detections
-from tracelab.ingest.tableio import arrow_to_detections
+from tracelab.ingest.summary import Collector, Summary
+from tracelab.ingest.tableio import arrow_to_detections, detections_to_arrow
+from tracelab.pipeline.inputs import track_keys
 
 
 def _first_seen(a):
@@ -60,3 +62,23 @@ def test_track_keys_pairs_without_a_sort():
         det = Detections.from_arrays(np.arange(n, dtype=float), tid, np.zeros(n), np.zeros(n), src)
         key = np.char.add(np.char.add(src.astype(str), "\x1f"), tid.astype(str))
         assert np.array_equal(det.track_keys(), np.unique(key, return_inverse=True)[1])
+
+
+def test_ingest_chunks_carry_their_codes():
+    # the table reader's chunk: the codes it made of the ids and its source, the same as hashing
+    # them; its Arrow table and track keys the same as those of the chunk without them
+    rng = np.random.default_rng(2)
+    n = 400
+    tid = np.array([str(v) for v in rng.integers(0, 30, n)] + ["a", "a\x00", "é"], dtype=object)
+    n = tid.size
+    col = Collector(Summary())
+    sm = col.summary
+    det = col.add_arrays("cam", sm.topic("cam", "", "table:x", "x"), np.sort(rng.random(n)), tid, rng.random(n), rng.random(n))
+    assert sorted(det.factorized) == ["source", "track_id"]
+    for name in ("source", "track_id"):
+        codes, uniq = det.factorized[name]
+        c2, u2 = _first_seen(getattr(det, name))
+        assert np.array_equal(codes, c2) and list(uniq) == list(u2)
+    plain = Detections(det.t, det.track_id, det.x, det.y, det.source)
+    assert detections_to_arrow(det).equals(detections_to_arrow(plain))
+    assert track_keys(det) == track_keys(plain) and np.array_equal(det.track_keys(), plain.track_keys())

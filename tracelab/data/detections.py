@@ -103,6 +103,13 @@ class Detections:
     def take(self, idx) -> "Detections":
         return Detections(self.t[idx], self.track_id[idx], self.x[idx], self.y[idx], self.source[idx])
 
+    def string_codes(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(codes, uniques)`` of column ``name`` ("source" or "track_id"), the distinct
+        values in order of first appearance (``uniques[codes]`` is the column): as its reader
+        gave them (:attr:`factorized`), else by hashing the rows."""
+        got = self.factorized.get(name)
+        return got if got is not None else _factorize(getattr(self, name))
+
     def track_keys(self) -> np.ndarray:
         """Integer code per row identifying its (source, track_id) track: the rank of the
         string ``source + "\\x1f" + track_id`` among the distinct ones (numpy's string
@@ -110,8 +117,8 @@ class Detections:
         so only they are converted and sorted (not every row's key)."""
         if len(self) == 0:
             return np.zeros(0, dtype=np.int64)
-        cs, us = self.factorized.get("source") or _factorize(self.source)
-        ct, ut = self.factorized.get("track_id") or _factorize(self.track_id)
+        cs, us = self.string_codes("source")
+        ct, ut = self.string_codes("track_id")
         pair = cs * np.int64(len(ut)) + ct
         upair, inv = _unique_codes(pair, len(us) * len(ut))
         key = np.char.add(np.char.add(us[upair // len(ut)].astype(str), "\x1f"), ut[upair % len(ut)].astype(str))

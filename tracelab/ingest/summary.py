@@ -335,10 +335,16 @@ class Collector:
             uniq, first_idx, inv = np.unique(tid.astype(str), return_index=True, return_inverse=True)
             # one interned object per distinct id (interned in the order of first occurrence)
             shared = np.empty(uniq.size, dtype=object)
-            for k in np.argsort(first_idx, kind="stable").tolist():
+            seen = np.argsort(first_idx, kind="stable")
+            for k in seen.tolist():
                 v = tid[first_idx[k]]
                 shared[k] = intern.get(v) or self.intern(v)
             ids[:] = shared[inv.reshape(-1)]
+            # the ids' codes in order of first appearance (Detections.string_codes), for the
+            # chunk's conversion to Arrow and its track keys without hashing every row again
+            rank = np.empty(seen.size, dtype=np.int64)
+            rank[seen] = np.arange(seen.size)
+            codes = {"track_id": (rank[inv.reshape(-1)], shared[seen])}
             # non-monotonic rows within the chunk (stable order per track)
             order = np.argsort(inv, kind="stable")
             ts = t[order]
@@ -371,4 +377,7 @@ class Collector:
         src[:] = source
         tstat["detections"] += n
         self.summary.detections += n
-        return Detections(np.ascontiguousarray(t, dtype=np.float64), ids, np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64), src)
+        if n:
+            codes["source"] = (np.zeros(n, dtype=np.int64), np.array([source], dtype=object))
+        return Detections(np.ascontiguousarray(t, dtype=np.float64), ids, np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64), src,
+                          codes if n else {})

@@ -134,10 +134,14 @@ def table_format(path) -> str:
     raise FormatError(f"{path}: unknown table format '{last or Path(path).name}'; use a .csv or .parquet file")
 
 
-def _string_array(a: np.ndarray) -> pa.Array:
+def _string_array(a: np.ndarray, codes: tuple | None = None) -> pa.Array:
     """``a`` as an Arrow string array, each value as ``str`` gives it: values that are all
     ``str`` already go to Arrow as they are (a third of the CPU of the conversion through
-    numpy's unicode array and new Python strings, which any other value takes)."""
+    numpy's unicode array and new Python strings, which any other value takes). ``codes``:
+    ``(codes, uniques)`` of ``a`` (:meth:`Detections.string_codes` as its reader gave them):
+    the distinct values converted, then gathered."""
+    if codes is not None and codes[1].dtype == object and set(map(type, codes[1].tolist())) <= {str}:
+        return pa.array(codes[1].tolist(), pa.string()).take(pa.array(codes[0]))
     if a.dtype == object:
         vals = a.tolist()
         if set(map(type, vals)) <= {str}:
@@ -150,10 +154,10 @@ def detections_to_arrow(det: Detections) -> pa.Table:
     tbl = pa.table(
         {
             "t": pa.array(det.t, pa.float64()),
-            "track_id": _string_array(det.track_id) if len(det) else pa.array([], pa.string()),
+            "track_id": _string_array(det.track_id, det.factorized.get("track_id")) if len(det) else pa.array([], pa.string()),
             "x": pa.array(det.x, pa.float64()),
             "y": pa.array(det.y, pa.float64()),
-            "source": _string_array(det.source) if len(det) else pa.array([], pa.string()),
+            "source": _string_array(det.source, det.factorized.get("source")) if len(det) else pa.array([], pa.string()),
         },
         schema=_ARROW_SCHEMA,
     )

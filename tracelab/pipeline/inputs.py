@@ -160,6 +160,10 @@ def track_keys(det) -> set[tuple[str, str]]:
     """The (source, track_id) pairs of a detections chunk."""
     if not len(det):
         return set()
+    if "source" in det.factorized and "track_id" in det.factorized:  # the reader's codes: the distinct pairs of them
+        (cs, us), (ct, ut) = det.factorized["source"], det.factorized["track_id"]
+        pair = np.unique(cs * np.int64(len(ut)) + ct)
+        return {(str(s), str(i)) for s, i in zip(us[pair // len(ut)].tolist(), ut[pair % len(ut)].tolist())}
     # the distinct pairs by hashing the row values, then each made a str once
     return {(str(s), str(i)) for s, i in set(zip(det.source.tolist(), det.track_id.tolist()))}
 
