@@ -25,7 +25,7 @@ import numpy as np
 from tracelab.data.gate import Gate, load_lines
 from tracelab.errors import InputError, UsageError
 
-__all__ = ["scene_centre", "gaussian_smooth", "used_width", "closest_approach", "auto_radius", "resolve_gate", "GATE_MARGIN", "SUPPORT_FRACTION",
+__all__ = ["scene_centre", "gaussian_smooth", "used_width", "padded_sums", "path_steps", "closest_approach", "auto_radius", "resolve_gate", "GATE_MARGIN", "SUPPORT_FRACTION",
            "FRAGMENT_FRACTION"]
 
 GATE_MARGIN = 1.1  #: auto gate radius = margin x largest supported closest approach
@@ -155,18 +155,45 @@ def auto_radius(d: np.ndarray, margin: float = GATE_MARGIN, support: float = SUP
     return float(margin * scale)
 
 
+#: rows per block of :func:`padded_sums` (a block of the padded rows stays in cache)
+SUM_BLOCK = 256
+
+
+def padded_sums(a: np.ndarray, width: int) -> np.ndarray:
+    """``np.sum`` of every row of ``a`` (B, w) padded with zeros to ``width`` >= w columns, to
+    the bit (numpy's pairwise summation depends on the row length: the rows are summed at
+    that length, a block of rows at a time, not at their own)."""
+    B, w = a.shape
+    if w >= width:
+        return a.sum(axis=1)
+    out = np.empty(B)
+    buf = np.zeros((min(B, SUM_BLOCK), width))  # its padding stays zero
+    for i in range(0, B, SUM_BLOCK):
+        k = min(SUM_BLOCK, B - i)
+        buf[:k, :w] = a[i: i + k]
+        out[i: i + k] = buf[:k].sum(axis=1)
+    return out
+
+
+def path_steps(pos: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(B, G - 1) lengths of the steps between consecutive valid points of paths ``pos``
+    (B, G, 2) (0 elsewhere)."""
+    return np.where(valid[:, 1:] & valid[:, :-1], np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1)), 0.0)
+
+
 def used_width(valid: np.ndarray) -> int:
     """Columns of a padded (B, G) mask up to the last True of any row (at least 1)."""
     cols = np.flatnonzero(valid.any(axis=0))
     return int(cols[-1]) + 1 if cols.size else 1
 
 
-def resolve_gate(spec: str, pos, vel, valid, radius: float | None = None) -> tuple[Gate, np.ndarray | None]:
+def resolve_gate(spec: str, pos, vel, valid, radius: float | None = None, width: int | None = None) -> tuple[Gate, np.ndarray | None]:
     """Gate from a spec (``"auto"``, ``"first"`` or a JSON path) and the smoothed paths.
     Returns the gate and, for the auto circle, the per-track closest approach. The auto
     radius is sized on the tracks whose path is at least ``FRAGMENT_FRACTION`` of the
     median path length: a fragment (a track lost or found half-way) says nothing about
-    where the movements run."""
+    where the movements run. ``width``: the paths' padded width the path lengths are summed
+    at (:func:`padded_sums`; default their own: :func:`.sampling.decimated`'s are narrower)."""
     if spec == "first":
         return Gate("first"), None
     if spec.lstrip().startswith("{"):  # a gate already chosen (see freeze)
@@ -178,8 +205,7 @@ def resolve_gate(spec: str, pos, vel, valid, radius: float | None = None) -> tup
         w = used_width(valid)  # the padding columns beyond every track's last point change nothing
         c = scene_centre(pos[:, :w], vel[:, :w], valid[:, :w])
         d = closest_approach(pos[:, :w], valid[:, :w], c)
-        step = np.where(valid[:, 1:] & valid[:, :-1], np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1)), 0.0)
-        plen = step.sum(axis=1)
+        plen = padded_sums(path_steps(pos, valid), (width or pos.shape[1]) - 1)
         full = plen >= FRAGMENT_FRACTION * np.median(plen)
         R = float(radius) if radius is not None else auto_radius(d[full] if full.sum() >= 3 else d)
         return Gate("circle", (float(c[0]), float(c[1])), R), d

@@ -26,7 +26,7 @@ from tracelab.data.gate import Gate
 from tracelab.data.grid import Grid
 from tracelab.data.trajectories import Trajectories, online_hyper
 from tracelab.errors import UsageError
-from tracelab.method.align.arc.gate import resolve_gate, used_width
+from tracelab.method.align.arc.gate import padded_sums, resolve_gate, used_width
 from tracelab.method.align.arc.online import ArcClassifier
 from tracelab.method.align.arc.path import (
     ALIGN_NEIGHBOURS,
@@ -40,7 +40,7 @@ from tracelab.method.align.arc.path import (
     match_paths,
     moving,
 )
-from tracelab.method.align.arc.sampling import decimated, fine_step, smooth
+from tracelab.method.align.arc.sampling import DECIMATE, decimated, fine_step, smooth
 from tracelab.method.align.online import compiled, error_sample, online_error_moment, replay_rows
 from tracelab.method.model import ArcState, fit_model
 
@@ -118,17 +118,19 @@ def frozen_dt(spec) -> float | None:
     return None
 
 
-def grid_length(cfg: dict, gate: Gate, pos, ok) -> float:
+def grid_length(cfg: dict, gate: Gate, pos, ok, width: int | None = None) -> float:
     """Grid length: given; or arc_factor x the gate radius, but at least ``POST_FRACTION``
     of the median path length after the gate (a small gate, e.g. when every track comes
     from one approach so that the paths never cross and the circle shrinks to the common
     entry lane, must not shrink the grid below what separates the movements); or (first
-    detection) the median path length."""
+    detection) the median path length. ``pos`` (B, G, 2), ``ok`` (B, G); ``width``: the padded
+    width the path lengths are summed at (:func:`.gate.padded_sums`; default G)."""
     if cfg["arc_length"] is not None:
         return float(cfg["arc_length"])
     step = np.where(ok[:, 1:], np.hypot(*np.diff(pos, axis=1).transpose(2, 0, 1)), 0.0)
+    width = (width or pos.shape[1]) - 1
     if gate.kind == "first":
-        return float(np.median(np.sum(step, axis=1)))
+        return float(np.median(padded_sums(step, width)))
     L = float(cfg["arc_factor"]) * float(gate.radius)
     w = used_width(ok)  # only the columns some track reaches (the sums below keep the full width)
     inside = np.zeros(ok.shape, dtype=bool)
@@ -137,7 +139,7 @@ def grid_length(cfg: dict, gate: Gate, pos, ok) -> float:
     if enters.any():
         first = np.argmax(inside, axis=1)
         after = np.arange(step.shape[1])[None, :] >= first[:, None]
-        post = np.sum(np.where(after, step, 0.0), axis=1)[enters]
+        post = padded_sums(np.where(after, step, 0.0), width)[enters]
         L = max(L, POST_FRACTION * float(np.median(post)))
     return L
 
@@ -152,9 +154,9 @@ def smooth_and_gate(tracks: Tracks, cfg: dict, hyper=None, dt: float | None = No
         # gate and length frozen (see freeze): neither needs the decimated paths
         gate, dmin = resolve_gate(spec, None, None, None, cfg["gate_radius"])
         return chunks, gate, dmin, float(cfg["arc_length"])
-    pos, vel, ok = decimated(chunks, len(tracks))
-    gate, dmin = resolve_gate(spec, pos, vel, ok, cfg["gate_radius"])
-    return chunks, gate, dmin, grid_length(cfg, gate, pos, ok)
+    pos, vel, ok = decimated(chunks, len(tracks))  # (padded to the longest: sums at DECIMATE points)
+    gate, dmin = resolve_gate(spec, pos, vel, ok, cfg["gate_radius"], width=DECIMATE)
+    return chunks, gate, dmin, grid_length(cfg, gate, pos, ok, width=DECIMATE)
 
 
 def arc_settings(p) -> dict:

@@ -83,11 +83,15 @@ def smooth(tracks: Tracks, hyper=None, chunk: int = CHUNK, dt: float | None = No
 
 
 def decimated(chunks: list[Chunk], n: int, m: int = DECIMATE):
-    """All tracks' smoothed positions and velocities, at most ``m`` points each, padded:
-    (n, m, 2), (n, m, 2), valid (n, m)."""
-    pos = np.zeros((n, m, 2))
-    vel = np.zeros((n, m, 2))
-    ok = np.zeros((n, m), dtype=bool)
+    """All tracks' smoothed positions and velocities, at most ``m`` points each, padded to the
+    most any track has (W <= m, at least 2; not to ``m``: most tracks have far fewer points,
+    and the padding was most of the gate choice's time): (n, W, 2), (n, W, 2), valid (n, W),
+    each track's points first. A sum over tracks' points padded to ``m`` points:
+    :func:`tracelab.method.align.arc.gate.padded_sums`."""
+    W = min(m, max([2] + [min(c.te.shape[1], m) for c in chunks]))
+    pos = np.zeros((n, W, 2))
+    vel = np.zeros((n, W, 2))
+    ok = np.zeros((n, W), dtype=bool)
     for c in chunks:
         G = c.te.shape[1]
         j = np.unique(np.linspace(0, G - 1, min(G, m)).round().astype(np.int64))
