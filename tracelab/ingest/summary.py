@@ -19,7 +19,7 @@ from tracelab.data.detections import Detections
 from tracelab.errors import InputError
 from tracelab.ingest.associate import Associator
 
-__all__ = ["Summary", "Collector", "DEFAULT_CHUNK", "message_time"]
+__all__ = ["Summary", "Collector", "DEFAULT_CHUNK", "message_time", "unique_strings"]
 
 DEFAULT_CHUNK = 100_000
 
@@ -139,6 +139,27 @@ class _AssocState:
         self.assoc.step(t, np.asarray(xy, dtype=np.float64).reshape(-1, 2))
         self.frames += 1
         return True
+
+
+def unique_strings(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.unique(a.astype(str), return_index=True, return_inverse=True)`` of an object array
+    of str, with only the distinct values converted and sorted (the rows hashed once): numpy's
+    unicode values and order, the first row of each (values equal as numpy strings, e.g.
+    differing only by trailing NULs, are one)."""
+    vals = a.tolist()
+    index = {v: i for i, v in enumerate(dict.fromkeys(vals))}
+    codes = np.fromiter(map(index.__getitem__, vals), dtype=np.int64, count=len(vals))
+    if not len(vals):
+        return np.unique(a.astype(str), return_index=True, return_inverse=True)
+    # each code's first row: where the running maximum grows (codes are in order of first appearance)
+    new = np.empty(codes.size, dtype=bool)
+    new[0] = True
+    np.greater(codes[1:], np.maximum.accumulate(codes)[:-1], out=new[1:])
+    first_row = np.flatnonzero(new)
+    uniq, group = np.unique(np.array(list(index), dtype=object).astype(str), return_inverse=True)
+    first = np.full(uniq.size, codes.size, dtype=np.int64)
+    np.minimum.at(first, group.reshape(-1), first_row)
+    return uniq, first, group.reshape(-1)[codes]
 
 
 class Collector:
@@ -332,7 +353,7 @@ class Collector:
         # track bookkeeping on the distinct ids of this chunk
         if n:
             tid = np.asarray(tid, dtype=object)
-            uniq, first_idx, inv = np.unique(tid.astype(str), return_index=True, return_inverse=True)
+            uniq, first_idx, inv = unique_strings(tid)
             # one interned object per distinct id (interned in the order of first occurrence)
             shared = np.empty(uniq.size, dtype=object)
             seen = np.argsort(first_idx, kind="stable")

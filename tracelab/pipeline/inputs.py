@@ -162,7 +162,8 @@ def track_keys(det) -> set[tuple[str, str]]:
         return set()
     if "source" in det.factorized and "track_id" in det.factorized:  # the reader's codes: the distinct pairs of them
         (cs, us), (ct, ut) = det.factorized["source"], det.factorized["track_id"]
-        pair = np.unique(cs * np.int64(len(ut)) + ct)
+        pair, m = cs * np.int64(len(ut)) + ct, len(us) * len(ut)
+        pair = np.flatnonzero(np.bincount(pair, minlength=m)) if m <= 4 * pair.size + 1024 else np.unique(pair)
         return {(str(s), str(i)) for s, i in zip(us[pair // len(ut)].tolist(), ut[pair % len(ut)].tolist())}
     # the distinct pairs by hashing the row values, then each made a str once
     return {(str(s), str(i)) for s, i in set(zip(det.source.tolist(), det.track_id.tolist()))}
