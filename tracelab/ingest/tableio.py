@@ -134,10 +134,14 @@ def table_format(path) -> str:
     raise FormatError(f"{path}: unknown table format '{last or Path(path).name}'; use a .csv or .parquet file")
 
 
-def _string_array(a: np.ndarray) -> pa.Array:
+def _string_array(a: np.ndarray, codes: tuple | None = None) -> pa.Array:
     """``a`` as an Arrow string array, each value as ``str`` gives it: values that are all
     ``str`` already go to Arrow as they are (a third of the CPU of the conversion through
-    numpy's unicode array and new Python strings, which any other value takes)."""
+    numpy's unicode array and new Python strings, which any other value takes). ``codes``:
+    ``(codes, uniques)`` of ``a`` (:meth:`Detections.string_codes` as its reader gave them):
+    the distinct values converted, then gathered."""
+    if codes is not None and codes[1].dtype == object and set(map(type, codes[1].tolist())) <= {str}:
+        return pa.array(codes[1].tolist(), pa.string()).take(pa.array(codes[0]))
     if a.dtype == object:
         vals = a.tolist()
         if set(map(type, vals)) <= {str}:
@@ -150,10 +154,10 @@ def detections_to_arrow(det: Detections) -> pa.Table:
     tbl = pa.table(
         {
             "t": pa.array(det.t, pa.float64()),
-            "track_id": _string_array(det.track_id) if len(det) else pa.array([], pa.string()),
+            "track_id": _string_array(det.track_id, det.factorized.get("track_id")) if len(det) else pa.array([], pa.string()),
             "x": pa.array(det.x, pa.float64()),
             "y": pa.array(det.y, pa.float64()),
-            "source": _string_array(det.source) if len(det) else pa.array([], pa.string()),
+            "source": _string_array(det.source, det.factorized.get("source")) if len(det) else pa.array([], pa.string()),
         },
         schema=_ARROW_SCHEMA,
     )
@@ -183,14 +187,23 @@ def arrow_to_detections(tbl: pa.Table, where: str = "table") -> Detections:
         except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as e:
             raise FormatError(f"{where}: column '{name}' is not numeric ({col.type})") from e
 
+    factorized = {}
+
     def text(name):
         col = tbl.column(name)
         if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
-            # each distinct value made a Python str once (Arrow hashes the rows), then gathered
+            # each distinct value made a Python str once (Arrow hashes the rows), then gathered;
+            # the codes and values (in order of first appearance, as Detections.track_keys
+            # factorizes a column) kept for it
             arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+            if not len(arr):
+                return np.empty(0, dtype=object)
             enc = pc.dictionary_encode(arr.fill_null(""))
             values = np.asarray(enc.dictionary.to_numpy(zero_copy_only=False), dtype=object)
-            return values[np.asarray(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int64)] if len(arr) else np.empty(0, dtype=object)
+            codes = np.asarray(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int64)
+            out = values[codes]
+            factorized[name] = (out, codes, values)
+            return out
         if col.null_count:
             raise FormatError(f"{where}: column '{name}' has {col.null_count} empty values")
         # numbers (e.g. integer ids): Detections gives them their canonical string form
@@ -198,7 +211,8 @@ def arrow_to_detections(tbl: pa.Table, where: str = "table") -> Detections:
 
     n = tbl.num_rows
     source = text("source") if "source" in tbl.column_names else None
-    return Detections.from_arrays(num("t"), text("track_id") if n else np.empty(0, dtype=object), num("x"), num("y"), source)
+    return Detections.from_arrays(num("t"), text("track_id") if n else np.empty(0, dtype=object), num("x"), num("y"), source,
+                                  factorized=factorized)
 
 
 def write_detections(path, det: Detections, fmt: str | None = None) -> Path:
