@@ -13,7 +13,9 @@ stay the reference the tests hold these kernels to). Same formulas, per track:
   mixture, ``horizon.arc_standing``);
 * ``project``: the arc of positions on the path predictor's extended mean paths (``path.PathTables.project``);
 * ``path_step``: a whole step of the path predictor (``pathmodes.predict_path_modes``), its
-  source in :mod:`.pathkernels` (compiled and exported here, in the same extension).
+  source in :mod:`.pathkernels` (compiled and exported here, in the same extension);
+* ``split_modes``: the modes split into sub-modes along the direction of travel
+  (``submodes.split_modes``), its source in :mod:`.splitkernels`.
 
 Compiled on first use (module ``__getattr__``): the ahead-of-time extension
 :data:`AOT_MODULE` (built at install by :mod:`tracelab.method.predict.aot`, the mechanism of
@@ -34,11 +36,11 @@ from types import SimpleNamespace
 import numpy as np
 
 from tracelab.method.gp.kernels import source_digest
-from tracelab.method.predict import pathkernels, standkernels
+from tracelab.method.predict import pathkernels, splitkernels, standkernels
 
 __all__ = ["AOT_MODULE", "BACKEND", "HELPERS", "KERNELS", "KIND", "SIGNATURES", "aot_kernels", "aot_namespace",  # noqa: F822
            "arc_moving", "arc_standing", "consume", "jit_namespace", "modes_arc", "path_step", "posterior", "project", "push_block",
-           "select", "source_bytes"]  # (first use: __getattr__)
+           "select", "source_bytes", "split_modes"]  # (first use: __getattr__)
 
 
 def _push_point(cm, ll, q, jj, w, z, kn, like, col, diag, base, j0s):
@@ -419,8 +421,9 @@ SIGNATURES = {
                            "f8", _F2)),
     "project": ("void", (_F2, _F3, _F1, "f8", _F2)),
     **pathkernels.SIGNATURES,
+    **splitkernels.SIGNATURES,
 }
-KERNELS = tuple(SIGNATURES)  #: the exported kernels, by name (each the function ``_<name>`` here, or of :mod:`.pathkernels`)
+KERNELS = tuple(SIGNATURES)  #: the exported kernels, by name (each the function ``_<name>`` here, or of :mod:`.pathkernels`, :mod:`.splitkernels`)
 HELPERS = ("_push_point", "_finite", "_point", "_moving_one", "_standing_one")  #: compiled functions the kernels call
 _DTYPES = {"f8": np.float64, "i8": np.int64, "b1": np.bool_, "i1": np.int8}
 _SCALARS = {"f8": float, "i8": int, "b1": bool}
@@ -445,13 +448,15 @@ def jit_namespace():
     standkernels.compile_helpers(g, HELPERS, jit)
     standkernels.compile_helpers(vars(standkernels), standkernels.HELPERS, jit)
     standkernels.compile_helpers(vars(pathkernels), pathkernels.HELPERS, jit)
-    src = {**{name: g.get("_" + name) for name in KERNELS}, **pathkernels.SOURCES}
+    standkernels.compile_helpers(vars(splitkernels), splitkernels.HELPERS, jit)
+    src = {**{name: g.get("_" + name) for name in KERNELS}, **pathkernels.SOURCES, **splitkernels.SOURCES}
     return SimpleNamespace(kind="jit", **{name: jit(src[name]) for name in KERNELS})
 
 
 def source_bytes() -> bytes:
-    """The kernels' source (this file, :mod:`.pathkernels` and :mod:`.standkernels`): what the extension's digest is of."""
-    return Path(__file__).read_bytes() + Path(pathkernels.__file__).read_bytes() + Path(standkernels.__file__).read_bytes()
+    """The kernels' source (this file, :mod:`.pathkernels`, :mod:`.standkernels` and :mod:`.splitkernels`): what the extension's digest is of."""
+    return (Path(__file__).read_bytes() + Path(pathkernels.__file__).read_bytes() + Path(standkernels.__file__).read_bytes()
+            + Path(splitkernels.__file__).read_bytes())
 
 
 def _spec(types):

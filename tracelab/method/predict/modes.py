@@ -30,6 +30,7 @@ class Prediction:
     posterior: np.ndarray  # (m, K) probability of every movement (NaN rows: no model yet)
     standing: np.ndarray  # (m,) bool
     decision: np.ndarray  # (m,) the classifier's decision
+    slice: np.ndarray | None = None  # (m, M) sub-mode slice along the direction of travel (submodes.py; None: no split)
 
 
 def standing_of(P, vel, vvar) -> np.ndarray:

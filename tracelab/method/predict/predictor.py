@@ -52,6 +52,7 @@ from tracelab.method.predict.merge import merged
 from tracelab.method.predict.modes import Prediction, compiled_modes, pace_loglik, predict_modes, standing_of
 from tracelab.method.predict.pathfused import path_compiled
 from tracelab.method.predict.pathmodes import make_path, path_posterior, path_state, predict_path_modes
+from tracelab.method.predict.submodes import submoded
 
 __all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
 
@@ -96,7 +97,10 @@ class Predictor(Methods):
     ``joint`` (K, N D, N D): an interleaved joint covariance of the dimensions (see
     :func:`tracelab.method.predict.gaussian.joint_covariance`); None: independent dimensions,
     as the model stores them. ``wait_rate`` [1/s] and ``accel`` (units/s^2) describe
-    standing vehicles (defaults: 0.25 /s and the model's median speed / 2.5 s); ``method="auto"``: :class:`Methods`."""
+    standing vehicles (defaults: 0.25 /s and the model's median speed / 2.5 s); ``method="auto"``: :class:`Methods`.
+    ``submodes`` 3 or 5: each moving mode split into up to that many sub-modes along its
+    direction of travel where slots are free (:mod:`tracelab.method.predict.submodes`; the
+    mixture's mean and covariance per horizon unchanged; 1: no split)."""
 
     def __init__(self, model: TrafficModel, horizons=DEFAULT_HORIZONS, *, rule: str | None = None, capacity: int = 1,
                  max_modes: int = 6, min_weight: float = 1e-3, temperature: float = 1.0, joint: np.ndarray | None = None,
@@ -104,9 +108,13 @@ class Predictor(Methods):
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
                  t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
                  method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None,
-                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0, merge: float = 0.0, standing_temperature=None):
+                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0, merge: float = 0.0, standing_temperature=None,
+                 submodes: int = 1):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
+        if int(submodes) not in (0, 1, 3, 5):
+            raise UsageError(f"submodes must be 1 (no split), 3 or 5 (got {submodes})")
+        self.submodes = max(1, int(submodes))  # the most components a mode is split into (submodes.py, docs/method.md §32)
         for name in ("x", "y"):
             if name not in model.dims:
                 raise ModelError(f"the model has no {name!r} dimension; prediction needs x and y")
@@ -332,7 +340,7 @@ class Predictor(Methods):
         if not (compiled_modes(self) if self.path is None else path_compiled(self)):  # (the compiled steps add them themselves)
             np.add(pr.cov, self.noise, out=pr.cov)  # in place: (m, M, H, 2, 2)
             np.multiply(pr.cov, self.cov_scale[None, None, :, None, None], out=pr.cov)
-        return merged(self, pr)
+        return submoded(self, merged(self, pr))
 
     def cv(self, idx):
         """Constant velocity from the classifier's Kalman filter: mean (m, H, 2), cov (m, H, 2, 2)."""

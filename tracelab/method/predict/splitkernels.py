@@ -1,0 +1,181 @@
+"""The sub-mode split (:func:`tracelab.method.predict.submodes.split_modes`, its numpy
+reference) as one compiled loop over the tracks, in numba's subset of Python; nothing here
+imports numba. Compiled and exported by :mod:`.kernels` (in the same ahead-of-time
+extension, :data:`SIGNATURES` merged into its); after editing this file clear
+``__pycache__`` (numba's on-disk cache of the kernel does not see it; the extension's digest
+does, :func:`tracelab.method.predict.kernels.source_bytes`).
+
+Per track: the modes ordered by weight (stable), the plan of :func:`submodes.split_plan`
+(3 components while two slots are free, then 5; the most probable mode left whole when its
+central part would fall below another mode's heaviest part), the split vectors of
+:func:`submodes._axis`, the sub-modes in slot order, and the slots ordered by weight again.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracelab.data.status import BEYOND, STANDING
+
+__all__ = ["HELPERS", "SIGNATURES", "SOURCES"]
+
+
+def _order_desc(w, n, out):
+    """``out[:n]``: the indices of ``w[:n]`` by decreasing value, ties in index order (a
+    stable sort of ``-w``)."""
+    for i in range(n):
+        out[i] = i
+    for i in range(1, n):
+        j = i
+        while j > 0 and w[out[j]] > w[out[j - 1]]:
+            out[j], out[j - 1] = out[j - 1], out[j]
+            j -= 1
+
+
+def _plan(ws, split_ok, M, kmax, min_weight, A, first, size):
+    """:func:`submodes.split_plan`'s ``plan(first)`` for one track (modes heaviest first)."""
+    n = 0
+    for i in range(M):
+        size[i] = 1 if ws[i] > 0 else 0
+        n += size[i]
+    free = M - n
+    for k in (3, 5):
+        if k > kmax:
+            continue
+        amin = A[k, 0]
+        for p in range(1, k):
+            amin = min(amin, A[k, p])
+        for i in range(first, M):
+            if size[i] == k - 2 and split_ok[i] and free >= 2 and amin * ws[i] >= min_weight:
+                size[i] = k
+                free -= 2
+
+
+def _axis_one(mu, C, q, i, h, H, sx, sy, vx, vy, out):
+    """``out`` (2,): the split vector of mode ``i`` at horizon ``h`` of track ``q``
+    (:func:`submodes._axis`)."""
+    mx, my = mu[q, i, h, 0], mu[q, i, h, 1]
+    if h > 0 and np.isfinite(mu[q, i, h - 1, 0]) and np.isfinite(mu[q, i, h - 1, 1]):
+        px, py = mu[q, i, h - 1, 0], mu[q, i, h - 1, 1]
+    else:
+        px, py = sx, sy
+    if h + 1 < H and np.isfinite(mu[q, i, h + 1, 0]) and np.isfinite(mu[q, i, h + 1, 1]):
+        nx, ny = mu[q, i, h + 1, 0], mu[q, i, h + 1, 1]
+    else:
+        nx, ny = mx, my
+    a, b, c = C[q, i, h, 0, 0], C[q, i, h, 0, 1], C[q, i, h, 1, 1]
+    dx, dy = nx - px, ny - py
+    nn = np.hypot(dx, dy)
+    tr = a + c
+    tr = 0.0 if not np.isfinite(tr) else tr
+    tr = np.sqrt(max(tr, 0.0))
+    if not nn > 1e-6 * max(tr, 1e-12):
+        dx, dy = vx, vy
+        nn = np.hypot(dx, dy)
+        if not nn > 0:
+            ang = 0.5 * np.arctan2(2.0 * b, a - c)
+            dx, dy = np.cos(ang), np.sin(ang)
+            nn = 1.0
+    ux, uy = dx / nn, dy / nn
+    cx, cy = C[q, i, h, 0, 0] * ux + C[q, i, h, 0, 1] * uy, C[q, i, h, 1, 0] * ux + C[q, i, h, 1, 1] * uy
+    r = np.sqrt(max(ux * cx + uy * cy, 1e-300))
+    out[0], out[1] = cx / r, cy / r
+
+
+def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrink, ow, omu, oC, omv, ost, oq):
+    """:func:`submodes.split_modes` of every track (all arrays (m, M, ...), ``M`` the output's
+    modes too); ``A``, ``Mq``, ``Q`` (6, 5) and ``shrink`` (6,): :func:`submodes._table`."""
+    m, M, H = mu.shape[0], mu.shape[1], mu.shape[2]
+    order = np.empty(M, dtype=np.int64)
+    ws = np.empty(M)
+    ok = np.empty(M, dtype=np.bool_)
+    size = np.empty(M, dtype=np.int64)
+    size1 = np.empty(M, dtype=np.int64)
+    src = np.empty(M, dtype=np.int64)
+    pos = np.empty(M, dtype=np.int64)
+    sw = np.empty(M)
+    o2 = np.empty(M, dtype=np.int64)
+    bv = np.empty(2)
+    for q in range(m):
+        _order_desc(w[q], M, order)
+        for i in range(M):
+            j = order[i]
+            ws[i] = w[q, j]
+            fin = False
+            stand = False
+            for h in range(H):
+                if np.isfinite(mu[q, j, h, 0]):
+                    fin = True
+                if st[q, j, h] == STANDING:
+                    stand = True
+            ok[i] = ws[i] > 0 and fin and not stand
+        _plan(ws, ok, M, kmax, min_weight, A, 0, size)
+        if M > 1:
+            other = 0.0
+            for i in range(1, M):
+                other = max(other, A[size[i], 0] * ws[i])
+            if A[size[0], 0] * ws[0] < other:
+                _plan(ws, ok, M, kmax, min_weight, A, 1, size1)
+                for i in range(M):
+                    size[i] = size1[i]
+        # the slots: mode i's components at positions 0 .. size[i] - 1 of its slot order
+        s = 0
+        for i in range(M):
+            for p in range(size[i]):
+                src[s], pos[s] = i, p
+                s += 1
+        used = s
+        for s in range(M):
+            if s >= used:
+                sw[s] = 0.0
+                continue
+            k = size[src[s]]
+            sw[s] = ws[src[s]] * A[k, pos[s]]
+        _order_desc(sw, M, o2)
+        for s2 in range(M):
+            s = o2[s2]
+            if s >= used:
+                ow[q, s2] = 0.0
+                omv[q, s2] = -1
+                oq[q, s2] = 0
+                for h in range(H):
+                    ost[q, s2, h] = BEYOND
+                    omu[q, s2, h, 0] = np.nan
+                    omu[q, s2, h, 1] = np.nan
+                    for e in range(2):
+                        for f in range(2):
+                            oC[q, s2, h, e, f] = np.nan
+                continue
+            j = order[src[s]]
+            k = size[src[s]]
+            mq, sh = Mq[k, pos[s]], shrink[k]
+            ow[q, s2] = sw[s]
+            omv[q, s2] = mv[q, j]
+            oq[q, s2] = Q[k, pos[s]]
+            for h in range(H):
+                ost[q, s2, h] = st[q, j, h]
+                if k == 1:
+                    omu[q, s2, h, 0], omu[q, s2, h, 1] = mu[q, j, h, 0], mu[q, j, h, 1]
+                    for e in range(2):
+                        for f in range(2):
+                            oC[q, s2, h, e, f] = C[q, j, h, e, f]
+                    continue
+                if not (np.isfinite(mu[q, j, h, 0]) and np.isfinite(mu[q, j, h, 1])):
+                    bv[0], bv[1] = np.nan, np.nan
+                else:
+                    _axis_one(mu, C, q, j, h, H, start[q, 0], start[q, 1], vel[q, 0], vel[q, 1], bv)
+                omu[q, s2, h, 0] = mu[q, j, h, 0] + mq * bv[0]
+                omu[q, s2, h, 1] = mu[q, j, h, 1] + mq * bv[1]
+                for e in range(2):
+                    for f in range(2):
+                        oC[q, s2, h, e, f] = C[q, j, h, e, f] - sh * (bv[e] * bv[f])
+
+
+_F1, _F2, _F4, _F5 = "f8[::1]", "f8[:, ::1]", "f8[:, :, :, ::1]", "f8[:, :, :, :, ::1]"
+#: pycc signatures of the kernels here (merged into :data:`tracelab.method.predict.kernels.SIGNATURES`)
+SIGNATURES = {
+    "split_modes": ("void", (_F2, _F4, _F5, "i8[:, ::1]", "i1[:, :, ::1]", _F2, _F2, "i8", "f8", _F2, _F2, "i1[:, ::1]", _F1,
+                             _F2, _F4, _F5, "i8[:, ::1]", "i1[:, :, ::1]", "i1[:, ::1]")),
+}
+SOURCES = {"split_modes": _split_modes}  #: name -> the Python function compiled as that kernel
+HELPERS = ("_order_desc", "_plan", "_axis_one")  #: compiled functions the kernel calls
