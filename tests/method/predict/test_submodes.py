@@ -10,7 +10,7 @@ import pytest
 
 from tracelab.method.predict import Predictor, kernels
 from tracelab.method.predict import horizon as hz
-from tracelab.method.predict.submodes import _TABLES, SPLITS, l2_distance, split_modes, split_plan
+from tracelab.method.predict.submodes import SPLITS, TABLES, l2_distance, split_modes, split_plan
 from tracelab.session.tables import predictions_to_table
 
 from .cases import replay, small_arc
@@ -157,7 +157,7 @@ def test_compiled_split_is_the_numpy_split(k):
     m, M, H = mu.shape[:3]
     out = (np.empty((m, M)), np.empty((m, M, H, 2)), np.empty((m, M, H, 2, 2)), np.empty((m, M), dtype=np.int64),
            np.empty((m, M, H), dtype=np.int8), np.empty((m, M), dtype=np.int8))
-    ns.split_modes(w, mu, C, mv.astype(np.int64), st, start, vel, k, 1e-3, *_TABLES[k], *out)
+    ns.split_modes(w, mu, C, mv.astype(np.int64), st, start, vel, k, 1e-3, *TABLES[k], *out)
     for a, b in zip(ref, out):
         assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
 

@@ -52,7 +52,7 @@ from tracelab.method.predict.merge import merged
 from tracelab.method.predict.modes import Prediction, compiled_modes, pace_loglik, predict_modes, standing_of
 from tracelab.method.predict.pathfused import path_compiled
 from tracelab.method.predict.pathmodes import make_path, path_posterior, path_state, predict_path_modes
-from tracelab.method.predict.submodes import submoded
+from tracelab.method.predict.submodes import submode_count, submoded
 
 __all__ = ["DEFAULT_HORIZONS", "Prediction", "Predictor", "check_horizons", "horizon_limit"]
 
@@ -98,9 +98,7 @@ class Predictor(Methods):
     :func:`tracelab.method.predict.gaussian.joint_covariance`); None: independent dimensions,
     as the model stores them. ``wait_rate`` [1/s] and ``accel`` (units/s^2) describe
     standing vehicles (defaults: 0.25 /s and the model's median speed / 2.5 s); ``method="auto"``: :class:`Methods`.
-    ``submodes`` 3 or 5: each moving mode split into up to that many sub-modes along its
-    direction of travel where slots are free (:mod:`tracelab.method.predict.submodes`; the
-    mixture's mean and covariance per horizon unchanged; 1: no split)."""
+    ``submodes`` 3 or 5: moving modes split along their direction of travel (:mod:`.submodes`)."""
 
     def __init__(self, model: TrafficModel, horizons=DEFAULT_HORIZONS, *, rule: str | None = None, capacity: int = 1,
                  max_modes: int = 6, min_weight: float = 1e-3, temperature: float = 1.0, joint: np.ndarray | None = None,
@@ -108,13 +106,10 @@ class Predictor(Methods):
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
                  t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
                  method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None,
-                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0, merge: float = 0.0, standing_temperature=None,
-                 submodes: int = 1):
+                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0, merge: float = 0.0, standing_temperature=None, submodes: int = 1):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
-        if int(submodes) not in (0, 1, 3, 5):
-            raise UsageError(f"submodes must be 1 (no split), 3 or 5 (got {submodes})")
-        self.submodes = max(1, int(submodes))  # the most components a mode is split into (submodes.py, docs/method.md §32)
+        self.submodes = submode_count(submodes)  # the most components a mode is split into (docs/method.md §32)
         for name in ("x", "y"):
             if name not in model.dims:
                 raise ModelError(f"the model has no {name!r} dimension; prediction needs x and y")
@@ -130,11 +125,9 @@ class Predictor(Methods):
         self.xy = [model.dims.index("x"), model.dims.index("y")]
         self.ti = model.dims.index("t") if "t" in model.dims else None
         self.D = len(model.dims)
-        self.M = int(max_modes)
-        self.min_weight = float(min_weight)
-        self.temperature = float(temperature)
+        self.M, self.min_weight = int(max_modes), float(min_weight)
+        self.temperature, self.condition = float(temperature), bool(condition)
         self.standing_temperature = None if standing_temperature is None else float(standing_temperature)  # (standing_tempered)
-        self.condition = bool(condition)
         self.pace_sd = float(pace_sd)  # relative sd of the time to the next point at the current speed
         self.t_prefix = bool(t_prefix)  # condition on the times at the filled grid points (else: the pace only)
         # a future position is observed as a detection: its noise (the model's median

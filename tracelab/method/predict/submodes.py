@@ -42,10 +42,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from tracelab.errors import UsageError
 from tracelab.method.predict import horizon as hz
 from tracelab.method.predict import kernels
 
-__all__ = ["SPLITS", "l2_distance", "split_modes", "split_plan", "submoded"]
+__all__ = ["SPLITS", "TABLES", "l2_distance", "split_modes", "split_plan", "submode_count", "submoded"]
 
 #: K -> (weights, means, component sd) of the standard normal's split, in slice order
 #: (behind ... ahead); derivation in the module docstring (tests/method/predict/test_submodes.py
@@ -131,7 +132,6 @@ def split_modes(weight, mean, cov, movement, status, start, velocity, max_modes:
     w = np.asarray(weight, dtype=np.float64)
     m, M0 = w.shape
     M = int(max_modes)
-    H = mean.shape[2]
     order = np.argsort(-w, axis=1, kind="stable")
     take = lambda a: np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
     w, mu, C, mv, st = take(w), take(np.asarray(mean)), take(np.asarray(cov)), take(np.asarray(movement)), take(np.asarray(status))
@@ -200,6 +200,13 @@ def _axis(mu, C, start, vel):
         return Cu / np.sqrt(np.maximum(np.einsum("...i,...i->...", u, Cu), 1e-300))[..., None]
 
 
+def submode_count(submodes) -> int:
+    """The ``submodes`` option checked: 1 (or 0: no split), 3 or 5."""
+    if int(submodes) not in (0, 1, 3, 5):
+        raise UsageError(f"submodes must be 1 (no split), 3 or 5 (got {submodes})")
+    return max(1, int(submodes))
+
+
 def submoded(P, pr):
     """Prediction ``pr`` of predictor ``P`` with its modes split (``P.submodes`` the largest
     number of components per mode; 1: unchanged), by the compiled ``kernels.split_modes``
@@ -212,7 +219,7 @@ def submoded(P, pr):
             pr.weight, pr.mean, pr.cov, pr.movement, pr.status, p_now, vel, P.M, P.submodes, P.min_weight)
         return pr
     m, M, H = pr.mean.shape[:3]
-    A, Mq, Q, shrink = _TABLES[P.submodes]
+    A, Mq, Q, shrink = TABLES[P.submodes]
     out = (np.empty((m, M)), np.empty((m, M, H, 2)), np.empty((m, M, H, 2, 2)), np.empty((m, M), dtype=np.int64),
            np.empty((m, M, H), dtype=np.int8), np.empty((m, M), dtype=np.int8))
     c = np.ascontiguousarray
@@ -223,4 +230,5 @@ def submoded(P, pr):
     return pr
 
 
-_TABLES = {k: _table(k) for k in (3, 5)}
+#: K -> the compiled kernel's tables (weight factor, mean factor and slice per size and slot; the shrink per size)
+TABLES = {k: _table(k) for k in (3, 5)}
