@@ -83,10 +83,11 @@ def _moments(w, mu, C):
     return mean, (np.einsum("q,qhij->hij", w, C) + np.einsum("q,qhi,qhj->hij", w, d, d)) / W
 
 
-@pytest.mark.parametrize("k", [3, 5])
-def test_split_keeps_weights_moments_and_the_most_probable_mode(k):
+@pytest.mark.parametrize("k,spread", [(3, None), (5, None), (3, 0.3)])
+def test_split_keeps_weights_moments_and_the_most_probable_mode(k, spread):
     w, mu, C, mv, st, start, vel = _case(1)
-    W, MU, CC, MV, ST, Q = split_modes(w, mu, C, mv, st, start, vel, 6, k, 1e-3)
+    g = None if spread is None else np.linspace(spread, 1.0, mu.shape[2])  # (the split of a calibrated covariance's own part)
+    W, MU, CC, MV, ST, Q = split_modes(w, mu, C, mv, st, start, vel, 6, k, 1e-3, g)
     assert W.shape == w.shape and (W > 0).sum(axis=1).max() <= 6
     assert np.allclose(W.sum(axis=1), w.sum(axis=1))
     assert np.all(np.diff(W, axis=1) <= 0)  # heaviest first
@@ -146,18 +147,23 @@ def test_sub_modes_are_slices_along_the_direction_of_travel():
     assert np.allclose(MU[0, :3, :, 1], 0.0)
     assert np.allclose(CC[0, :3, :, 0, 0], 4.0 * SPLITS[3][2] ** 2) and np.allclose(CC[0, :3, :, 1, 1], 0.25) and sd > 0
     assert np.all(MV[0, :3] == 3)
+    # a covariance carrying a calibration factor f = 4: its own part (sd 1 along x) split, the inflation on every part
+    W, MU, CC, *_ = split_modes(w, mu, C, mv, st, np.zeros((1, 2)), np.array([[1.0, 0.0]]), 6, 3, 1e-3, np.full(H, 0.5))
+    assert np.allclose(MU[0, 2, :, 0] - mu[0, 0, :, 0], 1.13538155, atol=1e-7)
+    assert np.allclose(CC[0, :3, :, 0, 0], 4.0 - (1 - SPLITS[3][2] ** 2))
 
 
 @pytest.mark.skipif(kernels.jit_namespace() is None, reason="numba is not installed")
 @pytest.mark.parametrize("k", [3, 5])
 def test_compiled_split_is_the_numpy_split(k):
     w, mu, C, mv, st, start, vel = _case(2, m=200)
-    ref = split_modes(w, mu, C, mv.astype(np.int64), st, start, vel, 6, k, 1e-3)
+    g = np.linspace(0.25, 1.0, mu.shape[2])
+    ref = split_modes(w, mu, C, mv.astype(np.int64), st, start, vel, 6, k, 1e-3, g)
     ns = kernels.jit_namespace()
     m, M, H = mu.shape[:3]
     out = (np.empty((m, M)), np.empty((m, M, H, 2)), np.empty((m, M, H, 2, 2)), np.empty((m, M), dtype=np.int64),
            np.empty((m, M, H), dtype=np.int8), np.empty((m, M), dtype=np.int8))
-    ns.split_modes(w, mu, C, mv.astype(np.int64), st, start, vel, k, 1e-3, *TABLES[k], *out)
+    ns.split_modes(w, mu, C, mv.astype(np.int64), st, start, vel, k, 1e-3, *TABLES[k], g, *out)
     for a, b in zip(ref, out):
         assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
 

@@ -82,9 +82,10 @@ def _axis_one(mu, C, q, i, h, H, sx, sy, vx, vy, out):
     out[0], out[1] = cx / r, cy / r
 
 
-def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrink, ow, omu, oC, omv, ost, oq):
+def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrink, spread, ow, omu, oC, omv, ost, oq):
     """:func:`submodes.split_modes` of every track (all arrays (m, M, ...), ``M`` the output's
-    modes too); ``A``, ``Mq``, ``Q`` (6, 5) and ``shrink`` (6,): :func:`submodes._table`."""
+    modes too); ``A``, ``Mq``, ``Q`` (6, 5) and ``shrink`` (6,): :func:`submodes._table`; ``spread``
+    (H,) the split vectors' factor."""
     m, M, H = mu.shape[0], mu.shape[1], mu.shape[2]
     order = np.empty(M, dtype=np.int64)
     ws = np.empty(M)
@@ -164,6 +165,7 @@ def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrin
                     bv[0], bv[1] = np.nan, np.nan
                 else:
                     _axis_one(mu, C, q, j, h, H, start[q, 0], start[q, 1], vel[q, 0], vel[q, 1], bv)
+                    bv[0], bv[1] = bv[0] * spread[h], bv[1] * spread[h]
                 omu[q, s2, h, 0] = mu[q, j, h, 0] + mq * bv[0]
                 omu[q, s2, h, 1] = mu[q, j, h, 1] + mq * bv[1]
                 for e in range(2):
@@ -174,7 +176,7 @@ def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrin
 _F1, _F2, _F4, _F5 = "f8[::1]", "f8[:, ::1]", "f8[:, :, :, ::1]", "f8[:, :, :, :, ::1]"
 #: pycc signatures of the kernels here (merged into :data:`tracelab.method.predict.kernels.SIGNATURES`)
 SIGNATURES = {
-    "split_modes": ("void", (_F2, _F4, _F5, "i8[:, ::1]", "i1[:, :, ::1]", _F2, _F2, "i8", "f8", _F2, _F2, "i1[:, ::1]", _F1,
+    "split_modes": ("void", (_F2, _F4, _F5, "i8[:, ::1]", "i1[:, :, ::1]", _F2, _F2, "i8", "f8", _F2, _F2, "i1[:, ::1]", _F1, _F1,
                              _F2, _F4, _F5, "i8[:, ::1]", "i1[:, :, ::1]", "i1[:, ::1]")),
 }
 SOURCES = {"split_modes": _split_modes}  #: name -> the Python function compiled as that kernel

@@ -124,10 +124,13 @@ def split_plan(weight: np.ndarray, splittable: np.ndarray, max_modes: int, kmax:
     return size
 
 
-def split_modes(weight, mean, cov, movement, status, start, velocity, max_modes: int, kmax: int = 3, min_weight: float = 0.0):
+def split_modes(weight, mean, cov, movement, status, start, velocity, max_modes: int, kmax: int = 3, min_weight: float = 0.0,
+                spread=None):
     """The modes ``weight`` (m, M), ``mean`` (m, M, H, 2), ``cov`` (m, M, H, 2, 2), ``movement``
     (m, M), ``status`` (m, M, H) split into sub-modes (module docstring); ``start`` (m, 2) the
-    current position (the first horizon's direction of travel), ``velocity`` (m, 2) the filter's.
+    current position (the first horizon's direction of travel), ``velocity`` (m, 2) the filter's;
+    ``spread`` (H,) at most 1: the split vectors' factor (``1 / sqrt(f)`` for a covariance that
+    carries a calibration factor ``f``: the model's own Gaussian is split; None: 1).
     Returns new ``(weight, mean, cov, movement, status, slice)`` with ``max_modes`` modes."""
     w = np.asarray(weight, dtype=np.float64)
     m, M0 = w.shape
@@ -148,6 +151,8 @@ def split_modes(weight, mean, cov, movement, status, start, velocity, max_modes:
     if not (size > 1).any():
         return w[:, :M], mu[:, :M], C[:, :M], mv[:, :M], st[:, :M], np.zeros((m, M), dtype=np.int8)
     b = _axis(mu, C, np.asarray(start, dtype=np.float64), np.asarray(velocity, dtype=np.float64))  # (m, M, H, 2)
+    if spread is not None:
+        b = b * np.asarray(spread, dtype=np.float64)[None, None, :, None]
     # output slot s of a row: mode src (the one whose slots cover s), position pos in its slot order
     end = np.cumsum(size, axis=1)
     slot = np.arange(M)
@@ -214,9 +219,10 @@ def submoded(P, pr):
     if P.submodes <= 1 or pr.weight.shape[0] == 0:
         return pr
     p_now, _, vel, _ = P.kalman_state(np.asarray(pr.track, dtype=np.int64))
+    g = 1.0 / np.sqrt(np.maximum(P.cov_scale, 1.0))  # the model's own Gaussian split, the calibration's inflation on every part
     if kernels.split_modes is None or pr.weight.shape[1] != P.M:
         pr.weight, pr.mean, pr.cov, pr.movement, pr.status, pr.slice = split_modes(
-            pr.weight, pr.mean, pr.cov, pr.movement, pr.status, p_now, vel, P.M, P.submodes, P.min_weight)
+            pr.weight, pr.mean, pr.cov, pr.movement, pr.status, p_now, vel, P.M, P.submodes, P.min_weight, g)
         return pr
     m, M, H = pr.mean.shape[:3]
     A, Mq, Q, shrink = TABLES[P.submodes]
@@ -225,7 +231,7 @@ def submoded(P, pr):
     c = np.ascontiguousarray
     kernels.split_modes(c(pr.weight, dtype=np.float64), c(pr.mean, dtype=np.float64), c(pr.cov, dtype=np.float64),
                         c(pr.movement, dtype=np.int64), c(pr.status, dtype=np.int8), c(p_now, dtype=np.float64), c(vel, dtype=np.float64),
-                        P.submodes, P.min_weight, A, Mq, Q, shrink, *out)
+                        P.submodes, P.min_weight, A, Mq, Q, shrink, g, *out)
     pr.weight, pr.mean, pr.cov, pr.movement, pr.status, pr.slice = out
     return pr
 
