@@ -158,12 +158,13 @@ def test_sub_modes_are_slices_along_the_direction_of_travel():
 def test_compiled_split_is_the_numpy_split(k):
     w, mu, C, mv, st, start, vel = _case(2, m=200)
     g = np.linspace(0.25, 1.0, mu.shape[2])
+    st[w == 0] = hz.OK  # empty slots as a step may leave them: a track not split keeps them
+    w[3] = w[3, [1, 0, 2, 3, 4, 5]]  # a track not in order of weight: reordered
     ref = split_modes(w, mu, C, mv.astype(np.int64), st, start, vel, 6, k, 1e-3, g)
     ns = kernels.jit_namespace()
     m, M, H = mu.shape[:3]
-    out = (np.empty((m, M)), np.empty((m, M, H, 2)), np.empty((m, M, H, 2, 2)), np.empty((m, M), dtype=np.int64),
-           np.empty((m, M, H), dtype=np.int8), np.empty((m, M), dtype=np.int8))
-    ns.split_modes(w, mu, C, mv.astype(np.int64), st, start, vel, k, 1e-3, *TABLES[k], g, *out)
+    out = (w.copy(), mu.copy(), C.copy(), mv.astype(np.int64), st.copy(), np.empty((m, M), dtype=np.int8))  # (in place)
+    ns.split_modes(*out[:5], start, vel, k, 1e-3, *TABLES[k], g, out[5])
     for a, b in zip(ref, out):
         assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
 

@@ -8,7 +8,8 @@ does, :func:`tracelab.method.predict.kernels.source_bytes`).
 Per track: the modes ordered by weight (stable), the plan of :func:`submodes.split_plan`
 (3 components while two slots are free, then 5; the most probable mode left whole when its
 central part would fall below another mode's heaviest part), the split vectors of
-:func:`submodes._axis`, the sub-modes in slot order, and the slots ordered by weight again.
+:func:`submodes._axis` (once per mode and horizon), the sub-modes in slot order, and the slots
+ordered by weight again, written over the input (a track left as it was is not touched).
 """
 
 from __future__ import annotations
@@ -82,10 +83,12 @@ def _axis_one(mu, C, q, i, h, H, sx, sy, vx, vy, out):
     out[0], out[1] = cx / r, cy / r
 
 
-def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrink, spread, ow, omu, oC, omv, ost, oq):
-    """:func:`submodes.split_modes` of every track (all arrays (m, M, ...), ``M`` the output's
-    modes too); ``A``, ``Mq``, ``Q`` (6, 5) and ``shrink`` (6,): :func:`submodes._table`; ``spread``
-    (H,) the split vectors' factor."""
+def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrink, spread, oq):
+    """:func:`submodes.split_modes` of every track, in place: ``w`` (m, M), ``mu`` (m, M, H, 2),
+    ``C`` (m, M, H, 2, 2), ``mv`` (m, M), ``st`` (m, M, H) become the split modes (``M`` the
+    output's modes too), ``oq`` (m, M) their slices; ``A``, ``Mq``, ``Q`` (6, 5) and ``shrink``
+    (6,): :func:`submodes._table`; ``spread`` (H,) the split vectors' factor. A track whose
+    modes are in order of weight and left whole is not touched."""
     m, M, H = mu.shape[0], mu.shape[1], mu.shape[2]
     order = np.empty(M, dtype=np.int64)
     ws = np.empty(M)
@@ -97,10 +100,15 @@ def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrin
     sw = np.empty(M)
     o2 = np.empty(M, dtype=np.int64)
     bv = np.empty(2)
+    b = np.empty((M, H, 2))  # the split vectors of the row's modes (heaviest first)
+    mu0, C0 = np.empty((M, H, 2)), np.empty((M, H, 2, 2))  # the row as it was (heaviest first)
+    mv0, st0 = np.empty(M, dtype=np.int64), np.empty((M, H), dtype=np.int8)
     for q in range(m):
         _order_desc(w[q], M, order)
+        same = True
         for i in range(M):
             j = order[i]
+            same = same and j == i
             ws[i] = w[q, j]
             fin = False
             stand = False
@@ -119,6 +127,28 @@ def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrin
                 _plan(ws, ok, M, kmax, min_weight, A, 1, size1)
                 for i in range(M):
                     size[i] = size1[i]
+        whole = True
+        for i in range(M):
+            whole = whole and size[i] <= 1
+        for i in range(M):
+            oq[q, i] = 0
+        if whole and same:
+            continue
+        for i in range(M):  # the row, heaviest first, and its split vectors
+            j = order[i]
+            mv0[i] = mv[q, j]
+            for h in range(H):
+                st0[i, h] = st[q, j, h]
+                mu0[i, h, 0], mu0[i, h, 1] = mu[q, j, h, 0], mu[q, j, h, 1]
+                for e in range(2):
+                    for f in range(2):
+                        C0[i, h, e, f] = C[q, j, h, e, f]
+                if size[i] > 1:
+                    if not (np.isfinite(mu[q, j, h, 0]) and np.isfinite(mu[q, j, h, 1])):
+                        b[i, h, 0], b[i, h, 1] = np.nan, np.nan
+                    else:
+                        _axis_one(mu, C, q, j, h, H, start[q, 0], start[q, 1], vel[q, 0], vel[q, 1], bv)
+                        b[i, h, 0], b[i, h, 1] = bv[0] * spread[h], bv[1] * spread[h]
         # the slots: mode i's components at positions 0 .. size[i] - 1 of its slot order
         s = 0
         for i in range(M):
@@ -127,57 +157,47 @@ def _split_modes(w, mu, C, mv, st, start, vel, kmax, min_weight, A, Mq, Q, shrin
                 s += 1
         used = s
         for s in range(M):
-            if s >= used:
-                sw[s] = 0.0
-                continue
-            k = size[src[s]]
-            sw[s] = ws[src[s]] * A[k, pos[s]]
+            sw[s] = ws[src[s]] * A[size[src[s]], pos[s]] if s < used else 0.0
         _order_desc(sw, M, o2)
         for s2 in range(M):
             s = o2[s2]
             if s >= used:
-                ow[q, s2] = 0.0
-                omv[q, s2] = -1
-                oq[q, s2] = 0
+                w[q, s2] = 0.0
+                mv[q, s2] = -1
                 for h in range(H):
-                    ost[q, s2, h] = BEYOND
-                    omu[q, s2, h, 0] = np.nan
-                    omu[q, s2, h, 1] = np.nan
+                    st[q, s2, h] = BEYOND
+                    mu[q, s2, h, 0] = np.nan
+                    mu[q, s2, h, 1] = np.nan
                     for e in range(2):
                         for f in range(2):
-                            oC[q, s2, h, e, f] = np.nan
+                            C[q, s2, h, e, f] = np.nan
                 continue
-            j = order[src[s]]
-            k = size[src[s]]
+            i = src[s]
+            k = size[i]
             mq, sh = Mq[k, pos[s]], shrink[k]
-            ow[q, s2] = sw[s]
-            omv[q, s2] = mv[q, j]
+            w[q, s2] = sw[s]
+            mv[q, s2] = mv0[i]
             oq[q, s2] = Q[k, pos[s]]
             for h in range(H):
-                ost[q, s2, h] = st[q, j, h]
+                st[q, s2, h] = st0[i, h]
                 if k == 1:
-                    omu[q, s2, h, 0], omu[q, s2, h, 1] = mu[q, j, h, 0], mu[q, j, h, 1]
+                    mu[q, s2, h, 0], mu[q, s2, h, 1] = mu0[i, h, 0], mu0[i, h, 1]
                     for e in range(2):
                         for f in range(2):
-                            oC[q, s2, h, e, f] = C[q, j, h, e, f]
+                            C[q, s2, h, e, f] = C0[i, h, e, f]
                     continue
-                if not (np.isfinite(mu[q, j, h, 0]) and np.isfinite(mu[q, j, h, 1])):
-                    bv[0], bv[1] = np.nan, np.nan
-                else:
-                    _axis_one(mu, C, q, j, h, H, start[q, 0], start[q, 1], vel[q, 0], vel[q, 1], bv)
-                    bv[0], bv[1] = bv[0] * spread[h], bv[1] * spread[h]
-                omu[q, s2, h, 0] = mu[q, j, h, 0] + mq * bv[0]
-                omu[q, s2, h, 1] = mu[q, j, h, 1] + mq * bv[1]
+                mu[q, s2, h, 0] = mu0[i, h, 0] + mq * b[i, h, 0]
+                mu[q, s2, h, 1] = mu0[i, h, 1] + mq * b[i, h, 1]
                 for e in range(2):
                     for f in range(2):
-                        oC[q, s2, h, e, f] = C[q, j, h, e, f] - sh * (bv[e] * bv[f])
+                        C[q, s2, h, e, f] = C0[i, h, e, f] - sh * (b[i, h, e] * b[i, h, f])
 
 
 _F1, _F2, _F4, _F5 = "f8[::1]", "f8[:, ::1]", "f8[:, :, :, ::1]", "f8[:, :, :, :, ::1]"
 #: pycc signatures of the kernels here (merged into :data:`tracelab.method.predict.kernels.SIGNATURES`)
 SIGNATURES = {
     "split_modes": ("void", (_F2, _F4, _F5, "i8[:, ::1]", "i1[:, :, ::1]", _F2, _F2, "i8", "f8", _F2, _F2, "i1[:, ::1]", _F1, _F1,
-                             _F2, _F4, _F5, "i8[:, ::1]", "i1[:, :, ::1]", "i1[:, ::1]")),
+                             "i1[:, ::1]")),
 }
 SOURCES = {"split_modes": _split_modes}  #: name -> the Python function compiled as that kernel
 HELPERS = ("_order_desc", "_plan", "_axis_one")  #: compiled functions the kernel calls

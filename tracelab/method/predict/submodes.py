@@ -175,7 +175,11 @@ def split_modes(weight, mean, cov, movement, status, start, velocity, max_modes:
     new_st = np.where(used[..., None], st[r, src], np.asarray(hz.BEYOND, dtype=st.dtype))
     o2 = np.argsort(-new_w, axis=1, kind="stable")  # heaviest first (a mode's central part before its sides)
     take2 = lambda x: np.take_along_axis(x, o2.reshape(o2.shape + (1,) * (x.ndim - 2)), axis=1)  # noqa: E731
-    return take2(new_w), take2(new_mu), take2(new_C), take2(new_mv), take2(new_st), take2(q.astype(np.int8))
+    out = [take2(new_w), take2(new_mu), take2(new_C), take2(new_mv), take2(new_st), take2(q.astype(np.int8))]
+    same = (size <= 1).all(axis=1) & (order[:, :M] == np.arange(M)[None, :]).all(axis=1) if M0 >= M else np.zeros(m, dtype=bool)
+    for i, a in enumerate((w, mu, C, mv, st)):  # a track in order of weight and left whole: as it was (the compiled kernel's)
+        out[i][same] = a[same, :M]
+    return tuple(out)
 
 
 def _axis(mu, C, start, vel):
@@ -224,15 +228,14 @@ def submoded(P, pr):
         pr.weight, pr.mean, pr.cov, pr.movement, pr.status, pr.slice = split_modes(
             pr.weight, pr.mean, pr.cov, pr.movement, pr.status, p_now, vel, P.M, P.submodes, P.min_weight, g)
         return pr
-    m, M, H = pr.mean.shape[:3]
     A, Mq, Q, shrink = TABLES[P.submodes]
-    out = (np.empty((m, M)), np.empty((m, M, H, 2)), np.empty((m, M, H, 2, 2)), np.empty((m, M), dtype=np.int64),
-           np.empty((m, M, H), dtype=np.int8), np.empty((m, M), dtype=np.int8))
-    c = np.ascontiguousarray
-    kernels.split_modes(c(pr.weight, dtype=np.float64), c(pr.mean, dtype=np.float64), c(pr.cov, dtype=np.float64),
-                        c(pr.movement, dtype=np.int64), c(pr.status, dtype=np.int8), c(p_now, dtype=np.float64), c(vel, dtype=np.float64),
-                        P.submodes, P.min_weight, A, Mq, Q, shrink, g, *out)
-    pr.weight, pr.mean, pr.cov, pr.movement, pr.status, pr.slice = out
+    c = np.ascontiguousarray  # (the step's own arrays: split in place)
+    arr = (c(pr.weight, dtype=np.float64), c(pr.mean, dtype=np.float64), c(pr.cov, dtype=np.float64), c(pr.movement, dtype=np.int64),
+           c(pr.status, dtype=np.int8))
+    sl = np.empty(pr.weight.shape, dtype=np.int8)
+    kernels.split_modes(*arr, c(p_now, dtype=np.float64), c(vel, dtype=np.float64), P.submodes, P.min_weight, A, Mq, Q, shrink, g, sl)
+    pr.weight, pr.mean, pr.cov, pr.movement, pr.status = arr
+    pr.slice = sl
     return pr
 
 
