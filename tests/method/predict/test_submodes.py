@@ -172,7 +172,7 @@ def test_compiled_split_is_the_numpy_split(k):
 def test_predictor_with_submodes_keeps_movements_and_the_most_probable_mode():
     tr, tracks = small_arc()
     sub = tracks.subset(np.arange(12))
-    base = replay(Predictor(tr.model, capacity=12), sub)
+    base = replay(Predictor(tr.model, capacity=12, submodes=1), sub)
     split = replay(Predictor(tr.model, capacity=12, submodes=3), sub)
     more = 0
     for a, b in zip(base, split):

@@ -222,7 +222,8 @@ def submoded(P, pr):
     when there is one (the same numbers as :func:`split_modes`)."""
     if P.submodes <= 1 or pr.weight.shape[0] == 0:
         return pr
-    p_now, _, vel, _ = P.kalman_state(np.asarray(pr.track, dtype=np.int64))
+    kf = (P.clf.kf if P.arc else P.clf.recon.kf).m[np.asarray(pr.track, dtype=np.int64)]  # (m, 2, 2): the filter's state
+    p_now, vel = kf[:, :, 0], kf[:, :, 1]  # (Predictor.kalman_state's position and velocity)
     g = 1.0 / np.sqrt(np.maximum(P.cov_scale, 1.0))  # the model's own Gaussian split, the calibration's inflation on every part
     if kernels.split_modes is None or pr.weight.shape[1] != P.M:
         pr.weight, pr.mean, pr.cov, pr.movement, pr.status, pr.slice = split_modes(
