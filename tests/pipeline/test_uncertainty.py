@@ -92,8 +92,8 @@ def test_calibrate_a_training_run(case):
     idx = np.arange(len(test))
     t, x, y, mask = test.padded()
     outs = []
-    for opts in ({"temperature": kw["temperature"], "prior_power": kw["prior_power"]}, kw, {}):
-        pr = Predictor(tr.model, tau, capacity=len(test), **opts)
+    for opts in ({"temperature": kw["temperature"], "prior_power": kw["prior_power"]}, kw, {}):  # (unsplit modes: submodes.py)
+        pr = Predictor(tr.model, tau, capacity=len(test), submodes=1, **opts)
         for i in range(min(60, t.shape[1])):
             ii = idx[mask[:, i]]
             last = pr.step(ii, t[ii, i], x[ii, i], y[ii, i])

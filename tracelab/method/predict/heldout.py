@@ -200,7 +200,7 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
     calibration: at the end of each window (:func:`make_windows`, ``max(tau)`` s to
     predict) the temperature terms of :func:`temperature_terms` (``"terms"``), and for each
     temperature of ``betas`` the predictions of the moving windows (``"preds"``: beta ->
-    ``(weight, mean, cov, truth)``, covariances unscaled, modes not split: ``submodes`` is left out). The temperature enters only the
+    ``(weight, mean, cov, truth)``, covariances unscaled, modes not split: ``submodes=1``). The temperature enters only the
     mode weights, when predicting, so one replay serves every temperature. At most
     ``max_windows`` moving windows (a random choice) are predicted (the temperature terms
     come from every window). A horizon past ``model``'s span (a fold's model rests on fewer
@@ -214,7 +214,8 @@ def fold_replay(model, tracks: Tracks, track_class: np.ndarray, cluster_class: n
         return None
     capture = capture_rows(tracks, win)
     tracks, capture = _through_last(tracks, win.track, capture)  # nothing after a track's last window end is needed
-    base = {k: v for k, v in kw.items() if k not in ("temperature", "cov_scale", "prior_power", "standing_temperature", "submodes")}
+    base = {**{k: v for k, v in kw.items() if k not in ("temperature", "cov_scale", "prior_power", "standing_temperature")},
+            "submodes": 1}  # unsplit: the factor is of the modes' own covariances (submodes.py splits the scaled ones)
     answered = tau <= horizon_limit(model) + 1e-9
     if not answered.any():
         return None

@@ -98,7 +98,7 @@ class Predictor(Methods):
     :func:`tracelab.method.predict.gaussian.joint_covariance`); None: independent dimensions,
     as the model stores them. ``wait_rate`` [1/s] and ``accel`` (units/s^2) describe
     standing vehicles (defaults: 0.25 /s and the model's median speed / 2.5 s); ``method="auto"``: :class:`Methods`.
-    ``submodes`` 5 (or 3; 1: none): moving modes split along their direction of travel (:mod:`.submodes`)."""
+    ``submodes`` 3 or 5 (default 1: none): moving modes split along their direction of travel (:mod:`.submodes`)."""
 
     def __init__(self, model: TrafficModel, horizons=DEFAULT_HORIZONS, *, rule: str | None = None, capacity: int = 1,
                  max_modes: int = 6, min_weight: float = 1e-3, temperature: float = 1.0, joint: np.ndarray | None = None,
@@ -106,7 +106,7 @@ class Predictor(Methods):
                  detection_noise: bool = True, regimes=None, like_t: bool = False, like_pace: bool | None = None,
                  t_noise: float = 0.1, xy_noise: float = 0.0, pace_sd: float = 0.3, t_prefix: bool = True,
                  method: str = "grid", members=None, path_weights: str = "path", path_reach: float = 6.0, path_opts: dict | None = None,
-                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0, merge: float = 0.0, standing_temperature=None, submodes: int = 5):
+                 path_standing: bool = True, cov_scale=1.0, components=None, prior_power: float = 1.0, merge: float = 0.0, standing_temperature=None, submodes: int = 1):
         if not 1 <= int(max_modes) <= 6:
             raise UsageError(f"max_modes must be 1..6 (got {max_modes})")
         self.submodes = submode_count(submodes)  # the most components a mode is split into (docs/method.md §32)
