@@ -23,8 +23,8 @@ from tracelab.synth.simulate import simulate
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba not installed")
 
-SOURCE = kernels.source_bytes()  # kernels.py and pathkernels.py
-FIELDS = ("track", "movement", "weight", "mean", "cov", "status", "posterior", "standing", "decision")
+SOURCE = kernels.source_bytes()  # kernels.py, pathkernels.py, standkernels.py and splitkernels.py
+FIELDS = ("track", "movement", "weight", "mean", "cov", "status", "posterior", "standing", "decision", "slice")
 HZ = (0.5, 1.0, 2.0, 3.0)
 
 
@@ -55,6 +55,7 @@ def _predictions(ns, cases):
         members = (tr.trajectories.values, tr.clusters.labels, tr.trajectories.track_id)
         res["arc"] = replay(Predictor(tr.model, HZ, capacity=len(tracks)), tracks)
         res["regimes"] = replay(Predictor(tr.model, HZ, capacity=len(tracks), regimes=regimes), tracks)
+        res["submodes"] = replay(Predictor(tr.model, HZ, capacity=len(tracks), regimes=regimes, submodes=5), tracks)  # split_modes
         res["path"] = replay(Predictor(tr.model, HZ, capacity=len(tracks), method="path", members=members), tracks.subset(range(8)))
         res["path_both"] = replay(Predictor(tr.model, HZ, capacity=len(tracks), method="path", members=members, path_weights="both"),
                                   tracks.subset(range(4)))  # (the numpy path step: the compiled projection)
