@@ -225,3 +225,23 @@ def test_no_calibration_predicts_with_the_models_own_uncertainty(session):
     r = tl("run", d / "train.parquet", "--session", d / "N", "--no-predictions", "--no-calibration", check=2)
     lines = [x for x in r.stderr.strip().splitlines() if x]
     assert len(lines) == 1 and "--no-calibration need predictions" in lines[0]
+
+
+def test_predict_with_submodes_keeps_each_movements_weight(session):
+    d = session
+    base = tl("predict", d / "test.parquet", "--model", d / "S", "--horizons", "0.5,1", "--out", d / "P1", "--json", check=0)
+    split = tl("predict", d / "test.parquet", "--model", d / "S", "--horizons", "0.5,1", "--submodes", "5", "--out", d / "P5", "--json",
+               check=0)
+    a, b = (pq.read_table(d / o / "predictions.parquet").to_pandas() for o in ("P1", "P5"))
+    assert json.loads(split.stdout)["rows"] == len(b) > len(a) == json.loads(base.stdout)["rows"]
+    meta = json.loads(pq.ParquetFile(d / "P5" / "predictions.parquet").schema_arrow.metadata[b"tracelab"])
+    assert meta["submodes"] == 5 and list(b.columns) == COLUMNS
+    key = ["track_id", "t", "horizon_s", "movement"]
+    wa, wb = a.groupby(key)["weight"].sum(), b.groupby(key)["weight"].sum()
+    assert wa.index.equals(wb.index)
+    np.testing.assert_allclose(wb.to_numpy(), wa.to_numpy(), atol=1e-9)  # each movement's weight: the sum of its sub-modes'
+    top = ["track_id", "t", "horizon_s"]  # the most probable mode (mode 0): the same
+    m0a, m0b = a[a["mode"] == 0].set_index(top), b[b["mode"] == 0].set_index(top)
+    np.testing.assert_array_equal(m0a[["x", "y"]].to_numpy(), m0b.loc[m0a.index, ["x", "y"]].to_numpy())
+    assert (r := tl("predict", d / "test.parquet", "--model", d / "S", "--submodes", "4", "--out", d / "bad", check=2)).returncode == 2
+    assert "submodes" in r.stderr

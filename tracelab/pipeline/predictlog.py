@@ -11,6 +11,7 @@ from tracelab import ingest
 from tracelab.errors import InputError, UsageError
 from tracelab.method import stages
 from tracelab.method.predict import STATUS_NAMES
+from tracelab.method.predict.submodes import submode_count
 from tracelab.pipeline.predictions import predict_into, resolve_horizons, session_options
 from tracelab.pipeline.replay import load_model_or_session
 
@@ -31,8 +32,10 @@ def parse_horizons(text):
         raise UsageError(f"--horizons must be comma-separated seconds, e.g. 1,2,3 (got {text!r})") from None
 
 
-def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="tracelab-predict", ingest_options=None, console=None) -> dict:
-    """Predict every track of ``log``; writes ``OUT/predictions.parquet``; returns the summary."""
+def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="tracelab-predict", ingest_options=None, console=None,
+                submodes=1) -> dict:
+    """Predict every track of ``log``; writes ``OUT/predictions.parquet``; returns the summary. ``submodes`` 3 or 5: the
+    moving modes split along their direction of travel where slots are free (:mod:`tracelab.method.predict.submodes`)."""
     model, sess = load_model_or_session(model_path)
     if isinstance(horizons, str):
         horizons = parse_horizons(horizons)
@@ -42,6 +45,8 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
     if not every >= 0:
         raise UsageError(f"--every must be 0 (every frame) or a positive number of seconds, not {every:g}")
     kw, _ = session_options(sess, model, tau)
+    if int(submodes) > 1:
+        kw["submodes"] = submode_count(submodes)
     path = Path(log)
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
@@ -55,7 +60,7 @@ def predict_log(log, model_path, *, horizons=None, modes=6, every=0.0, out="trac
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"schema": SCHEMA, "version": VERSION, "model": str(model_path), "log": str(path), "along": model.along,
-            "horizons_s": list(tau), "max_modes": int(modes), "every_s": float(every),
+            "horizons_s": list(tau), "max_modes": int(modes), "submodes": int(submodes), "every_s": float(every),
             "status": list(STATUS_NAMES), "names": list(model.names)}
     # the session schema (tracelab.schema = predictions/1, tracelab.meta) and, as before,
     # the whole description under the key "tracelab"

@@ -42,7 +42,7 @@ def register(sub, common) -> None:
 def handler(args, console) -> int:
 
     s = predict_log(args.log, args.model, horizons=parse_horizons(args.horizons), modes=args.modes, every=args.every,
-                    out=args.out, ingest_options=ingest_options_from_args(args), console=console)
+                    submodes=args.submodes, out=args.out, ingest_options=ingest_options_from_args(args), console=console)
     if s.get("note"):
         console.warn(f"predict: {s['note']}")
     if not s.get("calibrated"):

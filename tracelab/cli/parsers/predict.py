@@ -21,6 +21,9 @@ def register(sub, common) -> argparse.ArgumentParser:
     p.add_argument("--horizons", default=None, metavar="S[,S...]",
                    help="horizons in seconds (default 0.5,1,...,3, those within the model's span)")
     p.add_argument("--modes", type=int, default=6, help="at most this many modes per observation (1..6, default 6)")
+    p.add_argument("--submodes", type=int, default=1, choices=(1, 3, 5),
+                   help="split each moving mode into up to this many sub-modes along its direction of travel where mode slots "
+                   "are free (the same mixture mean and covariance; 1: none, the default; docs/method.md §32)")
     p.add_argument("--every", type=float, default=0.0, metavar="S", help="predict at most every S seconds per track (default: every frame)")
     p.add_argument("--out", default="tracelab-predict", metavar="DIR", help="output directory (default ./tracelab-predict)")
 
