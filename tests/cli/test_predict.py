@@ -229,9 +229,9 @@ def test_no_calibration_predicts_with_the_models_own_uncertainty(session):
 
 def test_predict_with_submodes_keeps_each_movements_weight(session):
     d = session
-    base = tl("predict", d / "test.parquet", "--model", d / "S", "--horizons", "0.5,1", "--out", d / "P1", "--json", check=0)
-    split = tl("predict", d / "test.parquet", "--model", d / "S", "--horizons", "0.5,1", "--submodes", "5", "--out", d / "P5", "--json",
-               check=0)
+    opts = ("--horizons", "0.5,1", "--every", "0.5")  # (every: a step's rows subset, sub-modes' slices with them)
+    base = tl("predict", d / "test.parquet", "--model", d / "S", *opts, "--out", d / "P1", "--json", check=0)
+    split = tl("predict", d / "test.parquet", "--model", d / "S", *opts, "--submodes", "5", "--out", d / "P5", "--json", check=0)
     a, b = (pq.read_table(d / o / "predictions.parquet").to_pandas() for o in ("P1", "P5"))
     assert json.loads(split.stdout)["rows"] == len(b) > len(a) == json.loads(base.stdout)["rows"]
     meta = json.loads(pq.ParquetFile(d / "P5" / "predictions.parquet").schema_arrow.metadata[b"tracelab"])

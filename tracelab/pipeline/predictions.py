@@ -143,7 +143,8 @@ def components_of(options: dict) -> str:
 
 
 def _subset(pr, keep):
-    return replace(pr, **{f.name: getattr(pr, f.name)[keep] for f in fields(pr) if f.name != "horizons"})
+    return replace(pr, **{f.name: getattr(pr, f.name)[keep] for f in fields(pr)
+                          if f.name != "horizons" and getattr(pr, f.name) is not None})  # (slice: None without sub-modes)
 
 
 def replay_batch(P, sub, names, every: float, write) -> dict:

@@ -43,8 +43,8 @@ def test_choice_codes():
             choice_codes(bad)
 
 
-@pytest.mark.parametrize("backend", [None, "numpy"])
-def test_auto_is_the_chosen_method_row_by_row(arc_case, backend):
+@pytest.mark.parametrize("backend,sub", [(None, 1), ("numpy", 1), (None, 5)])
+def test_auto_is_the_chosen_method_row_by_row(arc_case, backend, sub):
     """With a mixed choice every row equals the grid or the path predictor's own row (bit for
     bit; both compiled, or both numpy): the method its place names, or (``fill``) the other
     where that one's most probable mode has no position at the last horizon and the other's
@@ -57,10 +57,11 @@ def test_auto_is_the_chosen_method_row_by_row(arc_case, backend):
     last = lambda pr: np.isfinite(pr.mean[np.arange(pr.track.size), np.argmax(pr.weight, axis=1), -1, 0])  # noqa: E731
     kernels.select(backend)
     try:
-        g = replay(Predictor(tr.model, HZ, capacity=12, temperature=0.5), tracks)
-        p = replay(Predictor(tr.model, HZ, capacity=12, method="path", members=mem, temperature=0.3), tracks)
+        g = replay(Predictor(tr.model, HZ, capacity=12, temperature=0.5, submodes=sub), tracks)
+        p = replay(Predictor(tr.model, HZ, capacity=12, method="path", members=mem, temperature=0.3, submodes=sub), tracks)
         auto = {"grid": {"temperature": 0.5}, "path": {"temperature": 0.3}}
-        H = Predictor(tr.model, HZ, capacity=12, method="auto", members=mem, auto={**auto, "choice": ["path", "grid", "path", "grid", "path"]})
+        H = Predictor(tr.model, HZ, capacity=12, method="auto", members=mem, submodes=sub,
+                      auto={**auto, "choice": ["path", "grid", "path", "grid", "path"]})
         assert isinstance(H, Hybrid) and H.fill
         t, x, y, mask = tracks.padded()
         used, filled = set(), 0
@@ -80,10 +81,12 @@ def test_auto_is_the_chosen_method_row_by_row(arc_case, backend):
                 rows = np.flatnonzero(H.last_methods == k)
                 for f in FIELDS:
                     np.testing.assert_array_equal(getattr(pr, f)[rows], getattr(ref[k], f)[rows], err_msg=f)
+                if sub > 1:  # the sub-modes' slices (submodes.py) with the rows
+                    np.testing.assert_array_equal(pr.slice[rows], 0 if ref[k].slice is None else ref[k].slice[rows])
             np.testing.assert_array_equal(pr.track, idx)
         assert used == {0, 1} and filled > 0  # both methods were used, and some grid rows filled
         for choice, ref in ((None, g), (["path"] * 5, p)):
-            H = Predictor(tr.model, HZ, capacity=12, method="auto", members=mem, auto={**auto, "choice": choice, "fill": False})
+            H = Predictor(tr.model, HZ, capacity=12, method="auto", members=mem, submodes=sub, auto={**auto, "choice": choice, "fill": False})
             for a, b in zip(replay(H, tracks), ref):
                 for f in FIELDS:
                     np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)

@@ -176,9 +176,13 @@ class Hybrid:
         if len(done) == 1 and done[0][0].size == idx.size:
             return done[0][1]
         out = _empty(done[0][1], idx.size)
+        if any(pr.slice is not None for _, pr in done):  # sub-modes (submodes.py): their slices, 0 where a method split none
+            out.slice = np.zeros(out.weight.shape, dtype=np.int8)
         for rows, pr in done:  # (the filled rows last: they overwrite)
             for f in _FIELDS:
                 getattr(out, f)[rows] = getattr(pr, f)
+            if out.slice is not None:
+                out.slice[rows] = 0 if pr.slice is None else pr.slice
         out.track, out.t = idx, t
         return out
 
@@ -230,7 +234,8 @@ _FIELDS = ("movement", "weight", "mean", "cov", "status", "posterior", "standing
 
 def _take(pr, sel):
     """The rows ``sel`` of a :class:`Prediction`."""
-    return type(pr)(pr.track[sel], pr.t[sel], pr.horizons, **{f: getattr(pr, f)[sel] for f in _FIELDS})
+    return type(pr)(pr.track[sel], pr.t[sel], pr.horizons, **{f: getattr(pr, f)[sel] for f in _FIELDS},
+                    slice=None if pr.slice is None else pr.slice[sel])
 
 
 def _empty(pr, m: int):
