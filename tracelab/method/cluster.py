@@ -27,7 +27,7 @@ from threadpoolctl import threadpool_limits
 
 from tracelab.errors import UsageError
 
-__all__ = ["ClusterResult", "cluster", "split_distinct", "SPLIT_SEPARATION", "SPLIT_MIN", "SPLIT_SHARE", "endpoint_features", "kmeans", "majority_map", "purity", "silhouette", "silhouette_samples"]
+__all__ = ["ClusterResult", "cluster", "candidates", "compact_fit", "split_distinct", "SPLIT_SEPARATION", "SPLIT_MIN", "SPLIT_SHARE", "endpoint_features", "kmeans", "majority_map", "purity", "silhouette", "silhouette_samples"]
 
 
 #: a cluster is split in two when its parts lie this many pooled standard deviations apart
@@ -293,38 +293,62 @@ def cluster(
     min_size: int = 2,
     silhouette_tol: float = 0.01,
     split: bool = True,
+    fits=None,
 ) -> ClusterResult:
     """k-means++ on ``features`` (B, F); ``k=None`` picks K in ``k_range`` (inclusive) by
     silhouette, among the K whose every cluster has at least ``min_size`` members (a
     covariance needs two): the smallest K whose mean silhouette is within
     ``silhouette_tol`` of the highest; then (``split``) every distinct group of at least
     ``SPLIT_MIN`` members that a cluster still holds is split off (:func:`split_distinct`,
-    up to the top of ``k_range``). A given ``k`` is kept as it is."""
+    up to the top of ``k_range``). A given ``k`` is kept as it is. ``fits``: a function of
+    the list of candidate K, ``n_init`` and ``seed`` that returns ``compact_fit(features, K,
+    n_init, seed)`` of each K, in that order (e.g. computed in parallel elsewhere: the fits
+    are independent of each other); default: one after the other here."""
     # a few thousand 4-D points: BLAS threads only add start-up cost and contend on a busy machine
     with threadpool_limits(1):
         return _cluster(np.asarray(features, dtype=np.float64), k, k_range, seed, n_init, silhouette_sample, min_size,
-                        silhouette_tol, split)
+                        silhouette_tol, split, fits)
 
 
-def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouette_tol, split=True) -> ClusterResult:
+def candidates(n: int, k_range: tuple[int, int]) -> list[int]:
+    """The K among which :func:`cluster` chooses for ``n`` tracks (``k=None``)."""
+    lo, hi = max(2, k_range[0]), min(k_range[1], n - 1)
+    if hi < lo:
+        raise UsageError(f"too few tracks ({n}) to choose the number of clusters automatically (choosing needs "
+                         f"{lo + 1} or more for K >= {lo}); give the number, e.g. --k 1, or more tracks")
+    return list(range(lo, hi + 1))
+
+
+def compact_fit(X: np.ndarray, k: int, n_init: int = 4, seed: int = 0):
+    """``(labels, centers)`` of :func:`kmeans` with the labels kept compact (a byte a track),
+    one-threaded: one candidate of :func:`cluster`."""
+    with threadpool_limits(1):
+        return _compact(kmeans(X, k, n_init=n_init, seed=seed), k)
+
+
+def _compact(fit, k: int):
+    return fit[0].astype(np.min_scalar_type(k)), fit[1]
+
+
+def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouette_tol, split=True,
+             fitter=None) -> ClusterResult:
     n = X.shape[0]
     if k is not None and (k < 1 or k > n):
         raise UsageError(f"cannot make {k} clusters from {n} tracks")
     rng = np.random.default_rng(seed)
     scores: dict[int, float] = {}
     if k is None:
-        lo, hi = max(2, k_range[0]), min(k_range[1], n - 1)
-        if hi < lo:
-            raise UsageError(f"too few tracks ({n}) to choose the number of clusters automatically (choosing needs "
-                             f"{lo + 1} or more for K >= {lo}); give the number, e.g. --k 1, or more tracks")
+        ks = candidates(n, k_range)
+        lo, hi = ks[0], ks[-1]
         dist = _distances(X) if n <= silhouette_sample else None
+        fitted = iter(fitter(ks, n_init, seed)) if fitter is not None else None
         fits = {}
-        for kk in range(lo, hi + 1):
-            fit = kmeans(X, kk, n_init=n_init, seed=seed)
+        for kk in ks:
+            fit = next(fitted) if fitted is not None else _compact(kmeans(X, kk, n_init=n_init, seed=seed), kk)
             if np.bincount(fit[0], minlength=kk).min() < min_size:
                 continue  # a cluster too small to model (its covariance needs >= 2 tracks)
-            scores[kk] = _silhouette(X, fit[0], silhouette_sample, rng, dist)
-            fits[kk] = (fit[0].astype(np.min_scalar_type(kk)), fit[1])  # labels kept compact: a byte a track
+            scores[kk] = _silhouette(X, fit[0].astype(np.int64), silhouette_sample, rng, dist)
+            fits[kk] = fit  # labels kept compact: a byte a track
         if not fits:
             raise UsageError(f"no K in {lo}..{hi} gives clusters of at least {min_size} tracks each; pass K or more data")
         # parsimony: the smallest K whose silhouette is within `silhouette_tol` of the best

@@ -32,6 +32,7 @@ from tracelab.method import align
 from tracelab.method.align.kalman import online_prior
 from tracelab.method.align.online import error_sample
 from tracelab.method.cluster import cluster as kmeans
+from tracelab.method.cluster import compact_fit
 from tracelab.method.model import PRIOR_TRACKS, model_from_moments
 from tracelab.method.modelstats import BLOCK, median_bracket, median_from_brackets, merge
 from tracelab.pipeline import chain
@@ -44,6 +45,7 @@ from tracelab.pipeline.distributed.gathered import (
     part_hashes,
     sources_of,
 )
+from tracelab.pipeline.distributed.runner import Runner
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import RUN_DEFAULTS, STAGES, digest, stage_key
 from tracelab.pipeline.report import cluster_map, cluster_warnings, dropped_warnings, evaluate_session, split_warnings
@@ -82,7 +84,7 @@ def plan_partitions(inputs) -> list:
     return out
 
 
-class Driver:
+class Driver(Runner):
     """One distributed run: the session, the client, the parameters, what ran."""
 
     def __init__(self, sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict,
@@ -153,42 +155,6 @@ class Driver:
         files are intact (from the manifest, else from the partition's own done record)."""
         rec = None if self.force else tasks.cached_record(self.sess, stage, FOLDERS[stage], b, key)
         return None if rec is None else rec["artifacts"]
-
-    def map(self, what: str, calls: list) -> list:
-        """Run ``calls`` [(function, args)] as tasks, with a progress bar; results in order."""
-        out = [None] * len(calls)
-
-        def keep(i, r):
-            out[i] = r
-
-        self.fold(what, calls, keep)
-        return out
-
-    def fold(self, what: str, calls: list, step) -> None:
-        """Run ``calls`` [(function, args)] as tasks, with a progress bar, and call
-        ``step(i, result)`` in the order of ``calls`` as soon as the results before it are
-        in (a result that comes early waits for them: only those are held)."""
-        # lazy: Dask is imported only for a distributed run
-        from distributed import as_completed
-
-        futs = [self.client.submit(fn, *args, pure=False, retries=2) for fn, args in calls]
-        pos = {f.key: i for i, f in enumerate(futs)}
-        early: dict = {}
-        nxt = 0
-        # the client keeps no future once its result is here, so that the workers drop each
-        # result as it is gathered (holding the list would keep every result of the map in
-        # the workers' memory until its end: memory growing with the data size)
-        pending = as_completed(futs)
-        del futs
-        with self.con.progress(f"{what} ({len(calls)} tasks)", total=len(calls)) as adv:
-            for fut in pending:
-                early[pos[fut.key]] = fut.result()
-                fut.release()
-                del fut
-                while nxt in early:
-                    step(nxt, early.pop(nxt))
-                    nxt += 1
-                adv(1)
 
     def commit(self, stage: str, arts: list[dict], counts: dict, t0: float, extra: dict | None = None, key: str = "") -> None:
         dt = time.perf_counter() - t0
@@ -394,6 +360,8 @@ def reconstruct(d: Driver) -> None:
     res.close()
     d.batches = res
     d.tsplit, d.trows = res.split, res.rows
+    # the training trajectories of each batch start at (the model's blocks, the predictor's regimes read them)
+    d.train_bounds = np.concatenate([[0], np.cumsum(res.ntr)]).astype(np.int64)
     if not np.any(d.tsplit == "train"):
         raise UsageError("no training track could be reconstructed")
     g = res.grid
@@ -414,12 +382,30 @@ def reconstruct(d: Driver) -> None:
                                                "templates": templates})
 
 
+def bracket_calls(d: Driver) -> tuple[list, str]:
+    """The tasks of the model's regulariser (the posterior variances inside the bracket of
+    their median, per batch) and their token: known once every batch is reconstructed."""
+    lo, hi = median_bracket(d.batches.var)
+    return [(tasks.var_bracket, (d.dir, b, lo, hi)) for b in range(len(d.batches.ntr))], digest(lo, hi)
+
+
+def launch_ahead(d: Driver) -> None:
+    """After the reconstruction: the tasks whose inputs are known now and whose results a
+    later stage reads (the model's regulariser, the predictor's standing episodes and
+    calibration pool), launched ahead (:class:`.runner.Runner`): the workers compute them
+    while the client clusters."""
+    if not align.get(d.batches.grid).model_needs_tracks:
+        d.brackets = bracket_calls(d)
+        d.launch("model regulariser", *d.brackets)
+    predicting.launch(d)
+
+
 def cluster(d: Driver) -> None:
     t0 = time.perf_counter()
     feats = d.batches.features
     if feats.shape[0] < 2:
         raise UsageError(f"need at least 2 reconstructed tracks to cluster, got {feats.shape[0]}")
-    cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed)
+    cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed, fits=fits_on(d, feats))
     at = d.at(d.trows[d.tsplit == "train"])
     src, tid = d.src_all[at], d.tid_all[at]
     movement = d.mov_all[at] if d.labelled else None
@@ -432,11 +418,19 @@ def cluster(d: Driver) -> None:
     d.commit("cluster", [art], {"k": int(cl.k), "sizes": sizes}, t0)
 
 
+def fits_on(d: Driver, X: np.ndarray):
+    """The candidate k-means fits of :func:`tracelab.method.cluster.cluster` as tasks, one per
+    K (the features sent to every worker once), ahead of the tasks launched ahead."""
+    def fits(ks, n_init, seed):
+        xf = d.client.get().scatter(X, broadcast=True)
+        return d.map("clustering fits", [(compact_fit, (xf, kk, n_init, seed)) for kk in ks], priority=1)
+    return fits
+
+
 def model(d: Driver) -> None:
     t0 = time.perf_counter()
     res, cl, p = d.batches, d.clusters, d.p
-    nb = len(res.ntr)
-    bounds = np.concatenate([[0], np.cumsum(res.ntr)]).astype(np.int64)
+    bounds = d.train_bounds
     calls = [(tasks.block_moments, (d.dir, pieces, cl.labels[a:z], cl.k)) for a, z, pieces in block_pieces(bounds)]
     # folded in block order as the blocks come in (the left fold of merge_all, without
     # holding every block's scatter matrices: K x D x N x N floats each)
@@ -447,6 +441,7 @@ def model(d: Driver) -> None:
             raise UsageError(r["error"])
         acc[:] = [r["moments"] if not acc else merge(acc[0], r["moments"])]
 
+    predicting.launch_regimes(d, cl.k, list(res.dims))  # (run while the client makes the model)
     d.fold("model moments", calls, fold)
     m = acc[0]
     if np.any(m.count < 2):
@@ -460,8 +455,8 @@ def model(d: Driver) -> None:
     if extra is None:
         # the median posterior variance, exact, without gathering the variances: bracketed from
         # each batch's order statistics, then only the values inside the bracket are gathered
-        lo, hi = median_bracket(res.var)
-        br = d.map("model regulariser", [(tasks.var_bracket, (d.dir, b, lo, hi)) for b in range(nb)])
+        calls, token = getattr(d, "brackets", None) or bracket_calls(d)
+        br = d.map("model regulariser", calls, ahead="model regulariser", token=token)
         for r in br:
             if "error" in r:
                 raise UsageError(r["error"])
@@ -477,7 +472,6 @@ def model(d: Driver) -> None:
     align.get(g).attach(model, holder, cl.labels, dict(res.attach))
     art = write_model(model, d.sess.file("model.npz")).to_dict()
     d.batches = None  # the reconstructed batches' summaries end with the model (classification reads the model)
-    d.train_bounds = bounds  # the training trajectories of each batch (the predictor's regimes read them)
     d.commit("model", [art], {"k": int(model.k), "thresholds": int(model.thr_pairs.shape[0])}, t0)
 
 
@@ -560,9 +554,12 @@ def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bo
         return d.ran
     d.prepare()
     engine.release_memory()
-    for stage in (reconstruct, cluster, model, classify, predict_stage, evaluate):
-        stage(d)
-        engine.release_memory()
+    try:
+        for stage in (reconstruct, launch_ahead, cluster, model, classify, predict_stage, evaluate):
+            stage(d)
+            engine.release_memory()
+    finally:
+        d.drop_all()
     return d.ran
 
 

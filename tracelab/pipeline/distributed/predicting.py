@@ -38,7 +38,7 @@ from tracelab.pipeline.params import digest, stage_key
 from tracelab.pipeline.predictions import make_predictor, predict_counts, predict_summary, resolve_horizons
 from tracelab.session.files import atomic_write_json, read_verified
 
-__all__ = ["predict_key", "predict", "start", "finish", "calibration_key"]
+__all__ = ["predict_key", "predict", "launch", "start", "finish", "calibration_key", "training_speed", "launch_regimes"]
 
 def predict_key(d, opts: dict) -> str:
     """The stage's key: every partition of the run (its run key) and the options."""
@@ -52,8 +52,7 @@ def regimes(d, model):
     workers (:func:`.predicttasks.regime_block`), folded in block order as they come in
     (as the model's moments are), so that no task holds more than one block's trajectories
     and the values are the single-process run's bit for bit."""
-    lab, k, ti = np.asarray(d.clusters.labels, dtype=np.int64), int(model.k), model.dims.index("t")
-    calls = [(pt.regime_block, (d.dir, pieces, lab[a:z], k, ti)) for a, z, pieces in block_pieces(d.train_bounds)]
+    k, ti = int(model.k), model.dims.index("t")
     acc: list = []
     shape = tuple(model.mean.shape[1:])
     other: list = []
@@ -67,19 +66,61 @@ def regimes(d, model):
         elif not other:
             acc[:] = [r["moments"] if not acc else merge(acc[0], r["moments"])]
 
-    d.fold("predictor regimes", calls, fold)
+    d.fold("predictor regimes", regime_calls(d, k, ti), fold, ahead="predictor regimes", token=(k, ti))
     if other or not acc:
         return None
     return components_from_moments(np.asarray(model.mean), np.array(model.cov, dtype=np.float64), acc[0])
 
 
-def standing(d, speed: float) -> dict:
-    """The standing-vehicle parameters of the training tracks (their episodes gathered per
-    tracks partition, ordered as the single-process run orders the tracks)."""
+def launch(d) -> None:
+    """The tasks of the stage whose inputs are known once the reconstruction is done, launched
+    ahead (:class:`.runner.Runner`): along arc the standing episodes (with the training speed
+    that the model's arc state will hold), and the calibration pool; folded by
+    :func:`standing` and :func:`calibration` when their calls are these."""
+    opts = d.predict
+    if opts is None or not np.any(d.split == "test"):
+        return
+    res = d.batches
+    if res.grid.along == "arc":
+        speed = training_speed(res.extra)
+        d.launch("standing episodes", standing_calls(d, speed)[0], repr(speed))
+    if opts.get("calibrate", True):
+        d.launch("calibration pool", pool_calls(d), tuple(d.train_bounds.tolist()))
+
+
+def regime_calls(d, k: int, ti: int) -> list:
+    """One task per block of the training order (:func:`regimes`), ``k`` clusters, time at dimension ``ti``."""
+    lab = np.asarray(d.clusters.labels, dtype=np.int64)
+    return [(pt.regime_block, (d.dir, pieces, lab[a:z], k, ti)) for a, z, pieces in block_pieces(d.train_bounds)]
+
+
+def launch_regimes(d, k: int, dims) -> None:
+    """Along arc with predictions on: the :func:`regimes` tasks, launched ahead once the clusters are known."""
+    if d.predict is not None and np.any(d.split == "test") and d.batches.grid.along == "arc" and "t" in dims:
+        d.launch("predictor regimes", regime_calls(d, int(k), dims.index("t")), (int(k), dims.index("t")))
+
+
+def training_speed(extra: dict) -> float:
+    """The training speed of the model's arc state (the reconstruction's ``model_arc``), as
+    :func:`_spec` reads it from the model."""
+    s = (extra.get("model_arc") or {}).get("speed")
+    return 1.0 if s is None else float(s)
+
+
+def standing_calls(d, speed: float) -> tuple[list, list]:
+    """``(calls, positions)``: one task per tracks partition of the training tracks, and the
+    positions of its tracks in the training order."""
     train = d.rows[d.split == "train"]
     qs = np.unique(train[:, 0])
     pos = [np.flatnonzero(train[:, 0] == q) for q in qs]
-    res = d.map("standing episodes", [(pt.standing_part, (d.dir, int(q), train[p, 1], speed)) for q, p in zip(qs, pos)])
+    return [(pt.standing_part, (d.dir, int(q), train[p, 1], speed)) for q, p in zip(qs, pos)], pos
+
+
+def standing(d, speed: float) -> dict:
+    """The standing-vehicle parameters of the training tracks (their episodes gathered per
+    tracks partition, ordered as the single-process run orders the tracks)."""
+    calls, pos = standing_calls(d, speed)
+    res = d.map("standing episodes", calls, ahead="standing episodes", token=repr(float(speed)))
     eps, at = [], []
     for r, p in zip(res, pos):
         if "error" in r:
@@ -119,16 +160,22 @@ def reused_calibration(d, key: str) -> tuple[dict, dict] | None:
     return None if data is None else (json.loads(data), art)
 
 
+def pool_calls(d) -> list:
+    """One task per trajectory part holding training trajectories of the calibration's pool."""
+    bounds = d.train_bounds
+    idx = uncertainty.pool_rows(int(bounds[-1]), d.p.seed)
+    batch = np.searchsorted(bounds, idx, side="right") - 1
+    rows_of = list(chain.batches(len(d.rows), d.chunk))
+    return [(pt.calibration_pool, (d.dir, int(b), idx[batch == b] - bounds[b], d.rows[rows_of[b]])) for b in np.unique(batch)]
+
+
 def calibration(d, model, kw: dict, tau) -> dict:
     """The predictor's calibration (:func:`tracelab.pipeline.uncertainty.calibrate`) from the
     training trajectories of :func:`tracelab.pipeline.uncertainty.pool_rows` and their
     tracks, gathered (at most 2000), so that it equals the single-process run's."""
     bounds = d.train_bounds
     idx = uncertainty.pool_rows(int(bounds[-1]), d.p.seed)
-    batch = np.searchsorted(bounds, idx, side="right") - 1
-    rows_of = list(chain.batches(len(d.rows), d.chunk))
-    calls = [(pt.calibration_pool, (d.dir, int(b), idx[batch == b] - bounds[b], d.rows[rows_of[b]])) for b in np.unique(batch)]
-    got = d.map("calibration pool", calls)
+    got = d.map("calibration pool", pool_calls(d), ahead="calibration pool", token=tuple(bounds.tolist()))
     for r in got:
         if "error" in r:
             raise UsageError(r["error"])
