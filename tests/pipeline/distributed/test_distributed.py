@@ -19,6 +19,7 @@ import tracelab.pipeline as pipeline
 from tests.conftest import ROOT, tracelab_cli
 from tests.pipeline.distributed.conftest import same_artifacts, same_predictions, single_run, tables_equal, write_logs
 from tracelab.method import modelstats
+from tracelab.pipeline.distributed import gathered
 from tracelab.pipeline.distributed.tasks import KILL_ONCE_ENV
 from tracelab.pipeline.run import Quiet
 from tracelab.session.files import read_verified
@@ -31,6 +32,7 @@ def runs(logs4, dask_client, tmp_path_factory, request):
     mp = pytest.MonkeyPatch()
     mp.setitem(pipeline.RUN_DEFAULTS, "chunk", CHUNK)
     mp.setattr(modelstats, "BLOCK", 64)  # the model's moments in 5 blocks of training tracks
+    mp.setattr(gathered, "GROUP_PARTS", 2)  # and in 2 tasks (a block across them)
     root = tmp_path_factory.mktemp("runs")
     single = single_run(logs4, session=root / "single")
     dist = pipeline.run(logs4, session=root / "dist", client=dask_client)

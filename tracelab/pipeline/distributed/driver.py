@@ -32,14 +32,13 @@ from tracelab.method import align
 from tracelab.method.align.kalman import online_prior
 from tracelab.method.align.online import error_sample
 from tracelab.method.cluster import cluster as kmeans
-from tracelab.method.cluster import compact_fit
 from tracelab.method.model import PRIOR_TRACKS, model_from_moments
-from tracelab.method.modelstats import BLOCK, median_bracket, median_from_brackets, merge
+from tracelab.method.modelstats import BLOCK, median_from_brackets, merge
 from tracelab.pipeline import chain
-from tracelab.pipeline.distributed import engine, predicting, predicttasks, tasks
+from tracelab.pipeline.distributed import ahead, engine, predicting, predicttasks, tasks
 from tracelab.pipeline.distributed.gathered import (
     Batches,
-    block_pieces,
+    block_groups,
     key_order,
     labels_digest,
     part_hashes,
@@ -382,30 +381,12 @@ def reconstruct(d: Driver) -> None:
                                                "templates": templates})
 
 
-def bracket_calls(d: Driver) -> tuple[list, str]:
-    """The tasks of the model's regulariser (the posterior variances inside the bracket of
-    their median, per batch) and their token: known once every batch is reconstructed."""
-    lo, hi = median_bracket(d.batches.var)
-    return [(tasks.var_bracket, (d.dir, b, lo, hi)) for b in range(len(d.batches.ntr))], digest(lo, hi)
-
-
-def launch_ahead(d: Driver) -> None:
-    """After the reconstruction: the tasks whose inputs are known now and whose results a
-    later stage reads (the model's regulariser, the predictor's standing episodes and
-    calibration pool), launched ahead (:class:`.runner.Runner`): the workers compute them
-    while the client clusters."""
-    if not align.get(d.batches.grid).model_needs_tracks:
-        d.brackets = bracket_calls(d)
-        d.launch("model regulariser", *d.brackets)
-    predicting.launch(d)
-
-
 def cluster(d: Driver) -> None:
     t0 = time.perf_counter()
     feats = d.batches.features
     if feats.shape[0] < 2:
         raise UsageError(f"need at least 2 reconstructed tracks to cluster, got {feats.shape[0]}")
-    cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed, fits=fits_on(d, feats))
+    cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed, fits=ahead.fits_on(d, feats))
     at = d.at(d.trows[d.tsplit == "train"])
     src, tid = d.src_all[at], d.tid_all[at]
     movement = d.mov_all[at] if d.labelled else None
@@ -418,31 +399,32 @@ def cluster(d: Driver) -> None:
     d.commit("cluster", [art], {"k": int(cl.k), "sizes": sizes}, t0)
 
 
-def fits_on(d: Driver, X: np.ndarray):
-    """The candidate k-means fits of :func:`tracelab.method.cluster.cluster` as tasks, one per
-    K (the features sent to every worker once), ahead of the tasks launched ahead."""
-    def fits(ks, n_init, seed):
-        xf = d.client.get().scatter(X, broadcast=True)
-        return d.map("clustering fits", [(compact_fit, (xf, kk, n_init, seed)) for kk in ks], priority=1)
-    return fits
-
-
 def model(d: Driver) -> None:
     t0 = time.perf_counter()
     res, cl, p = d.batches, d.clusters, d.p
     bounds = d.train_bounds
-    calls = [(tasks.block_moments, (d.dir, pieces, cl.labels[a:z], cl.k)) for a, z, pieces in block_pieces(bounds)]
+    # with the predictor's regime moments where it needs them (one read of each part for both)
+    ti = predicting.regimes_dim(d, list(res.dims))
+    calls = [(tasks.block_moments, (d.dir, [(pieces, cl.labels[a:z]) for a, z, pieces in g], cl.k, ti))
+             for g in block_groups(bounds)]
     # folded in block order as the blocks come in (the left fold of merge_all, without
     # holding every block's scatter matrices: K x D x N x N floats each)
     acc: list = []
+    reg: dict = {"moments": [], "shapes": set(), "cpu_s": 0.0}
 
     def fold(i, r):
         if "error" in r:
             raise UsageError(r["error"])
-        acc[:] = [r["moments"] if not acc else merge(acc[0], r["moments"])]
+        for mo in r["moments"]:
+            acc[:] = [mo if not acc else merge(acc[0], mo)]
+        for mo in r["regimes"]:
+            reg["moments"][:] = [mo if not reg["moments"] else merge(reg["moments"][0], mo)]
+        reg["shapes"].add(tuple(r["shape"] or ()))
+        reg["cpu_s"] += r["cpu_s"]
 
-    predicting.launch_regimes(d, cl.k, list(res.dims))  # (run while the client makes the model)
     d.fold("model moments", calls, fold)
+    if ti is not None:
+        d.regime_moments = {"token": (int(cl.k), ti), **reg}
     m = acc[0]
     if np.any(m.count < 2):
         bad = np.flatnonzero(m.count < 2).tolist()
@@ -455,7 +437,7 @@ def model(d: Driver) -> None:
     if extra is None:
         # the median posterior variance, exact, without gathering the variances: bracketed from
         # each batch's order statistics, then only the values inside the bracket are gathered
-        calls, token = getattr(d, "brackets", None) or bracket_calls(d)
+        calls, token = getattr(d, "brackets", None) or ahead.bracket_calls(d)
         br = d.map("model regulariser", calls, ahead="model regulariser", token=token)
         for r in br:
             if "error" in r:
@@ -555,7 +537,7 @@ def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bo
     d.prepare()
     engine.release_memory()
     try:
-        for stage in (reconstruct, launch_ahead, cluster, model, classify, predict_stage, evaluate):
+        for stage in (reconstruct, ahead.launch_ahead, cluster, model, classify, predict_stage, evaluate):
             stage(d)
             engine.release_memory()
     finally:

@@ -12,7 +12,7 @@ import numpy as np
 
 from tracelab.method.modelstats import blocks
 
-__all__ = ["Batches", "block_pieces", "key_order", "labels_digest", "part_hashes", "sources_of"]
+__all__ = ["Batches", "GROUP_PARTS", "block_groups", "block_pieces", "key_order", "labels_digest", "part_hashes", "sources_of"]
 
 
 def part_hashes(sess) -> dict:
@@ -39,6 +39,27 @@ def block_pieces(bounds: np.ndarray) -> list[tuple[int, int, list]]:
         hi_b = int(np.searchsorted(bounds, z, side="left"))
         out.append((a, z, [(b, int(max(a, bounds[b]) - bounds[b]), int(min(z, bounds[b + 1]) - bounds[b]))
                            for b in range(max(lo_b, 0), min(hi_b, nb)) if bounds[b] < z and bounds[b + 1] > a]))
+    return out
+
+
+#: trajectory parts whose blocks one task of :func:`block_groups` reduces
+GROUP_PARTS = 4
+
+
+def block_groups(bounds: np.ndarray, parts: int | None = None) -> list[list[tuple[int, int, list]]]:
+    """:func:`block_pieces` in groups of consecutive blocks, one task each: the blocks that
+    start in the same ``parts`` (default :data:`GROUP_PARTS`) consecutive trajectory parts,
+    so that a task reads each of its parts once (and one more part at most: the last block's
+    end) instead of each block reading its one or two."""
+    per = int(parts or GROUP_PARTS)
+    out: list = []
+    last = None
+    for blk in block_pieces(bounds):
+        g = blk[2][0][0] // per if blk[2] else -1
+        if g != last:
+            out.append([])
+            last = g
+        out[-1].append(blk)
     return out
 
 

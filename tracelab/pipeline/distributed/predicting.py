@@ -38,7 +38,7 @@ from tracelab.pipeline.params import digest, stage_key
 from tracelab.pipeline.predictions import make_predictor, predict_counts, predict_summary, resolve_horizons
 from tracelab.session.files import atomic_write_json, read_verified
 
-__all__ = ["predict_key", "predict", "launch", "start", "finish", "calibration_key", "training_speed", "launch_regimes"]
+__all__ = ["predict_key", "predict", "launch", "start", "finish", "calibration_key", "training_speed", "regimes_dim"]
 
 def predict_key(d, opts: dict) -> str:
     """The stage's key: every partition of the run (its run key) and the options."""
@@ -49,12 +49,22 @@ def regimes(d, model):
     """The regime components of the model's clusters (``regime_components``'s five arrays,
     clusters in order), or None when the trajectories do not match the model's grid: the
     moments of the regime groups reduced over the blocks of the training order on the
-    workers (:func:`.predicttasks.regime_block`), folded in block order as they come in
-    (as the model's moments are), so that no task holds more than one block's trajectories
-    and the values are the single-process run's bit for bit."""
+    workers, with the model's moments (:func:`.tasks.block_moments`, when the model stage
+    reduced them for this model: :func:`regimes_dim`), else by tasks of their own
+    (:func:`.predicttasks.regime_block`); folded in block order as they come in (as the
+    model's moments are), so that no task holds more than a few blocks' trajectories and the
+    values are the single-process run's bit for bit."""
     k, ti = int(model.k), model.dims.index("t")
-    acc: list = []
     shape = tuple(model.mean.shape[1:])
+    got = getattr(d, "regime_moments", None)
+    if got is not None and got["token"] == (k, ti):
+        d.task_cpu += got["cpu_s"]
+        if got["shapes"] != {shape} or not got["moments"]:
+            return None
+        return components_from_moments(np.asarray(model.mean), np.array(model.cov, dtype=np.float64), got["moments"][0])
+    lab = np.asarray(d.clusters.labels, dtype=np.int64)
+    calls = [(pt.regime_block, (d.dir, pieces, lab[a:z], k, ti)) for a, z, pieces in block_pieces(d.train_bounds)]
+    acc: list = []
     other: list = []
 
     def fold(i, r):
@@ -66,10 +76,19 @@ def regimes(d, model):
         elif not other:
             acc[:] = [r["moments"] if not acc else merge(acc[0], r["moments"])]
 
-    d.fold("predictor regimes", regime_calls(d, k, ti), fold, ahead="predictor regimes", token=(k, ti))
+    d.fold("predictor regimes", calls, fold)
     if other or not acc:
         return None
     return components_from_moments(np.asarray(model.mean), np.array(model.cov, dtype=np.float64), acc[0])
+
+
+def regimes_dim(d, dims: list) -> int | None:
+    """The time dimension's index in ``dims`` when the predict stage will want the regime
+    components (along arc, predictions on, test tracks), for the model stage to reduce their
+    moments with the model's (:func:`regimes`); else None."""
+    if d.predict is not None and np.any(d.split == "test") and d.batches.grid.along == "arc" and "t" in dims:
+        return dims.index("t")
+    return None
 
 
 def launch(d) -> None:
@@ -86,18 +105,6 @@ def launch(d) -> None:
         d.launch("standing episodes", standing_calls(d, speed)[0], repr(speed))
     if opts.get("calibrate", True):
         d.launch("calibration pool", pool_calls(d), tuple(d.train_bounds.tolist()))
-
-
-def regime_calls(d, k: int, ti: int) -> list:
-    """One task per block of the training order (:func:`regimes`), ``k`` clusters, time at dimension ``ti``."""
-    lab = np.asarray(d.clusters.labels, dtype=np.int64)
-    return [(pt.regime_block, (d.dir, pieces, lab[a:z], k, ti)) for a, z, pieces in block_pieces(d.train_bounds)]
-
-
-def launch_regimes(d, k: int, dims) -> None:
-    """Along arc with predictions on: the :func:`regimes` tasks, launched ahead once the clusters are known."""
-    if d.predict is not None and np.any(d.split == "test") and d.batches.grid.along == "arc" and "t" in dims:
-        d.launch("predictor regimes", regime_calls(d, int(k), dims.index("t")), (int(k), dims.index("t")))
 
 
 def training_speed(extra: dict) -> float:

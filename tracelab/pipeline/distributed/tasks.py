@@ -22,6 +22,7 @@ import dataclasses
 import io
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,7 @@ from tracelab.ingest.tableio import arrow_to_detections, detections_to_arrow, fi
 from tracelab.method import align, metrics, modelstats, stages
 from tracelab.method.cluster import endpoint_features
 from tracelab.method.model import load_model
+from tracelab.method.predict.gaussian import regime_labels
 from tracelab.pipeline.inputs import InputStream, concat_tracks, holdout_mask, track_keys
 from tracelab.session.files import Artifact, AtomicFile, atomic_write_json, read_verified
 from tracelab.session.tables import (
@@ -403,13 +405,28 @@ def _summary(traj, tsplit, pos) -> dict:
     }
 
 
-def block_moments(sess_dir, pieces: list, labels: np.ndarray, k: int):
-    """The model's sufficient statistics of one block of the training trajectories
-    (:func:`tracelab.method.modelstats.blocks`): ``pieces`` [(batch, start, stop)] its
-    training rows in the batches' part files, ``labels`` their clusters, in order."""
+def block_moments(sess_dir, blocks: list, k: int, ti: int | None = None):
+    """The model's sufficient statistics of consecutive blocks of the training trajectories
+    (:func:`tracelab.method.modelstats.blocks`), one each, in order: ``blocks`` [(pieces,
+    labels)], ``pieces`` [(batch, start, stop)] a block's training rows in the batches' part
+    files, ``labels`` their clusters. Each part is read once (a block reads one or two, and
+    most parts hold rows of two blocks). ``ti`` (the time dimension; None: not wanted): also
+    the moments of each block's regime groups (each cluster's stopped and not stopped
+    trajectories, :func:`tracelab.method.predict.gaussian.regime_labels`, as the predictor's
+    regime components reduce them) and the shape of a trajectory's grid values."""
     def go():
-        vals = [train_grid_values(sess_dir, b)[lo:hi] for b, lo, hi in pieces]
-        return {"moments": modelstats.moments(np.concatenate(vals), labels, k)}
+        c0 = time.process_time()
+        parts = sorted({b for pieces, _ in blocks for b, _, _ in pieces})
+        vals = {b: train_grid_values(sess_dir, b) for b in parts}
+        out: dict = {"moments": [], "regimes": [], "shape": None}
+        for pieces, labels in blocks:
+            v = np.concatenate([vals[b][lo:hi] for b, lo, hi in pieces])
+            out["moments"].append(modelstats.moments(v, labels, k))
+            if ti is not None:
+                out["regimes"].append(modelstats.moments(v, regime_labels(v, labels, ti), 2 * int(k), blas=True))
+                out["shape"] = list(v.shape[1:])
+        out["cpu_s"] = time.process_time() - c0
+        return out
     return user_errors(go)
 
 
