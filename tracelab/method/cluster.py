@@ -301,9 +301,10 @@ def cluster(
     ``silhouette_tol`` of the highest; then (``split``) every distinct group of at least
     ``SPLIT_MIN`` members that a cluster still holds is split off (:func:`split_distinct`,
     up to the top of ``k_range``). A given ``k`` is kept as it is. ``fits``: a function of
-    the list of candidate K, ``n_init`` and ``seed`` that returns ``compact_fit(features, K,
-    n_init, seed)`` of each K, in that order (e.g. computed in parallel elsewhere: the fits
-    are independent of each other); default: one after the other here."""
+    the list of candidate K, ``n_init``, ``seed`` and ``silhouette_sample`` that returns ``compact_fit(features, K,
+    n_init, seed, draw=i, silhouette_sample=...)`` of the i-th K, in that order (e.g. computed
+    in parallel elsewhere: the fits are independent of each other; the silhouette of a
+    candidate after a skipped one is computed here again); default: one after the other here."""
     # a few thousand 4-D points: BLAS threads only add start-up cost and contend on a busy machine
     with threadpool_limits(1):
         return _cluster(np.asarray(features, dtype=np.float64), k, k_range, seed, n_init, silhouette_sample, min_size,
@@ -319,11 +320,27 @@ def candidates(n: int, k_range: tuple[int, int]) -> list[int]:
     return list(range(lo, hi + 1))
 
 
-def compact_fit(X: np.ndarray, k: int, n_init: int = 4, seed: int = 0):
+def compact_fit(X: np.ndarray, k: int, n_init: int = 4, seed: int = 0, draw: int | None = None,
+                silhouette_sample: int = 2000):
     """``(labels, centers)`` of :func:`kmeans` with the labels kept compact (a byte a track),
-    one-threaded: one candidate of :func:`cluster`."""
+    one-threaded: one candidate of :func:`cluster`. ``draw``: also its silhouette as
+    :func:`cluster` (``seed``, ``silhouette_sample``) scores it when it is the ``draw``-th
+    candidate scored (0 the first: the candidates before it all scored), third."""
     with threadpool_limits(1):
-        return _compact(kmeans(X, k, n_init=n_init, seed=seed), k)
+        fit = _compact(kmeans(X, k, n_init=n_init, seed=seed), k)
+        if draw is None:
+            return fit
+        rng = np.random.default_rng(seed)
+        _advance(rng, X.shape[0], silhouette_sample, draw)
+        dist = _distances(X) if X.shape[0] <= silhouette_sample else None
+        return fit + (_silhouette(X, fit[0].astype(np.int64), silhouette_sample, rng, dist),)
+
+
+def _advance(rng, n: int, sample: int, draws: int) -> None:
+    """``rng`` past the draws of ``draws`` silhouettes of :func:`_silhouette` (of ``n`` points)."""
+    if n > sample:
+        for _ in range(draws):
+            rng.choice(n, size=sample, replace=False)
 
 
 def _compact(fit, k: int):
@@ -341,14 +358,21 @@ def _cluster(X, k, k_range, seed, n_init, silhouette_sample, min_size, silhouett
         ks = candidates(n, k_range)
         lo, hi = ks[0], ks[-1]
         dist = _distances(X) if n <= silhouette_sample else None
-        fitted = iter(fitter(ks, n_init, seed)) if fitter is not None else None
+        fitted = iter(fitter(ks, n_init, seed, silhouette_sample)) if fitter is not None else None
         fits = {}
-        for kk in ks:
+        drawn = 0  # the silhouettes' draws ``rng`` is past
+        for p, kk in enumerate(ks):
             fit = next(fitted) if fitted is not None else _compact(kmeans(X, kk, n_init=n_init, seed=seed), kk)
             if np.bincount(fit[0], minlength=kk).min() < min_size:
                 continue  # a cluster too small to model (its covariance needs >= 2 tracks)
-            scores[kk] = _silhouette(X, fit[0].astype(np.int64), silhouette_sample, rng, dist)
-            fits[kk] = fit  # labels kept compact: a byte a track
+            j = len(scores)  # this candidate's draw
+            if len(fit) > 2 and j == p:  # its silhouette computed with the fit (no candidate before it skipped)
+                scores[kk] = fit[2]
+            else:
+                _advance(rng, n, silhouette_sample, j - drawn)
+                scores[kk] = _silhouette(X, fit[0].astype(np.int64), silhouette_sample, rng, dist)
+                drawn = j + 1
+            fits[kk] = fit[:2]  # labels kept compact: a byte a track
         if not fits:
             raise UsageError(f"no K in {lo}..{hi} gives clusters of at least {min_size} tracks each; pass K or more data")
         # parsimony: the smallest K whose silhouette is within `silhouette_tol` of the best

@@ -7,9 +7,10 @@ from __future__ import annotations
 import operator
 
 import numpy as np
+import pytest
 
+from tracelab.method import cluster as cl
 from tracelab.method import modelstats
-from tracelab.method.cluster import cluster, compact_fit
 from tracelab.pipeline.distributed.engine import Lazy
 from tracelab.pipeline.distributed.gathered import block_groups, block_pieces
 from tracelab.pipeline.distributed.runner import Runner
@@ -48,16 +49,31 @@ def test_block_groups_cover_every_block_once_in_order(monkeypatch):
             assert len({b[2][0][0] // per for b in g}) == 1
 
 
-def test_cluster_with_fits_from_elsewhere_is_the_same():
+@pytest.mark.parametrize("skip", [None, 3])
+def test_cluster_with_fits_from_elsewhere_is_the_same(monkeypatch, skip):
+    """The candidates' fits and silhouettes computed elsewhere (the distributed run's tasks):
+    the same clusters and scores; with a candidate skipped (a cluster too small), the
+    silhouettes after it are drawn again here, in the same order."""
     rng = np.random.default_rng(3)
     X = np.concatenate([rng.normal(c, 0.3, size=(150, 4)) for c in (0.0, 3.0, 7.0)])
+    if skip is not None:  # K = skip gives a cluster of one track
+        real = cl.kmeans
+
+        def kmeans(X, k, **kw):
+            labels, centers, inertia = real(X, k, **kw)
+            if k == skip:
+                labels = np.zeros_like(labels)
+                labels[:2] = [1, 2]
+            return labels, centers, inertia
+        monkeypatch.setattr(cl, "kmeans", kmeans)
     seen = []
 
-    def fits(ks, n_init, seed):
+    def fits(ks, n_init, seed, sample):
         seen.extend(ks)
-        return [compact_fit(X, k, n_init, seed) for k in ks]
+        return [cl.compact_fit(X, k, n_init, seed, i, sample) for i, k in enumerate(ks)]
 
-    a, b = cluster(X, k_range=(2, 6), seed=1), cluster(X, k_range=(2, 6), seed=1, fits=fits)
+    kw = {"k_range": (2, 6), "seed": 1, "silhouette_sample": 200}
+    a, b = cl.cluster(X, **kw), cl.cluster(X, **kw, fits=fits)
     assert seen == [2, 3, 4, 5, 6]
     assert a.k == b.k and np.array_equal(a.labels, b.labels) and np.array_equal(a.centers, b.centers)
-    assert a.silhouette == b.silhouette and len(a.silhouette) >= 3
+    assert a.silhouette == b.silhouette and sorted(a.silhouette) == [k for k in range(2, 7) if k != skip]

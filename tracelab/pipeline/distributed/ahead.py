@@ -30,16 +30,18 @@ def launch_ahead(d) -> None:
     later stage reads (the model's regulariser, the predictor's standing episodes and
     calibration pool), launched ahead (:class:`.runner.Runner`): the workers compute them
     while the client clusters."""
+    predicting.launch(d)  # (first: the workers start on them while the client brackets the median)
     if not align.get(d.batches.grid).model_needs_tracks:
         d.brackets = bracket_calls(d)
         d.launch("model regulariser", *d.brackets)
-    predicting.launch(d)
 
 
 def fits_on(d, X: np.ndarray):
-    """The candidate k-means fits of :func:`tracelab.method.cluster.cluster` as tasks, one per
-    K (the features sent to every worker once), ahead of the tasks launched ahead."""
-    def fits(ks, n_init, seed):
+    """The candidate k-means fits of :func:`tracelab.method.cluster.cluster` and their
+    silhouettes as tasks, one per K (the features sent to every worker once), ahead of the
+    tasks launched ahead."""
+    def fits(ks, n_init, seed, sample):
         xf = d.client.get().scatter(X, broadcast=True)
-        return d.map("clustering fits", [(compact_fit, (xf, kk, n_init, seed)) for kk in ks], priority=1)
+        return d.map("clustering fits", [(compact_fit, (xf, kk, n_init, seed, i, sample)) for i, kk in enumerate(ks)],
+                     priority=1)
     return fits
