@@ -82,14 +82,16 @@ class Runner:
         nxt = 0
         # the client keeps no future once its result is here, so that the workers drop each
         # result as it is gathered (holding the list would keep every result of the map in
-        # the workers' memory until its end: memory growing with the data size)
-        pending = as_completed(futs)
+        # the workers' memory until its end: memory growing with the data size). The results
+        # are fetched as their tasks finish, concurrently (one round trip to a worker after
+        # another cost 5-50 ms a task: seconds for the hundreds of a run's launched tasks)
+        pending = as_completed(futs, with_results=True)
         del futs
         with self.con.progress(f"{what} ({len(calls)} tasks)", total=len(calls)) as adv:
-            for fut in pending:
-                early[pos[fut.key]] = fut.result()
+            for fut, res in pending:
+                early[pos[fut.key]] = res
                 fut.release()
-                del fut
+                del fut, res
                 while nxt in early:
                     step(nxt, early.pop(nxt))
                     nxt += 1
