@@ -13,6 +13,14 @@ order statistics per batch and grid point, then only the values inside the brack
 give (exact: :func:`tracelab.method.modelstats.median_bracket`). Every
 partition has its own cache key, listed with its part files in the manifest; a rerun
 recomputes only the partitions whose key changed.
+
+What the client would otherwise compute alone runs on the workers while it waits: the
+k-means fits of the candidate K and their silhouettes (:func:`.ahead.fits_on`), the model's
+moments by one task per group of blocks (:func:`.gathered.block_groups`: each trajectory part
+read once, the predictor's regime moments in the same pass), and the tasks whose inputs the
+reconstruction settles (the regulariser's bracket, the predictor's standing episodes and
+calibration pool) are launched ahead (:mod:`.ahead`, :class:`.runner.Runner`) and computed
+while the client clusters; each stage folds its results in the same fixed order as before.
 """
 
 from __future__ import annotations

@@ -6,8 +6,11 @@ tracks in the single-process order (its batches), the same rows as the single-pr
 
 What the predictor needs of the training data is reduced exactly, without gathering it:
 along arc, the regime components (the moments of each cluster's stopped and not stopped
-training trajectories, reduced block by block of the training order on the workers) and the standing-vehicle parameters (the standing episodes of every
-training track, a few floats per track, summed in the single-process order). The client
+training trajectories, reduced block by block of the training order on the workers, in the
+model stage's pass over the blocks) and the standing-vehicle parameters (the standing
+episodes of every training track, a few floats per track, summed in the single-process
+order; their tasks, and the calibration pool's, launched ahead once the reconstruction is
+done: :func:`launch`). The client
 writes them once into the spec file ``partitions/predictor.npz``; every worker loads it
 with the model once. The client gathers no test track and no prediction row: the stage's
 counts are reduced from each part's counts. Every part has its own cache key (the spec's
