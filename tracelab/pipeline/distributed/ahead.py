@@ -33,7 +33,8 @@ def launch_ahead(d) -> None:
     predicting.launch(d)  # (first: the workers start on them while the client brackets the median)
     if not align.get(d.batches.grid).model_needs_tracks:
         d.brackets = bracket_calls(d)
-        d.launch("model regulariser", *d.brackets)
+        # the model stage's: before the predictor's (launched first, but at a lower priority)
+        d.launch("model regulariser", *d.brackets, priority=0)
 
 
 def fits_on(d, X: np.ndarray):

@@ -430,7 +430,7 @@ def model(d: Driver) -> None:
         reg["shapes"].add(tuple(r["shape"] or ()))
         reg["cpu_s"] += r["cpu_s"]
 
-    d.fold("model moments", calls, fold)
+    d.fold("model moments", calls, fold, eager=False)  # (a few MB a block: one result at a time in the client)
     if ti is not None:
         d.regime_moments = {"token": (int(cl.k), ti), **reg}
     m = acc[0]

@@ -31,12 +31,12 @@ class Runner:
     def submit(self, calls: list, priority: int = 0) -> list:
         return [self.client.submit(fn, *args, pure=False, retries=2, priority=priority) for fn, args in calls]
 
-    def launch(self, name: str, calls: list, token) -> None:
-        """Submit ``calls`` [(function, args)] now, at :data:`LAUNCHED_PRIORITY`, for a later
-        :meth:`fold` ``(..., ahead=name, token=token)`` (``token``: what the calls are made of,
-        comparable with ``==``)."""
+    def launch(self, name: str, calls: list, token, priority: int = LAUNCHED_PRIORITY) -> None:
+        """Submit ``calls`` [(function, args)] now, at ``priority`` (default
+        :data:`LAUNCHED_PRIORITY`), for a later :meth:`fold` ``(..., ahead=name, token=token)``
+        (``token``: what the calls are made of, comparable with ``==``)."""
         self.drop(name)
-        self.launched()[name] = (token, self.submit(calls, LAUNCHED_PRIORITY))
+        self.launched()[name] = (token, self.submit(calls, priority))
 
     def drop(self, name: str) -> None:
         """Release the calls launched as ``name`` (not needed, or not the calls wanted)."""
@@ -59,12 +59,15 @@ class Runner:
         self.fold(what, calls, keep, ahead, token, priority)
         return out
 
-    def fold(self, what: str, calls: list, step, ahead: str | None = None, token=None, priority: int = 0) -> None:
+    def fold(self, what: str, calls: list, step, ahead: str | None = None, token=None, priority: int = 0,
+             eager: bool = True) -> None:
         """Run ``calls`` [(function, args)] as tasks, with a progress bar, and call
         ``step(i, result)`` in the order of ``calls`` as soon as the results before it are
         in (a result that comes early waits for them: only those are held). ``ahead``: the
         name the same calls were launched under (:meth:`launch`), used when its token equals
-        ``token`` (else they are dropped and ``calls`` submitted)."""
+        ``token`` (else they are dropped and ``calls`` submitted). ``eager=False``: each
+        result fetched only when the fold reaches it (large results: the client holds one
+        at a time, however fast the tasks finish, instead of every finished one)."""
         # lazy: Dask is imported only for a distributed run
         from distributed import as_completed
 
@@ -85,13 +88,14 @@ class Runner:
         # the workers' memory until its end: memory growing with the data size). The results
         # are fetched as their tasks finish, concurrently (one round trip to a worker after
         # another cost 5-50 ms a task: seconds for the hundreds of a run's launched tasks)
-        pending = as_completed(futs, with_results=True)
+        pending = as_completed(futs, with_results=eager)
         del futs
         with self.con.progress(f"{what} ({len(calls)} tasks)", total=len(calls)) as adv:
-            for fut, res in pending:
+            for got in pending:
+                fut, res = got if eager else (got, got.result())
                 early[pos[fut.key]] = res
                 fut.release()
-                del fut, res
+                del fut, res, got
                 while nxt in early:
                     step(nxt, early.pop(nxt))
                     nxt += 1
