@@ -13,6 +13,14 @@ order statistics per batch and grid point, then only the values inside the brack
 give (exact: :func:`tracelab.method.modelstats.median_bracket`). Every
 partition has its own cache key, listed with its part files in the manifest; a rerun
 recomputes only the partitions whose key changed.
+
+What the client would otherwise compute alone runs on the workers while it waits: the
+k-means fits of the candidate K and their silhouettes (:func:`.ahead.fits_on`), the model's
+moments by one task per group of blocks (:func:`.gathered.block_groups`: each trajectory part
+read once, the predictor's regime moments in the same pass), and the tasks whose inputs the
+reconstruction settles (the regulariser's bracket, the predictor's standing episodes and
+calibration pool) are launched ahead (:mod:`.ahead`, :class:`.runner.Runner`) and computed
+while the client clusters; each stage folds its results in the same fixed order as before.
 """
 
 from __future__ import annotations
@@ -33,17 +41,18 @@ from tracelab.method.align.kalman import online_prior
 from tracelab.method.align.online import error_sample
 from tracelab.method.cluster import cluster as kmeans
 from tracelab.method.model import PRIOR_TRACKS, model_from_moments
-from tracelab.method.modelstats import BLOCK, median_bracket, median_from_brackets, merge
+from tracelab.method.modelstats import BLOCK, median_from_brackets, merge
 from tracelab.pipeline import chain
-from tracelab.pipeline.distributed import engine, predicting, predicttasks, tasks
+from tracelab.pipeline.distributed import ahead, engine, predicting, predicttasks, tasks
 from tracelab.pipeline.distributed.gathered import (
     Batches,
-    block_pieces,
+    block_groups,
     key_order,
     labels_digest,
     part_hashes,
     sources_of,
 )
+from tracelab.pipeline.distributed.runner import Runner
 from tracelab.pipeline.inputs import concat_tracks
 from tracelab.pipeline.params import NO_REFERENCE_TEMPLATES, RUN_DEFAULTS, STAGES, digest, gate_templates, stage_key
 from tracelab.pipeline.report import cluster_map, cluster_warnings, dropped_warnings, evaluate_session, split_warnings
@@ -82,7 +91,7 @@ def plan_partitions(inputs) -> list:
     return out
 
 
-class Driver:
+class Driver(Runner):
     """One distributed run: the session, the client, the parameters, what ran."""
 
     def __init__(self, sess, con, client, inputs, pdict: dict, holdout: float, force: bool, ingest_options: dict,
@@ -153,42 +162,6 @@ class Driver:
         files are intact (from the manifest, else from the partition's own done record)."""
         rec = None if self.force else tasks.cached_record(self.sess, stage, FOLDERS[stage], b, key)
         return None if rec is None else rec["artifacts"]
-
-    def map(self, what: str, calls: list) -> list:
-        """Run ``calls`` [(function, args)] as tasks, with a progress bar; results in order."""
-        out = [None] * len(calls)
-
-        def keep(i, r):
-            out[i] = r
-
-        self.fold(what, calls, keep)
-        return out
-
-    def fold(self, what: str, calls: list, step) -> None:
-        """Run ``calls`` [(function, args)] as tasks, with a progress bar, and call
-        ``step(i, result)`` in the order of ``calls`` as soon as the results before it are
-        in (a result that comes early waits for them: only those are held)."""
-        # lazy: Dask is imported only for a distributed run
-        from distributed import as_completed
-
-        futs = [self.client.submit(fn, *args, pure=False, retries=2) for fn, args in calls]
-        pos = {f.key: i for i, f in enumerate(futs)}
-        early: dict = {}
-        nxt = 0
-        # the client keeps no future once its result is here, so that the workers drop each
-        # result as it is gathered (holding the list would keep every result of the map in
-        # the workers' memory until its end: memory growing with the data size)
-        pending = as_completed(futs)
-        del futs
-        with self.con.progress(f"{what} ({len(calls)} tasks)", total=len(calls)) as adv:
-            for fut in pending:
-                early[pos[fut.key]] = fut.result()
-                fut.release()
-                del fut
-                while nxt in early:
-                    step(nxt, early.pop(nxt))
-                    nxt += 1
-                adv(1)
 
     def commit(self, stage: str, arts: list[dict], counts: dict, t0: float, extra: dict | None = None, key: str = "") -> None:
         dt = time.perf_counter() - t0
@@ -398,6 +371,8 @@ def reconstruct(d: Driver) -> None:
     res.close()
     d.batches = res
     d.tsplit, d.trows = res.split, res.rows
+    # the training trajectories of each batch start at (the model's blocks, the predictor's regimes read them)
+    d.train_bounds = np.concatenate([[0], np.cumsum(res.ntr)]).astype(np.int64)
     if not np.any(d.tsplit == "train"):
         raise UsageError("no training track could be reconstructed")
     g = res.grid
@@ -423,7 +398,7 @@ def cluster(d: Driver) -> None:
     feats = d.batches.features
     if feats.shape[0] < 2:
         raise UsageError(f"need at least 2 reconstructed tracks to cluster, got {feats.shape[0]}")
-    cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed)
+    cl = kmeans(feats, k=d.p.k, k_range=(d.p.k_min, d.p.k_max), seed=d.p.seed, fits=ahead.fits_on(d, feats))
     at = d.at(d.trows[d.tsplit == "train"])
     src, tid = d.src_all[at], d.tid_all[at]
     movement = d.mov_all[at] if d.labelled else None
@@ -439,19 +414,29 @@ def cluster(d: Driver) -> None:
 def model(d: Driver) -> None:
     t0 = time.perf_counter()
     res, cl, p = d.batches, d.clusters, d.p
-    nb = len(res.ntr)
-    bounds = np.concatenate([[0], np.cumsum(res.ntr)]).astype(np.int64)
-    calls = [(tasks.block_moments, (d.dir, pieces, cl.labels[a:z], cl.k)) for a, z, pieces in block_pieces(bounds)]
+    bounds = d.train_bounds
+    # with the predictor's regime moments where it needs them (one read of each part for both)
+    ti = predicting.regimes_dim(d, list(res.dims))
+    calls = [(tasks.block_moments, (d.dir, [(pieces, cl.labels[a:z]) for a, z, pieces in g], cl.k, ti))
+             for g in block_groups(bounds)]
     # folded in block order as the blocks come in (the left fold of merge_all, without
     # holding every block's scatter matrices: K x D x N x N floats each)
     acc: list = []
+    reg: dict = {"moments": [], "shapes": set(), "cpu_s": 0.0}
 
     def fold(i, r):
         if "error" in r:
             raise UsageError(r["error"])
-        acc[:] = [r["moments"] if not acc else merge(acc[0], r["moments"])]
+        for mo in r["moments"]:
+            acc[:] = [mo if not acc else merge(acc[0], mo)]
+        for mo in r["regimes"]:
+            reg["moments"][:] = [mo if not reg["moments"] else merge(reg["moments"][0], mo)]
+        reg["shapes"].add(tuple(r["shape"] or ()))
+        reg["cpu_s"] += r["cpu_s"]
 
-    d.fold("model moments", calls, fold)
+    d.fold("model moments", calls, fold, eager=False)  # (a few MB a block: one result at a time in the client)
+    if ti is not None:
+        d.regime_moments = {"token": (int(cl.k), ti), **reg}
     m = acc[0]
     if np.any(m.count < 2):
         bad = np.flatnonzero(m.count < 2).tolist()
@@ -464,8 +449,8 @@ def model(d: Driver) -> None:
     if extra is None:
         # the median posterior variance, exact, without gathering the variances: bracketed from
         # each batch's order statistics, then only the values inside the bracket are gathered
-        lo, hi = median_bracket(res.var)
-        br = d.map("model regulariser", [(tasks.var_bracket, (d.dir, b, lo, hi)) for b in range(nb)])
+        calls, token = getattr(d, "brackets", None) or ahead.bracket_calls(d)
+        br = d.map("model regulariser", calls, ahead="model regulariser", token=token)
         for r in br:
             if "error" in r:
                 raise UsageError(r["error"])
@@ -481,7 +466,6 @@ def model(d: Driver) -> None:
     align.get(g).attach(model, holder, cl.labels, dict(res.attach))
     art = write_model(model, d.sess.file("model.npz")).to_dict()
     d.batches = None  # the reconstructed batches' summaries end with the model (classification reads the model)
-    d.train_bounds = bounds  # the training trajectories of each batch (the predictor's regimes read them)
     d.commit("model", [art], {"k": int(model.k), "thresholds": int(model.thr_pairs.shape[0])}, t0)
 
 
@@ -564,9 +548,12 @@ def run_stages(sess, con, client, inputs, pdict: dict, holdout: float, force: bo
         return d.ran
     d.prepare()
     engine.release_memory()
-    for stage in (reconstruct, cluster, model, classify, predict_stage, evaluate):
-        stage(d)
-        engine.release_memory()
+    try:
+        for stage in (reconstruct, ahead.launch_ahead, cluster, model, classify, predict_stage, evaluate):
+            stage(d)
+            engine.release_memory()
+    finally:
+        d.drop_all()
     return d.ran
 
 

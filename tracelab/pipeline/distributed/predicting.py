@@ -6,8 +6,11 @@ tracks in the single-process order (its batches), the same rows as the single-pr
 
 What the predictor needs of the training data is reduced exactly, without gathering it:
 along arc, the regime components (the moments of each cluster's stopped and not stopped
-training trajectories, reduced block by block of the training order on the workers) and the standing-vehicle parameters (the standing episodes of every
-training track, a few floats per track, summed in the single-process order). The client
+training trajectories, reduced block by block of the training order on the workers, in the
+model stage's pass over the blocks) and the standing-vehicle parameters (the standing
+episodes of every training track, a few floats per track, summed in the single-process
+order; their tasks, and the calibration pool's, launched ahead once the reconstruction is
+done: :func:`launch`). The client
 writes them once into the spec file ``partitions/predictor.npz``; every worker loads it
 with the model once. The client gathers no test track and no prediction row: the stage's
 counts are reduced from each part's counts. Every part has its own cache key (the spec's
@@ -38,7 +41,7 @@ from tracelab.pipeline.params import digest, stage_key
 from tracelab.pipeline.predictions import make_predictor, predict_counts, predict_summary, resolve_horizons
 from tracelab.session.files import atomic_write_json, read_verified
 
-__all__ = ["predict_key", "predict", "start", "finish", "calibration_key"]
+__all__ = ["predict_key", "predict", "launch", "start", "finish", "calibration_key", "training_speed", "regimes_dim"]
 
 def predict_key(d, opts: dict) -> str:
     """The stage's key: every partition of the run (its run key) and the options."""
@@ -49,13 +52,22 @@ def regimes(d, model):
     """The regime components of the model's clusters (``regime_components``'s five arrays,
     clusters in order), or None when the trajectories do not match the model's grid: the
     moments of the regime groups reduced over the blocks of the training order on the
-    workers (:func:`.predicttasks.regime_block`), folded in block order as they come in
-    (as the model's moments are), so that no task holds more than one block's trajectories
-    and the values are the single-process run's bit for bit."""
-    lab, k, ti = np.asarray(d.clusters.labels, dtype=np.int64), int(model.k), model.dims.index("t")
+    workers, with the model's moments (:func:`.tasks.block_moments`, when the model stage
+    reduced them for this model: :func:`regimes_dim`), else by tasks of their own
+    (:func:`.predicttasks.regime_block`); folded in block order as they come in (as the
+    model's moments are), so that no task holds more than a few blocks' trajectories and the
+    values are the single-process run's bit for bit."""
+    k, ti = int(model.k), model.dims.index("t")
+    shape = tuple(model.mean.shape[1:])
+    got = getattr(d, "regime_moments", None)
+    if got is not None and got["token"] == (k, ti):
+        d.task_cpu += got["cpu_s"]
+        if got["shapes"] != {shape} or not got["moments"]:
+            return None
+        return components_from_moments(np.asarray(model.mean), np.array(model.cov, dtype=np.float64), got["moments"][0])
+    lab = np.asarray(d.clusters.labels, dtype=np.int64)
     calls = [(pt.regime_block, (d.dir, pieces, lab[a:z], k, ti)) for a, z, pieces in block_pieces(d.train_bounds)]
     acc: list = []
-    shape = tuple(model.mean.shape[1:])
     other: list = []
 
     def fold(i, r):
@@ -73,13 +85,52 @@ def regimes(d, model):
     return components_from_moments(np.asarray(model.mean), np.array(model.cov, dtype=np.float64), acc[0])
 
 
-def standing(d, speed: float) -> dict:
-    """The standing-vehicle parameters of the training tracks (their episodes gathered per
-    tracks partition, ordered as the single-process run orders the tracks)."""
+def regimes_dim(d, dims: list) -> int | None:
+    """The time dimension's index in ``dims`` when the predict stage will want the regime
+    components (along arc, predictions on, test tracks), for the model stage to reduce their
+    moments with the model's (:func:`regimes`); else None."""
+    if d.predict is not None and np.any(d.split == "test") and d.batches.grid.along == "arc" and "t" in dims:
+        return dims.index("t")
+    return None
+
+
+def launch(d) -> None:
+    """The tasks of the stage whose inputs are known once the reconstruction is done, launched
+    ahead (:class:`.runner.Runner`): along arc the standing episodes (with the training speed
+    that the model's arc state will hold), and the calibration pool; folded by
+    :func:`standing` and :func:`calibration` when their calls are these."""
+    opts = d.predict
+    if opts is None or not np.any(d.split == "test"):
+        return
+    res = d.batches
+    if res.grid.along == "arc":
+        speed = training_speed(res.extra)
+        d.launch("standing episodes", standing_calls(d, speed)[0], repr(speed))
+    if opts.get("calibrate", True):
+        d.launch("calibration pool", pool_calls(d), tuple(d.train_bounds.tolist()))
+
+
+def training_speed(extra: dict) -> float:
+    """The training speed of the model's arc state (the reconstruction's ``model_arc``), as
+    :func:`_spec` reads it from the model."""
+    s = (extra.get("model_arc") or {}).get("speed")
+    return 1.0 if s is None else float(s)
+
+
+def standing_calls(d, speed: float) -> tuple[list, list]:
+    """``(calls, positions)``: one task per tracks partition of the training tracks, and the
+    positions of its tracks in the training order."""
     train = d.rows[d.split == "train"]
     qs = np.unique(train[:, 0])
     pos = [np.flatnonzero(train[:, 0] == q) for q in qs]
-    res = d.map("standing episodes", [(pt.standing_part, (d.dir, int(q), train[p, 1], speed)) for q, p in zip(qs, pos)])
+    return [(pt.standing_part, (d.dir, int(q), train[p, 1], speed)) for q, p in zip(qs, pos)], pos
+
+
+def standing(d, speed: float) -> dict:
+    """The standing-vehicle parameters of the training tracks (their episodes gathered per
+    tracks partition, ordered as the single-process run orders the tracks)."""
+    calls, pos = standing_calls(d, speed)
+    res = d.map("standing episodes", calls, ahead="standing episodes", token=repr(float(speed)))
     eps, at = [], []
     for r, p in zip(res, pos):
         if "error" in r:
@@ -119,16 +170,22 @@ def reused_calibration(d, key: str) -> tuple[dict, dict] | None:
     return None if data is None else (json.loads(data), art)
 
 
+def pool_calls(d) -> list:
+    """One task per trajectory part holding training trajectories of the calibration's pool."""
+    bounds = d.train_bounds
+    idx = uncertainty.pool_rows(int(bounds[-1]), d.p.seed)
+    batch = np.searchsorted(bounds, idx, side="right") - 1
+    rows_of = list(chain.batches(len(d.rows), d.chunk))
+    return [(pt.calibration_pool, (d.dir, int(b), idx[batch == b] - bounds[b], d.rows[rows_of[b]])) for b in np.unique(batch)]
+
+
 def calibration(d, model, kw: dict, tau) -> dict:
     """The predictor's calibration (:func:`tracelab.pipeline.uncertainty.calibrate`) from the
     training trajectories of :func:`tracelab.pipeline.uncertainty.pool_rows` and their
     tracks, gathered (at most 2000), so that it equals the single-process run's."""
     bounds = d.train_bounds
     idx = uncertainty.pool_rows(int(bounds[-1]), d.p.seed)
-    batch = np.searchsorted(bounds, idx, side="right") - 1
-    rows_of = list(chain.batches(len(d.rows), d.chunk))
-    calls = [(pt.calibration_pool, (d.dir, int(b), idx[batch == b] - bounds[b], d.rows[rows_of[b]])) for b in np.unique(batch)]
-    got = d.map("calibration pool", calls)
+    got = d.map("calibration pool", pool_calls(d), ahead="calibration pool", token=tuple(bounds.tolist()))
     for r in got:
         if "error" in r:
             raise UsageError(r["error"])
