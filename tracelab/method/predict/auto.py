@@ -25,7 +25,7 @@ import numpy as np
 
 from tracelab.errors import UsageError
 
-__all__ = ["INNER", "METHODS", "PLACES", "Hybrid", "choice_codes", "place_of"]
+__all__ = ["INNER", "METHODS", "PLACES", "Hybrid", "Stepping", "choice_codes", "place_of"]
 
 #: the places (as :mod:`tracelab.experiments.preddiag`): outside the gate coming in, inside
 #: it coming in, near the centre, inside going out, outside going out
@@ -81,7 +81,21 @@ def _gate(model):
     return (None, None) if g is None or g.centre is None else (g.centre, g.radius)
 
 
-class Hybrid:
+class Stepping:
+    """``step``: feed one observation of each track of ``idx`` (``observe``) and predict them
+    all (``predict``, timed in ``timing["prediction"]`` by ``clock``): shared by
+    :class:`tracelab.method.predict.predictor.Predictor` and :class:`Hybrid`."""
+
+    def step(self, idx, t, x, y):
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        dec = self.observe(idx, t, x, y)
+        t1 = self.clock()
+        out = self.predict(idx, t, dec)
+        self.timing["prediction"] += self.clock() - t1
+        return out
+
+
+class Hybrid(Stepping):
     """Grid or path prediction per track by place (module docstring); built by
     ``Predictor(model, horizons, method="auto", ...)`` through ``make(**options)``, which
     builds a predictor of one method with the given options."""
@@ -127,14 +141,6 @@ class Hybrid:
         dec = self.subs[0].observe(idx, t, x, y)
         self.subs[1].observe(idx, t, x, y)
         return dec
-
-    def step(self, idx, t, x, y):
-        t = np.ascontiguousarray(t, dtype=np.float64)
-        dec = self.observe(idx, t, x, y)
-        t1 = self.clock()
-        out = self.predict(idx, t, dec)
-        self.timing["prediction"] += self.clock() - t1
-        return out
 
     def places(self, idx) -> np.ndarray:
         """(m,) place of each track of ``idx`` now (:func:`place_of`)."""

@@ -40,7 +40,7 @@ from tracelab.method.classify import OnlineClassifier
 from tracelab.method.gp import statespace as ss
 from tracelab.method.model import TrafficModel
 from tracelab.method.predict import kernels
-from tracelab.method.predict.auto import Hybrid
+from tracelab.method.predict.auto import Hybrid, Stepping
 from tracelab.method.predict.fused import consume_compiled, posterior_compiled
 from tracelab.method.predict.gaussian import (
     Incremental,
@@ -78,7 +78,7 @@ def check_horizons(model: TrafficModel, horizons) -> np.ndarray:
     return np.sort(h)
 
 
-class Methods:
+class Methods(Stepping):
     """The base of :class:`Predictor`: ``Predictor(model, horizons, method="auto", ...)`` (along
     arc) builds a :class:`tracelab.method.predict.auto.Hybrid` instead, a grid and a path
     predictor, each track predicted by the one its place names (docs/method.md §31)."""
@@ -212,16 +212,7 @@ class Predictor(Methods):
         cov[:, 0, 0], cov[:, 1, 1] = P[:, 0, 0, 0], P[:, 1, 0, 0]
         return m[:, :, 0], cov, m[:, :, 1], P[:, :, 1, 1]
 
-    # -- feeding -------------------------------------------------------------------
-    def step(self, idx, t, x, y) -> Prediction:
-        """Feed one observation of each track of ``idx`` (:meth:`observe`) and predict them all."""
-        t = np.ascontiguousarray(t, dtype=np.float64)
-        dec = self.observe(idx, t, x, y)
-        t1 = self.clock()
-        out = self.predict(idx, t, dec)
-        self.timing["prediction"] += self.clock() - t1
-        return out
-
+    # -- feeding (step: :class:`Stepping`) ---------------------------------------------
     def observe(self, idx, t, x, y) -> np.ndarray:
         """Feed one observation of each track of ``idx`` (classifier step, conditioning on the
         grid points it filled) without predicting; returns the decisions (for :meth:`predict`
